@@ -1,0 +1,1 @@
+"""The ``placerec`` command line (Typer). It parses, validates and calls the library."""

@@ -1,0 +1,226 @@
+"""placerec: localise a robot from one omnidirectional image.
+
+Each command parses its options and calls one library function; no torch or Faiss code
+lives here. User errors are printed as one line on stderr with exit status 1.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from placerec import progress
+from placerec.errors import PlacerecError
+
+app = typer.Typer(help=__doc__.split("\n")[0], no_args_is_help=True, add_completion=False,
+                  pretty_exceptions_enable=False)
+index_app = typer.Typer(help="Build, extend and inspect index directories.", no_args_is_help=True)
+synth_app = typer.Typer(help="The built-in synthetic omnidirectional warehouse.", no_args_is_help=True)
+app.add_typer(index_app, name="index")
+app.add_typer(synth_app, name="synth")
+
+log = logging.getLogger("placerec")
+
+Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or info messages.")]
+Workers = Annotated[int, typer.Option(help="Image-decoding worker processes (0: in the main process).")]
+Batch = Annotated[int, typer.Option("--batch", help="Images per forward pass.")]
+Bf16 = Annotated[bool, typer.Option("--bf16/--fp32", help="bf16 autocast on CPU (faster where supported).")]
+NoCache = Annotated[bool, typer.Option("--no-cache", help="Do not read or write the embedding cache.")]
+SkipBad = Annotated[bool, typer.Option("--skip-bad", help="Warn about and skip bad rows/images.")]
+Split = Annotated[Optional[str], typer.Option(help="Only manifest rows with this split (e.g. train, test).")]
+Geometry = Annotated[Optional[str], typer.Option(
+    help="Camera geometry cx,cy,r_outer[,r_inner] in pixels (default: camera.json beside the manifest, "
+         "else detected).")]
+
+
+def user_errors(fn: Callable[..., None]) -> Callable[..., None]:
+    """Turn a :class:`PlacerecError` into one line on stderr and exit status 1."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: object, **kwargs: object) -> None:
+        try:
+            fn(*args, **kwargs)
+        except PlacerecError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(1) from None
+
+    return wrapper
+
+
+def _setup(quiet: bool) -> None:
+    progress.set_enabled(False if quiet else None)
+    root = logging.getLogger("placerec")
+    if not root.handlers:
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
+        root.addHandler(h)
+    root.setLevel(logging.WARNING if quiet else logging.INFO)
+
+
+def _options(workers: int, batch: int, bf16: bool, no_cache: bool, skip_bad: bool):  # type: ignore[no-untyped-def]
+    from placerec.embed import EmbedOptions, default_cache_dir
+
+    return EmbedOptions(batch_size=batch, workers=workers, bf16=bf16,
+                        cache_dir=None if no_cache else default_cache_dir(), skip_bad=skip_bad)
+
+
+def _geometry(spec: str | None):  # type: ignore[no-untyped-def]
+    from placerec.omni import CameraGeometry
+
+    return CameraGeometry.parse(spec) if spec else None
+
+
+def _echo_table(rows: list[list[str]], header: list[str]) -> None:
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
+    typer.echo("  ".join(h.ljust(w) for h, w in zip(header, widths)))
+    for r in rows:
+        typer.echo("  ".join(str(x).ljust(w) for x, w in zip(r, widths)))
+
+
+# --------------------------------------------------------------------------- index
+
+
+@index_app.command("build")
+@user_errors
+def index_build(
+    manifest: Annotated[Path, typer.Argument(help="Manifest CSV of reference images.")],
+    out: Annotated[Path, typer.Option("--out", help="Index directory to write.")],
+    model: Annotated[str, typer.Option(help="resnet18, efficientnet_lite0 or a placerec checkpoint.")
+                     ] = "efficientnet_lite0",
+    factory: Annotated[str, typer.Option(help="Faiss index factory string.")] = "Flat",
+    label: Annotated[str, typer.Option(help="What queries vote on: cell, section or grid:SIZE (m).")] = "cell",
+    weights: Annotated[Optional[str], typer.Option(
+        help="For a model name: random, imagenet or a state-dict file (torchvision names).")] = None,
+    size: Annotated[Optional[int], typer.Option(help="Network input side in pixels (model names only).")
+                    ] = None,
+    geometry: Geometry = None, split: Split = None,
+    workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
+    skip_bad: SkipBad = False, quiet: Quiet = False,
+) -> None:
+    """Embed every image of MANIFEST and write an index directory."""
+    _setup(quiet)
+    from placerec.build import build_index
+
+    idx = build_index(manifest, out, model=model, factory=factory, label=label,
+                      options=_options(workers, batch, bf16, no_cache, skip_bad), geometry=_geometry(geometry),
+                      weights=weights, input_size=size, split=split)
+    typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {factory}, label {label}")
+
+
+@index_app.command("add")
+@user_errors
+def index_add(
+    index_dir: Annotated[Path, typer.Argument(help="Existing index directory.")],
+    manifest: Annotated[Path, typer.Argument(help="Manifest CSV of new reference images.")],
+    split: Split = None,
+    workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
+    skip_bad: SkipBad = False, quiet: Quiet = False,
+) -> None:
+    """Add the images of MANIFEST to INDEX_DIR with the index's own embedder."""
+    _setup(quiet)
+    from placerec.build import add_to_index
+
+    idx, n = add_to_index(index_dir, manifest, _options(workers, batch, bf16, no_cache, skip_bad), split)
+    typer.echo(f"{index_dir}: added {n}, now {len(idx)} references")
+
+
+@index_app.command("info")
+@user_errors
+def index_info(
+    index_dir: Annotated[Path, typer.Argument(help="Index directory.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Describe an index directory."""
+    _setup(True)
+    from placerec.index import PlaceIndex
+
+    from placerec.build import index_summary
+
+    s = index_summary(PlaceIndex.load(index_dir))
+    if as_json:
+        typer.echo(json.dumps(s, indent=2))
+        return
+    for k, v in s.items():
+        typer.echo(f"{k:18s} {json.dumps(v) if isinstance(v, dict) else v}")
+
+
+# --------------------------------------------------------------------------- query / evaluate
+
+
+@app.command("query")
+@user_errors
+def query(
+    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classifier checkpoint).")],
+    images: Annotated[list[Path], typer.Argument(help="Query image(s).")],
+    k: Annotated[int, typer.Option("--k", help="Neighbours that vote.")] = 5,
+    threshold: Annotated[Optional[float], typer.Option(
+        help="L2 distance above which the answer is 'unknown place'.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image.")] = False,
+    bf16: Bf16 = False, quiet: Quiet = False,
+) -> None:
+    """Where was each IMAGE taken? Prints the neighbours and the voted answer."""
+    _setup(quiet or as_json)
+    from placerec.embed import EmbedOptions
+    from placerec.query import Localizer
+
+    loc = Localizer(index_dir, k=k, threshold=threshold, options=EmbedOptions(workers=0, bf16=bf16))
+    for res in loc.query(list(images)):
+        if as_json:
+            typer.echo(json.dumps(res.to_dict()))
+            continue
+        typer.echo(f"\n{res.query}")
+        rows = [[str(n["rank"]), str(n["path"]), f"{n['distance']:.4f}", str(n.get("cell") or ""),
+                 str(n.get("section") or ""), _f(n["x"]), _f(n["y"])] for n in res.neighbors]
+        _echo_table(rows, ["rank", "reference", "distance", "cell", "section", "x", "y"])
+        a = res.answer
+        typer.echo(f"answer: {'unknown place' if a.unknown else a.label}  x={_f(a.x)} y={_f(a.y)}  "
+                   f"confidence={a.confidence:.2f}")
+
+
+def _f(v: float | None) -> str:
+    return "" if v is None or v != v else f"{v:.3f}"
+
+
+@app.command("evaluate")
+@user_errors
+def evaluate(
+    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classifier checkpoint).")],
+    query_manifest: Annotated[Path, typer.Argument(help="Manifest CSV of labelled query images.")],
+    positives: Annotated[str, typer.Option(help="cell, section or radius:R (metres).")] = "cell",
+    k: Annotated[int, typer.Option("--k", help="Neighbours that vote.")] = 5,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Report folder (JSON, CSV, PNG plots).")] = None,
+    threshold: Annotated[Optional[float], typer.Option(help="Unknown-place L2 distance threshold.")] = None,
+    latency_samples: Annotated[int, typer.Option(help="Queries timed one by one at batch 1.")] = 20,
+    split: Split = None,
+    workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
+    skip_bad: SkipBad = False, quiet: Quiet = False,
+) -> None:
+    """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR."""
+    _setup(quiet)
+    from placerec.evaluate import evaluate_index, format_summary
+
+    report = evaluate_index(index_dir, query_manifest, positives=positives, k=k, out_dir=out,
+                            options=_options(workers, batch, bf16, no_cache, skip_bad), threshold=threshold,
+                            latency_samples=latency_samples, split=split)
+    typer.echo(format_summary(report))
+    if out is not None:
+        typer.echo(f"report: {out}")
+
+
+def main() -> None:
+    """Console entry point: user errors become one line on stderr and exit status 1."""
+    try:
+        app()
+    except PlacerecError as e:
+        typer.echo(f"error: {e}", err=True)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        sys.exit(130)

@@ -1,0 +1,247 @@
+"""Batch embedding of image files, with an on-disk cache.
+
+Images are decoded and preprocessed in DataLoader worker processes; the network runs under
+``torch.inference_mode`` in channels-last layout, optionally with bf16 autocast. Embeddings
+are cached by (embedder digest, preprocessing, file content), so a re-run only embeds new or
+changed files.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from placerec import progress
+from placerec.errors import PlacerecError
+from placerec.io import atomic_path
+from placerec.manifest import Manifest
+from placerec.models.embedder import LoadedModel
+from placerec.omni import CameraGeometry, detect_geometry, load_and_preprocess, load_camera_json, read_image
+
+log = logging.getLogger(__name__)
+
+
+def default_cache_dir() -> Path:
+    """``$PLACEREC_CACHE`` or ``~/.cache/placerec``."""
+    env = os.environ.get("PLACEREC_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "placerec"
+
+
+@dataclass(frozen=True)
+class EmbedOptions:
+    """How to run the embedder.
+
+    Attributes:
+        batch_size: images per forward pass.
+        workers: DataLoader worker processes decoding images (0: decode in this process).
+        bf16: bf16 autocast on CPU (about twice the throughput where the CPU supports it).
+        channels_last: NHWC memory layout (faster convolutions on CPU).
+        cache_dir: embedding cache folder, or None to disable caching.
+        skip_bad: warn about and skip unreadable images instead of stopping.
+    """
+
+    batch_size: int = 32
+    workers: int = 2
+    bf16: bool = False
+    channels_last: bool = True
+    cache_dir: Path | None = None
+    skip_bad: bool = False
+
+
+def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None, n_probe: int = 5
+                     ) -> CameraGeometry:
+    """The camera geometry of a data set: explicit, else ``camera.json`` beside the manifest,
+    else detected on up to ``n_probe`` images (median)."""
+    if explicit is not None:
+        return explicit
+    folder = manifest.source if manifest.source.is_dir() else manifest.source.parent
+    cam = folder / "camera.json"
+    if cam.is_file():
+        return load_camera_json(cam)
+    picks = np.linspace(0, len(manifest) - 1, min(n_probe, len(manifest))).round().astype(int)
+    geos = []
+    for i in dict.fromkeys(picks.tolist()):
+        img = read_image(manifest.files[i])
+        geos.append(detect_geometry(img))
+    med = np.median([[g.cx, g.cy, g.r_outer, g.r_inner] for g in geos], axis=0)
+    g0 = geos[0]
+    geo = CameraGeometry(cx=float(med[0]), cy=float(med[1]), r_outer=float(med[2]), r_inner=float(med[3]),
+                         width=g0.width, height=g0.height)
+    log.info("detected camera geometry on %d image(s): %s", len(geos), geo)
+    return geo
+
+
+class ImageDataset(Dataset):
+    """Preprocessed images: item i -> ``(i, [3, S, S] float32 array or None, error or None)``."""
+
+    def __init__(self, files: Sequence[Path], geometry: CameraGeometry, size: int,
+                 mean: tuple[float, ...], std: tuple[float, ...]) -> None:
+        self.files = list(files)
+        self.geometry = geometry
+        self.size = size
+        self.mean = mean
+        self.std = std
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, i: int) -> tuple[int, np.ndarray | None, str | None]:
+        try:
+            return i, load_and_preprocess(self.files[i], self.geometry, self.size, self.mean, self.std), None
+        except PlacerecError as e:
+            return i, None, str(e)
+
+
+def _collate(items: list[tuple[int, np.ndarray | None, str | None]]
+             ) -> tuple[list[int], torch.Tensor | None, list[tuple[int, str]]]:
+    ok = [(i, a) for i, a, e in items if a is not None]
+    errors = [(i, e) for i, a, e in items if e is not None]
+    batch = torch.from_numpy(np.stack([a for _, a in ok])) if ok else None
+    return [i for i, _ in ok], batch, errors
+
+
+def _worker_init(_: int) -> None:
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def run_model(model: LoadedModel, batch: torch.Tensor, options: EmbedOptions) -> np.ndarray:
+    """``[B, 3, S, S]`` -> ``[B, D]`` float32 descriptors."""
+    net = model.embedder
+    if options.channels_last:
+        batch = batch.contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=options.bf16):
+        out = net(batch)
+    return out.float().numpy()
+
+
+def prepare_model(model: LoadedModel, options: EmbedOptions) -> None:
+    model.embedder.eval()
+    if options.channels_last:
+        model.embedder.to(memory_format=torch.channels_last)
+
+
+def _file_key(path: Path) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _cache_file(cache_dir: Path, model: LoadedModel, geometry: CameraGeometry, options: EmbedOptions) -> Path:
+    cfg = model.config
+    key = f"{model.digest}|{cfg.input_size}|{cfg.mean}|{cfg.std}|{geometry}|bf16={options.bf16}"
+    return cache_dir / "embeddings" / (hashlib.sha256(key.encode()).hexdigest()[:24] + ".npz")
+
+
+def _read_cache(path: Path) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        return {}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return dict(zip(z["keys"].tolist(), z["vecs"]))
+    except Exception:  # a damaged cache is only a lost speed-up
+        log.warning("embedding cache %s is unreadable; recomputing", path)
+        return {}
+
+
+def _write_cache(path: Path, cache: dict[str, np.ndarray]) -> None:
+    if not cache:
+        return
+    keys = np.array(list(cache.keys()))
+    vecs = np.stack(list(cache.values())).astype(np.float32)
+    with atomic_path(path) as tmp:
+        with tmp.open("wb") as fh:
+            np.savez(fh, keys=keys, vecs=vecs)
+
+
+def embed_files(
+    model: LoadedModel,
+    files: Sequence[Path],
+    geometry: CameraGeometry,
+    options: EmbedOptions = EmbedOptions(),
+    where: Callable[[int], str] | None = None,
+    desc: str = "embedding",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Embed image files.
+
+    Returns:
+        ``(embeddings [N, D] float32, ok [N] bool)``; rows of bad images (only with
+        ``skip_bad``) are zero and ``ok`` is False there.
+
+    Raises:
+        PlacerecError: an image is unreadable and ``skip_bad`` is off.
+    """
+    files = [Path(f) for f in files]
+    n = len(files)
+    cfg = model.config
+    out = np.zeros((n, model.embedder.dim), dtype=np.float32)
+    ok = np.zeros(n, dtype=bool)
+
+    cache: dict[str, np.ndarray] = {}
+    keys: list[str | None] = [None] * n
+    cache_path = None
+    if options.cache_dir is not None:
+        cache_path = _cache_file(Path(options.cache_dir), model, geometry, options)
+        cache = _read_cache(cache_path)
+        for i, f in enumerate(files):
+            try:
+                keys[i] = _file_key(f)
+            except OSError:
+                continue  # reported when it is decoded
+            hit = cache.get(keys[i])  # type: ignore[arg-type]
+            if hit is not None:
+                out[i] = hit
+                ok[i] = True
+        if ok.any():
+            log.info("embedding cache: %d of %d image(s) already done", int(ok.sum()), n)
+    todo = np.flatnonzero(~ok)
+    if len(todo):
+        ds = ImageDataset([files[i] for i in todo], geometry, cfg.input_size, cfg.mean, cfg.std)
+        workers = options.workers if len(todo) >= 4 * options.batch_size else 0
+        loader = DataLoader(ds, batch_size=options.batch_size, num_workers=workers, collate_fn=_collate,
+                            worker_init_fn=_worker_init if workers else None,
+                            persistent_workers=False, prefetch_factor=4 if workers else None)
+        prepare_model(model, options)
+        bad = 0
+        n_batches = (len(todo) + options.batch_size - 1) // options.batch_size
+        for idx, batch, errors in progress.track(loader, total=n_batches, desc=desc):
+            for j, msg in errors:
+                i = int(todo[j])
+                loc = where(i) if where else str(files[i])
+                if not options.skip_bad:
+                    raise PlacerecError(f"{loc}: {msg.split(': ', 1)[-1]}")
+                log.warning("%s: %s (skipped)", loc, msg.split(": ", 1)[-1])
+                bad += 1
+            if batch is None:
+                continue
+            vecs = run_model(model, batch, options)
+            rows = todo[np.asarray(idx, dtype=np.int64)]
+            out[rows] = vecs
+            ok[rows] = True
+            for r, v in zip(rows, vecs):
+                k = keys[int(r)]
+                if k is not None:
+                    cache[k] = v
+        if bad:
+            log.warning("skipped %d unreadable image(s) of %d", bad, n)
+        if cache_path is not None:
+            _write_cache(cache_path, cache)
+    return out, ok
+
+
+def embed_manifest(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry,
+                   options: EmbedOptions = EmbedOptions(), desc: str = "embedding"
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`embed_files` over a manifest, with errors naming the manifest line."""
+    return embed_files(model, manifest.files, geometry, options, where=manifest.where, desc=desc)

@@ -1,0 +1,267 @@
+"""Stage: how well does it localise? recall@k, voted accuracy, metric error, latency
+(shared/DESIGN.md §7; ``placerec evaluate``).
+
+A query counts at k when any of its top-k candidates is a positive: same cell, same
+section, or within r metres. Queries with no positive anywhere in the map are counted and
+reported apart, not folded into recall.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from placerec import progress
+from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry
+from placerec.errors import PlacerecError
+from placerec.io import write_json
+from placerec.manifest import Manifest, place_labels, read_manifest, write_manifest
+from placerec.query import STAGES, Localizer
+from placerec.vote import Answer
+
+log = logging.getLogger(__name__)
+
+KS = (1, 5, 10, 20)
+WITHIN_M = (0.5, 1.0, 2.0)
+
+
+@dataclass(frozen=True)
+class Positives:
+    """What makes a reference a correct match: ``cell``, ``section`` or ``radius:R`` (metres)."""
+
+    kind: str
+    radius: float = 0.0
+
+    @classmethod
+    def parse(cls, spec: str) -> Positives:
+        if spec in ("cell", "section"):
+            return cls(spec)
+        if spec.startswith("radius:"):
+            try:
+                r = float(spec.split(":", 1)[1])
+            except ValueError:
+                r = -1.0
+            if r > 0:
+                return cls("radius", r)
+        raise PlacerecError(f"bad --positives {spec!r}: use cell, section or radius:R (R in metres)")
+
+
+def hits_by_label(cand_labels: np.ndarray, query_labels: np.ndarray) -> np.ndarray:
+    """``[Q, K]`` bool: candidate label equals the query's (padding '' never matches)."""
+    q = np.asarray(query_labels, dtype=object)[:, None]
+    return (cand_labels == q) & (cand_labels != "")
+
+
+def hits_by_radius(cand_xy: np.ndarray, query_xy: np.ndarray, radius: float) -> np.ndarray:
+    """``[Q, K]`` bool: candidate within ``radius`` metres of the query (NaN never matches)."""
+    d = np.linalg.norm(cand_xy - query_xy[:, None, :], axis=2)
+    return np.nan_to_num(d, nan=np.inf) <= radius
+
+
+def recall_at_k(hits: np.ndarray, has_positive: np.ndarray, ks: tuple[int, ...] = KS) -> dict[int, float]:
+    """Share of queries (with a positive in the map) whose top-k holds a positive.
+
+    Args:
+        hits: ``[Q, K]`` bool, candidate j of query i is a positive.
+        has_positive: ``[Q]`` bool, the map holds a positive for query i at all.
+    """
+    cum = np.cumsum(hits, axis=1) > 0
+    n = int(has_positive.sum())
+    out = {}
+    for k in ks:
+        kk = min(k, hits.shape[1])
+        out[k] = float(cum[has_positive, kk - 1].mean()) if n and kk else float("nan")
+    return out
+
+
+def error_stats(errors: np.ndarray) -> dict[str, float]:
+    """Mean, median, p95 and share within 0.5/1/2 m of metric errors (NaN = no estimate, counted as a miss
+    in the shares and left out of the averages)."""
+    e = np.asarray(errors, dtype=np.float64)
+    fin = e[np.isfinite(e)]
+    out = {"mean_m": float(fin.mean()) if fin.size else float("nan"),
+           "median_m": float(np.median(fin)) if fin.size else float("nan"),
+           "p95_m": float(np.percentile(fin, 95)) if fin.size else float("nan"),
+           "count": int(fin.size)}
+    for r in WITHIN_M:
+        out[f"within_{r:g}m"] = float((np.nan_to_num(e, nan=np.inf) <= r).mean()) if e.size else float("nan")
+    return out
+
+
+def latency_stats(timings: list[dict[str, float]]) -> dict[str, dict[str, float]]:
+    """p50/p95/mean milliseconds per stage and in total."""
+    if not timings:
+        return {}
+    out = {}
+    for s in (*STAGES, "total"):
+        v = np.array([t.get(s, sum(t.values())) if s != "total" else sum(t.values()) for t in timings]) * 1e3
+        out[s] = {"p50_ms": float(np.percentile(v, 50)), "p95_ms": float(np.percentile(v, 95)),
+                  "mean_ms": float(v.mean())}
+    return out
+
+
+def evaluate_index(
+    index_dir: str | Path,
+    query_manifest: str | Path,
+    positives: str = "cell",
+    k: int = 5,
+    out_dir: str | Path | None = None,
+    options: EmbedOptions = EmbedOptions(),
+    weighting: str = "inverse",
+    threshold: float | None = None,
+    latency_samples: int = 20,
+    worst: int = 6,
+    split: str | None = None,
+) -> dict[str, Any]:
+    """Evaluate an index on a labelled query manifest; write a report folder when ``out_dir`` is set.
+
+    Returns the report dict (also written as ``report.json``).
+    """
+    pos = Positives.parse(positives)
+    loc = Localizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options)
+    manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
+    if pos.kind == "radius" and not manifest.has_xy:
+        raise PlacerecError(f"{manifest.source}: --positives radius needs x,y columns; add them or use cell")
+    if pos.kind == "radius" and not np.isfinite(loc.xy).all():
+        raise PlacerecError(f"{index_dir}: some references have no x,y; --positives radius needs them")
+    cam = manifest.source.parent / "camera.json"
+    geo = resolve_geometry(manifest) if cam.is_file() else loc.geometry
+    loc.geometry = geo
+    emb, ok = embed_manifest(loc.model, manifest, geo, options, desc="embedding queries")
+    if not ok.all():
+        manifest = manifest.subset(np.flatnonzero(ok))
+        emb = emb[ok]
+    kmax = max(max(KS), k)
+    results = loc.query_embeddings(emb, [str(f) for f in manifest.files], k_search=kmax)
+    ids = np.stack([r.ids for r in results])
+    answers = [r.answer for r in results]
+
+    q_xy = manifest.xy()
+    cand_xy = np.where((ids >= 0)[..., None], loc.xy[np.maximum(ids, 0)], np.nan)
+    if pos.kind == "radius":
+        hits = hits_by_radius(cand_xy, q_xy, pos.radius)
+        has_pos = _any_within(loc.xy, q_xy, pos.radius)
+    else:
+        ref_labels = place_labels(loc.index.references, loc.index.columns, pos.kind, str(index_dir))
+        q_labels = manifest.labels(pos.kind)
+        cand_labels = np.where(ids >= 0, ref_labels[np.maximum(ids, 0)], "")
+        hits = hits_by_label(cand_labels, q_labels)
+        has_pos = np.isin(q_labels, list(set(ref_labels.tolist())))
+
+    vote_labels, vote_truth = _vote_truth(manifest, loc)
+    report = summarise(
+        hits=hits, has_pos=has_pos, answers=answers, vote_truth=vote_truth, q_xy=q_xy,
+        config={"index": str(Path(index_dir).resolve()), "queries": str(Path(query_manifest).resolve()),
+                "split": split, "positives": positives, "k": k, "weighting": weighting, "threshold": threshold,
+                "mode": "retrieval", "label": loc.label_kind, "model": loc.index.meta["model"]["spec"]},
+    )
+    n_lat = min(latency_samples, len(manifest))
+    picks = np.linspace(0, len(manifest) - 1, n_lat).round().astype(int) if n_lat else []
+    timings = [loc.query_timed(manifest.files[i]).timings
+               for i in progress.track(list(picks), desc="timing queries")]
+    report["latency"] = latency_stats(timings)
+    report["latency"]["samples"] = int(n_lat)
+    if out_dir is not None:
+        write_report(out_dir, report, manifest, answers, vote_truth, q_xy, hits, has_pos, results, loc,
+                     vote_labels, worst)
+    return report
+
+
+def _vote_truth(manifest: Manifest, loc: Localizer) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        truth = manifest.labels(loc.label_kind)
+    except PlacerecError:
+        truth = np.array([""] * len(manifest), dtype=object)
+    return np.array(sorted(set(loc.labels.tolist())), dtype=object), truth
+
+
+def _any_within(ref_xy: np.ndarray, q_xy: np.ndarray, r: float) -> np.ndarray:
+    from sklearn.neighbors import KDTree
+
+    tree = KDTree(ref_xy)
+    d, _ = tree.query(q_xy, k=1)
+    return d[:, 0] <= r
+
+
+def summarise(hits: np.ndarray, has_pos: np.ndarray, answers: list[Answer], vote_truth: np.ndarray,
+              q_xy: np.ndarray, config: dict[str, Any]) -> dict[str, Any]:
+    """Recall, accuracy and metric error of a set of answered queries, as a report dict."""
+    rec = recall_at_k(hits, has_pos)
+    pred = np.array([a.label if a.label is not None else "" for a in answers], dtype=object)
+    est = np.array([[a.x, a.y] for a in answers], dtype=np.float64)
+    labelled = vote_truth != ""
+    correct = (pred == vote_truth) & labelled
+    err = np.linalg.norm(est - q_xy, axis=1) if np.isfinite(q_xy).any() else np.full(len(answers), np.nan)
+    return {
+        "config": config,
+        "queries": int(len(answers)),
+        "queries_without_positive": int((~has_pos).sum()),
+        "recall": {str(k): v for k, v in rec.items()},
+        "accuracy": float(correct[labelled].mean()) if labelled.any() else float("nan"),
+        "unknown": int(sum(a.unknown for a in answers)),
+        "mean_confidence": float(np.mean([a.confidence for a in answers])) if answers else float("nan"),
+        "error": error_stats(err),
+        "_per_query": {"pred": pred, "est": est, "err": err, "correct": correct},
+    }
+
+
+def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest, answers: list[Answer],
+                 vote_truth: np.ndarray, q_xy: np.ndarray, hits: np.ndarray, has_pos: np.ndarray,
+                 results: list[Any] | None, loc: Localizer | None, labels: np.ndarray, worst: int = 6) -> Path:
+    """``report.json``, ``per_query.csv`` and PNG plots in ``out_dir``."""
+    from placerec import plots
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    pq = report.pop("_per_query")
+    first = np.where(hits.any(1), hits.argmax(1) + 1, 0)
+    rows = []
+    for i, a in enumerate(answers):
+        rows.append({
+            "query": str(manifest.files[i]), "true_label": vote_truth[i],
+            "x": _fmt(q_xy[i, 0]), "y": _fmt(q_xy[i, 1]), "pred_label": pq["pred"][i],
+            "est_x": _fmt(pq["est"][i, 0]), "est_y": _fmt(pq["est"][i, 1]), "confidence": f"{a.confidence:.4f}",
+            "unknown": int(a.unknown), "correct": int(pq["correct"][i]), "error_m": _fmt(pq["err"][i]),
+            "first_positive_rank": int(first[i]), "has_positive": int(has_pos[i]),
+            "top1": (results[i].neighbors[0]["path"] if results and results[i].neighbors else ""),
+        })
+    write_manifest(out / "per_query.csv", rows, list(rows[0].keys()) if rows else ["query"])
+    plots.recall_curve(out / "recall_at_k.png", hits, has_pos)
+    if np.isfinite(pq["err"]).any():
+        plots.error_histogram(out / "error_histogram.png", pq["err"])
+    if (vote_truth != "").any():
+        plots.confusion(out / "confusion.png", vote_truth, pq["pred"], labels)
+    if results is not None and loc is not None and len(results):
+        err = np.nan_to_num(pq["err"], nan=np.inf)
+        order = np.lexsort((-err, pq["correct"].astype(int)))[:worst]
+        plots.worst_queries(out / "worst_queries.png", [results[i] for i in order],
+                            [vote_truth[i] for i in order], loc.geometry)
+    write_json(out / "report.json", report)
+    return out
+
+
+def _fmt(v: float) -> str:
+    return "" if not np.isfinite(v) else f"{v:.4f}"
+
+
+def format_summary(report: dict[str, Any]) -> str:
+    """The recall@k table and localisation summary as plain text."""
+    lines = []
+    rec = report["recall"]
+    lines.append("recall@k  " + "  ".join(f"@{k}: {100 * v:5.1f}%" for k, v in rec.items()))
+    e = report["error"]
+    lines.append(f"voted accuracy: {100 * report['accuracy']:.1f}%   unknown: {report['unknown']}   "
+                 f"mean confidence: {report['mean_confidence']:.2f}")
+    if e["count"]:
+        lines.append(f"error: mean {e['mean_m']:.3f} m  median {e['median_m']:.3f} m  p95 {e['p95_m']:.3f} m  "
+                     + "  ".join(f"<={r:g} m: {100 * e[f'within_{r:g}m']:.1f}%" for r in WITHIN_M))
+    lines.append(f"queries: {report['queries']} ({report['queries_without_positive']} without a positive in the map)")
+    lat = report.get("latency") or {}
+    if "total" in lat:
+        lines.append("latency p50/p95 ms: " + "  ".join(
+            f"{s} {lat[s]['p50_ms']:.1f}/{lat[s]['p95_ms']:.1f}" for s in (*STAGES, "total") if s in lat))
+    return "\n".join(lines)

@@ -1,0 +1,71 @@
+"""The one place where positions become cell ids.
+
+Training, voting and evaluation all call :func:`cell_id`; the synthetic warehouse writes
+its ``cell`` column with it too, so labels agree everywhere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+FOOT = 0.3048  # metres
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A regular grid of square cells in the map frame.
+
+    Args:
+        cell_size: side of a cell, metres (default 1 ft, the warehouse thesis's grid).
+        origin: map coordinates (x, y) of the corner of cell (0, 0), metres.
+        nx: number of columns. When set, ids are integers ``iy * nx + ix`` (row-major,
+            as the 438-cell warehouse grid); when None, ids are ``"ix_iy"`` strings.
+    """
+
+    cell_size: float = FOOT
+    origin: tuple[float, float] = (0.0, 0.0)
+    nx: int | None = None
+
+    def __post_init__(self) -> None:
+        if not (self.cell_size > 0 and np.isfinite(self.cell_size)):
+            raise ValueError(f"cell_size must be a positive number of metres, got {self.cell_size}")
+
+    @classmethod
+    def parse(cls, spec: str) -> Grid:
+        """``"grid:0.5"`` or ``"0.5"`` -> a grid of 0.5 m cells at the origin."""
+        body = spec.split(":", 1)[1] if spec.startswith("grid:") else spec
+        try:
+            return cls(cell_size=float(body))
+        except ValueError:
+            raise ValueError(f"bad grid spec {spec!r}: expected grid:SIZE with SIZE in metres") from None
+
+
+def cell_index(x: np.ndarray | float, y: np.ndarray | float, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Integer column and row (ix, iy) of the cell holding each position (x, y in metres)."""
+    ix = np.floor((np.asarray(x, dtype=np.float64) - grid.origin[0]) / grid.cell_size).astype(np.int64)
+    iy = np.floor((np.asarray(y, dtype=np.float64) - grid.origin[1]) / grid.cell_size).astype(np.int64)
+    return ix, iy
+
+
+def cell_id(x: np.ndarray | float, y: np.ndarray | float, grid: Grid) -> np.ndarray:
+    """Cell ids (strings) of positions; see :class:`Grid` for the two id forms."""
+    ix, iy = cell_index(x, y, grid)
+    ix, iy = np.atleast_1d(ix), np.atleast_1d(iy)
+    if grid.nx is not None:
+        return np.array([str(int(r) * grid.nx + int(c)) for c, r in zip(ix, iy)], dtype=object)
+    return np.array([f"{int(c)}_{int(r)}" for c, r in zip(ix, iy)], dtype=object)
+
+
+def cell_center(ix: np.ndarray | int, iy: np.ndarray | int, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Map coordinates (metres) of the centres of cells (ix, iy)."""
+    cx = grid.origin[0] + (np.asarray(ix, dtype=np.float64) + 0.5) * grid.cell_size
+    cy = grid.origin[1] + (np.asarray(iy, dtype=np.float64) + 0.5) * grid.cell_size
+    return cx, cy
+
+
+def section_of(iy: np.ndarray | int, n_rows: int, n_sections: int) -> np.ndarray:
+    """Section index of grid rows: ``n_rows`` rows split into ``n_sections`` runs along the aisle."""
+    iy = np.asarray(iy, dtype=np.int64)
+    return np.clip(iy * n_sections // n_rows, 0, n_sections - 1)

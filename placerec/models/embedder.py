@@ -1,0 +1,242 @@
+"""Embedders: backbone + global pooling + optional projection + L2 normalisation.
+
+A placerec checkpoint is a dict that rebuilds its model from the file alone::
+
+    {"format": "placerec.checkpoint", "version": 1, "task": "embed" | "pretext" | ...,
+     "embedder": EmbedderConfig fields, "embedder_state": state dict,
+     "head": {...} or None, "head_state": state dict or None, "geometry": dict or None,
+     "meta": {...}}
+
+Every task (pretext, classify, regress, embed) stores the embedder the same way, so any
+checkpoint can fill an index or initialise another training run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from placerec.errors import PlacerecError
+from placerec.models.pooling import POOLINGS
+from placerec.models.registry import BACKBONES, backbone_spec, create_backbone, load_strict
+
+CHECKPOINT_FORMAT = "placerec.checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class EmbedderConfig:
+    """Everything needed to rebuild an embedder and feed it.
+
+    Attributes:
+        backbone: registry name (``resnet18``, ``efficientnet_lite0``).
+        init: where the weights came from (``random``, ``imagenet``, a file, a checkpoint).
+        pooling: ``gem`` or ``avg``.
+        proj_dim: output dimension of a linear projection, or None for the backbone's width.
+        input_size: side of the square network input, pixels.
+        mean, std: RGB input normalisation on the 0..1 scale.
+        seed: seed of the random initialisation.
+    """
+
+    backbone: str = "resnet18"
+    init: str = "random"
+    pooling: str = "gem"
+    proj_dim: int | None = None
+    input_size: int = 224
+    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    seed: int = 0
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> EmbedderConfig:
+        d = dict(d)
+        for k in ("mean", "std"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+
+
+class Embedder(nn.Module):
+    """``[B, 3, S, S]`` normalised images -> ``[B, D]`` L2-normalised descriptors."""
+
+    def __init__(self, config: EmbedderConfig, backbone: nn.Module | None = None) -> None:
+        super().__init__()
+        if config.pooling not in POOLINGS:
+            raise PlacerecError(f"unknown pooling {config.pooling!r}; known: {', '.join(POOLINGS)}")
+        self.config = config
+        self.backbone = backbone if backbone is not None else create_backbone(config.backbone, "random",
+                                                                               config.seed)
+        self.pool = POOLINGS[config.pooling]()
+        width = int(self.backbone.num_features)
+        if config.proj_dim:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(config.seed + 1)
+                self.proj: nn.Module = nn.Linear(width, config.proj_dim)
+        else:
+            self.proj = nn.Identity()
+        self.dim = int(config.proj_dim or width)
+        self.feature_dim = width
+
+    def pooled(self, x: torch.Tensor) -> torch.Tensor:
+        """Pooled backbone features before projection: ``[B, 3, S, S] -> [B, C]``."""
+        return self.pool(self.backbone.forward_features(x))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.normalize(self.proj(self.pooled(x)).float(), dim=1)
+
+
+def state_digest(config: EmbedderConfig, state: dict[str, torch.Tensor]) -> str:
+    """sha256 of the config and every tensor of the state dict (names, shapes and values)."""
+    h = hashlib.sha256()
+    cfg = asdict(config)
+    cfg.pop("init", None)  # provenance, not behaviour
+    h.update(json.dumps(cfg, sort_keys=True).encode())
+    for k in sorted(state):
+        t = state[k].detach().cpu().contiguous()
+        h.update(k.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+@dataclass
+class LoadedModel:
+    """An embedder with its identity.
+
+    Attributes:
+        embedder: the module, in eval mode.
+        spec: what to pass to rebuild it (a registry name or an absolute checkpoint path).
+        digest: :func:`state_digest` of its weights.
+        checkpoint: the full checkpoint dict when loaded from a file, else None.
+    """
+
+    embedder: Embedder
+    spec: str
+    digest: str
+    checkpoint: dict[str, Any] | None = field(default=None, repr=False)
+
+    @property
+    def config(self) -> EmbedderConfig:
+        return self.embedder.config
+
+
+def build_embedder(
+    name: str,
+    weights: str | None = None,
+    pooling: str = "gem",
+    proj_dim: int | None = None,
+    input_size: int = 224,
+    seed: int = 0,
+) -> Embedder:
+    """A fresh embedder from the registry.
+
+    Args:
+        weights: ``random``, ``imagenet`` or a state-dict file; default ``imagenet`` where
+            the weights are bundled (EfficientNet-Lite0), else ``random``.
+    """
+    spec = backbone_spec(name)
+    if weights is None:
+        weights = "imagenet" if spec.imagenet() is not None else "random"
+    backbone = create_backbone(name, weights, seed)
+    init = weights if weights in ("random", "imagenet") else f"file:{Path(weights).resolve()}"
+    cfg = EmbedderConfig(backbone=name, init=init, pooling=pooling, proj_dim=proj_dim,
+                         input_size=input_size, mean=spec.mean, std=spec.std, seed=seed)
+    return Embedder(cfg, backbone)
+
+
+def save_checkpoint(path: str | Path, embedder: Embedder, task: str = "embed", head: dict[str, Any] | None = None,
+                    head_state: dict[str, torch.Tensor] | None = None, geometry: dict[str, Any] | None = None,
+                    meta: dict[str, Any] | None = None, extra: dict[str, Any] | None = None) -> Path:
+    """Write a self-describing checkpoint atomically."""
+    from placerec.io import save_torch
+
+    state = {k: v.detach().cpu() for k, v in embedder.state_dict().items()}
+    ckpt: dict[str, Any] = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "task": task,
+        "embedder": asdict(embedder.config),
+        "embedder_state": state,
+        "digest": state_digest(embedder.config, state),
+        "head": head,
+        "head_state": head_state,
+        "geometry": geometry,
+        "meta": meta or {},
+    }
+    if extra:
+        ckpt.update(extra)
+    return save_torch(path, ckpt)
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load and check a placerec checkpoint dict (no model built)."""
+    path = Path(path)
+    if not path.is_file():
+        raise PlacerecError(f"checkpoint not found: {path}; check the path or pass a model name "
+                            f"({', '.join(sorted(BACKBONES))})")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise PlacerecError(f"{path}: not a readable checkpoint ({type(e).__name__}: truncated or corrupt?); "
+                            "rewrite it with placerec train/pretrain") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise PlacerecError(f"{path}: not a placerec checkpoint; for plain weights files use --weights")
+    if int(ckpt.get("version", 0)) > CHECKPOINT_VERSION:
+        raise PlacerecError(f"{path}: checkpoint version {ckpt['version']} is newer than this placerec "
+                            f"({CHECKPOINT_VERSION}); upgrade placerec")
+    return ckpt
+
+
+def embedder_from_checkpoint(ckpt: dict[str, Any], source: str) -> Embedder:
+    cfg = replace(EmbedderConfig.from_dict(ckpt["embedder"]))
+    emb = Embedder(cfg)
+    load_strict(emb, ckpt["embedder_state"], source)
+    return emb
+
+
+def load_model(spec: str, weights: str | None = None, pooling: str = "gem", proj_dim: int | None = None,
+               input_size: int = 224) -> LoadedModel:
+    """An embedder from a registry name or a checkpoint file, in eval mode, with its digest."""
+    if spec in BACKBONES:
+        emb = build_embedder(spec, weights, pooling=pooling, proj_dim=proj_dim, input_size=input_size)
+        ckpt = None
+        rebuild = spec
+    else:
+        path = Path(spec)
+        ckpt = read_checkpoint(path)
+        emb = embedder_from_checkpoint(ckpt, str(path))
+        rebuild = str(path.resolve())
+    emb.eval()
+    digest = state_digest(emb.config, emb.state_dict())
+    return LoadedModel(emb, rebuild, digest, ckpt)
+
+
+def model_record(model: LoadedModel) -> dict[str, Any]:
+    """What an index stores to rebuild and verify its embedder."""
+    return {"spec": model.spec, "digest": model.digest, "config": asdict(model.config)}
+
+
+def load_recorded_model(record: dict[str, Any], source: str) -> LoadedModel:
+    """Rebuild the embedder an index recorded and check it is bit-identical (digest)."""
+    cfg = EmbedderConfig.from_dict(record["config"])
+    spec = record["spec"]
+    if spec in BACKBONES:
+        init = cfg.init
+        weights = init[len("file:"):] if init.startswith("file:") else init
+        model = load_model(spec, weights=weights, pooling=cfg.pooling, proj_dim=cfg.proj_dim,
+                           input_size=cfg.input_size)
+    else:
+        model = load_model(spec)
+    if model.digest != record["digest"]:
+        raise PlacerecError(
+            f"{source}: the embedder at {spec} (digest {model.digest[:12]}) is not the one that built "
+            f"this index (digest {record['digest'][:12]}); rebuild the index or restore that checkpoint"
+        )
+    return model

@@ -1,0 +1,311 @@
+"""Omnidirectional image geometry and preprocessing (shared/DESIGN.md §3).
+
+Image coordinates are pixels with the origin at the top-left corner, x to the right and y
+down. Angles are degrees, positive counter-clockwise on screen (OpenCV's convention).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from placerec.errors import PlacerecError
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class CameraGeometry:
+    """Where the image circle lies in a frame.
+
+    Attributes:
+        cx, cy: centre of the mirror or lens circle, pixels.
+        r_outer: radius of the circle's edge, pixels (nothing outside it is scene).
+        r_inner: radius of the camera's own reflection or the robot body, pixels (0: none).
+        width, height: frame size the numbers refer to, pixels.
+        model: ``fisheye``, ``catadioptric`` or ``unknown``.
+        fov_deg: field of view of a fisheye lens, degrees (informational).
+    """
+
+    cx: float
+    cy: float
+    r_outer: float
+    r_inner: float = 0.0
+    width: int = 0
+    height: int = 0
+    model: str = "unknown"
+    fov_deg: float | None = None
+
+    def __post_init__(self) -> None:
+        vals = (self.cx, self.cy, self.r_outer, self.r_inner)
+        if not all(np.isfinite(v) for v in vals):
+            raise PlacerecError(f"camera geometry has a non-finite value: {self}")
+        if self.r_outer <= 0:
+            raise PlacerecError(f"camera geometry: outer radius must be > 0, got {self.r_outer}")
+        if not 0 <= self.r_inner < self.r_outer:
+            raise PlacerecError(
+                f"camera geometry: inner radius {self.r_inner} must lie in [0, outer radius {self.r_outer})"
+            )
+
+    def scaled(self, factor: float) -> CameraGeometry:
+        """The same geometry for a frame resized by ``factor`` (0.5: half size)."""
+        return replace(
+            self,
+            cx=(self.cx + 0.5) * factor - 0.5,
+            cy=(self.cy + 0.5) * factor - 0.5,
+            r_outer=self.r_outer * factor,
+            r_inner=self.r_inner * factor,
+            width=int(round(self.width * factor)),
+            height=int(round(self.height * factor)),
+        )
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, object]) -> CameraGeometry:
+        keys = {"cx", "cy", "r_outer", "r_inner", "width", "height", "model", "fov_deg"}
+        return cls(**{k: v for k, v in d.items() if k in keys})  # type: ignore[arg-type]
+
+    @classmethod
+    def parse(cls, spec: str) -> CameraGeometry:
+        """``"cx,cy,r_outer[,r_inner]"`` in pixels."""
+        try:
+            vals = [float(v) for v in spec.split(",")]
+        except ValueError:
+            vals = []
+        if len(vals) not in (3, 4):
+            raise PlacerecError(f"bad geometry {spec!r}: expected cx,cy,r_outer[,r_inner] in pixels")
+        return cls(cx=vals[0], cy=vals[1], r_outer=vals[2], r_inner=vals[3] if len(vals) == 4 else 0.0)
+
+
+def load_camera_json(path: str | Path) -> CameraGeometry:
+    """Read a ``camera.json`` (as written by ``placerec synth``)."""
+    path = Path(path)
+    try:
+        return CameraGeometry.from_dict(json.loads(path.read_text()))
+    except (OSError, ValueError, TypeError) as e:
+        raise PlacerecError(f"{path}: not a valid camera.json ({e}); rewrite it or pass --geometry") from None
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def read_image(path: str | Path, reduce: int = 1) -> np.ndarray:
+    """Decode an image file to BGR uint8 ``[H, W, 3]``.
+
+    Args:
+        reduce: 1, 2, 4 or 8: decode at 1/reduce resolution (fast for JPEG, see
+            ``cv2.IMREAD_REDUCED_COLOR_*``).
+
+    Raises:
+        PlacerecError: the file is missing, truncated or not an image.
+    """
+    flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+             8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
+    path = Path(path)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as e:
+        raise PlacerecError(f"{path}: cannot read image ({e.strerror}); check the file exists") from None
+    img = cv2.imdecode(data, flags) if data.size else None
+    if img is None:
+        raise PlacerecError(f"{path}: not a readable image (corrupt or truncated?); replace or remove it")
+    if _truncated_jpeg(data):
+        raise PlacerecError(f"{path}: JPEG is truncated (no end marker); re-copy or remove the file")
+    return img
+
+
+def _truncated_jpeg(data: np.ndarray) -> bool:
+    if data.size < 4 or not (data[0] == 0xFF and data[1] == 0xD8):
+        return False
+    tail = data[-64:].tobytes()
+    return b"\xff\xd9" not in tail
+
+
+def reduce_factor(geometry: CameraGeometry, out_size: int) -> int:
+    """Largest JPEG decode reduction (1, 2, 4, 8) keeping the image circle at least 1.5x the output."""
+    f = 1
+    while f < 8 and 2 * geometry.r_outer / (2 * f) >= 1.5 * out_size:
+        f *= 2
+    return f
+
+
+# ----------------------------------------------------------------------------- geometry detection
+
+
+def detect_geometry(image: np.ndarray, model: str = "unknown") -> CameraGeometry:
+    """Find the image circle (centre, outer radius) and the camera reflection (inner radius).
+
+    The outer circle is the strongest circle of the Hough transform on a 480 px copy, then
+    refined by a least-squares fit to edge points near it; the inner radius is the strongest
+    concentric edge inside 0.6 x the outer radius, kept only when the centre is dark (a
+    catadioptric camera's own reflection); otherwise 0.
+
+    Args:
+        image: BGR or grey ``[H, W(, 3)]`` uint8.
+    """
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    h, w = grey.shape
+    s = 480.0 / max(h, w)
+    small = cv2.resize(grey, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (5, 5), 1.5)
+    hh, ww = small.shape
+    circles = cv2.HoughCircles(
+        small, cv2.HOUGH_GRADIENT, dp=1, minDist=5, param1=100, param2=30,
+        minRadius=int(0.2 * min(hh, ww)), maxRadius=int(0.75 * max(hh, ww)),
+    )
+    if circles is None:
+        raise PlacerecError("could not find the image circle; pass the geometry explicitly (--geometry cx,cy,r)")
+    cx, cy, r = (float(v) for v in circles[0][0])
+    cx, cy, r = _refine_circle(small, cx, cy, r)
+    r_in = _inner_radius(small, cx, cy, r)
+    return CameraGeometry(
+        cx=(cx + 0.5) / s - 0.5, cy=(cy + 0.5) / s - 0.5, r_outer=r / s, r_inner=r_in / s,
+        width=w, height=h, model=model,
+    )
+
+
+def _refine_circle(small: np.ndarray, cx: float, cy: float, r: float) -> tuple[float, float, float]:
+    edges = cv2.Canny(small, 50, 120)
+    ys, xs = np.nonzero(edges)
+    for tol in (0.06, 0.03):
+        d = np.hypot(xs - cx, ys - cy)
+        m = np.abs(d - r) < tol * r
+        if m.sum() < 30:
+            break
+        px, py = xs[m].astype(np.float64), ys[m].astype(np.float64)
+        a = np.c_[2 * px, 2 * py, np.ones_like(px)]
+        sol, *_ = np.linalg.lstsq(a, px**2 + py**2, rcond=None)
+        ncx, ncy = sol[0], sol[1]
+        nr = float(np.sqrt(sol[2] + ncx**2 + ncy**2))
+        if np.hypot(ncx - cx, ncy - cy) > 0.1 * r or abs(nr - r) > 0.1 * r:
+            break
+        cx, cy, r = float(ncx), float(ncy), nr
+    return cx, cy, r
+
+
+def _radial_profile(small: np.ndarray, cx: float, cy: float, r: float, n: int = 64) -> np.ndarray:
+    radii = np.linspace(0, r, n)
+    theta = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+    xs = (cx + radii[:, None] * np.cos(theta)[None]).astype(np.float32)
+    ys = (cy + radii[:, None] * np.sin(theta)[None]).astype(np.float32)
+    vals = cv2.remap(small.astype(np.float32), xs, ys, cv2.INTER_LINEAR, borderValue=np.nan)
+    return np.nanmedian(vals, axis=1)
+
+
+def _inner_radius(small: np.ndarray, cx: float, cy: float, r: float) -> float:
+    prof = _radial_profile(small, cx, cy, r)
+    n = len(prof)
+    centre = np.nanmean(prof[: n // 10])
+    ring = np.nanmedian(prof[int(0.6 * n): int(0.9 * n)])
+    if not (centre < 0.6 * ring):
+        return 0.0
+    grad = np.abs(np.diff(prof))
+    lo, hi = int(0.1 * n), int(0.6 * n)
+    k = lo + int(np.nanargmax(grad[lo:hi]))
+    return float((k + 1) / (n - 1) * r)
+
+
+# ----------------------------------------------------------------------------- preprocessing
+
+
+@functools.lru_cache(maxsize=32)
+def circle_mask(size: int, inner_ratio: float, outer_ratio: float = 1.0) -> np.ndarray:
+    """Boolean ``[size, size]`` mask of the annulus between inner and outer radius.
+
+    Radii are fractions of ``size / 2``; computed once per geometry (cached).
+    """
+    c = (size - 1) / 2.0
+    yy, xx = np.mgrid[0:size, 0:size]
+    rr = np.hypot(xx - c, yy - c) / (size / 2.0)
+    m = (rr <= outer_ratio) & (rr >= inner_ratio)
+    m.setflags(write=False)
+    return m
+
+
+def crop_circle(image: np.ndarray, geometry: CameraGeometry, out_size: int) -> np.ndarray:
+    """Crop the square around the image circle, resize to ``out_size`` and mask outside the annulus.
+
+    ``[H, W, 3]`` uint8 BGR -> ``[out_size, out_size, 3]`` uint8 BGR, black outside the
+    outer radius and inside the inner radius.
+    """
+    r = geometry.r_outer
+    x0, y0 = int(round(geometry.cx - r)), int(round(geometry.cy - r))
+    side = max(1, int(round(2 * r)))
+    h, w = image.shape[:2]
+    pad = (max(0, -y0), max(0, y0 + side - h), max(0, -x0), max(0, x0 + side - w))
+    if any(pad):
+        image = cv2.copyMakeBorder(image, pad[0], pad[1], pad[2], pad[3], cv2.BORDER_CONSTANT, value=0)
+        x0, y0 = x0 + pad[2], y0 + pad[0]
+    crop = image[y0: y0 + side, x0: x0 + side]
+    interp = cv2.INTER_AREA if side > out_size else cv2.INTER_LINEAR
+    out = cv2.resize(crop, (out_size, out_size), interpolation=interp)
+    mask = circle_mask(out_size, round(geometry.r_inner / r, 4))
+    out[~mask] = 0
+    return out
+
+
+def normalise(image: np.ndarray, mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarray:
+    """BGR uint8 ``[H, W, 3]`` -> RGB float32 ``[3, H, W]`` normalised with ``mean``/``std`` (0..1 scale)."""
+    rgb = image[:, :, ::-1].astype(np.float32) * (1.0 / 255.0)
+    rgb -= np.asarray(mean, dtype=np.float32)
+    rgb /= np.asarray(std, dtype=np.float32)
+    return np.ascontiguousarray(rgb.transpose(2, 0, 1))
+
+
+def load_and_preprocess(
+    path: str | Path, geometry: CameraGeometry, out_size: int,
+    mean: tuple[float, ...] = IMAGENET_MEAN, std: tuple[float, ...] = IMAGENET_STD,
+) -> np.ndarray:
+    """Read an image file and return the network input ``[3, out_size, out_size]`` float32."""
+    f = reduce_factor(geometry, out_size)
+    img = read_image(path, reduce=f)
+    geo = geometry.scaled(1.0 / f) if f > 1 else geometry
+    if geometry.width and geometry.height and f == 1 and img.shape[:2] != (geometry.height, geometry.width):
+        raise PlacerecError(
+            f"{path}: image is {img.shape[1]}x{img.shape[0]} but the camera geometry is for "
+            f"{geometry.width}x{geometry.height}; use images from the same camera or pass --geometry"
+        )
+    return normalise(crop_circle(img, geo, out_size), mean, std)
+
+
+def rotate_about_centre(image: np.ndarray, angle_deg: float, center: tuple[float, float] | None = None,
+                        border_value: int | tuple[int, ...] = 0,
+                        interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+    """Rotate an image about ``center`` (default: the frame centre) by ``angle_deg``.
+
+    For an upward-looking omnidirectional camera this is the robot turning in place
+    (yaw); positive angles turn the picture counter-clockwise on screen.
+    """
+    h, w = image.shape[:2]
+    if center is None:
+        center = ((w - 1) / 2.0, (h - 1) / 2.0)
+    m = cv2.getRotationMatrix2D(center, angle_deg, 1.0)
+    if isinstance(border_value, int):
+        border_value = (border_value,) * (image.shape[2] if image.ndim == 3 else 1)
+    return cv2.warpAffine(image, m, (w, h), flags=interpolation, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=border_value)
+
+
+def polar_unwrap(image: np.ndarray, geometry: CameraGeometry, width: int = 720, height: int | None = None,
+                 ) -> np.ndarray:
+    """Unwrap the annulus to a panorama ``[height, width, C]``.
+
+    Column j is the azimuth ``360 * j / width`` degrees measured from the +x image axis
+    towards +y; row 0 is the outer radius, the last row the inner radius.
+    """
+    r0, r1 = geometry.r_inner, geometry.r_outer
+    if height is None:
+        height = max(1, int(round((r1 - r0) * width / (2 * np.pi * r1) * 2)))
+    theta = 2 * np.pi * np.arange(width) / width
+    radii = r1 - (r1 - r0) * (np.arange(height) + 0.5) / height
+    map_x = (geometry.cx + radii[:, None] * np.cos(theta)[None]).astype(np.float32)
+    map_y = (geometry.cy + radii[:, None] * np.sin(theta)[None]).astype(np.float32)
+    return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)

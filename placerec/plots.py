@@ -1,0 +1,121 @@
+"""PNG plots for reports (matplotlib, Agg backend, written atomically)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from placerec.io import atomic_path  # noqa: E402
+
+
+def _save(fig: Any, path: str | Path) -> Path:
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def recall_curve(path: str | Path, hits: np.ndarray, has_pos: np.ndarray) -> Path:
+    """recall@k for k = 1..K."""
+    cum = np.cumsum(hits, axis=1) > 0
+    ks = np.arange(1, hits.shape[1] + 1)
+    rec = cum[has_pos].mean(0) if has_pos.any() else np.zeros(len(ks))
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot(ks, 100 * rec, marker="o", ms=3)
+    ax.set_xlabel("k")
+    ax.set_ylabel("recall@k (%)")
+    ax.set_ylim(0, 101)
+    ax.grid(alpha=0.3)
+    ax.set_title(f"recall@k ({int(has_pos.sum())} queries)")
+    return _save(fig, path)
+
+
+def error_histogram(path: str | Path, errors: np.ndarray) -> Path:
+    e = errors[np.isfinite(errors)]
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.hist(e, bins=40, color="tab:blue")
+    for r in (0.5, 1.0, 2.0):
+        ax.axvline(r, color="grey", ls="--", lw=0.8)
+    ax.set_xlabel("position error (m)")
+    ax.set_ylabel("queries")
+    ax.set_title(f"median {np.median(e):.2f} m, p95 {np.percentile(e, 95):.2f} m" if e.size else "no estimates")
+    return _save(fig, path)
+
+
+def confusion(path: str | Path, truth: np.ndarray, pred: np.ndarray, labels: np.ndarray) -> Path:
+    """Confusion matrix of voted labels (rows: true, columns: predicted; labels in natural order)."""
+    labs = sorted(set(labels.tolist()) | set(t for t in truth.tolist() if t), key=_natural)
+    pos = {lab: i for i, lab in enumerate(labs)}
+    m = np.zeros((len(labs), len(labs)), dtype=np.int64)
+    for t, p in zip(truth, pred):
+        if t in pos and p in pos:
+            m[pos[t], pos[p]] += 1
+    size = min(10, 3 + len(labs) * 0.25)
+    fig, ax = plt.subplots(figsize=(size, size))
+    ax.imshow(np.log1p(m), cmap="magma_r", interpolation="nearest")
+    if len(labs) <= 30:
+        ax.set_xticks(range(len(labs)), labs, rotation=90, fontsize=7)
+        ax.set_yticks(range(len(labs)), labs, fontsize=7)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    ax.set_title(f"confusion ({len(labs)} places, log scale)")
+    return _save(fig, path)
+
+
+def _natural(s: str) -> tuple[int, Any]:
+    try:
+        return (0, float(s))
+    except ValueError:
+        return (1, s)
+
+
+def worst_queries(path: str | Path, results: Sequence[Any], truth: Sequence[str], geometry: Any,
+                  n_neighbors: int = 4) -> Path:
+    """Each row: a query, then its top neighbours with label and distance."""
+    import cv2
+
+    from placerec.omni import read_image
+
+    rows = len(results)
+    cols = 1 + n_neighbors
+    fig, axes = plt.subplots(rows, cols, figsize=(2.2 * cols, 2.3 * rows), squeeze=False)
+    for r, (res, t) in enumerate(zip(results, truth)):
+        items = [(res.query, f"query ({t})\nvoted {res.answer.label}")]
+        items += [(nb["path"], f"#{nb['rank']} {nb.get('cell') or nb.get('section')}\nd={nb['distance']:.3f}")
+                  for nb in res.neighbors[:n_neighbors]]
+        for c in range(cols):
+            ax = axes[r, c]
+            ax.axis("off")
+            if c < len(items):
+                p, title = items[c]
+                try:
+                    img = read_image(p)
+                    img = cv2.resize(img, (160, int(160 * img.shape[0] / img.shape[1])))
+                    ax.imshow(img[:, :, ::-1])
+                except Exception:
+                    pass
+                ax.set_title(title, fontsize=7)
+    return _save(fig, path)
+
+
+def training_curves(path: str | Path, history: list[dict[str, float]], keys: Sequence[str], title: str = "") -> Path:
+    """Per-epoch curves of the named columns of a training log."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    ep = [h["epoch"] for h in history]
+    for k in keys:
+        vals = [h.get(k, np.nan) for h in history]
+        if np.isfinite(vals).any():
+            ax.plot(ep, vals, marker="o", ms=3, label=k)
+    ax.set_xlabel("epoch")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    return _save(fig, path)

@@ -1,0 +1,109 @@
+"""Stage: where is this image? Embed, search the index, vote (``placerec query``)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model
+from placerec.index import PlaceIndex
+from placerec.manifest import place_labels
+from placerec.models.embedder import LoadedModel, load_recorded_model
+from placerec.omni import CameraGeometry, crop_circle, normalise, read_image, reduce_factor
+from placerec.vote import Answer, vote
+
+STAGES = ("load", "preprocess", "embed", "search", "vote")
+
+
+@dataclass
+class QueryResult:
+    """One query's neighbours and voted answer; ``timings`` in seconds per stage when measured."""
+
+    query: str
+    ids: np.ndarray
+    distances: np.ndarray
+    answer: Answer
+    neighbors: list[dict[str, Any]] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"query": self.query, "neighbors": self.neighbors, "answer": self.answer.to_dict()}
+
+
+class Localizer:
+    """An index with its embedder, ready to answer queries.
+
+    Args:
+        index_dir: an index directory; its ``meta.json`` names the embedder, geometry and labels.
+        k: neighbours that vote.
+        threshold: L2 distance above which the answer is "unknown place".
+    """
+
+    def __init__(self, index_dir: str | Path, k: int = 5, weighting: str = "inverse",
+                 threshold: float | None = None, options: EmbedOptions = EmbedOptions(),
+                 geometry: CameraGeometry | None = None) -> None:
+        self.index_dir = Path(index_dir)
+        self.index = PlaceIndex.load(self.index_dir)
+        self.model: LoadedModel = load_recorded_model(self.index.meta["model"], str(self.index_dir))
+        self.geometry = geometry or CameraGeometry.from_dict(self.index.meta["geometry"])
+        self.label_kind = self.index.meta.get("label", "cell")
+        self.labels = place_labels(self.index.references, self.index.columns, self.label_kind, str(index_dir))
+        self.xy = self.index.xy()
+        self.k = k
+        self.weighting = weighting
+        self.threshold = threshold
+        self.options = options
+        prepare_model(self.model, options)
+
+    def neighbors(self, ids: np.ndarray, dist: np.ndarray) -> list[dict[str, Any]]:
+        out = []
+        for rank, (i, d) in enumerate(zip(ids, dist)):
+            if i < 0:
+                continue
+            r = self.index.references[int(i)]
+            x, y = self.xy[int(i)]
+            out.append({"rank": rank + 1, "id": int(i), "path": r.get("path"), "distance": float(d),
+                        "x": None if not np.isfinite(x) else float(x),
+                        "y": None if not np.isfinite(y) else float(y),
+                        "cell": r.get("cell") or (self.labels[int(i)] if self.label_kind != "section" else None),
+                        "section": r.get("section")})
+        return out
+
+    def answer(self, ids: np.ndarray, dist: np.ndarray) -> Answer:
+        return vote(ids[: self.k], dist[: self.k], self.labels, self.xy, self.weighting, self.threshold)
+
+    def query_embeddings(self, emb: np.ndarray, names: list[str], k_search: int | None = None
+                         ) -> list[QueryResult]:
+        dist, ids = self.index.search(emb, max(self.k, k_search or self.k))
+        return [QueryResult(n, ids[i], dist[i], self.answer(ids[i], dist[i]),
+                            self.neighbors(ids[i, : self.k], dist[i, : self.k])) for i, n in enumerate(names)]
+
+    def query(self, paths: list[str | Path]) -> list[QueryResult]:
+        """Batch query of image files."""
+        emb, _ = embed_files(self.model, [Path(p) for p in paths], self.geometry,
+                             EmbedOptions(**{**self.options.__dict__, "skip_bad": False}), desc="embedding queries")
+        return self.query_embeddings(emb, [str(p) for p in paths])
+
+    def query_timed(self, path: str | Path) -> QueryResult:
+        """One image end to end at batch 1, with the time of each stage."""
+        cfg = self.model.config
+        t0 = time.perf_counter()
+        f = reduce_factor(self.geometry, cfg.input_size)
+        img = read_image(path, reduce=f)
+        t1 = time.perf_counter()
+        geo = self.geometry.scaled(1.0 / f) if f > 1 else self.geometry
+        x = torch.from_numpy(normalise(crop_circle(img, geo, cfg.input_size), cfg.mean, cfg.std))[None]
+        t2 = time.perf_counter()
+        emb = run_model(self.model, x, self.options)
+        t3 = time.perf_counter()
+        dist, ids = self.index.search(emb, self.k)
+        t4 = time.perf_counter()
+        ans = self.answer(ids[0], dist[0])
+        t5 = time.perf_counter()
+        timings = dict(zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)))
+        return QueryResult(str(path), ids[0], dist[0], ans, self.neighbors(ids[0], dist[0]), timings)

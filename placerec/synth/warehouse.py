@@ -1,0 +1,647 @@
+"""A geometric warehouse aisle rendered through omnidirectional cameras.
+
+The scene is a box of textured planes in metres: two shelving faces along the aisle
+(uprights, beams, boxes, rack labels, a fire extinguisher), the floor, the ceiling (pipes,
+a duct, cross beams, a row of lights), end walls (door, exit sign, aisle sign) and far
+walls behind the shelves. Each sweep (day) changes a share of the boxes, switches some lights
+off and varies exposure and white balance; the pose at each grid point carries a little
+noise. Rendering casts each pixel's ray (camera model in :mod:`placerec.synth.cameras`) to
+the nearest plane and samples one texture atlas with ``cv2.remap``.
+
+Frames: map x across the aisle (0 at the left shelf face), y along it, z up, metres;
+heading in degrees, 0 facing +y, counter-clockwise positive seen from above.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from placerec import progress
+from placerec.grid import FOOT, Grid, cell_id, cell_index, section_of
+from placerec.io import write_json, write_text
+from placerec.manifest import write_manifest
+from placerec.synth.cameras import CAMERAS
+
+log = logging.getLogger(__name__)
+
+AXES = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Parameters of the scene, the sweeps and the camera (lengths in metres).
+
+    The defaults reproduce the thesis's aisle: 6 ft x 73 ft on a 1 ft grid (6 x 73 = 438
+    cells), 17 sections along the aisle.
+    """
+
+    aisles: int = 1
+    cols: int = 6  # grid columns across the aisle (1 ft each)
+    rows: int = 73  # grid rows along the aisle (1 ft each)
+    sections: int = 17
+    shelf_depth: float = 3 * FOOT
+    shelf_height: float = 4.6
+    ceiling_height: float = 6.5
+    camera_height: float = 0.6
+    end_gap: float = 3.0  # cross-aisle space between the shelves' ends and the end walls
+    side_gap: float = 4.0  # space behind the outer shelves to the far walls
+    bay_length: float = 9 * FOOT
+    beam_levels: tuple[float, ...] = (0.12, 1.45, 2.8, 4.1)
+    light_spacing: float = 3.0
+    camera: str = "fisheye"
+    size: int = 256
+    seed: int = 0
+    box_change: float = 0.2  # share of box slots that change between sweeps
+    lights_off: float = 0.15  # chance that a light is off in a sweep
+    pose_sigma: float = 0.03  # metres
+    heading_sigma: float = 2.0  # degrees
+    exposure: float = 0.15  # max relative exposure change between sweeps
+    white_balance: float = 0.06
+    noise: float = 2.0  # sensor noise, grey levels
+    occluders: float = 0.0  # chance of a person or forklift in an image
+    motion_blur: float = 0.0  # chance of motion blur in an image
+
+    @property
+    def width(self) -> float:
+        return self.cols * FOOT
+
+    @property
+    def length(self) -> float:
+        return self.rows * FOOT
+
+    @property
+    def pitch(self) -> float:
+        return self.width + 2 * self.shelf_depth
+
+    @property
+    def pitch_cells(self) -> int:
+        return int(round(self.pitch / FOOT))
+
+    def grid(self) -> Grid:
+        """The cell grid (1 ft); ids ``iy * nx + ix`` with ix counted across all aisles."""
+        return Grid(cell_size=FOOT, origin=(0.0, 0.0), nx=self.pitch_cells * (self.aisles - 1) + self.cols)
+
+    @property
+    def ppm(self) -> float:
+        """Texture pixels per metre, scaled with the output size."""
+        return max(16.0, 0.25 * self.size)
+
+
+@dataclass
+class Plane:
+    """An axis-aligned textured rectangle: ``axis`` = ``value``, bounded in the other two axes."""
+
+    axis: str
+    value: float
+    u_axis: str
+    u_range: tuple[float, float]
+    v_axis: str
+    v_range: tuple[float, float]
+    texture: np.ndarray = field(repr=False)
+    ppm: float = 32.0
+    offset: tuple[int, int] = (0, 0)  # (row, col) of the texture in the atlas
+
+
+def _rng(*keys: int) -> np.random.Generator:
+    return np.random.default_rng([abs(int(k)) for k in keys])
+
+
+# ------------------------------------------------------------------------------------ textures
+
+
+def _canvas(w_m: float, h_m: float, ppm: float, colour: tuple[int, int, int]) -> np.ndarray:
+    w, h = max(2, int(round(w_m * ppm))), max(2, int(round(h_m * ppm)))
+    img = np.empty((h, w, 3), np.uint8)
+    img[:] = colour
+    return img
+
+
+def _noise(img: np.ndarray, rng: np.random.Generator, sigma: float) -> np.ndarray:
+    n = rng.normal(0, sigma, img.shape[:2])[..., None]
+    return np.clip(img.astype(np.float32) + n, 0, 255).astype(np.uint8)
+
+
+BOX_COLOURS = [(60, 110, 165), (70, 125, 180), (55, 95, 140), (80, 140, 190), (200, 200, 205),
+               (150, 90, 40), (60, 140, 60), (40, 40, 150), (170, 170, 60), (90, 90, 90)]  # BGR
+
+
+def _box_slots(cfg: SceneConfig, aisle: int, face: int) -> list[tuple[float, float, float, float, int, int]]:
+    """Persistent box slots of one shelf face: (y0, y1, z0, height, colour index, slot id)."""
+    rng = _rng(cfg.seed, 11, aisle, face)
+    slots = []
+    levels = cfg.beam_levels
+    sid = 0
+    for li, z0 in enumerate(levels):
+        top = levels[li + 1] if li + 1 < len(levels) else cfg.shelf_height
+        room = top - z0 - 0.12
+        y = 0.05
+        while y < cfg.length - 0.3:
+            w = float(rng.uniform(0.3, 1.1))
+            h = float(rng.uniform(0.35, 1.0)) * room
+            slots.append((y, min(y + w, cfg.length), z0 + 0.1, h, int(rng.integers(len(BOX_COLOURS))), sid))
+            sid += 1
+            y += w + float(rng.uniform(0.02, 0.25))
+    return slots
+
+
+def shelf_texture(cfg: SceneConfig, aisle: int, face: int, sweep: int) -> np.ndarray:
+    """One shelving face (y along the aisle, z up to the ceiling) on the day ``sweep``."""
+    ppm = cfg.ppm
+    L, H = cfg.length, cfg.ceiling_height
+    img = _canvas(L, H, ppm, (38, 40, 44))
+    hpx = img.shape[0]
+
+    def px(y: float, z: float) -> tuple[int, int]:
+        return int(round(y * ppm)), int(round(hpx - z * ppm))
+
+    rng_day = _rng(cfg.seed, 12, aisle, face, sweep)
+    # far upper part: dim racking of other aisles above the shelf top
+    y0, z0 = px(0, H)
+    cv2.rectangle(img, px(0, H), px(L, cfg.shelf_height), (55, 55, 58), -1)
+    for yy in np.arange(0, L, 0.6):
+        cv2.line(img, px(yy, H), px(yy, cfg.shelf_height), (70, 70, 72), max(1, int(0.02 * ppm)))
+    for y0_, y1_, zb, h, ci, sid in _box_slots(cfg, aisle, face):
+        r = _rng(cfg.seed, 13, aisle, face, sid, sweep)
+        if sweep > 0 and r.random() < cfg.box_change:  # changed today: gone, or another box
+            if r.random() < 0.5:
+                continue
+            ci = int(r.integers(len(BOX_COLOURS)))
+            h = h * float(r.uniform(0.6, 1.2))
+            y0_ = y0_ + float(r.uniform(-0.1, 0.1))
+        col = np.array(BOX_COLOURS[ci], dtype=np.float64) * _rng(cfg.seed, 14, aisle, face, sid).uniform(0.8, 1.1)
+        a, b = px(y0_, zb + h), px(y1_, zb)
+        cv2.rectangle(img, a, b, tuple(int(c) for c in np.clip(col, 0, 255)), -1)
+        cv2.rectangle(img, a, b, tuple(int(c * 0.6) for c in col), max(1, int(0.015 * ppm)))
+        ls = _rng(cfg.seed, 15, aisle, face, sid)
+        if ls.random() < 0.7:  # tape and a label
+            ym = (y0_ + y1_) / 2
+            cv2.line(img, px(ym, zb + h), px(ym, zb + h * 0.7), (150, 170, 180), max(1, int(0.03 * ppm)))
+            ly = y0_ + (y1_ - y0_) * float(ls.uniform(0.1, 0.5))
+            cv2.rectangle(img, px(ly, zb + h * 0.5), px(ly + 0.15, zb + h * 0.35), (235, 235, 235), -1)
+    for zb in cfg.beam_levels:  # orange beams
+        cv2.rectangle(img, px(0, zb + 0.1), px(L, zb), (0, 110, 230), -1)
+    for i, y in enumerate(np.arange(0, L + 1e-6, cfg.bay_length)):  # blue uprights, rack labels
+        cv2.rectangle(img, px(y - 0.04, cfg.shelf_height), px(y + 0.04, 0), (140, 70, 20), -1)
+        for li, zb in enumerate(cfg.beam_levels[:3]):
+            yl = y + 0.25
+            cv2.rectangle(img, px(yl, zb + 0.09), px(yl + 0.3, zb + 0.01), (245, 245, 245), -1)
+            cv2.putText(img, f"{aisle + 1}{i:02d}{li}", px(yl + 0.02, zb + 0.02), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.0016 * ppm, (20, 20, 20), 1, cv2.LINE_AA)
+    lm = _rng(cfg.seed, 16, aisle, face)
+    if face == 0:  # fire extinguisher on the left face
+        ye = float(lm.uniform(0.25, 0.45)) * L
+        cv2.rectangle(img, px(ye, 1.2), px(ye + 0.18, 0.6), (20, 20, 200), -1)
+        cv2.rectangle(img, px(ye - 0.1, 1.6), px(ye + 0.3, 1.3), (20, 20, 200), -1)
+    # big aisle signs at both ends
+    for ys in (0.2, L - 1.4):
+        cv2.rectangle(img, px(ys, 3.9), px(ys + 1.2, 3.3), (230, 230, 230), -1)
+        cv2.putText(img, f"A{aisle + 1}", px(ys + 0.2, 3.4), cv2.FONT_HERSHEY_SIMPLEX, 0.012 * ppm, (30, 30, 160),
+                    max(1, int(0.03 * ppm)))
+    img = _noise(img, rng_day, 5)
+    return _light(img, cfg, sweep, aisle, along="u")
+
+
+def _light_profile(cfg: SceneConfig, sweep: int, aisle: int, y: np.ndarray) -> np.ndarray:
+    ys = np.arange(cfg.light_spacing / 2, cfg.length, cfg.light_spacing)
+    on = _rng(cfg.seed, 20, aisle, sweep).random(len(ys)) >= (cfg.lights_off if sweep >= 0 else 0)
+    p = 0.45 + 0.75 * (on[None] * np.exp(-((y[:, None] - ys[None]) ** 2) / (2 * 2.2**2))).sum(1)
+    return np.clip(p, 0.35, 1.25)
+
+
+def lights_on(cfg: SceneConfig, sweep: int, aisle: int) -> np.ndarray:
+    ys = np.arange(cfg.light_spacing / 2, cfg.length, cfg.light_spacing)
+    return _rng(cfg.seed, 20, aisle, sweep).random(len(ys)) >= cfg.lights_off
+
+
+def _light(img: np.ndarray, cfg: SceneConfig, sweep: int, aisle: int, along: str, y0: float = 0.0) -> np.ndarray:
+    """Bake the day's illumination along the aisle into a texture (u or v axis = y from y0)."""
+    n = img.shape[1] if along == "u" else img.shape[0]
+    y = y0 + (np.arange(n) + 0.5) / cfg.ppm if along == "u" else y0 + (n - np.arange(n) - 0.5) / cfg.ppm
+    p = _light_profile(cfg, sweep, aisle, y).astype(np.float32)
+    shape = (1, n, 1) if along == "u" else (n, 1, 1)
+    return np.clip(img.astype(np.float32) * p.reshape(shape), 0, 255).astype(np.uint8)
+
+
+def ceiling_texture(cfg: SceneConfig, sweep: int, x_range: tuple[float, float], y_range: tuple[float, float]
+                    ) -> np.ndarray:
+    """The ceiling seen from below: u = x, v = y (row 0 at y_range[1])."""
+    ppm = cfg.ppm / 2
+    (x0, x1), (y0, y1) = x_range, y_range
+    img = _canvas(x1 - x0, y1 - y0, ppm, (150, 150, 145))
+    hpx = img.shape[0]
+
+    def px(x: float, y: float) -> tuple[int, int]:
+        return int(round((x - x0) * ppm)), int(round(hpx - (y - y0) * ppm))
+
+    for x in np.arange(x0, x1, 0.25):  # corrugated deck
+        cv2.line(img, px(x, y0), px(x, y1), (125, 125, 122), max(1, int(0.05 * ppm)))
+    for y in np.arange(y0, y1, 6.0):  # cross beams
+        cv2.rectangle(img, px(x0, y), px(x1, y + 0.3), (80, 80, 85), -1)
+    for a in range(cfg.aisles):
+        ax = a * cfg.pitch
+        cv2.rectangle(img, px(ax - 1.3, y0), px(ax - 0.7, y1), (175, 175, 178), -1)  # duct
+        for y in np.arange(y0, y1, 1.5):
+            cv2.line(img, px(ax - 1.3, y), px(ax - 0.7, y), (120, 120, 125), 1)
+        for dx, colour in ((cfg.width + 0.4, (40, 40, 160)), (cfg.width + 0.6, (60, 60, 60)), (0.3, (40, 120, 40))):
+            cv2.line(img, px(ax + dx, y0), px(ax + dx, y1), colour, max(1, int(0.08 * ppm)))  # pipes
+        on = lights_on(cfg, sweep, a)
+        for i, y in enumerate(np.arange(cfg.light_spacing / 2, cfg.length, cfg.light_spacing)):
+            c = (255, 255, 250) if on[i] else (95, 95, 95)
+            cx = ax + cfg.width / 2
+            cv2.rectangle(img, px(cx - 0.15, y - 0.6), px(cx + 0.15, y + 0.6), c, -1)
+    img = _noise(img, _rng(cfg.seed, 30, sweep), 4)
+    return cv2.GaussianBlur(img, (3, 3), 0.7)
+
+
+def floor_texture(cfg: SceneConfig, sweep: int, x_range: tuple[float, float], y_range: tuple[float, float]
+                  ) -> np.ndarray:
+    ppm = cfg.ppm / 2
+    (x0, x1), (y0, y1) = x_range, y_range
+    img = _canvas(x1 - x0, y1 - y0, ppm, (120, 125, 128))
+    hpx = img.shape[0]
+
+    def px(x: float, y: float) -> tuple[int, int]:
+        return int(round((x - x0) * ppm)), int(round(hpx - (y - y0) * ppm))
+
+    for a in range(cfg.aisles):
+        ax = a * cfg.pitch
+        for dx in (0.08, cfg.width - 0.08):
+            cv2.line(img, px(ax + dx, y0), px(ax + dx, y1), (0, 200, 230), max(1, int(0.06 * ppm)))
+    r = _rng(cfg.seed, 40)
+    for _ in range(int((x1 - x0) * (y1 - y0) / 4)):  # stains and cracks, permanent
+        x, y = r.uniform(x0, x1), r.uniform(y0, y1)
+        cv2.circle(img, px(x, y), int(r.uniform(0.05, 0.3) * ppm), (100, 105, 110), -1)
+    return _noise(img, _rng(cfg.seed, 41, sweep), 5)
+
+
+def wall_texture(cfg: SceneConfig, kind: str, span: tuple[float, float]) -> np.ndarray:
+    ppm = cfg.ppm / 3
+    s0, s1 = span
+    img = _canvas(s1 - s0, cfg.ceiling_height, ppm, (170, 175, 170))
+    hpx = img.shape[0]
+
+    def px(s: float, z: float) -> tuple[int, int]:
+        return int(round((s - s0) * ppm)), int(round(hpx - z * ppm))
+
+    for z in np.arange(0.6, cfg.ceiling_height, 0.6):
+        cv2.line(img, px(s0, z), px(s1, z), (150, 155, 150), 1)
+    cv2.rectangle(img, px(s0, 1.0), px(s1, 0), (90, 100, 110), -1)
+    if kind == "front":  # door with exit sign
+        d = s0 + (s1 - s0) * 0.35
+        cv2.rectangle(img, px(d, 3.0), px(d + 2.5, 0), (110, 110, 100), -1)
+        cv2.rectangle(img, px(d + 0.8, 3.5), px(d + 1.7, 3.15), (40, 170, 40), -1)
+    elif kind == "back":  # a column and a dock door
+        c = s0 + (s1 - s0) * 0.6
+        cv2.rectangle(img, px(c, cfg.ceiling_height), px(c + 0.5, 0), (60, 60, 160), -1)
+        cv2.rectangle(img, px(s0 + 1, 3.5), px(s0 + 4.5, 0), (140, 140, 140), -1)
+    else:
+        for s in np.arange(s0, s1, 7.0):
+            cv2.rectangle(img, px(s, 5.0), px(s + 3.0, 4.0), (200, 210, 220), -1)  # windows
+    return _noise(img, _rng(cfg.seed, 50, hash(kind) % 1000), 3)
+
+
+def occluder_texture(cfg: SceneConfig, kind: str) -> np.ndarray:
+    ppm = cfg.ppm
+    if kind == "person":
+        img = _canvas(0.5, 1.8, ppm, (0, 0, 0))
+        h = img.shape[0]
+        cv2.rectangle(img, (0, int(0.25 * h)), (img.shape[1], int(0.6 * h)), (40, 140, 230), -1)  # hi-vis vest
+        cv2.rectangle(img, (0, int(0.6 * h)), (img.shape[1], h), (70, 50, 40), -1)
+        cv2.circle(img, (img.shape[1] // 2, int(0.12 * h)), int(0.1 * ppm), (120, 150, 190), -1)
+        return img
+    img = _canvas(1.2, 2.2, ppm, (20, 190, 230))  # forklift
+    cv2.rectangle(img, (int(0.1 * ppm), int(0.1 * ppm)), (int(1.1 * ppm), int(1.0 * ppm)), (30, 30, 30), 2)
+    return img
+
+
+# ------------------------------------------------------------------------------------ scene
+
+
+class WarehouseScene:
+    """The scene of one configuration; textures are built per (sweep) on first use and cached."""
+
+    def __init__(self, cfg: SceneConfig) -> None:
+        self.cfg = cfg
+        self.camera = CAMERAS[cfg.camera]()
+        self.rays, self.valid = self.camera.rays(cfg.size)
+        self.geometry = self.camera.geometry(cfg.size)
+        g = self.geometry
+        v, u = np.mgrid[0:cfg.size, 0:cfg.size]
+        rho = np.hypot(u - g.cx, v - g.cy) / g.r_outer
+        self.vignette = (1.0 - 0.35 * np.clip(rho, 0, 1) ** 4).astype(np.float32)[..., None]
+        self._sweep_cache: dict[int, tuple[np.ndarray, list[Plane]]] = {}
+
+    # -- geometry of the box
+    @property
+    def x_range(self) -> tuple[float, float]:
+        c = self.cfg
+        return (-c.shelf_depth - c.side_gap, (c.aisles - 1) * c.pitch + c.width + c.shelf_depth + c.side_gap)
+
+    @property
+    def y_range(self) -> tuple[float, float]:
+        return (-self.cfg.end_gap, self.cfg.length + self.cfg.end_gap)
+
+    def planes(self, sweep: int) -> tuple[np.ndarray, list[Plane]]:
+        """The texture atlas and the planes of the scene on day ``sweep``."""
+        if sweep in self._sweep_cache:
+            return self._sweep_cache[sweep]
+        c = self.cfg
+        xr, yr = self.x_range, self.y_range
+        H = c.ceiling_height
+        planes = [
+            Plane("z", H, "x", xr, "y", yr, ceiling_texture(c, sweep, xr, yr), c.ppm / 2),
+            Plane("z", 0.0, "x", xr, "y", yr, floor_texture(c, sweep, xr, yr), c.ppm / 2),
+            Plane("y", yr[0], "x", xr, "z", (0, H), wall_texture(c, "back", xr), c.ppm / 3),
+            Plane("y", yr[1], "x", xr, "z", (0, H), wall_texture(c, "front", xr), c.ppm / 3),
+            Plane("x", xr[0], "y", yr, "z", (0, H), wall_texture(c, "side", yr), c.ppm / 3),
+            Plane("x", xr[1], "y", yr, "z", (0, H), wall_texture(c, "side", yr), c.ppm / 3),
+        ]
+        for a in range(c.aisles):
+            for face, x in ((0, a * c.pitch), (1, a * c.pitch + c.width)):
+                planes.append(Plane("x", x, "y", (0.0, c.length), "z", (0.0, H), shelf_texture(c, a, face, sweep),
+                                    c.ppm))
+        for kind in ("person", "forklift"):
+            t = occluder_texture(c, kind)
+            planes.append(Plane("y", np.inf, "x", (0, 0), "z", (0, t.shape[0] / c.ppm), t, c.ppm))
+        atlas = self._atlas(planes)
+        self._sweep_cache = {sweep: (atlas, planes)}  # one day at a time keeps memory flat
+        return atlas, planes
+
+    @staticmethod
+    def _atlas(planes: list[Plane]) -> np.ndarray:
+        pad = 4
+        width = max(p.texture.shape[1] for p in planes) + 2 * pad
+        height = sum(p.texture.shape[0] + 2 * pad for p in planes)
+        atlas = np.zeros((height, width, 3), np.uint8)
+        row = 0
+        for p in planes:
+            h, w = p.texture.shape[:2]
+            atlas[row + pad: row + pad + h, pad: pad + w] = p.texture
+            p.offset = (row + pad, pad)
+            row += h + 2 * pad
+        return atlas
+
+    def render(self, x: float, y: float, heading: float, sweep: int, rng: np.random.Generator | None = None,
+               occluder: tuple[str, float, float] | None = None) -> np.ndarray:
+        """Render the camera image (BGR uint8 ``[size, size, 3]``) at map pose (x, y, heading).
+
+        Args:
+            sweep: the day; decides box contents, lights and (with ``rng``) exposure.
+            rng: draws sensor noise and nuisances; None renders noise-free.
+            occluder: ``(kind, x, y)`` of a person or forklift standing in the aisle.
+        """
+        c = self.cfg
+        atlas, planes = self.planes(sweep)
+        h = np.deg2rad(heading)
+        ch, sh = np.cos(h), np.sin(h)
+        d = self.rays
+        dx = d[:, 0] * ch - d[:, 1] * sh
+        dy = d[:, 0] * sh + d[:, 1] * ch
+        dirs = (dx, dy, d[:, 2])
+        origin = (x, y, c.camera_height)
+        n = d.shape[0]
+        best_t = np.full(n, np.inf, np.float32)
+        map_x = np.full(n, -10.0, np.float32)
+        map_y = np.full(n, -10.0, np.float32)
+        for p in planes:
+            if p.value == np.inf:  # occluder slot
+                if occluder is None or not p.texture.shape or occluder[0] not in ("person", "forklift"):
+                    continue
+                kind, ox, oy = occluder
+                wdt = p.texture.shape[1] / c.ppm
+                if (kind == "person") != (p.texture.shape[1] / c.ppm < 0.8):
+                    continue
+                pv = Plane("y", oy, "x", (ox - wdt / 2, ox + wdt / 2), "z", p.v_range, p.texture, p.ppm, p.offset)
+            else:
+                pv = p
+            ai = AXES[pv.axis]
+            comp = dirs[ai]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (pv.value - origin[ai]) / comp
+            ok = (t > 1e-4) & (t < best_t)
+            ui, vi = AXES[pv.u_axis], AXES[pv.v_axis]
+            uu = origin[ui] + t * dirs[ui]
+            vv = origin[vi] + t * dirs[vi]
+            ok &= (uu >= pv.u_range[0]) & (uu <= pv.u_range[1]) & (vv >= pv.v_range[0]) & (vv <= pv.v_range[1])
+            if not ok.any():
+                continue
+            best_t[ok] = t[ok]
+            map_x[ok] = pv.offset[1] + (uu[ok] - pv.u_range[0]) * pv.ppm - 0.5
+            map_y[ok] = pv.offset[0] + (pv.v_range[1] - vv[ok]) * pv.ppm - 0.5
+        size = c.size
+        img = cv2.remap(atlas, map_x.reshape(size, size), map_y.reshape(size, size), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        gain = np.ones(3, np.float32)
+        if rng is not None or sweep != 0:
+            day = _rng(c.seed, 60, sweep)
+            gain = (1 + day.uniform(-c.exposure, c.exposure)) * (1 + day.uniform(-c.white_balance, c.white_balance, 3))
+        out = img.astype(np.float32) * (self.vignette * gain.astype(np.float32))
+        if rng is not None and c.noise > 0:
+            out += rng.normal(0, c.noise, out.shape[:2])[..., None].astype(np.float32)
+        out = np.clip(out, 0, 255).astype(np.uint8)
+        if rng is not None and c.motion_blur > 0 and rng.random() < c.motion_blur:
+            out = _motion_blur(out, rng)
+        if c.camera == "catadioptric":
+            _draw_camera_reflection(out, self.geometry)
+        out.reshape(-1, 3)[~self.valid] = 0
+        if c.camera == "catadioptric":
+            _draw_camera_reflection(out, self.geometry)
+        return out
+
+
+def _motion_blur(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    k = int(rng.integers(3, 8))
+    kernel = np.zeros((k, k), np.float32)
+    kernel[k // 2, :] = 1.0 / k
+    m = cv2.getRotationMatrix2D((k / 2 - 0.5, k / 2 - 0.5), float(rng.uniform(0, 180)), 1.0)
+    kernel = cv2.warpAffine(kernel, m, (k, k))
+    kernel /= max(kernel.sum(), 1e-6)
+    return cv2.filter2D(img, -1, kernel)
+
+
+def _draw_camera_reflection(img: np.ndarray, g) -> None:  # type: ignore[no-untyped-def]
+    c = (int(round(g.cx)), int(round(g.cy)))
+    cv2.circle(img, c, int(g.r_inner), (25, 25, 25), -1, cv2.LINE_AA)
+    cv2.circle(img, c, int(g.r_inner * 0.75), (70, 70, 70), max(1, int(g.r_inner * 0.08)), cv2.LINE_AA)
+    cv2.circle(img, c, int(g.r_inner * 0.35), (10, 10, 10), -1, cv2.LINE_AA)
+
+
+# ------------------------------------------------------------------------------------ data set
+
+
+def n_test_sweeps(sweeps: int) -> int:
+    """Held-out sweeps: 3 of 11 as in the seed protocol, at least 1 when there are 2 or more."""
+    return 0 if sweeps < 2 else max(1, int(round(sweeps * 3 / 11)))
+
+
+def labelled_poses(cfg: SceneConfig, sweeps: int) -> list[dict[str, object]]:
+    """One pose per grid point per sweep, with the noise of that day."""
+    grid = cfg.grid()
+    out = []
+    n_test = n_test_sweeps(sweeps)
+    for s in range(sweeps):
+        for a in range(cfg.aisles):
+            for iy in range(cfg.rows):
+                for ix in range(cfg.cols):
+                    r = _rng(cfg.seed, 70, s, a, iy, ix)
+                    nx = float(np.clip(r.normal(0, cfg.pose_sigma), -0.1, 0.1))
+                    ny = float(np.clip(r.normal(0, cfg.pose_sigma), -0.1, 0.1))
+                    x = a * cfg.pitch + (ix + 0.5) * FOOT + nx
+                    y = (iy + 0.5) * FOOT + ny
+                    heading = float(r.normal(0, cfg.heading_sigma)) % 360.0
+                    _, giy = cell_index(x, y, grid)
+                    out.append({
+                        "path": f"sweep_{s:02d}/a{a}_r{iy:02d}_c{ix}.jpg", "x": round(x, 4), "y": round(y, 4),
+                        "heading": round(heading, 3), "cell": cell_id(x, y, grid)[0],
+                        "section": str(a * cfg.sections + int(section_of(giy, cfg.rows, cfg.sections))),
+                        "sweep": s, "split": "test" if s >= sweeps - n_test else "train", "aisle": a,
+                        "_seed": [cfg.seed, 71, s, a, iy, ix], "_sweep": s,
+                    })
+    return out
+
+
+def unlabelled_poses(cfg: SceneConfig, n: int, days: int = 4) -> list[dict[str, object]]:
+    """Random drives: positions between grid points anywhere in the aisles, any heading, on
+    ``days`` extra days unlike the labelled sweeps."""
+    r = _rng(cfg.seed, 80)
+    out = []
+    for i in range(n):
+        a = int(r.integers(cfg.aisles))
+        x = a * cfg.pitch + float(r.uniform(0.05, cfg.width - 0.05))
+        y = float(r.uniform(0.0, cfg.length))
+        out.append({"path": f"unlabelled/u{i:05d}.jpg", "x": round(x, 4), "y": round(y, 4),
+                    "heading": round(float(r.uniform(0, 360)), 3), "_seed": [cfg.seed, 81, i],
+                    "_sweep": 1000 + i % max(1, days)})
+    return out
+
+
+_worker_scene: WarehouseScene | None = None
+
+
+def _init_worker(cfg_dict: dict[str, object]) -> None:
+    global _worker_scene
+    cv2.setNumThreads(1)
+    _worker_scene = WarehouseScene(SceneConfig(**cfg_dict))  # type: ignore[arg-type]
+
+
+def _render_one(scene: WarehouseScene, pose: dict[str, object], out_dir: Path, quality: int) -> None:
+    cfg = scene.cfg
+    rng = np.random.default_rng(pose["_seed"])  # type: ignore[arg-type]
+    occ = None
+    if cfg.occluders > 0 and rng.random() < cfg.occluders:
+        kind = "person" if rng.random() < 0.7 else "forklift"
+        ox = float(pose["x"]) + float(rng.uniform(-0.5, 0.5))  # type: ignore[arg-type]
+        oy = float(pose["y"]) + float(rng.choice([-1, 1]) * rng.uniform(1.0, 4.0))  # type: ignore[arg-type]
+        occ = (kind, ox, oy)
+    img = scene.render(float(pose["x"]), float(pose["y"]), float(pose["heading"]),  # type: ignore[arg-type]
+                       int(pose["_sweep"]), rng, occ)  # type: ignore[call-overload]
+    path = out_dir / str(pose["path"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    from placerec.io import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buf.tobytes())
+
+
+def _render_chunk(args: tuple[list[dict[str, object]], str, int]) -> int:
+    poses, out_dir, quality = args
+    assert _worker_scene is not None
+    for p in poses:
+        _render_one(_worker_scene, p, Path(out_dir), quality)
+    return len(poses)
+
+
+def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps: int = 11,
+                   unlabelled: int = 2000, workers: int = 1, quality: int = 92, overwrite: bool = False) -> Path:
+    """Write the labelled sweeps, the unlabelled drives, ``manifest.csv``, ``unlabelled/manifest.csv``,
+    ``camera.json`` and ``README.txt`` to ``out_dir``. Same config and seed: byte-identical files.
+
+    Images already on disk are kept unless ``overwrite`` (re-running completes an interrupted run).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    labelled = labelled_poses(cfg, sweeps)
+    unl = unlabelled_poses(cfg, unlabelled)
+    todo = [p for p in labelled + unl if overwrite or not (out / str(p["path"])).is_file()]
+    # group by day so each worker builds a day's textures once
+    todo.sort(key=lambda p: (int(p["_sweep"]), str(p["path"])))  # type: ignore[call-overload]
+    chunks: list[list[dict[str, object]]] = []
+    for p in todo:
+        if not chunks or len(chunks[-1]) >= 64 or chunks[-1][0]["_sweep"] != p["_sweep"]:
+            chunks.append([])
+        chunks[-1].append(p)
+    cfg_dict = asdict(cfg)
+    bar = progress.track(range(len(todo)), total=len(todo), desc="rendering")
+    if workers > 1 and len(chunks) > 1:
+        with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(cfg_dict,)) as ex:
+            for n in ex.map(_render_chunk, [(ch, str(out), quality) for ch in chunks]):
+                for _ in range(n):
+                    next(bar, None)
+    else:
+        _init_worker(cfg_dict)
+        for ch in chunks:
+            _render_chunk((ch, str(out), quality))
+            for _ in range(len(ch)):
+                next(bar, None)
+    for _ in bar:
+        pass
+    cols = ["path", "x", "y", "heading", "cell", "section", "sweep", "split", "aisle"]
+    write_manifest(out / "manifest.csv", labelled, cols)  # type: ignore[arg-type]
+    if unl:
+        ucols = ["path", "x", "y", "heading"]
+        write_manifest(out / "unlabelled" / "manifest.csv",
+                       [{**p, "path": str(p["path"]).split("/", 1)[1]} for p in unl], ucols)
+    geo = CAMERAS[cfg.camera]().geometry(cfg.size)
+    write_json(out / "camera.json", geo.to_dict())
+    for_unl = out / "unlabelled" / "camera.json"
+    if unl:
+        write_json(for_unl, geo.to_dict())
+    write_text(out / "README.txt", _readme(cfg, sweeps, unlabelled, len(labelled)))
+    write_json(out / "scene.json", {**cfg_dict, "sweeps": sweeps, "unlabelled": unlabelled})
+    return out
+
+
+def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int) -> str:
+    n_test = n_test_sweeps(sweeps)
+    return (
+        "placerec synthetic warehouse\n"
+        "============================\n\n"
+        f"{cfg.aisles} aisle(s) of {cfg.cols} x {cfg.rows} cells on a 1 ft grid ({cfg.width:.3f} m x "
+        f"{cfg.length:.3f} m each), {cfg.sections} sections per aisle.\n"
+        f"camera: {cfg.camera}, {cfg.size}x{cfg.size} px, {cfg.camera_height} m above the floor, looking up.\n"
+        f"labelled: {sweeps} sweeps x {cfg.aisles * cfg.cols * cfg.rows} grid points = {n_labelled} images "
+        f"(manifest.csv); the last {n_test} sweep(s) are split=test.\n"
+        f"unlabelled: {unlabelled} images from random drives (unlabelled/manifest.csv).\n"
+        f"between sweeps: {100 * cfg.box_change:.0f}% of box slots change, each light is off with p={cfg.lights_off}, "
+        f"exposure +-{100 * cfg.exposure:.0f}%, white balance +-{100 * cfg.white_balance:.0f}%; pose noise "
+        f"{100 * cfg.pose_sigma:.0f} cm and {cfg.heading_sigma} deg (sigma).\n"
+        f"occluders p={cfg.occluders}, motion blur p={cfg.motion_blur}; seed {cfg.seed}.\n"
+        "x is across the aisle (0 at the left shelf face), y along it, metres; heading in degrees, 0 = +y.\n"
+        "All parameters: scene.json. Camera geometry: camera.json.\n"
+    )
+
+
+def default_workers() -> int:
+    return max(1, (os.cpu_count() or 1))
+
+
+@functools.lru_cache(maxsize=4)
+def scene_for(cfg: SceneConfig) -> WarehouseScene:
+    return WarehouseScene(cfg)
+
+
+def write_camera_json(path: str | Path, cfg: SceneConfig) -> None:
+    write_json(path, CAMERAS[cfg.camera]().geometry(cfg.size).to_dict())
+
+
+__all__ = ["SceneConfig", "WarehouseScene", "json", "render_dataset"]
