@@ -11,6 +11,7 @@ import json
 import logging
 import sys
 from collections.abc import Callable
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -212,6 +213,65 @@ def evaluate(
     typer.echo(format_summary(report))
     if out is not None:
         typer.echo(f"report: {out}")
+
+
+# --------------------------------------------------------------------------- synth
+
+
+class Camera(str, Enum):
+    fisheye = "fisheye"
+    catadioptric = "catadioptric"
+
+
+@synth_app.command("warehouse")
+@user_errors
+def synth_warehouse(
+    out_dir: Annotated[Path, typer.Argument(help="Folder to write the data set to.")],
+    sweeps: Annotated[int, typer.Option(help="Labelled sweeps (days); the last 3 of 11 are the test split.")] = 11,
+    size: Annotated[int, typer.Option(help="Image side in pixels.")] = 256,
+    camera: Annotated[Camera, typer.Option(help="Camera model.")] = Camera.fisheye,
+    seed: Annotated[int, typer.Option(help="Seed of everything random.")] = 0,
+    unlabelled: Annotated[int, typer.Option(help="Unlabelled images from random drives.")] = 2000,
+    aisles: Annotated[int, typer.Option(help="Look-alike aisles side by side.")] = 1,
+    rows: Annotated[int, typer.Option(help="Grid rows along each aisle (73 = 73 ft).")] = 73,
+    cols: Annotated[int, typer.Option(help="Grid columns across each aisle (6 = 6 ft).")] = 6,
+    box_change: Annotated[float, typer.Option(help="Share of box slots that change between sweeps.")] = 0.2,
+    lights_off: Annotated[float, typer.Option(help="Chance that a light is off on a day.")] = 0.15,
+    occluders: Annotated[float, typer.Option(help="Chance of a person or forklift in an image.")] = 0.0,
+    motion_blur: Annotated[float, typer.Option(help="Chance of motion blur in an image.")] = 0.0,
+    workers: Annotated[int, typer.Option(help="Rendering processes.")] = 1,
+    overwrite: Annotated[bool, typer.Option(help="Re-render images already on disk.")] = False,
+    quiet: Quiet = False,
+) -> None:
+    """Render the synthetic omnidirectional warehouse: labelled sweeps, unlabelled drives, manifests."""
+    _setup(quiet)
+    from placerec.synth.warehouse import SceneConfig, render_dataset
+
+    for name, v in (("box-change", box_change), ("lights-off", lights_off), ("occluders", occluders),
+                    ("motion-blur", motion_blur)):
+        if not 0 <= v <= 1:
+            raise PlacerecError(f"--{name} must lie in [0, 1], got {v}")
+    if min(sweeps, size, rows, cols, aisles) < 1 or size < 32:
+        raise PlacerecError("--sweeps, --rows, --cols and --aisles must be >= 1 and --size >= 32")
+    cfg = SceneConfig(aisles=aisles, rows=rows, cols=cols, camera=camera.value, size=size, seed=seed,
+                      box_change=box_change, lights_off=lights_off, occluders=occluders, motion_blur=motion_blur)
+    render_dataset(out_dir, cfg, sweeps=sweeps, unlabelled=unlabelled, workers=workers, overwrite=overwrite)
+    n = sweeps * aisles * rows * cols
+    typer.echo(f"{out_dir}: {n} labelled images (manifest.csv), {unlabelled} unlabelled (unlabelled/), "
+               f"{camera.value} {size}x{size}")
+
+
+@synth_app.command("preview")
+@user_errors
+def synth_preview(
+    dataset: Annotated[Path, typer.Argument(help="A folder written by placerec synth warehouse.")],
+    out: Annotated[Optional[Path], typer.Option("--out", help="PNG to write (default DATASET/preview.png).")] = None,
+) -> None:
+    """Contact sheet: one cell over several sweeps, neighbouring cells, both camera models."""
+    _setup(True)
+    from placerec.synth.preview import preview
+
+    typer.echo(str(preview(dataset, out)))
 
 
 def main() -> None:

@@ -161,15 +161,53 @@ def detect_geometry(image: np.ndarray, model: str = "unknown") -> CameraGeometry
         small, cv2.HOUGH_GRADIENT, dp=1, minDist=5, param1=100, param2=30,
         minRadius=int(0.2 * min(hh, ww)), maxRadius=int(0.75 * max(hh, ww)),
     )
-    if circles is None:
+    candidates = [] if circles is None else [
+        _refine_circle(small, float(c[0]), float(c[1]), float(c[2])) for c in circles[0][:12]]
+    candidates += _silhouette_circles(small)
+    if not candidates:
         raise PlacerecError("could not find the image circle; pass the geometry explicitly (--geometry cx,cy,r)")
-    cx, cy, r = (float(v) for v in circles[0][0])
-    cx, cy, r = _refine_circle(small, cx, cy, r)
+    cx, cy, r = max(candidates, key=lambda c: _rim_contrast(small, *c))
     r_in = _inner_radius(small, cx, cy, r)
     return CameraGeometry(
         cx=(cx + 0.5) / s - 0.5, cy=(cy + 0.5) / s - 0.5, r_outer=r / s, r_inner=r_in / s,
         width=w, height=h, model=model,
     )
+
+
+def _silhouette_circles(small: np.ndarray) -> list[tuple[float, float, float]]:
+    """Circles enclosing the not-black part of the frame (cameras that record black outside the circle)."""
+    out = []
+    for thr in (8, 20):
+        mask = (small > thr).astype(np.uint8)
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(mask)
+        if n < 2:
+            continue
+        big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        if stats[big, cv2.CC_STAT_AREA] < 0.05 * mask.size:
+            continue
+        pts = cv2.findNonZero((lab == big).astype(np.uint8))
+        (cx, cy), r = cv2.minEnclosingCircle(pts)
+        out.append((float(cx), float(cy), float(r)))
+    return out
+
+
+def _rim_contrast(small: np.ndarray, cx: float, cy: float, r: float, delta: float = 0.05) -> float:
+    """How much brighter the image is just inside the circle than just outside it, along the rim
+    (points outside the frame are skipped): the image circle is bright inside, dark outside."""
+    theta = np.linspace(0, 2 * np.pi, 240, endpoint=False)
+    h, w = small.shape
+    vals = []
+    for rr in (r * (1 - delta), r * (1 + delta)):
+        x, y = cx + rr * np.cos(theta), cy + rr * np.sin(theta)
+        ok = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+        v = np.full(theta.shape, np.nan)
+        v[ok] = small[np.round(y[ok]).astype(int), np.round(x[ok]).astype(int)]
+        vals.append(v)
+    diff = vals[0] - vals[1]
+    ok = np.isfinite(diff)
+    if ok.sum() < 0.3 * len(theta):
+        return -np.inf
+    return float(np.clip(diff[ok], 0, 60).mean() * np.sqrt(ok.mean()))
 
 
 def _refine_circle(small: np.ndarray, cx: float, cy: float, r: float) -> tuple[float, float, float]:

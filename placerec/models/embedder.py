@@ -202,14 +202,17 @@ def embedder_from_checkpoint(ckpt: dict[str, Any], source: str) -> Embedder:
 
 
 def load_model(spec: str, weights: str | None = None, pooling: str = "gem", proj_dim: int | None = None,
-               input_size: int = 224) -> LoadedModel:
+               input_size: int = 224, seed: int = 0) -> LoadedModel:
     """An embedder from a registry name or a checkpoint file, in eval mode, with its digest."""
     if spec in BACKBONES:
-        emb = build_embedder(spec, weights, pooling=pooling, proj_dim=proj_dim, input_size=input_size)
+        emb = build_embedder(spec, weights, pooling=pooling, proj_dim=proj_dim, input_size=input_size, seed=seed)
         ckpt = None
         rebuild = spec
     else:
         path = Path(spec)
+        if not path.exists() and not path.suffix and "/" not in spec:
+            raise PlacerecError(f"unknown model {spec!r}; known models: {', '.join(sorted(BACKBONES))}, "
+                                "or the path of a placerec checkpoint")
         ckpt = read_checkpoint(path)
         emb = embedder_from_checkpoint(ckpt, str(path))
         rebuild = str(path.resolve())
@@ -231,7 +234,7 @@ def load_recorded_model(record: dict[str, Any], source: str) -> LoadedModel:
         init = cfg.init
         weights = init[len("file:"):] if init.startswith("file:") else init
         model = load_model(spec, weights=weights, pooling=cfg.pooling, proj_dim=cfg.proj_dim,
-                           input_size=cfg.input_size)
+                           input_size=cfg.input_size, seed=cfg.seed)
     else:
         model = load_model(spec)
     if model.digest != record["digest"]:

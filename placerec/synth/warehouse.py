@@ -306,7 +306,7 @@ def wall_texture(cfg: SceneConfig, kind: str, span: tuple[float, float]) -> np.n
     else:
         for s in np.arange(s0, s1, 7.0):
             cv2.rectangle(img, px(s, 5.0), px(s + 3.0, 4.0), (200, 210, 220), -1)  # windows
-    return _noise(img, _rng(cfg.seed, 50, hash(kind) % 1000), 3)
+    return _noise(img, _rng(cfg.seed, 50, ("back", "front", "side").index(kind)), 3)
 
 
 def occluder_texture(cfg: SceneConfig, kind: str) -> np.ndarray:

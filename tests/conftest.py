@@ -1,0 +1,29 @@
+"""Shared fixtures: a tiny rendered warehouse and an isolated embedding cache."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from placerec.synth.warehouse import SceneConfig, render_dataset
+
+DATA = Path(__file__).parent / "data"
+
+torch.set_num_threads(2)
+
+
+@pytest.fixture(autouse=True)
+def _isolated_cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PLACEREC_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+TINY = SceneConfig(rows=8, cols=3, size=64, seed=3)
+
+
+@pytest.fixture(scope="session")
+def tiny_wh(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """3 sweeps (2 train, 1 test) of an 8 x 3 cell aisle at 64 px, plus 12 unlabelled images."""
+    out = tmp_path_factory.mktemp("wh")
+    return render_dataset(out, TINY, sweeps=3, unlabelled=12)

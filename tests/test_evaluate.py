@@ -1,0 +1,51 @@
+import numpy as np
+import pytest
+
+from placerec.errors import PlacerecError
+from placerec.evaluate import Positives, error_stats, hits_by_label, hits_by_radius, recall_at_k, summarise
+from placerec.vote import Answer
+
+
+def test_hand_computed_recall():
+    cand = np.array([["a", "b", "c"], ["x", "y", "q"], ["z", "q", "q"], ["k", "", ""]], dtype=object)
+    truth = np.array(["b", "q", "q", "nope"], dtype=object)
+    hits = hits_by_label(cand, truth)
+    has = np.array([True, True, True, False])
+    r = recall_at_k(hits, has, ks=(1, 2, 3))
+    assert r == {1: 0.0, 2: pytest.approx(2 / 3), 3: 1.0}
+
+
+def test_recall_monotone_in_k_and_one_when_queries_are_references():
+    rng = np.random.default_rng(0)
+    hits = rng.random((200, 20)) < 0.05
+    r = recall_at_k(hits, np.ones(200, bool))
+    vals = [r[k] for k in (1, 5, 10, 20)]
+    assert vals == sorted(vals)
+    from placerec.index import search_exact
+
+    ref = rng.normal(size=(30, 8)).astype(np.float32)
+    labels = np.array([str(i % 7) for i in range(30)], dtype=object)
+    _, ids = search_exact(ref, ref, 5)
+    assert recall_at_k(hits_by_label(labels[ids], labels), np.ones(30, bool))[1] == 1.0
+
+
+def test_radius_positives():
+    cand = np.array([[[0, 0], [3, 4]], [[np.nan, np.nan], [1, 1]]])
+    q = np.array([[3, 3.5], [0, 0]])
+    assert hits_by_radius(cand, q, 1.0).tolist() == [[False, True], [False, False]]
+    assert hits_by_radius(cand, q, 1.5).tolist() == [[False, True], [False, True]]
+    assert Positives.parse("radius:2.5") == Positives("radius", 2.5)
+    with pytest.raises(PlacerecError):
+        Positives.parse("radius:-1")
+
+
+def test_error_stats_and_summary():
+    s = error_stats(np.array([0.1, 0.4, 0.9, 3.0, np.nan]))
+    assert s["within_0.5m"] == pytest.approx(2 / 5) and s["within_1m"] == pytest.approx(3 / 5)
+    assert s["median_m"] == pytest.approx(0.65) and s["count"] == 4
+    answers = [Answer("a", 0.0, 0.0, 1.0, False), Answer(None, np.nan, np.nan, 0.0, True)]
+    rep = summarise(np.array([[True], [False]]), np.array([True, True]), answers,
+                    np.array(["a", "b"], dtype=object), np.array([[0.0, 0.1], [5.0, 5.0]]), {})
+    assert rep["accuracy"] == 0.5 and rep["unknown"] == 1
+    assert rep["recall"]["1"] == 0.5
+    assert rep["error"]["mean_m"] == pytest.approx(0.1)

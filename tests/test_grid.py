@@ -1,0 +1,40 @@
+import numpy as np
+import pytest
+
+from placerec.grid import FOOT, Grid, cell_center, cell_id, cell_index, section_of
+
+
+def test_cell_ids_row_major_with_nx():
+    g = Grid(cell_size=FOOT, nx=6)
+    x = np.array([0.1, 0.4, 1.8, 0.1])
+    y = np.array([0.1, 0.1, 0.1, 0.5])
+    assert cell_id(x, y, g).tolist() == ["0", "1", "5", "6"]
+
+
+def test_cell_ids_without_nx_and_negative_positions():
+    g = Grid(cell_size=0.5)
+    assert cell_id(np.array([-0.1, 1.2]), np.array([0.2, -0.7]), g).tolist() == ["-1_0", "2_-2"]
+
+
+def test_centre_is_inside_its_cell():
+    g = Grid(cell_size=0.5, origin=(1.0, -2.0))
+    ix, iy = np.array([0, 3, -2]), np.array([0, 1, 5])
+    cx, cy = cell_center(ix, iy, g)
+    jx, jy = cell_index(cx, cy, g)
+    assert (jx == ix).all() and (jy == iy).all()
+
+
+def test_sections_split_rows_evenly():
+    s = section_of(np.arange(73), 73, 17)
+    assert s.min() == 0 and s.max() == 16
+    counts = np.bincount(s)
+    assert counts.max() - counts.min() <= 1
+    assert (np.diff(s) >= 0).all()
+
+
+def test_parse_and_bad_sizes():
+    assert Grid.parse("grid:0.25").cell_size == 0.25
+    with pytest.raises(ValueError):
+        Grid.parse("grid:abc")
+    with pytest.raises(ValueError):
+        Grid(cell_size=0)

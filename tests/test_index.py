@@ -1,0 +1,95 @@
+import numpy as np
+import pytest
+from placerec.index import PlaceIndex, search_exact
+
+from placerec.errors import PlacerecError
+
+
+def _data(n=50, d=16, seed=0):
+    rng = np.random.default_rng(seed)
+    emb = rng.normal(size=(n, d)).astype(np.float32)
+    rows = [{"path": f"/r/{i}.jpg", "x": f"{i * 0.1:.1f}", "y": "0", "cell": str(i // 5)} for i in range(n)]
+    return emb, rows
+
+
+def test_flat_search_equals_numpy_brute_force():
+    emb, rows = _data()
+    idx = PlaceIndex.build(emb, rows, ["path", "x", "y", "cell"])
+    q = np.random.default_rng(1).normal(size=(7, 16)).astype(np.float32)
+    d, i = idx.search(q, 10)
+    d_ref, i_ref = search_exact(emb, q, 10)
+    assert np.array_equal(i, i_ref)
+    assert np.allclose(d, d_ref, rtol=1e-4, atol=1e-4)
+
+
+def test_padding_with_minus_one_when_k_exceeds_count():
+    emb, rows = _data(n=3)
+    idx = PlaceIndex.build(emb, rows, ["path", "x", "y", "cell"])
+    d, i = idx.search(emb[:1], 5)
+    assert i[0, 0] == 0 and set(i[0, :3].tolist()) == {0, 1, 2}
+    assert i[0, 3:].tolist() == [-1, -1]
+    assert np.isinf(d[0, 3:]).all()
+    _, ir = search_exact(emb, emb[:1], 5)
+    assert ir[0, 3:].tolist() == [-1, -1]
+
+
+def test_save_load_roundtrip_and_add(tmp_path):
+    emb, rows = _data()
+    idx = PlaceIndex.build(emb[:30], rows[:30], ["path", "x", "y", "cell"], meta={"model": {"digest": "abc"}})
+    idx.save(tmp_path / "ix")
+    back = PlaceIndex.load(tmp_path / "ix", expect_digest="abc")
+    assert back.references == idx.references and back.dim == 16 and len(back) == 30
+    q = emb[30:35]
+    assert np.array_equal(idx.search(q, 4)[1], back.search(q, 4)[1])
+    back.add(emb[30:], [{**r, "extra": "1"} for r in rows[30:]], ["path", "x", "y", "cell", "extra"])
+    back.save(tmp_path / "ix")
+    again = PlaceIndex.load(tmp_path / "ix")
+    assert len(again) == 50 and "extra" in again.columns
+    d, i = again.search(emb[40:41], 1)
+    assert i[0, 0] == 40
+
+
+def test_any_factory_string_and_its_recall(tmp_path):
+    emb, rows = _data(n=400, d=8)
+    flat = PlaceIndex.build(emb, rows, ["path"], "Flat")
+    hnsw = PlaceIndex.build(emb, rows, ["path"], "HNSW16")
+    q = emb[:50] + 0.01
+    assert (flat.search(q, 1)[1] == hnsw.search(q, 1)[1]).mean() > 0.95
+    with pytest.raises(PlacerecError, match="bad Faiss factory"):
+        PlaceIndex.build(emb, rows, ["path"], "NotAnIndex")
+    with pytest.raises(PlacerecError, match="needs at least"):
+        PlaceIndex.build(emb[:10], rows[:10], ["path"], "IVF64,Flat")
+
+
+def test_load_refuses_damaged_or_foreign_indexes(tmp_path):
+    emb, rows = _data()
+    PlaceIndex.build(emb, rows, ["path"], meta={"model": {"digest": "abc"}}).save(tmp_path / "ix")
+    with pytest.raises(PlacerecError, match="built by embedder abc.*not by this one"):
+        PlaceIndex.load(tmp_path / "ix", expect_digest="zzz")
+    f = tmp_path / "ix" / "index.faiss"
+    f.write_bytes(f.read_bytes()[:100])
+    with pytest.raises(PlacerecError, match="index.faiss: unreadable .*rebuild"):
+        PlaceIndex.load(tmp_path / "ix")
+    with pytest.raises(PlacerecError, match="not found"):
+        PlaceIndex.load(tmp_path / "nothing")
+    (tmp_path / "half").mkdir()
+    with pytest.raises(PlacerecError, match="missing index.faiss"):
+        PlaceIndex.load(tmp_path / "half")
+
+
+def test_failed_save_keeps_the_old_index(tmp_path, monkeypatch):
+    emb, rows = _data()
+    PlaceIndex.build(emb, rows, ["path"]).save(tmp_path / "ix")
+    before = (tmp_path / "ix" / "references.csv").read_bytes()
+    idx = PlaceIndex.build(emb[:5], rows[:5], ["path"])
+    import placerec.index.store as store
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(store.faiss, "write_index", boom)
+    with pytest.raises(OSError):
+        idx.save(tmp_path / "ix")
+    assert (tmp_path / "ix" / "references.csv").read_bytes() == before
+    assert len(PlaceIndex.load(tmp_path / "ix")) == 50
+    assert [p.name for p in tmp_path.iterdir()] == ["ix"]  # no temp dirs left

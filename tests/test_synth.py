@@ -1,0 +1,118 @@
+import csv
+import hashlib
+import json
+from dataclasses import replace
+
+import numpy as np
+from conftest import TINY
+from placerec.cli.main import app
+from typer.testing import CliRunner
+
+from placerec.grid import cell_id
+from placerec.omni import detect_geometry, read_image
+from placerec.synth.warehouse import SceneConfig, WarehouseScene, render_dataset
+
+
+def _digest(folder):
+    h = hashlib.sha256()
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            h.update(p.relative_to(folder).as_posix().encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_same_seed_gives_byte_identical_data(tmp_path):
+    cfg = replace(TINY, rows=3)
+    a = render_dataset(tmp_path / "a", cfg, sweeps=2, unlabelled=3, workers=1)
+    b = render_dataset(tmp_path / "b", cfg, sweeps=2, unlabelled=3, workers=2)
+    assert _digest(a) == _digest(b)
+    c = render_dataset(tmp_path / "c", replace(cfg, seed=cfg.seed + 1), sweeps=2, unlabelled=3)
+    assert _digest(a) != _digest(c)
+
+
+def test_manifest_layout_and_labels(tiny_wh):
+    rows = list(csv.DictReader((tiny_wh / "manifest.csv").open()))
+    assert list(rows[0]) == ["path", "x", "y", "heading", "cell", "section", "sweep", "split", "aisle"]
+    assert len(rows) == 3 * 8 * 3
+    assert {r["split"] for r in rows if r["sweep"] == "2"} == {"test"}
+    assert {r["split"] for r in rows if r["sweep"] != "2"} == {"train"}
+    grid = TINY.grid()
+    ids = cell_id(np.array([float(r["x"]) for r in rows]), np.array([float(r["y"]) for r in rows]), grid)
+    assert ids.tolist() == [r["cell"] for r in rows]  # the same cell-id function as everywhere
+    assert len({r["cell"] for r in rows}) == 24
+    cam = json.loads((tiny_wh / "camera.json").read_text())
+    assert cam["model"] == "fisheye" and cam["width"] == 64
+    assert (tiny_wh / "unlabelled" / "manifest.csv").is_file() and (tiny_wh / "README.txt").is_file()
+
+
+def test_default_grid_is_the_thesis_aisle():
+    cfg = SceneConfig()
+    assert cfg.cols * cfg.rows == 438
+    assert abs(cfg.width - 1.8288) < 1e-9 and abs(cfg.length - 22.2504) < 1e-9
+    assert cfg.grid().nx == 6
+
+
+def _corr(a, b):
+    a = a.astype(np.float64).ravel()
+    b = b.astype(np.float64).ravel()
+    return np.corrcoef(a, b)[0, 1]
+
+
+def test_neighbours_look_more_alike_than_distant_cells_and_days_differ():
+    sc = WarehouseScene(SceneConfig(size=96))
+    x = 0.75
+    base = sc.render(x, 5.0, 0, 0)
+    near = sc.render(x, 5.0 + 0.3048, 0, 0)
+    far = sc.render(x, 15.0, 0, 0)
+    assert _corr(base, near) > _corr(base, far) + 0.1
+    other_day = sc.render(x, 5.0, 0, 4)
+    assert np.abs(base.astype(int) - other_day.astype(int)).mean() > 2
+    assert _corr(base, other_day) > _corr(base, far)
+
+
+def test_image_circle_and_camera_geometry():
+    for cam in ("fisheye", "catadioptric"):
+        for seed, (x, y, heading) in enumerate([(0.9, 6.0, 0.0), (0.2, 1.0, 40.0), (1.6, 20.0, 200.0)]):
+            sc = WarehouseScene(SceneConfig(size=128, camera=cam, seed=seed))
+            img = sc.render(x, y, heading, seed, np.random.default_rng(0))
+            g = sc.geometry
+            yy, xx = np.mgrid[0:128, 0:128]
+            outside = np.hypot(xx - g.cx, yy - g.cy) > g.r_outer + 1
+            assert img[outside].max() == 0  # nothing outside the image circle
+            det = detect_geometry(img)
+            assert abs(det.cx - g.cx) < 3 and abs(det.cy - g.cy) < 3 and abs(det.r_outer - g.r_outer) < 4
+
+
+def test_ceiling_in_the_centre_of_the_fisheye():
+    sc = WarehouseScene(SceneConfig(size=64))
+    d = sc.rays.reshape(64, 64, 3)
+    assert d[32, 32, 2] > 0.99  # the centre looks straight up
+    assert d[32, 1, 2] < 0  # the rim looks below the horizon (235 deg)
+
+
+def test_turning_in_place_rotates_the_image():
+    sc = WarehouseScene(SceneConfig(size=96))
+    a = sc.render(0.9, 8.0, 0, 0)
+    b = sc.render(0.9, 8.0, 90, 0)
+    import cv2
+
+    from placerec.omni import rotate_about_centre
+
+    best = max(range(0, 360, 15), key=lambda ang: _corr(rotate_about_centre(a, ang), b))
+    assert best in (90, 270)
+    assert _corr(rotate_about_centre(a, best), b) > 0.8
+    assert cv2 is not None
+
+
+def test_cli_warehouse_and_preview(tmp_path):
+    r = CliRunner().invoke(app, ["synth", "warehouse", str(tmp_path / "d"), "--sweeps", "2", "--rows", "3",
+                                 "--size", "48", "--unlabelled", "2", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert "36 labelled images" in r.output  # 2 sweeps x 3 rows x 6 columns
+    r = CliRunner().invoke(app, ["synth", "preview", str(tmp_path / "d")])
+    assert r.exit_code == 0, r.output
+    img = read_image(tmp_path / "d" / "preview.png")
+    assert img.shape[0] > 300 and img.shape[1] > 600
+    r = CliRunner().invoke(app, ["synth", "warehouse", str(tmp_path / "e"), "--box-change", "2"])
+    assert r.exit_code == 1 and "--box-change must lie in [0, 1]" in r.output
