@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+import typer.core
 
 from placerec import progress
 from placerec.errors import PlacerecError
@@ -24,6 +25,24 @@ app = typer.Typer(help=__doc__.split("\n")[0], no_args_is_help=True, add_complet
                   pretty_exceptions_enable=False)
 index_app = typer.Typer(help="Build, extend and inspect index directories.", no_args_is_help=True)
 synth_app = typer.Typer(help="The built-in synthetic omnidirectional warehouse.", no_args_is_help=True)
+
+
+class DefaultCommandGroup(typer.core.TyperGroup):
+    """A group whose arguments run its ``run`` command unless they name another subcommand."""
+
+    def parse_args(self, ctx, args):  # type: ignore[no-untyped-def]
+        if args and args[0] not in self.commands and args[0] not in ("--help", "-h"):
+            args = ["run", *args]
+        elif not args:
+            args = ["run", "--help"]
+        return super().parse_args(ctx, args)
+
+
+pretrain_app = typer.Typer(
+    cls=DefaultCommandGroup,
+    help="Self-supervised radial-patch pretraining: placerec pretrain UNLABELLED --out CKPT, "
+         "or placerec pretrain preview IMAGE.")
+app.add_typer(pretrain_app, name="pretrain")
 app.add_typer(index_app, name="index")
 app.add_typer(synth_app, name="synth")
 
@@ -272,6 +291,65 @@ def synth_preview(
     from placerec.synth.preview import preview
 
     typer.echo(str(preview(dataset, out)))
+
+
+# --------------------------------------------------------------------------- pretrain
+
+
+def _task(patches: int, size: int, **kw: object):  # type: ignore[no-untyped-def]
+    from placerec.pretext import RadialPatchTask
+
+    return RadialPatchTask(n_patches=patches, out_size=size, **kw)  # type: ignore[arg-type]
+
+
+@pretrain_app.command("run", hidden=True)
+@user_errors
+def pretrain_run(
+    unlabelled: Annotated[Path, typer.Argument(help="Folder of unlabelled images or a manifest CSV.")],
+    out: Annotated[Path, typer.Option("--out", help="Checkpoint to write (every epoch).")],
+    patches: Annotated[int, typer.Option(help="Radial patches N (2..10; 4 was best in the seed).")] = 4,
+    model: Annotated[str, typer.Option(help="Backbone: resnet18 or efficientnet_lite0.")] = "resnet18",
+    init: Annotated[str, typer.Option(help="random, imagenet or a state-dict file.")] = "random",
+    epochs: Annotated[int, typer.Option(help="Epochs (the seed: 100).")] = 10,
+    lr: Annotated[float, typer.Option(help="SGD learning rate.")] = 0.01,
+    step: Annotated[int, typer.Option(help="Epochs between x0.1 learning-rate decays.")] = 20,
+    batch: Annotated[int, typer.Option(help="Batch size.")] = 16,
+    size: Annotated[int, typer.Option(help="Network input side (the seed: 224).")] = 224,
+    samples_per_image: Annotated[int, typer.Option(help="Pretext samples per image per epoch (seed: 2).")] = 1,
+    loss: Annotated[str, typer.Option(help="ce (per-slot cross-entropy) or bce (the seed's multi-hot BCE).")
+                    ] = "ce",
+    fixed_samples: Annotated[bool, typer.Option(help="Same pretext samples every epoch (a fixed set).")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of initialisation and sampling.")] = 0,
+    resume: Annotated[bool, typer.Option(help="Continue the interrupted run in --out.")] = False,
+    geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, quiet: Quiet = False,
+) -> None:
+    """Pretrain a backbone on the radial-patch task."""
+    _setup(quiet)
+    from placerec.pretrain import pretrain
+    from placerec.trainer import OptimConfig
+
+    optim = OptimConfig(epochs=epochs, lr=lr, step=step, batch=batch, seed=seed, bf16=bf16)
+    pretrain(unlabelled, out, _task(patches, size), model=model, init=init, optim=optim,
+             samples_per_image=samples_per_image, loss=loss, workers=workers, geometry=_geometry(geometry),
+             resume=resume, fixed_samples=fixed_samples)
+    typer.echo(f"{out}: pretext checkpoint ({model}, {patches} patches); log {out.with_suffix('.log.csv')}")
+
+
+@pretrain_app.command("preview")
+@user_errors
+def pretrain_preview(
+    image: Annotated[Path, typer.Argument(help="An omnidirectional image.")],
+    out: Annotated[Path, typer.Option("--out", help="PNG to write.")],
+    patches: Annotated[int, typer.Option(help="Radial patches N.")] = 4,
+    size: Annotated[int, typer.Option(help="Output side in pixels.")] = 224,
+    seed: Annotated[int, typer.Option(help="Seed of the sample.")] = 0,
+    geometry: Geometry = None,
+) -> None:
+    """Draw the original, the patch layout and a shuffled sample with its label."""
+    _setup(True)
+    from placerec.pretrain import preview
+
+    typer.echo(str(preview(image, out, _task(patches, size), seed=seed, geometry=_geometry(geometry))))
 
 
 def main() -> None:

@@ -1,0 +1,163 @@
+"""Stage: self-supervised pretraining with the radial-patch task (``placerec pretrain``)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
+
+from placerec.embed import resolve_geometry
+from placerec.errors import PlacerecError
+from placerec.io import write_image, write_json
+from placerec.manifest import read_manifest
+from placerec.models.embedder import Embedder, build_embedder, read_checkpoint, save_checkpoint
+from placerec.omni import CameraGeometry, crop_circle, read_image
+from placerec.pretext import PretextDataset, PretextHead, RadialPatchTask, pretext_loss, slot_accuracy
+from placerec.trainer import OptimConfig, fit, seeded_order
+
+log = logging.getLogger(__name__)
+
+
+class PretextNet(nn.Module):
+    """Embedder backbone + pooling + :class:`PretextHead`: ``[B, 3, S, S] -> [B, N, N]``."""
+
+    def __init__(self, embedder: Embedder, n_patches: int) -> None:
+        super().__init__()
+        self.embedder = embedder
+        self.head = PretextHead(embedder.feature_dim, n_patches)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.embedder.backbone.forward_features(x))
+
+
+def _worker_init(_: int) -> None:
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def pretrain(
+    unlabelled: str | Path,
+    out: str | Path,
+    task: RadialPatchTask = RadialPatchTask(),
+    model: str = "resnet18",
+    init: str = "random",
+    optim: OptimConfig = OptimConfig(epochs=10),
+    samples_per_image: int = 1,
+    loss: str = "ce",
+    workers: int = 2,
+    geometry: CameraGeometry | None = None,
+    resume: bool = False,
+    fixed_samples: bool = False,
+) -> Path:
+    """Train a backbone on the radial-patch task from unlabelled images; write a checkpoint every
+    epoch (``out``), a log ``<out>.log.csv`` and a plot ``<out>.png``. Returns ``out``.
+
+    Args:
+        unlabelled: a folder of images (recursive) or a manifest CSV.
+        init: ``random``, ``imagenet`` (bundled weights) or a state-dict file.
+        resume: continue the interrupted run stored in ``out``.
+        fixed_samples: the same pretext samples every epoch (default: fresh samples each epoch).
+    """
+    out = Path(out)
+    manifest = read_manifest(unlabelled)
+    geo = resolve_geometry(manifest, geometry)
+    pretext_loss(torch.zeros(1, 2, 2), torch.zeros(1, 2, dtype=torch.long), loss)  # validates ``loss``
+    resume_state = None
+    if resume:
+        if not out.is_file():
+            raise PlacerecError(f"--resume: no checkpoint at {out} to resume; drop --resume to start afresh")
+        ck = read_checkpoint(out)
+        if ck.get("task") != "pretext" or "train_state" not in ck:
+            raise PlacerecError(f"--resume: {out} is not a resumable pretext checkpoint")
+        prev = ck["meta"]
+        if prev["model"] != model or prev["task"] != asdict(task):
+            raise PlacerecError(f"--resume: {out} was trained with other settings (model {prev['model']}, "
+                                f"{prev['task']['n_patches']} patches); use the same flags or another --out")
+        resume_state = ck["train_state"]
+    emb = build_embedder(model, init, pooling="avg", input_size=task.out_size, seed=optim.seed)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(optim.seed + 2)
+        net = PretextNet(emb, task.n_patches)
+    net.to(memory_format=torch.channels_last)
+    ds = PretextDataset(manifest.files, geo, task, emb.config.mean, emb.config.std, samples_per_image, optim.seed,
+                        fixed=fixed_samples)
+
+    def batches(epoch: int):  # type: ignore[no-untyped-def]
+        ds.set_epoch(epoch)
+        order = seeded_order(len(ds), optim.seed, epoch)
+        return DataLoader(torch.utils.data.Subset(ds, order), batch_size=optim.batch, num_workers=workers,
+                          worker_init_fn=_worker_init if workers else None, drop_last=len(ds) > optim.batch,
+                          prefetch_factor=4 if workers else None)
+
+    def n_batches(epoch: int) -> int:
+        return len(ds) // optim.batch if len(ds) > optim.batch else 1
+
+    def step(batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
+        x, perm = batch
+        logits = net(x.contiguous(memory_format=torch.channels_last)).float()
+        return pretext_loss(logits, perm, loss), {"slot_acc": slot_accuracy(logits, perm), "n": len(x)}
+
+    meta = {"model": model, "init": init, "task": asdict(task), "optim": asdict(optim), "loss": loss,
+            "samples_per_image": samples_per_image, "fixed_samples": fixed_samples, "images": len(manifest), "data": str(Path(unlabelled).resolve())}
+
+    def save(state: dict[str, Any], history: list[dict[str, float]], is_best: bool) -> None:
+        save_checkpoint(out, net.embedder, task="pretext",
+                        head={"kind": "pretext", "n_patches": task.n_patches, "hidden": 512, "grid": 3},
+                        head_state={k: v.detach().clone() for k, v in net.head.state_dict().items()},
+                        geometry=geo.to_dict(), meta={**meta, "history": history},
+                        extra={"train_state": state})
+
+    def plot(history: list[dict[str, float]]) -> None:
+        from placerec import plots
+
+        plots.training_curves(out.with_suffix(".png"), history, ["train_loss", "train_slot_acc"],
+                              f"radial-patch pretext, N={task.n_patches} (chance {1 / task.n_patches:.2f})")
+
+    write_json(out.with_suffix(".config.json"), meta)
+    fit(net, optim, batches, step, n_batches, save, log_path=out.with_suffix(".log.csv"), plot=plot,
+        resume_state=resume_state, desc="pretrain")
+    return out
+
+
+def preview(image: str | Path, out: str | Path, task: RadialPatchTask, seed: int = 0,
+            geometry: CameraGeometry | None = None) -> Path:
+    """Draw the original, the patch layout and one shuffled sample with its label, side by side."""
+    from placerec.omni import detect_geometry
+
+    img = read_image(image)
+    geo = geometry or detect_geometry(img)
+    s = task.out_size
+    crop = crop_circle(img, geo, s)
+    layout_task = RadialPatchTask(**{**asdict(task), "rotate": False})
+    rng = np.random.default_rng(seed)
+    smp = task.sample_cropped(crop, np.random.default_rng(seed))
+    # layout: the unshuffled patches (identity permutation drawn with the same jitter)
+    lay = layout_task.sample_cropped(crop, rng)
+    layout = lay.image.copy()
+    slot = task.slot_deg
+    c = (s - 1) / 2
+    for i in range(task.n_patches):
+        a = np.deg2rad((i + 0.5) * slot)
+        pos = (int(c + 0.62 * s / 2 * np.cos(a)) - 6, int(c - 0.62 * s / 2 * np.sin(a)) + 6)
+        cv2.putText(layout, str(i), pos, cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 255), 2, cv2.LINE_AA)
+        b = np.deg2rad(i * slot)
+        cv2.line(layout, (int(c), int(c)), (int(c + s / 2 * np.cos(b)), int(c - s / 2 * np.sin(b))), (0, 0, 255), 1)
+    sample = smp.image.copy()
+    for j, p in enumerate(smp.perm):
+        a = np.deg2rad((j + 0.5) * slot)
+        pos = (int(c + 0.62 * s / 2 * np.cos(a)) - 6, int(c - 0.62 * s / 2 * np.sin(a)) + 6)
+        cv2.putText(sample, str(int(p)), pos, cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 255), 2, cv2.LINE_AA)
+    tiles = []
+    for t, title in ((crop, "original (masked)"), (layout, "slots 0..N-1 (red)"),
+                     (sample, f"sample, label {smp.perm.tolist()}")):
+        t = cv2.copyMakeBorder(t, 24, 4, 4, 4, cv2.BORDER_CONSTANT, value=(255, 255, 255))
+        cv2.putText(t, title, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        tiles.append(t)
+    return write_image(out, np.hstack(tiles))
