@@ -183,11 +183,16 @@ def query(
     threshold: Annotated[Optional[float], typer.Option(
         help="L2 distance above which the answer is 'unknown place'.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image.")] = False,
+    rotations: Annotated[int, typer.Option(help="Checkpoints: average over this many yaw rotations.")] = 1,
     bf16: Bf16 = False, quiet: Quiet = False,
 ) -> None:
     """Where was each IMAGE taken? Prints the neighbours and the voted answer."""
     _setup(quiet or as_json)
     from placerec.embed import EmbedOptions
+
+    if index_dir.is_file():
+        _query_checkpoint(index_dir, images, k, as_json, bf16, rotations)
+        return
     from placerec.query import Localizer
 
     loc = Localizer(index_dir, k=k, threshold=threshold, options=EmbedOptions(workers=0, bf16=bf16))
@@ -204,6 +209,23 @@ def query(
                    f"confidence={a.confidence:.2f}")
 
 
+def _query_checkpoint(ckpt: Path, images: list[Path], k: int, as_json: bool, bf16: bool, rotations: int) -> None:
+    from placerec.embed import EmbedOptions
+    from placerec.predict import CheckpointPredictor
+
+    pred = CheckpointPredictor(ckpt, EmbedOptions(workers=0, bf16=bf16), rotations=rotations)
+    for res in pred.to_dicts(list(images), k):
+        if as_json:
+            typer.echo(json.dumps(res))
+            continue
+        typer.echo(f"\n{res['query']}")
+        if res["candidates"]:
+            _echo_table([[str(c["rank"]), c["label"], f"{c['probability']:.3f}", _f(c["x"]), _f(c["y"])]
+                         for c in res["candidates"]], ["rank", pred.label_kind, "probability", "x", "y"])
+        a = res["answer"]
+        typer.echo(f"answer: {a['label'] or ''}  x={_f(a['x'])} y={_f(a['y'])}  confidence={a['confidence']:.2f}")
+
+
 def _f(v: float | None) -> str:
     return "" if v is None or v != v else f"{v:.3f}"
 
@@ -218,14 +240,21 @@ def evaluate(
     out: Annotated[Optional[Path], typer.Option("--out", help="Report folder (JSON, CSV, PNG plots).")] = None,
     threshold: Annotated[Optional[float], typer.Option(help="Unknown-place L2 distance threshold.")] = None,
     latency_samples: Annotated[int, typer.Option(help="Queries timed one by one at batch 1.")] = 20,
+    rotations: Annotated[int, typer.Option(help="Checkpoints: average over this many yaw rotations.")] = 1,
     split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
     skip_bad: SkipBad = False, quiet: Quiet = False,
 ) -> None:
     """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR."""
     _setup(quiet)
-    from placerec.evaluate import evaluate_index, format_summary
+    from placerec.evaluate import evaluate_checkpoint, evaluate_index, format_summary
 
+    if index_dir.is_file():
+        report = evaluate_checkpoint(index_dir, query_manifest, positives=None if positives == "cell" else positives,
+                                     k=k, out_dir=out, options=_options(workers, batch, bf16, no_cache, skip_bad),
+                                     latency_samples=latency_samples, split=split, rotations=rotations)
+        typer.echo(format_summary(report))
+        return
     report = evaluate_index(index_dir, query_manifest, positives=positives, k=k, out_dir=out,
                             options=_options(workers, batch, bf16, no_cache, skip_bad), threshold=threshold,
                             latency_samples=latency_samples, split=split)
@@ -291,6 +320,61 @@ def synth_preview(
     from placerec.synth.preview import preview
 
     typer.echo(str(preview(dataset, out)))
+
+
+# --------------------------------------------------------------------------- train
+
+
+class Task(str, Enum):
+    classify = "classify"
+    regress = "regress"
+    embed = "embed"
+
+
+@app.command("train")
+@user_errors
+def train_cmd(
+    manifest: Annotated[Path, typer.Argument(help="Labelled manifest CSV (rows with split=test are not used).")],
+    task: Annotated[Task, typer.Option(help="classify (cells/sections), regress (x,y) or embed (retrieval).")],
+    out: Annotated[Path, typer.Option("--out", help="Best checkpoint; the last epoch goes to OUT.last.pt.")],
+    model: Annotated[str, typer.Option(help="Backbone: resnet18 or efficientnet_lite0.")] = "resnet18",
+    init: Annotated[str, typer.Option(
+        help="random, imagenet, a state-dict file, or a placerec (pretext) checkpoint.")] = "random",
+    label: Annotated[str, typer.Option(help="cell, section or grid:SIZE (metres).")] = "cell",
+    epochs: Annotated[int, typer.Option(help="Epochs.")] = 10,
+    lr: Annotated[float, typer.Option(help="SGD learning rate.")] = 0.01,
+    step: Annotated[int, typer.Option(help="Epochs between x0.1 learning-rate decays.")] = 20,
+    batch: Annotated[int, typer.Option(help="Batch size.")] = 16,
+    size: Annotated[int, typer.Option(help="Network input side in pixels.")] = 96,
+    full: Annotated[bool, typer.Option(help="The published settings: 224 px input, 100 epochs.")] = False,
+    embed_loss: Annotated[str, typer.Option(help="embed task: ce (classifier over places) or triplet.")] = "ce",
+    proj_dim: Annotated[Optional[int], typer.Option(help="embed task: projection dimension.")] = None,
+    val_fraction: Annotated[float, typer.Option(help="Held-out share of training rows if no split=val.")] = 0.1,
+    rotate: Annotated[bool, typer.Option(help="Augment: yaw rotation about the centre.")] = True,
+    lighting: Annotated[bool, typer.Option(help="Augment: brightness, gamma, lights off.")] = True,
+    blur: Annotated[bool, typer.Option(help="Augment: Gaussian blur.")] = True,
+    jitter: Annotated[bool, typer.Option(help="Augment: small centre jitter.")] = True,
+    seed: Annotated[int, typer.Option(help="Seed of initialisation, order and augmentation.")] = 0,
+    resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
+    geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, quiet: Quiet = False,
+) -> None:
+    """Train a classifier, a regressor or a retrieval embedding."""
+    _setup(quiet)
+    from placerec.augment import AugmentConfig
+    from placerec.train import TrainSpec, train
+    from placerec.trainer import OptimConfig
+
+    if full:
+        size, epochs = 224, 100
+    aug = AugmentConfig(rotate=rotate, brightness=0.25 if lighting else 0.0, gamma=0.25 if lighting else 0.0,
+                        lights_off=0.3 if lighting else 0.0, blur=0.3 if blur else 0.0,
+                        center_jitter=0.02 if jitter else 0.0)
+    spec = TrainSpec(task=task.value, model=model, init=init, label=label, size=size, embed_loss=embed_loss,
+                     proj_dim=proj_dim, val_fraction=val_fraction)
+    optim = OptimConfig(epochs=epochs, lr=lr, step=step, batch=batch, seed=seed, bf16=bf16)
+    train(manifest, out, spec, optim, aug, workers=workers, geometry=_geometry(geometry), resume=resume)
+    typer.echo(f"{out}: best {task.value} checkpoint; log {out.with_suffix('.log.csv')}, "
+               f"plot {out.with_suffix('.png')}")
 
 
 # --------------------------------------------------------------------------- pretrain

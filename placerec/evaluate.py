@@ -31,7 +31,8 @@ WITHIN_M = (0.5, 1.0, 2.0)
 
 @dataclass(frozen=True)
 class Positives:
-    """What makes a reference a correct match: ``cell``, ``section`` or ``radius:R`` (metres)."""
+    """What makes a reference a correct match: same ``cell``, ``section`` or ``grid:SIZE`` cell, or
+    within ``radius:R`` metres."""
 
     kind: str
     radius: float = 0.0
@@ -40,6 +41,14 @@ class Positives:
     def parse(cls, spec: str) -> Positives:
         if spec in ("cell", "section"):
             return cls(spec)
+        if spec.startswith("grid:"):
+            from placerec.grid import Grid
+
+            try:
+                Grid.parse(spec)
+            except ValueError as e:
+                raise PlacerecError(str(e)) from None
+            return cls(spec)
         if spec.startswith("radius:"):
             try:
                 r = float(spec.split(":", 1)[1])
@@ -47,7 +56,7 @@ class Positives:
                 r = -1.0
             if r > 0:
                 return cls("radius", r)
-        raise PlacerecError(f"bad --positives {spec!r}: use cell, section or radius:R (R in metres)")
+        raise PlacerecError(f"bad --positives {spec!r}: use cell, section, grid:SIZE or radius:R (metres)")
 
 
 def hits_by_label(cand_labels: np.ndarray, query_labels: np.ndarray) -> np.ndarray:
@@ -171,6 +180,67 @@ def evaluate_index(
     return report
 
 
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    query_manifest: str | Path,
+    positives: str | None = None,
+    k: int = 5,
+    out_dir: str | Path | None = None,
+    options: EmbedOptions = EmbedOptions(),
+    latency_samples: int = 20,
+    split: str | None = None,
+    rotations: int = 1,
+) -> dict[str, Any]:
+    """Evaluate a ``classify`` checkpoint (top-k places as candidates) or a ``regress`` checkpoint
+    (metric error, mean L1 per coordinate) on a labelled query manifest, without an index."""
+    from placerec.predict import CheckpointPredictor
+
+    pred = CheckpointPredictor(checkpoint, options, rotations=rotations)
+    manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
+    out = pred.predict_files(manifest.files, desc="predicting queries")
+    answers, cand_labels, cand_xy = pred.answers(out, max(max(KS), k))
+    q_xy = manifest.xy()
+    kind = positives or pred.label_kind
+    pos = Positives.parse(kind)
+    if pred.task == "regress":
+        hits = np.zeros((len(manifest), 1), bool)
+        has_pos = np.zeros(len(manifest), bool)
+        truth = np.array([""] * len(manifest), dtype=object)
+    else:
+        if pos.kind != "radius" and pos.kind != pred.label_kind:
+            raise PlacerecError(f"{checkpoint} ranks {pred.label_kind} labels; use --positives {pred.label_kind} "
+                                "or radius:R")
+        truth = manifest.labels(pred.label_kind)
+        if pos.kind == "radius":
+            hits = hits_by_radius(cand_xy, q_xy, pos.radius)
+            has_pos = _any_within(pred.class_xy, q_xy, pos.radius)
+        else:
+            hits = hits_by_label(cand_labels, truth)
+            has_pos = np.isin(truth, pred.classes)
+            if not has_pos.any():
+                raise PlacerecError(
+                    f"{manifest.source}: none of its {pred.label_kind} labels (e.g. {truth[0]}) is among the "
+                    f"{len(pred.classes)} classes of {checkpoint} (e.g. {pred.classes[0]}); evaluate it on data "
+                    "labelled like its training set")
+    config = {"checkpoint": str(Path(checkpoint).resolve()), "queries": str(Path(query_manifest).resolve()),
+              "split": split, "positives": kind, "k": k, "mode": pred.task, "label": pred.label_kind,
+              "rotations": rotations}
+    report = summarise(hits=hits, has_pos=has_pos, answers=answers, vote_truth=truth, q_xy=q_xy, config=config)
+    if pred.task == "regress":
+        est = report["_per_query"]["est"]
+        report["error"]["l1_m"] = float(np.nanmean(np.abs(est - q_xy)))
+        report["recall"] = {}
+        report["queries_without_positive"] = 0
+    n_lat = min(latency_samples, len(manifest))
+    picks = np.linspace(0, len(manifest) - 1, n_lat).round().astype(int) if n_lat else []
+    report["latency"] = latency_stats([pred.query_timed(manifest.files[i]) for i in picks])
+    report["latency"]["samples"] = int(n_lat)
+    if out_dir is not None:
+        write_report(out_dir, report, manifest, answers, truth, q_xy, hits, has_pos, None, None,
+                     pred.classes, 0)
+    return report
+
+
 def _vote_truth(manifest: Manifest, loc: Localizer) -> tuple[np.ndarray, np.ndarray]:
     try:
         truth = manifest.labels(loc.label_kind)
@@ -230,7 +300,8 @@ def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest
             "top1": (results[i].neighbors[0]["path"] if results and results[i].neighbors else ""),
         })
     write_manifest(out / "per_query.csv", rows, list(rows[0].keys()) if rows else ["query"])
-    plots.recall_curve(out / "recall_at_k.png", hits, has_pos)
+    if has_pos.any():
+        plots.recall_curve(out / "recall_at_k.png", hits, has_pos)
     if np.isfinite(pq["err"]).any():
         plots.error_histogram(out / "error_histogram.png", pq["err"])
     if (vote_truth != "").any():
@@ -252,10 +323,14 @@ def format_summary(report: dict[str, Any]) -> str:
     """The recall@k table and localisation summary as plain text."""
     lines = []
     rec = report["recall"]
-    lines.append("recall@k  " + "  ".join(f"@{k}: {100 * v:5.1f}%" for k, v in rec.items()))
+    if rec:
+        lines.append("recall@k  " + "  ".join(f"@{k}: {100 * v:5.1f}%" for k, v in rec.items()))
     e = report["error"]
-    lines.append(f"voted accuracy: {100 * report['accuracy']:.1f}%   unknown: {report['unknown']}   "
-                 f"mean confidence: {report['mean_confidence']:.2f}")
+    if np.isfinite(report["accuracy"]):
+        lines.append(f"voted accuracy: {100 * report['accuracy']:.1f}%   unknown: {report['unknown']}   "
+                     f"mean confidence: {report['mean_confidence']:.2f}")
+    if "l1_m" in e:
+        lines.append(f"mean L1 per coordinate: {e['l1_m']:.3f} m")
     if e["count"]:
         lines.append(f"error: mean {e['mean_m']:.3f} m  median {e['median_m']:.3f} m  p95 {e['p95_m']:.3f} m  "
                      + "  ".join(f"<={r:g} m: {100 * e[f'within_{r:g}m']:.1f}%" for r in WITHIN_M))

@@ -105,7 +105,8 @@ def pretrain(
         return pretext_loss(logits, perm, loss), {"slot_acc": slot_accuracy(logits, perm), "n": len(x)}
 
     meta = {"model": model, "init": init, "task": asdict(task), "optim": asdict(optim), "loss": loss,
-            "samples_per_image": samples_per_image, "fixed_samples": fixed_samples, "images": len(manifest), "data": str(Path(unlabelled).resolve())}
+            "samples_per_image": samples_per_image, "fixed_samples": fixed_samples, "images": len(manifest),
+            "data": str(Path(unlabelled).resolve())}
 
     def save(state: dict[str, Any], history: list[dict[str, float]], is_best: bool) -> None:
         save_checkpoint(out, net.embedder, task="pretext",

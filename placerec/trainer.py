@@ -124,7 +124,8 @@ def fit(
         model.train()
         sums: dict[str, float] = {}
         count = 0
-        for batch in progress.track(batches(epoch), total=n_batches(epoch), desc=f"{desc} epoch {epoch + 1}/{cfg.epochs}"):
+        label = f"{desc} epoch {epoch + 1}/{cfg.epochs}"
+        for batch in progress.track(batches(epoch), total=n_batches(epoch), desc=label):
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss, metrics = step(batch)
             opt.zero_grad(set_to_none=True)

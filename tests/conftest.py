@@ -27,3 +27,10 @@ def tiny_wh(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """3 sweeps (2 train, 1 test) of an 8 x 3 cell aisle at 64 px, plus 12 unlabelled images."""
     out = tmp_path_factory.mktemp("wh")
     return render_dataset(out, TINY, sweeps=3, unlabelled=12)
+
+
+@pytest.fixture(scope="session")
+def train_wh(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """4 sweeps (3 train, 1 test) of a 12 x 2 cell aisle at 64 px: 6 places of 2 ft for training tests."""
+    out = tmp_path_factory.mktemp("train_wh")
+    return render_dataset(out, SceneConfig(rows=12, cols=2, size=64, seed=5), sweeps=4, unlabelled=0)

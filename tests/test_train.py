@@ -1,0 +1,192 @@
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from placerec.augment import AugmentConfig, augment
+from placerec.errors import PlacerecError
+from placerec.models.embedder import load_model, read_checkpoint
+from placerec.train import TrainSpec, batch_hard_triplet, train
+from placerec.trainer import OptimConfig
+
+FAST = dict(model="efficientnet_lite0", init="imagenet", size=64)
+
+
+def _log(path):
+    return list(csv.DictReader(path.with_suffix(".log.csv").open()))
+
+
+LABEL = "grid:0.61"  # 2 ft places: 6 along the test aisle
+
+
+@pytest.fixture(scope="module")
+def classifier(train_wh, tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "cls.pt"
+    train(train_wh / "manifest.csv", out, TrainSpec(task="classify", label=LABEL, **FAST),
+          OptimConfig(epochs=8, batch=8), AugmentConfig(rotate=True, brightness=0.1, gamma=0.1, lights_off=0,
+                                                        blur=0, center_jitter=0), workers=0)
+    return out
+
+
+def test_classifier_learns(classifier):
+    log = _log(classifier)
+    assert float(log[-1]["train_loss"]) < 0.8 * float(log[0]["train_loss"])
+    assert float(log[-1]["train_acc"]) > 0.4  # 6 places: chance 0.17
+    ck = read_checkpoint(classifier)
+    assert ck["task"] == "classify" and len(ck["head"]["classes"]) == 6
+    assert ck["meta"]["init"] == "imagenet" and ck["embedder"]["init"] == "imagenet"
+    assert classifier.with_suffix(".png").is_file() and classifier.with_suffix(".last.pt").is_file()
+
+
+def test_classifier_answers_query_and_evaluate(classifier, train_wh, tmp_path):
+    from placerec.evaluate import evaluate_checkpoint
+
+    rep = evaluate_checkpoint(classifier, train_wh / "manifest.csv", split="test", out_dir=tmp_path / "r",
+                              latency_samples=2)
+    rec = [rep["recall"][k] for k in ("1", "5", "10", "20")]
+    assert rec == sorted(rec) and rec[-1] == 1.0  # 6 classes: all within the top 20
+    assert rep["accuracy"] == rec[0]
+    assert rep["accuracy"] > 1 / 6  # above chance on a held-out sweep
+    assert rep["error"]["median_m"] < 1.0
+    assert (tmp_path / "r" / "report.json").is_file()
+    m = load_model(str(classifier))  # the checkpoint also fills an index
+    assert m.embedder.dim == 1280
+
+
+def test_yaw_changes_the_answer_less_than_moving_far(classifier, train_wh, capsys):
+    """Measured, not assumed: total-variation change of the class probabilities when the robot turns
+    in place (30, 100, 200 degrees) vs when it moves 7 rows (2.1 m) down the aisle."""
+    from placerec.manifest import read_manifest
+    from placerec.omni import crop_circle, normalise, read_image, rotate_about_centre
+    from placerec.predict import CheckpointPredictor
+
+    m = read_manifest(train_wh / "manifest.csv").split("test")
+    row = {int(r["path"].split("_r")[1][:2]): i for i, r in enumerate(m.rows) if r["path"].endswith("c0.jpg")}
+    ratios = {}
+    for rotations in (1, 8):
+        pred = CheckpointPredictor(classifier, rotations=rotations)
+        cfg = pred.model.config
+
+        def probs(img, pred=pred, cfg=cfg):
+            x = normalise(crop_circle(img, pred.geometry, cfg.input_size), cfg.mean, cfg.std)
+            return pred.outputs(torch.from_numpy(x)[None])[0]
+
+        turn, move = [], []
+        for a in range(5):
+            img = read_image(m.files[row[a]])
+            p = probs(img)
+            turn += [0.5 * np.abs(probs(rotate_about_centre(img, ang)) - p).sum() for ang in (30, 100, 200)]
+            move.append(0.5 * np.abs(probs(read_image(m.files[row[a + 7]])) - p).sum())
+        ratios[rotations] = np.mean(turn) / np.mean(move)
+    with capsys.disabled():
+        print(f"\nyaw change / move change: plain {ratios[1]:.2f}, 8-rotation averaging {ratios[8]:.2f}")
+    # The plain classifier trained for 8 epochs on 72 images is only partly yaw-invariant (about 0.6-0.8
+    # here); averaging over 8 rotations at query time makes a turn matter far less than a move.
+    assert ratios[8] < 0.5
+    assert ratios[8] < ratios[1]
+
+
+@pytest.mark.parametrize("task, kw", [("regress", {}), ("embed", {"embed_loss": "ce"}),
+                                      ("embed", {"embed_loss": "triplet"})])
+def test_other_tasks_learn(train_wh, tmp_path, task, kw):
+    out = tmp_path / "m.pt"
+    train(train_wh / "manifest.csv", out, TrainSpec(task=task, label=LABEL, **FAST, **kw),
+          OptimConfig(epochs=5, batch=8), None, workers=0)
+    log = _log(out)
+    assert float(log[-1]["train_loss"]) < float(log[0]["train_loss"])
+    if task == "regress":
+        assert float(log[-1]["val_l1_m"]) < 0.9  # 3.7 m aisle: guessing the middle gives about 0.95
+    if kw.get("embed_loss") == "ce":
+        assert float(log[-1]["train_acc"]) > 0.3
+
+
+def test_resume_matches_uninterrupted_run(tiny_wh, tmp_path):
+    spec = TrainSpec(task="classify", label="section", **FAST)
+    aug = AugmentConfig(blur=0.5)
+    full, part = tmp_path / "full.pt", tmp_path / "part.pt"
+    train(tiny_wh / "manifest.csv", full, spec, OptimConfig(epochs=2, batch=8), aug, workers=0)
+    train(tiny_wh / "manifest.csv", part, spec, OptimConfig(epochs=1, batch=8), aug, workers=0)
+    train(tiny_wh / "manifest.csv", part, spec, OptimConfig(epochs=2, batch=8), aug, workers=0, resume=True)
+    a = read_checkpoint(full.with_suffix(".last.pt"))
+    b = read_checkpoint(part.with_suffix(".last.pt"))
+    for k in a["embedder_state"]:
+        assert torch.equal(a["embedder_state"][k], b["embedder_state"][k]), k
+    for k in a["head_state"]:
+        assert torch.equal(a["head_state"][k], b["head_state"][k]), k
+    # the reloaded checkpoint gives identical outputs
+    m1, m2 = load_model(str(full)), load_model(str(full))
+    x = torch.randn(2, 3, 64, 64)
+    with torch.inference_mode():
+        assert torch.equal(m1.embedder(x), m2.embedder(x))
+
+
+def test_pretext_checkpoint_initialises_the_backbone(tiny_wh, tmp_path):
+    from placerec.pretext import RadialPatchTask
+    from placerec.pretrain import pretrain
+
+    pt = tmp_path / "pt.pt"
+    pretrain(tiny_wh / "unlabelled", pt, RadialPatchTask(3, out_size=48), optim=OptimConfig(epochs=1, batch=8),
+             workers=0)
+    out = tmp_path / "c.pt"
+    train(tiny_wh / "manifest.csv", out, TrainSpec(task="classify", label="section", size=48, init=str(pt)),
+          OptimConfig(epochs=1, batch=8), None, workers=0)
+    ck = read_checkpoint(out)
+    assert ck["meta"]["init"].startswith("pretext:")
+    with pytest.raises(PlacerecError, match="its backbone is resnet18, not efficientnet_lite0"):
+        train(tiny_wh / "manifest.csv", tmp_path / "x.pt",
+              TrainSpec(task="classify", model="efficientnet_lite0", init=str(pt)), OptimConfig(epochs=1), None,
+              workers=0)
+
+
+def test_wrong_inputs_are_clear_errors(tiny_wh, tmp_path, classifier):
+    from placerec.evaluate import evaluate_checkpoint
+
+    p = tmp_path / "m.csv"
+    rows = (tiny_wh / "manifest.csv").read_text().splitlines()
+    head = rows[0].split(",")
+    keep = [i for i, c in enumerate(head) if c not in ("x", "y", "section")]
+    p.write_text("\n".join(",".join(r.split(",")[i] for i in keep) for r in rows[:10]) + "\n")
+    for name in ("sweep_00",):
+        import shutil
+
+        shutil.copytree(tiny_wh / name, tmp_path / name)
+    shutil.copy(tiny_wh / "camera.json", tmp_path)
+    with pytest.raises(PlacerecError, match="missing column.*x, y"):
+        train(p, tmp_path / "r.pt", TrainSpec(task="regress"), OptimConfig(epochs=1), workers=0)
+    with pytest.raises(PlacerecError, match="no 'section' column"):
+        train(p, tmp_path / "c.pt", TrainSpec(task="classify", label="section"), OptimConfig(epochs=1), workers=0)
+    with pytest.raises(PlacerecError, match="ranks grid:0.61 labels"):
+        evaluate_checkpoint(classifier, tiny_wh / "manifest.csv", positives="cell")
+    with pytest.raises(PlacerecError, match="need x,y columns"):
+        evaluate_checkpoint(classifier, p)
+    moved = tmp_path / "moved.csv"
+    lines = (tiny_wh / "manifest.csv").read_text().splitlines()
+    moved.write_text("\n".join([lines[0]] + [",".join([r.split(",")[0], str(float(r.split(",")[1]) + 50)]
+                                                       + r.split(",")[2:]) for r in lines[1:10]]) + "\n")
+    with pytest.raises(PlacerecError, match="none of its grid:0.61 labels .* is among the 6 classes"):
+        evaluate_checkpoint(classifier, moved)
+    with pytest.raises(PlacerecError, match="not random, imagenet or an existing file"):
+        train(tiny_wh / "manifest.csv", tmp_path / "c.pt", TrainSpec(init="nope.pt"), OptimConfig(epochs=1))
+
+
+def test_triplet_loss_hand_computed():
+    e = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 3.0], [0.0, 2.5]])
+    y = torch.tensor([0, 0, 1, 1])
+    # anchor 0: pos 1.0, neg 2.5 -> 0; anchor 1: pos 1, neg sqrt(1+6.25)=2.69 -> 0;
+    # anchor 2: pos 0.5, neg 3 -> 0; anchor 3: pos 0.5, neg 2.5 -> 0; margin 2.2 makes anchors 0, 3 count
+    assert float(batch_hard_triplet(e, y, margin=0.2)) == 0.0
+    v = float(batch_hard_triplet(e, y, margin=2.2))
+    expected = np.mean([max(0, 1 - 2.5 + 2.2), max(0, 1 - np.sqrt(7.25) + 2.2), max(0, 0.5 - 3 + 2.2),
+                        max(0, 0.5 - 2.5 + 2.2)])
+    assert abs(v - expected) < 1e-5
+
+
+def test_augmentations_keep_the_mask_and_are_seeded():
+    rng = np.random.default_rng(0)
+    img = rng.integers(1, 255, (64, 64, 3), dtype=np.uint8)
+    a = augment(img, AugmentConfig(), np.random.default_rng(5), inner_ratio=0.2)
+    b = augment(img, AugmentConfig(), np.random.default_rng(5), inner_ratio=0.2)
+    assert np.array_equal(a, b)
+    assert (a[0, 0] == 0).all() and (a[32, 32] == 0).all()
+    assert np.array_equal(augment(img, AugmentConfig.none(), rng)[10:54, 10:54], img[10:54, 10:54])
