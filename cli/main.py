@@ -436,6 +436,27 @@ def pretrain_preview(
     typer.echo(str(preview(image, out, _task(patches, size), seed=seed, geometry=_geometry(geometry))))
 
 
+# --------------------------------------------------------------------------- demo
+
+
+@app.command("demo")
+@user_errors
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="Folder for the data, models, indexes and report.")
+                   ] = Path("placerec-demo"),
+    full: Annotated[bool, typer.Option(help="The published settings (224 px, 100 epochs): hours on a CPU.")
+                    ] = False,
+    workers: Workers = 2, quiet: Quiet = False,
+) -> None:
+    """Synthetic warehouse -> radial-patch pretraining -> embedding -> index -> evaluation, with a summary."""
+    _setup(quiet)
+    from placerec.demo import run_demo, summary_table
+
+    summary = run_demo(out, full=full, workers=workers)
+    typer.echo(summary_table(summary["results"]))
+    typer.echo(f"\nreport: {out / 'summary.md'}")
+
+
 def main() -> None:
     """Console entry point: user errors become one line on stderr and exit status 1."""
     try:
