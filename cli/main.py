@@ -52,6 +52,7 @@ Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or 
 Workers = Annotated[int, typer.Option(help="Image-decoding worker processes (0: in the main process).")]
 Batch = Annotated[int, typer.Option("--batch", help="Images per forward pass.")]
 Bf16 = Annotated[bool, typer.Option("--bf16/--fp32", help="bf16 autocast on CPU (faster where supported).")]
+Backend = Annotated[str, typer.Option(help="Inference backend: auto (ONNX Runtime if installed), onnx or torch.")]
 NoCache = Annotated[bool, typer.Option("--no-cache", help="Do not read or write the embedding cache.")]
 SkipBad = Annotated[bool, typer.Option("--skip-bad", help="Warn about and skip bad rows/images.")]
 Split = Annotated[Optional[str], typer.Option(help="Only manifest rows with this split (e.g. train, test).")]
@@ -84,11 +85,14 @@ def _setup(quiet: bool) -> None:
     root.setLevel(logging.WARNING if quiet else logging.INFO)
 
 
-def _options(workers: int, batch: int, bf16: bool, no_cache: bool, skip_bad: bool):  # type: ignore[no-untyped-def]
+def _options(workers: int, batch: int, bf16: bool, no_cache: bool, skip_bad: bool,  # type: ignore[no-untyped-def]
+             backend: str = "auto"):
     from placerec.embed import EmbedOptions, default_cache_dir
 
+    if backend not in ("auto", "onnx", "torch"):
+        raise PlacerecError(f"--backend must be auto, onnx or torch, got {backend!r}")
     return EmbedOptions(batch_size=batch, workers=workers, bf16=bf16,
-                        cache_dir=None if no_cache else default_cache_dir(), skip_bad=skip_bad)
+                        cache_dir=None if no_cache else default_cache_dir(), skip_bad=skip_bad, backend=backend)
 
 
 def _geometry(spec: str | None):  # type: ignore[no-untyped-def]
@@ -122,16 +126,18 @@ def index_build(
                     ] = None,
     geometry: Geometry = None, split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
-    skip_bad: SkipBad = False, quiet: Quiet = False,
+    skip_bad: SkipBad = False, backend: Backend = "auto", quiet: Quiet = False,
 ) -> None:
-    """Embed every image of MANIFEST and write an index directory."""
+    """Embed every image of MANIFEST and write an index directory (--factory auto: Flat below 100k
+    references, HNSW32 above)."""
     _setup(quiet)
     from placerec.build import build_index
 
     idx = build_index(manifest, out, model=model, factory=factory, label=label,
-                      options=_options(workers, batch, bf16, no_cache, skip_bad), geometry=_geometry(geometry),
+                      options=_options(workers, batch, bf16, no_cache, skip_bad, backend),
+                      geometry=_geometry(geometry),
                       weights=weights, input_size=size, split=split)
-    typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {factory}, label {label}")
+    typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {idx.meta['factory']}, label {label}")
 
 
 @index_app.command("add")
@@ -184,18 +190,17 @@ def query(
         help="L2 distance above which the answer is 'unknown place'.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image.")] = False,
     rotations: Annotated[int, typer.Option(help="Checkpoints: average over this many yaw rotations.")] = 1,
-    bf16: Bf16 = False, quiet: Quiet = False,
+    bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
 ) -> None:
     """Where was each IMAGE taken? Prints the neighbours and the voted answer."""
     _setup(quiet or as_json)
-    from placerec.embed import EmbedOptions
 
     if index_dir.is_file():
         _query_checkpoint(index_dir, images, k, as_json, bf16, rotations)
         return
     from placerec.query import Localizer
 
-    loc = Localizer(index_dir, k=k, threshold=threshold, options=EmbedOptions(workers=0, bf16=bf16))
+    loc = Localizer(index_dir, k=k, threshold=threshold, options=_options(0, 32, bf16, False, False, backend))
     for res in loc.query(list(images)):
         if as_json:
             typer.echo(json.dumps(res.to_dict()))
@@ -243,7 +248,7 @@ def evaluate(
     rotations: Annotated[int, typer.Option(help="Checkpoints: average over this many yaw rotations.")] = 1,
     split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
-    skip_bad: SkipBad = False, quiet: Quiet = False,
+    skip_bad: SkipBad = False, backend: Backend = "auto", quiet: Quiet = False,
 ) -> None:
     """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR."""
     _setup(quiet)
@@ -256,7 +261,7 @@ def evaluate(
         typer.echo(format_summary(report))
         return
     report = evaluate_index(index_dir, query_manifest, positives=positives, k=k, out_dir=out,
-                            options=_options(workers, batch, bf16, no_cache, skip_bad), threshold=threshold,
+                            options=_options(workers, batch, bf16, no_cache, skip_bad, backend), threshold=threshold,
                             latency_samples=latency_samples, split=split)
     typer.echo(format_summary(report))
     if out is not None:
@@ -434,6 +439,35 @@ def pretrain_preview(
     from placerec.pretrain import preview
 
     typer.echo(str(preview(image, out, _task(patches, size), seed=seed, geometry=_geometry(geometry))))
+
+
+# --------------------------------------------------------------------------- export
+
+
+@app.command("export")
+@user_errors
+def export(
+    checkpoint: Annotated[str, typer.Argument(help="A placerec checkpoint or a model name.")],
+    onnx: Annotated[Path, typer.Option("--onnx", help="ONNX file to write.")],
+) -> None:
+    """Export an embedder to ONNX (opset 17, dynamic batch) and check it against torch.
+
+    Input ``images`` [N, 3, S, S] float32 (RGB, normalised with the checkpoint's mean/std, masked),
+    output ``embeddings`` [N, D] (L2-normalised). The checkpoint's config and digest are stored in
+    the model's metadata.
+    """
+    _setup(True)
+    from placerec import onnx_backend
+    from placerec.models.embedder import load_model
+
+    model = load_model(checkpoint)
+    onnx_backend.export_onnx(model, onnx)
+    side = model.config.input_size
+    msg = f"{onnx}: input images [N, 3, {side}, {side}], output embeddings [N, {model.embedder.dim}]"
+    if onnx_backend.available():
+        diff = onnx_backend.check_parity(model, onnx)
+        msg += f"; ONNX Runtime vs torch max abs difference {diff:.2e}"
+    typer.echo(msg)
 
 
 # --------------------------------------------------------------------------- demo

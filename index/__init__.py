@@ -1,5 +1,5 @@
 """Faiss index directories of reference embeddings and their positions (shared/DESIGN.md §2)."""
 
-from placerec.index.store import INDEX_FORMAT, INDEX_VERSION, PlaceIndex, search_exact
+from placerec.index.store import INDEX_FORMAT, INDEX_VERSION, PlaceIndex, choose_factory, search_exact
 
-__all__ = ["INDEX_FORMAT", "INDEX_VERSION", "PlaceIndex", "search_exact"]
+__all__ = ["INDEX_FORMAT", "INDEX_VERSION", "PlaceIndex", "choose_factory", "search_exact"]

@@ -25,6 +25,29 @@ from placerec.io import atomic_dir
 INDEX_FORMAT = "placerec.index"
 INDEX_VERSION = 1
 FILES = ("index.faiss", "references.csv", "meta.json")
+SMALL_BATCH = 8  # queries at or below this go through the BLAS path on flat indexes
+
+
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0))
+
+
+AUTO_FLAT_LIMIT = 100_000
+HNSW_EF_SEARCH = 128
+
+
+def choose_factory(n: int, dim: int) -> str:
+    """``--factory auto``, after Faiss's guidelines: exact ``Flat`` below 100k references (fast enough
+    and exact), ``HNSW32`` above (sub-millisecond queries at 1M, no training)."""
+    return "Flat" if n < AUTO_FLAT_LIMIT else "HNSW32"
+
+
+def _tune(index: faiss.Index) -> None:
+    hnsw = getattr(index, "hnsw", None)
+    if hnsw is not None:
+        hnsw.efSearch = max(hnsw.efSearch, HNSW_EF_SEARCH)
 
 
 def _make_faiss(factory: str, dim: int) -> faiss.Index:
@@ -75,7 +98,11 @@ class PlaceIndex:
         emb = np.ascontiguousarray(embeddings, dtype=np.float32)
         if emb.ndim != 2 or len(emb) != len(references):
             raise ValueError(f"embeddings {emb.shape} do not match {len(references)} references")
+        if factory == "auto":
+            factory = choose_factory(len(emb), emb.shape[1])
+        faiss.omp_set_num_threads(_cores())
         index = _make_faiss(factory, emb.shape[1])
+        _tune(index)
         if not index.is_trained:
             n_needed = _training_size(index)
             if len(emb) < n_needed:
@@ -95,6 +122,7 @@ class PlaceIndex:
         if emb.ndim != 2 or emb.shape[1] != self.dim:
             raise PlacerecError(f"new embeddings have dimension {emb.shape[-1]}, the index {self.dim}")
         self.index.add(emb)
+        self._xb = None
         for c in columns:
             if c not in self.columns:
                 self.columns.append(c)
@@ -127,6 +155,10 @@ class PlaceIndex:
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """kNN search.
 
+        Small batches on a flat index run as one BLAS matrix-vector pass over the stored vectors
+        (memory-bound, all cores); larger batches and other index types go to Faiss with all
+        cores.
+
         Args:
             queries: ``[Q, D]`` float32.
         Returns:
@@ -137,9 +169,38 @@ class PlaceIndex:
         if q.ndim != 2 or q.shape[1] != self.dim:
             raise PlacerecError(f"query embeddings have dimension {q.shape[-1]}, the index {self.dim}; "
                                 "embed queries with the index's own model")
+        if len(q) <= SMALL_BATCH and self._flat_view() is not None and len(self) > 0:
+            return self._search_flat_small(q, k)
+        faiss.omp_set_num_threads(_cores())
         dist, ids = self.index.search(q, k)
         dist = np.where(ids < 0, np.inf, dist).astype(np.float32)
         return dist, ids.astype(np.int64)
+
+    def _flat_view(self) -> np.ndarray | None:
+        """The stored vectors of a flat L2 index as a zero-copy ``[N, D]`` view, else None."""
+        if type(self.index) is not faiss.IndexFlatL2 or self.index.ntotal == 0:
+            return None
+        if getattr(self, "_xb", None) is None or self._xb.shape[0] != self.index.ntotal:
+            n, d = self.index.ntotal, self.index.d
+            self._xb = faiss.rev_swig_ptr(self.index.get_xb(), n * d).reshape(n, d)
+            self._norms = np.einsum("ij,ij->i", self._xb, self._xb)
+        return self._xb
+
+    def _search_flat_small(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        xb, norms = self._xb, self._norms
+        n = len(xb)
+        d = norms[None, :] - 2.0 * (q @ xb.T) + np.einsum("ij,ij->i", q, q)[:, None]
+        np.maximum(d, 0, out=d)
+        kk = min(k, n)
+        part = np.argpartition(d, kk - 1, axis=1)[:, :kk] if kk < n else np.tile(np.arange(n), (len(q), 1))
+        pd = np.take_along_axis(d, part, 1)
+        order = np.lexsort((part, pd), axis=1)
+        ids = np.take_along_axis(part, order, 1).astype(np.int64)
+        dist = np.take_along_axis(pd, order, 1).astype(np.float32)
+        if kk < k:
+            dist = np.hstack([dist, np.full((len(q), k - kk), np.inf, np.float32)])
+            ids = np.hstack([ids, np.full((len(q), k - kk), -1, np.int64)])
+        return dist, ids
 
     # ------------------------------------------------------------------ files
     def save(self, directory: str | Path) -> Path:
@@ -180,6 +241,7 @@ class PlaceIndex:
             reader = csv.DictReader(fh)
             columns = list(reader.fieldnames or [])
             refs = [dict(r) for r in reader]
+        _tune(index)
         if int(index.d) != int(meta.get("dimension", -1)):
             raise PlacerecError(f"{directory}: index.faiss has dimension {index.d} but meta.json says "
                                 f"{meta.get('dimension')}; rebuild the index")

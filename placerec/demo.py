@@ -130,7 +130,8 @@ def _row(rep: dict[str, Any]) -> dict[str, float]:
 
 
 def summary_table(rows: list[dict[str, Any]]) -> str:
-    head = "| method | recall@1 | recall@5 | recall@10 | voted cell accuracy | median error | p95 error | <= 1 m | query p50 |"
+    head = ("| method | recall@1 | recall@5 | recall@10 | voted cell accuracy | median error | p95 error | <= 1 m "
+            "| query p50 |")
     lines = [head, "|" + "---|" * 9]
     for r in rows:
         lines.append(

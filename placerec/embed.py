@@ -47,6 +47,8 @@ class EmbedOptions:
         channels_last: NHWC memory layout (faster convolutions on CPU).
         cache_dir: embedding cache folder, or None to disable caching.
         skip_bad: warn about and skip unreadable images instead of stopping.
+        backend: ``onnx`` (ONNX Runtime), ``torch``, or ``auto``: ONNX Runtime when installed and
+            bf16 is off, torch otherwise.
     """
 
     batch_size: int = 32
@@ -55,6 +57,7 @@ class EmbedOptions:
     channels_last: bool = True
     cache_dir: Path | None = None
     skip_bad: bool = False
+    backend: str = "auto"
 
 
 def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None, n_probe: int = 5
@@ -114,8 +117,34 @@ def _worker_init(_: int) -> None:
     torch.set_num_threads(1)
 
 
+_ONNX_FAILED: set[str] = set()  # digests whose ONNX export or session failed in this process
+
+
+def use_onnx(options: EmbedOptions, digest: str = "") -> bool:
+    if options.backend == "torch" or (options.backend == "auto" and options.bf16) or digest in _ONNX_FAILED:
+        return False
+    from placerec import onnx_backend
+
+    if not onnx_backend.available():
+        if options.backend == "onnx":
+            raise PlacerecError("--backend onnx needs onnxruntime; pip install onnxruntime or use --backend torch")
+        return False
+    return True
+
+
 def run_model(model: LoadedModel, batch: torch.Tensor, options: EmbedOptions) -> np.ndarray:
-    """``[B, 3, S, S]`` -> ``[B, D]`` float32 descriptors."""
+    """``[B, 3, S, S]`` -> ``[B, D]`` float32 descriptors (ONNX Runtime or torch, see :class:`EmbedOptions`)."""
+    if use_onnx(options, model.digest):
+        from placerec import onnx_backend
+
+        try:
+            sess = onnx_backend.ort_session(model, options.cache_dir)
+            return onnx_backend.run_ort(sess, batch)
+        except PlacerecError:
+            raise
+        except Exception as e:  # export or runtime problem: torch still works
+            log.warning("ONNX Runtime backend failed (%s: %s); falling back to torch", type(e).__name__, e)
+            _ONNX_FAILED.add(model.digest)
     net = model.embedder
     if options.channels_last:
         batch = batch.contiguous(memory_format=torch.channels_last)

@@ -93,3 +93,29 @@ def test_failed_save_keeps_the_old_index(tmp_path, monkeypatch):
     assert (tmp_path / "ix" / "references.csv").read_bytes() == before
     assert len(PlaceIndex.load(tmp_path / "ix")) == 50
     assert [p.name for p in tmp_path.iterdir()] == ["ix"]  # no temp dirs left
+
+
+def test_small_batch_blas_path_equals_faiss_path():
+    emb, rows = _data(n=500, d=32)
+    idx = PlaceIndex.build(emb, rows, ["path"])
+    q = np.random.default_rng(3).normal(size=(40, 32)).astype(np.float32)
+    d_big, i_big = idx.search(q, 7)  # Faiss path (more than SMALL_BATCH queries)
+    for j in range(0, 40, 4):
+        d_small, i_small = idx.search(q[j:j + 4], 7)  # BLAS path
+        assert np.array_equal(i_small, i_big[j:j + 4])
+        assert np.allclose(d_small, d_big[j:j + 4], rtol=1e-4, atol=1e-4)
+    _, i_ref = search_exact(emb, q, 7)
+    assert np.array_equal(i_big, i_ref)
+    idx.add(emb[:3] + 0.001, rows[:3], ["path"])  # the view follows additions
+    _, i = idx.search(emb[:1] + 0.001, 1)
+    assert i[0, 0] == 500
+
+
+def test_auto_factory_by_map_size():
+    from placerec.index import choose_factory
+
+    assert choose_factory(5_000, 512) == "Flat"
+    assert choose_factory(250_000, 512) == "HNSW32"
+    emb, rows = _data(n=20)
+    idx = PlaceIndex.build(emb, rows, ["path"], "auto")
+    assert idx.meta["factory"] == "Flat"

@@ -1,0 +1,92 @@
+"""Embedding throughput (fp32, bf16) and query latency per stage for 1k references.
+
+    python benchmarks/embed_and_search.py [--size 224] [--refs 1000]
+
+Writes benchmarks/results/embed_and_search.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import machine, timeit, write  # noqa: E402
+
+from placerec.build import build_index  # noqa: E402
+from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry  # noqa: E402
+from placerec.evaluate import latency_stats  # noqa: E402
+from placerec.manifest import read_manifest, write_manifest  # noqa: E402
+from placerec.models.embedder import load_model  # noqa: E402
+from placerec.query import STAGES, Localizer  # noqa: E402
+from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--size", type=int, default=224, help="network input side")
+    ap.add_argument("--image-size", type=int, default=256, help="rendered image side")
+    ap.add_argument("--refs", type=int, default=1000)
+    ap.add_argument("--queries", type=int, default=50)
+    ap.add_argument("--batch", type=int, default=32)
+    args = ap.parse_args()
+    torch.set_num_threads(len(os.sched_getaffinity(0)))
+    tmp = Path(tempfile.mkdtemp(prefix="placerec-bench-"))
+    sweeps = int(np.ceil(args.refs / 438)) + 1
+    render_dataset(tmp / "wh", SceneConfig(size=args.image_size), sweeps=sweeps, unlabelled=0, workers=2)
+    m = read_manifest(tmp / "wh" / "manifest.csv")
+    write_manifest(tmp / "wh" / "refs.csv", m.rows[: args.refs], m.columns)
+    refs = read_manifest(tmp / "wh" / "refs.csv")
+    queries = m.subset(range(len(m) - args.queries, len(m)))
+    geo = resolve_geometry(m)
+    results: dict = {"machine": machine(), "command": "python benchmarks/embed_and_search.py " + " ".join(sys.argv[1:]),
+                     "args": vars(args), "throughput": {}, "latency": {}}
+    rows = []
+    for name in ("resnet18", "efficientnet_lite0"):
+        model = load_model(name, input_size=args.size)
+        x = torch.randn(args.batch, 3, args.size, args.size).contiguous(memory_format=torch.channels_last)
+        model.embedder.to(memory_format=torch.channels_last)
+        for bf16 in (False, True):
+            def fwd() -> None:
+                with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    model.embedder(x)
+
+            t = timeit(fwd, repeat=5)
+            ips = args.batch / float(np.median(t))
+            opts = EmbedOptions(batch_size=args.batch, workers=2, bf16=bf16, cache_dir=None)
+            t0 = time.perf_counter()
+            embed_manifest(model, refs, geo, opts)
+            e2e = len(refs) / (time.perf_counter() - t0)
+            key = f"{name}_{'bf16' if bf16 else 'fp32'}"
+            results["throughput"][key] = {"network_images_per_s": ips, "end_to_end_images_per_s": e2e}
+            rows.append(f"| {name} | {'bf16' if bf16 else 'fp32'} | {ips:.1f} | {e2e:.1f} |")
+    table = ["## Embedding throughput", "",
+             f"Batch {args.batch}, input {args.size} px; network = forward pass on tensors in memory; end to end = "
+             f"decode {args.image_size} px JPEG, crop, mask, resize, normalise (2 DataLoader workers), embed.", "",
+             "| model | precision | network images/s | end-to-end images/s |", "|---|---|---|---|", *rows, ""]
+    lat_rows = []
+    for name in ("resnet18", "efficientnet_lite0"):
+        idx = tmp / f"idx_{name}"
+        build_index(refs.source, idx, model=name, input_size=args.size,
+                    options=EmbedOptions(batch_size=args.batch, workers=2, cache_dir=None))
+        loc = Localizer(idx, k=5, options=EmbedOptions(workers=0))
+        timings = [loc.query_timed(f).timings for f in queries.files]
+        stats = latency_stats(timings)
+        results["latency"][name] = stats | {"references": len(loc.index)}
+        lat_rows.append(f"| {name} | {len(loc.index)} | " + " | ".join(
+            f"{stats[s]['p50_ms']:.2f} / {stats[s]['p95_ms']:.2f}" for s in (*STAGES, "total")) + " |")
+    table += ["## Query latency (batch 1, ms, p50 / p95)", "",
+              f"{args.queries} queries, Flat index, k = 5.", "",
+              "| model | references | " + " | ".join((*STAGES, "total")) + " |", "|---" * 8 + "|", *lat_rows]
+    write("embed_and_search", results, "\n".join(table))
+
+
+if __name__ == "__main__":
+    main()

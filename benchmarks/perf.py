@@ -1,0 +1,247 @@
+"""Speed where users wait, as ratios to anchors measured in the same run (issue: fast on a CPU).
+
+    python benchmarks/perf.py                 # 100k references for search (about 10 minutes)
+    python benchmarks/perf.py --large         # adds 1M references (HNSW build: long)
+
+Figures (see benchmarks/README.md):
+- embedding throughput: ResNet18 224 px batch 32, placerec's default backend vs ONNX Runtime
+  and vs eager torch fp32 / bf16;
+- indexing end to end: 1440 px JPEG -> index, vs 1 / (t_preprocess / workers + t_embed);
+- exact search, single query: p50 vs the memory-bandwidth bound N x d x 4 / read bandwidth;
+- approximate search: --factory auto's recall@5 vs Flat and p50, on clustered descriptors
+  with noisy revisits;
+- query end to end (1k references): p50 vs decode + embed at batch 1;
+- memory: bytes per reference of Flat and HNSW32.
+
+Writes benchmarks/results/perf.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import faiss
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import machine, write  # noqa: E402
+from placerec.index import PlaceIndex  # noqa: E402
+
+from placerec.build import build_index  # noqa: E402
+from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry, run_model  # noqa: E402
+from placerec.manifest import read_manifest, write_manifest  # noqa: E402
+from placerec.models.embedder import load_model  # noqa: E402
+from placerec.omni import crop_circle, load_and_preprocess, normalise, read_image, reduce_factor  # noqa: E402
+from placerec.query import Localizer  # noqa: E402
+from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
+
+CORES = len(os.sched_getaffinity(0))
+
+
+def med(ts: list[float]) -> float:
+    return float(np.median(ts))
+
+
+def bench(fn, n: int, warm: int = 1) -> list[float]:  # type: ignore[no-untyped-def]
+    for _ in range(warm):
+        fn()
+    out = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def embedding(res: dict, rows: list[str]) -> None:
+    import onnxruntime as ort
+
+    from placerec import onnx_backend
+
+    torch.set_num_threads(CORES)
+    m = load_model("resnet18", input_size=224)
+    x = torch.randn(32, 3, 224, 224)
+    path = Path(tempfile.mkdtemp()) / "r18.onnx"
+    onnx_backend.export_onnx(m, path)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = CORES
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    xn = x.numpy()
+    t_ort = med(bench(lambda: sess.run(None, {"images": xn}), 5))
+    m.embedder.to(memory_format=torch.channels_last)
+    xc = x.contiguous(memory_format=torch.channels_last)
+
+    def eager(bf16: bool) -> None:
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            m.embedder(xc)
+
+    t_fp32 = med(bench(lambda: eager(False), 5))
+    t_bf16 = med(bench(lambda: eager(True), 3))
+    opts = EmbedOptions()  # the default path
+    t_default = med(bench(lambda: run_model(m, x, opts), 5))
+    r = {"onnxruntime_ips": 32 / t_ort, "torch_fp32_ips": 32 / t_fp32, "torch_bf16_ips": 32 / t_bf16,
+         "placerec_default_ips": 32 / t_default, "ratio_default_vs_ort": t_ort / t_default,
+         "ratio_torch_fp32_vs_ort": t_ort / t_fp32}
+    res["embedding"] = r
+    rows.append(f"| embedding throughput, ResNet18 224 px, batch 32 | {r['placerec_default_ips']:.1f} img/s "
+                f"(default backend) | ONNX Runtime {r['onnxruntime_ips']:.1f} img/s; eager torch fp32 "
+                f"{r['torch_fp32_ips']:.1f}, bf16 {r['torch_bf16_ips']:.1f} | {r['ratio_default_vs_ort']:.2f} "
+                f"(target >= 0.85) |")
+
+
+def indexing(res: dict, rows: list[str], tmp: Path) -> None:
+    cfg = SceneConfig(size=1440, rows=10)
+    render_dataset(tmp / "big", cfg, sweeps=1, unlabelled=0, workers=CORES, quality=90)
+    man = read_manifest(tmp / "big" / "manifest.csv")
+    geo = resolve_geometry(man)
+    m = load_model("resnet18", input_size=224)
+    files = man.files
+    red = reduce_factor(geo, 224)
+    t_pre = med(bench(lambda: [load_and_preprocess(f, geo, 224, m.config.mean, m.config.std) for f in files[:10]], 3)) / 10
+    x = torch.randn(32, 3, 224, 224)
+    opts = EmbedOptions(workers=CORES, cache_dir=None)
+    t_emb = med(bench(lambda: run_model(m, x, opts), 3)) / 32
+    bound = 1.0 / (t_pre / CORES + t_emb)
+    t = time.perf_counter()
+    emb, _ = embed_manifest(m, man, geo, opts)
+    PlaceIndex.build(emb, [{"path": str(f)} for f in files], ["path"])
+    ips = len(files) / (time.perf_counter() - t)
+    res["indexing"] = {"images": len(files), "t_preprocess_ms": t_pre * 1e3, "t_embed_ms": t_emb * 1e3,
+                       "jpeg_reduce_factor": red, "bound_ips": bound, "ips": ips, "ratio": ips / bound}
+    rows.append(f"| indexing end to end, 1440 px JPEG -> ResNet18 224 px -> Flat ({len(files)} images) | "
+                f"{ips:.1f} img/s | 1 / (t_pre/{CORES} + t_embed) = {bound:.1f} img/s (t_pre {t_pre * 1e3:.1f} ms "
+                f"with 1/{red} JPEG decode, t_embed {t_emb * 1e3:.1f} ms) | {ips / bound:.2f} (target >= 0.85) |")
+
+
+def bandwidth() -> float:
+    """Read bandwidth (bytes/s): a BLAS dot product of a 256 MB vector with itself, all cores."""
+    a = np.ones(64 * 1024 * 1024, np.float32)
+    t = med(bench(lambda: np.dot(a, a), 7))
+    return a.nbytes / t
+
+
+def descriptors(n: int, d: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Low-intrinsic-dimension descriptors: places on a 16-d manifold embedded in d dims, and
+    queries that revisit places with noise (as real revisits do)."""
+    rng = np.random.default_rng(seed)
+    basis = rng.normal(size=(16, d)).astype(np.float32)
+    z = rng.normal(size=(n, 16)).astype(np.float32)
+    xb = z @ basis + 0.3 * rng.normal(size=(n, d)).astype(np.float32)
+    xb /= np.linalg.norm(xb, axis=1, keepdims=True)
+    qi = rng.integers(0, n, 200)
+    xq = (z[qi] + 0.1 * rng.normal(size=(200, 16)).astype(np.float32)) @ basis
+    xq += 0.3 * rng.normal(size=(200, d)).astype(np.float32)
+    xq /= np.linalg.norm(xq, axis=1, keepdims=True)
+    return np.ascontiguousarray(xb), np.ascontiguousarray(xq)
+
+
+def search(res: dict, rows: list[str], sizes: list[int]) -> None:
+    bw = bandwidth()
+    res["read_bandwidth_gb_s"] = bw / 1e9
+    d = 512
+    res["search"] = {}
+    for n in sizes:
+        xb, xq = descriptors(n, d)
+        refs = [{"path": str(i)} for i in range(n)]
+        flat = PlaceIndex.build(xb, refs, ["path"], "Flat")
+        lat = [t for i in range(30) for t in bench(lambda i=i: flat.search(xq[i:i + 1], 5), 1, warm=0)]
+        p50 = float(np.percentile(lat, 50))
+        bound = n * d * 4 / bw
+        faiss.omp_set_num_threads(CORES)
+        raw = [t for i in range(10) for t in bench(lambda i=i: flat.index.search(xq[i:i + 1], 5), 1, warm=0)]
+        entry = {"flat_p50_ms": p50 * 1e3, "bound_ms": bound * 1e3, "ratio_to_bound": p50 / bound,
+                 "faiss_flat_2threads_p50_ms": float(np.median(raw)) * 1e3,
+                 "flat_bytes_per_ref": flat.index.ntotal and 4 * d}
+        rows.append(f"| exact search, 1 query, {n:,} x {d} | p50 {p50 * 1e3:.2f} ms | bound {bound * 1e3:.2f} ms at "
+                    f"{bw / 1e9:.1f} GB/s (faiss Flat, {CORES} threads: {entry['faiss_flat_2threads_p50_ms']:.2f} ms) | "
+                    f"{p50 / bound:.2f} (target <= 1.3) |")
+        if n >= 100_000:
+            t = time.perf_counter()
+            rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+            auto = PlaceIndex.build(xb, refs, ["path"], "auto")
+            build_s = time.perf_counter() - t
+            _, gt = flat.search(xq, 5)
+            _, got = auto.search(xq, 5)
+            rec = float(np.mean([len(set(a) & set(b)) / 5 for a, b in zip(gt, got)]))
+            lat = [t for i in range(100) for t in bench(lambda i=i: auto.search(xq[i:i + 1], 5), 1, warm=0)]
+            tmpf = Path(tempfile.mkdtemp()) / "i.faiss"
+            faiss.write_index(auto.index, str(tmpf))
+            size = tmpf.stat().st_size
+            entry.update({"auto_factory": auto.meta["factory"], "auto_recall5_vs_flat": rec,
+                          "auto_p50_ms": float(np.percentile(lat, 50)) * 1e3, "auto_build_s": build_s,
+                          "auto_bytes_per_ref": size / n,
+                          "faiss_hnsw32_bytes_per_ref": 4 * d + 32 * 2 * 4 * 1.0,
+                          "peak_rss_delta_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024})
+            rows.append(f"| approximate search, 1 query, {n:,} x {d}, --factory auto = {auto.meta['factory']} | "
+                        f"p50 {entry['auto_p50_ms']:.3f} ms, recall@5 vs Flat {rec:.3f} | build {build_s:.0f} s, "
+                        f"{size / n:.0f} B/ref (Faiss's figure for HNSW32: about {4 * d + 32 * 2 * 4} B/ref) | "
+                        f"target recall >= {0.99 if n <= 100_000 else 0.95} |")
+        res["search"][str(n)] = entry
+
+
+def query_e2e(res: dict, rows: list[str], tmp: Path) -> None:
+    render_dataset(tmp / "q", SceneConfig(size=256), sweeps=3, unlabelled=0, workers=CORES)
+    man = read_manifest(tmp / "q" / "manifest.csv")
+    write_manifest(tmp / "q" / "refs.csv", man.rows[:1000], man.columns)
+    build_index(tmp / "q" / "refs.csv", tmp / "qidx", model="resnet18", input_size=224,
+                options=EmbedOptions(workers=CORES, cache_dir=None))
+    loc = Localizer(tmp / "qidx", k=5, options=EmbedOptions(workers=0))
+    files = man.files[-40:]
+    cfg = loc.model.config
+
+    def decode_embed(f: Path) -> None:
+        r = reduce_factor(loc.geometry, cfg.input_size)
+        img = read_image(f, reduce=r)
+        geo = loc.geometry.scaled(1 / r) if r > 1 else loc.geometry
+        x = torch.from_numpy(normalise(crop_circle(img, geo, cfg.input_size), cfg.mean, cfg.std))[None]
+        run_model(loc.model, x, loc.options)
+
+    for f in files[:3]:
+        loc.query_timed(f)
+        decode_embed(f)
+    anchor, full = [], []
+    for f in files:
+        anchor += bench(lambda: decode_embed(f), 1, warm=0)
+        full += bench(lambda: loc.query([f]), 1, warm=0)
+    timed = [sum(loc.query_timed(f).timings.values()) for f in files]
+    a, q, t = (float(np.median(v)) for v in (anchor, full, timed))
+    res["query"] = {"decode_embed_p50_ms": a * 1e3, "query_cli_path_p50_ms": q * 1e3, "query_timed_p50_ms": t * 1e3,
+                    "ratio": q / a, "ratio_timed": t / a}
+    rows.append(f"| query end to end, 1 image -> answer, 1k refs | p50 {q * 1e3:.1f} ms (`Localizer.query`), "
+                f"{t * 1e3:.1f} ms (staged) | decode + embed at batch 1: {a * 1e3:.1f} ms | {q / a:.2f} "
+                f"(target <= 1.15) |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--large", action="store_true", help="also 1M references")
+    ap.add_argument("--skip", default="", help="comma list of sections to skip: embedding,indexing,search,query")
+    args = ap.parse_args()
+    cv2.setNumThreads(CORES)
+    tmp = Path(tempfile.mkdtemp(prefix="placerec-perf-"))
+    res: dict = {"machine": machine(), "command": "python benchmarks/perf.py " + " ".join(sys.argv[1:])}
+    rows = ["| figure | placerec | anchor (same run) | ratio |", "|---|---|---|---|"]
+    skip = set(args.skip.split(","))
+    t0 = time.time()
+    if "embedding" not in skip:
+        embedding(res, rows)
+    if "indexing" not in skip:
+        indexing(res, rows, tmp)
+    if "search" not in skip:
+        search(res, rows, [100_000, 1_000_000] if args.large else [100_000])
+    if "query" not in skip:
+        query_e2e(res, rows, tmp)
+    res["elapsed_s"] = time.time() - t0
+    write("perf", res, "\n".join(rows) + f"\n\nRun time {res['elapsed_s'] / 60:.1f} min.")
+
+
+if __name__ == "__main__":
+    main()
