@@ -89,6 +89,8 @@ class PlaceIndex:
     references: list[dict[str, str]]
     columns: list[str]
     meta: dict[str, Any] = field(default_factory=dict)
+    _xb: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
+    _norms: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -180,14 +182,15 @@ class PlaceIndex:
         """The stored vectors of a flat L2 index as a zero-copy ``[N, D]`` view, else None."""
         if type(self.index) is not faiss.IndexFlatL2 or self.index.ntotal == 0:
             return None
-        if getattr(self, "_xb", None) is None or self._xb.shape[0] != self.index.ntotal:
+        if self._xb is None or self._xb.shape[0] != self.index.ntotal:
             n, d = self.index.ntotal, self.index.d
-            self._xb = faiss.rev_swig_ptr(self.index.get_xb(), n * d).reshape(n, d)
-            self._norms = np.einsum("ij,ij->i", self._xb, self._xb)
+            xb = faiss.rev_swig_ptr(self.index.get_xb(), n * d).reshape(n, d)
+            self._xb, self._norms = xb, np.einsum("ij,ij->i", xb, xb)
         return self._xb
 
     def _search_flat_small(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         xb, norms = self._xb, self._norms
+        assert xb is not None and norms is not None
         n = len(xb)
         d = norms[None, :] - 2.0 * (q @ xb.T) + np.einsum("ij,ij->i", q, q)[:, None]
         np.maximum(d, 0, out=d)

@@ -48,7 +48,7 @@ def augment(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator, inner
     if cfg.center_jitter > 0:
         r = cfg.center_jitter * s / 2
         dx, dy = rng.uniform(-r, r, 2)
-        m = np.float32([[1, 0, dx], [0, 1, dy]])
+        m = np.array([[1, 0, dx], [0, 1, dy]], dtype=np.float32)
         out = cv2.warpAffine(out, m, (s, s), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
     if cfg.rotate:
         out = rotate_about_centre(out, float(rng.uniform(0, 360)))

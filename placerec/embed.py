@@ -156,7 +156,7 @@ def run_model(model: LoadedModel, batch: torch.Tensor, options: EmbedOptions) ->
 def prepare_model(model: LoadedModel, options: EmbedOptions) -> None:
     model.embedder.eval()
     if options.channels_last:
-        model.embedder.to(memory_format=torch.channels_last)
+        model.embedder.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
 
 def _file_key(path: Path) -> str:

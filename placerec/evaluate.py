@@ -169,9 +169,9 @@ def evaluate_index(
                 "mode": "retrieval", "label": loc.label_kind, "model": loc.index.meta["model"]["spec"]},
     )
     n_lat = min(latency_samples, len(manifest))
-    picks = np.linspace(0, len(manifest) - 1, n_lat).round().astype(int) if n_lat else []
+    picks: list[int] = np.linspace(0, len(manifest) - 1, n_lat).round().astype(int).tolist() if n_lat else []
     timings = [loc.query_timed(manifest.files[i]).timings
-               for i in progress.track(list(picks), desc="timing queries")]
+               for i in progress.track(picks, desc="timing queries")]
     report["latency"] = latency_stats(timings)
     report["latency"]["samples"] = int(n_lat)
     if out_dir is not None:
@@ -232,7 +232,7 @@ def evaluate_checkpoint(
         report["recall"] = {}
         report["queries_without_positive"] = 0
     n_lat = min(latency_samples, len(manifest))
-    picks = np.linspace(0, len(manifest) - 1, n_lat).round().astype(int) if n_lat else []
+    picks: list[int] = np.linspace(0, len(manifest) - 1, n_lat).round().astype(int).tolist() if n_lat else []
     report["latency"] = latency_stats([pred.query_timed(manifest.files[i]) for i in picks])
     report["latency"]["samples"] = int(n_lat)
     if out_dir is not None:

@@ -194,9 +194,9 @@ def _row_problem(row: dict[str, str], columns: list[str], root: Path, seen: dict
                 return f"column {c!r} is not a number: {v!r}"
             if not math.isfinite(f):
                 return f"column {c!r} is not finite: {v!r}"
-    f = root / p
-    if not f.is_file():
-        return f"image file not found: {f}"
+    file = root / p
+    if not file.is_file():
+        return f"image file not found: {file}"
     return None
 
 

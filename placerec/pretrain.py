@@ -85,7 +85,7 @@ def pretrain(
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(optim.seed + 2)
         net = PretextNet(emb, task.n_patches)
-    net.to(memory_format=torch.channels_last)
+    net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     ds = PretextDataset(manifest.files, geo, task, emb.config.mean, emb.config.std, samples_per_image, optim.seed,
                         fixed=fixed_samples)
 

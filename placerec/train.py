@@ -276,7 +276,7 @@ def train(
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(optim.seed + 3)
         net = TaskNet(emb, spec.task, n_out, spec.embed_loss)
-    net.to(memory_format=torch.channels_last)
+    net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     for m in net.modules():  # small CPU batches: let running statistics follow the new data quickly
         if isinstance(m, nn.BatchNorm2d):
             m.momentum = 0.1
@@ -344,6 +344,7 @@ def train(
             res["loss"] = float(F.cross_entropy(net.head(o[ok]), y[ok])) if ok.any() else float("nan")
         return res
 
+    monitor: str | None
     monitor, mode = {"classify": ("val_acc", "max"), "regress": ("val_l1_m", "min"),
                      "embed": ("val_recall1", "max")}[spec.task]
     if len(va) == 0:

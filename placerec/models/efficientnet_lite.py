@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from placerec.models.base import Backbone
+
 # (repeats, kernel, stride, expand ratio, in, out) per stage, as in the TF Lite0 definition.
 LITE0_STAGES = (
     (1, 3, 1, 1, 32, 16),
@@ -72,7 +74,7 @@ class MBConvBlock(nn.Module):
         return y + x if self.skip else y
 
 
-class EfficientNetLite(nn.Module):
+class EfficientNetLite(Backbone):
     """EfficientNet-Lite0. ``forward_features``: ``[B, 3, H, W] -> [B, 1280, H/32, W/32]``."""
 
     def __init__(self, num_classes: int = 1000, dropout: float = 0.2) -> None:

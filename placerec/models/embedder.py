@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from placerec.errors import PlacerecError
+from placerec.models.base import Backbone
 from placerec.models.pooling import POOLINGS
 from placerec.models.registry import BACKBONES, backbone_spec, create_backbone, load_strict
 
@@ -66,12 +67,12 @@ class EmbedderConfig:
 class Embedder(nn.Module):
     """``[B, 3, S, S]`` normalised images -> ``[B, D]`` L2-normalised descriptors."""
 
-    def __init__(self, config: EmbedderConfig, backbone: nn.Module | None = None) -> None:
+    def __init__(self, config: EmbedderConfig, backbone: Backbone | None = None) -> None:
         super().__init__()
         if config.pooling not in POOLINGS:
             raise PlacerecError(f"unknown pooling {config.pooling!r}; known: {', '.join(POOLINGS)}")
         self.config = config
-        self.backbone = backbone if backbone is not None else create_backbone(config.backbone, "random",
+        self.backbone: Backbone = backbone if backbone is not None else create_backbone(config.backbone, "random",
                                                                                config.seed)
         self.pool = POOLINGS[config.pooling]()
         width = int(self.backbone.num_features)

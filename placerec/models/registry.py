@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from placerec.errors import PlacerecError
+from placerec.models.base import Backbone
 from placerec.models.efficientnet_lite import efficientnet_lite0
 from placerec.models.resnet import resnet18
 from placerec.omni import IMAGENET_MEAN, IMAGENET_STD
@@ -26,7 +27,7 @@ class BackboneSpec:
             name a file (``--weights``).
     """
 
-    build: Callable[[], nn.Module]
+    build: Callable[[], Backbone]
     mean: tuple[float, float, float]
     std: tuple[float, float, float]
     imagenet: Callable[[], str | None]
@@ -88,7 +89,7 @@ def load_strict(module: nn.Module, state: dict[str, torch.Tensor], source: str) 
     module.load_state_dict(state, strict=True)
 
 
-def create_backbone(name: str, weights: str = "random", seed: int = 0) -> nn.Module:
+def create_backbone(name: str, weights: str = "random", seed: int = 0) -> Backbone:
     """Build a backbone by name.
 
     Args:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from placerec.models.base import Backbone
+
 
 class BasicBlock(nn.Module):
     expansion = 1
@@ -34,7 +36,7 @@ class BasicBlock(nn.Module):
         return self.relu(out + identity)
 
 
-class ResNet(nn.Module):
+class ResNet(Backbone):
     """ResNet with BasicBlocks. ``forward_features``: ``[B, 3, H, W] -> [B, 512, H/32, W/32]``."""
 
     def __init__(self, layers: tuple[int, int, int, int] = (2, 2, 2, 2), num_classes: int = 1000) -> None:
@@ -43,12 +45,10 @@ class ResNet(nn.Module):
         self.bn1 = nn.BatchNorm2d(64)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
-        widths = (64, 128, 256, 512)
-        inplanes = 64
-        for i, (w, n) in enumerate(zip(widths, layers)):
-            blocks = [BasicBlock(inplanes, w, 1 if i == 0 else 2)] + [BasicBlock(w, w) for _ in range(n - 1)]
-            setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
-            inplanes = w
+        self.layer1 = self._stage(64, 64, layers[0], 1)
+        self.layer2 = self._stage(64, 128, layers[1], 2)
+        self.layer3 = self._stage(128, 256, layers[2], 2)
+        self.layer4 = self._stage(256, 512, layers[3], 2)
         self.avgpool = nn.AdaptiveAvgPool2d(1)
         self.fc = nn.Linear(512, num_classes)
         self.num_features = 512
@@ -58,6 +58,10 @@ class ResNet(nn.Module):
             elif isinstance(m, nn.BatchNorm2d):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
+
+    @staticmethod
+    def _stage(inplanes: int, planes: int, n: int, stride: int) -> nn.Sequential:
+        return nn.Sequential(BasicBlock(inplanes, planes, stride), *[BasicBlock(planes, planes) for _ in range(n - 1)])
 
     def forward_features(self, x: torch.Tensor) -> torch.Tensor:
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))

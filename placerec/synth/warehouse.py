@@ -440,7 +440,7 @@ class WarehouseScene:
         size = c.size
         img = cv2.remap(atlas, map_x.reshape(size, size), map_y.reshape(size, size), cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        gain = np.ones(3, np.float32)
+        gain: np.ndarray = np.ones(3, np.float32)
         if rng is not None or sweep != 0:
             day = _rng(c.seed, 60, sweep)
             gain = (1 + day.uniform(-c.exposure, c.exposure)) * (1 + day.uniform(-c.white_balance, c.white_balance, 3))
@@ -463,9 +463,8 @@ def _motion_blur(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     kernel = np.zeros((k, k), np.float32)
     kernel[k // 2, :] = 1.0 / k
     m = cv2.getRotationMatrix2D((k / 2 - 0.5, k / 2 - 0.5), float(rng.uniform(0, 180)), 1.0)
-    kernel = cv2.warpAffine(kernel, m, (k, k))
-    kernel /= max(kernel.sum(), 1e-6)
-    return cv2.filter2D(img, -1, kernel)
+    rotated = np.asarray(cv2.warpAffine(kernel, m, (k, k)), dtype=np.float32)
+    return cv2.filter2D(img, -1, rotated / max(float(rotated.sum()), 1e-6))
 
 
 def _draw_camera_reflection(img: np.ndarray, g) -> None:  # type: ignore[no-untyped-def]
