@@ -32,14 +32,14 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import machine, write  # noqa: E402
+from common import machine, timeit, write  # noqa: E402
 from placerec.index import PlaceIndex  # noqa: E402
 
 from placerec.build import build_index  # noqa: E402
-from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry, run_model  # noqa: E402
+from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry, run_model, timed_input  # noqa: E402
 from placerec.manifest import read_manifest, write_manifest  # noqa: E402
 from placerec.models.embedder import load_model  # noqa: E402
-from placerec.omni import crop_circle, load_and_preprocess, normalise, read_image, reduce_factor  # noqa: E402
+from placerec.omni import load_and_preprocess, reduce_factor  # noqa: E402
 from placerec.query import Localizer  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
 
@@ -51,14 +51,7 @@ def med(ts: list[float]) -> float:
 
 
 def bench(fn, n: int, warm: int = 1) -> list[float]:  # type: ignore[no-untyped-def]
-    for _ in range(warm):
-        fn()
-    out = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return out
+    return timeit(fn, repeat=n, warmup=warm)
 
 
 def embedding(res: dict, rows: list[str]) -> None:
@@ -198,10 +191,7 @@ def query_e2e(res: dict, rows: list[str], tmp: Path) -> None:
     cfg = loc.model.config
 
     def decode_embed(f: Path) -> None:
-        r = reduce_factor(loc.geometry, cfg.input_size)
-        img = read_image(f, reduce=r)
-        geo = loc.geometry.scaled(1 / r) if r > 1 else loc.geometry
-        x = torch.from_numpy(normalise(crop_circle(img, geo, cfg.input_size), cfg.mean, cfg.std))[None]
+        x, _, _ = timed_input(f, loc.geometry, cfg)
         run_model(loc.model, x, loc.options)
 
     for f in files[:3]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,8 +25,17 @@ from placerec import progress
 from placerec.errors import PlacerecError
 from placerec.io import atomic_path
 from placerec.manifest import Manifest
-from placerec.models.embedder import LoadedModel
-from placerec.omni import CameraGeometry, detect_geometry, load_and_preprocess, load_camera_json, read_image
+from placerec.models.embedder import EmbedderConfig, LoadedModel
+from placerec.omni import (
+    CameraGeometry,
+    crop_circle,
+    detect_geometry,
+    load_and_preprocess,
+    load_camera_json,
+    normalise,
+    read_image,
+    reduce_factor,
+)
 
 log = logging.getLogger(__name__)
 
@@ -157,6 +167,18 @@ def prepare_model(model: LoadedModel, options: EmbedOptions) -> None:
     model.embedder.eval()
     if options.channels_last:
         model.embedder.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+
+
+def timed_input(path: str | Path, geometry: CameraGeometry, cfg: EmbedderConfig
+                ) -> tuple[torch.Tensor, float, float]:
+    """One image as a network input ``[1, 3, S, S]``, with the seconds spent decoding and preprocessing."""
+    t0 = time.perf_counter()
+    f = reduce_factor(geometry, cfg.input_size)
+    img = read_image(path, reduce=f)
+    t1 = time.perf_counter()
+    geo = geometry.scaled(1.0 / f) if f > 1 else geometry
+    x = torch.from_numpy(normalise(crop_circle(img, geo, cfg.input_size), cfg.mean, cfg.std))[None]
+    return x, t1 - t0, time.perf_counter() - t1
 
 
 def _file_key(path: Path) -> str:

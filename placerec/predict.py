@@ -15,10 +15,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from placerec.embed import EmbedOptions, ImageDataset, prepare_model
+from placerec.embed import EmbedOptions, ImageDataset, prepare_model, timed_input
 from placerec.errors import PlacerecError
 from placerec.models.embedder import LoadedModel, load_model
-from placerec.omni import CameraGeometry, crop_circle, normalise, read_image, reduce_factor
+from placerec.omni import CameraGeometry
 from placerec.train import TaskNet
 from placerec.vote import Answer
 
@@ -98,19 +98,13 @@ class CheckpointPredictor:
         return ans, labels, xy
 
     def query_timed(self, path: str | Path) -> dict[str, float]:
-        cfg = self.model.config
-        t0 = time.perf_counter()
-        f = reduce_factor(self.geometry, cfg.input_size)
-        img = read_image(path, reduce=f)
-        t1 = time.perf_counter()
-        geo = self.geometry.scaled(1.0 / f) if f > 1 else self.geometry
-        x = torch.from_numpy(normalise(crop_circle(img, geo, cfg.input_size), cfg.mean, cfg.std))[None]
+        x, t_load, t_pre = timed_input(path, self.geometry, self.model.config)
         t2 = time.perf_counter()
         out = self.outputs(x)
         t3 = time.perf_counter()
         self.answers(out)
         t4 = time.perf_counter()
-        return {"load": t1 - t0, "preprocess": t2 - t1, "embed": t3 - t2, "search": 0.0, "vote": t4 - t3}
+        return {"load": t_load, "preprocess": t_pre, "embed": t3 - t2, "search": 0.0, "vote": t4 - t3}
 
     def to_dicts(self, files: list[Path], k: int = 5) -> list[dict[str, Any]]:
         out = self.predict_files(files)

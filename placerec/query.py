@@ -8,13 +8,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
-from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model
+from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model, timed_input
 from placerec.index import PlaceIndex
 from placerec.manifest import place_labels
 from placerec.models.embedder import LoadedModel, load_recorded_model
-from placerec.omni import CameraGeometry, crop_circle, normalise, read_image, reduce_factor
+from placerec.omni import CameraGeometry
 from placerec.vote import Answer, vote
 
 STAGES = ("load", "preprocess", "embed", "search", "vote")
@@ -91,13 +90,7 @@ class Localizer:
 
     def query_timed(self, path: str | Path) -> QueryResult:
         """One image end to end at batch 1, with the time of each stage."""
-        cfg = self.model.config
-        t0 = time.perf_counter()
-        f = reduce_factor(self.geometry, cfg.input_size)
-        img = read_image(path, reduce=f)
-        t1 = time.perf_counter()
-        geo = self.geometry.scaled(1.0 / f) if f > 1 else self.geometry
-        x = torch.from_numpy(normalise(crop_circle(img, geo, cfg.input_size), cfg.mean, cfg.std))[None]
+        x, t_load, t_pre = timed_input(path, self.geometry, self.model.config)
         t2 = time.perf_counter()
         emb = run_model(self.model, x, self.options)
         t3 = time.perf_counter()
@@ -105,5 +98,5 @@ class Localizer:
         t4 = time.perf_counter()
         ans = self.answer(ids[0], dist[0])
         t5 = time.perf_counter()
-        timings = dict(zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)))
+        timings = dict(zip(STAGES, (t_load, t_pre, t3 - t2, t4 - t3, t5 - t4)))
         return QueryResult(str(path), ids[0], dist[0], ans, self.neighbors(ids[0], dist[0]), timings)
