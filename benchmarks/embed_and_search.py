@@ -36,6 +36,7 @@ def main() -> None:
     ap.add_argument("--refs", type=int, default=1000)
     ap.add_argument("--queries", type=int, default=50)
     ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--e2e-images", type=int, default=256, help="images for the end-to-end throughput (fp32)")
     args = ap.parse_args()
     torch.set_num_threads(len(os.sched_getaffinity(0)))
     tmp = Path(tempfile.mkdtemp(prefix="placerec-bench-"))
@@ -58,18 +59,23 @@ def main() -> None:
                 with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     model.embedder(x)
 
-            t = timeit(fwd, repeat=5)
+            t = timeit(fwd, repeat=3 if bf16 else 5)
             ips = args.batch / float(np.median(t))
-            opts = EmbedOptions(batch_size=args.batch, workers=2, bf16=bf16, cache_dir=None)
-            t0 = time.perf_counter()
-            embed_manifest(model, refs, geo, opts)
-            e2e = len(refs) / (time.perf_counter() - t0)
+            e2e = float("nan")
+            if not bf16:  # bf16 is emulated (slow) on CPUs without AVX-512 BF16 / AMX: network figure only
+                opts = EmbedOptions(batch_size=args.batch, workers=2, cache_dir=None)
+                sub = refs.subset(range(min(args.e2e_images, len(refs))))
+                t0 = time.perf_counter()
+                embed_manifest(model, sub, geo, opts)
+                e2e = len(sub) / (time.perf_counter() - t0)
             key = f"{name}_{'bf16' if bf16 else 'fp32'}"
             results["throughput"][key] = {"network_images_per_s": ips, "end_to_end_images_per_s": e2e}
-            rows.append(f"| {name} | {'bf16' if bf16 else 'fp32'} | {ips:.1f} | {e2e:.1f} |")
+            rows.append(f"| {name} | {'bf16' if bf16 else 'fp32'} | {ips:.1f} | "
+                        f"{'-' if e2e != e2e else f'{e2e:.1f}'} |")
     table = ["## Embedding throughput", "",
-             f"Batch {args.batch}, input {args.size} px; network = forward pass on tensors in memory; end to end = "
-             f"decode {args.image_size} px JPEG, crop, mask, resize, normalise (2 DataLoader workers), embed.", "",
+             f"Batch {args.batch}, input {args.size} px; network = eager torch forward pass on tensors in memory; "
+             f"end to end = decode {args.image_size} px JPEG, crop, mask, resize, normalise (2 DataLoader workers), "
+             f"embed with the default backend (ONNX Runtime), {args.e2e_images} images.", "",
              "| model | precision | network images/s | end-to-end images/s |", "|---|---|---|---|", *rows, ""]
     lat_rows = []
     for name in ("resnet18", "efficientnet_lite0"):

@@ -77,10 +77,17 @@ def main() -> None:
     inits = {"efficientnet_lite0": ["random", *[f"ss{n}" for n in patches], "imagenet", f"imagenet+ss{mid}"],
              "resnet18": ["random", *[f"ss{n}" for n in patches]]}
     results = []
+    if (out / "results.json").is_file():  # resume: keep finished (model, init, seed) rows
+        results = json.loads((out / "results.json").read_text()).get("results", [])
+    done = {(r["model"], r["init"], r["seed"]) for r in results}
     for model, names in inits.items():
         for name in names:
+            if all((model, name, s) in done for s in range(args.seeds)):
+                continue
             init = _init(name, model, data, out, args)
             for seed in range(args.seeds):
+                if (model, name, seed) in done:
+                    continue
                 results.append(_run(model, name, init, seed, data, out, args))
                 write_json(out / "results.json", {"args": vars(args) | {"out": str(out)}, "results": results})
     elapsed = time.time() - t_start
@@ -219,5 +226,4 @@ def _plot(results: list[dict], path: Path) -> None:
 
 
 if __name__ == "__main__":
-    json  # noqa: B018
     main()
