@@ -116,3 +116,19 @@ def test_cli_warehouse_and_preview(tmp_path):
     assert img.shape[0] > 300 and img.shape[1] > 600
     r = CliRunner().invoke(app, ["synth", "warehouse", str(tmp_path / "e"), "--box-change", "2"])
     assert r.exit_code == 1 and "--box-change must lie in [0, 1]" in r.output
+
+
+def test_look_alike_aisles_have_their_own_cells_and_sections(tmp_path):
+    cfg = replace(TINY, rows=2, cols=2, aisles=2, size=48)
+    out = render_dataset(tmp_path / "two", cfg, sweeps=1, unlabelled=0)
+    rows = list(csv.DictReader((out / "manifest.csv").open()))
+    assert len(rows) == 2 * 2 * 2
+    by_aisle = {a: {r["cell"] for r in rows if r["aisle"] == a} for a in ("0", "1")}
+    assert len(by_aisle["0"]) == 4 and len(by_aisle["1"]) == 4 and not by_aisle["0"] & by_aisle["1"]
+    secs = {a: {r["section"] for r in rows if r["aisle"] == a} for a in ("0", "1")}
+    assert not secs["0"] & secs["1"]
+    xs = sorted(float(r["x"]) for r in rows if r["aisle"] == "1")
+    assert xs[0] > cfg.width  # the second aisle lies beyond the first one's shelves
+    a = read_image(out / "sweep_00" / "a0_r00_c0.jpg")
+    b = read_image(out / "sweep_00" / "a1_r00_c0.jpg")
+    assert a.shape == b.shape and not np.array_equal(a, b)  # look-alike, not identical (other boxes)
