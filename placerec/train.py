@@ -27,7 +27,7 @@ from torch.utils.data import DataLoader, Dataset
 from placerec.augment import AugmentConfig, augment
 from placerec.embed import resolve_geometry
 from placerec.errors import PlacerecError
-from placerec.io import save_torch, write_json
+from placerec.io import write_json
 from placerec.manifest import Manifest, read_manifest
 from placerec.models.embedder import (
     Embedder,
@@ -384,5 +384,3 @@ def _natural(s: str) -> tuple[int, Any]:
     except ValueError:
         return (1, s)
 
-
-__all__ = ["TrainSpec", "train", "save_torch"]

@@ -14,7 +14,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -179,5 +179,3 @@ def seeded_order(n: int, seed: int, epoch: int) -> list[int]:
     g.manual_seed(seed * 100003 + epoch)
     return torch.randperm(n, generator=g).tolist()
 
-
-__all__ = ["OptimConfig", "asdict", "fit", "seeded_order", "train_state", "write_log"]

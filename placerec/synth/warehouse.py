@@ -14,10 +14,7 @@ heading in degrees, 0 facing +y, counter-clockwise positive seen from above.
 
 from __future__ import annotations
 
-import functools
-import json
 import logging
-import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -165,7 +162,6 @@ def shelf_texture(cfg: SceneConfig, aisle: int, face: int, sweep: int) -> np.nda
 
     rng_day = _rng(cfg.seed, 12, aisle, face, sweep)
     # far upper part: dim racking of other aisles above the shelf top
-    y0, z0 = px(0, H)
     cv2.rectangle(img, px(0, H), px(L, cfg.shelf_height), (55, 55, 58), -1)
     for yy in np.arange(0, L, 0.6):
         cv2.line(img, px(yy, H), px(yy, cfg.shelf_height), (70, 70, 72), max(1, int(0.02 * ppm)))
@@ -628,19 +624,3 @@ def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int) -> 
         "x is across the aisle (0 at the left shelf face), y along it, metres; heading in degrees, 0 = +y.\n"
         "All parameters: scene.json. Camera geometry: camera.json.\n"
     )
-
-
-def default_workers() -> int:
-    return max(1, (os.cpu_count() or 1))
-
-
-@functools.lru_cache(maxsize=4)
-def scene_for(cfg: SceneConfig) -> WarehouseScene:
-    return WarehouseScene(cfg)
-
-
-def write_camera_json(path: str | Path, cfg: SceneConfig) -> None:
-    write_json(path, CAMERAS[cfg.camera]().geometry(cfg.size).to_dict())
-
-
-__all__ = ["SceneConfig", "WarehouseScene", "json", "render_dataset"]
