@@ -122,7 +122,8 @@ def _collate(items: list[tuple[int, np.ndarray | None, str | None]]
     return [i for i, _ in ok], batch, errors
 
 
-def _worker_init(_: int) -> None:
+def worker_init(_: int) -> None:
+    """DataLoader workers decode images single-threaded (the main process owns the cores)."""
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
 
@@ -261,7 +262,7 @@ def embed_files(
         ds = ImageDataset([files[i] for i in todo], geometry, cfg.input_size, cfg.mean, cfg.std)
         workers = options.workers if len(todo) >= 4 * options.batch_size else 0
         loader = DataLoader(ds, batch_size=options.batch_size, num_workers=workers, collate_fn=_collate,
-                            worker_init_fn=_worker_init if workers else None,
+                            worker_init_fn=worker_init if workers else None,
                             persistent_workers=False, prefetch_factor=4 if workers else None)
         prepare_model(model, options)
         bad = 0

@@ -298,11 +298,9 @@ def normalise(image: np.ndarray, mean: tuple[float, ...], std: tuple[float, ...]
     return np.ascontiguousarray(rgb.transpose(2, 0, 1))
 
 
-def load_and_preprocess(
-    path: str | Path, geometry: CameraGeometry, out_size: int,
-    mean: tuple[float, ...] = IMAGENET_MEAN, std: tuple[float, ...] = IMAGENET_STD,
-) -> np.ndarray:
-    """Read an image file and return the network input ``[3, out_size, out_size]`` float32."""
+def load_cropped(path: str | Path, geometry: CameraGeometry, out_size: int) -> np.ndarray:
+    """Read an image file (decoded at reduced resolution where the output allows) and return the
+    masked circle crop ``[out_size, out_size, 3]`` uint8 BGR."""
     f = reduce_factor(geometry, out_size)
     img = read_image(path, reduce=f)
     geo = geometry.scaled(1.0 / f) if f > 1 else geometry
@@ -311,7 +309,15 @@ def load_and_preprocess(
             f"{path}: image is {img.shape[1]}x{img.shape[0]} but the camera geometry is for "
             f"{geometry.width}x{geometry.height}; use images from the same camera or pass --geometry"
         )
-    return normalise(crop_circle(img, geo, out_size), mean, std)
+    return crop_circle(img, geo, out_size)
+
+
+def load_and_preprocess(
+    path: str | Path, geometry: CameraGeometry, out_size: int,
+    mean: tuple[float, ...] = IMAGENET_MEAN, std: tuple[float, ...] = IMAGENET_STD,
+) -> np.ndarray:
+    """Read an image file and return the network input ``[3, out_size, out_size]`` float32."""
+    return normalise(load_cropped(path, geometry, out_size), mean, std)
 
 
 def rotate_about_centre(image: np.ndarray, angle_deg: float, center: tuple[float, float] | None = None,

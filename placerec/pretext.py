@@ -24,7 +24,7 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from placerec.errors import PlacerecError
-from placerec.omni import CameraGeometry, crop_circle, normalise, read_image, reduce_factor
+from placerec.omni import CameraGeometry, crop_circle, load_cropped, normalise
 
 
 @dataclass(frozen=True)
@@ -203,12 +203,9 @@ class PretextDataset(Dataset):
         return len(self.files) * self.k
 
     def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
-        f = self.files[i // self.k]
-        red = reduce_factor(self.geometry, self.task.out_size)
-        img = read_image(f, reduce=red)
-        geo = self.geometry.scaled(1.0 / red) if red > 1 else self.geometry
+        crop = load_cropped(self.files[i // self.k], self.geometry, self.task.out_size)
         rng = np.random.default_rng([self.seed, 0 if self.fixed else self.epoch, i])
-        smp = self.task.sample(img, geo, rng)
+        smp = self.task.sample_cropped(crop, rng)
         x = torch.from_numpy(normalise(smp.image, self.mean, self.std))
         return x, torch.from_numpy(smp.perm)
 

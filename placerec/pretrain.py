@@ -13,7 +13,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader
 
-from placerec.embed import resolve_geometry
+from placerec.embed import resolve_geometry, worker_init
 from placerec.errors import PlacerecError
 from placerec.io import write_image, write_json
 from placerec.manifest import read_manifest
@@ -35,11 +35,6 @@ class PretextNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.embedder.backbone.forward_features(x))
-
-
-def _worker_init(_: int) -> None:
-    cv2.setNumThreads(1)
-    torch.set_num_threads(1)
 
 
 def pretrain(
@@ -93,7 +88,7 @@ def pretrain(
         ds.set_epoch(epoch)
         order = seeded_order(len(ds), optim.seed, epoch)
         return DataLoader(torch.utils.data.Subset(ds, order), batch_size=optim.batch, num_workers=workers,
-                          worker_init_fn=_worker_init if workers else None, drop_last=len(ds) > optim.batch,
+                          worker_init_fn=worker_init if workers else None, drop_last=len(ds) > optim.batch,
                           prefetch_factor=4 if workers else None)
 
     def n_batches(epoch: int) -> int:

@@ -17,7 +17,6 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -25,7 +24,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from placerec.augment import AugmentConfig, augment
-from placerec.embed import resolve_geometry
+from placerec.embed import resolve_geometry, worker_init
 from placerec.errors import PlacerecError
 from placerec.io import write_json
 from placerec.manifest import Manifest, read_manifest
@@ -38,7 +37,7 @@ from placerec.models.embedder import (
     save_checkpoint,
 )
 from placerec.models.registry import load_strict
-from placerec.omni import CameraGeometry, crop_circle, normalise, read_image, reduce_factor
+from placerec.omni import CameraGeometry, load_cropped, normalise
 from placerec.trainer import OptimConfig, fit, seeded_order
 
 log = logging.getLogger(__name__)
@@ -91,20 +90,11 @@ class LabelledDataset(Dataset):
         return len(self.files)
 
     def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
-        s = self.cfg.input_size
-        red = reduce_factor(self.geometry, s)
-        img = read_image(self.files[i], reduce=red)
-        geo = self.geometry.scaled(1.0 / red) if red > 1 else self.geometry
-        crop = crop_circle(img, geo, s)
+        crop = load_cropped(self.files[i], self.geometry, self.cfg.input_size)
         if self.aug is not None:
             crop = augment(crop, self.aug, np.random.default_rng([self.seed, self.epoch, i]),
-                           geo.r_inner / geo.r_outer)
+                           self.geometry.r_inner / self.geometry.r_outer)
         return torch.from_numpy(normalise(crop, self.cfg.mean, self.cfg.std)), torch.as_tensor(self.targets[i])
-
-
-def _worker_init(_: int) -> None:
-    cv2.setNumThreads(1)
-    torch.set_num_threads(1)
 
 
 def split_rows(manifest: Manifest, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -287,7 +277,7 @@ def train(
 
     def loader(idx: list[int], dataset: Dataset, shuffle_epoch: int | None) -> DataLoader:
         return DataLoader(torch.utils.data.Subset(dataset, idx), batch_size=optim.batch, num_workers=workers,
-                          worker_init_fn=_worker_init if workers else None, prefetch_factor=4 if workers else None,
+                          worker_init_fn=worker_init if workers else None, prefetch_factor=4 if workers else None,
                           drop_last=shuffle_epoch is not None and len(idx) > optim.batch)
 
     def batches(epoch: int) -> DataLoader:
