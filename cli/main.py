@@ -292,6 +292,9 @@ def synth_warehouse(
     lights_off: Annotated[float, typer.Option(help="Chance that a light is off on a day.")] = 0.15,
     occluders: Annotated[float, typer.Option(help="Chance of a person or forklift in an image.")] = 0.0,
     motion_blur: Annotated[float, typer.Option(help="Chance of motion blur in an image.")] = 0.0,
+    drives: Annotated[str, typer.Option(help="Unlabelled poses: aisle (driving along the aisle, both "
+                                        "directions, some turns) or uniform (any position and heading).")
+                      ] = "aisle",
     workers: Annotated[int, typer.Option(help="Rendering processes.")] = 1,
     overwrite: Annotated[bool, typer.Option(help="Re-render images already on disk.")] = False,
     quiet: Quiet = False,
@@ -307,7 +310,8 @@ def synth_warehouse(
     if min(sweeps, size, rows, cols, aisles) < 1 or size < 32:
         raise PlacerecError("--sweeps, --rows, --cols and --aisles must be >= 1 and --size >= 32")
     cfg = SceneConfig(aisles=aisles, rows=rows, cols=cols, camera=camera.value, size=size, seed=seed,
-                      box_change=box_change, lights_off=lights_off, occluders=occluders, motion_blur=motion_blur)
+                      box_change=box_change, lights_off=lights_off, occluders=occluders, motion_blur=motion_blur,
+                      drives=drives)
     render_dataset(out_dir, cfg, sweeps=sweeps, unlabelled=unlabelled, workers=workers, overwrite=overwrite)
     n = sweeps * aisles * rows * cols
     typer.echo(f"{out_dir}: {n} labelled images (manifest.csv), {unlabelled} unlabelled (unlabelled/), "

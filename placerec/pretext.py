@@ -7,6 +7,39 @@ which patch sits there. Patch edges are jittered (start angle, arc length, inner
 radius) so the task cannot be solved from borders. No enumeration of the N! permutations is
 needed: the label is N per-slot classes (or the seed's N^2 multi-hot vector).
 
+What the image determines, and what it does not
+------------------------------------------------
+A sample is made from (permutation P, rotation R, jitters): the image is first rotated by R,
+then output slot j shows the content of the rotated image's slot P[j]. Slot j therefore
+shows the scene's angles around ``P[j] * slot - R``. The pair (P + k mod N, R + k * slot)
+puts the *same* content in every slot (the jitter belongs to the output slot, so it is the
+same too): the radial patches are identical for every k. Hence:
+
+- ``labels="absolute"`` (the seed's: slot j is labelled P[j]) is **not identifiable** under a
+  rotation that spans a slot or more: all N labels of a slot are equally likely given the
+  ring, the best loss is ln N and the best accuracy 1/N at any budget. It is identifiable
+  only when the rotation is bounded well inside half a slot (``max_rotation_deg <= slot/4``
+  is enforced) *and* the data has a consistent heading. Drives along an aisle in both
+  directions add the same ambiguity through the data: heading H and H + 180 look alike, so
+  for even N the pairs (P, H) and (P + N/2, H + 180) give near-identical images and the
+  absolute label is only known modulo N/2.
+- ``labels="relative"`` (default): slot j is labelled ``(P[j] - P[0]) mod N``, the offset of
+  its patch relative to the patch in slot 0. It is unchanged by P -> P + k, so it is a
+  function of the image under any rotation, uniform included. Slot 0 always carries label 0
+  and no information: the loss and the accuracy use only slots 1..N-1 ("informative
+  slots"). For a uniform permutation the offset of each informative slot is uniform over
+  1..N-1, so chance is 1/(N-1) (loss ln(N-1)). What remains unidentifiable is what the scene
+  itself does not tell apart: in a scene symmetric under a 180° turn (an aisle seen from
+  below is nearly so) a patch and the one opposite it look alike, so for even N the offsets
+  o and o + N/2 are only separated by the scene's asymmetries (boxes, signs, door).
+- The **centre disc** is rotated by R but not shuffled, so strictly it breaks the
+  (P, R) ~ (P + k, R + k * slot) identity: the two images differ inside the disc. In principle
+  the disc's orientation relative to the ring could reveal k. In practice the disc is small,
+  separated from the ring by a white gap, and in a ceiling-up view shows the ceiling straight
+  above (pipes, duct, lights along the aisle), which is close to 180°-symmetric: it is a weak
+  cue at best and none for k = N/2. Absolute labels under free rotation stay unlearnable in
+  practice (measured: held-out accuracy at chance), so they are refused.
+
 Angles are degrees counter-clockwise on screen from the +x image axis; radii are fractions
 of the image-circle radius.
 """
@@ -16,6 +49,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -26,6 +60,33 @@ from torch.utils.data import Dataset
 from placerec.errors import PlacerecError
 from placerec.omni import CameraGeometry, crop_circle, load_cropped, normalise
 
+LABELS = ("relative", "absolute")
+
+
+@dataclass(frozen=True)
+class PretextParams:
+    """The random draws of one sample (explicit, so a sample can be re-rendered or transformed).
+
+    Attributes:
+        perm: ``[N]`` int: slot j shows original patch (rotated image's slot) ``perm[j]``.
+        rotation: degrees CCW applied to the whole image first.
+        start, arc: ``[N]`` degrees: the patch shown in slot j starts ``start[j]`` into the slot
+            and spans ``arc[j]``.
+        r_in, r_out: ``[N]`` inner and outer radius of the patch shown in slot j (fractions).
+        center_radius: radius of the centre disc (fraction).
+        center_offset: (dx, dy) offset of the centre disc's centre, fractions of the radius,
+            +x right, +y up on screen.
+    """
+
+    perm: np.ndarray
+    rotation: float
+    start: np.ndarray
+    arc: np.ndarray
+    r_in: np.ndarray
+    r_out: np.ndarray
+    center_radius: float
+    center_offset: tuple[float, float]
+
 
 @dataclass(frozen=True)
 class PretextSample:
@@ -34,14 +95,19 @@ class PretextSample:
     Attributes:
         image: BGR uint8 ``[S, S, 3]``: white background, centre patch, shuffled patches.
         perm: ``[N]`` int: slot j holds original patch ``perm[j]``.
-        assignment: ``[N, N]`` 0/1: ``assignment[j, p] = 1`` when slot j holds patch p.
+        labels: ``[N]`` int: the task's label of each slot (``perm`` for absolute labels,
+            ``(perm - perm[0]) mod N`` for relative ones).
+        assignment: ``[N, N]`` 0/1: ``assignment[j, c] = 1`` when slot j has label c.
         multi_hot: ``[N * N]`` the seed's label vector (``assignment`` flattened row by row).
+        params: the draws the sample was rendered from.
     """
 
     image: np.ndarray
     perm: np.ndarray
+    labels: np.ndarray
     assignment: np.ndarray
     multi_hot: np.ndarray
+    params: PretextParams | None = None
 
 
 @dataclass(frozen=True)
@@ -58,7 +124,10 @@ class RadialPatchTask:
         ring: nominal (inner, outer) radius of the radial patches, fraction of the circle radius.
         radius_jitter: max change of each patch's inner and outer radius, fraction of the radius.
         out_size: side of the output image, pixels (224 in the seed).
-        rotate: apply a random rotation about the centre first (step 1 of the seed).
+        max_rotation_deg: the whole image is first rotated by a uniform angle in
+            ``[-max, max]`` degrees (step 1 of the seed); 180 is a uniform rotation, 0 none.
+        labels: ``relative`` (default; identifiable under any rotation) or ``absolute`` (the
+            seed's; needs ``max_rotation_deg <= slot / 4``). See the module docstring.
     """
 
     n_patches: int = 4
@@ -69,7 +138,8 @@ class RadialPatchTask:
     ring: tuple[float, float] = (0.3, 0.92)
     radius_jitter: float = 0.05
     out_size: int = 224
-    rotate: bool = True
+    max_rotation_deg: float = 180.0
+    labels: str = "relative"
 
     def __post_init__(self) -> None:
         def bad(msg: str) -> None:
@@ -99,10 +169,61 @@ class RadialPatchTask:
                 "(ring inner - radius_jitter); shrink it or move the ring out")
         if self.out_size < 16:
             bad(f"out_size must be >= 16, got {self.out_size}")
+        if not 0 <= self.max_rotation_deg <= 180:
+            bad(f"max_rotation_deg must lie in [0, 180] (180 = uniform), got {self.max_rotation_deg}")
+        if self.labels not in LABELS:
+            bad(f"labels must be one of {', '.join(LABELS)}, got {self.labels!r}")
+        if self.labels == "absolute" and self.max_rotation_deg > self.slot_deg / 4 + 1e-9:
+            bad(f"absolute labels are not identifiable when the rotation (max_rotation_deg "
+                f"{self.max_rotation_deg:g}) exceeds a quarter slot ({self.slot_deg / 4:g} deg for "
+                f"{self.n_patches} patches): (perm + k, rotation + k * slot) gives the same image; use "
+                "labels='relative' or bound the rotation")
 
     @property
     def slot_deg(self) -> float:
         return 360.0 / self.n_patches
+
+    @property
+    def first_informative_slot(self) -> int:
+        """Slots before this one carry no information (slot 0 under relative labels)."""
+        return 1 if self.labels == "relative" else 0
+
+    @property
+    def chance(self) -> float:
+        """Informative-slot accuracy of the best image-blind guess (uniform permutation)."""
+        return 1.0 / (self.n_patches - 1) if self.labels == "relative" else 1.0 / self.n_patches
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RadialPatchTask:
+        """Inverse of ``asdict`` (lists back to tuples). Tasks stored before the ``labels`` field
+        (with ``rotate``) used absolute labels that cannot be rebuilt under the new rules."""
+        if "rotate" in d:
+            raise PlacerecError("this radial-patch task was stored by an older placerec (rotate="
+                                f"{d['rotate']}, absolute labels under a free rotation, which cannot be "
+                                "learned); it cannot be rebuilt: start a new run")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+    def labels_of(self, perm: np.ndarray) -> np.ndarray:
+        """``[N]`` labels of a permutation: ``perm`` (absolute) or ``(perm - perm[0]) mod N`` (relative)."""
+        perm = np.asarray(perm, np.int64)
+        if self.labels == "absolute":
+            return perm.copy()
+        return (perm - perm[0]) % self.n_patches
+
+    def draw_params(self, rng: np.random.Generator) -> PretextParams:
+        """Draw the permutation, the rotation and every jitter of one sample."""
+        n, slot = self.n_patches, self.slot_deg
+        m = self.max_rotation_deg
+        rot = float(rng.uniform(0, 360)) if m >= 180 else (float(rng.uniform(-m, m)) if m > 0 else 0.0)
+        rc = float(rng.uniform(*self.center_radius))
+        cj = float(rng.uniform(0, self.center_jitter))
+        cphi = float(rng.uniform(0, 2 * np.pi))
+        start = rng.uniform(0, self.angle_jitter, n) * slot
+        arc = rng.uniform(*self.arc_length, n) * slot
+        r_in = np.clip(self.ring[0] + rng.uniform(-self.radius_jitter, self.radius_jitter, n), 0, 1)
+        r_out = np.clip(self.ring[1] + rng.uniform(-self.radius_jitter, self.radius_jitter, n), 0, 1)
+        perm = rng.permutation(n).astype(np.int64)
+        return PretextParams(perm, rot, start, arc, r_in, r_out, rc, (cj * np.cos(cphi), cj * np.sin(cphi)))
 
     def sample(self, image: np.ndarray, geometry: CameraGeometry, rng: np.random.Generator) -> PretextSample:
         """Make one pretext example from a camera frame (BGR uint8) and its geometry."""
@@ -111,33 +232,34 @@ class RadialPatchTask:
 
     def sample_cropped(self, crop: np.ndarray, rng: np.random.Generator) -> PretextSample:
         """As :meth:`sample`, for an image already cropped to the circle (``[S, S, 3]``, circle = frame)."""
+        return self.render(crop, self.draw_params(rng))
+
+    def render(self, crop: np.ndarray, params: PretextParams) -> PretextSample:
+        """The sample of ``crop`` (``[S, S, 3]``, circle = frame) for explicit draws ``params``."""
         n, s = self.n_patches, self.out_size
         if crop.shape[:2] != (s, s):
             crop = cv2.resize(crop, (s, s), interpolation=cv2.INTER_AREA)
         rad, ang = _polar_grid(s)
         slot = self.slot_deg
-        rot = float(rng.uniform(0, 360)) if self.rotate else 0.0
-        rc = float(rng.uniform(*self.center_radius))
-        cj = float(rng.uniform(0, self.center_jitter))
-        cphi = float(rng.uniform(0, 2 * np.pi))
-        start = rng.uniform(0, self.angle_jitter, n) * slot
-        arc = rng.uniform(*self.arc_length, n) * slot
-        r_in = np.clip(self.ring[0] + rng.uniform(-self.radius_jitter, self.radius_jitter, n), 0, 1)
-        r_out = np.clip(self.ring[1] + rng.uniform(-self.radius_jitter, self.radius_jitter, n), 0, 1)
-        perm = rng.permutation(n)
+        perm = np.asarray(params.perm, np.int64)
+        if sorted(perm.tolist()) != list(range(n)):
+            raise PlacerecError(f"radial patch task: perm must be a permutation of 0..{n - 1}, got {perm.tolist()}")
+        start, arc = np.asarray(params.start), np.asarray(params.arc)
+        r_in, r_out = np.asarray(params.r_in), np.asarray(params.r_out)
 
-        # Output slot j shows patch perm[j], rotated from slot perm[j] into slot j.
+        # Output slot j shows patch perm[j] (jittered by slot j's draws), rotated from slot perm[j] into slot j.
         j = np.minimum((ang // slot).astype(np.int64), n - 1)
         p = perm[j]
         within = ang - j * slot
-        in_patch = (within >= start[p]) & (within < start[p] + arc[p]) & (rad >= r_in[p]) & (rad < r_out[p])
+        in_patch = (within >= start[j]) & (within < start[j] + arc[j]) & (rad >= r_in[j]) & (rad < r_out[j])
         c = (s - 1) / 2.0
         half = s / 2.0
-        ox, oy = c + cj * half * np.cos(cphi), c - cj * half * np.sin(cphi)
+        ox, oy = c + params.center_offset[0] * half, c - params.center_offset[1] * half
         yy, xx = _pixel_grid(s)
-        in_centre = np.hypot(xx - ox, yy - oy) < rc * half
-        # source angle (CCW on screen) = output angle - shuffle shift - global rotation
-        shift = np.where(in_patch, (j - p) * slot, 0.0) + rot
+        in_centre = np.hypot(xx - ox, yy - oy) < params.center_radius * half
+        # source angle (CCW on screen) = output angle - shuffle shift - global rotation; reduced
+        # mod 360 first so that equal angles give bit-identical maps
+        shift = np.mod(np.where(in_patch, (j - p) * slot, 0.0) + params.rotation, 360.0)
         t = np.deg2rad(shift)
         dx, dy = xx - c, yy - c
         # rotating a point by -t counter-clockwise on screen (y axis points down)
@@ -147,9 +269,10 @@ class RadialPatchTask:
         out = np.full_like(crop, 255)
         keep = (in_patch | in_centre)[..., None]
         out = np.where(keep, src, out)
+        labels = self.labels_of(perm)
         assignment = np.zeros((n, n), np.float32)
-        assignment[np.arange(n), perm] = 1.0
-        return PretextSample(out, perm.astype(np.int64), assignment, assignment.reshape(-1).copy())
+        assignment[np.arange(n), labels] = 1.0
+        return PretextSample(out, perm, labels, assignment, assignment.reshape(-1).copy(), params)
 
 
 @functools.lru_cache(maxsize=8)
@@ -173,7 +296,7 @@ def _polar_grid(s: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 class PretextDataset(Dataset):
-    """Fresh pretext samples from unlabelled images.
+    """Fresh pretext samples from unlabelled images: items ``(image [3, S, S], labels [N])``.
 
     Item i of epoch e is drawn with ``np.random.default_rng([seed, e, i])``, so samples are
     new every epoch yet identical for any number of DataLoader workers and on resume.
@@ -207,7 +330,7 @@ class PretextDataset(Dataset):
         rng = np.random.default_rng([self.seed, 0 if self.fixed else self.epoch, i])
         smp = self.task.sample_cropped(crop, rng)
         x = torch.from_numpy(normalise(smp.image, self.mean, self.std))
-        return x, torch.from_numpy(smp.perm)
+        return x, torch.from_numpy(smp.labels)
 
 
 class PretextHead(nn.Module):
@@ -228,17 +351,26 @@ class PretextHead(nn.Module):
         return self.net(self.pool(x)).view(-1, self.n, self.n)
 
 
-def pretext_loss(logits: torch.Tensor, perm: torch.Tensor, kind: str = "ce") -> torch.Tensor:
-    """Per-slot cross-entropy (``ce``) or the seed's BCE on the N^2 multi-hot vector (``bce``)."""
+def pretext_loss(logits: torch.Tensor, labels: torch.Tensor, kind: str = "ce", first_slot: int = 0) -> torch.Tensor:
+    """Per-slot cross-entropy (``ce``) or the seed's BCE on the N^2 multi-hot vector (``bce``).
+
+    Args:
+        logits: ``[B, N, N]`` (slot, class).
+        labels: ``[B, N]`` int, the task's labels.
+        first_slot: slots before it are left out (1 under relative labels: slot 0 is always 0;
+            use ``task.first_informative_slot``).
+    """
     n = logits.shape[1]
+    logits, labels = logits[:, first_slot:], labels[:, first_slot:]
     if kind == "ce":
-        return nn.functional.cross_entropy(logits.reshape(-1, n), perm.reshape(-1))
+        return nn.functional.cross_entropy(logits.reshape(-1, n), labels.reshape(-1))
     if kind == "bce":
-        target = nn.functional.one_hot(perm, n).float()
+        target = nn.functional.one_hot(labels, n).float()
         return nn.functional.binary_cross_entropy_with_logits(logits, target)
     raise PlacerecError(f"unknown pretext loss {kind!r}; use ce or bce")
 
 
-def slot_accuracy(logits: torch.Tensor, perm: torch.Tensor) -> float:
-    """Share of slots whose patch is predicted right (chance: 1/N)."""
-    return float((logits.argmax(-1) == perm).float().mean())
+def slot_accuracy(logits: torch.Tensor, labels: torch.Tensor, first_slot: int = 0) -> float:
+    """Share of slots from ``first_slot`` on whose label is predicted right; with
+    ``task.first_informative_slot`` this is the informative-slot accuracy (chance ``task.chance``)."""
+    return float((logits[:, first_slot:].argmax(-1) == labels[:, first_slot:]).float().mean())

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +72,9 @@ def pretrain(
         if ck.get("task") != "pretext" or "train_state" not in ck:
             raise PlacerecError(f"--resume: {out} is not a resumable pretext checkpoint")
         prev = ck["meta"]
+        if "rotate" in prev["task"]:
+            raise PlacerecError(f"--resume: {out} was trained with the old radial-patch labels (absolute labels "
+                                "under a free rotation, which cannot be learned); start a new run or use another --out")
         if prev["model"] != model or prev["task"] != asdict(task):
             raise PlacerecError(f"--resume: {out} was trained with other settings (model {prev['model']}, "
                                 f"{prev['task']['n_patches']} patches); use the same flags or another --out")
@@ -95,9 +98,11 @@ def pretrain(
         return len(ds) // optim.batch if len(ds) > optim.batch else 1
 
     def step(batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
-        x, perm = batch
+        x, labels = batch
         logits = net(x.contiguous(memory_format=torch.channels_last)).float()
-        return pretext_loss(logits, perm, loss), {"slot_acc": slot_accuracy(logits, perm), "n": len(x)}
+        first = task.first_informative_slot
+        return (pretext_loss(logits, labels, loss, first),
+                {"slot_acc": slot_accuracy(logits, labels, first), "n": len(x)})
 
     meta = {"model": model, "init": init, "task": asdict(task), "optim": asdict(optim), "loss": loss,
             "samples_per_image": samples_per_image, "fixed_samples": fixed_samples, "images": len(manifest),
@@ -114,7 +119,8 @@ def pretrain(
         from placerec import plots
 
         plots.training_curves(out.with_suffix(".png"), history, ["train_loss", "train_slot_acc"],
-                              f"radial-patch pretext, N={task.n_patches} (chance {1 / task.n_patches:.2f})")
+                              f"radial-patch pretext, N={task.n_patches}, {task.labels} labels "
+                              f"(informative-slot chance {task.chance:.2f})")
 
     write_json(out.with_suffix(".config.json"), meta)
     fit(net, optim, batches, step, n_batches, save, log_path=out.with_suffix(".log.csv"), plot=plot,
@@ -131,11 +137,10 @@ def preview(image: str | Path, out: str | Path, task: RadialPatchTask, seed: int
     geo = geometry or detect_geometry(img)
     s = task.out_size
     crop = crop_circle(img, geo, s)
-    layout_task = RadialPatchTask(**{**asdict(task), "rotate": False})
-    rng = np.random.default_rng(seed)
-    smp = task.sample_cropped(crop, np.random.default_rng(seed))
-    # layout: the unshuffled patches (identity permutation drawn with the same jitter)
-    lay = layout_task.sample_cropped(crop, rng)
+    params = task.draw_params(np.random.default_rng(seed))
+    smp = task.render(crop, params)
+    # layout: the unshuffled, unrotated patches with the same jitter
+    lay = task.render(crop, replace(params, perm=np.arange(task.n_patches), rotation=0.0))
     layout = lay.image.copy()
     slot = task.slot_deg
     c = (s - 1) / 2
@@ -146,13 +151,13 @@ def preview(image: str | Path, out: str | Path, task: RadialPatchTask, seed: int
         b = np.deg2rad(i * slot)
         cv2.line(layout, (int(c), int(c)), (int(c + s / 2 * np.cos(b)), int(c - s / 2 * np.sin(b))), (0, 0, 255), 1)
     sample = smp.image.copy()
-    for j, p in enumerate(smp.perm):
+    for j, p in enumerate(smp.labels):
         a = np.deg2rad((j + 0.5) * slot)
         pos = (int(c + 0.62 * s / 2 * np.cos(a)) - 6, int(c - 0.62 * s / 2 * np.sin(a)) + 6)
         cv2.putText(sample, str(int(p)), pos, cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 255), 2, cv2.LINE_AA)
     tiles = []
     for t, title in ((crop, "original (masked)"), (layout, "slots 0..N-1 (red)"),
-                     (sample, f"sample, label {smp.perm.tolist()}")):
+                     (sample, f"sample, {task.labels} labels {smp.labels.tolist()}")):
         t = cv2.copyMakeBorder(t, 24, 4, 4, 4, cv2.BORDER_CONSTANT, value=(255, 255, 255))
         cv2.putText(t, title, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         tiles.append(t)

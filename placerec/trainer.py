@@ -41,6 +41,8 @@ class OptimConfig:
         batch: images per step.
         seed: seed of initialisation, data order and augmentation.
         bf16: bf16 autocast on CPU for forward passes.
+        optimizer: ``sgd`` (the seed's, with ``momentum``) or ``adam`` (torch Adam, L2
+            ``weight_decay``; what the radial-patch pretext needs at a CPU budget).
     """
 
     epochs: int = 10
@@ -52,8 +54,11 @@ class OptimConfig:
     batch: int = 16
     seed: int = 0
     bf16: bool = False
+    optimizer: str = "sgd"
 
     def __post_init__(self) -> None:
+        if self.optimizer not in ("sgd", "adam"):
+            raise PlacerecError(f"--optimizer must be sgd or adam, got {self.optimizer!r}")
         if self.epochs < 1 or self.batch < 1 or self.step < 1:
             raise PlacerecError("--epochs, --batch and --step must be >= 1")
         if not (self.lr > 0 and math.isfinite(self.lr)):
@@ -65,7 +70,11 @@ StepFn = Callable[[Any], tuple[torch.Tensor, dict[str, float]]]
 
 def make_optimizer(model: nn.Module, cfg: OptimConfig) -> tuple[torch.optim.Optimizer, Any]:
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+    opt: torch.optim.Optimizer
+    if cfg.optimizer == "adam":
+        opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    else:
+        opt = torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.step, gamma=cfg.gamma)
     return opt, sched
 

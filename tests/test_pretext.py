@@ -1,10 +1,13 @@
+from dataclasses import replace
+
+import cv2
 import numpy as np
 import pytest
 import torch
 
 from placerec.errors import PlacerecError
 from placerec.omni import CameraGeometry
-from placerec.pretext import RadialPatchTask, _polar_grid
+from placerec.pretext import PretextHead, RadialPatchTask, _polar_grid, pretext_loss, slot_accuracy
 
 S = 128
 COLOURS = np.array([[0, 0, 255], [0, 255, 0], [255, 0, 0], [0, 255, 255], [255, 0, 255], [255, 255, 0],
@@ -22,7 +25,7 @@ GEO = CameraGeometry(cx=(S - 1) / 2, cy=(S - 1) / 2, r_outer=S / 2)
 
 @pytest.mark.parametrize("n", range(2, 11))
 def test_pixels_in_each_slot_come_from_the_patch_its_label_names(n):
-    task = RadialPatchTask(n, out_size=S, rotate=False, angle_jitter=0.1, arc_length=(0.6, 0.8))
+    task = RadialPatchTask(n, out_size=S, max_rotation_deg=0, angle_jitter=0.1, arc_length=(0.6, 0.8))
     img = sector_image(n)
     smp = task.sample(img, GEO, np.random.default_rng(n))
     rad, ang = _polar_grid(S)
@@ -40,7 +43,7 @@ def test_pixels_in_each_slot_come_from_the_patch_its_label_names(n):
 
 
 def test_centre_unchanged_and_everything_else_white():
-    task = RadialPatchTask(4, out_size=S, rotate=False, center_jitter=0.0, center_radius=(0.15, 0.15))
+    task = RadialPatchTask(4, out_size=S, max_rotation_deg=0, center_jitter=0.0, center_radius=(0.15, 0.15))
     rng = np.random.default_rng(1)
     img = rng.integers(0, 250, (S, S, 3), dtype=np.uint8)
     smp = task.sample_cropped(img, np.random.default_rng(3))
@@ -86,36 +89,203 @@ def test_same_seed_same_sample_and_other_seed_other_sample():
     ({"ring": (0.9, 0.5)}, "inner < outer"),
     ({"center_radius": (0.3, 0.2)}, "center_radius"),
     ({"center_radius": (0.2, 0.35)}, "reaches into the radial patches"),
+    ({"max_rotation_deg": 181}, "max_rotation_deg"),
+    ({"max_rotation_deg": -1}, "max_rotation_deg"),
+    ({"labels": "perm"}, "labels must be"),
+    ({"labels": "absolute"}, "not identifiable"),  # default rotation: uniform
+    ({"labels": "absolute", "n_patches": 4, "max_rotation_deg": 23}, "not identifiable"),  # > 90 / 4
 ])
 def test_degenerate_parameters_are_rejected(kwargs, match):
     with pytest.raises(PlacerecError, match=match):
         RadialPatchTask(**kwargs)
 
 
-def test_short_pretraining_learns_and_transfers(tiny_wh, tmp_path):
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6, 8])
+def test_images_that_are_the_same_have_the_same_label(n):
+    """(perm + k, rotation + k * slot) puts the same content in every slot: same image, same label.
+
+    The old labels (slot j labelled perm[j]) fail this for every k != 0. Integer rotations and
+    slots of a whole number of degrees keep the remap bit-identical.
+    """
+    task = RadialPatchTask(n, out_size=S)
+    slot = round(task.slot_deg)
+    rng = np.random.default_rng(10 + n)
+    noise = rng.integers(0, 250, (S, S, 3), dtype=np.uint8)
+    flat_centre = noise.copy()
+    rad, _ = _polar_grid(S)
+    flat_centre[rad < 0.27] = (20, 140, 200)  # rotation-invariant centre disc
+    outside_centre = rad > task.center_radius[1] + task.center_jitter + 2 / S
+    for trial in range(4):
+        p = task.draw_params(rng)
+        p = replace(p, rotation=float(rng.integers(0, 360)))
+        a_flat, a_noise = task.render(flat_centre, p), task.render(noise, p)
+        for k in range(n):
+            q = replace(p, perm=(p.perm + k) % n, rotation=float(p.rotation + k * slot))
+            b_flat, b_noise = task.render(flat_centre, q), task.render(noise, q)
+            assert np.array_equal(a_flat.image, b_flat.image), (trial, k)
+            # with a textured centre only the centre disc differs (it turns with the rotation)
+            assert np.array_equal(a_noise.image[outside_centre], b_noise.image[outside_centre]), (trial, k)
+            assert np.array_equal(a_flat.labels, b_flat.labels), (trial, k, a_flat.labels, b_flat.labels)
+            assert np.array_equal(a_flat.multi_hot, b_flat.multi_hot)
+            if k:
+                assert not np.array_equal(a_flat.perm, b_flat.perm)  # the old label differs
+    # the rotation by k slots does change the image when the permutation stays
+    q = replace(p, rotation=float(p.rotation + slot))
+    assert not np.array_equal(task.render(flat_centre, p).image, task.render(flat_centre, q).image)
+
+
+@pytest.mark.parametrize("n", [3, 4, 6])
+def test_relative_labels_chance_is_one_over_n_minus_one(n):
+    """Slot 0 is always label 0; slots 1..N-1 are uniform over 1..N-1, so the best image-blind
+    guess scores 1/(N-1) on the informative slots (and the task reports that)."""
+    from collections import Counter
+
+    task = RadialPatchTask(n, out_size=32)
+    rng = np.random.default_rng(n)
+    labs = np.stack([task.labels_of(task.draw_params(rng).perm) for _ in range(3000)])
+    assert (labs[:, 0] == 0).all()
+    for j in range(1, n):
+        counts = Counter(labs[:, j].tolist())
+        assert set(counts) == set(range(1, n))
+        best_guess = max(counts.values()) / len(labs)
+        assert abs(best_guess - 1 / (n - 1)) < 4 * np.sqrt(1 / (n - 1) * (1 - 1 / (n - 1)) / len(labs)) + 0.01
+    assert task.chance == pytest.approx(1 / (n - 1))
+    # the loss and accuracy leave slot 0 out: a net that always answers 0 scores 0, not 1/N
+    logits = torch.zeros(len(labs), n, n)
+    logits[..., 0] = 1.0
+    lab = torch.from_numpy(labs)
+    assert slot_accuracy(logits, lab, task.first_informative_slot) == 0.0
+    assert slot_accuracy(logits, lab) == pytest.approx(1 / n)
+    assert float(pretext_loss(torch.zeros(len(labs), n, n), lab, "ce", 1)) == pytest.approx(np.log(n))
+
+
+def test_absolute_labels_under_bounded_rotation_are_the_permutation():
+    task = RadialPatchTask(4, out_size=32, max_rotation_deg=20, labels="absolute")
+    rng = np.random.default_rng(0)
+    rots = []
+    for _ in range(50):
+        p = task.draw_params(rng)
+        smp = task.render(np.zeros((32, 32, 3), np.uint8), p)
+        assert np.array_equal(smp.labels, p.perm)
+        assert smp.assignment[np.arange(4), p.perm].sum() == 4
+        rots.append(p.rotation)
+    assert max(np.abs(rots)) <= 20 and np.std(rots) > 5
+    assert task.first_informative_slot == 0 and task.chance == 0.25
+
+
+def test_old_task_dicts_are_recognised():
+    from dataclasses import asdict
+
+    t = RadialPatchTask(3, out_size=64)
+    assert RadialPatchTask.from_dict(asdict(t)) == t
+    old = {k: v for k, v in asdict(t).items() if k not in ("labels", "max_rotation_deg")} | {"rotate": True}
+    with pytest.raises(PlacerecError, match="older placerec"):
+        RadialPatchTask.from_dict(old)
+
+
+def colour_wheel(rng: np.random.Generator, s: int) -> np.ndarray:
+    """An image whose hue turns once around the centre, from a random phase, with random
+    saturation, brightness, a random dark blob and noise: every patch tells where it came
+    from only relative to the others (the phase is unknown). The centre is flat grey: a
+    coloured centre disc turns with the rotation and would reveal it (absolute labels then
+    learn through the centre: measured 0.998 held-out accuracy)."""
+    _, ang = _polar_grid(s)
+    hsv = np.empty((s, s, 3), np.uint8)
+    hsv[..., 0] = (((ang + rng.uniform(0, 360)) % 360) / 2).astype(np.uint8)
+    hsv[..., 1] = rng.integers(150, 256)
+    hsv[..., 2] = rng.integers(150, 256)
+    img = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR).astype(np.int16)
+    cy, cx = rng.uniform(0.2 * s, 0.8 * s, 2)
+    yy, xx = np.mgrid[0:s, 0:s]
+    img[np.hypot(yy - cy, xx - cx) < 0.12 * s] //= 3
+    img[_polar_grid(s)[0] < 0.27] = 128
+    img += rng.normal(0, 12, img.shape).astype(np.int16)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+class TinyNet(torch.nn.Module):
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        c = torch.nn
+        self.features = c.Sequential(c.Conv2d(3, 16, 3, 2, 1), c.ReLU(), c.Conv2d(16, 32, 3, 2, 1), c.ReLU(),
+                                     c.Conv2d(32, 64, 3, 2, 1), c.ReLU())
+        self.head = PretextHead(64, n, hidden=128)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(x))
+
+
+def _batch(task: RadialPatchTask, imgs: list[np.ndarray], rng: np.random.Generator, old: bool
+           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Images in [-1, 1] ``[B, 3, S, S]`` and labels ``[B, N]`` (``old``: the pre-#11 label, perm)."""
+    smp = [task.sample_cropped(im, rng) for im in imgs]
+    x = np.stack([t.image for t in smp]).astype(np.float32).transpose(0, 3, 1, 2) / 127.5 - 1
+    return torch.from_numpy(x), torch.from_numpy(np.stack([t.perm if old else t.labels for t in smp]))
+
+
+@pytest.mark.parametrize("labels", ["relative", "old"])
+def test_pretext_learns_on_fresh_samples_and_generalises_to_held_out_images(labels):
+    """Trained on samples drawn fresh every step (no sample is seen twice), the informative-slot
+    accuracy on images never seen in training is far above chance. With the old labelling
+    (absolute labels under a free rotation) the same run stays at chance: the label is not a
+    function of the image."""
+    n, s = 4, 32
+    task = RadialPatchTask(n, out_size=s)  # uniform rotation
+    gen = np.random.default_rng(0)
+    train = [colour_wheel(gen, s) for _ in range(200)]
+    held = [colour_wheel(gen, s) for _ in range(150)]
+    torch.manual_seed(0)
+    net = TinyNet(n)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    rng = np.random.default_rng(1)
+    old = labels == "old"
+    first = 0 if old else task.first_informative_slot
+    for _ in range(600):  # relative labels: a plateau at ln 3, then a jump to ~1.0 by step ~500
+        x, y = _batch(task, [train[i] for i in rng.integers(0, len(train), 32)], rng, old)
+        loss = pretext_loss(net(x), y, "ce", first)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    x, y = _batch(task, held, np.random.default_rng(2), old)
+    with torch.inference_mode():
+        acc = slot_accuracy(net(x), y, first)
+    chance = 1 / n if old else 1 / (n - 1)
+    # binomial std of the held-out accuracy at chance, counted on images (slots of one image
+    # are not independent, so this is the conservative count): ~0.04 for 150 images
+    sd = np.sqrt(chance * (1 - chance) / len(held))
+    if not old:
+        assert acc > chance + 6 * sd, (acc, chance, sd)  # 0.33 + 0.23: a clear margin, not luck
+    else:
+        assert acc < chance + 3 * sd, (acc, chance, sd)  # stuck at 1/N, as the issue found
+
+
+def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path):
+    """The transfer path: a short pretraining run writes a checkpoint whose backbone the
+    embedder (``placerec index build`` / ``train --init``) loads strictly."""
+    import csv
+
     from placerec.models.embedder import load_model
     from placerec.pretrain import pretrain
+    from placerec.train import TrainSpec, init_embedder
     from placerec.trainer import OptimConfig
 
     out = tmp_path / "pt.pt"
-    task = RadialPatchTask(2, out_size=64)
-    pretrain(tiny_wh / "unlabelled", out, task, optim=OptimConfig(epochs=6, lr=0.01, batch=8),
-             samples_per_image=2, workers=0, fixed_samples=True)
-    import csv
-
+    task = RadialPatchTask(3, out_size=48)
+    pretrain(tiny_wh / "unlabelled", out, task, optim=OptimConfig(epochs=2, lr=1e-3, batch=6, optimizer="adam"),
+             workers=0)
     log = list(csv.DictReader((tmp_path / "pt.log.csv").open()))
-    assert len(log) == 6
-    first, last = log[0], log[-1]
-    assert float(last["train_loss"]) < float(first["train_loss"])
-    assert float(last["train_slot_acc"]) > 0.6  # chance is 0.5 for two patches
+    assert len(log) == 2 and all(np.isfinite(float(r["train_loss"])) for r in log)
     assert (tmp_path / "pt.png").is_file()
-    # the checkpoint feeds the embedder; its weights differ from the random init
     m = load_model(str(out))
-    r = load_model("resnet18", input_size=64, pooling="avg")
-    assert m.config.backbone == "resnet18" and m.config.input_size == 64
-    x = torch.randn(2, 3, 64, 64)
+    r = load_model("resnet18", input_size=48, pooling="avg")
+    assert m.config.backbone == "resnet18" and m.config.input_size == 48
+    x = torch.randn(2, 3, 48, 48)
     with torch.inference_mode():
         assert not torch.allclose(m.embedder(x), r.embedder(x), atol=1e-3)
+    e = init_embedder(TrainSpec(task="embed", model="resnet18", init=str(out), size=48), seed=1, pooling="avg")
+    want = m.embedder.backbone.state_dict()
+    assert all(torch.equal(v, want[k]) for k, v in e.backbone.state_dict().items())
 
 
 def test_resume_gives_the_same_weights(tiny_wh, tmp_path):

@@ -132,3 +132,38 @@ def test_look_alike_aisles_have_their_own_cells_and_sections(tmp_path):
     a = read_image(out / "sweep_00" / "a0_r00_c0.jpg")
     b = read_image(out / "sweep_00" / "a1_r00_c0.jpg")
     assert a.shape == b.shape and not np.array_equal(a, b)  # look-alike, not identical (other boxes)
+
+
+def test_unlabelled_drives_follow_the_aisle_both_ways_with_some_turns():
+    import pytest
+
+    from placerec.errors import PlacerecError
+    from placerec.synth.warehouse import unlabelled_poses
+
+    cfg = SceneConfig(seed=2)
+    poses = unlabelled_poses(cfg, 2000)
+    h = np.array([float(p["heading"]) for p in poses])
+    y = np.array([float(p["y"]) for p in poses])
+    dev = np.minimum(np.abs((h + 180) % 360 - 180), np.abs(h - 180))  # degrees off the aisle axis
+    along = dev < 15
+    forward = along & ((h < 90) | (h > 270))
+    assert 0.85 < along.mean() < 0.95  # 10% turning, some of which happen to point along
+    assert abs(forward.sum() / along.sum() - 0.5) < 0.05  # both directions, equal odds
+    assert 3.0 < np.std(np.where(h[forward] > 180, h[forward] - 360, h[forward])) < 5.5  # yaw noise 4 deg
+    turning = ~along
+    assert ((y[turning] < 1.5) | (y[turning] > cfg.length - 1.5)).all()  # turns at the aisle ends
+    assert y.min() < 1 and y.max() > cfg.length - 1  # the whole aisle is driven
+    uni = np.array([float(p["heading"]) for p in unlabelled_poses(replace(cfg, drives="uniform"), 2000)])
+    counts = np.histogram(uni, bins=8, range=(0, 360))[0]
+    assert counts.min() > 180 and counts.max() < 320  # uniform: 250 per 45 deg bin
+    assert (np.minimum(np.abs((uni + 180) % 360 - 180), np.abs(uni - 180)) < 15).mean() < 0.3
+    with pytest.raises(PlacerecError, match="drives must be"):
+        unlabelled_poses(replace(cfg, drives="random"), 3)
+
+
+def test_scene_json_records_the_drives(tmp_path):
+    cfg = SceneConfig(rows=4, cols=2, size=48, drives="uniform")
+    out = render_dataset(tmp_path / "d", cfg, sweeps=1, unlabelled=2)
+    scene = json.loads((out / "scene.json").read_text())
+    assert scene["drives"] == "uniform" and "uniform" in (out / "README.txt").read_text()
+    assert SceneConfig().drives == "aisle"

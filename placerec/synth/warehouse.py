@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from placerec import progress
+from placerec.errors import PlacerecError
 from placerec.grid import FOOT, Grid, cell_id, cell_index, section_of
 from placerec.io import write_json, write_text
 from placerec.manifest import write_manifest
@@ -66,6 +67,9 @@ class SceneConfig:
     noise: float = 2.0  # sensor noise, grey levels
     occluders: float = 0.0  # chance of a person or forklift in an image
     motion_blur: float = 0.0  # chance of motion blur in an image
+    drives: str = "aisle"  # unlabelled poses: "aisle" (driving along the aisle) or "uniform" (any pose)
+    drive_yaw_sigma: float = 4.0  # degrees, yaw noise about the aisle direction ("aisle" drives)
+    drive_turns: float = 0.1  # share of unlabelled images taken while turning ("aisle" drives)
 
     @property
     def width(self) -> float:
@@ -504,17 +508,41 @@ def labelled_poses(cfg: SceneConfig, sweeps: int) -> list[dict[str, object]]:
     return out
 
 
+DRIVES = ("aisle", "uniform")
+
+
 def unlabelled_poses(cfg: SceneConfig, n: int, days: int = 4) -> list[dict[str, object]]:
-    """Random drives: positions between grid points anywhere in the aisles, any heading, on
-    ``days`` extra days unlike the labelled sweeps."""
+    """Unlabelled poses on ``days`` extra days unlike the labelled sweeps.
+
+    ``cfg.drives``:
+
+    - ``aisle`` (default): how a robot drives an aisle. Most images are taken driving along
+      it, in either direction with equal odds (heading 0 or 180 plus Gaussian yaw noise of
+      ``drive_yaw_sigma`` degrees), across the aisle's width (lanes) anywhere along it; a share
+      ``drive_turns`` is taken while turning (any heading) within 1.5 m of the aisle's ends.
+    - ``uniform``: positions anywhere in the aisles and any heading.
+    """
+    if cfg.drives not in DRIVES:
+        raise PlacerecError(f"drives must be one of {', '.join(DRIVES)}, got {cfg.drives!r}")
+    if not 0 <= cfg.drive_turns <= 1 or cfg.drive_yaw_sigma < 0:
+        raise PlacerecError("drive_turns must lie in [0, 1] and drive_yaw_sigma be >= 0")
     r = _rng(cfg.seed, 80)
     out = []
     for i in range(n):
         a = int(r.integers(cfg.aisles))
         x = a * cfg.pitch + float(r.uniform(0.05, cfg.width - 0.05))
-        y = float(r.uniform(0.0, cfg.length))
+        if cfg.drives == "uniform":
+            y = float(r.uniform(0.0, cfg.length))
+            heading = float(r.uniform(0, 360))
+        elif r.random() < cfg.drive_turns:
+            end = min(1.5, cfg.length / 2)
+            y = float(r.uniform(0.0, end)) if r.random() < 0.5 else float(r.uniform(cfg.length - end, cfg.length))
+            heading = float(r.uniform(0, 360))
+        else:
+            y = float(r.uniform(0.0, cfg.length))
+            heading = (180.0 * int(r.integers(2)) + float(r.normal(0, cfg.drive_yaw_sigma))) % 360.0
         out.append({"path": f"unlabelled/u{i:05d}.jpg", "x": round(x, 4), "y": round(y, 4),
-                    "heading": round(float(r.uniform(0, 360)), 3), "_seed": [cfg.seed, 81, i],
+                    "heading": round(heading, 3), "_seed": [cfg.seed, 81, i],
                     "_sweep": 1000 + i % max(1, days)})
     return out
 
@@ -606,6 +634,13 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
     return out
 
 
+def _drives_text(cfg: SceneConfig) -> str:
+    if cfg.drives == "uniform":
+        return "random poses (uniform position and heading)"
+    return (f"drives along the aisle (both directions, yaw noise {cfg.drive_yaw_sigma} deg sigma, "
+            f"{100 * cfg.drive_turns:.0f}% turning near the ends)")
+
+
 def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int) -> str:
     n_test = n_test_sweeps(sweeps)
     return (
@@ -616,7 +651,7 @@ def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int) -> 
         f"camera: {cfg.camera}, {cfg.size}x{cfg.size} px, {cfg.camera_height} m above the floor, looking up.\n"
         f"labelled: {sweeps} sweeps x {cfg.aisles * cfg.cols * cfg.rows} grid points = {n_labelled} images "
         f"(manifest.csv); the last {n_test} sweep(s) are split=test.\n"
-        f"unlabelled: {unlabelled} images from random drives (unlabelled/manifest.csv).\n"
+        f"unlabelled: {unlabelled} images from {_drives_text(cfg)} (unlabelled/manifest.csv).\n"
         f"between sweeps: {100 * cfg.box_change:.0f}% of box slots change, each light is off with p={cfg.lights_off}, "
         f"exposure +-{100 * cfg.exposure:.0f}%, white balance +-{100 * cfg.white_balance:.0f}%; pose noise "
         f"{100 * cfg.pose_sigma:.0f} cm and {cfg.heading_sigma} deg (sigma).\n"
