@@ -404,10 +404,18 @@ def pretrain_run(
     model: Annotated[str, typer.Option(help="Backbone: resnet18 or efficientnet_lite0.")] = "resnet18",
     init: Annotated[str, typer.Option(help="random, imagenet or a state-dict file.")] = "random",
     epochs: Annotated[int, typer.Option(help="Epochs (the seed: 100).")] = 10,
-    lr: Annotated[float, typer.Option(help="SGD learning rate.")] = 0.01,
+    optimizer: Annotated[str, typer.Option(help="adam (leaves chance at a CPU budget, see "
+                                           "benchmarks/results/pretext_learning.md) or sgd (the seed's).")
+                         ] = "adam",
+    lr: Annotated[float, typer.Option(help="Learning rate (the seed: SGD 0.01).")] = 1e-3,
     step: Annotated[int, typer.Option(help="Epochs between x0.1 learning-rate decays.")] = 20,
-    batch: Annotated[int, typer.Option(help="Batch size.")] = 16,
-    size: Annotated[int, typer.Option(help="Network input side (the seed: 224).")] = 224,
+    batch: Annotated[int, typer.Option(help="Batch size.")] = 32,
+    size: Annotated[int, typer.Option(help="Network input side (the seed: 224).")] = 64,
+    labels: Annotated[str, typer.Option(help="relative (offset to slot 0's patch; learnable under any "
+                                        "rotation) or absolute (the seed's; needs --max-rotation <= slot/4).")
+                      ] = "relative",
+    max_rotation: Annotated[float, typer.Option(help="Random rotation of the image first, up to +-this many "
+                                                "degrees (180 = uniform).")] = 180.0,
     samples_per_image: Annotated[int, typer.Option(help="Pretext samples per image per epoch (seed: 2).")] = 1,
     loss: Annotated[str, typer.Option(help="ce (per-slot cross-entropy) or bce (the seed's multi-hot BCE).")
                     ] = "ce",
@@ -421,8 +429,9 @@ def pretrain_run(
     from placerec.pretrain import pretrain
     from placerec.trainer import OptimConfig
 
-    optim = OptimConfig(epochs=epochs, lr=lr, step=step, batch=batch, seed=seed, bf16=bf16)
-    pretrain(unlabelled, out, _task(patches, size), model=model, init=init, optim=optim,
+    optim = OptimConfig(epochs=epochs, lr=lr, step=step, batch=batch, seed=seed, bf16=bf16, optimizer=optimizer)
+    task = _task(patches, size, labels=labels, max_rotation_deg=max_rotation)
+    pretrain(unlabelled, out, task, model=model, init=init, optim=optim,
              samples_per_image=samples_per_image, loss=loss, workers=workers, geometry=_geometry(geometry),
              resume=resume, fixed_samples=fixed_samples)
     typer.echo(f"{out}: pretext checkpoint ({model}, {patches} patches); log {out.with_suffix('.log.csv')}")
@@ -435,6 +444,10 @@ def pretrain_preview(
     out: Annotated[Path, typer.Option("--out", help="PNG to write.")],
     patches: Annotated[int, typer.Option(help="Radial patches N.")] = 4,
     size: Annotated[int, typer.Option(help="Output side in pixels.")] = 224,
+    labels: Annotated[str, typer.Option(help="relative or absolute (see placerec pretrain --help).")
+                      ] = "relative",
+    max_rotation: Annotated[float, typer.Option(help="Rotation up to +-this many degrees (180 = uniform).")
+                            ] = 180.0,
     seed: Annotated[int, typer.Option(help="Seed of the sample.")] = 0,
     geometry: Geometry = None,
 ) -> None:
@@ -442,7 +455,8 @@ def pretrain_preview(
     _setup(True)
     from placerec.pretrain import preview
 
-    typer.echo(str(preview(image, out, _task(patches, size), seed=seed, geometry=_geometry(geometry))))
+    task = _task(patches, size, labels=labels, max_rotation_deg=max_rotation)
+    typer.echo(str(preview(image, out, task, seed=seed, geometry=_geometry(geometry))))
 
 
 # --------------------------------------------------------------------------- export

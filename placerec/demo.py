@@ -43,7 +43,9 @@ class DemoConfig:
     sweeps: int = 11
     unlabelled: int = 1000
     input_size: int = 64
-    pretrain_epochs: int = 3
+    pretrain_epochs: int = 10  # 1000 images / batch 32 = 31 steps an epoch: ~310 Adam steps
+    pretrain_optimizer: str = "adam"  # SGD at lr 0.01 stays at chance at this budget
+    pretrain_lr: float = 1e-3
     train_epochs: int = 3
     patches: int = 4
     batch: int = 32
@@ -85,7 +87,8 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         log.info("[2/5] radial-patch pretraining (ResNet18, %d patches, %d px, %d epochs)", cfg.patches,
                  cfg.input_size, cfg.pretrain_epochs)
         pretrain(data / "unlabelled", pt, RadialPatchTask(cfg.patches, out_size=cfg.input_size),
-                 model="resnet18", optim=OptimConfig(epochs=cfg.pretrain_epochs, batch=cfg.batch),
+                 model="resnet18", optim=OptimConfig(epochs=cfg.pretrain_epochs, batch=cfg.batch,
+                                                     lr=cfg.pretrain_lr, optimizer=cfg.pretrain_optimizer),
                  samples_per_image=2 if full else 1, workers=workers, resume=pt.is_file())
     timings["pretrain"] = time.perf_counter() - t
 

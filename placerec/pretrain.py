@@ -40,10 +40,10 @@ class PretextNet(nn.Module):
 def pretrain(
     unlabelled: str | Path,
     out: str | Path,
-    task: RadialPatchTask = RadialPatchTask(),
+    task: RadialPatchTask = RadialPatchTask(out_size=64),
     model: str = "resnet18",
     init: str = "random",
-    optim: OptimConfig = OptimConfig(epochs=10),
+    optim: OptimConfig = OptimConfig(epochs=10, lr=1e-3, batch=32, optimizer="adam"),
     samples_per_image: int = 1,
     loss: str = "ce",
     workers: int = 2,
@@ -56,7 +56,10 @@ def pretrain(
 
     Args:
         unlabelled: a folder of images (recursive) or a manifest CSV.
+        task: the pretext (default: 4 patches at 64 px, relative labels, uniform rotation).
         init: ``random``, ``imagenet`` (bundled weights) or a state-dict file.
+        optim: default Adam lr 1e-3, batch 32: SGD at the seed's lr 0.01 stays at chance at a CPU
+            budget (benchmarks/results/pretext_learning.md).
         resume: continue the interrupted run stored in ``out``.
         fixed_samples: the same pretext samples every epoch (default: fresh samples each epoch).
     """
@@ -72,6 +75,9 @@ def pretrain(
         if ck.get("task") != "pretext" or "train_state" not in ck:
             raise PlacerecError(f"--resume: {out} is not a resumable pretext checkpoint")
         prev = ck["meta"]
+        if "rotate" in prev["task"]:
+            raise PlacerecError(f"--resume: {out} was trained with the old radial-patch labels (absolute labels "
+                                "under a free rotation, which cannot be learned); start a new run or use another --out")
         if "rotate" in prev["task"]:
             raise PlacerecError(f"--resume: {out} was trained with the old radial-patch labels (absolute labels "
                                 "under a free rotation, which cannot be learned); start a new run or use another --out")
