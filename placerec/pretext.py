@@ -34,11 +34,15 @@ same too): the radial patches are identical for every k. Hence:
   o and o + N/2 are only separated by the scene's asymmetries (boxes, signs, door).
 - The **centre disc** is rotated by R but not shuffled, so strictly it breaks the
   (P, R) ~ (P + k, R + k * slot) identity: the two images differ inside the disc. In principle
-  the disc's orientation relative to the ring could reveal k. In practice the disc is small,
-  separated from the ring by a white gap, and in a ceiling-up view shows the ceiling straight
-  above (pipes, duct, lights along the aisle), which is close to 180°-symmetric: it is a weak
-  cue at best and none for k = N/2. Absolute labels under free rotation stay unlearnable in
-  practice (measured: held-out accuracy at chance), so they are refused.
+  the disc's orientation relative to the ring reveals k, and on images whose centre has a
+  clear orientation that matches the ring it does: on a colour-wheel test image (hue turning
+  with the angle, centre included) absolute labels under a uniform rotation reached 0.998
+  held-out accuracy through the centre; with the centre painted flat they stay at chance
+  (tests/test_pretext.py). In a ceiling-up warehouse view the disc is small, separated from
+  the ring by a white gap, and shows the ceiling straight above (pipes, duct, lights along the
+  aisle), close to 180°-symmetric: a weak cue at best, none for k = N/2 (the issue measured
+  0.256 for N = 4, chance 0.25). Absolute labels under a rotation above a quarter slot are
+  therefore refused; relative labels do not depend on the centre at all.
 
 Angles are degrees counter-clockwise on screen from the +x image axis; radii are fractions
 of the image-circle radius.
