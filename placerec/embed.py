@@ -12,14 +12,14 @@ import hashlib
 import logging
 import os
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import Dataset
 
 from placerec import progress
 from placerec.errors import PlacerecError
@@ -32,10 +32,12 @@ from placerec.omni import (
     detect_geometry,
     load_and_preprocess,
     load_camera_json,
+    load_cropped,
     normalise,
+    read_frame,
     read_image,
-    reduce_factor,
 )
+from placerec.workers import make_loader
 
 log = logging.getLogger(__name__)
 
@@ -69,26 +71,57 @@ class EmbedOptions:
     skip_bad: bool = False
     backend: str = "auto"
 
+    def __post_init__(self) -> None:
+        if self.batch_size < 1:
+            raise PlacerecError(f"--batch must be >= 1, got {self.batch_size}")
+        if self.workers < 0:
+            raise PlacerecError(f"--workers must be >= 0, got {self.workers}")
+        if self.backend not in ("auto", "onnx", "torch"):
+            raise PlacerecError(f"--backend must be auto, onnx or torch, got {self.backend!r}")
 
-def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None, n_probe: int = 5
-                     ) -> CameraGeometry:
-    """The camera geometry of a data set: explicit, else ``camera.json`` beside the manifest,
-    else detected on up to ``n_probe`` images (median)."""
+
+def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None, n_probe: int = 5,
+                     skip_bad: bool = False) -> CameraGeometry:
+    """The camera geometry of a data set: explicit, else ``camera.json`` beside the manifest
+    (in the folder, for an image folder), else detected.
+
+    Detection reads images spread over the manifest until ``n_probe`` are readable, keeps those
+    of the most common frame size (one odd image cannot redefine the camera) and takes the median
+    circle. An unreadable image, or one whose circle cannot be found, stops with an error naming it,
+    or with ``skip_bad`` is skipped with a warning.
+    """
     if explicit is not None:
         return explicit
     folder = manifest.source if manifest.source.is_dir() else manifest.source.parent
     cam = folder / "camera.json"
     if cam.is_file():
         return load_camera_json(cam)
-    picks = np.linspace(0, len(manifest) - 1, min(n_probe, len(manifest))).round().astype(int)
-    geos = []
-    for i in dict.fromkeys(picks.tolist()):
-        img = read_image(manifest.files[i])
-        geos.append(detect_geometry(img))
+    n = len(manifest)
+    order = list(dict.fromkeys(np.linspace(0, n - 1, min(n, 4 * n_probe)).round().astype(int).tolist()))
+    order = order[::4] + [i for i in order if i not in order[::4]]  # spread first, then fill in
+    found: list[CameraGeometry] = []
+    for i in order:
+        if len(found) >= n_probe:
+            break
+        try:
+            found.append(detect_geometry(read_image(manifest.files[i])))
+        except PlacerecError as e:
+            msg = f"{manifest.where(i)}: {str(e).split(': ', 1)[-1]}"
+            if not skip_bad:
+                raise PlacerecError(f"{msg} (while detecting the camera geometry; pass --geometry, add a "
+                                    "camera.json beside the manifest, or --skip-bad)") from None
+            log.warning("%s (skipped for geometry detection)", msg)
+    if not found:
+        raise PlacerecError(f"{manifest.source}: no readable image to detect the camera geometry from; "
+                            "check the images or pass --geometry")
+    sizes = Counter((g.width, g.height) for g in found)
+    (w, h), _ = sizes.most_common(1)[0]
+    geos = [g for g in found if (g.width, g.height) == (w, h)]
+    if len(sizes) > 1:
+        log.warning("probed images have %d frame sizes; using the most common, %dx%d", len(sizes), w, h)
     med = np.median([[g.cx, g.cy, g.r_outer, g.r_inner] for g in geos], axis=0)
-    g0 = geos[0]
     geo = CameraGeometry(cx=float(med[0]), cy=float(med[1]), r_outer=float(med[2]), r_inner=float(med[3]),
-                         width=g0.width, height=g0.height)
+                         width=w, height=h)
     log.info("detected camera geometry on %d image(s): %s", len(geos), geo)
     return geo
 
@@ -122,10 +155,50 @@ def _collate(items: list[tuple[int, np.ndarray | None, str | None]]
     return [i for i, _ in ok], batch, errors
 
 
-def worker_init(_: int) -> None:
-    """DataLoader workers decode images single-threaded (the main process owns the cores)."""
-    cv2.setNumThreads(1)
-    torch.set_num_threads(1)
+class _CheckDataset(Dataset):
+    """Item i -> ``(i, error message or None)``: decode and crop only, nothing sent back."""
+
+    def __init__(self, files: Sequence[Path], geometry: CameraGeometry, size: int) -> None:
+        self.files, self.geometry, self.size = list(files), geometry, size
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, i: int) -> tuple[int, str | None]:
+        try:
+            load_cropped(self.files[i], self.geometry, self.size)
+            return i, None
+        except PlacerecError as e:
+            return i, str(e)
+
+
+def scan_images(manifest: Manifest, geometry: CameraGeometry, size: int, workers: int = 2, skip_bad: bool = False,
+                desc: str = "checking images") -> Manifest:
+    """Decode every image of ``manifest`` once (in ``workers`` processes) before a long run.
+
+    Returns the manifest without the bad images (only with ``skip_bad``; they are logged).
+
+    Raises:
+        PlacerecError: the first bad image, naming its manifest line, when ``skip_bad`` is off.
+    """
+    loader = make_loader(_CheckDataset(manifest.files, geometry, size), 16, workers if len(manifest) >= 64 else 0,
+                         collate_fn=list)
+    bad: list[int] = []
+    for items in progress.track(loader, total=(len(manifest) + 15) // 16, desc=desc):
+        for i, msg in items:
+            if msg is None:
+                continue
+            loc = f"{manifest.where(i)}: {msg.split(': ', 1)[-1]}"
+            if not skip_bad:
+                raise PlacerecError(f"{loc}; fix or remove the image, or pass --skip-bad")
+            log.warning("%s (skipped)", loc)
+            bad.append(i)
+    if not bad:
+        return manifest
+    log.warning("skipped %d bad image(s) of %d", len(bad), len(manifest))
+    if len(bad) == len(manifest):
+        raise PlacerecError(f"{manifest.source}: none of its {len(manifest)} image(s) is usable")
+    return manifest.subset(np.setdiff1d(np.arange(len(manifest)), bad))
 
 
 _ONNX_FAILED: set[str] = set()  # digests whose ONNX export or session failed in this process
@@ -172,12 +245,11 @@ def prepare_model(model: LoadedModel, options: EmbedOptions) -> None:
 
 def timed_input(path: str | Path, geometry: CameraGeometry, cfg: EmbedderConfig
                 ) -> tuple[torch.Tensor, float, float]:
-    """One image as a network input ``[1, 3, S, S]``, with the seconds spent decoding and preprocessing."""
+    """One image as a network input ``[1, 3, S, S]``, with the seconds spent decoding and preprocessing
+    (the same :func:`~placerec.omni.read_frame` checks as every other path)."""
     t0 = time.perf_counter()
-    f = reduce_factor(geometry, cfg.input_size)
-    img = read_image(path, reduce=f)
+    img, geo = read_frame(path, geometry, cfg.input_size)
     t1 = time.perf_counter()
-    geo = geometry.scaled(1.0 / f) if f > 1 else geometry
     x = torch.from_numpy(normalise(crop_circle(img, geo, cfg.input_size), cfg.mean, cfg.std))[None]
     return x, t1 - t0, time.perf_counter() - t1
 
@@ -261,9 +333,7 @@ def embed_files(
     if len(todo):
         ds = ImageDataset([files[i] for i in todo], geometry, cfg.input_size, cfg.mean, cfg.std)
         workers = options.workers if len(todo) >= 4 * options.batch_size else 0
-        loader = DataLoader(ds, batch_size=options.batch_size, num_workers=workers, collate_fn=_collate,
-                            worker_init_fn=worker_init if workers else None,
-                            persistent_workers=False, prefetch_factor=4 if workers else None)
+        loader = make_loader(ds, options.batch_size, workers, collate_fn=_collate)
         prepare_model(model, options)
         bad = 0
         n_batches = (len(todo) + options.batch_size - 1) // options.batch_size

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import json
+import warnings
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -235,7 +236,9 @@ def _radial_profile(small: np.ndarray, cx: float, cy: float, r: float, n: int = 
     xs = (cx + radii[:, None] * np.cos(theta)[None]).astype(np.float32)
     ys = (cy + radii[:, None] * np.sin(theta)[None]).astype(np.float32)
     vals = cv2.remap(small.astype(np.float32), xs, ys, cv2.INTER_LINEAR, borderValue=np.nan)
-    return np.nanmedian(vals, axis=1)
+    with warnings.catch_warnings():  # radii wholly outside a thin frame are NaN, and say so
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(vals, axis=1)
 
 
 def _inner_radius(small: np.ndarray, cx: float, cy: float, r: float) -> float:
@@ -298,17 +301,34 @@ def normalise(image: np.ndarray, mean: tuple[float, ...], std: tuple[float, ...]
     return np.ascontiguousarray(rgb.transpose(2, 0, 1))
 
 
-def load_cropped(path: str | Path, geometry: CameraGeometry, out_size: int) -> np.ndarray:
-    """Read an image file (decoded at reduced resolution where the output allows) and return the
-    masked circle crop ``[out_size, out_size, 3]`` uint8 BGR."""
+def read_frame(path: str | Path, geometry: CameraGeometry, out_size: int) -> tuple[np.ndarray, CameraGeometry]:
+    """Decode an image file at the smallest resolution the output allows and check its frame size.
+
+    Returns ``(image [H', W', 3] uint8 BGR, geometry scaled to that decode)``.
+
+    Raises:
+        PlacerecError: unreadable, or the frame is not the size the geometry was measured on
+            (checked at full and at reduced decode resolution alike).
+    """
     f = reduce_factor(geometry, out_size)
     img = read_image(path, reduce=f)
-    geo = geometry.scaled(1.0 / f) if f > 1 else geometry
-    if geometry.width and geometry.height and f == 1 and img.shape[:2] != (geometry.height, geometry.width):
-        raise PlacerecError(
-            f"{path}: image is {img.shape[1]}x{img.shape[0]} but the camera geometry is for "
-            f"{geometry.width}x{geometry.height}; use images from the same camera or pass --geometry"
-        )
+    if geometry.width and geometry.height:
+        h, w = img.shape[:2]
+        ok_h = (geometry.height + f - 1) // f, geometry.height // f
+        ok_w = (geometry.width + f - 1) // f, geometry.width // f
+        if h not in ok_h or w not in ok_w:
+            size = f"{w * f}x{h * f}" if f > 1 else f"{w}x{h}"
+            raise PlacerecError(
+                f"{path}: image is {'about ' if f > 1 else ''}{size} but the camera geometry is for "
+                f"{geometry.width}x{geometry.height}; use images from the same camera or pass --geometry"
+            )
+    return img, (geometry.scaled(1.0 / f) if f > 1 else geometry)
+
+
+def load_cropped(path: str | Path, geometry: CameraGeometry, out_size: int) -> np.ndarray:
+    """Read an image file (:func:`read_frame`) and return the masked circle crop
+    ``[out_size, out_size, 3]`` uint8 BGR."""
+    img, geo = read_frame(path, geometry, out_size)
     return crop_circle(img, geo, out_size)
 
 

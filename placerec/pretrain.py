@@ -11,9 +11,8 @@ import cv2
 import numpy as np
 import torch
 from torch import nn
-from torch.utils.data import DataLoader
 
-from placerec.embed import resolve_geometry, worker_init
+from placerec.embed import resolve_geometry, scan_images
 from placerec.errors import PlacerecError
 from placerec.io import write_image, write_json
 from placerec.manifest import read_manifest
@@ -21,6 +20,7 @@ from placerec.models.embedder import Embedder, build_embedder, read_checkpoint, 
 from placerec.omni import CameraGeometry, crop_circle, read_image
 from placerec.pretext import PretextDataset, PretextHead, RadialPatchTask, pretext_loss, slot_accuracy
 from placerec.trainer import OptimConfig, fit, seeded_order
+from placerec.workers import make_loader
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +50,7 @@ def pretrain(
     geometry: CameraGeometry | None = None,
     resume: bool = False,
     fixed_samples: bool = False,
+    skip_bad: bool = False,
 ) -> Path:
     """Train a backbone on the radial-patch task from unlabelled images; write a checkpoint every
     epoch (``out``), a log ``<out>.log.csv`` and a plot ``<out>.png``. Returns ``out``.
@@ -64,8 +65,13 @@ def pretrain(
         fixed_samples: the same pretext samples every epoch (default: fresh samples each epoch).
     """
     out = Path(out)
-    manifest = read_manifest(unlabelled)
-    geo = resolve_geometry(manifest, geometry)
+    if workers < 0:
+        raise PlacerecError(f"--workers must be >= 0, got {workers}")
+    if samples_per_image < 1:
+        raise PlacerecError(f"--samples-per-image must be >= 1, got {samples_per_image}")
+    manifest = read_manifest(unlabelled, skip_bad=skip_bad)
+    geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
+    manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
     pretext_loss(torch.zeros(1, 2, 2), torch.zeros(1, 2, dtype=torch.long), loss)  # validates ``loss``
     resume_state = None
     if resume:
@@ -78,12 +84,13 @@ def pretrain(
         if "rotate" in prev["task"]:
             raise PlacerecError(f"--resume: {out} was trained with the old radial-patch labels (absolute labels "
                                 "under a free rotation, which cannot be learned); start a new run or use another --out")
-        if "rotate" in prev["task"]:
-            raise PlacerecError(f"--resume: {out} was trained with the old radial-patch labels (absolute labels "
-                                "under a free rotation, which cannot be learned); start a new run or use another --out")
         if prev["model"] != model or prev["task"] != asdict(task):
             raise PlacerecError(f"--resume: {out} was trained with other settings (model {prev['model']}, "
                                 f"{prev['task']['n_patches']} patches); use the same flags or another --out")
+        if prev.get("data") != str(Path(unlabelled).resolve()) or prev.get("images") != len(manifest):
+            raise PlacerecError(f"--resume: {out} was trained on {prev.get('data')} ({prev.get('images')} images), "
+                                f"not on {Path(unlabelled).resolve()} ({len(manifest)}); resume on the same data "
+                                "or drop --resume")
         resume_state = ck["train_state"]
     emb = build_embedder(model, init, pooling="avg", input_size=task.out_size, seed=optim.seed)
     with torch.random.fork_rng(devices=[]):
@@ -96,9 +103,7 @@ def pretrain(
     def batches(epoch: int):  # type: ignore[no-untyped-def]
         ds.set_epoch(epoch)
         order = seeded_order(len(ds), optim.seed, epoch)
-        return DataLoader(torch.utils.data.Subset(ds, order), batch_size=optim.batch, num_workers=workers,
-                          worker_init_fn=worker_init if workers else None, drop_last=len(ds) > optim.batch,
-                          prefetch_factor=4 if workers else None)
+        return make_loader(torch.utils.data.Subset(ds, order), optim.batch, workers, drop_last=len(ds) > optim.batch)
 
     def n_batches(epoch: int) -> int:
         return len(ds) // optim.batch if len(ds) > optim.batch else 1

@@ -24,7 +24,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from placerec.augment import AugmentConfig, augment
-from placerec.embed import resolve_geometry, worker_init
+from placerec.embed import resolve_geometry, scan_images
 from placerec.errors import PlacerecError
 from placerec.io import write_json
 from placerec.manifest import Manifest, read_manifest
@@ -39,6 +39,7 @@ from placerec.models.embedder import (
 from placerec.models.registry import load_strict
 from placerec.omni import CameraGeometry, load_cropped, normalise
 from placerec.trainer import OptimConfig, fit, seeded_order
+from placerec.workers import make_loader
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +110,9 @@ def split_rows(manifest: Manifest, val_fraction: float, seed: int) -> tuple[np.n
         rng = np.random.default_rng(seed)
         pick = rng.permutation(len(train))
         n_val = max(1, int(round(val_fraction * len(train))))
+        if n_val >= len(train):
+            raise PlacerecError(f"{manifest.source}: --val-fraction {val_fraction} leaves no training rows of "
+                                f"{len(train)}; lower it or add rows with split=val")
         val, train = np.sort(train[pick[:n_val]]), np.sort(train[pick[n_val:]])
     return train, val
 
@@ -217,9 +221,15 @@ def train(
     workers: int = 2,
     geometry: CameraGeometry | None = None,
     resume: bool = False,
+    skip_bad: bool = False,
 ) -> Path:
     """Train a task; write the best checkpoint to ``out`` (by validation metric), the last epoch's
-    (resumable) to ``<out>.last.pt``, a log ``<out>.log.csv`` and a plot ``<out>.png``."""
+    (resumable) to ``<out>.last.pt``, a log ``<out>.log.csv`` and a plot ``<out>.png``.
+
+    Every training and validation image is decoded once before the first epoch, so a bad image
+    stops the run at once with its manifest line (or, with ``skip_bad``, is dropped with a
+    warning) instead of failing inside a DataLoader worker hours later.
+    """
     if spec.task not in TASKS:
         raise PlacerecError(f"unknown task {spec.task!r}; known: {', '.join(TASKS)}")
     if spec.embed_loss not in EMBED_LOSSES:
@@ -227,8 +237,17 @@ def train(
     out = Path(out)
     last = out.with_suffix(".last.pt")
     need = ("x", "y") if spec.task == "regress" else ()
-    manifest = read_manifest(manifest_path, require=need)
-    geo = resolve_geometry(manifest, geometry)
+    if not 0 <= spec.val_fraction < 1:
+        raise PlacerecError(f"--val-fraction must lie in [0, 1), got {spec.val_fraction}")
+    if spec.size < 32:
+        raise PlacerecError(f"--size must be >= 32 pixels, got {spec.size}")
+    if workers < 0:
+        raise PlacerecError(f"--workers must be >= 0, got {workers}")
+    manifest = read_manifest(manifest_path, require=need, skip_bad=skip_bad)
+    splits = np.array([r.get("split", "train") or "train" for r in manifest.rows], dtype=object)
+    manifest = manifest.subset(np.flatnonzero(splits != "test"))  # never read, never checked
+    geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
+    manifest = scan_images(manifest, geo, spec.size, workers, skip_bad)
     tr, va = split_rows(manifest, spec.val_fraction, optim.seed)
     xy = manifest.xy()
     head: dict[str, Any] = {"kind": spec.task, "label": spec.label}
@@ -245,6 +264,9 @@ def train(
         if unknown:
             log.warning("%d validation place(s) never seen in training (e.g. %s); they count as errors",
                         len(unknown), unknown[0])
+        if len(classes) < 2:
+            raise PlacerecError(f"{manifest.source}: the training rows hold {len(classes)} {spec.label} label(s) "
+                                f"({', '.join(map(str, classes))}); a {spec.task} model needs at least 2 places")
         targets = np.array([cls_index.get(lab, -1) for lab in labels], dtype=np.int64)
         centres = [xy[tr][targets[tr] == i].mean(0).tolist() if manifest.has_xy else [None, None]
                    for i in range(len(classes))]
@@ -259,8 +281,13 @@ def train(
         if not last.is_file():
             raise PlacerecError(f"--resume: no {last} to resume; drop --resume to start afresh")
         ck = read_checkpoint(last)
-        if ck["meta"].get("spec") != asdict(spec):
+        prev = ck.get("meta") or {}
+        if prev.get("spec") != asdict(spec):
             raise PlacerecError(f"--resume: {last} was trained with other settings; use the same flags")
+        if prev.get("data") != str(Path(manifest_path).resolve()) or prev.get("train_rows") != len(tr):
+            raise PlacerecError(f"--resume: {last} was trained on {prev.get('data')} ({prev.get('train_rows')} "
+                                f"training rows), not on {Path(manifest_path).resolve()} ({len(tr)}); "
+                                "resume on the same data or drop --resume")
         resume_state = ck["train_state"]
     emb = init_embedder(spec, optim.seed, pooling)
     with torch.random.fork_rng(devices=[]):
@@ -276,9 +303,8 @@ def train(
     lab_arr = targets if spec.task != "regress" else None
 
     def loader(idx: list[int], dataset: Dataset, shuffle_epoch: int | None) -> DataLoader:
-        return DataLoader(torch.utils.data.Subset(dataset, idx), batch_size=optim.batch, num_workers=workers,
-                          worker_init_fn=worker_init if workers else None, prefetch_factor=4 if workers else None,
-                          drop_last=shuffle_epoch is not None and len(idx) > optim.batch)
+        return make_loader(torch.utils.data.Subset(dataset, idx), optim.batch, workers,
+                           drop_last=shuffle_epoch is not None and len(idx) > optim.batch)
 
     def batches(epoch: int) -> DataLoader:
         ds.set_epoch(epoch)
