@@ -3,14 +3,32 @@
 Row i of ``references.csv`` is Faiss id i and carries every manifest column (``path`` made
 absolute). ``meta.json`` holds the format version, the embedder record (spec, digest,
 config), dimension, metric, factory string, camera geometry, label kind, creation time and
-placerec version. The directory is written under a temporary name and swapped in whole.
+placerec version, and the Faiss search parameters with their measured recall against exact search.
+
+Concurrency contract:
+
+- **Writers** (``index build`` onto an existing index, ``index add``) are serialised by a file
+  lock ``.NAME.lock`` beside the directory (the ``filelock`` library; released by the OS if the
+  process dies). ``index add`` holds it from reading the index to writing it back, so two adds
+  never lose each other's references; the second waits for the first.
+- **Readers** (``query``, ``evaluate``, ``index info``) take no lock. A writer builds the new
+  directory under a temporary name, flushes it to disk and switches it in in one atomic step, and
+  a reader reads all three files from one directory handle, so it sees the index before or after
+  a write, never a mix.
+- Leftovers of a killed writer (``.NAME.*.tmp``, ``.NAME.old-*``) are finished or removed by the
+  next writer, or by a reader that finds the index missing.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
+import logging
+import os
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,22 +38,20 @@ import numpy as np
 
 from placerec import __version__
 from placerec.errors import PlacerecError
-from placerec.io import atomic_dir
+from placerec.io import atomic_dir, leftovers, recover_dir
+from placerec.workers import cpu_count
+
+log = logging.getLogger(__name__)
 
 INDEX_FORMAT = "placerec.index"
 INDEX_VERSION = 1
 FILES = ("index.faiss", "references.csv", "meta.json")
+STAGE_META = ("model", "geometry")  # meta.json fields that query, evaluate and add need
 SMALL_BATCH = 8  # queries at or below this go through the BLAS path on flat indexes
 
 
-def _cores() -> int:
-    import os
-
-    return len(os.sched_getaffinity(0))
-
-
 AUTO_FLAT_LIMIT = 100_000
-HNSW_EF_SEARCH = 128
+HNSW_EF_SEARCH = 128  # efSearch of indexes written before autotuning
 
 
 def choose_factory(n: int, dim: int) -> str:
@@ -44,18 +60,96 @@ def choose_factory(n: int, dim: int) -> str:
     return "Flat" if n < AUTO_FLAT_LIMIT else "HNSW32"
 
 
-def _tune(index: faiss.Index) -> None:
-    hnsw = getattr(index, "hnsw", None)
-    if hnsw is not None:
-        hnsw.efSearch = max(hnsw.efSearch, HNSW_EF_SEARCH)
+TARGET_RECALL = 0.95  # autotuning picks the cheapest search parameter reaching this recall@10 against Flat
+TUNE_QUERIES = 500
+
+
+def search_parameter_values(index: faiss.Index) -> dict[str, list[float]]:
+    """The search parameters Faiss's ``ParameterSpace`` knows for this index type, with their ladders
+    (``nprobe`` for IVF, ``efSearch`` for HNSW, ...); empty for exact indexes."""
+    ps = faiss.ParameterSpace()
+    ps.initialize(index)
+    out = {}
+    for i in range(ps.parameter_ranges.size()):
+        pr = ps.parameter_ranges.at(i)
+        out[pr.name] = [pr.values.at(j) for j in range(pr.values.size())]
+    return out
+
+
+def set_search_params(index: faiss.Index, params: str) -> None:
+    """Apply ``"nprobe=16"`` / ``"efSearch=128"`` (comma-separated) through Faiss's ``ParameterSpace``."""
+    if not params:
+        return
+    known = search_parameter_values(index)
+    for item in params.split(","):
+        name = item.split("=", 1)[0].strip()
+        if name not in known:
+            names = ", ".join(known) or "none (exact index)"
+            raise PlacerecError(f"search parameter {name!r} does not apply to this index; its parameters: {names}")
+    try:
+        faiss.ParameterSpace().set_index_parameters(index, params)  # type: ignore[arg-type]
+    except RuntimeError as e:
+        raise PlacerecError(f"bad search parameters {params!r} ({_faiss_message(e)}); use e.g. nprobe=16") from None
+
+
+def recall_against_exact(index: faiss.Index, vectors: np.ndarray, k: int = 10, n_queries: int = TUNE_QUERIES,
+                         seed: int = 0) -> tuple[float, np.ndarray, np.ndarray]:
+    """recall@k of ``index`` against exact L2 search over ``vectors`` (its own contents), with up to
+    ``n_queries`` stored vectors as queries: the share of the exact top-k that the index also returns.
+    Returns ``(recall, queries, exact ids)``."""
+    n = len(vectors)
+    k = min(k, n)
+    rng = np.random.default_rng(seed)
+    q = vectors[rng.choice(n, size=min(n_queries, n), replace=False)]
+    exact = faiss.IndexFlatL2(vectors.shape[1])
+    exact.add(vectors)
+    _, ref = exact.search(q, k)
+    return _overlap(index, q, ref, k), q, ref
+
+
+def _overlap(index: faiss.Index, q: np.ndarray, ref: np.ndarray, k: int) -> float:
+    _, got = index.search(q, k)
+    return float(np.mean([len(set(a.tolist()) & set(b.tolist())) / k for a, b in zip(got, ref)]))
+
+
+def autotune(index: faiss.Index, vectors: np.ndarray, target: float = TARGET_RECALL) -> dict[str, Any]:
+    """Choose the cheapest value of the index's search parameter reaching ``target`` recall@10 against
+    exact search (the largest value when none does), set it, and say what was measured."""
+    ladders = search_parameter_values(index)
+    ivf = faiss.try_extract_index_ivf(index)
+    if ivf is not None and "nprobe" in ladders and ivf.nlist not in ladders["nprobe"]:
+        ladders["nprobe"].append(float(ivf.nlist))  # probing every list: exact within the quantiser
+    name = next((n for n in ("nprobe", "efSearch") if n in ladders), None)
+    if name is None:
+        r, _, _ = recall_against_exact(index, vectors)
+        return {"search_params": "", "recall_at_10_vs_flat": r, "tried": {}}
+    recall, q, ref = recall_against_exact(index, vectors)  # with the defaults, only for the queries/truth
+    k = ref.shape[1]
+    tried: dict[str, float] = {}
+    chosen = None
+    for v in ladders[name]:
+        params = f"{name}={int(v)}"
+        faiss.ParameterSpace().set_index_parameters(index, params)  # type: ignore[arg-type]
+        tried[params] = _overlap(index, q, ref, k)
+        chosen = params
+        if tried[params] >= target:
+            break
+    assert chosen is not None
+    faiss.ParameterSpace().set_index_parameters(index, chosen)  # type: ignore[arg-type]
+    return {"search_params": chosen, "recall_at_10_vs_flat": tried[chosen], "tried": tried}
+
+
+def _faiss_message(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    last = text[-1] if text else "error"
+    return last.split("Error: ", 1)[-1].strip("' ")
 
 
 def _make_faiss(factory: str, dim: int) -> faiss.Index:
     try:
         return faiss.index_factory(dim, factory, faiss.METRIC_L2)
     except RuntimeError as e:
-        first = str(e).strip().splitlines()[-1] if str(e).strip() else "invalid"
-        raise PlacerecError(f"bad Faiss factory string {factory!r} ({first}); try 'Flat', 'HNSW32' or "
+        raise PlacerecError(f"bad Faiss factory string {factory!r} ({_faiss_message(e)}); try 'Flat', 'HNSW32' or "
                             "'IVF1024,Flat'") from None
 
 
@@ -95,26 +189,49 @@ class PlaceIndex:
     # ------------------------------------------------------------------ construction
     @classmethod
     def build(cls, embeddings: np.ndarray, references: list[dict[str, str]], columns: list[str],
-              factory: str = "Flat", meta: dict[str, Any] | None = None) -> PlaceIndex:
-        """A new index of ``embeddings [N, D]`` (float32) with one reference row each."""
+              factory: str = "Flat", meta: dict[str, Any] | None = None, search_params: str | None = None
+              ) -> PlaceIndex:
+        """A new index of ``embeddings [N, D]`` (float32) with one reference row each.
+
+        Approximate indexes get their search parameter (``nprobe``, ``efSearch``) autotuned to
+        :data:`TARGET_RECALL` recall@10 against exact search, unless ``search_params`` sets it; the
+        measured recall goes into ``meta["search"]``.
+        """
         emb = np.ascontiguousarray(embeddings, dtype=np.float32)
         if emb.ndim != 2 or len(emb) != len(references):
             raise ValueError(f"embeddings {emb.shape} do not match {len(references)} references")
+        if not np.isfinite(emb).all():
+            bad = int(np.flatnonzero(~np.isfinite(emb).all(1))[0])
+            raise PlacerecError(f"{references[bad].get('path', f'reference {bad}')}: its embedding is not finite "
+                                "(NaN or inf); the model's weights are broken: check --model / --weights")
         if factory == "auto":
             factory = choose_factory(len(emb), emb.shape[1])
-        faiss.omp_set_num_threads(_cores())
+        faiss.omp_set_num_threads(cpu_count())
         index = _make_faiss(factory, emb.shape[1])
-        _tune(index)
-        if not index.is_trained:
-            n_needed = _training_size(index)
-            if len(emb) < n_needed:
-                raise PlacerecError(f"Faiss factory {factory!r} needs at least {n_needed} references to train, "
-                                    f"got {len(emb)}; use 'Flat' or a smaller IVF")
-            index.train(emb)
-        index.add(emb)
+        try:
+            if not index.is_trained:
+                n_needed = _training_size(index)
+                if len(emb) < n_needed:
+                    raise PlacerecError(f"Faiss factory {factory!r} needs at least {n_needed} references to train, "
+                                        f"got {len(emb)}; use 'Flat' or a smaller IVF")
+                index.train(emb)
+            index.add(emb)
+        except RuntimeError as e:
+            raise PlacerecError(f"Faiss could not build {factory!r} from {len(emb)} references of dimension "
+                                f"{emb.shape[1]} ({_faiss_message(e)}); use 'Flat', or more references") from None
+        search: dict[str, Any] = {"search_params": "", "recall_at_10_vs_flat": 1.0}
+        if not _is_flat(index):
+            if search_params:
+                set_search_params(index, search_params)
+                r, _, _ = recall_against_exact(index, emb)
+                search = {"search_params": search_params, "recall_at_10_vs_flat": r}
+            else:
+                search = autotune(index, emb)
+            log.info("%s: search %s, recall@10 against exact search %.3f", factory,
+                     search["search_params"] or "(no parameter)", search["recall_at_10_vs_flat"])
         m = dict(meta or {})
         m.update({"format": INDEX_FORMAT, "version": INDEX_VERSION, "dimension": int(emb.shape[1]),
-                  "metric": "L2", "factory": factory, "count": int(index.ntotal),
+                  "metric": "L2", "factory": factory, "count": int(index.ntotal), "search": search,
                   "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "placerec_version": __version__})
         return cls(index, [dict(r) for r in references], list(columns), m)
 
@@ -123,6 +240,10 @@ class PlaceIndex:
         emb = np.ascontiguousarray(embeddings, dtype=np.float32)
         if emb.ndim != 2 or emb.shape[1] != self.dim:
             raise PlacerecError(f"new embeddings have dimension {emb.shape[-1]}, the index {self.dim}")
+        if not np.isfinite(emb).all():
+            bad = int(np.flatnonzero(~np.isfinite(emb).all(1))[0])
+            raise PlacerecError(f"{references[bad].get('path', f'reference {bad}')}: its embedding is not finite "
+                                "(NaN or inf); the index's model is broken")
         self.index.add(emb)
         self._xb = None
         for c in columns:
@@ -173,18 +294,18 @@ class PlaceIndex:
                                 "embed queries with the index's own model")
         if len(q) <= SMALL_BATCH and self._flat_view() is not None and len(self) > 0:
             return self._search_flat_small(q, k)
-        faiss.omp_set_num_threads(_cores())
+        faiss.omp_set_num_threads(cpu_count())
         dist, ids = self.index.search(q, k)
         dist = np.where(ids < 0, np.inf, dist).astype(np.float32)
         return dist, ids.astype(np.int64)
 
     def _flat_view(self) -> np.ndarray | None:
         """The stored vectors of a flat L2 index as a zero-copy ``[N, D]`` view, else None."""
-        if type(self.index) is not faiss.IndexFlatL2 or self.index.ntotal == 0:
+        if not _is_flat(self.index) or self.index.ntotal == 0:
             return None
         if self._xb is None or self._xb.shape[0] != self.index.ntotal:
             n, d = self.index.ntotal, self.index.d
-            xb = faiss.rev_swig_ptr(self.index.get_xb(), n * d).reshape(n, d)
+            xb = faiss.rev_swig_ptr(self.index.get_xb(), n * d).reshape(n, d)  # type: ignore[attr-defined]
             self._xb, self._norms = xb, np.einsum("ij,ij->i", xb, xb)
         return self._xb
 
@@ -207,69 +328,247 @@ class PlaceIndex:
 
     # ------------------------------------------------------------------ files
     def save(self, directory: str | Path) -> Path:
-        """Write the index directory atomically (replacing an existing one only when complete)."""
+        """Write the index directory: build it beside ``directory``, then switch it in atomically,
+        holding the writers' lock (see the module docstring)."""
         directory = Path(directory)
-        with atomic_dir(directory) as tmp:
-            faiss.write_index(self.index, str(tmp / "index.faiss"))
-            with (tmp / "references.csv").open("w", newline="", encoding="utf-8") as fh:
-                w = csv.DictWriter(fh, fieldnames=self.columns, extrasaction="ignore", lineterminator="\n")
-                w.writeheader()
-                w.writerows(self.references)
-            (tmp / "meta.json").write_text(json.dumps(self.meta, indent=2, sort_keys=True) + "\n")
+        with index_lock(directory):
+            recover_dir(directory)
+            with atomic_dir(directory) as tmp:
+                try:
+                    faiss.write_index(self.index, str(tmp / "index.faiss"))
+                except RuntimeError as e:
+                    raise OSError(28 if "space" in str(e).lower() else 5,
+                                  f"could not write the Faiss index ({_faiss_message(e)})",
+                                  str(directory / "index.faiss")) from None
+                with (tmp / "references.csv").open("w", newline="", encoding="utf-8") as fh:
+                    w = csv.DictWriter(fh, fieldnames=self.columns, extrasaction="ignore", lineterminator="\n")
+                    w.writeheader()
+                    w.writerows(self.references)
+                (tmp / "meta.json").write_text(json.dumps(self.meta, indent=2, sort_keys=True) + "\n")
         return directory
 
     @classmethod
-    def load(cls, directory: str | Path, expect_digest: str | None = None) -> PlaceIndex:
+    def load(cls, directory: str | Path, expect_digest: str | None = None, require: tuple[str, ...] = ()
+             ) -> PlaceIndex:
         """Read an index directory and check it is whole and consistent.
 
+        All three files are read through one directory handle, so a concurrent writer's switch
+        cannot mix two versions (see the module docstring).
+
         Raises:
-            PlacerecError: a file is missing or damaged, the format version is unknown, the
-                dimension or count disagree, or ``expect_digest`` differs from the embedder
-                that built the index.
+            PlacerecError: a file is missing or damaged, the format version is unknown, a field of
+                meta.json is malformed, the dimension or count disagree, or ``expect_digest``
+                differs from the embedder that built the index.
         """
         directory = Path(directory)
+        if not directory.exists() and any(leftovers(directory)):
+            with index_lock(directory):  # a writer died mid-switch: finish it
+                if recover_dir(directory):
+                    log.warning("%s: finished an interrupted write", directory)
         if not directory.is_dir():
             raise PlacerecError(f"index directory not found: {directory}; build one with placerec index build")
-        missing = [f for f in FILES if not (directory / f).is_file()]
-        if missing:
-            raise PlacerecError(f"{directory}: not a complete index directory (missing {', '.join(missing)}); "
-                                "rebuild it with placerec index build")
-        meta = read_meta(directory)
+        for attempt in range(5):
+            try:
+                meta_text, refs_text, index = _read_files(directory)
+                break
+            except FileNotFoundError:
+                # switched by a writer while we read it: read the new one
+                if attempt < 4 and directory.is_dir() and all((directory / f).is_file() for f in FILES):
+                    continue
+                if not directory.is_dir():
+                    raise PlacerecError(f"index directory not found: {directory}; build one with placerec "
+                                        "index build") from None
+                missing = [f for f in FILES if not (directory / f).is_file()]
+                raise PlacerecError(f"{directory}: not a complete index directory (missing "
+                                    f"{', '.join(missing)}); rebuild it with placerec index build") from None
+        meta = check_meta(_parse_meta(meta_text, directory), directory, require)
         try:
-            index = faiss.read_index(str(directory / "index.faiss"))
-        except RuntimeError:
-            raise PlacerecError(f"{directory / 'index.faiss'}: unreadable Faiss index (truncated or corrupt); "
-                                "rebuild it with placerec index build") from None
-        with (directory / "references.csv").open(newline="", encoding="utf-8") as fh:
-            reader = csv.DictReader(fh)
+            reader = csv.DictReader(io.StringIO(refs_text.decode("utf-8"), newline=""))
             columns = list(reader.fieldnames or [])
             refs = [dict(r) for r in reader]
-        _tune(index)
-        if int(index.d) != int(meta.get("dimension", -1)):
+        except (UnicodeDecodeError, csv.Error) as e:
+            raise PlacerecError(f"{directory / 'references.csv'}: unreadable ({type(e).__name__}: "
+                                f"{str(e).splitlines()[0][:80]}); restore it or rebuild the index") from None
+        if None in columns or any(None in r for r in refs):
+            raise PlacerecError(f"{directory / 'references.csv'}: rows do not match its header; rebuild the index")
+        if int(index.d) != meta["dimension"]:
             raise PlacerecError(f"{directory}: index.faiss has dimension {index.d} but meta.json says "
-                                f"{meta.get('dimension')}; rebuild the index")
+                                f"{meta['dimension']}; rebuild the index")
         if int(index.ntotal) != len(refs):
             raise PlacerecError(f"{directory}: index.faiss holds {index.ntotal} vectors but references.csv "
                                 f"{len(refs)} rows; rebuild the index")
-        if expect_digest is not None and meta.get("model", {}).get("digest") != expect_digest:
+        if expect_digest is not None and (meta.get("model") or {}).get("digest") != expect_digest:
             raise PlacerecError(
-                f"{directory}: built by embedder {str(meta.get('model', {}).get('digest'))[:12]}, not by this one "
+                f"{directory}: built by embedder {str((meta.get('model') or {}).get('digest'))[:12]}, not by this one "
                 f"({expect_digest[:12]}); query with the index's own model or rebuild the index"
             )
+        params = (meta.get("search") or {}).get("search_params") or ""
+        if params:
+            set_search_params(index, params)
+        elif not _is_flat(index):
+            _legacy_defaults(index)
         return cls(index, refs, columns, meta)
 
 
-def read_meta(directory: Path) -> dict[str, Any]:
+def _is_flat(index: faiss.Index) -> bool:
+    """Exact L2 search over stored float32 vectors (``IndexFlat``/``IndexFlatL2``, any factory spelling)."""
+    return isinstance(index, faiss.IndexFlat) and index.metric_type == faiss.METRIC_L2
+
+
+def _legacy_defaults(index: faiss.Index) -> None:
+    """Indexes written before autotuning: the efSearch they were built with."""
+    hnsw = search_parameter_values(index).get("efSearch")
+    if hnsw:
+        faiss.ParameterSpace().set_index_parameters(index, f"efSearch={HNSW_EF_SEARCH}")  # type: ignore[arg-type]
+
+
+def _read_files(directory: Path) -> tuple[bytes, bytes, faiss.Index]:
+    """meta.json, references.csv (bytes) and the Faiss index, all read from one directory handle."""
+    if os.open in os.supports_dir_fd and hasattr(os, "O_DIRECTORY"):
+        dfd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+        opener = lambda name: os.fdopen(os.open(name, os.O_RDONLY, dir_fd=dfd), "rb")  # noqa: E731
+    else:  # pragma: no cover - platforms without dir_fd
+        dfd = -1
+        opener = lambda name: open(directory / name, "rb")  # noqa: E731, SIM115
     try:
-        meta = json.loads((directory / "meta.json").read_text())
-    except (OSError, ValueError):
+        handles = {}
+        try:
+            for name in FILES:
+                try:
+                    handles[name] = opener(name)
+                except FileNotFoundError:
+                    raise FileNotFoundError(2, "No such file", name) from None
+            meta_text = handles["meta.json"].read()
+            refs_text = handles["references.csv"].read()
+            try:
+                index = faiss.read_index(faiss.PyCallbackIOReader(handles["index.faiss"].read))  # type: ignore[attr-defined]
+            except RuntimeError:
+                raise PlacerecError(f"{directory / 'index.faiss'}: unreadable Faiss index (truncated or corrupt); "
+                                    "rebuild it with placerec index build") from None
+        finally:
+            for h in handles.values():
+                h.close()
+    finally:
+        if dfd >= 0:
+            os.close(dfd)
+    return meta_text, refs_text, index
+
+
+@contextlib.contextmanager
+def index_lock(directory: str | Path) -> Iterator[None]:
+    """The writers' lock of an index directory: ``.NAME.lock`` beside it (re-entrant in a process)."""
+    from filelock import FileLock, Timeout
+
+    directory = Path(directory).absolute()
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(str(directory.parent / f".{directory.name}.lock"), is_singleton=True)
+    try:
+        lock.acquire(timeout=2)
+    except Timeout:
+        log.warning("%s: another placerec process is writing this index; waiting for it", directory)
+        lock.acquire()
+    try:
+        yield
+    finally:
+        lock.release()
+
+
+def is_index_dir(path: Path) -> bool:
+    """True when ``path`` is a folder holding a placerec index's meta.json."""
+    try:
+        return json.loads((path / "meta.json").read_text()).get("format") == INDEX_FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def check_out_dir(path: str | Path) -> Path:
+    """Refuse an ``--out`` that would replace anything but a placerec index or an empty folder.
+
+    Raises:
+        PlacerecError: ``path`` is a file, a non-empty folder that is not an index, or the current
+            folder (or one above it).
+    """
+    path = Path(path)
+    full = path.resolve()
+    cwd = Path.cwd().resolve()
+    if full == cwd or full in cwd.parents:
+        raise PlacerecError(f"--out {path}: is the current folder (or holds it); name a new folder for the index")
+    if path.is_file() or (path.exists() and not path.is_dir()):
+        raise PlacerecError(f"--out {path}: is a file, not an index directory; choose another --out")
+    if path.is_dir() and any(path.iterdir()) and not is_index_dir(path):
+        n = sum(1 for _ in path.iterdir())
+        raise PlacerecError(f"--out {path}: is a folder with {n} entries that is not a placerec index; placerec "
+                            "replaces only an index or an empty folder: choose a new --out")
+    return path
+
+
+def _parse_meta(text: bytes, directory: Path) -> dict[str, Any]:
+    try:
+        meta = json.loads(text.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
         raise PlacerecError(f"{directory / 'meta.json'}: unreadable (truncated?); rebuild the index") from None
-    if meta.get("format") != INDEX_FORMAT:
+    if not isinstance(meta, dict) or meta.get("format") != INDEX_FORMAT:
         raise PlacerecError(f"{directory}: meta.json is not a placerec index; rebuild the index")
-    if int(meta.get("version", 0)) > INDEX_VERSION:
-        raise PlacerecError(f"{directory}: index format {meta.get('version')} is newer than this placerec "
-                            f"({INDEX_VERSION}); upgrade placerec")
     return meta
+
+
+def read_meta(directory: Path) -> dict[str, Any]:
+    """The checked ``meta.json`` of an index directory."""
+    try:
+        text = (directory / "meta.json").read_bytes()
+    except OSError:
+        raise PlacerecError(f"{directory / 'meta.json'}: unreadable; rebuild the index") from None
+    return check_meta(_parse_meta(text, directory), directory)
+
+
+def check_meta(meta: dict[str, Any], directory: Path, require: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Validate the fields later stages use; each problem is one line naming the field.
+
+    ``model`` and ``geometry`` are checked where present, and must be present when named in
+    ``require`` (a bare :class:`PlaceIndex` has neither; query and add need both).
+    """
+    where = directory / "meta.json"
+    for key in require:
+        if key not in meta:
+            raise PlacerecError(f"{where}: no {key!r} field; it was not written by placerec index build: "
+                                "rebuild the index")
+
+    def bad(field_: str, what: str) -> PlacerecError:
+        return PlacerecError(f"{where}: field {field_!r} {what}; rebuild the index (placerec index build)")
+
+    for key in ("version", "dimension", "count"):
+        v = meta.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise bad(key, f"must be a whole number >= 0, got {json.dumps(v)}")
+    if meta["version"] > INDEX_VERSION:
+        raise PlacerecError(f"{directory}: index format {meta['version']} is newer than this placerec "
+                            f"({INDEX_VERSION}); upgrade placerec")
+    if "model" in meta:
+        model = meta["model"]
+        need = {"spec": str, "digest": str, "config": dict} if "model" in require else {"digest": str}
+        if not isinstance(model, dict) or not all(isinstance(model.get(k), t) for k, t in need.items()):
+            raise bad("model", f"must record the embedder ({', '.join(need)})")
+    if "geometry" in meta:
+        geo = meta["geometry"]
+        if not isinstance(geo, dict):
+            raise bad("geometry", "must hold the camera geometry (cx, cy, r_outer, ...)")
+        from placerec.omni import CameraGeometry
+
+        try:
+            CameraGeometry.from_dict(geo)
+        except (TypeError, ValueError, PlacerecError) as e:
+            raise bad("geometry", f"is not a valid camera geometry ({one_line_of(e)})") from None
+    if not isinstance(meta.get("label", "cell"), str):
+        raise bad("label", "must be cell, section or grid:SIZE")
+    search = meta.get("search", {})
+    if not isinstance(search, dict) or not isinstance(search.get("search_params", ""), str):
+        raise bad("search", "must hold the search parameters as text")
+    return meta
+
+
+def one_line_of(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()
+    return msg[0][:100] if msg else type(e).__name__
 
 
 def _training_size(index: faiss.Index) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,7 @@ import numpy as np
 from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry
 from placerec.errors import PlacerecError
 from placerec.index import PlaceIndex
+from placerec.index.store import STAGE_META, check_out_dir, index_lock
 from placerec.manifest import Manifest, place_labels, read_manifest
 from placerec.models.embedder import load_model, load_recorded_model, model_record
 from placerec.omni import CameraGeometry
@@ -39,6 +41,7 @@ def build_index(
     input_size: int | None = None,
     pooling: str = "gem",
     split: str | None = None,
+    search_params: str | None = None,
 ) -> PlaceIndex:
     """Embed every image of a manifest and write an index directory at ``out_dir``.
 
@@ -49,17 +52,27 @@ def build_index(
         weights: weights for a registry name (``random``, ``imagenet`` or a file).
         input_size: network input side for a registry name (checkpoints carry their own).
         split: only rows of this ``split`` (e.g. ``train``).
+        search_params: Faiss search parameters (``nprobe=16``); default: autotuned (see
+            :meth:`PlaceIndex.build`).
+
+    Raises:
+        PlacerecError: ``out_dir`` exists and is neither a placerec index nor an empty folder
+            (it is never replaced then), or any input is bad.
     """
+    check_out_dir(out_dir)
+    if input_size is not None and input_size < 32:
+        raise PlacerecError(f"--size must be >= 32 pixels, got {input_size}")
     manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
     place_labels(manifest.rows, manifest.columns, label, str(manifest.source))  # fail early
     loaded = load_model(model, weights=weights, input_size=input_size or 224, pooling=pooling)
-    geo = resolve_geometry(manifest, geometry)
+    geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
     emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding references")
     if not ok.any():
         raise PlacerecError(f"{manifest.source}: no image could be embedded; check the files")
     meta = {"model": model_record(loaded), "geometry": geo.to_dict(), "label": label,
             "manifest": str(Path(manifest_path).resolve())}
-    index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta)
+    index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params)
+    check_out_dir(out_dir)  # again: it may have changed while we embedded
     index.save(out_dir)
     log.debug("wrote %s: %d references, dimension %d, %s", out_dir, len(index), index.dim, factory)
     return index
@@ -68,25 +81,32 @@ def build_index(
 def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: EmbedOptions = EmbedOptions(),
                  split: str | None = None) -> tuple[PlaceIndex, int]:
     """Embed a manifest with the index's own embedder and append it; old references are kept as
-    they are (not re-embedded). Returns the index and the number of references added."""
-    index = PlaceIndex.load(index_dir)
-    loaded = load_recorded_model(index.meta["model"], str(index_dir))
-    manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
-    place_labels(manifest.rows, manifest.columns, index.meta.get("label", "cell"), str(manifest.source))
-    known = set(index.column("path").tolist())
-    fresh = np.array([str(f) not in known for f in manifest.files])
-    if not fresh.all():
-        log.warning("%d image(s) are already in the index; skipped", int((~fresh).sum()))
-    if not fresh.any():
-        return index, 0
-    manifest = manifest.subset(np.flatnonzero(fresh))
-    geo = CameraGeometry.from_dict(index.meta["geometry"])
-    cam = manifest.source.parent / "camera.json"
-    if cam.is_file():
-        geo = resolve_geometry(manifest)
-    emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding new references")
-    index.add(emb[ok], reference_rows(manifest, ok), manifest.columns)
-    index.save(index_dir)
+    they are (not re-embedded). Returns the index and the number of references added.
+
+    Holds the index's writers' lock from reading the index to writing it back, so concurrent adds
+    are serialised and none is lost (``placerec.index`` module docstring).
+    """
+    with index_lock(index_dir):
+        index = PlaceIndex.load(index_dir, require=STAGE_META)
+        loaded = load_recorded_model(index.meta["model"], str(index_dir))
+        manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
+        place_labels(manifest.rows, manifest.columns, index.meta.get("label", "cell"), str(manifest.source))
+        known = {os.path.normpath(p) for p in index.column("path").tolist()}
+        fresh = np.array([os.path.normpath(str(f)) not in known for f in manifest.files])
+        if not fresh.all():
+            log.warning("%d image(s) are already in the index; skipped", int((~fresh).sum()))
+        if not fresh.any():
+            return index, 0
+        manifest = manifest.subset(np.flatnonzero(fresh))
+        geo = CameraGeometry.from_dict(index.meta["geometry"])
+        cam = manifest.source.parent / "camera.json"
+        if cam.is_file():
+            geo = resolve_geometry(manifest)
+        emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding new references")
+        if not ok.any():
+            raise PlacerecError(f"{manifest.source}: no image could be embedded; nothing added")
+        index.add(emb[ok], reference_rows(manifest, ok), manifest.columns)
+        index.save(index_dir)
     return index, int(ok.sum())
 
 
@@ -102,6 +122,8 @@ def index_summary(index: PlaceIndex) -> dict[str, object]:
         "label": m.get("label"), "places": len(set(labels.tolist())),
         "created": m.get("created"), "placerec_version": m.get("placerec_version"),
         "geometry": m.get("geometry"),
+        "search_params": (m.get("search") or {}).get("search_params", ""),
+        "recall_at_10_vs_flat": (m.get("search") or {}).get("recall_at_10_vs_flat", 1.0),
     }
     if np.isfinite(xy).any():
         s["extent_m"] = {"x": [float(np.nanmin(xy[:, 0])), float(np.nanmax(xy[:, 0]))],

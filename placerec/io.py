@@ -1,31 +1,62 @@
-"""Atomic file writing: a temp file in the same folder, then ``os.replace``.
+"""Atomic file and directory writing, and strict JSON.
 
-A crash or a full disk mid-write never leaves a half-written artifact in place of a good one.
+A file is written to a temp file in the same folder, flushed, then renamed onto its name; a
+directory is built under a temp name and switched in whole. A crash or a full disk mid-write
+never leaves a half-written artifact in place of a good one, and new files get the
+permissions the user's umask gives.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
 import json
+import math
 import os
 import shutil
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _fsync(path: Path, directory: bool = False) -> None:
+    """Flush a file's (or a folder's entries') data to the disk; a no-op where unsupported."""
+    try:
+        fd = os.open(path, os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if directory else 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success it is renamed onto ``path``."""
+    """Yield a temporary path beside ``path``; on success it is flushed to disk and renamed onto
+    ``path`` (one atomic step), with the permissions the umask gives a new file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
+        os.chmod(tmp_path, 0o666 & ~_umask())
         yield tmp_path
+        _fsync(tmp_path)
         os.replace(tmp_path, path)
+        _fsync(path.parent, directory=True)
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
@@ -38,19 +69,8 @@ def write_text(path: str | Path, text: str) -> Path:
 
 
 def write_json(path: str | Path, obj: Any) -> Path:
-    return write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
-
-
-def _json_default(o: Any) -> Any:
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    """Strict JSON (NaN written as null), atomically."""
+    return write_text(path, dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
 def save_torch(path: str | Path, obj: Any) -> Path:
@@ -74,24 +94,126 @@ def write_image(path: str | Path, image: Any) -> Path:
     return path
 
 
+# ----------------------------------------------------------------------------- directories
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one atomic step (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    at_fdcwd, rename_exchange = -100, 2
+    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP, errno.EPERM):
+        return False  # file system without exchange: fall back to two renames
+    raise OSError(err, os.strerror(err), str(b))
+
+
+COMPLETE = ".complete"  # written last into a new directory: it is whole
+
+
+def leftovers(path: Path) -> tuple[list[Path], list[Path]]:
+    """``(complete new directories, old directories)`` that an interrupted :func:`atomic_dir` left
+    beside ``path`` (newest first)."""
+    parent, name = path.parent, path.name
+    if not parent.is_dir():
+        return [], []
+    key = lambda p: p.stat().st_mtime  # noqa: E731
+    tmps = [p for p in parent.glob(f".{name}.*.tmp") if p.is_dir()]
+    olds = [p for p in parent.glob(f".{name}.old-*") if p.is_dir()]
+    try:
+        return (sorted([p for p in tmps if (p / COMPLETE).is_file()], key=key, reverse=True),
+                sorted(olds, key=key, reverse=True))
+    except FileNotFoundError:  # removed while we looked: another process cleaned up
+        return [], []
+
+
+def recover_dir(path: Path) -> bool:
+    """Finish or undo an :func:`atomic_dir` swap that was killed between its two renames (only on
+    file systems without an atomic exchange), and delete stale temporary directories. Call it
+    holding the writers' lock. Returns True when ``path`` was restored."""
+    path = Path(path)
+    restored = False
+    complete, olds = leftovers(path)
+    if not path.exists():
+        src = complete[0] if complete else (olds[0] if olds else None)
+        if src is not None:
+            os.replace(src, path)
+            _fsync(path.parent, directory=True)
+            restored = True
+    for p in [*path.parent.glob(f".{path.name}.*.tmp"), *path.parent.glob(f".{path.name}.old-*")]:
+        if p.is_dir() and p != path:
+            shutil.rmtree(p, ignore_errors=True)
+    return restored
+
+
 @contextlib.contextmanager
 def atomic_dir(path: str | Path) -> Iterator[Path]:
-    """Build a directory under a temporary name and swap it in when complete.
+    """Build a directory under a temporary name and switch it in when complete.
 
-    An existing directory at ``path`` is replaced only after the new one is fully written.
+    The new directory's files are flushed to disk, then it replaces ``path`` in one atomic step
+    (``renameat2(RENAME_EXCHANGE)`` on Linux): a reader sees the old directory or the new one, never
+    a mix and never nothing. Where the file system cannot exchange, it takes two renames, and
+    :func:`recover_dir` finishes the switch if a kill fell between them. Folders get the
+    permissions the umask gives (not ``mkdtemp``'s 0700). Serialise writers of one ``path``
+    yourself (``placerec.index`` holds a file lock).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
+        os.chmod(tmp, 0o777 & ~_umask())
         yield tmp
-        old = None
-        if path.exists():
+        for f in tmp.iterdir():
+            _fsync(f)
+        (tmp / COMPLETE).write_bytes(b"")
+        _fsync(tmp, directory=True)
+        if path.exists() and _exchange(tmp, path):
+            pass  # tmp now holds the old directory
+        elif path.exists():
             old = path.with_name(f".{path.name}.old-{os.getpid()}")
             os.replace(path, old)
-        os.replace(tmp, path)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+            os.replace(tmp, path)
+            tmp = old
+        else:
+            os.replace(tmp, path)
+        (path / COMPLETE).unlink(missing_ok=True)
+        _fsync(path.parent, directory=True)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------- JSON
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with NaN and infinities as None, numpy scalars and arrays as Python values, paths as
+    strings: what strict JSON (RFC 8259) can hold."""
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def dumps(obj: Any, **kw: Any) -> str:
+    """Strict JSON text (null for NaN, never the invalid ``NaN`` token)."""
+    return json.dumps(json_safe(obj), allow_nan=False, **kw)

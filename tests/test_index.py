@@ -92,7 +92,7 @@ def test_failed_save_keeps_the_old_index(tmp_path, monkeypatch):
         idx.save(tmp_path / "ix")
     assert (tmp_path / "ix" / "references.csv").read_bytes() == before
     assert len(PlaceIndex.load(tmp_path / "ix")) == 50
-    assert [p.name for p in tmp_path.iterdir()] == ["ix"]  # no temp dirs left
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".ix.lock", "ix"]  # the writers' lock; no temp dirs left
 
 
 def test_small_batch_blas_path_equals_faiss_path():
