@@ -18,8 +18,14 @@ from typing import Annotated, Optional
 import typer
 import typer.core
 
+try:  # typer >= 0.2x carries its own copy of click
+    from typer._click import exceptions as click_errors
+except ImportError:  # pragma: no cover - older typer on click
+    import click.exceptions as click_errors  # type: ignore[no-redef]
+
 from placerec import progress
-from placerec.errors import PlacerecError
+from placerec.errors import PlacerecError, one_line, os_error_line
+from placerec.io import dumps
 
 app = typer.Typer(help=__doc__.split("\n")[0], no_args_is_help=True, add_completion=False,
                   pretty_exceptions_enable=False)
@@ -55,6 +61,10 @@ Bf16 = Annotated[bool, typer.Option("--bf16/--fp32", help="bf16 autocast on CPU 
 Backend = Annotated[str, typer.Option(help="Inference backend: auto (ONNX Runtime if installed), onnx or torch.")]
 NoCache = Annotated[bool, typer.Option("--no-cache", help="Do not read or write the embedding cache.")]
 SkipBad = Annotated[bool, typer.Option("--skip-bad", help="Warn about and skip bad rows/images.")]
+K = Annotated[int, typer.Option("--k", min=1, help="Neighbours that vote.")]
+SearchParams = Annotated[Optional[str], typer.Option(
+    help="Faiss search parameters of an approximate index, e.g. nprobe=32 or efSearch=256 (default: the "
+         "index's tuned value).")]
 Split = Annotated[Optional[str], typer.Option(help="Only manifest rows with this split (e.g. train, test).")]
 Geometry = Annotated[Optional[str], typer.Option(
     help="Camera geometry cx,cy,r_outer[,r_inner] in pixels (default: camera.json beside the manifest, "
@@ -69,17 +79,32 @@ def user_errors(fn: Callable[..., None]) -> Callable[..., None]:
         try:
             fn(*args, **kwargs)
         except PlacerecError as e:
-            typer.echo(f"error: {e}", err=True)
+            typer.echo(f"error: {one_line(str(e))}", err=True)
+            raise typer.Exit(1) from None
+        except OSError as e:
+            typer.echo(f"error: {os_error_line(e)}", err=True)
             raise typer.Exit(1) from None
 
     return wrapper
+
+
+class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """Writes to whatever ``sys.stderr`` is now (tests and wrappers replace it)."""
+
+    @property  # type: ignore[override]
+    def stream(self):  # type: ignore[no-untyped-def]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:  # type: ignore[no-untyped-def]
+        pass
 
 
 def _setup(quiet: bool) -> None:
     progress.set_enabled(False if quiet else None)
     root = logging.getLogger("placerec")
     if not root.handlers:
-        h = logging.StreamHandler(sys.stderr)
+        h = _StderrHandler()
         h.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
         root.addHandler(h)
     root.setLevel(logging.WARNING if quiet else logging.INFO)
@@ -124,20 +149,27 @@ def index_build(
         help="For a model name: random, imagenet or a state-dict file (torchvision names).")] = None,
     size: Annotated[Optional[int], typer.Option(help="Network input side in pixels (model names only).")
                     ] = None,
+    search_params: SearchParams = None,
     geometry: Geometry = None, split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
     skip_bad: SkipBad = False, backend: Backend = "auto", quiet: Quiet = False,
 ) -> None:
     """Embed every image of MANIFEST and write an index directory (--factory auto: Flat below 100k
-    references, HNSW32 above)."""
+    references, HNSW32 above). Approximate indexes get their search parameter tuned to 95% recall@10
+    against exact search (printed, and kept in meta.json). --out must be a new or empty folder or an
+    existing index: any other folder is refused, never replaced."""
     _setup(quiet)
     from placerec.build import build_index
 
     idx = build_index(manifest, out, model=model, factory=factory, label=label,
                       options=_options(workers, batch, bf16, no_cache, skip_bad, backend),
                       geometry=_geometry(geometry),
-                      weights=weights, input_size=size, split=split)
-    typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {idx.meta['factory']}, label {label}")
+                      weights=weights, input_size=size, split=split, search_params=search_params)
+    search = idx.meta.get("search") or {}
+    tuned = (f", search {search['search_params'] or 'exact'} (recall@10 vs exact "
+             f"{search['recall_at_10_vs_flat']:.3f})") if idx.meta['factory'] not in ("Flat", "IDMap,Flat") else ""
+    typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {idx.meta['factory']}, "
+               f"label {label}{tuned}")
 
 
 @index_app.command("add")
@@ -149,7 +181,8 @@ def index_add(
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
     skip_bad: SkipBad = False, quiet: Quiet = False,
 ) -> None:
-    """Add the images of MANIFEST to INDEX_DIR with the index's own embedder."""
+    """Add the images of MANIFEST to INDEX_DIR with the index's own embedder. Concurrent adds to one
+    index wait for each other (a lock file beside it); readers always see a whole index."""
     _setup(quiet)
     from placerec.build import add_to_index
 
@@ -171,7 +204,7 @@ def index_info(
 
     s = index_summary(PlaceIndex.load(index_dir))
     if as_json:
-        typer.echo(json.dumps(s, indent=2))
+        typer.echo(dumps(s, indent=2))
         return
     for k, v in s.items():
         typer.echo(f"{k:18s} {json.dumps(v) if isinstance(v, dict) else v}")
@@ -185,11 +218,12 @@ def index_info(
 def query(
     index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classifier checkpoint).")],
     images: Annotated[list[Path], typer.Argument(help="Query image(s).")],
-    k: Annotated[int, typer.Option("--k", help="Neighbours that vote.")] = 5,
+    k: K = 5,
     threshold: Annotated[Optional[float], typer.Option(
         help="L2 distance above which the answer is 'unknown place'.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image.")] = False,
-    rotations: Annotated[int, typer.Option(help="Checkpoints: average over this many yaw rotations.")] = 1,
+    rotations: Annotated[int, typer.Option(min=1, help="Checkpoints: average over this many yaw rotations.")] = 1,
+    search_params: SearchParams = None,
     bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
 ) -> None:
     """Where was each IMAGE taken? Prints the neighbours and the voted answer."""
@@ -200,10 +234,11 @@ def query(
         return
     from placerec.query import Localizer
 
-    loc = Localizer(index_dir, k=k, threshold=threshold, options=_options(0, 32, bf16, False, False, backend))
+    loc = Localizer(index_dir, k=k, threshold=threshold, options=_options(0, 32, bf16, True, False, backend),
+                    search_params=search_params)
     for res in loc.query(list(images)):
         if as_json:
-            typer.echo(json.dumps(res.to_dict()))
+            typer.echo(dumps(res.to_dict()))
             continue
         typer.echo(f"\n{res.query}")
         rows = [[str(n["rank"]), str(n["path"]), f"{n['distance']:.4f}", str(n.get("cell") or ""),
@@ -221,7 +256,7 @@ def _query_checkpoint(ckpt: Path, images: list[Path], k: int, as_json: bool, bf1
     pred = CheckpointPredictor(ckpt, EmbedOptions(workers=0, bf16=bf16), rotations=rotations)
     for res in pred.to_dicts(list(images), k):
         if as_json:
-            typer.echo(json.dumps(res))
+            typer.echo(dumps(res))
             continue
         typer.echo(f"\n{res['query']}")
         if res["candidates"]:
@@ -241,11 +276,12 @@ def evaluate(
     index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classifier checkpoint).")],
     query_manifest: Annotated[Path, typer.Argument(help="Manifest CSV of labelled query images.")],
     positives: Annotated[str, typer.Option(help="cell, section or radius:R (metres).")] = "cell",
-    k: Annotated[int, typer.Option("--k", help="Neighbours that vote.")] = 5,
+    k: K = 5,
     out: Annotated[Optional[Path], typer.Option("--out", help="Report folder (JSON, CSV, PNG plots).")] = None,
     threshold: Annotated[Optional[float], typer.Option(help="Unknown-place L2 distance threshold.")] = None,
-    latency_samples: Annotated[int, typer.Option(help="Queries timed one by one at batch 1.")] = 20,
-    rotations: Annotated[int, typer.Option(help="Checkpoints: average over this many yaw rotations.")] = 1,
+    latency_samples: Annotated[int, typer.Option(min=0, help="Queries timed one by one at batch 1.")] = 20,
+    rotations: Annotated[int, typer.Option(min=1, help="Checkpoints: average over this many yaw rotations.")] = 1,
+    search_params: SearchParams = None,
     split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
     skip_bad: SkipBad = False, backend: Backend = "auto", quiet: Quiet = False,
@@ -262,7 +298,7 @@ def evaluate(
         return
     report = evaluate_index(index_dir, query_manifest, positives=positives, k=k, out_dir=out,
                             options=_options(workers, batch, bf16, no_cache, skip_bad, backend), threshold=threshold,
-                            latency_samples=latency_samples, split=split)
+                            latency_samples=latency_samples, split=split, search_params=search_params)
     typer.echo(format_summary(report))
     if out is not None:
         typer.echo(f"report: {out}")
@@ -365,9 +401,11 @@ def train_cmd(
     jitter: Annotated[bool, typer.Option(help="Augment: small centre jitter.")] = True,
     seed: Annotated[int, typer.Option(help="Seed of initialisation, order and augmentation.")] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
-    geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, quiet: Quiet = False,
+    geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, skip_bad: SkipBad = False,
+    quiet: Quiet = False,
 ) -> None:
-    """Train a classifier, a regressor or a retrieval embedding."""
+    """Train a classifier, a regressor or a retrieval embedding. Every image is decoded once before
+    the first epoch: a bad one stops the run at once (or is skipped with --skip-bad)."""
     _setup(quiet)
     from placerec.augment import AugmentConfig
     from placerec.train import TrainSpec, train
@@ -381,7 +419,8 @@ def train_cmd(
     spec = TrainSpec(task=task.value, model=model, init=init, label=label, size=size, embed_loss=embed_loss,
                      proj_dim=proj_dim, val_fraction=val_fraction)
     optim = OptimConfig(epochs=epochs, lr=lr, step=step, batch=batch, seed=seed, bf16=bf16)
-    train(manifest, out, spec, optim, aug, workers=workers, geometry=_geometry(geometry), resume=resume)
+    train(manifest, out, spec, optim, aug, workers=workers, geometry=_geometry(geometry), resume=resume,
+          skip_bad=skip_bad)
     typer.echo(f"{out}: best {task.value} checkpoint; log {out.with_suffix('.log.csv')}, "
                f"plot {out.with_suffix('.png')}")
 
@@ -422,7 +461,8 @@ def pretrain_run(
     fixed_samples: Annotated[bool, typer.Option(help="Same pretext samples every epoch (a fixed set).")] = False,
     seed: Annotated[int, typer.Option(help="Seed of initialisation and sampling.")] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run in --out.")] = False,
-    geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, quiet: Quiet = False,
+    geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, skip_bad: SkipBad = False,
+    quiet: Quiet = False,
 ) -> None:
     """Pretrain a backbone on the radial-patch task."""
     _setup(quiet)
@@ -433,7 +473,7 @@ def pretrain_run(
     task = _task(patches, size, labels=labels, max_rotation_deg=max_rotation)
     pretrain(unlabelled, out, task, model=model, init=init, optim=optim,
              samples_per_image=samples_per_image, loss=loss, workers=workers, geometry=_geometry(geometry),
-             resume=resume, fixed_samples=fixed_samples)
+             resume=resume, fixed_samples=fixed_samples, skip_bad=skip_bad)
     typer.echo(f"{out}: pretext checkpoint ({model}, {patches} patches); log {out.with_suffix('.log.csv')}")
 
 
@@ -509,13 +549,30 @@ def demo(
     typer.echo(f"\nreport: {out / 'summary.md'}")
 
 
-def main() -> None:
-    """Console entry point: user errors become one line on stderr and exit status 1."""
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: user errors, bad options included, become one line on stderr (exit status 1
+    for bad input, 2 for a bad command line) instead of a traceback or a box."""
     try:
-        app()
+        rv = app(args=argv, standalone_mode=False)
+    except click_errors.UsageError as e:
+        if type(e).__name__ == "NoArgsIsHelpError":  # the help was printed; nothing to run
+            sys.exit(2)
+        cmd = e.ctx.command_path if e.ctx is not None else "placerec"
+        typer.echo(f"error: {one_line(e.format_message())} (see '{cmd} --help')", err=True)
+        sys.exit(2)
+    except click_errors.ClickException as e:
+        typer.echo(f"error: {one_line(e.format_message())}", err=True)
+        sys.exit(e.exit_code)
+    except typer.Abort:
+        typer.echo("interrupted", err=True)
+        sys.exit(130)
     except PlacerecError as e:
-        typer.echo(f"error: {e}", err=True)
+        typer.echo(f"error: {one_line(str(e))}", err=True)
+        sys.exit(1)
+    except OSError as e:
+        typer.echo(f"error: {os_error_line(e)}", err=True)
         sys.exit(1)
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
         sys.exit(130)
+    sys.exit(rv if isinstance(rv, int) else 0)

@@ -9,6 +9,9 @@ reported apart, not folded into recall.
 from __future__ import annotations
 
 import logging
+import os
+import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -54,7 +57,7 @@ class Positives:
                 r = float(spec.split(":", 1)[1])
             except ValueError:
                 r = -1.0
-            if r > 0:
+            if r > 0 and np.isfinite(r):
                 return cls("radius", r)
         raise PlacerecError(f"bad --positives {spec!r}: use cell, section, grid:SIZE or radius:R (metres)")
 
@@ -125,20 +128,23 @@ def evaluate_index(
     latency_samples: int = 20,
     worst: int = 6,
     split: str | None = None,
+    search_params: str | None = None,
 ) -> dict[str, Any]:
     """Evaluate an index on a labelled query manifest; write a report folder when ``out_dir`` is set.
 
     Returns the report dict (also written as ``report.json``).
     """
     pos = Positives.parse(positives)
-    loc = Localizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options)
+    _check_counts(latency_samples)
+    loc = Localizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
+                    search_params=search_params)
     manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
     if pos.kind == "radius" and not manifest.has_xy:
         raise PlacerecError(f"{manifest.source}: --positives radius needs x,y columns; add them or use cell")
     if pos.kind == "radius" and not np.isfinite(loc.xy).all():
         raise PlacerecError(f"{index_dir}: some references have no x,y; --positives radius needs them")
-    cam = manifest.source.parent / "camera.json"
-    geo = resolve_geometry(manifest) if cam.is_file() else loc.geometry
+    folder = manifest.source if manifest.source.is_dir() else manifest.source.parent
+    geo = resolve_geometry(manifest) if (folder / "camera.json").is_file() else loc.geometry
     loc.geometry = geo
     emb, ok = embed_manifest(loc.model, manifest, geo, options, desc="embedding queries")
     if not ok.all():
@@ -195,6 +201,9 @@ def evaluate_checkpoint(
     (metric error, mean L1 per coordinate) on a labelled query manifest, without an index."""
     from placerec.predict import CheckpointPredictor
 
+    if k < 1:
+        raise PlacerecError(f"--k must be >= 1, got {k}")
+    _check_counts(latency_samples)
     pred = CheckpointPredictor(checkpoint, options, rotations=rotations)
     manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
     out = pred.predict_files(manifest.files, desc="predicting queries")
@@ -241,6 +250,11 @@ def evaluate_checkpoint(
     return report
 
 
+def _check_counts(latency_samples: int) -> None:
+    if latency_samples < 0:
+        raise PlacerecError(f"--latency-samples must be >= 0, got {latency_samples}")
+
+
 def _vote_truth(manifest: Manifest, loc: Localizer) -> tuple[np.ndarray, np.ndarray]:
     try:
         truth = manifest.labels(loc.label_kind)
@@ -261,6 +275,10 @@ def summarise(hits: np.ndarray, has_pos: np.ndarray, answers: list[Answer], vote
               q_xy: np.ndarray, config: dict[str, Any]) -> dict[str, Any]:
     """Recall, accuracy and metric error of a set of answered queries, as a report dict."""
     rec = recall_at_k(hits, has_pos)
+    if len(has_pos) and not has_pos.any():
+        log.warning("none of the %d queries has a positive in the map (%s): recall cannot be scored; check "
+                    "that the queries and the index describe the same places, or choose other --positives",
+                    len(has_pos), config.get("positives"))
     pred = np.array([a.label if a.label is not None else "" for a in answers], dtype=object)
     est = np.array([[a.x, a.y] for a in answers], dtype=np.float64)
     labelled = vote_truth != ""
@@ -283,10 +301,28 @@ def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest
                  vote_truth: np.ndarray, q_xy: np.ndarray, hits: np.ndarray, has_pos: np.ndarray,
                  results: list[Any] | None, loc: Localizer | None, labels: np.ndarray, worst: int = 6) -> Path:
     """``report.json``, ``per_query.csv`` and PNG plots in ``out_dir``."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise PlacerecError(f"--out {out}: is a file; name a folder for the report")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # everything is written into a temporary folder first: a full disk leaves the old report whole
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        _write_report_files(tmp, report, manifest, answers, vote_truth, q_xy, hits, has_pos, results, loc, labels,
+                            worst)
+        out.mkdir(exist_ok=True)
+        for f in sorted(tmp.iterdir(), key=lambda f: f.name == "report.json"):  # report.json last
+            os.replace(f, out / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def _write_report_files(out: Path, report: dict[str, Any], manifest: Manifest, answers: list[Answer],
+                        vote_truth: np.ndarray, q_xy: np.ndarray, hits: np.ndarray, has_pos: np.ndarray,
+                        results: list[Any] | None, loc: Localizer | None, labels: np.ndarray, worst: int) -> None:
     from placerec import plots
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     pq = report.pop("_per_query")
     first = np.where(hits.any(1), hits.argmax(1) + 1, 0)
     rows = []
@@ -312,7 +348,6 @@ def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest
         plots.worst_queries(out / "worst_queries.png", [results[i] for i in order],
                             [vote_truth[i] for i in order], loc.geometry)
     write_json(out / "report.json", report)
-    return out
 
 
 def _fmt(v: float) -> str:
@@ -323,10 +358,12 @@ def format_summary(report: dict[str, Any]) -> str:
     """The recall@k table and localisation summary as plain text."""
     lines = []
     rec = report["recall"]
-    if rec:
+    if rec and all(v is None or not np.isfinite(v) for v in rec.values()):
+        lines.append(f"recall@k  n/a: none of the {report['queries']} queries has a positive in the map")
+    elif rec:
         lines.append("recall@k  " + "  ".join(f"@{k}: {100 * v:5.1f}%" for k, v in rec.items()))
     e = report["error"]
-    if np.isfinite(report["accuracy"]):
+    if report["accuracy"] is not None and np.isfinite(report["accuracy"]):
         lines.append(f"voted accuracy: {100 * report['accuracy']:.1f}%   unknown: {report['unknown']}   "
                      f"mean confidence: {report['mean_confidence']:.2f}")
     if "l1_m" in e:

@@ -1,6 +1,8 @@
 """Manifests: CSV tables of images and where they were taken (shared/DESIGN.md §2).
 
-``path`` is required and resolved relative to the manifest's folder. ``x,y`` (metres),
+``path`` is required: a path relative to the manifest's folder (not to the working directory),
+or an absolute path. Two spellings of one file (``a.jpg``, ``./a.jpg``, ``sub/../a.jpg``, a
+symlink) are one image. ``x,y`` (metres),
 ``heading`` (degrees), ``cell``, ``section``, ``sequence``, ``timestamp`` and ``split`` are
 read by name; every other column is kept and carried to outputs.
 """
@@ -23,6 +25,7 @@ log = logging.getLogger(__name__)
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 NUMERIC_COLUMNS = ("x", "y", "heading")
 SKIP_HINT = "or pass --skip-bad to skip bad rows"
+_EXTRA = "\0extra"  # marks a row with more fields than the header
 
 
 @dataclass
@@ -138,7 +141,13 @@ def read_manifest(
         with path.open(newline="", encoding="utf-8-sig") as fh:
             reader = csv.DictReader(fh)
             columns = [c.strip() for c in (reader.fieldnames or [])]
-            raw_rows = [{(k or "").strip(): (v or "").strip() for k, v in r.items()} for r in reader]
+            raw_rows = []
+            for r in reader:
+                extra = r.pop(None, None)  # type: ignore[call-overload]
+                row = {(k or "").strip(): (v if isinstance(v, str) else "").strip() for k, v in r.items()}
+                if extra:  # more fields than the header: a stray comma, or a column without a name
+                    row[_EXTRA] = str(len(columns) + len(extra))
+                raw_rows.append(row)
     except (UnicodeDecodeError, csv.Error) as e:
         raise PlacerecError(f"{path}: not a readable CSV file ({e}); save it as UTF-8 CSV with a header") from None
     if "path" not in columns:
@@ -160,7 +169,9 @@ def read_manifest(
     bad = 0
     for i, row in enumerate(raw_rows):
         line = i + 2
-        problem = _row_problem(row, columns, root, seen)
+        n_fields = row.pop(_EXTRA, None)
+        problem = (f"has {n_fields} fields but the header {len(columns)} (a stray comma, or a column without a "
+                   "name?)") if n_fields else _row_problem(row, columns, root, seen)
         if problem is not None:
             msg = f"{path} line {line} ({row.get('path', '')}): {problem}"
             if not skip_bad:
@@ -168,9 +179,10 @@ def read_manifest(
             log.warning(msg)
             bad += 1
             continue
-        seen[row["path"]] = line
+        file = (root / row["path"]).resolve()
+        seen[str(file)] = line
         rows.append(row)
-        files.append((root / row["path"]).resolve())
+        files.append(file)
         lines.append(line)
     if bad:
         log.warning("%s: skipped %d bad row(s) of %d", path, bad, len(raw_rows))
@@ -183,8 +195,9 @@ def _row_problem(row: dict[str, str], columns: list[str], root: Path, seen: dict
     p = row.get("path", "")
     if not p:
         return "empty path"
-    if p in seen:
-        return f"duplicate path (first on line {seen[p]})"
+    first = seen.get(str((root / p).resolve()))
+    if first is not None:
+        return f"duplicate path (first on line {first}; another spelling of the same file counts too)"
     for c in NUMERIC_COLUMNS:
         if c in columns:
             v = row.get(c, "")

@@ -22,6 +22,7 @@ import torch
 from placerec.errors import PlacerecError
 from placerec.io import atomic_path
 from placerec.models.embedder import LoadedModel
+from placerec.workers import cpu_count
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +67,12 @@ def _add_metadata(path: Path, meta: dict[str, str]) -> None:
 
 
 def ort_session(model: LoadedModel, cache_dir: Path | None, threads: int | None = None) -> Any:
-    """A cached ONNX Runtime session for the model (exported on first use)."""
+    """A cached ONNX Runtime session for the model (exported on first use).
+
+    A cached export is trusted only when the digest in its metadata is the model's and it
+    reproduces the torch output on a probe input; otherwise it is exported again, so a wrong
+    file in the cache can never put wrong vectors into an index or the embedding cache.
+    """
     import onnxruntime as ort
 
     key = (model.digest, model.config.input_size)
@@ -75,20 +81,45 @@ def ort_session(model: LoadedModel, cache_dir: Path | None, threads: int | None 
     folder = (cache_dir or Path(os.environ.get("TMPDIR", "/tmp")) / "placerec-onnx") / "onnx"
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{model.digest[:24]}_{model.config.input_size}.onnx"
-    if not path.is_file():
-        export_onnx(model, path)
     opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads or len(os.sched_getaffinity(0))
+    opts.intra_op_num_threads = threads or cpu_count()
     opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    try:
-        sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    except Exception as e:  # a damaged cached export: rebuild once
-        log.warning("cached ONNX model %s unusable (%s); re-exporting", path, type(e).__name__)
+    sess = None
+    if path.is_file():
+        try:
+            sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+            problem = _verify(sess, model)
+        except Exception as e:  # a damaged cached export
+            problem = f"unreadable ({type(e).__name__})"
+        if problem:
+            log.warning("cached ONNX model %s %s; exporting it again", path, problem)
+            sess = None
+    if sess is None:
         export_onnx(model, path)
         sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        problem = _verify(sess, model)
+        if problem:
+            raise RuntimeError(f"fresh ONNX export {problem}")
     _sessions[key] = sess
     return sess
+
+
+def _verify(sess: Any, model: LoadedModel, tol: float = 1e-3) -> str | None:
+    """None when the session is this model's export, else what is wrong with it."""
+    import numpy as np
+
+    meta = sess.get_modelmeta().custom_metadata_map
+    if meta.get("placerec_digest") != model.digest:
+        return f"was exported from another model (digest {str(meta.get('placerec_digest'))[:12]})"
+    s = model.config.input_size
+    x = np.random.default_rng(0).normal(size=(1, 3, s, s)).astype(np.float32)
+    with torch.inference_mode():
+        ref = model.embedder.eval()(torch.from_numpy(x)).numpy()
+    got = sess.run(["embeddings"], {"images": x})[0]
+    if got.shape != ref.shape or not np.abs(got - ref).max() < tol:
+        return "does not reproduce the model's output"
+    return None
 
 
 def run_ort(session: Any, batch: torch.Tensor) -> Any:

@@ -205,7 +205,7 @@ class RadialPatchTask:
             raise PlacerecError("this radial-patch task was stored by an older placerec (rotate="
                                 f"{d['rotate']}, absolute labels under a free rotation, which cannot be "
                                 "learned); it cannot be rebuilt: start a new run")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})  # type: ignore[arg-type]
 
     def labels_of(self, perm: np.ndarray) -> np.ndarray:
         """``[N]`` labels of a permutation: ``perm`` (absolute) or ``(perm - perm[0]) mod N`` (relative)."""

@@ -10,7 +10,9 @@ from typing import Any
 import numpy as np
 
 from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model, timed_input
+from placerec.errors import PlacerecError
 from placerec.index import PlaceIndex
+from placerec.index.store import STAGE_META, set_search_params
 from placerec.manifest import place_labels
 from placerec.models.embedder import LoadedModel, load_recorded_model
 from placerec.omni import CameraGeometry
@@ -45,9 +47,17 @@ class Localizer:
 
     def __init__(self, index_dir: str | Path, k: int = 5, weighting: str = "inverse",
                  threshold: float | None = None, options: EmbedOptions = EmbedOptions(),
-                 geometry: CameraGeometry | None = None) -> None:
+                 geometry: CameraGeometry | None = None, search_params: str | None = None) -> None:
+        if k < 1:
+            raise PlacerecError(f"--k must be >= 1, got {k}")
+        if threshold is not None and not threshold > 0:
+            raise PlacerecError(f"--threshold must be a positive distance, got {threshold}")
         self.index_dir = Path(index_dir)
-        self.index = PlaceIndex.load(self.index_dir)
+        self.index = PlaceIndex.load(self.index_dir, require=STAGE_META)
+        if len(self.index) == 0:
+            raise PlacerecError(f"{index_dir}: the index holds no references; add some with placerec index add")
+        if search_params:
+            set_search_params(self.index.index, search_params)
         self.model: LoadedModel = load_recorded_model(self.index.meta["model"], str(self.index_dir))
         self.geometry = geometry or CameraGeometry.from_dict(self.index.meta["geometry"])
         self.label_kind = self.index.meta.get("label", "cell")
@@ -84,8 +94,9 @@ class Localizer:
 
     def query(self, paths: list[str | Path]) -> list[QueryResult]:
         """Batch query of image files."""
-        emb, _ = embed_files(self.model, [Path(p) for p in paths], self.geometry,
-                             EmbedOptions(**{**self.options.__dict__, "skip_bad": False}), desc="embedding queries")
+        # queries never touch the embedding cache: a robot's query loop would grow it without bound
+        opts = EmbedOptions(**{**self.options.__dict__, "skip_bad": False, "cache_dir": None})
+        emb, _ = embed_files(self.model, [Path(p) for p in paths], self.geometry, opts, desc="embedding queries")
         return self.query_embeddings(emb, [str(p) for p in paths])
 
     def query_timed(self, path: str | Path) -> QueryResult:

@@ -70,9 +70,9 @@ def vote(ids: np.ndarray, dist: np.ndarray, labels: np.ndarray, xy: np.ndarray,
         xy: ``[N, 2]`` reference positions, metres (NaN allowed).
         threshold: L2 distance above which the nearest neighbour means "unknown place".
     """
-    ids = np.asarray(ids)
-    valid = ids >= 0
-    ids, dist = ids[valid], np.asarray(dist)[valid]
+    ids, dist = np.asarray(ids), np.asarray(dist)
+    valid = (ids >= 0) & ~np.isnan(dist)  # padding, or a broken (NaN) reference vector: no vote
+    ids, dist = ids[valid], dist[valid]
     if ids.size == 0:
         return Answer(None, float("nan"), float("nan"), 0.0, True)
     w = vote_weights(dist, weighting)

@@ -239,8 +239,11 @@ def load_recorded_model(record: dict[str, Any], source: str) -> LoadedModel:
     else:
         model = load_model(spec)
     if model.digest != record["digest"]:
+        what = spec
+        if spec in BACKBONES and cfg.init.startswith("file:"):
+            what = f"{spec} with weights {cfg.init[len('file:'):]}"
         raise PlacerecError(
-            f"{source}: the embedder at {spec} (digest {model.digest[:12]}) is not the one that built "
-            f"this index (digest {record['digest'][:12]}); rebuild the index or restore that checkpoint"
+            f"{source}: the embedder at {what} (digest {model.digest[:12]}) is not the one that built "
+            f"this index (digest {record['digest'][:12]}): the file changed; rebuild the index or restore it"
         )
     return model

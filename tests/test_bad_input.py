@@ -1,0 +1,352 @@
+"""Bad input through the command line: one line on stderr naming the file or option, exit status
+1 (bad data) or 2 (bad command line), no traceback, and nothing already written is damaged.
+
+Each case is a mistake a user makes; the words asserted are those that tell them what to fix.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import faiss
+import numpy as np
+import pytest
+import torch
+from placerec.cli.main import main
+
+
+def cli(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, str, str]:
+    with pytest.raises(SystemExit) as e:
+        main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return int(e.value.code or 0), out, err
+
+
+def one_error(capsys: pytest.CaptureFixture[str], *args: object, code: int = 1, words: tuple[str, ...] = ()
+              ) -> str:
+    """Run a command that must fail; return its single error line after checking it."""
+    rc, out, err = cli(capsys, *args)
+    errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert rc == code, (rc, out, err)
+    assert "Traceback" not in err and "Traceback" not in out, err
+    assert len(errors) == 1, err
+    for w in words:
+        assert w in errors[0], (w, errors[0])
+    return errors[0]
+
+
+def strict_json(text: str) -> object:
+    def no_constants(name: str) -> None:
+        raise AssertionError(f"invalid JSON token {name}")
+
+    return json.loads(text, parse_constant=no_constants)
+
+
+# ----------------------------------------------------------------------------- data
+
+
+@pytest.fixture(scope="module")
+def data(tiny_wh: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """12 labelled images of tiny_wh in a folder of their own, with a camera.json copy."""
+    out = tmp_path_factory.mktemp("bad_input")
+    rows = list(csv.DictReader((tiny_wh / "manifest.csv").open()))[:12]
+    for r in rows:
+        (out / Path(r["path"]).name).write_bytes((tiny_wh / r["path"]).read_bytes())
+    shutil.copy(tiny_wh / "camera.json", out / "camera.json")
+    write(out / "m.csv", ["path", "x", "y", "cell"], [[Path(r["path"]).name, r["x"], r["y"], r["cell"]] for r in rows])
+    return out
+
+
+@pytest.fixture(scope="module")
+def index(data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("bad_index") / "idx"
+    with pytest.raises(SystemExit) as e:
+        main(["index", "build", str(data / "m.csv"), "--out", str(out), "--model", "resnet18", "--size", "64",
+              "--quiet", "--workers", "0", "--no-cache"])
+    assert e.value.code == 0
+    return out
+
+
+def write(path: Path, header: list[str], rows: list[list[object]]) -> Path:
+    path.write_text("\n".join([",".join(header)] + [",".join(map(str, r)) for r in rows]) + "\n")
+    return path
+
+
+def copy_index(index: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "idx"
+    shutil.copytree(index, dst)
+    return dst
+
+
+# ----------------------------------------------------------------------------- manifests
+
+
+def test_missing_manifest(capsys, index, tmp_path):
+    one_error(capsys, "evaluate", index, tmp_path / "nope.csv", words=("nope.csv", "not found"))
+
+
+def test_manifest_without_path_column(capsys, data, index, tmp_path):
+    m = write(tmp_path / "m.csv", ["file", "x", "y"], [["a.jpg", 0, 0]])
+    one_error(capsys, "evaluate", index, m, words=("m.csv", "'path'"))
+
+
+@pytest.mark.parametrize("skip", [False, True])
+def test_row_with_more_fields_than_the_header(capsys, data, index, tmp_path, skip):
+    m = tmp_path / "m.csv"
+    lines = (data / "m.csv").read_text().splitlines()
+    lines[2] = lines[2] + ",extra,1.5"
+    m.write_text("\n".join(lines) + "\n")
+    for f in data.glob("*.jpg"):
+        (tmp_path / f.name).symlink_to(f)
+    shutil.copy(data / "camera.json", tmp_path)
+    if not skip:
+        one_error(capsys, "evaluate", index, m, "--workers", "0", words=("m.csv line 3", "fields"))
+        return
+    rc, out, err = cli(capsys, "evaluate", index, m, "--workers", "0", "--skip-bad", "--latency-samples", "0")
+    assert rc == 0 and "Traceback" not in err and "line 3" in err
+    assert "queries: 11" in out
+
+
+def test_nan_position(capsys, data, index, tmp_path):
+    m = write(tmp_path / "m.csv", ["path", "x", "y"], [[str(next(data.glob("*.jpg"))), "nan", 1]])
+    one_error(capsys, "evaluate", index, m, words=("m.csv line 2", "not finite"))
+
+
+def test_missing_corrupt_and_truncated_images(capsys, data, index, tmp_path):
+    good = next(data.glob("*.jpg"))
+    (tmp_path / "corrupt.jpg").write_bytes(b"this is not a jpeg at all" * 10)
+    (tmp_path / "trunc.jpg").write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    shutil.copy(data / "camera.json", tmp_path)
+    for name, words in (("gone.jpg", ("gone.jpg", "not found")), ("corrupt.jpg", ("corrupt.jpg", "not a readable")),
+                        ("trunc.jpg", ("trunc.jpg", "truncated"))):
+        m = write(tmp_path / f"{name}.csv", ["path", "x", "y", "cell"], [[name, 0, 0, 0]])
+        one_error(capsys, "evaluate", index, m, "--workers", "0", words=words)
+        one_error(capsys, "query", index, tmp_path / name, words=(name,))
+
+
+def test_duplicate_spellings_of_one_image_are_one_image(capsys, data, tmp_path):
+    names = sorted(p.name for p in data.glob("*.jpg"))[:3]
+    m = write(data / "dup.csv", ["path", "x", "y", "cell"],
+              [[names[0], 0, 0, 0], [f"./{names[0]}", 0, 0, 0], [names[1], 0, 1, 1], [f"sub/../{names[2]}", 1, 1, 2]])
+    (data / "sub").mkdir(exist_ok=True)
+    try:
+        one_error(capsys, "index", "build", m, "--out", tmp_path / "i", "--model", "resnet18", "--size", "64",
+                  words=("dup.csv line 3", "duplicate"))
+        rc, out, err = cli(capsys, "index", "build", m, "--out", tmp_path / "i", "--model", "resnet18", "--size",
+                           "64", "--skip-bad", "--quiet", "--workers", "0")
+        assert rc == 0 and "3 references" in out, err
+    finally:
+        m.unlink()
+
+
+# ----------------------------------------------------------------------------- options
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--k", "0"], "--k"), (["--k", "-1"], "--k"), (["--latency-samples", "-5"], "--latency-samples"),
+])
+def test_bad_numbers_for_evaluate(capsys, data, index, args, word):
+    one_error(capsys, "evaluate", index, data / "m.csv", *args, code=2, words=(word,))
+
+
+@pytest.mark.parametrize("k", ["0", "-1"])
+def test_bad_k_for_query(capsys, data, index, k):
+    one_error(capsys, "query", index, next(data.glob("*.jpg")), "--k", k, code=2, words=("--k",))
+
+
+@pytest.mark.parametrize("spec", ["radius:inf", "radius:-1", "radius:nan", "nearby"])
+def test_bad_positives(capsys, data, index, spec):
+    one_error(capsys, "evaluate", index, data / "m.csv", "--positives", spec, words=("--positives",))
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--batch", "0"], "--batch"), (["--size", "0"], "--size"), (["--size", "-5"], "--size"),
+    (["--workers", "-1"], "--workers"), (["--factory", "IVF2,PQ8"], "IVF2,PQ8"), (["--factory", "Bogus9"], "Bogus9"),
+])
+def test_bad_build_options(capsys, data, tmp_path, args, word):
+    one_error(capsys, "index", "build", data / "m.csv", "--out", tmp_path / "i", "--model", "resnet18",
+              "--workers", "0", *args, words=(word,))
+    assert not (tmp_path / "i").exists()
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--size", "0"], "--size"), (["--size", "-3"], "--size"), (["--val-fraction", "1"], "--val-fraction"),
+    (["--batch", "0"], "--batch"), (["--workers", "-2"], "--workers"),
+])
+def test_bad_train_options(capsys, data, tmp_path, args, word):
+    one_error(capsys, "train", data / "m.csv", "--task", "classify", "--out", tmp_path / "c.pt", "--epochs", "1",
+              *args, words=(word,))
+
+
+def test_out_dot_is_refused(capsys, data, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "keep.txt").write_text("mine")
+    one_error(capsys, "index", "build", data / "m.csv", "--out", ".", words=("--out", "current folder"))
+    assert (tmp_path / "keep.txt").read_text() == "mine"
+
+
+# ----------------------------------------------------------------------------- damaged indexes
+
+
+@pytest.mark.parametrize("edit, word", [
+    (lambda m: m.update(dimension="abc"), "'dimension'"),
+    (lambda m: m.update(version=None), "'version'"),
+    (lambda m: m.pop("model"), "'model'"),
+    (lambda m: m.pop("geometry"), "'geometry'"),
+    (lambda m: m.update(geometry={"cx": 1}), "'geometry'"),
+    (lambda m: m["model"].pop("digest"), "'model'"),
+])
+def test_malformed_meta_json(capsys, data, index, tmp_path, edit, word):
+    idx = copy_index(index, tmp_path)
+    meta = json.loads((idx / "meta.json").read_text())
+    edit(meta)
+    (idx / "meta.json").write_text(json.dumps(meta))
+    one_error(capsys, "query", idx, next(data.glob("*.jpg")), words=("meta.json", word))
+    one_error(capsys, "evaluate", idx, data / "m.csv", words=("meta.json", word))
+    one_error(capsys, "index", "add", idx, data / "m.csv", words=("meta.json", word))
+
+
+def test_truncated_and_non_utf8_index_files(capsys, data, index, tmp_path):
+    idx = copy_index(index, tmp_path)
+    raw = (idx / "references.csv").read_bytes()
+    (idx / "references.csv").write_bytes(raw.replace(b"cell", b"c\xffll", 1))
+    one_error(capsys, "index", "info", idx, words=("references.csv",))
+    (idx / "references.csv").write_bytes(raw)
+    f = (idx / "index.faiss").read_bytes()
+    (idx / "index.faiss").write_bytes(f[: len(f) // 3])
+    one_error(capsys, "query", idx, next(data.glob("*.jpg")), words=("index.faiss", "truncated"))
+
+
+def test_empty_index(capsys, data, index, tmp_path):
+    idx = copy_index(index, tmp_path)
+    meta = json.loads((idx / "meta.json").read_text())
+    faiss.write_index(faiss.IndexFlatL2(meta["dimension"]), str(idx / "index.faiss"))
+    header = (idx / "references.csv").read_text().splitlines()[0]
+    (idx / "references.csv").write_text(header + "\n")
+    meta["count"] = 0
+    (idx / "meta.json").write_text(json.dumps(meta))
+    one_error(capsys, "evaluate", idx, data / "m.csv", words=("no references",))
+    one_error(capsys, "query", idx, next(data.glob("*.jpg")), words=("no references",))
+
+
+def test_index_built_by_another_model(capsys, data, tmp_path):
+    from placerec.models.embedder import build_embedder
+
+    weights = tmp_path / "w.pth"
+    torch.save(build_embedder("resnet18", "random", seed=1).backbone.state_dict(), weights)
+    cli(capsys, "index", "build", data / "m.csv", "--out", tmp_path / "i", "--model", "resnet18", "--weights", weights,
+        "--size", "64", "--quiet", "--workers", "0")
+    torch.save(build_embedder("resnet18", "random", seed=2).backbone.state_dict(), weights)  # the file changed
+    one_error(capsys, "query", tmp_path / "i", next(data.glob("*.jpg")), words=("w.pth",))
+
+
+def test_nan_vector_in_an_index_gives_strict_json(capsys, data, index, tmp_path):
+    idx = copy_index(index, tmp_path)
+    fi = faiss.read_index(str(idx / "index.faiss"))
+    xb = faiss.rev_swig_ptr(fi.get_xb(), fi.ntotal * fi.d).reshape(fi.ntotal, fi.d).copy()
+    xb[:] = np.nan
+    new = faiss.IndexFlatL2(fi.d)
+    new.add(xb)
+    faiss.write_index(new, str(idx / "index.faiss"))
+    rc, out, err = cli(capsys, "query", idx, next(data.glob("*.jpg")), "--json", "--k", "3")
+    assert rc == 0, err
+    obj = strict_json(out.strip().splitlines()[0])
+    assert all(n["distance"] is None for n in obj["neighbors"])  # type: ignore[index]
+
+
+def test_evaluate_without_any_positive_warns_and_writes_strict_json(capsys, data, index, tmp_path):
+    rows = list(csv.DictReader((data / "m.csv").open()))
+    m = write(data / "elsewhere.csv", ["path", "x", "y", "cell"], [[r["path"], 99, 99, "far"] for r in rows[:3]])
+    try:
+        rc, out, err = cli(capsys, "evaluate", index, m, "--out", tmp_path / "rep", "--workers", "0",
+                           "--latency-samples", "0")
+    finally:
+        m.unlink()
+    assert rc == 0 and "Traceback" not in err
+    assert "none of the 3 queries has a positive" in err and "n/a" in out and "nan" not in out.lower()
+    report = strict_json((tmp_path / "rep" / "report.json").read_text())
+    assert report["recall"]["1"] is None and report["queries_without_positive"] == 3  # type: ignore[index]
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def test_one_place_is_refused(capsys, data, tmp_path):
+    rows = list(csv.DictReader((data / "m.csv").open()))
+    m = write(data / "one.csv", ["path", "x", "y", "cell"], [[r["path"], r["x"], r["y"], "7"] for r in rows])
+    try:
+        one_error(capsys, "train", m, "--task", "classify", "--out", tmp_path / "c.pt", "--epochs", "1",
+                  "--workers", "0", words=("one.csv", "at least 2 places"))
+    finally:
+        m.unlink()
+    assert not (tmp_path / "c.pt").exists()
+
+
+def test_bad_training_image_is_found_before_the_first_epoch(capsys, data, tmp_path):
+    for f in data.glob("*.jpg"):
+        (tmp_path / f.name).symlink_to(f)
+    shutil.copy(data / "camera.json", tmp_path)
+    (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8 not really")
+    lines = (data / "m.csv").read_text().splitlines() + ["broken.jpg,0.1,0.1,0"]
+    m = tmp_path / "m.csv"
+    m.write_text("\n".join(lines) + "\n")
+    args = ("train", m, "--task", "classify", "--out", tmp_path / "c.pt", "--epochs", "1", "--size", "32",
+            "--workers", "0", "--batch", "4", "--quiet")
+    one_error(capsys, *args, words=("m.csv line 14", "broken.jpg"))
+    assert not (tmp_path / "c.log.csv").exists()  # stopped before any epoch
+    rc, out, err = cli(capsys, *args, "--skip-bad")
+    assert rc == 0 and "broken.jpg" in err, err
+    assert json.loads((tmp_path / "c.config.json").read_text())["train_rows"] + \
+        json.loads((tmp_path / "c.config.json").read_text())["val_rows"] == 12
+
+
+def test_resume_on_other_data_is_refused(capsys, data, tmp_path):
+    args = ["train", data / "m.csv", "--task", "classify", "--out", tmp_path / "c.pt", "--epochs", "1", "--size", "32",
+            "--workers", "0", "--batch", "4", "--quiet"]
+    assert cli(capsys, *args)[0] == 0
+    rows = list(csv.DictReader((data / "m.csv").open()))[:8]
+    other = write(data / "other.csv", ["path", "x", "y", "cell"],
+                  [[r["path"], r["x"], r["y"], r["cell"]] for r in rows])
+    try:
+        args[1] = other
+        args[7] = "2"
+        one_error(capsys, *args, "--resume", words=("--resume", "other.csv"))
+    finally:
+        other.unlink()
+
+
+# ----------------------------------------------------------------------------- geometry and frame sizes
+
+
+def test_skip_bad_with_a_bad_first_image_and_no_camera_json(capsys, data, tmp_path):
+    cv2.imwrite(str(tmp_path / "aaa_strip.jpg"), np.full((20, 2000, 3), 128, np.uint8))  # sorts first
+    names = sorted(p.name for p in data.glob("*.jpg"))
+    for n in names:
+        (tmp_path / n).symlink_to(data / n)
+    m = write(tmp_path / "m.csv", ["path", "x", "y", "cell"],
+              [["aaa_strip.jpg", 0, 0, 0]] + [[n, 0, i * 0.3, i] for i, n in enumerate(names)])
+    one_error(capsys, "index", "build", m, "--out", tmp_path / "i", "--model", "resnet18", "--size", "64",
+              "--workers", "0", words=("aaa_strip.jpg",))
+    rc, out, err = cli(capsys, "index", "build", m, "--out", tmp_path / "i", "--model", "resnet18", "--size", "64",
+                       "--workers", "0", "--skip-bad", "--quiet", "--no-cache")
+    assert rc == 0, err
+    assert f"{len(names)} references" in out
+    refs = (tmp_path / "i" / "references.csv").read_text()
+    assert "aaa_strip.jpg" not in refs
+
+
+def test_reduced_decode_still_checks_the_frame_size(tmp_path):
+    from placerec.errors import PlacerecError
+    from placerec.omni import CameraGeometry, load_cropped, reduce_factor
+
+    geo = CameraGeometry(cx=511.5, cy=511.5, r_outer=500, width=1024, height=1024)
+    assert reduce_factor(geo, 64) > 1  # the reduced decode path is the one under test
+    cv2.imwrite(str(tmp_path / "ok.jpg"), np.full((1024, 1024, 3), 90, np.uint8))
+    cv2.imwrite(str(tmp_path / "small.jpg"), np.full((600, 800, 3), 90, np.uint8))
+    assert load_cropped(tmp_path / "ok.jpg", geo, 64).shape == (64, 64, 3)
+    with pytest.raises(PlacerecError, match="small.jpg.*1024x1024"):
+        load_cropped(tmp_path / "small.jpg", geo, 64)
