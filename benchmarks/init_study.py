@@ -51,7 +51,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/init_study"))
     ap.add_argument("--full", action="store_true", help="published settings (hours to days on a CPU)")
     ap.add_argument("--rows", type=int, default=12, help="grid rows along the aisle (73 = the full aisle)")
-    ap.add_argument("--size", type=int, default=48, help="network input side")
+    ap.add_argument("--size", type=int, default=64, help="network input side (the pretext leaves chance at 64)")
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--pretrain-epochs", type=int, default=6)
     ap.add_argument("--unlabelled", type=int, default=600)
@@ -59,6 +59,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--tasks", default="classify,regress")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--models", default="efficientnet_lite0,resnet18", help="backbones to run")
+    ap.add_argument("--inits", default=None,
+                    help="only these init rows, e.g. imagenet,imagenet+ss4 (default: every row of the study)")
     args = ap.parse_args()
     if args.full:
         args.rows, args.size, args.epochs, args.pretrain_epochs, args.unlabelled = 73, 224, 100, 100, 23000
@@ -76,6 +79,8 @@ def main() -> None:
     mid = patches[len(patches) // 2]
     inits = {"efficientnet_lite0": ["random", *[f"ss{n}" for n in patches], "imagenet", f"imagenet+ss{mid}"],
              "resnet18": ["random", *[f"ss{n}" for n in patches]]}
+    inits = {m: [n for n in names if args.inits is None or n in args.inits.split(",")]
+             for m, names in inits.items() if m in args.models.split(",")}
     results = []
     if (out / "results.json").is_file():  # resume: keep finished (model, init, seed) rows
         results = json.loads((out / "results.json").read_text()).get("results", [])
@@ -120,9 +125,19 @@ def _init(name: str, model: str, data: Path, out: Path, args: argparse.Namespace
     ck = out / "pretext" / f"{model}_{base}_ss{n}.pt"
     if not _done(ck, args.pretrain_epochs):
         pretrain(data / "unlabelled", ck, RadialPatchTask(n, out_size=args.size), model=model, init=base,
-                 optim=OptimConfig(epochs=args.pretrain_epochs, batch=32), samples_per_image=2 if args.full else 1,
-                 workers=args.workers, resume=ck.is_file())
+                 optim=OptimConfig(epochs=args.pretrain_epochs, batch=32, optimizer="adam", lr=1e-3),
+                 samples_per_image=2 if args.full else 1, workers=args.workers, resume=ck.is_file())
     return str(ck)
+
+
+def _pretext_accuracy(init: str) -> float | None:
+    """The pretext's training slot accuracy in its last epoch (did it leave chance?)."""
+    from placerec.models.embedder import read_checkpoint
+
+    if not init.endswith(".pt"):
+        return None
+    hist = read_checkpoint(init)["meta"].get("history", [])
+    return hist[-1].get("train_slot_acc") if hist else None
 
 
 def _done(ck: Path, epochs: int) -> bool:
@@ -132,7 +147,7 @@ def _done(ck: Path, epochs: int) -> bool:
 
 
 def _run(model: str, name: str, init: str, seed: int, data: Path, out: Path, args: argparse.Namespace) -> dict:
-    res: dict = {"model": model, "init": name, "seed": seed}
+    res: dict = {"model": model, "init": name, "seed": seed, "pretext_train_acc": _pretext_accuracy(init)}
     opts = EmbedOptions(workers=0, cache_dir=None)
     for task in args.tasks.split(","):
         ck = out / "runs" / f"{model}_{name}_{task}_s{seed}.pt"
@@ -166,7 +181,7 @@ def _summarise(results: list[dict]) -> list[dict]:
     keys = [(r["model"], r["init"]) for r in results]
     for model, init in dict.fromkeys(keys):
         rs = [r for r in results if r["model"] == model and r["init"] == init]
-        row = {"model": model, "init": init, "seeds": len(rs)}
+        row = {"model": model, "init": init, "seeds": len(rs), "pretext_train_acc": rs[0].get("pretext_train_acc")}
         for k in ("accuracy", "recall@1", "recall@5", "l1_m"):
             v = np.array([r[k] for r in rs if k in r], dtype=float)
             if v.size:
@@ -188,13 +203,16 @@ def _markdown(summary: list[dict], args: argparse.Namespace, elapsed: float, mac
         f"{args.size} px input, {args.epochs} epochs, pretext {args.pretrain_epochs} epochs on {args.unlabelled} "
         f"unlabelled images, {args.seeds} seeds (mean ± std). Run time {elapsed / 60:.0f} min on {machine}.",
         "",
-        "| model | init | cell accuracy | retrieval recall@1 | recall@5 | regression L1 (m) | published acc / L1 |",
-        "|---|---|---|---|---|---|---|",
+        "| model | init | pretext slot acc (last epoch, train) | cell accuracy | retrieval recall@1 | recall@5 | "
+        "regression L1 (m) | published acc / L1 |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in summary:
         pub = PUBLISHED.get(r["init"].split("+")[0] if r["init"].startswith("ss") else r["init"])
         pub_s = "-" if pub is None else f"{pub[0]:.2f}% / {pub[1] if pub[1] is not None else '-'}"
-        lines.append(f"| {r['model']} | {r['init']} | {_fmt(r.get('accuracy'), True)} | "
+        pa = r.get("pretext_train_acc")
+        lines.append(f"| {r['model']} | {r['init']} | {'-' if pa is None else f'{pa:.3f}'} | "
+                     f"{_fmt(r.get('accuracy'), True)} | "
                      f"{_fmt(r.get('recall@1'), True)} | {_fmt(r.get('recall@5'), True)} | "
                      f"{_fmt(r.get('l1_m'), False)} | {pub_s} |")
     return "\n".join(lines) + "\n"

@@ -348,3 +348,24 @@ def test_queries_do_not_grow_the_embedding_cache(tmp_path, monkeypatch, capsys):
     assert {f: (cache / f).stat().st_mtime_ns for f in files} == stamp
     out = capsys.readouterr().out
     assert json.loads(out.strip().splitlines()[-1])["neighbors"][0]["path"].endswith("im03.jpg")
+
+
+class _FailsInWorker:
+    def __len__(self) -> int:
+        return 4
+
+    def __getitem__(self, i: int) -> int:
+        from placerec.errors import PlacerecError
+
+        raise PlacerecError(f"/data/img{i}.jpg: not a readable image (corrupt or truncated?); replace or remove it")
+
+
+def test_an_error_inside_a_worker_becomes_its_own_one_line_message():
+    from placerec.errors import PlacerecError, one_line
+    from placerec.workers import make_loader
+
+    with pytest.raises(PlacerecError) as e:
+        list(make_loader(_FailsInWorker(), 2, workers=1))  # type: ignore[arg-type]
+    assert "Traceback" in str(e.value)  # what torch re-raises in the main process
+    assert one_line(str(e.value)) == ("/data/img0.jpg: not a readable image (corrupt or truncated?); replace or "
+                                      "remove it")

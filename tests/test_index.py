@@ -119,3 +119,54 @@ def test_auto_factory_by_map_size():
     emb, rows = _data(n=20)
     idx = PlaceIndex.build(emb, rows, ["path"], "auto")
     assert idx.meta["factory"] == "Flat"
+
+
+def _clustered(n=4000, d=32, seed=0):
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(200, d)).astype(np.float32)  # places whose neighbours straddle IVF lists
+    emb = centres[rng.integers(0, 200, n)] + 0.8 * rng.normal(size=(n, d)).astype(np.float32)
+    return emb.astype(np.float32), [{"path": f"/r/{i}.jpg"} for i in range(n)]
+
+
+@pytest.mark.parametrize("factory, param", [("IVF64,Flat", "nprobe"), ("HNSW16", "efSearch")])
+def test_approximate_indexes_are_tuned_to_the_recall_target_and_keep_it(tmp_path, factory, param):
+    from placerec.index.store import TARGET_RECALL, recall_against_exact
+
+    emb, rows = _clustered()
+    idx = PlaceIndex.build(emb, rows, ["path"], factory)
+    search = idx.meta["search"]
+    assert search["search_params"].startswith(f"{param}=")
+    assert search["recall_at_10_vs_flat"] >= TARGET_RECALL
+    if param == "nprobe":  # Faiss's default nprobe=1 is far below the target on this data
+        assert search["tried"]["nprobe=1"] < TARGET_RECALL
+    idx.save(tmp_path / "ix")
+    back = PlaceIndex.load(tmp_path / "ix")  # the tuned value is applied again on load
+    r, _, _ = recall_against_exact(back.index, emb)
+    assert abs(r - search["recall_at_10_vs_flat"]) < 1e-9
+
+
+def test_search_params_by_hand_and_bad_ones(tmp_path):
+    from placerec.index.store import set_search_params
+
+    emb, rows = _clustered(n=2000)
+    idx = PlaceIndex.build(emb, rows, ["path"], "IVF32,Flat", search_params="nprobe=32")
+    assert idx.meta["search"]["search_params"] == "nprobe=32"
+    assert idx.meta["search"]["recall_at_10_vs_flat"] > 0.999  # every list probed: exact
+    with pytest.raises(PlacerecError, match="efSearch"):
+        set_search_params(idx.index, "efSearch=64")
+    flat = PlaceIndex.build(emb[:50], rows[:50], ["path"], "Flat")
+    with pytest.raises(PlacerecError, match="exact"):
+        set_search_params(flat.index, "nprobe=4")
+
+
+def test_the_blas_fast_path_runs_on_a_fresh_factory_flat_index(monkeypatch):
+    emb, rows = _data()
+    idx = PlaceIndex.build(emb, rows, ["path", "x", "y", "cell"], "Flat")
+    calls = []
+    real = idx._search_flat_small
+    monkeypatch.setattr(idx, "_search_flat_small", lambda q, k: calls.append(1) or real(q, k))
+    q = np.random.default_rng(2).normal(size=(3, 16)).astype(np.float32)
+    d, i = idx.search(q, 6)
+    assert calls == [1]
+    d_ref, i_ref = search_exact(emb, q, 6)
+    assert np.array_equal(i, i_ref) and np.allclose(d, d_ref, rtol=1e-4, atol=1e-4)

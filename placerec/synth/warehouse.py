@@ -606,7 +606,10 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
     cfg_dict = asdict(cfg)
     bar = progress.track(range(len(todo)), total=len(todo), desc="rendering")
     if workers > 1 and len(chunks) > 1:
-        with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(cfg_dict,)) as ex:
+        from placerec.workers import worker_context  # never a plain fork (see placerec.workers)
+
+        with ProcessPoolExecutor(workers, mp_context=worker_context(), initializer=_init_worker,
+                                 initargs=(cfg_dict,)) as ex:
             for n in ex.map(_render_chunk, [(ch, str(out), quality) for ch in chunks]):
                 for _ in range(n):
                     next(bar, None)
