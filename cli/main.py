@@ -24,7 +24,7 @@ except ImportError:  # pragma: no cover - older typer on click
     import click.exceptions as click_errors  # type: ignore[no-redef]
 
 from placerec import progress
-from placerec.errors import PlacerecError, one_line, os_error_line
+from placerec.errors import OptionError, PlacerecError, one_line, os_error_line
 from placerec.io import dumps
 
 app = typer.Typer(help=__doc__.split("\n")[0], no_args_is_help=True, add_completion=False,
@@ -80,7 +80,10 @@ def user_errors(fn: Callable[..., None]) -> Callable[..., None]:
             fn(*args, **kwargs)
         except PlacerecError as e:
             typer.echo(f"error: {one_line(str(e))}", err=True)
-            raise typer.Exit(1) from None
+            raise typer.Exit(2 if isinstance(e, OptionError) else 1) from None
+        except BrokenPipeError:  # the reader went away (| head): not an error of ours
+            _quiet_stdout()
+            raise typer.Exit(0) from None
         except OSError as e:
             typer.echo(f"error: {os_error_line(e)}", err=True)
             raise typer.Exit(1) from None
@@ -115,7 +118,7 @@ def _options(workers: int, batch: int, bf16: bool, no_cache: bool, skip_bad: boo
     from placerec.embed import EmbedOptions, default_cache_dir
 
     if backend not in ("auto", "onnx", "torch"):
-        raise PlacerecError(f"--backend must be auto, onnx or torch, got {backend!r}")
+        raise OptionError(f"--backend must be auto, onnx or torch, got {backend!r}")
     return EmbedOptions(batch_size=batch, workers=workers, bf16=bf16,
                         cache_dir=None if no_cache else default_cache_dir(), skip_bad=skip_bad, backend=backend)
 
@@ -342,9 +345,9 @@ def synth_warehouse(
     for name, v in (("box-change", box_change), ("lights-off", lights_off), ("occluders", occluders),
                     ("motion-blur", motion_blur)):
         if not 0 <= v <= 1:
-            raise PlacerecError(f"--{name} must lie in [0, 1], got {v}")
+            raise OptionError(f"--{name} must lie in [0, 1], got {v}")
     if min(sweeps, size, rows, cols, aisles) < 1 or size < 32:
-        raise PlacerecError("--sweeps, --rows, --cols and --aisles must be >= 1 and --size >= 32")
+        raise OptionError("--sweeps, --rows, --cols and --aisles must be >= 1 and --size >= 32")
     cfg = SceneConfig(aisles=aisles, rows=rows, cols=cols, camera=camera.value, size=size, seed=seed,
                       box_change=box_change, lights_off=lights_off, occluders=occluders, motion_blur=motion_blur,
                       drives=drives)
@@ -549,6 +552,16 @@ def demo(
     typer.echo(f"\nreport: {out / 'summary.md'}")
 
 
+def _quiet_stdout() -> None:
+    """After a broken pipe: point stdout at /dev/null so Python's exit-time flush stays silent."""
+    import os
+
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: user errors, bad options included, become one line on stderr (exit status 1
     for bad input, 2 for a bad command line) instead of a traceback or a box."""
@@ -568,7 +581,10 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(130)
     except PlacerecError as e:
         typer.echo(f"error: {one_line(str(e))}", err=True)
-        sys.exit(1)
+        sys.exit(2 if isinstance(e, OptionError) else 1)
+    except BrokenPipeError:
+        _quiet_stdout()
+        sys.exit(0)
     except OSError as e:
         typer.echo(f"error: {os_error_line(e)}", err=True)
         sys.exit(1)

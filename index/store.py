@@ -37,7 +37,7 @@ import faiss
 import numpy as np
 
 from placerec import __version__
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.io import atomic_dir, leftovers, recover_dir
 from placerec.workers import cpu_count
 
@@ -77,19 +77,39 @@ def search_parameter_values(index: faiss.Index) -> dict[str, list[float]]:
 
 
 def set_search_params(index: faiss.Index, params: str) -> None:
-    """Apply ``"nprobe=16"`` / ``"efSearch=128"`` (comma-separated) through Faiss's ``ParameterSpace``."""
+    """Apply ``"nprobe=16"`` / ``"efSearch=128"`` (comma-separated) through Faiss's ``ParameterSpace``.
+
+    Raises:
+        OptionError: a parameter this index type does not have, or a value that is not a whole
+            number in its range (``nprobe`` 1..nlist, ``efSearch`` >= 1).
+    """
     if not params:
         return
     known = search_parameter_values(index)
+    ivf = faiss.try_extract_index_ivf(index)
     for item in params.split(","):
-        name = item.split("=", 1)[0].strip()
+        name, _, value = item.partition("=")
+        name = name.strip()
         if name not in known:
-            names = ", ".join(known) or "none (exact index)"
-            raise PlacerecError(f"search parameter {name!r} does not apply to this index; its parameters: {names}")
-    try:
-        faiss.ParameterSpace().set_index_parameters(index, params)  # type: ignore[arg-type]
-    except RuntimeError as e:
-        raise PlacerecError(f"bad search parameters {params!r} ({_faiss_message(e)}); use e.g. nprobe=16") from None
+            names = ", ".join(known) or "none (an exact index)"
+            raise OptionError(f"--search-params {params!r}: {name!r} does not apply to this index; its search "
+                              f"parameters: {names}")
+        try:
+            v = int(value)
+        except ValueError:
+            v = 0
+        top = int(ivf.nlist) if name == "nprobe" and ivf is not None else 1 << 20
+        if not 1 <= v <= top or value.strip() != str(v):
+            raise OptionError(f"--search-params {params!r}: {name} must be a whole number in [1, {top}]")
+    faiss.ParameterSpace().set_index_parameters(index, params)  # type: ignore[arg-type]
+
+
+def ensure_k_results(index: faiss.Index, k: int) -> None:
+    """HNSW returns at most ``efSearch`` neighbours: raise efSearch to ``k`` where it is lower."""
+    hnsw = getattr(faiss.try_extract_index_ivf(index), "hnsw", None) or getattr(index, "hnsw", None)
+    if hnsw is not None and hnsw.efSearch < k:
+        log.info("efSearch %d < k %d: raised to %d so that k neighbours come back", hnsw.efSearch, k, k)
+        hnsw.efSearch = k
 
 
 def recall_against_exact(index: faiss.Index, vectors: np.ndarray, k: int = 10, n_queries: int = TUNE_QUERIES,
@@ -149,7 +169,7 @@ def _make_faiss(factory: str, dim: int) -> faiss.Index:
     try:
         return faiss.index_factory(dim, factory, faiss.METRIC_L2)
     except RuntimeError as e:
-        raise PlacerecError(f"bad Faiss factory string {factory!r} ({_faiss_message(e)}); try 'Flat', 'HNSW32' or "
+        raise OptionError(f"bad Faiss factory string {factory!r} ({_faiss_message(e)}); try 'Flat', 'HNSW32' or "
                             "'IVF1024,Flat'") from None
 
 
@@ -220,6 +240,8 @@ class PlaceIndex:
             raise PlacerecError(f"Faiss could not build {factory!r} from {len(emb)} references of dimension "
                                 f"{emb.shape[1]} ({_faiss_message(e)}); use 'Flat', or more references") from None
         search: dict[str, Any] = {"search_params": "", "recall_at_10_vs_flat": 1.0}
+        if search_params and _is_flat(index):
+            set_search_params(index, search_params)  # raises: an exact index has no search parameter
         if not _is_flat(index):
             if search_params:
                 set_search_params(index, search_params)
@@ -295,6 +317,7 @@ class PlaceIndex:
         if len(q) <= SMALL_BATCH and self._flat_view() is not None and len(self) > 0:
             return self._search_flat_small(q, k)
         faiss.omp_set_num_threads(cpu_count())
+        ensure_k_results(self.index, k)
         dist, ids = self.index.search(q, k)
         dist = np.where(ids < 0, np.inf, dist).astype(np.float32)
         return dist, ids.astype(np.int64)
@@ -313,7 +336,8 @@ class PlaceIndex:
         xb, norms = self._xb, self._norms
         assert xb is not None and norms is not None
         n = len(xb)
-        d = norms[None, :] - 2.0 * (q @ xb.T) + np.einsum("ij,ij->i", q, q)[:, None]
+        with np.errstate(invalid="ignore", over="ignore"):  # a NaN/inf vector in the index: distance NaN
+            d = norms[None, :] - 2.0 * (q @ xb.T) + np.einsum("ij,ij->i", q, q)[:, None]
         np.maximum(d, 0, out=d)
         kk = min(k, n)
         part = np.argpartition(d, kk - 1, axis=1)[:, :kk] if kk < n else np.tile(np.arange(n), (len(q), 1))
@@ -331,6 +355,8 @@ class PlaceIndex:
         """Write the index directory: build it beside ``directory``, then switch it in atomically,
         holding the writers' lock (see the module docstring)."""
         directory = Path(directory)
+        if directory.is_symlink():  # write where the link points, keep the link
+            directory = directory.resolve()
         with index_lock(directory):
             recover_dir(directory)
             with atomic_dir(directory) as tmp:
@@ -394,6 +420,15 @@ class PlaceIndex:
         if int(index.d) != meta["dimension"]:
             raise PlacerecError(f"{directory}: index.faiss has dimension {index.d} but meta.json says "
                                 f"{meta['dimension']}; rebuild the index")
+        if meta["count"] != int(index.ntotal):
+            raise PlacerecError(f"{directory}: meta.json says {meta['count']} references but index.faiss holds "
+                                f"{index.ntotal}; rebuild the index")
+        if meta.get("metric", "L2") != "L2" or index.metric_type != faiss.METRIC_L2:
+            raise PlacerecError(f"{directory}: not an L2 index (meta.json metric {meta.get('metric')!r}); placerec "
+                                "indexes are L2: rebuild the index")
+        if "path" not in columns:
+            raise PlacerecError(f"{directory / 'references.csv'}: no 'path' column; rebuild the index")
+        _check_positions(refs, columns, directory / "references.csv")
         if int(index.ntotal) != len(refs):
             raise PlacerecError(f"{directory}: index.faiss holds {index.ntotal} vectors but references.csv "
                                 f"{len(refs)} rows; rebuild the index")
@@ -408,6 +443,24 @@ class PlaceIndex:
         elif not _is_flat(index):
             _legacy_defaults(index)
         return cls(index, refs, columns, meta)
+
+
+def _check_positions(refs: list[dict[str, str]], columns: list[str], where: Path) -> None:
+    """x and y are finite numbers, or blank (a reference without a position)."""
+    for c in ("x", "y"):
+        if c not in columns:
+            continue
+        for i, r in enumerate(refs):
+            v = r.get(c) or ""
+            if not v:
+                continue
+            try:
+                ok = np.isfinite(float(v))
+            except ValueError:
+                ok = False
+            if not ok:
+                raise PlacerecError(f"{where} line {i + 2}: {c} = {v!r} is not a finite number; restore the file or "
+                                    "rebuild the index")
 
 
 def _is_flat(index: faiss.Index) -> bool:
@@ -438,6 +491,8 @@ def _read_files(directory: Path) -> tuple[bytes, bytes, faiss.Index]:
                     handles[name] = opener(name)
                 except FileNotFoundError:
                     raise FileNotFoundError(2, "No such file", name) from None
+                except IsADirectoryError:
+                    raise PlacerecError(f"{directory / name}: is a folder, not a file; rebuild the index") from None
             meta_text = handles["meta.json"].read()
             refs_text = handles["references.csv"].read()
             try:
@@ -459,7 +514,8 @@ def index_lock(directory: str | Path) -> Iterator[None]:
     """The writers' lock of an index directory: ``.NAME.lock`` beside it (re-entrant in a process)."""
     from filelock import FileLock, Timeout
 
-    directory = Path(directory).absolute()
+    directory = Path(directory)
+    directory = directory.resolve() if directory.is_symlink() else directory.absolute()
     directory.parent.mkdir(parents=True, exist_ok=True)
     lock = FileLock(str(directory.parent / f".{directory.name}.lock"), is_singleton=True)
     try:
@@ -474,31 +530,59 @@ def index_lock(directory: str | Path) -> Iterator[None]:
 
 
 def is_index_dir(path: Path) -> bool:
-    """True when ``path`` is a folder holding a placerec index's meta.json."""
+    """True when ``path`` is a folder holding a placerec index: all of :data:`FILES`, and a meta.json
+    that says so."""
     try:
-        return json.loads((path / "meta.json").read_text()).get("format") == INDEX_FORMAT
+        return all((path / f).is_file() for f in FILES) and \
+            json.loads((path / "meta.json").read_text()).get("format") == INDEX_FORMAT
     except (OSError, ValueError, AttributeError):
         return False
 
 
-def check_out_dir(path: str | Path) -> Path:
-    """Refuse an ``--out`` that would replace anything but a placerec index or an empty folder.
+def foreign_entries(path: Path) -> list[str]:
+    """Names in an index directory that placerec did not write there (they would be lost when the
+    directory is replaced)."""
+    return sorted(p.name for p in path.iterdir() if p.name not in FILES)
+
+
+def check_writable_index(path: Path) -> None:
+    """Refuse to replace an index directory that holds anything besides the index's own files.
 
     Raises:
-        PlacerecError: ``path`` is a file, a non-empty folder that is not an index, or the current
-            folder (or one above it).
+        PlacerecError: naming the first foreign entries and what to do.
+    """
+    extra = foreign_entries(path)
+    if extra:
+        shown = ", ".join(extra[:3]) + (" ..." if len(extra) > 3 else "")
+        what = "1 entry that is" if len(extra) == 1 else f"{len(extra)} entries that are"
+        raise PlacerecError(f"{path}: holds {what} not part of the index ({shown}), which rewriting it would "
+                            "delete; move them out first")
+
+
+def check_out_dir(path: str | Path) -> Path:
+    """Refuse an ``--out`` that would replace anything but a placerec index (holding nothing else) or an
+    empty folder.
+
+    Raises:
+        PlacerecError: ``path`` is a file, under a file, a non-empty folder that is not an index, an
+            index holding other files, or the current folder (or one above it).
     """
     path = Path(path)
     full = path.resolve()
     cwd = Path.cwd().resolve()
     if full == cwd or full in cwd.parents:
-        raise PlacerecError(f"--out {path}: is the current folder (or holds it); name a new folder for the index")
-    if path.is_file() or (path.exists() and not path.is_dir()):
-        raise PlacerecError(f"--out {path}: is a file, not an index directory; choose another --out")
-    if path.is_dir() and any(path.iterdir()) and not is_index_dir(path):
-        n = sum(1 for _ in path.iterdir())
-        raise PlacerecError(f"--out {path}: is a folder with {n} entries that is not a placerec index; placerec "
-                            "replaces only an index or an empty folder: choose a new --out")
+        raise OptionError(f"--out {path}: is the current folder (or holds it); name a new folder for the index")
+    for parent in full.parents:
+        if parent.exists() and not parent.is_dir():
+            raise OptionError(f"--out {path}: {parent} is a file, not a folder; choose another --out")
+    if full.exists() and not full.is_dir():
+        raise OptionError(f"--out {path}: is a file, not an index directory; choose another --out")
+    if full.is_dir() and any(full.iterdir()):
+        if not is_index_dir(full):
+            n = sum(1 for _ in full.iterdir())
+            raise OptionError(f"--out {path}: is a folder with {n} entries that is not a placerec index; placerec "
+                              "replaces only an index or an empty folder: choose a new --out")
+        check_writable_index(full)
     return path
 
 

@@ -9,12 +9,13 @@ from pathlib import Path
 import numpy as np
 
 from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
-from placerec.index.store import STAGE_META, check_out_dir, index_lock
+from placerec.index.store import STAGE_META, check_out_dir, check_writable_index, index_lock
 from placerec.manifest import Manifest, place_labels, read_manifest
 from placerec.models.embedder import load_model, load_recorded_model, model_record
 from placerec.omni import CameraGeometry
+from placerec.pretext import MAX_SIZE
 
 log = logging.getLogger(__name__)
 
@@ -60,8 +61,8 @@ def build_index(
             (it is never replaced then), or any input is bad.
     """
     check_out_dir(out_dir)
-    if input_size is not None and input_size < 32:
-        raise PlacerecError(f"--size must be >= 32 pixels, got {input_size}")
+    if input_size is not None and not 32 <= input_size <= MAX_SIZE:
+        raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
     manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
     place_labels(manifest.rows, manifest.columns, label, str(manifest.source))  # fail early
     loaded = load_model(model, weights=weights, input_size=input_size or 224, pooling=pooling)
@@ -88,6 +89,7 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
     """
     with index_lock(index_dir):
         index = PlaceIndex.load(index_dir, require=STAGE_META)
+        check_writable_index(Path(index_dir))
         loaded = load_recorded_model(index.meta["model"], str(index_dir))
         manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
         place_labels(manifest.rows, manifest.columns, index.meta.get("label", "cell"), str(manifest.source))
@@ -113,7 +115,7 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
 def index_summary(index: PlaceIndex) -> dict[str, object]:
     """What ``placerec index info`` prints."""
     m = index.meta
-    labels = place_labels(index.references, index.columns, m.get("label", "cell"), "index")
+    labels = place_labels(index.references, index.columns, m.get("label", "cell"), "index (its meta.json label)")
     xy = index.xy()
     s: dict[str, object] = {
         "references": len(index), "dimension": index.dim, "factory": m.get("factory"),

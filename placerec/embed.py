@@ -14,7 +14,7 @@ import os
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ import torch
 from torch.utils.data import Dataset
 
 from placerec import progress
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.io import atomic_path
 from placerec.manifest import Manifest
 from placerec.models.embedder import EmbedderConfig, LoadedModel
@@ -73,11 +73,11 @@ class EmbedOptions:
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
-            raise PlacerecError(f"--batch must be >= 1, got {self.batch_size}")
+            raise OptionError(f"--batch must be >= 1, got {self.batch_size}")
         if self.workers < 0:
-            raise PlacerecError(f"--workers must be >= 0, got {self.workers}")
+            raise OptionError(f"--workers must be >= 0, got {self.workers}")
         if self.backend not in ("auto", "onnx", "torch"):
-            raise PlacerecError(f"--backend must be auto, onnx or torch, got {self.backend!r}")
+            raise OptionError(f"--backend must be auto, onnx or torch, got {self.backend!r}")
 
 
 def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None, n_probe: int = 5,
@@ -91,7 +91,7 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
     or with ``skip_bad`` is skipped with a warning.
     """
     if explicit is not None:
-        return explicit
+        return _fit_to_frame(explicit, manifest)
     folder = manifest.source if manifest.source.is_dir() else manifest.source.parent
     cam = folder / "camera.json"
     if cam.is_file():
@@ -106,10 +106,10 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
         try:
             found.append(detect_geometry(read_image(manifest.files[i])))
         except PlacerecError as e:
-            msg = f"{manifest.where(i)}: {str(e).split(': ', 1)[-1]}"
+            msg = f"{manifest.where(i)}: {str(e).split(': ', 1)[-1].split(';')[0]}"
             if not skip_bad:
-                raise PlacerecError(f"{msg} (while detecting the camera geometry; pass --geometry, add a "
-                                    "camera.json beside the manifest, or --skip-bad)") from None
+                raise PlacerecError(f"{msg} (while detecting the camera geometry); fix or remove the image, pass "
+                                    "--geometry, add a camera.json beside the manifest, or --skip-bad") from None
             log.warning("%s (skipped for geometry detection)", msg)
     if not found:
         raise PlacerecError(f"{manifest.source}: no readable image to detect the camera geometry from; "
@@ -123,6 +123,24 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
     geo = CameraGeometry(cx=float(med[0]), cy=float(med[1]), r_outer=float(med[2]), r_inner=float(med[3]),
                          width=w, height=h)
     log.info("detected camera geometry on %d image(s): %s", len(geos), geo)
+    return geo
+
+
+def _fit_to_frame(geo: CameraGeometry, manifest: Manifest) -> CameraGeometry:
+    """An explicit geometry checked against the first readable image: its centre must lie in the frame
+    and the circle must overlap it. Frame size is filled in where the geometry has none."""
+    for i in range(min(len(manifest), 5)):
+        try:
+            img = read_image(manifest.files[i])
+        except PlacerecError:
+            continue
+        h, w = img.shape[:2]
+        if not (0 <= geo.cx < w and 0 <= geo.cy < h) or geo.r_outer < 4:
+            raise OptionError(f"--geometry {geo.cx:g},{geo.cy:g},{geo.r_outer:g}: the circle's centre must lie inside "
+                              f"the {w}x{h} frame of {manifest.files[i].name} and its radius be >= 4 pixels")
+        if not geo.width or not geo.height:
+            geo = replace(geo, width=w, height=h)
+        return geo
     return geo
 
 
@@ -190,7 +208,7 @@ def scan_images(manifest: Manifest, geometry: CameraGeometry, size: int, workers
                 continue
             loc = f"{manifest.where(i)}: {msg.split(': ', 1)[-1]}"
             if not skip_bad:
-                raise PlacerecError(f"{loc}; fix or remove the image, or pass --skip-bad")
+                raise PlacerecError(f"{loc}; or pass --skip-bad to skip it")
             log.warning("%s (skipped)", loc)
             bad.append(i)
     if not bad:

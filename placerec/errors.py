@@ -10,6 +10,11 @@ class PlacerecError(Exception):
     """An error caused by the user's input; its message says what to do."""
 
 
+class OptionError(PlacerecError):
+    """A bad command-line option value (``--k 0``, ``--size -5``): the CLI exits with status 2, as for
+    any other malformed command line, instead of 1 (bad data)."""
+
+
 def one_line(message: str) -> str:
     """The user-facing line of an error message.
 
@@ -31,7 +36,7 @@ def one_line(message: str) -> str:
 def os_error_line(e: OSError) -> str:
     """One line for a failed file operation (disk full, permission, missing folder)."""
     what = e.strerror or type(e).__name__
-    where = e.filename if e.filename is not None else "a file"
+    where = e.filename if isinstance(e.filename, (str, bytes)) else "writing the output"
     hint = {28: "free disk space and run again", 27: "the file system refused a file this large; free space or "
             "raise the limit", 13: "check the folder's permissions", 30: "write to a writable folder"}.get(
         e.errno or 0, "check the path and the disk")

@@ -20,7 +20,8 @@ import numpy as np
 
 from placerec import progress
 from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
+from placerec.index.store import is_index_dir
 from placerec.io import write_json
 from placerec.manifest import Manifest, place_labels, read_manifest, write_manifest
 from placerec.query import STAGES, Localizer
@@ -59,7 +60,7 @@ class Positives:
                 r = -1.0
             if r > 0 and np.isfinite(r):
                 return cls("radius", r)
-        raise PlacerecError(f"bad --positives {spec!r}: use cell, section, grid:SIZE or radius:R (metres)")
+        raise OptionError(f"bad --positives {spec!r}: use cell, section, grid:SIZE or radius:R (metres)")
 
 
 def hits_by_label(cand_labels: np.ndarray, query_labels: np.ndarray) -> np.ndarray:
@@ -202,7 +203,7 @@ def evaluate_checkpoint(
     from placerec.predict import CheckpointPredictor
 
     if k < 1:
-        raise PlacerecError(f"--k must be >= 1, got {k}")
+        raise OptionError(f"--k must be >= 1, got {k}")
     _check_counts(latency_samples)
     pred = CheckpointPredictor(checkpoint, options, rotations=rotations)
     manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
@@ -252,7 +253,7 @@ def evaluate_checkpoint(
 
 def _check_counts(latency_samples: int) -> None:
     if latency_samples < 0:
-        raise PlacerecError(f"--latency-samples must be >= 0, got {latency_samples}")
+        raise OptionError(f"--latency-samples must be >= 0, got {latency_samples}")
 
 
 def _vote_truth(manifest: Manifest, loc: Localizer) -> tuple[np.ndarray, np.ndarray]:
@@ -303,7 +304,9 @@ def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest
     """``report.json``, ``per_query.csv`` and PNG plots in ``out_dir``."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
-        raise PlacerecError(f"--out {out}: is a file; name a folder for the report")
+        raise OptionError(f"--out {out}: is a file; name a folder for the report")
+    if is_index_dir(out):
+        raise OptionError(f"--out {out}: is an index directory; write the report to a folder of its own")
     out.parent.mkdir(parents=True, exist_ok=True)
     # everything is written into a temporary folder first: a full disk leaves the old report whole
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))

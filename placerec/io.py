@@ -77,7 +77,11 @@ def save_torch(path: str | Path, obj: Any) -> Path:
     import torch
 
     with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+        try:
+            torch.save(obj, tmp)
+        except RuntimeError as e:  # torch reports a failed write (disk full) as a RuntimeError
+            raise OSError(errno.EIO, f"could not write the checkpoint ({str(e).splitlines()[0][:80]})",
+                          str(path)) from None
     return Path(path)
 
 
@@ -149,7 +153,9 @@ def recover_dir(path: Path) -> bool:
             _fsync(path.parent, directory=True)
             restored = True
     for p in [*path.parent.glob(f".{path.name}.*.tmp"), *path.parent.glob(f".{path.name}.old-*")]:
-        if p.is_dir() and p != path:
+        if p.is_symlink():
+            p.unlink()
+        elif p.is_dir() and p != path:
             shutil.rmtree(p, ignore_errors=True)
     return restored
 
@@ -166,6 +172,8 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     yourself (``placerec.index`` holds a file lock).
     """
     path = Path(path)
+    if path.is_symlink():  # replace what the link points to, and keep the link
+        path = path.resolve()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:

@@ -104,7 +104,13 @@ def place_labels(rows: list[dict[str, str]], columns: list[str], kind: str, sour
     ``cell`` column. Cells from x,y always come from :func:`placerec.grid.cell_id`.
     """
     if kind in ("cell", "section") and kind in columns:
-        return np.array([r.get(kind, "") for r in rows], dtype=object)
+        labels = np.array([r.get(kind, "") for r in rows], dtype=object)
+        blank = np.flatnonzero(labels == "")
+        if blank.size:
+            raise PlacerecError(f"{source}: column {kind!r} is empty in {blank.size} row(s) (first: "
+                                f"{rows[int(blank[0])].get('path', '')}); fill it in, or drop the column to derive "
+                                "cells from x,y")
+        return labels
     if kind.startswith("grid:") or kind == "cell":
         if not ("x" in columns and "y" in columns):
             need = "a 'cell' column or x,y columns" if kind == "cell" else "x,y columns"
@@ -150,6 +156,10 @@ def read_manifest(
                 raw_rows.append(row)
     except (UnicodeDecodeError, csv.Error) as e:
         raise PlacerecError(f"{path}: not a readable CSV file ({e}); save it as UTF-8 CSV with a header") from None
+    twice = sorted({c for c in columns if columns.count(c) > 1})
+    if twice:
+        raise PlacerecError(f"{path}: column {twice[0]!r} appears more than once in the header; give each column "
+                            "its own name")
     if "path" not in columns:
         raise PlacerecError(
             f"{path}: no 'path' column (found: {', '.join(columns) or 'nothing'}); "

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -82,7 +82,7 @@ class CameraGeometry:
         except ValueError:
             vals = []
         if len(vals) not in (3, 4):
-            raise PlacerecError(f"bad geometry {spec!r}: expected cx,cy,r_outer[,r_inner] in pixels")
+            raise OptionError(f"bad geometry {spec!r}: expected cx,cy,r_outer[,r_inner] in pixels")
         return cls(cx=vals[0], cy=vals[1], r_outer=vals[2], r_inner=vals[3] if len(vals) == 4 else 0.0)
 
 
@@ -320,7 +320,8 @@ def read_frame(path: str | Path, geometry: CameraGeometry, out_size: int) -> tup
             size = f"{w * f}x{h * f}" if f > 1 else f"{w}x{h}"
             raise PlacerecError(
                 f"{path}: image is {'about ' if f > 1 else ''}{size} but the camera geometry is for "
-                f"{geometry.width}x{geometry.height}; use images from the same camera or pass --geometry"
+                f"{geometry.width}x{geometry.height}; use images from the same camera, or give this camera's "
+                "geometry (camera.json beside the manifest, or --geometry where the command has it)"
             )
     return img, (geometry.scaled(1.0 / f) if f > 1 else geometry)
 

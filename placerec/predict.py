@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from placerec.embed import EmbedOptions, ImageDataset, prepare_model, timed_input
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.models.embedder import LoadedModel, load_model
 from placerec.omni import CameraGeometry
 from placerec.train import TaskNet
@@ -29,7 +29,7 @@ class CheckpointPredictor:
     def __init__(self, path: str | Path, options: EmbedOptions = EmbedOptions(),
                  geometry: CameraGeometry | None = None, rotations: int = 1) -> None:
         if rotations < 1:
-            raise PlacerecError(f"--rotations must be >= 1, got {rotations}")
+            raise OptionError(f"--rotations must be >= 1, got {rotations}")
         self.rotations = rotations
         self.path = Path(path)
         self.model: LoadedModel = load_model(str(path))

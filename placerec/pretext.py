@@ -61,10 +61,11 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.omni import CameraGeometry, crop_circle, load_cropped, normalise
 
 LABELS = ("relative", "absolute")
+MAX_SIZE = 1024  # network input side, pixels: larger inputs only exhaust memory
 
 
 @dataclass(frozen=True)
@@ -147,7 +148,7 @@ class RadialPatchTask:
 
     def __post_init__(self) -> None:
         def bad(msg: str) -> None:
-            raise PlacerecError(f"radial patch task: {msg}")
+            raise OptionError(f"radial patch task: {msg}")
 
         if not 2 <= self.n_patches <= 10:
             bad(f"n_patches must be 2..10, got {self.n_patches}")
@@ -171,8 +172,8 @@ class RadialPatchTask:
         if hi + self.center_jitter > r0 - self.radius_jitter:
             bad("the centre disc (center_radius hi + center_jitter) reaches into the radial patches "
                 "(ring inner - radius_jitter); shrink it or move the ring out")
-        if self.out_size < 16:
-            bad(f"out_size must be >= 16, got {self.out_size}")
+        if not 16 <= self.out_size <= MAX_SIZE:
+            bad(f"out_size (--size) must lie in [16, {MAX_SIZE}], got {self.out_size}")
         if not 0 <= self.max_rotation_deg <= 180:
             bad(f"max_rotation_deg must lie in [0, 180] (180 = uniform), got {self.max_rotation_deg}")
         if self.labels not in LABELS:
@@ -371,7 +372,7 @@ def pretext_loss(logits: torch.Tensor, labels: torch.Tensor, kind: str = "ce", f
     if kind == "bce":
         target = nn.functional.one_hot(labels, n).float()
         return nn.functional.binary_cross_entropy_with_logits(logits, target)
-    raise PlacerecError(f"unknown pretext loss {kind!r}; use ce or bce")
+    raise OptionError(f"unknown pretext loss {kind!r}; use ce or bce")
 
 
 def slot_accuracy(logits: torch.Tensor, labels: torch.Tensor, first_slot: int = 0) -> float:

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from placerec.embed import resolve_geometry, scan_images
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.io import write_image, write_json
 from placerec.manifest import read_manifest
 from placerec.models.embedder import Embedder, build_embedder, read_checkpoint, save_checkpoint
@@ -65,10 +65,12 @@ def pretrain(
         fixed_samples: the same pretext samples every epoch (default: fresh samples each epoch).
     """
     out = Path(out)
+    if out.is_dir():
+        raise OptionError(f"--out {out}: is a folder; name the checkpoint file to write (e.g. {out / 'pretext.pt'})")
     if workers < 0:
-        raise PlacerecError(f"--workers must be >= 0, got {workers}")
+        raise OptionError(f"--workers must be >= 0, got {workers}")
     if samples_per_image < 1:
-        raise PlacerecError(f"--samples-per-image must be >= 1, got {samples_per_image}")
+        raise OptionError(f"--samples-per-image must be >= 1, got {samples_per_image}")
     manifest = read_manifest(unlabelled, skip_bad=skip_bad)
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
@@ -125,6 +127,7 @@ def pretrain(
                         head_state={k: v.detach().clone() for k, v in net.head.state_dict().items()},
                         geometry=geo.to_dict(), meta={**meta, "history": history},
                         extra={"train_state": state})
+        write_json(out.with_suffix(".config.json"), meta)  # once the checkpoint it describes is written
 
     def plot(history: list[dict[str, float]]) -> None:
         from placerec import plots
@@ -133,7 +136,6 @@ def pretrain(
                               f"radial-patch pretext, N={task.n_patches}, {task.labels} labels "
                               f"(informative-slot chance {task.chance:.2f})")
 
-    write_json(out.with_suffix(".config.json"), meta)
     fit(net, optim, batches, step, n_batches, save, log_path=out.with_suffix(".log.csv"), plot=plot,
         resume_state=resume_state, desc="pretrain")
     return out

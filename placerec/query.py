@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model, timed_input
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
 from placerec.index.store import STAGE_META, set_search_params
 from placerec.manifest import place_labels
@@ -49,9 +49,9 @@ class Localizer:
                  threshold: float | None = None, options: EmbedOptions = EmbedOptions(),
                  geometry: CameraGeometry | None = None, search_params: str | None = None) -> None:
         if k < 1:
-            raise PlacerecError(f"--k must be >= 1, got {k}")
+            raise OptionError(f"--k must be >= 1, got {k}")
         if threshold is not None and not threshold > 0:
-            raise PlacerecError(f"--threshold must be a positive distance, got {threshold}")
+            raise OptionError(f"--threshold must be a positive distance, got {threshold}")
         self.index_dir = Path(index_dir)
         self.index = PlaceIndex.load(self.index_dir, require=STAGE_META)
         if len(self.index) == 0:

@@ -25,7 +25,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from placerec.augment import AugmentConfig, augment
 from placerec.embed import resolve_geometry, scan_images
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.io import write_json
 from placerec.manifest import Manifest, read_manifest
 from placerec.models.embedder import (
@@ -38,6 +38,7 @@ from placerec.models.embedder import (
 )
 from placerec.models.registry import load_strict
 from placerec.omni import CameraGeometry, load_cropped, normalise
+from placerec.pretext import MAX_SIZE
 from placerec.trainer import OptimConfig, fit, seeded_order
 from placerec.workers import make_loader
 
@@ -231,18 +232,22 @@ def train(
     warning) instead of failing inside a DataLoader worker hours later.
     """
     if spec.task not in TASKS:
-        raise PlacerecError(f"unknown task {spec.task!r}; known: {', '.join(TASKS)}")
+        raise OptionError(f"unknown task {spec.task!r}; known: {', '.join(TASKS)}")
     if spec.embed_loss not in EMBED_LOSSES:
-        raise PlacerecError(f"unknown embedding loss {spec.embed_loss!r}; known: {', '.join(EMBED_LOSSES)}")
+        raise OptionError(f"unknown embedding loss {spec.embed_loss!r}; known: {', '.join(EMBED_LOSSES)}")
     out = Path(out)
     last = out.with_suffix(".last.pt")
     need = ("x", "y") if spec.task == "regress" else ()
     if not 0 <= spec.val_fraction < 1:
-        raise PlacerecError(f"--val-fraction must lie in [0, 1), got {spec.val_fraction}")
-    if spec.size < 32:
-        raise PlacerecError(f"--size must be >= 32 pixels, got {spec.size}")
+        raise OptionError(f"--val-fraction must lie in [0, 1), got {spec.val_fraction}")
+    if not 32 <= spec.size <= MAX_SIZE:
+        raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {spec.size}")
+    if spec.proj_dim is not None and spec.proj_dim < 1:
+        raise OptionError(f"--proj-dim must be >= 1, got {spec.proj_dim}")
+    if out.is_dir():
+        raise OptionError(f"--out {out}: is a folder; name the checkpoint file to write (e.g. {out / 'model.pt'})")
     if workers < 0:
-        raise PlacerecError(f"--workers must be >= 0, got {workers}")
+        raise OptionError(f"--workers must be >= 0, got {workers}")
     manifest = read_manifest(manifest_path, require=need, skip_bad=skip_bad)
     splits = np.array([r.get("split", "train") or "train" for r in manifest.rows], dtype=object)
     manifest = manifest.subset(np.flatnonzero(splits != "test"))  # never read, never checked
@@ -368,7 +373,6 @@ def train(
     meta = {"spec": asdict(spec), "optim": asdict(optim), "augment": asdict(augment_cfg) if augment_cfg else None,
             "train_rows": int(len(tr)), "val_rows": int(len(va)), "data": str(Path(manifest_path).resolve()),
             "init": emb.config.init}
-    write_json(out.with_suffix(".config.json"), meta)
 
     def head_state() -> dict[str, torch.Tensor]:
         return {k: v.detach().clone() for k, v in net.head.state_dict().items()}
@@ -380,6 +384,7 @@ def train(
         if is_best:
             save_checkpoint(out, net.embedder, task=spec.task, head=head, head_state=head_state(),
                             geometry=geo.to_dict(), meta={**m, "best_epoch": len(history)})
+        write_json(out.with_suffix(".config.json"), meta)  # once the checkpoints it describes are written
 
     def plot(history: list[dict[str, float]]) -> None:
         from placerec import plots

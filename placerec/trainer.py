@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from placerec import progress
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.io import write_text
 
 log = logging.getLogger(__name__)
@@ -58,11 +58,11 @@ class OptimConfig:
 
     def __post_init__(self) -> None:
         if self.optimizer not in ("sgd", "adam"):
-            raise PlacerecError(f"--optimizer must be sgd or adam, got {self.optimizer!r}")
+            raise OptionError(f"--optimizer must be sgd or adam, got {self.optimizer!r}")
         if self.epochs < 1 or self.batch < 1 or self.step < 1:
-            raise PlacerecError("--epochs, --batch and --step must be >= 1")
+            raise OptionError("--epochs, --batch and --step must be >= 1")
         if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise PlacerecError(f"--lr must be a positive number, got {self.lr}")
+            raise OptionError(f"--lr must be a positive number, got {self.lr}")
 
 
 StepFn = Callable[[Any], tuple[torch.Tensor, dict[str, float]]]

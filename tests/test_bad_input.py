@@ -160,32 +160,40 @@ def test_bad_k_for_query(capsys, data, index, k):
 
 @pytest.mark.parametrize("spec", ["radius:inf", "radius:-1", "radius:nan", "nearby"])
 def test_bad_positives(capsys, data, index, spec):
-    one_error(capsys, "evaluate", index, data / "m.csv", "--positives", spec, words=("--positives",))
+    one_error(capsys, "evaluate", index, data / "m.csv", "--positives", spec, code=2, words=("--positives",))
 
 
-@pytest.mark.parametrize("args, word", [
-    (["--batch", "0"], "--batch"), (["--size", "0"], "--size"), (["--size", "-5"], "--size"),
-    (["--workers", "-1"], "--workers"), (["--factory", "IVF2,PQ8"], "IVF2,PQ8"), (["--factory", "Bogus9"], "Bogus9"),
+@pytest.mark.parametrize("args, word, code", [
+    (["--batch", "0"], "--batch", 2), (["--size", "0"], "--size", 2), (["--size", "-5"], "--size", 2),
+    (["--size", "100000"], "--size", 2), (["--workers", "-1"], "--workers", 2), (["--factory", "Bogus9"], "Bogus9", 2),
+    (["--factory", "IVF2,PQ8"], "IVF2,PQ8", 1),  # a valid factory that these 12 references cannot train
+    (["--search-params", "nprobe=4"], "does not apply", 2),  # an exact index has no search parameter
+    (["--factory", "IVF2,Flat", "--search-params", "nprobe=nan"], "nprobe", 2),
+    (["--factory", "IVF2,Flat", "--search-params", "nprobe=9"], "[1, 2]", 2),
+    (["--factory", "HNSW8", "--search-params", "efSearch=-1"], "efSearch", 2),
+    (["--factory", "HNSW8", "--search-params", "junk"], "junk", 2),
+    (["--geometry", "500,500,10"], "--geometry", 2),
 ])
-def test_bad_build_options(capsys, data, tmp_path, args, word):
+def test_bad_build_options(capsys, data, tmp_path, args, word, code):
     one_error(capsys, "index", "build", data / "m.csv", "--out", tmp_path / "i", "--model", "resnet18",
-              "--workers", "0", *args, words=(word,))
+              "--workers", "0", "--size", "32", *args, code=code, words=(word,))
     assert not (tmp_path / "i").exists()
 
 
 @pytest.mark.parametrize("args, word", [
     (["--size", "0"], "--size"), (["--size", "-3"], "--size"), (["--val-fraction", "1"], "--val-fraction"),
-    (["--batch", "0"], "--batch"), (["--workers", "-2"], "--workers"),
+    (["--batch", "0"], "--batch"), (["--workers", "-2"], "--workers"), (["--size", "5000"], "--size"),
+    (["--lr", "nan"], "--lr"), (["--epochs", "0"], "--epochs"), (["--proj-dim", "-1"], "--proj-dim"),
 ])
 def test_bad_train_options(capsys, data, tmp_path, args, word):
     one_error(capsys, "train", data / "m.csv", "--task", "classify", "--out", tmp_path / "c.pt", "--epochs", "1",
-              *args, words=(word,))
+              *args, code=2, words=(word,))
 
 
 def test_out_dot_is_refused(capsys, data, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "keep.txt").write_text("mine")
-    one_error(capsys, "index", "build", data / "m.csv", "--out", ".", words=("--out", "current folder"))
+    one_error(capsys, "index", "build", data / "m.csv", "--out", ".", code=2, words=("--out", "current folder"))
     assert (tmp_path / "keep.txt").read_text() == "mine"
 
 
@@ -350,3 +358,98 @@ def test_reduced_decode_still_checks_the_frame_size(tmp_path):
     assert load_cropped(tmp_path / "ok.jpg", geo, 64).shape == (64, 64, 3)
     with pytest.raises(PlacerecError, match="small.jpg.*1024x1024"):
         load_cropped(tmp_path / "small.jpg", geo, 64)
+
+
+# ----------------------------------------------------------------------------- found by a new user
+
+
+def test_a_folder_with_only_a_meta_json_is_not_an_index(capsys, data, index, tmp_path):
+    fake = tmp_path / "fake"
+    fake.mkdir()
+    shutil.copy(index / "meta.json", fake / "meta.json")
+    (fake / "precious.txt").write_text("mine")
+    one_error(capsys, "index", "build", data / "m.csv", "--out", fake, "--model", "resnet18", "--size", "32",
+              code=2, words=("not a placerec index",))
+    assert (fake / "precious.txt").read_text() == "mine"
+
+
+def test_files_of_the_user_inside_an_index_are_never_deleted(capsys, data, index, tmp_path):
+    idx = copy_index(index, tmp_path)
+    (idx / "notes.txt").write_text("mine")
+    one_error(capsys, "index", "build", data / "m.csv", "--out", idx, "--model", "resnet18", "--size", "32",
+              words=("notes.txt", "move them out"))
+    one_error(capsys, "index", "add", idx, data / "m.csv", words=("notes.txt", "move them out"))
+    assert (idx / "notes.txt").read_text() == "mine"
+    (idx / "notes.txt").unlink()
+    one_error(capsys, "evaluate", idx, data / "m.csv", "--out", idx, "--latency-samples", "0", code=2,
+              words=("--out", "index directory"))
+    assert sorted(p.name for p in idx.iterdir()) == ["index.faiss", "meta.json", "references.csv"]
+
+
+def test_out_through_a_symlink_keeps_the_link_and_leaves_nothing_behind(capsys, data, tmp_path):
+    (tmp_path / "real").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "real")
+    for _ in range(2):
+        rc, _, err = cli(capsys, "index", "build", data / "m.csv", "--out", tmp_path / "link", "--model", "resnet18",
+                         "--size", "32", "--workers", "0", "--quiet", "--no-cache")
+        assert rc == 0, err
+    assert (tmp_path / "link").is_symlink() and (tmp_path / "real" / "index.faiss").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".real.lock", "link", "real"]
+
+
+@pytest.mark.parametrize("header, rows, word", [
+    ("path,x,y,x", [["{img}", 1, 2, 3]], "'x' appears more than once"),
+    ("path,x,y,cell", [["{img}", 1, 2, ""]], "'cell' is empty"),
+])
+def test_ambiguous_manifests(capsys, data, index, tmp_path, header, rows, word):
+    img = next(data.glob("*.jpg"))
+    m = write(tmp_path / "m.csv", header.split(","), [[str(v).format(img=img) for v in r] for r in rows])
+    one_error(capsys, "index", "build", m, "--out", tmp_path / "i", "--model", "resnet18", "--size", "32",
+              words=("m.csv", word))
+
+
+@pytest.mark.parametrize("damage, word", [
+    ("count", "meta.json says 11"), ("metric", "not an L2 index"), ("x", "not a finite number"),
+    ("folder", "is a folder"), ("nopath", "no 'path' column"),
+])
+def test_more_hand_edited_indexes(capsys, data, index, tmp_path, damage, word):
+    idx = copy_index(index, tmp_path)
+    meta = json.loads((idx / "meta.json").read_text())
+    refs = (idx / "references.csv").read_text()
+    if damage == "count":
+        meta["count"] = 11
+    elif damage == "metric":
+        meta["metric"] = "IP"
+    elif damage == "x":
+        lines = refs.splitlines()
+        cols = lines[0].split(",")
+        row = lines[3].split(",")
+        row[cols.index("x")] = "abc"
+        lines[3] = ",".join(row)
+        refs = "\n".join(lines) + "\n"
+    elif damage == "folder":
+        (idx / "index.faiss").unlink()
+        (idx / "index.faiss").mkdir()
+    else:
+        refs = refs.replace("path", "file", 1)
+    (idx / "meta.json").write_text(json.dumps(meta))
+    (idx / "references.csv").write_text(refs)
+    one_error(capsys, "query", idx, next(data.glob("*.jpg")), words=(word,))
+
+
+def test_train_out_naming_a_folder_is_refused_before_training(capsys, data, tmp_path):
+    (tmp_path / "models").mkdir()
+    one_error(capsys, "train", data / "m.csv", "--task", "classify", "--out", tmp_path / "models", "--epochs", "1",
+              "--size", "32", "--workers", "0", code=2, words=("--out", "is a folder"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["models"]
+
+
+def test_hnsw_returns_k_neighbours_whatever_efsearch(capsys, data, tmp_path):
+    rc, _, err = cli(capsys, "index", "build", data / "m.csv", "--out", tmp_path / "h", "--model", "resnet18", "--size",
+                     "32", "--workers", "0", "--factory", "HNSW8", "--search-params", "efSearch=1", "--quiet")
+    assert rc == 0, err
+    rc, out, err = cli(capsys, "query", tmp_path / "h", next(data.glob("*.jpg")), "--k", "6", "--json")
+    assert rc == 0, err
+    assert len(strict_json(out.strip().splitlines()[0])["neighbors"]) == 6  # type: ignore[index]
+    one_error(capsys, "query", tmp_path / "h", next(data.glob("*.jpg")), "--search-params", "efSearch=0", code=2,
+              words=("efSearch",))

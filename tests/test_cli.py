@@ -72,9 +72,9 @@ def test_user_errors_are_one_line_without_traceback(tiny_wh, built, tmp_path):
     assert "Traceback" not in r.output
     r = run("query", tmp_path / "nothing", tiny_wh / "sweep_00" / "a0_r00_c0.jpg", code=1)
     assert "index directory not found" in r.output
-    r = run("evaluate", built, tiny_wh / "manifest.csv", "--positives", "radius:x", code=1)
+    r = run("evaluate", built, tiny_wh / "manifest.csv", "--positives", "radius:x", code=2)  # a bad option value
     assert "bad --positives" in r.output
-    r = run("index", "build", tiny_wh / "manifest.csv", "--out", tmp_path / "i", "--model", "nonet", code=1)
+    r = run("index", "build", tiny_wh / "manifest.csv", "--out", tmp_path / "i", "--model", "nonet", code=2)
     assert "unknown model 'nonet'" in r.output
 
 

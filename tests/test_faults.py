@@ -42,9 +42,9 @@ def run(args: list[object], cwd: Path, timeout: float = 240, limit_bytes: int | 
         pytest.fail(f"placerec {' '.join(map(str, args))} hung for {timeout} s")
 
 
-def one_error_line(p: subprocess.CompletedProcess[str], *words: str) -> str:
+def one_error_line(p: subprocess.CompletedProcess[str], *words: str, code: int = 1) -> str:
     errors = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
-    assert p.returncode == 1, (p.returncode, p.stdout, p.stderr)
+    assert p.returncode == code, (p.returncode, p.stdout, p.stderr)
     assert "Traceback" not in p.stderr and len(errors) == 1, p.stderr
     for w in words:
         assert w in errors[0], (w, errors[0])
@@ -97,12 +97,12 @@ def test_build_never_replaces_a_folder_that_is_not_an_index(tmp_path):
     before = sorted(p.name for p in (tmp_path / "data").iterdir())
     p = run(["index", "build", m, "--out", tmp_path / "data", "--model", "resnet18", "--size", "64", "--workers",
              "0"], tmp_path)
-    one_error_line(p, "--out", "not a placerec index")
+    one_error_line(p, "--out", "not a placerec index", code=2)
     assert sorted(p.name for p in (tmp_path / "data").iterdir()) == before
     (tmp_path / "notes.txt").write_text("precious")
     p = run(["index", "build", m, "--out", tmp_path / "notes.txt", "--model", "resnet18", "--size", "64",
              "--workers", "0"], tmp_path)
-    one_error_line(p, "notes.txt", "is a file")
+    one_error_line(p, "notes.txt", "is a file", code=2)
     assert (tmp_path / "notes.txt").read_text() == "precious"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["data", "notes.txt"]  # nothing hidden appeared
     # an existing index, and an empty folder, are fine to replace
@@ -369,3 +369,14 @@ def test_an_error_inside_a_worker_becomes_its_own_one_line_message():
     assert "Traceback" in str(e.value)  # what torch re-raises in the main process
     assert one_line(str(e.value)) == ("/data/img0.jpg: not a readable image (corrupt or truncated?); replace or "
                                       "remove it")
+
+
+def test_disk_full_during_training_keeps_the_last_checkpoint(tmp_path):
+    m = circle_images(tmp_path / "d", 8)
+    args = ["train", m, "--task", "classify", "--out", tmp_path / "c.pt", "--epochs", "1", "--size", "32", "--workers",
+            "0", "--batch", "4", "--quiet"]
+    assert run(args, tmp_path).returncode == 0
+    before = {f.name: f.read_bytes() for f in tmp_path.glob("c.*")}
+    one_error_line(run([*args, "--seed", "1"], tmp_path, limit_bytes=64 * 1024), "c.")
+    assert {f.name: f.read_bytes() for f in tmp_path.glob("c.*")} == before  # config.json included
+    assert not list(tmp_path.glob(".c.*"))

@@ -115,7 +115,7 @@ def test_cli_warehouse_and_preview(tmp_path):
     img = read_image(tmp_path / "d" / "preview.png")
     assert img.shape[0] > 300 and img.shape[1] > 600
     r = CliRunner().invoke(app, ["synth", "warehouse", str(tmp_path / "e"), "--box-change", "2"])
-    assert r.exit_code == 1 and "--box-change must lie in [0, 1]" in r.output
+    assert r.exit_code == 2 and "--box-change must lie in [0, 1]" in r.output
 
 
 def test_look_alike_aisles_have_their_own_cells_and_sections(tmp_path):

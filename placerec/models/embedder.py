@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.models.base import Backbone
 from placerec.models.pooling import POOLINGS
 from placerec.models.registry import BACKBONES, backbone_spec, create_backbone, load_strict
@@ -70,7 +70,7 @@ class Embedder(nn.Module):
     def __init__(self, config: EmbedderConfig, backbone: Backbone | None = None) -> None:
         super().__init__()
         if config.pooling not in POOLINGS:
-            raise PlacerecError(f"unknown pooling {config.pooling!r}; known: {', '.join(POOLINGS)}")
+            raise OptionError(f"unknown pooling {config.pooling!r}; known: {', '.join(POOLINGS)}")
         self.config = config
         self.backbone: Backbone = backbone if backbone is not None else create_backbone(config.backbone, "random",
                                                                                config.seed)
@@ -212,7 +212,7 @@ def load_model(spec: str, weights: str | None = None, pooling: str = "gem", proj
     else:
         path = Path(spec)
         if not path.exists() and not path.suffix and "/" not in spec:
-            raise PlacerecError(f"unknown model {spec!r}; known models: {', '.join(sorted(BACKBONES))}, "
+            raise OptionError(f"unknown model {spec!r}; known models: {', '.join(sorted(BACKBONES))}, "
                                 "or the path of a placerec checkpoint")
         ckpt = read_checkpoint(path)
         emb = embedder_from_checkpoint(ckpt, str(path))

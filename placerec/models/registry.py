@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.models.base import Backbone
 from placerec.models.efficientnet_lite import efficientnet_lite0
 from placerec.models.resnet import resnet18
@@ -48,7 +48,7 @@ BACKBONES: dict[str, BackboneSpec] = {
 
 def backbone_spec(name: str) -> BackboneSpec:
     if name not in BACKBONES:
-        raise PlacerecError(f"unknown model {name!r}; known models: {', '.join(sorted(BACKBONES))}")
+        raise OptionError(f"unknown model {name!r}; known models: {', '.join(sorted(BACKBONES))}")
     return BACKBONES[name]
 
 
