@@ -2,8 +2,10 @@
 
 Every error a user can cause (bad manifest, missing image, mismatched index, ...) is a
 :class:`PlacerecError` whose message is one line naming the file and the fix. The CLI
-prints it to stderr and exits with status 1, without a traceback.
+prints it to stderr and exits with status 1 (2 for an :class:`OptionError`), without a traceback.
 """
+
+import os
 
 
 class PlacerecError(Exception):
@@ -36,7 +38,7 @@ def one_line(message: str) -> str:
 def os_error_line(e: OSError) -> str:
     """One line for a failed file operation (disk full, permission, missing folder)."""
     what = e.strerror or type(e).__name__
-    where = e.filename if isinstance(e.filename, (str, bytes)) else "writing the output"
+    where = os.fsdecode(e.filename) if isinstance(e.filename, (str, bytes)) else "writing the output"
     hint = {28: "free disk space and run again", 27: "the file system refused a file this large; free space or "
             "raise the limit", 13: "check the folder's permissions", 30: "write to a writable folder"}.get(
         e.errno or 0, "check the path and the disk")
