@@ -60,6 +60,7 @@ def main() -> None:
     ap.add_argument("--tasks", default="classify,regress")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--models", default="efficientnet_lite0,resnet18", help="backbones to run")
+    ap.add_argument("--pretrain-lr", type=float, default=1e-3, help="Adam learning rate of the pretext")
     ap.add_argument("--inits", default=None,
                     help="only these init rows, e.g. imagenet,imagenet+ss4 (default: every row of the study)")
     args = ap.parse_args()
@@ -125,7 +126,7 @@ def _init(name: str, model: str, data: Path, out: Path, args: argparse.Namespace
     ck = out / "pretext" / f"{model}_{base}_ss{n}.pt"
     if not _done(ck, args.pretrain_epochs):
         pretrain(data / "unlabelled", ck, RadialPatchTask(n, out_size=args.size), model=model, init=base,
-                 optim=OptimConfig(epochs=args.pretrain_epochs, batch=32, optimizer="adam", lr=1e-3),
+                 optim=OptimConfig(epochs=args.pretrain_epochs, batch=32, optimizer="adam", lr=args.pretrain_lr),
                  samples_per_image=2 if args.full else 1, workers=args.workers, resume=ck.is_file())
     return str(ck)
 

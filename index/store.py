@@ -575,6 +575,8 @@ def check_out_dir(path: str | Path) -> Path:
     for parent in full.parents:
         if parent.exists() and not parent.is_dir():
             raise OptionError(f"--out {path}: {parent} is a file, not a folder; choose another --out")
+        if is_index_dir(parent):
+            raise OptionError(f"--out {path}: lies inside the index {parent}; choose a folder outside it")
     if full.exists() and not full.is_dir():
         raise OptionError(f"--out {path}: is a file, not an index directory; choose another --out")
     if full.is_dir() and any(full.iterdir()):

@@ -51,7 +51,7 @@ class Positives:
             try:
                 Grid.parse(spec)
             except ValueError as e:
-                raise PlacerecError(str(e)) from None
+                raise OptionError(f"bad --positives: {e}") from None
             return cls(spec)
         if spec.startswith("radius:"):
             try:
@@ -305,8 +305,10 @@ def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise OptionError(f"--out {out}: is a file; name a folder for the report")
-    if is_index_dir(out):
-        raise OptionError(f"--out {out}: is an index directory; write the report to a folder of its own")
+    for d in (out, *out.resolve().parents):
+        if is_index_dir(d):
+            raise OptionError(f"--out {out}: is (or lies inside) the index directory {d}; write the report to a "
+                              "folder of its own")
     out.parent.mkdir(parents=True, exist_ok=True)
     # everything is written into a temporary folder first: a full disk leaves the old report whole
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))

@@ -17,7 +17,7 @@ import os
 import shutil
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +83,38 @@ def save_torch(path: str | Path, obj: Any) -> Path:
             raise OSError(errno.EIO, f"could not write the checkpoint ({str(e).splitlines()[0][:80]})",
                           str(path)) from None
     return Path(path)
+
+
+def _is_torch_file(path: Path) -> bool:
+    import zipfile
+
+    try:
+        return zipfile.is_zipfile(path) and any(n.endswith("data.pkl") for n in zipfile.ZipFile(path).namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
+def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path] = ()) -> Path:
+    """Refuse a checkpoint ``--out`` that would overwrite something else: a folder, one of the run's
+    inputs, or an existing file (``OUT`` or ``OUT.last.pt``) that is not a torch checkpoint.
+
+    Raises:
+        OptionError: naming the file and what to do.
+    """
+    from placerec.errors import OptionError
+
+    out = Path(out)
+    if out.is_dir():
+        raise OptionError(f"--out {out}: is a folder; name the checkpoint file to write (e.g. {out / 'model.pt'})")
+    full = out.resolve()
+    for f in inputs:
+        if Path(f).resolve() == full:
+            raise OptionError(f"--out {out}: is an input of this run; name a new checkpoint file")
+    for f in (out, out.with_suffix(".last.pt")):
+        if f.exists() and not _is_torch_file(f):
+            raise OptionError(f"--out {out}: {f} exists and is not a checkpoint; placerec overwrites only its own "
+                              "checkpoints: name a new file")
+    return out
 
 
 def write_image(path: str | Path, image: Any) -> Path:

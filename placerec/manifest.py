@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.grid import Grid, cell_id
 
 log = logging.getLogger(__name__)
@@ -118,7 +118,7 @@ def place_labels(rows: list[dict[str, str]], columns: list[str], kind: str, sour
         try:
             g = Grid.parse(kind) if kind.startswith("grid:") else (grid or Grid())
         except ValueError as e:
-            raise PlacerecError(str(e)) from None
+            raise OptionError(f"bad --label/--positives: {e}") from None
         xy = np.array([[float(r["x"]), float(r["y"])] for r in rows], dtype=np.float64)
         return cell_id(xy[:, 0], xy[:, 1], g)
     raise PlacerecError(f"{source}: no {kind!r} column to take labels from; add it or choose another --label")

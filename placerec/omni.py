@@ -81,9 +81,12 @@ class CameraGeometry:
             vals = [float(v) for v in spec.split(",")]
         except ValueError:
             vals = []
-        if len(vals) not in (3, 4):
-            raise OptionError(f"bad geometry {spec!r}: expected cx,cy,r_outer[,r_inner] in pixels")
-        return cls(cx=vals[0], cy=vals[1], r_outer=vals[2], r_inner=vals[3] if len(vals) == 4 else 0.0)
+        if len(vals) not in (3, 4) or not all(np.isfinite(vals)):
+            raise OptionError(f"bad --geometry {spec!r}: expected cx,cy,r_outer[,r_inner], finite numbers in pixels")
+        try:
+            return cls(cx=vals[0], cy=vals[1], r_outer=vals[2], r_inner=vals[3] if len(vals) == 4 else 0.0)
+        except PlacerecError as e:
+            raise OptionError(f"bad --geometry {spec!r}: {str(e).split(': ', 1)[-1]}") from None
 
 
 def load_camera_json(path: str | Path) -> CameraGeometry:

@@ -14,7 +14,7 @@ from torch import nn
 
 from placerec.embed import resolve_geometry, scan_images
 from placerec.errors import OptionError, PlacerecError
-from placerec.io import write_image, write_json
+from placerec.io import check_checkpoint_out, write_image, write_json
 from placerec.manifest import read_manifest
 from placerec.models.embedder import Embedder, build_embedder, read_checkpoint, save_checkpoint
 from placerec.omni import CameraGeometry, crop_circle, read_image
@@ -65,14 +65,14 @@ def pretrain(
         fixed_samples: the same pretext samples every epoch (default: fresh samples each epoch).
     """
     out = Path(out)
-    if out.is_dir():
-        raise OptionError(f"--out {out}: is a folder; name the checkpoint file to write (e.g. {out / 'pretext.pt'})")
+    check_checkpoint_out(out, [unlabelled])
     if workers < 0:
         raise OptionError(f"--workers must be >= 0, got {workers}")
     if samples_per_image < 1:
         raise OptionError(f"--samples-per-image must be >= 1, got {samples_per_image}")
     manifest = read_manifest(unlabelled, skip_bad=skip_bad)
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
+    check_checkpoint_out(out, manifest.files)
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
     pretext_loss(torch.zeros(1, 2, 2), torch.zeros(1, 2, dtype=torch.long), loss)  # validates ``loss``
     resume_state = None

@@ -453,3 +453,39 @@ def test_hnsw_returns_k_neighbours_whatever_efsearch(capsys, data, tmp_path):
     assert len(strict_json(out.strip().splitlines()[0])["neighbors"]) == 6  # type: ignore[index]
     one_error(capsys, "query", tmp_path / "h", next(data.glob("*.jpg")), "--search-params", "efSearch=0", code=2,
               words=("efSearch",))
+
+
+def test_train_never_overwrites_what_is_not_its_own_checkpoint(capsys, data, tmp_path):
+    m = tmp_path / "m.csv"
+    shutil.copy(data / "m.csv", m)
+    text = m.read_text()
+    lines = [ln if i == 0 else f"{data / ln.split(',', 1)[0]},{ln.split(',', 1)[1]}" for i, ln in
+             enumerate(text.splitlines())]
+    m.write_text("\n".join(lines) + "\n")
+    shutil.copy(data / "camera.json", tmp_path / "camera.json")
+    before = {f.name: f.read_bytes() for f in tmp_path.iterdir()}
+    for out in (m, tmp_path / "camera.json"):
+        for cmd in (["train", m, "--task", "classify"], ["pretrain", data]):
+            one_error(capsys, *cmd, "--out", out, "--epochs", "1", "--size", "32", "--workers", "0", code=2,
+                      words=("--out",))
+    one_error(capsys, "train", m, "--task", "classify", "--out", m, code=2, words=("is an input",))
+    assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
+
+
+def test_nothing_is_written_inside_an_index(capsys, data, index, tmp_path):
+    idx = copy_index(index, tmp_path)
+    one_error(capsys, "index", "build", data / "m.csv", "--out", idx / "sub", "--model", "resnet18", "--size", "32",
+              code=2, words=("inside the index",))
+    one_error(capsys, "evaluate", idx, data / "m.csv", "--out", idx / "report", "--latency-samples", "0",
+              "--workers", "0", code=2, words=("index directory",))
+    assert sorted(p.name for p in idx.iterdir()) == ["index.faiss", "meta.json", "references.csv"]
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--label", "grid:0"], "grid"), (["--label", "grid:nan"], "grid"), (["--geometry", "32,32,nan"], "--geometry"),
+    (["--geometry", "32,32,10,20"], "--geometry"),
+])
+def test_more_bad_option_values_exit_2(capsys, data, tmp_path, args, word):
+    err = one_error(capsys, "index", "build", data / "m.csv", "--out", tmp_path / "i", "--model", "resnet18",
+                    "--size", "32", "--workers", "0", *args, code=2, words=(word,))
+    assert "CameraGeometry(" not in err
