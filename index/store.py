@@ -415,23 +415,7 @@ class PlaceIndex:
         except (UnicodeDecodeError, csv.Error) as e:
             raise PlacerecError(f"{directory / 'references.csv'}: unreadable ({type(e).__name__}: "
                                 f"{str(e).splitlines()[0][:80]}); restore it or rebuild the index") from None
-        if None in columns or any(None in r for r in refs):
-            raise PlacerecError(f"{directory / 'references.csv'}: rows do not match its header; rebuild the index")
-        if int(index.d) != meta["dimension"]:
-            raise PlacerecError(f"{directory}: index.faiss has dimension {index.d} but meta.json says "
-                                f"{meta['dimension']}; rebuild the index")
-        if meta["count"] != int(index.ntotal):
-            raise PlacerecError(f"{directory}: meta.json says {meta['count']} references but index.faiss holds "
-                                f"{index.ntotal}; rebuild the index")
-        if meta.get("metric", "L2") != "L2" or index.metric_type != faiss.METRIC_L2:
-            raise PlacerecError(f"{directory}: not an L2 index (meta.json metric {meta.get('metric')!r}); placerec "
-                                "indexes are L2: rebuild the index")
-        if "path" not in columns:
-            raise PlacerecError(f"{directory / 'references.csv'}: no 'path' column; rebuild the index")
-        _check_positions(refs, columns, directory / "references.csv")
-        if int(index.ntotal) != len(refs):
-            raise PlacerecError(f"{directory}: index.faiss holds {index.ntotal} vectors but references.csv "
-                                f"{len(refs)} rows; rebuild the index")
+        _check_contents(directory, meta, index, columns, refs)
         if expect_digest is not None and (meta.get("model") or {}).get("digest") != expect_digest:
             raise PlacerecError(
                 f"{directory}: built by embedder {str((meta.get('model') or {}).get('digest'))[:12]}, not by this one "
@@ -443,6 +427,28 @@ class PlaceIndex:
         elif not _is_flat(index):
             _legacy_defaults(index)
         return cls(index, refs, columns, meta)
+
+
+def _check_contents(directory: Path, meta: dict[str, Any], index: faiss.Index, columns: list[str],
+                    refs: list[dict[str, str]]) -> None:
+    """The three files of an index directory agree with each other and hold what later stages use."""
+    if None in columns or any(None in r for r in refs):
+        raise PlacerecError(f"{directory / 'references.csv'}: rows do not match its header; rebuild the index")
+    if int(index.d) != meta["dimension"]:
+        raise PlacerecError(f"{directory}: index.faiss has dimension {index.d} but meta.json says "
+                            f"{meta['dimension']}; rebuild the index")
+    if meta["count"] != int(index.ntotal):
+        raise PlacerecError(f"{directory}: meta.json says {meta['count']} references but index.faiss holds "
+                            f"{index.ntotal}; rebuild the index")
+    if meta.get("metric", "L2") != "L2" or index.metric_type != faiss.METRIC_L2:
+        raise PlacerecError(f"{directory}: not an L2 index (meta.json metric {meta.get('metric')!r}); placerec "
+                            "indexes are L2: rebuild the index")
+    if "path" not in columns:
+        raise PlacerecError(f"{directory / 'references.csv'}: no 'path' column; rebuild the index")
+    _check_positions(refs, columns, directory / "references.csv")
+    if int(index.ntotal) != len(refs):
+        raise PlacerecError(f"{directory}: index.faiss holds {index.ntotal} vectors but references.csv "
+                            f"{len(refs)} rows; rebuild the index")
 
 
 def _check_positions(refs: list[dict[str, str]], columns: list[str], where: Path) -> None:
