@@ -38,7 +38,7 @@ import numpy as np
 
 from placerec import __version__
 from placerec.errors import OptionError, PlacerecError
-from placerec.io import atomic_dir, leftovers, recover_dir
+from placerec.io import COMPLETE, atomic_dir, leftovers, recover_dir
 from placerec.workers import cpu_count
 
 log = logging.getLogger(__name__)
@@ -548,7 +548,7 @@ def is_index_dir(path: Path) -> bool:
 def foreign_entries(path: Path) -> list[str]:
     """Names in an index directory that placerec did not write there (they would be lost when the
     directory is replaced)."""
-    return sorted(p.name for p in path.iterdir() if p.name not in FILES)
+    return sorted(p.name for p in path.iterdir() if p.name not in (*FILES, COMPLETE))
 
 
 def check_writable_index(path: Path) -> None:

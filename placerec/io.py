@@ -182,6 +182,7 @@ def recover_dir(path: Path) -> bool:
         src = complete[0] if complete else (olds[0] if olds else None)
         if src is not None:
             os.replace(src, path)
+            (path / COMPLETE).unlink(missing_ok=True)
             _fsync(path.parent, directory=True)
             restored = True
     for p in [*path.parent.glob(f".{path.name}.*.tmp"), *path.parent.glob(f".{path.name}.old-*")]:

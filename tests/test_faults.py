@@ -213,6 +213,7 @@ def test_kill_between_the_two_renames_is_recovered(tmp_path, kill_at, expect):
     assert any(p.name.startswith(".ix.") and p.name != ".ix.lock" for p in tmp_path.iterdir())  # leftovers
     back = PlaceIndex.load(tmp_path / "ix")
     assert len(back) == expect
+    assert sorted(p.name for p in (tmp_path / "ix").iterdir()) == ["index.faiss", "meta.json", "references.csv"]
     a.save(tmp_path / "ix")
     assert sorted(p.name for p in tmp_path.iterdir()) == [".ix.lock", "ix"]
 
