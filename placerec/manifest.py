@@ -219,7 +219,9 @@ def _row_problem(row: dict[str, str], columns: list[str], root: Path, seen: dict
                 return f"column {c!r} is not finite: {v!r}"
     file = root / p
     if not file.is_file():
-        return f"not a regular file (a folder or a device?): {file}" if file.exists() else f"image file not found: {file}"
+        if file.exists():
+            return f"not a regular file (a folder or a device?): {file}"
+        return f"image file not found: {file}"
     return None
 
 
