@@ -65,14 +65,13 @@ def pretrain(
         fixed_samples: the same pretext samples every epoch (default: fresh samples each epoch).
     """
     out = Path(out)
-    check_checkpoint_out(out, [unlabelled])
     if workers < 0:
         raise OptionError(f"--workers must be >= 0, got {workers}")
     if samples_per_image < 1:
         raise OptionError(f"--samples-per-image must be >= 1, got {samples_per_image}")
     manifest = read_manifest(unlabelled, skip_bad=skip_bad)
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
-    check_checkpoint_out(out, manifest.files)
+    check_checkpoint_out(out, [unlabelled, *manifest.files])
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
     pretext_loss(torch.zeros(1, 2, 2), torch.zeros(1, 2, dtype=torch.long), loss)  # validates ``loss``
     resume_state = None

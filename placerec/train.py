@@ -244,14 +244,13 @@ def train(
         raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {spec.size}")
     if spec.proj_dim is not None and spec.proj_dim < 1:
         raise OptionError(f"--proj-dim must be >= 1, got {spec.proj_dim}")
-    check_checkpoint_out(out, [manifest_path])
     if workers < 0:
         raise OptionError(f"--workers must be >= 0, got {workers}")
     manifest = read_manifest(manifest_path, require=need, skip_bad=skip_bad)
     splits = np.array([r.get("split", "train") or "train" for r in manifest.rows], dtype=object)
     manifest = manifest.subset(np.flatnonzero(splits != "test"))  # never read, never checked
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
-    check_checkpoint_out(out, manifest.files)
+    check_checkpoint_out(out, [manifest_path, *manifest.files])
     manifest = scan_images(manifest, geo, spec.size, workers, skip_bad)
     tr, va = split_rows(manifest, spec.val_fraction, optim.seed)
     xy = manifest.xy()
