@@ -366,8 +366,9 @@ def polar_unwrap(image: np.ndarray, geometry: CameraGeometry, width: int = 720, 
                  ) -> np.ndarray:
     """Unwrap the annulus to a panorama ``[height, width, C]``.
 
-    Column j is the azimuth ``360 * j / width`` degrees measured from the +x image axis
-    towards +y; row 0 is the outer radius, the last row the inner radius.
+    Column j is the azimuth ``360 * j / width`` degrees counter-clockwise on screen from the +x
+    image axis (the module's convention: 90 degrees is straight up in the image); row 0 is the
+    outer radius, the last row the inner radius.
     """
     r0, r1 = geometry.r_inner, geometry.r_outer
     if height is None:
@@ -375,5 +376,5 @@ def polar_unwrap(image: np.ndarray, geometry: CameraGeometry, width: int = 720, 
     theta = 2 * np.pi * np.arange(width) / width
     radii = r1 - (r1 - r0) * (np.arange(height) + 0.5) / height
     map_x = (geometry.cx + radii[:, None] * np.cos(theta)[None]).astype(np.float32)
-    map_y = (geometry.cy + radii[:, None] * np.sin(theta)[None]).astype(np.float32)
+    map_y = (geometry.cy - radii[:, None] * np.sin(theta)[None]).astype(np.float32)  # y points down
     return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)

@@ -15,12 +15,14 @@ def test_hand_computed_recall():
     assert r == {1: 0.0, 2: pytest.approx(2 / 3), 3: 1.0}
 
 
-def test_recall_monotone_in_k_and_one_when_queries_are_references():
+def test_recall_equals_a_brute_force_count_and_is_one_when_queries_are_references():
     rng = np.random.default_rng(0)
     hits = rng.random((200, 20)) < 0.05
-    r = recall_at_k(hits, np.ones(200, bool))
-    vals = [r[k] for k in (1, 5, 10, 20)]
-    assert vals == sorted(vals)
+    has = rng.random(200) < 0.9
+    r = recall_at_k(hits, has)
+    for k in (1, 5, 10, 20):  # a query counts at k when any of its first k candidates is a positive
+        expect = np.mean([any(hits[i, :k]) for i in range(200) if has[i]])
+        assert r[k] == pytest.approx(expect), k
     from placerec.index import search_exact
 
     ref = rng.normal(size=(30, 8)).astype(np.float32)

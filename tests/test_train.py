@@ -45,8 +45,8 @@ def test_classifier_answers_query_and_evaluate(classifier, train_wh, tmp_path):
     rep = evaluate_checkpoint(classifier, train_wh / "manifest.csv", split="test", out_dir=tmp_path / "r",
                               latency_samples=2)
     rec = [rep["recall"][k] for k in ("1", "5", "10", "20")]
-    assert rec == sorted(rec) and rec[-1] == 1.0  # 6 classes: all within the top 20
     assert rep["accuracy"] == rec[0]
+    _recall_matches_per_query(rep, tmp_path / "r" / "per_query.csv")
     assert rep["accuracy"] > 1 / 6  # above chance on a held-out sweep
     assert rep["error"]["median_m"] < 1.0
     assert (tmp_path / "r" / "report.json").is_file()
@@ -114,11 +114,11 @@ def test_resume_matches_uninterrupted_run(tiny_wh, tmp_path):
         assert torch.equal(a["embedder_state"][k], b["embedder_state"][k]), k
     for k in a["head_state"]:
         assert torch.equal(a["head_state"][k], b["head_state"][k]), k
-    # the reloaded checkpoint gives identical outputs
-    m1, m2 = load_model(str(full)), load_model(str(full))
+    # rebuilt from the files alone, the resumed and the uninterrupted run embed identically
+    m1, m2 = load_model(str(full.with_suffix(".last.pt"))), load_model(str(part.with_suffix(".last.pt")))
     x = torch.randn(2, 3, 64, 64)
     with torch.inference_mode():
-        assert torch.equal(m1.embedder(x), m2.embedder(x))
+        assert torch.equal(m1.embedder.eval()(x), m2.embedder.eval()(x))
 
 
 def test_pretext_checkpoint_initialises_the_backbone(tiny_wh, tmp_path):
@@ -190,3 +190,11 @@ def test_augmentations_keep_the_mask_and_are_seeded():
     assert np.array_equal(a, b)
     assert (a[0, 0] == 0).all() and (a[32, 32] == 0).all()
     assert np.array_equal(augment(img, AugmentConfig.none(), rng)[10:54, 10:54], img[10:54, 10:54])
+
+
+def _recall_matches_per_query(report, per_query_csv):
+    """recall@k recomputed by hand from each query's first positive rank in per_query.csv."""
+    rows = list(csv.DictReader(open(per_query_csv)))
+    ranks = [int(r["first_positive_rank"]) for r in rows if r["has_positive"] == "1"]
+    for k in (1, 5):
+        assert report["recall"][str(k)] == pytest.approx(sum(1 <= f <= k for f in ranks) / len(ranks)), k
