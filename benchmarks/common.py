@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import platform
 import time
 from collections.abc import Callable
@@ -11,6 +10,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from placerec.workers import cpu_count  # noqa: E402
 
 OUT = Path(__file__).parent / "results"
 
@@ -33,7 +34,7 @@ def machine() -> dict[str, Any]:
         flags = " ".join(sorted({f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f" {f}" in txt}))
     except OSError:
         pass
-    return {"cpu": cpu, "cores": len(os.sched_getaffinity(0)), "simd": flags, "python": platform.python_version(),
+    return {"cpu": cpu, "cores": cpu_count(), "simd": flags, "python": platform.python_version(),
             "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "faiss": faiss.__version__,
             "numpy": np.__version__}
 

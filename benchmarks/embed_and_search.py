@@ -8,7 +8,6 @@ Writes benchmarks/results/embed_and_search.{json,md}.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time
@@ -16,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from placerec.workers import cpu_count  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, timeit, write  # noqa: E402
@@ -38,7 +39,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--e2e-images", type=int, default=256, help="images for the end-to-end throughput (fp32)")
     args = ap.parse_args()
-    torch.set_num_threads(len(os.sched_getaffinity(0)))
+    torch.set_num_threads(cpu_count())
     tmp = Path(tempfile.mkdtemp(prefix="placerec-bench-"))
     sweeps = int(np.ceil(args.refs / 438)) + 1
     render_dataset(tmp / "wh", SceneConfig(size=args.image_size), sweeps=sweeps, unlabelled=0, workers=2)

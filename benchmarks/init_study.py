@@ -110,7 +110,7 @@ def _cpu_name() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
-                return f"{line.split(':', 1)[1].strip()} x{len(__import__('os').sched_getaffinity(0))}"
+                return f"{line.split(':', 1)[1].strip()} x{__import__('placerec.workers', fromlist=['cpu_count']).cpu_count()}"
     except OSError:
         pass
     return platform.machine()

@@ -19,7 +19,6 @@ Writes benchmarks/results/perf.{json,md}.
 from __future__ import annotations
 
 import argparse
-import os
 import resource
 import sys
 import tempfile
@@ -30,6 +29,8 @@ import cv2
 import faiss
 import numpy as np
 import torch
+
+from placerec.workers import cpu_count  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, timeit, write  # noqa: E402
@@ -43,7 +44,7 @@ from placerec.omni import load_and_preprocess, reduce_factor  # noqa: E402
 from placerec.query import Localizer  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
 
-CORES = len(os.sched_getaffinity(0))
+CORES = cpu_count()
 
 
 def med(ts: list[float]) -> float:

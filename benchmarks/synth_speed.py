@@ -9,7 +9,6 @@ on one core (rendering must not bottleneck experiments).
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import sys
 import tempfile
@@ -18,6 +17,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from placerec.workers import cpu_count  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
@@ -48,7 +49,7 @@ def main() -> None:
             res["render"][f"{cam}_{size}"] = {"images_per_s": ips, "textures_s": t_tex}
             rows.append(f"| {cam} | {size} | render only, 1 core | {ips:.1f} | {t_tex:.2f} |")
     tmp = Path(tempfile.mkdtemp())
-    for workers in (1, len(os.sched_getaffinity(0))):
+    for workers in (1, cpu_count()):
         out = tmp / f"w{workers}"
         cfg = SceneConfig(size=256, rows=25)
         t = time.perf_counter()
