@@ -37,7 +37,7 @@ import faiss
 import numpy as np
 
 from placerec import __version__
-from placerec.errors import OptionError, PlacerecError
+from placerec.errors import OptionError, PlacerecError, one_line
 from placerec.io import COMPLETE, atomic_dir, leftovers, recover_dir
 from placerec.workers import cpu_count
 
@@ -604,15 +604,6 @@ def _parse_meta(text: bytes, directory: Path) -> dict[str, Any]:
     return meta
 
 
-def read_meta(directory: Path) -> dict[str, Any]:
-    """The checked ``meta.json`` of an index directory."""
-    try:
-        text = (directory / "meta.json").read_bytes()
-    except OSError:
-        raise PlacerecError(f"{directory / 'meta.json'}: unreadable; rebuild the index") from None
-    return check_meta(_parse_meta(text, directory), directory)
-
-
 def check_meta(meta: dict[str, Any], directory: Path, require: tuple[str, ...] = ()) -> dict[str, Any]:
     """Validate the fields later stages use; each problem is one line naming the field.
 
@@ -649,18 +640,13 @@ def check_meta(meta: dict[str, Any], directory: Path, require: tuple[str, ...] =
         try:
             CameraGeometry.from_dict(geo)
         except (TypeError, ValueError, PlacerecError) as e:
-            raise bad("geometry", f"is not a valid camera geometry ({one_line_of(e)})") from None
+            raise bad("geometry", f"is not a valid camera geometry ({one_line(str(e))[:100]})") from None
     if not isinstance(meta.get("label", "cell"), str):
         raise bad("label", "must be cell, section or grid:SIZE")
     search = meta.get("search", {})
     if not isinstance(search, dict) or not isinstance(search.get("search_params", ""), str):
         raise bad("search", "must hold the search parameters as text")
     return meta
-
-
-def one_line_of(e: BaseException) -> str:
-    msg = str(e).strip().splitlines()
-    return msg[0][:100] if msg else type(e).__name__
 
 
 def _training_size(index: faiss.Index) -> int:

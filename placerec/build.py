@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry
+from placerec.embed import EmbedOptions, camera_json, embed_manifest, resolve_geometry
 from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
 from placerec.index.store import STAGE_META, check_out_dir, check_writable_index, index_lock
@@ -101,8 +101,7 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
             return index, 0
         manifest = manifest.subset(np.flatnonzero(fresh))
         geo = CameraGeometry.from_dict(index.meta["geometry"])
-        cam = manifest.source.parent / "camera.json"
-        if cam.is_file():
+        if camera_json(manifest).is_file():
             geo = resolve_geometry(manifest)
         emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding new references")
         if not ok.any():

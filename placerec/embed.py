@@ -80,6 +80,12 @@ class EmbedOptions:
             raise OptionError(f"--backend must be auto, onnx or torch, got {self.backend!r}")
 
 
+def camera_json(manifest: Manifest) -> Path:
+    """Where a data set's ``camera.json`` belongs: beside the manifest CSV, or in the image folder."""
+    folder = manifest.source if manifest.source.is_dir() else manifest.source.parent
+    return folder / "camera.json"
+
+
 def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None, n_probe: int = 5,
                      skip_bad: bool = False) -> CameraGeometry:
     """The camera geometry of a data set: explicit, else ``camera.json`` beside the manifest
@@ -92,8 +98,7 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
     """
     if explicit is not None:
         return _fit_to_frame(explicit, manifest)
-    folder = manifest.source if manifest.source.is_dir() else manifest.source.parent
-    cam = folder / "camera.json"
+    cam = camera_json(manifest)
     if cam.is_file():
         return load_camera_json(cam)
     n = len(manifest)

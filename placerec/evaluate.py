@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from placerec import progress
-from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry
+from placerec.embed import EmbedOptions, camera_json, embed_manifest, resolve_geometry
 from placerec.errors import OptionError, PlacerecError
 from placerec.index.store import is_index_dir
 from placerec.io import write_json
@@ -144,8 +144,7 @@ def evaluate_index(
         raise PlacerecError(f"{manifest.source}: --positives radius needs x,y columns; add them or use cell")
     if pos.kind == "radius" and not np.isfinite(loc.xy).all():
         raise PlacerecError(f"{index_dir}: some references have no x,y; --positives radius needs them")
-    folder = manifest.source if manifest.source.is_dir() else manifest.source.parent
-    geo = resolve_geometry(manifest) if (folder / "camera.json").is_file() else loc.geometry
+    geo = resolve_geometry(manifest) if camera_json(manifest).is_file() else loc.geometry
     loc.geometry = geo
     emb, ok = embed_manifest(loc.model, manifest, geo, options, desc="embedding queries")
     if not ok.all():
