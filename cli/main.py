@@ -117,8 +117,7 @@ def _options(workers: int, batch: int, bf16: bool, no_cache: bool, skip_bad: boo
              backend: str = "auto"):
     from placerec.embed import EmbedOptions, default_cache_dir
 
-    if backend not in ("auto", "onnx", "torch"):
-        raise OptionError(f"--backend must be auto, onnx or torch, got {backend!r}")
+    # EmbedOptions validates every field, --backend included
     return EmbedOptions(batch_size=batch, workers=workers, bf16=bf16,
                         cache_dir=None if no_cache else default_cache_dir(), skip_bad=skip_bad, backend=backend)
 
