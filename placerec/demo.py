@@ -5,9 +5,10 @@ Stages, each skipped when its output is already on disk (an interrupted demo res
 1. render the synthetic warehouse (11 sweeps of the 438-cell aisle, unlabelled drives);
 2. pretrain a ResNet18 with the radial-patch task on the unlabelled images;
 3. fine-tune it as a retrieval embedding (classifier over cells, embedding before it);
-4. build indexes of the training sweeps: the fine-tuned embedder, and off-the-shelf
-   ImageNet EfficientNet-Lite0 as a baseline;
-5. evaluate both on the held-out sweeps and write ``summary.md`` with the plots.
+4. build indexes of the training sweeps: the fine-tuned embedder, off-the-shelf ImageNet
+   EfficientNet-Lite0, and the untrained random ResNet18 as the control every trained row
+   must beat (on this synthetic aisle it does not lose: docs/RESULTS.md §1);
+5. evaluate each on the held-out sweeps and write ``summary.md`` with the plots.
 
 The default run is sized for 2 CPU cores (reduced input size and epochs); ``full`` uses the
 published settings (224 px, 100 epochs) and takes hours on a CPU.
@@ -106,6 +107,9 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     methods = {
         "radial-patch pretrained ResNet18, fine-tuned": dict(model=str(emb)),
         "ImageNet EfficientNet-Lite0, off the shelf": dict(model="efficientnet_lite0", input_size=cfg.input_size),
+        # the control every trained row must beat: the same ResNet18 with its random init, untrained
+        "untrained ResNet18 (random weights, control)": dict(model="resnet18", weights="random",
+                                                              input_size=cfg.input_size),
     }
     rows = []
     for i, (name, kw) in enumerate(methods.items()):
@@ -162,6 +166,9 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         f"Stage times: render {t.get('render', 0):.0f} s, pretrain {t.get('pretrain', 0):.0f} s, "
         f"train {t.get('train', 0):.0f} s, index+evaluate "
         + ", ".join(f"{r['build_s'] + r['evaluate_s']:.0f} s" for r in rows) + " (0 s: already on disk).",
+        "",
+        "The untrained row is the control: a trained row below it learned nothing at this budget that the "
+        "place task needs (and lost some of what random convolutions keep).",
         "",
         "Reduced settings for 2 CPU cores; `placerec demo --full` runs the published ones (224 px, 100 epochs).",
         "",

@@ -21,6 +21,20 @@ def test_every_registered_model_embeds_random_input(name):
     assert torch.isfinite(y).all()
 
 
+@pytest.mark.parametrize("name", sorted(BACKBONES))
+def test_random_init_keeps_the_signal_through_every_layer(name):
+    # A random init is a baseline of the initialisation study: in eval mode (fresh BN statistics)
+    # its features must still depend on the image. torch's kaiming fan_out counts every channel of
+    # a depthwise conv, which once drove EfficientNet-Lite0's features to ~1e-10 (constant embeddings).
+    m = load_model(name, weights="random", input_size=64, pooling="avg")
+    x = torch.rand(6, 3, 64, 64)
+    with torch.inference_mode():
+        f = m.embedder.backbone.forward_features(x)
+    assert f.abs().mean() > 0.05
+    assert f.std(0).mean() > 0.02 * f.abs().mean()
+    assert (torch.cdist(m.embedder(x), m.embedder(x[[1, 2, 3, 4, 5, 0]])).diag() > 1e-3).all()
+
+
 def test_efficientnet_lite0_imagenet_weights_classify_a_cat():
     net = create_backbone("efficientnet_lite0", "imagenet").eval()
     spec = backbone_spec("efficientnet_lite0")

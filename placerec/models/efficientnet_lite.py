@@ -94,7 +94,12 @@ class EfficientNetLite(Backbone):
         self.num_features = 1280
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out")
+                # He init by the fan-out of one group (as TF EfficientNet and timm do): torch's
+                # ``kaiming_normal_(mode="fan_out")`` counts every output channel of a depthwise
+                # conv, shrinking its weights by sqrt(channels), and 16 such layers drive a random
+                # network's features to ~1e-10 (constant embeddings; dead under BN eps 1e-3).
+                fan_out = m.kernel_size[0] * m.kernel_size[1] * m.out_channels // m.groups
+                nn.init.normal_(m.weight, 0.0, (2.0 / fan_out) ** 0.5)
             elif isinstance(m, nn.BatchNorm2d):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)

@@ -1,0 +1,78 @@
+"""Retrieval with the initial weights alone: the control every fine-tuning comparison needs.
+
+Builds an index of the training sweeps with each init's backbone *as it is* (no fine-tuning,
+GeM pooling) and evaluates it on the held-out sweeps: recall@1/5 and voted cell accuracy.
+An init that is worse here than the random init has lost information the place task needs;
+a fine-tuning run that ends below its own frozen row has been harmed by fine-tuning.
+
+    python benchmarks/frozen_features.py --data placerec-demo/warehouse \
+        --init random --init imagenet:efficientnet_lite0 --init placerec-demo/pretext.pt
+
+``--init`` takes ``random[:MODEL]``, ``imagenet[:MODEL]`` (bundled weights: EfficientNet-Lite0
+only) or a placerec checkpoint (its backbone, model and input size).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import machine, write  # noqa: E402
+
+from placerec.build import build_index  # noqa: E402
+from placerec.embed import EmbedOptions  # noqa: E402
+from placerec.evaluate import evaluate_index  # noqa: E402
+from placerec.models.embedder import read_checkpoint  # noqa: E402
+
+
+def _spec(init: str, size: int, tmp: Path) -> dict:
+    """build_index keywords for one --init value (a checkpoint's backbone re-pooled with GeM)."""
+    if init.endswith(".pt"):
+        ck = read_checkpoint(init)
+        cfg = ck["embedder"]
+        bb = {k[len("backbone."):]: v for k, v in ck["embedder_state"].items() if k.startswith("backbone.")}
+        weights = tmp / f"{Path(init).stem}_{abs(hash(init))}.pt"
+        torch.save(bb, weights)
+        return dict(model=cfg["backbone"], weights=str(weights), input_size=cfg["input_size"], pooling="gem")
+    kind, _, model = init.partition(":")
+    return dict(model=model or "resnet18", weights=kind, input_size=size, pooling="gem")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", type=Path, required=True, help="a rendered warehouse (manifest.csv with splits)")
+    ap.add_argument("--init", action="append", required=True)
+    ap.add_argument("--size", type=int, default=64, help="input side for random/imagenet rows")
+    ap.add_argument("--name", default="frozen_features", help="results file name in benchmarks/results")
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    opts = EmbedOptions(workers=0, cache_dir=None)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for init in args.init:
+            kw = _spec(init, args.size, Path(tmp))
+            t = time.perf_counter()
+            idx = Path(tmp) / f"index_{len(rows)}"
+            build_index(args.data / "manifest.csv", idx, split="train", options=opts, **kw)
+            rep = evaluate_index(idx, args.data / "manifest.csv", split="test", options=opts, latency_samples=0)
+            rows.append({"init": init, "model": kw["model"], "input_size": kw["input_size"],
+                         "recall@1": rep["recall"]["1"], "recall@5": rep["recall"]["5"],
+                         "accuracy": rep["accuracy"], "queries": rep["queries"], "s": time.perf_counter() - t})
+            print(rows[-1], flush=True)
+    table = ["| init | model | input | recall@1 | recall@5 | voted cell accuracy |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        table.append(f"| {r['init']} | {r['model']} | {r['input_size']} px | {100 * r['recall@1']:.1f}% | "
+                     f"{100 * r['recall@5']:.1f}% | {100 * r['accuracy']:.1f}% |")
+    cmd = "python benchmarks/frozen_features.py " + " ".join(sys.argv[1:])
+    write(args.name, {"machine": machine(), "command": cmd, "data": str(args.data), "rows": rows},
+          f"Frozen backbones (no fine-tuning, GeM), {rows[0]['queries']} held-out queries.\n\n" + "\n".join(table))
+
+
+if __name__ == "__main__":
+    main()
