@@ -48,7 +48,12 @@ pretrain_app = typer.Typer(
     cls=DefaultCommandGroup,
     help="Self-supervised radial-patch pretraining: placerec pretrain UNLABELLED --out CKPT, "
          "or placerec pretrain preview IMAGE.")
+embed_app = typer.Typer(
+    cls=DefaultCommandGroup,
+    help="Embeddings as a file: placerec embed MANIFEST --model M --out FEATURES (new images appended), "
+         "or placerec embed info FEATURES.")
 app.add_typer(pretrain_app, name="pretrain")
+app.add_typer(embed_app, name="embed")
 app.add_typer(index_app, name="index")
 app.add_typer(synth_app, name="synth")
 
@@ -60,6 +65,9 @@ Batch = Annotated[int, typer.Option("--batch", help="Images per forward pass.")]
 Bf16 = Annotated[bool, typer.Option("--bf16/--fp32", help="bf16 autocast on CPU (faster where supported).")]
 Backend = Annotated[str, typer.Option(help="Inference backend: auto (ONNX Runtime if installed), onnx or torch.")]
 NoCache = Annotated[bool, typer.Option("--no-cache", help="Do not read or write the embedding cache.")]
+Features = Annotated[Optional[Path], typer.Option(
+    help="Embeddings folder (placerec embed): reuse its vectors of unchanged images, embed and append the "
+         "rest (it must be this embedder's; used instead of the cache).")]
 SkipBad = Annotated[bool, typer.Option("--skip-bad", help="Warn about and skip bad rows/images.")]
 K = Annotated[int, typer.Option("--k", min=1, help="Neighbours that vote.")]
 SearchParams = Annotated[Optional[str], typer.Option(
@@ -114,12 +122,13 @@ def _setup(quiet: bool) -> None:
 
 
 def _options(workers: int, batch: int, bf16: bool, no_cache: bool, skip_bad: bool,  # type: ignore[no-untyped-def]
-             backend: str = "auto"):
+             backend: str = "auto", features: Path | None = None):
     from placerec.embed import EmbedOptions, default_cache_dir
 
     # EmbedOptions validates every field, --backend included
     return EmbedOptions(batch_size=batch, workers=workers, bf16=bf16,
-                        cache_dir=None if no_cache else default_cache_dir(), skip_bad=skip_bad, backend=backend)
+                        cache_dir=None if no_cache else default_cache_dir(), skip_bad=skip_bad, backend=backend,
+                        features=features)
 
 
 def _geometry(spec: str | None):  # type: ignore[no-untyped-def]
@@ -154,7 +163,7 @@ def index_build(
     search_params: SearchParams = None,
     geometry: Geometry = None, split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
-    skip_bad: SkipBad = False, backend: Backend = "auto", quiet: Quiet = False,
+    skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, quiet: Quiet = False,
 ) -> None:
     """Embed every image of MANIFEST and write an index directory (--factory auto: Flat below 100k
     references, HNSW32 above). Approximate indexes get their search parameter tuned to 95% recall@10
@@ -164,7 +173,7 @@ def index_build(
     from placerec.build import build_index
 
     idx = build_index(manifest, out, model=model, factory=factory, label=label,
-                      options=_options(workers, batch, bf16, no_cache, skip_bad, backend),
+                      options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
                       geometry=_geometry(geometry),
                       weights=weights, input_size=size, split=split, search_params=search_params)
     search = idx.meta.get("search") or {}
@@ -181,14 +190,15 @@ def index_add(
     manifest: Annotated[Path, typer.Argument(help="Manifest CSV of new reference images.")],
     split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
-    skip_bad: SkipBad = False, quiet: Quiet = False,
+    skip_bad: SkipBad = False, features: Features = None, quiet: Quiet = False,
 ) -> None:
     """Add the images of MANIFEST to INDEX_DIR with the index's own embedder. Concurrent adds to one
     index wait for each other (a lock file beside it); readers always see a whole index."""
     _setup(quiet)
     from placerec.build import add_to_index
 
-    idx, n = add_to_index(index_dir, manifest, _options(workers, batch, bf16, no_cache, skip_bad), split)
+    idx, n = add_to_index(index_dir, manifest, _options(workers, batch, bf16, no_cache, skip_bad, features=features),
+                          split)
     typer.echo(f"{index_dir}: added {n}, now {len(idx)} references")
 
 
@@ -286,24 +296,79 @@ def evaluate(
     search_params: SearchParams = None,
     split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
-    skip_bad: SkipBad = False, backend: Backend = "auto", quiet: Quiet = False,
+    skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, quiet: Quiet = False,
 ) -> None:
     """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR."""
     _setup(quiet)
     from placerec.evaluate import evaluate_checkpoint, evaluate_index, format_summary
 
     if index_dir.is_file():
+        if features is not None:
+            raise OptionError("--features needs an index directory: a checkpoint is evaluated without stored "
+                              "embeddings")
         report = evaluate_checkpoint(index_dir, query_manifest, positives=None if positives == "cell" else positives,
                                      k=k, out_dir=out, options=_options(workers, batch, bf16, no_cache, skip_bad),
                                      latency_samples=latency_samples, split=split, rotations=rotations)
         typer.echo(format_summary(report))
         return
     report = evaluate_index(index_dir, query_manifest, positives=positives, k=k, out_dir=out,
-                            options=_options(workers, batch, bf16, no_cache, skip_bad, backend), threshold=threshold,
+                            options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
+                            threshold=threshold,
                             latency_samples=latency_samples, split=split, search_params=search_params)
     typer.echo(format_summary(report))
     if out is not None:
         typer.echo(f"report: {out}")
+
+
+# --------------------------------------------------------------------------- embed
+
+
+@embed_app.command("run", hidden=True)
+@user_errors
+def embed_run(
+    manifest: Annotated[Path, typer.Argument(help="Manifest CSV (or image folder) to embed.")],
+    out: Annotated[Path, typer.Option("--out", help="Features folder to create or append to.")],
+    model: Annotated[str, typer.Option(help="resnet18, efficientnet_lite0, a placerec checkpoint, or an index "
+                                       "directory (its embedder and geometry).")] = "efficientnet_lite0",
+    weights: Annotated[Optional[str], typer.Option(
+        help="For a model name: random, imagenet or a state-dict file (torchvision names).")] = None,
+    size: Annotated[Optional[int], typer.Option(help="Network input side in pixels (model names only).")
+                    ] = None,
+    geometry: Geometry = None, split: Split = None,
+    workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, skip_bad: SkipBad = False,
+    backend: Backend = "auto", quiet: Quiet = False,
+) -> None:
+    """Embed the images of MANIFEST into the features folder OUT: images already there (same file content)
+    are reused, the rest embedded and appended as a new shard. index build, index add and evaluate read
+    it with --features."""
+    _setup(quiet)
+    from placerec.embed import write_features
+
+    r = write_features(manifest, out, model=model, options=_options(workers, batch, bf16, True, skip_bad, backend),
+                       geometry=_geometry(geometry), weights=weights, input_size=size, split=split)
+    assert r.store is not None
+    bad = len(r.ok) - int(r.ok.sum())
+    typer.echo(f"{out}: {r.embedded} new, {r.reused} reused{f', {bad} skipped' if bad else ''}; now {len(r.store)} "
+               f"vectors, dimension {r.store.dim}, model {r.store.header['model'].get('spec')} "
+               f"(digest {r.store.header['digest'][:12]})")
+
+
+@embed_app.command("info")
+@user_errors
+def embed_info(
+    features: Annotated[Path, typer.Argument(help="Features folder (written by placerec embed).")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Describe a features folder: vectors, dimension, embedder digest and model, geometry."""
+    _setup(True)
+    from placerec.features import FeatureStore
+
+    s = FeatureStore.open(features).info()
+    if as_json:
+        typer.echo(dumps(s, indent=2))
+        return
+    for k, v in s.items():
+        typer.echo(f"{k:18s} {json.dumps(v) if isinstance(v, dict) else v}")
 
 
 # --------------------------------------------------------------------------- synth

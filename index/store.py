@@ -516,8 +516,9 @@ def _read_files(directory: Path) -> tuple[bytes, bytes, faiss.Index]:
 
 
 @contextlib.contextmanager
-def index_lock(directory: str | Path) -> Iterator[None]:
-    """The writers' lock of an index directory: ``.NAME.lock`` beside it (re-entrant in a process)."""
+def index_lock(directory: str | Path, what: str = "index") -> Iterator[None]:
+    """The writers' lock of an index directory (or of another folder written the same way, such as a
+    features folder: ``what`` names it in the message): ``.NAME.lock`` beside it (re-entrant in a process)."""
     from filelock import FileLock, Timeout
 
     directory = Path(directory)
@@ -527,7 +528,7 @@ def index_lock(directory: str | Path) -> Iterator[None]:
     try:
         lock.acquire(timeout=2)
     except Timeout:
-        log.warning("%s: another placerec process is writing this index; waiting for it", directory)
+        log.warning("%s: another placerec process is writing this %s; waiting for it", directory, what)
         lock.acquire()
     try:
         yield

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from placerec.embed import EmbedOptions, camera_json, embed_manifest, resolve_geometry
+from placerec.camera import camera_json, resolve_geometry
+from placerec.embed import EmbedOptions, embed_manifest
 from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
 from placerec.index.store import STAGE_META, check_out_dir, check_writable_index, index_lock

@@ -1,18 +1,19 @@
-"""Batch embedding of image files, with an on-disk cache.
+"""Batch embedding of image files: the orchestration.
 
-Images are decoded and preprocessed in DataLoader worker processes; the network runs under
-``torch.inference_mode`` in channels-last layout, optionally with bf16 autocast. Embeddings
-are cached by (embedder digest, preprocessing, file content), so a re-run only embeds new or
-changed files.
+Images are decoded and preprocessed in DataLoader worker processes (:mod:`placerec.workers`); the
+network runs through :mod:`placerec.backends` (ONNX Runtime or torch, channels-last, optional bf16
+autocast). Vectors already in an embeddings store (:mod:`placerec.features`: an explicit
+``--features`` folder, or the hidden cache, one store per embedder and preprocessing) are reused;
+only new or changed files are embedded, and they are appended to the store.
+
+Camera geometry lives in :mod:`placerec.camera`; the names below that moved there, to
+:mod:`placerec.backends` and to :mod:`placerec.features` are importable from here as before.
 """
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import os
 import time
-from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -22,30 +23,24 @@ import torch
 from torch.utils.data import Dataset
 
 from placerec import progress
+from placerec.backends import prepare_model, run_model, use_onnx
+from placerec.camera import camera_json, resolve_geometry
 from placerec.errors import OptionError, PlacerecError
-from placerec.io import atomic_path
+from placerec.features import FeatureStore, StoreSpec, default_cache_dir, file_key, open_cache_store
 from placerec.manifest import Manifest
 from placerec.models.embedder import EmbedderConfig, LoadedModel
-from placerec.omni import (
-    CameraGeometry,
-    crop_circle,
-    detect_geometry,
-    load_and_preprocess,
-    load_camera_json,
-    load_cropped,
-    normalise,
-    read_frame,
-    read_image,
-)
+from placerec.omni import CameraGeometry, load_and_preprocess, load_cropped, load_cropped_timed, normalise
 from placerec.workers import make_loader
+
+__all__ = [
+    "EmbedOptions", "EmbedResult", "ImageDataset", "camera_json", "default_cache_dir", "embed", "embed_files",
+    "embed_manifest", "prepare_model", "resolve_geometry", "run_model", "scan_images", "timed_input", "use_onnx",
+    "write_features",
+]
 
 log = logging.getLogger(__name__)
 
-
-def default_cache_dir() -> Path:
-    """``$PLACEREC_CACHE`` or ``~/.cache/placerec``."""
-    env = os.environ.get("PLACEREC_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "placerec"
+FLUSH_EVERY = 2048  # embedded vectors per appended shard in a long run
 
 
 @dataclass(frozen=True)
@@ -61,6 +56,8 @@ class EmbedOptions:
         skip_bad: warn about and skip unreadable images instead of stopping.
         backend: ``onnx`` (ONNX Runtime), ``torch``, or ``auto``: ONNX Runtime when installed and
             bf16 is off, torch otherwise.
+        features: an embeddings folder (:mod:`placerec.features`) to read vectors from and append new
+            ones to, in place of the cache; it must have been made by the same embedder.
     """
 
     batch_size: int = 32
@@ -70,6 +67,7 @@ class EmbedOptions:
     cache_dir: Path | None = None
     skip_bad: bool = False
     backend: str = "auto"
+    features: Path | None = None
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -78,75 +76,6 @@ class EmbedOptions:
             raise OptionError(f"--workers must be >= 0, got {self.workers}")
         if self.backend not in ("auto", "onnx", "torch"):
             raise OptionError(f"--backend must be auto, onnx or torch, got {self.backend!r}")
-
-
-def camera_json(manifest: Manifest) -> Path:
-    """Where a data set's ``camera.json`` belongs: beside the manifest CSV, or in the image folder."""
-    folder = manifest.source if manifest.source.is_dir() else manifest.source.parent
-    return folder / "camera.json"
-
-
-def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None, n_probe: int = 5,
-                     skip_bad: bool = False) -> CameraGeometry:
-    """The camera geometry of a data set: explicit, else ``camera.json`` beside the manifest
-    (in the folder, for an image folder), else detected.
-
-    Detection reads images spread over the manifest until ``n_probe`` are readable, keeps those
-    of the most common frame size (one odd image cannot redefine the camera) and takes the median
-    circle. An unreadable image, or one whose circle cannot be found, stops with an error naming it,
-    or with ``skip_bad`` is skipped with a warning.
-    """
-    if explicit is not None:
-        return _fit_to_frame(explicit, manifest)
-    cam = camera_json(manifest)
-    if cam.is_file():
-        return load_camera_json(cam)
-    n = len(manifest)
-    order = list(dict.fromkeys(np.linspace(0, n - 1, min(n, 4 * n_probe)).round().astype(int).tolist()))
-    order = order[::4] + [i for i in order if i not in order[::4]]  # spread first, then fill in
-    found: list[CameraGeometry] = []
-    for i in order:
-        if len(found) >= n_probe:
-            break
-        try:
-            found.append(detect_geometry(read_image(manifest.files[i])))
-        except PlacerecError as e:
-            msg = f"{manifest.where(i)}: {str(e).split(': ', 1)[-1].split(';')[0]}"
-            if not skip_bad:
-                raise PlacerecError(f"{msg} (while detecting the camera geometry); fix or remove the image, pass "
-                                    "--geometry, add a camera.json beside the manifest, or --skip-bad") from None
-            log.warning("%s (skipped for geometry detection)", msg)
-    if not found:
-        raise PlacerecError(f"{manifest.source}: no readable image to detect the camera geometry from; "
-                            "check the images or pass --geometry")
-    sizes = Counter((g.width, g.height) for g in found)
-    (w, h), _ = sizes.most_common(1)[0]
-    geos = [g for g in found if (g.width, g.height) == (w, h)]
-    if len(sizes) > 1:
-        log.warning("probed images have %d frame sizes; using the most common, %dx%d", len(sizes), w, h)
-    med = np.median([[g.cx, g.cy, g.r_outer, g.r_inner] for g in geos], axis=0)
-    geo = CameraGeometry(cx=float(med[0]), cy=float(med[1]), r_outer=float(med[2]), r_inner=float(med[3]),
-                         width=w, height=h)
-    log.info("detected camera geometry on %d image(s): %s", len(geos), geo)
-    return geo
-
-
-def _fit_to_frame(geo: CameraGeometry, manifest: Manifest) -> CameraGeometry:
-    """An explicit geometry checked against the first readable image: its centre must lie in the frame
-    and the circle must overlap it. Frame size is filled in where the geometry has none."""
-    for i in range(min(len(manifest), 5)):
-        try:
-            img = read_image(manifest.files[i])
-        except PlacerecError:
-            continue
-        h, w = img.shape[:2]
-        if not (0 <= geo.cx < w and 0 <= geo.cy < h) or geo.r_outer < 4:
-            raise OptionError(f"--geometry {geo.cx:g},{geo.cy:g},{geo.r_outer:g}: the circle's centre must lie inside "
-                              f"the {w}x{h} frame of {manifest.files[i].name} and its radius be >= 4 pixels")
-        if not geo.width or not geo.height:
-            geo = replace(geo, width=w, height=h)
-        return geo
-    return geo
 
 
 class ImageDataset(Dataset):
@@ -224,92 +153,135 @@ def scan_images(manifest: Manifest, geometry: CameraGeometry, size: int, workers
     return manifest.subset(np.setdiff1d(np.arange(len(manifest)), bad))
 
 
-_ONNX_FAILED: set[str] = set()  # digests whose ONNX export or session failed in this process
-
-
-def use_onnx(options: EmbedOptions, digest: str = "") -> bool:
-    if options.backend == "torch" or (options.backend == "auto" and options.bf16) or digest in _ONNX_FAILED:
-        return False
-    from placerec import onnx_backend
-
-    if not onnx_backend.available():
-        if options.backend == "onnx":
-            raise PlacerecError("--backend onnx needs onnxruntime; pip install onnxruntime or use --backend torch")
-        return False
-    return True
-
-
-def run_model(model: LoadedModel, batch: torch.Tensor, options: EmbedOptions) -> np.ndarray:
-    """``[B, 3, S, S]`` -> ``[B, D]`` float32 descriptors (ONNX Runtime or torch, see :class:`EmbedOptions`)."""
-    if use_onnx(options, model.digest):
-        from placerec import onnx_backend
-
-        try:
-            sess = onnx_backend.ort_session(model, options.cache_dir)
-            return onnx_backend.run_ort(sess, batch)
-        except PlacerecError:
-            raise
-        except Exception as e:  # export or runtime problem: torch still works
-            log.warning("ONNX Runtime backend failed (%s: %s); falling back to torch", type(e).__name__, e)
-            _ONNX_FAILED.add(model.digest)
-    net = model.embedder
-    if options.channels_last:
-        batch = batch.contiguous(memory_format=torch.channels_last)
-    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=options.bf16):
-        out = net(batch)
-    return out.float().numpy()
-
-
-def prepare_model(model: LoadedModel, options: EmbedOptions) -> None:
-    model.embedder.eval()
-    if options.channels_last:
-        model.embedder.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-
-
 def timed_input(path: str | Path, geometry: CameraGeometry, cfg: EmbedderConfig
                 ) -> tuple[torch.Tensor, float, float]:
     """One image as a network input ``[1, 3, S, S]``, with the seconds spent decoding and preprocessing
-    (the same :func:`~placerec.omni.read_frame` checks as every other path)."""
-    t0 = time.perf_counter()
-    img, geo = read_frame(path, geometry, cfg.input_size)
+    (:func:`~placerec.omni.load_cropped_timed`: the same decode and crop as every other path)."""
+    crop, t_load, t_crop = load_cropped_timed(path, geometry, cfg.input_size)
     t1 = time.perf_counter()
-    x = torch.from_numpy(normalise(crop_circle(img, geo, cfg.input_size), cfg.mean, cfg.std))[None]
-    return x, t1 - t0, time.perf_counter() - t1
+    x = torch.from_numpy(normalise(crop, cfg.mean, cfg.std))[None]
+    return x, t_load, t_crop + time.perf_counter() - t1
 
 
-def _file_key(path: Path) -> str:
-    h = hashlib.blake2b(digest_size=16)
-    with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+@dataclass
+class EmbedResult:
+    """What :func:`embed` returns.
+
+    Attributes:
+        vectors: ``[N, D]`` float32; rows of bad images (only with ``skip_bad``) are zero.
+        ok: ``[N]`` bool, False for those rows.
+        reused: how many vectors came from the store (cache or ``--features``).
+        embedded: how many were computed now.
+        appended: how many new vectors were written to the store.
+        store: the store used, or None.
+    """
+
+    vectors: np.ndarray
+    ok: np.ndarray
+    reused: int = 0
+    embedded: int = 0
+    appended: int = 0
+    store: FeatureStore | None = None
 
 
-def _cache_file(cache_dir: Path, model: LoadedModel, geometry: CameraGeometry, options: EmbedOptions) -> Path:
+def _open_store(model: LoadedModel, geometry: CameraGeometry, options: EmbedOptions) -> FeatureStore | None:
+    if options.features is None and options.cache_dir is None:
+        return None
+    spec = StoreSpec.of(model, geometry, options.bf16)
+    if options.features is not None:
+        return FeatureStore.create(options.features, spec)  # refuses another embedder's store
+    return open_cache_store(options.cache_dir, spec) if options.cache_dir is not None else None
+
+
+def embed(
+    model: LoadedModel,
+    files: Sequence[Path],
+    geometry: CameraGeometry,
+    options: EmbedOptions = EmbedOptions(),
+    where: Callable[[int], str] | None = None,
+    desc: str = "embedding",
+) -> EmbedResult:
+    """Embed image files, reusing and extending the store that ``options`` name (see the module docstring).
+
+    Raises:
+        PlacerecError: an image is unreadable and ``skip_bad`` is off, or ``options.features`` names a store
+            made by another embedder (or geometry, or bf16 setting), or a damaged one.
+    """
+    files = [Path(f) for f in files]
+    n = len(files)
     cfg = model.config
-    key = f"{model.digest}|{cfg.input_size}|{cfg.mean}|{cfg.std}|{geometry}|bf16={options.bf16}"
-    return cache_dir / "embeddings" / (hashlib.sha256(key.encode()).hexdigest()[:24] + ".npz")
+    out = np.zeros((n, model.embedder.dim), dtype=np.float32)
+    ok = np.zeros(n, dtype=bool)
 
+    store = _open_store(model, geometry, options)
+    keys: list[str | None] = [None] * n
+    if store is not None:
+        for i, f in enumerate(files):
+            try:
+                keys[i] = key = file_key(f)
+            except OSError:
+                continue  # reported when it is decoded
+            hit = store.get(key)
+            if hit is not None:
+                out[i] = hit
+                ok[i] = True
+        if ok.any():
+            log.info("%s: %d of %d image(s) already embedded", "embedding cache" if options.features is None
+                     else options.features, int(ok.sum()), n)
+    reused = int(ok.sum())
+    todo = np.flatnonzero(~ok)
+    pending: list[int] = []  # rows embedded now and not yet written to the store
+    appended = 0
 
-def _read_cache(path: Path) -> dict[str, np.ndarray]:
-    if not path.is_file():
-        return {}
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return dict(zip(z["keys"].tolist(), z["vecs"]))
-    except Exception:  # a damaged cache is only a lost speed-up
-        log.warning("embedding cache %s is unreadable; recomputing", path)
-        return {}
+    def flush() -> None:
+        nonlocal appended
+        done = [(r, k) for r in pending if (k := keys[r]) is not None]
+        pending.clear()
+        if store is None or not done:
+            return
+        rows = [r for r, _ in done]
+        try:
+            appended += store.append([k for _, k in done], out[rows], [files[r] for r in rows])
+        except OSError as e:
+            if options.features is not None:
+                raise
+            log.warning("embedding cache %s not written (%s)", store.path, e)
 
-
-def _write_cache(path: Path, cache: dict[str, np.ndarray]) -> None:
-    if not cache:
-        return
-    keys = np.array(list(cache.keys()))
-    vecs = np.stack(list(cache.values())).astype(np.float32)
-    with atomic_path(path) as tmp:
-        with tmp.open("wb") as fh:
-            np.savez(fh, keys=keys, vecs=vecs)
+    if len(todo):
+        ds = ImageDataset([files[i] for i in todo], geometry, cfg.input_size, cfg.mean, cfg.std)
+        workers = options.workers if len(todo) >= 4 * options.batch_size else 0
+        loader = make_loader(ds, options.batch_size, workers, collate_fn=_collate)
+        prepare_model(model, options)
+        bad = 0
+        n_batches = (len(todo) + options.batch_size - 1) // options.batch_size
+        try:
+            for idx, batch, errors in progress.track(loader, total=n_batches, desc=desc):
+                for j, msg in errors:
+                    i = int(todo[j])
+                    loc = where(i) if where else str(files[i])
+                    if not options.skip_bad:
+                        raise PlacerecError(f"{loc}: {msg.split(': ', 1)[-1]}")
+                    log.warning("%s: %s (skipped)", loc, msg.split(": ", 1)[-1])
+                    bad += 1
+                if batch is None:
+                    continue
+                vecs = run_model(model, batch, options)
+                rows = todo[np.asarray(idx, dtype=np.int64)]
+                out[rows] = vecs
+                ok[rows] = True
+                pending.extend(rows.tolist())
+                if len(pending) >= FLUSH_EVERY:  # a long run that stops keeps what it did
+                    flush()
+        except BaseException:
+            try:
+                flush()
+            except Exception as e:  # the first error is the one to report
+                log.warning("could not keep the vectors embedded so far (%s)", e)
+            raise
+        if bad:
+            log.warning("skipped %d unreadable image(s) of %d", bad, n)
+    flush()
+    return EmbedResult(out, ok, reused=reused, embedded=int(ok.sum()) - reused, appended=appended, store=store)
 
 
 def embed_files(
@@ -320,7 +292,7 @@ def embed_files(
     where: Callable[[int], str] | None = None,
     desc: str = "embedding",
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Embed image files.
+    """Embed image files (:func:`embed`).
 
     Returns:
         ``(embeddings [N, D] float32, ok [N] bool)``; rows of bad images (only with
@@ -329,60 +301,8 @@ def embed_files(
     Raises:
         PlacerecError: an image is unreadable and ``skip_bad`` is off.
     """
-    files = [Path(f) for f in files]
-    n = len(files)
-    cfg = model.config
-    out = np.zeros((n, model.embedder.dim), dtype=np.float32)
-    ok = np.zeros(n, dtype=bool)
-
-    cache: dict[str, np.ndarray] = {}
-    keys: list[str | None] = [None] * n
-    cache_path = None
-    if options.cache_dir is not None:
-        cache_path = _cache_file(Path(options.cache_dir), model, geometry, options)
-        cache = _read_cache(cache_path)
-        for i, f in enumerate(files):
-            try:
-                keys[i] = _file_key(f)
-            except OSError:
-                continue  # reported when it is decoded
-            hit = cache.get(keys[i])  # type: ignore[arg-type]
-            if hit is not None:
-                out[i] = hit
-                ok[i] = True
-        if ok.any():
-            log.info("embedding cache: %d of %d image(s) already done", int(ok.sum()), n)
-    todo = np.flatnonzero(~ok)
-    if len(todo):
-        ds = ImageDataset([files[i] for i in todo], geometry, cfg.input_size, cfg.mean, cfg.std)
-        workers = options.workers if len(todo) >= 4 * options.batch_size else 0
-        loader = make_loader(ds, options.batch_size, workers, collate_fn=_collate)
-        prepare_model(model, options)
-        bad = 0
-        n_batches = (len(todo) + options.batch_size - 1) // options.batch_size
-        for idx, batch, errors in progress.track(loader, total=n_batches, desc=desc):
-            for j, msg in errors:
-                i = int(todo[j])
-                loc = where(i) if where else str(files[i])
-                if not options.skip_bad:
-                    raise PlacerecError(f"{loc}: {msg.split(': ', 1)[-1]}")
-                log.warning("%s: %s (skipped)", loc, msg.split(": ", 1)[-1])
-                bad += 1
-            if batch is None:
-                continue
-            vecs = run_model(model, batch, options)
-            rows = todo[np.asarray(idx, dtype=np.int64)]
-            out[rows] = vecs
-            ok[rows] = True
-            for r, v in zip(rows, vecs):
-                k = keys[int(r)]
-                if k is not None:
-                    cache[k] = v
-        if bad:
-            log.warning("skipped %d unreadable image(s) of %d", bad, n)
-        if cache_path is not None:
-            _write_cache(cache_path, cache)
-    return out, ok
+    r = embed(model, files, geometry, options, where=where, desc=desc)
+    return r.vectors, r.ok
 
 
 def embed_manifest(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry,
@@ -390,3 +310,49 @@ def embed_manifest(model: LoadedModel, manifest: Manifest, geometry: CameraGeome
                    ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`embed_files` over a manifest, with errors naming the manifest line."""
     return embed_files(model, manifest.files, geometry, options, where=manifest.where, desc=desc)
+
+
+def write_features(
+    manifest_path: str | Path,
+    out: str | Path,
+    model: str = "efficientnet_lite0",
+    options: EmbedOptions = EmbedOptions(),
+    geometry: CameraGeometry | None = None,
+    weights: str | None = None,
+    input_size: int | None = None,
+    pooling: str = "gem",
+    split: str | None = None,
+) -> EmbedResult:
+    """``placerec embed``: embed a manifest into the features folder ``out`` (created, or appended to).
+
+    Args:
+        model: a registry name, a placerec checkpoint, or an index directory (its own embedder and,
+            unless the manifest has a ``camera.json`` or ``geometry`` is given, its geometry: the
+            vectors ``placerec evaluate INDEX --features OUT`` can reuse).
+
+    Raises:
+        PlacerecError: ``out`` holds another embedder's vectors, or any input is bad.
+    """
+    from placerec.index.store import STAGE_META, is_index_dir
+    from placerec.manifest import read_manifest
+    from placerec.models.embedder import load_model, load_recorded_model
+    from placerec.pretext import MAX_SIZE
+
+    if input_size is not None and not 32 <= input_size <= MAX_SIZE:
+        raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
+    manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
+    if is_index_dir(Path(model)):
+        from placerec.index import PlaceIndex
+
+        index = PlaceIndex.load(model, require=STAGE_META)
+        loaded = load_recorded_model(index.meta["model"], str(model))
+        if geometry is None and not camera_json(manifest).is_file():
+            geo = CameraGeometry.from_dict(index.meta["geometry"])
+        else:
+            geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
+    else:
+        size = {"input_size": input_size} if input_size is not None else {}  # else load_model's default, as build
+        loaded = load_model(model, weights=weights, pooling=pooling, **size)
+        geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
+    return embed(loaded, manifest.files, geo, replace(options, features=Path(out)), where=manifest.where,
+                 desc="embedding")

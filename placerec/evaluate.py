@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from placerec import progress
-from placerec.embed import EmbedOptions, camera_json, embed_manifest, resolve_geometry
+from placerec.camera import camera_json, resolve_geometry
+from placerec.embed import EmbedOptions, embed_manifest
 from placerec.errors import OptionError, PlacerecError
 from placerec.index.store import is_index_dir
 from placerec.io import write_json

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import json
+import time
 import warnings
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -329,11 +330,20 @@ def read_frame(path: str | Path, geometry: CameraGeometry, out_size: int) -> tup
     return img, (geometry.scaled(1.0 / f) if f > 1 else geometry)
 
 
+def load_cropped_timed(path: str | Path, geometry: CameraGeometry, out_size: int) -> tuple[np.ndarray, float, float]:
+    """:func:`load_cropped` with the seconds it spent decoding (:func:`read_frame`) and cropping
+    (:func:`crop_circle`): ``(crop, load_s, crop_s)``. The one implementation of decode + crop."""
+    t0 = time.perf_counter()
+    img, geo = read_frame(path, geometry, out_size)
+    t1 = time.perf_counter()
+    crop = crop_circle(img, geo, out_size)
+    return crop, t1 - t0, time.perf_counter() - t1
+
+
 def load_cropped(path: str | Path, geometry: CameraGeometry, out_size: int) -> np.ndarray:
     """Read an image file (:func:`read_frame`) and return the masked circle crop
     ``[out_size, out_size, 3]`` uint8 BGR."""
-    img, geo = read_frame(path, geometry, out_size)
-    return crop_circle(img, geo, out_size)
+    return load_cropped_timed(path, geometry, out_size)[0]
 
 
 def load_and_preprocess(

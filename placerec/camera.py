@@ -1,0 +1,90 @@
+"""Camera geometry of a data set: explicit, ``camera.json`` beside the manifest, or detected.
+
+One rule for every stage (build, add, evaluate, train, pretrain): :func:`camera_json` says where a
+data set's ``camera.json`` belongs and :func:`resolve_geometry` decides which geometry applies.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from placerec.errors import OptionError, PlacerecError
+from placerec.manifest import Manifest
+from placerec.omni import CameraGeometry, detect_geometry, load_camera_json, read_image
+
+log = logging.getLogger(__name__)
+
+
+def camera_json(manifest: Manifest) -> Path:
+    """Where a data set's ``camera.json`` belongs: beside the manifest CSV, or in the image folder."""
+    folder = manifest.source if manifest.source.is_dir() else manifest.source.parent
+    return folder / "camera.json"
+
+
+def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None, n_probe: int = 5,
+                     skip_bad: bool = False) -> CameraGeometry:
+    """The camera geometry of a data set: explicit, else ``camera.json`` beside the manifest
+    (in the folder, for an image folder), else detected.
+
+    Detection reads images spread over the manifest until ``n_probe`` are readable, keeps those
+    of the most common frame size (one odd image cannot redefine the camera) and takes the median
+    circle. An unreadable image, or one whose circle cannot be found, stops with an error naming it,
+    or with ``skip_bad`` is skipped with a warning.
+    """
+    if explicit is not None:
+        return _fit_to_frame(explicit, manifest)
+    cam = camera_json(manifest)
+    if cam.is_file():
+        return load_camera_json(cam)
+    n = len(manifest)
+    order = list(dict.fromkeys(np.linspace(0, n - 1, min(n, 4 * n_probe)).round().astype(int).tolist()))
+    order = order[::4] + [i for i in order if i not in order[::4]]  # spread first, then fill in
+    found: list[CameraGeometry] = []
+    for i in order:
+        if len(found) >= n_probe:
+            break
+        try:
+            found.append(detect_geometry(read_image(manifest.files[i])))
+        except PlacerecError as e:
+            msg = f"{manifest.where(i)}: {str(e).split(': ', 1)[-1].split(';')[0]}"
+            if not skip_bad:
+                raise PlacerecError(f"{msg} (while detecting the camera geometry); fix or remove the image, pass "
+                                    "--geometry, add a camera.json beside the manifest, or --skip-bad") from None
+            log.warning("%s (skipped for geometry detection)", msg)
+    if not found:
+        raise PlacerecError(f"{manifest.source}: no readable image to detect the camera geometry from; "
+                            "check the images or pass --geometry")
+    sizes = Counter((g.width, g.height) for g in found)
+    (w, h), _ = sizes.most_common(1)[0]
+    geos = [g for g in found if (g.width, g.height) == (w, h)]
+    if len(sizes) > 1:
+        log.warning("probed images have %d frame sizes; using the most common, %dx%d", len(sizes), w, h)
+    med = np.median([[g.cx, g.cy, g.r_outer, g.r_inner] for g in geos], axis=0)
+    geo = CameraGeometry(cx=float(med[0]), cy=float(med[1]), r_outer=float(med[2]), r_inner=float(med[3]),
+                         width=w, height=h)
+    log.info("detected camera geometry on %d image(s): %s", len(geos), geo)
+    return geo
+
+
+def _fit_to_frame(geo: CameraGeometry, manifest: Manifest) -> CameraGeometry:
+    """An explicit geometry checked against the first readable image: its centre must lie in the frame
+    and the circle must overlap it. Frame size is filled in where the geometry has none."""
+    for i in range(min(len(manifest), 5)):
+        try:
+            img = read_image(manifest.files[i])
+        except PlacerecError:
+            continue
+        h, w = img.shape[:2]
+        if not (0 <= geo.cx < w and 0 <= geo.cy < h) or geo.r_outer < 4:
+            raise OptionError(f"--geometry {geo.cx:g},{geo.cy:g},{geo.r_outer:g}: the circle's centre must lie inside "
+                              f"the {w}x{h} frame of {manifest.files[i].name} and its radius be >= 4 pixels")
+        if not geo.width or not geo.height:
+            geo = replace(geo, width=w, height=h)
+        return geo
+    return geo
+
