@@ -30,9 +30,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
 from placerec.models.embedder import build_embedder  # noqa: E402
+from placerec.models.heads import PretextNet  # noqa: E402
 from placerec.omni import crop_circle, normalise  # noqa: E402
 from placerec.pretext import RadialPatchTask, pretext_loss, slot_accuracy  # noqa: E402
-from placerec.pretrain import PretextNet  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, WarehouseScene, unlabelled_poses  # noqa: E402
 
 

@@ -21,8 +21,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
 from placerec.models.embedder import build_embedder  # noqa: E402
+from placerec.models.heads import PretextNet  # noqa: E402
 from placerec.pretext import RadialPatchTask, pretext_loss  # noqa: E402
-from placerec.pretrain import PretextNet  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, WarehouseScene  # noqa: E402
 
 

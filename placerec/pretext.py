@@ -1,4 +1,4 @@
-"""Radial-patch pretext task for omnidirectional images (shared/DESIGN.md §4).
+"""Radial-patch pretext task for omnidirectional images (docs/DESIGN.md §4).
 
 From the warehouse thesis's self-supervised initialisation: the image circle is cut into a
 centre disc and N annular sectors ("radial patches"); the sectors are shuffled by rotating
@@ -336,24 +336,6 @@ class PretextDataset(Dataset):
         smp = self.task.sample_cropped(crop, rng)
         x = torch.from_numpy(normalise(smp.image, self.mean, self.std))
         return x, torch.from_numpy(smp.labels)
-
-
-class PretextHead(nn.Module):
-    """Backbone feature map ``[B, C, h, w]`` -> slot logits ``[B, N, N]`` (slot j: which patch is here).
-
-    The map is pooled to a ``grid x grid`` layout and flattened, not globally averaged: the
-    answer depends on where each patch sits, which a global average would erase.
-    """
-
-    def __init__(self, in_features: int, n_patches: int, hidden: int = 512, grid: int = 3) -> None:
-        super().__init__()
-        self.n = n_patches
-        self.pool = nn.AdaptiveAvgPool2d(grid)
-        self.net = nn.Sequential(nn.Flatten(), nn.Linear(in_features * grid * grid, hidden), nn.ReLU(inplace=True),
-                                 nn.Dropout(0.1), nn.Linear(hidden, n_patches * n_patches))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(self.pool(x)).view(-1, self.n, self.n)
 
 
 def pretext_loss(logits: torch.Tensor, labels: torch.Tensor, kind: str = "ce", first_slot: int = 0) -> torch.Tensor:

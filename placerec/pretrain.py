@@ -5,36 +5,23 @@ from __future__ import annotations
 import logging
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
 import torch
-from torch import nn
 
 from placerec.embed import resolve_geometry, scan_images
 from placerec.errors import OptionError, PlacerecError
-from placerec.io import check_checkpoint_out, write_image, write_json
+from placerec.io import check_checkpoint_out, write_image
 from placerec.manifest import read_manifest
-from placerec.models.embedder import Embedder, build_embedder, read_checkpoint, save_checkpoint
+from placerec.models.embedder import build_embedder, read_checkpoint
+from placerec.models.heads import PretextNet
 from placerec.omni import CameraGeometry, crop_circle, read_image
-from placerec.pretext import PretextDataset, PretextHead, RadialPatchTask, pretext_loss, slot_accuracy
-from placerec.trainer import OptimConfig, fit, seeded_order
-from placerec.workers import make_loader
+from placerec.pretext import PretextDataset, RadialPatchTask, pretext_loss
+from placerec.tasks.pretext import PretextTask
+from placerec.trainer import OptimConfig, RunFiles, fit
 
 log = logging.getLogger(__name__)
-
-
-class PretextNet(nn.Module):
-    """Embedder backbone + pooling + :class:`PretextHead`: ``[B, 3, S, S] -> [B, N, N]``."""
-
-    def __init__(self, embedder: Embedder, n_patches: int) -> None:
-        super().__init__()
-        self.embedder = embedder
-        self.head = PretextHead(embedder.feature_dim, n_patches)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.head(self.embedder.backbone.forward_features(x))
 
 
 def pretrain(
@@ -73,7 +60,7 @@ def pretrain(
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
     check_checkpoint_out(out, [unlabelled, *manifest.files])
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
-    pretext_loss(torch.zeros(1, 2, 2), torch.zeros(1, 2, dtype=torch.long), loss)  # validates ``loss``
+    pretext_loss(torch.zeros(1, 2, 2), torch.zeros(1, 2, dtype=torch.long), loss)  # validates ``loss`` early
     resume_state = None
     if resume:
         if not out.is_file():
@@ -100,43 +87,11 @@ def pretrain(
     net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     ds = PretextDataset(manifest.files, geo, task, emb.config.mean, emb.config.std, samples_per_image, optim.seed,
                         fixed=fixed_samples)
-
-    def batches(epoch: int):  # type: ignore[no-untyped-def]
-        ds.set_epoch(epoch)
-        order = seeded_order(len(ds), optim.seed, epoch)
-        return make_loader(torch.utils.data.Subset(ds, order), optim.batch, workers, drop_last=len(ds) > optim.batch)
-
-    def n_batches(epoch: int) -> int:
-        return len(ds) // optim.batch if len(ds) > optim.batch else 1
-
-    def step(batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
-        x, labels = batch
-        logits = net(x.contiguous(memory_format=torch.channels_last)).float()
-        first = task.first_informative_slot
-        return (pretext_loss(logits, labels, loss, first),
-                {"slot_acc": slot_accuracy(logits, labels, first), "n": len(x)})
-
     meta = {"model": model, "init": init, "task": asdict(task), "optim": asdict(optim), "loss": loss,
             "samples_per_image": samples_per_image, "fixed_samples": fixed_samples, "images": len(manifest),
             "data": str(Path(unlabelled).resolve())}
-
-    def save(state: dict[str, Any], history: list[dict[str, float]], is_best: bool) -> None:
-        save_checkpoint(out, net.embedder, task="pretext",
-                        head={"kind": "pretext", "n_patches": task.n_patches, "hidden": 512, "grid": 3},
-                        head_state={k: v.detach().clone() for k, v in net.head.state_dict().items()},
-                        geometry=geo.to_dict(), meta={**meta, "history": history},
-                        extra={"train_state": state})
-        write_json(out.with_suffix(".config.json"), meta)  # once the checkpoint it describes is written
-
-    def plot(history: list[dict[str, float]]) -> None:
-        from placerec import plots
-
-        plots.training_curves(out.with_suffix(".png"), history, ["train_loss", "train_slot_acc"],
-                              f"radial-patch pretext, N={task.n_patches}, {task.labels} labels "
-                              f"(informative-slot chance {task.chance:.2f})")
-
-    fit(net, optim, batches, step, n_batches, save, log_path=out.with_suffix(".log.csv"), plot=plot,
-        resume_state=resume_state, desc="pretrain")
+    fit(PretextTask(net, ds, task, loss, geo, optim, workers, meta), optim, RunFiles(best=out, last=out),
+        resume_state)
     return out
 
 

@@ -1,6 +1,6 @@
-"""The training loop shared by pretraining and the target tasks.
+"""The training loop shared by pretraining and the target tasks (:class:`Task`, :func:`fit`).
 
-SGD with momentum and step decay (the seed's recipe), a progress bar per epoch, a CSV log
+SGD with momentum or Adam, optional step decay, a progress bar per epoch, a CSV log
 and a PNG plot rewritten every epoch, a checkpoint every epoch, and exact resume: data order
 and augmentation are drawn from (seed, epoch), and the torch RNG state is stored with the
 optimiser and scheduler, so an interrupted run continues as if it had never stopped.
@@ -13,7 +13,8 @@ import io
 import logging
 import math
 import time
-from collections.abc import Callable, Iterable
+from abc import ABC, abstractmethod
+from collections.abc import Iterable, Sized
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,19 +24,22 @@ from torch import nn
 
 from placerec import progress
 from placerec.errors import OptionError, PlacerecError
-from placerec.io import write_text
+from placerec.io import write_json, write_text
+from placerec.models.embedder import Embedder
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class OptimConfig:
-    """Optimiser and schedule (defaults: the seed's SGD lr 0.01, x0.1 every 20 epochs).
+    """Optimiser and schedule (defaults: the seed's SGD lr 0.01, constant).
 
     Attributes:
         epochs: total epochs.
         lr: initial learning rate.
-        step: epochs between learning-rate decays.
+        step: epochs between x``gamma`` learning-rate decays; None (default): no decay. The
+            seed decayed every 20 of its 100 epochs; the CPU-sized runs here are shorter than one
+            such step, so a default of 20 would never fire (the ``full`` preset sets it).
         gamma: decay factor.
         momentum, weight_decay: SGD parameters.
         batch: images per step.
@@ -47,7 +51,7 @@ class OptimConfig:
 
     epochs: int = 10
     lr: float = 0.01
-    step: int = 20
+    step: int | None = None
     gamma: float = 0.1
     momentum: float = 0.9
     weight_decay: float = 1e-4
@@ -59,13 +63,78 @@ class OptimConfig:
     def __post_init__(self) -> None:
         if self.optimizer not in ("sgd", "adam"):
             raise OptionError(f"--optimizer must be sgd or adam, got {self.optimizer!r}")
-        if self.epochs < 1 or self.batch < 1 or self.step < 1:
+        if self.epochs < 1 or self.batch < 1 or (self.step is not None and self.step < 1):
             raise OptionError("--epochs, --batch and --step must be >= 1")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise OptionError(f"--lr must be a positive number, got {self.lr}")
 
 
-StepFn = Callable[[Any], tuple[torch.Tensor, dict[str, float]]]
+class Task(ABC):
+    """What :func:`fit` trains. The loop knows nothing else about a task: pretext, classify,
+    regress and embed (``placerec/tasks/``) each implement these five members.
+
+    Attributes:
+        name: label of the progress bar and the log.
+        net: the module trained (``net.embedder`` is the :class:`Embedder` a checkpoint stores).
+        monitor: history key deciding the best epoch (e.g. ``val_acc``), None: every epoch is best.
+        mode: ``min`` or ``max`` for ``monitor``.
+        meta: what the run's ``config.json`` and the checkpoint's ``meta`` record.
+    """
+
+    name: str = "train"
+    net: nn.Module
+    monitor: str | None = None
+    mode: str = "min"
+    meta: dict[str, Any]
+
+    @abstractmethod
+    def batches(self, epoch: int) -> Iterable[Any]:
+        """The epoch's batches, seeded by the epoch (an iterable with a length, e.g. a DataLoader)."""
+
+    @abstractmethod
+    def step(self, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
+        """(loss, metrics) of one batch, the net in train mode; ``metrics["n"]``: batch size."""
+
+    def validate(self, epoch: int) -> dict[str, float]:
+        """Validation metrics (net in eval mode, no grad); none by default."""
+        return {}
+
+    @abstractmethod
+    def state(self) -> dict[str, Any]:
+        """The checkpoint fields besides the embedder: ``task``, ``head``, ``head_state``, ``geometry``."""
+
+    def title(self) -> str:
+        return self.name
+
+    @property
+    def embedder(self) -> Embedder:
+        """The embedder the checkpoints store (``net.embedder``)."""
+        emb = self.net.embedder
+        assert isinstance(emb, Embedder)
+        return emb
+
+
+@dataclass(frozen=True)
+class RunFiles:
+    """Where a run writes: the best checkpoint, the last (resumable) one, log, plot and config.
+
+    ``best == last`` (pretraining) writes one checkpoint, resumable, every epoch.
+    """
+
+    best: Path
+    last: Path
+
+    @property
+    def log(self) -> Path:
+        return self.best.with_suffix(".log.csv")
+
+    @property
+    def plot(self) -> Path:
+        return self.best.with_suffix(".png")
+
+    @property
+    def config(self) -> Path:
+        return self.best.with_suffix(".config.json")
 
 
 def make_optimizer(model: nn.Module, cfg: OptimConfig) -> tuple[torch.optim.Optimizer, Any]:
@@ -75,7 +144,8 @@ def make_optimizer(model: nn.Module, cfg: OptimConfig) -> tuple[torch.optim.Opti
         opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     else:
         opt = torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.step, gamma=cfg.gamma)
+    # no decay unless asked: a step beyond the last epoch never fires
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.step or cfg.epochs + 1, gamma=cfg.gamma)
     return opt, sched
 
 
@@ -86,33 +156,17 @@ def train_state(model: nn.Module, opt: torch.optim.Optimizer, sched: Any, epoch:
             "history": history, "best": best, "torch_rng": torch.get_rng_state()}
 
 
-def fit(
-    model: nn.Module,
-    cfg: OptimConfig,
-    batches: Callable[[int], Iterable[Any]],
-    step: StepFn,
-    n_batches: Callable[[int], int],
-    save: Callable[[dict[str, Any], list[dict[str, float]], bool], None],
-    validate: Callable[[int], dict[str, float]] | None = None,
-    monitor: str | None = None,
-    mode: str = "min",
-    log_path: Path | None = None,
-    plot: Callable[[list[dict[str, float]]], None] | None = None,
-    resume_state: dict[str, Any] | None = None,
-    desc: str = "train",
-) -> list[dict[str, float]]:
-    """Run the epochs.
+def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, Any] | None = None
+        ) -> list[dict[str, float]]:
+    """Train ``task`` for ``cfg.epochs``; after every epoch write the checkpoint(s), the CSV log and
+    the plot of ``files``.
 
     Args:
-        batches: epoch -> iterable of batches (seeded by the epoch).
-        step: batch -> (loss, metrics) with the model in train mode.
-        save: called after every epoch with (train state, history, is_best).
-        validate: epoch -> validation metrics (model in eval mode), optional.
-        monitor: history key deciding the best epoch (``mode`` min or max).
-        resume_state: a :func:`train_state` to continue from.
+        resume_state: a :func:`train_state` (from ``files.last``) to continue from.
     Returns:
         The history: one dict per epoch (``epoch``, ``lr``, ``seconds``, train and val metrics).
     """
+    model = task.net
     opt, sched = make_optimizer(model, cfg)
     history: list[dict[str, float]] = []
     start = 0
@@ -133,10 +187,11 @@ def fit(
         model.train()
         sums: dict[str, float] = {}
         count = 0
-        label = f"{desc} epoch {epoch + 1}/{cfg.epochs}"
-        for batch in progress.track(batches(epoch), total=n_batches(epoch), desc=label):
+        batches = task.batches(epoch)
+        total = len(batches) if isinstance(batches, Sized) else None
+        for batch in progress.track(batches, total=total, desc=f"{task.name} epoch {epoch + 1}/{cfg.epochs}"):
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                loss, metrics = step(batch)
+                loss, metrics = task.step(batch)
             opt.zero_grad(set_to_none=True)
             loss.float().backward()
             opt.step()
@@ -149,27 +204,42 @@ def fit(
         row: dict[str, float] = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"]}
         row.update({f"train_{k}": v / max(count, 1) for k, v in sums.items()})
         sched.step()
-        if validate is not None:
-            model.eval()
-            with torch.inference_mode():
-                row.update({f"val_{k}": v for k, v in validate(epoch).items()})
+        model.eval()
+        with torch.inference_mode():
+            row.update({f"val_{k}": v for k, v in task.validate(epoch).items()})
         row["seconds"] = time.perf_counter() - t0
         history.append(row)
-        is_best = False
-        if monitor is not None and monitor in row:
-            v = row[monitor]
-            if best is None or (v < best if mode == "min" else v > best):
+        is_best = task.monitor is None
+        if task.monitor is not None and task.monitor in row:
+            v = row[task.monitor]
+            if best is None or (v < best if task.mode == "min" else v > best):
                 best, is_best = v, True
-        elif monitor is None:
-            is_best = True
-        save(train_state(model, opt, sched, epoch, history, best), history, is_best)
-        if log_path is not None:
-            write_log(log_path, history)
-        if plot is not None:
-            plot(history)
+        _save(task, files, train_state(model, opt, sched, epoch, history, best), history, is_best)
+        write_log(files.log, history)
+        _plot(task, files.plot, history)
         log.info("epoch %d/%d  %s", epoch + 1, cfg.epochs,
                  "  ".join(f"{k} {v:.4g}" for k, v in row.items() if k not in ("epoch",)))
     return history
+
+
+def _save(task: Task, files: RunFiles, state: dict[str, Any], history: list[dict[str, float]],
+          is_best: bool) -> None:
+    from placerec.models.embedder import save_checkpoint
+
+    fields = task.state()
+    meta = {**task.meta, "history": history}
+    embedder = task.embedder
+    save_checkpoint(files.last, embedder, meta=meta, extra={"train_state": state}, **fields)
+    if is_best and files.best != files.last:
+        save_checkpoint(files.best, embedder, meta={**meta, "best_epoch": len(history)}, **fields)
+    write_json(files.config, task.meta)  # once the checkpoints it describes are written
+
+
+def _plot(task: Task, path: Path, history: list[dict[str, float]]) -> None:
+    from placerec import plots
+
+    keys = [k for k in history[-1] if k.startswith(("train_", "val_"))]
+    plots.training_curves(path, history, keys, task.title())
 
 
 def write_log(path: Path, history: list[dict[str, float]]) -> None:

@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from placerec.errors import PlacerecError
+from placerec.models.heads import PretextHead
 from placerec.omni import CameraGeometry
-from placerec.pretext import PretextHead, RadialPatchTask, _polar_grid, pretext_loss, slot_accuracy
+from placerec.pretext import RadialPatchTask, _polar_grid, pretext_loss, slot_accuracy
 
 S = 128
 COLOURS = np.array([[0, 0, 255], [0, 255, 0], [255, 0, 0], [0, 255, 255], [255, 0, 255], [255, 255, 0],
