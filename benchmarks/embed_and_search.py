@@ -24,9 +24,10 @@ from common import machine, timeit, write  # noqa: E402
 from placerec.build import build_index  # noqa: E402
 from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry  # noqa: E402
 from placerec.evaluate import latency_stats  # noqa: E402
+from placerec.localizer import STAGES  # noqa: E402
 from placerec.manifest import read_manifest, write_manifest  # noqa: E402
 from placerec.models.embedder import load_model  # noqa: E402
-from placerec.query import STAGES, Localizer  # noqa: E402
+from placerec.query import IndexLocalizer  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
 
 
@@ -83,7 +84,7 @@ def main() -> None:
         idx = tmp / f"idx_{name}"
         build_index(refs.source, idx, model=name, input_size=args.size,
                     options=EmbedOptions(batch_size=args.batch, workers=2, cache_dir=None))
-        loc = Localizer(idx, k=5, options=EmbedOptions(workers=0))
+        loc = IndexLocalizer(idx, k=5, options=EmbedOptions(workers=0))
         timings = [loc.query_timed(f).timings for f in queries.files]
         stats = latency_stats(timings)
         results["latency"][name] = stats | {"references": len(loc.index)}

@@ -41,7 +41,7 @@ from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry, run_m
 from placerec.manifest import read_manifest, write_manifest  # noqa: E402
 from placerec.models.embedder import load_model  # noqa: E402
 from placerec.omni import load_and_preprocess, reduce_factor  # noqa: E402
-from placerec.query import Localizer  # noqa: E402
+from placerec.query import IndexLocalizer  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
 
 CORES = cpu_count()
@@ -187,7 +187,7 @@ def query_e2e(res: dict, rows: list[str], tmp: Path) -> None:
     write_manifest(tmp / "q" / "refs.csv", man.rows[:1000], man.columns)
     build_index(tmp / "q" / "refs.csv", tmp / "qidx", model="resnet18", input_size=224,
                 options=EmbedOptions(workers=CORES, cache_dir=None))
-    loc = Localizer(tmp / "qidx", k=5, options=EmbedOptions(workers=0))
+    loc = IndexLocalizer(tmp / "qidx", k=5, options=EmbedOptions(workers=0))
     files = man.files[-40:]
     cfg = loc.model.config
 
@@ -206,7 +206,7 @@ def query_e2e(res: dict, rows: list[str], tmp: Path) -> None:
     a, q, t = (float(np.median(v)) for v in (anchor, full, timed))
     res["query"] = {"decode_embed_p50_ms": a * 1e3, "query_cli_path_p50_ms": q * 1e3, "query_timed_p50_ms": t * 1e3,
                     "ratio": q / a, "ratio_timed": t / a}
-    rows.append(f"| query end to end, 1 image -> answer, 1k refs | p50 {q * 1e3:.1f} ms (`Localizer.query`), "
+    rows.append(f"| query end to end, 1 image -> answer, 1k refs | p50 {q * 1e3:.1f} ms (`IndexLocalizer.query`), "
                 f"{t * 1e3:.1f} ms (staged) | decode + embed at batch 1: {a * 1e3:.1f} ms | {q / a:.2f} "
                 f"(target <= 1.15) |")
 

@@ -1,5 +1,5 @@
 """Stage: how well does it localise? recall@k, voted accuracy, metric error, latency
-(shared/DESIGN.md §7; ``placerec evaluate``).
+(docs/DESIGN.md §7; ``placerec evaluate``).
 
 A query counts at k when any of its top-k candidates is a positive: same cell, same
 section, or within r metres. Queries with no positive anywhere in the map are counted and
@@ -20,12 +20,13 @@ import numpy as np
 
 from placerec import progress
 from placerec.camera import camera_json, resolve_geometry
-from placerec.embed import EmbedOptions, embed_manifest
+from placerec.embed import EmbedOptions
 from placerec.errors import OptionError, PlacerecError
 from placerec.index.store import is_index_dir
 from placerec.io import write_json
-from placerec.manifest import Manifest, place_labels, read_manifest, write_manifest
-from placerec.query import STAGES, Localizer
+from placerec.localizer import STAGES, Localizer, QueryResult
+from placerec.manifest import Manifest, read_manifest, write_manifest
+from placerec.omni import CameraGeometry
 from placerec.vote import Answer
 
 log = logging.getLogger(__name__)
@@ -43,25 +44,25 @@ class Positives:
     radius: float = 0.0
 
     @classmethod
-    def parse(cls, spec: str) -> Positives:
-        if spec in ("cell", "section"):
-            return cls(spec)
-        if spec.startswith("grid:"):
+    def parse(cls, text: str) -> Positives:
+        if text in ("cell", "section"):
+            return cls(text)
+        if text.startswith("grid:"):
             from placerec.grid import Grid
 
             try:
-                Grid.parse(spec)
+                Grid.parse(text)
             except ValueError as e:
                 raise OptionError(f"bad --positives: {e}") from None
-            return cls(spec)
-        if spec.startswith("radius:"):
+            return cls(text)
+        if text.startswith("radius:"):
             try:
-                r = float(spec.split(":", 1)[1])
+                r = float(text.split(":", 1)[1])
             except ValueError:
                 r = -1.0
             if r > 0 and np.isfinite(r):
                 return cls("radius", r)
-        raise OptionError(f"bad --positives {spec!r}: use cell, section, grid:SIZE or radius:R (metres)")
+        raise OptionError(f"bad --positives {text!r}: use cell, section, grid:SIZE or radius:R (metres)")
 
 
 def hits_by_label(cand_labels: np.ndarray, query_labels: np.ndarray) -> np.ndarray:
@@ -131,60 +132,26 @@ def evaluate_index(
     worst: int = 6,
     split: str | None = None,
     search_params: str | None = None,
+    geometry: CameraGeometry | None = None,
 ) -> dict[str, Any]:
     """Evaluate an index on a labelled query manifest; write a report folder when ``out_dir`` is set.
 
-    Returns the report dict (also written as ``report.json``).
+    The queries are cropped with ``geometry``, else the ``camera.json`` beside the query manifest,
+    else the index's geometry. Returns the report dict (also written as ``report.json``).
     """
-    pos = Positives.parse(positives)
+    from placerec.query import IndexLocalizer
+
+    Positives.parse(positives)
     _check_counts(latency_samples)
-    loc = Localizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
-                    search_params=search_params)
+    loc = IndexLocalizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
+                         search_params=search_params, geometry=geometry)
     manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
-    if pos.kind == "radius" and not manifest.has_xy:
-        raise PlacerecError(f"{manifest.source}: --positives radius needs x,y columns; add them or use cell")
-    if pos.kind == "radius" and not np.isfinite(loc.xy).all():
-        raise PlacerecError(f"{index_dir}: some references have no x,y; --positives radius needs them")
-    geo = resolve_geometry(manifest) if camera_json(manifest).is_file() else loc.geometry
-    loc.geometry = geo
-    emb, ok = embed_manifest(loc.model, manifest, geo, options, desc="embedding queries")
-    if not ok.all():
-        manifest = manifest.subset(np.flatnonzero(ok))
-        emb = emb[ok]
-    kmax = max(max(KS), k)
-    results = loc.query_embeddings(emb, [str(f) for f in manifest.files], k_search=kmax)
-    ids = np.stack([r.ids for r in results])
-    answers = [r.answer for r in results]
-
-    q_xy = manifest.xy()
-    cand_xy = np.where((ids >= 0)[..., None], loc.xy[np.maximum(ids, 0)], np.nan)
-    if pos.kind == "radius":
-        hits = hits_by_radius(cand_xy, q_xy, pos.radius)
-        has_pos = _any_within(loc.xy, q_xy, pos.radius)
-    else:
-        ref_labels = place_labels(loc.index.references, loc.index.columns, pos.kind, str(index_dir))
-        q_labels = manifest.labels(pos.kind)
-        cand_labels = np.where(ids >= 0, ref_labels[np.maximum(ids, 0)], "")
-        hits = hits_by_label(cand_labels, q_labels)
-        has_pos = np.isin(q_labels, list(set(ref_labels.tolist())))
-
-    vote_labels, vote_truth = _vote_truth(manifest, loc)
-    report = summarise(
-        hits=hits, has_pos=has_pos, answers=answers, vote_truth=vote_truth, q_xy=q_xy,
-        config={"index": str(Path(index_dir).resolve()), "queries": str(Path(query_manifest).resolve()),
-                "split": split, "positives": positives, "k": k, "weighting": weighting, "threshold": threshold,
-                "mode": "retrieval", "label": loc.label_kind, "model": loc.index.meta["model"]["spec"]},
-    )
-    n_lat = min(latency_samples, len(manifest))
-    picks: list[int] = np.linspace(0, len(manifest) - 1, n_lat).round().astype(int).tolist() if n_lat else []
-    timings = [loc.query_timed(manifest.files[i]).timings
-               for i in progress.track(picks, desc="timing queries")]
-    report["latency"] = latency_stats(timings)
-    report["latency"]["samples"] = int(n_lat)
-    if out_dir is not None:
-        write_report(out_dir, report, manifest, answers, vote_truth, q_xy, hits, has_pos, results, loc,
-                     vote_labels, worst)
-    return report
+    if geometry is None and camera_json(manifest).is_file():  # the queries' own camera, when they say so
+        loc.geometry = resolve_geometry(manifest)
+    config = {"index": str(Path(index_dir).resolve()), "queries": str(Path(query_manifest).resolve()),
+              "split": split, "positives": positives, "k": k, "weighting": weighting, "threshold": threshold,
+              "mode": "retrieval", "label": loc.label_kind, "model": loc.index.meta["model"]["spec"]}
+    return evaluate(loc, manifest, positives, config, out_dir, latency_samples, worst, str(index_dir))
 
 
 def evaluate_checkpoint(
@@ -197,57 +164,77 @@ def evaluate_checkpoint(
     latency_samples: int = 20,
     split: str | None = None,
     rotations: int = 1,
+    geometry: CameraGeometry | None = None,
 ) -> dict[str, Any]:
     """Evaluate a ``classify`` checkpoint (top-k places as candidates) or a ``regress`` checkpoint
     (metric error, mean L1 per coordinate) on a labelled query manifest, without an index."""
-    from placerec.predict import CheckpointPredictor
+    from placerec.predict import CheckpointLocalizer
 
-    if k < 1:
-        raise OptionError(f"--k must be >= 1, got {k}")
     _check_counts(latency_samples)
-    pred = CheckpointPredictor(checkpoint, options, rotations=rotations)
+    loc = CheckpointLocalizer(checkpoint, k=k, options=options, rotations=rotations, geometry=geometry)
     manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
-    out = pred.predict_files(manifest.files, desc="predicting queries")
-    answers, cand_labels, cand_xy = pred.answers(out, max(max(KS), k))
+    kind = positives or loc.label_kind
+    config = {"checkpoint": str(Path(checkpoint).resolve()), "queries": str(Path(query_manifest).resolve()),
+              "split": split, "positives": kind, "k": k, "mode": loc.mode, "label": loc.label_kind,
+              "rotations": rotations}
+    return evaluate(loc, manifest, kind, config, out_dir, latency_samples, 0, str(checkpoint))
+
+
+def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[str, Any],
+             out_dir: str | Path | None = None, latency_samples: int = 20, worst: int = 6,
+             source: str = "") -> dict[str, Any]:
+    """Evaluate any :class:`~placerec.localizer.Localizer` on a labelled manifest: recall@k of its
+    ranked candidates, accuracy and metric error of its answers, latency at batch 1."""
+    pos = Positives.parse(positives)
+    _check_counts(latency_samples)
+    if pos.kind == "radius" and not manifest.has_xy:
+        raise PlacerecError(f"{manifest.source}: --positives radius needs x,y columns; add them or use cell")
+    if pos.kind == "radius" and loc.mode != "regress" and not np.isfinite(loc.place_xy).all():
+        raise PlacerecError(f"{source}: some references have no x,y; --positives radius needs them")
+    out, ok = loc.outputs_for_files(list(manifest.files), desc="embedding queries",
+                                   skip_bad=loc.options.skip_bad, use_cache=True)
+    if not ok.all():
+        manifest = manifest.subset(np.flatnonzero(ok))
+        out = out[ok]
+    results = loc.results(out, [str(f) for f in manifest.files], max(max(KS), config.get("k", 5)))
+    answers = [r.answer for r in results]
     q_xy = manifest.xy()
-    kind = positives or pred.label_kind
-    pos = Positives.parse(kind)
-    if pred.task == "regress":
+    if loc.mode == "regress":
         hits = np.zeros((len(manifest), 1), bool)
         has_pos = np.zeros(len(manifest), bool)
-        truth = np.array([""] * len(manifest), dtype=object)
+    elif pos.kind == "radius":
+        hits = hits_by_radius(np.stack([r.xy for r in results]) if results else np.zeros((0, 1, 2)), q_xy,
+                              pos.radius)
+        has_pos = _any_within(loc.place_xy, q_xy, pos.radius)
     else:
-        if pos.kind != "radius" and pos.kind != pred.label_kind:
-            raise PlacerecError(f"{checkpoint} ranks {pred.label_kind} labels; use --positives {pred.label_kind} "
-                                "or radius:R")
-        truth = manifest.labels(pred.label_kind)
-        if pos.kind == "radius":
-            hits = hits_by_radius(cand_xy, q_xy, pos.radius)
-            has_pos = _any_within(pred.class_xy, q_xy, pos.radius)
-        else:
-            hits = hits_by_label(cand_labels, truth)
-            has_pos = np.isin(truth, pred.classes)
-            if not has_pos.any():
-                raise PlacerecError(
-                    f"{manifest.source}: none of its {pred.label_kind} labels (e.g. {truth[0]}) is among the "
-                    f"{len(pred.classes)} classes of {checkpoint} (e.g. {pred.classes[0]}); evaluate it on data "
-                    "labelled like its training set")
-    config = {"checkpoint": str(Path(checkpoint).resolve()), "queries": str(Path(query_manifest).resolve()),
-              "split": split, "positives": kind, "k": k, "mode": pred.task, "label": pred.label_kind,
-              "rotations": rotations}
-    report = summarise(hits=hits, has_pos=has_pos, answers=answers, vote_truth=truth, q_xy=q_xy, config=config)
-    if pred.task == "regress":
-        est = report["_per_query"]["est"]
-        report["error"]["l1_m"] = float(np.nanmean(np.abs(est - q_xy)))
+        places = loc.place_labels(pos.kind)
+        q_labels = manifest.labels(pos.kind)
+        cand_labels = np.stack([r.labels for r in results]) if results else np.zeros((0, 1), dtype=object)
+        if pos.kind != loc.label_kind:  # an index voting on cells, scored on sections: relabel the candidates
+            ids = np.stack([r.ids for r in results])
+            cand_labels = np.where(ids >= 0, places[np.maximum(ids, 0)], "")
+        hits = hits_by_label(cand_labels, q_labels)
+        has_pos = np.isin(q_labels, list(set(places.tolist())))
+        if loc.mode == "classify" and not has_pos.any():
+            raise PlacerecError(
+                f"{manifest.source}: none of its {loc.label_kind} labels (e.g. {q_labels[0]}) is among the "
+                f"{len(places)} classes of {source} (e.g. {places[0]}); evaluate it on data labelled like its "
+                "training set")
+    vote_labels, vote_truth = _vote_truth(manifest, loc)
+    report = summarise(hits=hits, has_pos=has_pos, answers=answers, vote_truth=vote_truth, q_xy=q_xy, config=config)
+    if loc.mode == "regress":
+        report["error"]["l1_m"] = float(np.nanmean(np.abs(report["_per_query"]["est"] - q_xy)))
         report["recall"] = {}
         report["queries_without_positive"] = 0
     n_lat = min(latency_samples, len(manifest))
     picks: list[int] = np.linspace(0, len(manifest) - 1, n_lat).round().astype(int).tolist() if n_lat else []
-    report["latency"] = latency_stats([pred.query_timed(manifest.files[i]) for i in picks])
+    timings = [loc.query_timed(manifest.files[i]).timings for i in progress.track(picks, desc="timing queries")]
+    report["latency"] = latency_stats(timings)
     report["latency"]["samples"] = int(n_lat)
     if out_dir is not None:
-        write_report(out_dir, report, manifest, answers, truth, q_xy, hits, has_pos, None, None,
-                     pred.classes, 0)
+        shown = results if loc.mode == "retrieval" else None  # worst-query strips show reference images
+        write_report(out_dir, report, manifest, answers, vote_truth, q_xy, hits, has_pos, shown, vote_labels,
+                     worst if shown else 0)
     return report
 
 
@@ -257,11 +244,14 @@ def _check_counts(latency_samples: int) -> None:
 
 
 def _vote_truth(manifest: Manifest, loc: Localizer) -> tuple[np.ndarray, np.ndarray]:
+    """(every label the localizer can answer, sorted; each query's true label or "")."""
+    if loc.mode == "regress":
+        return np.array([], dtype=object), np.array([""] * len(manifest), dtype=object)
     try:
         truth = manifest.labels(loc.label_kind)
     except PlacerecError:
         truth = np.array([""] * len(manifest), dtype=object)
-    return np.array(sorted(set(loc.labels.tolist())), dtype=object), truth
+    return np.array(sorted(set(loc.place_labels(loc.label_kind).tolist())), dtype=object), truth
 
 
 def _any_within(ref_xy: np.ndarray, q_xy: np.ndarray, r: float) -> np.ndarray:
@@ -300,7 +290,7 @@ def summarise(hits: np.ndarray, has_pos: np.ndarray, answers: list[Answer], vote
 
 def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest, answers: list[Answer],
                  vote_truth: np.ndarray, q_xy: np.ndarray, hits: np.ndarray, has_pos: np.ndarray,
-                 results: list[Any] | None, loc: Localizer | None, labels: np.ndarray, worst: int = 6) -> Path:
+                 results: list[QueryResult] | None, labels: np.ndarray, worst: int = 6) -> Path:
     """``report.json``, ``per_query.csv`` and PNG plots in ``out_dir``."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -313,8 +303,7 @@ def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest
     # everything is written into a temporary folder first: a full disk leaves the old report whole
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
-        _write_report_files(tmp, report, manifest, answers, vote_truth, q_xy, hits, has_pos, results, loc, labels,
-                            worst)
+        _write_report_files(tmp, report, manifest, answers, vote_truth, q_xy, hits, has_pos, results, labels, worst)
         out.mkdir(exist_ok=True)
         for f in sorted(tmp.iterdir(), key=lambda f: f.name == "report.json"):  # report.json last
             os.replace(f, out / f.name)
@@ -325,7 +314,7 @@ def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest
 
 def _write_report_files(out: Path, report: dict[str, Any], manifest: Manifest, answers: list[Answer],
                         vote_truth: np.ndarray, q_xy: np.ndarray, hits: np.ndarray, has_pos: np.ndarray,
-                        results: list[Any] | None, loc: Localizer | None, labels: np.ndarray, worst: int) -> None:
+                        results: list[QueryResult] | None, labels: np.ndarray, worst: int) -> None:
     from placerec import plots
 
     pq = report.pop("_per_query")
@@ -347,11 +336,11 @@ def _write_report_files(out: Path, report: dict[str, Any], manifest: Manifest, a
         plots.error_histogram(out / "error_histogram.png", pq["err"])
     if (vote_truth != "").any():
         plots.confusion(out / "confusion.png", vote_truth, pq["pred"], labels)
-    if results is not None and loc is not None and len(results):
+    if results is not None and len(results) and worst > 0:
         err = np.nan_to_num(pq["err"], nan=np.inf)
         order = np.lexsort((-err, pq["correct"].astype(int)))[:worst]
         plots.worst_queries(out / "worst_queries.png", [results[i] for i in order],
-                            [vote_truth[i] for i in order], loc.geometry)
+                            [vote_truth[i] for i in order])
     write_json(out / "report.json", report)
 
 

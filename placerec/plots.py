@@ -77,8 +77,7 @@ def _natural(s: str) -> tuple[int, Any]:
         return (1, s)
 
 
-def worst_queries(path: str | Path, results: Sequence[Any], truth: Sequence[str], geometry: Any,
-                  n_neighbors: int = 4) -> Path:
+def worst_queries(path: str | Path, results: Sequence[Any], truth: Sequence[str], n_neighbors: int = 4) -> Path:
     """Each row: a query, then its top neighbours with label and distance."""
     import cv2
 

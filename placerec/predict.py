@@ -1,13 +1,13 @@
 """Classification and regression checkpoints answering queries without an index.
 
-A ``classify`` checkpoint ranks places by probability (its top-k are the candidates that
-recall@k counts) and answers with the top place's centre; a ``regress`` checkpoint answers
-x,y directly. ``embed`` and ``pretext`` checkpoints need an index (``placerec index build``).
+:class:`CheckpointLocalizer` implements :class:`placerec.localizer.Localizer`: a ``classify``
+checkpoint ranks places by probability (its top-k are the candidates that recall@k counts) and
+answers with the top place and its centre; a ``regress`` checkpoint answers x,y directly (one
+candidate, no label). ``embed`` and ``pretext`` checkpoints need an index (``placerec index build``).
 """
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -15,39 +15,48 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from placerec.embed import EmbedOptions, ImageDataset, prepare_model, timed_input
+from placerec import progress
+from placerec.embed import EmbedOptions, ImageDataset, _collate, prepare_model
 from placerec.errors import OptionError, PlacerecError
+from placerec.localizer import Candidates, Localizer
 from placerec.models.embedder import LoadedModel, load_model
+from placerec.models.heads import task_net
 from placerec.omni import CameraGeometry
-from placerec.train import TaskNet
 from placerec.vote import Answer
 
 
-class CheckpointPredictor:
-    """A trained ``classify`` or ``regress`` checkpoint, ready for images."""
+class CheckpointLocalizer(Localizer):
+    """A trained ``classify`` or ``regress`` checkpoint, ready for images.
 
-    def __init__(self, path: str | Path, options: EmbedOptions = EmbedOptions(),
+    Args:
+        rotations: average the outputs over this many yaw rotations of the image (test-time
+            augmentation: a heading change alone should not change the place).
+    """
+
+    result_key = "candidates"
+
+    def __init__(self, path: str | Path, k: int = 5, options: EmbedOptions = EmbedOptions(),
                  geometry: CameraGeometry | None = None, rotations: int = 1) -> None:
         if rotations < 1:
             raise OptionError(f"--rotations must be >= 1, got {rotations}")
+        if k < 1:
+            raise OptionError(f"--k must be >= 1, got {k}")
         self.rotations = rotations
+        self.k = k
         self.path = Path(path)
         self.model: LoadedModel = load_model(str(path))
         ck = self.model.checkpoint or {}
-        self.task = ck.get("task")
-        if self.task not in ("classify", "regress"):
-            raise PlacerecError(f"{path} is a {self.task} checkpoint: it answers through an index; run "
+        task = ck.get("task")
+        if task not in ("classify", "regress"):
+            raise PlacerecError(f"{path} is a {task} checkpoint: it answers through an index; run "
                                 f"placerec index build MANIFEST --model {path} --out INDEX first")
-        head = ck["head"]
-        self.head_cfg = head
-        n_out = len(head["classes"]) if self.task == "classify" else 2
-        self.net = TaskNet(self.model.embedder, self.task, n_out)
-        self.net.head.load_state_dict(ck["head_state"], strict=True)
-        self.net.eval()
-        self.classes = np.array(head.get("classes", []), dtype=object)
-        self.class_xy = np.array([[np.nan if v is None else v for v in c] for c in head.get("class_xy", [])],
+        self.mode = str(task)
+        self.head_cfg = ck["head"]
+        self.net = task_net(self.model.embedder, self.head_cfg, ck["head_state"], str(path))
+        self.classes = np.array(self.head_cfg.get("classes", []), dtype=object)
+        self.class_xy = np.array([[np.nan if v is None else v for v in c] for c in self.head_cfg.get("class_xy", [])],
                                  dtype=np.float64).reshape(-1, 2)
-        self.label_kind = head.get("label", "cell")
+        self.label_kind = self.head_cfg.get("label", "cell")
         geo = geometry or (CameraGeometry.from_dict(ck["geometry"]) if ck.get("geometry") else None)
         if geo is None:
             raise PlacerecError(f"{path}: checkpoint has no camera geometry; pass --geometry")
@@ -55,67 +64,70 @@ class CheckpointPredictor:
         self.options = options
         prepare_model(self.model, options)
 
+    @property
+    def task(self) -> str:
+        return self.mode
+
+    @property
+    def place_xy(self) -> np.ndarray:
+        return self.class_xy
+
+    def place_labels(self, kind: str) -> np.ndarray:
+        if kind != self.label_kind or self.mode == "regress":
+            raise PlacerecError(f"{self.path} ranks {self.label_kind} labels; use --positives {self.label_kind} "
+                                "or radius:R")
+        return self.classes
+
     @torch.inference_mode()
     def outputs(self, batch: torch.Tensor) -> np.ndarray:
+        """Class probabilities ``[B, C]`` or positions ``[B, 2]`` (metres)."""
         if self.options.channels_last:
             batch = batch.contiguous(memory_format=torch.channels_last)
         views = rotated_views(batch, self.rotations)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.options.bf16):
             out = torch.stack([self.net(v).float() for v in views])
-        if self.task == "classify":
+        if self.mode == "classify":
             return F.softmax(out, dim=2).mean(0).numpy()
-        mean = np.asarray(self.head_cfg["mean"])
-        return out.mean(0).numpy() * self.head_cfg["scale"] + mean
+        return out.mean(0).numpy() * self.head_cfg["scale"] + np.asarray(self.head_cfg["mean"])
 
-    def predict_files(self, files: list[Path], desc: str = "predicting") -> np.ndarray:
-        """Class probabilities ``[Q, C]`` or positions ``[Q, 2]`` (metres)."""
+    def outputs_for_files(self, files: list[Path], desc: str = "predicting", skip_bad: bool = False,
+                          use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
         from torch.utils.data import DataLoader
-
-        from placerec import progress
-        from placerec.embed import _collate
 
         cfg = self.model.config
         ds = ImageDataset(files, self.geometry, cfg.input_size, cfg.mean, cfg.std)
         dl = DataLoader(ds, batch_size=self.options.batch_size, collate_fn=_collate, num_workers=0)
-        outs = []
-        for _, batch, errors in progress.track(dl, desc=desc):
-            if errors:
+        width = 2 if self.mode == "regress" else len(self.classes)
+        out = np.full((len(files), width), np.nan, dtype=np.float64)
+        ok = np.zeros(len(files), dtype=bool)
+        for idx, batch, errors in progress.track(dl, desc=desc):
+            if errors and not skip_bad:
                 raise PlacerecError(errors[0][1])
-            outs.append(self.outputs(batch))
-        return np.concatenate(outs)
+            if len(idx):
+                out[idx] = self.outputs(batch)
+                ok[idx] = True
+        return out, ok
 
-    def answers(self, out: np.ndarray, k: int = 5) -> tuple[list[Answer], np.ndarray, np.ndarray]:
-        """``(answers, candidate labels [Q, k], candidate x,y [Q, k, 2])``."""
-        if self.task == "regress":
-            ans = [Answer(None, float(x), float(y), 1.0, False) for x, y in out]
-            return ans, np.full((len(out), 1), "", dtype=object), out[:, None, :]
-        kk = min(k, out.shape[1])
-        top = np.argsort(-out, axis=1, kind="stable")[:, :kk]
-        labels = self.classes[top]
-        xy = self.class_xy[top]
-        ans = [Answer(str(labels[i, 0]), float(xy[i, 0, 0]), float(xy[i, 0, 1]), float(out[i, top[i, 0]]), False,
-                      {str(labels[i, j]): float(out[i, top[i, j]]) for j in range(kk)}) for i in range(len(out))]
-        return ans, labels, xy
+    def search(self, outputs: np.ndarray, n: int) -> Candidates:
+        q = len(outputs)
+        if self.mode == "regress":
+            return Candidates(np.full((q, 1), -1), np.full((q, 1), np.nan), np.full((q, 1), "", dtype=object),
+                              outputs[:, None, :].astype(np.float64))
+        kk = min(n, outputs.shape[1])
+        top = np.argsort(-outputs, axis=1, kind="stable")[:, :kk]
+        return Candidates(top, np.take_along_axis(outputs, top, 1), self.classes[top], self.class_xy[top])
 
-    def query_timed(self, path: str | Path) -> dict[str, float]:
-        x, t_load, t_pre = timed_input(path, self.geometry, self.model.config)
-        t2 = time.perf_counter()
-        out = self.outputs(x)
-        t3 = time.perf_counter()
-        self.answers(out)
-        t4 = time.perf_counter()
-        return {"load": t_load, "preprocess": t_pre, "embed": t3 - t2, "search": 0.0, "vote": t4 - t3}
-
-    def to_dicts(self, files: list[Path], k: int = 5) -> list[dict[str, Any]]:
-        out = self.predict_files(files)
-        ans, labels, xy = self.answers(out, k)
-        res = []
-        for i, f in enumerate(files):
-            cands = [] if self.task == "regress" else [
-                {"rank": j + 1, "label": str(labels[i, j]), "probability": float(ans[i].votes[str(labels[i, j])]),
-                 "x": _num(xy[i, j, 0]), "y": _num(xy[i, j, 1])} for j in range(labels.shape[1])]
-            res.append({"query": str(f), "candidates": cands, "answer": ans[i].to_dict()})
-        return res
+    def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
+        if self.mode == "regress":
+            x, y = cands.xy[i, 0]
+            return Answer(None, float(x), float(y), 1.0, False), []
+        kk = min(self.k, cands.ids.shape[1])
+        labels, probs, xy = cands.labels[i, :kk], cands.scores[i, :kk], cands.xy[i, :kk]
+        ans = Answer(str(labels[0]), float(xy[0, 0]), float(xy[0, 1]), float(probs[0]), False,
+                     {str(lab): float(p) for lab, p in zip(labels, probs)})
+        cands_ = [{"rank": j + 1, "label": str(labels[j]), "probability": float(probs[j]),
+                   "x": _num(xy[j, 0]), "y": _num(xy[j, 1])} for j in range(kk)]
+        return ans, cands_
 
 
 def rotated_views(batch: torch.Tensor, n: int) -> list[torch.Tensor]:

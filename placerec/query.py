@@ -1,49 +1,38 @@
-"""Stage: where is this image? Embed, search the index, vote (``placerec query``)."""
+"""Stage: where is this image? Embed, search the index, vote (``placerec query``).
+
+:class:`IndexLocalizer` is the index implementation of :class:`placerec.localizer.Localizer`.
+"""
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
-from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model, timed_input
+from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model
 from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
 from placerec.index.store import STAGE_META, set_search_params
+from placerec.localizer import STAGES, Candidates, Localizer, QueryResult  # noqa: F401
 from placerec.manifest import place_labels
 from placerec.models.embedder import LoadedModel, load_recorded_model
 from placerec.omni import CameraGeometry
 from placerec.vote import Answer, vote
 
-STAGES = ("load", "preprocess", "embed", "search", "vote")
 
-
-@dataclass
-class QueryResult:
-    """One query's neighbours and voted answer; ``timings`` in seconds per stage when measured."""
-
-    query: str
-    ids: np.ndarray
-    distances: np.ndarray
-    answer: Answer
-    neighbors: list[dict[str, Any]] = field(default_factory=list)
-    timings: dict[str, float] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"query": self.query, "neighbors": self.neighbors, "answer": self.answer.to_dict()}
-
-
-class Localizer:
-    """An index with its embedder, ready to answer queries.
+class IndexLocalizer(Localizer):
+    """An index with its embedder: embed, k-NN search, vote (:class:`~placerec.localizer.Localizer`).
 
     Args:
         index_dir: an index directory; its ``meta.json`` names the embedder, geometry and labels.
         k: neighbours that vote.
         threshold: L2 distance above which the answer is "unknown place".
     """
+
+    mode = "retrieval"
+    result_key = "neighbors"
 
     def __init__(self, index_dir: str | Path, k: int = 5, weighting: str = "inverse",
                  threshold: float | None = None, options: EmbedOptions = EmbedOptions(),
@@ -69,6 +58,35 @@ class Localizer:
         self.options = options
         prepare_model(self.model, options)
 
+    @property
+    def place_xy(self) -> np.ndarray:
+        return self.xy
+
+    def place_labels(self, kind: str) -> np.ndarray:
+        if kind == self.label_kind:
+            return self.labels
+        return place_labels(self.index.references, self.index.columns, kind, str(self.index_dir))
+
+    def outputs(self, batch: torch.Tensor) -> np.ndarray:
+        return run_model(self.model, batch, self.options)
+
+    def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
+                          use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        opts = EmbedOptions(**{**self.options.__dict__, "skip_bad": skip_bad,
+                               **({} if use_cache else {"cache_dir": None, "features": None})})
+        return embed_files(self.model, files, self.geometry, opts, desc=desc)
+
+    def search(self, outputs: np.ndarray, n: int) -> Candidates:
+        dist, ids = self.index.search(outputs, n)
+        ok = ids >= 0
+        labels = np.where(ok, self.labels[np.maximum(ids, 0)], "")
+        xy = np.where(ok[..., None], self.xy[np.maximum(ids, 0)], np.nan)
+        return Candidates(ids, dist, labels, xy)
+
+    def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
+        ids, dist = cands.ids[i, : self.k], cands.scores[i, : self.k]
+        return vote(ids, dist, self.labels, self.xy, self.weighting, self.threshold), self.neighbors(ids, dist)
+
     def neighbors(self, ids: np.ndarray, dist: np.ndarray) -> list[dict[str, Any]]:
         out = []
         for rank, (i, d) in enumerate(zip(ids, dist)):
@@ -82,32 +100,3 @@ class Localizer:
                         "cell": r.get("cell") or (self.labels[int(i)] if self.label_kind != "section" else None),
                         "section": r.get("section")})
         return out
-
-    def answer(self, ids: np.ndarray, dist: np.ndarray) -> Answer:
-        return vote(ids[: self.k], dist[: self.k], self.labels, self.xy, self.weighting, self.threshold)
-
-    def query_embeddings(self, emb: np.ndarray, names: list[str], k_search: int | None = None
-                         ) -> list[QueryResult]:
-        dist, ids = self.index.search(emb, max(self.k, k_search or self.k))
-        return [QueryResult(n, ids[i], dist[i], self.answer(ids[i], dist[i]),
-                            self.neighbors(ids[i, : self.k], dist[i, : self.k])) for i, n in enumerate(names)]
-
-    def query(self, paths: list[str | Path]) -> list[QueryResult]:
-        """Batch query of image files."""
-        # queries never touch the embedding cache: a robot's query loop would grow it without bound
-        opts = EmbedOptions(**{**self.options.__dict__, "skip_bad": False, "cache_dir": None})
-        emb, _ = embed_files(self.model, [Path(p) for p in paths], self.geometry, opts, desc="embedding queries")
-        return self.query_embeddings(emb, [str(p) for p in paths])
-
-    def query_timed(self, path: str | Path) -> QueryResult:
-        """One image end to end at batch 1, with the time of each stage."""
-        x, t_load, t_pre = timed_input(path, self.geometry, self.model.config)
-        t2 = time.perf_counter()
-        emb = run_model(self.model, x, self.options)
-        t3 = time.perf_counter()
-        dist, ids = self.index.search(emb, self.k)
-        t4 = time.perf_counter()
-        ans = self.answer(ids[0], dist[0])
-        t5 = time.perf_counter()
-        timings = dict(zip(STAGES, (t_load, t_pre, t3 - t2, t4 - t3, t5 - t4)))
-        return QueryResult(str(path), ids[0], dist[0], ans, self.neighbors(ids[0], dist[0]), timings)
