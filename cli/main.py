@@ -37,8 +37,8 @@ class DefaultCommandGroup(typer.core.TyperGroup):
     """A group whose arguments run its ``run`` command unless they name another subcommand."""
 
     def parse_args(self, ctx, args):  # type: ignore[no-untyped-def]
-        if args and args[0] not in self.commands and args[0] not in ("--help", "-h"):
-            args = ["run", *args]
+        if args and args[0] not in self.commands:
+            args = ["run", *args]  # ``pretrain --help`` shows the training options, which name preview
         elif not args:
             args = ["run", "--help"]
         return super().parse_args(ctx, args)
@@ -60,6 +60,12 @@ app.add_typer(synth_app, name="synth")
 log = logging.getLogger("placerec")
 
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or info messages.")]
+Step = Annotated[Optional[int], typer.Option(
+    help="Epochs between x0.1 learning-rate decays [default: none, constant; the seed decayed every 20 of "
+         "its 100 epochs, longer than a CPU-sized run; --preset full sets 20].")]
+PresetOpt = Annotated[str, typer.Option(
+    "--preset", help="Budget from placerec.presets: cpu (default), demo or full (the published settings); "
+                     "explicit options override it.")]
 Workers = Annotated[int, typer.Option(help="Image-decoding worker processes (0: in the main process).")]
 Batch = Annotated[int, typer.Option("--batch", help="Images per forward pass.")]
 Bf16 = Annotated[bool, typer.Option("--bf16/--fp32", help="bf16 autocast on CPU (faster where supported).")]
@@ -235,47 +241,32 @@ def query(
         help="L2 distance above which the answer is 'unknown place'.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image.")] = False,
     rotations: Annotated[int, typer.Option(min=1, help="Checkpoints: average over this many yaw rotations.")] = 1,
-    search_params: SearchParams = None,
+    search_params: SearchParams = None, geometry: Geometry = None,
     bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
 ) -> None:
-    """Where was each IMAGE taken? Prints the neighbours and the voted answer."""
+    """Where was each IMAGE taken? Prints the neighbours and the voted answer (images cropped with
+    --geometry, else the index's or checkpoint's recorded geometry)."""
     _setup(quiet or as_json)
 
-    if index_dir.is_file():
-        _query_checkpoint(index_dir, images, k, as_json, bf16, rotations)
-        return
-    from placerec.query import Localizer
+    from placerec.localizer import open_localizer
 
-    loc = Localizer(index_dir, k=k, threshold=threshold, options=_options(0, 32, bf16, True, False, backend),
-                    search_params=search_params)
+    loc = open_localizer(index_dir, k=k, options=_options(0, 32, bf16, True, False, backend), threshold=threshold,
+                         search_params=search_params, rotations=rotations, geometry=_geometry(geometry))
     for res in loc.query(list(images)):
         if as_json:
             typer.echo(dumps(res.to_dict()))
             continue
         typer.echo(f"\n{res.query}")
-        rows = [[str(n["rank"]), str(n["path"]), f"{n['distance']:.4f}", str(n.get("cell") or ""),
-                 str(n.get("section") or ""), _f(n["x"]), _f(n["y"])] for n in res.neighbors]
-        _echo_table(rows, ["rank", "reference", "distance", "cell", "section", "x", "y"])
-        a = res.answer
-        typer.echo(f"answer: {'unknown place' if a.unknown else a.label}  x={_f(a.x)} y={_f(a.y)}  "
-                   f"confidence={a.confidence:.2f}")
-
-
-def _query_checkpoint(ckpt: Path, images: list[Path], k: int, as_json: bool, bf16: bool, rotations: int) -> None:
-    from placerec.embed import EmbedOptions
-    from placerec.predict import CheckpointPredictor
-
-    pred = CheckpointPredictor(ckpt, EmbedOptions(workers=0, bf16=bf16), rotations=rotations)
-    for res in pred.to_dicts(list(images), k):
-        if as_json:
-            typer.echo(dumps(res))
-            continue
-        typer.echo(f"\n{res['query']}")
-        if res["candidates"]:
+        if loc.mode == "retrieval":
+            rows = [[str(n["rank"]), str(n["path"]), f"{n['distance']:.4f}", str(n.get("cell") or ""),
+                     str(n.get("section") or ""), _f(n["x"]), _f(n["y"])] for n in res.neighbors]
+            _echo_table(rows, ["rank", "reference", "distance", "cell", "section", "x", "y"])
+        elif res.neighbors:
             _echo_table([[str(c["rank"]), c["label"], f"{c['probability']:.3f}", _f(c["x"]), _f(c["y"])]
-                         for c in res["candidates"]], ["rank", pred.label_kind, "probability", "x", "y"])
-        a = res["answer"]
-        typer.echo(f"answer: {a['label'] or ''}  x={_f(a['x'])} y={_f(a['y'])}  confidence={a['confidence']:.2f}")
+                         for c in res.neighbors], ["rank", loc.label_kind, "probability", "x", "y"])
+        a = res.answer
+        label = "unknown place" if a.unknown else (a.label or "")
+        typer.echo(f"answer: {label}  x={_f(a.x)} y={_f(a.y)}  confidence={a.confidence:.2f}")
 
 
 def _f(v: float | None) -> str:
@@ -296,9 +287,11 @@ def evaluate(
     search_params: SearchParams = None,
     split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
-    skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, quiet: Quiet = False,
+    skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, geometry: Geometry = None,
+    quiet: Quiet = False,
 ) -> None:
-    """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR."""
+    """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR (queries cropped
+    with --geometry, else camera.json beside the query manifest, else the index's or checkpoint's geometry)."""
     _setup(quiet)
     from placerec.evaluate import evaluate_checkpoint, evaluate_index, format_summary
 
@@ -308,13 +301,15 @@ def evaluate(
                               "embeddings")
         report = evaluate_checkpoint(index_dir, query_manifest, positives=None if positives == "cell" else positives,
                                      k=k, out_dir=out, options=_options(workers, batch, bf16, no_cache, skip_bad),
-                                     latency_samples=latency_samples, split=split, rotations=rotations)
+                                     latency_samples=latency_samples, split=split, rotations=rotations,
+                                     geometry=_geometry(geometry))
         typer.echo(format_summary(report))
         return
     report = evaluate_index(index_dir, query_manifest, positives=positives, k=k, out_dir=out,
                             options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
                             threshold=threshold,
-                            latency_samples=latency_samples, split=split, search_params=search_params)
+                            latency_samples=latency_samples, split=split, search_params=search_params,
+                            geometry=_geometry(geometry))
     typer.echo(format_summary(report))
     if out is not None:
         typer.echo(f"report: {out}")
@@ -453,16 +448,23 @@ def train_cmd(
     init: Annotated[str, typer.Option(
         help="random, imagenet, a state-dict file, or a placerec (pretext) checkpoint.")] = "random",
     label: Annotated[str, typer.Option(help="cell, section or grid:SIZE (metres).")] = "cell",
-    epochs: Annotated[int, typer.Option(help="Epochs.")] = 10,
+    epochs: Annotated[Optional[int], typer.Option(help="Epochs [default: 10; the preset's].")] = None,
     lr: Annotated[float, typer.Option(help="SGD learning rate.")] = 0.01,
-    step: Annotated[int, typer.Option(help="Epochs between x0.1 learning-rate decays.")] = 20,
+    step: Step = None,
     batch: Annotated[int, typer.Option(help="Batch size.")] = 16,
-    size: Annotated[int, typer.Option(help="Network input side in pixels.")] = 96,
-    full: Annotated[bool, typer.Option(help="The published settings: 224 px input, 100 epochs.")] = False,
+    size: Annotated[Optional[int], typer.Option(
+        help="Network input side in pixels [default: 64, as pretrain and the demo: sized for 2 CPU cores; "
+             "the thesis: 224].")] = None,
+    preset: PresetOpt = "cpu",
+    full: Annotated[bool, typer.Option(help="Same as --preset full: the published 224 px, 100 epochs, "
+                                       "x0.1 every 20.")] = False,
     embed_loss: Annotated[str, typer.Option(help="embed task: ce (classifier over places) or triplet.")] = "ce",
     proj_dim: Annotated[Optional[int], typer.Option(help="embed task: projection dimension.")] = None,
     val_fraction: Annotated[float, typer.Option(help="Held-out share of training rows if no split=val.")] = 0.1,
-    rotate: Annotated[bool, typer.Option(help="Augment: yaw rotation about the centre.")] = True,
+    rotate: Annotated[bool, typer.Option(help="Augment: yaw rotation about the centre (--no-rotate: none).")] = True,
+    max_yaw: Annotated[Optional[float], typer.Option(
+        help="Yaw augmentation up to +-this many degrees [default: measured, the spread of headings among the "
+             "images of each place plus 5; 180 without a heading column].")] = None,
     lighting: Annotated[bool, typer.Option(help="Augment: brightness, gamma, lights off.")] = True,
     blur: Annotated[bool, typer.Option(help="Augment: Gaussian blur.")] = True,
     jitter: Annotated[bool, typer.Option(help="Augment: small centre jitter.")] = True,
@@ -478,10 +480,10 @@ def train_cmd(
     from placerec.train import TrainSpec, train
     from placerec.trainer import OptimConfig
 
-    if full:
-        size, epochs = 224, 100
-    aug = AugmentConfig(rotate=rotate, brightness=0.25 if lighting else 0.0, gamma=0.25 if lighting else 0.0,
-                        lights_off=0.3 if lighting else 0.0, blur=0.3 if blur else 0.0,
+    p = _preset("full" if full else preset)
+    size, epochs, step = _or(size, p.input_size), _or(epochs, p.train_epochs), _or(step, p.step)
+    aug = AugmentConfig(max_yaw_deg=max_yaw if rotate else 0.0, brightness=0.25 if lighting else 0.0,
+                        gamma=0.25 if lighting else 0.0, lights_off=0.3 if lighting else 0.0, blur=0.3 if blur else 0.0,
                         center_jitter=0.02 if jitter else 0.0)
     spec = TrainSpec(task=task.value, model=model, init=init, label=label, size=size, embed_loss=embed_loss,
                      proj_dim=proj_dim, val_fraction=val_fraction)
@@ -493,6 +495,17 @@ def train_cmd(
 
 
 # --------------------------------------------------------------------------- pretrain
+
+
+def _or(value, default):  # type: ignore[no-untyped-def]
+    """An explicit option (0 included, so that it is checked) over the preset's value."""
+    return default if value is None else value
+
+
+def _preset(name: str):  # type: ignore[no-untyped-def]
+    from placerec.presets import preset
+
+    return preset(name)
 
 
 def _task(patches: int, size: int, **kw: object):  # type: ignore[no-untyped-def]
@@ -509,20 +522,25 @@ def pretrain_run(
     patches: Annotated[int, typer.Option(help="Radial patches N (2..10; 4 was best in the seed).")] = 4,
     model: Annotated[str, typer.Option(help="Backbone: resnet18 or efficientnet_lite0.")] = "resnet18",
     init: Annotated[str, typer.Option(help="random, imagenet or a state-dict file.")] = "random",
-    epochs: Annotated[int, typer.Option(help="Epochs (the seed: 100).")] = 10,
+    epochs: Annotated[Optional[int], typer.Option(help="Epochs [default: 10; the preset's] (the seed: 100).")
+                      ] = None,
     optimizer: Annotated[str, typer.Option(help="adam (leaves chance at a CPU budget, see "
                                            "benchmarks/results/pretext_learning.md) or sgd (the seed's).")
                          ] = "adam",
     lr: Annotated[float, typer.Option(help="Learning rate (the seed: SGD 0.01).")] = 1e-3,
-    step: Annotated[int, typer.Option(help="Epochs between x0.1 learning-rate decays.")] = 20,
+    step: Step = None,
     batch: Annotated[int, typer.Option(help="Batch size.")] = 32,
-    size: Annotated[int, typer.Option(help="Network input side (the seed: 224).")] = 64,
+    size: Annotated[Optional[int], typer.Option(
+        help="Network input side [default: 64, as train and the demo: the cheapest side where the pretext "
+             "learns on 2 CPU cores; the seed: 224].")] = None,
+    preset: PresetOpt = "cpu",
     labels: Annotated[str, typer.Option(help="relative (offset to slot 0's patch; learnable under any "
                                         "rotation) or absolute (the seed's; needs --max-rotation <= slot/4).")
                       ] = "relative",
     max_rotation: Annotated[float, typer.Option(help="Random rotation of the image first, up to +-this many "
                                                 "degrees (180 = uniform).")] = 180.0,
-    samples_per_image: Annotated[int, typer.Option(help="Pretext samples per image per epoch (seed: 2).")] = 1,
+    samples_per_image: Annotated[Optional[int], typer.Option(
+        help="Pretext samples per image per epoch [default: 1; the preset's] (seed: 2).")] = None,
     loss: Annotated[str, typer.Option(help="ce (per-slot cross-entropy) or bce (the seed's multi-hot BCE).")
                     ] = "ce",
     fixed_samples: Annotated[bool, typer.Option(help="Same pretext samples every epoch (a fixed set).")] = False,
@@ -531,10 +549,16 @@ def pretrain_run(
     geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, skip_bad: SkipBad = False,
     quiet: Quiet = False,
 ) -> None:
-    """Pretrain a backbone on the radial-patch task."""
+    """Pretrain a backbone on the radial-patch task (placerec pretrain UNLABELLED --out CKPT).
+
+    Also: placerec pretrain preview IMAGE --out PNG draws the patch layout and a shuffled sample."""
     _setup(quiet)
     from placerec.pretrain import pretrain
     from placerec.trainer import OptimConfig
+
+    p = _preset(preset)
+    size, epochs, step = _or(size, p.input_size), _or(epochs, p.pretrain_epochs), _or(step, p.step)
+    samples_per_image = _or(samples_per_image, p.samples_per_image)
 
     optim = OptimConfig(epochs=epochs, lr=lr, step=step, batch=batch, seed=seed, bf16=bf16, optimizer=optimizer)
     task = _task(patches, size, labels=labels, max_rotation_deg=max_rotation)

@@ -1,4 +1,4 @@
-"""Faiss index directories of reference embeddings and their positions (shared/DESIGN.md §2)."""
+"""Faiss index directories of reference embeddings and their positions (docs/DESIGN.md §2)."""
 
 from placerec.index.store import INDEX_FORMAT, INDEX_VERSION, PlaceIndex, choose_factory, search_exact
 

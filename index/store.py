@@ -54,7 +54,7 @@ AUTO_FLAT_LIMIT = 100_000
 HNSW_EF_SEARCH = 128  # efSearch of indexes written before autotuning
 
 
-def choose_factory(n: int, dim: int) -> str:
+def choose_factory(n: int) -> str:
     """``--factory auto``, after Faiss's guidelines: exact ``Flat`` below 100k references (fast enough
     and exact), ``HNSW32`` above (sub-millisecond queries at 1M, no training)."""
     return "Flat" if n < AUTO_FLAT_LIMIT else "HNSW32"
@@ -225,7 +225,7 @@ class PlaceIndex:
             raise PlacerecError(f"{references[bad].get('path', f'reference {bad}')}: its embedding is not finite "
                                 "(NaN or inf); the model's weights are broken: check --model / --weights")
         if factory == "auto":
-            factory = choose_factory(len(emb), emb.shape[1])
+            factory = choose_factory(len(emb))
         faiss.omp_set_num_threads(cpu_count())
         index = _make_faiss(factory, emb.shape[1])
         try:

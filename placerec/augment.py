@@ -1,8 +1,15 @@
-"""Augmentation of omnidirectional images, each switchable (shared/DESIGN.md §3, §5).
+"""Augmentation of omnidirectional images, each switchable (docs/DESIGN.md §3, §5).
 
 Works on the cropped, masked image (``[S, S, 3]`` uint8, circle = frame): rotation about the
 centre (yaw: the robot turning in place), lighting (brightness, gamma, ceiling lights
 switched off), blur, and small centre jitter (a camera mounted slightly off).
+
+How much yaw to add is a property of the data, so by default it is measured
+(:func:`yaw_from_headings`): the spread of headings among the images of one place. A robot that
+always passes a place with the same heading gains nothing from invariance to a turn it never
+makes, and pays for it: on the built-in aisle (headings within 2 degrees) a full-circle yaw
+augmentation held a 72-cell classifier at 5% accuracy after 6 epochs, against 79% without
+(docs/RESULTS.md §2d). Images of a place taken facing many ways get the full circle.
 """
 
 from __future__ import annotations
@@ -12,6 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from placerec.errors import OptionError
 from placerec.omni import circle_mask, rotate_about_centre
 
 
@@ -20,7 +28,9 @@ class AugmentConfig:
     """Which augmentations run, and how strong.
 
     Attributes:
-        rotate: uniform yaw rotation in [0, 360) degrees.
+        max_yaw_deg: yaw rotation uniform in ``[-max, max]`` degrees (180: the full circle, 0: none);
+            None (default): measured from the training data by :func:`yaw_from_headings` when
+            training starts (180 where the manifest has no headings).
         brightness: max relative brightness change (0.25: x0.75..x1.25).
         gamma: max deviation of the gamma exponent from 1.
         lights_off: chance of darkening the brightest blobs near the centre (burnt-out lights).
@@ -28,16 +38,20 @@ class AugmentConfig:
         center_jitter: max shift of the image centre, fraction of the radius.
     """
 
-    rotate: bool = True
+    max_yaw_deg: float | None = None
     brightness: float = 0.25
     gamma: float = 0.25
     lights_off: float = 0.3
     blur: float = 0.3
     center_jitter: float = 0.02
 
+    def __post_init__(self) -> None:
+        if self.max_yaw_deg is not None and not 0 <= self.max_yaw_deg <= 180:
+            raise OptionError(f"--max-yaw must lie in [0, 180] degrees, got {self.max_yaw_deg}")
+
     @classmethod
     def none(cls) -> AugmentConfig:
-        return cls(rotate=False, brightness=0.0, gamma=0.0, lights_off=0.0, blur=0.0, center_jitter=0.0)
+        return cls(max_yaw_deg=0.0, brightness=0.0, gamma=0.0, lights_off=0.0, blur=0.0, center_jitter=0.0)
 
 
 def augment(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator, inner_ratio: float = 0.0
@@ -50,8 +64,9 @@ def augment(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator, inner
         dx, dy = rng.uniform(-r, r, 2)
         m = np.array([[1, 0, dx], [0, 1, dy]], dtype=np.float32)
         out = cv2.warpAffine(out, m, (s, s), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
-    if cfg.rotate:
-        out = rotate_about_centre(out, float(rng.uniform(0, 360)))
+    yaw = 180.0 if cfg.max_yaw_deg is None else cfg.max_yaw_deg
+    if yaw > 0:
+        out = rotate_about_centre(out, float(rng.uniform(-yaw, yaw)))
     if cfg.lights_off > 0 and rng.random() < cfg.lights_off:
         out = _lights_off(out, rng)
     if cfg.brightness > 0 or cfg.gamma > 0:
@@ -85,3 +100,33 @@ def _lights_off(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     out = img.copy()
     out[mask] = (out[mask] * 0.35).astype(np.uint8)
     return out
+
+
+YAW_MARGIN_DEG = 5.0  # added to the measured spread: headings are noisy, and a little yaw costs little
+
+
+def yaw_from_headings(headings: np.ndarray, places: np.ndarray, max_per_place: int = 200) -> float | None:
+    """The yaw augmentation a data set needs, from the ``heading`` of its training images (degrees).
+
+    A query is matched to references of its own place, so the rotation to cover is the heading
+    difference between two images of one place: the 95th percentile of the circular pairwise
+    differences within each place (up to ``max_per_place`` images each), plus
+    :data:`YAW_MARGIN_DEG`, clipped to [YAW_MARGIN_DEG, 180]. A place seen facing both ways (or any
+    way) gets the full circle. None when no image has a heading (nothing to measure).
+    """
+    ok = np.isfinite(headings)
+    if not ok.any():
+        return None
+    rng = np.random.default_rng(0)
+    diffs = []
+    for lab in np.unique(places[ok]):
+        h = headings[ok][places[ok] == lab]
+        if len(h) > max_per_place:
+            h = rng.choice(h, max_per_place, replace=False)
+        d = np.abs((h[:, None] - h[None, :] + 180.0) % 360.0 - 180.0)
+        diffs.append(d[np.triu_indices(len(h), 1)])
+    pairs = np.concatenate(diffs)
+    if pairs.size == 0:  # one image per place: nothing to compare
+        return None
+    spread = float(np.percentile(pairs, 95))
+    return float(np.clip(spread + YAW_MARGIN_DEG, YAW_MARGIN_DEG, 180.0))

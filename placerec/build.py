@@ -66,7 +66,7 @@ def build_index(
         raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
     manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
     place_labels(manifest.rows, manifest.columns, label, str(manifest.source))  # fail early
-    loaded = load_model(model, weights=weights, input_size=input_size or 224, pooling=pooling)
+    loaded = load_model(model, weights=weights, input_size=input_size, pooling=pooling)
     geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
     emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding references")
     if not ok.any():

@@ -27,6 +27,7 @@ from placerec.embed import EmbedOptions, default_cache_dir
 from placerec.evaluate import evaluate_index
 from placerec.io import write_json, write_text
 from placerec.models.embedder import read_checkpoint
+from placerec.presets import preset
 from placerec.pretext import RadialPatchTask
 from placerec.pretrain import pretrain
 from placerec.synth.warehouse import SceneConfig, render_dataset
@@ -38,7 +39,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Sizes of the demo run."""
+    """Sizes of the demo run (from :data:`placerec.presets.PRESETS`: ``demo``, or ``full``)."""
 
     image_size: int = 128
     sweeps: int = 11
@@ -50,11 +51,19 @@ class DemoConfig:
     train_epochs: int = 3
     patches: int = 4
     batch: int = 32
+    step: int | None = None
+    samples_per_image: int = 1
+
+    @classmethod
+    def from_preset(cls, name: str) -> DemoConfig:
+        p = preset(name)
+        return cls(image_size=p.image_size, unlabelled=p.unlabelled, input_size=p.input_size,
+                   pretrain_epochs=p.pretrain_epochs, train_epochs=p.train_epochs, batch=p.batch, step=p.step,
+                   samples_per_image=p.samples_per_image)
 
     @classmethod
     def full(cls) -> DemoConfig:
-        return cls(image_size=256, unlabelled=2000, input_size=224, pretrain_epochs=100, train_epochs=100,
-                   batch=16)
+        return cls.from_preset("full")
 
 
 def _complete(ckpt: Path, epochs: int) -> bool:
@@ -69,7 +78,7 @@ def _complete(ckpt: Path, epochs: int) -> bool:
 
 def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int = 2) -> dict[str, Any]:
     """Run every stage (skipping finished ones) and return the summary rows."""
-    cfg = DemoConfig.full() if full else DemoConfig()
+    cfg = DemoConfig.from_preset("full" if full else "demo")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -90,7 +99,7 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         pretrain(data / "unlabelled", pt, RadialPatchTask(cfg.patches, out_size=cfg.input_size),
                  model="resnet18", optim=OptimConfig(epochs=cfg.pretrain_epochs, batch=cfg.batch,
                                                      lr=cfg.pretrain_lr, optimizer=cfg.pretrain_optimizer),
-                 samples_per_image=2 if full else 1, workers=workers, resume=pt.is_file())
+                 samples_per_image=cfg.samples_per_image, workers=workers, resume=pt.is_file())
     timings["pretrain"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -99,7 +108,7 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         log.info("[3/5] fine-tuning the retrieval embedding from the pretext weights (%d epochs)", cfg.train_epochs)
         train(data / "manifest.csv", emb, TrainSpec(task="embed", model="resnet18", init=str(pt), label="cell",
                                                     size=cfg.input_size, val_fraction=0.05),
-              OptimConfig(epochs=cfg.train_epochs, batch=cfg.batch), workers=workers,
+              OptimConfig(epochs=cfg.train_epochs, batch=cfg.batch, step=cfg.step), workers=workers,
               resume=emb.with_suffix(".last.pt").is_file())
     timings["train"] = time.perf_counter() - t
 

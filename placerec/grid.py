@@ -33,13 +33,13 @@ class Grid:
             raise ValueError(f"cell_size must be a positive number of metres, got {self.cell_size}")
 
     @classmethod
-    def parse(cls, spec: str) -> Grid:
+    def parse(cls, text: str) -> Grid:
         """``"grid:0.5"`` or ``"0.5"`` -> a grid of 0.5 m cells at the origin."""
-        body = spec.split(":", 1)[1] if spec.startswith("grid:") else spec
+        body = text.split(":", 1)[1] if text.startswith("grid:") else text
         try:
             return cls(cell_size=float(body))
         except ValueError:
-            raise ValueError(f"bad grid spec {spec!r}: expected grid:SIZE with SIZE in metres") from None
+            raise ValueError(f"bad grid label {text!r}: expected grid:SIZE with SIZE in metres") from None
 
 
 def cell_index(x: np.ndarray | float, y: np.ndarray | float, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
@@ -56,13 +56,6 @@ def cell_id(x: np.ndarray | float, y: np.ndarray | float, grid: Grid) -> np.ndar
     if grid.nx is not None:
         return np.array([str(int(r) * grid.nx + int(c)) for c, r in zip(ix, iy)], dtype=object)
     return np.array([f"{int(c)}_{int(r)}" for c, r in zip(ix, iy)], dtype=object)
-
-
-def cell_center(ix: np.ndarray | int, iy: np.ndarray | int, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
-    """Map coordinates (metres) of the centres of cells (ix, iy)."""
-    cx = grid.origin[0] + (np.asarray(ix, dtype=np.float64) + 0.5) * grid.cell_size
-    cy = grid.origin[1] + (np.asarray(iy, dtype=np.float64) + 0.5) * grid.cell_size
-    return cx, cy
 
 
 def section_of(iy: np.ndarray | int, n_rows: int, n_sections: int) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Manifests: CSV tables of images and where they were taken (shared/DESIGN.md §2).
+"""Manifests: CSV tables of images and where they were taken (docs/DESIGN.md §2).
 
 ``path`` is required: a path relative to the manifest's folder (not to the working directory),
 or an absolute path. Two spellings of one file (``a.jpg``, ``./a.jpg``, ``sub/../a.jpg``, a

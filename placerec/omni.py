@@ -1,4 +1,4 @@
-"""Omnidirectional image geometry and preprocessing (shared/DESIGN.md §3).
+"""Omnidirectional image geometry and preprocessing (docs/DESIGN.md §3).
 
 Image coordinates are pixels with the origin at the top-left corner, x to the right and y
 down. Angles are degrees, positive counter-clockwise on screen (OpenCV's convention).
@@ -17,9 +17,6 @@ import cv2
 import numpy as np
 
 from placerec.errors import OptionError, PlacerecError
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass(frozen=True)
@@ -348,9 +345,10 @@ def load_cropped(path: str | Path, geometry: CameraGeometry, out_size: int) -> n
 
 def load_and_preprocess(
     path: str | Path, geometry: CameraGeometry, out_size: int,
-    mean: tuple[float, ...] = IMAGENET_MEAN, std: tuple[float, ...] = IMAGENET_STD,
+    mean: tuple[float, ...], std: tuple[float, ...],
 ) -> np.ndarray:
-    """Read an image file and return the network input ``[3, out_size, out_size]`` float32."""
+    """Read an image file and return the network input ``[3, out_size, out_size]`` float32
+    (``mean``/``std``: the model's, e.g. ``EmbedderConfig.mean``)."""
     return normalise(load_cropped(path, geometry, out_size), mean, std)
 
 
@@ -370,21 +368,3 @@ def rotate_about_centre(image: np.ndarray, angle_deg: float, center: tuple[float
         border_value = (border_value,) * (image.shape[2] if image.ndim == 3 else 1)
     return cv2.warpAffine(image, m, (w, h), flags=interpolation, borderMode=cv2.BORDER_CONSTANT,
                           borderValue=border_value)
-
-
-def polar_unwrap(image: np.ndarray, geometry: CameraGeometry, width: int = 720, height: int | None = None,
-                 ) -> np.ndarray:
-    """Unwrap the annulus to a panorama ``[height, width, C]``.
-
-    Column j is the azimuth ``360 * j / width`` degrees counter-clockwise on screen from the +x
-    image axis (the module's convention: 90 degrees is straight up in the image); row 0 is the
-    outer radius, the last row the inner radius.
-    """
-    r0, r1 = geometry.r_inner, geometry.r_outer
-    if height is None:
-        height = max(1, int(round((r1 - r0) * width / (2 * np.pi * r1) * 2)))
-    theta = 2 * np.pi * np.arange(width) / width
-    radii = r1 - (r1 - r0) * (np.arange(height) + 0.5) / height
-    map_x = (geometry.cx + radii[:, None] * np.cos(theta)[None]).astype(np.float32)
-    map_y = (geometry.cy - radii[:, None] * np.sin(theta)[None]).astype(np.float32)  # y points down
-    return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)

@@ -50,7 +50,7 @@ def export_onnx(model: LoadedModel, path: str | Path, opset: int = OPSET) -> Pat
                           dynamic_axes={"images": {0: "batch"}, "embeddings": {0: "batch"}}, opset_version=opset,
                           dynamo=False)
         _add_metadata(tmp, {"placerec_digest": model.digest, "placerec_config": json.dumps(asdict(model.config)),
-                            "placerec_spec": model.spec})
+                            "placerec_spec": model.source})
     return path
 
 

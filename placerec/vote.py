@@ -1,4 +1,4 @@
-"""kNN voting on places (shared/DESIGN.md §6).
+"""kNN voting on places (docs/DESIGN.md §6).
 
 Each of the k neighbours votes for its label (cell or section) with a weight that falls
 with distance; the label with the largest total wins, its share of the total weight is the
@@ -97,9 +97,3 @@ def vote(ids: np.ndarray, dist: np.ndarray, labels: np.ndarray, xy: np.ndarray,
         x = y = float("nan")
     unknown = threshold is not None and float(np.sqrt(max(dist[0], 0.0))) > threshold
     return Answer(None if unknown else winner, float(x), float(y), float(conf), bool(unknown), totals)
-
-
-def vote_all(ids: np.ndarray, dist: np.ndarray, labels: np.ndarray, xy: np.ndarray, k: int,
-             weighting: str = "inverse", threshold: float | None = None) -> list[Answer]:
-    """:func:`vote` for each row of ``ids``/``dist`` ``[Q, >=k]``, using the first k columns."""
-    return [vote(ids[i, :k], dist[i, :k], labels, xy, weighting, threshold) for i in range(len(ids))]

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from placerec.grid import FOOT, Grid, cell_center, cell_id, cell_index, section_of
+from placerec.grid import FOOT, Grid, cell_id, cell_index, section_of
 
 
 def test_cell_ids_row_major_with_nx():
@@ -19,7 +19,7 @@ def test_cell_ids_without_nx_and_negative_positions():
 def test_centre_is_inside_its_cell():
     g = Grid(cell_size=0.5, origin=(1.0, -2.0))
     ix, iy = np.array([0, 3, -2]), np.array([0, 1, 5])
-    cx, cy = cell_center(ix, iy, g)
+    cx, cy = 1.0 + (ix + 0.5) * 0.5, -2.0 + (iy + 0.5) * 0.5  # centres, by hand
     jx, jy = cell_index(cx, cy, g)
     assert (jx == ix).all() and (jy == iy).all()
 

@@ -114,8 +114,8 @@ def test_small_batch_blas_path_equals_faiss_path():
 def test_auto_factory_by_map_size():
     from placerec.index import choose_factory
 
-    assert choose_factory(5_000, 512) == "Flat"
-    assert choose_factory(250_000, 512) == "HNSW32"
+    assert choose_factory(5_000) == "Flat"
+    assert choose_factory(250_000) == "HNSW32"
     emb, rows = _data(n=20)
     idx = PlaceIndex.build(emb, rows, ["path"], "auto")
     assert idx.meta["factory"] == "Flat"

@@ -10,7 +10,6 @@ from placerec.omni import (
     crop_circle,
     detect_geometry,
     load_and_preprocess,
-    polar_unwrap,
     read_image,
     rotate_about_centre,
 )
@@ -76,18 +75,6 @@ def test_four_quarter_turns_are_identity():
     for _ in range(4):
         out = rotate_about_centre(out, 90.0, interpolation=cv2.INTER_NEAREST)
     assert np.array_equal(out, img)
-
-
-def test_polar_unwrap_maps_angle_to_column_counter_clockwise():
-    g = CameraGeometry(cx=50, cy=50, r_outer=40, r_inner=10)
-    img = np.zeros((101, 101, 3), np.uint8)
-    img[45:56, 75:91, 0] = 255  # +x (0 degrees): blue
-    img[10:26, 45:56, 1] = 255  # above the centre (90 degrees counter-clockwise on screen): green
-    pano = polar_unwrap(img, g, width=360, height=30)
-    blue, green = pano[:, :, 0].sum(0), pano[:, :, 1].sum(0)
-    assert blue[0] > 0 and blue[180] == 0
-    assert green[90] > 0 and green[270] == 0  # a clockwise unwrap puts it at 270
-    assert int(np.argmax(green)) in range(85, 96)
 
 
 def test_truncated_and_corrupt_images_are_reported(tmp_path):

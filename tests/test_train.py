@@ -7,7 +7,8 @@ import torch
 from placerec.augment import AugmentConfig, augment
 from placerec.errors import PlacerecError
 from placerec.models.embedder import load_model, read_checkpoint
-from placerec.train import TrainSpec, batch_hard_triplet, train
+from placerec.tasks.embed import batch_hard_triplet
+from placerec.train import TrainSpec, train
 from placerec.trainer import OptimConfig
 
 FAST = dict(model="efficientnet_lite0", init="imagenet", size=64)
@@ -24,8 +25,18 @@ LABEL = "grid:0.61"  # 2 ft places: 6 along the test aisle
 def classifier(train_wh, tmp_path_factory):
     out = tmp_path_factory.mktemp("train") / "cls.pt"
     train(train_wh / "manifest.csv", out, TrainSpec(task="classify", label=LABEL, **FAST),
-          OptimConfig(epochs=8, batch=8), AugmentConfig(rotate=True, brightness=0.1, gamma=0.1, lights_off=0,
+          OptimConfig(epochs=8, batch=8), AugmentConfig(max_yaw_deg=180.0, brightness=0.1, gamma=0.1, lights_off=0,
                                                         blur=0, center_jitter=0), workers=0)
+    return out
+
+
+@pytest.fixture(scope="module")
+def classifier_measured_yaw(train_wh, tmp_path_factory):
+    """The default augmentation: yaw measured from the headings (the sweeps pass each place within 2 deg)."""
+    out = tmp_path_factory.mktemp("train") / "cls_yaw.pt"
+    train(train_wh / "manifest.csv", out, TrainSpec(task="classify", label=LABEL, **FAST),
+          OptimConfig(epochs=8, batch=8), AugmentConfig(brightness=0.1, gamma=0.1, lights_off=0, blur=0,
+                                                        center_jitter=0), workers=0)
     return out
 
 
@@ -39,16 +50,20 @@ def test_classifier_learns(classifier):
     assert classifier.with_suffix(".png").is_file() and classifier.with_suffix(".last.pt").is_file()
 
 
-def test_classifier_answers_query_and_evaluate(classifier, train_wh, tmp_path):
+def test_classifier_answers_query_and_evaluate(classifier_measured_yaw, train_wh, tmp_path):
     from placerec.evaluate import evaluate_checkpoint
 
+    classifier = classifier_measured_yaw
+    assert read_checkpoint(classifier)["meta"]["augment"]["max_yaw_deg"] < 20  # measured, not the full circle
     rep = evaluate_checkpoint(classifier, train_wh / "manifest.csv", split="test", out_dir=tmp_path / "r",
                               latency_samples=2)
     rec = [rep["recall"][k] for k in ("1", "5", "10", "20")]
     assert rep["accuracy"] == rec[0]
     _recall_matches_per_query(rep, tmp_path / "r" / "per_query.csv")
-    assert rep["accuracy"] > 1 / 6  # above chance on a held-out sweep
-    assert rep["error"]["median_m"] < 1.0
+    # 6 places on a 3.7 m aisle: chance is 1/6 and a median error of about 1.2 m. Measured over 3 seeds
+    # 0.42-0.75 and 0.24-0.47 m; with full-circle yaw augmentation 0.21-0.29 and 0.51-1.38 m.
+    assert rep["accuracy"] > 0.3
+    assert rep["error"]["median_m"] < 0.8
     assert (tmp_path / "r" / "report.json").is_file()
     m = load_model(str(classifier))  # the checkpoint also fills an index
     assert m.embedder.dim == 1280
@@ -59,13 +74,13 @@ def test_yaw_changes_the_answer_less_than_moving_far(classifier, train_wh, capsy
     in place (30, 100, 200 degrees) vs when it moves 7 rows (2.1 m) down the aisle."""
     from placerec.manifest import read_manifest
     from placerec.omni import crop_circle, normalise, read_image, rotate_about_centre
-    from placerec.predict import CheckpointPredictor
+    from placerec.predict import CheckpointLocalizer
 
     m = read_manifest(train_wh / "manifest.csv").split("test")
     row = {int(r["path"].split("_r")[1][:2]): i for i, r in enumerate(m.rows) if r["path"].endswith("c0.jpg")}
     ratios = {}
     for rotations in (1, 8):
-        pred = CheckpointPredictor(classifier, rotations=rotations)
+        pred = CheckpointLocalizer(classifier, rotations=rotations)
         cfg = pred.model.config
 
         def probs(img, pred=pred, cfg=cfg):
@@ -81,8 +96,8 @@ def test_yaw_changes_the_answer_less_than_moving_far(classifier, train_wh, capsy
         ratios[rotations] = np.mean(turn) / np.mean(move)
     with capsys.disabled():
         print(f"\nyaw change / move change: plain {ratios[1]:.2f}, 8-rotation averaging {ratios[8]:.2f}")
-    # The plain classifier trained for 8 epochs on 72 images is only partly yaw-invariant (about 0.6-0.8
-    # here); averaging over 8 rotations at query time makes a turn matter far less than a move.
+    # The plain classifier trained for 8 epochs on 72 images is only partly yaw-invariant (0.8-1.3 here,
+    # depending on the draws); averaging over 8 rotations at query time makes a turn matter far less than a move.
     assert ratios[8] < 0.5
     assert ratios[8] < ratios[1]
 

@@ -1,6 +1,6 @@
 import numpy as np
 
-from placerec.vote import vote, vote_all, vote_weights
+from placerec.vote import vote, vote_weights
 
 LABELS = np.array(["a", "a", "b", "b", "c"], dtype=object)
 XY = np.array([[0, 0], [2, 0], [10, 0], [12, 0], [50, 50]], dtype=np.float64)
@@ -45,8 +45,6 @@ def test_padding_and_threshold():
     assert not near.unknown and near.label == "a"
 
 
-def test_weights_and_batch():
+def test_softmax_weights():
     w = vote_weights(np.array([0.0, 1.0, 4.0]), "softmax", temperature=1.0)
     assert np.allclose(w, np.exp([0, -1, -2]))
-    out = vote_all(np.array([[0, 1], [2, 3]]), np.ones((2, 2)), LABELS, XY, k=2)
-    assert [a.label for a in out] == ["a", "b"]

@@ -43,6 +43,7 @@ class EmbedderConfig:
         proj_dim: output dimension of a linear projection, or None for the backbone's width.
         input_size: side of the square network input, pixels.
         mean, std: RGB input normalisation on the 0..1 scale.
+        (``input_size``, ``mean``, ``std`` default to the backbone's registry ``BackboneSpec``.)
         seed: seed of the random initialisation.
     """
 
@@ -50,10 +51,18 @@ class EmbedderConfig:
     init: str = "random"
     pooling: str = "gem"
     proj_dim: int | None = None
-    input_size: int = 224
-    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
-    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    input_size: int = 0
+    mean: tuple[float, ...] = ()
+    std: tuple[float, ...] = ()
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        """Unset (0 / empty) ``input_size``, ``mean``, ``std``: the backbone's registry spec decides."""
+        if not (self.input_size and self.mean and self.std):
+            spec = backbone_spec(self.backbone)
+            object.__setattr__(self, "input_size", self.input_size or spec.input_size)
+            object.__setattr__(self, "mean", tuple(self.mean or spec.mean))
+            object.__setattr__(self, "std", tuple(self.std or spec.std))
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EmbedderConfig:
@@ -113,13 +122,14 @@ class LoadedModel:
 
     Attributes:
         embedder: the module, in eval mode.
-        spec: what to pass to rebuild it (a registry name or an absolute checkpoint path).
+        source: what rebuilds it: a registry name or an absolute checkpoint path (stored as
+            ``spec`` in an index's meta.json, format version 1).
         digest: :func:`state_digest` of its weights.
         checkpoint: the full checkpoint dict when loaded from a file, else None.
     """
 
     embedder: Embedder
-    spec: str
+    source: str
     digest: str
     checkpoint: dict[str, Any] | None = field(default=None, repr=False)
 
@@ -133,7 +143,7 @@ def build_embedder(
     weights: str | None = None,
     pooling: str = "gem",
     proj_dim: int | None = None,
-    input_size: int = 224,
+    input_size: int | None = None,
     seed: int = 0,
 ) -> Embedder:
     """A fresh embedder from the registry.
@@ -148,7 +158,7 @@ def build_embedder(
     backbone = create_backbone(name, weights, seed)
     init = weights if weights in ("random", "imagenet") else f"file:{Path(weights).resolve()}"
     cfg = EmbedderConfig(backbone=name, init=init, pooling=pooling, proj_dim=proj_dim,
-                         input_size=input_size, mean=spec.mean, std=spec.std, seed=seed)
+                         input_size=input_size or 0, seed=seed)
     return Embedder(cfg, backbone)
 
 
@@ -202,17 +212,17 @@ def embedder_from_checkpoint(ckpt: dict[str, Any], source: str) -> Embedder:
     return emb
 
 
-def load_model(spec: str, weights: str | None = None, pooling: str = "gem", proj_dim: int | None = None,
-               input_size: int = 224, seed: int = 0) -> LoadedModel:
+def load_model(model: str, weights: str | None = None, pooling: str = "gem", proj_dim: int | None = None,
+               input_size: int | None = None, seed: int = 0) -> LoadedModel:
     """An embedder from a registry name or a checkpoint file, in eval mode, with its digest."""
-    if spec in BACKBONES:
-        emb = build_embedder(spec, weights, pooling=pooling, proj_dim=proj_dim, input_size=input_size, seed=seed)
+    if model in BACKBONES:
+        emb = build_embedder(model, weights, pooling=pooling, proj_dim=proj_dim, input_size=input_size, seed=seed)
         ckpt = None
-        rebuild = spec
+        rebuild = model
     else:
-        path = Path(spec)
-        if not path.exists() and not path.suffix and "/" not in spec:
-            raise OptionError(f"unknown model {spec!r}; known models: {', '.join(sorted(BACKBONES))}, "
+        path = Path(model)
+        if not path.exists() and not path.suffix and "/" not in model:
+            raise OptionError(f"unknown model {model!r}; known models: {', '.join(sorted(BACKBONES))}, "
                                 "or the path of a placerec checkpoint")
         ckpt = read_checkpoint(path)
         emb = embedder_from_checkpoint(ckpt, str(path))
@@ -224,24 +234,24 @@ def load_model(spec: str, weights: str | None = None, pooling: str = "gem", proj
 
 def model_record(model: LoadedModel) -> dict[str, Any]:
     """What an index stores to rebuild and verify its embedder."""
-    return {"spec": model.spec, "digest": model.digest, "config": asdict(model.config)}
+    return {"spec": model.source, "digest": model.digest, "config": asdict(model.config)}
 
 
 def load_recorded_model(record: dict[str, Any], source: str) -> LoadedModel:
     """Rebuild the embedder an index recorded and check it is bit-identical (digest)."""
     cfg = EmbedderConfig.from_dict(record["config"])
-    spec = record["spec"]
-    if spec in BACKBONES:
+    rebuild = record["spec"]
+    if rebuild in BACKBONES:
         init = cfg.init
         weights = init[len("file:"):] if init.startswith("file:") else init
-        model = load_model(spec, weights=weights, pooling=cfg.pooling, proj_dim=cfg.proj_dim,
+        model = load_model(rebuild, weights=weights, pooling=cfg.pooling, proj_dim=cfg.proj_dim,
                            input_size=cfg.input_size, seed=cfg.seed)
     else:
-        model = load_model(spec)
+        model = load_model(rebuild)
     if model.digest != record["digest"]:
-        what = spec
-        if spec in BACKBONES and cfg.init.startswith("file:"):
-            what = f"{spec} with weights {cfg.init[len('file:'):]}"
+        what = rebuild
+        if rebuild in BACKBONES and cfg.init.startswith("file:"):
+            what = f"{rebuild} with weights {cfg.init[len('file:'):]}"
         raise PlacerecError(
             f"{source}: the embedder at {what} (digest {model.digest[:12]}) is not the one that built "
             f"this index (digest {record['digest'][:12]}): the file changed; rebuild the index or restore it"

@@ -1,4 +1,4 @@
-"""The built-in synthetic omnidirectional warehouse (shared/DESIGN.md §9)."""
+"""The built-in synthetic omnidirectional warehouse (docs/DESIGN.md §9)."""
 
 from placerec.synth.warehouse import SceneConfig, WarehouseScene, render_dataset
 
