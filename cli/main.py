@@ -60,9 +60,10 @@ app.add_typer(synth_app, name="synth")
 log = logging.getLogger("placerec")
 
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or info messages.")]
+Overwrite = Annotated[bool, typer.Option(help="Replace an existing --out file (never an input of the command).")]
 Step = Annotated[Optional[int], typer.Option(
-    help="Epochs between x0.1 learning-rate decays [default: none, constant; the seed decayed every 20 of "
-         "its 100 epochs, longer than a CPU-sized run; --preset full sets 20].")]
+    help="Epochs between x0.1 learning-rate decays (default: none, constant; the seed decayed every 20 of "
+         "its 100 epochs, longer than a CPU-sized run; --preset full sets 20).")]
 PresetOpt = Annotated[str, typer.Option(
     "--preset", help="Budget from placerec.presets: cpu (default), demo or full (the published settings); "
                      "explicit options override it.")]
@@ -83,6 +84,10 @@ Split = Annotated[Optional[str], typer.Option(help="Only manifest rows with this
 Geometry = Annotated[Optional[str], typer.Option(
     help="Camera geometry cx,cy,r_outer[,r_inner] in pixels (default: camera.json beside the manifest, "
          "else detected).")]
+QueryGeometry = Annotated[Optional[str], typer.Option(
+    "--geometry", help="Camera geometry of the query images cx,cy,r_outer[,r_inner] in pixels (default: "
+                       "evaluate: camera.json beside the query manifest; then the geometry the index or "
+                       "checkpoint recorded).")]
 
 
 def user_errors(fn: Callable[..., None]) -> Callable[..., None]:
@@ -234,14 +239,14 @@ def index_info(
 @app.command("query")
 @user_errors
 def query(
-    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classifier checkpoint).")],
+    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify/regress checkpoint).")],
     images: Annotated[list[Path], typer.Argument(help="Query image(s).")],
     k: K = 5,
     threshold: Annotated[Optional[float], typer.Option(
         help="L2 distance above which the answer is 'unknown place'.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image.")] = False,
     rotations: Annotated[int, typer.Option(min=1, help="Checkpoints: average over this many yaw rotations.")] = 1,
-    search_params: SearchParams = None, geometry: Geometry = None,
+    search_params: SearchParams = None, geometry: QueryGeometry = None,
     bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
 ) -> None:
     """Where was each IMAGE taken? Prints the neighbours and the voted answer (images cropped with
@@ -276,7 +281,7 @@ def _f(v: float | None) -> str:
 @app.command("evaluate")
 @user_errors
 def evaluate(
-    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classifier checkpoint).")],
+    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify/regress checkpoint).")],
     query_manifest: Annotated[Path, typer.Argument(help="Manifest CSV of labelled query images.")],
     positives: Annotated[str, typer.Option(help="cell, section or radius:R (metres).")] = "cell",
     k: K = 5,
@@ -287,7 +292,7 @@ def evaluate(
     search_params: SearchParams = None,
     split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
-    skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, geometry: Geometry = None,
+    skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, geometry: QueryGeometry = None,
     quiet: Quiet = False,
 ) -> None:
     """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR (queries cropped
@@ -295,6 +300,10 @@ def evaluate(
     _setup(quiet)
     from placerec.evaluate import evaluate_checkpoint, evaluate_index, format_summary
 
+    if index_dir.is_file() and (threshold is not None or search_params):
+        raise OptionError(f"{index_dir}: --threshold and --search-params apply to an index, not to a checkpoint")
+    if not index_dir.is_file() and rotations != 1:
+        raise OptionError(f"{index_dir}: --rotations applies to a classify or regress checkpoint, not to an index")
     if index_dir.is_file():
         if features is not None:
             raise OptionError("--features needs an index directory: a checkpoint is evaluated without stored "
@@ -420,13 +429,15 @@ def synth_warehouse(
 @user_errors
 def synth_preview(
     dataset: Annotated[Path, typer.Argument(help="A folder written by placerec synth warehouse.")],
-    out: Annotated[Optional[Path], typer.Option("--out", help="PNG to write (default DATASET/preview.png).")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="PNG or JPEG to write, a new file (default "
+                                                "DATASET/preview.png).")] = None,
+    overwrite: Overwrite = False,
 ) -> None:
     """Contact sheet: one cell over several sweeps, neighbouring cells, both camera models."""
     _setup(True)
     from placerec.synth.preview import preview
 
-    typer.echo(str(preview(dataset, out)))
+    typer.echo(str(preview(dataset, out, overwrite=overwrite)))
 
 
 # --------------------------------------------------------------------------- train
@@ -448,13 +459,13 @@ def train_cmd(
     init: Annotated[str, typer.Option(
         help="random, imagenet, a state-dict file, or a placerec (pretext) checkpoint.")] = "random",
     label: Annotated[str, typer.Option(help="cell, section or grid:SIZE (metres).")] = "cell",
-    epochs: Annotated[Optional[int], typer.Option(help="Epochs [default: 10; the preset's].")] = None,
+    epochs: Annotated[Optional[int], typer.Option(help="Epochs (default: 10, or the preset's).")] = None,
     lr: Annotated[float, typer.Option(help="SGD learning rate.")] = 0.01,
     step: Step = None,
-    batch: Annotated[int, typer.Option(help="Batch size.")] = 16,
+    batch: Annotated[Optional[int], typer.Option(help="Batch size (default: 16, or the preset's).")] = None,
     size: Annotated[Optional[int], typer.Option(
-        help="Network input side in pixels [default: 64, as pretrain and the demo: sized for 2 CPU cores; "
-             "the thesis: 224].")] = None,
+        help="Network input side in pixels (default: 64, as pretrain and the demo: sized for 2 CPU cores; "
+             "the thesis: 224).")] = None,
     preset: PresetOpt = "cpu",
     full: Annotated[bool, typer.Option(help="Same as --preset full: the published 224 px, 100 epochs, "
                                        "x0.1 every 20.")] = False,
@@ -463,8 +474,8 @@ def train_cmd(
     val_fraction: Annotated[float, typer.Option(help="Held-out share of training rows if no split=val.")] = 0.1,
     rotate: Annotated[bool, typer.Option(help="Augment: yaw rotation about the centre (--no-rotate: none).")] = True,
     max_yaw: Annotated[Optional[float], typer.Option(
-        help="Yaw augmentation up to +-this many degrees [default: measured, the spread of headings among the "
-             "images of each place plus 5; 180 without a heading column].")] = None,
+        help="Yaw augmentation up to +-this many degrees (default: measured, the spread of headings among the "
+             "images of each place plus 5; 180 without a heading column).")] = None,
     lighting: Annotated[bool, typer.Option(help="Augment: brightness, gamma, lights off.")] = True,
     blur: Annotated[bool, typer.Option(help="Augment: Gaussian blur.")] = True,
     jitter: Annotated[bool, typer.Option(help="Augment: small centre jitter.")] = True,
@@ -482,6 +493,9 @@ def train_cmd(
 
     p = _preset("full" if full else preset)
     size, epochs, step = _or(size, p.input_size), _or(epochs, p.train_epochs), _or(step, p.step)
+    batch = _or(batch, p.batch)
+    if not rotate and max_yaw not in (None, 0):
+        raise OptionError(f"--no-rotate and --max-yaw {max_yaw:g} disagree; give one of them")
     aug = AugmentConfig(max_yaw_deg=max_yaw if rotate else 0.0, brightness=0.25 if lighting else 0.0,
                         gamma=0.25 if lighting else 0.0, lights_off=0.3 if lighting else 0.0, blur=0.3 if blur else 0.0,
                         center_jitter=0.02 if jitter else 0.0)
@@ -522,7 +536,7 @@ def pretrain_run(
     patches: Annotated[int, typer.Option(help="Radial patches N (2..10; 4 was best in the seed).")] = 4,
     model: Annotated[str, typer.Option(help="Backbone: resnet18 or efficientnet_lite0.")] = "resnet18",
     init: Annotated[str, typer.Option(help="random, imagenet or a state-dict file.")] = "random",
-    epochs: Annotated[Optional[int], typer.Option(help="Epochs [default: 10; the preset's] (the seed: 100).")
+    epochs: Annotated[Optional[int], typer.Option(help="Epochs (default: 10, or the preset's) (the seed: 100).")
                       ] = None,
     optimizer: Annotated[str, typer.Option(help="adam (leaves chance at a CPU budget, see "
                                            "benchmarks/results/pretext_learning.md) or sgd (the seed's).")
@@ -531,8 +545,8 @@ def pretrain_run(
     step: Step = None,
     batch: Annotated[int, typer.Option(help="Batch size.")] = 32,
     size: Annotated[Optional[int], typer.Option(
-        help="Network input side [default: 64, as train and the demo: the cheapest side where the pretext "
-             "learns on 2 CPU cores; the seed: 224].")] = None,
+        help="Network input side (default: 64, as train and the demo: the cheapest side where the pretext "
+             "learns on 2 CPU cores; the seed: 224).")] = None,
     preset: PresetOpt = "cpu",
     labels: Annotated[str, typer.Option(help="relative (offset to slot 0's patch; learnable under any "
                                         "rotation) or absolute (the seed's; needs --max-rotation <= slot/4).")
@@ -540,7 +554,7 @@ def pretrain_run(
     max_rotation: Annotated[float, typer.Option(help="Random rotation of the image first, up to +-this many "
                                                 "degrees (180 = uniform).")] = 180.0,
     samples_per_image: Annotated[Optional[int], typer.Option(
-        help="Pretext samples per image per epoch [default: 1; the preset's] (seed: 2).")] = None,
+        help="Pretext samples per image per epoch (default: 1, or the preset's) (seed: 2).")] = None,
     loss: Annotated[str, typer.Option(help="ce (per-slot cross-entropy) or bce (the seed's multi-hot BCE).")
                     ] = "ce",
     fixed_samples: Annotated[bool, typer.Option(help="Same pretext samples every epoch (a fixed set).")] = False,
@@ -572,7 +586,7 @@ def pretrain_run(
 @user_errors
 def pretrain_preview(
     image: Annotated[Path, typer.Argument(help="An omnidirectional image.")],
-    out: Annotated[Path, typer.Option("--out", help="PNG to write.")],
+    out: Annotated[Path, typer.Option("--out", help="PNG or JPEG to write, a new file.")],
     patches: Annotated[int, typer.Option(help="Radial patches N.")] = 4,
     size: Annotated[int, typer.Option(help="Output side in pixels.")] = 224,
     labels: Annotated[str, typer.Option(help="relative or absolute (see placerec pretrain --help).")
@@ -580,14 +594,14 @@ def pretrain_preview(
     max_rotation: Annotated[float, typer.Option(help="Rotation up to +-this many degrees (180 = uniform).")
                             ] = 180.0,
     seed: Annotated[int, typer.Option(help="Seed of the sample.")] = 0,
-    geometry: Geometry = None,
+    geometry: Geometry = None, overwrite: Overwrite = False,
 ) -> None:
     """Draw the original, the patch layout and a shuffled sample with its label."""
     _setup(True)
     from placerec.pretrain import preview
 
     task = _task(patches, size, labels=labels, max_rotation_deg=max_rotation)
-    typer.echo(str(preview(image, out, task, seed=seed, geometry=_geometry(geometry))))
+    typer.echo(str(preview(image, out, task, seed=seed, geometry=_geometry(geometry), overwrite=overwrite)))
 
 
 # --------------------------------------------------------------------------- export

@@ -58,8 +58,17 @@ def run_model(model: LoadedModel, batch: torch.Tensor, options: EmbedOptions) ->
     return out.float().numpy()
 
 
+def flush_denormals() -> None:
+    """Treat subnormal floats as zero in this process (CPU). Trained networks can carry activations
+    below 1e-38 for some images; x86 computes on those ~100x slower: a classifier checkpoint took
+    350 ms instead of 15 ms per query on such images (measured, 2-core Xeon). Results change only
+    below float32's normal range."""
+    torch.set_flush_denormal(True)
+
+
 def prepare_model(model: LoadedModel, options: EmbedOptions) -> None:
-    """Eval mode, and channels-last weights where ``options`` ask for that layout."""
+    """Eval mode, channels-last weights where ``options`` ask for that layout, subnormals flushed."""
+    flush_denormals()
     model.embedder.eval()
     if options.channels_last:
         model.embedder.to(memory_format=torch.channels_last)  # type: ignore[call-overload]

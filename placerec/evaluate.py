@@ -200,6 +200,9 @@ def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[st
     answers = [r.answer for r in results]
     q_xy = manifest.xy()
     if loc.mode == "regress":
+        if positives != loc.label_kind:
+            log.warning("--positives %s is ignored for a regress checkpoint: it answers x,y, not ranked places; "
+                        "see the position error", positives)
         hits = np.zeros((len(manifest), 1), bool)
         has_pos = np.zeros(len(manifest), bool)
     elif pos.kind == "radius":
@@ -221,7 +224,8 @@ def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[st
                 f"{len(places)} classes of {source} (e.g. {places[0]}); evaluate it on data labelled like its "
                 "training set")
     vote_labels, vote_truth = _vote_truth(manifest, loc)
-    report = summarise(hits=hits, has_pos=has_pos, answers=answers, vote_truth=vote_truth, q_xy=q_xy, config=config)
+    report = summarise(hits=hits, has_pos=has_pos, answers=answers, vote_truth=vote_truth, q_xy=q_xy, config=config,
+                       ranked=loc.mode != "regress")
     if loc.mode == "regress":
         report["error"]["l1_m"] = float(np.nanmean(np.abs(report["_per_query"]["est"] - q_xy)))
         report["recall"] = {}
@@ -263,10 +267,11 @@ def _any_within(ref_xy: np.ndarray, q_xy: np.ndarray, r: float) -> np.ndarray:
 
 
 def summarise(hits: np.ndarray, has_pos: np.ndarray, answers: list[Answer], vote_truth: np.ndarray,
-              q_xy: np.ndarray, config: dict[str, Any]) -> dict[str, Any]:
-    """Recall, accuracy and metric error of a set of answered queries, as a report dict."""
+              q_xy: np.ndarray, config: dict[str, Any], ranked: bool = True) -> dict[str, Any]:
+    """Recall, accuracy and metric error of a set of answered queries, as a report dict (``ranked``:
+    the answers come with ranked candidates, so recall is scored)."""
     rec = recall_at_k(hits, has_pos)
-    if len(has_pos) and not has_pos.any():
+    if ranked and len(has_pos) and not has_pos.any():
         log.warning("none of the %d queries has a positive in the map (%s): recall cannot be scored; check "
                     "that the queries and the index describe the same places, or choose other --positives",
                     len(has_pos), config.get("positives"))
@@ -282,7 +287,7 @@ def summarise(hits: np.ndarray, has_pos: np.ndarray, answers: list[Answer], vote
         "recall": {str(k): v for k, v in rec.items()},
         "accuracy": float(correct[labelled].mean()) if labelled.any() else float("nan"),
         "unknown": int(sum(a.unknown for a in answers)),
-        "mean_confidence": float(np.mean([a.confidence for a in answers])) if answers else float("nan"),
+        "mean_confidence": float(np.mean([a.confidence for a in answers])) if answers and ranked else float("nan"),
         "error": error_stats(err),
         "_per_query": {"pred": pred, "est": est, "err": err, "correct": correct},
     }
@@ -299,6 +304,9 @@ def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest
         if is_index_dir(d):
             raise OptionError(f"--out {out}: is (or lies inside) the index directory {d}; write the report to a "
                               "folder of its own")
+    if out.is_dir() and any(out.iterdir()) and not (out / "report.json").is_file():
+        raise OptionError(f"--out {out}: holds other files and no report.json; name a new or empty folder, or a "
+                          "previous report to replace")
     out.parent.mkdir(parents=True, exist_ok=True)
     # everything is written into a temporary folder first: a full disk leaves the old report whole
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
@@ -324,7 +332,7 @@ def _write_report_files(out: Path, report: dict[str, Any], manifest: Manifest, a
         rows.append({
             "query": str(manifest.files[i]), "true_label": vote_truth[i],
             "x": _fmt(q_xy[i, 0]), "y": _fmt(q_xy[i, 1]), "pred_label": pq["pred"][i],
-            "est_x": _fmt(pq["est"][i, 0]), "est_y": _fmt(pq["est"][i, 1]), "confidence": f"{a.confidence:.4f}",
+            "est_x": _fmt(pq["est"][i, 0]), "est_y": _fmt(pq["est"][i, 1]), "confidence": _fmt(a.confidence),
             "unknown": int(a.unknown), "correct": int(pq["correct"][i]), "error_m": _fmt(pq["err"][i]),
             "first_positive_rank": int(first[i]), "has_positive": int(has_pos[i]),
             "top1": (results[i].neighbors[0]["path"] if results and results[i].neighbors else ""),
@@ -363,7 +371,7 @@ def format_summary(report: dict[str, Any]) -> str:
     if "l1_m" in e:
         lines.append(f"mean L1 per coordinate: {e['l1_m']:.3f} m")
     if e["count"]:
-        lines.append(f"error: mean {e['mean_m']:.3f} m  median {e['median_m']:.3f} m  p95 {e['p95_m']:.3f} m  "
+        lines.append(f"position error: mean {e['mean_m']:.3f} m  median {e['median_m']:.3f} m  p95 {e['p95_m']:.3f} m  "
                      + "  ".join(f"<={r:g} m: {100 * e[f'within_{r:g}m']:.1f}%" for r in WITHIN_M))
     lines.append(f"queries: {report['queries']} ({report['queries_without_positive']} without a positive in the map)")
     lat = report.get("latency") or {}

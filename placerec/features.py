@@ -187,9 +187,10 @@ class FeatureStore:
                 self._load_new(header)
                 self.header = header
                 return
-            except FileNotFoundError:  # the folder was replaced between reading the list and a shard
+            except FileNotFoundError as e:  # the folder was replaced between reading the list and a shard
+                missing = Path(str(e.filename or "")).name or "?"
                 continue
-        raise _damaged(self.path / HEADER, "lists a shard that does not exist", self.path)
+        raise _damaged(self.path / HEADER, f"lists a shard that does not exist ({missing})", self.path)
 
     def _load_new(self, header: dict[str, Any]) -> None:
         names = [str(s.get("file")) for s in header["shards"]]

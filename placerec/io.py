@@ -117,6 +117,29 @@ def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path] = ()) -> 
     return out
 
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def check_image_out(out: str | Path, inputs: tuple[str | Path, ...] = (), overwrite: bool = False) -> Path:
+    """Refuse an ``--out`` image that cannot be written or would destroy something: another format
+    than PNG/JPEG, one of the ``inputs``, or (unless ``overwrite``) any existing file: a preview's
+    name is easily a data set's image."""
+    from placerec.errors import OptionError
+
+    out = Path(out)
+    if out.suffix.lower() not in IMAGE_SUFFIXES:
+        raise OptionError(f"--out {out}: name a .png or .jpg file")
+    if out.is_dir():
+        raise OptionError(f"--out {out}: is a folder; name a .png or .jpg file")
+    res = out.resolve()
+    if any(res == Path(p).resolve() for p in inputs):
+        raise OptionError(f"--out {out}: is an input of this command; choose another name")
+    if out.exists() and not overwrite:
+        raise OptionError(f"--out {out}: exists (it may be one of your images); choose a new name or pass "
+                          "--overwrite")
+    return out
+
+
 def write_image(path: str | Path, image: Any) -> Path:
     """Write an image (BGR uint8) atomically; the format follows the suffix of ``path``."""
     import cv2

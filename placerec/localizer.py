@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from placerec.embed import EmbedOptions, timed_input
+from placerec.errors import OptionError, PlacerecError
 from placerec.models.embedder import LoadedModel
 from placerec.omni import CameraGeometry
 from placerec.vote import Answer
@@ -161,12 +162,20 @@ def open_localizer(path: str | Path, k: int = 5, options: EmbedOptions = EmbedOp
     Keywords only one kind takes: ``weighting``, ``threshold``, ``search_params`` (index),
     ``rotations`` (checkpoint); ``geometry`` for both.
     """
-    if Path(path).is_file():
+    p = Path(path)
+    if p.is_file() and p.suffix.lower() in (".csv", ".json", ".txt", ".jpg", ".jpeg", ".png", ".faiss", ".npz"):
+        raise PlacerecError(f"{p}: neither an index directory nor a placerec checkpoint (.pt); pass an index "
+                            "built by placerec index build or a checkpoint written by placerec train")
+    if p.is_file():
         from placerec.predict import CheckpointLocalizer
 
         ck_kw = {n: v for n, v in kw.items() if n in ("geometry", "rotations")}
+        if kw.get("threshold") is not None or kw.get("search_params"):
+            raise OptionError(f"{p}: --threshold and --search-params apply to an index, not to a checkpoint")
         return CheckpointLocalizer(path, k=k, options=options, **ck_kw)
     from placerec.query import IndexLocalizer
 
     ix_kw = {n: v for n, v in kw.items() if n in ("geometry", "weighting", "threshold", "search_params")}
+    if kw.get("rotations", 1) != 1:
+        raise OptionError(f"{p}: --rotations applies to a classify or regress checkpoint, not to an index")
     return IndexLocalizer(path, k=k, options=options, **ix_kw)

@@ -324,7 +324,14 @@ def read_frame(path: str | Path, geometry: CameraGeometry, out_size: int) -> tup
                 f"{geometry.width}x{geometry.height}; use images from the same camera, or give this camera's "
                 "geometry (camera.json beside the manifest, or --geometry where the command has it)"
             )
-    return img, (geometry.scaled(1.0 / f) if f > 1 else geometry)
+    geo = geometry.scaled(1.0 / f) if f > 1 else geometry
+    h, w = img.shape[:2]
+    if not (0 <= geo.cx < w and 0 <= geo.cy < h) or geo.r_outer > 2 * max(w, h):
+        raise PlacerecError(
+            f"{path}: the camera geometry (centre {geometry.cx:g},{geometry.cy:g}, radius {geometry.r_outer:g} px) "
+            f"does not fit this {w * f}x{h * f} image (the centre must lie inside it); check --geometry or "
+            "camera.json, or drop them to detect the circle")
+    return img, geo
 
 
 def load_cropped_timed(path: str | Path, geometry: CameraGeometry, out_size: int) -> tuple[np.ndarray, float, float]:

@@ -83,6 +83,7 @@ def ort_session(model: LoadedModel, cache_dir: Path | None, threads: int | None 
     path = folder / f"{model.digest[:24]}_{model.config.input_size}.onnx"
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads or cpu_count()
+    opts.add_session_config_entry("session.set_denormal_as_zero", "1")  # as backends.flush_denormals
     opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     sess = None

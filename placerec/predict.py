@@ -48,7 +48,7 @@ class CheckpointLocalizer(Localizer):
         ck = self.model.checkpoint or {}
         task = ck.get("task")
         if task not in ("classify", "regress"):
-            raise PlacerecError(f"{path} is a {task} checkpoint: it answers through an index; run "
+            raise PlacerecError(f"{path} is an {task} checkpoint: it answers through an index; run "
                                 f"placerec index build MANIFEST --model {path} --out INDEX first")
         self.mode = str(task)
         self.head_cfg = ck["head"]
@@ -120,7 +120,7 @@ class CheckpointLocalizer(Localizer):
     def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
         if self.mode == "regress":
             x, y = cands.xy[i, 0]
-            return Answer(None, float(x), float(y), 1.0, False), []
+            return Answer(None, float(x), float(y), float("nan"), False), []  # a regressor has no confidence
         kk = min(self.k, cands.ids.shape[1])
         labels, probs, xy = cands.labels[i, :kk], cands.scores[i, :kk], cands.xy[i, :kk]
         ans = Answer(str(labels[0]), float(xy[0, 0]), float(xy[0, 1]), float(probs[0]), False,

@@ -151,7 +151,7 @@ class RadialPatchTask:
             raise OptionError(f"radial patch task: {msg}")
 
         if not 2 <= self.n_patches <= 10:
-            bad(f"n_patches must be 2..10, got {self.n_patches}")
+            bad(f"--patches (n_patches) must be 2..10, got {self.n_patches}")
         lo, hi = self.center_radius
         if not 0 < lo <= hi < 1:
             bad(f"center_radius must satisfy 0 < lo <= hi < 1, got {self.center_radius}")
@@ -179,10 +179,10 @@ class RadialPatchTask:
         if self.labels not in LABELS:
             bad(f"labels must be one of {', '.join(LABELS)}, got {self.labels!r}")
         if self.labels == "absolute" and self.max_rotation_deg > self.slot_deg / 4 + 1e-9:
-            bad(f"absolute labels are not identifiable when the rotation (max_rotation_deg "
+            bad(f"absolute labels are not identifiable when the rotation (--max-rotation "
                 f"{self.max_rotation_deg:g}) exceeds a quarter slot ({self.slot_deg / 4:g} deg for "
                 f"{self.n_patches} patches): (perm + k, rotation + k * slot) gives the same image; use "
-                "labels='relative' or bound the rotation")
+                f"--labels relative, or --max-rotation {self.slot_deg / 4:g} or less")
 
     @property
     def slot_deg(self) -> float:

@@ -12,7 +12,7 @@ import torch
 
 from placerec.embed import resolve_geometry, scan_images
 from placerec.errors import OptionError, PlacerecError
-from placerec.io import check_checkpoint_out, write_image
+from placerec.io import check_checkpoint_out, check_image_out, write_image
 from placerec.manifest import read_manifest
 from placerec.models.embedder import build_embedder, read_checkpoint
 from placerec.models.heads import PretextNet
@@ -96,10 +96,11 @@ def pretrain(
 
 
 def preview(image: str | Path, out: str | Path, task: RadialPatchTask, seed: int = 0,
-            geometry: CameraGeometry | None = None) -> Path:
+            geometry: CameraGeometry | None = None, overwrite: bool = False) -> Path:
     """Draw the original, the patch layout and one shuffled sample with its label, side by side."""
     from placerec.omni import detect_geometry
 
+    check_image_out(out, (image,), overwrite)
     img = read_image(image)
     geo = geometry or detect_geometry(img)
     s = task.out_size

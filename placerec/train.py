@@ -97,7 +97,11 @@ def _is_placerec_checkpoint(path: str) -> bool:
 def resolve_yaw(aug: AugmentConfig | None, manifest: Manifest, label: str, rows: np.ndarray
                 ) -> AugmentConfig | None:
     """``aug`` with its yaw augmentation measured from the training rows' headings when unset."""
-    if aug is None or aug.max_yaw_deg is not None:
+    if aug is None:
+        return aug
+    if aug.max_yaw_deg is not None:
+        log.info("yaw augmentation: %s (set by --max-yaw/--no-rotate)",
+                 f"+-{aug.max_yaw_deg:g} degrees" if aug.max_yaw_deg else "none")
         return aug
     if "heading" in manifest.columns:
         headings = np.array([float(r["heading"]) if r.get("heading") not in (None, "") else np.nan

@@ -63,8 +63,9 @@ class OptimConfig:
     def __post_init__(self) -> None:
         if self.optimizer not in ("sgd", "adam"):
             raise OptionError(f"--optimizer must be sgd or adam, got {self.optimizer!r}")
-        if self.epochs < 1 or self.batch < 1 or (self.step is not None and self.step < 1):
-            raise OptionError("--epochs, --batch and --step must be >= 1")
+        for name, v in (("--epochs", self.epochs), ("--batch", self.batch), ("--step", self.step)):
+            if v is not None and v < 1:
+                raise OptionError(f"{name} must be >= 1, got {v}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise OptionError(f"--lr must be a positive number, got {self.lr}")
 
@@ -166,6 +167,9 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
     Returns:
         The history: one dict per epoch (``epoch``, ``lr``, ``seconds``, train and val metrics).
     """
+    from placerec.backends import flush_denormals
+
+    flush_denormals()  # subnormal activations slow CPU training as much as inference
     model = task.net
     opt, sched = make_optimizer(model, cfg)
     history: list[dict[str, float]] = []

@@ -489,3 +489,61 @@ def test_more_bad_option_values_exit_2(capsys, data, tmp_path, args, word):
     err = one_error(capsys, "index", "build", data / "m.csv", "--out", tmp_path / "i", "--model", "resnet18",
                     "--size", "32", "--workers", "0", *args, code=2, words=(word,))
     assert "CameraGeometry(" not in err
+
+
+# ----------------------------------------------------------------------------- found by a new user (issue #12)
+
+
+def test_previews_never_overwrite_an_image_and_refuse_other_formats(capsys, data, tmp_path):
+    img = next(data.glob("*.jpg"))
+    before = img.read_bytes()
+    other = sorted(data.glob("*.jpg"))[1]
+    other_before = other.read_bytes()
+    one_error(capsys, "pretrain", "preview", img, "--out", img, code=2, words=("input",))
+    one_error(capsys, "pretrain", "preview", img, "--out", other, code=2, words=("exists", "--overwrite"))
+    one_error(capsys, "pretrain", "preview", img, "--out", tmp_path / "p.txt", code=2, words=(".png",))
+    assert img.read_bytes() == before and other.read_bytes() == other_before
+    rc, out, _ = cli(capsys, "pretrain", "preview", img, "--out", tmp_path / "p.png", "--size", "64")
+    assert rc == 0 and (tmp_path / "p.png").stat().st_size > 0
+    one_error(capsys, "pretrain", "preview", img, "--out", tmp_path / "p.png", "--size", "64", code=2,
+              words=("exists",))
+    rc, _, _ = cli(capsys, "pretrain", "preview", img, "--out", tmp_path / "p.png", "--size", "64", "--overwrite")
+    assert rc == 0
+
+
+def test_a_geometry_outside_the_image_is_refused(capsys, data, index):
+    img = next(data.glob("*.jpg"))
+    one_error(capsys, "query", index, img, "--geometry", "500,500,10", words=(img.name, "centre", "--geometry"))
+    rc, out, _ = cli(capsys, "query", index, img, "--geometry", "32,32,30", "--json")
+    assert rc == 0 and strict_json(out.strip().splitlines()[0])
+
+
+def test_options_that_do_not_apply_are_refused(capsys, data, index, tmp_path):
+    img = next(data.glob("*.jpg"))
+    one_error(capsys, "query", index, img, "--rotations", "4", code=2, words=("--rotations", "index"))
+    one_error(capsys, "query", data / "m.csv", img, words=("m.csv", "neither an index"))
+    one_error(capsys, "train", data / "m.csv", "--task", "classify", "--out", tmp_path / "c.pt", "--no-rotate",
+              "--max-yaw", "30", code=2, words=("--no-rotate", "--max-yaw"))
+
+
+def test_evaluate_report_never_lands_among_a_users_files(capsys, data, index, tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    one_error(capsys, "evaluate", index, data / "m.csv", "--out", mine, "--latency-samples", "0", code=2,
+              words=("mine", "report.json"))
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+    rc, _, _ = cli(capsys, "evaluate", index, data / "m.csv", "--out", tmp_path / "r", "--latency-samples", "0")
+    assert rc == 0 and (tmp_path / "r" / "report.json").is_file()
+    rc, _, _ = cli(capsys, "evaluate", index, data / "m.csv", "--out", tmp_path / "r", "--latency-samples", "0")
+    assert rc == 0  # a previous report is replaced
+
+
+def test_inference_flushes_subnormal_floats(index):
+    # subnormal activations made some queries 20x slower (350 vs 15 ms); the localizers flush them
+    from placerec.localizer import open_localizer
+
+    torch.set_flush_denormal(False)
+    assert (torch.tensor([1e-39]) * 0.5).item() != 0.0
+    open_localizer(index)
+    assert (torch.tensor([1e-39]) * 0.5).item() == 0.0

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from placerec.errors import PlacerecError
-from placerec.io import write_image
+from placerec.io import check_image_out, write_image
 from placerec.omni import read_image
 from placerec.synth.warehouse import SceneConfig, WarehouseScene
 
@@ -29,10 +29,13 @@ def _row(tiles: list[np.ndarray], title: str, width: int) -> np.ndarray:
     return row
 
 
-def preview(dataset: str | Path, out: str | Path | None = None, n: int = 5) -> Path:
+def preview(dataset: str | Path, out: str | Path | None = None, n: int = 5, overwrite: bool = False) -> Path:
     """Write ``preview.png``: one cell over several sweeps, its neighbours along the aisle, and
-    the same pose through the fisheye and the catadioptric camera."""
+    the same pose through the fisheye and the catadioptric camera. An explicit ``out`` must be a new
+    file (or ``overwrite``); the default ``DATASET/preview.png`` is this command's own and is replaced."""
     ds = Path(dataset)
+    if out is not None:
+        check_image_out(out, (), overwrite)
     scene_file = ds / "scene.json"
     if not scene_file.is_file():
         raise PlacerecError(f"{ds}: no scene.json; make the data set with placerec synth warehouse first")
