@@ -466,6 +466,9 @@ def train_cmd(
     size: Annotated[Optional[int], typer.Option(
         help="Network input side in pixels (default: 64, as pretrain and the demo: sized for 2 CPU cores; "
              "the thesis: 224).")] = None,
+    init_stages: Annotated[Optional[int], typer.Option(
+        min=1, help="Take only the first K backbone stages from --init (resnet18: 5, stem first), the rest "
+                    "random (default: all).")] = None,
     preset: PresetOpt = "cpu",
     full: Annotated[bool, typer.Option(help="Same as --preset full: the published 224 px, 100 epochs, "
                                        "x0.1 every 20.")] = False,
@@ -500,7 +503,7 @@ def train_cmd(
                         gamma=0.25 if lighting else 0.0, lights_off=0.3 if lighting else 0.0, blur=0.3 if blur else 0.0,
                         center_jitter=0.02 if jitter else 0.0)
     spec = TrainSpec(task=task.value, model=model, init=init, label=label, size=size, embed_loss=embed_loss,
-                     proj_dim=proj_dim, val_fraction=val_fraction)
+                     proj_dim=proj_dim, val_fraction=val_fraction, init_stages=init_stages)
     optim = OptimConfig(epochs=epochs, lr=lr, step=step, batch=batch, seed=seed, bf16=bf16)
     train(manifest, out, spec, optim, aug, workers=workers, geometry=_geometry(geometry), resume=resume,
           skip_bad=skip_bad)

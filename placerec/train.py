@@ -27,7 +27,7 @@ from placerec.io import check_checkpoint_out
 from placerec.manifest import Manifest, read_manifest
 from placerec.models.embedder import Embedder, build_embedder, embedder_from_checkpoint, read_checkpoint
 from placerec.models.heads import TaskNet
-from placerec.models.registry import load_strict
+from placerec.models.registry import load_strict, stage_prefixes
 from placerec.omni import CameraGeometry
 from placerec.pretext import MAX_SIZE
 from placerec.tasks import LABELLED
@@ -53,6 +53,9 @@ class TrainSpec:
         embed_loss: ``ce`` or ``triplet`` (task ``embed``).
         proj_dim: embedding projection (task ``embed``), None for the backbone's width.
         val_fraction: share of training rows held out when the manifest has no ``val`` split.
+        init_stages: take only the first K backbone stages from ``init`` (a checkpoint or weights
+            file) and leave the later ones at their random init; None: all. Self-supervised
+            features are most transferable in early layers (docs/RESULTS.md §2d).
     """
 
     task: str = "classify"
@@ -63,22 +66,33 @@ class TrainSpec:
     embed_loss: str = "ce"
     proj_dim: int | None = None
     val_fraction: float = 0.1
+    init_stages: int | None = None
 
 
 def init_embedder(spec: TrainSpec, seed: int, pooling: str) -> Embedder:
     """The embedder at its initialisation; a placerec checkpoint gives backbone weights only."""
     proj = spec.proj_dim if spec.task == "embed" else None
     init = spec.init
-    if init in ("random", "imagenet") or not _is_placerec_checkpoint(init):
+    if spec.init_stages is None and (init in ("random", "imagenet") or not _is_placerec_checkpoint(init)):
         return build_embedder(spec.model, init, pooling=pooling, proj_dim=proj, input_size=spec.size, seed=seed)
-    ck = read_checkpoint(init)
-    src = embedder_from_checkpoint(ck, init)
-    if src.config.backbone != spec.model:
-        raise PlacerecError(f"--init {init}: its backbone is {src.config.backbone}, not {spec.model}; "
-                            f"pass --model {src.config.backbone} or another checkpoint")
+    if init == "random":
+        raise OptionError("--init-stages needs an --init to take the stages from (imagenet, a file or a checkpoint)")
+    if init != "imagenet" and _is_placerec_checkpoint(init):
+        ck = read_checkpoint(init)
+        src = embedder_from_checkpoint(ck, init)
+        if src.config.backbone != spec.model:
+            raise PlacerecError(f"--init {init}: its backbone is {src.config.backbone}, not {spec.model}; "
+                                f"pass --model {src.config.backbone} or another checkpoint")
+        state, tag = src.backbone.state_dict(), f"{ck.get('task', 'checkpoint')}:{Path(init).resolve()}"
+    else:
+        src_emb = build_embedder(spec.model, init, pooling=pooling, input_size=spec.size, seed=seed)
+        state, tag = src_emb.backbone.state_dict(), src_emb.config.init
     emb = build_embedder(spec.model, "random", pooling=pooling, proj_dim=proj, input_size=spec.size, seed=seed)
-    load_strict(emb.backbone, src.backbone.state_dict(), f"--init {init}")
-    tag = f"{ck.get('task', 'checkpoint')}:{Path(init).resolve()}"
+    if spec.init_stages is not None:
+        keep = stage_prefixes(spec.model, spec.init_stages)
+        state = {k: (v if k.startswith(keep) else emb.backbone.state_dict()[k]) for k, v in state.items()}
+        tag = f"{tag}#stages1-{spec.init_stages}"
+    load_strict(emb.backbone, state, f"--init {init}")
     emb.config = replace(emb.config, init=tag)
     return emb
 
@@ -170,7 +184,7 @@ def train(
             raise PlacerecError(f"--resume: no {last} to resume; drop --resume to start afresh")
         ck = read_checkpoint(last)
         prev = ck.get("meta") or {}
-        if prev.get("spec") != asdict(spec):
+        if {**asdict(TrainSpec()), **(prev.get("spec") or {})} != asdict(spec):  # fields added later: defaults
             raise PlacerecError(f"--resume: {last} was trained with other settings; use the same flags")
         if prev.get("data") != str(Path(manifest_path).resolve()) or prev.get("train_rows") != len(tr):
             raise PlacerecError(f"--resume: {last} was trained on {prev.get('data')} ({prev.get('train_rows')} "

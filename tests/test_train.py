@@ -154,6 +154,32 @@ def test_pretext_checkpoint_initialises_the_backbone(tiny_wh, tmp_path):
               workers=0)
 
 
+def test_init_stages_take_the_first_stages_from_the_init_and_leave_the_rest_random(tiny_wh, tmp_path):
+    from placerec.models.embedder import build_embedder
+    from placerec.pretext import RadialPatchTask
+    from placerec.pretrain import pretrain
+    from placerec.train import init_embedder
+
+    pt = tmp_path / "pt.pt"
+    pretrain(tiny_wh / "unlabelled", pt, RadialPatchTask(3, out_size=48), optim=OptimConfig(epochs=1, batch=8),
+             workers=0)
+    pre = {k[len("backbone."):]: v for k, v in read_checkpoint(pt)["embedder_state"].items()
+           if k.startswith("backbone.")}
+    rnd = build_embedder("resnet18", "random", pooling="avg", input_size=48, seed=0).backbone.state_dict()
+    emb = init_embedder(TrainSpec(task="classify", size=48, init=str(pt), init_stages=3), 0, "avg")
+    got = emb.backbone.state_dict()
+    for k, v in got.items():
+        src = pre if k.startswith(("conv1.", "bn1.", "layer1.", "layer2.")) else rnd
+        assert torch.equal(v, src[k]), k
+    assert not torch.equal(got["layer3.0.conv1.weight"], pre["layer3.0.conv1.weight"])  # pretraining moved it
+    assert not torch.equal(got["layer2.0.conv1.weight"], rnd["layer2.0.conv1.weight"])
+    assert emb.config.init.endswith("#stages1-3")
+    with pytest.raises(PlacerecError, match="init-stages must be 1..5"):
+        init_embedder(TrainSpec(task="classify", size=48, init=str(pt), init_stages=6), 0, "avg")
+    with pytest.raises(PlacerecError, match="needs an --init"):
+        init_embedder(TrainSpec(task="classify", size=48, init="random", init_stages=2), 0, "avg")
+
+
 def test_wrong_inputs_are_clear_errors(tiny_wh, tmp_path, classifier):
     from placerec.evaluate import evaluate_checkpoint
 

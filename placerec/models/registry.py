@@ -26,6 +26,8 @@ class BackboneSpec:
             name a file (``--weights``).
         input_size: the square input side its ImageNet weights were trained at (the default of
             an embedder built from the name; training and the demo choose smaller sides for CPUs).
+        stages: parameter-name prefixes of each stage, input first (``train --init-stages K``
+            takes the first K from the init and leaves the rest random).
     """
 
     build: Callable[[], Backbone]
@@ -33,6 +35,7 @@ class BackboneSpec:
     std: tuple[float, float, float]
     imagenet: Callable[[], str | None]
     input_size: int = 224
+    stages: tuple[tuple[str, ...], ...] = ()
 
 
 def _lite0_weights() -> str:
@@ -41,13 +44,35 @@ def _lite0_weights() -> str:
     return str(EfficientnetLite0ModelFile.get_model_file_path())
 
 
+def _lite0_stages() -> tuple[tuple[str, ...], ...]:
+    """Stem, the 7 MBConv stages (blocks grouped as in the TF definition), head."""
+    from placerec.models.efficientnet_lite import LITE0_STAGES
+
+    stages: list[tuple[str, ...]] = [("_conv_stem.", "_bn0.")]
+    first = 0
+    for repeats, *_ in LITE0_STAGES:
+        stages.append(tuple(f"_blocks.{i}." for i in range(first, first + repeats)))
+        first += repeats
+    return (*stages, ("_conv_head.", "_bn1."))
+
+
+def stage_prefixes(name: str, k: int) -> tuple[str, ...]:
+    """Parameter-name prefixes of the first ``k`` stages of backbone ``name``."""
+    stages = backbone_spec(name).stages
+    if not 1 <= k <= len(stages):
+        raise OptionError(f"--init-stages must be 1..{len(stages)} for {name} (its stages, input first), got {k}")
+    return tuple(p for st in stages[:k] for p in st)
+
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)  # torchvision's ImageNet statistics
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 BACKBONES: dict[str, BackboneSpec] = {
-    "resnet18": BackboneSpec(resnet18, IMAGENET_MEAN, IMAGENET_STD, lambda: None),
+    "resnet18": BackboneSpec(resnet18, IMAGENET_MEAN, IMAGENET_STD, lambda: None,
+                             stages=(("conv1.", "bn1."), ("layer1.",), ("layer2.",), ("layer3.",), ("layer4.",))),
     # Converted from the TensorFlow release, which feeds (x - 127) / 128.
-    "efficientnet_lite0": BackboneSpec(efficientnet_lite0, (127 / 255,) * 3, (128 / 255,) * 3, _lite0_weights),
+    "efficientnet_lite0": BackboneSpec(efficientnet_lite0, (127 / 255,) * 3, (128 / 255,) * 3, _lite0_weights,
+                                       stages=_lite0_stages()),
 }
 
 
