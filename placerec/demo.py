@@ -2,12 +2,15 @@
 
 Stages, each skipped when its output is already on disk (an interrupted demo resumes):
 
-1. render the synthetic warehouse (11 sweeps of the 438-cell aisle, unlabelled drives);
-2. pretrain a ResNet18 with the radial-patch task on the unlabelled images;
-3. fine-tune it as a retrieval embedding (classifier over cells, embedding before it);
-4. build indexes of the training sweeps: the fine-tuned embedder, off-the-shelf ImageNet
-   EfficientNet-Lite0, and the untrained random ResNet18 as the control every trained row
-   must beat (on this synthetic aisle it does not lose: docs/RESULTS.md §1);
+1. render the synthetic warehouse (11 sweeps of the 438-cell aisle, unlabelled drives along it);
+2. pretrain a ResNet18 with the radial-patch task on the unlabelled images (4 patches, absolute
+   labels under a rotation of at most a quarter slot: the drives keep the aisle's heading, and this
+   variant transfers best, docs/RESULTS.md §2d);
+3. fine-tune its first 3 stages (the rest random) as a retrieval embedding (classifier over
+   cells, embedding before it), and the same network from a random init at the same budget;
+4. build indexes of the training sweeps: both fine-tuned embedders, off-the-shelf ImageNet
+   EfficientNet-Lite0, and the untrained random ResNet18 as the control every trained row must
+   beat (on this synthetic aisle it is hard to beat: docs/RESULTS.md §1, §2c);
 5. evaluate each on the held-out sweeps and write ``summary.md`` with the plots.
 
 The default run is sized for 2 CPU cores (reduced input size and epochs); ``full`` uses the
@@ -18,7 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +53,9 @@ class DemoConfig:
     pretrain_lr: float = 1e-3
     train_epochs: int = 3
     patches: int = 4
+    pretrain_labels: str = "absolute"
+    pretrain_max_rotation: float = 22.5  # a quarter slot of 4 patches: absolute labels stay identifiable
+    init_stages: int = 3  # backbone stages taken from the pretext (stem, layer1, layer2)
     batch: int = 32
     step: int | None = None
     samples_per_image: int = 1
@@ -66,14 +72,17 @@ class DemoConfig:
         return cls.from_preset("full")
 
 
-def _complete(ckpt: Path, epochs: int) -> bool:
+def _complete(ckpt: Path, epochs: int, expect: dict[str, Any] | None = None) -> bool:
+    """A finished stage: ``epochs`` epochs done with the settings ``expect`` (meta keys), else redone."""
     if not ckpt.is_file():
         return False
     try:
-        hist = read_checkpoint(ckpt)["meta"].get("history", [])
+        meta = read_checkpoint(ckpt)["meta"]
     except Exception:
         return False
-    return len(hist) >= epochs
+    if any(meta.get(k) != v for k, v in (expect or {}).items()):
+        return False
+    return len(meta.get("history", [])) >= epochs
 
 
 def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int = 2) -> dict[str, Any]:
@@ -93,28 +102,39 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
 
     t = time.perf_counter()
     pt = out / "pretext.pt"
-    if not _complete(pt, cfg.pretrain_epochs):
-        log.info("[2/5] radial-patch pretraining (ResNet18, %d patches, %d px, %d epochs)", cfg.patches,
-                 cfg.input_size, cfg.pretrain_epochs)
-        pretrain(data / "unlabelled", pt, RadialPatchTask(cfg.patches, out_size=cfg.input_size),
+    task = RadialPatchTask(cfg.patches, out_size=cfg.input_size, labels=cfg.pretrain_labels,
+                           max_rotation_deg=cfg.pretrain_max_rotation)
+    if not _complete(pt, cfg.pretrain_epochs, {"task": asdict(task)}):
+        log.info("[2/5] radial-patch pretraining (ResNet18, %d patches, %s labels, %d px, %d epochs)", cfg.patches,
+                 cfg.pretrain_labels, cfg.input_size, cfg.pretrain_epochs)
+        if pt.is_file() and not _complete(pt, 0, {"task": asdict(task)}):
+            pt.unlink()  # an earlier demo's pretext with other settings: start afresh
+        pretrain(data / "unlabelled", pt, task,
                  model="resnet18", optim=OptimConfig(epochs=cfg.pretrain_epochs, batch=cfg.batch,
                                                      lr=cfg.pretrain_lr, optimizer=cfg.pretrain_optimizer),
                  samples_per_image=cfg.samples_per_image, workers=workers, resume=pt.is_file())
     timings["pretrain"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    emb = out / "embedder.pt"
-    if not _complete(emb.with_suffix(".last.pt"), cfg.train_epochs):
-        log.info("[3/5] fine-tuning the retrieval embedding from the pretext weights (%d epochs)", cfg.train_epochs)
-        train(data / "manifest.csv", emb, TrainSpec(task="embed", model="resnet18", init=str(pt), label="cell",
-                                                    size=cfg.input_size, val_fraction=0.05),
-              OptimConfig(epochs=cfg.train_epochs, batch=cfg.batch, step=cfg.step), workers=workers,
-              resume=emb.with_suffix(".last.pt").is_file())
-    timings["train"] = time.perf_counter() - t
+    embedders = {"train": (out / "embedder.pt", str(pt), cfg.init_stages),
+                 "train_random": (out / "embedder_random.pt", "random", None)}
+    for stage, (emb, init, stages) in embedders.items():
+        t = time.perf_counter()
+        spec = TrainSpec(task="embed", model="resnet18", init=init, label="cell", size=cfg.input_size,
+                         val_fraction=0.05, init_stages=stages)
+        last = emb.with_suffix(".last.pt")
+        if not _complete(last, cfg.train_epochs, {"spec": asdict(spec)}):
+            log.info("[3/5] fine-tuning the retrieval embedding from %s (%d epochs)",
+                     "the pretext weights" if init != "random" else "a random init", cfg.train_epochs)
+            train(data / "manifest.csv", emb, spec, OptimConfig(epochs=cfg.train_epochs, batch=cfg.batch,
+                                                                 step=cfg.step), workers=workers,
+                  resume=_complete(last, 0, {"spec": asdict(spec)}))
+        timings[stage] = time.perf_counter() - t
 
     opts = EmbedOptions(workers=workers, cache_dir=default_cache_dir())
     methods = {
-        "radial-patch pretrained ResNet18, fine-tuned": dict(model=str(emb)),
+        f"radial-patch pretrained ResNet18 (stages 1-{cfg.init_stages}), fine-tuned":
+            dict(model=str(embedders["train"][0])),
+        "random-init ResNet18, fine-tuned (same budget)": dict(model=str(embedders["train_random"][0])),
         "ImageNet EfficientNet-Lite0, off the shelf": dict(model="efficientnet_lite0", input_size=cfg.input_size),
         # the control every trained row must beat: the same ResNet18 with its random init, untrained
         "untrained ResNet18 (random weights, control)": dict(model="resnet18", weights="random",
@@ -167,13 +187,15 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         f"Synthetic warehouse aisle, 438 cells (1 ft grid), {cfg['sweeps']} sweeps at {cfg['image_size']} px; "
         f"index = the training sweeps, queries = the {rows[0]['queries'] if rows else 0} images of the held-out "
         f"sweeps (changed boxes, lights off, other exposure). Network input {cfg['input_size']} px; "
-        f"radial-patch pretraining {cfg['pretrain_epochs']} epoch(s) on {cfg['unlabelled']} unlabelled images, "
-        f"fine-tuning {cfg['train_epochs']} epoch(s). Positives: same cell; 5 neighbours vote.",
+        f"radial-patch pretraining ({cfg['patches']} patches, {cfg['pretrain_labels']} labels) "
+        f"{cfg['pretrain_epochs']} epoch(s) on {cfg['unlabelled']} unlabelled images, fine-tuning "
+        f"{cfg['train_epochs']} epoch(s) from its first {cfg['init_stages']} backbone stages and, as the random "
+        "row, from a random init. Positives: same cell; 5 neighbours vote.",
         "",
         summary_table(rows),
         "",
         f"Stage times: render {t.get('render', 0):.0f} s, pretrain {t.get('pretrain', 0):.0f} s, "
-        f"train {t.get('train', 0):.0f} s, index+evaluate "
+        f"fine-tune {t.get('train', 0):.0f} s (from random: {t.get('train_random', 0):.0f} s), index+evaluate "
         + ", ".join(f"{r['build_s'] + r['evaluate_s']:.0f} s" for r in rows) + " (0 s: already on disk).",
         "",
         "The untrained row is the control: a trained row below it learned nothing at this budget that the "

@@ -1,0 +1,24 @@
+from placerec.demo import DemoConfig, _complete, summary_markdown
+from placerec.models.embedder import build_embedder, save_checkpoint
+from placerec.presets import PRESETS
+
+
+def test_a_demo_stage_is_redone_when_its_settings_changed(tmp_path):
+    ck = tmp_path / "pretext.pt"
+    assert not _complete(ck, 1)
+    emb = build_embedder("resnet18", "random", pooling="avg", input_size=32)
+    save_checkpoint(ck, emb, task="pretext", meta={"task": {"labels": "relative"}, "history": [{}, {}]})
+    assert _complete(ck, 2, {"task": {"labels": "relative"}})
+    assert not _complete(ck, 3, {"task": {"labels": "relative"}})  # fewer epochs than asked
+    assert not _complete(ck, 2, {"task": {"labels": "absolute"}})  # an older demo's pretext
+    ck.write_bytes(b"truncated")
+    assert not _complete(ck, 0)
+
+
+def test_demo_sizes_come_from_the_presets_table():
+    assert DemoConfig() == DemoConfig.from_preset("demo")
+    full = DemoConfig.full()
+    assert (full.input_size, full.train_epochs, full.step) == (PRESETS["full"].input_size, 100, 20)
+    text = summary_markdown({"config": DemoConfig().__dict__, "timings_s": {"train": 1.0, "train_random": 2.0},
+                             "results": []})
+    assert "absolute labels" in text and "first 3 backbone stages" in text and "from random: 2 s" in text
