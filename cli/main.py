@@ -163,8 +163,9 @@ def _echo_table(rows: list[list[str]], header: list[str]) -> None:
 def index_build(
     manifest: Annotated[Path, typer.Argument(help="Manifest CSV of reference images.")],
     out: Annotated[Path, typer.Option("--out", help="Index directory to write.")],
-    model: Annotated[str, typer.Option(help="resnet18, efficientnet_lite0 or a placerec checkpoint.")
-                     ] = "efficientnet_lite0",
+    model: Annotated[Optional[str], typer.Option(
+        help="resnet18, efficientnet_lite0 or a placerec checkpoint (default: the model of --features, else "
+             "efficientnet_lite0).")] = None,
     factory: Annotated[str, typer.Option(help="Faiss index factory string.")] = "Flat",
     label: Annotated[str, typer.Option(help="What queries vote on: cell, section or grid:SIZE (m).")] = "cell",
     weights: Annotated[Optional[str], typer.Option(
@@ -183,10 +184,18 @@ def index_build(
     _setup(quiet)
     from placerec.build import build_index
 
-    idx = build_index(manifest, out, model=model, factory=factory, label=label,
+    kw: dict = {"model": model or "efficientnet_lite0"}
+    if model is None and features is not None:
+        from placerec.features import embedder_of
+
+        kw = embedder_of(features)
+    if weights is not None:
+        kw["weights"] = weights
+    if size is not None:
+        kw["input_size"] = size
+    idx = build_index(manifest, out, factory=factory, label=label,
                       options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
-                      geometry=_geometry(geometry),
-                      weights=weights, input_size=size, split=split, search_params=search_params)
+                      geometry=_geometry(geometry), split=split, search_params=search_params, **kw)
     search = idx.meta.get("search") or {}
     tuned = (f", search {search['search_params'] or 'exact'} (recall@10 vs exact "
              f"{search['recall_at_10_vs_flat']:.3f})") if idx.meta['factory'] not in ("Flat", "IDMap,Flat") else ""

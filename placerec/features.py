@@ -303,6 +303,22 @@ def _lock(path: Path) -> Any:
     return index_lock(path, what="features folder")
 
 
+def embedder_of(path: str | Path) -> dict[str, Any]:
+    """``build_index`` keywords (model, weights, input_size, pooling) that rebuild the embedder a
+    features folder was made with, so ``index build --features F`` needs no ``--model``."""
+    from placerec.models.registry import BACKBONES
+
+    rec = _read_header(Path(path)).get("model") or {}
+    source, cfg = rec.get("spec"), rec.get("config") or {}
+    if not isinstance(source, str):
+        raise _damaged(Path(path) / HEADER, "its model record has no spec", Path(path))
+    if source not in BACKBONES:
+        return {"model": source}
+    init = str(cfg.get("init", "random"))
+    return {"model": source, "weights": init[len("file:"):] if init.startswith("file:") else init,
+            "input_size": cfg.get("input_size"), "pooling": cfg.get("pooling", "gem")}
+
+
 def _read_header(path: Path) -> dict[str, Any]:
     f = path / HEADER
     if not f.is_file():

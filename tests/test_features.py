@@ -233,6 +233,9 @@ def test_embed_command_then_index_build_and_evaluate_with_features(tiny_wh, tmp_
     monkeypatch.setattr(embed_mod, "run_model", lambda *a, **k: calls.append(1) or real(*a, **k))
     cli(*build, "--out", tmp_path / "again", "--features", tmp_path / "F")
     assert calls == []  # every vector came from the store
+    bare = ["index", "build", tiny_wh / "manifest.csv", "--split", "train", "--workers", "0", "--quiet"]
+    cli(*bare, "--out", tmp_path / "nomodel", "--features", tmp_path / "F")  # the model comes from F
+    assert calls == [] and np.array_equal(_vectors(tmp_path / "nomodel"), _vectors(tmp_path / "again"))
     plain = _vectors(tmp_path / "plain")
     assert np.array_equal(plain, _vectors(tmp_path / "feat")) and np.array_equal(plain, _vectors(tmp_path / "again"))
     assert (tmp_path / "plain" / "references.csv").read_bytes() == (tmp_path / "feat" / "references.csv").read_bytes()
