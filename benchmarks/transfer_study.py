@@ -9,7 +9,8 @@ training sweeps, both on the 3 held-out sweeps.
     python benchmarks/transfer_study.py --data benchmarks/out/init_study_v2/warehouse \
         --init random --init PRETEXT.pt --init PRETEXT.pt:3 --seeds 3
 
-``--init`` is ``random`` or a checkpoint, with ``:K`` to take only its first K backbone stages.
+``--init`` is ``random``, ``imagenet`` or a checkpoint, with ``:K`` to take only its first K
+backbone stages (the rest at their random init). ``--model efficientnet_lite0`` for the ImageNet rows.
 ``--pretext N,LABELS,ROTATION,EPOCHS`` first pretrains one (e.g. ``4,absolute,22.5,10``) into
 ``--out`` and adds it (whole, and stages 1-3) to the inits.
 """
@@ -37,13 +38,14 @@ from placerec.train import TrainSpec, train  # noqa: E402
 from placerec.trainer import OptimConfig  # noqa: E402
 
 
-def run(data: Path, out: Path, init: str, seed: int, epochs: int) -> dict:
+def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str) -> dict:
     path, _, k = init.partition(":")
-    tag = (Path(path).stem if path != "random" else "random") + (f"_s1-{k}" if k else "") + f"_seed{seed}"
+    tag = (path if path in ("random", "imagenet") else Path(path).stem) + f"_{model}" + (f"_s1-{k}" if k else "") \
+        + f"_seed{seed}"
     ck = out / f"{tag}.pt"
     opts = EmbedOptions(workers=0, cache_dir=None)
     t = time.perf_counter()
-    train(data / "manifest.csv", ck, TrainSpec(task="classify", model="resnet18", init=path, label="cell", size=64,
+    train(data / "manifest.csv", ck, TrainSpec(task="classify", model=model, init=path, label="cell", size=64,
                                                val_fraction=0.1, init_stages=int(k) if k else None),
           OptimConfig(epochs=epochs, batch=16, seed=seed), AugmentConfig(max_yaw_deg=0.0), workers=0)
     train_s = time.perf_counter() - t
@@ -51,7 +53,7 @@ def run(data: Path, out: Path, init: str, seed: int, epochs: int) -> dict:
     idx = out / f"{tag}_index"
     build_index(data / "manifest.csv", idx, model=str(ck), split="train", options=opts)
     r = evaluate_index(idx, data / "manifest.csv", split="test", options=opts, latency_samples=0)
-    return {"init": init, "seed": seed, "accuracy": acc, "recall@1": r["recall"]["1"], "voted": r["accuracy"],
+    return {"model": model, "init": init, "seed": seed, "accuracy": acc, "recall@1": r["recall"]["1"], "voted": r["accuracy"],
             "train_s": train_s}
 
 
@@ -60,7 +62,10 @@ def main() -> None:
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/transfer_study"))
     ap.add_argument("--init", action="append", default=[])
-    ap.add_argument("--pretext", action="append", default=[], help="N,LABELS,MAX_ROTATION,EPOCHS")
+    ap.add_argument("--pretext", action="append", default=[], help="N,LABELS,MAX_ROTATION,EPOCHS[,INIT]")
+    ap.add_argument("--model", default="resnet18")
+    ap.add_argument("--name", default=None, help="results file name (default: transfer_study[_MODEL])")
+    ap.add_argument("--stages", type=int, default=3, help="K of the stages-1-K row added for each --pretext")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--epochs", type=int, default=6)
     args = ap.parse_args()
@@ -68,26 +73,29 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     inits = list(args.init)
     for p in args.pretext:
-        n, labels, rot, ep = p.split(",")
-        ck = args.out / f"pretext_{n}_{labels}_{rot}.pt"
+        n, labels, rot, ep, *rest = p.split(",")
+        base = rest[0] if rest else "random"
+        suffix = "" if args.model == "resnet18" and base == "random" else f"_{args.model}_{base}"
+        ck = args.out / f"pretext_{n}_{labels}_{rot}{suffix}.pt"
         if not ck.is_file():
             pretrain(args.data / "unlabelled", ck, RadialPatchTask(int(n), out_size=64, labels=labels,
                                                                    max_rotation_deg=float(rot)),
+                     model=args.model, init=base,
                      optim=OptimConfig(epochs=int(ep), batch=32, optimizer="adam", lr=1e-3), workers=0)
-        inits += [str(ck), f"{ck}:3"]
+        inits += [str(ck), f"{ck}:{args.stages}"]
     rows = []
     for init in inits:
         for seed in range(args.seeds):
-            rows.append(run(args.data, args.out, init, seed, args.epochs))
+            rows.append(run(args.data, args.out, init, seed, args.epochs, args.model))
             print(rows[-1], flush=True)
-    table = ["| init | seeds | cell accuracy | recall@1 | voted accuracy |", "|---|---|---|---|---|"]
+    table = [f"Model {args.model}, 64 px, {args.epochs} epochs.", "", "| init | seeds | cell accuracy | recall@1 | voted accuracy |", "|---|---|---|---|---|"]
     for init in inits:
         rs = [r for r in rows if r["init"] == init]
         f = {k: (100 * np.mean([r[k] for r in rs]), 100 * np.std([r[k] for r in rs]))
              for k in ("accuracy", "recall@1", "voted")}
         table.append(f"| {init} | {len(rs)} | " + " | ".join(f"{m:.1f} ± {s:.1f}%" for m, s in f.values()) + " |")
     cmd = "python benchmarks/transfer_study.py " + " ".join(sys.argv[1:])
-    write("transfer_study", {"machine": machine(), "command": cmd, "rows": rows}, "\n".join(table))
+    write(args.name or "transfer_study" + ("" if args.model == "resnet18" else f"_{args.model}"), {"machine": machine(), "command": cmd, "rows": rows}, "\n".join(table))
 
 
 if __name__ == "__main__":
