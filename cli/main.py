@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 import typer.core
@@ -540,7 +540,16 @@ def _task(patches: int, size: int, **kw: object):  # type: ignore[no-untyped-def
     return RadialPatchTask(n_patches=patches, out_size=size, **kw)  # type: ignore[arg-type]
 
 
-@pretrain_app.command("run", hidden=True)
+class _DefaultCommand(typer.core.TyperCommand):
+    """The hidden default command of a :class:`DefaultCommandGroup`: its usage line names the group
+    (``placerec pretrain UNLABELLED``), as users type it, not the hidden ``run``."""
+
+    def format_usage(self, ctx: Any, formatter: Any) -> None:
+        path = ctx.command_path.rsplit(" ", 1)[0] if ctx.command_path.endswith(" run") else ctx.command_path
+        formatter.write_usage(path, " ".join(self.collect_usage_pieces(ctx)))
+
+
+@pretrain_app.command("run", hidden=True, cls=_DefaultCommand)
 @user_errors
 def pretrain_run(
     unlabelled: Annotated[Path, typer.Argument(help="Folder of unlabelled images or a manifest CSV.")],
@@ -685,6 +694,7 @@ def main(argv: list[str] | None = None) -> None:
         if type(e).__name__ == "NoArgsIsHelpError":  # the help was printed; nothing to run
             sys.exit(2)
         cmd = e.ctx.command_path if e.ctx is not None else "placerec"
+        cmd = cmd[: -len(" run")] if cmd.endswith(" run") else cmd  # the hidden default command
         typer.echo(f"error: {one_line(e.format_message())} (see '{cmd} --help')", err=True)
         sys.exit(2)
     except click_errors.ClickException as e:
