@@ -280,7 +280,8 @@ def query(
                          for c in res.neighbors], ["rank", loc.label_kind, "probability", "x", "y"])
         a = res.answer
         label = "unknown place" if a.unknown else (a.label or "")
-        typer.echo(f"answer: {label}  x={_f(a.x)} y={_f(a.y)}  confidence={a.confidence:.2f}")
+        conf = f"{a.confidence:.2f}" if a.confidence == a.confidence else "n/a"  # a regressor has none
+        typer.echo(f"answer: {label}  x={_f(a.x)} y={_f(a.y)}  confidence={conf}")
 
 
 def _f(v: float | None) -> str:
@@ -322,6 +323,8 @@ def evaluate(
                                      latency_samples=latency_samples, split=split, rotations=rotations,
                                      geometry=_geometry(geometry))
         typer.echo(format_summary(report))
+        if out is not None:
+            typer.echo(f"report: {out}")
         return
     report = evaluate_index(index_dir, query_manifest, positives=positives, k=k, out_dir=out,
                             options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
@@ -438,8 +441,8 @@ def synth_warehouse(
 @user_errors
 def synth_preview(
     dataset: Annotated[Path, typer.Argument(help="A folder written by placerec synth warehouse.")],
-    out: Annotated[Optional[Path], typer.Option("--out", help="PNG or JPEG to write, a new file (default "
-                                                "DATASET/preview.png).")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="PNG or JPEG to write, a new file outside the data "
+                                                "set (default DATASET/preview.png, replaced each run).")] = None,
     overwrite: Overwrite = False,
 ) -> None:
     """Contact sheet: one cell over several sweeps, neighbouring cells, both camera models."""

@@ -32,6 +32,8 @@ from placerec.vote import Answer
 log = logging.getLogger(__name__)
 
 KS = (1, 5, 10, 20)
+REPORT_FILES = {"report.json", "per_query.csv", "recall_at_k.png", "error_histogram.png", "confusion.png",
+                "worst_queries.png"}
 WITHIN_M = (0.5, 1.0, 2.0)
 
 
@@ -313,6 +315,9 @@ def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest
     try:
         _write_report_files(tmp, report, manifest, answers, vote_truth, q_xy, hits, has_pos, results, labels, worst)
         out.mkdir(exist_ok=True)
+        written = {f.name for f in tmp.iterdir()}
+        for name in REPORT_FILES - written:  # a previous report's plots this one does not make
+            (out / name).unlink(missing_ok=True)
         for f in sorted(tmp.iterdir(), key=lambda f: f.name == "report.json"):  # report.json last
             os.replace(f, out / f.name)
     finally:

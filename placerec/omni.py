@@ -326,11 +326,13 @@ def read_frame(path: str | Path, geometry: CameraGeometry, out_size: int) -> tup
             )
     geo = geometry.scaled(1.0 / f) if f > 1 else geometry
     h, w = img.shape[:2]
-    if not (0 <= geo.cx < w and 0 <= geo.cy < h) or geo.r_outer > 2 * max(w, h):
+    why = ("its centre lies outside the image" if not (0 <= geo.cx < w and 0 <= geo.cy < h) else
+           "its radius is more than twice the image's larger side" if geo.r_outer > 2 * max(w, h) else None)
+    if why:
         raise PlacerecError(
             f"{path}: the camera geometry (centre {geometry.cx:g},{geometry.cy:g}, radius {geometry.r_outer:g} px) "
-            f"does not fit this {w * f}x{h * f} image (the centre must lie inside it); check --geometry or "
-            "camera.json, or drop them to detect the circle")
+            f"does not fit this {w * f}x{h * f} image: {why}; check --geometry or camera.json, or drop them to "
+            "detect the circle")
     return img, geo
 
 

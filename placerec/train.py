@@ -184,8 +184,11 @@ def train(
             raise PlacerecError(f"--resume: no {last} to resume; drop --resume to start afresh")
         ck = read_checkpoint(last)
         prev = ck.get("meta") or {}
-        if {**asdict(TrainSpec()), **(prev.get("spec") or {})} != asdict(spec):  # fields added later: defaults
-            raise PlacerecError(f"--resume: {last} was trained with other settings; use the same flags")
+        prev_spec = {**asdict(TrainSpec()), **(prev.get("spec") or {})}  # fields added later: their defaults
+        if prev_spec != asdict(spec):
+            diff = ", ".join(f"{k} {prev_spec.get(k)!r} (now {v!r})" for k, v in asdict(spec).items()
+                             if prev_spec.get(k) != v)
+            raise PlacerecError(f"--resume: {last} was trained with other settings: {diff}; use the same flags")
         if prev.get("data") != str(Path(manifest_path).resolve()) or prev.get("train_rows") != len(tr):
             raise PlacerecError(f"--resume: {last} was trained on {prev.get('data')} ({prev.get('train_rows')} "
                                 f"training rows), not on {Path(manifest_path).resolve()} ({len(tr)}); "

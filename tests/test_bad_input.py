@@ -547,3 +547,25 @@ def test_inference_flushes_subnormal_floats(index):
     assert (torch.tensor([1e-39]) * 0.5).item() != 0.0
     open_localizer(index)
     assert (torch.tensor([1e-39]) * 0.5).item() == 0.0
+
+
+def test_synth_preview_never_writes_into_the_data_set_it_reads(capsys, tiny_wh, tmp_path):
+    img = next(tiny_wh.glob("sweep_00/*.jpg"))
+    before = img.read_bytes()
+    one_error(capsys, "synth", "preview", tiny_wh, "--out", img, "--overwrite", code=2, words=("inside the data set",))
+    assert img.read_bytes() == before
+    rc, _, _ = cli(capsys, "synth", "preview", tiny_wh, "--out", tmp_path / "sheet.png")
+    assert rc == 0 and (tmp_path / "sheet.png").is_file()
+
+
+def test_a_replaced_report_keeps_no_plot_of_the_old_one(capsys, data, index, tmp_path, monkeypatch):
+    rep = tmp_path / "rep"
+    rc, _, _ = cli(capsys, "evaluate", index, data / "m.csv", "--out", rep, "--latency-samples", "0")
+    assert rc == 0 and (rep / "worst_queries.png").is_file()
+    (rep / "worst_queries.png").write_bytes(b"stale")  # stands for a plot the next report does not make
+    (rep / "notes.txt").write_text("mine")
+    import placerec.plots
+
+    monkeypatch.setattr(placerec.plots, "worst_queries", lambda *a, **k: None)  # this report makes no strip
+    rc, _, _ = cli(capsys, "evaluate", index, data / "m.csv", "--out", rep, "--latency-samples", "0")
+    assert rc == 0 and not (rep / "worst_queries.png").exists() and (rep / "notes.txt").read_text() == "mine"

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from placerec.errors import PlacerecError
+from placerec.errors import OptionError, PlacerecError
 from placerec.io import check_image_out, write_image
 from placerec.omni import read_image
 from placerec.synth.warehouse import SceneConfig, WarehouseScene
@@ -36,6 +36,10 @@ def preview(dataset: str | Path, out: str | Path | None = None, n: int = 5, over
     ds = Path(dataset)
     if out is not None:
         check_image_out(out, (), overwrite)
+        res = Path(out).resolve()
+        if res != (ds / "preview.png").resolve() and ds.resolve() in res.parents:
+            raise OptionError(f"--out {out}: lies inside the data set {ds}, whose images this command reads; write "
+                              "the preview elsewhere (or to the default DATASET/preview.png)")
     scene_file = ds / "scene.json"
     if not scene_file.is_file():
         raise PlacerecError(f"{ds}: no scene.json; make the data set with placerec synth warehouse first")
