@@ -37,10 +37,10 @@ class DefaultCommandGroup(typer.core.TyperGroup):
     """A group whose arguments run its ``run`` command unless they name another subcommand."""
 
     def parse_args(self, ctx, args):  # type: ignore[no-untyped-def]
-        if args and args[0] not in self.commands:
-            args = ["run", *args]  # ``pretrain --help`` shows the training options, which name preview
-        elif not args:
-            args = ["run", "--help"]
+        if not args or args[0] not in self.commands:
+            # ``pretrain --help`` shows the training options (which name preview); no arguments is a
+            # missing argument (exit 2), as for every other command
+            args = ["run", *args]
         return super().parse_args(ctx, args)
 
 
