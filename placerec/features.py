@@ -164,10 +164,14 @@ class FeatureStore:
         h = self.header
         if h["digest"] != spec.digest:
             theirs = (h.get("model") or {}).get("spec", "?")
+            a, b = (h.get("model") or {}).get("config") or {}, spec.model.get("config") or {}
+            diff = [f"{k} {a.get(k)} vs {b.get(k)}" for k in ("backbone", "init", "input_size", "pooling", "proj_dim")
+                    if a.get(k) != b.get(k)]
             raise PlacerecError(
                 f"{self.path}: made by the embedder {theirs} (digest {str(h['digest'])[:12]}), not "
-                f"{spec.model.get('spec')} (digest {spec.digest[:12]}); use another features folder, or the embedder "
-                "that made this one")
+                f"{spec.model.get('spec')} (digest {spec.digest[:12]})"
+                + (f" ({', '.join(diff)})" if diff else "")
+                + "; use another features folder, or the embedder that made this one")
         if h.get("geometry") != spec.geometry:
             raise PlacerecError(
                 f"{self.path}: embedded with the camera geometry {_geo_text(h.get('geometry'))}, not "
