@@ -143,7 +143,7 @@ def evaluate_index(
     """
     from placerec.query import IndexLocalizer
 
-    Positives.parse(positives)
+    Positives.parse(positives)  # bad options fail before the index and its embedder load
     _check_counts(latency_samples)
     loc = IndexLocalizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
                          search_params=search_params, geometry=geometry)

@@ -68,10 +68,6 @@ class QueryResult:
     timings: dict[str, float] = field(default_factory=dict)
     key: str = "neighbors"
 
-    @property
-    def distances(self) -> np.ndarray:
-        return self.scores
-
     def to_dict(self) -> dict[str, Any]:
         return {"query": self.query, self.key: self.neighbors, "answer": self.answer.to_dict()}
 

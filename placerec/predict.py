@@ -65,10 +65,6 @@ class CheckpointLocalizer(Localizer):
         prepare_model(self.model, options)
 
     @property
-    def task(self) -> str:
-        return self.mode
-
-    @property
     def place_xy(self) -> np.ndarray:
         return self.class_xy
 

@@ -347,14 +347,22 @@ def pretext_loss(logits: torch.Tensor, labels: torch.Tensor, kind: str = "ce", f
         first_slot: slots before it are left out (1 under relative labels: slot 0 is always 0;
             use ``task.first_informative_slot``).
     """
+    check_loss(kind)
     n = logits.shape[1]
     logits, labels = logits[:, first_slot:], labels[:, first_slot:]
     if kind == "ce":
         return nn.functional.cross_entropy(logits.reshape(-1, n), labels.reshape(-1))
-    if kind == "bce":
-        target = nn.functional.one_hot(labels, n).float()
-        return nn.functional.binary_cross_entropy_with_logits(logits, target)
-    raise OptionError(f"unknown pretext loss {kind!r}; use ce or bce")
+    target = nn.functional.one_hot(labels, n).float()
+    return nn.functional.binary_cross_entropy_with_logits(logits, target)
+
+
+LOSSES = ("ce", "bce")
+
+
+def check_loss(kind: str) -> None:
+    """Refuse an unknown pretext loss name (``--loss``) before any work is done."""
+    if kind not in LOSSES:
+        raise OptionError(f"unknown pretext loss {kind!r}; use {' or '.join(LOSSES)}")
 
 
 def slot_accuracy(logits: torch.Tensor, labels: torch.Tensor, first_slot: int = 0) -> float:

@@ -17,7 +17,7 @@ from placerec.manifest import read_manifest
 from placerec.models.embedder import build_embedder, read_checkpoint
 from placerec.models.heads import PretextNet
 from placerec.omni import CameraGeometry, crop_circle, read_image
-from placerec.pretext import PretextDataset, RadialPatchTask, pretext_loss
+from placerec.pretext import PretextDataset, RadialPatchTask, check_loss
 from placerec.tasks.pretext import PretextTask
 from placerec.trainer import OptimConfig, RunFiles, fit
 
@@ -60,7 +60,7 @@ def pretrain(
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
     check_checkpoint_out(out, [unlabelled, *manifest.files])
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
-    pretext_loss(torch.zeros(1, 2, 2), torch.zeros(1, 2, dtype=torch.long), loss)  # validates ``loss`` early
+    check_loss(loss)
     resume_state = None
     if resume:
         if not out.is_file():

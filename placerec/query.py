@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,7 @@ from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model
 from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
 from placerec.index.store import STAGE_META, set_search_params
-from placerec.localizer import STAGES, Candidates, Localizer, QueryResult  # noqa: F401
+from placerec.localizer import Candidates, Localizer
 from placerec.manifest import place_labels
 from placerec.models.embedder import LoadedModel, load_recorded_model
 from placerec.omni import CameraGeometry
@@ -72,8 +73,9 @@ class IndexLocalizer(Localizer):
 
     def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
                           use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        opts = EmbedOptions(**{**self.options.__dict__, "skip_bad": skip_bad,
-                               **({} if use_cache else {"cache_dir": None, "features": None})})
+        opts = replace(self.options, skip_bad=skip_bad)
+        if not use_cache:
+            opts = replace(opts, cache_dir=None, features=None)
         return embed_files(self.model, files, self.geometry, opts, desc=desc)
 
     def search(self, outputs: np.ndarray, n: int) -> Candidates:

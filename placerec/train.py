@@ -118,8 +118,7 @@ def resolve_yaw(aug: AugmentConfig | None, manifest: Manifest, label: str, rows:
                  f"+-{aug.max_yaw_deg:g} degrees" if aug.max_yaw_deg else "none")
         return aug
     if "heading" in manifest.columns:
-        headings = np.array([float(r["heading"]) if r.get("heading") not in (None, "") else np.nan
-                             for r in manifest.rows], dtype=np.float64)[rows]
+        headings = np.array([float(h) if h else np.nan for h in manifest.column("heading")], dtype=np.float64)[rows]
         yaw = yaw_from_headings(headings, manifest.labels(label)[rows])
     else:
         yaw = None

@@ -25,7 +25,7 @@ from torch import nn
 from placerec import progress
 from placerec.errors import OptionError, PlacerecError
 from placerec.io import write_json, write_text
-from placerec.models.embedder import Embedder
+from placerec.models.embedder import Embedder, save_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -228,8 +228,6 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
 
 def _save(task: Task, files: RunFiles, state: dict[str, Any], history: list[dict[str, float]],
           is_best: bool) -> None:
-    from placerec.models.embedder import save_checkpoint
-
     fields = task.state()
     meta = {**task.meta, "history": history}
     embedder = task.embedder

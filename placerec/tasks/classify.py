@@ -4,22 +4,16 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
-from placerec.manifest import Manifest
-from placerec.tasks.labelled import LabelledTask, Targets, class_targets
+from placerec.tasks.labelled import LabelledTask
 
 
 class ClassifyTask(LabelledTask):
     kind = "classify"
     monitor = "val_acc"
     mode = "max"
-
-    @classmethod
-    def make_targets(cls, manifest: Manifest, spec: Any, train: np.ndarray, val: np.ndarray) -> Targets:
-        return class_targets(manifest, cls.kind, spec.label, train, val)
 
     def step(self, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
         x, y = batch

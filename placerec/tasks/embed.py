@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from placerec.manifest import Manifest
-from placerec.tasks.labelled import LabelledTask, Targets, class_targets
+from placerec.tasks.labelled import LabelledTask, Targets
 
 LOSSES = ("ce", "triplet")
 
@@ -53,7 +53,7 @@ class EmbedTask(LabelledTask):
 
     @classmethod
     def make_targets(cls, manifest: Manifest, spec: Any, train: np.ndarray, val: np.ndarray) -> Targets:
-        targets = class_targets(manifest, cls.kind, spec.label, train, val)
+        targets = super().make_targets(manifest, spec, train, val)
         targets.head["loss"] = spec.embed_loss
         return targets
 

@@ -111,8 +111,9 @@ class LabelledTask(Task):
 
     @classmethod
     def make_targets(cls, manifest: Manifest, spec: Any, train: np.ndarray, val: np.ndarray) -> Targets:
-        """Targets of every manifest row from ``spec`` (``label``, task options)."""
-        raise NotImplementedError
+        """Targets of every manifest row from ``spec`` (``label``, task options); default: class
+        indices over the places (classify, embed)."""
+        return class_targets(manifest, cls.kind, spec.label, train, val)
 
     # -- data
     def order(self, epoch: int) -> list[int]:

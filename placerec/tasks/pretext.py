@@ -13,7 +13,7 @@ from torch.utils.data import DataLoader
 
 from placerec.models.heads import PretextNet
 from placerec.omni import CameraGeometry
-from placerec.pretext import PretextDataset, RadialPatchTask, pretext_loss, slot_accuracy
+from placerec.pretext import PretextDataset, RadialPatchTask, check_loss, pretext_loss, slot_accuracy
 from placerec.trainer import OptimConfig, Task, seeded_order
 from placerec.workers import make_loader
 
@@ -24,7 +24,7 @@ class PretextTask(Task):
 
     def __init__(self, net: PretextNet, dataset: PretextDataset, task: RadialPatchTask, loss: str,
                  geometry: CameraGeometry, optim: OptimConfig, workers: int, meta: dict[str, Any]) -> None:
-        pretext_loss(torch.zeros(1, 2, 2), torch.zeros(1, 2, dtype=torch.long), loss)  # validates ``loss``
+        check_loss(loss)
         self.net, self.dataset, self.task, self.loss = net, dataset, task, loss
         self.geometry, self.optim, self.workers, self.meta = geometry, optim, workers, meta
 
