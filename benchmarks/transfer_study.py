@@ -68,6 +68,8 @@ def main() -> None:
     ap.add_argument("--stages", type=int, default=3, help="K of the stages-1-K row added for each --pretext")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--epochs", type=int, default=6)
+    ap.add_argument("--stages-only", action="store_true",
+                    help="for each --pretext, fine-tune only the stages-1-K row (whole-backbone transfer is known worse)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -82,7 +84,7 @@ def main() -> None:
                                                                    max_rotation_deg=float(rot)),
                      model=args.model, init=base,
                      optim=OptimConfig(epochs=int(ep), batch=32, optimizer="adam", lr=1e-3), workers=0)
-        inits += [str(ck), f"{ck}:{args.stages}"]
+        inits += ([] if args.stages_only else [str(ck)]) + [f"{ck}:{args.stages}"]
     rows = []
     for init in inits:
         for seed in range(args.seeds):

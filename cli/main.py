@@ -298,7 +298,12 @@ def evaluate(
     out: Annotated[Optional[Path], typer.Option("--out", help="Report folder (JSON, CSV, PNG plots).")] = None,
     threshold: Annotated[Optional[float], typer.Option(help="Unknown-place L2 distance threshold.")] = None,
     latency_samples: Annotated[int, typer.Option(min=0, help="Queries timed one by one at batch 1.")] = 20,
-    rotations: Annotated[int, typer.Option(min=1, help="Checkpoints: average over this many yaw rotations.")] = 1,
+    rotations: TrackRotations = None,
+    track: Annotated[bool, typer.Option("--track", help="QUERY_MANIFEST holds sequences of frames: track them "
+                                        "(placerec track) and report per-frame accuracy, error percentiles, "
+                                        "first fix, kidnap recovery and a trajectory plot.")] = False,
+    method: Method = "filter", particles: Particles = 2000, length: SeqLength = 10,
+    no_odometry: NoOdometry = False, rate: Rate = 10.0,
     search_params: SearchParams = None,
     split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
@@ -310,6 +315,22 @@ def evaluate(
     _setup(quiet)
     from placerec.evaluate import evaluate_checkpoint, evaluate_index, format_summary
 
+    if track:
+        from placerec.localizer import open_localizer
+        from placerec.track import evaluate_track, format_track_summary
+
+        if split is not None or features is not None or threshold is not None:
+            raise OptionError("--split, --features and --threshold do not apply to --track")
+        loc = open_localizer(index_dir, k=k if k != 5 else 10, search_params=search_params,
+                             options=_options(workers, batch, bf16, no_cache, skip_bad, backend),
+                             geometry=_geometry(geometry))
+        report = evaluate_track(loc, query_manifest, method, out, geometry is not None, rotations=rotations or 4,
+                                use_odometry=not no_odometry, **_trackers(particles, length, rate))
+        typer.echo(format_track_summary(report))
+        if out is not None:
+            typer.echo(f"report: {out}")
+        return
+    rotations = rotations or 1
     if index_dir.is_file() and (threshold is not None or search_params):
         raise OptionError(f"{index_dir}: --threshold and --search-params apply to an index, not to a checkpoint")
     if not index_dir.is_file() and rotations != 1:
@@ -334,6 +355,61 @@ def evaluate(
     typer.echo(format_summary(report))
     if out is not None:
         typer.echo(f"report: {out}")
+
+
+# --------------------------------------------------------------------------- track
+
+Method = Annotated[str, typer.Option(help="filter (particle filter over x,y,heading, with odometry where the "
+                                          "manifest has it) or seqslam (sequence matching, no odometry).")]
+TrackRotations = Annotated[Optional[int], typer.Option(
+    "--rotations", min=1, help="Yaw rotations each frame is matched at (default 1 for plain evaluation; 4 for "
+                               "tracking: the robot drives both ways, the references face one way).")]
+Particles = Annotated[int, typer.Option(min=10, help="Particles of the filter.")]
+SeqLength = Annotated[int, typer.Option("--length", min=1, help="seqslam: frames matched (L).")]
+NoOdometry = Annotated[bool, typer.Option("--no-odometry", help="Ignore odometry columns (speed prior only).")]
+Rate = Annotated[float, typer.Option(min=0.001, help="Frames per second where the manifest has no timestamp.")]
+
+
+def _trackers(particles: int, length: int, rate: float):  # type: ignore[no-untyped-def]
+    from placerec.track import FilterConfig, SeqConfig
+
+    return {"filter_cfg": FilterConfig(particles=particles), "seq_cfg": SeqConfig(length=length, rate=rate),
+            "rate": rate}
+
+
+@app.command("track")
+@user_errors
+def track_cmd(
+    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify checkpoint).")],
+    frames: Annotated[Path, typer.Argument(help="Manifest CSV of frames in order (sequence, timestamp and "
+                                                "odometry columns used where present), or an image folder.")],
+    method: Method = "filter", k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
+    rotations: TrackRotations = None, particles: Particles = 2000, length: SeqLength = 10,
+    no_odometry: NoOdometry = False, rate: Rate = 10.0,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per frame.")] = False,
+    geometry: QueryGeometry = None, bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
+) -> None:
+    """Localise a robot over FRAMES: per frame the tracked place, x, y, confidence and whether it is lost,
+    beside the single-image answer."""
+    _setup(quiet or as_json)
+    from placerec.localizer import open_localizer
+    from placerec.track import open_frames, track
+
+    loc = open_localizer(index_dir, k=k, options=_options(0, 32, bf16, True, False, backend),
+                         geometry=_geometry(geometry))
+    manifest = open_frames(loc, frames, geometry is not None)
+    results = track(loc, manifest, method, rotations=rotations or 4, use_odometry=not no_odometry,
+                    **_trackers(particles, length, rate))
+    rows = []
+    for r in results:
+        if as_json:
+            typer.echo(dumps(r.to_dict()))
+            continue
+        f = r.fix
+        rows.append([r.sequence, r.query, f.label or "", _f(f.x), _f(f.y), f"{f.confidence:.2f}",
+                     "lost" if f.lost else "", str(r.single.get("label") or "")])
+    if not as_json:
+        _echo_table(rows, ["sequence", "frame", loc.label_kind, "x", "y", "confidence", "", "single image"])
 
 
 # --------------------------------------------------------------------------- embed
@@ -414,11 +490,15 @@ def synth_warehouse(
     drives: Annotated[str, typer.Option(help="Unlabelled poses: aisle (driving along the aisle, both "
                                         "directions, some turns) or uniform (any position and heading).")
                       ] = "aisle",
+    sequences: Annotated[int, typer.Option(min=0, help="Continuous drives with wheel odometry and a kidnap "
+                                           "(sequences/, for placerec track), on the held-out days.")] = 2,
+    sequence_frames: Annotated[int, typer.Option(min=2, help="Frames per drive (10 per second).")] = 300,
     workers: Annotated[int, typer.Option(help="Rendering processes.")] = 1,
     overwrite: Annotated[bool, typer.Option(help="Re-render images already on disk.")] = False,
     quiet: Quiet = False,
 ) -> None:
-    """Render the synthetic omnidirectional warehouse: labelled sweeps, unlabelled drives, manifests."""
+    """Render the synthetic omnidirectional warehouse: labelled sweeps, unlabelled drives, continuous drives
+    with odometry, manifests."""
     _setup(quiet)
     from placerec.synth.warehouse import SceneConfig, render_dataset
 
@@ -431,9 +511,11 @@ def synth_warehouse(
     cfg = SceneConfig(aisles=aisles, rows=rows, cols=cols, camera=camera.value, size=size, seed=seed,
                       box_change=box_change, lights_off=lights_off, occluders=occluders, motion_blur=motion_blur,
                       drives=drives)
-    render_dataset(out_dir, cfg, sweeps=sweeps, unlabelled=unlabelled, workers=workers, overwrite=overwrite)
+    render_dataset(out_dir, cfg, sweeps=sweeps, unlabelled=unlabelled, workers=workers, overwrite=overwrite,
+                   sequences=sequences, sequence_frames=sequence_frames)
     n = sweeps * aisles * rows * cols
-    typer.echo(f"{out_dir}: {n} labelled images (manifest.csv), {unlabelled} unlabelled (unlabelled/), "
+    seq = f", {sequences} drives x {sequence_frames} frames (sequences/)" if sequences else ""
+    typer.echo(f"{out_dir}: {n} labelled images (manifest.csv), {unlabelled} unlabelled (unlabelled/){seq}, "
                f"{camera.value} {size}x{size}")
 
 

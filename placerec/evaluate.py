@@ -12,6 +12,7 @@ import logging
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -299,6 +300,16 @@ def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest
                  vote_truth: np.ndarray, q_xy: np.ndarray, hits: np.ndarray, has_pos: np.ndarray,
                  results: list[QueryResult] | None, labels: np.ndarray, worst: int = 6) -> Path:
     """``report.json``, ``per_query.csv`` and PNG plots in ``out_dir``."""
+    return publish_report(out_dir, lambda tmp: _write_report_files(tmp, report, manifest, answers, vote_truth, q_xy,
+                                                                    hits, has_pos, results, labels, worst),
+                          REPORT_FILES)
+
+
+def publish_report(out_dir: str | Path, write: Callable[[Path], None], known_files: frozenset[str] | set[str]) -> Path:
+    """Write a report folder whole or not at all: ``write(tmp)`` fills a temporary folder beside
+    ``out_dir``, then its files replace the old report's (``report.json`` last); files of
+    ``known_files`` the new report does not make are removed. A folder with other files and no
+    ``report.json``, an index directory and anything inside one are refused."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise OptionError(f"--out {out}: is a file; name a folder for the report")
@@ -313,10 +324,10 @@ def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest
     # everything is written into a temporary folder first: a full disk leaves the old report whole
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
-        _write_report_files(tmp, report, manifest, answers, vote_truth, q_xy, hits, has_pos, results, labels, worst)
+        write(tmp)
         out.mkdir(exist_ok=True)
         written = {f.name for f in tmp.iterdir()}
-        for name in REPORT_FILES - written:  # a previous report's plots this one does not make
+        for name in set(known_files) - written:  # a previous report's plots this one does not make
             (out / name).unlink(missing_ok=True)
         for f in sorted(tmp.iterdir(), key=lambda f: f.name == "report.json"):  # report.json last
             os.replace(f, out / f.name)

@@ -107,9 +107,11 @@ def test_turning_in_place_rotates_the_image():
 
 def test_cli_warehouse_and_preview(tmp_path):
     r = CliRunner().invoke(app, ["synth", "warehouse", str(tmp_path / "d"), "--sweeps", "2", "--rows", "3",
-                                 "--size", "48", "--unlabelled", "2", "--quiet"])
+                                 "--size", "48", "--unlabelled", "2", "--sequences", "1", "--sequence-frames", "4",
+                                 "--quiet"])
     assert r.exit_code == 0, r.output
-    assert "36 labelled images" in r.output  # 2 sweeps x 3 rows x 6 columns
+    assert "36 labelled images" in r.output and "1 drives x 4 frames" in r.output  # 2 sweeps x 3 rows x 6 columns
+    assert len((tmp_path / "d" / "sequences" / "manifest.csv").read_text().splitlines()) == 5
     r = CliRunner().invoke(app, ["synth", "preview", str(tmp_path / "d")])
     assert r.exit_code == 0, r.output
     img = read_image(tmp_path / "d" / "preview.png")

@@ -70,6 +70,15 @@ class SceneConfig:
     drives: str = "aisle"  # unlabelled poses: "aisle" (driving along the aisle) or "uniform" (any pose)
     drive_yaw_sigma: float = 4.0  # degrees, yaw noise about the aisle direction ("aisle" drives)
     drive_turns: float = 0.1  # share of unlabelled images taken while turning ("aisle" drives)
+    # continuous drives with wheel odometry (sequences/, for tracking)
+    drive_speed: float = 1.0  # m/s along the path
+    drive_rate: float = 10.0  # frames per second
+    drive_turn_rate: float = 90.0  # deg/s, the most the robot turns
+    odom_scale_sigma: float = 0.02  # per drive, relative error of the wheel-measured distance (sigma)
+    odom_noise: float = 0.01  # metres of random error per metre travelled (sigma, per frame sqrt(ds))
+    odom_yaw_bias: float = 0.5  # deg of heading drift per metre travelled (sign random per drive)
+    odom_yaw_noise: float = 0.2  # deg of heading noise per frame (sigma)
+    kidnaps: int = 1  # times per drive the robot is carried elsewhere (odometry sees no motion)
 
     @property
     def width(self) -> float:
@@ -547,6 +556,86 @@ def unlabelled_poses(cfg: SceneConfig, n: int, days: int = 4) -> list[dict[str, 
     return out
 
 
+def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int) -> list[dict[str, object]]:
+    """Continuous drives with ground truth and noisy wheel odometry (``sequences/``).
+
+    Each drive is a unicycle at ``drive_speed`` (``drive_rate`` frames per second) driving to
+    waypoints at alternate ends of the aisle in random lanes, turning at most
+    ``drive_turn_rate``. Days: the held-out sweeps in turn (their boxes and lights), so a drive
+    is a held-out query sequence for an index of the training sweeps. Wheel odometry integrates
+    the true motion with a per-drive distance scale error (``odom_scale_sigma``), random error
+    per metre (``odom_noise``), heading drift per metre (``odom_yaw_bias``) and heading noise per
+    frame (``odom_yaw_noise``); its frame is the world's at the drive's start. ``kidnaps`` times
+    per drive (in its second half), the robot is carried at least a third of the aisle away:
+    that frame has ``kidnap=1`` and the odometry does not move.
+
+    Headings: degrees counter-clockwise, 0 = +y, so forward is ``(-sin h, cos h)``.
+    """
+    if frames < 2 or sequences < 0:
+        raise PlacerecError(f"need >= 2 frames per sequence, got {frames}")
+    n_test = n_test_sweeps(sweeps)
+    days = list(range(sweeps - n_test, sweeps)) or [0]
+    grid = cfg.grid()
+    dt = 1.0 / cfg.drive_rate
+    out: list[dict[str, object]] = []
+    margin = min(0.6, cfg.length / 4)
+    for q in range(sequences):
+        r = _rng(cfg.seed, 90, q)
+        a = int(r.integers(cfg.aisles))
+        x0 = a * cfg.pitch
+
+        def lane(r: np.random.Generator = r, x0: float = x0) -> float:
+            return x0 + float(r.uniform(0.25, cfg.width - 0.25))
+
+        up = bool(r.integers(2))
+        x, y = lane(), margin if up else cfg.length - margin
+        h = 0.0 if up else 180.0
+        target = (lane(), cfg.length - margin if up else margin)
+        scale = 1 + float(r.normal(0, cfg.odom_scale_sigma))
+        bias = cfg.odom_yaw_bias * (1 if r.random() < 0.5 else -1)
+        ox, oy, oh = x, y, h
+        kid = set(int(k) for k in r.choice(np.arange(frames // 2, frames), size=min(cfg.kidnaps, frames // 2),
+                                          replace=False)) if cfg.kidnaps > 0 else set()
+        day = days[q % len(days)]
+        for f in range(frames):
+            kidnap = f in kid
+            if f > 0 and kidnap:
+                while True:  # carried at least a third of the aisle away, odometry sees nothing
+                    ny = float(r.uniform(margin, cfg.length - margin))
+                    if abs(ny - y) >= cfg.length / 3:
+                        break
+                x, y, h = lane(), ny, float(r.uniform(0, 360))
+                target = (lane(), cfg.length - margin if r.random() < 0.5 else margin)
+            elif f > 0:
+                want = np.rad2deg(np.arctan2(-(target[0] - x), target[1] - y))
+                turn = float(np.clip((want - h + 180) % 360 - 180, -cfg.drive_turn_rate * dt, cfg.drive_turn_rate * dt))
+                ds = cfg.drive_speed * dt * (0.5 if abs(turn) > 0.5 * cfg.drive_turn_rate * dt else 1.0)
+                h = (h + turn) % 360
+                hr = np.deg2rad(h)
+                x += -np.sin(hr) * ds
+                y += np.cos(hr) * ds
+                x = float(np.clip(x, x0 + 0.1, x0 + cfg.width - 0.1))
+                y = float(np.clip(y, 0.1, cfg.length - 0.1))
+                if np.hypot(target[0] - x, target[1] - y) < 0.3:
+                    target = (lane(), margin if target[1] > cfg.length / 2 else cfg.length - margin)
+                # wheel odometry: measured distance and turn, integrated in the odometry frame
+                ds_o = ds * scale + float(r.normal(0, cfg.odom_noise * np.sqrt(ds)))
+                oh = (oh + turn + bias * ds + float(r.normal(0, cfg.odom_yaw_noise))) % 360
+                ohr = np.deg2rad(oh)
+                ox += -np.sin(ohr) * ds_o
+                oy += np.cos(ohr) * ds_o
+            _, giy = cell_index(x, y, grid)
+            out.append({
+                "path": f"sequences/seq{q:02d}/f{f:05d}.jpg", "x": round(x, 4), "y": round(y, 4),
+                "heading": round(h, 3), "cell": cell_id(x, y, grid)[0],
+                "section": str(a * cfg.sections + int(section_of(giy, cfg.rows, cfg.sections))),
+                "sequence": f"seq{q:02d}", "timestamp": round(f * dt, 4), "x_odom": round(ox, 4),
+                "y_odom": round(oy, 4), "heading_odom": round(oh, 3), "kidnap": int(kidnap), "day": day,
+                "_seed": [cfg.seed, 91, q, f], "_sweep": day,
+            })
+    return out
+
+
 _worker_scene: WarehouseScene | None = None
 
 
@@ -585,9 +674,12 @@ def _render_chunk(args: tuple[list[dict[str, object]], str, int]) -> int:
 
 
 def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps: int = 11,
-                   unlabelled: int = 2000, workers: int = 1, quality: int = 92, overwrite: bool = False) -> Path:
+                   unlabelled: int = 2000, workers: int = 1, quality: int = 92, overwrite: bool = False,
+                   sequences: int = 0, sequence_frames: int = 300) -> Path:
     """Write the labelled sweeps, the unlabelled drives, ``manifest.csv``, ``unlabelled/manifest.csv``,
-    ``camera.json`` and ``README.txt`` to ``out_dir``. Same config and seed: byte-identical files.
+    ``camera.json`` and ``README.txt`` to ``out_dir``; with ``sequences``, that many continuous
+    drives of ``sequence_frames`` frames with odometry (:func:`drive_poses`) in
+    ``sequences/manifest.csv``. Same config and seed: byte-identical files.
 
     Images already on disk are kept unless ``overwrite`` (re-running completes an interrupted run).
     """
@@ -595,7 +687,8 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
     out.mkdir(parents=True, exist_ok=True)
     labelled = labelled_poses(cfg, sweeps)
     unl = unlabelled_poses(cfg, unlabelled)
-    todo = [p for p in labelled + unl if overwrite or not (out / str(p["path"])).is_file()]
+    seq = drive_poses(cfg, sequences, sequence_frames, sweeps) if sequences else []
+    todo = [p for p in labelled + unl + seq if overwrite or not (out / str(p["path"])).is_file()]
     # group by day so each worker builds a day's textures once
     todo.sort(key=lambda p: (int(p["_sweep"]), str(p["path"])))  # type: ignore[call-overload]
     chunks: list[list[dict[str, object]]] = []
@@ -627,13 +720,21 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
         ucols = ["path", "x", "y", "heading"]
         write_manifest(out / "unlabelled" / "manifest.csv",
                        [{**p, "path": str(p["path"]).split("/", 1)[1]} for p in unl], ucols)
+    if seq:
+        scols = ["path", "x", "y", "heading", "cell", "section", "sequence", "timestamp", "x_odom", "y_odom",
+                 "heading_odom", "kidnap", "day"]
+        write_manifest(out / "sequences" / "manifest.csv",
+                       [{**p, "path": str(p["path"]).split("/", 1)[1]} for p in seq], scols)
     geo = CAMERAS[cfg.camera]().geometry(cfg.size)
     write_json(out / "camera.json", geo.to_dict())
+    if seq:
+        write_json(out / "sequences" / "camera.json", geo.to_dict())
     for_unl = out / "unlabelled" / "camera.json"
     if unl:
         write_json(for_unl, geo.to_dict())
-    write_text(out / "README.txt", _readme(cfg, sweeps, unlabelled, len(labelled)))
-    write_json(out / "scene.json", {**cfg_dict, "sweeps": sweeps, "unlabelled": unlabelled})
+    write_text(out / "README.txt", _readme(cfg, sweeps, unlabelled, len(labelled), sequences, sequence_frames))
+    write_json(out / "scene.json", {**cfg_dict, "sweeps": sweeps, "unlabelled": unlabelled, "sequences": sequences,
+                                    "sequence_frames": sequence_frames if sequences else 0})
     return out
 
 
@@ -644,7 +745,8 @@ def _drives_text(cfg: SceneConfig) -> str:
             f"{100 * cfg.drive_turns:.0f}% turning near the ends)")
 
 
-def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int) -> str:
+def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int, sequences: int = 0,
+            frames: int = 0) -> str:
     n_test = n_test_sweeps(sweeps)
     return (
         "placerec synthetic warehouse\n"
@@ -655,6 +757,10 @@ def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int) -> 
         f"labelled: {sweeps} sweeps x {cfg.aisles * cfg.cols * cfg.rows} grid points = {n_labelled} images "
         f"(manifest.csv); the last {n_test} sweep(s) are split=test.\n"
         f"unlabelled: {unlabelled} images from {_drives_text(cfg)} (unlabelled/manifest.csv).\n"
+        + (f"sequences: {sequences} continuous drive(s) of {frames} frames at {cfg.drive_rate:g} Hz, "
+           f"{cfg.drive_speed:g} m/s, on the held-out days, with wheel odometry (x_odom, y_odom, heading_odom; "
+           f"scale error {100 * cfg.odom_scale_sigma:g}%, heading drift {cfg.odom_yaw_bias:g} deg/m) and "
+           f"{cfg.kidnaps} kidnap(s) each (sequences/manifest.csv).\n" if sequences else "") +
         f"between sweeps: {100 * cfg.box_change:.0f}% of box slots change, each light is off with p={cfg.lights_off}, "
         f"exposure +-{100 * cfg.exposure:.0f}%, white balance +-{100 * cfg.white_balance:.0f}%; pose noise "
         f"{100 * cfg.pose_sigma:.0f} cm and {cfg.heading_sigma} deg (sigma).\n"
