@@ -9,9 +9,9 @@ import math
 
 import numpy as np
 import pytest
+from placerec.cli.main import app
 from typer.testing import CliRunner
 
-from placerec.cli.main import app
 from placerec.errors import PlacerecError
 from placerec.localizer import Candidates
 from placerec.manifest import read_manifest, write_manifest
@@ -102,7 +102,7 @@ def test_particle_filter_matches_an_exact_grid_bayes_filter():
         dd = ((grid[:, None] - (grid + step)[None]) ** 2).sum(-1)
         kern = np.exp(-dd / (2 * s**2))
         belief = kern @ belief  # new(g) = sum_g' N(g; g' + step, s) old(g')
-        inside = (grid[:, 0] >= pf.lo[0]) & (grid[:, 0] <= pf.hi[0]) & (grid[:, 1] >= pf.lo[1]) & (grid[:, 1] <= pf.hi[1])
+        inside = ((grid >= pf.lo) & (grid <= pf.hi)).all(1)
         belief *= inside
         belief /= belief.sum()
         xy = obs_pool[rng.permutation(3)[:2]] + rng.normal(0, 0.1, (2, 2))
@@ -260,7 +260,7 @@ def drive(tmp_path_factory):
     root = tmp_path_factory.mktemp("drive")
     cfg = SceneConfig(rows=10, size=96, kidnaps=1, seed=3)
     render_dataset(root / "wh", cfg, sweeps=3, unlabelled=0, sequences=1, sequence_frames=60)
-    build_index(root / "wh" / "manifest.csv", root / "idx", model="efficientnet_lite0", input_size=64,
+    build_index(root / "wh" / "manifest.csv", root / "idx", model="efficientnet_lite0", input_size=96,
                 split="train", options=EmbedOptions(workers=0))
     return root
 
@@ -320,9 +320,9 @@ def test_track_refuses_broken_frames_with_one_line(drive, tmp_path):
 def test_rotation_matching_gives_the_heading(drive):
     """A frame taken at heading 90 matches a heading-0 reference after a rotation; the implied
     heading is the frame's."""
+    from placerec.io import write_image
     from placerec.localizer import open_localizer
     from placerec.synth.warehouse import SceneConfig, WarehouseScene
-    from placerec.io import write_image
     from placerec.track import candidate_headings, observe
 
     loc = open_localizer(drive / "idx", k=3)
@@ -334,7 +334,8 @@ def test_rotation_matching_gives_the_heading(drive):
         files.append(write_image(drive / f"turned_{int(h)}.png", scene.render(x, y, h, 0)))
     cands, view, _ = observe(loc, files, 3, rotations=4)
     heads = candidate_headings(Places.of(loc), cands, view, 4)
-    for i, h in enumerate((90.0, 180.0, 270.0)):  # the reference taken at the same spot implies h
-        assert 40 in cands.ids[i], cands.ids[i]
-        j = list(cands.ids[i]).index(40)
-        assert abs((heads[i, j] - h + 180) % 360 - 180) < 20, (h, heads[i])
+    for i, h in enumerate((90.0, 180.0, 270.0)):  # the references found near the spot imply h
+        near = np.hypot(cands.xy[i, :, 0] - x, cands.xy[i, :, 1] - y) < 1.0
+        assert near[0], cands.xy[i]
+        right = [abs((hd - h + 180) % 360 - 180) < 20 for hd in heads[i][near]]
+        assert right[0], (h, heads[i], near)  # a sign slip would say 270 for 90 and 90 for 270
