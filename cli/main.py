@@ -302,7 +302,7 @@ def evaluate(
     track: Annotated[bool, typer.Option("--track", help="QUERY_MANIFEST holds sequences of frames: track them "
                                         "(placerec track) and report per-frame accuracy, error percentiles, "
                                         "first fix, kidnap recovery and a trajectory plot.")] = False,
-    method: Method = "filter", particles: Particles = 2000, length: SeqLength = 10,
+    method: Method = "filter", particles: Particles = 1000, length: SeqLength = 10,
     no_odometry: NoOdometry = False, rate: Rate = 10.0,
     search_params: SearchParams = None,
     split: Split = None,
@@ -384,7 +384,7 @@ def track_cmd(
     frames: Annotated[Path, typer.Argument(help="Manifest CSV of frames in order (sequence, timestamp and "
                                                 "odometry columns used where present), or an image folder.")],
     method: Method = "filter", k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
-    rotations: TrackRotations = None, particles: Particles = 2000, length: SeqLength = 10,
+    rotations: TrackRotations = None, particles: Particles = 1000, length: SeqLength = 10,
     no_odometry: NoOdometry = False, rate: Rate = 10.0,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per frame.")] = False,
     geometry: QueryGeometry = None, bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,

@@ -219,7 +219,7 @@ class FilterConfig:
         seed: seed of the particles' draws.
     """
 
-    particles: int = 2000
+    particles: int = 1000
     sigma: float = 0.3
     floor: float = 0.3
     reset: float = 0.01
@@ -276,10 +276,10 @@ class ParticleFilter:
     def predict(self, mo: Motion) -> None:
         c, p, r = self.cfg, self.p, self.rng
         m = len(p)
-        if mo.frame == "none":
+        if mo.frame == "none":  # a random walk: speed * dt metres, up to half a turn per second
             if mo.dt > 0:
                 p[:, :2] += r.normal(0, c.speed * mo.dt, (m, 2))
-                p[:, 2] = r.uniform(0, 360, m)
+                p[:, 2] = (p[:, 2] + r.normal(0, 180.0 * mo.dt, m)) % 360
         elif mo.frame == "world":
             dist = math.hypot(mo.forward, mo.left)
             p[:, 0] += mo.forward + r.normal(0, c.odom_noise * dist + 0.01, m)
@@ -622,17 +622,21 @@ def observe(loc: Localizer, files: list[Path], n: int, rotations: int = 1, use_c
 
 def track(loc: Localizer, manifest: Manifest, method: str = "filter", filter_cfg: FilterConfig = FilterConfig(),
           seq_cfg: SeqConfig = SeqConfig(), rate: float = 10.0, use_odometry: bool = True,
-          rotations: int = 4, use_cache: bool = False) -> list[FrameResult]:
+          rotations: int = 4, use_cache: bool = False,
+          observed: tuple[Candidates, np.ndarray, float] | None = None) -> list[FrameResult]:
     """Track every sequence of ``manifest`` with ``loc``'s candidates; one result per row, in the
     manifest's order of sequences and time (:func:`row_order`). ``single`` is the one-image
-    answer of the same (rotation-merged) candidates."""
+    answer of the same (rotation-merged) candidates. ``observed``: :func:`observe`'s result for
+    these frames, to compare trackers without embedding again (it needs enough candidates:
+    every reference for ``seqslam``)."""
     if method not in METHODS:
         raise OptionError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
     if loc.mode == "regress":
         raise OptionError("tracking needs ranked places: pass an index or a classify checkpoint, not a regressor")
     places = Places.of(loc)
     n_all = len(places.ref_place)
-    cands, view, embed_ms = observe(loc, manifest.files, n_all if method == "seqslam" else loc.k, rotations, use_cache)
+    cands, view, embed_ms = observed or observe(loc, manifest.files, n_all if method == "seqslam" else loc.k,
+                                                rotations, use_cache)
     singles = [loc.answer(cands, i)[0].to_dict() for i in range(len(manifest))]
     heads = candidate_headings(places, cands, view, rotations)
     if heads is not None:
