@@ -18,6 +18,7 @@ backbone stages (the rest at their random init). ``--model efficientnet_lite0`` 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -43,6 +44,9 @@ def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str) ->
     tag = (path if path in ("random", "imagenet") else Path(path).stem) + f"_{model}" + (f"_s1-{k}" if k else "") \
         + f"_seed{seed}"
     ck = out / f"{tag}.pt"
+    done = out / f"{tag}.row.json"
+    if done.is_file():  # finished by an earlier run of the study: its row, not a second training
+        return json.loads(done.read_text())
     opts = EmbedOptions(workers=0, cache_dir=None)
     t = time.perf_counter()
     train(data / "manifest.csv", ck, TrainSpec(task="classify", model=model, init=path, label="cell", size=64,
@@ -53,8 +57,10 @@ def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str) ->
     idx = out / f"{tag}_index"
     build_index(data / "manifest.csv", idx, model=str(ck), split="train", options=opts)
     r = evaluate_index(idx, data / "manifest.csv", split="test", options=opts, latency_samples=0)
-    return {"model": model, "init": init, "seed": seed, "accuracy": acc, "recall@1": r["recall"]["1"], "voted": r["accuracy"],
-            "train_s": train_s}
+    row = {"model": model, "init": init, "seed": seed, "accuracy": acc, "recall@1": r["recall"]["1"],
+           "voted": r["accuracy"], "train_s": train_s}
+    done.write_text(json.dumps(row))
+    return row
 
 
 def main() -> None:

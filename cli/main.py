@@ -412,6 +412,28 @@ def track_cmd(
         _echo_table(rows, ["sequence", "frame", loc.label_kind, "x", "y", "confidence", "", "single image"])
 
 
+@app.command("ingest")
+@user_errors
+def ingest_cmd(
+    bag: Annotated[Path, typer.Argument(help="ROS 1 bag file (.bag) or ROS 2 bag folder.")],
+    image_topic: Annotated[str, typer.Option(help="sensor_msgs/Image or CompressedImage topic.")],
+    out: Annotated[Path, typer.Option("--out", help="New folder for frames/ and manifest.csv.")],
+    odom_topic: Annotated[Optional[str], typer.Option(help="nav_msgs/Odometry topic (x_odom, y_odom, "
+                                                           "heading_odom per frame).")] = None,
+    every: Annotated[int, typer.Option(min=1, help="Keep every N-th image.")] = 1,
+    sequence: Annotated[Optional[str], typer.Option(help="Sequence name (default: the bag's name).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an earlier ingest in --out.")] = False,
+    quiet: Quiet = False,
+) -> None:
+    """Frames and odometry out of a ROS bag, as a manifest that placerec track reads."""
+    _setup(quiet)
+    from placerec.ingest import ingest
+
+    s = ingest(bag, out, image_topic, odom_topic, every=every, sequence=sequence, overwrite=overwrite)
+    odo = f", odometry from {s['odometry_messages']} messages" if odom_topic else ""
+    typer.echo(f"{out}: {s['frames']} frames over {s['seconds']:.1f} s{odo} (manifest.csv)")
+
+
 # --------------------------------------------------------------------------- embed
 
 
