@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,8 @@ class DemoConfig:
     batch: int = 32
     step: int | None = None
     samples_per_image: int = 1
+    sequences: int = 2  # continuous held-out drives with odometry, tracked with the best index
+    sequence_frames: int = 300
 
     @classmethod
     def from_preset(cls, name: str) -> DemoConfig:
@@ -94,10 +96,11 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     data = out / "warehouse"
 
     t = time.perf_counter()
-    if not (data / "manifest.csv").is_file():
-        log.info("[1/5] rendering the synthetic warehouse (%d sweeps x 438 cells, %d px)", cfg.sweeps, cfg.image_size)
+    if not (data / "manifest.csv").is_file() or not (data / "sequences" / "manifest.csv").is_file():
+        log.info("[1/5] rendering the synthetic warehouse (%d sweeps x 438 cells, %d px, %d drives)", cfg.sweeps,
+                 cfg.image_size, cfg.sequences)
         render_dataset(data, SceneConfig(size=cfg.image_size), sweeps=cfg.sweeps, unlabelled=cfg.unlabelled,
-                       workers=workers)
+                       workers=workers, sequences=cfg.sequences, sequence_frames=cfg.sequence_frames)
     timings["render"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -152,7 +155,19 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         rep = evaluate_index(idx, data / "manifest.csv", split="test", out_dir=out / f"report_{i}", options=opts)
         rows.append({"method": name, "report": f"report_{i}", "build_s": t_build,
                      "evaluate_s": time.perf_counter() - t, **_row(rep)})
-    summary = {"config": cfg.__dict__, "timings_s": timings, "results": rows}
+    best = max(range(len(rows)), key=lambda i: float(rows[i]["recall@1"]))  # type: ignore[arg-type]
+    t = time.perf_counter()
+    log.info("[5/5] tracking the held-out drives with the best index: %s", rows[best]["method"])
+    from placerec.query import IndexLocalizer
+    from placerec.track import evaluate_track
+
+    loc = IndexLocalizer(out / f"index_{best}", k=10, options=replace(opts, workers=0))
+    trk = evaluate_track(loc, data / "sequences" / "manifest.csv", out_dir=out / "track_report")
+    timings["track"] = time.perf_counter() - t
+    tracking = {"method": rows[best]["method"], "report": "track_report", "tracker": trk["tracker"],
+                "single_image": trk["single_image"], "first_fix_frame": trk["first_fix_frame"],
+                "kidnaps": trk["kidnaps"], "latency_ms": trk["latency_ms"], "frames": trk["frames"]}
+    summary = {"config": cfg.__dict__, "timings_s": timings, "results": rows, "tracking": tracking}
     write_json(out / "summary.json", summary)
     write_text(out / "summary.md", summary_markdown(summary))
     return summary
@@ -196,7 +211,8 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         "",
         f"Stage times: render {t.get('render', 0):.0f} s, pretrain {t.get('pretrain', 0):.0f} s, "
         f"fine-tune {t.get('train', 0):.0f} s (from random: {t.get('train_random', 0):.0f} s), index+evaluate "
-        + ", ".join(f"{r['build_s'] + r['evaluate_s']:.0f} s" for r in rows) + " (0 s: already on disk).",
+        + ", ".join(f"{r['build_s'] + r['evaluate_s']:.0f} s" for r in rows)
+        + (f", tracking {t['track']:.0f} s" if "track" in t else "") + " (0 s: already on disk).",
         "",
         "The untrained row is the control: a trained row below it learned nothing at this budget that the "
         "place task needs (and lost some of what random convolutions keep).",
@@ -204,6 +220,26 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         "Reduced settings for 2 CPU cores; `placerec demo --full` runs the published ones (224 px, 100 epochs).",
         "",
     ]
+    tr = summary.get("tracking")
+    if tr:
+        a, b = tr["tracker"], tr["single_image"]
+        parts += [
+            "## Tracking the held-out drives",
+            "",
+            f"{tr['frames']} frames of continuous drives with wheel odometry and one kidnap each, index: "
+            f"{tr['method']}; particle filter (placerec track), 4 yaw rotations per frame.",
+            "",
+            "| | cell accuracy | within 0.5 m | error p50 / p95 | kidnap recovery (frames) |",
+            "|---|---|---|---|---|",
+            f"| tracker | {100 * a['accuracy']:.1f}% | {100 * a['within_fix_radius']:.1f}% | "
+            f"{a['error_m']['p50']:.2f} / {a['error_m']['p95']:.2f} m | "
+            + ", ".join(str(k["frames_to_recover"]) for k in tr["kidnaps"]) + " |",
+            f"| single image | {100 * b['accuracy']:.1f}% | | {b['error_m']['p50']:.2f} / "
+            f"{b['error_m']['p95']:.2f} m | |",
+            "",
+            f"![trajectory]({tr['report']}/trajectory.png)",
+            "",
+        ]
     for r in rows:
         parts += [f"## {r['method']}", "", f"![recall]({r['report']}/recall_at_k.png) "
                   f"![error]({r['report']}/error_histogram.png)", "",

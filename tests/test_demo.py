@@ -22,3 +22,10 @@ def test_demo_sizes_come_from_the_presets_table():
     text = summary_markdown({"config": DemoConfig().__dict__, "timings_s": {"train": 1.0, "train_random": 2.0},
                              "results": []})
     assert "absolute labels" in text and "first 3 backbone stages" in text and "from random: 2 s" in text
+    assert "Tracking" not in text  # no tracking row without a tracking result
+    trk = {"method": "m", "report": "track_report", "frames": 10, "kidnaps": [{"frames_to_recover": 3}],
+           "tracker": {"accuracy": 0.5, "within_fix_radius": 0.9, "error_m": {"p50": 0.1, "p95": 0.3}},
+           "single_image": {"accuracy": 0.4, "error_m": {"p50": 0.2, "p95": 2.0}}}
+    text = summary_markdown({"config": DemoConfig().__dict__, "timings_s": {"track": 12.0}, "results": [],
+                             "tracking": trk})
+    assert "| tracker | 50.0% | 90.0% | 0.10 / 0.30 m | 3 |" in text and "tracking 12 s" in text
