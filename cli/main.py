@@ -387,7 +387,8 @@ def track_cmd(
     rotations: TrackRotations = None, particles: Particles = 1000, length: SeqLength = 10,
     no_odometry: NoOdometry = False, rate: Rate = 10.0,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per frame.")] = False,
-    geometry: QueryGeometry = None, bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
+    geometry: QueryGeometry = None, skip_bad: SkipBad = False, bf16: Bf16 = False, backend: Backend = "auto",
+    quiet: Quiet = False,
 ) -> None:
     """Localise a robot over FRAMES: per frame the tracked place, x, y, confidence and whether it is lost,
     beside the single-image answer."""
@@ -397,7 +398,7 @@ def track_cmd(
 
     loc = open_localizer(index_dir, k=k, options=_options(0, 32, bf16, True, False, backend),
                          geometry=_geometry(geometry))
-    manifest = open_frames(loc, frames, geometry is not None)
+    manifest = open_frames(loc, frames, geometry is not None, skip_bad)
     results = track(loc, manifest, method, rotations=rotations or 4, use_odometry=not no_odometry,
                     **_trackers(particles, length, rate))
     rows = []
@@ -407,9 +408,9 @@ def track_cmd(
             continue
         f = r.fix
         rows.append([r.sequence, r.query, f.label or "", _f(f.x), _f(f.y), f"{f.confidence:.2f}",
-                     "lost" if f.lost else "", str(r.single.get("label") or "")])
+                     "lost" if f.lost else "tracking", str(r.single.get("label") or "")])
     if not as_json:
-        _echo_table(rows, ["sequence", "frame", loc.label_kind, "x", "y", "confidence", "", "single image"])
+        _echo_table(rows, ["sequence", "frame", loc.label_kind, "x", "y", "confidence", "status", "single image"])
 
 
 @app.command("ingest")

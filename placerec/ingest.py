@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,9 @@ def _reader(bag: Path) -> Any:
         raise PlacerecError("placerec ingest needs the rosbags package: pip install rosbags") from None
     if not bag.exists():
         raise PlacerecError(f"{bag}: no such bag (a ROS 1 .bag file or a ROS 2 bag folder)")
+    if bag.is_dir() and not (bag / "metadata.yaml").is_file():
+        raise PlacerecError(f"{bag}: a folder without metadata.yaml, so not a ROS 2 bag; pass the bag's own folder "
+                            "or a ROS 1 .bag file")
     try:
         reader = AnyReader([bag], default_typestore=get_typestore(Stores.LATEST))
         reader.open()
@@ -120,14 +124,40 @@ def interpolate_odometry(t: np.ndarray, t_odom: np.ndarray, x: np.ndarray, y: np
     return np.interp(t, t_odom, x), np.interp(t, t_odom, y), np.interp(t, t_odom, hu) % 360.0
 
 
-def check_ingest_out(out: Path, overwrite: bool) -> None:
+FRAME_NAME = re.compile(r"^\d{6}\.(jpg|png)$")
+
+
+def _foreign(out: Path) -> list[str]:
+    """Entries of an earlier ingest folder that ``ingest`` did not write (they would be lost)."""
+    bad = [e.name for e in out.iterdir() if e.name not in ("ingest.json", "manifest.csv", "frames")]
+    frames = out / "frames"
+    if frames.is_dir():
+        bad += [f"frames/{e.name}" for e in frames.iterdir() if not (e.is_file() and FRAME_NAME.match(e.name))]
+    elif frames.exists():
+        bad.append("frames")
+    return sorted(bad)
+
+
+def check_ingest_out(out: Path, overwrite: bool, bag: Path | None = None) -> None:
+    """``out`` must be new or empty, or (with ``overwrite``) an earlier ingest holding only what
+    ingest writes: it is replaced whole, so anything else in it would be lost."""
     if out.exists() and not out.is_dir():
         raise OptionError(f"--out {out}: is a file; name a new folder for the frames")
+    res, cwd = out.resolve(), Path.cwd().resolve()
+    if res == cwd or res in cwd.parents:
+        raise OptionError(f"--out {out}: is the current folder or holds it; name a new folder beside it")
+    if bag is not None and (res == bag.resolve() or bag.resolve() in res.parents):
+        raise OptionError(f"--out {out}: lies inside the bag {bag}; name a folder outside it")
     if out.is_dir() and any(out.iterdir()):
         if not (out / "ingest.json").is_file():
             raise OptionError(f"--out {out}: holds other files; name a new or empty folder (nothing was written)")
         if not overwrite:
             raise OptionError(f"--out {out}: holds an earlier ingest; pass --overwrite to replace it")
+        foreign = _foreign(out)
+        if foreign:
+            raise OptionError(f"--out {out}: besides an earlier ingest it holds {', '.join(foreign[:3])}"
+                              f"{' ...' if len(foreign) > 3 else ''}, which --overwrite would delete; move them "
+                              "out first (nothing was written)")
 
 
 def ingest(bag: str | Path, out: str | Path, image_topic: str, odom_topic: str | None = None, every: int = 1,
@@ -140,7 +170,7 @@ def ingest(bag: str | Path, out: str | Path, image_topic: str, odom_topic: str |
     bag, out = Path(bag), Path(out)
     if every < 1:
         raise OptionError(f"--every must be >= 1, got {every}")
-    check_ingest_out(out, overwrite)
+    check_ingest_out(out, overwrite, bag)
     reader = _reader(bag)
     try:
         img_conns = _topic(reader, bag, image_topic, IMAGE_TYPES, "an image")

@@ -94,6 +94,12 @@ def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
                                 "(fill the gap or drop the column)")
         return out
 
+    for have, need in (("dx", "dy"), ("dy", "dx"), ("dheading", "dx"), ("x_odom", "y_odom"), ("y_odom", "x_odom"),
+                       ("heading_odom", "x_odom")):
+        if have in cols and need not in cols:
+            raise PlacerecError(f"{manifest.source}: has a {have!r} column but no {need!r}; odometry is "
+                                "dx,dy[,dheading] or x_odom,y_odom[,heading_odom]: add the missing column or drop "
+                                "the partial one")
     if "timestamp" in cols:
         t = num("timestamp")
         dts = np.diff(t, prepend=t[0])
@@ -491,10 +497,14 @@ def sequences_of(manifest: Manifest) -> list[np.ndarray]:
     if "timestamp" in manifest.columns:
         sub = []
         for g in groups:
-            try:
-                t = np.array([float(manifest.rows[i]["timestamp"]) for i in g])
-            except ValueError:
-                raise PlacerecError(f"{manifest.source}: a timestamp is not a number; timestamps are seconds") from None
+            bad = [i for i in g if not _is_float(manifest.rows[i]["timestamp"])]
+            if bad:
+                raise PlacerecError(f"{manifest.where(int(bad[0]))}: timestamp {manifest.rows[bad[0]]['timestamp']!r} "
+                                    "is not a number; timestamps are seconds")
+            t = np.array([float(manifest.rows[i]["timestamp"]) for i in g])
+            if len(np.unique(t)) < len(t) and "sequence" not in manifest.columns:
+                log.warning("%s: timestamps repeat and there is no 'sequence' column: if these are several drives, "
+                            "add one (they are tracked as one drive now)", manifest.source)
             sub.append(g[np.argsort(t, kind="stable")])
         groups = sub
     return groups
@@ -679,17 +689,26 @@ def check_frames(path: str | Path) -> None:
 TRACK_FILES = {"report.json", "frames.csv", "trajectory.png"}
 
 
-def kidnap_frames(manifest: Manifest, order: np.ndarray, jump: float = 2.0) -> np.ndarray:
-    """Positions (in ``order``) where the robot was carried: a ``kidnap`` column of 1, else a
-    ground-truth jump of more than ``jump`` metres between consecutive frames of a sequence."""
+def kidnap_frames(manifest: Manifest, order: np.ndarray) -> np.ndarray:
+    """Positions (in ``order``) where the robot was carried: rows with ``kidnap`` = 1 where the
+    manifest has that column, else ground-truth jumps between consecutive frames of a sequence
+    longer than 1 m and than 10 times the sequence's median step."""
     if "kidnap" in manifest.columns:
-        k = np.array([str(v).strip() in ("1", "true", "True") for v in manifest.column("kidnap")])[order]
+        k = np.array([str(v).strip().lower() in ("1", "true", "yes") for v in manifest.column("kidnap")])[order]
         return np.flatnonzero(k)
+    if not manifest.has_xy:
+        return np.zeros(0, dtype=np.int64)
     xy = manifest.xy()[order]
     seq = manifest.column("sequence")[order] if "sequence" in manifest.columns else np.zeros(len(order))
     d = np.r_[0.0, np.hypot(*np.diff(xy, axis=0).T)]
     same = np.r_[False, seq[1:] == seq[:-1]]
-    return np.flatnonzero(same & (d > jump))
+    out = []
+    for s in dict.fromkeys(seq.tolist()):
+        idx = np.flatnonzero(seq == s)
+        steps = d[idx][same[idx]]
+        lim = max(1.0, 10 * float(np.median(steps))) if steps.size else 1.0
+        out += [int(i) for i in idx if same[i] and d[i] > lim]
+    return np.array(sorted(out), dtype=np.int64)
 
 
 def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str, fix_radius: float = 0.5,
@@ -719,8 +738,10 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
     after = np.zeros(len(results), dtype=bool)
     first_fix: dict[str, int | None] = {}
     start = 0
+    seq_pos = np.zeros(len(results), dtype=np.int64)  # frame number within its sequence
     for g in sequences_of(manifest):
         idx = np.arange(start, start + len(g))
+        seq_pos[idx] = np.arange(len(g))
         start += len(g)
         hit = np.flatnonzero(fixed[idx])
         first_fix[seqs[idx[0]] if len(idx) else ""] = int(hit[0]) if hit.size else None
@@ -730,7 +751,8 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
     for k in kidnap_frames(manifest, order):
         seq_end = max(i for i in range(k, len(results)) if seqs[i] == seqs[k]) + 1
         hit = np.flatnonzero(fixed[k:seq_end])
-        recover.append({"frame": int(k), "sequence": seqs[k], "frames_to_recover": int(hit[0]) if hit.size else None})
+        recover.append({"frame": int(seq_pos[k]), "sequence": seqs[k],
+                        "frames_to_recover": int(hit[0]) if hit.size else None})
     tms = np.array([r.track_ms for r in results])
 
     def pct(e: np.ndarray) -> dict[str, float | None]:
@@ -764,8 +786,8 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
         "latency_ms": {"track_p50": float(np.percentile(tms, 50)) if tms.size else None,
                        "track_p95": float(np.percentile(tms, 95)) if tms.size else None,
                        "embed_per_frame": results[0].embed_ms if results else None},
-        "_arrays": {"order": order, "truth_xy": truth_xy, "truth_lab": truth_lab, "est": est, "single": single,
-                    "err": err, "s_err": s_err, "lost": lost, "correct": correct},
+        "_arrays": {"order": order, "seq_pos": seq_pos, "truth_xy": truth_xy, "truth_lab": truth_lab, "est": est,
+                    "single": single, "err": err, "s_err": s_err, "lost": lost, "correct": correct},
     }
     return report
 
@@ -783,7 +805,8 @@ def write_track_report(out_dir: str | Path, report: dict[str, Any], results: lis
         rows = []
         for j, r in enumerate(results):
             f = r.fix
-            rows.append({"frame": j, "sequence": r.sequence, "query": r.query, "true_label": a["truth_lab"][j],
+            rows.append({"sequence": r.sequence, "frame": int(a["seq_pos"][j]), "query": r.query,
+                         "true_label": a["truth_lab"][j],
                          "x": _f(a["truth_xy"][j, 0]), "y": _f(a["truth_xy"][j, 1]), "label": f.label or "",
                          "est_x": _f(f.x), "est_y": _f(f.y), "confidence": _f(f.confidence), "lost": int(f.lost),
                          "error_m": _f(a["err"][j]), "single_label": r.single.get("label") or "",
@@ -820,8 +843,10 @@ def trajectory_plot(path: Path, results: list[FrameResult], a: dict[str, np.ndar
         ax.set_title(f"sequence {s or '(one)'}: tracker p50 error {np.nanmedian(a['err'][idx]):.2f} m, "
                      f"single image {np.nanmedian(a['s_err'][idx]):.2f} m", fontsize=9)
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=7, loc="upper right", ncol=4)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="upper center", ncol=4, bbox_to_anchor=(0.5, 1.0), frameon=False)
     axes[-1, 0].set_xlabel("frame")
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     return _save(fig, path)
 
 
@@ -848,7 +873,7 @@ def format_track_summary(report: dict[str, Any]) -> str:
         "first fix (frames): " + (", ".join("never" if v is None else str(v) for v in fixes) or "n/a"),
         "kidnap recovery (frames): " + (", ".join("never" if v is None else str(v) for v in rec) or "no kidnaps"),
         f"tracker {m(report['latency_ms']['track_p50'])} ms per frame (p50), "
-        f"embedding {m(report['latency_ms']['embed_per_frame'])} ms per frame",
+        f"embedding {m(report['latency_ms']['embed_per_frame'])} ms per frame (batched, start-up included)",
     ]
     return "\n".join(lines)
 
@@ -866,6 +891,10 @@ def open_frames(loc: Localizer, frames: str | Path, geometry_given: bool, skip_b
         raise PlacerecError(f"{p}: no frames to track")
     if not geometry_given and camera_json(manifest).is_file():
         loc.geometry = resolve_geometry(manifest)
+    if skip_bad:  # drop unreadable frames now (with a warning each), so the tracker sees only good ones
+        from placerec.embed import scan_images
+
+        manifest = scan_images(manifest, loc.geometry, loc.model.config.input_size, workers=0, skip_bad=True)
     return manifest
 
 
@@ -878,8 +907,12 @@ def evaluate_track(loc: Localizer, frames: str | Path, method: str = "filter", o
         raise PlacerecError(f"{manifest.source}: evaluating a track needs the truth: x,y columns or a "
                             f"{loc.label_kind!r} column")
     results = track(loc, manifest, method, use_cache=True, **kw)
+    used = sorted({m.frame for g in sequences_of(manifest) for m in motions(manifest.subset(g))}) \
+        if kw.get("use_odometry", True) else ["none"]
     config = {"frames": str(Path(frames).resolve()), "method": method, "k": loc.k,
-              "rotations": kw.get("rotations", 4), "odometry": kw.get("use_odometry", True),
+              "rotations": kw.get("rotations", 4),
+              "odometry": {"robot": "robot frame", "world": "world frame (no heading)", "none": "none"}[used[0]]
+              if method == "filter" else "not used",
               "filter": asdict(kw.get("filter_cfg", FilterConfig())),
               "seqslam": asdict(kw.get("seq_cfg", SeqConfig()))}
     report = track_report(results, manifest, loc.label_kind, fix_radius, config)

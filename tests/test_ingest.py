@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -145,3 +146,26 @@ def test_cli_ingest_then_track_reads_it(tmp_path):
                                  "--quiet"])
     assert r.exit_code == 0 and "4 frames" in r.output
     assert math.isclose(json.loads((out / "ingest.json").read_text())["seconds"], 0.3, abs_tol=1e-6)
+
+
+def test_overwrite_never_deletes_what_ingest_did_not_write(tmp_path, monkeypatch):
+    bag = write_bag(tmp_path / "d.bag", ros1=True, n=3)
+    out = tmp_path / "f"
+    ingest(bag, out, "/cam")
+    (out / "calib.yaml").write_text("mine")
+    (out / "frames" / "note.txt").write_text("mine")
+    with pytest.raises(PlacerecError, match=r"calib.yaml, frames/note.txt, which --overwrite would delete"):
+        ingest(bag, out, "/cam", overwrite=True)
+    assert (out / "calib.yaml").read_text() == "mine" and (out / "frames" / "note.txt").is_file()
+    (out / "calib.yaml").unlink()
+    (out / "frames" / "note.txt").unlink()
+    assert ingest(bag, out, "/cam", "/odom", overwrite=True)["odometry_messages"] == 8
+    monkeypatch.chdir(out)
+    with pytest.raises(PlacerecError, match="is the current folder"):
+        ingest(bag, Path("."), "/cam", overwrite=True)
+    bag2 = write_bag(tmp_path / "ros2", ros1=False, n=2)
+    with pytest.raises(PlacerecError, match="lies inside the bag"):
+        ingest(bag2, bag2 / "sub", "/cam")
+    (tmp_path / "notabag").mkdir()
+    with pytest.raises(PlacerecError, match="without metadata.yaml"):
+        ingest(tmp_path / "notabag", tmp_path / "g", "/cam")

@@ -339,3 +339,30 @@ def test_rotation_matching_gives_the_heading(drive):
         assert near[0], cands.xy[i]
         right = [abs((hd - h + 180) % 360 - 180) < 20 for hd in heads[i][near]]
         assert right[0], (h, heads[i], near)  # a sign slip would say 270 for 90 and 90 for 270
+
+
+def test_partial_odometry_columns_are_refused_not_ignored(tmp_path):
+    rows = [{"path": f"f{i}.jpg", "x_odom": 0.1 * i} for i in range(3)]
+    with pytest.raises(PlacerecError, match="has a 'x_odom' column but no 'y_odom'"):
+        motions(_manifest(tmp_path, rows, ["path", "x_odom"]))
+    rows = [{"path": f"f{i}.jpg", "timestamp": t} for i, t in enumerate(["0", "0.1x", "0.2"])]
+    from placerec.track import sequences_of
+
+    with pytest.raises(PlacerecError, match=r"line 3 \(f1.jpg\): timestamp '0.1x' is not a number"):
+        sequences_of(_manifest(tmp_path, rows, ["path", "timestamp"]))
+
+
+def test_kidnaps_without_a_column_are_jumps_counted_within_their_sequence(tmp_path):
+    from placerec.track import kidnap_frames, row_order
+
+    rows = []
+    for s, jump_at in (("a", 6), ("b", 3)):
+        y = 0.0
+        for i in range(10):
+            y += 1.5 if i == jump_at else 0.1  # 1.5 m: above 1 m and 10 x the median step
+            rows.append({"path": f"{s}{i}.jpg", "x": 0.5, "y": round(y, 3), "sequence": s, "timestamp": 0.1 * i})
+    m = _manifest(tmp_path, rows[10:] + rows[:10], ["path", "x", "y", "sequence", "timestamp"])  # b first
+    order = row_order(m)
+    k = kidnap_frames(m, order)
+    seq = m.column("sequence")[order]
+    assert [(seq[i], i - int(np.argmax(seq == seq[i]))) for i in k] == [("b", 3), ("a", 6)]

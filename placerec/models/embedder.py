@@ -198,7 +198,8 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
         raise PlacerecError(f"{path}: not a readable checkpoint ({type(e).__name__}: truncated or corrupt?); "
                             "rewrite it with placerec train/pretrain") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise PlacerecError(f"{path}: not a placerec checkpoint; for plain weights files use --weights")
+        raise PlacerecError(f"{path}: not a placerec checkpoint (one written by placerec train or pretrain); a "
+                            "plain weights file goes to --weights of index build or --init of train")
     if int(ckpt.get("version", 0)) > CHECKPOINT_VERSION:
         raise PlacerecError(f"{path}: checkpoint version {ckpt['version']} is newer than this placerec "
                             f"({CHECKPOINT_VERSION}); upgrade placerec")
