@@ -736,6 +736,42 @@ def pretrain_preview(
 # --------------------------------------------------------------------------- export
 
 
+@app.command("bench")
+@user_errors
+def bench_cmd(
+    model: Annotated[str, typer.Argument(help="An index directory, a placerec checkpoint or a model name.")
+                     ] = "efficientnet_lite0",
+    size: Annotated[Optional[int], typer.Option(help="Input side for a model name (default: its own).")] = None,
+    batch: Batch = 32, as_json: Annotated[bool, typer.Option("--json", help="The measurement as JSON.")] = False,
+    quiet: Quiet = False,
+) -> None:
+    """Time the inference backends for MODEL on this machine (ONNX Runtime fp32, torch fp32, torch bf16 where
+    the CPU has bf16 units), check each against torch fp32, and cache the fastest that matches: the one
+    --backend auto uses from then on."""
+    _setup(quiet or as_json)
+    from placerec.backends import choose
+    from placerec.models.embedder import load_model, load_recorded_model
+
+    p = Path(model)
+    if p.is_dir():
+        from placerec.index import PlaceIndex
+        from placerec.index.store import STAGE_META
+
+        m = load_recorded_model(PlaceIndex.load(p, require=STAGE_META).meta["model"], str(p))
+    else:
+        m = load_model(model, input_size=size)
+    c = choose(m, _options(0, batch, False, False, False, "auto"), remeasure=True)
+    if as_json:
+        from dataclasses import asdict
+
+        typer.echo(dumps(asdict(c)))
+        return
+    rows = [[n, f"{c.ms_per_image[n]:.2f}", f"{c.cosine[n]:.5f}", "chosen" if n == c.name else
+             ("vectors differ" if c.cosine[n] < 0.999 else "")] for n in sorted(c.ms_per_image)]
+    _echo_table(rows, ["backend", "ms/image", "cosine to fp32 (min)", ""])
+    typer.echo(f"auto: {c.name} (input {m.config.input_size} px, batch {min(8, batch)}; cached for this machine)")
+
+
 @app.command("export")
 @user_errors
 def export(

@@ -1,13 +1,26 @@
-"""Running the embedder on a batch: ONNX Runtime (:mod:`placerec.onnx_backend`) or torch.
+"""Running the embedder on a batch: ONNX Runtime (:mod:`placerec.onnx_backend`) or torch, fp32 or
+bf16 autocast.
 
-``auto`` uses ONNX Runtime when it is installed and bf16 is off; an export or session failure falls
-back to torch for that model for the rest of the process.
+``--backend auto`` (the default) is chosen **by measurement on the machine at hand**
+(:func:`choose`): the candidates are ONNX Runtime fp32, torch fp32 and, where the CPU has bf16
+units (AVX-512 BF16 or AMX), torch bf16 autocast; each runs a few batches of the embedder at its
+input size, and the fastest whose embeddings match torch fp32 (cosine >= 0.999 for every vector)
+wins. The choice is cached per machine (CPU model and flags, cores, library versions) and
+embedder digest in ``$PLACEREC_CACHE/backends.json``; ``placerec bench`` shows the timings.
+A forced ``--backend onnx|torch`` or ``--bf16`` is taken as given. An ONNX export or session
+failure falls back to torch for that model for the rest of the process.
 """
 
 from __future__ import annotations
 
+import json
 import logging
-from typing import TYPE_CHECKING
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -72,3 +85,186 @@ def prepare_model(model: LoadedModel, options: EmbedOptions) -> None:
     model.embedder.eval()
     if options.channels_last:
         model.embedder.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+
+
+# --------------------------------------------------------------------------- choosing by measurement
+
+MIN_COSINE = 0.999  # a backend whose vectors differ more from torch fp32 is never chosen
+PROBE_BATCH = 8
+_CHOICES: dict[str, BackendChoice] = {}  # this process's choices, by cache key
+
+
+@dataclass(frozen=True)
+class BackendChoice:
+    """The backend ``auto`` runs an embedder with on this machine, and why.
+
+    Attributes:
+        backend: ``onnx`` or ``torch``.
+        bf16: bf16 autocast (torch only).
+        source: ``measured`` (now), ``cached`` (an earlier measurement on this machine) or ``forced``.
+        ms_per_image: per candidate (``onnx``, ``torch``, ``torch-bf16``): milliseconds per image.
+        cosine: per candidate: the smallest cosine similarity to torch fp32 over the probe batch.
+    """
+
+    backend: str
+    bf16: bool
+    source: str = "measured"
+    ms_per_image: dict[str, float] = field(default_factory=dict)
+    cosine: dict[str, float] = field(default_factory=dict)
+    machine: str = ""
+
+    @property
+    def name(self) -> str:
+        return self.backend + ("-bf16" if self.bf16 else "")
+
+    def describe(self) -> str:
+        if self.source == "forced":
+            return f"{self.name} (forced)"
+        others = ", ".join(f"{k} {v:.2f}" for k, v in sorted(self.ms_per_image.items()) if k != self.name)
+        return (f"{self.name}: {self.ms_per_image.get(self.name, float('nan')):.2f} ms/image ({others}; cosine to "
+                f"fp32 >= {min(self.cosine.values()) if self.cosine else 1.0:.4f}), {self.source} on this machine")
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (Linux ``/proc/cpuinfo``; empty elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def has_bf16_units(flags: set[str] | None = None) -> bool:
+    """AVX-512 BF16 or AMX bf16: where bf16 autocast can be faster than fp32."""
+    f = cpu_flags() if flags is None else flags
+    return bool({"avx512_bf16", "amx_bf16"} & f)
+
+
+def machine_key() -> str:
+    """What a measurement depends on besides the model: CPU model and vector flags, cores, versions."""
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        model = platform.processor()
+    flags = sorted(f for f in cpu_flags() if f.startswith(("avx", "amx", "fma", "sse4")))
+    try:
+        import onnxruntime
+
+        ort = onnxruntime.__version__
+    except ImportError:
+        ort = "none"
+    return json.dumps([model, flags, os.cpu_count(), torch.get_num_threads(), torch.__version__, ort])
+
+
+def candidates(allow_bf16: bool = True) -> list[tuple[str, bool]]:
+    from placerec import onnx_backend
+
+    out = [("onnx", False)] if onnx_backend.available() else []
+    out.append(("torch", False))
+    if allow_bf16 and has_bf16_units():
+        out.append(("torch", True))
+    return out
+
+
+def _cache_file(options: EmbedOptions) -> Path:
+    from placerec.features import default_cache_dir
+
+    return (options.cache_dir or default_cache_dir()) / "backends.json"
+
+
+def _key(model: LoadedModel, options: EmbedOptions, allow_bf16: bool) -> str:
+    return json.dumps([machine_key(), model.digest, model.config.input_size, options.channels_last, allow_bf16])
+
+
+def _read_cache(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}  # none yet, or damaged: measure again and rewrite
+
+
+def _measure(model: LoadedModel, options: EmbedOptions, cands: list[tuple[str, bool]]
+             ) -> tuple[dict[str, float], dict[str, float]]:
+    """Milliseconds per image and smallest cosine to torch fp32, per candidate, on a seeded probe batch."""
+    s = model.config.input_size
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(min(PROBE_BATCH, options.batch_size), 3, s, s, generator=g)
+    ref = run_model(model, x, replace(options, backend="torch", bf16=False))
+    ref = ref / np.maximum(np.linalg.norm(ref, axis=1, keepdims=True), 1e-12)
+    ms: dict[str, float] = {}
+    cos: dict[str, float] = {}
+    for backend, bf16 in cands:
+        name = backend + ("-bf16" if bf16 else "")
+        opt = replace(options, backend=backend, bf16=bf16)
+        try:
+            out = run_model(model, x, opt)  # warm-up (an ONNX export happens here, once)
+            run_model(model, x, opt)
+            ts = []
+            for _ in range(5):
+                t = time.perf_counter()
+                out = run_model(model, x, opt)
+                ts.append(time.perf_counter() - t)
+        except PlacerecError:
+            continue
+        if backend == "onnx" and model.digest in _ONNX_FAILED:
+            continue  # it fell back to torch: not a measurement of ONNX Runtime
+        o = out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+        ms[name] = 1000 * float(np.median(ts)) / len(x)
+        cos[name] = float((o * ref).sum(1).min())
+    return ms, cos
+
+
+def choose(model: LoadedModel, options: EmbedOptions, allow_bf16: bool = True, remeasure: bool = False
+           ) -> BackendChoice:
+    """The backend for ``model`` on this machine (see the module docstring)."""
+    if options.backend != "auto" or options.bf16:
+        return BackendChoice("torch" if options.bf16 and options.backend == "auto" else options.backend,
+                             options.bf16, "forced")
+    key = _key(model, options, allow_bf16)
+    if key in _CHOICES and not remeasure:
+        return _CHOICES[key]
+    path = _cache_file(options)
+    cache = _read_cache(path)
+    hit = cache.get(key)
+    if isinstance(hit, dict) and not remeasure:
+        try:
+            c = BackendChoice(**{**hit, "source": "cached"})
+            if (c.backend, c.bf16) in candidates(allow_bf16):
+                _CHOICES[key] = c
+                return c
+        except TypeError:
+            pass  # an older layout: measure again
+    cands = candidates(allow_bf16)
+    ms, cos = _measure(model, options, cands)
+    names = {b + ("-bf16" if f else "") for b, f in cands}
+    ok = [n for n in ms if n in names and cos[n] >= MIN_COSINE]
+    best = min(ok, key=lambda n: ms[n]) if ok else "torch"
+    c = BackendChoice(best.split("-")[0], best.endswith("-bf16"), "measured", ms, cos, machine_key())
+    log.info("backend: %s", c.describe())
+    cache = _read_cache(path)  # another process may have written meanwhile
+    cache[key] = asdict(c)
+    try:
+        from placerec.io import write_json
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_json(path, cache)
+    except OSError as e:  # a read-only cache folder: measure again next time
+        log.warning("could not cache the backend choice in %s (%s)", path, e)
+    _CHOICES[key] = c
+    return c
+
+
+def effective_options(model: LoadedModel, options: EmbedOptions) -> EmbedOptions:
+    """``options`` with ``auto`` replaced by the measured choice (:func:`choose`). bf16 is a
+    candidate only without a features folder (whose vectors must keep one precision)."""
+    if options.backend != "auto" or options.bf16:
+        return options
+    c = choose(model, options, allow_bf16=options.features is None)
+    return replace(options, backend=c.backend, bf16=c.bf16)

@@ -68,11 +68,17 @@ def build_index(
     place_labels(manifest.rows, manifest.columns, label, str(manifest.source))  # fail early
     loaded = load_model(model, weights=weights, input_size=input_size, pooling=pooling)
     geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
+    from placerec.backends import choose
+
+    choice = choose(loaded, options, allow_bf16=options.features is None)
+    log.info("backend: %s", choice.describe())
     emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding references")
     if not ok.any():
         raise PlacerecError(f"{manifest.source}: no image could be embedded; check the files")
     meta = {"model": model_record(loaded), "geometry": geo.to_dict(), "label": label,
-            "manifest": str(Path(manifest_path).resolve())}
+            "manifest": str(Path(manifest_path).resolve()),
+            "backend": {"built_with": choice.name, "source": choice.source, "ms_per_image": choice.ms_per_image,
+                        "cosine_to_fp32": choice.cosine}}
     index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params)
     check_out_dir(out_dir)  # again: it may have changed while we embedded
     index.save(out_dir)
@@ -126,6 +132,7 @@ def index_summary(index: PlaceIndex) -> dict[str, object]:
         "geometry": m.get("geometry"),
         "search_params": (m.get("search") or {}).get("search_params", ""),
         "recall_at_10_vs_flat": (m.get("search") or {}).get("recall_at_10_vs_flat", 1.0),
+        "backend": (m.get("backend") or {}).get("built_with", "not recorded"),
     }
     if np.isfinite(xy).any():
         s["extent_m"] = {"x": [float(np.nanmin(xy[:, 0])), float(np.nanmax(xy[:, 0]))],

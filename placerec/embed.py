@@ -54,8 +54,9 @@ class EmbedOptions:
         channels_last: NHWC memory layout (faster convolutions on CPU).
         cache_dir: embedding cache folder, or None to disable caching.
         skip_bad: warn about and skip unreadable images instead of stopping.
-        backend: ``onnx`` (ONNX Runtime), ``torch``, or ``auto``: ONNX Runtime when installed and
-            bf16 is off, torch otherwise.
+        backend: ``onnx`` (ONNX Runtime), ``torch``, or ``auto``: the fastest of ONNX Runtime fp32,
+            torch fp32 and (where the CPU has bf16 units) torch bf16 whose vectors match fp32,
+            measured once per machine and embedder (:func:`placerec.backends.choose`).
         features: an embeddings folder (:mod:`placerec.features`) to read vectors from and append new
             ones to, in place of the cache; it must have been made by the same embedder.
     """
@@ -207,6 +208,9 @@ def embed(
         PlacerecError: an image is unreadable and ``skip_bad`` is off, or ``options.features`` names a store
             made by another embedder (or geometry, or bf16 setting), or a damaged one.
     """
+    from placerec.backends import effective_options
+
+    options = effective_options(model, options)  # auto: the backend measured fastest on this machine
     files = [Path(f) for f in files]
     n = len(files)
     cfg = model.config

@@ -56,8 +56,10 @@ class IndexLocalizer(Localizer):
         self.k = k
         self.weighting = weighting
         self.threshold = threshold
-        self.options = options
+        from placerec.backends import effective_options
+
         prepare_model(self.model, options)
+        self.options = effective_options(self.model, options)  # auto: measured on this machine
 
     @property
     def place_xy(self) -> np.ndarray:

@@ -1,0 +1,104 @@
+"""The backend auto runs: chosen by measurement per machine and embedder, never one that changes
+the vectors, cached, and recorded in the index."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from placerec import backends
+from placerec.backends import BackendChoice, candidates, choose, effective_options, has_bf16_units
+from placerec.embed import EmbedOptions, run_model
+from placerec.models.embedder import load_model
+
+
+@pytest.fixture
+def model():
+    return load_model("resnet18", weights="random", input_size=32)
+
+
+@pytest.fixture(autouse=True)
+def fresh(monkeypatch):
+    monkeypatch.setattr(backends, "_CHOICES", {})
+
+
+def test_the_fastest_backend_that_keeps_the_vectors_wins_and_is_cached(model, tmp_path, monkeypatch):
+    opts = EmbedOptions(cache_dir=tmp_path)
+    monkeypatch.setattr(backends, "candidates", lambda allow_bf16=True: [("onnx", False), ("torch", False),
+                                                                         ("torch", True)][: 3 if allow_bf16 else 2])
+    calls = []
+
+    def fake(m, o, cands):
+        calls.append(cands)
+        return ({"onnx": 3.0, "torch": 2.0, "torch-bf16": 1.0}, {"onnx": 1.0, "torch": 1.0, "torch-bf16": 0.99})
+
+    monkeypatch.setattr(backends, "_measure", fake)
+    c = choose(model, opts)
+    assert (c.backend, c.bf16, c.source) == ("torch", False, "measured")  # bf16 is faster but changes vectors
+    saved = json.loads((tmp_path / "backends.json").read_text())
+    assert len(saved) == 1 and next(iter(saved.values()))["backend"] == "torch"
+    monkeypatch.setattr(backends, "_CHOICES", {})  # a new process: the file answers, nothing is measured
+    assert choose(model, opts).source == "cached" and len(calls) == 1
+    # with a vector-exact bf16 it would have been chosen; and the effective options say so
+    monkeypatch.setattr(backends, "_measure", lambda m, o, c: ({"onnx": 3.0, "torch": 2.0, "torch-bf16": 1.0},
+                                                               {"onnx": 1.0, "torch": 1.0, "torch-bf16": 0.9995}))
+    c = choose(model, opts, remeasure=True)
+    assert c.name == "torch-bf16"
+    eff = effective_options(model, opts)
+    assert (eff.backend, eff.bf16) == ("torch", True)
+    # a features folder keeps one precision: bf16 is no candidate there
+    eff = effective_options(model, EmbedOptions(cache_dir=tmp_path, features=tmp_path / "f"))
+    assert not eff.bf16 and eff.backend == "torch"
+
+
+def test_a_forced_backend_is_not_measured(model, tmp_path, monkeypatch):
+    monkeypatch.setattr(backends, "_measure", lambda *a: pytest.fail("measured a forced backend"))
+    assert choose(model, EmbedOptions(backend="onnx", cache_dir=tmp_path)).describe() == "onnx (forced)"
+    assert choose(model, EmbedOptions(bf16=True, cache_dir=tmp_path)).name == "torch-bf16"
+    assert effective_options(model, EmbedOptions(backend="torch")).backend == "torch"
+
+
+def test_a_damaged_cache_is_measured_again_and_rewritten(model, tmp_path, monkeypatch):
+    (tmp_path / "backends.json").write_text("{not json")
+    monkeypatch.setattr(backends, "_measure", lambda m, o, c: ({"torch": 1.0}, {"torch": 1.0}))
+    assert choose(model, EmbedOptions(cache_dir=tmp_path)).name == "torch"
+    assert json.loads((tmp_path / "backends.json").read_text())
+
+
+def test_real_measurement_on_this_machine(model, tmp_path):
+    c = choose(model, EmbedOptions(cache_dir=tmp_path))
+    assert c.source == "measured" and set(c.ms_per_image) == {b + ("-bf16" if f else "") for b, f in candidates()}
+    assert all(v > 0 for v in c.ms_per_image.values())
+    assert c.cosine[c.name] >= backends.MIN_COSINE
+    assert c.ms_per_image[c.name] == min(v for k, v in c.ms_per_image.items() if c.cosine[k] >= backends.MIN_COSINE)
+    # the chosen backend's vectors agree with torch fp32 on a new input
+    x = torch.randn(3, 3, 32, 32)
+    a = run_model(model, x, effective_options(model, EmbedOptions(cache_dir=tmp_path)))
+    b = run_model(model, x, EmbedOptions(backend="torch"))
+    cos = (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    assert cos.min() > 0.998
+
+
+def test_bf16_is_a_candidate_only_with_bf16_units():
+    assert has_bf16_units({"avx512f", "avx512_bf16"}) and has_bf16_units({"amx_bf16"})
+    assert not has_bf16_units({"avx2", "avx512f"})
+    assert ("torch", True) not in candidates(allow_bf16=False)
+
+
+def test_the_index_records_and_shows_its_backend(tiny_wh, tmp_path):
+    from placerec.cli.main import app
+    from typer.testing import CliRunner
+
+    from placerec.build import build_index, index_summary
+
+    idx = build_index(tiny_wh / "manifest.csv", tmp_path / "idx", model="resnet18", weights="random",
+                      input_size=32, options=EmbedOptions(workers=0))
+    rec = idx.meta["backend"]
+    assert rec["built_with"] in {"onnx", "torch", "torch-bf16"} and rec["source"] in ("measured", "cached")
+    assert index_summary(idx)["backend"] == rec["built_with"]
+    r = CliRunner().invoke(app, ["index", "info", str(tmp_path / "idx")])
+    assert r.exit_code == 0 and rec["built_with"] in r.output
+    assert isinstance(BackendChoice("torch", False).describe(), str)
