@@ -79,14 +79,16 @@ def embedding(res: dict, rows: list[str]) -> None:
 
     t_fp32 = med(bench(lambda: eager(False), 5))
     t_bf16 = med(bench(lambda: eager(True), 3))
-    opts = EmbedOptions()  # the default path
+    from placerec.backends import effective_options
+
+    opts = effective_options(m, EmbedOptions(cache_dir=Path(tempfile.mkdtemp())))  # the default path: auto
     t_default = med(bench(lambda: run_model(m, x, opts), 5))
     r = {"onnxruntime_ips": 32 / t_ort, "torch_fp32_ips": 32 / t_fp32, "torch_bf16_ips": 32 / t_bf16,
          "placerec_default_ips": 32 / t_default, "ratio_default_vs_ort": t_ort / t_default,
          "ratio_torch_fp32_vs_ort": t_ort / t_fp32}
     res["embedding"] = r
     rows.append(f"| embedding throughput, ResNet18 224 px, batch 32 | {r['placerec_default_ips']:.1f} img/s "
-                f"(default backend) | ONNX Runtime {r['onnxruntime_ips']:.1f} img/s; eager torch fp32 "
+                f"(default backend auto: {'torch-bf16' if opts.bf16 else opts.backend}) | ONNX Runtime {r['onnxruntime_ips']:.1f} img/s; eager torch fp32 "
                 f"{r['torch_fp32_ips']:.1f}, bf16 {r['torch_bf16_ips']:.1f} | {r['ratio_default_vs_ort']:.2f} "
                 f"(target >= 0.85) |")
 
