@@ -69,8 +69,11 @@ PresetOpt = Annotated[str, typer.Option(
                      "explicit options override it.")]
 Workers = Annotated[int, typer.Option(help="Image-decoding worker processes (0: in the main process).")]
 Batch = Annotated[int, typer.Option("--batch", help="Images per forward pass.")]
-Bf16 = Annotated[bool, typer.Option("--bf16/--fp32", help="bf16 autocast on CPU (faster where supported).")]
-Backend = Annotated[str, typer.Option(help="Inference backend: auto (ONNX Runtime if installed), onnx or torch.")]
+Bf16 = Annotated[bool, typer.Option("--bf16/--fp32", help="--bf16 forces bf16 autocast. Without it, --backend "
+                                    "auto still picks bf16 where it measured fastest with the same vectors; "
+                                    "--backend onnx or torch keeps fp32.")]
+Backend = Annotated[str, typer.Option(help="Inference backend: auto (the fastest of ONNX Runtime, torch fp32 and torch "
+                                           "bf16 measured on this machine: placerec bench), onnx or torch.")]
 NoCache = Annotated[bool, typer.Option("--no-cache", help="Do not read or write the embedding cache.")]
 Features = Annotated[Optional[Path], typer.Option(
     help="Embeddings folder (placerec embed): reuse its vectors of unchanged images, embed and append the "
