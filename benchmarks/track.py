@@ -46,6 +46,7 @@ def main() -> None:
     ap.add_argument("--sequences", type=int, default=2)
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--k", type=int, default=10)
+    ap.add_argument("--rotations", type=int, default=8)
     args = ap.parse_args()
     data = args.out / "warehouse"
     render_dataset(data, SceneConfig(size=args.size), sweeps=11, unlabelled=0, workers=2,
@@ -57,13 +58,13 @@ def main() -> None:
     loc = open_localizer(idx, k=args.k, options=EmbedOptions(workers=0))
     m = read_manifest(data / "sequences" / "manifest.csv")
     places = Places.of(loc)
-    obs = observe(loc, m.files, len(places.ref_place), rotations=4)
+    obs = observe(loc, m.files, len(places.ref_place), rotations=args.rotations)
     rows = []
     runs = (("filter, wheel odometry, 2000 particles", {"filter_cfg": FilterConfig(particles=2000)}),
             ("filter, wheel odometry (1000 particles, the default)", {}),
             ("filter, no odometry", {"use_odometry": False}), ("seqslam (L=10)", {"method": "seqslam"}))
     for name, kw in runs:
-        res = track(loc, m, observed=obs, **kw)  # type: ignore[arg-type]
+        res = track(loc, m, observed=obs, rotations=args.rotations, **kw)  # type: ignore[arg-type]
         rep = track_report(res, m, loc.label_kind)
         rep.pop("_arrays")
         rows.append({"name": name, **rep})
@@ -74,7 +75,7 @@ def main() -> None:
         step[f"{n}_particles"] = filter_step_ms(places, n, args.k)
     t = ["Held-out drives: " + f"{args.sequences} x {args.frames} frames at 10 Hz, 1 m/s, one kidnap each; "
          f"index: 8 training sweeps of the 438-cell aisle, {args.model} at {args.input} px, k={args.k}, "
-         "4 yaw rotations per frame. Cell accuracy: the tracked cell is the true 1 ft (0.3 m) cell.", "",
+         f"{args.rotations} yaw rotations per frame. Cell accuracy: the tracked cell is the true 1 ft (0.3 m) cell.", "",
          "| tracker | cell accuracy | after first fix | within 0.5 m | error p50 / p95 (m) | single image accuracy | "
          "single p50 / p95 (m) | first fix (frames) | kidnap recovery (frames) |",
          "|---|---|---|---|---|---|---|---|---|"]
@@ -89,7 +90,7 @@ def main() -> None:
     t += ["", f"Filter step ({step['places']} places, k={args.k}, fixed candidates): "
           + "; ".join(f"{n} particles p50 {step[f'{n}_particles']['p50_ms']:.2f} ms, p95 "
                       f"{step[f'{n}_particles']['p95_ms']:.2f} ms" for n in (2000, 1000))
-          + f". Embedding {obs[2]:.1f} ms per frame (4 rotations, batched)."]
+          + f". Embedding {obs[2]:.1f} ms per frame ({args.rotations} rotations, batched)."]
     cmd = "python benchmarks/track.py " + " ".join(sys.argv[1:])
     write("track", {"machine": machine(), "command": cmd, "rows": rows, "filter_step": step}, "\n".join(t))
 

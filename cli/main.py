@@ -320,15 +320,16 @@ def evaluate(
 
     if track:
         from placerec.localizer import open_localizer
-        from placerec.track import evaluate_track, format_track_summary
+        from placerec.track import TRACK_ROTATIONS, evaluate_track, format_track_summary
 
         if split is not None or features is not None or threshold is not None:
             raise OptionError("--split, --features and --threshold do not apply to --track")
         loc = open_localizer(index_dir, k=k if k != 5 else 10, search_params=search_params,
                              options=_options(workers, batch, bf16, no_cache, skip_bad, backend),
                              geometry=_geometry(geometry))
-        report = evaluate_track(loc, query_manifest, method, out, geometry is not None, rotations=rotations or 4,
-                                use_odometry=not no_odometry, **_trackers(particles, length, rate))
+        report = evaluate_track(loc, query_manifest, method, out, geometry is not None,
+                                rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
+                                **_trackers(particles, length, rate))
         typer.echo(format_track_summary(report))
         if out is not None:
             typer.echo(f"report: {out}")
@@ -365,8 +366,8 @@ def evaluate(
 Method = Annotated[str, typer.Option(help="filter (particle filter over x,y,heading, with odometry where the "
                                           "manifest has it) or seqslam (sequence matching, no odometry).")]
 TrackRotations = Annotated[Optional[int], typer.Option(
-    "--rotations", min=1, help="Yaw rotations each frame is matched at (default 1 for plain evaluation; 4 for "
-                               "tracking: the robot drives both ways, the references face one way).")]
+    "--rotations", min=1, help="Yaw rotations each frame is matched at (default 1 for plain evaluation; 8 for "
+                               "tracking: the robot drives both ways and turns, the references face one way).")]
 Particles = Annotated[int, typer.Option(min=10, help="Particles of the filter.")]
 SeqLength = Annotated[int, typer.Option("--length", min=1, help="seqslam: frames matched (L).")]
 NoOdometry = Annotated[bool, typer.Option("--no-odometry", help="Ignore odometry columns (speed prior only).")]
@@ -397,12 +398,12 @@ def track_cmd(
     beside the single-image answer."""
     _setup(quiet or as_json)
     from placerec.localizer import open_localizer
-    from placerec.track import open_frames, track
+    from placerec.track import TRACK_ROTATIONS, open_frames, track
 
     loc = open_localizer(index_dir, k=k, options=_options(0, 32, bf16, True, False, backend),
                          geometry=_geometry(geometry))
     manifest = open_frames(loc, frames, geometry is not None, skip_bad)
-    results = track(loc, manifest, method, rotations=rotations or 4, use_odometry=not no_odometry,
+    results = track(loc, manifest, method, rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
                     **_trackers(particles, length, rate))
     rows = []
     for r in results:

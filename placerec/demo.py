@@ -59,7 +59,7 @@ class DemoConfig:
     batch: int = 32
     step: int | None = None
     samples_per_image: int = 1
-    sequences: int = 2  # continuous held-out drives with odometry, tracked with the best index
+    sequences: int = 2  # continuous held-out drives with odometry, tracked with the fine-tuned embedder
     sequence_frames: int = 300
 
     @classmethod
@@ -155,9 +155,9 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         rep = evaluate_index(idx, data / "manifest.csv", split="test", out_dir=out / f"report_{i}", options=opts)
         rows.append({"method": name, "report": f"report_{i}", "build_s": t_build,
                      "evaluate_s": time.perf_counter() - t, **_row(rep)})
-    best = max(range(len(rows)), key=lambda i: float(rows[i]["recall@1"]))  # type: ignore[arg-type]
+    best = 0  # the pipeline's own product: the radial-patch initialised, fine-tuned embedder
     t = time.perf_counter()
-    log.info("[5/5] tracking the held-out drives with the best index: %s", rows[best]["method"])
+    log.info("[5/5] tracking the held-out drives with the index of: %s", rows[best]["method"])
     from placerec.query import IndexLocalizer
     from placerec.track import evaluate_track
 
@@ -193,6 +193,7 @@ def summary_table(rows: list[dict[str, Any]]) -> str:
 
 
 def summary_markdown(summary: dict[str, Any]) -> str:
+    from placerec.track import TRACK_ROTATIONS
     cfg = summary["config"]
     t = summary["timings_s"]
     rows = summary["results"]
@@ -227,7 +228,7 @@ def summary_markdown(summary: dict[str, Any]) -> str:
             "## Tracking the held-out drives",
             "",
             f"{tr['frames']} frames of continuous drives with wheel odometry and one kidnap each, index: "
-            f"{tr['method']}; particle filter (placerec track), 4 yaw rotations per frame.",
+            f"{tr['method']}; particle filter (placerec track), {TRACK_ROTATIONS} yaw rotations per frame.",
             "",
             "| | cell accuracy | within 0.5 m | error p50 / p95 | kidnap recovery (frames) |",
             "|---|---|---|---|---|",

@@ -45,6 +45,10 @@ from placerec.vote import vote_weights
 log = logging.getLogger(__name__)
 
 METHODS = ("filter", "seqslam")
+# yaw rotations each frame is matched at: 8 (45 degree steps) keep the candidates useful while the
+# robot turns; 4 let a turn at an aisle's end lock the filter onto a look-alike place for a dozen
+# frames in one of two demo runs (p95 error 4.8 m against 0.22 m with 8; docs/RESULTS.md §4)
+TRACK_ROTATIONS = 8
 
 
 # --------------------------------------------------------------------------- motion
@@ -632,7 +636,7 @@ def observe(loc: Localizer, files: list[Path], n: int, rotations: int = 1, use_c
 
 def track(loc: Localizer, manifest: Manifest, method: str = "filter", filter_cfg: FilterConfig = FilterConfig(),
           seq_cfg: SeqConfig = SeqConfig(), rate: float = 10.0, use_odometry: bool = True,
-          rotations: int = 4, use_cache: bool = False,
+          rotations: int = TRACK_ROTATIONS, use_cache: bool = False,
           observed: tuple[Candidates, np.ndarray, float] | None = None) -> list[FrameResult]:
     """Track every sequence of ``manifest`` with ``loc``'s candidates; one result per row, in the
     manifest's order of sequences and time (:func:`row_order`). ``single`` is the one-image
@@ -910,7 +914,7 @@ def evaluate_track(loc: Localizer, frames: str | Path, method: str = "filter", o
     used = sorted({m.frame for g in sequences_of(manifest) for m in motions(manifest.subset(g))}) \
         if kw.get("use_odometry", True) else ["none"]
     config = {"frames": str(Path(frames).resolve()), "method": method, "k": loc.k,
-              "rotations": kw.get("rotations", 4),
+              "rotations": kw.get("rotations", TRACK_ROTATIONS),
               "odometry": {"robot": "robot frame", "world": "world frame (no heading)", "none": "none"}[used[0]]
               if method == "filter" else "not used",
               "filter": asdict(kw.get("filter_cfg", FilterConfig())),
