@@ -740,6 +740,30 @@ def pretrain_preview(
 # --------------------------------------------------------------------------- export
 
 
+@app.command("serve")
+@user_errors
+def serve_cmd(
+    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify checkpoint).")],
+    track: Annotated[bool, typer.Option("--track", help="Keep a particle filter between requests (odometry "
+                                        "dx,dy,dheading in each JSON request).")] = False,
+    k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
+    rotations: TrackRotations = None, particles: Particles = 1000, rate: Rate = 10.0,
+    geometry: QueryGeometry = None, bf16: Bf16 = False, backend: Backend = "auto",
+) -> None:
+    """Answer image paths (or JSON requests) from standard input, one JSON line each on standard output,
+    with the model and index loaded once: for a robot that asks many times a second."""
+    _setup(True)
+    from placerec.localizer import open_localizer
+    from placerec.serve import Server
+    from placerec.track import TRACK_ROTATIONS, FilterConfig
+
+    loc = open_localizer(index_dir, k=k, options=_options(0, 1, bf16, True, False, backend),
+                         geometry=_geometry(geometry))
+    srv = Server(loc, track=track, rotations=rotations or (TRACK_ROTATIONS if track else 1), rate=rate,
+                 filter_cfg=FilterConfig(particles=particles))
+    srv.run(sys.stdin, sys.stdout)
+
+
 @app.command("bench")
 @user_errors
 def bench_cmd(

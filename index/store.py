@@ -301,8 +301,8 @@ class PlaceIndex:
         """kNN search.
 
         Small batches on a flat index run as one BLAS matrix-vector pass over the stored vectors
-        (memory-bound, all cores); larger batches and other index types go to Faiss with all
-        cores.
+        (memory-bound, one thread: see ``_search_flat_small``); larger batches and other index types
+        go to Faiss with all cores.
 
         Args:
             queries: ``[Q, D]`` float32.
@@ -336,7 +336,9 @@ class PlaceIndex:
         xb, norms = self._xb, self._norms
         assert xb is not None and norms is not None
         n = len(xb)
-        with np.errstate(invalid="ignore", over="ignore"):  # a NaN/inf vector in the index: distance NaN
+        # one BLAS thread: a second one saves ~0.4 ms of a 3,500 x 1,280 pass but keeps spinning after
+        # it and took the next frame's embedding from 4.4 to 9.8 ms (ONNX Runtime, 2 cores, measured)
+        with _blas_limit(), np.errstate(invalid="ignore", over="ignore"):  # NaN/inf vector: distance NaN
             d = norms[None, :] - 2.0 * (q @ xb.T) + np.einsum("ij,ij->i", q, q)[:, None]
         np.maximum(d, 0, out=d)
         kk = min(k, n)
@@ -467,6 +469,19 @@ def _check_positions(refs: list[dict[str, str]], columns: list[str], where: Path
             if not ok:
                 raise PlacerecError(f"{where} line {i + 2}: {c} = {v!r} is not a finite number; restore the file or "
                                     "rebuild the index")
+
+
+_BLAS: Any = None
+
+
+def _blas_limit() -> Any:
+    """A context limiting BLAS to one thread (threadpoolctl; about 15 us to enter)."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
 
 
 def _is_flat(index: faiss.Index) -> bool:

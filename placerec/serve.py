@@ -1,0 +1,139 @@
+"""Stage: a persistent query loop for robots (``placerec serve``).
+
+Loads the index (or classify checkpoint) and its embedder once, then answers one request per
+line of standard input with one JSON line on standard output, flushed at once, until end of
+input. A request is an image path, or a JSON object::
+
+    {"path": "frames/000123.jpg"}
+    {"path": "...", "dx": 0.1, "dy": 0.0, "dheading": 1.5, "dt": 0.1}   # with --track: odometry
+    {"reset": true}                                                      # with --track: forget
+
+Without ``--track`` each answer is ``query --json``'s object plus ``ms`` (milliseconds from
+request to answer). With ``--track`` a :class:`~placerec.track.ParticleFilter` keeps its state
+between requests: the answer is the tracked fix (``placerec track``'s ``answer``) and the single
+image's, motion from the request's ``dx,dy[,dheading]`` (robot frame, metres, degrees) or, without
+them, the speed prior over ``dt`` seconds (default ``1 / --rate``). A bad request (missing or
+corrupt image, bad JSON, bad odometry) is answered with ``{"error": "..."}`` and the loop goes on.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from placerec.embed import timed_input
+from placerec.errors import PlacerecError
+from placerec.io import dumps
+from placerec.localizer import Localizer
+from placerec.track import (
+    FilterConfig,
+    Motion,
+    ParticleFilter,
+    Places,
+    candidate_headings,
+    candidate_weights,
+    merge_candidates,
+)
+
+
+class Server:
+    """Answers requests (see the module docstring) with a loaded localizer."""
+
+    def __init__(self, loc: Localizer, track: bool = False, rotations: int = 1, rate: float = 10.0,
+                 filter_cfg: FilterConfig = FilterConfig()) -> None:
+        self.loc = loc
+        self.rotations = rotations
+        self.rate = rate
+        self.places = Places.of(loc) if track else None
+        self.filter = ParticleFilter(self.places, filter_cfg) if self.places is not None else None
+
+    def frame(self, path: Path) -> tuple[Any, np.ndarray, dict[str, Any]]:
+        """One image's candidates over the rotations, their views, and its single-image answer."""
+        import torch
+
+        from placerec.localizer import Candidates
+        from placerec.predict import rotated_views
+
+        x, _, _ = timed_input(path, self.loc.geometry, self.loc.model.config)
+        # the rotations as one batch: one forward pass and one search instead of one per view
+        c = self.loc.search(self.loc.outputs(torch.cat(rotated_views(x, self.rotations))), self.loc.k)
+        per_view = [Candidates(c.ids[r:r + 1], c.scores[r:r + 1], c.labels[r:r + 1], c.xy[r:r + 1])
+                    for r in range(self.rotations)]
+        if len(per_view) == 1:
+            cands = per_view[0]
+            view = np.where(cands.ids >= 0, 0, -1)
+        else:
+            cands, view = merge_candidates(per_view, self.loc.k, self.loc.mode == "retrieval")
+        return cands, view, self.loc.answer(cands, 0)[0].to_dict()
+
+    def handle(self, line: str) -> dict[str, Any] | None:
+        line = line.strip()
+        if not line:
+            return None
+        t0 = time.perf_counter()
+        try:
+            req = json.loads(line) if line.startswith("{") else {"path": line}
+        except ValueError as e:
+            return {"error": f"bad request {line[:80]!r}: not JSON ({e}); send an image path or a JSON object"}
+        if not isinstance(req, dict):
+            return {"error": "bad request: send an image path or a JSON object"}
+        if req.get("reset"):
+            if self.filter is not None:
+                self.filter.reset()
+            return {"reset": True}
+        if "path" not in req:
+            return {"error": "bad request: no 'path'"}
+        try:
+            path = Path(str(req["path"]))
+            if self.filter is None and self.rotations == 1:
+                res = self.loc.query_timed(path).to_dict()  # batch 1, no loader: the fast path
+            elif self.filter is None:
+                _, _, single = self.frame(path)
+                res = {"query": str(path), "answer": single}
+            else:
+                motion = _motion(req, self.rate)
+                cands, view, single = self.frame(path)
+                xy, w = candidate_weights(self.loc, cands, 0, self.loc.k)
+                assert self.places is not None
+                heads = candidate_headings(self.places, cands, view, self.rotations)
+                fix = self.filter.step(xy, w, motion, heads[0] if heads is not None else None)
+                res = {"query": str(path), "answer": fix.to_dict(), "single": single}
+        except PlacerecError as e:
+            return {"error": str(e)}
+        res["ms"] = round(1000 * (time.perf_counter() - t0), 3)
+        return res
+
+    def run(self, lines: Iterable[str], out: TextIO) -> int:
+        """Answer every line; returns the number of requests answered (errors included)."""
+        n = 0
+        for line in lines:
+            r = self.handle(line)
+            if r is None:
+                continue
+            out.write(dumps(r) + "\n")
+            out.flush()
+            n += 1
+        return n
+
+
+def _motion(req: dict[str, Any], rate: float) -> Motion:
+    def num(name: str, default: float | None = None) -> float:
+        v = req.get(name, default)
+        try:
+            f = float(v)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise PlacerecError(f"request {name}={v!r} is not a number") from None
+        if not math.isfinite(f):
+            raise PlacerecError(f"request {name}={v!r}: odometry must be finite")
+        return f
+
+    dt = num("dt", 1.0 / rate)
+    if "dx" in req or "dy" in req:
+        return Motion("robot", num("dx", 0.0), num("dy", 0.0), num("dheading", 0.0), dt)
+    return Motion("none", dt=dt)

@@ -1,0 +1,90 @@
+"""placerec serve: one loaded model, one JSON line per request, errors answered not raised, and a
+tracker that keeps its state between requests."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from placerec.embed import EmbedOptions
+from placerec.localizer import open_localizer
+from placerec.serve import Server
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    from placerec.build import build_index
+    from placerec.synth.warehouse import SceneConfig, render_dataset
+
+    root = tmp_path_factory.mktemp("serve")
+    render_dataset(root / "wh", SceneConfig(rows=10, size=96, seed=5), sweeps=3, unlabelled=0, sequences=1,
+                   sequence_frames=40)
+    build_index(root / "wh" / "manifest.csv", root / "idx", model="efficientnet_lite0", input_size=96,
+                split="train", options=EmbedOptions(workers=0))
+    return root
+
+
+def test_answers_match_query_and_errors_keep_the_loop_alive(drive):
+    loc = open_localizer(drive / "idx", k=5, options=EmbedOptions(workers=0))
+    rows = list(csv.DictReader((drive / "wh" / "manifest.csv").open()))
+    imgs = [str(drive / "wh" / r["path"]) for r in rows if r["split"] == "test"][:3]
+    lines = [imgs[0], "", "/no/such.jpg", "{not json", json.dumps({"path": imgs[1]}), imgs[2]]
+    out = io.StringIO()
+    n = Server(loc).run(lines, out)
+    got = [json.loads(s) for s in out.getvalue().splitlines()]
+    assert n == 5 and len(got) == 5  # the blank line is no request
+    assert "such.jpg" in got[1]["error"] and "not JSON" in got[2]["error"]
+    ref = loc.query([imgs[0], imgs[1], imgs[2]])
+    for g, r in zip([got[0], got[3], got[4]], ref):  # same answer as placerec query
+        assert g["answer"]["label"] == r.answer.label and g["ms"] > 0
+        assert [nb["id"] for nb in g["neighbors"]] == [nb["id"] for nb in r.neighbors]
+
+
+def test_tracking_server_keeps_state_and_follows_the_drive(drive):
+    loc = open_localizer(drive / "idx", k=10, options=EmbedOptions(workers=0))
+    rows = list(csv.DictReader((drive / "wh" / "sequences" / "manifest.csv").open()))
+    reqs = []
+    for i, r in enumerate(rows):
+        q = {"path": str(drive / "wh" / "sequences" / r["path"]), "dt": 0.1 if i else 0.0, "dx": 0.0, "dy": 0.0}
+        if i:  # robot-frame odometry from the odometry poses, as a robot would send it
+            p = rows[i - 1]
+            h0, h1 = float(p["heading_odom"]), float(r["heading_odom"])
+            turn = (h1 - h0 + 180) % 360 - 180
+            mid = np.radians(h0 + turn / 2)
+            ddx, ddy = float(r["x_odom"]) - float(p["x_odom"]), float(r["y_odom"]) - float(p["y_odom"])
+            q.update(dx=-np.sin(mid) * ddx + np.cos(mid) * ddy, dy=-np.cos(mid) * ddx - np.sin(mid) * ddy,
+                     dheading=turn)
+        reqs.append(json.dumps(q))
+    srv = Server(loc, track=True, rotations=8)
+    out = io.StringIO()
+    srv.run(reqs + [json.dumps({"reset": True}), json.dumps({"path": reqs and json.loads(reqs[0])["path"],
+                                                              "dx": "fast"})], out)
+    got = [json.loads(s) for s in out.getvalue().splitlines()]
+    assert got[-2] == {"reset": True} and "not a number" in got[-1]["error"]
+    fixes = got[:-2]
+    # the server is the batch tracker, one frame at a time: same candidates, same filter draws
+    from placerec.manifest import read_manifest
+    from placerec.track import track
+
+    batch = track(loc, read_manifest(drive / "wh" / "sequences" / "manifest.csv"), rotations=8)
+    est = np.array([[f["answer"]["x"], f["answer"]["y"]] for f in fixes])
+    ref = np.array([[r.fix.x, r.fix.y] for r in batch])
+    assert np.median(np.hypot(*(est - ref).T)) < 0.02, np.hypot(*(est - ref).T)
+    assert [f["single"]["label"] for f in fixes] == [r.single["label"] for r in batch]
+    assert fixes[0]["answer"]["lost"] and {"label", "confidence", "heading"} <= set(fixes[5]["answer"])
+
+
+def test_cli_serve_over_a_pipe(drive):
+    rows = list(csv.DictReader((drive / "wh" / "manifest.csv").open()))
+    img = str(drive / "wh" / rows[-1]["path"])
+    cmd = [sys.executable, "-c", "from placerec.cli.main import main; main()", "serve", str(drive / "idx")]
+    p = subprocess.run(cmd, input=f"{img}\n/missing.jpg\n", capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    lines = [json.loads(s) for s in p.stdout.splitlines()]
+    assert len(lines) == 2 and "answer" in lines[0] and "error" in lines[1]
