@@ -336,9 +336,11 @@ class PlaceIndex:
         xb, norms = self._xb, self._norms
         assert xb is not None and norms is not None
         n = len(xb)
-        # one BLAS thread: a second one saves ~0.4 ms of a 3,500 x 1,280 pass but keeps spinning after
-        # it and took the next frame's embedding from 4.4 to 9.8 ms (ONNX Runtime, 2 cores, measured)
-        with _blas_limit(), np.errstate(invalid="ignore", over="ignore"):  # NaN/inf vector: distance NaN
+        # up to SINGLE_THREAD_FLOATS, one BLAS thread: a second saves ~0.4 ms of a 3,500 x 1,280 pass
+        # but keeps spinning after it and took the next frame's embedding from 4.4 to 9.8 ms (ONNX
+        # Runtime, 2 cores, measured). Larger passes keep all threads (100k x 512: 6.8 vs 13.5 ms).
+        lim = _blas_limit() if xb.size <= SINGLE_THREAD_FLOATS else contextlib.nullcontext()
+        with lim, np.errstate(invalid="ignore", over="ignore"):  # a NaN/inf vector: distance NaN
             d = norms[None, :] - 2.0 * (q @ xb.T) + np.einsum("ij,ij->i", q, q)[:, None]
         np.maximum(d, 0, out=d)
         kk = min(k, n)
@@ -472,6 +474,7 @@ def _check_positions(refs: list[dict[str, str]], columns: list[str], where: Path
 
 
 _BLAS: Any = None
+SINGLE_THREAD_FLOATS = 8_000_000  # stored floats (32 MB) up to which a small-batch pass uses one BLAS thread
 
 
 def _blas_limit() -> Any:

@@ -170,3 +170,31 @@ def test_the_blas_fast_path_runs_on_a_fresh_factory_flat_index(monkeypatch):
     assert calls == [1]
     d_ref, i_ref = search_exact(emb, q, 6)
     assert np.array_equal(i, i_ref) and np.allclose(d, d_ref, rtol=1e-4, atol=1e-4)
+
+
+def test_small_flat_searches_run_on_one_blas_thread_large_ones_on_all(monkeypatch):
+    """One BLAS thread for short passes (spinning threads slowed the next embedding 2x); all
+    threads for long ones; results the same either way (brute force)."""
+    import contextlib
+
+    import placerec.index.store as store_mod
+
+    rng = np.random.default_rng(0)
+    vecs = rng.normal(size=(300, 16)).astype(np.float32)
+    refs = [{"path": f"{i}.jpg"} for i in range(300)]
+    ix = store_mod.PlaceIndex.build(vecs, refs, ["path"], "Flat", {})
+    used = []
+
+    def spy():
+        used.append(1)
+        return contextlib.nullcontext()
+
+    monkeypatch.setattr(store_mod, "_blas_limit", spy)
+    q = rng.normal(size=(2, 16)).astype(np.float32)
+    d1, i1 = ix.search(q, 5)
+    assert used == [1]
+    monkeypatch.setattr(store_mod, "SINGLE_THREAD_FLOATS", 100)
+    d2, i2 = ix.search(q, 5)
+    assert used == [1] and np.array_equal(i1, i2)
+    brute = np.argsort(((q[:, None] - vecs[None]) ** 2).sum(-1), axis=1)[:, :5]
+    assert np.array_equal(i1, brute)
