@@ -746,7 +746,8 @@ def serve_cmd(
     index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify checkpoint).")],
     track: Annotated[bool, typer.Option("--track", help="Keep a particle filter between requests (odometry "
                                         "dx,dy,dheading in each JSON request).")] = False,
-    k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
+    k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
+                                             "with --track, candidates per frame (default 10).")] = None,
     rotations: TrackRotations = None, particles: Particles = 1000, rate: Rate = 10.0,
     geometry: QueryGeometry = None, bf16: Bf16 = False, backend: Backend = "auto",
 ) -> None:
@@ -757,7 +758,7 @@ def serve_cmd(
     from placerec.serve import Server
     from placerec.track import TRACK_ROTATIONS, FilterConfig
 
-    loc = open_localizer(index_dir, k=k, options=_options(0, 1, bf16, True, False, backend),
+    loc = open_localizer(index_dir, k=k or (10 if track else 5), options=_options(0, 1, bf16, True, False, backend),
                          geometry=_geometry(geometry))
     srv = Server(loc, track=track, rotations=rotations or (TRACK_ROTATIONS if track else 1), rate=rate,
                  filter_cfg=FilterConfig(particles=particles))
@@ -770,7 +771,8 @@ def bench_cmd(
     model: Annotated[str, typer.Argument(help="An index directory, a placerec checkpoint or a model name.")
                      ] = "efficientnet_lite0",
     size: Annotated[Optional[int], typer.Option(help="Input side for a model name (default: its own).")] = None,
-    batch: Batch = 32, as_json: Annotated[bool, typer.Option("--json", help="The measurement as JSON.")] = False,
+    batch: Annotated[int, typer.Option("--batch", min=1, help="Probe batch (at most 8 images are timed).")] = 8,
+    as_json: Annotated[bool, typer.Option("--json", help="The measurement as JSON.")] = False,
     quiet: Quiet = False,
 ) -> None:
     """Time the inference backends for MODEL on this machine (ONNX Runtime fp32, torch fp32, torch bf16 where
@@ -788,16 +790,20 @@ def bench_cmd(
         m = load_recorded_model(PlaceIndex.load(p, require=STAGE_META).meta["model"], str(p))
     else:
         m = load_model(model, input_size=size)
+    if p.is_dir() and size is not None:
+        raise OptionError("--size applies to a model name; an index's embedder has its own input size")
     c = choose(m, _options(0, batch, False, False, False, "auto"), remeasure=True)
     if as_json:
         from dataclasses import asdict
 
-        typer.echo(dumps(asdict(c)))
+        typer.echo(dumps({"model": m.source, "input_size": m.config.input_size, **asdict(c)}))
         return
     rows = [[n, f"{c.ms_per_image[n]:.2f}", f"{c.cosine[n]:.5f}", "chosen" if n == c.name else
              ("vectors differ" if c.cosine[n] < 0.999 else "")] for n in sorted(c.ms_per_image)]
     _echo_table(rows, ["backend", "ms/image", "cosine to fp32 (min)", ""])
-    typer.echo(f"auto: {c.name} (input {m.config.input_size} px, batch {min(8, batch)}; cached for this machine)")
+    cached = "cached for this machine" if c.source == "measured" else "NOT cached: the cache folder is not writable"
+    typer.echo(f"auto for {m.source}: {c.name} (input {m.config.input_size} px, probe batch {min(8, batch)}; "
+               f"{cached})")
 
 
 @app.command("export")

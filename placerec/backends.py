@@ -101,7 +101,8 @@ class BackendChoice:
     Attributes:
         backend: ``onnx`` or ``torch``.
         bf16: bf16 autocast (torch only).
-        source: ``measured`` (now), ``cached`` (an earlier measurement on this machine) or ``forced``.
+        source: ``measured`` (now, and cached), ``measured (not cached)`` (the cache folder is not
+            writable), ``cached`` (an earlier measurement on this machine) or ``forced``.
         ms_per_image: per candidate (``onnx``, ``torch``, ``torch-bf16``): milliseconds per image.
         cosine: per candidate: the smallest cosine similarity to torch fp32 over the probe batch.
     """
@@ -247,7 +248,6 @@ def choose(model: LoadedModel, options: EmbedOptions, allow_bf16: bool = True, r
     ok = [n for n in ms if n in names and cos[n] >= MIN_COSINE]
     best = min(ok, key=lambda n: ms[n]) if ok else "torch"
     c = BackendChoice(best.split("-")[0], best.endswith("-bf16"), "measured", ms, cos, machine_key())
-    log.info("backend: %s", c.describe())
     cache = _read_cache(path)  # another process may have written meanwhile
     cache[key] = asdict(c)
     try:
@@ -257,6 +257,8 @@ def choose(model: LoadedModel, options: EmbedOptions, allow_bf16: bool = True, r
         write_json(path, cache)
     except OSError as e:  # a read-only cache folder: measure again next time
         log.warning("could not cache the backend choice in %s (%s)", path, e)
+        c = replace(c, source="measured (not cached)")
+    log.info("backend: %s", c.describe())
     _CHOICES[key] = c
     return c
 

@@ -71,13 +71,18 @@ def build_index(
     from placerec.backends import choose
 
     choice = choose(loaded, options, allow_bf16=options.features is None)
-    log.info("backend: %s", choice.describe())
+    if not choice.source.startswith("measured"):  # a measurement logs itself
+        log.info("backend: %s", choice.describe())
     emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding references")
+    from placerec.backends import _ONNX_FAILED
+
+    built_with = "torch (ONNX Runtime failed)" if choice.backend == "onnx" and loaded.digest in _ONNX_FAILED \
+        else choice.name
     if not ok.any():
         raise PlacerecError(f"{manifest.source}: no image could be embedded; check the files")
     meta = {"model": model_record(loaded), "geometry": geo.to_dict(), "label": label,
             "manifest": str(Path(manifest_path).resolve()),
-            "backend": {"built_with": choice.name, "source": choice.source, "ms_per_image": choice.ms_per_image,
+            "backend": {"built_with": built_with, "source": choice.source, "ms_per_image": choice.ms_per_image,
                         "cosine_to_fp32": choice.cosine}}
     index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params)
     check_out_dir(out_dir)  # again: it may have changed while we embedded

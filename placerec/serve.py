@@ -32,6 +32,7 @@ from placerec.errors import PlacerecError
 from placerec.io import dumps
 from placerec.localizer import Localizer
 from placerec.track import (
+    MAX_STEP,
     FilterConfig,
     Motion,
     ParticleFilter,
@@ -77,18 +78,23 @@ class Server:
         if not line:
             return None
         t0 = time.perf_counter()
+        if len(line) > MAX_REQUEST:
+            return {"error": f"bad request: {len(line)} characters (at most {MAX_REQUEST}); send an image path or "
+                             "a small JSON object"}
         try:
-            req = json.loads(line) if line.startswith("{") else {"path": line}
+            req = json.loads(line) if line.startswith(("{", "[", '"')) else {"path": line}
         except ValueError as e:
             return {"error": f"bad request {line[:80]!r}: not JSON ({e}); send an image path or a JSON object"}
         if not isinstance(req, dict):
             return {"error": "bad request: send an image path or a JSON object"}
-        if req.get("reset"):
+        if "reset" in req:
+            if req["reset"] is not True or "path" in req:
+                return {"error": 'bad request: a reset is {"reset": true} alone'}
             if self.filter is not None:
                 self.filter.reset()
             return {"reset": True}
-        if "path" not in req:
-            return {"error": "bad request: no 'path'"}
+        if not isinstance(req.get("path"), str) or not req["path"]:
+            return {"error": "bad request: 'path' must be a non-empty string (an image file)"}
         try:
             path = Path(str(req["path"]))
             if self.filter is None and self.rotations == 1:
@@ -122,9 +128,14 @@ class Server:
         return n
 
 
+MAX_REQUEST = 65536  # characters of one request line
+
+
 def _motion(req: dict[str, Any], rate: float) -> Motion:
     def num(name: str, default: float | None = None) -> float:
         v = req.get(name, default)
+        if isinstance(v, bool):
+            raise PlacerecError(f"request {name}={v!r} is not a number")
         try:
             f = float(v)  # type: ignore[arg-type]
         except (TypeError, ValueError):
@@ -134,6 +145,13 @@ def _motion(req: dict[str, Any], rate: float) -> Motion:
         return f
 
     dt = num("dt", 1.0 / rate)
+    if not 0 <= dt <= 60:
+        raise PlacerecError(f"request dt={dt}: seconds since the last frame, in [0, 60]")
+    for name, lim in (("dx", MAX_STEP), ("dy", MAX_STEP), ("dheading", 360.0)):
+        if name in req and abs(num(name)) > lim:
+            unit = "metres" if lim == MAX_STEP else "degrees"
+            raise PlacerecError(f"request {name}={req[name]!r}: more than {lim:g} {unit} since the last frame; send "
+                                "the motion since the previous request (metres, degrees)")
     if "dx" in req or "dy" in req:
         return Motion("robot", num("dx", 0.0), num("dy", 0.0), num("dheading", 0.0), dt)
     return Motion("none", dt=dt)

@@ -49,6 +49,7 @@ METHODS = ("filter", "seqslam")
 # robot turns; 4 let a turn at an aisle's end lock the filter onto a look-alike place for a dozen
 # frames in one of two demo runs (p95 error 4.8 m against 0.22 m with 8; docs/RESULTS.md §4)
 TRACK_ROTATIONS = 8
+MAX_STEP = 10.0  # metres of odometry between two frames beyond which a step is refused as implausible
 
 
 # --------------------------------------------------------------------------- motion
@@ -114,13 +115,24 @@ def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
     else:
         dts = np.full(n, 1.0 / rate)
         dts[0] = 0.0
+    def plausible(steps: np.ndarray, name: str) -> None:
+        big = np.flatnonzero(np.abs(steps) > MAX_STEP)
+        if big.size:
+            i = int(big[0])
+            raise PlacerecError(f"{manifest.where(i)}: {name} moves {abs(steps[i]):g} m since the previous frame "
+                                f"(more than {MAX_STEP:g}); check the odometry units (metres) and order")
+
     if {"dx", "dy"} <= cols:
         dx, dy = num("dx"), num("dy")
+        plausible(dx, "dx")
+        plausible(dy, "dy")
         dh = num("dheading") if "dheading" in cols else np.zeros(n)
         return [Motion("robot", float(dx[i]), float(dy[i]), float(dh[i]), float(dts[i])) if i else Motion("robot")
                 for i in range(n)]
     if {"x_odom", "y_odom"} <= cols:
         xo, yo = num("x_odom"), num("y_odom")
+        plausible(np.r_[0.0, np.diff(xo)], "x_odom")
+        plausible(np.r_[0.0, np.diff(yo)], "y_odom")
         out = [Motion("robot" if "heading_odom" in cols else "world", dt=0.0)]
         if "heading_odom" in cols:
             ho = num("heading_odom")
@@ -303,6 +315,9 @@ class ParticleFilter:
             p[:, 0] += -np.sin(mid) * fwd - np.cos(mid) * left
             p[:, 1] += np.cos(mid) * fwd - np.sin(mid) * left
             p[:, 2] = (p[:, 2] + turn) % 360
+        if not np.isfinite(p).all():  # never carry a broken state forward: start again
+            self.reset()
+            return
         np.clip(p[:, 0], self.lo[0], self.hi[0], out=p[:, 0])
         np.clip(p[:, 1], self.lo[1], self.hi[1], out=p[:, 1])
 

@@ -88,3 +88,18 @@ def test_cli_serve_over_a_pipe(drive):
     assert p.returncode == 0, p.stderr[-2000:]
     lines = [json.loads(s) for s in p.stdout.splitlines()]
     assert len(lines) == 2 and "answer" in lines[0] and "error" in lines[1]
+
+
+def test_malformed_and_implausible_requests_are_refused_and_the_tracker_survives(drive):
+    loc = open_localizer(drive / "idx", k=10, options=EmbedOptions(workers=0))
+    rows = list(csv.DictReader((drive / "wh" / "sequences" / "manifest.csv").open()))
+    img = str(drive / "wh" / "sequences" / rows[0]["path"])
+    srv = Server(loc, track=True, rotations=1)
+    bad = [{"path": 5}, {"path": None}, [1, 2], {"path": img, "dx": True}, {"path": img, "dx": 1e308},
+           {"path": img, "dheading": 720}, {"path": img, "dt": -1}, {"reset": "yes"}, {"path": img, "reset": True}]
+    for req in bad:
+        r = srv.handle(json.dumps(req))
+        assert r is not None and "error" in r, (req, r)
+    assert "at most" in srv.handle("x" * 70000)["error"] and len(srv.handle("x" * 70000)["error"]) < 200
+    good = srv.handle(json.dumps({"path": img, "dx": 0.1, "dy": 0.0}))
+    assert good["answer"]["x"] is not None and np.isfinite(good["answer"]["x"])  # the filter was not broken

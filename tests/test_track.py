@@ -366,3 +366,9 @@ def test_kidnaps_without_a_column_are_jumps_counted_within_their_sequence(tmp_pa
     k = kidnap_frames(m, order)
     seq = m.column("sequence")[order]
     assert [(seq[i], i - int(np.argmax(seq == seq[i]))) for i in k] == [("b", 3), ("a", 6)]
+
+
+def test_implausible_odometry_steps_are_refused(tmp_path):
+    rows = [{"path": f"f{i}.jpg", "dx": v, "dy": 0} for i, v in enumerate(["0", "0.1", "250"])]
+    with pytest.raises(PlacerecError, match=r"line 4 \(f2.jpg\): dx moves 250 m"):
+        motions(_manifest(tmp_path, rows, ["path", "dx", "dy"]))
