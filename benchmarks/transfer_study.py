@@ -39,6 +39,14 @@ from placerec.train import TrainSpec, train  # noqa: E402
 from placerec.trainer import OptimConfig  # noqa: E402
 
 
+def _finished(ck: Path, epochs: int) -> bool:
+    """A pretext checkpoint that completed its epochs (an interrupted run leaves fewer)."""
+    log = ck.with_suffix(".log.csv")  # one line per finished epoch (the .pt may be an earlier best epoch)
+    if not ck.is_file() or not log.is_file():
+        return False
+    return len(log.read_text().splitlines()) - 1 >= epochs
+
+
 def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str) -> dict:
     path, _, k = init.partition(":")
     tag = (path if path in ("random", "imagenet") else Path(path).stem) + f"_{model}" + (f"_s1-{k}" if k else "") \
@@ -85,7 +93,8 @@ def main() -> None:
         base = rest[0] if rest else "random"
         suffix = "" if args.model == "resnet18" and base == "random" else f"_{args.model}_{base}"
         ck = args.out / f"pretext_{n}_{labels}_{rot}{suffix}.pt"
-        if not ck.is_file():
+        if not _finished(ck, int(ep)):
+            ck.unlink(missing_ok=True)  # an interrupted run's checkpoint: train it again
             pretrain(args.data / "unlabelled", ck, RadialPatchTask(int(n), out_size=64, labels=labels,
                                                                    max_rotation_deg=float(rot)),
                      model=args.model, init=base,
