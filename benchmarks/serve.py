@@ -24,8 +24,10 @@ from common import machine, write  # noqa: E402
 
 from placerec.embed import EmbedOptions, timed_input  # noqa: E402
 from placerec.localizer import open_localizer  # noqa: E402
+from placerec.track import odometry_step  # noqa: E402
 
 OUT = Path("benchmarks/out/track")
+ODOM = ("x_odom", "y_odom", "heading_odom")
 
 
 def round_trips(args: list[str], reqs: list[str]) -> list[float]:
@@ -63,12 +65,9 @@ def main() -> None:
     for i, (f, r) in enumerate(zip(files, rows)):
         q = {"path": f, "dt": 0.1}
         if i:
-            p = rows[i - 1]
-            h0, h1 = float(p["heading_odom"]), float(r["heading_odom"])
-            turn = (h1 - h0 + 180) % 360 - 180
-            mid = np.radians(h0 + turn / 2)
-            dx, dy = float(r["x_odom"]) - float(p["x_odom"]), float(r["y_odom"]) - float(p["y_odom"])
-            q.update(dx=-np.sin(mid) * dx + np.cos(mid) * dy, dy=-np.cos(mid) * dx - np.sin(mid) * dy, dheading=turn)
+            pose = [float(rows[i - 1][c]) for c in ODOM] + [float(r[c]) for c in ODOM]
+            fwd, left, turn = odometry_step(*pose)
+            q.update(dx=fwd, dy=left, dheading=turn)
         reqs.append(json.dumps(q))
     tracked = round_trips([str(OUT / "index"), "--track"], reqs)
     a = float(np.median(anchor))

@@ -13,6 +13,7 @@ failure falls back to torch for that model for the rest of the process.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -34,6 +35,11 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 _ONNX_FAILED: set[str] = set()  # digests whose ONNX export or session failed in this process
+
+
+def onnx_failed(model: LoadedModel) -> bool:
+    """Whether ONNX Runtime failed for this model in this process (it runs on torch since)."""
+    return model.digest in _ONNX_FAILED
 
 
 def use_onnx(options: EmbedOptions, digest: str = "") -> bool:
@@ -126,15 +132,22 @@ class BackendChoice:
                 f"fp32 >= {min(self.cosine.values()) if self.cosine else 1.0:.4f}), {self.source} on this machine")
 
 
-def cpu_flags() -> set[str]:
-    """The CPU's feature flags (Linux ``/proc/cpuinfo``; empty elsewhere)."""
+@functools.lru_cache(maxsize=1)
+def _cpuinfo() -> tuple[str, frozenset[str]]:
+    """``(model name, feature flags)`` from Linux ``/proc/cpuinfo``, read once per process."""
+    fields: dict[str, str] = {}
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
+        for line in Path("/proc/cpuinfo").read_text().splitlines():  # the first core's lines
+            key, _, value = line.partition(":")
+            fields.setdefault(key.strip(), value.strip())
     except OSError:
         pass
-    return set()
+    return fields.get("model name", platform.processor()), frozenset(fields.get("flags", "").split())
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (Linux ``/proc/cpuinfo``; empty elsewhere)."""
+    return set(_cpuinfo()[1])
 
 
 def has_bf16_units(flags: set[str] | None = None) -> bool:
@@ -145,15 +158,8 @@ def has_bf16_units(flags: set[str] | None = None) -> bool:
 
 def machine_key() -> str:
     """What a measurement depends on besides the model: CPU model and vector flags, cores, versions."""
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        model = platform.processor()
-    flags = sorted(f for f in cpu_flags() if f.startswith(("avx", "amx", "fma", "sse4")))
+    model, all_flags = _cpuinfo()
+    flags = sorted(f for f in all_flags if f.startswith(("avx", "amx", "fma", "sse4")))
     try:
         import onnxruntime
 
@@ -214,7 +220,7 @@ def _measure(model: LoadedModel, options: EmbedOptions, cands: list[tuple[str, b
                 ts.append(time.perf_counter() - t)
         except PlacerecError:
             continue
-        if backend == "onnx" and model.digest in _ONNX_FAILED:
+        if backend == "onnx" and onnx_failed(model):
             continue  # it fell back to torch: not a measurement of ONNX Runtime
         o = out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
         ms[name] = 1000 * float(np.median(ts)) / len(x)

@@ -68,16 +68,13 @@ def build_index(
     place_labels(manifest.rows, manifest.columns, label, str(manifest.source))  # fail early
     loaded = load_model(model, weights=weights, input_size=input_size, pooling=pooling)
     geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
-    from placerec.backends import choose
+    from placerec.backends import choose, onnx_failed
 
     choice = choose(loaded, options, allow_bf16=options.features is None)
     if not choice.source.startswith("measured"):  # a measurement logs itself
         log.info("backend: %s", choice.describe())
     emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding references")
-    from placerec.backends import _ONNX_FAILED
-
-    built_with = "torch (ONNX Runtime failed)" if choice.backend == "onnx" and loaded.digest in _ONNX_FAILED \
-        else choice.name
+    built_with = "torch (ONNX Runtime failed)" if choice.backend == "onnx" and onnx_failed(loaded) else choice.name
     if not ok.any():
         raise PlacerecError(f"{manifest.source}: no image could be embedded; check the files")
     meta = {"model": model_record(loaded), "geometry": geo.to_dict(), "label": label,

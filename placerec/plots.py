@@ -118,3 +118,30 @@ def training_curves(path: str | Path, history: list[dict[str, float]], keys: Seq
     ax.legend(fontsize=8)
     ax.set_title(title)
     return _save(fig, path)
+
+
+def trajectory(path: str | Path, sequences: Sequence[str], a: dict[str, np.ndarray]) -> Path:
+    """A tracked drive: the along-track coordinate (the axis the truth varies most on) per frame,
+    truth, tracker and single image, lost frames hollow; one panel per sequence (at most 4).
+    ``sequences``: each frame's sequence; ``a``: ``truth_xy``, ``est``, ``single``, ``err``,
+    ``s_err``, ``lost`` per frame (:func:`placerec.track.track_report`'s arrays)."""
+    seqs = list(dict.fromkeys(sequences))[:4]
+    axis = int(np.argmax(np.nanstd(a["truth_xy"], 0)))
+    fig, axes = plt.subplots(len(seqs), 1, figsize=(9, 2.6 * len(seqs)), squeeze=False)
+    for ax, s in zip(axes[:, 0], seqs):
+        idx = np.array([j for j, q in enumerate(sequences) if q == s])
+        t = np.arange(len(idx))
+        ax.plot(t, a["truth_xy"][idx, axis], "k-", lw=1.5, label="truth")
+        ax.plot(t, a["single"][idx, axis], ".", color="tab:orange", ms=3, alpha=0.6, label="single image")
+        lost = a["lost"][idx]
+        ax.plot(t[~lost], a["est"][idx][~lost, axis], ".", color="tab:blue", ms=3, label="tracker")
+        ax.plot(t[lost], a["est"][idx][lost, axis], "o", mfc="none", color="tab:blue", ms=3, label="tracker (lost)")
+        ax.set_ylabel(f"{'xy'[axis]} (m)")
+        ax.set_title(f"sequence {s or '(one)'}: tracker p50 error {np.nanmedian(a['err'][idx]):.2f} m, "
+                     f"single image {np.nanmedian(a['s_err'][idx]):.2f} m", fontsize=9)
+        ax.grid(alpha=0.3)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="upper center", ncol=4, bbox_to_anchor=(0.5, 1.0), frameon=False)
+    axes[-1, 0].set_xlabel("frame")
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    return _save(fig, path)

@@ -39,7 +39,7 @@ from placerec.track import (
     Places,
     candidate_headings,
     candidate_weights,
-    merge_candidates,
+    rotated_candidates,
 )
 
 
@@ -56,21 +56,8 @@ class Server:
 
     def frame(self, path: Path) -> tuple[Any, np.ndarray, dict[str, Any]]:
         """One image's candidates over the rotations, their views, and its single-image answer."""
-        import torch
-
-        from placerec.localizer import Candidates
-        from placerec.predict import rotated_views
-
         x, _, _ = timed_input(path, self.loc.geometry, self.loc.model.config)
-        # the rotations as one batch: one forward pass and one search instead of one per view
-        c = self.loc.search(self.loc.outputs(torch.cat(rotated_views(x, self.rotations))), self.loc.k)
-        per_view = [Candidates(c.ids[r:r + 1], c.scores[r:r + 1], c.labels[r:r + 1], c.xy[r:r + 1])
-                    for r in range(self.rotations)]
-        if len(per_view) == 1:
-            cands = per_view[0]
-            view = np.where(cands.ids >= 0, 0, -1)
-        else:
-            cands, view = merge_candidates(per_view, self.loc.k, self.loc.mode == "retrieval")
+        cands, view = rotated_candidates(self.loc, x, self.loc.k, self.rotations)
         return cands, view, self.loc.answer(cands, 0)[0].to_dict()
 
     def handle(self, line: str) -> dict[str, Any] | None:

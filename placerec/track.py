@@ -75,6 +75,26 @@ def _wrap(deg: np.ndarray | float) -> np.ndarray | float:
     return (np.asarray(deg) + 180.0) % 360.0 - 180.0
 
 
+def odometry_source(columns: list[str]) -> str:
+    """Which odometry :func:`motions` reads from these columns: ``robot`` (``dx,dy``, or
+    ``x_odom,y_odom,heading_odom``), ``world`` (``x_odom,y_odom`` without heading) or ``none``."""
+    cols = set(columns)
+    if {"dx", "dy"} <= cols:
+        return "robot"
+    if {"x_odom", "y_odom"} <= cols:
+        return "robot" if "heading_odom" in cols else "world"
+    return "none"
+
+
+def odometry_step(x0: float, y0: float, h0: float, x1: float, y1: float, h1: float) -> tuple[float, float, float]:
+    """``(forward, left, turn)`` between two odometry poses (metres, degrees): the displacement
+    turned into the robot's frame at the mid heading, and the wrapped heading change."""
+    turn = float(_wrap(h1 - h0))
+    mid = math.radians(h0 + turn / 2)
+    dx, dy = x1 - x0, y1 - y0
+    return -math.sin(mid) * dx + math.cos(mid) * dy, -math.cos(mid) * dx - math.sin(mid) * dy, turn
+
+
 def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
     """One :class:`Motion` per row (the first row's is zero) from the manifest's odometry columns.
 
@@ -115,6 +135,7 @@ def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
     else:
         dts = np.full(n, 1.0 / rate)
         dts[0] = 0.0
+
     def plausible(steps: np.ndarray, name: str) -> None:
         big = np.flatnonzero(np.abs(steps) > MAX_STEP)
         if big.size:
@@ -122,6 +143,7 @@ def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
             raise PlacerecError(f"{manifest.where(i)}: {name} moves {abs(steps[i]):g} m since the previous frame "
                                 f"(more than {MAX_STEP:g}); check the odometry units (metres) and order")
 
+    source = odometry_source(manifest.columns)
     if {"dx", "dy"} <= cols:
         dx, dy = num("dx"), num("dy")
         plausible(dx, "dx")
@@ -129,19 +151,16 @@ def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
         dh = num("dheading") if "dheading" in cols else np.zeros(n)
         return [Motion("robot", float(dx[i]), float(dy[i]), float(dh[i]), float(dts[i])) if i else Motion("robot")
                 for i in range(n)]
-    if {"x_odom", "y_odom"} <= cols:
+    if source != "none":
         xo, yo = num("x_odom"), num("y_odom")
         plausible(np.r_[0.0, np.diff(xo)], "x_odom")
         plausible(np.r_[0.0, np.diff(yo)], "y_odom")
-        out = [Motion("robot" if "heading_odom" in cols else "world", dt=0.0)]
-        if "heading_odom" in cols:
+        out = [Motion(source, dt=0.0)]
+        if source == "robot":
             ho = num("heading_odom")
             for i in range(1, n):
-                mid = math.radians(ho[i - 1] + float(_wrap(ho[i] - ho[i - 1])) / 2)
-                ddx, ddy = xo[i] - xo[i - 1], yo[i] - yo[i - 1]
-                fwd = -math.sin(mid) * ddx + math.cos(mid) * ddy
-                left = -math.cos(mid) * ddx - math.sin(mid) * ddy
-                out.append(Motion("robot", fwd, left, float(_wrap(ho[i] - ho[i - 1])), float(dts[i])))
+                fwd, left, turn = odometry_step(xo[i - 1], yo[i - 1], ho[i - 1], xo[i], yo[i], ho[i])
+                out.append(Motion("robot", fwd, left, turn, float(dts[i])))
         else:
             out += [Motion("world", float(xo[i] - xo[i - 1]), float(yo[i] - yo[i - 1]), 0.0, float(dts[i]))
                     for i in range(1, n)]
@@ -339,8 +358,7 @@ class ParticleFilter:
         self.w_fast = mean_like if self.w_fast is None else self.w_fast + c.alpha_fast * (mean_like - self.w_fast)
         share = min(0.5, c.reset + max(0.0, 1.0 - self.w_fast / max(self.w_slow, 1e-12))) if c.reset > 0 else 0.0
         n_new = int(round(share * len(self.p)))
-        self.w *= like
-        self.w /= max(self.w.sum(), 1e-300)
+        self.w *= like / max(mean_like, 1e-300)  # the weights summed to 1: this normalises them
         if n_new:
             slot = r.choice(len(self.p), n_new, replace=False)
             src = r.choice(len(xy), n_new, p=w)
@@ -531,7 +549,8 @@ def sequences_of(manifest: Manifest) -> list[np.ndarray]:
 
 @dataclass
 class FrameResult:
-    """One tracked frame: the tracker's fix, the single-image answer beside it, timings."""
+    """One tracked frame: the tracker's fix, the single-image answer beside it, timings, and
+    which manifest row it is."""
 
     query: str
     sequence: str
@@ -539,6 +558,7 @@ class FrameResult:
     single: dict[str, Any]
     track_ms: float
     embed_ms: float
+    row: int = -1  # the manifest row
 
     def to_dict(self) -> dict[str, Any]:
         return {"query": self.query, "sequence": self.sequence, "answer": self.fix.to_dict(),
@@ -615,6 +635,27 @@ def merge_candidates(per_view: list[Candidates], n: int, lower_is_better: bool) 
     return Candidates(out_ids, out_sc, out_lab, out_xy), out_view
 
 
+def rotated_candidates(loc: Localizer, batch: Any, n: int, rotations: int) -> tuple[Candidates, np.ndarray]:
+    """The ``n`` best candidates of each image of a preprocessed batch over ``rotations`` yaw
+    rotations of it, and ``[B, n]`` the view each came from: all views go through the network in
+    chunks of ``max(batch size, rotations)`` images (one pass for a single frame) and one search."""
+    import torch
+
+    from placerec.predict import rotated_views
+
+    if rotations == 1:
+        c = loc.search(loc.outputs(batch), n)
+        return c, np.where(c.ids >= 0, 0, -1)
+    b = len(batch)
+    views = torch.cat(rotated_views(batch, rotations))  # view-major: row r * b + i
+    step = max(loc.options.batch_size, rotations)
+    out = np.concatenate([loc.outputs(views[s:s + step]) for s in range(0, len(views), step)])
+    c = loc.search(out, n)
+    per_view = [Candidates(c.ids[r * b:(r + 1) * b], c.scores[r * b:(r + 1) * b], c.labels[r * b:(r + 1) * b],
+                           c.xy[r * b:(r + 1) * b]) for r in range(rotations)]
+    return merge_candidates(per_view, n, loc.mode == "retrieval")
+
+
 def observe(loc: Localizer, files: list[Path], n: int, rotations: int = 1, use_cache: bool = False,
             skip_bad: bool = False) -> tuple[Candidates, np.ndarray, float]:
     """The ``n`` best candidates of every frame, over ``rotations`` yaw rotations of it (a robot
@@ -633,19 +674,18 @@ def observe(loc: Localizer, files: list[Path], n: int, rotations: int = 1, use_c
 
         from placerec import progress
         from placerec.embed import ImageDataset, _collate
-        from placerec.predict import rotated_views
 
         cfg = loc.model.config
         dl = DataLoader(ImageDataset(files, loc.geometry, cfg.input_size, cfg.mean, cfg.std),
                         batch_size=loc.options.batch_size, collate_fn=_collate, num_workers=0)
-        views: list[list[np.ndarray]] = [[] for _ in range(rotations)]
+        parts = []
         for _idx, batch, errors in progress.track(dl, desc=f"embedding frames x {rotations} rotations"):
             if errors:
                 raise PlacerecError(errors[0][1])
-            for r, v in enumerate(rotated_views(batch, rotations)):
-                views[r].append(loc.outputs(v))
-        per_view = [loc.search(np.concatenate(v), n) for v in views]
-        cands, view = merge_candidates(per_view, n, loc.mode == "retrieval")
+            parts.append(rotated_candidates(loc, batch, n, rotations))
+        cands = Candidates(*(np.concatenate([getattr(c, f) for c, _ in parts]) for f in ("ids", "scores", "labels",
+                                                                                            "xy")))
+        view = np.concatenate([v for _, v in parts])
     return cands, view, 1000 * (time.perf_counter() - t0) / max(1, len(files))
 
 
@@ -688,19 +728,13 @@ def track(loc: Localizer, manifest: Manifest, method: str = "filter", filter_cfg
                 fix = tracker.step(place_costs(loc, cands, int(i), places), mo.dt)
             results.append(FrameResult(str(manifest.rows[i].get("path", manifest.files[i])),
                                        str(names[i]) if names is not None else "",
-                                       fix, singles[i], 1000 * (time.perf_counter() - ts), embed_ms))
+                                       fix, singles[i], 1000 * (time.perf_counter() - ts), embed_ms, int(i)))
     return results
 
 
 def row_order(manifest: Manifest) -> np.ndarray:
     """The manifest rows in the order :func:`track` returns them."""
     return np.concatenate(sequences_of(manifest)) if len(manifest) else np.zeros(0, dtype=np.int64)
-
-
-def check_frames(path: str | Path) -> None:
-    p = Path(path)
-    if not p.exists():
-        raise PlacerecError(f"{p}: no such manifest or image folder; pass the frames to track")
 
 
 # --------------------------------------------------------------------------- evaluation of sequences
@@ -739,7 +773,7 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
     truth (its place label equals the truth's where there are no x,y). Accuracy after the first
     fix counts each sequence's frames from its first fixed frame on, kidnap frames included.
     """
-    order = row_order(manifest)
+    order = np.array([r.row for r in results], dtype=np.int64)  # the manifest row of each result
     truth_lab = manifest.labels(label_kind)[order].astype(str)
     truth_xy = manifest.xy()[order]
     est = np.array([[r.fix.x, r.fix.y] for r in results]).reshape(-1, 2)
@@ -756,20 +790,18 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
     seqs = [r.sequence for r in results]
     after = np.zeros(len(results), dtype=bool)
     first_fix: dict[str, int | None] = {}
-    start = 0
     seq_pos = np.zeros(len(results), dtype=np.int64)  # frame number within its sequence
-    for g in sequences_of(manifest):
-        idx = np.arange(start, start + len(g))
-        seq_pos[idx] = np.arange(len(g))
-        start += len(g)
-        hit = np.flatnonzero(fixed[idx])
-        first_fix[seqs[idx[0]] if len(idx) else ""] = int(hit[0]) if hit.size else None
+    seq_end = np.zeros(len(results), dtype=np.int64)  # one past its sequence's last result
+    cuts = [0] + [j for j in range(1, len(results)) if seqs[j] != seqs[j - 1]] + [len(results)]
+    for a, b in zip(cuts[:-1], cuts[1:]):  # the results come one sequence after another
+        seq_pos[a:b], seq_end[a:b] = np.arange(b - a), b
+        hit = np.flatnonzero(fixed[a:b])
+        first_fix[seqs[a]] = int(hit[0]) if hit.size else None
         if hit.size:
-            after[idx[hit[0]]:idx[-1] + 1] = True
+            after[a + hit[0]:b] = True
     recover = []
     for k in kidnap_frames(manifest, order):
-        seq_end = max(i for i in range(k, len(results)) if seqs[i] == seqs[k]) + 1
-        hit = np.flatnonzero(fixed[k:seq_end])
+        hit = np.flatnonzero(fixed[k:seq_end[k]])
         recover.append({"frame": int(seq_pos[k]), "sequence": seqs[k],
                         "frames_to_recover": int(hit[0]) if hit.size else None})
     tms = np.array([r.track_ms for r in results])
@@ -814,6 +846,7 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
 def write_track_report(out_dir: str | Path, report: dict[str, Any], results: list[FrameResult],
                        manifest: Manifest) -> Path:
     """``report.json``, ``frames.csv`` and ``trajectory.png`` in ``out_dir`` (atomically)."""
+    from placerec.evaluate import _fmt as _f
     from placerec.evaluate import publish_report
     from placerec.io import write_json
     from placerec.manifest import write_manifest
@@ -832,41 +865,12 @@ def write_track_report(out_dir: str | Path, report: dict[str, Any], results: lis
                          "single_error_m": _f(a["s_err"][j]), "track_ms": f"{r.track_ms:.4f}"})
         write_manifest(tmp / "frames.csv", rows, list(rows[0].keys()) if rows else ["frame"])
         if len(results) and np.isfinite(a["truth_xy"]).all():
-            trajectory_plot(tmp / "trajectory.png", results, a)
+            from placerec.plots import trajectory
+
+            trajectory(tmp / "trajectory.png", [r.sequence for r in results], a)
         write_json(tmp / "report.json", report)
 
     return publish_report(out_dir, write, TRACK_FILES)
-
-
-def _f(v: float) -> str:
-    return "" if v is None or not np.isfinite(v) else f"{v:.4f}"
-
-
-def trajectory_plot(path: Path, results: list[FrameResult], a: dict[str, np.ndarray]) -> Path:
-    """Along-track coordinate (the axis the truth varies most on) per frame: truth, tracker,
-    single image; lost frames hollow; one panel per sequence (at most 4)."""
-    from placerec.plots import _save, plt
-
-    seqs = list(dict.fromkeys(r.sequence for r in results))[:4]
-    axis = int(np.argmax(np.nanstd(a["truth_xy"], 0)))
-    fig, axes = plt.subplots(len(seqs), 1, figsize=(9, 2.6 * len(seqs)), squeeze=False)
-    for ax, s in zip(axes[:, 0], seqs):
-        idx = np.array([j for j, r in enumerate(results) if r.sequence == s])
-        t = np.arange(len(idx))
-        ax.plot(t, a["truth_xy"][idx, axis], "k-", lw=1.5, label="truth")
-        ax.plot(t, a["single"][idx, axis], ".", color="tab:orange", ms=3, alpha=0.6, label="single image")
-        lost = a["lost"][idx]
-        ax.plot(t[~lost], a["est"][idx][~lost, axis], ".", color="tab:blue", ms=3, label="tracker")
-        ax.plot(t[lost], a["est"][idx][lost, axis], "o", mfc="none", color="tab:blue", ms=3, label="tracker (lost)")
-        ax.set_ylabel(f"{'xy'[axis]} (m)")
-        ax.set_title(f"sequence {s or '(one)'}: tracker p50 error {np.nanmedian(a['err'][idx]):.2f} m, "
-                     f"single image {np.nanmedian(a['s_err'][idx]):.2f} m", fontsize=9)
-        ax.grid(alpha=0.3)
-    handles, labels = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, fontsize=8, loc="upper center", ncol=4, bbox_to_anchor=(0.5, 1.0), frameon=False)
-    axes[-1, 0].set_xlabel("frame")
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
-    return _save(fig, path)
 
 
 def format_track_summary(report: dict[str, Any]) -> str:
@@ -904,7 +908,8 @@ def open_frames(loc: Localizer, frames: str | Path, geometry_given: bool, skip_b
     from placerec.manifest import read_image_folder, read_manifest
 
     p = Path(frames)
-    check_frames(p)
+    if not p.exists():
+        raise PlacerecError(f"{p}: no such manifest or image folder; pass the frames to track")
     manifest = read_image_folder(p) if p.is_dir() else read_manifest(p, skip_bad=skip_bad)
     if not len(manifest):
         raise PlacerecError(f"{p}: no frames to track")
@@ -926,11 +931,10 @@ def evaluate_track(loc: Localizer, frames: str | Path, method: str = "filter", o
         raise PlacerecError(f"{manifest.source}: evaluating a track needs the truth: x,y columns or a "
                             f"{loc.label_kind!r} column")
     results = track(loc, manifest, method, use_cache=True, **kw)
-    used = sorted({m.frame for g in sequences_of(manifest) for m in motions(manifest.subset(g))}) \
-        if kw.get("use_odometry", True) else ["none"]
+    used = odometry_source(manifest.columns) if kw.get("use_odometry", True) else "none"
     config = {"frames": str(Path(frames).resolve()), "method": method, "k": loc.k,
               "rotations": kw.get("rotations", TRACK_ROTATIONS),
-              "odometry": {"robot": "robot frame", "world": "world frame (no heading)", "none": "none"}[used[0]]
+              "odometry": {"robot": "robot frame", "world": "world frame (no heading)", "none": "none"}[used]
               if method == "filter" else "not used",
               "filter": asdict(kw.get("filter_cfg", FilterConfig())),
               "seqslam": asdict(kw.get("seq_cfg", SeqConfig()))}
