@@ -23,6 +23,7 @@ import resource
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -117,11 +118,40 @@ def indexing(res: dict, rows: list[str], tmp: Path) -> None:
                 f"with 1/{red} JPEG decode, t_embed {t_emb * 1e3:.1f} ms) | {ips / bound:.2f} (target >= 0.85) |")
 
 
-def bandwidth() -> float:
-    """Read bandwidth (bytes/s): a BLAS dot product of a 256 MB vector with itself, all cores."""
-    a = np.ones(64 * 1024 * 1024, np.float32)
-    t = med(bench(lambda: np.dot(a, a), 7))
-    return a.nbytes / t
+class Bandwidth:
+    """Read bandwidth (bytes/s) of all cores: each core's thread takes a BLAS dot product of its share of
+    a 256 MB vector with itself, one BLAS thread each (OpenBLAS runs one ``sdot`` on one core, which read
+    15 of the 29 GB/s two cores read together on a 2-core Xeon: the anchor until this version).
+
+    Memory bandwidth on a shared virtual machine drifts by up to 2x within minutes (measured), so
+    :meth:`probe` is called between the searches it is the anchor of, and the ratio is taken of medians.
+    """
+
+    def __init__(self) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        from threadpoolctl import threadpool_limits
+
+        self.a = np.ones(64 * 1024 * 1024, np.float32)
+        self.parts = np.array_split(self.a, CORES)
+        self.pool = ThreadPoolExecutor(CORES)
+        self.limit = threadpool_limits
+        self.samples: list[float] = []
+        for _ in range(2):
+            self.probe()
+        self.samples.clear()
+
+    def probe(self) -> float:
+        with self.limit(1, user_api="blas"):
+            t = time.perf_counter()
+            list(self.pool.map(lambda h: np.dot(h, h), self.parts))
+            bw = self.a.nbytes / (time.perf_counter() - t)
+        self.samples.append(bw)
+        return bw
+
+    @property
+    def median(self) -> float:
+        return float(np.median(self.samples))
 
 
 def descriptors(n: int, d: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -139,34 +169,67 @@ def descriptors(n: int, d: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(xb), np.ascontiguousarray(xq)
 
 
+def interleaved(bw: Bandwidth, fns: dict[str, Callable[[int], object]], rounds: int = 4, block: int = 10
+                ) -> dict[str, float]:
+    """p50 seconds of each ``fn(i)`` (query i): blocks of ``block`` queries per function in turn, each
+    after a bandwidth probe and two untimed queries. Blocks, not alternating queries: numpy's BLAS,
+    torch and Faiss each keep their own threads spinning for a while after a call, and the next
+    library's call then shares the cores with them (3-5x slower, measured)."""
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for r in range(rounds):
+        for name, fn in fns.items():
+            time.sleep(0.2)  # the previous library's threads stop spinning
+            bw.probe()
+            fn(0), fn(1)
+            for i in range(block):
+                t = time.perf_counter()
+                fn(r * block + i)
+                times[name].append(time.perf_counter() - t)
+    return {name: float(np.median(v)) for name, v in times.items()}
+
+
+def recall5(gt: np.ndarray, got: np.ndarray) -> float:
+    return float(np.mean([len(set(a.tolist()) & set(b.tolist())) / 5 for a, b in zip(gt, got)]))
+
+
 def search(res: dict, rows: list[str], sizes: list[int]) -> None:
-    bw = bandwidth()
-    res["read_bandwidth_gb_s"] = bw / 1e9
+    bw = Bandwidth()
     d = 512
     res["search"] = {}
     for n in sizes:
         xb, xq = descriptors(n, d)
         refs = [{"path": str(i)} for i in range(n)]
         flat = PlaceIndex.build(xb, refs, ["path"], "Flat")
-        lat = [t for i in range(30) for t in bench(lambda i=i: flat.search(xq[i:i + 1], 5), 1, warm=0)]
-        p50 = float(np.percentile(lat, 50))
-        bound = n * d * 4 / bw
+        half = PlaceIndex.build(xb, refs, ["path"], "SQbf16")
         faiss.omp_set_num_threads(CORES)
-        raw = [t for i in range(10) for t in bench(lambda i=i: flat.index.search(xq[i:i + 1], 5), 1, warm=0)]
-        entry = {"flat_p50_ms": p50 * 1e3, "bound_ms": bound * 1e3, "ratio_to_bound": p50 / bound,
-                 "faiss_flat_2threads_p50_ms": float(np.median(raw)) * 1e3,
-                 "flat_bytes_per_ref": flat.index.ntotal and 4 * d}
-        rows.append(f"| exact search, 1 query, {n:,} x {d} | p50 {p50 * 1e3:.2f} ms | bound {bound * 1e3:.2f} ms at "
-                    f"{bw / 1e9:.1f} GB/s (faiss Flat, {CORES} threads: {entry['faiss_flat_2threads_p50_ms']:.2f} ms) | "
-                    f"{p50 / bound:.2f} (target <= 1.3) |")
+        for i in range(3):  # warm: the bf16 store times its two paths and moves its codes on first use
+            flat.search(xq[i:i + 1], 5), half.search(xq[i:i + 1], 5)
+        bw.samples.clear()
+        p = interleaved(bw, {"flat": lambda i: flat.search(xq[i:i + 1], 5),
+                             "half": lambda i: half.search(xq[i:i + 1], 5),
+                             "faiss": lambda i: flat.index.search(xq[i:i + 1], 5)})
+        bound = n * d * 4 / bw.median
+        _, gt = flat.search(xq, 5)
+        got = np.vstack([half.search(xq[i:i + 1], 5)[1] for i in range(len(xq))])
+        entry = {"read_bandwidth_gb_s": bw.median / 1e9, "bandwidth_spread_gb_s": [min(bw.samples) / 1e9,
+                 max(bw.samples) / 1e9], "flat_p50_ms": p["flat"] * 1e3, "bound_ms": bound * 1e3,
+                 "ratio_to_bound": p["flat"] / bound, "faiss_flat_p50_ms": p["faiss"] * 1e3,
+                 "half_store": half.meta["factory"], "half_path": half._half_path, "half_p50_ms": p["half"] * 1e3,
+                 "half_bound_ms": bound / 2 * 1e3, "half_ratio_to_half_bound": p["half"] / (bound / 2),
+                 "half_recall5_vs_flat": recall5(gt, got), "flat_bytes_per_ref": 4 * d, "half_bytes_per_ref": 2 * d}
+        rows.append(f"| exact search, 1 query, {n:,} x {d} | p50 {p['flat'] * 1e3:.2f} ms | bound {bound * 1e3:.2f} ms "
+                    f"at {bw.median / 1e9:.1f} GB/s (faiss Flat, {CORES} threads: {p['faiss'] * 1e3:.2f} ms) | "
+                    f"{p['flat'] / bound:.2f} (target <= 1.3) |")
+        rows.append(f"| exact search, bf16 store (`--factory SQbf16`), 1 query, {n:,} x {d} | p50 {p['half'] * 1e3:.2f} "
+                    f"ms ({half._half_path}), recall@5 vs Flat {entry['half_recall5_vs_flat']:.3f} | half bound "
+                    f"{bound / 2 * 1e3:.2f} ms | {p['half'] / (bound / 2):.2f} (target <= 1.3) |")
         if n >= 100_000:
             t = time.perf_counter()
             rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
             auto = PlaceIndex.build(xb, refs, ["path"], "auto")
             build_s = time.perf_counter() - t
-            _, gt = flat.search(xq, 5)
             _, got = auto.search(xq, 5)
-            rec = float(np.mean([len(set(a) & set(b)) / 5 for a, b in zip(gt, got)]))
+            rec = recall5(gt, got)
             lat = [t for i in range(100) for t in bench(lambda i=i: auto.search(xq[i:i + 1], 5), 1, warm=0)]
             tmpf = Path(tempfile.mkdtemp()) / "i.faiss"
             faiss.write_index(auto.index, str(tmpf))
@@ -175,11 +238,12 @@ def search(res: dict, rows: list[str], sizes: list[int]) -> None:
                           "auto_p50_ms": float(np.percentile(lat, 50)) * 1e3, "auto_build_s": build_s,
                           "auto_bytes_per_ref": size / n,
                           "faiss_hnsw32_bytes_per_ref": 4 * d + 32 * 2 * 4 * 1.0,
+                          "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                           "peak_rss_delta_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024})
             rows.append(f"| approximate search, 1 query, {n:,} x {d}, --factory auto = {auto.meta['factory']} | "
                         f"p50 {entry['auto_p50_ms']:.3f} ms, recall@5 vs Flat {rec:.3f} | build {build_s:.0f} s, "
-                        f"{size / n:.0f} B/ref (Faiss's figure for HNSW32: about {4 * d + 32 * 2 * 4} B/ref) | "
-                        f"target recall >= {0.99 if n <= 100_000 else 0.95} |")
+                        f"{size / n:.0f} B/ref (Faiss's figure for HNSW32: about {4 * d + 32 * 2 * 4} B/ref), peak RSS "
+                        f"{entry['peak_rss_mb']:.0f} MB | target recall >= {0.99 if n <= 100_000 else 0.95} |")
         res["search"][str(n)] = entry
 
 

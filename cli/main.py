@@ -169,7 +169,9 @@ def index_build(
     model: Annotated[Optional[str], typer.Option(
         help="resnet18, efficientnet_lite0 or a placerec checkpoint (default: the model of --features, else "
              "efficientnet_lite0).")] = None,
-    factory: Annotated[str, typer.Option(help="Faiss index factory string.")] = "Flat",
+    factory: Annotated[str, typer.Option(
+        help="Faiss index factory string: Flat (exact), SQbf16 (exact over bf16 vectors: half the memory, "
+             "faster on CPUs with bf16 units), HNSW32, IVF1024,Flat, ... or auto.")] = "Flat",
     label: Annotated[str, typer.Option(help="What queries vote on: cell, section or grid:SIZE (m).")] = "cell",
     weights: Annotated[Optional[str], typer.Option(
         help="For a model name: random, imagenet or a state-dict file (torchvision names).")] = None,

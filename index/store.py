@@ -47,6 +47,8 @@ INDEX_FORMAT = "placerec.index"
 INDEX_VERSION = 1
 FILES = ("index.faiss", "references.csv", "meta.json")
 STAGE_META = ("model", "geometry")  # meta.json fields that query, evaluate and add need
+HALF_SHORTLIST = 256  # candidates of the bf16 pass re-scored in float32
+HALF_CHUNK = 32  # queries per bf16 pass ([chunk, N] float32 scores)
 SMALL_BATCH = 8  # queries at or below this go through the BLAS path on flat indexes
 
 
@@ -205,6 +207,8 @@ class PlaceIndex:
     meta: dict[str, Any] = field(default_factory=dict)
     _xb: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
     _norms: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
+    _half: Any = field(default=None, init=False, repr=False, compare=False)
+    _half_path: str = field(default="", init=False, repr=False, compare=False)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -266,8 +270,8 @@ class PlaceIndex:
             bad = int(np.flatnonzero(~np.isfinite(emb).all(1))[0])
             raise PlacerecError(f"{references[bad].get('path', f'reference {bad}')}: its embedding is not finite "
                                 "(NaN or inf); the index's model is broken")
-        self.index.add(emb)
-        self._xb = None
+        self.faiss_index().add(emb)
+        self._xb = self._norms = None
         for c in columns:
             if c not in self.columns:
                 self.columns.append(c)
@@ -316,9 +320,12 @@ class PlaceIndex:
                                 "embed queries with the index's own model")
         if len(q) <= SMALL_BATCH and self._flat_view() is not None and len(self) > 0:
             return self._search_flat_small(q, k)
+        if _is_bf16_store(self.index) and len(self) > 0 and self._half_fast(q, k):
+            parts = [self._search_half(q[i:i + HALF_CHUNK], k) for i in range(0, len(q), HALF_CHUNK)]
+            return np.vstack([p[0] for p in parts]), np.vstack([p[1] for p in parts])
         faiss.omp_set_num_threads(cpu_count())
         ensure_k_results(self.index, k)
-        dist, ids = self.index.search(q, k)
+        dist, ids = self.faiss_index().search(q, k)
         dist = np.where(ids < 0, np.inf, dist).astype(np.float32)
         return dist, ids.astype(np.int64)
 
@@ -354,6 +361,95 @@ class PlaceIndex:
             ids = np.hstack([ids, np.full((len(q), k - kk), -1, np.int64)])
         return dist, ids
 
+    def _half_view(self) -> Any:
+        """The codes of a bf16 store (``SQbf16``) as an ``[N, D]`` torch bfloat16 tensor.
+
+        The codes move out of Faiss into a 64-byte-aligned tensor (Faiss's own buffer starts 16 bytes
+        past a page, and torch's bf16 pass over it ran 4.8 instead of 3.3 ms at 100k x 512 on a 2-core
+        Xeon with AMX), so memory stays at two bytes per value; :meth:`faiss_index` puts them back
+        before anything else in Faiss reads them.
+        """
+        import torch
+
+        n, d = self.index.ntotal, self.index.d
+        if self._half is None or self._half.shape[0] != n:
+            self.faiss_index()
+            raw = faiss.rev_swig_ptr(self.index.codes.data(), n * self.index.code_size)  # type: ignore[attr-defined]
+            half = torch.empty((n, d), dtype=torch.int16)
+            half.numpy()[:] = np.frombuffer(raw, dtype=np.int16).reshape(n, d)
+            empty = faiss.MaybeOwnedVectorUInt8()  # type: ignore[attr-defined]
+            self.index.codes.swap(empty)  # type: ignore[attr-defined]
+            del empty  # frees Faiss's copy
+            self._half = half.view(torch.bfloat16)
+        return self._half
+
+    def faiss_index(self) -> faiss.Index:
+        """The Faiss index, whole: a bf16 store's codes go back into it if :meth:`_half_view` took them."""
+        if self._half is not None:
+            import torch
+
+            raw = self._half.view(torch.int16).numpy().view(np.uint8).reshape(-1)
+            v = faiss.MaybeOwnedVectorUInt8()  # type: ignore[attr-defined]
+            v.resize(raw.size)
+            faiss.rev_swig_ptr(v.data(), raw.size)[:] = raw  # type: ignore[attr-defined]
+            self.index.codes.swap(v)  # type: ignore[attr-defined]
+            self._half = None
+        return self.index
+
+    def _search_half(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Search a bf16 store (any batch size, so that a batch answers as its queries one by one): one
+        bf16 matrix-vector pass (AVX-512 BF16/AMX where the CPU has
+        them; it reads half the bytes of float32) gives a shortlist of :data:`HALF_SHORTLIST` by inner
+        product, then the shortlist's exact L2 distances in float32 to the decoded bf16 vectors: the
+        answer Faiss's own ``SQbf16`` search gives, unless the true k-th neighbour is not in the
+        shortlist (the pass rounds its products to bf16, about 3 significant digits)."""
+        import torch
+
+        xb = self._half_view()
+        n = len(xb)
+        if self._norms is None or len(self._norms) != n:
+            self._norms = np.concatenate([np.einsum("ij,ij->i", c, c) for c in
+                                          (xb[i:i + 65536].float().numpy() for i in range(0, n, 65536))])
+        tq = torch.from_numpy(q).to(torch.bfloat16)
+        with torch.inference_mode():  # mv for one query: 4.6 vs 6.9 ms for mm at 100k x 512 (2-core Xeon, AMX)
+            ip = torch.mv(xb, tq[0])[None] if len(q) == 1 else (xb @ tq.T).T
+        ip = ip.float().numpy()  # [Q, N]
+        approx = self._norms[None, :] - 2.0 * ip
+        m = min(n, max(HALF_SHORTLIST, 4 * k))
+        short = np.argpartition(approx, m - 1, axis=1)[:, :m] if m < n else np.tile(np.arange(n), (len(q), 1))
+        dist = np.empty((len(q), m), np.float32)
+        for i, rows in enumerate(short):
+            diff = xb[torch.from_numpy(rows)].float().numpy() - q[i]
+            dist[i] = np.einsum("ij,ij->i", diff, diff)
+        kk = min(k, n)
+        order = np.lexsort((short, dist), axis=1)[:, :kk]
+        ids = np.take_along_axis(short, order, 1).astype(np.int64)
+        out = np.take_along_axis(dist, order, 1)
+        if kk < k:
+            out = np.hstack([out, np.full((len(q), k - kk), np.inf, np.float32)])
+            ids = np.hstack([ids, np.full((len(q), k - kk), -1, np.int64)])
+        return out, ids
+
+    def _half_fast(self, q: np.ndarray, k: int) -> bool:
+        """Whether the bf16 pass beats Faiss's own ``SQbf16`` search on this machine: timed once per index
+        on the first query (bf16 matrix products are fast only on CPUs with bf16 units). Faiss's answer
+        differs slightly (it ranks with the query rounded too: distances about 0.1% apart, measured)."""
+        if not self._half_path:
+            def best(fn: Any) -> float:
+                ts = []
+                for _ in range(3):
+                    t = time.perf_counter()
+                    fn()
+                    ts.append(time.perf_counter() - t)
+                return min(ts)
+
+            faiss.omp_set_num_threads(cpu_count())
+            ours = best(lambda: self._search_half(q[:1], k))
+            theirs = best(lambda: self.faiss_index().search(q[:1], k))
+            self._half_path = "bf16-pass" if ours < theirs else "faiss"
+            log.debug("bf16 store search: %s (%.2f vs faiss %.2f ms)", self._half_path, ours * 1e3, theirs * 1e3)
+        return self._half_path == "bf16-pass"
+
     # ------------------------------------------------------------------ files
     def save(self, directory: str | Path) -> Path:
         """Write the index directory: build it beside ``directory``, then switch it in atomically,
@@ -365,7 +461,7 @@ class PlaceIndex:
             recover_dir(directory)
             with atomic_dir(directory) as tmp:
                 try:
-                    faiss.write_index(self.index, str(tmp / "index.faiss"))
+                    faiss.write_index(self.faiss_index(), str(tmp / "index.faiss"))
                 except RuntimeError as e:
                     raise OSError(28 if "space" in str(e).lower() else 5,
                                   f"could not write the Faiss index ({_faiss_message(e)})",
@@ -490,6 +586,12 @@ def _blas_limit() -> Any:
 def _is_flat(index: faiss.Index) -> bool:
     """Exact L2 search over stored float32 vectors (``IndexFlat``/``IndexFlatL2``, any factory spelling)."""
     return isinstance(index, faiss.IndexFlat) and index.metric_type == faiss.METRIC_L2
+
+
+def _is_bf16_store(index: faiss.Index) -> bool:
+    """A half-precision flat store: ``SQbf16`` (each vector as bf16, exact search over those)."""
+    return (isinstance(index, faiss.IndexScalarQuantizer) and index.metric_type == faiss.METRIC_L2
+            and index.sq.qtype == faiss.ScalarQuantizer.QT_bf16)
 
 
 def _legacy_defaults(index: faiss.Index) -> None:

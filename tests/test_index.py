@@ -198,3 +198,49 @@ def test_small_flat_searches_run_on_one_blas_thread_large_ones_on_all(monkeypatc
     assert used == [1] and np.array_equal(i1, i2)
     brute = np.argsort(((q[:, None] - vecs[None]) ** 2).sum(-1), axis=1)[:, :5]
     assert np.array_equal(i1, brute)
+
+
+def _bf16(x):
+    """Round-to-nearest-even float32 -> bf16 -> float32, in numpy (the reference for Faiss's SQbf16)."""
+    u = x.astype(np.float32).view(np.uint32).astype(np.uint64)
+    u = (u + 0x7FFF + ((u >> 16) & 1)) >> 16 << 16
+    return u.astype(np.uint32).view(np.float32)
+
+
+@pytest.mark.parametrize("path", ["bf16-pass", "faiss"])
+def test_bf16_store_search_equals_brute_force_over_bf16_vectors(tmp_path, path):
+    emb, rows = _data(n=3000, d=64)
+    idx = PlaceIndex.build(emb, rows, ["path", "x", "y", "cell"], "SQbf16")
+    idx._half_path = path  # both small-batch paths answer the same
+    q = np.random.default_rng(1).normal(size=(6, 64)).astype(np.float32)
+    ref_d, ref_i = search_exact(_bf16(emb), q, 10)
+    got = [idx.search(q[qi:qi + 1], 10) for qi in range(len(q))]
+    if path == "bf16-pass":  # exact over the bf16 vectors, the query kept in float32
+        for qi, (d, i) in enumerate(got):
+            assert np.array_equal(i[0], ref_i[qi])
+            assert np.allclose(d[0], ref_d[qi], rtol=1e-5, atol=1e-5)
+        assert idx.index.codes.size() == 0 and idx._half is not None  # one copy of the codes, not two
+        big = np.repeat(q, 20, axis=0)  # a batch, in chunks: the same answers as one by one
+        bd, bi = idx.search(big, 10)
+        assert np.array_equal(bi[::20], ref_i) and np.allclose(bd[::20], ref_d, rtol=1e-5, atol=1e-5)
+    else:  # Faiss ranks with the query rounded to bf16 as well: the same neighbours bar near ties
+        ids = np.vstack([i for _, i in got])
+        assert np.mean([len(set(a) & set(b)) / 10 for a, b in zip(ids, ref_i)]) >= 0.9
+        assert np.allclose(np.vstack([d for d, _ in got]), ref_d, rtol=5e-3)
+    idx.save(tmp_path / "ix")  # the codes go back into Faiss for writing
+    back = PlaceIndex.load(tmp_path / "ix")
+    back._half_path = "bf16-pass"
+    assert np.array_equal(back.search(q[:1], 10)[1][0], ref_i[0])
+    idx.add(q[:2], [{"path": "/new/a.jpg"}, {"path": "/new/b.jpg"}], ["path"])
+    d, i = idx.search(q[:1], 3)
+    assert i[0, 0] == 3000 and d[0, 0] < 1e-3 * float((q[0] ** 2).sum())
+
+
+def test_bf16_store_recall_against_float32_is_recorded():
+    emb, rows = _data(n=2000, d=128)
+    idx = PlaceIndex.build(emb, rows, ["path", "x", "y", "cell"], "SQbf16")
+    r = idx.meta["search"]["recall_at_10_vs_flat"]
+    assert 0.97 <= r < 1.0 or r == 1.0
+    _, gt = search_exact(emb, emb[:50] + 0.01, 5)
+    got = np.vstack([idx.search(emb[i:i + 1] + 0.01, 5)[1] for i in range(50)])
+    assert np.mean([len(set(a) & set(b)) / 5 for a, b in zip(gt, got)]) >= 0.97
