@@ -31,7 +31,7 @@ def machine() -> dict[str, Any]:
     flags = ""
     try:
         txt = Path("/proc/cpuinfo").read_text()
-        flags = " ".join(sorted({f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f" {f}" in txt}))
+        flags = " ".join(sorted({f for f in ("avx2", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16", "amx_int8") if f" {f}" in txt}))
     except OSError:
         pass
     return {"cpu": cpu, "cores": cpu_count(), "simd": flags, "python": platform.python_version(),

@@ -209,20 +209,24 @@ def search(res: dict, rows: list[str], sizes: list[int]) -> None:
                              "half": lambda i: half.search(xq[i:i + 1], 5),
                              "faiss": lambda i: flat.index.search(xq[i:i + 1], 5)})
         bound = n * d * 4 / bw.median
+        best = n * d * 4 / max(bw.samples)  # the bound at the fastest read seen: the strict anchor
         _, gt = flat.search(xq, 5)
         got = np.vstack([half.search(xq[i:i + 1], 5)[1] for i in range(len(xq))])
         entry = {"read_bandwidth_gb_s": bw.median / 1e9, "bandwidth_spread_gb_s": [min(bw.samples) / 1e9,
                  max(bw.samples) / 1e9], "flat_p50_ms": p["flat"] * 1e3, "bound_ms": bound * 1e3,
-                 "ratio_to_bound": p["flat"] / bound, "faiss_flat_p50_ms": p["faiss"] * 1e3,
+                 "ratio_to_bound": p["flat"] / bound, "ratio_to_best_bound": p["flat"] / best,
+                 "half_ratio_to_best_half_bound": p["half"] / (best / 2), "faiss_flat_p50_ms": p["faiss"] * 1e3,
                  "half_store": half.meta["factory"], "half_path": half._half_path, "half_p50_ms": p["half"] * 1e3,
                  "half_bound_ms": bound / 2 * 1e3, "half_ratio_to_half_bound": p["half"] / (bound / 2),
                  "half_recall5_vs_flat": recall5(gt, got), "flat_bytes_per_ref": 4 * d, "half_bytes_per_ref": 2 * d}
         rows.append(f"| exact search, 1 query, {n:,} x {d} | p50 {p['flat'] * 1e3:.2f} ms | bound {bound * 1e3:.2f} ms "
                     f"at {bw.median / 1e9:.1f} GB/s (faiss Flat, {CORES} threads: {p['faiss'] * 1e3:.2f} ms) | "
-                    f"{p['flat'] / bound:.2f} (target <= 1.3) |")
+                    f"{p['flat'] / bound:.2f}; {p['flat'] / best:.2f} at the fastest read seen, "
+                    f"{max(bw.samples) / 1e9:.1f} GB/s (target <= 1.3) |")
         rows.append(f"| exact search, bf16 store (`--factory SQbf16`), 1 query, {n:,} x {d} | p50 {p['half'] * 1e3:.2f} "
                     f"ms ({half._half_path}), recall@5 vs Flat {entry['half_recall5_vs_flat']:.3f} | half bound "
-                    f"{bound / 2 * 1e3:.2f} ms | {p['half'] / (bound / 2):.2f} (target <= 1.3) |")
+                    f"{bound / 2 * 1e3:.2f} ms | {p['half'] / (bound / 2):.2f}; {p['half'] / (best / 2):.2f} at the fastest "
+                    "read (target <= 1.3) |")
         if n >= 100_000:
             t = time.perf_counter()
             rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

@@ -181,6 +181,9 @@ def index_build(
     geometry: Geometry = None, split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
     skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, quiet: Quiet = False,
+    int8: Annotated[bool, typer.Option(
+        "--int8", help="Quantise the embedder to int8, calibrated on 64 of MANIFEST's images; kept (inside the "
+                       "index) only if recall@1 on 512 other references stays within 0.5 points of fp32.")] = False,
 ) -> None:
     """Embed every image of MANIFEST and write an index directory (--factory auto: Flat below 100k
     references, HNSW32 above). Approximate indexes get their search parameter tuned to 95% recall@10
@@ -200,12 +203,12 @@ def index_build(
         kw["input_size"] = size
     idx = build_index(manifest, out, factory=factory, label=label,
                       options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
-                      geometry=_geometry(geometry), split=split, search_params=search_params, **kw)
+                      geometry=_geometry(geometry), split=split, search_params=search_params, int8=int8, **kw)
     search = idx.meta.get("search") or {}
     tuned = (f", search {search['search_params'] or 'exact'} (recall@10 vs exact "
              f"{search['recall_at_10_vs_flat']:.3f})") if idx.meta['factory'] not in ("Flat", "IDMap,Flat") else ""
     typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {idx.meta['factory']}, "
-               f"label {label}{tuned}")
+               f"label {label}{tuned}, embedder {idx.meta['backend']['built_with']}")
 
 
 @index_app.command("add")

@@ -199,12 +199,15 @@ class PlaceIndex:
         references: one dict per reference (Faiss id = list position), every manifest column.
         columns: column order of ``references``.
         meta: the ``meta.json`` content.
+        attachments: further files that travel with the index (name -> bytes; the int8 embedder of an
+            index built with ``--int8``), their SHA-256 in ``meta["attachments"]``.
     """
 
     index: faiss.Index
     references: list[dict[str, str]]
     columns: list[str]
     meta: dict[str, Any] = field(default_factory=dict)
+    attachments: dict[str, bytes] = field(default_factory=dict)
     _xb: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
     _norms: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
     _half: Any = field(default=None, init=False, repr=False, compare=False)
@@ -470,6 +473,13 @@ class PlaceIndex:
                     w = csv.DictWriter(fh, fieldnames=self.columns, extrasaction="ignore", lineterminator="\n")
                     w.writeheader()
                     w.writerows(self.references)
+                import hashlib
+
+                for name, data in self.attachments.items():
+                    (tmp / name).write_bytes(data)
+                self.meta["attachments"] = {n: hashlib.sha256(d).hexdigest() for n, d in self.attachments.items()}
+                if not self.attachments:
+                    self.meta.pop("attachments")
                 (tmp / "meta.json").write_text(json.dumps(self.meta, indent=2, sort_keys=True) + "\n")
         return directory
 
@@ -495,7 +505,7 @@ class PlaceIndex:
             raise PlacerecError(f"index directory not found: {directory}; build one with placerec index build")
         for attempt in range(5):
             try:
-                meta_text, refs_text, index = _read_files(directory)
+                meta_text, refs_text, index, attached = _read_files(directory)
                 break
             except FileNotFoundError:
                 # switched by a writer while we read it: read the new one
@@ -526,7 +536,7 @@ class PlaceIndex:
             set_search_params(index, params)
         elif not _is_flat(index):
             _legacy_defaults(index)
-        return cls(index, refs, columns, meta)
+        return cls(index, refs, columns, meta, attached)
 
 
 def _check_contents(directory: Path, meta: dict[str, Any], index: faiss.Index, columns: list[str],
@@ -601,8 +611,9 @@ def _legacy_defaults(index: faiss.Index) -> None:
         faiss.ParameterSpace().set_index_parameters(index, f"efSearch={HNSW_EF_SEARCH}")  # type: ignore[arg-type]
 
 
-def _read_files(directory: Path) -> tuple[bytes, bytes, faiss.Index]:
-    """meta.json, references.csv (bytes) and the Faiss index, all read from one directory handle."""
+def _read_files(directory: Path) -> tuple[bytes, bytes, faiss.Index, dict[str, bytes]]:
+    """meta.json, references.csv (bytes), the Faiss index and the attachments meta.json names (checked
+    against their SHA-256), all read from one directory handle."""
     if os.open in os.supports_dir_fd and hasattr(os, "O_DIRECTORY"):
         dfd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
         opener = lambda name: os.fdopen(os.open(name, os.O_RDONLY, dir_fd=dfd), "rb")  # noqa: E731
@@ -621,6 +632,7 @@ def _read_files(directory: Path) -> tuple[bytes, bytes, faiss.Index]:
                     raise PlacerecError(f"{directory / name}: is a folder, not a file; rebuild the index") from None
             meta_text = handles["meta.json"].read()
             refs_text = handles["references.csv"].read()
+            attached = _read_attachments(directory, meta_text, opener)
             try:
                 index = faiss.read_index(faiss.PyCallbackIOReader(handles["index.faiss"].read))  # type: ignore[attr-defined]
             except RuntimeError:
@@ -632,7 +644,30 @@ def _read_files(directory: Path) -> tuple[bytes, bytes, faiss.Index]:
     finally:
         if dfd >= 0:
             os.close(dfd)
-    return meta_text, refs_text, index
+    return meta_text, refs_text, index, attached
+
+
+def _read_attachments(directory: Path, meta_text: bytes, opener: Any) -> dict[str, bytes]:
+    import hashlib
+
+    try:
+        named = json.loads(meta_text).get("attachments") or {}
+    except (ValueError, AttributeError):
+        return {}  # meta.json itself is reported by _parse_meta
+    out = {}
+    for name, sha in named.items() if isinstance(named, dict) else []:
+        if not isinstance(name, str) or "/" in name or name.startswith(".") or name in FILES:
+            raise PlacerecError(f"{directory / 'meta.json'}: bad attachment name {name!r}; rebuild the index")
+        try:
+            with opener(name) as fh:
+                data = fh.read()
+        except FileNotFoundError:
+            raise PlacerecError(f"{directory / name}: missing (meta.json names it); rebuild the index") from None
+        if hashlib.sha256(data).hexdigest() != sha:
+            raise PlacerecError(f"{directory / name}: damaged (its SHA-256 is not the one in meta.json); "
+                                "rebuild the index") from None
+        out[name] = data
+    return out
 
 
 @contextlib.contextmanager
@@ -668,8 +703,13 @@ def is_index_dir(path: Path) -> bool:
 
 def foreign_entries(path: Path) -> list[str]:
     """Names in an index directory that placerec did not write there (they would be lost when the
-    directory is replaced)."""
-    return sorted(p.name for p in path.iterdir() if p.name not in (*FILES, COMPLETE))
+    directory is replaced): anything but :data:`FILES` and the attachments its meta.json names."""
+    try:
+        named = json.loads((path / "meta.json").read_text()).get("attachments") or {}
+    except (OSError, ValueError, AttributeError):
+        named = {}
+    own = {*FILES, COMPLETE, *(n for n in named if isinstance(n, str))}
+    return sorted(p.name for p in path.iterdir() if p.name not in own)
 
 
 def check_writable_index(path: Path) -> None:

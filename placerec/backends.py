@@ -9,6 +9,11 @@ wins. The choice is cached per machine (CPU model and flags, cores, library vers
 embedder digest in ``$PLACEREC_CACHE/backends.json``; ``placerec bench`` shows the timings.
 A forced ``--backend onnx|torch`` or ``--bf16`` is taken as given. An ONNX export or session
 failure falls back to torch for that model for the rest of the process.
+
+int8 is not a candidate of ``auto``: it needs calibration images and moves vectors further than bf16
+(cosine 0.985 to fp32 for EfficientNet-Lite0 on rendered warehouse images), so it is an explicit
+``index build --int8`` with its own recall check (:mod:`placerec.quantize`); an index built so runs
+its int8 network (``backend="onnx-int8"``) for every later query.
 """
 
 from __future__ import annotations
@@ -58,6 +63,10 @@ def use_onnx(options: EmbedOptions, digest: str = "") -> bool:
 def run_model(model: LoadedModel, batch: torch.Tensor, options: EmbedOptions) -> np.ndarray:
     """``[B, 3, S, S]`` -> ``[B, D]`` float32 descriptors (ONNX Runtime or torch, see
     :class:`~placerec.embed.EmbedOptions`)."""
+    if options.backend == "onnx-int8":
+        from placerec import quantize
+
+        return quantize.run(options.int8, batch)
     if use_onnx(options, model.digest):
         from placerec import onnx_backend
 
@@ -186,7 +195,8 @@ def _cache_file(options: EmbedOptions) -> Path:
 
 
 def _key(model: LoadedModel, options: EmbedOptions, allow_bf16: bool) -> str:
-    return json.dumps([machine_key(), model.digest, model.config.input_size, options.channels_last, allow_bf16])
+    return json.dumps([machine_key(), model.digest, model.config.input_size, options.channels_last, allow_bf16,
+                       min(PROBE_BATCH, options.batch_size)])
 
 
 def _read_cache(path: Path) -> dict[str, Any]:

@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import logging
 import os
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from placerec.camera import camera_json, resolve_geometry
-from placerec.embed import EmbedOptions, embed_manifest
+from placerec.embed import EmbedOptions, embed_files, embed_manifest
 from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
 from placerec.index.store import STAGE_META, check_out_dir, check_writable_index, index_lock
 from placerec.manifest import Manifest, place_labels, read_manifest
-from placerec.models.embedder import load_model, load_recorded_model, model_record
+from placerec.models.embedder import LoadedModel, load_model, load_recorded_model, model_record
 from placerec.omni import CameraGeometry
 from placerec.pretext import MAX_SIZE
 
@@ -44,6 +46,7 @@ def build_index(
     pooling: str = "gem",
     split: str | None = None,
     search_params: str | None = None,
+    int8: bool = False,
 ) -> PlaceIndex:
     """Embed every image of a manifest and write an index directory at ``out_dir``.
 
@@ -56,6 +59,8 @@ def build_index(
         split: only rows of this ``split`` (e.g. ``train``).
         search_params: Faiss search parameters (``nprobe=16``); default: autotuned (see
             :meth:`PlaceIndex.build`).
+        int8: quantise the embedder to int8, calibrated on the manifest's own images, and keep it when
+            it passes the recall check (:mod:`placerec.quantize`); the int8 model goes into the index.
 
     Raises:
         PlacerecError: ``out_dir`` exists and is neither a placerec index nor an empty folder
@@ -73,19 +78,117 @@ def build_index(
     choice = choose(loaded, options, allow_bf16=options.features is None)
     if not choice.source.startswith("measured"):  # a measurement logs itself
         log.info("backend: %s", choice.describe())
+    attachments: dict[str, bytes] = {}
+    int8_report = None
+    if int8:
+        if options.features is not None:
+            raise OptionError("--int8 cannot fill --features (that folder keeps fp32 vectors); drop one of them")
+        int8_report, data = int8_embedder(loaded, manifest, geo, label, replace(options, cache_dir=None))
+        if data is not None:
+            from placerec import quantize
+
+            options = replace(options, backend="onnx-int8", int8=quantize.register(data), cache_dir=None)
+            attachments[quantize.INT8_FILE] = data
     emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding references")
     built_with = "torch (ONNX Runtime failed)" if choice.backend == "onnx" and onnx_failed(loaded) else choice.name
+    if attachments:
+        built_with = "onnx-int8"
     if not ok.any():
         raise PlacerecError(f"{manifest.source}: no image could be embedded; check the files")
-    meta = {"model": model_record(loaded), "geometry": geo.to_dict(), "label": label,
+    meta: dict[str, Any] = {"model": model_record(loaded), "geometry": geo.to_dict(), "label": label,
             "manifest": str(Path(manifest_path).resolve()),
             "backend": {"built_with": built_with, "source": choice.source, "ms_per_image": choice.ms_per_image,
                         "cosine_to_fp32": choice.cosine}}
+    if int8_report is not None:
+        meta["backend"]["int8"] = int8_report
     index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params)
+    index.attachments = attachments
     check_out_dir(out_dir)  # again: it may have changed while we embedded
     index.save(out_dir)
     log.debug("wrote %s: %d references, dimension %d, %s", out_dir, len(index), index.dim, factory)
     return index
+
+
+def int8_embedder(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry, label: str,
+                  options: EmbedOptions) -> tuple[dict[str, Any], bytes | None]:
+    """Quantise ``model`` to int8 on :data:`~placerec.quantize.CALIBRATION_IMAGES` of the manifest's
+    images, embed up to :data:`~placerec.quantize.PROBE_IMAGES` others (whole places, so that recall@1
+    can be counted) both ways, time both backends, and judge (:func:`placerec.quantize.check`).
+
+    Returns:
+        ``(report, int8 model bytes or None when it is refused)``.
+    """
+    import time
+
+    import torch
+
+    from placerec import quantize
+    from placerec.backends import effective_options, run_model
+    from placerec.omni import load_and_preprocess
+
+    n = len(manifest.files)
+    rng = np.random.default_rng(0)
+    calib = np.sort(rng.choice(n, size=min(quantize.CALIBRATION_IMAGES, n // 2), replace=False))  # half at most
+    if len(calib) < 2:
+        raise PlacerecError(f"{manifest.source}: --int8 needs at least 4 references (half calibrate, half check)")
+    labels = place_labels(manifest.rows, manifest.columns, label, str(manifest.source))
+    rest = np.setdiff1d(np.arange(n), calib)
+    groups: dict[str, list[int]] = {}
+    for i in rest:
+        groups.setdefault(str(labels[i]), []).append(int(i))
+    probe: list[int] = []
+    for g in rng.permutation(sorted(groups)):
+        if len(groups[g]) >= 2 and len(probe) < quantize.PROBE_IMAGES:
+            probe += groups[g][: quantize.PROBE_IMAGES - len(probe)]
+    if len(probe) < quantize.PROBE_IMAGES:  # too few repeated places: fill with the others
+        taken = set(probe)
+        extra = [int(i) for i in rest if int(i) not in taken]
+        probe += extra[: quantize.PROBE_IMAGES - len(probe)]
+    cfg = model.config
+    xs = []
+    for i in calib:
+        try:
+            xs.append(load_and_preprocess(manifest.files[i], geometry, cfg.input_size, cfg.mean, cfg.std))
+        except PlacerecError:
+            continue  # a bad image is reported (or skipped) when the references are embedded
+    if not xs:
+        raise PlacerecError(f"{manifest.source}: no calibration image could be read for --int8")
+    log.info("int8: calibrating on %d reference images", len(xs))
+    t = time.perf_counter()
+    data = quantize.quantize(model, np.stack(xs))
+    key = quantize.register(data)
+    quant_s = time.perf_counter() - t
+    fp32_opts = effective_options(model, replace(options, features=None))
+    files = [manifest.files[i] for i in probe]
+    v32, ok32 = embed_files(model, files, geometry, fp32_opts, desc="int8 check: fp32")
+    v8, ok8 = embed_files(model, files, geometry, replace(options, backend="onnx-int8", int8=key, features=None),
+                          desc="int8 check: int8")
+    keep = ok32 & ok8
+    if keep.sum() < 2:
+        raise PlacerecError(f"{manifest.source}: fewer than 2 probe images could be embedded for the --int8 check")
+    report = quantize.check(v32[keep], v8[keep], labels[np.array(probe)][keep] if len(probe) else None)
+    x = torch.from_numpy(np.stack(xs[:8]))
+    ms = {}
+    for name, opt in (("int8", replace(options, backend="onnx-int8", int8=key)), ("fp32", fp32_opts)):
+        run_model(model, x, opt)
+        ts = []
+        for _ in range(3):
+            t = time.perf_counter()
+            run_model(model, x, opt)
+            ts.append(time.perf_counter() - t)
+        ms[name] = 1000 * min(ts) / len(x)
+    fp32_name = "torch-bf16" if fp32_opts.bf16 else fp32_opts.backend
+    report.update({"calibration_images": len(xs), "quantise_s": quant_s, "ms_per_image_int8": ms["int8"],
+                   "ms_per_image_default": ms["fp32"], "default_backend": fp32_name})
+    recall = (f", recall@1 {100 * report['recall_at_1_int8']:.1f}% vs {100 * report['recall_at_1_fp32']:.1f}% "
+              f"over {report['recall_rows']} probes") if report.get("recall_rows") else ""
+    summary = (f"int8: {ms['int8']:.2f} ms/image vs {fp32_name} {ms['fp32']:.2f}; cosine to fp32 >= "
+               f"{report['cosine_min']:.4f} (mean {report['cosine_mean']:.4f}){recall}")
+    if report["accepted"]:
+        log.info("%s: int8 kept", summary)
+        return report, data
+    log.warning("%s: int8 NOT used (%s); building with %s", summary, report["why_not"], fp32_name)
+    return report, None
 
 
 def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: EmbedOptions = EmbedOptions(),
@@ -112,12 +215,24 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
         geo = CameraGeometry.from_dict(index.meta["geometry"])
         if camera_json(manifest).is_file():
             geo = resolve_geometry(manifest)
+        options = index_options(index, options)
         emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding new references")
         if not ok.any():
             raise PlacerecError(f"{manifest.source}: no image could be embedded; nothing added")
         index.add(emb[ok], reference_rows(manifest, ok), manifest.columns)
         index.save(index_dir)
     return index, int(ok.sum())
+
+
+def index_options(index: PlaceIndex, options: EmbedOptions) -> EmbedOptions:
+    """``options`` for embedding with an index's own embedder: its int8 model where it was built with
+    ``--int8`` (unless ``--backend`` forces another), else as given."""
+    from placerec import quantize
+
+    data = index.attachments.get(quantize.INT8_FILE)
+    if data is None or options.backend != "auto":
+        return options
+    return replace(options, backend="onnx-int8", int8=quantize.register(data), cache_dir=None, features=None)
 
 
 def index_summary(index: PlaceIndex) -> dict[str, object]:
@@ -136,6 +251,14 @@ def index_summary(index: PlaceIndex) -> dict[str, object]:
         "recall_at_10_vs_flat": (m.get("search") or {}).get("recall_at_10_vs_flat", 1.0),
         "backend": (m.get("backend") or {}).get("built_with", "not recorded"),
     }
+    q = (m.get("backend") or {}).get("int8")
+    if q:
+        s["int8"] = (("kept: " if q.get("accepted") else f"not used ({q.get('why_not')}): ")
+                     + f"cosine to fp32 >= {q.get('cosine_min', float('nan')):.4f}"
+                     + (f", recall@1 {100 * q['recall_at_1_int8']:.1f}% vs fp32 {100 * q['recall_at_1_fp32']:.1f}% "
+                        f"({q['recall_rows']} probes)" if q.get("recall_rows") else "")
+                     + f", {q.get('ms_per_image_int8', float('nan')):.2f} vs {q.get('default_backend')} "
+                       f"{q.get('ms_per_image_default', float('nan')):.2f} ms/image")
     if np.isfinite(xy).any():
         s["extent_m"] = {"x": [float(np.nanmin(xy[:, 0])), float(np.nanmax(xy[:, 0]))],
                          "y": [float(np.nanmin(xy[:, 1])), float(np.nanmax(xy[:, 1]))]}

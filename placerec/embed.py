@@ -59,6 +59,8 @@ class EmbedOptions:
             measured once per machine and embedder (:func:`placerec.backends.choose`).
         features: an embeddings folder (:mod:`placerec.features`) to read vectors from and append new
             ones to, in place of the cache; it must have been made by the same embedder.
+        int8: key of a loaded int8 embedder (:mod:`placerec.quantize`); set with ``backend="onnx-int8"``
+            by an index built with ``--int8``. Its vectors never enter the cache or a features folder.
     """
 
     batch_size: int = 32
@@ -69,13 +71,14 @@ class EmbedOptions:
     skip_bad: bool = False
     backend: str = "auto"
     features: Path | None = None
+    int8: str = ""
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
             raise OptionError(f"--batch must be >= 1, got {self.batch_size}")
         if self.workers < 0:
             raise OptionError(f"--workers must be >= 0, got {self.workers}")
-        if self.backend not in ("auto", "onnx", "torch"):
+        if self.backend not in ("auto", "onnx", "torch") and not (self.backend == "onnx-int8" and self.int8):
             raise OptionError(f"--backend must be auto, onnx or torch, got {self.backend!r}")
 
 
@@ -186,7 +189,7 @@ class EmbedResult:
 
 
 def _open_store(model: LoadedModel, geometry: CameraGeometry, options: EmbedOptions) -> FeatureStore | None:
-    if options.features is None and options.cache_dir is None:
+    if (options.features is None and options.cache_dir is None) or options.backend == "onnx-int8":
         return None
     spec = StoreSpec.of(model, geometry, options.bf16)
     if options.features is not None:

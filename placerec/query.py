@@ -57,9 +57,14 @@ class IndexLocalizer(Localizer):
         self.weighting = weighting
         self.threshold = threshold
         from placerec.backends import effective_options
+        from placerec.build import index_options
 
         prepare_model(self.model, options)
-        self.options = effective_options(self.model, options)  # auto: measured on this machine
+        options = index_options(self.index, options)  # the index's int8 embedder, if it has one
+        # auto: measured on this machine at batch 1, as frames arrive (ResNet18 224 px, 2-core Xeon with AMX:
+        # bf16 is 2x faster than ONNX Runtime at batch 8, slower at batch 1)
+        self.options = replace(effective_options(self.model, replace(options, batch_size=1)),
+                               batch_size=options.batch_size)
 
     @property
     def place_xy(self) -> np.ndarray:

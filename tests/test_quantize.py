@@ -1,0 +1,122 @@
+"""int8 embedders (placerec.quantize, index build --int8): the check that judges them, and an int8
+index whose query, add and reload run the same int8 network."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from placerec import quantize
+from placerec.build import add_to_index, build_index
+from placerec.embed import EmbedOptions, embed_files
+from placerec.errors import PlacerecError
+from placerec.index import PlaceIndex
+from placerec.manifest import read_manifest, write_manifest
+from placerec.query import IndexLocalizer
+
+pytestmark = pytest.mark.skipif(not quantize.available(), reason="needs onnx and onnxruntime")
+
+
+def _brute_recall(v, labels):
+    hits, n = 0, 0
+    for i in range(len(v)):
+        if (labels == labels[i]).sum() < 2:
+            continue
+        d = [np.inf if j == i else -float(v[i] @ v[j] / np.linalg.norm(v[i]) / np.linalg.norm(v[j]))
+             for j in range(len(v))]
+        hits += labels[int(np.argmin(d))] == labels[i]
+        n += 1
+    return hits / n, n
+
+
+def test_recall_at_1_matches_brute_force_and_skips_places_seen_once():
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(40, 8)).astype(np.float32)
+    labels = np.array([str(i // 3) for i in range(39)] + ["lonely"])
+    v[1::3] = v[0::3][: len(v[1::3])] + 0.3 * rng.normal(size=v[1::3].shape)  # look-alike pairs
+    got = quantize.recall_at_1(v, labels)
+    assert got == pytest.approx(_brute_recall(v, labels))
+    assert got[1] == 39  # "lonely" is not counted
+
+
+def test_check_accepts_near_copies_and_refuses_what_moves_the_neighbours():
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(60, 16)).astype(np.float32)
+    labels = np.array([str(i // 2) for i in range(60)])
+    v[1::2] = v[0::2] + 0.5 * rng.normal(size=v[1::2].shape)
+    ok = quantize.check(v, v + 1e-4 * rng.normal(size=v.shape), labels)
+    assert ok["accepted"] and ok["cosine_min"] > 0.999 and ok["recall_at_1_int8"] == ok["recall_at_1_fp32"]
+    bad = quantize.check(v, v + 0.6 * rng.normal(size=v.shape), labels)
+    assert not bad["accepted"]
+    assert "cosine" in bad["why_not"] and "recall@1" in bad["why_not"]
+    # without labels the nearest neighbours themselves must stay
+    nolab = quantize.check(v, v + 0.6 * rng.normal(size=v.shape), None)
+    assert not nolab["accepted"] and "nearest probe" in nolab["why_not"]
+
+
+@pytest.fixture(scope="module")
+def int8_index(tiny_wh, tmp_path_factory):
+    out = tmp_path_factory.mktemp("int8") / "ix"
+    idx = build_index(tiny_wh / "manifest.csv", out, model="resnet18", input_size=64, split="train", int8=True,
+                      options=EmbedOptions(workers=0, cache_dir=None))
+    return out, idx
+
+
+def test_int8_index_carries_its_model_and_queries_run_it(int8_index, tiny_wh):
+    out, idx = int8_index
+    rep = idx.meta["backend"]["int8"]
+    assert rep["calibration_images"] == 24 and rep["probes"] == 24  # the tiny map has 48 train images: half each
+    assert rep["recall_rows"] >= 12  # probes are whole places first (2 train sweeps: 2 images each)
+    assert idx.meta["backend"]["built_with"] == "onnx-int8", rep["why_not"]
+    meta = json.loads((out / "meta.json").read_text())
+    assert set(meta["attachments"]) == {quantize.INT8_FILE}
+    loc = IndexLocalizer(out, k=3, options=EmbedOptions(workers=0))
+    assert loc.options.backend == "onnx-int8"
+    # a reference queried as an image finds itself at distance ~0: the query ran the same int8 network
+    ref = loc.index.references[5]["path"]
+    from pathlib import Path
+
+    v, ok = loc.outputs_for_files([Path(ref)])
+    d, i = loc.index.search(v, 1)
+    assert ok.all() and i[0, 0] == 5 and d[0, 0] < 1e-6
+    # the fp32 network gives a different vector for the same image (else this test proves nothing)
+    v32, _ = embed_files(loc.model, [Path(ref)], loc.geometry, EmbedOptions(workers=0, backend="torch"))
+    assert float(((v32 - v) ** 2).sum()) > 1e-8
+
+
+def test_int8_index_add_uses_the_int8_model_and_damage_is_refused(int8_index, tiny_wh, tmp_path):
+    import shutil
+
+    out, _ = int8_index
+    copy = tmp_path / "ix"
+    shutil.copytree(out, copy)
+    man = read_manifest(tiny_wh / "manifest.csv")
+    test_rows = [r for r in man.rows if r["split"] == "test"][:3]
+    write_manifest(tiny_wh / "int8_add.csv", test_rows, man.columns)
+    idx, added = add_to_index(copy, tiny_wh / "int8_add.csv", EmbedOptions(workers=0, cache_dir=None))
+    assert added == 3 and quantize.INT8_FILE in PlaceIndex.load(copy).attachments
+    loc = IndexLocalizer(copy, k=1, options=EmbedOptions(workers=0))
+    v, _ = loc.outputs_for_files([tiny_wh / test_rows[0]["path"]])
+    d, i = loc.index.search(v, 1)
+    assert i[0, 0] == len(idx) - 3 and d[0, 0] < 1e-6
+    data = (copy / quantize.INT8_FILE).read_bytes()
+    (copy / quantize.INT8_FILE).write_bytes(data[: len(data) // 2])
+    with pytest.raises(PlacerecError, match="embedder.int8.onnx: damaged"):
+        PlaceIndex.load(copy)
+    (copy / quantize.INT8_FILE).unlink()
+    with pytest.raises(PlacerecError, match="embedder.int8.onnx: missing"):
+        PlaceIndex.load(copy)
+
+
+def test_int8_that_fails_the_check_is_not_used(tiny_wh, tmp_path, monkeypatch, caplog):
+    monkeypatch.setattr(quantize, "MIN_COSINE", 1.01)  # no int8 network can pass this
+    with caplog.at_level(logging.WARNING):
+        idx = build_index(tiny_wh / "manifest.csv", tmp_path / "ix", model="resnet18", input_size=64, split="train",
+                          int8=True, options=EmbedOptions(workers=0, cache_dir=None))
+    assert idx.meta["backend"]["built_with"] != "onnx-int8"
+    assert not idx.meta["backend"]["int8"]["accepted"] and "int8 NOT used" in caplog.text
+    assert not (tmp_path / "ix" / quantize.INT8_FILE).exists()
+    assert IndexLocalizer(tmp_path / "ix", options=EmbedOptions(workers=0)).options.backend != "onnx-int8"
