@@ -339,6 +339,14 @@ def evaluate(
         if out is not None:
             typer.echo(f"report: {out}")
         return
+    from placerec.tasks.sensors import evaluate_sensors, format_sensor_report, is_sensor_model
+
+    if index_dir.is_file() and is_sensor_model(index_dir):
+        report = evaluate_sensors(index_dir, query_manifest, split=split, out_dir=out)
+        typer.echo(format_sensor_report(report))
+        if out is not None:
+            typer.echo(f"report: {out}")
+        return
     rotations = rotations or 1
     if index_dir.is_file() and (threshold is not None or search_params):
         raise OptionError(f"{index_dir}: --threshold and --search-params apply to an index, not to a checkpoint")
@@ -525,6 +533,11 @@ def synth_warehouse(
     sequences: Annotated[int, typer.Option(min=0, help="Continuous drives with wheel odometry and a kidnap "
                                            "(sequences/, for placerec track), on the held-out days.")] = 2,
     sequence_frames: Annotated[int, typer.Option(min=2, help="Frames per drive (10 per second).")] = 300,
+    sensors: Annotated[str, typer.Option(help="Sensors per labelled sample and drive frame, comma list of camera, "
+                                         "uwb (32-slot ranges), mmwave (60 GHz RSSI), lidar (VLP-16 sweeps, "
+                                         "lidar/*.npz).")] = "camera",
+    lidar_bins: Annotated[int, typer.Option(min=16, help="LiDAR azimuth bins per channel (1800: a real VLP-16, "
+                                            "about 29k points).")] = 360,
     workers: Annotated[int, typer.Option(help="Rendering processes.")] = 1,
     overwrite: Annotated[bool, typer.Option(help="Re-render images already on disk.")] = False,
     quiet: Quiet = False,
@@ -542,13 +555,14 @@ def synth_warehouse(
         raise OptionError("--sweeps, --rows, --cols and --aisles must be >= 1 and --size >= 32")
     cfg = SceneConfig(aisles=aisles, rows=rows, cols=cols, camera=camera.value, size=size, seed=seed,
                       box_change=box_change, lights_off=lights_off, occluders=occluders, motion_blur=motion_blur,
-                      drives=drives)
+                      drives=drives, sensors=sensors, lidar_bins=lidar_bins)
     render_dataset(out_dir, cfg, sweeps=sweeps, unlabelled=unlabelled, workers=workers, overwrite=overwrite,
                    sequences=sequences, sequence_frames=sequence_frames)
     n = sweeps * aisles * rows * cols
     seq = f", {sequences} drives x {sequence_frames} frames (sequences/)" if sequences else ""
+    other = sorted({x.strip() for x in sensors.split(",")} - {"camera", ""})
     typer.echo(f"{out_dir}: {n} labelled images (manifest.csv), {unlabelled} unlabelled (unlabelled/){seq}, "
-               f"{camera.value} {size}x{size}")
+               f"{camera.value} {size}x{size}" + (f"; also {', '.join(other)}" if other else ""))
 
 
 @synth_app.command("preview")
@@ -610,12 +624,34 @@ def train_cmd(
     jitter: Annotated[bool, typer.Option(help="Augment: small centre jitter.")] = True,
     seed: Annotated[int, typer.Option(help="Seed of initialisation, order and augmentation.")] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
+    sensors: Annotated[Optional[str], typer.Option(
+        help="Train a place model of other sensors instead of an image CNN: a comma list of uwb, mmwave, lidar "
+             "and camera (a frozen EfficientNet-Lite0 embedding); several = fusion with sensor dropout. Uses "
+             "--epochs (default 30), --batch (64), --lr (Adam, default 0.001 here), --label, --val-fraction, "
+             "--seed, --resume.")] = None,
+    lidar_encoder: Annotated[str, typer.Option(help="--sensors lidar: range (2-D CNN on the range image) or "
+                                               "points (PointNet).")] = "range",
+    sensor_dropout: Annotated[float, typer.Option(help="--sensors fusion: chance each sensor of a training "
+                                                  "sample is dropped (never all).")] = 0.5,
     geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, skip_bad: SkipBad = False,
     quiet: Quiet = False,
 ) -> None:
     """Train a classifier, a regressor or a retrieval embedding. Every image is decoded once before
     the first epoch: a bad one stops the run at once (or is skipped with --skip-bad)."""
     _setup(quiet)
+    if sensors is not None:
+        from placerec.sensors import parse_sensors
+        from placerec.tasks.sensors import SensorSpec, train_sensors
+        from placerec.trainer import OptimConfig as _Optim
+
+        spec_s = SensorSpec(sensors=parse_sensors(sensors), task=task.value, label=label,
+                            lidar_encoder=lidar_encoder, drop=sensor_dropout, val_fraction=val_fraction)
+        optim_s = _Optim(epochs=epochs or 30, lr=lr if lr != 0.01 else 1e-3, batch=batch or 64, seed=seed,
+                         optimizer="adam")
+        train_sensors(manifest, out, spec_s, optim_s, resume=resume)
+        typer.echo(f"{out}: best {task.value} model of {'+'.join(spec_s.sensors)}; log {out.with_suffix('.log.csv')}, "
+                   f"plot {out.with_suffix('.png')}")
+        return
     from placerec.augment import AugmentConfig
     from placerec.train import TrainSpec, train
     from placerec.trainer import OptimConfig

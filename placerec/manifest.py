@@ -128,8 +128,12 @@ def read_manifest(
     path: str | Path,
     require: tuple[str, ...] = (),
     skip_bad: bool = False,
+    images: bool = True,
 ) -> Manifest:
     """Read and validate a manifest CSV.
+
+    ``images=False`` (sensor models without the camera): ``path`` names the sample and need not be an
+    existing file.
 
     Checks: the file exists and has a header with ``path`` (and every column in ``require``);
     each image file exists; ``x``, ``y``, ``heading`` are finite numbers where present; no
@@ -181,7 +185,7 @@ def read_manifest(
         line = i + 2
         n_fields = row.pop(_EXTRA, None)
         problem = (f"has {n_fields} fields but the header {len(columns)} (a stray comma, or a column without a "
-                   "name?)") if n_fields else _row_problem(row, columns, root, seen)
+                   "name?)") if n_fields else _row_problem(row, columns, root, seen, images)
         if problem is not None:
             msg = f"{path} line {line} ({row.get('path', '')}): {problem}"
             if not skip_bad:
@@ -201,7 +205,8 @@ def read_manifest(
     return Manifest(source=path, columns=columns, rows=rows, files=files, line_numbers=lines)
 
 
-def _row_problem(row: dict[str, str], columns: list[str], root: Path, seen: dict[str, int]) -> str | None:
+def _row_problem(row: dict[str, str], columns: list[str], root: Path, seen: dict[str, int],
+                 images: bool = True) -> str | None:
     p = row.get("path", "")
     if not p:
         return "empty path"
@@ -218,7 +223,7 @@ def _row_problem(row: dict[str, str], columns: list[str], root: Path, seen: dict
             if not math.isfinite(f):
                 return f"column {c!r} is not finite: {v!r}"
     file = root / p
-    if not file.is_file():
+    if images and not file.is_file():
         if file.exists():
             return f"not a regular file (a folder or a device?): {file}"
         return f"image file not found: {file}"

@@ -218,7 +218,12 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
             v = row[task.monitor]
             if best is None or (v < best if task.mode == "min" else v > best):
                 best, is_best = v, True
-        _save(task, files, train_state(model, opt, sched, epoch, history, best), history, is_best)
+        state = train_state(model, opt, sched, epoch, history, best)
+        saver = getattr(task, "save_run", None)  # a task with its own checkpoint format (sensor models)
+        if saver is not None:
+            saver(files, state, history, is_best)
+        else:
+            _save(task, files, state, history, is_best)
         write_log(files.log, history)
         _plot(task, files.plot, history)
         log.info("epoch %d/%d  %s", epoch + 1, cfg.epochs,

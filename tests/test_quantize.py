@@ -8,12 +8,12 @@ import logging
 
 import numpy as np
 import pytest
+from placerec.index import PlaceIndex
 
 from placerec import quantize
 from placerec.build import add_to_index, build_index
 from placerec.embed import EmbedOptions, embed_files
 from placerec.errors import PlacerecError
-from placerec.index import PlaceIndex
 from placerec.manifest import read_manifest, write_manifest
 from placerec.query import IndexLocalizer
 

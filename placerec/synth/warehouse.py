@@ -79,6 +79,26 @@ class SceneConfig:
     odom_yaw_bias: float = 0.5  # deg of heading drift per metre travelled (sign random per drive)
     odom_yaw_noise: float = 0.2  # deg of heading noise per frame (sigma)
     kidnaps: int = 1  # times per drive the robot is carried elsewhere (odometry sees no motion)
+    # other sensors (placerec.synth.sensors), written for the labelled sweeps and the drives
+    sensors: str = "camera"  # comma list of camera, uwb, mmwave, lidar
+    uwb_anchors: int = 28  # ceiling anchors (slots 0..27 of the 32-value range vector)
+    uwb_best: int = 4  # readings reported per sample (the shortest); the rest are missing
+    uwb_height: float = 0.8  # metres, tag (and 60 GHz receiver) height on the robot
+    uwb_noise: float = 0.10  # metres, range noise (sigma)
+    uwb_multipath: float = 0.3  # metres, mean of the positive bias when a shelf blocks the line of sight
+    uwb_dropout: float = 0.05  # chance that one of the reported readings is lost
+    mmwave_anchors: int = 10  # 60 GHz access points on the walls
+    mmwave_p0: float = -40.0  # dBm at 1 m
+    mmwave_exponent: float = 2.0  # path-loss exponent
+    mmwave_shelf_loss: float = 12.0  # dB per shelf unit crossed
+    mmwave_shadowing: float = 4.0  # dB, amplitude of each anchor's fixed shadowing field
+    mmwave_noise: float = 2.0  # dB per sample (sigma)
+    mmwave_floor: float = -85.0  # dBm, readings below are missing
+    lidar_bins: int = 360  # azimuth bins per channel (a VLP-16 at 10 Hz gives about 1800: --lidar-bins 1800)
+    lidar_height: float = 1.0  # metres
+    lidar_noise: float = 0.02  # metres, range noise (sigma)
+    lidar_max_range: float = 100.0  # metres
+    lidar_dropout: float = 0.02  # chance that a return is lost
 
     @property
     def width(self) -> float:
@@ -163,6 +183,22 @@ def _box_slots(cfg: SceneConfig, aisle: int, face: int) -> list[tuple[float, flo
     return slots
 
 
+def day_boxes(cfg: SceneConfig, aisle: int, face: int, sweep: int) -> list[tuple[float, float, float, float, int, int]]:
+    """The boxes on one shelf face on the day ``sweep``: (y0, y1, z0, height, colour index, slot id).
+    A share ``box_change`` of the slots changes each day after the first: emptied, or another box."""
+    out = []
+    for y0_, y1_, zb, h, ci, sid in _box_slots(cfg, aisle, face):
+        r = _rng(cfg.seed, 13, aisle, face, sid, sweep)
+        if sweep > 0 and r.random() < cfg.box_change:  # changed today: gone, or another box
+            if r.random() < 0.5:
+                continue
+            ci = int(r.integers(len(BOX_COLOURS)))
+            h = h * float(r.uniform(0.6, 1.2))
+            y0_ = y0_ + float(r.uniform(-0.1, 0.1))
+        out.append((y0_, y1_, zb, h, ci, sid))
+    return out
+
+
 def shelf_texture(cfg: SceneConfig, aisle: int, face: int, sweep: int) -> np.ndarray:
     """One shelving face (y along the aisle, z up to the ceiling) on the day ``sweep``."""
     ppm = cfg.ppm
@@ -178,14 +214,7 @@ def shelf_texture(cfg: SceneConfig, aisle: int, face: int, sweep: int) -> np.nda
     cv2.rectangle(img, px(0, H), px(L, cfg.shelf_height), (55, 55, 58), -1)
     for yy in np.arange(0, L, 0.6):
         cv2.line(img, px(yy, H), px(yy, cfg.shelf_height), (70, 70, 72), max(1, int(0.02 * ppm)))
-    for y0_, y1_, zb, h, ci, sid in _box_slots(cfg, aisle, face):
-        r = _rng(cfg.seed, 13, aisle, face, sid, sweep)
-        if sweep > 0 and r.random() < cfg.box_change:  # changed today: gone, or another box
-            if r.random() < 0.5:
-                continue
-            ci = int(r.integers(len(BOX_COLOURS)))
-            h = h * float(r.uniform(0.6, 1.2))
-            y0_ = y0_ + float(r.uniform(-0.1, 0.1))
+    for y0_, y1_, zb, h, ci, sid in day_boxes(cfg, aisle, face, sweep):
         col = np.array(BOX_COLOURS[ci], dtype=np.float64) * _rng(cfg.seed, 14, aisle, face, sid).uniform(0.8, 1.1)
         a, b = px(y0_, zb + h), px(y1_, zb)
         cv2.rectangle(img, a, b, tuple(int(c) for c in np.clip(col, 0, 255)), -1)
@@ -348,6 +377,7 @@ class WarehouseScene:
         rho = np.hypot(u - g.cx, v - g.cy) / g.r_outer
         self.vignette = (1.0 - 0.35 * np.clip(rho, 0, 1) ** 4).astype(np.float32)[..., None]
         self._sweep_cache: dict[int, tuple[np.ndarray, list[Plane]]] = {}
+        self._solid: tuple[int, np.ndarray, np.ndarray] | None = None  # LiDAR geometry of one day
 
     # -- geometry of the box
     @property
@@ -645,8 +675,64 @@ def _init_worker(cfg_dict: dict[str, object]) -> None:
     _worker_scene = WarehouseScene(SceneConfig(**cfg_dict))  # type: ignore[arg-type]
 
 
+def sensor_set(cfg: SceneConfig) -> set[str]:
+    """The sensors ``cfg.sensors`` names (``camera`` always renders: a sample's path is its image)."""
+    from placerec.synth.sensors import SENSORS
+
+    names = {n.strip() for n in cfg.sensors.split(",") if n.strip()}
+    bad = sorted(names - set(SENSORS))
+    if bad:
+        raise PlacerecError(f"--sensors: unknown {', '.join(bad)}; known: {', '.join(SENSORS)}")
+    return names | {"camera"}
+
+
+def lidar_path(pose: dict[str, object]) -> str:
+    return "lidar/" + str(pose["path"]).rsplit(".", 1)[0] + ".npz"
+
+
+def _write_lidar(scene: WarehouseScene, pose: dict[str, object], out_dir: Path) -> None:
+    from placerec.io import atomic_path
+    from placerec.synth import sensors
+
+    cfg, sweep = scene.cfg, int(pose["_sweep"])  # type: ignore[call-overload]
+    if scene._solid is None or scene._solid[0] != sweep:
+        scene._solid = (sweep, *sensors.solid_boxes(cfg, sweep))
+    _, boxes, refl = scene._solid
+    room = (*scene.x_range, *scene.y_range, 0.0, cfg.ceiling_height)
+    rng = np.random.default_rng([*pose["_seed"], 92])  # type: ignore[misc]
+    sweep_ = sensors.lidar_sweep(cfg, boxes, refl, room, float(pose["x"]), float(pose["y"]),  # type: ignore[arg-type]
+                                 float(pose["heading"]), rng)  # type: ignore[arg-type]
+    path = out_dir / lidar_path(pose)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp, tmp.open("wb") as fh:
+        np.savez_compressed(fh, range=sweep_["range"], intensity=sweep_["intensity"], points=sweep_["points"])
+
+
+def radio_readings(cfg: SceneConfig, scene: WarehouseScene, poses: list[dict[str, object]], names: set[str]) -> None:
+    """Add the ``uwb`` and ``mmwave`` columns (semicolon-separated, empty = missing) to ``poses``."""
+    from placerec.synth import sensors
+
+    ua = sensors.uwb_anchors(cfg, scene.x_range, scene.y_range)
+    ma = sensors.mmwave_anchors(cfg, scene.x_range, scene.y_range)
+    for p in poses:
+        rng = np.random.default_rng([*p["_seed"], 91])  # type: ignore[misc]
+        x, y = float(p["x"]), float(p["y"])  # type: ignore[arg-type]
+        if "uwb" in names:
+            p["uwb"] = _join(sensors.uwb_reading(cfg, ua, x, y, rng), 3)
+        if "mmwave" in names:
+            p["mmwave"] = _join(sensors.mmwave_reading(cfg, ma, x, y, rng), 1)
+
+
+def _join(values: np.ndarray, decimals: int) -> str:
+    return ";".join("" if np.isnan(v) else f"{v:.{decimals}f}" for v in values)
+
+
 def _render_one(scene: WarehouseScene, pose: dict[str, object], out_dir: Path, quality: int) -> None:
     cfg = scene.cfg
+    if pose.get("lidar") and not (out_dir / lidar_path(pose)).is_file():
+        _write_lidar(scene, pose, out_dir)
+    if (out_dir / str(pose["path"])).is_file() and not pose.get("_overwrite"):
+        return
     rng = np.random.default_rng(pose["_seed"])  # type: ignore[arg-type]
     occ = None
     if cfg.occluders > 0 and rng.random() < cfg.occluders:
@@ -685,10 +771,19 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    names = sensor_set(cfg)
     labelled = labelled_poses(cfg, sweeps)
     unl = unlabelled_poses(cfg, unlabelled)
     seq = drive_poses(cfg, sequences, sequence_frames, sweeps) if sequences else []
-    todo = [p for p in labelled + unl + seq if overwrite or not (out / str(p["path"])).is_file()]
+    if names & {"uwb", "mmwave"}:
+        radio_readings(cfg, WarehouseScene(cfg), labelled + seq, names)
+    if "lidar" in names:
+        for p in labelled + seq:
+            p["lidar"] = lidar_path(p)
+    for p in labelled + unl + seq:
+        p["_overwrite"] = overwrite
+    todo = [p for p in labelled + unl + seq if overwrite or not (out / str(p["path"])).is_file()
+            or (p.get("lidar") and not (out / str(p["lidar"])).is_file())]
     # group by day so each worker builds a day's textures once
     todo.sort(key=lambda p: (int(p["_sweep"]), str(p["path"])))  # type: ignore[call-overload]
     chunks: list[list[dict[str, object]]] = []
@@ -714,7 +809,8 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
                 next(bar, None)
     for _ in bar:
         pass
-    cols = ["path", "x", "y", "heading", "cell", "section", "sweep", "split", "aisle"]
+    extra = [n for n in ("uwb", "mmwave", "lidar") if n in names]
+    cols = ["path", "x", "y", "heading", "cell", "section", "sweep", "split", "aisle", *extra]
     write_manifest(out / "manifest.csv", labelled, cols)  # type: ignore[arg-type]
     if unl:
         ucols = ["path", "x", "y", "heading"]
@@ -722,9 +818,10 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
                        [{**p, "path": str(p["path"]).split("/", 1)[1]} for p in unl], ucols)
     if seq:
         scols = ["path", "x", "y", "heading", "cell", "section", "sequence", "timestamp", "x_odom", "y_odom",
-                 "heading_odom", "kidnap", "day"]
+                 "heading_odom", "kidnap", "day", *extra]
         write_manifest(out / "sequences" / "manifest.csv",
-                       [{**p, "path": str(p["path"]).split("/", 1)[1]} for p in seq], scols)
+                       [{**p, "path": str(p["path"]).split("/", 1)[1],
+                         **({"lidar": "../" + str(p["lidar"])} if p.get("lidar") else {})} for p in seq], scols)
     geo = CAMERAS[cfg.camera]().geometry(cfg.size)
     write_json(out / "camera.json", geo.to_dict())
     if seq:

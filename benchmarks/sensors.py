@@ -1,0 +1,85 @@
+"""Per-sensor place models and their fusion on the built-in warehouse (issue: other sensors).
+
+    python benchmarks/sensors.py                 # 438 cells, 11 sweeps (8 train, 3 held out)
+    python benchmarks/sensors.py --sweeps 6 --epochs 20   # quicker
+
+Renders the warehouse with camera, UWB, 60 GHz and LiDAR for the same poses, trains a cell
+classifier per sensor (camera: a frozen EfficientNet-Lite0 ImageNet embedding at 128 px with a
+trained MLP; LiDAR: the range-image CNN and PointNet) and two fusions with sensor dropout
+(camera + UWB + 60 GHz, as published; and all four), then evaluates every model on the held-out
+sweeps, the fusions also with each sensor missing and each alone.
+
+Writes benchmarks/results/sensors.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import machine, write  # noqa: E402
+
+from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
+from placerec.tasks.sensors import SensorSpec, evaluate_sensors, train_sensors  # noqa: E402
+from placerec.trainer import OptimConfig  # noqa: E402
+from placerec.workers import cpu_count  # noqa: E402
+
+PUBLISHED = {"camera": 92.6, "uwb": 59.0, "mmwave": 24.7, "camera+uwb+mmwave": 90.7, "lidar (points)": 46.4}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sweeps", type=int, default=11)
+    ap.add_argument("--rows", type=int, default=73)
+    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--lidar-bins", type=int, default=360)
+    ap.add_argument("--data", type=Path, default=None, help="reuse a rendered data set")
+    args = ap.parse_args()
+    t0 = time.time()
+    data = args.data or Path(tempfile.mkdtemp(prefix="placerec-sensors-")) / "wh"
+    cfg = SceneConfig(rows=args.rows, sensors="camera,uwb,mmwave,lidar", lidar_bins=args.lidar_bins)
+    t = time.time()
+    render_dataset(data, cfg, sweeps=args.sweeps, unlabelled=0, workers=cpu_count())
+    render_s = time.time() - t
+    man = data / "manifest.csv"
+    runs = [("uwb", ("uwb",), "range"), ("mmwave", ("mmwave",), "range"), ("lidar (range image)", ("lidar",), "range"),
+            ("lidar (points)", ("lidar",), "points"), ("camera", ("camera",), "range"),
+            ("camera+uwb+mmwave", ("camera", "uwb", "mmwave"), "range"),
+            ("camera+uwb+mmwave+lidar", ("camera", "uwb", "mmwave", "lidar"), "range")]
+    res: dict = {"machine": machine(), "command": "python benchmarks/sensors.py " + " ".join(sys.argv[1:]),
+                 "render_s": render_s, "rows": []}
+    lines = ["| model | held-out cell accuracy | median error m | within 0.5 m | published (438 cells) | train s |",
+             "|---|---|---|---|---|---|"]
+    missing_lines = ["| fusion | case | accuracy | median error m |", "|---|---|---|---|"]
+    for name, sensors, enc in runs:
+        out = data.parent / (name.replace(" ", "_").replace("(", "").replace(")", "").replace("+", "_") + ".pt")
+        for f in (out, out.with_suffix(".last.pt")):
+            f.unlink(missing_ok=True)
+        t = time.time()
+        train_sensors(man, out, SensorSpec(sensors=sensors, lidar_encoder=enc),
+                      OptimConfig(epochs=args.epochs, lr=1e-3, batch=64, optimizer="adam"))
+        train_s = time.time() - t
+        rep = evaluate_sensors(out, man, split="test")
+        c = rep["cases"]["all"]
+        res["rows"].append({"model": name, "sensors": list(sensors), "lidar_encoder": enc, "train_s": train_s,
+                            "cases": rep["cases"]})
+        pub = PUBLISHED.get(name)
+        lines.append(f"| {name} | {100 * c['accuracy']:.1f}% | {c['error_median_m']:.3f} | "
+                     f"{100 * c['within_0.5m']:.1f}% | {f'{pub:.1f}%' if pub else '-'} | {train_s:.0f} |")
+        if len(sensors) > 1:
+            for case, r in rep["cases"].items():
+                missing_lines.append(f"| {name} | {case} | {100 * r['accuracy']:.1f}% | {r['error_median_m']:.3f} |")
+    res["elapsed_s"] = time.time() - t0
+    n_test = res["rows"][0]["cases"]["all"]["queries"]
+    write("sensors", res, "\n".join(lines) + "\n\n" + "\n".join(missing_lines)
+          + f"\n\n{args.rows * 6} cells, {args.sweeps} sweeps ({n_test} held-out queries), {args.epochs} epochs each "
+          f"(Adam 1e-3, batch 64, sensor dropout 0.5 for fusions), LiDAR {args.lidar_bins} azimuth bins. Rendering "
+          f"{render_s:.0f} s; total {res['elapsed_s'] / 60:.1f} min.")
+
+
+if __name__ == "__main__":
+    main()

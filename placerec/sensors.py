@@ -1,0 +1,203 @@
+"""Sensor readings of a manifest: ultra-wideband ranges, 60 GHz RSSI, LiDAR sweeps, and the camera as
+a frozen embedding (``placerec train --sensors``).
+
+Manifest columns (one row per sample; the same rows as the camera images):
+
+- ``uwb``: semicolon-separated ranges in metres, one per anchor slot (32 for a Decawave-style tag);
+  an empty field is a missing reading. Every row has the same number of fields.
+- ``mmwave``: semicolon-separated RSSI in dBm, one per access point; empty = missing.
+- ``lidar``: path (relative to the manifest) of a ``.npz`` with ``range`` ``[channels, bins]`` in
+  metres (0: no return) and optionally ``intensity`` (same shape) and ``points`` ``[P, 4]``
+  (x, y, z in metres in the sensor frame, intensity).
+- ``camera``: the image in ``path``, embedded once by an off-the-shelf network (EfficientNet-Lite0
+  with its ImageNet weights by default) whose vectors feed a small trained encoder; the CNN itself
+  is not fine-tuned here (the image models of ``placerec train`` do that).
+
+A row without a sensor's reading (empty ``uwb`` field, empty ``lidar`` path) has that sensor absent;
+the fused model answers from the others.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from placerec.errors import PlacerecError
+from placerec.manifest import Manifest
+
+log = logging.getLogger(__name__)
+
+SENSORS = ("camera", "uwb", "mmwave", "lidar")
+RADIO = ("uwb", "mmwave")
+POINTS = 1024  # points per LiDAR sweep fed to the point encoder (sampled; a VLP-16 gives ~29k)
+
+
+def parse_sensors(text: str) -> tuple[str, ...]:
+    """``"uwb,mmwave"`` -> ``("uwb", "mmwave")`` in canonical order; unknown names are an error."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in SENSORS]
+    if bad or not names:
+        raise PlacerecError(f"--sensors {text!r}: {'unknown ' + ', '.join(bad) if bad else 'none named'}; "
+                            f"known: {', '.join(SENSORS)}")
+    return tuple(s for s in SENSORS if s in names)
+
+
+def radio_values(manifest: Manifest, column: str) -> np.ndarray:
+    """``[N, K]`` float32 readings of a ``uwb``/``mmwave`` column, NaN where missing."""
+    if column not in manifest.columns:
+        raise PlacerecError(f"{manifest.source}: no {column!r} column; add one (semicolon-separated readings, "
+                            f"empty = missing) or leave {column} out of --sensors")
+    rows = [r.get(column, "") or "" for r in manifest.rows]
+    widths = {len(v.split(";")) for v in rows if v}
+    if not widths:
+        raise PlacerecError(f"{manifest.source}: column {column!r} is empty on every row")
+    if len(widths) > 1:
+        raise PlacerecError(f"{manifest.source}: column {column!r} has rows with {sorted(widths)} fields; every "
+                            "row needs the same number (one per anchor, empty = missing)")
+    k = widths.pop()
+    out = np.full((len(rows), k), np.nan, np.float32)
+    for i, v in enumerate(rows):
+        if not v:
+            continue
+        for j, f in enumerate(v.split(";")):
+            f = f.strip()
+            if not f:
+                continue
+            try:
+                x = float(f)
+            except ValueError:
+                raise PlacerecError(f"{manifest.source}: line {i + 2}: {column} field {j + 1} is {f!r}, not a "
+                                    "number; leave it empty for a missing reading") from None
+            if not math.isfinite(x):
+                raise PlacerecError(f"{manifest.source}: line {i + 2}: {column} field {j + 1} is {f}; leave it "
+                                    "empty for a missing reading")
+            out[i, j] = x
+    return out
+
+
+def read_lidar(path: Path, where: str) -> dict[str, np.ndarray]:
+    """A LiDAR sweep file (see the module docstring); ``where`` names it in errors."""
+    try:
+        with np.load(path) as z:
+            data = {k: np.asarray(z[k], np.float32) for k in z.files if k in ("range", "intensity", "points")}
+    except FileNotFoundError:
+        raise PlacerecError(f"{where}: LiDAR file {path} not found; fix the lidar column") from None
+    except Exception as e:  # truncated or not an .npz
+        raise PlacerecError(f"{where}: LiDAR file {path} is unreadable ({type(e).__name__}); write it again "
+                            "with numpy.savez") from None
+    r = data.get("range")
+    if r is None or r.ndim != 2 or not np.isfinite(r).all():
+        raise PlacerecError(f"{where}: {path} needs a finite 2-D 'range' array [channels, bins]")
+    return data
+
+
+@dataclass
+class SensorData:
+    """Readings of a manifest's rows for some sensors; ``present[name]`` marks rows that have it."""
+
+    values: dict[str, np.ndarray]
+    present: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return len(next(iter(self.present.values())))
+
+    def subset(self, idx: np.ndarray) -> SensorData:
+        return SensorData({k: v[idx] for k, v in self.values.items()}, {k: v[idx] for k, v in self.present.items()})
+
+
+def load_sensor_data(manifest: Manifest, sensors: tuple[str, ...], lidar_encoder: str = "range",
+                     camera: dict[str, object] | None = None, lidar_shape: tuple[int, int] | None = None
+                     ) -> SensorData:
+    """Read ``sensors`` for every row of ``manifest`` (see the module docstring).
+
+    Args:
+        lidar_encoder: ``range`` (keep range and intensity images) or ``points`` (sample
+            :data:`POINTS` points per sweep).
+        camera: ``{"model": name, "size": px}`` of the frozen camera embedder.
+        lidar_shape: the ``[channels, bins]`` every sweep must have (a trained model's); default: the first's.
+    """
+    values: dict[str, np.ndarray] = {}
+    present: dict[str, np.ndarray] = {}
+    n = len(manifest.rows)
+    for s in sensors:
+        if s in RADIO:
+            v = radio_values(manifest, s)
+            values[s], present[s] = v, np.isfinite(v).any(1)
+        elif s == "lidar":
+            values[s], present[s] = _lidar(manifest, lidar_encoder, lidar_shape)
+        elif s == "camera":
+            values[s], present[s] = _camera(manifest, camera or {}), np.ones(n, bool)
+    return SensorData(values, present)
+
+
+def _lidar(manifest: Manifest, encoder: str, shape: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray]:
+    if "lidar" not in manifest.columns:
+        raise PlacerecError(f"{manifest.source}: no 'lidar' column; add one (a .npz path per row) or leave lidar "
+                            "out of --sensors")
+    from placerec import progress
+
+    n = len(manifest.rows)
+    present = np.zeros(n, bool)
+    out: np.ndarray | None = None
+    base = Path(manifest.source).parent
+    for i in progress.track(range(n), total=n, desc="reading LiDAR sweeps"):
+        rel = (manifest.rows[i].get("lidar") or "").strip()
+        if not rel:
+            continue
+        where = f"{manifest.source}: line {i + 2}"
+        d = read_lidar(base / rel, where)
+        r = d["range"]
+        if shape is None:
+            shape = (int(r.shape[0]), int(r.shape[1]))
+        if tuple(r.shape) != shape:
+            raise PlacerecError(f"{where}: {rel} has a {r.shape[0]} x {r.shape[1]} range image, the others "
+                                f"(or the model) {shape[0]} x {shape[1]}; resample it to that size")
+        if encoder == "points":
+            x = _points(d, r, i)
+        else:
+            inten = d.get("intensity", np.zeros_like(r))
+            x = np.stack([np.log1p(np.maximum(r, 0)) / np.log1p(30.0), inten]).astype(np.float32)
+        if out is None:
+            out = np.zeros((n, *x.shape), np.float32)
+        out[i] = x
+        present[i] = True
+    if out is None:
+        raise PlacerecError(f"{manifest.source}: no row has a LiDAR file")
+    return out, present
+
+
+def _points(d: dict[str, np.ndarray], r: np.ndarray, seed: int) -> np.ndarray:
+    """:data:`POINTS` points ``[POINTS, 4]`` (x, y, z scaled by 1/10 m, intensity), sampled reproducibly."""
+    pts = d.get("points")
+    if pts is None:  # from the range image: channels spread over +-15 degrees like a VLP-16
+        ch, bins = r.shape
+        el = np.deg2rad(np.linspace(-15, 15, ch))[:, None]
+        az = ((np.arange(bins) + 0.5) * 2 * np.pi / bins)[None, :]
+        xyz = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], -1)
+        inten = d.get("intensity", np.zeros_like(r))
+        pts = np.concatenate([xyz.reshape(-1, 3), inten.reshape(-1, 1)], 1)[r.reshape(-1) > 0]
+    if len(pts) == 0:
+        return np.zeros((POINTS, 4), np.float32)
+    idx = np.random.default_rng(seed).choice(len(pts), POINTS, replace=len(pts) < POINTS)
+    p = pts[idx].astype(np.float32)
+    p[:, :3] /= 10.0
+    return p
+
+
+def _camera(manifest: Manifest, cfg: dict[str, object]) -> np.ndarray:
+    from placerec.camera import resolve_geometry
+    from placerec.embed import EmbedOptions, embed_manifest
+    from placerec.features import default_cache_dir
+    from placerec.models.embedder import load_model
+
+    model = load_model(str(cfg.get("model", "efficientnet_lite0")), input_size=int(cfg.get("size", 128)))  # type: ignore[call-overload]
+    geo = resolve_geometry(manifest)
+    emb, ok = embed_manifest(model, manifest, geo, EmbedOptions(workers=2, cache_dir=default_cache_dir()),
+                              desc="embedding camera images")
+    if not ok.all():
+        raise PlacerecError(f"{manifest.source}: {int((~ok).sum())} image(s) could not be embedded")
+    return emb.astype(np.float32)

@@ -1,0 +1,307 @@
+"""Place models of other sensors and their fusion (``placerec train --sensors``, ``placerec evaluate``).
+
+One model type serves every case: :class:`~placerec.models.sensors.FusionNet` with one encoder per
+named sensor (one sensor: a per-sensor model; several: fusion with sensor dropout). Tasks:
+``classify`` (cells or sections, cross-entropy) and ``regress`` (x,y in metres, L1 on standardised
+coordinates). The training loop, log, plot and resume are :func:`placerec.trainer.fit`'s.
+
+Checkpoint (``torch.save`` of a dict, format ``placerec.sensor_model``): the sensors, task, label,
+encoder settings, input shapes, classes with their mean x,y (classify) or the coordinate mean and
+scale (regress), the frozen camera embedder's name and input size, the state dict and the history.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from placerec.errors import OptionError, PlacerecError
+from placerec.io import save_torch, write_json
+from placerec.manifest import Manifest, place_labels, read_manifest
+from placerec.models.sensors import FusionNet
+from placerec.sensors import SENSORS, SensorData, load_sensor_data
+from placerec.tasks.labelled import split_rows
+from placerec.trainer import OptimConfig, RunFiles, Task, fit, seeded_order
+
+log = logging.getLogger(__name__)
+
+SENSOR_FORMAT = "placerec.sensor_model"
+SENSOR_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """What a sensor model is (see the module docstring)."""
+
+    sensors: tuple[str, ...] = ("uwb",)
+    task: str = "classify"
+    label: str = "cell"
+    lidar_encoder: str = "range"
+    dim: int = 128
+    drop: float = 0.5  # sensor dropout (fusion only)
+    camera_model: str = "efficientnet_lite0"
+    camera_size: int = 128
+    val_fraction: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.task not in ("classify", "regress"):
+            raise OptionError(f"--task {self.task}: sensor models do classify or regress (embed: not yet)")
+        if self.lidar_encoder not in ("range", "points"):
+            raise OptionError(f"--lidar-encoder must be range or points, got {self.lidar_encoder!r}")
+        if not 0 <= self.drop < 1:
+            raise OptionError(f"--sensor-dropout must lie in [0, 1), got {self.drop}")
+
+
+def _tensors(data: SensorData, sensors: tuple[str, ...], idx: np.ndarray
+             ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    inputs = {s: torch.from_numpy(np.ascontiguousarray(data.values[s][idx])) for s in sensors}
+    present = torch.from_numpy(np.stack([data.present[s][idx] for s in sensors], 1))
+    return inputs, present
+
+
+@dataclass
+class Targets:
+    values: np.ndarray  # [N] class index (-1 unknown) or [N, 2] standardised x,y
+    head: dict[str, Any] = field(default_factory=dict)
+
+
+def make_targets(manifest: Manifest, spec: SensorSpec, tr: np.ndarray) -> Targets:
+    xy = np.array([[_num(r.get("x")), _num(r.get("y"))] for r in manifest.rows], np.float64)
+    if spec.task == "regress":
+        if not np.isfinite(xy[tr]).all():
+            raise PlacerecError(f"{manifest.source}: regress needs finite x and y on every training row")
+        mean, scale = xy[tr].mean(0), xy[tr].std(0) + 1e-6
+        return Targets(((xy - mean) / scale).astype(np.float32), {"mean": mean.tolist(), "scale": scale.tolist()})
+    labels = place_labels(manifest.rows, manifest.columns, spec.label, str(manifest.source))
+    classes = sorted(set(labels[tr].tolist()), key=lambda c: (len(c), c))
+    index = {c: i for i, c in enumerate(classes)}
+    y = np.array([index.get(c, -1) for c in labels], np.int64)
+    class_xy = [np.nanmean(xy[tr][labels[tr] == c], 0).tolist() if np.isfinite(xy).any() else [np.nan, np.nan]
+                for c in classes]
+    return Targets(y, {"classes": classes, "class_xy": class_xy})
+
+
+def _num(v: Any) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+class SensorTask(Task):
+    def __init__(self, net: FusionNet, data: SensorData, targets: Targets, tr: np.ndarray, va: np.ndarray,
+                 spec: SensorSpec, optim: OptimConfig, meta: dict[str, Any]) -> None:
+        self.net, self.data, self.targets, self.tr, self.va = net, data, targets, tr, va
+        self.spec, self.optim, self.meta = spec, optim, meta
+        self.name = f"{spec.task} ({'+'.join(spec.sensors)})"
+        self.monitor = "val_acc" if spec.task == "classify" else "val_l1_m"
+        self.mode = "max" if spec.task == "classify" else "min"
+
+    def batches(self, epoch: int) -> list[np.ndarray]:
+        order = self.tr[seeded_order(len(self.tr), self.optim.seed, epoch)]
+        b = self.optim.batch
+        return [order[i:i + b] for i in range(0, len(order), b) if len(order[i:i + b]) > 1]
+
+    def _loss(self, out: torch.Tensor, idx: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+        y = torch.from_numpy(self.targets.values[idx])
+        if self.spec.task == "classify":
+            return F.cross_entropy(out, y), {"acc": float((out.argmax(1) == y).float().mean()), "n": len(idx)}
+        scale = torch.tensor(self.targets.head["scale"], dtype=torch.float32)
+        l1 = (out - y).abs()
+        return l1.mean(), {"l1_m": float((l1 * scale).mean()), "n": len(idx)}
+
+    def step(self, batch: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+        inputs, present = _tensors(self.data, self.spec.sensors, batch)
+        return self._loss(self.net(inputs, present), batch)
+
+    def validate(self, epoch: int) -> dict[str, float]:
+        if len(self.va) == 0:
+            return {}
+        inputs, present = _tensors(self.data, self.spec.sensors, self.va)
+        _, m = self._loss(self.net(inputs, present), self.va)
+        m.pop("n")
+        return m
+
+    def state(self) -> dict[str, Any]:
+        return {}
+
+    def save_run(self, files: RunFiles, state: dict[str, Any], history: list[dict[str, float]], is_best: bool) -> None:
+        ck = self.checkpoint(history)
+        save_torch(files.last, {**ck, "train_state": state})
+        if is_best:
+            save_torch(files.best, {**ck, "best_epoch": len(history)})
+        write_json(files.config, self.meta)
+
+    def checkpoint(self, history: list[dict[str, float]]) -> dict[str, Any]:
+        return {"format": SENSOR_FORMAT, "version": SENSOR_VERSION, "spec": {**asdict(self.spec),
+                "sensors": list(self.spec.sensors)}, "head": self.targets.head, "shapes": self.meta["shapes"],
+                "state": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
+                "meta": {**self.meta, "history": history}}
+
+
+def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec = SensorSpec(),
+                  optim: OptimConfig = OptimConfig(epochs=30, lr=1e-3, batch=64, optimizer="adam"),
+                  resume: bool = False) -> Path:
+    """Train a sensor model on the non-test rows of a manifest; writes ``out`` (best by validation),
+    ``<out>.last.pt`` (resumable), ``<out>.log.csv``, ``<out>.png`` and ``<out>.config.json``."""
+    from placerec.io import check_checkpoint_out
+
+    out = Path(out)
+    manifest = read_manifest(manifest_path, images="camera" in spec.sensors)
+    splits = np.array([r.get("split", "train") or "train" for r in manifest.rows], dtype=object)
+    manifest = manifest.subset(np.flatnonzero(splits != "test"))
+    check_checkpoint_out(out, [manifest_path])
+    tr, va = split_rows(manifest, spec.val_fraction, optim.seed)
+    targets = make_targets(manifest, spec, tr)
+    data = load_sensor_data(manifest, spec.sensors, spec.lidar_encoder,
+                            {"model": spec.camera_model, "size": spec.camera_size})
+    for s in spec.sensors:
+        if not data.present[s][tr].any():
+            raise PlacerecError(f"{manifest.source}: no training row has a {s} reading")
+    shapes = {s: tuple(int(d) for d in data.values[s].shape[1:]) for s in spec.sensors}
+    n_out = len(targets.head["classes"]) if spec.task == "classify" else 2
+    torch.manual_seed(optim.seed)
+    net = FusionNet(spec.sensors, shapes, n_out, spec.lidar_encoder, spec.dim, spec.drop)
+    meta = {"data": str(Path(manifest_path).resolve()), "train_rows": int(len(tr)), "val_rows": int(len(va)),
+            "shapes": {s: list(v) for s, v in shapes.items()}, "optim": asdict(optim)}
+    task = SensorTask(net, data, targets, tr, va, spec, optim, meta)
+    if len(va) == 0:
+        task.monitor = None
+    last = out.with_suffix(".last.pt")
+    state = None
+    if resume:
+        if not last.is_file():
+            raise PlacerecError(f"--resume: no {last} to resume; drop --resume to start afresh")
+        ck = _read(last)
+        if ck["spec"] != {**asdict(spec), "sensors": list(spec.sensors)}:
+            raise PlacerecError(f"--resume: {last} was trained with other settings; use the same flags")
+        state = ck["train_state"]
+    log.info("training %s on %s: %d rows (%d validation), %d outputs", spec.task, "+".join(spec.sensors), len(tr),
+             len(va), n_out)
+    fit(task, optim, RunFiles(best=out, last=last), state)
+    return out
+
+
+def _read(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise PlacerecError(f"sensor model not found: {path}")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise PlacerecError(f"{path}: not a readable sensor model ({type(e).__name__}: truncated or corrupt?); "
+                            "train it again with placerec train --sensors") from None
+    if not isinstance(ck, dict) or ck.get("format") != SENSOR_FORMAT:
+        raise PlacerecError(f"{path}: not a placerec sensor model")
+    return ck
+
+
+def is_sensor_model(path: str | Path) -> bool:
+    try:
+        return Path(path).is_file() and _read(path) is not None
+    except PlacerecError:
+        return False
+
+
+class SensorModel:
+    """A trained sensor model: answers for the rows of a manifest from any subset of its sensors."""
+
+    def __init__(self, path: str | Path) -> None:
+        ck = _read(path)
+        sp = ck["spec"]
+        self.spec = SensorSpec(**{**sp, "sensors": tuple(sp["sensors"])})
+        self.head = ck["head"]
+        self.shapes = {s: tuple(v) for s, v in ck["shapes"].items()}
+        n_out = len(self.head["classes"]) if self.spec.task == "classify" else 2
+        self.net = FusionNet(self.spec.sensors, self.shapes, n_out, self.spec.lidar_encoder, self.spec.dim)
+        self.net.load_state_dict(ck["state"])
+        self.net.eval()
+        self.path = Path(path)
+
+    def read(self, manifest: Manifest) -> SensorData:
+        lid = self.shapes.get("lidar")
+        shape = (int(lid[-2]), int(lid[-1])) if lid is not None and self.spec.lidar_encoder == "range" else None
+        return load_sensor_data(manifest, self.spec.sensors, self.spec.lidar_encoder,
+                                {"model": self.spec.camera_model, "size": self.spec.camera_size}, shape)
+
+    def predict(self, data: SensorData, use: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """Answers for every row, from the sensors in ``use`` (default all of the model's) that each row
+        has: ``label`` and ``confidence`` (classify), ``x``/``y`` and ``used`` (the sensors each answer used)."""
+        use = self.spec.sensors if use is None else use
+        n = len(data)
+        outs = []
+        present_all = np.zeros((n, len(self.spec.sensors)), bool)
+        with torch.inference_mode():
+            for i in range(0, n, 256):
+                idx = np.arange(i, min(n, i + 256))
+                inputs, present = _tensors(data, self.spec.sensors, idx)
+                keep = torch.tensor([s in use for s in self.spec.sensors])
+                present = present & keep[None, :]
+                present_all[idx] = present.numpy()
+                outs.append(self.net(inputs, present))
+        out = torch.cat(outs)
+        used = np.array(["+".join(s for s, p in zip(self.spec.sensors, row) if p) for row in present_all], object)
+        if self.spec.task == "classify":
+            prob = out.softmax(1)
+            conf, k = prob.max(1)
+            classes = np.array(self.head["classes"], object)
+            cxy = np.array(self.head["class_xy"], np.float64)
+            return {"label": classes[k.numpy()], "confidence": conf.numpy(), "x": cxy[k.numpy(), 0],
+                    "y": cxy[k.numpy(), 1], "used": used}
+        xy = out.numpy() * np.array(self.head["scale"]) + np.array(self.head["mean"])
+        return {"x": xy[:, 0], "y": xy[:, 1], "used": used}
+
+
+def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | None = "test",
+                     out_dir: str | Path | None = None) -> dict[str, Any]:
+    """Accuracy (classify) and metric error of a sensor model on a manifest's rows of ``split``: with
+    all its sensors, with each one missing, and with each one alone. Written to ``out_dir/report.json``."""
+    model = SensorModel(path)
+    manifest = read_manifest(manifest_path, images="camera" in model.spec.sensors).split(split)
+    data = model.read(manifest)
+    truth_xy = np.array([[_num(r.get("x")), _num(r.get("y"))] for r in manifest.rows])
+    truth = place_labels(manifest.rows, manifest.columns, model.spec.label, str(manifest.source)) \
+        if model.spec.task == "classify" else None
+    sensors = model.spec.sensors
+    cases: dict[str, tuple[str, ...]] = {"all": sensors}
+    if len(sensors) > 1:
+        cases.update({f"without {s}": tuple(x for x in sensors if x != s) for s in sensors})
+        cases.update({f"{s} only": (s,) for s in sensors})
+    rows = {}
+    for name, use in cases.items():
+        ans = model.predict(data, use)
+        err = np.hypot(ans["x"] - truth_xy[:, 0], ans["y"] - truth_xy[:, 1])
+        r: dict[str, Any] = {"sensors": list(use), "queries": len(manifest.rows),
+                             "answered": int(sum(bool(u) for u in ans["used"])),
+                             "error_median_m": float(np.nanmedian(err)) if np.isfinite(err).any() else None,
+                             "error_mean_m": float(np.nanmean(err)) if np.isfinite(err).any() else None,
+                             "within_0.5m": float(np.nanmean(err <= 0.5)) if np.isfinite(err).any() else None}
+        if truth is not None:
+            r["accuracy"] = float(np.mean(ans["label"] == truth))
+        rows[name] = r
+    report = {"model": str(Path(path).resolve()), "queries": str(Path(manifest_path).resolve()), "split": split,
+              "task": model.spec.task, "sensors": list(sensors), "cases": rows}
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "report.json", report)
+    return report
+
+
+def format_sensor_report(report: dict[str, Any]) -> str:
+    lines = [f"{'sensors':28s} {'accuracy':>9s} {'median m':>9s} {'<=0.5 m':>8s}"]
+    for name, r in report["cases"].items():
+        acc = f"{100 * r['accuracy']:.1f}%" if r.get("accuracy") is not None else "-"
+        med = f"{r['error_median_m']:.3f}" if r.get("error_median_m") is not None else "-"
+        w = f"{100 * r['within_0.5m']:.1f}%" if r.get("within_0.5m") is not None else "-"
+        lines.append(f"{name:28s} {acc:>9s} {med:>9s} {w:>8s}")
+    return "\n".join(lines)
+
+
+__all__ = ["SENSORS", "SensorModel", "SensorSpec", "evaluate_sensors", "is_sensor_model", "train_sensors"]

@@ -1,0 +1,178 @@
+"""Other sensors: the synthetic UWB / 60 GHz / LiDAR readings against their geometry, manifest parsing,
+sensor dropout, and sensor models that learn on held-out rows and fuse what each sensor alone lacks."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from placerec.errors import PlacerecError
+from placerec.manifest import read_manifest
+from placerec.models.sensors import sensor_dropout
+from placerec.sensors import radio_values
+from placerec.synth import sensors as ss
+from placerec.synth.warehouse import SceneConfig, WarehouseScene, render_dataset
+from placerec.tasks.sensors import SensorModel, SensorSpec, evaluate_sensors, train_sensors
+from placerec.trainer import OptimConfig
+
+CFG = SceneConfig(rows=8, cols=3, size=64, seed=3, sensors="camera,uwb,mmwave,lidar", lidar_bins=90)
+
+
+@pytest.fixture(scope="module")
+def sens_wh(tmp_path_factory):
+    return render_dataset(tmp_path_factory.mktemp("sens"), CFG, sweeps=2, unlabelled=0)
+
+
+def test_uwb_reports_the_nearest_anchors_with_their_distances(sens_wh):
+    man = read_manifest(sens_wh / "manifest.csv")
+    v = radio_values(man, "uwb")
+    scene = WarehouseScene(CFG)
+    anchors = ss.uwb_anchors(CFG, scene.x_range, scene.y_range)
+    assert v.shape == (48, ss.UWB_SLOTS) and np.isnan(v[:, CFG.uwb_anchors:]).all()  # slots 28..31 unused
+    have = np.isfinite(v)
+    assert (have.sum(1) <= CFG.uwb_best).all() and have.sum() > 0.9 * CFG.uwb_best * len(v)  # ~5% dropouts
+    near = []
+    for i, r in enumerate(man.rows):
+        tag = np.array([float(r["x"]), float(r["y"]), CFG.uwb_height])
+        d = np.linalg.norm(anchors - tag, axis=1)
+        got = np.flatnonzero(have[i])
+        err = v[i, got] - d[got]
+        assert (err > -5 * CFG.uwb_noise).all() and (err < 3.0).all()  # noise, plus multipath only upwards
+        near += [g in set(np.argsort(d)[:6].tolist()) for g in got]
+    assert np.mean(near) > 0.8  # the shortest readings come from near anchors (multipath reorders a few)
+
+
+def test_mmwave_falls_with_distance_and_shelves():
+    scene = WarehouseScene(CFG)
+    aps = ss.mmwave_anchors(CFG, scene.x_range, scene.y_range)
+    rng = np.random.default_rng(0)
+    xs, ys = rng.uniform(0.1, CFG.width - 0.1, 200), rng.uniform(0.1, CFG.length - 0.1, 200)
+    rssi = np.array([ss.mmwave_reading(CFG, aps, x, y, rng) for x, y in zip(xs, ys)])
+    d = np.linalg.norm(aps[None, :, :2] - np.stack([xs, ys], 1)[:, None, :], axis=2)
+    ok = np.isfinite(rssi)
+    assert ok.mean() > 0.3 and (rssi[ok] >= CFG.mmwave_floor).all()
+    assert np.corrcoef(np.log10(d[ok]), rssi[ok])[0, 1] < -0.3
+    tag = np.array([[CFG.width / 2, CFG.length / 2, 1.0]])
+    far = np.array([[-CFG.shelf_depth - 1.0, CFG.length / 2, 1.0]])  # behind the left shelf
+    along = tag + [0.0, 0.5, 0.0]
+    assert ss.shelves_crossed(CFG, tag, far)[0, 0] == 1 and ss.shelves_crossed(CFG, tag, along)[0, 0] == 0
+
+
+def test_ray_cast_against_analytic_distances():
+    o = np.array([0.0, 0.0, 1.0])
+    el = np.deg2rad(-15)
+    d = np.array([[np.cos(el), 0, np.sin(el)], [1, 0, 0], [0, -1, 0], [0, 0, 1]])
+    room = (-50.0, 50.0, -20.0, 20.0, 0.0, 10.0)
+    t, _, what = ss.cast(o, d, np.zeros((0, 6)), np.zeros(0), room)
+    assert np.allclose(t, [1 / np.sin(-el), 50, 20, 9]) and what.tolist() == [-1, -3, -3, -2]
+    box = np.array([[3.0, 4.0, -1.0, 1.0, 0.0, 2.0]])
+    t, rf, what = ss.cast(o, d, box, np.array([0.9]), room)
+    # the -15 degree ray meets the box's near face at x = 3, z = 1 - 3 tan 15 = 0.20 (inside 0..2)
+    assert np.isclose(t[0], 3 / np.cos(el)) and np.isclose(t[1], 3.0) and what[:2].tolist() == [0, 0]
+    assert np.isclose(rf[1], 0.9) and t[2] == 20
+
+
+def test_lidar_sweeps_see_the_shelves_and_the_days_boxes(sens_wh):
+    man = read_manifest(sens_wh / "manifest.csv")
+    r0 = man.rows[4]
+    z = np.load(sens_wh / r0["lidar"])
+    rng_img, pts = z["range"], z["points"]
+    assert rng_img.shape == (16, 90) and pts.shape[1] == 4 and len(pts) == int((rng_img > 0).sum())
+    # a point is its range along its ray in the sensor frame
+    rays = ss.lidar_rays(CFG).reshape(-1, 3)[rng_img.reshape(-1) > 0]
+    assert np.allclose(pts[:, :3], rays * rng_img.reshape(-1)[rng_img.reshape(-1) > 0][:, None], atol=1e-4)
+    # across the aisle (azimuth 90 deg = left of a robot heading along it), level: the left shelf face or
+    # deeper into the shelf, never nearer than the face
+    # level beams (el -1/+1 deg) towards -x (the left shelf face at x = 0): the face, or deeper into the shelf
+    x, h = float(r0["x"]), float(r0["heading"])
+    az = (np.arange(90) + 0.5) * 4.0
+    i = int(np.argmin(np.abs((h + az - 180.0 + 180.0) % 360.0 - 180.0)))
+    level = rng_img[7:9, i]
+    level = level[level > 0] * abs(np.cos(np.deg2rad(h + az[i])))
+    assert len(level) and (level > x - 0.1).all() and (level < x + CFG.shelf_depth + 0.3).all()
+    b0, _ = ss.solid_boxes(CFG, 0)
+    b1, _ = ss.solid_boxes(CFG, 1)
+    assert len(b0) != len(b1) or not np.allclose(b0, b1)  # boxes move between days
+
+
+def test_radio_columns_bad_values_are_one_line_errors(tmp_path):
+    p = tmp_path / "m.csv"
+    for body, msg in (("a.jpg,1;2;3\nb.jpg,1;2\n", "same number"), ("a.jpg,1;x;3\n", "line 2: uwb field 2"),
+                      ("a.jpg,1;inf;3\n", "field 2 is inf")):
+        p.write_text("path,uwb\n" + body)
+        with pytest.raises(PlacerecError, match=msg):
+            radio_values(read_manifest(p, images=False), "uwb")
+    p.write_text("path,other\na.jpg,1\n")
+    with pytest.raises(PlacerecError, match="no 'uwb' column"):
+        radio_values(read_manifest(p, images=False), "uwb")
+
+
+def test_sensor_dropout_never_drops_every_present_sensor():
+    g = torch.Generator().manual_seed(0)
+    present = torch.rand(5000, 3, generator=g) < 0.8
+    out = sensor_dropout(present, 0.5, g)
+    assert not (out & ~present).any()  # an absent sensor stays absent
+    assert (out.any(1) == present.any(1)).all()  # at least one kept where any was there
+    rate = 1 - out[present].float().mean()
+    assert 0.3 < rate < 0.5  # about half dropped, fewer where all would go
+
+
+def _radio_manifest(path: Path, n_per_place: int, seed: int) -> None:
+    """Two radios that each see only one coordinate of a 6 x 6 grid of places (a: x, b: y), with
+    missing readings: alone each can tell 6 of 36 places, together all 36."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for s, split in ((0, "train"), (1, "train"), (2, "train"), (3, "test")):
+        for cell in range(36):
+            ix, iy = cell % 6, cell // 6
+            for k in range(n_per_place if split == "train" else 1):
+                a = ix + 0.12 * rng.normal(size=4)
+                b = -60 + 3 * iy + 0.36 * rng.normal(size=3)
+                a[rng.random(4) < 0.2] = np.nan
+                rows.append({"path": f"s{s}_{cell}_{k}.jpg", "x": ix * 0.3, "y": iy * 0.3, "cell": cell, "split": split,
+                             "uwb": ";".join("" if np.isnan(v) else f"{v:.3f}" for v in a),
+                             "mmwave": ";".join(f"{v:.1f}" for v in b)})
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_fusion_learns_on_held_out_rows_and_answers_with_a_sensor_missing(tmp_path):
+    man = tmp_path / "radio.csv"
+    _radio_manifest(man, 2, 0)
+    out = tmp_path / "fused.pt"
+    train_sensors(man, out, SensorSpec(sensors=("uwb", "mmwave"), drop=0.5),
+                  OptimConfig(epochs=40, lr=5e-3, batch=32, optimizer="adam", seed=0))
+    rep = evaluate_sensors(out, man, split="test", out_dir=tmp_path / "rep")
+    c = rep["cases"]
+    # chance is 1/36; each sensor alone can reach at most 1/6 (it sees one coordinate)
+    assert c["all"]["accuracy"] > 0.6
+    assert 0.08 < c["uwb only"]["accuracy"] <= 1 / 6 + 0.1 and 0.08 < c["mmwave only"]["accuracy"] <= 1 / 6 + 0.1
+    assert c["all"]["accuracy"] > max(c["uwb only"]["accuracy"], c["mmwave only"]["accuracy"]) + 0.3
+    assert (tmp_path / "rep" / "report.json").is_file()
+    model = SensorModel(out)
+    ans = model.predict(model.read(read_manifest(man, images=False).split("test")), ("mmwave",))
+    assert set(ans["used"]) == {"mmwave"}
+
+
+def test_sensor_model_files_are_checked(tmp_path, sens_wh):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(PlacerecError, match="not a readable sensor model"):
+        SensorModel(bad)
+    man = read_manifest(sens_wh / "manifest.csv")
+    lid = sens_wh / man.rows[0]["lidar"]
+    data = lid.read_bytes()
+    try:
+        lid.write_bytes(data[:100])
+        from placerec.sensors import load_sensor_data
+
+        with pytest.raises(PlacerecError, match="line 2: LiDAR file .* unreadable"):
+            load_sensor_data(man, ("lidar",))
+    finally:
+        lid.write_bytes(data)
