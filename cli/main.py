@@ -824,11 +824,19 @@ def bench_cmd(
     from placerec.models.embedder import load_model, load_recorded_model
 
     p = Path(model)
+    int8_note = ""
     if p.is_dir():
         from placerec.index import PlaceIndex
         from placerec.index.store import STAGE_META
 
-        m = load_recorded_model(PlaceIndex.load(p, require=STAGE_META).meta["model"], str(p))
+        from placerec.quantize import INT8_FILE
+
+        idx = PlaceIndex.load(p, require=STAGE_META)
+        m = load_recorded_model(idx.meta["model"], str(p))
+        q = (idx.meta.get("backend") or {}).get("int8") or {}
+        if INT8_FILE in idx.attachments:
+            int8_note = (f"\n{p} runs its int8 embedder ({INT8_FILE}: {q.get('ms_per_image_int8', float('nan')):.2f} "
+                         "ms/image at build, batch 8), not the fp32 choice above")
     else:
         m = load_model(model, input_size=size)
     if p.is_dir() and size is not None:
@@ -844,7 +852,7 @@ def bench_cmd(
     _echo_table(rows, ["backend", "ms/image", "cosine to fp32 (min)", ""])
     cached = "cached for this machine" if c.source == "measured" else "NOT cached: the cache folder is not writable"
     typer.echo(f"auto for {m.source}: {c.name} (input {m.config.input_size} px, probe batch {min(8, batch)}; "
-               f"{cached})")
+               f"{cached}){int8_note}")
 
 
 @app.command("export")

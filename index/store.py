@@ -171,8 +171,8 @@ def _make_faiss(factory: str, dim: int) -> faiss.Index:
     try:
         return faiss.index_factory(dim, factory, faiss.METRIC_L2)
     except RuntimeError as e:
-        raise OptionError(f"bad Faiss factory string {factory!r} ({_faiss_message(e)}); try 'Flat', 'HNSW32' or "
-                            "'IVF1024,Flat'") from None
+        raise OptionError(f"bad Faiss factory string {factory!r} ({_faiss_message(e)}); try 'Flat', 'SQbf16', "
+                            "'HNSW32' or 'IVF1024,Flat'") from None
 
 
 def search_exact(references: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

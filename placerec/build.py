@@ -23,6 +23,13 @@ from placerec.pretext import MAX_SIZE
 log = logging.getLogger(__name__)
 
 
+def _num(v: object) -> float:
+    try:
+        return float(v)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return float("nan")
+
+
 def reference_rows(manifest: Manifest, keep: np.ndarray) -> list[dict[str, str]]:
     """Manifest rows to store, ``path`` made absolute, only where ``keep``."""
     rows = []
@@ -130,7 +137,9 @@ def int8_embedder(model: LoadedModel, manifest: Manifest, geometry: CameraGeomet
     rng = np.random.default_rng(0)
     calib = np.sort(rng.choice(n, size=min(quantize.CALIBRATION_IMAGES, n // 2), replace=False))  # half at most
     if len(calib) < 2:
-        raise PlacerecError(f"{manifest.source}: --int8 needs at least 4 references (half calibrate, half check)")
+        why = f"{n} references are too few to calibrate and check int8"
+        log.warning("int8 NOT used (%s); building in fp32", why)
+        return {"accepted": False, "why_not": why, "probes": 0, "recall_rows": 0}, None
     labels = place_labels(manifest.rows, manifest.columns, label, str(manifest.source))
     rest = np.setdiff1d(np.arange(n), calib)
     groups: dict[str, list[int]] = {}
@@ -149,8 +158,10 @@ def int8_embedder(model: LoadedModel, manifest: Manifest, geometry: CameraGeomet
     for i in calib:
         try:
             xs.append(load_and_preprocess(manifest.files[i], geometry, cfg.input_size, cfg.mean, cfg.std))
-        except PlacerecError:
-            continue  # a bad image is reported (or skipped) when the references are embedded
+        except PlacerecError as e:
+            if options.skip_bad:
+                continue  # counted when the references are embedded
+            raise PlacerecError(f"{manifest.where(int(i))}: {str(e).split(': ', 1)[-1]}") from None
     if not xs:
         raise PlacerecError(f"{manifest.source}: no calibration image could be read for --int8")
     log.info("int8: calibrating on %d reference images", len(xs))
@@ -160,13 +171,18 @@ def int8_embedder(model: LoadedModel, manifest: Manifest, geometry: CameraGeomet
     quant_s = time.perf_counter() - t
     fp32_opts = effective_options(model, replace(options, features=None))
     files = [manifest.files[i] for i in probe]
-    v32, ok32 = embed_files(model, files, geometry, fp32_opts, desc="int8 check: fp32")
+    where = lambda j: manifest.where(probe[j])  # noqa: E731
+    v32, ok32 = embed_files(model, files, geometry, fp32_opts, where=where, desc="int8 check: fp32")
     v8, ok8 = embed_files(model, files, geometry, replace(options, backend="onnx-int8", int8=key, features=None),
-                          desc="int8 check: int8")
+                          where=where, desc="int8 check: int8")
     keep = ok32 & ok8
     if keep.sum() < 2:
         raise PlacerecError(f"{manifest.source}: fewer than 2 probe images could be embedded for the --int8 check")
-    report = quantize.check(v32[keep], v8[keep], labels[np.array(probe)][keep] if len(probe) else None)
+    probe_labels = labels[np.array(probe)][keep]
+    if len(set(probe_labels.tolist())) == len(probe_labels):  # every place seen once: neighbourhoods instead
+        xy = np.array([[_num(manifest.rows[i].get("x")), _num(manifest.rows[i].get("y"))] for i in probe])[keep]
+        probe_labels = quantize.position_labels(xy)
+    report = quantize.check(v32[keep], v8[keep], probe_labels)
     x = torch.from_numpy(np.stack(xs[:8]))
     ms = {}
     for name, opt in (("int8", replace(options, backend="onnx-int8", int8=key)), ("fp32", fp32_opts)):
@@ -181,7 +197,7 @@ def int8_embedder(model: LoadedModel, manifest: Manifest, geometry: CameraGeomet
     report.update({"calibration_images": len(xs), "quantise_s": quant_s, "ms_per_image_int8": ms["int8"],
                    "ms_per_image_default": ms["fp32"], "default_backend": fp32_name})
     recall = (f", recall@1 {100 * report['recall_at_1_int8']:.1f}% vs {100 * report['recall_at_1_fp32']:.1f}% "
-              f"over {report['recall_rows']} probes") if report.get("recall_rows") else ""
+              f"over {report['recall_rows']} probes") if report.get("recall_rows") else ", no recall counted"
     summary = (f"int8: {ms['int8']:.2f} ms/image vs {fp32_name} {ms['fp32']:.2f}; cosine to fp32 >= "
                f"{report['cosine_min']:.4f} (mean {report['cosine_mean']:.4f}){recall}")
     if report["accepted"]:
@@ -215,7 +231,7 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
         geo = CameraGeometry.from_dict(index.meta["geometry"])
         if camera_json(manifest).is_file():
             geo = resolve_geometry(manifest)
-        options = index_options(index, options)
+        options = index_options(index, options, str(index_dir))
         emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding new references")
         if not ok.any():
             raise PlacerecError(f"{manifest.source}: no image could be embedded; nothing added")
@@ -224,15 +240,26 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
     return index, int(ok.sum())
 
 
-def index_options(index: PlaceIndex, options: EmbedOptions) -> EmbedOptions:
+def index_options(index: PlaceIndex, options: EmbedOptions, where: str = "the index") -> EmbedOptions:
     """``options`` for embedding with an index's own embedder: its int8 model where it was built with
-    ``--int8`` (unless ``--backend`` forces another), else as given."""
+    ``--int8`` (a forced ``--backend onnx|torch`` runs fp32 instead, with a warning: its vectors do not
+    match the references exactly), else as given. ``--bf16`` and ``--features`` do not apply to int8
+    and are dropped with a warning."""
     from placerec import quantize
 
     data = index.attachments.get(quantize.INT8_FILE)
-    if data is None or options.backend != "auto":
+    if data is None:
         return options
-    return replace(options, backend="onnx-int8", int8=quantize.register(data), cache_dir=None, features=None)
+    if options.backend != "auto":
+        log.warning("%s runs an int8 embedder; --backend %s embeds in fp32 instead, whose vectors differ slightly "
+                    "from its int8 references (drop --backend to use int8)", where, options.backend)
+        return options
+    for flag, on in (("--bf16", options.bf16), ("--features", options.features is not None)):
+        if on:
+            log.warning("%s runs its int8 embedder: %s does not apply and is ignored", where, flag)
+    log.info("embedder: int8 (%s in %s)", quantize.INT8_FILE, where)
+    return replace(options, backend="onnx-int8", int8=quantize.register(data), cache_dir=None, features=None,
+                   bf16=False)
 
 
 def index_summary(index: PlaceIndex) -> dict[str, object]:

@@ -153,7 +153,8 @@ def evaluate_index(
         loc.geometry = resolve_geometry(manifest)
     config = {"index": str(Path(index_dir).resolve()), "queries": str(Path(query_manifest).resolve()),
               "split": split, "positives": positives, "k": k, "weighting": weighting, "threshold": threshold,
-              "mode": "retrieval", "label": loc.label_kind, "model": loc.index.meta["model"]["spec"]}
+              "mode": "retrieval", "label": loc.label_kind, "model": loc.index.meta["model"]["spec"],
+              "backend": "torch-bf16" if loc.options.bf16 else loc.options.backend}
     return evaluate(loc, manifest, positives, config, out_dir, latency_samples, worst, str(index_dir))
 
 

@@ -39,6 +39,7 @@ CALIBRATION_IMAGES = 64
 PROBE_IMAGES = 512
 MIN_COSINE = 0.98
 MAX_RECALL_DROP = 0.005  # 0.5 points of recall@1
+MIN_PROBES = 50  # fewer counted probes cannot show a change of recall@1: int8 is refused then
 _SESSIONS: dict[str, Any] = {}  # sha256 of the model bytes -> ONNX Runtime session
 
 
@@ -139,8 +140,33 @@ def recall_at_1(vectors: np.ndarray, labels: np.ndarray) -> tuple[float, int]:
     return float(np.mean(labels[nn] == labels[rows])), int(len(rows))
 
 
+def position_labels(xy: np.ndarray) -> np.ndarray | None:
+    """Labels that group probes lying within 1.5x the median nearest-neighbour spacing of each other
+    (connected groups), for maps where each place was seen once; None without finite x,y."""
+    if not np.isfinite(xy).all() or len(xy) < 2:
+        return None
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    r = 1.5 * float(np.median(d.min(1)))
+    near = d <= r
+    label = -np.ones(len(xy), np.int64)
+    for i in range(len(xy)):  # flood fill
+        if label[i] >= 0:
+            continue
+        label[i], stack = i, [i]
+        while stack:
+            j = stack.pop()
+            for k in np.flatnonzero(near[j] & (label < 0)):
+                label[k] = i
+                stack.append(int(k))
+    return label.astype(str)
+
+
 def check(fp32: np.ndarray, int8: np.ndarray, labels: np.ndarray | None) -> dict[str, Any]:
-    """How far int8 vectors are from fp32 ones on the same probe images (see the module docstring)."""
+    """How far int8 vectors are from fp32 ones on the same probe images (see the module docstring).
+
+    ``labels``: what counts as the same place for recall@1: place labels, or (where every place was
+    seen once) labels of position neighbourhoods (:func:`position_labels`)."""
     a = fp32 / np.maximum(np.linalg.norm(fp32, axis=1, keepdims=True), 1e-12)
     b = int8 / np.maximum(np.linalg.norm(int8, axis=1, keepdims=True), 1e-12)
     cos = (a * b).sum(1)
@@ -149,19 +175,20 @@ def check(fp32: np.ndarray, int8: np.ndarray, labels: np.ndarray | None) -> dict
     np.fill_diagonal(d32, np.inf)
     np.fill_diagonal(d8, np.inf)
     out["top1_agreement"] = float(np.mean(d32.argmin(1) == d8.argmin(1)))
+    n = 0
     if labels is not None:
         r32, n = recall_at_1(fp32, labels)
         r8, _ = recall_at_1(int8, labels)
-        out.update({"recall_at_1_fp32": r32, "recall_at_1_int8": r8, "recall_rows": n})
+        out.update({"recall_at_1_fp32": r32 if n else None, "recall_at_1_int8": r8 if n else None})
+    out["recall_rows"] = n
     reasons = []
     if out["cosine_min"] < MIN_COSINE:
         reasons.append(f"smallest cosine to fp32 {out['cosine_min']:.4f} < {MIN_COSINE}")
-    if out.get("recall_rows"):
-        if out["recall_at_1_fp32"] - out["recall_at_1_int8"] > max(MAX_RECALL_DROP, 1.0 / out["recall_rows"]) + 1e-9:
-            reasons.append(f"recall@1 {100 * out['recall_at_1_int8']:.1f}% vs fp32 "
-                           f"{100 * out['recall_at_1_fp32']:.1f}%")
-    elif out["top1_agreement"] < 1 - MAX_RECALL_DROP:  # no labels to count recall by: the neighbours themselves
-        reasons.append(f"the nearest probe changes for {100 * (1 - out['top1_agreement']):.1f}% of probes")
+    if n < MIN_PROBES:
+        reasons.append(f"only {n} probes could be counted (at least {MIN_PROBES} are needed to see recall@1 move "
+                       "by a few points: a map with more references, or places seen more than once)")
+    elif out["recall_at_1_fp32"] - out["recall_at_1_int8"] > max(MAX_RECALL_DROP, 1.0 / n) + 1e-9:
+        reasons.append(f"recall@1 {100 * out['recall_at_1_int8']:.1f}% vs fp32 {100 * out['recall_at_1_fp32']:.1f}%")
     out["accepted"] = not reasons
     out["why_not"] = "; ".join(reasons)
     return out

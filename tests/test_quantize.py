@@ -52,16 +52,18 @@ def test_check_accepts_near_copies_and_refuses_what_moves_the_neighbours():
     bad = quantize.check(v, v + 0.6 * rng.normal(size=v.shape), labels)
     assert not bad["accepted"]
     assert "cosine" in bad["why_not"] and "recall@1" in bad["why_not"]
-    # without labels the nearest neighbours themselves must stay
-    nolab = quantize.check(v, v + 0.6 * rng.normal(size=v.shape), None)
-    assert not nolab["accepted"] and "nearest probe" in nolab["why_not"]
+    # without anything to count recall by, int8 is refused however close the vectors are
+    nolab = quantize.check(v, v + 1e-4 * rng.normal(size=v.shape), None)
+    assert not nolab["accepted"] and "only 0 probes" in nolab["why_not"] and nolab["recall_rows"] == 0
 
 
 @pytest.fixture(scope="module")
 def int8_index(tiny_wh, tmp_path_factory):
     out = tmp_path_factory.mktemp("int8") / "ix"
-    idx = build_index(tiny_wh / "manifest.csv", out, model="resnet18", input_size=64, split="train", int8=True,
-                      options=EmbedOptions(workers=0, cache_dir=None))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(quantize, "MIN_PROBES", 10)  # the tiny map has 24 probes (the default asks for 50)
+        idx = build_index(tiny_wh / "manifest.csv", out, model="resnet18", input_size=64, split="train", int8=True,
+                          options=EmbedOptions(workers=0, cache_dir=None))
     return out, idx
 
 
@@ -71,7 +73,7 @@ def test_int8_index_carries_its_model_and_queries_run_it(int8_index, tiny_wh):
     assert rep["calibration_images"] == 24 and rep["probes"] == 24  # the tiny map has 48 train images: half each
     assert rep["recall_rows"] >= 12  # probes are whole places first (2 train sweeps: 2 images each)
     assert idx.meta["backend"]["built_with"] == "onnx-int8", rep["why_not"]
-    meta = json.loads((out / "meta.json").read_text())
+    meta = json.loads((out / "meta.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in meta.json"))
     assert set(meta["attachments"]) == {quantize.INT8_FILE}
     loc = IndexLocalizer(out, k=3, options=EmbedOptions(workers=0))
     assert loc.options.backend == "onnx-int8"
@@ -120,3 +122,37 @@ def test_int8_that_fails_the_check_is_not_used(tiny_wh, tmp_path, monkeypatch, c
     assert not idx.meta["backend"]["int8"]["accepted"] and "int8 NOT used" in caplog.text
     assert not (tmp_path / "ix" / quantize.INT8_FILE).exists()
     assert IndexLocalizer(tmp_path / "ix", options=EmbedOptions(workers=0)).options.backend != "onnx-int8"
+
+
+def test_a_forced_backend_on_an_int8_index_says_it_embeds_in_fp32(int8_index, caplog):
+    out, _ = int8_index
+    with caplog.at_level(logging.WARNING):
+        loc = IndexLocalizer(out, options=EmbedOptions(workers=0, backend="torch"))
+    assert loc.options.backend == "torch" and "embeds in fp32 instead" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        loc = IndexLocalizer(out, options=EmbedOptions(workers=0, bf16=True))
+    assert loc.options.backend == "onnx-int8" and not loc.options.bf16 and "--bf16 does not apply" in caplog.text
+
+
+def test_too_small_a_check_refuses_int8_and_writes_strict_json(tiny_wh, tmp_path, caplog):
+    man = read_manifest(tiny_wh / "manifest.csv")
+    rows = [{**r, "path": str(f)} for r, f in zip(man.rows, man.files)]
+    write_manifest(tmp_path / "three.csv", rows[:3], man.columns)
+    write_manifest(tmp_path / "one_run.csv", [r for r in rows if r["sweep"] == "0"], man.columns)
+    for name in ("three", "one_run"):
+        with caplog.at_level(logging.WARNING):
+            idx = build_index(tmp_path / f"{name}.csv", tmp_path / name, model="resnet18", input_size=64, int8=True,
+                              options=EmbedOptions(workers=0, cache_dir=None))
+        q = idx.meta["backend"]["int8"]
+        assert not q["accepted"] and idx.meta["backend"]["built_with"] != "onnx-int8"
+        json.loads((tmp_path / name / "meta.json").read_text(), parse_constant=lambda c: pytest.fail(c))
+    # one run (each place once): recall is counted over position neighbourhoods, not skipped
+    assert q["recall_rows"] > 0 and "only" in q["why_not"]  # 12 probes < 50
+
+
+def test_position_labels_group_neighbours():
+    xy = np.array([[0, 0], [0.3, 0], [0.6, 0], [5, 5], [5.3, 5], [9, 0], [9.3, 0]], float)
+    lab = quantize.position_labels(xy)
+    assert lab[0] == lab[1] == lab[2] and lab[3] == lab[4] and lab[5] == lab[6] and len(set(lab)) == 3
+    assert quantize.position_labels(np.array([[0, np.nan], [1, 1]])) is None
