@@ -28,7 +28,8 @@ from placerec.tasks.sensors import SensorSpec, evaluate_sensors, train_sensors  
 from placerec.trainer import OptimConfig  # noqa: E402
 from placerec.workers import cpu_count  # noqa: E402
 
-PUBLISHED = {"camera": 92.6, "uwb": 59.0, "mmwave": 24.7, "camera+uwb+mmwave": 90.7, "lidar (points)": 46.4}
+PUBLISHED = {"camera": 92.6, "uwb": 59.0, "mmwave": 24.7, "camera+uwb+mmwave, early fusion with sensor dropout": 90.7,
+             "lidar (points)": 46.4}
 
 
 def main() -> None:
@@ -46,21 +47,25 @@ def main() -> None:
     render_dataset(data, cfg, sweeps=args.sweeps, unlabelled=0, workers=cpu_count())
     render_s = time.time() - t
     man = data / "manifest.csv"
-    runs = [("uwb", ("uwb",), "range"), ("mmwave", ("mmwave",), "range"), ("lidar (range image)", ("lidar",), "range"),
-            ("lidar (points)", ("lidar",), "points"), ("camera", ("camera",), "range"),
-            ("camera+uwb+mmwave", ("camera", "uwb", "mmwave"), "range"),
-            ("camera+uwb+mmwave+lidar", ("camera", "uwb", "mmwave", "lidar"), "range")]
+    three, four = ("camera", "uwb", "mmwave"), ("camera", "uwb", "mmwave", "lidar")
+    runs = [("uwb", ("uwb",), "range", "late"), ("mmwave", ("mmwave",), "range", "late"),
+            ("lidar (range image)", ("lidar",), "range", "late"), ("lidar (points)", ("lidar",), "points", "late"),
+            ("camera", ("camera",), "range", "late"),
+            ("camera+uwb+mmwave, early fusion with sensor dropout", three, "range", "early"),
+            ("camera+uwb+mmwave, late fusion", three, "range", "late"),
+            ("camera+uwb+mmwave+lidar, early fusion with sensor dropout", four, "range", "early"),
+            ("camera+uwb+mmwave+lidar, late fusion", four, "range", "late")]
     res: dict = {"machine": machine(), "command": "python benchmarks/sensors.py " + " ".join(sys.argv[1:]),
                  "render_s": render_s, "rows": []}
     lines = ["| model | held-out cell accuracy | median error m | within 0.5 m | published (438 cells) | train s |",
              "|---|---|---|---|---|---|"]
     missing_lines = ["| fusion | case | accuracy | median error m |", "|---|---|---|---|"]
-    for name, sensors, enc in runs:
-        out = data.parent / (name.replace(" ", "_").replace("(", "").replace(")", "").replace("+", "_") + ".pt")
-        for f in (out, out.with_suffix(".last.pt")):
-            f.unlink(missing_ok=True)
+    for name, sensors, enc, fusion in runs:
+        out = data.parent / ("".join(c if c.isalnum() else "_" for c in name) + ".pt")
+        for f in data.parent.glob(out.stem + ".*"):
+            f.unlink()
         t = time.time()
-        train_sensors(man, out, SensorSpec(sensors=sensors, lidar_encoder=enc),
+        train_sensors(man, out, SensorSpec(sensors=sensors, lidar_encoder=enc, fusion=fusion),
                       OptimConfig(epochs=args.epochs, lr=1e-3, batch=64, optimizer="adam"))
         train_s = time.time() - t
         rep = evaluate_sensors(out, man, split="test")

@@ -56,6 +56,9 @@ app.add_typer(pretrain_app, name="pretrain")
 app.add_typer(embed_app, name="embed")
 app.add_typer(index_app, name="index")
 app.add_typer(synth_app, name="synth")
+odometry_app = typer.Typer(help="LiDAR odometry: a CNN on consecutive range images, ICP beside it.",
+                           no_args_is_help=True)
+app.add_typer(odometry_app, name="odometry")
 
 log = logging.getLogger("placerec")
 
@@ -631,7 +634,10 @@ def train_cmd(
              "--seed, --resume.")] = None,
     lidar_encoder: Annotated[str, typer.Option(help="--sensors lidar: range (2-D CNN on the range image) or "
                                                "points (PointNet).")] = "range",
-    sensor_dropout: Annotated[float, typer.Option(help="--sensors fusion: chance each sensor of a training "
+    fusion: Annotated[str, typer.Option(help="--sensors with several: late (a model per sensor, their class "
+                                        "posteriors multiplied; measured best) or early (one network over all, "
+                                        "with sensor dropout).")] = "late",
+    sensor_dropout: Annotated[float, typer.Option(help="--fusion early: chance each sensor of a training "
                                                   "sample is dropped (never all).")] = 0.5,
     geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, skip_bad: SkipBad = False,
     quiet: Quiet = False,
@@ -645,7 +651,8 @@ def train_cmd(
         from placerec.trainer import OptimConfig as _Optim
 
         spec_s = SensorSpec(sensors=parse_sensors(sensors), task=task.value, label=label,
-                            lidar_encoder=lidar_encoder, drop=sensor_dropout, val_fraction=val_fraction)
+                            lidar_encoder=lidar_encoder, drop=sensor_dropout, val_fraction=val_fraction,
+                            fusion=fusion)
         optim_s = _Optim(epochs=epochs or 30, lr=lr if lr != 0.01 else 1e-3, batch=batch or 64, seed=seed,
                          optimizer="adam")
         train_sensors(manifest, out, spec_s, optim_s, resume=resume)
@@ -943,3 +950,70 @@ def main(argv: list[str] | None = None) -> None:
         typer.echo("interrupted", err=True)
         sys.exit(130)
     sys.exit(rv if isinstance(rv, int) else 0)
+
+
+# --------------------------------------------------------------------------- odometry
+
+
+def _ints(text: str, name: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise OptionError(f"--{name} must be comma-separated whole numbers, got {text!r}") from None
+
+
+@odometry_app.command("train")
+@user_errors
+def odometry_train(
+    sequences: Annotated[Path, typer.Argument(help="Sequence manifest with lidar, x, y, heading (and sequence, "
+                                              "timestamp).")],
+    out: Annotated[Path, typer.Option("--out", help="Model to write (best by validation; OUT.last.pt resumable).")],
+    val: Annotated[Optional[Path], typer.Option(help="Validation sequences (default: the last 10% of pairs).")
+                   ] = None,
+    epochs: Annotated[int, typer.Option(min=1)] = 20,
+    batch: Annotated[int, typer.Option(min=2)] = 32,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
+    gaps: Annotated[str, typer.Option(help="Pair each sweep with these next ones (the paper: 1,2,3).")] = "1,2,3",
+    reverse: Annotated[bool, typer.Option(help="Also every pair in reverse order (the inverse motion).")] = True,
+    conv: Annotated[str, typer.Option(help="Widths of the 4 convolutions.")] = "32,32,64,64",
+    fc: Annotated[str, typer.Option(help="Fully connected widths (the paper: 256,128,32 or 128,64,16).")
+                  ] = "256,128,32",
+    autoencoder_epochs: Annotated[int, typer.Option(min=0, help="Pretrain the convolutions as an autoencoder "
+                                                    "first, this many epochs.")] = 0,
+    seed: Annotated[int, typer.Option()] = 0,
+    resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
+    quiet: Quiet = False,
+) -> None:
+    """Train the odometry CNN on pairs of consecutive LiDAR sweeps with ground-truth poses."""
+    _setup(quiet)
+    from placerec.odometry import OdometrySpec, train_odometry
+    from placerec.trainer import OptimConfig
+
+    spec = OdometrySpec(conv=_ints(conv, "conv"), fc=_ints(fc, "fc"), gaps=_ints(gaps, "gaps"), reverse=reverse,
+                        autoencoder_epochs=autoencoder_epochs)
+    train_odometry(sequences, out, spec, OptimConfig(epochs=epochs, lr=lr, batch=batch, seed=seed, optimizer="adam"),
+                   val_sequences=val, resume=resume)
+    typer.echo(f"{out}: lidar odometry model; log {out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}")
+
+
+@odometry_app.command("run")
+@user_errors
+def odometry_run(
+    sequences: Annotated[Path, typer.Argument(help="Sequence manifest with a lidar column.")],
+    model: Annotated[Optional[Path], typer.Option(help="Odometry model (placerec odometry train); without it, "
+                                                  "ICP only.")] = None,
+    icp: Annotated[bool, typer.Option("--icp", help="Also run ICP scan matching on the same pairs.")] = False,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Write the manifest with dx,dy,dheading (the "
+                                                "estimated odometry: placerec track uses it) and the integrated "
+                                                "x_lidar,y_lidar,heading_lidar.")] = None,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+    quiet: Quiet = False,
+) -> None:
+    """Estimate the motion between consecutive sweeps; with ground truth in the manifest, report the errors."""
+    _setup(quiet)
+    from placerec.odometry import format_odometry_report, run_odometry
+
+    if out is not None and out.exists() and out.resolve() == sequences.resolve():
+        raise OptionError(f"--out {out} is the input manifest; write the odometry to a new file")
+    rep = run_odometry(model, sequences, out, icp=icp)
+    typer.echo(dumps(rep) if as_json else format_odometry_report(rep))

@@ -61,6 +61,8 @@ class DemoConfig:
     samples_per_image: int = 1
     sequences: int = 2  # continuous held-out drives with odometry, tracked with the fine-tuned embedder
     sequence_frames: int = 300
+    sensors: str = "camera,uwb,mmwave"  # rendered beside the images (LiDAR: benchmarks/sensors.py, minutes more)
+    sensor_epochs: int = 30
 
     @classmethod
     def from_preset(cls, name: str) -> DemoConfig:
@@ -96,11 +98,13 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     data = out / "warehouse"
 
     t = time.perf_counter()
-    if not (data / "manifest.csv").is_file() or not (data / "sequences" / "manifest.csv").is_file():
-        log.info("[1/5] rendering the synthetic warehouse (%d sweeps x 438 cells, %d px, %d drives)", cfg.sweeps,
-                 cfg.image_size, cfg.sequences)
-        render_dataset(data, SceneConfig(size=cfg.image_size), sweeps=cfg.sweeps, unlabelled=cfg.unlabelled,
-                       workers=workers, sequences=cfg.sequences, sequence_frames=cfg.sequence_frames)
+    if not (data / "manifest.csv").is_file() or not (data / "sequences" / "manifest.csv").is_file() \
+            or "uwb" not in (data / "manifest.csv").read_text().split("\n", 1)[0].split(","):
+        log.info("[1/5] rendering the synthetic warehouse (%d sweeps x 438 cells, %d px, %d drives, %s)", cfg.sweeps,
+                 cfg.image_size, cfg.sequences, cfg.sensors)
+        render_dataset(data, SceneConfig(size=cfg.image_size, sensors=cfg.sensors), sweeps=cfg.sweeps,
+                       unlabelled=cfg.unlabelled, workers=workers, sequences=cfg.sequences,
+                       sequence_frames=cfg.sequence_frames)
     timings["render"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -167,10 +171,43 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     tracking = {"method": rows[best]["method"], "report": "track_report", "tracker": trk["tracker"],
                 "single_image": trk["single_image"], "first_fix_frame": trk["first_fix_frame"],
                 "kidnaps": trk["kidnaps"], "latency_ms": trk["latency_ms"], "frames": trk["frames"]}
-    summary = {"config": cfg.__dict__, "timings_s": timings, "results": rows, "tracking": tracking}
+    t = time.perf_counter()
+    sensors = _sensor_stage(cfg, data, out)
+    timings["sensors"] = time.perf_counter() - t
+    summary = {"config": cfg.__dict__, "timings_s": timings, "results": rows, "tracking": tracking,
+               "sensors": sensors}
     write_json(out / "summary.json", summary)
     write_text(out / "summary.md", summary_markdown(summary))
     return summary
+
+
+def _sensor_stage(cfg: DemoConfig, data: Path, out: Path) -> dict[str, Any]:
+    """The fused camera + UWB + 60 GHz cell classifier with sensor dropout, evaluated with every sensor,
+    each missing and each alone (the camera: the off-the-shelf EfficientNet-Lite0 embedding)."""
+    from placerec.sensors import parse_sensors
+    from placerec.tasks.sensors import SensorSpec, evaluate_sensors, train_sensors
+
+    spec = SensorSpec(sensors=parse_sensors(cfg.sensors), camera_size=cfg.input_size)
+    model = out / "fused_sensors.pt"
+    last = model.with_suffix(".last.pt")
+    done = False
+    if model.is_file() and last.is_file():
+        import torch
+
+        try:
+            ck = torch.load(last, map_location="cpu", weights_only=True)
+            done = len(ck["meta"]["history"]) >= cfg.sensor_epochs and ck["spec"]["sensors"] == list(spec.sensors)
+        except Exception:
+            done = False
+    if not done:
+        for f in (model, last):
+            f.unlink(missing_ok=True)
+        log.info("[5/5] fused sensor model (%s, sensor dropout %.1f, %d epochs)", "+".join(spec.sensors), spec.drop,
+                 cfg.sensor_epochs)
+        train_sensors(data / "manifest.csv", model, spec,
+                      OptimConfig(epochs=cfg.sensor_epochs, lr=1e-3, batch=64, optimizer="adam"))
+    rep = evaluate_sensors(model, data / "manifest.csv", split="test", out_dir=out / "sensors_report")
+    return {"model": model.name, "report": "sensors_report", "cases": rep["cases"]}
 
 
 def _row(rep: dict[str, Any]) -> dict[str, float]:
@@ -213,7 +250,8 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         f"Stage times: render {t.get('render', 0):.0f} s, pretrain {t.get('pretrain', 0):.0f} s, "
         f"fine-tune {t.get('train', 0):.0f} s (from random: {t.get('train_random', 0):.0f} s), index+evaluate "
         + ", ".join(f"{r['build_s'] + r['evaluate_s']:.0f} s" for r in rows)
-        + (f", tracking {t['track']:.0f} s" if "track" in t else "") + " (0 s: already on disk).",
+        + (f", tracking {t['track']:.0f} s" if "track" in t else "")
+        + (f", sensors {t['sensors']:.0f} s" if "sensors" in t else "") + " (0 s: already on disk).",
         "",
         "The untrained row is the control: a trained row below it learned nothing at this budget that the "
         "place task needs (and lost some of what random convolutions keep).",
@@ -241,6 +279,18 @@ def summary_markdown(summary: dict[str, Any]) -> str:
             f"![trajectory]({tr['report']}/trajectory.png)",
             "",
         ]
+    sens = summary.get("sensors")
+    if sens:
+        parts += ["## Other sensors: camera, UWB and 60 GHz fused with sensor dropout", "",
+                  "One cell classifier over the camera (the off-the-shelf EfficientNet-Lite0 embedding with a trained "
+                  "MLP), the 32-slot UWB ranges and the 10 RSSI values of the same samples; trained with each sensor "
+                  "dropped at random, so it answers from any subset. Published (438 cells): camera 92.6%, UWB 59.0%, "
+                  "60 GHz 24.7%, fused 90.7%.", "",
+                  "| sensors used | cell accuracy | median error | within 0.5 m |", "|---|---|---|---|"]
+        for name, c in sens["cases"].items():
+            parts.append(f"| {name} | {100 * c['accuracy']:.1f}% | {c['error_median_m']:.2f} m | "
+                         f"{100 * c['within_0.5m']:.1f}% |")
+        parts.append("")
     for r in rows:
         parts += [f"## {r['method']}", "", f"![recall]({r['report']}/recall_at_k.png) "
                   f"![error]({r['report']}/error_histogram.png)", "",

@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 SENSORS = ("camera", "uwb", "mmwave", "lidar")
 RADIO = ("uwb", "mmwave")
-POINTS = 1024  # points per LiDAR sweep fed to the point encoder (sampled; a VLP-16 gives ~29k)
+POINTS = 512  # points per LiDAR sweep fed to the point encoder (sampled; a VLP-16 gives ~29k)
 
 
 def parse_sensors(text: str) -> tuple[str, ...]:

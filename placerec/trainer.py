@@ -171,7 +171,8 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
 
     flush_denormals()  # subnormal activations slow CPU training as much as inference
     model = task.net
-    opt, sched = make_optimizer(model, cfg)
+    own = getattr(task, "make_optimizer", None)  # a task with its own optimiser (LiDAR odometry: max-norm)
+    opt, sched = own(cfg) if own is not None else make_optimizer(model, cfg)
     history: list[dict[str, float]] = []
     start = 0
     best: float | None = None

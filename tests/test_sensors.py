@@ -142,11 +142,12 @@ def _radio_manifest(path: Path, n_per_place: int, seed: int) -> None:
         w.writerows(rows)
 
 
-def test_fusion_learns_on_held_out_rows_and_answers_with_a_sensor_missing(tmp_path):
+@pytest.mark.parametrize("fusion", ["late", "early"])
+def test_fusion_learns_on_held_out_rows_and_answers_with_a_sensor_missing(tmp_path, fusion):
     man = tmp_path / "radio.csv"
     _radio_manifest(man, 2, 0)
     out = tmp_path / "fused.pt"
-    train_sensors(man, out, SensorSpec(sensors=("uwb", "mmwave"), drop=0.5),
+    train_sensors(man, out, SensorSpec(sensors=("uwb", "mmwave"), drop=0.5, fusion=fusion),
                   OptimConfig(epochs=40, lr=5e-3, batch=32, optimizer="adam", seed=0))
     rep = evaluate_sensors(out, man, split="test", out_dir=tmp_path / "rep")
     c = rep["cases"]

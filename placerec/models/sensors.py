@@ -26,11 +26,31 @@ RADIO_SCALE = {"uwb": (5.0, 5.0), "mmwave": (-60.0, 15.0)}  # (centre, scale) of
 
 
 class RadioEncoder(nn.Module):
+    """Readings standardised per slot with the training rows' mean and std (``centre``, ``scale``
+    buffers, set by :meth:`fit_scaling`): neighbouring cells differ by a few centimetres of range
+    out of metres, which an MLP on globally scaled inputs did not resolve (5% held-out accuracy
+    for UWB at 438 cells, measured)."""
+
+    centre: torch.Tensor
+    scale: torch.Tensor
+
     def __init__(self, k: int, centre: float, scale: float, dim: int = 128, hidden: int = 256) -> None:
         super().__init__()
-        self.centre, self.scale = centre, scale
+        self.register_buffer("centre", torch.full((k,), float(centre)))
+        self.register_buffer("scale", torch.full((k,), float(scale)))
         self.net = nn.Sequential(nn.Linear(2 * k, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                                  nn.Linear(hidden, dim), nn.ReLU())
+
+    def fit_scaling(self, x: torch.Tensor) -> None:
+        """Per-slot mean and std of the present readings of ``x`` (slots never present keep the defaults)."""
+        have = torch.isfinite(x)
+        n = have.sum(0)
+        v = torch.where(have, x, torch.zeros_like(x))
+        mean = v.sum(0) / n.clamp(min=1)
+        var = (torch.where(have, x - mean, torch.zeros_like(x)) ** 2).sum(0) / n.clamp(min=1)
+        ok = n >= 2
+        self.centre[ok] = mean[ok]
+        self.scale[ok] = var[ok].sqrt().clamp(min=1e-3)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         have = torch.isfinite(x)

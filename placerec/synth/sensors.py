@@ -2,8 +2,8 @@
 (``placerec synth warehouse --sensors camera,uwb,mmwave,lidar``).
 
 - **UWB** (a Decawave-style tag): :data:`UWB_SLOTS` range slots, of which the first
-  ``uwb_anchors`` are anchors on the ceiling; a reading is the tag-anchor distance plus Gaussian
-  noise, plus a positive multipath bias (exponential) when a shelf blocks the line of sight, and
+  ``uwb_anchors`` are anchors under the ceiling (``uwb_anchor_height``); a reading is the tag-anchor
+  distance plus Gaussian noise, plus a positive multipath bias (exponential) when a shelf blocks the line of sight, and
   only the ``uwb_best`` shortest readings of a sample are reported (the rest missing), each lost
   with probability ``uwb_dropout``.
 - **60 GHz** (router RSSI): ``mmwave_anchors`` access points on the walls; RSSI = P0 - 10 n
@@ -24,7 +24,6 @@ Every parameter is a :class:`~placerec.synth.warehouse.SceneConfig` field, writt
 
 from __future__ import annotations
 
-import warnings
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -48,7 +47,7 @@ def uwb_anchors(cfg: SceneConfig, x_range: tuple[float, float], y_range: tuple[f
     w, h = x_range[1] - x_range[0], y_range[1] - y_range[0]
     cols = max(1, int(round(np.sqrt(n * w / h))))
     rows = int(np.ceil(n / cols))
-    pts = [(x_range[0] + (i + 0.5) * w / cols, y_range[0] + (j + 0.5) * h / rows, cfg.ceiling_height - 0.3)
+    pts = [(x_range[0] + (i + 0.5) * w / cols, y_range[0] + (j + 0.5) * h / rows, cfg.uwb_anchor_height)
            for j in range(rows) for i in range(cols)][:n]
     return np.array(pts, np.float64)
 
@@ -175,18 +174,17 @@ def cast(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray, refl: np.ndarr
     what [R])``: distance along each ray, the surface's reflectivity, and the box index hit (-1: the
     room's floor, -2 ceiling, -3 wall)."""
     if len(boxes):
-        with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN slabs: a ray along a face through the origin
-            inv = 1.0 / dirs  # inf where a component is 0: the slab test still works
-            lo = boxes[None, :, 0::2] - origin[None, None, :]  # [1, B, 3] (x0, y0, z0)
-            hi = boxes[None, :, 1::2] - origin[None, None, :]
-            t1, t2 = lo * inv[:, None, :], hi * inv[:, None, :]
-            tmin = np.nanmax(np.minimum(t1, t2), axis=2)
-            tmax = np.nanmin(np.maximum(t1, t2), axis=2)
+        d = np.where(np.abs(dirs) < 1e-9, 1e-9, dirs).astype(np.float32)  # no 0 components: no inf * 0
+        inv = 1.0 / d
+        lo = (boxes[:, 0::2] - origin).astype(np.float32)[None]  # [1, B, 3] (x0, y0, z0) relative to the origin
+        hi = (boxes[:, 1::2] - origin).astype(np.float32)[None]
+        t1, t2 = lo * inv[:, None, :], hi * inv[:, None, :]
+        tmin = np.minimum(t1, t2).max(axis=2)
+        tmax = np.maximum(t1, t2).min(axis=2)
         hit = (tmax >= np.maximum(tmin, 0)) & (tmin > 1e-6)
-        tb = np.where(hit, tmin, np.inf)
+        tb = np.where(hit, tmin, np.float32(np.inf))
         best = np.argmin(tb, axis=1)
-        t = tb[np.arange(len(dirs)), best]
+        t = tb[np.arange(len(dirs)), best].astype(np.float64)
         what = np.where(np.isfinite(t), best, -9)
     else:
         t, what = np.full(len(dirs), np.inf), np.full(len(dirs), -9)

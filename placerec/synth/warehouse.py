@@ -81,7 +81,8 @@ class SceneConfig:
     kidnaps: int = 1  # times per drive the robot is carried elsewhere (odometry sees no motion)
     # other sensors (placerec.synth.sensors), written for the labelled sweeps and the drives
     sensors: str = "camera"  # comma list of camera, uwb, mmwave, lidar
-    uwb_anchors: int = 28  # ceiling anchors (slots 0..27 of the 32-value range vector)
+    uwb_anchors: int = 28  # anchors under the ceiling (slots 0..27 of the 32-value range vector)
+    uwb_anchor_height: float = 3.0  # metres (a 3 m lab ceiling; at this scene's 6.5 m the height swamps the range)
     uwb_best: int = 4  # readings reported per sample (the shortest); the rest are missing
     uwb_height: float = 0.8  # metres, tag (and 60 GHz receiver) height on the robot
     uwb_noise: float = 0.10  # metres, range noise (sigma)

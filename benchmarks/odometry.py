@@ -1,0 +1,114 @@
+"""LiDAR odometry on the synthetic drives: the CNN against ICP, beside the paper's figures, and
+tracking with LiDAR odometry against wheel odometry (issue: LiDAR odometry).
+
+    python benchmarks/odometry.py            # 6 training drives, 2 held out, 5 Hz (about 15 minutes)
+
+Renders continuous drives with VLP-16 sweeps (16 x --bins range images) at 5 Hz like the paper's
+scans, trains the odometry CNN (the paper's architecture, pairs with the 1st-3rd next sweep and
+reversed) on the training drives, and on the held-out drives reports for the CNN and for ICP: mean
+and max translation error per consecutive pair, the same relative to the step, heading error,
+drift per metre, and milliseconds per estimate (batch 1, 2 cores). Then it tracks the held-out
+drives with an index of the labelled sweeps (off-the-shelf EfficientNet-Lite0) three ways: with the
+wheel odometry, with the CNN's LiDAR odometry, and with none.
+
+Writes benchmarks/results/odometry.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import machine, write  # noqa: E402
+
+from placerec.build import build_index  # noqa: E402
+from placerec.embed import EmbedOptions  # noqa: E402
+from placerec.manifest import read_manifest, write_manifest  # noqa: E402
+from placerec.odometry import OdometrySpec, run_odometry, train_odometry  # noqa: E402
+from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
+from placerec.trainer import OptimConfig  # noqa: E402
+from placerec.workers import cpu_count  # noqa: E402
+
+PAPER = {"trans_err_mean_m": 0.0763, "trans_err_max_m": 0.611, "ms_per_estimate": 4.58}
+
+
+def split_drives(seq_manifest: Path, out: Path, n_test: int) -> tuple[Path, Path]:
+    man = read_manifest(seq_manifest, images=False)
+    rows = [{**r, "path": str(f), "lidar": str((seq_manifest.parent / r["lidar"]).resolve())}
+            for r, f in zip(man.rows, man.files)]
+    seqs = sorted({r["sequence"] for r in rows})
+    test = set(seqs[-n_test:])
+    write_manifest(out / "train.csv", [r for r in rows if r["sequence"] not in test], man.columns)
+    write_manifest(out / "test.csv", [r for r in rows if r["sequence"] in test], man.columns)
+    return out / "train.csv", out / "test.csv"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--drives", type=int, default=8)
+    ap.add_argument("--test-drives", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--bins", type=int, default=360)
+    ap.add_argument("--rate", type=float, default=5.0)
+    ap.add_argument("--epochs", type=int, default=15)
+    ap.add_argument("--rows", type=int, default=73)
+    ap.add_argument("--data", type=Path, default=None)
+    args = ap.parse_args()
+    t0 = time.time()
+    base = args.data or Path(tempfile.mkdtemp(prefix="placerec-odometry-"))
+    cfg = SceneConfig(rows=args.rows, size=128, sensors="camera,lidar", lidar_bins=args.bins, drive_rate=args.rate)
+    t = time.time()
+    data = render_dataset(base / "wh", cfg, sweeps=11, unlabelled=0, workers=cpu_count(), sequences=args.drives,
+                          sequence_frames=args.frames)
+    render_s = time.time() - t
+    train_csv, test_csv = split_drives(data / "sequences" / "manifest.csv", base, args.test_drives)
+    model = base / "odo.pt"
+    for f in (model, model.with_suffix(".last.pt")):
+        f.unlink(missing_ok=True)
+    t = time.time()
+    train_odometry(train_csv, model, OdometrySpec(), OptimConfig(epochs=args.epochs, lr=1e-3, batch=32,
+                                                                 optimizer="adam"))
+    train_s = time.time() - t
+    rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", icp=True)
+    res = {"machine": machine(), "command": "python benchmarks/odometry.py " + " ".join(sys.argv[1:]),
+           "render_s": render_s, "train_s": train_s, "odometry": rep, "paper": PAPER}
+    lines = ["| method | mean translation error | relative to the step | max | heading error mean / max | drift per m "
+             "| ms per estimate |", "|---|---|---|---|---|---|---|"]
+    for name, r in rep["methods"].items():
+        lines.append(f"| {name} | {100 * r['trans_err_mean_m']:.2f} cm | {100 * r['trans_err_relative']:.1f}% of "
+                     f"{100 * r['mean_step_m']:.1f} cm | {100 * r['trans_err_max_m']:.1f} cm | "
+                     f"{r['heading_err_mean_deg']:.2f} / {r['heading_err_max_deg']:.1f} deg | "
+                     f"{100 * r['drift_per_m']:.1f}% | {r['ms_per_estimate']:.2f} |")
+    lines.append("| paper (CNN, real VLP-16, GPU) | 7.63 cm | about 30% | 61.1 cm | - | - | 4.58 (GPU) |")
+    # tracking with wheel, LiDAR and no odometry
+    idx = base / "index"
+    if not (idx / "meta.json").is_file():
+        build_index(data / "manifest.csv", idx, split="train", input_size=128,
+                    options=EmbedOptions(workers=cpu_count()))
+    from placerec.query import IndexLocalizer
+    from placerec.track import evaluate_track
+
+    loc = IndexLocalizer(idx, k=10, options=EmbedOptions(workers=0))
+    track_rows = ["| motion model | frames within 0.5 m | median error | p95 error |", "|---|---|---|---|"]
+    res["tracking"] = {}
+    for name, manifest, use in (("wheel odometry", test_csv, True), ("LiDAR odometry (CNN)",
+                                base / "test_lidar_odometry.csv", True), ("none", test_csv, False)):
+        tr = evaluate_track(loc, manifest, use_odometry=use)
+        e = tr["tracker"]
+        res["tracking"][name] = e
+        track_rows.append(f"| {name} | {100 * e['within_fix_radius']:.1f}% | {e['error_m']['p50']:.3f} m | "
+                          f"{e['error_m']['p95']:.3f} m |")
+    res["elapsed_s"] = time.time() - t0
+    n_pairs = rep["pairs"]
+    write("odometry", res, "\n".join(lines) + "\n\n" + "\n".join(track_rows) + f"\n\n{args.drives - args.test_drives} "
+          f"training drives, {args.test_drives} held out ({n_pairs} consecutive pairs), {args.frames} sweeps each at "
+          f"{args.rate:g} Hz, 16 x {args.bins} range images, {args.epochs} epochs (train {train_s:.0f} s). Rendering "
+          f"{render_s:.0f} s; total {res['elapsed_s'] / 60:.1f} min.")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,548 @@
+"""LiDAR odometry: a CNN on consecutive range images (``placerec odometry train|run``), and ICP scan
+matching as the classical anchor measured beside it.
+
+The network follows the laser-odometry paper this toolkit draws on: the two sweeps' range images
+(``[16, bins]``, log range) stacked as two channels go through conv3x3-32, conv3x3-32, max-pool,
+conv3x3-64, conv3x3-64, max-pool (padded circularly in azimuth), then fully connected layers
+(default 256/128/32) to the motion of the second sweep in the first's frame: ``dx`` (forward),
+``dy`` (left) in metres and ``dheading`` in degrees, regressed on standardised targets with the
+mean squared error. Regularisation as published: dropout 10% on the fully connected layers, max-norm
+4 on their weights (after every step), L2 0.01 (Adam's weight decay). The convolutions can be
+pretrained as an autoencoder on the range-image pairs (``--autoencoder-epochs``).
+
+Training pairs come from the drives of a sequence manifest (``sequence``, frame order or
+``timestamp``, ground-truth ``x,y,heading`` and a ``lidar`` column): each frame with its 1st, 2nd and
+3rd next frame, and every pair also in reverse order (the inverse motion), as in the paper; pairs
+across a ``kidnap`` are left out.
+
+:func:`icp_2d` is point-to-point ICP (Kabsch/SVD with a k-d tree, trimmed correspondences) on the
+sweep's near-horizontal channels projected to the plane: a planar robot's scan matcher. Open3D was
+the library asked for; its wheel installs here but does not import (it needs the system library
+libusb-1.0), so this is SciPy's k-d tree and our SVD step.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from placerec.errors import OptionError, PlacerecError
+from placerec.io import save_torch, write_json
+from placerec.manifest import Manifest, read_manifest, write_manifest
+from placerec.trainer import OptimConfig, RunFiles, Task, fit, seeded_order
+
+log = logging.getLogger(__name__)
+
+ODOMETRY_FORMAT = "placerec.lidar_odometry"
+
+
+@dataclass(frozen=True)
+class OdometrySpec:
+    """The network and the pairing (defaults: the paper's)."""
+
+    conv: tuple[int, ...] = (32, 32, 64, 64)
+    fc: tuple[int, ...] = (256, 128, 32)
+    dropout: float = 0.1
+    max_norm: float = 4.0
+    weight_decay: float = 0.01
+    gaps: tuple[int, ...] = (1, 2, 3)
+    reverse: bool = True
+    autoencoder_epochs: int = 0
+    batch_norm: bool = True  # not in the paper: without it training sat at the mean motion (measured)
+
+    def __post_init__(self) -> None:
+        if len(self.conv) != 4 or min(self.conv) < 1 or not self.fc or min(self.fc) < 1:
+            raise OptionError("--conv needs 4 positive widths and --fc at least one positive width")
+        if not self.gaps or min(self.gaps) < 1:
+            raise OptionError("--gaps must be positive frame offsets, e.g. 1,2,3")
+
+
+class OdometryNet(nn.Module):
+    def __init__(self, spec: OdometrySpec, channels: int, bins: int) -> None:
+        super().__init__()
+        c = spec.conv
+        self.convs = nn.ModuleList([nn.Conv2d(2, c[0], 3), nn.Conv2d(c[0], c[1], 3), nn.Conv2d(c[1], c[2], 3),
+                                    nn.Conv2d(c[2], c[3], 3)])
+        self.norms = nn.ModuleList([nn.BatchNorm2d(w) if spec.batch_norm else nn.Identity() for w in c])
+        h, w = channels // 4, bins // 4
+        layers: list[nn.Module] = []
+        k = c[3] * h * w
+        for width in spec.fc:
+            layers += [nn.Linear(k, width), nn.ReLU(), nn.Dropout(spec.dropout)]
+            k = width
+        layers.append(nn.Linear(k, 3))
+        self.fc = nn.Sequential(*layers)
+        self.max_norm = spec.max_norm
+        self.widths = tuple(spec.conv)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        for i, (conv, norm) in enumerate(zip(self.convs, self.norms)):
+            x = F.pad(F.pad(x, (1, 1, 0, 0), mode="circular"), (0, 0, 1, 1))  # azimuth wraps, elevation not
+            x = F.relu(norm(conv(x)))
+            if i % 2 == 1:
+                x = F.max_pool2d(x, 2)
+        return x
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc(self.features(x).flatten(1))
+
+    def apply_max_norm(self) -> None:
+        with torch.no_grad():
+            for m in self.fc:
+                if isinstance(m, nn.Linear):
+                    m.weight.copy_(torch.renorm(m.weight, 2, 0, self.max_norm))
+
+
+class _Decoder(nn.Module):
+    """Mirror of the convolutions for autoencoder pretraining."""
+
+    def __init__(self, c: tuple[int, ...]) -> None:
+        super().__init__()
+        self.up = nn.Sequential(nn.Upsample(scale_factor=2), nn.Conv2d(c[3], c[1], 3, padding=1), nn.ReLU(),
+                                nn.Upsample(scale_factor=2), nn.Conv2d(c[1], 2, 3, padding=1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.up(x)
+
+
+# --------------------------------------------------------------------------- data
+
+def range_input(r: np.ndarray) -> np.ndarray:
+    """A range image in metres (0: no return) -> the network's channel: log(1 + r) / log(31)."""
+    return (np.log1p(np.maximum(r, 0)) / np.log1p(30.0)).astype(np.float32)
+
+
+def relative_motion(x0: float, y0: float, h0: float, x1: float, y1: float, h1: float) -> tuple[float, float, float]:
+    """Pose 1 in the frame of pose 0: (forward m, left m, turn deg in (-180, 180])."""
+    a = math.radians(h0)
+    dxw, dyw = x1 - x0, y1 - y0
+    turn = (h1 - h0 + 180.0) % 360.0 - 180.0
+    return math.cos(a) * dxw + math.sin(a) * dyw, -math.sin(a) * dxw + math.cos(a) * dyw, turn
+
+
+def compose(x: float, y: float, h: float, dx: float, dy: float, dh: float) -> tuple[float, float, float]:
+    """Apply a robot-frame motion to a pose (the inverse of :func:`relative_motion`)."""
+    a = math.radians(h)
+    return x + math.cos(a) * dx - math.sin(a) * dy, y + math.sin(a) * dx + math.cos(a) * dy, (h + dh) % 360.0
+
+
+@dataclass
+class Sweeps:
+    """The ordered sweeps of a sequence manifest: ``images [N, channels, bins]`` (network input),
+    ``points`` (near-horizontal points per sweep, for ICP), poses where known, sequence ids."""
+
+    manifest: Manifest
+    images: np.ndarray
+    ranges: np.ndarray
+    pose: np.ndarray | None  # [N, 3] x, y, heading (deg)
+    sequence: np.ndarray
+    kidnap: np.ndarray
+
+
+def read_sweeps(path: str | Path, need_pose: bool = False) -> Sweeps:
+    from placerec import progress
+    from placerec.sensors import read_lidar
+
+    man = read_manifest(path, images=False)
+    if "lidar" not in man.columns:
+        raise PlacerecError(f"{man.source}: no 'lidar' column (a .npz sweep per row); see the README's file formats")
+    seq = np.array([r.get("sequence", "") or "0" for r in man.rows], object)
+    order = np.arange(len(man.rows))
+    if "timestamp" in man.columns:  # stable: rows keep their order within equal timestamps
+        t = np.array([float(r["timestamp"]) for r in man.rows])
+        order = np.lexsort((np.arange(len(t)), t, seq))
+    else:
+        order = np.lexsort((np.arange(len(seq)), seq))
+    man = man.subset(order)
+    seq = seq[order]
+    base = Path(man.source).parent
+    rng_list = []
+    shape = None
+    for i in progress.track(range(len(man.rows)), total=len(man.rows), desc="reading LiDAR sweeps"):
+        rel = (man.rows[i].get("lidar") or "").strip()
+        if not rel:
+            raise PlacerecError(f"{man.where(i)}: empty lidar path; odometry needs a sweep on every row")
+        r = read_lidar(base / rel, man.where(i))["range"]
+        if shape is None:
+            shape = r.shape
+            if r.shape[0] % 4 or r.shape[1] % 4:
+                raise PlacerecError(f"{man.where(i)}: a {r.shape[0]} x {r.shape[1]} range image; odometry needs "
+                                    "channels and bins divisible by 4")
+        if r.shape != shape:
+            raise PlacerecError(f"{man.where(i)}: range image {r.shape}, the first {shape}; every sweep needs one size")
+        rng_list.append(r)
+    ranges = np.stack(rng_list)
+    pose = None
+    if {"x", "y", "heading"} <= set(man.columns):
+        try:
+            pose = np.array([[float(r["x"]), float(r["y"]), float(r["heading"])] for r in man.rows])
+        except ValueError:
+            pose = None
+    if need_pose and pose is None:
+        raise PlacerecError(f"{man.source}: training needs the ground-truth pose of every sweep (x, y, heading)")
+    kid = np.array([str(r.get("kidnap", "0")).strip() in ("1", "true", "True") for r in man.rows])
+    return Sweeps(man, range_input(ranges), ranges, pose, seq, kid)
+
+
+def make_pairs(sw: Sweeps, gaps: tuple[int, ...], reverse: bool) -> tuple[np.ndarray, np.ndarray]:
+    """``(pairs [P, 2] row indices, targets [P, 3] dx, dy, dheading)`` (see the module docstring)."""
+    assert sw.pose is not None
+    pairs, targets = [], []
+    n = len(sw.sequence)
+    for i in range(n):
+        for g in gaps:
+            j = i + g
+            if j >= n or sw.sequence[j] != sw.sequence[i] or sw.kidnap[i + 1: j + 1].any():
+                continue
+            for a, b in ((i, j), (j, i)) if reverse else ((i, j),):
+                pairs.append((a, b))
+                targets.append(relative_motion(*sw.pose[a], *sw.pose[b]))
+    if not pairs:
+        raise PlacerecError(f"{sw.manifest.source}: no pairs of consecutive sweeps within a sequence")
+    return np.array(pairs), np.array(targets, np.float32)
+
+
+def pair_batch(sw: Sweeps, pairs: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.stack([sw.images[pairs[:, 0]], sw.images[pairs[:, 1]]], 1))
+
+
+# --------------------------------------------------------------------------- training
+
+class OdometryTask(Task):
+    def __init__(self, net: OdometryNet, sw: Sweeps, pairs: np.ndarray, y: np.ndarray, tr: np.ndarray,
+                 va: np.ndarray, optim: OptimConfig, meta: dict[str, Any], autoencoder: bool = False) -> None:
+        self.net, self.sw, self.pairs, self.optim, self.meta = net, sw, pairs, optim, meta
+        self.odo = net
+        self.mean, self.scale = y[tr].mean(0), y[tr].std(0) + 1e-6
+        self.y = (y - self.mean) / self.scale
+        self.tr, self.va = tr, va
+        self.autoencoder = autoencoder
+        self.decoder = _Decoder(net.widths) if autoencoder else None
+        self.name = "odometry autoencoder" if autoencoder else "lidar odometry"
+        self.monitor = None if autoencoder else "val_trans_err_m"
+        self.mode = "min"
+
+    @property
+    def params(self) -> nn.Module:
+        return nn.ModuleList([self.net, self.decoder]) if self.decoder is not None else self.net
+
+    def batches(self, epoch: int) -> list[np.ndarray]:
+        order = self.tr[seeded_order(len(self.tr), self.optim.seed, epoch)]
+        b = self.optim.batch
+        return [order[i:i + b] for i in range(0, len(order), b) if len(order[i:i + b]) > 1]
+
+    def step(self, batch: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+        x = pair_batch(self.sw, self.pairs[batch])
+        if self.decoder is not None:
+            rec = self.decoder(self.odo.features(x))
+            return F.mse_loss(rec, x), {"n": len(batch)}
+        out = self.net(x)
+        loss = F.mse_loss(out, torch.from_numpy(self.y[batch]))
+        return loss, {"n": len(batch)}
+
+    def make_optimizer(self, cfg: OptimConfig) -> tuple[torch.optim.Optimizer, Any]:
+        """Adam with the paper's L2 as weight decay and max-norm after every step (the decoder's
+        parameters too, when pretraining)."""
+        wd = self.meta["spec"]["weight_decay"]
+        opt = _MaxNormAdam(self.odo, self.params.parameters(), lr=cfg.lr, weight_decay=wd)
+        return opt, torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.step or 10**9, gamma=cfg.gamma)
+
+    def validate(self, epoch: int) -> dict[str, float]:
+        if self.decoder is not None or len(self.va) == 0:
+            return {}
+        pred = predict(self.odo, self.sw, self.pairs[self.va], self.mean, self.scale)
+        true = self.y[self.va] * self.scale + self.mean
+        err = np.hypot(*(pred[:, :2] - true[:, :2]).T)
+        return {"trans_err_m": float(err.mean()), "heading_err_deg": float(np.abs(pred[:, 2] - true[:, 2]).mean())}
+
+    def state(self) -> dict[str, Any]:
+        return {}
+
+    def save_run(self, files: RunFiles, state: dict[str, Any], history: list[dict[str, float]], is_best: bool) -> None:
+        ck = {"format": ODOMETRY_FORMAT, "spec": self.meta["spec"], "shape": self.meta["shape"],
+              "mean": self.mean.tolist(), "scale": self.scale.tolist(),
+              "state": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
+              "meta": {**self.meta, "history": history}}
+        save_torch(files.last, {**ck, "train_state": state})
+        if is_best:
+            save_torch(files.best, ck)
+        write_json(files.config, self.meta)
+
+
+class _MaxNormAdam(torch.optim.Adam):
+    """Adam followed by the max-norm constraint on the fully connected weights after every step."""
+
+    def __init__(self, net: OdometryNet, *a: Any, **kw: Any) -> None:
+        super().__init__(*a, **kw)
+        self._net = net
+
+    def step(self, closure: Any = None) -> Any:  # type: ignore[override]
+        out = super().step(closure)
+        self._net.apply_max_norm()
+        return out
+
+
+def predict(net: OdometryNet, sw: Sweeps, pairs: np.ndarray, mean: np.ndarray, scale: np.ndarray,
+            batch: int = 128) -> np.ndarray:
+    """``[P, 3]`` dx, dy (m), dheading (deg) for ``pairs`` of rows of ``sw``."""
+    net.eval()
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(pairs), batch):
+            out.append(net(pair_batch(sw, pairs[i:i + batch])).numpy())
+    net.train()
+    return np.concatenate(out) * scale + mean if out else np.zeros((0, 3))
+
+
+def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = OdometrySpec(),
+                   optim: OptimConfig = OptimConfig(epochs=20, lr=1e-3, batch=32, optimizer="adam"),
+                   val_sequences: str | Path | None = None, resume: bool = False) -> Path:
+    """Train the odometry CNN on the pairs of a sequence manifest (validation: ``val_sequences``, else
+    the last 10% of pairs in order); writes ``out`` and the run's files like ``placerec train``."""
+    from placerec.io import check_checkpoint_out
+
+    out = Path(out)
+    check_checkpoint_out(out, [sequences])
+    sw = read_sweeps(sequences, need_pose=True)
+    pairs, y = make_pairs(sw, spec.gaps, spec.reverse)
+    if val_sequences is not None:
+        vs = read_sweeps(val_sequences, need_pose=True)
+        vp, vy = make_pairs(vs, (1,), False)
+        off = len(sw.images)
+        sw = Sweeps(sw.manifest, np.concatenate([sw.images, vs.images]), np.concatenate([sw.ranges, vs.ranges]),
+                    np.concatenate([sw.pose, vs.pose]), np.concatenate([sw.sequence, vs.sequence]),  # type: ignore[list-item]
+                    np.concatenate([sw.kidnap, vs.kidnap]))
+        tr = np.arange(len(pairs))
+        va = np.arange(len(vp)) + len(pairs)
+        pairs, y = np.concatenate([pairs, vp + off]), np.concatenate([y, vy])
+    else:
+        cut = int(0.9 * len(pairs))
+        tr, va = np.arange(cut), np.arange(cut, len(pairs))
+    shape = [int(sw.images.shape[1]), int(sw.images.shape[2])]
+    torch.manual_seed(optim.seed)
+    net = OdometryNet(spec, *shape)
+    meta = {"spec": {**asdict(spec), "conv": list(spec.conv), "fc": list(spec.fc), "gaps": list(spec.gaps)},
+            "shape": shape, "data": str(Path(sequences).resolve()), "pairs": int(len(tr)), "val_pairs": int(len(va)),
+            "optim": asdict(optim)}
+    files = RunFiles(best=out, last=out.with_suffix(".last.pt"))
+    if spec.autoencoder_epochs and not resume:
+        ae = OdometryTask(net, sw, pairs, y, tr, va, optim, meta, autoencoder=True)
+        ae_files = RunFiles(best=out.with_suffix(".ae.pt"), last=out.with_suffix(".ae.pt"))
+        fit(ae, OptimConfig(**{**asdict(optim), "epochs": spec.autoencoder_epochs}), ae_files, None)
+    task = OdometryTask(net, sw, pairs, y, tr, va, optim, meta)
+    state = None
+    if resume:
+        if not files.last.is_file():
+            raise PlacerecError(f"--resume: no {files.last} to resume; drop --resume to start afresh")
+        state = torch.load(files.last, map_location="cpu", weights_only=True)["train_state"]
+    log.info("lidar odometry: %d training pairs, %d validation pairs, range images %d x %d", len(tr), len(va), *shape)
+    fit(task, optim, files, state)
+    return out
+
+
+# --------------------------------------------------------------------------- running
+
+class OdometryModel:
+    def __init__(self, path: str | Path) -> None:
+        path = Path(path)
+        try:
+            ck = torch.load(path, map_location="cpu", weights_only=True)
+        except FileNotFoundError:
+            raise PlacerecError(f"odometry model not found: {path}") from None
+        except Exception as e:
+            raise PlacerecError(f"{path}: not a readable odometry model ({type(e).__name__}); train it again with "
+                                "placerec odometry train") from None
+        if not isinstance(ck, dict) or ck.get("format") != ODOMETRY_FORMAT:
+            raise PlacerecError(f"{path}: not a placerec odometry model (placerec odometry train writes one)")
+        sp = ck["spec"]
+        self.spec = OdometrySpec(**{**sp, "conv": tuple(sp["conv"]), "fc": tuple(sp["fc"]), "gaps": tuple(sp["gaps"])})
+        self.shape = tuple(ck["shape"])
+        self.net = OdometryNet(self.spec, *self.shape)
+        self.net.load_state_dict(ck["state"])
+        self.net.eval()
+        self.mean, self.scale = np.array(ck["mean"]), np.array(ck["scale"])
+
+    def consecutive(self, sw: Sweeps) -> tuple[np.ndarray, np.ndarray, float]:
+        """``(pairs, motions [P, 3], ms per estimate at batch 1)`` for every consecutive pair of a sequence."""
+        if tuple(sw.images.shape[1:]) != self.shape:
+            raise PlacerecError(f"{sw.manifest.source}: range images {sw.images.shape[1:]}, the model was trained on "
+                                f"{self.shape}")
+        idx = [(i, i + 1) for i in range(len(sw.sequence) - 1) if sw.sequence[i] == sw.sequence[i + 1]]
+        pairs = np.array(idx, np.int64).reshape(-1, 2)
+        motion = predict(self.net, sw, pairs, self.mean, self.scale)
+        ts = []
+        with torch.inference_mode():
+            self.net.eval()
+            for k in range(min(30, len(pairs))):
+                x = pair_batch(sw, pairs[k:k + 1])
+                t = time.perf_counter()
+                self.net(x)
+                ts.append(time.perf_counter() - t)
+        return pairs, motion, 1000 * float(np.median(ts[3:] or ts)) if ts else float("nan")
+
+
+def horizontal_points(r: np.ndarray, channels: tuple[int, ...] = (6, 7, 8, 9)) -> np.ndarray:
+    """``[P, 2]`` x, y of the returns of the near-horizontal channels (VLP-16: -3..+3 degrees)."""
+    ch, bins = r.shape
+    el = np.deg2rad(np.linspace(-15, 15, ch))
+    az = (np.arange(bins) + 0.5) * 2 * np.pi / bins
+    out = []
+    for c in channels:
+        ok = r[c] > 0
+        rr = r[c][ok] * np.cos(el[c])
+        out.append(np.stack([rr * np.cos(az[ok]), rr * np.sin(az[ok])], 1))
+    return np.concatenate(out)
+
+
+def icp_2d(src: np.ndarray, dst: np.ndarray, iters: int = 30, trim: float = 0.8) -> tuple[float, float, float]:
+    """Point-to-point ICP in the plane: the motion (dx, dy, dheading deg) that maps ``src`` (the later
+    scan, in its own frame) onto ``dst`` (the earlier scan): ``R(dh) src + t ~ dst``, i.e. the later
+    pose in the earlier's frame. Each iteration keeps the ``trim`` share of closest correspondences."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(dst)
+    R, t = np.eye(2), np.zeros(2)
+    for _ in range(iters):
+        moved = src @ R.T + t
+        d, j = tree.query(moved)
+        keep = d <= np.quantile(d, trim)
+        a, b = moved[keep], dst[j[keep]]
+        ca, cb = a.mean(0), b.mean(0)
+        u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+        dR = (u @ vt).T
+        if np.linalg.det(dR) < 0:
+            vt[-1] *= -1
+            dR = (u @ vt).T
+        R, t = dR @ R, dR @ (t - ca) + cb
+        if np.hypot(*(dR @ ca - ca)) < 1e-6 and abs(math.atan2(dR[1, 0], dR[0, 0])) < 1e-7:
+            break
+    return float(t[0]), float(t[1]), math.degrees(math.atan2(R[1, 0], R[0, 0]))
+
+
+def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str | Path | None = None,
+                 icp: bool = False) -> dict[str, Any]:
+    """Estimate the motion of every consecutive pair (CNN, and ICP with ``icp`` or without a model),
+    integrate the trajectory, compare with ground truth where the manifest has it, and with ``out``
+    write a copy of the manifest with ``dx,dy,dheading`` (the estimated odometry, which
+    ``placerec track`` takes as its motion model) and ``x_lidar,y_lidar,heading_lidar``."""
+    sw = read_sweeps(sequences)
+    methods: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
+    if model_path is not None:
+        methods["cnn"] = OdometryModel(model_path).consecutive(sw)
+    if icp or model_path is None:
+        idx = [(i, i + 1) for i in range(len(sw.sequence) - 1) if sw.sequence[i] == sw.sequence[i + 1]]
+        pairs = np.array(idx, np.int64).reshape(-1, 2)
+        pts = [horizontal_points(r) for r in sw.ranges]
+        ts, est = [], []
+        for a, b in pairs:
+            t = time.perf_counter()
+            est.append(icp_2d(pts[b], pts[a]))
+            ts.append(time.perf_counter() - t)
+        methods["icp"] = (pairs, np.array(est).reshape(-1, 3), 1000 * float(np.median(ts)) if ts else float("nan"))
+    report: dict[str, Any] = {"sequences": str(Path(sequences).resolve()), "pairs": 0, "methods": {}}
+    for name, (pairs, mot, ms) in methods.items():
+        report["pairs"] = int(len(pairs))
+        r: dict[str, Any] = {"ms_per_estimate": ms}
+        if sw.pose is not None and len(pairs):
+            true = np.array([relative_motion(*sw.pose[a], *sw.pose[b]) for a, b in pairs])
+            keep = ~sw.kidnap[pairs[:, 1]]  # a kidnap is no motion the sensor could see
+            e = np.hypot(*(mot[keep, :2] - true[keep, :2]).T)
+            step = np.hypot(*true[keep, :2].T)
+            he = np.abs((mot[keep, 2] - true[keep, 2] + 180) % 360 - 180)
+            r.update({"trans_err_mean_m": float(e.mean()), "trans_err_max_m": float(e.max()),
+                      "trans_err_relative": float(e.sum() / max(step.sum(), 1e-9)),
+                      "mean_step_m": float(step.mean()), "heading_err_mean_deg": float(he.mean()),
+                      "heading_err_max_deg": float(he.max()), **_drift(sw, pairs, mot)})
+        report["methods"][name] = r
+    if out is not None:
+        name = "cnn" if "cnn" in methods else "icp"
+        pairs, mot, _ = methods[name]
+        _write_odometry(sw, pairs, mot, Path(out))
+        report["written"] = {"file": str(out), "method": name}
+    return report
+
+
+def _integrate(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray) -> np.ndarray:
+    """Poses from the motions, each sequence from its first ground-truth pose (else the origin)."""
+    n = len(sw.sequence)
+    poses = np.zeros((n, 3))
+    step = {int(b): (int(a), mot[k]) for k, (a, b) in enumerate(pairs)}
+    for i in range(n):
+        if i in step:
+            a, m = step[i]
+            poses[i] = compose(*poses[a], *m)
+        else:
+            poses[i] = sw.pose[i] if sw.pose is not None else 0.0
+    return poses
+
+
+def _drift(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray) -> dict[str, float]:
+    """Position error at the end of each drive segment between kidnaps, per metre driven (mean)."""
+    assert sw.pose is not None
+    rates = []
+    start = 0
+    for i in range(1, len(sw.sequence) + 1):
+        if i == len(sw.sequence) or sw.sequence[i] != sw.sequence[i - 1] or sw.kidnap[i]:
+            seg = np.arange(start, i)
+            if len(seg) > 1:
+                true = sw.pose[seg]
+                sub = _integrate_from(sw.pose[seg[0]], mot, pairs, seg)
+                dist = np.hypot(*np.diff(true[:, :2], axis=0).T).sum()
+                if dist > 0.5:
+                    rates.append(float(np.hypot(*(sub[-1, :2] - true[-1, :2])) / dist))
+            start = i
+    return {"drift_per_m": float(np.mean(rates)) if rates else float("nan"), "segments": len(rates)}
+
+
+def _integrate_from(p0: np.ndarray, mot: np.ndarray, pairs: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    by_end = {int(b): k for k, (a, b) in enumerate(pairs)}
+    out = [np.array(p0, float)]
+    for i in seg[1:]:
+        k = by_end.get(int(i))
+        m = mot[k] if k is not None else np.zeros(3)
+        out.append(np.array(compose(*out[-1], *m)))
+    return np.array(out)
+
+
+def _write_odometry(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray, out: Path) -> None:
+    poses = _integrate(sw, pairs, mot)
+    by_end = {int(b): k for k, (a, b) in enumerate(pairs)}
+    drop = {"dx", "dy", "dheading", "x_odom", "y_odom", "heading_odom"}
+    cols = [c for c in sw.manifest.columns if c not in drop] + ["dx", "dy", "dheading", "x_lidar", "y_lidar",
+                                                                "heading_lidar"]
+    rows: list[dict[str, object]] = []
+    for i, r in enumerate(sw.manifest.rows):
+        k = by_end.get(i)
+        m = mot[k] if k is not None else np.zeros(3)
+        row: dict[str, object] = {c: v for c, v in r.items() if c not in drop}
+        row["path"] = str(sw.manifest.files[i])
+        if r.get("lidar"):
+            row["lidar"] = str((Path(sw.manifest.source).parent / str(r["lidar"])).resolve())
+        row.update({"dx": f"{m[0]:.4f}", "dy": f"{m[1]:.4f}", "dheading": f"{m[2]:.3f}",
+                    "x_lidar": f"{poses[i, 0]:.4f}", "y_lidar": f"{poses[i, 1]:.4f}",
+                    "heading_lidar": f"{poses[i, 2]:.3f}"})
+        rows.append(row)
+    write_manifest(out, rows, cols)
+
+
+def format_odometry_report(rep: dict[str, Any]) -> str:
+    lines = [f"{rep['pairs']} consecutive pairs"]
+    for name, r in rep["methods"].items():
+        if "trans_err_mean_m" in r:
+            lines.append(f"{name:4s} translation error mean {100 * r['trans_err_mean_m']:.2f} cm "
+                         f"({100 * r['trans_err_relative']:.1f}% of {100 * r['mean_step_m']:.1f} cm steps), max "
+                         f"{100 * r['trans_err_max_m']:.1f} cm; heading error mean {r['heading_err_mean_deg']:.2f} "
+                         f"deg, max {r['heading_err_max_deg']:.1f}; drift {100 * r['drift_per_m']:.1f}% of distance; "
+                         f"{r['ms_per_estimate']:.2f} ms per estimate")
+        else:
+            lines.append(f"{name:4s} {r['ms_per_estimate']:.2f} ms per estimate (no ground truth to compare)")
+    return "\n".join(lines)

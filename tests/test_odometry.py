@@ -1,0 +1,137 @@
+"""LiDAR odometry: motion algebra, pairing, ICP against known motions, a CNN that beats the constant
+motion on held-out drives, and the odometry file that placerec track reads."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from placerec.errors import PlacerecError
+from placerec.manifest import read_manifest
+from placerec.odometry import (
+    OdometryModel,
+    OdometrySpec,
+    compose,
+    horizontal_points,
+    icp_2d,
+    make_pairs,
+    read_sweeps,
+    relative_motion,
+    run_odometry,
+    train_odometry,
+)
+from placerec.synth.warehouse import SceneConfig, render_dataset
+from placerec.trainer import OptimConfig
+
+CFG = SceneConfig(rows=16, cols=3, size=64, seed=4, sensors="camera,lidar", lidar_bins=128, kidnaps=1,
+                  drive_speed=1.0, drive_rate=5.0)
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory):
+    return render_dataset(tmp_path_factory.mktemp("odo"), CFG, sweeps=2, unlabelled=0, sequences=3,
+                          sequence_frames=100) / "sequences" / "manifest.csv"
+
+
+def test_relative_motion_and_compose_are_inverse():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        p0 = (*rng.uniform(-5, 5, 2), rng.uniform(0, 360))
+        p1 = (*rng.uniform(-5, 5, 2), rng.uniform(0, 360))
+        m = relative_motion(*p0, *p1)
+        back = compose(*p0, *m)
+        assert np.allclose(back[:2], p1[:2], atol=1e-9) and abs((back[2] - p1[2] + 180) % 360 - 180) < 1e-9
+    assert np.allclose(relative_motion(0, 0, 90, 0, 1, 90), (1, 0, 0))  # facing +y, moved +y: forward
+
+
+def test_icp_recovers_a_known_motion():
+    # a cluttered scene (uprights: small circles) seen from two poses 0.11 m and 2 degrees apart
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    world = np.concatenate([c + 0.05 * np.stack([np.cos(t), np.sin(t)], 1) for c in rng.uniform(-4, 4, (30, 2))])
+    p0, p1 = (0.0, 0.0, 10.0), (0.1, 0.05, 12.0)
+
+    def seen_from(p):
+        a = math.radians(p[2])
+        d = world - np.array(p[:2])
+        return d @ np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+    est = icp_2d(seen_from(p1), seen_from(p0))
+    true = relative_motion(*p0, *p1)
+    assert np.allclose(est[:2], true[:2], atol=0.005) and abs(est[2] - true[2]) < 0.1, (est, true)
+
+
+def test_pairs_cover_three_gaps_both_ways_and_skip_kidnaps(drives):
+    sw = read_sweeps(drives, need_pose=True)
+    pairs, y = make_pairs(sw, (1, 2, 3), True)
+    fwd = {(int(a), int(b)) for a, b in pairs if b > a}
+    assert all((b, a) in {tuple(map(int, p)) for p in pairs} for a, b in fwd)  # every pair reversed too
+    for a, b in list(fwd)[:50]:
+        assert sw.sequence[a] == sw.sequence[b] and 1 <= b - a <= 3 and not sw.kidnap[a + 1: b + 1].any()
+    k = {tuple(map(int, p)): i for i, p in enumerate(pairs)}
+    a, b = next(iter(fwd))
+    back = compose(*compose(0, 0, 0, *y[k[(a, b)]]), *y[k[(b, a)]])  # there and back: no motion
+    assert np.allclose(back[:2], 0, atol=1e-4) and abs((back[2] + 180) % 360 - 180) < 1e-3
+    n_kid = int(sw.kidnap.sum())
+    assert n_kid >= 1 and len(fwd) < 3 * len(sw.sequence)
+
+
+def test_icp_on_rendered_sweeps_follows_the_drive(drives):
+    rep = run_odometry(None, drives)
+    r = rep["methods"]["icp"]
+    assert r["mean_step_m"] > 0.1
+    assert r["trans_err_mean_m"] < 0.5 * r["mean_step_m"] and r["heading_err_mean_deg"] < 3.0
+
+
+def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
+    man = read_manifest(drives, images=False)
+    seqs = sorted({r["sequence"] for r in man.rows})
+    from placerec.manifest import write_manifest
+
+    rows = [{**r, "path": str(f), "lidar": str((drives.parent / r["lidar"]).resolve())}
+            for r, f in zip(man.rows, man.files)]
+    write_manifest(tmp_path / "train.csv", [r for r in rows if r["sequence"] != seqs[-1]], man.columns)
+    write_manifest(tmp_path / "test.csv", [r for r in rows if r["sequence"] == seqs[-1]], man.columns)
+    out = tmp_path / "odo.pt"
+    train_odometry(tmp_path / "train.csv", out, OdometrySpec(conv=(8, 8, 16, 16), fc=(64, 32)),
+                   OptimConfig(epochs=25, lr=1e-3, batch=16, optimizer="adam"))
+    rep = run_odometry(out, tmp_path / "test.csv", tmp_path / "with_odometry.csv")
+    cnn = rep["methods"]["cnn"]
+    # the baseline: the training drive's mean motion for every pair of the held-out drive
+    tr = read_sweeps(tmp_path / "train.csv", need_pose=True)
+    te = read_sweeps(tmp_path / "test.csv", need_pose=True)
+    _, ytr = make_pairs(tr, (1,), False)
+    pairs, yte = make_pairs(te, (1,), False)
+    keep = ~te.kidnap[pairs[:, 1]]
+    base = np.hypot(*(yte[keep, :2] - ytr[:, :2].mean(0)).T).mean()
+    base_turn = np.abs((yte[keep, 2] - ytr[:, 2].mean() + 180) % 360 - 180).mean()
+    # turning is read from the sweeps (the held-out drive's turns are its own); at this size (200 training
+    # sweeps) the translation stays near the constant-motion guess, which a mostly straight drive favours
+    assert cnn["heading_err_mean_deg"] < 0.7 * base_turn, (cnn, base_turn)
+    assert cnn["trans_err_mean_m"] < 1.5 * base, (cnn, base)
+    # the written odometry is what placerec track reads: robot-frame steps that integrate to x_lidar
+    from placerec.track import motions
+
+    w = read_manifest(tmp_path / "with_odometry.csv")
+    mo = motions(w)
+    assert all(m.frame == "robot" for m in mo[1:]) and mo[0].forward == 0
+    x = np.array([float(r["x_lidar"]) for r in w.rows])
+    p = (float(w.rows[0]["x"]), float(w.rows[0]["y"]), float(w.rows[0]["heading"]))
+    for m in mo[1:]:
+        p = compose(*p, m.forward, m.left, m.turn)
+    assert abs(p[0] - x[-1]) < 1e-2
+
+
+def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"junk")
+    with pytest.raises(PlacerecError, match="not a readable odometry model"):
+        OdometryModel(bad)
+    p = tmp_path / "m.csv"
+    p.write_text("path,x,y\na.jpg,1,2\n")
+    with pytest.raises(PlacerecError, match="no 'lidar' column"):
+        read_sweeps(p)
+    pts = horizontal_points(np.zeros((16, 32)))
+    assert pts.shape == (0, 2)
