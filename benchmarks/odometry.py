@@ -1,7 +1,7 @@
 """LiDAR odometry on the synthetic drives: the CNN against ICP, beside the paper's figures, and
 tracking with LiDAR odometry against wheel odometry (issue: LiDAR odometry).
 
-    python benchmarks/odometry.py            # 6 training drives, 2 held out, 5 Hz (about 15 minutes)
+    python benchmarks/odometry.py --drives 6 --frames 250   # 4 training drives, 2 held out, 5 Hz (~15 min)
 
 Renders continuous drives with VLP-16 sweeps (16 x --bins range images) at 5 Hz like the paper's
 scans, trains the odometry CNN (the paper's architecture, pairs with the 1st-3rd next sweep and
@@ -56,22 +56,27 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=5.0)
     ap.add_argument("--epochs", type=int, default=15)
     ap.add_argument("--rows", type=int, default=73)
+    ap.add_argument("--sweeps", type=int, default=4, help="labelled sweeps (the index of the tracking rows)")
     ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--no-cnn", action="store_true", help="ICP only (no CNN training); tracking uses ICP odometry")
     args = ap.parse_args()
     t0 = time.time()
     base = args.data or Path(tempfile.mkdtemp(prefix="placerec-odometry-"))
     cfg = SceneConfig(rows=args.rows, size=128, sensors="camera,lidar", lidar_bins=args.bins, drive_rate=args.rate)
     t = time.time()
-    data = render_dataset(base / "wh", cfg, sweeps=11, unlabelled=0, workers=cpu_count(), sequences=args.drives,
+    data = render_dataset(base / "wh", cfg, sweeps=args.sweeps, unlabelled=0, workers=cpu_count(), sequences=args.drives,
                           sequence_frames=args.frames)
     render_s = time.time() - t
     train_csv, test_csv = split_drives(data / "sequences" / "manifest.csv", base, args.test_drives)
-    model = base / "odo.pt"
-    for f in (model, model.with_suffix(".last.pt")):
-        f.unlink(missing_ok=True)
+    model: Path | None = base / "odo.pt"
     t = time.time()
-    train_odometry(train_csv, model, OdometrySpec(), OptimConfig(epochs=args.epochs, lr=1e-3, batch=32,
-                                                                 optimizer="adam"))
+    if args.no_cnn:
+        model = None
+    else:
+        for f in (model, model.with_suffix(".last.pt")):
+            f.unlink(missing_ok=True)
+        train_odometry(train_csv, model, OdometrySpec(), OptimConfig(epochs=args.epochs, lr=1e-3, batch=32,
+                                                                     optimizer="adam"))
     train_s = time.time() - t
     rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", icp=True)
     res = {"machine": machine(), "command": "python benchmarks/odometry.py " + " ".join(sys.argv[1:]),
@@ -95,8 +100,9 @@ def main() -> None:
     loc = IndexLocalizer(idx, k=10, options=EmbedOptions(workers=0))
     track_rows = ["| motion model | frames within 0.5 m | median error | p95 error |", "|---|---|---|---|"]
     res["tracking"] = {}
-    for name, manifest, use in (("wheel odometry", test_csv, True), ("LiDAR odometry (CNN)",
-                                base / "test_lidar_odometry.csv", True), ("none", test_csv, False)):
+    lidar_name = f"LiDAR odometry ({rep['written']['method'].upper()})"
+    for name, manifest, use in (("wheel odometry", test_csv, True), (lidar_name, base / "test_lidar_odometry.csv",
+                                                                     True), ("none", test_csv, False)):
         tr = evaluate_track(loc, manifest, use_odometry=use)
         e = tr["tracker"]
         res["tracking"][name] = e

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
-from placerec.tasks.sensors import SensorSpec, evaluate_sensors, train_sensors  # noqa: E402
+from placerec.tasks.sensors import SensorSpec, combine_late, evaluate_sensors, train_sensors  # noqa: E402
 from placerec.trainer import OptimConfig  # noqa: E402
 from placerec.workers import cpu_count  # noqa: E402
 
@@ -39,6 +39,7 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=30)
     ap.add_argument("--lidar-bins", type=int, default=360)
     ap.add_argument("--data", type=Path, default=None, help="reuse a rendered data set")
+    ap.add_argument("--reuse", action="store_true", help="keep single-sensor models already trained in --data's folder")
     args = ap.parse_args()
     t0 = time.time()
     data = args.data or Path(tempfile.mkdtemp(prefix="placerec-sensors-")) / "wh"
@@ -52,21 +53,28 @@ def main() -> None:
             ("lidar (range image)", ("lidar",), "range", "late"), ("lidar (points)", ("lidar",), "points", "late"),
             ("camera", ("camera",), "range", "late"),
             ("camera+uwb+mmwave, early fusion with sensor dropout", three, "range", "early"),
-            ("camera+uwb+mmwave, late fusion", three, "range", "late"),
+            ("camera+uwb+mmwave, late fusion", three, "range", "combine"),
             ("camera+uwb+mmwave+lidar, early fusion with sensor dropout", four, "range", "early"),
-            ("camera+uwb+mmwave+lidar, late fusion", four, "range", "late")]
+            ("camera+uwb+mmwave+lidar, late fusion", four, "range", "combine")]
     res: dict = {"machine": machine(), "command": "python benchmarks/sensors.py " + " ".join(sys.argv[1:]),
                  "render_s": render_s, "rows": []}
     lines = ["| model | held-out cell accuracy | median error m | within 0.5 m | published (438 cells) | train s |",
              "|---|---|---|---|---|---|"]
     missing_lines = ["| fusion | case | accuracy | median error m |", "|---|---|---|---|"]
+    single: dict[str, Path] = {}
     for name, sensors, enc, fusion in runs:
-        out = data.parent / ("".join(c if c.isalnum() else "_" for c in name) + ".pt")
-        for f in data.parent.glob(out.stem + ".*"):
-            f.unlink()
+        out = data.parent / (name.replace(",", "").replace(" ", "_").replace("(", "").replace(")", "")
+                             .replace("+", "_") + ".pt")
         t = time.time()
-        train_sensors(man, out, SensorSpec(sensors=sensors, lidar_encoder=enc, fusion=fusion),
-                      OptimConfig(epochs=args.epochs, lr=1e-3, batch=64, optimizer="adam"))
+        if fusion == "combine":  # late fusion: the single-sensor models above, combined
+            combine_late({s: single[s] for s in sensors}, out)
+        elif not (args.reuse and len(sensors) == 1 and out.is_file()):
+            for f in data.parent.glob(out.stem + ".*"):
+                f.unlink()
+            train_sensors(man, out, SensorSpec(sensors=sensors, lidar_encoder=enc, fusion=fusion),
+                          OptimConfig(epochs=args.epochs, lr=1e-3, batch=64, optimizer="adam"))
+        if len(sensors) == 1 and (sensors[0] != "lidar" or enc == "range"):
+            single[sensors[0]] = out
         train_s = time.time() - t
         rep = evaluate_sensors(out, man, split="test")
         c = rep["cases"]["all"]
@@ -82,7 +90,7 @@ def main() -> None:
     n_test = res["rows"][0]["cases"]["all"]["queries"]
     write("sensors", res, "\n".join(lines) + "\n\n" + "\n".join(missing_lines)
           + f"\n\n{args.rows * 6} cells, {args.sweeps} sweeps ({n_test} held-out queries), {args.epochs} epochs each "
-          f"(Adam 1e-3, batch 64, sensor dropout 0.5 for fusions), LiDAR {args.lidar_bins} azimuth bins. Rendering "
+          f"(Adam 1e-3, batch 64, sensor dropout 0.5 for the early fusions; the late fusions combine the single-sensor models above, LiDAR: the range-image CNN), LiDAR {args.lidar_bins} azimuth bins. Rendering "
           f"{render_s:.0f} s; total {res['elapsed_s'] / 60:.1f} min.")
 
 

@@ -58,6 +58,7 @@ class OdometrySpec:
     reverse: bool = True
     autoencoder_epochs: int = 0
     batch_norm: bool = True  # not in the paper: without it training sat at the mean motion (measured)
+    rotate: bool = False  # augment: turn both sweeps of a pair by a random azimuth (see rotate_pairs)
 
     def __post_init__(self) -> None:
         if len(self.conv) != 4 or min(self.conv) < 1 or not self.fc or min(self.fc) < 1:
@@ -215,6 +216,21 @@ def pair_batch(sw: Sweeps, pairs: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.stack([sw.images[pairs[:, 0]], sw.images[pairs[:, 1]]], 1))
 
 
+def rotate_pairs(x: torch.Tensor, y: np.ndarray, shifts: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
+    """Turn the sensor by ``shifts[i]`` azimuth bins in both sweeps of pair i: the images roll by
+    ``-shift`` bins and the motion's translation turns by ``-shift`` bins' angle (the heading change
+    stays). The training augmentation that keeps the network from learning the drives' usual
+    direction instead of reading the sweeps."""
+    bins = x.shape[-1]
+    xs = torch.stack([torch.roll(x[i], -int(k), dims=-1) for i, k in enumerate(shifts)])
+    a = -2 * np.pi * shifts / bins
+    c, s = np.cos(a), np.sin(a)
+    out = y.copy()
+    out[:, 0] = c * y[:, 0] - s * y[:, 1]
+    out[:, 1] = s * y[:, 0] + c * y[:, 1]
+    return xs, out
+
+
 # --------------------------------------------------------------------------- training
 
 class OdometryTask(Task):
@@ -222,8 +238,13 @@ class OdometryTask(Task):
                  va: np.ndarray, optim: OptimConfig, meta: dict[str, Any], autoencoder: bool = False) -> None:
         self.net, self.sw, self.pairs, self.optim, self.meta = net, sw, pairs, optim, meta
         self.odo = net
-        self.mean, self.scale = y[tr].mean(0), y[tr].std(0) + 1e-6
+        # one scale for both translation components (the rotation augmentation mixes them), none subtracted
+        st = float(np.sqrt((y[tr, :2] ** 2).mean())) + 1e-6
+        self.mean = np.zeros(3, np.float32)
+        self.scale = np.array([st, st, float(np.sqrt((y[tr, 2] ** 2).mean())) + 1e-6], np.float32)
+        self.raw = y.astype(np.float32)
         self.y = (y - self.mean) / self.scale
+        self.rng = np.random.default_rng(optim.seed)
         self.tr, self.va = tr, va
         self.autoencoder = autoencoder
         self.decoder = _Decoder(net.widths) if autoencoder else None
@@ -245,8 +266,11 @@ class OdometryTask(Task):
         if self.decoder is not None:
             rec = self.decoder(self.odo.features(x))
             return F.mse_loss(rec, x), {"n": len(batch)}
+        raw = self.raw[batch]
+        if self.meta["spec"].get("rotate"):
+            x, raw = rotate_pairs(x, raw, self.rng.integers(0, x.shape[-1], len(batch)))
         out = self.net(x)
-        loss = F.mse_loss(out, torch.from_numpy(self.y[batch]))
+        loss = F.mse_loss(out, torch.from_numpy(((raw - self.mean) / self.scale).astype(np.float32)))
         return loss, {"n": len(batch)}
 
     def make_optimizer(self, cfg: OptimConfig) -> tuple[torch.optim.Optimizer, Any]:
@@ -432,8 +456,8 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
                  icp: bool = False) -> dict[str, Any]:
     """Estimate the motion of every consecutive pair (CNN, and ICP with ``icp`` or without a model),
     integrate the trajectory, compare with ground truth where the manifest has it, and with ``out``
-    write a copy of the manifest with ``dx,dy,dheading`` (the estimated odometry, which
-    ``placerec track`` takes as its motion model) and ``x_lidar,y_lidar,heading_lidar``."""
+    write a copy of the manifest whose odometry is the LiDAR's (:func:`_write_odometry`), which
+    ``placerec track`` takes as its motion model."""
     sw = read_sweeps(sequences)
     methods: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
     if model_path is not None:
@@ -514,11 +538,16 @@ def _integrate_from(p0: np.ndarray, mot: np.ndarray, pairs: np.ndarray, seg: np.
 
 
 def _write_odometry(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray, out: Path) -> None:
+    """The manifest again (absolute paths) with the integrated LiDAR poses as the odometry pose columns
+    ``x_odom,y_odom,heading_odom`` (what ``placerec track`` differences into robot-frame steps in its
+    own frame convention; a pose needs no agreement on which sensor axis is forward) and the
+    per-pair motion in the sensor frame as ``lidar_dx,lidar_dy,lidar_dheading``. Wheel odometry
+    columns of the input are replaced."""
     poses = _integrate(sw, pairs, mot)
     by_end = {int(b): k for k, (a, b) in enumerate(pairs)}
     drop = {"dx", "dy", "dheading", "x_odom", "y_odom", "heading_odom"}
-    cols = [c for c in sw.manifest.columns if c not in drop] + ["dx", "dy", "dheading", "x_lidar", "y_lidar",
-                                                                "heading_lidar"]
+    cols = [c for c in sw.manifest.columns if c not in drop] + ["x_odom", "y_odom", "heading_odom", "lidar_dx",
+                                                                "lidar_dy", "lidar_dheading"]
     rows: list[dict[str, object]] = []
     for i, r in enumerate(sw.manifest.rows):
         k = by_end.get(i)
@@ -527,9 +556,9 @@ def _write_odometry(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray, out: Path) -
         row["path"] = str(sw.manifest.files[i])
         if r.get("lidar"):
             row["lidar"] = str((Path(sw.manifest.source).parent / str(r["lidar"])).resolve())
-        row.update({"dx": f"{m[0]:.4f}", "dy": f"{m[1]:.4f}", "dheading": f"{m[2]:.3f}",
-                    "x_lidar": f"{poses[i, 0]:.4f}", "y_lidar": f"{poses[i, 1]:.4f}",
-                    "heading_lidar": f"{poses[i, 2]:.3f}"})
+        row.update({"x_odom": f"{poses[i, 0]:.4f}", "y_odom": f"{poses[i, 1]:.4f}",
+                    "heading_odom": f"{poses[i, 2]:.3f}", "lidar_dx": f"{m[0]:.4f}", "lidar_dy": f"{m[1]:.4f}",
+                    "lidar_dheading": f"{m[2]:.3f}"})
         rows.append(row)
     write_manifest(out, rows, cols)
 

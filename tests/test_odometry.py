@@ -111,17 +111,17 @@ def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
     # sweeps) the translation stays near the constant-motion guess, which a mostly straight drive favours
     assert cnn["heading_err_mean_deg"] < 0.7 * base_turn, (cnn, base_turn)
     assert cnn["trans_err_mean_m"] < 1.5 * base, (cnn, base)
-    # the written odometry is what placerec track reads: robot-frame steps that integrate to x_lidar
-    from placerec.track import motions
+    # the written odometry is what placerec track reads: its steps are the true steps, up to the error
+    from placerec.track import motions, odometry_step
 
     w = read_manifest(tmp_path / "with_odometry.csv")
     mo = motions(w)
     assert all(m.frame == "robot" for m in mo[1:]) and mo[0].forward == 0
-    x = np.array([float(r["x_lidar"]) for r in w.rows])
-    p = (float(w.rows[0]["x"]), float(w.rows[0]["y"]), float(w.rows[0]["heading"]))
-    for m in mo[1:]:
-        p = compose(*p, m.forward, m.left, m.turn)
-    assert abs(p[0] - x[-1]) < 1e-2
+    truth = [odometry_step(*te.pose[i - 1], *te.pose[i]) for i in range(1, len(mo))]
+    err = [np.hypot(m.forward - t[0], m.left - t[1]) for m, t, k in zip(mo[1:], truth, te.kidnap[1:]) if not k]
+    assert np.mean(err) < 1.5 * base + 1e-9
+    fwd = np.array([t[0] for t in truth])
+    assert np.corrcoef(fwd, [m.forward for m in mo[1:]])[0, 1] > 0.5  # the same axis is forward
 
 
 def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path):

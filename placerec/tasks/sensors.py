@@ -166,19 +166,12 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
     out = Path(out)
     if len(spec.sensors) > 1 and spec.fusion == "late":
         check_checkpoint_out(out, [manifest_path])
-        members = {}
+        parts = {}
         for s in spec.sensors:
-            part = out.with_suffix(f".{s}.pt")
-            log.info("late fusion: the %s model (%s)", s, part)
-            train_sensors(manifest_path, part, replace(spec, sensors=(s,)), optim, resume=resume)
-            members[s] = _read(part)
-        classes = {tuple(m["head"]["classes"]) for m in members.values()}
-        if len(classes) != 1:
-            raise PlacerecError(f"{manifest_path}: the per-sensor models know different places; train them on "
-                                "the same rows")
-        save_torch(out, {"format": SENSOR_FORMAT, "version": SENSOR_VERSION, "fusion": "late",
-                         "spec": {**asdict(spec), "sensors": list(spec.sensors)}, "members": members})
-        return out
+            parts[s] = out.with_suffix(f".{s}.pt")
+            log.info("late fusion: the %s model (%s)", s, parts[s])
+            train_sensors(manifest_path, parts[s], replace(spec, sensors=(s,)), optim, resume=resume)
+        return combine_late(parts, out)
     manifest = read_manifest(manifest_path, images="camera" in spec.sensors)
     splits = np.array([r.get("split", "train") or "train" for r in manifest.rows], dtype=object)
     manifest = manifest.subset(np.flatnonzero(splits != "test"))
@@ -218,6 +211,21 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
              len(va), n_out)
     fit(task, optim, RunFiles(best=out, last=last), state)
     return out
+
+
+def combine_late(parts: dict[str, Path], out: str | Path) -> Path:
+    """One late-fusion model file from single-sensor classifiers trained on the same rows."""
+    members = {s: _read(p) for s, p in parts.items()}
+    for s, m in members.items():
+        if m.get("fusion") == "late" or len(m["spec"]["sensors"]) != 1 or m["spec"]["task"] != "classify":
+            raise PlacerecError(f"{parts[s]}: late fusion needs single-sensor classify models")
+    if len({tuple(m["head"]["classes"]) for m in members.values()}) != 1:
+        raise PlacerecError("the per-sensor models know different places; train them on the same rows")
+    first = next(iter(members.values()))["spec"]
+    sensors = [s for s in SENSORS if s in members]
+    save_torch(out, {"format": SENSOR_FORMAT, "version": SENSOR_VERSION, "fusion": "late",
+                     "spec": {**first, "sensors": sensors, "fusion": "late"}, "members": members})
+    return Path(out)
 
 
 def _read(path: str | Path) -> dict[str, Any]:
@@ -373,4 +381,5 @@ def format_sensor_report(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["SENSORS", "SensorModel", "SensorSpec", "evaluate_sensors", "is_sensor_model", "train_sensors"]
+__all__ = ["SENSORS", "SensorModel", "SensorSpec", "combine_late", "evaluate_sensors", "is_sensor_model",
+           "train_sensors"]
