@@ -66,6 +66,7 @@ def main() -> None:
         out = data.parent / (name.replace(",", "").replace(" ", "_").replace("(", "").replace(")", "")
                              .replace("+", "_") + ".pt")
         t = time.time()
+        reused = fusion == "combine" or (args.reuse and len(sensors) == 1 and out.is_file())
         if fusion == "combine":  # late fusion: the single-sensor models above, combined
             combine_late({s: single[s] for s in sensors}, out)
         elif not (args.reuse and len(sensors) == 1 and out.is_file()):
@@ -78,11 +79,13 @@ def main() -> None:
         train_s = time.time() - t
         rep = evaluate_sensors(out, man, split="test")
         c = rep["cases"]["all"]
-        res["rows"].append({"model": name, "sensors": list(sensors), "lidar_encoder": enc, "train_s": train_s,
+        res["rows"].append({"model": name, "sensors": list(sensors), "lidar_encoder": enc,
+                            "train_s": None if reused else train_s,
                             "cases": rep["cases"]})
         pub = PUBLISHED.get(name)
         lines.append(f"| {name} | {100 * c['accuracy']:.1f}% | {c['error_median_m']:.3f} | "
-                     f"{100 * c['within_0.5m']:.1f}% | {f'{pub:.1f}%' if pub else '-'} | {train_s:.0f} |")
+                     f"{100 * c['within_0.5m']:.1f}% | {f'{pub:.1f}%' if pub else '-'} | "
+                     f"{'reused' if reused else f'{train_s:.0f}'} |")
         if len(sensors) > 1:
             for case, r in rep["cases"].items():
                 missing_lines.append(f"| {name} | {case} | {100 * r['accuracy']:.1f}% | {r['error_median_m']:.3f} |")

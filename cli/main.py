@@ -629,7 +629,7 @@ def train_cmd(
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     sensors: Annotated[Optional[str], typer.Option(
         help="Train a place model of other sensors instead of an image CNN: a comma list of uwb, mmwave, lidar "
-             "and camera (a frozen EfficientNet-Lite0 embedding); several = fusion with sensor dropout. Uses "
+             "and camera (a frozen EfficientNet-Lite0 embedding); several = fused (see --fusion). Uses "
              "--epochs (default 30), --batch (64), --lr (Adam, default 0.001 here), --label, --val-fraction, "
              "--seed, --resume.")] = None,
     lidar_encoder: Annotated[str, typer.Option(help="--sensors lidar: range (2-D CNN on the range image) or "
@@ -646,6 +646,8 @@ def train_cmd(
     the first epoch: a bad one stops the run at once (or is skipped with --skip-bad)."""
     _setup(quiet)
     if sensors is not None:
+        if skip_bad:
+            raise OptionError("--skip-bad does not apply to --sensors yet: fix or remove the bad rows")
         from placerec.sensors import parse_sensors
         from placerec.tasks.sensors import SensorSpec, train_sensors
         from placerec.trainer import OptimConfig as _Optim
@@ -656,8 +658,12 @@ def train_cmd(
         optim_s = _Optim(epochs=epochs or 30, lr=lr if lr != 0.01 else 1e-3, batch=batch or 64, seed=seed,
                          optimizer="adam")
         train_sensors(manifest, out, spec_s, optim_s, resume=resume)
-        typer.echo(f"{out}: best {task.value} model of {'+'.join(spec_s.sensors)}; log {out.with_suffix('.log.csv')}, "
-                   f"plot {out.with_suffix('.png')}")
+        if len(spec_s.sensors) > 1 and spec_s.fusion == "late":
+            typer.echo(f"{out}: late fusion of {', '.join(str(out.with_suffix(f'.{x}.pt')) for x in spec_s.sensors)} "
+                       "(each with its own log and plot)")
+        else:
+            typer.echo(f"{out}: best {task.value} model of {'+'.join(spec_s.sensors)}; log "
+                       f"{out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}")
         return
     from placerec.augment import AugmentConfig
     from placerec.train import TrainSpec, train
@@ -1003,9 +1009,11 @@ def odometry_run(
     model: Annotated[Optional[Path], typer.Option(help="Odometry model (placerec odometry train); without it, "
                                                   "ICP only.")] = None,
     icp: Annotated[bool, typer.Option("--icp", help="Also run ICP scan matching on the same pairs.")] = False,
-    out: Annotated[Optional[Path], typer.Option("--out", help="Write the manifest with dx,dy,dheading (the "
-                                                "estimated odometry: placerec track uses it) and the integrated "
-                                                "x_lidar,y_lidar,heading_lidar.")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Write the manifest again with the LiDAR odometry "
+                                                "(the CNN's with --model, else ICP's) as x_odom,y_odom,heading_odom "
+                                                "(replacing any wheel odometry; placerec track uses it) and the "
+                                                "sensor-frame steps lidar_dx,lidar_dy,lidar_dheading.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing --out file.")] = False,
     as_json: Annotated[bool, typer.Option("--json")] = False,
     quiet: Quiet = False,
 ) -> None:
@@ -1015,5 +1023,7 @@ def odometry_run(
 
     if out is not None and out.exists() and out.resolve() == sequences.resolve():
         raise OptionError(f"--out {out} is the input manifest; write the odometry to a new file")
+    if out is not None and out.exists() and not overwrite:
+        raise OptionError(f"--out {out} exists; pass --overwrite to replace it, or name a new file")
     rep = run_odometry(model, sequences, out, icp=icp)
     typer.echo(dumps(rep) if as_json else format_odometry_report(rep))

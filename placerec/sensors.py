@@ -52,13 +52,15 @@ def radio_values(manifest: Manifest, column: str) -> np.ndarray:
         raise PlacerecError(f"{manifest.source}: no {column!r} column; add one (semicolon-separated readings, "
                             f"empty = missing) or leave {column} out of --sensors")
     rows = [r.get(column, "") or "" for r in manifest.rows]
-    widths = {len(v.split(";")) for v in rows if v}
+    counts = [len(v.split(";")) if v else 0 for v in rows]
+    widths = {c for c in counts if c}
     if not widths:
         raise PlacerecError(f"{manifest.source}: column {column!r} is empty on every row")
+    k = max(widths, key=lambda w: counts.count(w))
     if len(widths) > 1:
-        raise PlacerecError(f"{manifest.source}: column {column!r} has rows with {sorted(widths)} fields; every "
-                            "row needs the same number (one per anchor, empty = missing)")
-    k = widths.pop()
+        bad = next(i for i, c in enumerate(counts) if c and c != k)
+        raise PlacerecError(f"{manifest.where(bad)}: {column} has {counts[bad]} fields, most rows {k}; every row "
+                            "needs the same number (one per anchor, empty = missing)")
     out = np.full((len(rows), k), np.nan, np.float32)
     for i, v in enumerate(rows):
         if not v:
@@ -70,10 +72,10 @@ def radio_values(manifest: Manifest, column: str) -> np.ndarray:
             try:
                 x = float(f)
             except ValueError:
-                raise PlacerecError(f"{manifest.source}: line {i + 2}: {column} field {j + 1} is {f!r}, not a "
+                raise PlacerecError(f"{manifest.where(i)}: {column} field {j + 1} is {f!r}, not a "
                                     "number; leave it empty for a missing reading") from None
             if not math.isfinite(x):
-                raise PlacerecError(f"{manifest.source}: line {i + 2}: {column} field {j + 1} is {f}; leave it "
+                raise PlacerecError(f"{manifest.where(i)}: {column} field {j + 1} is {f}; leave it "
                                     "empty for a missing reading")
             out[i, j] = x
     return out
@@ -148,7 +150,7 @@ def _lidar(manifest: Manifest, encoder: str, shape: tuple[int, int] | None) -> t
         rel = (manifest.rows[i].get("lidar") or "").strip()
         if not rel:
             continue
-        where = f"{manifest.source}: line {i + 2}"
+        where = manifest.where(i)
         d = read_lidar(base / rel, where)
         r = d["range"]
         if shape is None:

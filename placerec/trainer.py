@@ -180,6 +180,8 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
         model.load_state_dict(resume_state["model"])
         opt.load_state_dict(resume_state["optimizer"])
         sched.load_state_dict(resume_state["scheduler"])
+        if isinstance(sched, torch.optim.lr_scheduler.StepLR):  # the schedule of this run, not the first's
+            sched.step_size = cfg.step or cfg.epochs + 1  # (--epochs 8 --resume after 4 decayed at epoch 5)
         history = list(resume_state["history"])
         best = resume_state.get("best")
         start = int(resume_state["epoch"]) + 1

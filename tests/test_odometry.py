@@ -135,3 +135,16 @@ def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path):
         read_sweeps(p)
     pts = horizontal_points(np.zeros((16, 32)))
     assert pts.shape == (0, 2)
+
+
+def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path):
+    from typer.testing import CliRunner
+
+    from placerec.cli.main import app
+
+    note = tmp_path / "note.txt"
+    note.write_text("hi")
+    r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(note), "-q"])
+    assert r.exit_code != 0 and "exists" in r.output and note.read_text() == "hi"
+    r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(note), "--overwrite", "-q"])
+    assert r.exit_code == 0 and "x_odom" in note.read_text().splitlines()[0]

@@ -101,7 +101,8 @@ def test_lidar_sweeps_see_the_shelves_and_the_days_boxes(sens_wh):
 
 def test_radio_columns_bad_values_are_one_line_errors(tmp_path):
     p = tmp_path / "m.csv"
-    for body, msg in (("a.jpg,1;2;3\nb.jpg,1;2\n", "same number"), ("a.jpg,1;x;3\n", "line 2: uwb field 2"),
+    for body, msg in (("a.jpg,1;2;3\nb.jpg,1;2;3\nc.jpg,1;2\n", "line 4 .*has 2 fields, most rows 3"),
+                      ("a.jpg,1;x;3\n", "line 2 .*uwb field 2"),
                       ("a.jpg,1;inf;3\n", "field 2 is inf")):
         p.write_text("path,uwb\n" + body)
         with pytest.raises(PlacerecError, match=msg):
@@ -173,7 +174,18 @@ def test_sensor_model_files_are_checked(tmp_path, sens_wh):
         lid.write_bytes(data[:100])
         from placerec.sensors import load_sensor_data
 
-        with pytest.raises(PlacerecError, match="line 2: LiDAR file .* unreadable"):
+        with pytest.raises(PlacerecError, match="line 2 .*LiDAR file .* unreadable"):
             load_sensor_data(man, ("lidar",))
     finally:
         lid.write_bytes(data)
+
+
+def test_resume_with_more_epochs_keeps_the_learning_rate(tmp_path):
+    man = tmp_path / "radio.csv"
+    _radio_manifest(man, 1, 1)
+    out = tmp_path / "uwb.pt"
+    spec = SensorSpec(sensors=("uwb",))
+    train_sensors(man, out, spec, OptimConfig(epochs=2, lr=1e-3, batch=32, optimizer="adam"))
+    train_sensors(man, out, spec, OptimConfig(epochs=4, lr=1e-3, batch=32, optimizer="adam"), resume=True)
+    lrs = [float(r["lr"]) for r in csv.DictReader(out.with_suffix(".log.csv").open())]
+    assert len(lrs) == 4 and set(lrs) == {1e-3}  # the first run's schedule (decay after epoch 3) is not kept

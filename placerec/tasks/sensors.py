@@ -119,7 +119,7 @@ class SensorTask(Task):
             return F.cross_entropy(out, y), {"acc": float((out.argmax(1) == y).float().mean()), "n": len(idx)}
         scale = torch.tensor(self.targets.head["scale"], dtype=torch.float32)
         l1 = (out - y).abs()
-        return l1.mean(), {"l1_m": float((l1 * scale).mean()), "n": len(idx)}
+        return l1.mean(), {"l1_m": float((l1.detach() * scale).mean()), "n": len(idx)}
 
     def step(self, batch: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
         inputs, present = _tensors(self.data, self.spec.sensors, batch)
@@ -166,6 +166,8 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
     out = Path(out)
     if len(spec.sensors) > 1 and spec.fusion == "late":
         check_checkpoint_out(out, [manifest_path])
+        man = read_manifest(manifest_path, images="camera" in spec.sensors)
+        load_sensor_data(man, tuple(x for x in spec.sensors if x != "camera"), spec.lidar_encoder)  # all readable
         parts = {}
         for s in spec.sensors:
             parts[s] = out.with_suffix(f".{s}.pt")
