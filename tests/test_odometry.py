@@ -138,9 +138,8 @@ def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path):
 
 
 def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path):
-    from typer.testing import CliRunner
-
     from placerec.cli.main import app
+    from typer.testing import CliRunner
 
     note = tmp_path / "note.txt"
     note.write_text("hi")
