@@ -182,8 +182,8 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
 
 
 def _sensor_stage(cfg: DemoConfig, data: Path, out: Path) -> dict[str, Any]:
-    """The fused camera + UWB + 60 GHz cell classifier with sensor dropout, evaluated with every sensor,
-    each missing and each alone (the camera: the off-the-shelf EfficientNet-Lite0 embedding)."""
+    """The fused camera + UWB + 60 GHz cell classifier (late fusion, the default), evaluated with every
+    sensor, each missing and each alone (the camera: the off-the-shelf EfficientNet-Lite0 embedding)."""
     from placerec.sensors import parse_sensors
     from placerec.tasks.sensors import SensorSpec, evaluate_sensors, train_sensors
 
@@ -202,7 +202,7 @@ def _sensor_stage(cfg: DemoConfig, data: Path, out: Path) -> dict[str, Any]:
     if not done:
         for f in (model, last):
             f.unlink(missing_ok=True)
-        log.info("[5/5] fused sensor model (%s, sensor dropout %.1f, %d epochs)", "+".join(spec.sensors), spec.drop,
+        log.info("[5/5] fused sensor model (%s, %s fusion, %d epochs)", "+".join(spec.sensors), spec.fusion,
                  cfg.sensor_epochs)
         train_sensors(data / "manifest.csv", model, spec,
                       OptimConfig(epochs=cfg.sensor_epochs, lr=1e-3, batch=64, optimizer="adam"))
@@ -281,11 +281,12 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         ]
     sens = summary.get("sensors")
     if sens:
-        parts += ["## Other sensors: camera, UWB and 60 GHz fused with sensor dropout", "",
-                  "One cell classifier over the camera (the off-the-shelf EfficientNet-Lite0 embedding with a trained "
-                  "MLP), the 32-slot UWB ranges and the 10 RSSI values of the same samples; trained with each sensor "
-                  "dropped at random, so it answers from any subset. Published (438 cells): camera 92.6%, UWB 59.0%, "
-                  "60 GHz 24.7%, fused 90.7%.", "",
+        parts += ["## Other sensors: camera, UWB and 60 GHz, fused", "",
+                  "A cell classifier per sensor of the same samples (the camera: the off-the-shelf EfficientNet-Lite0 "
+                  "embedding with a trained MLP; the 32-slot UWB ranges; the 10 RSSI values), fused late: their "
+                  "class posteriors multiplied over the sensors a query has, so it answers from any subset. "
+                  "Published (438 cells, early fusion with sensor dropout): camera 92.6%, UWB 59.0%, 60 GHz 24.7%, "
+                  "fused 90.7%.", "",
                   "| sensors used | cell accuracy | median error | within 0.5 m |", "|---|---|---|---|"]
         for name, c in sens["cases"].items():
             parts.append(f"| {name} | {100 * c['accuracy']:.1f}% | {c['error_median_m']:.2f} m | "
