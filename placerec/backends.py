@@ -10,6 +10,9 @@ embedder digest in ``$PLACEREC_CACHE/backends.json``; ``placerec bench`` shows t
 A forced ``--backend onnx|torch`` or ``--bf16`` is taken as given. An ONNX export or session
 failure falls back to torch for that model for the rest of the process.
 
+A bf16 choice is also checked on labelled references at ``index build`` (:func:`placerec.build.bf16_check`:
+recall@1 as for int8) where the map has at least 100 of them.
+
 int8 is not a candidate of ``auto``: it needs calibration images and moves vectors further than bf16
 (cosine 0.985 to fp32 for EfficientNet-Lite0 on rendered warehouse images), so it is an explicit
 ``index build --int8`` with its own recall check (:mod:`placerec.quantize`); an index built so runs

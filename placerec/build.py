@@ -87,6 +87,9 @@ def build_index(
         log.info("backend: %s", choice.describe())
     attachments: dict[str, bytes] = {}
     int8_report = None
+    options, bf16_report = bf16_check(loaded, manifest, geo, label, options, choice) if not int8 else (options, None)
+    if bf16_report is not None and not bf16_report["accepted"]:
+        choice = replace(choice, backend=options.backend, bf16=False, source="measured, bf16 refused by the check")
     if int8:
         if options.features is not None:
             raise OptionError("--int8 cannot fill --features (that folder keeps fp32 vectors); drop one of them")
@@ -108,6 +111,8 @@ def build_index(
                         "cosine_to_fp32": choice.cosine}}
     if int8_report is not None:
         meta["backend"]["int8"] = int8_report
+    if bf16_report is not None:
+        meta["backend"]["bf16_check"] = bf16_report
     index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params)
     index.attachments = attachments
     check_out_dir(out_dir)  # again: it may have changed while we embedded
@@ -141,18 +146,7 @@ def int8_embedder(model: LoadedModel, manifest: Manifest, geometry: CameraGeomet
         log.warning("int8 NOT used (%s); building in fp32", why)
         return {"accepted": False, "why_not": why, "probes": 0, "recall_rows": 0}, None
     labels = place_labels(manifest.rows, manifest.columns, label, str(manifest.source))
-    rest = np.setdiff1d(np.arange(n), calib)
-    groups: dict[str, list[int]] = {}
-    for i in rest:
-        groups.setdefault(str(labels[i]), []).append(int(i))
-    probe: list[int] = []
-    for g in rng.permutation(sorted(groups)):
-        if len(groups[g]) >= 2 and len(probe) < quantize.PROBE_IMAGES:
-            probe += groups[g][: quantize.PROBE_IMAGES - len(probe)]
-    if len(probe) < quantize.PROBE_IMAGES:  # too few repeated places: fill with the others
-        taken = set(probe)
-        extra = [int(i) for i in rest if int(i) not in taken]
-        probe += extra[: quantize.PROBE_IMAGES - len(probe)]
+    probe = probe_rows(labels, np.setdiff1d(np.arange(n), calib), rng)
     cfg = model.config
     xs = []
     for i in calib:
@@ -170,19 +164,8 @@ def int8_embedder(model: LoadedModel, manifest: Manifest, geometry: CameraGeomet
     key = quantize.register(data)
     quant_s = time.perf_counter() - t
     fp32_opts = effective_options(model, replace(options, features=None))
-    files = [manifest.files[i] for i in probe]
-    where = lambda j: manifest.where(probe[j])  # noqa: E731
-    v32, ok32 = embed_files(model, files, geometry, fp32_opts, where=where, desc="int8 check: fp32")
-    v8, ok8 = embed_files(model, files, geometry, replace(options, backend="onnx-int8", int8=key, features=None),
-                          where=where, desc="int8 check: int8")
-    keep = ok32 & ok8
-    if keep.sum() < 2:
-        raise PlacerecError(f"{manifest.source}: fewer than 2 probe images could be embedded for the --int8 check")
-    probe_labels = labels[np.array(probe)][keep]
-    if len(set(probe_labels.tolist())) == len(probe_labels):  # every place seen once: neighbourhoods instead
-        xy = np.array([[_num(manifest.rows[i].get("x")), _num(manifest.rows[i].get("y"))] for i in probe])[keep]
-        probe_labels = quantize.position_labels(xy)
-    report = quantize.check(v32[keep], v8[keep], probe_labels)
+    report = compare_on_probes(model, manifest, geometry, probe, labels, fp32_opts,
+                               replace(options, backend="onnx-int8", int8=key, features=None), "int8")
     x = torch.from_numpy(np.stack(xs[:8]))
     ms = {}
     for name, opt in (("int8", replace(options, backend="onnx-int8", int8=key)), ("fp32", fp32_opts)):
@@ -205,6 +188,70 @@ def int8_embedder(model: LoadedModel, manifest: Manifest, geometry: CameraGeomet
         return report, data
     log.warning("%s: int8 NOT used (%s); building with %s", summary, report["why_not"], fp32_name)
     return report, None
+
+
+def probe_rows(labels: np.ndarray, candidates: np.ndarray, rng: np.random.Generator) -> list[int]:
+    """Up to :data:`~placerec.quantize.PROBE_IMAGES` of ``candidates``: whole places seen at least
+    twice first (so that recall@1 can be counted), then any."""
+    from placerec import quantize
+
+    groups: dict[str, list[int]] = {}
+    for i in candidates:
+        groups.setdefault(str(labels[i]), []).append(int(i))
+    probe: list[int] = []
+    for g in rng.permutation(sorted(groups)):
+        if len(groups[g]) >= 2 and len(probe) < quantize.PROBE_IMAGES:
+            probe += groups[g][: quantize.PROBE_IMAGES - len(probe)]
+    if len(probe) < quantize.PROBE_IMAGES:  # too few repeated places: fill with the others
+        taken = set(probe)
+        probe += [int(i) for i in candidates if int(i) not in taken][: quantize.PROBE_IMAGES - len(probe)]
+    return probe
+
+
+def compare_on_probes(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry, probe: list[int],
+                      labels: np.ndarray, ref: EmbedOptions, new: EmbedOptions, what: str) -> dict[str, Any]:
+    """Embed the probe rows with ``ref`` (fp32) and ``new`` and judge ``new``
+    (:func:`placerec.quantize.check`: cosine, recall@1 by place or, for places seen once, by position)."""
+    from placerec import quantize
+
+    files = [manifest.files[i] for i in probe]
+    where = lambda j: manifest.where(probe[j])  # noqa: E731
+    va, oka = embed_files(model, files, geometry, replace(ref, cache_dir=None), where=where,
+                          desc=f"{what} check: fp32")
+    vb, okb = embed_files(model, files, geometry, replace(new, cache_dir=None), where=where, desc=f"{what} check")
+    keep = oka & okb
+    if keep.sum() < 2:
+        raise PlacerecError(f"{manifest.source}: fewer than 2 probe images could be embedded for the {what} check")
+    probe_labels = labels[np.array(probe)][keep]
+    if len(set(probe_labels.tolist())) == len(probe_labels):  # every place seen once: neighbourhoods instead
+        xy = np.array([[_num(manifest.rows[i].get("x")), _num(manifest.rows[i].get("y"))] for i in probe])[keep]
+        probe_labels = quantize.position_labels(xy)
+    return quantize.check(va[keep], vb[keep], probe_labels)
+
+
+def bf16_check(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry, label: str,
+               options: EmbedOptions, choice: Any) -> tuple[EmbedOptions, dict[str, Any] | None]:
+    """Where ``auto`` chose bf16 and the map is large enough (2 x MIN_PROBES references), check bf16 on
+    probe references as int8 is checked (recall@1 within 0.5 points of fp32); if it fails, build with the
+    fastest fp32 backend instead. Returns the options to build with and the check's report."""
+    from placerec import quantize
+
+    if not (options.backend == "auto" and choice.bf16) or len(manifest.files) < 2 * quantize.MIN_PROBES:
+        return options, None
+    labels = place_labels(manifest.rows, manifest.columns, label, str(manifest.source))
+    probe = probe_rows(labels, np.arange(len(manifest.files)), np.random.default_rng(0))
+    ref = replace(options, backend="torch", bf16=False, features=None)
+    rep = compare_on_probes(model, manifest, geometry, probe, labels, ref,
+                            replace(options, backend="torch", bf16=True, features=None), "bf16")
+    rep["recall_at_1_bf16"] = rep.pop("recall_at_1_int8", None)
+    if rep["accepted"]:
+        log.info("bf16 check: recall@1 %.1f%% vs fp32 %.1f%% over %d probes: bf16 kept",
+                 100 * rep["recall_at_1_bf16"], 100 * rep["recall_at_1_fp32"], rep["recall_rows"])
+        return options, rep
+    fp32 = min((n for n in choice.ms_per_image if not n.endswith("-bf16")), key=lambda n: choice.ms_per_image[n],
+               default="torch")
+    log.warning("bf16 NOT used (%s); building with %s", rep["why_not"], fp32)
+    return replace(options, backend=fp32, bf16=False), rep
 
 
 def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: EmbedOptions = EmbedOptions(),

@@ -156,3 +156,21 @@ def test_position_labels_group_neighbours():
     lab = quantize.position_labels(xy)
     assert lab[0] == lab[1] == lab[2] and lab[3] == lab[4] and lab[5] == lab[6] and len(set(lab)) == 3
     assert quantize.position_labels(np.array([[0, np.nan], [1, 1]])) is None
+
+
+@pytest.mark.parametrize("passes", [True, False])
+def test_a_bf16_choice_is_checked_on_recall_and_refused_when_it_fails(tiny_wh, tmp_path, monkeypatch, passes):
+    from placerec import backends
+    from placerec.backends import BackendChoice
+
+    fake = BackendChoice("torch", True, "measured", {"onnx": 1.0, "torch": 2.0, "torch-bf16": 0.5},
+                         {"onnx": 1.0, "torch": 1.0, "torch-bf16": 0.9999})
+    monkeypatch.setattr(backends, "choose", lambda *a, **k: fake)  # as on a CPU where bf16 is fastest
+    monkeypatch.setattr(quantize, "MIN_PROBES", 10)
+    if not passes:
+        monkeypatch.setattr(quantize, "MIN_COSINE", 1.01)
+    idx = build_index(tiny_wh / "manifest.csv", tmp_path / "ix", model="resnet18", input_size=64, split="train",
+                      options=EmbedOptions(workers=0, cache_dir=None))
+    b = idx.meta["backend"]
+    assert b["bf16_check"]["accepted"] is passes and b["bf16_check"]["recall_rows"] >= 10
+    assert b["built_with"] == ("torch-bf16" if passes else "onnx")
