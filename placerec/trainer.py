@@ -107,6 +107,16 @@ class Task(ABC):
     def title(self) -> str:
         return self.name
 
+    def make_optimizer(self, cfg: OptimConfig) -> tuple[torch.optim.Optimizer, Any]:
+        """Optimiser and schedule (default :func:`make_optimizer` over ``net``; LiDAR odometry adds max-norm)."""
+        return make_optimizer(self.net, cfg)
+
+    def save_run(self, files: RunFiles, state: dict[str, Any], history: list[dict[str, float]],
+                 is_best: bool) -> None:
+        """Write the epoch's checkpoint(s) (default: embedder checkpoints; sensor and odometry models
+        write their own formats)."""
+        _save(self, files, state, history, is_best)
+
     @property
     def embedder(self) -> Embedder:
         """The embedder the checkpoints store (``net.embedder``)."""
@@ -171,8 +181,7 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
 
     flush_denormals()  # subnormal activations slow CPU training as much as inference
     model = task.net
-    own = getattr(task, "make_optimizer", None)  # a task with its own optimiser (LiDAR odometry: max-norm)
-    opt, sched = own(cfg) if own is not None else make_optimizer(model, cfg)
+    opt, sched = task.make_optimizer(cfg)
     history: list[dict[str, float]] = []
     start = 0
     best: float | None = None
@@ -222,11 +231,7 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
             if best is None or (v < best if task.mode == "min" else v > best):
                 best, is_best = v, True
         state = train_state(model, opt, sched, epoch, history, best)
-        saver = getattr(task, "save_run", None)  # a task with its own checkpoint format (sensor models)
-        if saver is not None:
-            saver(files, state, history, is_best)
-        else:
-            _save(task, files, state, history, is_best)
+        task.save_run(files, state, history, is_best)
         write_log(files.log, history)
         _plot(task, files.plot, history)
         log.info("epoch %d/%d  %s", epoch + 1, cfg.epochs,
