@@ -73,6 +73,31 @@ def write_json(path: str | Path, obj: Any) -> Path:
     return write_text(path, dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def load_torch(path: str | Path, fmt: str, what: str, missing: str, unreadable: str, foreign: str
+               ) -> dict[str, Any]:
+    """A dict written by :func:`save_torch` whose ``format`` is ``fmt`` (``torch.load(weights_only=True)``).
+
+    Raises:
+        PlacerecError: ``f"{what} not found: {path}{missing}"``, ``f"{path}: not a readable {what} (...)
+            {unreadable}"`` (truncated or corrupt) or ``f"{path}: not a placerec {what}{foreign}"``.
+    """
+    import torch
+
+    from placerec.errors import PlacerecError
+
+    path = Path(path)
+    if not path.is_file():
+        raise PlacerecError(f"{what} not found: {path}{missing}")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise PlacerecError(f"{path}: not a readable {what} ({type(e).__name__}: truncated or corrupt?); "
+                            f"{unreadable}") from None
+    if not isinstance(obj, dict) or obj.get("format") != fmt:
+        raise PlacerecError(f"{path}: not a placerec {what}{foreign}")
+    return obj
+
+
 def save_torch(path: str | Path, obj: Any) -> Path:
     import torch
 

@@ -377,16 +377,10 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
 
 class OdometryModel:
     def __init__(self, path: str | Path) -> None:
-        path = Path(path)
-        try:
-            ck = torch.load(path, map_location="cpu", weights_only=True)
-        except FileNotFoundError:
-            raise PlacerecError(f"odometry model not found: {path}") from None
-        except Exception as e:
-            raise PlacerecError(f"{path}: not a readable odometry model ({type(e).__name__}); train it again with "
-                                "placerec odometry train") from None
-        if not isinstance(ck, dict) or ck.get("format") != ODOMETRY_FORMAT:
-            raise PlacerecError(f"{path}: not a placerec odometry model (placerec odometry train writes one)")
+        from placerec.io import load_torch
+
+        ck = load_torch(path, ODOMETRY_FORMAT, "odometry model", "", "train it again with placerec odometry train",
+                        " (placerec odometry train writes one)")
         sp = ck["spec"]
         self.spec = OdometrySpec(**{**sp, "conv": tuple(sp["conv"]), "fc": tuple(sp["fc"]), "gaps": tuple(sp["gaps"])})
         self.shape = tuple(ck["shape"])

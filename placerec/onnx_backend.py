@@ -66,6 +66,19 @@ def _add_metadata(path: Path, meta: dict[str, str]) -> None:
     onnx.save(m, str(path))
 
 
+def session_options(threads: int | None = None) -> Any:
+    """ONNX Runtime options for placerec's sessions (fp32 exports and int8 models alike): all cores
+    within an operator, one across, subnormals flushed (as :func:`placerec.backends.flush_denormals`)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads or cpu_count()
+    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
+    opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return opts
+
+
 def ort_session(model: LoadedModel, cache_dir: Path | None, threads: int | None = None) -> Any:
     """A cached ONNX Runtime session for the model (exported on first use).
 
@@ -81,11 +94,7 @@ def ort_session(model: LoadedModel, cache_dir: Path | None, threads: int | None 
     folder = (cache_dir or Path(os.environ.get("TMPDIR", "/tmp")) / "placerec-onnx") / "onnx"
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{model.digest[:24]}_{model.config.input_size}.onnx"
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads or cpu_count()
-    opts.add_session_config_entry("session.set_denormal_as_zero", "1")  # as backends.flush_denormals
-    opts.inter_op_num_threads = 1
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts = session_options(threads)
     sess = None
     if path.is_file():
         try:

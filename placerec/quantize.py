@@ -30,7 +30,6 @@ import numpy as np
 
 from placerec.errors import PlacerecError
 from placerec.models.embedder import LoadedModel
-from placerec.workers import cpu_count
 
 log = logging.getLogger(__name__)
 
@@ -105,12 +104,10 @@ def register(data: bytes) -> str:
     if key not in _SESSIONS:
         import onnxruntime as ort
 
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = cpu_count()
-        opts.inter_op_num_threads = 1
-        opts.add_session_config_entry("session.set_denormal_as_zero", "1")
+        from placerec.onnx_backend import session_options
+
         try:
-            _SESSIONS[key] = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
+            _SESSIONS[key] = ort.InferenceSession(data, session_options(), providers=["CPUExecutionProvider"])
         except Exception as e:  # damaged bytes
             raise PlacerecError(f"the index's int8 model ({INT8_FILE}) does not load ({type(e).__name__}); "
                                 "rebuild the index with placerec index build --int8") from None

@@ -188,18 +188,13 @@ def save_checkpoint(path: str | Path, embedder: Embedder, task: str = "embed", h
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load and check a placerec checkpoint dict (no model built)."""
-    path = Path(path)
-    if not path.is_file():
-        raise PlacerecError(f"checkpoint not found: {path}; check the path or pass a model name "
-                            f"({', '.join(sorted(BACKBONES))})")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise PlacerecError(f"{path}: not a readable checkpoint ({type(e).__name__}: truncated or corrupt?); "
-                            "rewrite it with placerec train/pretrain") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise PlacerecError(f"{path}: not a placerec checkpoint (one written by placerec train or pretrain); a "
-                            "plain weights file goes to --weights of index build or --init of train")
+    from placerec.io import load_torch
+
+    ckpt = load_torch(path, CHECKPOINT_FORMAT, "checkpoint",
+                      f"; check the path or pass a model name ({', '.join(sorted(BACKBONES))})",
+                      "rewrite it with placerec train/pretrain",
+                      " (one written by placerec train or pretrain); a plain weights file goes to --weights of "
+                      "index build or --init of train")
     if int(ckpt.get("version", 0)) > CHECKPOINT_VERSION:
         raise PlacerecError(f"{path}: checkpoint version {ckpt['version']} is newer than this placerec "
                             f"({CHECKPOINT_VERSION}); upgrade placerec")

@@ -231,17 +231,9 @@ def combine_late(parts: dict[str, Path], out: str | Path) -> Path:
 
 
 def _read(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
-    if not path.is_file():
-        raise PlacerecError(f"sensor model not found: {path}")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise PlacerecError(f"{path}: not a readable sensor model ({type(e).__name__}: truncated or corrupt?); "
-                            "train it again with placerec train --sensors") from None
-    if not isinstance(ck, dict) or ck.get("format") != SENSOR_FORMAT:
-        raise PlacerecError(f"{path}: not a placerec sensor model")
-    return ck
+    from placerec.io import load_torch
+
+    return load_torch(path, SENSOR_FORMAT, "sensor model", "", "train it again with placerec train --sensors", "")
 
 
 def is_sensor_model(path: str | Path) -> bool:
