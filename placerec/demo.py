@@ -185,23 +185,12 @@ def _sensor_stage(cfg: DemoConfig, data: Path, out: Path) -> dict[str, Any]:
     """The fused camera + UWB + 60 GHz cell classifier (late fusion, the default), evaluated with every
     sensor, each missing and each alone (the camera: the off-the-shelf EfficientNet-Lite0 embedding)."""
     from placerec.sensors import parse_sensors
-    from placerec.tasks.sensors import SensorSpec, evaluate_sensors, train_sensors
+    from placerec.tasks.sensors import SensorSpec, evaluate_sensors, train_sensors, trained_epochs
 
     spec = SensorSpec(sensors=parse_sensors(cfg.sensors), camera_size=cfg.input_size)
     model = out / "fused_sensors.pt"
-    last = model.with_suffix(".last.pt")
-    done = False
-    if model.is_file() and last.is_file():
-        import torch
-
-        try:
-            ck = torch.load(last, map_location="cpu", weights_only=True)
-            done = len(ck["meta"]["history"]) >= cfg.sensor_epochs and ck["spec"]["sensors"] == list(spec.sensors)
-        except Exception:
-            done = False
-    if not done:
-        for f in (model, last):
-            f.unlink(missing_ok=True)
+    if trained_epochs(model, spec) < cfg.sensor_epochs:  # a late fusion has no .last.pt: its members' histories
+        model.unlink(missing_ok=True)
         log.info("[5/5] fused sensor model (%s, %s fusion, %d epochs)", "+".join(spec.sensors), spec.fusion,
                  cfg.sensor_epochs)
         train_sensors(data / "manifest.csv", model, spec,

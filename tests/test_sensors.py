@@ -160,6 +160,12 @@ def test_fusion_learns_on_held_out_rows_and_answers_with_a_sensor_missing(tmp_pa
     model = SensorModel(out)
     ans = model.predict(model.read(read_manifest(man, images=False).split("test")), ("mmwave",))
     assert set(ans["used"]) == {"mmwave"}
+    from placerec.tasks.sensors import trained_epochs
+
+    spec = SensorSpec(sensors=("uwb", "mmwave"), fusion=fusion)
+    assert trained_epochs(out, spec) == 40  # what the demo checks before training again
+    other = SensorSpec(sensors=("uwb", "mmwave"), fusion="early" if fusion == "late" else "late")
+    assert trained_epochs(out, other) == 0
 
 
 def test_sensor_model_files_are_checked(tmp_path, sens_wh):

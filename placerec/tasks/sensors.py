@@ -236,6 +236,22 @@ def _read(path: str | Path) -> dict[str, Any]:
     return load_torch(path, SENSOR_FORMAT, "sensor model", "", "train it again with placerec train --sensors", "")
 
 
+def trained_epochs(path: str | Path, spec: SensorSpec) -> int:
+    """Epochs a sensor model was trained for with ``spec``'s sensors and fusion; 0 when it is missing,
+    unreadable or made otherwise. A late fusion file is written once its members are trained: their
+    epochs (the least); otherwise the run's ``<path>.last.pt`` history (the best file stops at the best
+    epoch)."""
+    try:
+        ck = _read(path)
+        if ck["spec"].get("sensors") != list(spec.sensors) or ck["spec"].get("fusion", "early") != spec.fusion:
+            return 0
+        if ck.get("fusion") == "late":
+            return min(int(m["meta"]["optim"]["epochs"]) for m in ck["members"].values())
+        return len(_read(Path(path).with_suffix(".last.pt"))["meta"].get("history", []))
+    except (PlacerecError, KeyError):
+        return 0
+
+
 def is_sensor_model(path: str | Path) -> bool:
     try:
         return Path(path).is_file() and _read(path) is not None
@@ -376,4 +392,4 @@ def format_sensor_report(report: dict[str, Any]) -> str:
 
 
 __all__ = ["SENSORS", "SensorModel", "SensorSpec", "combine_late", "evaluate_sensors", "is_sensor_model",
-           "train_sensors"]
+           "train_sensors", "trained_epochs"]
