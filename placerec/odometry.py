@@ -38,6 +38,7 @@ from torch import nn
 from placerec.errors import OptionError, PlacerecError
 from placerec.io import save_torch, write_json
 from placerec.manifest import Manifest, read_manifest, write_manifest
+from placerec.sensors import range_input
 from placerec.trainer import OptimConfig, RunFiles, Task, fit, seeded_order
 
 log = logging.getLogger(__name__)
@@ -116,11 +117,6 @@ class _Decoder(nn.Module):
 
 
 # --------------------------------------------------------------------------- data
-
-def range_input(r: np.ndarray) -> np.ndarray:
-    """A range image in metres (0: no return) -> the network's channel: log(1 + r) / log(31)."""
-    return (np.log1p(np.maximum(r, 0)) / np.log1p(30.0)).astype(np.float32)
-
 
 def relative_motion(x0: float, y0: float, h0: float, x1: float, y1: float, h1: float) -> tuple[float, float, float]:
     """Pose 1 in the frame of pose 0: (forward m, left m, turn deg in (-180, 180])."""

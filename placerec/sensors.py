@@ -81,6 +81,12 @@ def radio_values(manifest: Manifest, column: str) -> np.ndarray:
     return out
 
 
+def range_input(r: np.ndarray) -> np.ndarray:
+    """A range image in metres (0: no return) -> the networks' channel: log(1 + r) / log(31) (place
+    models and the odometry CNN)."""
+    return (np.log1p(np.maximum(r, 0)) / np.log1p(30.0)).astype(np.float32)
+
+
 def read_lidar(path: Path, where: str) -> dict[str, np.ndarray]:
     """A LiDAR sweep file (see the module docstring); ``where`` names it in errors."""
     try:
@@ -162,7 +168,7 @@ def _lidar(manifest: Manifest, encoder: str, shape: tuple[int, int] | None) -> t
             x = _points(d, r, i)
         else:
             inten = d.get("intensity", np.zeros_like(r))
-            x = np.stack([np.log1p(np.maximum(r, 0)) / np.log1p(30.0), inten]).astype(np.float32)
+            x = np.stack([range_input(r), inten]).astype(np.float32)
         if out is None:
             out = np.zeros((n, *x.shape), np.float32)
         out[i] = x
