@@ -23,8 +23,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
+from placerec.sensor_query import evaluate_sensors  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
-from placerec.tasks.sensors import SensorSpec, combine_late, evaluate_sensors, train_sensors  # noqa: E402
+from placerec.tasks.sensors import SensorSpec, combine_late, train_sensors  # noqa: E402
 from placerec.trainer import OptimConfig  # noqa: E402
 from placerec.workers import cpu_count  # noqa: E402
 

@@ -83,6 +83,9 @@ Features = Annotated[Optional[Path], typer.Option(
          "rest (it must be this embedder's; used instead of the cache).")]
 SkipBad = Annotated[bool, typer.Option("--skip-bad", help="Warn about and skip bad rows/images.")]
 K = Annotated[int, typer.Option("--k", min=1, help="Neighbours that vote.")]
+UseSensors = Annotated[Optional[str], typer.Option(
+    "--sensors", help="Sensor models and indexes: answer from only these of the model's sensors (comma list; "
+                      "the others count as missing).")]
 SearchParams = Annotated[Optional[str], typer.Option(
     help="Faiss search parameters of an approximate index, e.g. nprobe=32 or efSearch=256 (default: the "
          "index's tuned value).")]
@@ -195,6 +198,19 @@ def index_build(
     _setup(quiet)
     from placerec.build import build_index
 
+    if model is not None and _is_sensor_model(model):
+        given = [f for f, on in (("--weights", weights is not None), ("--size", size is not None),
+                                 ("--int8", int8), ("--features", features is not None),
+                                 ("--geometry", geometry is not None), ("--bf16", bf16)) if on]
+        if given:
+            raise OptionError(f"{model} is a sensor model: {', '.join(given)} only apply to image embedders")
+        from placerec.sensor_query import build_sensor_index
+
+        idx = build_sensor_index(model, manifest, out, factory=factory, label=label, split=split,
+                                 search_params=search_params)
+        typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {idx.meta['factory']}, label {label}, "
+                   f"embeddings of {'+'.join(idx.meta['sensor_model']['sensors'])} ({model}, kept in the index)")
+        return
     kw: dict = {"model": model or "efficientnet_lite0"}
     if model is None and features is not None:
         from placerec.features import embedder_of
@@ -260,19 +276,30 @@ def index_info(
 @user_errors
 def query(
     index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify/regress checkpoint).")],
-    images: Annotated[list[Path], typer.Argument(help="Query image(s).")],
+    images: Annotated[list[Path], typer.Argument(help="Query image(s); for a sensor model or index, manifest(s) "
+                                                 "of sensor readings.")],
     k: K = 5,
     threshold: Annotated[Optional[float], typer.Option(
         help="L2 distance above which the answer is 'unknown place'.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image.")] = False,
     rotations: Annotated[int, typer.Option(min=1, help="Checkpoints: average over this many yaw rotations.")] = 1,
-    search_params: SearchParams = None, geometry: QueryGeometry = None,
+    search_params: SearchParams = None, geometry: QueryGeometry = None, sensors: UseSensors = None,
     bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
 ) -> None:
     """Where was each IMAGE taken? Prints the neighbours and the voted answer (images cropped with
-    --geometry, else the index's or checkpoint's recorded geometry)."""
+    --geometry, else the index's or checkpoint's recorded geometry). A sensor model or an index of
+    sensor embeddings takes manifests of sensor readings instead of images: one answer per row."""
     _setup(quiet or as_json)
+    from placerec.sensor_query import is_sensor_target
 
+    if is_sensor_target(index_dir):
+        if rotations != 1 or geometry is not None or bf16:
+            raise OptionError(f"{index_dir} answers sensor readings: --rotations, --geometry and --bf16 apply to "
+                              "images")
+        _query_sensors(index_dir, images, k, threshold, search_params, sensors, as_json)
+        return
+    if sensors is not None:
+        raise OptionError(f"--sensors applies to sensor models and their indexes; {index_dir} takes images")
     from placerec.localizer import open_localizer
 
     loc = open_localizer(index_dir, k=k, options=_options(0, 32, bf16, True, False, backend), threshold=threshold,
@@ -293,6 +320,48 @@ def query(
         label = "unknown place" if a.unknown else (a.label or "")
         conf = f"{a.confidence:.2f}" if a.confidence == a.confidence else "n/a"  # a regressor has none
         typer.echo(f"answer: {label}  x={_f(a.x)} y={_f(a.y)}  confidence={conf}")
+
+
+def _is_sensor_model(model: str) -> bool:
+    from placerec.tasks.sensors import is_sensor_model
+
+    return Path(model).is_file() and is_sensor_model(model)
+
+
+def _use(sensors: str | None) -> tuple[str, ...] | None:
+    from placerec.sensors import parse_sensors
+
+    return None if sensors is None else parse_sensors(sensors)
+
+
+def _query_sensors(target: Path, manifests: list[Path], k: int, threshold: float | None, search_params: str | None,
+                   sensors: str | None, as_json: bool) -> None:
+    from placerec.manifest import read_manifest
+    from placerec.sensor_query import SensorIndex, open_sensor_answerer
+
+    loc = open_sensor_answerer(target, k=k, threshold=threshold, search_params=search_params)
+    use = _use(sensors)
+    for m in manifests:
+        man = read_manifest(m, images="camera" in loc.sensors)
+        r = loc.answer(loc.read(man), use)
+        rows = []
+        for i, a in enumerate(r.answers):
+            name = man.rows[i].get("path", str(i))
+            if as_json:
+                cands = loc.neighbors(r, i) if isinstance(loc, SensorIndex) else [
+                    {"rank": j + 1, "label": str(r.labels[i, j]), "probability": float(r.scores[i, j])}
+                    for j in range(min(k, r.ids.shape[1])) if r.ids[i, j] >= 0]
+                typer.echo(dumps({"query": name, "manifest": str(m), "used": r.used[i].split("+") if r.used[i] else [],
+                                  "neighbors" if isinstance(loc, SensorIndex) else "candidates": cands,
+                                  "answer": a.to_dict()}))
+                continue
+            label = "unknown place" if a.unknown else (a.label or "")
+            conf = f"{a.confidence:.2f}" if a.confidence == a.confidence else "n/a"
+            rows.append([name, r.used[i] or "none", label, _f(a.x), _f(a.y), conf])
+        if not as_json:
+            typer.echo(f"\n{m}")
+            _echo_table(rows, ["row", "sensors used", loc.label_kind if loc.mode != "regress" else "answer", "x", "y",
+                               "confidence"])
 
 
 def _f(v: float | None) -> str:
@@ -319,7 +388,7 @@ def evaluate(
     split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
     skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, geometry: QueryGeometry = None,
-    quiet: Quiet = False,
+    sensors: UseSensors = None, quiet: Quiet = False,
 ) -> None:
     """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR (queries cropped
     with --geometry, else camera.json beside the query manifest, else the index's or checkpoint's geometry)."""
@@ -342,14 +411,21 @@ def evaluate(
         if out is not None:
             typer.echo(f"report: {out}")
         return
-    from placerec.tasks.sensors import evaluate_sensors, format_sensor_report, is_sensor_model
+    from placerec.sensor_query import evaluate_sensors, format_sensor_report, is_sensor_target
 
-    if index_dir.is_file() and is_sensor_model(index_dir):
-        report = evaluate_sensors(index_dir, query_manifest, split=split, out_dir=out)
+    if is_sensor_target(index_dir):
+        if features is not None or geometry is not None or rotations is not None:
+            raise OptionError(f"{index_dir} answers sensor readings: --features, --geometry and --rotations apply "
+                              "to images")
+        report = evaluate_sensors(index_dir, query_manifest, split=split, out_dir=out, k=k,
+                                  positives=None if positives == "cell" else positives, use=_use(sensors),
+                                  latency_samples=latency_samples, threshold=threshold, search_params=search_params)
         typer.echo(format_sensor_report(report))
         if out is not None:
             typer.echo(f"report: {out}")
         return
+    if sensors is not None:
+        raise OptionError(f"--sensors applies to sensor models and their indexes; {index_dir} takes images")
     rotations = rotations or 1
     if index_dir.is_file() and (threshold is not None or search_params):
         raise OptionError(f"{index_dir}: --threshold and --search-params apply to an index, not to a checkpoint")
@@ -631,12 +707,14 @@ def train_cmd(
         help="Train a place model of other sensors instead of an image CNN: a comma list of uwb, mmwave, lidar "
              "and camera (a frozen EfficientNet-Lite0 embedding); several = fused (see --fusion). Uses "
              "--epochs (default 30), --batch (64), --lr (Adam, default 0.001 here), --label, --val-fraction, "
-             "--seed, --resume.")] = None,
+             "--seed, --resume; --task embed also --embed-loss and --proj-dim (default 128), for an index of "
+             "sensor embeddings (placerec index build ROWS.csv --model OUT).")] = None,
     lidar_encoder: Annotated[str, typer.Option(help="--sensors lidar: range (2-D CNN on the range image) or "
                                                "points (PointNet).")] = "range",
-    fusion: Annotated[str, typer.Option(help="--sensors with several: late (a model per sensor, their class "
-                                        "posteriors multiplied; measured best) or early (one network over all, "
-                                        "with sensor dropout).")] = "late",
+    fusion: Annotated[Optional[str], typer.Option(
+        help="--sensors with several: late (a model per sensor, their class posteriors multiplied; measured best; "
+             "the default for classify) or early (one network over all, with sensor dropout; the default and only "
+             "choice for regress and embed).")] = None,
     sensor_dropout: Annotated[float, typer.Option(help="--fusion early: chance each sensor of a training "
                                                   "sample is dropped (never all).")] = 0.5,
     geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, skip_bad: SkipBad = False,
@@ -654,7 +732,8 @@ def train_cmd(
 
         spec_s = SensorSpec(sensors=parse_sensors(sensors), task=task.value, label=label,
                             lidar_encoder=lidar_encoder, drop=sensor_dropout, val_fraction=val_fraction,
-                            fusion=fusion)
+                            fusion=fusion or ("late" if task.value == "classify" else "early"),
+                            embed_loss=embed_loss, embed_dim=proj_dim or 128)
         optim_s = _Optim(epochs=epochs or 30, lr=lr if lr != 0.01 else 1e-3, batch=batch or 64, seed=seed,
                          optimizer="adam")
         train_sensors(manifest, out, spec_s, optim_s, resume=resume)

@@ -772,6 +772,10 @@ def check_meta(meta: dict[str, Any], directory: Path, require: tuple[str, ...] =
     ``require`` (a bare :class:`PlaceIndex` has neither; query and add need both).
     """
     where = directory / "meta.json"
+    if require and isinstance(meta.get("sensor_model"), dict):  # placerec.sensor_query's index: no image embedder
+        raise PlacerecError(f"{directory}: an index of {'+'.join(meta['sensor_model'].get('sensors', []))} embeddings, "
+                            "not of images: it answers manifests of sensor readings (placerec query/evaluate "
+                            f"{directory} ROWS.csv)")
     for key in require:
         if key not in meta:
             raise PlacerecError(f"{where}: no {key!r} field; it was not written by placerec index build: "

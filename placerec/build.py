@@ -262,6 +262,10 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
     Holds the index's writers' lock from reading the index to writing it back, so concurrent adds
     are serialised and none is lost (``placerec.index`` module docstring).
     """
+    from placerec.sensor_query import add_sensor_rows, is_sensor_target
+
+    if is_sensor_target(index_dir):
+        return add_sensor_rows(index_dir, manifest_path, split)
     with index_lock(index_dir):
         index = PlaceIndex.load(index_dir, require=STAGE_META)
         check_writable_index(Path(index_dir))
@@ -314,7 +318,15 @@ def index_summary(index: PlaceIndex) -> dict[str, object]:
     m = index.meta
     labels = place_labels(index.references, index.columns, m.get("label", "cell"), "index (its meta.json label)")
     xy = index.xy()
-    s: dict[str, object] = {
+    if isinstance(m.get("sensor_model"), dict):
+        sm = m["sensor_model"]
+        s: dict[str, object] = {"references": len(index), "dimension": index.dim, "factory": m.get("factory"),
+                                "sensors": "+".join(sm.get("sensors", [])), "digest": str(sm.get("sha256"))[:12],
+                                "label": m.get("label"), "places": len(set(labels.tolist())),
+                                "created": m.get("created"), "placerec_version": m.get("placerec_version"),
+                                "search_params": (m.get("search") or {}).get("search_params", "")}
+        return {**s, **_extent(xy)}
+    s = {
         "references": len(index), "dimension": index.dim, "factory": m.get("factory"),
         "model": m.get("model", {}).get("spec"), "digest": str(m.get("model", {}).get("digest"))[:12],
         "input_size": m.get("model", {}).get("config", {}).get("input_size"),
@@ -333,8 +345,12 @@ def index_summary(index: PlaceIndex) -> dict[str, object]:
                         f"({q['recall_rows']} probes)" if q.get("recall_rows") else "")
                      + f", {q.get('ms_per_image_int8', float('nan')):.2f} vs {q.get('default_backend')} "
                        f"{q.get('ms_per_image_default', float('nan')):.2f} ms/image")
-    if np.isfinite(xy).any():
-        s["extent_m"] = {"x": [float(np.nanmin(xy[:, 0])), float(np.nanmax(xy[:, 0]))],
-                         "y": [float(np.nanmin(xy[:, 1])), float(np.nanmax(xy[:, 1]))]}
-    return s
+    return {**s, **_extent(xy)}
+
+
+def _extent(xy: np.ndarray) -> dict[str, object]:
+    if not np.isfinite(xy).any():
+        return {}
+    return {"extent_m": {"x": [float(np.nanmin(xy[:, 0])), float(np.nanmax(xy[:, 0]))],
+                         "y": [float(np.nanmin(xy[:, 1])), float(np.nanmax(xy[:, 1]))]}}
 

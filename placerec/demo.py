@@ -184,8 +184,9 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
 def _sensor_stage(cfg: DemoConfig, data: Path, out: Path) -> dict[str, Any]:
     """The fused camera + UWB + 60 GHz cell classifier (late fusion, the default), evaluated with every
     sensor, each missing and each alone (the camera: the off-the-shelf EfficientNet-Lite0 embedding)."""
+    from placerec.sensor_query import evaluate_sensors
     from placerec.sensors import parse_sensors
-    from placerec.tasks.sensors import SensorSpec, evaluate_sensors, train_sensors, trained_epochs
+    from placerec.tasks.sensors import SensorSpec, train_sensors, trained_epochs
 
     spec = SensorSpec(sensors=parse_sensors(cfg.sensors), camera_size=cfg.input_size)
     model = out / "fused_sensors.pt"

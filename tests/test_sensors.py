@@ -13,10 +13,11 @@ import torch
 from placerec.errors import PlacerecError
 from placerec.manifest import read_manifest
 from placerec.models.sensors import sensor_dropout
+from placerec.sensor_query import evaluate_sensors
 from placerec.sensors import radio_values
 from placerec.synth import sensors as ss
 from placerec.synth.warehouse import SceneConfig, WarehouseScene, render_dataset
-from placerec.tasks.sensors import SensorModel, SensorSpec, evaluate_sensors, train_sensors
+from placerec.tasks.sensors import SensorModel, SensorSpec, train_sensors
 from placerec.trainer import OptimConfig
 
 CFG = SceneConfig(rows=8, cols=3, size=64, seed=3, sensors="camera,uwb,mmwave,lidar", lidar_bins=90)
@@ -195,3 +196,132 @@ def test_resume_with_more_epochs_keeps_the_learning_rate(tmp_path):
     train_sensors(man, out, spec, OptimConfig(epochs=4, lr=1e-3, batch=32, optimizer="adam"), resume=True)
     lrs = [float(r["lr"]) for r in csv.DictReader(out.with_suffix(".log.csv").open())]
     assert len(lrs) == 4 and set(lrs) == {1e-3}  # the first run's schedule (decay after epoch 3) is not kept
+
+
+@pytest.mark.parametrize("loss", ["ce", "triplet"])
+def test_sensor_embedding_index_learns_and_matches_brute_force(tmp_path, loss):
+    from placerec.sensor_query import SensorIndex, build_sensor_index
+    from placerec.vote import vote
+
+    man = tmp_path / "radio.csv"
+    _radio_manifest(man, 2, 0)
+    model_path = tmp_path / "emb.pt"
+    train_sensors(man, model_path, SensorSpec(sensors=("uwb", "mmwave"), task="embed", fusion="early", drop=0.5,
+                                              embed_loss=loss, embed_dim=32),
+                  OptimConfig(epochs=40, lr=5e-3, batch=32, optimizer="adam", seed=0))
+    idx = tmp_path / "idx"
+    build_sensor_index(model_path, man, idx, split="train")
+    rep = evaluate_sensors(idx, man, split="test", out_dir=tmp_path / "rep", latency_samples=3)
+    c = rep["cases"]
+    # held-out rows (split=test) against the training rows: chance 1/36, one radio alone at most 1/6
+    assert c["all"]["recall"]["1"] > 0.6 and c["all"]["accuracy"] > 0.6
+    assert c["uwb only"]["recall"]["1"] <= 1 / 6 + 0.1 and c["mmwave only"]["recall"]["1"] <= 1 / 6 + 0.1
+    assert {"recall_at_k.png", "confusion.png", "per_query.csv"} <= {p.name for p in (tmp_path / "rep").iterdir()}
+    # the index answers as a brute-force search over the model's own embeddings, and votes on those neighbours
+    model = SensorModel(model_path)
+    full = read_manifest(man, images=False)
+    ref = model.predict(model.read(full.split("train")))["embedding"]
+    q_man = full.split("test")
+    q_data = model.read(q_man)
+    q = model.predict(q_data)["embedding"]
+    d = ((q[:, None, :] - ref[None]) ** 2).sum(2)
+    nearest = np.argsort(d, 1, kind="stable")[:, :5]
+    loc = SensorIndex(idx, k=5)
+    ranked = loc.answer(q_data)
+    assert (ranked.ids[:, :5] == nearest).mean() > 0.97  # float ties aside
+    assert np.allclose(ranked.scores[:, 0], d[np.arange(len(q)), nearest[:, 0]], atol=1e-4)
+    for i in range(len(q)):
+        if (ranked.ids[i, :5] == nearest[i]).all():
+            a = vote(nearest[i], d[i, nearest[i]], loc.labels, loc.place_xy)
+            assert ranked.answers[i].label == a.label
+    # rows without readings get no answer, and the answer names the sensors it used
+    q_data.present["uwb"][:2] = False
+    q_data.present["mmwave"][:1] = False
+    r = loc.answer(q_data)
+    assert r.answers[0].unknown and r.answers[0].label is None and (r.ids[0] == -1).all()
+    assert r.used[0] == "" and r.used[1] == "mmwave" and r.used[2] == "uwb+mmwave"
+
+
+def test_sensor_index_refusals(tmp_path):
+    from placerec.sensor_query import SensorAnswerer, build_sensor_index
+
+    man = tmp_path / "radio.csv"
+    _radio_manifest(man, 1, 1)
+    cls, emb = tmp_path / "cls.pt", tmp_path / "emb.pt"
+    opt = OptimConfig(epochs=1, lr=1e-3, batch=32, optimizer="adam")
+    train_sensors(man, cls, SensorSpec(sensors=("uwb",)), opt)
+    train_sensors(man, emb, SensorSpec(sensors=("uwb",), task="embed"), opt)
+    with pytest.raises(PlacerecError, match="answers on its own"):
+        build_sensor_index(cls, man, tmp_path / "i1")
+    with pytest.raises(PlacerecError, match="through an index"):
+        SensorAnswerer(emb)
+    with pytest.raises(PlacerecError, match="--fusion early"):
+        SensorSpec(sensors=("uwb", "mmwave"), task="embed", fusion="late")
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    (data_dir / "keep.txt").write_text("mine")
+    with pytest.raises(PlacerecError):
+        build_sensor_index(emb, man, data_dir)  # a folder of the user's is never replaced
+    assert (data_dir / "keep.txt").read_text() == "mine"
+    idx = tmp_path / "idx"
+    build_sensor_index(emb, man, idx, split="train")
+    from placerec.query import IndexLocalizer
+
+    with pytest.raises(PlacerecError, match="not of images: it answers manifests of sensor readings"):
+        IndexLocalizer(idx)
+    blob = idx / "sensor_model.pt"  # the model travels inside the index, checked like every index file
+    blob.write_bytes(blob.read_bytes()[:-10])
+    from placerec.sensor_query import SensorIndex
+
+    with pytest.raises(PlacerecError, match="sensor_model.pt"):
+        SensorIndex(idx)
+
+
+def test_sensor_cli_train_build_query_evaluate_add(tmp_path):
+    import json
+
+    from placerec.cli.main import app
+    from typer.testing import CliRunner
+
+    runner = CliRunner()
+
+    def run(*args: object, code: int = 0) -> str:
+        r = runner.invoke(app, [str(a) for a in args])
+        assert r.exit_code == code, r.output + (repr(r.exception) if r.exception else "")
+        return r.output
+
+    man = tmp_path / "radio.csv"
+    _radio_manifest(man, 2, 0)
+    model, idx = tmp_path / "emb.pt", tmp_path / "idx"
+    run("train", man, "--task", "embed", "--sensors", "uwb,mmwave", "--out", model, "--epochs", "3", "-q")
+    assert "uwb+mmwave" in run("index", "build", man, "--model", model, "--out", idx, "--split", "train", "-q")
+    info = json.loads(run("index", "info", idx, "--json"))
+    assert info["references"] == 216 and info["sensors"] == "uwb+mmwave" and info["places"] == 36
+    rows = list(csv.DictReader(man.open()))
+    test = [r for r in rows if r["split"] == "test"][:3]
+    test[1]["uwb"] = ""
+    test[2]["uwb"] = test[2]["mmwave"] = ""
+    q = tmp_path / "q.csv"
+    with q.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(test)
+    out = [json.loads(line) for line in run("query", idx, q, "--json", "--k", "2").splitlines()]
+    assert [o["used"] for o in out] == [["uwb", "mmwave"], ["mmwave"], []]
+    assert len(out[0]["neighbors"]) == 2 and out[2]["answer"]["unknown"]
+    assert "unknown place" in run("query", idx, q, "-q")
+    rep = tmp_path / "rep"
+    text = run("evaluate", idx, man, "--split", "test", "--out", rep, "-q", "--latency-samples", "2")
+    assert "without uwb" in text and "recall@1" in text
+    assert json.loads((rep / "report.json").read_text())["queries"] == 36
+    assert "added 36, now 252" in run("index", "add", idx, man, "--split", "test", "-q")
+    assert "has no lidar" in run("query", idx, q, "--sensors", "lidar", code=2)
+    assert "only apply to image embedders" in run("index", "build", man, "--model", model, "--out", tmp_path / "i2",
+                                             "--int8", code=2)
+    err = run("track", idx, man, code=1)
+    assert "not of images" in err and "Traceback" not in err
+    # a classify model answers the same manifests directly, with its top classes as candidates
+    cls = tmp_path / "cls.pt"
+    run("train", man, "--task", "classify", "--sensors", "uwb", "--out", cls, "--epochs", "2", "-q")
+    out = [json.loads(line) for line in run("query", cls, q, "--json", "--k", "3").splitlines()]
+    assert len(out[0]["candidates"]) == 3 and out[0]["used"] == ["uwb"] and out[1]["answer"]["unknown"]

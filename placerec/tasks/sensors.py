@@ -2,12 +2,16 @@
 
 One model type serves every case: :class:`~placerec.models.sensors.FusionNet` with one encoder per
 named sensor (one sensor: a per-sensor model; several: fusion with sensor dropout). Tasks:
-``classify`` (cells or sections, cross-entropy) and ``regress`` (x,y in metres, L1 on standardised
-coordinates). The training loop, log, plot and resume are :func:`placerec.trainer.fit`'s.
+``classify`` (cells or sections, cross-entropy), ``regress`` (x,y in metres, L1 on standardised
+coordinates) and ``embed`` (an L2-normalised descriptor for an index of sensor readings,
+:mod:`placerec.sensor_index`; losses as the image embedding's: ``ce``, a cosine classifier over places,
+or ``triplet``, batch-hard triplets on batches of 4 samples per place). The training loop, log, plot
+and resume are :func:`placerec.trainer.fit`'s.
 
 Checkpoint (``torch.save`` of a dict, format ``placerec.sensor_model``): the sensors, task, label,
 encoder settings, input shapes, classes with their mean x,y (classify) or the coordinate mean and
-scale (regress), the frozen camera embedder's name and input size, the state dict and the history.
+scale (regress), the frozen camera embedder's name and input size, the state dict (the cosine
+classifier of an ``ce`` embedding apart, as ``classifier_state``) and the history.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from placerec.io import save_torch, write_json
 from placerec.manifest import Manifest, place_labels, read_manifest
 from placerec.models.sensors import FusionNet
 from placerec.sensors import SENSORS, SensorData, load_sensor_data
+from placerec.tasks.embed import LOSSES, batch_hard_triplet, pk_order
 from placerec.tasks.labelled import split_rows
 from placerec.trainer import OptimConfig, RunFiles, Task, fit, seeded_order
 
@@ -33,6 +38,7 @@ log = logging.getLogger(__name__)
 
 SENSOR_FORMAT = "placerec.sensor_model"
 SENSOR_VERSION = 1
+TASKS = ("classify", "regress", "embed")
 
 
 @dataclass(frozen=True)
@@ -49,10 +55,16 @@ class SensorSpec:
     camera_model: str = "efficientnet_lite0"
     camera_size: int = 128
     val_fraction: float = 0.1
+    embed_loss: str = "ce"  # embed: ce (cosine classifier over places) or triplet
+    embed_dim: int = 128  # embed: descriptor dimension
 
     def __post_init__(self) -> None:
-        if self.task not in ("classify", "regress"):
-            raise OptionError(f"--task {self.task}: sensor models do classify or regress (embed: not yet)")
+        if self.task not in TASKS:
+            raise OptionError(f"--task {self.task}: sensor models do {', '.join(TASKS)}")
+        if self.task == "embed" and self.embed_loss not in LOSSES:
+            raise OptionError(f"--embed-loss must be one of {', '.join(LOSSES)}, got {self.embed_loss!r}")
+        if not 2 <= self.embed_dim <= 4096:
+            raise OptionError(f"--proj-dim must lie in [2, 4096] for a sensor embedding, got {self.embed_dim}")
         if self.lidar_encoder not in ("range", "points"):
             raise OptionError(f"--lidar-encoder must be range or points, got {self.lidar_encoder!r}")
         if not 0 <= self.drop < 1:
@@ -60,7 +72,8 @@ class SensorSpec:
         if self.fusion not in ("late", "early"):
             raise OptionError(f"--fusion must be late or early, got {self.fusion!r}")
         if self.fusion == "late" and self.task != "classify" and len(self.sensors) > 1:
-            raise OptionError("--fusion late combines class posteriors: use --task classify, or --fusion early")
+            raise OptionError(f"--fusion late combines class posteriors: --task {self.task} with several sensors "
+                              "needs --fusion early (one network, one answer)")
 
 
 def _tensors(data: SensorData, sensors: tuple[str, ...], idx: np.ndarray
@@ -77,8 +90,8 @@ class Targets:
 
 
 def make_targets(manifest: Manifest, spec: SensorSpec, tr: np.ndarray) -> Targets:
-    xy = np.array([[_num(r.get("x")), _num(r.get("y"))] for r in manifest.rows], np.float64)
-    if spec.task == "regress":
+    xy = np.array([[number(r.get("x")), number(r.get("y"))] for r in manifest.rows], np.float64)
+    if spec.task == "regress":  # classify and embed: places
         if not np.isfinite(xy[tr]).all():
             raise PlacerecError(f"{manifest.source}: regress needs finite x and y on every training row")
         mean, scale = xy[tr].mean(0), xy[tr].std(0) + 1e-6
@@ -92,7 +105,8 @@ def make_targets(manifest: Manifest, spec: SensorSpec, tr: np.ndarray) -> Target
     return Targets(y, {"classes": classes, "class_xy": class_xy})
 
 
-def _num(v: Any) -> float:
+def number(v: Any) -> float:
+    """A manifest field as a float (NaN where empty or not a number)."""
     try:
         return float(v)
     except (TypeError, ValueError):
@@ -102,20 +116,35 @@ def _num(v: Any) -> float:
 class SensorTask(Task):
     def __init__(self, net: FusionNet, data: SensorData, targets: Targets, tr: np.ndarray, va: np.ndarray,
                  spec: SensorSpec, optim: OptimConfig, meta: dict[str, Any]) -> None:
-        self.net, self.data, self.targets, self.tr, self.va = net, data, targets, tr, va
+        from torch import nn
+
+        from placerec.models.heads import CosineClassifier
+
+        self.body, self.data, self.targets, self.tr, self.va = net, data, targets, tr, va
         self.spec, self.optim, self.meta = spec, optim, meta
+        self.classifier = (CosineClassifier(spec.embed_dim, len(targets.head["classes"]))
+                           if spec.task == "embed" and spec.embed_loss == "ce" else None)
+        self.net = net if self.classifier is None else nn.ModuleDict({"body": net, "classifier": self.classifier})
         self.name = f"{spec.task} ({'+'.join(spec.sensors)})"
-        self.monitor = "val_acc" if spec.task == "classify" else "val_l1_m"
-        self.mode = "max" if spec.task == "classify" else "min"
+        self.monitor = {"classify": "val_acc", "regress": "val_l1_m", "embed": "val_recall1"}[spec.task]
+        self.mode = "min" if spec.task == "regress" else "max"
 
     def batches(self, epoch: int) -> list[np.ndarray]:
-        order = self.tr[seeded_order(len(self.tr), self.optim.seed, epoch)]
+        if self.spec.task == "embed" and self.spec.embed_loss == "triplet":  # 4 samples per place (positives)
+            order = self.tr[pk_order(self.targets.values[self.tr], 4, self.optim.seed, epoch)]
+        else:
+            order = self.tr[seeded_order(len(self.tr), self.optim.seed, epoch)]
         b = self.optim.batch
         return [order[i:i + b] for i in range(0, len(order), b) if len(order[i:i + b]) > 1]
 
     def _loss(self, out: torch.Tensor, idx: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
         y = torch.from_numpy(self.targets.values[idx])
-        if self.spec.task == "classify":
+        if self.spec.task == "embed":
+            e = F.normalize(out.float(), dim=1)
+            if self.classifier is None:
+                return batch_hard_triplet(e, y), {"n": len(idx)}
+            out = self.classifier(e)
+        if self.spec.task in ("classify", "embed"):
             return F.cross_entropy(out, y), {"acc": float((out.argmax(1) == y).float().mean()), "n": len(idx)}
         scale = torch.tensor(self.targets.head["scale"], dtype=torch.float32)
         l1 = (out - y).abs()
@@ -123,13 +152,27 @@ class SensorTask(Task):
 
     def step(self, batch: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
         inputs, present = _tensors(self.data, self.spec.sensors, batch)
-        return self._loss(self.net(inputs, present), batch)
+        return self._loss(self.body(inputs, present), batch)
+
+    def _embed(self, idx: np.ndarray) -> torch.Tensor:
+        outs = []
+        for i in range(0, len(idx), 256):
+            inputs, present = _tensors(self.data, self.spec.sensors, idx[i:i + 256])
+            outs.append(F.normalize(self.body(inputs, present).float(), dim=1))
+        return torch.cat(outs)
 
     def validate(self, epoch: int) -> dict[str, float]:
         if len(self.va) == 0:
             return {}
+        if self.spec.task == "embed":  # recall@1 of the validation rows among the training rows
+            y = self.targets.values[self.va]
+            seen = y >= 0
+            if not seen.any():
+                return {}
+            near = torch.cdist(self._embed(self.va[seen]), self._embed(self.tr)).argmin(1).numpy()
+            return {"recall1": float(np.mean(self.targets.values[self.tr][near] == y[seen]))}
         inputs, present = _tensors(self.data, self.spec.sensors, self.va)
-        _, m = self._loss(self.net(inputs, present), self.va)
+        _, m = self._loss(self.body(inputs, present), self.va)
         m.pop("n")
         return m
 
@@ -146,7 +189,9 @@ class SensorTask(Task):
     def checkpoint(self, history: list[dict[str, float]]) -> dict[str, Any]:
         return {"format": SENSOR_FORMAT, "version": SENSOR_VERSION, "spec": {**asdict(self.spec),
                 "sensors": list(self.spec.sensors)}, "head": self.targets.head, "shapes": self.meta["shapes"],
-                "state": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
+                "state": {k: v.detach().cpu() for k, v in self.body.state_dict().items()},
+                **({"classifier_state": {k: v.detach().cpu() for k, v in self.classifier.state_dict().items()}}
+                   if self.classifier is not None else {}),
                 "meta": {**self.meta, "history": history}}
 
 
@@ -186,7 +231,7 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
         if not data.present[s][tr].any():
             raise PlacerecError(f"{manifest.source}: no training row has a {s} reading")
     shapes = {s: tuple(int(d) for d in data.values[s].shape[1:]) for s in spec.sensors}
-    n_out = len(targets.head["classes"]) if spec.task == "classify" else 2
+    n_out = _n_out(spec, targets.head)
     torch.manual_seed(optim.seed)
     net = FusionNet(spec.sensors, shapes, n_out, spec.lidar_encoder, spec.dim, spec.drop)
     from placerec.models.sensors import RadioEncoder
@@ -213,6 +258,10 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
              len(va), n_out)
     fit(task, optim, RunFiles(best=out, last=last), state)
     return out
+
+
+def _n_out(spec: SensorSpec, head: dict[str, Any]) -> int:
+    return {"classify": len(head.get("classes", [])), "regress": 2, "embed": spec.embed_dim}[spec.task]
 
 
 def combine_late(parts: dict[str, Path], out: str | Path) -> Path:
@@ -265,6 +314,20 @@ class SensorModel:
     head: dict[str, Any]
     shapes: dict[str, tuple[int, ...]]
 
+    @classmethod
+    def from_bytes(cls, data: bytes, where: str) -> SensorModel:
+        """A sensor model from a file's bytes (the copy an index of sensor embeddings keeps)."""
+        import io
+
+        try:
+            ck = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+        except Exception as e:
+            raise PlacerecError(f"{where}: not a readable sensor model ({type(e).__name__}); "
+                                "rebuild the index") from None
+        if not isinstance(ck, dict) or ck.get("format") != SENSOR_FORMAT:
+            raise PlacerecError(f"{where}: not a placerec sensor model; rebuild the index")
+        return cls(where, ck)
+
     def __init__(self, path: str | Path, checkpoint: dict[str, Any] | None = None) -> None:
         ck = checkpoint if checkpoint is not None else _read(path)
         sp = ck["spec"]
@@ -279,7 +342,7 @@ class SensorModel:
         self.spec = SensorSpec(**{**sp, "sensors": tuple(sp["sensors"])})
         self.head = ck["head"]
         self.shapes = {s: tuple(v) for s, v in ck["shapes"].items()}
-        n_out = len(self.head["classes"]) if self.spec.task == "classify" else 2
+        n_out = _n_out(self.spec, self.head)
         self.net = FusionNet(self.spec.sensors, self.shapes, n_out, self.spec.lidar_encoder, self.spec.dim)
         self.net.load_state_dict(ck["state"])
         self.net.eval()
@@ -296,7 +359,8 @@ class SensorModel:
 
     def predict(self, data: SensorData, use: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         """Answers for every row, from the sensors in ``use`` (default all of the model's) that each row
-        has: ``label`` and ``confidence`` (classify), ``x``/``y`` and ``used`` (the sensors each answer used)."""
+        has: ``label``, ``confidence`` and ``log_prob`` (classify), ``x``/``y`` (classify, regress),
+        ``embedding`` (embed: L2-normalised) and ``used`` (the sensors each answer used, "" for none)."""
         use = self.spec.sensors if use is None else use
         if self.members:
             return self._late(data, use)
@@ -313,6 +377,8 @@ class SensorModel:
                 outs.append(self.net(inputs, present))
         out = torch.cat(outs)
         used = np.array(["+".join(s for s, p in zip(self.spec.sensors, row) if p) for row in present_all], object)
+        if self.spec.task == "embed":
+            return {"embedding": F.normalize(out.float(), dim=1).numpy(), "used": used}
         if self.spec.task == "classify":
             prob = out.softmax(1)
             conf, k = prob.max(1)
@@ -345,51 +411,5 @@ class SensorModel:
                 "used": np.array(["+".join(u) for u in used], object), "log_prob": np.log(np.maximum(prob, 1e-300))}
 
 
-def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | None = "test",
-                     out_dir: str | Path | None = None) -> dict[str, Any]:
-    """Accuracy (classify) and metric error of a sensor model on a manifest's rows of ``split``: with
-    all its sensors, with each one missing, and with each one alone. Written to ``out_dir/report.json``."""
-    model = SensorModel(path)
-    manifest = read_manifest(manifest_path, images="camera" in model.spec.sensors).split(split)
-    data = model.read(manifest)
-    truth_xy = np.array([[_num(r.get("x")), _num(r.get("y"))] for r in manifest.rows])
-    truth = place_labels(manifest.rows, manifest.columns, model.spec.label, str(manifest.source)) \
-        if model.spec.task == "classify" else None
-    sensors = model.spec.sensors
-    cases: dict[str, tuple[str, ...]] = {"all": sensors}
-    if len(sensors) > 1:
-        cases.update({f"without {s}": tuple(x for x in sensors if x != s) for s in sensors})
-        cases.update({f"{s} only": (s,) for s in sensors})
-    rows = {}
-    for name, use in cases.items():
-        ans = model.predict(data, use)
-        err = np.hypot(ans["x"] - truth_xy[:, 0], ans["y"] - truth_xy[:, 1])
-        r: dict[str, Any] = {"sensors": list(use), "queries": len(manifest.rows),
-                             "answered": int(sum(bool(u) for u in ans["used"])),
-                             "error_median_m": float(np.nanmedian(err)) if np.isfinite(err).any() else None,
-                             "error_mean_m": float(np.nanmean(err)) if np.isfinite(err).any() else None,
-                             "within_0.5m": float(np.nanmean(err <= 0.5)) if np.isfinite(err).any() else None}
-        if truth is not None:
-            r["accuracy"] = float(np.mean(ans["label"] == truth))
-        rows[name] = r
-    report = {"model": str(Path(path).resolve()), "queries": str(Path(manifest_path).resolve()), "split": split,
-              "task": model.spec.task, "sensors": list(sensors), "cases": rows}
-    if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "report.json", report)
-    return report
-
-
-def format_sensor_report(report: dict[str, Any]) -> str:
-    lines = [f"{'sensors':28s} {'accuracy':>9s} {'median m':>9s} {'<=0.5 m':>8s}"]
-    for name, r in report["cases"].items():
-        acc = f"{100 * r['accuracy']:.1f}%" if r.get("accuracy") is not None else "-"
-        med = f"{r['error_median_m']:.3f}" if r.get("error_median_m") is not None else "-"
-        w = f"{100 * r['within_0.5m']:.1f}%" if r.get("within_0.5m") is not None else "-"
-        lines.append(f"{name:28s} {acc:>9s} {med:>9s} {w:>8s}")
-    return "\n".join(lines)
-
-
-__all__ = ["SENSORS", "SensorModel", "SensorSpec", "combine_late", "evaluate_sensors", "is_sensor_model",
-           "train_sensors", "trained_epochs"]
+__all__ = ["SENSORS", "SensorModel", "SensorSpec", "combine_late", "is_sensor_model", "train_sensors",
+           "trained_epochs"]
