@@ -10,6 +10,12 @@ trained MLP; LiDAR: the range-image CNN and PointNet) and two fusions with senso
 sweeps, the fusions also with each sensor missing and each alone.
 
 Writes benchmarks/results/sensors.{json,md}.
+
+    python benchmarks/sensors.py --embed --sweeps 6   # retrieval: --task embed models and their indexes
+
+trains retrieval embeddings (UWB, LiDAR range image, the early fusion of all four with sensor
+dropout), indexes the training sweeps' embeddings and queries the held-out sweeps (recall@k, voted
+cell accuracy, latency per query at batch 1); writes benchmarks/results/sensors_embed.{json,md}.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ def main() -> None:
     ap.add_argument("--lidar-bins", type=int, default=360)
     ap.add_argument("--data", type=Path, default=None, help="reuse a rendered data set")
     ap.add_argument("--reuse", action="store_true", help="keep single-sensor models already trained in --data's folder")
+    ap.add_argument("--embed", action="store_true", help="the retrieval embeddings and their indexes instead")
     args = ap.parse_args()
     t0 = time.time()
     data = args.data or Path(tempfile.mkdtemp(prefix="placerec-sensors-")) / "wh"
@@ -49,6 +56,8 @@ def main() -> None:
     render_dataset(data, cfg, sweeps=args.sweeps, unlabelled=0, workers=cpu_count())
     render_s = time.time() - t
     man = data / "manifest.csv"
+    if args.embed:
+        return embed_runs(args, data, man, render_s, t0)
     three, four = ("camera", "uwb", "mmwave"), ("camera", "uwb", "mmwave", "lidar")
     runs = [("uwb", ("uwb",), "range", "late"), ("mmwave", ("mmwave",), "range", "late"),
             ("lidar (range image)", ("lidar",), "range", "late"), ("lidar (points)", ("lidar",), "points", "late"),
@@ -96,6 +105,51 @@ def main() -> None:
           + f"\n\n{args.rows * 6} cells, {args.sweeps} sweeps ({n_test} held-out queries), {args.epochs} epochs each "
           f"(Adam 1e-3, batch 64, sensor dropout 0.5 for the early fusions; the late fusions combine the single-sensor models above, LiDAR: the range-image CNN), LiDAR {args.lidar_bins} azimuth bins. Rendering "
           f"{render_s:.0f} s; total {res['elapsed_s'] / 60:.1f} min.")
+
+
+def embed_runs(args: argparse.Namespace, data: Path, man: Path, render_s: float, t0: float) -> None:
+    from placerec.sensor_query import build_sensor_index
+
+    four = ("camera", "uwb", "mmwave", "lidar")
+    runs = [("uwb", ("uwb",)), ("lidar (range image)", ("lidar",)),
+            ("camera+uwb+mmwave+lidar, early fusion with sensor dropout", four)]
+    res: dict = {"machine": machine(), "command": "python benchmarks/sensors.py " + " ".join(sys.argv[1:]),
+                 "render_s": render_s, "rows": []}
+    lines = ["| embedding | recall@1 | recall@5 | voted cell accuracy | median error m | p50 ms per query | train s |"
+             " build s |", "|---|---|---|---|---|---|---|---|"]
+    missing = ["| embedding | case | recall@1 | voted accuracy |", "|---|---|---|---|"]
+    for name, sensors in runs:
+        stem = "embed_" + "_".join(sensors)
+        out, idx = data.parent / f"{stem}.pt", data.parent / f"{stem}_index"
+        for f in data.parent.glob(stem + ".*"):
+            f.unlink()
+        t = time.time()
+        train_sensors(man, out, SensorSpec(sensors=sensors, task="embed", fusion="early"),
+                      OptimConfig(epochs=args.epochs, lr=1e-3, batch=64, optimizer="adam"))
+        train_s = time.time() - t
+        t = time.time()
+        import shutil
+
+        shutil.rmtree(idx, ignore_errors=True)
+        build_sensor_index(out, man, idx, split="train")
+        build_s = time.time() - t
+        rep = evaluate_sensors(idx, man, split="test")
+        c = rep["cases"]["all"]
+        res["rows"].append({"model": name, "sensors": list(sensors), "train_s": train_s, "build_s": build_s,
+                            "cases": rep["cases"], "latency": rep["latency"]})
+        lines.append(f"| {name} | {100 * c['recall']['1']:.1f}% | {100 * c['recall']['5']:.1f}% | "
+                     f"{100 * c['accuracy']:.1f}% | {c['error_median_m']:.3f} | "
+                     f"{rep['latency']['total']['p50_ms']:.2f} | {train_s:.0f} | {build_s:.0f} |")
+        if len(sensors) > 1:
+            for case, r in rep["cases"].items():
+                missing.append(f"| {name} | {case} | {100 * r['recall']['1']:.1f}% | {100 * r['accuracy']:.1f}% |")
+    res["elapsed_s"] = time.time() - t0
+    n_test = res["rows"][0]["cases"]["all"]["queries"]
+    write("sensors_embed", res, "\n".join(lines) + "\n\n" + "\n".join(missing)
+          + f"\n\n{args.rows * 6} cells, {args.sweeps} sweeps ({n_test} held-out queries against the training "
+          f"sweeps' index, Flat), {args.epochs} epochs each (Adam 1e-3, batch 64, cosine-classifier loss, 128-d, "
+          f"k = 5 inverse-distance vote), LiDAR {args.lidar_bins} azimuth bins; latency: encoders + search + vote "
+          f"of one row (files already read). Total {res['elapsed_s'] / 60:.1f} min.")
 
 
 if __name__ == "__main__":

@@ -207,7 +207,7 @@ def index_build(
         from placerec.sensor_query import build_sensor_index
 
         idx = build_sensor_index(model, manifest, out, factory=factory, label=label, split=split,
-                                 search_params=search_params)
+                                 search_params=search_params, skip_bad=skip_bad)
         typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {idx.meta['factory']}, label {label}, "
                    f"embeddings of {'+'.join(idx.meta['sensor_model']['sensors'])} ({model}, kept in the index)")
         return
@@ -336,13 +336,13 @@ def _use(sensors: str | None) -> tuple[str, ...] | None:
 
 def _query_sensors(target: Path, manifests: list[Path], k: int, threshold: float | None, search_params: str | None,
                    sensors: str | None, as_json: bool) -> None:
-    from placerec.manifest import read_manifest
     from placerec.sensor_query import SensorIndex, open_sensor_answerer
+    from placerec.tasks.sensors import read_rows
 
     loc = open_sensor_answerer(target, k=k, threshold=threshold, search_params=search_params)
     use = _use(sensors)
     for m in manifests:
-        man = read_manifest(m, images="camera" in loc.sensors)
+        man = read_rows(m, loc.sensors)
         r = loc.answer(loc.read(man), use)
         rows = []
         for i, a in enumerate(r.answers):
@@ -419,7 +419,8 @@ def evaluate(
                               "to images")
         report = evaluate_sensors(index_dir, query_manifest, split=split, out_dir=out, k=k,
                                   positives=None if positives == "cell" else positives, use=_use(sensors),
-                                  latency_samples=latency_samples, threshold=threshold, search_params=search_params)
+                                  latency_samples=latency_samples, threshold=threshold, search_params=search_params,
+                                  skip_bad=skip_bad)
         typer.echo(format_sensor_report(report))
         if out is not None:
             typer.echo(f"report: {out}")
@@ -711,6 +712,8 @@ def train_cmd(
              "sensor embeddings (placerec index build ROWS.csv --model OUT).")] = None,
     lidar_encoder: Annotated[str, typer.Option(help="--sensors lidar: range (2-D CNN on the range image) or "
                                                "points (PointNet).")] = "range",
+    lidar_points: Annotated[int, typer.Option(help="--lidar-encoder points: points sampled per sweep (the "
+                                              "published PointNet++ saw a whole VLP-16 sweep, ~29k).")] = 512,
     fusion: Annotated[Optional[str], typer.Option(
         help="--sensors with several: late (a model per sensor, their class posteriors multiplied; measured best; "
              "the default for classify) or early (one network over all, with sensor dropout; the default and only "
@@ -724,8 +727,6 @@ def train_cmd(
     the first epoch: a bad one stops the run at once (or is skipped with --skip-bad)."""
     _setup(quiet)
     if sensors is not None:
-        if skip_bad:
-            raise OptionError("--skip-bad does not apply to --sensors yet: fix or remove the bad rows")
         from placerec.sensors import parse_sensors
         from placerec.tasks.sensors import SensorSpec, train_sensors
         from placerec.trainer import OptimConfig as _Optim
@@ -733,10 +734,10 @@ def train_cmd(
         spec_s = SensorSpec(sensors=parse_sensors(sensors), task=task.value, label=label,
                             lidar_encoder=lidar_encoder, drop=sensor_dropout, val_fraction=val_fraction,
                             fusion=fusion or ("late" if task.value == "classify" else "early"),
-                            embed_loss=embed_loss, embed_dim=proj_dim or 128)
+                            embed_loss=embed_loss, embed_dim=proj_dim or 128, lidar_points=lidar_points)
         optim_s = _Optim(epochs=epochs or 30, lr=lr if lr != 0.01 else 1e-3, batch=batch or 64, seed=seed,
                          optimizer="adam")
-        train_sensors(manifest, out, spec_s, optim_s, resume=resume)
+        train_sensors(manifest, out, spec_s, optim_s, resume=resume, skip_bad=skip_bad)
         if len(spec_s.sensors) > 1 and spec_s.fusion == "late":
             typer.echo(f"{out}: late fusion of {', '.join(str(out.with_suffix(f'.{x}.pt')) for x in spec_s.sensors)} "
                        "(each with its own log and plot)")

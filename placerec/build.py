@@ -265,7 +265,7 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
     from placerec.sensor_query import add_sensor_rows, is_sensor_target
 
     if is_sensor_target(index_dir):
-        return add_sensor_rows(index_dir, manifest_path, split)
+        return add_sensor_rows(index_dir, manifest_path, split, options.skip_bad)
     with index_lock(index_dir):
         index = PlaceIndex.load(index_dir, require=STAGE_META)
         check_writable_index(Path(index_dir))

@@ -60,6 +60,11 @@ class OdometrySpec:
     autoencoder_epochs: int = 0
     batch_norm: bool = True  # not in the paper: without it training sat at the mean motion (measured)
     rotate: bool = False  # augment: turn both sweeps of a pair by a random azimuth (see rotate_pairs)
+    difference: bool = True  # not in the paper: a third channel, the range change between the sweeps (pair_batch)
+
+    @property
+    def channels(self) -> int:
+        return 3 if self.difference else 2
 
     def __post_init__(self) -> None:
         if len(self.conv) != 4 or min(self.conv) < 1 or not self.fc or min(self.fc) < 1:
@@ -72,8 +77,8 @@ class OdometryNet(nn.Module):
     def __init__(self, spec: OdometrySpec, channels: int, bins: int) -> None:
         super().__init__()
         c = spec.conv
-        self.convs = nn.ModuleList([nn.Conv2d(2, c[0], 3), nn.Conv2d(c[0], c[1], 3), nn.Conv2d(c[1], c[2], 3),
-                                    nn.Conv2d(c[2], c[3], 3)])
+        self.convs = nn.ModuleList([nn.Conv2d(spec.channels, c[0], 3), nn.Conv2d(c[0], c[1], 3),
+                                    nn.Conv2d(c[1], c[2], 3), nn.Conv2d(c[2], c[3], 3)])
         self.norms = nn.ModuleList([nn.BatchNorm2d(w) if spec.batch_norm else nn.Identity() for w in c])
         h, w = channels // 4, bins // 4
         layers: list[nn.Module] = []
@@ -85,6 +90,7 @@ class OdometryNet(nn.Module):
         self.fc = nn.Sequential(*layers)
         self.max_norm = spec.max_norm
         self.widths = tuple(spec.conv)
+        self.difference = spec.difference
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         for i, (conv, norm) in enumerate(zip(self.convs, self.norms)):
@@ -107,10 +113,10 @@ class OdometryNet(nn.Module):
 class _Decoder(nn.Module):
     """Mirror of the convolutions for autoencoder pretraining."""
 
-    def __init__(self, c: tuple[int, ...]) -> None:
+    def __init__(self, c: tuple[int, ...], channels: int = 2) -> None:
         super().__init__()
         self.up = nn.Sequential(nn.Upsample(scale_factor=2), nn.Conv2d(c[3], c[1], 3, padding=1), nn.ReLU(),
-                                nn.Upsample(scale_factor=2), nn.Conv2d(c[1], 2, 3, padding=1))
+                                nn.Upsample(scale_factor=2), nn.Conv2d(c[1], channels, 3, padding=1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.up(x)
@@ -208,8 +214,18 @@ def make_pairs(sw: Sweeps, gaps: tuple[int, ...], reverse: bool) -> tuple[np.nda
     return np.array(pairs), np.array(targets, np.float32)
 
 
-def pair_batch(sw: Sweeps, pairs: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.stack([sw.images[pairs[:, 0]], sw.images[pairs[:, 1]]], 1))
+def pair_batch(sw: Sweeps, pairs: np.ndarray, difference: bool = False) -> torch.Tensor:
+    """``[P, C, channels, bins]``: the two sweeps' range images (:func:`placerec.sensors.range_input`)
+    and, with ``difference``, the range change ``r1 - r0`` in metres where both have a return (clipped
+    to +-1 m, 0 elsewhere): to first order a translation (dx, dy) changes the range at azimuth a by
+    -(dx cos a + dy sin a), a signal ~0.01 of the log channels' scale that the network otherwise has to
+    find by subtracting them."""
+    a, b = pairs[:, 0], pairs[:, 1]
+    chans = [sw.images[a], sw.images[b]]
+    if difference:
+        ra, rb = sw.ranges[a], sw.ranges[b]
+        chans.append(np.where((ra > 0) & (rb > 0), np.clip(rb - ra, -1.0, 1.0), 0.0).astype(np.float32))
+    return torch.from_numpy(np.stack(chans, 1))
 
 
 def rotate_pairs(x: torch.Tensor, y: np.ndarray, shifts: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
@@ -243,7 +259,7 @@ class OdometryTask(Task):
         self.rng = np.random.default_rng(optim.seed)
         self.tr, self.va = tr, va
         self.autoencoder = autoencoder
-        self.decoder = _Decoder(net.widths) if autoencoder else None
+        self.decoder = _Decoder(net.widths, 3 if net.difference else 2) if autoencoder else None
         self.name = "odometry autoencoder" if autoencoder else "lidar odometry"
         self.monitor = None if autoencoder else "val_trans_err_m"
         self.mode = "min"
@@ -258,7 +274,7 @@ class OdometryTask(Task):
         return [order[i:i + b] for i in range(0, len(order), b) if len(order[i:i + b]) > 1]
 
     def step(self, batch: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
-        x = pair_batch(self.sw, self.pairs[batch])
+        x = pair_batch(self.sw, self.pairs[batch], self.odo.difference)
         if self.decoder is not None:
             rec = self.decoder(self.odo.features(x))
             return F.mse_loss(rec, x), {"n": len(batch)}
@@ -318,7 +334,7 @@ def predict(net: OdometryNet, sw: Sweeps, pairs: np.ndarray, mean: np.ndarray, s
     out = []
     with torch.inference_mode():
         for i in range(0, len(pairs), batch):
-            out.append(net(pair_batch(sw, pairs[i:i + batch])).numpy())
+            out.append(net(pair_batch(sw, pairs[i:i + batch], net.difference)).numpy())
     net.train()
     return np.concatenate(out) * scale + mean if out else np.zeros((0, 3))
 
@@ -377,7 +393,7 @@ class OdometryModel:
 
         ck = load_torch(path, ODOMETRY_FORMAT, "odometry model", "", "train it again with placerec odometry train",
                         " (placerec odometry train writes one)")
-        sp = ck["spec"]
+        sp = {"difference": False, **ck["spec"]}  # models written before the difference channel had none
         self.spec = OdometrySpec(**{**sp, "conv": tuple(sp["conv"]), "fc": tuple(sp["fc"]), "gaps": tuple(sp["gaps"])})
         self.shape = tuple(ck["shape"])
         self.net = OdometryNet(self.spec, *self.shape)
@@ -397,7 +413,7 @@ class OdometryModel:
         with torch.inference_mode():
             self.net.eval()
             for k in range(min(30, len(pairs))):
-                x = pair_batch(sw, pairs[k:k + 1])
+                x = pair_batch(sw, pairs[k:k + 1], self.net.difference)
                 t = time.perf_counter()
                 self.net(x)
                 ts.append(time.perf_counter() - t)

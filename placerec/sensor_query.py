@@ -27,9 +27,9 @@ import numpy as np
 
 from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
-from placerec.manifest import Manifest, place_labels, read_manifest
+from placerec.manifest import Manifest, place_labels
 from placerec.sensors import SensorData
-from placerec.tasks.sensors import SensorModel, number
+from placerec.tasks.sensors import SensorModel, number, read_rows
 from placerec.vote import Answer, vote
 
 log = logging.getLogger(__name__)
@@ -86,8 +86,8 @@ class SensorAnswerer:
     def sensors(self) -> tuple[str, ...]:
         return self.model.spec.sensors
 
-    def read(self, manifest: Manifest) -> SensorData:
-        return self.model.read(manifest)
+    def read(self, manifest: Manifest, skip_bad: bool = False) -> SensorData:
+        return self.model.read(manifest, skip_bad)
 
     def place_labels(self, kind: str) -> np.ndarray:
         if self.mode == "regress":
@@ -159,8 +159,8 @@ class SensorIndex:
     def sensors(self) -> tuple[str, ...]:
         return self.model.spec.sensors
 
-    def read(self, manifest: Manifest) -> SensorData:
-        return self.model.read(manifest)
+    def read(self, manifest: Manifest, skip_bad: bool = False) -> SensorData:
+        return self.model.read(manifest, skip_bad)
 
     def place_labels(self, kind: str) -> np.ndarray:
         if kind == self.label_kind:
@@ -248,9 +248,10 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _embed_rows(model: SensorModel, manifest: Manifest, label: str) -> tuple[np.ndarray, np.ndarray]:
+def _embed_rows(model: SensorModel, manifest: Manifest, label: str, skip_bad: bool = False
+                ) -> tuple[np.ndarray, np.ndarray]:
     place_labels(manifest.rows, manifest.columns, label, str(manifest.source))  # fail early
-    data = model.read(manifest)
+    data = model.read(manifest, skip_bad)
     p = model.predict(data)
     ok = p["used"] != ""
     if not ok.any():
@@ -263,7 +264,7 @@ def _embed_rows(model: SensorModel, manifest: Manifest, label: str) -> tuple[np.
 
 def build_sensor_index(model_path: str | Path, manifest_path: str | Path, out_dir: str | Path,
                        factory: str = "Flat", label: str = "cell", split: str | None = None,
-                       search_params: str | None = None) -> PlaceIndex:
+                       search_params: str | None = None, skip_bad: bool = False) -> PlaceIndex:
     """Embed the readings of every row of a manifest with a ``--task embed`` sensor model and write an
     index directory at ``out_dir`` (the model goes inside it).
 
@@ -280,8 +281,8 @@ def build_sensor_index(model_path: str | Path, manifest_path: str | Path, out_di
     if model.spec.task != "embed":
         raise PlacerecError(f"{model_path}: a {model.spec.task} model answers on its own (placerec query/evaluate "
                             f"{model_path} ROWS.csv); an index needs one trained with --task embed")
-    manifest = read_manifest(manifest_path, images="camera" in model.spec.sensors).split(split)
-    emb, ok = _embed_rows(model, manifest, label)
+    manifest = read_rows(manifest_path, model.spec.sensors, skip_bad).split(split)
+    emb, ok = _embed_rows(model, manifest, label, skip_bad)
     meta: dict[str, Any] = {"sensor_model": {"file": str(model_path.resolve()), "sha256": _sha256(model_path),
                                              "sensors": list(model.spec.sensors),
                                              "spec": {**asdict(model.spec), "sensors": list(model.spec.sensors)}},
@@ -294,8 +295,8 @@ def build_sensor_index(model_path: str | Path, manifest_path: str | Path, out_di
     return index
 
 
-def add_sensor_rows(index_dir: str | Path, manifest_path: str | Path, split: str | None = None
-                    ) -> tuple[PlaceIndex, int]:
+def add_sensor_rows(index_dir: str | Path, manifest_path: str | Path, split: str | None = None,
+                    skip_bad: bool = False) -> tuple[PlaceIndex, int]:
     """Append a manifest's rows to an index of sensor embeddings with the index's own model (rows whose
     ``path`` is already in the index are skipped). Holds the index's writers' lock throughout."""
     import os
@@ -307,7 +308,7 @@ def add_sensor_rows(index_dir: str | Path, manifest_path: str | Path, split: str
         index = PlaceIndex.load(index_dir)
         check_writable_index(Path(index_dir))
         model = sensor_model_of(index, str(index_dir))
-        manifest = read_manifest(manifest_path, images="camera" in model.spec.sensors).split(split)
+        manifest = read_rows(manifest_path, model.spec.sensors, skip_bad).split(split)
         known = {os.path.normpath(p) for p in index.column("path").tolist()}
         fresh = np.array([os.path.normpath(str(f)) not in known for f in manifest.files])
         if not fresh.all():
@@ -315,7 +316,7 @@ def add_sensor_rows(index_dir: str | Path, manifest_path: str | Path, split: str
         if not fresh.any():
             return index, 0
         manifest = manifest.subset(np.flatnonzero(fresh))
-        emb, ok = _embed_rows(model, manifest, index.meta.get("label", "cell"))
+        emb, ok = _embed_rows(model, manifest, index.meta.get("label", "cell"), skip_bad)
         index.add(emb[ok], reference_rows(manifest, ok), manifest.columns)
         index.save(index_dir)
     return index, int(ok.sum())
@@ -328,7 +329,8 @@ REPORT_CASES = ("all", "without", "only")
 
 def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | None = "test",
                      out_dir: str | Path | None = None, k: int = 5, positives: str | None = None,
-                     use: tuple[str, ...] | None = None, latency_samples: int = 20, **kw: Any) -> dict[str, Any]:
+                     use: tuple[str, ...] | None = None, latency_samples: int = 20, skip_bad: bool = False,
+                     **kw: Any) -> dict[str, Any]:
     """recall@k (classifiers and indexes), voted accuracy and metric error of a sensor model or an index of
     sensor embeddings on a manifest's rows of ``split``: with all its sensors (or ``use``), with each one
     missing, and with each one alone (``cases``). ``out_dir``: ``report.json``, ``per_query.csv`` and the
@@ -341,8 +343,8 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
     sensors = _parse_use(loc.model, use, str(path))
     kind = positives or loc.label_kind
     pos = ev.Positives.parse(kind)
-    manifest = read_manifest(manifest_path, images="camera" in loc.sensors).split(split)
-    data = loc.read(manifest)
+    manifest = read_rows(manifest_path, loc.sensors, skip_bad).split(split)
+    data = loc.read(manifest, skip_bad)
     q_xy = np.array([[number(r.get("x")), number(r.get("y"))] for r in manifest.rows], np.float64)
     ranked_mode = loc.mode != "regress"
     if pos.kind == "radius" and not np.isfinite(q_xy).all():

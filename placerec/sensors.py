@@ -46,8 +46,11 @@ def parse_sensors(text: str) -> tuple[str, ...]:
     return tuple(s for s in SENSORS if s in names)
 
 
-def radio_values(manifest: Manifest, column: str) -> np.ndarray:
-    """``[N, K]`` float32 readings of a ``uwb``/``mmwave`` column, NaN where missing."""
+def radio_values(manifest: Manifest, column: str, skip_bad: bool = False) -> np.ndarray:
+    """``[N, K]`` float32 readings of a ``uwb``/``mmwave`` column, NaN where missing.
+
+    A bad field (not a number, inf, or a row with another number of fields than most) raises naming
+    the line; with ``skip_bad`` that row's reading counts as missing instead (one warning)."""
     if column not in manifest.columns:
         raise PlacerecError(f"{manifest.source}: no {column!r} column; add one (semicolon-separated readings, "
                             f"empty = missing) or leave {column} out of --sensors")
@@ -57,27 +60,41 @@ def radio_values(manifest: Manifest, column: str) -> np.ndarray:
     if not widths:
         raise PlacerecError(f"{manifest.source}: column {column!r} is empty on every row")
     k = max(widths, key=lambda w: counts.count(w))
-    if len(widths) > 1:
-        bad = next(i for i, c in enumerate(counts) if c and c != k)
-        raise PlacerecError(f"{manifest.where(bad)}: {column} has {counts[bad]} fields, most rows {k}; every row "
-                            "needs the same number (one per anchor, empty = missing)")
     out = np.full((len(rows), k), np.nan, np.float32)
+    bad: list[str] = []
     for i, v in enumerate(rows):
         if not v:
             continue
-        for j, f in enumerate(v.split(";")):
-            f = f.strip()
-            if not f:
-                continue
-            try:
-                x = float(f)
-            except ValueError:
-                raise PlacerecError(f"{manifest.where(i)}: {column} field {j + 1} is {f!r}, not a "
-                                    "number; leave it empty for a missing reading") from None
-            if not math.isfinite(x):
-                raise PlacerecError(f"{manifest.where(i)}: {column} field {j + 1} is {f}; leave it "
-                                    "empty for a missing reading")
-            out[i, j] = x
+        try:
+            if counts[i] != k:
+                raise PlacerecError(f"{manifest.where(i)}: {column} has {counts[i]} fields, most rows {k}; every "
+                                    "row needs the same number (one per anchor, empty = missing)")
+            out[i] = _radio_row(v, column, manifest.where(i))
+        except PlacerecError as e:
+            if not skip_bad:
+                raise
+            out[i] = np.nan
+            bad.append(str(e))
+    if bad:
+        log.warning("--skip-bad: %d row(s) with a bad %s reading count as missing, e.g. %s", len(bad), column, bad[0])
+    return out
+
+
+def _radio_row(v: str, column: str, where: str) -> np.ndarray:
+    fields = v.split(";")
+    out = np.full(len(fields), np.nan, np.float32)
+    for j, f in enumerate(fields):
+        f = f.strip()
+        if not f:
+            continue
+        try:
+            x = float(f)
+        except ValueError:
+            raise PlacerecError(f"{where}: {column} field {j + 1} is {f!r}, not a number; leave it empty for a "
+                                "missing reading") from None
+        if not math.isfinite(x):
+            raise PlacerecError(f"{where}: {column} field {j + 1} is {f}; leave it empty for a missing reading")
+        out[j] = x
     return out
 
 
@@ -118,31 +135,34 @@ class SensorData:
 
 
 def load_sensor_data(manifest: Manifest, sensors: tuple[str, ...], lidar_encoder: str = "range",
-                     camera: dict[str, object] | None = None, lidar_shape: tuple[int, int] | None = None
-                     ) -> SensorData:
+                     camera: dict[str, object] | None = None, lidar_shape: tuple[int, int] | None = None,
+                     skip_bad: bool = False, points: int = POINTS) -> SensorData:
     """Read ``sensors`` for every row of ``manifest`` (see the module docstring).
 
     Args:
         lidar_encoder: ``range`` (keep range and intensity images) or ``points`` (sample
-            :data:`POINTS` points per sweep).
+            ``points`` points per sweep, default :data:`POINTS`).
         camera: ``{"model": name, "size": px}`` of the frozen camera embedder.
         lidar_shape: the ``[channels, bins]`` every sweep must have (a trained model's); default: the first's.
+        skip_bad: a bad reading (unreadable or missing LiDAR file, wrong size, a field that is not a
+            number, an image that cannot be decoded) counts as missing, with one warning per sensor,
+            instead of stopping with its line.
     """
     values: dict[str, np.ndarray] = {}
     present: dict[str, np.ndarray] = {}
-    n = len(manifest.rows)
     for s in sensors:
         if s in RADIO:
-            v = radio_values(manifest, s)
+            v = radio_values(manifest, s, skip_bad)
             values[s], present[s] = v, np.isfinite(v).any(1)
         elif s == "lidar":
-            values[s], present[s] = _lidar(manifest, lidar_encoder, lidar_shape)
+            values[s], present[s] = _lidar(manifest, lidar_encoder, lidar_shape, skip_bad, points)
         elif s == "camera":
-            values[s], present[s] = _camera(manifest, camera or {}), np.ones(n, bool)
+            values[s], present[s] = _camera(manifest, camera or {}, skip_bad)
     return SensorData(values, present)
 
 
-def _lidar(manifest: Manifest, encoder: str, shape: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray]:
+def _lidar(manifest: Manifest, encoder: str, shape: tuple[int, int] | None, skip_bad: bool = False,
+           points: int = POINTS) -> tuple[np.ndarray, np.ndarray]:
     if "lidar" not in manifest.columns:
         raise PlacerecError(f"{manifest.source}: no 'lidar' column; add one (a .npz path per row) or leave lidar "
                             "out of --sensors")
@@ -151,21 +171,28 @@ def _lidar(manifest: Manifest, encoder: str, shape: tuple[int, int] | None) -> t
     n = len(manifest.rows)
     present = np.zeros(n, bool)
     out: np.ndarray | None = None
+    bad: list[str] = []
     base = Path(manifest.source).parent
     for i in progress.track(range(n), total=n, desc="reading LiDAR sweeps"):
         rel = (manifest.rows[i].get("lidar") or "").strip()
         if not rel:
             continue
         where = manifest.where(i)
-        d = read_lidar(base / rel, where)
-        r = d["range"]
-        if shape is None:
-            shape = (int(r.shape[0]), int(r.shape[1]))
-        if tuple(r.shape) != shape:
-            raise PlacerecError(f"{where}: {rel} has a {r.shape[0]} x {r.shape[1]} range image, the others "
-                                f"(or the model) {shape[0]} x {shape[1]}; resample it to that size")
+        try:
+            d = read_lidar(base / rel, where)
+            r = d["range"]
+            if shape is None:
+                shape = (int(r.shape[0]), int(r.shape[1]))
+            if tuple(r.shape) != shape:
+                raise PlacerecError(f"{where}: {rel} has a {r.shape[0]} x {r.shape[1]} range image, the others "
+                                    f"(or the model) {shape[0]} x {shape[1]}; resample it to that size")
+        except PlacerecError as e:
+            if not skip_bad:
+                raise
+            bad.append(str(e))
+            continue
         if encoder == "points":
-            x = _points(d, r, i)
+            x = _points(d, r, i, points)
         else:
             inten = d.get("intensity", np.zeros_like(r))
             x = np.stack([range_input(r), inten]).astype(np.float32)
@@ -173,13 +200,15 @@ def _lidar(manifest: Manifest, encoder: str, shape: tuple[int, int] | None) -> t
             out = np.zeros((n, *x.shape), np.float32)
         out[i] = x
         present[i] = True
+    if bad:
+        log.warning("--skip-bad: %d LiDAR sweep(s) count as missing, e.g. %s", len(bad), bad[0])
     if out is None:
-        raise PlacerecError(f"{manifest.source}: no row has a LiDAR file")
+        raise PlacerecError(f"{manifest.source}: no row has a {'readable ' if bad else ''}LiDAR file")
     return out, present
 
 
-def _points(d: dict[str, np.ndarray], r: np.ndarray, seed: int) -> np.ndarray:
-    """:data:`POINTS` points ``[POINTS, 4]`` (x, y, z scaled by 1/10 m, intensity), sampled reproducibly."""
+def _points(d: dict[str, np.ndarray], r: np.ndarray, seed: int, n: int = POINTS) -> np.ndarray:
+    """``n`` points ``[n, 4]`` (x, y, z scaled by 1/10 m, intensity), sampled reproducibly."""
     pts = d.get("points")
     if pts is None:  # from the range image: channels spread over +-15 degrees like a VLP-16
         ch, bins = r.shape
@@ -189,23 +218,23 @@ def _points(d: dict[str, np.ndarray], r: np.ndarray, seed: int) -> np.ndarray:
         inten = d.get("intensity", np.zeros_like(r))
         pts = np.concatenate([xyz.reshape(-1, 3), inten.reshape(-1, 1)], 1)[r.reshape(-1) > 0]
     if len(pts) == 0:
-        return np.zeros((POINTS, 4), np.float32)
-    idx = np.random.default_rng(seed).choice(len(pts), POINTS, replace=len(pts) < POINTS)
+        return np.zeros((n, 4), np.float32)
+    idx = np.random.default_rng(seed).choice(len(pts), n, replace=len(pts) < n)
     p = pts[idx].astype(np.float32)
     p[:, :3] /= 10.0
     return p
 
 
-def _camera(manifest: Manifest, cfg: dict[str, object]) -> np.ndarray:
+def _camera(manifest: Manifest, cfg: dict[str, object], skip_bad: bool = False) -> tuple[np.ndarray, np.ndarray]:
     from placerec.camera import resolve_geometry
     from placerec.embed import EmbedOptions, embed_manifest
     from placerec.features import default_cache_dir
     from placerec.models.embedder import load_model
 
     model = load_model(str(cfg.get("model", "efficientnet_lite0")), input_size=int(cfg.get("size", 128)))  # type: ignore[call-overload]
-    geo = resolve_geometry(manifest)
-    emb, ok = embed_manifest(model, manifest, geo, EmbedOptions(workers=2, cache_dir=default_cache_dir()),
-                              desc="embedding camera images")
-    if not ok.all():
+    geo = resolve_geometry(manifest, skip_bad=skip_bad)
+    emb, ok = embed_manifest(model, manifest, geo, EmbedOptions(workers=2, cache_dir=default_cache_dir(),
+                                                                skip_bad=skip_bad), desc="embedding camera images")
+    if not ok.all() and not skip_bad:
         raise PlacerecError(f"{manifest.source}: {int((~ok).sum())} image(s) could not be embedded")
-    return emb.astype(np.float32)
+    return np.nan_to_num(emb.astype(np.float32)), ok

@@ -325,3 +325,37 @@ def test_sensor_cli_train_build_query_evaluate_add(tmp_path):
     run("train", man, "--task", "classify", "--sensors", "uwb", "--out", cls, "--epochs", "2", "-q")
     out = [json.loads(line) for line in run("query", cls, q, "--json", "--k", "3").splitlines()]
     assert len(out[0]["candidates"]) == 3 and out[0]["used"] == ["uwb"] and out[1]["answer"]["unknown"]
+
+
+def test_skip_bad_readings_count_as_missing_and_never_stop_the_run(tmp_path, sens_wh):
+    import shutil
+
+    from placerec.sensors import load_sensor_data
+
+    data = tmp_path / "wh"
+    shutil.copytree(sens_wh, data)
+    man_path = data / "manifest.csv"
+    rows = list(csv.DictReader(man_path.open()))
+    (data / rows[0]["lidar"]).write_bytes(b"truncated")  # a broken sweep
+    rows[1]["uwb"] = rows[1]["uwb"].replace(";", ";oops", 1)  # a field that is not a number
+    (data / rows[2]["path"]).write_bytes(b"")  # an empty image
+    with man_path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    man = read_manifest(man_path, images=False)
+    with pytest.raises(PlacerecError, match="line 2 .*unreadable"):
+        load_sensor_data(man, ("lidar",))
+    with pytest.raises(PlacerecError, match="line 3 .*uwb field 2"):
+        load_sensor_data(man, ("uwb",))
+    d = load_sensor_data(man, ("uwb", "lidar", "camera"), camera={"model": "efficientnet_lite0", "size": 64},
+                         skip_bad=True)
+    assert not d.present["lidar"][0] and d.present["lidar"][1:].all()
+    assert not d.present["uwb"][1] and np.isnan(d.values["uwb"][1]).all() and d.present["uwb"][0]
+    assert not d.present["camera"][2] and d.present["camera"][[0, 1, 3]].all()
+    # a late fusion trains through them, and the answers for those rows say what they used
+    out = tmp_path / "fused.pt"
+    train_sensors(man_path, out, SensorSpec(sensors=("uwb", "lidar")), OptimConfig(epochs=1, batch=16),
+                  skip_bad=True)
+    used = SensorModel(out).predict(SensorModel(out).read(man, skip_bad=True))["used"]
+    assert used[0] == "uwb" and used[1] == "lidar" and used[3] == "uwb+lidar"

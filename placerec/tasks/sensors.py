@@ -29,7 +29,7 @@ from placerec.errors import OptionError, PlacerecError
 from placerec.io import save_torch, write_json
 from placerec.manifest import Manifest, place_labels, read_manifest
 from placerec.models.sensors import FusionNet
-from placerec.sensors import SENSORS, SensorData, load_sensor_data
+from placerec.sensors import POINTS, SENSORS, SensorData, load_sensor_data
 from placerec.tasks.embed import LOSSES, batch_hard_triplet, pk_order
 from placerec.tasks.labelled import split_rows
 from placerec.trainer import OptimConfig, RunFiles, Task, fit, seeded_order
@@ -57,12 +57,15 @@ class SensorSpec:
     val_fraction: float = 0.1
     embed_loss: str = "ce"  # embed: ce (cosine classifier over places) or triplet
     embed_dim: int = 128  # embed: descriptor dimension
+    lidar_points: int = POINTS  # points per sweep for the point encoder (a VLP-16 sweep has ~29k)
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise OptionError(f"--task {self.task}: sensor models do {', '.join(TASKS)}")
         if self.task == "embed" and self.embed_loss not in LOSSES:
             raise OptionError(f"--embed-loss must be one of {', '.join(LOSSES)}, got {self.embed_loss!r}")
+        if not 16 <= self.lidar_points <= 200_000:
+            raise OptionError(f"--lidar-points must lie in [16, 200000], got {self.lidar_points}")
         if not 2 <= self.embed_dim <= 4096:
             raise OptionError(f"--proj-dim must lie in [2, 4096] for a sensor embedding, got {self.embed_dim}")
         if self.lidar_encoder not in ("range", "points"):
@@ -195,9 +198,15 @@ class SensorTask(Task):
                 "meta": {**self.meta, "history": history}}
 
 
+def read_rows(path: str | Path, sensors: tuple[str, ...], skip_bad: bool = False) -> Manifest:
+    """The manifest of sensor samples at ``path``: image files must exist where the camera is one of
+    ``sensors``, unless ``skip_bad`` (then a bad image is a missing camera reading, like any bad reading)."""
+    return read_manifest(path, images="camera" in sensors and not skip_bad, skip_bad=skip_bad)
+
+
 def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec = SensorSpec(),
                   optim: OptimConfig = OptimConfig(epochs=30, lr=1e-3, batch=64, optimizer="adam"),
-                  resume: bool = False) -> Path:
+                  resume: bool = False, skip_bad: bool = False) -> Path:
     """Train a sensor model on the non-test rows of a manifest; writes ``out`` (best by validation),
     ``<out>.last.pt`` (resumable), ``<out>.log.csv``, ``<out>.png`` and ``<out>.config.json``.
 
@@ -205,31 +214,44 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
     files), then ``out`` holds them all; its answer multiplies the class posteriors of the sensors a
     sample has (a product of experts). Measured on the built-in warehouse (benchmarks/sensors.py):
     camera + UWB + 60 GHz 73.7% against 58.9% for the early fusion with sensor dropout, and all four
-    84.6% against 68.8%, where the best single sensor (LiDAR) had 76.5%."""
+    84.6% against 68.8%, where the best single sensor (LiDAR) had 76.5%.
+
+    Rows with none of the model's readings are not trained on. ``skip_bad``: a bad reading counts as
+    missing (:func:`placerec.sensors.load_sensor_data`) instead of stopping the run."""
     from placerec.io import check_checkpoint_out
 
     out = Path(out)
     if len(spec.sensors) > 1 and spec.fusion == "late":
         check_checkpoint_out(out, [manifest_path])
-        man = read_manifest(manifest_path, images="camera" in spec.sensors)
-        load_sensor_data(man, tuple(x for x in spec.sensors if x != "camera"), spec.lidar_encoder)  # all readable
+        man = read_rows(manifest_path, spec.sensors, skip_bad)
+        if not skip_bad:  # every reading readable before the first model trains
+            load_sensor_data(man, tuple(x for x in spec.sensors if x != "camera"), spec.lidar_encoder)
         parts = {}
         for s in spec.sensors:
             parts[s] = out.with_suffix(f".{s}.pt")
             log.info("late fusion: the %s model (%s)", s, parts[s])
-            train_sensors(manifest_path, parts[s], replace(spec, sensors=(s,)), optim, resume=resume)
+            train_sensors(manifest_path, parts[s], replace(spec, sensors=(s,)), optim, resume=resume,
+                          skip_bad=skip_bad)
         return combine_late(parts, out)
-    manifest = read_manifest(manifest_path, images="camera" in spec.sensors)
+    manifest = read_rows(manifest_path, spec.sensors, skip_bad)
     splits = np.array([r.get("split", "train") or "train" for r in manifest.rows], dtype=object)
     manifest = manifest.subset(np.flatnonzero(splits != "test"))
     check_checkpoint_out(out, [manifest_path])
     tr, va = split_rows(manifest, spec.val_fraction, optim.seed)
     targets = make_targets(manifest, spec, tr)
     data = load_sensor_data(manifest, spec.sensors, spec.lidar_encoder,
-                            {"model": spec.camera_model, "size": spec.camera_size})
+                            {"model": spec.camera_model, "size": spec.camera_size}, skip_bad=skip_bad,
+                            points=spec.lidar_points)
     for s in spec.sensors:
         if not data.present[s][tr].any():
             raise PlacerecError(f"{manifest.source}: no training row has a {s} reading")
+    some = np.any([data.present[s] for s in spec.sensors], 0)
+    if not some[tr].all() or not some[va].all():
+        log.info("%d row(s) without a %s reading are left out", int((~some[tr]).sum() + (~some[va]).sum()),
+                 "/".join(spec.sensors))
+    tr, va = tr[some[tr]], va[some[va]]
+    if spec.task != "regress":  # validation rows of places no training row has cannot be scored
+        va = va[targets.values[va] >= 0]
     shapes = {s: tuple(int(d) for d in data.values[s].shape[1:]) for s in spec.sensors}
     n_out = _n_out(spec, targets.head)
     torch.manual_seed(optim.seed)
@@ -347,15 +369,19 @@ class SensorModel:
         self.net.load_state_dict(ck["state"])
         self.net.eval()
 
-    def read(self, manifest: Manifest) -> SensorData:
+    def read(self, manifest: Manifest, skip_bad: bool = False) -> SensorData:
+        """The readings of the model's sensors for every row (``skip_bad``: bad ones count as missing)."""
         if self.members:
-            parts = [m.read(manifest) for m in self.members.values()]
+            parts = [m.read(manifest, skip_bad) for m in self.members.values()]
             return SensorData({k: v for d in parts for k, v in d.values.items()},
                               {k: v for d in parts for k, v in d.present.items()})
         lid = self.shapes.get("lidar")
-        shape = (int(lid[-2]), int(lid[-1])) if lid is not None and self.spec.lidar_encoder == "range" else None
+        rng = lid is not None and self.spec.lidar_encoder == "range"
+        shape = (int(lid[-2]), int(lid[-1])) if lid is not None and rng else None
+        points = int(lid[0]) if lid is not None and not rng else POINTS  # the point count it was trained with
         return load_sensor_data(manifest, self.spec.sensors, self.spec.lidar_encoder,
-                                {"model": self.spec.camera_model, "size": self.spec.camera_size}, shape)
+                                {"model": self.spec.camera_model, "size": self.spec.camera_size}, shape, skip_bad,
+                                points)
 
     def predict(self, data: SensorData, use: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         """Answers for every row, from the sensors in ``use`` (default all of the model's) that each row
