@@ -10,6 +10,12 @@ mean squared error. Regularisation as published: dropout 10% on the fully connec
 4 on their weights (after every step), L2 0.01 (Adam's weight decay). The convolutions can be
 pretrained as an autoencoder on the range-image pairs (``--autoencoder-epochs``).
 
+Not in the paper, both measured: batch norm after each convolution, and a third input channel, the
+range change between the two sweeps in metres (:func:`pair_batch`). On the benchmark's drives (5,300
+training pairs, 5 epochs) the two-channel net stayed at the mean (training loss 1.00 of the target
+variance, held-out error 16.5 cm); with the difference channel it learned (loss 0.36, held-out
+3.8-8.1 cm), still above the constant-motion guess (2.1 cm) and far from ICP (0.75 cm).
+
 Training pairs come from the drives of a sequence manifest (``sequence``, frame order or
 ``timestamp``, ground-truth ``x,y,heading`` and a ``lidar`` column): each frame with its 1st, 2nd and
 3rd next frame, and every pair also in reverse order (the inverse motion), as in the paper; pairs

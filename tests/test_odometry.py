@@ -147,3 +147,32 @@ def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path
     assert r.exit_code != 0 and "exists" in r.output and note.read_text() == "hi"
     r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(note), "--overwrite", "-q"])
     assert r.exit_code == 0 and "x_odom" in note.read_text().splitlines()[0]
+
+
+def test_difference_channel_is_the_range_change_a_translation_makes():
+    import torch
+
+    from placerec.manifest import Manifest
+    from placerec.odometry import OdometryNet, Sweeps, pair_batch
+    from placerec.sensors import range_input
+
+    bins = 64
+    az = (np.arange(bins) + 0.5) * 2 * np.pi / bins
+    # a robot 5 m from every wall point, moving 0.2 m forward: ahead nearer, behind farther, by 0.2 cos(az)
+    ra = np.full((16, bins), 5.0)
+    rb = ra - 0.2 * np.cos(az)[None, :]
+    ra[0, :4] = 0.0  # no return in the first sweep: no difference there
+    rb[1, 10] = 9.0  # a jump (another surface): clipped to 1 m
+    ranges = np.stack([ra, rb]).astype(np.float32)
+    sw = Sweeps(Manifest("m.csv", ["path"], [{"path": "a"}, {"path": "b"}], []), range_input(ranges), ranges, None,
+                np.array(["s", "s"]), np.zeros(2, bool))
+    x = pair_batch(sw, np.array([[0, 1]]), difference=True)
+    assert x.shape == (1, 3, 16, bins)
+    assert torch.equal(x[0, 0], torch.from_numpy(range_input(ranges[0]))) and torch.equal(x[0, 1], torch.from_numpy(
+        range_input(ranges[1])))
+    d = x[0, 2].numpy()
+    assert np.allclose(d[2:], -0.2 * np.cos(az)[None, :], atol=1e-5)
+    assert (d[0, :4] == 0).all() and d[1, 10] == 1.0
+    assert pair_batch(sw, np.array([[0, 1]])).shape == (1, 2, 16, bins)  # the paper's input: the two sweeps
+    net = OdometryNet(OdometrySpec(conv=(4, 4, 8, 8), fc=(8,)), 16, bins)
+    assert net.convs[0].in_channels == 3 and net(x).shape == (1, 3)
