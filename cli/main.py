@@ -284,6 +284,8 @@ def query(
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image.")] = False,
     rotations: Annotated[int, typer.Option(min=1, help="Checkpoints: average over this many yaw rotations.")] = 1,
     search_params: SearchParams = None, geometry: QueryGeometry = None, sensors: UseSensors = None,
+    skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Sensor manifests: skip bad rows, and count bad "
+                                           "readings as missing, with a warning.")] = False,
     bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
 ) -> None:
     """Where was each IMAGE taken? Prints the neighbours and the voted answer (images cropped with
@@ -296,10 +298,15 @@ def query(
         if rotations != 1 or geometry is not None or bf16:
             raise OptionError(f"{index_dir} answers sensor readings: --rotations, --geometry and --bf16 apply to "
                               "images")
-        _query_sensors(index_dir, images, k, threshold, search_params, sensors, as_json)
+        _query_sensors(index_dir, images, k, threshold, search_params, sensors, as_json, skip_bad)
         return
-    if sensors is not None:
-        raise OptionError(f"--sensors applies to sensor models and their indexes; {index_dir} takes images")
+    if sensors is not None or skip_bad:
+        raise OptionError(f"--sensors and --skip-bad apply to sensor models and their indexes; {index_dir} takes "
+                          "images")
+    tables = [p for p in images if p.suffix.lower() in (".csv", ".txt", ".json")]
+    if tables:
+        raise OptionError(f"{tables[0]}: {index_dir} takes query images, not a manifest; score a labelled manifest "
+                          "with placerec evaluate (sensor readings go to a sensor model or index)")
     from placerec.localizer import open_localizer
 
     loc = open_localizer(index_dir, k=k, options=_options(0, 32, bf16, True, False, backend), threshold=threshold,
@@ -335,15 +342,20 @@ def _use(sensors: str | None) -> tuple[str, ...] | None:
 
 
 def _query_sensors(target: Path, manifests: list[Path], k: int, threshold: float | None, search_params: str | None,
-                   sensors: str | None, as_json: bool) -> None:
+                   sensors: str | None, as_json: bool, skip_bad: bool) -> None:
+    from placerec.manifest import IMAGE_EXTENSIONS
     from placerec.sensor_query import SensorIndex, open_sensor_answerer
     from placerec.tasks.sensors import read_rows
 
+    for m in manifests:
+        if m.suffix.lower() in IMAGE_EXTENSIONS:
+            raise OptionError(f"{m}: {target} answers sensor readings, not images: pass a manifest CSV with its "
+                              "sensors' columns (uwb, mmwave, lidar; path = the camera image where it has one)")
     loc = open_sensor_answerer(target, k=k, threshold=threshold, search_params=search_params)
     use = _use(sensors)
     for m in manifests:
-        man = read_rows(m, loc.sensors)
-        r = loc.answer(loc.read(man), use)
+        man = read_rows(m, use or loc.sensors, skip_bad)
+        r = loc.answer(loc.read(man, skip_bad, use, cache=False), use)
         rows = []
         for i, a in enumerate(r.answers):
             name = man.rows[i].get("path", str(i))

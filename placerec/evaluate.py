@@ -318,9 +318,9 @@ def publish_report(out_dir: str | Path, write: Callable[[Path], None], known_fil
         if is_index_dir(d):
             raise OptionError(f"--out {out}: is (or lies inside) the index directory {d}; write the report to a "
                               "folder of its own")
-    if out.is_dir() and any(out.iterdir()) and not (out / "report.json").is_file():
-        raise OptionError(f"--out {out}: holds other files and no report.json; name a new or empty folder, or a "
-                          "previous report to replace")
+    if out.is_dir() and any(out.iterdir()) and not _is_report(out / "report.json"):
+        raise OptionError(f"--out {out}: holds other files and no placerec report.json; name a new or empty folder, "
+                          "or a previous report to replace")
     out.parent.mkdir(parents=True, exist_ok=True)
     # everything is written into a temporary folder first: a full disk leaves the old report whole
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
@@ -335,6 +335,18 @@ def publish_report(out_dir: str | Path, write: Callable[[Path], None], known_fil
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def _is_report(path: Path) -> bool:
+    """Is ``path`` the ``report.json`` of a placerec report (a JSON object with its ``config``), not a
+    file of the user's that has the name?"""
+    import json
+
+    try:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(obj, dict) and isinstance(obj.get("config"), dict)
 
 
 def _write_report_files(out: Path, report: dict[str, Any], manifest: Manifest, answers: list[Answer],

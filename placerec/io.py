@@ -94,8 +94,23 @@ def load_torch(path: str | Path, fmt: str, what: str, missing: str, unreadable: 
         raise PlacerecError(f"{path}: not a readable {what} ({type(e).__name__}: truncated or corrupt?); "
                             f"{unreadable}") from None
     if not isinstance(obj, dict) or obj.get("format") != fmt:
+        other = OTHER_FILES.get(str(obj.get("format"))) if isinstance(obj, dict) else None
+        if other:
+            raise PlacerecError(f"{path}: not a placerec {what} but {other}")
         raise PlacerecError(f"{path}: not a placerec {what}{foreign}")
     return obj
+
+
+# what each placerec .pt file is for, for the message when one is passed where another kind belongs
+OTHER_FILES = {
+    "placerec.checkpoint": "an image model (placerec train or pretrain): use it as --model of index build, or "
+                           "with query, evaluate, track, serve or export",
+    "placerec.sensor_model": "a sensor model (placerec train --sensors): it answers manifests of sensor readings "
+                             "(placerec query/evaluate MODEL ROWS.csv; --task embed: index build ROWS.csv --model "
+                             "MODEL)",
+    "placerec.lidar_odometry": "a LiDAR odometry model (placerec odometry train): use it with placerec odometry "
+                               "run --model",
+}
 
 
 def save_torch(path: str | Path, obj: Any) -> Path:

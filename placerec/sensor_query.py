@@ -86,8 +86,9 @@ class SensorAnswerer:
     def sensors(self) -> tuple[str, ...]:
         return self.model.spec.sensors
 
-    def read(self, manifest: Manifest, skip_bad: bool = False) -> SensorData:
-        return self.model.read(manifest, skip_bad)
+    def read(self, manifest: Manifest, skip_bad: bool = False, use: tuple[str, ...] | None = None,
+             cache: bool = True) -> SensorData:
+        return self.model.read(manifest, skip_bad, _parse_use(self.model, use, self.source), cache)
 
     def place_labels(self, kind: str) -> np.ndarray:
         if self.mode == "regress":
@@ -159,8 +160,9 @@ class SensorIndex:
     def sensors(self) -> tuple[str, ...]:
         return self.model.spec.sensors
 
-    def read(self, manifest: Manifest, skip_bad: bool = False) -> SensorData:
-        return self.model.read(manifest, skip_bad)
+    def read(self, manifest: Manifest, skip_bad: bool = False, use: tuple[str, ...] | None = None,
+             cache: bool = True) -> SensorData:
+        return self.model.read(manifest, skip_bad, _parse_use(self.model, use, self.source), cache)
 
     def place_labels(self, kind: str) -> np.ndarray:
         if kind == self.label_kind:
@@ -343,8 +345,8 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
     sensors = _parse_use(loc.model, use, str(path))
     kind = positives or loc.label_kind
     pos = ev.Positives.parse(kind)
-    manifest = read_rows(manifest_path, loc.sensors, skip_bad).split(split)
-    data = loc.read(manifest, skip_bad)
+    manifest = read_rows(manifest_path, sensors, skip_bad).split(split)
+    data = loc.read(manifest, skip_bad, sensors)
     q_xy = np.array([[number(r.get("x")), number(r.get("y"))] for r in manifest.rows], np.float64)
     ranked_mode = loc.mode != "regress"
     if pos.kind == "radius" and not np.isfinite(q_xy).all():

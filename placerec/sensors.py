@@ -46,20 +46,27 @@ def parse_sensors(text: str) -> tuple[str, ...]:
     return tuple(s for s in SENSORS if s in names)
 
 
-def radio_values(manifest: Manifest, column: str, skip_bad: bool = False) -> np.ndarray:
+def radio_values(manifest: Manifest, column: str, skip_bad: bool = False, width: int | None = None) -> np.ndarray:
     """``[N, K]`` float32 readings of a ``uwb``/``mmwave`` column, NaN where missing.
 
-    A bad field (not a number, inf, or a row with another number of fields than most) raises naming
-    the line; with ``skip_bad`` that row's reading counts as missing instead (one warning)."""
+    ``width``: the number of fields every row must have (a trained model's), else the most common.
+    A bad field (not a number, inf, or a row with another number of fields) raises naming the line;
+    with ``skip_bad`` that row's reading counts as missing instead (one warning). A column empty on
+    every row is an error without ``width`` (nothing to learn from), else the sensor is absent."""
     if column not in manifest.columns:
         raise PlacerecError(f"{manifest.source}: no {column!r} column; add one (semicolon-separated readings, "
-                            f"empty = missing) or leave {column} out of --sensors")
+                            f"empty = missing; a sensor that is off: an empty field on every row), or leave "
+                            f"{column} out of --sensors")
     rows = [r.get(column, "") or "" for r in manifest.rows]
     counts = [len(v.split(";")) if v else 0 for v in rows]
     widths = {c for c in counts if c}
+    if not widths and width is None:
+        raise PlacerecError(f"{manifest.source}: column {column!r} is empty on every row: no {column} reading to "
+                            f"train on; leave {column} out of --sensors")
     if not widths:
-        raise PlacerecError(f"{manifest.source}: column {column!r} is empty on every row")
-    k = max(widths, key=lambda w: counts.count(w))
+        log.warning("%s: no %s reading on any row; answering without %s", manifest.source, column, column)
+    k = width if width is not None else max(widths, key=lambda w: counts.count(w))
+    what = "the model's" if width is not None else "most rows'"
     out = np.full((len(rows), k), np.nan, np.float32)
     bad: list[str] = []
     for i, v in enumerate(rows):
@@ -67,8 +74,8 @@ def radio_values(manifest: Manifest, column: str, skip_bad: bool = False) -> np.
             continue
         try:
             if counts[i] != k:
-                raise PlacerecError(f"{manifest.where(i)}: {column} has {counts[i]} fields, most rows {k}; every "
-                                    "row needs the same number (one per anchor, empty = missing)")
+                raise PlacerecError(f"{manifest.where(i)}: {column} has {counts[i]} fields, {what} {k}; every "
+                                    "row needs that number (one per anchor slot, empty = missing)")
             out[i] = _radio_row(v, column, manifest.where(i))
         except PlacerecError as e:
             if not skip_bad:
@@ -136,23 +143,26 @@ class SensorData:
 
 def load_sensor_data(manifest: Manifest, sensors: tuple[str, ...], lidar_encoder: str = "range",
                      camera: dict[str, object] | None = None, lidar_shape: tuple[int, int] | None = None,
-                     skip_bad: bool = False, points: int = POINTS) -> SensorData:
+                     skip_bad: bool = False, points: int = POINTS, widths: dict[str, int] | None = None
+                     ) -> SensorData:
     """Read ``sensors`` for every row of ``manifest`` (see the module docstring).
 
     Args:
         lidar_encoder: ``range`` (keep range and intensity images) or ``points`` (sample
             ``points`` points per sweep, default :data:`POINTS`).
-        camera: ``{"model": name, "size": px}`` of the frozen camera embedder.
+        camera: ``{"model": name, "size": px, "cache": bool}`` of the frozen camera embedder (``cache``:
+            read and extend the embedding cache, default yes; a query does not).
         lidar_shape: the ``[channels, bins]`` every sweep must have (a trained model's); default: the first's.
         skip_bad: a bad reading (unreadable or missing LiDAR file, wrong size, a field that is not a
             number, an image that cannot be decoded) counts as missing, with one warning per sensor,
             instead of stopping with its line.
+        widths: fields per row of each radio sensor (a trained model's).
     """
     values: dict[str, np.ndarray] = {}
     present: dict[str, np.ndarray] = {}
     for s in sensors:
         if s in RADIO:
-            v = radio_values(manifest, s, skip_bad)
+            v = radio_values(manifest, s, skip_bad, (widths or {}).get(s))
             values[s], present[s] = v, np.isfinite(v).any(1)
         elif s == "lidar":
             values[s], present[s] = _lidar(manifest, lidar_encoder, lidar_shape, skip_bad, points)
@@ -233,8 +243,9 @@ def _camera(manifest: Manifest, cfg: dict[str, object], skip_bad: bool = False) 
 
     model = load_model(str(cfg.get("model", "efficientnet_lite0")), input_size=int(cfg.get("size", 128)))  # type: ignore[call-overload]
     geo = resolve_geometry(manifest, skip_bad=skip_bad)
-    emb, ok = embed_manifest(model, manifest, geo, EmbedOptions(workers=2, cache_dir=default_cache_dir(),
-                                                                skip_bad=skip_bad), desc="embedding camera images")
+    cache = default_cache_dir() if cfg.get("cache", True) else None
+    emb, ok = embed_manifest(model, manifest, geo, EmbedOptions(workers=2, cache_dir=cache, skip_bad=skip_bad),
+                             desc="embedding camera images")
     if not ok.all() and not skip_bad:
         raise PlacerecError(f"{manifest.source}: {int((~ok).sum())} image(s) could not be embedded")
     return np.nan_to_num(emb.astype(np.float32)), ok

@@ -51,3 +51,24 @@ def test_error_stats_and_summary():
     assert rep["accuracy"] == 0.5 and rep["unknown"] == 1
     assert rep["recall"]["1"] == 0.5
     assert rep["error"]["mean_m"] == pytest.approx(0.1)
+
+
+def test_a_report_folder_is_only_replaced_when_it_holds_a_placerec_report(tmp_path):
+    from placerec.errors import OptionError
+    from placerec.evaluate import publish_report
+
+    def write(d):
+        (d / "report.json").write_text('{"config": {}, "queries": 1}')
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "report.json").write_text("my own notes")
+    (mine / "notes.txt").write_text("precious")
+    with pytest.raises(OptionError, match="no placerec report.json"):
+        publish_report(mine, write, {"report.json"})
+    assert (mine / "report.json").read_text() == "my own notes"
+    rep = tmp_path / "rep"
+    publish_report(rep, write, {"report.json"})
+    (rep / "extra.txt").write_text("kept")
+    publish_report(rep, write, {"report.json"})  # a previous report: replaced, other files kept
+    assert (rep / "extra.txt").read_text() == "kept"

@@ -102,7 +102,7 @@ def test_lidar_sweeps_see_the_shelves_and_the_days_boxes(sens_wh):
 
 def test_radio_columns_bad_values_are_one_line_errors(tmp_path):
     p = tmp_path / "m.csv"
-    for body, msg in (("a.jpg,1;2;3\nb.jpg,1;2;3\nc.jpg,1;2\n", "line 4 .*has 2 fields, most rows 3"),
+    for body, msg in (("a.jpg,1;2;3\nb.jpg,1;2;3\nc.jpg,1;2\n", "line 4 .*has 2 fields, most rows' 3"),
                       ("a.jpg,1;x;3\n", "line 2 .*uwb field 2"),
                       ("a.jpg,1;inf;3\n", "field 2 is inf")):
         p.write_text("path,uwb\n" + body)
@@ -359,3 +359,68 @@ def test_skip_bad_readings_count_as_missing_and_never_stop_the_run(tmp_path, sen
                   skip_bad=True)
     used = SensorModel(out).predict(SensorModel(out).read(man, skip_bad=True))["used"]
     assert used[0] == "uwb" and used[1] == "lidar" and used[3] == "uwb+lidar"
+
+
+def test_answers_follow_the_model_not_the_query_manifest(tmp_path, monkeypatch):
+    from placerec.sensor_query import SensorAnswerer
+
+    man = tmp_path / "radio.csv"
+    _radio_manifest(man, 1, 1)
+    out = tmp_path / "fused.pt"
+    train_sensors(man, out, SensorSpec(sensors=("uwb", "mmwave"), fusion="early"),
+                  OptimConfig(epochs=2, lr=1e-3, batch=32, optimizer="adam"))
+    rows = list(csv.DictReader(man.open()))[:4]
+    q = tmp_path / "q.csv"
+
+    def write(rows_, cols):
+        with q.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows_)
+
+    loc = SensorAnswerer(out)
+    # a UWB reading with another number of fields than the model's 4: one line, or missing with skip_bad
+    bad = [dict(r) for r in rows]
+    bad[1]["uwb"] = "1;2;3;4;5;6"
+    write(bad, list(rows[0]))
+    with pytest.raises(PlacerecError, match="line 3 .*uwb has 6 fields, the model's 4"):
+        loc.read(read_manifest(q, images=False))
+    d = loc.read(read_manifest(q, images=False), skip_bad=True)
+    assert not d.present["uwb"][1] and d.present["uwb"][[0, 2, 3]].all()
+    # a sensor off on every row: absent, the others answer
+    off = [{**r, "uwb": ""} for r in rows]
+    write(off, list(rows[0]))
+    r = loc.answer(loc.read(read_manifest(q, images=False)))
+    assert set(r.used) == {"mmwave"}
+    # --sensors uwb: the mmwave column need not exist
+    write(rows, [c for c in rows[0] if c != "mmwave"])
+    with pytest.raises(PlacerecError, match="no 'mmwave' column"):
+        loc.read(read_manifest(q, images=False))
+    r = loc.answer(loc.read(read_manifest(q, images=False), use=("uwb",)), ("uwb",))
+    assert set(r.used) == {"uwb"}
+    # the camera of a query goes past the embedding cache
+    import placerec.embed as embed_mod
+
+    seen = []
+    monkeypatch.setattr(embed_mod, "embed_manifest",
+                        lambda model, m, geo, opts, desc="": (seen.append(opts.cache_dir),
+                                                              (np.zeros((len(m.rows), 4), np.float32),
+                                                               np.ones(len(m.rows), bool)))[1])
+    monkeypatch.setattr("placerec.camera.resolve_geometry", lambda m, skip_bad=False: None)
+    monkeypatch.setattr("placerec.models.embedder.load_model", lambda *a, **k: None)
+    from placerec.sensors import load_sensor_data
+
+    load_sensor_data(read_manifest(q, images=False), ("camera",), camera={"cache": False})
+    load_sensor_data(read_manifest(q, images=False), ("camera",), camera={})
+    assert seen[0] is None and seen[1] is not None
+
+
+def test_a_sensor_model_passed_where_an_image_model_belongs_says_what_it_is(tmp_path):
+    from placerec.models.embedder import read_checkpoint
+
+    man = tmp_path / "radio.csv"
+    _radio_manifest(man, 1, 1)
+    out = tmp_path / "uwb.pt"
+    train_sensors(man, out, SensorSpec(sensors=("uwb",)), OptimConfig(epochs=1, batch=32))
+    with pytest.raises(PlacerecError, match="not a placerec checkpoint but a sensor model"):
+        read_checkpoint(out)

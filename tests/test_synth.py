@@ -169,3 +169,11 @@ def test_scene_json_records_the_drives(tmp_path):
     scene = json.loads((out / "scene.json").read_text())
     assert scene["drives"] == "uniform" and "uniform" in (out / "README.txt").read_text()
     assert SceneConfig().drives == "aisle"
+
+
+def test_a_kidnap_on_a_short_aisle_does_not_hang(tmp_path):
+    # 3 rows = a 0.9 m aisle: no position a third of its length away from the middle
+    cfg = SceneConfig(rows=3, cols=2, size=32, seed=0, kidnaps=1)
+    out = render_dataset(tmp_path / "s", cfg, sweeps=1, unlabelled=0, sequences=2, sequence_frames=6)
+    rows = list(csv.DictReader((out / "sequences" / "manifest.csv").open()))
+    assert len(rows) == 12 and any(r["kidnap"] == "1" for r in rows)

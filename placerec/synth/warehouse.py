@@ -631,10 +631,12 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int) -> l
         for f in range(frames):
             kidnap = f in kid
             if f > 0 and kidnap:
-                while True:  # carried at least a third of the aisle away, odometry sees nothing
+                for _ in range(100):  # carried at least a third of the aisle away, odometry sees nothing
                     ny = float(r.uniform(margin, cfg.length - margin))
                     if abs(ny - y) >= cfg.length / 3:
                         break
+                else:  # a short aisle with the robot near its middle: the farther end
+                    ny = margin if y - margin > cfg.length - margin - y else cfg.length - margin
                 x, y, h = lane(), ny, float(r.uniform(0, 360))
                 target = (lane(), cfg.length - margin if r.random() < 0.5 else margin)
             elif f > 0:

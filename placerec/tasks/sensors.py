@@ -369,19 +369,31 @@ class SensorModel:
         self.net.load_state_dict(ck["state"])
         self.net.eval()
 
-    def read(self, manifest: Manifest, skip_bad: bool = False) -> SensorData:
-        """The readings of the model's sensors for every row (``skip_bad``: bad ones count as missing)."""
+    def read(self, manifest: Manifest, skip_bad: bool = False, use: tuple[str, ...] | None = None,
+             cache: bool = True) -> SensorData:
+        """The readings of the model's sensors for every row: only those in ``use`` (default all) are read,
+        the others count as absent; ``skip_bad``: bad ones count as missing; ``cache``: the camera's
+        embeddings go through the embedding cache (a query leaves it alone)."""
+        use = self.spec.sensors if use is None else use
         if self.members:
-            parts = [m.read(manifest, skip_bad) for m in self.members.values()]
+            parts = [m.read(manifest, skip_bad, None, cache) for s, m in self.members.items() if s in use]
             return SensorData({k: v for d in parts for k, v in d.values.items()},
                               {k: v for d in parts for k, v in d.present.items()})
         lid = self.shapes.get("lidar")
         rng = lid is not None and self.spec.lidar_encoder == "range"
         shape = (int(lid[-2]), int(lid[-1])) if lid is not None and rng else None
         points = int(lid[0]) if lid is not None and not rng else POINTS  # the point count it was trained with
-        return load_sensor_data(manifest, self.spec.sensors, self.spec.lidar_encoder,
-                                {"model": self.spec.camera_model, "size": self.spec.camera_size}, shape, skip_bad,
-                                points)
+        read = tuple(s for s in self.spec.sensors if s in use)
+        widths = {s: int(self.shapes[s][0]) for s in read if s in ("uwb", "mmwave")}
+        data = load_sensor_data(manifest, read, self.spec.lidar_encoder,
+                                {"model": self.spec.camera_model, "size": self.spec.camera_size, "cache": cache},
+                                shape, skip_bad, points, widths)
+        n = len(manifest.rows)
+        for s in self.spec.sensors:
+            if s not in read:  # not asked for: absent on every row
+                data.values[s] = np.zeros((n, *self.shapes[s]), np.float32)
+                data.present[s] = np.zeros(n, bool)
+        return data
 
     def predict(self, data: SensorData, use: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         """Answers for every row, from the sensors in ``use`` (default all of the model's) that each row
