@@ -2,6 +2,7 @@
 tracking with LiDAR odometry against wheel odometry (issue: LiDAR odometry).
 
     python benchmarks/odometry.py --drives 6 --frames 250   # 4 training drives, 2 held out, 5 Hz (~15 min)
+    python benchmarks/odometry.py --drives 6 --frames 250 --data /tmp/bench_odo --epochs 8   # reuse a rendering
 
 Renders continuous drives with VLP-16 sweeps (16 x --bins range images) at 5 Hz like the paper's
 scans, trains the odometry CNN (the paper's architecture, pairs with the 1st-3rd next sweep and
@@ -79,6 +80,12 @@ def main() -> None:
                                                                      optimizer="adam"))
     train_s = time.time() - t
     rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", icp=True)
+    written = [(f"LiDAR odometry ({rep['written']['method'].upper()})", base / "test_lidar_odometry.csv")]
+    if model is not None:  # the CNN's poses are written above; ICP's too, to track with both
+        for f in (base / "test_icp_odometry.csv",):
+            f.unlink(missing_ok=True)
+        run_odometry(None, test_csv, base / "test_icp_odometry.csv")
+        written.append(("LiDAR odometry (ICP)", base / "test_icp_odometry.csv"))
     res = {"machine": machine(), "command": "python benchmarks/odometry.py " + " ".join(sys.argv[1:]),
            "render_s": render_s, "train_s": train_s, "odometry": rep, "paper": PAPER}
     lines = ["| method | mean translation error | relative to the step | max | heading error mean / max | drift per m "
@@ -100,9 +107,8 @@ def main() -> None:
     loc = IndexLocalizer(idx, k=10, options=EmbedOptions(workers=0))
     track_rows = ["| motion model | frames within 0.5 m | median error | p95 error |", "|---|---|---|---|"]
     res["tracking"] = {}
-    lidar_name = f"LiDAR odometry ({rep['written']['method'].upper()})"
-    for name, manifest, use in (("wheel odometry", test_csv, True), (lidar_name, base / "test_lidar_odometry.csv",
-                                                                     True), ("none", test_csv, False)):
+    runs = [("wheel odometry", test_csv, True), *[(n, p, True) for n, p in written], ("none", test_csv, False)]
+    for name, manifest, use in runs:
         tr = evaluate_track(loc, manifest, use_odometry=use)
         e = tr["tracker"]
         res["tracking"][name] = e

@@ -272,13 +272,10 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
         loaded = load_recorded_model(index.meta["model"], str(index_dir))
         manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
         place_labels(manifest.rows, manifest.columns, index.meta.get("label", "cell"), str(manifest.source))
-        known = {os.path.normpath(p) for p in index.column("path").tolist()}
-        fresh = np.array([os.path.normpath(str(f)) not in known for f in manifest.files])
-        if not fresh.all():
-            log.warning("%d image(s) are already in the index; skipped", int((~fresh).sum()))
-        if not fresh.any():
+        fresh = new_rows(index, manifest, "image")
+        if fresh is None:
             return index, 0
-        manifest = manifest.subset(np.flatnonzero(fresh))
+        manifest = fresh
         geo = CameraGeometry.from_dict(index.meta["geometry"])
         if camera_json(manifest).is_file():
             geo = resolve_geometry(manifest)
@@ -289,6 +286,16 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
         index.add(emb[ok], reference_rows(manifest, ok), manifest.columns)
         index.save(index_dir)
     return index, int(ok.sum())
+
+
+def new_rows(index: PlaceIndex, manifest: Manifest, what: str) -> Manifest | None:
+    """The rows of ``manifest`` whose ``path`` is not in ``index`` yet (a warning counts the others);
+    None when there are none."""
+    known = {os.path.normpath(p) for p in index.column("path").tolist()}
+    fresh = np.array([os.path.normpath(str(f)) not in known for f in manifest.files])
+    if not fresh.all():
+        log.warning("%d %s(s) are already in the index; skipped", int((~fresh).sum()), what)
+    return manifest.subset(np.flatnonzero(fresh)) if fresh.any() else None
 
 
 def index_options(index: PlaceIndex, options: EmbedOptions, where: str = "the index") -> EmbedOptions:

@@ -439,18 +439,23 @@ def horizontal_points(r: np.ndarray, channels: tuple[int, ...] = (6, 7, 8, 9)) -
     return np.concatenate(out)
 
 
-def icp_2d(src: np.ndarray, dst: np.ndarray, iters: int = 30, trim: float = 0.8) -> tuple[float, float, float]:
+def icp_2d(src: np.ndarray, dst: np.ndarray, iters: int = 30, trim: float = 0.8, tol: float = 1e-5
+           ) -> tuple[float, float, float]:
     """Point-to-point ICP in the plane: the motion (dx, dy, dheading deg) that maps ``src`` (the later
     scan, in its own frame) onto ``dst`` (the earlier scan): ``R(dh) src + t ~ dst``, i.e. the later
-    pose in the earlier's frame. Each iteration keeps the ``trim`` share of closest correspondences."""
+    pose in the earlier's frame. Each iteration keeps the ``trim`` share of closest correspondences;
+    it stops when an iteration moves the points by less than ``tol`` metres (1e-5: a hundredth of a
+    millimetre). Starting from the previous step's motion (constant velocity) halved the time on the
+    test drives but sent some pairs after a turn into a wrong minimum (39 deg off): not done."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(dst)
     R, t = np.eye(2), np.zeros(2)
+    k = max(3, int(trim * len(src)))
     for _ in range(iters):
         moved = src @ R.T + t
         d, j = tree.query(moved)
-        keep = d <= np.quantile(d, trim)
+        keep = np.argpartition(d, k - 1)[:k] if k < len(d) else np.arange(len(d))
         a, b = moved[keep], dst[j[keep]]
         ca, cb = a.mean(0), b.mean(0)
         u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
@@ -459,7 +464,8 @@ def icp_2d(src: np.ndarray, dst: np.ndarray, iters: int = 30, trim: float = 0.8)
             vt[-1] *= -1
             dR = (u @ vt).T
         R, t = dR @ R, dR @ (t - ca) + cb
-        if np.hypot(*(dR @ ca - ca)) < 1e-6 and abs(math.atan2(dR[1, 0], dR[0, 0])) < 1e-7:
+        shift = np.abs((a - ca) @ (dR - np.eye(2)).T + (cb - ca)).max()  # the farthest point's move
+        if shift < tol:
             break
     return float(t[0]), float(t[1]), math.degrees(math.atan2(R[1, 0], R[0, 0]))
 
@@ -478,7 +484,8 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
         idx = [(i, i + 1) for i in range(len(sw.sequence) - 1) if sw.sequence[i] == sw.sequence[i + 1]]
         pairs = np.array(idx, np.int64).reshape(-1, 2)
         pts = [horizontal_points(r) for r in sw.ranges]
-        ts, est = [], []
+        ts: list[float] = []
+        est: list[tuple[float, float, float]] = []
         for a, b in pairs:
             t = time.perf_counter()
             est.append(icp_2d(pts[b], pts[a]))

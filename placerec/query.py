@@ -13,14 +13,14 @@ import numpy as np
 import torch
 
 from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model
-from placerec.errors import OptionError, PlacerecError
+from placerec.errors import PlacerecError
 from placerec.index import PlaceIndex
 from placerec.index.store import STAGE_META, set_search_params
 from placerec.localizer import Candidates, Localizer
 from placerec.manifest import place_labels
 from placerec.models.embedder import LoadedModel, load_recorded_model
 from placerec.omni import CameraGeometry
-from placerec.vote import Answer, vote
+from placerec.vote import Answer, check_vote_options, vote
 
 
 class IndexLocalizer(Localizer):
@@ -38,10 +38,7 @@ class IndexLocalizer(Localizer):
     def __init__(self, index_dir: str | Path, k: int = 5, weighting: str = "inverse",
                  threshold: float | None = None, options: EmbedOptions = EmbedOptions(),
                  geometry: CameraGeometry | None = None, search_params: str | None = None) -> None:
-        if k < 1:
-            raise OptionError(f"--k must be >= 1, got {k}")
-        if threshold is not None and not threshold > 0:
-            raise OptionError(f"--threshold must be a positive distance, got {threshold}")
+        check_vote_options(k, threshold)
         self.index_dir = Path(index_dir)
         self.index = PlaceIndex.load(self.index_dir, require=STAGE_META)
         if len(self.index) == 0:

@@ -30,7 +30,7 @@ from placerec.index import PlaceIndex
 from placerec.manifest import Manifest, place_labels
 from placerec.sensors import SensorData
 from placerec.tasks.sensors import SensorModel, number, read_rows
-from placerec.vote import Answer, vote
+from placerec.vote import Answer, check_vote_options, vote
 
 log = logging.getLogger(__name__)
 
@@ -66,11 +66,27 @@ def _parse_use(model: SensorModel, use: tuple[str, ...] | None, where: str) -> t
     return use
 
 
-class SensorAnswerer:
+class _SensorLocalizer:
+    """What a sensor model and a sensor index share: the model, its sensors, reading rows."""
+
+    model: SensorModel
+    source: str
+    mode: str
+
+    @property
+    def sensors(self) -> tuple[str, ...]:
+        return self.model.spec.sensors
+
+    def read(self, manifest: Manifest, skip_bad: bool = False, use: tuple[str, ...] | None = None,
+             cache: bool = True) -> SensorData:
+        """The readings of ``use`` (default all the model's sensors) for every row (see
+        :meth:`SensorModel.read`)."""
+        return self.model.read(manifest, skip_bad, _parse_use(self.model, use, self.source), cache)
+
+
+class SensorAnswerer(_SensorLocalizer):
     """A trained ``classify``/``regress`` sensor model answering for manifest rows (top-``n`` classes
     as the candidates of a classifier)."""
-
-    mode: str
 
     def __init__(self, path: str | Path, k: int = 5) -> None:
         self.model = SensorModel(path)
@@ -81,14 +97,6 @@ class SensorAnswerer:
         self.mode = "classify" if self.model.spec.task == "classify" else "regress"
         self.k = k
         self.label_kind = self.model.spec.label
-
-    @property
-    def sensors(self) -> tuple[str, ...]:
-        return self.model.spec.sensors
-
-    def read(self, manifest: Manifest, skip_bad: bool = False, use: tuple[str, ...] | None = None,
-             cache: bool = True) -> SensorData:
-        return self.model.read(manifest, skip_bad, _parse_use(self.model, use, self.source), cache)
 
     def place_labels(self, kind: str) -> np.ndarray:
         if self.mode == "regress":
@@ -131,7 +139,7 @@ class SensorAnswerer:
                       np.where(ids[..., None] >= 0, cxy[top], np.nan), answers, p["used"])
 
 
-class SensorIndex:
+class SensorIndex(_SensorLocalizer):
     """An index of sensor embeddings with its embedder: embed the rows, k-NN search, vote."""
 
     mode = "retrieval"
@@ -140,10 +148,7 @@ class SensorIndex:
                  threshold: float | None = None, search_params: str | None = None) -> None:
         from placerec.index.store import set_search_params
 
-        if k < 1:
-            raise OptionError(f"--k must be >= 1, got {k}")
-        if threshold is not None and not threshold > 0:
-            raise OptionError(f"--threshold must be a positive distance, got {threshold}")
+        check_vote_options(k, threshold)
         self.source = str(index_dir)
         self.index = PlaceIndex.load(index_dir)
         self.model = sensor_model_of(self.index, self.source)
@@ -155,14 +160,6 @@ class SensorIndex:
         self.label_kind = self.index.meta.get("label", "cell")
         self.labels = place_labels(self.index.references, self.index.columns, self.label_kind, self.source)
         self._xy = self.index.xy()
-
-    @property
-    def sensors(self) -> tuple[str, ...]:
-        return self.model.spec.sensors
-
-    def read(self, manifest: Manifest, skip_bad: bool = False, use: tuple[str, ...] | None = None,
-             cache: bool = True) -> SensorData:
-        return self.model.read(manifest, skip_bad, _parse_use(self.model, use, self.source), cache)
 
     def place_labels(self, kind: str) -> np.ndarray:
         if kind == self.label_kind:
@@ -301,9 +298,7 @@ def add_sensor_rows(index_dir: str | Path, manifest_path: str | Path, split: str
                     skip_bad: bool = False) -> tuple[PlaceIndex, int]:
     """Append a manifest's rows to an index of sensor embeddings with the index's own model (rows whose
     ``path`` is already in the index are skipped). Holds the index's writers' lock throughout."""
-    import os
-
-    from placerec.build import reference_rows
+    from placerec.build import new_rows, reference_rows
     from placerec.index.store import check_writable_index, index_lock
 
     with index_lock(index_dir):
@@ -311,13 +306,10 @@ def add_sensor_rows(index_dir: str | Path, manifest_path: str | Path, split: str
         check_writable_index(Path(index_dir))
         model = sensor_model_of(index, str(index_dir))
         manifest = read_rows(manifest_path, model.spec.sensors, skip_bad).split(split)
-        known = {os.path.normpath(p) for p in index.column("path").tolist()}
-        fresh = np.array([os.path.normpath(str(f)) not in known for f in manifest.files])
-        if not fresh.all():
-            log.warning("%d row(s) are already in the index; skipped", int((~fresh).sum()))
-        if not fresh.any():
+        fresh = new_rows(index, manifest, "row")
+        if fresh is None:
             return index, 0
-        manifest = manifest.subset(np.flatnonzero(fresh))
+        manifest = fresh
         emb, ok = _embed_rows(model, manifest, index.meta.get("label", "cell"), skip_bad)
         index.add(emb[ok], reference_rows(manifest, ok), manifest.columns)
         index.save(index_dir)

@@ -43,6 +43,16 @@ class Answer:
         return d
 
 
+def check_vote_options(k: int, threshold: float | None) -> None:
+    """``--k`` and ``--threshold`` of anything that votes over an index's neighbours."""
+    from placerec.errors import OptionError
+
+    if k < 1:
+        raise OptionError(f"--k must be >= 1, got {k}")
+    if threshold is not None and not threshold > 0:
+        raise OptionError(f"--threshold must be a positive distance, got {threshold}")
+
+
 def vote_weights(dist: np.ndarray, weighting: str = "inverse", temperature: float = 0.1) -> np.ndarray:
     """Vote weights from squared L2 distances ``[k]``.
 

@@ -424,3 +424,33 @@ def test_a_sensor_model_passed_where_an_image_model_belongs_says_what_it_is(tmp_
     train_sensors(man, out, SensorSpec(sensors=("uwb",)), OptimConfig(epochs=1, batch=32))
     with pytest.raises(PlacerecError, match="not a placerec checkpoint but a sensor model"):
         read_checkpoint(out)
+
+
+def test_late_fusion_is_not_outvoted_by_an_overconfident_useless_sensor(tmp_path):
+    """UWB tells 12 places apart, the '60 GHz' column is pure noise: trained to overfit, the noise
+    model is confidently wrong on new rows; temperature scaling on the validation rows flattens it, so
+    the fusion keeps UWB's accuracy."""
+    from placerec.sensor_query import evaluate_sensors
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for s, split in ((0, "train"), (1, "train"), (2, "train"), (3, "train"), (4, "test")):
+        for cell in range(12):
+            a = cell + 0.3 * rng.normal(size=2)
+            b = rng.normal(size=6) * 10 - 60
+            rows.append({"path": f"s{s}_{cell}.jpg", "x": cell * 0.3, "y": 0, "cell": cell, "split": split,
+                         "uwb": ";".join(f"{v:.3f}" for v in a), "mmwave": ";".join(f"{v:.2f}" for v in b)})
+    man = tmp_path / "m.csv"
+    with man.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    out = tmp_path / "late.pt"
+    train_sensors(man, out, SensorSpec(sensors=("uwb", "mmwave"), val_fraction=0.25),
+                  OptimConfig(epochs=60, lr=5e-3, batch=16, optimizer="adam"))
+    t_uwb = SensorModel(out.with_suffix(".uwb.pt")).head["temperature"]
+    t_mm = SensorModel(out.with_suffix(".mmwave.pt")).head["temperature"]
+    assert t_mm > 2 * t_uwb  # the useless sensor is told to be unsure
+    c = evaluate_sensors(out, man, split="test", latency_samples=0)["cases"]
+    assert c["uwb only"]["accuracy"] > 0.5 and c["mmwave only"]["accuracy"] < 0.3
+    assert c["all"]["accuracy"] >= c["uwb only"]["accuracy"] - 1 / 12

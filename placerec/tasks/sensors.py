@@ -212,7 +212,7 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
 
     Several sensors with ``fusion="late"``: one model per sensor (``<out>.<sensor>.pt`` and its run
     files), then ``out`` holds them all; its answer multiplies the class posteriors of the sensors a
-    sample has (a product of experts). Measured on the built-in warehouse (benchmarks/sensors.py):
+    sample has (a product of experts), each calibrated on the validation rows (:func:`calibrate`). Measured on the built-in warehouse (benchmarks/sensors.py):
     camera + UWB + 60 GHz 73.7% against 58.9% for the early fusion with sensor dropout, and all four
     84.6% against 68.8%, where the best single sensor (LiDAR) had 76.5%.
 
@@ -279,7 +279,33 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
     log.info("training %s on %s: %d rows (%d validation), %d outputs", spec.task, "+".join(spec.sensors), len(tr),
              len(va), n_out)
     fit(task, optim, RunFiles(best=out, last=last), state)
+    if spec.task == "classify" and len(va):
+        calibrate(out, data, targets.values, va)
     return out
+
+
+TEMPERATURES = np.geomspace(0.25, 8.0, 41)
+
+
+def calibrate(path: Path, data: SensorData, y: np.ndarray, va: np.ndarray) -> float:
+    """Temperature scaling (Guo et al., "On Calibration of Modern Neural Networks", 2017): the T in
+    :data:`TEMPERATURES` that minimises the negative log-likelihood of softmax(logits / T) on the
+    validation rows, stored in the best checkpoint's head. Late fusion multiplies the members'
+    posteriors, so each must say how sure it really is: an over-confident weak sensor would outvote a
+    good one."""
+    ck = _read(path)
+    model = SensorModel(path, ck)
+    with torch.inference_mode():
+        inputs, present = _tensors(data, model.spec.sensors, va)
+        logits = model.net(inputs, present).double()
+    target = torch.from_numpy(y[va])
+    nll = [float(F.cross_entropy(logits / t, target)) for t in TEMPERATURES]
+    best = float(TEMPERATURES[int(np.argmin(nll))])
+    ck["head"]["temperature"] = best
+    save_torch(path, ck)
+    log.info("%s: temperature %.2f (validation NLL %.3f at T = 1, %.3f calibrated)", path.name, best,
+             float(F.cross_entropy(logits, target)), min(nll))
+    return best
 
 
 def _n_out(spec: SensorSpec, head: dict[str, Any]) -> int:
@@ -418,6 +444,7 @@ class SensorModel:
         if self.spec.task == "embed":
             return {"embedding": F.normalize(out.float(), dim=1).numpy(), "used": used}
         if self.spec.task == "classify":
+            out = out / float(self.head.get("temperature", 1.0))  # calibrated at training (:func:`calibrate`)
             prob = out.softmax(1)
             conf, k = prob.max(1)
             classes = np.array(self.head["classes"], object)
