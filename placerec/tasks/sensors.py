@@ -213,8 +213,8 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
     Several sensors with ``fusion="late"``: one model per sensor (``<out>.<sensor>.pt`` and its run
     files), then ``out`` holds them all; its answer multiplies the class posteriors of the sensors a
     sample has (a product of experts), each calibrated on the validation rows (:func:`calibrate`). Measured on the built-in warehouse (benchmarks/sensors.py):
-    camera + UWB + 60 GHz 73.7% against 58.9% for the early fusion with sensor dropout, and all four
-    84.6% against 68.8%, where the best single sensor (LiDAR) had 76.5%.
+    camera + UWB + 60 GHz 75.0% against 58.9% for the early fusion with sensor dropout, and all four
+    86.3% against 66.8%, where the best single sensor (LiDAR) had 76.4%.
 
     Rows with none of the model's readings are not trained on. ``skip_bad``: a bad reading counts as
     missing (:func:`placerec.sensors.load_sensor_data`) instead of stopping the run."""
