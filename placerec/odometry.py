@@ -21,7 +21,7 @@ Training pairs come from the drives of a sequence manifest (``sequence``, frame 
 3rd next frame, and every pair also in reverse order (the inverse motion), as in the paper; pairs
 across a ``kidnap`` are left out.
 
-:func:`icp_2d` is point-to-point ICP (Kabsch/SVD with a k-d tree, trimmed correspondences) on the
+:func:`icp_2d` is point-to-line ICP (point-to-point as an option; k-d tree, trimmed correspondences) on the
 sweep's near-horizontal channels projected to the plane: a planar robot's scan matcher. Open3D was
 the library asked for; its wheel installs here but does not import (it needs the system library
 libusb-1.0), so this is SciPy's k-d tree and our SVD step.
@@ -439,35 +439,77 @@ def horizontal_points(r: np.ndarray, channels: tuple[int, ...] = (6, 7, 8, 9)) -
     return np.concatenate(out)
 
 
-def icp_2d(src: np.ndarray, dst: np.ndarray, iters: int = 30, trim: float = 0.8, tol: float = 1e-5
-           ) -> tuple[float, float, float]:
-    """Point-to-point ICP in the plane: the motion (dx, dy, dheading deg) that maps ``src`` (the later
-    scan, in its own frame) onto ``dst`` (the earlier scan): ``R(dh) src + t ~ dst``, i.e. the later
-    pose in the earlier's frame. Each iteration keeps the ``trim`` share of closest correspondences;
-    it stops when an iteration moves the points by less than ``tol`` metres (1e-5: a hundredth of a
-    millimetre). Starting from the previous step's motion (constant velocity) halved the time on the
-    test drives but sent some pairs after a turn into a wrong minimum (39 deg off): not done."""
+def icp_2d(src: np.ndarray, dst: np.ndarray, iters: int = 30, trim: float = 0.8, tol: float = 1e-3,
+           metric: str = "line", init: tuple[float, float, float] | None = None) -> tuple[float, float, float]:
+    """ICP in the plane: the motion (dx, dy, dheading deg) that maps ``src`` (the later scan, in its own
+    frame) onto ``dst`` (the earlier scan): ``R(dh) src + t ~ dst``, i.e. the later pose in the
+    earlier's frame. It starts from ``init`` (:func:`run_odometry`: the previous step, constant
+    velocity), keeps the ``trim`` share of closest correspondences in each iteration and stops when
+    the step moves the points by less than ``tol`` metres.
+
+    ``metric``: ``line`` (default; point-to-line, Chen and Medioni 1991 / Censi's PL-ICP family: the
+    distance along the target's local normal, from a PCA of its 6 nearest points, minimised by one
+    linearised 3x3 least-squares step per iteration) or ``point`` (point-to-point, Besl and McKay 1992,
+    closed-form SVD step). Measured on the benchmark's 498 held-out pairs (2-core Xeon): point-to-point
+    from rest 0.73 cm mean error, 20.8 ms (along an aisle it crawls: the walls slide along themselves,
+    all 30 iterations run); point-to-line from rest 0.25 cm, 20.3 ms; point-to-line from the previous
+    step, tol 1 mm, every 2nd source point: 0.24 cm, 4.0 ms, 4 iterations (the default of
+    :func:`run_odometry`). Point-to-point from the previous step was faster too but sent some pairs
+    after a turn into a wrong minimum (39 deg off); point-to-line did not (max 1.0 cm, 0.3 deg)."""
     from scipy.spatial import cKDTree
 
+    if metric not in ("line", "point"):
+        raise OptionError(f"ICP metric must be line or point, got {metric!r}")
     tree = cKDTree(dst)
+    normals = _normals(dst, tree) if metric == "line" else None
     R, t = np.eye(2), np.zeros(2)
+    if init is not None:
+        c0, s0 = math.cos(math.radians(init[2])), math.sin(math.radians(init[2]))
+        R, t = np.array([[c0, -s0], [s0, c0]]), np.array(init[:2], np.float64)
     k = max(3, int(trim * len(src)))
     for _ in range(iters):
         moved = src @ R.T + t
         d, j = tree.query(moved)
         keep = np.argpartition(d, k - 1)[:k] if k < len(d) else np.arange(len(d))
         a, b = moved[keep], dst[j[keep]]
-        ca, cb = a.mean(0), b.mean(0)
-        u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
-        dR = (u @ vt).T
-        if np.linalg.det(dR) < 0:
-            vt[-1] *= -1
+        if normals is not None:
+            n = normals[j[keep]]
+            # r_i = n.(a_i + th * perp(a_i) + dt - b_i), perp(x, y) = (-y, x): least squares in (dt, th)
+            jac = np.stack([n[:, 0], n[:, 1], n[:, 1] * a[:, 0] - n[:, 0] * a[:, 1]], 1)
+            res = ((a - b) * n).sum(1)
+            step = np.linalg.lstsq(jac, -res, rcond=None)[0]
+            c, s_ = math.cos(step[2]), math.sin(step[2])
+            dR = np.array([[c, -s_], [s_, c]])
+            dt = step[:2]
+        else:
+            ca, cb = a.mean(0), b.mean(0)
+            u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
             dR = (u @ vt).T
-        R, t = dR @ R, dR @ (t - ca) + cb
-        shift = np.abs((a - ca) @ (dR - np.eye(2)).T + (cb - ca)).max()  # the farthest point's move
-        if shift < tol:
+            if np.linalg.det(dR) < 0:
+                vt[-1] *= -1
+                dR = (u @ vt).T
+            dt = cb - dR @ ca
+        R, t = dR @ R, dR @ t + dt
+        if np.abs(a @ (dR - np.eye(2)).T + dt).max() < tol:  # the farthest point's move
             break
     return float(t[0]), float(t[1]), math.degrees(math.atan2(R[1, 0], R[0, 0]))
+
+
+def _normals(pts: np.ndarray, tree: Any, k: int = 6) -> np.ndarray:
+    """``[P, 2]`` unit normals: the least-variance direction of each point's ``k`` nearest points."""
+    _, nb = tree.query(pts, k=min(k, len(pts)))
+    local = pts[nb] - pts[nb].mean(1, keepdims=True)
+    cov = np.einsum("pki,pkj->pij", local, local)
+    _, vec = np.linalg.eigh(cov)
+    return vec[:, :, 0]
+
+
+ICP_SOURCE_STEP = 2  # every 2nd point of the later sweep is matched (see icp_2d: 0.24 vs 0.19 cm, 4.0 vs 5.2 ms)
+
+
+def plausible_step(m: tuple[float, float, float], max_m: float = 1.0, max_deg: float = 45.0) -> bool:
+    """Is ``m`` a motion a robot makes between two sweeps, so a start for the next ICP (not a kidnap)?"""
+    return math.hypot(m[0], m[1]) <= max_m and abs(m[2]) <= max_deg
 
 
 def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str | Path | None = None,
@@ -486,9 +528,10 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
         pts = [horizontal_points(r) for r in sw.ranges]
         ts: list[float] = []
         est: list[tuple[float, float, float]] = []
-        for a, b in pairs:
+        for n, (a, b) in enumerate(pairs):
             t = time.perf_counter()
-            est.append(icp_2d(pts[b], pts[a]))
+            prev = est[-1] if n and pairs[n - 1][1] == a and plausible_step(est[-1]) else None
+            est.append(icp_2d(pts[b][::ICP_SOURCE_STEP], pts[a], init=prev))
             ts.append(time.perf_counter() - t)
         methods["icp"] = (pairs, np.array(est).reshape(-1, 3), 1000 * float(np.median(ts)) if ts else float("nan"))
     report: dict[str, Any] = {"sequences": str(Path(sequences).resolve()), "pairs": 0, "methods": {}}

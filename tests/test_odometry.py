@@ -63,6 +63,33 @@ def test_icp_recovers_a_known_motion():
     assert np.allclose(est[:2], true[:2], atol=0.005) and abs(est[2] - true[2]) < 0.1, (est, true)
 
 
+def test_point_to_line_icp_holds_along_an_aisle():
+    # an aisle: two long walls 1.5 m either side with uprights every 2.7 m, the robot 0.19 m further
+    # along it and 3 degrees turned; walls slide along themselves under point-to-point matching
+    s = np.linspace(-15, 15, 600)
+    walls = [np.stack([s, np.full_like(s, side)], 1) for side in (-1.5, 1.5)]
+    t = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    posts = [np.array([x, side]) + 0.1 * np.stack([np.cos(t), np.sin(t)], 1)
+             for x in np.arange(-13.5, 14, 2.7) for side in (-1.3, 1.3)]
+    world = np.concatenate(walls + posts)
+    p0, p1 = (0.0, 0.0, 0.0), (0.19, 0.01, 3.0)
+
+    def seen_from(p):
+        a = math.radians(p[2])
+        d = world - np.array(p[:2])
+        return d @ np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+    true = relative_motion(*p0, *p1)
+    est = icp_2d(seen_from(p1), seen_from(p0))
+    assert np.hypot(est[0] - true[0], est[1] - true[1]) < 0.005 and abs(est[2] - true[2]) < 0.1, (est, true)
+    warm = icp_2d(seen_from(p1), seen_from(p0), init=(0.15, 0.0, 2.0))  # the previous step as the start
+    assert np.hypot(warm[0] - true[0], warm[1] - true[1]) < 0.005 and abs(warm[2] - true[2]) < 0.1
+    point = icp_2d(seen_from(p1), seen_from(p0), metric="point")
+    assert np.hypot(point[0] - true[0], point[1] - true[1]) > 0.05  # point-to-point slides along the walls
+    with pytest.raises(Exception, match="line or point"):
+        icp_2d(seen_from(p1), seen_from(p0), metric="plane")
+
+
 def test_pairs_cover_three_gaps_both_ways_and_skip_kidnaps(drives):
     sw = read_sweeps(drives, need_pose=True)
     pairs, y = make_pairs(sw, (1, 2, 3), True)

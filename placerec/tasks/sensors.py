@@ -212,7 +212,8 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
 
     Several sensors with ``fusion="late"``: one model per sensor (``<out>.<sensor>.pt`` and its run
     files), then ``out`` holds them all; its answer multiplies the class posteriors of the sensors a
-    sample has (a product of experts), each calibrated on the validation rows (:func:`calibrate`). Measured on the built-in warehouse (benchmarks/sensors.py):
+    sample has (a product of experts), each calibrated on the validation rows (:func:`calibrate`).
+    Measured on the built-in warehouse (benchmarks/sensors.py):
     camera + UWB + 60 GHz 75.0% against 58.9% for the early fusion with sensor dropout, and all four
     86.3% against 66.8%, where the best single sensor (LiDAR) had 76.4%.
 
