@@ -448,20 +448,22 @@ def icp_2d(src: np.ndarray, dst: np.ndarray, iters: int = 30, trim: float = 0.8,
     the step moves the points by less than ``tol`` metres.
 
     ``metric``: ``line`` (default; point-to-line, Chen and Medioni 1991 / Censi's PL-ICP family: the
-    distance along the target's local normal, from a PCA of its 6 nearest points, minimised by one
+    distance along the target's local normal, from its neighbours in scan order, minimised by one
     linearised 3x3 least-squares step per iteration) or ``point`` (point-to-point, Besl and McKay 1992,
-    closed-form SVD step). Measured on the benchmark's 498 held-out pairs (2-core Xeon): point-to-point
-    from rest 0.73 cm mean error, 20.8 ms (along an aisle it crawls: the walls slide along themselves,
-    all 30 iterations run); point-to-line from rest 0.25 cm, 20.3 ms; point-to-line from the previous
-    step, tol 1 mm, every 2nd source point: 0.24 cm, 4.0 ms, 4 iterations (the default of
-    :func:`run_odometry`). Point-to-point from the previous step was faster too but sent some pairs
-    after a turn into a wrong minimum (39 deg off); point-to-line did not (max 1.0 cm, 0.3 deg)."""
+    closed-form SVD step). ``dst`` must be in scan order for ``line`` (its normals come from each
+    point's neighbours in the array). Measured on the benchmark's 498 held-out pairs (2-core Xeon):
+    point-to-point from rest 0.73 cm mean error, 20.8 ms (along an aisle it crawls: the walls slide
+    along themselves, all 30 iterations run); point-to-line from the previous step, tol 1 mm (the
+    default of :func:`run_odometry`): 0.21 cm, 2.7 ms. Point-to-point from the previous step was
+    faster too but sent some pairs after a turn into a wrong minimum (39 deg off); point-to-line did
+    not (max 0.8 cm, 0.2 deg)."""
+
     from scipy.spatial import cKDTree
 
     if metric not in ("line", "point"):
         raise OptionError(f"ICP metric must be line or point, got {metric!r}")
     tree = cKDTree(dst)
-    normals = _normals(dst, tree) if metric == "line" else None
+    normals = _normals(dst) if metric == "line" else None
     R, t = np.eye(2), np.zeros(2)
     if init is not None:
         c0, s0 = math.cos(math.radians(init[2])), math.sin(math.radians(init[2]))
@@ -477,7 +479,7 @@ def icp_2d(src: np.ndarray, dst: np.ndarray, iters: int = 30, trim: float = 0.8,
             # r_i = n.(a_i + th * perp(a_i) + dt - b_i), perp(x, y) = (-y, x): least squares in (dt, th)
             jac = np.stack([n[:, 0], n[:, 1], n[:, 1] * a[:, 0] - n[:, 0] * a[:, 1]], 1)
             res = ((a - b) * n).sum(1)
-            step = np.linalg.lstsq(jac, -res, rcond=None)[0]
+            step = np.linalg.solve(jac.T @ jac + 1e-9 * np.eye(3), -jac.T @ res)
             c, s_ = math.cos(step[2]), math.sin(step[2])
             dR = np.array([[c, -s_], [s_, c]])
             dt = step[:2]
@@ -495,16 +497,18 @@ def icp_2d(src: np.ndarray, dst: np.ndarray, iters: int = 30, trim: float = 0.8,
     return float(t[0]), float(t[1]), math.degrees(math.atan2(R[1, 0], R[0, 0]))
 
 
-def _normals(pts: np.ndarray, tree: Any, k: int = 6) -> np.ndarray:
-    """``[P, 2]`` unit normals: the least-variance direction of each point's ``k`` nearest points."""
-    _, nb = tree.query(pts, k=min(k, len(pts)))
-    local = pts[nb] - pts[nb].mean(1, keepdims=True)
-    cov = np.einsum("pki,pkj->pij", local, local)
-    _, vec = np.linalg.eigh(cov)
-    return vec[:, :, 0]
-
-
-ICP_SOURCE_STEP = 2  # every 2nd point of the later sweep is matched (see icp_2d: 0.24 vs 0.19 cm, 4.0 vs 5.2 ms)
+def _normals(pts: np.ndarray) -> np.ndarray:
+    """``[P, 2]`` unit normals of a scan whose points are in scan order (:func:`horizontal_points`: by
+    azimuth within each channel): perpendicular to the line through each point's two neighbours in
+    that order (the usual 2-D scan normal; at a channel's ends and at range jumps it is wrong, and
+    those correspondences are among the ones trimming drops)."""
+    if len(pts) < 3:
+        return np.tile([1.0, 0.0], (len(pts), 1))
+    d = np.empty_like(pts)
+    d[1:-1] = pts[2:] - pts[:-2]
+    d[0], d[-1] = pts[1] - pts[0], pts[-1] - pts[-2]
+    n = np.stack([-d[:, 1], d[:, 0]], 1)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def plausible_step(m: tuple[float, float, float], max_m: float = 1.0, max_deg: float = 45.0) -> bool:
@@ -531,7 +535,7 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
         for n, (a, b) in enumerate(pairs):
             t = time.perf_counter()
             prev = est[-1] if n and pairs[n - 1][1] == a and plausible_step(est[-1]) else None
-            est.append(icp_2d(pts[b][::ICP_SOURCE_STEP], pts[a], init=prev))
+            est.append(icp_2d(pts[b], pts[a], init=prev))  # constant velocity: the last step as the start
             ts.append(time.perf_counter() - t)
         methods["icp"] = (pairs, np.array(est).reshape(-1, 3), 1000 * float(np.median(ts)) if ts else float("nan"))
     report: dict[str, Any] = {"sequences": str(Path(sequences).resolve()), "pairs": 0, "methods": {}}
