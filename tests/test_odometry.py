@@ -123,7 +123,7 @@ def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
     write_manifest(tmp_path / "test.csv", [r for r in rows if r["sequence"] == seqs[-1]], man.columns)
     out = tmp_path / "odo.pt"
     train_odometry(tmp_path / "train.csv", out, OdometrySpec(conv=(8, 8, 16, 16), fc=(64, 32)),
-                   OptimConfig(epochs=25, lr=1e-3, batch=16, optimizer="adam"))
+                   OptimConfig(epochs=12, lr=1e-3, batch=16, optimizer="adam"))
     rep = run_odometry(out, tmp_path / "test.csv", tmp_path / "with_odometry.csv")
     cnn = rep["methods"]["cnn"]
     # the baseline: the training drive's mean motion for every pair of the held-out drive
@@ -134,10 +134,10 @@ def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
     keep = ~te.kidnap[pairs[:, 1]]
     base = np.hypot(*(yte[keep, :2] - ytr[:, :2].mean(0)).T).mean()
     base_turn = np.abs((yte[keep, 2] - ytr[:, 2].mean() + 180) % 360 - 180).mean()
-    # turning is read from the sweeps (the held-out drive's turns are its own); at this size (200 training
-    # sweeps) the translation stays near the constant-motion guess, which a mostly straight drive favours
+    # turning is read from the sweeps (the held-out drive's turns are its own), and with the range-difference
+    # channel the step too (measured: 3.9 cm against the constant-motion guess's 6.4 cm; heading 2.8 vs 8.1 deg)
     assert cnn["heading_err_mean_deg"] < 0.7 * base_turn, (cnn, base_turn)
-    assert cnn["trans_err_mean_m"] < 1.5 * base, (cnn, base)
+    assert cnn["trans_err_mean_m"] < base, (cnn, base)
     # the written odometry is what placerec track reads: its steps are the true steps, up to the error
     from placerec.track import motions, odometry_step
 
