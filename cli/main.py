@@ -607,7 +607,8 @@ class Camera(str, Enum):
 @user_errors
 def synth_warehouse(
     out_dir: Annotated[Path, typer.Argument(help="Folder to write the data set to.")],
-    sweeps: Annotated[int, typer.Option(help="Labelled sweeps (days); the last 3 of 11 are the test split.")] = 11,
+    sweeps: Annotated[int, typer.Option(help="Labelled sweeps (days); the last 3/11 of them, rounded, are the test "
+                                        "split (3 of 11, 2 of 6, 1 of 2-5, none of 1).")] = 11,
     size: Annotated[int, typer.Option(help="Image side in pixels.")] = 256,
     camera: Annotated[Camera, typer.Option(help="Camera model.")] = Camera.fisheye,
     seed: Annotated[int, typer.Option(help="Seed of everything random.")] = 0,
