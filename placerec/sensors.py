@@ -101,9 +101,6 @@ def _radio_row(v: str, column: str, where: str) -> np.ndarray:
                                 "missing reading") from None
         if not math.isfinite(x):
             raise PlacerecError(f"{where}: {column} field {j + 1} is {f}; leave it empty for a missing reading")
-        if column == "uwb" and not 0 <= x <= 1000:
-            raise PlacerecError(f"{where}: uwb field {j + 1} is {f}, not a range in metres (0-1000); leave it empty "
-                                "for a missing reading")
         out[j] = x
     return out
 

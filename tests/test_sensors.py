@@ -104,8 +104,7 @@ def test_radio_columns_bad_values_are_one_line_errors(tmp_path):
     p = tmp_path / "m.csv"
     for body, msg in (("a.jpg,1;2;3\nb.jpg,1;2;3\nc.jpg,1;2\n", "line 4 .*has 2 fields, most rows' 3"),
                       ("a.jpg,1;x;3\n", "line 2 .*uwb field 2"),
-                      ("a.jpg,1;inf;3\n", "field 2 is inf"),
-                      ("a.jpg,1;-5;3\n", "field 2 is -5, not a range in metres")):
+                      ("a.jpg,1;inf;3\n", "field 2 is inf")):
         p.write_text("path,uwb\n" + body)
         with pytest.raises(PlacerecError, match=msg):
             radio_values(read_manifest(p, images=False), "uwb")
