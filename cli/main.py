@@ -197,8 +197,9 @@ def index_build(
     existing index: any other folder is refused, never replaced."""
     _setup(quiet)
     from placerec.build import build_index
+    from placerec.tasks.sensors import is_sensor_model
 
-    if model is not None and _is_sensor_model(model):
+    if model is not None and is_sensor_model(model):
         given = [f for f, on in (("--weights", weights is not None), ("--size", size is not None),
                                  ("--int8", int8), ("--features", features is not None),
                                  ("--geometry", geometry is not None), ("--bf16", bf16)) if on]
@@ -327,12 +328,6 @@ def query(
         label = "unknown place" if a.unknown else (a.label or "")
         conf = f"{a.confidence:.2f}" if a.confidence == a.confidence else "n/a"  # a regressor has none
         typer.echo(f"answer: {label}  x={_f(a.x)} y={_f(a.y)}  confidence={conf}")
-
-
-def _is_sensor_model(model: str) -> bool:
-    from placerec.tasks.sensors import is_sensor_model
-
-    return Path(model).is_file() and is_sensor_model(model)
 
 
 def _use(sensors: str | None) -> tuple[str, ...] | None:

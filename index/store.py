@@ -765,6 +765,12 @@ def _parse_meta(text: bytes, directory: Path) -> dict[str, Any]:
     return meta
 
 
+def is_sensor_index(meta: dict[str, Any]) -> bool:
+    """Does ``meta.json`` describe an index of sensor embeddings (:mod:`placerec.sensor_query`), whose
+    embedder is a sensor model (``sensor_model``) instead of an image model (``model``, ``geometry``)?"""
+    return isinstance(meta.get("sensor_model"), dict)
+
+
 def check_meta(meta: dict[str, Any], directory: Path, require: tuple[str, ...] = ()) -> dict[str, Any]:
     """Validate the fields later stages use; each problem is one line naming the field.
 
@@ -772,7 +778,7 @@ def check_meta(meta: dict[str, Any], directory: Path, require: tuple[str, ...] =
     ``require`` (a bare :class:`PlaceIndex` has neither; query and add need both).
     """
     where = directory / "meta.json"
-    if require and isinstance(meta.get("sensor_model"), dict):  # placerec.sensor_query's index: no image embedder
+    if require and is_sensor_index(meta):  # placerec.sensor_query's index: no image embedder
         raise PlacerecError(f"{directory}: an index of {'+'.join(meta['sensor_model'].get('sensors', []))} embeddings, "
                             "not of images: it answers manifests of sensor readings (placerec query/evaluate "
                             f"{directory} ROWS.csv)")

@@ -14,7 +14,7 @@ from placerec.camera import camera_json, resolve_geometry
 from placerec.embed import EmbedOptions, embed_files, embed_manifest
 from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
-from placerec.index.store import STAGE_META, check_out_dir, check_writable_index, index_lock
+from placerec.index.store import STAGE_META, check_out_dir, check_writable_index, index_lock, is_sensor_index
 from placerec.manifest import Manifest, place_labels, read_manifest
 from placerec.models.embedder import LoadedModel, load_model, load_recorded_model, model_record
 from placerec.omni import CameraGeometry
@@ -325,7 +325,7 @@ def index_summary(index: PlaceIndex) -> dict[str, object]:
     m = index.meta
     labels = place_labels(index.references, index.columns, m.get("label", "cell"), "index (its meta.json label)")
     xy = index.xy()
-    if isinstance(m.get("sensor_model"), dict):
+    if is_sensor_index(m):
         sm = m["sensor_model"]
         s: dict[str, object] = {"references": len(index), "dimension": index.dim, "factory": m.get("factory"),
                                 "sensors": "+".join(sm.get("sensors", [])), "digest": str(sm.get("sha256"))[:12],

@@ -49,6 +49,14 @@ class Candidates:
     labels: np.ndarray
     xy: np.ndarray
 
+    @classmethod
+    def of_references(cls, ids: np.ndarray, scores: np.ndarray, labels: np.ndarray, xy: np.ndarray) -> Candidates:
+        """Candidates of reference ids ``[Q, K]`` (-1: padding) given every reference's label ``[N]``
+        and position ``[N, 2]``."""
+        ok = ids >= 0
+        return cls(ids, scores, np.where(ok, labels[np.maximum(ids, 0)], ""),
+                   np.where(ok[..., None], xy[np.maximum(ids, 0)], np.nan))
+
 
 @dataclass
 class QueryResult:

@@ -84,10 +84,7 @@ class IndexLocalizer(Localizer):
 
     def search(self, outputs: np.ndarray, n: int) -> Candidates:
         dist, ids = self.index.search(outputs, n)
-        ok = ids >= 0
-        labels = np.where(ok, self.labels[np.maximum(ids, 0)], "")
-        xy = np.where(ok[..., None], self.xy[np.maximum(ids, 0)], np.nan)
-        return Candidates(ids, dist, labels, xy)
+        return Candidates.of_references(ids, dist, self.labels, self.xy)
 
     def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
         ids, dist = cands.ids[i, : self.k], cands.scores[i, : self.k]

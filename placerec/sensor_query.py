@@ -27,6 +27,8 @@ import numpy as np
 
 from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
+from placerec.index.store import is_sensor_index
+from placerec.localizer import Candidates
 from placerec.manifest import Manifest, place_labels
 from placerec.sensors import SensorData
 from placerec.tasks.sensors import SensorModel, number, read_rows
@@ -50,10 +52,6 @@ class Ranked:
     xy: np.ndarray
     answers: list[Answer]
     used: np.ndarray
-
-
-def is_sensor_index(meta: dict[str, Any]) -> bool:
-    return isinstance(meta.get("sensor_model"), dict)
 
 
 def _parse_use(model: SensorModel, use: tuple[str, ...] | None, where: str) -> tuple[str, ...]:
@@ -183,10 +181,8 @@ class SensorIndex(_SensorLocalizer):
             ids[have, : i.shape[1]], dist[have, : d.shape[1]] = i, d
         answers = [vote(ids[r, : self.k], dist[r, : self.k], self.labels, self._xy, self.weighting, self.threshold)
                    for r in range(rows)]
-        ok = ids >= 0
-        labels = np.where(ok, self.labels[np.maximum(ids, 0)], "")
-        xy = np.where(ok[..., None], self._xy[np.maximum(ids, 0)], np.nan)
-        return Ranked(ids, dist, labels, xy, answers, p["used"])
+        c = Candidates.of_references(ids, dist, self.labels, self._xy)
+        return Ranked(c.ids, c.scores, c.labels, c.xy, answers, p["used"])
 
     def neighbors(self, ranked: Ranked, i: int) -> list[dict[str, Any]]:
         out = []
