@@ -91,10 +91,12 @@ SearchParams = Annotated[Optional[str], typer.Option(
          "index's tuned value).")]
 Split = Annotated[Optional[str], typer.Option(help="Only manifest rows with this split (e.g. train, test).")]
 Geometry = Annotated[Optional[str], typer.Option(
-    help="Camera geometry cx,cy,r_outer[,r_inner] in pixels (default: camera.json beside the manifest, "
-         "else detected).")]
+    help="Camera model and geometry: circle, catadioptric, frame, equirect or perspective (the circle detected), "
+         "cx,cy,r_outer[,r_inner] in pixels, or MODEL:cx,cy,r_outer (default: camera.json beside the manifest, "
+         "else detected, with the reason logged).")]
 QueryGeometry = Annotated[Optional[str], typer.Option(
-    "--geometry", help="Camera geometry of the query images cx,cy,r_outer[,r_inner] in pixels (default: "
+    "--geometry", help="Camera model and geometry of the query images: a model (circle, catadioptric, frame, "
+                       "equirect, perspective), cx,cy,r_outer[,r_inner] in pixels or MODEL:cx,cy,r (default: "
                        "evaluate: camera.json beside the query manifest; then the geometry the index or "
                        "checkpoint recorded).")]
 
@@ -183,6 +185,9 @@ def index_build(
         help="For a model name: random, imagenet or a state-dict file (torchvision names).")] = None,
     size: Annotated[Optional[int], typer.Option(help="Network input side in pixels (model names only).")
                     ] = None,
+    pooling: Annotated[Optional[str], typer.Option(help="Global pooling, gem or avg (model names only; default gem). "
+                                                   "placerec evaluate --compare pooling=avg,gem measures both.")
+                       ] = None,
     search_params: SearchParams = None,
     geometry: Geometry = None, split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
@@ -202,7 +207,8 @@ def index_build(
     if model is not None and is_sensor_model(model):
         given = [f for f, on in (("--weights", weights is not None), ("--size", size is not None),
                                  ("--int8", int8), ("--features", features is not None),
-                                 ("--geometry", geometry is not None), ("--bf16", bf16)) if on]
+                                 ("--geometry", geometry is not None), ("--bf16", bf16),
+                                 ("--pooling", pooling is not None)) if on]
         if given:
             raise OptionError(f"{model} is a sensor model: {', '.join(given)} only apply to image embedders")
         from placerec.sensor_query import build_sensor_index
@@ -221,6 +227,10 @@ def index_build(
         kw["weights"] = weights
     if size is not None:
         kw["input_size"] = size
+    if pooling is not None:
+        if model is not None and model not in ("resnet18", "efficientnet_lite0") and Path(model).exists():
+            raise OptionError(f"--pooling applies to a model name; {model} is a checkpoint with its own pooling")
+        kw["pooling"] = pooling
     idx = build_index(manifest, out, factory=factory, label=label,
                       options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
                       geometry=_geometry(geometry), split=split, search_params=search_params, int8=int8, **kw)
@@ -396,11 +406,31 @@ def evaluate(
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
     skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, geometry: QueryGeometry = None,
     sensors: UseSensors = None, quiet: Quiet = False,
+    compare: Annotated[Optional[str], typer.Option(
+        help="Compare preprocessing choices on these queries: KEY=V1,V2[;KEY=...] with KEY model, pooling "
+             "(avg, gem), size (pixels) or geometry (circle|frame|equirect|perspective|catadioptric, '|' between "
+             "values); an index of the same references is built for each (at most 8) and the best is named.")
+                       ] = None,
 ) -> None:
     """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR (queries cropped
     with --geometry, else camera.json beside the query manifest, else the index's or checkpoint's geometry)."""
     _setup(quiet)
     from placerec.evaluate import evaluate_checkpoint, evaluate_index, format_summary
+
+    if compare is not None:
+        from placerec.compare import compare as run_compare
+        from placerec.compare import format_compare
+
+        given = [f for f, on in (("--track", track), ("--out", out is not None), ("--geometry", geometry is not None),
+                                 ("--features", features is not None), ("--threshold", threshold is not None),
+                                 ("--rotations", rotations is not None), ("--sensors", sensors is not None)) if on]
+        if given or index_dir.is_file():
+            what = ", ".join(given) or "a checkpoint"
+            raise OptionError(f"--compare takes an image index directory and none of {what}")
+        rows = run_compare(index_dir, query_manifest, compare, split=split, k=k, positives=positives,
+                           options=_options(workers, batch, bf16, no_cache, skip_bad, backend))
+        typer.echo(format_compare(rows))
+        return
 
     if track:
         from placerec.localizer import open_localizer
@@ -621,6 +651,9 @@ def synth_warehouse(
     sequences: Annotated[int, typer.Option(min=0, help="Continuous drives with wheel odometry and a kidnap "
                                            "(sequences/, for placerec track), on the held-out days.")] = 2,
     sequence_frames: Annotated[int, typer.Option(min=2, help="Frames per drive (10 per second).")] = 300,
+    adapt_drives: Annotated[int, typer.Option(min=0, help="Continuous drives on the training days with no positions "
+                                              "(drives/: image, sequence, timestamp, wheel odometry), for "
+                                              "placerec adapt.")] = 0,
     sensors: Annotated[str, typer.Option(help="Sensors per labelled sample and drive frame, comma list of camera, "
                                          "uwb (32-slot ranges), mmwave (60 GHz RSSI), lidar (VLP-16 sweeps, "
                                          "lidar/*.npz).")] = "camera",
@@ -645,9 +678,10 @@ def synth_warehouse(
                       box_change=box_change, lights_off=lights_off, occluders=occluders, motion_blur=motion_blur,
                       drives=drives, sensors=sensors, lidar_bins=lidar_bins)
     render_dataset(out_dir, cfg, sweeps=sweeps, unlabelled=unlabelled, workers=workers, overwrite=overwrite,
-                   sequences=sequences, sequence_frames=sequence_frames)
+                   sequences=sequences, sequence_frames=sequence_frames, adapt_drives=adapt_drives)
     n = sweeps * aisles * rows * cols
     seq = f", {sequences} drives x {sequence_frames} frames (sequences/)" if sequences else ""
+    seq += f", {adapt_drives} unlabelled drives x {sequence_frames} frames (drives/)" if adapt_drives else ""
     other = sorted({x.strip() for x in sensors.split(",")} - {"camera", ""})
     typer.echo(f"{out_dir}: {n} labelled images (manifest.csv), {unlabelled} unlabelled (unlabelled/){seq}, "
                f"{camera.value} {size}x{size}" + (f"; also {', '.join(other)}" if other else ""))
@@ -772,6 +806,71 @@ def train_cmd(
           skip_bad=skip_bad)
     typer.echo(f"{out}: best {task.value} checkpoint; log {out.with_suffix('.log.csv')}, "
                f"plot {out.with_suffix('.png')}")
+
+
+@app.command("adapt")
+@user_errors
+def adapt_cmd(
+    frames: Annotated[Path, typer.Argument(help="Unlabelled drives: a manifest CSV with path and, for several drives, "
+                                           "sequence; timestamp and odometry (x_odom,y_odom[,heading_odom] or "
+                                           "dx,dy[,dheading]) where known. Or a folder of one drive's images in "
+                                           "name order. Position columns are never read.")],
+    out: Annotated[Path, typer.Option("--out", help="Best checkpoint (by validation loss); the last epoch goes to "
+                                      "OUT.last.pt.")],
+    model: Annotated[str, typer.Option(help="Backbone: efficientnet_lite0 or resnet18.")] = "efficientnet_lite0",
+    init: Annotated[str, typer.Option(help="imagenet, random, a state-dict file or a placerec checkpoint (e.g. a "
+                                      "radial-patch pretext's).")] = "imagenet",
+    loss: Annotated[str, typer.Option(help="ms (multi-similarity loss and miner) or triplet (batch-hard), from "
+                                      "pytorch-metric-learning.")] = "ms",
+    epochs: Annotated[int, typer.Option(min=1, help="Epochs.")] = 3,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-4,
+    size: Annotated[int, typer.Option(help="Network input side in pixels.")] = 64,
+    groups: Annotated[int, typer.Option(help="Places per batch (pairwise different places of one drive).")] = 8,
+    per_group: Annotated[int, typer.Option(help="Frames per place in a batch.")] = 4,
+    pos_m: Annotated[float, typer.Option(help="With odometry: frames this close (m) are the same place.")] = 0.3,
+    neg_m: Annotated[float, typer.Option(help="With odometry: frames this far apart (m) are different places.")
+                     ] = 1.0,
+    pos_s: Annotated[float, typer.Option(help="Without odometry: frames this close in time (s) are the same "
+                                         "place.")] = 0.5,
+    neg_s: Annotated[float, typer.Option(help="Without odometry: frames this far apart in time (s) are different "
+                                         "places.")] = 10.0,
+    max_turn: Annotated[float, typer.Option(help="With an odometry heading: positives face within this many "
+                                            "degrees of each other.")] = 45.0,
+    max_yaw: Annotated[float, typer.Option(help="Yaw augmentation up to +-this many degrees.")] = 10.0,
+    val_drives: Annotated[int, typer.Option(min=0, help="Last drives held out for the validation loss.")] = 1,
+    revisits: Annotated[bool, typer.Option(help="Mine the places two training drives share (sequence matching in "
+                                           "the initial embedding) as positives across days.")] = True,
+    revisit_window: Annotated[int, typer.Option(min=1, help="Revisits: frames either side of a match that must "
+                                                "match too.")] = 10,
+    revisit_ratio: Annotated[float, typer.Option(min=0.01, max=1.0, help="Revisits: a match's score must be below "
+                                                 "this share of the best elsewhere.")] = 0.7,
+    revisit_reach: Annotated[float, typer.Option(min=0.0, help="Revisits: extend each match this far (m) along "
+                                                 "both drives' odometry (0: off).")] = 2.0,
+    remine: Annotated[bool, typer.Option(help="Revisits: mine again before every epoch in the embedding as it is "
+                                         "then (measured no better).")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of batches and augmentation.")] = 0,
+    resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
+    geometry: Geometry = None, workers: Workers = 2, skip_bad: SkipBad = False, quiet: Quiet = False,
+) -> None:
+    """Fine-tune an embedding to a site from its unlabelled drives: frames close in time or odometry
+    are positives, frames of one drive far apart negatives (hard ones mined in the current
+    embedding), and places two drives share, found by sequence matching, positives across days. No
+    position label is used. Then: placerec index build REFS.csv --model OUT."""
+    _setup(quiet)
+    from placerec.adapt import AdaptSpec, adapt
+    from placerec.augment import AugmentConfig
+    from placerec.tasks.adapt import PairRules
+    from placerec.trainer import OptimConfig
+
+    rules = PairRules(pos_m=pos_m, neg_m=neg_m, pos_s=pos_s, neg_s=neg_s, max_turn_deg=max_turn)
+    spec = AdaptSpec(model=model, init=init, size=size, loss=loss, groups=groups, per_group=per_group, rules=rules,
+                     val_drives=val_drives, revisits=revisits, revisit_window=revisit_window,
+                     revisit_ratio=revisit_ratio, revisit_reach=revisit_reach, remine=remine)
+    optim = OptimConfig(epochs=epochs, lr=lr, batch=groups * per_group, seed=seed, optimizer="adam")
+    adapt(frames, out, spec, optim, AugmentConfig(max_yaw_deg=max_yaw), workers=workers, geometry=_geometry(geometry),
+          resume=resume, skip_bad=skip_bad)
+    typer.echo(f"{out}: adapted {model} embedding; log {out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}; "
+               f"next: placerec index build REFS.csv --model {out}")
 
 
 # --------------------------------------------------------------------------- pretrain

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from placerec.errors import OptionError
-from placerec.omni import circle_mask, rotate_about_centre
+from placerec.omni import CameraGeometry, circle_mask, input_mask, turn_input
 
 
 @dataclass(frozen=True)
@@ -54,9 +54,11 @@ class AugmentConfig:
         return cls(max_yaw_deg=0.0, brightness=0.0, gamma=0.0, lights_off=0.0, blur=0.0, center_jitter=0.0)
 
 
-def augment(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator, inner_ratio: float = 0.0
-            ) -> np.ndarray:
-    """One random augmentation of a cropped omnidirectional image (same shape, uint8)."""
+def augment(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator, inner_ratio: float = 0.0,
+            geometry: CameraGeometry | None = None) -> np.ndarray:
+    """One random augmentation of a network input (same shape, uint8). ``geometry``: the camera's,
+    for its yaw (:func:`placerec.omni.turn_input`: none for a perspective camera) and mask (default:
+    a circle with ``inner_ratio``)."""
     s = img.shape[0]
     out = img
     if cfg.center_jitter > 0:
@@ -66,7 +68,10 @@ def augment(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator, inner
         out = cv2.warpAffine(out, m, (s, s), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
     yaw = 180.0 if cfg.max_yaw_deg is None else cfg.max_yaw_deg
     if yaw > 0:
-        out = rotate_about_centre(out, float(rng.uniform(-yaw, yaw)))
+        angle = float(rng.uniform(-yaw, yaw))
+        if geometry is None:
+            geometry = CameraGeometry(cx=(s - 1) / 2, cy=(s - 1) / 2, r_outer=s / 2, r_inner=inner_ratio * s / 2)
+        out = turn_input(out, geometry, angle)
     if cfg.lights_off > 0 and rng.random() < cfg.lights_off:
         out = _lights_off(out, rng)
     if cfg.brightness > 0 or cfg.gamma > 0:
@@ -78,7 +83,9 @@ def augment(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator, inner
         out = cv2.GaussianBlur(out, (0, 0), float(rng.uniform(0.5, 1.5)))
     if out is img:
         out = img.copy()
-    out[~circle_mask(s, round(inner_ratio, 4))] = 0
+    mask = circle_mask(s, round(inner_ratio, 4)) if geometry is None else input_mask(geometry, s)
+    if mask is not None:
+        out[~mask] = 0
     return out
 
 

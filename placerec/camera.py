@@ -15,7 +15,7 @@ import numpy as np
 
 from placerec.errors import OptionError, PlacerecError
 from placerec.manifest import Manifest
-from placerec.omni import CameraGeometry, detect_geometry, load_camera_json, read_image
+from placerec.omni import CameraGeometry, ModelOnly, detect_camera, load_camera_json, read_image
 
 log = logging.getLogger(__name__)
 
@@ -31,25 +31,33 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
     """The camera geometry of a data set: explicit, else ``camera.json`` beside the manifest
     (in the folder, for an image folder), else detected.
 
-    Detection reads images spread over the manifest until ``n_probe`` are readable, keeps those
-    of the most common frame size (one odd image cannot redefine the camera) and takes the median
-    circle. An unreadable image, or one whose circle cannot be found, stops with an error naming it,
-    or with ``skip_bad`` is skipped with a warning.
+    Detection (:func:`placerec.omni.detect_camera`) reads images spread over the manifest until
+    ``n_probe`` are readable, keeps those of the most common frame size (one odd image cannot
+    redefine the camera), takes the model most of them show and the median circle, and logs what it
+    picked and why. An explicit model without numbers (``--geometry frame``) fixes the model and
+    detects the rest. An unreadable image, or one whose circle cannot be found, stops with an error
+    naming it, or with ``skip_bad`` is skipped with a warning.
     """
+    forced = None
+    if isinstance(explicit, ModelOnly):
+        forced, explicit = explicit.model, None
     if explicit is not None:
         return _fit_to_frame(explicit, manifest)
     cam = camera_json(manifest)
-    if cam.is_file():
+    if cam.is_file() and forced is None:
         return load_camera_json(cam)
     n = len(manifest)
     order = list(dict.fromkeys(np.linspace(0, n - 1, min(n, 4 * n_probe)).round().astype(int).tolist()))
     order = order[::4] + [i for i in order if i not in order[::4]]  # spread first, then fill in
     found: list[CameraGeometry] = []
+    reasons: list[str] = []
     for i in order:
         if len(found) >= n_probe:
             break
         try:
-            found.append(detect_geometry(read_image(manifest.files[i])))
+            geo, why = detect_camera(read_image(manifest.files[i]), forced)
+            found.append(geo)
+            reasons.append(why)
         except PlacerecError as e:
             msg = f"{manifest.where(i)}: {str(e).split(': ', 1)[-1].split(';')[0]}"
             if not skip_bad:
@@ -61,13 +69,21 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
                             "check the images or pass --geometry")
     sizes = Counter((g.width, g.height) for g in found)
     (w, h), _ = sizes.most_common(1)[0]
-    geos = [g for g in found if (g.width, g.height) == (w, h)]
     if len(sizes) > 1:
         log.warning("probed images have %d frame sizes; using the most common, %dx%d", len(sizes), w, h)
-    med = np.median([[g.cx, g.cy, g.r_outer, g.r_inner] for g in geos], axis=0)
-    geo = CameraGeometry(cx=float(med[0]), cy=float(med[1]), r_outer=float(med[2]), r_inner=float(med[3]),
-                         width=w, height=h)
-    log.info("detected camera geometry on %d image(s): %s", len(geos), geo)
+    same = [k for k, g in enumerate(found) if (g.width, g.height) == (w, h)]
+    models = Counter(found[k].model for k in same)
+    model, votes = models.most_common(1)[0]
+    picked = [k for k in same if found[k].model == model]
+    if model in ("equirect", "perspective"):
+        geo = CameraGeometry.whole_frame(model, w, h)
+    else:
+        med = np.median([[found[k].cx, found[k].cy, found[k].r_outer, found[k].r_inner] for k in picked], axis=0)
+        geo = CameraGeometry(cx=float(med[0]), cy=float(med[1]), r_outer=float(med[2]),
+                             r_inner=float(med[3]) if model != "circle" else 0.0, width=w, height=h, model=model)
+    log.info("camera: %s, detected on %d of %d image(s) (%s)%s; --geometry MODEL or camera.json overrides it",
+             geo.describe(), votes, len(same), reasons[picked[0]],
+             f"; the others looked like {', '.join(sorted(set(models) - {model}))}" if len(models) > 1 else "")
     return geo
 
 
@@ -88,3 +104,13 @@ def _fit_to_frame(geo: CameraGeometry, manifest: Manifest) -> CameraGeometry:
         return geo
     return geo
 
+
+
+def complete(geo: CameraGeometry, files: list[Path]) -> CameraGeometry:
+    """``geo`` itself, or for a model without numbers (``--geometry frame`` at query time) the
+    geometry detected on ``files`` with that model."""
+    if not isinstance(geo, ModelOnly):
+        return geo
+    probe = Manifest(source=files[0].parent if files else Path("."), columns=["path"],
+                     rows=[{"path": str(f)} for f in files], files=list(files), line_numbers=[])
+    return resolve_geometry(probe, geo)

@@ -8,8 +8,10 @@ Stages, each skipped when its output is already on disk (an interrupted demo res
    variant transfers best, docs/RESULTS.md §2d);
 3. fine-tune its first 3 stages (the rest random) as a retrieval embedding (classifier over
    cells, embedding before it), and the same network from a random init at the same budget;
+   adapt the ImageNet EfficientNet-Lite0 to the site from 6 unlabelled drives (``placerec adapt``:
+   no position labels);
 4. build indexes of the training sweeps: both fine-tuned embedders, off-the-shelf ImageNet
-   EfficientNet-Lite0, and the untrained random ResNet18 as the control every trained row must
+   EfficientNet-Lite0, the adapted one, and the untrained random ResNet18 as the control every trained row must
    beat (on this synthetic aisle it is hard to beat: docs/RESULTS.md §1, §2c);
 5. evaluate each on the held-out sweeps and write ``summary.md`` with the plots.
 
@@ -25,6 +27,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from placerec.adapt import AdaptSpec, adapt
 from placerec.build import build_index
 from placerec.embed import EmbedOptions, default_cache_dir
 from placerec.evaluate import evaluate_index
@@ -63,6 +66,8 @@ class DemoConfig:
     sequence_frames: int = 300
     sensors: str = "camera,uwb,mmwave"  # rendered beside the images (LiDAR: benchmarks/sensors.py, minutes more)
     sensor_epochs: int = 30
+    adapt_drives: int = 6  # unlabelled continuous drives on the training days, for placerec adapt
+    adapt_epochs: int = 3
 
     @classmethod
     def from_preset(cls, name: str) -> DemoConfig:
@@ -99,12 +104,13 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
 
     t = time.perf_counter()
     if not (data / "manifest.csv").is_file() or not (data / "sequences" / "manifest.csv").is_file() \
+            or not (data / "drives" / "manifest.csv").is_file() \
             or "uwb" not in (data / "manifest.csv").read_text().split("\n", 1)[0].split(","):
         log.info("[1/5] rendering the synthetic warehouse (%d sweeps x 438 cells, %d px, %d drives, %s)", cfg.sweeps,
                  cfg.image_size, cfg.sequences, cfg.sensors)
         render_dataset(data, SceneConfig(size=cfg.image_size, sensors=cfg.sensors), sweeps=cfg.sweeps,
                        unlabelled=cfg.unlabelled, workers=workers, sequences=cfg.sequences,
-                       sequence_frames=cfg.sequence_frames)
+                       sequence_frames=cfg.sequence_frames, adapt_drives=cfg.adapt_drives)
     timings["render"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -137,12 +143,25 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
                   resume=_complete(last, 0, {"spec": asdict(spec)}))
         timings[stage] = time.perf_counter() - t
 
+    t = time.perf_counter()
+    adapted = out / "adapted.pt"
+    aspec = AdaptSpec(size=cfg.input_size)
+    if not _complete(adapted.with_suffix(".last.pt"), cfg.adapt_epochs):
+        log.info("[3/5] adapting EfficientNet-Lite0 to the site from %d unlabelled drives (%d epochs)",
+                 cfg.adapt_drives, cfg.adapt_epochs)
+        adapt(data / "drives" / "manifest.csv", adapted, aspec,
+              OptimConfig(epochs=cfg.adapt_epochs, lr=1e-4, batch=32, optimizer="adam"), workers=workers,
+              resume=_complete(adapted.with_suffix(".last.pt"), 0))
+    timings["adapt"] = time.perf_counter() - t
+
     opts = EmbedOptions(workers=workers, cache_dir=default_cache_dir())
     methods = {
         f"radial-patch pretrained ResNet18 (stages 1-{cfg.init_stages}), fine-tuned":
             dict(model=str(embedders["train"][0])),
         "random-init ResNet18, fine-tuned (same budget)": dict(model=str(embedders["train_random"][0])),
         "ImageNet EfficientNet-Lite0, off the shelf": dict(model="efficientnet_lite0", input_size=cfg.input_size),
+        f"ImageNet EfficientNet-Lite0 adapted from {cfg.adapt_drives} unlabelled drives (placerec adapt)":
+            dict(model=str(adapted)),
         # the control every trained row must beat: the same ResNet18 with its random init, untrained
         "untrained ResNet18 (random weights, control)": dict(model="resnet18", weights="random",
                                                               input_size=cfg.input_size),

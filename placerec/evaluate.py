@@ -27,7 +27,7 @@ from placerec.index.store import is_index_dir
 from placerec.io import write_json
 from placerec.localizer import STAGES, Localizer, QueryResult
 from placerec.manifest import Manifest, read_manifest, write_manifest
-from placerec.omni import CameraGeometry
+from placerec.omni import CameraGeometry, ModelOnly
 from placerec.vote import Answer
 
 log = logging.getLogger(__name__)
@@ -149,8 +149,8 @@ def evaluate_index(
     loc = IndexLocalizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
                          search_params=search_params, geometry=geometry)
     manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
-    if geometry is None and camera_json(manifest).is_file():  # the queries' own camera, when they say so
-        loc.geometry = resolve_geometry(manifest)
+    if (geometry is None and camera_json(manifest).is_file()) or isinstance(geometry, ModelOnly):
+        loc.geometry = resolve_geometry(manifest, geometry)  # the queries' own camera, when they say so
     config = {"index": str(Path(index_dir).resolve()), "queries": str(Path(query_manifest).resolve()),
               "split": split, "positives": positives, "k": k, "weighting": weighting, "threshold": threshold,
               "mode": "retrieval", "label": loc.label_kind, "model": loc.index.meta["model"]["spec"],
@@ -177,6 +177,8 @@ def evaluate_checkpoint(
     _check_counts(latency_samples)
     loc = CheckpointLocalizer(checkpoint, k=k, options=options, rotations=rotations, geometry=geometry)
     manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
+    if isinstance(geometry, ModelOnly):
+        loc.geometry = resolve_geometry(manifest, geometry)
     kind = positives or loc.label_kind
     config = {"checkpoint": str(Path(checkpoint).resolve()), "queries": str(Path(query_manifest).resolve()),
               "split": split, "positives": kind, "k": k, "mode": loc.mode, "label": loc.label_kind,

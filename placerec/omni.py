@@ -18,17 +18,36 @@ import numpy as np
 
 from placerec.errors import OptionError, PlacerecError
 
+CAMERA_MODELS = ("circle", "catadioptric", "frame", "equirect", "perspective")
+"""What a frame shows (``camera.json`` ``model``, ``--geometry``):
+
+- ``circle``: an image circle wholly inside the frame (a circular fisheye looking up): the square
+  around it is the network input, black outside the circle; yaw is a rotation about its centre.
+- ``catadioptric``: the same with the camera's own reflection in the mirror masked (``r_inner``).
+- ``frame``: a fisheye or wide lens whose circle is cut by the frame's edges (a 4:3 sensor): the
+  whole frame is the input, black only where it lies outside the circle; yaw is a rotation about
+  the circle's centre in the frame's own pixels.
+- ``equirect``: a 360-degree panorama (2:1, Ricoh Theta / Insta360 style): the whole frame; yaw is
+  a horizontal circular shift.
+- ``perspective``: an ordinary image: the whole frame, no mask, no yaw symmetry.
+"""
+CIRCLE_MODELS = ("circle", "catadioptric")  # the input is the square around the circle
+WHOLE_FRAME_MODELS = ("frame", "equirect", "perspective")  # the input is the whole frame
+LEGACY_MODELS = {"fisheye": "circle", "unknown": "circle"}  # written by placerec before camera models
+
 
 @dataclass(frozen=True)
 class CameraGeometry:
-    """Where the image circle lies in a frame.
+    """What the frame shows and where the image circle lies in it.
 
     Attributes:
-        cx, cy: centre of the mirror or lens circle, pixels.
-        r_outer: radius of the circle's edge, pixels (nothing outside it is scene).
+        cx, cy: centre of the mirror or lens circle, pixels (whole-frame models without a circle:
+            the frame's centre).
+        r_outer: radius of the circle's edge, pixels (nothing outside it is scene; ``equirect`` and
+            ``perspective``: half the frame's shorter side).
         r_inner: radius of the camera's own reflection or the robot body, pixels (0: none).
         width, height: frame size the numbers refer to, pixels.
-        model: ``fisheye``, ``catadioptric`` or ``unknown``.
+        model: one of :data:`CAMERA_MODELS` (``fisheye``/``unknown`` of older files read as ``circle``).
         fov_deg: field of view of a fisheye lens, degrees (informational).
     """
 
@@ -38,10 +57,14 @@ class CameraGeometry:
     r_inner: float = 0.0
     width: int = 0
     height: int = 0
-    model: str = "unknown"
+    model: str = "circle"
     fov_deg: float | None = None
 
     def __post_init__(self) -> None:
+        if self.model in LEGACY_MODELS:
+            object.__setattr__(self, "model", LEGACY_MODELS[self.model])
+        if self.model not in CAMERA_MODELS:
+            raise PlacerecError(f"camera geometry: unknown model {self.model!r}; known: {', '.join(CAMERA_MODELS)}")
         vals = (self.cx, self.cy, self.r_outer, self.r_inner)
         if not all(np.isfinite(v) for v in vals):
             raise PlacerecError(f"camera geometry has a non-finite value: {self}")
@@ -51,6 +74,30 @@ class CameraGeometry:
             raise PlacerecError(
                 f"camera geometry: inner radius {self.r_inner} must lie in [0, outer radius {self.r_outer})"
             )
+
+    @classmethod
+    def whole_frame(cls, model: str, width: int, height: int) -> CameraGeometry:
+        """An ``equirect`` or ``perspective`` geometry of a ``width`` x ``height`` frame."""
+        return cls(cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, r_outer=min(width, height) / 2.0,
+                   width=width, height=height, model=model)
+
+    @property
+    def has_circle(self) -> bool:
+        """Whether the frame holds an image circle (radial patches and masks apply)."""
+        return self.model in ("circle", "catadioptric", "frame")
+
+    @property
+    def yaw(self) -> str:
+        """How a turn of the robot changes the input: ``rotate`` (about the circle's centre),
+        ``shift`` (horizontal circular shift) or ``none``."""
+        return {"equirect": "shift", "perspective": "none"}.get(self.model, "rotate")
+
+    @property
+    def extent(self) -> float:
+        """Half the side of the region that becomes the input, pixels (decode reduction)."""
+        if self.model in WHOLE_FRAME_MODELS and self.width and self.height:
+            return min(self.width, self.height) / 2.0
+        return self.r_outer
 
     def scaled(self, factor: float) -> CameraGeometry:
         """The same geometry for a frame resized by ``factor`` (0.5: half size)."""
@@ -67,6 +114,14 @@ class CameraGeometry:
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
 
+    def describe(self) -> str:
+        """One line for logs and ``index info``."""
+        size = f"{self.width}x{self.height}" if self.width else "any size"
+        if self.model in ("equirect", "perspective"):
+            return f"{self.model} ({size})"
+        inner = f", inner radius {self.r_inner:.0f}" if self.r_inner else ""
+        return f"{self.model} (centre {self.cx:.0f},{self.cy:.0f}, radius {self.r_outer:.0f}{inner} px; {size})"
+
     @classmethod
     def from_dict(cls, d: dict[str, object]) -> CameraGeometry:
         keys = {"cx", "cy", "r_outer", "r_inner", "width", "height", "model", "fov_deg"}
@@ -74,17 +129,41 @@ class CameraGeometry:
 
     @classmethod
     def parse(cls, spec: str) -> CameraGeometry:
-        """``"cx,cy,r_outer[,r_inner]"`` in pixels."""
+        """``"cx,cy,r_outer[,r_inner]"`` in pixels (model ``circle``, ``catadioptric`` with an inner
+        radius), optionally after a model: ``"frame:cx,cy,r"``. A model alone (``"equirect"``,
+        ``"perspective"``, ``"frame"``, ...) is a :class:`ModelOnly` hint: the numbers are detected
+        (or, for the whole-frame models, taken from the frame)."""
+        model, _, nums = spec.partition(":") if ":" in spec else ("", "", spec)
+        model = model.strip()
+        if not model and spec.strip() in CAMERA_MODELS:
+            return ModelOnly(spec.strip())
+        if model and model not in CAMERA_MODELS:
+            raise OptionError(f"bad --geometry {spec!r}: unknown camera model {model!r}; known: "
+                              f"{', '.join(CAMERA_MODELS)}")
+        if model in ("equirect", "perspective"):
+            raise OptionError(f"bad --geometry {spec!r}: {model} takes no numbers (the whole frame is the input); "
+                              f"pass --geometry {model}")
         try:
-            vals = [float(v) for v in spec.split(",")]
+            vals = [float(v) for v in nums.split(",")]
         except ValueError:
             vals = []
         if len(vals) not in (3, 4) or not all(np.isfinite(vals)):
-            raise OptionError(f"bad --geometry {spec!r}: expected cx,cy,r_outer[,r_inner], finite numbers in pixels")
+            raise OptionError(f"bad --geometry {spec!r}: expected cx,cy,r_outer[,r_inner] (finite numbers in pixels), "
+                              f"a model ({', '.join(CAMERA_MODELS)}) or MODEL:cx,cy,r_outer[,r_inner]")
+        inner = vals[3] if len(vals) == 4 else 0.0
         try:
-            return cls(cx=vals[0], cy=vals[1], r_outer=vals[2], r_inner=vals[3] if len(vals) == 4 else 0.0)
+            return cls(cx=vals[0], cy=vals[1], r_outer=vals[2], r_inner=inner,
+                       model=model or ("catadioptric" if inner > 0 else "circle"))
         except PlacerecError as e:
             raise OptionError(f"bad --geometry {spec!r}: {str(e).split(': ', 1)[-1]}") from None
+
+
+class ModelOnly(CameraGeometry):
+    """``--geometry MODEL`` without numbers: which camera model to use; the circle (where the model
+    has one) is detected, the frame size read from the images."""
+
+    def __init__(self, model: str) -> None:
+        super().__init__(cx=0.0, cy=0.0, r_outer=1.0, model=model)
 
 
 def load_camera_json(path: str | Path) -> CameraGeometry:
@@ -132,9 +211,10 @@ def _truncated_jpeg(data: np.ndarray) -> bool:
 
 
 def reduce_factor(geometry: CameraGeometry, out_size: int) -> int:
-    """Largest JPEG decode reduction (1, 2, 4, 8) keeping the image circle at least 1.5x the output."""
+    """Largest JPEG decode reduction (1, 2, 4, 8) keeping the image circle (whole-frame models: the
+    frame's shorter side) at least 1.5x the output."""
     f = 1
-    while f < 8 and 2 * geometry.r_outer / (2 * f) >= 1.5 * out_size:
+    while f < 8 and 2 * geometry.extent / (2 * f) >= 1.5 * out_size:
         f *= 2
     return f
 
@@ -142,22 +222,20 @@ def reduce_factor(geometry: CameraGeometry, out_size: int) -> int:
 # ----------------------------------------------------------------------------- geometry detection
 
 
-def detect_geometry(image: np.ndarray, model: str = "unknown") -> CameraGeometry:
+def detect_geometry(image: np.ndarray, model: str = "circle") -> CameraGeometry:
     """Find the image circle (centre, outer radius) and the camera reflection (inner radius).
 
     The outer circle is the strongest circle of the Hough transform on a 480 px copy, then
     refined by a least-squares fit to edge points near it; the inner radius is the strongest
     concentric edge inside 0.6 x the outer radius, kept only when the centre is dark (a
-    catadioptric camera's own reflection); otherwise 0.
+    catadioptric camera's own reflection); otherwise 0. :func:`detect_camera` decides the model.
 
     Args:
         image: BGR or grey ``[H, W(, 3)]`` uint8.
     """
     grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
     h, w = grey.shape
-    s = 480.0 / max(h, w)
-    small = cv2.resize(grey, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
-    small = cv2.GaussianBlur(small, (5, 5), 1.5)
+    s, small = _small(grey)
     hh, ww = small.shape
     circles = cv2.HoughCircles(
         small, cv2.HOUGH_GRADIENT, dp=1, minDist=5, param1=100, param2=30,
@@ -169,11 +247,91 @@ def detect_geometry(image: np.ndarray, model: str = "unknown") -> CameraGeometry
     if not candidates:
         raise PlacerecError("could not find the image circle; pass the geometry explicitly (--geometry cx,cy,r)")
     cx, cy, r = max(candidates, key=lambda c: _rim_contrast(small, *c))
-    r_in = _inner_radius(small, cx, cy, r)
+    r_in = _inner_radius(small, cx, cy, r) if model != "frame" else 0.0
     return CameraGeometry(
         cx=(cx + 0.5) / s - 0.5, cy=(cy + 0.5) / s - 0.5, r_outer=r / s, r_inner=r_in / s,
         width=w, height=h, model=model,
     )
+
+
+def _small(grey: np.ndarray) -> tuple[float, np.ndarray]:
+    h, w = grey.shape
+    s = 480.0 / max(h, w)
+    small = cv2.resize(grey, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+    return s, cv2.GaussianBlur(small, (5, 5), 1.5)
+
+
+DARK = 40  # grey level below which a pixel counts as the black around an image circle
+EQUIRECT_ASPECT = (1.96, 2.04)  # width / height of a 360-degree equirectangular panorama
+
+
+def detect_camera(image: np.ndarray, model: str | None = None) -> tuple[CameraGeometry, str]:
+    """The camera model and geometry of one frame, and why (one line for the log).
+
+    A 2:1 frame whose border is not black is an ``equirect`` panorama. Otherwise the image circle
+    is searched (:func:`detect_geometry`): when the frame outside it is mostly black (a real image
+    circle) it is a ``catadioptric`` camera if its centre holds the camera's dark reflection, a
+    ``frame`` lens if the circle runs past the frame's edges, else a ``circle``; with no black
+    outside any circle, or no circle, an ordinary ``perspective`` image. ``model`` forces the
+    model; the circle is still measured for the models that have one.
+    """
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    h, w = grey.shape
+    if model in ("equirect", "perspective"):
+        return CameraGeometry.whole_frame(model, w, h), f"{model} (given)"
+    _, small = _small(grey)
+    border = np.concatenate([small[:3].ravel(), small[-3:].ravel(), small[:, :3].ravel(), small[:, -3:].ravel()])
+    dark_border = float((border < DARK).mean())
+    if model is None and EQUIRECT_ASPECT[0] <= w / h <= EQUIRECT_ASPECT[1] and dark_border < 0.5:
+        return (CameraGeometry.whole_frame("equirect", w, h),
+                f"equirect: a {w}x{h} (2:1) frame with {100 * dark_border:.0f}% of its border black")
+    try:
+        geo = detect_geometry(image, model or "circle")
+    except PlacerecError:
+        if model is not None:
+            raise
+        return CameraGeometry.whole_frame("perspective", w, h), "perspective: no image circle found"
+    outside, dark, ratio = _surround(grey, geo)
+    cut = _cut_edges(geo)
+    if model is not None:
+        return geo, f"{model} (given), circle measured: {geo.describe()}"
+    if outside < 0.02 or (dark < 0.7 and ratio > 0.5):
+        why = ("the circle found covers the frame" if outside < 0.02 else
+               f"only {100 * dark:.0f}% of the frame outside the best circle is black and it is "
+               f"{100 * ratio:.0f}% as bright as inside")
+        return CameraGeometry.whole_frame("perspective", w, h), f"perspective: {why}, so it is no image circle"
+    if geo.r_inner > 0:
+        return (replace(geo, model="catadioptric"),
+                f"catadioptric: an image circle (outside it {100 * ratio:.0f}% as bright) with a dark centre of radius "
+                f"{geo.r_inner:.0f} px (the camera's reflection)")
+    if cut:
+        return (replace(geo, model="frame"),
+                f"frame: an image circle of radius {geo.r_outer:.0f} px cut by the frame's {' and '.join(cut)} "
+                f"edge(s), {100 * dark:.0f}% black outside it")
+    return geo, (f"circle: an image circle of radius {geo.r_outer:.0f} px inside the frame, {100 * dark:.0f}% black "
+                 "outside")
+
+
+def _surround(grey: np.ndarray, geo: CameraGeometry) -> tuple[float, float, float]:
+    """The frame outside the circle (4% margin): its share of the frame, the share of it that is
+    dark, and its median brightness over the median inside the circle (the annulus for a mirror)."""
+    s, small = _small(grey)
+    hh, ww = small.shape
+    yy, xx = np.mgrid[0:hh, 0:ww]
+    d = np.hypot(xx - ((geo.cx + 0.5) * s - 0.5), yy - ((geo.cy + 0.5) * s - 0.5)) / (geo.r_outer * s)
+    out = d > 1.04
+    inside = (d < 0.96) & (d > geo.r_inner / geo.r_outer)
+    if not out.any() or not inside.any():
+        return 0.0, 0.0, 1.0
+    ratio = float(np.median(small[out])) / max(1.0, float(np.median(small[inside])))
+    return float(out.mean()), float((small[out] < DARK).mean()), ratio
+
+
+def _cut_edges(geo: CameraGeometry, tol: float = 0.02) -> list[str]:
+    """The frame edges the circle runs past by more than ``tol`` of its radius."""
+    r, t = geo.r_outer, tol * geo.r_outer
+    return [name for name, past in (("top", r - geo.cy), ("bottom", geo.cy + r - (geo.height - 1)),
+                                    ("left", r - geo.cx), ("right", geo.cx + r - (geo.width - 1))) if past > t]
 
 
 def _silhouette_circles(small: np.ndarray) -> list[tuple[float, float, float]]:
@@ -294,6 +452,73 @@ def crop_circle(image: np.ndarray, geometry: CameraGeometry, out_size: int) -> n
     return out
 
 
+@functools.lru_cache(maxsize=32)
+def _frame_mask(size: int, cx: float, cy: float, r_outer: float, r_inner: float, width: int, height: int
+                ) -> np.ndarray:
+    sx, sy = width / size, height / size
+    yy, xx = np.mgrid[0:size, 0:size]
+    d = np.hypot((xx + 0.5) * sx - 0.5 - cx, (yy + 0.5) * sy - 0.5 - cy)
+    m = (d <= r_outer) & (d >= r_inner)
+    m.setflags(write=False)
+    return m
+
+
+def input_mask(geometry: CameraGeometry, out_size: int) -> np.ndarray | None:
+    """Boolean ``[S, S]`` mask of the scene in the network input (False: blacked out), None where
+    the whole input is scene (``equirect``, ``perspective``)."""
+    if geometry.model in CIRCLE_MODELS:
+        return circle_mask(out_size, round(geometry.r_inner / geometry.r_outer, 4))
+    if geometry.model == "frame":
+        if not geometry.width or not geometry.height:
+            raise PlacerecError("a frame camera geometry needs its frame size (width, height)")
+        return _frame_mask(out_size, geometry.cx, geometry.cy, geometry.r_outer, geometry.r_inner,
+                           geometry.width, geometry.height)
+    return None
+
+
+def to_input(image: np.ndarray, geometry: CameraGeometry, out_size: int) -> np.ndarray:
+    """The network's view of a decoded frame, ``[S, S, 3]`` uint8 BGR, by camera model: the masked
+    square around the circle (``circle``, ``catadioptric``: :func:`crop_circle`), or the whole frame
+    resized (``frame``: black outside the circle; ``equirect``, ``perspective``: unmasked)."""
+    if geometry.model in CIRCLE_MODELS:
+        return crop_circle(image, geometry, out_size)
+    h, w = image.shape[:2]
+    interp = cv2.INTER_AREA if min(h, w) > out_size else cv2.INTER_LINEAR
+    out = cv2.resize(image, (out_size, out_size), interpolation=interp)
+    if geometry.model == "frame":
+        mask = input_mask(replace(geometry, width=w, height=h) if not geometry.width else geometry, out_size)
+        assert mask is not None
+        out[~mask] = 0
+    return out
+
+
+def yaw_matrix(geometry: CameraGeometry, out_size: int, angle_deg: float) -> np.ndarray:
+    """``2 x 3`` affine map of input pixels turning the robot by ``angle_deg`` for a model with
+    ``yaw == "rotate"``: a rotation about the circle's centre in the frame's own (square) pixels,
+    which for ``frame`` inputs (the frame squeezed to a square) is not a plain rotation."""
+    if geometry.model in CIRCLE_MODELS or not geometry.width or not geometry.height:
+        mid = (out_size - 1) / 2.0
+        return cv2.getRotationMatrix2D((mid, mid), angle_deg, 1.0)
+    sx, sy = out_size / geometry.width, out_size / geometry.height  # frame pixels -> input pixels
+    c = np.array([(geometry.cx + 0.5) * sx - 0.5, (geometry.cy + 0.5) * sy - 0.5])
+    t = float(np.deg2rad(angle_deg))
+    rot = np.array([[np.cos(t), np.sin(t)], [-np.sin(t), np.cos(t)]])  # OpenCV's: counter-clockwise on screen
+    a = np.diag([sx, sy]) @ rot @ np.diag([1 / sx, 1 / sy])
+    return np.c_[a, c - a @ c]
+
+
+def turn_input(image: np.ndarray, geometry: CameraGeometry, angle_deg: float) -> np.ndarray:
+    """A network input ``[S, S, 3]`` as if the robot had turned by ``angle_deg`` (yaw): rotated
+    (:func:`yaw_matrix`), circularly shifted (``equirect``) or unchanged (``perspective``)."""
+    s = image.shape[0]
+    if geometry.yaw == "shift":
+        return np.roll(image, int(round(angle_deg / 360.0 * image.shape[1])), axis=1)
+    if geometry.yaw == "none":
+        return image
+    return cv2.warpAffine(image, yaw_matrix(geometry, s, angle_deg), (s, s), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+
+
 def normalise(image: np.ndarray, mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarray:
     """BGR uint8 ``[H, W, 3]`` -> RGB float32 ``[3, H, W]`` normalised with ``mean``/``std`` (0..1 scale)."""
     rgb = image[:, :, ::-1].astype(np.float32) * (1.0 / 255.0)
@@ -338,16 +563,16 @@ def read_frame(path: str | Path, geometry: CameraGeometry, out_size: int) -> tup
 
 def load_cropped_timed(path: str | Path, geometry: CameraGeometry, out_size: int) -> tuple[np.ndarray, float, float]:
     """:func:`load_cropped` with the seconds it spent decoding (:func:`read_frame`) and cropping
-    (:func:`crop_circle`): ``(crop, load_s, crop_s)``. The one implementation of decode + crop."""
+    (:func:`to_input`): ``(crop, load_s, crop_s)``. The one implementation of decode + crop."""
     t0 = time.perf_counter()
     img, geo = read_frame(path, geometry, out_size)
     t1 = time.perf_counter()
-    crop = crop_circle(img, geo, out_size)
+    crop = to_input(img, geo, out_size)
     return crop, t1 - t0, time.perf_counter() - t1
 
 
 def load_cropped(path: str | Path, geometry: CameraGeometry, out_size: int) -> np.ndarray:
-    """Read an image file (:func:`read_frame`) and return the masked circle crop
+    """Read an image file (:func:`read_frame`) and return the network's view of it (:func:`to_input`)
     ``[out_size, out_size, 3]`` uint8 BGR."""
     return load_cropped_timed(path, geometry, out_size)[0]
 

@@ -79,7 +79,7 @@ class CheckpointLocalizer(Localizer):
         """Class probabilities ``[B, C]`` or positions ``[B, 2]`` (metres)."""
         if self.options.channels_last:
             batch = batch.contiguous(memory_format=torch.channels_last)
-        views = rotated_views(batch, self.rotations)
+        views = rotated_views(batch, self.rotations, self.geometry)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.options.bf16):
             out = torch.stack([self.net(v).float() for v in views])
         if self.mode == "classify":
@@ -90,7 +90,10 @@ class CheckpointLocalizer(Localizer):
                           use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
         from torch.utils.data import DataLoader
 
+        from placerec.camera import complete
+
         cfg = self.model.config
+        self.geometry = complete(self.geometry, files)
         ds = ImageDataset(files, self.geometry, cfg.input_size, cfg.mean, cfg.std)
         dl = DataLoader(ds, batch_size=self.options.batch_size, collate_fn=_collate, num_workers=0)
         width = 2 if self.mode == "regress" else len(self.classes)
@@ -126,15 +129,32 @@ class CheckpointLocalizer(Localizer):
         return ans, cands_
 
 
-def rotated_views(batch: torch.Tensor, n: int) -> list[torch.Tensor]:
-    """The batch rotated about the image centre by 0, 360/n, 2*360/n, ... degrees (test-time yaw
-    averaging: a heading change alone should not change the place)."""
+def rotated_views(batch: torch.Tensor, n: int, geometry: CameraGeometry | None = None) -> list[torch.Tensor]:
+    """The batch turned by 0, 360/n, 2*360/n, ... degrees of yaw (test-time yaw averaging: a heading
+    change alone should not change the place): rotated about the image centre (circle models),
+    about the circle's centre in the frame's own pixels (``frame``), circularly shifted
+    (``equirect``); a ``perspective`` camera has no yaw to average over."""
     if n == 1:
         return [batch]
+    kind = geometry.yaw if geometry is not None else "rotate"
+    if kind == "none":
+        raise OptionError(f"--rotations {n}: a perspective camera has no yaw symmetry (turning changes what it sees); "
+                          "use --rotations 1")
+    width = batch.shape[3]
     views = []
     for i in range(n):
+        if kind == "shift":
+            rolled = torch.roll(batch, int(round(i * width / n)), dims=3)
+            views.append(rolled.contiguous(memory_format=torch.channels_last))
+            continue
         t = 2 * np.pi * i / n
-        theta = torch.tensor([[np.cos(t), -np.sin(t), 0.0], [np.sin(t), np.cos(t), 0.0]], dtype=batch.dtype)
+        rot = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+        c = np.zeros(2)
+        if geometry is not None and geometry.model == "frame" and geometry.width and geometry.height:
+            d = np.array([geometry.width, geometry.height], dtype=np.float64)
+            rot = np.diag(1 / d) @ rot @ np.diag(d)
+            c = (2 * np.array([geometry.cx, geometry.cy]) + 1) / d - 1  # circle centre, normalised coordinates
+        theta = torch.tensor(np.c_[rot, c - rot @ c], dtype=batch.dtype)
         grid = F.affine_grid(theta.expand(len(batch), 2, 3), list(batch.shape), align_corners=False)
         views.append(F.grid_sample(batch, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
                      .contiguous(memory_format=torch.channels_last))

@@ -57,7 +57,7 @@ def pretrain(
     if samples_per_image < 1:
         raise OptionError(f"--samples-per-image must be >= 1, got {samples_per_image}")
     manifest = read_manifest(unlabelled, skip_bad=skip_bad)
-    geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
+    geo = pretext_geometry(resolve_geometry(manifest, geometry, skip_bad=skip_bad), str(unlabelled))
     check_checkpoint_out(out, [unlabelled, *manifest.files])
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
     check_loss(loss)
@@ -95,14 +95,31 @@ def pretrain(
     return out
 
 
+def pretext_geometry(geo: CameraGeometry, source: str) -> CameraGeometry:
+    """The geometry the radial patches are cut with: the image circle's. A ``frame`` camera's
+    circle is cut from the square around it (the parts outside the frame black); ``equirect`` and
+    ``perspective`` images have no circle to cut sectors from."""
+    if not geo.has_circle:
+        raise OptionError(f"{source}: the radial-patch pretext cuts annular sectors around an image circle, and these "
+                          f"images are {geo.model}; pretrain on a fisheye or mirror camera's images, or pass "
+                          "--geometry circle|catadioptric|frame if the detection is wrong")
+    if geo.model == "frame":
+        log.info("frame camera: the pretext cuts its patches from the square around the image circle (the parts "
+                 "outside the frame black)")
+        return replace(geo, model="circle")
+    return geo
+
+
 def preview(image: str | Path, out: str | Path, task: RadialPatchTask, seed: int = 0,
             geometry: CameraGeometry | None = None, overwrite: bool = False) -> Path:
     """Draw the original, the patch layout and one shuffled sample with its label, side by side."""
-    from placerec.omni import detect_geometry
+    from placerec.camera import complete
+    from placerec.omni import detect_camera
 
     check_image_out(out, (image,), overwrite)
     img = read_image(image)
-    geo = geometry or detect_geometry(img)
+    geo = complete(geometry, [Path(image)]) if geometry is not None else detect_camera(img)[0]
+    geo = pretext_geometry(geo, str(image))
     s = task.out_size
     crop = crop_circle(img, geo, s)
     params = task.draw_params(np.random.default_rng(seed))

@@ -647,7 +647,7 @@ def rotated_candidates(loc: Localizer, batch: Any, n: int, rotations: int) -> tu
         c = loc.search(loc.outputs(batch), n)
         return c, np.where(c.ids >= 0, 0, -1)
     b = len(batch)
-    views = torch.cat(rotated_views(batch, rotations))  # view-major: row r * b + i
+    views = torch.cat(rotated_views(batch, rotations, loc.geometry))  # view-major: row r * b + i
     step = max(loc.options.batch_size, rotations)
     out = np.concatenate([loc.outputs(views[s:s + step]) for s in range(0, len(views), step)])
     c = loc.search(out, n)
@@ -665,6 +665,9 @@ def observe(loc: Localizer, files: list[Path], n: int, rotations: int = 1, use_c
     t0 = time.perf_counter()
     if rotations < 1:
         raise OptionError(f"--rotations must be >= 1, got {rotations}")
+    if rotations > 1 and loc.geometry.yaw == "none":
+        log.info("a perspective camera has no yaw symmetry: each frame is matched as it is (1 rotation)")
+        rotations = 1
     if rotations == 1:
         out, ok = loc.outputs_for_files(files, desc="embedding frames", skip_bad=skip_bad, use_cache=use_cache)
         cands = loc.search(out, n)
@@ -913,8 +916,10 @@ def open_frames(loc: Localizer, frames: str | Path, geometry_given: bool, skip_b
     manifest = read_image_folder(p) if p.is_dir() else read_manifest(p, skip_bad=skip_bad)
     if not len(manifest):
         raise PlacerecError(f"{p}: no frames to track")
-    if not geometry_given and camera_json(manifest).is_file():
-        loc.geometry = resolve_geometry(manifest)
+    from placerec.omni import ModelOnly
+
+    if (not geometry_given and camera_json(manifest).is_file()) or isinstance(loc.geometry, ModelOnly):
+        loc.geometry = resolve_geometry(manifest, loc.geometry if geometry_given else None)
     if skip_bad:  # drop unreadable frames now (with a warning each), so the tracker sees only good ones
         from placerec.embed import scan_images
 

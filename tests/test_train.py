@@ -223,6 +223,28 @@ def test_triplet_loss_hand_computed():
     assert abs(v - expected) < 1e-5
 
 
+def test_triplet_loss_of_pytorch_metric_learning_matches_brute_force():
+    """The batch-hard triplet loss (now pytorch-metric-learning's miner and loss) against the
+    hand-written definition it replaced, on random batches with singleton labels."""
+    def reference(emb: torch.Tensor, labels: torch.Tensor, margin: float) -> float:
+        d = torch.cdist(emb, emb)
+        same = labels[:, None] == labels[None]
+        eye = torch.eye(len(labels), dtype=torch.bool)
+        pos = torch.where(same & ~eye, d, torch.full_like(d, -1)).amax(1)
+        neg = torch.where(~same, d, torch.full_like(d, 1e9)).amin(1)
+        ok = (pos >= 0) & (neg < 1e9)
+        return float(torch.relu(pos[ok] - neg[ok] + margin).mean()) if ok.any() else 0.0
+
+    g = torch.Generator().manual_seed(0)
+    for trial in range(6):
+        e = torch.randn(24, 8, generator=g) * (1 + trial)  # not normalised: distances as given
+        y = torch.randint(0, 5, (24,), generator=g)
+        y[0] = 99  # an anchor without a positive counts nothing
+        for margin in (0.2, 1.0):
+            assert float(batch_hard_triplet(e, y, margin)) == pytest.approx(reference(e, y, margin), rel=1e-5, abs=1e-6)
+    assert float(batch_hard_triplet(torch.randn(4, 8), torch.arange(4))) == 0.0
+
+
 def test_augmentations_keep_the_mask_and_are_seeded():
     rng = np.random.default_rng(0)
     img = rng.integers(1, 255, (64, 64, 3), dtype=np.uint8)

@@ -45,8 +45,10 @@ def preview(dataset: str | Path, out: str | Path | None = None, n: int = 5, over
         raise PlacerecError(f"{ds}: no scene.json; make the data set with placerec synth warehouse first")
     meta = json.loads(scene_file.read_text())
     sweeps = int(meta.pop("sweeps"))
-    for extra in ("unlabelled", "sequences", "sequence_frames"):  # counts, not scene parameters
-        meta.pop(extra, None)
+    from dataclasses import fields
+
+    known = {f.name for f in fields(SceneConfig)}  # the rest are counts (unlabelled, sequences, ...)
+    meta = {k: v for k, v in meta.items() if k in known}
     meta["beam_levels"] = tuple(meta["beam_levels"])
     cfg = SceneConfig(**meta)
     iy, ix = cfg.rows // 2, cfg.cols // 2

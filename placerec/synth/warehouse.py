@@ -587,8 +587,11 @@ def unlabelled_poses(cfg: SceneConfig, n: int, days: int = 4) -> list[dict[str, 
     return out
 
 
-def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int) -> list[dict[str, object]]:
-    """Continuous drives with ground truth and noisy wheel odometry (``sequences/``).
+def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, training_days: bool = False
+                ) -> list[dict[str, object]]:
+    """Continuous drives with ground truth and noisy wheel odometry (``sequences/``; with
+    ``training_days``, ``drives/``: on the training sweeps' days, without kidnaps, from another
+    random stream: the unlabelled drives ``placerec adapt`` learns from).
 
     Each drive is a unicycle at ``drive_speed`` (``drive_rate`` frames per second) driving to
     waypoints at alternate ends of the aisle in random lanes, turning at most
@@ -605,13 +608,14 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int) -> l
     if frames < 2 or sequences < 0:
         raise PlacerecError(f"need >= 2 frames per sequence, got {frames}")
     n_test = n_test_sweeps(sweeps)
-    days = list(range(sweeps - n_test, sweeps)) or [0]
+    days = (list(range(sweeps - n_test)) if training_days else list(range(sweeps - n_test, sweeps))) or [0]
+    folder, stream, kidnaps = ("drives", 92, 0) if training_days else ("sequences", 90, cfg.kidnaps)
     grid = cfg.grid()
     dt = 1.0 / cfg.drive_rate
     out: list[dict[str, object]] = []
     margin = min(0.6, cfg.length / 4)
     for q in range(sequences):
-        r = _rng(cfg.seed, 90, q)
+        r = _rng(cfg.seed, stream, q)
         a = int(r.integers(cfg.aisles))
         x0 = a * cfg.pitch
 
@@ -625,8 +629,8 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int) -> l
         scale = 1 + float(r.normal(0, cfg.odom_scale_sigma))
         bias = cfg.odom_yaw_bias * (1 if r.random() < 0.5 else -1)
         ox, oy, oh = x, y, h
-        kid = set(int(k) for k in r.choice(np.arange(frames // 2, frames), size=min(cfg.kidnaps, frames // 2),
-                                          replace=False)) if cfg.kidnaps > 0 else set()
+        kid = set(int(k) for k in r.choice(np.arange(frames // 2, frames), size=min(kidnaps, frames // 2),
+                                          replace=False)) if kidnaps > 0 else set()
         day = days[q % len(days)]
         for f in range(frames):
             kidnap = f in kid
@@ -659,12 +663,12 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int) -> l
                 oy += np.cos(ohr) * ds_o
             _, giy = cell_index(x, y, grid)
             out.append({
-                "path": f"sequences/seq{q:02d}/f{f:05d}.jpg", "x": round(x, 4), "y": round(y, 4),
+                "path": f"{folder}/seq{q:02d}/f{f:05d}.jpg", "x": round(x, 4), "y": round(y, 4),
                 "heading": round(h, 3), "cell": cell_id(x, y, grid)[0],
                 "section": str(a * cfg.sections + int(section_of(giy, cfg.rows, cfg.sections))),
                 "sequence": f"seq{q:02d}", "timestamp": round(f * dt, 4), "x_odom": round(ox, 4),
                 "y_odom": round(oy, 4), "heading_odom": round(oh, 3), "kidnap": int(kidnap), "day": day,
-                "_seed": [cfg.seed, 91, q, f], "_sweep": day,
+                "_seed": [cfg.seed, stream + 1, q, f], "_sweep": day,
             })
     return out
 
@@ -764,11 +768,14 @@ def _render_chunk(args: tuple[list[dict[str, object]], str, int]) -> int:
 
 def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps: int = 11,
                    unlabelled: int = 2000, workers: int = 1, quality: int = 92, overwrite: bool = False,
-                   sequences: int = 0, sequence_frames: int = 300) -> Path:
+                   sequences: int = 0, sequence_frames: int = 300, adapt_drives: int = 0) -> Path:
     """Write the labelled sweeps, the unlabelled drives, ``manifest.csv``, ``unlabelled/manifest.csv``,
     ``camera.json`` and ``README.txt`` to ``out_dir``; with ``sequences``, that many continuous
     drives of ``sequence_frames`` frames with odometry (:func:`drive_poses`) in
-    ``sequences/manifest.csv``. Same config and seed: byte-identical files.
+    ``sequences/manifest.csv``; with ``adapt_drives``, that many continuous drives on the training
+    days in ``drives/manifest.csv`` with only what a robot knows unlabelled (image, sequence,
+    timestamp, wheel odometry: no position), for ``placerec adapt``. Same config and seed:
+    byte-identical files.
 
     Images already on disk are kept unless ``overwrite`` (re-running completes an interrupted run).
     """
@@ -778,6 +785,7 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
     labelled = labelled_poses(cfg, sweeps)
     unl = unlabelled_poses(cfg, unlabelled)
     seq = drive_poses(cfg, sequences, sequence_frames, sweeps) if sequences else []
+    seq += drive_poses(cfg, adapt_drives, sequence_frames, sweeps, training_days=True) if adapt_drives else []
     if names & {"uwb", "mmwave"}:
         radio_readings(cfg, WarehouseScene(cfg), labelled + seq, names)
     if "lidar" in names:
@@ -819,22 +827,26 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
         ucols = ["path", "x", "y", "heading"]
         write_manifest(out / "unlabelled" / "manifest.csv",
                        [{**p, "path": str(p["path"]).split("/", 1)[1]} for p in unl], ucols)
-    if seq:
-        scols = ["path", "x", "y", "heading", "cell", "section", "sequence", "timestamp", "x_odom", "y_odom",
-                 "heading_odom", "kidnap", "day", *extra]
-        write_manifest(out / "sequences" / "manifest.csv",
-                       [{**p, "path": str(p["path"]).split("/", 1)[1],
-                         **({"lidar": "../" + str(p["lidar"])} if p.get("lidar") else {})} for p in seq], scols)
     geo = CAMERAS[cfg.camera]().geometry(cfg.size)
+    for folder, cols_ in (("sequences", ["path", "x", "y", "heading", "cell", "section", "sequence", "timestamp",
+                                         "x_odom", "y_odom", "heading_odom", "kidnap", "day", *extra]),
+                          ("drives", ["path", "sequence", "timestamp", "x_odom", "y_odom", "heading_odom"])):
+        rows = [p for p in seq if str(p["path"]).startswith(folder + "/")]
+        if not rows:
+            continue
+        write_manifest(out / folder / "manifest.csv",
+                       [{**p, "path": str(p["path"]).split("/", 1)[1],
+                         **({"lidar": "../" + str(p["lidar"])} if p.get("lidar") else {})} for p in rows], cols_)
+        write_json(out / folder / "camera.json", geo.to_dict())
     write_json(out / "camera.json", geo.to_dict())
-    if seq:
-        write_json(out / "sequences" / "camera.json", geo.to_dict())
     for_unl = out / "unlabelled" / "camera.json"
     if unl:
         write_json(for_unl, geo.to_dict())
-    write_text(out / "README.txt", _readme(cfg, sweeps, unlabelled, len(labelled), sequences, sequence_frames))
+    write_text(out / "README.txt", _readme(cfg, sweeps, unlabelled, len(labelled), sequences, sequence_frames,
+                                           adapt_drives))
     write_json(out / "scene.json", {**cfg_dict, "sweeps": sweeps, "unlabelled": unlabelled, "sequences": sequences,
-                                    "sequence_frames": sequence_frames if sequences else 0})
+                                    "sequence_frames": sequence_frames if sequences or adapt_drives else 0,
+                                    "adapt_drives": adapt_drives})
     return out
 
 
@@ -846,7 +858,7 @@ def _drives_text(cfg: SceneConfig) -> str:
 
 
 def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int, sequences: int = 0,
-            frames: int = 0) -> str:
+            frames: int = 0, adapt_drives: int = 0) -> str:
     n_test = n_test_sweeps(sweeps)
     return (
         "placerec synthetic warehouse\n"
@@ -860,7 +872,10 @@ def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int, seq
         + (f"sequences: {sequences} continuous drive(s) of {frames} frames at {cfg.drive_rate:g} Hz, "
            f"{cfg.drive_speed:g} m/s, on the held-out days, with wheel odometry (x_odom, y_odom, heading_odom; "
            f"scale error {100 * cfg.odom_scale_sigma:g}%, heading drift {cfg.odom_yaw_bias:g} deg/m) and "
-           f"{cfg.kidnaps} kidnap(s) each (sequences/manifest.csv).\n" if sequences else "") +
+           f"{cfg.kidnaps} kidnap(s) each (sequences/manifest.csv).\n" if sequences else "")
+        + (f"drives: {adapt_drives} continuous drive(s) of {frames} frames on the training days, without "
+           "positions (sequence, timestamp and wheel odometry only: unlabelled, for placerec adapt; "
+           "drives/manifest.csv).\n" if adapt_drives else "") +
         f"between sweeps: {100 * cfg.box_change:.0f}% of box slots change, each light is off with p={cfg.lights_off}, "
         f"exposure +-{100 * cfg.exposure:.0f}%, white balance +-{100 * cfg.white_balance:.0f}%; pose noise "
         f"{100 * cfg.pose_sigma:.0f} cm and {cfg.heading_sigma} deg (sigma).\n"

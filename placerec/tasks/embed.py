@@ -22,16 +22,11 @@ LOSSES = ("ce", "triplet")
 
 def batch_hard_triplet(emb: torch.Tensor, labels: torch.Tensor, margin: float = 0.2) -> torch.Tensor:
     """For each anchor the farthest positive and the nearest negative in the batch (hard negatives:
-    look-alike places); anchors without both count nothing."""
-    d = torch.cdist(emb, emb)
-    same = labels[:, None] == labels[None]
-    eye = torch.eye(len(labels), dtype=torch.bool)
-    pos = torch.where(same & ~eye, d, torch.full_like(d, -1)).amax(1)
-    neg = torch.where(~same, d, torch.full_like(d, 1e9)).amin(1)
-    ok = (pos >= 0) & (neg < 1e9)
-    if not ok.any():
-        return emb.sum() * 0
-    return F.relu(pos[ok] - neg[ok] + margin).mean()
+    look-alike places), hinge at ``margin``, mean over the anchors that have both (none: 0):
+    pytorch-metric-learning's BatchHardMiner and TripletMarginLoss (:func:`placerec.tasks.adapt.metric_loss`)."""
+    from placerec.tasks.adapt import metric_loss
+
+    return metric_loss("triplet", margin)(emb, labels)
 
 
 def pk_order(labels: np.ndarray, k: int, seed: int, epoch: int) -> list[int]:

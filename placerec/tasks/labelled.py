@@ -40,7 +40,7 @@ class LabelledDataset(Dataset):
         crop = load_cropped(self.files[i], self.geometry, self.cfg.input_size)
         if self.aug is not None:
             crop = augment(crop, self.aug, np.random.default_rng([self.seed, self.epoch, i]),
-                           self.geometry.r_inner / self.geometry.r_outer)
+                           self.geometry.r_inner / self.geometry.r_outer, self.geometry)
         return torch.from_numpy(normalise(crop, self.cfg.mean, self.cfg.std)), torch.as_tensor(self.targets[i])
 
 

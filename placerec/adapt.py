@@ -1,0 +1,169 @@
+"""Stage: adapt an embedding to a site from its unlabelled drives (``placerec adapt``).
+
+Fine-tunes an embedder (default: the ImageNet EfficientNet-Lite0) with a metric-learning loss
+whose positives and negatives come only from the drives' order and odometry
+(:mod:`placerec.tasks.adapt`); no position label is read, so a manifest of drives needs only
+``path`` and, for more than one drive, ``sequence``; ``timestamp`` and odometry
+(``x_odom,y_odom[,heading_odom]`` or ``dx,dy[,dheading]``) make the pairs better. The result is an
+ordinary ``embed`` checkpoint: ``placerec index build REFS.csv --model adapted.pt``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from placerec.augment import AugmentConfig
+from placerec.embed import resolve_geometry, scan_images
+from placerec.errors import OptionError, PlacerecError
+from placerec.io import check_checkpoint_out
+from placerec.manifest import read_manifest
+from placerec.models.embedder import read_checkpoint
+from placerec.models.heads import TaskNet
+from placerec.omni import CameraGeometry
+from placerec.pretext import MAX_SIZE
+from placerec.manifest import Manifest
+from placerec.models.embedder import Embedder
+from placerec.tasks.adapt import LOSSES, AdaptTask, Drive, PairRules, drives_of, mine_revisits, propagate_revisits
+from placerec.tasks.labelled import LabelledData, Targets
+from placerec.train import TrainSpec, init_embedder
+from placerec.trainer import OptimConfig, RunFiles, fit
+
+log = logging.getLogger(__name__)
+
+DEFAULT_YAW = 10.0  # degrees: the heading noise of a robot driving along an aisle, plus a margin
+
+
+@dataclass(frozen=True)
+class AdaptSpec:
+    """What to adapt.
+
+    Attributes:
+        model: backbone name. init: ``imagenet`` (default), ``random``, a weights file or a placerec
+            checkpoint (its backbone: a radial-patch pretext, for instance).
+        size: network input side, pixels. proj_dim: projection of the embedding (None: none).
+        loss: ``ms`` (multi-similarity; measured best, docs/RESULTS.md §7) or ``triplet`` (batch-hard).
+        groups, per_group: a batch is ``groups`` places x ``per_group`` frames.
+        rules: which frames are positives and negatives.
+        val_drives: drives held out for the validation loss (the last ones in the manifest).
+        revisits: mine matches between the training drives in the initial embedding
+            (:func:`placerec.tasks.adapt.mine_revisits`) as positives across days.
+        revisit_window, revisit_ratio: its stretch (frames either side) and ratio test.
+        revisit_share: share of a group's positives taken from its anchor's revisits.
+        remine: mine the revisits again before every epoch, in the embedding as it is then.
+        revisit_reach: extend each revisit along both drives' odometry this far, metres (0: off;
+            measured best of 0, 1, 2, 4 m on the built-in drives, docs/RESULTS.md §7).
+    """
+
+    model: str = "efficientnet_lite0"
+    init: str = "imagenet"
+    size: int = 64
+    proj_dim: int | None = None
+    loss: str = "ms"
+    groups: int = 8
+    per_group: int = 4
+    rules: PairRules = PairRules()
+    val_drives: int = 1
+    revisits: bool = True
+    revisit_window: int = 10
+    revisit_ratio: float = 0.7
+    revisit_share: float = 0.5
+    remine: bool = False
+    revisit_reach: float = 2.0
+
+
+def _revisits(emb: Embedder, manifest: Manifest, geo: CameraGeometry, drives: list[Drive], spec: AdaptSpec,
+              workers: int) -> dict[int, list[int]] | None:
+    """Matches between the training drives in the initial embedding (None with fewer than 2 drives)."""
+    from placerec.embed import EmbedOptions, embed_manifest
+    from placerec.models.embedder import LoadedModel, state_digest
+
+    if len(drives) < 2:
+        log.info("one training drive: no revisits across drives to mine")
+        return None
+    emb.eval()
+    loaded = LoadedModel(emb, "adapt:init", state_digest(emb.config, emb.state_dict()), None)
+    vecs, _ = embed_manifest(loaded, manifest, geo, EmbedOptions(cache_dir=None, workers=workers, backend="torch"),
+                             desc="embedding drives to mine revisits")
+    emb.train()
+    found = mine_revisits(vecs, drives, spec.revisit_window, spec.revisit_ratio)
+    if spec.revisit_reach > 0:
+        found = propagate_revisits(found, drives, spec.revisit_reach)
+    n = sum(len(d.rows) for d in drives)
+    log.info("revisits across drives: %d matches, %d of %d frames matched (stretches of %d frames, ratio %.2f)",
+             sum(len(v) for v in found.values()) // 2, len(found), n, 2 * spec.revisit_window + 1, spec.revisit_ratio)
+    return found
+
+
+def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
+          optim: OptimConfig = OptimConfig(epochs=3, lr=1e-4, batch=32, optimizer="adam"),
+          augment_cfg: AugmentConfig | None = AugmentConfig(max_yaw_deg=DEFAULT_YAW), workers: int = 2,
+          geometry: CameraGeometry | None = None, resume: bool = False, skip_bad: bool = False) -> Path:
+    """Adapt an embedder to the drives of ``frames`` (a manifest CSV, or a folder of one drive's
+    images in file order); write the best checkpoint by validation loss to ``out``, the last
+    (resumable) to ``<out>.last.pt``, a log ``<out>.log.csv`` and a plot ``<out>.png``."""
+    if spec.loss not in LOSSES:
+        raise OptionError(f"unknown --loss {spec.loss!r}; known: {', '.join(LOSSES)}")
+    if spec.groups < 2 or spec.per_group < 2:
+        raise OptionError(f"--groups and --per-group must be >= 2, got {spec.groups} and {spec.per_group}")
+    if not 32 <= spec.size <= MAX_SIZE:
+        raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {spec.size}")
+    if workers < 0:
+        raise OptionError(f"--workers must be >= 0, got {workers}")
+    if spec.val_drives < 0:
+        raise OptionError(f"--val-drives must be >= 0, got {spec.val_drives}")
+    optim = replace(optim, batch=spec.groups * spec.per_group)
+    out = Path(out)
+    last = out.with_suffix(".last.pt")
+    manifest = read_manifest(frames, skip_bad=skip_bad)
+    geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
+    check_checkpoint_out(out, [frames, *manifest.files])
+    manifest = scan_images(manifest, geo, spec.size, workers, skip_bad)
+    drives = drives_of(manifest)
+    n_val = spec.val_drives if len(drives) > spec.val_drives else 0
+    if spec.val_drives and not n_val:
+        log.warning("only %d drive(s): no drive held out for validation; the last epoch is kept", len(drives))
+    train_drives, val_drives = drives[:len(drives) - n_val], drives[len(drives) - n_val:]
+    odo = "odometry" if all(d.xy is not None for d in drives) else "time only (no odometry columns)"
+    log.info("adapting on %d drive(s), %d frames (%d drive(s) for validation), pairs from %s", len(train_drives),
+             sum(len(d.rows) for d in train_drives), len(val_drives), odo)
+    resume_state = None
+    meta_spec = {**asdict(spec), "rules": asdict(spec.rules)}
+    if resume:
+        if not last.is_file():
+            raise PlacerecError(f"--resume: no {last} to resume; drop --resume to start afresh")
+        prev = read_checkpoint(last).get("meta") or {}
+        if prev.get("adapt") != meta_spec or prev.get("data") != str(Path(frames).resolve()):
+            raise PlacerecError(f"--resume: {last} was adapted with other settings or data; use the same flags and "
+                                "drives, or drop --resume")
+        resume_state = read_checkpoint(last)["train_state"]
+    emb = init_embedder(TrainSpec(task="embed", model=spec.model, init=spec.init, size=spec.size,
+                                  proj_dim=spec.proj_dim), optim.seed, AdaptTask.pooling)
+    net = TaskNet(emb, "embed", 0, "triplet")
+    net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    for m in net.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.momentum = 0.1
+    n = len(manifest)
+    head: dict[str, object] = {"kind": "embed", "loss": spec.loss, "label": None, "classes": [], "adapted": True}
+    targets = Targets(np.arange(n, dtype=np.int64), head, 0)
+    meta = {"adapt": meta_spec, "optim": asdict(optim), "augment": asdict(augment_cfg) if augment_cfg else None,
+            "train_rows": int(sum(len(d.rows) for d in train_drives)), "data": str(Path(frames).resolve()),
+            "init": emb.config.init, "pairs": odo}
+    data = LabelledData(manifest.files, targets, np.concatenate([d.rows for d in train_drives]),
+                        np.concatenate([d.rows for d in val_drives]) if val_drives else np.zeros(0, np.int64),
+                        geo, augment_cfg, str(manifest.source))
+    revisits = _revisits(emb, manifest, geo, train_drives, spec, workers) if spec.revisits else None
+    remine = (lambda e: _revisits(e, manifest, geo, train_drives, spec, workers)) if spec.remine and revisits else None
+    if revisits is not None:
+        meta["revisits"] = {"frames_matched": len(revisits), "matches": sum(len(v) for v in revisits.values()) // 2}
+    task = AdaptTask(net, data, optim, workers, meta)
+    task.setup(train_drives, val_drives, spec.rules, spec.groups, spec.per_group, spec.loss, revisits,
+               spec.revisit_share, remine)
+    fit(task, optim, RunFiles(best=out, last=last), resume_state)
+    return out

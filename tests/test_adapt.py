@@ -1,0 +1,215 @@
+"""placerec adapt: pairs from the drives' order and odometry only, batches whose group labels are
+true to those pairs, and an embedding that learns them on a held-out drive."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from placerec.adapt import AdaptSpec, adapt
+from placerec.errors import PlacerecError
+from placerec.manifest import read_manifest
+from placerec.models.embedder import load_model, read_checkpoint
+from placerec.synth.warehouse import SceneConfig, render_dataset
+from placerec.tasks.adapt import (
+    Drive,
+    PairRules,
+    drives_of,
+    group_batches,
+    metric_loss,
+    mine_revisits,
+    propagate_revisits,
+    sequence_scores,
+)
+from placerec.trainer import OptimConfig
+
+
+@pytest.fixture(scope="module")
+def drives_wh(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 24 x 2 cell aisle (7.3 m) at 64 px, 2 sweeps, and 3 unlabelled drives of 80 frames."""
+    out = tmp_path_factory.mktemp("adapt_wh")
+    return render_dataset(out, SceneConfig(rows=24, cols=2, size=64, seed=2), sweeps=2, unlabelled=0,
+                          adapt_drives=3, sequence_frames=80)
+
+
+def test_the_drives_manifest_holds_no_positions(drives_wh: Path) -> None:
+    cols = (drives_wh / "drives" / "manifest.csv").read_text().splitlines()[0].split(",")
+    assert cols == ["path", "sequence", "timestamp", "x_odom", "y_odom", "heading_odom"]
+
+
+def test_pairs_follow_the_rules_brute_force(drives_wh: Path) -> None:
+    m = read_manifest(drives_wh / "drives" / "manifest.csv")
+    drives = drives_of(m)
+    assert len(drives) == 3 and all(len(d.rows) == 80 for d in drives)
+    rules = PairRules(pos_m=0.3, neg_m=1.0, max_gap_s=3.0, max_turn_deg=45.0)
+    d = drives[0]
+    xo = np.array([float(m.rows[i]["x_odom"]) for i in d.rows])
+    yo = np.array([float(m.rows[i]["y_odom"]) for i in d.rows])
+    ho = np.array([float(m.rows[i]["heading_odom"]) for i in d.rows])
+    pos, neg = d.relations(rules)
+    for i in range(0, 80, 7):
+        for j in range(80):
+            dist = np.hypot(xo[i] - xo[j], yo[i] - yo[j])  # integrated odometry keeps the recorded distances
+            turn = abs((ho[i] - ho[j] + 180) % 360 - 180)
+            want_pos = i != j and dist <= 0.3 + 1e-6 and abs(d.t[i] - d.t[j]) <= 3.0 and turn <= 45.0 + 1e-6
+            assert pos[i, j] == want_pos or abs(dist - 0.3) < 1e-3, (i, j, dist)
+            assert neg[i, j] == (dist >= 1.0) or abs(dist - 1.0) < 1e-3, (i, j, dist)
+
+
+def test_without_odometry_pairs_come_from_time() -> None:
+    d = Drive(np.arange(50), np.arange(50) * 0.1, None)
+    pos, neg = d.relations(PairRules(pos_s=0.25, neg_s=2.0))
+    i, j = np.nonzero(pos)
+    assert (np.abs(i - j) <= 2).all() and pos[10, 12] and not pos[10, 13] and not pos[10, 10]
+    assert neg[0, 20] and not neg[0, 19]
+
+
+def test_every_batch_is_true_to_the_pairs(drives_wh: Path) -> None:
+    m = read_manifest(drives_wh / "drives" / "manifest.csv")
+    drives = drives_of(m)
+    rules = PairRules()
+    rel = {int(d.rows[0]): (d, *d.relations(rules)) for d in drives}
+    batches = group_batches(drives, rules, groups=4, per_group=3, n_batches=20, rng=np.random.default_rng(1))
+    assert batches == group_batches(drives, rules, 4, 3, 20, np.random.default_rng(1))  # seeded
+    for b in batches:
+        d, pos, neg = next(v for v in rel.values() if b[0] in set(v[0].rows.tolist()))
+        local = {int(r): k for k, r in enumerate(d.rows)}
+        assert all(r in local for r in b), "a batch mixes drives without revisits"
+        idx = np.array([local[r] for r in b])
+        g = np.arange(len(b)) // 3
+        for a in range(len(b)):
+            for c in range(len(b)):
+                if g[a] != g[c]:
+                    assert neg[idx[a], idx[c]], "two groups hold the same place"
+                elif idx[a] != idx[c] and (a % 3 == 0 or c % 3 == 0):
+                    assert pos[idx[a], idx[c]], "a member is not a positive of its anchor"
+
+
+def test_sequence_scores_match_brute_force() -> None:
+    rng = np.random.default_rng(3)
+    d = rng.random((30, 25))
+    got = sequence_scores(d, 3)
+    for i in range(30):
+        for j in range(25):
+            vals = [d[i + k, j + k] for k in range(-3, 4) if 0 <= i + k < 30 and 0 <= j + k < 25]
+            assert got[i, j] == pytest.approx(np.mean(vals), rel=1e-5)
+
+
+def test_revisits_are_found_where_two_drives_pass_the_same_places() -> None:
+    """Two drives along one line of 200 places (drive B starts 40 places later and sees them
+    with noise; a third drive elsewhere): matches pair the same places, none reach the third."""
+    rng = np.random.default_rng(0)
+    places = rng.normal(size=(260, 16))
+
+    def frames(start: int, n: int, noise: float) -> np.ndarray:
+        e = places[start:start + n] + rng.normal(scale=noise, size=(n, 16))
+        return e / np.linalg.norm(e, axis=1, keepdims=True)
+
+    emb = np.concatenate([frames(0, 120, 0.3), frames(40, 120, 0.5), rng.normal(size=(120, 16))])
+    emb[240:] /= np.linalg.norm(emb[240:], axis=1, keepdims=True)
+    drives = [Drive(np.arange(k * 120, (k + 1) * 120), np.arange(120) * 0.1, None) for k in range(3)]
+    found = mine_revisits(emb, drives, window=5, ratio=0.8)
+    pairs = [(a, b) for a, bs in found.items() for b in bs if a < 120]
+    assert len(pairs) > 50  # most of the 80 shared places
+    assert all(b - 120 == a - 40 for a, b in pairs)  # every one the same place
+    assert not any(b >= 240 or a >= 240 for a, bs in found.items() for b in bs)
+
+
+def test_batches_take_half_their_positives_from_revisits(drives_wh: Path) -> None:
+    m = read_manifest(drives_wh / "drives" / "manifest.csv")
+    drives = drives_of(m)
+    # pretend every frame of drive 0 was matched to the same-index frame of drive 1
+    revisits = {int(a): [int(b)] for a, b in zip(drives[0].rows, drives[1].rows)}
+    revisits.update({int(b): [int(a)] for a, b in zip(drives[0].rows, drives[1].rows)})
+    batches = group_batches(drives, PairRules(), 4, 4, 30, np.random.default_rng(2), revisits)
+    seen = 0
+    for b in batches:
+        for g in range(4):
+            group = b[4 * g:4 * g + 4]
+            anchor, members = group[0], group[1:]
+            other = [r for r in members if r not in set(next(d for d in drives if anchor in d.rows).rows.tolist())]
+            assert other == [r for r in members if r in revisits.get(anchor, [])]
+            assert len(other) == (1 if anchor in revisits else 0)  # one match to give, per_group 4 asks for 2
+            seen += len(other)
+    assert seen > 0
+
+
+def test_a_revisit_spreads_along_both_drives_by_odometry() -> None:
+    """Drive A moves 0.1 m a frame, drive B 0.05 m a frame along the same line: one match (A 10, B 40)
+    pairs A's frames within 0.5 m of frame 10 with B's frames as far along B's path."""
+    a = Drive(np.arange(0, 30), np.arange(30) * 0.1, np.c_[np.zeros(30), np.arange(30) * 0.1])
+    b = Drive(np.arange(30, 110), np.arange(80) * 0.1, np.c_[np.zeros(80), np.arange(80) * 0.05])
+    c = Drive(np.arange(110, 130), np.arange(20) * 0.1, None)  # no odometry: keeps its matches only
+    found = propagate_revisits({10: [70], 70: [10], 115: [20], 20: [115]}, [a, b, c], reach_m=0.5, tol_m=0.01)
+    for i in range(5, 16):  # A frame i is 0.1 (i - 10) m from frame 10; B frame 40 + 2 (i - 10) as far from 40
+        assert 30 + 40 + 2 * (i - 10) in found[i], i
+    assert all(len(v) == 1 for k, v in found.items() if k < 30 and k != 20)
+    assert 4 not in found and 16 not in found
+    assert found[115] == [20]
+
+
+def test_too_short_drives_are_refused_in_one_line() -> None:
+    d = Drive(np.arange(20), np.arange(20) * 0.1, np.c_[np.zeros(20), np.arange(20) * 0.02])  # 0.4 m in all
+    with pytest.raises(PlacerecError, match="no drive has 4 frames that are pairwise different places"):
+        group_batches([d], PairRules(), 4, 2, 1, np.random.default_rng(0))
+
+
+def test_adaptation_learns_the_pairs_of_a_held_out_drive(drives_wh: Path, tmp_path: Path) -> None:
+    frames = drives_wh / "drives" / "manifest.csv"
+    spec = AdaptSpec(size=64, groups=4, per_group=4)
+    out = adapt(frames, tmp_path / "ad.pt", spec, OptimConfig(epochs=3, lr=3e-4, batch=16, optimizer="adam"),
+                workers=0)
+    ck = read_checkpoint(out)
+    assert ck["task"] == "embed" and ck["head"]["adapted"] and ck["meta"]["pairs"] == "odometry"
+    m = read_manifest(frames)
+    held_out = drives_of(m)[-1:]  # the validation drive: never trained on
+    batches = group_batches(held_out, PairRules(), 4, 4, 12, np.random.default_rng(7))
+    loss = metric_loss("ms")
+    from placerec.camera import resolve_geometry
+    from placerec.omni import load_and_preprocess
+
+    geo = resolve_geometry(m)
+
+    def held_out_loss(model: str) -> float:
+        emb = load_model(model, input_size=64) if model == "efficientnet_lite0" else load_model(model)
+        cfg = emb.config
+        vals = []
+        with torch.no_grad():
+            for b in batches:
+                x = torch.from_numpy(np.stack([load_and_preprocess(m.files[i], geo, 64, cfg.mean, cfg.std) for i in b]))
+                vals.append(float(loss(emb.embedder(x), torch.arange(len(b)) // 4)))
+        return float(np.mean(vals))
+
+    before, after = held_out_loss("efficientnet_lite0"), held_out_loss(str(out))
+    assert after < 0.8 * before, (before, after)
+
+
+def test_adapt_cli_refuses_other_settings_on_resume_and_names_the_file(drives_wh: Path, tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    from placerec.cli.main import main
+
+    args = ["adapt", str(drives_wh / "drives" / "manifest.csv"), "--out", str(tmp_path / "a.pt"), "--epochs", "1",
+            "--groups", "4", "--per-group", "2", "--workers", "0", "--quiet"]
+    with pytest.raises(SystemExit) as e:
+        main(args)
+    assert e.value.code in (0, None)
+    assert (tmp_path / "a.last.pt").is_file() and (tmp_path / "a.log.csv").is_file()
+    with pytest.raises(SystemExit) as e:
+        main([*args[:-1], "--resume", "--epochs", "2", "--loss", "triplet", "--quiet"])
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and "--resume" in err and "a.last.pt" in err and "Traceback" not in err
+    bad = tmp_path / "bad.csv"
+    with bad.open("w", newline="") as fh:  # one drive of 6 frames: no batch can be made
+        w = csv.writer(fh)
+        w.writerow(["path", "sequence"])
+        for r in list(csv.reader((drives_wh / "drives" / "manifest.csv").open()))[1:7]:
+            w.writerow([str(drives_wh / "drives" / r[0]), "one"])
+    with pytest.raises(SystemExit) as e:
+        main(["adapt", str(bad), "--out", str(tmp_path / "b.pt"), "--workers", "0", "--quiet"])
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and "no drive has 8 frames" in err and "Traceback" not in err
+    assert not (tmp_path / "b.pt").exists()

@@ -1,0 +1,215 @@
+"""Camera models: detection on one real image of each kind, what each model's network input is,
+yaw per model (augmentation and test-time rotations), and the command line with each."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from placerec.camera import resolve_geometry
+from placerec.errors import OptionError, PlacerecError
+from placerec.manifest import read_manifest
+from placerec.omni import (
+    CameraGeometry,
+    ModelOnly,
+    detect_camera,
+    input_mask,
+    rotate_about_centre,
+    to_input,
+    turn_input,
+    yaw_matrix,
+)
+from placerec.predict import rotated_views
+
+DATA = Path(__file__).parent / "data"
+KINDS = {"fisheye_fau.jpg": "circle", "frame_fau.jpg": "frame", "mirror_lab.jpg": "catadioptric",
+         "equirect_fau.jpg": "equirect", "chelsea.jpg": "perspective"}
+
+
+@pytest.mark.parametrize("name", sorted(KINDS))
+def test_detection_picks_the_model_of_each_real_image_and_says_why(name: str) -> None:
+    geo, why = detect_camera(cv2.imread(str(DATA / name)))
+    assert geo.model == KINDS[name], why
+    assert why.startswith(KINDS[name] + ":")
+    if name == "mirror_lab.jpg":  # the README's OCamCalib figures: centre ~(974, 546), radii 600 / 235
+        assert abs(geo.cx - 974) < 15 and abs(geo.cy - 546) < 20
+        assert 540 < geo.r_outer < 640 and 200 < geo.r_inner < 290
+    if name == "frame_fau.jpg":  # cut from the 1088 px circle of radius ~540 reduced by 2: radius ~270
+        assert abs(geo.r_outer - 270) < 10 and geo.r_outer > geo.height / 2
+
+
+def test_a_forced_model_is_kept_and_its_circle_measured() -> None:
+    img = cv2.imread(str(DATA / "fisheye_fau.jpg"))
+    geo, why = detect_camera(img, "frame")
+    assert geo.model == "frame" and abs(geo.r_outer - 540) < 10 and "given" in why
+    geo, _ = detect_camera(img, "perspective")
+    assert geo.model == "perspective" and (geo.width, geo.height) == (1088, 1088)
+
+
+def _frame_geo() -> CameraGeometry:
+    return CameraGeometry(cx=272.0, cy=203.5, r_outer=272.0, width=544, height=408, model="frame")
+
+
+def test_frame_input_is_the_whole_frame_black_only_outside_the_circle() -> None:
+    img = cv2.imread(str(DATA / "frame_fau.jpg"))
+    geo, s = _frame_geo(), 64
+    out = to_input(img, geo, s)
+    # brute force: every input pixel's centre in frame pixels, inside the circle or not
+    want = np.zeros((s, s), dtype=bool)
+    for v in range(s):
+        for u in range(s):
+            x, y = (u + 0.5) * 544 / s - 0.5, (v + 0.5) * 408 / s - 0.5
+            want[v, u] = np.hypot(x - geo.cx, y - geo.cy) <= geo.r_outer
+    assert (input_mask(geo, s) == want).all()
+    assert (out[~want] == 0).all()
+    plain = cv2.resize(img, (s, s), interpolation=cv2.INTER_AREA)
+    assert (out[want] == plain[want]).all()  # inside the circle: the frame itself, not a crop of it
+    assert want[0].any() and want[-1].any()  # the top and bottom rows are scene (the circle is cut there)
+    # the circle model of the same frame pads the cut parts black and loses the corners' layout
+    circ = to_input(img, CameraGeometry(cx=geo.cx, cy=geo.cy, r_outer=geo.r_outer, width=544, height=408), s)
+    assert (circ[:4] == 0).all()
+
+
+@pytest.mark.parametrize("name", ["equirect_fau.jpg", "chelsea.jpg"])
+def test_whole_frame_models_are_a_plain_resize(name: str) -> None:
+    img = cv2.imread(str(DATA / name))
+    geo, _ = detect_camera(img)
+    assert input_mask(geo, 48) is None
+    assert (to_input(img, geo, 48) == cv2.resize(img, (48, 48), interpolation=cv2.INTER_AREA)).all()
+
+
+def test_equirect_yaw_is_a_circular_shift_in_augmentation_and_rotations() -> None:
+    img = cv2.imread(str(DATA / "equirect_fau.jpg"))
+    geo = CameraGeometry.whole_frame("equirect", 512, 256)
+    x = to_input(img, geo, 64)
+    assert (turn_input(x, geo, 90.0) == np.roll(x, 16, axis=1)).all()
+    assert (turn_input(x, geo, -45.0) == np.roll(x, -8, axis=1)).all()
+    t = torch.from_numpy(x.transpose(2, 0, 1)[None].astype(np.float32))
+    views = rotated_views(t, 4, geo)
+    for i, v in enumerate(views):
+        assert torch.equal(v, torch.roll(t, 16 * i, dims=3))
+    # averaging over the views is the same for the panorama turned by a quarter: the point of it
+    turned = torch.roll(t, 16, dims=3)
+    assert torch.allclose(sum(rotated_views(turned, 4, geo)), sum(views))
+
+
+def test_frame_yaw_rotates_about_the_circle_centre_in_frame_pixels() -> None:
+    geo, s = _frame_geo(), 64
+    sx, sy = s / geo.width, s / geo.height
+    m = yaw_matrix(geo, s, 30.0)
+    rng = np.random.default_rng(0)
+    for _ in range(20):  # a frame point keeps its distance from the circle's centre, in frame pixels
+        p = rng.uniform(0, [geo.width, geo.height])
+        q_in = m @ np.r_[(p[0] + 0.5) * sx - 0.5, (p[1] + 0.5) * sy - 0.5, 1.0]
+        q = np.array([(q_in[0] + 0.5) / sx - 0.5, (q_in[1] + 0.5) / sy - 0.5])
+        assert np.hypot(*(q - [geo.cx, geo.cy])) == pytest.approx(np.hypot(*(p - [geo.cx, geo.cy])), rel=1e-9)
+        ang = np.degrees(np.arctan2(-(q[1] - geo.cy), q[0] - geo.cx) - np.arctan2(-(p[1] - geo.cy), p[0] - geo.cx))
+        assert (ang - 30.0 + 180) % 360 - 180 == pytest.approx(0.0, abs=1e-6)  # counter-clockwise on screen
+    square = CameraGeometry(cx=31.5, cy=31.5, r_outer=40.0, width=64, height=64, model="frame")
+    assert np.allclose(yaw_matrix(square, 64, 30.0), cv2.getRotationMatrix2D((31.5, 31.5), 30.0, 1.0))
+
+
+def test_test_time_rotations_of_a_frame_input_match_the_augmentations_yaw() -> None:
+    """The torch path (rotated_views) and the OpenCV path (turn_input) turn a frame input alike,
+    with the same relation of sign as for a circle input."""
+    img = cv2.GaussianBlur(cv2.imread(str(DATA / "frame_fau.jpg")), (0, 0), 3)
+    s = 96
+    circle = CameraGeometry(cx=47.5, cy=47.5, r_outer=48.0, width=96, height=96)
+    sq = cv2.resize(img, (s, s), interpolation=cv2.INTER_AREA)
+    t_sq = torch.from_numpy(sq.transpose(2, 0, 1)[None].astype(np.float32))
+    view = rotated_views(t_sq, 4, circle)[1][0].numpy().transpose(1, 2, 0)
+    def off(g: int) -> float:
+        return float(np.abs(view - rotate_about_centre(sq, g * 90.0).astype(np.float32))[20:-20, 20:-20].mean())
+
+    sign = min((1, -1), key=off)
+    geo = _frame_geo()
+    x = to_input(img, geo, s)
+    t = torch.from_numpy(x.transpose(2, 0, 1)[None].astype(np.float32))
+    got = rotated_views(t, 8, geo)[1][0].numpy().transpose(1, 2, 0)
+    want = turn_input(x, geo, sign * 45.0).astype(np.float32)
+    inner = input_mask(geo, s) & cv2.erode(input_mask(geo, s).astype(np.uint8), np.ones((9, 9))).astype(bool)
+    assert np.abs(got - want)[inner].mean() < 4.0  # bilinear both ways; the wrong direction gives ~25
+    assert np.abs(got - turn_input(x, geo, -sign * 45.0))[inner].mean() > 8.0
+
+
+def test_a_perspective_camera_has_no_yaw() -> None:
+    geo = CameraGeometry.whole_frame("perspective", 451, 300)
+    x = to_input(cv2.imread(str(DATA / "chelsea.jpg")), geo, 32)
+    assert (turn_input(x, geo, 40.0) == x).all()
+    with pytest.raises(OptionError, match="perspective"):
+        rotated_views(torch.zeros(1, 3, 32, 32), 4, geo)
+
+
+def test_geometry_spec_and_old_files() -> None:
+    assert isinstance(CameraGeometry.parse("frame"), ModelOnly)
+    assert CameraGeometry.parse("frame:272,203,272").model == "frame"
+    assert CameraGeometry.parse("974,546,600,235").model == "catadioptric"
+    assert CameraGeometry.parse("64,64,60").model == "circle"
+    for bad in ("equirect:1,2,3", "fish:1,2,3", "1,2"):
+        with pytest.raises(OptionError):
+            CameraGeometry.parse(bad)
+    for old in ("fisheye", "unknown"):  # what placerec wrote before camera models
+        assert CameraGeometry.from_dict({"cx": 1, "cy": 1, "r_outer": 2, "model": old}).model == "circle"
+    with pytest.raises(PlacerecError, match="unknown model"):
+        CameraGeometry.from_dict({"cx": 1, "cy": 1, "r_outer": 2, "model": "pinhole"})
+
+
+def _manifest(tmp_path: Path, images: list[np.ndarray], name: str = "m.csv") -> Path:
+    rows = []
+    for i, im in enumerate(images):
+        cv2.imwrite(str(tmp_path / f"im{i}.jpg"), im)
+        rows.append({"path": f"im{i}.jpg", "x": float(i), "y": 0.0, "cell": str(i)})
+    with (tmp_path / name).open("w", newline="") as fh:
+        w = csv.DictWriter(fh, ["path", "x", "y", "cell"])
+        w.writeheader()
+        w.writerows(rows)
+    return tmp_path / name
+
+
+def test_resolve_geometry_detects_the_model_over_the_data_set_and_logs_why(tmp_path: Path,
+                                                                           caplog: pytest.LogCaptureFixture) -> None:
+    img = cv2.imread(str(DATA / "frame_fau.jpg"))
+    m = read_manifest(_manifest(tmp_path, [np.roll(img, 5 * i, axis=1) for i in range(4)]))
+    with caplog.at_level("INFO"):
+        geo = resolve_geometry(m)
+    assert geo.model == "frame" and "cut by the frame" in caplog.text
+    forced = resolve_geometry(m, CameraGeometry.parse("circle"))
+    assert forced.model == "circle" and abs(forced.r_outer - geo.r_outer) < 5
+
+
+def test_an_index_of_panoramas_detects_them_answers_and_refuses_another_frame_size(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from placerec.cli.main import main
+
+    pano = cv2.imread(str(DATA / "equirect_fau.jpg"))
+    rng = np.random.default_rng(0)
+    refs = []
+    for i in range(6):  # six "places": the panorama with different blocks painted over
+        im = pano.copy()
+        im[130:250, 80 * i:80 * i + 70] = rng.integers(0, 255, 3)
+        refs.append(im)
+    man = _manifest(tmp_path, refs)
+    with pytest.raises(SystemExit) as e:
+        main(["index", "build", str(man), "--out", str(tmp_path / "idx"), "--size", "64", "--quiet", "--no-cache"])
+    assert e.value.code in (0, None)
+    meta = json.loads((tmp_path / "idx" / "meta.json").read_text())
+    assert meta["geometry"]["model"] == "equirect" and meta["geometry"]["width"] == 512
+    qdir = tmp_path / "q"
+    qdir.mkdir()
+    brighter = np.clip(refs[3] * 1.08 + 3, 0, 255).astype(np.uint8)
+    cv2.imwrite(str(qdir / "again.jpg"), brighter)  # place 3 seen again, another exposure
+    with pytest.raises(SystemExit) as e:
+        main(["query", str(tmp_path / "idx"), str(qdir / "again.jpg"), "--json", "--k", "1"])
+    out = capsys.readouterr().out
+    assert '"cell": "3"' in out
+    cv2.imwrite(str(qdir / "other.jpg"), cv2.imread(str(DATA / "frame_fau.jpg")))
+    with pytest.raises(SystemExit) as e:
+        main(["query", str(tmp_path / "idx"), str(qdir / "other.jpg")])
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and "544x408" in err and "512x256" in err and "Traceback" not in err

@@ -1,0 +1,49 @@
+"""placerec evaluate --compare: each variant equals building and evaluating that index by hand,
+and the choice is recorded in the index so queries get it too."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from placerec.cli.main import main
+
+from placerec.compare import compare, parse_compare
+from placerec.errors import OptionError
+from placerec.evaluate import evaluate_index
+
+
+def _run(*args: object) -> None:
+    with pytest.raises(SystemExit) as e:
+        main([str(a) for a in args])
+    assert e.value.code in (0, None)
+
+
+def test_compare_matches_indexes_built_by_hand(tiny_wh: Path, tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    man = tiny_wh / "manifest.csv"
+    _run("index", "build", man, "--out", tmp_path / "gem", "--size", 32, "--split", "train", "--quiet", "--no-cache")
+    _run("index", "build", man, "--out", tmp_path / "avg", "--size", 32, "--pooling", "avg", "--split", "train",
+         "--quiet", "--no-cache")
+    meta = json.loads((tmp_path / "avg" / "meta.json").read_text())
+    assert meta["model"]["config"]["pooling"] == "avg"  # recorded: queries are pooled the same way
+    capsys.readouterr()
+    rows = compare(tmp_path / "gem", man, "pooling=avg,gem;size=32,48", split="test")
+    assert [r["variant"] for r in rows].count("as built") == 1 and len(rows) == 4  # gem/32 is the index itself
+    by_hand = {p: evaluate_index(tmp_path / p, man, split="test", latency_samples=0)["recall"]["1"]
+               for p in ("gem", "avg")}
+    got = {(r["pooling"], r["size"]): r["recall"]["1"] for r in rows}
+    assert got[("gem", "32")] == pytest.approx(by_hand["gem"])
+    assert got[("avg", "32")] == pytest.approx(by_hand["avg"])
+    assert [r["recall"]["1"] for r in rows] == sorted((r["recall"]["1"] for r in rows), reverse=True)
+    _run("evaluate", tmp_path / "gem", man, "--split", "test", "--compare", "pooling=avg", "--quiet")
+    out = capsys.readouterr().out
+    assert "as built" in out and "pooling=avg" in out and "best:" in out
+
+
+@pytest.mark.parametrize("spec", ["pooling=max", "colour=1,2", "size=big", "", "model=a,b,c;size=1,2,3"])
+def test_bad_compare_specs_are_refused(spec: str) -> None:
+    with pytest.raises(OptionError):
+        parse_compare(spec)
+    assert parse_compare("geometry=circle|frame:1,2,3") == {"geometry": ["circle", "frame:1,2,3"]}
