@@ -1,14 +1,15 @@
 """Adaptation from unlabelled drives against the off-the-shelf ImageNet embedding (issue: real
 cameras and real places).
 
-    python benchmarks/adapt.py                       # render, adapt, evaluate (~6 min on 2 cores)
+    python benchmarks/adapt.py                       # render, adapt, evaluate (~10 min on 2 cores)
     python benchmarks/adapt.py --data /tmp/ad        # reuse a rendering (with --adapt-drives)
 
 Renders the demo's warehouse (11 sweeps of the 438-cell aisle at 128 px) with 12 continuous
 drives on the training days whose manifest holds no position (image, sequence, timestamp, wheel
-odometry), runs `placerec adapt` on the drives (EfficientNet-Lite0 from ImageNet, 64 px), and
-compares an index of the training sweeps built with the adapted embedder against one built with
-the off-the-shelf weights on the 3 held-out sweeps: recall@1/5/10 and voted cell accuracy.
+odometry), adapts EfficientNet-Lite0 from ImageNet (64 px) three ways with `placerec adapt` (whitening
+alone, the default; metric learning; both), and compares indexes of the training sweeps built
+with each against the off-the-shelf weights on the 3 held-out sweeps: recall@1/5/10 and voted cell
+accuracy.
 
 Writes benchmarks/results/adapt.{json,md}.
 """
@@ -16,6 +17,7 @@ Writes benchmarks/results/adapt.{json,md}.
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import tempfile
 import time
@@ -40,43 +42,57 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--loss", default="ms")
     ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the warehouse (another site)")
+    ap.add_argument("--only-default", action="store_true", help="only the default adaptation (whitening)")
     args = ap.parse_args()
     data = args.data or Path(tempfile.mkdtemp(prefix="bench_adapt_"))
     t0 = time.perf_counter()
     if not (data / "drives" / "manifest.csv").is_file():
-        render_dataset(data, SceneConfig(size=128), sweeps=11, unlabelled=0, sequences=0, workers=2,
+        render_dataset(data, SceneConfig(size=128, seed=args.seed), sweeps=11, unlabelled=0, sequences=0, workers=2,
                        adapt_drives=args.drives, sequence_frames=args.frames)
     render_s = time.perf_counter() - t0
     work = data / "bench_adapt"
     work.mkdir(exist_ok=True)
-    t0 = time.perf_counter()
-    ckpt = adapt(data / "drives" / "manifest.csv", work / "adapted.pt", AdaptSpec(loss=args.loss),
-                 OptimConfig(epochs=args.epochs, lr=args.lr, batch=32, optimizer="adam"))
-    adapt_s = time.perf_counter() - t0
+    frames = data / "drives" / "manifest.csv"
+    optim = OptimConfig(epochs=args.epochs, lr=args.lr, batch=32, optimizer="adam")
+    variants = {  # name: (AdaptSpec, seconds) filled below
+        "whitening (768 dims) fitted on the drives: placerec adapt's default": AdaptSpec(whiten=768),
+        f"metric learning, {args.epochs} epochs (revisits mined and spread 2 m), no whitening":
+            AdaptSpec(loss=args.loss, fine_tune=True, whiten=0),
+        f"metric learning, {args.epochs} epochs, then whitening (768)": AdaptSpec(loss=args.loss, fine_tune=True),
+    }
+    if args.only_default:
+        variants = dict(list(variants.items())[:1])
+    models: dict[str, dict[str, object]] = {
+        "ImageNet EfficientNet-Lite0, off the shelf": {"model": "efficientnet_lite0", "input_size": 64}}
+    seconds = {}
+    for i, (name, spec) in enumerate(variants.items()):
+        t0 = time.perf_counter()
+        ckpt = adapt(frames, work / f"adapted{i}.pt", spec, optim)
+        seconds[name] = time.perf_counter() - t0
+        models[name] = {"model": str(ckpt)}
     opts = EmbedOptions(cache_dir=None)
     rows = []
-    for name, kw in (("ImageNet EfficientNet-Lite0, off the shelf", {"model": "efficientnet_lite0", "input_size": 64}),
-                     ("adapted from unlabelled drives (placerec adapt)", {"model": str(ckpt)})):
-        idx = work / ("idx_" + name.split()[0].lower())
-        import shutil
-
+    for i, (name, kw) in enumerate(models.items()):
+        idx = work / f"idx{i}"
         shutil.rmtree(idx, ignore_errors=True)
         build_index(data / "manifest.csv", idx, split="train", options=opts, **kw)  # type: ignore[arg-type]
         rep = evaluate_index(idx, data / "manifest.csv", split="test", options=opts, latency_samples=5)
         rows.append({"method": name, "recall": rep["recall"], "voted_accuracy": rep.get("accuracy"),
-                     "queries": rep.get("queries")})
-    table = ["| embedding | recall@1 | recall@5 | recall@10 | voted cell accuracy |", "|---|---|---|---|---|"]
+                     "queries": rep.get("queries"), "adapt_seconds": seconds.get(name)})
+    table = ["| embedding (EfficientNet-Lite0 from ImageNet, 64 px) | recall@1 | recall@5 | recall@10 | voted cell "
+             "accuracy | adaptation time |", "|---|---|---|---|---|---|"]
     for r in rows:
-        rc = r["recall"]
-        acc = r["voted_accuracy"]
+        rc, acc, sec = r["recall"], r["voted_accuracy"], r["adapt_seconds"]
         table.append(f"| {r['method']} | {100 * rc['1']:.1f}% | {100 * rc['5']:.1f}% | {100 * rc['10']:.1f}% | "
-                     + (f"{100 * acc:.1f}% |" if isinstance(acc, float) else "n/a |"))
-    gain = 100 * (rows[1]["recall"]["1"] - rows[0]["recall"]["1"])
-    table.append(f"\nrecall@1 gain: {gain:+.1f} points (goal: +10). Adaptation: {adapt_s:.0f} s "
-                 f"({args.epochs} epochs, {args.drives} drives x {args.frames} frames, loss {args.loss}); "
-                 f"render {render_s:.0f} s.")
-    write("adapt", {"machine": machine(), "command": " ".join(["python", *sys.argv]), "rows": rows,
-                    "adapt_seconds": adapt_s, "render_seconds": render_s, "gain_recall1_points": gain,
+                     f"{100 * acc:.1f}% | {'-' if sec is None else f'{sec:.0f} s'} |")
+    base = rows[0]["recall"]["1"]
+    gains = {r["method"]: 100 * (r["recall"]["1"] - base) for r in rows[1:]}
+    table.append("\nrecall@1 over off the shelf: " + "; ".join(f"{k.split(':')[0]} {v:+.1f}" for k, v in gains.items())
+                 + f" points (goal: +10). {args.drives} drives x {args.frames} frames on the training days, no "
+                 f"positions; render {render_s:.0f} s.")
+    write("adapt" if args.seed == 0 and not args.only_default else f"adapt_seed{args.seed}", {"machine": machine(), "command": " ".join(["python", *sys.argv]), "rows": rows,
+                    "render_seconds": render_s, "gain_recall1_points": gains,
                     "args": {k: str(v) for k, v in vars(args).items()}}, "\n".join(table))
 
 

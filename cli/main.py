@@ -822,7 +822,8 @@ def adapt_cmd(
                                       "radial-patch pretext's).")] = "imagenet",
     loss: Annotated[str, typer.Option(help="ms (multi-similarity loss and miner) or triplet (batch-hard), from "
                                       "pytorch-metric-learning.")] = "ms",
-    epochs: Annotated[int, typer.Option(min=1, help="Epochs.")] = 3,
+    epochs: Annotated[int, typer.Option(min=0, help="Epochs of metric learning before the whitening (default 0: "
+                                        "whitening alone, measured best on the built-in warehouse).")] = 0,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-4,
     size: Annotated[int, typer.Option(help="Network input side in pixels.")] = 64,
     groups: Annotated[int, typer.Option(help="Places per batch (pairwise different places of one drive).")] = 8,
@@ -848,14 +849,17 @@ def adapt_cmd(
                                                  "both drives' odometry (0: off).")] = 2.0,
     remine: Annotated[bool, typer.Option(help="Revisits: mine again before every epoch in the embedding as it is "
                                          "then (measured no better).")] = False,
+    whiten: Annotated[int, typer.Option(min=0, help="Then fit a PCA whitening of this many dimensions on the drives' "
+                                        "embeddings as the embedder's projection (0: none).")] = 768,
     seed: Annotated[int, typer.Option(help="Seed of batches and augmentation.")] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     geometry: Geometry = None, workers: Workers = 2, skip_bad: SkipBad = False, quiet: Quiet = False,
 ) -> None:
-    """Fine-tune an embedding to a site from its unlabelled drives: frames close in time or odometry
-    are positives, frames of one drive far apart negatives (hard ones mined in the current
-    embedding), and places two drives share, found by sequence matching, positives across days. No
-    position label is used. Then: placerec index build REFS.csv --model OUT."""
+    """Adapt an embedding to a site from its unlabelled drives, no position label used: a PCA
+    whitening fitted on the drives' embeddings (default), after --epochs N of metric learning where
+    frames close in time or odometry are positives, frames of one drive far apart negatives (hard
+    ones mined in the current embedding), and places two drives share, found by sequence matching,
+    positives across days. Then: placerec index build REFS.csv --model OUT."""
     _setup(quiet)
     from placerec.adapt import AdaptSpec, adapt
     from placerec.augment import AugmentConfig
@@ -865,8 +869,9 @@ def adapt_cmd(
     rules = PairRules(pos_m=pos_m, neg_m=neg_m, pos_s=pos_s, neg_s=neg_s, max_turn_deg=max_turn)
     spec = AdaptSpec(model=model, init=init, size=size, loss=loss, groups=groups, per_group=per_group, rules=rules,
                      val_drives=val_drives, revisits=revisits, revisit_window=revisit_window,
-                     revisit_ratio=revisit_ratio, revisit_reach=revisit_reach, remine=remine)
-    optim = OptimConfig(epochs=epochs, lr=lr, batch=groups * per_group, seed=seed, optimizer="adam")
+                     revisit_ratio=revisit_ratio, revisit_reach=revisit_reach, remine=remine, whiten=whiten,
+                     fine_tune=epochs > 0)
+    optim = OptimConfig(epochs=max(1, epochs), lr=lr, batch=groups * per_group, seed=seed, optimizer="adam")
     adapt(frames, out, spec, optim, AugmentConfig(max_yaw_deg=max_yaw), workers=workers, geometry=_geometry(geometry),
           resume=resume, skip_bad=skip_bad)
     typer.echo(f"{out}: adapted {model} embedding; log {out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}; "

@@ -22,13 +22,11 @@ from placerec.augment import AugmentConfig
 from placerec.embed import resolve_geometry, scan_images
 from placerec.errors import OptionError, PlacerecError
 from placerec.io import check_checkpoint_out
-from placerec.manifest import read_manifest
-from placerec.models.embedder import read_checkpoint
+from placerec.manifest import Manifest, read_manifest
+from placerec.models.embedder import Embedder, read_checkpoint
 from placerec.models.heads import TaskNet
 from placerec.omni import CameraGeometry
 from placerec.pretext import MAX_SIZE
-from placerec.manifest import Manifest
-from placerec.models.embedder import Embedder
 from placerec.tasks.adapt import LOSSES, AdaptTask, Drive, PairRules, drives_of, mine_revisits, propagate_revisits
 from placerec.tasks.labelled import LabelledData, Targets
 from placerec.train import TrainSpec, init_embedder
@@ -58,6 +56,12 @@ class AdaptSpec:
         remine: mine the revisits again before every epoch, in the embedding as it is then.
         revisit_reach: extend each revisit along both drives' odometry this far, metres (0: off;
             measured best of 0, 1, 2, 4 m on the built-in drives, docs/RESULTS.md §7).
+        whiten: after fine-tuning (or, with 0 epochs, instead of it), fit a PCA whitening of
+            this many dimensions on the drives' embeddings and make it the embedder's projection
+            (0: none). whiten_shrink: added to each component's standard deviation.
+        fine_tune: train with the metric-learning loss first (``--epochs N``). Default: whitening
+            alone, measured best on the built-in warehouse (docs/RESULTS.md §7: +10.3 points of
+            recall@1 over off the shelf; fine-tuning +6.6, fine-tuning then whitening +8.6).
     """
 
     model: str = "efficientnet_lite0"
@@ -75,6 +79,9 @@ class AdaptSpec:
     revisit_share: float = 0.5
     remine: bool = False
     revisit_reach: float = 2.0
+    whiten: int = 768
+    whiten_shrink: float = 0.01
+    fine_tune: bool = False
 
 
 def _revisits(emb: Embedder, manifest: Manifest, geo: CameraGeometry, drives: list[Drive], spec: AdaptSpec,
@@ -117,6 +124,8 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
         raise OptionError(f"--workers must be >= 0, got {workers}")
     if spec.val_drives < 0:
         raise OptionError(f"--val-drives must be >= 0, got {spec.val_drives}")
+    if spec.whiten < 0 or (not spec.fine_tune and not spec.whiten):
+        raise OptionError("--whiten must be >= 0, and --epochs 0 (no fine-tuning) needs --whiten DIM")
     optim = replace(optim, batch=spec.groups * spec.per_group)
     out = Path(out)
     last = out.with_suffix(".last.pt")
@@ -158,12 +167,49 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
     data = LabelledData(manifest.files, targets, np.concatenate([d.rows for d in train_drives]),
                         np.concatenate([d.rows for d in val_drives]) if val_drives else np.zeros(0, np.int64),
                         geo, augment_cfg, str(manifest.source))
-    revisits = _revisits(emb, manifest, geo, train_drives, spec, workers) if spec.revisits else None
+    revisits = _revisits(emb, manifest, geo, train_drives, spec, workers) if spec.revisits and spec.fine_tune else None
     remine = (lambda e: _revisits(e, manifest, geo, train_drives, spec, workers)) if spec.remine and revisits else None
     if revisits is not None:
         meta["revisits"] = {"frames_matched": len(revisits), "matches": sum(len(v) for v in revisits.values()) // 2}
     task = AdaptTask(net, data, optim, workers, meta)
-    task.setup(train_drives, val_drives, spec.rules, spec.groups, spec.per_group, spec.loss, revisits,
-               spec.revisit_share, remine)
-    fit(task, optim, RunFiles(best=out, last=last), resume_state)
+    if spec.fine_tune:
+        task.setup(train_drives, val_drives, spec.rules, spec.groups, spec.per_group, spec.loss, revisits,
+                   spec.revisit_share, remine)
+    if spec.fine_tune:
+        fit(task, optim, RunFiles(best=out, last=last), resume_state)
+    if spec.whiten:
+        _whiten(out if spec.fine_tune else None, emb, task, manifest, geo, drives, spec, workers, out)
     return out
+
+
+def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manifest, geo: CameraGeometry,
+            drives: list[Drive], spec: AdaptSpec, workers: int, out: Path) -> None:
+    """Replace ``out`` by the embedder (the best fine-tuned one, or ``init``) with a whitening
+    projection fitted on the embeddings of every drive's frames (no labels)."""
+    from placerec.embed import EmbedOptions, embed_manifest
+    from placerec.models.embedder import LoadedModel, embedder_from_checkpoint, save_checkpoint, state_digest
+    from placerec.tasks.adapt import fit_whitening
+
+    ck = read_checkpoint(best) if best is not None else None
+    emb = embedder_from_checkpoint(ck, str(best)) if ck is not None else init
+    emb.eval()
+    loaded = LoadedModel(emb, "adapt:whiten", state_digest(emb.config, emb.state_dict()), None)
+    rows = np.concatenate([d.rows for d in drives])
+    vecs, ok = embed_manifest(loaded, manifest.subset(rows), geo,
+                              EmbedOptions(cache_dir=None, workers=workers, backend="torch"),
+                              desc="embedding drives for the whitening")
+    mu, proj = fit_whitening(vecs[ok], spec.whiten, spec.whiten_shrink)
+    cfg = replace(emb.config, proj_dim=proj.shape[1], prenorm=True)
+    white = Embedder(cfg, emb.backbone)
+    linear = white.proj
+    assert isinstance(linear, nn.Linear)
+    with torch.no_grad():
+        linear.weight.copy_(torch.from_numpy(proj.T.astype(np.float32)))
+        linear.bias.copy_(torch.from_numpy((-mu @ proj).astype(np.float32)))
+    meta = dict(ck["meta"]) if ck is not None else dict(task.meta)
+    meta["whitening"] = {"dim": int(proj.shape[1]), "shrink": spec.whiten_shrink, "frames": int(ok.sum()),
+                         "fine_tuned": ck is not None}
+    head = dict(task.head)
+    save_checkpoint(out, white, task="embed", head=head, head_state={}, geometry=geo.to_dict(), meta=meta)
+    log.info("whitening: %d dimensions fitted on %d unlabelled frames, written into %s", proj.shape[1], int(ok.sum()),
+             out)

@@ -67,7 +67,6 @@ class DemoConfig:
     sensors: str = "camera,uwb,mmwave"  # rendered beside the images (LiDAR: benchmarks/sensors.py, minutes more)
     sensor_epochs: int = 30
     adapt_drives: int = 6  # unlabelled continuous drives on the training days, for placerec adapt
-    adapt_epochs: int = 3
 
     @classmethod
     def from_preset(cls, name: str) -> DemoConfig:
@@ -146,12 +145,11 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     t = time.perf_counter()
     adapted = out / "adapted.pt"
     aspec = AdaptSpec(size=cfg.input_size)
-    if not _complete(adapted.with_suffix(".last.pt"), cfg.adapt_epochs):
-        log.info("[3/5] adapting EfficientNet-Lite0 to the site from %d unlabelled drives (%d epochs)",
-                 cfg.adapt_drives, cfg.adapt_epochs)
-        adapt(data / "drives" / "manifest.csv", adapted, aspec,
-              OptimConfig(epochs=cfg.adapt_epochs, lr=1e-4, batch=32, optimizer="adam"), workers=workers,
-              resume=_complete(adapted.with_suffix(".last.pt"), 0))
+    done = adapted.is_file() and (read_checkpoint(adapted)["meta"].get("whitening") or {}).get("dim") == aspec.whiten
+    if not done:
+        log.info("[3/5] adapting EfficientNet-Lite0 to the site from %d unlabelled drives (whitening, no labels)",
+                 cfg.adapt_drives)
+        adapt(data / "drives" / "manifest.csv", adapted, aspec, workers=workers)
     timings["adapt"] = time.perf_counter() - t
 
     opts = EmbedOptions(workers=workers, cache_dir=default_cache_dir())

@@ -176,6 +176,9 @@ def train(
     tr, va = split_rows(manifest, spec.val_fraction, optim.seed)
     task_cls = LABELLED[spec.task]
     targets = task_cls.make_targets(manifest, spec, tr, va)
+    if augment_cfg is not None and geo.yaw == "none" and augment_cfg.max_yaw_deg != 0:
+        log.info("a perspective camera has no yaw symmetry: no yaw augmentation")
+        augment_cfg = replace(augment_cfg, max_yaw_deg=0.0)
     augment_cfg = resolve_yaw(augment_cfg, manifest, spec.label, tr)
     resume_state = None
     if resume:

@@ -160,7 +160,7 @@ def test_too_short_drives_are_refused_in_one_line() -> None:
 
 def test_adaptation_learns_the_pairs_of_a_held_out_drive(drives_wh: Path, tmp_path: Path) -> None:
     frames = drives_wh / "drives" / "manifest.csv"
-    spec = AdaptSpec(size=64, groups=4, per_group=4)
+    spec = AdaptSpec(size=64, groups=4, per_group=4, fine_tune=True, whiten=0)
     out = adapt(frames, tmp_path / "ad.pt", spec, OptimConfig(epochs=3, lr=3e-4, batch=16, optimizer="adam"),
                 workers=0)
     ck = read_checkpoint(out)
@@ -213,3 +213,61 @@ def test_adapt_cli_refuses_other_settings_on_resume_and_names_the_file(drives_wh
     err = capsys.readouterr().err
     assert e.value.code == 1 and "no drive has 8 frames" in err and "Traceback" not in err
     assert not (tmp_path / "b.pt").exists()
+
+
+def test_whitening_decorrelates_and_the_embedder_applies_it_as_fitted() -> None:
+    import hashlib
+    import json
+    from dataclasses import asdict, replace
+
+    import torch.nn.functional as F
+
+    from placerec.models.embedder import Embedder, build_embedder, state_digest
+    from placerec.tasks.adapt import fit_whitening
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 12)) @ rng.normal(size=(12, 12))
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    mu, p = fit_whitening(x, 6, shrink=0.0)
+    z = (x - mu) @ p
+    assert np.allclose(np.cov(z.T, bias=True), np.eye(6), atol=1e-8)  # white, without shrinkage
+    mu2, p2 = fit_whitening(x, 6, shrink=0.05)
+    cov = np.cov(((x - mu2) @ p2).T, bias=True)
+    assert np.allclose(cov, np.diag(np.diag(cov)), atol=1e-8) and (np.diag(cov) < 1).all()
+
+    emb = build_embedder("resnet18", "random", input_size=32)
+    old = {k: v for k, v in asdict(emb.config).items() if k not in ("init", "prenorm")}
+    h = hashlib.sha256(json.dumps(old, sort_keys=True).encode())
+    for k in sorted(emb.state_dict()):
+        t = emb.state_dict()[k].detach().contiguous()
+        h.update(k.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    assert state_digest(emb.config, emb.state_dict()) == h.hexdigest()  # earlier indexes still verify
+    emb.eval()
+    imgs = torch.randn(5, 3, 32, 32)
+    with torch.no_grad():
+        pooled = F.normalize(emb.pooled(imgs), dim=1).double().numpy()
+        mu, p = fit_whitening(rng.normal(size=(600, 512)), 16)
+        white = Embedder(replace(emb.config, proj_dim=16, prenorm=True), emb.backbone).eval()
+        white.proj.weight.copy_(torch.from_numpy(p.T.astype(np.float32)))
+        white.proj.bias.copy_(torch.from_numpy((-mu @ p).astype(np.float32)))
+        got = white(imgs).double().numpy()
+    want = (pooled - mu) @ p
+    want /= np.linalg.norm(want, axis=1, keepdims=True)
+    assert np.allclose(got, want, atol=1e-4)
+
+
+def test_adapt_by_whitening_alone_writes_an_embedder_an_index_accepts(drives_wh: Path, tmp_path: Path) -> None:
+    from placerec.build import build_index
+    from placerec.embed import EmbedOptions
+
+    out = adapt(drives_wh / "drives" / "manifest.csv", tmp_path / "w.pt", AdaptSpec(whiten=32),
+                workers=0)
+    ck = read_checkpoint(out)
+    assert ck["embedder"]["prenorm"] and ck["embedder"]["proj_dim"] == 32
+    assert ck["meta"]["whitening"]["frames"] == 240 and not ck["meta"]["whitening"]["fine_tuned"]
+    assert not (tmp_path / "w.last.pt").exists()  # nothing trained, nothing to resume
+    idx = build_index(drives_wh / "manifest.csv", tmp_path / "idx", model=str(out),
+                      options=EmbedOptions(cache_dir=None, workers=0))
+    assert idx.dim == 32

@@ -213,3 +213,14 @@ def test_an_index_of_panoramas_detects_them_answers_and_refuses_another_frame_si
         main(["query", str(tmp_path / "idx"), str(qdir / "other.jpg")])
     err = capsys.readouterr().err
     assert e.value.code == 1 and "544x408" in err and "512x256" in err and "Traceback" not in err
+
+
+def test_the_pretext_cuts_patches_around_a_circle_and_refuses_images_without_one() -> None:
+    from placerec.pretrain import pretext_geometry
+
+    assert pretext_geometry(_frame_geo(), "drives").model == "circle"  # the square around the cut circle
+    mirror = CameraGeometry(cx=974, cy=546, r_outer=600, r_inner=235, model="catadioptric")
+    assert pretext_geometry(mirror, "drives") == mirror
+    for model in ("equirect", "perspective"):
+        with pytest.raises(OptionError, match=f"drives: .* images are {model}"):
+            pretext_geometry(CameraGeometry.whole_frame(model, 512, 256), "drives")

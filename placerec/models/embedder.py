@@ -45,6 +45,8 @@ class EmbedderConfig:
         mean, std: RGB input normalisation on the 0..1 scale.
         (``input_size``, ``mean``, ``std`` default to the backbone's registry ``BackboneSpec``.)
         seed: seed of the random initialisation.
+        prenorm: L2-normalise the pooled features before the projection (a whitening projection
+            fitted by ``placerec adapt``).
     """
 
     backbone: str = "resnet18"
@@ -55,6 +57,7 @@ class EmbedderConfig:
     mean: tuple[float, ...] = ()
     std: tuple[float, ...] = ()
     seed: int = 0
+    prenorm: bool = False
 
     def __post_init__(self) -> None:
         """Unset (0 / empty) ``input_size``, ``mean``, ``std``: the backbone's registry spec decides."""
@@ -99,7 +102,10 @@ class Embedder(nn.Module):
         return self.pool(self.backbone.forward_features(x))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.normalize(self.proj(self.pooled(x)).float(), dim=1)
+        p = self.pooled(x)
+        if self.config.prenorm:
+            p = F.normalize(p.float(), dim=1)
+        return F.normalize(self.proj(p).float(), dim=1)
 
 
 def state_digest(config: EmbedderConfig, state: dict[str, torch.Tensor]) -> str:
@@ -107,6 +113,8 @@ def state_digest(config: EmbedderConfig, state: dict[str, torch.Tensor]) -> str:
     h = hashlib.sha256()
     cfg = asdict(config)
     cfg.pop("init", None)  # provenance, not behaviour
+    if not cfg.get("prenorm"):
+        cfg.pop("prenorm", None)  # added later: digests of earlier embedders stay as they were
     h.update(json.dumps(cfg, sort_keys=True).encode())
     for k in sorted(state):
         t = state[k].detach().cpu().contiguous()

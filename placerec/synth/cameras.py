@@ -27,7 +27,7 @@ class Fisheye:
     def geometry(self, size: int) -> CameraGeometry:
         c = (size - 1) / 2.0
         return CameraGeometry(cx=c, cy=c, r_outer=size / 2.0 * (1 - self.margin), r_inner=0.0, width=size,
-                              height=size, model="fisheye", fov_deg=self.fov_deg)
+                              height=size, model="circle", fov_deg=self.fov_deg)
 
     def rays(self, size: int) -> tuple[np.ndarray, np.ndarray]:
         """``(directions [H*W, 3] float32, valid [H*W] bool)`` of every pixel."""

@@ -184,13 +184,14 @@ def propagate_revisits(revisits: dict[int, list[int]], drives: list[Drive], reac
     B's path (same sense), where one lies within ``tol_m`` of that. Drives without odometry keep
     their matches. Returns the matches and the new ones (symmetric)."""
     where = {int(r): (k, n) for k, d in enumerate(drives) for n, r in enumerate(d.rows)}
-    path = [None if d.xy is None else np.r_[0.0, np.cumsum(np.hypot(*np.diff(d.xy, axis=0).T))] for d in drives]
+    path: list[np.ndarray | None] = [
+        None if d.xy is None else np.r_[0.0, np.cumsum(np.hypot(*np.diff(d.xy, axis=0).T))] for d in drives]
     out = {k: set(v) for k, v in revisits.items()}
     for a_row, matches in revisits.items():
         ka, i = where[a_row]
-        if path[ka] is None:
-            continue
         sa = path[ka]
+        if sa is None:
+            continue
         near = np.flatnonzero(np.abs(sa - sa[i]) <= reach_m)
         for b_row in matches:
             kb, j = where[b_row]
@@ -285,6 +286,24 @@ def metric_loss(name: str, margin: float = 0.2) -> Any:
         return loss(emb, labels, miner(emb, labels))
 
     return fn
+
+
+def fit_whitening(x: np.ndarray, dim: int, shrink: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """PCA whitening of the rows of ``x`` (L2-normalised features of unlabelled frames): the
+    mean ``mu`` and ``[D, dim]`` projection ``P`` such that ``(x - mu) @ P`` has uncorrelated
+    components, each scaled by ``1 / (std + shrink)`` (the shrinkage keeps the weakest of them,
+    mostly noise, from being blown up). Jegou and Chum, "Negative evidences and co-occurrences in
+    image retrieval", ECCV 2012."""
+    x = np.asarray(x, dtype=np.float64)
+    dim = min(dim, x.shape[1], len(x) - 1)
+    mu = x.mean(0)
+    xc = x - mu
+    # the covariance's eigenvectors: LAPACK's SVD (gesdd) fails to converge on such matrices when
+    # denormals are flushed to zero, as placerec does for speed (backends.flush_denormals)
+    var, vec = np.linalg.eigh(xc.T @ xc / len(x))
+    top = np.argsort(var)[::-1][:dim]
+    std = np.sqrt(np.clip(var[top], 0.0, None))
+    return mu, vec[:, top] / (std + shrink)
 
 
 class AdaptTask(LabelledTask):
