@@ -34,6 +34,7 @@ from placerec.trainer import OptimConfig, RunFiles, fit
 
 log = logging.getLogger(__name__)
 
+MIN_WHITEN_FRAMES = 20  # fewer frames than this cannot estimate even a few directions of variation
 DEFAULT_YAW = 10.0  # degrees: the heading noise of a robot driving along an aisle, plus a margin
 
 
@@ -198,7 +199,15 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
     vecs, ok = embed_manifest(loaded, manifest.subset(rows), geo,
                               EmbedOptions(cache_dir=None, workers=workers, backend="torch"),
                               desc="embedding drives for the whitening")
-    mu, proj = fit_whitening(vecs[ok], spec.whiten, spec.whiten_shrink)
+    n = int(ok.sum())
+    if n < MIN_WHITEN_FRAMES:
+        raise PlacerecError(f"{manifest.source}: {n} readable frame(s) are too few to fit a whitening (at least "
+                            f"{MIN_WHITEN_FRAMES}); record longer drives, or pass --whiten 0 --epochs N")
+    dim = min(spec.whiten, n // 2)
+    if dim < spec.whiten:
+        log.warning("whitening: %d frames estimate at most %d dimensions well; using %d, not %d", n, dim, dim,
+                    spec.whiten)
+    mu, proj = fit_whitening(vecs[ok], dim, spec.whiten_shrink)
     cfg = replace(emb.config, proj_dim=proj.shape[1], prenorm=True)
     white = Embedder(cfg, emb.backbone)
     linear = white.proj

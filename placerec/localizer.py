@@ -148,6 +148,9 @@ class Localizer(ABC):
 
     def query_timed(self, path: str | Path) -> QueryResult:
         """One image end to end at batch 1, with the seconds of each of :data:`STAGES`."""
+        from placerec.camera import complete
+
+        self.geometry = complete(self.geometry, [Path(path)])  # --geometry MODEL: detected on the first image
         x, t_load, t_pre = timed_input(path, self.geometry, self.model.config)
         t2 = time.perf_counter()
         out = self.outputs(x)

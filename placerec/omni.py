@@ -536,6 +536,8 @@ def read_frame(path: str | Path, geometry: CameraGeometry, out_size: int) -> tup
         PlacerecError: unreadable, or the frame is not the size the geometry was measured on
             (checked at full and at reduced decode resolution alike).
     """
+    if isinstance(geometry, ModelOnly):  # every stage completes it first (camera.complete, resolve_geometry)
+        raise PlacerecError(f"{path}: camera model {geometry.model} without its geometry; pass camera.json or numbers")
     f = reduce_factor(geometry, out_size)
     img = read_image(path, reduce=f)
     if geometry.width and geometry.height:

@@ -208,11 +208,12 @@ def test_adapt_cli_refuses_other_settings_on_resume_and_names_the_file(drives_wh
         w.writerow(["path", "sequence"])
         for r in list(csv.reader((drives_wh / "drives" / "manifest.csv").open()))[1:7]:
             w.writerow([str(drives_wh / "drives" / r[0]), "one"])
-    with pytest.raises(SystemExit) as e:
-        main(["adapt", str(bad), "--out", str(tmp_path / "b.pt"), "--workers", "0", "--quiet"])
-    err = capsys.readouterr().err
-    assert e.value.code == 1 and "no drive has 8 frames" in err and "Traceback" not in err
-    assert not (tmp_path / "b.pt").exists()
+    for extra, words in (([], "too few to fit a whitening"), (["--epochs", "1"], "no drive has 8 frames")):
+        with pytest.raises(SystemExit) as e:
+            main(["adapt", str(bad), "--out", str(tmp_path / "b.pt"), "--workers", "0", "--quiet", *extra])
+        err = capsys.readouterr().err
+        assert e.value.code == 1 and words in err and "Traceback" not in err
+        assert not (tmp_path / "b.pt").exists()
 
 
 def test_whitening_decorrelates_and_the_embedder_applies_it_as_fitted() -> None:

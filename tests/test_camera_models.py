@@ -208,6 +208,9 @@ def test_an_index_of_panoramas_detects_them_answers_and_refuses_another_frame_si
         main(["query", str(tmp_path / "idx"), str(qdir / "again.jpg"), "--json", "--k", "1"])
     out = capsys.readouterr().out
     assert '"cell": "3"' in out
+    with pytest.raises(SystemExit):  # a model without numbers: the geometry is detected on the query itself
+        main(["query", str(tmp_path / "idx"), str(qdir / "again.jpg"), "--json", "--k", "1", "--geometry", "equirect"])
+    assert '"cell": "3"' in capsys.readouterr().out
     cv2.imwrite(str(qdir / "other.jpg"), cv2.imread(str(DATA / "frame_fau.jpg")))
     with pytest.raises(SystemExit) as e:
         main(["query", str(tmp_path / "idx"), str(qdir / "other.jpg")])

@@ -42,7 +42,7 @@ def test_manifest_layout_and_labels(tiny_wh):
     assert ids.tolist() == [r["cell"] for r in rows]  # the same cell-id function as everywhere
     assert len({r["cell"] for r in rows}) == 24
     cam = json.loads((tiny_wh / "camera.json").read_text())
-    assert cam["model"] == "fisheye" and cam["width"] == 64
+    assert cam["model"] == "circle" and cam["width"] == 64
     assert (tiny_wh / "unlabelled" / "manifest.csv").is_file() and (tiny_wh / "README.txt").is_file()
 
 
