@@ -814,7 +814,8 @@ def adapt_cmd(
     frames: Annotated[Path, typer.Argument(help="Unlabelled drives: a manifest CSV with path and, for several drives, "
                                            "sequence; timestamp and odometry (x_odom,y_odom[,heading_odom] or "
                                            "dx,dy[,dheading]) where known. Or a folder of one drive's images in "
-                                           "name order. Position columns are never read.")],
+                                           "name order. Without timestamp, frames are taken as 0.1 s apart (10 Hz). "
+                                           "Position columns are never read.")],
     out: Annotated[Path, typer.Option("--out", help="Best checkpoint (by validation loss); the last epoch goes to "
                                       "OUT.last.pt.")],
     model: Annotated[str, typer.Option(help="Backbone: efficientnet_lite0 or resnet18.")] = "efficientnet_lite0",
@@ -874,8 +875,10 @@ def adapt_cmd(
     optim = OptimConfig(epochs=max(1, epochs), lr=lr, batch=groups * per_group, seed=seed, optimizer="adam")
     adapt(frames, out, spec, optim, AugmentConfig(max_yaw_deg=max_yaw), workers=workers, geometry=_geometry(geometry),
           resume=resume, skip_bad=skip_bad)
-    typer.echo(f"{out}: adapted {model} embedding; log {out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}; "
-               f"next: placerec index build REFS.csv --model {out}")
+    runs = f"; log {out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}" if epochs > 0 else ""
+    typer.echo(f"{out}: adapted {model} embedding ({'metric learning, ' if epochs > 0 else ''}"
+               f"{f'whitening {whiten}' if whiten else 'no whitening'}){runs}; next: placerec index build REFS.csv "
+               f"--model {out}")
 
 
 # --------------------------------------------------------------------------- pretrain

@@ -136,7 +136,7 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
     manifest = scan_images(manifest, geo, spec.size, workers, skip_bad)
     drives = drives_of(manifest)
     n_val = spec.val_drives if len(drives) > spec.val_drives else 0
-    if spec.val_drives and not n_val:
+    if spec.val_drives and not n_val and spec.fine_tune:
         log.warning("only %d drive(s): no drive held out for validation; the last epoch is kept", len(drives))
     train_drives, val_drives = drives[:len(drives) - n_val], drives[len(drives) - n_val:]
     odo = "odometry" if all(d.xy is not None for d in drives) else "time only (no odometry columns)"
@@ -192,7 +192,11 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
     from placerec.tasks.adapt import fit_whitening
 
     ck = read_checkpoint(best) if best is not None else None
-    emb = embedder_from_checkpoint(ck, str(best)) if ck is not None else init
+    tuned = embedder_from_checkpoint(ck, str(best)) if ck is not None else init
+    # the whitening acts on the pooled, normalised descriptor: fit it there, from the backbone alone (a
+    # fine-tuned projection, or the whitening of an earlier run written into the same file, is replaced)
+    emb = Embedder(replace(tuned.config, proj_dim=None, prenorm=False), tuned.backbone)
+    emb.pool = tuned.pool  # GeM's p is learnt in fine-tuning
     emb.eval()
     loaded = LoadedModel(emb, "adapt:whiten", state_digest(emb.config, emb.state_dict()), None)
     rows = np.concatenate([d.rows for d in drives])
@@ -210,6 +214,7 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
     mu, proj = fit_whitening(vecs[ok], dim, spec.whiten_shrink)
     cfg = replace(emb.config, proj_dim=proj.shape[1], prenorm=True)
     white = Embedder(cfg, emb.backbone)
+    white.pool = emb.pool
     linear = white.proj
     assert isinstance(linear, nn.Linear)
     with torch.no_grad():

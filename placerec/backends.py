@@ -11,7 +11,9 @@ A forced ``--backend onnx|torch`` or ``--bf16`` is taken as given. An ONNX expor
 failure falls back to torch for that model for the rest of the process.
 
 A bf16 choice is also checked on labelled references at ``index build`` (:func:`placerec.build.bf16_check`:
-recall@1 as for int8) where the map has at least 100 of them.
+recall@1 as for int8) where the map has at least 100 of them; a smaller map is built in fp32 (too few
+to see bf16's shifts). Queries run in bf16 only against an index whose references were embedded
+in bf16 (``meta.json`` ``backend.built_with``), so that both sides of a distance share a precision.
 
 int8 is not a candidate of ``auto``: it needs calibration images and moves vectors further than bf16
 (cosine 0.985 to fp32 for EfficientNet-Lite0 on rendered warehouse images), so it is an explicit
@@ -282,10 +284,11 @@ def choose(model: LoadedModel, options: EmbedOptions, allow_bf16: bool = True, r
     return c
 
 
-def effective_options(model: LoadedModel, options: EmbedOptions) -> EmbedOptions:
+def effective_options(model: LoadedModel, options: EmbedOptions, allow_bf16: bool = True) -> EmbedOptions:
     """``options`` with ``auto`` replaced by the measured choice (:func:`choose`). bf16 is a
-    candidate only without a features folder (whose vectors must keep one precision)."""
+    candidate only where ``allow_bf16`` (queries of an index whose references were embedded in bf16)
+    and without a features folder (whose vectors must keep one precision)."""
     if options.backend != "auto" or options.bf16:
         return options
-    c = choose(model, options, allow_bf16=options.features is None)
+    c = choose(model, options, allow_bf16=allow_bf16 and options.features is None)
     return replace(options, backend=c.backend, bf16=c.bf16)

@@ -89,7 +89,9 @@ def build_index(
     int8_report = None
     options, bf16_report = bf16_check(loaded, manifest, geo, label, options, choice) if not int8 else (options, None)
     if bf16_report is not None and not bf16_report["accepted"]:
-        choice = replace(choice, backend=options.backend, bf16=False, source="measured, bf16 refused by the check")
+        few = bf16_report["why_not"] == "too few references"
+        why = "too few references to check it" if few else "refused by the check"
+        choice = replace(choice, backend=options.backend, bf16=False, source=f"measured, bf16 {why}")
     if int8:
         if options.features is not None:
             raise OptionError("--int8 cannot fill --features (that folder keeps fp32 vectors); drop one of them")
@@ -236,8 +238,14 @@ def bf16_check(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry,
     fastest fp32 backend instead. Returns the options to build with and the check's report."""
     from placerec import quantize
 
-    if not (options.backend == "auto" and choice.bf16) or len(manifest.files) < 2 * quantize.MIN_PROBES:
+    if not (options.backend == "auto" and choice.bf16):
         return options, None
+    fp32 = min((n for n in choice.ms_per_image if not n.endswith("-bf16")), key=lambda n: choice.ms_per_image[n],
+               default="torch")
+    if len(manifest.files) < 2 * quantize.MIN_PROBES:  # too few to check: bf16's small shifts would go unseen
+        log.info("bf16 not used: %d references are too few to check it on (at least %d); building with %s",
+                 len(manifest.files), 2 * quantize.MIN_PROBES, fp32)
+        return replace(options, backend=fp32, bf16=False), {"accepted": False, "why_not": "too few references"}
     labels = place_labels(manifest.rows, manifest.columns, label, str(manifest.source))
     probe = probe_rows(labels, np.arange(len(manifest.files)), np.random.default_rng(0))
     ref = replace(options, backend="torch", bf16=False, features=None)
@@ -248,8 +256,6 @@ def bf16_check(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry,
         log.info("bf16 check: recall@1 %.1f%% vs fp32 %.1f%% over %d probes: bf16 kept",
                  100 * rep["recall_at_1_bf16"], 100 * rep["recall_at_1_fp32"], rep["recall_rows"])
         return options, rep
-    fp32 = min((n for n in choice.ms_per_image if not n.endswith("-bf16")), key=lambda n: choice.ms_per_image[n],
-               default="torch")
     log.warning("bf16 NOT used (%s); building with %s", rep["why_not"], fp32)
     return replace(options, backend=fp32, bf16=False), rep
 
@@ -280,6 +286,10 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
         if camera_json(manifest).is_file():
             geo = resolve_geometry(manifest)
         options = index_options(index, options, str(index_dir))
+        if options.backend == "auto" and not options.bf16:  # the new references in the old ones' precision
+            from placerec.backends import effective_options
+
+            options = effective_options(loaded, options, allow_bf16=refs_in_bf16(index))
         emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding new references")
         if not ok.any():
             raise PlacerecError(f"{manifest.source}: no image could be embedded; nothing added")
@@ -296,6 +306,11 @@ def new_rows(index: PlaceIndex, manifest: Manifest, what: str) -> Manifest | Non
     if not fresh.all():
         log.warning("%d %s(s) are already in the index; skipped", int((~fresh).sum()), what)
     return manifest.subset(np.flatnonzero(fresh)) if fresh.any() else None
+
+
+def refs_in_bf16(index: PlaceIndex) -> bool:
+    """The index's references were embedded in bf16 (``auto`` then queries in bf16 too)."""
+    return str((index.meta.get("backend") or {}).get("built_with", "")).endswith("-bf16")
 
 
 def index_options(index: PlaceIndex, options: EmbedOptions, where: str = "the index") -> EmbedOptions:

@@ -18,6 +18,7 @@ from typing import Any
 
 from placerec.errors import OptionError
 from placerec.manifest import write_manifest
+from placerec.pretext import MAX_SIZE
 
 log = logging.getLogger(__name__)
 
@@ -34,12 +35,23 @@ def parse_compare(spec: str) -> dict[str, list[str]]:
         key = key.strip()
         if not eq or key not in KEYS:
             raise OptionError(f"--compare {spec!r}: expected KEY=V1,V2[;KEY=...] with KEY one of {', '.join(KEYS)}")
+        if key in out:
+            raise OptionError(f"--compare {spec!r}: {key} is named twice; list its values once ({key}=V1,V2)")
         sep = "|" if key == "geometry" else ","
         values = [v.strip() for v in vals.split(sep) if v.strip()]
         if not values:
             raise OptionError(f"--compare {spec!r}: {key} has no values")
-        if key == "size" and not all(v.isdigit() for v in values):
-            raise OptionError(f"--compare {spec!r}: size values are whole pixels")
+        if key == "geometry":
+            from placerec.omni import CameraGeometry
+
+            for g in values:
+                try:
+                    CameraGeometry.parse(g)
+                except OptionError as e:
+                    hint = " (geometries are separated by |, e.g. geometry=circle|frame)" if "," in g else ""
+                    raise OptionError(f"--compare {spec!r}: geometry {g!r}: {e}{hint}") from None
+        if key == "size" and not all(v.isdigit() and 32 <= int(v) <= MAX_SIZE for v in values):
+            raise OptionError(f"--compare {spec!r}: size values are whole pixels in [32, {MAX_SIZE}]")
         if key == "pooling" and not set(values) <= {"avg", "gem"}:
             raise OptionError(f"--compare {spec!r}: pooling is avg or gem")
         out[key] = values
@@ -76,6 +88,13 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
     weights = rec["config"].get("init")
     rows = []
     quiet = replace(options, cache_dir=None, features=None)
+    if quiet.backend == "auto" and not quiet.bf16:  # one fp32 backend for every variant: measured once, fair
+        from placerec.backends import choose
+        from placerec.models.embedder import load_recorded_model
+
+        model = load_recorded_model(rec, str(index_dir))
+        quiet = replace(quiet, backend=choose(model, quiet, allow_bf16=False).backend)
+        log.info("compare: every variant embeds with %s (fp32)", quiet.backend)
 
     def run(idx: Path, variant: str, settings: dict[str, str]) -> None:
         rep = evaluate_index(idx, queries, positives=positives, k=k, split=split, options=quiet, latency_samples=2)
@@ -137,6 +156,19 @@ def format_compare(rows: list[dict[str, Any]]) -> str:
     best = rows[0]
     lines.append(f"best: {best['variant']} (recall@1 {100 * best['recall'].get('1', float('nan')):.1f}%)"
                  + ("" if best["variant"] == "as built" else
-                    "; rebuild the index with it (placerec index build ... "
-                    + " ".join(f"--{'size' if k == 'size' else k} {best[k]}" for k in KEYS if best[k]) + ")"))
+                    f"; rebuild the index with it (placerec index build ... {rebuild_flags(best, rows)})"))
     return "\n".join(lines)
+
+
+def rebuild_flags(best: dict[str, Any], rows: list[dict[str, Any]]) -> str:
+    """The ``index build`` flags that make ``best``: the model always; pooling and size only for a
+    backbone name (a checkpoint fixes its own); the geometry only where it differs from the index's."""
+    from placerec.models.registry import BACKBONES
+
+    built = next(r for r in rows if r["variant"] == "as built")
+    flags = [f"--model {best['model']}"]
+    if best["model"] in BACKBONES:
+        flags += [f"--pooling {best['pooling']}"] + ([f"--size {best['size']}"] if best["size"] else [])
+    if best["geometry"] != built["geometry"]:
+        flags.append(f"--geometry {best['geometry']}")
+    return " ".join(flags)

@@ -55,13 +55,14 @@ class IndexLocalizer(Localizer):
         self.weighting = weighting
         self.threshold = threshold
         from placerec.backends import effective_options
-        from placerec.build import index_options
+        from placerec.build import index_options, refs_in_bf16
 
         prepare_model(self.model, options)
         options = index_options(self.index, options, str(index_dir))  # its int8 embedder, if it has one
         # auto: measured on this machine at batch 1, as frames arrive (ResNet18 224 px, 2-core Xeon with AMX:
         # bf16 is 2x faster than ONNX Runtime at batch 8, slower at batch 1)
-        self.options = replace(effective_options(self.model, replace(options, batch_size=1)),
+        self.options = replace(effective_options(self.model, replace(options, batch_size=1),
+                                                 allow_bf16=refs_in_bf16(self.index)),
                                batch_size=options.batch_size)
 
     @property

@@ -4,6 +4,7 @@ true to those pairs, and an embedding that learns them on a held-out drive."""
 from __future__ import annotations
 
 import csv
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -272,3 +273,23 @@ def test_adapt_by_whitening_alone_writes_an_embedder_an_index_accepts(drives_wh:
     idx = build_index(drives_wh / "manifest.csv", tmp_path / "idx", model=str(out),
                       options=EmbedOptions(cache_dir=None, workers=0))
     assert idx.dim == 32
+
+
+def test_fine_tuning_then_whitening_resumes_and_keeps_what_was_learnt(drives_wh: Path, tmp_path: Path) -> None:
+    """The whitening is fitted on the fine-tuned backbone's pooled descriptor (not on a learnt
+    projection, nor on the whitening an earlier run wrote into the same file), with GeM's learnt p."""
+    frames = drives_wh / "drives" / "manifest.csv"
+    spec = AdaptSpec(size=64, groups=4, per_group=2, fine_tune=True, whiten=32, proj_dim=16)
+    optim = OptimConfig(epochs=1, lr=1e-3, batch=8, optimizer="adam")
+    out = adapt(frames, tmp_path / "ft.pt", spec, optim, workers=0)
+    last = read_checkpoint(out.with_suffix(".last.pt"))
+    ck = read_checkpoint(out)
+    assert ck["embedder"]["proj_dim"] == 32 and ck["embedder"]["prenorm"] and ck["meta"]["whitening"]["fine_tuned"]
+    tuned_p = float(last["embedder_state"]["pool.p"])
+    assert tuned_p != 3.0  # learnt (it starts at 3): else the next check proves nothing
+    assert float(load_model(str(out)).embedder.pool.p.detach()) == pytest.approx(tuned_p)
+    out2 = adapt(frames, tmp_path / "ft.pt", spec, replace(optim, epochs=2), workers=0, resume=True)
+    ck2 = read_checkpoint(out2)
+    assert ck2["embedder"]["proj_dim"] == 32 and ck2["meta"]["whitening"]["fine_tuned"]
+    assert read_checkpoint(out2.with_suffix(".last.pt"))["train_state"]["epoch"] == 1  # 0-based: the second epoch
+    assert len(out2.with_suffix(".log.csv").read_text().splitlines()) == 3  # header and both epochs

@@ -102,3 +102,33 @@ def test_the_index_records_and_shows_its_backend(tiny_wh, tmp_path):
     r = CliRunner().invoke(app, ["index", "info", str(tmp_path / "idx")])
     assert r.exit_code == 0 and rec["built_with"] in r.output
     assert isinstance(BackendChoice("torch", False).describe(), str)
+
+
+def _bf16_fastest(monkeypatch):
+    """A machine where bf16 is the fastest and keeps the vectors (cosine 0.9995)."""
+    monkeypatch.setattr(backends, "candidates", lambda allow_bf16=True: [("onnx", False), ("torch", False),
+                                                                         ("torch", True)][: 3 if allow_bf16 else 2])
+    monkeypatch.setattr(backends, "_measure", lambda m, o, c: ({"onnx": 3.0, "torch": 2.0, "torch-bf16": 1.0},
+                                                               {"onnx": 1.0, "torch": 1.0, "torch-bf16": 0.9995}))
+
+
+def test_a_map_too_small_to_check_bf16_is_built_and_queried_in_fp32(tiny_wh, tmp_path, monkeypatch):
+    """bf16 moves vectors a little; below 100 references its effect on recall cannot be checked, so the
+    map is built in fp32, and queries of an fp32 map run in fp32 (both sides of a distance share a
+    precision); a map built in bf16 is queried in bf16."""
+    from placerec.build import build_index
+    from placerec.query import IndexLocalizer
+
+    _bf16_fastest(monkeypatch)
+    opts = EmbedOptions(cache_dir=tmp_path / "cache", workers=0)
+    idx = build_index(tiny_wh / "manifest.csv", tmp_path / "idx", model="resnet18", weights="random",
+                      input_size=32, options=opts)
+    assert len(idx) < 100 and idx.meta["backend"]["built_with"] == "torch"  # the fastest fp32 candidate
+    assert idx.meta["backend"]["bf16_check"]["why_not"] == "too few references"
+    loc = IndexLocalizer(tmp_path / "idx", options=opts)
+    assert (loc.options.backend, loc.options.bf16) == ("torch", False)
+    meta = json.loads((tmp_path / "idx" / "meta.json").read_text())
+    meta["backend"]["built_with"] = "torch-bf16"  # as a checked bf16 build records it
+    (tmp_path / "idx" / "meta.json").write_text(json.dumps(meta))
+    loc = IndexLocalizer(tmp_path / "idx", options=opts)
+    assert (loc.options.backend, loc.options.bf16) == ("torch", True)

@@ -42,8 +42,24 @@ def test_compare_matches_indexes_built_by_hand(tiny_wh: Path, tmp_path: Path,
     assert "as built" in out and "pooling=avg" in out and "best:" in out
 
 
-@pytest.mark.parametrize("spec", ["pooling=max", "colour=1,2", "size=big", "", "model=a,b,c;size=1,2,3"])
-def test_bad_compare_specs_are_refused(spec: str) -> None:
-    with pytest.raises(OptionError):
+@pytest.mark.parametrize(("spec", "words"), [
+    ("pooling=max", "pooling is avg or gem"), ("colour=1,2", "KEY one of"), ("size=big", "whole pixels"),
+    ("", "at least one"), ("model=a,b,c;size=64,96,128", "9 variants"), ("size=8", "[32, 1024]"),
+    ("size=64;size=96", "size is named twice"), ("geometry=circle,frame", "separated by |")])
+def test_bad_compare_specs_are_refused(spec: str, words: str) -> None:
+    with pytest.raises(OptionError, match=None) as e:
         parse_compare(spec)
+    assert words in str(e.value) and "--compare" in str(e.value)
     assert parse_compare("geometry=circle|frame:1,2,3") == {"geometry": ["circle", "frame:1,2,3"]}
+
+
+def test_the_rebuild_hint_names_only_flags_index_build_accepts() -> None:
+    from placerec.compare import rebuild_flags
+
+    built = {"variant": "as built", "model": "efficientnet_lite0", "pooling": "gem", "size": "64", "geometry": "circle"}
+    named = {**built, "variant": "pooling=avg", "pooling": "avg"}
+    assert rebuild_flags(named, [built, named]) == "--model efficientnet_lite0 --pooling avg --size 64"
+    ckpt = {**built, "variant": "model=emb.pt", "model": "emb.pt", "size": "64"}
+    assert rebuild_flags(ckpt, [built, ckpt]) == "--model emb.pt"  # a checkpoint fixes its pooling and size
+    frame = {**built, "variant": "geometry=frame", "geometry": "frame"}
+    assert rebuild_flags(frame, [built, frame]).endswith("--geometry frame")

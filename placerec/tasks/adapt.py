@@ -223,10 +223,14 @@ def group_batches(drives: list[Drive], rules: PairRules, groups: int, per_group:
     rel = [(d.relations(rules)[0], d.relations(rules, margin=True)[1]) for d in drives]
     usable = [k for k, (pos, neg) in enumerate(rel) if _max_anchors(pos, neg, groups, rng) >= groups]
     if not usable:
-        raise PlacerecError(
-            f"no drive has {groups} frames that are pairwise different places with a positive each "
-            f"(positives within {rules.pos_m:g} m / {rules.pos_s:g} s, anchors {rules.neg_m + 2 * rules.pos_m:g} m / "
-            f"{rules.neg_s + 2 * rules.pos_s:g} s apart); record longer drives, or lower --groups or --neg-m/--neg-s")
+        if all(d.xy is not None for d in drives):
+            apart = rules.neg_m + 2 * rules.pos_m
+            rule, flag = f"positives within {rules.pos_m:g} m of odometry, anchors {apart:g} m apart", "--neg-m"
+        else:
+            apart = rules.neg_s + 2 * rules.pos_s
+            rule, flag = f"no odometry: positives within {rules.pos_s:g} s, anchors {apart:g} s apart", "--neg-s"
+        raise PlacerecError(f"no drive has {groups} frames that are pairwise different places with a positive each "
+                            f"({rule}); record longer drives, or lower --groups or {flag}")
     w = np.array([len(drives[k].rows) for k in usable], dtype=np.float64)
     batches = []
     for _ in range(n_batches):
