@@ -7,7 +7,8 @@ cameras and real places).
 Renders the demo's warehouse (11 sweeps of the 438-cell aisle at 128 px) with 12 continuous
 drives on the training days whose manifest holds no position (image, sequence, timestamp, wheel
 odometry), adapts EfficientNet-Lite0 from ImageNet (64 px) three ways with `placerec adapt` (whitening
-alone, the default; metric learning; both), and compares indexes of the training sweeps built
+learnt from pairs of frames of one place, the default; PCA whitening; metric learning; metric learning then
+the default whitening), and compares indexes of the training sweeps built
 with each against the off-the-shelf weights on the 3 held-out sweeps: recall@1/5/10 and voted cell
 accuracy.
 
@@ -56,22 +57,24 @@ def main() -> None:
     frames = data / "drives" / "manifest.csv"
     optim = OptimConfig(epochs=args.epochs, lr=args.lr, batch=32, optimizer="adam")
     variants = {  # name: (AdaptSpec, seconds) filled below
-        "whitening (768 dims) fitted on the drives: placerec adapt's default": AdaptSpec(whiten=768),
+        "whitening learnt from the drives' pairs (512 dims): placerec adapt's default": AdaptSpec(),
+        "PCA whitening (768 dims) of the drives' frames": AdaptSpec(whitening="pca", whiten=768),
         f"metric learning, {args.epochs} epochs (revisits mined and spread 2 m), no whitening":
             AdaptSpec(loss=args.loss, fine_tune=True, whiten=0),
-        f"metric learning, {args.epochs} epochs, then whitening (768)": AdaptSpec(loss=args.loss, fine_tune=True),
+        f"metric learning, {args.epochs} epochs, then the default whitening": AdaptSpec(loss=args.loss, fine_tune=True),
     }
     if args.only_default:
         variants = dict(list(variants.items())[:1])
     models: dict[str, dict[str, object]] = {
         "ImageNet EfficientNet-Lite0, off the shelf": {"model": "efficientnet_lite0", "input_size": 64}}
+    # every index and query in fp32 with one backend: the rows differ by their embedders only
+    opts = EmbedOptions(cache_dir=None, backend="onnx")
     seconds = {}
     for i, (name, spec) in enumerate(variants.items()):
         t0 = time.perf_counter()
         ckpt = adapt(frames, work / f"adapted{i}.pt", spec, optim)
         seconds[name] = time.perf_counter() - t0
         models[name] = {"model": str(ckpt)}
-    opts = EmbedOptions(cache_dir=None)
     rows = []
     for i, (name, kw) in enumerate(models.items()):
         idx = work / f"idx{i}"

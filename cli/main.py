@@ -850,14 +850,17 @@ def adapt_cmd(
                                                  "both drives' odometry (0: off).")] = 2.0,
     remine: Annotated[bool, typer.Option(help="Revisits: mine again before every epoch in the embedding as it is "
                                          "then (measured no better).")] = False,
-    whiten: Annotated[int, typer.Option(min=0, help="Then fit a PCA whitening of this many dimensions on the drives' "
-                                        "embeddings as the embedder's projection (0: none).")] = 768,
+    whiten: Annotated[int, typer.Option(min=0, help="Then fit a whitening of this many dimensions on the drives' "
+                                        "embeddings as the embedder's projection (0: none).")] = 512,
+    whitening: Annotated[str, typer.Option(help="pairs (learnt from frames of one place: close in the drives' order "
+                                           "or odometry, or revisits across drives) or pca.")] = "pairs",
     seed: Annotated[int, typer.Option(help="Seed of batches and augmentation.")] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     geometry: Geometry = None, workers: Workers = 2, skip_bad: SkipBad = False, quiet: Quiet = False,
 ) -> None:
-    """Adapt an embedding to a site from its unlabelled drives, no position label used: a PCA
-    whitening fitted on the drives' embeddings (default), after --epochs N of metric learning where
+    """Adapt an embedding to a site from its unlabelled drives, no position label used: a
+    whitening learnt from the drives (default: what varies between frames of one place is shrunk),
+    after --epochs N of metric learning where
     frames close in time or odometry are positives, frames of one drive far apart negatives (hard
     ones mined in the current embedding), and places two drives share, found by sequence matching,
     positives across days. Then: placerec index build REFS.csv --model OUT."""
@@ -871,7 +874,7 @@ def adapt_cmd(
     spec = AdaptSpec(model=model, init=init, size=size, loss=loss, groups=groups, per_group=per_group, rules=rules,
                      val_drives=val_drives, revisits=revisits, revisit_window=revisit_window,
                      revisit_ratio=revisit_ratio, revisit_reach=revisit_reach, remine=remine, whiten=whiten,
-                     fine_tune=epochs > 0)
+                     whitening=whitening, fine_tune=epochs > 0)
     optim = OptimConfig(epochs=max(1, epochs), lr=lr, batch=groups * per_group, seed=seed, optimizer="adam")
     adapt(frames, out, spec, optim, AugmentConfig(max_yaw_deg=max_yaw), workers=workers, geometry=_geometry(geometry),
           resume=resume, skip_bad=skip_bad)

@@ -57,9 +57,13 @@ class AdaptSpec:
         remine: mine the revisits again before every epoch, in the embedding as it is then.
         revisit_reach: extend each revisit along both drives' odometry this far, metres (0: off;
             measured best of 0, 1, 2, 4 m on the built-in drives, docs/RESULTS.md §7).
-        whiten: after fine-tuning (or, with 0 epochs, instead of it), fit a PCA whitening of
-            this many dimensions on the drives' embeddings and make it the embedder's projection
-            (0: none). whiten_shrink: added to each component's standard deviation.
+        whiten: after fine-tuning (or, with 0 epochs, instead of it), fit a whitening of this
+            many dimensions on the drives' embeddings and make it the embedder's projection (0: none).
+        whitening: ``pairs`` (default: learnt from frames of one place, by the drives' order and
+            odometry and by the revisits across drives: :func:`placerec.tasks.adapt.fit_pair_whitening`;
+            measured 1.0-1.4 points of recall@1 above PCA on two built-in sites, docs/RESULTS.md §7)
+            or ``pca`` (:func:`placerec.tasks.adapt.fit_whitening`). whiten_reg: the pairs'
+            covariance regularisation. whiten_shrink: added to each PCA component's standard deviation.
         fine_tune: train with the metric-learning loss first (``--epochs N``). Default: whitening
             alone, measured best on the built-in warehouse (docs/RESULTS.md §7: +10.3 points of
             recall@1 over off the shelf; fine-tuning +6.6, fine-tuning then whitening +8.6).
@@ -80,7 +84,9 @@ class AdaptSpec:
     revisit_share: float = 0.5
     remine: bool = False
     revisit_reach: float = 2.0
-    whiten: int = 768
+    whiten: int = 512
+    whitening: str = "pairs"
+    whiten_reg: float = 0.3
     whiten_shrink: float = 0.01
     fine_tune: bool = False
 
@@ -125,6 +131,8 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
         raise OptionError(f"--workers must be >= 0, got {workers}")
     if spec.val_drives < 0:
         raise OptionError(f"--val-drives must be >= 0, got {spec.val_drives}")
+    if spec.whitening not in ("pairs", "pca"):
+        raise OptionError(f"unknown --whitening {spec.whitening!r}; known: pairs, pca")
     if spec.whiten < 0 or (not spec.fine_tune and not spec.whiten):
         raise OptionError("--whiten must be >= 0, and --epochs 0 (no fine-tuning) needs --whiten DIM")
     optim = replace(optim, batch=spec.groups * spec.per_group)
@@ -189,7 +197,7 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
     projection fitted on the embeddings of every drive's frames (no labels)."""
     from placerec.embed import EmbedOptions, embed_manifest
     from placerec.models.embedder import LoadedModel, embedder_from_checkpoint, save_checkpoint, state_digest
-    from placerec.tasks.adapt import fit_whitening
+    from placerec.tasks.adapt import fit_pair_whitening, fit_whitening, positive_pairs
 
     ck = read_checkpoint(best) if best is not None else None
     tuned = embedder_from_checkpoint(ck, str(best)) if ck is not None else init
@@ -211,7 +219,34 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
     if dim < spec.whiten:
         log.warning("whitening: %d frames estimate at most %d dimensions well; using %d, not %d", n, dim, dim,
                     spec.whiten)
-    mu, proj = fit_whitening(vecs[ok], dim, spec.whiten_shrink)
+    method, pair_counts = spec.whitening, {}
+    if method == "pairs":
+        full = np.zeros((len(manifest), vecs.shape[1]), dtype=np.float32)
+        full[rows] = vecs
+        good = np.zeros(len(manifest), dtype=bool)
+        good[rows] = ok
+        found = None
+        if len(drives) > 1 and spec.revisits:
+            found = mine_revisits(full, drives, spec.revisit_window, spec.revisit_ratio)
+            if spec.revisit_reach > 0:
+                found = propagate_revisits(found, drives, spec.revisit_reach)
+        within = positive_pairs(drives, spec.rules)
+        across = positive_pairs([], spec.rules, found)
+        pairs = np.concatenate([within, across])
+        pairs = pairs[good[pairs].all(1)]
+        pair_counts = {"within_drives": int(len(within)), "across_drives": int(len(across))}
+        if len(pairs) < MIN_WHITEN_FRAMES:
+            log.warning("whitening: only %d pairs of frames of one place in the drives; a PCA whitening instead",
+                        len(pairs))
+            method = "pca"
+        else:
+            log.info("whitening from %d pairs of frames of one place: %d within drives (%s), %d across drives "
+                     "(revisits)", len(pairs), len(within), task.meta.get("pairs", ""), len(across))
+            index_of = np.full(len(manifest), -1)
+            index_of[rows[ok]] = np.arange(int(ok.sum()))
+            mu, proj = fit_pair_whitening(vecs[ok], index_of[pairs], dim, spec.whiten_reg)
+    if method == "pca":
+        mu, proj = fit_whitening(vecs[ok], dim, spec.whiten_shrink)
     cfg = replace(emb.config, proj_dim=proj.shape[1], prenorm=True)
     white = Embedder(cfg, emb.backbone)
     white.pool = emb.pool
@@ -221,8 +256,9 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
         linear.weight.copy_(torch.from_numpy(proj.T.astype(np.float32)))
         linear.bias.copy_(torch.from_numpy((-mu @ proj).astype(np.float32)))
     meta = dict(ck["meta"]) if ck is not None else dict(task.meta)
-    meta["whitening"] = {"dim": int(proj.shape[1]), "shrink": spec.whiten_shrink, "frames": int(ok.sum()),
-                         "fine_tuned": ck is not None}
+    meta["whitening"] = {"method": method, "dim": int(proj.shape[1]), "frames": int(ok.sum()),
+                         "fine_tuned": ck is not None, **pair_counts,
+                         **({"reg": spec.whiten_reg} if method == "pairs" else {"shrink": spec.whiten_shrink})}
     head = dict(task.head)
     save_checkpoint(out, white, task="embed", head=head, head_state={}, geometry=geo.to_dict(), meta=meta)
     log.info("whitening: %d dimensions fitted on %d unlabelled frames, written into %s", proj.shape[1], int(ok.sum()),

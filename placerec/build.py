@@ -352,6 +352,8 @@ def index_summary(index: PlaceIndex) -> dict[str, object]:
         "references": len(index), "dimension": index.dim, "factory": m.get("factory"),
         "model": m.get("model", {}).get("spec"), "digest": str(m.get("model", {}).get("digest"))[:12],
         "input_size": m.get("model", {}).get("config", {}).get("input_size"),
+        "pooling": m.get("model", {}).get("config", {}).get("pooling"),
+        "projection": _projection(m.get("model", {}).get("config", {})),
         "label": m.get("label"), "places": len(set(labels.tolist())),
         "created": m.get("created"), "placerec_version": m.get("placerec_version"),
         "geometry": m.get("geometry"),
@@ -368,6 +370,13 @@ def index_summary(index: PlaceIndex) -> dict[str, object]:
                      + f", {q.get('ms_per_image_int8', float('nan')):.2f} vs {q.get('default_backend')} "
                        f"{q.get('ms_per_image_default', float('nan')):.2f} ms/image")
     return {**s, **_extent(xy)}
+
+
+def _projection(cfg: dict[str, Any]) -> str:
+    """How the pooled descriptor is projected: none, learnt, or a whitening (``placerec adapt``)."""
+    if not cfg.get("proj_dim"):
+        return "none"
+    return f"{'whitening (placerec adapt)' if cfg.get('prenorm') else 'linear'}, {cfg['proj_dim']} dimensions"
 
 
 def _extent(xy: np.ndarray) -> dict[str, object]:

@@ -81,9 +81,10 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
         med = np.median([[found[k].cx, found[k].cy, found[k].r_outer, found[k].r_inner] for k in picked], axis=0)
         geo = CameraGeometry(cx=float(med[0]), cy=float(med[1]), r_outer=float(med[2]),
                              r_inner=float(med[3]) if model != "circle" else 0.0, width=w, height=h, model=model)
-    log.info("camera: %s, detected on %d of %d image(s) (%s)%s; --geometry MODEL or camera.json overrides it",
-             geo.describe(), votes, len(same), reasons[picked[0]],
-             f"; the others looked like {', '.join(sorted(set(models) - {model}))}" if len(models) > 1 else "")
+    log.info("camera: %s, %s on %d of %d image(s) (%s)%s%s", geo.describe(),
+             "measured" if forced else "detected", votes, len(same), reasons[picked[0]],
+             f"; the others looked like {', '.join(sorted(set(models) - {model}))}" if len(models) > 1 else "",
+             "" if forced else "; --geometry MODEL or camera.json overrides it")
     return geo
 
 

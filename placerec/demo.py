@@ -145,7 +145,8 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     t = time.perf_counter()
     adapted = out / "adapted.pt"
     aspec = AdaptSpec(size=cfg.input_size)
-    done = adapted.is_file() and (read_checkpoint(adapted)["meta"].get("whitening") or {}).get("dim") == aspec.whiten
+    white = (read_checkpoint(adapted)["meta"].get("whitening") or {}) if adapted.is_file() else {}
+    done = white.get("dim") == aspec.whiten and white.get("method", "pca") == aspec.whitening
     if not done:
         log.info("[3/5] adapting EfficientNet-Lite0 to the site from %d unlabelled drives (whitening, no labels)",
                  cfg.adapt_drives)

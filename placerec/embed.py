@@ -286,7 +286,7 @@ def embed(
                 log.warning("could not keep the vectors embedded so far (%s)", e)
             raise
         if bad:
-            log.warning("skipped %d unreadable image(s) of %d", bad, n)
+            log.warning("skipped %d image(s) of %d that could not be used (unreadable, or another frame size)", bad, n)
     flush()
     return EmbedResult(out, ok, reused=reused, embedded=int(ok.sum()) - reused, appended=appended, store=store)
 

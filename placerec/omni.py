@@ -134,9 +134,14 @@ class CameraGeometry:
         ``"perspective"``, ``"frame"``, ...) is a :class:`ModelOnly` hint: the numbers are detected
         (or, for the whole-frame models, taken from the frame)."""
         model, _, nums = spec.partition(":") if ":" in spec else ("", "", spec)
-        model = model.strip()
-        if not model and spec.strip() in CAMERA_MODELS:
-            return ModelOnly(spec.strip())
+        model = model.strip().lower()
+        alone = spec.strip().lower()
+        if not model and alone == "fisheye":
+            alone = "circle"  # the word older placerec and `synth --camera fisheye` use
+        if model == "fisheye":
+            model = "circle"
+        if not model and alone in CAMERA_MODELS:
+            return ModelOnly(alone)
         if model and model not in CAMERA_MODELS:
             raise OptionError(f"bad --geometry {spec!r}: unknown camera model {model!r}; known: "
                               f"{', '.join(CAMERA_MODELS)}")
@@ -296,6 +301,12 @@ def detect_camera(image: np.ndarray, model: str | None = None) -> tuple[CameraGe
     if model is not None:
         return geo, f"{model} (given), circle measured: {geo.describe()}"
     if outside < 0.02 or (dark < 0.7 and ratio > 0.5):
+        arc = _corner_arc_circle(grey)
+        if arc is not None:  # a fisheye whose circle runs past all four edges: only the corners are black
+            cx, cy, r = arc
+            geo = CameraGeometry(cx=cx, cy=cy, r_outer=r, width=w, height=h, model="frame")
+            return geo, (f"frame: an image circle of radius {r:.0f} px (fitted to the black corners' edges) cut by "
+                         f"the frame's {', '.join(_cut_edges(geo))} edges")
         why = ("the circle found covers the frame" if outside < 0.02 else
                f"only {100 * dark:.0f}% of the frame outside the best circle is black and it is "
                f"{100 * ratio:.0f}% as bright as inside")
@@ -310,6 +321,44 @@ def detect_camera(image: np.ndarray, model: str | None = None) -> tuple[CameraGe
                 f"edge(s), {100 * dark:.0f}% black outside it")
     return geo, (f"circle: an image circle of radius {geo.r_outer:.0f} px inside the frame, {100 * dark:.0f}% black "
                  "outside")
+
+
+def _corner_arc_circle(grey: np.ndarray) -> tuple[float, float, float] | None:
+    """The image circle of a lens whose circle is cut by all four frame edges, fitted to the edges of
+    the black regions in the frame's corners (full-resolution centre and radius), or None: unless
+    at least three corners are black and one circle (algebraic least squares, refitted without
+    outliers) runs along their edges within 1.5% of its radius, cut by at least three edges."""
+    s, small = _small(grey)
+    hh, ww = small.shape
+    dark = (small < DARK).astype(np.uint8)
+    n, lab = cv2.connectedComponents(dark)
+    corners = {int(lab[y, x]) for y, x in ((0, 0), (0, ww - 1), (hh - 1, 0), (hh - 1, ww - 1)) if dark[y, x]}
+    if len(corners) < 3 or (dark.mean() > 0.3):
+        return None
+    region = np.isin(lab, list(corners)).astype(np.uint8)
+    edge = (cv2.dilate(region, np.ones((3, 3), np.uint8)) > 0) & (region == 0)
+    edge[:2], edge[-2:], edge[:, :2], edge[:, -2:] = False, False, False, False
+    yy, xx = np.nonzero(edge)
+    if len(xx) < 40:
+        return None
+    keep = np.ones(len(xx), dtype=bool)
+    for _ in range(2):
+        a = np.c_[xx[keep], yy[keep], np.ones(int(keep.sum()))].astype(np.float64)
+        sol, *_ = np.linalg.lstsq(a, -(xx[keep] ** 2.0 + yy[keep] ** 2.0), rcond=None)
+        cx, cy = -sol[0] / 2, -sol[1] / 2
+        r2 = cx * cx + cy * cy - sol[2]
+        if r2 <= 0:
+            return None
+        r = float(np.sqrt(r2))
+        res = np.abs(np.hypot(xx - cx, yy - cy) - r)
+        keep = res < max(2.0, 0.02 * r)
+    if keep.mean() < 0.8 or np.median(res[keep]) > 0.015 * r:
+        return None
+    geo = CameraGeometry(cx=(cx + 0.5) / s - 0.5, cy=(cy + 0.5) / s - 0.5, r_outer=r / s,
+                         width=grey.shape[1], height=grey.shape[0], model="frame")
+    if len(_cut_edges(geo)) < 3:
+        return None
+    return geo.cx, geo.cy, geo.r_outer
 
 
 def _surround(grey: np.ndarray, geo: CameraGeometry) -> tuple[float, float, float]:

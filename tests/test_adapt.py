@@ -270,9 +270,15 @@ def test_adapt_by_whitening_alone_writes_an_embedder_an_index_accepts(drives_wh:
     assert ck["embedder"]["prenorm"] and ck["embedder"]["proj_dim"] == 32
     assert ck["meta"]["whitening"]["frames"] == 240 and not ck["meta"]["whitening"]["fine_tuned"]
     assert not (tmp_path / "w.last.pt").exists()  # nothing trained, nothing to resume
+    assert ck["meta"]["whitening"]["method"] == "pairs" and ck["meta"]["whitening"]["within_drives"] > 0
+    assert ck["meta"]["whitening"]["across_drives"] > 0  # 3 drives of one aisle: revisits are found
     idx = build_index(drives_wh / "manifest.csv", tmp_path / "idx", model=str(out),
                       options=EmbedOptions(cache_dir=None, workers=0))
     assert idx.dim == 32
+    from placerec.build import index_summary
+
+    info = index_summary(idx)
+    assert info["pooling"] == "gem" and info["projection"] == "whitening (placerec adapt), 32 dimensions"
 
 
 def test_fine_tuning_then_whitening_resumes_and_keeps_what_was_learnt(drives_wh: Path, tmp_path: Path) -> None:
@@ -293,3 +299,43 @@ def test_fine_tuning_then_whitening_resumes_and_keeps_what_was_learnt(drives_wh:
     assert ck2["embedder"]["proj_dim"] == 32 and ck2["meta"]["whitening"]["fine_tuned"]
     assert read_checkpoint(out2.with_suffix(".last.pt"))["train_state"]["epoch"] == 1  # 0-based: the second epoch
     assert len(out2.with_suffix(".log.csv").read_text().splitlines()) == 3  # header and both epochs
+
+
+def test_pair_whitening_shrinks_what_varies_within_a_place_brute_force() -> None:
+    """Frames of one place differ in 4 loud nuisance dimensions and share 4 quiet place dimensions:
+    PCA whitening keeps the nuisance as loud as the places, the pair-learnt whitening removes it.
+    Brute force: the whitened pair differences have identity covariance, components come strongest
+    first."""
+    from placerec.tasks.adapt import fit_pair_whitening, fit_whitening
+
+    rng = np.random.default_rng(0)
+    places = rng.normal(0, 1, (100, 4))
+    x = np.concatenate([np.repeat(places, 2, 0) + rng.normal(0, 0.05, (200, 4)), rng.normal(0, 5, (200, 4))], 1)
+    pairs = np.arange(200).reshape(100, 2)
+
+    def partner_found(z: np.ndarray) -> float:
+        d = ((z[:, None] - z[None]) ** 2).sum(2)
+        np.fill_diagonal(d, np.inf)
+        return float(np.mean(d.argmin(1) == (np.arange(200) ^ 1)))
+
+    mu, p = fit_pair_whitening(x, pairs, 8, reg=0.0)
+    df = x[pairs[:, 0]] - x[pairs[:, 1]]
+    assert np.allclose(p.T @ (df.T @ df / len(df)) @ p, np.eye(8), atol=1e-8)
+    var = ((x - mu) @ p).var(0)
+    assert np.all(np.diff(var) <= 1e-9)
+    assert partner_found((x - mu) @ p) == 1.0
+    mu4, p4 = fit_pair_whitening(x, pairs, 4, reg=0.0)
+    assert partner_found((x - mu4) @ p4) == 1.0 and p4.shape == (8, 4)
+    mu_pca, p_pca = fit_whitening(x, 8, 0.0)
+    assert partner_found((x - mu_pca) @ p_pca) < 0.3
+    with pytest.raises(ValueError, match="no pairs"):
+        fit_pair_whitening(x, np.zeros((0, 2)), 4)
+
+
+def test_positive_pairs_are_the_drives_positives_and_the_revisits_once() -> None:
+    from placerec.tasks.adapt import positive_pairs
+
+    a = Drive(np.arange(5), np.arange(5) * 0.1, np.c_[np.arange(5) * 0.2, np.zeros(5)])  # 0.2 m steps
+    b = Drive(np.arange(5, 8), np.arange(3) * 0.1, np.c_[np.arange(3) * 2.0, np.zeros(3)])  # 2 m steps: none
+    got = positive_pairs([a, b], PairRules(pos_m=0.3), {1: [6], 6: [1]})
+    assert sorted(map(tuple, got.tolist())) == [(0, 1), (1, 2), (1, 6), (2, 3), (3, 4)]

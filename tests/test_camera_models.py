@@ -44,6 +44,22 @@ def test_detection_picks_the_model_of_each_real_image_and_says_why(name: str) ->
         assert abs(geo.r_outer - 270) < 10 and geo.r_outer > geo.height / 2
 
 
+def test_a_circle_cut_by_all_four_edges_is_fitted_to_the_black_corners() -> None:
+    """A fisheye whose circle runs past every edge (only the corners black) is a frame lens, its
+    circle fitted to the corners' arcs; a crop with no black corner at all stays a perspective image."""
+    img = cv2.imread(str(DATA / "fisheye_fau.jpg"))  # circle radius ~540 about (543.5, 543.5)
+    full, _ = detect_camera(img)
+    for w, h in ((900, 700), (1000, 750)):
+        x0, y0 = 544 - w // 2, 544 - h // 2
+        geo, why = detect_camera(img[y0:y0 + h, x0:x0 + w])
+        assert geo.model == "frame" and "corners" in why, why
+        tol = 0.015 * full.r_outer  # the two estimates (whole circle, four corner arcs) agree within 1%
+        assert abs(geo.cx - (full.cx - x0)) < tol and abs(geo.cy - (full.cy - y0)) < tol
+        assert abs(geo.r_outer - full.r_outer) < tol
+    geo, why = detect_camera(img[244:844, 144:944])  # 800 x 600: the circle covers the whole frame
+    assert geo.model == "perspective", why
+
+
 def test_a_forced_model_is_kept_and_its_circle_measured() -> None:
     img = cv2.imread(str(DATA / "fisheye_fau.jpg"))
     geo, why = detect_camera(img, "frame")
@@ -147,6 +163,8 @@ def test_a_perspective_camera_has_no_yaw() -> None:
 
 
 def test_geometry_spec_and_old_files() -> None:
+    assert CameraGeometry.parse("CIRCLE").model == "circle" and CameraGeometry.parse("fisheye").model == "circle"
+    assert CameraGeometry.parse("Frame:10,10,20").model == "frame"
     assert isinstance(CameraGeometry.parse("frame"), ModelOnly)
     assert CameraGeometry.parse("frame:272,203,272").model == "frame"
     assert CameraGeometry.parse("974,546,600,235").model == "catadioptric"

@@ -310,6 +310,45 @@ def fit_whitening(x: np.ndarray, dim: int, shrink: float = 0.01) -> tuple[np.nda
     return mu, vec[:, top] / (std + shrink)
 
 
+def fit_pair_whitening(x: np.ndarray, pairs: np.ndarray, dim: int, reg: float = 0.3
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Whitening learnt from matching pairs (Radenovic, Tolias and Chum, "Fine-tuning CNN image
+    retrieval with no human annotation", TPAMI 2018, section 4): the mean ``mu`` and ``[D, dim]``
+    projection ``P`` that first whiten the covariance ``S`` of the differences ``x[i] - x[j]``
+    over ``pairs`` (frames of one place: what varies between them is nuisance, and is shrunk), then
+    rotate to the principal components of the data so whitened, keeping the ``dim`` strongest (what
+    varies across the site most, relative to the nuisance). ``reg`` adds that share of ``S``'s mean
+    eigenvalue to its diagonal (a few thousand pairs estimate a 1,280-dimensional ``S`` poorly)."""
+    x = np.asarray(x, dtype=np.float64)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    if len(pairs) == 0:
+        raise ValueError("no pairs to learn a whitening from")
+    mu = x.mean(0)
+    df = x[pairs[:, 0]] - x[pairs[:, 1]]
+    s = df.T @ df / len(df)
+    s += reg * np.trace(s) / len(s) * np.eye(len(s))
+    var, vec = np.linalg.eigh(s)  # eigh, not SVD: see fit_whitening
+    p1 = vec / np.sqrt(np.clip(var, 1e-12, None))  # S^(-1/2), up to a rotation
+    z = (x - mu) @ p1
+    var2, vec2 = np.linalg.eigh(z.T @ z / len(z))
+    top = np.argsort(var2)[::-1][: min(dim, x.shape[1])]
+    return mu, p1 @ vec2[:, top]
+
+
+def positive_pairs(drives: list[Drive], rules: PairRules, revisits: dict[int, list[int]] | None = None
+                   ) -> np.ndarray:
+    """``[n, 2]`` manifest rows of frames of one place: positives within each drive by
+    :meth:`Drive.relations`, and ``revisits`` across drives (each pair once)."""
+    out = []
+    for d in drives:
+        pos, _ = d.relations(rules)
+        i, j = np.nonzero(np.triu(pos, 1))
+        out.append(np.stack([d.rows[i], d.rows[j]], 1))
+    if revisits:
+        out.append(np.array([(a, b) for a, bs in revisits.items() for b in bs if a < b], dtype=np.int64).reshape(-1, 2))
+    return np.concatenate(out).astype(np.int64) if out else np.zeros((0, 2), np.int64)
+
+
 class AdaptTask(LabelledTask):
     """The training loop's view of adaptation: batches from :func:`group_batches`, the labels of a
     batch its group numbers. The checkpoint is an ordinary ``embed`` checkpoint (no head)."""
