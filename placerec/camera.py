@@ -15,7 +15,7 @@ import numpy as np
 
 from placerec.errors import OptionError, PlacerecError
 from placerec.manifest import Manifest
-from placerec.omni import CameraGeometry, ModelOnly, detect_camera, load_camera_json, read_image
+from placerec.omni import EQUIRECT_ASPECT, CameraGeometry, ModelOnly, detect_camera, load_camera_json, read_image
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +81,12 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
         med = np.median([[found[k].cx, found[k].cy, found[k].r_outer, found[k].r_inner] for k in picked], axis=0)
         geo = CameraGeometry(cx=float(med[0]), cy=float(med[1]), r_outer=float(med[2]),
                              r_inner=float(med[3]) if model != "circle" else 0.0, width=w, height=h, model=model)
+    if forced == "equirect" and not EQUIRECT_ASPECT[0] <= w / h <= EQUIRECT_ASPECT[1]:
+        log.warning("--geometry equirect on %dx%d frames: a 360-degree panorama is 2:1; its yaw (a circular shift) "
+                    "will be wrong for these", w, h)
+    if forced == "catadioptric" and geo.r_inner <= 0:
+        log.warning("--geometry catadioptric: no camera reflection (dark centre) found on these images; the inner "
+                    "radius is 0 (give it: --geometry catadioptric:cx,cy,r_outer,r_inner)")
     log.info("camera: %s, %s on %d of %d image(s) (%s)%s%s", geo.describe(),
              "measured" if forced else "detected", votes, len(same), reasons[picked[0]],
              f"; the others looked like {', '.join(sorted(set(models) - {model}))}" if len(models) > 1 else "",

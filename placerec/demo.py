@@ -148,7 +148,7 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     white = (read_checkpoint(adapted)["meta"].get("whitening") or {}) if adapted.is_file() else {}
     done = white.get("dim") == aspec.whiten and white.get("method", "pca") == aspec.whitening
     if not done:
-        log.info("[3/5] adapting EfficientNet-Lite0 to the site from %d unlabelled drives (whitening, no labels)",
+        log.info("[3/5] adapting EfficientNet-Lite0 to the site from %d unlabelled drives (a whitening, no labels)",
                  cfg.adapt_drives)
         adapt(data / "drives" / "manifest.csv", adapted, aspec, workers=workers)
     timings["adapt"] = time.perf_counter() - t
@@ -256,7 +256,8 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         summary_table(rows),
         "",
         f"Stage times: render {t.get('render', 0):.0f} s, pretrain {t.get('pretrain', 0):.0f} s, "
-        f"fine-tune {t.get('train', 0):.0f} s (from random: {t.get('train_random', 0):.0f} s), index+evaluate "
+        f"fine-tune {t.get('train', 0):.0f} s (from random: {t.get('train_random', 0):.0f} s), "
+        + (f"adapt {t['adapt']:.0f} s, " if "adapt" in t else "") + "index+evaluate "
         + ", ".join(f"{r['build_s'] + r['evaluate_s']:.0f} s" for r in rows)
         + (f", tracking {t['track']:.0f} s" if "track" in t else "")
         + (f", sensors {t['sensors']:.0f} s" if "sensors" in t else "") + " (0 s: already on disk).",

@@ -199,6 +199,12 @@ def test_resolve_geometry_detects_the_model_over_the_data_set_and_logs_why(tmp_p
     assert geo.model == "frame" and "cut by the frame" in caplog.text
     forced = resolve_geometry(m, CameraGeometry.parse("circle"))
     assert forced.model == "circle" and abs(forced.r_outer - geo.r_outer) < 5
+    caplog.clear()
+    with caplog.at_level("INFO"):
+        resolve_geometry(m, CameraGeometry.parse("equirect"))  # 4:3 frames given as a 2:1 panorama: said
+        resolve_geometry(m, CameraGeometry.parse("catadioptric"))  # a fisheye has no camera reflection
+    assert "a 360-degree panorama is 2:1" in caplog.text and "no camera reflection" in caplog.text
+    assert "overrides it" not in caplog.text  # the model was given: no hint to give it
 
 
 def test_an_index_of_panoramas_detects_them_answers_and_refuses_another_frame_size(

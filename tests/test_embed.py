@@ -54,7 +54,7 @@ def test_bad_image_names_manifest_line(tiny_wh, tmp_path, model, caplog):
         emb, ok = embed_manifest(model, m, geo, EmbedOptions(workers=0, skip_bad=True))
     assert ok.tolist() == [True, True, False, True, True]
     assert (emb[2] == 0).all()
-    assert any("skipped 1 unreadable" in r.getMessage() for r in caplog.records)
+    assert any("skipped 1 image(s) of 5 that could not be used" in r.getMessage() for r in caplog.records)
 
 
 def test_bf16_close_to_fp32(tiny_wh, model):
