@@ -295,8 +295,9 @@ def query(
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image.")] = False,
     rotations: Annotated[int, typer.Option(min=1, help="Checkpoints: average over this many yaw rotations.")] = 1,
     search_params: SearchParams = None, geometry: QueryGeometry = None, sensors: UseSensors = None,
-    skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Sensor manifests: skip bad rows, and count bad "
-                                           "readings as missing, with a warning.")] = False,
+    skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Answer the good images and skip (with a warning) "
+                                           "those that cannot be used: unreadable, or another frame size. Sensor "
+                                           "manifests: skip bad rows, and count bad readings as missing.")] = False,
     bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
 ) -> None:
     """Where was each IMAGE taken? Prints the neighbours and the voted answer (images cropped with
@@ -311,9 +312,8 @@ def query(
                               "images")
         _query_sensors(index_dir, images, k, threshold, search_params, sensors, as_json, skip_bad)
         return
-    if sensors is not None or skip_bad:
-        raise OptionError(f"--sensors and --skip-bad apply to sensor models and their indexes; {index_dir} takes "
-                          "images")
+    if sensors is not None:
+        raise OptionError(f"--sensors applies to sensor models and their indexes; {index_dir} takes images")
     tables = [p for p in images if p.suffix.lower() in (".csv", ".txt", ".json")]
     if tables:
         raise OptionError(f"{tables[0]}: {index_dir} takes query images, not a manifest; score a labelled manifest "
@@ -322,7 +322,7 @@ def query(
 
     loc = open_localizer(index_dir, k=k, options=_options(0, 32, bf16, True, False, backend), threshold=threshold,
                          search_params=search_params, rotations=rotations, geometry=_geometry(geometry))
-    for res in loc.query(list(images)):
+    for res in loc.query(list(images), skip_bad=skip_bad):
         if as_json:
             typer.echo(dumps(res.to_dict()))
             continue

@@ -140,11 +140,16 @@ class Localizer(ABC):
             res.append(QueryResult(name, ans, c.ids[i], c.scores[i], c.labels[i], c.xy[i], nbs, key=self.result_key))
         return res
 
-    def query(self, paths: list[str | Path], n: int | None = None) -> list[QueryResult]:
-        """Batch query of image files (a bad file raises, naming it)."""
+    def query(self, paths: list[str | Path], n: int | None = None, skip_bad: bool = False) -> list[QueryResult]:
+        """Batch query of image files: a bad file (unreadable, or another frame size) raises, naming it,
+        or with ``skip_bad`` is left out of the results with a warning."""
         files = [Path(p) for p in paths]
-        out, _ = self.outputs_for_files(files)
-        return self.results(out, [str(p) for p in paths], n)
+        out, ok = self.outputs_for_files(files, skip_bad=skip_bad)
+        if not ok.all():
+            if not ok.any():
+                raise PlacerecError(f"none of the {len(files)} query image(s) could be used (see the warnings)")
+            out, files = out[ok], [f for f, good in zip(files, ok) if good]
+        return self.results(out, [str(p) for p in files], n)
 
     def query_timed(self, path: str | Path) -> QueryResult:
         """One image end to end at batch 1, with the seconds of each of :data:`STAGES`."""

@@ -240,6 +240,18 @@ def test_an_index_of_panoramas_detects_them_answers_and_refuses_another_frame_si
         main(["query", str(tmp_path / "idx"), str(qdir / "other.jpg")])
     err = capsys.readouterr().err
     assert e.value.code == 1 and "544x408" in err and "512x256" in err and "Traceback" not in err
+    (qdir / "broken.jpg").write_bytes(b"\xff\xd8 not a jpeg")
+    batch = [str(qdir / n) for n in ("other.jpg", "again.jpg", "broken.jpg")]
+    with pytest.raises(SystemExit) as e:  # one bad image stops the batch, naming it
+        main(["query", str(tmp_path / "idx"), *batch, "--json", "--k", "1"])
+    assert e.value.code == 1 and capsys.readouterr().out == ""
+    with pytest.raises(SystemExit) as e:  # --skip-bad: the good one answered, the others named in warnings
+        main(["query", str(tmp_path / "idx"), *batch, "--json", "--k", "1", "--skip-bad"])
+    cap = capsys.readouterr()
+    answers = [json.loads(line) for line in cap.out.splitlines()]
+    assert e.value.code in (0, None) and [a["query"] for a in answers] == [batch[1]]
+    assert answers[0]["answer"]["label"] == "3"
+    assert "other.jpg" in cap.err and "broken.jpg" in cap.err
 
 
 def test_the_pretext_cuts_patches_around_a_circle_and_refuses_images_without_one() -> None:
