@@ -878,10 +878,15 @@ def adapt_cmd(
     optim = OptimConfig(epochs=max(1, epochs), lr=lr, batch=groups * per_group, seed=seed, optimizer="adam")
     adapt(frames, out, spec, optim, AugmentConfig(max_yaw_deg=max_yaw), workers=workers, geometry=_geometry(geometry),
           resume=resume, skip_bad=skip_bad)
-    runs = f"; log {out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}" if epochs > 0 else ""
-    typer.echo(f"{out}: adapted {model} embedding ({'metric learning, ' if epochs > 0 else ''}"
-               f"{f'whitening {whiten}' if whiten else 'no whitening'}){runs}; next: placerec index build REFS.csv "
-               f"--model {out}")
+    from placerec.models.embedder import read_checkpoint
+
+    white = read_checkpoint(out)["meta"].get("whitening")
+    runs = (f"; log {out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}, resume state "
+            f"{out.with_suffix('.last.pt')} (not for indexing{': it has no whitening' if white else ''})"
+            if epochs > 0 else "")
+    how = f"{white['method']} whitening, {white['dim']} dimensions" if white else "no whitening"
+    typer.echo(f"{out}: adapted {model} embedding ({'metric learning, ' if epochs > 0 else ''}{how}){runs}; "
+               f"next: placerec index build REFS.csv --model {out}")
 
 
 # --------------------------------------------------------------------------- pretrain
@@ -1184,6 +1189,9 @@ def odometry_train(
                   ] = "256,128,32",
     autoencoder_epochs: Annotated[int, typer.Option(min=0, help="Pretrain the convolutions as an autoencoder "
                                                     "first, this many epochs.")] = 0,
+    align: Annotated[bool, typer.Option(help="Not in the paper: turn the second sweep onto the first by "
+                                        "cross-correlation over azimuth; the network learns the translation and the "
+                                        "rest of the turn.")] = False,
     seed: Annotated[int, typer.Option()] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     quiet: Quiet = False,
@@ -1194,7 +1202,7 @@ def odometry_train(
     from placerec.trainer import OptimConfig
 
     spec = OdometrySpec(conv=_ints(conv, "conv"), fc=_ints(fc, "fc"), gaps=_ints(gaps, "gaps"), reverse=reverse,
-                        autoencoder_epochs=autoencoder_epochs)
+                        autoencoder_epochs=autoencoder_epochs, align=align)
     train_odometry(sequences, out, spec, OptimConfig(epochs=epochs, lr=lr, batch=batch, seed=seed, optimizer="adam"),
                    val_sequences=val, resume=resume)
     typer.echo(f"{out}: lidar odometry model; log {out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}")

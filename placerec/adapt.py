@@ -133,8 +133,10 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
         raise OptionError(f"--val-drives must be >= 0, got {spec.val_drives}")
     if spec.whitening not in ("pairs", "pca"):
         raise OptionError(f"unknown --whitening {spec.whitening!r}; known: pairs, pca")
-    if spec.whiten < 0 or (not spec.fine_tune and not spec.whiten):
-        raise OptionError("--whiten must be >= 0, and --epochs 0 (no fine-tuning) needs --whiten DIM")
+    if spec.whiten < 0:
+        raise OptionError(f"--whiten must be >= 0, got {spec.whiten}")
+    if not spec.fine_tune and not spec.whiten:
+        raise OptionError("--whiten 0 with --epochs 0 adapts nothing: give --whiten DIM, --epochs N, or both")
     optim = replace(optim, batch=spec.groups * spec.per_group)
     out = Path(out)
     last = out.with_suffix(".last.pt")
@@ -156,9 +158,16 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
         if not last.is_file():
             raise PlacerecError(f"--resume: no {last} to resume; drop --resume to start afresh")
         prev = read_checkpoint(last).get("meta") or {}
-        if prev.get("adapt") != meta_spec or prev.get("data") != str(Path(frames).resolve()):
-            raise PlacerecError(f"--resume: {last} was adapted with other settings or data; use the same flags and "
-                                "drives, or drop --resume")
+        if prev.get("data") != str(Path(frames).resolve()):
+            raise PlacerecError(f"--resume: {last} was adapted on {prev.get('data')}, not {Path(frames).resolve()}; "
+                                "resume on the same drives, or drop --resume")
+        old_spec = prev.get("adapt") or {}
+        changed = sorted(k for k in set(old_spec) | set(meta_spec) if old_spec.get(k) != meta_spec.get(k))
+        if changed:
+            flags = ", ".join("--epochs (0 now: no fine-tuning)" if k == "fine_tune" else
+                              f"--{k.replace('_', '-')}" for k in changed)
+            raise PlacerecError(f"--resume: {last} was adapted with other settings ({flags}); use the same flags, "
+                                "or drop --resume")
         resume_state = read_checkpoint(last)["train_state"]
     emb = init_embedder(TrainSpec(task="embed", model=spec.model, init=spec.init, size=spec.size,
                                   proj_dim=spec.proj_dim), optim.seed, AdaptTask.pooling)
@@ -240,8 +249,9 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
                         len(pairs))
             method = "pca"
         else:
-            log.info("whitening from %d pairs of frames of one place: %d within drives (%s), %d across drives "
-                     "(revisits)", len(pairs), len(within), task.meta.get("pairs", ""), len(across))
+            by = "odometry" if task.meta.get("pairs") == "odometry" else "time"
+            log.info("whitening from %d pairs of frames of one place: %d within drives (by %s), %d across drives "
+                     "(revisits)", len(pairs), len(within), by, len(across))
             index_of = np.full(len(manifest), -1)
             index_of[rows[ok]] = np.arange(int(ok.sum()))
             mu, proj = fit_pair_whitening(vecs[ok], index_of[pairs], dim, spec.whiten_reg)

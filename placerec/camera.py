@@ -78,7 +78,13 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
     if model in ("equirect", "perspective"):
         geo = CameraGeometry.whole_frame(model, w, h)
     else:
-        med = np.median([[found[k].cx, found[k].cy, found[k].r_outer, found[k].r_inner] for k in picked], axis=0)
+        circles = np.array([[found[k].cx, found[k].cy, found[k].r_outer, found[k].r_inner] for k in picked])
+        med = np.median(circles, axis=0)
+        spread = float(np.abs(circles[:, :3] - med[:3]).max())
+        if spread > 0.03 * med[2]:
+            log.warning("the probed images' circles disagree by up to %.0f px (radius %.0f): the median is used; if "
+                        "they are different cameras, index them apart, else pass --geometry cx,cy,r or a camera.json",
+                        spread, med[2])
         geo = CameraGeometry(cx=float(med[0]), cy=float(med[1]), r_outer=float(med[2]),
                              r_inner=float(med[3]) if model != "circle" else 0.0, width=w, height=h, model=model)
     if forced == "equirect" and not EQUIRECT_ASPECT[0] <= w / h <= EQUIRECT_ASPECT[1]:

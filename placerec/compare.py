@@ -35,9 +35,9 @@ def parse_compare(spec: str) -> dict[str, list[str]]:
         key = key.strip()
         if not eq or key not in KEYS:
             raise OptionError(f"--compare {spec!r}: expected KEY=V1,V2[;KEY=...] with KEY one of {', '.join(KEYS)}")
-        if key in out:
-            raise OptionError(f"--compare {spec!r}: {key} is named twice; list its values once ({key}=V1,V2)")
         sep = "|" if key == "geometry" else ","
+        if key in out:
+            raise OptionError(f"--compare {spec!r}: {key} is named twice; list its values once ({key}=V1{sep}V2)")
         values = [v.strip() for v in vals.split(sep) if v.strip()]
         if not values:
             raise OptionError(f"--compare {spec!r}: {key} has no values")
@@ -76,7 +76,7 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
     from placerec.evaluate import evaluate_index
     from placerec.index import PlaceIndex
     from placerec.models.registry import BACKBONES
-    from placerec.omni import CameraGeometry
+    from placerec.omni import CameraGeometry, ModelOnly
 
     choices = parse_compare(spec)
     options = options or EmbedOptions()
@@ -88,6 +88,26 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
     weights = rec["config"].get("init")
     rows = []
     quiet = replace(options, cache_dir=None, features=None)
+    keys = list(choices)
+    variants = []  # checked before anything is measured or built
+    recorded = CameraGeometry.from_dict(meta["geometry"])
+    for combo in itertools.product(*(choices[k_] for k_ in keys)):
+        settings = {**base, **dict(zip(keys, combo))}
+        if settings == base:
+            continue
+        model = settings["model"]
+        if model not in BACKBONES and not Path(model).is_file():
+            raise OptionError(f"--compare model={model}: neither a backbone ({', '.join(BACKBONES)}) nor a checkpoint "
+                              "file")
+        if model not in BACKBONES and (settings["pooling"] != base["pooling"] or settings["size"] != base["size"]):
+            raise OptionError(f"--compare: {model} is a checkpoint; its pooling and input size are fixed (compare "
+                              "them on a backbone name, e.g. model=efficientnet_lite0)")
+        geo = _geometry(settings["geometry"], recorded)
+        if recorded.width and not isinstance(geo, ModelOnly) and not (
+                0 <= geo.cx < recorded.width and 0 <= geo.cy < recorded.height):
+            raise OptionError(f"--compare geometry={settings['geometry']}: its centre lies outside the index's "
+                              f"{recorded.width}x{recorded.height} frames")
+        variants.append((combo, settings, geo))
     if quiet.backend == "auto" and not quiet.bf16:  # one fp32 backend for every variant: measured once, fair
         from placerec.backends import choose
         from placerec.models.embedder import load_recorded_model
@@ -101,27 +121,22 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
         rows.append({"variant": variant, **settings, "recall": rep["recall"], "accuracy": rep["accuracy"]})
 
     run(Path(index_dir), "as built", base)
-    keys = list(choices)
     with tempfile.TemporaryDirectory(prefix="placerec-compare-") as tmp:
         refs = Path(tmp) / "references.csv"
         write_manifest(refs, index.references, index.columns)  # type: ignore[arg-type]
-        for n, combo in enumerate(itertools.product(*(choices[k_] for k_ in keys))):
-            settings = {**base, **dict(zip(keys, combo))}
-            if settings == base:
-                continue
+        for n, (combo, settings, geo) in enumerate(variants):
             model = settings["model"]
             named = model in BACKBONES
-            if not named and (settings["pooling"] != base["pooling"] or settings["size"] != base["size"]):
-                raise OptionError(f"--compare: {model} is a checkpoint; its pooling and input size are fixed (compare "
-                                  "them on a backbone name, e.g. model=efficientnet_lite0)")
             kw: dict[str, Any] = {"model": model}
             if named:
                 kw.update(pooling=settings["pooling"], input_size=int(settings["size"]) if settings["size"] else None,
                           weights=weights if model == base["model"] and weights not in (None, "") else None)
-            geo = _geometry(settings["geometry"], CameraGeometry.from_dict(meta["geometry"]))
             idx = Path(tmp) / f"variant{n}"
             log.info("compare: building %s", ", ".join(f"{k_}={settings[k_]}" for k_ in keys))
-            build_index(refs, idx, label=meta.get("label", "cell"), options=quiet, geometry=geo, **kw)
+            built = build_index(refs, idx, label=meta.get("label", "cell"), options=quiet, geometry=geo, **kw)
+            if not named:  # a checkpoint's own pooling and size, for the table
+                cfg = built.meta["model"]["config"]
+                settings = {**settings, "pooling": cfg.get("pooling", "gem"), "size": str(cfg.get("input_size") or "")}
             run(idx, ", ".join(f"{k_}={v}" for k_, v in zip(keys, combo)), settings)
     rows.sort(key=lambda r: (-r["recall"].get("1", 0.0), -(r["accuracy"] if r["accuracy"] == r["accuracy"] else 0.0)))
     return rows

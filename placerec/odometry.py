@@ -67,6 +67,7 @@ class OdometrySpec:
     batch_norm: bool = True  # not in the paper: without it training sat at the mean motion (measured)
     rotate: bool = False  # augment: turn both sweeps of a pair by a random azimuth (see rotate_pairs)
     difference: bool = True  # not in the paper: a third channel, the range change between the sweeps (pair_batch)
+    align: bool = False  # not in the paper: turn the second sweep onto the first by correlation (azimuth_shifts)
 
     @property
     def channels(self) -> int:
@@ -97,6 +98,7 @@ class OdometryNet(nn.Module):
         self.max_norm = spec.max_norm
         self.widths = tuple(spec.conv)
         self.difference = spec.difference
+        self.align = spec.align
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         for i, (conv, norm) in enumerate(zip(self.convs, self.norms)):
@@ -220,16 +222,40 @@ def make_pairs(sw: Sweeps, gaps: tuple[int, ...], reverse: bool) -> tuple[np.nda
     return np.array(pairs), np.array(targets, np.float32)
 
 
-def pair_batch(sw: Sweeps, pairs: np.ndarray, difference: bool = False) -> torch.Tensor:
+def azimuth_shifts(sw: Sweeps, pairs: np.ndarray) -> np.ndarray:
+    """``[P]`` whole azimuth bins ``k`` that best turn the second sweep of each pair onto the first:
+    the peak of the circular cross-correlation over azimuth of their range images (log range, each
+    row's mean removed, summed over rows), ``corr[k] = sum_x a[x] b[x - k]``, so ``np.roll(b, k)``
+    matches ``a``. A heading change of ``h`` degrees rolls a sweep by ``-h`` degrees' bins
+    (:func:`rotate_pairs`), so ``k`` bins estimate ``h = k * 360 / bins``: a classical estimate of the
+    turn that :data:`OdometrySpec.align` gives the network, which then learns the translation and the
+    residual turn."""
+    a = sw.images[pairs[:, 0]].astype(np.float64)
+    b = sw.images[pairs[:, 1]].astype(np.float64)
+    a -= a.mean(-1, keepdims=True)
+    b -= b.mean(-1, keepdims=True)
+    bins = a.shape[-1]
+    corr = np.fft.irfft((np.fft.rfft(a, axis=-1) * np.conj(np.fft.rfft(b, axis=-1))).sum(1), n=bins, axis=-1)
+    k = corr.argmax(-1)
+    return np.where(k > bins // 2, k - bins, k).astype(np.int64)
+
+
+def pair_batch(sw: Sweeps, pairs: np.ndarray, difference: bool = False, shifts: np.ndarray | None = None
+               ) -> torch.Tensor:
     """``[P, C, channels, bins]``: the two sweeps' range images (:func:`placerec.sensors.range_input`)
     and, with ``difference``, the range change ``r1 - r0`` in metres where both have a return (clipped
     to +-1 m, 0 elsewhere): to first order a translation (dx, dy) changes the range at azimuth a by
     -(dx cos a + dy sin a), a signal ~0.01 of the log channels' scale that the network otherwise has to
-    find by subtracting them."""
+    find by subtracting them. With ``shifts`` (:func:`azimuth_shifts`), the second sweep is first
+    rolled by that many bins onto the first."""
     a, b = pairs[:, 0], pairs[:, 1]
-    chans = [sw.images[a], sw.images[b]]
+    ib, rb = sw.images[b], sw.ranges[b]
+    if shifts is not None:
+        ib = np.stack([np.roll(x, int(k), axis=-1) for x, k in zip(ib, shifts)]) if len(b) else ib
+        rb = np.stack([np.roll(x, int(k), axis=-1) for x, k in zip(rb, shifts)]) if len(b) else rb
+    chans = [sw.images[a], ib]
     if difference:
-        ra, rb = sw.ranges[a], sw.ranges[b]
+        ra = sw.ranges[a]
         chans.append(np.where((ra > 0) & (rb > 0), np.clip(rb - ra, -1.0, 1.0), 0.0).astype(np.float32))
     return torch.from_numpy(np.stack(chans, 1))
 
@@ -256,6 +282,12 @@ class OdometryTask(Task):
                  va: np.ndarray, optim: OptimConfig, meta: dict[str, Any], autoencoder: bool = False) -> None:
         self.net, self.sw, self.pairs, self.optim, self.meta = net, sw, pairs, optim, meta
         self.odo = net
+        self.true = y.astype(np.float32)
+        # align: the network sees the second sweep turned onto the first, and learns the rest of the turn
+        self.shifts = azimuth_shifts(sw, pairs) if net.align else None
+        if self.shifts is not None:
+            y = y.copy()
+            y[:, 2] -= self.shifts * 360.0 / sw.images.shape[-1]
         # one scale for both translation components (the rotation augmentation mixes them), none subtracted
         st = float(np.sqrt((y[tr, :2] ** 2).mean())) + 1e-6
         self.mean = np.zeros(3, np.float32)
@@ -280,7 +312,8 @@ class OdometryTask(Task):
         return [order[i:i + b] for i in range(0, len(order), b) if len(order[i:i + b]) > 1]
 
     def step(self, batch: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
-        x = pair_batch(self.sw, self.pairs[batch], self.odo.difference)
+        x = pair_batch(self.sw, self.pairs[batch], self.odo.difference,
+                       None if self.shifts is None else self.shifts[batch])
         if self.decoder is not None:
             rec = self.decoder(self.odo.features(x))
             return F.mse_loss(rec, x), {"n": len(batch)}
@@ -302,7 +335,7 @@ class OdometryTask(Task):
         if self.decoder is not None or len(self.va) == 0:
             return {}
         pred = predict(self.odo, self.sw, self.pairs[self.va], self.mean, self.scale)
-        true = self.y[self.va] * self.scale + self.mean
+        true = self.true[self.va]
         err = np.hypot(*(pred[:, :2] - true[:, :2]).T)
         return {"trans_err_m": float(err.mean()), "heading_err_deg": float(np.abs(pred[:, 2] - true[:, 2]).mean())}
 
@@ -338,11 +371,18 @@ def predict(net: OdometryNet, sw: Sweeps, pairs: np.ndarray, mean: np.ndarray, s
     """``[P, 3]`` dx, dy (m), dheading (deg) for ``pairs`` of rows of ``sw``."""
     net.eval()
     out = []
+    shifts = azimuth_shifts(sw, pairs) if net.align and len(pairs) else None
     with torch.inference_mode():
         for i in range(0, len(pairs), batch):
-            out.append(net(pair_batch(sw, pairs[i:i + batch], net.difference)).numpy())
+            k = None if shifts is None else shifts[i:i + batch]
+            out.append(net(pair_batch(sw, pairs[i:i + batch], net.difference, k)).numpy())
     net.train()
-    return np.concatenate(out) * scale + mean if out else np.zeros((0, 3))
+    if not out:
+        return np.zeros((0, 3))
+    mot = np.concatenate(out) * scale + mean
+    if shifts is not None:
+        mot[:, 2] += shifts * 360.0 / sw.images.shape[-1]
+    return mot
 
 
 def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = OdometrySpec(),
@@ -419,8 +459,9 @@ class OdometryModel:
         with torch.inference_mode():
             self.net.eval()
             for k in range(min(30, len(pairs))):
-                x = pair_batch(sw, pairs[k:k + 1], self.net.difference)
-                t = time.perf_counter()
+                t = time.perf_counter()  # the alignment (an FFT per pair) counts
+                shift = azimuth_shifts(sw, pairs[k:k + 1]) if self.net.align else None
+                x = pair_batch(sw, pairs[k:k + 1], self.net.difference, shift)
                 self.net(x)
                 ts.append(time.perf_counter() - t)
         return pairs, motion, 1000 * float(np.median(ts[3:] or ts)) if ts else float("nan")

@@ -300,13 +300,13 @@ def detect_camera(image: np.ndarray, model: str | None = None) -> tuple[CameraGe
     cut = _cut_edges(geo)
     if model is not None:
         return geo, f"{model} (given), circle measured: {geo.describe()}"
+    arc = _corner_arc_circle(grey) if geo.r_inner <= 0 else None
+    if arc is not None:  # a lens circle cut by two or more edges: what is left black is the corners
+        cx, cy, r = arc
+        geo = CameraGeometry(cx=cx, cy=cy, r_outer=r, width=w, height=h, model="frame")
+        return geo, (f"frame: an image circle of radius {r:.0f} px (fitted to the black corners' edges) cut by "
+                     f"the frame's {', '.join(_cut_edges(geo))} edges")
     if outside < 0.02 or (dark < 0.7 and ratio > 0.5):
-        arc = _corner_arc_circle(grey)
-        if arc is not None:  # a fisheye whose circle runs past all four edges: only the corners are black
-            cx, cy, r = arc
-            geo = CameraGeometry(cx=cx, cy=cy, r_outer=r, width=w, height=h, model="frame")
-            return geo, (f"frame: an image circle of radius {r:.0f} px (fitted to the black corners' edges) cut by "
-                         f"the frame's {', '.join(_cut_edges(geo))} edges")
         why = ("the circle found covers the frame" if outside < 0.02 else
                f"only {100 * dark:.0f}% of the frame outside the best circle is black and it is "
                f"{100 * ratio:.0f}% as bright as inside")
@@ -324,10 +324,11 @@ def detect_camera(image: np.ndarray, model: str | None = None) -> tuple[CameraGe
 
 
 def _corner_arc_circle(grey: np.ndarray) -> tuple[float, float, float] | None:
-    """The image circle of a lens whose circle is cut by all four frame edges, fitted to the edges of
-    the black regions in the frame's corners (full-resolution centre and radius), or None: unless
-    at least three corners are black and one circle (algebraic least squares, refitted without
-    outliers) runs along their edges within 1.5% of its radius, cut by at least three edges."""
+    """The image circle of a lens whose circle is cut by the frame's edges, fitted to the edges of the
+    black regions in the frame's corners (full-resolution centre and radius), or None: unless at
+    least three corners are black and one circle (algebraic least squares, refitted without
+    outliers) runs along their edges within 1.5% of its radius, cut by at least two edges (a circle
+    inside the frame, or cut by one edge, is measured well by :func:`detect_geometry`)."""
     s, small = _small(grey)
     hh, ww = small.shape
     dark = (small < DARK).astype(np.uint8)
@@ -356,7 +357,7 @@ def _corner_arc_circle(grey: np.ndarray) -> tuple[float, float, float] | None:
         return None
     geo = CameraGeometry(cx=(cx + 0.5) / s - 0.5, cy=(cy + 0.5) / s - 0.5, r_outer=r / s,
                          width=grey.shape[1], height=grey.shape[0], model="frame")
-    if len(_cut_edges(geo)) < 3:
+    if len(_cut_edges(geo)) < 2:
         return None
     return geo.cx, geo.cy, geo.r_outer
 

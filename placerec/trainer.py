@@ -195,7 +195,20 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
         best = resume_state.get("best")
         start = int(resume_state["epoch"]) + 1
         torch.set_rng_state(resume_state["torch_rng"])
-        log.info("resuming after epoch %d of %d", start, cfg.epochs)
+        first = float(opt.param_groups[0].get("initial_lr", opt.param_groups[0]["lr"]))
+        if first > 0 and abs(cfg.lr - first) > 1e-9 * first:  # --lr changed on --resume: apply it, and say so
+            log.warning("--resume: continuing with --lr %g (the run started with %g)", cfg.lr, first)
+            ratio = cfg.lr / first
+            for g in opt.param_groups:
+                g["lr"] *= ratio
+                g["initial_lr"] = g.get("initial_lr", g["lr"] / ratio) * ratio
+            if hasattr(sched, "base_lrs"):
+                sched.base_lrs = [b * ratio for b in sched.base_lrs]
+        if start >= cfg.epochs:
+            log.warning("--resume: the run has trained %d epoch(s) already and --epochs is %d: nothing to train "
+                        "(raise --epochs to go on)", start, cfg.epochs)
+        else:
+            log.info("resuming after epoch %d of %d", start, cfg.epochs)
     else:
         torch.manual_seed(cfg.seed)
     for epoch in range(start, cfg.epochs):

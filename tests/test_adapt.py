@@ -281,7 +281,8 @@ def test_adapt_by_whitening_alone_writes_an_embedder_an_index_accepts(drives_wh:
     assert info["pooling"] == "gem" and info["projection"] == "whitening (placerec adapt), 32 dimensions"
 
 
-def test_fine_tuning_then_whitening_resumes_and_keeps_what_was_learnt(drives_wh: Path, tmp_path: Path) -> None:
+def test_fine_tuning_then_whitening_resumes_and_keeps_what_was_learnt(drives_wh: Path, tmp_path: Path,
+                                                                      caplog: pytest.LogCaptureFixture) -> None:
     """The whitening is fitted on the fine-tuned backbone's pooled descriptor (not on a learnt
     projection, nor on the whitening an earlier run wrote into the same file), with GeM's learnt p."""
     frames = drives_wh / "drives" / "manifest.csv"
@@ -294,11 +295,20 @@ def test_fine_tuning_then_whitening_resumes_and_keeps_what_was_learnt(drives_wh:
     tuned_p = float(last["embedder_state"]["pool.p"])
     assert tuned_p != 3.0  # learnt (it starts at 3): else the next check proves nothing
     assert float(load_model(str(out)).embedder.pool.p.detach()) == pytest.approx(tuned_p)
-    out2 = adapt(frames, tmp_path / "ft.pt", spec, replace(optim, epochs=2), workers=0, resume=True)
+    with caplog.at_level("INFO"):
+        out2 = adapt(frames, tmp_path / "ft.pt", spec, replace(optim, epochs=2, lr=5e-4), workers=0, resume=True)
     ck2 = read_checkpoint(out2)
     assert ck2["embedder"]["proj_dim"] == 32 and ck2["meta"]["whitening"]["fine_tuned"]
     assert read_checkpoint(out2.with_suffix(".last.pt"))["train_state"]["epoch"] == 1  # 0-based: the second epoch
-    assert len(out2.with_suffix(".log.csv").read_text().splitlines()) == 3  # header and both epochs
+    log_rows = out2.with_suffix(".log.csv").read_text().splitlines()
+    assert len(log_rows) == 3 and float(log_rows[2].split(",")[1]) == pytest.approx(5e-4)  # the new --lr, said
+    assert "continuing with --lr 0.0005 (the run started with 0.001)" in caplog.text
+    caplog.clear()
+    with caplog.at_level("INFO"):
+        adapt(frames, tmp_path / "ft.pt", spec, replace(optim, epochs=1, lr=5e-4), workers=0, resume=True)
+    assert "trained 2 epoch(s) already and --epochs is 1: nothing to train" in caplog.text
+    with pytest.raises(PlacerecError, match=r"other settings \(--whiten\)"):
+        adapt(frames, tmp_path / "ft.pt", replace(spec, whiten=16), replace(optim, epochs=3), workers=0, resume=True)
 
 
 def test_pair_whitening_shrinks_what_varies_within_a_place_brute_force() -> None:

@@ -44,18 +44,25 @@ def test_detection_picks_the_model_of_each_real_image_and_says_why(name: str) ->
         assert abs(geo.r_outer - 270) < 10 and geo.r_outer > geo.height / 2
 
 
-def test_a_circle_cut_by_all_four_edges_is_fitted_to_the_black_corners() -> None:
-    """A fisheye whose circle runs past every edge (only the corners black) is a frame lens, its
-    circle fitted to the corners' arcs; a crop with no black corner at all stays a perspective image."""
+def test_a_circle_cut_by_the_edges_is_fitted_to_the_black_corners() -> None:
+    """A fisheye whose circle runs past two or four edges (only the corners black) is a frame lens,
+    its circle fitted to the corners' arcs, the same circle in every crop and in a mirrored crop; a
+    crop with no black corner at all stays a perspective image."""
     img = cv2.imread(str(DATA / "fisheye_fau.jpg"))  # circle radius ~540 about (543.5, 543.5)
     full, _ = detect_camera(img)
-    for w, h in ((900, 700), (1000, 750)):
+    centres = []
+    for w, h in ((900, 700), (1000, 750), (1088, 700), (1088, 600)):  # four edges cut; top and bottom only
         x0, y0 = 544 - w // 2, 544 - h // 2
-        geo, why = detect_camera(img[y0:y0 + h, x0:x0 + w])
+        crop = img[y0:y0 + h, x0:x0 + w]
+        geo, why = detect_camera(crop)
         assert geo.model == "frame" and "corners" in why, why
-        tol = 0.015 * full.r_outer  # the two estimates (whole circle, four corner arcs) agree within 1%
+        tol = 0.015 * full.r_outer  # the two estimates (whole circle, corner arcs) agree within 1%
         assert abs(geo.cx - (full.cx - x0)) < tol and abs(geo.cy - (full.cy - y0)) < tol
         assert abs(geo.r_outer - full.r_outer) < tol
+        mirrored, _ = detect_camera(crop[:, ::-1].copy())
+        assert abs((w - 1 - mirrored.cx) - geo.cx) < 2 and abs(mirrored.r_outer - geo.r_outer) < 2
+        centres.append((geo.cx + x0, geo.cy + y0, geo.r_outer))
+    assert np.ptp(np.array(centres), axis=0).max() < 2  # one circle, whatever the crop
     geo, why = detect_camera(img[244:844, 144:944])  # 800 x 600: the circle covers the whole frame
     assert geo.model == "perspective", why
 
@@ -205,6 +212,12 @@ def test_resolve_geometry_detects_the_model_over_the_data_set_and_logs_why(tmp_p
         resolve_geometry(m, CameraGeometry.parse("catadioptric"))  # a fisheye has no camera reflection
     assert "a 360-degree panorama is 2:1" in caplog.text and "no camera reflection" in caplog.text
     assert "overrides it" not in caplog.text  # the model was given: no hint to give it
+    shifted = np.zeros_like(img)
+    shifted[:, 60:] = img[:, :-60]  # the same lens 60 px to the right: two cameras in one data set
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        resolve_geometry(read_manifest(_manifest(tmp_path, [img, shifted] * 2, "two.csv")))
+    assert "circles disagree by up to" in caplog.text
 
 
 def test_an_index_of_panoramas_detects_them_answers_and_refuses_another_frame_size(

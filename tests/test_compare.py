@@ -63,3 +63,17 @@ def test_the_rebuild_hint_names_only_flags_index_build_accepts() -> None:
     assert rebuild_flags(ckpt, [built, ckpt]) == "--model emb.pt"  # a checkpoint fixes its pooling and size
     frame = {**built, "variant": "geometry=frame", "geometry": "frame"}
     assert rebuild_flags(frame, [built, frame]).endswith("--geometry frame")
+
+
+def test_variants_are_checked_before_anything_is_built(tiny_wh: Path, tmp_path: Path, monkeypatch) -> None:
+    from placerec import build
+    from placerec.embed import EmbedOptions
+
+    build.build_index(tiny_wh / "manifest.csv", tmp_path / "idx", model="resnet18", weights="random", input_size=32,
+                      split="train", options=EmbedOptions(workers=0, cache_dir=None))
+    monkeypatch.setattr(build, "build_index", lambda *a, **k: pytest.fail("built before the spec was checked"))
+    for spec, words in (("model=nowhere.pt", "neither a backbone"), ("geometry=500,500,40", "outside the index's"),
+                        ("geometry=frame;geometry=circle", "geometry=V1|V2")):
+        with pytest.raises(OptionError) as e:
+            compare(tmp_path / "idx", tiny_wh / "manifest.csv", spec, split="test")
+        assert words in str(e.value), (spec, str(e.value))

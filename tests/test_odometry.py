@@ -203,3 +203,29 @@ def test_difference_channel_is_the_range_change_a_translation_makes():
     assert pair_batch(sw, np.array([[0, 1]])).shape == (1, 2, 16, bins)  # the paper's input: the two sweeps
     net = OdometryNet(OdometrySpec(conv=(4, 4, 8, 8), fc=(8,)), 16, bins)
     assert net.convs[0].in_channels == 3 and net(x).shape == (1, 3)
+
+
+def test_azimuth_alignment_reads_the_turn_from_the_sweeps(drives):
+    """The classical turn estimate that --align gives the network is a function of the two sweeps:
+    a sweep against itself turned by k bins gives k exactly, and on the rendered drives the shift
+    follows the true heading change (brute force over every consecutive pair)."""
+    from placerec.odometry import Sweeps, azimuth_shifts, pair_batch
+
+    sw = read_sweeps(drives, need_pose=True)
+    bins = sw.images.shape[-1]
+    i = 10
+    for k in (-7, 0, 3, 20):  # a turn of the sensor by k bins rolls its image by -k (rotate_pairs)
+        turned = Sweeps(sw.manifest, np.stack([sw.images[i], np.roll(sw.images[i], -k, axis=-1)]),
+                        np.stack([sw.ranges[i], np.roll(sw.ranges[i], -k, axis=-1)]), None, np.zeros(2),
+                        np.zeros(2, bool))
+        got = azimuth_shifts(turned, np.array([[0, 1]]))
+        assert got.tolist() == [k]
+        x = pair_batch(turned, np.array([[0, 1]]), True, got)
+        assert np.allclose(x[0, 0], x[0, 1]) and np.allclose(x[0, 2], 0)  # aligned: no difference left
+    pairs, y = make_pairs(sw, (1,), False)
+    keep = ~sw.kidnap[pairs[:, 1]]
+    est = azimuth_shifts(sw, pairs) * 360.0 / bins
+    err = np.abs((est - y[:, 2] + 180) % 360 - 180)
+    turning = keep & (np.abs(y[:, 2]) > 2 * 360.0 / bins)  # the aisle-end turns (18 deg per sweep here)
+    assert turning.sum() > 20 and np.sign(est[turning]).tolist() == np.sign(y[turning, 2]).tolist()
+    assert err[turning].mean() < 360.0 / bins and err[keep].mean() < 360.0 / bins  # within a bin (2.8 deg)
