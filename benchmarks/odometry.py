@@ -60,6 +60,8 @@ def main() -> None:
     ap.add_argument("--sweeps", type=int, default=4, help="labelled sweeps (the index of the tracking rows)")
     ap.add_argument("--data", type=Path, default=None)
     ap.add_argument("--no-cnn", action="store_true", help="ICP only (no CNN training); tracking uses ICP odometry")
+    ap.add_argument("--align", action="store_true", help="the CNN with OdometrySpec.align (not in the paper)")
+    ap.add_argument("--name", default="odometry", help="results file name")
     args = ap.parse_args()
     t0 = time.time()
     base = args.data or Path(tempfile.mkdtemp(prefix="placerec-odometry-"))
@@ -76,7 +78,7 @@ def main() -> None:
     else:
         for f in (model, model.with_suffix(".last.pt")):
             f.unlink(missing_ok=True)
-        train_odometry(train_csv, model, OdometrySpec(), OptimConfig(epochs=args.epochs, lr=1e-3, batch=32,
+        train_odometry(train_csv, model, OdometrySpec(align=args.align), OptimConfig(epochs=args.epochs, lr=1e-3, batch=32,
                                                                      optimizer="adam"))
     train_s = time.time() - t
     rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", icp=True)
@@ -116,7 +118,7 @@ def main() -> None:
                           f"{e['error_m']['p95']:.3f} m |")
     res["elapsed_s"] = time.time() - t0
     n_pairs = rep["pairs"]
-    write("odometry", res, "\n".join(lines) + "\n\n" + "\n".join(track_rows) + f"\n\n{args.drives - args.test_drives} "
+    write(args.name, res, "\n".join(lines) + "\n\n" + "\n".join(track_rows) + f"\n\n{args.drives - args.test_drives} "
           f"training drives, {args.test_drives} held out ({n_pairs} consecutive pairs), {args.frames} sweeps each at "
           f"{args.rate:g} Hz, 16 x {args.bins} range images, {args.epochs} epochs (train {train_s:.0f} s). Rendering "
           f"{render_s:.0f} s; total {res['elapsed_s'] / 60:.1f} min.")
