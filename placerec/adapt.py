@@ -1,8 +1,11 @@
 """Stage: adapt an embedding to a site from its unlabelled drives (``placerec adapt``).
 
-Fine-tunes an embedder (default: the ImageNet EfficientNet-Lite0) with a metric-learning loss
-whose positives and negatives come only from the drives' order and odometry
-(:mod:`placerec.tasks.adapt`); no position label is read, so a manifest of drives needs only
+By default it trains nothing: it learns a whitening of the embedder's descriptor (default: the
+ImageNet EfficientNet-Lite0) from pairs of frames of one place, which come only from the drives'
+order and odometry and from revisits across drives mined by sequence matching, and writes it as the
+embedder's projection. With ``--epochs N`` it first fine-tunes the network with a metric-learning
+loss on positives and negatives from the same sources (:mod:`placerec.tasks.adapt`), measured below
+the whitening alone (docs/RESULTS.md §7). No position label is read, so a manifest of drives needs only
 ``path`` and, for more than one drive, ``sequence``; ``timestamp`` and odometry
 (``x_odom,y_odom[,heading_odom]`` or ``dx,dy[,dheading]``) make the pairs better. The result is an
 ordinary ``embed`` checkpoint: ``placerec index build REFS.csv --model adapted.pt``.
@@ -61,12 +64,12 @@ class AdaptSpec:
             many dimensions on the drives' embeddings and make it the embedder's projection (0: none).
         whitening: ``pairs`` (default: learnt from frames of one place, by the drives' order and
             odometry and by the revisits across drives: :func:`placerec.tasks.adapt.fit_pair_whitening`;
-            measured 1.0-1.4 points of recall@1 above PCA on two built-in sites, docs/RESULTS.md §7)
+            measured 0.7 and 1.4 points of recall@1 above PCA on two built-in sites, docs/RESULTS.md §7)
             or ``pca`` (:func:`placerec.tasks.adapt.fit_whitening`). whiten_reg: the pairs'
             covariance regularisation. whiten_shrink: added to each PCA component's standard deviation.
         fine_tune: train with the metric-learning loss first (``--epochs N``). Default: whitening
-            alone, measured best on the built-in warehouse (docs/RESULTS.md §7: +10.3 points of
-            recall@1 over off the shelf; fine-tuning +6.6, fine-tuning then whitening +8.6).
+            alone, measured best on the built-in warehouse (docs/RESULTS.md §7: +11.0 points of
+            recall@1 over off the shelf; fine-tuning +6.6, fine-tuning then whitening +9.6).
     """
 
     model: str = "efficientnet_lite0"
