@@ -61,6 +61,7 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=None)
     ap.add_argument("--no-cnn", action="store_true", help="ICP only (no CNN training); tracking uses ICP odometry")
     ap.add_argument("--align", action="store_true", help="the CNN with OdometrySpec.align (not in the paper)")
+    ap.add_argument("--calibrate", action="store_true", help="the CNN with OdometrySpec.calibrate (not in the paper)")
     ap.add_argument("--name", default="odometry", help="results file name")
     args = ap.parse_args()
     t0 = time.time()
@@ -78,7 +79,7 @@ def main() -> None:
     else:
         for f in (model, model.with_suffix(".last.pt")):
             f.unlink(missing_ok=True)
-        train_odometry(train_csv, model, OdometrySpec(align=args.align), OptimConfig(epochs=args.epochs, lr=1e-3, batch=32,
+        train_odometry(train_csv, model, OdometrySpec(align=args.align, calibrate=args.calibrate), OptimConfig(epochs=args.epochs, lr=1e-3, batch=32,
                                                                      optimizer="adam"))
     train_s = time.time() - t
     rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", icp=True)

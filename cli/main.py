@@ -1192,6 +1192,9 @@ def odometry_train(
     align: Annotated[bool, typer.Option(help="Not in the paper: turn the second sweep onto the first by "
                                         "cross-correlation over azimuth; the network learns the translation and the "
                                         "rest of the turn.")] = False,
+    calibrate: Annotated[bool, typer.Option(help="Not in the paper: rescale the predicted dx, dy by factors fitted "
+                                            "on the validation pairs (a squared loss learns steps that are too "
+                                            "short where the sweeps hide them).")] = False,
     seed: Annotated[int, typer.Option()] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     quiet: Quiet = False,
@@ -1202,7 +1205,7 @@ def odometry_train(
     from placerec.trainer import OptimConfig
 
     spec = OdometrySpec(conv=_ints(conv, "conv"), fc=_ints(fc, "fc"), gaps=_ints(gaps, "gaps"), reverse=reverse,
-                        autoencoder_epochs=autoencoder_epochs, align=align)
+                        autoencoder_epochs=autoencoder_epochs, align=align, calibrate=calibrate)
     train_odometry(sequences, out, spec, OptimConfig(epochs=epochs, lr=lr, batch=batch, seed=seed, optimizer="adam"),
                    val_sequences=val, resume=resume)
     typer.echo(f"{out}: lidar odometry model; log {out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}")

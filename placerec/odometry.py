@@ -68,6 +68,7 @@ class OdometrySpec:
     rotate: bool = False  # augment: turn both sweeps of a pair by a random azimuth (see rotate_pairs)
     difference: bool = True  # not in the paper: a third channel, the range change between the sweeps (pair_batch)
     align: bool = False  # not in the paper: turn the second sweep onto the first by correlation (azimuth_shifts)
+    calibrate: bool = False  # not in the paper: rescale dx, dy by factors fitted on the validation pairs (calibrate)
 
     @property
     def channels(self) -> int:
@@ -428,7 +429,29 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
         state = torch.load(files.last, map_location="cpu", weights_only=True)["train_state"]
     log.info("lidar odometry: %d training pairs, %d validation pairs, range images %d x %d", len(tr), len(va), *shape)
     fit(task, optim, files, state)
+    if spec.calibrate and len(va):
+        calibrate(out, sw, pairs[va], y[va])
     return out
+
+
+def calibrate(model_path: Path, sw: Sweeps, pairs: np.ndarray, true: np.ndarray) -> tuple[float, float]:
+    """Fit, on held-out pairs, the factor per translation component (least squares through the
+    origin) that undoes the shrinkage of a squared-loss regression where the sweeps hide the step (a
+    corridor hides the forward motion: measured 25% short on the benchmark's aisle), and store it in
+    the model (``calibration``), which :class:`OdometryModel` applies."""
+    from placerec.io import load_torch
+
+    m = OdometryModel(model_path)
+    pred = predict(m.net, sw, pairs, m.mean, m.scale)
+    fac = []
+    for k in range(2):
+        den = float(pred[:, k] @ pred[:, k])
+        fac.append(float(np.clip(pred[:, k] @ true[:, k] / den, 0.1, 10.0)) if den > 1e-12 else 1.0)
+    ck = load_torch(model_path, ODOMETRY_FORMAT, "odometry model", "", "", "")
+    ck["calibration"] = fac
+    save_torch(model_path, ck)
+    log.info("calibration on %d held-out pairs: dx x%.3f, dy x%.3f", len(pairs), *fac)
+    return fac[0], fac[1]
 
 
 # --------------------------------------------------------------------------- running
@@ -446,6 +469,7 @@ class OdometryModel:
         self.net.load_state_dict(ck["state"])
         self.net.eval()
         self.mean, self.scale = np.array(ck["mean"]), np.array(ck["scale"])
+        self.calibration = np.r_[ck.get("calibration", [1.0, 1.0]), 1.0]  # dx, dy factors; the turn as is
 
     def consecutive(self, sw: Sweeps) -> tuple[np.ndarray, np.ndarray, float]:
         """``(pairs, motions [P, 3], ms per estimate at batch 1)`` for every consecutive pair of a sequence."""
@@ -454,7 +478,7 @@ class OdometryModel:
                                 f"{self.shape}")
         idx = [(i, i + 1) for i in range(len(sw.sequence) - 1) if sw.sequence[i] == sw.sequence[i + 1]]
         pairs = np.array(idx, np.int64).reshape(-1, 2)
-        motion = predict(self.net, sw, pairs, self.mean, self.scale)
+        motion = predict(self.net, sw, pairs, self.mean, self.scale) * self.calibration
         ts = []
         with torch.inference_mode():
             self.net.eval()

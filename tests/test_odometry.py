@@ -229,3 +229,28 @@ def test_azimuth_alignment_reads_the_turn_from_the_sweeps(drives):
     turning = keep & (np.abs(y[:, 2]) > 2 * 360.0 / bins)  # the aisle-end turns (18 deg per sweep here)
     assert turning.sum() > 20 and np.sign(est[turning]).tolist() == np.sign(y[turning, 2]).tolist()
     assert err[turning].mean() < 360.0 / bins and err[keep].mean() < 360.0 / bins  # within a bin (2.8 deg)
+
+
+def test_calibration_is_the_least_squares_factor_and_is_applied(drives, tmp_path):
+    """--calibrate stores, per translation component, the factor that best maps the predicted steps of
+    the validation pairs onto the true ones (brute force: no other factor does better on them), and
+    the model applies it to every estimate."""
+    import torch
+
+    from placerec.odometry import predict
+
+    out = tmp_path / "cal.pt"
+    train_odometry(drives, out, OdometrySpec(conv=(8, 8, 16, 16), fc=(32,), calibrate=True),
+                   OptimConfig(epochs=2, lr=1e-3, batch=16, optimizer="adam"))
+    fac = torch.load(out, weights_only=True)["calibration"]
+    m = OdometryModel(out)
+    sw = read_sweeps(drives, need_pose=True)
+    pairs, y = make_pairs(sw, (1, 2, 3), True)
+    va = np.arange(int(0.9 * len(pairs)), len(pairs))  # train_odometry's validation pairs without --val
+    pred = predict(m.net, sw, pairs[va], m.mean, m.scale)
+    for k in range(2):
+        sse = lambda f: float(((f * pred[:, k] - y[va, k]) ** 2).sum())  # noqa: E731
+        assert all(sse(fac[k]) <= sse(f) + 1e-9 for f in np.linspace(0.1, 3.0, 59)), (k, fac[k])
+    cp, mot, _ = m.consecutive(sw)
+    raw = predict(m.net, sw, cp, m.mean, m.scale)
+    assert np.allclose(mot[:, :2], raw[:, :2] * np.array(fac)) and np.allclose(mot[:, 2], raw[:, 2])
