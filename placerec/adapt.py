@@ -94,23 +94,34 @@ class AdaptSpec:
     fine_tune: bool = False
 
 
-def _revisits(emb: Embedder, manifest: Manifest, geo: CameraGeometry, drives: list[Drive], spec: AdaptSpec,
-              workers: int) -> dict[int, list[int]] | None:
-    """Matches between the training drives in the initial embedding (None with fewer than 2 drives)."""
+def _embed_frames(emb: Embedder, manifest: Manifest, geo: CameraGeometry, workers: int, desc: str
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Every frame's descriptor (rows: manifest rows) in ``emb`` as it is now, and which were readable."""
     from placerec.embed import EmbedOptions, embed_manifest
     from placerec.models.embedder import LoadedModel, state_digest
 
+    emb.eval()
+    loaded = LoadedModel(emb, "adapt", state_digest(emb.config, emb.state_dict()), None)
+    return embed_manifest(loaded, manifest, geo, EmbedOptions(cache_dir=None, workers=workers, backend="torch"),
+                          desc=f"embedding drives {desc}")
+
+
+def _match_drives(vecs: np.ndarray, drives: list[Drive], spec: AdaptSpec) -> dict[int, list[int]]:
+    """Revisits across ``drives`` in the descriptors ``vecs`` (rows: manifest rows), spread along the
+    drives' odometry by ``spec.revisit_reach``."""
+    found = mine_revisits(vecs, drives, spec.revisit_window, spec.revisit_ratio)
+    return propagate_revisits(found, drives, spec.revisit_reach) if spec.revisit_reach > 0 else found
+
+
+def _revisits(emb: Embedder, manifest: Manifest, geo: CameraGeometry, drives: list[Drive], spec: AdaptSpec,
+              workers: int) -> dict[int, list[int]] | None:
+    """Matches between the training drives in the initial embedding (None with fewer than 2 drives)."""
     if len(drives) < 2:
         log.info("one training drive: no revisits across drives to mine")
         return None
-    emb.eval()
-    loaded = LoadedModel(emb, "adapt:init", state_digest(emb.config, emb.state_dict()), None)
-    vecs, _ = embed_manifest(loaded, manifest, geo, EmbedOptions(cache_dir=None, workers=workers, backend="torch"),
-                             desc="embedding drives to mine revisits")
+    vecs, _ = _embed_frames(emb, manifest, geo, workers, "to mine revisits")
     emb.train()
-    found = mine_revisits(vecs, drives, spec.revisit_window, spec.revisit_ratio)
-    if spec.revisit_reach > 0:
-        found = propagate_revisits(found, drives, spec.revisit_reach)
+    found = _match_drives(vecs, drives, spec)
     n = sum(len(d.rows) for d in drives)
     log.info("revisits across drives: %d matches, %d of %d frames matched (stretches of %d frames, ratio %.2f)",
              sum(len(v) for v in found.values()) // 2, len(found), n, 2 * spec.revisit_window + 1, spec.revisit_ratio)
@@ -160,7 +171,8 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
     if resume:
         if not last.is_file():
             raise PlacerecError(f"--resume: no {last} to resume; drop --resume to start afresh")
-        prev = read_checkpoint(last).get("meta") or {}
+        last_ck = read_checkpoint(last)
+        prev = last_ck.get("meta") or {}
         if prev.get("data") != str(Path(frames).resolve()):
             raise PlacerecError(f"--resume: {last} was adapted on {prev.get('data')}, not {Path(frames).resolve()}; "
                                 "resume on the same drives, or drop --resume")
@@ -171,7 +183,7 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
                               f"--{k.replace('_', '-')}" for k in changed)
             raise PlacerecError(f"--resume: {last} was adapted with other settings ({flags}); use the same flags, "
                                 "or drop --resume")
-        resume_state = read_checkpoint(last)["train_state"]
+        resume_state = last_ck["train_state"]
     emb = init_embedder(TrainSpec(task="embed", model=spec.model, init=spec.init, size=spec.size,
                                   proj_dim=spec.proj_dim), optim.seed, AdaptTask.pooling)
     net = TaskNet(emb, "embed", 0, "triplet")
@@ -196,7 +208,6 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
     if spec.fine_tune:
         task.setup(train_drives, val_drives, spec.rules, spec.groups, spec.per_group, spec.loss, revisits,
                    spec.revisit_share, remine)
-    if spec.fine_tune:
         fit(task, optim, RunFiles(best=out, last=last), resume_state)
     if spec.whiten:
         _whiten(out if spec.fine_tune else None, emb, task, manifest, geo, drives, spec, workers, out)
@@ -207,8 +218,7 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
             drives: list[Drive], spec: AdaptSpec, workers: int, out: Path) -> None:
     """Replace ``out`` by the embedder (the best fine-tuned one, or ``init``) with a whitening
     projection fitted on the embeddings of every drive's frames (no labels)."""
-    from placerec.embed import EmbedOptions, embed_manifest
-    from placerec.models.embedder import LoadedModel, embedder_from_checkpoint, save_checkpoint, state_digest
+    from placerec.models.embedder import embedder_from_checkpoint, save_checkpoint
     from placerec.tasks.adapt import fit_pair_whitening, fit_whitening, positive_pairs
 
     ck = read_checkpoint(best) if best is not None else None
@@ -217,12 +227,7 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
     # fine-tuned projection, or the whitening of an earlier run written into the same file, is replaced)
     emb = Embedder(replace(tuned.config, proj_dim=None, prenorm=False), tuned.backbone)
     emb.pool = tuned.pool  # GeM's p is learnt in fine-tuning
-    emb.eval()
-    loaded = LoadedModel(emb, "adapt:whiten", state_digest(emb.config, emb.state_dict()), None)
-    rows = np.concatenate([d.rows for d in drives])
-    vecs, ok = embed_manifest(loaded, manifest.subset(rows), geo,
-                              EmbedOptions(cache_dir=None, workers=workers, backend="torch"),
-                              desc="embedding drives for the whitening")
+    vecs, ok = _embed_frames(emb, manifest, geo, workers, "for the whitening")  # the drives are every row
     n = int(ok.sum())
     if n < MIN_WHITEN_FRAMES:
         raise PlacerecError(f"{manifest.source}: {n} readable frame(s) are too few to fit a whitening (at least "
@@ -233,19 +238,11 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
                     spec.whiten)
     method, pair_counts = spec.whitening, {}
     if method == "pairs":
-        full = np.zeros((len(manifest), vecs.shape[1]), dtype=np.float32)
-        full[rows] = vecs
-        good = np.zeros(len(manifest), dtype=bool)
-        good[rows] = ok
-        found = None
-        if len(drives) > 1 and spec.revisits:
-            found = mine_revisits(full, drives, spec.revisit_window, spec.revisit_ratio)
-            if spec.revisit_reach > 0:
-                found = propagate_revisits(found, drives, spec.revisit_reach)
+        found = _match_drives(vecs, drives, spec) if len(drives) > 1 and spec.revisits else None
         within = positive_pairs(drives, spec.rules)
         across = positive_pairs([], spec.rules, found)
         pairs = np.concatenate([within, across])
-        pairs = pairs[good[pairs].all(1)]
+        pairs = pairs[ok[pairs].all(1)]
         pair_counts = {"within_drives": int(len(within)), "across_drives": int(len(across))}
         if len(pairs) < MIN_WHITEN_FRAMES:
             log.warning("whitening: only %d pairs of frames of one place in the drives; a PCA whitening instead",
@@ -256,7 +253,7 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
             log.info("whitening from %d pairs of frames of one place: %d within drives (by %s), %d across drives "
                      "(revisits)", len(pairs), len(within), by, len(across))
             index_of = np.full(len(manifest), -1)
-            index_of[rows[ok]] = np.arange(int(ok.sum()))
+            index_of[ok] = np.arange(n)
             mu, proj = fit_pair_whitening(vecs[ok], index_of[pairs], dim, spec.whiten_reg)
     if method == "pca":
         mu, proj = fit_whitening(vecs[ok], dim, spec.whiten_shrink)

@@ -151,12 +151,17 @@ class Localizer(ABC):
             out, files = out[ok], [f for f, good in zip(files, ok) if good]
         return self.results(out, [str(p) for p in files], n)
 
-    def query_timed(self, path: str | Path) -> QueryResult:
-        """One image end to end at batch 1, with the seconds of each of :data:`STAGES`."""
+    def input_geometry(self, files: list[Path]) -> CameraGeometry:
+        """The geometry inputs are cut with; a model without numbers (``--geometry frame``) is first
+        completed by detection on ``files`` (:func:`placerec.camera.complete`), once."""
         from placerec.camera import complete
 
-        self.geometry = complete(self.geometry, [Path(path)])  # --geometry MODEL: detected on the first image
-        x, t_load, t_pre = timed_input(path, self.geometry, self.model.config)
+        self.geometry = complete(self.geometry, files)
+        return self.geometry
+
+    def query_timed(self, path: str | Path) -> QueryResult:
+        """One image end to end at batch 1, with the seconds of each of :data:`STAGES`."""
+        x, t_load, t_pre = timed_input(path, self.input_geometry([Path(path)]), self.model.config)
         t2 = time.perf_counter()
         out = self.outputs(x)
         t3 = time.perf_counter()

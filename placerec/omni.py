@@ -284,7 +284,7 @@ def detect_camera(image: np.ndarray, model: str | None = None) -> tuple[CameraGe
     h, w = grey.shape
     if model in ("equirect", "perspective"):
         return CameraGeometry.whole_frame(model, w, h), f"{model} (given)"
-    _, small = _small(grey)
+    s, small = _small(grey)  # one reduced copy for every measure below
     border = np.concatenate([small[:3].ravel(), small[-3:].ravel(), small[:, :3].ravel(), small[:, -3:].ravel()])
     dark_border = float((border < DARK).mean())
     if model is None and EQUIRECT_ASPECT[0] <= w / h <= EQUIRECT_ASPECT[1] and dark_border < 0.5:
@@ -296,11 +296,11 @@ def detect_camera(image: np.ndarray, model: str | None = None) -> tuple[CameraGe
         if model is not None:
             raise
         return CameraGeometry.whole_frame("perspective", w, h), "perspective: no image circle found"
-    outside, dark, ratio = _surround(grey, geo)
+    outside, dark, ratio = _surround(s, small, geo)
     cut = _cut_edges(geo)
     if model is not None:
         return geo, f"{model} (given), circle measured: {geo.describe()}"
-    arc = _corner_arc_circle(grey) if geo.r_inner <= 0 else None
+    arc = _corner_arc_circle(s, small, w, h) if geo.r_inner <= 0 else None
     if arc is not None:  # a lens circle cut by two or more edges: what is left black is the corners
         cx, cy, r = arc
         geo = CameraGeometry(cx=cx, cy=cy, r_outer=r, width=w, height=h, model="frame")
@@ -323,13 +323,13 @@ def detect_camera(image: np.ndarray, model: str | None = None) -> tuple[CameraGe
                  "outside")
 
 
-def _corner_arc_circle(grey: np.ndarray) -> tuple[float, float, float] | None:
+def _corner_arc_circle(s: float, small: np.ndarray, w: int, h: int) -> tuple[float, float, float] | None:
     """The image circle of a lens whose circle is cut by the frame's edges, fitted to the edges of the
     black regions in the frame's corners (full-resolution centre and radius), or None: unless at
     least three corners are black and one circle (algebraic least squares, refitted without
     outliers) runs along their edges within 1.5% of its radius, cut by at least two edges (a circle
-    inside the frame, or cut by one edge, is measured well by :func:`detect_geometry`)."""
-    s, small = _small(grey)
+    inside the frame, or cut by one edge, is measured well by :func:`detect_geometry`). ``small``: the
+    ``w x h`` frame reduced by ``s`` (:func:`_small`)."""
     hh, ww = small.shape
     dark = (small < DARK).astype(np.uint8)
     n, lab = cv2.connectedComponents(dark)
@@ -356,16 +356,16 @@ def _corner_arc_circle(grey: np.ndarray) -> tuple[float, float, float] | None:
     if keep.mean() < 0.8 or np.median(res[keep]) > 0.015 * r:
         return None
     geo = CameraGeometry(cx=(cx + 0.5) / s - 0.5, cy=(cy + 0.5) / s - 0.5, r_outer=r / s,
-                         width=grey.shape[1], height=grey.shape[0], model="frame")
+                         width=w, height=h, model="frame")
     if len(_cut_edges(geo)) < 2:
         return None
     return geo.cx, geo.cy, geo.r_outer
 
 
-def _surround(grey: np.ndarray, geo: CameraGeometry) -> tuple[float, float, float]:
+def _surround(s: float, small: np.ndarray, geo: CameraGeometry) -> tuple[float, float, float]:
     """The frame outside the circle (4% margin): its share of the frame, the share of it that is
-    dark, and its median brightness over the median inside the circle (the annulus for a mirror)."""
-    s, small = _small(grey)
+    dark, and its median brightness over the median inside the circle (the annulus for a mirror);
+    ``small``: the frame reduced by ``s`` (:func:`_small`)."""
     hh, ww = small.shape
     yy, xx = np.mgrid[0:hh, 0:ww]
     d = np.hypot(xx - ((geo.cx + 0.5) * s - 0.5), yy - ((geo.cy + 0.5) * s - 0.5)) / (geo.r_outer * s)

@@ -21,7 +21,7 @@ from placerec.errors import OptionError, PlacerecError
 from placerec.localizer import Candidates, Localizer
 from placerec.models.embedder import LoadedModel, load_model
 from placerec.models.heads import task_net
-from placerec.omni import CameraGeometry
+from placerec.omni import CameraGeometry, yaw_matrix
 from placerec.vote import Answer
 
 
@@ -90,11 +90,8 @@ class CheckpointLocalizer(Localizer):
                           use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
         from torch.utils.data import DataLoader
 
-        from placerec.camera import complete
-
         cfg = self.model.config
-        self.geometry = complete(self.geometry, files)
-        ds = ImageDataset(files, self.geometry, cfg.input_size, cfg.mean, cfg.std)
+        ds = ImageDataset(files, self.input_geometry(files), cfg.input_size, cfg.mean, cfg.std)
         dl = DataLoader(ds, batch_size=self.options.batch_size, collate_fn=_collate, num_workers=0)
         width = 2 if self.mode == "regress" else len(self.classes)
         out = np.full((len(files), width), np.nan, dtype=np.float64)
@@ -141,20 +138,18 @@ def rotated_views(batch: torch.Tensor, n: int, geometry: CameraGeometry | None =
         raise OptionError(f"--rotations {n}: a perspective camera has no yaw symmetry (turning changes what it sees); "
                           "use --rotations 1")
     width = batch.shape[3]
+    geo = geometry if geometry is not None else CameraGeometry(cx=0.0, cy=0.0, r_outer=1.0)  # about the centre
+    # F.affine_grid maps output to input in normalised coordinates (align_corners=False): the inverse of the
+    # augmentation's OpenCV map (omni.yaw_matrix, input to output pixels), so both paths turn alike
+    norm = np.array([[2 / width, 0, 1 / width - 1], [0, 2 / width, 1 / width - 1], [0, 0, 1]])
     views = []
     for i in range(n):
         if kind == "shift":
             rolled = torch.roll(batch, int(round(i * width / n)), dims=3)
             views.append(rolled.contiguous(memory_format=torch.channels_last))
             continue
-        t = 2 * np.pi * i / n
-        rot = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
-        c = np.zeros(2)
-        if geometry is not None and geometry.model == "frame" and geometry.width and geometry.height:
-            d = np.array([geometry.width, geometry.height], dtype=np.float64)
-            rot = np.diag(1 / d) @ rot @ np.diag(d)
-            c = (2 * np.array([geometry.cx, geometry.cy]) + 1) / d - 1  # circle centre, normalised coordinates
-        theta = torch.tensor(np.c_[rot, c - rot @ c], dtype=batch.dtype)
+        forward = np.vstack([yaw_matrix(geo, width, 360.0 * i / n), [0.0, 0.0, 1.0]])
+        theta = torch.tensor((norm @ np.linalg.inv(forward) @ np.linalg.inv(norm))[:2], dtype=batch.dtype)
         grid = F.affine_grid(theta.expand(len(batch), 2, 3), list(batch.shape), align_corners=False)
         views.append(F.grid_sample(batch, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
                      .contiguous(memory_format=torch.channels_last))

@@ -12,7 +12,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from placerec.camera import complete
 from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model
 from placerec.errors import PlacerecError
 from placerec.index import PlaceIndex
@@ -82,8 +81,7 @@ class IndexLocalizer(Localizer):
         opts = replace(self.options, skip_bad=skip_bad)
         if not use_cache:
             opts = replace(opts, cache_dir=None, features=None)
-        self.geometry = complete(self.geometry, files)
-        return embed_files(self.model, files, self.geometry, opts, desc=desc)
+        return embed_files(self.model, files, self.input_geometry(files), opts, desc=desc)
 
     def search(self, outputs: np.ndarray, n: int) -> Candidates:
         dist, ids = self.index.search(outputs, n)

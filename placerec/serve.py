@@ -56,10 +56,7 @@ class Server:
 
     def frame(self, path: Path) -> tuple[Any, np.ndarray, dict[str, Any]]:
         """One image's candidates over the rotations, their views, and its single-image answer."""
-        from placerec.camera import complete
-
-        self.loc.geometry = complete(self.loc.geometry, [Path(path)])  # --geometry MODEL: detected on the first
-        x, _, _ = timed_input(path, self.loc.geometry, self.loc.model.config)
+        x, _, _ = timed_input(path, self.loc.input_geometry([Path(path)]), self.loc.model.config)
         cands, view = rotated_candidates(self.loc, x, self.loc.k, self.rotations)
         return cands, view, self.loc.answer(cands, 0)[0].to_dict()
 

@@ -200,8 +200,8 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
             log.warning("--resume: continuing with --lr %g (the run started with %g)", cfg.lr, first)
             ratio = cfg.lr / first
             for g in opt.param_groups:
+                g["initial_lr"] = g.get("initial_lr", g["lr"]) * ratio
                 g["lr"] *= ratio
-                g["initial_lr"] = g.get("initial_lr", g["lr"] / ratio) * ratio
             if hasattr(sched, "base_lrs"):
                 sched.base_lrs = [b * ratio for b in sched.base_lrs]
         if start >= cfg.epochs:
