@@ -60,6 +60,8 @@ def augment(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator, inner
     for its yaw (:func:`placerec.omni.turn_input`: none for a perspective camera) and mask (default:
     a circle with ``inner_ratio``)."""
     s = img.shape[0]
+    if geometry is None:  # the circle the input was cut to
+        geometry = CameraGeometry(cx=(s - 1) / 2, cy=(s - 1) / 2, r_outer=s / 2, r_inner=inner_ratio * s / 2)
     out = img
     if cfg.center_jitter > 0:
         r = cfg.center_jitter * s / 2
@@ -68,10 +70,7 @@ def augment(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator, inner
         out = cv2.warpAffine(out, m, (s, s), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
     yaw = 180.0 if cfg.max_yaw_deg is None else cfg.max_yaw_deg
     if yaw > 0:
-        angle = float(rng.uniform(-yaw, yaw))
-        if geometry is None:
-            geometry = CameraGeometry(cx=(s - 1) / 2, cy=(s - 1) / 2, r_outer=s / 2, r_inner=inner_ratio * s / 2)
-        out = turn_input(out, geometry, angle)
+        out = turn_input(out, geometry, float(rng.uniform(-yaw, yaw)))
     if cfg.lights_off > 0 and rng.random() < cfg.lights_off:
         out = _lights_off(out, rng)
     if cfg.brightness > 0 or cfg.gamma > 0:
@@ -83,7 +82,7 @@ def augment(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator, inner
         out = cv2.GaussianBlur(out, (0, 0), float(rng.uniform(0.5, 1.5)))
     if out is img:
         out = img.copy()
-    mask = circle_mask(s, round(inner_ratio, 4)) if geometry is None else input_mask(geometry, s)
+    mask = input_mask(geometry, s)
     if mask is not None:
         out[~mask] = 0
     return out
