@@ -27,10 +27,17 @@ from placerec import progress
 from placerec.errors import OptionError, PlacerecError, one_line, os_error_line
 from placerec.io import dumps
 
-app = typer.Typer(rich_markup_mode=None, help=__doc__.split("\n")[0], no_args_is_help=True, add_completion=False,
+
+def _app(**kw: Any) -> typer.Typer:
+    """A Typer app with click's plain help layout: rich's panels squeeze the help of commands with
+    many options into narrow columns at 80 columns."""
+    return typer.Typer(rich_markup_mode=None, **kw)
+
+
+app = _app(help=__doc__.split("\n")[0], no_args_is_help=True, add_completion=False,
                   pretty_exceptions_enable=False)
-index_app = typer.Typer(rich_markup_mode=None, help="Build, extend and inspect index directories.", no_args_is_help=True)
-synth_app = typer.Typer(rich_markup_mode=None, help="The built-in synthetic omnidirectional warehouse.", no_args_is_help=True)
+index_app = _app(help="Build, extend and inspect index directories.", no_args_is_help=True)
+synth_app = _app(help="The built-in synthetic omnidirectional warehouse.", no_args_is_help=True)
 
 
 class DefaultCommandGroup(typer.core.TyperGroup):
@@ -44,11 +51,11 @@ class DefaultCommandGroup(typer.core.TyperGroup):
         return super().parse_args(ctx, args)
 
 
-pretrain_app = typer.Typer(rich_markup_mode=None, 
+pretrain_app = _app(
     cls=DefaultCommandGroup,
     help="Self-supervised radial-patch pretraining: placerec pretrain UNLABELLED --out CKPT, "
          "or placerec pretrain preview IMAGE.")
-embed_app = typer.Typer(rich_markup_mode=None, 
+embed_app = _app(
     cls=DefaultCommandGroup,
     help="Embeddings as a file: placerec embed MANIFEST --model M --out FEATURES (new images appended), "
          "or placerec embed info FEATURES.")
@@ -56,7 +63,7 @@ app.add_typer(pretrain_app, name="pretrain")
 app.add_typer(embed_app, name="embed")
 app.add_typer(index_app, name="index")
 app.add_typer(synth_app, name="synth")
-odometry_app = typer.Typer(rich_markup_mode=None, help="LiDAR odometry: a CNN on consecutive range images, ICP beside it.",
+odometry_app = _app(help="LiDAR odometry: a CNN on consecutive range images, ICP beside it.",
                            no_args_is_help=True)
 app.add_typer(odometry_app, name="odometry")
 

@@ -38,9 +38,12 @@ def parse_compare(spec: str) -> dict[str, list[str]]:
         sep = "|" if key == "geometry" else ","
         if key in out:
             raise OptionError(f"--compare {spec!r}: {key} is named twice; list its values once ({key}=V1{sep}V2)")
-        values = [v.strip() for v in vals.split(sep) if v.strip()]
-        if not values:
+        values = [v.strip() for v in vals.split(sep)]
+        if not any(values):
             raise OptionError(f"--compare {spec!r}: {key} has no values")
+        if not all(values):
+            raise OptionError(f"--compare {spec!r}: {key} has an empty value (values are separated by {sep!r}, "
+                              "without one at either end)")
         if key == "geometry":
             from placerec.omni import CameraGeometry
 
@@ -139,6 +142,9 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
                 settings = {**settings, "pooling": cfg.get("pooling", "gem"), "size": str(cfg.get("input_size") or "")}
             run(idx, ", ".join(f"{k_}={v}" for k_, v in zip(keys, combo)), settings)
     rows.sort(key=lambda r: (-r["recall"].get("1", 0.0), -(r["accuracy"] if r["accuracy"] == r["accuracy"] else 0.0)))
+    for r in rows:  # what the rebuild hint names: the index's own references and a new folder beside it
+        r["manifest"] = meta.get("manifest") or "REFERENCES.csv"
+        r["index"] = str(index_dir)
     return rows
 
 
@@ -171,8 +177,14 @@ def format_compare(rows: list[dict[str, Any]]) -> str:
     best = rows[0]
     lines.append(f"best: {best['variant']} (recall@1 {100 * best['recall'].get('1', float('nan')):.1f}%)"
                  + ("" if best["variant"] == "as built" else
-                    f"; rebuild the index with it (placerec index build ... {rebuild_flags(best, rows)})"))
+                    f"; rebuild the index with it (placerec index build {best.get('manifest', 'REFERENCES.csv')} "
+                    f"--out {_new_dir(best.get('index'))} {rebuild_flags(best, rows)})"))
     return "\n".join(lines)
+
+
+def _new_dir(index: str | None) -> str:
+    """A folder name for the rebuilt index beside the compared one (``index build`` refuses an existing one)."""
+    return f"{str(index).rstrip('/')}_best" if index else "NEW_INDEX"
 
 
 def rebuild_flags(best: dict[str, Any], rows: list[dict[str, Any]]) -> str:

@@ -40,12 +40,20 @@ def test_compare_matches_indexes_built_by_hand(tiny_wh: Path, tmp_path: Path,
     _run("evaluate", tmp_path / "gem", man, "--split", "test", "--compare", "pooling=avg", "--quiet")
     out = capsys.readouterr().out
     assert "as built" in out and "pooling=avg" in out and "best:" in out
+    from placerec.compare import format_compare
+
+    variant = next(r for r in rows if r["variant"] != "as built")  # as if a variant had won
+    table = format_compare([variant, *(r for r in rows if r is not variant)])
+    hint = table.split("rebuild the index with it (", 1)[1].rsplit(")", 1)[0]
+    # a command to paste: the index's own references, a new folder beside it, no "..."
+    assert hint.startswith(f"placerec index build {man.resolve()} --out {tmp_path / 'gem'}_best --model ")
 
 
 @pytest.mark.parametrize(("spec", "words"), [
     ("pooling=max", "pooling is avg or gem"), ("colour=1,2", "KEY one of"), ("size=big", "whole pixels"),
     ("", "at least one"), ("model=a,b,c;size=64,96,128", "9 variants"), ("size=8", "[32, 1024]"),
-    ("size=64;size=96", "size is named twice"), ("geometry=circle,frame", "separated by |")])
+    ("size=64;size=96", "size is named twice"), ("geometry=circle,frame", "separated by |"),
+    ("geometry=circle|", "empty value"), ("pooling=avg,,gem", "empty value")])
 def test_bad_compare_specs_are_refused(spec: str, words: str) -> None:
     with pytest.raises(OptionError, match=None) as e:
         parse_compare(spec)

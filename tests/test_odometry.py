@@ -249,7 +249,7 @@ def test_calibration_is_the_least_squares_factor_and_is_applied(drives, tmp_path
     va = np.arange(int(0.9 * len(pairs)), len(pairs))  # train_odometry's validation pairs without --val
     pred = predict(m.net, sw, pairs[va], m.mean, m.scale)
     for k in range(2):
-        sse = lambda f: float(((f * pred[:, k] - y[va, k]) ** 2).sum())  # noqa: E731
+        sse = lambda f, k=k: float(((f * pred[:, k] - y[va, k]) ** 2).sum())  # noqa: E731
         assert all(sse(fac[k]) <= sse(f) + 1e-9 for f in np.linspace(0.1, 3.0, 59)), (k, fac[k])
     cp, mot, _ = m.consecutive(sw)
     raw = predict(m.net, sw, cp, m.mean, m.scale)
