@@ -276,3 +276,28 @@ def test_the_pretext_cuts_patches_around_a_circle_and_refuses_images_without_one
     for model in ("equirect", "perspective"):
         with pytest.raises(OptionError, match=f"drives: .* images are {model}"):
             pretext_geometry(CameraGeometry.whole_frame(model, 512, 256), "drives")
+
+
+def test_serve_matches_a_perspective_camera_at_one_rotation_as_track_does(tmp_path: Path) -> None:
+    """``serve --rotations 8`` on a perspective camera answers each frame as it is (like ``track``),
+    instead of stopping at rotated_views' error."""
+    import io
+
+    from placerec.build import build_index
+    from placerec.embed import EmbedOptions
+    from placerec.localizer import open_localizer
+    from placerec.serve import Server
+
+    img = cv2.imread(str(DATA / "chelsea.jpg"))
+    man = _manifest(tmp_path, [img, cv2.flip(img, 1), img[::-1].copy()])
+    opts = EmbedOptions(workers=0, cache_dir=None)
+    build_index(man, tmp_path / "idx", model="resnet18", weights="random", input_size=32, options=opts,
+                geometry=CameraGeometry.whole_frame("perspective", img.shape[1], img.shape[0]))
+    loc = open_localizer(tmp_path / "idx", k=2, options=opts)
+    answers = []
+    for rotations in (1, 8):
+        out = io.StringIO()
+        Server(loc, rotations=rotations).run([str(tmp_path / "im1.jpg")], out)
+        answers.append(json.loads(out.getvalue()))
+    assert "error" not in answers[1], answers[1]
+    assert answers[1]["answer"] == answers[0]["answer"] and answers[1]["answer"]["label"] == "1"
