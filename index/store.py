@@ -181,13 +181,16 @@ def search_exact(references: np.ndarray, queries: np.ndarray, k: int) -> tuple[n
     d = np.maximum(d, 0)
     kk = min(k, references.shape[0])
     order = np.lexsort((np.broadcast_to(np.arange(references.shape[0]), d.shape), d), axis=1)[:, :kk]
-    dist = np.take_along_axis(d, order, 1).astype(np.float32)
-    ids = order.astype(np.int64)
-    if kk < k:
-        pad = k - kk
-        dist = np.hstack([dist, np.full((len(queries), pad), np.inf, np.float32)])
-        ids = np.hstack([ids, np.full((len(queries), pad), -1, np.int64)])
-    return dist, ids
+    return pad_results(np.take_along_axis(d, order, 1).astype(np.float32), order.astype(np.int64), k)
+
+
+def pad_results(dist: np.ndarray, ids: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``[Q, kk]`` results padded to ``k`` columns as Faiss pads them: distance inf, id -1."""
+    short = k - dist.shape[1]
+    if short <= 0:
+        return dist, ids
+    return (np.hstack([dist, np.full((len(dist), short), np.inf, np.float32)]),
+            np.hstack([ids, np.full((len(ids), short), -1, np.int64)]))
 
 
 @dataclass
@@ -358,11 +361,7 @@ class PlaceIndex:
         pd = np.take_along_axis(d, part, 1)
         order = np.lexsort((part, pd), axis=1)
         ids = np.take_along_axis(part, order, 1).astype(np.int64)
-        dist = np.take_along_axis(pd, order, 1).astype(np.float32)
-        if kk < k:
-            dist = np.hstack([dist, np.full((len(q), k - kk), np.inf, np.float32)])
-            ids = np.hstack([ids, np.full((len(q), k - kk), -1, np.int64)])
-        return dist, ids
+        return pad_results(np.take_along_axis(pd, order, 1).astype(np.float32), ids, k)
 
     def _half_view(self) -> Any:
         """The codes of a bf16 store (``SQbf16``) as an ``[N, D]`` torch bfloat16 tensor.
@@ -427,11 +426,7 @@ class PlaceIndex:
         kk = min(k, n)
         order = np.lexsort((short, dist), axis=1)[:, :kk]
         ids = np.take_along_axis(short, order, 1).astype(np.int64)
-        out = np.take_along_axis(dist, order, 1)
-        if kk < k:
-            out = np.hstack([out, np.full((len(q), k - kk), np.inf, np.float32)])
-            ids = np.hstack([ids, np.full((len(q), k - kk), -1, np.int64)])
-        return out, ids
+        return pad_results(np.take_along_axis(dist, order, 1), ids, k)
 
     def _half_fast(self, q: np.ndarray, k: int) -> bool:
         """Whether the bf16 pass beats Faiss's own ``SQbf16`` search on this machine: timed once per index

@@ -31,6 +31,10 @@ def test_padding_with_minus_one_when_k_exceeds_count():
     assert np.isinf(d[0, 3:]).all()
     _, ir = search_exact(emb, emb[:1], 5)
     assert ir[0, 3:].tolist() == [-1, -1]
+    half = PlaceIndex.build(emb, rows, ["path", "x", "y", "cell"], "SQbf16")  # the bf16 pass pads alike
+    half._half_path = "bf16-pass"
+    dh, ih = half.search(emb[:2], 5)
+    assert ih[:, 3:].tolist() == [[-1, -1]] * 2 and np.isinf(dh[:, 3:]).all() and set(ih[0, :3].tolist()) == {0, 1, 2}
 
 
 def test_save_load_roundtrip_and_add(tmp_path):
