@@ -90,9 +90,28 @@ def pretrain(
     meta = {"model": model, "init": init, "task": asdict(task), "optim": asdict(optim), "loss": loss,
             "samples_per_image": samples_per_image, "fixed_samples": fixed_samples, "images": len(manifest),
             "data": str(Path(unlabelled).resolve())}
-    fit(PretextTask(net, ds, task, loss, geo, optim, workers, meta), optim, RunFiles(best=out, last=out),
-        resume_state)
+    history = fit(PretextTask(net, ds, task, loss, geo, optim, workers, meta), optim, RunFiles(best=out, last=out),
+                  resume_state)
+    at_chance = stayed_at_chance(history, task, len(ds))
+    if at_chance:
+        log.warning("%s: %s", out, at_chance)
     return out
+
+
+def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, samples: int) -> str | None:
+    """A sentence when the last epoch's training slot accuracy (fresh samples) is within 3 binomial
+    standard deviations of chance: the pretext taught the network nothing, so the checkpoint is a
+    random init in effect (the demo's setting does so for about one seed in three; docs/RESULTS.md §2e)."""
+    if not history or "train_slot_acc" not in history[-1]:
+        return None
+    acc = float(history[-1]["train_slot_acc"])
+    slots = samples * (task.n_patches - task.first_informative_slot)
+    margin = 3.0 * float(np.sqrt(task.chance * (1.0 - task.chance) / max(slots, 1)))
+    if acc > task.chance + margin:
+        return None
+    return (f"the pretext stayed at chance (last epoch's slot accuracy {acc:.3f}, chance {task.chance:.3f}): its "
+            "weights are a random init in effect; train longer (--epochs), with fewer --patches, or from --init "
+            "imagenet")
 
 
 def pretext_geometry(geo: CameraGeometry, source: str) -> CameraGeometry:

@@ -261,10 +261,12 @@ def test_pretext_learns_on_fresh_samples_and_generalises_to_held_out_images(labe
         assert acc < chance + 3 * sd, (acc, chance, sd)  # stuck at 1/N, as the issue found
 
 
-def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path):
+def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path, caplog):
     """The transfer path: a short pretraining run writes a checkpoint whose backbone the
-    embedder (``placerec index build`` / ``train --init``) loads strictly."""
+    embedder (``placerec index build`` / ``train --init``) loads strictly; a run this short stays at
+    chance, and says so."""
     import csv
+    import logging
 
     from placerec.models.embedder import load_model
     from placerec.pretrain import pretrain
@@ -273,10 +275,14 @@ def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path):
 
     out = tmp_path / "pt.pt"
     task = RadialPatchTask(3, out_size=48)
-    pretrain(tiny_wh / "unlabelled", out, task, optim=OptimConfig(epochs=2, lr=1e-3, batch=6, optimizer="adam"),
-             workers=0)
+    with caplog.at_level(logging.WARNING, logger="placerec.pretrain"):
+        pretrain(tiny_wh / "unlabelled", out, task, optim=OptimConfig(epochs=2, lr=1e-3, batch=6, optimizer="adam"),
+                 workers=0)
     log = list(csv.DictReader((tmp_path / "pt.log.csv").open()))
     assert len(log) == 2 and all(np.isfinite(float(r["train_loss"])) for r in log)
+    # 4 steps on 12 images x 2 informative slots: chance 0.5 + 3 sd = 0.81, far above what this run reaches
+    assert float(log[-1]["train_slot_acc"]) < 0.5 + 3 * np.sqrt(0.25 / (12 * 2))
+    assert "stayed at chance" in caplog.text
     assert (tmp_path / "pt.png").is_file()
     m = load_model(str(out))
     r = load_model("resnet18", input_size=48, pooling="avg")
@@ -287,6 +293,21 @@ def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path):
     e = init_embedder(TrainSpec(task="embed", model="resnet18", init=str(out), size=48), seed=1, pooling="avg")
     want = m.embedder.backbone.state_dict()
     assert all(torch.equal(v, want[k]) for k, v in e.backbone.state_dict().items())
+
+
+def test_a_pretext_at_chance_is_told_from_one_that_learned():
+    """3 binomial sd over the epoch's informative slots: 4 patches, 1,000 images, absolute labels
+    (chance 0.25, 4,000 slots, sd 0.0068): 0.263 (the demo's seed 1) is chance, 0.30 is not."""
+    from placerec.pretrain import stayed_at_chance
+
+    task = RadialPatchTask(4, out_size=64, labels="absolute", max_rotation_deg=22.5)
+    assert "stayed at chance" in stayed_at_chance([{"train_slot_acc": 0.263}], task, 1000)
+    assert stayed_at_chance([{"train_slot_acc": 0.30}], task, 1000) is None
+    assert stayed_at_chance([{"train_slot_acc": 0.263}], task, 10) is not None  # few samples: a wide margin
+    rel = RadialPatchTask(3, out_size=64)  # relative: chance 1/2 over 2 informative slots
+    assert stayed_at_chance([{"train_slot_acc": 0.52}], rel, 1000) is not None
+    assert stayed_at_chance([{"train_slot_acc": 0.56}], rel, 1000) is None
+    assert stayed_at_chance([], rel, 1000) is None
 
 
 def test_resume_gives_the_same_weights(tiny_wh, tmp_path):
