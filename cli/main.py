@@ -910,10 +910,16 @@ def _preset(name: str):  # type: ignore[no-untyped-def]
     return preset(name)
 
 
-def _task(patches: int, size: int, **kw: object):  # type: ignore[no-untyped-def]
+def _task(patches: int, size: int, labels: str, max_rotation: float | None):  # type: ignore[no-untyped-def]
+    """The pretext of the command line; an unset --max-rotation is the most each labelling allows:
+    a quarter slot (90/N degrees) for absolute labels, the full circle for relative ones."""
     from placerec.pretext import RadialPatchTask
 
-    return RadialPatchTask(n_patches=patches, out_size=size, **kw)  # type: ignore[arg-type]
+    if patches < 2:  # before 90 / patches: RadialPatchTask says what is wrong
+        return RadialPatchTask(n_patches=patches, out_size=size, labels=labels)
+    if max_rotation is None:
+        max_rotation = 90.0 / patches if labels == "absolute" else 180.0
+    return RadialPatchTask(n_patches=patches, out_size=size, labels=labels, max_rotation_deg=max_rotation)
 
 
 class _DefaultCommand(typer.core.TyperCommand):
@@ -930,7 +936,8 @@ class _DefaultCommand(typer.core.TyperCommand):
 def pretrain_run(
     unlabelled: Annotated[Path, typer.Argument(help="Folder of unlabelled images or a manifest CSV.")],
     out: Annotated[Path, typer.Option("--out", help="Checkpoint to write (every epoch).")],
-    patches: Annotated[int, typer.Option(help="Radial patches N (2..10; 4 was best in the seed).")] = 4,
+    patches: Annotated[int, typer.Option(help="Radial patches N (2..10; the seed found 4 best; 3 with absolute "
+                                         "labels learns on every seed at a CPU budget, docs/RESULTS.md §2e).")] = 3,
     model: Annotated[str, typer.Option(help="Backbone: resnet18 or efficientnet_lite0.")] = "resnet18",
     init: Annotated[str, typer.Option(help="random, imagenet or a state-dict file.")] = "random",
     epochs: Annotated[Optional[int], typer.Option(help="Epochs (default: 10, or the preset's) (the seed: 100).")
@@ -945,11 +952,14 @@ def pretrain_run(
         help="Network input side (default: 64, as train and the demo: the cheapest side where the pretext "
              "learns on 2 CPU cores; the seed: 224).")] = None,
     preset: PresetOpt = "cpu",
-    labels: Annotated[str, typer.Option(help="relative (offset to slot 0's patch; learnable under any "
-                                        "rotation) or absolute (the seed's; needs --max-rotation <= slot/4).")
-                      ] = "relative",
-    max_rotation: Annotated[float, typer.Option(help="Random rotation of the image first, up to +-this many "
-                                                "degrees (180 = uniform).")] = 180.0,
+    labels: Annotated[str, typer.Option(help="absolute (the seed's: slot j names its patch; needs images "
+                                        "with a consistent heading, e.g. drives along aisles, and --max-rotation "
+                                        "<= slot/4) or relative (offset to slot 0's patch; learnable under any "
+                                        "rotation, for images at any heading).")] = "absolute",
+    max_rotation: Annotated[Optional[float], typer.Option(help="Random rotation of the image first, up to +-this "
+                                                          "many degrees (default: a quarter slot, 90/N, for "
+                                                          "absolute labels; 180 = uniform for relative).")
+                            ] = None,
     samples_per_image: Annotated[Optional[int], typer.Option(
         help="Pretext samples per image per epoch (default: 1, or the preset's) (seed: 2).")] = None,
     loss: Annotated[str, typer.Option(help="ce (per-slot cross-entropy) or bce (the seed's multi-hot BCE).")
@@ -972,7 +982,7 @@ def pretrain_run(
     samples_per_image = _or(samples_per_image, p.samples_per_image)
 
     optim = OptimConfig(epochs=epochs, lr=lr, step=step, batch=batch, seed=seed, bf16=bf16, optimizer=optimizer)
-    task = _task(patches, size, labels=labels, max_rotation_deg=max_rotation)
+    task = _task(patches, size, labels, max_rotation)
     pretrain(unlabelled, out, task, model=model, init=init, optim=optim,
              samples_per_image=samples_per_image, loss=loss, workers=workers, geometry=_geometry(geometry),
              resume=resume, fixed_samples=fixed_samples, skip_bad=skip_bad)
@@ -984,12 +994,12 @@ def pretrain_run(
 def pretrain_preview(
     image: Annotated[Path, typer.Argument(help="An omnidirectional image.")],
     out: Annotated[Path, typer.Option("--out", help="PNG or JPEG to write, a new file.")],
-    patches: Annotated[int, typer.Option(help="Radial patches N.")] = 4,
+    patches: Annotated[int, typer.Option(help="Radial patches N.")] = 3,
     size: Annotated[int, typer.Option(help="Output side in pixels.")] = 224,
-    labels: Annotated[str, typer.Option(help="relative or absolute (see placerec pretrain --help).")
-                      ] = "relative",
-    max_rotation: Annotated[float, typer.Option(help="Rotation up to +-this many degrees (180 = uniform).")
-                            ] = 180.0,
+    labels: Annotated[str, typer.Option(help="absolute or relative (see placerec pretrain --help).")
+                      ] = "absolute",
+    max_rotation: Annotated[Optional[float], typer.Option(
+        help="Rotation up to +-this many degrees (default: 90/N for absolute labels, 180 for relative).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the sample.")] = 0,
     geometry: Geometry = None, overwrite: Overwrite = False,
 ) -> None:
@@ -997,7 +1007,7 @@ def pretrain_preview(
     _setup(True)
     from placerec.pretrain import preview
 
-    task = _task(patches, size, labels=labels, max_rotation_deg=max_rotation)
+    task = _task(patches, size, labels, max_rotation)
     typer.echo(str(preview(image, out, task, seed=seed, geometry=_geometry(geometry), overwrite=overwrite)))
 
 

@@ -3,14 +3,16 @@
 Stages, each skipped when its output is already on disk (an interrupted demo resumes):
 
 1. render the synthetic warehouse (11 sweeps of the 438-cell aisle, unlabelled drives along it);
-2. pretrain a ResNet18 with the radial-patch task on the unlabelled images (4 patches, absolute
-   labels under a rotation of at most a quarter slot: the drives keep the aisle's heading, and this
-   variant transfers best, docs/RESULTS.md §2d);
+2. pretrain a ResNet18 with the radial-patch task on the unlabelled images (3 patches, absolute
+   labels under a rotation of at most a quarter slot: the drives keep the aisle's heading; this
+   variant learns on every seed and transfers, docs/RESULTS.md §2e), and the ImageNet
+   EfficientNet-Lite0 with the same task (the in-domain ImageNet + radial-patch row);
 3. fine-tune its first 3 stages (the rest random) as a retrieval embedding (classifier over
-   cells, embedding before it), and the same network from a random init at the same budget;
+   cells, embedding before it), the same network from a random init at the same budget, and the
+   ImageNet + radial-patch EfficientNet-Lite0 (whole);
    adapt the ImageNet EfficientNet-Lite0 to the site from 6 unlabelled drives (``placerec adapt``:
    no position labels);
-4. build indexes of the training sweeps: both fine-tuned embedders, off-the-shelf ImageNet
+4. build indexes of the training sweeps: the three fine-tuned embedders, off-the-shelf ImageNet
    EfficientNet-Lite0, the adapted one, and the untrained random ResNet18 as the control every trained row must
    beat (on this synthetic aisle it is hard to beat: docs/RESULTS.md §1, §2c);
 5. evaluate each on the held-out sweeps and write ``summary.md`` with the plots.
@@ -55,10 +57,18 @@ class DemoConfig:
     pretrain_optimizer: str = "adam"  # SGD at lr 0.01 stays at chance at this budget
     pretrain_lr: float = 1e-3
     train_epochs: int = 3
-    patches: int = 4
+    # 3 patches, absolute labels: the pretext leaves chance on every seed within the demo's ~310 steps
+    # (4 patches stayed at chance for one seed in three) and beats random init at fine-tuning on every
+    # measure by more than the seed spread (docs/RESULTS.md §2e)
+    patches: int = 3
     pretrain_labels: str = "absolute"
-    pretrain_max_rotation: float = 22.5  # a quarter slot of 4 patches: absolute labels stay identifiable
+    pretrain_max_rotation: float = 30.0  # a quarter slot of 3 patches: absolute labels stay identifiable
     init_stages: int = 3  # backbone stages taken from the pretext (stem, layer1, layer2)
+    # the row a user with unlabelled drives of their own site runs: the pretext trained from the ImageNet
+    # EfficientNet-Lite0 on them, then fine-tuned whole (at 3 epochs, stages 1-4 with the rest at random
+    # init reach half the accuracy: docs/RESULTS.md §2e)
+    imagenet_pretext: bool = True
+    imagenet_init_stages: int | None = None
     batch: int = 32
     step: int | None = None
     samples_per_image: int = 1
@@ -93,6 +103,24 @@ def _complete(ckpt: Path, epochs: int, expect: dict[str, Any] | None = None) -> 
     return len(meta.get("history", [])) >= epochs
 
 
+def _pretext_stage(cfg: DemoConfig, data: Path, pt: Path, model: str, init: str, workers: int) -> None:
+    """Radial-patch pretraining of ``model`` from ``init`` on the unlabelled drives into ``pt``
+    (skipped when finished with these settings, redone when they changed)."""
+    task = RadialPatchTask(cfg.patches, out_size=cfg.input_size, labels=cfg.pretrain_labels,
+                           max_rotation_deg=cfg.pretrain_max_rotation)
+    expect = {"task": asdict(task), "model": model, "init": init}
+    if _complete(pt, cfg.pretrain_epochs, expect):
+        return
+    log.info("[2/5] radial-patch pretraining (%s from %s, %d patches, %s labels, %d px, %d epochs)", model, init,
+             cfg.patches, cfg.pretrain_labels, cfg.input_size, cfg.pretrain_epochs)
+    if pt.is_file() and not _complete(pt, 0, expect):
+        pt.unlink()  # an earlier demo's pretext with other settings: start afresh
+    pretrain(data / "unlabelled", pt, task, model=model, init=init,
+             optim=OptimConfig(epochs=cfg.pretrain_epochs, batch=cfg.batch, lr=cfg.pretrain_lr,
+                               optimizer=cfg.pretrain_optimizer),
+             samples_per_image=cfg.samples_per_image, workers=workers, resume=pt.is_file())
+
+
 def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int = 2) -> dict[str, Any]:
     """Run every stage (skipping finished ones) and return the summary rows."""
     cfg = DemoConfig.from_preset("full" if full else "demo")
@@ -114,28 +142,26 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
 
     t = time.perf_counter()
     pt = out / "pretext.pt"
-    task = RadialPatchTask(cfg.patches, out_size=cfg.input_size, labels=cfg.pretrain_labels,
-                           max_rotation_deg=cfg.pretrain_max_rotation)
-    if not _complete(pt, cfg.pretrain_epochs, {"task": asdict(task)}):
-        log.info("[2/5] radial-patch pretraining (ResNet18, %d patches, %s labels, %d px, %d epochs)", cfg.patches,
-                 cfg.pretrain_labels, cfg.input_size, cfg.pretrain_epochs)
-        if pt.is_file() and not _complete(pt, 0, {"task": asdict(task)}):
-            pt.unlink()  # an earlier demo's pretext with other settings: start afresh
-        pretrain(data / "unlabelled", pt, task,
-                 model="resnet18", optim=OptimConfig(epochs=cfg.pretrain_epochs, batch=cfg.batch,
-                                                     lr=cfg.pretrain_lr, optimizer=cfg.pretrain_optimizer),
-                 samples_per_image=cfg.samples_per_image, workers=workers, resume=pt.is_file())
+    _pretext_stage(cfg, data, pt, "resnet18", "random", workers)
     timings["pretrain"] = time.perf_counter() - t
-
-    embedders = {"train": (out / "embedder.pt", str(pt), cfg.init_stages),
-                 "train_random": (out / "embedder_random.pt", "random", None)}
-    for stage, (emb, init, stages) in embedders.items():
+    pt_in = out / "pretext_imagenet.pt"
+    if cfg.imagenet_pretext:
         t = time.perf_counter()
-        spec = TrainSpec(task="embed", model="resnet18", init=init, label="cell", size=cfg.input_size,
+        _pretext_stage(cfg, data, pt_in, "efficientnet_lite0", "imagenet", workers)
+        timings["pretrain_imagenet"] = time.perf_counter() - t
+
+    embedders = {"train": (out / "embedder.pt", "resnet18", str(pt), cfg.init_stages),
+                 "train_random": (out / "embedder_random.pt", "resnet18", "random", None)}
+    if cfg.imagenet_pretext:
+        embedders["train_imagenet"] = (out / "embedder_imagenet_rp.pt", "efficientnet_lite0", str(pt_in),
+                                       cfg.imagenet_init_stages)
+    for stage, (emb, model, init, stages) in embedders.items():
+        t = time.perf_counter()
+        spec = TrainSpec(task="embed", model=model, init=init, label="cell", size=cfg.input_size,
                          val_fraction=0.05, init_stages=stages)
         last = emb.with_suffix(".last.pt")
         if not _complete(last, cfg.train_epochs, {"spec": asdict(spec)}):
-            log.info("[3/5] fine-tuning the retrieval embedding from %s (%d epochs)",
+            log.info("[3/5] fine-tuning the %s retrieval embedding from %s (%d epochs)", model,
                      "the pretext weights" if init != "random" else "a random init", cfg.train_epochs)
             train(data / "manifest.csv", emb, spec, OptimConfig(epochs=cfg.train_epochs, batch=cfg.batch,
                                                                  step=cfg.step), workers=workers,
@@ -158,6 +184,9 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         f"radial-patch pretrained ResNet18 (stages 1-{cfg.init_stages}), fine-tuned":
             dict(model=str(embedders["train"][0])),
         "random-init ResNet18, fine-tuned (same budget)": dict(model=str(embedders["train_random"][0])),
+        **({"ImageNet + radial-patch EfficientNet-Lite0" + (f" (stages 1-{cfg.imagenet_init_stages})"
+                                                             if cfg.imagenet_init_stages else "") + ", fine-tuned":
+            dict(model=str(embedders["train_imagenet"][0]))} if cfg.imagenet_pretext else {}),
         "ImageNet EfficientNet-Lite0, off the shelf": dict(model="efficientnet_lite0", input_size=cfg.input_size),
         f"ImageNet EfficientNet-Lite0 adapted from {cfg.adapt_drives} unlabelled drives (placerec adapt)":
             dict(model=str(adapted)),
@@ -255,8 +284,10 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         "",
         summary_table(rows),
         "",
-        f"Stage times: render {t.get('render', 0):.0f} s, pretrain {t.get('pretrain', 0):.0f} s, "
-        f"fine-tune {t.get('train', 0):.0f} s (from random: {t.get('train_random', 0):.0f} s), "
+        f"Stage times: render {t.get('render', 0):.0f} s, pretrain {t.get('pretrain', 0):.0f} s"
+        + (f" (from ImageNet: {t['pretrain_imagenet']:.0f} s)" if "pretrain_imagenet" in t else "") + ", "
+        f"fine-tune {t.get('train', 0):.0f} s (from random: {t.get('train_random', 0):.0f} s"
+        + (f", ImageNet + radial-patch: {t['train_imagenet']:.0f} s" if "train_imagenet" in t else "") + "), "
         + (f"adapt {t['adapt']:.0f} s, " if "adapt" in t else "") + "index+evaluate "
         + ", ".join(f"{r['build_s'] + r['evaluate_s']:.0f} s" for r in rows)
         + (f", tracking {t['track']:.0f} s" if "track" in t else "")

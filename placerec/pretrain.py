@@ -109,9 +109,11 @@ def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, sam
     margin = 3.0 * float(np.sqrt(task.chance * (1.0 - task.chance) / max(slots, 1)))
     if acc > task.chance + margin:
         return None
+    hint = (" (absolute labels need images with a consistent heading: --labels relative for images at any heading)"
+            if task.labels == "absolute" else "")
     return (f"the pretext stayed at chance (last epoch's slot accuracy {acc:.3f}, chance {task.chance:.3f}): its "
             "weights are a random init in effect; train longer (--epochs), with fewer --patches, or from --init "
-            "imagenet")
+            f"imagenet{hint}")
 
 
 def pretext_geometry(geo: CameraGeometry, source: str) -> CameraGeometry:

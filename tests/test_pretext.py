@@ -327,3 +327,29 @@ def test_resume_gives_the_same_weights(tiny_wh, tmp_path):
     with pytest.raises(PlacerecError, match="other settings"):
         pretrain(tiny_wh / "unlabelled", part, RadialPatchTask(4, out_size=48),
                  optim=OptimConfig(epochs=3, batch=8), workers=0, resume=True)
+
+
+def test_cli_pretrain_defaults_are_the_measured_ones(tiny_wh, tmp_path):
+    """``placerec pretrain`` without task flags: 3 patches, absolute labels, a quarter-slot rotation
+    (docs/RESULTS.md §2e); ``--labels relative`` alone gets the full circle, ``--patches 4`` 22.5°."""
+    from placerec.cli.main import _task, main
+
+    from placerec.models.embedder import read_checkpoint
+
+    out = tmp_path / "pt.pt"
+    with pytest.raises(SystemExit) as e:
+        main(["pretrain", str(tiny_wh / "unlabelled"), "--out", str(out), "--epochs", "1", "--size", "32",
+              "--batch", "6", "--workers", "0", "--quiet"])
+    assert e.value.code in (0, None)
+    t = read_checkpoint(out)["meta"]["task"]
+    assert (t["n_patches"], t["labels"], t["max_rotation_deg"]) == (3, "absolute", 30.0)
+
+    def task_of(patches, labels, rotation):
+        t = _task(patches, 32, labels, rotation)
+        return t.n_patches, t.labels, t.max_rotation_deg
+
+    assert task_of(3, "relative", None) == (3, "relative", 180.0)
+    assert task_of(4, "absolute", None) == (4, "absolute", 22.5)
+    assert task_of(3, "relative", 10.0) == (3, "relative", 10.0)
+    with pytest.raises(PlacerecError, match="quarter slot"):
+        _task(3, 32, "absolute", 60.0)
