@@ -57,9 +57,13 @@ def batch_of(task: RadialPatchTask, crops: list[np.ndarray], idx: np.ndarray, rn
 
 def learning_curve(train: list[np.ndarray], held: list[np.ndarray], n: int, size: int, model: str, init: str,
                    steps: int, batch: int, lr: float, optimizer: str = "adam", eval_every: int = 50,
-                   seed: int = 0, max_rotation_deg: float = 180.0) -> dict[str, Any]:
-    """Train on fresh samples of ``train``; evaluate on one fixed sample per ``held`` image."""
-    task = RadialPatchTask(n, out_size=size, max_rotation_deg=max_rotation_deg)
+                   seed: int = 0, max_rotation_deg: float = 180.0, labels: str = "relative") -> dict[str, Any]:
+    """Train on fresh samples of ``train``; evaluate on one fixed sample per ``held`` image.
+    ``labels="absolute"`` needs ``max_rotation_deg <= 90 / n`` (a quarter slot); a negative
+    ``max_rotation_deg`` means exactly that bound."""
+    if max_rotation_deg < 0:
+        max_rotation_deg = 90.0 / n
+    task = RadialPatchTask(n, out_size=size, max_rotation_deg=max_rotation_deg, labels=labels)
     torch.manual_seed(seed)
     emb = build_embedder(model, init, pooling="avg", input_size=size, seed=seed)
     net = PretextNet(emb, n).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
@@ -107,7 +111,8 @@ def learning_curve(train: list[np.ndarray], held: list[np.ndarray], n: int, size
     sd_img = math.sqrt(p0 * (1 - p0) / len(held))
     best = max(c["held_acc"] for c in curve)
     left = next((c for c in curve if c["held_acc"] > p0 + 3 * sd_img), None)
-    return {"patches": n, "size": size, "model": model, "init": init, "steps": steps, "batch": batch, "lr": lr,
+    return {"patches": n, "size": size, "model": model, "init": init, "labels": labels,
+            "max_rotation_deg": max_rotation_deg, "steps": steps, "batch": batch, "lr": lr,
             "optimizer": optimizer, "chance": p0, "held_images": len(held), "held_slots": n_held,
             "sd_slots": sd, "sd_images": sd_img, "final_acc": curve[-1]["held_acc"],
             "final_loss": curve[-1]["held_loss"], "best_acc": best,
@@ -128,11 +133,15 @@ def main() -> None:
     ap.add_argument("--eval-every", type=int, default=25)
     ap.add_argument("--train-images", type=int, default=1000)
     ap.add_argument("--held-images", type=int, default=200)
-    ap.add_argument("--max-rotation", type=float, default=180.0)
+    ap.add_argument("--labels", default="relative", choices=["relative", "absolute"])
+    ap.add_argument("--max-rotation", type=float, default=None,
+                    help="degrees (default: 180 for relative labels, a quarter slot 90/N for absolute)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--name", default="pretext_learning")
     args = ap.parse_args()
+    if args.max_rotation is None:
+        args.max_rotation = 180.0 if args.labels == "relative" else -1.0  # -1: a quarter slot for each N
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(1)
     res: dict[str, Any] = {"machine": machine(), "command": "python benchmarks/pretext_learning.py "
@@ -152,27 +161,53 @@ def main() -> None:
                 for n in args.patches:
                     res["runs"].append(learning_curve(train, held, n, size, model, init, args.steps, args.batch,
                                                       args.lr, args.optimizer, args.eval_every, args.seed,
-                                                      args.max_rotation))
+                                                      args.max_rotation, args.labels))
     res["total_seconds"] = time.perf_counter() - t_all
-    rows = ["| N | size | model | init | chance | held acc at step 0 | final held acc (loss) | best | "
-            "first step > chance + 3 sd (train s) | train s |", "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| N | size | model | init | labels (rotation) | chance | held acc at step 0 | final held acc (loss) | best | "
+            "first step > chance + 3 sd (train s) | train s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["runs"]:
         left = (f"{r['left_chance_step']} ({r['left_chance_s']:.0f} s)" if r["left_chance_step"] is not None
                 else "never")
-        rows.append(f"| {r['patches']} | {r['size']} | {r['model']} | {r['init']} | {r['chance']:.3f} | "
+        rows.append(f"| {r['patches']} | {r['size']} | {r['model']} | {r['init']} | "
+                    f"{r.get('labels', 'relative')} (±{r.get('max_rotation_deg', 180):.4g}°) | {r['chance']:.3f} | "
                     f"{r['curve'][0]['held_acc']:.3f} | {r['final_acc']:.3f} ({r['final_loss']:.3f}) | "
                     f"{r['best_acc']:.3f} | {left} | {r['seconds']:.0f} |")
     a = args
     note = (f"\n\nFresh samples every step from {a.train_images} unlabelled images (aisle drives), "
-            f"{a.optimizer} lr {a.lr}, batch {a.batch}, {a.steps} steps, {a.threads} thread(s), rotation up to "
-            f"{a.max_rotation:g} deg, relative labels. Held-out: {a.held_images} other images, one fixed sample "
-            "each; accuracy over the informative slots 1..N-1 (chance 1/(N-1)). 3 sd is the binomial std of an "
+            f"{a.optimizer} lr {a.lr}, batch {a.batch}, {a.steps} steps, {a.threads} thread(s). Held-out: "
+            f"{a.held_images} other images, one fixed sample each; accuracy over the informative slots (relative "
+            "labels: 1..N-1, chance 1/(N-1); absolute: every slot, chance 1/N). 3 sd is the binomial std of an "
             "accuracy over the held-out *images* at chance (conservative: slots of one image are not "
             "independent).")
     if res["skipped"]:
         note += " Skipped: resnet18 + imagenet (no bundled weights; needs a user file)."
     note += f" Total wall time {res['total_seconds'] / 60:.1f} min (rendering included)."
     write(args.name, res, "\n".join(rows) + note)
+    _plot(res["runs"], Path(__file__).parent / "results" / f"{args.name}.png")
+
+
+def _plot(runs: list[dict[str, Any]], path: Path) -> None:
+    """Held-out accuracy against training seconds, one line per run, chance dotted."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for r in runs:
+        c = r["curve"]
+        line, = ax.plot([p["seconds"] for p in c], [p["held_acc"] for p in c], marker=".",
+                        label=f"N={r['patches']} {r['size']}px {r['model']} {r['init']} {r.get('labels', 'relative')}")
+        ax.axhline(r["chance"], color=line.get_color(), linestyle=":", linewidth=0.8)
+    ax.set_xlabel("training seconds (2-core CPU)")
+    ax.set_ylabel("held-out slot accuracy")
+    ax.set_title("radial-patch pretext on held-out images (dotted: chance)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
 
 
 if __name__ == "__main__":

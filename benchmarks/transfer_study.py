@@ -47,21 +47,87 @@ def _finished(ck: Path, epochs: int) -> bool:
     return len(log.read_text().splitlines()) - 1 >= epochs
 
 
-def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str) -> dict:
+def _pretext_accuracies(init: str, seeds: int) -> str:
+    """The last epoch's training slot accuracy of the pretext behind ``init`` (one per seed where each
+    seed has its own), from its log; ``-`` for random/imagenet."""
+    path = init.partition(":")[0]
+    if not path.endswith(".pt"):
+        return "-"
+    accs = []
+    for seed in range(seeds) if "{seed}" in path else [0]:
+        log = Path(path.replace("{seed}", str(seed))).with_suffix(".log.csv")
+        lines = log.read_text().splitlines() if log.is_file() else []
+        if len(lines) < 2:
+            accs.append("?")
+            continue
+        head, last = lines[0].split(","), lines[-1].split(",")
+        accs.append(f"{float(last[head.index('train_slot_acc')]):.2f}")
+    return ", ".join(accs)
+
+
+def _plot_convergence(out: Path, inits: list[str], seeds: int, model: str, task: str, path: Path) -> None:
+    """The thesis's Figure 4.1 on our runs: validation loss against fine-tuning epoch, one line per
+    init (mean over seeds, the band min to max), from each run's log."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for init in inits:
+        curves = []
+        for seed in range(seeds):
+            p, _, k = init.partition(":")
+            p = p.replace("{seed}", str(seed))
+            tag = (p if p in ("random", "imagenet") else Path(p).stem) + f"_{model}" + (f"_s1-{k}" if k else "") \
+                + f"_seed{seed}" + ("" if task == "classify" else f"_{task}")
+            log = out / f"{tag}.log.csv"
+            if log.is_file():
+                lines = [ln.split(",") for ln in log.read_text().splitlines()]
+                col = lines[0].index("val_loss")
+                curves.append([float(r[col]) for r in lines[1:]])
+        n = min((len(c) for c in curves), default=0)
+        if not n:
+            continue
+        a = np.array([c[:n] for c in curves])
+        ep = np.arange(1, n + 1)
+        label = init if len(init) < 40 else "..." + init[-37:]
+        line, = ax.plot(ep, a.mean(0), marker="o", label=f"{label} ({len(curves)} seeds)")
+        ax.fill_between(ep, a.min(0), a.max(0), color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("fine-tuning epoch")
+    ax.set_ylabel("validation loss")
+    ax.set_title(f"{model}, {task}: validation loss by init (band: min-max over seeds)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str, batch: int = 16,
+        yaw: float | None = 0.0, task: str = "classify") -> dict:
     path, _, k = init.partition(":")
+    path = path.replace("{seed}", str(seed))  # a pretext per seed (--pretext-per-seed)
     tag = (path if path in ("random", "imagenet") else Path(path).stem) + f"_{model}" + (f"_s1-{k}" if k else "") \
-        + f"_seed{seed}"
+        + f"_seed{seed}" + ("" if task == "classify" else f"_{task}")
     ck = out / f"{tag}.pt"
     done = out / f"{tag}.row.json"
     if done.is_file():  # finished by an earlier run of the study: its row, not a second training
         return json.loads(done.read_text())
     opts = EmbedOptions(workers=0, cache_dir=None)
     t = time.perf_counter()
-    train(data / "manifest.csv", ck, TrainSpec(task="classify", model=model, init=path, label="cell", size=64,
+    train(data / "manifest.csv", ck, TrainSpec(task=task, model=model, init=path, label="cell", size=64,
                                                val_fraction=0.1, init_stages=int(k) if k else None),
-          OptimConfig(epochs=epochs, batch=16, seed=seed), AugmentConfig(max_yaw_deg=0.0), workers=0)
+          OptimConfig(epochs=epochs, batch=batch, seed=seed), AugmentConfig(max_yaw_deg=yaw), workers=0)
     train_s = time.perf_counter() - t
-    acc = evaluate_checkpoint(ck, data / "manifest.csv", split="test", options=opts, latency_samples=0)["accuracy"]
+    rep = evaluate_checkpoint(ck, data / "manifest.csv", split="test", options=opts, latency_samples=0)
+    if task == "regress":  # the thesis's second table: mean L1 per coordinate of x,y on the held-out sweeps
+        row = {"model": model, "init": init, "seed": seed, "task": task, "l1_m": rep["error"]["l1_m"],
+               "median_m": rep["error"]["median_m"], "train_s": train_s}
+        done.write_text(json.dumps(row))
+        return row
+    acc = rep["accuracy"]
     idx = out / f"{tag}_index"
     build_index(data / "manifest.csv", idx, model=str(ck), split="train", options=opts)
     r = evaluate_index(idx, data / "manifest.csv", split="test", options=opts, latency_samples=0)
@@ -82,6 +148,15 @@ def main() -> None:
     ap.add_argument("--stages", type=int, default=3, help="K of the stages-1-K row added for each --pretext")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--epochs", type=int, default=6)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--task", default="classify", choices=["classify", "regress"],
+                    help="classify: cell accuracy and the embedding's recall; regress: x,y L1 (m)")
+    ap.add_argument("--yaw", default="0", help="yaw augmentation bound, degrees, or 'measured' (train's default)")
+    ap.add_argument("--whole-only", action="store_true",
+                    help="for each --pretext, fine-tune only the whole-backbone row (stages 1-K at random late "
+                         "stages needs more than a few epochs)")
+    ap.add_argument("--pretext-per-seed", action="store_true",
+                    help="train each --pretext once per seed (seed s fine-tunes from pretext seed s)")
     ap.add_argument("--stages-only", action="store_true",
                     help="for each --pretext, fine-tune only the stages-1-K row (whole-backbone transfer is known worse)")
     args = ap.parse_args()
@@ -92,25 +167,44 @@ def main() -> None:
         n, labels, rot, ep, *rest = p.split(",")
         base = rest[0] if rest else "random"
         suffix = "" if args.model == "resnet18" and base == "random" else f"_{args.model}_{base}"
-        ck = args.out / f"pretext_{n}_{labels}_{rot}{suffix}.pt"
-        if not _finished(ck, int(ep)):
-            ck.unlink(missing_ok=True)  # an interrupted run's checkpoint: train it again
-            pretrain(args.data / "unlabelled", ck, RadialPatchTask(int(n), out_size=64, labels=labels,
-                                                                   max_rotation_deg=float(rot)),
-                     model=args.model, init=base,
-                     optim=OptimConfig(epochs=int(ep), batch=32, optimizer="adam", lr=1e-3), workers=0)
-        inits += ([] if args.stages_only else [str(ck)]) + [f"{ck}:{args.stages}"]
+        name = f"pretext_{n}_{labels}_{rot}{suffix}" + ("_seed{seed}" if args.pretext_per_seed else "")
+        for seed in range(args.seeds if args.pretext_per_seed else 1):
+            ck = args.out / (name.replace("{seed}", str(seed)) + ".pt")
+            if not _finished(ck, int(ep)):
+                ck.unlink(missing_ok=True)  # an interrupted run's checkpoint: train it again
+                pretrain(args.data / "unlabelled", ck, RadialPatchTask(int(n), out_size=64, labels=labels,
+                                                                       max_rotation_deg=float(rot)),
+                         model=args.model, init=base,
+                         optim=OptimConfig(epochs=int(ep), batch=32, optimizer="adam", lr=1e-3, seed=seed),
+                         workers=0)
+        ck = args.out / f"{name}.pt"
+        inits += ([] if args.stages_only else [str(ck)]) + ([] if args.whole_only else [f"{ck}:{args.stages}"])
     rows = []
     for init in inits:
         for seed in range(args.seeds):
-            rows.append(run(args.data, args.out, init, seed, args.epochs, args.model))
+            rows.append(run(args.data, args.out, init, seed, args.epochs, args.model, args.batch,
+                            None if args.yaw == "measured" else float(args.yaw), args.task))
             print(rows[-1], flush=True)
-    table = [f"Model {args.model}, 64 px, {args.epochs} epochs.", "", "| init | seeds | cell accuracy | recall@1 | voted accuracy |", "|---|---|---|---|---|"]
-    for init in inits:
-        rs = [r for r in rows if r["init"] == init]
-        f = {k: (100 * np.mean([r[k] for r in rs]), 100 * np.std([r[k] for r in rs]))
-             for k in ("accuracy", "recall@1", "voted")}
-        table.append(f"| {init} | {len(rs)} | " + " | ".join(f"{m:.1f} ± {s:.1f}%" for m, s in f.values()) + " |")
+    table = [f"Model {args.model}, 64 px, {args.epochs} epochs, batch {args.batch}, yaw {args.yaw}, task {args.task}.",
+             ""]
+    if args.task == "regress":
+        table += ["| init | seeds | L1 per coordinate | median error |", "|---|---|---|---|"]
+        for init in inits:
+            rs = [r for r in rows if r["init"] == init]
+            table.append(f"| {init} | {len(rs)} | " + " | ".join(
+                f"{np.mean([r[k] for r in rs]):.3f} ± {np.std([r[k] for r in rs]):.3f} m" for k in ("l1_m", "median_m"))
+                + " |")
+    else:
+        table += ["| init | seeds | pretext slot accuracy, last epoch (per seed) | cell accuracy | recall@1 | "
+                  "voted accuracy |", "|---|---|---|---|---|---|"]
+        for init in inits:
+            rs = [r for r in rows if r["init"] == init]
+            f = {k: (100 * np.mean([r[k] for r in rs]), 100 * np.std([r[k] for r in rs]))
+                 for k in ("accuracy", "recall@1", "voted")}
+            table.append(f"| {init} | {len(rs)} | {_pretext_accuracies(init, args.seeds)} | "
+                         + " | ".join(f"{m:.1f} ± {s:.1f}%" for m, s in f.values()) + " |")
+    _plot_convergence(args.out, inits, args.seeds, args.model, args.task,
+                      Path(__file__).parent / "results" / f"{args.name or 'transfer_study'}.png")
     cmd = "python benchmarks/transfer_study.py " + " ".join(sys.argv[1:])
     write(args.name or "transfer_study" + ("" if args.model == "resnet18" else f"_{args.model}"), {"machine": machine(), "command": cmd, "rows": rows}, "\n".join(table))
 
