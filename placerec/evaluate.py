@@ -151,9 +151,16 @@ def evaluate_index(
     manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
     if (geometry is None and camera_json(manifest).is_file()) or isinstance(geometry, ModelOnly):
         loc.geometry = resolve_geometry(manifest, geometry)  # the queries' own camera, when they say so
+    refs = {str(r.get("path", "")) for r in loc.index.references}
+    shared = sum(str(f) in refs for f in manifest.files)
+    if shared:  # a query that is its own reference finds itself at distance 0: recall says nothing
+        log.warning("%d of %d queries are reference images of %s (the same files): their recall is trivially "
+                    "high; evaluate on images the index does not hold (e.g. build with --split train, evaluate "
+                    "with --split test)", shared, len(manifest.files), index_dir)
     config = {"index": str(Path(index_dir).resolve()), "queries": str(Path(query_manifest).resolve()),
               "split": split, "positives": positives, "k": k, "weighting": weighting, "threshold": threshold,
-              "mode": "retrieval", "label": loc.label_kind, "model": loc.index.meta["model"]["spec"],
+              "mode": "retrieval", "queries_in_index": shared, "label": loc.label_kind,
+              "model": loc.index.meta["model"]["spec"],
               "backend": "torch-bf16" if loc.options.bf16 else loc.options.backend}
     return evaluate(loc, manifest, positives, config, out_dir, latency_samples, worst, str(index_dir))
 

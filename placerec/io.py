@@ -145,7 +145,8 @@ def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path] = ()) -> 
 
     out = Path(out)
     if out.is_dir():
-        raise OptionError(f"--out {out}: is a folder; name the checkpoint file to write (e.g. {out / 'model.pt'})")
+        beside = out.parent / f"{out.name.rstrip('/') or 'model'}.pt"  # not inside: it may be the data
+        raise OptionError(f"--out {out}: is a folder; name the checkpoint file to write (e.g. {beside})")
     full = out.resolve()
     for f in inputs:
         if Path(f).resolve() == full:

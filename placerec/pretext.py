@@ -175,13 +175,17 @@ class RadialPatchTask:
         if not 16 <= self.out_size <= MAX_SIZE:
             bad(f"out_size (--size) must lie in [16, {MAX_SIZE}], got {self.out_size}")
         if not 0 <= self.max_rotation_deg <= 180:
-            bad(f"max_rotation_deg must lie in [0, 180] (180 = uniform), got {self.max_rotation_deg}")
+            bad(f"max_rotation_deg (--max-rotation) must lie in [0, 180] (180 = uniform), got {self.max_rotation_deg}")
         if self.labels not in LABELS:
             bad(f"labels must be one of {', '.join(LABELS)}, got {self.labels!r}")
+        if self.labels == "relative" and self.n_patches == 2:
+            bad("relative labels with 2 patches carry no information (slot 1's offset to slot 0 is always 1); "
+                "use --patches 3 or more, or --labels absolute")
         if self.labels == "absolute" and self.max_rotation_deg > self.slot_deg / 4 + 1e-9:
             bad(f"absolute labels are not identifiable when the rotation (--max-rotation "
                 f"{self.max_rotation_deg:g}) exceeds a quarter slot ({self.slot_deg / 4:g} deg for "
-                f"{self.n_patches} patches): (perm + k, rotation + k * slot) gives the same image; use "
+                f"{self.n_patches} patches): turned by more, a shuffle and its shift by one slot can give "
+                f"the same image; use "
                 f"--labels relative, or --max-rotation {self.slot_deg / 4:g} or less")
 
     @property

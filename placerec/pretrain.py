@@ -111,9 +111,9 @@ def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, sam
         return None
     hint = (" (absolute labels need images with a consistent heading: --labels relative for images at any heading)"
             if task.labels == "absolute" else "")
+    fewer = ", with fewer --patches" if task.n_patches > 2 else ""
     return (f"the pretext stayed at chance (last epoch's slot accuracy {acc:.3f}, chance {task.chance:.3f}): its "
-            "weights are a random init in effect; train longer (--epochs), with fewer --patches, or from --init "
-            f"imagenet{hint}")
+            f"weights are a random init in effect; train longer (--epochs){fewer}, or from --init imagenet{hint}")
 
 
 def pretext_geometry(geo: CameraGeometry, source: str) -> CameraGeometry:

@@ -123,7 +123,9 @@ def resolve_yaw(aug: AugmentConfig | None, manifest: Manifest, label: str, rows:
     else:
         yaw = None
     if yaw is None:
-        log.info("yaw augmentation: the full circle (the manifest has no headings; --max-yaw bounds it)")
+        why = ("the manifest has no headings" if "heading" not in manifest.columns else
+               "too few headings per place to measure their spread")
+        log.info("yaw augmentation: the full circle (%s; --max-yaw bounds it)", why)
         yaw = 180.0
     else:
         log.info("yaw augmentation: +-%.0f degrees, measured from the headings of each place (--max-yaw sets it)",

@@ -72,3 +72,26 @@ def test_a_report_folder_is_only_replaced_when_it_holds_a_placerec_report(tmp_pa
     (rep / "extra.txt").write_text("kept")
     publish_report(rep, write, {"report.json"})  # a previous report: replaced, other files kept
     assert (rep / "extra.txt").read_text() == "kept"
+
+
+def test_queries_that_are_references_are_counted_and_warned_about(tiny_wh, tmp_path, caplog):
+    """An index built on every row and evaluated on the same manifest answers each query with itself:
+    the report says how many queries the index holds, and a warning says why recall means nothing."""
+    import logging
+
+    from placerec.build import build_index
+    from placerec.embed import EmbedOptions
+    from placerec.evaluate import evaluate_index
+
+    opts = EmbedOptions(workers=0, cache_dir=None)
+    man = tiny_wh / "manifest.csv"
+    build_index(man, tmp_path / "all", model="resnet18", weights="random", input_size=32, options=opts)
+    build_index(man, tmp_path / "train", model="resnet18", weights="random", input_size=32, split="train",
+                options=opts)
+    with caplog.at_level(logging.WARNING, logger="placerec.evaluate"):
+        rep = evaluate_index(tmp_path / "train", man, split="test", options=opts, latency_samples=0)
+    assert rep["config"]["queries_in_index"] == 0 and "reference images" not in caplog.text
+    with caplog.at_level(logging.WARNING, logger="placerec.evaluate"):
+        rep = evaluate_index(tmp_path / "all", man, split="test", options=opts, latency_samples=0)
+    assert rep["config"]["queries_in_index"] == rep["queries"] > 0
+    assert f"{rep['queries']} of {rep['queries']} queries are reference images" in caplog.text

@@ -26,7 +26,8 @@ GEO = CameraGeometry(cx=(S - 1) / 2, cy=(S - 1) / 2, r_outer=S / 2)
 
 @pytest.mark.parametrize("n", range(2, 11))
 def test_pixels_in_each_slot_come_from_the_patch_its_label_names(n):
-    task = RadialPatchTask(n, out_size=S, max_rotation_deg=0, angle_jitter=0.1, arc_length=(0.6, 0.8))
+    task = RadialPatchTask(n, out_size=S, max_rotation_deg=0, angle_jitter=0.1, arc_length=(0.6, 0.8),
+                           labels="absolute")
     img = sector_image(n)
     smp = task.sample(img, GEO, np.random.default_rng(n))
     rad, ang = _polar_grid(S)
@@ -95,13 +96,14 @@ def test_same_seed_same_sample_and_other_seed_other_sample():
     ({"labels": "perm"}, "labels must be"),
     ({"labels": "absolute"}, "not identifiable"),  # default rotation: uniform
     ({"labels": "absolute", "n_patches": 4, "max_rotation_deg": 23}, "not identifiable"),  # > 90 / 4
+    ({"n_patches": 2}, "no information"),  # relative labels of 2 patches: slot 1 is always offset 1
 ])
 def test_degenerate_parameters_are_rejected(kwargs, match):
     with pytest.raises(PlacerecError, match=match):
         RadialPatchTask(**kwargs)
 
 
-@pytest.mark.parametrize("n", [2, 3, 4, 5, 6, 8])
+@pytest.mark.parametrize("n", [3, 4, 5, 6, 8])
 def test_images_that_are_the_same_have_the_same_label(n):
     """(perm + k, rotation + k * slot) puts the same content in every slot: same image, same label.
 
