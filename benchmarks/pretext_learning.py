@@ -188,10 +188,7 @@ def main() -> None:
 
 def _plot(runs: list[dict[str, Any]], path: Path) -> None:
     """Held-out accuracy against training seconds, one line per run, chance dotted."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from placerec.plots import plt, save_figure
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for r in runs:
@@ -203,11 +200,7 @@ def _plot(runs: list[dict[str, Any]], path: Path) -> None:
     ax.set_ylabel("held-out slot accuracy")
     ax.set_title("radial-patch pretext on held-out images (dotted: chance)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path)
 
 
 if __name__ == "__main__":

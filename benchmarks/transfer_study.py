@@ -68,10 +68,7 @@ def _pretext_accuracies(init: str, seeds: int) -> str:
 def _plot_convergence(out: Path, inits: list[str], seeds: int, model: str, task: str, path: Path) -> None:
     """The thesis's Figure 4.1 on our runs: validation loss against fine-tuning epoch, one line per
     init (mean over seeds, the band min to max), from each run's log."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from placerec.plots import plt, save_figure
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for init in inits:
@@ -98,11 +95,7 @@ def _plot_convergence(out: Path, inits: list[str], seeds: int, model: str, task:
     ax.set_ylabel("validation loss")
     ax.set_title(f"{model}, {task}: validation loss by init (band: min-max over seeds)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path)
 
 
 def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str, batch: int = 16,

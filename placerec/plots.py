@@ -15,7 +15,8 @@ import numpy as np  # noqa: E402
 from placerec.io import atomic_path  # noqa: E402
 
 
-def _save(fig: Any, path: str | Path) -> Path:
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Write ``fig`` as a PNG atomically (temp file + rename) and close it."""
     path = Path(path)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
@@ -35,7 +36,7 @@ def recall_curve(path: str | Path, hits: np.ndarray, has_pos: np.ndarray) -> Pat
     ax.set_ylim(0, 101)
     ax.grid(alpha=0.3)
     ax.set_title(f"recall@k ({int(has_pos.sum())} queries)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def error_histogram(path: str | Path, errors: np.ndarray) -> Path:
@@ -47,7 +48,7 @@ def error_histogram(path: str | Path, errors: np.ndarray) -> Path:
     ax.set_xlabel("position error (m)")
     ax.set_ylabel("queries")
     ax.set_title(f"median {np.median(e):.2f} m, p95 {np.percentile(e, 95):.2f} m" if e.size else "no estimates")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def confusion(path: str | Path, truth: np.ndarray, pred: np.ndarray, labels: np.ndarray) -> Path:
@@ -67,7 +68,7 @@ def confusion(path: str | Path, truth: np.ndarray, pred: np.ndarray, labels: np.
     ax.set_xlabel("predicted")
     ax.set_ylabel("true")
     ax.set_title(f"confusion ({len(labs)} places, log scale)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _natural(s: str) -> tuple[int, Any]:
@@ -102,7 +103,7 @@ def worst_queries(path: str | Path, results: Sequence[Any], truth: Sequence[str]
                 except Exception:
                     pass
                 ax.set_title(title, fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def training_curves(path: str | Path, history: list[dict[str, float]], keys: Sequence[str], title: str = "") -> Path:
@@ -117,7 +118,7 @@ def training_curves(path: str | Path, history: list[dict[str, float]], keys: Seq
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def trajectory(path: str | Path, sequences: Sequence[str], a: dict[str, np.ndarray]) -> Path:
@@ -144,4 +145,4 @@ def trajectory(path: str | Path, sequences: Sequence[str], a: dict[str, np.ndarr
     fig.legend(handles, labels, fontsize=8, loc="upper center", ncol=4, bbox_to_anchor=(0.5, 1.0), frameon=False)
     axes[-1, 0].set_xlabel("frame")
     fig.tight_layout(rect=(0, 0, 1, 0.95))
-    return _save(fig, path)
+    return save_figure(fig, path)
