@@ -32,7 +32,7 @@ from common import machine, write  # noqa: E402
 from placerec.models.embedder import build_embedder  # noqa: E402
 from placerec.models.heads import PretextNet  # noqa: E402
 from placerec.omni import crop_circle, normalise  # noqa: E402
-from placerec.pretext import RadialPatchTask, pretext_loss, slot_accuracy  # noqa: E402
+from placerec.pretext import RadialPatchTask, largest_rotation, pretext_loss, slot_accuracy  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, WarehouseScene, unlabelled_poses  # noqa: E402
 
 
@@ -62,7 +62,7 @@ def learning_curve(train: list[np.ndarray], held: list[np.ndarray], n: int, size
     ``labels="absolute"`` needs ``max_rotation_deg <= 90 / n`` (a quarter slot); a negative
     ``max_rotation_deg`` means exactly that bound."""
     if max_rotation_deg < 0:
-        max_rotation_deg = 90.0 / n
+        max_rotation_deg = largest_rotation(n, labels)
     task = RadialPatchTask(n, out_size=size, max_rotation_deg=max_rotation_deg, labels=labels)
     torch.manual_seed(seed)
     emb = build_embedder(model, init, pooling="avg", input_size=size, seed=seed)

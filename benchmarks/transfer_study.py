@@ -65,6 +65,16 @@ def _pretext_accuracies(init: str, seeds: int) -> str:
     return ", ".join(accs)
 
 
+def _run_name(init: str, seed: int, model: str, task: str) -> tuple[str, str]:
+    """``init``'s weights path for ``seed`` (``{seed}`` filled in: a pretext per seed) and the name of
+    its fine-tuning run (checkpoint, log and row files in ``--out``)."""
+    path, _, k = init.partition(":")
+    path = path.replace("{seed}", str(seed))
+    tag = (path if path in ("random", "imagenet") else Path(path).stem) + f"_{model}" + (f"_s1-{k}" if k else "") \
+        + f"_seed{seed}" + ("" if task == "classify" else f"_{task}")
+    return path, tag
+
+
 def _plot_convergence(out: Path, inits: list[str], seeds: int, model: str, task: str, path: Path) -> None:
     """The thesis's Figure 4.1 on our runs: validation loss against fine-tuning epoch, one line per
     init (mean over seeds, the band min to max), from each run's log."""
@@ -74,11 +84,7 @@ def _plot_convergence(out: Path, inits: list[str], seeds: int, model: str, task:
     for init in inits:
         curves = []
         for seed in range(seeds):
-            p, _, k = init.partition(":")
-            p = p.replace("{seed}", str(seed))
-            tag = (p if p in ("random", "imagenet") else Path(p).stem) + f"_{model}" + (f"_s1-{k}" if k else "") \
-                + f"_seed{seed}" + ("" if task == "classify" else f"_{task}")
-            log = out / f"{tag}.log.csv"
+            log = out / f"{_run_name(init, seed, model, task)[1]}.log.csv"
             if log.is_file():
                 lines = [ln.split(",") for ln in log.read_text().splitlines()]
                 col = lines[0].index("val_loss")
@@ -100,10 +106,8 @@ def _plot_convergence(out: Path, inits: list[str], seeds: int, model: str, task:
 
 def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str, batch: int = 16,
         yaw: float | None = 0.0, task: str = "classify") -> dict:
-    path, _, k = init.partition(":")
-    path = path.replace("{seed}", str(seed))  # a pretext per seed (--pretext-per-seed)
-    tag = (path if path in ("random", "imagenet") else Path(path).stem) + f"_{model}" + (f"_s1-{k}" if k else "") \
-        + f"_seed{seed}" + ("" if task == "classify" else f"_{task}")
+    path, tag = _run_name(init, seed, model, task)
+    k = init.partition(":")[2]
     ck = out / f"{tag}.pt"
     done = out / f"{tag}.row.json"
     if done.is_file():  # finished by an earlier run of the study: its row, not a second training

@@ -913,13 +913,10 @@ def _preset(name: str):  # type: ignore[no-untyped-def]
 def _task(patches: int, size: int, labels: str, max_rotation: float | None):  # type: ignore[no-untyped-def]
     """The pretext of the command line; an unset --max-rotation is the most each labelling allows:
     a quarter slot (90/N degrees) for absolute labels, the full circle for relative ones."""
-    from placerec.pretext import RadialPatchTask
+    from placerec.pretext import RadialPatchTask, largest_rotation
 
-    if patches < 2:  # before 90 / patches: RadialPatchTask says what is wrong
-        return RadialPatchTask(n_patches=patches, out_size=size, labels=labels)
-    if max_rotation is None:
-        max_rotation = 90.0 / patches if labels == "absolute" else 180.0
-    return RadialPatchTask(n_patches=patches, out_size=size, labels=labels, max_rotation_deg=max_rotation)
+    rotation = largest_rotation(patches, labels) if max_rotation is None else max_rotation
+    return RadialPatchTask(n_patches=patches, out_size=size, labels=labels, max_rotation_deg=rotation)
 
 
 class _DefaultCommand(typer.core.TyperCommand):

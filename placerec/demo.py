@@ -64,11 +64,6 @@ class DemoConfig:
     pretrain_labels: str = "absolute"
     pretrain_max_rotation: float = 30.0  # a quarter slot of 3 patches: absolute labels stay identifiable
     init_stages: int = 3  # backbone stages taken from the pretext (stem, layer1, layer2)
-    # the row a user with unlabelled drives of their own site runs: the pretext trained from the ImageNet
-    # EfficientNet-Lite0 on them, then fine-tuned whole (at 3 epochs, stages 1-4 with the rest at random
-    # init reach half the accuracy: docs/RESULTS.md §2e)
-    imagenet_pretext: bool = True
-    imagenet_init_stages: int | None = None
     batch: int = 32
     step: int | None = None
     samples_per_image: int = 1
@@ -144,17 +139,16 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     pt = out / "pretext.pt"
     _pretext_stage(cfg, data, pt, "resnet18", "random", workers)
     timings["pretrain"] = time.perf_counter() - t
-    pt_in = out / "pretext_imagenet.pt"
-    if cfg.imagenet_pretext:
-        t = time.perf_counter()
-        _pretext_stage(cfg, data, pt_in, "efficientnet_lite0", "imagenet", workers)
-        timings["pretrain_imagenet"] = time.perf_counter() - t
+    t = time.perf_counter()
+    pt_in = out / "pretext_imagenet.pt"  # the in-domain ImageNet + radial-patch row's pretext
+    _pretext_stage(cfg, data, pt_in, "efficientnet_lite0", "imagenet", workers)
+    timings["pretrain_imagenet"] = time.perf_counter() - t
 
+    # the ImageNet + radial-patch row is fine-tuned whole: at 3 epochs its stages 1-4 with the rest at
+    # random init reach half the accuracy (docs/RESULTS.md §2e)
     embedders = {"train": (out / "embedder.pt", "resnet18", str(pt), cfg.init_stages),
-                 "train_random": (out / "embedder_random.pt", "resnet18", "random", None)}
-    if cfg.imagenet_pretext:
-        embedders["train_imagenet"] = (out / "embedder_imagenet_rp.pt", "efficientnet_lite0", str(pt_in),
-                                       cfg.imagenet_init_stages)
+                 "train_random": (out / "embedder_random.pt", "resnet18", "random", None),
+                 "train_imagenet": (out / "embedder_imagenet_rp.pt", "efficientnet_lite0", str(pt_in), None)}
     for stage, (emb, model, init, stages) in embedders.items():
         t = time.perf_counter()
         spec = TrainSpec(task="embed", model=model, init=init, label="cell", size=cfg.input_size,
@@ -184,9 +178,7 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         f"radial-patch pretrained ResNet18 (stages 1-{cfg.init_stages}), fine-tuned":
             dict(model=str(embedders["train"][0])),
         "random-init ResNet18, fine-tuned (same budget)": dict(model=str(embedders["train_random"][0])),
-        **({"ImageNet + radial-patch EfficientNet-Lite0" + (f" (stages 1-{cfg.imagenet_init_stages})"
-                                                             if cfg.imagenet_init_stages else "") + ", fine-tuned":
-            dict(model=str(embedders["train_imagenet"][0]))} if cfg.imagenet_pretext else {}),
+        "ImageNet + radial-patch EfficientNet-Lite0, fine-tuned": dict(model=str(embedders["train_imagenet"][0])),
         "ImageNet EfficientNet-Lite0, off the shelf": dict(model="efficientnet_lite0", input_size=cfg.input_size),
         f"ImageNet EfficientNet-Lite0 adapted from {cfg.adapt_drives} unlabelled drives (placerec adapt)":
             dict(model=str(adapted)),

@@ -68,6 +68,12 @@ LABELS = ("relative", "absolute")
 MAX_SIZE = 1024  # network input side, pixels: larger inputs only exhaust memory
 
 
+def largest_rotation(n_patches: int, labels: str) -> float:
+    """The largest rotation, degrees, that keeps ``labels`` identifiable (module docstring): a
+    quarter slot, 90/N, for absolute labels; the full circle, 180, for relative ones."""
+    return 90.0 / n_patches if labels == "absolute" and n_patches > 0 else 180.0
+
+
 @dataclass(frozen=True)
 class PretextParams:
     """The random draws of one sample (explicit, so a sample can be re-rendered or transformed).
@@ -181,7 +187,7 @@ class RadialPatchTask:
         if self.labels == "relative" and self.n_patches == 2:
             bad("relative labels with 2 patches carry no information (slot 1's offset to slot 0 is always 1); "
                 "use --patches 3 or more, or --labels absolute")
-        if self.labels == "absolute" and self.max_rotation_deg > self.slot_deg / 4 + 1e-9:
+        if self.labels == "absolute" and self.max_rotation_deg > largest_rotation(self.n_patches, "absolute") + 1e-9:
             bad(f"absolute labels are not identifiable when the rotation (--max-rotation "
                 f"{self.max_rotation_deg:g}) exceeds a quarter slot ({self.slot_deg / 4:g} deg for "
                 f"{self.n_patches} patches): turned by more, a shuffle and its shift by one slot can give "

@@ -19,7 +19,6 @@ corrupt image, bad JSON, bad odometry) is answered with ``{"error": "..."}`` and
 from __future__ import annotations
 
 import json
-import logging
 import math
 import time
 from collections.abc import Iterable
@@ -41,9 +40,8 @@ from placerec.track import (
     candidate_headings,
     candidate_weights,
     rotated_candidates,
+    usable_rotations,
 )
-
-log = logging.getLogger(__name__)
 
 
 class Server:
@@ -60,9 +58,7 @@ class Server:
     def frame(self, path: Path) -> tuple[Any, np.ndarray, dict[str, Any]]:
         """One image's candidates over the rotations, their views, and its single-image answer."""
         geo = self.loc.input_geometry([Path(path)])
-        if self.rotations > 1 and geo.yaw == "none":  # as track does: nothing to turn, so match the frame as it is
-            log.info("a perspective camera has no yaw symmetry: each frame is matched as it is (1 rotation)")
-            self.rotations = 1
+        self.rotations = usable_rotations(self.rotations, geo)  # as track: a perspective frame as it is
         x, _, _ = timed_input(path, geo, self.loc.model.config)
         cands, view = rotated_candidates(self.loc, x, self.loc.k, self.rotations)
         return cands, view, self.loc.answer(cands, 0)[0].to_dict()

@@ -635,6 +635,14 @@ def merge_candidates(per_view: list[Candidates], n: int, lower_is_better: bool) 
     return Candidates(out_ids, out_sc, out_lab, out_xy), out_view
 
 
+def usable_rotations(rotations: int, geometry: Any) -> int:
+    """``rotations``, or 1 (said in the log) for a camera with no yaw to turn (``perspective``)."""
+    if rotations > 1 and geometry.yaw == "none":
+        log.info("a perspective camera has no yaw symmetry: each frame is matched as it is (1 rotation)")
+        return 1
+    return rotations
+
+
 def rotated_candidates(loc: Localizer, batch: Any, n: int, rotations: int) -> tuple[Candidates, np.ndarray]:
     """The ``n`` best candidates of each image of a preprocessed batch over ``rotations`` yaw
     rotations of it, and ``[B, n]`` the view each came from: all views go through the network in
@@ -665,9 +673,7 @@ def observe(loc: Localizer, files: list[Path], n: int, rotations: int = 1, use_c
     t0 = time.perf_counter()
     if rotations < 1:
         raise OptionError(f"--rotations must be >= 1, got {rotations}")
-    if rotations > 1 and loc.geometry.yaw == "none":
-        log.info("a perspective camera has no yaw symmetry: each frame is matched as it is (1 rotation)")
-        rotations = 1
+    rotations = usable_rotations(rotations, loc.geometry)
     if rotations == 1:
         out, ok = loc.outputs_for_files(files, desc="embedding frames", skip_bad=skip_bad, use_cache=use_cache)
         cands = loc.search(out, n)
