@@ -1,9 +1,7 @@
-"""Shared fixtures: a tiny rendered warehouse, an isolated embedding cache, the log level restored."""
+"""Shared fixtures: a tiny rendered warehouse and an isolated embedding cache."""
 
 from __future__ import annotations
 
-import logging
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -19,16 +17,6 @@ torch.set_num_threads(2)
 @pytest.fixture(autouse=True)
 def _isolated_cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("PLACEREC_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
-
-
-@pytest.fixture(autouse=True)
-def _placerec_log_level() -> Iterator[None]:
-    """The CLI sets the ``placerec`` logger's level (``--quiet``: WARNING) for the process; put it
-    back after each test, so a later test's ``caplog.at_level("INFO")`` still sees INFO records."""
-    logger = logging.getLogger("placerec")
-    level = logger.level
-    yield
-    logger.setLevel(level)
 
 
 TINY = SceneConfig(rows=8, cols=3, size=64, seed=3)
