@@ -20,8 +20,10 @@ import typer.core
 
 try:  # typer >= 0.2x carries its own copy of click
     from typer._click import exceptions as click_errors
+    from typer._click.globals import get_current_context
 except ImportError:  # pragma: no cover - older typer on click
     import click.exceptions as click_errors  # type: ignore[no-redef]
+    from click import get_current_context  # type: ignore[no-redef]
 
 from placerec import progress
 from placerec.errors import OptionError, PlacerecError, one_line, os_error_line
@@ -141,8 +143,19 @@ class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
 
 
 def _setup(quiet: bool) -> None:
-    progress.set_enabled(False if quiet else None)
+    """Progress bars and the placerec logger's level for this command; put back as they were when the
+    command ends (a command run in-process, by a test or a wrapper, must not silence what runs next)."""
     root = logging.getLogger("placerec")
+    ctx = get_current_context(silent=True)
+    if ctx is not None:
+        level, bars = root.level, progress.forced()
+
+        def restore() -> None:
+            root.setLevel(level)
+            progress.set_enabled(bars)
+
+        ctx.find_root().call_on_close(restore)
+    progress.set_enabled(False if quiet else None)
     if not root.handlers:
         h = _StderrHandler()
         h.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))

@@ -17,6 +17,11 @@ def set_enabled(enabled: bool | None) -> None:
     _enabled = enabled
 
 
+def forced() -> bool | None:
+    """The value :func:`set_enabled` last set (None: automatic)."""
+    return _enabled
+
+
 def enabled() -> bool:
     return sys.stderr.isatty() if _enabled is None else _enabled
 

@@ -97,3 +97,19 @@ def test_index_built_by_another_model_is_refused(tiny_wh, built, tmp_path, chang
     (copy / "meta.json").write_text(json.dumps(meta))
     r = run("query", copy, tiny_wh / "sweep_00" / "a0_r00_c0.jpg", code=1)
     assert "is not the one that built this index" in r.output
+
+
+def test_a_command_leaves_the_process_logging_and_progress_as_it_found_them(tiny_wh, tmp_path):
+    """CLI commands run in-process (tests, notebooks, wrappers): --quiet must not silence the
+    placerec logger or the progress bars for whatever runs next (a leaked WARNING level made
+    another test's INFO assertions depend on test order)."""
+    import logging
+
+    from placerec import progress
+
+    logger = logging.getLogger("placerec")
+    before_level, before_bars = logger.level, progress.forced()
+    run("index", "build", tiny_wh / "missing.csv", "--out", tmp_path / "i", "--quiet", code=1)
+    assert (logger.level, progress.forced()) == (before_level, before_bars)
+    run("index", "build", tiny_wh / "missing.csv", "--out", tmp_path / "i", code=1)
+    assert (logger.level, progress.forced()) == (before_level, before_bars)
