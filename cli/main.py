@@ -996,7 +996,16 @@ def pretrain_run(
     pretrain(unlabelled, out, task, model=model, init=init, optim=optim,
              samples_per_image=samples_per_image, loss=loss, workers=workers, geometry=_geometry(geometry),
              resume=resume, fixed_samples=fixed_samples, skip_bad=skip_bad)
-    typer.echo(f"{out}: pretext checkpoint ({model}, {patches} patches); log {out.with_suffix('.log.csv')}")
+    from placerec.models.embedder import read_checkpoint
+    from placerec.pretrain import checkpoint_at_chance
+
+    meta = read_checkpoint(out)["meta"]
+    acc = float((meta.get("history") or [{}])[-1].get("train_slot_acc", float("nan")))
+    stages = " --init-stages 3" if model == "resnet18" else ""  # what docs/RESULTS.md §2e measured best
+    then = ("retrain it (see the warning above)" if checkpoint_at_chance(meta) else
+            f"placerec train MANIFEST --init {out}{stages}")
+    typer.echo(f"{out}: pretext checkpoint ({model}, {patches} patches), slot accuracy {acc:.2f} (chance "
+               f"{task.chance:.2f}); log {out.with_suffix('.log.csv')}; next: {then}")
 
 
 @pretrain_app.command("preview")

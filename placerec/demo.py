@@ -116,9 +116,15 @@ def _pretext_stage(cfg: DemoConfig, data: Path, pt: Path, model: str, init: str,
              samples_per_image=cfg.samples_per_image, workers=workers, resume=pt.is_file())
 
 
-def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int = 2) -> dict[str, Any]:
-    """Run every stage (skipping finished ones) and return the summary rows."""
-    cfg = DemoConfig.from_preset("full" if full else "demo")
+def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int = 2,
+             cfg: DemoConfig | None = None) -> dict[str, Any]:
+    """Run every stage (skipping finished ones) and return the summary rows.
+
+    Args:
+        cfg: the sizes (default: the ``demo`` preset, or ``full``); ``benchmarks/demo_budget.py`` runs
+            smaller ones to find the budget at which the demo's goal rows still hold.
+    """
+    cfg = cfg or DemoConfig.from_preset("full" if full else "demo")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from dataclasses import asdict, replace
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -114,6 +115,17 @@ def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, sam
     fewer = ", with fewer --patches" if task.n_patches > 2 else ""
     return (f"the pretext stayed at chance (last epoch's slot accuracy {acc:.3f}, chance {task.chance:.3f}): its "
             f"weights are a random init in effect; train longer (--epochs){fewer}, or from --init imagenet{hint}")
+
+
+def checkpoint_at_chance(meta: dict[str, Any]) -> str | None:
+    """:func:`stayed_at_chance` for a pretext checkpoint's ``meta`` (None where it learned, or where
+    the meta predates the fields it needs)."""
+    try:
+        task = RadialPatchTask(**meta["task"])
+        samples = int(meta["images"]) * int(meta.get("samples_per_image", 1))
+    except (KeyError, TypeError, ValueError):
+        return None
+    return stayed_at_chance(list(meta.get("history") or []), task, samples)
 
 
 def pretext_geometry(geo: CameraGeometry, source: str) -> CameraGeometry:

@@ -80,6 +80,12 @@ def init_embedder(spec: TrainSpec, seed: int, pooling: str) -> Embedder:
     if init != "imagenet" and _is_placerec_checkpoint(init):
         ck = read_checkpoint(init)
         src = embedder_from_checkpoint(ck, init)
+        if ck.get("task") == "pretext":
+            from placerec.pretrain import checkpoint_at_chance
+
+            why = checkpoint_at_chance(ck.get("meta") or {})
+            if why:
+                log.warning("--init %s: %s", init, why)
         if src.config.backbone != spec.model:
             raise PlacerecError(f"--init {init}: its backbone is {src.config.backbone}, not {spec.model}; "
                                 f"pass --model {src.config.backbone} or another checkpoint")

@@ -292,7 +292,10 @@ def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path, caplog):
     x = torch.randn(2, 3, 48, 48)
     with torch.inference_mode():
         assert not torch.allclose(m.embedder(x), r.embedder(x), atol=1e-3)
-    e = init_embedder(TrainSpec(task="embed", model="resnet18", init=str(out), size=48), seed=1, pooling="avg")
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="placerec.train"):
+        e = init_embedder(TrainSpec(task="embed", model="resnet18", init=str(out), size=48), seed=1, pooling="avg")
+    assert "stayed at chance" in caplog.text  # train --init from it says its weights are a random init in effect
     want = m.embedder.backbone.state_dict()
     assert all(torch.equal(v, want[k]) for k, v in e.backbone.state_dict().items())
 
@@ -331,7 +334,7 @@ def test_resume_gives_the_same_weights(tiny_wh, tmp_path):
                  optim=OptimConfig(epochs=3, batch=8), workers=0, resume=True)
 
 
-def test_cli_pretrain_defaults_are_the_measured_ones(tiny_wh, tmp_path):
+def test_cli_pretrain_defaults_are_the_measured_ones(tiny_wh, tmp_path, capsys):
     """``placerec pretrain`` without task flags: 3 patches, absolute labels, a quarter-slot rotation
     (docs/RESULTS.md §2e); ``--labels relative`` alone gets the full circle, ``--patches 4`` 22.5°."""
     from placerec.cli.main import _task, main
@@ -343,7 +346,11 @@ def test_cli_pretrain_defaults_are_the_measured_ones(tiny_wh, tmp_path):
         main(["pretrain", str(tiny_wh / "unlabelled"), "--out", str(out), "--epochs", "1", "--size", "32",
               "--batch", "6", "--workers", "0", "--quiet"])
     assert e.value.code in (0, None)
-    t = read_checkpoint(out)["meta"]["task"]
+    meta = read_checkpoint(out)["meta"]
+    said = capsys.readouterr().out  # the last line: how far above chance, and the next command
+    assert f"slot accuracy {meta['history'][-1]['train_slot_acc']:.2f} (chance 0.33)" in said
+    assert "next: retrain it" in said  # one epoch on 12 images stays at chance: no train command offered
+    t = meta["task"]
     assert (t["n_patches"], t["labels"], t["max_rotation_deg"]) == (3, "absolute", 30.0)
 
     def task_of(patches, labels, rotation):
