@@ -91,7 +91,10 @@ class Manifest:
         return self.subset(keep)
 
     def where(self, index: int) -> str:
-        """``'manifest.csv line 7 (img/a.jpg)'`` for error messages."""
+        """``'manifest.csv line 7 (img/a.jpg)'`` for error messages; the file alone for a folder
+        (:func:`read_image_folder`), which has no lines."""
+        if not self.line_numbers and Path(self.source).is_dir():
+            return str(self.files[index])
         line = self.line_numbers[index] if self.line_numbers else index + 2
         return f"{self.source} line {line} ({self.rows[index].get('path', self.files[index])})"
 

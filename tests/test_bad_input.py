@@ -569,3 +569,18 @@ def test_a_replaced_report_keeps_no_plot_of_the_old_one(capsys, data, index, tmp
     monkeypatch.setattr(placerec.plots, "worst_queries", lambda *a, **k: None)  # this report makes no strip
     rc, _, _ = cli(capsys, "evaluate", index, data / "m.csv", "--out", rep, "--latency-samples", "0")
     assert rc == 0 and not (rep / "worst_queries.png").exists() and (rep / "notes.txt").read_text() == "mine"
+
+
+def test_a_bad_image_in_a_folder_input_is_named_by_its_path_not_a_line(capsys, data, tmp_path):
+    """A folder has no manifest lines: its errors name the file (a 'line 5' would send the user to a
+    CSV that does not exist)."""
+    folder = tmp_path / "unlabelled"
+    folder.mkdir()
+    for p in sorted(data.glob("*.jpg"))[:6]:
+        shutil.copy(p, folder / p.name)
+    shutil.copy(data / "camera.json", folder / "camera.json")
+    (folder / "zz_broken.jpg").write_bytes(b"\xff\xd8\xff not a jpeg")
+    line = one_error(capsys, "pretrain", folder, "--out", tmp_path / "pt.pt", "--epochs", "1", "--size", "32",
+                     "--workers", "0", "--quiet", words=("zz_broken.jpg",))
+    assert " line " not in line, line
+    assert not (tmp_path / "pt.pt").exists()
