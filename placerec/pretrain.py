@@ -174,7 +174,7 @@ def preview(image: str | Path, out: str | Path, task: RadialPatchTask, seed: int
         pos = (int(c + 0.62 * s / 2 * np.cos(a)) - 6, int(c - 0.62 * s / 2 * np.sin(a)) + 6)
         cv2.putText(sample, str(int(p)), pos, cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 255), 2, cv2.LINE_AA)
     tiles = []
-    for t, title in ((crop, "original (masked)"), (layout, "slots 0..N-1 (red)"),
+    for t, title in ((crop, "original (masked)"), (layout, f"slots 0..{task.n_patches - 1} (red)"),
                      (sample, f"sample, {task.labels} labels {smp.labels.tolist()}")):
         t = cv2.copyMakeBorder(t, 24, 4, 4, 4, cv2.BORDER_CONSTANT, value=(255, 255, 255))
         cv2.putText(t, title, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
