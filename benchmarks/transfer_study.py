@@ -75,6 +75,21 @@ def _run_name(init: str, seed: int, model: str, task: str) -> tuple[str, str]:
     return path, tag
 
 
+def _label(init: str) -> str:
+    """A short name of an init for tables and legends: ``3 patches (absolute, ±30°) from imagenet,
+    stages 1-4`` for ``.../pretext_3_absolute_30.0_efficientnet_lite0_imagenet.pt:4``; others as given."""
+    import re
+
+    path, _, k = init.partition(":")
+    m = re.fullmatch(r"pretext_(\d+)_(\w+?)_([\d.]+)(?:_\w+?_(random|imagenet))?(?:_seed\{seed\})?\.pt",
+                     Path(path).name)
+    if not m:
+        return init
+    n, labels, rot, base = m.groups()
+    return (f"{n} patches ({labels}, ±{float(rot):g}°)" + (f" from {base}" if base and base != "random" else "")
+            + (f", stages 1-{k}" if k else ", whole"))
+
+
 def _plot_convergence(out: Path, inits: list[str], seeds: int, model: str, task: str, path: Path) -> None:
     """The thesis's Figure 4.1 on our runs: validation loss against fine-tuning epoch, one line per
     init (mean over seeds, the band min to max), from each run's log."""
@@ -94,7 +109,7 @@ def _plot_convergence(out: Path, inits: list[str], seeds: int, model: str, task:
             continue
         a = np.array([c[:n] for c in curves])
         ep = np.arange(1, n + 1)
-        label = init if len(init) < 40 else "..." + init[-37:]
+        label = _label(init)
         line, = ax.plot(ep, a.mean(0), marker="o", label=f"{label} ({len(curves)} seeds)")
         ax.fill_between(ep, a.min(0), a.max(0), color=line.get_color(), alpha=0.2)
     ax.set_xlabel("fine-tuning epoch")
@@ -188,7 +203,7 @@ def main() -> None:
         table += ["| init | seeds | L1 per coordinate | median error |", "|---|---|---|---|"]
         for init in inits:
             rs = [r for r in rows if r["init"] == init]
-            table.append(f"| {init} | {len(rs)} | " + " | ".join(
+            table.append(f"| {_label(init)} | {len(rs)} | " + " | ".join(
                 f"{np.mean([r[k] for r in rs]):.3f} ± {np.std([r[k] for r in rs]):.3f} m" for k in ("l1_m", "median_m"))
                 + " |")
     else:
@@ -198,7 +213,7 @@ def main() -> None:
             rs = [r for r in rows if r["init"] == init]
             f = {k: (100 * np.mean([r[k] for r in rs]), 100 * np.std([r[k] for r in rs]))
                  for k in ("accuracy", "recall@1", "voted")}
-            table.append(f"| {init} | {len(rs)} | {_pretext_accuracies(init, args.seeds)} | "
+            table.append(f"| {_label(init)} | {len(rs)} | {_pretext_accuracies(init, args.seeds)} | "
                          + " | ".join(f"{m:.1f} ± {s:.1f}%" for m, s in f.values()) + " |")
     _plot_convergence(args.out, inits, args.seeds, args.model, args.task,
                       Path(__file__).parent / "results" / f"{args.name or 'transfer_study'}.png")
