@@ -187,19 +187,31 @@ def main() -> None:
 
 
 def _plot(runs: list[dict[str, Any]], path: Path) -> None:
-    """Held-out accuracy against training seconds, one line per run, chance dotted."""
+    """One column per (model, init): held-out accuracy (top) and loss (bottom) against training
+    seconds, a colour per patch count, solid 64 px / dashed larger; chance dotted."""
     from placerec.plots import plt, save_figure
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for r in runs:
-        c = r["curve"]
-        line, = ax.plot([p["seconds"] for p in c], [p["held_acc"] for p in c], marker=".",
-                        label=f"N={r['patches']} {r['size']}px {r['model']} {r['init']} {r.get('labels', 'relative')}")
-        ax.axhline(r["chance"], color=line.get_color(), linestyle=":", linewidth=0.8)
-    ax.set_xlabel("training seconds (2-core CPU)")
-    ax.set_ylabel("held-out slot accuracy")
-    ax.set_title("radial-patch pretext on held-out images (dotted: chance)")
-    ax.legend(fontsize=7)
+    panels = sorted({(r["model"], r["init"]) for r in runs})
+    counts = sorted({r["patches"] for r in runs})
+    sizes = sorted({r["size"] for r in runs})
+    colours = {n: f"C{i}" for i, n in enumerate(counts)}
+    styles = {sz: ("-", "--", ":", "-.")[i % 4] for i, sz in enumerate(sizes)}
+    fig, axes = plt.subplots(2, len(panels), figsize=(4.2 * len(panels), 6.5), squeeze=False, sharex="col")
+    for col, (model, init) in enumerate(panels):
+        acc, loss = axes[0][col], axes[1][col]
+        for r in (r for r in runs if (r["model"], r["init"]) == (model, init)):
+            c, colour = r["curve"], colours[r["patches"]]
+            t = [p["seconds"] for p in c]
+            acc.plot(t, [p["held_acc"] for p in c], styles[r["size"]], color=colour, marker=".",
+                     label=f"N={r['patches']} {r['size']} px")
+            loss.plot(t, [p["held_loss"] for p in c], styles[r["size"]], color=colour, marker=".")
+            acc.axhline(r["chance"], color=colour, linestyle=":", linewidth=0.8)
+        acc.set_title(f"{model}, {init} init", fontsize=9)
+        acc.legend(fontsize=7)
+        loss.set_xlabel("training seconds (2-core CPU)")
+    axes[0][0].set_ylabel("held-out slot accuracy (dotted: chance)")
+    axes[1][0].set_ylabel("held-out loss")
+    fig.suptitle(f"radial-patch pretext on held-out images ({runs[0].get('labels', 'relative')} labels)", fontsize=10)
     save_figure(fig, path)
 
 
