@@ -73,6 +73,9 @@ log = logging.getLogger("placerec")
 
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or info messages.")]
 Overwrite = Annotated[bool, typer.Option(help="Replace an existing --out file (never an input of the command).")]
+OverwriteRun = Annotated[bool, typer.Option(help="Start afresh over the earlier run in --out (default: refused, "
+                                            "so a re-run does not replace a trained model unasked; --resume "
+                                            "continues it).")]
 Step = Annotated[Optional[int], typer.Option(
     help="Epochs between x0.1 learning-rate decays (default: none, constant; the seed decayed every 20 of "
          "its 100 epochs, longer than a CPU-sized run; --preset full sets 20).")]
@@ -161,6 +164,17 @@ def _setup(quiet: bool) -> None:
         h.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
         root.addHandler(h)
     root.setLevel(logging.WARNING if quiet else logging.INFO)
+
+
+def _guard_rerun(out: Path, resume: bool, overwrite: bool) -> None:
+    """A training command's --out that holds an earlier run (OUT or OUT.last.pt) is refused unless
+    --resume (continue it) or --overwrite (start afresh)."""
+    if resume and overwrite:
+        raise OptionError("--resume continues the run in --out and --overwrite replaces it; give one of them")
+    earlier = [p for p in (out, out.with_suffix(".last.pt")) if p.is_file()]
+    if earlier and not resume and not overwrite:
+        raise OptionError(f"--out {out}: {earlier[0]} holds an earlier run; pass --resume to continue it, --overwrite "
+                          "to start afresh, or name a new file")
 
 
 def _options(workers: int, batch: int, bf16: bool, no_cache: bool, skip_bad: bool,  # type: ignore[no-untyped-def]
@@ -766,6 +780,7 @@ def train_cmd(
     jitter: Annotated[bool, typer.Option(help="Augment: small centre jitter.")] = True,
     seed: Annotated[int, typer.Option(help="Seed of initialisation, order and augmentation.")] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
+    overwrite: OverwriteRun = False,
     sensors: Annotated[Optional[str], typer.Option(
         help="Train a place model of other sensors instead of an image CNN: a comma list of uwb, mmwave, lidar "
              "and camera (a frozen EfficientNet-Lite0 embedding); several = fused (see --fusion). Uses "
@@ -788,6 +803,7 @@ def train_cmd(
     """Train a classifier, a regressor or a retrieval embedding. Every image is decoded once before
     the first epoch: a bad one stops the run at once (or is skipped with --skip-bad)."""
     _setup(quiet)
+    _guard_rerun(out, resume, overwrite)
     if sensors is not None:
         from placerec.sensors import parse_sensors
         from placerec.tasks.sensors import SensorSpec, train_sensors
@@ -977,6 +993,7 @@ def pretrain_run(
     fixed_samples: Annotated[bool, typer.Option(help="Same pretext samples every epoch (a fixed set).")] = False,
     seed: Annotated[int, typer.Option(help="Seed of initialisation and sampling.")] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run in --out.")] = False,
+    overwrite: OverwriteRun = False,
     geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, skip_bad: SkipBad = False,
     quiet: Quiet = False,
 ) -> None:
@@ -984,6 +1001,7 @@ def pretrain_run(
 
     Also: placerec pretrain preview IMAGE --out PNG draws the patch layout and a shuffled sample."""
     _setup(quiet)
+    _guard_rerun(out, resume, overwrite)
     from placerec.pretrain import pretrain
     from placerec.trainer import OptimConfig
 
@@ -1001,11 +1019,17 @@ def pretrain_run(
 
     meta = read_checkpoint(out)["meta"]
     acc = float((meta.get("history") or [{}])[-1].get("train_slot_acc", float("nan")))
-    stages = " --init-stages 3" if model == "resnet18" else ""  # what docs/RESULTS.md §2e measured best
-    then = ("retrain it (see the warning above)" if checkpoint_at_chance(meta) else
-            f"placerec train MANIFEST --init {out}{stages}")
+    then = "retrain it (see the warning above)" if checkpoint_at_chance(meta) else next_train_command(out, model)
     typer.echo(f"{out}: pretext checkpoint ({model}, {patches} patches), slot accuracy {acc:.2f} (chance "
                f"{task.chance:.2f}); log {out.with_suffix('.log.csv')}; next: {then}")
+
+
+def next_train_command(pretext: Path, model: str) -> str:
+    """What to run after a pretext that learned: a cell classifier from its early stages (ResNet18:
+    stages 1-3, what docs/RESULTS.md §2e measured best; EfficientNet-Lite0 from ImageNet: whole)."""
+    stages = " --init-stages 3" if model == "resnet18" else ""
+    return (f"placerec train MANIFEST --task classify --model {model} --init {pretext}{stages} "
+            f"--out {pretext.with_name(pretext.stem + '_classifier.pt')}")
 
 
 @pretrain_app.command("preview")

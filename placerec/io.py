@@ -151,6 +151,10 @@ def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path] = ()) -> 
     for f in inputs:
         if Path(f).resolve() == full:
             raise OptionError(f"--out {out}: is an input of this run; name a new checkpoint file")
+        if Path(f).is_dir() and full.is_relative_to(Path(f).resolve()):
+            beside = Path(f).resolve().parent / f"{Path(f).resolve().name}.pt"
+            raise OptionError(f"--out {out}: is inside the input folder {f}, where its plot (a PNG) would be read as "
+                              f"an image by the next run over that folder; write it beside, e.g. {beside}")
     for f in (out, out.with_suffix(".last.pt")):
         if f.exists() and not _is_torch_file(f):
             raise OptionError(f"--out {out}: {f} exists and is not a checkpoint; placerec overwrites only its own "

@@ -15,7 +15,7 @@ from placerec.embed import resolve_geometry, scan_images
 from placerec.errors import OptionError, PlacerecError
 from placerec.io import check_checkpoint_out, check_image_out, write_image
 from placerec.manifest import read_manifest
-from placerec.models.embedder import build_embedder, read_checkpoint
+from placerec.models.embedder import read_checkpoint
 from placerec.models.heads import PretextNet
 from placerec.omni import CameraGeometry, crop_circle, read_image
 from placerec.pretext import PretextDataset, RadialPatchTask, check_loss
@@ -58,6 +58,13 @@ def pretrain(
     if samples_per_image < 1:
         raise OptionError(f"--samples-per-image must be >= 1, got {samples_per_image}")
     manifest = read_manifest(unlabelled, skip_bad=skip_bad)
+    if "split" in manifest.columns:  # as train: held-out images are never trained on, with or without labels
+        keep = [i for i, r in enumerate(manifest.rows) if r.get("split") != "test"]
+        if len(keep) < len(manifest):
+            log.info("%s: leaving out its %d split=test row(s), as train does", unlabelled, len(manifest) - len(keep))
+            if not keep:
+                raise PlacerecError(f"{unlabelled}: every row is split=test; pretrain on other images")
+            manifest = manifest.subset(keep)
     geo = pretext_geometry(resolve_geometry(manifest, geometry, skip_bad=skip_bad), str(unlabelled))
     check_checkpoint_out(out, [unlabelled, *manifest.files])
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
@@ -73,15 +80,23 @@ def pretrain(
         if "rotate" in prev["task"]:
             raise PlacerecError(f"--resume: {out} was trained with the old radial-patch labels (absolute labels "
                                 "under a free rotation, which cannot be learned); start a new run or use another --out")
-        if prev["model"] != model or prev["task"] != asdict(task):
-            raise PlacerecError(f"--resume: {out} was trained with other settings (model {prev['model']}, "
-                                f"{prev['task']['n_patches']} patches); use the same flags or another --out")
+        now = {"model": model, **asdict(task)}
+        before = {"model": prev["model"], **prev["task"]}
+        flags = {"model": "--model", "n_patches": "--patches", "out_size": "--size", "labels": "--labels",
+                 "max_rotation_deg": "--max-rotation"}
+        diff = [f"{flags.get(k, k)} {before.get(k)!r} (now {v!r})" for k, v in now.items() if before.get(k) != v]
+        if diff:
+            raise PlacerecError(f"--resume: {out} was trained with other settings: {', '.join(diff)}; use the same "
+                                "flags or another --out")
         if prev.get("data") != str(Path(unlabelled).resolve()) or prev.get("images") != len(manifest):
             raise PlacerecError(f"--resume: {out} was trained on {prev.get('data')} ({prev.get('images')} images), "
                                 f"not on {Path(unlabelled).resolve()} ({len(manifest)}); resume on the same data "
                                 "or drop --resume")
         resume_state = ck["train_state"]
-    emb = build_embedder(model, init, pooling="avg", input_size=task.out_size, seed=optim.seed)
+    from placerec.train import TrainSpec, init_embedder
+
+    # random, imagenet, a state-dict file or a placerec checkpoint (its backbone), as train --init takes
+    emb = init_embedder(TrainSpec(model=model, init=init, size=task.out_size), optim.seed, "avg")
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(optim.seed + 2)
         net = PretextNet(emb, task.n_patches)
@@ -93,13 +108,14 @@ def pretrain(
             "data": str(Path(unlabelled).resolve())}
     history = fit(PretextTask(net, ds, task, loss, geo, optim, workers, meta), optim, RunFiles(best=out, last=out),
                   resume_state)
-    at_chance = stayed_at_chance(history, task, len(ds))
+    at_chance = stayed_at_chance(history, task, len(ds), init)
     if at_chance:
         log.warning("%s: %s", out, at_chance)
     return out
 
 
-def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, samples: int) -> str | None:
+def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, samples: int,
+                     init: str = "random") -> str | None:
     """A sentence when the last epoch's training slot accuracy (fresh samples) is within 3 binomial
     standard deviations of chance: the pretext taught the network nothing, so the checkpoint is a
     random init in effect (the demo's setting does so for about one seed in three; docs/RESULTS.md §2e)."""
@@ -112,9 +128,14 @@ def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, sam
         return None
     hint = (" (absolute labels need images with a consistent heading: --labels relative for images at any heading)"
             if task.labels == "absolute" else "")
-    fewer = ", with fewer --patches" if task.n_patches > 2 else ""
-    return (f"the pretext stayed at chance (last epoch's slot accuracy {acc:.3f}, chance {task.chance:.3f}): its "
-            f"weights are a random init in effect; train longer (--epochs){fewer}, or from --init imagenet{hint}")
+    fewest = 3 if task.labels == "relative" else 2  # relative labels with 2 patches carry nothing
+    fewer = ", with fewer --patches" if task.n_patches > fewest else ""
+    if init == "random":
+        what, other = "its weights are a random init in effect", ", or from --init imagenet"
+    else:
+        what, other = f"it learned nothing beyond its init ({init})", ""
+    return (f"the pretext stayed at chance (last epoch's slot accuracy {acc:.3f}, chance {task.chance:.3f}): {what}; "
+            f"train longer (--epochs){fewer}{other}{hint}")
 
 
 def checkpoint_at_chance(meta: dict[str, Any]) -> str | None:
@@ -125,7 +146,7 @@ def checkpoint_at_chance(meta: dict[str, Any]) -> str | None:
         samples = int(meta["images"]) * int(meta.get("samples_per_image", 1))
     except (KeyError, TypeError, ValueError):
         return None
-    return stayed_at_chance(list(meta.get("history") or []), task, samples)
+    return stayed_at_chance(list(meta.get("history") or []), task, samples, str(meta.get("init", "random")))
 
 
 def pretext_geometry(geo: CameraGeometry, source: str) -> CameraGeometry:

@@ -584,3 +584,35 @@ def test_a_bad_image_in_a_folder_input_is_named_by_its_path_not_a_line(capsys, d
                      "--workers", "0", "--quiet", words=("zz_broken.jpg",))
     assert " line " not in line, line
     assert not (tmp_path / "pt.pt").exists()
+
+
+def test_a_rerun_onto_an_earlier_training_run_is_refused_unless_asked(capsys, data, tmp_path):
+    """pretrain/train onto an --out that holds a run: refused (the earlier model untouched) unless
+    --resume continues it or --overwrite starts afresh; a pretrain --out inside its input folder is
+    refused (its plot would be read as an image by the next run over the folder)."""
+    import hashlib
+
+    small = ["--epochs", "1", "--size", "32", "--workers", "0", "--quiet"]
+    pt = tmp_path / "pt.pt"
+    assert cli(capsys, "pretrain", data, "--out", pt, "--batch", "6", *small)[0] == 0
+    digest = hashlib.md5(pt.read_bytes()).hexdigest()
+    one_error(capsys, "pretrain", data, "--out", pt, "--batch", "6", *small, code=2,
+              words=("holds an earlier run", "--resume", "--overwrite"))
+    one_error(capsys, "pretrain", data, "--out", pt, "--resume", "--overwrite", *small, code=2,
+              words=("--resume", "--overwrite"))
+    assert hashlib.md5(pt.read_bytes()).hexdigest() == digest
+    line = one_error(capsys, "pretrain", data, "--out", pt, "--resume", "--epochs", "2", "--size", "48",
+                     "--workers", "0", "--quiet", words=("--size 32 (now 48)",))
+    assert "--patches" not in line  # only what changed is named
+    assert cli(capsys, "pretrain", data, "--out", pt, "--batch", "6", "--overwrite", *small)[0] == 0
+    one_error(capsys, "pretrain", data, "--out", data / "inside.pt", *small, code=2,
+              words=("inside the input folder", ".pt"))
+    assert not (data / "inside.pt").exists() and not (data / "inside.png").exists()
+
+    clf = tmp_path / "clf.pt"
+    args = ["train", data / "m.csv", "--task", "classify", "--out", clf, "--val-fraction", "0", *small]
+    assert cli(capsys, *args)[0] == 0
+    digest = hashlib.md5(clf.read_bytes()).hexdigest()
+    one_error(capsys, *args, code=2, words=("holds an earlier run", "--overwrite"))
+    assert hashlib.md5(clf.read_bytes()).hexdigest() == digest
+    assert cli(capsys, *args, "--overwrite")[0] == 0

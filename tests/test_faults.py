@@ -331,8 +331,13 @@ def test_a_wrong_onnx_file_in_the_cache_is_never_used(tmp_path):
 
 
 def test_queries_do_not_grow_the_embedding_cache(tmp_path, monkeypatch, capsys):
+    """Query embeddings are never cached; the one file a first query may write is backends.json (its
+    batch-1 backend choice). The in-process choices are emptied first: an earlier test's choice for
+    the same network made this test pass or fail by suite order."""
+    from placerec import backends
     from placerec.cli.main import main
 
+    monkeypatch.setattr(backends, "_CHOICES", {})
     m = circle_images(tmp_path / "d", 6)
     cache = tmp_path / "cache"
     monkeypatch.setenv("PLACEREC_CACHE", str(cache))
@@ -340,13 +345,14 @@ def test_queries_do_not_grow_the_embedding_cache(tmp_path, monkeypatch, capsys):
         main(["index", "build", str(m), "--out", str(tmp_path / "idx"), "--model", "resnet18", "--size", "64",
               "--workers", "0", "--quiet"])
     files = sorted(p.relative_to(cache) for p in cache.rglob("*") if p.is_file())
-    stamp = {f: (cache / f).stat().st_mtime_ns for f in files}
+    stamp = {f: (cache / f).stat().st_mtime_ns for f in files if f.name != "backends.json"}
+    assert len(stamp) >= 2  # the embedding store's files, which queries must leave alone
     for _ in range(2):
         with pytest.raises(SystemExit) as e:
             main(["query", str(tmp_path / "idx"), str(tmp_path / "d" / "im03.jpg"), "--json"])
         assert e.value.code == 0
     assert sorted(p.relative_to(cache) for p in cache.rglob("*") if p.is_file()) == files
-    assert {f: (cache / f).stat().st_mtime_ns for f in files} == stamp
+    assert {f: (cache / f).stat().st_mtime_ns for f in stamp} == stamp
     out = capsys.readouterr().out
     assert json.loads(out.strip().splitlines()[-1])["neighbors"][0]["path"].endswith("im03.jpg")
 

@@ -313,6 +313,13 @@ def test_a_pretext_at_chance_is_told_from_one_that_learned():
     assert stayed_at_chance([{"train_slot_acc": 0.52}], rel, 1000) is not None
     assert stayed_at_chance([{"train_slot_acc": 0.56}], rel, 1000) is None
     assert stayed_at_chance([], rel, 1000) is None
+    # what the warning advises must be possible: relative labels need 3 patches, and an ImageNet start is
+    # not a random init (nor advice to start from ImageNet)
+    said = stayed_at_chance([{"train_slot_acc": 0.52}], rel, 1000)
+    assert "fewer --patches" not in said and "random init in effect" in said
+    said = stayed_at_chance([{"train_slot_acc": 0.263}], task, 1000, init="imagenet")
+    assert "nothing beyond its init (imagenet)" in said and "random init" not in said
+    assert "--init imagenet" not in said and "fewer --patches" in said
 
 
 def test_resume_gives_the_same_weights(tiny_wh, tmp_path):
@@ -362,3 +369,48 @@ def test_cli_pretrain_defaults_are_the_measured_ones(tiny_wh, tmp_path, capsys):
     assert task_of(3, "relative", 10.0) == (3, "relative", 10.0)
     with pytest.raises(PlacerecError, match="quarter slot"):
         _task(3, 32, "absolute", 60.0)
+
+
+def test_the_command_pretrain_suggests_next_runs_and_pretrain_continues_from_a_placerec_checkpoint(tiny_wh, tmp_path):
+    """The last line's 'next:' command is pasteable (it once lacked train's required --task and --out);
+    and a placerec checkpoint is a valid --init of pretrain as of train."""
+    from placerec.cli.main import main, next_train_command
+
+    from placerec.models.embedder import read_checkpoint
+
+    def cli(*args):
+        with pytest.raises(SystemExit) as e:
+            main([str(a) for a in args])
+        return e.value.code or 0
+
+    small = ["--size", "48", "--workers", "0", "--quiet"]
+    pt = tmp_path / "pt.pt"
+    assert cli("pretrain", tiny_wh / "unlabelled", "--out", pt, "--epochs", "1", "--batch", "6", *small) == 0
+    cmd = next_train_command(pt, "resnet18").split()
+    assert cmd[:3] == ["placerec", "train", "MANIFEST"]
+    args = [str(tiny_wh / "manifest.csv") if a == "MANIFEST" else a for a in cmd[1:]]
+    assert cli(*args, "--epochs", "1", *small) == 0
+    out = pt.with_name("pt_classifier.pt")
+    assert read_checkpoint(out)["meta"]["spec"]["init_stages"] == 3
+    again = tmp_path / "again.pt"
+    assert cli("pretrain", tiny_wh / "unlabelled", "--out", again, "--init", out, "--epochs", "1", "--batch", "6",
+               *small) == 0
+    assert read_checkpoint(again)["meta"]["init"] == str(out)
+
+
+def test_pretrain_on_a_labelled_manifest_leaves_out_its_test_rows(tiny_wh, tmp_path):
+    """Held-out images are never trained on, with or without their labels (as train): pretraining on
+    the test sweep would let the pretext see the very queries the evaluation asks about."""
+    import csv
+
+    from placerec.models.embedder import read_checkpoint
+    from placerec.pretrain import pretrain
+    from placerec.trainer import OptimConfig
+
+    rows = list(csv.DictReader((tiny_wh / "manifest.csv").open()))
+    n_test = sum(r["split"] == "test" for r in rows)
+    assert 0 < n_test < len(rows)
+    out = tmp_path / "pt.pt"
+    pretrain(tiny_wh / "manifest.csv", out, RadialPatchTask(3, out_size=32),
+             optim=OptimConfig(epochs=1, lr=1e-3, batch=8, optimizer="adam"), workers=0)
+    assert read_checkpoint(out)["meta"]["images"] == len(rows) - n_test
