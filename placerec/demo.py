@@ -7,9 +7,10 @@ Stages, each skipped when its output is already on disk (an interrupted demo res
    labels under a rotation of at most a quarter slot: the drives keep the aisle's heading; this
    variant learns on every seed and transfers, docs/RESULTS.md §2e), and the ImageNet
    EfficientNet-Lite0 with the same task (the in-domain ImageNet + radial-patch row);
-3. fine-tune its first 3 stages (the rest random) as a retrieval embedding (classifier over
-   cells, embedding before it), the same network from a random init at the same budget, and the
-   ImageNet + radial-patch EfficientNet-Lite0 (whole);
+3. fine-tune its first 3 stages (the rest random) as a cell classifier (the thesis's task, and the
+   protocol whose transfer docs/RESULTS.md §2e measured over 3 seeds), the same network from a
+   random init at the same budget, and the ImageNet + radial-patch EfficientNet-Lite0 (whole); each
+   classifier's backbone is also the embedding its index stores;
    adapt the ImageNet EfficientNet-Lite0 to the site from 6 unlabelled drives (``placerec adapt``:
    no position labels);
 4. build indexes of the training sweeps: the three fine-tuned embedders, off-the-shelf ImageNet
@@ -32,7 +33,7 @@ from typing import Any
 from placerec.adapt import AdaptSpec, adapt
 from placerec.build import build_index
 from placerec.embed import EmbedOptions, default_cache_dir
-from placerec.evaluate import evaluate_index
+from placerec.evaluate import evaluate_checkpoint, evaluate_index
 from placerec.io import write_json, write_text
 from placerec.models.embedder import read_checkpoint
 from placerec.presets import preset
@@ -41,6 +42,7 @@ from placerec.pretrain import pretrain
 from placerec.synth.warehouse import SceneConfig, render_dataset
 from placerec.train import TrainSpec, train
 from placerec.trainer import OptimConfig
+from placerec.workers import cpu_count
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +98,13 @@ def _complete(ckpt: Path, epochs: int, expect: dict[str, Any] | None = None) -> 
     if any(meta.get(k) != v for k, v in (expect or {}).items()):
         return False
     return len(meta.get("history", [])) >= epochs
+
+
+def _train_workers(workers: int) -> int:
+    """Loader processes for the fine-tunings: none on 2 cores or fewer, where decoding a 128 px image
+    costs a seventh of its share of a training step and worker processes would take the cores from
+    torch's threads (one ResNet18 epoch, 3,329 images: 34.4 s in-process, 39.4 s with 2 workers)."""
+    return 0 if cpu_count() <= 2 else workers
 
 
 def _pretext_stage(cfg: DemoConfig, data: Path, pt: Path, model: str, init: str, workers: int) -> None:
@@ -157,14 +166,17 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
                  "train_imagenet": (out / "embedder_imagenet_rp.pt", "efficientnet_lite0", str(pt_in), None)}
     for stage, (emb, model, init, stages) in embedders.items():
         t = time.perf_counter()
-        spec = TrainSpec(task="embed", model=model, init=init, label="cell", size=cfg.input_size,
-                         val_fraction=0.05, init_stages=stages)
+        # the classifier protocol of docs/RESULTS.md §2e, to the option: there the pretext's gain over
+        # random init held on every seed; the `embed` task at this budget moved recall@1 by less than
+        # its seed noise (benchmarks/results/demo_budget_embed.md)
+        spec = TrainSpec(task="classify", model=model, init=init, label="cell", size=cfg.input_size,
+                         val_fraction=0.1, init_stages=stages)
         last = emb.with_suffix(".last.pt")
         if not _complete(last, cfg.train_epochs, {"spec": asdict(spec)}):
-            log.info("[3/5] fine-tuning the %s retrieval embedding from %s (%d epochs)", model,
+            log.info("[3/5] fine-tuning the %s cell classifier from %s (%d epochs)", model,
                      "the pretext weights" if init != "random" else "a random init", cfg.train_epochs)
             train(data / "manifest.csv", emb, spec, OptimConfig(epochs=cfg.train_epochs, batch=cfg.batch,
-                                                                 step=cfg.step), workers=workers,
+                                                                 step=cfg.step), workers=_train_workers(workers),
                   resume=_complete(last, 0, {"spec": asdict(spec)}))
         timings[stage] = time.perf_counter() - t
 
@@ -192,6 +204,7 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         "untrained ResNet18 (random weights, control)": dict(model="resnet18", weights="random",
                                                               input_size=cfg.input_size),
     }
+    classifiers = {name: embedders[stage][0] for name, stage in zip(methods, embedders)}  # the first three rows
     rows = []
     for i, (name, kw) in enumerate(methods.items()):
         idx = out / f"index_{i}"
@@ -202,8 +215,12 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         log.info("[5/5] evaluating on the held-out sweeps: %s", name)
         t = time.perf_counter()
         rep = evaluate_index(idx, data / "manifest.csv", split="test", out_dir=out / f"report_{i}", options=opts)
-        rows.append({"method": name, "report": f"report_{i}", "build_s": t_build,
-                     "evaluate_s": time.perf_counter() - t, **_row(rep)})
+        row = {"method": name, "report": f"report_{i}", "build_s": t_build, "evaluate_s": time.perf_counter() - t,
+               **_row(rep), "classifier_accuracy": None}
+        if name in classifiers:  # the thesis's measure: the classifier's own top-1 cell
+            row["classifier_accuracy"] = evaluate_checkpoint(classifiers[name], data / "manifest.csv", split="test",
+                                                             options=opts, latency_samples=0)["accuracy"]
+        rows.append(row)
     best = 0  # the pipeline's own product: the radial-patch initialised, fine-tuned embedder
     t = time.perf_counter()
     log.info("[5/5] tracking the held-out drives with the index of: %s", rows[best]["method"])
@@ -253,12 +270,14 @@ def _row(rep: dict[str, Any]) -> dict[str, float]:
 
 
 def summary_table(rows: list[dict[str, Any]]) -> str:
-    head = ("| method | recall@1 | recall@5 | recall@10 | voted cell accuracy | median error | p95 error | <= 1 m "
-            "| query p50 |")
-    lines = [head, "|" + "---|" * 9]
+    head = ("| method | classifier cell accuracy | recall@1 | recall@5 | recall@10 | voted cell accuracy "
+            "| median error | p95 error | <= 1 m | query p50 |")
+    lines = [head, "|" + "---|" * 10]
     for r in rows:
+        clf = r.get("classifier_accuracy")
         lines.append(
-            f"| {r['method']} | {100 * r['recall@1']:.1f}% | {100 * r['recall@5']:.1f}% | {100 * r['recall@10']:.1f}% "
+            f"| {r['method']} | {'-' if clf is None else f'{100 * clf:.1f}%'} "
+            f"| {100 * r['recall@1']:.1f}% | {100 * r['recall@5']:.1f}% | {100 * r['recall@10']:.1f}% "
             f"| {100 * r['accuracy']:.1f}% | {r['median_m']:.2f} m | {r['p95_m']:.2f} m | {100 * r['within_1m']:.1f}% "
             f"| {r['latency_p50_ms']:.1f} ms |")
     return "\n".join(lines)
@@ -276,9 +295,11 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         f"index = the training sweeps, queries = the {rows[0]['queries'] if rows else 0} images of the held-out "
         f"sweeps (changed boxes, lights off, other exposure). Network input {cfg['input_size']} px; "
         f"radial-patch pretraining ({cfg['patches']} patches, {cfg['pretrain_labels']} labels) "
-        f"{cfg['pretrain_epochs']} epoch(s) on {cfg['unlabelled']} unlabelled images, fine-tuning "
-        f"{cfg['train_epochs']} epoch(s) from its first {cfg['init_stages']} backbone stages and, as the random "
-        "row, from a random init. Positives: same cell; 5 neighbours vote.",
+        f"{cfg['pretrain_epochs']} epoch(s) on {cfg['unlabelled']} unlabelled images, fine-tuning a 438-cell "
+        f"classifier (the thesis's task) {cfg['train_epochs']} epoch(s) from its first {cfg['init_stages']} backbone "
+        "stages and, as the random row, from a random init; each classifier's backbone is the embedding its "
+        "index stores. Classifier cell accuracy: the classifier's own top-1 cell (thesis Table 4.2's measure); "
+        "the other columns: the index, with positives = same cell and 5 neighbours voting.",
         "",
         summary_table(rows),
         "",

@@ -29,3 +29,16 @@ def test_demo_sizes_come_from_the_presets_table():
     text = summary_markdown({"config": DemoConfig().__dict__, "timings_s": {"track": 12.0}, "results": [],
                              "tracking": trk})
     assert "| tracker | 50.0% | 90.0% | 0.10 / 0.30 m | 3 |" in text and "tracking 12 s" in text
+
+
+def test_the_summary_gives_a_classifier_accuracy_only_to_rows_that_trained_one():
+    from placerec.demo import summary_table
+
+    base = {"recall@1": 0.875, "recall@5": 0.9, "recall@10": 0.95, "accuracy": 0.868, "median_m": 0.04,
+            "p95_m": 0.3, "within_1m": 0.97, "latency_p50_ms": 5.0}
+    table = summary_table([{"method": "ss", **base, "classifier_accuracy": 0.626},
+                           {"method": "off the shelf", **base, "classifier_accuracy": None}])
+    lines = table.splitlines()
+    assert "classifier cell accuracy" in lines[0].split("|")[2]
+    assert lines[2].startswith("| ss | 62.6% | 87.5% |") and lines[3].startswith("| off the shelf | - | 87.5% |")
+    assert all(ln.count("|") == lines[0].count("|") for ln in lines)
