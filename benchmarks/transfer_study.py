@@ -129,15 +129,11 @@ def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str, ba
         return json.loads(done.read_text())
     opts = EmbedOptions(workers=0, cache_dir=None)
     t = time.perf_counter()
-    # embed: the demo's former protocol (a cosine classifier with the embedding before it; 5% validation,
-    # recall@1 against the training rows)
     train(data / "manifest.csv", ck, TrainSpec(task=task, model=model, init=path, label="cell", size=64,
-                                               val_fraction=0.05 if task == "embed" else 0.1,
-                                               init_stages=int(k) if k else None),
+                                               val_fraction=0.1, init_stages=int(k) if k else None),
           OptimConfig(epochs=epochs, batch=batch, seed=seed), AugmentConfig(max_yaw_deg=yaw), workers=0)
     train_s = time.perf_counter() - t
-    rep = (evaluate_checkpoint(ck, data / "manifest.csv", split="test", options=opts, latency_samples=0)
-           if task != "embed" else {"accuracy": float("nan")})  # an embed checkpoint has no classifier to score
+    rep = evaluate_checkpoint(ck, data / "manifest.csv", split="test", options=opts, latency_samples=0)
     if task == "regress":  # the thesis's second table: mean L1 per coordinate of x,y on the held-out sweeps
         row = {"model": model, "init": init, "seed": seed, "task": task, "l1_m": rep["error"]["l1_m"],
                "median_m": rep["error"]["median_m"], "train_s": train_s}
@@ -165,9 +161,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--batch", type=int, default=16)
-    ap.add_argument("--task", default="classify", choices=["classify", "regress", "embed"],
-                    help="classify: cell accuracy and the embedding's recall; regress: x,y L1 (m); embed: the "
-                         "retrieval embedding's recall and voted accuracy (no classifier accuracy)")
+    ap.add_argument("--task", default="classify", choices=["classify", "regress"],
+                    help="classify: cell accuracy and the embedding's recall; regress: x,y L1 (m)")
     ap.add_argument("--yaw", default="0", help="yaw augmentation bound, degrees, or 'measured' (train's default)")
     ap.add_argument("--whole-only", action="store_true",
                     help="for each --pretext, fine-tune only the whole-backbone row (stages 1-K at random late "
@@ -219,7 +214,7 @@ def main() -> None:
             f = {k: (100 * np.mean([r[k] for r in rs]), 100 * np.std([r[k] for r in rs]))
                  for k in ("accuracy", "recall@1", "voted")}
             table.append(f"| {_label(init)} | {len(rs)} | {_pretext_accuracies(init, args.seeds)} | "
-                         + " | ".join("-" if np.isnan(m) else f"{m:.1f} ± {s:.1f}%" for m, s in f.values()) + " |")
+                         + " | ".join(f"{m:.1f} ± {s:.1f}%" for m, s in f.values()) + " |")
     _plot_convergence(args.out, inits, args.seeds, args.model, args.task,
                       Path(__file__).parent / "results" / f"{args.name or 'transfer_study'}.png")
     cmd = "python benchmarks/transfer_study.py " + " ".join(sys.argv[1:])
