@@ -171,7 +171,10 @@ def _guard_rerun(out: Path, resume: bool, overwrite: bool) -> None:
     --resume (continue it) or --overwrite (start afresh)."""
     if resume and overwrite:
         raise OptionError("--resume continues the run in --out and --overwrite replaces it; give one of them")
-    earlier = [p for p in (out, out.with_suffix(".last.pt")) if p.is_file()]
+    from placerec.io import is_torch_file
+
+    # only a checkpoint is an earlier run; any other file is refused by the command itself, by name
+    earlier = [p for p in (out, out.with_suffix(".last.pt")) if p.is_file() and is_torch_file(p)]
     if earlier and not resume and not overwrite:
         raise OptionError(f"--out {out}: {earlier[0]} holds an earlier run; pass --resume to continue it, --overwrite "
                           "to start afresh, or name a new file")

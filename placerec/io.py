@@ -125,7 +125,7 @@ def save_torch(path: str | Path, obj: Any) -> Path:
     return Path(path)
 
 
-def _is_torch_file(path: Path) -> bool:
+def is_torch_file(path: Path) -> bool:
     import zipfile
 
     try:
@@ -156,7 +156,7 @@ def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path] = ()) -> 
             raise OptionError(f"--out {out}: is inside the input folder {f}, where its plot (a PNG) would be read as "
                               f"an image by the next run over that folder; write it beside, e.g. {beside}")
     for f in (out, out.with_suffix(".last.pt")):
-        if f.exists() and not _is_torch_file(f):
+        if f.exists() and not is_torch_file(f):
             raise OptionError(f"--out {out}: {f} exists and is not a checkpoint; placerec overwrites only its own "
                               "checkpoints: name a new file")
     return out

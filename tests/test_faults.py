@@ -334,8 +334,9 @@ def test_queries_do_not_grow_the_embedding_cache(tmp_path, monkeypatch, capsys):
     """Query embeddings are never cached; the one file a first query may write is backends.json (its
     batch-1 backend choice). The in-process choices are emptied first: an earlier test's choice for
     the same network made this test pass or fail by suite order."""
-    from placerec import backends
     from placerec.cli.main import main
+
+    from placerec import backends
 
     monkeypatch.setattr(backends, "_CHOICES", {})
     m = circle_images(tmp_path / "d", 6)
@@ -384,6 +385,6 @@ def test_disk_full_during_training_keeps_the_last_checkpoint(tmp_path):
             "0", "--batch", "4", "--quiet"]
     assert run(args, tmp_path).returncode == 0
     before = {f.name: f.read_bytes() for f in tmp_path.glob("c.*")}
-    one_error_line(run([*args, "--seed", "1"], tmp_path, limit_bytes=64 * 1024), "c.")
+    one_error_line(run([*args, "--seed", "1", "--overwrite"], tmp_path, limit_bytes=64 * 1024), "c.")
     assert {f.name: f.read_bytes() for f in tmp_path.glob("c.*")} == before  # config.json included
     assert not list(tmp_path.glob(".c.*"))
