@@ -90,6 +90,11 @@ class Manifest:
             raise PlacerecError(f"{self.source}: no rows with split={name!r} (found: {', '.join(found)})")
         return self.subset(keep)
 
+    def without_test(self) -> Manifest:
+        """The rows a training run may read: all but ``split=test`` (held-out images are never trained
+        on, with or without their labels)."""
+        return self.subset([i for i, r in enumerate(self.rows) if (r.get("split") or "train") != "test"])
+
     def where(self, index: int) -> str:
         """``'manifest.csv line 7 (img/a.jpg)'`` for error messages; the file alone for a folder
         (:func:`read_image_folder`), which has no lines."""

@@ -58,13 +58,12 @@ def pretrain(
     if samples_per_image < 1:
         raise OptionError(f"--samples-per-image must be >= 1, got {samples_per_image}")
     manifest = read_manifest(unlabelled, skip_bad=skip_bad)
-    if "split" in manifest.columns:  # as train: held-out images are never trained on, with or without labels
-        keep = [i for i, r in enumerate(manifest.rows) if r.get("split") != "test"]
-        if len(keep) < len(manifest):
-            log.info("%s: leaving out its %d split=test row(s), as train does", unlabelled, len(manifest) - len(keep))
-            if not keep:
-                raise PlacerecError(f"{unlabelled}: every row is split=test; pretrain on other images")
-            manifest = manifest.subset(keep)
+    kept = manifest.without_test()  # as train: held-out images are never trained on, with or without labels
+    if len(kept) < len(manifest):
+        log.info("%s: leaving out its %d split=test row(s), as train does", unlabelled, len(manifest) - len(kept))
+        if not len(kept):
+            raise PlacerecError(f"{unlabelled}: every row is split=test; pretrain on other images")
+        manifest = kept
     geo = pretext_geometry(resolve_geometry(manifest, geometry, skip_bad=skip_bad), str(unlabelled))
     check_checkpoint_out(out, [unlabelled, *manifest.files])
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)

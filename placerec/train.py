@@ -176,8 +176,7 @@ def train(
     if workers < 0:
         raise OptionError(f"--workers must be >= 0, got {workers}")
     manifest = read_manifest(manifest_path, require=need, skip_bad=skip_bad)
-    splits = np.array([r.get("split", "train") or "train" for r in manifest.rows], dtype=object)
-    manifest = manifest.subset(np.flatnonzero(splits != "test"))  # never read, never checked
+    manifest = manifest.without_test()  # never read, never checked
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
     check_checkpoint_out(out, [manifest_path, *manifest.files])
     manifest = scan_images(manifest, geo, spec.size, workers, skip_bad)
