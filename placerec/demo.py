@@ -192,7 +192,7 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     timings["adapt"] = time.perf_counter() - t
 
     opts = EmbedOptions(workers=workers, cache_dir=default_cache_dir())
-    methods = {
+    methods: dict[str, dict[str, Any]] = {
         f"radial-patch pretrained ResNet18 (stages 1-{cfg.init_stages}), fine-tuned":
             dict(model=str(embedders["train"][0])),
         "random-init ResNet18, fine-tuned (same budget)": dict(model=str(embedders["train_random"][0])),
@@ -204,21 +204,21 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         "untrained ResNet18 (random weights, control)": dict(model="resnet18", weights="random",
                                                               input_size=cfg.input_size),
     }
-    classifiers = {name: embedders[stage][0] for name, stage in zip(methods, embedders)}  # the first three rows
+    trained = {str(e[0]) for e in embedders.values()}  # rows whose model is one of the fine-tuned classifiers
     rows = []
     for i, (name, kw) in enumerate(methods.items()):
         idx = out / f"index_{i}"
         t = time.perf_counter()
         log.info("[4/5] index of the training sweeps: %s", name)
-        build_index(data / "manifest.csv", idx, split="train", options=opts, **kw)  # type: ignore[arg-type]
+        build_index(data / "manifest.csv", idx, split="train", options=opts, **kw)
         t_build = time.perf_counter() - t
         log.info("[5/5] evaluating on the held-out sweeps: %s", name)
         t = time.perf_counter()
         rep = evaluate_index(idx, data / "manifest.csv", split="test", out_dir=out / f"report_{i}", options=opts)
         row = {"method": name, "report": f"report_{i}", "build_s": t_build, "evaluate_s": time.perf_counter() - t,
                **_row(rep), "classifier_accuracy": None}
-        if name in classifiers:  # the thesis's measure: the classifier's own top-1 cell
-            row["classifier_accuracy"] = evaluate_checkpoint(classifiers[name], data / "manifest.csv", split="test",
+        if kw["model"] in trained:  # the thesis's measure: the classifier's own top-1 cell
+            row["classifier_accuracy"] = evaluate_checkpoint(kw["model"], data / "manifest.csv", split="test",
                                                              options=opts, latency_samples=0)["accuracy"]
         rows.append(row)
     best = 0  # the pipeline's own product: the radial-patch initialised, fine-tuned embedder
