@@ -177,3 +177,27 @@ def test_a_kidnap_on_a_short_aisle_does_not_hang(tmp_path):
     out = render_dataset(tmp_path / "s", cfg, sweeps=1, unlabelled=0, sequences=2, sequence_frames=6)
     rows = list(csv.DictReader((out / "sequences" / "manifest.csv").open()))
     assert len(rows) == 12 and any(r["kidnap"] == "1" for r in rows)
+
+
+def test_speed_jitter_varies_the_steps_and_leaves_steady_drives_alone():
+    """drive_speed_jitter: the robot speeds up and slows down smoothly (steps vary from frame to frame,
+    neighbouring steps alike); without it every straight step is drive_speed / drive_rate, and the
+    steady drives' poses are those of a config without the field."""
+    from placerec.synth.warehouse import drive_poses
+
+    def steps(cfg):
+        ps = [p for p in drive_poses(cfg, 3, 120, 4) if p["sequence"] == "seq00" and not p["kidnap"]]
+        xy = np.array([[p["x"], p["y"]] for p in ps])
+        turn = np.abs((np.diff([p["heading"] for p in ps]) + 180) % 360 - 180)
+        return np.hypot(*np.diff(xy, axis=0).T)[turn < 1e-6]  # straight steps
+
+    steady = SceneConfig(rows=40, drive_rate=5.0, kidnaps=0)
+    s0 = steps(steady)
+    assert np.allclose(s0[s0 > 0.15], 0.2, atol=2e-4)  # 1 m/s at 5 Hz (clipped steps at the lane edges aside)
+    assert drive_poses(steady, 2, 50, 4) == drive_poses(replace(steady, drive_speed_jitter=0.0), 2, 50, 4)
+    s1 = steps(replace(steady, drive_speed_jitter=0.3))
+    assert 0.03 < s1.std() / s1.mean() < 0.5  # the speed changes...
+    # ...smoothly: neighbouring steps differ by 0.76x the mean deviation here (AR(1), 0.9); independent ones 1.4x
+    assert np.abs(np.diff(s1)).mean() < 1.0 * np.abs(s1 - s1.mean()).mean()
+    same = replace(steady, drive_speed_jitter=0.3)
+    assert drive_poses(same, 2, 50, 4) == drive_poses(same, 2, 50, 4)

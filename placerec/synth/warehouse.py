@@ -74,6 +74,7 @@ class SceneConfig:
     drive_speed: float = 1.0  # m/s along the path
     drive_rate: float = 10.0  # frames per second
     drive_turn_rate: float = 90.0  # deg/s, the most the robot turns
+    drive_speed_jitter: float = 0.0  # relative speed changes (sigma of a smooth random factor; 0: steady)
     odom_scale_sigma: float = 0.02  # per drive, relative error of the wheel-measured distance (sigma)
     odom_noise: float = 0.01  # metres of random error per metre travelled (sigma, per frame sqrt(ds))
     odom_yaw_bias: float = 0.5  # deg of heading drift per metre travelled (sign random per drive)
@@ -601,12 +602,17 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, trai
     per metre (``odom_noise``), heading drift per metre (``odom_yaw_bias``) and heading noise per
     frame (``odom_yaw_noise``); its frame is the world's at the drive's start. ``kidnaps`` times
     per drive (in its second half), the robot is carried at least a third of the aisle away:
-    that frame has ``kidnap=1`` and the odometry does not move.
+    that frame has ``kidnap=1`` and the odometry does not move. With ``drive_speed_jitter`` the speed
+    is ``drive_speed`` times a smooth random factor (an AR(1) process with correlation 0.9 per frame
+    and standard deviation ``drive_speed_jitter``, clipped to 0..2): the robot speeds up, slows down
+    and stops (from another random stream, so a steady drive's poses are unchanged).
 
     Headings: degrees counter-clockwise, 0 = +y, so forward is ``(-sin h, cos h)``.
     """
     if frames < 2 or sequences < 0:
         raise PlacerecError(f"need >= 2 frames per sequence, got {frames}")
+    if cfg.drive_speed_jitter < 0:
+        raise PlacerecError(f"drive_speed_jitter must be >= 0, got {cfg.drive_speed_jitter}")
     n_test = n_test_sweeps(sweeps)
     days = (list(range(sweeps - n_test)) if training_days else list(range(sweeps - n_test, sweeps))) or [0]
     folder, stream, kidnaps = ("drives", 92, 0) if training_days else ("sequences", 90, cfg.kidnaps)
@@ -632,6 +638,8 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, trai
         kid = set(int(k) for k in r.choice(np.arange(frames // 2, frames), size=min(kidnaps, frames // 2),
                                           replace=False)) if kidnaps > 0 else set()
         day = days[q % len(days)]
+        jitter = _rng(cfg.seed, stream + 7, q) if cfg.drive_speed_jitter > 0 else None
+        z = 0.0
         for f in range(frames):
             kidnap = f in kid
             if f > 0 and kidnap:
@@ -647,6 +655,9 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, trai
                 want = np.rad2deg(np.arctan2(-(target[0] - x), target[1] - y))
                 turn = float(np.clip((want - h + 180) % 360 - 180, -cfg.drive_turn_rate * dt, cfg.drive_turn_rate * dt))
                 ds = cfg.drive_speed * dt * (0.5 if abs(turn) > 0.5 * cfg.drive_turn_rate * dt else 1.0)
+                if jitter is not None:
+                    z = 0.9 * z + float(np.sqrt(1 - 0.81) * jitter.normal())
+                    ds *= float(np.clip(1.0 + cfg.drive_speed_jitter * z, 0.0, 2.0))
                 h = (h + turn) % 360
                 hr = np.deg2rad(h)
                 x += -np.sin(hr) * ds
