@@ -1,12 +1,15 @@
 """LiDAR odometry on the synthetic drives: the CNN against ICP, beside the paper's figures, and
 tracking with LiDAR odometry against wheel odometry (issue: LiDAR odometry).
 
-    python benchmarks/odometry.py --drives 6 --frames 250   # 4 training drives, 2 held out, 5 Hz (~15 min)
-    python benchmarks/odometry.py --drives 6 --frames 250 --data /tmp/bench_odo --epochs 8   # reuse a rendering
+    python benchmarks/odometry.py --drives 6 --frames 250 --bf16   # 4 training drives, 2 held out, 5 Hz (~16 min)
+    python benchmarks/odometry.py --drives 6 --frames 250 --data /tmp/bench_odo --bf16   # reuse a rendering
+    python benchmarks/odometry.py ... --no-align --no-calibrate --step 0 --epochs 8   # the paper's CNN, as before
 
 Renders continuous drives with VLP-16 sweeps (16 x --bins range images) at 5 Hz like the paper's
 scans, trains the odometry CNN (the paper's architecture, pairs with the 1st-3rd next sweep and
-reversed) on the training drives, and on the held-out drives reports for the CNN and for ICP: mean
+reversed; with the alignment and calibration, 20 epochs, the learning rate x0.3 every 7: the
+defaults of ``placerec odometry train``) on the training drives, and on the held-out drives reports
+for the CNN (both ways, the default, and one way) and for ICP: mean
 and max translation error per consecutive pair, the same relative to the step, heading error,
 drift per metre, and milliseconds per estimate (batch 1, 2 cores). Then it tracks the held-out
 drives with an index of the labelled sweeps (off-the-shelf EfficientNet-Lite0) three ways: with the
@@ -55,18 +58,25 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--bins", type=int, default=360)
     ap.add_argument("--rate", type=float, default=5.0)
-    ap.add_argument("--epochs", type=int, default=15)
+    ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--rows", type=int, default=73)
     ap.add_argument("--sweeps", type=int, default=4, help="labelled sweeps (the index of the tracking rows)")
     ap.add_argument("--data", type=Path, default=None)
     ap.add_argument("--no-cnn", action="store_true", help="ICP only (no CNN training); tracking uses ICP odometry")
-    ap.add_argument("--align", action="store_true", help="the CNN with OdometrySpec.align (not in the paper)")
-    ap.add_argument("--calibrate", action="store_true", help="the CNN with OdometrySpec.calibrate (not in the paper)")
+    ap.add_argument("--align", action=argparse.BooleanOptionalAction, default=True,
+                    help="OdometrySpec.align (not in the paper; default since 2026-12-16)")
+    ap.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=True,
+                    help="OdometrySpec.calibrate (not in the paper; default since 2026-12-16)")
+    ap.add_argument("--speed-jitter", type=float, default=0.0,
+                    help="SceneConfig.drive_speed_jitter: drives that speed up and slow down (0: steady)")
+    ap.add_argument("--bf16", action="store_true", help="bf16 autocast in training (OptimConfig.bf16)")
+    ap.add_argument("--step", type=int, default=7, help="epochs between x0.3 learning-rate decays (0: none)")
     ap.add_argument("--name", default="odometry", help="results file name")
     args = ap.parse_args()
     t0 = time.time()
     base = args.data or Path(tempfile.mkdtemp(prefix="placerec-odometry-"))
-    cfg = SceneConfig(rows=args.rows, size=128, sensors="camera,lidar", lidar_bins=args.bins, drive_rate=args.rate)
+    cfg = SceneConfig(rows=args.rows, size=128, sensors="camera,lidar", lidar_bins=args.bins, drive_rate=args.rate,
+                      drive_speed_jitter=args.speed_jitter)
     t = time.time()
     data = render_dataset(base / "wh", cfg, sweeps=args.sweeps, unlabelled=0, workers=cpu_count(), sequences=args.drives,
                           sequence_frames=args.frames)
@@ -79,10 +89,15 @@ def main() -> None:
     else:
         for f in (model, model.with_suffix(".last.pt")):
             f.unlink(missing_ok=True)
-        train_odometry(train_csv, model, OdometrySpec(align=args.align, calibrate=args.calibrate), OptimConfig(epochs=args.epochs, lr=1e-3, batch=32,
-                                                                     optimizer="adam"))
+        spec = OdometrySpec(align=args.align, calibrate=args.calibrate)
+        train_odometry(train_csv, model, spec, OptimConfig(epochs=args.epochs, lr=1e-3, batch=32, optimizer="adam",
+                                                           bf16=args.bf16, step=args.step or None, gamma=0.3))
     train_s = time.time() - t
     rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", icp=True)
+    if model is not None:  # the CNN also one way (a -> b only), beside its default estimate both ways
+        rep["methods"] = {"cnn (both ways)": rep["methods"]["cnn"],
+                          "cnn (one way)": run_odometry(model, test_csv, symmetric=False)["methods"]["cnn"],
+                          "icp": rep["methods"]["icp"]}
     written = [(f"LiDAR odometry ({rep['written']['method'].upper()})", base / "test_lidar_odometry.csv")]
     if model is not None:  # the CNN's poses are written above; ICP's too, to track with both
         for f in (base / "test_icp_odometry.csv",):
@@ -121,7 +136,8 @@ def main() -> None:
     n_pairs = rep["pairs"]
     write(args.name, res, "\n".join(lines) + "\n\n" + "\n".join(track_rows) + f"\n\n{args.drives - args.test_drives} "
           f"training drives, {args.test_drives} held out ({n_pairs} consecutive pairs), {args.frames} sweeps each at "
-          f"{args.rate:g} Hz, 16 x {args.bins} range images, {args.epochs} epochs (train {train_s:.0f} s). Rendering "
+          f"{args.rate:g} Hz{f', speed jitter {args.speed_jitter:g}' if args.speed_jitter else ''}, 16 x {args.bins} range images, {args.epochs} epochs{', bf16' if args.bf16 else ''}"
+          f"{f', learning rate x0.3 every {args.step} epochs' if args.step else ''} (train {train_s:.0f} s). Rendering "
           f"{render_s:.0f} s; total {res['elapsed_s'] / 60:.1f} min.")
 
 

@@ -687,7 +687,11 @@ def synth_warehouse(
                       ] = "aisle",
     sequences: Annotated[int, typer.Option(min=0, help="Continuous drives with wheel odometry and a kidnap "
                                            "(sequences/, for placerec track), on the held-out days.")] = 2,
-    sequence_frames: Annotated[int, typer.Option(min=2, help="Frames per drive (10 per second).")] = 300,
+    sequence_frames: Annotated[int, typer.Option(min=2, help="Frames per drive (--drive-rate per second).")] = 300,
+    drive_rate: Annotated[float, typer.Option(min=0.1, help="Frames (and LiDAR sweeps) per second of the drives "
+                                              "(the LiDAR odometry paper's scans: 5).")] = 10.0,
+    speed_jitter: Annotated[float, typer.Option(min=0.0, help="The drives speed up and slow down: sigma of a "
+                                                "smooth random factor on the speed (0: steady 1 m/s).")] = 0.0,
     adapt_drives: Annotated[int, typer.Option(min=0, help="Continuous drives on the training days with no positions "
                                               "(drives/: image, sequence, timestamp, wheel odometry), for "
                                               "placerec adapt.")] = 0,
@@ -713,7 +717,8 @@ def synth_warehouse(
         raise OptionError("--sweeps, --rows, --cols and --aisles must be >= 1 and --size >= 32")
     cfg = SceneConfig(aisles=aisles, rows=rows, cols=cols, camera=camera.value, size=size, seed=seed,
                       box_change=box_change, lights_off=lights_off, occluders=occluders, motion_blur=motion_blur,
-                      drives=drives, sensors=sensors, lidar_bins=lidar_bins)
+                      drives=drives, sensors=sensors, lidar_bins=lidar_bins, drive_rate=drive_rate,
+                      drive_speed_jitter=speed_jitter)
     render_dataset(out_dir, cfg, sweeps=sweeps, unlabelled=unlabelled, workers=workers, overwrite=overwrite,
                    sequences=sequences, sequence_frames=sequence_frames, adapt_drives=adapt_drives)
     n = sweeps * aisles * rows * cols
@@ -1245,6 +1250,13 @@ def odometry_train(
     epochs: Annotated[int, typer.Option(min=1)] = 20,
     batch: Annotated[int, typer.Option(min=2)] = 32,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
+    step: Annotated[Optional[int], typer.Option(min=1, help="Epochs between learning-rate decays by --gamma "
+                                                "(0.3: measured better than a constant rate, RESULTS section 6).")
+                    ] = 7,
+    gamma: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.3,
+    bf16: Annotated[bool, typer.Option("--bf16/--fp32", help="bf16 autocast in the forward passes: on CPUs with bf16 "
+                                       "units (AVX-512 BF16, AMX) measured 1.9x faster per batch; elsewhere slower. "
+                                       "placerec bench does not measure training: try both.")] = False,
     gaps: Annotated[str, typer.Option(help="Pair each sweep with these next ones (the paper: 1,2,3).")] = "1,2,3",
     reverse: Annotated[bool, typer.Option(help="Also every pair in reverse order (the inverse motion).")] = True,
     conv: Annotated[str, typer.Option(help="Widths of the 4 convolutions.")] = "32,32,64,64",
@@ -1254,22 +1266,27 @@ def odometry_train(
                                                     "first, this many epochs.")] = 0,
     align: Annotated[bool, typer.Option(help="Not in the paper: turn the second sweep onto the first by "
                                         "cross-correlation over azimuth; the network learns the translation and the "
-                                        "rest of the turn.")] = False,
+                                        "rest of the turn (--no-align --no-calibrate: the paper's).")] = True,
     calibrate: Annotated[bool, typer.Option(help="Not in the paper: rescale the predicted dx, dy by factors fitted "
                                             "on the validation pairs (a squared loss learns steps that are too "
-                                            "short where the sweeps hide them).")] = False,
+                                            "short where the sweeps hide them).")] = True,
     seed: Annotated[int, typer.Option()] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Replace an earlier run in --out (else refused, so a re-run does "
+                                            "not replace a trained model unasked).")] = False,
     quiet: Quiet = False,
 ) -> None:
     """Train the odometry CNN on pairs of consecutive LiDAR sweeps with ground-truth poses."""
     _setup(quiet)
+    _guard_rerun(out, resume, overwrite)
     from placerec.odometry import OdometrySpec, train_odometry
     from placerec.trainer import OptimConfig
 
     spec = OdometrySpec(conv=_ints(conv, "conv"), fc=_ints(fc, "fc"), gaps=_ints(gaps, "gaps"), reverse=reverse,
                         autoencoder_epochs=autoencoder_epochs, align=align, calibrate=calibrate)
-    train_odometry(sequences, out, spec, OptimConfig(epochs=epochs, lr=lr, batch=batch, seed=seed, optimizer="adam"),
+    optim = OptimConfig(epochs=epochs, lr=lr, batch=batch, seed=seed, optimizer="adam", step=step, gamma=gamma,
+                        bf16=bf16)
+    train_odometry(sequences, out, spec, optim,
                    val_sequences=val, resume=resume)
     typer.echo(f"{out}: lidar odometry model; log {out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}")
 
@@ -1285,6 +1302,9 @@ def odometry_run(
                                                 "(the CNN's with --model, else ICP's) as x_odom,y_odom,heading_odom "
                                                 "(replacing any wheel odometry; placerec track uses it) and the "
                                                 "sensor-frame steps lidar_dx,lidar_dy,lidar_dheading.")] = None,
+    symmetric: Annotated[bool, typer.Option("--symmetric/--one-way", help="The CNN estimates each pair both ways "
+                                            "(a -> b and b -> a, inverted) and takes the mean: twice the network "
+                                            "time, less error.")] = True,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --out file.")] = False,
     as_json: Annotated[bool, typer.Option("--json")] = False,
     quiet: Quiet = False,
@@ -1297,5 +1317,5 @@ def odometry_run(
         raise OptionError(f"--out {out} is the input manifest; write the odometry to a new file")
     if out is not None and out.exists() and not overwrite:
         raise OptionError(f"--out {out} exists; pass --overwrite to replace it, or name a new file")
-    rep = run_odometry(model, sequences, out, icp=icp)
+    rep = run_odometry(model, sequences, out, icp=icp, symmetric=symmetric)
     typer.echo(dumps(rep) if as_json else format_odometry_report(rep))

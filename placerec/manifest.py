@@ -137,11 +137,13 @@ def read_manifest(
     require: tuple[str, ...] = (),
     skip_bad: bool = False,
     images: bool = True,
+    can_skip: bool = True,
 ) -> Manifest:
     """Read and validate a manifest CSV.
 
     ``images=False`` (sensor models without the camera): ``path`` names the sample and need not be an
-    existing file.
+    existing file. ``can_skip=False``: the caller has no ``--skip-bad`` (a sequence cannot lose a row),
+    so a bad row's error does not offer it.
 
     Checks: the file exists and has a header with ``path`` (and every column in ``require``);
     each image file exists; ``x``, ``y``, ``heading`` are finite numbers where present; no
@@ -197,7 +199,7 @@ def read_manifest(
         if problem is not None:
             msg = f"{path} line {line} ({row.get('path', '')}): {problem}"
             if not skip_bad:
-                raise PlacerecError(f"{msg}; fix the row {SKIP_HINT}")
+                raise PlacerecError(f"{msg}; fix the row" + (f" {SKIP_HINT}" if can_skip else ""))
             log.warning(msg)
             bad += 1
             continue

@@ -10,11 +10,14 @@ mean squared error. Regularisation as published: dropout 10% on the fully connec
 4 on their weights (after every step), L2 0.01 (Adam's weight decay). The convolutions can be
 pretrained as an autoencoder on the range-image pairs (``--autoencoder-epochs``).
 
-Not in the paper, both measured: batch norm after each convolution, and a third input channel, the
-range change between the two sweeps in metres (:func:`pair_batch`). On the benchmark's drives (5,300
-training pairs, 5 epochs) the two-channel net stayed at the mean (training loss 1.00 of the target
-variance, held-out error 16.5 cm); with the difference channel it learned (loss 0.36, held-out
-3.8-8.1 cm), still above the constant-motion guess (2.1 cm) and far from ICP (0.75 cm).
+Not in the paper, each measured (docs/RESULTS.md section 6): batch norm after each convolution; a
+third input channel, the range change between the two sweeps in metres (:func:`pair_batch`; without
+it the net stayed at the mean motion); the second sweep turned onto the first by the azimuth
+cross-correlation before the network (``align``); the translation rescaled by factors fitted on the
+validation pairs (``calibrate``); 20 epochs with the learning rate x0.3 every 7; and at run time each
+pair estimated both ways (:class:`OdometryModel`). Together, on the benchmark's held-out drives:
+2.13 cm per 18.9 cm step (11.3%), against 5.68 cm for the paper's recipe with the difference
+channel at 8 epochs. ``--no-align --no-calibrate`` and ``--step 0`` give that recipe back.
 
 Training pairs come from the drives of a sequence manifest (``sequence``, frame order or
 ``timestamp``, ground-truth ``x,y,heading`` and a ``lidar`` column): each frame with its 1st, 2nd and
@@ -67,8 +70,8 @@ class OdometrySpec:
     batch_norm: bool = True  # not in the paper: without it training sat at the mean motion (measured)
     rotate: bool = False  # augment: turn both sweeps of a pair by a random azimuth (see rotate_pairs)
     difference: bool = True  # not in the paper: a third channel, the range change between the sweeps (pair_batch)
-    align: bool = False  # not in the paper: turn the second sweep onto the first by correlation (azimuth_shifts)
-    calibrate: bool = False  # not in the paper: rescale dx, dy by factors fitted on the validation pairs (calibrate)
+    align: bool = True  # not in the paper: turn the second sweep onto the first by correlation (azimuth_shifts)
+    calibrate: bool = True  # not in the paper: rescale dx, dy by factors fitted on the validation pairs (calibrate)
 
     @property
     def channels(self) -> int:
@@ -164,7 +167,7 @@ def read_sweeps(path: str | Path, need_pose: bool = False) -> Sweeps:
     from placerec import progress
     from placerec.sensors import read_lidar
 
-    man = read_manifest(path, images=False)
+    man = read_manifest(path, images=False, can_skip=False)
     if "lidar" not in man.columns:
         raise PlacerecError(f"{man.source}: no 'lidar' column (a .npz sweep per row); see the README's file formats")
     seq = np.array([r.get("sequence", "") or "0" for r in man.rows], object)
@@ -239,6 +242,19 @@ def azimuth_shifts(sw: Sweeps, pairs: np.ndarray) -> np.ndarray:
     corr = np.fft.irfft((np.fft.rfft(a, axis=-1) * np.conj(np.fft.rfft(b, axis=-1))).sum(1), n=bins, axis=-1)
     k = corr.argmax(-1)
     return np.where(k > bins // 2, k - bins, k).astype(np.int64)
+
+
+def ray_angles(channels: int, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(elevation [channels], azimuth [bins])`` in radians of a range image's pixels: VLP-16's
+    channels 2 degrees apart from -15 to +15, azimuth bins centred at ``(k + 0.5) * 360 / bins`` deg
+    (the synthetic sensor's rays, :func:`placerec.synth.sensors.lidar_rays`)."""
+    return np.deg2rad(np.linspace(-15, 15, channels)), (np.arange(bins) + 0.5) * 2 * np.pi / bins
+
+
+def inverse(m: np.ndarray) -> np.ndarray:
+    """``[P, 3]`` inverse motions: where the earlier pose is in the later one's frame."""
+    return np.array([relative_motion(x, y, h, 0.0, 0.0, 0.0) for x, y, h in np.asarray(m, np.float64).reshape(-1, 3)]
+                    ).reshape(-1, 3)
 
 
 def pair_batch(sw: Sweeps, pairs: np.ndarray, difference: bool = False, shifts: np.ndarray | None = None
@@ -368,26 +384,30 @@ class _MaxNormAdam(torch.optim.Adam):
 
 
 def predict(net: OdometryNet, sw: Sweeps, pairs: np.ndarray, mean: np.ndarray, scale: np.ndarray,
-            batch: int = 128) -> np.ndarray:
-    """``[P, 3]`` dx, dy (m), dheading (deg) for ``pairs`` of rows of ``sw``."""
+            batch: int = 128, calibration: np.ndarray | None = None, runner: Any = None) -> np.ndarray:
+    """``[P, 3]`` dx, dy (m), dheading (deg) for ``pairs`` of rows of ``sw``; ``calibration`` (dx, dy
+    factors, :func:`calibrate`) multiplies the translation; ``runner``: the module that runs ``net``
+    (:meth:`OdometryModel.runner`), else ``net`` itself."""
     net.eval()
     out = []
     shifts = azimuth_shifts(sw, pairs) if net.align and len(pairs) else None
     with torch.inference_mode():
         for i in range(0, len(pairs), batch):
             k = None if shifts is None else shifts[i:i + batch]
-            out.append(net(pair_batch(sw, pairs[i:i + batch], net.difference, k)).numpy())
+            out.append((runner or net)(pair_batch(sw, pairs[i:i + batch], net.difference, k)).numpy())
     net.train()
     if not out:
         return np.zeros((0, 3))
     mot = np.concatenate(out) * scale + mean
+    if calibration is not None:
+        mot[:, :2] *= np.asarray(calibration)[:2]
     if shifts is not None:
         mot[:, 2] += shifts * 360.0 / sw.images.shape[-1]
     return mot
 
 
 def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = OdometrySpec(),
-                   optim: OptimConfig = OptimConfig(epochs=20, lr=1e-3, batch=32, optimizer="adam"),
+                   optim: OptimConfig = OptimConfig(epochs=20, lr=1e-3, batch=32, optimizer="adam", step=7, gamma=0.3),
                    val_sequences: str | Path | None = None, resume: bool = False) -> Path:
     """Train the odometry CNN on the pairs of a sequence manifest (validation: ``val_sequences``, else
     the last 10% of pairs in order); writes ``out`` and the run's files like ``placerec train``."""
@@ -399,6 +419,9 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
     pairs, y = make_pairs(sw, spec.gaps, spec.reverse)
     if val_sequences is not None:
         vs = read_sweeps(val_sequences, need_pose=True)
+        if vs.images.shape[1:] != sw.images.shape[1:]:
+            raise PlacerecError(f"{vs.manifest.source}: range images {vs.images.shape[1:]}, the training sweeps' "
+                                f"{sw.images.shape[1:]}; validate on sweeps of the training sweeps' size")
         vp, vy = make_pairs(vs, (1,), False)
         off = len(sw.images)
         sw = Sweeps(sw.manifest, np.concatenate([sw.images, vs.images]), np.concatenate([sw.ranges, vs.ranges]),
@@ -426,7 +449,15 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
     if resume:
         if not files.last.is_file():
             raise PlacerecError(f"--resume: no {files.last} to resume; drop --resume to start afresh")
-        state = torch.load(files.last, map_location="cpu", weights_only=True)["train_state"]
+        last = torch.load(files.last, map_location="cpu", weights_only=True)
+        spec_meta: dict[str, Any] = meta["spec"]  # type: ignore[assignment]
+        changed = [f"{k} {last['spec'].get(k)} -> {v}" for k, v in spec_meta.items() if last["spec"].get(k) != v]
+        if list(last["shape"]) != shape:
+            changed.append(f"range images {tuple(last['shape'])} -> {tuple(shape)}")
+        if changed:
+            raise PlacerecError(f"--resume: {files.last} was trained with other settings ({'; '.join(changed)}); "
+                                "give the same ones, or drop --resume and start afresh with --overwrite")
+        state = last["train_state"]
     log.info("lidar odometry: %d training pairs, %d validation pairs, range images %d x %d", len(tr), len(va), *shape)
     fit(task, optim, files, state)
     if spec.calibrate and len(va):
@@ -447,6 +478,10 @@ def calibrate(model_path: Path, sw: Sweeps, pairs: np.ndarray, true: np.ndarray)
     for k in range(2):
         den = float(pred[:, k] @ pred[:, k])
         fac.append(float(np.clip(pred[:, k] @ true[:, k] / den, 0.1, 10.0)) if den > 1e-12 else 1.0)
+    for name, f in zip(("dx", "dy"), fac):
+        if f in (0.1, 10.0):
+            log.warning("calibration: the %s factor is at its limit (x%g): the network's %s barely follows the "
+                        "true one on the validation pairs; train longer, or --no-calibrate", name, f, name)
     ck = load_torch(model_path, ODOMETRY_FORMAT, "odometry model", "", "", "")
     ck["calibration"] = fac
     save_torch(model_path, ck)
@@ -457,12 +492,13 @@ def calibrate(model_path: Path, sw: Sweeps, pairs: np.ndarray, true: np.ndarray)
 # --------------------------------------------------------------------------- running
 
 class OdometryModel:
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, symmetric: bool = True) -> None:
         from placerec.io import load_torch
 
         ck = load_torch(path, ODOMETRY_FORMAT, "odometry model", "", "train it again with placerec odometry train",
                         " (placerec odometry train writes one)")
-        sp = {"difference": False, **ck["spec"]}  # models written before the difference channel had none
+        # models written before the difference channel, the alignment and the calibration had none of them
+        sp = {"difference": False, "align": False, "calibrate": False, **ck["spec"]}
         self.spec = OdometrySpec(**{**sp, "conv": tuple(sp["conv"]), "fc": tuple(sp["fc"]), "gaps": tuple(sp["gaps"])})
         self.shape = tuple(ck["shape"])
         self.net = OdometryNet(self.spec, *self.shape)
@@ -470,6 +506,9 @@ class OdometryModel:
         self.net.eval()
         self.mean, self.scale = np.array(ck["mean"]), np.array(ck["scale"])
         self.calibration = np.r_[ck.get("calibration", [1.0, 1.0]), 1.0]  # dx, dy factors; the turn as is
+        # both ways: the mean of the estimate a -> b and the inverse of b -> a, for a network trained on
+        # reversed pairs (RESULTS section 6: 2.61 -> 2.13 cm on the benchmark's held-out drives)
+        self.symmetric = bool(symmetric) and self.spec.reverse
 
     def consecutive(self, sw: Sweeps) -> tuple[np.ndarray, np.ndarray, float]:
         """``(pairs, motions [P, 3], ms per estimate at batch 1)`` for every consecutive pair of a sequence."""
@@ -478,24 +517,66 @@ class OdometryModel:
                                 f"{self.shape}")
         idx = [(i, i + 1) for i in range(len(sw.sequence) - 1) if sw.sequence[i] == sw.sequence[i + 1]]
         pairs = np.array(idx, np.int64).reshape(-1, 2)
-        motion = predict(self.net, sw, pairs, self.mean, self.scale) * self.calibration
+        both = np.concatenate([pairs, pairs[:, ::-1]]) if self.symmetric else pairs
+        run = self.runner(sw, pairs)
+        est = predict(self.net, sw, both, self.mean, self.scale, calibration=self.calibration, runner=run)
+        motion = 0.5 * (est[:len(pairs)] + inverse(est[len(pairs):])) if self.symmetric else est
         ts = []
         with torch.inference_mode():
             self.net.eval()
             for k in range(min(30, len(pairs))):
-                t = time.perf_counter()  # the alignment (an FFT per pair) counts
-                shift = azimuth_shifts(sw, pairs[k:k + 1]) if self.net.align else None
-                x = pair_batch(sw, pairs[k:k + 1], self.net.difference, shift)
-                self.net(x)
+                t = time.perf_counter()  # the alignment (an FFT per pair) counts; symmetric: both ways, one batch
+                one = np.concatenate([pairs[k:k + 1], pairs[k:k + 1, ::-1]]) if self.symmetric else pairs[k:k + 1]
+                shift = azimuth_shifts(sw, one) if self.net.align else None
+                x = pair_batch(sw, one, self.net.difference, shift)
+                run(x)
                 ts.append(time.perf_counter() - t)
         return pairs, motion, 1000 * float(np.median(ts[3:] or ts)) if ts else float("nan")
+
+    def runner(self, sw: Sweeps, pairs: np.ndarray) -> Any:
+        """The module that runs the network here, chosen by measurement on this machine: the eager
+        network, or its TorchScript trace frozen and optimised for inference (batch norm folded into
+        the convolutions, oneDNN weight layouts; measured 3.7 against 4.8 ms per estimate both ways on
+        the benchmark's 2-core Xeon) where that is faster on a few of ``pairs`` and gives the same
+        motions (1e-4 of the target scale). Any failure to trace keeps the eager network."""
+        if len(pairs) == 0:
+            return self.net
+        one = pairs[:1] if not self.symmetric else np.concatenate([pairs[:1], pairs[:1, ::-1]])
+        x = pair_batch(sw, one, self.net.difference, azimuth_shifts(sw, one) if self.net.align else None)
+        self.net.eval()
+        try:
+            import warnings
+
+            with warnings.catch_warnings(), torch.inference_mode():
+                warnings.simplefilter("ignore")  # torch.jit's deprecation notice (torch is pinned)
+                fast = torch.jit.optimize_for_inference(torch.jit.trace(self.net, x))
+                same = float((fast(x) - self.net(x)).abs().max()) < 1e-4
+        except Exception as e:  # noqa: BLE001 - any tracing failure: the eager network is always right
+            log.info("odometry CNN: eager network (TorchScript failed: %s)", type(e).__name__)
+            return self.net
+        if not same:
+            log.info("odometry CNN: eager network (the optimised trace's outputs differ)")
+            return self.net
+
+        def ms(f: Any) -> float:
+            with torch.inference_mode():
+                ts = []
+                for _ in range(12):
+                    t = time.perf_counter()
+                    f(x)
+                    ts.append(time.perf_counter() - t)
+            return 1000 * float(np.median(ts[2:]))
+
+        t_eager, t_fast = ms(self.net), ms(fast)
+        use = fast if t_fast < t_eager else self.net
+        log.info("odometry CNN: %s (optimised trace %.2f ms, eager %.2f ms per estimate)",
+                 "optimised trace" if use is fast else "eager network", t_fast, t_eager)
+        return use
 
 
 def horizontal_points(r: np.ndarray, channels: tuple[int, ...] = (6, 7, 8, 9)) -> np.ndarray:
     """``[P, 2]`` x, y of the returns of the near-horizontal channels (VLP-16: -3..+3 degrees)."""
-    ch, bins = r.shape
-    el = np.deg2rad(np.linspace(-15, 15, ch))
-    az = (np.arange(bins) + 0.5) * 2 * np.pi / bins
+    el, az = ray_angles(*r.shape)
     out = []
     for c in channels:
         ok = r[c] > 0
@@ -582,15 +663,19 @@ def plausible_step(m: tuple[float, float, float], max_m: float = 1.0, max_deg: f
 
 
 def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str | Path | None = None,
-                 icp: bool = False) -> dict[str, Any]:
+                 icp: bool = False, symmetric: bool = True) -> dict[str, Any]:
     """Estimate the motion of every consecutive pair (CNN, and ICP with ``icp`` or without a model),
     integrate the trajectory, compare with ground truth where the manifest has it, and with ``out``
     write a copy of the manifest whose odometry is the LiDAR's (:func:`_write_odometry`), which
-    ``placerec track`` takes as its motion model."""
+    ``placerec track`` takes as its motion model. ``symmetric``: the CNN estimates each pair both ways
+    (:class:`OdometryModel`)."""
     sw = read_sweeps(sequences)
+    if not any(sw.sequence[i] == sw.sequence[i + 1] for i in range(len(sw.sequence) - 1)):
+        raise PlacerecError(f"{sw.manifest.source}: no two consecutive sweeps of one sequence; odometry needs at "
+                            "least 2 rows with the same 'sequence'")
     methods: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
     if model_path is not None:
-        methods["cnn"] = OdometryModel(model_path).consecutive(sw)
+        methods["cnn"] = OdometryModel(model_path, symmetric).consecutive(sw)
     if icp or model_path is None:
         idx = [(i, i + 1) for i in range(len(sw.sequence) - 1) if sw.sequence[i] == sw.sequence[i + 1]]
         pairs = np.array(idx, np.int64).reshape(-1, 2)

@@ -112,28 +112,38 @@ def test_icp_on_rendered_sweeps_follows_the_drive(drives):
     assert r["trans_err_mean_m"] < 0.5 * r["mean_step_m"] and r["heading_err_mean_deg"] < 3.0
 
 
-def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
-    man = read_manifest(drives, images=False)
-    seqs = sorted({r["sequence"] for r in man.rows})
+def _hold_out_last_drive(drives, tmp_path):
     from placerec.manifest import write_manifest
 
+    man = read_manifest(drives, images=False)
+    seqs = sorted({r["sequence"] for r in man.rows})
     rows = [{**r, "path": str(f), "lidar": str((drives.parent / r["lidar"]).resolve())}
             for r, f in zip(man.rows, man.files)]
     write_manifest(tmp_path / "train.csv", [r for r in rows if r["sequence"] != seqs[-1]], man.columns)
     write_manifest(tmp_path / "test.csv", [r for r in rows if r["sequence"] == seqs[-1]], man.columns)
-    out = tmp_path / "odo.pt"
-    train_odometry(tmp_path / "train.csv", out, OdometrySpec(conv=(8, 8, 16, 16), fc=(64, 32)),
-                   OptimConfig(epochs=12, lr=1e-3, batch=16, optimizer="adam"))
-    rep = run_odometry(out, tmp_path / "test.csv", tmp_path / "with_odometry.csv")
-    cnn = rep["methods"]["cnn"]
-    # the baseline: the training drive's mean motion for every pair of the held-out drive
-    tr = read_sweeps(tmp_path / "train.csv", need_pose=True)
-    te = read_sweeps(tmp_path / "test.csv", need_pose=True)
+    return tmp_path / "train.csv", tmp_path / "test.csv"
+
+
+def _constant_motion_error(train_csv, test_csv):
+    """The baseline: the training drives' mean motion for every consecutive pair of the held-out drive."""
+    tr = read_sweeps(train_csv, need_pose=True)
+    te = read_sweeps(test_csv, need_pose=True)
     _, ytr = make_pairs(tr, (1,), False)
     pairs, yte = make_pairs(te, (1,), False)
     keep = ~te.kidnap[pairs[:, 1]]
     base = np.hypot(*(yte[keep, :2] - ytr[:, :2].mean(0)).T).mean()
     base_turn = np.abs((yte[keep, 2] - ytr[:, 2].mean() + 180) % 360 - 180).mean()
+    return te, float(base), float(base_turn)
+
+
+def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
+    _hold_out_last_drive(drives, tmp_path)
+    out = tmp_path / "odo.pt"
+    train_odometry(tmp_path / "train.csv", out, OdometrySpec(conv=(8, 8, 16, 16), fc=(64, 32)),
+                   OptimConfig(epochs=12, lr=1e-3, batch=16, optimizer="adam"))
+    rep = run_odometry(out, tmp_path / "test.csv", tmp_path / "with_odometry.csv")
+    cnn = rep["methods"]["cnn"]
+    te, base, base_turn = _constant_motion_error(tmp_path / "train.csv", tmp_path / "test.csv")
     # turning is read from the sweeps (the held-out drive's turns are its own), and with the range-difference
     # channel the step too (measured: 3.9 cm against the constant-motion guess's 6.4 cm; heading 2.8 vs 8.1 deg)
     assert cnn["heading_err_mean_deg"] < 0.7 * base_turn, (cnn, base_turn)
@@ -147,8 +157,11 @@ def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
     truth = [odometry_step(*te.pose[i - 1], *te.pose[i]) for i in range(1, len(mo))]
     err = [np.hypot(m.forward - t[0], m.left - t[1]) for m, t, k in zip(mo[1:], truth, te.kidnap[1:]) if not k]
     assert np.mean(err) < 1.5 * base + 1e-9
-    fwd = np.array([t[0] for t in truth])
-    assert np.corrcoef(fwd, [m.forward for m in mo[1:]])[0, 1] > 0.5  # the same axis is forward
+    # the same axis is forward, the same way round: an axis swap or a sign flip would put the mean step aside
+    fwd = np.array([t[0] for t, k in zip(truth, te.kidnap[1:]) if not k])
+    est = np.array([(m.forward, m.left) for m, k in zip(mo[1:], te.kidnap[1:]) if not k])
+    assert abs(est[:, 0].mean() / fwd.mean() - 1) < 0.25 and np.abs(est[:, 1]).mean() < 0.5 * fwd.mean()
+    assert np.corrcoef(fwd, est[:, 0])[0, 1] > 0.3
 
 
 def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path):
@@ -251,6 +264,82 @@ def test_calibration_is_the_least_squares_factor_and_is_applied(drives, tmp_path
     for k in range(2):
         sse = lambda f, k=k: float(((f * pred[:, k] - y[va, k]) ** 2).sum())  # noqa: E731
         assert all(sse(fac[k]) <= sse(f) + 1e-9 for f in np.linspace(0.1, 3.0, 59)), (k, fac[k])
-    cp, mot, _ = m.consecutive(sw)
+    cp, mot, _ = OdometryModel(out, symmetric=False).consecutive(sw)
     raw = predict(m.net, sw, cp, m.mean, m.scale)
     assert np.allclose(mot[:, :2], raw[:, :2] * np.array(fac)) and np.allclose(mot[:, 2], raw[:, 2])
+    # both ways (the default): the mean of a -> b and of b -> a inverted, each calibrated
+    from placerec.odometry import inverse
+
+    cp2, both, _ = m.consecutive(sw)
+    back = predict(m.net, sw, cp[:, ::-1].copy(), m.mean, m.scale)
+    back[:, :2] *= np.array(fac)
+    want = 0.5 * (mot + inverse(back))
+    assert (cp2 == cp).all() and np.allclose(both, want, atol=1e-4) and not np.allclose(both, mot, atol=1e-3)
+
+
+
+def test_runner_is_chosen_by_measurement_and_never_changes_the_motions(drives, tmp_path, monkeypatch):
+    """OdometryModel.runner: the optimised TorchScript trace where it is faster here, else the eager
+    network; either way the same motions, and a failure to trace falls back to the eager network."""
+    import torch
+
+    from placerec.odometry import predict
+
+    out = tmp_path / "run.pt"
+    train_odometry(drives, out, OdometrySpec(conv=(8, 8, 16, 16), fc=(32,), align=True),
+                   OptimConfig(epochs=1, lr=1e-3, batch=16, optimizer="adam"))
+    m = OdometryModel(out)
+    sw = read_sweeps(drives)
+    pairs = np.array([[i, i + 1] for i in range(40)])
+    run = m.runner(sw, pairs)
+    eager = predict(m.net, sw, pairs, m.mean, m.scale)
+    assert np.allclose(predict(m.net, sw, pairs, m.mean, m.scale, runner=run), eager, atol=1e-4)
+
+    def broken(*a, **k):
+        raise RuntimeError("no TorchScript here")
+
+    monkeypatch.setattr(torch.jit, "trace", broken)
+    assert m.runner(sw, pairs) is m.net
+    _, mot, ms = m.consecutive(sw)
+    assert np.isfinite(mot).all() and ms > 0
+
+
+def test_odometry_train_keeps_an_earlier_model_and_refuses_a_mismatched_resume(drives, tmp_path):
+    """From a new user's pass: a re-run onto a trained model (or any checkpoint) replaced it unasked;
+    --resume with other settings, validation sweeps of another size and a one-row run ended in
+    tracebacks or an empty report; a bad row's error offered a --skip-bad the command does not have."""
+    from placerec.cli.main import app
+    from typer.testing import CliRunner
+
+    from placerec.manifest import write_manifest
+
+    run = CliRunner().invoke
+    small = ["--conv", "4,4,8,8", "--fc", "8", "--epochs", "1", "-q"]
+    out = tmp_path / "odo.pt"
+    assert run(app, ["odometry", "train", str(drives), "--out", str(out), *small]).exit_code == 0
+    before = out.read_bytes()
+    r = run(app, ["odometry", "train", str(drives), "--out", str(out), *small])
+    assert r.exit_code != 0 and "earlier run" in r.output and out.read_bytes() == before
+    r = run(app, ["odometry", "train", str(drives), "--out", str(out), *small, "--conv", "8,8,8,8", "--resume"])
+    assert r.exit_code == 1 and "other settings" in r.output and "conv [4, 4, 8, 8] -> [8, 8, 8, 8]" in r.output
+    assert "Traceback" not in r.output and out.read_bytes() == before
+    assert run(app, ["odometry", "train", str(drives), "--out", str(out), *small, "--overwrite"]).exit_code == 0
+    # validation sweeps of another size: one line, nothing written
+    man = read_manifest(drives, images=False)
+    rows = []
+    for i, (row, f) in enumerate(list(zip(man.rows, man.files))[:3]):
+        npz = tmp_path / f"s{i}.npz"
+        np.savez(npz, range=np.full((16, 64), 3.0, np.float32))
+        rows.append({**row, "path": str(f), "lidar": str(npz)})
+    write_manifest(tmp_path / "small.csv", rows, man.columns)
+    r = run(app, ["odometry", "train", str(drives), "--val", str(tmp_path / "small.csv"), "--out",
+                  str(tmp_path / "v.pt"), *small])
+    assert r.exit_code == 1 and "training sweeps' size" in r.output and not (tmp_path / "v.pt").exists()
+    write_manifest(tmp_path / "one.csv", rows[:1], man.columns)
+    r = run(app, ["odometry", "run", str(tmp_path / "one.csv"), "--icp"])
+    assert r.exit_code == 1 and "no two consecutive sweeps" in r.output
+    bad = [dict(r_) for r_ in rows]
+    bad[1]["x"] = "nan"
+    write_manifest(tmp_path / "nan.csv", bad, man.columns)
+    r = run(app, ["odometry", "run", str(tmp_path / "nan.csv")])
+    assert r.exit_code == 1 and "not finite" in r.output and "--skip-bad" not in r.output
