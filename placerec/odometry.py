@@ -16,7 +16,7 @@ it the net stayed at the mean motion); the second sweep turned onto the first by
 cross-correlation before the network (``align``); the translation rescaled by factors fitted on the
 validation pairs (``calibrate``); 20 epochs with the learning rate x0.3 every 7; and at run time each
 pair estimated both ways (:class:`OdometryModel`). Together, on the benchmark's held-out drives:
-2.13 cm per 18.9 cm step (11.3%), against 5.68 cm for the paper's recipe with the difference
+2.05 cm per 18.9 cm step (10.8%), against 5.68 cm for the paper's recipe with the difference
 channel at 8 epochs. ``--no-align --no-calibrate`` and ``--step 0`` give that recipe back.
 
 Training pairs come from the drives of a sequence manifest (``sequence``, frame order or
@@ -469,24 +469,38 @@ def calibrate(model_path: Path, sw: Sweeps, pairs: np.ndarray, true: np.ndarray)
     """Fit, on held-out pairs, the factor per translation component (least squares through the
     origin) that undoes the shrinkage of a squared-loss regression where the sweeps hide the step (a
     corridor hides the forward motion: measured 25% short on the benchmark's aisle), and store it in
-    the model (``calibration``), which :class:`OdometryModel` applies."""
+    the model (``calibration``), which :class:`OdometryModel` applies. A network trained on reversed
+    pairs also gets the factors of its estimate both ways (``calibration_both``, fitted on that mean,
+    which shrinks less: on the benchmark's drives x1.29 / x1.05 against x0.53 / x1.04 one way, and
+    2.05 instead of 2.18 cm on the held-out drives), used when it runs both ways."""
     from placerec.io import load_torch
 
-    m = OdometryModel(model_path)
+    m = OdometryModel(model_path, symmetric=False)
     pred = predict(m.net, sw, pairs, m.mean, m.scale)
+    fac = _factors(pred, true)
+    ck = load_torch(model_path, ODOMETRY_FORMAT, "odometry model", "", "", "")
+    ck["calibration"] = fac
+    if m.spec.reverse:
+        back = predict(m.net, sw, np.ascontiguousarray(pairs[:, ::-1]), m.mean, m.scale)
+        ck["calibration_both"] = _factors(0.5 * (pred + inverse(back)), true)
+    save_torch(model_path, ck)
+    both = ck.get("calibration_both")
+    log.info("calibration on %d held-out pairs: dx x%.3f, dy x%.3f%s", len(pairs), *fac,
+             f"; both ways x{both[0]:.3f}, x{both[1]:.3f}" if both else "")
+    return fac[0], fac[1]
+
+
+def _factors(pred: np.ndarray, true: np.ndarray) -> list[float]:
+    """Per translation component, the least-squares factor through the origin (clipped to 0.1-10)."""
     fac = []
-    for k in range(2):
+    for k, name in enumerate(("dx", "dy")):
         den = float(pred[:, k] @ pred[:, k])
-        fac.append(float(np.clip(pred[:, k] @ true[:, k] / den, 0.1, 10.0)) if den > 1e-12 else 1.0)
-    for name, f in zip(("dx", "dy"), fac):
+        f = float(np.clip(pred[:, k] @ true[:, k] / den, 0.1, 10.0)) if den > 1e-12 else 1.0
         if f in (0.1, 10.0):
             log.warning("calibration: the %s factor is at its limit (x%g): the network's %s barely follows the "
                         "true one on the validation pairs; train longer, or --no-calibrate", name, f, name)
-    ck = load_torch(model_path, ODOMETRY_FORMAT, "odometry model", "", "", "")
-    ck["calibration"] = fac
-    save_torch(model_path, ck)
-    log.info("calibration on %d held-out pairs: dx x%.3f, dy x%.3f", len(pairs), *fac)
-    return fac[0], fac[1]
+        fac.append(f)
+    return fac
 
 
 # --------------------------------------------------------------------------- running
@@ -506,8 +520,9 @@ class OdometryModel:
         self.net.eval()
         self.mean, self.scale = np.array(ck["mean"]), np.array(ck["scale"])
         self.calibration = np.r_[ck.get("calibration", [1.0, 1.0]), 1.0]  # dx, dy factors; the turn as is
+        self.calibration_both = np.r_[ck.get("calibration_both", self.calibration[:2]), 1.0]  # of the mean both ways
         # both ways: the mean of the estimate a -> b and the inverse of b -> a, for a network trained on
-        # reversed pairs (RESULTS section 6: 2.61 -> 2.13 cm on the benchmark's held-out drives)
+        # reversed pairs (RESULTS section 6: 2.61 -> 2.05 cm on the benchmark's held-out drives)
         self.symmetric = bool(symmetric) and self.spec.reverse
 
     def consecutive(self, sw: Sweeps) -> tuple[np.ndarray, np.ndarray, float]:
@@ -519,8 +534,11 @@ class OdometryModel:
         pairs = np.array(idx, np.int64).reshape(-1, 2)
         both = np.concatenate([pairs, pairs[:, ::-1]]) if self.symmetric else pairs
         run = self.runner(sw, pairs)
-        est = predict(self.net, sw, both, self.mean, self.scale, calibration=self.calibration, runner=run)
-        motion = 0.5 * (est[:len(pairs)] + inverse(est[len(pairs):])) if self.symmetric else est
+        if self.symmetric:  # calibrated as a mean (calibrate)
+            est = predict(self.net, sw, both, self.mean, self.scale, runner=run)
+            motion = 0.5 * (est[:len(pairs)] + inverse(est[len(pairs):])) * self.calibration_both
+        else:
+            motion = predict(self.net, sw, pairs, self.mean, self.scale, calibration=self.calibration, runner=run)
         ts = []
         with torch.inference_mode():
             self.net.eval()

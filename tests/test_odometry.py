@@ -267,13 +267,17 @@ def test_calibration_is_the_least_squares_factor_and_is_applied(drives, tmp_path
     cp, mot, _ = OdometryModel(out, symmetric=False).consecutive(sw)
     raw = predict(m.net, sw, cp, m.mean, m.scale)
     assert np.allclose(mot[:, :2], raw[:, :2] * np.array(fac)) and np.allclose(mot[:, 2], raw[:, 2])
-    # both ways (the default): the mean of a -> b and of b -> a inverted, each calibrated
+    # both ways (the default): the mean of a -> b and of b -> a inverted, with the factors fitted on that mean
     from placerec.odometry import inverse
 
+    fac2 = torch.load(out, weights_only=True)["calibration_both"]
+    vmean = 0.5 * (pred + inverse(predict(m.net, sw, pairs[va][:, ::-1].copy(), m.mean, m.scale)))
+    for k in range(2):
+        sse2 = lambda f, k=k: float(((f * vmean[:, k] - y[va, k]) ** 2).sum())  # noqa: E731
+        assert all(sse2(fac2[k]) <= sse2(f) + 1e-9 for f in np.linspace(0.1, 3.0, 59)), (k, fac2[k])
     cp2, both, _ = m.consecutive(sw)
     back = predict(m.net, sw, cp[:, ::-1].copy(), m.mean, m.scale)
-    back[:, :2] *= np.array(fac)
-    want = 0.5 * (mot + inverse(back))
+    want = 0.5 * (raw + inverse(back)) * np.array([*fac2, 1.0])
     assert (cp2 == cp).all() and np.allclose(both, want, atol=1e-4) and not np.allclose(both, mot, atol=1e-3)
 
 
