@@ -1272,8 +1272,7 @@ def odometry_train(
                                             "short where the sweeps hide them).")] = True,
     seed: Annotated[int, typer.Option()] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
-    overwrite: Annotated[bool, typer.Option(help="Replace an earlier run in --out (else refused, so a re-run does "
-                                            "not replace a trained model unasked).")] = False,
+    overwrite: OverwriteRun = False,
     quiet: Quiet = False,
 ) -> None:
     """Train the odometry CNN on pairs of consecutive LiDAR sweeps with ground-truth poses."""

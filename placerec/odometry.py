@@ -244,6 +244,12 @@ def azimuth_shifts(sw: Sweeps, pairs: np.ndarray) -> np.ndarray:
     return np.where(k > bins // 2, k - bins, k).astype(np.int64)
 
 
+def consecutive_pairs(sw: Sweeps) -> np.ndarray:
+    """``[P, 2]`` every pair of neighbouring rows within one sequence (what odometry estimates)."""
+    idx = [(i, i + 1) for i in range(len(sw.sequence) - 1) if sw.sequence[i] == sw.sequence[i + 1]]
+    return np.array(idx, np.int64).reshape(-1, 2)
+
+
 def ray_angles(channels: int, bins: int) -> tuple[np.ndarray, np.ndarray]:
     """``(elevation [channels], azimuth [bins])`` in radians of a range image's pixels: VLP-16's
     channels 2 degrees apart from -15 to +15, azimuth bins centred at ``(k + 0.5) * 360 / bins`` deg
@@ -406,6 +412,14 @@ def predict(net: OdometryNet, sw: Sweeps, pairs: np.ndarray, mean: np.ndarray, s
     return mot
 
 
+def predict_both_ways(net: OdometryNet, sw: Sweeps, pairs: np.ndarray, mean: np.ndarray, scale: np.ndarray,
+                      runner: Any = None) -> np.ndarray:
+    """``[P, 3]`` the mean of each pair's estimate a -> b and of b -> a inverted (uncalibrated; a
+    network trained on reversed pairs), in one pass of :func:`predict` over both."""
+    est = predict(net, sw, np.concatenate([pairs, pairs[:, ::-1]]), mean, scale, runner=runner)
+    return 0.5 * (est[:len(pairs)] + inverse(est[len(pairs):]))
+
+
 def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = OdometrySpec(),
                    optim: OptimConfig = OptimConfig(epochs=20, lr=1e-3, batch=32, optimizer="adam", step=7, gamma=0.3),
                    val_sequences: str | Path | None = None, resume: bool = False) -> Path:
@@ -481,8 +495,7 @@ def calibrate(model_path: Path, sw: Sweeps, pairs: np.ndarray, true: np.ndarray)
     ck = load_torch(model_path, ODOMETRY_FORMAT, "odometry model", "", "", "")
     ck["calibration"] = fac
     if m.spec.reverse:
-        back = predict(m.net, sw, np.ascontiguousarray(pairs[:, ::-1]), m.mean, m.scale)
-        ck["calibration_both"] = _factors(0.5 * (pred + inverse(back)), true)
+        ck["calibration_both"] = _factors(predict_both_ways(m.net, sw, pairs, m.mean, m.scale), true)
     save_torch(model_path, ck)
     both = ck.get("calibration_both")
     log.info("calibration on %d held-out pairs: dx x%.3f, dy x%.3f%s", len(pairs), *fac,
@@ -530,13 +543,10 @@ class OdometryModel:
         if tuple(sw.images.shape[1:]) != self.shape:
             raise PlacerecError(f"{sw.manifest.source}: range images {sw.images.shape[1:]}, the model was trained on "
                                 f"{self.shape}")
-        idx = [(i, i + 1) for i in range(len(sw.sequence) - 1) if sw.sequence[i] == sw.sequence[i + 1]]
-        pairs = np.array(idx, np.int64).reshape(-1, 2)
-        both = np.concatenate([pairs, pairs[:, ::-1]]) if self.symmetric else pairs
+        pairs = consecutive_pairs(sw)
         run = self.runner(sw, pairs)
         if self.symmetric:  # calibrated as a mean (calibrate)
-            est = predict(self.net, sw, both, self.mean, self.scale, runner=run)
-            motion = 0.5 * (est[:len(pairs)] + inverse(est[len(pairs):])) * self.calibration_both
+            motion = predict_both_ways(self.net, sw, pairs, self.mean, self.scale, run) * self.calibration_both
         else:
             motion = predict(self.net, sw, pairs, self.mean, self.scale, calibration=self.calibration, runner=run)
         ts = []
@@ -544,12 +554,16 @@ class OdometryModel:
             self.net.eval()
             for k in range(min(30, len(pairs))):
                 t = time.perf_counter()  # the alignment (an FFT per pair) counts; symmetric: both ways, one batch
-                one = np.concatenate([pairs[k:k + 1], pairs[k:k + 1, ::-1]]) if self.symmetric else pairs[k:k + 1]
+                one = self._ways(pairs[k:k + 1])
                 shift = azimuth_shifts(sw, one) if self.net.align else None
                 x = pair_batch(sw, one, self.net.difference, shift)
                 run(x)
                 ts.append(time.perf_counter() - t)
         return pairs, motion, 1000 * float(np.median(ts[3:] or ts)) if ts else float("nan")
+
+    def _ways(self, pairs: np.ndarray) -> np.ndarray:
+        """The pairs the network sees for ``pairs``: they and, both ways, they reversed after them."""
+        return np.concatenate([pairs, pairs[:, ::-1]]) if self.symmetric else pairs
 
     def runner(self, sw: Sweeps, pairs: np.ndarray) -> Any:
         """The module that runs the network here, chosen by measurement on this machine: the eager
@@ -559,7 +573,7 @@ class OdometryModel:
         motions (1e-4 of the target scale). Any failure to trace keeps the eager network."""
         if len(pairs) == 0:
             return self.net
-        one = pairs[:1] if not self.symmetric else np.concatenate([pairs[:1], pairs[:1, ::-1]])
+        one = self._ways(pairs[:1])
         x = pair_batch(sw, one, self.net.difference, azimuth_shifts(sw, one) if self.net.align else None)
         self.net.eval()
         try:
@@ -688,15 +702,14 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
     ``placerec track`` takes as its motion model. ``symmetric``: the CNN estimates each pair both ways
     (:class:`OdometryModel`)."""
     sw = read_sweeps(sequences)
-    if not any(sw.sequence[i] == sw.sequence[i + 1] for i in range(len(sw.sequence) - 1)):
+    if len(consecutive_pairs(sw)) == 0:
         raise PlacerecError(f"{sw.manifest.source}: no two consecutive sweeps of one sequence; odometry needs at "
                             "least 2 rows with the same 'sequence'")
     methods: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
     if model_path is not None:
         methods["cnn"] = OdometryModel(model_path, symmetric).consecutive(sw)
     if icp or model_path is None:
-        idx = [(i, i + 1) for i in range(len(sw.sequence) - 1) if sw.sequence[i] == sw.sequence[i + 1]]
-        pairs = np.array(idx, np.int64).reshape(-1, 2)
+        pairs = consecutive_pairs(sw)
         pts = [horizontal_points(r) for r in sw.ranges]
         ts: list[float] = []
         est: list[tuple[float, float, float]] = []
