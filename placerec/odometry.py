@@ -48,7 +48,7 @@ from placerec.errors import OptionError, PlacerecError
 from placerec.io import save_torch, write_json
 from placerec.manifest import Manifest, read_manifest, write_manifest
 from placerec.sensors import range_input
-from placerec.trainer import OptimConfig, RunFiles, Task, fit, seeded_order
+from placerec.trainer import OptimConfig, RunFiles, Task, fit, seeded_order, settings_diff
 
 log = logging.getLogger(__name__)
 
@@ -465,9 +465,8 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
             raise PlacerecError(f"--resume: no {files.last} to resume; drop --resume to start afresh")
         last = torch.load(files.last, map_location="cpu", weights_only=True)
         spec_meta: dict[str, Any] = meta["spec"]  # type: ignore[assignment]
-        changed = [f"{k} {last['spec'].get(k)} -> {v}" for k, v in spec_meta.items() if last["spec"].get(k) != v]
-        if list(last["shape"]) != shape:
-            changed.append(f"range images {tuple(last['shape'])} -> {tuple(shape)}")
+        changed = settings_diff({**last["spec"], "range images": list(last["shape"])},
+                                {**spec_meta, "range images": shape})
         if changed:
             raise PlacerecError(f"--resume: {files.last} was trained with other settings ({'; '.join(changed)}); "
                                 "give the same ones, or drop --resume and start afresh with --overwrite")

@@ -20,7 +20,7 @@ from placerec.models.heads import PretextNet
 from placerec.omni import CameraGeometry, crop_circle, read_image
 from placerec.pretext import PretextDataset, RadialPatchTask, check_loss
 from placerec.tasks.pretext import PretextTask
-from placerec.trainer import OptimConfig, RunFiles, fit
+from placerec.trainer import OptimConfig, RunFiles, fit, settings_diff
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +83,7 @@ def pretrain(
         before = {"model": prev["model"], **prev["task"]}
         flags = {"model": "--model", "n_patches": "--patches", "out_size": "--size", "labels": "--labels",
                  "max_rotation_deg": "--max-rotation"}
-        diff = [f"{flags.get(k, k)} {before.get(k)!r} (now {v!r})" for k, v in now.items() if before.get(k) != v]
+        diff = settings_diff(before, now, flags)
         if diff:
             raise PlacerecError(f"--resume: {out} was trained with other settings: {', '.join(diff)}; use the same "
                                 "flags or another --out")

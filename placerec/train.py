@@ -33,7 +33,7 @@ from placerec.pretext import MAX_SIZE
 from placerec.tasks import LABELLED
 from placerec.tasks.embed import LOSSES as EMBED_LOSSES
 from placerec.tasks.labelled import LabelledData, split_rows
-from placerec.trainer import OptimConfig, RunFiles, fit
+from placerec.trainer import OptimConfig, RunFiles, fit, settings_diff
 
 log = logging.getLogger(__name__)
 
@@ -195,8 +195,7 @@ def train(
         prev = ck.get("meta") or {}
         prev_spec = {**asdict(TrainSpec()), **(prev.get("spec") or {})}  # fields added later: their defaults
         if prev_spec != asdict(spec):
-            diff = ", ".join(f"{k} {prev_spec.get(k)!r} (now {v!r})" for k, v in asdict(spec).items()
-                             if prev_spec.get(k) != v)
+            diff = ", ".join(settings_diff(prev_spec, asdict(spec)))
             raise PlacerecError(f"--resume: {last} was trained with other settings: {diff}; use the same flags")
         if prev.get("data") != str(Path(manifest_path).resolve()) or prev.get("train_rows") != len(tr):
             raise PlacerecError(f"--resume: {last} was trained on {prev.get('data')} ({prev.get('train_rows')} "

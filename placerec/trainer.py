@@ -167,6 +167,13 @@ def train_state(model: nn.Module, opt: torch.optim.Optimizer, sched: Any, epoch:
             "history": history, "best": best, "torch_rng": torch.get_rng_state()}
 
 
+def settings_diff(before: dict[str, Any], now: dict[str, Any], names: dict[str, str] | None = None) -> list[str]:
+    """What ``--resume`` would change: ``'NAME BEFORE (now NOW)'`` for each setting of ``now`` that
+    differs from ``before`` (``names``: the flag to call a setting by)."""
+    names = names or {}
+    return [f"{names.get(k, k)} {before.get(k)!r} (now {v!r})" for k, v in now.items() if before.get(k) != v]
+
+
 def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, Any] | None = None
         ) -> list[dict[str, float]]:
     """Train ``task`` for ``cfg.epochs``; after every epoch write the checkpoint(s), the CSV log and

@@ -325,7 +325,7 @@ def test_odometry_train_keeps_an_earlier_model_and_refuses_a_mismatched_resume(d
     r = run(app, ["odometry", "train", str(drives), "--out", str(out), *small])
     assert r.exit_code != 0 and "earlier run" in r.output and out.read_bytes() == before
     r = run(app, ["odometry", "train", str(drives), "--out", str(out), *small, "--conv", "8,8,8,8", "--resume"])
-    assert r.exit_code == 1 and "other settings" in r.output and "conv [4, 4, 8, 8] -> [8, 8, 8, 8]" in r.output
+    assert r.exit_code == 1 and "other settings" in r.output and "conv [4, 4, 8, 8] (now [8, 8, 8, 8])" in r.output
     assert "Traceback" not in r.output and out.read_bytes() == before
     assert run(app, ["odometry", "train", str(drives), "--out", str(out), *small, "--overwrite"]).exit_code == 0
     # validation sweeps of another size: one line, nothing written
