@@ -99,7 +99,7 @@ def _lights_off(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return img
     off = rng.random(n) < 0.5
     off[0] = False
-    mask = off[lab]
+    mask = off[np.asarray(lab)]
     if not mask.any():
         return img
     mask = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
