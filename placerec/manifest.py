@@ -138,12 +138,15 @@ def read_manifest(
     skip_bad: bool = False,
     images: bool = True,
     can_skip: bool = True,
+    keys: tuple[str, ...] = ("path",),
 ) -> Manifest:
     """Read and validate a manifest CSV.
 
     ``images=False`` (sensor models without the camera): ``path`` names the sample and need not be an
     existing file. ``can_skip=False``: the caller has no ``--skip-bad`` (a sequence cannot lose a row),
-    so a bad row's error does not offer it.
+    so a bad row's error does not offer it. ``keys``: the columns that may name each row's sample,
+    the first of them in the header counts (odometry: ``path``, else ``lidar``); its values must be
+    present and unique, and they are what ``files`` resolves.
 
     Checks: the file exists and has a header with ``path`` (and every column in ``require``);
     each image file exists; ``x``, ``y``, ``heading`` are finite numbers where present; no
@@ -174,10 +177,12 @@ def read_manifest(
     if twice:
         raise PlacerecError(f"{path}: column {twice[0]!r} appears more than once in the header; give each column "
                             "its own name")
-    if "path" not in columns:
+    key = next((k for k in keys if k in columns), None)
+    if key is None:
         raise PlacerecError(
-            f"{path}: no 'path' column (found: {', '.join(columns) or 'nothing'}); "
-            "the header must name the image column 'path'"
+            f"{path}: no {' or '.join(repr(k) for k in keys)} column (found: {', '.join(columns) or 'nothing'}); "
+            + ("the header must name the image column 'path'" if keys == ("path",) else
+               "the header must name one of them")
         )
     missing = [c for c in require if c not in columns]
     if missing:
@@ -195,15 +200,15 @@ def read_manifest(
         line = i + 2
         n_fields = row.pop(_EXTRA, None)
         problem = (f"has {n_fields} fields but the header {len(columns)} (a stray comma, or a column without a "
-                   "name?)") if n_fields else _row_problem(row, columns, root, seen, images)
+                   "name?)") if n_fields else _row_problem(row, columns, root, seen, images, key)
         if problem is not None:
-            msg = f"{path} line {line} ({row.get('path', '')}): {problem}"
+            msg = f"{path} line {line} ({row.get(key, '')}): {problem}"
             if not skip_bad:
                 raise PlacerecError(f"{msg}; fix the row" + (f" {SKIP_HINT}" if can_skip else ""))
             log.warning(msg)
             bad += 1
             continue
-        file = (root / row["path"]).resolve()
+        file = (root / row[key]).resolve()
         seen[str(file)] = line
         rows.append(row)
         files.append(file)
@@ -216,13 +221,13 @@ def read_manifest(
 
 
 def _row_problem(row: dict[str, str], columns: list[str], root: Path, seen: dict[str, int],
-                 images: bool = True) -> str | None:
-    p = row.get("path", "")
+                 images: bool = True, key: str = "path") -> str | None:
+    p = row.get(key, "")
     if not p:
-        return "empty path"
+        return f"empty {key}"
     first = seen.get(str((root / p).resolve()))
     if first is not None:
-        return f"duplicate path (first on line {first}; another spelling of the same file counts too)"
+        return f"duplicate {key} (first on line {first}; another spelling of the same file counts too)"
     for c in NUMERIC_COLUMNS:
         if c in columns:
             v = row.get(c, "")

@@ -167,7 +167,7 @@ def read_sweeps(path: str | Path, need_pose: bool = False) -> Sweeps:
     from placerec import progress
     from placerec.sensors import read_lidar
 
-    man = read_manifest(path, images=False, can_skip=False)
+    man = read_manifest(path, images=False, can_skip=False, keys=("path", "lidar"))
     if "lidar" not in man.columns:
         raise PlacerecError(f"{man.source}: no 'lidar' column (a .npz sweep per row); see the README's file formats")
     seq = np.array([r.get("sequence", "") or "0" for r in man.rows], object)
@@ -799,7 +799,8 @@ def _write_odometry(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray, out: Path) -
         k = by_end.get(i)
         m = mot[k] if k is not None else np.zeros(3)
         row: dict[str, object] = {c: v for c, v in r.items() if c not in drop}
-        row["path"] = str(sw.manifest.files[i])
+        if "path" in sw.manifest.columns:  # a LiDAR-only manifest may have none (read_sweeps)
+            row["path"] = str(sw.manifest.files[i])
         if r.get("lidar"):
             row["lidar"] = str((Path(sw.manifest.source).parent / str(r["lidar"])).resolve())
         row.update({"x_odom": f"{poses[i, 0]:.4f}", "y_odom": f"{poses[i, 1]:.4f}",

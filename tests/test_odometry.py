@@ -164,6 +164,34 @@ def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
     assert np.corrcoef(fwd, est[:, 0])[0, 1] > 0.3
 
 
+def test_a_lidar_only_manifest_needs_no_path_column(drives, tmp_path):
+    """A robot with no camera lists its sweeps in a 'lidar' column only: odometry reads it (the same
+    motions as with the camera's 'path' column) and writes the odometry manifest without a path; a
+    header with neither column is a one-line error naming both."""
+    from placerec.manifest import write_manifest
+
+    man = read_manifest(drives, images=False)
+    cols = [c for c in man.columns if c != "path"]
+    rows = [{c: (str((drives.parent / r[c]).resolve()) if c == "lidar" else r[c]) for c in cols}
+            for r in man.rows if r["sequence"] == man.rows[0]["sequence"]][:12]
+    write_manifest(tmp_path / "lidar_only.csv", rows, cols)
+    rep = run_odometry(None, tmp_path / "lidar_only.csv", tmp_path / "odo.csv")
+    both = [{**r, "path": str(f)} for r, f in zip(man.rows, man.files) if r["sequence"] == rows[0]["sequence"]][:12]
+    write_manifest(tmp_path / "with_path.csv", [{**r, "lidar": q["lidar"]} for r, q in zip(both, rows)], man.columns)
+    run_odometry(None, tmp_path / "with_path.csv", tmp_path / "odo_ref.csv")
+    assert rep["pairs"] == 11 and rep["methods"]["icp"]["mean_step_m"] > 0.1
+    head = (tmp_path / "odo.csv").read_text().splitlines()[0].split(",")
+    assert "path" not in head and {"lidar", "x_odom", "lidar_dx"} <= set(head)
+    cols = ("lidar_dx", "lidar_dy", "lidar_dheading")
+    got, want = (read_manifest(tmp_path / f, images=False, keys=("path", "lidar")) for f in ("odo.csv", "odo_ref.csv"))
+    assert [[r[c] for c in cols] for r in got.rows] == [[r[c] for c in cols] for r in want.rows]
+    assert np.abs([float(r["lidar_dx"]) for r in got.rows]).sum() + np.abs([float(r["lidar_dy"]) for r in got.rows]
+                                                                          ).sum() > 0.5  # 11 steps, not zeros
+    (tmp_path / "neither.csv").write_text("sequence,x,y\ns,1,2\n")
+    with pytest.raises(PlacerecError, match="no 'path' or 'lidar' column"):
+        read_sweeps(tmp_path / "neither.csv")
+
+
 def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"junk")
