@@ -1304,6 +1304,9 @@ def odometry_run(
     symmetric: Annotated[bool, typer.Option("--symmetric/--one-way", help="The CNN estimates each pair both ways "
                                             "(a -> b and b -> a, inverted) and takes the mean: twice the network "
                                             "time, less error.")] = True,
+    fp32: Annotated[bool, typer.Option("--fp32", help="Run the CNN in float32 only (by default it also tries "
+                                       "bf16 and keeps it where it is faster here and agrees with float32 to 1% of the "
+                                       "target scale, a few mm).")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --out file.")] = False,
     as_json: Annotated[bool, typer.Option("--json")] = False,
     quiet: Quiet = False,
@@ -1316,5 +1319,5 @@ def odometry_run(
         raise OptionError(f"--out {out} is the input manifest; write the odometry to a new file")
     if out is not None and out.exists() and not overwrite:
         raise OptionError(f"--out {out} exists; pass --overwrite to replace it, or name a new file")
-    rep = run_odometry(model, sequences, out, icp=icp, symmetric=symmetric)
+    rep = run_odometry(model, sequences, out, icp=icp, symmetric=symmetric, fp32=fp32)
     typer.echo(dumps(rep) if as_json else format_odometry_report(rep))

@@ -400,7 +400,7 @@ def predict(net: OdometryNet, sw: Sweeps, pairs: np.ndarray, mean: np.ndarray, s
     with torch.inference_mode():
         for i in range(0, len(pairs), batch):
             k = None if shifts is None else shifts[i:i + batch]
-            out.append((runner or net)(pair_batch(sw, pairs[i:i + batch], net.difference, k)).numpy())
+            out.append((runner or net)(pair_batch(sw, pairs[i:i + batch], net.difference, k)).float().numpy())
     net.train()
     if not out:
         return np.zeros((0, 3))
@@ -475,6 +475,10 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
     fit(task, optim, files, state)
     if spec.calibrate and len(va):
         calibrate(out, sw, pairs[va], y[va])
+    ck = torch.load(out, map_location="cpu", weights_only=True)  # the model kept: its epoch and factors
+    hist = ck["meta"].get("history") or [{}]
+    kept = {"epoch": hist[-1].get("epoch"), "val_trans_err_m": hist[-1].get("val_trans_err_m")}
+    write_json(files.config, {**meta, **kept, **{k: ck[k] for k in ("calibration", "calibration_both") if k in ck}})
     return out
 
 
@@ -518,7 +522,7 @@ def _factors(pred: np.ndarray, true: np.ndarray) -> list[float]:
 # --------------------------------------------------------------------------- running
 
 class OdometryModel:
-    def __init__(self, path: str | Path, symmetric: bool = True) -> None:
+    def __init__(self, path: str | Path, symmetric: bool = True, fp32: bool = False) -> None:
         from placerec.io import load_torch
 
         ck = load_torch(path, ODOMETRY_FORMAT, "odometry model", "", "train it again with placerec odometry train",
@@ -536,6 +540,7 @@ class OdometryModel:
         # both ways: the mean of the estimate a -> b and the inverse of b -> a, for a network trained on
         # reversed pairs (RESULTS section 6: 2.61 -> 2.05 cm on the benchmark's held-out drives)
         self.symmetric = bool(symmetric) and self.spec.reverse
+        self.fp32 = fp32  # the runner never uses bf16
 
     def consecutive(self, sw: Sweeps) -> tuple[np.ndarray, np.ndarray, float]:
         """``(pairs, motions [P, 3], ms per estimate at batch 1)`` for every consecutive pair of a sequence."""
@@ -551,58 +556,94 @@ class OdometryModel:
         ts = []
         with torch.inference_mode():
             self.net.eval()
-            for k in range(min(30, len(pairs))):
+            for k in range(min(60, len(pairs))):
                 t = time.perf_counter()  # the alignment (an FFT per pair) counts; symmetric: both ways, one batch
                 one = self._ways(pairs[k:k + 1])
                 shift = azimuth_shifts(sw, one) if self.net.align else None
                 x = pair_batch(sw, one, self.net.difference, shift)
                 run(x)
                 ts.append(time.perf_counter() - t)
-        return pairs, motion, 1000 * float(np.median(ts[3:] or ts)) if ts else float("nan")
+        return pairs, motion, 1000 * float(np.median(ts[5:] or ts)) if ts else float("nan")
 
     def _ways(self, pairs: np.ndarray) -> np.ndarray:
         """The pairs the network sees for ``pairs``: they and, both ways, they reversed after them."""
         return np.concatenate([pairs, pairs[:, ::-1]]) if self.symmetric else pairs
 
     def runner(self, sw: Sweeps, pairs: np.ndarray) -> Any:
-        """The module that runs the network here, chosen by measurement on this machine: the eager
-        network, or its TorchScript trace frozen and optimised for inference (batch norm folded into
-        the convolutions, oneDNN weight layouts; measured 3.7 against 4.8 ms per estimate both ways on
-        the benchmark's 2-core Xeon) where that is faster on a few of ``pairs`` and gives the same
-        motions (1e-4 of the target scale). Any failure to trace keeps the eager network."""
+        """The module that runs the network here, chosen by measurement on this machine among the
+        eager network, its TorchScript trace frozen and optimised for inference (batch norm folded
+        into the convolutions, oneDNN weight layouts) and, unless ``fp32``, its trace under bf16
+        autocast (the first fully connected layer's 5.9M weights are a 24 MB read per call in
+        float32; measured 2.7-3.6 against 4.6-6.9 ms eager both ways on the 2-core AMD EPYC of
+        2026-12-20, and 2.00 against 2.03 cm on the benchmark's held-out drives). A candidate counts
+        only if it gives the eager network's motions on a few of ``pairs``, to 1e-4 of the target
+        scale (bf16: 1e-2, here 3 mm and 0.07 degree, against a mean error of 2 cm). Any failure to
+        trace keeps the eager network. Every module returned gives float32."""
         if len(pairs) == 0:
             return self.net
-        one = self._ways(pairs[:1])
-        x = pair_batch(sw, one, self.net.difference, azimuth_shifts(sw, one) if self.net.align else None)
+        few = self._ways(pairs[np.linspace(0, len(pairs) - 1, min(4, len(pairs))).astype(int)])
+        x = pair_batch(sw, few, self.net.difference, azimuth_shifts(sw, few) if self.net.align else None)
+        one = x[:2 if self.symmetric else 1]  # what a single estimate runs
+        cands = self.candidates(one, x)
+        return cands[fastest(cands, one)] if len(cands) > 1 else self.net
+
+    def candidates(self, one: torch.Tensor, check: torch.Tensor) -> dict[str, Any]:
+        """The modules :meth:`runner` chooses from, traced on the input ``one``: the eager network
+        and every trace whose outputs on ``check`` agree with it (see :meth:`runner`)."""
+        import warnings
+
         self.net.eval()
-        try:
-            import warnings
+        cands: dict[str, Any] = {"eager network": self.net}
+        tol = {"optimised trace": 1e-4, "bf16 trace": 1e-2}  # of the target scale (self.scale)
+        with warnings.catch_warnings(), torch.inference_mode():
+            warnings.simplefilter("ignore")  # torch.jit's deprecation notice (torch is pinned)
+            ref = self.net(check)
+            for name in ([] if self.fp32 else ["bf16 trace"]) + ["optimised trace"]:
+                try:
+                    if name == "bf16 trace":
+                        with torch.autocast("cpu", dtype=torch.bfloat16):
+                            mod: Any = _Float(torch.jit.freeze(torch.jit.trace(self.net, one).eval()))
+                    else:
+                        mod = torch.jit.optimize_for_inference(torch.jit.trace(self.net, one))
+                    diff = (mod(check) - ref).abs().amax(0).numpy()
+                except Exception as e:  # noqa: BLE001 - any tracing failure: the eager network is always right
+                    log.info("odometry CNN: no %s (%s)", name, type(e).__name__)
+                    continue
+                if (diff <= tol[name]).all():
+                    cands[name] = mod
+                else:
+                    log.info("odometry CNN: no %s (its outputs differ from the eager network's by up to %.3g m, "
+                             "%.3g deg)", name, float((diff * self.scale)[:2].max()), float(diff[2] * self.scale[2]))
+        return cands
 
-            with warnings.catch_warnings(), torch.inference_mode():
-                warnings.simplefilter("ignore")  # torch.jit's deprecation notice (torch is pinned)
-                fast = torch.jit.optimize_for_inference(torch.jit.trace(self.net, x))
-                same = float((fast(x) - self.net(x)).abs().max()) < 1e-4
-        except Exception as e:  # noqa: BLE001 - any tracing failure: the eager network is always right
-            log.info("odometry CNN: eager network (TorchScript failed: %s)", type(e).__name__)
-            return self.net
-        if not same:
-            log.info("odometry CNN: eager network (the optimised trace's outputs differ)")
-            return self.net
 
-        def ms(f: Any) -> float:
-            with torch.inference_mode():
-                ts = []
-                for _ in range(12):
-                    t = time.perf_counter()
-                    f(x)
-                    ts.append(time.perf_counter() - t)
-            return 1000 * float(np.median(ts[2:]))
+def fastest(cands: dict[str, Any], x: torch.Tensor, rounds: int = 12, warm: int = 4) -> str:
+    """The name of the candidate module with the least median time on ``x``: timed in interleaved
+    rounds, so that a slow moment of the machine hits every candidate, after ``warm`` rounds
+    (TorchScript specialises a trace on its first calls)."""
+    ts: dict[str, list[float]] = {n: [] for n in cands}
+    with torch.inference_mode():
+        for r in range(warm + rounds):
+            for n, f in cands.items():
+                t = time.perf_counter()
+                f(x)
+                if r >= warm:
+                    ts[n].append(time.perf_counter() - t)
+    ms = {n: 1000 * float(np.median(v)) for n, v in ts.items()}
+    use = min(ms, key=ms.__getitem__)
+    log.info("odometry CNN: %s (%s per estimate)", use, ", ".join(f"{n} {v:.2f} ms" for n, v in ms.items()))
+    return use
 
-        t_eager, t_fast = ms(self.net), ms(fast)
-        use = fast if t_fast < t_eager else self.net
-        log.info("odometry CNN: %s (optimised trace %.2f ms, eager %.2f ms per estimate)",
-                 "optimised trace" if use is fast else "eager network", t_fast, t_eager)
-        return use
+
+class _Float(nn.Module):
+    """A module whose float32 output is ``inner``'s cast (a bf16 trace's)."""
+
+    def __init__(self, inner: Any) -> None:
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.inner(x).float()
 
 
 def horizontal_points(r: np.ndarray, channels: tuple[int, ...] = (6, 7, 8, 9)) -> np.ndarray:
@@ -694,19 +735,19 @@ def plausible_step(m: tuple[float, float, float], max_m: float = 1.0, max_deg: f
 
 
 def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str | Path | None = None,
-                 icp: bool = False, symmetric: bool = True) -> dict[str, Any]:
+                 icp: bool = False, symmetric: bool = True, fp32: bool = False) -> dict[str, Any]:
     """Estimate the motion of every consecutive pair (CNN, and ICP with ``icp`` or without a model),
     integrate the trajectory, compare with ground truth where the manifest has it, and with ``out``
     write a copy of the manifest whose odometry is the LiDAR's (:func:`_write_odometry`), which
     ``placerec track`` takes as its motion model. ``symmetric``: the CNN estimates each pair both ways
-    (:class:`OdometryModel`)."""
+    (:class:`OdometryModel`); ``fp32``: never in bf16 (:meth:`OdometryModel.runner`)."""
     sw = read_sweeps(sequences)
     if len(consecutive_pairs(sw)) == 0:
         raise PlacerecError(f"{sw.manifest.source}: no two consecutive sweeps of one sequence; odometry needs at "
                             "least 2 rows with the same 'sequence'")
     methods: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
     if model_path is not None:
-        methods["cnn"] = OdometryModel(model_path, symmetric).consecutive(sw)
+        methods["cnn"] = OdometryModel(model_path, symmetric, fp32).consecutive(sw)
     if icp or model_path is None:
         pairs = consecutive_pairs(sw)
         pts = [horizontal_points(r) for r in sw.ranges]

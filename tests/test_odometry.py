@@ -284,7 +284,12 @@ def test_calibration_is_the_least_squares_factor_and_is_applied(drives, tmp_path
     train_odometry(drives, out, OdometrySpec(conv=(8, 8, 16, 16), fc=(32,), calibrate=True),
                    OptimConfig(epochs=2, lr=1e-3, batch=16, optimizer="adam"))
     fac = torch.load(out, weights_only=True)["calibration"]
-    m = OdometryModel(out)
+    import json  # the run's config names the model kept: its epoch and factors
+
+    conf = json.loads(out.with_suffix(".config.json").read_text())
+    hist = torch.load(out, weights_only=True)["meta"]["history"]
+    assert conf["calibration"] == fac and conf["epoch"] == hist[-1]["epoch"] in (1, 2) and "calibration_both" in conf
+    m = OdometryModel(out, fp32=True)  # exact: the comparisons below are to 1e-4
     sw = read_sweeps(drives, need_pose=True)
     pairs, y = make_pairs(sw, (1, 2, 3), True)
     va = np.arange(int(0.9 * len(pairs)), len(pairs))  # train_odometry's validation pairs without --val
@@ -292,9 +297,11 @@ def test_calibration_is_the_least_squares_factor_and_is_applied(drives, tmp_path
     for k in range(2):
         sse = lambda f, k=k: float(((f * pred[:, k] - y[va, k]) ** 2).sum())  # noqa: E731
         assert all(sse(fac[k]) <= sse(f) + 1e-9 for f in np.linspace(0.1, 3.0, 59)), (k, fac[k])
-    cp, mot, _ = OdometryModel(out, symmetric=False).consecutive(sw)
+    cp, mot, _ = OdometryModel(out, symmetric=False, fp32=True).consecutive(sw)  # fp32: exact, not bf16
     raw = predict(m.net, sw, cp, m.mean, m.scale)
-    assert np.allclose(mot[:, :2], raw[:, :2] * np.array(fac)) and np.allclose(mot[:, 2], raw[:, 2])
+    # the runner may be the optimised trace: float rounding, well under a tenth of a millimetre
+    assert np.allclose(mot[:, :2], raw[:, :2] * np.array(fac), atol=1e-4)
+    assert np.allclose(mot[:, 2], raw[:, 2], atol=1e-3)
     # both ways (the default): the mean of a -> b and of b -> a inverted, with the factors fitted on that mean
     from placerec.odometry import inverse
 
@@ -311,26 +318,51 @@ def test_calibration_is_the_least_squares_factor_and_is_applied(drives, tmp_path
 
 
 def test_runner_is_chosen_by_measurement_and_never_changes_the_motions(drives, tmp_path, monkeypatch):
-    """OdometryModel.runner: the optimised TorchScript trace where it is faster here, else the eager
-    network; either way the same motions, and a failure to trace falls back to the eager network."""
+    """OdometryModel.runner: of the eager network, its optimised trace and its bf16 trace, the fastest
+    here that gives the eager network's motions (the traces to 1e-4 of the target scale, bf16 to 1e-2)
+    on pairs it was not checked on; --fp32 never uses bf16; a failure to trace falls back to the
+    eager network."""
+    import time
+
     import torch
 
-    from placerec.odometry import predict
+    from placerec.odometry import azimuth_shifts, fastest, pair_batch, predict
 
     out = tmp_path / "run.pt"
     train_odometry(drives, out, OdometrySpec(conv=(8, 8, 16, 16), fc=(32,), align=True),
                    OptimConfig(epochs=1, lr=1e-3, batch=16, optimizer="adam"))
-    m = OdometryModel(out)
     sw = read_sweeps(drives)
     pairs = np.array([[i, i + 1] for i in range(40)])
-    run = m.runner(sw, pairs)
-    eager = predict(m.net, sw, pairs, m.mean, m.scale)
-    assert np.allclose(predict(m.net, sw, pairs, m.mean, m.scale, runner=run), eager, atol=1e-4)
+    eager = None
+    for fp32 in (False, True):
+        m = OdometryModel(out, fp32=fp32)
+        eager = predict(m.net, sw, pairs, m.mean, m.scale) if eager is None else eager
+        x = pair_batch(sw, m._ways(pairs[:2]), m.net.difference, azimuth_shifts(sw, m._ways(pairs[:2])))
+        cands = m.candidates(x[:2], x)
+        assert set(cands) == {"eager network", "optimised trace"} | ({"bf16 trace"} if not fp32 else set())
+        for name, mod in cands.items():  # on 40 pairs, 2 of them checked
+            tol = 1e-2 if name == "bf16 trace" else 1e-4
+            got = predict(m.net, sw, pairs, m.mean, m.scale, runner=mod)
+            assert got.dtype == eager.dtype and (np.abs(got - eager) <= 1.5 * tol * m.scale).all(), name
+        if not fp32:  # bf16 really differs (else the check above would not test its tolerance)
+            assert not np.allclose(predict(m.net, sw, pairs, m.mean, m.scale, runner=cands["bf16 trace"]), eager,
+                                   atol=1e-6)
+        run = m.runner(sw, pairs)
+        tol = 1e-4 if fp32 else 1e-2
+        assert (np.abs(predict(m.net, sw, pairs, m.mean, m.scale, runner=run) - eager) <= 1.5 * tol * m.scale).all()
+
+    # the choice is by time: the quickest module wins whatever its name or order
+    def slow(ms):
+        return lambda _x: time.sleep(ms / 1000)
+
+    assert fastest({"a": slow(6), "b": slow(0.5), "c": slow(3)}, x) == "b"
+    assert fastest({"c": slow(3), "a": slow(0.5)}, x) == "a"
 
     def broken(*a, **k):
         raise RuntimeError("no TorchScript here")
 
     monkeypatch.setattr(torch.jit, "trace", broken)
+    m = OdometryModel(out)
     assert m.runner(sw, pairs) is m.net
     _, mot, ms = m.consecutive(sw)
     assert np.isfinite(mot).all() and ms > 0
