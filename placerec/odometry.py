@@ -53,6 +53,7 @@ from placerec.trainer import OptimConfig, RunFiles, Task, fit, seeded_order, set
 log = logging.getLogger(__name__)
 
 ODOMETRY_FORMAT = "placerec.lidar_odometry"
+MAX_TURN_DEG = 90.0  # the most a sweep turns from the one before that the alignment considers (azimuth_shifts)
 
 
 @dataclass(frozen=True)
@@ -226,22 +227,27 @@ def make_pairs(sw: Sweeps, gaps: tuple[int, ...], reverse: bool) -> tuple[np.nda
     return np.array(pairs), np.array(targets, np.float32)
 
 
-def azimuth_shifts(sw: Sweeps, pairs: np.ndarray) -> np.ndarray:
+def azimuth_shifts(sw: Sweeps, pairs: np.ndarray, max_turn_deg: float = MAX_TURN_DEG) -> np.ndarray:
     """``[P]`` whole azimuth bins ``k`` that best turn the second sweep of each pair onto the first:
     the peak of the circular cross-correlation over azimuth of their range images (log range, each
     row's mean removed, summed over rows), ``corr[k] = sum_x a[x] b[x - k]``, so ``np.roll(b, k)``
     matches ``a``. A heading change of ``h`` degrees rolls a sweep by ``-h`` degrees' bins
     (:func:`rotate_pairs`), so ``k`` bins estimate ``h = k * 360 / bins``: a classical estimate of the
     turn that :data:`OdometrySpec.align` gives the network, which then learns the translation and the
-    residual turn."""
+    residual turn. Only turns up to ``max_turn_deg`` count: an aisle looks much the same from its
+    two ends, and unbounded, 8 of the benchmark's 5,904 training pairs (driving straight, 2 and 3
+    sweeps apart) peaked at 179-180 degrees, which made the turn's training targets' spread 6.6
+    degrees instead of 0.65."""
     a = sw.images[pairs[:, 0]].astype(np.float64)
     b = sw.images[pairs[:, 1]].astype(np.float64)
     a -= a.mean(-1, keepdims=True)
     b -= b.mean(-1, keepdims=True)
     bins = a.shape[-1]
     corr = np.fft.irfft((np.fft.rfft(a, axis=-1) * np.conj(np.fft.rfft(b, axis=-1))).sum(1), n=bins, axis=-1)
-    k = corr.argmax(-1)
-    return np.where(k > bins // 2, k - bins, k).astype(np.int64)
+    k = np.arange(bins)
+    k = np.where(k > bins // 2, k - bins, k)
+    corr[:, np.abs(k) * 360.0 / bins > max_turn_deg] = -np.inf
+    return k[corr.argmax(-1)].astype(np.int64)
 
 
 def consecutive_pairs(sw: Sweeps) -> np.ndarray:

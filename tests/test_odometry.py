@@ -248,8 +248,9 @@ def test_difference_channel_is_the_range_change_a_translation_makes():
 
 def test_azimuth_alignment_reads_the_turn_from_the_sweeps(drives):
     """The classical turn estimate that --align gives the network is a function of the two sweeps:
-    a sweep against itself turned by k bins gives k exactly, and on the rendered drives the shift
-    follows the true heading change (brute force over every consecutive pair)."""
+    a sweep against itself turned by k bins gives k exactly (up to the turn limit), and on the
+    rendered drives the shift follows the true heading change (brute force over every consecutive
+    pair)."""
     from placerec.odometry import Sweeps, azimuth_shifts, pair_batch
 
     sw = read_sweeps(drives, need_pose=True)
@@ -263,6 +264,12 @@ def test_azimuth_alignment_reads_the_turn_from_the_sweeps(drives):
         assert got.tolist() == [k]
         x = pair_batch(turned, np.array([[0, 1]]), True, got)
         assert np.allclose(x[0, 0], x[0, 1]) and np.allclose(x[0, 2], 0)  # aligned: no difference left
+    # only turns up to MAX_TURN_DEG count (an aisle looks alike from both ends: straight pairs peaked at 180)
+    k = round(100 * bins / 360)  # 100 degrees: found without the limit, outside it with it
+    turned = Sweeps(sw.manifest, np.stack([sw.images[i], np.roll(sw.images[i], -k, axis=-1)]),
+                    np.stack([sw.ranges[i], np.roll(sw.ranges[i], -k, axis=-1)]), None, np.zeros(2), np.zeros(2, bool))
+    assert azimuth_shifts(turned, np.array([[0, 1]]), max_turn_deg=180).tolist() == [k]
+    assert abs(int(azimuth_shifts(turned, np.array([[0, 1]]))[0])) * 360 / bins <= 90
     pairs, y = make_pairs(sw, (1,), False)
     keep = ~sw.kidnap[pairs[:, 1]]
     est = azimuth_shifts(sw, pairs) * 360.0 / bins
