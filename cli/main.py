@@ -1270,6 +1270,8 @@ def odometry_train(
     calibrate: Annotated[bool, typer.Option(help="Not in the paper: rescale the predicted dx, dy by factors fitted "
                                             "on the validation pairs (a squared loss learns steps that are too "
                                             "short where the sweeps hide them).")] = True,
+    turn_weight: Annotated[float, typer.Option(min=0.0, help="Not in the paper: the turn's weight in the loss "
+                                               "(dx, dy: 1; RESULTS section 6).")] = 0.1,
     seed: Annotated[int, typer.Option()] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     overwrite: OverwriteRun = False,
@@ -1282,7 +1284,8 @@ def odometry_train(
     from placerec.trainer import OptimConfig
 
     spec = OdometrySpec(conv=_ints(conv, "conv"), fc=_ints(fc, "fc"), gaps=_ints(gaps, "gaps"), reverse=reverse,
-                        autoencoder_epochs=autoencoder_epochs, align=align, calibrate=calibrate)
+                        autoencoder_epochs=autoencoder_epochs, align=align, calibrate=calibrate,
+                        turn_weight=turn_weight)
     optim = OptimConfig(epochs=epochs, lr=lr, batch=batch, seed=seed, optimizer="adam", step=step, gamma=gamma,
                         bf16=bf16)
     train_odometry(sequences, out, spec, optim,

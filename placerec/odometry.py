@@ -14,10 +14,12 @@ Not in the paper, each measured (docs/RESULTS.md section 6): batch norm after ea
 third input channel, the range change between the two sweeps in metres (:func:`pair_batch`; without
 it the net stayed at the mean motion); the second sweep turned onto the first by the azimuth
 cross-correlation before the network (``align``); the translation rescaled by factors fitted on the
-validation pairs (``calibrate``); 20 epochs with the learning rate x0.3 every 7; and at run time each
-pair estimated both ways (:class:`OdometryModel`). Together, on the benchmark's held-out drives:
-2.05 cm per 18.9 cm step (10.8%), against 5.68 cm for the paper's recipe with the difference
-channel at 8 epochs. ``--no-align --no-calibrate`` and ``--step 0`` give that recipe back.
+validation pairs (``calibrate``); 20 epochs with the learning rate x0.3 every 7; the turn weighted
+0.1 against dx, dy in the loss (``turn_weight``); and at run time each pair estimated both ways
+(:class:`OdometryModel`). Together, on the benchmark's held-out drives with 8 training drives:
+1.71 cm per 18.9 cm step (9.0%), against 5.68 cm for the paper's recipe with the difference
+channel at 8 epochs (4 drives). ``--no-align --no-calibrate --turn-weight 1`` and ``--step 0``
+give that recipe back.
 
 Training pairs come from the drives of a sequence manifest (``sequence``, frame order or
 ``timestamp``, ground-truth ``x,y,heading`` and a ``lidar`` column): each frame with its 1st, 2nd and
@@ -73,6 +75,7 @@ class OdometrySpec:
     difference: bool = True  # not in the paper: a third channel, the range change between the sweeps (pair_batch)
     align: bool = True  # not in the paper: turn the second sweep onto the first by correlation (azimuth_shifts)
     calibrate: bool = True  # not in the paper: rescale dx, dy by factors fitted on the validation pairs (calibrate)
+    turn_weight: float = 0.1  # not in the paper: the weight of the turn in the loss, against 1 for dx and dy
 
     @property
     def channels(self) -> int:
@@ -83,6 +86,8 @@ class OdometrySpec:
             raise OptionError("--conv needs 4 positive widths and --fc at least one positive width")
         if not self.gaps or min(self.gaps) < 1:
             raise OptionError("--gaps must be positive frame offsets, e.g. 1,2,3")
+        if not (self.turn_weight >= 0 and math.isfinite(self.turn_weight)):
+            raise OptionError(f"--turn-weight must be a number >= 0, got {self.turn_weight}")
 
 
 class OdometryNet(nn.Module):
@@ -350,8 +355,9 @@ class OdometryTask(Task):
         if self.meta["spec"].get("rotate"):
             x, raw = rotate_pairs(x, raw, self.rng.integers(0, x.shape[-1], len(batch)))
         out = self.net(x)
-        loss = F.mse_loss(out, torch.from_numpy(((raw - self.mean) / self.scale).astype(np.float32)))
-        return loss, {"n": len(batch)}
+        err = (out.float() - torch.from_numpy(((raw - self.mean) / self.scale).astype(np.float32))) ** 2
+        w = torch.tensor([1.0, 1.0, float(self.meta["spec"].get("turn_weight", 1.0))])
+        return (err * w).sum(1).mean() / w.sum(), {"n": len(batch)}
 
     def make_optimizer(self, cfg: OptimConfig) -> tuple[torch.optim.Optimizer, Any]:
         """Adam with the paper's L2 as weight decay and max-norm after every step (the decoder's
@@ -471,7 +477,8 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
             raise PlacerecError(f"--resume: no {files.last} to resume; drop --resume to start afresh")
         last = torch.load(files.last, map_location="cpu", weights_only=True)
         spec_meta: dict[str, Any] = meta["spec"]  # type: ignore[assignment]
-        changed = settings_diff({**last["spec"], "range images": list(last["shape"])},
+        # a run from before turn_weight trained with 1
+        changed = settings_diff({"turn_weight": 1.0, **last["spec"], "range images": list(last["shape"])},
                                 {**spec_meta, "range images": shape})
         if changed:
             raise PlacerecError(f"--resume: {files.last} was trained with other settings ({'; '.join(changed)}); "

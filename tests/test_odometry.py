@@ -395,6 +395,18 @@ def test_odometry_train_keeps_an_earlier_model_and_refuses_a_mismatched_resume(d
     assert r.exit_code == 1 and "other settings" in r.output and "conv [4, 4, 8, 8] (now [8, 8, 8, 8])" in r.output
     assert "Traceback" not in r.output and out.read_bytes() == before
     assert run(app, ["odometry", "train", str(drives), "--out", str(out), *small, "--overwrite"]).exit_code == 0
+    # a run from before --turn-weight (its spec has none) trained with weight 1: resumes with 1, not the new default
+    import torch
+
+    last = out.with_suffix(".last.pt")
+    old = torch.load(last, weights_only=True)
+    del old["spec"]["turn_weight"]
+    torch.save(old, last)
+    r = run(app, ["odometry", "train", str(drives), "--out", str(out), *small, "--resume", "--epochs", "2"])
+    assert r.exit_code == 1 and "turn_weight 1.0 (now 0.1)" in r.output, r.output
+    r = run(app, ["odometry", "train", str(drives), "--out", str(out), *small, "--resume", "--epochs", "2",
+                  "--turn-weight", "1"])
+    assert r.exit_code == 0, r.output
     # validation sweeps of another size: one line, nothing written
     man = read_manifest(drives, images=False)
     rows = []
@@ -414,3 +426,38 @@ def test_odometry_train_keeps_an_earlier_model_and_refuses_a_mismatched_resume(d
     write_manifest(tmp_path / "nan.csv", bad, man.columns)
     r = run(app, ["odometry", "run", str(tmp_path / "nan.csv")])
     assert r.exit_code == 1 and "not finite" in r.output and "--skip-bad" not in r.output
+
+
+def test_turn_weight_weighs_the_turn_in_the_loss(drives):
+    """The training loss is the squared error of the standardised dx, dy and turn, weighted 1, 1 and
+    turn_weight (their weighted mean): the paper's mean squared error at 1, and at 0 the turn's output
+    gets no gradient at all."""
+    from dataclasses import asdict
+
+    import torch
+    import torch.nn.functional as F
+
+    from placerec.odometry import OdometryNet, OdometryTask, pair_batch
+
+    sw = read_sweeps(drives, need_pose=True)
+    pairs, y = make_pairs(sw, (1,), False)
+    b = np.arange(8)
+    for w in (1.0, 0.1, 0.0):
+        spec = OdometrySpec(conv=(4, 4, 8, 8), fc=(16,), turn_weight=w, dropout=0.0)
+        torch.manual_seed(0)
+        net = OdometryNet(spec, *sw.images.shape[1:]).eval()  # eval: batch norm's running statistics, fixed
+        task = OdometryTask(net, sw, pairs, y, np.arange(len(pairs)), np.arange(0),
+                            OptimConfig(epochs=1, optimizer="adam"), {"spec": asdict(spec)})
+        loss, _ = task.step(b)
+        out = net(pair_batch(sw, pairs[b], True, task.shifts[b]))
+        t = torch.from_numpy((task.raw[b] - task.mean) / task.scale)
+        want = (((out - t) ** 2) * torch.tensor([1.0, 1.0, w])).sum(1).mean() / (2 + w)
+        assert torch.allclose(loss, want, rtol=1e-5), (w, loss, want)
+        if w == 1.0:
+            assert torch.allclose(loss, F.mse_loss(out, t), rtol=1e-5)
+        net.zero_grad()
+        loss.backward()
+        last = net.fc[-1].weight.grad
+        assert (last[2].abs().max() == 0) == (w == 0.0) and last[:2].abs().max() > 0
+    with pytest.raises(Exception, match="turn-weight"):
+        OdometrySpec(turn_weight=-1)
