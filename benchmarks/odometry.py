@@ -1,9 +1,11 @@
 """LiDAR odometry on the synthetic drives: the CNN against ICP, beside the paper's figures, and
 tracking with LiDAR odometry against wheel odometry (issue: LiDAR odometry).
 
-    python benchmarks/odometry.py --drives 6 --frames 250 --bf16   # 4 training drives, 2 held out, 5 Hz (~16 min)
-    python benchmarks/odometry.py --drives 6 --frames 250 --data /tmp/bench_odo --bf16   # reuse a rendering
-    python benchmarks/odometry.py ... --no-align --no-calibrate --step 0 --epochs 8   # the paper's CNN, as before
+    python benchmarks/odometry.py --drives 10 --frames 250 --held-out 4,5 --train-drives 8 --data /tmp/bench_odo10 --bf16
+        # 8 training drives, seq04 and seq05 held out, 5 Hz (~30 min on 2 cores; --data reuses a rendering)
+    python benchmarks/odometry.py --drives 10 --frames 250 --held-out 4,5 --train-drives 4 ...   # 4 training drives
+    python benchmarks/odometry.py --drives 6 --frames 250 --bf16   # the 6 drives of the rows before 2026-12-20 (4 train, 2 test)
+    python benchmarks/odometry.py ... --no-align --no-calibrate --turn-weight 1 --step 0 --epochs 8   # the paper's CNN, as before
 
 Renders continuous drives with VLP-16 sweeps (16 x --bins range images) at 5 Hz like the paper's
 scans, trains the odometry CNN (the paper's architecture, pairs with the 1st-3rd next sweep and
@@ -40,21 +42,32 @@ from placerec.workers import cpu_count  # noqa: E402
 PAPER = {"trans_err_mean_m": 0.0763, "trans_err_max_m": 0.611, "ms_per_estimate": 4.58}
 
 
-def split_drives(seq_manifest: Path, out: Path, n_test: int) -> tuple[Path, Path]:
+def split_drives(seq_manifest: Path, out: Path, n_test: int, held_out: list[int] | None = None,
+                 n_train: int | None = None, n_val: int = 0) -> tuple[Path, Path, Path | None]:
+    """Training, test and (with ``n_val``) validation manifests of the rendered drives: the test
+    drives are ``held_out`` (drive numbers), else the last ``n_test``; of the rest, the first
+    ``n_train`` (default all) train, the last ``n_val`` of those validate."""
     man = read_manifest(seq_manifest, images=False)
     rows = [{**r, "path": str(f), "lidar": str((seq_manifest.parent / r["lidar"]).resolve())}
             for r, f in zip(man.rows, man.files)]
     seqs = sorted({r["sequence"] for r in rows})
-    test = set(seqs[-n_test:])
-    write_manifest(out / "train.csv", [r for r in rows if r["sequence"] not in test], man.columns)
-    write_manifest(out / "test.csv", [r for r in rows if r["sequence"] in test], man.columns)
-    return out / "train.csv", out / "test.csv"
+    test = [seqs[i] for i in held_out] if held_out else seqs[-n_test:]
+    rest = [s for s in seqs if s not in test][:n_train]
+    val = rest[len(rest) - n_val:] if n_val else []
+    for name, keep in (("train", [s for s in rest if s not in val]), ("test", test), ("val", val)):
+        if keep:
+            write_manifest(out / f"{name}.csv", [r for r in rows if r["sequence"] in keep], man.columns)
+    return out / "train.csv", out / "test.csv", (out / "val.csv" if val else None)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--drives", type=int, default=8)
     ap.add_argument("--test-drives", type=int, default=2)
+    ap.add_argument("--held-out", default="", help="test drives by number, e.g. 4,5 (default: the last --test-drives)")
+    ap.add_argument("--train-drives", type=int, default=None, help="train on the first N other drives (default all)")
+    ap.add_argument("--val-drives", type=int, default=0,
+                    help="validate on the last N training drives (default 0: the last 10%% of the training pairs)")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--bins", type=int, default=360)
     ap.add_argument("--rate", type=float, default=5.0)
@@ -67,6 +80,8 @@ def main() -> None:
                     help="OdometrySpec.align (not in the paper; default since 2026-12-16)")
     ap.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=True,
                     help="OdometrySpec.calibrate (not in the paper; default since 2026-12-16)")
+    ap.add_argument("--turn-weight", type=float, default=OdometrySpec.turn_weight,
+                    help="OdometrySpec.turn_weight: the turn's weight in the loss (dx, dy: 1)")
     ap.add_argument("--speed-jitter", type=float, default=0.0,
                     help="SceneConfig.drive_speed_jitter: drives that speed up and slow down (0: steady)")
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast in training (OptimConfig.bf16)")
@@ -81,7 +96,9 @@ def main() -> None:
     data = render_dataset(base / "wh", cfg, sweeps=args.sweeps, unlabelled=0, workers=cpu_count(), sequences=args.drives,
                           sequence_frames=args.frames)
     render_s = time.time() - t
-    train_csv, test_csv = split_drives(data / "sequences" / "manifest.csv", base, args.test_drives)
+    held_out = [int(i) for i in args.held_out.split(",") if i.strip()]
+    train_csv, test_csv, val_csv = split_drives(data / "sequences" / "manifest.csv", base, args.test_drives, held_out,
+                                                args.train_drives, args.val_drives)
     model: Path | None = base / "odo.pt"
     t = time.time()
     if args.no_cnn:
@@ -89,9 +106,10 @@ def main() -> None:
     else:
         for f in (model, model.with_suffix(".last.pt")):
             f.unlink(missing_ok=True)
-        spec = OdometrySpec(align=args.align, calibrate=args.calibrate)
+        spec = OdometrySpec(align=args.align, calibrate=args.calibrate, turn_weight=args.turn_weight)
         train_odometry(train_csv, model, spec, OptimConfig(epochs=args.epochs, lr=1e-3, batch=32, optimizer="adam",
-                                                           bf16=args.bf16, step=args.step or None, gamma=0.3))
+                                                           bf16=args.bf16, step=args.step or None, gamma=0.3),
+                       val_sequences=val_csv)
     train_s = time.time() - t
     rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", icp=True)
     if model is not None:  # the CNN also one way (a -> b only), beside its default estimate both ways
@@ -134,8 +152,12 @@ def main() -> None:
                           f"{e['error_m']['p95']:.3f} m |")
     res["elapsed_s"] = time.time() - t0
     n_pairs = rep["pairs"]
-    write(args.name, res, "\n".join(lines) + "\n\n" + "\n".join(track_rows) + f"\n\n{args.drives - args.test_drives} "
-          f"training drives, {args.test_drives} held out ({n_pairs} consecutive pairs), {args.frames} sweeps each at "
+    drives = {n: sorted({r["sequence"] for r in read_manifest(f, images=False).rows}) if f else []
+              for n, f in (("train", train_csv), ("test", test_csv), ("val", val_csv))}
+    res["drives"] = drives
+    val_text = f", {len(drives['val'])} more validate" if drives["val"] else ""
+    write(args.name, res, "\n".join(lines) + "\n\n" + "\n".join(track_rows) + f"\n\n{len(drives['train'])} "
+          f"training drives{val_text}, held out {', '.join(drives['test'])} ({n_pairs} consecutive pairs), {args.frames} sweeps each at "
           f"{args.rate:g} Hz{f', speed jitter {args.speed_jitter:g}' if args.speed_jitter else ''}, 16 x {args.bins} range images, {args.epochs} epochs{', bf16' if args.bf16 else ''}"
           f"{f', learning rate x0.3 every {args.step} epochs' if args.step else ''} (train {train_s:.0f} s). Rendering "
           f"{render_s:.0f} s; total {res['elapsed_s'] / 60:.1f} min.")
