@@ -184,9 +184,12 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
     Returns:
         The history: one dict per epoch (``epoch``, ``lr``, ``seconds``, train and val metrics).
     """
-    from placerec.backends import flush_denormals
+    from placerec.backends import cpu_flags, flush_denormals, has_bf16_units
 
     flush_denormals()  # subnormal activations slow CPU training as much as inference
+    if cfg.bf16 and cpu_flags() and not has_bf16_units():
+        log.warning("--bf16 on a CPU without bf16 units (no AVX-512 BF16 or AMX): expect training several times "
+                    "slower than --fp32 (10x per batch on a 2-core AVX2 EPYC, docs/RESULTS.md section 6)")
     model = task.net
     opt, sched = task.make_optimizer(cfg)
     history: list[dict[str, float]] = []

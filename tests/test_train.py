@@ -261,3 +261,35 @@ def _recall_matches_per_query(report, per_query_csv):
     ranks = [int(r["first_positive_rank"]) for r in rows if r["has_positive"] == "1"]
     for k in (1, 5):
         assert report["recall"][str(k)] == pytest.approx(sum(1 <= f <= k for f in ranks) / len(ranks)), k
+
+
+@pytest.mark.parametrize("flags, bf16, warns", [({"avx2", "fma"}, True, True), ({"avx2", "avx512_bf16"}, True, False),
+                                                ({"avx2", "amx_bf16"}, True, False), ({"avx2"}, False, False),
+                                                (set(), True, False)])
+def test_bf16_training_warns_on_a_cpu_without_bf16_units(monkeypatch, caplog, tmp_path, flags, bf16, warns):
+    """--bf16 on a CPU whose flags show no bf16 units (measured 10x slower per batch there) is a
+    warning; with AVX-512 BF16 or AMX, with --fp32, or where the flags are unknown (not Linux), none."""
+    import placerec.backends
+    from placerec.trainer import RunFiles, Task, fit
+
+    class Line(Task):
+        net = torch.nn.Linear(2, 1)
+        meta: dict = {}
+
+        def batches(self, epoch):
+            return [torch.ones(4, 2)]
+
+        def step(self, batch):
+            return ((self.net(batch) - 1) ** 2).mean(), {"n": len(batch)}
+
+        def state(self):
+            return {}
+
+        def save_run(self, files, state, history, is_best):
+            pass
+
+    monkeypatch.setattr(placerec.backends, "cpu_flags", lambda: set(flags))
+    with caplog.at_level("WARNING", logger="placerec.trainer"):
+        history = fit(Line(), OptimConfig(epochs=1, bf16=bf16), RunFiles(tmp_path / "a.pt", tmp_path / "a.last.pt"))
+    assert len(history) == 1
+    assert any("without bf16 units" in r.getMessage() for r in caplog.records) == warns
