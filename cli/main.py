@@ -1303,7 +1303,7 @@ def odometry_run(
     out: Annotated[Optional[Path], typer.Option("--out", help="Write the manifest again with the LiDAR odometry "
                                                 "(the CNN's with --model, else ICP's) as x_odom,y_odom,heading_odom "
                                                 "(replacing any wheel odometry; placerec track uses it) and the "
-                                                "sensor-frame steps lidar_dx,lidar_dy,lidar_dheading.")] = None,
+                                                "steps lidar_dx (forward), lidar_dy (left), lidar_dheading.")] = None,
     symmetric: Annotated[bool, typer.Option("--symmetric/--one-way", help="The CNN estimates each pair both ways "
                                             "(a -> b and b -> a, inverted) and takes the mean: twice the network "
                                             "time, less error.")] = True,

@@ -55,6 +55,11 @@ from placerec.trainer import OptimConfig, RunFiles, Task, fit, seeded_order, set
 log = logging.getLogger(__name__)
 
 ODOMETRY_FORMAT = "placerec.lidar_odometry"
+# the motions' frame: x forward, y left. Models from before 2026-12-20 have no "frame": their targets
+# took heading 0 as +x, i.e. x the robot's right and y forward (and the synthetic LiDAR turned so)
+ODOMETRY_FRAME = "forward-left"
+OLD_FRAME = ("was trained before 2026-12-20, when its motions were in another frame (x the robot's right, y "
+             "forward); train it again with placerec odometry train")
 MAX_TURN_DEG = 90.0  # the most a sweep turns from the one before that the alignment considers (azimuth_shifts)
 
 
@@ -143,17 +148,19 @@ class _Decoder(nn.Module):
 # --------------------------------------------------------------------------- data
 
 def relative_motion(x0: float, y0: float, h0: float, x1: float, y1: float, h1: float) -> tuple[float, float, float]:
-    """Pose 1 in the frame of pose 0: (forward m, left m, turn deg in (-180, 180])."""
+    """Pose 1 in the frame of pose 0: (forward m, left m, turn deg in (-180, 180]), the sensor's x and
+    y (a ROS ``base_link``). Poses are placerec's: heading in degrees, 0 facing +y, counter-clockwise,
+    so forward is ``(-sin h, cos h)`` and left ``(-cos h, -sin h)`` in the map (as in placerec.track)."""
     a = math.radians(h0)
     dxw, dyw = x1 - x0, y1 - y0
     turn = (h1 - h0 + 180.0) % 360.0 - 180.0
-    return math.cos(a) * dxw + math.sin(a) * dyw, -math.sin(a) * dxw + math.cos(a) * dyw, turn
+    return -math.sin(a) * dxw + math.cos(a) * dyw, -math.cos(a) * dxw - math.sin(a) * dyw, turn
 
 
 def compose(x: float, y: float, h: float, dx: float, dy: float, dh: float) -> tuple[float, float, float]:
-    """Apply a robot-frame motion to a pose (the inverse of :func:`relative_motion`)."""
+    """Apply a robot-frame motion (forward, left, turn) to a pose (the inverse of :func:`relative_motion`)."""
     a = math.radians(h)
-    return x + math.cos(a) * dx - math.sin(a) * dy, y + math.sin(a) * dx + math.cos(a) * dy, (h + dh) % 360.0
+    return x - math.sin(a) * dx - math.cos(a) * dy, y + math.cos(a) * dx - math.sin(a) * dy, (h + dh) % 360.0
 
 
 @dataclass
@@ -378,8 +385,8 @@ class OdometryTask(Task):
         return {}
 
     def save_run(self, files: RunFiles, state: dict[str, Any], history: list[dict[str, float]], is_best: bool) -> None:
-        ck = {"format": ODOMETRY_FORMAT, "spec": self.meta["spec"], "shape": self.meta["shape"],
-              "mean": self.mean.tolist(), "scale": self.scale.tolist(),
+        ck = {"format": ODOMETRY_FORMAT, "frame": ODOMETRY_FRAME, "spec": self.meta["spec"],
+              "shape": self.meta["shape"], "mean": self.mean.tolist(), "scale": self.scale.tolist(),
               "state": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
               "meta": {**self.meta, "history": history}}
         save_torch(files.last, {**ck, "train_state": state})
@@ -476,6 +483,8 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
         if not files.last.is_file():
             raise PlacerecError(f"--resume: no {files.last} to resume; drop --resume to start afresh")
         last = torch.load(files.last, map_location="cpu", weights_only=True)
+        if last.get("frame") != ODOMETRY_FRAME:
+            raise PlacerecError(f"--resume: {files.last} {OLD_FRAME} (drop --resume, add --overwrite)")
         spec_meta: dict[str, Any] = meta["spec"]  # type: ignore[assignment]
         # a run from before turn_weight trained with 1
         changed = settings_diff({"turn_weight": 1.0, **last["spec"], "range images": list(last["shape"])},
@@ -540,6 +549,8 @@ class OdometryModel:
 
         ck = load_torch(path, ODOMETRY_FORMAT, "odometry model", "", "train it again with placerec odometry train",
                         " (placerec odometry train writes one)")
+        if ck.get("frame") != ODOMETRY_FRAME:
+            raise PlacerecError(f"{path} {OLD_FRAME}")
         # models written before the difference channel, the alignment and the calibration had none of them
         sp = {"difference": False, "align": False, "calibrate": False, **ck["spec"]}
         self.spec = OdometrySpec(**{**sp, "conv": tuple(sp["conv"]), "fc": tuple(sp["fc"]), "gaps": tuple(sp["gaps"])})
@@ -839,10 +850,9 @@ def _integrate_from(p0: np.ndarray, mot: np.ndarray, pairs: np.ndarray, seg: np.
 
 def _write_odometry(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray, out: Path) -> None:
     """The manifest again (absolute paths) with the integrated LiDAR poses as the odometry pose columns
-    ``x_odom,y_odom,heading_odom`` (what ``placerec track`` differences into robot-frame steps in its
-    own frame convention; a pose needs no agreement on which sensor axis is forward) and the
-    per-pair motion in the sensor frame as ``lidar_dx,lidar_dy,lidar_dheading``. Wheel odometry
-    columns of the input are replaced."""
+    ``x_odom,y_odom,heading_odom`` (what ``placerec track`` differences into robot-frame steps) and the
+    per-pair motion in the sensor frame (x forward, y left: track's ``dx,dy``) as
+    ``lidar_dx,lidar_dy,lidar_dheading``. Wheel odometry columns of the input are replaced."""
     poses = _integrate(sw, pairs, mot)
     by_end = {int(b): k for k, (a, b) in enumerate(pairs)}
     drop = {"dx", "dy", "dheading", "x_odom", "y_odom", "heading_odom"}

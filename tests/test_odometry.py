@@ -43,7 +43,23 @@ def test_relative_motion_and_compose_are_inverse():
         m = relative_motion(*p0, *p1)
         back = compose(*p0, *m)
         assert np.allclose(back[:2], p1[:2], atol=1e-9) and abs((back[2] - p1[2] + 180) % 360 - 180) < 1e-9
-    assert np.allclose(relative_motion(0, 0, 90, 0, 1, 90), (1, 0, 0))  # facing +y, moved +y: forward
+    # placerec's poses: heading 0 faces +y, 90 faces -x; motions are (forward, left, turn), as track's
+    assert np.allclose(relative_motion(0, 0, 0, 0, 1, 0), (1, 0, 0))
+    assert np.allclose(relative_motion(0, 0, 0, -1, 0, 0), (0, 1, 0))  # -x is the left of a robot facing +y
+    assert np.allclose(relative_motion(2, 1, 90, 1, 1, 100), (1, 0, 10))
+    from placerec.track import odometry_step
+
+    for _ in range(50):  # track's step between odometry poses agrees where the turn is 0
+        p0 = (*rng.uniform(-5, 5, 2), rng.uniform(0, 360))
+        p1 = (*rng.uniform(-5, 5, 2), p0[2])
+        assert np.allclose(relative_motion(*p0, *p1), odometry_step(*p0, *p1), atol=1e-9)
+
+
+def _seen_from(world, p):
+    """World points [N, 2] in the sensor frame of pose p (x forward, y left; heading 0 faces +y)."""
+    a = math.radians(p[2])
+    d = world - np.array(p[:2])
+    return d @ np.array([[-math.sin(a), -math.cos(a)], [math.cos(a), -math.sin(a)]])
 
 
 def test_icp_recovers_a_known_motion():
@@ -54,9 +70,7 @@ def test_icp_recovers_a_known_motion():
     p0, p1 = (0.0, 0.0, 10.0), (0.1, 0.05, 12.0)
 
     def seen_from(p):
-        a = math.radians(p[2])
-        d = world - np.array(p[:2])
-        return d @ np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        return _seen_from(world, p)
 
     est = icp_2d(seen_from(p1), seen_from(p0))
     true = relative_motion(*p0, *p1)
@@ -75,9 +89,7 @@ def test_point_to_line_icp_holds_along_an_aisle():
     p0, p1 = (0.0, 0.0, 0.0), (0.19, 0.01, 3.0)
 
     def seen_from(p):
-        a = math.radians(p[2])
-        d = world - np.array(p[:2])
-        return d @ np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        return _seen_from(world, p)
 
     true = relative_motion(*p0, *p1)
     est = icp_2d(seen_from(p1), seen_from(p0))
@@ -346,14 +358,22 @@ def test_runner_is_chosen_by_measurement_and_never_changes_the_motions(drives, t
         eager = predict(m.net, sw, pairs, m.mean, m.scale) if eager is None else eager
         x = pair_batch(sw, m._ways(pairs[:2]), m.net.difference, azimuth_shifts(sw, m._ways(pairs[:2])))
         cands = m.candidates(x[:2], x)
-        assert set(cands) == {"eager network", "optimised trace"} | ({"bf16 trace"} if not fp32 else set())
+        want = {"eager network", "optimised trace"}
+        if not fp32:  # the bf16 trace counts where it agrees to 1e-2 of the target scale (data-dependent)
+            from placerec.odometry import _Float
+
+            with torch.inference_mode():
+                with torch.autocast("cpu", dtype=torch.bfloat16):
+                    bf = _Float(torch.jit.freeze(torch.jit.trace(m.net, x[:2]).eval()))
+                if ((bf(x) - m.net(x)).abs().amax(0) <= 1e-2).all():
+                    want.add("bf16 trace")
+            # bf16 really differs (else the tolerance below would not be tested)
+            assert not np.allclose(predict(m.net, sw, pairs, m.mean, m.scale, runner=bf), eager, atol=1e-6)
+        assert set(cands) == want, (set(cands), want)
         for name, mod in cands.items():  # on 40 pairs, 2 of them checked
             tol = 1e-2 if name == "bf16 trace" else 1e-4
             got = predict(m.net, sw, pairs, m.mean, m.scale, runner=mod)
             assert got.dtype == eager.dtype and (np.abs(got - eager) <= 1.5 * tol * m.scale).all(), name
-        if not fp32:  # bf16 really differs (else the check above would not test its tolerance)
-            assert not np.allclose(predict(m.net, sw, pairs, m.mean, m.scale, runner=cands["bf16 trace"]), eager,
-                                   atol=1e-6)
         run = m.runner(sw, pairs)
         tol = 1e-4 if fp32 else 1e-2
         assert (np.abs(predict(m.net, sw, pairs, m.mean, m.scale, runner=run) - eager) <= 1.5 * tol * m.scale).all()
@@ -407,6 +427,18 @@ def test_odometry_train_keeps_an_earlier_model_and_refuses_a_mismatched_resume(d
     r = run(app, ["odometry", "train", str(drives), "--out", str(out), *small, "--resume", "--epochs", "2",
                   "--turn-weight", "1"])
     assert r.exit_code == 0, r.output
+    # a model or run from before the frame fix (no "frame": x was the robot's right) is refused, not misread
+    for f in (out, last):
+        ck = torch.load(f, weights_only=True)
+        del ck["frame"]
+        torch.save(ck, tmp_path / f"old_{f.name}")
+    r = run(app, ["odometry", "run", str(drives), "--model", str(tmp_path / "old_odo.pt")])
+    assert r.exit_code == 1 and "another frame" in r.output and "odometry train" in r.output, r.output
+    (tmp_path / "old_odo.last.pt").replace(last)
+    r = run(app, ["odometry", "train", str(drives), "--out", str(out), *small, "--resume", "--epochs", "3",
+                  "--turn-weight", "1"])
+    assert r.exit_code == 1 and "another frame" in r.output and "Traceback" not in r.output, r.output
+    assert run(app, ["odometry", "train", str(drives), "--out", str(out), *small, "--overwrite"]).exit_code == 0
     # validation sweeps of another size: one line, nothing written
     man = read_manifest(drives, images=False)
     rows = []
@@ -461,3 +493,53 @@ def test_turn_weight_weighs_the_turn_in_the_loss(drives):
         assert (last[2].abs().max() == 0) == (w == 0.0) and last[:2].abs().max() > 0
     with pytest.raises(Exception, match="turn-weight"):
         OdometrySpec(turn_weight=-1)
+
+
+def _room_sweep(pose, bins=180):
+    """A range image [16, bins] in the README's format (azimuth 0 = the robot's forward direction,
+    counter-clockwise; placerec's heading, 0 facing +y) of vertical walls: a 10 x 12 m room and
+    square posts, ray-cast in the plane independently of placerec's renderer."""
+    posts = [(-2.0, 1.0), (1.5, 4.0), (3.0, -1.5), (-1.0, 6.5), (4.5, 7.0), (0.5, -2.0), (-3.0, 3.5), (2.5, 1.5)]
+    lo = np.array([[x - 0.15, y - 0.15] for x, y in posts])
+    hi = lo + 0.3
+    x, y, h = pose
+    a = math.radians(h)
+    fwd, left = np.array([-math.sin(a), math.cos(a)]), np.array([-math.cos(a), -math.sin(a)])
+    az = (np.arange(bins) + 0.5) * 2 * np.pi / bins
+    dirs = np.cos(az)[:, None] * fwd + np.sin(az)[:, None] * left
+    d = np.where(np.abs(dirs) < 1e-12, 1e-12, dirs)
+    o = np.array([x, y])
+    walls = np.where(d > 0, (np.array([6.0, 9.0]) - o) / d, (np.array([-4.0, -3.0]) - o) / d).min(1)
+    t1, t2 = (lo[None] - o) / d[:, None], (hi[None] - o) / d[:, None]
+    tmin, tmax = np.minimum(t1, t2).max(2), np.maximum(t1, t2).min(2)
+    hit = np.where((tmax >= tmin) & (tmin > 0), tmin, np.inf).min(1)
+    dist = np.minimum(walls, hit)
+    el = np.deg2rad(np.linspace(-15, 15, 16))
+    return (dist[None] / np.cos(el)[:, None]).astype(np.float32)
+
+
+def test_sweeps_in_the_documented_frame_give_forward_motion_and_the_true_trajectory(tmp_path):
+    """From a new user's pass: sweeps written as the README says (azimuth 0 forward) came out as
+    sideways motion (lidar_dx was the robot's right) and a trajectory turned by 90 degrees, because
+    the motions took heading 0 as +x while placerec's heading 0 faces +y."""
+    from placerec.manifest import write_manifest
+
+    poses, rows = [(0.5, 0.0, 30.0)], []
+    for _ in range(7):  # 0.15 m forward and 2 degrees left per sweep
+        poses.append(compose(*poses[-1], 0.15, 0.0, 2.0))
+    for i, p in enumerate(poses):
+        np.savez(tmp_path / f"s{i}.npz", range=_room_sweep(p))
+        rows.append({"lidar": f"s{i}.npz", "x": f"{p[0]:.5f}", "y": f"{p[1]:.5f}", "heading": f"{p[2]:.4f}",
+                     "sequence": "a"})
+    write_manifest(tmp_path / "m.csv", rows, ["lidar", "x", "y", "heading", "sequence"])
+    rep = run_odometry(None, tmp_path / "m.csv", tmp_path / "out.csv")
+    assert rep["methods"]["icp"]["trans_err_mean_m"] < 0.01, rep["methods"]["icp"]
+    import csv
+
+    got = list(csv.DictReader((tmp_path / "out.csv").open()))
+    dx = np.array([float(r["lidar_dx"]) for r in got[1:]])
+    dy = np.array([float(r["lidar_dy"]) for r in got[1:]])
+    dh = np.array([float(r["lidar_dheading"]) for r in got[1:]])
+    assert np.allclose(dx, 0.15, atol=0.01) and np.abs(dy).max() < 0.01 and np.allclose(dh, 2.0, atol=0.3)
+    end = np.array([float(got[-1][c]) for c in ("x_odom", "y_odom")])
+    assert np.hypot(*(end - poses[-1][:2])) < 0.03, (end, poses[-1])

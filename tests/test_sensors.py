@@ -91,9 +91,10 @@ def test_lidar_sweeps_see_the_shelves_and_the_days_boxes(sens_wh):
     # level beams (el -1/+1 deg) towards -x (the left shelf face at x = 0): the face, or deeper into the shelf
     x, h = float(r0["x"]), float(r0["heading"])
     az = (np.arange(90) + 0.5) * 4.0
-    i = int(np.argmin(np.abs((h + az - 180.0 + 180.0) % 360.0 - 180.0)))
+    # azimuth 0 is forward, (-sin h, cos h): the map angle of azimuth az is h + 90 + az
+    i = int(np.argmin(np.abs((h + 90.0 + az - 180.0 + 180.0) % 360.0 - 180.0)))
     level = rng_img[7:9, i]
-    level = level[level > 0] * abs(np.cos(np.deg2rad(h + az[i])))
+    level = level[level > 0] * abs(np.cos(np.deg2rad(h + 90.0 + az[i])))
     assert len(level) and (level > x - 0.1).all() and (level < x + CFG.shelf_depth + 0.3).all()
     b0, _ = ss.solid_boxes(CFG, 0)
     b1, _ = ss.solid_boxes(CFG, 1)

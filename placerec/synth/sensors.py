@@ -209,11 +209,11 @@ def cast(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray, refl: np.ndarr
 def lidar_sweep(cfg: SceneConfig, boxes: np.ndarray, refl: np.ndarray, room: tuple[float, ...], x: float, y: float,
                 heading: float, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """One VLP-16 sweep at the pose: ``range``, ``intensity`` ``[16, bins]`` and ``points [P, 4]``."""
-    local = lidar_rays(cfg).reshape(-1, 3)
-    h = np.deg2rad(heading)
+    local = lidar_rays(cfg).reshape(-1, 3)  # x forward, y left
+    h = np.deg2rad(heading)  # placerec's heading: 0 faces +y, so forward is (-sin h, cos h), left (-cos h, -sin h)
     world = local.copy()
-    world[:, 0] = local[:, 0] * np.cos(h) - local[:, 1] * np.sin(h)
-    world[:, 1] = local[:, 0] * np.sin(h) + local[:, 1] * np.cos(h)
+    world[:, 0] = -local[:, 0] * np.sin(h) - local[:, 1] * np.cos(h)
+    world[:, 1] = local[:, 0] * np.cos(h) - local[:, 1] * np.sin(h)
     origin = np.array([x, y, cfg.lidar_height])
     parts = [cast(origin, world[i:i + 4096], boxes, refl, room) for i in range(0, len(world), 4096)]  # type: ignore[arg-type]
     t, rf = np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts])
