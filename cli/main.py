@@ -1318,9 +1318,5 @@ def odometry_run(
     _setup(quiet)
     from placerec.odometry import format_odometry_report, run_odometry
 
-    if out is not None and out.exists() and out.resolve() == sequences.resolve():
-        raise OptionError(f"--out {out} is the input manifest; write the odometry to a new file")
-    if out is not None and out.exists() and not overwrite:
-        raise OptionError(f"--out {out} exists; pass --overwrite to replace it, or name a new file")
-    rep = run_odometry(model, sequences, out, icp=icp, symmetric=symmetric, fp32=fp32)
+    rep = run_odometry(model, sequences, out, icp=icp, symmetric=symmetric, fp32=fp32, overwrite=overwrite)
     typer.echo(dumps(rep) if as_json else format_odometry_report(rep))

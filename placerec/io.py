@@ -86,6 +86,8 @@ def load_torch(path: str | Path, fmt: str, what: str, missing: str, unreadable: 
     from placerec.errors import PlacerecError
 
     path = Path(path)
+    if path.is_dir():
+        raise PlacerecError(f"{path}: is a folder; name the {what} file in it")
     if not path.is_file():
         raise PlacerecError(f"{what} not found: {path}{missing}")
     try:
@@ -159,6 +161,47 @@ def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path] = ()) -> 
         if f.exists() and not is_torch_file(f):
             raise OptionError(f"--out {out}: {f} exists and is not a checkpoint; placerec overwrites only its own "
                               "checkpoints: name a new file")
+    return out
+
+
+def _is_text(path: Path) -> bool:
+    """A file whose first 4 KB decode as UTF-8 without NUL bytes (a CSV; not a model, sweep or image)."""
+    try:
+        with path.open("rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return False
+    if b"\0" in head:
+        return False
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError as e:  # a multi-byte character cut at 4 KB is still text
+        return e.start >= len(head) - 3
+    return True
+
+
+def check_table_out(out: str | Path, inputs: Iterable[str | Path] = (), overwrite: bool = False) -> Path:
+    """Refuse a CSV ``--out`` that would destroy something: a folder, one of the command's ``inputs``
+    (its manifest, model, sweeps or images), an existing file unless ``overwrite``, and even with it
+    a file that is not text (a model, a sweep, an image: placerec overwrites only tables).
+
+    Raises:
+        OptionError: naming the file and what to do.
+    """
+    from placerec.errors import OptionError
+
+    out = Path(out)
+    if out.is_dir():
+        raise OptionError(f"--out {out}: is a folder; name the CSV file to write (e.g. {out / 'odometry.csv'})")
+    full = out.resolve()
+    if any(Path(f).resolve() == full for f in inputs):
+        raise OptionError(f"--out {out}: is an input of this command; write to a new file")
+    if out.exists():
+        if not overwrite:
+            raise OptionError(f"--out {out}: exists; pass --overwrite to replace it, or name a new file")
+        if not _is_text(out):
+            raise OptionError(f"--out {out}: exists and is not a CSV (a model, sweep or image?); --overwrite "
+                              "replaces only tables: name a new file")
     return out
 
 

@@ -215,8 +215,14 @@ def read_sweeps(path: str | Path, need_pose: bool = False) -> Sweeps:
             pose = np.array([[float(r["x"]), float(r["y"]), float(r["heading"])] for r in man.rows])
         except ValueError:
             pose = None
+    have = [c for c in ("x", "y", "heading") if c in man.columns]
+    lacks = ", ".join(c for c in ("x", "y", "heading") if c not in man.columns)
     if need_pose and pose is None:
-        raise PlacerecError(f"{man.source}: training needs the ground-truth pose of every sweep (x, y, heading)")
+        raise PlacerecError(f"{man.source}: training needs the ground-truth pose of every sweep (x, y, heading)"
+                            + (f"; there is no {lacks} column" if lacks else ""))
+    if have and lacks:
+        log.warning("%s: has %s but no %s column: the errors need all three (x, y, heading); misspelt?",
+                    man.source, ", ".join(have), lacks)
     kid = np.array([str(r.get("kidnap", "0")).strip() in ("1", "true", "True") for r in man.rows])
     return Sweeps(man, range_input(ranges), ranges, pose, seq, kid)
 
@@ -520,7 +526,8 @@ def calibrate(model_path: Path, sw: Sweeps, pairs: np.ndarray, true: np.ndarray)
     ck = load_torch(model_path, ODOMETRY_FORMAT, "odometry model", "", "", "")
     ck["calibration"] = fac
     if m.spec.reverse:
-        ck["calibration_both"] = _factors(predict_both_ways(m.net, sw, pairs, m.mean, m.scale), true)
+        ck["calibration_both"] = _factors(predict_both_ways(m.net, sw, pairs, m.mean, m.scale), true,
+                                          "both ways")
     save_torch(model_path, ck)
     both = ck.get("calibration_both")
     log.info("calibration on %d held-out pairs: dx x%.3f, dy x%.3f%s", len(pairs), *fac,
@@ -528,15 +535,16 @@ def calibrate(model_path: Path, sw: Sweeps, pairs: np.ndarray, true: np.ndarray)
     return fac[0], fac[1]
 
 
-def _factors(pred: np.ndarray, true: np.ndarray) -> list[float]:
-    """Per translation component, the least-squares factor through the origin (clipped to 0.1-10)."""
+def _factors(pred: np.ndarray, true: np.ndarray, what: str = "one way") -> list[float]:
+    """Per translation component, the least-squares factor through the origin (clipped to 0.1-10);
+    ``what``: which estimate, for the warning."""
     fac = []
     for k, name in enumerate(("dx", "dy")):
         den = float(pred[:, k] @ pred[:, k])
         f = float(np.clip(pred[:, k] @ true[:, k] / den, 0.1, 10.0)) if den > 1e-12 else 1.0
         if f in (0.1, 10.0):
-            log.warning("calibration: the %s factor is at its limit (x%g): the network's %s barely follows the "
-                        "true one on the validation pairs; train longer, or --no-calibrate", name, f, name)
+            log.warning("calibration (%s): the %s factor is at its limit (x%g): the network's %s barely follows "
+                        "the true one on the validation pairs; train longer, or --no-calibrate", what, name, f, name)
         fac.append(f)
     return fac
 
@@ -759,13 +767,22 @@ def plausible_step(m: tuple[float, float, float], max_m: float = 1.0, max_deg: f
 
 
 def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str | Path | None = None,
-                 icp: bool = False, symmetric: bool = True, fp32: bool = False) -> dict[str, Any]:
+                 icp: bool = False, symmetric: bool = True, fp32: bool = False, overwrite: bool = False
+                 ) -> dict[str, Any]:
     """Estimate the motion of every consecutive pair (CNN, and ICP with ``icp`` or without a model),
     integrate the trajectory, compare with ground truth where the manifest has it, and with ``out``
     write a copy of the manifest whose odometry is the LiDAR's (:func:`_write_odometry`), which
     ``placerec track`` takes as its motion model. ``symmetric``: the CNN estimates each pair both ways
-    (:class:`OdometryModel`); ``fp32``: never in bf16 (:meth:`OdometryModel.runner`)."""
+    (:class:`OdometryModel`); ``fp32``: never in bf16 (:meth:`OdometryModel.runner`); ``overwrite``:
+    replace an existing ``out`` table (never an input of the run, nor a file that is not a CSV)."""
+    from placerec.io import check_table_out
+
     sw = read_sweeps(sequences)
+    if out is not None:
+        base = Path(sw.manifest.source).parent
+        sweeps = [base / str(r["lidar"]) for r in sw.manifest.rows if r.get("lidar")]
+        check_table_out(out, [sequences, *([model_path] if model_path else []), *sweeps, *sw.manifest.files],
+                        overwrite)
     if len(consecutive_pairs(sw)) == 0:
         raise PlacerecError(f"{sw.manifest.source}: no two consecutive sweeps of one sequence; odometry needs at "
                             "least 2 rows with the same 'sequence'")
@@ -793,7 +810,8 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
             e = np.hypot(*(mot[keep, :2] - true[keep, :2]).T)
             step = np.hypot(*true[keep, :2].T)
             he = np.abs((mot[keep, 2] - true[keep, 2] + 180) % 360 - 180)
-            r.update({"trans_err_mean_m": float(e.mean()), "trans_err_max_m": float(e.max()),
+            r.update({"scored_pairs": int(keep.sum()), "trans_err_mean_m": float(e.mean()),
+                      "trans_err_max_m": float(e.max()),
                       "trans_err_relative": float(e.sum() / max(step.sum(), 1e-9)),
                       "mean_step_m": float(step.mean()), "heading_err_mean_deg": float(he.mean()),
                       "heading_err_max_deg": float(he.max()), **_drift(sw, pairs, mot)})
@@ -875,7 +893,9 @@ def _write_odometry(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray, out: Path) -
 
 
 def format_odometry_report(rep: dict[str, Any]) -> str:
-    lines = [f"{rep['pairs']} consecutive pairs"]
+    scored = {r["scored_pairs"] for r in rep["methods"].values() if "scored_pairs" in r}
+    lines = [f"{rep['pairs']} consecutive pairs" + "".join(f" ({n} scored: a pair across a kidnap is left out)"
+                                                          for n in scored if n != rep["pairs"])]
     for name, r in rep["methods"].items():
         if "trans_err_mean_m" in r:
             lines.append(f"{name:4s} translation error mean {100 * r['trans_err_mean_m']:.2f} cm "

@@ -118,9 +118,15 @@ def test_pairs_cover_three_gaps_both_ways_and_skip_kidnaps(drives):
 
 
 def test_icp_on_rendered_sweeps_follows_the_drive(drives):
+    from placerec.odometry import consecutive_pairs, format_odometry_report
+
     rep = run_odometry(None, drives)
     r = rep["methods"]["icp"]
     assert r["mean_step_m"] > 0.1
+    sw = read_sweeps(drives)
+    n_kid = int(sw.kidnap[consecutive_pairs(sw)[:, 1]].sum())
+    assert n_kid >= 1 and r["scored_pairs"] == rep["pairs"] - n_kid  # the pair across a kidnap: not scored
+    assert f"{rep['pairs']} consecutive pairs ({rep['pairs'] - n_kid} scored" in format_odometry_report(rep)
     assert r["trans_err_mean_m"] < 0.5 * r["mean_step_m"] and r["heading_err_mean_deg"] < 3.0
 
 
@@ -204,17 +210,27 @@ def test_a_lidar_only_manifest_needs_no_path_column(drives, tmp_path):
         read_sweeps(tmp_path / "neither.csv")
 
 
-def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path):
+def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path, caplog):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"junk")
     with pytest.raises(PlacerecError, match="not a readable odometry model"):
         OdometryModel(bad)
+    with pytest.raises(PlacerecError, match="is a folder; name the odometry model file"):
+        OdometryModel(tmp_path)
     p = tmp_path / "m.csv"
     p.write_text("path,x,y\na.jpg,1,2\n")
     with pytest.raises(PlacerecError, match="no 'lidar' column"):
         read_sweeps(p)
     pts = horizontal_points(np.zeros((16, 32)))
     assert pts.shape == (0, 2)
+    # a misspelt heading: training names the missing column, run warns instead of silently not scoring
+    np.savez(tmp_path / "s.npz", range=np.full((16, 32), 3.0, np.float32))
+    p.write_text("lidar,x,y,headng\ns.npz,1,2,0\ns.npz,1,2.1,0\n")
+    with pytest.raises(PlacerecError, match="there is no heading column"):
+        read_sweeps(p, need_pose=True)
+    with caplog.at_level("WARNING", logger="placerec.odometry"):
+        assert read_sweeps(p).pose is None
+    assert any("has x, y but no heading column" in r.getMessage() for r in caplog.records)
 
 
 def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path):
@@ -227,6 +243,21 @@ def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path
     assert r.exit_code != 0 and "exists" in r.output and note.read_text() == "hi"
     r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(note), "--overwrite", "-q"])
     assert r.exit_code == 0 and "x_odom" in note.read_text().splitlines()[0]
+    # from a new user's pass: --overwrite replaced a sweep of the run, the model it ran, any other file
+    import torch
+
+    sweep = drives.parent / read_manifest(drives, images=False).rows[1]["lidar"]
+    model, other = tmp_path / "model.pt", tmp_path / "other.pt"
+    for f in (model, other):
+        torch.save({"format": "x"}, f)
+    keep = {f: f.read_bytes() for f in (sweep, model, other, drives)}
+    for out, extra, want in ((sweep, [], "input of this command"), (drives, [], "input of this command"),
+                             (model, ["--model", str(model)], "input of this command"),
+                             (other, [], "not a CSV"), (tmp_path, [], "is a folder")):
+        r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(out), "--overwrite", *extra])
+        assert r.exit_code != 0 and want in r.output and "Traceback" not in r.output, (out, r.output)
+        assert ".tmp" not in r.output and len(r.output.strip().splitlines()) == 1, r.output
+    assert all(f.read_bytes() == b for f, b in keep.items())
 
 
 def test_difference_channel_is_the_range_change_a_translation_makes():
