@@ -85,6 +85,7 @@ def main() -> None:
     ap.add_argument("--speed-jitter", type=float, default=0.0,
                     help="SceneConfig.drive_speed_jitter: drives that speed up and slow down (0: steady)")
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast in training (OptimConfig.bf16)")
+    ap.add_argument("--seed", type=int, default=0, help="OptimConfig.seed: initial weights and pair order")
     ap.add_argument("--step", type=int, default=7, help="epochs between x0.3 learning-rate decays (0: none)")
     ap.add_argument("--name", default="odometry", help="results file name")
     args = ap.parse_args()
@@ -108,10 +109,11 @@ def main() -> None:
             f.unlink(missing_ok=True)
         spec = OdometrySpec(align=args.align, calibrate=args.calibrate, turn_weight=args.turn_weight)
         train_odometry(train_csv, model, spec, OptimConfig(epochs=args.epochs, lr=1e-3, batch=32, optimizer="adam",
-                                                           bf16=args.bf16, step=args.step or None, gamma=0.3),
+                                                           bf16=args.bf16, step=args.step or None, gamma=0.3,
+                                                           seed=args.seed),
                        val_sequences=val_csv)
     train_s = time.time() - t
-    rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", icp=True)
+    rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", icp=True, overwrite=True)
     if model is not None:  # the CNN also one way (a -> b only), beside its default estimate both ways
         rep["methods"] = {"cnn (both ways)": rep["methods"]["cnn"],
                           "cnn (one way)": run_odometry(model, test_csv, symmetric=False)["methods"]["cnn"],
@@ -120,7 +122,7 @@ def main() -> None:
     if model is not None:  # the CNN's poses are written above; ICP's too, to track with both
         for f in (base / "test_icp_odometry.csv",):
             f.unlink(missing_ok=True)
-        run_odometry(None, test_csv, base / "test_icp_odometry.csv")
+        run_odometry(None, test_csv, base / "test_icp_odometry.csv", overwrite=True)
         written.append(("LiDAR odometry (ICP)", base / "test_icp_odometry.csv"))
     res = {"machine": machine(), "command": "python benchmarks/odometry.py " + " ".join(sys.argv[1:]),
            "render_s": render_s, "train_s": train_s, "odometry": rep, "paper": PAPER}
@@ -158,7 +160,7 @@ def main() -> None:
     val_text = f", {len(drives['val'])} more validate" if drives["val"] else ""
     write(args.name, res, "\n".join(lines) + "\n\n" + "\n".join(track_rows) + f"\n\n{len(drives['train'])} "
           f"training drives{val_text}, held out {', '.join(drives['test'])} ({n_pairs} consecutive pairs), {args.frames} sweeps each at "
-          f"{args.rate:g} Hz{f', speed jitter {args.speed_jitter:g}' if args.speed_jitter else ''}, 16 x {args.bins} range images, {args.epochs} epochs{', bf16' if args.bf16 else ''}"
+          f"{args.rate:g} Hz{f', speed jitter {args.speed_jitter:g}' if args.speed_jitter else ''}, 16 x {args.bins} range images, {args.epochs} epochs{', bf16' if args.bf16 else ''}{f', seed {args.seed}' if args.seed else ''}"
           f"{f', learning rate x0.3 every {args.step} epochs' if args.step else ''} (train {train_s:.0f} s). Rendering "
           f"{render_s:.0f} s; total {res['elapsed_s'] / 60:.1f} min.")
 
