@@ -282,9 +282,10 @@ def ray_angles(channels: int, bins: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def inverse(m: np.ndarray) -> np.ndarray:
-    """``[P, 3]`` inverse motions: where the earlier pose is in the later one's frame."""
-    return np.array([relative_motion(x, y, h, 0.0, 0.0, 0.0) for x, y, h in np.asarray(m, np.float64).reshape(-1, 3)]
-                    ).reshape(-1, 3)
+    """``[P, 3]`` inverse motions: where the earlier pose is in the later one's frame (the later pose
+    put in a map by :func:`compose` from the origin, and the origin seen from it)."""
+    return np.array([relative_motion(*compose(0.0, 0.0, 0.0, *r), 0.0, 0.0, 0.0)
+                     for r in np.asarray(m, np.float64).reshape(-1, 3)]).reshape(-1, 3)
 
 
 def pair_batch(sw: Sweeps, pairs: np.ndarray, difference: bool = False, shifts: np.ndarray | None = None

@@ -47,7 +47,15 @@ def test_relative_motion_and_compose_are_inverse():
     assert np.allclose(relative_motion(0, 0, 0, 0, 1, 0), (1, 0, 0))
     assert np.allclose(relative_motion(0, 0, 0, -1, 0, 0), (0, 1, 0))  # -x is the left of a robot facing +y
     assert np.allclose(relative_motion(2, 1, 90, 1, 1, 100), (1, 0, 10))
+    from placerec.odometry import inverse
     from placerec.track import odometry_step
+
+    # the inverse motion (the estimate b -> a turned back, run both ways) is the motion b -> a
+    pa = rng.uniform(-5, 5, (50, 3)) * [1, 1, 72]
+    pb = rng.uniform(-5, 5, (50, 3)) * [1, 1, 72]
+    ab = np.array([relative_motion(*a, *b) for a, b in zip(pa, pb)])
+    ba = np.array([relative_motion(*b, *a) for a, b in zip(pa, pb)])
+    assert np.allclose(inverse(ab), ba, atol=1e-9) and np.allclose(inverse(inverse(ab)), ab, atol=1e-9)
 
     for _ in range(50):  # track's step between odometry poses agrees where the turn is 0
         p0 = (*rng.uniform(-5, 5, 2), rng.uniform(0, 360))
