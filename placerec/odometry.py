@@ -17,7 +17,7 @@ cross-correlation before the network (``align``); the translation rescaled by fa
 validation pairs (``calibrate``); 20 epochs with the learning rate x0.3 every 7; the turn weighted
 0.1 against dx, dy in the loss (``turn_weight``); and at run time each pair estimated both ways
 (:class:`OdometryModel`). Together, on the benchmark's held-out drives with 8 training drives:
-1.71 cm per 18.9 cm step (9.0%), against 5.68 cm for the paper's recipe with the difference
+1.60 cm per 18.9 cm step (8.4%), against 5.68 cm for the paper's recipe with the difference
 channel at 8 epochs (4 drives). ``--no-align --no-calibrate --turn-weight 1`` and ``--step 0``
 give that recipe back.
 
