@@ -157,10 +157,24 @@ def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path] = ()) -> 
             beside = Path(f).resolve().parent / f"{Path(f).resolve().name}.pt"
             raise OptionError(f"--out {out}: is inside the input folder {f}, where its plot (a PNG) would be read as "
                               f"an image by the next run over that folder; write it beside, e.g. {beside}")
+    if out.name.endswith(".last.pt"):
+        raise OptionError(f"--out {out}: ends in .last.pt, the name of a run's resumable checkpoint; name the model "
+                          f"file, e.g. {out.name[:-len('.last.pt')]}.pt")
     for f in (out, out.with_suffix(".last.pt")):
         if f.exists() and not is_torch_file(f):
             raise OptionError(f"--out {out}: {f} exists and is not a checkpoint; placerec overwrites only its own "
                               "checkpoints: name a new file")
+    # the run's log, plot and config beside OUT (RunFiles): never an input, and only an earlier run's
+    sides = [out.with_suffix(s) for s in (".log.csv", ".png", ".config.json")]
+    for f in sides:
+        if any(Path(i).resolve() == f.resolve() for i in inputs):
+            raise OptionError(f"--out {out}: the run would write its log, plot or config to {f}, an input of this "
+                              "run; name another --out")
+    if not (out.exists() or out.with_suffix(".last.pt").exists()):
+        clash = next((f for f in sides if f.exists()), None)
+        if clash is not None:
+            raise OptionError(f"--out {out}: {clash} exists and no run into {out} wrote it (a run writes its log, plot "
+                              "and config beside the model); name a new --out, or move that file")
     return out
 
 
@@ -180,10 +194,13 @@ def _is_text(path: Path) -> bool:
     return True
 
 
-def check_table_out(out: str | Path, inputs: Iterable[str | Path] = (), overwrite: bool = False) -> Path:
+def check_table_out(out: str | Path, inputs: Iterable[str | Path] = (), overwrite: bool = False,
+                    own: tuple[str, ...] = ()) -> Path:
     """Refuse a CSV ``--out`` that would destroy something: a folder, one of the command's ``inputs``
     (its manifest, model, sweeps or images), an existing file unless ``overwrite``, and even with it
-    a file that is not text (a model, a sweep, an image: placerec overwrites only tables).
+    a file that is not text (a model, a sweep, an image: placerec overwrites only tables) or, with
+    ``own`` (columns), a table whose header lacks them (not one this command wrote: a data set's
+    manifest).
 
     Raises:
         OptionError: naming the file and what to do.
@@ -202,6 +219,12 @@ def check_table_out(out: str | Path, inputs: Iterable[str | Path] = (), overwrit
         if not _is_text(out):
             raise OptionError(f"--out {out}: exists and is not a CSV (a model, sweep or image?); --overwrite "
                               "replaces only tables: name a new file")
+        with out.open(encoding="utf-8", errors="replace") as f:
+            header = f.readline().strip().split(",")
+        if own and not set(own) <= set(header):
+            raise OptionError(f"--out {out}: exists and was not written by this command (no {', '.join(own)} "
+                              "column: a data set's manifest?); --overwrite replaces only its own tables: name a "
+                              "new file")
     return out
 
 

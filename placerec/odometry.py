@@ -679,9 +679,14 @@ class _Float(nn.Module):
         return self.inner(x).float()
 
 
-def horizontal_points(r: np.ndarray, channels: tuple[int, ...] = (6, 7, 8, 9)) -> np.ndarray:
-    """``[P, 2]`` x, y of the returns of the near-horizontal channels (VLP-16: -3..+3 degrees)."""
+def horizontal_points(r: np.ndarray, channels: tuple[int, ...] | None = None) -> np.ndarray:
+    """``[P, 2]`` x, y of the returns of the near-horizontal channels (default: those within 3 degrees
+    of level, VLP-16's 6-9; at least the two middle ones)."""
     el, az = ray_angles(*r.shape)
+    if channels is None:
+        level = np.flatnonzero(np.abs(el) <= np.deg2rad(3.01))
+        mid = len(el) // 2
+        channels = tuple(int(c) for c in level) if len(level) else tuple(range(max(mid - 1, 0), mid + 1))
     out = []
     for c in channels:
         ok = r[c] > 0
@@ -783,7 +788,7 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
         base = Path(sw.manifest.source).parent
         sweeps = [base / str(r["lidar"]) for r in sw.manifest.rows if r.get("lidar")]
         check_table_out(out, [sequences, *([model_path] if model_path else []), *sweeps, *sw.manifest.files],
-                        overwrite)
+                        overwrite, own=("x_odom", "lidar_dx"))
     if len(consecutive_pairs(sw)) == 0:
         raise PlacerecError(f"{sw.manifest.source}: no two consecutive sweeps of one sequence; odometry needs at "
                             "least 2 rows with the same 'sequence'")
@@ -793,6 +798,10 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
     if icp or model_path is None:
         pairs = consecutive_pairs(sw)
         pts = [horizontal_points(r) for r in sw.ranges]
+        for i in sorted({int(k) for k in pairs.ravel()}):
+            if len(pts[i]) < 10:
+                raise PlacerecError(f"{sw.manifest.where(i)}: {len(pts[i])} returns in the sweep's near-horizontal "
+                                    "channels; ICP needs at least 10 (an empty or broken sweep? fix or drop the row)")
         ts: list[float] = []
         est: list[tuple[float, float, float]] = []
         for n, (a, b) in enumerate(pairs):

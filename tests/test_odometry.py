@@ -232,8 +232,9 @@ def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path, caplog):
     pts = horizontal_points(np.zeros((16, 32)))
     assert pts.shape == (0, 2)
     # a misspelt heading: training names the missing column, run warns instead of silently not scoring
-    np.savez(tmp_path / "s.npz", range=np.full((16, 32), 3.0, np.float32))
-    p.write_text("lidar,x,y,headng\ns.npz,1,2,0\ns.npz,1,2.1,0\n")
+    for f in ("s0.npz", "s1.npz"):
+        np.savez(tmp_path / f, range=np.full((16, 32), 3.0, np.float32))
+    p.write_text("lidar,x,y,headng\ns0.npz,1,2,0\ns1.npz,1,2.1,0\n")
     with pytest.raises(PlacerecError, match="there is no heading column"):
         read_sweeps(p, need_pose=True)
     with caplog.at_level("WARNING", logger="placerec.odometry"):
@@ -250,7 +251,13 @@ def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path
     r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(note), "-q"])
     assert r.exit_code != 0 and "exists" in r.output and note.read_text() == "hi"
     r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(note), "--overwrite", "-q"])
-    assert r.exit_code == 0 and "x_odom" in note.read_text().splitlines()[0]
+    assert r.exit_code != 0 and "not written by this command" in r.output and note.read_text() == "hi"
+    table = tmp_path / "odo.csv"  # an earlier run's table is what --overwrite replaces
+    assert CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(table), "-q"]).exit_code == 0
+    first = table.read_text()
+    table.write_text(first + "extra\n")
+    r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(table), "--overwrite", "-q"])
+    assert r.exit_code == 0 and table.read_text() == first
     # from a new user's pass: --overwrite replaced a sweep of the run, the model it ran, any other file
     import torch
 
@@ -259,7 +266,11 @@ def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path
     for f in (model, other):
         torch.save({"format": "x"}, f)
     keep = {f: f.read_bytes() for f in (sweep, model, other, drives)}
+    other_manifest = tmp_path / "manifest.csv"  # another data set's manifest, a CSV: not --overwrite's to replace
+    other_manifest.write_text(drives.read_text())
+    keep[other_manifest] = other_manifest.read_bytes()
     for out, extra, want in ((sweep, [], "input of this command"), (drives, [], "input of this command"),
+                             (other_manifest, [], "not written by this command"),
                              (model, ["--model", str(model)], "input of this command"),
                              (other, [], "not a CSV"), (tmp_path, [], "is a folder")):
         r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(out), "--overwrite", *extra])
@@ -582,3 +593,39 @@ def test_sweeps_in_the_documented_frame_give_forward_motion_and_the_true_traject
     assert np.allclose(dx, 0.15, atol=0.01) and np.abs(dy).max() < 0.01 and np.allclose(dh, 2.0, atol=0.3)
     end = np.array([float(got[-1][c]) for c in ("x_odom", "y_odom")])
     assert np.hypot(*(end - poses[-1][:2])) < 0.03, (end, poses[-1])
+
+
+def test_train_out_never_replaces_a_file_beside_it_and_icp_refuses_an_empty_sweep(drives, tmp_path):
+    """From a new user's pass: train --out d.pt over a manifest named d.log.csv replaced the manifest
+    with the training log (and a user's d.png, d.config.json likewise); --out x.last.pt wrote
+    x.last.last.pt; ICP on a sweep with no returns ended in a traceback."""
+    from placerec.cli.main import app
+    from typer.testing import CliRunner
+
+    from placerec.manifest import write_manifest
+
+    run = CliRunner().invoke
+    small = ["--conv", "4,4,8,8", "--fc", "8", "--epochs", "1", "-q"]
+    man = read_manifest(drives, images=False)
+    rows = [{**r, "path": str(f), "lidar": str((drives.parent / r["lidar"]).resolve())}
+            for r, f in zip(man.rows, man.files)]
+    data = tmp_path / "d.log.csv"
+    write_manifest(data, rows, man.columns)
+    photo = tmp_path / "vic.png"
+    photo.write_bytes(b"\x89PNG not really")
+    keep = {f: f.read_bytes() for f in (data, photo)}
+    for out, want in (("d.pt", "an input of this run"), ("vic.pt", "no run into"), ("odo.last.pt", "ends in .last.pt")):
+        r = run(app, ["odometry", "train", str(data), "--out", str(tmp_path / out), *small])
+        assert r.exit_code != 0 and want in r.output and "Traceback" not in r.output, (out, r.output)
+        assert not (tmp_path / out).exists()
+    assert all(f.read_bytes() == b for f, b in keep.items())
+    ok = tmp_path / "ok.pt"  # an earlier run's own log, plot and config are its to replace
+    assert run(app, ["odometry", "train", str(data), "--out", str(ok), *small]).exit_code == 0
+    assert ok.with_suffix(".log.csv").exists()
+    assert run(app, ["odometry", "train", str(data), "--out", str(ok), *small, "--overwrite"]).exit_code == 0
+    empty = [dict(r) for r in rows[:4]]
+    np.savez(tmp_path / "empty.npz", range=np.zeros((16, CFG.lidar_bins), np.float32))
+    empty[2]["lidar"] = str(tmp_path / "empty.npz")
+    write_manifest(tmp_path / "empty.csv", empty, man.columns)
+    with pytest.raises(PlacerecError, match=r"line 4 .*0 returns in the sweep's near-horizontal channels"):
+        run_odometry(None, tmp_path / "empty.csv")
