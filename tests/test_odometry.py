@@ -231,6 +231,9 @@ def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path, caplog):
         read_sweeps(p)
     pts = horizontal_points(np.zeros((16, 32)))
     assert pts.shape == (0, 2)
+    # the level channels for any channel count: VLP-16's 6-9 (within 3 deg), else the middle two
+    assert len(horizontal_points(np.full((16, 32), 3.0))) == 4 * 32
+    assert len(horizontal_points(np.full((4, 32), 3.0))) == 2 * 32
     # a misspelt heading: training names the missing column, run warns instead of silently not scoring
     for f in ("s0.npz", "s1.npz"):
         np.savez(tmp_path / f, range=np.full((16, 32), 3.0, np.float32))
