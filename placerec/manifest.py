@@ -216,7 +216,8 @@ def read_manifest(
     if bad:
         log.warning("%s: skipped %d bad row(s) of %d", path, bad, len(raw_rows))
     if not rows:
-        raise PlacerecError(f"{path}: no usable rows; the manifest needs at least one image")
+        raise PlacerecError(f"{path}: no usable rows; the manifest needs at least one "
+                            + ("image" if key == "path" and images else "row"))
     return Manifest(source=path, columns=columns, rows=rows, files=files, line_numbers=lines)
 
 

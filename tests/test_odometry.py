@@ -229,6 +229,9 @@ def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path, caplog):
     p.write_text("path,x,y\na.jpg,1,2\n")
     with pytest.raises(PlacerecError, match="no 'lidar' column"):
         read_sweeps(p)
+    p.write_text("lidar,x,y,heading\n")  # a header only: no rows (not "no images": there are none to have)
+    with pytest.raises(PlacerecError, match="needs at least one row"):
+        read_sweeps(p)
     pts = horizontal_points(np.zeros((16, 32)))
     assert pts.shape == (0, 2)
     # the level channels for any channel count: VLP-16's 6-9 (within 3 deg), else the middle two
