@@ -120,8 +120,6 @@ def main() -> None:
                           "icp": rep["methods"]["icp"]}
     written = [(f"LiDAR odometry ({rep['written']['method'].upper()})", base / "test_lidar_odometry.csv")]
     if model is not None:  # the CNN's poses are written above; ICP's too, to track with both
-        for f in (base / "test_icp_odometry.csv",):
-            f.unlink(missing_ok=True)
         run_odometry(None, test_csv, base / "test_icp_odometry.csv", overwrite=True)
         written.append(("LiDAR odometry (ICP)", base / "test_icp_odometry.csv"))
     res = {"machine": machine(), "command": "python benchmarks/odometry.py " + " ".join(sys.argv[1:]),

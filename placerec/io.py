@@ -178,20 +178,20 @@ def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path] = ()) -> 
     return out
 
 
-def _is_text(path: Path) -> bool:
-    """A file whose first 4 KB decode as UTF-8 without NUL bytes (a CSV; not a model, sweep or image)."""
+def _text_head(path: Path) -> str | None:
+    """The first 4 KB of a text file (UTF-8 without NUL bytes: a CSV), None for anything else (a
+    model, a sweep, an image)."""
     try:
         with path.open("rb") as f:
             head = f.read(4096)
     except OSError:
-        return False
+        return None
     if b"\0" in head:
-        return False
+        return None
     try:
-        head.decode("utf-8")
+        return head.decode("utf-8")
     except UnicodeDecodeError as e:  # a multi-byte character cut at 4 KB is still text
-        return e.start >= len(head) - 3
-    return True
+        return head[:e.start].decode("utf-8") if e.start >= len(head) - 3 else None
 
 
 def check_table_out(out: str | Path, inputs: Iterable[str | Path] = (), overwrite: bool = False,
@@ -216,11 +216,11 @@ def check_table_out(out: str | Path, inputs: Iterable[str | Path] = (), overwrit
     if out.exists():
         if not overwrite:
             raise OptionError(f"--out {out}: exists; pass --overwrite to replace it, or name a new file")
-        if not _is_text(out):
+        head = _text_head(out)
+        if head is None:
             raise OptionError(f"--out {out}: exists and is not a CSV (a model, sweep or image?); --overwrite "
                               "replaces only tables: name a new file")
-        with out.open(encoding="utf-8", errors="replace") as f:
-            header = f.readline().strip().split(",")
+        header = head.splitlines()[0].strip().split(",") if head else []
         if own and not set(own) <= set(header):
             raise OptionError(f"--out {out}: exists and was not written by this command (no {', '.join(own)} "
                               "column: a data set's manifest?); --overwrite replaces only its own tables: name a "

@@ -340,6 +340,7 @@ class OdometryTask(Task):
         st = float(np.sqrt((y[tr, :2] ** 2).mean())) + 1e-6
         self.mean = np.zeros(3, np.float32)
         self.scale = np.array([st, st, float(np.sqrt((y[tr, 2] ** 2).mean())) + 1e-6], np.float32)
+        self.weights = torch.tensor([1.0, 1.0, float(meta["spec"]["turn_weight"])])  # of dx, dy, turn in the loss
         self.raw = y.astype(np.float32)
         self.y = (y - self.mean) / self.scale
         self.rng = np.random.default_rng(optim.seed)
@@ -370,8 +371,7 @@ class OdometryTask(Task):
             x, raw = rotate_pairs(x, raw, self.rng.integers(0, x.shape[-1], len(batch)))
         out = self.net(x)
         err = (out.float() - torch.from_numpy(((raw - self.mean) / self.scale).astype(np.float32))) ** 2
-        w = torch.tensor([1.0, 1.0, float(self.meta["spec"].get("turn_weight", 1.0))])
-        return (err * w).sum(1).mean() / w.sum(), {"n": len(batch)}
+        return (err * self.weights).sum(1).mean() / self.weights.sum(), {"n": len(batch)}
 
     def make_optimizer(self, cfg: OptimConfig) -> tuple[torch.optim.Optimizer, Any]:
         """Adam with the paper's L2 as weight decay and max-norm after every step (the decoder's
