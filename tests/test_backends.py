@@ -97,7 +97,7 @@ def test_the_index_records_and_shows_its_backend(tiny_wh, tmp_path):
     idx = build_index(tiny_wh / "manifest.csv", tmp_path / "idx", model="resnet18", weights="random",
                       input_size=32, options=EmbedOptions(workers=0))
     rec = idx.meta["backend"]
-    assert rec["built_with"] in {"onnx", "torch", "torch-bf16"} and rec["source"] in ("measured", "cached")
+    assert rec["built_with"] in {"onnx", "torch", "torch-bf16"} and rec["source"].startswith(("measured", "cached"))
     assert index_summary(idx)["backend"] == rec["built_with"]
     r = CliRunner().invoke(app, ["index", "info", str(tmp_path / "idx")])
     assert r.exit_code == 0 and rec["built_with"] in r.output
@@ -132,3 +132,30 @@ def test_a_map_too_small_to_check_bf16_is_built_and_queried_in_fp32(tiny_wh, tmp
     (tmp_path / "idx" / "meta.json").write_text(json.dumps(meta))
     loc = IndexLocalizer(tmp_path / "idx", options=opts)
     assert (loc.options.backend, loc.options.bf16) == ("torch", True)
+
+
+def test_where_bf16_is_fastest_a_features_folder_stays_fp32_and_the_cache_keeps_precisions_apart(
+        tiny_wh, tmp_path, monkeypatch):
+    """On a machine where auto picks bf16 (AMX, say), the vectors a features folder keeps are still fp32
+    (they must match whatever embeds into it later), and the hidden cache files bf16 vectors apart from
+    fp32 ones, so an fp32 run never gets a bf16 vector back from the cache."""
+    from placerec.embed import embed, resolve_geometry
+    from placerec.features import FeatureStore, StoreSpec, cache_store_dir
+    from placerec.manifest import read_manifest
+
+    m = read_manifest(tiny_wh / "manifest.csv").subset(range(6))
+    geo = resolve_geometry(m)
+    net = load_model("resnet18", weights="random", input_size=64)
+    fp32 = embed(net, m.files, geo, EmbedOptions(workers=0, backend="torch")).vectors
+    _bf16_fastest(monkeypatch)
+    kept = embed(net, m.files, geo, EmbedOptions(workers=0, features=tmp_path / "F"))
+    assert FeatureStore.open(tmp_path / "F").header["bf16"] is False and np.allclose(kept.vectors, fp32, atol=1e-5)
+    cache = EmbedOptions(workers=0, cache_dir=tmp_path / "cache")
+    auto = embed(net, m.files, geo, cache)
+    assert auto.embedded == 6 and not np.allclose(auto.vectors, fp32, atol=1e-5)  # it did run in bf16
+    assert (auto.vectors * fp32).sum(1).min() > 0.998
+    assert cache_store_dir(tmp_path / "cache", StoreSpec.of(net, geo, bf16=True)).is_dir()
+    again = embed(net, m.files, geo, cache)
+    assert again.reused == 6 and np.array_equal(again.vectors, auto.vectors)
+    forced = embed(net, m.files, geo, EmbedOptions(workers=0, cache_dir=tmp_path / "cache", backend="torch"))
+    assert forced.reused == 0 and np.allclose(forced.vectors, fp32, atol=1e-5)

@@ -17,7 +17,7 @@ def model():
 def test_cache_returns_identical_vectors_and_skips_work(tiny_wh, tmp_path, model, monkeypatch):
     m = read_manifest(tiny_wh / "manifest.csv").subset(range(10))
     geo = resolve_geometry(m)
-    opts = EmbedOptions(batch_size=4, workers=0, cache_dir=tmp_path)
+    opts = EmbedOptions(batch_size=4, workers=0, cache_dir=tmp_path, backend="torch")
     a, ok = embed_manifest(model, m, geo, opts)
     assert ok.all() and np.allclose(np.linalg.norm(a, axis=1), 1, atol=1e-5)
     import placerec.embed as embed
@@ -27,8 +27,8 @@ def test_cache_returns_identical_vectors_and_skips_work(tiny_wh, tmp_path, model
     monkeypatch.setattr(embed, "run_model", lambda *x, **k: calls.append(1) or real(*x, **k))
     b, _ = embed_manifest(model, m, geo, opts)
     assert calls == [] and np.array_equal(a, b)
-    nocache, _ = embed_manifest(model, m, geo, EmbedOptions(batch_size=3, workers=0))
-    assert np.allclose(a, nocache, atol=1e-5)  # batch size does not change results
+    nocache, _ = embed_manifest(model, m, geo, EmbedOptions(batch_size=3, workers=0, backend="torch"))
+    assert np.allclose(a, nocache, atol=1e-5)  # batch size does not change fp32 results
 
 
 def test_workers_give_the_same_embeddings(tiny_wh, model):

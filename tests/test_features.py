@@ -41,8 +41,8 @@ def _shards(folder: Path) -> dict[str, tuple[int, int, bytes]]:
 def test_append_keeps_old_shards_and_gives_a_fresh_embeddings_bits(tiny_wh, tmp_path, model, where):
     m = read_manifest(tiny_wh / "manifest.csv").subset(range(10))
     geo = resolve_geometry(m)
-    opts = (EmbedOptions(batch_size=2, workers=0, features=tmp_path / "F") if where == "features"
-            else EmbedOptions(batch_size=2, workers=0, cache_dir=tmp_path / "cache"))
+    opts = (EmbedOptions(backend="torch", batch_size=2, workers=0, features=tmp_path / "F") if where == "features"
+            else EmbedOptions(backend="torch", batch_size=2, workers=0, cache_dir=tmp_path / "cache"))
     folder = tmp_path / "F" if where == "features" else cache_store_dir(tmp_path / "cache", StoreSpec.of(model, geo))
     first = embed(model, m.files[:6], geo, opts)
     assert (first.reused, first.embedded, first.appended) == (0, 6, 6)
@@ -53,7 +53,7 @@ def test_append_keeps_old_shards_and_gives_a_fresh_embeddings_bits(tiny_wh, tmp_
     after = _shards(folder)
     assert len(after) == 2 and all(after[name] == before[name] for name in before)  # same inode, mtime, bytes
     assert np.array_equal(second.vectors[:6], first.vectors)
-    fresh, _ = embed_files(model, m.files, geo, EmbedOptions(batch_size=2, workers=0))  # no store at all
+    fresh, _ = embed_files(model, m.files, geo, EmbedOptions(backend="torch", batch_size=2, workers=0))  # no store at all
     assert np.array_equal(second.vectors, fresh)
     store = FeatureStore.open(folder)
     assert len(store) == 10 and store.info()["shards"] == 2
@@ -70,13 +70,13 @@ def test_a_changed_image_is_embedded_again(tiny_wh, tmp_path, model):
         shutil.copy(f, tmp_path / f.name)
         files.append(tmp_path / f.name)
     geo = resolve_geometry(read_manifest(tiny_wh / "manifest.csv").subset(range(4)))
-    opts = EmbedOptions(batch_size=1, workers=0, features=tmp_path / "F")
+    opts = EmbedOptions(backend="torch", batch_size=1, workers=0, features=tmp_path / "F")
     a = embed(model, files, geo, opts)
     other = sorted((tiny_wh / "sweep_01").glob("*.jpg"))[0]
     shutil.copy(other, files[1])  # same path, another picture (new content, size and mtime)
     b = embed(model, files, geo, opts)
     assert (b.reused, b.embedded) == (3, 1)
-    fresh, _ = embed_files(model, [other], geo, EmbedOptions(batch_size=1, workers=0))
+    fresh, _ = embed_files(model, [other], geo, EmbedOptions(backend="torch", batch_size=1, workers=0))
     assert np.array_equal(b.vectors[1], fresh[0]) and not np.allclose(b.vectors[1], a.vectors[1])
     assert np.array_equal(np.delete(b.vectors, 1, 0), np.delete(a.vectors, 1, 0))
     assert len(FeatureStore.open(tmp_path / "F")) == 5  # the old picture's vector stays, under its own key
@@ -88,18 +88,18 @@ def test_a_changed_image_is_embedded_again(tiny_wh, tmp_path, model):
 def test_a_store_of_another_embedder_is_refused_in_one_line(tiny_wh, tmp_path, model):
     m = read_manifest(tiny_wh / "manifest.csv").subset(range(3))
     geo = resolve_geometry(m)
-    embed(model, m.files, geo, EmbedOptions(workers=0, features=tmp_path / "F"))
+    embed(model, m.files, geo, EmbedOptions(backend="torch", workers=0, features=tmp_path / "F"))
     other = load_model("resnet18", input_size=64, seed=1)
     assert other.digest != model.digest
     with pytest.raises(PlacerecError) as e:
-        embed(other, m.files, geo, EmbedOptions(workers=0, features=tmp_path / "F"))
+        embed(other, m.files, geo, EmbedOptions(backend="torch", workers=0, features=tmp_path / "F"))
     msg = str(e.value)
     assert "\n" not in msg and model.digest[:12] in msg and other.digest[:12] in msg
     moved = CameraGeometry(cx=geo.cx + 1, cy=geo.cy, r_outer=geo.r_outer, width=geo.width, height=geo.height)
     with pytest.raises(PlacerecError, match="camera geometry"):
-        embed(model, m.files, moved, EmbedOptions(workers=0, features=tmp_path / "F"))
+        embed(model, m.files, moved, EmbedOptions(backend="torch", workers=0, features=tmp_path / "F"))
     with pytest.raises(PlacerecError, match="--fp32"):
-        embed(model, m.files, geo, EmbedOptions(workers=0, bf16=True, features=tmp_path / "F"))
+        embed(model, m.files, geo, EmbedOptions(backend="torch", workers=0, bf16=True, features=tmp_path / "F"))
     assert len(FeatureStore.open(tmp_path / "F")) == 3  # nothing was appended by the refused runs
     r = cli("index", "build", tiny_wh / "manifest.csv", "--out", tmp_path / "idx", "--model", "efficientnet_lite0",
             "--size", "64", "--weights", "random", "--features", tmp_path / "F", "--workers", "0", "--quiet", code=1)
@@ -110,7 +110,7 @@ def test_a_store_of_another_embedder_is_refused_in_one_line(tiny_wh, tmp_path, m
 def test_damaged_or_foreign_stores_give_one_line(tiny_wh, tmp_path, model, caplog):
     m = read_manifest(tiny_wh / "manifest.csv").subset(range(4))
     geo = resolve_geometry(m)
-    opts = EmbedOptions(workers=0, features=tmp_path / "F")
+    opts = EmbedOptions(backend="torch", workers=0, features=tmp_path / "F")
     good, _ = embed_files(model, m.files, geo, opts)
     shard = next((tmp_path / "F" / "shards").glob("*.npz"))
     shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])  # truncated
@@ -132,7 +132,7 @@ def test_damaged_or_foreign_stores_give_one_line(tiny_wh, tmp_path, model, caplo
     r = cli("embed", "info", tiny_wh / "manifest.csv", code=1)
     assert "not a placerec features folder" in r.output
     # in the hidden cache, damage is only a lost speed-up: warned about, rebuilt, same vectors
-    cache = EmbedOptions(workers=0, cache_dir=tmp_path / "cache")
+    cache = EmbedOptions(backend="torch", workers=0, cache_dir=tmp_path / "cache")
     embed_files(model, m.files, geo, cache)
     folder = cache_store_dir(tmp_path / "cache", StoreSpec.of(model, geo))
     for f in (folder / "shards").glob("*.npz"):
@@ -150,7 +150,7 @@ def test_a_run_stopped_by_a_bad_image_keeps_what_it_embedded(tiny_wh, tmp_path, 
         shutil.copy(a, b)
     files[4].write_bytes(b"\xff\xd8 broken")
     geo = resolve_geometry(read_manifest(tiny_wh / "manifest.csv").subset(range(4)))
-    opts = EmbedOptions(batch_size=2, workers=0, features=tmp_path / "F")
+    opts = EmbedOptions(backend="torch", batch_size=2, workers=0, features=tmp_path / "F")
     with pytest.raises(PlacerecError, match="not a readable image"):
         embed(model, files, geo, opts)
     assert len(FeatureStore.open(tmp_path / "F")) == 4  # the two batches before the bad one
@@ -166,7 +166,7 @@ def _append_worker(folder: str, files: list[str], start, seed: int) -> None:
 
     model = load_model("resnet18", input_size=32)
     geo = CameraGeometry(cx=15.5, cy=15.5, r_outer=15.0, width=32, height=32)
-    opts = EmbedOptions(workers=0, features=Path(folder), backend="torch")
+    opts = EmbedOptions(backend="torch", workers=0, features=Path(folder))
     start.wait()
     for f in files:  # one append per image: as many chances to race as possible
         embed_files(model, [Path(f)], geo, opts)
