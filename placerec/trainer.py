@@ -29,6 +29,8 @@ from placerec.models.embedder import Embedder, save_checkpoint
 
 log = logging.getLogger(__name__)
 
+PLOT_EVERY_S = 20.0  # the training plot is redrawn at most this often (a draw takes ~0.25 s on 2 cores)
+
 
 @dataclass(frozen=True)
 class OptimConfig:
@@ -176,8 +178,9 @@ def settings_diff(before: dict[str, Any], now: dict[str, Any], names: dict[str, 
 
 def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, Any] | None = None
         ) -> list[dict[str, float]]:
-    """Train ``task`` for ``cfg.epochs``; after every epoch write the checkpoint(s), the CSV log and
-    the plot of ``files``.
+    """Train ``task`` for ``cfg.epochs``; after every epoch write the checkpoint(s) and the CSV log of
+    ``files``; draw the plot after the first epoch, then at most every :data:`PLOT_EVERY_S` seconds,
+    and after the last epoch (or a stop) of the run.
 
     Args:
         resume_state: a :func:`train_state` (from ``files.last``) to continue from.
@@ -221,45 +224,68 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
             log.info("resuming after epoch %d of %d", start, cfg.epochs)
     else:
         torch.manual_seed(cfg.seed)
-    for epoch in range(start, cfg.epochs):
-        t0 = time.perf_counter()
-        model.train()
-        sums: dict[str, float] = {}
-        count = 0
-        batches = task.batches(epoch)
-        total = len(batches) if isinstance(batches, Sized) else None
-        for batch in progress.track(batches, total=total, desc=f"{task.name} epoch {epoch + 1}/{cfg.epochs}"):
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                loss, metrics = task.step(batch)
-            opt.zero_grad(set_to_none=True)
-            loss.float().backward()
-            opt.step()
-            if not torch.isfinite(loss):
-                raise PlacerecError(f"training diverged at epoch {epoch + 1} (loss {float(loss)}); lower --lr")
-            n = int(metrics.pop("n", 1))
-            count += n
-            for k, v in {"loss": float(loss.detach()), **metrics}.items():
-                sums[k] = sums.get(k, 0.0) + v * n
-        row: dict[str, float] = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"]}
-        row.update({f"train_{k}": v / max(count, 1) for k, v in sums.items()})
-        sched.step()
-        model.eval()
-        with torch.inference_mode():
-            row.update({f"val_{k}": v for k, v in task.validate(epoch).items()})
-        row["seconds"] = time.perf_counter() - t0
-        history.append(row)
-        is_best = task.monitor is None
-        if task.monitor is not None and task.monitor in row:
-            v = row[task.monitor]
-            if best is None or (v < best if task.mode == "min" else v > best):
-                best, is_best = v, True
+    plotted_at: float | None = None  # when the plot was last drawn
+    plotted = len(history)  # epochs it shows
+    try:
+        for epoch in range(start, cfg.epochs):
+            best = _epoch(task, cfg, files, model, opt, sched, epoch, history, best)
+            if plotted_at is None or epoch + 1 == cfg.epochs or time.monotonic() - plotted_at >= PLOT_EVERY_S:
+                _plot(task, files.plot, history)
+                plotted_at, plotted = time.monotonic(), len(history)
+    finally:
+        if plotted != len(history):  # a stop (Ctrl-C, a full disk) between two draws: show what was trained
+            try:
+                _plot(task, files.plot, history)
+            except Exception as e:  # the error that stopped the run is the one to report
+                log.warning("could not draw %s (%s)", files.plot, e)
+    return history
+
+
+def _epoch(task: Task, cfg: OptimConfig, files: RunFiles, model: torch.nn.Module, opt: torch.optim.Optimizer,
+           sched: Any, epoch: int, history: list[dict[str, float]], best: float | None) -> float | None:
+    """One epoch: train, step the schedule, validate, append to ``history``, write the checkpoint(s) and
+    the log. Returns the best monitored value so far."""
+    t0 = time.perf_counter()
+    model.train()
+    sums: dict[str, float] = {}
+    count = 0
+    batches = task.batches(epoch)
+    total = len(batches) if isinstance(batches, Sized) else None
+    for batch in progress.track(batches, total=total, desc=f"{task.name} epoch {epoch + 1}/{cfg.epochs}"):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            loss, metrics = task.step(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.float().backward()
+        opt.step()
+        if not torch.isfinite(loss):
+            raise PlacerecError(f"training diverged at epoch {epoch + 1} (loss {float(loss)}); lower --lr")
+        n = int(metrics.pop("n", 1))
+        count += n
+        for k, v in {"loss": float(loss.detach()), **metrics}.items():
+            sums[k] = sums.get(k, 0.0) + v * n
+    row: dict[str, float] = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"]}
+    row.update({f"train_{k}": v / max(count, 1) for k, v in sums.items()})
+    sched.step()
+    model.eval()
+    with torch.inference_mode():
+        row.update({f"val_{k}": v for k, v in task.validate(epoch).items()})
+    row["seconds"] = time.perf_counter() - t0
+    history.append(row)
+    is_best = task.monitor is None
+    if task.monitor is not None and task.monitor in row:
+        v = row[task.monitor]
+        if best is None or (v < best if task.mode == "min" else v > best):
+            best, is_best = v, True
+    try:
         state = train_state(model, opt, sched, epoch, history, best)
         task.save_run(files, state, history, is_best)
         write_log(files.log, history)
-        _plot(task, files.plot, history)
-        log.info("epoch %d/%d  %s", epoch + 1, cfg.epochs,
-                 "  ".join(f"{k} {v:.4g}" for k, v in row.items() if k not in ("epoch",)))
-    return history
+    except BaseException:
+        history.pop()  # not kept: the plot drawn after a stop shows the epochs that were written
+        raise
+    log.info("epoch %d/%d  %s", epoch + 1, cfg.epochs,
+             "  ".join(f"{k} {v:.4g}" for k, v in row.items() if k not in ("epoch",)))
+    return best
 
 
 def _save(task: Task, files: RunFiles, state: dict[str, Any], history: list[dict[str, float]],

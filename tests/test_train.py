@@ -293,3 +293,58 @@ def test_bf16_training_warns_on_a_cpu_without_bf16_units(monkeypatch, caplog, tm
         history = fit(Line(), OptimConfig(epochs=1, bf16=bf16), RunFiles(tmp_path / "a.pt", tmp_path / "a.last.pt"))
     assert len(history) == 1
     assert any("without bf16 units" in r.getMessage() for r in caplog.records) == warns
+
+
+def test_the_plot_is_drawn_first_then_throttled_and_always_shows_the_last_epoch(monkeypatch, tmp_path):
+    """A draw costs ~0.25 s, more than an epoch of a small model: the plot is drawn after the first
+    epoch, then at most every PLOT_EVERY_S, after the run's last epoch, and after a stop between draws;
+    the log and checkpoints are still written every epoch."""
+    import placerec.trainer as trainer
+    from placerec.trainer import RunFiles, Task, fit
+
+    saved: list[int] = []
+
+    class Line(Task):
+        net = torch.nn.Linear(2, 1)
+        meta: dict = {}
+        stop_at = 0
+        full_at = 0
+
+        def batches(self, epoch):
+            if epoch + 1 == self.stop_at:
+                raise KeyboardInterrupt
+            return [torch.ones(4, 2)]
+
+        def step(self, batch):
+            return ((self.net(batch) - 1) ** 2).mean(), {"n": len(batch)}
+
+        def state(self):
+            return {}
+
+        def save_run(self, files, state, history, is_best):
+            if len(history) == self.full_at:
+                raise OSError(28, "No space left on device")
+            saved.append(len(history))
+
+    drawn: list[int] = []
+    monkeypatch.setattr(trainer, "_plot", lambda task, path, history: drawn.append(len(history)))
+    files = RunFiles(tmp_path / "a.pt", tmp_path / "a.last.pt")
+    fit(Line(), OptimConfig(epochs=6), files)
+    assert drawn == [1, 6] and saved == [1, 2, 3, 4, 5, 6] and len(files.log.read_text().splitlines()) == 7
+    monkeypatch.setattr(trainer, "PLOT_EVERY_S", 0.0)
+    drawn.clear()
+    fit(Line(), OptimConfig(epochs=3), files)
+    assert drawn == [1, 2, 3]
+    monkeypatch.setattr(trainer, "PLOT_EVERY_S", 1e9)
+    drawn.clear()
+    task = Line()
+    task.stop_at = 4
+    with pytest.raises(KeyboardInterrupt):
+        fit(task, OptimConfig(epochs=6), files)
+    assert drawn == [1, 3]  # the stop in epoch 4 still shows epochs 1-3
+    drawn.clear()
+    task = Line()
+    task.full_at = 3
+    with pytest.raises(OSError):
+        fit(task, OptimConfig(epochs=6), files)
+    assert drawn == [1, 2]  # epoch 3, whose checkpoint could not be written, is not shown
