@@ -26,6 +26,9 @@ from placerec.index import PlaceIndex
 PLACEREC = [sys.executable, "-c", "import sys; from placerec.cli.main import main; main(sys.argv[1:])"]
 
 
+HANG_S = 300  # four stages take ~10 s on 2 cores; a run still going after this long is a hang
+
+
 def run(args: list[object], cwd: Path, timeout: float = 240, limit_bytes: int | None = None
         ) -> subprocess.CompletedProcess[str]:
     """The CLI in a fresh process (a hang fails the test instead of stalling the suite)."""
@@ -40,6 +43,24 @@ def run(args: list[object], cwd: Path, timeout: float = 240, limit_bytes: int | 
                               timeout=timeout, env=env, preexec_fn=limit)
     except subprocess.TimeoutExpired:
         pytest.fail(f"placerec {' '.join(map(str, args))} hung for {timeout} s")
+
+
+def run_here(args: list[object], cwd: Path, capsys: pytest.CaptureFixture[str]) -> subprocess.CompletedProcess[str]:
+    """The CLI in this process, for steps where no fault is injected (no process start: seconds saved)."""
+    from placerec.cli.main import main
+
+    capsys.readouterr()
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        main([str(a) for a in args])
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else 1
+    finally:
+        os.chdir(old)
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(list(map(str, args)), code, out.out, out.err)
 
 
 def one_error_line(p: subprocess.CompletedProcess[str], *words: str, code: int = 1) -> str:
@@ -74,56 +95,72 @@ def circle_images(folder: Path, n: int, size: int = 96, seed: int = 0) -> Path:
 
 def test_every_stage_with_workers_after_geometry_detection(tmp_path):
     """No camera.json: the main process detects the geometry (OpenCV's thread pool runs), then forks
-    two DataLoader workers. This used to hang forever in train and pretrain."""
+    two DataLoader workers. This used to hang forever in train and pretrain. The four stages run one
+    after another in one fresh process (OpenCV's pool stays warm between them, as in a user's script)."""
     m = circle_images(tmp_path / "d", 16)
     common = ["--workers", "2", "--quiet"]
-    for args in (
+    stages = [
         ["index", "build", m, "--out", tmp_path / "idx", "--model", "resnet18", "--size", "64", "--batch", "4",
          "--no-cache"],
         ["evaluate", tmp_path / "idx", m, "--batch", "4", "--latency-samples", "2", "--no-cache"],
         ["train", m, "--task", "classify", "--out", tmp_path / "c.pt", "--epochs", "1", "--size", "32", "--batch", "4"],
         ["pretrain", tmp_path / "d", "--out", tmp_path / "p.pt", "--epochs", "1", "--size", "32", "--batch", "4"],
-    ):
-        p = run([*args, *common], tmp_path, timeout=180)
-        assert p.returncode == 0, (args[0], p.stderr[-2000:])
+    ]
+    script = ("import json, sys\nfrom placerec.cli.main import main\n"
+              "for args in json.loads(sys.argv[1]):\n"
+              "    try:\n        main(args)\n    except SystemExit as e:\n"
+              "        print('placerec-test-exit', args[0], e.code, flush=True)\n")
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
+    try:
+        p = subprocess.run([sys.executable, "-c", script, json.dumps([[*map(str, a), *common] for a in stages])],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=HANG_S, env=env)
+    except subprocess.TimeoutExpired as e:
+        out = e.stdout.decode() if isinstance(e.stdout, bytes) else e.stdout or ""
+        pytest.fail(f"hung for {HANG_S} s after the stages {_exits(out)}")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert _exits(p.stdout) == [(a[0], "0") for a in stages], (p.stdout, p.stderr[-2000:])
     assert (tmp_path / "c.pt").is_file() and (tmp_path / "p.pt").is_file()
+
+
+def _exits(stdout: str) -> list[tuple[str, str]]:
+    return [(w[1], w[2]) for w in (ln.split() for ln in stdout.splitlines()) if w[:1] == ["placerec-test-exit"]]
 
 
 # ----------------------------------------------------------------------------- destructive --out
 
 
-def test_build_never_replaces_a_folder_that_is_not_an_index(tmp_path):
+def test_build_never_replaces_a_folder_that_is_not_an_index(tmp_path, capsys):
     m = circle_images(tmp_path / "data", 6)
     before = sorted(p.name for p in (tmp_path / "data").iterdir())
-    p = run(["index", "build", m, "--out", tmp_path / "data", "--model", "resnet18", "--size", "64", "--workers",
-             "0"], tmp_path)
+    p = run_here(["index", "build", m, "--out", tmp_path / "data", "--model", "resnet18", "--size", "64",
+                  "--workers", "0"], tmp_path, capsys)
     one_error_line(p, "--out", "not a placerec index", code=2)
     assert sorted(p.name for p in (tmp_path / "data").iterdir()) == before
     (tmp_path / "notes.txt").write_text("precious")
-    p = run(["index", "build", m, "--out", tmp_path / "notes.txt", "--model", "resnet18", "--size", "64",
-             "--workers", "0"], tmp_path)
+    p = run_here(["index", "build", m, "--out", tmp_path / "notes.txt", "--model", "resnet18", "--size", "64",
+                  "--workers", "0"], tmp_path, capsys)
     one_error_line(p, "notes.txt", "is a file", code=2)
     assert (tmp_path / "notes.txt").read_text() == "precious"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["data", "notes.txt"]  # nothing hidden appeared
     # an existing index, and an empty folder, are fine to replace
     (tmp_path / "empty").mkdir()
     for out in ("empty", "empty"):
-        p = run(["index", "build", m, "--out", tmp_path / out, "--model", "resnet18", "--size", "64", "--workers",
-                 "0", "--quiet", "--no-cache"], tmp_path)
+        p = run_here(["index", "build", m, "--out", tmp_path / out, "--model", "resnet18", "--size", "64",
+                      "--workers", "0", "--quiet", "--no-cache"], tmp_path, capsys)
         assert p.returncode == 0, p.stderr
 
 
 # ----------------------------------------------------------------------------- concurrent writers
 
 
-def test_concurrent_adds_lose_nothing(tmp_path):
+def test_concurrent_adds_lose_nothing(tmp_path, capsys):
     m = circle_images(tmp_path / "d", 18)
     rows = m.read_text().splitlines()
     (tmp_path / "d" / "base.csv").write_text("\n".join(rows[:1] + rows[1:7]) + "\n")
     (tmp_path / "d" / "a.csv").write_text("\n".join(rows[:1] + rows[7:13]) + "\n")
     (tmp_path / "d" / "b.csv").write_text("\n".join(rows[:1] + rows[13:19]) + "\n")
-    p = run(["index", "build", tmp_path / "d" / "base.csv", "--out", tmp_path / "idx", "--model", "resnet18", "--size",
-             "64", "--workers", "0", "--quiet", "--no-cache"], tmp_path)
+    p = run_here(["index", "build", tmp_path / "d" / "base.csv", "--out", tmp_path / "idx", "--model", "resnet18",
+                  "--size", "64", "--workers", "0", "--quiet", "--no-cache"], tmp_path, capsys)
     assert p.returncode == 0, p.stderr
     env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
     procs = [subprocess.Popen([*PLACEREC, "index", "add", str(tmp_path / "idx"), str(tmp_path / "d" / f"{n}.csv"),
@@ -271,10 +308,10 @@ def test_sigkill_during_repeated_writes_leaves_a_loadable_index(tmp_path):
 # ----------------------------------------------------------------------------- disk full
 
 
-def test_disk_full_during_build_and_evaluate_keeps_what_was_there(tmp_path):
+def test_disk_full_during_build_and_evaluate_keeps_what_was_there(tmp_path, capsys):
     m = circle_images(tmp_path / "d", 8)
     base = ["--model", "resnet18", "--size", "64", "--workers", "0", "--quiet", "--no-cache"]
-    assert run(["index", "build", m, "--out", tmp_path / "idx", *base], tmp_path).returncode == 0
+    assert run_here(["index", "build", m, "--out", tmp_path / "idx", *base], tmp_path, capsys).returncode == 0
     before = {f.name: f.read_bytes() for f in (tmp_path / "idx").iterdir()}
     p = run(["index", "build", m, "--out", tmp_path / "idx", *base, "--size", "96"], tmp_path, limit_bytes=4096)
     one_error_line(p, "index.faiss")
@@ -283,7 +320,7 @@ def test_disk_full_during_build_and_evaluate_keeps_what_was_there(tmp_path):
 
     ev = ["evaluate", tmp_path / "idx", m, "--out", tmp_path / "rep", "--workers", "0", "--latency-samples", "0",
           "--no-cache", "--quiet"]
-    assert run(ev, tmp_path).returncode == 0
+    assert run_here(ev, tmp_path, capsys).returncode == 0
     report = {f.name: f.read_bytes() for f in (tmp_path / "rep").iterdir()}
     assert "report.json" in report
     one_error_line(run(ev, tmp_path, limit_bytes=4096))
@@ -379,11 +416,11 @@ def test_an_error_inside_a_worker_becomes_its_own_one_line_message():
                                       "remove it")
 
 
-def test_disk_full_during_training_keeps_the_last_checkpoint(tmp_path):
+def test_disk_full_during_training_keeps_the_last_checkpoint(tmp_path, capsys):
     m = circle_images(tmp_path / "d", 8)
     args = ["train", m, "--task", "classify", "--out", tmp_path / "c.pt", "--epochs", "1", "--size", "32", "--workers",
             "0", "--batch", "4", "--quiet"]
-    assert run(args, tmp_path).returncode == 0
+    assert run_here(args, tmp_path, capsys).returncode == 0
     before = {f.name: f.read_bytes() for f in tmp_path.glob("c.*")}
     one_error_line(run([*args, "--seed", "1", "--overwrite"], tmp_path, limit_bytes=64 * 1024), "c.")
     assert {f.name: f.read_bytes() for f in tmp_path.glob("c.*")} == before  # config.json included
