@@ -166,12 +166,13 @@ def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
     _hold_out_last_drive(drives, tmp_path)
     out = tmp_path / "odo.pt"
     train_odometry(tmp_path / "train.csv", out, OdometrySpec(conv=(8, 8, 16, 16), fc=(64, 32)),
-                   OptimConfig(epochs=12, lr=1e-3, batch=16, optimizer="adam"))
+                   OptimConfig(epochs=6, lr=1e-3, batch=16, optimizer="adam"))
     rep = run_odometry(out, tmp_path / "test.csv", tmp_path / "with_odometry.csv")
     cnn = rep["methods"]["cnn"]
     te, base, base_turn = _constant_motion_error(tmp_path / "train.csv", tmp_path / "test.csv")
     # turning is read from the sweeps (the held-out drive's turns are its own), and with the range-difference
-    # channel the step too (measured: 3.9 cm against the constant-motion guess's 6.4 cm; heading 2.8 vs 8.1 deg)
+    # channel the step too (measured after 6 epochs, as after 8: 2.4 cm against the constant-motion guess's 6.4 cm,
+    # heading 0.92 vs 8.1 deg; 12 epochs gave 2.1 cm, 0.79 deg)
     assert cnn["heading_err_mean_deg"] < 0.7 * base_turn, (cnn, base_turn)
     assert cnn["trans_err_mean_m"] < base, (cnn, base)
     # the written odometry is what placerec track reads: its steps are the true steps, up to the error
