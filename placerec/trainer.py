@@ -15,7 +15,7 @@ import math
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterable, Sized
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -169,6 +169,28 @@ def train_state(model: nn.Module, opt: torch.optim.Optimizer, sched: Any, epoch:
             "history": history, "best": best, "torch_rng": torch.get_rng_state()}
 
 
+# what --resume may change: the length of the run, the learning rate (applied, with a warning) and the
+# autocast precision (a run moved to a CPU without bf16 units); anything else would not continue the run
+RESUME_MAY_CHANGE = ("epochs", "lr", "bf16")
+OPTIM_FLAGS = {"step": "--step", "gamma": "--gamma", "momentum": "--momentum", "weight_decay": "--weight-decay",
+               "batch": "--batch", "seed": "--seed", "optimizer": "--optimizer"}
+
+
+def check_resume_optim(path: Path, before: dict[str, Any] | None, now: OptimConfig) -> None:
+    """Refuse a ``--resume`` of the run in ``path`` whose optimiser settings (``before``, from its
+    train state) differ from ``now`` in anything but :data:`RESUME_MAY_CHANGE`: a new --seed would draw
+    another validation split (training on rows that validated the run), a new --batch or schedule
+    would make the run's record in its config and log untrue. Runs saved before the settings were
+    kept in the train state (``before`` None) are not checked."""
+    if not before:
+        return
+    was = {**asdict(OptimConfig()), **before}
+    diff = settings_diff(was, {k: v for k, v in asdict(now).items() if k not in RESUME_MAY_CHANGE}, OPTIM_FLAGS)
+    if diff:
+        raise PlacerecError(f"--resume: {path} was trained with other settings: {', '.join(diff)}; give the run's "
+                            "settings to continue it, or drop --resume and start afresh with --overwrite")
+
+
 def settings_diff(before: dict[str, Any], now: dict[str, Any], names: dict[str, str] | None = None) -> list[str]:
     """What ``--resume`` would change: ``'NAME BEFORE (now NOW)'`` for each setting of ``now`` that
     differs from ``before`` (``names``: the flag to call a setting by)."""
@@ -199,6 +221,7 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
     start = 0
     best: float | None = None
     if resume_state is not None:
+        check_resume_optim(files.last, resume_state.get("optim"), cfg)
         model.load_state_dict(resume_state["model"])
         opt.load_state_dict(resume_state["optimizer"])
         sched.load_state_dict(resume_state["scheduler"])
@@ -277,7 +300,7 @@ def _epoch(task: Task, cfg: OptimConfig, files: RunFiles, model: torch.nn.Module
         if best is None or (v < best if task.mode == "min" else v > best):
             best, is_best = v, True
     try:
-        state = train_state(model, opt, sched, epoch, history, best)
+        state = {**train_state(model, opt, sched, epoch, history, best), "optim": asdict(cfg)}
         task.save_run(files, state, history, is_best)
         write_log(files.log, history)
     except BaseException:

@@ -18,6 +18,8 @@ import pytest
 import torch
 from placerec.cli.main import main
 
+from placerec.models.embedder import read_checkpoint
+
 
 def cli(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, str, str]:
     with pytest.raises(SystemExit) as e:
@@ -616,3 +618,12 @@ def test_a_rerun_onto_an_earlier_training_run_is_refused_unless_asked(capsys, da
     one_error(capsys, *args, code=2, words=("holds an earlier run", "--overwrite"))
     assert hashlib.md5(clf.read_bytes()).hexdigest() == digest
     assert cli(capsys, *args, "--overwrite")[0] == 0
+    # --resume continues the run: a new --seed (another validation split), --batch or optimiser is refused,
+    # naming the file and what changed, with nothing written; a longer run and a new --lr go on
+    files = {f.name: f.read_bytes() for f in tmp_path.glob("clf*")}
+    for extra, changed in ((["--seed", "3"], "--seed 0 (now 3)"), (["--batch", "4"], "--batch 16 (now 4)")):
+        line = one_error(capsys, *args, "--resume", "--epochs", "2", *extra, words=("clf.last.pt", changed))
+        assert "--lr" not in line and "--epochs" not in line
+        assert {f.name: f.read_bytes() for f in tmp_path.glob("clf*")} == files
+    assert cli(capsys, *args, "--resume", "--epochs", "2", "--lr", "0.005")[0] == 0
+    assert len(read_checkpoint(clf.with_suffix(".last.pt"))["meta"]["history"]) == 2

@@ -53,7 +53,7 @@ def test_append_keeps_old_shards_and_gives_a_fresh_embeddings_bits(tiny_wh, tmp_
     after = _shards(folder)
     assert len(after) == 2 and all(after[name] == before[name] for name in before)  # same inode, mtime, bytes
     assert np.array_equal(second.vectors[:6], first.vectors)
-    fresh, _ = embed_files(model, m.files, geo, EmbedOptions(backend="torch", batch_size=2, workers=0))  # no store at all
+    fresh, _ = embed_files(model, m.files, geo, EmbedOptions(backend="torch", batch_size=2, workers=0))  # no store
     assert np.array_equal(second.vectors, fresh)
     store = FeatureStore.open(folder)
     assert len(store) == 10 and store.info()["shards"] == 2
