@@ -93,6 +93,12 @@ def load_torch(path: str | Path, fmt: str, what: str, missing: str, unreadable: 
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
+        with path.open("rb") as fh:
+            head = fh.read(4)
+        if not head.startswith((b"PK\x03\x04", b"\x80")):  # neither torch's zip format nor a legacy pickle
+            kind = "an empty file" if not head else f"not a torch file at all: it starts with {head!r}"
+            article = "an" if what[:1] in "aeiou" else "a"
+            raise PlacerecError(f"{path}: not {article} {what} ({kind}); {unreadable}") from None
         raise PlacerecError(f"{path}: not a readable {what} ({type(e).__name__}: truncated or corrupt?); "
                             f"{unreadable}") from None
     if not isinstance(obj, dict) or obj.get("format") != fmt:

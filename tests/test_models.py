@@ -99,8 +99,16 @@ def test_checkpoint_roundtrip_and_digest(tmp_path):
     other = load_model("resnet18", input_size=64, proj_dim=32, weights="random")
     assert other.digest == m.digest  # seeded random init is reproducible
     (tmp_path / "trunc.pt").write_bytes(f.read_bytes()[:1000])
-    with pytest.raises(PlacerecError, match="trunc.pt.*not a readable checkpoint"):
+    with pytest.raises(PlacerecError, match=r"trunc.pt.*not a readable checkpoint .*truncated or corrupt"):
         read_checkpoint(tmp_path / "trunc.pt")
+    (tmp_path / "notes.pt").write_text("my notes, not a model\n")  # a text file: said so, not 'truncated'
+    with pytest.raises(PlacerecError, match=r"notes.pt: not a checkpoint \(not a torch file at all: it starts with "
+                                            r"b'my n'\); rewrite it") as e:
+        read_checkpoint(tmp_path / "notes.pt")
+    assert "truncated" not in str(e.value)
+    (tmp_path / "empty.pt").write_bytes(b"")
+    with pytest.raises(PlacerecError, match=r"empty.pt: not a checkpoint \(an empty file\)"):
+        read_checkpoint(tmp_path / "empty.pt")
     torch.save({"a": torch.zeros(1)}, tmp_path / "plain.pt")
     with pytest.raises(PlacerecError, match="not a placerec checkpoint"):
         load_model(str(tmp_path / "plain.pt"))

@@ -222,7 +222,7 @@ def test_a_lidar_only_manifest_needs_no_path_column(drives, tmp_path):
 def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path, caplog):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"junk")
-    with pytest.raises(PlacerecError, match="not a readable odometry model"):
+    with pytest.raises(PlacerecError, match="bad.pt: not an odometry model .not a torch file at all"):
         OdometryModel(bad)
     with pytest.raises(PlacerecError, match="is a folder; name the odometry model file"):
         OdometryModel(tmp_path)

@@ -173,7 +173,7 @@ def test_fusion_learns_on_held_out_rows_and_answers_with_a_sensor_missing(tmp_pa
 def test_sensor_model_files_are_checked(tmp_path, sens_wh):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a model")
-    with pytest.raises(PlacerecError, match="not a readable sensor model"):
+    with pytest.raises(PlacerecError, match="bad.pt: not a sensor model .not a torch file at all"):
         SensorModel(bad)
     man = read_manifest(sens_wh / "manifest.csv")
     lid = sens_wh / man.rows[0]["lidar"]
