@@ -87,6 +87,9 @@ Batch = Annotated[int, typer.Option("--batch", help="Images per forward pass.")]
 Bf16 = Annotated[bool, typer.Option("--bf16/--fp32", help="--bf16 forces bf16 autocast. Without it, --backend "
                                     "auto still picks bf16 where it measured fastest with the same vectors; "
                                     "--backend onnx or torch keeps fp32.")]
+TrainBf16 = Annotated[bool, typer.Option("--bf16/--fp32", help="bf16 autocast in training's forward passes (an "
+                                         "explicit choice: faster only on CPUs with AVX-512 BF16 or AMX; warned "
+                                         "about elsewhere).")]
 Backend = Annotated[str, typer.Option(help="Inference backend: auto (the fastest of ONNX Runtime, torch fp32 and torch "
                                            "bf16 measured on this machine: placerec bench), onnx or torch.")]
 NoCache = Annotated[bool, typer.Option("--no-cache", help="Do not read or write the embedding cache.")]
@@ -805,7 +808,7 @@ def train_cmd(
              "choice for regress and embed).")] = None,
     sensor_dropout: Annotated[float, typer.Option(help="--fusion early: chance each sensor of a training "
                                                   "sample is dropped (never all).")] = 0.5,
-    geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, skip_bad: SkipBad = False,
+    geometry: Geometry = None, workers: Workers = 2, bf16: TrainBf16 = False, skip_bad: SkipBad = False,
     quiet: Quiet = False,
 ) -> None:
     """Train a classifier, a regressor or a retrieval embedding. Every image is decoded once before
@@ -1002,7 +1005,7 @@ def pretrain_run(
     seed: Annotated[int, typer.Option(help="Seed of initialisation and sampling.")] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run in --out.")] = False,
     overwrite: OverwriteRun = False,
-    geometry: Geometry = None, workers: Workers = 2, bf16: Bf16 = False, skip_bad: SkipBad = False,
+    geometry: Geometry = None, workers: Workers = 2, bf16: TrainBf16 = False, skip_bad: SkipBad = False,
     quiet: Quiet = False,
 ) -> None:
     """Pretrain a backbone on the radial-patch task (placerec pretrain UNLABELLED --out CKPT).

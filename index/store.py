@@ -496,6 +496,9 @@ class PlaceIndex:
             with index_lock(directory):  # a writer died mid-switch: finish it
                 if recover_dir(directory):
                     log.warning("%s: finished an interrupted write", directory)
+        if directory.exists() and not directory.is_dir():
+            raise PlacerecError(f"{directory}: is a file, not an index directory; name the folder placerec index "
+                                "build wrote")
         if not directory.is_dir():
             raise PlacerecError(f"index directory not found: {directory}; build one with placerec index build")
         for attempt in range(5):

@@ -73,6 +73,11 @@ def write_json(path: str | Path, obj: Any) -> Path:
     return write_text(path, dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def _a(noun: str) -> str:
+    """``noun`` with its indefinite article ('a checkpoint', 'an odometry model')."""
+    return ("an " if noun[:1].lower() in ("a", "e", "i", "o", "u") else "a ") + noun
+
+
 def load_torch(path: str | Path, fmt: str, what: str, missing: str, unreadable: str, foreign: str
                ) -> dict[str, Any]:
     """A dict written by :func:`save_torch` whose ``format`` is ``fmt`` (``torch.load(weights_only=True)``).
@@ -97,8 +102,10 @@ def load_torch(path: str | Path, fmt: str, what: str, missing: str, unreadable: 
             head = fh.read(4)
         if not head.startswith((b"PK\x03\x04", b"\x80")):  # neither torch's zip format nor a legacy pickle
             kind = "an empty file" if not head else f"not a torch file at all: it starts with {head!r}"
-            article = "an" if what[:1] in "aeiou" else "a"
-            raise PlacerecError(f"{path}: not {article} {what} ({kind}); {unreadable}") from None
+            raise PlacerecError(f"{path}: not {_a(what)} ({kind}); {unreadable}") from None
+        if "Weights only load failed" in str(e):  # complete, but pickled Python objects (a whole nn.Module, say)
+            raise PlacerecError(f"{path}: not {_a(what)}: it holds pickled Python objects (a whole module?), which "
+                                f"placerec never unpickles; {unreadable}") from None
         raise PlacerecError(f"{path}: not a readable {what} ({type(e).__name__}: truncated or corrupt?); "
                             f"{unreadable}") from None
     if not isinstance(obj, dict) or obj.get("format") != fmt:

@@ -107,17 +107,23 @@ def worst_queries(path: str | Path, results: Sequence[Any], truth: Sequence[str]
 
 
 def training_curves(path: str | Path, history: list[dict[str, float]], keys: Sequence[str], title: str = "") -> Path:
-    """Per-epoch curves of the named columns of a training log."""
-    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    """Per-epoch curves of the named columns of a training log: losses on the left, the other measures
+    (accuracy, error in metres, ...) on the right, each on its own scale; whole-epoch ticks."""
+    from matplotlib.ticker import MaxNLocator
+
     ep = [h["epoch"] for h in history]
-    for k in keys:
-        vals = [h.get(k, np.nan) for h in history]
-        if np.isfinite(vals).any():
-            ax.plot(ep, vals, marker="o", ms=3, label=k)
-    ax.set_xlabel("epoch")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title(title)
+    shown = [k for k in keys if np.isfinite([h.get(k, np.nan) for h in history]).any()]
+    groups = [g for g in ([k for k in shown if "loss" in k], [k for k in shown if "loss" not in k]) if g] or [[]]
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 3.5), squeeze=False)
+    for ax, group in zip(axes[0], groups):
+        for k in group:
+            ax.plot(ep, [h.get(k, np.nan) for h in history], marker="o", ms=3, label=k)
+        ax.set_xlabel("epoch")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(alpha=0.3)
+        if group:
+            ax.legend(fontsize=8)
+    fig.suptitle(title)
     return save_figure(fig, path)
 
 

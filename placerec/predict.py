@@ -48,7 +48,8 @@ class CheckpointLocalizer(Localizer):
         ck = self.model.checkpoint or {}
         task = ck.get("task")
         if task not in ("classify", "regress"):
-            raise PlacerecError(f"{path} is an {task} checkpoint: it answers through an index; run "
+            article = "an" if str(task)[:1] in "aeiou" else "a"
+            raise PlacerecError(f"{path} is {article} {task} checkpoint: it answers through an index; run "
                                 f"placerec index build MANIFEST --model {path} --out INDEX first")
         self.mode = str(task)
         self.head_cfg = ck["head"]

@@ -239,9 +239,11 @@ def _camera(manifest: Manifest, cfg: dict[str, object], skip_bad: bool = False) 
     from placerec.camera import resolve_geometry
     from placerec.embed import EmbedOptions, embed_manifest
     from placerec.features import default_cache_dir
-    from placerec.models.embedder import load_model
+    from placerec.models.embedder import BACKBONES, load_model
 
-    model = load_model(str(cfg.get("model", "efficientnet_lite0")), input_size=int(cfg.get("size", 128)))  # type: ignore[call-overload]
+    name = str(cfg.get("model", "efficientnet_lite0"))
+    size = {"input_size": int(cfg.get("size", 128))} if name in BACKBONES else {}  # type: ignore[call-overload]
+    model = load_model(name, **size)  # a checkpoint embeds at the size it was trained at
     geo = resolve_geometry(manifest, skip_bad=skip_bad)
     cache = default_cache_dir() if cfg.get("cache", True) else None
     emb, ok = embed_manifest(model, manifest, geo, EmbedOptions(workers=2, cache_dir=cache, skip_bad=skip_bad),

@@ -190,13 +190,23 @@ def train(
     resume_state = None
     if resume:
         if not last.is_file():
-            raise PlacerecError(f"--resume: no {last} to resume; drop --resume to start afresh")
+            raise PlacerecError(f"--resume: no {last} to resume" + (
+                f" ({out} alone cannot be continued); start afresh with --overwrite" if out.exists()
+                else "; drop --resume to start afresh"))
         ck = read_checkpoint(last)
         prev = ck.get("meta") or {}
         prev_spec = {**asdict(TrainSpec()), **(prev.get("spec") or {})}  # fields added later: their defaults
-        if prev_spec != asdict(spec):
-            diff = ", ".join(settings_diff(prev_spec, asdict(spec)))
-            raise PlacerecError(f"--resume: {last} was trained with other settings: {diff}; use the same flags")
+        now_aug = asdict(augment_cfg) if augment_cfg else None
+        prev_aug = ({**asdict(AugmentConfig()), **prev["augment"]} if isinstance(prev.get("augment"), dict)
+                    else prev.get("augment", now_aug))
+        diff = settings_diff(prev_spec, asdict(spec))
+        if prev_aug != now_aug:  # the augmentation as resolved (a measured yaw included)
+            diff += (settings_diff(prev_aug, now_aug, {k: f"augment {k}" for k in now_aug})
+                     if prev_aug and now_aug else [f"augmentation {'on' if prev_aug else 'off'} (now "
+                                                   f"{'on' if now_aug else 'off'})"])
+        if diff:
+            raise PlacerecError(f"--resume: {last} was trained with other settings: {', '.join(diff)}; give the "
+                                "run's settings to continue it, or drop --resume and start afresh with --overwrite")
         if prev.get("data") != str(Path(manifest_path).resolve()) or prev.get("train_rows") != len(tr):
             raise PlacerecError(f"--resume: {last} was trained on {prev.get('data')} ({prev.get('train_rows')} "
                                 f"training rows), not on {Path(manifest_path).resolve()} ({len(tr)}); "

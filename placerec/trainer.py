@@ -233,7 +233,7 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
         torch.set_rng_state(resume_state["torch_rng"])
         first = float(opt.param_groups[0].get("initial_lr", opt.param_groups[0]["lr"]))
         if first > 0 and abs(cfg.lr - first) > 1e-9 * first:  # --lr changed on --resume: apply it, and say so
-            log.warning("--resume: continuing with --lr %g (the run started with %g)", cfg.lr, first)
+            log.warning("--resume: continuing with --lr %g (the run's last epochs used %g)", cfg.lr, first)
             ratio = cfg.lr / first
             for g in opt.param_groups:
                 g["initial_lr"] = g.get("initial_lr", g["lr"]) * ratio

@@ -302,7 +302,7 @@ def test_fine_tuning_then_whitening_resumes_and_keeps_what_was_learnt(drives_wh:
     assert read_checkpoint(out2.with_suffix(".last.pt"))["train_state"]["epoch"] == 1  # 0-based: the second epoch
     log_rows = out2.with_suffix(".log.csv").read_text().splitlines()
     assert len(log_rows) == 3 and float(log_rows[2].split(",")[1]) == pytest.approx(5e-4)  # the new --lr, said
-    assert "continuing with --lr 0.0005 (the run started with 0.001)" in caplog.text
+    assert "continuing with --lr 0.0005 (the run's last epochs used 0.001)" in caplog.text
     caplog.clear()
     with caplog.at_level("INFO"):
         adapt(frames, tmp_path / "ft.pt", spec, replace(optim, epochs=1, lr=5e-4), workers=0, resume=True)

@@ -621,9 +621,20 @@ def test_a_rerun_onto_an_earlier_training_run_is_refused_unless_asked(capsys, da
     # --resume continues the run: a new --seed (another validation split), --batch or optimiser is refused,
     # naming the file and what changed, with nothing written; a longer run and a new --lr go on
     files = {f.name: f.read_bytes() for f in tmp_path.glob("clf*")}
-    for extra, changed in ((["--seed", "3"], "--seed 0 (now 3)"), (["--batch", "4"], "--batch 16 (now 4)")):
+    for extra, changed in ((["--seed", "3"], "--seed 0 (now 3)"), (["--batch", "4"], "--batch 16 (now 4)"),
+                           (["--no-blur"], "augment blur 0.3 (now 0.0)"), (["--size", "48"], "size 32 (now 48)")):
         line = one_error(capsys, *args, "--resume", "--epochs", "2", *extra, words=("clf.last.pt", changed))
         assert "--lr" not in line and "--epochs" not in line
         assert {f.name: f.read_bytes() for f in tmp_path.glob("clf*")} == files
     assert cli(capsys, *args, "--resume", "--epochs", "2", "--lr", "0.005")[0] == 0
     assert len(read_checkpoint(clf.with_suffix(".last.pt"))["meta"]["history"]) == 2
+    # a best checkpoint without its .last.pt cannot be resumed: the fix offered is --overwrite, not a loop
+    # between 'drop --resume' and 'pass --resume'
+    shutil.copy(clf, tmp_path / "alone.pt")
+    alone = [a if a != clf else tmp_path / "alone.pt" for a in args]
+    one_error(capsys, *alone, "--resume", words=("no ", "alone.last.pt", "--overwrite"))
+    # a checkpoint embeds at the size it was trained at: another --size is refused, not ignored
+    one_error(capsys, "index", "build", data / "m.csv", "--model", clf, "--size", "64", "--out", tmp_path / "ix",
+              "--workers", "0", "--quiet", code=2, words=("--size 64", "trained at 32 px"))
+    assert not (tmp_path / "ix").exists()
+    one_error(capsys, "index", "info", clf, words=("clf.pt", "is a file, not an index directory"))

@@ -106,6 +106,9 @@ def test_checkpoint_roundtrip_and_digest(tmp_path):
                                             r"b'my n'\); rewrite it") as e:
         read_checkpoint(tmp_path / "notes.pt")
     assert "truncated" not in str(e.value)
+    torch.save(torch.nn.Linear(2, 2), tmp_path / "module.pt")  # complete, but a pickled module: never unpickled
+    with pytest.raises(PlacerecError, match=r"module.pt: not a checkpoint: it holds pickled Python objects"):
+        read_checkpoint(tmp_path / "module.pt")
     (tmp_path / "empty.pt").write_bytes(b"")
     with pytest.raises(PlacerecError, match=r"empty.pt: not a checkpoint \(an empty file\)"):
         read_checkpoint(tmp_path / "empty.pt")

@@ -230,6 +230,9 @@ def load_model(model: str, weights: str | None = None, pooling: str = "gem", pro
                                 "or the path of a placerec checkpoint")
         ckpt = read_checkpoint(path)
         emb = embedder_from_checkpoint(ckpt, str(path))
+        if input_size is not None and input_size != emb.config.input_size:
+            raise OptionError(f"--size {input_size}: {path} is a checkpoint trained at {emb.config.input_size} px, "
+                              "the size it embeds at; drop --size (or train at that size)")
         rebuild = str(path.resolve())
     emb.eval()
     digest = state_digest(emb.config, emb.state_dict())
