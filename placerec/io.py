@@ -78,6 +78,23 @@ def _a(noun: str) -> str:
     return ("an " if noun[:1].lower() in ("a", "e", "i", "o", "u") else "a ") + noun
 
 
+def unloadable(path: Path, error: Exception, what: str, fix: str) -> str:
+    """Why ``torch.load(path, weights_only=True)`` raised ``error``, as one line ending in ``fix``: an empty
+    file, not a torch file at all (its first bytes), pickled Python objects (never unpickled), or damaged."""
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(4)
+    except OSError as e:
+        return f"{path}: cannot be read ({e.strerror or e}); {fix}"
+    if not head.startswith((b"PK\x03\x04", b"\x80")):  # neither torch's zip format nor a legacy pickle
+        kind = "an empty file" if not head else f"not a torch file at all: it starts with {head!r}"
+        return f"{path}: not {_a(what)} ({kind}); {fix}"
+    if "Weights only load failed" in str(error):  # complete, but pickled Python objects (a whole nn.Module, say)
+        return f"{path}: not {_a(what)}: it holds pickled Python objects (a whole module?), which placerec never " \
+               f"unpickles; {fix}"
+    return f"{path}: not a readable {what} ({type(error).__name__}: truncated or corrupt?); {fix}"
+
+
 def load_torch(path: str | Path, fmt: str, what: str, missing: str, unreadable: str, foreign: str
                ) -> dict[str, Any]:
     """A dict written by :func:`save_torch` whose ``format`` is ``fmt`` (``torch.load(weights_only=True)``).
@@ -98,16 +115,7 @@ def load_torch(path: str | Path, fmt: str, what: str, missing: str, unreadable: 
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        with path.open("rb") as fh:
-            head = fh.read(4)
-        if not head.startswith((b"PK\x03\x04", b"\x80")):  # neither torch's zip format nor a legacy pickle
-            kind = "an empty file" if not head else f"not a torch file at all: it starts with {head!r}"
-            raise PlacerecError(f"{path}: not {_a(what)} ({kind}); {unreadable}") from None
-        if "Weights only load failed" in str(e):  # complete, but pickled Python objects (a whole nn.Module, say)
-            raise PlacerecError(f"{path}: not {_a(what)}: it holds pickled Python objects (a whole module?), which "
-                                f"placerec never unpickles; {unreadable}") from None
-        raise PlacerecError(f"{path}: not a readable {what} ({type(e).__name__}: truncated or corrupt?); "
-                            f"{unreadable}") from None
+        raise PlacerecError(unloadable(path, e, what, unreadable)) from None
     if not isinstance(obj, dict) or obj.get("format") != fmt:
         other = OTHER_FILES.get(str(obj.get("format"))) if isinstance(obj, dict) else None
         if other:

@@ -104,13 +104,18 @@ def init_embedder(spec: TrainSpec, seed: int, pooling: str) -> Embedder:
 
 
 def _is_placerec_checkpoint(path: str) -> bool:
+    from placerec.io import unloadable
+
     p = Path(path)
+    if p.is_dir():
+        raise PlacerecError(f"--init {path}: is a folder; name a weights file or a placerec checkpoint in it")
     if not p.is_file():
-        raise PlacerecError(f"--init {path}: not random, imagenet or an existing file")
+        raise PlacerecError(f"--init {path}: not random, imagenet or an existing file; check the path")
     try:
         obj = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception:
-        raise PlacerecError(f"--init {path}: not a readable weights or checkpoint file") from None
+    except Exception as e:
+        raise PlacerecError("--init " + unloadable(p, e, "weights file or checkpoint", "name a state-dict file (torch."
+                                                   "save(model.state_dict())) or a placerec checkpoint")) from None
     return isinstance(obj, dict) and obj.get("format") == "placerec.checkpoint"
 
 

@@ -348,3 +348,28 @@ def test_the_plot_is_drawn_first_then_throttled_and_always_shows_the_last_epoch(
     with pytest.raises(OSError):
         fit(task, OptimConfig(epochs=6), files)
     assert drawn == [1, 2]  # epoch 3, whose checkpoint could not be written, is not shown
+
+
+def test_a_bad_init_file_is_one_line_saying_what_it_is(tmp_path):
+    """--init names a weights file or a placerec checkpoint: a folder, a text file, an empty file, a
+    pickled module, a damaged file and a tensor each get one line that says which and what to save."""
+    from placerec.models.registry import load_state_dict_file
+    from placerec.train import init_embedder
+
+    (tmp_path / "dir.pt").mkdir()
+    (tmp_path / "notes.pt").write_text("hello")
+    (tmp_path / "empty.pt").write_bytes(b"")
+    torch.save(torch.nn.Linear(2, 2), tmp_path / "module.pt")
+    torch.save({"w": torch.zeros(3)}, tmp_path / "good.pt")
+    (tmp_path / "trunc.pt").write_bytes((tmp_path / "good.pt").read_bytes()[:200])
+    torch.save(torch.zeros(3), tmp_path / "tensor.pt")
+    cases = {"dir.pt": "is a folder", "notes.pt": "not a torch file at all: it starts with b'hell'",
+             "empty.pt": "an empty file", "module.pt": "pickled Python objects", "trunc.pt": "truncated or corrupt"}
+    for name, words in cases.items():
+        with pytest.raises(PlacerecError) as e:
+            init_embedder(TrainSpec(task="classify", model="resnet18", init=str(tmp_path / name), size=32), 0, "gem")
+        msg = str(e.value)
+        assert "\n" not in msg and msg.startswith("--init ") and name in msg and words in msg, msg
+        assert name == "dir.pt" or "state_dict" in msg, msg  # what to save instead
+    with pytest.raises(PlacerecError, match=r"tensor.pt: expected a state dict .*found Tensor; save model.state_dict"):
+        load_state_dict_file(tmp_path / "tensor.pt")

@@ -90,11 +90,15 @@ def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
     except FileNotFoundError:
         raise PlacerecError(f"weights file not found: {path}; check the path") from None
     except Exception as e:  # torch raises many types for bad files
-        raise PlacerecError(f"{path}: not a loadable weights file ({type(e).__name__}); re-download it") from None
+        from placerec.io import unloadable
+
+        raise PlacerecError(unloadable(path, e, "weights file", "re-download it, or save model.state_dict() "
+                                       "with torch.save")) from None
     if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
         obj = obj["state_dict"]
     if not isinstance(obj, dict):
-        raise PlacerecError(f"{path}: expected a state dict, found {type(obj).__name__}")
+        raise PlacerecError(f"{path}: expected a state dict (names -> tensors), found {type(obj).__name__}; save "
+                            "model.state_dict() with torch.save")
     return obj
 
 
