@@ -501,7 +501,9 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
                                 "give the same ones, or drop --resume and start afresh with --overwrite")
         state = last["train_state"]
     log.info("lidar odometry: %d training pairs, %d validation pairs, range images %d x %d", len(tr), len(va), *shape)
-    fit(task, optim, files, state)
+    history = fit(task, optim, files, state)
+    if state is not None and len(history) == len(state["history"]):  # --resume of a finished run
+        return out  # nothing trained: the model, its calibration and config stay as they are
     if spec.calibrate and len(va):
         calibrate(out, sw, pairs[va], y[va])
     ck = torch.load(out, map_location="cpu", weights_only=True)  # the model kept: its epoch and factors

@@ -484,6 +484,11 @@ def test_odometry_train_keeps_an_earlier_model_and_refuses_a_mismatched_resume(d
     r = run(app, ["odometry", "train", str(drives), "--out", str(out), *small, "--resume", "--epochs", "2",
                   "--turn-weight", "1"])
     assert r.exit_code == 0, r.output
+    # resuming the finished run trains nothing and rewrites nothing (it used to recalibrate the model)
+    done = {f.name: f.read_bytes() for f in tmp_path.glob("odo*")}
+    r = run(app, ["odometry", "train", str(drives), "--out", str(out), *small, "--resume", "--epochs", "2",
+                  "--turn-weight", "1"])
+    assert r.exit_code == 0 and {f.name: f.read_bytes() for f in tmp_path.glob("odo*")} == done, r.output
     # a model or run from before the frame fix (no "frame": x was the robot's right) is refused, not misread
     for f in (out, last):
         ck = torch.load(f, weights_only=True)
