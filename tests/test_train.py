@@ -9,7 +9,7 @@ from placerec.errors import PlacerecError
 from placerec.models.embedder import load_model, read_checkpoint
 from placerec.tasks.embed import batch_hard_triplet
 from placerec.train import TrainSpec, train
-from placerec.trainer import OptimConfig
+from placerec.trainer import OptimConfig, Task
 
 FAST = dict(model="efficientnet_lite0", init="imagenet", size=64)
 
@@ -263,6 +263,33 @@ def _recall_matches_per_query(report, per_query_csv):
         assert report["recall"][str(k)] == pytest.approx(sum(1 <= f <= k for f in ranks) / len(ranks)), k
 
 
+class _Line(Task):
+    """The smallest task: a line fitted to ones; ``stop_at`` raises Ctrl-C in that epoch, ``full_at`` a full
+    disk when that epoch is saved; ``saved``: the history length at each save."""
+
+    meta: dict = {}
+
+    def __init__(self, stop_at: int = 0, full_at: int = 0) -> None:
+        self.net = torch.nn.Linear(2, 1)
+        self.stop_at, self.full_at, self.saved = stop_at, full_at, []
+
+    def batches(self, epoch):
+        if epoch + 1 == self.stop_at:
+            raise KeyboardInterrupt
+        return [torch.ones(4, 2)]
+
+    def step(self, batch):
+        return ((self.net(batch) - 1) ** 2).mean(), {"n": len(batch)}
+
+    def state(self):
+        return {}
+
+    def save_run(self, files, state, history, is_best):
+        if len(history) == self.full_at:
+            raise OSError(28, "No space left on device")
+        self.saved.append(len(history))
+
+
 @pytest.mark.parametrize("flags, bf16, warns", [({"avx2", "fma"}, True, True), ({"avx2", "avx512_bf16"}, True, False),
                                                 ({"avx2", "amx_bf16"}, True, False), ({"avx2"}, False, False),
                                                 (set(), True, False)])
@@ -270,27 +297,11 @@ def test_bf16_training_warns_on_a_cpu_without_bf16_units(monkeypatch, caplog, tm
     """--bf16 on a CPU whose flags show no bf16 units (measured 10x slower per batch there) is a
     warning; with AVX-512 BF16 or AMX, with --fp32, or where the flags are unknown (not Linux), none."""
     import placerec.backends
-    from placerec.trainer import RunFiles, Task, fit
-
-    class Line(Task):
-        net = torch.nn.Linear(2, 1)
-        meta: dict = {}
-
-        def batches(self, epoch):
-            return [torch.ones(4, 2)]
-
-        def step(self, batch):
-            return ((self.net(batch) - 1) ** 2).mean(), {"n": len(batch)}
-
-        def state(self):
-            return {}
-
-        def save_run(self, files, state, history, is_best):
-            pass
+    from placerec.trainer import RunFiles, fit
 
     monkeypatch.setattr(placerec.backends, "cpu_flags", lambda: set(flags))
     with caplog.at_level("WARNING", logger="placerec.trainer"):
-        history = fit(Line(), OptimConfig(epochs=1, bf16=bf16), RunFiles(tmp_path / "a.pt", tmp_path / "a.last.pt"))
+        history = fit(_Line(), OptimConfig(epochs=1, bf16=bf16), RunFiles(tmp_path / "a.pt", tmp_path / "a.last.pt"))
     assert len(history) == 1
     assert any("without bf16 units" in r.getMessage() for r in caplog.records) == warns
 
@@ -300,51 +311,26 @@ def test_the_plot_is_drawn_first_then_throttled_and_always_shows_the_last_epoch(
     epoch, then at most every PLOT_EVERY_S, after the run's last epoch, and after a stop between draws;
     the log and checkpoints are still written every epoch."""
     import placerec.trainer as trainer
-    from placerec.trainer import RunFiles, Task, fit
-
-    saved: list[int] = []
-
-    class Line(Task):
-        net = torch.nn.Linear(2, 1)
-        meta: dict = {}
-        stop_at = 0
-        full_at = 0
-
-        def batches(self, epoch):
-            if epoch + 1 == self.stop_at:
-                raise KeyboardInterrupt
-            return [torch.ones(4, 2)]
-
-        def step(self, batch):
-            return ((self.net(batch) - 1) ** 2).mean(), {"n": len(batch)}
-
-        def state(self):
-            return {}
-
-        def save_run(self, files, state, history, is_best):
-            if len(history) == self.full_at:
-                raise OSError(28, "No space left on device")
-            saved.append(len(history))
+    from placerec.trainer import RunFiles, fit
 
     drawn: list[int] = []
     monkeypatch.setattr(trainer, "_plot", lambda task, path, history: drawn.append(len(history)))
     files = RunFiles(tmp_path / "a.pt", tmp_path / "a.last.pt")
-    fit(Line(), OptimConfig(epochs=6), files)
-    assert drawn == [1, 6] and saved == [1, 2, 3, 4, 5, 6] and len(files.log.read_text().splitlines()) == 7
+    task = _Line()
+    fit(task, OptimConfig(epochs=6), files)
+    assert drawn == [1, 6] and task.saved == [1, 2, 3, 4, 5, 6] and len(files.log.read_text().splitlines()) == 7
     monkeypatch.setattr(trainer, "PLOT_EVERY_S", 0.0)
     drawn.clear()
-    fit(Line(), OptimConfig(epochs=3), files)
+    fit(_Line(), OptimConfig(epochs=3), files)
     assert drawn == [1, 2, 3]
     monkeypatch.setattr(trainer, "PLOT_EVERY_S", 1e9)
     drawn.clear()
-    task = Line()
-    task.stop_at = 4
+    task = _Line(stop_at=4)
     with pytest.raises(KeyboardInterrupt):
         fit(task, OptimConfig(epochs=6), files)
     assert drawn == [1, 3]  # the stop in epoch 4 still shows epochs 1-3
     drawn.clear()
-    task = Line()
-    task.full_at = 3
+    task = _Line(full_at=3)
     with pytest.raises(OSError):
         fit(task, OptimConfig(epochs=6), files)
     assert drawn == [1, 2]  # epoch 3, whose checkpoint could not be written, is not shown
