@@ -77,6 +77,52 @@ def test_ray_cast_against_analytic_distances():
     assert np.isclose(rf[1], 0.9) and t[2] == 20
 
 
+def _cast_every_ray_against_every_box(origin, dirs, boxes):
+    """The brute-force reference: each ray's slab test against every box, nearest hit, first box on ties."""
+    d = np.where(np.abs(dirs) < 1e-9, 1e-9, dirs).astype(np.float32)
+    inv = 1.0 / d
+    lo = (boxes[:, 0::2] - origin).astype(np.float32)[None]
+    hi = (boxes[:, 1::2] - origin).astype(np.float32)[None]
+    t1, t2 = lo * inv[:, None, :], hi * inv[:, None, :]
+    tmin, tmax = np.minimum(t1, t2).max(axis=2), np.maximum(t1, t2).min(axis=2)
+    tb = np.where((tmax >= np.maximum(tmin, 0)) & (tmin > 1e-6), tmin, np.float32(np.inf))
+    best = np.argmin(tb, axis=1)
+    return tb[np.arange(len(dirs)), best].astype(np.float64), best
+
+
+def test_ray_cast_culled_by_azimuth_matches_every_ray_against_every_box():
+    """cast tests a box only against the rays in its azimuth span: bit for bit the brute force, for boxes
+    all around (spans across the -180/180 degree cut), above and below the sensor, touching it, and for
+    rays in every direction."""
+    rng = np.random.default_rng(7)
+    room = (-30.0, 30.0, -30.0, 30.0, 0.0, 12.0)
+    for trial in range(30):
+        origin = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(0.5, 3)])
+        c = rng.uniform(-12, 12, (40, 3))
+        c[:, 2] = rng.uniform(0, 8, 40)
+        size = rng.uniform(0.2, 4, (40, 3))
+        boxes = np.stack([c[:, 0], c[:, 0] + size[:, 0], c[:, 1], c[:, 1] + size[:, 1], c[:, 2],
+                          c[:, 2] + size[:, 2]], 1)
+        boxes[0] = [origin[0] - 1, origin[0] + 1, origin[1] - 1, origin[1] + 1, origin[2] + 1, origin[2] + 2]  # above
+        boxes[1] = [origin[0] - 5, origin[0] - 2, -0.5 + origin[1], 0.5 + origin[1], 0, 4]  # straddles +-180 deg
+        boxes[2] = [origin[0], origin[0] + 2, origin[1] - 1, origin[1] + 1, 0, 4]  # the sensor on its face
+        dirs = rng.normal(size=(3000, 3)) if trial % 2 else ss.lidar_rays(CFG).reshape(-1, 3)
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        t, _, what = ss.cast(origin, dirs, boxes, np.full(len(boxes), 0.5), room)
+        ref_t, ref_box = _cast_every_ray_against_every_box(origin, dirs, boxes)
+        room_t = _room_exit(origin, dirs, room)
+        box = room_t >= ref_t  # the box is nearer than the walls, floor and ceiling (cast's rule)
+        assert box.sum() > 0.2 * len(dirs) and np.array_equal(t, np.where(box, ref_t, room_t))
+        assert np.array_equal(what >= 0, box) and np.array_equal(what[box], ref_box[box])
+
+
+def _room_exit(origin, dirs, room):
+    r = np.array(room)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        walls = np.where(dirs > 0, (r[1::2] - origin) / dirs, (r[0::2] - origin) / dirs)
+    return np.where(np.isfinite(walls) & (walls > 0), walls, np.inf).min(1)
+
+
 def test_lidar_sweeps_see_the_shelves_and_the_days_boxes(sens_wh):
     man = read_manifest(sens_wh / "manifest.csv")
     r0 = man.rows[4]

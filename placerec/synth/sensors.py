@@ -167,6 +167,29 @@ def lidar_rays(cfg: SceneConfig) -> np.ndarray:
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el) * np.ones_like(az)], -1)
 
 
+AZIMUTH_MARGIN = 1e-3  # rad: rays this far outside a box's azimuth span are not tested against it (they miss it)
+
+
+def _rays_towards(lo: np.ndarray, hi: np.ndarray, order: np.ndarray, az_sorted: np.ndarray) -> np.ndarray:
+    """Indices of the rays whose azimuth lies in the span of the box ``lo..hi`` (relative to the origin) as
+    seen from the origin, widened by :data:`AZIMUTH_MARGIN`: only they can hit it, since a ray's horizontal
+    projection is a half-line at its azimuth and the box's footprint is convex. All rays where the origin
+    is above or below the footprint. ``order`` sorts the rays by azimuth, ``az_sorted`` is that sort."""
+    if lo[0] <= 0 <= hi[0] and lo[1] <= 0 <= hi[1]:
+        return order
+    cx, cy = np.array([lo[0], hi[0], hi[0], lo[0]], np.float64), np.array([lo[1], lo[1], hi[1], hi[1]], np.float64)
+    mid = np.arctan2(cy.mean(), cx.mean())
+    rel = (np.arctan2(cy, cx) - mid + np.pi) % (2 * np.pi) - np.pi  # the span is under a half turn: no wrap here
+    a0, a1 = mid + rel.min() - AZIMUTH_MARGIN, mid + rel.max() + AZIMUTH_MARGIN
+    spans = [(a0, a1)]
+    if a0 < -np.pi:
+        spans = [(a0 + 2 * np.pi, np.pi), (-np.pi, a1)]
+    elif a1 > np.pi:
+        spans = [(a0, np.pi), (-np.pi, a1 - 2 * np.pi)]
+    parts = [order[np.searchsorted(az_sorted, a, "left"):np.searchsorted(az_sorted, b, "right")] for a, b in spans]
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
 def cast(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray, refl: np.ndarray,
          room: tuple[float, float, float, float, float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """First hits of rays ``dirs [R, 3]`` from ``origin [3]`` against ``boxes [B, 6]`` and the inside
@@ -176,15 +199,25 @@ def cast(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray, refl: np.ndarr
     if len(boxes):
         d = np.where(np.abs(dirs) < 1e-9, 1e-9, dirs).astype(np.float32)  # no 0 components: no inf * 0
         inv = 1.0 / d
-        lo = (boxes[:, 0::2] - origin).astype(np.float32)[None]  # [1, B, 3] (x0, y0, z0) relative to the origin
-        hi = (boxes[:, 1::2] - origin).astype(np.float32)[None]
-        t1, t2 = lo * inv[:, None, :], hi * inv[:, None, :]
-        tmin = np.minimum(t1, t2).max(axis=2)
-        tmax = np.maximum(t1, t2).min(axis=2)
-        hit = (tmax >= np.maximum(tmin, 0)) & (tmin > 1e-6)
-        tb = np.where(hit, tmin, np.float32(np.inf))
-        best = np.argmin(tb, axis=1)
-        t = tb[np.arange(len(dirs)), best].astype(np.float64)
+        lo = (boxes[:, 0::2] - origin).astype(np.float32)  # [B, 3] (x0, y0, z0) relative to the origin
+        hi = (boxes[:, 1::2] - origin).astype(np.float32)
+        tb = np.full(len(dirs), np.inf, np.float32)
+        best = np.zeros(len(dirs), np.int64)
+        az = np.arctan2(dirs[:, 1], dirs[:, 0])
+        order = np.argsort(az, kind="stable")
+        az_sorted = az[order]
+        for j in range(len(boxes)):  # in box order, a hit replacing only a strictly nearer one: the first box wins ties
+            idx = _rays_towards(lo[j], hi[j], order, az_sorted)
+            if not len(idx):
+                continue
+            t1, t2 = lo[j] * inv[idx], hi[j] * inv[idx]
+            tmin = np.minimum(t1, t2).max(axis=1)
+            tmax = np.maximum(t1, t2).min(axis=1)
+            hit = (tmax >= np.maximum(tmin, 0)) & (tmin > 1e-6)
+            nearer = hit & (tmin < tb[idx])
+            tb[idx[nearer]] = tmin[nearer]
+            best[idx[nearer]] = j
+        t = tb.astype(np.float64)
         what = np.where(np.isfinite(t), best, -9)
     else:
         t, what = np.full(len(dirs), np.inf), np.full(len(dirs), -9)
