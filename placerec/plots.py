@@ -78,32 +78,49 @@ def _natural(s: str) -> tuple[int, Any]:
         return (1, s)
 
 
+TILE = 160  # px: the width of each picture in the worst-queries mosaic
+CAPTION = 30  # px of caption under each picture
+
+
 def worst_queries(path: str | Path, results: Sequence[Any], truth: Sequence[str], n_neighbors: int = 4) -> Path:
-    """Each row: a query, then its top neighbours with label and distance."""
+    """Each row: a query, then its top neighbours with label and distance, as one mosaic drawn with OpenCV
+    (a matplotlib figure of this many panels took ~2.8 s of every evaluate). A picture that cannot be
+    read leaves its tile grey."""
     import cv2
 
     from placerec.omni import read_image
 
-    rows = len(results)
     cols = 1 + n_neighbors
-    fig, axes = plt.subplots(rows, cols, figsize=(2.2 * cols, 2.3 * rows), squeeze=False)
-    for r, (res, t) in enumerate(zip(results, truth)):
-        items = [(res.query, f"query ({t})\nvoted {res.answer.label}")]
-        items += [(nb["path"], f"#{nb['rank']} {nb.get('cell') or nb.get('section')}\nd={nb['distance']:.3f}")
+    rows: list[np.ndarray] = []
+    for res, t in zip(results, truth):
+        items = [(res.query, f"query ({t})", f"voted {res.answer.label}")]
+        items += [(nb["path"], f"#{nb['rank']} {nb.get('cell') or nb.get('section')}", f"d={nb['distance']:.3f}")
                   for nb in res.neighbors[:n_neighbors]]
+        tiles = []
         for c in range(cols):
-            ax = axes[r, c]
-            ax.axis("off")
+            pic = np.full((TILE, TILE, 3), 235, np.uint8)
+            cap = np.full((CAPTION, TILE, 3), 255, np.uint8)
             if c < len(items):
-                p, title = items[c]
+                p, line1, line2 = items[c]
                 try:
                     img = read_image(p)
-                    img = cv2.resize(img, (160, int(160 * img.shape[0] / img.shape[1])))
-                    ax.imshow(img[:, :, ::-1])
+                    h = max(1, min(TILE, round(TILE * img.shape[0] / img.shape[1])))
+                    pic[:h] = cv2.resize(img, (TILE, h), interpolation=cv2.INTER_AREA)
                 except Exception:
                     pass
-                ax.set_title(title, fontsize=7)
-    return save_figure(fig, path)
+                for k, line in enumerate((line1, line2)):
+                    cv2.putText(cap, str(line)[:28], (3, 12 + 14 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.36, (0, 0, 0), 1,
+                                cv2.LINE_AA)
+            tiles.append(np.vstack([pic, cap]))
+        rows.append(np.hstack(tiles))
+    mosaic = np.vstack(rows) if rows else np.full((TILE + CAPTION, cols * TILE, 3), 255, np.uint8)
+    path = Path(path)
+    ok, buf = cv2.imencode(".png", mosaic)
+    if not ok:
+        raise OSError(f"could not encode {path}")
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buf.tobytes())
+    return path
 
 
 def training_curves(path: str | Path, history: list[dict[str, float]], keys: Sequence[str], title: str = "") -> Path:

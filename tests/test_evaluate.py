@@ -95,3 +95,34 @@ def test_queries_that_are_references_are_counted_and_warned_about(tiny_wh, tmp_p
         rep = evaluate_index(tmp_path / "all", man, split="test", options=opts, latency_samples=0)
     assert rep["config"]["queries_in_index"] == rep["queries"] > 0
     assert f"{rep['queries']} of {rep['queries']} queries are reference images" in caplog.text
+
+
+def test_worst_queries_mosaic_shows_each_query_and_its_neighbours(tmp_path):
+    """One row per query: the query picture, then its neighbours in rank order, each resized to the tile
+    width over its caption; an unreadable picture, or a missing neighbour, leaves its tile grey."""
+    from types import SimpleNamespace
+
+    import cv2
+
+    from placerec.plots import CAPTION, TILE, worst_queries
+
+    rng = np.random.default_rng(0)
+    pics = []
+    for i in range(3):
+        f = tmp_path / f"p{i}.png"
+        cv2.imwrite(str(f), rng.integers(0, 255, (64, 64, 3), dtype=np.uint8))
+        pics.append(f)
+    nb = [{"path": str(pics[2]), "rank": 1, "cell": "c7", "distance": 0.25},
+          {"path": str(tmp_path / "gone.jpg"), "rank": 2, "cell": "c8", "distance": 0.5}]
+    results = [SimpleNamespace(query=str(pics[0]), answer=SimpleNamespace(label="c7"), neighbors=nb),
+               SimpleNamespace(query=str(pics[1]), answer=SimpleNamespace(label="c1"), neighbors=nb[:1])]
+    out = worst_queries(tmp_path / "w.png", results, ["c7", "c2"], n_neighbors=3)
+    m = cv2.imread(str(out))
+    assert m.shape == (2 * (TILE + CAPTION), 4 * TILE, 3)
+    tile = lambda r, c: m[r * (TILE + CAPTION):r * (TILE + CAPTION) + TILE, c * TILE:(c + 1) * TILE]  # noqa: E731
+    for (r, c), f in {(0, 0): pics[0], (1, 0): pics[1], (0, 1): pics[2], (1, 1): pics[2]}.items():
+        want = cv2.resize(cv2.imread(str(f)), (TILE, TILE), interpolation=cv2.INTER_AREA)
+        assert np.array_equal(tile(r, c), want), (r, c)
+    assert (tile(0, 2) == 235).all() and (tile(1, 2) == 235).all() and (tile(0, 3) == 235).all()
+    caption = m[TILE:TILE + CAPTION, :TILE]
+    assert (caption < 128).any() and (m[TILE:TILE + CAPTION, 3 * TILE:] == 255).all()  # text, and none for no tile
