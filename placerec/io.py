@@ -73,7 +73,7 @@ def write_json(path: str | Path, obj: Any) -> Path:
     return write_text(path, dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
-def _a(noun: str) -> str:
+def with_article(noun: str) -> str:
     """``noun`` with its indefinite article ('a checkpoint', 'an odometry model')."""
     return ("an " if noun[:1].lower() in ("a", "e", "i", "o", "u") else "a ") + noun
 
@@ -88,10 +88,10 @@ def unloadable(path: Path, error: Exception, what: str, fix: str) -> str:
         return f"{path}: cannot be read ({e.strerror or e}); {fix}"
     if not head.startswith((b"PK\x03\x04", b"\x80")):  # neither torch's zip format nor a legacy pickle
         kind = "an empty file" if not head else f"not a torch file at all: it starts with {head!r}"
-        return f"{path}: not {_a(what)} ({kind}); {fix}"
+        return f"{path}: not {with_article(what)} ({kind}); {fix}"
     if "Weights only load failed" in str(error):  # complete, but pickled Python objects (a whole nn.Module, say)
-        return f"{path}: not {_a(what)}: it holds pickled Python objects (a whole module?), which placerec never " \
-               f"unpickles; {fix}"
+        return (f"{path}: not {with_article(what)}: it holds pickled Python objects (a whole module?), which "
+                f"placerec never unpickles; {fix}")
     return f"{path}: not a readable {what} ({type(error).__name__}: truncated or corrupt?); {fix}"
 
 

@@ -48,8 +48,9 @@ class CheckpointLocalizer(Localizer):
         ck = self.model.checkpoint or {}
         task = ck.get("task")
         if task not in ("classify", "regress"):
-            article = "an" if str(task)[:1] in "aeiou" else "a"
-            raise PlacerecError(f"{path} is {article} {task} checkpoint: it answers through an index; run "
+            from placerec.io import with_article
+
+            raise PlacerecError(f"{path} is {with_article(str(task))} checkpoint: it answers through an index; run "
                                 f"placerec index build MANIFEST --model {path} --out INDEX first")
         self.mode = str(task)
         self.head_cfg = ck["head"]

@@ -205,10 +205,10 @@ def train(
         prev_aug = ({**asdict(AugmentConfig()), **prev["augment"]} if isinstance(prev.get("augment"), dict)
                     else prev.get("augment", now_aug))
         diff = settings_diff(prev_spec, asdict(spec))
-        if prev_aug != now_aug:  # the augmentation as resolved (a measured yaw included)
-            diff += (settings_diff(prev_aug, now_aug, {k: f"augment {k}" for k in now_aug})
-                     if prev_aug and now_aug else [f"augmentation {'on' if prev_aug else 'off'} (now "
-                                                   f"{'on' if now_aug else 'off'})"])
+        if prev_aug and now_aug:  # the augmentation as resolved (a measured yaw included)
+            diff += settings_diff(prev_aug, now_aug, {k: f"augment {k}" for k in now_aug})
+        elif bool(prev_aug) != bool(now_aug):
+            diff.append(f"augmentation {'on' if prev_aug else 'off'} (now {'on' if now_aug else 'off'})")
         if diff:
             raise PlacerecError(f"--resume: {last} was trained with other settings: {', '.join(diff)}; give the "
                                 "run's settings to continue it, or drop --resume and start afresh with --overwrite")

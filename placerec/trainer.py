@@ -163,10 +163,11 @@ def make_optimizer(model: nn.Module, cfg: OptimConfig) -> tuple[torch.optim.Opti
 
 
 def train_state(model: nn.Module, opt: torch.optim.Optimizer, sched: Any, epoch: int,
-                history: list[dict[str, float]], best: float | None) -> dict[str, Any]:
+                history: list[dict[str, float]], best: float | None, cfg: OptimConfig) -> dict[str, Any]:
+    """What ``--resume`` continues from, the run's optimiser settings included (:func:`check_resume_optim`)."""
     return {"model": {k: v.detach().clone() for k, v in model.state_dict().items()},
             "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "epoch": epoch,
-            "history": history, "best": best, "torch_rng": torch.get_rng_state()}
+            "history": history, "best": best, "torch_rng": torch.get_rng_state(), "optim": asdict(cfg)}
 
 
 # what --resume may change: the length of the run, the learning rate (applied, with a warning) and the
@@ -300,7 +301,7 @@ def _epoch(task: Task, cfg: OptimConfig, files: RunFiles, model: torch.nn.Module
         if best is None or (v < best if task.mode == "min" else v > best):
             best, is_best = v, True
     try:
-        state = {**train_state(model, opt, sched, epoch, history, best), "optim": asdict(cfg)}
+        state = train_state(model, opt, sched, epoch, history, best, cfg)
         task.save_run(files, state, history, is_best)
         write_log(files.log, history)
     except BaseException:
