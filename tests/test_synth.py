@@ -201,3 +201,70 @@ def test_speed_jitter_varies_the_steps_and_leaves_steady_drives_alone():
     assert np.abs(np.diff(s1)).mean() < 1.0 * np.abs(s1 - s1.mean()).mean()
     same = replace(steady, drive_speed_jitter=0.3)
     assert drive_poses(same, 2, 50, 4) == drive_poses(same, 2, 50, 4)
+
+
+def test_held_out_queries_are_robot_revisits_not_the_reference_grid():
+    """The default held-out sweeps (queries="robot") sit between the grid points, face both ways along
+    the aisle (and any way when turning) and are rendered on days of their own; "grid" keeps the old
+    near-duplicate sweeps. Fails if the queries fall back onto the grid, all face one way, or share
+    the reference days."""
+    from placerec.grid import FOOT
+    from placerec.synth.warehouse import QUERY_DAY, labelled_poses
+
+    cfg = SceneConfig(seed=4)
+    poses = labelled_poses(cfg, 11)
+    test = [p for p in poses if p["split"] == "test"]
+    train = [p for p in poses if p["split"] == "train"]
+    assert len(test) == 3 * 438 and len(train) == 8 * 438
+    assert {p["_sweep"] for p in test} == {QUERY_DAY + s for s in (8, 9, 10)}
+    assert all(str(p["path"]).split("/")[1].startswith("q") for p in test)
+    qxy = np.array([[p["x"], p["y"]] for p in test], dtype=float)
+    grid = np.array([[p["x"], p["y"]] for p in train if p["sweep"] == 0], dtype=float)
+    d = np.sqrt(((qxy[:, None] - grid[None]) ** 2).sum(2)).min(1)
+    assert np.median(d) > 0.25 * FOOT and d.max() > 0.45 * FOOT  # between grid points, up to half a cell and more
+    assert qxy[:, 0].min() < 0.3 and qxy[:, 0].max() > cfg.width - 0.3  # across the whole aisle
+    h = np.array([p["heading"] for p in test], dtype=float)
+    off_axis = np.minimum(np.abs((h + 180) % 360 - 180), np.abs(h - 180))
+    back = np.abs(h - 180) < 30
+    assert 0.35 < back.mean() < 0.5  # both driving directions
+    assert 0.05 < (off_axis > 30).mean() < 0.2  # and turns (query_turns 0.15; some turns point along)
+    tilts = np.array([p["_query"]["tilt"] for p in test])
+    assert 1.0 < tilts.std() < 2.0 and np.abs(tilts).max() <= 3.0
+    old = labelled_poses(replace(cfg, queries="grid"), 11)
+    assert [p for p in old if p["split"] == "train"] == train  # the references do not change
+    old_test = [p for p in old if p["split"] == "test"]
+    assert {p["_sweep"] for p in old_test} == {8, 9, 10} and "_query" not in old_test[0]
+
+
+def test_a_query_day_switches_off_a_bank_of_lights():
+    from placerec.synth.warehouse import QUERY_DAY, lights_on
+
+    cfg = SceneConfig(seed=1, lights_off=0.0)
+    n = len(lights_on(cfg, 0, 0))
+    bank = int(round(cfg.query_light_bank * n))
+    assert lights_on(cfg, 3, 0).all()  # a reference day: no light off with lights_off=0
+    for day in range(QUERY_DAY, QUERY_DAY + 4):
+        on = lights_on(cfg, day, 0)
+        runs = np.diff(np.flatnonzero(np.diff(np.r_[1, on.astype(int), 1])))[::2]  # lengths of runs of off
+        assert (~on).sum() == bank and runs.max() == bank  # one bank, in a row
+    assert lights_on(replace(cfg, queries="grid"), QUERY_DAY, 0).all()
+
+
+def test_tilt_and_height_change_the_view_a_little():
+    scene = WarehouseScene(SceneConfig(rows=8, cols=3, size=64, seed=3))
+    base = scene.render(0.45, 1.2, 0.0, 0).astype(float)
+    tilted = scene.render(0.45, 1.2, 0.0, 0, tilt=(2.0, 0.0)).astype(float)
+    lower = scene.render(0.45, 1.2, 0.0, 0, dz=-0.04).astype(float)
+    far = scene.render(0.45, 1.8, 0.0, 0).astype(float)
+    for near in (tilted, lower):
+        assert 0 < np.abs(near - base).mean() < np.abs(far - base).mean()  # changed, less than 0.6 m of travel
+
+
+def test_scene_json_and_readme_record_the_query_settings(tmp_path):
+    out = render_dataset(tmp_path / "d", SceneConfig(rows=4, cols=2, size=48), sweeps=2, unlabelled=0, sequences=0)
+    scene = json.loads((out / "scene.json").read_text())
+    assert scene["queries"] == "robot" and scene["query_turns"] == 0.15 and scene["query_light_bank"] == 0.25
+    rows = list(csv.DictReader((out / "manifest.csv").open()))
+    test = [r for r in rows if r["split"] == "test"]
+    assert len(test) == 8 and all((out / r["path"]).is_file() for r in test)
+    assert "robot" in (out / "README.txt").read_text()

@@ -29,9 +29,34 @@ def _row(tiles: list[np.ndarray], title: str, width: int) -> np.ndarray:
     return row
 
 
+def _query_rows(ds: Path, n: int, width: int) -> list[np.ndarray]:
+    """Two rows: ``n`` held-out queries (evenly spread over the test split) above the reference nearest
+    to each (by x,y), so a person sees what the benchmark asks."""
+    from placerec.manifest import read_manifest
+
+    try:
+        m = read_manifest(ds / "manifest.csv")
+    except PlacerecError:
+        return []
+    split = np.array([r.get("split", "") for r in m.rows])
+    test, train = np.flatnonzero(split == "test"), np.flatnonzero(split == "train")
+    if not len(test) or not len(train):
+        return []
+    xy = m.xy()
+    q_tiles, r_tiles = [], []
+    for qi in test[np.linspace(0, len(test) - 1, n).round().astype(int)]:
+        d = np.linalg.norm(xy[train] - xy[qi], axis=1)
+        ri = train[int(np.argmin(d))]
+        q_tiles.append(_tile(read_image(m.files[qi]), f"query {float(m.rows[qi].get('heading') or 0):.0f} deg"))
+        r_tiles.append(_tile(read_image(m.files[ri]), f"nearest ref {d.min():.2f} m"))
+    return [_row(q_tiles, "held-out queries (split=test)", width),
+            _row(r_tiles, "the reference nearest to each (what a perfect match would return)", width)]
+
+
 def preview(dataset: str | Path, out: str | Path | None = None, n: int = 5, overwrite: bool = False) -> Path:
-    """Write ``preview.png``: one cell over several sweeps, its neighbours along the aisle, and
-    the same pose through the fisheye and the catadioptric camera. An explicit ``out`` must be a new
+    """Write ``preview.png``: one cell over several sweeps, its neighbours along the aisle, held-out
+    queries above their nearest references, and the same pose through the fisheye and the
+    catadioptric camera. An explicit ``out`` must be a new
     file (or ``overwrite``); the default ``DATASET/preview.png`` is this command's own and is replaced."""
     ds = Path(dataset)
     if out is not None:
@@ -67,6 +92,7 @@ def preview(dataset: str | Path, out: str | Path | None = None, n: int = 5, over
         if p.is_file():
             tiles.append(_tile(read_image(p), f"row {r} ({(r + 0.5) * 0.3048:.2f} m)"))
     rows.append(_row(tiles, "neighbouring cells along the aisle, one day", width))
+    rows += _query_rows(ds, n, width)
     tiles = []
     x, y = (ix + 0.5) * 0.3048, (iy + 0.5) * 0.3048
     for cam in ("fisheye", "catadioptric"):

@@ -18,6 +18,7 @@ import logging
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -67,6 +68,22 @@ class SceneConfig:
     noise: float = 2.0  # sensor noise, grey levels
     occluders: float = 0.0  # chance of a person or forklift in an image
     motion_blur: float = 0.0  # chance of motion blur in an image
+    # Held-out queries (split=test). "robot" (the default): how a robot revisits the aisle on later days, at
+    # poses the references never had; "grid": the old held-out sweeps, the grid poses again within
+    # pose_sigma / heading_sigma, which measure near-duplicate matching (an untrained network wins them).
+    # Values chosen for realism, not tuned to any method (docs/RESULTS.md §1 says why each):
+    queries: str = "robot"
+    query_count: int = 0  # robot queries per held-out day (0: as many as the grid has points)
+    query_turns: float = 0.15  # share of queries taken while turning in place or at an aisle end (any heading)
+    query_yaw_sigma: float = 8.0  # deg: heading wobble about the aisle direction while driving a lane
+    query_tilt: float = 1.5  # deg (sigma, clipped at 3): camera tilt from the suspension and uneven floor
+    query_height: float = 0.02  # m (sigma, clipped at 0.05): camera height change from load and suspension
+    query_exposure: float = 0.3  # max relative auto-exposure / gain change per image, on top of the day's
+    query_white_balance: float = 0.1  # max relative white-balance change per image, per channel
+    query_light_bank: float = 0.25  # share of an aisle's lights switched off in one bank on each query day
+    query_occluders: float = 0.3  # chance of a person or forklift in a query image
+    query_motion_blur: float = 0.2  # chance of motion blur in a query image (the robot drives at ~1 m/s)
+    query_noise: float = 4.0  # sensor noise of query images, grey levels (sigma; references: ``noise``)
     drives: str = "aisle"  # unlabelled poses: "aisle" (driving along the aisle) or "uniform" (any pose)
     drive_yaw_sigma: float = 4.0  # degrees, yaw noise about the aisle direction ("aisle" drives)
     drive_turns: float = 0.1  # share of unlabelled images taken while turning ("aisle" drives)
@@ -126,6 +143,15 @@ class SceneConfig:
     def ppm(self) -> float:
         """Texture pixels per metre, scaled with the output size."""
         return max(16.0, 0.25 * self.size)
+
+
+QUERY_DAY = 2000  # day ids of the held-out query days: QUERY_DAY + sweep (unlabelled drives use 1000 + i)
+QUERIES = ("robot", "grid")
+
+
+def is_query_day(cfg: SceneConfig, sweep: int) -> bool:
+    """A held-out day of robot queries (its lights lose a bank: :func:`lights_on`)."""
+    return cfg.queries == "robot" and sweep >= QUERY_DAY
 
 
 @dataclass
@@ -252,14 +278,22 @@ def shelf_texture(cfg: SceneConfig, aisle: int, face: int, sweep: int) -> np.nda
 
 def _light_profile(cfg: SceneConfig, sweep: int, aisle: int, y: np.ndarray) -> np.ndarray:
     ys = np.arange(cfg.light_spacing / 2, cfg.length, cfg.light_spacing)
-    on = _rng(cfg.seed, 20, aisle, sweep).random(len(ys)) >= (cfg.lights_off if sweep >= 0 else 0)
+    on = lights_on(cfg, sweep, aisle) if sweep >= 0 else np.ones(len(ys), bool)
     p = 0.45 + 0.75 * (on[None] * np.exp(-((y[:, None] - ys[None]) ** 2) / (2 * 2.2**2))).sum(1)
     return np.clip(p, 0.35, 1.25)
 
 
 def lights_on(cfg: SceneConfig, sweep: int, aisle: int) -> np.ndarray:
+    """Which ceiling lights of ``aisle`` are on, on day ``sweep``: each off with ``lights_off``; on a
+    query day (:func:`is_query_day`) also one bank of ``query_light_bank`` of the aisle's lights
+    in a row, as when a circuit is switched off."""
     ys = np.arange(cfg.light_spacing / 2, cfg.length, cfg.light_spacing)
-    return _rng(cfg.seed, 20, aisle, sweep).random(len(ys)) >= cfg.lights_off
+    on = _rng(cfg.seed, 20, aisle, sweep).random(len(ys)) >= cfg.lights_off
+    n_bank = int(round(cfg.query_light_bank * len(ys)))
+    if is_query_day(cfg, sweep) and n_bank > 0:
+        start = int(_rng(cfg.seed, 21, aisle, sweep).integers(0, len(ys) - n_bank + 1))
+        on[start:start + n_bank] = False
+    return on
 
 
 def _light(img: np.ndarray, cfg: SceneConfig, sweep: int, aisle: int, along: str, y0: float = 0.0) -> np.ndarray:
@@ -432,23 +466,35 @@ class WarehouseScene:
         return atlas
 
     def render(self, x: float, y: float, heading: float, sweep: int, rng: np.random.Generator | None = None,
-               occluder: tuple[str, float, float] | None = None) -> np.ndarray:
+               occluder: tuple[str, float, float] | None = None, tilt: tuple[float, float] = (0.0, 0.0),
+               dz: float = 0.0, image_gain: np.ndarray | None = None, noise: float | None = None,
+               motion_blur: float | None = None) -> np.ndarray:
         """Render the camera image (BGR uint8 ``[size, size, 3]``) at map pose (x, y, heading).
 
         Args:
             sweep: the day; decides box contents, lights and (with ``rng``) exposure.
             rng: draws sensor noise and nuisances; None renders noise-free.
             occluder: ``(kind, x, y)`` of a person or forklift standing in the aisle.
+            tilt: camera tilt about its x and y axes, degrees (the robot's suspension).
+            dz: camera height change, metres.
+            image_gain: per-image BGR gain on top of the day's exposure and white balance (auto exposure).
+            noise, motion_blur: this image's sensor noise (grey levels) and chance of motion blur
+                (default: the scene's ``noise`` and ``motion_blur``).
         """
         c = self.cfg
         atlas, planes = self.planes(sweep)
+        d = self.rays
+        if tilt != (0.0, 0.0):
+            a, b = np.deg2rad(tilt[0]), np.deg2rad(tilt[1])
+            rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+            ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+            d = (d @ (ry @ rx).T).astype(np.float32)
         h = np.deg2rad(heading)
         ch, sh = np.cos(h), np.sin(h)
-        d = self.rays
         dx = d[:, 0] * ch - d[:, 1] * sh
         dy = d[:, 0] * sh + d[:, 1] * ch
         dirs = (dx, dy, d[:, 2])
-        origin = (x, y, c.camera_height)
+        origin = (x, y, c.camera_height + dz)
         n = d.shape[0]
         best_t = np.full(n, np.inf, np.float32)
         map_x = np.full(n, -10.0, np.float32)
@@ -485,11 +531,15 @@ class WarehouseScene:
         if rng is not None or sweep != 0:
             day = _rng(c.seed, 60, sweep)
             gain = (1 + day.uniform(-c.exposure, c.exposure)) * (1 + day.uniform(-c.white_balance, c.white_balance, 3))
+        if image_gain is not None:
+            gain = gain * np.asarray(image_gain, np.float32)
         out = img.astype(np.float32) * (self.vignette * gain.astype(np.float32))
-        if rng is not None and c.noise > 0:
-            out += rng.normal(0, c.noise, out.shape[:2])[..., None].astype(np.float32)
+        noise = c.noise if noise is None else noise
+        if rng is not None and noise > 0:
+            out += rng.normal(0, noise, out.shape[:2])[..., None].astype(np.float32)
         out = np.clip(out, 0, 255).astype(np.uint8)
-        if rng is not None and c.motion_blur > 0 and rng.random() < c.motion_blur:
+        motion_blur = c.motion_blur if motion_blur is None else motion_blur
+        if rng is not None and motion_blur > 0 and rng.random() < motion_blur:
             out = _motion_blur(out, rng)
         if c.camera == "catadioptric":
             _draw_camera_reflection(out, self.geometry)
@@ -523,12 +573,61 @@ def n_test_sweeps(sweeps: int) -> int:
     return 0 if sweeps < 2 else max(1, int(round(sweeps * 3 / 11)))
 
 
+def query_day(cfg: SceneConfig, sweep: int) -> int:
+    """The day id a held-out sweep's images are rendered on (its boxes and lights)."""
+    return QUERY_DAY + sweep if cfg.queries == "robot" else sweep
+
+
+def query_poses(cfg: SceneConfig, sweep: int) -> list[dict[str, object]]:
+    """The robot queries of held-out sweep ``sweep``: ``query_count`` (default as many as the grid has
+    points), at poses the
+    references never had. Positions uniform over the area the reference grid covers (anywhere
+    between grid points: up to half a cell and more from the nearest reference); headings along
+    the aisle in either driving direction with ``query_yaw_sigma`` of wobble, or, for a share
+    ``query_turns``, any heading (turning); camera tilt and height from the suspension; a
+    per-image exposure / white-balance change; occluders, motion blur and noise by the ``query_*``
+    chances. The day is :func:`query_day` (its own boxes and a bank of lights off)."""
+    grid = cfg.grid()
+    out: list[dict[str, object]] = []
+    margin = FOOT / 2
+    day = query_day(cfg, sweep)
+    for i in range(cfg.query_count or cfg.aisles * cfg.rows * cfg.cols):
+        r = _rng(cfg.seed, 75, sweep, i)
+        a = int(r.integers(cfg.aisles))
+        x = a * cfg.pitch + float(r.uniform(margin, cfg.width - margin))
+        y = float(r.uniform(margin, cfg.length - margin))
+        if r.random() < cfg.query_turns:
+            heading = float(r.uniform(0, 360))
+        else:
+            heading = (180.0 * int(r.integers(2)) + float(r.normal(0, cfg.query_yaw_sigma))) % 360.0
+        tilt = tuple(float(v) for v in np.clip(r.normal(0, cfg.query_tilt, 2), -3.0, 3.0))
+        dz = float(np.clip(r.normal(0, cfg.query_height), -0.05, 0.05))
+        gain = (1 + r.uniform(-cfg.query_exposure, cfg.query_exposure)) * (
+            1 + r.uniform(-cfg.query_white_balance, cfg.query_white_balance, 3))
+        _, giy = cell_index(x, y, grid)
+        out.append({
+            "path": f"sweep_{sweep:02d}/q{i:04d}.jpg", "x": round(x, 4), "y": round(y, 4),
+            "heading": round(heading, 3), "cell": cell_id(x, y, grid)[0],
+            "section": str(a * cfg.sections + int(section_of(giy, cfg.rows, cfg.sections))),
+            "sweep": sweep, "split": "test", "aisle": a,
+            "_seed": [cfg.seed, 76, sweep, i], "_sweep": day,
+            "_query": {"tilt": tilt, "dz": dz, "gain": [float(g) for g in gain]},
+        })
+    return out
+
+
 def labelled_poses(cfg: SceneConfig, sweeps: int) -> list[dict[str, object]]:
-    """One pose per grid point per sweep, with the noise of that day."""
+    """One pose per grid point per training sweep, with the noise of that day; the held-out sweeps
+    are :func:`query_poses` (``queries="robot"``) or the grid again (``"grid"``)."""
+    if cfg.queries not in QUERIES:
+        raise PlacerecError(f"queries must be one of {', '.join(QUERIES)}, got {cfg.queries!r}")
     grid = cfg.grid()
     out = []
     n_test = n_test_sweeps(sweeps)
     for s in range(sweeps):
+        if s >= sweeps - n_test and cfg.queries == "robot":
+            out += query_poses(cfg, s)
+            continue
         for a in range(cfg.aisles):
             for iy in range(cfg.rows):
                 for ix in range(cfg.cols):
@@ -614,7 +713,8 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, trai
     if cfg.drive_speed_jitter < 0:
         raise PlacerecError(f"drive_speed_jitter must be >= 0, got {cfg.drive_speed_jitter}")
     n_test = n_test_sweeps(sweeps)
-    days = (list(range(sweeps - n_test)) if training_days else list(range(sweeps - n_test, sweeps))) or [0]
+    days = (list(range(sweeps - n_test)) if training_days
+            else [query_day(cfg, s) for s in range(sweeps - n_test, sweeps)]) or [0]
     folder, stream, kidnaps = ("drives", 92, 0) if training_days else ("sequences", 90, cfg.kidnaps)
     grid = cfg.grid()
     dt = 1.0 / cfg.drive_rate
@@ -758,8 +858,16 @@ def _render_one(scene: WarehouseScene, pose: dict[str, object], out_dir: Path, q
         ox = float(pose["x"]) + float(rng.uniform(-0.5, 0.5))  # type: ignore[arg-type]
         oy = float(pose["y"]) + float(rng.choice([-1, 1]) * rng.uniform(1.0, 4.0))  # type: ignore[arg-type]
         occ = (kind, ox, oy)
+    q: dict[str, Any] = pose.get("_query") or {}  # type: ignore[assignment]
+    if q and cfg.query_occluders > 0 and rng.random() < cfg.query_occluders:
+        kind = "person" if rng.random() < 0.6 else "forklift"
+        ox = float(pose["x"]) + float(rng.uniform(-0.5, 0.5))  # type: ignore[arg-type]
+        oy = float(pose["y"]) + float(rng.choice([-1, 1]) * rng.uniform(0.8, 3.0))  # type: ignore[arg-type]
+        occ = (kind, ox, oy)
     img = scene.render(float(pose["x"]), float(pose["y"]), float(pose["heading"]),  # type: ignore[arg-type]
-                       int(pose["_sweep"]), rng, occ)  # type: ignore[call-overload]
+                       int(pose["_sweep"]), rng, occ,  # type: ignore[call-overload]
+                       **({"tilt": tuple(q["tilt"]), "dz": q["dz"], "image_gain": np.asarray(q["gain"]),
+                           "noise": cfg.query_noise, "motion_blur": cfg.query_motion_blur} if q else {}))
     path = out_dir / str(pose["path"])
     path.parent.mkdir(parents=True, exist_ok=True)
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
@@ -877,8 +985,16 @@ def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int, seq
         f"{cfg.aisles} aisle(s) of {cfg.cols} x {cfg.rows} cells on a 1 ft grid ({cfg.width:.3f} m x "
         f"{cfg.length:.3f} m each), {cfg.sections} sections per aisle.\n"
         f"camera: {cfg.camera}, {cfg.size}x{cfg.size} px, {cfg.camera_height} m above the floor, looking up.\n"
-        f"labelled: {sweeps} sweeps x {cfg.aisles * cfg.cols * cfg.rows} grid points = {n_labelled} images "
-        f"(manifest.csv); the last {n_test} sweep(s) are split=test.\n"
+        f"labelled: {n_labelled} images in {sweeps} sweeps of the {cfg.aisles * cfg.cols * cfg.rows} grid points"
+        f" (manifest.csv); the last {n_test} sweep(s) are split=test"
+        + (f": {cfg.query_count or 'as many as the grid has points:'} robot queries each, at poses the references "
+           "never had (anywhere in the "
+           f"aisle; driving either way with {cfg.query_yaw_sigma:g} deg of wobble, {100 * cfg.query_turns:.0f}% "
+           f"turning; camera tilt {cfg.query_tilt:g} deg and height {100 * cfg.query_height:g} cm sigma), on days "
+           f"of their own ({100 * cfg.query_light_bank:.0f}% of the lights off in one bank; per-image exposure "
+           f"+-{100 * cfg.query_exposure:.0f}% and white balance +-{100 * cfg.query_white_balance:.0f}%; "
+           f"occluders p={cfg.query_occluders}, motion blur p={cfg.query_motion_blur}, noise {cfg.query_noise:g})"
+           if cfg.queries == "robot" else ": the grid points again (near-duplicates of the references)") + ".\n"
         f"unlabelled: {unlabelled} images from {_drives_text(cfg)} (unlabelled/manifest.csv).\n"
         + (f"sequences: {sequences} continuous drive(s) of {frames} frames at {cfg.drive_rate:g} Hz, "
            f"{cfg.drive_speed:g} m/s, on the held-out days, with wheel odometry (x_odom, y_odom, heading_odom; "
