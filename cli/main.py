@@ -212,7 +212,10 @@ def _echo_table(rows: list[list[str]], header: list[str]) -> None:
 @index_app.command("build")
 @user_errors
 def index_build(
-    manifest: Annotated[Path, typer.Argument(help="Manifest CSV of reference images.")],
+    manifest: Annotated[Path, typer.Argument(help="Manifest CSV of reference images, or a benchmark folder: "
+                                             "VPR-Bench (ref/, query/, ground_truth_new.npy) or VPR-methods "
+                                             "(database/, queries/ of @east@north@...@.jpg): its references, "
+                                             "each its own place (label section).")],
     out: Annotated[Path, typer.Option("--out", help="Index directory to write.")],
     model: Annotated[Optional[str], typer.Option(
         help="resnet18, efficientnet_lite0 or a placerec checkpoint (default: the model of --features, else "
@@ -235,6 +238,9 @@ def index_build(
     int8: Annotated[bool, typer.Option(
         "--int8", help="Quantise the embedder to int8, calibrated on 64 of MANIFEST's images; kept (inside the "
                        "index) only if recall@1 on 512 other references stays within 0.5 points of fp32.")] = False,
+    rotations: Annotated[Optional[int], typer.Option(
+        min=1, help="Yaw rotations each query is matched at (kept in meta.json): default 4 (quarter turns: a robot "
+                    "passes a place driving either way), 1 for a perspective camera.")] = None,
 ) -> None:
     """Embed every image of MANIFEST and write an index directory (--factory auto: Flat below 100k
     references, HNSW32 above). Approximate indexes get their search parameter tuned to 95% recall@10
@@ -273,12 +279,14 @@ def index_build(
         kw["pooling"] = pooling
     idx = build_index(manifest, out, factory=factory, label=label,
                       options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
-                      geometry=_geometry(geometry), split=split, search_params=search_params, int8=int8, **kw)
+                      geometry=_geometry(geometry), split=split, search_params=search_params, int8=int8,
+                      rotations=rotations, **kw)
     search = idx.meta.get("search") or {}
     tuned = (f", search {search['search_params'] or 'exact'} (recall@10 vs exact "
              f"{search['recall_at_10_vs_flat']:.3f})") if idx.meta['factory'] not in ("Flat", "IDMap,Flat") else ""
     typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {idx.meta['factory']}, "
-               f"label {label}{tuned}, embedder {idx.meta['backend']['built_with']}")
+               f"label {idx.meta['label']}{tuned}, embedder {idx.meta['backend']['built_with']}, "
+               f"queries matched at {idx.meta['rotations']} rotation(s)")
 
 
 @index_app.command("add")
@@ -429,7 +437,9 @@ def _f(v: float | None) -> str:
 @user_errors
 def evaluate(
     index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify/regress checkpoint).")],
-    query_manifest: Annotated[Path, typer.Argument(help="Manifest CSV of labelled query images.")],
+    query_manifest: Annotated[Path, typer.Argument(help="Manifest CSV of labelled query images, or a benchmark "
+                                                   "folder: VPR-Bench (positives: its ground_truth_new.npy) or "
+                                                   "VPR-methods (positives: radius:25).")],
     positives: Annotated[str, typer.Option(help="cell, section or radius:R (metres).")] = "cell",
     k: K = 5,
     out: Annotated[Optional[Path], typer.Option("--out", help="Report folder (JSON, CSV, PNG plots).")] = None,
@@ -504,18 +514,15 @@ def evaluate(
         return
     if sensors is not None:
         raise OptionError(f"--sensors applies to sensor models and their indexes; {index_dir} takes images")
-    rotations = rotations or 1
     if index_dir.is_file() and (threshold is not None or search_params):
         raise OptionError(f"{index_dir}: --threshold and --search-params apply to an index, not to a checkpoint")
-    if not index_dir.is_file() and rotations != 1:
-        raise OptionError(f"{index_dir}: --rotations applies to a classify or regress checkpoint, not to an index")
     if index_dir.is_file():
         if features is not None:
             raise OptionError("--features needs an index directory: a checkpoint is evaluated without stored "
                               "embeddings")
         report = evaluate_checkpoint(index_dir, query_manifest, positives=None if positives == "cell" else positives,
                                      k=k, out_dir=out, options=_options(workers, batch, bf16, no_cache, skip_bad),
-                                     latency_samples=latency_samples, split=split, rotations=rotations,
+                                     latency_samples=latency_samples, split=split, rotations=rotations or 1,
                                      geometry=_geometry(geometry))
         typer.echo(format_summary(report))
         if out is not None:
@@ -525,7 +532,7 @@ def evaluate(
                             options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
                             threshold=threshold,
                             latency_samples=latency_samples, split=split, search_params=search_params,
-                            geometry=_geometry(geometry))
+                            geometry=_geometry(geometry), rotations=rotations)
     typer.echo(format_summary(report))
     if out is not None:
         typer.echo(f"report: {out}")
@@ -536,8 +543,9 @@ def evaluate(
 Method = Annotated[str, typer.Option(help="filter (particle filter over x,y,heading, with odometry where the "
                                           "manifest has it) or seqslam (sequence matching, no odometry).")]
 TrackRotations = Annotated[Optional[int], typer.Option(
-    "--rotations", min=1, help="Yaw rotations each frame is matched at (default 1 for plain evaluation; 8 for "
-                               "tracking: the robot drives both ways and turns, the references face one way).")]
+    "--rotations", min=1, help="Yaw rotations each frame is matched at (default: an index's own, meta.json, 4 "
+                               "unless built otherwise; 1 for a checkpoint; 8 for tracking: the robot drives both "
+                               "ways and turns, the references face one way).")]
 Particles = Annotated[int, typer.Option(min=10, help="Particles of the filter.")]
 SeqLength = Annotated[int, typer.Option("--length", min=1, help="seqslam: frames matched (L).")]
 NoOdometry = Annotated[bool, typer.Option("--no-odometry", help="Ignore odometry columns (speed prior only).")]
@@ -685,6 +693,11 @@ def synth_warehouse(
     lights_off: Annotated[float, typer.Option(help="Chance that a light is off on a day.")] = 0.15,
     occluders: Annotated[float, typer.Option(help="Chance of a person or forklift in an image.")] = 0.0,
     motion_blur: Annotated[float, typer.Option(help="Chance of motion blur in an image.")] = 0.0,
+    queries: Annotated[str, typer.Option(help="Held-out sweeps: robot (poses anywhere in the aisle, both driving "
+                                         "directions and turns, days with a bank of lights off, occluders, blur, "
+                                         "tilt; scene.json has every parameter) or grid (the reference grid "
+                                         "again within 3 cm and 2 deg: near-duplicates, an untrained network "
+                                         "wins them).")] = "robot",
     drives: Annotated[str, typer.Option(help="Unlabelled poses: aisle (driving along the aisle, both "
                                         "directions, some turns) or uniform (any position and heading).")
                       ] = "aisle",
@@ -720,7 +733,7 @@ def synth_warehouse(
         raise OptionError("--sweeps, --rows, --cols and --aisles must be >= 1 and --size >= 32")
     cfg = SceneConfig(aisles=aisles, rows=rows, cols=cols, camera=camera.value, size=size, seed=seed,
                       box_change=box_change, lights_off=lights_off, occluders=occluders, motion_blur=motion_blur,
-                      drives=drives, sensors=sensors, lidar_bins=lidar_bins, drive_rate=drive_rate,
+                      queries=queries, drives=drives, sensors=sensors, lidar_bins=lidar_bins, drive_rate=drive_rate,
                       drive_speed_jitter=speed_jitter)
     render_dataset(out_dir, cfg, sweeps=sweeps, unlabelled=unlabelled, workers=workers, overwrite=overwrite,
                    sequences=sequences, sequence_frames=sequence_frames, adapt_drives=adapt_drives)

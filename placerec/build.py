@@ -15,6 +15,7 @@ from placerec.embed import EmbedOptions, embed_files, embed_manifest
 from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
 from placerec.index.store import STAGE_META, check_out_dir, check_writable_index, index_lock, is_sensor_index
+from placerec.localizer import usable_rotations
 from placerec.manifest import Manifest, place_labels, read_manifest
 from placerec.models.embedder import LoadedModel, load_model, load_recorded_model, model_record
 from placerec.omni import CameraGeometry
@@ -40,6 +41,14 @@ def reference_rows(manifest: Manifest, keep: np.ndarray) -> list[dict[str, str]]
     return rows
 
 
+# Yaw rotations a query is matched at by default: a robot passes a place driving either way (and
+# turning), where the references of a mapping run often all face one way. Quarter turns are exact
+# pixel permutations of a square input; 8 (45 degrees) gave the same recall on the built-in hard
+# split at twice the cost, its extra views never the best (interpolation blurs them):
+# docs/RESULTS.md §1.
+QUERY_ROTATIONS = 4
+
+
 def build_index(
     manifest_path: str | Path,
     out_dir: str | Path,
@@ -54,6 +63,7 @@ def build_index(
     split: str | None = None,
     search_params: str | None = None,
     int8: bool = False,
+    rotations: int | None = None,
 ) -> PlaceIndex:
     """Embed every image of a manifest and write an index directory at ``out_dir``.
 
@@ -68,6 +78,8 @@ def build_index(
             :meth:`PlaceIndex.build`).
         int8: quantise the embedder to int8, calibrated on the manifest's own images, and keep it when
             it passes the recall check (:mod:`placerec.quantize`); the int8 model goes into the index.
+        rotations: yaw rotations every query is matched at (recorded in meta.json): default
+            :data:`QUERY_ROTATIONS` for a camera with yaw symmetry, 1 for a perspective one.
 
     Raises:
         PlacerecError: ``out_dir`` exists and is neither a placerec index nor an empty folder
@@ -76,10 +88,22 @@ def build_index(
     check_out_dir(out_dir)
     if input_size is not None and not 32 <= input_size <= MAX_SIZE:
         raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
-    manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
+    from placerec.layouts import detect_layout, read_layout
+
+    if detect_layout(manifest_path):  # a public benchmark's folder: its references, each its own place
+        manifest = read_layout(manifest_path).references.split(split)
+        if label == "cell":
+            label = "section"
+            log.info("%s: a %s folder; the index votes on single references (label section)", manifest_path,
+                     detect_layout(manifest_path))
+    else:
+        manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
     place_labels(manifest.rows, manifest.columns, label, str(manifest.source))  # fail early
     loaded = load_model(model, weights=weights, input_size=input_size, pooling=pooling)
     geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
+    if rotations is not None and rotations < 1:
+        raise OptionError(f"--rotations must be >= 1, got {rotations}")
+    rotations = usable_rotations(rotations or (QUERY_ROTATIONS if geo.yaw != "none" else 1), geo)
     from placerec.backends import choose, onnx_failed
 
     choice = choose(loaded, options, allow_bf16=options.features is None)
@@ -108,6 +132,7 @@ def build_index(
     if not ok.any():
         raise PlacerecError(f"{manifest.source}: no image could be embedded; check the files")
     meta: dict[str, Any] = {"model": model_record(loaded), "geometry": geo.to_dict(), "label": label,
+            "rotations": rotations,
             "manifest": str(Path(manifest_path).resolve()),
             "backend": {"built_with": built_with, "source": choice.source, "ms_per_image": choice.ms_per_image,
                         "cosine_to_fp32": choice.cosine}}

@@ -103,7 +103,7 @@ class ImageDataset(Dataset):
             return i, None, str(e)
 
 
-def _collate(items: list[tuple[int, np.ndarray | None, str | None]]
+def collate_images(items: list[tuple[int, np.ndarray | None, str | None]]
              ) -> tuple[list[int], torch.Tensor | None, list[tuple[int, str]]]:
     ok = [(i, a) for i, a, e in items if a is not None]
     errors = [(i, e) for i, a, e in items if e is not None]
@@ -257,7 +257,7 @@ def embed(
     if len(todo):
         ds = ImageDataset([files[i] for i in todo], geometry, cfg.input_size, cfg.mean, cfg.std)
         workers = options.workers if len(todo) >= 4 * options.batch_size else 0
-        loader = make_loader(ds, options.batch_size, workers, collate_fn=_collate)
+        loader = make_loader(ds, options.batch_size, workers, collate_fn=collate_images)
         prepare_model(model, options)
         bad = 0
         n_batches = (len(todo) + options.batch_size - 1) // options.batch_size

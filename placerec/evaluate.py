@@ -74,6 +74,14 @@ def hits_by_label(cand_labels: np.ndarray, query_labels: np.ndarray) -> np.ndarr
     return (cand_labels == q) & (cand_labels != "")
 
 
+def hits_by_ids(cand_ids: np.ndarray, listed: list[np.ndarray]) -> np.ndarray:
+    """``[Q, K]`` bool: candidate id is among the query's listed positive ids (padding -1 never matches)."""
+    hits = np.zeros(cand_ids.shape, bool)
+    for i, p in enumerate(listed):
+        hits[i] = np.isin(cand_ids[i], p) & (cand_ids[i] >= 0)
+    return hits
+
+
 def hits_by_radius(cand_xy: np.ndarray, query_xy: np.ndarray, radius: float) -> np.ndarray:
     """``[Q, K]`` bool: candidate within ``radius`` metres of the query (NaN never matches)."""
     d = np.linalg.norm(cand_xy - query_xy[:, None, :], axis=2)
@@ -136,8 +144,10 @@ def evaluate_index(
     split: str | None = None,
     search_params: str | None = None,
     geometry: CameraGeometry | None = None,
+    rotations: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate an index on a labelled query manifest; write a report folder when ``out_dir`` is set.
+    ``rotations``: yaw rotations each query is matched at (default: the index's, meta.json).
 
     The queries are cropped with ``geometry``, else the ``camera.json`` beside the query manifest,
     else the index's geometry. Returns the report dict (also written as ``report.json``).
@@ -147,8 +157,24 @@ def evaluate_index(
     Positives.parse(positives)  # bad options fail before the index and its embedder load
     _check_counts(latency_samples)
     loc = IndexLocalizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
-                         search_params=search_params, geometry=geometry)
-    manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
+                         search_params=search_params, geometry=geometry, rotations=rotations)
+    if options.features is not None and loc.rotations > 1:
+        raise OptionError(f"--features {options.features}: holds one unturned vector per image, and {index_dir} "
+                          f"matches each query at {loc.rotations} yaw rotations; drop --features, or pass "
+                          "--rotations 1 to match the stored vectors as they are")
+    from placerec.layouts import detect_layout, listed_ids, read_layout
+
+    layout = read_layout(query_manifest) if detect_layout(query_manifest) else None
+    listed = None
+    if layout is not None:  # a public benchmark's folder: its queries; by default its own ground truth
+        manifest = layout.queries.split(split)
+        if positives == "cell" and layout.radius is not None:
+            positives = f"radius:{layout.radius:g}"
+        elif positives == "cell" and layout.positives is not None:
+            positives = "listed"
+            listed = listed_ids(layout, [str(r.get("path", "")) for r in loc.index.references], str(index_dir))
+    else:
+        manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
     if (geometry is None and camera_json(manifest).is_file()) or isinstance(geometry, ModelOnly):
         loc.geometry = resolve_geometry(manifest, geometry)  # the queries' own camera, when they say so
     refs = {str(r.get("path", "")) for r in loc.index.references}
@@ -159,10 +185,10 @@ def evaluate_index(
                     "with --split test)", shared, len(manifest.files), index_dir)
     config = {"index": str(Path(index_dir).resolve()), "queries": str(Path(query_manifest).resolve()),
               "split": split, "positives": positives, "k": k, "weighting": weighting, "threshold": threshold,
-              "mode": "retrieval", "queries_in_index": shared, "label": loc.label_kind,
+              "mode": "retrieval", "rotations": loc.rotations, "queries_in_index": shared, "label": loc.label_kind,
               "model": loc.index.meta["model"]["spec"],
               "backend": "torch-bf16" if loc.options.bf16 else loc.options.backend}
-    return evaluate(loc, manifest, positives, config, out_dir, latency_samples, worst, str(index_dir))
+    return evaluate(loc, manifest, positives, config, out_dir, latency_samples, worst, str(index_dir), listed)
 
 
 def evaluate_checkpoint(
@@ -195,10 +221,12 @@ def evaluate_checkpoint(
 
 def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[str, Any],
              out_dir: str | Path | None = None, latency_samples: int = 20, worst: int = 6,
-             source: str = "") -> dict[str, Any]:
+             source: str = "", listed: list[np.ndarray] | None = None) -> dict[str, Any]:
     """Evaluate any :class:`~placerec.localizer.Localizer` on a labelled manifest: recall@k of its
-    ranked candidates, accuracy and metric error of its answers, latency at batch 1."""
-    pos = Positives.parse(positives)
+    ranked candidates, accuracy and metric error of its answers, latency at batch 1. ``listed``: per
+    query, the reference ids that are its positives (a benchmark's ground truth; ``positives`` is then
+    ``"listed"``)."""
+    pos = Positives.parse(positives) if listed is None else Positives("listed")
     _check_counts(latency_samples)
     if pos.kind == "radius" and not manifest.has_xy:
         raise PlacerecError(f"{manifest.source}: --positives radius needs x,y columns; add them or use cell")
@@ -209,6 +237,7 @@ def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[st
     if not ok.all():
         manifest = manifest.subset(np.flatnonzero(ok))
         out = out[ok]
+        listed = None if listed is None else [listed[i] for i in np.flatnonzero(ok)]
     results = loc.results(out, [str(f) for f in manifest.files], max(max(KS), config.get("k", 5)))
     answers = [r.answer for r in results]
     q_xy = manifest.xy()
@@ -222,6 +251,9 @@ def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[st
         hits = hits_by_radius(np.stack([r.xy for r in results]) if results else np.zeros((0, 1, 2)), q_xy,
                               pos.radius)
         has_pos = _any_within(loc.place_xy, q_xy, pos.radius)
+    elif listed is not None:
+        hits = hits_by_ids(np.stack([r.ids for r in results]) if results else np.zeros((0, 1), np.int64), listed)
+        has_pos = np.array([len(p) > 0 for p in listed], bool)
     else:
         places = loc.place_labels(pos.kind)
         q_labels = manifest.labels(pos.kind)
@@ -237,12 +269,15 @@ def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[st
                 f"{len(places)} classes of {source} (e.g. {places[0]}); evaluate it on data labelled like its "
                 "training set")
     vote_labels, vote_truth = _vote_truth(manifest, loc)
+    by_radius = recall_by_radius(results, loc, q_xy) if loc.mode != "regress" else {}
     report = summarise(hits=hits, has_pos=has_pos, answers=answers, vote_truth=vote_truth, q_xy=q_xy, config=config,
                        ranked=loc.mode != "regress")
     if loc.mode == "regress":
         report["error"]["l1_m"] = float(np.nanmean(np.abs(report["_per_query"]["est"] - q_xy)))
         report["recall"] = {}
         report["queries_without_positive"] = 0
+    if by_radius:
+        report["recall_radius"] = by_radius
     n_lat = min(latency_samples, len(manifest))
     picks: list[int] = np.linspace(0, len(manifest) - 1, n_lat).round().astype(int).tolist() if n_lat else []
     timings = [loc.query_timed(manifest.files[i]).timings for i in progress.track(picks, desc="timing queries")]
@@ -253,6 +288,22 @@ def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[st
         write_report(out_dir, report, manifest, answers, vote_truth, q_xy, hits, has_pos, shown, vote_labels,
                      worst if shown else 0)
     return report
+
+
+def recall_by_radius(results: list[Any], loc: Localizer, q_xy: np.ndarray,
+                     radii: tuple[float, ...] = WITHIN_M) -> dict[str, dict[str, float]]:
+    """recall@k with positives = the references within each radius (metres) of the query's true
+    position, beside whatever ``--positives`` scores: ``{"0.5": {"1": r1, "5": r5, ...}, ...}``.
+    Empty where the queries or the references have no x,y."""
+    ok = np.isfinite(q_xy).all(axis=1)
+    if not results or not ok.any() or not np.isfinite(loc.place_xy).all():
+        return {}
+    cand_xy = np.stack([r.xy for r in results])[ok]
+    out = {}
+    for r in radii:
+        rec = recall_at_k(hits_by_radius(cand_xy, q_xy[ok], r), _any_within(loc.place_xy, q_xy[ok], r))
+        out[f"{r:g}"] = {str(k): v for k, v in rec.items()}
+    return out
 
 
 def _check_counts(latency_samples: int) -> None:
@@ -402,6 +453,11 @@ def format_summary(report: dict[str, Any]) -> str:
         lines.append(f"recall@k  n/a: none of the {report['queries']} queries has a positive in the map")
     elif rec:
         lines.append("recall@k  " + "  ".join(f"@{k}: {100 * v:5.1f}%" for k, v in rec.items()))
+    for r, rr in (report.get("recall_radius") or {}).items():
+        if not any(v is not None and np.isfinite(v) for v in rr.values()):
+            continue  # no query has a reference that close
+        lines.append(f"within {r} m  " + "  ".join(f"@{k}: {100 * v:5.1f}%" for k, v in rr.items()
+                                                  if v is not None and np.isfinite(v)))
     e = report["error"]
     if report["accuracy"] is not None and np.isfinite(report["accuracy"]):
         lines.append(f"voted accuracy: {100 * report['accuracy']:.1f}%   unknown: {report['unknown']}   "

@@ -15,20 +15,26 @@ output of a batch (``outputs``), the ranked candidates (``search``) and the answ
 
 from __future__ import annotations
 
+import logging
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from placerec.embed import EmbedOptions, timed_input
 from placerec.errors import OptionError, PlacerecError
 from placerec.models.embedder import LoadedModel
-from placerec.omni import CameraGeometry
+from placerec.omni import CameraGeometry, yaw_matrix
 from placerec.vote import Answer
+
+log = logging.getLogger(__name__)
 
 STAGES = ("load", "preprocess", "embed", "search", "vote")
 
@@ -130,6 +136,12 @@ class Localizer(ABC):
 
     result_key: str = "neighbors"
 
+    @contextmanager
+    def single_view(self) -> Iterator[Localizer]:
+        """Within it, each image is matched as it is, with no yaw search of the localizer's own: for a
+        caller that turns the images itself and needs to know which turn matched (the tracker)."""
+        yield self
+
     # -- shared
     def results(self, outputs: np.ndarray, names: list[str], n: int | None = None) -> list[QueryResult]:
         """Results of outputs already computed, with ``max(k, n)`` candidates each."""
@@ -196,3 +208,103 @@ def open_localizer(path: str | Path, k: int = 5, options: EmbedOptions = EmbedOp
     if kw.get("rotations", 1) != 1:
         raise OptionError(f"{p}: --rotations applies to a classify or regress checkpoint, not to an index")
     return IndexLocalizer(path, k=k, options=options, **ix_kw)
+
+
+def merge_candidates(per_view: list[Candidates], n: int, lower_is_better: bool) -> tuple[Candidates, np.ndarray]:
+    """One ranked list per query from the candidates of several views (rotations) of it: each
+    place id keeps its best score over the views, then the best ``n``; and ``[Q, n]`` the view
+    each kept candidate came from (-1: padding)."""
+    ids = np.concatenate([c.ids for c in per_view], 1)
+    sc = np.concatenate([c.scores for c in per_view], 1).astype(np.float64)
+    labels = np.concatenate([c.labels for c in per_view], 1)
+    xy = np.concatenate([c.xy for c in per_view], 1)
+    key = np.where(ids >= 0, sc if lower_is_better else -sc, np.inf)
+    order = np.argsort(key, axis=1, kind="stable")
+    q = len(ids)
+    out_ids = np.full((q, n), -1, dtype=np.int64)
+    out_sc = np.full((q, n), np.nan)
+    out_lab = np.full((q, n), "", dtype=object)
+    out_xy = np.full((q, n, 2), np.nan)
+    out_view = np.full((q, n), -1, dtype=np.int64)
+    k = per_view[0].ids.shape[1]
+    for i in range(q):
+        seen: set[int] = set()
+        j = 0
+        for c in order[i]:
+            r = int(ids[i, c])
+            if r < 0 or r in seen:
+                continue
+            seen.add(r)
+            out_ids[i, j], out_sc[i, j], out_lab[i, j], out_xy[i, j] = r, sc[i, c], labels[i, c], xy[i, c]
+            out_view[i, j] = c // k
+            j += 1
+            if j == n:
+                break
+    return Candidates(out_ids, out_sc, out_lab, out_xy), out_view
+
+
+def usable_rotations(rotations: int, geometry: CameraGeometry) -> int:
+    """``rotations``, or 1 (said in the log) for a camera with no yaw to turn (``perspective``)."""
+    if rotations > 1 and geometry.yaw == "none":
+        log.info("a perspective camera has no yaw symmetry: each frame is matched as it is (1 rotation)")
+        return 1
+    return rotations
+
+
+def rotated_views(batch: torch.Tensor, n: int, geometry: CameraGeometry | None = None) -> list[torch.Tensor]:
+    """The batch turned by 0, 360/n, 2*360/n, ... degrees of yaw (test-time yaw averaging: a heading
+    change alone should not change the place): rotated about the image centre (circle models),
+    about the circle's centre in the frame's own pixels (``frame``), circularly shifted
+    (``equirect``); a ``perspective`` camera has no yaw to average over."""
+    if n == 1:
+        return [batch]
+    kind = geometry.yaw if geometry is not None else "rotate"
+    if kind == "none":
+        raise OptionError(f"--rotations {n}: a perspective camera has no yaw symmetry (turning changes what it sees); "
+                          "use --rotations 1")
+    width = batch.shape[3]
+    geo = geometry if geometry is not None else CameraGeometry(cx=0.0, cy=0.0, r_outer=1.0)  # about the centre
+    # F.affine_grid maps output to input in normalised coordinates (align_corners=False): the inverse of the
+    # augmentation's OpenCV map (omni.yaw_matrix, input to output pixels), so both paths turn alike
+    norm = np.array([[2 / width, 0, 1 / width - 1], [0, 2 / width, 1 / width - 1], [0, 0, 1]])
+    views = []
+    for i in range(n):
+        if kind == "shift":
+            rolled = torch.roll(batch, int(round(i * width / n)), dims=3)
+            views.append(rolled.contiguous(memory_format=torch.channels_last))
+            continue
+        forward = np.vstack([yaw_matrix(geo, width, 360.0 * i / n), [0.0, 0.0, 1.0]])
+        theta = torch.tensor((norm @ np.linalg.inv(forward) @ np.linalg.inv(norm))[:2], dtype=batch.dtype)
+        grid = F.affine_grid(theta.expand(len(batch), 2, 3), list(batch.shape), align_corners=False)
+        views.append(F.grid_sample(batch, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+                     .contiguous(memory_format=torch.channels_last))
+    return views
+
+
+def outputs_of_files(loc: Localizer, files: list[Path], options: EmbedOptions, desc: str
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(``loc.outputs`` of each image file ``[Q, ...]``, ``ok [Q]``), batched in this process with no
+    cache: the path of outputs that are not one embedding per file (class scores, yaw-searched
+    embeddings). A bad file raises unless ``options.skip_bad``."""
+    from torch.utils.data import DataLoader
+
+    from placerec import progress
+    from placerec.embed import ImageDataset, collate_images
+
+    cfg = loc.model.config
+    ds = ImageDataset(files, loc.input_geometry(files), cfg.input_size, cfg.mean, cfg.std)
+    dl = DataLoader(ds, batch_size=options.batch_size, collate_fn=collate_images, num_workers=0)
+    out: np.ndarray | None = None
+    ok = np.zeros(len(files), dtype=bool)
+    for idx, batch, errors in progress.track(dl, desc=desc):
+        for j, msg in errors:  # as embed() reports them
+            if not options.skip_bad:
+                raise PlacerecError(f"{files[j]}: {msg.split(': ', 1)[-1]}")
+            log.warning("%s: %s (skipped)", files[j], msg.split(": ", 1)[-1])
+        if len(idx):
+            vals = loc.outputs(batch)
+            if out is None:
+                out = np.full((len(files), *vals.shape[1:]), np.nan, dtype=vals.dtype)
+            out[idx] = vals
+            ok[idx] = True
+    return (out if out is not None else np.zeros((len(files), 0))), ok

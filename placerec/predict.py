@@ -8,6 +8,7 @@ candidate, no label). ``embed`` and ``pretext`` checkpoints need an index (``pla
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -15,13 +16,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from placerec import progress
-from placerec.embed import EmbedOptions, ImageDataset, _collate, prepare_model
+from placerec.embed import EmbedOptions, prepare_model
 from placerec.errors import OptionError, PlacerecError
-from placerec.localizer import Candidates, Localizer
+from placerec.localizer import Candidates, Localizer, outputs_of_files, rotated_views
 from placerec.models.embedder import LoadedModel, load_model
 from placerec.models.heads import task_net
-from placerec.omni import CameraGeometry, yaw_matrix
+from placerec.omni import CameraGeometry
 from placerec.vote import Answer
 
 
@@ -90,21 +90,7 @@ class CheckpointLocalizer(Localizer):
 
     def outputs_for_files(self, files: list[Path], desc: str = "predicting", skip_bad: bool = False,
                           use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        from torch.utils.data import DataLoader
-
-        cfg = self.model.config
-        ds = ImageDataset(files, self.input_geometry(files), cfg.input_size, cfg.mean, cfg.std)
-        dl = DataLoader(ds, batch_size=self.options.batch_size, collate_fn=_collate, num_workers=0)
-        width = 2 if self.mode == "regress" else len(self.classes)
-        out = np.full((len(files), width), np.nan, dtype=np.float64)
-        ok = np.zeros(len(files), dtype=bool)
-        for idx, batch, errors in progress.track(dl, desc=desc):
-            if errors and not skip_bad:
-                raise PlacerecError(errors[0][1])
-            if len(idx):
-                out[idx] = self.outputs(batch)
-                ok[idx] = True
-        return out, ok
+        return outputs_of_files(self, files, replace(self.options, skip_bad=skip_bad), desc)
 
     def search(self, outputs: np.ndarray, n: int) -> Candidates:
         q = len(outputs)
@@ -126,36 +112,6 @@ class CheckpointLocalizer(Localizer):
         cands_ = [{"rank": j + 1, "label": str(labels[j]), "probability": float(probs[j]),
                    "x": _num(xy[j, 0]), "y": _num(xy[j, 1])} for j in range(kk)]
         return ans, cands_
-
-
-def rotated_views(batch: torch.Tensor, n: int, geometry: CameraGeometry | None = None) -> list[torch.Tensor]:
-    """The batch turned by 0, 360/n, 2*360/n, ... degrees of yaw (test-time yaw averaging: a heading
-    change alone should not change the place): rotated about the image centre (circle models),
-    about the circle's centre in the frame's own pixels (``frame``), circularly shifted
-    (``equirect``); a ``perspective`` camera has no yaw to average over."""
-    if n == 1:
-        return [batch]
-    kind = geometry.yaw if geometry is not None else "rotate"
-    if kind == "none":
-        raise OptionError(f"--rotations {n}: a perspective camera has no yaw symmetry (turning changes what it sees); "
-                          "use --rotations 1")
-    width = batch.shape[3]
-    geo = geometry if geometry is not None else CameraGeometry(cx=0.0, cy=0.0, r_outer=1.0)  # about the centre
-    # F.affine_grid maps output to input in normalised coordinates (align_corners=False): the inverse of the
-    # augmentation's OpenCV map (omni.yaw_matrix, input to output pixels), so both paths turn alike
-    norm = np.array([[2 / width, 0, 1 / width - 1], [0, 2 / width, 1 / width - 1], [0, 0, 1]])
-    views = []
-    for i in range(n):
-        if kind == "shift":
-            rolled = torch.roll(batch, int(round(i * width / n)), dims=3)
-            views.append(rolled.contiguous(memory_format=torch.channels_last))
-            continue
-        forward = np.vstack([yaw_matrix(geo, width, 360.0 * i / n), [0.0, 0.0, 1.0]])
-        theta = torch.tensor((norm @ np.linalg.inv(forward) @ np.linalg.inv(norm))[:2], dtype=batch.dtype)
-        grid = F.affine_grid(theta.expand(len(batch), 2, 3), list(batch.shape), align_corners=False)
-        views.append(F.grid_sample(batch, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-                     .contiguous(memory_format=torch.channels_last))
-    return views
 
 
 def _num(v: float) -> float | None:

@@ -5,6 +5,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -16,7 +18,14 @@ from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model
 from placerec.errors import PlacerecError
 from placerec.index import PlaceIndex
 from placerec.index.store import STAGE_META, set_search_params
-from placerec.localizer import Candidates, Localizer
+from placerec.localizer import (
+    Candidates,
+    Localizer,
+    merge_candidates,
+    outputs_of_files,
+    rotated_views,
+    usable_rotations,
+)
 from placerec.manifest import place_labels
 from placerec.models.embedder import LoadedModel, load_recorded_model
 from placerec.omni import CameraGeometry
@@ -37,7 +46,8 @@ class IndexLocalizer(Localizer):
 
     def __init__(self, index_dir: str | Path, k: int = 5, weighting: str = "inverse",
                  threshold: float | None = None, options: EmbedOptions = EmbedOptions(),
-                 geometry: CameraGeometry | None = None, search_params: str | None = None) -> None:
+                 geometry: CameraGeometry | None = None, search_params: str | None = None,
+                 rotations: int | None = None) -> None:
         check_vote_options(k, threshold)
         self.index_dir = Path(index_dir)
         self.index = PlaceIndex.load(self.index_dir, require=STAGE_META)
@@ -51,6 +61,9 @@ class IndexLocalizer(Localizer):
         self.labels = place_labels(self.index.references, self.index.columns, self.label_kind, str(index_dir))
         self.xy = self.index.xy()
         self.k = k
+        # yaw search: each query is matched at this many rotations (a robot passes a place facing any
+        # way; its references may all face one); meta.json records the build's choice
+        self.rotations = usable_rotations(int(rotations or self.index.meta.get("rotations", 1)), self.geometry)
         self.weighting = weighting
         self.threshold = threshold
         from placerec.backends import effective_options
@@ -73,19 +86,43 @@ class IndexLocalizer(Localizer):
             return self.labels
         return place_labels(self.index.references, self.index.columns, kind, str(self.index_dir))
 
+    @contextmanager
+    def single_view(self) -> Iterator[IndexLocalizer]:
+        rotations, self.rotations = self.rotations, 1
+        try:
+            yield self
+        finally:
+            self.rotations = rotations
+
     def outputs(self, batch: torch.Tensor) -> np.ndarray:
-        return run_model(self.model, batch, self.options)
+        """``[B, D]`` embeddings, or with :attr:`rotations` R > 1 ``[B, R * D]``: the embeddings of the
+        R yaw rotations of each image side by side (:meth:`search` splits them)."""
+        if self.rotations == 1:
+            return run_model(self.model, batch, self.options)
+        views = torch.cat(rotated_views(batch, self.rotations, self.geometry))  # view-major: row r * B + i
+        out = run_model(self.model, views, self.options)
+        return out.reshape(self.rotations, len(batch), -1).transpose(1, 0, 2).reshape(len(batch), -1)
 
     def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
                           use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
         opts = replace(self.options, skip_bad=skip_bad)
-        if not use_cache:
+        if not use_cache or self.rotations > 1:  # the cache holds one vector per file, unturned
             opts = replace(opts, cache_dir=None, features=None)
-        return embed_files(self.model, files, self.input_geometry(files), opts, desc=desc)
+        if self.rotations == 1:
+            return embed_files(self.model, files, self.input_geometry(files), opts, desc=desc)
+        return outputs_of_files(self, files, opts, f"{desc} x {self.rotations} rotations")
 
     def search(self, outputs: np.ndarray, n: int) -> Candidates:
-        dist, ids = self.index.search(outputs, n)
-        return Candidates.of_references(ids, dist, self.labels, self.xy)
+        """The ``n`` nearest references; with rotations, each reference at its best rotation of the query."""
+        if self.rotations == 1 or outputs.shape[1] == self.model.embedder.dim:
+            dist, ids = self.index.search(outputs, n)
+            return Candidates.of_references(ids, dist, self.labels, self.xy)
+        per_view = outputs.reshape(len(outputs), self.rotations, -1).transpose(1, 0, 2)
+        dist, ids = self.index.search(np.ascontiguousarray(per_view.reshape(-1, per_view.shape[2])), n)
+        b = len(outputs)
+        views = [Candidates.of_references(ids[r * b:(r + 1) * b], dist[r * b:(r + 1) * b], self.labels, self.xy)
+                 for r in range(self.rotations)]
+        return merge_candidates(views, n, lower_is_better=True)[0]
 
     def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
         ids, dist = cands.ids[i, : self.k], cands.scores[i, : self.k]

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from placerec.errors import OptionError, PlacerecError
-from placerec.localizer import Candidates, Localizer
+from placerec.localizer import Candidates, Localizer, merge_candidates, usable_rotations
 from placerec.manifest import Manifest
 from placerec.vote import vote_weights
 
@@ -602,54 +602,13 @@ def place_costs(loc: Localizer, cands: Candidates, i: int, places: Places) -> np
     return cost
 
 
-def merge_candidates(per_view: list[Candidates], n: int, lower_is_better: bool) -> tuple[Candidates, np.ndarray]:
-    """One ranked list per query from the candidates of several views (rotations) of it: each
-    place id keeps its best score over the views, then the best ``n``; and ``[Q, n]`` the view
-    each kept candidate came from (-1: padding)."""
-    ids = np.concatenate([c.ids for c in per_view], 1)
-    sc = np.concatenate([c.scores for c in per_view], 1).astype(np.float64)
-    labels = np.concatenate([c.labels for c in per_view], 1)
-    xy = np.concatenate([c.xy for c in per_view], 1)
-    key = np.where(ids >= 0, sc if lower_is_better else -sc, np.inf)
-    order = np.argsort(key, axis=1, kind="stable")
-    q = len(ids)
-    out_ids = np.full((q, n), -1, dtype=np.int64)
-    out_sc = np.full((q, n), np.nan)
-    out_lab = np.full((q, n), "", dtype=object)
-    out_xy = np.full((q, n, 2), np.nan)
-    out_view = np.full((q, n), -1, dtype=np.int64)
-    k = per_view[0].ids.shape[1]
-    for i in range(q):
-        seen: set[int] = set()
-        j = 0
-        for c in order[i]:
-            r = int(ids[i, c])
-            if r < 0 or r in seen:
-                continue
-            seen.add(r)
-            out_ids[i, j], out_sc[i, j], out_lab[i, j], out_xy[i, j] = r, sc[i, c], labels[i, c], xy[i, c]
-            out_view[i, j] = c // k
-            j += 1
-            if j == n:
-                break
-    return Candidates(out_ids, out_sc, out_lab, out_xy), out_view
-
-
-def usable_rotations(rotations: int, geometry: Any) -> int:
-    """``rotations``, or 1 (said in the log) for a camera with no yaw to turn (``perspective``)."""
-    if rotations > 1 and geometry.yaw == "none":
-        log.info("a perspective camera has no yaw symmetry: each frame is matched as it is (1 rotation)")
-        return 1
-    return rotations
-
-
 def rotated_candidates(loc: Localizer, batch: Any, n: int, rotations: int) -> tuple[Candidates, np.ndarray]:
     """The ``n`` best candidates of each image of a preprocessed batch over ``rotations`` yaw
     rotations of it, and ``[B, n]`` the view each came from: all views go through the network in
     chunks of ``max(batch size, rotations)`` images (one pass for a single frame) and one search."""
     import torch
 
-    from placerec.predict import rotated_views
+    from placerec.localizer import rotated_views
 
     if rotations == 1:
         c = loc.search(loc.outputs(batch), n)
@@ -657,8 +616,9 @@ def rotated_candidates(loc: Localizer, batch: Any, n: int, rotations: int) -> tu
     b = len(batch)
     views = torch.cat(rotated_views(batch, rotations, loc.geometry))  # view-major: row r * b + i
     step = max(loc.options.batch_size, rotations)
-    out = np.concatenate([loc.outputs(views[s:s + step]) for s in range(0, len(views), step)])
-    c = loc.search(out, n)
+    with loc.single_view():  # these views are the yaw search; which one matched gives the heading
+        out = np.concatenate([loc.outputs(views[s:s + step]) for s in range(0, len(views), step)])
+        c = loc.search(out, n)
     per_view = [Candidates(c.ids[r * b:(r + 1) * b], c.scores[r * b:(r + 1) * b], c.labels[r * b:(r + 1) * b],
                            c.xy[r * b:(r + 1) * b]) for r in range(rotations)]
     return merge_candidates(per_view, n, loc.mode == "retrieval")
@@ -675,18 +635,19 @@ def observe(loc: Localizer, files: list[Path], n: int, rotations: int = 1, use_c
         raise OptionError(f"--rotations must be >= 1, got {rotations}")
     rotations = usable_rotations(rotations, loc.geometry)
     if rotations == 1:
-        out, ok = loc.outputs_for_files(files, desc="embedding frames", skip_bad=skip_bad, use_cache=use_cache)
-        cands = loc.search(out, n)
+        with loc.single_view():  # as it is: the tracker takes the match's heading from the reference's
+            out, ok = loc.outputs_for_files(files, desc="embedding frames", skip_bad=skip_bad, use_cache=use_cache)
+            cands = loc.search(out, n)
         view = np.where(cands.ids >= 0, 0, -1)
     else:
         from torch.utils.data import DataLoader
 
         from placerec import progress
-        from placerec.embed import ImageDataset, _collate
+        from placerec.embed import ImageDataset, collate_images
 
         cfg = loc.model.config
         dl = DataLoader(ImageDataset(files, loc.geometry, cfg.input_size, cfg.mean, cfg.std),
-                        batch_size=loc.options.batch_size, collate_fn=_collate, num_workers=0)
+                        batch_size=loc.options.batch_size, collate_fn=collate_images, num_workers=0)
         parts = []
         for _idx, batch, errors in progress.track(dl, desc=f"embedding frames x {rotations} rotations"):
             if errors:

@@ -14,6 +14,7 @@ import torch
 
 from placerec.camera import resolve_geometry
 from placerec.errors import OptionError, PlacerecError
+from placerec.localizer import rotated_views
 from placerec.manifest import read_manifest
 from placerec.omni import (
     CameraGeometry,
@@ -25,7 +26,6 @@ from placerec.omni import (
     turn_input,
     yaw_matrix,
 )
-from placerec.predict import rotated_views
 
 DATA = Path(__file__).parent / "data"
 KINDS = {"fisheye_fau.jpg": "circle", "frame_fau.jpg": "frame", "mirror_lab.jpg": "catadioptric",

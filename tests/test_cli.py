@@ -24,10 +24,10 @@ def built(tiny_wh, tmp_path_factory):
 def test_build_query_evaluate(tiny_wh, built, tmp_path):
     info = json.loads(run("index", "info", built, "--json").output)
     assert info["references"] == 48 and info["places"] == 24 and info["model"] == "resnet18"
-    q = tiny_wh / "sweep_02" / "a0_r03_c1.jpg"
+    q = tiny_wh / "sweep_02" / "q0003.jpg"  # a held-out robot query
     r = run("query", built, q, "--k", "3", "--json")
     obj = json.loads(r.output.strip().splitlines()[0])
-    assert obj["query"].endswith("a0_r03_c1.jpg")
+    assert obj["query"].endswith("q0003.jpg")
     assert [n["rank"] for n in obj["neighbors"]] == [1, 2, 3]
     assert set(obj["answer"]) == {"label", "x", "y", "confidence", "unknown"}
     table = run("query", built, q, "--quiet").output

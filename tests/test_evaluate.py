@@ -126,3 +126,22 @@ def test_worst_queries_mosaic_shows_each_query_and_its_neighbours(tmp_path):
     assert (tile(0, 2) == 235).all() and (tile(1, 2) == 235).all() and (tile(0, 3) == 235).all()
     caption = m[TILE:TILE + CAPTION, :TILE]
     assert (caption < 128).any() and (m[TILE:TILE + CAPTION, 3 * TILE:] == 255).all()  # text, and none for no tile
+
+
+def test_recall_by_radius_counts_a_reference_within_each_radius():
+    """Hand-computed: query 0's first candidate is 0.4 m away (a hit at 0.5 m), query 1's first is 1.5 m
+    and its second 0.8 m (a hit at 1 m from rank 2), query 2 has no reference within 0.5 m in the map.
+    Fails if the radius is compared squared, or queries without a positive are scored as misses."""
+    from types import SimpleNamespace
+
+    from placerec.evaluate import recall_by_radius
+
+    refs = np.array([[0.0, 0.4], [0.0, 1.5], [3.0, 0.8], [10.0, 10.0]])
+    q = np.array([[0.0, 0.0], [3.0, 0.0], [8.5, 10.0]])
+    loc = SimpleNamespace(place_xy=refs)
+    res = [SimpleNamespace(xy=refs[[0, 3]]), SimpleNamespace(xy=refs[[1, 2]]), SimpleNamespace(xy=refs[[3, 0]])]
+    out = recall_by_radius(res, loc, q)
+    assert out["0.5"]["1"] == 1.0  # only query 0 has a reference within 0.5 m, and it is ranked first
+    assert out["1"]["1"] == pytest.approx(0.5) and out["1"]["5"] == 1.0  # query 1 from rank 2
+    assert out["2"]["1"] == pytest.approx(2 / 3) and out["2"]["5"] == 1.0  # query 2's reference is 1.5 m away
+    assert recall_by_radius(res, SimpleNamespace(place_xy=np.full((4, 2), np.nan)), q) == {}

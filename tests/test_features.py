@@ -241,7 +241,7 @@ def test_embed_command_then_index_build_and_evaluate_with_features(tiny_wh, tmp_
     assert (tmp_path / "plain" / "references.csv").read_bytes() == (tmp_path / "feat" / "references.csv").read_bytes()
     monkeypatch.setattr(embed_mod, "run_model", real)
     ev = ["evaluate", tmp_path / "plain", tiny_wh / "manifest.csv", "--split", "test", "--latency-samples", "0",
-          "--workers", "0", "--batch", "1", "--quiet"]
+          "--workers", "0", "--batch", "1", "--quiet", "--rotations", "1"]  # stored vectors are unturned
     cli("embed", tiny_wh / "manifest.csv", "--split", "test", "--model", tmp_path / "plain", "--out", tmp_path / "Q",
         "--workers", "0", "--batch", "1", "--quiet")
     cli(*ev, "--out", tmp_path / "r1", "--no-cache")
@@ -251,5 +251,8 @@ def test_embed_command_then_index_build_and_evaluate_with_features(tiny_wh, tmp_
     r1, r2 = (json.loads((tmp_path / r / "report.json").read_text()) for r in ("r1", "r2"))
     assert r1["recall"] == r2["recall"] and r1["error"] == r2["error"]
     cli("evaluate", tmp_path / "plain", tiny_wh / "manifest.csv", "--features", tmp_path / "Z", "--split", "test",
-            "--latency-samples", "0", "--workers", "0", "--quiet")
+        "--latency-samples", "0", "--workers", "0", "--quiet", "--rotations", "1")
+    turned = cli("evaluate", tmp_path / "plain", tiny_wh / "manifest.csv", "--features", tmp_path / "Z", "--split",
+                 "test", "--workers", "0", "--quiet", code=2)  # the index's yaw search needs turned queries
+    assert "--rotations 1" in turned.output and "\n" not in turned.output.strip()
     assert json.loads(cli("embed", "info", tmp_path / "Z", "--json").output)["vectors"] == 24

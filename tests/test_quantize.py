@@ -81,7 +81,8 @@ def test_int8_index_carries_its_model_and_queries_run_it(int8_index, tiny_wh):
     ref = loc.index.references[5]["path"]
     from pathlib import Path
 
-    v, ok = loc.outputs_for_files([Path(ref)])
+    with loc.single_view():  # the image as it is: one vector, searched directly
+        v, ok = loc.outputs_for_files([Path(ref)])
     d, i = loc.index.search(v, 1)
     assert ok.all() and i[0, 0] == 5 and d[0, 0] < 1e-6
     # the fp32 network gives a different vector for the same image (else this test proves nothing)
@@ -101,7 +102,8 @@ def test_int8_index_add_uses_the_int8_model_and_damage_is_refused(int8_index, ti
     idx, added = add_to_index(copy, tiny_wh / "int8_add.csv", EmbedOptions(workers=0, cache_dir=None))
     assert added == 3 and quantize.INT8_FILE in PlaceIndex.load(copy).attachments
     loc = IndexLocalizer(copy, k=1, options=EmbedOptions(workers=0))
-    v, _ = loc.outputs_for_files([tiny_wh / test_rows[0]["path"]])
+    with loc.single_view():
+        v, _ = loc.outputs_for_files([tiny_wh / test_rows[0]["path"]])
     d, i = loc.index.search(v, 1)
     assert i[0, 0] == len(idx) - 3 and d[0, 0] < 1e-6
     data = (copy / quantize.INT8_FILE).read_bytes()

@@ -277,7 +277,9 @@ def test_rendered_drive_has_truth_odometry_and_a_kidnap(drive):
     odo = np.array([[float(r["x_odom"]), float(r["y_odom"])] for r in rows])
     assert np.hypot(*(odo[k] - odo[k - 1])) < 0.2  # the odometry did not see the kidnap
     days = {r["day"] for r in rows}
-    assert days == {"2"}  # the held-out sweep of 3
+    from placerec.synth.warehouse import QUERY_DAY
+
+    assert days == {str(QUERY_DAY + 2)}  # the query day of the held-out sweep of 3
 
 
 def test_track_cli_json_lines_and_evaluate_track_report(drive):

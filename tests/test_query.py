@@ -1,0 +1,50 @@
+"""Yaw search at query time (an index's ``rotations``): a robot passes a place facing any way."""
+
+import cv2
+import numpy as np
+import pytest
+
+from placerec.build import build_index
+from placerec.embed import EmbedOptions
+from placerec.query import IndexLocalizer
+
+FP32 = EmbedOptions(workers=0, bf16=False, backend="torch", cache_dir=None)
+
+
+@pytest.fixture(scope="module")
+def rot_index(tiny_wh, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rot") / "idx"
+    build_index(tiny_wh / "manifest.csv", out, model="resnet18", weights="random", input_size=64, split="train",
+                options=FP32)
+    return out
+
+
+def test_a_query_turned_half_way_finds_its_place_with_quarter_turn_search(rot_index, tiny_wh, tmp_path):
+    """The same reference image turned by 180 degrees is found first by the default yaw search (4 quarter
+    turns), while matched once, as it is, it is not even among the 5 nearest. Fails if the rotated
+    embeddings are split per view in the wrong order, or the merge keeps a worse view."""
+    loc = IndexLocalizer(rot_index, k=5, options=FP32)
+    assert loc.rotations == 4 and loc.index.meta["rotations"] == 4
+    refs = loc.index.references
+    i = len(refs) // 2
+    img = cv2.imread(str(tiny_wh / refs[i]["path"]))
+    turned = tmp_path / "turned.png"
+    cv2.imwrite(str(turned), cv2.rotate(img, cv2.ROTATE_180))
+    res = loc.query([turned])[0]
+    assert int(res.ids[0]) == i
+    once = IndexLocalizer(rot_index, k=5, options=FP32, rotations=1).query([turned])[0]
+    d_once = float(once.scores[list(map(int, once.ids)).index(i)]) if i in set(map(int, once.ids)) else np.inf
+    assert d_once > 3 * float(res.scores[0])
+    same = IndexLocalizer(rot_index, k=5, options=FP32).query([tiny_wh / refs[i]["path"]])[0]
+    assert int(same.ids[0]) == i  # unturned: the same answer as before
+
+
+def test_rotations_are_recorded_and_a_perspective_camera_matches_once(tiny_wh, tmp_path):
+    from placerec.omni import CameraGeometry
+
+    out = build_index(tiny_wh / "manifest.csv", tmp_path / "p", model="resnet18", weights="random", input_size=64,
+                      split="train", options=FP32, geometry=CameraGeometry.whole_frame("perspective", 64, 64))
+    assert out.meta["rotations"] == 1
+    two = build_index(tiny_wh / "manifest.csv", tmp_path / "two", model="resnet18", weights="random",
+                      input_size=64, split="train", options=FP32, rotations=2)
+    assert two.meta["rotations"] == 2 and IndexLocalizer(tmp_path / "two", options=FP32).rotations == 2
