@@ -117,21 +117,33 @@ def ensure_k_results(index: faiss.Index, k: int) -> None:
 def recall_against_exact(index: faiss.Index, vectors: np.ndarray, k: int = 10, n_queries: int = TUNE_QUERIES,
                          seed: int = 0) -> tuple[float, np.ndarray, np.ndarray]:
     """recall@k of ``index`` against exact L2 search over ``vectors`` (its own contents), with up to
-    ``n_queries`` stored vectors as queries: the share of the exact top-k that the index also returns.
-    Returns ``(recall, queries, exact ids)``."""
+    ``n_queries`` stored vectors as stand-ins for held-out queries: the share of the exact top-k that the
+    index also returns, each query's own vector masked out of both lists (a stored vector finds itself
+    at distance 0, which no real query does, so counting it would make recall optimistic). Returns
+    ``(recall, queries, exact ids)``, the query's own id as ``ref[:, 0]``."""
     n = len(vectors)
-    k = min(k, n)
+    k = min(k, n - 1)
     rng = np.random.default_rng(seed)
-    q = vectors[rng.choice(n, size=min(n_queries, n), replace=False)]
+    qid = rng.choice(n, size=min(n_queries, n), replace=False)
+    if k < 1:  # one vector: nothing but itself to find
+        return 1.0, vectors[qid], np.zeros((len(qid), 1), np.int64)
     exact = faiss.IndexFlatL2(vectors.shape[1])
     exact.add(vectors)
-    _, ref = exact.search(q, k)
-    return _overlap(index, q, ref, k), q, ref
+    _, ids = exact.search(vectors[qid], k + 1)
+    ref = np.column_stack([qid, _drop_self(ids, qid, k)])
+    return _overlap(index, vectors[qid], ref, k), vectors[qid], ref
+
+
+def _drop_self(ids: np.ndarray, qid: np.ndarray, k: int) -> np.ndarray:
+    """The first ``k`` ids of each row other than the row's own ``qid`` (rows of ``k + 1``)."""
+    return np.stack([[i for i in row if i != q][:k] for row, q in zip(ids.tolist(), qid.tolist())])
 
 
 def _overlap(index: faiss.Index, q: np.ndarray, ref: np.ndarray, k: int) -> float:
-    _, got = index.search(q, k)
-    return float(np.mean([len(set(a.tolist()) & set(b.tolist())) / k for a, b in zip(got, ref)]))
+    """Recall of the index's top-k (own id masked) against ``ref[:, 1:]`` (``ref[:, 0]``: the query's id)."""
+    _, got = index.search(q, k + 1)
+    got = _drop_self(got, ref[:, 0], k)
+    return float(np.mean([len(set(a.tolist()) & set(b.tolist())) / k for a, b in zip(got, ref[:, 1:])]))
 
 
 def autotune(index: faiss.Index, vectors: np.ndarray, target: float = TARGET_RECALL) -> dict[str, Any]:
@@ -146,7 +158,7 @@ def autotune(index: faiss.Index, vectors: np.ndarray, target: float = TARGET_REC
         r, _, _ = recall_against_exact(index, vectors)
         return {"search_params": "", "recall_at_10_vs_flat": r, "tried": {}}
     recall, q, ref = recall_against_exact(index, vectors)  # with the defaults, only for the queries/truth
-    k = ref.shape[1]
+    k = ref.shape[1] - 1
     tried: dict[str, float] = {}
     chosen = None
     for v in ladders[name]:

@@ -212,12 +212,31 @@ def _read_cache(path: Path) -> dict[str, Any]:
         return {}  # none yet, or damaged: measure again and rewrite
 
 
+@functools.lru_cache(maxsize=4)
+def _probe_images(size: int, n: int) -> np.ndarray:
+    """``n`` images of the built-in warehouse (fisheye, ``size`` px, poses along the aisle, sensor noise):
+    real-looking inputs for the fidelity check, where random noise would exercise other activations."""
+    from placerec.synth.warehouse import SceneConfig, WarehouseScene
+
+    scene = WarehouseScene(SceneConfig(rows=8, cols=3, size=size, seed=11))
+    rng = np.random.default_rng(0)
+    return np.stack([scene.render(0.3 + 0.3 * (i % 3), 0.3 + 0.6 * i / max(n - 1, 1) * 2, 45.0 * i, 0, rng)
+                     for i in range(n)])
+
+
+def probe_batch(model: LoadedModel, n: int) -> torch.Tensor:
+    """``[n, 3, S, S]``: :func:`_probe_images` normalised for ``model``."""
+    from placerec.omni import normalise
+
+    imgs = _probe_images(model.config.input_size, n)
+    return torch.from_numpy(np.stack([normalise(im, model.config.mean, model.config.std) for im in imgs]))
+
+
 def _measure(model: LoadedModel, options: EmbedOptions, cands: list[tuple[str, bool]]
              ) -> tuple[dict[str, float], dict[str, float]]:
-    """Milliseconds per image and smallest cosine to torch fp32, per candidate, on a seeded probe batch."""
-    s = model.config.input_size
-    g = torch.Generator().manual_seed(0)
-    x = torch.randn(min(PROBE_BATCH, options.batch_size), 3, s, s, generator=g)
+    """Milliseconds per image and smallest cosine to torch fp32, per candidate, on a probe batch of
+    rendered warehouse images (:func:`probe_batch`)."""
+    x = probe_batch(model, min(PROBE_BATCH, options.batch_size))
     ref = run_model(model, x, replace(options, backend="torch", bf16=False))
     ref = ref / np.maximum(np.linalg.norm(ref, axis=1, keepdims=True), 1e-12)
     ms: dict[str, float] = {}

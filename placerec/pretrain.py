@@ -100,27 +100,45 @@ def pretrain(
         torch.manual_seed(optim.seed + 2)
         net = PretextNet(emb, task.n_patches)
     net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-    ds = PretextDataset(manifest.files, geo, task, emb.config.mean, emb.config.std, samples_per_image, optim.seed,
+    train_files, val_files = held_out_images(manifest.files, optim.seed)
+    ds = PretextDataset(train_files, geo, task, emb.config.mean, emb.config.std, samples_per_image, optim.seed,
                         fixed=fixed_samples)
+    val = PretextDataset(val_files, geo, task, emb.config.mean, emb.config.std, 1, optim.seed + 7, fixed=True)
     meta = {"model": model, "init": init, "task": asdict(task), "optim": asdict(optim), "loss": loss,
             "samples_per_image": samples_per_image, "fixed_samples": fixed_samples, "images": len(manifest),
-            "data": str(Path(unlabelled).resolve())}
-    history = fit(PretextTask(net, ds, task, loss, geo, optim, workers, meta), optim, RunFiles(best=out, last=out),
-                  resume_state)
-    at_chance = stayed_at_chance(history, task, len(ds), init)
+            "held_out_images": len(val_files), "data": str(Path(unlabelled).resolve())}
+    history = fit(PretextTask(net, ds, task, loss, geo, optim, workers, meta, val), optim,
+                  RunFiles(best=out, last=out), resume_state)
+    at_chance = stayed_at_chance(history, task, len(val_files) or len(ds), init)
     if at_chance:
         log.warning("%s: %s", out, at_chance)
     return out
 
 
+VAL_SHARE, VAL_MAX = 0.1, 200  # unlabelled images held out to score the pretext (at least 20 images)
+
+
+def held_out_images(files: list[Path], seed: int) -> tuple[list[Path], list[Path]]:
+    """(training images, held-out images): a seeded :data:`VAL_SHARE` of the images, at most
+    :data:`VAL_MAX`, none below 20 images; the pretext never trains on the held-out ones."""
+    n_val = min(VAL_MAX, int(round(VAL_SHARE * len(files)))) if len(files) >= 20 else 0
+    pick = set(np.random.default_rng([seed, 31]).permutation(len(files))[:n_val].tolist())
+    return ([f for i, f in enumerate(files) if i not in pick], [f for i, f in enumerate(files) if i in pick])
+
+
 def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, samples: int,
                      init: str = "random") -> str | None:
-    """A sentence when the last epoch's training slot accuracy (fresh samples) is within 3 binomial
-    standard deviations of chance: the pretext taught the network nothing, so the checkpoint is a
-    random init in effect (the demo's setting does so for about one seed in three; docs/RESULTS.md §2e)."""
-    if not history or "train_slot_acc" not in history[-1]:
+    """A sentence when the last epoch's slot accuracy on the held-out images (``val_slot_acc``; the
+    training accuracy on fresh samples in runs without them) is within 3 binomial standard deviations
+    of chance (``samples``: the images it was measured on): the pretext taught the network nothing, so
+    the checkpoint is a random init in effect (the demo's setting does so for about one seed in
+    three; docs/RESULTS.md §2e)."""
+    if not history:
         return None
-    acc = float(history[-1]["train_slot_acc"])
+    key = "val_slot_acc" if "val_slot_acc" in history[-1] else "train_slot_acc"
+    if key not in history[-1]:
+        return None
+    acc = float(history[-1][key])
     slots = samples * (task.n_patches - task.first_informative_slot)
     margin = 3.0 * float(np.sqrt(task.chance * (1.0 - task.chance) / max(slots, 1)))
     if acc > task.chance + margin:
@@ -133,7 +151,9 @@ def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, sam
         what, other = "its weights are a random init in effect", ", or from --init imagenet"
     else:
         what, other = f"it learned nothing beyond its init ({init})", ""
-    return (f"the pretext stayed at chance (last epoch's slot accuracy {acc:.3f}, chance {task.chance:.3f}): {what}; "
+    where = "held-out" if key == "val_slot_acc" else "training"
+    return (f"the pretext stayed at chance (last epoch's {where} slot accuracy {acc:.3f}, chance {task.chance:.3f}): "
+            f"{what}; "
             f"train longer (--epochs){fewer}{other}{hint}")
 
 
@@ -142,7 +162,8 @@ def checkpoint_at_chance(meta: dict[str, Any]) -> str | None:
     the meta predates the fields it needs)."""
     try:
         task = RadialPatchTask(**meta["task"])
-        samples = int(meta["images"]) * int(meta.get("samples_per_image", 1))
+        held = int(meta.get("held_out_images") or 0)
+        samples = held or int(meta["images"]) * int(meta.get("samples_per_image", 1))
     except (KeyError, TypeError, ValueError):
         return None
     return stayed_at_chance(list(meta.get("history") or []), task, samples, str(meta.get("init", "random")))

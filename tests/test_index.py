@@ -248,3 +248,32 @@ def test_bf16_store_recall_against_float32_is_recorded():
     _, gt = search_exact(emb, emb[:50] + 0.01, 5)
     got = np.vstack([idx.search(emb[i:i + 1] + 0.01, 5)[1] for i in range(50)])
     assert np.mean([len(set(a) & set(b)) / 5 for a, b in zip(gt, got)]) >= 0.97
+
+
+def test_tuning_recall_masks_the_query_itself_and_matches_held_out_queries():
+    """A stored vector used as a tuning query finds itself, which no real query does: counting that
+    made the tuned recall optimistic. With the self-match masked the estimate is close to the recall
+    of truly held-out queries of the same distribution; unmasked it is well above. Fails if the mask
+    is dropped (or applied to one side only)."""
+    import faiss
+    from placerec.index.store import recall_against_exact
+
+    emb, _ = _clustered(n=3000)
+    held, stored = emb[:300], emb[300:]
+    index = faiss.index_factory(stored.shape[1], "IVF64,Flat")
+    index.train(stored)
+    index.add(stored)
+    faiss.ParameterSpace().set_index_parameters(index, "nprobe=2")
+    masked, _, ref = recall_against_exact(index, stored)
+    exact = faiss.IndexFlatL2(stored.shape[1])
+    exact.add(stored)
+    q = stored[ref[:, 0]]
+    _, truth = exact.search(q, 10)
+    _, got = index.search(q, 10)
+    unmasked = np.mean([len(set(a) & set(b)) / 10 for a, b in zip(got.tolist(), truth.tolist())])
+    _, truth_h = exact.search(held, 10)
+    _, got_h = index.search(held, 10)
+    held_out = np.mean([len(set(a) & set(b)) / 10 for a, b in zip(got_h.tolist(), truth_h.tolist())])
+    assert unmasked > masked + 0.02
+    assert abs(masked - held_out) < abs(unmasked - held_out)
+    assert (ref[:, 1:] != ref[:, :1]).all()  # the query's own id is never among its neighbours

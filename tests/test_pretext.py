@@ -414,3 +414,23 @@ def test_pretrain_on_a_labelled_manifest_leaves_out_its_test_rows(tiny_wh, tmp_p
     pretrain(tiny_wh / "manifest.csv", out, RadialPatchTask(3, out_size=32),
              optim=OptimConfig(epochs=1, lr=1e-3, batch=8, optimizer="adam"), workers=0)
     assert read_checkpoint(out)["meta"]["images"] == len(rows) - n_test
+
+
+def test_the_pretext_is_scored_on_images_it_never_trains_on(tmp_path):
+    """The held-out images are a seeded tenth (at most 200), disjoint from the training images, none
+    below 20 images; the checkpoint's meta says how many; a run logs val_slot_acc. Fails if the
+    pretext reports training accuracy only, or trains on its held-out images."""
+    from placerec.pretrain import VAL_MAX, held_out_images
+
+    files = [tmp_path / f"{i}.jpg" for i in range(150)]
+    tr, va = held_out_images(files, seed=0)
+    assert len(va) == 15 and not set(tr) & set(va) and len(tr) + len(va) == 150
+    assert held_out_images(files, seed=0) == (tr, va) and held_out_images(files, seed=1)[1] != va
+    assert held_out_images(files[:19], seed=0)[1] == []
+    assert len(held_out_images([tmp_path / f"{i}.jpg" for i in range(5000)], 0)[1]) == VAL_MAX
+    from placerec.pretrain import stayed_at_chance
+
+    task = RadialPatchTask(3, out_size=48, labels="absolute", max_rotation_deg=30.0)
+    memorised = [{"train_slot_acc": 0.95, "val_slot_acc": 0.34}]  # learned the training images, nothing else
+    assert "held-out slot accuracy 0.340" in stayed_at_chance(memorised, task, 200)
+    assert stayed_at_chance([{"train_slot_acc": 0.95, "val_slot_acc": 0.80}], task, 200) is None

@@ -359,3 +359,25 @@ def test_a_bad_init_file_is_one_line_saying_what_it_is(tmp_path):
         assert name == "dir.pt" or "state_dict" in msg, msg  # what to save instead
     with pytest.raises(PlacerecError, match=r"tensor.pt: expected a state dict .*found Tensor; save model.state_dict"):
         load_state_dict_file(tmp_path / "tensor.pt")
+
+
+def test_validation_holds_out_whole_sweeps(tmp_path):
+    """Validation rows are whole sweeps (days) the training rows never come from, about the asked share;
+    without a sweep/day/drive column, random rows with a warning. Fails with a random-row split on data
+    that has sweeps (validation images then sit within 3 cm of training images of the same day)."""
+    from placerec.manifest import Manifest
+    from placerec.tasks.labelled import split_rows
+
+    rows = [{"path": f"{s}_{i}.jpg", "cell": str(i), "sweep": str(s), "split": "test" if s == 9 else "train"}
+            for s in range(10) for i in range(20)]
+    m = Manifest(tmp_path / "m.csv", ["path", "cell", "sweep", "split"], rows, [tmp_path / r["path"] for r in rows])
+    tr, va = split_rows(m, 0.2, seed=0)
+    sweeps_tr = {rows[i]["sweep"] for i in tr}
+    sweeps_va = {rows[i]["sweep"] for i in va}
+    assert not sweeps_tr & sweeps_va and "9" not in sweeps_tr | sweeps_va
+    assert len(sweeps_va) == 2 and len(va) == 40 and len(tr) == 140
+    assert split_rows(m, 0.2, seed=1)[1].tolist() != va.tolist()  # the seed picks which sweeps
+    plain = [{"path": r["path"], "cell": r["cell"]} for r in rows[:20]]
+    one = Manifest(m.source, ["path", "cell"], plain, m.files[:20])
+    tr1, va1 = split_rows(one, 0.1, seed=0)
+    assert len(va1) == 2 and len(tr1) == 18

@@ -3,6 +3,7 @@ evaluation passes and the checkpoint fields (head description + head weights + g
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,8 @@ from placerec.models.heads import TaskNet
 from placerec.omni import CameraGeometry, load_cropped, normalise
 from placerec.trainer import OptimConfig, Task, seeded_order
 from placerec.workers import make_loader
+
+log = logging.getLogger(__name__)
 
 
 class LabelledDataset(Dataset):
@@ -44,23 +47,48 @@ class LabelledDataset(Dataset):
         return torch.from_numpy(normalise(crop, self.cfg.mean, self.cfg.std)), torch.as_tensor(self.targets[i])
 
 
+GROUP_COLUMNS = ("sweep", "day", "sequence", "drive")  # what a validation split holds out whole, first found
+
+
 def split_rows(manifest: Manifest, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices of training and validation rows: the ``split`` column's train/val, else a seeded fraction
-    of the training rows (rows with split ``test`` are never used)."""
+    """Indices of training and validation rows: the ``split`` column's train/val, else whole groups of the
+    training rows (the first of :data:`GROUP_COLUMNS` the manifest has: a sweep, day or drive held out,
+    about ``val_fraction`` of the rows, seeded), so that validation images come from other days than the
+    training images as a query does. Without such a column, or with one group only, a seeded random
+    fraction of the rows, with a warning: neighbouring images of one sweep are near-duplicates and the
+    validation score is then optimistic. Rows with split ``test`` are never used."""
     splits = np.array([r.get("split", "train") or "train" for r in manifest.rows], dtype=object)
     train = np.flatnonzero(splits == "train")
     val = np.flatnonzero(splits == "val")
     if len(train) == 0:
         raise PlacerecError(f"{manifest.source}: no training rows (split=train or no split column)")
-    if len(val) == 0 and val_fraction > 0:
-        rng = np.random.default_rng(seed)
-        pick = rng.permutation(len(train))
-        n_val = max(1, int(round(val_fraction * len(train))))
-        if n_val >= len(train):
-            raise PlacerecError(f"{manifest.source}: --val-fraction {val_fraction} leaves no training rows of "
-                                f"{len(train)}; lower it or add rows with split=val")
-        val, train = np.sort(train[pick[:n_val]]), np.sort(train[pick[n_val:]])
-    return train, val
+    if len(val) > 0 or val_fraction <= 0:
+        return train, val
+    rng = np.random.default_rng(seed)
+    col = next((c for c in GROUP_COLUMNS if c in manifest.columns), "")
+    groups = [str(manifest.rows[i].get(col, "")) if col else "" for i in train]
+    names = list(dict.fromkeys(groups))
+    if len(names) >= 2:
+        held: set[str] = set()
+        for g in rng.permutation(len(names)):
+            n_held = sum(x in held for x in groups)
+            if len(held) == len(names) - 1 or n_held >= val_fraction * len(train):
+                break
+            held.add(names[g])
+        is_val = np.array([x in held for x in groups], bool)
+        log.info("validation: %s %s held out whole (%d of %d training rows)", col,
+                 ", ".join(sorted(held)), int(is_val.sum()), len(train))
+        return train[~is_val], train[is_val]
+    n_val = max(1, int(round(val_fraction * len(train))))
+    if n_val >= len(train):
+        raise PlacerecError(f"{manifest.source}: --val-fraction {val_fraction} leaves no training rows of "
+                            f"{len(train)}; lower it or add rows with split=val")
+    log.warning("%s: validation is a random %.0f%% of the rows: the manifest has no %s column with two or more "
+                "values to hold out whole, so validation images are near-duplicates of training ones and its "
+                "score is optimistic (add split=val rows from another day or drive)", manifest.source,
+                100 * val_fraction, "/".join(GROUP_COLUMNS))
+    pick = rng.permutation(len(train))
+    return np.sort(train[pick[n_val:]]), np.sort(train[pick[:n_val]])
 
 
 @dataclass(frozen=True)
@@ -151,14 +179,13 @@ class LabelledTask(Task):
 
 def class_targets(manifest: Manifest, kind: str, label: str, train: np.ndarray, val: np.ndarray) -> Targets:
     """Class indices over the places of the training rows (natural order); their centres for answers."""
-    import logging
 
     labels = manifest.labels(label)
     classes = sorted(set(labels[train].tolist()), key=_natural)
     cls_index = {c: i for i, c in enumerate(classes)}
     unknown = sorted({labels[i] for i in val if labels[i] not in cls_index})
     if unknown:
-        logging.getLogger(__name__).warning(
+        log.warning(
             "%d validation place(s) never seen in training (e.g. %s); they count as errors", len(unknown), unknown[0])
     if len(classes) < 2:
         raise PlacerecError(f"{manifest.source}: the training rows hold {len(classes)} {label} label(s) "

@@ -23,10 +23,26 @@ class PretextTask(Task):
     net: PretextNet
 
     def __init__(self, net: PretextNet, dataset: PretextDataset, task: RadialPatchTask, loss: str,
-                 geometry: CameraGeometry, optim: OptimConfig, workers: int, meta: dict[str, Any]) -> None:
+                 geometry: CameraGeometry, optim: OptimConfig, workers: int, meta: dict[str, Any],
+                 val_dataset: PretextDataset | None = None) -> None:
         check_loss(loss)
         self.net, self.dataset, self.task, self.loss = net, dataset, task, loss
         self.geometry, self.optim, self.workers, self.meta = geometry, optim, workers, meta
+        self.val_dataset = val_dataset  # images never trained on, one fixed sample each
+
+    def validate(self, epoch: int) -> dict[str, float]:
+        """Informative-slot accuracy on the held-out images (``val_slot_acc``): what the pretext learned,
+        where the training accuracy also counts images it may have memorised."""
+        if self.val_dataset is None or len(self.val_dataset) == 0:
+            return {}
+        right = total = 0.0
+        first = self.task.first_informative_slot
+        for x, labels in make_loader(self.val_dataset, self.optim.batch, 0):
+            logits = self.net(x.contiguous(memory_format=torch.channels_last)).float()
+            n = labels[:, first:].numel()
+            right += slot_accuracy(logits, labels, first) * n
+            total += n
+        return {"slot_acc": right / max(total, 1.0)}
 
     def batches(self, epoch: int) -> DataLoader:
         ds = self.dataset
