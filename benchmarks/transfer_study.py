@@ -48,8 +48,9 @@ def _finished(ck: Path, epochs: int) -> bool:
 
 
 def _pretext_accuracies(init: str, seeds: int) -> str:
-    """The last epoch's training slot accuracy of the pretext behind ``init`` (one per seed where each
-    seed has its own), from its log; ``-`` for random/imagenet."""
+    """The last epoch's slot accuracy on held-out images (training accuracy in logs from before it was
+    recorded) of the pretext behind ``init`` (one per seed where each seed has its own), from its
+    log; ``-`` for random/imagenet."""
     path = init.partition(":")[0]
     if not path.endswith(".pt"):
         return "-"
@@ -61,7 +62,8 @@ def _pretext_accuracies(init: str, seeds: int) -> str:
             accs.append("?")
             continue
         head, last = lines[0].split(","), lines[-1].split(",")
-        accs.append(f"{float(last[head.index('train_slot_acc')]):.2f}")
+        col = "val_slot_acc" if "val_slot_acc" in head else "train_slot_acc"  # held-out images where recorded
+        accs.append(f"{float(last[head.index(col)]):.2f}")
     return ", ".join(accs)
 
 
@@ -128,6 +130,14 @@ def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str, ba
     if done.is_file():  # finished by an earlier run of the study: its row, not a second training
         return json.loads(done.read_text())
     opts = EmbedOptions(workers=0, cache_dir=None)
+    if init == "untrained":  # the control: the same architecture with its random init, no training
+        idx = out / f"{tag}_index"
+        build_index(data / "manifest.csv", idx, model=model, weights="random", input_size=64, split="train",
+                    options=opts)
+        row = {"model": model, "init": init, "seed": seed, "accuracy": float("nan"), "train_s": 0.0,
+               **_recalls(evaluate_index(idx, data / "manifest.csv", split="test", options=opts, latency_samples=0))}
+        done.write_text(json.dumps(row))
+        return row
     t = time.perf_counter()
     train(data / "manifest.csv", ck, TrainSpec(task=task, model=model, init=path, label="cell", size=64,
                                                val_fraction=0.1, init_stages=int(k) if k else None),
@@ -143,17 +153,25 @@ def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str, ba
     idx = out / f"{tag}_index"
     build_index(data / "manifest.csv", idx, model=str(ck), split="train", options=opts)
     r = evaluate_index(idx, data / "manifest.csv", split="test", options=opts, latency_samples=0)
-    row = {"model": model, "init": init, "seed": seed, "accuracy": acc, "recall@1": r["recall"]["1"],
-           "voted": r["accuracy"], "train_s": train_s}
+    row = {"model": model, "init": init, "seed": seed, "accuracy": acc, "train_s": train_s, **_recalls(r)}
     done.write_text(json.dumps(row))
     return row
+
+
+def _recalls(rep: dict) -> dict:
+    """recall@1 with the report's positives (same cell) and within 0.5 / 1 m, and voted accuracy."""
+    rad = rep.get("recall_radius") or {}
+    return {"recall@1": rep["recall"]["1"], "recall@1_0.5m": rad.get("0.5", {}).get("1", float("nan")),
+            "recall@1_1m": rad.get("1", {}).get("1", float("nan")), "voted": rep["accuracy"]}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/transfer_study"))
-    ap.add_argument("--init", action="append", default=[])
+    ap.add_argument("--init", action="append", default=[],
+                    help="random, imagenet, untrained (the control: random weights, no fine-tuning), a weights "
+                         "file or a pretext checkpoint, with :K for its stages 1-K")
     ap.add_argument("--pretext", action="append", default=[], help="N,LABELS,MAX_ROTATION,EPOCHS[,INIT]")
     ap.add_argument("--model", default="resnet18")
     ap.add_argument("--name", default=None, help="results file name (default: transfer_study[_MODEL])")
@@ -193,7 +211,7 @@ def main() -> None:
         inits += ([] if args.stages_only else [str(ck)]) + ([] if args.whole_only else [f"{ck}:{args.stages}"])
     rows = []
     for init in inits:
-        for seed in range(args.seeds):
+        for seed in range(1 if init == "untrained" else args.seeds):  # the control has no seed to vary
             rows.append(run(args.data, args.out, init, seed, args.epochs, args.model, args.batch,
                             None if args.yaw == "measured" else float(args.yaw), args.task))
             print(rows[-1], flush=True)
@@ -207,14 +225,14 @@ def main() -> None:
                 f"{np.mean([r[k] for r in rs]):.3f} ± {np.std([r[k] for r in rs]):.3f} m" for k in ("l1_m", "median_m"))
                 + " |")
     else:
-        table += ["| init | seeds | pretext slot accuracy, last epoch (per seed) | cell accuracy | recall@1 | "
-                  "voted accuracy |", "|---|---|---|---|---|---|"]
+        table += ["| init | seeds | pretext slot accuracy, last epoch (per seed) | cell accuracy | recall@1 <= 0.5 m "
+                  "| recall@1 <= 1 m | voted cell accuracy |", "|---|---|---|---|---|---|---|"]
         for init in inits:
             rs = [r for r in rows if r["init"] == init]
-            f = {k: (100 * np.mean([r[k] for r in rs]), 100 * np.std([r[k] for r in rs]))
-                 for k in ("accuracy", "recall@1", "voted")}
+            f = {k: (100 * np.mean([r.get(k, np.nan) for r in rs]), 100 * np.std([r.get(k, np.nan) for r in rs]))
+                 for k in ("accuracy", "recall@1_0.5m", "recall@1_1m", "voted")}
             table.append(f"| {_label(init)} | {len(rs)} | {_pretext_accuracies(init, args.seeds)} | "
-                         + " | ".join(f"{m:.1f} ± {s:.1f}%" for m, s in f.values()) + " |")
+                         + " | ".join("-" if np.isnan(m) else f"{m:.1f} ± {s:.1f}%" for m, s in f.values()) + " |")
     _plot_convergence(args.out, inits, args.seeds, args.model, args.task,
                       Path(__file__).parent / "results" / f"{args.name or 'transfer_study'}.png")
     cmd = "python benchmarks/transfer_study.py " + " ".join(sys.argv[1:])

@@ -2,21 +2,22 @@
 
 Stages, each skipped when its output is already on disk (an interrupted demo resumes):
 
-1. render the synthetic warehouse (11 sweeps of the 438-cell aisle, unlabelled drives along it);
+1. render the synthetic warehouse: 8 reference sweeps of the 438-cell aisle on the grid, and 3
+   held-out days of robot queries at poses the references never had (anywhere in the aisle, both
+   driving directions and turns, a bank of lights off, occluders, blur, tilt:
+   :func:`placerec.synth.warehouse.query_poses`), unlabelled drives along the aisle;
 2. pretrain a ResNet18 with the radial-patch task on the unlabelled images (3 patches, absolute
-   labels under a rotation of at most a quarter slot: the drives keep the aisle's heading; this
-   variant learns on every seed and transfers, docs/RESULTS.md §2e), and the ImageNet
-   EfficientNet-Lite0 with the same task (the in-domain ImageNet + radial-patch row);
-3. fine-tune its first 3 stages (the rest random) as a cell classifier (the thesis's task, and the
-   protocol whose transfer docs/RESULTS.md §2e measured over 3 seeds), the same network from a
-   random init at the same budget, and the ImageNet + radial-patch EfficientNet-Lite0 (whole); each
-   classifier's backbone is also the embedding its index stores;
-   adapt the ImageNet EfficientNet-Lite0 to the site from 6 unlabelled drives (``placerec adapt``:
-   no position labels);
-4. build indexes of the training sweeps: the three fine-tuned embedders, off-the-shelf ImageNet
-   EfficientNet-Lite0, the adapted one, and the untrained random ResNet18 as the control every trained row must
-   beat (on this synthetic aisle it is hard to beat: docs/RESULTS.md §1, §2c);
-5. evaluate each on the held-out sweeps and write ``summary.md`` with the plots.
+   labels under a rotation of at most a quarter slot: the drives keep the aisle's heading;
+   docs/RESULTS.md §2e);
+3. fine-tune cell classifiers (the thesis's task) from the thesis's three inits: the pretext's first
+   3 stages (the rest random), a random init, and ImageNet (EfficientNet-Lite0, whole); each
+   classifier's backbone is also the embedding its index stores; adapt the ImageNet
+   EfficientNet-Lite0 to the site from 6 unlabelled drives (``placerec adapt``: no position labels);
+4. build indexes of the reference sweeps: the three fine-tuned embedders, off-the-shelf ImageNet
+   EfficientNet-Lite0, the adapted one, and the untrained random ResNet18 as the control every
+   trained row must beat;
+5. evaluate each on the held-out queries (recall@k within 0.5, 1 and 2 m, voted cell accuracy) and
+   write ``summary.md`` with the plots; track two held-out drives; the fused sensor model.
 
 The default run is sized for 2 CPU cores (reduced input size and epochs); ``full`` uses the
 published settings (224 px, 100 epochs) and takes hours on a CPU.
@@ -24,6 +25,7 @@ published settings (224 px, 100 epochs) and takes hours on a CPU.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import asdict, dataclass, replace
@@ -53,7 +55,7 @@ class DemoConfig:
 
     image_size: int = 128
     sweeps: int = 11
-    unlabelled: int = 1000
+    unlabelled: int = 800
     input_size: int = 64
     pretrain_epochs: int = 10  # 1000 images / batch 32 = 31 steps an epoch: ~310 Adam steps
     pretrain_optimizer: str = "adam"  # SGD at lr 0.01 stays at chance at this budget
@@ -74,6 +76,8 @@ class DemoConfig:
     sensors: str = "camera,uwb,mmwave"  # rendered beside the images (LiDAR: benchmarks/sensors.py, minutes more)
     sensor_epochs: int = 30
     adapt_drives: int = 6  # unlabelled continuous drives on the training days, for placerec adapt
+    queries: str = "robot"  # held-out queries (SceneConfig.queries); "grid": the old near-duplicate sweeps
+    queries_per_day: int = 219  # robot queries per held-out day (half the grid: 657 in all, the budget)
 
     @classmethod
     def from_preset(cls, name: str) -> DemoConfig:
@@ -98,6 +102,17 @@ def _complete(ckpt: Path, epochs: int, expect: dict[str, Any] | None = None) -> 
     if any(meta.get(k) != v for k, v in (expect or {}).items()):
         return False
     return len(meta.get("history", [])) >= epochs
+
+
+def _rendered(data: Path, scene: SceneConfig, counts: dict[str, int]) -> bool:
+    """The data set in ``data`` is complete and was rendered with exactly these settings."""
+    try:
+        meta = json.loads((data / "scene.json").read_text())
+    except (OSError, ValueError):
+        return False
+    want = {**json.loads(json.dumps(asdict(scene))), **counts}
+    return all(meta.get(k) == v for k, v in want.items()) and all(
+        (data / f / "manifest.csv").is_file() for f in (".", "sequences", "drives"))
 
 
 def _train_workers(workers: int) -> int:
@@ -140,30 +155,28 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     data = out / "warehouse"
 
     t = time.perf_counter()
-    if not (data / "manifest.csv").is_file() or not (data / "sequences" / "manifest.csv").is_file() \
-            or not (data / "drives" / "manifest.csv").is_file() \
-            or "uwb" not in (data / "manifest.csv").read_text().split("\n", 1)[0].split(","):
-        log.info("[1/5] rendering the synthetic warehouse (%d sweeps x 438 cells, %d px, %d drives, %s)", cfg.sweeps,
-                 cfg.image_size, cfg.sequences, cfg.sensors)
-        render_dataset(data, SceneConfig(size=cfg.image_size, sensors=cfg.sensors), sweeps=cfg.sweeps,
-                       unlabelled=cfg.unlabelled, workers=workers, sequences=cfg.sequences,
-                       sequence_frames=cfg.sequence_frames, adapt_drives=cfg.adapt_drives)
+    scene = SceneConfig(size=cfg.image_size, sensors=cfg.sensors, queries=cfg.queries,
+                        query_count=cfg.queries_per_day if cfg.queries == "robot" else 0)
+    counts = {"sweeps": cfg.sweeps, "unlabelled": cfg.unlabelled, "sequences": cfg.sequences,
+              "sequence_frames": cfg.sequence_frames, "adapt_drives": cfg.adapt_drives}
+    if not _rendered(data, scene, counts):
+        log.info("[1/5] rendering the synthetic warehouse (%d sweeps x 438 cells, %s queries, %d px, %d drives, %s)",
+                 cfg.sweeps, cfg.queries, cfg.image_size, cfg.sequences, cfg.sensors)
+        render_dataset(data, scene, sweeps=cfg.sweeps, unlabelled=cfg.unlabelled, workers=workers,
+                       sequences=cfg.sequences, sequence_frames=cfg.sequence_frames, adapt_drives=cfg.adapt_drives,
+                       overwrite=(data / "scene.json").is_file())  # another demo's scene: every image anew
     timings["render"] = time.perf_counter() - t
 
     t = time.perf_counter()
     pt = out / "pretext.pt"
     _pretext_stage(cfg, data, pt, "resnet18", "random", workers)
     timings["pretrain"] = time.perf_counter() - t
-    t = time.perf_counter()
-    pt_in = out / "pretext_imagenet.pt"  # the in-domain ImageNet + radial-patch row's pretext
-    _pretext_stage(cfg, data, pt_in, "efficientnet_lite0", "imagenet", workers)
-    timings["pretrain_imagenet"] = time.perf_counter() - t
-
-    # the ImageNet + radial-patch row is fine-tuned whole: at 3 epochs its stages 1-4 with the rest at
-    # random init reach half the accuracy (docs/RESULTS.md §2e)
+    # the thesis's three inits: radial-patch (the ResNet18's first stages), random, ImageNet (the
+    # EfficientNet-Lite0 whose weights ship offline, fine-tuned whole)
+    # (the random init, the study's third row, is left to benchmarks/transfer_study.py, which runs it over
+    # 3 seeds: one seed cannot tell it from the pretext, docs/RESULTS.md §2e, and it costs 2.3 minutes)
     embedders = {"train": (out / "embedder.pt", "resnet18", str(pt), cfg.init_stages),
-                 "train_random": (out / "embedder_random.pt", "resnet18", "random", None),
-                 "train_imagenet": (out / "embedder_imagenet_rp.pt", "efficientnet_lite0", str(pt_in), None)}
+                 "train_imagenet": (out / "embedder_imagenet.pt", "efficientnet_lite0", "imagenet", None)}
     for stage, (emb, model, init, stages) in embedders.items():
         t = time.perf_counter()
         # the classifier protocol of docs/RESULTS.md §2e, to the option: there the pretext's gain over
@@ -173,8 +186,8 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
                          val_fraction=0.1, init_stages=stages)
         last = emb.with_suffix(".last.pt")
         if not _complete(last, cfg.train_epochs, {"spec": asdict(spec)}):
-            log.info("[3/5] fine-tuning the %s cell classifier from %s (%d epochs)", model,
-                     "the pretext weights" if init != "random" else "a random init", cfg.train_epochs)
+            start = {"random": "a random init", "imagenet": "ImageNet"}.get(init, "the pretext weights")
+            log.info("[3/5] fine-tuning the %s cell classifier from %s (%d epochs)", model, start, cfg.train_epochs)
             train(data / "manifest.csv", emb, spec, OptimConfig(epochs=cfg.train_epochs, batch=cfg.batch,
                                                                  step=cfg.step), workers=_train_workers(workers),
                   resume=_complete(last, 0, {"spec": asdict(spec)}))
@@ -195,8 +208,7 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     methods: dict[str, dict[str, Any]] = {
         f"radial-patch pretrained ResNet18 (stages 1-{cfg.init_stages}), fine-tuned":
             dict(model=str(embedders["train"][0])),
-        "random-init ResNet18, fine-tuned (same budget)": dict(model=str(embedders["train_random"][0])),
-        "ImageNet + radial-patch EfficientNet-Lite0, fine-tuned": dict(model=str(embedders["train_imagenet"][0])),
+        "ImageNet EfficientNet-Lite0, fine-tuned": dict(model=str(embedders["train_imagenet"][0])),
         "ImageNet EfficientNet-Lite0, off the shelf": dict(model="efficientnet_lite0", input_size=cfg.input_size),
         f"ImageNet EfficientNet-Lite0 adapted from {cfg.adapt_drives} unlabelled drives (placerec adapt)":
             dict(model=str(adapted)),
@@ -236,8 +248,8 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     t = time.perf_counter()
     sensors = _sensor_stage(cfg, data, out)
     timings["sensors"] = time.perf_counter() - t
-    summary = {"config": cfg.__dict__, "timings_s": timings, "results": rows, "tracking": tracking,
-               "sensors": sensors}
+    summary = {"config": cfg.__dict__, "timings_s": timings, "results": rows, "control_gap": control_gap(rows),
+               "tracking": tracking, "sensors": sensors}
     write_json(out / "summary.json", summary)
     write_text(out / "summary.md", summary_markdown(summary))
     return summary
@@ -264,23 +276,40 @@ def _sensor_stage(cfg: DemoConfig, data: Path, out: Path) -> dict[str, Any]:
 
 def _row(rep: dict[str, Any]) -> dict[str, float]:
     r, e, lat = rep["recall"], rep["error"], rep["latency"]
+    rad = rep.get("recall_radius") or {}
     return {"recall@1": r["1"], "recall@5": r["5"], "recall@10": r["10"], "accuracy": rep["accuracy"],
+            **{f"recall@1_{d}m": rad[d]["1"] for d in ("0.5", "1", "2") if d in rad},
+            **{f"recall@5_{d}m": rad[d]["5"] for d in ("1",) if d in rad},
             "median_m": e["median_m"], "p95_m": e["p95_m"], "within_1m": e["within_1m"],
             "latency_p50_ms": lat["total"]["p50_ms"], "queries": rep["queries"]}
 
 
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{100 * v:.1f}%"
+
+
 def summary_table(rows: list[dict[str, Any]]) -> str:
-    head = ("| method | classifier cell accuracy | recall@1 | recall@5 | recall@10 | voted cell accuracy "
-            "| median error | p95 error | <= 1 m | query p50 |")
+    head = ("| method | classifier cell accuracy | recall@1 <= 0.5 m | recall@1 <= 1 m | recall@1 <= 2 m "
+            "| recall@5 <= 1 m | voted cell accuracy | median error | p95 error | query p50 |")
     lines = [head, "|" + "---|" * 10]
     for r in rows:
-        clf = r.get("classifier_accuracy")
         lines.append(
-            f"| {r['method']} | {'-' if clf is None else f'{100 * clf:.1f}%'} "
-            f"| {100 * r['recall@1']:.1f}% | {100 * r['recall@5']:.1f}% | {100 * r['recall@10']:.1f}% "
-            f"| {100 * r['accuracy']:.1f}% | {r['median_m']:.2f} m | {r['p95_m']:.2f} m | {100 * r['within_1m']:.1f}% "
-            f"| {r['latency_p50_ms']:.1f} ms |")
+            f"| {r['method']} | {_pct(r.get('classifier_accuracy'))} | {_pct(r.get('recall@1_0.5m'))} "
+            f"| {_pct(r.get('recall@1_1m'))} | {_pct(r.get('recall@1_2m'))} | {_pct(r.get('recall@5_1m'))} "
+            f"| {_pct(r['accuracy'])} | {r['median_m']:.2f} m | {r['p95_m']:.2f} m | {r['latency_p50_ms']:.1f} ms |")
     return "\n".join(lines)
+
+
+def control_gap(rows: list[dict[str, Any]], key: str = "recall@1_1m") -> dict[str, Any] | None:
+    """How far the best trained row's ``key`` lies above the untrained control's (points); a benchmark
+    where it is small does not need learning."""
+    ctrl = [r for r in rows if "control" in r["method"] and r.get(key) is not None]
+    rest = [r for r in rows if "control" not in r["method"] and r.get(key) is not None]
+    if not ctrl or not rest:
+        return None
+    best = max(rest, key=lambda r: r[key])
+    return {"measure": key, "best": best["method"], "best_value": best[key], "control_value": ctrl[0][key],
+            "gap_points": 100 * (best[key] - ctrl[0][key])}
 
 
 def summary_markdown(summary: dict[str, Any]) -> str:
@@ -292,28 +321,40 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         "# placerec demo",
         "",
         f"Synthetic warehouse aisle, 438 cells (1 ft grid), {cfg['sweeps']} sweeps at {cfg['image_size']} px; "
-        f"index = the training sweeps, queries = the {rows[0]['queries'] if rows else 0} images of the held-out "
-        f"sweeps (changed boxes, lights off, other exposure). Network input {cfg['input_size']} px; "
-        f"radial-patch pretraining ({cfg['patches']} patches, {cfg['pretrain_labels']} labels) "
-        f"{cfg['pretrain_epochs']} epoch(s) on {cfg['unlabelled']} unlabelled images, fine-tuning a 438-cell "
-        f"classifier (the thesis's task) {cfg['train_epochs']} epoch(s) from its first {cfg['init_stages']} backbone "
-        "stages and, as the random row, from a random init; each classifier's backbone is the embedding its "
-        "index stores. Classifier cell accuracy: the classifier's own top-1 cell (thesis Table 4.2's measure); "
-        "the other columns: the index, with positives = same cell and 5 neighbours voting.",
+        f"index = the reference sweeps (grid poses), queries = {rows[0]['queries'] if rows else 0} images of the "
+        "held-out days" + (" at robot poses the references never had (anywhere in the aisle, both driving "
+                           "directions and turns; a bank of lights off, moved boxes, occluders, blur, tilt, "
+                           "exposure)" if cfg.get("queries", "robot") == "robot" else
+                           " on the grid poses again (the near-duplicate split)") +
+        f". Network input {cfg['input_size']} px; radial-patch pretraining ({cfg['patches']} patches, "
+        f"{cfg['pretrain_labels']} labels) {cfg['pretrain_epochs']} epoch(s) on {cfg['unlabelled']} unlabelled "
+        f"images; 438-cell classifiers (the thesis's task) fine-tuned {cfg['train_epochs']} epoch(s) from its first "
+        f"{cfg['init_stages']} backbone stages and from ImageNet (random init against both, over 3 seeds: "
+        "docs/RESULTS.md §2); each classifier's backbone "
+        "is the embedding its index stores. Classifier cell accuracy: the classifier's own top-1 cell (thesis "
+        "Table 4.2's measure); recall@k: a reference within the radius of the query's true position among the "
+        "index's k nearest; voted cell accuracy: 5 neighbours vote on the cell.",
         "",
         summary_table(rows),
         "",
-        f"Stage times: render {t.get('render', 0):.0f} s, pretrain {t.get('pretrain', 0):.0f} s"
-        + (f" (from ImageNet: {t['pretrain_imagenet']:.0f} s)" if "pretrain_imagenet" in t else "") + ", "
-        f"fine-tune {t.get('train', 0):.0f} s (from random: {t.get('train_random', 0):.0f} s"
-        + (f", ImageNet + radial-patch: {t['train_imagenet']:.0f} s" if "train_imagenet" in t else "") + "), "
+    ]
+    gap = control_gap(rows)
+    if gap:
+        parts += [f"Best trained row ({gap['best']}) against the untrained control, recall@1 within 1 m: "
+                  f"{100 * gap['best_value']:.1f}% vs {100 * gap['control_value']:.1f}%, "
+                  f"{gap['gap_points']:+.1f} points" + (" (under 15 points: the benchmark barely needs learning)"
+                                                         if gap["gap_points"] < 15 else "") + ".", ""]
+    parts += [
+        f"Stage times: render {t.get('render', 0):.0f} s, pretrain {t.get('pretrain', 0):.0f} s, "
+        f"fine-tune {t.get('train', 0):.0f} s"
+        + (f" (from ImageNet: {t['train_imagenet']:.0f} s)" if "train_imagenet" in t else "") + ", "
         + (f"adapt {t['adapt']:.0f} s, " if "adapt" in t else "") + "index+evaluate "
         + ", ".join(f"{r['build_s'] + r['evaluate_s']:.0f} s" for r in rows)
         + (f", tracking {t['track']:.0f} s" if "track" in t else "")
         + (f", sensors {t['sensors']:.0f} s" if "sensors" in t else "") + " (0 s: already on disk).",
         "",
         "The untrained row is the control: a trained row below it learned nothing at this budget that the "
-        "place task needs (and lost some of what random convolutions keep).",
+        "place task needs.",
         "",
         "Reduced settings for 2 CPU cores; `placerec demo --full` runs the published ones (224 px, 100 epochs).",
         "",

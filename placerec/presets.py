@@ -41,7 +41,7 @@ PRESETS: dict[str, Preset] = {
     "cpu": Preset(input_size=64, train_epochs=10, pretrain_epochs=10, step=None, batch=16, samples_per_image=1,
                   image_size=128, unlabelled=1000),
     "demo": Preset(input_size=64, train_epochs=3, pretrain_epochs=10, step=None, batch=32, samples_per_image=1,
-                   image_size=128, unlabelled=1000),
+                   image_size=128, unlabelled=800),  # 800: the demo within 10 minutes on 2 cores (RESULTS §0)
     "full": Preset(input_size=224, train_epochs=100, pretrain_epochs=100, step=20, batch=16, samples_per_image=2,
                    image_size=256, unlabelled=2000),
 }

@@ -19,9 +19,10 @@ def test_demo_sizes_come_from_the_presets_table():
     assert DemoConfig() == DemoConfig.from_preset("demo")
     full = DemoConfig.full()
     assert (full.input_size, full.train_epochs, full.step) == (PRESETS["full"].input_size, 100, 20)
-    text = summary_markdown({"config": DemoConfig().__dict__, "timings_s": {"train": 1.0, "train_random": 2.0},
+    text = summary_markdown({"config": DemoConfig().__dict__, "timings_s": {"train": 1.0, "train_imagenet": 2.0},
                              "results": []})
-    assert "absolute labels" in text and "first 3 backbone stages" in text and "from random: 2 s" in text
+    assert "absolute labels" in text and "first 3 backbone stages" in text and "from ImageNet: 2 s" in text
+    assert "robot poses the references never had" in text
     assert "Tracking" not in text  # no tracking row without a tracking result
     trk = {"method": "m", "report": "track_report", "frames": 10, "kidnaps": [{"frames_to_recover": 3}],
            "tracker": {"accuracy": 0.5, "within_fix_radius": 0.9, "error_m": {"p50": 0.1, "p95": 0.3}},
@@ -35,10 +36,34 @@ def test_the_summary_gives_a_classifier_accuracy_only_to_rows_that_trained_one()
     from placerec.demo import summary_table
 
     base = {"recall@1": 0.875, "recall@5": 0.9, "recall@10": 0.95, "accuracy": 0.868, "median_m": 0.04,
-            "p95_m": 0.3, "within_1m": 0.97, "latency_p50_ms": 5.0}
+            "p95_m": 0.3, "within_1m": 0.97, "latency_p50_ms": 5.0, "recall@1_0.5m": 0.70, "recall@1_1m": 0.75,
+            "recall@1_2m": 0.8, "recall@5_1m": 0.9}
     table = summary_table([{"method": "ss", **base, "classifier_accuracy": 0.626},
                            {"method": "off the shelf", **base, "classifier_accuracy": None}])
     lines = table.splitlines()
-    assert "classifier cell accuracy" in lines[0].split("|")[2]
-    assert lines[2].startswith("| ss | 62.6% | 87.5% |") and lines[3].startswith("| off the shelf | - | 87.5% |")
+    assert "classifier cell accuracy" in lines[0].split("|")[2] and "recall@1 <= 1 m" in lines[0].split("|")[4]
+    assert lines[2].startswith("| ss | 62.6% | 70.0% | 75.0% | 80.0% | 90.0% | 86.8% |")
+    assert lines[3].startswith("| off the shelf | - | 70.0% |")
     assert all(ln.count("|") == lines[0].count("|") for ln in lines)
+
+
+def test_the_summary_says_how_far_the_best_row_beats_the_untrained_control():
+    """The gap is the best non-control row's recall@1 within 1 m minus the control's, and a gap under
+    15 points is called out. Fails if the control is compared with itself, or the worst row is taken."""
+    from placerec.demo import control_gap
+
+    rows = [{"method": "a", "recall@1_1m": 0.60}, {"method": "b", "recall@1_1m": 0.76},
+            {"method": "untrained ResNet18 (random weights, control)", "recall@1_1m": 0.50}]
+    gap = control_gap(rows)
+    assert gap is not None and gap["best"] == "b" and abs(gap["gap_points"] - 26.0) < 1e-9
+    cfg = DemoConfig().__dict__
+    text = summary_markdown({"config": cfg, "timings_s": {}, "results": [{**r, **_ROW} for r in rows]})
+    assert "76.0% vs 50.0%, +26.0 points." in text
+    rows[1]["recall@1_1m"] = 0.55
+    text = summary_markdown({"config": cfg, "timings_s": {}, "results": [{**r, **_ROW} for r in rows]})
+    assert "under 15 points" in text
+    assert control_gap(rows[:2]) is None  # no control row: nothing to compare
+
+
+_ROW = {"accuracy": 0.5, "median_m": 0.2, "p95_m": 2.0, "latency_p50_ms": 5.0, "queries": 10, "report": "r",
+        "build_s": 1.0, "evaluate_s": 1.0}
