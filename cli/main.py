@@ -239,8 +239,8 @@ def index_build(
         "--int8", help="Quantise the embedder to int8, calibrated on 64 of MANIFEST's images; kept (inside the "
                        "index) only if recall@1 on 512 other references stays within 0.5 points of fp32.")] = False,
     rotations: Annotated[Optional[int], typer.Option(
-        min=1, help="Yaw rotations each query is matched at (kept in meta.json): default 4 (quarter turns: a robot "
-                    "passes a place driving either way), 1 for a perspective camera.")] = None,
+        min=1, max=36, help="Yaw rotations each query is matched at (kept in meta.json): default 4 (quarter "
+                            "turns: a robot passes a place driving either way), 1 for a perspective camera.")] = None,
 ) -> None:
     """Embed every image of MANIFEST and write an index directory (--factory auto: Flat below 100k
     references, HNSW32 above). Approximate indexes get their search parameter tuned to 95% recall@10
@@ -723,8 +723,10 @@ def synth_warehouse(
     """Render the synthetic omnidirectional warehouse: labelled sweeps, unlabelled drives, continuous drives
     with odometry, manifests."""
     _setup(quiet)
-    from placerec.synth.warehouse import SceneConfig, render_dataset
+    from placerec.synth.warehouse import QUERIES, SceneConfig, render_dataset
 
+    if queries not in QUERIES:
+        raise OptionError(f"--queries must be one of {', '.join(QUERIES)}, got {queries!r}")
     for name, v in (("box-change", box_change), ("lights-off", lights_off), ("occluders", occluders),
                     ("motion-blur", motion_blur)):
         if not 0 <= v <= 1:

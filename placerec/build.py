@@ -47,6 +47,7 @@ def reference_rows(manifest: Manifest, keep: np.ndarray) -> list[dict[str, str]]
 # split at twice the cost, its extra views never the best (interpolation blurs them):
 # docs/RESULTS.md §1.
 QUERY_ROTATIONS = 4
+MAX_ROTATIONS = 36  # 10 degrees apart; each one is a forward pass of every query
 
 
 def build_index(
@@ -98,11 +99,19 @@ def build_index(
                      detect_layout(manifest_path))
     else:
         manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
-    place_labels(manifest.rows, manifest.columns, label, str(manifest.source))  # fail early
+    try:
+        place_labels(manifest.rows, manifest.columns, label, str(manifest.source))  # fail early
+    except PlacerecError as e:
+        if not Path(manifest_path).is_dir():
+            raise
+        raise PlacerecError(f"{e}; {manifest_path} is a folder of images without positions: write a manifest "
+                            "(path,x,y or path,cell), or give a benchmark folder (VPR-Bench: ref/, query/, "
+                            "ground_truth_new.npy; VPR-methods: database/, queries/)") from None
     loaded = load_model(model, weights=weights, input_size=input_size, pooling=pooling)
     geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
-    if rotations is not None and rotations < 1:
-        raise OptionError(f"--rotations must be >= 1, got {rotations}")
+    if rotations is not None and not 1 <= rotations <= MAX_ROTATIONS:
+        raise OptionError(f"--rotations must lie in [1, {MAX_ROTATIONS}] (each is a forward pass per query), "
+                          f"got {rotations}")
     rotations = usable_rotations(rotations or (QUERY_ROTATIONS if geo.yaw != "none" else 1), geo)
     from placerec.backends import choose, onnx_failed
 
@@ -382,6 +391,7 @@ def index_summary(index: PlaceIndex) -> dict[str, object]:
         "label": m.get("label"), "places": len(set(labels.tolist())),
         "created": m.get("created"), "placerec_version": m.get("placerec_version"),
         "geometry": m.get("geometry"),
+        "rotations": m.get("rotations", 1),  # yaw search of every query (1 for indexes built before it)
         "search_params": (m.get("search") or {}).get("search_params", ""),
         "recall_at_10_vs_flat": (m.get("search") or {}).get("recall_at_10_vs_flat", 1.0),
         "backend": (m.get("backend") or {}).get("built_with", "not recorded"),

@@ -299,10 +299,11 @@ def recall_by_radius(results: list[Any], loc: Localizer, q_xy: np.ndarray,
     if not results or not ok.any() or not np.isfinite(loc.place_xy).all():
         return {}
     cand_xy = np.stack([r.xy for r in results])[ok]
-    out = {}
+    out: dict[str, dict[str, float]] = {}
     for r in radii:
-        rec = recall_at_k(hits_by_radius(cand_xy, q_xy[ok], r), _any_within(loc.place_xy, q_xy[ok], r))
-        out[f"{r:g}"] = {str(k): v for k, v in rec.items()}
+        has = _any_within(loc.place_xy, q_xy[ok], r)
+        rec = recall_at_k(hits_by_radius(cand_xy, q_xy[ok], r), has)
+        out[f"{r:g}"] = {**{str(k): v for k, v in rec.items()}, "queries": int(has.sum())}
     return out
 
 
@@ -352,7 +353,7 @@ def summarise(hits: np.ndarray, has_pos: np.ndarray, answers: list[Answer], vote
         "accuracy": float(correct[labelled].mean()) if labelled.any() else float("nan"),
         "unknown": int(sum(a.unknown for a in answers)),
         "mean_confidence": float(np.mean([a.confidence for a in answers])) if answers and ranked else float("nan"),
-        "error": error_stats(err),
+        "error": error_stats(err if np.isfinite(q_xy).any() else np.zeros(0)),  # no truth: nulls, not 0%
         "_per_query": {"pred": pred, "est": est, "err": err, "correct": correct},
     }
 
@@ -454,10 +455,14 @@ def format_summary(report: dict[str, Any]) -> str:
     elif rec:
         lines.append("recall@k  " + "  ".join(f"@{k}: {100 * v:5.1f}%" for k, v in rec.items()))
     for r, rr in (report.get("recall_radius") or {}).items():
-        if not any(v is not None and np.isfinite(v) for v in rr.values()):
-            continue  # no query has a reference that close
+        n = rr.get("queries", 0)
+        if not n:
+            lines.append(f"within {r} m  n/a: no query has a reference within {r} m")
+            continue
         lines.append(f"within {r} m  " + "  ".join(f"@{k}: {100 * v:5.1f}%" for k, v in rr.items()
-                                                  if v is not None and np.isfinite(v)))
+                                                  if k != "queries" and v is not None and np.isfinite(v))
+                     + (f"  (the {n} of {report['queries']} queries with a reference within {r} m)"
+                        if n < report["queries"] else ""))
     e = report["error"]
     if report["accuracy"] is not None and np.isfinite(report["accuracy"]):
         lines.append(f"voted accuracy: {100 * report['accuracy']:.1f}%   unknown: {report['unknown']}   "

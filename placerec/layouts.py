@@ -2,7 +2,9 @@
 
 - ``vpr-bench`` (VPR-Bench, Zaffar et al. 2021): ``ref/``, ``query/`` and ``ground_truth_new.npy``,
   an object array with one entry per query (queries in natural filename order), ``[query_index,
-  [reference indices]]`` or just the reference indices; references count in natural filename order.
+  [reference indices]]`` (a single index allowed; read so when every entry has two items whose first
+  items name each query once) or just the reference indices; references count in natural filename
+  order.
   Positives are the listed references; the images carry no positions.
 - ``vpr-methods`` (VPR-methods-evaluation, deep-visual-geo-localization-benchmark): ``database/`` and
   ``queries/`` (subfolders allowed), files named ``@UTM_east@UTM_north@...@.jpg``; x = east, y =
@@ -156,6 +158,18 @@ def _utm(file: Path) -> tuple[str, str]:
     return east, north
 
 
+def _pair_query(entry: object) -> int | None:
+    """The query index of an entry that reads as VPR-Bench's ``[query_index, refs]`` (two items, the first
+    a whole number; refs a list or a single index), else None."""
+    if not isinstance(entry, (list, tuple, np.ndarray)) or len(entry) != 2 or np.ndim(entry[0]) != 0:
+        return None
+    try:
+        q = float(entry[0])  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return None
+    return int(q) if q.is_integer() else None
+
+
 def _ground_truth(file: Path, n_queries: int, n_refs: int) -> list[np.ndarray]:
     """Per query (natural order), the positive reference row numbers of ``ground_truth_new.npy``."""
     fix = f"it needs one entry per query image ({n_queries}): [query_index, [reference indices]]"
@@ -170,14 +184,15 @@ def _ground_truth(file: Path, n_queries: int, n_refs: int) -> list[np.ndarray]:
     if gt.ndim == 0 or len(gt) != n_queries:
         raise PlacerecError(f"{file}: {1 if gt.ndim == 0 else len(gt)} entries for {n_queries} query images; {fix}")
     out: list[np.ndarray | None] = [None] * n_queries
+    # [query_index, refs] rows when every entry is one and they name each query once; else bare lists of refs
+    firsts = [_pair_query(e) for e in gt]
+    pairs = None not in firsts and sorted(firsts) == list(range(n_queries))  # type: ignore[type-var]
     for i, entry in enumerate(gt):
-        q, listed = i, entry
-        if len(np.shape(entry)) >= 1 and len(entry) == 2 and np.ndim(entry[1]) >= 1:  # [query_index, [refs]]
-            q, listed = entry[0], entry[1]
+        q, listed = (entry[0], entry[1]) if pairs else (i, entry)
         try:
             q = int(q)
             refs = np.atleast_1d(np.asarray(listed, dtype=np.int64)).ravel()
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise PlacerecError(f"{file}: entry {i} is not [query_index, [reference indices]] of whole "
                                 f"numbers; {fix}") from None
         if not 0 <= q < n_queries or out[q] is not None:

@@ -229,3 +229,18 @@ def test_a_ground_truth_that_names_code_is_refused_unrun(tmp_path):
     with pytest.raises(PlacerecError, match="ground_truth_new.npy: not a readable .npy file .*never holds"):
         read_layout(root)
     assert not (tmp_path / "ran").exists()
+
+
+# catches: ragged ground truths ([q, array], [q, [refs]] mixed in a 1-D object array) raising a traceback,
+# and [q, ref] rows with a bare reference read as the two references {q, ref}
+def test_ground_truth_rows_as_users_write_them(tmp_path):
+    truth = [QUERY_OF[q] for q in ("q1", "q2", "q3", "q10")]
+    ragged = np.empty(4, dtype=object)
+    ragged[:] = [[0, np.array([truth[0]])], [1, [truth[1]]], [2, np.array([truth[2], 2])], [3, [truth[3]]]]
+    root = make_vpr_bench(tmp_path / "ragged", gt=ragged)
+    got = read_layout(root).positives
+    assert [p.tolist() for p in got] == [[truth[0]], [truth[1]], sorted({truth[2], 2}), [truth[3]]]
+    bare = np.empty(4, dtype=object)
+    bare[:] = [[q, r] for q, r in enumerate(truth)]  # [query_index, reference] with a bare reference
+    root = make_vpr_bench(tmp_path / "bare", gt=bare)
+    assert [p.tolist() for p in read_layout(root).positives] == [[r] for r in truth]

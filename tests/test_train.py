@@ -72,12 +72,16 @@ def test_classifier_answers_query_and_evaluate(classifier_measured_yaw, train_wh
 def test_yaw_changes_the_answer_less_than_moving_far(classifier, train_wh, capsys):
     """Measured, not assumed: total-variation change of the class probabilities when the robot turns
     in place (30, 100, 200 degrees) vs when it moves 7 rows (2.1 m) down the aisle."""
-    from placerec.manifest import read_manifest
-    from placerec.omni import crop_circle, normalise, read_image, rotate_about_centre
+    from placerec.grid import FOOT
+    from placerec.omni import crop_circle, normalise, rotate_about_centre
     from placerec.predict import CheckpointLocalizer
+    from placerec.synth.warehouse import SceneConfig, WarehouseScene
 
-    m = read_manifest(train_wh / "manifest.csv").split("test")
-    row = {int(r["path"].split("_r")[1][:2]): i for i, r in enumerate(m.rows) if r["path"].endswith("c0.jpg")}
+    # the fixture's aisle on a day it never trained on, at grid points of column 0 (its held-out sweeps
+    # are robot queries at any pose: this needs a place and the same place 7 rows on)
+    scene = WarehouseScene(SceneConfig(rows=12, cols=2, size=64, seed=5))
+    rng = np.random.default_rng(0)
+    views = {r: scene.render(0.5 * FOOT, (r + 0.5) * FOOT, 0.0, 7, rng) for r in range(12)}
     ratios = {}
     for rotations in (1, 8):
         pred = CheckpointLocalizer(classifier, rotations=rotations)
@@ -89,10 +93,10 @@ def test_yaw_changes_the_answer_less_than_moving_far(classifier, train_wh, capsy
 
         turn, move = [], []
         for a in range(5):
-            img = read_image(m.files[row[a]])
+            img = views[a]
             p = probs(img)
             turn += [0.5 * np.abs(probs(rotate_about_centre(img, ang)) - p).sum() for ang in (30, 100, 200)]
-            move.append(0.5 * np.abs(probs(read_image(m.files[row[a + 7]])) - p).sum())
+            move.append(0.5 * np.abs(probs(views[a + 7]) - p).sum())
         ratios[rotations] = np.mean(turn) / np.mean(move)
     with capsys.disabled():
         print(f"\nyaw change / move change: plain {ratios[1]:.2f}, 8-rotation averaging {ratios[8]:.2f}")
