@@ -192,7 +192,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     args.out.mkdir(parents=True, exist_ok=True)
-    inits = list(args.init)
+    inits = list(dict.fromkeys(args.init))
     for p in args.pretext:
         n, labels, rot, ep, *rest = p.split(",")
         base = rest[0] if rest else "random"
