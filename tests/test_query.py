@@ -30,8 +30,11 @@ def test_a_query_turned_half_way_finds_its_place_with_quarter_turn_search(rot_in
     img = cv2.imread(str(tiny_wh / refs[i]["path"]))
     turned = tmp_path / "turned.png"
     cv2.imwrite(str(turned), cv2.rotate(img, cv2.ROTATE_180))
-    res = loc.query([turned])[0]
-    assert int(res.ids[0]) == i
+    j = len(refs) // 4  # a second image in the same batch, a quarter turn: views must not mix across images
+    quarter = tmp_path / "quarter.png"
+    cv2.imwrite(str(quarter), cv2.rotate(cv2.imread(str(tiny_wh / refs[j]["path"])), cv2.ROTATE_90_CLOCKWISE))
+    res, res_j = loc.query([turned, quarter])
+    assert int(res.ids[0]) == i and int(res_j.ids[0]) == j
     once = IndexLocalizer(rot_index, k=5, options=FP32, rotations=1).query([turned])[0]
     d_once = float(once.scores[list(map(int, once.ids)).index(i)]) if i in set(map(int, once.ids)) else np.inf
     assert d_once > 3 * float(res.scores[0])
