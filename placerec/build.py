@@ -45,7 +45,7 @@ def reference_rows(manifest: Manifest, keep: np.ndarray) -> list[dict[str, str]]
 # turning), where the references of a mapping run often all face one way. Quarter turns are exact
 # pixel permutations of a square input; 8 (45 degrees) gave the same recall on the built-in hard
 # split at twice the cost, its extra views never the best (interpolation blurs them):
-# docs/RESULTS.md §1.
+# docs/RESULTS.md §0.
 QUERY_ROTATIONS = 4
 MAX_ROTATIONS = 36  # 10 degrees apart; each one is a forward pass of every query
 
@@ -91,12 +91,13 @@ def build_index(
         raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
     from placerec.layouts import detect_layout, read_layout
 
-    if detect_layout(manifest_path):  # a public benchmark's folder: its references, each its own place
+    layout = detect_layout(manifest_path)
+    if layout:  # a public benchmark's folder: its references, each its own place
         manifest = read_layout(manifest_path).references.split(split)
         if label == "cell":
             label = "section"
             log.info("%s: a %s folder; the index votes on single references (label section)", manifest_path,
-                     detect_layout(manifest_path))
+                     layout)
     else:
         manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
     try:

@@ -9,11 +9,12 @@ Stages, each skipped when its output is already on disk (an interrupted demo res
 2. pretrain a ResNet18 with the radial-patch task on the unlabelled images (3 patches, absolute
    labels under a rotation of at most a quarter slot: the drives keep the aisle's heading;
    docs/RESULTS.md §2e);
-3. fine-tune cell classifiers (the thesis's task) from the thesis's three inits: the pretext's first
-   3 stages (the rest random), a random init, and ImageNet (EfficientNet-Lite0, whole); each
-   classifier's backbone is also the embedding its index stores; adapt the ImageNet
-   EfficientNet-Lite0 to the site from 6 unlabelled drives (``placerec adapt``: no position labels);
-4. build indexes of the reference sweeps: the three fine-tuned embedders, off-the-shelf ImageNet
+3. fine-tune cell classifiers (the thesis's task) from two of the thesis's inits: the pretext's first
+   3 stages (the rest random) and ImageNet (EfficientNet-Lite0, whole; the random init, the third,
+   runs over 3 seeds in ``benchmarks/transfer_study.py``); each classifier's backbone is also the
+   embedding its index stores; adapt the ImageNet EfficientNet-Lite0 to the site from 6 unlabelled
+   drives (``placerec adapt``: no position labels);
+4. build indexes of the reference sweeps: the two fine-tuned embedders, off-the-shelf ImageNet
    EfficientNet-Lite0, the adapted one, and the untrained random ResNet18 as the control every
    trained row must beat;
 5. evaluate each on the held-out queries (recall@k within 0.5, 1 and 2 m, voted cell accuracy) and
@@ -171,10 +172,10 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     pt = out / "pretext.pt"
     _pretext_stage(cfg, data, pt, "resnet18", "random", workers)
     timings["pretrain"] = time.perf_counter() - t
-    # the thesis's three inits: radial-patch (the ResNet18's first stages), random, ImageNet (the
-    # EfficientNet-Lite0 whose weights ship offline, fine-tuned whole)
-    # (the random init, the study's third row, is left to benchmarks/transfer_study.py, which runs it over
-    # 3 seeds: one seed cannot tell it from the pretext, docs/RESULTS.md §2e, and it costs 2.3 minutes)
+    # two of the thesis's inits: radial-patch (the ResNet18's first stages) and ImageNet (the
+    # EfficientNet-Lite0 whose weights ship offline, fine-tuned whole); the random init, the third, is left
+    # to benchmarks/transfer_study.py, which runs it over 3 seeds (one seed cannot tell it from the pretext,
+    # docs/RESULTS.md §0, and it costs 2.3 minutes)
     embedders = {"train": (out / "embedder.pt", "resnet18", str(pt), cfg.init_stages),
                  "train_imagenet": (out / "embedder_imagenet.pt", "efficientnet_lite0", "imagenet", None)}
     for stage, (emb, model, init, stages) in embedders.items():
