@@ -169,20 +169,6 @@ def _setup(quiet: bool) -> None:
     root.setLevel(logging.WARNING if quiet else logging.INFO)
 
 
-def _guard_rerun(out: Path, resume: bool, overwrite: bool) -> None:
-    """A training command's --out that holds an earlier run (OUT or OUT.last.pt) is refused unless
-    --resume (continue it) or --overwrite (start afresh)."""
-    if resume and overwrite:
-        raise OptionError("--resume continues the run in --out and --overwrite replaces it; give one of them")
-    from placerec.io import is_torch_file
-
-    # only a checkpoint is an earlier run; any other file is refused by the command itself, by name
-    earlier = [p for p in (out, out.with_suffix(".last.pt")) if p.is_file() and is_torch_file(p)]
-    if earlier and not resume and not overwrite:
-        raise OptionError(f"--out {out}: {earlier[0]} holds an earlier run; pass --resume to continue it, --overwrite "
-                          "to start afresh, or name a new file")
-
-
 def _options(workers: int, batch: int, bf16: bool, no_cache: bool, skip_bad: bool,  # type: ignore[no-untyped-def]
              backend: str = "auto", features: Path | None = None):
     from placerec.embed import EmbedOptions, default_cache_dir
@@ -216,7 +202,9 @@ def index_build(
                                              "VPR-Bench (ref/, query/, ground_truth_new.npy) or VPR-methods "
                                              "(database/, queries/ of @east@north@...@.jpg): its references, "
                                              "each its own place (label section).")],
-    out: Annotated[Path, typer.Option("--out", help="Index directory to write.")],
+    out: Annotated[Path, typer.Option("--out", help="Index directory to write: a new or empty folder, or an earlier "
+                                      "index with --overwrite.")],
+    overwrite: Annotated[bool, typer.Option(help="Replace the earlier index in --out.")] = False,
     model: Annotated[Optional[str], typer.Option(
         help="resnet18, efficientnet_lite0 or a placerec checkpoint (default: the model of --features, else "
              "efficientnet_lite0).")] = None,
@@ -244,8 +232,8 @@ def index_build(
 ) -> None:
     """Embed every image of MANIFEST and write an index directory (--factory auto: Flat below 100k
     references, HNSW32 above). Approximate indexes get their search parameter tuned to 95% recall@10
-    against exact search (printed, and kept in meta.json). --out must be a new or empty folder or an
-    existing index: any other folder is refused, never replaced."""
+    against exact search (printed, and kept in meta.json). --out must be a new or empty folder, or an
+    earlier index replaced with --overwrite: any other folder is refused, never replaced."""
     _setup(quiet)
     from placerec.build import build_index
     from placerec.tasks.sensors import is_sensor_model
@@ -260,7 +248,7 @@ def index_build(
         from placerec.sensor_query import build_sensor_index
 
         idx = build_sensor_index(model, manifest, out, factory=factory, label=label, split=split,
-                                 search_params=search_params, skip_bad=skip_bad)
+                                 search_params=search_params, skip_bad=skip_bad, overwrite=overwrite)
         typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {idx.meta['factory']}, label {label}, "
                    f"embeddings of {'+'.join(idx.meta['sensor_model']['sensors'])} ({model}, kept in the index)")
         return
@@ -280,7 +268,7 @@ def index_build(
     idx = build_index(manifest, out, factory=factory, label=label,
                       options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
                       geometry=_geometry(geometry), split=split, search_params=search_params, int8=int8,
-                      rotations=rotations, **kw)
+                      rotations=rotations, overwrite=overwrite, **kw)
     search = idx.meta.get("search") or {}
     tuned = (f", search {search['search_params'] or 'exact'} (recall@10 vs exact "
              f"{search['recall_at_10_vs_flat']:.3f})") if idx.meta['factory'] not in ("Flat", "IDMap,Flat") else ""
@@ -442,7 +430,9 @@ def evaluate(
                                                    "VPR-methods (positives: radius:25).")],
     positives: Annotated[str, typer.Option(help="cell, section or radius:R (metres).")] = "cell",
     k: K = 5,
-    out: Annotated[Optional[Path], typer.Option("--out", help="Report folder (JSON, CSV, PNG plots).")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Report folder (JSON, CSV, PNG plots): a new folder, "
+                                                "or an earlier report with --overwrite.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace the earlier report in --out.")] = False,
     threshold: Annotated[Optional[float], typer.Option(help="Unknown-place L2 distance threshold.")] = None,
     latency_samples: Annotated[int, typer.Option(min=0, help="Queries timed one by one at batch 1.")] = 20,
     rotations: TrackRotations = None,
@@ -491,7 +481,7 @@ def evaluate(
         loc = open_localizer(index_dir, k=k if k != 5 else 10, search_params=search_params,
                              options=_options(workers, batch, bf16, no_cache, skip_bad, backend),
                              geometry=_geometry(geometry))
-        report = evaluate_track(loc, query_manifest, method, out, geometry is not None,
+        report = evaluate_track(loc, query_manifest, method, out, geometry is not None, overwrite=overwrite,
                                 rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
                                 **_trackers(particles, length, rate))
         typer.echo(format_track_summary(report))
@@ -507,7 +497,7 @@ def evaluate(
         report = evaluate_sensors(index_dir, query_manifest, split=split, out_dir=out, k=k,
                                   positives=None if positives == "cell" else positives, use=_use(sensors),
                                   latency_samples=latency_samples, threshold=threshold, search_params=search_params,
-                                  skip_bad=skip_bad)
+                                  skip_bad=skip_bad, overwrite=overwrite)
         typer.echo(format_sensor_report(report))
         if out is not None:
             typer.echo(f"report: {out}")
@@ -523,7 +513,7 @@ def evaluate(
         report = evaluate_checkpoint(index_dir, query_manifest, positives=None if positives == "cell" else positives,
                                      k=k, out_dir=out, options=_options(workers, batch, bf16, no_cache, skip_bad),
                                      latency_samples=latency_samples, split=split, rotations=rotations or 1,
-                                     geometry=_geometry(geometry))
+                                     geometry=_geometry(geometry), overwrite=overwrite)
         typer.echo(format_summary(report))
         if out is not None:
             typer.echo(f"report: {out}")
@@ -532,7 +522,7 @@ def evaluate(
                             options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
                             threshold=threshold,
                             latency_samples=latency_samples, split=split, search_params=search_params,
-                            geometry=_geometry(geometry), rotations=rotations)
+                            geometry=_geometry(geometry), rotations=rotations, overwrite=overwrite)
     typer.echo(format_summary(report))
     if out is not None:
         typer.echo(f"report: {out}")
@@ -829,7 +819,6 @@ def train_cmd(
     """Train a classifier, a regressor or a retrieval embedding. Every image is decoded once before
     the first epoch: a bad one stops the run at once (or is skipped with --skip-bad)."""
     _setup(quiet)
-    _guard_rerun(out, resume, overwrite)
     if sensors is not None:
         from placerec.sensors import parse_sensors
         from placerec.tasks.sensors import SensorSpec, train_sensors
@@ -841,7 +830,7 @@ def train_cmd(
                             embed_loss=embed_loss, embed_dim=proj_dim or 128, lidar_points=lidar_points)
         optim_s = _Optim(epochs=epochs or 30, lr=lr if lr != 0.01 else 1e-3, batch=batch or 64, seed=seed,
                          optimizer="adam")
-        train_sensors(manifest, out, spec_s, optim_s, resume=resume, skip_bad=skip_bad)
+        train_sensors(manifest, out, spec_s, optim_s, resume=resume, skip_bad=skip_bad, overwrite=overwrite)
         if len(spec_s.sensors) > 1 and spec_s.fusion == "late":
             typer.echo(f"{out}: late fusion of {', '.join(str(out.with_suffix(f'.{x}.pt')) for x in spec_s.sensors)} "
                        "(each with its own log and plot)")
@@ -865,7 +854,7 @@ def train_cmd(
                      proj_dim=proj_dim, val_fraction=val_fraction, init_stages=init_stages)
     optim = OptimConfig(epochs=epochs, lr=lr, step=step, batch=batch, seed=seed, bf16=bf16)
     train(manifest, out, spec, optim, aug, workers=workers, geometry=_geometry(geometry), resume=resume,
-          skip_bad=skip_bad)
+          skip_bad=skip_bad, overwrite=overwrite)
     typer.echo(f"{out}: best {task.value} checkpoint; log {out.with_suffix('.log.csv')}, "
                f"plot {out.with_suffix('.png')}")
 
@@ -918,6 +907,7 @@ def adapt_cmd(
                                            "or odometry, or revisits across drives) or pca.")] = "pairs",
     seed: Annotated[int, typer.Option(help="Seed of batches and augmentation.")] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
+    overwrite: OverwriteRun = False,
     geometry: Geometry = None, workers: Workers = 2, skip_bad: SkipBad = False, quiet: Quiet = False,
 ) -> None:
     """Adapt an embedding to a site from its unlabelled drives, no position label used: a
@@ -939,7 +929,7 @@ def adapt_cmd(
                      whitening=whitening, fine_tune=epochs > 0)
     optim = OptimConfig(epochs=max(1, epochs), lr=lr, batch=groups * per_group, seed=seed, optimizer="adam")
     adapt(frames, out, spec, optim, AugmentConfig(max_yaw_deg=max_yaw), workers=workers, geometry=_geometry(geometry),
-          resume=resume, skip_bad=skip_bad)
+          resume=resume, skip_bad=skip_bad, overwrite=overwrite)
     from placerec.models.embedder import read_checkpoint
 
     white = read_checkpoint(out)["meta"].get("whitening")
@@ -1027,7 +1017,6 @@ def pretrain_run(
 
     Also: placerec pretrain preview IMAGE --out PNG draws the patch layout and a shuffled sample."""
     _setup(quiet)
-    _guard_rerun(out, resume, overwrite)
     from placerec.pretrain import pretrain
     from placerec.trainer import OptimConfig
 
@@ -1039,7 +1028,7 @@ def pretrain_run(
     task = _task(patches, size, labels, max_rotation)
     pretrain(unlabelled, out, task, model=model, init=init, optim=optim,
              samples_per_image=samples_per_image, loss=loss, workers=workers, geometry=_geometry(geometry),
-             resume=resume, fixed_samples=fixed_samples, skip_bad=skip_bad)
+             resume=resume, fixed_samples=fixed_samples, skip_bad=skip_bad, overwrite=overwrite)
     from placerec.models.embedder import read_checkpoint
     from placerec.pretrain import checkpoint_at_chance
 
@@ -1161,7 +1150,9 @@ def bench_cmd(
 @user_errors
 def export(
     checkpoint: Annotated[str, typer.Argument(help="A placerec checkpoint or a model name.")],
-    onnx: Annotated[Path, typer.Option("--onnx", help="ONNX file to write.")],
+    onnx: Annotated[Path, typer.Option("--onnx", help="ONNX file to write: a new file, or (with --overwrite) an "
+                                        "earlier placerec export.")],
+    overwrite: Annotated[bool, typer.Option(help="Replace an earlier placerec ONNX export at --onnx.")] = False,
 ) -> None:
     """Export an embedder to ONNX (opset 17, dynamic batch) and check it against torch.
 
@@ -1172,7 +1163,9 @@ def export(
     _setup(True)
     from placerec import onnx_backend
     from placerec.models.embedder import load_model
+    from placerec.outputs import ONNX, claim, path_inputs
 
+    claim(onnx, ONNX, path_inputs(checkpoint), overwrite, option="--onnx")
     model = load_model(checkpoint)
     onnx_backend.export_onnx(model, onnx)
     side = model.config.input_size
@@ -1297,7 +1290,6 @@ def odometry_train(
 ) -> None:
     """Train the odometry CNN on pairs of consecutive LiDAR sweeps with ground-truth poses."""
     _setup(quiet)
-    _guard_rerun(out, resume, overwrite)
     from placerec.odometry import OdometrySpec, train_odometry
     from placerec.trainer import OptimConfig
 
@@ -1307,7 +1299,7 @@ def odometry_train(
     optim = OptimConfig(epochs=epochs, lr=lr, batch=batch, seed=seed, optimizer="adam", step=step, gamma=gamma,
                         bf16=bf16)
     train_odometry(sequences, out, spec, optim,
-                   val_sequences=val, resume=resume)
+                   val_sequences=val, resume=resume, overwrite=overwrite)
     typer.echo(f"{out}: lidar odometry model; log {out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}")
 
 

@@ -28,7 +28,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -543,7 +543,12 @@ class PlaceIndex:
             )
         params = (meta.get("search") or {}).get("search_params") or ""
         if params:
-            set_search_params(index, params)
+            try:
+                set_search_params(index, str(params))
+            except OptionError as e:  # the index's own record, not an option the user gave
+                why = str(e).split(": ", 1)[-1]
+                raise PlacerecError(f"{directory / 'meta.json'}: search_params {params!r} is wrong ({why}); restore "
+                                    "it or rebuild the index") from None
         elif not _is_flat(index):
             _legacy_defaults(index)
         return cls(index, refs, columns, meta, attached)
@@ -736,32 +741,23 @@ def check_writable_index(path: Path) -> None:
                             "delete; move them out first")
 
 
-def check_out_dir(path: str | Path) -> Path:
-    """Refuse an ``--out`` that would replace anything but a placerec index (holding nothing else) or an
-    empty folder.
+def check_out_dir(path: str | Path, inputs: Iterable[str | Path | None] = (), overwrite: bool = False) -> Path:
+    """The write-safety rule (:func:`placerec.outputs.claim`) for an index ``--out``: a new or empty
+    folder, or (with ``overwrite``) an earlier placerec index holding nothing else; never one of the
+    command's ``inputs``, never inside another index.
 
     Raises:
-        PlacerecError: ``path`` is a file, under a file, a non-empty folder that is not an index, an
-            index holding other files, or the current folder (or one above it).
+        OptionError: naming the folder and what to do.
     """
+    from placerec.outputs import Kind, claim
+
     path = Path(path)
-    full = path.resolve()
-    cwd = Path.cwd().resolve()
-    if full == cwd or full in cwd.parents:
-        raise OptionError(f"--out {path}: is the current folder (or holds it); name a new folder for the index")
-    for parent in full.parents:
-        if parent.exists() and not parent.is_dir():
-            raise OptionError(f"--out {path}: {parent} is a file, not a folder; choose another --out")
+    for parent in path.resolve().parents:
         if is_index_dir(parent):
             raise OptionError(f"--out {path}: lies inside the index {parent}; choose a folder outside it")
-    if full.exists() and not full.is_dir():
-        raise OptionError(f"--out {path}: is a file, not an index directory; choose another --out")
-    if full.is_dir() and any(full.iterdir()):
-        if not is_index_dir(full):
-            n = sum(1 for _ in full.iterdir())
-            raise OptionError(f"--out {path}: is a folder with {n} entries that is not a placerec index; placerec "
-                              "replaces only an index or an empty folder: choose a new --out")
-        check_writable_index(full)
+    kind = Kind("index", True, lambda p: None if is_index_dir(p) else "no placerec meta.json with its index files",
+                entries=foreign_entries)
+    claim(path, kind, inputs, overwrite)
     return path
 
 
@@ -772,7 +768,23 @@ def _parse_meta(text: bytes, directory: Path) -> dict[str, Any]:
         raise PlacerecError(f"{directory / 'meta.json'}: unreadable (truncated?); rebuild the index") from None
     if not isinstance(meta, dict) or meta.get("format") != INDEX_FORMAT:
         raise PlacerecError(f"{directory}: meta.json is not a placerec index; rebuild the index")
+    label = meta.get("label")
+    if label is None:
+        raise PlacerecError(f"{directory / 'meta.json'}: no 'label' field (what queries vote on: cell, section or "
+                            "grid:SIZE); restore it or rebuild the index")
+    if not isinstance(label, str) or not (label in ("cell", "section") or _is_grid(label)):
+        raise PlacerecError(f"{directory / 'meta.json'}: label {label!r} is not cell, section or grid:SIZE (a positive "
+                            "size in metres); restore it or rebuild the index")
     return meta
+
+
+def _is_grid(label: str) -> bool:
+    from placerec.grid import Grid
+
+    try:
+        return label.startswith("grid:") and Grid.parse(label) is not None
+    except ValueError:
+        return False
 
 
 def is_sensor_index(meta: dict[str, Any]) -> bool:

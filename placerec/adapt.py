@@ -24,11 +24,11 @@ from torch import nn
 from placerec.augment import AugmentConfig
 from placerec.embed import resolve_geometry, scan_images
 from placerec.errors import OptionError, PlacerecError
-from placerec.io import check_checkpoint_out
 from placerec.manifest import Manifest, read_manifest
 from placerec.models.embedder import Embedder, read_checkpoint
 from placerec.models.heads import TaskNet
 from placerec.omni import CameraGeometry
+from placerec.outputs import check_checkpoint_out, path_inputs
 from placerec.pretext import MAX_SIZE
 from placerec.tasks.adapt import LOSSES, AdaptTask, Drive, PairRules, drives_of, mine_revisits, propagate_revisits
 from placerec.tasks.labelled import LabelledData, Targets
@@ -131,7 +131,8 @@ def _revisits(emb: Embedder, manifest: Manifest, geo: CameraGeometry, drives: li
 def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
           optim: OptimConfig = OptimConfig(epochs=3, lr=1e-4, batch=32, optimizer="adam"),
           augment_cfg: AugmentConfig | None = AugmentConfig(max_yaw_deg=DEFAULT_YAW), workers: int = 2,
-          geometry: CameraGeometry | None = None, resume: bool = False, skip_bad: bool = False) -> Path:
+          geometry: CameraGeometry | None = None, resume: bool = False, skip_bad: bool = False,
+          overwrite: bool = False) -> Path:
     """Adapt an embedder to the drives of ``frames`` (a manifest CSV, or a folder of one drive's
     images in file order); write the best checkpoint by validation loss to ``out``, the last
     (resumable) to ``<out>.last.pt``, a log ``<out>.log.csv`` and a plot ``<out>.png``."""
@@ -156,7 +157,7 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
     last = out.with_suffix(".last.pt")
     manifest = read_manifest(frames, skip_bad=skip_bad)
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
-    check_checkpoint_out(out, [frames, *manifest.files])
+    check_checkpoint_out(out, [frames, *manifest.files, *path_inputs(spec.init)], resume=resume, overwrite=overwrite)
     manifest = scan_images(manifest, geo, spec.size, workers, skip_bad)
     drives = drives_of(manifest)
     n_val = spec.val_drives if len(drives) > spec.val_drives else 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import os
 from dataclasses import replace
 from pathlib import Path
@@ -19,6 +20,7 @@ from placerec.localizer import usable_rotations
 from placerec.manifest import Manifest, place_labels, read_manifest
 from placerec.models.embedder import LoadedModel, load_model, load_recorded_model, model_record
 from placerec.omni import CameraGeometry
+from placerec.outputs import path_inputs
 from placerec.pretext import MAX_SIZE
 
 log = logging.getLogger(__name__)
@@ -65,8 +67,10 @@ def build_index(
     search_params: str | None = None,
     int8: bool = False,
     rotations: int | None = None,
+    overwrite: bool = False,
 ) -> PlaceIndex:
-    """Embed every image of a manifest and write an index directory at ``out_dir``.
+    """Embed every image of a manifest and write an index directory at ``out_dir`` (a new or empty
+    folder, or an earlier index with ``overwrite``).
 
     Args:
         model: a registry name or a placerec checkpoint.
@@ -86,7 +90,8 @@ def build_index(
         PlacerecError: ``out_dir`` exists and is neither a placerec index nor an empty folder
             (it is never replaced then), or any input is bad.
     """
-    check_out_dir(out_dir)
+    inputs = [manifest_path, *path_inputs(model), *path_inputs(weights), options.features]
+    check_out_dir(out_dir, inputs, overwrite)
     if input_size is not None and not 32 <= input_size <= MAX_SIZE:
         raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
     from placerec.layouts import detect_layout, read_layout
@@ -152,7 +157,7 @@ def build_index(
         meta["backend"]["bf16_check"] = bf16_report
     index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params)
     index.attachments = attachments
-    check_out_dir(out_dir)  # again: it may have changed while we embedded
+    check_out_dir(out_dir, inputs, overwrite)  # again: it may have changed while we embedded
     index.save(out_dir)
     log.debug("wrote %s: %d references, dimension %d, %s", out_dir, len(index), index.dim, factory)
     return index
@@ -399,13 +404,25 @@ def index_summary(index: PlaceIndex) -> dict[str, object]:
     }
     q = (m.get("backend") or {}).get("int8")
     if q:
-        s["int8"] = (("kept: " if q.get("accepted") else f"not used ({q.get('why_not')}): ")
-                     + f"cosine to fp32 >= {q.get('cosine_min', float('nan')):.4f}"
-                     + (f", recall@1 {100 * q['recall_at_1_int8']:.1f}% vs fp32 {100 * q['recall_at_1_fp32']:.1f}% "
-                        f"({q['recall_rows']} probes)" if q.get("recall_rows") else "")
-                     + f", {q.get('ms_per_image_int8', float('nan')):.2f} vs {q.get('default_backend')} "
-                       f"{q.get('ms_per_image_default', float('nan')):.2f} ms/image")
+        s["int8"] = _int8_text(q)
     return {**s, **_extent(xy)}
+
+
+def _int8_text(q: dict[str, Any]) -> str:
+    """The int8 check of an index as one line, naming only what was measured (a fallback to fp32 before
+    the check ran has no cosine or timings, and prints none)."""
+    num = lambda k: isinstance(q.get(k), (int, float)) and math.isfinite(q[k])  # noqa: E731
+    parts = []
+    if num("cosine_min"):
+        parts.append(f"cosine to fp32 >= {q['cosine_min']:.4f}")
+    if q.get("recall_rows") and num("recall_at_1_int8") and num("recall_at_1_fp32"):
+        parts.append(f"recall@1 {100 * q['recall_at_1_int8']:.1f}% vs fp32 {100 * q['recall_at_1_fp32']:.1f}% "
+                     f"({q['recall_rows']} probes)")
+    if num("ms_per_image_int8") and num("ms_per_image_default"):
+        parts.append(f"{q['ms_per_image_int8']:.2f} vs {q.get('default_backend')} {q['ms_per_image_default']:.2f} "
+                     "ms/image")
+    head = "kept" if q.get("accepted") else f"not used ({q.get('why_not') or 'no reason recorded'})"
+    return head + (": " + ", ".join(parts) if parts else "")
 
 
 def _projection(cfg: dict[str, Any]) -> str:

@@ -39,10 +39,11 @@ from placerec.embed import EmbedOptions, default_cache_dir
 from placerec.evaluate import evaluate_checkpoint, evaluate_index
 from placerec.io import write_json, write_text
 from placerec.models.embedder import read_checkpoint
+from placerec.outputs import Kind, claim, json_object
 from placerec.presets import preset
 from placerec.pretext import RadialPatchTask
 from placerec.pretrain import pretrain
-from placerec.synth.warehouse import SceneConfig, render_dataset
+from placerec.synth.warehouse import DATASET, SceneConfig, render_dataset
 from placerec.train import TrainSpec, train
 from placerec.trainer import OptimConfig
 from placerec.workers import cpu_count
@@ -116,6 +117,25 @@ def _rendered(data: Path, scene: SceneConfig, counts: dict[str, int]) -> bool:
         (data / f / "manifest.csv").is_file() for f in (".", "sequences", "drives"))
 
 
+def _other_scene(data: Path, scene: SceneConfig, counts: dict[str, int]) -> bool:
+    """``data`` holds a data set of other settings (the demo replaces it), not an unfinished one of these."""
+    meta = json_object(data / "scene.json")
+    want = {**json.loads(json.dumps(asdict(scene))), **counts}
+    return meta is not None and any(meta.get(k) != v for k, v in want.items())
+
+
+def _is_demo(path: Path) -> str | None:
+    """None when ``path`` is a demo folder: its summary, or its data set (an unfinished demo)."""
+    if isinstance((json_object(path / "summary.json") or {}).get("results"), list) or DATASET.own(
+            path / "warehouse") is None:
+        return None
+    return "no summary.json or warehouse/scene.json"
+
+
+DEMO = Kind("demo", True, _is_demo, ("warehouse", "pretext.*", "embedder*", "adapted*", "fused_sensors*", "index_*",
+                                     "report_*", "track_report", "sensors_report", "summary.json", "summary.md"))
+
+
 def _train_workers(workers: int) -> int:
     """Loader processes for the fine-tunings: none on 2 cores or fewer, where decoding a 128 px image
     costs a seventh of its share of a training step and worker processes would take the cores from
@@ -138,7 +158,7 @@ def _pretext_stage(cfg: DemoConfig, data: Path, pt: Path, model: str, init: str,
     pretrain(data / "unlabelled", pt, task, model=model, init=init,
              optim=OptimConfig(epochs=cfg.pretrain_epochs, batch=cfg.batch, lr=cfg.pretrain_lr,
                                optimizer=cfg.pretrain_optimizer),
-             samples_per_image=cfg.samples_per_image, workers=workers, resume=pt.is_file())
+             samples_per_image=cfg.samples_per_image, workers=workers, resume=pt.is_file(), overwrite=not pt.is_file())
 
 
 def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int = 2,
@@ -160,12 +180,13 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
                         query_count=cfg.queries_per_day if cfg.queries == "robot" else 0)
     counts = {"sweeps": cfg.sweeps, "unlabelled": cfg.unlabelled, "sequences": cfg.sequences,
               "sequence_frames": cfg.sequence_frames, "adapt_drives": cfg.adapt_drives}
+    claim(out, DEMO, continues=True)
     if not _rendered(data, scene, counts):
         log.info("[1/5] rendering the synthetic warehouse (%d sweeps x 438 cells, %s queries, %d px, %d drives, %s)",
                  cfg.sweeps, cfg.queries, cfg.image_size, cfg.sequences, cfg.sensors)
         render_dataset(data, scene, sweeps=cfg.sweeps, unlabelled=cfg.unlabelled, workers=workers,
                        sequences=cfg.sequences, sequence_frames=cfg.sequence_frames, adapt_drives=cfg.adapt_drives,
-                       overwrite=(data / "scene.json").is_file())  # another demo's scene: every image anew
+                       overwrite=_other_scene(data, scene, counts))  # another demo's scene: every image anew
     timings["render"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -189,9 +210,10 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         if not _complete(last, cfg.train_epochs, {"spec": asdict(spec)}):
             start = {"random": "a random init", "imagenet": "ImageNet"}.get(init, "the pretext weights")
             log.info("[3/5] fine-tuning the %s cell classifier from %s (%d epochs)", model, start, cfg.train_epochs)
+            resume = _complete(last, 0, {"spec": asdict(spec)})
             train(data / "manifest.csv", emb, spec, OptimConfig(epochs=cfg.train_epochs, batch=cfg.batch,
                                                                  step=cfg.step), workers=_train_workers(workers),
-                  resume=_complete(last, 0, {"spec": asdict(spec)}))
+                  resume=resume, overwrite=not resume)
         timings[stage] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -202,7 +224,7 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     if not done:
         log.info("[3/5] adapting EfficientNet-Lite0 to the site from %d unlabelled drives (a whitening, no labels)",
                  cfg.adapt_drives)
-        adapt(data / "drives" / "manifest.csv", adapted, aspec, workers=workers)
+        adapt(data / "drives" / "manifest.csv", adapted, aspec, workers=workers, overwrite=True)
     timings["adapt"] = time.perf_counter() - t
 
     opts = EmbedOptions(workers=workers, cache_dir=default_cache_dir())
@@ -223,11 +245,12 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         idx = out / f"index_{i}"
         t = time.perf_counter()
         log.info("[4/5] index of the training sweeps: %s", name)
-        build_index(data / "manifest.csv", idx, split="train", options=opts, **kw)
+        build_index(data / "manifest.csv", idx, split="train", options=opts, overwrite=True, **kw)
         t_build = time.perf_counter() - t
         log.info("[5/5] evaluating on the held-out sweeps: %s", name)
         t = time.perf_counter()
-        rep = evaluate_index(idx, data / "manifest.csv", split="test", out_dir=out / f"report_{i}", options=opts)
+        rep = evaluate_index(idx, data / "manifest.csv", split="test", out_dir=out / f"report_{i}", options=opts,
+                             overwrite=True)
         row = {"method": name, "report": f"report_{i}", "build_s": t_build, "evaluate_s": time.perf_counter() - t,
                **_row(rep), "classifier_accuracy": None}
         if kw["model"] in trained:  # the thesis's measure: the classifier's own top-1 cell
@@ -241,7 +264,7 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     from placerec.track import evaluate_track
 
     loc = IndexLocalizer(out / f"index_{best}", k=10, options=replace(opts, workers=0))
-    trk = evaluate_track(loc, data / "sequences" / "manifest.csv", out_dir=out / "track_report")
+    trk = evaluate_track(loc, data / "sequences" / "manifest.csv", out_dir=out / "track_report", overwrite=True)
     timings["track"] = time.perf_counter() - t
     tracking = {"method": rows[best]["method"], "report": "track_report", "tracker": trk["tracker"],
                 "single_image": trk["single_image"], "first_fix_frame": trk["first_fix_frame"],
@@ -270,8 +293,8 @@ def _sensor_stage(cfg: DemoConfig, data: Path, out: Path) -> dict[str, Any]:
         log.info("[5/5] fused sensor model (%s, %s fusion, %d epochs)", "+".join(spec.sensors), spec.fusion,
                  cfg.sensor_epochs)
         train_sensors(data / "manifest.csv", model, spec,
-                      OptimConfig(epochs=cfg.sensor_epochs, lr=1e-3, batch=64, optimizer="adam"))
-    rep = evaluate_sensors(model, data / "manifest.csv", split="test", out_dir=out / "sensors_report")
+                      OptimConfig(epochs=cfg.sensor_epochs, lr=1e-3, batch=64, optimizer="adam"), overwrite=True)
+    rep = evaluate_sensors(model, data / "manifest.csv", split="test", out_dir=out / "sensors_report", overwrite=True)
     return {"model": model.name, "report": "sensors_report", "cases": rep["cases"]}
 
 

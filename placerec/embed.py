@@ -340,9 +340,13 @@ def write_features(
     Raises:
         PlacerecError: ``out`` holds another embedder's vectors, or any input is bad.
     """
+    from placerec.features import FEATURES
     from placerec.index.store import STAGE_META, is_index_dir
     from placerec.manifest import read_manifest
     from placerec.models.embedder import load_model, load_recorded_model
+    from placerec.outputs import claim, path_inputs
+
+    claim(out, FEATURES, [manifest_path, *path_inputs(model), *path_inputs(weights)], continues=True)
     from placerec.pretext import MAX_SIZE
 
     if input_size is not None and not 32 <= input_size <= MAX_SIZE:

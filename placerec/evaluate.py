@@ -9,10 +9,7 @@ reported apart, not folded into recall.
 from __future__ import annotations
 
 import logging
-import os
-import shutil
-import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,17 +21,16 @@ from placerec.camera import camera_json, resolve_geometry
 from placerec.embed import EmbedOptions
 from placerec.errors import OptionError, PlacerecError
 from placerec.index.store import is_index_dir
-from placerec.io import write_json
+from placerec.io import atomic_dir, write_json
 from placerec.localizer import STAGES, Localizer, QueryResult
 from placerec.manifest import Manifest, read_manifest, write_manifest
 from placerec.omni import CameraGeometry, ModelOnly
+from placerec.outputs import REPORT, claim
 from placerec.vote import Answer
 
 log = logging.getLogger(__name__)
 
 KS = (1, 5, 10, 20)
-REPORT_FILES = {"report.json", "per_query.csv", "recall_at_k.png", "error_histogram.png", "confusion.png",
-                "worst_queries.png"}
 WITHIN_M = (0.5, 1.0, 2.0)
 
 
@@ -145,8 +141,10 @@ def evaluate_index(
     search_params: str | None = None,
     geometry: CameraGeometry | None = None,
     rotations: int | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
-    """Evaluate an index on a labelled query manifest; write a report folder when ``out_dir`` is set.
+    """Evaluate an index on a labelled query manifest; write a report folder when ``out_dir`` is set
+    (a new folder, or an earlier report with ``overwrite``: :func:`claim_report`).
     ``rotations``: yaw rotations each query is matched at (default: the index's, meta.json).
 
     The queries are cropped with ``geometry``, else the ``camera.json`` beside the query manifest,
@@ -156,6 +154,7 @@ def evaluate_index(
 
     Positives.parse(positives)  # bad options fail before the index and its embedder load
     _check_counts(latency_samples)
+    claim_report(out_dir, [index_dir, query_manifest], overwrite)
     loc = IndexLocalizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
                          search_params=search_params, geometry=geometry, rotations=rotations)
     if options.features is not None and loc.rotations > 1:
@@ -188,7 +187,8 @@ def evaluate_index(
               "mode": "retrieval", "rotations": loc.rotations, "queries_in_index": shared, "label": loc.label_kind,
               "model": loc.index.meta["model"]["spec"],
               "backend": "torch-bf16" if loc.options.bf16 else loc.options.backend}
-    return evaluate(loc, manifest, positives, config, out_dir, latency_samples, worst, str(index_dir), listed)
+    return evaluate(loc, manifest, positives, config, out_dir, latency_samples, worst, str(index_dir), listed,
+                    inputs=[index_dir, query_manifest], overwrite=overwrite)
 
 
 def evaluate_checkpoint(
@@ -202,12 +202,14 @@ def evaluate_checkpoint(
     split: str | None = None,
     rotations: int = 1,
     geometry: CameraGeometry | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a ``classify`` checkpoint (top-k places as candidates) or a ``regress`` checkpoint
     (metric error, mean L1 per coordinate) on a labelled query manifest, without an index."""
     from placerec.predict import CheckpointLocalizer
 
     _check_counts(latency_samples)
+    claim_report(out_dir, [checkpoint, query_manifest], overwrite)
     loc = CheckpointLocalizer(checkpoint, k=k, options=options, rotations=rotations, geometry=geometry)
     manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
     if isinstance(geometry, ModelOnly):
@@ -216,12 +218,14 @@ def evaluate_checkpoint(
     config = {"checkpoint": str(Path(checkpoint).resolve()), "queries": str(Path(query_manifest).resolve()),
               "split": split, "positives": kind, "k": k, "mode": loc.mode, "label": loc.label_kind,
               "rotations": rotations}
-    return evaluate(loc, manifest, kind, config, out_dir, latency_samples, 0, str(checkpoint))
+    return evaluate(loc, manifest, kind, config, out_dir, latency_samples, 0, str(checkpoint),
+                    inputs=[checkpoint, query_manifest], overwrite=overwrite)
 
 
 def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[str, Any],
              out_dir: str | Path | None = None, latency_samples: int = 20, worst: int = 6,
-             source: str = "", listed: list[np.ndarray] | None = None) -> dict[str, Any]:
+             source: str = "", listed: list[np.ndarray] | None = None, inputs: Sequence[str | Path] = (),
+             overwrite: bool = False) -> dict[str, Any]:
     """Evaluate any :class:`~placerec.localizer.Localizer` on a labelled manifest: recall@k of its
     ranked candidates, accuracy and metric error of its answers, latency at batch 1. ``listed``: per
     query, the reference ids that are its positives (a benchmark's ground truth; ``positives`` is then
@@ -286,7 +290,7 @@ def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[st
     if out_dir is not None:
         shown = results if loc.mode == "retrieval" else None  # worst-query strips show reference images
         write_report(out_dir, report, manifest, answers, vote_truth, q_xy, hits, has_pos, shown, vote_labels,
-                     worst if shown else 0)
+                     worst if shown else 0, inputs=inputs, overwrite=overwrite)
     return report
 
 
@@ -360,54 +364,37 @@ def summarise(hits: np.ndarray, has_pos: np.ndarray, answers: list[Answer], vote
 
 def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest, answers: list[Answer],
                  vote_truth: np.ndarray, q_xy: np.ndarray, hits: np.ndarray, has_pos: np.ndarray,
-                 results: list[QueryResult] | None, labels: np.ndarray, worst: int = 6) -> Path:
+                 results: list[QueryResult] | None, labels: np.ndarray, worst: int = 6,
+                 inputs: Sequence[str | Path] = (), overwrite: bool = False) -> Path:
     """``report.json``, ``per_query.csv`` and PNG plots in ``out_dir``."""
     return publish_report(out_dir, lambda tmp: _write_report_files(tmp, report, manifest, answers, vote_truth, q_xy,
                                                                     hits, has_pos, results, labels, worst),
-                          REPORT_FILES)
+                          inputs, overwrite)
 
 
-def publish_report(out_dir: str | Path, write: Callable[[Path], None], known_files: frozenset[str] | set[str]) -> Path:
-    """Write a report folder whole or not at all: ``write(tmp)`` fills a temporary folder beside
-    ``out_dir``, then its files replace the old report's (``report.json`` last); files of
-    ``known_files`` the new report does not make are removed. A folder with other files and no
-    ``report.json``, an index directory and anything inside one are refused."""
+def claim_report(out_dir: str | Path | None, inputs: Sequence[str | Path | None], overwrite: bool) -> None:
+    """The write-safety rule (:func:`placerec.outputs.claim`) for a report folder: new or empty, or
+    an earlier placerec report holding only report files (replaced whole with ``overwrite``); never
+    an input, never inside an index directory."""
+    if out_dir is None:
+        return
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise OptionError(f"--out {out}: is a file; name a folder for the report")
     for d in (out, *out.resolve().parents):
         if is_index_dir(d):
             raise OptionError(f"--out {out}: is (or lies inside) the index directory {d}; write the report to a "
                               "folder of its own")
-    if out.is_dir() and any(out.iterdir()) and not _is_report(out / "report.json"):
-        raise OptionError(f"--out {out}: holds other files and no placerec report.json; name a new or empty folder, "
-                          "or a previous report to replace")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    # everything is written into a temporary folder first: a full disk leaves the old report whole
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
+    claim(out, REPORT, inputs, overwrite)
+
+
+def publish_report(out_dir: str | Path, write: Callable[[Path], None], inputs: Sequence[str | Path | None] = (),
+                   overwrite: bool = False) -> Path:
+    """Write a report folder whole or not at all: ``write(tmp)`` fills a temporary folder, which then
+    replaces ``out_dir`` in one step (:func:`placerec.io.atomic_dir`: no file of an earlier report of
+    another kind is left behind, and its permissions are kept), after :func:`claim_report`."""
+    claim_report(out_dir, inputs, overwrite)
+    with atomic_dir(out_dir) as tmp:
         write(tmp)
-        out.mkdir(exist_ok=True)
-        written = {f.name for f in tmp.iterdir()}
-        for name in set(known_files) - written:  # a previous report's plots this one does not make
-            (out / name).unlink(missing_ok=True)
-        for f in sorted(tmp.iterdir(), key=lambda f: f.name == "report.json"):  # report.json last
-            os.replace(f, out / f.name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return out
-
-
-def _is_report(path: Path) -> bool:
-    """Is ``path`` the ``report.json`` of a placerec report (a JSON object with its ``config``), not a
-    file of the user's that has the name?"""
-    import json
-
-    try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
-    return isinstance(obj, dict) and isinstance(obj.get("config"), dict)
+    return Path(out_dir)
 
 
 def _write_report_files(out: Path, report: dict[str, Any], manifest: Manifest, answers: list[Answer],

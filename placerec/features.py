@@ -39,17 +39,19 @@ from typing import Any
 import numpy as np
 
 from placerec import __version__
-from placerec.errors import OptionError, PlacerecError
+from placerec.errors import PlacerecError
 from placerec.io import atomic_path, write_json
 from placerec.models.embedder import LoadedModel, model_record
 from placerec.omni import CameraGeometry
+from placerec.outputs import claim, folder
 
 log = logging.getLogger(__name__)
 
 FORMAT = "placerec.features"
-VERSION = 1
+VERSION = 2  # 2: every shard's entry carries the digest of its keys and vectors
 HEADER = "features.json"
 SHARD_DIR = "shards"
+FEATURES = folder("features folder", HEADER, (SHARD_DIR,))
 KEY_SCHEME = "blake2b-128 of the image file's bytes"
 
 
@@ -141,17 +143,13 @@ class FeatureStore:
         """Open the store at ``path``, creating it (empty) where the folder is new or empty.
 
         Raises:
-            PlacerecError: ``path`` is a file or a folder holding other things, or a store made with
-                another embedder, geometry or bf16 setting (:meth:`check`).
+            PlacerecError: ``path`` is a file or a folder holding other things
+                (:func:`placerec.outputs.claim`), or a store made with another embedder, geometry
+                or bf16 setting (:meth:`check`).
         """
         path = Path(path)
+        claim(path, FEATURES, continues=True)  # appended to, never replaced
         if not (path / HEADER).is_file():
-            if path.exists() and not path.is_dir():
-                raise OptionError(f"{path}: is a file, not a features folder; name a new folder (or one "
-                                  "written by placerec embed)")
-            if path.is_dir() and any(path.iterdir()):
-                raise OptionError(f"{path}: is a folder without {HEADER}, not a placerec features folder; name a "
-                                  "new or empty folder (its contents are left as they are)")
             with _lock(path):
                 if not (path / HEADER).is_file():
                     write_json(path / HEADER, spec.header())  # shards/ comes with the first shard
@@ -202,7 +200,8 @@ class FeatureStore:
             self._keys, self._shards, self._loaded = {}, [], []
         for entry in header["shards"][len(self._loaded):]:
             name = str(entry.get("file"))
-            shard = _read_shard(self.path, name, int(entry.get("count", -1)), int(header["dim"]))
+            shard = _read_shard(self.path, name, int(entry.get("count", -1)), int(header["dim"]),
+                                str(entry.get("blake2b")))
             n = len(self._shards)
             self._shards.append(shard)
             self._loaded.append(name)
@@ -275,7 +274,8 @@ class FeatureStore:
                 with tmp.open("wb") as fh:
                     np.savez(fh, **shard)  # type: ignore[arg-type]
             header = dict(self.header)
-            header["shards"] = [*self.header["shards"], {"file": name, "count": len(rows)}]
+            header["shards"] = [*self.header["shards"], {"file": name, "count": len(rows),
+                                                         "blake2b": shard_digest(shard["keys"], shard["vecs"])}]
             write_json(self.path / HEADER, header)
             self.reload()
         return len(rows)
@@ -347,7 +347,16 @@ def _read_header(path: Path) -> dict[str, Any]:
     return h
 
 
-def _read_shard(store: Path, name: str, count: int, dim: int) -> dict[str, np.ndarray]:
+def shard_digest(keys: np.ndarray, vecs: np.ndarray) -> str:
+    """blake2b of a shard's keys and vectors: what its header entry records, checked on every read, so
+    that vectors changed on disk (a hand-edited or bit-rotted shard) are never used as embeddings."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update("\n".join(keys.tolist()).encode())
+    h.update(np.ascontiguousarray(vecs, np.float32).tobytes())
+    return h.hexdigest()
+
+
+def _read_shard(store: Path, name: str, count: int, dim: int, digest: str) -> dict[str, np.ndarray]:
     f = store / name
     if not name.startswith(f"{SHARD_DIR}/") or "/.." in name:
         raise _damaged(store / HEADER, f"names a shard outside {SHARD_DIR}/ ({name!r})", store)
@@ -363,6 +372,8 @@ def _read_shard(store: Path, name: str, count: int, dim: int) -> dict[str, np.nd
     if v.dtype != np.float32 or v.shape != (n, dim) or count != n or any(len(shard[k]) != n for k in shard):
         raise _damaged(f, f"holds {v.shape} {v.dtype} vectors for {n} keys, the header says {count} x {dim} float32",
                        store)
+    if shard_digest(shard["keys"], v) != digest:
+        raise _damaged(f, "its vectors are not the ones written (their digest differs from the header's)", store)
     return shard
 
 

@@ -32,6 +32,7 @@ from placerec import progress
 from placerec.errors import OptionError, PlacerecError
 from placerec.io import atomic_dir, write_json
 from placerec.manifest import write_manifest
+from placerec.outputs import Kind, claim, json_object
 
 log = logging.getLogger(__name__)
 
@@ -138,26 +139,15 @@ def _foreign(out: Path) -> list[str]:
     return sorted(bad)
 
 
+INGEST = Kind("ingest", True, lambda p: None if json_object(p / "ingest.json") else "no placerec ingest.json",
+              entries=_foreign)
+
+
 def check_ingest_out(out: Path, overwrite: bool, bag: Path | None = None) -> None:
-    """``out`` must be new or empty, or (with ``overwrite``) an earlier ingest holding only what
-    ingest writes: it is replaced whole, so anything else in it would be lost."""
-    if out.exists() and not out.is_dir():
-        raise OptionError(f"--out {out}: is a file; name a new folder for the frames")
-    res, cwd = out.resolve(), Path.cwd().resolve()
-    if res == cwd or res in cwd.parents:
-        raise OptionError(f"--out {out}: is the current folder or holds it; name a new folder beside it")
-    if bag is not None and (res == bag.resolve() or bag.resolve() in res.parents):
-        raise OptionError(f"--out {out}: lies inside the bag {bag}; name a folder outside it")
-    if out.is_dir() and any(out.iterdir()):
-        if not (out / "ingest.json").is_file():
-            raise OptionError(f"--out {out}: holds other files; name a new or empty folder (nothing was written)")
-        if not overwrite:
-            raise OptionError(f"--out {out}: holds an earlier ingest; pass --overwrite to replace it")
-        foreign = _foreign(out)
-        if foreign:
-            raise OptionError(f"--out {out}: besides an earlier ingest it holds {', '.join(foreign[:3])}"
-                              f"{' ...' if len(foreign) > 3 else ''}, which --overwrite would delete; move them "
-                              "out first (nothing was written)")
+    """The write-safety rule (:func:`placerec.outputs.claim`) for ``ingest --out``: new or empty, or
+    (with ``overwrite``) an earlier ingest holding only what ingest writes (frames included): it is
+    replaced whole, so anything else in it would be lost."""
+    claim(out, INGEST, [bag], overwrite)
 
 
 def ingest(bag: str | Path, out: str | Path, image_topic: str, odom_topic: str | None = None, every: int = 1,

@@ -3,7 +3,8 @@
 A file is written to a temp file in the same folder, flushed, then renamed onto its name; a
 directory is built under a temp name and switched in whole. A crash or a full disk mid-write
 never leaves a half-written artifact in place of a good one, and new files get the
-permissions the user's umask gives.
+permissions the user's umask gives (a replaced one keeps its own). What a command may write
+over at all is :mod:`placerec.outputs`' rule.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import os
 import shutil
 import sys
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +43,26 @@ def _fsync(path: Path, directory: bool = False) -> None:
         os.close(fd)
 
 
+def _kept_mode(path: Path, default: int) -> int:
+    """The permission bits of ``path`` where it exists (a replaced file keeps them: a private
+    index stays private), else ``default``."""
+    try:
+        return os.stat(path).st_mode & 0o7777
+    except OSError:
+        return default
+
+
+def _named(e: OSError, path: Path, tmp: Path | None = None) -> OSError:
+    """``e`` naming the file being written: ``path`` where it names none (torch and numpy raise a bare
+    "No space left on device"), and the final name where it names one inside the temporary ``tmp``."""
+    if e.filename is None:
+        return OSError(e.errno, e.strerror or str(e), str(path))
+    name = os.fsdecode(e.filename) if isinstance(e.filename, (str, bytes)) else str(e.filename)
+    if tmp is not None and name.startswith(str(tmp)):
+        return OSError(e.errno, e.strerror or str(e), str(path) + name[len(str(tmp)):])
+    return e
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it is flushed to disk and renamed onto
@@ -54,9 +75,12 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     try:
         os.chmod(tmp_path, 0o666 & ~_umask())
         yield tmp_path
+        os.chmod(tmp_path, _kept_mode(path, 0o666 & ~_umask()))
         _fsync(tmp_path)
         os.replace(tmp_path, path)
         _fsync(path.parent, directory=True)
+    except OSError as e:
+        raise _named(e, path, tmp_path) from None
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
@@ -95,6 +119,18 @@ def unloadable(path: Path, error: Exception, what: str, fix: str) -> str:
     return f"{path}: not a readable {what} ({type(error).__name__}: truncated or corrupt?); {fix}"
 
 
+def torch_load(path: str | Path | Any) -> Any:
+    """``torch.load(weights_only=True)`` on the CPU, with torch's warnings (a legacy-pickle file, a
+    deprecated storage) kept from the user's terminal: placerec reports what matters itself."""
+    import warnings
+
+    import torch
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return torch.load(path, map_location="cpu", weights_only=True)
+
+
 def load_torch(path: str | Path, fmt: str, what: str, missing: str, unreadable: str, foreign: str
                ) -> dict[str, Any]:
     """A dict written by :func:`save_torch` whose ``format`` is ``fmt`` (``torch.load(weights_only=True)``).
@@ -103,7 +139,6 @@ def load_torch(path: str | Path, fmt: str, what: str, missing: str, unreadable: 
         PlacerecError: ``f"{what} not found: {path}{missing}"``, ``f"{path}: not a readable {what} (...)
             {unreadable}"`` (truncated or corrupt) or ``f"{path}: not a placerec {what}{foreign}"``.
     """
-    import torch
 
     from placerec.errors import PlacerecError
 
@@ -113,7 +148,7 @@ def load_torch(path: str | Path, fmt: str, what: str, missing: str, unreadable: 
     if not path.is_file():
         raise PlacerecError(f"{what} not found: {path}{missing}")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        obj = torch_load(path)
     except Exception as e:
         raise PlacerecError(unloadable(path, e, what, unreadable)) from None
     if not isinstance(obj, dict) or obj.get("format") != fmt:
@@ -157,123 +192,9 @@ def is_torch_file(path: Path) -> bool:
         return False
 
 
-def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path] = ()) -> Path:
-    """Refuse a checkpoint ``--out`` that would overwrite something else: a folder, one of the run's
-    inputs, or an existing file (``OUT`` or ``OUT.last.pt``) that is not a torch checkpoint.
-
-    Raises:
-        OptionError: naming the file and what to do.
-    """
-    from placerec.errors import OptionError
-
-    out = Path(out)
-    if out.is_dir():
-        beside = out.parent / f"{out.name.rstrip('/') or 'model'}.pt"  # not inside: it may be the data
-        raise OptionError(f"--out {out}: is a folder; name the checkpoint file to write (e.g. {beside})")
-    full = out.resolve()
-    for f in inputs:
-        if Path(f).resolve() == full:
-            raise OptionError(f"--out {out}: is an input of this run; name a new checkpoint file")
-        if Path(f).is_dir() and full.is_relative_to(Path(f).resolve()):
-            beside = Path(f).resolve().parent / f"{Path(f).resolve().name}.pt"
-            raise OptionError(f"--out {out}: is inside the input folder {f}, where its plot (a PNG) would be read as "
-                              f"an image by the next run over that folder; write it beside, e.g. {beside}")
-    if out.name.endswith(".last.pt"):
-        raise OptionError(f"--out {out}: ends in .last.pt, the name of a run's resumable checkpoint; name the model "
-                          f"file, e.g. {out.name[:-len('.last.pt')]}.pt")
-    for f in (out, out.with_suffix(".last.pt")):
-        if f.exists() and not is_torch_file(f):
-            raise OptionError(f"--out {out}: {f} exists and is not a checkpoint; placerec overwrites only its own "
-                              "checkpoints: name a new file")
-    # the run's log, plot and config beside OUT (RunFiles): never an input, and only an earlier run's
-    sides = [out.with_suffix(s) for s in (".log.csv", ".png", ".config.json")]
-    for f in sides:
-        if any(Path(i).resolve() == f.resolve() for i in inputs):
-            raise OptionError(f"--out {out}: the run would write its log, plot or config to {f}, an input of this "
-                              "run; name another --out")
-    if not (out.exists() or out.with_suffix(".last.pt").exists()):
-        clash = next((f for f in sides if f.exists()), None)
-        if clash is not None:
-            raise OptionError(f"--out {out}: {clash} exists and no run into {out} wrote it (a run writes its log, plot "
-                              "and config beside the model); name a new --out, or move that file")
-    return out
-
-
-def _text_head(path: Path) -> str | None:
-    """The first 4 KB of a text file (UTF-8 without NUL bytes: a CSV), None for anything else (a
-    model, a sweep, an image)."""
-    try:
-        with path.open("rb") as f:
-            head = f.read(4096)
-    except OSError:
-        return None
-    if b"\0" in head:
-        return None
-    try:
-        return head.decode("utf-8")
-    except UnicodeDecodeError as e:  # a multi-byte character cut at 4 KB is still text
-        return head[:e.start].decode("utf-8") if e.start >= len(head) - 3 else None
-
-
-def check_table_out(out: str | Path, inputs: Iterable[str | Path] = (), overwrite: bool = False,
-                    own: tuple[str, ...] = ()) -> Path:
-    """Refuse a CSV ``--out`` that would destroy something: a folder, one of the command's ``inputs``
-    (its manifest, model, sweeps or images), an existing file unless ``overwrite``, and even with it
-    a file that is not text (a model, a sweep, an image: placerec overwrites only tables) or, with
-    ``own`` (columns), a table whose header lacks them (not one this command wrote: a data set's
-    manifest).
-
-    Raises:
-        OptionError: naming the file and what to do.
-    """
-    from placerec.errors import OptionError
-
-    out = Path(out)
-    if out.is_dir():
-        raise OptionError(f"--out {out}: is a folder; name the CSV file to write (e.g. {out / 'odometry.csv'})")
-    full = out.resolve()
-    if any(Path(f).resolve() == full for f in inputs):
-        raise OptionError(f"--out {out}: is an input of this command; write to a new file")
-    if out.exists():
-        if not overwrite:
-            raise OptionError(f"--out {out}: exists; pass --overwrite to replace it, or name a new file")
-        head = _text_head(out)
-        if head is None:
-            raise OptionError(f"--out {out}: exists and is not a CSV (a model, sweep or image?); --overwrite "
-                              "replaces only tables: name a new file")
-        header = head.splitlines()[0].strip().split(",") if head else []
-        if own and not set(own) <= set(header):
-            raise OptionError(f"--out {out}: exists and was not written by this command (no {', '.join(own)} "
-                              "column: a data set's manifest?); --overwrite replaces only its own tables: name a "
-                              "new file")
-    return out
-
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-
-
-def check_image_out(out: str | Path, inputs: tuple[str | Path, ...] = (), overwrite: bool = False) -> Path:
-    """Refuse an ``--out`` image that cannot be written or would destroy something: another format
-    than PNG/JPEG, one of the ``inputs``, or (unless ``overwrite``) any existing file: a preview's
-    name is easily a data set's image."""
-    from placerec.errors import OptionError
-
-    out = Path(out)
-    if out.suffix.lower() not in IMAGE_SUFFIXES:
-        raise OptionError(f"--out {out}: name a .png or .jpg file")
-    if out.is_dir():
-        raise OptionError(f"--out {out}: is a folder; name a .png or .jpg file")
-    res = out.resolve()
-    if any(res == Path(p).resolve() for p in inputs):
-        raise OptionError(f"--out {out}: is an input of this command; choose another name")
-    if out.exists() and not overwrite:
-        raise OptionError(f"--out {out}: exists (it may be one of your images); choose a new name or pass "
-                          "--overwrite")
-    return out
-
-
 def write_image(path: str | Path, image: Any) -> Path:
-    """Write an image (BGR uint8) atomically; the format follows the suffix of ``path``."""
+    """Write a figure (BGR uint8) atomically, tagged as placerec's (:func:`tag_figure`); the format
+    follows the suffix of ``path``."""
     import cv2
 
     path = Path(path)
@@ -281,8 +202,25 @@ def write_image(path: str | Path, image: Any) -> Path:
     if not ok:
         raise OSError(f"could not encode image for {path}")
     with atomic_path(path) as tmp:
-        tmp.write_bytes(buf.tobytes())
+        tmp.write_bytes(tag_figure(buf.tobytes()))
     return path
+
+
+def tag_figure(data: bytes) -> bytes:
+    """PNG or JPEG bytes with placerec's ``Software`` tag (a PNG tEXt chunk after the header, a
+    JPEG comment after its start marker): how :func:`placerec.outputs.is_figure` knows a figure
+    placerec wrote, and may replace, from a user's image."""
+    import zlib
+
+    from placerec.outputs import FIGURE_TAG
+
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        body = b"tEXt" + b"Software\x00" + FIGURE_TAG
+        chunk = (len(body) - 4).to_bytes(4, "big") + body + zlib.crc32(body).to_bytes(4, "big")
+        return data[:33] + chunk + data[33:]  # signature (8) + IHDR (25), then the tag
+    if data.startswith(b"\xff\xd8"):
+        return data[:2] + b"\xff\xfe" + (len(FIGURE_TAG) + 2).to_bytes(2, "big") + FIGURE_TAG + data[2:]
+    return data
 
 
 # ----------------------------------------------------------------------------- directories
@@ -355,8 +293,9 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     The new directory's files are flushed to disk, then it replaces ``path`` in one atomic step
     (``renameat2(RENAME_EXCHANGE)`` on Linux): a reader sees the old directory or the new one, never
     a mix and never nothing. Where the file system cannot exchange, it takes two renames, and
-    :func:`recover_dir` finishes the switch if a kill fell between them. Folders get the
-    permissions the umask gives (not ``mkdtemp``'s 0700). Serialise writers of one ``path``
+    :func:`recover_dir` finishes the switch if a kill fell between them. A new folder gets the
+    permissions the umask gives (not ``mkdtemp``'s 0700); a replaced one keeps its own and its
+    files'. Serialise writers of one ``path``
     yourself (``placerec.index`` holds a file lock).
     """
     path = Path(path)
@@ -367,9 +306,13 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     try:
         os.chmod(tmp, 0o777 & ~_umask())
         yield tmp
+        dir_mode = _kept_mode(path, 0o777 & ~_umask())
         for f in tmp.iterdir():
+            if path.is_dir() and f.is_file() and not f.is_symlink():  # a replaced folder keeps its files' modes
+                os.chmod(f, _kept_mode(path / f.name, dir_mode & 0o666))
             _fsync(f)
         (tmp / COMPLETE).write_bytes(b"")
+        os.chmod(tmp, dir_mode)
         _fsync(tmp, directory=True)
         if path.exists() and _exchange(tmp, path):
             pass  # tmp now holds the old directory
@@ -382,6 +325,8 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
             os.replace(tmp, path)
         (path / COMPLETE).unlink(missing_ok=True)
         _fsync(path.parent, directory=True)
+    except OSError as e:
+        raise _named(e, path, tmp) from None
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -269,3 +269,33 @@ def write_manifest(path: str | Path, rows: list[dict[str, object]], columns: lis
     for r in rows:
         w.writerow(r)
     return write_text(path, buf.getvalue())
+
+
+KIDNAP_YES, KIDNAP_NO = ("1", "true", "yes"), ("0", "false", "no", "")
+
+
+def kidnap_flags(manifest: Manifest) -> np.ndarray:
+    """The ``kidnap`` column as booleans: 1/true/yes or 0/false/no/empty; anything else (2, nan, -1)
+    is an error naming its line, never read as "no kidnap"."""
+    flags = []
+    for i, v in enumerate(manifest.column("kidnap")):
+        v = str(v).strip().lower()
+        if v not in KIDNAP_YES + KIDNAP_NO:
+            raise PlacerecError(f"{manifest.where(i)}: kidnap {v!r} is not 1 or 0 (yes/no, true/false, or empty); "
+                                "mark the frames where the robot was carried with 1")
+        flags.append(v in KIDNAP_YES)
+    return np.array(flags, dtype=bool)
+
+
+def check_time_order(manifest: Manifest, sequence: np.ndarray, t: np.ndarray) -> None:
+    """Each sequence's ``timestamp`` (``t``, one per row) never goes backwards in file order: frames
+    are never re-sorted silently (a frame whose time is wrong would move). Raises a
+    :class:`PlacerecError` naming the first line that does."""
+    for s in dict.fromkeys(sequence.tolist()):
+        idx = np.flatnonzero(sequence == s)
+        back = np.flatnonzero(np.diff(t[idx]) < 0)
+        if len(back):
+            j = int(idx[back[0] + 1])
+            hint = "" if "sequence" in manifest.columns else " (several drives? add a 'sequence' column naming each)"
+            raise PlacerecError(f"{manifest.where(j)}: timestamp {t[j]:g} is earlier than the sequence's frame before "
+                                f"it ({t[idx[back[0]]]:g}); list each sequence's frames in time order{hint}")

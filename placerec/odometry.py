@@ -47,8 +47,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from placerec.errors import OptionError, PlacerecError
-from placerec.io import save_torch, write_json
-from placerec.manifest import Manifest, read_manifest, write_manifest
+from placerec.io import load_torch, save_torch, torch_load, write_json
+from placerec.manifest import Manifest, check_time_order, kidnap_flags, read_manifest, write_manifest
 from placerec.sensors import range_input
 from placerec.trainer import OptimConfig, RunFiles, Task, fit, seeded_order, settings_diff
 
@@ -185,11 +185,15 @@ def read_sweeps(path: str | Path, need_pose: bool = False) -> Sweeps:
         raise PlacerecError(f"{man.source}: no 'lidar' column (a .npz sweep per row); see the README's file formats")
     seq = np.array([r.get("sequence", "") or "0" for r in man.rows], object)
     order = np.arange(len(man.rows))
-    if "timestamp" in man.columns:  # stable: rows keep their order within equal timestamps
-        t = np.array([float(r["timestamp"]) for r in man.rows])
-        order = np.lexsort((np.arange(len(t)), t, seq))
-    else:
-        order = np.lexsort((np.arange(len(seq)), seq))
+    if "timestamp" in man.columns:  # in time order within each sequence, never re-sorted
+        try:
+            t = np.array([float(r["timestamp"]) for r in man.rows])
+        except ValueError:
+            bad = next(i for i, r in enumerate(man.rows) if not _is_number(r["timestamp"]))
+            raise PlacerecError(f"{man.where(bad)}: timestamp {man.rows[bad]['timestamp']!r} is not a number; "
+                                "timestamps are seconds") from None
+        check_time_order(man, seq, t)
+    order = np.lexsort((np.arange(len(seq)), seq))
     man = man.subset(order)
     seq = seq[order]
     base = Path(man.source).parent
@@ -223,8 +227,16 @@ def read_sweeps(path: str | Path, need_pose: bool = False) -> Sweeps:
     if have and lacks:
         log.warning("%s: has %s but no %s column: the errors need all three (x, y, heading); misspelt?",
                     man.source, ", ".join(have), lacks)
-    kid = np.array([str(r.get("kidnap", "0")).strip() in ("1", "true", "True") for r in man.rows])
+    kid = kidnap_flags(man) if "kidnap" in man.columns else np.zeros(len(man), dtype=bool)
     return Sweeps(man, range_input(ranges), ranges, pose, seq, kid)
+
+
+def _is_number(v: str) -> bool:
+    try:
+        float(v)
+    except (TypeError, ValueError):
+        return False
+    return True
 
 
 def make_pairs(sw: Sweeps, gaps: tuple[int, ...], reverse: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -448,13 +460,13 @@ def predict_both_ways(net: OdometryNet, sw: Sweeps, pairs: np.ndarray, mean: np.
 
 def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = OdometrySpec(),
                    optim: OptimConfig = OptimConfig(epochs=20, lr=1e-3, batch=32, optimizer="adam", step=7, gamma=0.3),
-                   val_sequences: str | Path | None = None, resume: bool = False) -> Path:
+                   val_sequences: str | Path | None = None, resume: bool = False, overwrite: bool = False) -> Path:
     """Train the odometry CNN on the pairs of a sequence manifest (validation: ``val_sequences``, else
     the last 10% of pairs in order); writes ``out`` and the run's files like ``placerec train``."""
-    from placerec.io import check_checkpoint_out
+    from placerec.outputs import ODOMETRY_MODEL, check_checkpoint_out
 
     out = Path(out)
-    check_checkpoint_out(out, [sequences])
+    check_checkpoint_out(out, [sequences, val_sequences], ODOMETRY_MODEL, resume, overwrite)
     sw = read_sweeps(sequences, need_pose=True)
     pairs, y = make_pairs(sw, spec.gaps, spec.reverse)
     if val_sequences is not None:
@@ -489,7 +501,8 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
     if resume:
         if not files.last.is_file():
             raise PlacerecError(f"--resume: no {files.last} to resume; drop --resume to start afresh")
-        last = torch.load(files.last, map_location="cpu", weights_only=True)
+        last = load_torch(files.last, ODOMETRY_FORMAT, "LiDAR odometry run", "", "drop --resume and start afresh "
+                          "with --overwrite", "")
         if last.get("frame") != ODOMETRY_FRAME:
             raise PlacerecError(f"--resume: {files.last} {OLD_FRAME} (drop --resume, add --overwrite)")
         spec_meta: dict[str, Any] = meta["spec"]  # type: ignore[assignment]
@@ -506,7 +519,7 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
         return out  # nothing trained: the model, its calibration and config stay as they are
     if spec.calibrate and len(va):
         calibrate(out, sw, pairs[va], y[va])
-    ck = torch.load(out, map_location="cpu", weights_only=True)  # the model kept: its epoch and factors
+    ck = torch_load(out)  # the model kept (written by this run): its epoch and factors
     hist = ck["meta"].get("history") or [{}]
     kept = {"epoch": hist[-1].get("epoch"), "val_trans_err_m": hist[-1].get("val_trans_err_m")}
     write_json(files.config, {**meta, **kept, **{k: ck[k] for k in ("calibration", "calibration_both") if k in ck}})
@@ -783,8 +796,10 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
     ``placerec track`` takes as its motion model. ``symmetric``: the CNN estimates each pair both ways
     (:class:`OdometryModel`); ``fp32``: never in bf16 (:meth:`OdometryModel.runner`); ``overwrite``:
     replace an existing ``out`` table (never an input of the run, nor a file that is not a CSV)."""
-    from placerec.io import check_table_out
+    from placerec.outputs import check_table_out
 
+    if out is not None:  # before reading a sweep: a refusal costs nothing
+        check_table_out(out, [sequences, model_path], overwrite, own=("x_odom", "lidar_dx"))
     sw = read_sweeps(sequences)
     if out is not None:
         base = Path(sw.manifest.source).parent

@@ -12,14 +12,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from placerec.io import atomic_path  # noqa: E402
+from placerec.io import atomic_path, tag_figure  # noqa: E402
 
 
 def save_figure(fig: Any, path: str | Path) -> Path:
     """Write ``fig`` as a PNG atomically (temp file + rename) and close it."""
     path = Path(path)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight", metadata={"Software": "placerec"})
     plt.close(fig)
     return path
 
@@ -119,7 +119,7 @@ def worst_queries(path: str | Path, results: Sequence[Any], truth: Sequence[str]
     if not ok:
         raise OSError(f"could not encode {path}")
     with atomic_path(path) as tmp:
-        tmp.write_bytes(buf.tobytes())
+        tmp.write_bytes(tag_figure(buf.tobytes()))
     return path
 
 

@@ -13,11 +13,12 @@ import torch
 
 from placerec.embed import resolve_geometry, scan_images
 from placerec.errors import OptionError, PlacerecError
-from placerec.io import check_checkpoint_out, check_image_out, write_image
+from placerec.io import write_image
 from placerec.manifest import read_manifest
 from placerec.models.embedder import read_checkpoint
 from placerec.models.heads import PretextNet
 from placerec.omni import CameraGeometry, crop_circle, read_image
+from placerec.outputs import check_checkpoint_out, check_image_out, path_inputs
 from placerec.pretext import PretextDataset, RadialPatchTask, check_loss
 from placerec.tasks.pretext import PretextTask
 from placerec.trainer import OptimConfig, RunFiles, fit, settings_diff
@@ -39,6 +40,7 @@ def pretrain(
     resume: bool = False,
     fixed_samples: bool = False,
     skip_bad: bool = False,
+    overwrite: bool = False,
 ) -> Path:
     """Train a backbone on the radial-patch task from unlabelled images; write a checkpoint every
     epoch (``out``), a log ``<out>.log.csv`` and a plot ``<out>.png``. Returns ``out``.
@@ -65,7 +67,7 @@ def pretrain(
             raise PlacerecError(f"{unlabelled}: every row is split=test; pretrain on other images")
         manifest = kept
     geo = pretext_geometry(resolve_geometry(manifest, geometry, skip_bad=skip_bad), str(unlabelled))
-    check_checkpoint_out(out, [unlabelled, *manifest.files])
+    check_checkpoint_out(out, [unlabelled, *manifest.files, *path_inputs(init)], resume=resume, overwrite=overwrite)
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
     check_loss(loss)
     resume_state = None

@@ -259,7 +259,8 @@ def _embed_rows(model: SensorModel, manifest: Manifest, label: str, skip_bad: bo
 
 def build_sensor_index(model_path: str | Path, manifest_path: str | Path, out_dir: str | Path,
                        factory: str = "Flat", label: str = "cell", split: str | None = None,
-                       search_params: str | None = None, skip_bad: bool = False) -> PlaceIndex:
+                       search_params: str | None = None, skip_bad: bool = False, overwrite: bool = False
+                       ) -> PlaceIndex:
     """Embed the readings of every row of a manifest with a ``--task embed`` sensor model and write an
     index directory at ``out_dir`` (the model goes inside it).
 
@@ -270,7 +271,7 @@ def build_sensor_index(model_path: str | Path, manifest_path: str | Path, out_di
     from placerec.build import reference_rows
     from placerec.index.store import check_out_dir
 
-    check_out_dir(out_dir)
+    check_out_dir(out_dir, [model_path, manifest_path], overwrite)
     model_path = Path(model_path)
     model = SensorModel(model_path)
     if model.spec.task != "embed":
@@ -285,7 +286,7 @@ def build_sensor_index(model_path: str | Path, manifest_path: str | Path, out_di
                             "backend": {"built_with": "torch"}}
     index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params)
     index.attachments = {SENSOR_MODEL_FILE: model_path.read_bytes()}
-    check_out_dir(out_dir)  # again: it may have changed while we embedded
+    check_out_dir(out_dir, [model_path, manifest_path], overwrite)  # again: it may have changed while we embedded
     index.save(out_dir)
     return index
 
@@ -320,7 +321,7 @@ REPORT_CASES = ("all", "without", "only")
 def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | None = "test",
                      out_dir: str | Path | None = None, k: int = 5, positives: str | None = None,
                      use: tuple[str, ...] | None = None, latency_samples: int = 20, skip_bad: bool = False,
-                     **kw: Any) -> dict[str, Any]:
+                     overwrite: bool = False, **kw: Any) -> dict[str, Any]:
     """recall@k (classifiers and indexes), voted accuracy and metric error of a sensor model or an index of
     sensor embeddings on a manifest's rows of ``split``: with all its sensors (or ``use``), with each one
     missing, and with each one alone (``cases``). ``out_dir``: ``report.json``, ``per_query.csv`` and the
@@ -329,6 +330,7 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
 
     if latency_samples < 0:
         raise OptionError(f"--latency-samples must be >= 0, got {latency_samples}")
+    ev.claim_report(out_dir, [path, manifest_path], overwrite)
     loc = open_sensor_answerer(path, k=k, **kw)
     sensors = _parse_use(loc.model, use, str(path))
     kind = positives or loc.label_kind
@@ -396,7 +398,8 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
     if out_dir is not None:
         labels = np.array(sorted(set(loc.place_labels(loc.label_kind).tolist())), object) if ranked_mode \
             else np.array([], object)
-        ev.write_report(out_dir, report, manifest, r.answers, truth, q_xy, hits, has_pos, None, labels, 0)
+        ev.write_report(out_dir, report, manifest, r.answers, truth, q_xy, hits, has_pos, None, labels, 0,
+                        inputs=[path, manifest_path], overwrite=overwrite)
     else:
         report.pop("_per_query")
     return report

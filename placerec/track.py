@@ -31,6 +31,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -39,7 +40,7 @@ import numpy as np
 
 from placerec.errors import OptionError, PlacerecError
 from placerec.localizer import Candidates, Localizer, merge_candidates, usable_rotations
-from placerec.manifest import Manifest
+from placerec.manifest import Manifest, check_time_order, kidnap_flags
 from placerec.vote import vote_weights
 
 log = logging.getLogger(__name__)
@@ -524,7 +525,8 @@ class SequenceMatcher:
 
 def sequences_of(manifest: Manifest) -> list[np.ndarray]:
     """Row indices of each sequence (``sequence`` column, in order of first appearance; one
-    sequence without it), each in file order (sorted by ``timestamp`` where present)."""
+    sequence without it), each in file order, which must be time order where there is a
+    ``timestamp`` (a frame whose time goes backwards is an error naming its line)."""
     if "sequence" in manifest.columns:
         names = manifest.column("sequence")
         order = list(dict.fromkeys(names.tolist()))
@@ -542,7 +544,11 @@ def sequences_of(manifest: Manifest) -> list[np.ndarray]:
             if len(np.unique(t)) < len(t) and "sequence" not in manifest.columns:
                 log.warning("%s: timestamps repeat and there is no 'sequence' column: if these are several drives, "
                             "add one (they are tracked as one drive now)", manifest.source)
-            sub.append(g[np.argsort(t, kind="stable")])
+            sub.append(g)
+        seq = np.zeros(len(manifest), dtype=np.int64)
+        for n, g in enumerate(groups):
+            seq[g] = n
+        check_time_order(manifest, seq, np.array([float(r["timestamp"]) for r in manifest.rows]))
         groups = sub
     return groups
 
@@ -709,7 +715,6 @@ def row_order(manifest: Manifest) -> np.ndarray:
 
 # --------------------------------------------------------------------------- evaluation of sequences
 
-TRACK_FILES = {"report.json", "frames.csv", "trajectory.png"}
 
 
 def kidnap_frames(manifest: Manifest, order: np.ndarray) -> np.ndarray:
@@ -717,8 +722,7 @@ def kidnap_frames(manifest: Manifest, order: np.ndarray) -> np.ndarray:
     manifest has that column, else ground-truth jumps between consecutive frames of a sequence
     longer than 1 m and than 10 times the sequence's median step."""
     if "kidnap" in manifest.columns:
-        k = np.array([str(v).strip().lower() in ("1", "true", "yes") for v in manifest.column("kidnap")])[order]
-        return np.flatnonzero(k)
+        return np.flatnonzero(kidnap_flags(manifest)[order])
     if not manifest.has_xy:
         return np.zeros(0, dtype=np.int64)
     xy = manifest.xy()[order]
@@ -814,7 +818,7 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
 
 
 def write_track_report(out_dir: str | Path, report: dict[str, Any], results: list[FrameResult],
-                       manifest: Manifest) -> Path:
+                       manifest: Manifest, inputs: Sequence[str | Path | None] = (), overwrite: bool = False) -> Path:
     """``report.json``, ``frames.csv`` and ``trajectory.png`` in ``out_dir`` (atomically)."""
     from placerec.evaluate import _fmt as _f
     from placerec.evaluate import publish_report
@@ -840,7 +844,7 @@ def write_track_report(out_dir: str | Path, report: dict[str, Any], results: lis
             trajectory(tmp / "trajectory.png", [r.sequence for r in results], a)
         write_json(tmp / "report.json", report)
 
-    return publish_report(out_dir, write, TRACK_FILES)
+    return publish_report(out_dir, write, inputs, overwrite)
 
 
 def format_track_summary(report: dict[str, Any]) -> str:
@@ -894,10 +898,20 @@ def open_frames(loc: Localizer, frames: str | Path, geometry_given: bool, skip_b
     return manifest
 
 
+def _loc_path(loc: Localizer) -> Path | None:
+    """The index directory or checkpoint a localizer answers from (an input a report must not replace)."""
+    return getattr(loc, "index_dir", None) or getattr(loc, "path", None)
+
+
 def evaluate_track(loc: Localizer, frames: str | Path, method: str = "filter", out_dir: str | Path | None = None,
-                   geometry_given: bool = False, fix_radius: float = 0.5, **kw: Any) -> dict[str, Any]:
+                   geometry_given: bool = False, fix_radius: float = 0.5, overwrite: bool = False,
+                   **kw: Any) -> dict[str, Any]:
     """Track the labelled sequences of ``frames`` and score them (:func:`track_report`); with
-    ``out_dir`` write ``report.json``, ``frames.csv`` and ``trajectory.png`` there."""
+    ``out_dir`` write ``report.json``, ``frames.csv`` and ``trajectory.png`` there (a new folder, or
+    an earlier report with ``overwrite``)."""
+    from placerec.evaluate import claim_report
+
+    claim_report(out_dir, [frames, _loc_path(loc)], overwrite)
     manifest = open_frames(loc, frames, geometry_given, loc.options.skip_bad)
     if not manifest.has_xy and loc.label_kind not in manifest.columns:
         raise PlacerecError(f"{manifest.source}: evaluating a track needs the truth: x,y columns or a "
@@ -912,7 +926,7 @@ def evaluate_track(loc: Localizer, frames: str | Path, method: str = "filter", o
               "seqslam": asdict(kw.get("seq_cfg", SeqConfig()))}
     report = track_report(results, manifest, loc.label_kind, fix_radius, config)
     if out_dir is not None:
-        write_track_report(out_dir, report, results, manifest)
+        write_track_report(out_dir, report, results, manifest, [frames, _loc_path(loc)], overwrite)
     else:
         report.pop("_arrays")
     return report

@@ -23,12 +23,12 @@ from torch import nn
 from placerec.augment import AugmentConfig, yaw_from_headings
 from placerec.embed import resolve_geometry, scan_images
 from placerec.errors import OptionError, PlacerecError
-from placerec.io import check_checkpoint_out
 from placerec.manifest import Manifest, read_manifest
 from placerec.models.embedder import Embedder, build_embedder, embedder_from_checkpoint, read_checkpoint
 from placerec.models.heads import TaskNet
 from placerec.models.registry import load_strict, stage_prefixes
 from placerec.omni import CameraGeometry
+from placerec.outputs import check_checkpoint_out, path_inputs
 from placerec.pretext import MAX_SIZE
 from placerec.tasks import LABELLED
 from placerec.tasks.embed import LOSSES as EMBED_LOSSES
@@ -104,7 +104,7 @@ def init_embedder(spec: TrainSpec, seed: int, pooling: str) -> Embedder:
 
 
 def _is_placerec_checkpoint(path: str) -> bool:
-    from placerec.io import unloadable
+    from placerec.io import torch_load, unloadable
 
     p = Path(path)
     if p.is_dir():
@@ -112,7 +112,7 @@ def _is_placerec_checkpoint(path: str) -> bool:
     if not p.is_file():
         raise PlacerecError(f"--init {path}: not random, imagenet or an existing file; check the path")
     try:
-        obj = torch.load(p, map_location="cpu", weights_only=True)
+        obj = torch_load(p)
     except Exception as e:
         raise PlacerecError("--init " + unloadable(p, e, "weights file or checkpoint", "name a state-dict file (torch."
                                                    "save(model.state_dict())) or a placerec checkpoint")) from None
@@ -157,6 +157,7 @@ def train(
     geometry: CameraGeometry | None = None,
     resume: bool = False,
     skip_bad: bool = False,
+    overwrite: bool = False,
 ) -> Path:
     """Train a task; write the best checkpoint to ``out`` (by validation metric), the last epoch's
     (resumable) to ``<out>.last.pt``, a log ``<out>.log.csv`` and a plot ``<out>.png``.
@@ -183,7 +184,8 @@ def train(
     manifest = read_manifest(manifest_path, require=need, skip_bad=skip_bad)
     manifest = manifest.without_test()  # never read, never checked
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
-    check_checkpoint_out(out, [manifest_path, *manifest.files])
+    check_checkpoint_out(out, [manifest_path, *manifest.files, *path_inputs(spec.init)], resume=resume,
+                         overwrite=overwrite)
     manifest = scan_images(manifest, geo, spec.size, workers, skip_bad)
     tr, va = split_rows(manifest, spec.val_fraction, optim.seed)
     task_cls = LABELLED[spec.task]

@@ -287,6 +287,11 @@ def _epoch(task: Task, cfg: OptimConfig, files: RunFiles, model: torch.nn.Module
         count += n
         for k, v in {"loss": float(loss.detach()), **metrics}.items():
             sums[k] = sums.get(k, 0.0) + v * n
+    if count == 0:  # nothing learnt: refuse to write a model that is its init under a trained name
+        rows = getattr(task, "tr", None)
+        have = f"{len(rows)} training example(s)" if isinstance(rows, Sized) else "too few training examples"
+        raise PlacerecError(f"{task.name}: epoch {epoch + 1} took no training step ({have}, and a batch needs at "
+                            f"least 2 of --batch {cfg.batch}); give it more data (nothing was written)")
     row: dict[str, float] = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"]}
     row.update({f"train_{k}": v / max(count, 1) for k, v in sums.items()})
     sched.step()

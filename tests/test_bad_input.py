@@ -379,7 +379,7 @@ def test_files_of_the_user_inside_an_index_are_never_deleted(capsys, data, index
     idx = copy_index(index, tmp_path)
     (idx / "notes.txt").write_text("mine")
     one_error(capsys, "index", "build", data / "m.csv", "--out", idx, "--model", "resnet18", "--size", "32",
-              words=("notes.txt", "move them out"))
+              "--overwrite", code=2, words=("notes.txt", "move them out"))
     one_error(capsys, "index", "add", idx, data / "m.csv", words=("notes.txt", "move them out"))
     assert (idx / "notes.txt").read_text() == "mine"
     (idx / "notes.txt").unlink()
@@ -391,9 +391,9 @@ def test_files_of_the_user_inside_an_index_are_never_deleted(capsys, data, index
 def test_out_through_a_symlink_keeps_the_link_and_leaves_nothing_behind(capsys, data, tmp_path):
     (tmp_path / "real").mkdir()
     (tmp_path / "link").symlink_to(tmp_path / "real")
-    for _ in range(2):
+    for again in ([], ["--overwrite"]):
         rc, _, err = cli(capsys, "index", "build", data / "m.csv", "--out", tmp_path / "link", "--model", "resnet18",
-                         "--size", "32", "--workers", "0", "--quiet", "--no-cache")
+                         "--size", "32", "--workers", "0", "--quiet", "--no-cache", *again)
         assert rc == 0, err
     assert (tmp_path / "link").is_symlink() and (tmp_path / "real" / "index.faiss").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == [".real.lock", "link", "real"]
@@ -502,13 +502,14 @@ def test_previews_never_overwrite_an_image_and_refuse_other_formats(capsys, data
     other = sorted(data.glob("*.jpg"))[1]
     other_before = other.read_bytes()
     one_error(capsys, "pretrain", "preview", img, "--out", img, code=2, words=("input",))
-    one_error(capsys, "pretrain", "preview", img, "--out", other, code=2, words=("exists", "--overwrite"))
+    one_error(capsys, "pretrain", "preview", img, "--out", other, "--overwrite", code=2,
+              words=("exists", "not a placerec figure"))
     one_error(capsys, "pretrain", "preview", img, "--out", tmp_path / "p.txt", code=2, words=(".png",))
     assert img.read_bytes() == before and other.read_bytes() == other_before
     rc, out, _ = cli(capsys, "pretrain", "preview", img, "--out", tmp_path / "p.png", "--size", "64")
     assert rc == 0 and (tmp_path / "p.png").stat().st_size > 0
     one_error(capsys, "pretrain", "preview", img, "--out", tmp_path / "p.png", "--size", "64", code=2,
-              words=("exists",))
+              words=("earlier figure", "--overwrite"))
     rc, _, _ = cli(capsys, "pretrain", "preview", img, "--out", tmp_path / "p.png", "--size", "64", "--overwrite")
     assert rc == 0
 
@@ -537,8 +538,11 @@ def test_evaluate_report_never_lands_among_a_users_files(capsys, data, index, tm
     assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
     rc, _, _ = cli(capsys, "evaluate", index, data / "m.csv", "--out", tmp_path / "r", "--latency-samples", "0")
     assert rc == 0 and (tmp_path / "r" / "report.json").is_file()
-    rc, _, _ = cli(capsys, "evaluate", index, data / "m.csv", "--out", tmp_path / "r", "--latency-samples", "0")
-    assert rc == 0  # a previous report is replaced
+    one_error(capsys, "evaluate", index, data / "m.csv", "--out", tmp_path / "r", "--latency-samples", "0", code=2,
+              words=("earlier report", "--overwrite"))
+    rc, _, _ = cli(capsys, "evaluate", index, data / "m.csv", "--out", tmp_path / "r", "--latency-samples", "0",
+                   "--overwrite")
+    assert rc == 0  # a previous report is replaced when asked
 
 
 def test_inference_flushes_subnormal_floats(index):
@@ -554,7 +558,8 @@ def test_inference_flushes_subnormal_floats(index):
 def test_synth_preview_never_writes_into_the_data_set_it_reads(capsys, tiny_wh, tmp_path):
     img = next(tiny_wh.glob("sweep_00/*.jpg"))
     before = img.read_bytes()
-    one_error(capsys, "synth", "preview", tiny_wh, "--out", img, "--overwrite", code=2, words=("inside the data set",))
+    one_error(capsys, "synth", "preview", tiny_wh, "--out", img, "--overwrite", code=2,
+              words=("inside the input folder",))
     assert img.read_bytes() == before
     rc, _, _ = cli(capsys, "synth", "preview", tiny_wh, "--out", tmp_path / "sheet.png")
     assert rc == 0 and (tmp_path / "sheet.png").is_file()
@@ -564,13 +569,16 @@ def test_a_replaced_report_keeps_no_plot_of_the_old_one(capsys, data, index, tmp
     rep = tmp_path / "rep"
     rc, _, _ = cli(capsys, "evaluate", index, data / "m.csv", "--out", rep, "--latency-samples", "0")
     assert rc == 0 and (rep / "worst_queries.png").is_file()
-    (rep / "worst_queries.png").write_bytes(b"stale")  # stands for a plot the next report does not make
-    (rep / "notes.txt").write_text("mine")
+    (rep / "notes.txt").write_text("mine")  # the user's file in the report: replacing it would lose it
+    one_error(capsys, "evaluate", index, data / "m.csv", "--out", rep, "--latency-samples", "0", "--overwrite",
+              code=2, words=("notes.txt", "move them out"))
+    assert (rep / "notes.txt").read_text() == "mine" and (rep / "worst_queries.png").is_file()
+    (rep / "notes.txt").unlink()
     import placerec.plots
 
     monkeypatch.setattr(placerec.plots, "worst_queries", lambda *a, **k: None)  # this report makes no strip
-    rc, _, _ = cli(capsys, "evaluate", index, data / "m.csv", "--out", rep, "--latency-samples", "0")
-    assert rc == 0 and not (rep / "worst_queries.png").exists() and (rep / "notes.txt").read_text() == "mine"
+    rc, _, _ = cli(capsys, "evaluate", index, data / "m.csv", "--out", rep, "--latency-samples", "0", "--overwrite")
+    assert rc == 0 and not (rep / "worst_queries.png").exists() and (rep / "report.json").is_file()
 
 
 def test_a_bad_image_in_a_folder_input_is_named_by_its_path_not_a_line(capsys, data, tmp_path):

@@ -54,23 +54,42 @@ def test_error_stats_and_summary():
 
 
 def test_a_report_folder_is_only_replaced_when_it_holds_a_placerec_report(tmp_path):
+    """Issue #30 (10): an evaluate report over an earlier --track report left its frames.csv and
+    trajectory.png mixed into the new one; a report is now replaced whole, only with overwrite, and
+    never when it holds the user's files."""
+    import os
+
     from placerec.errors import OptionError
     from placerec.evaluate import publish_report
 
-    def write(d):
+    def track(d):
+        (d / "report.json").write_text('{"config": {"method": "filter"}}')
+        (d / "frames.csv").write_text("frame\n1\n")
+        (d / "trajectory.png").write_bytes(b"png")
+
+    def single(d):
         (d / "report.json").write_text('{"config": {}, "queries": 1}')
+        (d / "per_query.csv").write_text("query\n")
 
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "report.json").write_text("my own notes")
     (mine / "notes.txt").write_text("precious")
-    with pytest.raises(OptionError, match="no placerec report.json"):
-        publish_report(mine, write, {"report.json"})
+    with pytest.raises(OptionError, match="not a placerec report"):
+        publish_report(mine, single, overwrite=True)
     assert (mine / "report.json").read_text() == "my own notes"
     rep = tmp_path / "rep"
-    publish_report(rep, write, {"report.json"})
+    publish_report(rep, track)
+    os.chmod(rep, 0o700)
+    os.chmod(rep / "report.json", 0o600)
+    with pytest.raises(OptionError, match="earlier report; pass --overwrite"):
+        publish_report(rep, single)
+    publish_report(rep, single, overwrite=True)
+    assert sorted(p.name for p in rep.iterdir()) == ["per_query.csv", "report.json"]  # nothing of the track's
+    assert (rep.stat().st_mode & 0o777, (rep / "report.json").stat().st_mode & 0o777) == (0o700, 0o600)
     (rep / "extra.txt").write_text("kept")
-    publish_report(rep, write, {"report.json"})  # a previous report: replaced, other files kept
+    with pytest.raises(OptionError, match="extra.txt"):
+        publish_report(rep, track, overwrite=True)
     assert (rep / "extra.txt").read_text() == "kept"
 
 

@@ -134,19 +134,26 @@ def test_build_never_replaces_a_folder_that_is_not_an_index(tmp_path, capsys):
     before = sorted(p.name for p in (tmp_path / "data").iterdir())
     p = run_here(["index", "build", m, "--out", tmp_path / "data", "--model", "resnet18", "--size", "64",
                   "--workers", "0"], tmp_path, capsys)
-    one_error_line(p, "--out", "not a placerec index", code=2)
+    one_error_line(p, "--out", "holds the input", code=2)  # the folder of the manifest and its images
     assert sorted(p.name for p in (tmp_path / "data").iterdir()) == before
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "a.txt").write_text("mine")
+    p = run_here(["index", "build", m, "--out", tmp_path / "other", "--model", "resnet18", "--size", "64",
+                  "--workers", "0", "--overwrite"], tmp_path, capsys)
+    one_error_line(p, "--out", "not a placerec index", code=2)  # with --overwrite too
+    assert (tmp_path / "other" / "a.txt").read_text() == "mine"
+    shutil.rmtree(tmp_path / "other")
     (tmp_path / "notes.txt").write_text("precious")
     p = run_here(["index", "build", m, "--out", tmp_path / "notes.txt", "--model", "resnet18", "--size", "64",
                   "--workers", "0"], tmp_path, capsys)
     one_error_line(p, "notes.txt", "is a file", code=2)
     assert (tmp_path / "notes.txt").read_text() == "precious"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["data", "notes.txt"]  # nothing hidden appeared
-    # an existing index, and an empty folder, are fine to replace
+    # an empty folder is fine to write, an existing index to replace with --overwrite
     (tmp_path / "empty").mkdir()
-    for out in ("empty", "empty"):
-        p = run_here(["index", "build", m, "--out", tmp_path / out, "--model", "resnet18", "--size", "64",
-                      "--workers", "0", "--quiet", "--no-cache"], tmp_path, capsys)
+    for again in ([], ["--overwrite"]):
+        p = run_here(["index", "build", m, "--out", tmp_path / "empty", "--model", "resnet18", "--size", "64",
+                      "--workers", "0", "--quiet", "--no-cache", *again], tmp_path, capsys)
         assert p.returncode == 0, p.stderr
 
 
@@ -313,7 +320,8 @@ def test_disk_full_during_build_and_evaluate_keeps_what_was_there(tmp_path, caps
     base = ["--model", "resnet18", "--size", "64", "--workers", "0", "--quiet", "--no-cache"]
     assert run_here(["index", "build", m, "--out", tmp_path / "idx", *base], tmp_path, capsys).returncode == 0
     before = {f.name: f.read_bytes() for f in (tmp_path / "idx").iterdir()}
-    p = run(["index", "build", m, "--out", tmp_path / "idx", *base, "--size", "96"], tmp_path, limit_bytes=4096)
+    p = run(["index", "build", m, "--out", tmp_path / "idx", *base, "--size", "96", "--overwrite"], tmp_path,
+            limit_bytes=4096)
     one_error_line(p, "index.faiss")
     assert {f.name: f.read_bytes() for f in (tmp_path / "idx").iterdir()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == [".idx.lock", "d", "idx"]
@@ -323,7 +331,7 @@ def test_disk_full_during_build_and_evaluate_keeps_what_was_there(tmp_path, caps
     assert run_here(ev, tmp_path, capsys).returncode == 0
     report = {f.name: f.read_bytes() for f in (tmp_path / "rep").iterdir()}
     assert "report.json" in report
-    one_error_line(run(ev, tmp_path, limit_bytes=4096))
+    one_error_line(run([*ev, "--overwrite"], tmp_path, limit_bytes=4096), str(tmp_path / "rep"))  # names the report
     assert {f.name: f.read_bytes() for f in (tmp_path / "rep").iterdir()} == report
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".rep")]
 

@@ -127,7 +127,7 @@ def test_ingest_errors_are_one_line_and_leave_the_folder(tmp_path):
     mine.mkdir()
     (mine / "notes.txt").write_text("keep")
     r = CliRunner().invoke(app, ["ingest", str(bag), "--image-topic", "/cam", "--out", str(mine)])
-    assert r.exit_code == 2 and "holds other files" in r.output
+    assert r.exit_code == 2 and "not a placerec ingest" in r.output
     assert (mine / "notes.txt").read_text() == "keep"
 
 
@@ -154,7 +154,7 @@ def test_overwrite_never_deletes_what_ingest_did_not_write(tmp_path, monkeypatch
     ingest(bag, out, "/cam")
     (out / "calib.yaml").write_text("mine")
     (out / "frames" / "note.txt").write_text("mine")
-    with pytest.raises(PlacerecError, match=r"calib.yaml, frames/note.txt, which --overwrite would delete"):
+    with pytest.raises(PlacerecError, match=r"calib.yaml, frames/note.txt\), which replacing it would lose"):
         ingest(bag, out, "/cam", overwrite=True)
     assert (out / "calib.yaml").read_text() == "mine" and (out / "frames" / "note.txt").is_file()
     (out / "calib.yaml").unlink()

@@ -178,7 +178,7 @@ def test_vpr_bench_end_to_end(tmp_path):
     for q, r in enumerate([1, 0, 5, 4]):
         arr[q] = [r]
     np.save(root / "ground_truth_new.npy", arr, allow_pickle=True)
-    out = run("evaluate", idx, root, "--out", rep, "--latency-samples", "1", *FAST).output
+    out = run("evaluate", idx, root, "--out", rep, "--latency-samples", "1", "--overwrite", *FAST).output
     assert json.loads((rep / "report.json").read_text())["recall"]["1"] < 1.0
 
 

@@ -258,7 +258,7 @@ def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path
     r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(note), "-q"])
     assert r.exit_code != 0 and "exists" in r.output and note.read_text() == "hi"
     r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(note), "--overwrite", "-q"])
-    assert r.exit_code != 0 and "not written by this command" in r.output and note.read_text() == "hi"
+    assert r.exit_code != 0 and "not a placerec table" in r.output and note.read_text() == "hi"
     table = tmp_path / "odo.csv"  # an earlier run's table is what --overwrite replaces
     assert CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(table), "-q"]).exit_code == 0
     first = table.read_text()
@@ -277,7 +277,7 @@ def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path
     other_manifest.write_text(drives.read_text())
     keep[other_manifest] = other_manifest.read_bytes()
     for out, extra, want in ((sweep, [], "input of this command"), (drives, [], "input of this command"),
-                             (other_manifest, [], "not written by this command"),
+                             (other_manifest, [], "not a placerec table"),
                              (model, ["--model", str(model)], "input of this command"),
                              (other, [], "not a CSV"), (tmp_path, [], "is a folder")):
         r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(out), "--overwrite", *extra])

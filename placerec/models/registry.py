@@ -84,9 +84,11 @@ def backbone_spec(name: str) -> BackboneSpec:
 
 def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
     """Load a plain state-dict file (``weights_only``), unwrapping ``{"state_dict": ...}``."""
+    from placerec.io import torch_load
+
     path = Path(path)
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        obj = torch_load(path)
     except FileNotFoundError:
         raise PlacerecError(f"weights file not found: {path}; check the path") from None
     except Exception as e:  # torch raises many types for bad files

@@ -9,9 +9,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from placerec.errors import OptionError, PlacerecError
-from placerec.io import check_image_out, write_image
+from placerec.errors import PlacerecError
+from placerec.io import write_image
 from placerec.omni import read_image
+from placerec.outputs import check_image_out
 from placerec.synth.warehouse import SceneConfig, WarehouseScene
 
 
@@ -59,12 +60,11 @@ def preview(dataset: str | Path, out: str | Path | None = None, n: int = 5, over
     catadioptric camera. An explicit ``out`` must be a new
     file (or ``overwrite``); the default ``DATASET/preview.png`` is this command's own and is replaced."""
     ds = Path(dataset)
-    if out is not None:
-        check_image_out(out, (), overwrite)
-        res = Path(out).resolve()
-        if res != (ds / "preview.png").resolve() and ds.resolve() in res.parents:
-            raise OptionError(f"--out {out}: lies inside the data set {ds}, whose images this command reads; write "
-                              "the preview elsewhere (or to the default DATASET/preview.png)")
+    own = ds / "preview.png"  # this command's own name: replaced each time, if placerec wrote it
+    if out is not None and Path(out).resolve() != own.resolve():
+        check_image_out(out, (ds,), overwrite)
+    else:
+        check_image_out(own, (), continues=True)
     scene_file = ds / "scene.json"
     if not scene_file.is_file():
         raise PlacerecError(f"{ds}: no scene.json; make the data set with placerec synth warehouse first")

@@ -14,17 +14,19 @@ heading in degrees, 0 facing +y, counter-clockwise positive seen from above.
 
 from __future__ import annotations
 
+import json
 import logging
+import shutil
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from placerec import progress
-from placerec.errors import PlacerecError
+from placerec import outputs, progress
+from placerec.errors import OptionError, PlacerecError
 from placerec.grid import FOOT, Grid, cell_id, cell_index, section_of
 from placerec.io import write_json, write_text
 from placerec.manifest import write_manifest
@@ -899,7 +901,14 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
     Images already on disk are kept unless ``overwrite`` (re-running completes an interrupted run).
     """
     out = Path(out_dir)
+    cfg_dict = asdict(cfg)
+    settings = {**cfg_dict, "sweeps": sweeps, "unlabelled": unlabelled, "sequences": sequences,
+                "sequence_frames": sequence_frames if sequences or adapt_drives else 0, "adapt_drives": adapt_drives}
+    if claim_dataset(out, settings, overwrite):
+        for e in out.iterdir():  # an earlier data set of other settings, all of it ours (claim_dataset checked)
+            shutil.rmtree(e) if e.is_dir() and not e.is_symlink() else e.unlink()
     out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "scene.json", {**settings, "complete": False})  # first: the folder is a data set being made
     names = sensor_set(cfg)
     labelled = labelled_poses(cfg, sweeps)
     unl = unlabelled_poses(cfg, unlabelled)
@@ -921,7 +930,6 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
         if not chunks or len(chunks[-1]) >= 64 or chunks[-1][0]["_sweep"] != p["_sweep"]:
             chunks.append([])
         chunks[-1].append(p)
-    cfg_dict = asdict(cfg)
     bar = progress.track(range(len(todo)), total=len(todo), desc="rendering")
     if workers > 1 and len(chunks) > 1:
         from placerec.workers import worker_context  # never a plain fork (see placerec.workers)
@@ -963,10 +971,42 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
         write_json(for_unl, geo.to_dict())
     write_text(out / "README.txt", _readme(cfg, sweeps, unlabelled, len(labelled), sequences, sequence_frames,
                                            adapt_drives))
-    write_json(out / "scene.json", {**cfg_dict, "sweeps": sweeps, "unlabelled": unlabelled, "sequences": sequences,
-                                    "sequence_frames": sequence_frames if sequences or adapt_drives else 0,
-                                    "adapt_drives": adapt_drives})
+    write_json(out / "scene.json", {**settings, "complete": True})  # last: the data set is whole
     return out
+
+
+DATASET_NAMES = ("README.txt", "camera.json", "manifest.csv", "preview.png", "sweep_*", "unlabelled", "sequences",
+                 "drives", "lidar")
+
+
+def _is_scene(obj: dict) -> bool:
+    return {f.name for f in fields(SceneConfig)} - {"query_count"} <= set(obj)  # query_count: added later
+
+
+DATASET = outputs.folder("data set", "scene.json", DATASET_NAMES, _is_scene)
+
+
+def claim_dataset(out: Path, settings: dict[str, Any], overwrite: bool) -> bool:
+    """The write-safety rule for ``synth warehouse OUT``: a new or empty folder; an earlier data set of
+    the same settings, completed (its images on disk are kept, or all re-rendered with
+    ``overwrite``); or, with ``overwrite``, an earlier data set of other settings, deleted and
+    rendered anew (never mixed: old images beside new manifests). Returns True when the earlier
+    data set must be deleted first.
+
+    Raises:
+        OptionError: ``out`` holds anything else, or a data set of other settings without ``overwrite``.
+    """
+    earlier = outputs.json_object(out / "scene.json") if out.is_dir() else None
+    same = earlier is not None and {k: v for k, v in earlier.items() if k != "complete"} == json.loads(
+        json.dumps(settings))
+    if earlier is not None and not same and not overwrite and _is_scene(earlier):
+        changed = [f"{k} {earlier.get(k)!r} (now {v!r})" for k, v in json.loads(json.dumps(settings)).items()
+                   if earlier.get(k) != v]
+        more = f" and {len(changed) - 3} more" if len(changed) > 3 else ""
+        raise OptionError(f"{out}: holds a data set rendered with other settings ({', '.join(changed[:3])}{more}); "
+                          "pass --overwrite to delete it and render anew, or name a new folder")
+    outputs.claim(out, DATASET, overwrite=overwrite, continues=same, option="synth warehouse")
+    return earlier is not None and not same
 
 
 def _drives_text(cfg: SceneConfig) -> str:

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from placerec.errors import OptionError, PlacerecError
-from placerec.io import save_torch, write_json
+from placerec.io import save_torch, torch_load, write_json
 from placerec.manifest import Manifest, place_labels, read_manifest
 from placerec.models.sensors import FusionNet
 from placerec.sensors import POINTS, SENSORS, SensorData, load_sensor_data
@@ -206,7 +206,7 @@ def read_rows(path: str | Path, sensors: tuple[str, ...], skip_bad: bool = False
 
 def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec = SensorSpec(),
                   optim: OptimConfig = OptimConfig(epochs=30, lr=1e-3, batch=64, optimizer="adam"),
-                  resume: bool = False, skip_bad: bool = False) -> Path:
+                  resume: bool = False, skip_bad: bool = False, overwrite: bool = False) -> Path:
     """Train a sensor model on the non-test rows of a manifest; writes ``out`` (best by validation),
     ``<out>.last.pt`` (resumable), ``<out>.log.csv``, ``<out>.png`` and ``<out>.config.json``.
 
@@ -219,11 +219,11 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
 
     Rows with none of the model's readings are not trained on. ``skip_bad``: a bad reading counts as
     missing (:func:`placerec.sensors.load_sensor_data`) instead of stopping the run."""
-    from placerec.io import check_checkpoint_out
+    from placerec.outputs import SENSOR_MODEL, check_checkpoint_out
 
     out = Path(out)
     if len(spec.sensors) > 1 and spec.fusion == "late":
-        check_checkpoint_out(out, [manifest_path])
+        check_checkpoint_out(out, [manifest_path], SENSOR_MODEL, resume, overwrite)
         man = read_rows(manifest_path, spec.sensors, skip_bad)
         if not skip_bad:  # every reading readable before the first model trains
             load_sensor_data(man, tuple(x for x in spec.sensors if x != "camera"), spec.lidar_encoder)
@@ -232,11 +232,11 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
             parts[s] = out.with_suffix(f".{s}.pt")
             log.info("late fusion: the %s model (%s)", s, parts[s])
             train_sensors(manifest_path, parts[s], replace(spec, sensors=(s,)), optim, resume=resume,
-                          skip_bad=skip_bad)
+                          skip_bad=skip_bad, overwrite=overwrite)
         return combine_late(parts, out)
     manifest = read_rows(manifest_path, spec.sensors, skip_bad)
     manifest = manifest.without_test()
-    check_checkpoint_out(out, [manifest_path])
+    check_checkpoint_out(out, [manifest_path], SENSOR_MODEL, resume, overwrite)
     tr, va = split_rows(manifest, spec.val_fraction, optim.seed)
     targets = make_targets(manifest, spec, tr)
     data = load_sensor_data(manifest, spec.sensors, spec.lidar_encoder,
@@ -368,7 +368,7 @@ class SensorModel:
         import io
 
         try:
-            ck = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+            ck = torch_load(io.BytesIO(data))
         except Exception as e:
             raise PlacerecError(f"{where}: not a readable sensor model ({type(e).__name__}); "
                                 "rebuild the index") from None
