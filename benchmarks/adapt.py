@@ -72,14 +72,14 @@ def main() -> None:
     seconds = {}
     for i, (name, spec) in enumerate(variants.items()):
         t0 = time.perf_counter()
-        ckpt = adapt(frames, work / f"adapted{i}.pt", spec, optim)
+        ckpt = adapt(frames, work / f"adapted{i}.pt", spec, optim, overwrite=True)
         seconds[name] = time.perf_counter() - t0
         models[name] = {"model": str(ckpt)}
     rows = []
     for i, (name, kw) in enumerate(models.items()):
         idx = work / f"idx{i}"
         shutil.rmtree(idx, ignore_errors=True)
-        build_index(data / "manifest.csv", idx, split="train", options=opts, **kw)  # type: ignore[arg-type]
+        build_index(data / "manifest.csv", idx, split="train", options=opts, **kw, overwrite=True)  # type: ignore[arg-type]
         rep = evaluate_index(idx, data / "manifest.csv", split="test", options=opts, latency_samples=5)
         rows.append({"method": name, "recall": rep["recall"], "voted_accuracy": rep.get("accuracy"),
                      "queries": rep.get("queries"), "adapt_seconds": seconds.get(name)})

@@ -83,7 +83,7 @@ def main() -> None:
     for name in ("resnet18", "efficientnet_lite0"):
         idx = tmp / f"idx_{name}"
         build_index(refs.source, idx, model=name, input_size=args.size,
-                    options=EmbedOptions(batch_size=args.batch, workers=2, cache_dir=None))
+                    options=EmbedOptions(batch_size=args.batch, workers=2, cache_dir=None), overwrite=True)
         loc = IndexLocalizer(idx, k=5, options=EmbedOptions(workers=0))
         timings = [loc.query_timed(f).timings for f in queries.files]
         stats = latency_stats(timings)

@@ -59,7 +59,7 @@ def main() -> None:
             kw = _spec(init, args.size, Path(tmp))
             t = time.perf_counter()
             idx = Path(tmp) / f"index_{len(rows)}"
-            build_index(args.data / "manifest.csv", idx, split="train", options=opts, **kw)
+            build_index(args.data / "manifest.csv", idx, split="train", options=opts, **kw, overwrite=True)
             rep = evaluate_index(idx, args.data / "manifest.csv", split="test", options=opts, latency_samples=0)
             rows.append({"init": init, "model": kw["model"], "input_size": kw["input_size"],
                          "recall@1": rep["recall"]["1"], "recall@5": rep["recall"]["5"],

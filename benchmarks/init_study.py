@@ -127,7 +127,7 @@ def _init(name: str, model: str, data: Path, out: Path, args: argparse.Namespace
     if not _done(ck, args.pretrain_epochs):
         pretrain(data / "unlabelled", ck, RadialPatchTask(n, out_size=args.size), model=model, init=base,
                  optim=OptimConfig(epochs=args.pretrain_epochs, batch=32, optimizer="adam", lr=args.pretrain_lr),
-                 samples_per_image=2 if args.full else 1, workers=args.workers, resume=ck.is_file())
+                 samples_per_image=2 if args.full else 1, workers=args.workers, resume=ck.is_file(), overwrite=True)
     return str(ck)
 
 
@@ -157,7 +157,7 @@ def _run(model: str, name: str, init: str, seed: int, data: Path, out: Path, arg
             train(data / "manifest.csv", ck, TrainSpec(task=task, model=model, init=init, label="cell", size=args.size,
                                                        val_fraction=0.1),
                   OptimConfig(epochs=args.epochs, batch=16, seed=seed), workers=args.workers,
-                  resume=ck.with_suffix(".last.pt").is_file())
+                  resume=ck.with_suffix(".last.pt").is_file(), overwrite=True)
         from placerec.models.embedder import read_checkpoint
 
         hist = read_checkpoint(ck.with_suffix(".last.pt"))["meta"]["history"]
@@ -167,7 +167,7 @@ def _run(model: str, name: str, init: str, seed: int, data: Path, out: Path, arg
         if task == "classify":
             res["accuracy"] = rep["accuracy"]
             idx = out / "runs" / f"{model}_{name}_s{seed}_index"
-            build_index(data / "manifest.csv", idx, model=str(ck), split="train", options=opts)
+            build_index(data / "manifest.csv", idx, model=str(ck), split="train", options=opts, overwrite=True)
             r = evaluate_index(idx, data / "manifest.csv", split="test", options=opts, latency_samples=0)
             res["recall@1"], res["recall@5"] = r["recall"]["1"], r["recall"]["5"]
         else:

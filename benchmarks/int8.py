@@ -48,7 +48,7 @@ def main() -> None:
     for model in args.models.split(","):
         for int8 in (False, True):
             out = tmp / f"{model}_{int8}"
-            idx = build_index(man, out, model=model, input_size=args.size, split="train", int8=int8, options=opts)
+            idx = build_index(man, out, model=model, input_size=args.size, split="train", int8=int8, options=opts, overwrite=True)
             rep = evaluate_index(out, man, split="test", options=opts, latency_samples=40)
             b = idx.meta["backend"]
             q = b.get("int8") or {}

@@ -111,7 +111,7 @@ def main() -> None:
         train_odometry(train_csv, model, spec, OptimConfig(epochs=args.epochs, lr=1e-3, batch=32, optimizer="adam",
                                                            bf16=args.bf16, step=args.step or None, gamma=0.3,
                                                            seed=args.seed),
-                       val_sequences=val_csv)
+                       val_sequences=val_csv, overwrite=True)
     train_s = time.time() - t
     rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", icp=True, overwrite=True)
     if model is not None:  # the CNN also one way (a -> b only), beside its default estimate both ways
@@ -136,7 +136,7 @@ def main() -> None:
     idx = base / "index"
     if not (idx / "meta.json").is_file():
         build_index(data / "manifest.csv", idx, split="train", input_size=128,
-                    options=EmbedOptions(workers=cpu_count()))
+                    options=EmbedOptions(workers=cpu_count()), overwrite=True)
     from placerec.query import IndexLocalizer
     from placerec.track import evaluate_track
 

@@ -256,7 +256,7 @@ def query_e2e(res: dict, rows: list[str], tmp: Path) -> None:
     man = read_manifest(tmp / "q" / "manifest.csv")
     write_manifest(tmp / "q" / "refs.csv", man.rows[:1000], man.columns)
     build_index(tmp / "q" / "refs.csv", tmp / "qidx", model="resnet18", input_size=224,
-                options=EmbedOptions(workers=CORES, cache_dir=None))
+                options=EmbedOptions(workers=CORES, cache_dir=None), overwrite=True)
     loc = IndexLocalizer(tmp / "qidx", k=5, options=EmbedOptions(workers=0))
     files = man.files[-40:]
     cfg = loc.model.config

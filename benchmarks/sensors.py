@@ -83,7 +83,7 @@ def main() -> None:
             for f in data.parent.glob(out.stem + ".*"):
                 f.unlink()
             train_sensors(man, out, SensorSpec(sensors=sensors, lidar_encoder=enc, fusion=fusion),
-                          OptimConfig(epochs=args.epochs, lr=1e-3, batch=64, optimizer="adam"))
+                          OptimConfig(epochs=args.epochs, lr=1e-3, batch=64, optimizer="adam"), overwrite=True)
         if len(sensors) == 1 and (sensors[0] != "lidar" or enc == "range"):
             single[sensors[0]] = out
         train_s = time.time() - t
@@ -125,13 +125,13 @@ def embed_runs(args: argparse.Namespace, data: Path, man: Path, render_s: float,
             f.unlink()
         t = time.time()
         train_sensors(man, out, SensorSpec(sensors=sensors, task="embed", fusion="early"),
-                      OptimConfig(epochs=args.epochs, lr=1e-3, batch=64, optimizer="adam"))
+                      OptimConfig(epochs=args.epochs, lr=1e-3, batch=64, optimizer="adam"), overwrite=True)
         train_s = time.time() - t
         t = time.time()
         import shutil
 
         shutil.rmtree(idx, ignore_errors=True)
-        build_sensor_index(out, man, idx, split="train")
+        build_sensor_index(out, man, idx, split="train", overwrite=True)
         build_s = time.time() - t
         rep = evaluate_sensors(idx, man, split="test")
         c = rep["cases"]["all"]

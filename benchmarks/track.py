@@ -54,7 +54,7 @@ def main() -> None:
     idx = args.out / "index"
     if not (idx / "meta.json").is_file():
         kw = {"input_size": args.input} if not args.model.endswith(".pt") else {}
-        build_index(data / "manifest.csv", idx, model=args.model, split="train", options=EmbedOptions(workers=2), **kw)
+        build_index(data / "manifest.csv", idx, model=args.model, split="train", options=EmbedOptions(workers=2), **kw, overwrite=True)
     loc = open_localizer(idx, k=args.k, options=EmbedOptions(workers=0))
     m = read_manifest(data / "sequences" / "manifest.csv")
     places = Places.of(loc)

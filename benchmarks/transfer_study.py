@@ -133,7 +133,7 @@ def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str, ba
     if init == "untrained":  # the control: the same architecture with its random init, no training
         idx = out / f"{tag}_index"
         build_index(data / "manifest.csv", idx, model=model, weights="random", input_size=64, split="train",
-                    options=opts)
+                    options=opts, overwrite=True)
         row = {"model": model, "init": init, "seed": seed, "accuracy": float("nan"), "train_s": 0.0,
                **_recalls(evaluate_index(idx, data / "manifest.csv", split="test", options=opts, latency_samples=0))}
         done.write_text(json.dumps(row))
@@ -141,7 +141,7 @@ def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str, ba
     t = time.perf_counter()
     train(data / "manifest.csv", ck, TrainSpec(task=task, model=model, init=path, label="cell", size=64,
                                                val_fraction=0.1, init_stages=int(k) if k else None),
-          OptimConfig(epochs=epochs, batch=batch, seed=seed), AugmentConfig(max_yaw_deg=yaw), workers=0)
+          OptimConfig(epochs=epochs, batch=batch, seed=seed), AugmentConfig(max_yaw_deg=yaw), workers=0, overwrite=True)
     train_s = time.perf_counter() - t
     rep = evaluate_checkpoint(ck, data / "manifest.csv", split="test", options=opts, latency_samples=0)
     if task == "regress":  # the thesis's second table: mean L1 per coordinate of x,y on the held-out sweeps
@@ -151,7 +151,7 @@ def run(data: Path, out: Path, init: str, seed: int, epochs: int, model: str, ba
         return row
     acc = rep["accuracy"]
     idx = out / f"{tag}_index"
-    build_index(data / "manifest.csv", idx, model=str(ck), split="train", options=opts)
+    build_index(data / "manifest.csv", idx, model=str(ck), split="train", options=opts, overwrite=True)
     r = evaluate_index(idx, data / "manifest.csv", split="test", options=opts, latency_samples=0)
     row = {"model": model, "init": init, "seed": seed, "accuracy": acc, "train_s": train_s, **_recalls(r)}
     done.write_text(json.dumps(row))
@@ -206,7 +206,7 @@ def main() -> None:
                                                                        max_rotation_deg=float(rot)),
                          model=args.model, init=base,
                          optim=OptimConfig(epochs=int(ep), batch=32, optimizer="adam", lr=1e-3, seed=seed),
-                         workers=0)
+                         workers=0, overwrite=True)
         ck = args.out / f"{name}.pt"
         inits += ([] if args.stages_only else [str(ck)]) + ([] if args.whole_only else [f"{ck}:{args.stages}"])
     rows = []

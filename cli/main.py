@@ -308,7 +308,7 @@ def index_info(
 
     from placerec.build import index_summary
 
-    s = index_summary(PlaceIndex.load(index_dir))
+    s = index_summary(PlaceIndex.load(index_dir), index_dir)
     if as_json:
         typer.echo(dumps(s, indent=2))
         return
@@ -1209,7 +1209,13 @@ def _quiet_stdout() -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: user errors, bad options included, become one line on stderr (exit status 1
-    for bad input, 2 for a bad command line) instead of a traceback or a box."""
+    for bad input, 2 for a bad command line) instead of a traceback or a box. Libraries' warnings
+    (torch's, ONNX's) are kept from the terminal: placerec says what a user must act on itself, in its
+    log; ``python -W`` or ``PYTHONWARNINGS`` still shows them."""
+    if not sys.warnoptions:
+        import warnings
+
+        warnings.simplefilter("ignore")
     try:
         rv = app(args=argv, standalone_mode=False)
     except click_errors.UsageError as e:

@@ -768,6 +768,18 @@ def _parse_meta(text: bytes, directory: Path) -> dict[str, Any]:
         raise PlacerecError(f"{directory / 'meta.json'}: unreadable (truncated?); rebuild the index") from None
     if not isinstance(meta, dict) or meta.get("format") != INDEX_FORMAT:
         raise PlacerecError(f"{directory}: meta.json is not a placerec index; rebuild the index")
+    return meta
+
+
+def recorded_label(meta: dict[str, Any], directory: str | Path) -> str:
+    """What an index's queries vote on, as its meta.json records it (every index placerec builds has
+    one): ``cell``, ``section`` or ``grid:SIZE``.
+
+    Raises:
+        PlacerecError: naming meta.json, when the field is missing or not one of those (never read
+            as cell, never reported as an option the user gave).
+    """
+    directory = Path(directory)
     label = meta.get("label")
     if label is None:
         raise PlacerecError(f"{directory / 'meta.json'}: no 'label' field (what queries vote on: cell, section or "
@@ -775,7 +787,7 @@ def _parse_meta(text: bytes, directory: Path) -> dict[str, Any]:
     if not isinstance(label, str) or not (label in ("cell", "section") or _is_grid(label)):
         raise PlacerecError(f"{directory / 'meta.json'}: label {label!r} is not cell, section or grid:SIZE (a positive "
                             "size in metres); restore it or rebuild the index")
-    return meta
+    return label
 
 
 def _is_grid(label: str) -> bool:

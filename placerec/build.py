@@ -15,7 +15,14 @@ from placerec.camera import camera_json, resolve_geometry
 from placerec.embed import EmbedOptions, embed_files, embed_manifest
 from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
-from placerec.index.store import STAGE_META, check_out_dir, check_writable_index, index_lock, is_sensor_index
+from placerec.index.store import (
+    STAGE_META,
+    check_out_dir,
+    check_writable_index,
+    index_lock,
+    is_sensor_index,
+    recorded_label,
+)
 from placerec.localizer import usable_rotations
 from placerec.manifest import Manifest, place_labels, read_manifest
 from placerec.models.embedder import LoadedModel, load_model, load_recorded_model, model_record
@@ -317,7 +324,7 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
         check_writable_index(Path(index_dir))
         loaded = load_recorded_model(index.meta["model"], str(index_dir))
         manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
-        place_labels(manifest.rows, manifest.columns, index.meta.get("label", "cell"), str(manifest.source))
+        place_labels(manifest.rows, manifest.columns, recorded_label(index.meta, index_dir), str(manifest.source))
         fresh = new_rows(index, manifest, "image")
         if fresh is None:
             return index, 0
@@ -375,10 +382,10 @@ def index_options(index: PlaceIndex, options: EmbedOptions, where: str = "the in
                    bf16=False)
 
 
-def index_summary(index: PlaceIndex) -> dict[str, object]:
-    """What ``placerec index info`` prints."""
+def index_summary(index: PlaceIndex, directory: str | Path) -> dict[str, object]:
+    """What ``placerec index info`` prints of the index loaded from ``directory``."""
     m = index.meta
-    labels = place_labels(index.references, index.columns, m.get("label", "cell"), "index (its meta.json label)")
+    labels = place_labels(index.references, index.columns, recorded_label(m, directory), "index (its meta.json label)")
     xy = index.xy()
     if is_sensor_index(m):
         sm = m["sensor_model"]

@@ -17,7 +17,7 @@ import torch
 from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model
 from placerec.errors import PlacerecError
 from placerec.index import PlaceIndex
-from placerec.index.store import STAGE_META, set_search_params
+from placerec.index.store import STAGE_META, recorded_label, set_search_params
 from placerec.localizer import (
     Candidates,
     Localizer,
@@ -57,7 +57,7 @@ class IndexLocalizer(Localizer):
             set_search_params(self.index.index, search_params)
         self.model: LoadedModel = load_recorded_model(self.index.meta["model"], str(self.index_dir))
         self.geometry = geometry or CameraGeometry.from_dict(self.index.meta["geometry"])
-        self.label_kind = self.index.meta.get("label", "cell")
+        self.label_kind = recorded_label(self.index.meta, self.index_dir)
         self.labels = place_labels(self.index.references, self.index.columns, self.label_kind, str(index_dir))
         self.xy = self.index.xy()
         self.k = k

@@ -27,7 +27,7 @@ import numpy as np
 
 from placerec.errors import OptionError, PlacerecError
 from placerec.index import PlaceIndex
-from placerec.index.store import is_sensor_index
+from placerec.index.store import is_sensor_index, recorded_label
 from placerec.localizer import Candidates
 from placerec.manifest import Manifest, place_labels
 from placerec.sensors import SensorData
@@ -155,7 +155,7 @@ class SensorIndex(_SensorLocalizer):
         if search_params:
             set_search_params(self.index.index, search_params)
         self.k, self.weighting, self.threshold = k, weighting, threshold
-        self.label_kind = self.index.meta.get("label", "cell")
+        self.label_kind = recorded_label(self.index.meta, index_dir)
         self.labels = place_labels(self.index.references, self.index.columns, self.label_kind, self.source)
         self._xy = self.index.xy()
 
@@ -307,7 +307,7 @@ def add_sensor_rows(index_dir: str | Path, manifest_path: str | Path, split: str
         if fresh is None:
             return index, 0
         manifest = fresh
-        emb, ok = _embed_rows(model, manifest, index.meta.get("label", "cell"), skip_bad)
+        emb, ok = _embed_rows(model, manifest, recorded_label(index.meta, index_dir), skip_bad)
         index.add(emb[ok], reference_rows(manifest, ok), manifest.columns)
         index.save(index_dir)
     return index, int(ok.sum())

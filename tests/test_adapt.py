@@ -277,7 +277,7 @@ def test_adapt_by_whitening_alone_writes_an_embedder_an_index_accepts(drives_wh:
     assert idx.dim == 32
     from placerec.build import index_summary
 
-    info = index_summary(idx)
+    info = index_summary(idx, tmp_path / "idx")
     assert info["pooling"] == "gem" and info["projection"] == "whitening (placerec adapt), 32 dimensions"
 
 

@@ -98,7 +98,7 @@ def test_the_index_records_and_shows_its_backend(tiny_wh, tmp_path):
                       input_size=32, options=EmbedOptions(workers=0))
     rec = idx.meta["backend"]
     assert rec["built_with"] in {"onnx", "torch", "torch-bf16"} and rec["source"].startswith(("measured", "cached"))
-    assert index_summary(idx)["backend"] == rec["built_with"]
+    assert index_summary(idx, tmp_path / "idx")["backend"] == rec["built_with"]
     r = CliRunner().invoke(app, ["index", "info", str(tmp_path / "idx")])
     assert r.exit_code == 0 and rec["built_with"] in r.output
     assert isinstance(BackendChoice("torch", False).describe(), str)

@@ -164,7 +164,7 @@ def test_overwrite_never_deletes_what_ingest_did_not_write(tmp_path, monkeypatch
     with pytest.raises(PlacerecError, match="is the current folder"):
         ingest(bag, Path("."), "/cam", overwrite=True)
     bag2 = write_bag(tmp_path / "ros2", ros1=False, n=2)
-    with pytest.raises(PlacerecError, match="lies inside the bag"):
+    with pytest.raises(PlacerecError, match="lies inside the input folder"):
         ingest(bag2, bag2 / "sub", "/cam")
     (tmp_path / "notabag").mkdir()
     with pytest.raises(PlacerecError, match="without metadata.yaml"):

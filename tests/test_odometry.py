@@ -276,7 +276,7 @@ def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path
     other_manifest = tmp_path / "manifest.csv"  # another data set's manifest, a CSV: not --overwrite's to replace
     other_manifest.write_text(drives.read_text())
     keep[other_manifest] = other_manifest.read_bytes()
-    for out, extra, want in ((sweep, [], "input of this command"), (drives, [], "input of this command"),
+    for out, extra, want in ((sweep, [], "not a placerec table"), (drives, [], "input of this command"),
                              (other_manifest, [], "not a placerec table"),
                              (model, ["--model", str(model)], "input of this command"),
                              (other, [], "not a CSV"), (tmp_path, [], "is a folder")):

@@ -87,8 +87,10 @@ def commands(w: dict[str, Path]) -> dict[str, tuple[list[object], str, Path | No
     fast = ["--epochs", "1", "--quiet"]
     return {
         "export": (["export", ck, "--onnx", "OUT", "--overwrite"], ".onnx", ck),
-        "train": (["train", man, "--task", "embed", "--out", "OUT", "--init", ck, "--size", "32", *fast, "--overwrite"], ".pt", ck),
-        "train --sensors": (["train", man, "--task", "classify", "--sensors", "camera", "--out", "OUT", *fast, "--overwrite"], ".pt", man),
+        "train": (["train", man, "--task", "embed", "--out", "OUT", "--init", ck, "--size", "32", *fast,
+                   "--overwrite"], ".pt", ck),
+        "train --sensors": (["train", man, "--task", "classify", "--sensors", "camera", "--out", "OUT", *fast,
+                             "--overwrite"], ".pt", man),
         "adapt": (["adapt", unl, "--out", "OUT", "--model", "resnet18", "--init", ck, "--quiet", "--overwrite"], ".pt",
                   ck),
         "pretrain": (["pretrain", unl, "--out", "OUT", "--size", "32", *fast, "--overwrite"], ".pt",
@@ -142,3 +144,233 @@ def test_no_command_writes_over_an_input_a_foreign_file_or_a_link_to_data(name, 
     assert len(errors) == 1, text
     assert str(out) in errors[0], errors[0]  # refused for the output, not for some other reason
     assert snapshot(*watched) == before, (name, case, errors[0])
+
+
+# ----------------------------------------------------------------------------- the issue's cases, one by one
+
+
+def test_export_replaces_only_its_own_earlier_export_and_only_when_asked(w, capsys, tmp_path):
+    """(1) export wrote over anything, its own input checkpoint included."""
+    out = tmp_path / "e.onnx"
+    assert cli(capsys, "export", w["ck"], "--onnx", out)[0] == 0
+    first = out.read_bytes()
+    rc, text = cli(capsys, "export", w["ck"], "--onnx", out)
+    assert rc == 2 and "earlier ONNX export" in text and "--overwrite" in text and out.read_bytes() == first
+    assert cli(capsys, "export", w["ck"], "--onnx", out, "--overwrite")[0] == 0
+    before = w["ck"].read_bytes()
+    rc, text = cli(capsys, "export", w["ck"], "--onnx", w["ck"])
+    assert rc == 2 and "input of this command" in text and w["ck"].read_bytes() == before
+
+
+def test_adapt_run_again_is_refused_unless_resumed_or_overwritten(w, capsys, tmp_path):
+    """(3) an adapt re-run replaced the earlier model silently (and broke every index built from it)."""
+    out = tmp_path / "ad.pt"
+    args = ["adapt", w["wh"] / "sweep_00", "--out", out, "--model", "resnet18", "--init", "random", "--size", "32",
+            "--whiten", "4", "--whitening", "pca", "--workers", "0", "--quiet"]
+    rc, text = cli(capsys, *args)
+    assert rc == 0, text
+    first = out.read_bytes()
+    rc, text = cli(capsys, *args)
+    assert rc == 2 and "--resume" in text and "--overwrite" in text and out.read_bytes() == first, text
+    rc, text = cli(capsys, *args, "--overwrite")
+    assert rc == 0, text
+
+
+def _sizes(d: Path) -> set[tuple[int, int]]:
+    return {cv2.imread(str(f)).shape[:2] for f in d.rglob("*.jpg")}
+
+
+def test_a_data_set_is_never_rendered_over_with_other_settings(capsys, tmp_path):
+    """(4) a re-render with other --size kept the old images and rewrote manifest.csv and camera.json."""
+    d = tmp_path / "wh"
+    base = ["synth", "warehouse", d, "--rows", "3", "--cols", "2", "--sweeps", "2", "--unlabelled", "2", "--quiet"]
+    assert cli(capsys, *base, "--size", "32")[0] == 0
+    before = snapshot(d)
+    rc, text = cli(capsys, *base, "--size", "48")
+    assert rc == 2 and "other settings" in text and "size 32 (now 48)" in text, text
+    assert snapshot(d) == before
+    img = sorted(d.glob("sweep_00/*.jpg"))[0]
+    img.unlink()  # an interrupted run: the same settings complete it, without --overwrite
+    assert cli(capsys, *base, "--size", "32")[0] == 0 and snapshot(d) == before
+    assert cli(capsys, *base, "--size", "48", "--overwrite")[0] == 0
+    assert _sizes(d) == {(48, 48)}  # every image anew, none of the 32 px ones left
+    listed = {r["path"] for r in csv.DictReader((d / "manifest.csv").open())}
+    assert listed == {str(f.relative_to(d)) for f in d.glob("sweep_*/*.jpg")}
+    assert json.loads((d / "scene.json").read_text())["size"] == 48
+
+
+def test_training_that_takes_no_step_is_an_error_and_writes_nothing(tmp_path):
+    """(5) odometry train on 2 sweeps wrote a model after zero optimiser steps."""
+    from placerec.errors import PlacerecError
+    from placerec.trainer import OptimConfig, RunFiles, Task, fit
+
+    class Empty(Task):
+        name = "lidar odometry"
+
+        def __init__(self) -> None:
+            self.net = torch.nn.Linear(2, 2)
+            self.tr = [0]  # one pair: no batch of two
+            self.meta = {}
+
+        def batches(self, epoch):
+            return []
+
+        def step(self, batch):
+            raise AssertionError("no batch to step on")
+
+        def state(self):
+            return {}
+
+    files = RunFiles(best=tmp_path / "m.pt", last=tmp_path / "m.last.pt")
+    with pytest.raises(PlacerecError, match=r"took no training step \(1 training example"):
+        fit(Empty(), OptimConfig(epochs=2, batch=32), files)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def _rows_manifest(tmp_path: Path, rows: list[dict[str, object]], cols: list[str]):
+    from placerec.manifest import read_manifest, write_manifest
+
+    for r in rows:
+        (tmp_path / str(r["path"])).write_bytes(b"")
+    write_manifest(tmp_path / "m.csv", rows, cols)
+    return read_manifest(tmp_path / "m.csv")
+
+
+def test_a_timestamp_that_goes_backwards_is_an_error_naming_its_line(tmp_path):
+    """(6) frames out of time order were re-sorted without a word (frame 10 became second)."""
+    from placerec.errors import PlacerecError
+    from placerec.track import sequences_of
+
+    t = [0.0, 0.1, 0.2, 0.3, 5.0, 0.5, 0.6]
+    m = _rows_manifest(tmp_path, [{"path": f"f{i}.jpg", "timestamp": v} for i, v in enumerate(t)],
+                       ["path", "timestamp"])
+    with pytest.raises(PlacerecError, match=r"line 7 \(f5.jpg\): timestamp 0.5 is earlier"):
+        sequences_of(m)
+    t[4] = 0.4
+    m = _rows_manifest(tmp_path, [{"path": f"f{i}.jpg", "timestamp": v} for i, v in enumerate(t)],
+                       ["path", "timestamp"])
+    assert [g.tolist() for g in sequences_of(m)] == [list(range(7))]
+
+
+@pytest.mark.parametrize("value", ["2", "abc", "nan", "-1"])
+def test_a_kidnap_value_that_is_not_yes_or_no_is_an_error(tmp_path, value):
+    """(7) kidnap values other than 0/1/yes were read as "no kidnap"."""
+    from placerec.errors import PlacerecError
+    from placerec.manifest import kidnap_flags
+
+    rows = [{"path": f"f{i}.jpg", "kidnap": v} for i, v in enumerate(["0", "", "yes", value])]
+    with pytest.raises(PlacerecError, match=rf"line 5 \(f3.jpg\): kidnap '{value}' is not 1 or 0"):
+        kidnap_flags(_rows_manifest(tmp_path, rows, ["path", "kidnap"]))
+    rows[3]["kidnap"] = "True"
+    assert kidnap_flags(_rows_manifest(tmp_path, rows, ["path", "kidnap"])).tolist() == [False, False, True, True]
+
+
+def test_vectors_changed_on_disk_are_never_used(tmp_path, caplog):
+    caplog.set_level("WARNING")
+    """(8) rows of a cached shard rolled by hand were used as the vectors (cosine 0.74 to the right ones)."""
+    from placerec.errors import PlacerecError
+    from placerec.features import FeatureStore, StoreSpec, open_cache_store
+    from placerec.models.embedder import load_model
+    from placerec.omni import CameraGeometry
+
+    spec = StoreSpec.of(load_model("resnet18", weights="random", input_size=32), CameraGeometry.parse("32,32,30"))
+    store = FeatureStore.create(tmp_path / "f", spec)
+    vecs = np.random.default_rng(0).normal(size=(4, store.dim)).astype(np.float32)
+    store.append(["a", "b", "c", "d"], vecs)
+    shard = next((tmp_path / "f" / "shards").glob("*.npz"))
+    with np.load(shard) as z:
+        parts = {k: z[k] for k in z.files}
+    parts["vecs"] = np.roll(parts["vecs"], 1, axis=0)  # the same vectors, each under another key
+    with shard.open("wb") as fh:
+        np.savez(fh, **parts)
+    with pytest.raises(PlacerecError, match="not the ones written"):
+        FeatureStore.open(tmp_path / "f")
+    cache = tmp_path / "cache"
+    store = open_cache_store(cache, spec)
+    store.append(["a", "b"], vecs[:2])
+    shard = next(store.path.glob("shards/*.npz"))
+    with np.load(shard) as z:
+        parts = {k: z[k] for k in z.files}
+    parts["vecs"] = parts["vecs"][::-1].copy()
+    with shard.open("wb") as fh:
+        np.savez(fh, **parts)
+    again = open_cache_store(cache, spec)  # a cache is only a speed-up: started again, the images re-embedded
+    assert again is not None and len(again) == 0 and "unusable" in caplog.text
+
+
+def test_index_add_keeps_a_private_index_private(w, capsys, tmp_path):
+    """(9) index add on a 0700/0600 index left it 0755/0644."""
+    idx = tmp_path / "idx"
+    shutil.copytree(w["index"], idx)
+    os.chmod(idx, 0o700)
+    for f in idx.iterdir():
+        os.chmod(f, 0o600)
+    rows = list(csv.DictReader((w["wh"] / "manifest.csv").open()))[:2]
+    new = tmp_path / "new.csv"
+    with new.open("w", newline="") as fh:
+        wr = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        wr.writeheader()
+        wr.writerows([{**r, "path": str(w["wh"] / r["path"])} for r in rows])
+    assert cli(capsys, "index", "add", idx, new, "--workers", "0", "--quiet")[0] == 0
+    assert idx.stat().st_mode & 0o777 == 0o700
+    assert {f.stat().st_mode & 0o777 for f in idx.iterdir()} == {0o600}
+
+
+def test_a_damaged_meta_json_is_named_and_a_missing_label_is_an_error(w, capsys, tmp_path):
+    """(11) a corrupt meta.json field was reported as a bad --label/--search-params the user never gave;
+    a missing label silently voted on cells."""
+    img = w["image"]
+    for change, word in (({"label": "grid:-1"}, "label 'grid:-1'"), ({"label": None}, "no 'label' field"),
+                         ({"search": {"search_params": "nprobe=abc"}}, "search_params 'nprobe=abc'")):
+        idx = tmp_path / f"idx{len(word)}"
+        shutil.copytree(w["index"], idx)
+        meta = json.loads((idx / "meta.json").read_text())
+        for k, v in change.items():
+            meta.pop(k) if v is None else meta.__setitem__(k, v)
+        (idx / "meta.json").write_text(json.dumps(meta))
+        rc, text = cli(capsys, "query", idx, img)
+        assert rc == 1 and "meta.json" in text and word in text and "--label" not in text, text
+        assert "--search-params" not in text and "Traceback" not in text
+
+
+def test_a_full_disk_names_the_file_and_the_int8_line_has_no_nan(tmp_path):
+    """(12) disk full during evaluate --out said "No space left" naming no file; index info of an int8
+    index that fell back to fp32 printed nan/None; torch warnings leaked on a legacy-pickle .pt."""
+    import errno
+    import warnings
+
+    from placerec.build import _int8_text
+    from placerec.errors import PlacerecError
+    from placerec.io import atomic_dir, load_torch
+
+    with pytest.raises(OSError) as e, atomic_dir(tmp_path / "rep") as tmp:
+        (tmp / "a.json").write_text("{}")
+        raise OSError(errno.ENOSPC, "No space left on device")  # as numpy and torch raise it: no file named
+    assert e.value.filename == str(tmp_path / "rep")
+    with pytest.raises(OSError) as e, atomic_dir(tmp_path / "rep") as tmp:
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp / "per_query.csv"))
+    assert e.value.filename == str(tmp_path / "rep" / "per_query.csv")  # the report's name, not the temp folder's
+    line = _int8_text({"accepted": False, "why_not": "ONNX Runtime has no int8 kernels here"})
+    assert line == "not used (ONNX Runtime has no int8 kernels here)"
+    legacy = tmp_path / "old.pt"
+    torch.save({"w": torch.ones(2)}, legacy, _use_new_zipfile_serialization=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any warning fails the test
+        with pytest.raises(PlacerecError, match="not a placerec checkpoint"):
+            load_torch(legacy, "placerec.checkpoint", "checkpoint", "", "", "")
+
+
+def test_no_library_warning_reaches_the_terminal(w, tmp_path):
+    """A torch UserWarning leaked on a legacy-pickle .pt and on a zero-step run; the CLI keeps every
+    library warning from stderr (placerec's own messages are log lines), unless -W asks for them."""
+    import subprocess
+    import sys
+
+    code = ("import warnings, sys; import placerec.build as b; orig = b.index_summary\n"
+            "def noisy(i):\n    warnings.warn('a library says hi', UserWarning)\n    return orig(i)\n"
+            "b.index_summary = noisy\nfrom placerec.cli.main import main\nmain(['index', 'info', sys.argv[1]])\n")
+    for flags, shown in (([], False), (["-W", "default"], True)):
+        p = subprocess.run([sys.executable, *flags, "-c", code, str(w["index"])], capture_output=True, text=True,
+                           cwd=tmp_path, timeout=120)
+        assert p.returncode == 0, p.stderr
+        assert ("a library says hi" in p.stderr) == shown, p.stderr
