@@ -428,8 +428,11 @@ def evaluate(
     query_manifest: Annotated[Path, typer.Argument(help="Manifest CSV of labelled query images, or a benchmark "
                                                    "folder: VPR-Bench (positives: its ground_truth_new.npy) or "
                                                    "VPR-methods (positives: radius:25).")],
-    positives: Annotated[str, typer.Option(help="cell, section or radius:R (metres).")] = "cell",
-    k: K = 5,
+    positives: Annotated[Optional[str], typer.Option(help="cell, section, grid:SIZE or radius:R (metres) (default: "
+                                                   "a benchmark folder's own ground truth; a checkpoint's or sensor "
+                                                   "model's label; else cell).")] = None,
+    k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5; 10 with --track).")
+                 ] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="Report folder (JSON, CSV, PNG plots): a new folder, "
                                                 "or an earlier report with --overwrite.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace the earlier report in --out.")] = False,
@@ -467,7 +470,7 @@ def evaluate(
         if given or index_dir.is_file():
             what = ", ".join(given) or "a checkpoint"
             raise OptionError(f"--compare takes an image index directory and none of {what}")
-        rows = run_compare(index_dir, query_manifest, compare, split=split, k=k, positives=positives,
+        rows = run_compare(index_dir, query_manifest, compare, split=split, k=_or(k, 5), positives=positives,
                            options=_options(workers, batch, bf16, no_cache, skip_bad, backend))
         typer.echo(format_compare(rows))
         return
@@ -478,7 +481,7 @@ def evaluate(
 
         if split is not None or features is not None or threshold is not None:
             raise OptionError("--split, --features and --threshold do not apply to --track")
-        loc = open_localizer(index_dir, k=k if k != 5 else 10, search_params=search_params,
+        loc = open_localizer(index_dir, k=_or(k, 10), search_params=search_params,
                              options=_options(workers, batch, bf16, no_cache, skip_bad, backend),
                              geometry=_geometry(geometry))
         report = evaluate_track(loc, query_manifest, method, out, geometry is not None, overwrite=overwrite,
@@ -494,8 +497,8 @@ def evaluate(
         if features is not None or geometry is not None or rotations is not None:
             raise OptionError(f"{index_dir} answers sensor readings: --features, --geometry and --rotations apply "
                               "to images")
-        report = evaluate_sensors(index_dir, query_manifest, split=split, out_dir=out, k=k,
-                                  positives=None if positives == "cell" else positives, use=_use(sensors),
+        report = evaluate_sensors(index_dir, query_manifest, split=split, out_dir=out, k=_or(k, 5),
+                                  positives=positives, use=_use(sensors),
                                   latency_samples=latency_samples, threshold=threshold, search_params=search_params,
                                   skip_bad=skip_bad, overwrite=overwrite)
         typer.echo(format_sensor_report(report))
@@ -510,15 +513,15 @@ def evaluate(
         if features is not None:
             raise OptionError("--features needs an index directory: a checkpoint is evaluated without stored "
                               "embeddings")
-        report = evaluate_checkpoint(index_dir, query_manifest, positives=None if positives == "cell" else positives,
-                                     k=k, out_dir=out, options=_options(workers, batch, bf16, no_cache, skip_bad),
+        report = evaluate_checkpoint(index_dir, query_manifest, positives=positives, k=_or(k, 5), out_dir=out,
+                                     options=_options(workers, batch, bf16, no_cache, skip_bad),
                                      latency_samples=latency_samples, split=split, rotations=rotations or 1,
                                      geometry=_geometry(geometry), overwrite=overwrite)
         typer.echo(format_summary(report))
         if out is not None:
             typer.echo(f"report: {out}")
         return
-    report = evaluate_index(index_dir, query_manifest, positives=positives, k=k, out_dir=out,
+    report = evaluate_index(index_dir, query_manifest, positives=positives, k=_or(k, 5), out_dir=out,
                             options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
                             threshold=threshold,
                             latency_samples=latency_samples, split=split, search_params=search_params,
@@ -772,7 +775,8 @@ def train_cmd(
         help="random, imagenet, a state-dict file, or a placerec (pretext) checkpoint.")] = "random",
     label: Annotated[str, typer.Option(help="cell, section or grid:SIZE (metres).")] = "cell",
     epochs: Annotated[Optional[int], typer.Option(help="Epochs (default: 10, or the preset's).")] = None,
-    lr: Annotated[float, typer.Option(help="SGD learning rate.")] = 0.01,
+    lr: Annotated[Optional[float], typer.Option(help="Learning rate (default: SGD 0.01; with --sensors, Adam "
+                                                   "0.001).")] = None,
     step: Step = None,
     batch: Annotated[Optional[int], typer.Option(help="Batch size (default: 16, or the preset's).")] = None,
     size: Annotated[Optional[int], typer.Option(
@@ -828,7 +832,7 @@ def train_cmd(
                             lidar_encoder=lidar_encoder, drop=sensor_dropout, val_fraction=val_fraction,
                             fusion=fusion or ("late" if task.value == "classify" else "early"),
                             embed_loss=embed_loss, embed_dim=proj_dim or 128, lidar_points=lidar_points)
-        optim_s = _Optim(epochs=epochs or 30, lr=lr if lr != 0.01 else 1e-3, batch=batch or 64, seed=seed,
+        optim_s = _Optim(epochs=_or(epochs, 30), lr=_or(lr, 1e-3), batch=_or(batch, 64), seed=seed,
                          optimizer="adam")
         train_sensors(manifest, out, spec_s, optim_s, resume=resume, skip_bad=skip_bad, overwrite=overwrite)
         if len(spec_s.sensors) > 1 and spec_s.fusion == "late":
@@ -852,7 +856,7 @@ def train_cmd(
                         center_jitter=0.02 if jitter else 0.0)
     spec = TrainSpec(task=task.value, model=model, init=init, label=label, size=size, embed_loss=embed_loss,
                      proj_dim=proj_dim, val_fraction=val_fraction, init_stages=init_stages)
-    optim = OptimConfig(epochs=epochs, lr=lr, step=step, batch=batch, seed=seed, bf16=bf16)
+    optim = OptimConfig(epochs=epochs, lr=_or(lr, 0.01), step=step, batch=batch, seed=seed, bf16=bf16)
     train(manifest, out, spec, optim, aug, workers=workers, geometry=_geometry(geometry), resume=resume,
           skip_bad=skip_bad, overwrite=overwrite)
     typer.echo(f"{out}: best {task.value} checkpoint; log {out.with_suffix('.log.csv')}, "
@@ -1267,9 +1271,9 @@ def odometry_train(
     epochs: Annotated[int, typer.Option(min=1)] = 20,
     batch: Annotated[int, typer.Option(min=2)] = 32,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
-    step: Annotated[Optional[int], typer.Option(min=1, help="Epochs between learning-rate decays by --gamma "
-                                                "(0.3: measured better than a constant rate, RESULTS section 6).")
-                    ] = 7,
+    step: Annotated[int, typer.Option(min=0, help="Epochs between learning-rate decays by --gamma (0.3: measured "
+                                      "better than a constant rate, RESULTS section 6); 0: none, the paper's "
+                                      "constant rate.")] = 7,
     gamma: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.3,
     bf16: Annotated[bool, typer.Option("--bf16/--fp32", help="bf16 autocast in the forward passes: on CPUs with bf16 "
                                        "units (AVX-512 BF16, AMX) measured 1.9x faster per batch; elsewhere slower. "
@@ -1302,7 +1306,7 @@ def odometry_train(
     spec = OdometrySpec(conv=_ints(conv, "conv"), fc=_ints(fc, "fc"), gaps=_ints(gaps, "gaps"), reverse=reverse,
                         autoencoder_epochs=autoencoder_epochs, align=align, calibrate=calibrate,
                         turn_weight=turn_weight)
-    optim = OptimConfig(epochs=epochs, lr=lr, batch=batch, seed=seed, optimizer="adam", step=step, gamma=gamma,
+    optim = OptimConfig(epochs=epochs, lr=lr, batch=batch, seed=seed, optimizer="adam", step=step or None, gamma=gamma,
                         bf16=bf16)
     train_odometry(sequences, out, spec, optim,
                    val_sequences=val, resume=resume, overwrite=overwrite)

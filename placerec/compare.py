@@ -69,7 +69,7 @@ def parse_compare(spec: str) -> dict[str, list[str]]:
 
 
 def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | None = None,
-            options: Any = None, k: int = 5, positives: str = "cell") -> list[dict[str, Any]]:
+            options: Any = None, k: int = 5, positives: str | None = None) -> list[dict[str, Any]]:
     """Evaluate the index as built and every variant of ``spec`` (:func:`parse_compare`) on
     ``queries``; rows with ``variant``, the settings, ``recall`` and ``accuracy``, best first."""
     from dataclasses import replace

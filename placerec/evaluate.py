@@ -115,12 +115,15 @@ def error_stats(errors: np.ndarray) -> dict[str, float]:
 
 
 def latency_stats(timings: list[dict[str, float]]) -> dict[str, dict[str, float]]:
-    """p50/p95/mean milliseconds per stage and in total."""
+    """p50/p95/mean milliseconds per stage the timings have (a stage a localizer does not run, e.g.
+    search for a classifier, is left out, never filled with the total) and in total."""
     if not timings:
         return {}
     out = {}
     for s in (*STAGES, "total"):
-        v = np.array([t.get(s, sum(t.values())) if s != "total" else sum(t.values()) for t in timings]) * 1e3
+        if s != "total" and not all(s in t for t in timings):
+            continue
+        v = np.array([t[s] if s != "total" else sum(t.values()) for t in timings]) * 1e3
         out[s] = {"p50_ms": float(np.percentile(v, 50)), "p95_ms": float(np.percentile(v, 95)),
                   "mean_ms": float(v.mean())}
     return out
@@ -129,7 +132,7 @@ def latency_stats(timings: list[dict[str, float]]) -> dict[str, dict[str, float]
 def evaluate_index(
     index_dir: str | Path,
     query_manifest: str | Path,
-    positives: str = "cell",
+    positives: str | None = None,
     k: int = 5,
     out_dir: str | Path | None = None,
     options: EmbedOptions = EmbedOptions(),
@@ -146,13 +149,15 @@ def evaluate_index(
     """Evaluate an index on a labelled query manifest; write a report folder when ``out_dir`` is set
     (a new folder, or an earlier report with ``overwrite``: :func:`claim_report`).
     ``rotations``: yaw rotations each query is matched at (default: the index's, meta.json).
+    ``positives``: default a benchmark folder's own ground truth, else ``cell``; given, it is used as it is.
 
     The queries are cropped with ``geometry``, else the ``camera.json`` beside the query manifest,
     else the index's geometry. Returns the report dict (also written as ``report.json``).
     """
     from placerec.query import IndexLocalizer
 
-    Positives.parse(positives)  # bad options fail before the index and its embedder load
+    if positives is not None:
+        Positives.parse(positives)  # bad options fail before the index and its embedder load
     _check_counts(latency_samples)
     claim_report(out_dir, [index_dir, query_manifest], overwrite)
     loc = IndexLocalizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
@@ -167,13 +172,14 @@ def evaluate_index(
     listed = None
     if layout is not None:  # a public benchmark's folder: its queries; by default its own ground truth
         manifest = layout.queries.split(split)
-        if positives == "cell" and layout.radius is not None:
+        if positives is None and layout.radius is not None:
             positives = f"radius:{layout.radius:g}"
-        elif positives == "cell" and layout.positives is not None:
+        elif positives is None and layout.positives is not None:
             positives = "listed"
             listed = listed_ids(layout, [str(r.get("path", "")) for r in loc.index.references], str(index_dir))
     else:
         manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
+    positives = positives or "cell"
     if (geometry is None and camera_json(manifest).is_file()) or isinstance(geometry, ModelOnly):
         loc.geometry = resolve_geometry(manifest, geometry)  # the queries' own camera, when they say so
     refs = {str(r.get("path", "")) for r in loc.index.references}

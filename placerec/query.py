@@ -135,7 +135,8 @@ class IndexLocalizer(Localizer):
                 continue
             r = self.index.references[int(i)]
             x, y = self.xy[int(i)]
-            out.append({"rank": rank + 1, "id": int(i), "path": r.get("path"), "distance": float(d),
+            out.append({"rank": rank + 1, "id": int(i), "path": r.get("path"),
+                        "distance": float(np.sqrt(np.maximum(d, 0.0))),  # L2, what --threshold compares
                         "x": None if not np.isfinite(x) else float(x),
                         "y": None if not np.isfinite(y) else float(y),
                         "cell": r.get("cell") or (self.labels[int(i)] if self.label_kind != "section" else None),

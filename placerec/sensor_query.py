@@ -191,7 +191,8 @@ class SensorIndex(_SensorLocalizer):
                 continue
             r = self.index.references[int(j)]
             x, y = self._xy[int(j)]
-            out.append({"rank": rank + 1, "id": int(j), "path": r.get("path"), "distance": float(d),
+            out.append({"rank": rank + 1, "id": int(j), "path": r.get("path"),
+                        "distance": float(np.sqrt(np.maximum(d, 0.0))),  # L2, what --threshold compares
                         "label": str(self.labels[int(j)]), "x": None if not np.isfinite(x) else float(x),
                         "y": None if not np.isfinite(y) else float(y)})
         return out

@@ -164,3 +164,13 @@ def test_recall_by_radius_counts_a_reference_within_each_radius():
     assert out["1"]["1"] == pytest.approx(0.5) and out["1"]["5"] == 1.0  # query 1 from rank 2
     assert out["2"]["1"] == pytest.approx(2 / 3) and out["2"]["5"] == 1.0  # query 2's reference is 1.5 m away
     assert recall_by_radius(res, SimpleNamespace(place_xy=np.full((4, 2), np.nan)), q) == {}
+
+
+def test_latency_leaves_out_a_stage_the_localizer_does_not_run():
+    """#31: a stage missing from the timings (a classifier has no search) was reported with the total."""
+    from placerec.evaluate import latency_stats
+
+    lat = latency_stats([{"load": 0.001, "embed": 0.004, "vote": 0.001},
+                         {"load": 0.001, "embed": 0.006, "vote": 0.001}])
+    assert "search" not in lat and "preprocess" not in lat
+    assert lat["embed"]["mean_ms"] == pytest.approx(5.0) and lat["total"]["mean_ms"] == pytest.approx(7.0)

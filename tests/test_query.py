@@ -51,3 +51,14 @@ def test_rotations_are_recorded_and_a_perspective_camera_matches_once(tiny_wh, t
     two = build_index(tiny_wh / "manifest.csv", tmp_path / "two", model="resnet18", weights="random",
                       input_size=64, split="train", options=FP32, rotations=2)
     assert two.meta["rotations"] == 2 and IndexLocalizer(tmp_path / "two", options=FP32).rotations == 2
+
+
+def test_the_distance_printed_is_the_one_threshold_compares(rot_index, tiny_wh):
+    """#31: query emitted squared L2 as ``distance`` while --threshold compared plain L2, so a user
+    setting --threshold from the printed distances got the wrong cut-off."""
+    img = sorted(tiny_wh.glob("sweep_02/*.jpg"))[0]
+    d = IndexLocalizer(rot_index, k=1, options=FP32).query([img])[0].neighbors[0]["distance"]
+    assert d > 0.05  # a held-out sweep: not the same image
+    for t, unknown in ((0.98 * d, True), (1.02 * d, False)):
+        r = IndexLocalizer(rot_index, k=1, threshold=t, options=FP32).query([img])[0]
+        assert r.answer.unknown == unknown, (t, d)

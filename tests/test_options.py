@@ -1,0 +1,63 @@
+"""Options the user gives are used as given (#31): a value equal to some default was silently
+replaced by another (``--k 5`` became 10 with --track, ``--lr 0.01`` became 0.001 with --sensors,
+``--positives cell`` became the model's label), ``--epochs 0`` was accepted, and ``--step 0`` (the
+odometry paper's constant rate, as the README gives it) was refused."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from placerec.cli.main import main
+
+
+def cli(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, str]:
+    try:
+        main([str(a) for a in args])
+    except SystemExit as e:
+        rc = int(e.code or 0)
+    else:
+        rc = 0
+    out, err = capsys.readouterr()
+    return rc, out + err
+
+
+@pytest.fixture(scope="module")
+def index(tiny_wh: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("opts") / "idx"
+    assert main_rc("index", "build", tiny_wh / "manifest.csv", "--out", out, "--model", "resnet18", "--weights",
+                   "random", "--size", "32", "--split", "train", "--workers", "0", "--quiet") == 0
+    return out
+
+
+def main_rc(*args: object) -> int:
+    try:
+        main([str(a) for a in args])
+    except SystemExit as e:
+        return int(e.code or 0)
+    return 0
+
+
+def test_evaluate_track_keeps_an_explicit_k(index, tiny_wh, capsys, tmp_path):
+    for given, used in ((["--k", "5"], 5), ([], 10)):
+        rep = tmp_path / f"r{used}"
+        rc, text = cli(capsys, "evaluate", index, tiny_wh / "manifest.csv", "--track", "--out", rep, "--quiet",
+                       *given)
+        assert rc == 0, text
+        assert json.loads((rep / "report.json").read_text())["config"]["k"] == used
+
+
+def test_sensor_training_keeps_an_explicit_lr_and_refuses_zero_epochs(tiny_wh, capsys, tmp_path):
+    base = ["train", tiny_wh / "manifest.csv", "--task", "classify", "--sensors", "camera", "--quiet"]
+    rc, text = cli(capsys, *base, "--out", tmp_path / "z.pt", "--epochs", "0")
+    assert rc == 2 and "--epochs must be >= 1" in text, text
+    rc, text = cli(capsys, *base, "--out", tmp_path / "s.pt", "--epochs", "1", "--lr", "0.01")
+    assert rc == 0, text
+    cfg = json.loads((tmp_path / "s.config.json").read_text())
+    assert cfg["optim"]["lr"] == 0.01, cfg.get("optim")
+
+
+def test_odometry_step_zero_means_a_constant_rate(tiny_wh, capsys, tmp_path):
+    rc, text = cli(capsys, "odometry", "train", tiny_wh / "manifest.csv", "--step", "0", "--out", tmp_path / "o.pt")
+    assert rc == 1 and "lidar" in text and "--step" not in text, text  # past the options, to the data
