@@ -125,7 +125,7 @@ def _init(name: str, model: str, data: Path, out: Path, args: argparse.Namespace
     n = int(name[2:])
     ck = out / "pretext" / f"{model}_{base}_ss{n}.pt"
     if not _done(ck, args.pretrain_epochs):
-        pretrain(data / "unlabelled", ck, RadialPatchTask(n, out_size=args.size), model=model, init=base,
+        pretrain(data / "unlabelled", ck, RadialPatchTask(n, out_size=args.size, labels="relative"), model=model, init=base,
                  optim=OptimConfig(epochs=args.pretrain_epochs, batch=32, optimizer="adam", lr=args.pretrain_lr),
                  samples_per_image=2 if args.full else 1, workers=args.workers, resume=ck.is_file(), overwrite=True)
     return str(ck)

@@ -38,7 +38,7 @@ def main() -> None:
            "samples": {}, "training": {}}
     rows = []
     for n in (2, 4, 7, 10):
-        task = RadialPatchTask(n, out_size=args.size)
+        task = RadialPatchTask(n, out_size=args.size, labels="relative")
         rng = np.random.default_rng(0)
         task.sample(img, sc.geometry, rng)
         k = 200

@@ -126,7 +126,8 @@ class RadialPatchTask:
     """Parameters of the radial-patch task, each bounded.
 
     Args:
-        n_patches: N, number of radial patches and slots (2..10; the seed found 4 best).
+        n_patches: N, number of radial patches and slots (2..10; the seed found 4 best; default 3, which
+            leaves chance on every seed at a CPU budget, docs/RESULTS.md §2e: the CLI's and the demo's).
         center_radius: (lo, hi) radius of the centre disc, fraction of the circle radius.
         center_jitter: max offset of the centre disc's centre, fraction of the circle radius.
         angle_jitter: max offset of a patch's start angle into its slot, fraction of the slot.
@@ -136,12 +137,14 @@ class RadialPatchTask:
         radius_jitter: max change of each patch's inner and outer radius, fraction of the radius.
         out_size: side of the output image, pixels (224 in the seed).
         max_rotation_deg: the whole image is first rotated by a uniform angle in
-            ``[-max, max]`` degrees (step 1 of the seed); 180 is a uniform rotation, 0 none.
-        labels: ``relative`` (default; identifiable under any rotation) or ``absolute`` (the
-            seed's; needs ``max_rotation_deg <= slot / 4``). See the module docstring.
+            ``[-max, max]`` degrees (step 1 of the seed); 180 is a uniform rotation, 0 none. Default
+            (None): the most the labels allow (:func:`largest_rotation`: a quarter slot, 30 degrees
+            for 3 patches, with absolute labels; 180 with relative ones), as the command line.
+        labels: ``absolute`` (default, the seed's; needs ``max_rotation_deg <= slot / 4``) or
+            ``relative`` (identifiable under any rotation). See the module docstring.
     """
 
-    n_patches: int = 4
+    n_patches: int = 3
     center_radius: tuple[float, float] = (0.12, 0.2)
     center_jitter: float = 0.03
     angle_jitter: float = 0.1
@@ -149,12 +152,15 @@ class RadialPatchTask:
     ring: tuple[float, float] = (0.3, 0.92)
     radius_jitter: float = 0.05
     out_size: int = 224
-    max_rotation_deg: float = 180.0
-    labels: str = "relative"
+    max_rotation_deg: float = None  # type: ignore[assignment]  # set in __post_init__: largest_rotation
+    labels: str = "absolute"
 
     def __post_init__(self) -> None:
         def bad(msg: str) -> None:
             raise OptionError(f"radial patch task: {msg}")
+
+        if self.max_rotation_deg is None:
+            object.__setattr__(self, "max_rotation_deg", largest_rotation(self.n_patches, self.labels))
 
         if not 2 <= self.n_patches <= 10:
             bad(f"--patches (n_patches) must be 2..10, got {self.n_patches}")

@@ -47,7 +47,8 @@ def pretrain(
 
     Args:
         unlabelled: a folder of images (recursive) or a manifest CSV.
-        task: the pretext (default: 4 patches at 64 px, relative labels, uniform rotation).
+        task: the pretext (default: 3 patches at 64 px, absolute labels, up to 30 degrees of rotation:
+            the command line's and the demo's).
         init: ``random``, ``imagenet`` (bundled weights) or a state-dict file.
         optim: default Adam lr 1e-3, batch 32: SGD at the seed's lr 0.01 stays at chance at a CPU
             budget (benchmarks/results/pretext_learning.md).

@@ -142,6 +142,6 @@ def _motion(req: dict[str, Any], rate: float) -> Motion:
             unit = "metres" if lim == MAX_STEP else "degrees"
             raise PlacerecError(f"request {name}={req[name]!r}: more than {lim:g} {unit} since the last frame; send "
                                 "the motion since the previous request (metres, degrees)")
-    if "dx" in req or "dy" in req:
+    if "dx" in req or "dy" in req or "dheading" in req:  # a pure turn is a motion too
         return Motion("robot", num("dx", 0.0), num("dy", 0.0), num("dheading", 0.0), dt)
     return Motion("none", dt=dt)

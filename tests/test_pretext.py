@@ -94,9 +94,9 @@ def test_same_seed_same_sample_and_other_seed_other_sample():
     ({"max_rotation_deg": 181}, "max_rotation_deg"),
     ({"max_rotation_deg": -1}, "max_rotation_deg"),
     ({"labels": "perm"}, "labels must be"),
-    ({"labels": "absolute"}, "not identifiable"),  # default rotation: uniform
+    ({"labels": "absolute", "max_rotation_deg": 180}, "not identifiable"),  # a uniform rotation
     ({"labels": "absolute", "n_patches": 4, "max_rotation_deg": 23}, "not identifiable"),  # > 90 / 4
-    ({"n_patches": 2}, "no information"),  # relative labels of 2 patches: slot 1 is always offset 1
+    ({"n_patches": 2, "labels": "relative"}, "no information"),  # relative labels of 2 patches: slot 1 is always offset 1
 ])
 def test_degenerate_parameters_are_rejected(kwargs, match):
     with pytest.raises(PlacerecError, match=match):
@@ -110,7 +110,7 @@ def test_images_that_are_the_same_have_the_same_label(n):
     The old labels (slot j labelled perm[j]) fail this for every k != 0. Integer rotations and
     slots of a whole number of degrees keep the remap bit-identical.
     """
-    task = RadialPatchTask(n, out_size=S)
+    task = RadialPatchTask(n, out_size=S, labels="relative")
     slot = round(task.slot_deg)
     rng = np.random.default_rng(10 + n)
     noise = rng.integers(0, 250, (S, S, 3), dtype=np.uint8)
@@ -143,7 +143,7 @@ def test_relative_labels_chance_is_one_over_n_minus_one(n):
     guess scores 1/(N-1) on the informative slots (and the task reports that)."""
     from collections import Counter
 
-    task = RadialPatchTask(n, out_size=32)
+    task = RadialPatchTask(n, out_size=32, labels="relative")
     rng = np.random.default_rng(n)
     labs = np.stack([task.labels_of(task.draw_params(rng).perm) for _ in range(3000)])
     assert (labs[:, 0] == 0).all()
@@ -233,7 +233,7 @@ def test_pretext_learns_on_fresh_samples_and_generalises_to_held_out_images(labe
     (absolute labels under a free rotation) the same run stays at chance: the label is not a
     function of the image."""
     n, s = 4, 32
-    task = RadialPatchTask(n, out_size=s)  # uniform rotation
+    task = RadialPatchTask(n, out_size=s, labels="relative")  # uniform rotation
     gen = np.random.default_rng(0)
     train = [colour_wheel(gen, s) for _ in range(200)]
     held = [colour_wheel(gen, s) for _ in range(150)]
@@ -309,7 +309,7 @@ def test_a_pretext_at_chance_is_told_from_one_that_learned():
     assert "stayed at chance" in stayed_at_chance([{"train_slot_acc": 0.263}], task, 1000)
     assert stayed_at_chance([{"train_slot_acc": 0.30}], task, 1000) is None
     assert stayed_at_chance([{"train_slot_acc": 0.263}], task, 10) is not None  # few samples: a wide margin
-    rel = RadialPatchTask(3, out_size=64)  # relative: chance 1/2 over 2 informative slots
+    rel = RadialPatchTask(3, out_size=64, labels="relative")  # chance 1/2 over 2 informative slots
     assert stayed_at_chance([{"train_slot_acc": 0.52}], rel, 1000) is not None
     assert stayed_at_chance([{"train_slot_acc": 0.56}], rel, 1000) is None
     assert stayed_at_chance([], rel, 1000) is None
@@ -434,3 +434,18 @@ def test_the_pretext_is_scored_on_images_it_never_trains_on(tmp_path):
     memorised = [{"train_slot_acc": 0.95, "val_slot_acc": 0.34}]  # learned the training images, nothing else
     assert "held-out slot accuracy 0.340" in stayed_at_chance(memorised, task, 200)
     assert stayed_at_chance([{"train_slot_acc": 0.95, "val_slot_acc": 0.80}], task, 200) is None
+
+
+def test_the_library_default_pretext_is_the_command_lines_and_the_demos():
+    """#31: RadialPatchTask() / pretrain() defaulted to 4 patches, relative labels and a uniform
+    rotation while the CLI and the demo ran 3, absolute, +-30 degrees."""
+    from placerec.cli.main import _task
+
+    from placerec.demo import DemoConfig
+    from placerec.pretext import RadialPatchTask
+
+    lib = RadialPatchTask(out_size=64)
+    assert lib == _task(3, 64, "absolute", None)  # the CLI's defaults: --patches 3 --labels absolute
+    d = DemoConfig.from_preset("demo")
+    demo = RadialPatchTask(d.patches, out_size=64, labels=d.pretrain_labels, max_rotation_deg=d.pretrain_max_rotation)
+    assert lib == demo

@@ -103,3 +103,12 @@ def test_malformed_and_implausible_requests_are_refused_and_the_tracker_survives
     assert "at most" in srv.handle("x" * 70000)["error"] and len(srv.handle("x" * 70000)["error"]) < 200
     good = srv.handle(json.dumps({"path": img, "dx": 0.1, "dy": 0.0}))
     assert good["answer"]["x"] is not None and np.isfinite(good["answer"]["x"])  # the filter was not broken
+
+
+def test_a_pure_turn_is_odometry():
+    """#31: {"dheading": 30} without dx/dy was read as no odometry at all."""
+    from placerec.serve import _motion
+
+    m = _motion({"path": "a.jpg", "dheading": 30}, rate=10.0)
+    assert (m.frame, m.forward, m.left, m.turn) == ("robot", 0.0, 0.0, 30.0)
+    assert _motion({"path": "a.jpg"}, rate=10.0).frame == "none"
