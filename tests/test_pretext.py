@@ -96,7 +96,7 @@ def test_same_seed_same_sample_and_other_seed_other_sample():
     ({"labels": "perm"}, "labels must be"),
     ({"labels": "absolute", "max_rotation_deg": 180}, "not identifiable"),  # a uniform rotation
     ({"labels": "absolute", "n_patches": 4, "max_rotation_deg": 23}, "not identifiable"),  # > 90 / 4
-    ({"n_patches": 2, "labels": "relative"}, "no information"),  # relative labels of 2 patches: slot 1 is always offset 1
+    ({"n_patches": 2, "labels": "relative"}, "no information"),  # 2 patches: slot 1 is always offset 1
 ])
 def test_degenerate_parameters_are_rejected(kwargs, match):
     with pytest.raises(PlacerecError, match=match):
