@@ -49,7 +49,8 @@ FILES = ("index.faiss", "references.csv", "meta.json")
 STAGE_META = ("model", "geometry")  # meta.json fields that query, evaluate and add need
 HALF_SHORTLIST = 256  # candidates of the bf16 pass re-scored in float32
 HALF_CHUNK = 32  # queries per bf16 pass ([chunk, N] float32 scores)
-SMALL_BATCH = 8  # queries at or below this go through the BLAS path on flat indexes
+SMALL_BATCH = 8  # queries at or below this search a small flat index on one BLAS thread
+FLAT_CHUNK_FLOATS = 1 << 24  # distances per flat-search pass (64 MB): queries are chunked to this
 
 
 AUTO_FLAT_LIMIT = 100_000
@@ -322,9 +323,11 @@ class PlaceIndex:
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """kNN search.
 
-        Small batches on a flat index run as one BLAS matrix-vector pass over the stored vectors
-        (memory-bound, one thread: see ``_search_flat_small``); larger batches and other index types
-        go to Faiss with all cores.
+        A flat index is searched by one code path at every batch size (one BLAS pass over the stored
+        vectors per chunk of queries, ``_search_flat``; small batches on one thread), and a bf16 store
+        re-scores its shortlist exactly whichever pass made it (``_search_half``): a query's answer
+        never depends on the batch it came in or on which path a timing picked. Other index types go
+        to Faiss with all cores. Ties are broken by reference id.
 
         Args:
             queries: ``[Q, D]`` float32.
@@ -336,10 +339,13 @@ class PlaceIndex:
         if q.ndim != 2 or q.shape[1] != self.dim:
             raise PlacerecError(f"query embeddings have dimension {q.shape[-1]}, the index {self.dim}; "
                                 "embed queries with the index's own model")
-        if len(q) <= SMALL_BATCH and self._flat_view() is not None and len(self) > 0:
-            return self._search_flat_small(q, k)
-        if _is_bf16_store(self.index) and len(self) > 0 and self._half_fast(q, k):
-            parts = [self._search_half(q[i:i + HALF_CHUNK], k) for i in range(0, len(q), HALF_CHUNK)]
+        if self._flat_view() is not None and len(self) > 0:
+            step = max(1, FLAT_CHUNK_FLOATS // len(self))  # queries per pass: a [step, N] distance block
+            parts = [self._search_flat(q[i:i + step], k) for i in range(0, len(q), step)]
+            return np.vstack([p[0] for p in parts]), np.vstack([p[1] for p in parts])
+        if _is_bf16_store(self.index) and len(self) > 0:
+            fast = self._half_fast(q, k)
+            parts = [self._search_half(q[i:i + HALF_CHUNK], k, fast) for i in range(0, len(q), HALF_CHUNK)]
             return np.vstack([p[0] for p in parts]), np.vstack([p[1] for p in parts])
         faiss.omp_set_num_threads(cpu_count())
         ensure_k_results(self.index, k)
@@ -357,23 +363,28 @@ class PlaceIndex:
             self._xb, self._norms = xb, np.einsum("ij,ij->i", xb, xb)
         return self._xb
 
-    def _search_flat_small(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def _search_flat(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         xb, norms = self._xb, self._norms
         assert xb is not None and norms is not None
         n = len(xb)
         # up to SINGLE_THREAD_FLOATS, one BLAS thread: a second saves ~0.4 ms of a 3,500 x 1,280 pass
         # but keeps spinning after it and took the next frame's embedding from 4.4 to 9.8 ms (ONNX
         # Runtime, 2 cores, measured). Larger passes keep all threads (100k x 512: 6.8 vs 13.5 ms).
-        lim = _blas_limit() if xb.size <= SINGLE_THREAD_FLOATS else contextlib.nullcontext()
+        small = len(q) <= SMALL_BATCH and xb.size <= SINGLE_THREAD_FLOATS
+        lim = _blas_limit() if small else contextlib.nullcontext()
         with lim, np.errstate(invalid="ignore", over="ignore"):  # a NaN/inf vector: distance NaN
             d = norms[None, :] - 2.0 * (q @ xb.T) + np.einsum("ij,ij->i", q, q)[:, None]
-        np.maximum(d, 0, out=d)
+        # a shortlist from the BLAS pass, re-scored one query at a time as sum((x - q)^2): the same
+        # arithmetic whatever the batch (a matrix product rounds differently from a matrix-vector one)
         kk = min(k, n)
-        part = np.argpartition(d, kk - 1, axis=1)[:, :kk] if kk < n else np.tile(np.arange(n), (len(q), 1))
-        pd = np.take_along_axis(d, part, 1)
-        order = np.lexsort((part, pd), axis=1)
+        m = min(n, max(2 * k, k + 8))
+        part = np.argpartition(d, m - 1, axis=1)[:, :m] if m < n else np.tile(np.arange(n), (len(q), 1))
+        with np.errstate(invalid="ignore", over="ignore"):
+            pd = np.stack([np.einsum("ij,ij->i", diff, diff) for diff in (xb[rows] - qi for rows, qi in zip(part, q))])
+        pd = np.where(np.isnan(np.take_along_axis(d, part, 1)), np.nan, pd).astype(np.float32)
+        order = np.lexsort((part, pd), axis=1)[:, :kk]
         ids = np.take_along_axis(part, order, 1).astype(np.int64)
-        return pad_results(np.take_along_axis(pd, order, 1).astype(np.float32), ids, k)
+        return pad_results(np.take_along_axis(pd, order, 1), ids, k)
 
     def _half_view(self) -> Any:
         """The codes of a bf16 store (``SQbf16``) as an ``[N, D]`` torch bfloat16 tensor.
@@ -410,30 +421,42 @@ class PlaceIndex:
             self._half = None
         return self.index
 
-    def _search_half(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Search a bf16 store (any batch size, so that a batch answers as its queries one by one): one
-        bf16 matrix-vector pass (AVX-512 BF16/AMX where the CPU has
-        them; it reads half the bytes of float32) gives a shortlist of :data:`HALF_SHORTLIST` by inner
-        product, then the shortlist's exact L2 distances in float32 to the decoded bf16 vectors: the
-        answer Faiss's own ``SQbf16`` search gives, unless the true k-th neighbour is not in the
-        shortlist (the pass rounds its products to bf16, about 3 significant digits)."""
+    def _search_half(self, q: np.ndarray, k: int, fast: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Search a bf16 store (any batch size, so that a batch answers as its queries one by one): a
+        shortlist of :data:`HALF_SHORTLIST`, then its exact L2 distances in float32 to the decoded bf16
+        vectors, ranked by (distance, id). The shortlist comes from one bf16 matrix-vector pass by
+        inner product where that is ``fast`` (AVX-512 BF16/AMX; it reads half the bytes of float32),
+        else from Faiss's own ``SQbf16`` search (which rounds the query too); either way the answer
+        is the same unless the true k-th neighbour is missing from a shortlist of 256."""
         import torch
 
-        xb = self._half_view()
-        n = len(xb)
-        if self._norms is None or len(self._norms) != n:
-            self._norms = np.concatenate([np.einsum("ij,ij->i", c, c) for c in
-                                          (xb[i:i + 65536].float().numpy() for i in range(0, n, 65536))])
-        tq = torch.from_numpy(q).to(torch.bfloat16)
-        with torch.inference_mode():  # mv for one query: 4.6 vs 6.9 ms for mm at 100k x 512 (2-core Xeon, AMX)
-            ip = torch.mv(xb, tq[0])[None] if len(q) == 1 else (xb @ tq.T).T
-        ip = ip.float().numpy()  # [Q, N]
-        approx = self._norms[None, :] - 2.0 * ip
+        n = self.index.ntotal
         m = min(n, max(HALF_SHORTLIST, 4 * k))
-        short = np.argpartition(approx, m - 1, axis=1)[:, :m] if m < n else np.tile(np.arange(n), (len(q), 1))
+        if not fast:  # Faiss's shortlist, decoded by Faiss (the codes stay inside it)
+            faiss.omp_set_num_threads(cpu_count())
+            index = self.faiss_index()
+            _, short = index.search(q, m)
+            short = np.where(short < 0, 0, short)
+
+            def decoded(rows: np.ndarray) -> np.ndarray:
+                return index.reconstruct_batch(rows.astype(np.int64))
+        else:
+            xb = self._half_view()
+
+            def decoded(rows: np.ndarray) -> np.ndarray:
+                return xb[torch.from_numpy(rows)].float().numpy()
+
+            if self._norms is None or len(self._norms) != n:
+                self._norms = np.concatenate([np.einsum("ij,ij->i", c, c) for c in
+                                              (xb[i:i + 65536].float().numpy() for i in range(0, n, 65536))])
+            tq = torch.from_numpy(q).to(torch.bfloat16)
+            with torch.inference_mode():  # mv for one query: 4.6 vs 6.9 ms for mm at 100k x 512 (2-core Xeon, AMX)
+                ip = torch.mv(xb, tq[0])[None] if len(q) == 1 else (xb @ tq.T).T
+            approx = self._norms[None, :] - 2.0 * ip.float().numpy()  # [Q, N]
+            short = np.argpartition(approx, m - 1, axis=1)[:, :m] if m < n else np.tile(np.arange(n), (len(q), 1))
         dist = np.empty((len(q), m), np.float32)
         for i, rows in enumerate(short):
-            diff = xb[torch.from_numpy(rows)].float().numpy() - q[i]
+            diff = decoded(rows) - q[i]
             dist[i] = np.einsum("ij,ij->i", diff, diff)
         kk = min(k, n)
         order = np.lexsort((short, dist), axis=1)[:, :kk]
@@ -442,8 +465,8 @@ class PlaceIndex:
 
     def _half_fast(self, q: np.ndarray, k: int) -> bool:
         """Whether the bf16 pass beats Faiss's own ``SQbf16`` search on this machine: timed once per index
-        on the first query (bf16 matrix products are fast only on CPUs with bf16 units). Faiss's answer
-        differs slightly (it ranks with the query rounded too: distances about 0.1% apart, measured)."""
+        on the first query (bf16 matrix products are fast only on CPUs with bf16 units). Both give the
+        same answer (:meth:`_search_half` re-scores either shortlist exactly)."""
         if not self._half_path:
             def best(fn: Any) -> float:
                 ts = []
@@ -454,8 +477,8 @@ class PlaceIndex:
                 return min(ts)
 
             faiss.omp_set_num_threads(cpu_count())
-            ours = best(lambda: self._search_half(q[:1], k))
-            theirs = best(lambda: self.faiss_index().search(q[:1], k))
+            ours = best(lambda: self._search_half(q[:1], k, True))
+            theirs = best(lambda: self._search_half(q[:1], k, False))
             self._half_path = "bf16-pass" if ours < theirs else "faiss"
             log.debug("bf16 store search: %s (%.2f vs faiss %.2f ms)", self._half_path, ours * 1e3, theirs * 1e3)
         return self._half_path == "bf16-pass"

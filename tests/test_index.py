@@ -167,8 +167,8 @@ def test_the_blas_fast_path_runs_on_a_fresh_factory_flat_index(monkeypatch):
     emb, rows = _data()
     idx = PlaceIndex.build(emb, rows, ["path", "x", "y", "cell"], "Flat")
     calls = []
-    real = idx._search_flat_small
-    monkeypatch.setattr(idx, "_search_flat_small", lambda q, k: calls.append(1) or real(q, k))
+    real = idx._search_flat
+    monkeypatch.setattr(idx, "_search_flat", lambda q, k: calls.append(1) or real(q, k))
     q = np.random.default_rng(2).normal(size=(3, 16)).astype(np.float32)
     d, i = idx.search(q, 6)
     assert calls == [1]
@@ -219,18 +219,16 @@ def test_bf16_store_search_equals_brute_force_over_bf16_vectors(tmp_path, path):
     q = np.random.default_rng(1).normal(size=(6, 64)).astype(np.float32)
     ref_d, ref_i = search_exact(_bf16(emb), q, 10)
     got = [idx.search(q[qi:qi + 1], 10) for qi in range(len(q))]
-    if path == "bf16-pass":  # exact over the bf16 vectors, the query kept in float32
-        for qi, (d, i) in enumerate(got):
-            assert np.array_equal(i[0], ref_i[qi])
-            assert np.allclose(d[0], ref_d[qi], rtol=1e-5, atol=1e-5)
+    # either path: exact over the bf16 vectors, the query kept in float32 (#31: the path a timing picked
+    # changed the answer on near-ties)
+    for qi, (d, i) in enumerate(got):
+        assert np.array_equal(i[0], ref_i[qi])
+        assert np.allclose(d[0], ref_d[qi], rtol=1e-5, atol=1e-5)
+    if path == "bf16-pass":
         assert idx.index.codes.size() == 0 and idx._half is not None  # one copy of the codes, not two
-        big = np.repeat(q, 20, axis=0)  # a batch, in chunks: the same answers as one by one
-        bd, bi = idx.search(big, 10)
-        assert np.array_equal(bi[::20], ref_i) and np.allclose(bd[::20], ref_d, rtol=1e-5, atol=1e-5)
-    else:  # Faiss ranks with the query rounded to bf16 as well: the same neighbours bar near ties
-        ids = np.vstack([i for _, i in got])
-        assert np.mean([len(set(a) & set(b)) / 10 for a, b in zip(ids, ref_i)]) >= 0.9
-        assert np.allclose(np.vstack([d for d, _ in got]), ref_d, rtol=5e-3)
+    big = np.repeat(q, 20, axis=0)  # a batch, in chunks: the same answers as one by one
+    bd, bi = idx.search(big, 10)
+    assert np.array_equal(bi[::20], ref_i) and np.allclose(bd[::20], ref_d, rtol=1e-5, atol=1e-5)
     idx.save(tmp_path / "ix")  # the codes go back into Faiss for writing
     back = PlaceIndex.load(tmp_path / "ix")
     back._half_path = "bf16-pass"
@@ -277,3 +275,18 @@ def test_tuning_recall_masks_the_query_itself_and_matches_held_out_queries():
     assert unmasked > masked + 0.02
     assert abs(masked - held_out) < abs(unmasked - held_out)
     assert (ref[:, 1:] != ref[:, :1]).all()  # the query's own id is never among its neighbours
+
+
+def test_a_flat_query_gets_the_same_answer_in_any_batch():
+    """#31: batches of up to 8 and larger ones searched on different code and could disagree on
+    near-ties; one path now, ties broken by id."""
+    emb, rows = _data(n=500, d=32)
+    emb[1] = emb[0]  # an exact tie
+    idx = PlaceIndex.build(emb, rows, ["path", "x", "y", "cell"], "Flat")
+    q = np.vstack([emb[0], np.random.default_rng(2).normal(size=(40, 32))]).astype(np.float32)
+    one = [idx.search(q[i:i + 1], 5) for i in range(len(q))]
+    for batch in (8, 9, 41):
+        d, i = idx.search(q[:batch], 5)
+        for r in range(batch):
+            assert np.array_equal(i[r], one[r][1][0]) and np.array_equal(d[r], one[r][0][0]), (batch, r)
+    assert list(one[0][1][0][:2]) == [0, 1]  # the tie: lower id first
