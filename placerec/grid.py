@@ -20,13 +20,14 @@ class Grid:
     Args:
         cell_size: side of a cell, metres (default 1 ft, the warehouse thesis's grid).
         origin: map coordinates (x, y) of the corner of cell (0, 0), metres.
-        nx: number of columns. When set, ids are integers ``iy * nx + ix`` (row-major,
-            as the 438-cell warehouse grid); when None, ids are ``"ix_iy"`` strings.
+
+    A cell's id is ``"ix_iy"`` (column and row): one scheme, whether a manifest's ``cell`` column
+    was written from x,y (the built-in warehouse) or the cells are derived from x,y at run time,
+    so the two always agree.
     """
 
     cell_size: float = FOOT
     origin: tuple[float, float] = (0.0, 0.0)
-    nx: int | None = None
 
     def __post_init__(self) -> None:
         if not (self.cell_size > 0 and np.isfinite(self.cell_size)):
@@ -50,11 +51,9 @@ def cell_index(x: np.ndarray | float, y: np.ndarray | float, grid: Grid) -> tupl
 
 
 def cell_id(x: np.ndarray | float, y: np.ndarray | float, grid: Grid) -> np.ndarray:
-    """Cell ids (strings) of positions; see :class:`Grid` for the two id forms."""
+    """Cell ids ``"ix_iy"`` (strings) of positions (see :class:`Grid`)."""
     ix, iy = cell_index(x, y, grid)
     ix, iy = np.atleast_1d(ix), np.atleast_1d(iy)
-    if grid.nx is not None:
-        return np.array([str(int(r) * grid.nx + int(c)) for c, r in zip(ix, iy)], dtype=object)
     return np.array([f"{int(c)}_{int(r)}" for c, r in zip(ix, iy)], dtype=object)
 
 

@@ -174,3 +174,24 @@ def test_latency_leaves_out_a_stage_the_localizer_does_not_run():
                          {"load": 0.001, "embed": 0.006, "vote": 0.001}])
     assert "search" not in lat and "preprocess" not in lat
     assert lat["embed"]["mean_ms"] == pytest.approx(5.0) and lat["total"]["mean_ms"] == pytest.approx(7.0)
+
+
+def test_queries_with_only_x_y_find_their_cells_in_a_synthetic_index(tiny_wh, tmp_path):
+    """#31: an x,y-only query manifest against a synthetic index had zero positives (two cell schemes)."""
+    import csv
+
+    from placerec.build import build_index
+    from placerec.embed import EmbedOptions
+    from placerec.evaluate import evaluate_index
+
+    opts = EmbedOptions(workers=0, cache_dir=None, backend="torch")
+    build_index(tiny_wh / "manifest.csv", tmp_path / "idx", model="resnet18", weights="random", input_size=32,
+                split="train", options=opts)
+    rows = [r for r in csv.DictReader((tiny_wh / "manifest.csv").open()) if r["split"] == "test"]
+    q = tmp_path / "q.csv"
+    with q.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["path", "x", "y"])
+        w.writerows([[str(tiny_wh / r["path"]), r["x"], r["y"]] for r in rows])
+    rep = evaluate_index(tmp_path / "idx", q, options=opts, latency_samples=0)
+    assert rep["queries"] == len(rows) and rep["queries_without_positive"] == 0

@@ -4,14 +4,22 @@ import pytest
 from placerec.grid import FOOT, Grid, cell_id, cell_index, section_of
 
 
-def test_cell_ids_row_major_with_nx():
-    g = Grid(cell_size=FOOT, nx=6)
-    x = np.array([0.1, 0.4, 1.8, 0.1])
-    y = np.array([0.1, 0.1, 0.1, 0.5])
-    assert cell_id(x, y, g).tolist() == ["0", "1", "5", "6"]
+def test_a_data_sets_cell_column_is_the_cell_its_x_y_give(tiny_wh):
+    """#31: synth wrote row-major integer cells while cells derived from x,y were "ix_iy" strings, so
+    queries with x,y and no cell column had no positive in a synthetic index."""
+    import csv
+
+    from placerec.manifest import read_manifest
+
+    rows = list(csv.DictReader((tiny_wh / "manifest.csv").open()))
+    written = [r["cell"] for r in rows]
+    derived = cell_id(np.array([float(r["x"]) for r in rows]), np.array([float(r["y"]) for r in rows]), Grid())
+    assert written == derived.tolist()
+    m = read_manifest(tiny_wh / "manifest.csv")
+    assert m.labels("cell").tolist() == written
 
 
-def test_cell_ids_without_nx_and_negative_positions():
+def test_cell_ids_and_negative_positions():
     g = Grid(cell_size=0.5)
     assert cell_id(np.array([-0.1, 1.2]), np.array([0.2, -0.7]), g).tolist() == ["-1_0", "2_-2"]
 

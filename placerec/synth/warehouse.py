@@ -138,8 +138,9 @@ class SceneConfig:
         return int(round(self.pitch / FOOT))
 
     def grid(self) -> Grid:
-        """The cell grid (1 ft); ids ``iy * nx + ix`` with ix counted across all aisles."""
-        return Grid(cell_size=FOOT, origin=(0.0, 0.0), nx=self.pitch_cells * (self.aisles - 1) + self.cols)
+        """The cell grid (1 ft at the origin), ix counted across all aisles: the cells any manifest's x,y
+        give (ids ``"ix_iy"``, :func:`placerec.grid.cell_id`)."""
+        return Grid(cell_size=FOOT, origin=(0.0, 0.0))
 
     @property
     def ppm(self) -> float:
