@@ -94,14 +94,24 @@ def test_the_index_records_and_shows_its_backend(tiny_wh, tmp_path):
 
     from placerec.build import build_index, index_summary
 
+    opts = EmbedOptions(workers=0)
     idx = build_index(tiny_wh / "manifest.csv", tmp_path / "idx", model="resnet18", weights="random",
-                      input_size=32, options=EmbedOptions(workers=0))
+                      input_size=32, options=opts)
     rec = idx.meta["backend"]
-    assert rec["built_with"] in {"onnx", "torch", "torch-bf16"} and rec["source"].startswith(("measured", "cached"))
+    # the backend recorded is the one this machine's measurement picked (the fastest that keeps the
+    # vectors), not merely some backend (#31: the test accepted any)
+    picked = choose(load_model("resnet18", weights="random", input_size=32), opts)
+    assert rec["built_with"] == picked.name and rec["ms_per_image"] == picked.ms_per_image
+    assert rec["source"].startswith(("measured", "cached"))
     assert index_summary(idx, tmp_path / "idx")["backend"] == rec["built_with"]
     r = CliRunner().invoke(app, ["index", "info", str(tmp_path / "idx")])
     assert r.exit_code == 0 and rec["built_with"] in r.output
-    assert isinstance(BackendChoice("torch", False).describe(), str)
+
+
+def test_a_backend_choice_says_what_was_measured():
+    c = BackendChoice("torch", False, "measured", {"torch": 2.0, "onnx": 3.25}, {"torch": 1.0, "onnx": 0.99912})
+    assert c.describe() == "torch: 2.00 ms/image (onnx 3.25; cosine to fp32 >= 0.9991), measured on this machine"
+    assert BackendChoice("onnx", False, "forced").describe() == "onnx (forced)"
 
 
 def _bf16_fastest(monkeypatch):

@@ -171,10 +171,12 @@ def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
     cnn = rep["methods"]["cnn"]
     te, base, base_turn = _constant_motion_error(tmp_path / "train.csv", tmp_path / "test.csv")
     # turning is read from the sweeps (the held-out drive's turns are its own), and with the range-difference
-    # channel the step too (measured after 6 epochs, as after 8: 2.4 cm against the constant-motion guess's 6.4 cm,
-    # heading 0.92 vs 8.1 deg; 12 epochs gave 2.1 cm, 0.79 deg)
+    # channel the step too (heading 0.86 vs 8.1 deg)
+    # the heading is the azimuth alignment's (spec.align, the default): this checks the method as shipped,
+    # not the network; the network's own part is the step, held to 0.65 of the guess's error (measured
+    # 3.2 vs 6.4 cm, 0.51x, on 2026-12-21; the bound `< base` let a 2x regression pass, #31)
     assert cnn["heading_err_mean_deg"] < 0.7 * base_turn, (cnn, base_turn)
-    assert cnn["trans_err_mean_m"] < base, (cnn, base)
+    assert cnn["trans_err_mean_m"] < 0.65 * base, (cnn, base)
     # the written odometry is what placerec track reads: its steps are the true steps, up to the error
     from placerec.track import motions, odometry_step
 
@@ -641,3 +643,16 @@ def test_train_out_never_replaces_a_file_beside_it_and_icp_refuses_an_empty_swee
     write_manifest(tmp_path / "empty.csv", empty, man.columns)
     with pytest.raises(PlacerecError, match=r"line 4 .*0 returns in the sweep's near-horizontal channels"):
         run_odometry(None, tmp_path / "empty.csv")
+
+
+@pytest.mark.parametrize("damage", [b"PK\x03\x04 truncated", b""])
+def test_resume_from_a_damaged_last_checkpoint_is_one_line(drives, tmp_path, damage):
+    """#31: odometry train --resume on a damaged .last.pt gave a traceback (it bypassed the common loader)."""
+    from placerec.cli.main import app
+    from typer.testing import CliRunner
+
+    (tmp_path / "o.last.pt").write_bytes(damage)
+    r = CliRunner().invoke(app, ["odometry", "train", str(drives), "--out", str(tmp_path / "o.pt"), "--resume",
+                                 "--epochs", "1", "-q"])
+    assert r.exit_code in (1, 2) and "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1, r.output
+    assert "o.last.pt" in r.output and (tmp_path / "o.last.pt").read_bytes() == damage
