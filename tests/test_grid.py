@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from placerec.grid import FOOT, Grid, cell_id, cell_index, section_of
+from placerec.grid import Grid, cell_id, cell_index, section_of
 
 
 def test_a_data_sets_cell_column_is_the_cell_its_x_y_give(tiny_wh):
