@@ -794,6 +794,22 @@ def _parse_meta(text: bytes, directory: Path) -> dict[str, Any]:
     return meta
 
 
+@contextlib.contextmanager
+def meta_fields(directory: str | Path) -> Iterator[None]:
+    """Within it, an error that a damaged meta.json field causes (a wrong type or value read back) is
+    one line naming meta.json, never a traceback and never an option the user did not give."""
+    directory = Path(directory)
+    try:
+        yield
+    except PlacerecError as e:
+        if "meta.json" in str(e):
+            raise
+        raise PlacerecError(f"{directory / 'meta.json'}: {one_line(str(e))}") from None
+    except (TypeError, ValueError, AttributeError, KeyError, IndexError, RuntimeError) as e:
+        raise PlacerecError(f"{directory / 'meta.json'}: a field is not what placerec wrote ({type(e).__name__}: "
+                            f"{one_line(str(e))[:120]}); restore it or rebuild the index") from None
+
+
 def recorded_label(meta: dict[str, Any], directory: str | Path) -> str:
     """What an index's queries vote on, as its meta.json records it (every index placerec builds has
     one): ``cell``, ``section`` or ``grid:SIZE``.

@@ -28,7 +28,7 @@ from placerec.manifest import Manifest, read_manifest
 from placerec.models.embedder import Embedder, read_checkpoint
 from placerec.models.heads import TaskNet
 from placerec.omni import CameraGeometry
-from placerec.outputs import check_checkpoint_out, path_inputs
+from placerec.outputs import check_checkpoint_out, check_run_name, path_inputs
 from placerec.pretext import MAX_SIZE
 from placerec.tasks.adapt import LOSSES, AdaptTask, Drive, PairRules, drives_of, mine_revisits, propagate_revisits
 from placerec.tasks.labelled import LabelledData, Targets
@@ -153,7 +153,7 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
     if not spec.fine_tune and not spec.whiten:
         raise OptionError("--whiten 0 with --epochs 0 adapts nothing: give --whiten DIM, --epochs N, or both")
     optim = replace(optim, batch=spec.groups * spec.per_group)
-    out = Path(out)
+    out = check_run_name(out)
     last = out.with_suffix(".last.pt")
     manifest = read_manifest(frames, skip_bad=skip_bad)
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)

@@ -43,7 +43,7 @@ from placerec.outputs import Kind, claim, json_object
 from placerec.presets import preset
 from placerec.pretext import RadialPatchTask
 from placerec.pretrain import pretrain
-from placerec.synth.warehouse import DATASET, SceneConfig, render_dataset
+from placerec.synth.warehouse import SceneConfig, render_dataset
 from placerec.train import TrainSpec, train
 from placerec.trainer import OptimConfig
 from placerec.workers import cpu_count
@@ -125,15 +125,16 @@ def _other_scene(data: Path, scene: SceneConfig, counts: dict[str, int]) -> bool
 
 
 def _is_demo(path: Path) -> str | None:
-    """None when ``path`` is a demo folder: its summary, or its data set (an unfinished demo)."""
-    if isinstance((json_object(path / "summary.json") or {}).get("results"), list) or DATASET.own(
-            path / "warehouse") is None:
+    """None when ``path`` is a demo's folder: its ``demo.json`` (written first), or an older demo's summary."""
+    if (json_object(path / "demo.json") or {}).get("format") == "placerec.demo" or isinstance(
+            (json_object(path / "summary.json") or {}).get("results"), list):
         return None
-    return "no summary.json or warehouse/scene.json"
+    return "no demo.json"
 
 
-DEMO = Kind("demo", True, _is_demo, ("warehouse", "pretext.*", "embedder*", "adapted*", "fused_sensors*", "index_*",
-                                     "report_*", "track_report", "sensors_report", "summary.json", "summary.md"))
+DEMO = Kind("demo", True, _is_demo, ("demo.json", "warehouse", "pretext.*", "embedder*", "adapted*", "fused_sensors*",
+                                     "index_*", "report_*", "track_report", "sensors_report", "summary.json",
+                                     "summary.md"))
 
 
 def _train_workers(workers: int) -> int:
@@ -171,7 +172,10 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     """
     cfg = cfg or DemoConfig.from_preset("full" if full else "demo")
     out = Path(out)
+    claim(out, DEMO, continues=True)  # a new or empty folder, or a demo's: its finished stages are kept
     out.mkdir(parents=True, exist_ok=True)
+    if not (out / "demo.json").is_file():  # first: the folder is a demo's from now on
+        write_json(out / "demo.json", {"format": "placerec.demo", "config": cfg.__dict__})
     timings: dict[str, float] = {}
     data = out / "warehouse"
 
@@ -180,7 +184,6 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
                         query_count=cfg.queries_per_day if cfg.queries == "robot" else 0)
     counts = {"sweeps": cfg.sweeps, "unlabelled": cfg.unlabelled, "sequences": cfg.sequences,
               "sequence_frames": cfg.sequence_frames, "adapt_drives": cfg.adapt_drives}
-    claim(out, DEMO, continues=True)
     if not _rendered(data, scene, counts):
         log.info("[1/5] rendering the synthetic warehouse (%d sweeps x 438 cells, %s queries, %d px, %d drives, %s)",
                  cfg.sweeps, cfg.queries, cfg.image_size, cfg.sequences, cfg.sensors)

@@ -28,6 +28,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import secrets
 import shutil
 import time
@@ -51,6 +52,7 @@ FORMAT = "placerec.features"
 VERSION = 2  # 2: every shard's entry carries the digest of its keys and vectors
 HEADER = "features.json"
 SHARD_DIR = "shards"
+SHARD_NAME = re.compile(r"^\d{6}-[0-9a-f]{8}\.npz$")
 FEATURES = folder("features folder", HEADER, (SHARD_DIR,))
 KEY_SCHEME = "blake2b-128 of the image file's bytes"
 
@@ -200,8 +202,11 @@ class FeatureStore:
             self._keys, self._shards, self._loaded = {}, [], []
         for entry in header["shards"][len(self._loaded):]:
             name = str(entry.get("file"))
-            shard = _read_shard(self.path, name, int(entry.get("count", -1)), int(header["dim"]),
-                                str(entry.get("blake2b")))
+            try:
+                count = int(entry.get("count", -1))
+            except (TypeError, ValueError):
+                raise _damaged(self.path / HEADER, f"a shard's count is {entry.get('count')!r}", self.path) from None
+            shard = _read_shard(self.path, name, count, int(header["dim"]), str(entry.get("blake2b")))
             n = len(self._shards)
             self._shards.append(shard)
             self._loaded.append(name)
@@ -383,8 +388,8 @@ def _remove_orphans(path: Path, header: dict[str, Any]) -> None:
     folder = path / SHARD_DIR
     if not folder.is_dir():
         return
-    for f in folder.iterdir():
-        if f.name not in listed and (f.suffix == ".npz" or f.name.endswith(".tmp")):
+    for f in folder.iterdir():  # only names a writer gives (NNNNNN-xxxxxxxx.npz): a file of the user's stays
+        if f.name not in listed and (SHARD_NAME.match(f.name) or (f.name.startswith(".") and f.name.endswith(".tmp"))):
             log.debug("removing %s (left by a killed writer)", f)
             f.unlink(missing_ok=True)
 

@@ -139,8 +139,13 @@ def _foreign(out: Path) -> list[str]:
     return sorted(bad)
 
 
-INGEST = Kind("ingest", True, lambda p: None if json_object(p / "ingest.json") else "no placerec ingest.json",
-              entries=_foreign)
+def _is_ingest(path: Path) -> str | None:
+    """None when ``path/ingest.json`` is the summary an ingest wrote (its bag, topic and frame count)."""
+    return None if {"bag", "image_topic", "frames"} <= set(json_object(path / "ingest.json") or {}) else \
+        "no placerec ingest.json"
+
+
+INGEST = Kind("ingest", True, _is_ingest, entries=_foreign)
 
 
 def check_ingest_out(out: Path, overwrite: bool, bag: Path | None = None) -> None:

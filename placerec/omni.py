@@ -125,7 +125,12 @@ class CameraGeometry:
     @classmethod
     def from_dict(cls, d: dict[str, object]) -> CameraGeometry:
         keys = {"cx", "cy", "r_outer", "r_inner", "width", "height", "model", "fov_deg"}
-        return cls(**{k: v for k, v in d.items() if k in keys})  # type: ignore[arg-type]
+        kw = {k: v for k, v in d.items() if k in keys}
+        for k, v in kw.items():  # a recorded geometry read back: numbers where numbers belong
+            if k != "model" and not (v is None and k == "fov_deg") and (isinstance(v, bool)
+                                                                        or not isinstance(v, (int, float))):
+                raise ValueError(f"camera geometry field {k} is {v!r}, not a number")
+        return cls(**kw)  # type: ignore[arg-type]
 
     @classmethod
     def parse(cls, spec: str) -> CameraGeometry:

@@ -43,14 +43,15 @@ class Kind:
     entries: Callable[[Path], list[str]] | None = None  # the folder's foreign entries, where names cannot say
 
     def foreign_entries(self, path: Path) -> list[str]:
-        """Entries of the folder ``path`` this kind never writes (dot-files of an atomic write aside)."""
+        """Entries of the folder ``path`` this kind never writes; hidden ones count (a ``.git`` or a
+        ``.notes`` is the user's), bar the temporary files of an interrupted atomic write."""
         if self.entries is not None:
             return self.entries(path)
 
         def known(name: str) -> bool:
             return any(name == n or (n.endswith("*") and name.startswith(n[:-1])) for n in self.names)
 
-        return sorted(e.name for e in path.iterdir() if not known(e.name) and not e.name.startswith("."))
+        return sorted(e.name for e in path.iterdir() if not known(e.name) and not is_leftover(e.name))
 
 
 def claim(out: str | Path, kind: Kind, inputs: Iterable[str | Path | None] = (), overwrite: bool = False,
@@ -81,6 +82,9 @@ def claim(out: str | Path, kind: Kind, inputs: Iterable[str | Path | None] = (),
             raise OptionError(f"{what}: lies inside the input folder {given}; name a {_target(kind)} outside it")
         if kind.folder and inp.is_relative_to(real):
             raise OptionError(f"{what}: holds the input {given}; name a new {_target(kind)}")
+    for parent in real.parents:  # an index holds only its own files: anything else there stops index add
+        if kind.noun != "index" and (json_object(parent / "meta.json") or {}).get("format") == "placerec.index":
+            raise OptionError(f"{what}: lies inside the index {parent}; name a {_target(kind)} outside it")
     if kind.folder:
         cwd = Path.cwd().resolve()
         if real == cwd or real in cwd.parents:
@@ -96,6 +100,8 @@ def claim(out: str | Path, kind: Kind, inputs: Iterable[str | Path | None] = (),
         raise OptionError(f"{what}: is a file{via}; name a new folder for the {kind.noun}")
     if not kind.folder and real.is_dir():
         raise OptionError(f"{what}: is a folder; name the {kind.noun} file to write")
+    if not kind.folder and not real.stat().st_mode & 0o222:
+        raise OptionError(f"{what}: is read-only{via}; make it writable to replace it, or name a new file")
     if kind.folder and not any(real.iterdir()):
         return out  # an empty folder is as good as a new one
     why = kind.own(real)
@@ -112,6 +118,11 @@ def claim(out: str | Path, kind: Kind, inputs: Iterable[str | Path | None] = (),
         raise OptionError(f"{what}: holds an earlier {kind.noun}{via}; pass {hint} to replace it, or name a new "
                           f"{_target(kind)}")
     return out
+
+
+def is_leftover(name: str) -> bool:
+    """A temporary file of an atomic write (``.NAME.xxxx.tmp``) or a folder's completion marker."""
+    return name == ".complete" or (name.startswith(".") and name.endswith(".tmp"))
 
 
 def _target(kind: Kind) -> str:
@@ -239,7 +250,8 @@ def folder(noun: str, marker: str, names: tuple[str, ...], test: Callable[[dict]
 # every report kind's files (evaluate, evaluate --track, sensors): a report folder holds only these
 REPORT_FILES = ("report.json", "per_query.csv", "frames.csv", "recall_at_k.png", "error_histogram.png",
                 "confusion.png", "worst_queries.png", "trajectory.png")
-REPORT = folder("report", "report.json", REPORT_FILES, lambda o: isinstance(o.get("config"), dict))
+REPORT = folder("report", "report.json", REPORT_FILES,  # evaluate's, --track's and the sensors' report
+                lambda o: isinstance(o.get("config"), dict) and any(k in o for k in ("queries", "tracker", "cases")))
 
 
 # ----------------------------------------------------------------------------- the commands' outputs
@@ -247,7 +259,6 @@ REPORT = folder("report", "report.json", REPORT_FILES, lambda o: isinstance(o.ge
 IMAGE_MODEL = "placerec.checkpoint"
 SENSOR_MODEL = "placerec.sensor_model"
 ODOMETRY_MODEL = "placerec.lidar_odometry"
-RUN_SIDES = (".log.csv", ".png", ".config.json")  # what a training run writes beside its model (RunFiles)
 
 
 def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path | None] = (), fmt: str = IMAGE_MODEL,
@@ -260,30 +271,44 @@ def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path | None] = 
     Raises:
         OptionError: naming the file and what to do.
     """
-    out = Path(out)
+    out = check_run_name(out)
     if resume and overwrite:
         raise OptionError("--resume continues the run in --out and --overwrite replaces it; give one of them")
+    kind = checkpoint(fmt, noun="run's checkpoint")
+    inputs = [i for i in inputs if i is not None]
+    for f in (out, out.with_suffix(".last.pt")):
+        claim(f, kind, inputs, overwrite, continues=resume, hint="--resume to continue it or --overwrite to start "
+                                                                  "afresh")
+    sides = {out.with_suffix(".log.csv"): table("epoch", noun="run log"), out.with_suffix(".png"): FIGURE,
+             out.with_suffix(".config.json"): Kind("run config", False, _run_config)}
+    earlier = out.exists() or out.with_suffix(".last.pt").exists()
+    for f, side in sides.items():
+        if not earlier and f.exists():
+            raise OptionError(f"--out {out}: {f} exists and no run into {out} wrote it (a run writes its log, plot "
+                              "and config beside the model); name a new --out, or move that file")
+        claim(f, side, inputs, overwrite=True)  # an earlier run's own: replaced with it, never a file of the user's
+    return out
+
+
+def _run_config(path: Path) -> str | None:
+    obj = json_object(path)
+    return None if obj is not None and ("optim" in obj or "spec" in obj) else "not a run's config (no optim or spec)"
+
+
+def check_run_name(out: str | Path) -> Path:
+    """A training run's ``--out`` must name a model file ``NAME.pt``: the run writes ``NAME.last.pt``,
+    ``NAME.log.csv``, ``NAME.png`` and ``NAME.config.json`` beside it (``--out run.png`` would put the
+    plot over the model, ``a.pth`` would share ``a.pt``'s files)."""
+    out = Path(out)
     if out.is_dir():
         beside = out.parent / f"{out.name.rstrip('/') or 'model'}.pt"  # not inside: it may be the data
         raise OptionError(f"--out {out}: is a folder; name the checkpoint file to write (e.g. {beside})")
     if out.name.endswith(".last.pt"):
         raise OptionError(f"--out {out}: ends in .last.pt, the name of a run's resumable checkpoint; name the model "
                           f"file, e.g. {out.name[:-len('.last.pt')]}.pt")
-    kind = checkpoint(fmt, noun="run's checkpoint")
-    hint = "--resume to continue it, --overwrite to start afresh,"
-    inputs = [i for i in inputs if i is not None]
-    for f in (out, out.with_suffix(".last.pt")):
-        claim(f, kind, inputs, overwrite, continues=resume, hint=hint)
-    sides = [out.with_suffix(s) for s in RUN_SIDES]
-    for f in sides:
-        if any(Path(i).resolve() == f.resolve() for i in inputs):
-            raise OptionError(f"--out {out}: the run would write its log, plot or config to {f}, an input of this "
-                              "run; name another --out")
-    if not (out.exists() or out.with_suffix(".last.pt").exists()):
-        clash = next((f for f in sides if f.exists()), None)
-        if clash is not None:
-            raise OptionError(f"--out {out}: {clash} exists and no run into {out} wrote it (a run writes its log, plot "
-                              "and config beside the model); name a new --out, or move that file")
+    if out.suffix != ".pt" or not out.stem:
+        raise OptionError(f"--out {out}: name the model file NAME.pt (the run writes NAME.last.pt, NAME.log.csv, "
+                          "NAME.png and NAME.config.json beside it)")
     return out
 
 
@@ -294,13 +319,13 @@ def check_table_out(out: str | Path, inputs: Iterable[str | Path | None] = (), o
 
 
 def check_image_out(out: str | Path, inputs: Iterable[str | Path | None] = (), overwrite: bool = False,
-                    continues: bool = False) -> Path:
+                    continues: bool = False, option: str = "--out") -> Path:
     """The rule for a figure ``--out`` (PNG or JPEG): new, or a figure placerec wrote with ``overwrite``
     (``continues``: this command's default name, replaced each time); never a data set's image."""
     out = Path(out)
     if out.suffix.lower() not in (".png", ".jpg", ".jpeg"):
-        raise OptionError(f"--out {out}: name a .png or .jpg file")
-    return claim(out, FIGURE, inputs, overwrite, continues=continues)
+        raise OptionError(f"{option} {out}: name a .png or .jpg file")
+    return claim(out, FIGURE, inputs, overwrite, continues=continues, option=option)
 
 
 def path_inputs(spec: str | Path | None) -> list[Path]:

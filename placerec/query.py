@@ -17,7 +17,7 @@ import torch
 from placerec.embed import EmbedOptions, embed_files, prepare_model, run_model
 from placerec.errors import PlacerecError
 from placerec.index import PlaceIndex
-from placerec.index.store import STAGE_META, recorded_label, set_search_params
+from placerec.index.store import STAGE_META, meta_fields, recorded_label, set_search_params
 from placerec.localizer import (
     Candidates,
     Localizer,
@@ -55,22 +55,29 @@ class IndexLocalizer(Localizer):
             raise PlacerecError(f"{index_dir}: the index holds no references; add some with placerec index add")
         if search_params:
             set_search_params(self.index.index, search_params)
-        self.model: LoadedModel = load_recorded_model(self.index.meta["model"], str(self.index_dir))
-        self.geometry = geometry or CameraGeometry.from_dict(self.index.meta["geometry"])
-        self.label_kind = recorded_label(self.index.meta, self.index_dir)
+        with meta_fields(self.index_dir):  # what the index recorded: a damaged field names meta.json
+            self.model: LoadedModel = load_recorded_model(self.index.meta["model"], str(self.index_dir))
+            self.geometry = geometry or CameraGeometry.from_dict(self.index.meta["geometry"])
+            self.label_kind = recorded_label(self.index.meta, self.index_dir)
+            recorded = self.index.meta.get("rotations", 1)
+            if isinstance(recorded, bool) or not isinstance(recorded, int) or not 1 <= recorded <= 36:
+                raise PlacerecError(f"rotations {recorded!r} is not a whole number 1..36")
+            if not isinstance(self.index.meta.get("backend", {}), dict):
+                raise PlacerecError(f"backend {self.index.meta['backend']!r} is not the record of an embedder")
         self.labels = place_labels(self.index.references, self.index.columns, self.label_kind, str(index_dir))
         self.xy = self.index.xy()
         self.k = k
         # yaw search: each query is matched at this many rotations (a robot passes a place facing any
         # way; its references may all face one); meta.json records the build's choice
-        self.rotations = usable_rotations(int(rotations or self.index.meta.get("rotations", 1)), self.geometry)
+        self.rotations = usable_rotations(int(rotations or recorded), self.geometry)
         self.weighting = weighting
         self.threshold = threshold
         from placerec.backends import effective_options
         from placerec.build import index_options, refs_in_bf16
 
         prepare_model(self.model, options)
-        options = index_options(self.index, options, str(index_dir))  # its int8 embedder, if it has one
+        with meta_fields(self.index_dir):
+            options = index_options(self.index, options, str(index_dir))  # its int8 embedder, if it has one
         # auto: measured on this machine at batch 1, as frames arrive (ResNet18 224 px, 2-core Xeon with AMX:
         # bf16 is 2x faster than ONNX Runtime at batch 8, slower at batch 1)
         self.options = replace(effective_options(self.model, replace(options, batch_size=1),

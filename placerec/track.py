@@ -116,7 +116,7 @@ def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
                                 "column or drop it") from None
         if not np.isfinite(out).all():
             bad = int(np.flatnonzero(~np.isfinite(out))[0])
-            raise PlacerecError(f"{manifest.where(bad)}: {name} is {vals[bad]!r}; odometry must be finite "
+            raise PlacerecError(f"{manifest.where(bad)}: {name} is {vals[bad]!r}; it must be a finite number "
                                 "(fill the gap or drop the column)")
         return out
 
@@ -536,10 +536,11 @@ def sequences_of(manifest: Manifest) -> list[np.ndarray]:
     if "timestamp" in manifest.columns:
         sub = []
         for g in groups:
-            bad = [i for i in g if not _is_float(manifest.rows[i]["timestamp"])]
+            bad = [i for i in g if not _is_float(manifest.rows[i]["timestamp"])
+                   or not math.isfinite(float(manifest.rows[i]["timestamp"]))]
             if bad:
                 raise PlacerecError(f"{manifest.where(int(bad[0]))}: timestamp {manifest.rows[bad[0]]['timestamp']!r} "
-                                    "is not a number; timestamps are seconds")
+                                    "is not a finite number; timestamps are seconds")
             t = np.array([float(manifest.rows[i]["timestamp"]) for i in g])
             if len(np.unique(t)) < len(t) and "sequence" not in manifest.columns:
                 log.warning("%s: timestamps repeat and there is no 'sequence' column: if these are several drives, "

@@ -28,7 +28,7 @@ from placerec.models.embedder import Embedder, build_embedder, embedder_from_che
 from placerec.models.heads import TaskNet
 from placerec.models.registry import load_strict, stage_prefixes
 from placerec.omni import CameraGeometry
-from placerec.outputs import check_checkpoint_out, path_inputs
+from placerec.outputs import check_checkpoint_out, check_run_name, path_inputs
 from placerec.pretext import MAX_SIZE
 from placerec.tasks import LABELLED
 from placerec.tasks.embed import LOSSES as EMBED_LOSSES
@@ -170,7 +170,7 @@ def train(
         raise OptionError(f"unknown task {spec.task!r}; known: {', '.join(TASKS)}")
     if spec.embed_loss not in EMBED_LOSSES:
         raise OptionError(f"unknown embedding loss {spec.embed_loss!r}; known: {', '.join(EMBED_LOSSES)}")
-    out = Path(out)
+    out = check_run_name(out)
     last = out.with_suffix(".last.pt")
     need = LABELLED[spec.task].required_columns
     if not 0 <= spec.val_fraction < 1:

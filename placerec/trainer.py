@@ -65,9 +65,11 @@ class OptimConfig:
     def __post_init__(self) -> None:
         if self.optimizer not in ("sgd", "adam"):
             raise OptionError(f"--optimizer must be sgd or adam, got {self.optimizer!r}")
-        for name, v in (("--epochs", self.epochs), ("--batch", self.batch), ("--step", self.step)):
+        for name, v in (("--epochs", self.epochs), ("--step", self.step)):
             if v is not None and v < 1:
                 raise OptionError(f"{name} must be >= 1, got {v}")
+        if self.batch < 2:
+            raise OptionError(f"--batch must be >= 2 (batch norm needs two samples per step), got {self.batch}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise OptionError(f"--lr must be a positive number, got {self.lr}")
 

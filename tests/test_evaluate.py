@@ -63,7 +63,7 @@ def test_a_report_folder_is_only_replaced_when_it_holds_a_placerec_report(tmp_pa
     from placerec.evaluate import publish_report
 
     def track(d):
-        (d / "report.json").write_text('{"config": {"method": "filter"}}')
+        (d / "report.json").write_text('{"config": {"method": "filter"}, "tracker": {}}')
         (d / "frames.csv").write_text("frame\n1\n")
         (d / "trajectory.png").write_bytes(b"png")
 

@@ -350,7 +350,7 @@ def test_partial_odometry_columns_are_refused_not_ignored(tmp_path):
     rows = [{"path": f"f{i}.jpg", "timestamp": t} for i, t in enumerate(["0", "0.1x", "0.2"])]
     from placerec.track import sequences_of
 
-    with pytest.raises(PlacerecError, match=r"line 3 \(f1.jpg\): timestamp '0.1x' is not a number"):
+    with pytest.raises(PlacerecError, match=r"line 3 \(f1.jpg\): timestamp '0.1x' is not a finite number"):
         sequences_of(_manifest(tmp_path, rows, ["path", "timestamp"]))
 
 

@@ -367,10 +367,112 @@ def test_no_library_warning_reaches_the_terminal(w, tmp_path):
     import sys
 
     code = ("import warnings, sys; import placerec.build as b; orig = b.index_summary\n"
-            "def noisy(i):\n    warnings.warn('a library says hi', UserWarning)\n    return orig(i)\n"
+            "def noisy(*a):\n    warnings.warn('a library says hi', UserWarning)\n    return orig(*a)\n"
             "b.index_summary = noisy\nfrom placerec.cli.main import main\nmain(['index', 'info', sys.argv[1]])\n")
     for flags, shown in (([], False), (["-W", "default"], True)):
         p = subprocess.run([sys.executable, *flags, "-c", code, str(w["index"])], capture_output=True, text=True,
                            cwd=tmp_path, timeout=120)
         assert p.returncode == 0, p.stderr
         assert ("a library says hi" in p.stderr) == shown, p.stderr
+
+
+@pytest.mark.parametrize("path, value", [
+    (("rotations",), "abc"), (("rotations",), -1), (("rotations",), None), (("backend",), "torch"),
+    (("model", "config", "init"), None), (("model", "config", "seed"), "abc"), (("model", "config", "mean"), None),
+    (("model", "config", "pooling"), []), (("model", "config", "proj_dim"), "abc"), (("geometry", "width"), "abc"),
+])
+def test_a_damaged_meta_json_field_is_one_line_naming_meta_json(w, capsys, tmp_path, path, value):
+    """Found by a new user: ten meta.json fields edited by hand gave tracebacks in query."""
+    idx = tmp_path / "idx"
+    shutil.copytree(w["index"], idx)
+    meta = json.loads((idx / "meta.json").read_text())
+    node = meta
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    (idx / "meta.json").write_text(json.dumps(meta))
+    rc, text = cli(capsys, "query", idx, w["image"])
+    errors = [ln for ln in text.splitlines() if ln.startswith("error:")]
+    assert rc == 1 and "Traceback" not in text and len(errors) == 1 and "meta.json" in errors[0], text
+
+
+# ----------------------------------------------------------------------------- found by a new user
+
+
+def test_a_rerender_never_deletes_the_users_files_inside_a_data_set(capsys, tmp_path):
+    """synth warehouse --overwrite with other settings deleted every entry of the folder, a user's
+    notes inside a sweep folder and hidden files included."""
+    d = tmp_path / "wh"
+    base = ["synth", "warehouse", d, "--rows", "3", "--cols", "2", "--unlabelled", "0", "--size", "32", "--quiet"]
+    assert cli(capsys, *base, "--sweeps", "2")[0] == 0
+    for mine in (d / "sweep_00" / "notes.txt", d / ".mynotes", d / "sweep_notes.txt"):
+        mine.write_text("mine")
+        before = snapshot(d)
+        rc, text = cli(capsys, *base, "--sweeps", "3", "--overwrite")
+        assert rc == 2 and mine.name in text and snapshot(d) == before, text
+        mine.unlink()
+    assert cli(capsys, *base, "--sweeps", "3", "--overwrite")[0] == 0
+
+
+def test_a_demo_folder_is_one_the_demo_made(capsys, tmp_path):
+    """demo --out X took a folder holding only a data set of the user's for its own and re-rendered it."""
+    x = tmp_path / "x"
+    assert cli(capsys, "synth", "warehouse", x / "warehouse", "--rows", "3", "--cols", "2", "--sweeps", "2",
+               "--unlabelled", "0", "--size", "32", "--quiet")[0] == 0
+    before = snapshot(x)
+    rc, text = cli(capsys, "demo", "--out", x, "--quiet")
+    assert rc == 2 and "not a placerec demo" in text and snapshot(x) == before, text
+    (tmp_path / "f").write_text("mine")
+    rc, text = cli(capsys, "demo", "--out", tmp_path / "f", "--quiet")
+    assert rc == 2 and "is a file" in text and (tmp_path / "f").read_text() == "mine", text
+
+
+@pytest.mark.parametrize("name", ["run.png", "run.pth", "run", "."])
+def test_a_training_out_is_a_pt_file(name, w, capsys, tmp_path, monkeypatch):
+    """train --out run.png wrote the plot over the model; --out a.pth resumed and rewrote a.pt's run."""
+    monkeypatch.chdir(tmp_path)
+    rc, text = cli(capsys, "train", w["wh"] / "manifest.csv", "--task", "classify", "--size", "32", "--epochs", "1",
+                   "--out", name, "--quiet")
+    assert rc == 2 and ("NAME.pt" in text or "is a folder" in text) and sorted(os.listdir(tmp_path)) == [], text
+
+
+def test_a_run_never_replaces_a_log_plot_or_config_of_the_users(w, capsys, tmp_path):
+    """With an earlier run in OUT, the plot, log and config beside it were replaced unchecked."""
+    out = tmp_path / "m.pt"
+    args = ["train", w["wh"] / "manifest.csv", "--task", "classify", "--size", "32", "--epochs", "1", "--workers", "0",
+            "--out", out, "--quiet"]
+    assert cli(capsys, *args)[0] == 0
+    cv2.imwrite(str(out.with_suffix(".png")), np.full((8, 8, 3), 9, np.uint8))  # the user's photo under the name
+    before = snapshot(out.with_suffix(".png"))
+    rc, text = cli(capsys, *args, "--overwrite")
+    assert rc == 2 and "m.png" in text and snapshot(out.with_suffix(".png")) == before, text
+
+
+def test_nothing_is_written_inside_an_index(w, capsys, tmp_path):
+    """embed --out INDEX/F, evaluate --features INDEX/G and train --out INDEX/m.pt wrote into the index
+    (whose next add then refused, or silently dropped them)."""
+    idx = tmp_path / "idx"
+    shutil.copytree(w["index"], idx)
+    before = snapshot(idx)
+    man = w["wh"] / "manifest.csv"
+    for args in (["embed", man, "--model", idx, "--out", idx / "F", "--quiet"],
+                 ["evaluate", idx, man, "--split", "test", "--rotations", "1", "--features", idx / "G", "--quiet"],
+                 ["train", man, "--task", "classify", "--out", idx / "m.pt", "--quiet"],
+                 ["export", w["ck"], "--onnx", idx / "x.onnx"]):
+        rc, text = cli(capsys, *args)
+        assert rc in (1, 2) and "inside the index" in text and snapshot(idx) == before, (args, text)
+
+
+def test_embed_never_deletes_a_file_of_the_users_in_shards(w, capsys, tmp_path):
+    f = tmp_path / "F"
+    man = w["wh"] / "manifest.csv"
+    assert cli(capsys, "embed", man, "--model", w["index"], "--split", "train", "--out", f, "--quiet")[0] == 0
+    (f / "shards" / "mine.npz").write_bytes(b"mine")
+    assert cli(capsys, "embed", man, "--model", w["index"], "--split", "test", "--out", f, "--quiet")[0] == 0
+    assert (f / "shards" / "mine.npz").read_bytes() == b"mine"
+
+
+def test_a_batch_of_one_or_a_single_training_row_is_refused_in_one_line(w, capsys, tmp_path):
+    rc, text = cli(capsys, "train", w["wh"] / "manifest.csv", "--task", "classify", "--batch", "1", "--out",
+                   tmp_path / "b.pt", "--quiet")
+    assert rc == 2 and "--batch must be >= 2" in text, text

@@ -64,7 +64,7 @@ def preview(dataset: str | Path, out: str | Path | None = None, n: int = 5, over
     if out is not None and Path(out).resolve() != own.resolve():
         check_image_out(out, (ds,), overwrite)
     else:
-        check_image_out(own, (), continues=True)
+        check_image_out(own, (), continues=True, option="synth preview")
     scene_file = ds / "scene.json"
     if not scene_file.is_file():
         raise PlacerecError(f"{ds}: no scene.json; make the data set with placerec synth warehouse first")

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -905,9 +904,8 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
     cfg_dict = asdict(cfg)
     settings = {**cfg_dict, "sweeps": sweeps, "unlabelled": unlabelled, "sequences": sequences,
                 "sequence_frames": sequence_frames if sequences or adapt_drives else 0, "adapt_drives": adapt_drives}
-    if claim_dataset(out, settings, overwrite):
-        for e in out.iterdir():  # an earlier data set of other settings, all of it ours (claim_dataset checked)
-            shutil.rmtree(e) if e.is_dir() and not e.is_symlink() else e.unlink()
+    if claim_dataset(out, settings, overwrite):  # an earlier data set of other settings, only its own files
+        delete_dataset(out, json.loads((out / "scene.json").read_text()))
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "scene.json", {**settings, "complete": False})  # first: the folder is a data set being made
     names = sensor_set(cfg)
@@ -1000,14 +998,58 @@ def claim_dataset(out: Path, settings: dict[str, Any], overwrite: bool) -> bool:
     earlier = outputs.json_object(out / "scene.json") if out.is_dir() else None
     same = earlier is not None and {k: v for k, v in earlier.items() if k != "complete"} == json.loads(
         json.dumps(settings))
-    if earlier is not None and not same and not overwrite and _is_scene(earlier):
-        changed = [f"{k} {earlier.get(k)!r} (now {v!r})" for k, v in json.loads(json.dumps(settings)).items()
-                   if earlier.get(k) != v]
-        more = f" and {len(changed) - 3} more" if len(changed) > 3 else ""
-        raise OptionError(f"{out}: holds a data set rendered with other settings ({', '.join(changed[:3])}{more}); "
-                          "pass --overwrite to delete it and render anew, or name a new folder")
+    if earlier is not None and _is_scene(earlier):
+        extra = sorted(set(_files_under(out)) - dataset_files(earlier, out))
+        if extra:  # the user's files among the data set's: neither completing nor replacing may touch them
+            more = f" and {len(extra) - 3} more" if len(extra) > 3 else ""
+            raise OptionError(f"{out}: holds files that are not the data set's ({', '.join(extra[:3])}{more}); move "
+                              "them out, or render into a new folder")
+        if not same and not overwrite:
+            changed = [f"{k} {earlier.get(k)!r} (now {v!r})" for k, v in json.loads(json.dumps(settings)).items()
+                       if earlier.get(k) != v]
+            more = f" and {len(changed) - 3} more" if len(changed) > 3 else ""
+            raise OptionError(f"{out}: holds a data set rendered with other settings ({', '.join(changed[:3])}{more});"
+                              " pass --overwrite to delete it and render anew, or name a new folder")
     outputs.claim(out, DATASET, overwrite=overwrite, continues=same, option="synth warehouse")
     return earlier is not None and not same
+
+
+def _files_under(folder: Path) -> list[str]:
+    """Every file (and link) under ``folder``, relative, bar an interrupted atomic write's temporaries."""
+    return [str(p.relative_to(folder)) for p in folder.rglob("*")
+            if (p.is_file() or p.is_symlink()) and not outputs.is_leftover(p.name)]
+
+
+def dataset_files(settings: dict[str, Any], folder: Path) -> set[str]:
+    """The files a data set rendered with ``settings`` (its scene.json) consists of, relative to its
+    folder: every image and LiDAR sweep its poses name, its manifests, camera.json files, README,
+    scene.json, and a preview sheet placerec drew. Nothing else in the folder is the data set's."""
+    kw: dict[str, Any] = {f.name: tuple(v) if isinstance(v := settings[f.name], list) else v  # JSON lists: tuples
+                          for f in fields(SceneConfig) if f.name in settings}
+    cfg = SceneConfig(**kw)
+    sweeps, frames = int(settings.get("sweeps", 0)), int(settings.get("sequence_frames", 0))
+    poses = labelled_poses(cfg, sweeps) + unlabelled_poses(cfg, int(settings.get("unlabelled", 0)))
+    if settings.get("sequences"):
+        poses += drive_poses(cfg, int(settings["sequences"]), frames, sweeps)
+    if settings.get("adapt_drives"):
+        poses += drive_poses(cfg, int(settings["adapt_drives"]), frames, sweeps, training_days=True)
+    own = {str(p["path"]) for p in poses}
+    if "lidar" in sensor_set(cfg):
+        own |= {lidar_path(p) for p in poses if not str(p["path"]).startswith("unlabelled/")}
+    own |= {"README.txt", "camera.json", "manifest.csv", "scene.json"}
+    own |= {f"{d}/{n}" for d in ("unlabelled", "sequences", "drives") for n in ("manifest.csv", "camera.json")}
+    if outputs.is_figure(folder / "preview.png"):
+        own.add("preview.png")
+    return own
+
+
+def delete_dataset(out: Path, settings: dict[str, Any]) -> None:
+    """Delete the files of the data set in ``out`` (:func:`dataset_files`), then its emptied folders."""
+    for rel in dataset_files(settings, out):
+        (out / rel).unlink(missing_ok=True)
+    for d in sorted((p for p in out.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True):
+        if not any(d.iterdir()):
+            d.rmdir()
 
 
 def _drives_text(cfg: SceneConfig) -> str:

@@ -153,9 +153,12 @@ class LabelledTask(Task):
         return make_loader(torch.utils.data.Subset(dataset, idx), self.optim.batch, self.workers,
                            drop_last=train and len(idx) > self.optim.batch)
 
-    def batches(self, epoch: int) -> DataLoader:
+    def batches(self, epoch: int) -> DataLoader | list[Any]:
         self.train_set.set_epoch(epoch)
-        return self.loader(self.order(epoch), self.train_set, train=True)
+        order = self.order(epoch)
+        if len(order) < 2:  # no batch of two: fit refuses the run (a batch of one breaks batch norm)
+            return []
+        return self.loader(order, self.train_set, train=True)
 
     def outputs(self, idx: np.ndarray, fn: Any) -> tuple[torch.Tensor, torch.Tensor]:
         """``fn`` (net or embedder) on rows ``idx`` without augmentation: (outputs, targets)."""

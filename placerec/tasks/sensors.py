@@ -224,6 +224,8 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
     out = Path(out)
     if len(spec.sensors) > 1 and spec.fusion == "late":
         check_checkpoint_out(out, [manifest_path], SENSOR_MODEL, resume, overwrite)
+        for s in spec.sensors:  # every member's files before the first member trains
+            check_checkpoint_out(out.with_suffix(f".{s}.pt"), [manifest_path], SENSOR_MODEL, resume, overwrite)
         man = read_rows(manifest_path, spec.sensors, skip_bad)
         if not skip_bad:  # every reading readable before the first model trains
             load_sensor_data(man, tuple(x for x in spec.sensors if x != "camera"), spec.lidar_encoder)
