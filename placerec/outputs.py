@@ -115,8 +115,8 @@ def claim(out: str | Path, kind: Kind, inputs: Iterable[str | Path | None] = (),
             raise OptionError(f"{what}: holds files this command did not write ({', '.join(extra[:3])}{more}), which "
                               f"replacing it would lose; move them out or name a new folder")
     if not (overwrite or continues):
-        raise OptionError(f"{what}: holds an earlier {kind.noun}{via}; pass {hint} to replace it, or name a new "
-                          f"{_target(kind)}")
+        how = f"pass {hint} to replace it" if hint == "--overwrite" else f"pass {hint}"
+        raise OptionError(f"{what}: holds an earlier {kind.noun}{via}; {how}, or name a new {_target(kind)}")
     return out
 
 
