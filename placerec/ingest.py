@@ -32,7 +32,7 @@ from placerec import progress
 from placerec.errors import OptionError, PlacerecError
 from placerec.io import atomic_dir, write_json
 from placerec.manifest import write_manifest
-from placerec.outputs import Kind, claim, json_object
+from placerec.outputs import Kind, claim, json_object, table
 
 log = logging.getLogger(__name__)
 
@@ -129,8 +129,11 @@ FRAME_NAME = re.compile(r"^\d{6}\.(jpg|png)$")
 
 
 def _foreign(out: Path) -> list[str]:
-    """Entries of an earlier ingest folder that ``ingest`` did not write (they would be lost)."""
+    """Entries of an earlier ingest folder that ``ingest`` did not write (they would be lost): other
+    names, and a manifest.csv without ingest's columns."""
     bad = [e.name for e in out.iterdir() if e.name not in ("ingest.json", "manifest.csv", "frames")]
+    if (out / "manifest.csv").is_file() and table("path", "timestamp", "sequence").own(out / "manifest.csv"):
+        bad.append("manifest.csv")
     frames = out / "frames"
     if frames.is_dir():
         bad += [f"frames/{e.name}" for e in frames.iterdir() if not (e.is_file() and FRAME_NAME.match(e.name))]

@@ -250,8 +250,34 @@ def folder(noun: str, marker: str, names: tuple[str, ...], test: Callable[[dict]
 # every report kind's files (evaluate, evaluate --track, sensors): a report folder holds only these
 REPORT_FILES = ("report.json", "per_query.csv", "frames.csv", "recall_at_k.png", "error_histogram.png",
                 "confusion.png", "worst_queries.png", "trajectory.png")
-REPORT = folder("report", "report.json", REPORT_FILES,  # evaluate's, --track's and the sensors' report
-                lambda o: isinstance(o.get("config"), dict) and any(k in o for k in ("queries", "tracker", "cases")))
+REPORT_TABLES = {"per_query.csv": ("query",), "frames.csv": ("sequence", "frame")}
+
+
+def _report_foreign(path: Path) -> list[str]:
+    """Entries of a report folder that are not a report's: other names, and a report's names holding a
+    user's file (a photo without placerec's tag, a CSV without the report's columns)."""
+    extra = []
+    for e in path.iterdir():
+        if is_leftover(e.name):
+            continue
+        if e.name not in REPORT_FILES or e.is_dir():
+            extra.append(e.name)
+        elif e.suffix == ".png" and not is_figure(e):
+            extra.append(e.name)
+        elif e.name in REPORT_TABLES and table(*REPORT_TABLES[e.name]).own(e) is not None:
+            extra.append(e.name)
+    return sorted(extra)
+
+
+def _is_report(path: Path) -> str | None:
+    """None when ``path/report.json`` is evaluate's, --track's or the sensors' report (its config and results)."""
+    o = json_object(path / "report.json") or {}
+    if isinstance(o.get("config"), dict) and any(k in o for k in ("queries", "tracker", "cases")):
+        return None
+    return "no placerec report.json"
+
+
+REPORT = Kind("report", True, _is_report, entries=_report_foreign)
 
 
 # ----------------------------------------------------------------------------- the commands' outputs

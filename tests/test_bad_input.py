@@ -470,7 +470,7 @@ def test_train_never_overwrites_what_is_not_its_own_checkpoint(capsys, data, tmp
         for cmd in (["train", m, "--task", "classify"], ["pretrain", data]):
             one_error(capsys, *cmd, "--out", out, "--epochs", "1", "--size", "32", "--workers", "0", code=2,
                       words=("--out",))
-    one_error(capsys, "train", m, "--task", "classify", "--out", m, code=2, words=("is an input",))
+    one_error(capsys, "train", m, "--task", "classify", "--out", m, code=2, words=("NAME.pt",))
     assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
 
 

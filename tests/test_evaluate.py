@@ -59,13 +59,16 @@ def test_a_report_folder_is_only_replaced_when_it_holds_a_placerec_report(tmp_pa
     never when it holds the user's files."""
     import os
 
+    import numpy as np
+
     from placerec.errors import OptionError
     from placerec.evaluate import publish_report
+    from placerec.io import write_image
 
     def track(d):
         (d / "report.json").write_text('{"config": {"method": "filter"}, "tracker": {}}')
-        (d / "frames.csv").write_text("frame\n1\n")
-        (d / "trajectory.png").write_bytes(b"png")
+        (d / "frames.csv").write_text("sequence,frame\na,1\n")
+        write_image(d / "trajectory.png", np.zeros((4, 4, 3), np.uint8))  # a figure placerec drew
 
     def single(d):
         (d / "report.json").write_text('{"config": {}, "queries": 1}')
@@ -91,6 +94,15 @@ def test_a_report_folder_is_only_replaced_when_it_holds_a_placerec_report(tmp_pa
     with pytest.raises(OptionError, match="extra.txt"):
         publish_report(rep, track, overwrite=True)
     assert (rep / "extra.txt").read_text() == "kept"
+    (rep / "extra.txt").unlink()
+    (rep / "per_query.csv").write_text("a,b\n")  # the user's table, and photo, under a report's names
+    with pytest.raises(OptionError, match="per_query.csv"):
+        publish_report(rep, track, overwrite=True)
+    (rep / "per_query.csv").write_text("query\n")
+    (rep / "recall_at_k.png").write_bytes(b"\x89PNG\r\n\x1a\n a photo")
+    with pytest.raises(OptionError, match="recall_at_k.png"):
+        publish_report(rep, track, overwrite=True)
+    assert (rep / "recall_at_k.png").read_bytes().endswith(b"a photo")
 
 
 def test_queries_that_are_references_are_counted_and_warned_about(tiny_wh, tmp_path, caplog):

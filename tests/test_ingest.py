@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
 from pathlib import Path
 
 import cv2
@@ -169,3 +170,17 @@ def test_overwrite_never_deletes_what_ingest_did_not_write(tmp_path, monkeypatch
     (tmp_path / "notabag").mkdir()
     with pytest.raises(PlacerecError, match="without metadata.yaml"):
         ingest(tmp_path / "notabag", tmp_path / "g", "/cam")
+
+
+def test_a_copied_ingest_json_does_not_make_a_users_manifest_ingests(tmp_path):
+    """Found by a new user: an earlier ingest.json copied beside the user's own manifest.csv let
+    --overwrite replace that manifest."""
+    bag = write_bag(tmp_path / "d.bag", ros1=True, n=3)
+    ingest(bag, tmp_path / "a", "/cam")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    shutil.copy(tmp_path / "a" / "ingest.json", mine / "ingest.json")
+    (mine / "manifest.csv").write_text("path,x\nfoo.png,1\n")
+    with pytest.raises(PlacerecError, match="manifest.csv"):
+        ingest(bag, mine, "/cam", overwrite=True)
+    assert (mine / "manifest.csv").read_text() == "path,x\nfoo.png,1\n"
