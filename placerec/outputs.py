@@ -309,6 +309,9 @@ def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path | None] = 
              out.with_suffix(".config.json"): Kind("run config", False, _run_config)}
     earlier = out.exists() or out.with_suffix(".last.pt").exists()
     for f, side in sides.items():
+        if f.exists() and any(Path(i).resolve() == f.resolve() for i in inputs):
+            raise OptionError(f"--out {out}: the run would write its log, plot or config to {f}, an input of this "
+                              "run; name another --out")
         if not earlier and f.exists():
             raise OptionError(f"--out {out}: {f} exists and no run into {out} wrote it (a run writes its log, plot "
                               "and config beside the model); name a new --out, or move that file")

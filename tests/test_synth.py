@@ -8,7 +8,7 @@ from conftest import TINY
 from placerec.cli.main import app
 from typer.testing import CliRunner
 
-from placerec.grid import cell_id
+from placerec.grid import FOOT, cell_id
 from placerec.omni import detect_geometry, read_image
 from placerec.synth.warehouse import SceneConfig, WarehouseScene, render_dataset
 
@@ -50,7 +50,7 @@ def test_default_grid_is_the_thesis_aisle():
     cfg = SceneConfig()
     assert cfg.cols * cfg.rows == 438
     assert abs(cfg.width - 1.8288) < 1e-9 and abs(cfg.length - 22.2504) < 1e-9
-    assert cfg.grid().nx == 6
+    assert cfg.grid().cell_size == FOOT and cfg.cols == 6  # 6 x 73 cells of 1 ft, ids "ix_iy"
 
 
 def _corr(a, b):
