@@ -183,15 +183,6 @@ def save_torch(path: str | Path, obj: Any) -> Path:
     return Path(path)
 
 
-def is_torch_file(path: Path) -> bool:
-    import zipfile
-
-    try:
-        return zipfile.is_zipfile(path) and any(n.endswith("data.pkl") for n in zipfile.ZipFile(path).namelist())
-    except (OSError, zipfile.BadZipFile):
-        return False
-
-
 def write_image(path: str | Path, image: Any) -> Path:
     """Write a figure (BGR uint8) atomically, tagged as placerec's (:func:`tag_figure`); the format
     follows the suffix of ``path``."""

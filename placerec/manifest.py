@@ -287,6 +287,15 @@ def kidnap_flags(manifest: Manifest) -> np.ndarray:
     return np.array(flags, dtype=bool)
 
 
+def is_number(v: object) -> bool:
+    """Does ``float(v)`` read ``v`` (a manifest cell) as a number?"""
+    try:
+        float(v)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
 def check_time_order(manifest: Manifest, sequence: np.ndarray, t: np.ndarray) -> None:
     """Each sequence's ``timestamp`` (``t``, one per row) never goes backwards in file order: frames
     are never re-sorted silently (a frame whose time is wrong would move). Raises a

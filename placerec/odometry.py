@@ -48,7 +48,7 @@ from torch import nn
 
 from placerec.errors import OptionError, PlacerecError
 from placerec.io import load_torch, save_torch, torch_load, write_json
-from placerec.manifest import Manifest, check_time_order, kidnap_flags, read_manifest, write_manifest
+from placerec.manifest import Manifest, check_time_order, is_number, kidnap_flags, read_manifest, write_manifest
 from placerec.sensors import range_input
 from placerec.trainer import OptimConfig, RunFiles, Task, fit, seeded_order, settings_diff
 
@@ -189,7 +189,7 @@ def read_sweeps(path: str | Path, need_pose: bool = False) -> Sweeps:
         try:
             t = np.array([float(r["timestamp"]) for r in man.rows])
         except ValueError:
-            bad = next(i for i, r in enumerate(man.rows) if not _is_number(r["timestamp"]))
+            bad = next(i for i, r in enumerate(man.rows) if not is_number(r["timestamp"]))
             raise PlacerecError(f"{man.where(bad)}: timestamp {man.rows[bad]['timestamp']!r} is not a number; "
                                 "timestamps are seconds") from None
         check_time_order(man, seq, t)
@@ -229,14 +229,6 @@ def read_sweeps(path: str | Path, need_pose: bool = False) -> Sweeps:
                     man.source, ", ".join(have), lacks)
     kid = kidnap_flags(man) if "kidnap" in man.columns else np.zeros(len(man), dtype=bool)
     return Sweeps(man, range_input(ranges), ranges, pose, seq, kid)
-
-
-def _is_number(v: str) -> bool:
-    try:
-        float(v)
-    except (TypeError, ValueError):
-        return False
-    return True
 
 
 def make_pairs(sw: Sweeps, gaps: tuple[int, ...], reverse: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -40,7 +40,7 @@ import numpy as np
 
 from placerec.errors import OptionError, PlacerecError
 from placerec.localizer import Candidates, Localizer, merge_candidates, usable_rotations
-from placerec.manifest import Manifest, check_time_order, kidnap_flags
+from placerec.manifest import Manifest, check_time_order, is_number, kidnap_flags
 from placerec.vote import vote_weights
 
 log = logging.getLogger(__name__)
@@ -111,7 +111,7 @@ def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
         try:
             out = np.array([float(v) for v in vals])
         except ValueError:
-            bad = next(i for i, v in enumerate(vals) if not _is_float(v))
+            bad = next(i for i, v in enumerate(vals) if not is_number(v))
             raise PlacerecError(f"{manifest.where(bad)}: {name}={vals[bad]!r} is not a number; fix the odometry "
                                 "column or drop it") from None
         if not np.isfinite(out).all():
@@ -167,14 +167,6 @@ def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
                     for i in range(1, n)]
         return out
     return [Motion("none", dt=float(d)) for d in dts]
-
-
-def _is_float(v: str) -> bool:
-    try:
-        float(v)
-        return True
-    except ValueError:
-        return False
 
 
 # --------------------------------------------------------------------------- places
@@ -536,7 +528,7 @@ def sequences_of(manifest: Manifest) -> list[np.ndarray]:
     if "timestamp" in manifest.columns:
         sub = []
         for g in groups:
-            bad = [i for i in g if not _is_float(manifest.rows[i]["timestamp"])
+            bad = [i for i in g if not is_number(manifest.rows[i]["timestamp"])
                    or not math.isfinite(float(manifest.rows[i]["timestamp"]))]
             if bad:
                 raise PlacerecError(f"{manifest.where(int(bad[0]))}: timestamp {manifest.rows[bad[0]]['timestamp']!r} "

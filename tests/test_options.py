@@ -9,18 +9,7 @@ import json
 from pathlib import Path
 
 import pytest
-from placerec.cli.main import main
-
-
-def cli(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, str]:
-    try:
-        main([str(a) for a in args])
-    except SystemExit as e:
-        rc = int(e.code or 0)
-    else:
-        rc = 0
-    out, err = capsys.readouterr()
-    return rc, out + err
+from cli_run import cli, main_rc
 
 
 @pytest.fixture(scope="module")
@@ -29,14 +18,6 @@ def index(tiny_wh: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert main_rc("index", "build", tiny_wh / "manifest.csv", "--out", out, "--model", "resnet18", "--weights",
                    "random", "--size", "32", "--split", "train", "--workers", "0", "--quiet") == 0
     return out
-
-
-def main_rc(*args: object) -> int:
-    try:
-        main([str(a) for a in args])
-    except SystemExit as e:
-        return int(e.code or 0)
-    return 0
 
 
 def test_evaluate_track_keeps_an_explicit_k(index, tiny_wh, capsys, tmp_path):

@@ -21,16 +21,9 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from placerec.cli.main import main
+from cli_run import cli, main_rc
 
 from placerec.models.embedder import build_embedder, save_checkpoint
-
-
-def cli(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, str]:
-    with pytest.raises(SystemExit) as e:
-        main([str(a) for a in args])
-    out, err = capsys.readouterr()
-    return int(e.value.code or 0), out + err
 
 
 def snapshot(*paths: Path) -> dict[str, str]:
@@ -70,14 +63,6 @@ def w(tiny_wh: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path
     (folder / "README.txt").write_text("my notes\n")
     (folder / "report.json").write_text(json.dumps({"mine": 1}))
     return {"wh": tiny_wh, "ck": ck, "index": d / "index", "image": image, "user": user, "folder": folder, "d": d}
-
-
-def main_rc(*args: object) -> int:
-    try:
-        main([str(a) for a in args])
-    except SystemExit as e:
-        return int(e.code or 0)
-    return 0
 
 
 # (command with OUT in place of the output, the output's extension or "dir", the case's own input)

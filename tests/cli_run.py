@@ -1,0 +1,20 @@
+"""Running the command line in-process, for the tests: ``main(argv)`` always ends in ``sys.exit``."""
+
+from __future__ import annotations
+
+import pytest
+from placerec.cli.main import main
+
+
+def main_rc(*args: object) -> int:
+    """The exit status of ``placerec ARGS`` (output left to the caller's capture)."""
+    with pytest.raises(SystemExit) as e:
+        main([str(a) for a in args])
+    return int(e.value.code or 0)
+
+
+def cli(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, str]:
+    """``(exit status, stdout + stderr)`` of ``placerec ARGS``."""
+    rc = main_rc(*args)
+    out, err = capsys.readouterr()
+    return rc, out + err
