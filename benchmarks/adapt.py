@@ -27,12 +27,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.adapt import AdaptSpec, adapt  # noqa: E402
-from placerec.build import build_index  # noqa: E402
-from placerec.embed import EmbedOptions  # noqa: E402
-from placerec.evaluate import evaluate_index  # noqa: E402
+from placerec.evaluation.evaluate import evaluate_index  # noqa: E402
+from placerec.inference.build import build_index  # noqa: E402
+from placerec.inference.embed import EmbedOptions  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
-from placerec.trainer import OptimConfig  # noqa: E402
+from placerec.training.adapt import AdaptSpec, adapt  # noqa: E402
+from placerec.training.trainer import OptimConfig  # noqa: E402
 
 
 def main() -> None:

@@ -1,6 +1,6 @@
 """What ``--backend auto`` picks on this machine, and what it buys (issue #17, item 1).
 
-For each embedder, :func:`placerec.backends.choose` times ONNX Runtime fp32, torch fp32 and (where
+For each embedder, :func:`placerec.inference.backends.choose` times ONNX Runtime fp32, torch fp32 and (where
 the CPU has bf16 units) torch bf16 autocast on a probe batch of 8 and keeps the fastest whose
 vectors match torch fp32 (cosine >= 0.999). Reported as ratios to the anchors measured in the
 same run (the old default, ONNX Runtime fp32; and eager torch fp32), with the CPU's flags.
@@ -17,8 +17,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.backends import choose, has_bf16_units  # noqa: E402
-from placerec.embed import EmbedOptions  # noqa: E402
+from placerec.inference.backends import choose, has_bf16_units  # noqa: E402
+from placerec.inference.embed import EmbedOptions  # noqa: E402
 from placerec.models.embedder import load_model  # noqa: E402
 
 MODELS = (("resnet18", 224), ("resnet18", 64), ("efficientnet_lite0", 224), ("efficientnet_lite0", 64))

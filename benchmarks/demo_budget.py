@@ -1,6 +1,6 @@
 """At which budget does the demo reach its goal rows? (issue #11, docs/RESULTS.md §1)
 
-Runs ``placerec demo`` (the library's :func:`placerec.demo.run_demo`) once per budget on one rendered
+Runs ``placerec demo`` (the library's :func:`placerec.apps.demo.run_demo`) once per budget on one rendered
 warehouse, each in its own folder with its own empty embedding cache (so no budget reuses another's
 work), and reports the wall time of everything after rendering beside the two goals:
 
@@ -27,7 +27,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.demo import DemoConfig, run_demo  # noqa: E402
+from placerec.apps.demo import DemoConfig, run_demo  # noqa: E402
 
 ROWS = {"ss": "radial-patch pretrained", "random": "random-init", "imagenet_rp": "ImageNet + radial-patch",
         "imagenet": "off the shelf"}

@@ -16,18 +16,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from placerec.workers import cpu_count  # noqa: E402
+from placerec.core.workers import cpu_count  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, timeit, write  # noqa: E402
 
-from placerec.build import build_index  # noqa: E402
-from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry  # noqa: E402
-from placerec.evaluate import latency_stats  # noqa: E402
-from placerec.localizer import STAGES  # noqa: E402
-from placerec.manifest import read_manifest, write_manifest  # noqa: E402
+from placerec.data.manifest import read_manifest, write_manifest  # noqa: E402
+from placerec.evaluation.evaluate import latency_stats  # noqa: E402
+from placerec.inference.build import build_index  # noqa: E402
+from placerec.inference.embed import EmbedOptions, embed_manifest, resolve_geometry  # noqa: E402
+from placerec.inference.localizer import STAGES  # noqa: E402
+from placerec.inference.query import IndexLocalizer  # noqa: E402
 from placerec.models.embedder import load_model  # noqa: E402
-from placerec.query import IndexLocalizer  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
 
 

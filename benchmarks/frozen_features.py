@@ -25,9 +25,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.build import build_index  # noqa: E402
-from placerec.embed import EmbedOptions  # noqa: E402
-from placerec.evaluate import evaluate_index  # noqa: E402
+from placerec.evaluation.evaluate import evaluate_index  # noqa: E402
+from placerec.inference.build import build_index  # noqa: E402
+from placerec.inference.embed import EmbedOptions  # noqa: E402
 from placerec.models.embedder import read_checkpoint  # noqa: E402
 
 

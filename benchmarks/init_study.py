@@ -29,15 +29,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from placerec.build import build_index
-from placerec.embed import EmbedOptions
-from placerec.evaluate import evaluate_checkpoint, evaluate_index
-from placerec.io import write_json, write_text
-from placerec.pretext import RadialPatchTask
-from placerec.pretrain import pretrain
+from placerec.core.io import write_json, write_text
+from placerec.evaluation.evaluate import evaluate_checkpoint, evaluate_index
+from placerec.inference.build import build_index
+from placerec.inference.embed import EmbedOptions
 from placerec.synth.warehouse import SceneConfig, render_dataset
-from placerec.train import TrainSpec, train
-from placerec.trainer import OptimConfig
+from placerec.training.pretext import RadialPatchTask
+from placerec.training.pretrain import pretrain
+from placerec.training.train import TrainSpec, train
+from placerec.training.trainer import OptimConfig
 
 log = logging.getLogger("init_study")
 
@@ -110,7 +110,7 @@ def _cpu_name() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
-                return f"{line.split(':', 1)[1].strip()} x{__import__('placerec.workers', fromlist=['cpu_count']).cpu_count()}"
+                return f"{line.split(':', 1)[1].strip()} x{__import__('placerec.core.workers', fromlist=['cpu_count']).cpu_count()}"
     except OSError:
         pass
     return platform.machine()

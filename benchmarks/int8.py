@@ -24,11 +24,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.build import build_index  # noqa: E402
-from placerec.embed import EmbedOptions  # noqa: E402
-from placerec.evaluate import evaluate_index  # noqa: E402
+from placerec.core.workers import cpu_count  # noqa: E402
+from placerec.evaluation.evaluate import evaluate_index  # noqa: E402
+from placerec.inference.build import build_index  # noqa: E402
+from placerec.inference.embed import EmbedOptions  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
-from placerec.workers import cpu_count  # noqa: E402
 
 
 def main() -> None:

@@ -31,13 +31,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.build import build_index  # noqa: E402
-from placerec.embed import EmbedOptions  # noqa: E402
-from placerec.manifest import read_manifest, write_manifest  # noqa: E402
-from placerec.odometry import OdometrySpec, run_odometry, train_odometry  # noqa: E402
+from placerec.core.workers import cpu_count  # noqa: E402
+from placerec.data.manifest import read_manifest, write_manifest  # noqa: E402
+from placerec.inference.build import build_index  # noqa: E402
+from placerec.inference.embed import EmbedOptions  # noqa: E402
+from placerec.odometry.lidar import OdometrySpec, run_odometry, train_odometry  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
-from placerec.trainer import OptimConfig  # noqa: E402
-from placerec.workers import cpu_count  # noqa: E402
+from placerec.training.trainer import OptimConfig  # noqa: E402
 
 PAPER = {"trans_err_mean_m": 0.0763, "trans_err_max_m": 0.611, "ms_per_estimate": 4.58}
 
@@ -137,8 +137,8 @@ def main() -> None:
     if not (idx / "meta.json").is_file():
         build_index(data / "manifest.csv", idx, split="train", input_size=128,
                     options=EmbedOptions(workers=cpu_count()), overwrite=True)
-    from placerec.query import IndexLocalizer
-    from placerec.track import evaluate_track
+    from placerec.inference.query import IndexLocalizer
+    from placerec.tracking.track import evaluate_track
 
     loc = IndexLocalizer(idx, k=10, options=EmbedOptions(workers=0))
     track_rows = ["| motion model | frames within 0.5 m | median error | p95 error |", "|---|---|---|---|"]

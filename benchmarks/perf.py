@@ -31,18 +31,18 @@ import faiss
 import numpy as np
 import torch
 
-from placerec.workers import cpu_count  # noqa: E402
+from placerec.core.workers import cpu_count  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, timeit, write  # noqa: E402
 from placerec.index import PlaceIndex  # noqa: E402
 
-from placerec.build import build_index  # noqa: E402
-from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry, run_model, timed_input  # noqa: E402
-from placerec.manifest import read_manifest, write_manifest  # noqa: E402
+from placerec.data.manifest import read_manifest, write_manifest  # noqa: E402
+from placerec.data.omni import load_and_preprocess, reduce_factor  # noqa: E402
+from placerec.inference.build import build_index  # noqa: E402
+from placerec.inference.embed import EmbedOptions, embed_manifest, resolve_geometry, run_model, timed_input  # noqa: E402
+from placerec.inference.query import IndexLocalizer  # noqa: E402
 from placerec.models.embedder import load_model  # noqa: E402
-from placerec.omni import load_and_preprocess, reduce_factor  # noqa: E402
-from placerec.query import IndexLocalizer  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
 
 CORES = cpu_count()
@@ -59,7 +59,7 @@ def bench(fn, n: int, warm: int = 1) -> list[float]:  # type: ignore[no-untyped-
 def embedding(res: dict, rows: list[str]) -> None:
     import onnxruntime as ort
 
-    from placerec import onnx_backend
+    from placerec.inference import onnx_backend
 
     torch.set_num_threads(CORES)
     m = load_model("resnet18", input_size=224)
@@ -80,7 +80,7 @@ def embedding(res: dict, rows: list[str]) -> None:
 
     t_fp32 = med(bench(lambda: eager(False), 5))
     t_bf16 = med(bench(lambda: eager(True), 3))
-    from placerec.backends import effective_options
+    from placerec.inference.backends import effective_options
 
     opts = effective_options(m, EmbedOptions(cache_dir=Path(tempfile.mkdtemp())))  # the default path: auto
     t_default = med(bench(lambda: run_model(m, x, opts), 5))

@@ -29,11 +29,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.sensor_query import evaluate_sensors  # noqa: E402
+from placerec.core.workers import cpu_count  # noqa: E402
+from placerec.sensors.query import evaluate_sensors  # noqa: E402
+from placerec.sensors.training import SensorSpec, combine_late, train_sensors  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
-from placerec.tasks.sensors import SensorSpec, combine_late, train_sensors  # noqa: E402
-from placerec.trainer import OptimConfig  # noqa: E402
-from placerec.workers import cpu_count  # noqa: E402
+from placerec.training.trainer import OptimConfig  # noqa: E402
 
 PUBLISHED = {"camera": 92.6, "uwb": 59.0, "mmwave": 24.7, "camera+uwb+mmwave, early fusion with sensor dropout": 90.7,
              "lidar (points)": 46.4}
@@ -108,7 +108,7 @@ def main() -> None:
 
 
 def embed_runs(args: argparse.Namespace, data: Path, man: Path, render_s: float, t0: float) -> None:
-    from placerec.sensor_query import build_sensor_index
+    from placerec.sensors.query import build_sensor_index
 
     four = ("camera", "uwb", "mmwave", "lidar")
     runs = [("uwb", ("uwb",)), ("lidar (range image)", ("lidar",)),

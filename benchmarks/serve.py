@@ -22,9 +22,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.embed import EmbedOptions, timed_input  # noqa: E402
-from placerec.localizer import open_localizer  # noqa: E402
-from placerec.track import odometry_step  # noqa: E402
+from placerec.inference.embed import EmbedOptions, timed_input  # noqa: E402
+from placerec.inference.localizer import open_localizer  # noqa: E402
+from placerec.tracking.track import odometry_step  # noqa: E402
 
 OUT = Path("benchmarks/out/track")
 ODOM = ("x_odom", "y_odom", "heading_odom")

@@ -21,12 +21,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.build import build_index  # noqa: E402
-from placerec.embed import EmbedOptions  # noqa: E402
-from placerec.localizer import open_localizer  # noqa: E402
-from placerec.manifest import read_manifest  # noqa: E402
+from placerec.data.manifest import read_manifest  # noqa: E402
+from placerec.inference.build import build_index  # noqa: E402
+from placerec.inference.embed import EmbedOptions  # noqa: E402
+from placerec.inference.localizer import open_localizer  # noqa: E402
 from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
-from placerec.track import (  # noqa: E402
+from placerec.tracking.track import (  # noqa: E402
     FilterConfig,
     Motion,
     ParticleFilter,

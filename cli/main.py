@@ -25,9 +25,9 @@ except ImportError:  # pragma: no cover - older typer on click
     import click.exceptions as click_errors  # type: ignore[no-redef]
     from click import get_current_context  # type: ignore[no-redef]
 
-from placerec import progress
-from placerec.errors import OptionError, PlacerecError, one_line, os_error_line
-from placerec.io import dumps
+from placerec.core import progress
+from placerec.core.errors import OptionError, PlacerecError, one_line, os_error_line
+from placerec.core.io import dumps
 
 
 def _app(**kw: Any) -> typer.Typer:
@@ -80,7 +80,7 @@ Step = Annotated[Optional[int], typer.Option(
     help="Epochs between x0.1 learning-rate decays (default: none, constant; the seed decayed every 20 of "
          "its 100 epochs, longer than a CPU-sized run; --preset full sets 20).")]
 PresetOpt = Annotated[str, typer.Option(
-    "--preset", help="Budget from placerec.presets: cpu (default), demo or full (the published settings); "
+    "--preset", help="Budget from placerec.training.presets: cpu (default), demo or full (the published settings); "
                      "explicit options override it.")]
 Workers = Annotated[int, typer.Option(help="Image-decoding worker processes (0: in the main process).")]
 Batch = Annotated[int, typer.Option("--batch", help="Images per forward pass.")]
@@ -171,7 +171,7 @@ def _setup(quiet: bool) -> None:
 
 def _options(workers: int, batch: int, bf16: bool, no_cache: bool, skip_bad: bool,  # type: ignore[no-untyped-def]
              backend: str = "auto", features: Path | None = None):
-    from placerec.embed import EmbedOptions, default_cache_dir
+    from placerec.inference.embed import EmbedOptions, default_cache_dir
 
     # EmbedOptions validates every field, --backend included
     return EmbedOptions(batch_size=batch, workers=workers, bf16=bf16,
@@ -180,7 +180,7 @@ def _options(workers: int, batch: int, bf16: bool, no_cache: bool, skip_bad: boo
 
 
 def _geometry(spec: str | None):  # type: ignore[no-untyped-def]
-    from placerec.omni import CameraGeometry
+    from placerec.data.omni import CameraGeometry
 
     return CameraGeometry.parse(spec) if spec else None
 
@@ -235,8 +235,8 @@ def index_build(
     against exact search (printed, and kept in meta.json). --out must be a new or empty folder, or an
     earlier index replaced with --overwrite: any other folder is refused, never replaced."""
     _setup(quiet)
-    from placerec.build import build_index
-    from placerec.tasks.sensors import is_sensor_model
+    from placerec.inference.build import build_index
+    from placerec.sensors.training import is_sensor_model
 
     if model is not None and is_sensor_model(model):
         given = [f for f, on in (("--weights", weights is not None), ("--size", size is not None),
@@ -245,7 +245,7 @@ def index_build(
                                  ("--pooling", pooling is not None)) if on]
         if given:
             raise OptionError(f"{model} is a sensor model: {', '.join(given)} only apply to image embedders")
-        from placerec.sensor_query import build_sensor_index
+        from placerec.sensors.query import build_sensor_index
 
         idx = build_sensor_index(model, manifest, out, factory=factory, label=label, split=split,
                                  search_params=search_params, skip_bad=skip_bad, overwrite=overwrite)
@@ -254,7 +254,7 @@ def index_build(
         return
     kw: dict = {"model": model or "efficientnet_lite0"}
     if model is None and features is not None:
-        from placerec.features import embedder_of
+        from placerec.inference.features import embedder_of
 
         kw = embedder_of(features)
     if weights is not None:
@@ -289,7 +289,7 @@ def index_add(
     """Add the images of MANIFEST to INDEX_DIR with the index's own embedder. Concurrent adds to one
     index wait for each other (a lock file beside it); readers always see a whole index."""
     _setup(quiet)
-    from placerec.build import add_to_index
+    from placerec.inference.build import add_to_index
 
     idx, n = add_to_index(index_dir, manifest, _options(workers, batch, bf16, no_cache, skip_bad, features=features),
                           split)
@@ -306,7 +306,7 @@ def index_info(
     _setup(True)
     from placerec.index import PlaceIndex
 
-    from placerec.build import index_summary
+    from placerec.inference.build import index_summary
 
     s = index_summary(PlaceIndex.load(index_dir), index_dir)
     if as_json:
@@ -340,7 +340,7 @@ def query(
     --geometry, else the index's or checkpoint's recorded geometry). A sensor model or an index of
     sensor embeddings takes manifests of sensor readings instead of images: one answer per row."""
     _setup(quiet or as_json)
-    from placerec.sensor_query import is_sensor_target
+    from placerec.sensors.query import is_sensor_target
 
     if is_sensor_target(index_dir):
         if rotations != 1 or geometry is not None or bf16:
@@ -354,7 +354,7 @@ def query(
     if tables:
         raise OptionError(f"{tables[0]}: {index_dir} takes query images, not a manifest; score a labelled manifest "
                           "with placerec evaluate (sensor readings go to a sensor model or index)")
-    from placerec.localizer import open_localizer
+    from placerec.inference.localizer import open_localizer
 
     loc = open_localizer(index_dir, k=k, options=_options(0, 32, bf16, True, False, backend), threshold=threshold,
                          search_params=search_params, rotations=rotations, geometry=_geometry(geometry))
@@ -377,16 +377,16 @@ def query(
 
 
 def _use(sensors: str | None) -> tuple[str, ...] | None:
-    from placerec.sensors import parse_sensors
+    from placerec.sensors.data import parse_sensors
 
     return None if sensors is None else parse_sensors(sensors)
 
 
 def _query_sensors(target: Path, manifests: list[Path], k: int, threshold: float | None, search_params: str | None,
                    sensors: str | None, as_json: bool, skip_bad: bool) -> None:
-    from placerec.manifest import IMAGE_EXTENSIONS
-    from placerec.sensor_query import SensorIndex, open_sensor_answerer
-    from placerec.tasks.sensors import read_rows
+    from placerec.data.manifest import IMAGE_EXTENSIONS
+    from placerec.sensors.query import SensorIndex, open_sensor_answerer
+    from placerec.sensors.training import read_rows
 
     for m in manifests:
         if m.suffix.lower() in IMAGE_EXTENSIONS:
@@ -458,11 +458,11 @@ def evaluate(
     """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR (queries cropped
     with --geometry, else camera.json beside the query manifest, else the index's or checkpoint's geometry)."""
     _setup(quiet)
-    from placerec.evaluate import evaluate_checkpoint, evaluate_index, format_summary
+    from placerec.evaluation.evaluate import evaluate_checkpoint, evaluate_index, format_summary
 
     if compare is not None:
-        from placerec.compare import compare as run_compare
-        from placerec.compare import format_compare
+        from placerec.evaluation.compare import compare as run_compare
+        from placerec.evaluation.compare import format_compare
 
         given = [f for f, on in (("--track", track), ("--out", out is not None), ("--geometry", geometry is not None),
                                  ("--features", features is not None), ("--threshold", threshold is not None),
@@ -476,8 +476,8 @@ def evaluate(
         return
 
     if track:
-        from placerec.localizer import open_localizer
-        from placerec.track import TRACK_ROTATIONS, evaluate_track, format_track_summary
+        from placerec.inference.localizer import open_localizer
+        from placerec.tracking.track import TRACK_ROTATIONS, evaluate_track, format_track_summary
 
         if split is not None or features is not None or threshold is not None:
             raise OptionError("--split, --features and --threshold do not apply to --track")
@@ -491,7 +491,7 @@ def evaluate(
         if out is not None:
             typer.echo(f"report: {out}")
         return
-    from placerec.sensor_query import evaluate_sensors, format_sensor_report, is_sensor_target
+    from placerec.sensors.query import evaluate_sensors, format_sensor_report, is_sensor_target
 
     if is_sensor_target(index_dir):
         if features is not None or geometry is not None or rotations is not None:
@@ -546,7 +546,7 @@ Rate = Annotated[float, typer.Option(min=0.001, help="Frames per second where th
 
 
 def _trackers(particles: int, length: int, rate: float):  # type: ignore[no-untyped-def]
-    from placerec.track import FilterConfig, SeqConfig
+    from placerec.tracking.track import FilterConfig, SeqConfig
 
     return {"filter_cfg": FilterConfig(particles=particles), "seq_cfg": SeqConfig(length=length, rate=rate),
             "rate": rate}
@@ -568,8 +568,8 @@ def track_cmd(
     """Localise a robot over FRAMES: per frame the tracked place, x, y, confidence and whether it is lost,
     beside the single-image answer."""
     _setup(quiet or as_json)
-    from placerec.localizer import open_localizer
-    from placerec.track import TRACK_ROTATIONS, open_frames, track
+    from placerec.inference.localizer import open_localizer
+    from placerec.tracking.track import TRACK_ROTATIONS, open_frames, track
 
     loc = open_localizer(index_dir, k=k, options=_options(0, 32, bf16, True, False, backend),
                          geometry=_geometry(geometry))
@@ -603,7 +603,7 @@ def ingest_cmd(
 ) -> None:
     """Frames and odometry out of a ROS bag, as a manifest that placerec track reads."""
     _setup(quiet)
-    from placerec.ingest import ingest
+    from placerec.data.ingest import ingest
 
     s = ingest(bag, out, image_topic, odom_topic, every=every, sequence=sequence, overwrite=overwrite)
     odo = f", odometry from {s['odometry_messages']} messages" if odom_topic else ""
@@ -632,7 +632,7 @@ def embed_run(
     are reused, the rest embedded and appended as a new shard. index build, index add and evaluate read
     it with --features."""
     _setup(quiet)
-    from placerec.embed import write_features
+    from placerec.inference.embed import write_features
 
     r = write_features(manifest, out, model=model, options=_options(workers, batch, bf16, True, skip_bad, backend),
                        geometry=_geometry(geometry), weights=weights, input_size=size, split=split)
@@ -651,7 +651,7 @@ def embed_info(
 ) -> None:
     """Describe a features folder: vectors, dimension, embedder digest and model, geometry."""
     _setup(True)
-    from placerec.features import FeatureStore
+    from placerec.inference.features import FeatureStore
 
     s = FeatureStore.open(features).info()
     if as_json:
@@ -824,9 +824,9 @@ def train_cmd(
     the first epoch: a bad one stops the run at once (or is skipped with --skip-bad)."""
     _setup(quiet)
     if sensors is not None:
-        from placerec.sensors import parse_sensors
-        from placerec.tasks.sensors import SensorSpec, train_sensors
-        from placerec.trainer import OptimConfig as _Optim
+        from placerec.sensors.data import parse_sensors
+        from placerec.sensors.training import SensorSpec, train_sensors
+        from placerec.training.trainer import OptimConfig as _Optim
 
         spec_s = SensorSpec(sensors=parse_sensors(sensors), task=task.value, label=label,
                             lidar_encoder=lidar_encoder, drop=sensor_dropout, val_fraction=val_fraction,
@@ -842,9 +842,9 @@ def train_cmd(
             typer.echo(f"{out}: best {task.value} model of {'+'.join(spec_s.sensors)}; log "
                        f"{out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}")
         return
-    from placerec.augment import AugmentConfig
-    from placerec.train import TrainSpec, train
-    from placerec.trainer import OptimConfig
+    from placerec.data.augment import AugmentConfig
+    from placerec.training.train import TrainSpec, train
+    from placerec.training.trainer import OptimConfig
 
     p = _preset("full" if full else preset)
     size, epochs, step = _or(size, p.input_size), _or(epochs, p.train_epochs), _or(step, p.step)
@@ -921,10 +921,10 @@ def adapt_cmd(
     ones mined in the current embedding), and places two drives share, found by sequence matching,
     positives across days. Then: placerec index build REFS.csv --model OUT."""
     _setup(quiet)
-    from placerec.adapt import AdaptSpec, adapt
-    from placerec.augment import AugmentConfig
-    from placerec.tasks.adapt import PairRules
-    from placerec.trainer import OptimConfig
+    from placerec.data.augment import AugmentConfig
+    from placerec.training.adapt import AdaptSpec, adapt
+    from placerec.training.tasks.adapt import PairRules
+    from placerec.training.trainer import OptimConfig
 
     rules = PairRules(pos_m=pos_m, neg_m=neg_m, pos_s=pos_s, neg_s=neg_s, max_turn_deg=max_turn)
     spec = AdaptSpec(model=model, init=init, size=size, loss=loss, groups=groups, per_group=per_group, rules=rules,
@@ -954,7 +954,7 @@ def _or(value, default):  # type: ignore[no-untyped-def]
 
 
 def _preset(name: str):  # type: ignore[no-untyped-def]
-    from placerec.presets import preset
+    from placerec.training.presets import preset
 
     return preset(name)
 
@@ -962,7 +962,7 @@ def _preset(name: str):  # type: ignore[no-untyped-def]
 def _task(patches: int, size: int, labels: str, max_rotation: float | None):  # type: ignore[no-untyped-def]
     """The pretext of the command line; an unset --max-rotation is the most each labelling allows:
     a quarter slot (90/N degrees) for absolute labels, the full circle for relative ones."""
-    from placerec.pretext import RadialPatchTask, largest_rotation
+    from placerec.training.pretext import RadialPatchTask, largest_rotation
 
     rotation = largest_rotation(patches, labels) if max_rotation is None else max_rotation
     return RadialPatchTask(n_patches=patches, out_size=size, labels=labels, max_rotation_deg=rotation)
@@ -1021,8 +1021,8 @@ def pretrain_run(
 
     Also: placerec pretrain preview IMAGE --out PNG draws the patch layout and a shuffled sample."""
     _setup(quiet)
-    from placerec.pretrain import pretrain
-    from placerec.trainer import OptimConfig
+    from placerec.training.pretrain import pretrain
+    from placerec.training.trainer import OptimConfig
 
     p = _preset(preset)
     size, epochs, step = _or(size, p.input_size), _or(epochs, p.pretrain_epochs), _or(step, p.step)
@@ -1034,7 +1034,7 @@ def pretrain_run(
              samples_per_image=samples_per_image, loss=loss, workers=workers, geometry=_geometry(geometry),
              resume=resume, fixed_samples=fixed_samples, skip_bad=skip_bad, overwrite=overwrite)
     from placerec.models.embedder import read_checkpoint
-    from placerec.pretrain import checkpoint_at_chance
+    from placerec.training.pretrain import checkpoint_at_chance
 
     meta = read_checkpoint(out)["meta"]
     acc = float((meta.get("history") or [{}])[-1].get("train_slot_acc", float("nan")))
@@ -1067,7 +1067,7 @@ def pretrain_preview(
 ) -> None:
     """Draw the original, the patch layout and a shuffled sample with its label."""
     _setup(True)
-    from placerec.pretrain import preview
+    from placerec.training.pretrain import preview
 
     task = _task(patches, size, labels, max_rotation)
     typer.echo(str(preview(image, out, task, seed=seed, geometry=_geometry(geometry), overwrite=overwrite)))
@@ -1090,9 +1090,9 @@ def serve_cmd(
     """Answer image paths (or JSON requests) from standard input, one JSON line each on standard output,
     with the model and index loaded once: for a robot that asks many times a second."""
     _setup(True)
-    from placerec.localizer import open_localizer
-    from placerec.serve import Server
-    from placerec.track import TRACK_ROTATIONS, FilterConfig
+    from placerec.apps.serve import Server
+    from placerec.inference.localizer import open_localizer
+    from placerec.tracking.track import TRACK_ROTATIONS, FilterConfig
 
     loc = open_localizer(index_dir, k=k or (10 if track else 5), options=_options(0, 1, bf16, True, False, backend),
                          geometry=_geometry(geometry))
@@ -1115,7 +1115,7 @@ def bench_cmd(
     the CPU has bf16 units), check each against torch fp32, and cache the fastest that matches: the one
     --backend auto uses from then on."""
     _setup(quiet or as_json)
-    from placerec.backends import choose
+    from placerec.inference.backends import choose
     from placerec.models.embedder import load_model, load_recorded_model
 
     p = Path(model)
@@ -1124,7 +1124,7 @@ def bench_cmd(
         from placerec.index import PlaceIndex
         from placerec.index.store import STAGE_META
 
-        from placerec.quantize import INT8_FILE
+        from placerec.inference.quantize import INT8_FILE
 
         idx = PlaceIndex.load(p, require=STAGE_META)
         m = load_recorded_model(idx.meta["model"], str(p))
@@ -1165,9 +1165,9 @@ def export(
     the model's metadata.
     """
     _setup(True)
-    from placerec import onnx_backend
+    from placerec.core.outputs import ONNX, claim, path_inputs
+    from placerec.inference import onnx_backend
     from placerec.models.embedder import load_model
-    from placerec.outputs import ONNX, claim, path_inputs
 
     claim(onnx, ONNX, path_inputs(checkpoint), overwrite, option="--onnx")
     model = load_model(checkpoint)
@@ -1194,7 +1194,7 @@ def demo(
 ) -> None:
     """Synthetic warehouse -> radial-patch pretraining -> embedding -> index -> evaluation, with a summary."""
     _setup(quiet)
-    from placerec.demo import run_demo, summary_table
+    from placerec.apps.demo import run_demo, summary_table
 
     summary = run_demo(out, full=full, workers=workers)
     typer.echo(summary_table(summary["results"]))
@@ -1300,8 +1300,8 @@ def odometry_train(
 ) -> None:
     """Train the odometry CNN on pairs of consecutive LiDAR sweeps with ground-truth poses."""
     _setup(quiet)
-    from placerec.odometry import OdometrySpec, train_odometry
-    from placerec.trainer import OptimConfig
+    from placerec.odometry.lidar import OdometrySpec, train_odometry
+    from placerec.training.trainer import OptimConfig
 
     spec = OdometrySpec(conv=_ints(conv, "conv"), fc=_ints(fc, "fc"), gaps=_ints(gaps, "gaps"), reverse=reverse,
                         autoencoder_epochs=autoencoder_epochs, align=align, calibrate=calibrate,
@@ -1336,7 +1336,7 @@ def odometry_run(
 ) -> None:
     """Estimate the motion between consecutive sweeps; with ground truth in the manifest, report the errors."""
     _setup(quiet)
-    from placerec.odometry import format_odometry_report, run_odometry
+    from placerec.odometry.lidar import format_odometry_report, run_odometry
 
     rep = run_odometry(model, sequences, out, icp=icp, symmetric=symmetric, fp32=fp32, overwrite=overwrite)
     typer.echo(dumps(rep) if as_json else format_odometry_report(rep))

@@ -37,9 +37,9 @@ import faiss
 import numpy as np
 
 from placerec import __version__
-from placerec.errors import OptionError, PlacerecError, one_line
-from placerec.io import COMPLETE, atomic_dir, leftovers, recover_dir
-from placerec.workers import cpu_count
+from placerec.core.errors import OptionError, PlacerecError, one_line
+from placerec.core.io import COMPLETE, atomic_dir, leftovers, recover_dir
+from placerec.core.workers import cpu_count
 
 log = logging.getLogger(__name__)
 
@@ -765,14 +765,14 @@ def check_writable_index(path: Path) -> None:
 
 
 def check_out_dir(path: str | Path, inputs: Iterable[str | Path | None] = (), overwrite: bool = False) -> Path:
-    """The write-safety rule (:func:`placerec.outputs.claim`) for an index ``--out``: a new or empty
+    """The write-safety rule (:func:`placerec.core.outputs.claim`) for an index ``--out``: a new or empty
     folder, or (with ``overwrite``) an earlier placerec index holding nothing else; never one of the
     command's ``inputs``, never inside another index.
 
     Raises:
         OptionError: naming the folder and what to do.
     """
-    from placerec.outputs import Kind, claim
+    from placerec.core.outputs import Kind, claim
 
     path = Path(path)
     for parent in path.resolve().parents:
@@ -830,7 +830,7 @@ def recorded_label(meta: dict[str, Any], directory: str | Path) -> str:
 
 
 def _is_grid(label: str) -> bool:
-    from placerec.grid import Grid
+    from placerec.data.grid import Grid
 
     try:
         return label.startswith("grid:") and Grid.parse(label) is not None
@@ -839,7 +839,7 @@ def _is_grid(label: str) -> bool:
 
 
 def is_sensor_index(meta: dict[str, Any]) -> bool:
-    """Does ``meta.json`` describe an index of sensor embeddings (:mod:`placerec.sensor_query`), whose
+    """Does ``meta.json`` describe an index of sensor embeddings (:mod:`placerec.sensors.query`), whose
     embedder is a sensor model (``sensor_model``) instead of an image model (``model``, ``geometry``)?"""
     return isinstance(meta.get("sensor_model"), dict)
 
@@ -851,7 +851,7 @@ def check_meta(meta: dict[str, Any], directory: Path, require: tuple[str, ...] =
     ``require`` (a bare :class:`PlaceIndex` has neither; query and add need both).
     """
     where = directory / "meta.json"
-    if require and is_sensor_index(meta):  # placerec.sensor_query's index: no image embedder
+    if require and is_sensor_index(meta):  # placerec.sensors.query's index: no image embedder
         raise PlacerecError(f"{directory}: an index of {'+'.join(meta['sensor_model'].get('sensors', []))} embeddings, "
                             "not of images: it answers manifests of sensor readings (placerec query/evaluate "
                             f"{directory} ROWS.csv)")
@@ -879,7 +879,7 @@ def check_meta(meta: dict[str, Any], directory: Path, require: tuple[str, ...] =
         geo = meta["geometry"]
         if not isinstance(geo, dict):
             raise bad("geometry", "must hold the camera geometry (cx, cy, r_outer, ...)")
-        from placerec.omni import CameraGeometry
+        from placerec.data.omni import CameraGeometry
 
         try:
             CameraGeometry.from_dict(geo)

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-from placerec.adapt import AdaptSpec, adapt
-from placerec.errors import PlacerecError
-from placerec.manifest import read_manifest
+from placerec.core.errors import PlacerecError
+from placerec.data.manifest import read_manifest
 from placerec.models.embedder import load_model, read_checkpoint
 from placerec.synth.warehouse import SceneConfig, render_dataset
-from placerec.tasks.adapt import (
+from placerec.training.adapt import AdaptSpec, adapt
+from placerec.training.tasks.adapt import (
     Drive,
     PairRules,
     drives_of,
@@ -26,7 +26,7 @@ from placerec.tasks.adapt import (
     propagate_revisits,
     sequence_scores,
 )
-from placerec.trainer import OptimConfig
+from placerec.training.trainer import OptimConfig
 
 
 @pytest.fixture(scope="module")
@@ -170,8 +170,8 @@ def test_adaptation_learns_the_pairs_of_a_held_out_drive(drives_wh: Path, tmp_pa
     held_out = drives_of(m)[-1:]  # the validation drive: never trained on
     batches = group_batches(held_out, PairRules(), 4, 4, 12, np.random.default_rng(7))
     loss = metric_loss("ms")
-    from placerec.camera import resolve_geometry
-    from placerec.omni import load_and_preprocess
+    from placerec.data.camera import resolve_geometry
+    from placerec.data.omni import load_and_preprocess
 
     geo = resolve_geometry(m)
 
@@ -225,7 +225,7 @@ def test_whitening_decorrelates_and_the_embedder_applies_it_as_fitted() -> None:
     import torch.nn.functional as F
 
     from placerec.models.embedder import Embedder, build_embedder, state_digest
-    from placerec.tasks.adapt import fit_whitening
+    from placerec.training.tasks.adapt import fit_whitening
 
     rng = np.random.default_rng(0)
     x = rng.normal(size=(400, 12)) @ rng.normal(size=(12, 12))
@@ -261,8 +261,8 @@ def test_whitening_decorrelates_and_the_embedder_applies_it_as_fitted() -> None:
 
 
 def test_adapt_by_whitening_alone_writes_an_embedder_an_index_accepts(drives_wh: Path, tmp_path: Path) -> None:
-    from placerec.build import build_index
-    from placerec.embed import EmbedOptions
+    from placerec.inference.build import build_index
+    from placerec.inference.embed import EmbedOptions
 
     out = adapt(drives_wh / "drives" / "manifest.csv", tmp_path / "w.pt", AdaptSpec(whiten=32),
                 workers=0)
@@ -275,7 +275,7 @@ def test_adapt_by_whitening_alone_writes_an_embedder_an_index_accepts(drives_wh:
     idx = build_index(drives_wh / "manifest.csv", tmp_path / "idx", model=str(out),
                       options=EmbedOptions(cache_dir=None, workers=0))
     assert idx.dim == 32
-    from placerec.build import index_summary
+    from placerec.inference.build import index_summary
 
     info = index_summary(idx, tmp_path / "idx")
     assert info["pooling"] == "gem" and info["projection"] == "whitening (placerec adapt), 32 dimensions"
@@ -316,7 +316,7 @@ def test_pair_whitening_shrinks_what_varies_within_a_place_brute_force() -> None
     PCA whitening keeps the nuisance as loud as the places, the pair-learnt whitening removes it.
     Brute force: the whitened pair differences have identity covariance, components come strongest
     first."""
-    from placerec.tasks.adapt import fit_pair_whitening, fit_whitening
+    from placerec.training.tasks.adapt import fit_pair_whitening, fit_whitening
 
     rng = np.random.default_rng(0)
     places = rng.normal(0, 1, (100, 4))
@@ -343,7 +343,7 @@ def test_pair_whitening_shrinks_what_varies_within_a_place_brute_force() -> None
 
 
 def test_positive_pairs_are_the_drives_positives_and_the_revisits_once() -> None:
-    from placerec.tasks.adapt import positive_pairs
+    from placerec.training.tasks.adapt import positive_pairs
 
     a = Drive(np.arange(5), np.arange(5) * 0.1, np.c_[np.arange(5) * 0.2, np.zeros(5)])  # 0.2 m steps
     b = Drive(np.arange(5, 8), np.arange(3) * 0.1, np.c_[np.arange(3) * 2.0, np.zeros(3)])  # 2 m steps: none

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from placerec.augment import YAW_MARGIN_DEG, AugmentConfig, augment, yaw_from_headings
-from placerec.errors import OptionError
-from placerec.omni import circle_mask, rotate_about_centre
+from placerec.core.errors import OptionError
+from placerec.data.augment import YAW_MARGIN_DEG, AugmentConfig, augment, yaw_from_headings
+from placerec.data.omni import circle_mask, rotate_about_centre
 
 
 def test_yaw_is_the_spread_of_headings_within_each_place():
@@ -49,8 +49,8 @@ def test_yaw_augmentation_stays_within_its_bound():
 
 
 def test_training_measures_yaw_from_the_training_rows_only(tmp_path):
-    from placerec.manifest import Manifest
-    from placerec.train import resolve_yaw
+    from placerec.data.manifest import Manifest
+    from placerec.training.train import resolve_yaw
 
     rows = [{"path": f"{i}.jpg", "cell": str(i % 3), "heading": str(h)}
             for i, h in enumerate([0, 1, 2, 1, 0, 2, 180, 90, 270])]  # the last three rows are not training rows

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from placerec import backends
-from placerec.backends import BackendChoice, candidates, choose, effective_options, has_bf16_units
-from placerec.embed import EmbedOptions, run_model
+from placerec.inference import backends
+from placerec.inference.backends import BackendChoice, candidates, choose, effective_options, has_bf16_units
+from placerec.inference.embed import EmbedOptions, run_model
 from placerec.models.embedder import load_model
 
 
@@ -92,7 +92,7 @@ def test_the_index_records_and_shows_its_backend(tiny_wh, tmp_path):
     from placerec.cli.main import app
     from typer.testing import CliRunner
 
-    from placerec.build import build_index, index_summary
+    from placerec.inference.build import build_index, index_summary
 
     opts = EmbedOptions(workers=0)
     idx = build_index(tiny_wh / "manifest.csv", tmp_path / "idx", model="resnet18", weights="random",
@@ -126,8 +126,8 @@ def test_a_map_too_small_to_check_bf16_is_built_and_queried_in_fp32(tiny_wh, tmp
     """bf16 moves vectors a little; below 100 references its effect on recall cannot be checked, so the
     map is built in fp32, and queries of an fp32 map run in fp32 (both sides of a distance share a
     precision); a map built in bf16 is queried in bf16."""
-    from placerec.build import build_index
-    from placerec.query import IndexLocalizer
+    from placerec.inference.build import build_index
+    from placerec.inference.query import IndexLocalizer
 
     _bf16_fastest(monkeypatch)
     opts = EmbedOptions(cache_dir=tmp_path / "cache", workers=0)
@@ -149,9 +149,9 @@ def test_where_bf16_is_fastest_a_features_folder_stays_fp32_and_the_cache_keeps_
     """On a machine where auto picks bf16 (AMX, say), the vectors a features folder keeps are still fp32
     (they must match whatever embeds into it later), and the hidden cache files bf16 vectors apart from
     fp32 ones, so an fp32 run never gets a bf16 vector back from the cache."""
-    from placerec.embed import embed, resolve_geometry
-    from placerec.features import FeatureStore, StoreSpec, cache_store_dir
-    from placerec.manifest import read_manifest
+    from placerec.data.manifest import read_manifest
+    from placerec.inference.embed import embed, resolve_geometry
+    from placerec.inference.features import FeatureStore, StoreSpec, cache_store_dir
 
     m = read_manifest(tiny_wh / "manifest.csv").subset(range(6))
     geo = resolve_geometry(m)

@@ -350,8 +350,8 @@ def test_skip_bad_with_a_bad_first_image_and_no_camera_json(capsys, data, tmp_pa
 
 
 def test_reduced_decode_still_checks_the_frame_size(tmp_path):
-    from placerec.errors import PlacerecError
-    from placerec.omni import CameraGeometry, load_cropped, reduce_factor
+    from placerec.core.errors import PlacerecError
+    from placerec.data.omni import CameraGeometry, load_cropped, reduce_factor
 
     geo = CameraGeometry(cx=511.5, cy=511.5, r_outer=500, width=1024, height=1024)
     assert reduce_factor(geo, 64) > 1  # the reduced decode path is the one under test
@@ -547,7 +547,7 @@ def test_evaluate_report_never_lands_among_a_users_files(capsys, data, index, tm
 
 def test_inference_flushes_subnormal_floats(index):
     # subnormal activations made some queries 20x slower (350 vs 15 ms); the localizers flush them
-    from placerec.localizer import open_localizer
+    from placerec.inference.localizer import open_localizer
 
     torch.set_flush_denormal(False)
     assert (torch.tensor([1e-39]) * 0.5).item() != 0.0
@@ -574,9 +574,9 @@ def test_a_replaced_report_keeps_no_plot_of_the_old_one(capsys, data, index, tmp
               code=2, words=("notes.txt", "move them out"))
     assert (rep / "notes.txt").read_text() == "mine" and (rep / "worst_queries.png").is_file()
     (rep / "notes.txt").unlink()
-    import placerec.plots
+    import placerec.evaluation.plots
 
-    monkeypatch.setattr(placerec.plots, "worst_queries", lambda *a, **k: None)  # this report makes no strip
+    monkeypatch.setattr(placerec.evaluation.plots, "worst_queries", lambda *a, **k: None)  # this report makes no strip
     rc, _, _ = cli(capsys, "evaluate", index, data / "m.csv", "--out", rep, "--latency-samples", "0", "--overwrite")
     assert rc == 0 and not (rep / "worst_queries.png").exists() and (rep / "report.json").is_file()
 

@@ -12,11 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from placerec.camera import resolve_geometry
-from placerec.errors import OptionError, PlacerecError
-from placerec.localizer import rotated_views
-from placerec.manifest import read_manifest
-from placerec.omni import (
+from placerec.core.errors import OptionError, PlacerecError
+from placerec.data.camera import resolve_geometry
+from placerec.data.manifest import read_manifest
+from placerec.data.omni import (
     CameraGeometry,
     ModelOnly,
     detect_camera,
@@ -26,6 +25,7 @@ from placerec.omni import (
     turn_input,
     yaw_matrix,
 )
+from placerec.inference.localizer import rotated_views
 
 DATA = Path(__file__).parent / "data"
 KINDS = {"fisheye_fau.jpg": "circle", "frame_fau.jpg": "frame", "mirror_lab.jpg": "catadioptric",
@@ -268,7 +268,7 @@ def test_an_index_of_panoramas_detects_them_answers_and_refuses_another_frame_si
 
 
 def test_the_pretext_cuts_patches_around_a_circle_and_refuses_images_without_one() -> None:
-    from placerec.pretrain import pretext_geometry
+    from placerec.training.pretrain import pretext_geometry
 
     assert pretext_geometry(_frame_geo(), "drives").model == "circle"  # the square around the cut circle
     mirror = CameraGeometry(cx=974, cy=546, r_outer=600, r_inner=235, model="catadioptric")
@@ -283,10 +283,10 @@ def test_serve_matches_a_perspective_camera_at_one_rotation_as_track_does(tmp_pa
     instead of stopping at rotated_views' error."""
     import io
 
-    from placerec.build import build_index
-    from placerec.embed import EmbedOptions
-    from placerec.localizer import open_localizer
-    from placerec.serve import Server
+    from placerec.apps.serve import Server
+    from placerec.inference.build import build_index
+    from placerec.inference.embed import EmbedOptions
+    from placerec.inference.localizer import open_localizer
 
     img = cv2.imread(str(DATA / "chelsea.jpg"))
     man = _manifest(tmp_path, [img, cv2.flip(img, 1), img[::-1].copy()])

@@ -105,7 +105,7 @@ def test_a_command_leaves_the_process_logging_and_progress_as_it_found_them(tiny
     another test's INFO assertions depend on test order)."""
     import logging
 
-    from placerec import progress
+    from placerec.core import progress
 
     logger = logging.getLogger("placerec")
     before_level, before_bars = logger.level, progress.forced()

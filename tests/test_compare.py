@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 from placerec.cli.main import main
 
-from placerec.compare import compare, parse_compare
-from placerec.errors import OptionError
-from placerec.evaluate import evaluate_index
+from placerec.core.errors import OptionError
+from placerec.evaluation.compare import compare, parse_compare
+from placerec.evaluation.evaluate import evaluate_index
 
 
 def _run(*args: object) -> None:
@@ -40,7 +40,7 @@ def test_compare_matches_indexes_built_by_hand(tiny_wh: Path, tmp_path: Path,
     _run("evaluate", tmp_path / "gem", man, "--split", "test", "--compare", "pooling=avg", "--quiet")
     out = capsys.readouterr().out
     assert "as built" in out and "pooling=avg" in out and "best:" in out
-    from placerec.compare import format_compare
+    from placerec.evaluation.compare import format_compare
 
     variant = next(r for r in rows if r["variant"] != "as built")  # as if a variant had won
     table = format_compare([variant, *(r for r in rows if r is not variant)])
@@ -62,7 +62,7 @@ def test_bad_compare_specs_are_refused(spec: str, words: str) -> None:
 
 
 def test_the_rebuild_hint_names_only_flags_index_build_accepts() -> None:
-    from placerec.compare import rebuild_flags
+    from placerec.evaluation.compare import rebuild_flags
 
     built = {"variant": "as built", "model": "efficientnet_lite0", "pooling": "gem", "size": "64", "geometry": "circle"}
     named = {**built, "variant": "pooling=avg", "pooling": "avg"}
@@ -74,8 +74,8 @@ def test_the_rebuild_hint_names_only_flags_index_build_accepts() -> None:
 
 
 def test_variants_are_checked_before_anything_is_built(tiny_wh: Path, tmp_path: Path, monkeypatch) -> None:
-    from placerec import build
-    from placerec.embed import EmbedOptions
+    from placerec.inference import build
+    from placerec.inference.embed import EmbedOptions
 
     build.build_index(tiny_wh / "manifest.csv", tmp_path / "idx", model="resnet18", weights="random", input_size=32,
                       split="train", options=EmbedOptions(workers=0, cache_dir=None))

@@ -1,6 +1,6 @@
-from placerec.demo import DemoConfig, _complete, summary_markdown
+from placerec.apps.demo import DemoConfig, _complete, summary_markdown
 from placerec.models.embedder import build_embedder, save_checkpoint
-from placerec.presets import PRESETS
+from placerec.training.presets import PRESETS
 
 
 def test_a_demo_stage_is_redone_when_its_settings_changed(tmp_path):
@@ -33,7 +33,7 @@ def test_demo_sizes_come_from_the_presets_table():
 
 
 def test_the_summary_gives_a_classifier_accuracy_only_to_rows_that_trained_one():
-    from placerec.demo import summary_table
+    from placerec.apps.demo import summary_table
 
     base = {"recall@1": 0.875, "recall@5": 0.9, "recall@10": 0.95, "accuracy": 0.868, "median_m": 0.04,
             "p95_m": 0.3, "within_1m": 0.97, "latency_p50_ms": 5.0, "recall@1_0.5m": 0.70, "recall@1_1m": 0.75,
@@ -50,7 +50,7 @@ def test_the_summary_gives_a_classifier_accuracy_only_to_rows_that_trained_one()
 def test_the_summary_says_how_far_the_best_row_beats_the_untrained_control():
     """The gap is the best non-control row's recall@1 within 1 m minus the control's, and a gap under
     15 points is called out. Fails if the control is compared with itself, or the worst row is taken."""
-    from placerec.demo import control_gap
+    from placerec.apps.demo import control_gap
 
     rows = [{"method": "a", "recall@1_1m": 0.60}, {"method": "b", "recall@1_1m": 0.76},
             {"method": "untrained ResNet18 (random weights, control)", "recall@1_1m": 0.50}]

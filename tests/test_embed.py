@@ -3,9 +3,9 @@ import shutil
 import numpy as np
 import pytest
 
-from placerec.embed import EmbedOptions, embed_manifest, resolve_geometry
-from placerec.errors import PlacerecError
-from placerec.manifest import read_manifest
+from placerec.core.errors import PlacerecError
+from placerec.data.manifest import read_manifest
+from placerec.inference.embed import EmbedOptions, embed_manifest, resolve_geometry
 from placerec.models.embedder import load_model
 
 
@@ -20,7 +20,7 @@ def test_cache_returns_identical_vectors_and_skips_work(tiny_wh, tmp_path, model
     opts = EmbedOptions(batch_size=4, workers=0, cache_dir=tmp_path, backend="torch")
     a, ok = embed_manifest(model, m, geo, opts)
     assert ok.all() and np.allclose(np.linalg.norm(a, axis=1), 1, atol=1e-5)
-    import placerec.embed as embed
+    import placerec.inference.embed as embed
 
     calls = []
     real = embed.run_model

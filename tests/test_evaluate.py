@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from placerec.errors import PlacerecError
-from placerec.evaluate import Positives, error_stats, hits_by_label, hits_by_radius, recall_at_k, summarise
-from placerec.vote import Answer
+from placerec.core.errors import PlacerecError
+from placerec.evaluation.evaluate import Positives, error_stats, hits_by_label, hits_by_radius, recall_at_k, summarise
+from placerec.inference.vote import Answer
 
 
 def test_hand_computed_recall():
@@ -61,9 +61,9 @@ def test_a_report_folder_is_only_replaced_when_it_holds_a_placerec_report(tmp_pa
 
     import numpy as np
 
-    from placerec.errors import OptionError
-    from placerec.evaluate import publish_report
-    from placerec.io import write_image
+    from placerec.core.errors import OptionError
+    from placerec.core.io import write_image
+    from placerec.evaluation.evaluate import publish_report
 
     def track(d):
         (d / "report.json").write_text('{"config": {"method": "filter"}, "tracker": {}}')
@@ -110,19 +110,19 @@ def test_queries_that_are_references_are_counted_and_warned_about(tiny_wh, tmp_p
     the report says how many queries the index holds, and a warning says why recall means nothing."""
     import logging
 
-    from placerec.build import build_index
-    from placerec.embed import EmbedOptions
-    from placerec.evaluate import evaluate_index
+    from placerec.evaluation.evaluate import evaluate_index
+    from placerec.inference.build import build_index
+    from placerec.inference.embed import EmbedOptions
 
     opts = EmbedOptions(workers=0, cache_dir=None)
     man = tiny_wh / "manifest.csv"
     build_index(man, tmp_path / "all", model="resnet18", weights="random", input_size=32, options=opts)
     build_index(man, tmp_path / "train", model="resnet18", weights="random", input_size=32, split="train",
                 options=opts)
-    with caplog.at_level(logging.WARNING, logger="placerec.evaluate"):
+    with caplog.at_level(logging.WARNING, logger="placerec.evaluation.evaluate"):
         rep = evaluate_index(tmp_path / "train", man, split="test", options=opts, latency_samples=0)
     assert rep["config"]["queries_in_index"] == 0 and "reference images" not in caplog.text
-    with caplog.at_level(logging.WARNING, logger="placerec.evaluate"):
+    with caplog.at_level(logging.WARNING, logger="placerec.evaluation.evaluate"):
         rep = evaluate_index(tmp_path / "all", man, split="test", options=opts, latency_samples=0)
     assert rep["config"]["queries_in_index"] == rep["queries"] > 0
     assert f"{rep['queries']} of {rep['queries']} queries are reference images" in caplog.text
@@ -135,7 +135,7 @@ def test_worst_queries_mosaic_shows_each_query_and_its_neighbours(tmp_path):
 
     import cv2
 
-    from placerec.plots import CAPTION, TILE, worst_queries
+    from placerec.evaluation.plots import CAPTION, TILE, worst_queries
 
     rng = np.random.default_rng(0)
     pics = []
@@ -165,7 +165,7 @@ def test_recall_by_radius_counts_a_reference_within_each_radius():
     Fails if the radius is compared squared, or queries without a positive are scored as misses."""
     from types import SimpleNamespace
 
-    from placerec.evaluate import recall_by_radius
+    from placerec.evaluation.evaluate import recall_by_radius
 
     refs = np.array([[0.0, 0.4], [0.0, 1.5], [3.0, 0.8], [10.0, 10.0]])
     q = np.array([[0.0, 0.0], [3.0, 0.0], [8.5, 10.0]])
@@ -180,7 +180,7 @@ def test_recall_by_radius_counts_a_reference_within_each_radius():
 
 def test_latency_leaves_out_a_stage_the_localizer_does_not_run():
     """#31: a stage missing from the timings (a classifier has no search) was reported with the total."""
-    from placerec.evaluate import latency_stats
+    from placerec.evaluation.evaluate import latency_stats
 
     lat = latency_stats([{"load": 0.001, "embed": 0.004, "vote": 0.001},
                          {"load": 0.001, "embed": 0.006, "vote": 0.001}])
@@ -192,9 +192,9 @@ def test_queries_with_only_x_y_find_their_cells_in_a_synthetic_index(tiny_wh, tm
     """#31: an x,y-only query manifest against a synthetic index had zero positives (two cell schemes)."""
     import csv
 
-    from placerec.build import build_index
-    from placerec.embed import EmbedOptions
-    from placerec.evaluate import evaluate_index
+    from placerec.evaluation.evaluate import evaluate_index
+    from placerec.inference.build import build_index
+    from placerec.inference.embed import EmbedOptions
 
     opts = EmbedOptions(workers=0, cache_dir=None, backend="torch")
     build_index(tiny_wh / "manifest.csv", tmp_path / "idx", model="resnet18", weights="random", input_size=32,

@@ -227,7 +227,7 @@ def test_readers_never_see_a_half_written_index(tmp_path):
 _KILLED_MID_SWITCH = """
 import os, sys
 import numpy as np
-import placerec.io as pio
+import placerec.core.io as pio
 from placerec.index import PlaceIndex
 pio._exchange = lambda a, b: False          # a file system without an atomic exchange
 real, calls = os.replace, []
@@ -263,7 +263,7 @@ def test_kill_between_the_two_renames_is_recovered(tmp_path, kill_at, expect):
 
 
 def test_an_error_between_the_two_renames_restores_the_old_index(tmp_path, monkeypatch):
-    import placerec.io as pio
+    import placerec.core.io as pio
 
     a, b = _versions()
     a.save(tmp_path / "ix")
@@ -358,7 +358,7 @@ def test_a_wrong_onnx_file_in_the_cache_is_never_used(tmp_path):
     pytest.importorskip("onnxruntime")
     import torch
 
-    from placerec import onnx_backend
+    from placerec.inference import onnx_backend
     from placerec.models.embedder import load_model
 
     a = load_model("resnet18", weights="random", input_size=64, seed=1)
@@ -381,7 +381,7 @@ def test_queries_do_not_grow_the_embedding_cache(tmp_path, monkeypatch, capsys):
     the same network made this test pass or fail by suite order."""
     from placerec.cli.main import main
 
-    from placerec import backends
+    from placerec.inference import backends
 
     monkeypatch.setattr(backends, "_CHOICES", {})
     m = circle_images(tmp_path / "d", 6)
@@ -408,14 +408,14 @@ class _FailsInWorker:
         return 4
 
     def __getitem__(self, i: int) -> int:
-        from placerec.errors import PlacerecError
+        from placerec.core.errors import PlacerecError
 
         raise PlacerecError(f"/data/img{i}.jpg: not a readable image (corrupt or truncated?); replace or remove it")
 
 
 def test_an_error_inside_a_worker_becomes_its_own_one_line_message():
-    from placerec.errors import PlacerecError, one_line
-    from placerec.workers import make_loader
+    from placerec.core.errors import PlacerecError, one_line
+    from placerec.core.workers import make_loader
 
     with pytest.raises(PlacerecError) as e:
         list(make_loader(_FailsInWorker(), 2, workers=1))  # type: ignore[arg-type]

@@ -1,4 +1,4 @@
-"""The embeddings store (placerec.features): appending, keys, refusals, damage, concurrency, and its
+"""The embeddings store (placerec.inference.features): appending, keys, refusals, damage, concurrency, and its
 use by placerec embed, index build --features and evaluate --features."""
 
 import json
@@ -11,13 +11,13 @@ import pytest
 from placerec.cli.main import app
 from typer.testing import CliRunner
 
-import placerec.embed as embed_mod
-from placerec.embed import EmbedOptions, embed, embed_files, resolve_geometry, timed_input
-from placerec.errors import PlacerecError
-from placerec.features import HEADER, FeatureStore, StoreSpec, cache_store_dir
-from placerec.manifest import read_manifest
+import placerec.inference.embed as embed_mod
+from placerec.core.errors import PlacerecError
+from placerec.data.manifest import read_manifest
+from placerec.data.omni import CameraGeometry
+from placerec.inference.embed import EmbedOptions, embed, embed_files, resolve_geometry, timed_input
+from placerec.inference.features import HEADER, FeatureStore, StoreSpec, cache_store_dir
 from placerec.models.embedder import load_model
-from placerec.omni import CameraGeometry
 
 runner = CliRunner()
 
@@ -160,9 +160,9 @@ def test_a_run_stopped_by_a_bad_image_keeps_what_it_embedded(tiny_wh, tmp_path, 
 
 
 def _append_worker(folder: str, files: list[str], start, seed: int) -> None:
-    from placerec.embed import EmbedOptions, embed_files
+    from placerec.data.omni import CameraGeometry
+    from placerec.inference.embed import EmbedOptions, embed_files
     from placerec.models.embedder import load_model
-    from placerec.omni import CameraGeometry
 
     model = load_model("resnet18", input_size=32)
     geo = CameraGeometry(cx=15.5, cy=15.5, r_outer=15.0, width=32, height=32)
@@ -191,7 +191,7 @@ def test_two_processes_appending_at_once_lose_nothing(tmp_path):
         p.join(240)
         assert p.exitcode == 0
     store = FeatureStore.open(tmp_path / "F")
-    from placerec.features import file_key
+    from placerec.inference.features import file_key
 
     assert sorted(store.entries()[0]) == sorted(file_key(Path(f)) for f in files)
     assert store.info()["shards"] == 40 and store.info()["rows"] == 40

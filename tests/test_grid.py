@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from placerec.grid import Grid, cell_id, cell_index, section_of
+from placerec.data.grid import Grid, cell_id, cell_index, section_of
 
 
 def test_a_data_sets_cell_column_is_the_cell_its_x_y_give(tiny_wh):
@@ -9,7 +9,7 @@ def test_a_data_sets_cell_column_is_the_cell_its_x_y_give(tiny_wh):
     queries with x,y and no cell column had no positive in a synthetic index."""
     import csv
 
-    from placerec.manifest import read_manifest
+    from placerec.data.manifest import read_manifest
 
     rows = list(csv.DictReader((tiny_wh / "manifest.csv").open()))
     written = [r["cell"] for r in rows]

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from placerec.index import PlaceIndex, search_exact
 
-from placerec.errors import PlacerecError
+from placerec.core.errors import PlacerecError
 
 
 def _data(n=50, d=16, seed=0):

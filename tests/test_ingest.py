@@ -15,9 +15,9 @@ import pytest
 from placerec.cli.main import app
 from typer.testing import CliRunner
 
-from placerec.errors import PlacerecError
-from placerec.ingest import ingest, interpolate_odometry
-from placerec.track import motions
+from placerec.core.errors import PlacerecError
+from placerec.data.ingest import ingest, interpolate_odometry
+from placerec.tracking.track import motions
 
 rosbags = pytest.importorskip("rosbags")
 from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
@@ -101,7 +101,7 @@ def test_bag_to_frames_and_manifest(tmp_path, ros1, raw):
     assert np.allclose(x, (t - T0 / 1e9), atol=1e-4)
     assert all(float(r["heading_odom"]) == pytest.approx(270.0) for r in rows)
     # the manifest drives the tracker's motion model: 0.1 m forward per frame, no turning
-    from placerec.manifest import read_manifest
+    from placerec.data.manifest import read_manifest
 
     mos = motions(read_manifest(out / "manifest.csv"))
     assert all(m.frame == "robot" for m in mos)

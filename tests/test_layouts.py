@@ -12,8 +12,8 @@ import pytest
 from placerec.cli.main import app
 from typer.testing import CliRunner
 
-from placerec.errors import PlacerecError
-from placerec.layouts import detect_layout, read_layout
+from placerec.core.errors import PlacerecError
+from placerec.data.layouts import detect_layout, read_layout
 
 runner = CliRunner()
 FAST = ("--workers", "0", "--backend", "torch", "--quiet")
@@ -204,7 +204,7 @@ def test_query_index_and_listed_hits(tmp_path):
         arr[row, 0], arr[row, 1] = q, r
     lay = read_layout(make_vpr_bench(tmp_path / "vb", gt=arr))
     assert [p.tolist() for p in lay.positives] == [[4], [1, 2], [0], [5]]
-    from placerec.evaluate import hits_by_ids
+    from placerec.evaluation.evaluate import hits_by_ids
 
     hits = hits_by_ids(np.array([[4, -1], [2, 4], [-1, 5]]), [np.array([4]), np.array([1, 2]), np.array([-1, 0])])
     assert hits.tolist() == [[True, False], [True, False], [False, False]]

@@ -4,8 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from placerec.errors import PlacerecError
-from placerec.manifest import read_image_folder, read_manifest
+from placerec.core.errors import PlacerecError
+from placerec.data.manifest import read_image_folder, read_manifest
 
 
 def _img(p: Path) -> None:

@@ -3,10 +3,10 @@ import pytest
 import torch
 from conftest import DATA
 
-from placerec.errors import PlacerecError
+from placerec.core.errors import PlacerecError
+from placerec.data.omni import normalise, read_image
 from placerec.models.embedder import load_model, read_checkpoint, save_checkpoint
 from placerec.models.registry import BACKBONES, backbone_spec, create_backbone
-from placerec.omni import normalise, read_image
 
 IMAGENET_CATS = {281, 282, 283, 284, 285, 286, 287}  # tabby, tiger cat, Persian, Siamese, Egyptian, cougar, lynx
 

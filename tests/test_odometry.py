@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from placerec.errors import PlacerecError
-from placerec.manifest import read_manifest
-from placerec.odometry import (
+from placerec.core.errors import PlacerecError
+from placerec.data.manifest import read_manifest
+from placerec.odometry.lidar import (
     OdometryModel,
     OdometrySpec,
     compose,
@@ -23,7 +23,7 @@ from placerec.odometry import (
     train_odometry,
 )
 from placerec.synth.warehouse import SceneConfig, render_dataset
-from placerec.trainer import OptimConfig
+from placerec.training.trainer import OptimConfig
 
 CFG = SceneConfig(rows=16, cols=3, size=64, seed=4, sensors="camera,lidar", lidar_bins=128, kidnaps=1,
                   drive_speed=1.0, drive_rate=5.0)
@@ -47,8 +47,8 @@ def test_relative_motion_and_compose_are_inverse():
     assert np.allclose(relative_motion(0, 0, 0, 0, 1, 0), (1, 0, 0))
     assert np.allclose(relative_motion(0, 0, 0, -1, 0, 0), (0, 1, 0))  # -x is the left of a robot facing +y
     assert np.allclose(relative_motion(2, 1, 90, 1, 1, 100), (1, 0, 10))
-    from placerec.odometry import inverse
-    from placerec.track import odometry_step
+    from placerec.odometry.lidar import inverse
+    from placerec.tracking.track import odometry_step
 
     # the inverse motion (the estimate b -> a turned back, run both ways) is the motion b -> a
     pa = rng.uniform(-5, 5, (50, 3)) * [1, 1, 72]
@@ -126,7 +126,7 @@ def test_pairs_cover_three_gaps_both_ways_and_skip_kidnaps(drives):
 
 
 def test_icp_on_rendered_sweeps_follows_the_drive(drives):
-    from placerec.odometry import consecutive_pairs, format_odometry_report
+    from placerec.odometry.lidar import consecutive_pairs, format_odometry_report
 
     rep = run_odometry(None, drives)
     r = rep["methods"]["icp"]
@@ -139,7 +139,7 @@ def test_icp_on_rendered_sweeps_follows_the_drive(drives):
 
 
 def _hold_out_last_drive(drives, tmp_path):
-    from placerec.manifest import write_manifest
+    from placerec.data.manifest import write_manifest
 
     man = read_manifest(drives, images=False)
     seqs = sorted({r["sequence"] for r in man.rows})
@@ -178,7 +178,7 @@ def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
     assert cnn["heading_err_mean_deg"] < 0.7 * base_turn, (cnn, base_turn)
     assert cnn["trans_err_mean_m"] < 0.65 * base, (cnn, base)
     # the written odometry is what placerec track reads: its steps are the true steps, up to the error
-    from placerec.track import motions, odometry_step
+    from placerec.tracking.track import motions, odometry_step
 
     w = read_manifest(tmp_path / "with_odometry.csv")
     mo = motions(w)
@@ -197,7 +197,7 @@ def test_a_lidar_only_manifest_needs_no_path_column(drives, tmp_path):
     """A robot with no camera lists its sweeps in a 'lidar' column only: odometry reads it (the same
     motions as with the camera's 'path' column) and writes the odometry manifest without a path; a
     header with neither column is a one-line error naming both."""
-    from placerec.manifest import write_manifest
+    from placerec.data.manifest import write_manifest
 
     man = read_manifest(drives, images=False)
     cols = [c for c in man.columns if c != "path"]
@@ -246,7 +246,7 @@ def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path, caplog):
     p.write_text("lidar,x,y,headng\ns0.npz,1,2,0\ns1.npz,1,2.1,0\n")
     with pytest.raises(PlacerecError, match="there is no heading column"):
         read_sweeps(p, need_pose=True)
-    with caplog.at_level("WARNING", logger="placerec.odometry"):
+    with caplog.at_level("WARNING", logger="placerec.odometry.lidar"):
         assert read_sweeps(p).pose is None
     assert any("has x, y but no heading column" in r.getMessage() for r in caplog.records)
 
@@ -291,9 +291,9 @@ def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path
 def test_difference_channel_is_the_range_change_a_translation_makes():
     import torch
 
-    from placerec.manifest import Manifest
-    from placerec.odometry import OdometryNet, Sweeps, pair_batch
-    from placerec.sensors import range_input
+    from placerec.data.manifest import Manifest
+    from placerec.odometry.lidar import OdometryNet, Sweeps, pair_batch
+    from placerec.sensors.data import range_input
 
     bins = 64
     az = (np.arange(bins) + 0.5) * 2 * np.pi / bins
@@ -322,7 +322,7 @@ def test_azimuth_alignment_reads_the_turn_from_the_sweeps(drives):
     a sweep against itself turned by k bins gives k exactly (up to the turn limit), and on the
     rendered drives the shift follows the true heading change (brute force over every consecutive
     pair)."""
-    from placerec.odometry import Sweeps, azimuth_shifts, pair_batch
+    from placerec.odometry.lidar import Sweeps, azimuth_shifts, pair_batch
 
     sw = read_sweeps(drives, need_pose=True)
     bins = sw.images.shape[-1]
@@ -356,7 +356,7 @@ def test_calibration_is_the_least_squares_factor_and_is_applied(drives, tmp_path
     the model applies it to every estimate."""
     import torch
 
-    from placerec.odometry import predict
+    from placerec.odometry.lidar import predict
 
     out = tmp_path / "cal.pt"
     train_odometry(drives, out, OdometrySpec(conv=(8, 8, 16, 16), fc=(32,), calibrate=True),
@@ -381,7 +381,7 @@ def test_calibration_is_the_least_squares_factor_and_is_applied(drives, tmp_path
     assert np.allclose(mot[:, :2], raw[:, :2] * np.array(fac), atol=1e-4)
     assert np.allclose(mot[:, 2], raw[:, 2], atol=1e-3)
     # both ways (the default): the mean of a -> b and of b -> a inverted, with the factors fitted on that mean
-    from placerec.odometry import inverse
+    from placerec.odometry.lidar import inverse
 
     fac2 = torch.load(out, weights_only=True)["calibration_both"]
     vmean = 0.5 * (pred + inverse(predict(m.net, sw, pairs[va][:, ::-1].copy(), m.mean, m.scale)))
@@ -404,7 +404,7 @@ def test_runner_is_chosen_by_measurement_and_never_changes_the_motions(drives, t
 
     import torch
 
-    from placerec.odometry import azimuth_shifts, fastest, pair_batch, predict
+    from placerec.odometry.lidar import azimuth_shifts, fastest, pair_batch, predict
 
     out = tmp_path / "run.pt"
     train_odometry(drives, out, OdometrySpec(conv=(8, 8, 16, 16), fc=(32,), align=True),
@@ -419,7 +419,7 @@ def test_runner_is_chosen_by_measurement_and_never_changes_the_motions(drives, t
         cands = m.candidates(x[:2], x)
         want = {"eager network", "optimised trace"}
         if not fp32:  # the bf16 trace counts where it agrees to 1e-2 of the target scale (data-dependent)
-            from placerec.odometry import _Float
+            from placerec.odometry.lidar import _Float
 
             with torch.inference_mode():
                 with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -461,7 +461,7 @@ def test_odometry_train_keeps_an_earlier_model_and_refuses_a_mismatched_resume(d
     from placerec.cli.main import app
     from typer.testing import CliRunner
 
-    from placerec.manifest import write_manifest
+    from placerec.data.manifest import write_manifest
 
     run = CliRunner().invoke
     small = ["--conv", "4,4,8,8", "--fc", "8", "--epochs", "1", "-q"]
@@ -533,7 +533,7 @@ def test_turn_weight_weighs_the_turn_in_the_loss(drives):
     import torch
     import torch.nn.functional as F
 
-    from placerec.odometry import OdometryNet, OdometryTask, pair_batch
+    from placerec.odometry.lidar import OdometryNet, OdometryTask, pair_batch
 
     sw = read_sweeps(drives, need_pose=True)
     pairs, y = make_pairs(sw, (1,), False)
@@ -586,7 +586,7 @@ def test_sweeps_in_the_documented_frame_give_forward_motion_and_the_true_traject
     """From a new user's pass: sweeps written as the README says (azimuth 0 forward) came out as
     sideways motion (lidar_dx was the robot's right) and a trajectory turned by 90 degrees, because
     the motions took heading 0 as +x while placerec's heading 0 faces +y."""
-    from placerec.manifest import write_manifest
+    from placerec.data.manifest import write_manifest
 
     poses, rows = [(0.5, 0.0, 30.0)], []
     for _ in range(7):  # 0.15 m forward and 2 degrees left per sweep
@@ -616,7 +616,7 @@ def test_train_out_never_replaces_a_file_beside_it_and_icp_refuses_an_empty_swee
     from placerec.cli.main import app
     from typer.testing import CliRunner
 
-    from placerec.manifest import write_manifest
+    from placerec.data.manifest import write_manifest
 
     run = CliRunner().invoke
     small = ["--conv", "4,4,8,8", "--fc", "8", "--epochs", "1", "-q"]

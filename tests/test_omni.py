@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from conftest import DATA
 
-from placerec.errors import PlacerecError
-from placerec.omni import (
+from placerec.core.errors import PlacerecError
+from placerec.data.omni import (
     CameraGeometry,
     circle_mask,
     crop_circle,

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from placerec.errors import PlacerecError
+from placerec.core.errors import PlacerecError
+from placerec.data.omni import CameraGeometry
 from placerec.models.heads import PretextHead
-from placerec.omni import CameraGeometry
-from placerec.pretext import RadialPatchTask, _polar_grid, pretext_loss, slot_accuracy
+from placerec.training.pretext import RadialPatchTask, _polar_grid, pretext_loss, slot_accuracy
 
 S = 128
 COLOURS = np.array([[0, 0, 255], [0, 255, 0], [255, 0, 0], [0, 255, 255], [255, 0, 255], [255, 255, 0],
@@ -271,13 +271,13 @@ def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path, caplog):
     import logging
 
     from placerec.models.embedder import load_model
-    from placerec.pretrain import pretrain
-    from placerec.train import TrainSpec, init_embedder
-    from placerec.trainer import OptimConfig
+    from placerec.training.pretrain import pretrain
+    from placerec.training.train import TrainSpec, init_embedder
+    from placerec.training.trainer import OptimConfig
 
     out = tmp_path / "pt.pt"
     task = RadialPatchTask(3, out_size=48)
-    with caplog.at_level(logging.WARNING, logger="placerec.pretrain"):
+    with caplog.at_level(logging.WARNING, logger="placerec.training.pretrain"):
         pretrain(tiny_wh / "unlabelled", out, task, optim=OptimConfig(epochs=2, lr=1e-3, batch=6, optimizer="adam"),
                  workers=0)
     log = list(csv.DictReader((tmp_path / "pt.log.csv").open()))
@@ -293,7 +293,7 @@ def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path, caplog):
     with torch.inference_mode():
         assert not torch.allclose(m.embedder(x), r.embedder(x), atol=1e-3)
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="placerec.train"):
+    with caplog.at_level(logging.WARNING, logger="placerec.training.train"):
         e = init_embedder(TrainSpec(task="embed", model="resnet18", init=str(out), size=48), seed=1, pooling="avg")
     assert "stayed at chance" in caplog.text  # train --init from it says its weights are a random init in effect
     want = m.embedder.backbone.state_dict()
@@ -303,7 +303,7 @@ def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path, caplog):
 def test_a_pretext_at_chance_is_told_from_one_that_learned():
     """3 binomial sd over the epoch's informative slots: 4 patches, 1,000 images, absolute labels
     (chance 0.25, 4,000 slots, sd 0.0068): 0.263 (the demo's seed 1) is chance, 0.30 is not."""
-    from placerec.pretrain import stayed_at_chance
+    from placerec.training.pretrain import stayed_at_chance
 
     task = RadialPatchTask(4, out_size=64, labels="absolute", max_rotation_deg=22.5)
     assert "stayed at chance" in stayed_at_chance([{"train_slot_acc": 0.263}], task, 1000)
@@ -324,8 +324,8 @@ def test_a_pretext_at_chance_is_told_from_one_that_learned():
 
 def test_resume_gives_the_same_weights(tiny_wh, tmp_path):
     from placerec.models.embedder import read_checkpoint
-    from placerec.pretrain import pretrain
-    from placerec.trainer import OptimConfig
+    from placerec.training.pretrain import pretrain
+    from placerec.training.trainer import OptimConfig
 
     task = RadialPatchTask(3, out_size=48)
     full = tmp_path / "full.pt"
@@ -404,8 +404,8 @@ def test_pretrain_on_a_labelled_manifest_leaves_out_its_test_rows(tiny_wh, tmp_p
     import csv
 
     from placerec.models.embedder import read_checkpoint
-    from placerec.pretrain import pretrain
-    from placerec.trainer import OptimConfig
+    from placerec.training.pretrain import pretrain
+    from placerec.training.trainer import OptimConfig
 
     rows = list(csv.DictReader((tiny_wh / "manifest.csv").open()))
     n_test = sum(r["split"] == "test" for r in rows)
@@ -420,7 +420,7 @@ def test_the_pretext_is_scored_on_images_it_never_trains_on(tmp_path):
     """The held-out images are a seeded tenth (at most 200), disjoint from the training images, none
     below 20 images; the checkpoint's meta says how many; a run logs val_slot_acc. Fails if the
     pretext reports training accuracy only, or trains on its held-out images."""
-    from placerec.pretrain import VAL_MAX, held_out_images
+    from placerec.training.pretrain import VAL_MAX, held_out_images
 
     files = [tmp_path / f"{i}.jpg" for i in range(150)]
     tr, va = held_out_images(files, seed=0)
@@ -428,7 +428,7 @@ def test_the_pretext_is_scored_on_images_it_never_trains_on(tmp_path):
     assert held_out_images(files, seed=0) == (tr, va) and held_out_images(files, seed=1)[1] != va
     assert held_out_images(files[:19], seed=0)[1] == []
     assert len(held_out_images([tmp_path / f"{i}.jpg" for i in range(5000)], 0)[1]) == VAL_MAX
-    from placerec.pretrain import stayed_at_chance
+    from placerec.training.pretrain import stayed_at_chance
 
     task = RadialPatchTask(3, out_size=48, labels="absolute", max_rotation_deg=30.0)
     memorised = [{"train_slot_acc": 0.95, "val_slot_acc": 0.34}]  # learned the training images, nothing else
@@ -441,8 +441,8 @@ def test_the_library_default_pretext_is_the_command_lines_and_the_demos():
     rotation while the CLI and the demo ran 3, absolute, +-30 degrees."""
     from placerec.cli.main import _task
 
-    from placerec.demo import DemoConfig
-    from placerec.pretext import RadialPatchTask
+    from placerec.apps.demo import DemoConfig
+    from placerec.training.pretext import RadialPatchTask
 
     lib = RadialPatchTask(out_size=64)
     assert lib == _task(3, 64, "absolute", None)  # the CLI's defaults: --patches 3 --labels absolute

@@ -1,4 +1,4 @@
-"""int8 embedders (placerec.quantize, index build --int8): the check that judges them, and an int8
+"""int8 embedders (placerec.inference.quantize, index build --int8): the check that judges them, and an int8
 index whose query, add and reload run the same int8 network."""
 
 from __future__ import annotations
@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from placerec.index import PlaceIndex
 
-from placerec import quantize
-from placerec.build import add_to_index, build_index
-from placerec.embed import EmbedOptions, embed_files
-from placerec.errors import PlacerecError
-from placerec.manifest import read_manifest, write_manifest
-from placerec.query import IndexLocalizer
+from placerec.core.errors import PlacerecError
+from placerec.data.manifest import read_manifest, write_manifest
+from placerec.inference import quantize
+from placerec.inference.build import add_to_index, build_index
+from placerec.inference.embed import EmbedOptions, embed_files
+from placerec.inference.query import IndexLocalizer
 
 pytestmark = pytest.mark.skipif(not quantize.available(), reason="needs onnx and onnxruntime")
 
@@ -162,8 +162,8 @@ def test_position_labels_group_neighbours():
 
 @pytest.mark.parametrize("passes", [True, False])
 def test_a_bf16_choice_is_checked_on_recall_and_refused_when_it_fails(tiny_wh, tmp_path, monkeypatch, passes):
-    from placerec import backends
-    from placerec.backends import BackendChoice
+    from placerec.inference import backends
+    from placerec.inference.backends import BackendChoice
 
     fake = BackendChoice("torch", True, "measured", {"onnx": 1.0, "torch": 2.0, "torch-bf16": 0.5},
                          {"onnx": 1.0, "torch": 1.0, "torch-bf16": 0.9999})

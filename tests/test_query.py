@@ -4,9 +4,9 @@ import cv2
 import numpy as np
 import pytest
 
-from placerec.build import build_index
-from placerec.embed import EmbedOptions
-from placerec.query import IndexLocalizer
+from placerec.inference.build import build_index
+from placerec.inference.embed import EmbedOptions
+from placerec.inference.query import IndexLocalizer
 
 FP32 = EmbedOptions(workers=0, bf16=False, backend="torch", cache_dir=None)
 
@@ -43,7 +43,7 @@ def test_a_query_turned_half_way_finds_its_place_with_quarter_turn_search(rot_in
 
 
 def test_rotations_are_recorded_and_a_perspective_camera_matches_once(tiny_wh, tmp_path):
-    from placerec.omni import CameraGeometry
+    from placerec.data.omni import CameraGeometry
 
     out = build_index(tiny_wh / "manifest.csv", tmp_path / "p", model="resnet18", weights="random", input_size=64,
                       split="train", options=FP32, geometry=CameraGeometry.whole_frame("perspective", 64, 64))

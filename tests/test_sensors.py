@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from placerec.errors import PlacerecError
-from placerec.manifest import read_manifest
+from placerec.core.errors import PlacerecError
+from placerec.data.manifest import read_manifest
 from placerec.models.sensors import sensor_dropout
-from placerec.sensor_query import evaluate_sensors
-from placerec.sensors import radio_values
+from placerec.sensors.data import radio_values
+from placerec.sensors.query import evaluate_sensors
+from placerec.sensors.training import SensorModel, SensorSpec, train_sensors
 from placerec.synth import sensors as ss
 from placerec.synth.warehouse import SceneConfig, WarehouseScene, render_dataset
-from placerec.tasks.sensors import SensorModel, SensorSpec, train_sensors
-from placerec.trainer import OptimConfig
+from placerec.training.trainer import OptimConfig
 
 CFG = SceneConfig(rows=8, cols=3, size=64, seed=3, sensors="camera,uwb,mmwave,lidar", lidar_bins=90)
 
@@ -208,7 +208,7 @@ def test_fusion_learns_on_held_out_rows_and_answers_with_a_sensor_missing(tmp_pa
     model = SensorModel(out)
     ans = model.predict(model.read(read_manifest(man, images=False).split("test")), ("mmwave",))
     assert set(ans["used"]) == {"mmwave"}
-    from placerec.tasks.sensors import trained_epochs
+    from placerec.sensors.training import trained_epochs
 
     spec = SensorSpec(sensors=("uwb", "mmwave"), fusion=fusion)
     assert trained_epochs(out, spec) == 40  # what the demo checks before training again
@@ -226,7 +226,7 @@ def test_sensor_model_files_are_checked(tmp_path, sens_wh):
     data = lid.read_bytes()
     try:
         lid.write_bytes(data[:100])
-        from placerec.sensors import load_sensor_data
+        from placerec.sensors.data import load_sensor_data
 
         with pytest.raises(PlacerecError, match="line 2 .*LiDAR file .* unreadable"):
             load_sensor_data(man, ("lidar",))
@@ -247,8 +247,8 @@ def test_resume_with_more_epochs_keeps_the_learning_rate(tmp_path):
 
 @pytest.mark.parametrize("loss", ["ce", "triplet"])
 def test_sensor_embedding_index_learns_and_matches_brute_force(tmp_path, loss):
-    from placerec.sensor_query import SensorIndex, build_sensor_index
-    from placerec.vote import vote
+    from placerec.inference.vote import vote
+    from placerec.sensors.query import SensorIndex, build_sensor_index
 
     man = tmp_path / "radio.csv"
     _radio_manifest(man, 2, 0)
@@ -290,7 +290,7 @@ def test_sensor_embedding_index_learns_and_matches_brute_force(tmp_path, loss):
 
 
 def test_sensor_index_refusals(tmp_path):
-    from placerec.sensor_query import SensorAnswerer, build_sensor_index
+    from placerec.sensors.query import SensorAnswerer, build_sensor_index
 
     man = tmp_path / "radio.csv"
     _radio_manifest(man, 1, 1)
@@ -312,13 +312,13 @@ def test_sensor_index_refusals(tmp_path):
     assert (data_dir / "keep.txt").read_text() == "mine"
     idx = tmp_path / "idx"
     build_sensor_index(emb, man, idx, split="train")
-    from placerec.query import IndexLocalizer
+    from placerec.inference.query import IndexLocalizer
 
     with pytest.raises(PlacerecError, match="not of images: it answers manifests of sensor readings"):
         IndexLocalizer(idx)
     blob = idx / "sensor_model.pt"  # the model travels inside the index, checked like every index file
     blob.write_bytes(blob.read_bytes()[:-10])
-    from placerec.sensor_query import SensorIndex
+    from placerec.sensors.query import SensorIndex
 
     with pytest.raises(PlacerecError, match="sensor_model.pt"):
         SensorIndex(idx)
@@ -377,7 +377,7 @@ def test_sensor_cli_train_build_query_evaluate_add(tmp_path):
 def test_skip_bad_readings_count_as_missing_and_never_stop_the_run(tmp_path, sens_wh):
     import shutil
 
-    from placerec.sensors import load_sensor_data
+    from placerec.sensors.data import load_sensor_data
 
     data = tmp_path / "wh"
     shutil.copytree(sens_wh, data)
@@ -409,7 +409,7 @@ def test_skip_bad_readings_count_as_missing_and_never_stop_the_run(tmp_path, sen
 
 
 def test_answers_follow_the_model_not_the_query_manifest(tmp_path, monkeypatch):
-    from placerec.sensor_query import SensorAnswerer
+    from placerec.sensors.query import SensorAnswerer
 
     man = tmp_path / "radio.csv"
     _radio_manifest(man, 1, 1)
@@ -446,16 +446,16 @@ def test_answers_follow_the_model_not_the_query_manifest(tmp_path, monkeypatch):
     r = loc.answer(loc.read(read_manifest(q, images=False), use=("uwb",)), ("uwb",))
     assert set(r.used) == {"uwb"}
     # the camera of a query goes past the embedding cache
-    import placerec.embed as embed_mod
+    import placerec.inference.embed as embed_mod
 
     seen = []
     monkeypatch.setattr(embed_mod, "embed_manifest",
                         lambda model, m, geo, opts, desc="": (seen.append(opts.cache_dir),
                                                               (np.zeros((len(m.rows), 4), np.float32),
                                                                np.ones(len(m.rows), bool)))[1])
-    monkeypatch.setattr("placerec.camera.resolve_geometry", lambda m, skip_bad=False: None)
+    monkeypatch.setattr("placerec.data.camera.resolve_geometry", lambda m, skip_bad=False: None)
     monkeypatch.setattr("placerec.models.embedder.load_model", lambda *a, **k: None)
-    from placerec.sensors import load_sensor_data
+    from placerec.sensors.data import load_sensor_data
 
     load_sensor_data(read_manifest(q, images=False), ("camera",), camera={"cache": False})
     load_sensor_data(read_manifest(q, images=False), ("camera",), camera={})
@@ -477,7 +477,7 @@ def test_late_fusion_is_not_outvoted_by_an_overconfident_useless_sensor(tmp_path
     """UWB tells 12 places apart, the '60 GHz' column is pure noise: trained to overfit, the noise
     model is confidently wrong on new rows; temperature scaling on the validation rows flattens it, so
     the fusion keeps UWB's accuracy."""
-    from placerec.sensor_query import evaluate_sensors
+    from placerec.sensors.query import evaluate_sensors
 
     rng = np.random.default_rng(0)
     rows = []

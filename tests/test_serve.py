@@ -12,14 +12,14 @@ import sys
 import numpy as np
 import pytest
 
-from placerec.embed import EmbedOptions
-from placerec.localizer import open_localizer
-from placerec.serve import Server
+from placerec.apps.serve import Server
+from placerec.inference.embed import EmbedOptions
+from placerec.inference.localizer import open_localizer
 
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
-    from placerec.build import build_index
+    from placerec.inference.build import build_index
     from placerec.synth.warehouse import SceneConfig, render_dataset
 
     root = tmp_path_factory.mktemp("serve")
@@ -69,8 +69,8 @@ def test_tracking_server_keeps_state_and_follows_the_drive(drive):
     assert got[-2] == {"reset": True} and "not a number" in got[-1]["error"]
     fixes = got[:-2]
     # the server is the batch tracker, one frame at a time: same candidates, same filter draws
-    from placerec.manifest import read_manifest
-    from placerec.track import track
+    from placerec.data.manifest import read_manifest
+    from placerec.tracking.track import track
 
     batch = track(loc, read_manifest(drive / "wh" / "sequences" / "manifest.csv"), rotations=8)
     est = np.array([[f["answer"]["x"], f["answer"]["y"]] for f in fixes])
@@ -107,7 +107,7 @@ def test_malformed_and_implausible_requests_are_refused_and_the_tracker_survives
 
 def test_a_pure_turn_is_odometry():
     """#31: {"dheading": 30} without dx/dy was read as no odometry at all."""
-    from placerec.serve import _motion
+    from placerec.apps.serve import _motion
 
     m = _motion({"path": "a.jpg", "dheading": 30}, rate=10.0)
     assert (m.frame, m.forward, m.left, m.turn) == ("robot", 0.0, 0.0, 30.0)

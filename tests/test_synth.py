@@ -8,8 +8,8 @@ from conftest import TINY
 from placerec.cli.main import app
 from typer.testing import CliRunner
 
-from placerec.grid import FOOT, cell_id
-from placerec.omni import detect_geometry, read_image
+from placerec.data.grid import FOOT, cell_id
+from placerec.data.omni import detect_geometry, read_image
 from placerec.synth.warehouse import SceneConfig, WarehouseScene, render_dataset
 
 
@@ -97,7 +97,7 @@ def test_turning_in_place_rotates_the_image():
     b = sc.render(0.9, 8.0, 90, 0)
     import cv2
 
-    from placerec.omni import rotate_about_centre
+    from placerec.data.omni import rotate_about_centre
 
     best = max(range(0, 360, 15), key=lambda ang: _corr(rotate_about_centre(a, ang), b))
     assert best in (90, 270)
@@ -139,7 +139,7 @@ def test_look_alike_aisles_have_their_own_cells_and_sections(tmp_path):
 def test_unlabelled_drives_follow_the_aisle_both_ways_with_some_turns():
     import pytest
 
-    from placerec.errors import PlacerecError
+    from placerec.core.errors import PlacerecError
     from placerec.synth.warehouse import unlabelled_poses
 
     cfg = SceneConfig(seed=2)
@@ -208,7 +208,7 @@ def test_held_out_queries_are_robot_revisits_not_the_reference_grid():
     the aisle (and any way when turning) and are rendered on days of their own; "grid" keeps the old
     near-duplicate sweeps. Fails if the queries fall back onto the grid, all face one way, or share
     the reference days."""
-    from placerec.grid import FOOT
+    from placerec.data.grid import FOOT
     from placerec.synth.warehouse import QUERY_DAY, labelled_poses
 
     cfg = SceneConfig(seed=4)

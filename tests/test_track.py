@@ -12,10 +12,10 @@ import pytest
 from placerec.cli.main import app
 from typer.testing import CliRunner
 
-from placerec.errors import PlacerecError
-from placerec.localizer import Candidates
-from placerec.manifest import read_manifest, write_manifest
-from placerec.track import (
+from placerec.core.errors import PlacerecError
+from placerec.data.manifest import read_manifest, write_manifest
+from placerec.inference.localizer import Candidates
+from placerec.tracking.track import (
     FilterConfig,
     Motion,
     ParticleFilter,
@@ -253,8 +253,8 @@ def test_merge_candidates_keeps_each_reference_once_with_its_best_view():
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
-    from placerec.build import build_index
-    from placerec.embed import EmbedOptions
+    from placerec.inference.build import build_index
+    from placerec.inference.embed import EmbedOptions
     from placerec.synth.warehouse import SceneConfig, render_dataset
 
     root = tmp_path_factory.mktemp("drive")
@@ -322,10 +322,10 @@ def test_track_refuses_broken_frames_with_one_line(drive, tmp_path):
 def test_rotation_matching_gives_the_heading(drive):
     """A frame taken at heading 90 matches a heading-0 reference after a rotation; the implied
     heading is the frame's."""
-    from placerec.io import write_image
-    from placerec.localizer import open_localizer
+    from placerec.core.io import write_image
+    from placerec.inference.localizer import open_localizer
     from placerec.synth.warehouse import SceneConfig, WarehouseScene
-    from placerec.track import candidate_headings, observe
+    from placerec.tracking.track import candidate_headings, observe
 
     loc = open_localizer(drive / "idx", k=3)
     scene = WarehouseScene(SceneConfig(rows=10, size=96, seed=3))
@@ -348,14 +348,14 @@ def test_partial_odometry_columns_are_refused_not_ignored(tmp_path):
     with pytest.raises(PlacerecError, match="has a 'x_odom' column but no 'y_odom'"):
         motions(_manifest(tmp_path, rows, ["path", "x_odom"]))
     rows = [{"path": f"f{i}.jpg", "timestamp": t} for i, t in enumerate(["0", "0.1x", "0.2"])]
-    from placerec.track import sequences_of
+    from placerec.tracking.track import sequences_of
 
     with pytest.raises(PlacerecError, match=r"line 3 \(f1.jpg\): timestamp '0.1x' is not a finite number"):
         sequences_of(_manifest(tmp_path, rows, ["path", "timestamp"]))
 
 
 def test_kidnaps_without_a_column_are_jumps_counted_within_their_sequence(tmp_path):
-    from placerec.track import kidnap_frames, row_order
+    from placerec.tracking.track import kidnap_frames, row_order
 
     rows = []
     for s, jump_at in (("a", 6), ("b", 3)):

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 import torch
 
-from placerec.augment import AugmentConfig, augment
-from placerec.errors import PlacerecError
+from placerec.core.errors import PlacerecError
+from placerec.data.augment import AugmentConfig, augment
 from placerec.models.embedder import load_model, read_checkpoint
-from placerec.tasks.embed import batch_hard_triplet
-from placerec.train import TrainSpec, train
-from placerec.trainer import OptimConfig, Task
+from placerec.training.tasks.embed import batch_hard_triplet
+from placerec.training.train import TrainSpec, train
+from placerec.training.trainer import OptimConfig, Task
 
 FAST = dict(model="efficientnet_lite0", init="imagenet", size=64)
 
@@ -51,7 +51,7 @@ def test_classifier_learns(classifier):
 
 
 def test_classifier_answers_query_and_evaluate(classifier_measured_yaw, train_wh, tmp_path):
-    from placerec.evaluate import evaluate_checkpoint
+    from placerec.evaluation.evaluate import evaluate_checkpoint
 
     classifier = classifier_measured_yaw
     assert read_checkpoint(classifier)["meta"]["augment"]["max_yaw_deg"] < 20  # measured, not the full circle
@@ -72,9 +72,9 @@ def test_classifier_answers_query_and_evaluate(classifier_measured_yaw, train_wh
 def test_yaw_changes_the_answer_less_than_moving_far(classifier, train_wh, capsys):
     """Measured, not assumed: total-variation change of the class probabilities when the robot turns
     in place (30, 100, 200 degrees) vs when it moves 7 rows (2.1 m) down the aisle."""
-    from placerec.grid import FOOT
-    from placerec.omni import crop_circle, normalise, rotate_about_centre
-    from placerec.predict import CheckpointLocalizer
+    from placerec.data.grid import FOOT
+    from placerec.data.omni import crop_circle, normalise, rotate_about_centre
+    from placerec.inference.predict import CheckpointLocalizer
     from placerec.synth.warehouse import SceneConfig, WarehouseScene
 
     # the fixture's aisle on a day it never trained on, at grid points of column 0 (its held-out sweeps
@@ -141,8 +141,8 @@ def test_resume_matches_uninterrupted_run(tiny_wh, tmp_path):
 
 
 def test_pretext_checkpoint_initialises_the_backbone(tiny_wh, tmp_path):
-    from placerec.pretext import RadialPatchTask
-    from placerec.pretrain import pretrain
+    from placerec.training.pretext import RadialPatchTask
+    from placerec.training.pretrain import pretrain
 
     pt = tmp_path / "pt.pt"
     pretrain(tiny_wh / "unlabelled", pt, RadialPatchTask(3, out_size=48), optim=OptimConfig(epochs=1, batch=8),
@@ -160,9 +160,9 @@ def test_pretext_checkpoint_initialises_the_backbone(tiny_wh, tmp_path):
 
 def test_init_stages_take_the_first_stages_from_the_init_and_leave_the_rest_random(tiny_wh, tmp_path):
     from placerec.models.embedder import build_embedder
-    from placerec.pretext import RadialPatchTask
-    from placerec.pretrain import pretrain
-    from placerec.train import init_embedder
+    from placerec.training.pretext import RadialPatchTask
+    from placerec.training.pretrain import pretrain
+    from placerec.training.train import init_embedder
 
     pt = tmp_path / "pt.pt"
     pretrain(tiny_wh / "unlabelled", pt, RadialPatchTask(3, out_size=48), optim=OptimConfig(epochs=1, batch=8),
@@ -185,7 +185,7 @@ def test_init_stages_take_the_first_stages_from_the_init_and_leave_the_rest_rand
 
 
 def test_wrong_inputs_are_clear_errors(tiny_wh, tmp_path, classifier):
-    from placerec.evaluate import evaluate_checkpoint
+    from placerec.evaluation.evaluate import evaluate_checkpoint
 
     p = tmp_path / "m.csv"
     rows = (tiny_wh / "manifest.csv").read_text().splitlines()
@@ -300,11 +300,11 @@ class _Line(Task):
 def test_bf16_training_warns_on_a_cpu_without_bf16_units(monkeypatch, caplog, tmp_path, flags, bf16, warns):
     """--bf16 on a CPU whose flags show no bf16 units (measured 10x slower per batch there) is a
     warning; with AVX-512 BF16 or AMX, with --fp32, or where the flags are unknown (not Linux), none."""
-    import placerec.backends
-    from placerec.trainer import RunFiles, fit
+    import placerec.inference.backends
+    from placerec.training.trainer import RunFiles, fit
 
-    monkeypatch.setattr(placerec.backends, "cpu_flags", lambda: set(flags))
-    with caplog.at_level("WARNING", logger="placerec.trainer"):
+    monkeypatch.setattr(placerec.inference.backends, "cpu_flags", lambda: set(flags))
+    with caplog.at_level("WARNING", logger="placerec.training.trainer"):
         history = fit(_Line(), OptimConfig(epochs=1, bf16=bf16), RunFiles(tmp_path / "a.pt", tmp_path / "a.last.pt"))
     assert len(history) == 1
     assert any("without bf16 units" in r.getMessage() for r in caplog.records) == warns
@@ -314,8 +314,8 @@ def test_the_plot_is_drawn_first_then_throttled_and_always_shows_the_last_epoch(
     """A draw costs ~0.25 s, more than an epoch of a small model: the plot is drawn after the first
     epoch, then at most every PLOT_EVERY_S, after the run's last epoch, and after a stop between draws;
     the log and checkpoints are still written every epoch."""
-    import placerec.trainer as trainer
-    from placerec.trainer import RunFiles, fit
+    import placerec.training.trainer as trainer
+    from placerec.training.trainer import RunFiles, fit
 
     drawn: list[int] = []
     monkeypatch.setattr(trainer, "_plot", lambda task, path, history: drawn.append(len(history)))
@@ -344,7 +344,7 @@ def test_a_bad_init_file_is_one_line_saying_what_it_is(tmp_path):
     """--init names a weights file or a placerec checkpoint: a folder, a text file, an empty file, a
     pickled module, a damaged file and a tensor each get one line that says which and what to save."""
     from placerec.models.registry import load_state_dict_file
-    from placerec.train import init_embedder
+    from placerec.training.train import init_embedder
 
     (tmp_path / "dir.pt").mkdir()
     (tmp_path / "notes.pt").write_text("hello")
@@ -369,8 +369,8 @@ def test_validation_holds_out_whole_sweeps(tmp_path):
     """Validation rows are whole sweeps (days) the training rows never come from, about the asked share;
     without a sweep/day/drive column, random rows with a warning. Fails with a random-row split on data
     that has sweeps (validation images then sit within 3 cm of training images of the same day)."""
-    from placerec.manifest import Manifest
-    from placerec.tasks.labelled import split_rows
+    from placerec.data.manifest import Manifest
+    from placerec.training.tasks.labelled import split_rows
 
     rows = [{"path": f"{s}_{i}.jpg", "cell": str(i), "sweep": str(s), "split": "test" if s == 9 else "train"}
             for s in range(10) for i in range(20)]

@@ -1,6 +1,6 @@
 import numpy as np
 
-from placerec.vote import vote, vote_weights
+from placerec.inference.vote import vote, vote_weights
 
 LABELS = np.array(["a", "a", "b", "b", "c"], dtype=object)
 XY = np.array([[0, 0], [2, 0], [10, 0], [12, 0], [50, 50]], dtype=np.float64)

@@ -1,4 +1,4 @@
-"""The write-safety rule (placerec.outputs) on every command that writes: never over one of its
+"""The write-safety rule (placerec.core.outputs) on every command that writes: never over one of its
 inputs, never over a file or into a folder placerec did not write, never through a link onto a
 data file, with or without --overwrite; and the bytes of everything involved are unchanged.
 
@@ -186,8 +186,8 @@ def test_a_data_set_is_never_rendered_over_with_other_settings(capsys, tmp_path)
 
 def test_training_that_takes_no_step_is_an_error_and_writes_nothing(tmp_path):
     """(5) odometry train on 2 sweeps wrote a model after zero optimiser steps."""
-    from placerec.errors import PlacerecError
-    from placerec.trainer import OptimConfig, RunFiles, Task, fit
+    from placerec.core.errors import PlacerecError
+    from placerec.training.trainer import OptimConfig, RunFiles, Task, fit
 
     class Empty(Task):
         name = "lidar odometry"
@@ -213,7 +213,7 @@ def test_training_that_takes_no_step_is_an_error_and_writes_nothing(tmp_path):
 
 
 def _rows_manifest(tmp_path: Path, rows: list[dict[str, object]], cols: list[str]):
-    from placerec.manifest import read_manifest, write_manifest
+    from placerec.data.manifest import read_manifest, write_manifest
 
     for r in rows:
         (tmp_path / str(r["path"])).write_bytes(b"")
@@ -223,8 +223,8 @@ def _rows_manifest(tmp_path: Path, rows: list[dict[str, object]], cols: list[str
 
 def test_a_timestamp_that_goes_backwards_is_an_error_naming_its_line(tmp_path):
     """(6) frames out of time order were re-sorted without a word (frame 10 became second)."""
-    from placerec.errors import PlacerecError
-    from placerec.track import sequences_of
+    from placerec.core.errors import PlacerecError
+    from placerec.tracking.track import sequences_of
 
     t = [0.0, 0.1, 0.2, 0.3, 5.0, 0.5, 0.6]
     m = _rows_manifest(tmp_path, [{"path": f"f{i}.jpg", "timestamp": v} for i, v in enumerate(t)],
@@ -240,8 +240,8 @@ def test_a_timestamp_that_goes_backwards_is_an_error_naming_its_line(tmp_path):
 @pytest.mark.parametrize("value", ["2", "abc", "nan", "-1"])
 def test_a_kidnap_value_that_is_not_yes_or_no_is_an_error(tmp_path, value):
     """(7) kidnap values other than 0/1/yes were read as "no kidnap"."""
-    from placerec.errors import PlacerecError
-    from placerec.manifest import kidnap_flags
+    from placerec.core.errors import PlacerecError
+    from placerec.data.manifest import kidnap_flags
 
     rows = [{"path": f"f{i}.jpg", "kidnap": v} for i, v in enumerate(["0", "", "yes", value])]
     with pytest.raises(PlacerecError, match=rf"line 5 \(f3.jpg\): kidnap '{value}' is not 1 or 0"):
@@ -253,10 +253,10 @@ def test_a_kidnap_value_that_is_not_yes_or_no_is_an_error(tmp_path, value):
 def test_vectors_changed_on_disk_are_never_used(tmp_path, caplog):
     caplog.set_level("WARNING")
     """(8) rows of a cached shard rolled by hand were used as the vectors (cosine 0.74 to the right ones)."""
-    from placerec.errors import PlacerecError
-    from placerec.features import FeatureStore, StoreSpec, open_cache_store
+    from placerec.core.errors import PlacerecError
+    from placerec.data.omni import CameraGeometry
+    from placerec.inference.features import FeatureStore, StoreSpec, open_cache_store
     from placerec.models.embedder import load_model
-    from placerec.omni import CameraGeometry
 
     spec = StoreSpec.of(load_model("resnet18", weights="random", input_size=32), CameraGeometry.parse("32,32,30"))
     store = FeatureStore.create(tmp_path / "f", spec)
@@ -324,9 +324,9 @@ def test_a_full_disk_names_the_file_and_the_int8_line_has_no_nan(tmp_path):
     import errno
     import warnings
 
-    from placerec.build import _int8_text
-    from placerec.errors import PlacerecError
-    from placerec.io import atomic_dir, load_torch
+    from placerec.core.errors import PlacerecError
+    from placerec.core.io import atomic_dir, load_torch
+    from placerec.inference.build import _int8_text
 
     with pytest.raises(OSError) as e, atomic_dir(tmp_path / "rep") as tmp:
         (tmp / "a.json").write_text("{}")
@@ -351,7 +351,7 @@ def test_no_library_warning_reaches_the_terminal(w, tmp_path):
     import subprocess
     import sys
 
-    code = ("import warnings, sys; import placerec.build as b; orig = b.index_summary\n"
+    code = ("import warnings, sys; import placerec.inference.build as b; orig = b.index_summary\n"
             "def noisy(*a):\n    warnings.warn('a library says hi', UserWarning)\n    return orig(*a)\n"
             "b.index_summary = noisy\nfrom placerec.cli.main import main\nmain(['index', 'info', sys.argv[1]])\n")
     for flags, shown in (([], False), (["-W", "default"], True)):

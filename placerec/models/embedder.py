@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from placerec.errors import OptionError, PlacerecError
+from placerec.core.errors import OptionError, PlacerecError
 from placerec.models.base import Backbone
 from placerec.models.pooling import POOLINGS
 from placerec.models.registry import BACKBONES, backbone_spec, create_backbone, load_strict
@@ -174,7 +174,7 @@ def save_checkpoint(path: str | Path, embedder: Embedder, task: str = "embed", h
                     head_state: dict[str, torch.Tensor] | None = None, geometry: dict[str, Any] | None = None,
                     meta: dict[str, Any] | None = None, extra: dict[str, Any] | None = None) -> Path:
     """Write a self-describing checkpoint atomically."""
-    from placerec.io import save_torch
+    from placerec.core.io import save_torch
 
     state = {k: v.detach().cpu() for k, v in embedder.state_dict().items()}
     ckpt: dict[str, Any] = {
@@ -196,7 +196,7 @@ def save_checkpoint(path: str | Path, embedder: Embedder, task: str = "embed", h
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load and check a placerec checkpoint dict (no model built)."""
-    from placerec.io import load_torch
+    from placerec.core.io import load_torch
 
     ckpt = load_torch(path, CHECKPOINT_FORMAT, "checkpoint",
                       f"; check the path or pass a model name ({', '.join(sorted(BACKBONES))})",

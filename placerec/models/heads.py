@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from placerec.errors import PlacerecError
+from placerec.core.errors import PlacerecError
 from placerec.models.embedder import Embedder
 
 TASK_KINDS = ("classify", "regress", "embed")

@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from placerec.errors import OptionError, PlacerecError
+from placerec.core.errors import OptionError, PlacerecError
 from placerec.models.base import Backbone
 from placerec.models.efficientnet_lite import efficientnet_lite0
 from placerec.models.resnet import resnet18
@@ -84,7 +84,7 @@ def backbone_spec(name: str) -> BackboneSpec:
 
 def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
     """Load a plain state-dict file (``weights_only``), unwrapping ``{"state_dict": ...}``."""
-    from placerec.io import torch_load
+    from placerec.core.io import torch_load
 
     path = Path(path)
     try:
@@ -92,7 +92,7 @@ def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
     except FileNotFoundError:
         raise PlacerecError(f"weights file not found: {path}; check the path") from None
     except Exception as e:  # torch raises many types for bad files
-        from placerec.io import unloadable
+        from placerec.core.io import unloadable
 
         raise PlacerecError(unloadable(path, e, "weights file", "re-download it, or save model.state_dict() "
                                        "with torch.save")) from None

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from placerec.omni import CameraGeometry
+from placerec.data.omni import CameraGeometry
 
 
 @dataclass(frozen=True)

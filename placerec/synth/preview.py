@@ -9,10 +9,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from placerec.errors import PlacerecError
-from placerec.io import write_image
-from placerec.omni import read_image
-from placerec.outputs import check_image_out
+from placerec.core.errors import PlacerecError
+from placerec.core.io import write_image
+from placerec.core.outputs import check_image_out
+from placerec.data.omni import read_image
 from placerec.synth.warehouse import SceneConfig, WarehouseScene
 
 
@@ -33,7 +33,7 @@ def _row(tiles: list[np.ndarray], title: str, width: int) -> np.ndarray:
 def _query_rows(ds: Path, n: int, width: int) -> list[np.ndarray]:
     """Two rows: ``n`` held-out queries (evenly spread over the test split) above the reference nearest
     to each (by x,y), so a person sees what the benchmark asks."""
-    from placerec.manifest import read_manifest
+    from placerec.data.manifest import read_manifest
 
     try:
         m = read_manifest(ds / "manifest.csv")

@@ -24,11 +24,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from placerec import outputs, progress
-from placerec.errors import OptionError, PlacerecError
-from placerec.grid import FOOT, Grid, cell_id, cell_index, section_of
-from placerec.io import write_json, write_text
-from placerec.manifest import write_manifest
+from placerec.core import outputs, progress
+from placerec.core.errors import OptionError, PlacerecError
+from placerec.core.io import write_json, write_text
+from placerec.data.grid import FOOT, Grid, cell_id, cell_index, section_of
+from placerec.data.manifest import write_manifest
 from placerec.synth.cameras import CAMERAS
 
 log = logging.getLogger(__name__)
@@ -138,7 +138,7 @@ class SceneConfig:
 
     def grid(self) -> Grid:
         """The cell grid (1 ft at the origin), ix counted across all aisles: the cells any manifest's x,y
-        give (ids ``"ix_iy"``, :func:`placerec.grid.cell_id`)."""
+        give (ids ``"ix_iy"``, :func:`placerec.data.grid.cell_id`)."""
         return Grid(cell_size=FOOT, origin=(0.0, 0.0))
 
     @property
@@ -811,7 +811,7 @@ def lidar_path(pose: dict[str, object]) -> str:
 
 
 def _write_lidar(scene: WarehouseScene, pose: dict[str, object], out_dir: Path) -> None:
-    from placerec.io import atomic_path
+    from placerec.core.io import atomic_path
     from placerec.synth import sensors
 
     cfg, sweep = scene.cfg, int(pose["_sweep"])  # type: ignore[call-overload]
@@ -873,7 +873,7 @@ def _render_one(scene: WarehouseScene, pose: dict[str, object], out_dir: Path, q
     path = out_dir / str(pose["path"])
     path.parent.mkdir(parents=True, exist_ok=True)
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    from placerec.io import atomic_path
+    from placerec.core.io import atomic_path
 
     with atomic_path(path) as tmp:
         tmp.write_bytes(buf.tobytes())
@@ -931,7 +931,7 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
         chunks[-1].append(p)
     bar = progress.track(range(len(todo)), total=len(todo), desc="rendering")
     if workers > 1 and len(chunks) > 1:
-        from placerec.workers import worker_context  # never a plain fork (see placerec.workers)
+        from placerec.core.workers import worker_context  # never a plain fork (see placerec.core.workers)
 
         with ProcessPoolExecutor(workers, mp_context=worker_context(), initializer=_init_worker,
                                  initargs=(cfg_dict,)) as ex:

@@ -16,7 +16,7 @@ band = src[(h - 816) // 2:(h - 816) // 2 + 816]
 cv2.imwrite("frame_fau.jpg", cv2.resize(band, (544, 408), interpolation=cv2.INTER_AREA), [cv2.IMWRITE_JPEG_QUALITY, 90])
 
 W, H = 512, 256
-cx, cy, r = 548.3, 547.3, 540.3  # placerec.omni.detect_geometry on fisheye_fau.jpg
+cx, cy, r = 548.3, 547.3, 540.3  # placerec.data.omni.detect_geometry on fisheye_fau.jpg
 lon = (np.arange(W) + 0.5) / W * 2 * np.pi - np.pi
 lat = np.pi / 2 - (np.arange(H) + 0.5) / H * np.pi  # +90 at the top row
 lon, lat = np.meshgrid(lon, lat)

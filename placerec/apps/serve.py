@@ -1,0 +1,147 @@
+"""Stage: a persistent query loop for robots (``placerec serve``).
+
+Loads the index (or classify checkpoint) and its embedder once, then answers one request per
+line of standard input with one JSON line on standard output, flushed at once, until end of
+input. A request is an image path, or a JSON object::
+
+    {"path": "frames/000123.jpg"}
+    {"path": "...", "dx": 0.1, "dy": 0.0, "dheading": 1.5, "dt": 0.1}   # with --track: odometry
+    {"reset": true}                                                      # with --track: forget
+
+Without ``--track`` each answer is ``query --json``'s object plus ``ms`` (milliseconds from
+request to answer). With ``--track`` a :class:`~placerec.tracking.track.ParticleFilter` keeps its state
+between requests: the answer is the tracked fix (``placerec track``'s ``answer``) and the single
+image's, motion from the request's ``dx,dy[,dheading]`` (robot frame, metres, degrees) or, without
+them, the speed prior over ``dt`` seconds (default ``1 / --rate``). A bad request (missing or
+corrupt image, bad JSON, bad odometry) is answered with ``{"error": "..."}`` and the loop goes on.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from placerec.core.errors import PlacerecError
+from placerec.core.io import dumps
+from placerec.inference.embed import timed_input
+from placerec.inference.localizer import Localizer
+from placerec.tracking.track import (
+    MAX_STEP,
+    FilterConfig,
+    Motion,
+    ParticleFilter,
+    Places,
+    candidate_headings,
+    candidate_weights,
+    rotated_candidates,
+    usable_rotations,
+)
+
+
+class Server:
+    """Answers requests (see the module docstring) with a loaded localizer."""
+
+    def __init__(self, loc: Localizer, track: bool = False, rotations: int = 1, rate: float = 10.0,
+                 filter_cfg: FilterConfig = FilterConfig()) -> None:
+        self.loc = loc
+        self.rotations = rotations
+        self.rate = rate
+        self.places = Places.of(loc) if track else None
+        self.filter = ParticleFilter(self.places, filter_cfg) if self.places is not None else None
+
+    def frame(self, path: Path) -> tuple[Any, np.ndarray, dict[str, Any]]:
+        """One image's candidates over the rotations, their views, and its single-image answer."""
+        geo = self.loc.input_geometry([Path(path)])
+        self.rotations = usable_rotations(self.rotations, geo)  # as track: a perspective frame as it is
+        x, _, _ = timed_input(path, geo, self.loc.model.config)
+        cands, view = rotated_candidates(self.loc, x, self.loc.k, self.rotations)
+        return cands, view, self.loc.answer(cands, 0)[0].to_dict()
+
+    def handle(self, line: str) -> dict[str, Any] | None:
+        line = line.strip()
+        if not line:
+            return None
+        t0 = time.perf_counter()
+        if len(line) > MAX_REQUEST:
+            return {"error": f"bad request: {len(line)} characters (at most {MAX_REQUEST}); send an image path or "
+                             "a small JSON object"}
+        try:
+            req = json.loads(line) if line.startswith(("{", "[", '"')) else {"path": line}
+        except ValueError as e:
+            return {"error": f"bad request {line[:80]!r}: not JSON ({e}); send an image path or a JSON object"}
+        if not isinstance(req, dict):
+            return {"error": "bad request: send an image path or a JSON object"}
+        if "reset" in req:
+            if req["reset"] is not True or "path" in req:
+                return {"error": 'bad request: a reset is {"reset": true} alone'}
+            if self.filter is not None:
+                self.filter.reset()
+            return {"reset": True}
+        if not isinstance(req.get("path"), str) or not req["path"]:
+            return {"error": "bad request: 'path' must be a non-empty string (an image file)"}
+        try:
+            path = Path(str(req["path"]))
+            if self.filter is None and self.rotations == 1:
+                res = self.loc.query_timed(path).to_dict()  # batch 1, no loader: the fast path
+            elif self.filter is None:
+                _, _, single = self.frame(path)
+                res = {"query": str(path), "answer": single}
+            else:
+                motion = _motion(req, self.rate)
+                cands, view, single = self.frame(path)
+                xy, w = candidate_weights(self.loc, cands, 0, self.loc.k)
+                assert self.places is not None
+                heads = candidate_headings(self.places, cands, view, self.rotations)
+                fix = self.filter.step(xy, w, motion, heads[0] if heads is not None else None)
+                res = {"query": str(path), "answer": fix.to_dict(), "single": single}
+        except PlacerecError as e:
+            return {"error": str(e)}
+        res["ms"] = round(1000 * (time.perf_counter() - t0), 3)
+        return res
+
+    def run(self, lines: Iterable[str], out: TextIO) -> int:
+        """Answer every line; returns the number of requests answered (errors included)."""
+        n = 0
+        for line in lines:
+            r = self.handle(line)
+            if r is None:
+                continue
+            out.write(dumps(r) + "\n")
+            out.flush()
+            n += 1
+        return n
+
+
+MAX_REQUEST = 65536  # characters of one request line
+
+
+def _motion(req: dict[str, Any], rate: float) -> Motion:
+    def num(name: str, default: float | None = None) -> float:
+        v = req.get(name, default)
+        if isinstance(v, bool):
+            raise PlacerecError(f"request {name}={v!r} is not a number")
+        try:
+            f = float(v)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise PlacerecError(f"request {name}={v!r} is not a number") from None
+        if not math.isfinite(f):
+            raise PlacerecError(f"request {name}={v!r}: odometry must be finite")
+        return f
+
+    dt = num("dt", 1.0 / rate)
+    if not 0 <= dt <= 60:
+        raise PlacerecError(f"request dt={dt}: seconds since the last frame, in [0, 60]")
+    for name, lim in (("dx", MAX_STEP), ("dy", MAX_STEP), ("dheading", 360.0)):
+        if name in req and abs(num(name)) > lim:
+            unit = "metres" if lim == MAX_STEP else "degrees"
+            raise PlacerecError(f"request {name}={req[name]!r}: more than {lim:g} {unit} since the last frame; send "
+                                "the motion since the previous request (metres, degrees)")
+    if "dx" in req or "dy" in req or "dheading" in req:  # a pure turn is a motion too
+        return Motion("robot", num("dx", 0.0), num("dy", 0.0), num("dheading", 0.0), dt)
+    return Motion("none", dt=dt)

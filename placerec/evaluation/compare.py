@@ -1,0 +1,201 @@
+"""Compare preprocessing choices on the user's own labelled queries (``placerec evaluate --compare``).
+
+The choices that change accuracy and that an index records (so that queries get them too):
+``model`` (a backbone name or a checkpoint), ``pooling`` (``avg``, ``gem``: backbone names only),
+``size`` (network input side) and ``geometry`` (camera model and crop: ``circle``, ``frame``,
+``equirect``, ``perspective``, ``catadioptric``, or numbers). Each variant is the index's own
+settings with the named ones changed; an index of the same references is built for it in a
+temporary folder (Flat, exact), evaluated on the same queries, and dropped.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from placerec.core.errors import OptionError
+from placerec.data.manifest import write_manifest
+from placerec.training.pretext import MAX_SIZE
+
+log = logging.getLogger(__name__)
+
+KEYS = ("model", "pooling", "size", "geometry")
+MAX_VARIANTS = 8
+
+
+def parse_compare(spec: str) -> dict[str, list[str]]:
+    """``"pooling=avg,gem;size=64,96"`` -> ``{"pooling": ["avg", "gem"], "size": ["64", "96"]}``
+    (``geometry`` values are separated by ``|`` since a geometry holds commas)."""
+    out: dict[str, list[str]] = {}
+    for part in filter(None, (p.strip() for p in spec.split(";"))):
+        key, eq, vals = part.partition("=")
+        key = key.strip()
+        if not eq or key not in KEYS:
+            raise OptionError(f"--compare {spec!r}: expected KEY=V1,V2[;KEY=...] with KEY one of {', '.join(KEYS)}")
+        sep = "|" if key == "geometry" else ","
+        if key in out:
+            raise OptionError(f"--compare {spec!r}: {key} is named twice; list its values once ({key}=V1{sep}V2)")
+        values = [v.strip() for v in vals.split(sep)]
+        if not any(values):
+            raise OptionError(f"--compare {spec!r}: {key} has no values")
+        if not all(values):
+            raise OptionError(f"--compare {spec!r}: {key} has an empty value (values are separated by {sep!r}, "
+                              "without one at either end)")
+        if key == "geometry":
+            from placerec.data.omni import CameraGeometry
+
+            for g in values:
+                try:
+                    CameraGeometry.parse(g)
+                except OptionError as e:
+                    hint = " (geometries are separated by |, e.g. geometry=circle|frame)" if "," in g else ""
+                    raise OptionError(f"--compare {spec!r}: geometry {g!r}: {e}{hint}") from None
+        if key == "size" and not all(v.isdigit() and 32 <= int(v) <= MAX_SIZE for v in values):
+            raise OptionError(f"--compare {spec!r}: size values are whole pixels in [32, {MAX_SIZE}]")
+        if key == "pooling" and not set(values) <= {"avg", "gem"}:
+            raise OptionError(f"--compare {spec!r}: pooling is avg or gem")
+        out[key] = values
+    if not out:
+        raise OptionError("--compare needs at least one KEY=V1,V2 (e.g. pooling=avg,gem)")
+    n = 1
+    for v in out.values():
+        n *= len(v)
+    if n > MAX_VARIANTS:
+        raise OptionError(f"--compare {spec!r}: {n} variants; compare at most {MAX_VARIANTS} at once")
+    return out
+
+
+def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | None = None,
+            options: Any = None, k: int = 5, positives: str | None = None) -> list[dict[str, Any]]:
+    """Evaluate the index as built and every variant of ``spec`` (:func:`parse_compare`) on
+    ``queries``; rows with ``variant``, the settings, ``recall`` and ``accuracy``, best first."""
+    from dataclasses import replace
+
+    from placerec.data.omni import CameraGeometry, ModelOnly
+    from placerec.evaluation.evaluate import evaluate_index
+    from placerec.index import PlaceIndex
+    from placerec.inference.build import build_index
+    from placerec.inference.embed import EmbedOptions
+    from placerec.models.registry import BACKBONES
+
+    choices = parse_compare(spec)
+    options = options or EmbedOptions()
+    index = PlaceIndex.load(index_dir, require=("model", "geometry"))
+    meta = index.meta
+    rec = meta["model"]
+    base = {"model": rec["spec"], "pooling": rec["config"].get("pooling", "gem"),
+            "size": str(rec["config"].get("input_size") or ""), "geometry": meta["geometry"].get("model", "circle")}
+    weights = rec["config"].get("init")
+    rows = []
+    quiet = replace(options, cache_dir=None, features=None)
+    keys = list(choices)
+    variants = []  # checked before anything is measured or built
+    recorded = CameraGeometry.from_dict(meta["geometry"])
+    for combo in itertools.product(*(choices[k_] for k_ in keys)):
+        settings = {**base, **dict(zip(keys, combo))}
+        if settings == base:
+            continue
+        model = settings["model"]
+        if model not in BACKBONES and not Path(model).is_file():
+            raise OptionError(f"--compare model={model}: neither a backbone ({', '.join(BACKBONES)}) nor a checkpoint "
+                              "file")
+        if model not in BACKBONES and (settings["pooling"] != base["pooling"] or settings["size"] != base["size"]):
+            raise OptionError(f"--compare: {model} is a checkpoint; its pooling and input size are fixed (compare "
+                              "them on a backbone name, e.g. model=efficientnet_lite0)")
+        geo = _geometry(settings["geometry"], recorded)
+        if recorded.width and not isinstance(geo, ModelOnly) and not (
+                0 <= geo.cx < recorded.width and 0 <= geo.cy < recorded.height):
+            raise OptionError(f"--compare geometry={settings['geometry']}: its centre lies outside the index's "
+                              f"{recorded.width}x{recorded.height} frames")
+        variants.append((combo, settings, geo))
+    if quiet.backend == "auto" and not quiet.bf16:  # one fp32 backend for every variant: measured once, fair
+        from placerec.inference.backends import choose
+        from placerec.models.embedder import load_recorded_model
+
+        model = load_recorded_model(rec, str(index_dir))
+        quiet = replace(quiet, backend=choose(model, quiet, allow_bf16=False).backend)
+        log.info("compare: every variant embeds with %s (fp32)", quiet.backend)
+
+    def run(idx: Path, variant: str, settings: dict[str, str]) -> None:
+        rep = evaluate_index(idx, queries, positives=positives, k=k, split=split, options=quiet, latency_samples=2)
+        rows.append({"variant": variant, **settings, "recall": rep["recall"], "accuracy": rep["accuracy"]})
+
+    run(Path(index_dir), "as built", base)
+    with tempfile.TemporaryDirectory(prefix="placerec-compare-") as tmp:
+        refs = Path(tmp) / "references.csv"
+        write_manifest(refs, index.references, index.columns)  # type: ignore[arg-type]
+        for n, (combo, settings, geo) in enumerate(variants):
+            model = settings["model"]
+            named = model in BACKBONES
+            kw: dict[str, Any] = {"model": model}
+            if named:
+                kw.update(pooling=settings["pooling"], input_size=int(settings["size"]) if settings["size"] else None,
+                          weights=weights if model == base["model"] and weights not in (None, "") else None)
+            idx = Path(tmp) / f"variant{n}"
+            log.info("compare: building %s", ", ".join(f"{k_}={settings[k_]}" for k_ in keys))
+            built = build_index(refs, idx, label=meta.get("label", "cell"), options=quiet, geometry=geo, **kw)
+            if not named:  # a checkpoint's own pooling and size, for the table
+                cfg = built.meta["model"]["config"]
+                settings = {**settings, "pooling": cfg.get("pooling", "gem"), "size": str(cfg.get("input_size") or "")}
+            run(idx, ", ".join(f"{k_}={v}" for k_, v in zip(keys, combo)), settings)
+    rows.sort(key=lambda r: (-r["recall"].get("1", 0.0), -(r["accuracy"] if r["accuracy"] == r["accuracy"] else 0.0)))
+    for r in rows:  # what the rebuild hint names: the index's own references and a new folder beside it
+        r["manifest"] = meta.get("manifest") or "REFERENCES.csv"
+        r["index"] = str(index_dir)
+    return rows
+
+
+def _geometry(spec: str, recorded: Any) -> Any:
+    """The index's own geometry with the model ``spec`` names (its measured circle kept), or the
+    geometry ``spec`` spells out in numbers."""
+    from dataclasses import replace
+
+    from placerec.data.omni import CameraGeometry, ModelOnly
+
+    geo = CameraGeometry.parse(spec)
+    if not isinstance(geo, ModelOnly):
+        return geo
+    if geo.model in ("equirect", "perspective"):
+        return CameraGeometry.whole_frame(geo.model, recorded.width, recorded.height)
+    if recorded.has_circle:
+        return replace(recorded, model=geo.model, r_inner=recorded.r_inner if geo.model != "circle" else 0.0)
+    return geo  # a circle model for an index of whole frames: detect the circle
+
+
+def format_compare(rows: list[dict[str, Any]]) -> str:
+    """A table, best first, and which one is best."""
+    head = ["variant", "model", "pooling", "size", "geometry", "recall@1", "recall@5", "accuracy"]
+    body = [[r["variant"], Path(str(r["model"])).name, r["pooling"], r["size"] or "-", r["geometry"],
+             f"{100 * r['recall'].get('1', float('nan')):.1f}%", f"{100 * r['recall'].get('5', float('nan')):.1f}%",
+             f"{100 * r['accuracy']:.1f}%" if r["accuracy"] == r["accuracy"] else "-"] for r in rows]
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths))]
+    lines += ["  ".join(str(x).ljust(w) for x, w in zip(b, widths)) for b in body]
+    best = rows[0]
+    lines.append(f"best: {best['variant']} (recall@1 {100 * best['recall'].get('1', float('nan')):.1f}%)"
+                 + ("" if best["variant"] == "as built" else
+                    f"; rebuild the index with it (placerec index build {best.get('manifest', 'REFERENCES.csv')} "
+                    f"--out {_new_dir(best.get('index'))} {rebuild_flags(best, rows)})"))
+    return "\n".join(lines)
+
+
+def _new_dir(index: str | None) -> str:
+    """A folder name for the rebuilt index beside the compared one (``index build`` refuses an existing one)."""
+    return f"{str(index).rstrip('/')}_best" if index else "NEW_INDEX"
+
+
+def rebuild_flags(best: dict[str, Any], rows: list[dict[str, Any]]) -> str:
+    """The ``index build`` flags that make ``best``: the model always; pooling and size only for a
+    backbone name (a checkpoint fixes its own); the geometry only where it differs from the index's."""
+    from placerec.models.registry import BACKBONES
+
+    built = next(r for r in rows if r["variant"] == "as built")
+    flags = [f"--model {best['model']}"]
+    if best["model"] in BACKBONES:
+        flags += [f"--pooling {best['pooling']}"] + ([f"--size {best['size']}"] if best["size"] else [])
+    if best["geometry"] != built["geometry"]:
+        flags.append(f"--geometry {best['geometry']}")
+    return " ".join(flags)

@@ -1,0 +1,473 @@
+"""Stage: how well does it localise? recall@k, voted accuracy, metric error, latency
+(docs/DESIGN.md §7; ``placerec evaluate``).
+
+A query counts at k when any of its top-k candidates is a positive: same cell, same
+section, or within r metres. Queries with no positive anywhere in the map are counted and
+reported apart, not folded into recall.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from placerec.core import progress
+from placerec.core.errors import OptionError, PlacerecError
+from placerec.core.io import atomic_dir, write_json
+from placerec.core.outputs import REPORT, claim
+from placerec.data.camera import camera_json, resolve_geometry
+from placerec.data.manifest import Manifest, read_manifest, write_manifest
+from placerec.data.omni import CameraGeometry, ModelOnly
+from placerec.index.store import is_index_dir
+from placerec.inference.embed import EmbedOptions
+from placerec.inference.localizer import STAGES, Localizer, QueryResult
+from placerec.inference.vote import Answer
+
+log = logging.getLogger(__name__)
+
+KS = (1, 5, 10, 20)
+WITHIN_M = (0.5, 1.0, 2.0)
+
+
+@dataclass(frozen=True)
+class Positives:
+    """What makes a reference a correct match: same ``cell``, ``section`` or ``grid:SIZE`` cell, or
+    within ``radius:R`` metres."""
+
+    kind: str
+    radius: float = 0.0
+
+    @classmethod
+    def parse(cls, text: str) -> Positives:
+        if text in ("cell", "section"):
+            return cls(text)
+        if text.startswith("grid:"):
+            from placerec.data.grid import Grid
+
+            try:
+                Grid.parse(text)
+            except ValueError as e:
+                raise OptionError(f"bad --positives: {e}") from None
+            return cls(text)
+        if text.startswith("radius:"):
+            try:
+                r = float(text.split(":", 1)[1])
+            except ValueError:
+                r = -1.0
+            if r > 0 and np.isfinite(r):
+                return cls("radius", r)
+        raise OptionError(f"bad --positives {text!r}: use cell, section, grid:SIZE or radius:R (metres)")
+
+
+def hits_by_label(cand_labels: np.ndarray, query_labels: np.ndarray) -> np.ndarray:
+    """``[Q, K]`` bool: candidate label equals the query's (padding '' never matches)."""
+    q = np.asarray(query_labels, dtype=object)[:, None]
+    return (cand_labels == q) & (cand_labels != "")
+
+
+def hits_by_ids(cand_ids: np.ndarray, listed: list[np.ndarray]) -> np.ndarray:
+    """``[Q, K]`` bool: candidate id is among the query's listed positive ids (padding -1 never matches)."""
+    hits = np.zeros(cand_ids.shape, bool)
+    for i, p in enumerate(listed):
+        hits[i] = np.isin(cand_ids[i], p) & (cand_ids[i] >= 0)
+    return hits
+
+
+def hits_by_radius(cand_xy: np.ndarray, query_xy: np.ndarray, radius: float) -> np.ndarray:
+    """``[Q, K]`` bool: candidate within ``radius`` metres of the query (NaN never matches)."""
+    d = np.linalg.norm(cand_xy - query_xy[:, None, :], axis=2)
+    return np.nan_to_num(d, nan=np.inf) <= radius
+
+
+def recall_at_k(hits: np.ndarray, has_positive: np.ndarray, ks: tuple[int, ...] = KS) -> dict[int, float]:
+    """Share of queries (with a positive in the map) whose top-k holds a positive.
+
+    Args:
+        hits: ``[Q, K]`` bool, candidate j of query i is a positive.
+        has_positive: ``[Q]`` bool, the map holds a positive for query i at all.
+    """
+    cum = np.cumsum(hits, axis=1) > 0
+    n = int(has_positive.sum())
+    out = {}
+    for k in ks:
+        kk = min(k, hits.shape[1])
+        out[k] = float(cum[has_positive, kk - 1].mean()) if n and kk else float("nan")
+    return out
+
+
+def error_stats(errors: np.ndarray) -> dict[str, float]:
+    """Mean, median, p95 and share within 0.5/1/2 m of metric errors (NaN = no estimate, counted as a miss
+    in the shares and left out of the averages)."""
+    e = np.asarray(errors, dtype=np.float64)
+    fin = e[np.isfinite(e)]
+    out = {"mean_m": float(fin.mean()) if fin.size else float("nan"),
+           "median_m": float(np.median(fin)) if fin.size else float("nan"),
+           "p95_m": float(np.percentile(fin, 95)) if fin.size else float("nan"),
+           "count": int(fin.size)}
+    for r in WITHIN_M:
+        out[f"within_{r:g}m"] = float((np.nan_to_num(e, nan=np.inf) <= r).mean()) if e.size else float("nan")
+    return out
+
+
+def latency_stats(timings: list[dict[str, float]]) -> dict[str, dict[str, float]]:
+    """p50/p95/mean milliseconds per stage the timings have (a stage a localizer does not run, e.g.
+    search for a classifier, is left out, never filled with the total) and in total."""
+    if not timings:
+        return {}
+    out = {}
+    for s in (*STAGES, "total"):
+        if s != "total" and not all(s in t for t in timings):
+            continue
+        v = np.array([t[s] if s != "total" else sum(t.values()) for t in timings]) * 1e3
+        out[s] = {"p50_ms": float(np.percentile(v, 50)), "p95_ms": float(np.percentile(v, 95)),
+                  "mean_ms": float(v.mean())}
+    return out
+
+
+def evaluate_index(
+    index_dir: str | Path,
+    query_manifest: str | Path,
+    positives: str | None = None,
+    k: int = 5,
+    out_dir: str | Path | None = None,
+    options: EmbedOptions = EmbedOptions(),
+    weighting: str = "inverse",
+    threshold: float | None = None,
+    latency_samples: int = 20,
+    worst: int = 6,
+    split: str | None = None,
+    search_params: str | None = None,
+    geometry: CameraGeometry | None = None,
+    rotations: int | None = None,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Evaluate an index on a labelled query manifest; write a report folder when ``out_dir`` is set
+    (a new folder, or an earlier report with ``overwrite``: :func:`claim_report`).
+    ``rotations``: yaw rotations each query is matched at (default: the index's, meta.json).
+    ``positives``: default a benchmark folder's own ground truth, else ``cell``; given, it is used as it is.
+
+    The queries are cropped with ``geometry``, else the ``camera.json`` beside the query manifest,
+    else the index's geometry. Returns the report dict (also written as ``report.json``).
+    """
+    from placerec.inference.query import IndexLocalizer
+
+    if positives is not None:
+        Positives.parse(positives)  # bad options fail before the index and its embedder load
+    _check_counts(latency_samples)
+    claim_report(out_dir, [index_dir, query_manifest], overwrite)
+    loc = IndexLocalizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
+                         search_params=search_params, geometry=geometry, rotations=rotations)
+    if options.features is not None and loc.rotations > 1:
+        raise OptionError(f"--features {options.features}: holds one unturned vector per image, and {index_dir} "
+                          f"matches each query at {loc.rotations} yaw rotations; drop --features, or pass "
+                          "--rotations 1 to match the stored vectors as they are")
+    from placerec.data.layouts import detect_layout, listed_ids, read_layout
+
+    layout = read_layout(query_manifest) if detect_layout(query_manifest) else None
+    listed = None
+    if layout is not None:  # a public benchmark's folder: its queries; by default its own ground truth
+        manifest = layout.queries.split(split)
+        if positives is None and layout.radius is not None:
+            positives = f"radius:{layout.radius:g}"
+        elif positives is None and layout.positives is not None:
+            positives = "listed"
+            listed = listed_ids(layout, [str(r.get("path", "")) for r in loc.index.references], str(index_dir))
+    else:
+        manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
+    positives = positives or "cell"
+    if (geometry is None and camera_json(manifest).is_file()) or isinstance(geometry, ModelOnly):
+        loc.geometry = resolve_geometry(manifest, geometry)  # the queries' own camera, when they say so
+    refs = {str(r.get("path", "")) for r in loc.index.references}
+    shared = sum(str(f) in refs for f in manifest.files)
+    if shared:  # a query that is its own reference finds itself at distance 0: recall says nothing
+        log.warning("%d of %d queries are reference images of %s (the same files): their recall is trivially "
+                    "high; evaluate on images the index does not hold (e.g. build with --split train, evaluate "
+                    "with --split test)", shared, len(manifest.files), index_dir)
+    config = {"index": str(Path(index_dir).resolve()), "queries": str(Path(query_manifest).resolve()),
+              "split": split, "positives": positives, "k": k, "weighting": weighting, "threshold": threshold,
+              "mode": "retrieval", "rotations": loc.rotations, "queries_in_index": shared, "label": loc.label_kind,
+              "model": loc.index.meta["model"]["spec"],
+              "backend": "torch-bf16" if loc.options.bf16 else loc.options.backend}
+    return evaluate(loc, manifest, positives, config, out_dir, latency_samples, worst, str(index_dir), listed,
+                    inputs=[index_dir, query_manifest], overwrite=overwrite)
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    query_manifest: str | Path,
+    positives: str | None = None,
+    k: int = 5,
+    out_dir: str | Path | None = None,
+    options: EmbedOptions = EmbedOptions(),
+    latency_samples: int = 20,
+    split: str | None = None,
+    rotations: int = 1,
+    geometry: CameraGeometry | None = None,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Evaluate a ``classify`` checkpoint (top-k places as candidates) or a ``regress`` checkpoint
+    (metric error, mean L1 per coordinate) on a labelled query manifest, without an index."""
+    from placerec.inference.predict import CheckpointLocalizer
+
+    _check_counts(latency_samples)
+    claim_report(out_dir, [checkpoint, query_manifest], overwrite)
+    loc = CheckpointLocalizer(checkpoint, k=k, options=options, rotations=rotations, geometry=geometry)
+    manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
+    if isinstance(geometry, ModelOnly):
+        loc.geometry = resolve_geometry(manifest, geometry)
+    kind = positives or loc.label_kind
+    config = {"checkpoint": str(Path(checkpoint).resolve()), "queries": str(Path(query_manifest).resolve()),
+              "split": split, "positives": kind, "k": k, "mode": loc.mode, "label": loc.label_kind,
+              "rotations": rotations}
+    return evaluate(loc, manifest, kind, config, out_dir, latency_samples, 0, str(checkpoint),
+                    inputs=[checkpoint, query_manifest], overwrite=overwrite)
+
+
+def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[str, Any],
+             out_dir: str | Path | None = None, latency_samples: int = 20, worst: int = 6,
+             source: str = "", listed: list[np.ndarray] | None = None, inputs: Sequence[str | Path] = (),
+             overwrite: bool = False) -> dict[str, Any]:
+    """Evaluate any :class:`~placerec.inference.localizer.Localizer` on a labelled manifest: recall@k of its
+    ranked candidates, accuracy and metric error of its answers, latency at batch 1. ``listed``: per
+    query, the reference ids that are its positives (a benchmark's ground truth; ``positives`` is then
+    ``"listed"``)."""
+    pos = Positives.parse(positives) if listed is None else Positives("listed")
+    _check_counts(latency_samples)
+    if pos.kind == "radius" and not manifest.has_xy:
+        raise PlacerecError(f"{manifest.source}: --positives radius needs x,y columns; add them or use cell")
+    if pos.kind == "radius" and loc.mode != "regress" and not np.isfinite(loc.place_xy).all():
+        raise PlacerecError(f"{source}: some references have no x,y; --positives radius needs them")
+    out, ok = loc.outputs_for_files(list(manifest.files), desc="embedding queries",
+                                   skip_bad=loc.options.skip_bad, use_cache=True)
+    if not ok.all():
+        manifest = manifest.subset(np.flatnonzero(ok))
+        out = out[ok]
+        listed = None if listed is None else [listed[i] for i in np.flatnonzero(ok)]
+    results = loc.results(out, [str(f) for f in manifest.files], max(max(KS), config.get("k", 5)))
+    answers = [r.answer for r in results]
+    q_xy = manifest.xy()
+    if loc.mode == "regress":
+        if positives != loc.label_kind:
+            log.warning("--positives %s is ignored for a regress checkpoint: it answers x,y, not ranked places; "
+                        "see the position error", positives)
+        hits = np.zeros((len(manifest), 1), bool)
+        has_pos = np.zeros(len(manifest), bool)
+    elif pos.kind == "radius":
+        hits = hits_by_radius(np.stack([r.xy for r in results]) if results else np.zeros((0, 1, 2)), q_xy,
+                              pos.radius)
+        has_pos = _any_within(loc.place_xy, q_xy, pos.radius)
+    elif listed is not None:
+        hits = hits_by_ids(np.stack([r.ids for r in results]) if results else np.zeros((0, 1), np.int64), listed)
+        has_pos = np.array([len(p) > 0 for p in listed], bool)
+    else:
+        places = loc.place_labels(pos.kind)
+        q_labels = manifest.labels(pos.kind)
+        cand_labels = np.stack([r.labels for r in results]) if results else np.zeros((0, 1), dtype=object)
+        if pos.kind != loc.label_kind:  # an index voting on cells, scored on sections: relabel the candidates
+            ids = np.stack([r.ids for r in results])
+            cand_labels = np.where(ids >= 0, places[np.maximum(ids, 0)], "")
+        hits = hits_by_label(cand_labels, q_labels)
+        has_pos = np.isin(q_labels, list(set(places.tolist())))
+        if loc.mode == "classify" and not has_pos.any():
+            raise PlacerecError(
+                f"{manifest.source}: none of its {loc.label_kind} labels (e.g. {q_labels[0]}) is among the "
+                f"{len(places)} classes of {source} (e.g. {places[0]}); evaluate it on data labelled like its "
+                "training set")
+    vote_labels, vote_truth = _vote_truth(manifest, loc)
+    by_radius = recall_by_radius(results, loc, q_xy) if loc.mode != "regress" else {}
+    report = summarise(hits=hits, has_pos=has_pos, answers=answers, vote_truth=vote_truth, q_xy=q_xy, config=config,
+                       ranked=loc.mode != "regress")
+    if loc.mode == "regress":
+        report["error"]["l1_m"] = float(np.nanmean(np.abs(report["_per_query"]["est"] - q_xy)))
+        report["recall"] = {}
+        report["queries_without_positive"] = 0
+    if by_radius:
+        report["recall_radius"] = by_radius
+    n_lat = min(latency_samples, len(manifest))
+    picks: list[int] = np.linspace(0, len(manifest) - 1, n_lat).round().astype(int).tolist() if n_lat else []
+    timings = [loc.query_timed(manifest.files[i]).timings for i in progress.track(picks, desc="timing queries")]
+    report["latency"] = latency_stats(timings)
+    report["latency"]["samples"] = int(n_lat)
+    if out_dir is not None:
+        shown = results if loc.mode == "retrieval" else None  # worst-query strips show reference images
+        write_report(out_dir, report, manifest, answers, vote_truth, q_xy, hits, has_pos, shown, vote_labels,
+                     worst if shown else 0, inputs=inputs, overwrite=overwrite)
+    return report
+
+
+def recall_by_radius(results: list[Any], loc: Localizer, q_xy: np.ndarray,
+                     radii: tuple[float, ...] = WITHIN_M) -> dict[str, dict[str, float]]:
+    """recall@k with positives = the references within each radius (metres) of the query's true
+    position, beside whatever ``--positives`` scores: ``{"0.5": {"1": r1, "5": r5, ...}, ...}``.
+    Empty where the queries or the references have no x,y."""
+    ok = np.isfinite(q_xy).all(axis=1)
+    if not results or not ok.any() or not np.isfinite(loc.place_xy).all():
+        return {}
+    cand_xy = np.stack([r.xy for r in results])[ok]
+    out: dict[str, dict[str, float]] = {}
+    for r in radii:
+        has = _any_within(loc.place_xy, q_xy[ok], r)
+        rec = recall_at_k(hits_by_radius(cand_xy, q_xy[ok], r), has)
+        out[f"{r:g}"] = {**{str(k): v for k, v in rec.items()}, "queries": int(has.sum())}
+    return out
+
+
+def _check_counts(latency_samples: int) -> None:
+    if latency_samples < 0:
+        raise OptionError(f"--latency-samples must be >= 0, got {latency_samples}")
+
+
+def _vote_truth(manifest: Manifest, loc: Localizer) -> tuple[np.ndarray, np.ndarray]:
+    """(every label the localizer can answer, sorted; each query's true label or "")."""
+    if loc.mode == "regress":
+        return np.array([], dtype=object), np.array([""] * len(manifest), dtype=object)
+    try:
+        truth = manifest.labels(loc.label_kind)
+    except PlacerecError:
+        truth = np.array([""] * len(manifest), dtype=object)
+    return np.array(sorted(set(loc.place_labels(loc.label_kind).tolist())), dtype=object), truth
+
+
+def _any_within(ref_xy: np.ndarray, q_xy: np.ndarray, r: float) -> np.ndarray:
+    from sklearn.neighbors import KDTree
+
+    tree = KDTree(ref_xy)
+    d, _ = tree.query(q_xy, k=1)
+    return d[:, 0] <= r
+
+
+def summarise(hits: np.ndarray, has_pos: np.ndarray, answers: list[Answer], vote_truth: np.ndarray,
+              q_xy: np.ndarray, config: dict[str, Any], ranked: bool = True) -> dict[str, Any]:
+    """Recall, accuracy and metric error of a set of answered queries, as a report dict (``ranked``:
+    the answers come with ranked candidates, so recall is scored)."""
+    rec = recall_at_k(hits, has_pos)
+    if ranked and len(has_pos) and not has_pos.any():
+        log.warning("none of the %d queries has a positive in the map (%s): recall cannot be scored; check "
+                    "that the queries and the index describe the same places, or choose other --positives",
+                    len(has_pos), config.get("positives"))
+    pred = np.array([a.label if a.label is not None else "" for a in answers], dtype=object)
+    est = np.array([[a.x, a.y] for a in answers], dtype=np.float64)
+    labelled = vote_truth != ""
+    correct = (pred == vote_truth) & labelled
+    err = np.linalg.norm(est - q_xy, axis=1) if np.isfinite(q_xy).any() else np.full(len(answers), np.nan)
+    return {
+        "config": config,
+        "queries": int(len(answers)),
+        "queries_without_positive": int((~has_pos).sum()),
+        "recall": {str(k): v for k, v in rec.items()},
+        "accuracy": float(correct[labelled].mean()) if labelled.any() else float("nan"),
+        "unknown": int(sum(a.unknown for a in answers)),
+        "mean_confidence": float(np.mean([a.confidence for a in answers])) if answers and ranked else float("nan"),
+        "error": error_stats(err if np.isfinite(q_xy).any() else np.zeros(0)),  # no truth: nulls, not 0%
+        "_per_query": {"pred": pred, "est": est, "err": err, "correct": correct},
+    }
+
+
+def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest, answers: list[Answer],
+                 vote_truth: np.ndarray, q_xy: np.ndarray, hits: np.ndarray, has_pos: np.ndarray,
+                 results: list[QueryResult] | None, labels: np.ndarray, worst: int = 6,
+                 inputs: Sequence[str | Path] = (), overwrite: bool = False) -> Path:
+    """``report.json``, ``per_query.csv`` and PNG plots in ``out_dir``."""
+    return publish_report(out_dir, lambda tmp: _write_report_files(tmp, report, manifest, answers, vote_truth, q_xy,
+                                                                    hits, has_pos, results, labels, worst),
+                          inputs, overwrite)
+
+
+def claim_report(out_dir: str | Path | None, inputs: Sequence[str | Path | None], overwrite: bool) -> None:
+    """The write-safety rule (:func:`placerec.core.outputs.claim`) for a report folder: new or empty, or
+    an earlier placerec report holding only report files (replaced whole with ``overwrite``); never
+    an input, never inside an index directory."""
+    if out_dir is None:
+        return
+    out = Path(out_dir)
+    for d in (out, *out.resolve().parents):
+        if is_index_dir(d):
+            raise OptionError(f"--out {out}: is (or lies inside) the index directory {d}; write the report to a "
+                              "folder of its own")
+    claim(out, REPORT, inputs, overwrite)
+
+
+def publish_report(out_dir: str | Path, write: Callable[[Path], None], inputs: Sequence[str | Path | None] = (),
+                   overwrite: bool = False) -> Path:
+    """Write a report folder whole or not at all: ``write(tmp)`` fills a temporary folder, which then
+    replaces ``out_dir`` in one step (:func:`placerec.core.io.atomic_dir`: no file of an earlier report of
+    another kind is left behind, and its permissions are kept), after :func:`claim_report`."""
+    claim_report(out_dir, inputs, overwrite)
+    with atomic_dir(out_dir) as tmp:
+        write(tmp)
+    return Path(out_dir)
+
+
+def _write_report_files(out: Path, report: dict[str, Any], manifest: Manifest, answers: list[Answer],
+                        vote_truth: np.ndarray, q_xy: np.ndarray, hits: np.ndarray, has_pos: np.ndarray,
+                        results: list[QueryResult] | None, labels: np.ndarray, worst: int) -> None:
+    from placerec.evaluation import plots
+
+    pq = report.pop("_per_query")
+    first = np.where(hits.any(1), hits.argmax(1) + 1, 0)
+    rows = []
+    for i, a in enumerate(answers):
+        rows.append({
+            "query": str(manifest.files[i]), "true_label": vote_truth[i],
+            "x": _fmt(q_xy[i, 0]), "y": _fmt(q_xy[i, 1]), "pred_label": pq["pred"][i],
+            "est_x": _fmt(pq["est"][i, 0]), "est_y": _fmt(pq["est"][i, 1]), "confidence": _fmt(a.confidence),
+            "unknown": int(a.unknown), "correct": int(pq["correct"][i]), "error_m": _fmt(pq["err"][i]),
+            "first_positive_rank": int(first[i]), "has_positive": int(has_pos[i]),
+            "top1": (results[i].neighbors[0]["path"] if results and results[i].neighbors else ""),
+        })
+    write_manifest(out / "per_query.csv", rows, list(rows[0].keys()) if rows else ["query"])
+    if has_pos.any():
+        plots.recall_curve(out / "recall_at_k.png", hits, has_pos)
+    if np.isfinite(pq["err"]).any():
+        plots.error_histogram(out / "error_histogram.png", pq["err"])
+    if (vote_truth != "").any():
+        plots.confusion(out / "confusion.png", vote_truth, pq["pred"], labels)
+    if results is not None and len(results) and worst > 0:
+        err = np.nan_to_num(pq["err"], nan=np.inf)
+        order = np.lexsort((-err, pq["correct"].astype(int)))[:worst]
+        plots.worst_queries(out / "worst_queries.png", [results[i] for i in order],
+                            [vote_truth[i] for i in order])
+    write_json(out / "report.json", report)
+
+
+def _fmt(v: float) -> str:
+    return "" if not np.isfinite(v) else f"{v:.4f}"
+
+
+def format_summary(report: dict[str, Any]) -> str:
+    """The recall@k table and localisation summary as plain text."""
+    lines = []
+    rec = report["recall"]
+    if rec and all(v is None or not np.isfinite(v) for v in rec.values()):
+        lines.append(f"recall@k  n/a: none of the {report['queries']} queries has a positive in the map")
+    elif rec:
+        lines.append("recall@k  " + "  ".join(f"@{k}: {100 * v:5.1f}%" for k, v in rec.items()))
+    for r, rr in (report.get("recall_radius") or {}).items():
+        n = rr.get("queries", 0)
+        if not n:
+            lines.append(f"within {r} m  n/a: no query has a reference within {r} m")
+            continue
+        lines.append(f"within {r} m  " + "  ".join(f"@{k}: {100 * v:5.1f}%" for k, v in rr.items()
+                                                  if k != "queries" and v is not None and np.isfinite(v))
+                     + (f"  (the {n} of {report['queries']} queries with a reference within {r} m)"
+                        if n < report["queries"] else ""))
+    e = report["error"]
+    if report["accuracy"] is not None and np.isfinite(report["accuracy"]):
+        lines.append(f"voted accuracy: {100 * report['accuracy']:.1f}%   unknown: {report['unknown']}   "
+                     f"mean confidence: {report['mean_confidence']:.2f}")
+    if "l1_m" in e:
+        lines.append(f"mean L1 per coordinate: {e['l1_m']:.3f} m")
+    if e["count"]:
+        lines.append(f"position error: mean {e['mean_m']:.3f} m  median {e['median_m']:.3f} m  p95 {e['p95_m']:.3f} m  "
+                     + "  ".join(f"<={r:g} m: {100 * e[f'within_{r:g}m']:.1f}%" for r in WITHIN_M))
+    lines.append(f"queries: {report['queries']} ({report['queries_without_positive']} without a positive in the map)")
+    lat = report.get("latency") or {}
+    if "total" in lat:
+        lines.append("latency p50/p95 ms: " + "  ".join(
+            f"{s} {lat[s]['p50_ms']:.1f}/{lat[s]['p95_ms']:.1f}" for s in (*STAGES, "total") if s in lat))
+    return "\n".join(lines)

@@ -1,0 +1,447 @@
+"""Stage: fill an index directory with reference embeddings (``placerec index build/add``)."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from placerec.core.errors import OptionError, PlacerecError
+from placerec.core.outputs import path_inputs
+from placerec.data.camera import camera_json, resolve_geometry
+from placerec.data.manifest import Manifest, place_labels, read_manifest
+from placerec.data.omni import CameraGeometry
+from placerec.index import PlaceIndex
+from placerec.index.store import (
+    STAGE_META,
+    check_out_dir,
+    check_writable_index,
+    index_lock,
+    is_sensor_index,
+    recorded_label,
+)
+from placerec.inference.embed import EmbedOptions, embed_files, embed_manifest
+from placerec.inference.localizer import usable_rotations
+from placerec.models.embedder import LoadedModel, load_model, load_recorded_model, model_record
+from placerec.training.pretext import MAX_SIZE
+
+log = logging.getLogger(__name__)
+
+
+def _num(v: object) -> float:
+    try:
+        return float(v)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def reference_rows(manifest: Manifest, keep: np.ndarray) -> list[dict[str, str]]:
+    """Manifest rows to store, ``path`` made absolute, only where ``keep``."""
+    rows = []
+    for i in np.flatnonzero(keep):
+        r = dict(manifest.rows[i])
+        r["path"] = str(manifest.files[i])
+        rows.append(r)
+    return rows
+
+
+# Yaw rotations a query is matched at by default: a robot passes a place driving either way (and
+# turning), where the references of a mapping run often all face one way. Quarter turns are exact
+# pixel permutations of a square input; 8 (45 degrees) gave the same recall on the built-in hard
+# split at twice the cost, its extra views never the best (interpolation blurs them):
+# docs/RESULTS.md §0.
+QUERY_ROTATIONS = 4
+MAX_ROTATIONS = 36  # 10 degrees apart; each one is a forward pass of every query
+
+
+def build_index(
+    manifest_path: str | Path,
+    out_dir: str | Path,
+    model: str = "efficientnet_lite0",
+    factory: str = "Flat",
+    label: str = "cell",
+    options: EmbedOptions = EmbedOptions(),
+    geometry: CameraGeometry | None = None,
+    weights: str | None = None,
+    input_size: int | None = None,
+    pooling: str = "gem",
+    split: str | None = None,
+    search_params: str | None = None,
+    int8: bool = False,
+    rotations: int | None = None,
+    overwrite: bool = False,
+) -> PlaceIndex:
+    """Embed every image of a manifest and write an index directory at ``out_dir`` (a new or empty
+    folder, or an earlier index with ``overwrite``).
+
+    Args:
+        model: a registry name or a placerec checkpoint.
+        label: what queries vote on: ``cell``, ``section`` or ``grid:SIZE`` (metres).
+        geometry: camera geometry; default ``camera.json`` beside the manifest, else detected.
+        weights: weights for a registry name (``random``, ``imagenet`` or a file).
+        input_size: network input side for a registry name (checkpoints carry their own).
+        split: only rows of this ``split`` (e.g. ``train``).
+        search_params: Faiss search parameters (``nprobe=16``); default: autotuned (see
+            :meth:`PlaceIndex.build`).
+        int8: quantise the embedder to int8, calibrated on the manifest's own images, and keep it when
+            it passes the recall check (:mod:`placerec.inference.quantize`); the int8 model goes into the index.
+        rotations: yaw rotations every query is matched at (recorded in meta.json): default
+            :data:`QUERY_ROTATIONS` for a camera with yaw symmetry, 1 for a perspective one.
+
+    Raises:
+        PlacerecError: ``out_dir`` exists and is neither a placerec index nor an empty folder
+            (it is never replaced then), or any input is bad.
+    """
+    inputs = [manifest_path, *path_inputs(model), *path_inputs(weights), options.features]
+    check_out_dir(out_dir, inputs, overwrite)
+    if input_size is not None and not 32 <= input_size <= MAX_SIZE:
+        raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
+    from placerec.data.layouts import detect_layout, read_layout
+
+    layout = detect_layout(manifest_path)
+    if layout:  # a public benchmark's folder: its references, each its own place
+        manifest = read_layout(manifest_path).references.split(split)
+        if label == "cell":
+            label = "section"
+            log.info("%s: a %s folder; the index votes on single references (label section)", manifest_path,
+                     layout)
+    else:
+        manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
+    try:
+        place_labels(manifest.rows, manifest.columns, label, str(manifest.source))  # fail early
+    except PlacerecError as e:
+        if not Path(manifest_path).is_dir():
+            raise
+        raise PlacerecError(f"{e}; {manifest_path} is a folder of images without positions: write a manifest "
+                            "(path,x,y or path,cell), or give a benchmark folder (VPR-Bench: ref/, query/, "
+                            "ground_truth_new.npy; VPR-methods: database/, queries/)") from None
+    loaded = load_model(model, weights=weights, input_size=input_size, pooling=pooling)
+    geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
+    if rotations is not None and not 1 <= rotations <= MAX_ROTATIONS:
+        raise OptionError(f"--rotations must lie in [1, {MAX_ROTATIONS}] (each is a forward pass per query), "
+                          f"got {rotations}")
+    rotations = usable_rotations(rotations or (QUERY_ROTATIONS if geo.yaw != "none" else 1), geo)
+    from placerec.inference.backends import choose, onnx_failed
+
+    choice = choose(loaded, options, allow_bf16=options.features is None)
+    if not choice.source.startswith("measured"):  # a measurement logs itself
+        log.info("backend: %s", choice.describe())
+    attachments: dict[str, bytes] = {}
+    int8_report = None
+    options, bf16_report = bf16_check(loaded, manifest, geo, label, options, choice) if not int8 else (options, None)
+    if bf16_report is not None and not bf16_report["accepted"]:
+        few = bf16_report["why_not"] == "too few references"
+        why = "too few references to check it" if few else "refused by the check"
+        choice = replace(choice, backend=options.backend, bf16=False, source=f"measured, bf16 {why}")
+    if int8:
+        if options.features is not None:
+            raise OptionError("--int8 cannot fill --features (that folder keeps fp32 vectors); drop one of them")
+        int8_report, data = int8_embedder(loaded, manifest, geo, label, replace(options, cache_dir=None))
+        if data is not None:
+            from placerec.inference import quantize
+
+            options = replace(options, backend="onnx-int8", int8=quantize.register(data), cache_dir=None)
+            attachments[quantize.INT8_FILE] = data
+    emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding references")
+    built_with = "torch (ONNX Runtime failed)" if choice.backend == "onnx" and onnx_failed(loaded) else choice.name
+    if attachments:
+        built_with = "onnx-int8"
+    if not ok.any():
+        raise PlacerecError(f"{manifest.source}: no image could be embedded; check the files")
+    meta: dict[str, Any] = {"model": model_record(loaded), "geometry": geo.to_dict(), "label": label,
+            "rotations": rotations,
+            "manifest": str(Path(manifest_path).resolve()),
+            "backend": {"built_with": built_with, "source": choice.source, "ms_per_image": choice.ms_per_image,
+                        "cosine_to_fp32": choice.cosine}}
+    if int8_report is not None:
+        meta["backend"]["int8"] = int8_report
+    if bf16_report is not None:
+        meta["backend"]["bf16_check"] = bf16_report
+    index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params)
+    index.attachments = attachments
+    check_out_dir(out_dir, inputs, overwrite)  # again: it may have changed while we embedded
+    index.save(out_dir)
+    log.debug("wrote %s: %d references, dimension %d, %s", out_dir, len(index), index.dim, factory)
+    return index
+
+
+def int8_embedder(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry, label: str,
+                  options: EmbedOptions) -> tuple[dict[str, Any], bytes | None]:
+    """Quantise ``model`` to int8 on :data:`~placerec.inference.quantize.CALIBRATION_IMAGES` of the manifest's
+    images, embed up to :data:`~placerec.inference.quantize.PROBE_IMAGES` others (whole places, so that recall@1
+    can be counted) both ways, time both backends, and judge (:func:`placerec.inference.quantize.check`).
+
+    Returns:
+        ``(report, int8 model bytes or None when it is refused)``.
+    """
+    import time
+
+    import torch
+
+    from placerec.data.omni import load_and_preprocess
+    from placerec.inference import quantize
+    from placerec.inference.backends import effective_options, run_model
+
+    n = len(manifest.files)
+    rng = np.random.default_rng(0)
+    calib = np.sort(rng.choice(n, size=min(quantize.CALIBRATION_IMAGES, n // 2), replace=False))  # half at most
+    if len(calib) < 2:
+        why = f"{n} references are too few to calibrate and check int8"
+        log.warning("int8 NOT used (%s); building in fp32", why)
+        return {"accepted": False, "why_not": why, "probes": 0, "recall_rows": 0}, None
+    labels = place_labels(manifest.rows, manifest.columns, label, str(manifest.source))
+    probe = probe_rows(labels, np.setdiff1d(np.arange(n), calib), rng)
+    cfg = model.config
+    xs = []
+    for i in calib:
+        try:
+            xs.append(load_and_preprocess(manifest.files[i], geometry, cfg.input_size, cfg.mean, cfg.std))
+        except PlacerecError as e:
+            if options.skip_bad:
+                continue  # counted when the references are embedded
+            raise PlacerecError(f"{manifest.where(int(i))}: {str(e).split(': ', 1)[-1]}") from None
+    if not xs:
+        raise PlacerecError(f"{manifest.source}: no calibration image could be read for --int8")
+    log.info("int8: calibrating on %d reference images", len(xs))
+    t = time.perf_counter()
+    data = quantize.quantize(model, np.stack(xs))
+    key = quantize.register(data)
+    quant_s = time.perf_counter() - t
+    fp32_opts = effective_options(model, replace(options, features=None))
+    report = compare_on_probes(model, manifest, geometry, probe, labels, fp32_opts,
+                               replace(options, backend="onnx-int8", int8=key, features=None), "int8")
+    x = torch.from_numpy(np.stack(xs[:8]))
+    ms = {}
+    for name, opt in (("int8", replace(options, backend="onnx-int8", int8=key)), ("fp32", fp32_opts)):
+        run_model(model, x, opt)
+        ts = []
+        for _ in range(3):
+            t = time.perf_counter()
+            run_model(model, x, opt)
+            ts.append(time.perf_counter() - t)
+        ms[name] = 1000 * min(ts) / len(x)
+    fp32_name = "torch-bf16" if fp32_opts.bf16 else fp32_opts.backend
+    report.update({"calibration_images": len(xs), "quantise_s": quant_s, "ms_per_image_int8": ms["int8"],
+                   "ms_per_image_default": ms["fp32"], "default_backend": fp32_name})
+    recall = (f", recall@1 {100 * report['recall_at_1_int8']:.1f}% vs {100 * report['recall_at_1_fp32']:.1f}% "
+              f"over {report['recall_rows']} probes") if report.get("recall_rows") else ", no recall counted"
+    summary = (f"int8: {ms['int8']:.2f} ms/image vs {fp32_name} {ms['fp32']:.2f}; cosine to fp32 >= "
+               f"{report['cosine_min']:.4f} (mean {report['cosine_mean']:.4f}){recall}")
+    if report["accepted"]:
+        log.info("%s: int8 kept", summary)
+        return report, data
+    log.warning("%s: int8 NOT used (%s); building with %s", summary, report["why_not"], fp32_name)
+    return report, None
+
+
+def probe_rows(labels: np.ndarray, candidates: np.ndarray, rng: np.random.Generator) -> list[int]:
+    """Up to :data:`~placerec.inference.quantize.PROBE_IMAGES` of ``candidates``: whole places seen at least
+    twice first (so that recall@1 can be counted), then any."""
+    from placerec.inference import quantize
+
+    groups: dict[str, list[int]] = {}
+    for i in candidates:
+        groups.setdefault(str(labels[i]), []).append(int(i))
+    probe: list[int] = []
+    for g in rng.permutation(sorted(groups)):
+        if len(groups[g]) >= 2 and len(probe) < quantize.PROBE_IMAGES:
+            probe += groups[g][: quantize.PROBE_IMAGES - len(probe)]
+    if len(probe) < quantize.PROBE_IMAGES:  # too few repeated places: fill with the others
+        taken = set(probe)
+        probe += [int(i) for i in candidates if int(i) not in taken][: quantize.PROBE_IMAGES - len(probe)]
+    return probe
+
+
+def compare_on_probes(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry, probe: list[int],
+                      labels: np.ndarray, ref: EmbedOptions, new: EmbedOptions, what: str) -> dict[str, Any]:
+    """Embed the probe rows with ``ref`` (fp32) and ``new`` and judge ``new``
+    (:func:`placerec.inference.quantize.check`: cosine, recall@1 by place or, for places seen once, by position)."""
+    from placerec.inference import quantize
+
+    files = [manifest.files[i] for i in probe]
+    where = lambda j: manifest.where(probe[j])  # noqa: E731
+    va, oka = embed_files(model, files, geometry, replace(ref, cache_dir=None), where=where,
+                          desc=f"{what} check: fp32")
+    vb, okb = embed_files(model, files, geometry, replace(new, cache_dir=None), where=where, desc=f"{what} check")
+    keep = oka & okb
+    if keep.sum() < 2:
+        raise PlacerecError(f"{manifest.source}: fewer than 2 probe images could be embedded for the {what} check")
+    probe_labels = labels[np.array(probe)][keep]
+    if len(set(probe_labels.tolist())) == len(probe_labels):  # every place seen once: neighbourhoods instead
+        xy = np.array([[_num(manifest.rows[i].get("x")), _num(manifest.rows[i].get("y"))] for i in probe])[keep]
+        probe_labels = quantize.position_labels(xy)
+    return quantize.check(va[keep], vb[keep], probe_labels)
+
+
+def bf16_check(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry, label: str,
+               options: EmbedOptions, choice: Any) -> tuple[EmbedOptions, dict[str, Any] | None]:
+    """Where ``auto`` chose bf16 and the map is large enough (2 x MIN_PROBES references), check bf16 on
+    probe references as int8 is checked (recall@1 within 0.5 points of fp32); if it fails, build with the
+    fastest fp32 backend instead. Returns the options to build with and the check's report."""
+    from placerec.inference import quantize
+
+    if not (options.backend == "auto" and choice.bf16):
+        return options, None
+    fp32 = min((n for n in choice.ms_per_image if not n.endswith("-bf16")), key=lambda n: choice.ms_per_image[n],
+               default="torch")
+    if len(manifest.files) < 2 * quantize.MIN_PROBES:  # too few to check: bf16's small shifts would go unseen
+        log.info("bf16 not used: %d references are too few to check it on (at least %d); building with %s",
+                 len(manifest.files), 2 * quantize.MIN_PROBES, fp32)
+        return replace(options, backend=fp32, bf16=False), {"accepted": False, "why_not": "too few references"}
+    labels = place_labels(manifest.rows, manifest.columns, label, str(manifest.source))
+    probe = probe_rows(labels, np.arange(len(manifest.files)), np.random.default_rng(0))
+    ref = replace(options, backend="torch", bf16=False, features=None)
+    rep = compare_on_probes(model, manifest, geometry, probe, labels, ref,
+                            replace(options, backend="torch", bf16=True, features=None), "bf16")
+    rep["recall_at_1_bf16"] = rep.pop("recall_at_1_int8", None)
+    if rep["accepted"]:
+        log.info("bf16 check: recall@1 %.1f%% vs fp32 %.1f%% over %d probes: bf16 kept",
+                 100 * rep["recall_at_1_bf16"], 100 * rep["recall_at_1_fp32"], rep["recall_rows"])
+        return options, rep
+    log.warning("bf16 NOT used (%s); building with %s", rep["why_not"], fp32)
+    return replace(options, backend=fp32, bf16=False), rep
+
+
+def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: EmbedOptions = EmbedOptions(),
+                 split: str | None = None) -> tuple[PlaceIndex, int]:
+    """Embed a manifest with the index's own embedder and append it; old references are kept as
+    they are (not re-embedded). Returns the index and the number of references added.
+
+    Holds the index's writers' lock from reading the index to writing it back, so concurrent adds
+    are serialised and none is lost (``placerec.index`` module docstring).
+    """
+    from placerec.sensors.query import add_sensor_rows, is_sensor_target
+
+    if is_sensor_target(index_dir):
+        return add_sensor_rows(index_dir, manifest_path, split, options.skip_bad)
+    with index_lock(index_dir):
+        index = PlaceIndex.load(index_dir, require=STAGE_META)
+        check_writable_index(Path(index_dir))
+        loaded = load_recorded_model(index.meta["model"], str(index_dir))
+        manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
+        place_labels(manifest.rows, manifest.columns, recorded_label(index.meta, index_dir), str(manifest.source))
+        fresh = new_rows(index, manifest, "image")
+        if fresh is None:
+            return index, 0
+        manifest = fresh
+        geo = CameraGeometry.from_dict(index.meta["geometry"])
+        if camera_json(manifest).is_file():
+            geo = resolve_geometry(manifest)
+        options = index_options(index, options, str(index_dir))
+        if options.backend == "auto" and not options.bf16:  # the new references in the old ones' precision
+            from placerec.inference.backends import effective_options
+
+            options = effective_options(loaded, options, allow_bf16=refs_in_bf16(index))
+        emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding new references")
+        if not ok.any():
+            raise PlacerecError(f"{manifest.source}: no image could be embedded; nothing added")
+        index.add(emb[ok], reference_rows(manifest, ok), manifest.columns)
+        index.save(index_dir)
+    return index, int(ok.sum())
+
+
+def new_rows(index: PlaceIndex, manifest: Manifest, what: str) -> Manifest | None:
+    """The rows of ``manifest`` whose ``path`` is not in ``index`` yet (a warning counts the others);
+    None when there are none."""
+    known = {os.path.normpath(p) for p in index.column("path").tolist()}
+    fresh = np.array([os.path.normpath(str(f)) not in known for f in manifest.files])
+    if not fresh.all():
+        log.warning("%d %s(s) are already in the index; skipped", int((~fresh).sum()), what)
+    return manifest.subset(np.flatnonzero(fresh)) if fresh.any() else None
+
+
+def refs_in_bf16(index: PlaceIndex) -> bool:
+    """The index's references were embedded in bf16 (``auto`` then queries in bf16 too)."""
+    return str((index.meta.get("backend") or {}).get("built_with", "")).endswith("-bf16")
+
+
+def index_options(index: PlaceIndex, options: EmbedOptions, where: str = "the index") -> EmbedOptions:
+    """``options`` for embedding with an index's own embedder: its int8 model where it was built with
+    ``--int8`` (a forced ``--backend onnx|torch`` runs fp32 instead, with a warning: its vectors do not
+    match the references exactly), else as given. ``--bf16`` and ``--features`` do not apply to int8
+    and are dropped with a warning."""
+    from placerec.inference import quantize
+
+    data = index.attachments.get(quantize.INT8_FILE)
+    if data is None:
+        return options
+    if options.backend != "auto":
+        log.warning("%s runs an int8 embedder; --backend %s embeds in fp32 instead, whose vectors differ slightly "
+                    "from its int8 references (drop --backend to use int8)", where, options.backend)
+        return options
+    for flag, on in (("--bf16", options.bf16), ("--features", options.features is not None)):
+        if on:
+            log.warning("%s runs its int8 embedder: %s does not apply and is ignored", where, flag)
+    log.info("embedder: int8 (%s in %s)", quantize.INT8_FILE, where)
+    return replace(options, backend="onnx-int8", int8=quantize.register(data), cache_dir=None, features=None,
+                   bf16=False)
+
+
+def index_summary(index: PlaceIndex, directory: str | Path) -> dict[str, object]:
+    """What ``placerec index info`` prints of the index loaded from ``directory``."""
+    m = index.meta
+    labels = place_labels(index.references, index.columns, recorded_label(m, directory), "index (its meta.json label)")
+    xy = index.xy()
+    if is_sensor_index(m):
+        sm = m["sensor_model"]
+        s: dict[str, object] = {"references": len(index), "dimension": index.dim, "factory": m.get("factory"),
+                                "sensors": "+".join(sm.get("sensors", [])), "digest": str(sm.get("sha256"))[:12],
+                                "label": m.get("label"), "places": len(set(labels.tolist())),
+                                "created": m.get("created"), "placerec_version": m.get("placerec_version"),
+                                "search_params": (m.get("search") or {}).get("search_params", "")}
+        return {**s, **_extent(xy)}
+    s = {
+        "references": len(index), "dimension": index.dim, "factory": m.get("factory"),
+        "model": m.get("model", {}).get("spec"), "digest": str(m.get("model", {}).get("digest"))[:12],
+        "input_size": m.get("model", {}).get("config", {}).get("input_size"),
+        "pooling": m.get("model", {}).get("config", {}).get("pooling"),
+        "projection": _projection(m.get("model", {}).get("config", {})),
+        "label": m.get("label"), "places": len(set(labels.tolist())),
+        "created": m.get("created"), "placerec_version": m.get("placerec_version"),
+        "geometry": m.get("geometry"),
+        "rotations": m.get("rotations", 1),  # yaw search of every query (1 for indexes built before it)
+        "search_params": (m.get("search") or {}).get("search_params", ""),
+        "recall_at_10_vs_flat": (m.get("search") or {}).get("recall_at_10_vs_flat", 1.0),
+        "backend": (m.get("backend") or {}).get("built_with", "not recorded"),
+    }
+    q = (m.get("backend") or {}).get("int8")
+    if q:
+        s["int8"] = _int8_text(q)
+    return {**s, **_extent(xy)}
+
+
+def _int8_text(q: dict[str, Any]) -> str:
+    """The int8 check of an index as one line, naming only what was measured (a fallback to fp32 before
+    the check ran has no cosine or timings, and prints none)."""
+    num = lambda k: isinstance(q.get(k), (int, float)) and math.isfinite(q[k])  # noqa: E731
+    parts = []
+    if num("cosine_min"):
+        parts.append(f"cosine to fp32 >= {q['cosine_min']:.4f}")
+    if q.get("recall_rows") and num("recall_at_1_int8") and num("recall_at_1_fp32"):
+        parts.append(f"recall@1 {100 * q['recall_at_1_int8']:.1f}% vs fp32 {100 * q['recall_at_1_fp32']:.1f}% "
+                     f"({q['recall_rows']} probes)")
+    if num("ms_per_image_int8") and num("ms_per_image_default"):
+        parts.append(f"{q['ms_per_image_int8']:.2f} vs {q.get('default_backend')} {q['ms_per_image_default']:.2f} "
+                     "ms/image")
+    head = "kept" if q.get("accepted") else f"not used ({q.get('why_not') or 'no reason recorded'})"
+    return head + (": " + ", ".join(parts) if parts else "")
+
+
+def _projection(cfg: dict[str, Any]) -> str:
+    """How the pooled descriptor is projected: none, learnt, or a whitening (``placerec adapt``)."""
+    if not cfg.get("proj_dim"):
+        return "none"
+    return f"{'whitening (placerec adapt)' if cfg.get('prenorm') else 'linear'}, {cfg['proj_dim']} dimensions"
+
+
+def _extent(xy: np.ndarray) -> dict[str, object]:
+    if not np.isfinite(xy).any():
+        return {}
+    return {"extent_m": {"x": [float(np.nanmin(xy[:, 0])), float(np.nanmax(xy[:, 0]))],
+                         "y": [float(np.nanmin(xy[:, 1])), float(np.nanmax(xy[:, 1]))]}}
+

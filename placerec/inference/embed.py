@@ -1,0 +1,369 @@
+"""Batch embedding of image files: the orchestration.
+
+Images are decoded and preprocessed in DataLoader worker processes (:mod:`placerec.core.workers`); the
+network runs through :mod:`placerec.inference.backends` (ONNX Runtime or torch, channels-last, optional bf16
+autocast). Vectors already in an embeddings store (:mod:`placerec.inference.features`: an explicit
+``--features`` folder, or the hidden cache, one store per embedder and preprocessing) are reused;
+only new or changed files are embedded, and they are appended to the store.
+
+Camera geometry lives in :mod:`placerec.data.camera`; the names below that moved there, to
+:mod:`placerec.inference.backends` and to :mod:`placerec.inference.features` are importable from here as before.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from placerec.core import progress
+from placerec.core.errors import OptionError, PlacerecError
+from placerec.core.workers import make_loader
+from placerec.data.camera import camera_json, resolve_geometry
+from placerec.data.manifest import Manifest
+from placerec.data.omni import CameraGeometry, load_and_preprocess, load_cropped, load_cropped_timed, normalise
+from placerec.inference.backends import prepare_model, run_model, use_onnx
+from placerec.inference.features import FeatureStore, StoreSpec, default_cache_dir, file_key, open_cache_store
+from placerec.models.embedder import EmbedderConfig, LoadedModel
+
+__all__ = [
+    "EmbedOptions", "EmbedResult", "ImageDataset", "camera_json", "default_cache_dir", "embed", "embed_files",
+    "embed_manifest", "prepare_model", "resolve_geometry", "run_model", "scan_images", "timed_input", "use_onnx",
+    "write_features",
+]
+
+log = logging.getLogger(__name__)
+
+FLUSH_EVERY = 2048  # embedded vectors per appended shard in a long run
+
+
+@dataclass(frozen=True)
+class EmbedOptions:
+    """How to run the embedder.
+
+    Attributes:
+        batch_size: images per forward pass.
+        workers: DataLoader worker processes decoding images (0: decode in this process).
+        bf16: bf16 autocast on CPU (about twice the throughput where the CPU supports it).
+        channels_last: NHWC memory layout (faster convolutions on CPU).
+        cache_dir: embedding cache folder, or None to disable caching.
+        skip_bad: warn about and skip unreadable images instead of stopping.
+        backend: ``onnx`` (ONNX Runtime), ``torch``, or ``auto``: the fastest of ONNX Runtime fp32,
+            torch fp32 and (where the CPU has bf16 units) torch bf16 whose vectors match fp32,
+            measured once per machine and embedder (:func:`placerec.inference.backends.choose`).
+        features: an embeddings folder (:mod:`placerec.inference.features`) to read vectors from and append new
+            ones to, in place of the cache; it must have been made by the same embedder.
+        int8: key of a loaded int8 embedder (:mod:`placerec.inference.quantize`); set with ``backend="onnx-int8"``
+            by an index built with ``--int8``. Its vectors never enter the cache or a features folder.
+    """
+
+    batch_size: int = 32
+    workers: int = 2
+    bf16: bool = False
+    channels_last: bool = True
+    cache_dir: Path | None = None
+    skip_bad: bool = False
+    backend: str = "auto"
+    features: Path | None = None
+    int8: str = ""
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1:
+            raise OptionError(f"--batch must be >= 1, got {self.batch_size}")
+        if self.workers < 0:
+            raise OptionError(f"--workers must be >= 0, got {self.workers}")
+        if self.backend not in ("auto", "onnx", "torch") and not (self.backend == "onnx-int8" and self.int8):
+            raise OptionError(f"--backend must be auto, onnx or torch, got {self.backend!r}")
+
+
+class ImageDataset(Dataset):
+    """Preprocessed images: item i -> ``(i, [3, S, S] float32 array or None, error or None)``."""
+
+    def __init__(self, files: Sequence[Path], geometry: CameraGeometry, size: int,
+                 mean: tuple[float, ...], std: tuple[float, ...]) -> None:
+        self.files = list(files)
+        self.geometry = geometry
+        self.size = size
+        self.mean = mean
+        self.std = std
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, i: int) -> tuple[int, np.ndarray | None, str | None]:
+        try:
+            return i, load_and_preprocess(self.files[i], self.geometry, self.size, self.mean, self.std), None
+        except PlacerecError as e:
+            return i, None, str(e)
+
+
+def collate_images(items: list[tuple[int, np.ndarray | None, str | None]]
+             ) -> tuple[list[int], torch.Tensor | None, list[tuple[int, str]]]:
+    ok = [(i, a) for i, a, e in items if a is not None]
+    errors = [(i, e) for i, a, e in items if e is not None]
+    batch = torch.from_numpy(np.stack([a for _, a in ok])) if ok else None
+    return [i for i, _ in ok], batch, errors
+
+
+class _CheckDataset(Dataset):
+    """Item i -> ``(i, error message or None)``: decode and crop only, nothing sent back."""
+
+    def __init__(self, files: Sequence[Path], geometry: CameraGeometry, size: int) -> None:
+        self.files, self.geometry, self.size = list(files), geometry, size
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, i: int) -> tuple[int, str | None]:
+        try:
+            load_cropped(self.files[i], self.geometry, self.size)
+            return i, None
+        except PlacerecError as e:
+            return i, str(e)
+
+
+def scan_images(manifest: Manifest, geometry: CameraGeometry, size: int, workers: int = 2, skip_bad: bool = False,
+                desc: str = "checking images") -> Manifest:
+    """Decode every image of ``manifest`` once (in ``workers`` processes) before a long run.
+
+    Returns the manifest without the bad images (only with ``skip_bad``; they are logged).
+
+    Raises:
+        PlacerecError: the first bad image, naming its manifest line, when ``skip_bad`` is off.
+    """
+    loader = make_loader(_CheckDataset(manifest.files, geometry, size), 16, workers if len(manifest) >= 64 else 0,
+                         collate_fn=list)
+    bad: list[int] = []
+    for items in progress.track(loader, total=(len(manifest) + 15) // 16, desc=desc):
+        for i, msg in items:
+            if msg is None:
+                continue
+            loc = f"{manifest.where(i)}: {msg.split(': ', 1)[-1]}"
+            if not skip_bad:
+                raise PlacerecError(f"{loc}; or pass --skip-bad to skip it")
+            log.warning("%s (skipped)", loc)
+            bad.append(i)
+    if not bad:
+        return manifest
+    log.warning("skipped %d bad image(s) of %d", len(bad), len(manifest))
+    if len(bad) == len(manifest):
+        raise PlacerecError(f"{manifest.source}: none of its {len(manifest)} image(s) is usable")
+    return manifest.subset(np.setdiff1d(np.arange(len(manifest)), bad))
+
+
+def timed_input(path: str | Path, geometry: CameraGeometry, cfg: EmbedderConfig
+                ) -> tuple[torch.Tensor, float, float]:
+    """One image as a network input ``[1, 3, S, S]``, with the seconds spent decoding and preprocessing
+    (:func:`~placerec.data.omni.load_cropped_timed`: the same decode and crop as every other path)."""
+    crop, t_load, t_crop = load_cropped_timed(path, geometry, cfg.input_size)
+    t1 = time.perf_counter()
+    x = torch.from_numpy(normalise(crop, cfg.mean, cfg.std))[None]
+    return x, t_load, t_crop + time.perf_counter() - t1
+
+
+@dataclass
+class EmbedResult:
+    """What :func:`embed` returns.
+
+    Attributes:
+        vectors: ``[N, D]`` float32; rows of bad images (only with ``skip_bad``) are zero.
+        ok: ``[N]`` bool, False for those rows.
+        reused: how many vectors came from the store (cache or ``--features``).
+        embedded: how many were computed now.
+        appended: how many new vectors were written to the store.
+        store: the store used, or None.
+    """
+
+    vectors: np.ndarray
+    ok: np.ndarray
+    reused: int = 0
+    embedded: int = 0
+    appended: int = 0
+    store: FeatureStore | None = None
+
+
+def _open_store(model: LoadedModel, geometry: CameraGeometry, options: EmbedOptions) -> FeatureStore | None:
+    if (options.features is None and options.cache_dir is None) or options.backend == "onnx-int8":
+        return None
+    spec = StoreSpec.of(model, geometry, options.bf16)
+    if options.features is not None:
+        return FeatureStore.create(options.features, spec)  # refuses another embedder's store
+    return open_cache_store(options.cache_dir, spec) if options.cache_dir is not None else None
+
+
+def embed(
+    model: LoadedModel,
+    files: Sequence[Path],
+    geometry: CameraGeometry,
+    options: EmbedOptions = EmbedOptions(),
+    where: Callable[[int], str] | None = None,
+    desc: str = "embedding",
+) -> EmbedResult:
+    """Embed image files, reusing and extending the store that ``options`` name (see the module docstring).
+
+    Raises:
+        PlacerecError: an image is unreadable and ``skip_bad`` is off, or ``options.features`` names a store
+            made by another embedder (or geometry, or bf16 setting), or a damaged one.
+    """
+    from placerec.inference.backends import effective_options
+
+    options = effective_options(model, options)  # auto: the backend measured fastest on this machine
+    files = [Path(f) for f in files]
+    n = len(files)
+    cfg = model.config
+    out = np.zeros((n, model.embedder.dim), dtype=np.float32)
+    ok = np.zeros(n, dtype=bool)
+
+    store = _open_store(model, geometry, options)
+    keys: list[str | None] = [None] * n
+    if store is not None:
+        for i, f in enumerate(files):
+            try:
+                keys[i] = key = file_key(f)
+            except OSError:
+                continue  # reported when it is decoded
+            hit = store.get(key)
+            if hit is not None:
+                out[i] = hit
+                ok[i] = True
+        if ok.any():
+            log.info("%s: %d of %d image(s) already embedded", "embedding cache" if options.features is None
+                     else options.features, int(ok.sum()), n)
+    reused = int(ok.sum())
+    todo = np.flatnonzero(~ok)
+    pending: list[int] = []  # rows embedded now and not yet written to the store
+    appended = 0
+
+    def flush() -> None:
+        nonlocal appended
+        done = [(r, k) for r in pending if (k := keys[r]) is not None]
+        pending.clear()
+        if store is None or not done:
+            return
+        rows = [r for r, _ in done]
+        try:
+            appended += store.append([k for _, k in done], out[rows], [files[r] for r in rows])
+        except OSError as e:
+            if options.features is not None:
+                raise
+            log.warning("embedding cache %s not written (%s)", store.path, e)
+
+    if len(todo):
+        ds = ImageDataset([files[i] for i in todo], geometry, cfg.input_size, cfg.mean, cfg.std)
+        workers = options.workers if len(todo) >= 4 * options.batch_size else 0
+        loader = make_loader(ds, options.batch_size, workers, collate_fn=collate_images)
+        prepare_model(model, options)
+        bad = 0
+        n_batches = (len(todo) + options.batch_size - 1) // options.batch_size
+        try:
+            for idx, batch, errors in progress.track(loader, total=n_batches, desc=desc):
+                for j, msg in errors:
+                    i = int(todo[j])
+                    loc = where(i) if where else str(files[i])
+                    if not options.skip_bad:
+                        raise PlacerecError(f"{loc}: {msg.split(': ', 1)[-1]}")
+                    log.warning("%s: %s (skipped)", loc, msg.split(": ", 1)[-1])
+                    bad += 1
+                if batch is None:
+                    continue
+                vecs = run_model(model, batch, options)
+                rows = todo[np.asarray(idx, dtype=np.int64)]
+                out[rows] = vecs
+                ok[rows] = True
+                pending.extend(rows.tolist())
+                if len(pending) >= FLUSH_EVERY:  # a long run that stops keeps what it did
+                    flush()
+        except BaseException:
+            try:
+                flush()
+            except Exception as e:  # the first error is the one to report
+                log.warning("could not keep the vectors embedded so far (%s)", e)
+            raise
+        if bad:
+            log.warning("skipped %d image(s) of %d that could not be used (unreadable, or another frame size)", bad, n)
+    flush()
+    return EmbedResult(out, ok, reused=reused, embedded=int(ok.sum()) - reused, appended=appended, store=store)
+
+
+def embed_files(
+    model: LoadedModel,
+    files: Sequence[Path],
+    geometry: CameraGeometry,
+    options: EmbedOptions = EmbedOptions(),
+    where: Callable[[int], str] | None = None,
+    desc: str = "embedding",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Embed image files (:func:`embed`).
+
+    Returns:
+        ``(embeddings [N, D] float32, ok [N] bool)``; rows of bad images (only with
+        ``skip_bad``) are zero and ``ok`` is False there.
+
+    Raises:
+        PlacerecError: an image is unreadable and ``skip_bad`` is off.
+    """
+    r = embed(model, files, geometry, options, where=where, desc=desc)
+    return r.vectors, r.ok
+
+
+def embed_manifest(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry,
+                   options: EmbedOptions = EmbedOptions(), desc: str = "embedding"
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`embed_files` over a manifest, with errors naming the manifest line."""
+    return embed_files(model, manifest.files, geometry, options, where=manifest.where, desc=desc)
+
+
+def write_features(
+    manifest_path: str | Path,
+    out: str | Path,
+    model: str = "efficientnet_lite0",
+    options: EmbedOptions = EmbedOptions(),
+    geometry: CameraGeometry | None = None,
+    weights: str | None = None,
+    input_size: int | None = None,
+    pooling: str = "gem",
+    split: str | None = None,
+) -> EmbedResult:
+    """``placerec embed``: embed a manifest into the features folder ``out`` (created, or appended to).
+
+    Args:
+        model: a registry name, a placerec checkpoint, or an index directory (its own embedder and,
+            unless the manifest has a ``camera.json`` or ``geometry`` is given, its geometry: the
+            vectors ``placerec evaluate INDEX --features OUT`` can reuse).
+
+    Raises:
+        PlacerecError: ``out`` holds another embedder's vectors, or any input is bad.
+    """
+    from placerec.core.outputs import claim, path_inputs
+    from placerec.data.manifest import read_manifest
+    from placerec.index.store import STAGE_META, is_index_dir
+    from placerec.inference.features import FEATURES
+    from placerec.models.embedder import load_model, load_recorded_model
+
+    claim(out, FEATURES, [manifest_path, *path_inputs(model), *path_inputs(weights)], continues=True)
+    from placerec.training.pretext import MAX_SIZE
+
+    if input_size is not None and not 32 <= input_size <= MAX_SIZE:
+        raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
+    manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
+    if is_index_dir(Path(model)):
+        from placerec.index import PlaceIndex
+
+        index = PlaceIndex.load(model, require=STAGE_META)
+        loaded = load_recorded_model(index.meta["model"], str(model))
+        if geometry is None and not camera_json(manifest).is_file():
+            geo = CameraGeometry.from_dict(index.meta["geometry"])
+        else:
+            geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
+    else:
+        size = {"input_size": input_size} if input_size is not None else {}  # else load_model's default, as build
+        loaded = load_model(model, weights=weights, pooling=pooling, **size)
+        geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
+    return embed(loaded, manifest.files, geo, replace(options, features=Path(out)), where=manifest.where,
+                 desc="embedding")

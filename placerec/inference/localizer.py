@@ -1,0 +1,310 @@
+"""One interface for "where was this image taken?", whatever answers it.
+
+A :class:`Localizer` turns images into :class:`QueryResult` objects: ranked candidates (place
+label, position, score) and one voted :class:`~placerec.inference.vote.Answer`. Two implementations:
+
+- :class:`placerec.inference.query.IndexLocalizer`: an index directory (embed, k-NN search, vote);
+- :class:`placerec.inference.predict.CheckpointLocalizer`: a ``classify`` checkpoint (its top-k places)
+  or a ``regress`` checkpoint (x,y directly), no index.
+
+``query``, ``evaluate``, the benchmarks (and later tracking) use only this interface; the base
+class does the batching and the per-stage timing, an implementation supplies the network
+output of a batch (``outputs``), the ranked candidates (``search``) and the answer of one query
+(``answer``). :func:`open_localizer` picks the implementation from the path.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from placerec.core.errors import OptionError, PlacerecError
+from placerec.data.omni import CameraGeometry, yaw_matrix
+from placerec.inference.embed import EmbedOptions, timed_input
+from placerec.inference.vote import Answer
+from placerec.models.embedder import LoadedModel
+
+log = logging.getLogger(__name__)
+
+STAGES = ("load", "preprocess", "embed", "search", "vote")
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Ranked candidates of a batch of queries, ``K`` per query (padding: id -1, label "").
+
+    Attributes:
+        ids: ``[Q, K]`` reference ids (index) or class indices (classifier).
+        scores: ``[Q, K]`` L2 distances (index: lower is better) or probabilities (classifier).
+        labels: ``[Q, K]`` place labels (object array).
+        xy: ``[Q, K, 2]`` positions, metres (NaN where unknown).
+    """
+
+    ids: np.ndarray
+    scores: np.ndarray
+    labels: np.ndarray
+    xy: np.ndarray
+
+    @classmethod
+    def of_references(cls, ids: np.ndarray, scores: np.ndarray, labels: np.ndarray, xy: np.ndarray) -> Candidates:
+        """Candidates of reference ids ``[Q, K]`` (-1: padding) given every reference's label ``[N]``
+        and position ``[N, 2]``."""
+        ok = ids >= 0
+        return cls(ids, scores, np.where(ok, labels[np.maximum(ids, 0)], ""),
+                   np.where(ok[..., None], xy[np.maximum(ids, 0)], np.nan))
+
+
+@dataclass
+class QueryResult:
+    """One query: its ranked candidates, the voted answer, and (when timed) seconds per stage.
+
+    ``neighbors`` holds the first ``k`` candidates as JSON-ready dicts; ``key`` is their name in
+    :meth:`to_dict` (``neighbors`` for an index, ``candidates`` for a classifier).
+    """
+
+    query: str
+    answer: Answer
+    ids: np.ndarray
+    scores: np.ndarray
+    labels: np.ndarray
+    xy: np.ndarray
+    neighbors: list[dict[str, Any]] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    key: str = "neighbors"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"query": self.query, self.key: self.neighbors, "answer": self.answer.to_dict()}
+
+
+class Localizer(ABC):
+    """Images in, :class:`QueryResult` out.
+
+    Attributes:
+        model: the embedder (and checkpoint) that sees the images.
+        geometry: the camera geometry images are cropped with.
+        options: batching, backend and precision.
+        k: candidates shown per query (and, for an index, neighbours that vote).
+        mode: ``retrieval``, ``classify`` or ``regress``.
+        label_kind: what the answers name (``cell``, ``section``, ``grid:S``).
+    """
+
+    model: LoadedModel
+    geometry: CameraGeometry
+    options: EmbedOptions
+    k: int
+    mode: str
+    label_kind: str
+
+    # -- what an implementation supplies
+    @abstractmethod
+    def outputs(self, batch: torch.Tensor) -> np.ndarray:
+        """Network output of a preprocessed batch ``[B, 3, S, S]`` (embeddings, probabilities or x,y)."""
+
+    @abstractmethod
+    def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
+                          use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(outputs ``[Q, ...]``, ``ok [Q]``) of image files; a bad file raises unless ``skip_bad``.
+        ``use_cache``: read and extend the embedding cache / features file of ``options`` where the
+        implementation has one (evaluation does; a robot's query loop must not grow it)."""
+
+    @abstractmethod
+    def search(self, outputs: np.ndarray, n: int) -> Candidates:
+        """The ``n`` best candidates of each query (fewer where there are fewer places)."""
+
+    @abstractmethod
+    def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
+        """Query ``i``'s answer and its first ``k`` candidates as dicts."""
+
+    @abstractmethod
+    def place_labels(self, kind: str) -> np.ndarray:
+        """The label of every place this localizer can name, as ``kind`` (raises if it cannot)."""
+
+    @property
+    @abstractmethod
+    def place_xy(self) -> np.ndarray:
+        """``[P, 2]`` positions of the places (references or class centres), metres."""
+
+    result_key: str = "neighbors"
+
+    @contextmanager
+    def single_view(self) -> Iterator[Localizer]:
+        """Within it, each image is matched as it is, with no yaw search of the localizer's own: for a
+        caller that turns the images itself and needs to know which turn matched (the tracker)."""
+        yield self
+
+    # -- shared
+    def results(self, outputs: np.ndarray, names: list[str], n: int | None = None) -> list[QueryResult]:
+        """Results of outputs already computed, with ``max(k, n)`` candidates each."""
+        c = self.search(outputs, max(self.k, n or self.k))
+        res = []
+        for i, name in enumerate(names):
+            ans, nbs = self.answer(c, i)
+            res.append(QueryResult(name, ans, c.ids[i], c.scores[i], c.labels[i], c.xy[i], nbs, key=self.result_key))
+        return res
+
+    def query(self, paths: list[str | Path], n: int | None = None, skip_bad: bool = False) -> list[QueryResult]:
+        """Batch query of image files: a bad file (unreadable, or another frame size) raises, naming it,
+        or with ``skip_bad`` is left out of the results with a warning."""
+        files = [Path(p) for p in paths]
+        out, ok = self.outputs_for_files(files, skip_bad=skip_bad)
+        if not ok.all():
+            if not ok.any():
+                raise PlacerecError(f"none of the {len(files)} query image(s) could be used (see the warnings)")
+            out, files = out[ok], [f for f, good in zip(files, ok) if good]
+        return self.results(out, [str(p) for p in files], n)
+
+    def input_geometry(self, files: list[Path]) -> CameraGeometry:
+        """The geometry inputs are cut with; a model without numbers (``--geometry frame``) is first
+        completed by detection on ``files`` (:func:`placerec.data.camera.complete`), once."""
+        from placerec.data.camera import complete
+
+        self.geometry = complete(self.geometry, files)
+        return self.geometry
+
+    def query_timed(self, path: str | Path) -> QueryResult:
+        """One image end to end at batch 1, with the seconds of each of :data:`STAGES`."""
+        x, t_load, t_pre = timed_input(path, self.input_geometry([Path(path)]), self.model.config)
+        t2 = time.perf_counter()
+        out = self.outputs(x)
+        t3 = time.perf_counter()
+        c = self.search(out, self.k)
+        t4 = time.perf_counter()
+        ans, nbs = self.answer(c, 0)
+        t5 = time.perf_counter()
+        return QueryResult(str(path), ans, c.ids[0], c.scores[0], c.labels[0], c.xy[0], nbs,
+                           dict(zip(STAGES, (t_load, t_pre, t3 - t2, t4 - t3, t5 - t4))), key=self.result_key)
+
+
+def open_localizer(path: str | Path, k: int = 5, options: EmbedOptions = EmbedOptions(), **kw: Any) -> Localizer:
+    """An :class:`IndexLocalizer` for an index directory, a :class:`CheckpointLocalizer` for a checkpoint.
+
+    Keywords only one kind takes: ``weighting``, ``threshold``, ``search_params`` (index),
+    ``rotations`` (checkpoint); ``geometry`` for both.
+    """
+    p = Path(path)
+    if p.is_file() and p.suffix.lower() in (".csv", ".json", ".txt", ".jpg", ".jpeg", ".png", ".faiss", ".npz"):
+        raise PlacerecError(f"{p}: neither an index directory nor a placerec checkpoint (.pt); pass an index "
+                            "built by placerec index build or a checkpoint written by placerec train")
+    if p.is_file():
+        from placerec.inference.predict import CheckpointLocalizer
+
+        ck_kw = {n: v for n, v in kw.items() if n in ("geometry", "rotations")}
+        if kw.get("threshold") is not None or kw.get("search_params"):
+            raise OptionError(f"{p}: --threshold and --search-params apply to an index, not to a checkpoint")
+        return CheckpointLocalizer(path, k=k, options=options, **ck_kw)
+    from placerec.inference.query import IndexLocalizer
+
+    ix_kw = {n: v for n, v in kw.items() if n in ("geometry", "weighting", "threshold", "search_params")}
+    if kw.get("rotations", 1) != 1:
+        raise OptionError(f"{p}: --rotations applies to a classify or regress checkpoint, not to an index")
+    return IndexLocalizer(path, k=k, options=options, **ix_kw)
+
+
+def merge_candidates(per_view: list[Candidates], n: int, lower_is_better: bool) -> tuple[Candidates, np.ndarray]:
+    """One ranked list per query from the candidates of several views (rotations) of it: each
+    place id keeps its best score over the views, then the best ``n``; and ``[Q, n]`` the view
+    each kept candidate came from (-1: padding)."""
+    ids = np.concatenate([c.ids for c in per_view], 1)
+    sc = np.concatenate([c.scores for c in per_view], 1).astype(np.float64)
+    labels = np.concatenate([c.labels for c in per_view], 1)
+    xy = np.concatenate([c.xy for c in per_view], 1)
+    key = np.where(ids >= 0, sc if lower_is_better else -sc, np.inf)
+    order = np.argsort(key, axis=1, kind="stable")
+    q = len(ids)
+    out_ids = np.full((q, n), -1, dtype=np.int64)
+    out_sc = np.full((q, n), np.nan)
+    out_lab = np.full((q, n), "", dtype=object)
+    out_xy = np.full((q, n, 2), np.nan)
+    out_view = np.full((q, n), -1, dtype=np.int64)
+    k = per_view[0].ids.shape[1]
+    for i in range(q):
+        seen: set[int] = set()
+        j = 0
+        for c in order[i]:
+            r = int(ids[i, c])
+            if r < 0 or r in seen:
+                continue
+            seen.add(r)
+            out_ids[i, j], out_sc[i, j], out_lab[i, j], out_xy[i, j] = r, sc[i, c], labels[i, c], xy[i, c]
+            out_view[i, j] = c // k
+            j += 1
+            if j == n:
+                break
+    return Candidates(out_ids, out_sc, out_lab, out_xy), out_view
+
+
+def usable_rotations(rotations: int, geometry: CameraGeometry) -> int:
+    """``rotations``, or 1 (said in the log) for a camera with no yaw to turn (``perspective``)."""
+    if rotations > 1 and geometry.yaw == "none":
+        log.info("a perspective camera has no yaw symmetry: each frame is matched as it is (1 rotation)")
+        return 1
+    return rotations
+
+
+def rotated_views(batch: torch.Tensor, n: int, geometry: CameraGeometry | None = None) -> list[torch.Tensor]:
+    """The batch turned by 0, 360/n, 2*360/n, ... degrees of yaw (test-time yaw averaging: a heading
+    change alone should not change the place): rotated about the image centre (circle models),
+    about the circle's centre in the frame's own pixels (``frame``), circularly shifted
+    (``equirect``); a ``perspective`` camera has no yaw to average over."""
+    if n == 1:
+        return [batch]
+    kind = geometry.yaw if geometry is not None else "rotate"
+    if kind == "none":
+        raise OptionError(f"--rotations {n}: a perspective camera has no yaw symmetry (turning changes what it sees); "
+                          "use --rotations 1")
+    width = batch.shape[3]
+    geo = geometry if geometry is not None else CameraGeometry(cx=0.0, cy=0.0, r_outer=1.0)  # about the centre
+    # F.affine_grid maps output to input in normalised coordinates (align_corners=False): the inverse of the
+    # augmentation's OpenCV map (omni.yaw_matrix, input to output pixels), so both paths turn alike
+    norm = np.array([[2 / width, 0, 1 / width - 1], [0, 2 / width, 1 / width - 1], [0, 0, 1]])
+    views = []
+    for i in range(n):
+        if kind == "shift":
+            rolled = torch.roll(batch, int(round(i * width / n)), dims=3)
+            views.append(rolled.contiguous(memory_format=torch.channels_last))
+            continue
+        forward = np.vstack([yaw_matrix(geo, width, 360.0 * i / n), [0.0, 0.0, 1.0]])
+        theta = torch.tensor((norm @ np.linalg.inv(forward) @ np.linalg.inv(norm))[:2], dtype=batch.dtype)
+        grid = F.affine_grid(theta.expand(len(batch), 2, 3), list(batch.shape), align_corners=False)
+        views.append(F.grid_sample(batch, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+                     .contiguous(memory_format=torch.channels_last))
+    return views
+
+
+def outputs_of_files(loc: Localizer, files: list[Path], options: EmbedOptions, desc: str
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(``loc.outputs`` of each image file ``[Q, ...]``, ``ok [Q]``), batched in this process with no
+    cache: the path of outputs that are not one embedding per file (class scores, yaw-searched
+    embeddings). A bad file raises unless ``options.skip_bad``."""
+    from torch.utils.data import DataLoader
+
+    from placerec.core import progress
+    from placerec.inference.embed import ImageDataset, collate_images
+
+    cfg = loc.model.config
+    ds = ImageDataset(files, loc.input_geometry(files), cfg.input_size, cfg.mean, cfg.std)
+    dl = DataLoader(ds, batch_size=options.batch_size, collate_fn=collate_images, num_workers=0)
+    out: np.ndarray | None = None
+    ok = np.zeros(len(files), dtype=bool)
+    for idx, batch, errors in progress.track(dl, desc=desc):
+        for j, msg in errors:  # as embed() reports them
+            if not options.skip_bad:
+                raise PlacerecError(f"{files[j]}: {msg.split(': ', 1)[-1]}")
+            log.warning("%s: %s (skipped)", files[j], msg.split(": ", 1)[-1])
+        if len(idx):
+            vals = loc.outputs(batch)
+            if out is None:
+                out = np.full((len(files), *vals.shape[1:]), np.nan, dtype=vals.dtype)
+            out[idx] = vals
+            ok[idx] = True
+    return (out if out is not None else np.zeros((len(files), 0))), ok

@@ -1,0 +1,151 @@
+"""Stage: where is this image? Embed, search the index, vote (``placerec query``).
+
+:class:`IndexLocalizer` is the index implementation of :class:`placerec.inference.localizer.Localizer`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from placerec.core.errors import PlacerecError
+from placerec.data.manifest import place_labels
+from placerec.data.omni import CameraGeometry
+from placerec.index import PlaceIndex
+from placerec.index.store import STAGE_META, meta_fields, recorded_label, set_search_params
+from placerec.inference.embed import EmbedOptions, embed_files, prepare_model, run_model
+from placerec.inference.localizer import (
+    Candidates,
+    Localizer,
+    merge_candidates,
+    outputs_of_files,
+    rotated_views,
+    usable_rotations,
+)
+from placerec.inference.vote import Answer, check_vote_options, vote
+from placerec.models.embedder import LoadedModel, load_recorded_model
+
+
+class IndexLocalizer(Localizer):
+    """An index with its embedder: embed, k-NN search, vote (:class:`~placerec.inference.localizer.Localizer`).
+
+    Args:
+        index_dir: an index directory; its ``meta.json`` names the embedder, geometry and labels.
+        k: neighbours that vote.
+        threshold: L2 distance above which the answer is "unknown place".
+    """
+
+    mode = "retrieval"
+    result_key = "neighbors"
+
+    def __init__(self, index_dir: str | Path, k: int = 5, weighting: str = "inverse",
+                 threshold: float | None = None, options: EmbedOptions = EmbedOptions(),
+                 geometry: CameraGeometry | None = None, search_params: str | None = None,
+                 rotations: int | None = None) -> None:
+        check_vote_options(k, threshold)
+        self.index_dir = Path(index_dir)
+        self.index = PlaceIndex.load(self.index_dir, require=STAGE_META)
+        if len(self.index) == 0:
+            raise PlacerecError(f"{index_dir}: the index holds no references; add some with placerec index add")
+        if search_params:
+            set_search_params(self.index.index, search_params)
+        with meta_fields(self.index_dir):  # what the index recorded: a damaged field names meta.json
+            self.model: LoadedModel = load_recorded_model(self.index.meta["model"], str(self.index_dir))
+            self.geometry = geometry or CameraGeometry.from_dict(self.index.meta["geometry"])
+            self.label_kind = recorded_label(self.index.meta, self.index_dir)
+            recorded = self.index.meta.get("rotations", 1)
+            if isinstance(recorded, bool) or not isinstance(recorded, int) or not 1 <= recorded <= 36:
+                raise PlacerecError(f"rotations {recorded!r} is not a whole number 1..36")
+            if not isinstance(self.index.meta.get("backend", {}), dict):
+                raise PlacerecError(f"backend {self.index.meta['backend']!r} is not the record of an embedder")
+        self.labels = place_labels(self.index.references, self.index.columns, self.label_kind, str(index_dir))
+        self.xy = self.index.xy()
+        self.k = k
+        # yaw search: each query is matched at this many rotations (a robot passes a place facing any
+        # way; its references may all face one); meta.json records the build's choice
+        self.rotations = usable_rotations(int(rotations or recorded), self.geometry)
+        self.weighting = weighting
+        self.threshold = threshold
+        from placerec.inference.backends import effective_options
+        from placerec.inference.build import index_options, refs_in_bf16
+
+        prepare_model(self.model, options)
+        with meta_fields(self.index_dir):
+            options = index_options(self.index, options, str(index_dir))  # its int8 embedder, if it has one
+        # auto: measured on this machine at batch 1, as frames arrive (ResNet18 224 px, 2-core Xeon with AMX:
+        # bf16 is 2x faster than ONNX Runtime at batch 8, slower at batch 1)
+        self.options = replace(effective_options(self.model, replace(options, batch_size=1),
+                                                 allow_bf16=refs_in_bf16(self.index)),
+                               batch_size=options.batch_size)
+
+    @property
+    def place_xy(self) -> np.ndarray:
+        return self.xy
+
+    def place_labels(self, kind: str) -> np.ndarray:
+        if kind == self.label_kind:
+            return self.labels
+        return place_labels(self.index.references, self.index.columns, kind, str(self.index_dir))
+
+    @contextmanager
+    def single_view(self) -> Iterator[IndexLocalizer]:
+        rotations, self.rotations = self.rotations, 1
+        try:
+            yield self
+        finally:
+            self.rotations = rotations
+
+    def outputs(self, batch: torch.Tensor) -> np.ndarray:
+        """``[B, D]`` embeddings, or with :attr:`rotations` R > 1 ``[B, R * D]``: the embeddings of the
+        R yaw rotations of each image side by side (:meth:`search` splits them)."""
+        if self.rotations == 1:
+            return run_model(self.model, batch, self.options)
+        views = torch.cat(rotated_views(batch, self.rotations, self.geometry))  # view-major: row r * B + i
+        out = run_model(self.model, views, self.options)
+        return out.reshape(self.rotations, len(batch), -1).transpose(1, 0, 2).reshape(len(batch), -1)
+
+    def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
+                          use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        opts = replace(self.options, skip_bad=skip_bad)
+        if not use_cache or self.rotations > 1:  # the cache holds one vector per file, unturned
+            opts = replace(opts, cache_dir=None, features=None)
+        if self.rotations == 1:
+            return embed_files(self.model, files, self.input_geometry(files), opts, desc=desc)
+        return outputs_of_files(self, files, opts, f"{desc} x {self.rotations} rotations")
+
+    def search(self, outputs: np.ndarray, n: int) -> Candidates:
+        """The ``n`` nearest references; with rotations, each reference at its best rotation of the query."""
+        if self.rotations == 1 or outputs.shape[1] == self.model.embedder.dim:
+            dist, ids = self.index.search(outputs, n)
+            return Candidates.of_references(ids, dist, self.labels, self.xy)
+        per_view = outputs.reshape(len(outputs), self.rotations, -1).transpose(1, 0, 2)
+        dist, ids = self.index.search(np.ascontiguousarray(per_view.reshape(-1, per_view.shape[2])), n)
+        b = len(outputs)
+        views = [Candidates.of_references(ids[r * b:(r + 1) * b], dist[r * b:(r + 1) * b], self.labels, self.xy)
+                 for r in range(self.rotations)]
+        return merge_candidates(views, n, lower_is_better=True)[0]
+
+    def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
+        ids, dist = cands.ids[i, : self.k], cands.scores[i, : self.k]
+        return vote(ids, dist, self.labels, self.xy, self.weighting, self.threshold), self.neighbors(ids, dist)
+
+    def neighbors(self, ids: np.ndarray, dist: np.ndarray) -> list[dict[str, Any]]:
+        out = []
+        for rank, (i, d) in enumerate(zip(ids, dist)):
+            if i < 0:
+                continue
+            r = self.index.references[int(i)]
+            x, y = self.xy[int(i)]
+            out.append({"rank": rank + 1, "id": int(i), "path": r.get("path"),
+                        "distance": float(np.sqrt(np.maximum(d, 0.0))),  # L2, what --threshold compares
+                        "x": None if not np.isfinite(x) else float(x),
+                        "y": None if not np.isfinite(y) else float(y),
+                        "cell": r.get("cell") or (self.labels[int(i)] if self.label_kind != "section" else None),
+                        "section": r.get("section")})
+        return out

@@ -1,0 +1,482 @@
+"""Place models of other sensors and their fusion (``placerec train --sensors``, ``placerec evaluate``).
+
+One model type serves every case: :class:`~placerec.models.sensors.FusionNet` with one encoder per
+named sensor (one sensor: a per-sensor model; several: fusion with sensor dropout). Tasks:
+``classify`` (cells or sections, cross-entropy), ``regress`` (x,y in metres, L1 on standardised
+coordinates) and ``embed`` (an L2-normalised descriptor for an index of sensor readings,
+:mod:`placerec.sensor_index`; losses as the image embedding's: ``ce``, a cosine classifier over places,
+or ``triplet``, batch-hard triplets on batches of 4 samples per place). The training loop, log, plot
+and resume are :func:`placerec.training.trainer.fit`'s.
+
+Checkpoint (``torch.save`` of a dict, format ``placerec.sensor_model``): the sensors, task, label,
+encoder settings, input shapes, classes with their mean x,y (classify) or the coordinate mean and
+scale (regress), the frozen camera embedder's name and input size, the state dict (the cosine
+classifier of an ``ce`` embedding apart, as ``classifier_state``) and the history.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from placerec.core.errors import OptionError, PlacerecError
+from placerec.core.io import save_torch, torch_load, write_json
+from placerec.data.manifest import Manifest, place_labels, read_manifest
+from placerec.models.sensors import FusionNet
+from placerec.sensors.data import POINTS, SENSORS, SensorData, load_sensor_data
+from placerec.training.tasks.embed import LOSSES, batch_hard_triplet, pk_order
+from placerec.training.tasks.labelled import split_rows
+from placerec.training.trainer import OptimConfig, RunFiles, Task, fit, seeded_order
+
+log = logging.getLogger(__name__)
+
+SENSOR_FORMAT = "placerec.sensor_model"
+SENSOR_VERSION = 1
+TASKS = ("classify", "regress", "embed")
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """What a sensor model is (see the module docstring)."""
+
+    sensors: tuple[str, ...] = ("uwb",)
+    task: str = "classify"
+    label: str = "cell"
+    lidar_encoder: str = "range"
+    dim: int = 128
+    drop: float = 0.5  # sensor dropout (early fusion only)
+    fusion: str = "late"  # several sensors: late (a model per sensor, posteriors multiplied) or early (one net)
+    camera_model: str = "efficientnet_lite0"
+    camera_size: int = 128
+    val_fraction: float = 0.1
+    embed_loss: str = "ce"  # embed: ce (cosine classifier over places) or triplet
+    embed_dim: int = 128  # embed: descriptor dimension
+    lidar_points: int = POINTS  # points per sweep for the point encoder (a VLP-16 sweep has ~29k)
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise OptionError(f"--task {self.task}: sensor models do {', '.join(TASKS)}")
+        if self.task == "embed" and self.embed_loss not in LOSSES:
+            raise OptionError(f"--embed-loss must be one of {', '.join(LOSSES)}, got {self.embed_loss!r}")
+        if not 16 <= self.lidar_points <= 200_000:
+            raise OptionError(f"--lidar-points must lie in [16, 200000], got {self.lidar_points}")
+        if not 2 <= self.embed_dim <= 4096:
+            raise OptionError(f"--proj-dim must lie in [2, 4096] for a sensor embedding, got {self.embed_dim}")
+        if self.lidar_encoder not in ("range", "points"):
+            raise OptionError(f"--lidar-encoder must be range or points, got {self.lidar_encoder!r}")
+        if not 0 <= self.drop < 1:
+            raise OptionError(f"--sensor-dropout must lie in [0, 1), got {self.drop}")
+        if self.fusion not in ("late", "early"):
+            raise OptionError(f"--fusion must be late or early, got {self.fusion!r}")
+        if self.fusion == "late" and self.task != "classify" and len(self.sensors) > 1:
+            raise OptionError(f"--fusion late combines class posteriors: --task {self.task} with several sensors "
+                              "needs --fusion early (one network, one answer)")
+
+
+def _tensors(data: SensorData, sensors: tuple[str, ...], idx: np.ndarray
+             ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    inputs = {s: torch.from_numpy(np.ascontiguousarray(data.values[s][idx])) for s in sensors}
+    present = torch.from_numpy(np.stack([data.present[s][idx] for s in sensors], 1))
+    return inputs, present
+
+
+@dataclass
+class Targets:
+    values: np.ndarray  # [N] class index (-1 unknown) or [N, 2] standardised x,y
+    head: dict[str, Any] = field(default_factory=dict)
+
+
+def make_targets(manifest: Manifest, spec: SensorSpec, tr: np.ndarray) -> Targets:
+    xy = np.array([[number(r.get("x")), number(r.get("y"))] for r in manifest.rows], np.float64)
+    if spec.task == "regress":  # classify and embed: places
+        if not np.isfinite(xy[tr]).all():
+            raise PlacerecError(f"{manifest.source}: regress needs finite x and y on every training row")
+        mean, scale = xy[tr].mean(0), xy[tr].std(0) + 1e-6
+        return Targets(((xy - mean) / scale).astype(np.float32), {"mean": mean.tolist(), "scale": scale.tolist()})
+    labels = place_labels(manifest.rows, manifest.columns, spec.label, str(manifest.source))
+    classes = sorted(set(labels[tr].tolist()), key=lambda c: (len(c), c))
+    index = {c: i for i, c in enumerate(classes)}
+    y = np.array([index.get(c, -1) for c in labels], np.int64)
+    class_xy = [np.nanmean(xy[tr][labels[tr] == c], 0).tolist() if np.isfinite(xy).any() else [np.nan, np.nan]
+                for c in classes]
+    return Targets(y, {"classes": classes, "class_xy": class_xy})
+
+
+def number(v: Any) -> float:
+    """A manifest field as a float (NaN where empty or not a number)."""
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+class SensorTask(Task):
+    def __init__(self, net: FusionNet, data: SensorData, targets: Targets, tr: np.ndarray, va: np.ndarray,
+                 spec: SensorSpec, optim: OptimConfig, meta: dict[str, Any]) -> None:
+        from torch import nn
+
+        from placerec.models.heads import CosineClassifier
+
+        self.body, self.data, self.targets, self.tr, self.va = net, data, targets, tr, va
+        self.spec, self.optim, self.meta = spec, optim, meta
+        self.classifier = (CosineClassifier(spec.embed_dim, len(targets.head["classes"]))
+                           if spec.task == "embed" and spec.embed_loss == "ce" else None)
+        self.net = net if self.classifier is None else nn.ModuleDict({"body": net, "classifier": self.classifier})
+        self.name = f"{spec.task} ({'+'.join(spec.sensors)})"
+        self.monitor = {"classify": "val_acc", "regress": "val_l1_m", "embed": "val_recall1"}[spec.task]
+        self.mode = "min" if spec.task == "regress" else "max"
+
+    def batches(self, epoch: int) -> list[np.ndarray]:
+        if self.spec.task == "embed" and self.spec.embed_loss == "triplet":  # 4 samples per place (positives)
+            order = self.tr[pk_order(self.targets.values[self.tr], 4, self.optim.seed, epoch)]
+        else:
+            order = self.tr[seeded_order(len(self.tr), self.optim.seed, epoch)]
+        b = self.optim.batch
+        return [order[i:i + b] for i in range(0, len(order), b) if len(order[i:i + b]) > 1]
+
+    def _loss(self, out: torch.Tensor, idx: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+        y = torch.from_numpy(self.targets.values[idx])
+        if self.spec.task == "embed":
+            e = F.normalize(out.float(), dim=1)
+            if self.classifier is None:
+                return batch_hard_triplet(e, y), {"n": len(idx)}
+            out = self.classifier(e)
+        if self.spec.task in ("classify", "embed"):
+            return F.cross_entropy(out, y), {"acc": float((out.argmax(1) == y).float().mean()), "n": len(idx)}
+        scale = torch.tensor(self.targets.head["scale"], dtype=torch.float32)
+        l1 = (out - y).abs()
+        return l1.mean(), {"l1_m": float((l1.detach() * scale).mean()), "n": len(idx)}
+
+    def step(self, batch: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+        inputs, present = _tensors(self.data, self.spec.sensors, batch)
+        return self._loss(self.body(inputs, present), batch)
+
+    def _embed(self, idx: np.ndarray) -> torch.Tensor:
+        outs = []
+        for i in range(0, len(idx), 256):
+            inputs, present = _tensors(self.data, self.spec.sensors, idx[i:i + 256])
+            outs.append(F.normalize(self.body(inputs, present).float(), dim=1))
+        return torch.cat(outs)
+
+    def validate(self, epoch: int) -> dict[str, float]:
+        if len(self.va) == 0:
+            return {}
+        if self.spec.task == "embed":  # recall@1 of the validation rows among the training rows
+            y = self.targets.values[self.va]
+            seen = y >= 0
+            if not seen.any():
+                return {}
+            near = torch.cdist(self._embed(self.va[seen]), self._embed(self.tr)).argmin(1).numpy()
+            return {"recall1": float(np.mean(self.targets.values[self.tr][near] == y[seen]))}
+        inputs, present = _tensors(self.data, self.spec.sensors, self.va)
+        _, m = self._loss(self.body(inputs, present), self.va)
+        m.pop("n")
+        return m
+
+    def state(self) -> dict[str, Any]:
+        return {}
+
+    def save_run(self, files: RunFiles, state: dict[str, Any], history: list[dict[str, float]], is_best: bool) -> None:
+        ck = self.checkpoint(history)
+        save_torch(files.last, {**ck, "train_state": state})
+        if is_best:
+            save_torch(files.best, {**ck, "best_epoch": len(history)})
+        write_json(files.config, self.meta)
+
+    def checkpoint(self, history: list[dict[str, float]]) -> dict[str, Any]:
+        return {"format": SENSOR_FORMAT, "version": SENSOR_VERSION, "spec": {**asdict(self.spec),
+                "sensors": list(self.spec.sensors)}, "head": self.targets.head, "shapes": self.meta["shapes"],
+                "state": {k: v.detach().cpu() for k, v in self.body.state_dict().items()},
+                **({"classifier_state": {k: v.detach().cpu() for k, v in self.classifier.state_dict().items()}}
+                   if self.classifier is not None else {}),
+                "meta": {**self.meta, "history": history}}
+
+
+def read_rows(path: str | Path, sensors: tuple[str, ...], skip_bad: bool = False) -> Manifest:
+    """The manifest of sensor samples at ``path``: image files must exist where the camera is one of
+    ``sensors``, unless ``skip_bad`` (then a bad image is a missing camera reading, like any bad reading)."""
+    return read_manifest(path, images="camera" in sensors and not skip_bad, skip_bad=skip_bad)
+
+
+def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec = SensorSpec(),
+                  optim: OptimConfig = OptimConfig(epochs=30, lr=1e-3, batch=64, optimizer="adam"),
+                  resume: bool = False, skip_bad: bool = False, overwrite: bool = False) -> Path:
+    """Train a sensor model on the non-test rows of a manifest; writes ``out`` (best by validation),
+    ``<out>.last.pt`` (resumable), ``<out>.log.csv``, ``<out>.png`` and ``<out>.config.json``.
+
+    Several sensors with ``fusion="late"``: one model per sensor (``<out>.<sensor>.pt`` and its run
+    files), then ``out`` holds them all; its answer multiplies the class posteriors of the sensors a
+    sample has (a product of experts), each calibrated on the validation rows (:func:`calibrate`).
+    Measured on the built-in warehouse (benchmarks/sensors.py):
+    camera + UWB + 60 GHz 75.0% against 58.9% for the early fusion with sensor dropout, and all four
+    86.3% against 66.8%, where the best single sensor (LiDAR) had 76.4%.
+
+    Rows with none of the model's readings are not trained on. ``skip_bad``: a bad reading counts as
+    missing (:func:`placerec.sensors.data.load_sensor_data`) instead of stopping the run."""
+    from placerec.core.outputs import SENSOR_MODEL, check_checkpoint_out
+
+    out = Path(out)
+    if len(spec.sensors) > 1 and spec.fusion == "late":
+        check_checkpoint_out(out, [manifest_path], SENSOR_MODEL, resume, overwrite)
+        for s in spec.sensors:  # every member's files before the first member trains
+            check_checkpoint_out(out.with_suffix(f".{s}.pt"), [manifest_path], SENSOR_MODEL, resume, overwrite)
+        man = read_rows(manifest_path, spec.sensors, skip_bad)
+        if not skip_bad:  # every reading readable before the first model trains
+            load_sensor_data(man, tuple(x for x in spec.sensors if x != "camera"), spec.lidar_encoder)
+        parts = {}
+        for s in spec.sensors:
+            parts[s] = out.with_suffix(f".{s}.pt")
+            log.info("late fusion: the %s model (%s)", s, parts[s])
+            train_sensors(manifest_path, parts[s], replace(spec, sensors=(s,)), optim, resume=resume,
+                          skip_bad=skip_bad, overwrite=overwrite)
+        return combine_late(parts, out)
+    manifest = read_rows(manifest_path, spec.sensors, skip_bad)
+    manifest = manifest.without_test()
+    check_checkpoint_out(out, [manifest_path], SENSOR_MODEL, resume, overwrite)
+    tr, va = split_rows(manifest, spec.val_fraction, optim.seed)
+    targets = make_targets(manifest, spec, tr)
+    data = load_sensor_data(manifest, spec.sensors, spec.lidar_encoder,
+                            {"model": spec.camera_model, "size": spec.camera_size}, skip_bad=skip_bad,
+                            points=spec.lidar_points)
+    for s in spec.sensors:
+        if not data.present[s][tr].any():
+            raise PlacerecError(f"{manifest.source}: no training row has a {s} reading")
+    some = np.any([data.present[s] for s in spec.sensors], 0)
+    if not some[tr].all() or not some[va].all():
+        log.info("%d row(s) without a %s reading are left out", int((~some[tr]).sum() + (~some[va]).sum()),
+                 "/".join(spec.sensors))
+    tr, va = tr[some[tr]], va[some[va]]
+    if spec.task != "regress":  # validation rows of places no training row has cannot be scored
+        va = va[targets.values[va] >= 0]
+    shapes = {s: tuple(int(d) for d in data.values[s].shape[1:]) for s in spec.sensors}
+    n_out = _n_out(spec, targets.head)
+    torch.manual_seed(optim.seed)
+    net = FusionNet(spec.sensors, shapes, n_out, spec.lidar_encoder, spec.dim, spec.drop)
+    from placerec.models.sensors import RadioEncoder
+
+    for s in spec.sensors:
+        enc = net.encoders[s]
+        if isinstance(enc, RadioEncoder):
+            enc.fit_scaling(torch.from_numpy(data.values[s][tr]))
+    meta = {"data": str(Path(manifest_path).resolve()), "train_rows": int(len(tr)), "val_rows": int(len(va)),
+            "shapes": {s: list(v) for s, v in shapes.items()}, "optim": asdict(optim)}
+    task = SensorTask(net, data, targets, tr, va, spec, optim, meta)
+    if len(va) == 0:
+        task.monitor = None
+    last = out.with_suffix(".last.pt")
+    state = None
+    if resume:
+        if not last.is_file():
+            raise PlacerecError(f"--resume: no {last} to resume; drop --resume to start afresh")
+        ck = _read(last)
+        if ck["spec"] != {**asdict(spec), "sensors": list(spec.sensors)}:
+            raise PlacerecError(f"--resume: {last} was trained with other settings; use the same flags")
+        state = ck["train_state"]
+    log.info("training %s on %s: %d rows (%d validation), %d outputs", spec.task, "+".join(spec.sensors), len(tr),
+             len(va), n_out)
+    fit(task, optim, RunFiles(best=out, last=last), state)
+    if spec.task == "classify" and len(va):
+        calibrate(out, data, targets.values, va)
+    return out
+
+
+TEMPERATURES = np.geomspace(0.25, 8.0, 41)
+
+
+def calibrate(path: Path, data: SensorData, y: np.ndarray, va: np.ndarray) -> float:
+    """Temperature scaling (Guo et al., "On Calibration of Modern Neural Networks", 2017): the T in
+    :data:`TEMPERATURES` that minimises the negative log-likelihood of softmax(logits / T) on the
+    validation rows, stored in the best checkpoint's head. Late fusion multiplies the members'
+    posteriors, so each must say how sure it really is: an over-confident weak sensor would outvote a
+    good one."""
+    ck = _read(path)
+    model = SensorModel(path, ck)
+    with torch.inference_mode():
+        inputs, present = _tensors(data, model.spec.sensors, va)
+        logits = model.net(inputs, present).double()
+    target = torch.from_numpy(y[va])
+    nll = [float(F.cross_entropy(logits / t, target)) for t in TEMPERATURES]
+    best = float(TEMPERATURES[int(np.argmin(nll))])
+    ck["head"]["temperature"] = best
+    save_torch(path, ck)
+    log.info("%s: temperature %.2f (validation NLL %.3f at T = 1, %.3f calibrated)", path.name, best,
+             float(F.cross_entropy(logits, target)), min(nll))
+    return best
+
+
+def _n_out(spec: SensorSpec, head: dict[str, Any]) -> int:
+    return {"classify": len(head.get("classes", [])), "regress": 2, "embed": spec.embed_dim}[spec.task]
+
+
+def combine_late(parts: dict[str, Path], out: str | Path) -> Path:
+    """One late-fusion model file from single-sensor classifiers trained on the same rows."""
+    members = {s: _read(p) for s, p in parts.items()}
+    for s, m in members.items():
+        if m.get("fusion") == "late" or len(m["spec"]["sensors"]) != 1 or m["spec"]["task"] != "classify":
+            raise PlacerecError(f"{parts[s]}: late fusion needs single-sensor classify models")
+    if len({tuple(m["head"]["classes"]) for m in members.values()}) != 1:
+        raise PlacerecError("the per-sensor models know different places; train them on the same rows")
+    first = next(iter(members.values()))["spec"]
+    sensors = [s for s in SENSORS if s in members]
+    save_torch(out, {"format": SENSOR_FORMAT, "version": SENSOR_VERSION, "fusion": "late",
+                     "spec": {**first, "sensors": sensors, "fusion": "late"}, "members": members})
+    return Path(out)
+
+
+def _read(path: str | Path) -> dict[str, Any]:
+    from placerec.core.io import load_torch
+
+    return load_torch(path, SENSOR_FORMAT, "sensor model", "", "train it again with placerec train --sensors", "")
+
+
+def trained_epochs(path: str | Path, spec: SensorSpec) -> int:
+    """Epochs a sensor model was trained for with ``spec``'s sensors and fusion; 0 when it is missing,
+    unreadable or made otherwise. A late fusion file is written once its members are trained: their
+    epochs (the least); otherwise the run's ``<path>.last.pt`` history (the best file stops at the best
+    epoch)."""
+    try:
+        ck = _read(path)
+        if ck["spec"].get("sensors") != list(spec.sensors) or ck["spec"].get("fusion", "early") != spec.fusion:
+            return 0
+        if ck.get("fusion") == "late":
+            return min(int(m["meta"]["optim"]["epochs"]) for m in ck["members"].values())
+        return len(_read(Path(path).with_suffix(".last.pt"))["meta"].get("history", []))
+    except (PlacerecError, KeyError):
+        return 0
+
+
+def is_sensor_model(path: str | Path) -> bool:
+    try:
+        return Path(path).is_file() and _read(path) is not None
+    except PlacerecError:
+        return False
+
+
+class SensorModel:
+    """A trained sensor model: answers for the rows of a manifest from any subset of its sensors."""
+
+    head: dict[str, Any]
+    shapes: dict[str, tuple[int, ...]]
+
+    @classmethod
+    def from_bytes(cls, data: bytes, where: str) -> SensorModel:
+        """A sensor model from a file's bytes (the copy an index of sensor embeddings keeps)."""
+        import io
+
+        try:
+            ck = torch_load(io.BytesIO(data))
+        except Exception as e:
+            raise PlacerecError(f"{where}: not a readable sensor model ({type(e).__name__}); "
+                                "rebuild the index") from None
+        if not isinstance(ck, dict) or ck.get("format") != SENSOR_FORMAT:
+            raise PlacerecError(f"{where}: not a placerec sensor model; rebuild the index")
+        return cls(where, ck)
+
+    def __init__(self, path: str | Path, checkpoint: dict[str, Any] | None = None) -> None:
+        ck = checkpoint if checkpoint is not None else _read(path)
+        sp = ck["spec"]
+        self.path = Path(path)
+        self.members: dict[str, SensorModel] = {}
+        if ck.get("fusion") == "late":
+            self.spec = SensorSpec(**{**sp, "sensors": tuple(sp["sensors"])})
+            self.members = {s: SensorModel(path, m) for s, m in ck["members"].items()}
+            first = next(iter(self.members.values()))
+            self.head, self.shapes = first.head, {k: v for m in self.members.values() for k, v in m.shapes.items()}
+            return
+        self.spec = SensorSpec(**{**sp, "sensors": tuple(sp["sensors"])})
+        self.head = ck["head"]
+        self.shapes = {s: tuple(v) for s, v in ck["shapes"].items()}
+        n_out = _n_out(self.spec, self.head)
+        self.net = FusionNet(self.spec.sensors, self.shapes, n_out, self.spec.lidar_encoder, self.spec.dim)
+        self.net.load_state_dict(ck["state"])
+        self.net.eval()
+
+    def read(self, manifest: Manifest, skip_bad: bool = False, use: tuple[str, ...] | None = None,
+             cache: bool = True) -> SensorData:
+        """The readings of the model's sensors for every row: only those in ``use`` (default all) are read,
+        the others count as absent; ``skip_bad``: bad ones count as missing; ``cache``: the camera's
+        embeddings go through the embedding cache (a query leaves it alone)."""
+        use = self.spec.sensors if use is None else use
+        if self.members:
+            parts = [m.read(manifest, skip_bad, None, cache) for s, m in self.members.items() if s in use]
+            return SensorData({k: v for d in parts for k, v in d.values.items()},
+                              {k: v for d in parts for k, v in d.present.items()})
+        lid = self.shapes.get("lidar")
+        rng = lid is not None and self.spec.lidar_encoder == "range"
+        shape = (int(lid[-2]), int(lid[-1])) if lid is not None and rng else None
+        points = int(lid[0]) if lid is not None and not rng else POINTS  # the point count it was trained with
+        read = tuple(s for s in self.spec.sensors if s in use)
+        widths = {s: int(self.shapes[s][0]) for s in read if s in ("uwb", "mmwave")}
+        data = load_sensor_data(manifest, read, self.spec.lidar_encoder,
+                                {"model": self.spec.camera_model, "size": self.spec.camera_size, "cache": cache},
+                                shape, skip_bad, points, widths)
+        n = len(manifest.rows)
+        for s in self.spec.sensors:
+            if s not in read:  # not asked for: absent on every row
+                data.values[s] = np.zeros((n, *self.shapes[s]), np.float32)
+                data.present[s] = np.zeros(n, bool)
+        return data
+
+    def predict(self, data: SensorData, use: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """Answers for every row, from the sensors in ``use`` (default all of the model's) that each row
+        has: ``label``, ``confidence`` and ``log_prob`` (classify), ``x``/``y`` (classify, regress),
+        ``embedding`` (embed: L2-normalised) and ``used`` (the sensors each answer used, "" for none)."""
+        use = self.spec.sensors if use is None else use
+        if self.members:
+            return self._late(data, use)
+        n = len(data)
+        outs = []
+        present_all = np.zeros((n, len(self.spec.sensors)), bool)
+        with torch.inference_mode():
+            for i in range(0, n, 256):
+                idx = np.arange(i, min(n, i + 256))
+                inputs, present = _tensors(data, self.spec.sensors, idx)
+                keep = torch.tensor([s in use for s in self.spec.sensors])
+                present = present & keep[None, :]
+                present_all[idx] = present.numpy()
+                outs.append(self.net(inputs, present))
+        out = torch.cat(outs)
+        used = np.array(["+".join(s for s, p in zip(self.spec.sensors, row) if p) for row in present_all], object)
+        if self.spec.task == "embed":
+            return {"embedding": F.normalize(out.float(), dim=1).numpy(), "used": used}
+        if self.spec.task == "classify":
+            out = out / float(self.head.get("temperature", 1.0))  # calibrated at training (:func:`calibrate`)
+            prob = out.softmax(1)
+            conf, k = prob.max(1)
+            classes = np.array(self.head["classes"], object)
+            cxy = np.array(self.head["class_xy"], np.float64)
+            return {"label": classes[k.numpy()], "confidence": conf.numpy(), "x": cxy[k.numpy(), 0],
+                    "y": cxy[k.numpy(), 1], "used": used, "log_prob": out.log_softmax(1).numpy()}
+        xy = out.numpy() * np.array(self.head["scale"]) + np.array(self.head["mean"])
+        return {"x": xy[:, 0], "y": xy[:, 1], "used": used}
+
+    def _late(self, data: SensorData, use: tuple[str, ...]) -> dict[str, np.ndarray]:
+        """Late fusion: the sum of the log posteriors of the members in ``use`` that each row has."""
+        n = len(data)
+        total = np.zeros((n, len(self.head["classes"])))
+        used: list[list[str]] = [[] for _ in range(n)]
+        for s, m in self.members.items():
+            if s not in use:
+                continue
+            lp = m.predict(data, (s,))["log_prob"]
+            have = data.present[s]
+            total[have] += lp[have]
+            for i in np.flatnonzero(have):
+                used[i].append(s)
+        prob = np.exp(total - total.max(1, keepdims=True))
+        prob /= prob.sum(1, keepdims=True)
+        k = prob.argmax(1)
+        classes = np.array(self.head["classes"], object)
+        cxy = np.array(self.head["class_xy"], np.float64)
+        return {"label": classes[k], "confidence": prob.max(1), "x": cxy[k, 0], "y": cxy[k, 1],
+                "used": np.array(["+".join(u) for u in used], object), "log_prob": np.log(np.maximum(prob, 1e-300))}
+
+
+__all__ = ["SENSORS", "SensorModel", "SensorSpec", "combine_late", "is_sensor_model", "train_sensors",
+           "trained_epochs"]

@@ -1,0 +1,240 @@
+"""Stage: train the target task (``placerec train``).
+
+Three tasks on labelled omnidirectional images, from a random, ImageNet or self-supervised
+(radial-patch) initialisation:
+
+- ``classify``: one output per place (cell or section), cross-entropy (the warehouse thesis);
+- ``regress``: a two-layer MLP to x,y in metres, SmoothL1 (the thesis's regression head);
+- ``embed``: a retrieval embedding, trained either through a classifier over places with the
+  embedding taken before it (the embedded-system paper), or with a batch-hard triplet loss
+  (positives: same place) as the metric-learning option.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from placerec.core.errors import OptionError, PlacerecError
+from placerec.core.outputs import check_checkpoint_out, check_run_name, path_inputs
+from placerec.data.augment import AugmentConfig, yaw_from_headings
+from placerec.data.manifest import Manifest, read_manifest
+from placerec.data.omni import CameraGeometry
+from placerec.inference.embed import resolve_geometry, scan_images
+from placerec.models.embedder import Embedder, build_embedder, embedder_from_checkpoint, read_checkpoint
+from placerec.models.heads import TaskNet
+from placerec.models.registry import load_strict, stage_prefixes
+from placerec.training.pretext import MAX_SIZE
+from placerec.training.tasks import LABELLED
+from placerec.training.tasks.embed import LOSSES as EMBED_LOSSES
+from placerec.training.tasks.labelled import LabelledData, split_rows
+from placerec.training.trainer import OptimConfig, RunFiles, fit, settings_diff
+
+log = logging.getLogger(__name__)
+
+TASKS = tuple(LABELLED)
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """What to train.
+
+    Attributes:
+        task: ``classify``, ``regress`` or ``embed``.
+        model: backbone name.
+        init: ``random``, ``imagenet``, a state-dict file or a placerec checkpoint (backbone only).
+        label: ``cell``, ``section`` or ``grid:SIZE``.
+        size: network input side, pixels.
+        embed_loss: ``ce`` or ``triplet`` (task ``embed``).
+        proj_dim: embedding projection (task ``embed``), None for the backbone's width.
+        val_fraction: share of training rows held out when the manifest has no ``val`` split.
+        init_stages: take only the first K backbone stages from ``init`` (a checkpoint or weights
+            file) and leave the later ones at their random init; None: all. Self-supervised
+            features are most transferable in early layers (docs/RESULTS.md §2d).
+    """
+
+    task: str = "classify"
+    model: str = "resnet18"
+    init: str = "random"
+    label: str = "cell"
+    size: int = 64  # PRESETS["cpu"].input_size
+    embed_loss: str = "ce"
+    proj_dim: int | None = None
+    val_fraction: float = 0.1
+    init_stages: int | None = None
+
+
+def init_embedder(spec: TrainSpec, seed: int, pooling: str) -> Embedder:
+    """The embedder at its initialisation; a placerec checkpoint gives backbone weights only."""
+    proj = spec.proj_dim if spec.task == "embed" else None
+    init = spec.init
+    if spec.init_stages is None and (init in ("random", "imagenet") or not _is_placerec_checkpoint(init)):
+        return build_embedder(spec.model, init, pooling=pooling, proj_dim=proj, input_size=spec.size, seed=seed)
+    if init == "random":
+        raise OptionError("--init-stages needs an --init to take the stages from (imagenet, a file or a checkpoint)")
+    if init != "imagenet" and _is_placerec_checkpoint(init):
+        ck = read_checkpoint(init)
+        src = embedder_from_checkpoint(ck, init)
+        if ck.get("task") == "pretext":
+            from placerec.training.pretrain import checkpoint_at_chance
+
+            why = checkpoint_at_chance(ck.get("meta") or {})
+            if why:
+                log.warning("--init %s: %s", init, why)
+        if src.config.backbone != spec.model:
+            raise PlacerecError(f"--init {init}: its backbone is {src.config.backbone}, not {spec.model}; "
+                                f"pass --model {src.config.backbone} or another checkpoint")
+        state, tag = src.backbone.state_dict(), f"{ck.get('task', 'checkpoint')}:{Path(init).resolve()}"
+    else:
+        src_emb = build_embedder(spec.model, init, pooling=pooling, input_size=spec.size, seed=seed)
+        state, tag = src_emb.backbone.state_dict(), src_emb.config.init
+    emb = build_embedder(spec.model, "random", pooling=pooling, proj_dim=proj, input_size=spec.size, seed=seed)
+    if spec.init_stages is not None:
+        keep = stage_prefixes(spec.model, spec.init_stages)
+        state = {k: (v if k.startswith(keep) else emb.backbone.state_dict()[k]) for k, v in state.items()}
+        tag = f"{tag}#stages1-{spec.init_stages}"
+    load_strict(emb.backbone, state, f"--init {init}")
+    emb.config = replace(emb.config, init=tag)
+    return emb
+
+
+def _is_placerec_checkpoint(path: str) -> bool:
+    from placerec.core.io import torch_load, unloadable
+
+    p = Path(path)
+    if p.is_dir():
+        raise PlacerecError(f"--init {path}: is a folder; name a weights file or a placerec checkpoint in it")
+    if not p.is_file():
+        raise PlacerecError(f"--init {path}: not random, imagenet or an existing file; check the path")
+    try:
+        obj = torch_load(p)
+    except Exception as e:
+        raise PlacerecError("--init " + unloadable(p, e, "weights file or checkpoint", "name a state-dict file (torch."
+                                                   "save(model.state_dict())) or a placerec checkpoint")) from None
+    return isinstance(obj, dict) and obj.get("format") == "placerec.checkpoint"
+
+
+def resolve_yaw(aug: AugmentConfig | None, manifest: Manifest, label: str, rows: np.ndarray
+                ) -> AugmentConfig | None:
+    """``aug`` with its yaw augmentation measured from the training rows' headings when unset."""
+    if aug is None:
+        return aug
+    if aug.max_yaw_deg is not None:
+        log.info("yaw augmentation: %s (set by --max-yaw/--no-rotate)",
+                 f"+-{aug.max_yaw_deg:g} degrees" if aug.max_yaw_deg else "none")
+        return aug
+    if "heading" in manifest.columns:
+        headings = np.array([float(h) if h else np.nan for h in manifest.column("heading")], dtype=np.float64)[rows]
+        yaw = yaw_from_headings(headings, manifest.labels(label)[rows])
+    else:
+        yaw = None
+    if yaw is None:
+        why = ("the manifest has no headings" if "heading" not in manifest.columns else
+               "too few headings per place to measure their spread")
+        log.info("yaw augmentation: the full circle (%s; --max-yaw bounds it)", why)
+        yaw = 180.0
+    else:
+        log.info("yaw augmentation: +-%.0f degrees, measured from the headings of each place (--max-yaw sets it)",
+                 yaw)
+    return replace(aug, max_yaw_deg=yaw)
+
+
+# ------------------------------------------------------------------------------------ training
+
+
+def train(
+    manifest_path: str | Path,
+    out: str | Path,
+    spec: TrainSpec = TrainSpec(),
+    optim: OptimConfig = OptimConfig(),
+    augment_cfg: AugmentConfig | None = AugmentConfig(),
+    workers: int = 2,
+    geometry: CameraGeometry | None = None,
+    resume: bool = False,
+    skip_bad: bool = False,
+    overwrite: bool = False,
+) -> Path:
+    """Train a task; write the best checkpoint to ``out`` (by validation metric), the last epoch's
+    (resumable) to ``<out>.last.pt``, a log ``<out>.log.csv`` and a plot ``<out>.png``.
+
+    Every training and validation image is decoded once before the first epoch, so a bad image
+    stops the run at once with its manifest line (or, with ``skip_bad``, is dropped with a
+    warning) instead of failing inside a DataLoader worker hours later.
+    """
+    if spec.task not in LABELLED:
+        raise OptionError(f"unknown task {spec.task!r}; known: {', '.join(TASKS)}")
+    if spec.embed_loss not in EMBED_LOSSES:
+        raise OptionError(f"unknown embedding loss {spec.embed_loss!r}; known: {', '.join(EMBED_LOSSES)}")
+    out = check_run_name(out)
+    last = out.with_suffix(".last.pt")
+    need = LABELLED[spec.task].required_columns
+    if not 0 <= spec.val_fraction < 1:
+        raise OptionError(f"--val-fraction must lie in [0, 1), got {spec.val_fraction}")
+    if not 32 <= spec.size <= MAX_SIZE:
+        raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {spec.size}")
+    if spec.proj_dim is not None and spec.proj_dim < 1:
+        raise OptionError(f"--proj-dim must be >= 1, got {spec.proj_dim}")
+    if workers < 0:
+        raise OptionError(f"--workers must be >= 0, got {workers}")
+    manifest = read_manifest(manifest_path, require=need, skip_bad=skip_bad)
+    manifest = manifest.without_test()  # never read, never checked
+    geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
+    check_checkpoint_out(out, [manifest_path, *manifest.files, *path_inputs(spec.init)], resume=resume,
+                         overwrite=overwrite)
+    manifest = scan_images(manifest, geo, spec.size, workers, skip_bad)
+    tr, va = split_rows(manifest, spec.val_fraction, optim.seed)
+    task_cls = LABELLED[spec.task]
+    targets = task_cls.make_targets(manifest, spec, tr, va)
+    if augment_cfg is not None and geo.yaw == "none" and augment_cfg.max_yaw_deg != 0:
+        log.info("a perspective camera has no yaw symmetry: no yaw augmentation")
+        augment_cfg = replace(augment_cfg, max_yaw_deg=0.0)
+    augment_cfg = resolve_yaw(augment_cfg, manifest, spec.label, tr)
+    resume_state = None
+    if resume:
+        if not last.is_file():
+            raise PlacerecError(f"--resume: no {last} to resume" + (
+                f" ({out} alone cannot be continued); start afresh with --overwrite" if out.exists()
+                else "; drop --resume to start afresh"))
+        ck = read_checkpoint(last)
+        prev = ck.get("meta") or {}
+        prev_spec = {**asdict(TrainSpec()), **(prev.get("spec") or {})}  # fields added later: their defaults
+        now_aug = asdict(augment_cfg) if augment_cfg else None
+        prev_aug = ({**asdict(AugmentConfig()), **prev["augment"]} if isinstance(prev.get("augment"), dict)
+                    else prev.get("augment", now_aug))
+        diff = settings_diff(prev_spec, asdict(spec))
+        if prev_aug and now_aug:  # the augmentation as resolved (a measured yaw included)
+            diff += settings_diff(prev_aug, now_aug, {k: f"augment {k}" for k in now_aug})
+        elif bool(prev_aug) != bool(now_aug):
+            diff.append(f"augmentation {'on' if prev_aug else 'off'} (now {'on' if now_aug else 'off'})")
+        if diff:
+            raise PlacerecError(f"--resume: {last} was trained with other settings: {', '.join(diff)}; give the "
+                                "run's settings to continue it, or drop --resume and start afresh with --overwrite")
+        if prev.get("data") != str(Path(manifest_path).resolve()) or prev.get("train_rows") != len(tr):
+            raise PlacerecError(f"--resume: {last} was trained on {prev.get('data')} ({prev.get('train_rows')} "
+                                f"training rows), not on {Path(manifest_path).resolve()} ({len(tr)}); "
+                                "resume on the same data or drop --resume")
+        resume_state = ck["train_state"]
+    emb = init_embedder(spec, optim.seed, task_cls.pooling)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(optim.seed + 3)
+        net = TaskNet(emb, spec.task, targets.n_out, spec.embed_loss)
+    net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    for m in net.modules():  # small CPU batches: let running statistics follow the new data quickly
+        if isinstance(m, nn.BatchNorm2d):
+            m.momentum = 0.1
+    meta = {"spec": asdict(spec), "optim": asdict(optim), "augment": asdict(augment_cfg) if augment_cfg else None,
+            "train_rows": int(len(tr)), "val_rows": int(len(va)), "data": str(Path(manifest_path).resolve()),
+            "init": emb.config.init}
+    data = LabelledData(manifest.files, targets, tr, va, geo, augment_cfg, str(manifest.source))
+    task = task_cls(net, data, optim, workers, meta)
+    if len(va) == 0:
+        task.monitor = None  # nothing to choose by: the last epoch is the best
+    log.info("training %s on %d images (%d validation), %d outputs, init %s", spec.task, len(tr), len(va),
+             targets.n_out, emb.config.init)
+    fit(task, optim, RunFiles(best=out, last=last), resume_state)
+    return out
