@@ -29,8 +29,9 @@ from common import machine, write  # noqa: E402
 
 from placerec.evaluation.evaluate import evaluate_index  # noqa: E402
 from placerec.inference.build import build_index  # noqa: E402
-from placerec.inference.embed import EmbedOptions  # noqa: E402
-from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
+from placerec.inference.options import EmbedOptions
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import render_dataset
 from placerec.training.adapt import AdaptSpec, adapt  # noqa: E402
 from placerec.training.trainer import OptimConfig  # noqa: E402
 

@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
 from placerec.inference.backends import choose, has_bf16_units  # noqa: E402
-from placerec.inference.embed import EmbedOptions  # noqa: E402
+from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import load_model  # noqa: E402
 
 MODELS = (("resnet18", 224), ("resnet18", 64), ("efficientnet_lite0", 224), ("efficientnet_lite0", 64))

@@ -21,14 +21,17 @@ from placerec.core.workers import cpu_count  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, timeit, write  # noqa: E402
 
+from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest, write_manifest  # noqa: E402
 from placerec.evaluation.evaluate import latency_stats  # noqa: E402
 from placerec.inference.build import build_index  # noqa: E402
-from placerec.inference.embed import EmbedOptions, embed_manifest, resolve_geometry  # noqa: E402
+from placerec.inference.embed import embed_manifest
 from placerec.inference.localizer import STAGES  # noqa: E402
+from placerec.inference.options import EmbedOptions
 from placerec.inference.query import IndexLocalizer  # noqa: E402
 from placerec.models.embedder import load_model  # noqa: E402
-from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import render_dataset
 
 
 def main() -> None:

@@ -27,7 +27,7 @@ from common import machine, write  # noqa: E402
 
 from placerec.evaluation.evaluate import evaluate_index  # noqa: E402
 from placerec.inference.build import build_index  # noqa: E402
-from placerec.inference.embed import EmbedOptions  # noqa: E402
+from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import read_checkpoint  # noqa: E402
 
 

@@ -32,11 +32,13 @@ import torch
 from placerec.core.io import write_json, write_text
 from placerec.evaluation.evaluate import evaluate_checkpoint, evaluate_index
 from placerec.inference.build import build_index
-from placerec.inference.embed import EmbedOptions
-from placerec.synth.warehouse import SceneConfig, render_dataset
+from placerec.inference.options import EmbedOptions
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import render_dataset
+from placerec.training.init import TrainSpec
 from placerec.training.pretext import RadialPatchTask
 from placerec.training.pretrain import pretrain
-from placerec.training.train import TrainSpec, train
+from placerec.training.train import train
 from placerec.training.trainer import OptimConfig
 
 log = logging.getLogger("init_study")

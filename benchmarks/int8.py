@@ -27,8 +27,9 @@ from common import machine, write  # noqa: E402
 from placerec.core.workers import cpu_count  # noqa: E402
 from placerec.evaluation.evaluate import evaluate_index  # noqa: E402
 from placerec.inference.build import build_index  # noqa: E402
-from placerec.inference.embed import EmbedOptions  # noqa: E402
-from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
+from placerec.inference.options import EmbedOptions
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import render_dataset
 
 
 def main() -> None:

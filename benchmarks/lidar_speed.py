@@ -19,7 +19,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
 from placerec.synth import sensors  # noqa: E402
-from placerec.synth.warehouse import SceneConfig, WarehouseScene  # noqa: E402
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import WarehouseScene
 
 CONFIGS = {"default warehouse": SceneConfig(sensors="camera,lidar"),
            "test aisle (16 x 3 cells, 128 bins)": SceneConfig(rows=16, cols=3, size=64, seed=4, sensors="camera,lidar",

@@ -34,9 +34,10 @@ from common import machine, write  # noqa: E402
 from placerec.core.workers import cpu_count  # noqa: E402
 from placerec.data.manifest import read_manifest, write_manifest  # noqa: E402
 from placerec.inference.build import build_index  # noqa: E402
-from placerec.inference.embed import EmbedOptions  # noqa: E402
+from placerec.inference.options import EmbedOptions
 from placerec.odometry.lidar import OdometrySpec, run_odometry, train_odometry  # noqa: E402
-from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import render_dataset
 from placerec.training.trainer import OptimConfig  # noqa: E402
 
 PAPER = {"trans_err_mean_m": 0.0763, "trans_err_max_m": 0.611, "ms_per_estimate": 4.58}

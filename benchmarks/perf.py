@@ -35,15 +35,19 @@ from placerec.core.workers import cpu_count  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, timeit, write  # noqa: E402
-from placerec.index import PlaceIndex  # noqa: E402
+from placerec.index.store import PlaceIndex
 
+from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest, write_manifest  # noqa: E402
 from placerec.data.omni import load_and_preprocess, reduce_factor  # noqa: E402
+from placerec.inference.backends import run_model
 from placerec.inference.build import build_index  # noqa: E402
-from placerec.inference.embed import EmbedOptions, embed_manifest, resolve_geometry, run_model, timed_input  # noqa: E402
+from placerec.inference.embed import embed_manifest, timed_input
+from placerec.inference.options import EmbedOptions
 from placerec.inference.query import IndexLocalizer  # noqa: E402
 from placerec.models.embedder import load_model  # noqa: E402
-from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import render_dataset
 
 CORES = cpu_count()
 

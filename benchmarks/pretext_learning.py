@@ -32,7 +32,8 @@ from common import machine, write  # noqa: E402
 from placerec.data.omni import crop_circle, normalise  # noqa: E402
 from placerec.models.embedder import build_embedder  # noqa: E402
 from placerec.models.heads import PretextNet  # noqa: E402
-from placerec.synth.warehouse import SceneConfig, WarehouseScene, unlabelled_poses  # noqa: E402
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import WarehouseScene, unlabelled_poses
 from placerec.training.pretext import RadialPatchTask, largest_rotation, pretext_loss, slot_accuracy  # noqa: E402
 
 
@@ -189,7 +190,7 @@ def main() -> None:
 def _plot(runs: list[dict[str, Any]], path: Path) -> None:
     """One column per (model, init): held-out accuracy (top) and loss (bottom) against training
     seconds, a colour per patch count, solid 64 px / dashed larger; chance dotted."""
-    from placerec.evaluation.plots import plt, save_figure
+    from placerec.core.figures import plt, save_figure
 
     panels = sorted({(r["model"], r["init"]) for r in runs})
     counts = sorted({r["patches"] for r in runs})

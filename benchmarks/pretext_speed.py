@@ -22,7 +22,8 @@ from common import machine, write  # noqa: E402
 
 from placerec.models.embedder import build_embedder  # noqa: E402
 from placerec.models.heads import PretextNet  # noqa: E402
-from placerec.synth.warehouse import SceneConfig, WarehouseScene  # noqa: E402
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import WarehouseScene
 from placerec.training.pretext import RadialPatchTask, pretext_loss  # noqa: E402
 
 

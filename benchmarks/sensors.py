@@ -32,7 +32,8 @@ from common import machine, write  # noqa: E402
 from placerec.core.workers import cpu_count  # noqa: E402
 from placerec.sensors.query import evaluate_sensors  # noqa: E402
 from placerec.sensors.training import SensorSpec, combine_late, train_sensors  # noqa: E402
-from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import render_dataset
 from placerec.training.trainer import OptimConfig  # noqa: E402
 
 PUBLISHED = {"camera": 92.6, "uwb": 59.0, "mmwave": 24.7, "camera+uwb+mmwave, early fusion with sensor dropout": 90.7,

@@ -22,9 +22,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.inference.embed import EmbedOptions, timed_input  # noqa: E402
-from placerec.inference.localizer import open_localizer  # noqa: E402
-from placerec.tracking.track import odometry_step  # noqa: E402
+from placerec.apps.targets import open_localizer
+from placerec.data.sequences import odometry_step
+from placerec.inference.embed import timed_input
+from placerec.inference.options import EmbedOptions
 
 OUT = Path("benchmarks/out/track")
 ODOM = ("x_odom", "y_odom", "heading_odom")

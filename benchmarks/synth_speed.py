@@ -23,7 +23,8 @@ from placerec.core.workers import cpu_count  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.synth.warehouse import SceneConfig, WarehouseScene, render_dataset  # noqa: E402
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import WarehouseScene, render_dataset
 
 
 def main() -> None:

@@ -21,20 +21,17 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
+from placerec.apps.targets import open_localizer
 from placerec.data.manifest import read_manifest  # noqa: E402
+from placerec.data.sequences import Motion
 from placerec.inference.build import build_index  # noqa: E402
-from placerec.inference.embed import EmbedOptions  # noqa: E402
-from placerec.inference.localizer import open_localizer  # noqa: E402
-from placerec.synth.warehouse import SceneConfig, render_dataset  # noqa: E402
-from placerec.tracking.track import (  # noqa: E402
-    FilterConfig,
-    Motion,
-    ParticleFilter,
-    Places,
-    observe,
-    track,
-    track_report,
-)
+from placerec.inference.options import EmbedOptions
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import render_dataset
+from placerec.tracking.filter import FilterConfig, ParticleFilter
+from placerec.tracking.places import Places
+from placerec.tracking.report import track_report
+from placerec.tracking.track import observe, track
 
 
 def main() -> None:

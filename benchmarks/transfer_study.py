@@ -32,10 +32,11 @@ from common import machine, write  # noqa: E402
 from placerec.data.augment import AugmentConfig  # noqa: E402
 from placerec.evaluation.evaluate import evaluate_checkpoint, evaluate_index  # noqa: E402
 from placerec.inference.build import build_index  # noqa: E402
-from placerec.inference.embed import EmbedOptions  # noqa: E402
+from placerec.inference.options import EmbedOptions
+from placerec.training.init import TrainSpec
 from placerec.training.pretext import RadialPatchTask  # noqa: E402
 from placerec.training.pretrain import pretrain  # noqa: E402
-from placerec.training.train import TrainSpec, train  # noqa: E402
+from placerec.training.train import train
 from placerec.training.trainer import OptimConfig  # noqa: E402
 
 
@@ -95,7 +96,7 @@ def _label(init: str) -> str:
 def _plot_convergence(out: Path, inits: list[str], seeds: int, model: str, task: str, path: Path) -> None:
     """The thesis's Figure 4.1 on our runs: validation loss against fine-tuning epoch, one line per
     init (mean over seeds, the band min to max), from each run's log."""
-    from placerec.evaluation.plots import plt, save_figure
+    from placerec.core.figures import plt, save_figure
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for init in inits:

@@ -171,7 +171,8 @@ def _setup(quiet: bool) -> None:
 
 def _options(workers: int, batch: int, bf16: bool, no_cache: bool, skip_bad: bool,  # type: ignore[no-untyped-def]
              backend: str = "auto", features: Path | None = None):
-    from placerec.inference.embed import EmbedOptions, default_cache_dir
+    from placerec.inference.features import default_cache_dir
+    from placerec.inference.options import EmbedOptions
 
     # EmbedOptions validates every field, --backend included
     return EmbedOptions(batch_size=batch, workers=workers, bf16=bf16,
@@ -235,40 +236,26 @@ def index_build(
     against exact search (printed, and kept in meta.json). --out must be a new or empty folder, or an
     earlier index replaced with --overwrite: any other folder is refused, never replaced."""
     _setup(quiet)
-    from placerec.inference.build import build_index
-    from placerec.sensors.training import is_sensor_model
+    from placerec.apps.targets import build_references
 
-    if model is not None and is_sensor_model(model):
-        given = [f for f, on in (("--weights", weights is not None), ("--size", size is not None),
-                                 ("--int8", int8), ("--features", features is not None),
-                                 ("--geometry", geometry is not None), ("--bf16", bf16),
-                                 ("--pooling", pooling is not None)) if on]
-        if given:
-            raise OptionError(f"{model} is a sensor model: {', '.join(given)} only apply to image embedders")
-        from placerec.sensors.query import build_sensor_index
+    if pooling is not None and model is not None and model not in ("resnet18", "efficientnet_lite0") \
+            and Path(model).exists():
+        raise OptionError(f"--pooling applies to a model name; {model} is a checkpoint with its own pooling")
+    embedder: dict = {"model": model}
+    if model is None and features is not None:  # the embedder the features were made with
+        from placerec.inference.features import embedder_of
 
-        idx = build_sensor_index(model, manifest, out, factory=factory, label=label, split=split,
-                                 search_params=search_params, skip_bad=skip_bad, overwrite=overwrite)
+        embedder = embedder_of(features)
+    given = {"weights": weights, "input_size": size, "pooling": pooling}
+    embedder.update({n: v for n, v in given.items() if v is not None})
+    idx = build_references(manifest, out, **embedder, factory=factory, label=label,
+                           options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
+                           geometry=_geometry(geometry), split=split, search_params=search_params, int8=int8,
+                           rotations=rotations, overwrite=overwrite)
+    if "sensor_model" in idx.meta:
         typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {idx.meta['factory']}, label {label}, "
                    f"embeddings of {'+'.join(idx.meta['sensor_model']['sensors'])} ({model}, kept in the index)")
         return
-    kw: dict = {"model": model or "efficientnet_lite0"}
-    if model is None and features is not None:
-        from placerec.inference.features import embedder_of
-
-        kw = embedder_of(features)
-    if weights is not None:
-        kw["weights"] = weights
-    if size is not None:
-        kw["input_size"] = size
-    if pooling is not None:
-        if model is not None and model not in ("resnet18", "efficientnet_lite0") and Path(model).exists():
-            raise OptionError(f"--pooling applies to a model name; {model} is a checkpoint with its own pooling")
-        kw["pooling"] = pooling
-    idx = build_index(manifest, out, factory=factory, label=label,
-                      options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
-                      geometry=_geometry(geometry), split=split, search_params=search_params, int8=int8,
-                      rotations=rotations, overwrite=overwrite, **kw)
     search = idx.meta.get("search") or {}
     tuned = (f", search {search['search_params'] or 'exact'} (recall@10 vs exact "
              f"{search['recall_at_10_vs_flat']:.3f})") if idx.meta['factory'] not in ("Flat", "IDMap,Flat") else ""
@@ -289,9 +276,9 @@ def index_add(
     """Add the images of MANIFEST to INDEX_DIR with the index's own embedder. Concurrent adds to one
     index wait for each other (a lock file beside it); readers always see a whole index."""
     _setup(quiet)
-    from placerec.inference.build import add_to_index
+    from placerec.apps.targets import add_references
 
-    idx, n = add_to_index(index_dir, manifest, _options(workers, batch, bf16, no_cache, skip_bad, features=features),
+    idx, n = add_references(index_dir, manifest, _options(workers, batch, bf16, no_cache, skip_bad, features=features),
                           split)
     typer.echo(f"{index_dir}: added {n}, now {len(idx)} references")
 
@@ -304,7 +291,7 @@ def index_info(
 ) -> None:
     """Describe an index directory."""
     _setup(True)
-    from placerec.index import PlaceIndex
+    from placerec.index.store import PlaceIndex
 
     from placerec.inference.build import index_summary
 
@@ -340,28 +327,28 @@ def query(
     --geometry, else the index's or checkpoint's recorded geometry). A sensor model or an index of
     sensor embeddings takes manifests of sensor readings instead of images: one answer per row."""
     _setup(quiet or as_json)
-    from placerec.sensors.query import is_sensor_target
-
-    if is_sensor_target(index_dir):
-        if rotations != 1 or geometry is not None or bf16:
-            raise OptionError(f"{index_dir} answers sensor readings: --rotations, --geometry and --bf16 apply to "
-                              "images")
-        _query_sensors(index_dir, images, k, threshold, search_params, sensors, as_json, skip_bad)
-        return
-    if sensors is not None:
-        raise OptionError(f"--sensors applies to sensor models and their indexes; {index_dir} takes images")
-    tables = [p for p in images if p.suffix.lower() in (".csv", ".txt", ".json")]
-    if tables:
-        raise OptionError(f"{tables[0]}: {index_dir} takes query images, not a manifest; score a labelled manifest "
-                          "with placerec evaluate (sensor readings go to a sensor model or index)")
-    from placerec.inference.localizer import open_localizer
+    from placerec.apps.targets import open_localizer
 
     loc = open_localizer(index_dir, k=k, options=_options(0, 32, bf16, True, False, backend), threshold=threshold,
-                         search_params=search_params, rotations=rotations, geometry=_geometry(geometry))
-    for res in loc.query(list(images), skip_bad=skip_bad):
-        if as_json:
+                         search_params=search_params, rotations=rotations, geometry=_geometry(geometry),
+                         sensors=_use(sensors))
+    results = loc.query(list(images), skip_bad=skip_bad)
+    if as_json:
+        for res in results:
             typer.echo(dumps(res.to_dict()))
-            continue
+    elif loc.inputs == "readings":
+        _print_readings(loc, results)
+    else:
+        _print_images(loc, results)
+
+
+def _answer_text(a: Any) -> tuple[str, str]:
+    label = "unknown place" if a.unknown else (a.label or "")
+    return label, f"{a.confidence:.2f}" if a.confidence == a.confidence else "n/a"  # a regressor has none
+
+
+def _print_images(loc: Any, results: list[Any]) -> None:
+    for res in results:
         typer.echo(f"\n{res.query}")
         if loc.mode == "retrieval":
             rows = [[str(n["rank"]), str(n["path"]), f"{n['distance']:.4f}", str(n.get("cell") or ""),
@@ -370,51 +357,27 @@ def query(
         elif res.neighbors:
             _echo_table([[str(c["rank"]), c["label"], f"{c['probability']:.3f}", _f(c["x"]), _f(c["y"])]
                          for c in res.neighbors], ["rank", loc.label_kind, "probability", "x", "y"])
-        a = res.answer
-        label = "unknown place" if a.unknown else (a.label or "")
-        conf = f"{a.confidence:.2f}" if a.confidence == a.confidence else "n/a"  # a regressor has none
-        typer.echo(f"answer: {label}  x={_f(a.x)} y={_f(a.y)}  confidence={conf}")
+        label, conf = _answer_text(res.answer)
+        typer.echo(f"answer: {label}  x={_f(res.answer.x)} y={_f(res.answer.y)}  confidence={conf}")
+
+
+def _print_readings(loc: Any, results: list[Any]) -> None:
+    """One table per manifest of readings: a row's sensors used and its answer."""
+    by_manifest: dict[str, list[list[str]]] = {}
+    for res in results:
+        label, conf = _answer_text(res.answer)
+        by_manifest.setdefault(res.extra["manifest"], []).append(
+            [res.query, "+".join(res.extra["used"]) or "none", label, _f(res.answer.x), _f(res.answer.y), conf])
+    for m, rows in by_manifest.items():
+        typer.echo(f"\n{m}")
+        _echo_table(rows, ["row", "sensors used", loc.label_kind if loc.mode != "regress" else "answer", "x", "y",
+                           "confidence"])
 
 
 def _use(sensors: str | None) -> tuple[str, ...] | None:
     from placerec.sensors.data import parse_sensors
 
     return None if sensors is None else parse_sensors(sensors)
-
-
-def _query_sensors(target: Path, manifests: list[Path], k: int, threshold: float | None, search_params: str | None,
-                   sensors: str | None, as_json: bool, skip_bad: bool) -> None:
-    from placerec.data.manifest import IMAGE_EXTENSIONS
-    from placerec.sensors.query import SensorIndex, open_sensor_answerer
-    from placerec.sensors.training import read_rows
-
-    for m in manifests:
-        if m.suffix.lower() in IMAGE_EXTENSIONS:
-            raise OptionError(f"{m}: {target} answers sensor readings, not images: pass a manifest CSV with its "
-                              "sensors' columns (uwb, mmwave, lidar; path = the camera image where it has one)")
-    loc = open_sensor_answerer(target, k=k, threshold=threshold, search_params=search_params)
-    use = _use(sensors)
-    for m in manifests:
-        man = read_rows(m, use or loc.sensors, skip_bad)
-        r = loc.answer(loc.read(man, skip_bad, use, cache=False), use)
-        rows = []
-        for i, a in enumerate(r.answers):
-            name = man.rows[i].get("path", str(i))
-            if as_json:
-                cands = loc.neighbors(r, i) if isinstance(loc, SensorIndex) else [
-                    {"rank": j + 1, "label": str(r.labels[i, j]), "probability": float(r.scores[i, j])}
-                    for j in range(min(k, r.ids.shape[1])) if r.ids[i, j] >= 0]
-                typer.echo(dumps({"query": name, "manifest": str(m), "used": r.used[i].split("+") if r.used[i] else [],
-                                  "neighbors" if isinstance(loc, SensorIndex) else "candidates": cands,
-                                  "answer": a.to_dict()}))
-                continue
-            label = "unknown place" if a.unknown else (a.label or "")
-            conf = f"{a.confidence:.2f}" if a.confidence == a.confidence else "n/a"
-            rows.append([name, r.used[i] or "none", label, _f(a.x), _f(a.y), conf])
-        if not as_json:
-            typer.echo(f"\n{m}")
-            _echo_table(rows, ["row", "sensors used", loc.label_kind if loc.mode != "regress" else "answer", "x", "y",
-                               "confidence"])
 
 
 def _f(v: float | None) -> str:
@@ -458,7 +421,7 @@ def evaluate(
     """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR (queries cropped
     with --geometry, else camera.json beside the query manifest, else the index's or checkpoint's geometry)."""
     _setup(quiet)
-    from placerec.evaluation.evaluate import evaluate_checkpoint, evaluate_index, format_summary
+    from placerec.evaluation.evaluate import format_summary
 
     if compare is not None:
         from placerec.evaluation.compare import compare as run_compare
@@ -476,8 +439,9 @@ def evaluate(
         return
 
     if track:
-        from placerec.inference.localizer import open_localizer
-        from placerec.tracking.track import TRACK_ROTATIONS, evaluate_track, format_track_summary
+        from placerec.apps.targets import open_localizer
+        from placerec.tracking.report import format_track_summary
+        from placerec.tracking.track import TRACK_ROTATIONS, evaluate_track
 
         if split is not None or features is not None or threshold is not None:
             raise OptionError("--split, --features and --threshold do not apply to --track")
@@ -491,42 +455,16 @@ def evaluate(
         if out is not None:
             typer.echo(f"report: {out}")
         return
-    from placerec.sensors.query import evaluate_sensors, format_sensor_report, is_sensor_target
+    from placerec.apps.targets import evaluate_target
+    from placerec.sensors.query import format_sensor_report
 
-    if is_sensor_target(index_dir):
-        if features is not None or geometry is not None or rotations is not None:
-            raise OptionError(f"{index_dir} answers sensor readings: --features, --geometry and --rotations apply "
-                              "to images")
-        report = evaluate_sensors(index_dir, query_manifest, split=split, out_dir=out, k=_or(k, 5),
-                                  positives=positives, use=_use(sensors),
-                                  latency_samples=latency_samples, threshold=threshold, search_params=search_params,
-                                  skip_bad=skip_bad, overwrite=overwrite)
-        typer.echo(format_sensor_report(report))
-        if out is not None:
-            typer.echo(f"report: {out}")
-        return
-    if sensors is not None:
-        raise OptionError(f"--sensors applies to sensor models and their indexes; {index_dir} takes images")
-    if index_dir.is_file() and (threshold is not None or search_params):
-        raise OptionError(f"{index_dir}: --threshold and --search-params apply to an index, not to a checkpoint")
-    if index_dir.is_file():
-        if features is not None:
-            raise OptionError("--features needs an index directory: a checkpoint is evaluated without stored "
-                              "embeddings")
-        report = evaluate_checkpoint(index_dir, query_manifest, positives=positives, k=_or(k, 5), out_dir=out,
-                                     options=_options(workers, batch, bf16, no_cache, skip_bad),
-                                     latency_samples=latency_samples, split=split, rotations=rotations or 1,
-                                     geometry=_geometry(geometry), overwrite=overwrite)
-        typer.echo(format_summary(report))
-        if out is not None:
-            typer.echo(f"report: {out}")
-        return
-    report = evaluate_index(index_dir, query_manifest, positives=positives, k=_or(k, 5), out_dir=out,
-                            options=_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
-                            threshold=threshold,
-                            latency_samples=latency_samples, split=split, search_params=search_params,
-                            geometry=_geometry(geometry), rotations=rotations, overwrite=overwrite)
-    typer.echo(format_summary(report))
+    report = evaluate_target(index_dir, query_manifest, _options(workers, batch, bf16, no_cache, skip_bad, backend,
+                                                                 features),
+                             positives=positives, k=_or(k, 5), out_dir=out, overwrite=overwrite,
+                             latency_samples=latency_samples, split=split, threshold=threshold,
+                             search_params=search_params, geometry=_geometry(geometry), rotations=rotations,
+                             sensors=_use(sensors))
+    typer.echo(format_sensor_report(report) if "cases" in report else format_summary(report))
     if out is not None:
         typer.echo(f"report: {out}")
 
@@ -546,7 +484,8 @@ Rate = Annotated[float, typer.Option(min=0.001, help="Frames per second where th
 
 
 def _trackers(particles: int, length: int, rate: float):  # type: ignore[no-untyped-def]
-    from placerec.tracking.track import FilterConfig, SeqConfig
+    from placerec.tracking.filter import FilterConfig
+    from placerec.tracking.seqmatch import SeqConfig
 
     return {"filter_cfg": FilterConfig(particles=particles), "seq_cfg": SeqConfig(length=length, rate=rate),
             "rate": rate}
@@ -568,7 +507,7 @@ def track_cmd(
     """Localise a robot over FRAMES: per frame the tracked place, x, y, confidence and whether it is lost,
     beside the single-image answer."""
     _setup(quiet or as_json)
-    from placerec.inference.localizer import open_localizer
+    from placerec.apps.targets import open_localizer
     from placerec.tracking.track import TRACK_ROTATIONS, open_frames, track
 
     loc = open_localizer(index_dir, k=k, options=_options(0, 32, bf16, True, False, backend),
@@ -716,7 +655,8 @@ def synth_warehouse(
     """Render the synthetic omnidirectional warehouse: labelled sweeps, unlabelled drives, continuous drives
     with odometry, manifests."""
     _setup(quiet)
-    from placerec.synth.warehouse import QUERIES, SceneConfig, render_dataset
+    from placerec.synth.scene import QUERIES, SceneConfig
+    from placerec.synth.warehouse import render_dataset
 
     if queries not in QUERIES:
         raise OptionError(f"--queries must be one of {', '.join(QUERIES)}, got {queries!r}")
@@ -843,7 +783,8 @@ def train_cmd(
                        f"{out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}")
         return
     from placerec.data.augment import AugmentConfig
-    from placerec.training.train import TrainSpec, train
+    from placerec.training.init import TrainSpec
+    from placerec.training.train import train
     from placerec.training.trainer import OptimConfig
 
     p = _preset("full" if full else preset)
@@ -1034,7 +975,7 @@ def pretrain_run(
              samples_per_image=samples_per_image, loss=loss, workers=workers, geometry=_geometry(geometry),
              resume=resume, fixed_samples=fixed_samples, skip_bad=skip_bad, overwrite=overwrite)
     from placerec.models.embedder import read_checkpoint
-    from placerec.training.pretrain import checkpoint_at_chance
+    from placerec.training.pretext import checkpoint_at_chance
 
     meta = read_checkpoint(out)["meta"]
     acc = float((meta.get("history") or [{}])[-1].get("train_slot_acc", float("nan")))
@@ -1091,8 +1032,9 @@ def serve_cmd(
     with the model and index loaded once: for a robot that asks many times a second."""
     _setup(True)
     from placerec.apps.serve import Server
-    from placerec.inference.localizer import open_localizer
-    from placerec.tracking.track import TRACK_ROTATIONS, FilterConfig
+    from placerec.apps.targets import open_localizer
+    from placerec.tracking.filter import FilterConfig
+    from placerec.tracking.track import TRACK_ROTATIONS
 
     loc = open_localizer(index_dir, k=k or (10 if track else 5), options=_options(0, 1, bf16, True, False, backend),
                          geometry=_geometry(geometry))
@@ -1121,8 +1063,7 @@ def bench_cmd(
     p = Path(model)
     int8_note = ""
     if p.is_dir():
-        from placerec.index import PlaceIndex
-        from placerec.index.store import STAGE_META
+        from placerec.index.store import STAGE_META, PlaceIndex
 
         from placerec.inference.quantize import INT8_FILE
 

@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from placerec.synth.warehouse import SceneConfig, render_dataset
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import render_dataset
 
 DATA = Path(__file__).parent / "data"
 

@@ -14,7 +14,8 @@ import torch
 from placerec.core.errors import PlacerecError
 from placerec.data.manifest import read_manifest
 from placerec.models.embedder import load_model, read_checkpoint
-from placerec.synth.warehouse import SceneConfig, render_dataset
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import render_dataset
 from placerec.training.adapt import AdaptSpec, adapt
 from placerec.training.tasks.adapt import (
     Drive,
@@ -262,7 +263,7 @@ def test_whitening_decorrelates_and_the_embedder_applies_it_as_fitted() -> None:
 
 def test_adapt_by_whitening_alone_writes_an_embedder_an_index_accepts(drives_wh: Path, tmp_path: Path) -> None:
     from placerec.inference.build import build_index
-    from placerec.inference.embed import EmbedOptions
+    from placerec.inference.options import EmbedOptions
 
     out = adapt(drives_wh / "drives" / "manifest.csv", tmp_path / "w.pt", AdaptSpec(whiten=32),
                 workers=0)

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from placerec.inference import backends
-from placerec.inference.backends import BackendChoice, candidates, choose, effective_options, has_bf16_units
-from placerec.inference.embed import EmbedOptions, run_model
+from placerec.inference.backends import BackendChoice, candidates, choose, effective_options, has_bf16_units, run_model
+from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import load_model
 
 
@@ -149,8 +149,9 @@ def test_where_bf16_is_fastest_a_features_folder_stays_fp32_and_the_cache_keeps_
     """On a machine where auto picks bf16 (AMX, say), the vectors a features folder keeps are still fp32
     (they must match whatever embeds into it later), and the hidden cache files bf16 vectors apart from
     fp32 ones, so an fp32 run never gets a bf16 vector back from the cache."""
+    from placerec.data.camera import resolve_geometry
     from placerec.data.manifest import read_manifest
-    from placerec.inference.embed import embed, resolve_geometry
+    from placerec.inference.embed import embed
     from placerec.inference.features import FeatureStore, StoreSpec, cache_store_dir
 
     m = read_manifest(tiny_wh / "manifest.csv").subset(range(6))

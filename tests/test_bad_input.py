@@ -547,7 +547,7 @@ def test_evaluate_report_never_lands_among_a_users_files(capsys, data, index, tm
 
 def test_inference_flushes_subnormal_floats(index):
     # subnormal activations made some queries 20x slower (350 vs 15 ms); the localizers flush them
-    from placerec.inference.localizer import open_localizer
+    from placerec.apps.targets import open_localizer
 
     torch.set_flush_denormal(False)
     assert (torch.tensor([1e-39]) * 0.5).item() != 0.0

@@ -284,9 +284,9 @@ def test_serve_matches_a_perspective_camera_at_one_rotation_as_track_does(tmp_pa
     import io
 
     from placerec.apps.serve import Server
+    from placerec.apps.targets import open_localizer
     from placerec.inference.build import build_index
-    from placerec.inference.embed import EmbedOptions
-    from placerec.inference.localizer import open_localizer
+    from placerec.inference.options import EmbedOptions
 
     img = cv2.imread(str(DATA / "chelsea.jpg"))
     man = _manifest(tmp_path, [img, cv2.flip(img, 1), img[::-1].copy()])

@@ -75,7 +75,7 @@ def test_the_rebuild_hint_names_only_flags_index_build_accepts() -> None:
 
 def test_variants_are_checked_before_anything_is_built(tiny_wh: Path, tmp_path: Path, monkeypatch) -> None:
     from placerec.inference import build
-    from placerec.inference.embed import EmbedOptions
+    from placerec.inference.options import EmbedOptions
 
     build.build_index(tiny_wh / "manifest.csv", tmp_path / "idx", model="resnet18", weights="random", input_size=32,
                       split="train", options=EmbedOptions(workers=0, cache_dir=None))

@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 
 from placerec.core.errors import PlacerecError
+from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest
-from placerec.inference.embed import EmbedOptions, embed_manifest, resolve_geometry
+from placerec.inference.embed import embed_manifest
+from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import load_model
 
 

@@ -23,7 +23,7 @@ def test_recall_equals_a_brute_force_count_and_is_one_when_queries_are_reference
     for k in (1, 5, 10, 20):  # a query counts at k when any of its first k candidates is a positive
         expect = np.mean([any(hits[i, :k]) for i in range(200) if has[i]])
         assert r[k] == pytest.approx(expect), k
-    from placerec.index import search_exact
+    from placerec.index.store import search_exact
 
     ref = rng.normal(size=(30, 8)).astype(np.float32)
     labels = np.array([str(i % 7) for i in range(30)], dtype=object)
@@ -63,7 +63,7 @@ def test_a_report_folder_is_only_replaced_when_it_holds_a_placerec_report(tmp_pa
 
     from placerec.core.errors import OptionError
     from placerec.core.io import write_image
-    from placerec.evaluation.evaluate import publish_report
+    from placerec.evaluation.report import publish_report
 
     def track(d):
         (d / "report.json").write_text('{"config": {"method": "filter"}, "tracker": {}}')
@@ -112,7 +112,7 @@ def test_queries_that_are_references_are_counted_and_warned_about(tiny_wh, tmp_p
 
     from placerec.evaluation.evaluate import evaluate_index
     from placerec.inference.build import build_index
-    from placerec.inference.embed import EmbedOptions
+    from placerec.inference.options import EmbedOptions
 
     opts = EmbedOptions(workers=0, cache_dir=None)
     man = tiny_wh / "manifest.csv"
@@ -194,7 +194,7 @@ def test_queries_with_only_x_y_find_their_cells_in_a_synthetic_index(tiny_wh, tm
 
     from placerec.evaluation.evaluate import evaluate_index
     from placerec.inference.build import build_index
-    from placerec.inference.embed import EmbedOptions
+    from placerec.inference.options import EmbedOptions
 
     opts = EmbedOptions(workers=0, cache_dir=None, backend="torch")
     build_index(tiny_wh / "manifest.csv", tmp_path / "idx", model="resnet18", weights="random", input_size=32,

@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from placerec.index import PlaceIndex
+from placerec.index.store import PlaceIndex
 
 PLACEREC = [sys.executable, "-c", "import sys; from placerec.cli.main import main; main(sys.argv[1:])"]
 

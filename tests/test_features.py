@@ -13,10 +13,12 @@ from typer.testing import CliRunner
 
 import placerec.inference.embed as embed_mod
 from placerec.core.errors import PlacerecError
+from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest
 from placerec.data.omni import CameraGeometry
-from placerec.inference.embed import EmbedOptions, embed, embed_files, resolve_geometry, timed_input
+from placerec.inference.embed import embed, embed_files, timed_input
 from placerec.inference.features import HEADER, FeatureStore, StoreSpec, cache_store_dir
+from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import load_model
 
 runner = CliRunner()
@@ -161,7 +163,8 @@ def test_a_run_stopped_by_a_bad_image_keeps_what_it_embedded(tiny_wh, tmp_path, 
 
 def _append_worker(folder: str, files: list[str], start, seed: int) -> None:
     from placerec.data.omni import CameraGeometry
-    from placerec.inference.embed import EmbedOptions, embed_files
+    from placerec.inference.embed import embed_files
+    from placerec.inference.options import EmbedOptions
     from placerec.models.embedder import load_model
 
     model = load_model("resnet18", input_size=32)
@@ -207,7 +210,7 @@ def test_timed_input_is_the_batch_preprocessing(tiny_wh, model):
 
 
 def _vectors(index_dir: Path) -> np.ndarray:
-    from placerec.index import PlaceIndex
+    from placerec.index.store import PlaceIndex
 
     idx = PlaceIndex.load(index_dir)
     return idx.index.reconstruct_n(0, len(idx))

@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from placerec.index import PlaceIndex, search_exact
+from placerec.index.store import PlaceIndex, search_exact
 
 from placerec.core.errors import PlacerecError
 
@@ -116,7 +116,7 @@ def test_small_batch_blas_path_equals_faiss_path():
 
 
 def test_auto_factory_by_map_size():
-    from placerec.index import choose_factory
+    from placerec.index.store import choose_factory
 
     assert choose_factory(5_000) == "Flat"
     assert choose_factory(250_000) == "HNSW32"

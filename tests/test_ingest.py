@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 
 from placerec.core.errors import PlacerecError
 from placerec.data.ingest import ingest, interpolate_odometry
-from placerec.tracking.track import motions
+from placerec.data.sequences import motions
 
 rosbags = pytest.importorskip("rosbags")
 from rosbags.rosbag1 import Writer as Writer1  # noqa: E402

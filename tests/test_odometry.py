@@ -22,7 +22,8 @@ from placerec.odometry.lidar import (
     run_odometry,
     train_odometry,
 )
-from placerec.synth.warehouse import SceneConfig, render_dataset
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import render_dataset
 from placerec.training.trainer import OptimConfig
 
 CFG = SceneConfig(rows=16, cols=3, size=64, seed=4, sensors="camera,lidar", lidar_bins=128, kidnaps=1,
@@ -47,8 +48,8 @@ def test_relative_motion_and_compose_are_inverse():
     assert np.allclose(relative_motion(0, 0, 0, 0, 1, 0), (1, 0, 0))
     assert np.allclose(relative_motion(0, 0, 0, -1, 0, 0), (0, 1, 0))  # -x is the left of a robot facing +y
     assert np.allclose(relative_motion(2, 1, 90, 1, 1, 100), (1, 0, 10))
+    from placerec.data.sequences import odometry_step
     from placerec.odometry.lidar import inverse
-    from placerec.tracking.track import odometry_step
 
     # the inverse motion (the estimate b -> a turned back, run both ways) is the motion b -> a
     pa = rng.uniform(-5, 5, (50, 3)) * [1, 1, 72]
@@ -178,7 +179,7 @@ def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
     assert cnn["heading_err_mean_deg"] < 0.7 * base_turn, (cnn, base_turn)
     assert cnn["trans_err_mean_m"] < 0.65 * base, (cnn, base)
     # the written odometry is what placerec track reads: its steps are the true steps, up to the error
-    from placerec.tracking.track import motions, odometry_step
+    from placerec.data.sequences import motions, odometry_step
 
     w = read_manifest(tmp_path / "with_odometry.csv")
     mo = motions(w)

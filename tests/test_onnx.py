@@ -4,9 +4,12 @@ import torch
 from placerec.cli.main import app
 from typer.testing import CliRunner
 
+from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest
 from placerec.inference import onnx_backend
-from placerec.inference.embed import EmbedOptions, embed_manifest, resolve_geometry, run_model
+from placerec.inference.backends import run_model
+from placerec.inference.embed import embed_manifest
+from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import load_model, save_checkpoint
 
 pytestmark = pytest.mark.skipif(not onnx_backend.available(), reason="onnxruntime not installed")

@@ -271,8 +271,8 @@ def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path, caplog):
     import logging
 
     from placerec.models.embedder import load_model
+    from placerec.training.init import TrainSpec, init_embedder
     from placerec.training.pretrain import pretrain
-    from placerec.training.train import TrainSpec, init_embedder
     from placerec.training.trainer import OptimConfig
 
     out = tmp_path / "pt.pt"
@@ -303,7 +303,7 @@ def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path, caplog):
 def test_a_pretext_at_chance_is_told_from_one_that_learned():
     """3 binomial sd over the epoch's informative slots: 4 patches, 1,000 images, absolute labels
     (chance 0.25, 4,000 slots, sd 0.0068): 0.263 (the demo's seed 1) is chance, 0.30 is not."""
-    from placerec.training.pretrain import stayed_at_chance
+    from placerec.training.pretext import stayed_at_chance
 
     task = RadialPatchTask(4, out_size=64, labels="absolute", max_rotation_deg=22.5)
     assert "stayed at chance" in stayed_at_chance([{"train_slot_acc": 0.263}], task, 1000)
@@ -428,7 +428,7 @@ def test_the_pretext_is_scored_on_images_it_never_trains_on(tmp_path):
     assert held_out_images(files, seed=0) == (tr, va) and held_out_images(files, seed=1)[1] != va
     assert held_out_images(files[:19], seed=0)[1] == []
     assert len(held_out_images([tmp_path / f"{i}.jpg" for i in range(5000)], 0)[1]) == VAL_MAX
-    from placerec.training.pretrain import stayed_at_chance
+    from placerec.training.pretext import stayed_at_chance
 
     task = RadialPatchTask(3, out_size=48, labels="absolute", max_rotation_deg=30.0)
     memorised = [{"train_slot_acc": 0.95, "val_slot_acc": 0.34}]  # learned the training images, nothing else

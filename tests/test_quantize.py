@@ -8,13 +8,14 @@ import logging
 
 import numpy as np
 import pytest
-from placerec.index import PlaceIndex
+from placerec.index.store import PlaceIndex
 
 from placerec.core.errors import PlacerecError
 from placerec.data.manifest import read_manifest, write_manifest
 from placerec.inference import quantize
 from placerec.inference.build import add_to_index, build_index
-from placerec.inference.embed import EmbedOptions, embed_files
+from placerec.inference.embed import embed_files
+from placerec.inference.options import EmbedOptions
 from placerec.inference.query import IndexLocalizer
 
 pytestmark = pytest.mark.skipif(not quantize.available(), reason="needs onnx and onnxruntime")

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from placerec.inference.build import build_index
-from placerec.inference.embed import EmbedOptions
+from placerec.inference.options import EmbedOptions
 from placerec.inference.query import IndexLocalizer
 
 FP32 = EmbedOptions(workers=0, bf16=False, backend="torch", cache_dir=None)

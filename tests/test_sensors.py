@@ -17,7 +17,8 @@ from placerec.sensors.data import radio_values
 from placerec.sensors.query import evaluate_sensors
 from placerec.sensors.training import SensorModel, SensorSpec, train_sensors
 from placerec.synth import sensors as ss
-from placerec.synth.warehouse import SceneConfig, WarehouseScene, render_dataset
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import WarehouseScene, render_dataset
 from placerec.training.trainer import OptimConfig
 
 CFG = SceneConfig(rows=8, cols=3, size=64, seed=3, sensors="camera,uwb,mmwave,lidar", lidar_bins=90)

@@ -13,14 +13,15 @@ import numpy as np
 import pytest
 
 from placerec.apps.serve import Server
-from placerec.inference.embed import EmbedOptions
-from placerec.inference.localizer import open_localizer
+from placerec.apps.targets import open_localizer
+from placerec.inference.options import EmbedOptions
 
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
     from placerec.inference.build import build_index
-    from placerec.synth.warehouse import SceneConfig, render_dataset
+    from placerec.synth.scene import SceneConfig
+    from placerec.synth.warehouse import render_dataset
 
     root = tmp_path_factory.mktemp("serve")
     render_dataset(root / "wh", SceneConfig(rows=10, size=96, seed=5), sweeps=3, unlabelled=0, sequences=1,

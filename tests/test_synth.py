@@ -10,7 +10,8 @@ from typer.testing import CliRunner
 
 from placerec.data.grid import FOOT, cell_id
 from placerec.data.omni import detect_geometry, read_image
-from placerec.synth.warehouse import SceneConfig, WarehouseScene, render_dataset
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import WarehouseScene, render_dataset
 
 
 def _digest(folder):
@@ -209,7 +210,8 @@ def test_held_out_queries_are_robot_revisits_not_the_reference_grid():
     near-duplicate sweeps. Fails if the queries fall back onto the grid, all face one way, or share
     the reference days."""
     from placerec.data.grid import FOOT
-    from placerec.synth.warehouse import QUERY_DAY, labelled_poses
+    from placerec.synth.scene import QUERY_DAY
+    from placerec.synth.warehouse import labelled_poses
 
     cfg = SceneConfig(seed=4)
     poses = labelled_poses(cfg, 11)
@@ -237,7 +239,8 @@ def test_held_out_queries_are_robot_revisits_not_the_reference_grid():
 
 
 def test_a_query_day_switches_off_a_bank_of_lights():
-    from placerec.synth.warehouse import QUERY_DAY, lights_on
+    from placerec.synth.scene import QUERY_DAY
+    from placerec.synth.warehouse import lights_on
 
     cfg = SceneConfig(seed=1, lights_off=0.0)
     n = len(lights_on(cfg, 0, 0))

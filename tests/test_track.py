@@ -14,17 +14,11 @@ from typer.testing import CliRunner
 
 from placerec.core.errors import PlacerecError
 from placerec.data.manifest import read_manifest, write_manifest
-from placerec.inference.localizer import Candidates
-from placerec.tracking.track import (
-    FilterConfig,
-    Motion,
-    ParticleFilter,
-    Places,
-    SeqConfig,
-    SequenceMatcher,
-    merge_candidates,
-    motions,
-)
+from placerec.data.sequences import Motion, motions
+from placerec.inference.localizer import Candidates, merge_candidates
+from placerec.tracking.filter import FilterConfig, ParticleFilter
+from placerec.tracking.places import Places
+from placerec.tracking.seqmatch import SeqConfig, SequenceMatcher
 
 
 def aisle_places(cols: int = 2, rows: int = 60, pitch: float = 0.3) -> Places:
@@ -254,8 +248,9 @@ def test_merge_candidates_keeps_each_reference_once_with_its_best_view():
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
     from placerec.inference.build import build_index
-    from placerec.inference.embed import EmbedOptions
-    from placerec.synth.warehouse import SceneConfig, render_dataset
+    from placerec.inference.options import EmbedOptions
+    from placerec.synth.scene import SceneConfig
+    from placerec.synth.warehouse import render_dataset
 
     root = tmp_path_factory.mktemp("drive")
     cfg = SceneConfig(rows=10, size=96, kidnaps=1, seed=3)
@@ -277,7 +272,7 @@ def test_rendered_drive_has_truth_odometry_and_a_kidnap(drive):
     odo = np.array([[float(r["x_odom"]), float(r["y_odom"])] for r in rows])
     assert np.hypot(*(odo[k] - odo[k - 1])) < 0.2  # the odometry did not see the kidnap
     days = {r["day"] for r in rows}
-    from placerec.synth.warehouse import QUERY_DAY
+    from placerec.synth.scene import QUERY_DAY
 
     assert days == {str(QUERY_DAY + 2)}  # the query day of the held-out sweep of 3
 
@@ -322,9 +317,10 @@ def test_track_refuses_broken_frames_with_one_line(drive, tmp_path):
 def test_rotation_matching_gives_the_heading(drive):
     """A frame taken at heading 90 matches a heading-0 reference after a rotation; the implied
     heading is the frame's."""
+    from placerec.apps.targets import open_localizer
     from placerec.core.io import write_image
-    from placerec.inference.localizer import open_localizer
-    from placerec.synth.warehouse import SceneConfig, WarehouseScene
+    from placerec.synth.scene import SceneConfig
+    from placerec.synth.warehouse import WarehouseScene
     from placerec.tracking.track import candidate_headings, observe
 
     loc = open_localizer(drive / "idx", k=3)
@@ -348,14 +344,14 @@ def test_partial_odometry_columns_are_refused_not_ignored(tmp_path):
     with pytest.raises(PlacerecError, match="has a 'x_odom' column but no 'y_odom'"):
         motions(_manifest(tmp_path, rows, ["path", "x_odom"]))
     rows = [{"path": f"f{i}.jpg", "timestamp": t} for i, t in enumerate(["0", "0.1x", "0.2"])]
-    from placerec.tracking.track import sequences_of
+    from placerec.data.sequences import sequences_of
 
     with pytest.raises(PlacerecError, match=r"line 3 \(f1.jpg\): timestamp '0.1x' is not a finite number"):
         sequences_of(_manifest(tmp_path, rows, ["path", "timestamp"]))
 
 
 def test_kidnaps_without_a_column_are_jumps_counted_within_their_sequence(tmp_path):
-    from placerec.tracking.track import kidnap_frames, row_order
+    from placerec.data.sequences import kidnap_frames, row_order
 
     rows = []
     for s, jump_at in (("a", 6), ("b", 3)):

@@ -7,8 +7,9 @@ import torch
 from placerec.core.errors import PlacerecError
 from placerec.data.augment import AugmentConfig, augment
 from placerec.models.embedder import load_model, read_checkpoint
+from placerec.training.init import TrainSpec
 from placerec.training.tasks.embed import batch_hard_triplet
-from placerec.training.train import TrainSpec, train
+from placerec.training.train import train
 from placerec.training.trainer import OptimConfig, Task
 
 FAST = dict(model="efficientnet_lite0", init="imagenet", size=64)
@@ -75,7 +76,8 @@ def test_yaw_changes_the_answer_less_than_moving_far(classifier, train_wh, capsy
     from placerec.data.grid import FOOT
     from placerec.data.omni import crop_circle, normalise, rotate_about_centre
     from placerec.inference.predict import CheckpointLocalizer
-    from placerec.synth.warehouse import SceneConfig, WarehouseScene
+    from placerec.synth.scene import SceneConfig
+    from placerec.synth.warehouse import WarehouseScene
 
     # the fixture's aisle on a day it never trained on, at grid points of column 0 (its held-out sweeps
     # are robot queries at any pose: this needs a place and the same place 7 rows on)
@@ -160,9 +162,9 @@ def test_pretext_checkpoint_initialises_the_backbone(tiny_wh, tmp_path):
 
 def test_init_stages_take_the_first_stages_from_the_init_and_leave_the_rest_random(tiny_wh, tmp_path):
     from placerec.models.embedder import build_embedder
+    from placerec.training.init import init_embedder
     from placerec.training.pretext import RadialPatchTask
     from placerec.training.pretrain import pretrain
-    from placerec.training.train import init_embedder
 
     pt = tmp_path / "pt.pt"
     pretrain(tiny_wh / "unlabelled", pt, RadialPatchTask(3, out_size=48), optim=OptimConfig(epochs=1, batch=8),
@@ -344,7 +346,7 @@ def test_a_bad_init_file_is_one_line_saying_what_it_is(tmp_path):
     """--init names a weights file or a placerec checkpoint: a folder, a text file, an empty file, a
     pickled module, a damaged file and a tensor each get one line that says which and what to save."""
     from placerec.models.registry import load_state_dict_file
-    from placerec.training.train import init_embedder
+    from placerec.training.init import init_embedder
 
     (tmp_path / "dir.pt").mkdir()
     (tmp_path / "notes.pt").write_text("hello")

@@ -224,7 +224,7 @@ def _rows_manifest(tmp_path: Path, rows: list[dict[str, object]], cols: list[str
 def test_a_timestamp_that_goes_backwards_is_an_error_naming_its_line(tmp_path):
     """(6) frames out of time order were re-sorted without a word (frame 10 became second)."""
     from placerec.core.errors import PlacerecError
-    from placerec.tracking.track import sequences_of
+    from placerec.data.sequences import sequences_of
 
     t = [0.0, 0.1, 0.2, 0.3, 5.0, 0.5, 0.6]
     m = _rows_manifest(tmp_path, [{"path": f"f{i}.jpg", "timestamp": v} for i, v in enumerate(t)],

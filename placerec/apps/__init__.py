@@ -1,1 +1,6 @@
-"""TODO."""
+"""Layer 11, the entry points that put the layers together: what a path names and one function per
+verb for any target (:mod:`~placerec.apps.targets`), the long-running query service
+(:mod:`~placerec.apps.serve`) and the whole pipeline on built-in data (:mod:`~placerec.apps.demo`).
+
+May import: every layer of the library; only :mod:`placerec.cli` imports it.
+"""

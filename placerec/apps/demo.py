@@ -38,14 +38,17 @@ from placerec.core.outputs import Kind, claim, json_object
 from placerec.core.workers import cpu_count
 from placerec.evaluation.evaluate import evaluate_checkpoint, evaluate_index
 from placerec.inference.build import build_index
-from placerec.inference.embed import EmbedOptions, default_cache_dir
+from placerec.inference.features import default_cache_dir
+from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import read_checkpoint
-from placerec.synth.warehouse import SceneConfig, render_dataset
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import render_dataset
 from placerec.training.adapt import AdaptSpec, adapt
+from placerec.training.init import TrainSpec
 from placerec.training.presets import preset
 from placerec.training.pretext import RadialPatchTask
 from placerec.training.pretrain import pretrain
-from placerec.training.train import TrainSpec, train
+from placerec.training.train import train
 from placerec.training.trainer import OptimConfig
 
 log = logging.getLogger(__name__)

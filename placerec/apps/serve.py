@@ -29,19 +29,12 @@ import numpy as np
 
 from placerec.core.errors import PlacerecError
 from placerec.core.io import dumps
+from placerec.data.sequences import MAX_STEP, Motion
 from placerec.inference.embed import timed_input
-from placerec.inference.localizer import Localizer
-from placerec.tracking.track import (
-    MAX_STEP,
-    FilterConfig,
-    Motion,
-    ParticleFilter,
-    Places,
-    candidate_headings,
-    candidate_weights,
-    rotated_candidates,
-    usable_rotations,
-)
+from placerec.inference.localizer import ImageLocalizer, Localizer, usable_rotations
+from placerec.tracking.filter import FilterConfig, ParticleFilter
+from placerec.tracking.places import Places
+from placerec.tracking.track import candidate_headings, candidate_weights, image_localizer, rotated_candidates
 
 
 class Server:
@@ -49,7 +42,7 @@ class Server:
 
     def __init__(self, loc: Localizer, track: bool = False, rotations: int = 1, rate: float = 10.0,
                  filter_cfg: FilterConfig = FilterConfig()) -> None:
-        self.loc = loc
+        self.loc: ImageLocalizer = image_localizer(loc)
         self.rotations = rotations
         self.rate = rate
         self.places = Places.of(loc) if track else None

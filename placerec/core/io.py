@@ -119,7 +119,7 @@ def unloadable(path: Path, error: Exception, what: str, fix: str) -> str:
     return f"{path}: not a readable {what} ({type(error).__name__}: truncated or corrupt?); {fix}"
 
 
-def torch_load(path: str | Path | Any) -> Any:
+def _torch_load(path: str | Path | Any, mmap: bool = False) -> Any:
     """``torch.load(weights_only=True)`` on the CPU, with torch's warnings (a legacy-pickle file, a
     deprecated storage) kept from the user's terminal: placerec reports what matters itself."""
     import warnings
@@ -128,30 +128,52 @@ def torch_load(path: str | Path | Any) -> Any:
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
 
 
-def load_torch(path: str | Path, fmt: str, what: str, missing: str, unreadable: str, foreign: str
-               ) -> dict[str, Any]:
-    """A dict written by :func:`save_torch` whose ``format`` is ``fmt`` (``torch.load(weights_only=True)``).
+def torch_format(path: Path) -> str | None:
+    """The ``format`` field of a placerec torch file at ``path``, None for anything else (read
+    memory-mapped: a 50 MB checkpoint costs milliseconds)."""
+    import zipfile
+
+    try:
+        if not zipfile.is_zipfile(path):
+            return None
+        obj = _torch_load(path, mmap=True)
+    except Exception:
+        return None
+    fmt = obj.get("format") if isinstance(obj, dict) else None
+    return fmt if isinstance(fmt, str) else None
+
+
+
+def load_torch(path: str | Path, fmt: str | None, what: str, missing: str = "", unreadable: str = "",
+               foreign: str = "", data: bytes | None = None) -> Any:
+    """The one loader of torch files (``torch.load(weights_only=True)``: never unpickles code): a dict
+    written by :func:`save_torch` whose ``format`` is ``fmt``, or with ``fmt`` None whatever the file
+    holds (a user's state-dict file). ``data``: the file's bytes, already read (``path`` then only names
+    it in errors).
 
     Raises:
         PlacerecError: ``f"{what} not found: {path}{missing}"``, ``f"{path}: not a readable {what} (...)
             {unreadable}"`` (truncated or corrupt) or ``f"{path}: not a placerec {what}{foreign}"``.
     """
+    import io as _io
 
     from placerec.core.errors import PlacerecError
 
     path = Path(path)
-    if path.is_dir():
+    if data is None and path.is_dir():
         raise PlacerecError(f"{path}: is a folder; name the {what} file in it")
-    if not path.is_file():
+    if data is None and not path.is_file():
         raise PlacerecError(f"{what} not found: {path}{missing}")
     try:
-        obj = torch_load(path)
+        obj = _torch_load(path if data is None else _io.BytesIO(data))
     except Exception as e:
+        if data is not None:
+            raise PlacerecError(f"{path}: not a readable {what} ({type(e).__name__}); {unreadable}") from None
         raise PlacerecError(unloadable(path, e, what, unreadable)) from None
-    if not isinstance(obj, dict) or obj.get("format") != fmt:
+    if fmt is not None and (not isinstance(obj, dict) or obj.get("format") != fmt):
         other = OTHER_FILES.get(str(obj.get("format"))) if isinstance(obj, dict) else None
         if other:
             raise PlacerecError(f"{path}: not a placerec {what} but {other}")
@@ -197,13 +219,15 @@ def write_image(path: str | Path, image: Any) -> Path:
     return path
 
 
+FIGURE_TAG = b"placerec"  # the Software tag of every PNG/JPEG figure placerec writes (write_image, plots)
+
+
 def tag_figure(data: bytes) -> bytes:
     """PNG or JPEG bytes with placerec's ``Software`` tag (a PNG tEXt chunk after the header, a
     JPEG comment after its start marker): how :func:`placerec.core.outputs.is_figure` knows a figure
     placerec wrote, and may replace, from a user's image."""
     import zlib
 
-    from placerec.core.outputs import FIGURE_TAG
 
     if data.startswith(b"\x89PNG\r\n\x1a\n"):
         body = b"tEXt" + b"Software\x00" + FIGURE_TAG

@@ -26,8 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from placerec.core.errors import OptionError
-
-FIGURE_TAG = b"placerec"  # the Software tag of every PNG/JPEG figure placerec writes (io.write_image, plots)
+from placerec.core.io import FIGURE_TAG, torch_format
 
 
 @dataclass(frozen=True)
@@ -130,26 +129,6 @@ def _target(kind: Kind) -> str:
 
 
 # ----------------------------------------------------------------------------- recognisers
-
-
-def torch_format(path: Path) -> str | None:
-    """The ``format`` field of a placerec torch file at ``path``, None for anything else (read
-    memory-mapped: a 50 MB checkpoint costs milliseconds)."""
-    import warnings
-    import zipfile
-
-    try:
-        if not zipfile.is_zipfile(path):
-            return None
-        import torch
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            obj = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except Exception:
-        return None
-    fmt = obj.get("format") if isinstance(obj, dict) else None
-    return fmt if isinstance(fmt, str) else None
 
 
 def checkpoint(*formats: str, noun: str = "checkpoint") -> Kind:

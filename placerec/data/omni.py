@@ -659,3 +659,6 @@ def rotate_about_centre(image: np.ndarray, angle_deg: float, center: tuple[float
         border_value = (border_value,) * (image.shape[2] if image.ndim == 3 else 1)
     return cv2.warpAffine(image, m, (w, h), flags=interpolation, borderMode=cv2.BORDER_CONSTANT,
                           borderValue=border_value)
+
+
+MAX_SIZE = 1024  # network input side, pixels: larger inputs only exhaust memory

@@ -18,7 +18,7 @@ from typing import Any
 
 from placerec.core.errors import OptionError
 from placerec.data.manifest import write_manifest
-from placerec.training.pretext import MAX_SIZE
+from placerec.data.omni import MAX_SIZE
 
 log = logging.getLogger(__name__)
 
@@ -76,9 +76,9 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
 
     from placerec.data.omni import CameraGeometry, ModelOnly
     from placerec.evaluation.evaluate import evaluate_index
-    from placerec.index import PlaceIndex
+    from placerec.index.store import PlaceIndex
     from placerec.inference.build import build_index
-    from placerec.inference.embed import EmbedOptions
+    from placerec.inference.options import EmbedOptions
     from placerec.models.registry import BACKBONES
 
     choices = parse_compare(spec)

@@ -9,7 +9,7 @@ reported apart, not folded into recall.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,14 +18,12 @@ import numpy as np
 
 from placerec.core import progress
 from placerec.core.errors import OptionError, PlacerecError
-from placerec.core.io import atomic_dir, write_json
-from placerec.core.outputs import REPORT, claim
 from placerec.data.camera import camera_json, resolve_geometry
-from placerec.data.manifest import Manifest, read_manifest, write_manifest
+from placerec.data.manifest import Manifest, read_manifest
 from placerec.data.omni import CameraGeometry, ModelOnly
-from placerec.index.store import is_index_dir
-from placerec.inference.embed import EmbedOptions
+from placerec.evaluation.report import Scored, claim_report, write_report
 from placerec.inference.localizer import STAGES, Localizer, QueryResult
+from placerec.inference.options import EmbedOptions
 from placerec.inference.vote import Answer
 
 log = logging.getLogger(__name__)
@@ -194,7 +192,7 @@ def evaluate_index(
               "model": loc.index.meta["model"]["spec"],
               "backend": "torch-bf16" if loc.options.bf16 else loc.options.backend}
     return evaluate(loc, manifest, positives, config, out_dir, latency_samples, worst, str(index_dir), listed,
-                    inputs=[index_dir, query_manifest], overwrite=overwrite)
+                    inputs=[index_dir, query_manifest], overwrite=overwrite, skip_bad=options.skip_bad)
 
 
 def evaluate_checkpoint(
@@ -225,79 +223,92 @@ def evaluate_checkpoint(
               "split": split, "positives": kind, "k": k, "mode": loc.mode, "label": loc.label_kind,
               "rotations": rotations}
     return evaluate(loc, manifest, kind, config, out_dir, latency_samples, 0, str(checkpoint),
-                    inputs=[checkpoint, query_manifest], overwrite=overwrite)
+                    inputs=[checkpoint, query_manifest], overwrite=overwrite, skip_bad=options.skip_bad)
 
 
 def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[str, Any],
              out_dir: str | Path | None = None, latency_samples: int = 20, worst: int = 6,
              source: str = "", listed: list[np.ndarray] | None = None, inputs: Sequence[str | Path] = (),
-             overwrite: bool = False) -> dict[str, Any]:
+             overwrite: bool = False, skip_bad: bool = False) -> dict[str, Any]:
     """Evaluate any :class:`~placerec.inference.localizer.Localizer` on a labelled manifest: recall@k of its
-    ranked candidates, accuracy and metric error of its answers, latency at batch 1. ``listed``: per
-    query, the reference ids that are its positives (a benchmark's ground truth; ``positives`` is then
-    ``"listed"``)."""
-    pos = Positives.parse(positives) if listed is None else Positives("listed")
+    ranked candidates, accuracy and metric error of its answers (:func:`score`), latency at batch 1; the
+    report folder (:func:`placerec.evaluation.report.write_report`) when ``out_dir`` is set. ``listed``:
+    per query, the reference ids that are its positives (a benchmark's ground truth; ``positives`` is
+    then ``"listed"``)."""
     _check_counts(latency_samples)
+    scored = score(loc, manifest, positives, config, source, listed, skip_bad)
+    scored.report["latency"] = latency(loc, scored.manifest, latency_samples)
+    if out_dir is not None:
+        write_report(out_dir, scored, worst if loc.mode == "retrieval" and loc.inputs == "images" else 0,
+                     inputs=inputs, overwrite=overwrite)
+    else:
+        scored.report.pop("_per_query")
+    return scored.report
+
+
+def score(loc: Localizer, manifest: Manifest, positives: str, config: dict[str, Any], source: str = "",
+          listed: list[np.ndarray] | None = None, skip_bad: bool = False) -> Scored:
+    """Answer every query of ``manifest`` and score the answers (see :func:`evaluate`)."""
+    pos = Positives.parse(positives) if listed is None else Positives("listed")
     if pos.kind == "radius" and not manifest.has_xy:
         raise PlacerecError(f"{manifest.source}: --positives radius needs x,y columns; add them or use cell")
     if pos.kind == "radius" and loc.mode != "regress" and not np.isfinite(loc.place_xy).all():
         raise PlacerecError(f"{source}: some references have no x,y; --positives radius needs them")
-    out, ok = loc.outputs_for_files(list(manifest.files), desc="embedding queries",
-                                   skip_bad=loc.options.skip_bad, use_cache=True)
+    results, ok = loc.locate(manifest, max(max(KS), config.get("k", 5)), skip_bad, use_cache=True)
     if not ok.all():
         manifest = manifest.subset(np.flatnonzero(ok))
-        out = out[ok]
         listed = None if listed is None else [listed[i] for i in np.flatnonzero(ok)]
-    results = loc.results(out, [str(f) for f in manifest.files], max(max(KS), config.get("k", 5)))
-    answers = [r.answer for r in results]
     q_xy = manifest.xy()
-    if loc.mode == "regress":
-        if positives != loc.label_kind:
-            log.warning("--positives %s is ignored for a regress checkpoint: it answers x,y, not ranked places; "
-                        "see the position error", positives)
-        hits = np.zeros((len(manifest), 1), bool)
-        has_pos = np.zeros(len(manifest), bool)
-    elif pos.kind == "radius":
-        hits = hits_by_radius(np.stack([r.xy for r in results]) if results else np.zeros((0, 1, 2)), q_xy,
-                              pos.radius)
-        has_pos = _any_within(loc.place_xy, q_xy, pos.radius)
-    elif listed is not None:
-        hits = hits_by_ids(np.stack([r.ids for r in results]) if results else np.zeros((0, 1), np.int64), listed)
-        has_pos = np.array([len(p) > 0 for p in listed], bool)
-    else:
-        places = loc.place_labels(pos.kind)
-        q_labels = manifest.labels(pos.kind)
-        cand_labels = np.stack([r.labels for r in results]) if results else np.zeros((0, 1), dtype=object)
-        if pos.kind != loc.label_kind:  # an index voting on cells, scored on sections: relabel the candidates
-            ids = np.stack([r.ids for r in results])
-            cand_labels = np.where(ids >= 0, places[np.maximum(ids, 0)], "")
-        hits = hits_by_label(cand_labels, q_labels)
-        has_pos = np.isin(q_labels, list(set(places.tolist())))
-        if loc.mode == "classify" and not has_pos.any():
-            raise PlacerecError(
-                f"{manifest.source}: none of its {loc.label_kind} labels (e.g. {q_labels[0]}) is among the "
-                f"{len(places)} classes of {source} (e.g. {places[0]}); evaluate it on data labelled like its "
-                "training set")
+    if loc.mode == "regress" and positives != loc.label_kind:
+        log.warning("--positives %s is ignored for a regress model: it answers x,y, not ranked places; see the "
+                    "position error", positives)
+    hits, has_pos = _hits(loc, manifest, results, pos, listed, source)
     vote_labels, vote_truth = _vote_truth(manifest, loc)
-    by_radius = recall_by_radius(results, loc, q_xy) if loc.mode != "regress" else {}
-    report = summarise(hits=hits, has_pos=has_pos, answers=answers, vote_truth=vote_truth, q_xy=q_xy, config=config,
-                       ranked=loc.mode != "regress")
+    report = summarise(hits=hits, has_pos=has_pos, answers=[r.answer for r in results], vote_truth=vote_truth,
+                       q_xy=q_xy, config=config, ranked=loc.mode != "regress")
     if loc.mode == "regress":
         report["error"]["l1_m"] = float(np.nanmean(np.abs(report["_per_query"]["est"] - q_xy)))
         report["recall"] = {}
         report["queries_without_positive"] = 0
+    by_radius = recall_by_radius(results, loc, q_xy) if loc.mode != "regress" else {}
     if by_radius:
         report["recall_radius"] = by_radius
-    n_lat = min(latency_samples, len(manifest))
-    picks: list[int] = np.linspace(0, len(manifest) - 1, n_lat).round().astype(int).tolist() if n_lat else []
-    timings = [loc.query_timed(manifest.files[i]).timings for i in progress.track(picks, desc="timing queries")]
-    report["latency"] = latency_stats(timings)
-    report["latency"]["samples"] = int(n_lat)
-    if out_dir is not None:
-        shown = results if loc.mode == "retrieval" else None  # worst-query strips show reference images
-        write_report(out_dir, report, manifest, answers, vote_truth, q_xy, hits, has_pos, shown, vote_labels,
-                     worst if shown else 0, inputs=inputs, overwrite=overwrite)
-    return report
+    return Scored(report, manifest, results, hits, has_pos, vote_labels, vote_truth)
+
+
+def _hits(loc: Localizer, manifest: Manifest, results: list[QueryResult], pos: Positives,
+          listed: list[np.ndarray] | None, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """(``hits [Q, K]``, ``has_pos [Q]``) of ranked results under ``pos`` (none for a regressor)."""
+    if loc.mode == "regress":
+        return np.zeros((len(manifest), 1), bool), np.zeros(len(manifest), bool)
+    if pos.kind == "radius":
+        q_xy = manifest.xy()
+        hits = hits_by_radius(np.stack([r.xy for r in results]) if results else np.zeros((0, 1, 2)), q_xy, pos.radius)
+        return hits, any_within(loc.place_xy, q_xy, pos.radius)
+    if listed is not None:
+        hits = hits_by_ids(np.stack([r.ids for r in results]) if results else np.zeros((0, 1), np.int64), listed)
+        return hits, np.array([len(p) > 0 for p in listed], bool)
+    places = loc.place_labels(pos.kind)
+    q_labels = manifest.labels(pos.kind)
+    cand_labels = np.stack([r.labels for r in results]) if results else np.zeros((0, 1), dtype=object)
+    if pos.kind != loc.label_kind:  # an index voting on cells, scored on sections: relabel the candidates
+        ids = np.stack([r.ids for r in results])
+        cand_labels = np.where(ids >= 0, places[np.maximum(ids, 0)], "")
+    has_pos = np.isin(q_labels, list(set(places.tolist())))
+    if (loc.mode == "classify" or loc.inputs == "readings") and len(q_labels) and not has_pos.any():
+        raise PlacerecError(
+            f"{manifest.source}: none of its {pos.kind} labels (e.g. {q_labels[0]}) is among the "
+            f"{len(set(places.tolist()))} places of {source} (e.g. {places[0]}); evaluate it on data labelled like "
+            "its training set or references")
+    return hits_by_label(cand_labels, q_labels), has_pos
+
+
+def latency(loc: Localizer, manifest: Manifest, samples: int) -> dict[str, Any]:
+    """Milliseconds per stage of ``samples`` queries spread over the manifest, each alone at batch 1."""
+    n = min(samples, len(manifest))
+    picks: list[int] = np.linspace(0, len(manifest) - 1, n).round().astype(int).tolist() if n else []
+    timings = [loc.locate_timed(manifest, i).timings for i in progress.track(picks, desc="timing queries")]
+    return {**latency_stats(timings), "samples": int(n)}
 
 
 def recall_by_radius(results: list[Any], loc: Localizer, q_xy: np.ndarray,
@@ -311,7 +322,7 @@ def recall_by_radius(results: list[Any], loc: Localizer, q_xy: np.ndarray,
     cand_xy = np.stack([r.xy for r in results])[ok]
     out: dict[str, dict[str, float]] = {}
     for r in radii:
-        has = _any_within(loc.place_xy, q_xy[ok], r)
+        has = any_within(loc.place_xy, q_xy[ok], r)
         rec = recall_at_k(hits_by_radius(cand_xy, q_xy[ok], r), has)
         out[f"{r:g}"] = {**{str(k): v for k, v in rec.items()}, "queries": int(has.sum())}
     return out
@@ -333,7 +344,7 @@ def _vote_truth(manifest: Manifest, loc: Localizer) -> tuple[np.ndarray, np.ndar
     return np.array(sorted(set(loc.place_labels(loc.label_kind).tolist())), dtype=object), truth
 
 
-def _any_within(ref_xy: np.ndarray, q_xy: np.ndarray, r: float) -> np.ndarray:
+def any_within(ref_xy: np.ndarray, q_xy: np.ndarray, r: float) -> np.ndarray:
     from sklearn.neighbors import KDTree
 
     tree = KDTree(ref_xy)
@@ -368,75 +379,14 @@ def summarise(hits: np.ndarray, has_pos: np.ndarray, answers: list[Answer], vote
     }
 
 
-def write_report(out_dir: str | Path, report: dict[str, Any], manifest: Manifest, answers: list[Answer],
-                 vote_truth: np.ndarray, q_xy: np.ndarray, hits: np.ndarray, has_pos: np.ndarray,
-                 results: list[QueryResult] | None, labels: np.ndarray, worst: int = 6,
-                 inputs: Sequence[str | Path] = (), overwrite: bool = False) -> Path:
-    """``report.json``, ``per_query.csv`` and PNG plots in ``out_dir``."""
-    return publish_report(out_dir, lambda tmp: _write_report_files(tmp, report, manifest, answers, vote_truth, q_xy,
-                                                                    hits, has_pos, results, labels, worst),
-                          inputs, overwrite)
 
 
-def claim_report(out_dir: str | Path | None, inputs: Sequence[str | Path | None], overwrite: bool) -> None:
-    """The write-safety rule (:func:`placerec.core.outputs.claim`) for a report folder: new or empty, or
-    an earlier placerec report holding only report files (replaced whole with ``overwrite``); never
-    an input, never inside an index directory."""
-    if out_dir is None:
-        return
-    out = Path(out_dir)
-    for d in (out, *out.resolve().parents):
-        if is_index_dir(d):
-            raise OptionError(f"--out {out}: is (or lies inside) the index directory {d}; write the report to a "
-                              "folder of its own")
-    claim(out, REPORT, inputs, overwrite)
 
 
-def publish_report(out_dir: str | Path, write: Callable[[Path], None], inputs: Sequence[str | Path | None] = (),
-                   overwrite: bool = False) -> Path:
-    """Write a report folder whole or not at all: ``write(tmp)`` fills a temporary folder, which then
-    replaces ``out_dir`` in one step (:func:`placerec.core.io.atomic_dir`: no file of an earlier report of
-    another kind is left behind, and its permissions are kept), after :func:`claim_report`."""
-    claim_report(out_dir, inputs, overwrite)
-    with atomic_dir(out_dir) as tmp:
-        write(tmp)
-    return Path(out_dir)
 
 
-def _write_report_files(out: Path, report: dict[str, Any], manifest: Manifest, answers: list[Answer],
-                        vote_truth: np.ndarray, q_xy: np.ndarray, hits: np.ndarray, has_pos: np.ndarray,
-                        results: list[QueryResult] | None, labels: np.ndarray, worst: int) -> None:
-    from placerec.evaluation import plots
-
-    pq = report.pop("_per_query")
-    first = np.where(hits.any(1), hits.argmax(1) + 1, 0)
-    rows = []
-    for i, a in enumerate(answers):
-        rows.append({
-            "query": str(manifest.files[i]), "true_label": vote_truth[i],
-            "x": _fmt(q_xy[i, 0]), "y": _fmt(q_xy[i, 1]), "pred_label": pq["pred"][i],
-            "est_x": _fmt(pq["est"][i, 0]), "est_y": _fmt(pq["est"][i, 1]), "confidence": _fmt(a.confidence),
-            "unknown": int(a.unknown), "correct": int(pq["correct"][i]), "error_m": _fmt(pq["err"][i]),
-            "first_positive_rank": int(first[i]), "has_positive": int(has_pos[i]),
-            "top1": (results[i].neighbors[0]["path"] if results and results[i].neighbors else ""),
-        })
-    write_manifest(out / "per_query.csv", rows, list(rows[0].keys()) if rows else ["query"])
-    if has_pos.any():
-        plots.recall_curve(out / "recall_at_k.png", hits, has_pos)
-    if np.isfinite(pq["err"]).any():
-        plots.error_histogram(out / "error_histogram.png", pq["err"])
-    if (vote_truth != "").any():
-        plots.confusion(out / "confusion.png", vote_truth, pq["pred"], labels)
-    if results is not None and len(results) and worst > 0:
-        err = np.nan_to_num(pq["err"], nan=np.inf)
-        order = np.lexsort((-err, pq["correct"].astype(int)))[:worst]
-        plots.worst_queries(out / "worst_queries.png", [results[i] for i in order],
-                            [vote_truth[i] for i in order])
-    write_json(out / "report.json", report)
 
 
-def _fmt(v: float) -> str:
-    return "" if not np.isfinite(v) else f"{v:.4f}"
 
 
 def format_summary(report: dict[str, Any]) -> str:

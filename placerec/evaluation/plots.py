@@ -6,22 +6,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from placerec.core.io import atomic_path, tag_figure  # noqa: E402
-
-
-def save_figure(fig: Any, path: str | Path) -> Path:
-    """Write ``fig`` as a PNG atomically (temp file + rename) and close it."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight", metadata={"Software": "placerec"})
-    plt.close(fig)
-    return path
+from placerec.core.figures import plt, save_figure
+from placerec.core.io import atomic_path, tag_figure
 
 
 def recall_curve(path: str | Path, hits: np.ndarray, has_pos: np.ndarray) -> Path:
@@ -123,25 +111,6 @@ def worst_queries(path: str | Path, results: Sequence[Any], truth: Sequence[str]
     return path
 
 
-def training_curves(path: str | Path, history: list[dict[str, float]], keys: Sequence[str], title: str = "") -> Path:
-    """Per-epoch curves of the named columns of a training log: losses on the left, the other measures
-    (accuracy, error in metres, ...) on the right, each on its own scale; whole-epoch ticks."""
-    from matplotlib.ticker import MaxNLocator
-
-    ep = [h["epoch"] for h in history]
-    shown = [k for k in keys if np.isfinite([h.get(k, np.nan) for h in history]).any()]
-    groups = [g for g in ([k for k in shown if "loss" in k], [k for k in shown if "loss" not in k]) if g] or [[]]
-    fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 3.5), squeeze=False)
-    for ax, group in zip(axes[0], groups):
-        for k in group:
-            ax.plot(ep, [h.get(k, np.nan) for h in history], marker="o", ms=3, label=k)
-        ax.set_xlabel("epoch")
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.grid(alpha=0.3)
-        if group:
-            ax.legend(fontsize=8)
-    fig.suptitle(title)
-    return save_figure(fig, path)
 
 
 def trajectory(path: str | Path, sequences: Sequence[str], a: dict[str, np.ndarray]) -> Path:

@@ -40,7 +40,7 @@ from placerec.core.errors import PlacerecError
 from placerec.models.embedder import LoadedModel
 
 if TYPE_CHECKING:
-    from placerec.inference.embed import EmbedOptions
+    from placerec.inference.options import EmbedOptions
 
 log = logging.getLogger(__name__)
 
@@ -216,7 +216,8 @@ def _read_cache(path: Path) -> dict[str, Any]:
 def _probe_images(size: int, n: int) -> np.ndarray:
     """``n`` images of the built-in warehouse (fisheye, ``size`` px, poses along the aisle, sensor noise):
     real-looking inputs for the fidelity check, where random noise would exercise other activations."""
-    from placerec.synth.warehouse import SceneConfig, WarehouseScene
+    from placerec.synth.scene import SceneConfig
+    from placerec.synth.warehouse import WarehouseScene
 
     scene = WarehouseScene(SceneConfig(rows=8, cols=3, size=size, seed=11))
     rng = np.random.default_rng(0)

@@ -15,20 +15,20 @@ from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.outputs import path_inputs
 from placerec.data.camera import camera_json, resolve_geometry
 from placerec.data.manifest import Manifest, place_labels, read_manifest
-from placerec.data.omni import CameraGeometry
-from placerec.index import PlaceIndex
+from placerec.data.omni import MAX_SIZE, CameraGeometry
 from placerec.index.store import (
     STAGE_META,
+    PlaceIndex,
     check_out_dir,
     check_writable_index,
     index_lock,
     is_sensor_index,
     recorded_label,
 )
-from placerec.inference.embed import EmbedOptions, embed_files, embed_manifest
+from placerec.inference.embed import embed_files, embed_manifest
 from placerec.inference.localizer import usable_rotations
+from placerec.inference.options import EmbedOptions, index_options, refs_in_bf16
 from placerec.models.embedder import LoadedModel, load_model, load_recorded_model, model_record
-from placerec.training.pretext import MAX_SIZE
 
 log = logging.getLogger(__name__)
 
@@ -315,10 +315,6 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
     Holds the index's writers' lock from reading the index to writing it back, so concurrent adds
     are serialised and none is lost (``placerec.index`` module docstring).
     """
-    from placerec.sensors.query import add_sensor_rows, is_sensor_target
-
-    if is_sensor_target(index_dir):
-        return add_sensor_rows(index_dir, manifest_path, split, options.skip_bad)
     with index_lock(index_dir):
         index = PlaceIndex.load(index_dir, require=STAGE_META)
         check_writable_index(Path(index_dir))
@@ -355,31 +351,8 @@ def new_rows(index: PlaceIndex, manifest: Manifest, what: str) -> Manifest | Non
     return manifest.subset(np.flatnonzero(fresh)) if fresh.any() else None
 
 
-def refs_in_bf16(index: PlaceIndex) -> bool:
-    """The index's references were embedded in bf16 (``auto`` then queries in bf16 too)."""
-    return str((index.meta.get("backend") or {}).get("built_with", "")).endswith("-bf16")
 
 
-def index_options(index: PlaceIndex, options: EmbedOptions, where: str = "the index") -> EmbedOptions:
-    """``options`` for embedding with an index's own embedder: its int8 model where it was built with
-    ``--int8`` (a forced ``--backend onnx|torch`` runs fp32 instead, with a warning: its vectors do not
-    match the references exactly), else as given. ``--bf16`` and ``--features`` do not apply to int8
-    and are dropped with a warning."""
-    from placerec.inference import quantize
-
-    data = index.attachments.get(quantize.INT8_FILE)
-    if data is None:
-        return options
-    if options.backend != "auto":
-        log.warning("%s runs an int8 embedder; --backend %s embeds in fp32 instead, whose vectors differ slightly "
-                    "from its int8 references (drop --backend to use int8)", where, options.backend)
-        return options
-    for flag, on in (("--bf16", options.bf16), ("--features", options.features is not None)):
-        if on:
-            log.warning("%s runs its int8 embedder: %s does not apply and is ignored", where, flag)
-    log.info("embedder: int8 (%s in %s)", quantize.INT8_FILE, where)
-    return replace(options, backend="onnx-int8", int8=quantize.register(data), cache_dir=None, features=None,
-                   bf16=False)
 
 
 def index_summary(index: PlaceIndex, directory: str | Path) -> dict[str, object]:

@@ -30,6 +30,7 @@ from placerec.data.manifest import Manifest
 from placerec.data.omni import CameraGeometry, load_and_preprocess, load_cropped, load_cropped_timed, normalise
 from placerec.inference.backends import prepare_model, run_model, use_onnx
 from placerec.inference.features import FeatureStore, StoreSpec, default_cache_dir, file_key, open_cache_store
+from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import EmbedderConfig, LoadedModel
 
 __all__ = [
@@ -43,43 +44,6 @@ log = logging.getLogger(__name__)
 FLUSH_EVERY = 2048  # embedded vectors per appended shard in a long run
 
 
-@dataclass(frozen=True)
-class EmbedOptions:
-    """How to run the embedder.
-
-    Attributes:
-        batch_size: images per forward pass.
-        workers: DataLoader worker processes decoding images (0: decode in this process).
-        bf16: bf16 autocast on CPU (about twice the throughput where the CPU supports it).
-        channels_last: NHWC memory layout (faster convolutions on CPU).
-        cache_dir: embedding cache folder, or None to disable caching.
-        skip_bad: warn about and skip unreadable images instead of stopping.
-        backend: ``onnx`` (ONNX Runtime), ``torch``, or ``auto``: the fastest of ONNX Runtime fp32,
-            torch fp32 and (where the CPU has bf16 units) torch bf16 whose vectors match fp32,
-            measured once per machine and embedder (:func:`placerec.inference.backends.choose`).
-        features: an embeddings folder (:mod:`placerec.inference.features`) to read vectors from and append new
-            ones to, in place of the cache; it must have been made by the same embedder.
-        int8: key of a loaded int8 embedder (:mod:`placerec.inference.quantize`); set with ``backend="onnx-int8"``
-            by an index built with ``--int8``. Its vectors never enter the cache or a features folder.
-    """
-
-    batch_size: int = 32
-    workers: int = 2
-    bf16: bool = False
-    channels_last: bool = True
-    cache_dir: Path | None = None
-    skip_bad: bool = False
-    backend: str = "auto"
-    features: Path | None = None
-    int8: str = ""
-
-    def __post_init__(self) -> None:
-        if self.batch_size < 1:
-            raise OptionError(f"--batch must be >= 1, got {self.batch_size}")
-        if self.workers < 0:
-            raise OptionError(f"--workers must be >= 0, got {self.workers}")
-        if self.backend not in ("auto", "onnx", "torch") and not (self.backend == "onnx-int8" and self.int8):
-            raise OptionError(f"--backend must be auto, onnx or torch, got {self.backend!r}")
 
 
 class ImageDataset(Dataset):
@@ -347,13 +311,13 @@ def write_features(
     from placerec.models.embedder import load_model, load_recorded_model
 
     claim(out, FEATURES, [manifest_path, *path_inputs(model), *path_inputs(weights)], continues=True)
-    from placerec.training.pretext import MAX_SIZE
+    from placerec.data.omni import MAX_SIZE
 
     if input_size is not None and not 32 <= input_size <= MAX_SIZE:
         raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
     manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
     if is_index_dir(Path(model)):
-        from placerec.index import PlaceIndex
+        from placerec.index.store import PlaceIndex
 
         index = PlaceIndex.load(model, require=STAGE_META)
         loaded = load_recorded_model(index.meta["model"], str(model))

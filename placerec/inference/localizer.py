@@ -1,16 +1,21 @@
-"""One interface for "where was this image taken?", whatever answers it.
+"""One interface for "where was this taken?", whatever answers it.
 
-A :class:`Localizer` turns images into :class:`QueryResult` objects: ranked candidates (place
-label, position, score) and one voted :class:`~placerec.inference.vote.Answer`. Two implementations:
+A :class:`Localizer` turns queries into :class:`QueryResult` objects: ranked candidates (place
+label, position, score) and one voted :class:`~placerec.inference.vote.Answer`. Every answerer
+implements it:
 
-- :class:`placerec.inference.query.IndexLocalizer`: an index directory (embed, k-NN search, vote);
+- :class:`placerec.inference.query.IndexLocalizer`: an index directory of images (embed, k-NN search,
+  vote);
 - :class:`placerec.inference.predict.CheckpointLocalizer`: a ``classify`` checkpoint (its top-k places)
-  or a ``regress`` checkpoint (x,y directly), no index.
+  or a ``regress`` checkpoint (x,y directly), no index;
+- :class:`placerec.sensors.query.SensorLocalizer`: a sensor model or an index of sensor embeddings,
+  whose queries are manifest rows of readings instead of images.
 
-``query``, ``evaluate``, the benchmarks (and later tracking) use only this interface; the base
-class does the batching and the per-stage timing, an implementation supplies the network
-output of a batch (``outputs``), the ranked candidates (``search``) and the answer of one query
-(``answer``). :func:`open_localizer` picks the implementation from the path.
+``query``, ``evaluate`` and the benchmarks use only :class:`Localizer` (:meth:`Localizer.query`,
+:meth:`Localizer.locate`, :meth:`Localizer.locate_timed`); the two image localizers share
+:class:`ImageLocalizer`, which does the batching and the per-stage timing (an implementation supplies
+the network output of a batch, the ranked candidates and the answer of one query), and which tracking
+and serving use. :func:`placerec.apps.targets.open_localizer` picks the implementation from the path.
 """
 
 from __future__ import annotations
@@ -29,8 +34,10 @@ import torch
 import torch.nn.functional as F
 
 from placerec.core.errors import OptionError, PlacerecError
+from placerec.data.manifest import Manifest
 from placerec.data.omni import CameraGeometry, yaw_matrix
-from placerec.inference.embed import EmbedOptions, timed_input
+from placerec.inference.embed import timed_input
+from placerec.inference.options import EmbedOptions
 from placerec.inference.vote import Answer
 from placerec.models.embedder import LoadedModel
 
@@ -81,13 +88,60 @@ class QueryResult:
     neighbors: list[dict[str, Any]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     key: str = "neighbors"
+    extra: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"query": self.query, self.key: self.neighbors, "answer": self.answer.to_dict()}
+        return {"query": self.query, **self.extra, self.key: self.neighbors, "answer": self.answer.to_dict()}
 
 
 class Localizer(ABC):
-    """Images in, :class:`QueryResult` out.
+    """Queries in, :class:`QueryResult` out.
+
+    Attributes:
+        k: candidates shown per query (and, for an index, neighbours that vote).
+        mode: ``retrieval``, ``classify`` or ``regress``.
+        label_kind: what the answers name (``cell``, ``section``, ``grid:S``).
+        source: the path it was opened from (named in its errors).
+        inputs: what a query is: ``images`` (image files) or ``readings`` (manifest rows of sensor
+            readings; :meth:`query` then takes manifest files).
+        result_key: the name of the candidates in :meth:`QueryResult.to_dict`.
+    """
+
+    k: int
+    mode: str
+    label_kind: str
+    source: str
+    inputs: str = "images"
+    result_key: str = "neighbors"
+
+    @abstractmethod
+    def place_labels(self, kind: str) -> np.ndarray:
+        """The label of every place this localizer can name, as ``kind`` (raises if it cannot)."""
+
+    @property
+    @abstractmethod
+    def place_xy(self) -> np.ndarray:
+        """``[P, 2]`` positions of the places (references or class centres), metres."""
+
+    @abstractmethod
+    def query(self, paths: list[str | Path], n: int | None = None, skip_bad: bool = False) -> list[QueryResult]:
+        """Results of the queries in ``paths`` (image files; manifest files for ``readings``)."""
+
+    @abstractmethod
+    def locate(self, manifest: Manifest, n: int | None = None, skip_bad: bool = False,
+               use_cache: bool = False) -> tuple[list[QueryResult], np.ndarray]:
+        """(results of the rows that could be used, ``ok [rows]``) for the queries of a manifest, with
+        ``max(k, n)`` candidates each; a bad row raises unless ``skip_bad``. ``use_cache``: read and
+        extend the embedding cache where the implementation has one (evaluation does; a robot's query
+        loop must not grow it)."""
+
+    @abstractmethod
+    def locate_timed(self, manifest: Manifest, i: int) -> QueryResult:
+        """Row ``i`` of a manifest end to end at batch 1, with the seconds of each stage."""
+
+
+class ImageLocalizer(Localizer):
+    """Images in, :class:`QueryResult` out: an embedder (and index or head) behind a camera geometry.
 
     Attributes:
         model: the embedder (and checkpoint) that sees the images.
@@ -101,9 +155,6 @@ class Localizer(ABC):
     model: LoadedModel
     geometry: CameraGeometry
     options: EmbedOptions
-    k: int
-    mode: str
-    label_kind: str
 
     # -- what an implementation supplies
     @abstractmethod
@@ -125,19 +176,8 @@ class Localizer(ABC):
     def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
         """Query ``i``'s answer and its first ``k`` candidates as dicts."""
 
-    @abstractmethod
-    def place_labels(self, kind: str) -> np.ndarray:
-        """The label of every place this localizer can name, as ``kind`` (raises if it cannot)."""
-
-    @property
-    @abstractmethod
-    def place_xy(self) -> np.ndarray:
-        """``[P, 2]`` positions of the places (references or class centres), metres."""
-
-    result_key: str = "neighbors"
-
     @contextmanager
-    def single_view(self) -> Iterator[Localizer]:
+    def single_view(self) -> Iterator[ImageLocalizer]:
         """Within it, each image is matched as it is, with no yaw search of the localizer's own: for a
         caller that turns the images itself and needs to know which turn matched (the tracker)."""
         yield self
@@ -156,12 +196,25 @@ class Localizer(ABC):
         """Batch query of image files: a bad file (unreadable, or another frame size) raises, naming it,
         or with ``skip_bad`` is left out of the results with a warning."""
         files = [Path(p) for p in paths]
+        tables = [p for p in files if p.suffix.lower() in (".csv", ".txt", ".json")]
+        if tables:
+            raise OptionError(f"{tables[0]}: {self.source} takes query images, not a manifest; score a labelled "
+                              "manifest with placerec evaluate (sensor readings go to a sensor model or index)")
         out, ok = self.outputs_for_files(files, skip_bad=skip_bad)
         if not ok.all():
             if not ok.any():
                 raise PlacerecError(f"none of the {len(files)} query image(s) could be used (see the warnings)")
             out, files = out[ok], [f for f, good in zip(files, ok) if good]
         return self.results(out, [str(p) for p in files], n)
+
+    def locate(self, manifest: Manifest, n: int | None = None, skip_bad: bool = False,
+               use_cache: bool = False) -> tuple[list[QueryResult], np.ndarray]:
+        files = list(manifest.files)
+        out, ok = self.outputs_for_files(files, desc="embedding queries", skip_bad=skip_bad, use_cache=use_cache)
+        return self.results(out[ok], [str(f) for f, good in zip(files, ok) if good], n), ok
+
+    def locate_timed(self, manifest: Manifest, i: int) -> QueryResult:
+        return self.query_timed(manifest.files[i])
 
     def input_geometry(self, files: list[Path]) -> CameraGeometry:
         """The geometry inputs are cut with; a model without numbers (``--geometry frame``) is first
@@ -185,29 +238,6 @@ class Localizer(ABC):
                            dict(zip(STAGES, (t_load, t_pre, t3 - t2, t4 - t3, t5 - t4))), key=self.result_key)
 
 
-def open_localizer(path: str | Path, k: int = 5, options: EmbedOptions = EmbedOptions(), **kw: Any) -> Localizer:
-    """An :class:`IndexLocalizer` for an index directory, a :class:`CheckpointLocalizer` for a checkpoint.
-
-    Keywords only one kind takes: ``weighting``, ``threshold``, ``search_params`` (index),
-    ``rotations`` (checkpoint); ``geometry`` for both.
-    """
-    p = Path(path)
-    if p.is_file() and p.suffix.lower() in (".csv", ".json", ".txt", ".jpg", ".jpeg", ".png", ".faiss", ".npz"):
-        raise PlacerecError(f"{p}: neither an index directory nor a placerec checkpoint (.pt); pass an index "
-                            "built by placerec index build or a checkpoint written by placerec train")
-    if p.is_file():
-        from placerec.inference.predict import CheckpointLocalizer
-
-        ck_kw = {n: v for n, v in kw.items() if n in ("geometry", "rotations")}
-        if kw.get("threshold") is not None or kw.get("search_params"):
-            raise OptionError(f"{p}: --threshold and --search-params apply to an index, not to a checkpoint")
-        return CheckpointLocalizer(path, k=k, options=options, **ck_kw)
-    from placerec.inference.query import IndexLocalizer
-
-    ix_kw = {n: v for n, v in kw.items() if n in ("geometry", "weighting", "threshold", "search_params")}
-    if kw.get("rotations", 1) != 1:
-        raise OptionError(f"{p}: --rotations applies to a classify or regress checkpoint, not to an index")
-    return IndexLocalizer(path, k=k, options=options, **ix_kw)
 
 
 def merge_candidates(per_view: list[Candidates], n: int, lower_is_better: bool) -> tuple[Candidates, np.ndarray]:

@@ -18,14 +18,15 @@ import torch.nn.functional as F
 
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.omni import CameraGeometry
-from placerec.inference.embed import EmbedOptions, prepare_model
-from placerec.inference.localizer import Candidates, Localizer, outputs_of_files, rotated_views
+from placerec.inference.backends import prepare_model
+from placerec.inference.localizer import Candidates, ImageLocalizer, outputs_of_files, rotated_views
+from placerec.inference.options import EmbedOptions
 from placerec.inference.vote import Answer
 from placerec.models.embedder import LoadedModel, load_model
 from placerec.models.heads import task_net
 
 
-class CheckpointLocalizer(Localizer):
+class CheckpointLocalizer(ImageLocalizer):
     """A trained ``classify`` or ``regress`` checkpoint, ready for images.
 
     Args:
@@ -39,6 +40,7 @@ class CheckpointLocalizer(Localizer):
                  geometry: CameraGeometry | None = None, rotations: int = 1) -> None:
         if rotations < 1:
             raise OptionError(f"--rotations must be >= 1, got {rotations}")
+        self.source = str(path)
         if k < 1:
             raise OptionError(f"--k must be >= 1, got {k}")
         self.rotations = rotations

@@ -17,22 +17,23 @@ import torch
 from placerec.core.errors import PlacerecError
 from placerec.data.manifest import place_labels
 from placerec.data.omni import CameraGeometry
-from placerec.index import PlaceIndex
-from placerec.index.store import STAGE_META, meta_fields, recorded_label, set_search_params
-from placerec.inference.embed import EmbedOptions, embed_files, prepare_model, run_model
+from placerec.index.store import STAGE_META, PlaceIndex, meta_fields, recorded_label, set_search_params
+from placerec.inference.backends import prepare_model, run_model
+from placerec.inference.embed import embed_files
 from placerec.inference.localizer import (
     Candidates,
-    Localizer,
+    ImageLocalizer,
     merge_candidates,
     outputs_of_files,
     rotated_views,
     usable_rotations,
 )
+from placerec.inference.options import EmbedOptions
 from placerec.inference.vote import Answer, check_vote_options, vote
 from placerec.models.embedder import LoadedModel, load_recorded_model
 
 
-class IndexLocalizer(Localizer):
+class IndexLocalizer(ImageLocalizer):
     """An index with its embedder: embed, k-NN search, vote (:class:`~placerec.inference.localizer.Localizer`).
 
     Args:
@@ -50,6 +51,7 @@ class IndexLocalizer(Localizer):
                  rotations: int | None = None) -> None:
         check_vote_options(k, threshold)
         self.index_dir = Path(index_dir)
+        self.source = str(index_dir)
         self.index = PlaceIndex.load(self.index_dir, require=STAGE_META)
         if len(self.index) == 0:
             raise PlacerecError(f"{index_dir}: the index holds no references; add some with placerec index add")
@@ -73,7 +75,7 @@ class IndexLocalizer(Localizer):
         self.weighting = weighting
         self.threshold = threshold
         from placerec.inference.backends import effective_options
-        from placerec.inference.build import index_options, refs_in_bf16
+        from placerec.inference.options import index_options, refs_in_bf16
 
         prepare_model(self.model, options)
         with meta_fields(self.index_dir):

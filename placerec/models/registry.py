@@ -84,18 +84,11 @@ def backbone_spec(name: str) -> BackboneSpec:
 
 def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
     """Load a plain state-dict file (``weights_only``), unwrapping ``{"state_dict": ...}``."""
-    from placerec.core.io import torch_load
+    from placerec.core.io import load_torch
 
     path = Path(path)
-    try:
-        obj = torch_load(path)
-    except FileNotFoundError:
-        raise PlacerecError(f"weights file not found: {path}; check the path") from None
-    except Exception as e:  # torch raises many types for bad files
-        from placerec.core.io import unloadable
-
-        raise PlacerecError(unloadable(path, e, "weights file", "re-download it, or save model.state_dict() "
-                                       "with torch.save")) from None
+    obj = load_torch(path, None, "weights file", "; check the path",
+                     "re-download it, or save model.state_dict() with torch.save")
     if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
         obj = obj["state_dict"]
     if not isinstance(obj, dict):

@@ -47,7 +47,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from placerec.core.errors import OptionError, PlacerecError
-from placerec.core.io import load_torch, save_torch, torch_load, write_json
+from placerec.core.io import load_torch, save_torch, write_json
 from placerec.data.manifest import Manifest, check_time_order, is_number, kidnap_flags, read_manifest, write_manifest
 from placerec.sensors.data import range_input
 from placerec.training.trainer import OptimConfig, RunFiles, Task, fit, seeded_order, settings_diff
@@ -511,7 +511,7 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
         return out  # nothing trained: the model, its calibration and config stay as they are
     if spec.calibrate and len(va):
         calibrate(out, sw, pairs[va], y[va])
-    ck = torch_load(out)  # the model kept (written by this run): its epoch and factors
+    ck = load_torch(out, ODOMETRY_FORMAT, "LiDAR odometry model")  # the model kept (by this run): epoch, factors
     hist = ck["meta"].get("history") or [{}]
     kept = {"epoch": hist[-1].get("epoch"), "val_trans_err_m": hist[-1].get("val_trans_err_m")}
     write_json(files.config, {**meta, **kept, **{k: ck[k] for k in ("calibration", "calibration_both") if k in ck}})

@@ -1,1 +1,7 @@
-"""TODO."""
+"""Layer 9, the other sensors: UWB ranges, 60 GHz RSSI and LiDAR, alone or fused with the camera.
+Reading them (:mod:`~placerec.sensors.data`), training their models (:mod:`~placerec.sensors.training`)
+and answering through the same :class:`~placerec.inference.localizer.Localizer` interface as images
+(:mod:`~placerec.sensors.query`).
+
+May import: the layers below it (core ... tracking).
+"""

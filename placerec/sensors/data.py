@@ -237,9 +237,11 @@ def _points(d: dict[str, np.ndarray], r: np.ndarray, seed: int, n: int = POINTS)
 
 def _camera(manifest: Manifest, cfg: dict[str, object], skip_bad: bool = False) -> tuple[np.ndarray, np.ndarray]:
     from placerec.data.camera import resolve_geometry
-    from placerec.inference.embed import EmbedOptions, embed_manifest
+    from placerec.inference.embed import embed_manifest
     from placerec.inference.features import default_cache_dir
-    from placerec.models.embedder import BACKBONES, load_model
+    from placerec.inference.options import EmbedOptions
+    from placerec.models.embedder import load_model
+    from placerec.models.registry import BACKBONES
 
     name = str(cfg.get("model", "efficientnet_lite0"))
     size = {"input_size": int(cfg.get("size", 128))} if name in BACKBONES else {}  # type: ignore[call-overload]

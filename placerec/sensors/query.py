@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import time
+from abc import abstractmethod
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -26,13 +27,14 @@ from typing import Any
 import numpy as np
 
 from placerec.core.errors import OptionError, PlacerecError
-from placerec.data.manifest import Manifest, place_labels
-from placerec.index import PlaceIndex
-from placerec.index.store import is_sensor_index, recorded_label
-from placerec.inference.localizer import Candidates
+from placerec.data.manifest import IMAGE_EXTENSIONS, Manifest, place_labels
+from placerec.evaluation.evaluate import Positives, latency, score
+from placerec.evaluation.report import Scored, claim_report, write_report
+from placerec.index.store import PlaceIndex, is_sensor_index, recorded_label
+from placerec.inference.localizer import Candidates, Localizer, QueryResult
 from placerec.inference.vote import Answer, check_vote_options, vote
 from placerec.sensors.data import SensorData
-from placerec.sensors.training import SensorModel, number, read_rows
+from placerec.sensors.training import SensorModel, read_rows
 
 log = logging.getLogger(__name__)
 
@@ -64,12 +66,18 @@ def _parse_use(model: SensorModel, use: tuple[str, ...] | None, where: str) -> t
     return use
 
 
-class _SensorLocalizer:
-    """What a sensor model and a sensor index share: the model, its sensors, reading rows."""
+class SensorLocalizer(Localizer):
+    """What a sensor model and a sensor index share: the model, its sensors, and the
+    :class:`~placerec.inference.localizer.Localizer` interface over manifest rows of readings.
+
+    ``use``: the sensors the answers may use (default all the model's; the others count as missing).
+    """
 
     model: SensorModel
     source: str
-    mode: str
+    inputs = "readings"
+    use: tuple[str, ...] | None = None
+    _kept: tuple[Manifest, SensorData] | None = None  # readings already read for this manifest
 
     @property
     def sensors(self) -> tuple[str, ...]:
@@ -81,8 +89,61 @@ class _SensorLocalizer:
         :meth:`SensorModel.read`)."""
         return self.model.read(manifest, skip_bad, _parse_use(self.model, use, self.source), cache)
 
+    @abstractmethod
+    def answer(self, data: SensorData, use: tuple[str, ...] | None = None, n: int | None = None) -> Ranked:
+        """The ranked candidates and answers of every row of ``data``."""
 
-class SensorAnswerer(_SensorLocalizer):
+    @abstractmethod
+    def candidates(self, ranked: Ranked, i: int) -> list[dict[str, Any]]:
+        """Row ``i``'s first ``k`` candidates as JSON-ready dicts."""
+
+    def results(self, ranked: Ranked, names: list[str], extra: dict[str, Any] | None = None) -> list[QueryResult]:
+        return [QueryResult(name, ranked.answers[i], ranked.ids[i], ranked.scores[i], ranked.labels[i],
+                            ranked.xy[i], self.candidates(ranked, i), key=self.result_key,
+                            extra={**(extra or {}), "used": ranked.used[i].split("+") if ranked.used[i] else []})
+                for i, name in enumerate(names)]
+
+    def read_manifest(self, path: str | Path, skip_bad: bool = False) -> Manifest:
+        """A manifest of readings of this model's sensors (those in :attr:`use`)."""
+        return read_rows(path, self.use or self.sensors, skip_bad)
+
+    def query(self, paths: list[str | Path], n: int | None = None, skip_bad: bool = False) -> list[QueryResult]:
+        """Every row of each manifest file in ``paths``, answered."""
+        out = []
+        for m in paths:
+            if Path(m).suffix.lower() in IMAGE_EXTENSIONS:
+                raise OptionError(f"{m}: {self.source} answers sensor readings, not images: pass a manifest CSV with "
+                                  "its sensors' columns (uwb, mmwave, lidar; path = the camera image where it has one)")
+            man = self.read_manifest(m, skip_bad)
+            r = self.answer(self.read(man, skip_bad, self.use, cache=False), self.use, n)
+            names = [str(row.get("path", i)) for i, row in enumerate(man.rows)]
+            out += self.results(r, names, {"manifest": str(m)})
+        return out
+
+    def locate(self, manifest: Manifest, n: int | None = None, skip_bad: bool = False,
+               use_cache: bool = False) -> tuple[list[QueryResult], np.ndarray]:
+        """Every row is answered: a row with none of the sensors in use gets "unknown place"."""
+        kept = self._kept
+        data = kept[1] if kept is not None and kept[0] is manifest else self.read(manifest, skip_bad, self.use,
+                                                                                 cache=use_cache)
+        r = self.answer(data, self.use, n)
+        return self.results(r, [str(f) for f in manifest.files]), np.ones(len(manifest), bool)
+
+    def locate_timed(self, manifest: Manifest, i: int) -> QueryResult:
+        """Row ``i``: reading its files (``load``) and answering it (``embed``: the encoders, with the
+        search and the vote of an index)."""
+        one = manifest.subset(np.array([i]))
+        t0 = time.perf_counter()
+        data = self.read(one, False, self.use, cache=False)
+        t1 = time.perf_counter()
+        r = self.answer(data, self.use)
+        t2 = time.perf_counter()
+        res = self.results(r, [str(one.files[0])])[0]
+        res.timings = {"load": t1 - t0, "embed": t2 - t1}
+        return res
+
+
+class SensorAnswerer(SensorLocalizer):
     """A trained ``classify``/``regress`` sensor model answering for manifest rows (top-``n`` classes
     as the candidates of a classifier)."""
 
@@ -95,6 +156,7 @@ class SensorAnswerer(_SensorLocalizer):
         self.mode = "classify" if self.model.spec.task == "classify" else "regress"
         self.k = k
         self.label_kind = self.model.spec.label
+        self.result_key = "candidates"
 
     def place_labels(self, kind: str) -> np.ndarray:
         if self.mode == "regress":
@@ -137,7 +199,17 @@ class SensorAnswerer(_SensorLocalizer):
                       np.where(ids[..., None] >= 0, cxy[top], np.nan), answers, p["used"])
 
 
-class SensorIndex(_SensorLocalizer):
+    def candidates(self, ranked: Ranked, i: int) -> list[dict[str, Any]]:
+        return [{"rank": j + 1, "label": str(ranked.labels[i, j]), "probability": float(ranked.scores[i, j]),
+                 "x": _num(ranked.xy[i, j, 0]), "y": _num(ranked.xy[i, j, 1])}
+                for j in range(min(self.k, ranked.ids.shape[1])) if ranked.ids[i, j] >= 0]
+
+
+def _num(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
+
+
+class SensorIndex(SensorLocalizer):
     """An index of sensor embeddings with its embedder: embed the rows, k-NN search, vote."""
 
     mode = "retrieval"
@@ -184,7 +256,7 @@ class SensorIndex(_SensorLocalizer):
         c = Candidates.of_references(ids, dist, self.labels, self._xy)
         return Ranked(c.ids, c.scores, c.labels, c.xy, answers, p["used"])
 
-    def neighbors(self, ranked: Ranked, i: int) -> list[dict[str, Any]]:
+    def candidates(self, ranked: Ranked, i: int) -> list[dict[str, Any]]:
         out = []
         for rank, (j, d) in enumerate(zip(ranked.ids[i, : self.k], ranked.scores[i, : self.k])):
             if j < 0:
@@ -324,37 +396,19 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
                      use: tuple[str, ...] | None = None, latency_samples: int = 20, skip_bad: bool = False,
                      overwrite: bool = False, **kw: Any) -> dict[str, Any]:
     """recall@k (classifiers and indexes), voted accuracy and metric error of a sensor model or an index of
-    sensor embeddings on a manifest's rows of ``split``: with all its sensors (or ``use``), with each one
-    missing, and with each one alone (``cases``). ``out_dir``: ``report.json``, ``per_query.csv`` and the
-    plots of :func:`placerec.evaluation.evaluate.write_report` for the all-sensors case."""
-    from placerec.evaluation import evaluate as ev
-
+    sensor embeddings on a manifest's rows of ``split``, scored as any localizer is
+    (:func:`placerec.evaluation.evaluate.score`): with all its sensors (or ``use``), with each one missing,
+    and with each one alone (``cases``). ``out_dir``: the report folder of the all-sensors case
+    (:func:`placerec.evaluation.report.write_report`)."""
     if latency_samples < 0:
         raise OptionError(f"--latency-samples must be >= 0, got {latency_samples}")
-    ev.claim_report(out_dir, [path, manifest_path], overwrite)
+    claim_report(out_dir, [path, manifest_path], overwrite)
     loc = open_sensor_answerer(path, k=k, **kw)
     sensors = _parse_use(loc.model, use, str(path))
     kind = positives or loc.label_kind
-    pos = ev.Positives.parse(kind)
+    Positives.parse(kind)
     manifest = read_rows(manifest_path, sensors, skip_bad).split(split)
-    data = loc.read(manifest, skip_bad, sensors)
-    q_xy = np.array([[number(r.get("x")), number(r.get("y"))] for r in manifest.rows], np.float64)
-    ranked_mode = loc.mode != "regress"
-    if pos.kind == "radius" and not np.isfinite(q_xy).all():
-        raise PlacerecError(f"{manifest.source}: --positives radius needs x,y on every row")
-    truth = manifest.labels(loc.label_kind) if loc.mode != "regress" else np.array([""] * len(manifest), object)
-    if pos.kind == "radius":
-        has_pos = ev._any_within(loc.place_xy, q_xy, pos.radius) if ranked_mode else np.zeros(len(manifest), bool)
-    elif ranked_mode:
-        places = loc.place_labels(pos.kind)
-        q_labels = manifest.labels(pos.kind)
-        has_pos = np.isin(q_labels, list(set(places.tolist())))
-        if not has_pos.any():
-            raise PlacerecError(f"{manifest.source}: none of its {pos.kind} labels (e.g. {q_labels[0]}) is among the "
-                                f"{len(set(places.tolist()))} places of {path} (e.g. {places[0]}); evaluate it on data "
-                                "labelled like its references")
-    else:
-        has_pos = np.zeros(len(manifest), bool)
+    loc._kept = (manifest, loc.read(manifest, skip_bad, sensors))  # read once, answered with each case's sensors
     cases: dict[str, tuple[str, ...]] = {"all": sensors}
     if len(sensors) > 1:
         cases.update({f"without {s}": tuple(x for x in sensors if x != s) for s in sensors})
@@ -363,64 +417,31 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
               "queries": str(Path(manifest_path).resolve()), "split": split, "positives": kind, "k": k,
               "mode": loc.mode, "label": loc.label_kind, "sensors": list(sensors)}
     rows: dict[str, Any] = {}
-    main: tuple[Ranked, dict[str, Any], np.ndarray] | None = None
+    scored = {}
     for name, case_use in cases.items():
-        r = loc.answer(data, case_use, n=max(ev.KS))
-        if not ranked_mode:
-            hits = np.zeros((len(manifest), 1), bool)
-        elif pos.kind == "radius":
-            hits = ev.hits_by_radius(r.xy, q_xy, pos.radius)
-        else:
-            cand = r.labels
-            if pos.kind != loc.label_kind:  # an index voting on cells, scored on sections
-                cand = np.where(r.ids >= 0, loc.place_labels(pos.kind)[np.maximum(r.ids, 0)], "")
-            hits = ev.hits_by_label(cand, q_labels)
-        rep = ev.summarise(hits=hits, has_pos=has_pos, answers=r.answers, vote_truth=truth, q_xy=q_xy,
-                           config=config, ranked=ranked_mode)
-        if not ranked_mode:
-            rep["recall"] = {}
-            rep["queries_without_positive"] = 0
-        e = rep["error"]
-        fin = e["count"] > 0
-        rows[name] = {"sensors": list(case_use), "queries": len(manifest.rows),
-                      "answered": int(sum(bool(u) for u in r.used)),
-                      "accuracy": rep["accuracy"] if ranked_mode else None,
-                      "recall": rep["recall"],
-                      "error_median_m": e["median_m"] if fin else None, "error_mean_m": e["mean_m"] if fin else None,
-                      "within_0.5m": e["within_0.5m"] if fin else None}
-        if name == "all":
-            main = (r, rep, hits)
-    assert main is not None
-    r, report, hits = main
-    report["cases"] = rows
-    report["task"] = loc.model.spec.task
-    report["sensors"] = list(sensors)
-    report["latency"] = _latency(loc, data, sensors, latency_samples)
+        loc.use = case_use
+        scored[name] = sc = score(loc, manifest, kind, config, str(path), skip_bad=skip_bad)
+        rows[name] = _case_row(sc, case_use, loc.mode != "regress")
+    loc.use = sensors
+    main = scored["all"]
+    main.report.update(cases=rows, task=loc.model.spec.task, sensors=list(sensors))
+    main.report["latency"] = latency(loc, manifest, latency_samples)
     if out_dir is not None:
-        labels = np.array(sorted(set(loc.place_labels(loc.label_kind).tolist())), object) if ranked_mode \
-            else np.array([], object)
-        ev.write_report(out_dir, report, manifest, r.answers, truth, q_xy, hits, has_pos, None, labels, 0,
-                        inputs=[path, manifest_path], overwrite=overwrite)
+        write_report(out_dir, main, 0, inputs=[path, manifest_path], overwrite=overwrite)
     else:
-        report.pop("_per_query")
-    return report
+        main.report.pop("_per_query")
+    return main.report
 
 
-def _latency(loc: SensorAnswerer | SensorIndex, data: SensorData, use: tuple[str, ...], n: int) -> dict[str, Any]:
-    """Milliseconds to answer one row at batch 1 (encoders, search and vote; reading the files apart)."""
-    n = min(n, len(data))
-    if n == 0:
-        return {"samples": 0}
-    picks = np.linspace(0, len(data) - 1, n).round().astype(int)
-    ms = []
-    for i in picks:
-        one = data.subset(np.array([i]))
-        t = time.perf_counter()
-        loc.answer(one, use)
-        ms.append(1000 * (time.perf_counter() - t))
-    v = np.array(ms)
-    return {"total": {"p50_ms": float(np.percentile(v, 50)), "p95_ms": float(np.percentile(v, 95)),
-                      "mean_ms": float(v.mean())}, "samples": int(n)}
+def _case_row(sc: Scored, use: tuple[str, ...], ranked: bool) -> dict[str, Any]:
+    """One line of the cases table: how many rows were answered, recall, accuracy, error."""
+    rep, e = sc.report, sc.report["error"]
+    fin = e["count"] > 0
+    return {"sensors": list(use), "queries": len(sc.results),
+            "answered": int(sum(bool(r.extra.get("used")) for r in sc.results)),
+            "accuracy": rep["accuracy"] if ranked else None, "recall": rep["recall"],
+            "error_median_m": e["median_m"] if fin else None, "error_mean_m": e["mean_m"] if fin else None,
+            "within_0.5m": e["within_0.5m"] if fin else None}
 
 
 def format_sensor_report(report: dict[str, Any]) -> str:

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from placerec.core.errors import OptionError, PlacerecError
-from placerec.core.io import save_torch, torch_load, write_json
+from placerec.core.io import save_torch, write_json
 from placerec.data.manifest import Manifest, place_labels, read_manifest
 from placerec.models.sensors import FusionNet
 from placerec.sensors.data import POINTS, SENSORS, SensorData, load_sensor_data
@@ -367,16 +367,10 @@ class SensorModel:
     @classmethod
     def from_bytes(cls, data: bytes, where: str) -> SensorModel:
         """A sensor model from a file's bytes (the copy an index of sensor embeddings keeps)."""
-        import io
+        from placerec.core.io import load_torch
 
-        try:
-            ck = torch_load(io.BytesIO(data))
-        except Exception as e:
-            raise PlacerecError(f"{where}: not a readable sensor model ({type(e).__name__}); "
-                                "rebuild the index") from None
-        if not isinstance(ck, dict) or ck.get("format") != SENSOR_FORMAT:
-            raise PlacerecError(f"{where}: not a placerec sensor model; rebuild the index")
-        return cls(where, ck)
+        return cls(where, load_torch(where, SENSOR_FORMAT, "sensor model", unreadable="rebuild the index",
+                                     foreign="; rebuild the index", data=data))
 
     def __init__(self, path: str | Path, checkpoint: dict[str, Any] | None = None) -> None:
         ck = checkpoint if checkpoint is not None else _read(path)

@@ -13,7 +13,8 @@ from placerec.core.errors import PlacerecError
 from placerec.core.io import write_image
 from placerec.core.outputs import check_image_out
 from placerec.data.omni import read_image
-from placerec.synth.warehouse import SceneConfig, WarehouseScene
+from placerec.synth.scene import SceneConfig
+from placerec.synth.warehouse import WarehouseScene
 
 
 def _tile(img: np.ndarray, text: str, size: int = 200) -> np.ndarray:

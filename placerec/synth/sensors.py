@@ -18,7 +18,7 @@
   0 = the robot's forward direction, counter-clockwise) and ``points`` ``[P, 4]`` (x forward,
   y left, z up in the sensor frame, intensity).
 
-Every parameter is a :class:`~placerec.synth.warehouse.SceneConfig` field, written to
+Every parameter is a :class:`~placerec.synth.scene.SceneConfig` field, written to
 ``scene.json``.
 """
 
@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from placerec.synth.warehouse import SceneConfig
+    from placerec.synth.scene import SceneConfig
 
 SENSORS = ("camera", "uwb", "mmwave", "lidar")
 UWB_SLOTS = 32
@@ -37,7 +37,7 @@ LIDAR_ELEVATIONS = np.arange(-15.0, 15.1, 2.0)  # VLP-16: 16 channels, 2 degrees
 REFLECTIVITY = {"floor": 0.15, "ceiling": 0.3, "wall": 0.4, "upright": 0.5, "beam": 0.75, "back": 0.25}
 
 
-def _rng(*keys: int) -> np.random.Generator:
+def seeded_rng(*keys: int) -> np.random.Generator:
     return np.random.default_rng([abs(int(k)) for k in keys])
 
 
@@ -110,7 +110,7 @@ def uwb_reading(cfg: SceneConfig, anchors: np.ndarray, x: float, y: float, rng: 
 
 def mmwave_field(cfg: SceneConfig, k: int, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
     """Anchor ``k``'s shadowing in dB at (x, y): a fixed smooth random field (a few plane waves)."""
-    r = _rng(cfg.seed, 90, k)
+    r = seeded_rng(cfg.seed, 90, k)
     out = np.zeros(np.broadcast(x, y).shape)
     for _ in range(4):
         kx, ky = r.normal(0, 2 * np.pi / 3.0, 2)
@@ -133,7 +133,7 @@ def mmwave_reading(cfg: SceneConfig, anchors: np.ndarray, x: float, y: float, rn
 def solid_boxes(cfg: SceneConfig, sweep: int) -> tuple[np.ndarray, np.ndarray]:
     """The day's solid geometry as axis-aligned boxes ``[B, 6]`` (x0, x1, y0, y1, z0, z1) and their
     reflectivity ``[B]``: per shelf unit the uprights, beams and back panel, and the boxes of the day."""
-    from placerec.synth.warehouse import BOX_COLOURS, day_boxes
+    from placerec.synth.scene import BOX_COLOURS, day_boxes
 
     boxes, refl = [], []
     L = cfg.length
@@ -152,7 +152,7 @@ def solid_boxes(cfg: SceneConfig, sweep: int) -> tuple[np.ndarray, np.ndarray]:
             boxes.append((min(back, deep), max(back, deep), 0.0, L, 0.0, cfg.shelf_height))
             refl.append(REFLECTIVITY["back"])
             for y0, y1, zb, h, ci, sid in day_boxes(cfg, a, face, sweep):
-                r = _rng(cfg.seed, 17, a, face, sid)
+                r = seeded_rng(cfg.seed, 17, a, face, sid)
                 inset, depth = float(r.uniform(0.0, 0.2)), float(r.uniform(0.4, 0.85))
                 x_near, x_far = xf + sign * inset, xf + sign * min(inset + depth, cfg.shelf_depth - 0.05)
                 boxes.append((min(x_near, x_far), max(x_near, x_far), y0, y1, zb, zb + h))

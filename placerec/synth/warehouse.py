@@ -27,133 +27,19 @@ import numpy as np
 from placerec.core import outputs, progress
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.io import write_json, write_text
-from placerec.data.grid import FOOT, Grid, cell_id, cell_index, section_of
+from placerec.data.grid import FOOT, cell_id, cell_index, section_of
 from placerec.data.manifest import write_manifest
 from placerec.synth.cameras import CAMERAS
+from placerec.synth.scene import AXES, BOX_COLOURS, QUERIES, QUERY_DAY, SceneConfig, day_boxes, is_query_day, seeded_rng
 
 log = logging.getLogger(__name__)
 
-AXES = {"x": 0, "y": 1, "z": 2}
 
 
-@dataclass(frozen=True)
-class SceneConfig:
-    """Parameters of the scene, the sweeps and the camera (lengths in metres).
-
-    The defaults reproduce the thesis's aisle: 6 ft x 73 ft on a 1 ft grid (6 x 73 = 438
-    cells), 17 sections along the aisle.
-    """
-
-    aisles: int = 1
-    cols: int = 6  # grid columns across the aisle (1 ft each)
-    rows: int = 73  # grid rows along the aisle (1 ft each)
-    sections: int = 17
-    shelf_depth: float = 3 * FOOT
-    shelf_height: float = 4.6
-    ceiling_height: float = 6.5
-    camera_height: float = 0.6
-    end_gap: float = 3.0  # cross-aisle space between the shelves' ends and the end walls
-    side_gap: float = 4.0  # space behind the outer shelves to the far walls
-    bay_length: float = 9 * FOOT
-    beam_levels: tuple[float, ...] = (0.12, 1.45, 2.8, 4.1)
-    light_spacing: float = 3.0
-    camera: str = "fisheye"
-    size: int = 256
-    seed: int = 0
-    box_change: float = 0.2  # share of box slots that change between sweeps
-    lights_off: float = 0.15  # chance that a light is off in a sweep
-    pose_sigma: float = 0.03  # metres
-    heading_sigma: float = 2.0  # degrees
-    exposure: float = 0.15  # max relative exposure change between sweeps
-    white_balance: float = 0.06
-    noise: float = 2.0  # sensor noise, grey levels
-    occluders: float = 0.0  # chance of a person or forklift in an image
-    motion_blur: float = 0.0  # chance of motion blur in an image
-    # Held-out queries (split=test). "robot" (the default): how a robot revisits the aisle on later days, at
-    # poses the references never had; "grid": the old held-out sweeps, the grid poses again within
-    # pose_sigma / heading_sigma, which measure near-duplicate matching (an untrained network wins them).
-    # Values chosen for realism, not tuned to any method (docs/RESULTS.md §1 says why each):
-    queries: str = "robot"
-    query_count: int = 0  # robot queries per held-out day (0: as many as the grid has points)
-    query_turns: float = 0.15  # share of queries taken while turning in place or at an aisle end (any heading)
-    query_yaw_sigma: float = 8.0  # deg: heading wobble about the aisle direction while driving a lane
-    query_tilt: float = 1.5  # deg (sigma, clipped at 3): camera tilt from the suspension and uneven floor
-    query_height: float = 0.02  # m (sigma, clipped at 0.05): camera height change from load and suspension
-    query_exposure: float = 0.3  # max relative auto-exposure / gain change per image, on top of the day's
-    query_white_balance: float = 0.1  # max relative white-balance change per image, per channel
-    query_light_bank: float = 0.25  # share of an aisle's lights switched off in one bank on each query day
-    query_occluders: float = 0.3  # chance of a person or forklift in a query image
-    query_motion_blur: float = 0.2  # chance of motion blur in a query image (the robot drives at ~1 m/s)
-    query_noise: float = 4.0  # sensor noise of query images, grey levels (sigma; references: ``noise``)
-    drives: str = "aisle"  # unlabelled poses: "aisle" (driving along the aisle) or "uniform" (any pose)
-    drive_yaw_sigma: float = 4.0  # degrees, yaw noise about the aisle direction ("aisle" drives)
-    drive_turns: float = 0.1  # share of unlabelled images taken while turning ("aisle" drives)
-    # continuous drives with wheel odometry (sequences/, for tracking)
-    drive_speed: float = 1.0  # m/s along the path
-    drive_rate: float = 10.0  # frames per second
-    drive_turn_rate: float = 90.0  # deg/s, the most the robot turns
-    drive_speed_jitter: float = 0.0  # relative speed changes (sigma of a smooth random factor; 0: steady)
-    odom_scale_sigma: float = 0.02  # per drive, relative error of the wheel-measured distance (sigma)
-    odom_noise: float = 0.01  # metres of random error per metre travelled (sigma, per frame sqrt(ds))
-    odom_yaw_bias: float = 0.5  # deg of heading drift per metre travelled (sign random per drive)
-    odom_yaw_noise: float = 0.2  # deg of heading noise per frame (sigma)
-    kidnaps: int = 1  # times per drive the robot is carried elsewhere (odometry sees no motion)
-    # other sensors (placerec.synth.sensors), written for the labelled sweeps and the drives
-    sensors: str = "camera"  # comma list of camera, uwb, mmwave, lidar
-    uwb_anchors: int = 28  # anchors under the ceiling (slots 0..27 of the 32-value range vector)
-    uwb_anchor_height: float = 3.0  # metres (a 3 m lab ceiling; at this scene's 6.5 m the height swamps the range)
-    uwb_best: int = 4  # readings reported per sample (the shortest); the rest are missing
-    uwb_height: float = 0.8  # metres, tag (and 60 GHz receiver) height on the robot
-    uwb_noise: float = 0.10  # metres, range noise (sigma)
-    uwb_multipath: float = 0.3  # metres, mean of the positive bias when a shelf blocks the line of sight
-    uwb_dropout: float = 0.05  # chance that one of the reported readings is lost
-    mmwave_anchors: int = 10  # 60 GHz access points on the walls
-    mmwave_p0: float = -40.0  # dBm at 1 m
-    mmwave_exponent: float = 2.0  # path-loss exponent
-    mmwave_shelf_loss: float = 12.0  # dB per shelf unit crossed
-    mmwave_shadowing: float = 4.0  # dB, amplitude of each anchor's fixed shadowing field
-    mmwave_noise: float = 2.0  # dB per sample (sigma)
-    mmwave_floor: float = -85.0  # dBm, readings below are missing
-    lidar_bins: int = 360  # azimuth bins per channel (a VLP-16 at 10 Hz gives about 1800: --lidar-bins 1800)
-    lidar_height: float = 1.0  # metres
-    lidar_noise: float = 0.02  # metres, range noise (sigma)
-    lidar_max_range: float = 100.0  # metres
-    lidar_dropout: float = 0.02  # chance that a return is lost
-
-    @property
-    def width(self) -> float:
-        return self.cols * FOOT
-
-    @property
-    def length(self) -> float:
-        return self.rows * FOOT
-
-    @property
-    def pitch(self) -> float:
-        return self.width + 2 * self.shelf_depth
-
-    @property
-    def pitch_cells(self) -> int:
-        return int(round(self.pitch / FOOT))
-
-    def grid(self) -> Grid:
-        """The cell grid (1 ft at the origin), ix counted across all aisles: the cells any manifest's x,y
-        give (ids ``"ix_iy"``, :func:`placerec.data.grid.cell_id`)."""
-        return Grid(cell_size=FOOT, origin=(0.0, 0.0))
-
-    @property
-    def ppm(self) -> float:
-        """Texture pixels per metre, scaled with the output size."""
-        return max(16.0, 0.25 * self.size)
 
 
-QUERY_DAY = 2000  # day ids of the held-out query days: QUERY_DAY + sweep (unlabelled drives use 1000 + i)
-QUERIES = ("robot", "grid")
 
 
-def is_query_day(cfg: SceneConfig, sweep: int) -> bool:
-    """A held-out day of robot queries (its lights lose a bank: :func:`lights_on`)."""
-    return cfg.queries == "robot" and sweep >= QUERY_DAY
 
 
 @dataclass
@@ -171,8 +57,6 @@ class Plane:
     offset: tuple[int, int] = (0, 0)  # (row, col) of the texture in the atlas
 
 
-def _rng(*keys: int) -> np.random.Generator:
-    return np.random.default_rng([abs(int(k)) for k in keys])
 
 
 # ------------------------------------------------------------------------------------ textures
@@ -190,43 +74,10 @@ def _noise(img: np.ndarray, rng: np.random.Generator, sigma: float) -> np.ndarra
     return np.clip(img.astype(np.float32) + n, 0, 255).astype(np.uint8)
 
 
-BOX_COLOURS = [(60, 110, 165), (70, 125, 180), (55, 95, 140), (80, 140, 190), (200, 200, 205),
-               (150, 90, 40), (60, 140, 60), (40, 40, 150), (170, 170, 60), (90, 90, 90)]  # BGR
 
 
-def _box_slots(cfg: SceneConfig, aisle: int, face: int) -> list[tuple[float, float, float, float, int, int]]:
-    """Persistent box slots of one shelf face: (y0, y1, z0, height, colour index, slot id)."""
-    rng = _rng(cfg.seed, 11, aisle, face)
-    slots = []
-    levels = cfg.beam_levels
-    sid = 0
-    for li, z0 in enumerate(levels):
-        top = levels[li + 1] if li + 1 < len(levels) else cfg.shelf_height
-        room = top - z0 - 0.12
-        y = 0.05
-        while y < cfg.length - 0.3:
-            w = float(rng.uniform(0.3, 1.1))
-            h = float(rng.uniform(0.35, 1.0)) * room
-            slots.append((y, min(y + w, cfg.length), z0 + 0.1, h, int(rng.integers(len(BOX_COLOURS))), sid))
-            sid += 1
-            y += w + float(rng.uniform(0.02, 0.25))
-    return slots
 
 
-def day_boxes(cfg: SceneConfig, aisle: int, face: int, sweep: int) -> list[tuple[float, float, float, float, int, int]]:
-    """The boxes on one shelf face on the day ``sweep``: (y0, y1, z0, height, colour index, slot id).
-    A share ``box_change`` of the slots changes each day after the first: emptied, or another box."""
-    out = []
-    for y0_, y1_, zb, h, ci, sid in _box_slots(cfg, aisle, face):
-        r = _rng(cfg.seed, 13, aisle, face, sid, sweep)
-        if sweep > 0 and r.random() < cfg.box_change:  # changed today: gone, or another box
-            if r.random() < 0.5:
-                continue
-            ci = int(r.integers(len(BOX_COLOURS)))
-            h = h * float(r.uniform(0.6, 1.2))
-            y0_ = y0_ + float(r.uniform(-0.1, 0.1))
-        out.append((y0_, y1_, zb, h, ci, sid))
-    return out
 
 
 def shelf_texture(cfg: SceneConfig, aisle: int, face: int, sweep: int) -> np.ndarray:
@@ -239,17 +90,17 @@ def shelf_texture(cfg: SceneConfig, aisle: int, face: int, sweep: int) -> np.nda
     def px(y: float, z: float) -> tuple[int, int]:
         return int(round(y * ppm)), int(round(hpx - z * ppm))
 
-    rng_day = _rng(cfg.seed, 12, aisle, face, sweep)
+    rng_day = seeded_rng(cfg.seed, 12, aisle, face, sweep)
     # far upper part: dim racking of other aisles above the shelf top
     cv2.rectangle(img, px(0, H), px(L, cfg.shelf_height), (55, 55, 58), -1)
     for yy in np.arange(0, L, 0.6):
         cv2.line(img, px(yy, H), px(yy, cfg.shelf_height), (70, 70, 72), max(1, int(0.02 * ppm)))
     for y0_, y1_, zb, h, ci, sid in day_boxes(cfg, aisle, face, sweep):
-        col = np.array(BOX_COLOURS[ci], dtype=np.float64) * _rng(cfg.seed, 14, aisle, face, sid).uniform(0.8, 1.1)
+        col = np.array(BOX_COLOURS[ci], dtype=np.float64) * seeded_rng(cfg.seed, 14, aisle, face, sid).uniform(0.8, 1.1)
         a, b = px(y0_, zb + h), px(y1_, zb)
         cv2.rectangle(img, a, b, tuple(int(c) for c in np.clip(col, 0, 255)), -1)
         cv2.rectangle(img, a, b, tuple(int(c * 0.6) for c in col), max(1, int(0.015 * ppm)))
-        ls = _rng(cfg.seed, 15, aisle, face, sid)
+        ls = seeded_rng(cfg.seed, 15, aisle, face, sid)
         if ls.random() < 0.7:  # tape and a label
             ym = (y0_ + y1_) / 2
             cv2.line(img, px(ym, zb + h), px(ym, zb + h * 0.7), (150, 170, 180), max(1, int(0.03 * ppm)))
@@ -264,7 +115,7 @@ def shelf_texture(cfg: SceneConfig, aisle: int, face: int, sweep: int) -> np.nda
             cv2.rectangle(img, px(yl, zb + 0.09), px(yl + 0.3, zb + 0.01), (245, 245, 245), -1)
             cv2.putText(img, f"{aisle + 1}{i:02d}{li}", px(yl + 0.02, zb + 0.02), cv2.FONT_HERSHEY_SIMPLEX,
                         0.0016 * ppm, (20, 20, 20), 1, cv2.LINE_AA)
-    lm = _rng(cfg.seed, 16, aisle, face)
+    lm = seeded_rng(cfg.seed, 16, aisle, face)
     if face == 0:  # fire extinguisher on the left face
         ye = float(lm.uniform(0.25, 0.45)) * L
         cv2.rectangle(img, px(ye, 1.2), px(ye + 0.18, 0.6), (20, 20, 200), -1)
@@ -290,10 +141,10 @@ def lights_on(cfg: SceneConfig, sweep: int, aisle: int) -> np.ndarray:
     query day (:func:`is_query_day`) also one bank of ``query_light_bank`` of the aisle's lights
     in a row, as when a circuit is switched off."""
     ys = np.arange(cfg.light_spacing / 2, cfg.length, cfg.light_spacing)
-    on = _rng(cfg.seed, 20, aisle, sweep).random(len(ys)) >= cfg.lights_off
+    on = seeded_rng(cfg.seed, 20, aisle, sweep).random(len(ys)) >= cfg.lights_off
     n_bank = int(round(cfg.query_light_bank * len(ys)))
     if is_query_day(cfg, sweep) and n_bank > 0:
-        start = int(_rng(cfg.seed, 21, aisle, sweep).integers(0, len(ys) - n_bank + 1))
+        start = int(seeded_rng(cfg.seed, 21, aisle, sweep).integers(0, len(ys) - n_bank + 1))
         on[start:start + n_bank] = False
     return on
 
@@ -334,7 +185,7 @@ def ceiling_texture(cfg: SceneConfig, sweep: int, x_range: tuple[float, float], 
             c = (255, 255, 250) if on[i] else (95, 95, 95)
             cx = ax + cfg.width / 2
             cv2.rectangle(img, px(cx - 0.15, y - 0.6), px(cx + 0.15, y + 0.6), c, -1)
-    img = _noise(img, _rng(cfg.seed, 30, sweep), 4)
+    img = _noise(img, seeded_rng(cfg.seed, 30, sweep), 4)
     return cv2.GaussianBlur(img, (3, 3), 0.7)
 
 
@@ -352,11 +203,11 @@ def floor_texture(cfg: SceneConfig, sweep: int, x_range: tuple[float, float], y_
         ax = a * cfg.pitch
         for dx in (0.08, cfg.width - 0.08):
             cv2.line(img, px(ax + dx, y0), px(ax + dx, y1), (0, 200, 230), max(1, int(0.06 * ppm)))
-    r = _rng(cfg.seed, 40)
+    r = seeded_rng(cfg.seed, 40)
     for _ in range(int((x1 - x0) * (y1 - y0) / 4)):  # stains and cracks, permanent
         x, y = r.uniform(x0, x1), r.uniform(y0, y1)
         cv2.circle(img, px(x, y), int(r.uniform(0.05, 0.3) * ppm), (100, 105, 110), -1)
-    return _noise(img, _rng(cfg.seed, 41, sweep), 5)
+    return _noise(img, seeded_rng(cfg.seed, 41, sweep), 5)
 
 
 def wall_texture(cfg: SceneConfig, kind: str, span: tuple[float, float]) -> np.ndarray:
@@ -382,7 +233,7 @@ def wall_texture(cfg: SceneConfig, kind: str, span: tuple[float, float]) -> np.n
     else:
         for s in np.arange(s0, s1, 7.0):
             cv2.rectangle(img, px(s, 5.0), px(s + 3.0, 4.0), (200, 210, 220), -1)  # windows
-    return _noise(img, _rng(cfg.seed, 50, ("back", "front", "side").index(kind)), 3)
+    return _noise(img, seeded_rng(cfg.seed, 50, ("back", "front", "side").index(kind)), 3)
 
 
 def occluder_texture(cfg: SceneConfig, kind: str) -> np.ndarray:
@@ -531,7 +382,7 @@ class WarehouseScene:
                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         gain: np.ndarray = np.ones(3, np.float32)
         if rng is not None or sweep != 0:
-            day = _rng(c.seed, 60, sweep)
+            day = seeded_rng(c.seed, 60, sweep)
             gain = (1 + day.uniform(-c.exposure, c.exposure)) * (1 + day.uniform(-c.white_balance, c.white_balance, 3))
         if image_gain is not None:
             gain = gain * np.asarray(image_gain, np.float32)
@@ -594,7 +445,7 @@ def query_poses(cfg: SceneConfig, sweep: int) -> list[dict[str, object]]:
     margin = FOOT / 2
     day = query_day(cfg, sweep)
     for i in range(cfg.query_count or cfg.aisles * cfg.rows * cfg.cols):
-        r = _rng(cfg.seed, 75, sweep, i)
+        r = seeded_rng(cfg.seed, 75, sweep, i)
         a = int(r.integers(cfg.aisles))
         x = a * cfg.pitch + float(r.uniform(margin, cfg.width - margin))
         y = float(r.uniform(margin, cfg.length - margin))
@@ -633,7 +484,7 @@ def labelled_poses(cfg: SceneConfig, sweeps: int) -> list[dict[str, object]]:
         for a in range(cfg.aisles):
             for iy in range(cfg.rows):
                 for ix in range(cfg.cols):
-                    r = _rng(cfg.seed, 70, s, a, iy, ix)
+                    r = seeded_rng(cfg.seed, 70, s, a, iy, ix)
                     nx = float(np.clip(r.normal(0, cfg.pose_sigma), -0.1, 0.1))
                     ny = float(np.clip(r.normal(0, cfg.pose_sigma), -0.1, 0.1))
                     x = a * cfg.pitch + (ix + 0.5) * FOOT + nx
@@ -668,7 +519,7 @@ def unlabelled_poses(cfg: SceneConfig, n: int, days: int = 4) -> list[dict[str, 
         raise PlacerecError(f"drives must be one of {', '.join(DRIVES)}, got {cfg.drives!r}")
     if not 0 <= cfg.drive_turns <= 1 or cfg.drive_yaw_sigma < 0:
         raise PlacerecError("drive_turns must lie in [0, 1] and drive_yaw_sigma be >= 0")
-    r = _rng(cfg.seed, 80)
+    r = seeded_rng(cfg.seed, 80)
     out = []
     for i in range(n):
         a = int(r.integers(cfg.aisles))
@@ -723,7 +574,7 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, trai
     out: list[dict[str, object]] = []
     margin = min(0.6, cfg.length / 4)
     for q in range(sequences):
-        r = _rng(cfg.seed, stream, q)
+        r = seeded_rng(cfg.seed, stream, q)
         a = int(r.integers(cfg.aisles))
         x0 = a * cfg.pitch
 
@@ -740,7 +591,7 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, trai
         kid = set(int(k) for k in r.choice(np.arange(frames // 2, frames), size=min(kidnaps, frames // 2),
                                           replace=False)) if kidnaps > 0 else set()
         day = days[q % len(days)]
-        jitter = _rng(cfg.seed, stream + 7, q) if cfg.drive_speed_jitter > 0 else None
+        jitter = seeded_rng(cfg.seed, stream + 7, q) if cfg.drive_speed_jitter > 0 else None
         z = 0.0
         for f in range(frames):
             kidnap = f in kid

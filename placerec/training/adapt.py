@@ -24,12 +24,13 @@ from torch import nn
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.outputs import check_checkpoint_out, check_run_name, path_inputs
 from placerec.data.augment import AugmentConfig
+from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import Manifest, read_manifest
-from placerec.data.omni import CameraGeometry
-from placerec.inference.embed import resolve_geometry, scan_images
+from placerec.data.omni import MAX_SIZE, CameraGeometry
+from placerec.inference.embed import scan_images
 from placerec.models.embedder import Embedder, read_checkpoint
 from placerec.models.heads import TaskNet
-from placerec.training.pretext import MAX_SIZE
+from placerec.training.init import TrainSpec, init_embedder
 from placerec.training.tasks.adapt import (
     LOSSES,
     AdaptTask,
@@ -40,7 +41,6 @@ from placerec.training.tasks.adapt import (
     propagate_revisits,
 )
 from placerec.training.tasks.labelled import LabelledData, Targets
-from placerec.training.train import TrainSpec, init_embedder
 from placerec.training.trainer import OptimConfig, RunFiles, fit
 
 log = logging.getLogger(__name__)
@@ -105,7 +105,8 @@ class AdaptSpec:
 def _embed_frames(emb: Embedder, manifest: Manifest, geo: CameraGeometry, workers: int, desc: str
                   ) -> tuple[np.ndarray, np.ndarray]:
     """Every frame's descriptor (rows: manifest rows) in ``emb`` as it is now, and which were readable."""
-    from placerec.inference.embed import EmbedOptions, embed_manifest
+    from placerec.inference.embed import embed_manifest
+    from placerec.inference.options import EmbedOptions
     from placerec.models.embedder import LoadedModel, state_digest
 
     emb.eval()

@@ -62,10 +62,9 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from placerec.core.errors import OptionError, PlacerecError
-from placerec.data.omni import CameraGeometry, crop_circle, load_cropped, normalise
+from placerec.data.omni import MAX_SIZE, CameraGeometry, crop_circle, load_cropped, normalise
 
 LABELS = ("relative", "absolute")
-MAX_SIZE = 1024  # network input side, pixels: larger inputs only exhaust memory
 
 
 def largest_rotation(n_patches: int, labels: str) -> float:
@@ -385,3 +384,46 @@ def slot_accuracy(logits: torch.Tensor, labels: torch.Tensor, first_slot: int = 
     """Share of slots from ``first_slot`` on whose label is predicted right; with
     ``task.first_informative_slot`` this is the informative-slot accuracy (chance ``task.chance``)."""
     return float((logits[:, first_slot:].argmax(-1) == labels[:, first_slot:]).float().mean())
+
+
+def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, samples: int,
+                     init: str = "random") -> str | None:
+    """A sentence when the last epoch's slot accuracy on the held-out images (``val_slot_acc``; the
+    training accuracy on fresh samples in runs without them) is within 3 binomial standard deviations
+    of chance (``samples``: the images it was measured on): the pretext taught the network nothing, so
+    the checkpoint is a random init in effect (the demo's setting does so for about one seed in
+    three; docs/RESULTS.md §2e)."""
+    if not history:
+        return None
+    key = "val_slot_acc" if "val_slot_acc" in history[-1] else "train_slot_acc"
+    if key not in history[-1]:
+        return None
+    acc = float(history[-1][key])
+    slots = samples * (task.n_patches - task.first_informative_slot)
+    margin = 3.0 * float(np.sqrt(task.chance * (1.0 - task.chance) / max(slots, 1)))
+    if acc > task.chance + margin:
+        return None
+    hint = (" (absolute labels need images with a consistent heading: --labels relative for images at any heading)"
+            if task.labels == "absolute" else "")
+    fewest = 3 if task.labels == "relative" else 2  # relative labels with 2 patches carry nothing
+    fewer = ", with fewer --patches" if task.n_patches > fewest else ""
+    if init == "random":
+        what, other = "its weights are a random init in effect", ", or from --init imagenet"
+    else:
+        what, other = f"it learned nothing beyond its init ({init})", ""
+    where = "held-out" if key == "val_slot_acc" else "training"
+    return (f"the pretext stayed at chance (last epoch's {where} slot accuracy {acc:.3f}, chance {task.chance:.3f}): "
+            f"{what}; "
+            f"train longer (--epochs){fewer}{other}{hint}")
+
+
+def checkpoint_at_chance(meta: dict[str, Any]) -> str | None:
+    """:func:`stayed_at_chance` for a pretext checkpoint's ``meta`` (None where it learned, or where
+    the meta predates the fields it needs)."""
+    try:
+        task = RadialPatchTask(**meta["task"])
+        held = int(meta.get("held_out_images") or 0)
+        samples = held or int(meta["images"]) * int(meta.get("samples_per_image", 1))
+    except (KeyError, TypeError, ValueError):
+        return None
+    return stayed_at_chance(list(meta.get("history") or []), task, samples, str(meta.get("init", "random")))

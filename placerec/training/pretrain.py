@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -14,12 +13,13 @@ import torch
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.io import write_image
 from placerec.core.outputs import check_checkpoint_out, check_image_out, path_inputs
+from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest
 from placerec.data.omni import CameraGeometry, crop_circle, read_image
-from placerec.inference.embed import resolve_geometry, scan_images
+from placerec.inference.embed import scan_images
 from placerec.models.embedder import read_checkpoint
 from placerec.models.heads import PretextNet
-from placerec.training.pretext import PretextDataset, RadialPatchTask, check_loss
+from placerec.training.pretext import PretextDataset, RadialPatchTask, check_loss, stayed_at_chance
 from placerec.training.tasks.pretext import PretextTask
 from placerec.training.trainer import OptimConfig, RunFiles, fit, settings_diff
 
@@ -95,7 +95,7 @@ def pretrain(
                                 f"not on {Path(unlabelled).resolve()} ({len(manifest)}); resume on the same data "
                                 "or drop --resume")
         resume_state = ck["train_state"]
-    from placerec.training.train import TrainSpec, init_embedder
+    from placerec.training.init import TrainSpec, init_embedder
 
     # random, imagenet, a state-dict file or a placerec checkpoint (its backbone), as train --init takes
     emb = init_embedder(TrainSpec(model=model, init=init, size=task.out_size), optim.seed, "avg")
@@ -129,47 +129,8 @@ def held_out_images(files: list[Path], seed: int) -> tuple[list[Path], list[Path
     return ([f for i, f in enumerate(files) if i not in pick], [f for i, f in enumerate(files) if i in pick])
 
 
-def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, samples: int,
-                     init: str = "random") -> str | None:
-    """A sentence when the last epoch's slot accuracy on the held-out images (``val_slot_acc``; the
-    training accuracy on fresh samples in runs without them) is within 3 binomial standard deviations
-    of chance (``samples``: the images it was measured on): the pretext taught the network nothing, so
-    the checkpoint is a random init in effect (the demo's setting does so for about one seed in
-    three; docs/RESULTS.md §2e)."""
-    if not history:
-        return None
-    key = "val_slot_acc" if "val_slot_acc" in history[-1] else "train_slot_acc"
-    if key not in history[-1]:
-        return None
-    acc = float(history[-1][key])
-    slots = samples * (task.n_patches - task.first_informative_slot)
-    margin = 3.0 * float(np.sqrt(task.chance * (1.0 - task.chance) / max(slots, 1)))
-    if acc > task.chance + margin:
-        return None
-    hint = (" (absolute labels need images with a consistent heading: --labels relative for images at any heading)"
-            if task.labels == "absolute" else "")
-    fewest = 3 if task.labels == "relative" else 2  # relative labels with 2 patches carry nothing
-    fewer = ", with fewer --patches" if task.n_patches > fewest else ""
-    if init == "random":
-        what, other = "its weights are a random init in effect", ", or from --init imagenet"
-    else:
-        what, other = f"it learned nothing beyond its init ({init})", ""
-    where = "held-out" if key == "val_slot_acc" else "training"
-    return (f"the pretext stayed at chance (last epoch's {where} slot accuracy {acc:.3f}, chance {task.chance:.3f}): "
-            f"{what}; "
-            f"train longer (--epochs){fewer}{other}{hint}")
 
 
-def checkpoint_at_chance(meta: dict[str, Any]) -> str | None:
-    """:func:`stayed_at_chance` for a pretext checkpoint's ``meta`` (None where it learned, or where
-    the meta predates the fields it needs)."""
-    try:
-        task = RadialPatchTask(**meta["task"])
-        held = int(meta.get("held_out_images") or 0)
-        samples = held or int(meta["images"]) * int(meta.get("samples_per_image", 1))
-    except (KeyError, TypeError, ValueError):
-        return None
-    return stayed_at_chance(list(meta.get("history") or []), task, samples, str(meta.get("init", "random")))
 
 
 def pretext_geometry(geo: CameraGeometry, source: str) -> CameraGeometry:

@@ -13,7 +13,7 @@ Three tasks on labelled omnidirectional images, from a random, ImageNet or self-
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,13 +23,13 @@ from torch import nn
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.outputs import check_checkpoint_out, check_run_name, path_inputs
 from placerec.data.augment import AugmentConfig, yaw_from_headings
+from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import Manifest, read_manifest
-from placerec.data.omni import CameraGeometry
-from placerec.inference.embed import resolve_geometry, scan_images
-from placerec.models.embedder import Embedder, build_embedder, embedder_from_checkpoint, read_checkpoint
+from placerec.data.omni import MAX_SIZE, CameraGeometry
+from placerec.inference.embed import scan_images
+from placerec.models.embedder import read_checkpoint
 from placerec.models.heads import TaskNet
-from placerec.models.registry import load_strict, stage_prefixes
-from placerec.training.pretext import MAX_SIZE
+from placerec.training.init import TrainSpec, init_embedder
 from placerec.training.tasks import LABELLED
 from placerec.training.tasks.embed import LOSSES as EMBED_LOSSES
 from placerec.training.tasks.labelled import LabelledData, split_rows
@@ -40,83 +40,10 @@ log = logging.getLogger(__name__)
 TASKS = tuple(LABELLED)
 
 
-@dataclass(frozen=True)
-class TrainSpec:
-    """What to train.
-
-    Attributes:
-        task: ``classify``, ``regress`` or ``embed``.
-        model: backbone name.
-        init: ``random``, ``imagenet``, a state-dict file or a placerec checkpoint (backbone only).
-        label: ``cell``, ``section`` or ``grid:SIZE``.
-        size: network input side, pixels.
-        embed_loss: ``ce`` or ``triplet`` (task ``embed``).
-        proj_dim: embedding projection (task ``embed``), None for the backbone's width.
-        val_fraction: share of training rows held out when the manifest has no ``val`` split.
-        init_stages: take only the first K backbone stages from ``init`` (a checkpoint or weights
-            file) and leave the later ones at their random init; None: all. Self-supervised
-            features are most transferable in early layers (docs/RESULTS.md §2d).
-    """
-
-    task: str = "classify"
-    model: str = "resnet18"
-    init: str = "random"
-    label: str = "cell"
-    size: int = 64  # PRESETS["cpu"].input_size
-    embed_loss: str = "ce"
-    proj_dim: int | None = None
-    val_fraction: float = 0.1
-    init_stages: int | None = None
 
 
-def init_embedder(spec: TrainSpec, seed: int, pooling: str) -> Embedder:
-    """The embedder at its initialisation; a placerec checkpoint gives backbone weights only."""
-    proj = spec.proj_dim if spec.task == "embed" else None
-    init = spec.init
-    if spec.init_stages is None and (init in ("random", "imagenet") or not _is_placerec_checkpoint(init)):
-        return build_embedder(spec.model, init, pooling=pooling, proj_dim=proj, input_size=spec.size, seed=seed)
-    if init == "random":
-        raise OptionError("--init-stages needs an --init to take the stages from (imagenet, a file or a checkpoint)")
-    if init != "imagenet" and _is_placerec_checkpoint(init):
-        ck = read_checkpoint(init)
-        src = embedder_from_checkpoint(ck, init)
-        if ck.get("task") == "pretext":
-            from placerec.training.pretrain import checkpoint_at_chance
-
-            why = checkpoint_at_chance(ck.get("meta") or {})
-            if why:
-                log.warning("--init %s: %s", init, why)
-        if src.config.backbone != spec.model:
-            raise PlacerecError(f"--init {init}: its backbone is {src.config.backbone}, not {spec.model}; "
-                                f"pass --model {src.config.backbone} or another checkpoint")
-        state, tag = src.backbone.state_dict(), f"{ck.get('task', 'checkpoint')}:{Path(init).resolve()}"
-    else:
-        src_emb = build_embedder(spec.model, init, pooling=pooling, input_size=spec.size, seed=seed)
-        state, tag = src_emb.backbone.state_dict(), src_emb.config.init
-    emb = build_embedder(spec.model, "random", pooling=pooling, proj_dim=proj, input_size=spec.size, seed=seed)
-    if spec.init_stages is not None:
-        keep = stage_prefixes(spec.model, spec.init_stages)
-        state = {k: (v if k.startswith(keep) else emb.backbone.state_dict()[k]) for k, v in state.items()}
-        tag = f"{tag}#stages1-{spec.init_stages}"
-    load_strict(emb.backbone, state, f"--init {init}")
-    emb.config = replace(emb.config, init=tag)
-    return emb
 
 
-def _is_placerec_checkpoint(path: str) -> bool:
-    from placerec.core.io import torch_load, unloadable
-
-    p = Path(path)
-    if p.is_dir():
-        raise PlacerecError(f"--init {path}: is a folder; name a weights file or a placerec checkpoint in it")
-    if not p.is_file():
-        raise PlacerecError(f"--init {path}: not random, imagenet or an existing file; check the path")
-    try:
-        obj = torch_load(p)
-    except Exception as e:
-        raise PlacerecError("--init " + unloadable(p, e, "weights file or checkpoint", "name a state-dict file (torch."
-                                                   "save(model.state_dict())) or a placerec checkpoint")) from None
-    return isinstance(obj, dict) and obj.get("format") == "placerec.checkpoint"
 
 
 def resolve_yaw(aug: AugmentConfig | None, manifest: Manifest, label: str, rows: np.ndarray

@@ -14,11 +14,12 @@ import logging
 import math
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Sized
+from collections.abc import Iterable, Sequence, Sized
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -331,10 +332,8 @@ def _save(task: Task, files: RunFiles, state: dict[str, Any], history: list[dict
 
 
 def _plot(task: Task, path: Path, history: list[dict[str, float]]) -> None:
-    from placerec.evaluation import plots
-
     keys = [k for k in history[-1] if k.startswith(("train_", "val_"))]
-    plots.training_curves(path, history, keys, task.title())
+    training_curves(path, history, keys, task.title())
 
 
 def write_log(path: Path, history: list[dict[str, float]]) -> None:
@@ -353,3 +352,25 @@ def seeded_order(n: int, seed: int, epoch: int) -> list[int]:
     g.manual_seed(seed * 100003 + epoch)
     return torch.randperm(n, generator=g).tolist()
 
+
+def training_curves(path: str | Path, history: list[dict[str, float]], keys: Sequence[str], title: str = "") -> Path:
+    """Per-epoch curves of the named columns of a training log: losses on the left, the other measures
+    (accuracy, error in metres, ...) on the right, each on its own scale; whole-epoch ticks."""
+    from matplotlib.ticker import MaxNLocator
+
+    from placerec.core.figures import plt, save_figure
+
+    ep = [h["epoch"] for h in history]
+    shown = [k for k in keys if np.isfinite([h.get(k, np.nan) for h in history]).any()]
+    groups = [g for g in ([k for k in shown if "loss" in k], [k for k in shown if "loss" not in k]) if g] or [[]]
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 3.5), squeeze=False)
+    for ax, group in zip(axes[0], groups):
+        for k in group:
+            ax.plot(ep, [h.get(k, np.nan) for h in history], marker="o", ms=3, label=k)
+        ax.set_xlabel("epoch")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(alpha=0.3)
+        if group:
+            ax.legend(fontsize=8)
+    fig.suptitle(title)
+    return save_figure(fig, path)

@@ -106,7 +106,7 @@ def odometry_path(manifest: Manifest, rows: np.ndarray) -> tuple[np.ndarray | No
     """``[n, 2]`` positions (m) and ``[n]`` headings (degrees) of ``rows`` in their drive's own
     odometry frame, integrated from the manifest's odometry columns
     (:func:`placerec.tracking.track.motions`); None where the odometry has no positions or no heading."""
-    from placerec.tracking.track import motions
+    from placerec.data.sequences import motions
 
     ms = motions(manifest.subset(rows))
     if ms[-1].frame == "none" if len(ms) > 1 else True:
@@ -130,7 +130,7 @@ def odometry_path(manifest: Manifest, rows: np.ndarray) -> tuple[np.ndarray | No
 def drives_of(manifest: Manifest) -> list[Drive]:
     """The manifest's drives (``sequence`` column; one drive without it) in time order, with their
     times (``timestamp`` seconds, else 0.1 s per row) and odometry paths."""
-    from placerec.tracking.track import sequences_of
+    from placerec.data.sequences import sequences_of
 
     out = []
     for rows in sequences_of(manifest):

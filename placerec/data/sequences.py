@@ -1,0 +1,186 @@
+"""TODO docstring."""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from placerec.core.errors import PlacerecError
+from placerec.data.manifest import Manifest, check_time_order, is_number, kidnap_flags
+
+log = logging.getLogger(__name__)
+
+
+MAX_STEP = 10.0  # metres of odometry between two frames beyond which a step is refused as implausible
+
+
+@dataclass(frozen=True)
+class Motion:
+    """Motion since the previous frame.
+
+    ``frame``: ``robot`` (``forward``/``left`` metres in the robot frame at the previous frame,
+    ``turn`` degrees counter-clockwise), ``world`` (``forward``/``left`` are world dx/dy: odometry
+    without heading, taken as aligned with the map) or ``none`` (no odometry: only ``dt``).
+    """
+
+    frame: str
+    forward: float = 0.0
+    left: float = 0.0
+    turn: float = 0.0
+    dt: float = 0.1
+
+
+def wrap_deg(deg: np.ndarray | float) -> np.ndarray | float:
+    return (np.asarray(deg) + 180.0) % 360.0 - 180.0
+
+
+def odometry_source(columns: list[str]) -> str:
+    """Which odometry :func:`motions` reads from these columns: ``robot`` (``dx,dy``, or
+    ``x_odom,y_odom,heading_odom``), ``world`` (``x_odom,y_odom`` without heading) or ``none``."""
+    cols = set(columns)
+    if {"dx", "dy"} <= cols:
+        return "robot"
+    if {"x_odom", "y_odom"} <= cols:
+        return "robot" if "heading_odom" in cols else "world"
+    return "none"
+
+
+def odometry_step(x0: float, y0: float, h0: float, x1: float, y1: float, h1: float) -> tuple[float, float, float]:
+    """``(forward, left, turn)`` between two odometry poses (metres, degrees): the displacement
+    turned into the robot's frame at the mid heading, and the wrapped heading change."""
+    turn = float(wrap_deg(h1 - h0))
+    mid = math.radians(h0 + turn / 2)
+    dx, dy = x1 - x0, y1 - y0
+    return -math.sin(mid) * dx + math.cos(mid) * dy, -math.cos(mid) * dx - math.sin(mid) * dy, turn
+
+
+def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
+    """One :class:`Motion` per row (the first row's is zero) from the manifest's odometry columns.
+
+    ``dx,dy[,dheading]``: robot-frame motion since the previous row (x forward, y left, as a ROS
+    ``base_link``). ``x_odom,y_odom[,heading_odom]``: the odometry pose of each row, differenced.
+    Neither: ``none``. ``dt`` from ``timestamp`` (seconds) where present, else ``1 / rate``.
+    """
+    cols = set(manifest.columns)
+    n = len(manifest)
+
+    def num(name: str) -> np.ndarray:
+        vals = manifest.column(name)
+        try:
+            out = np.array([float(v) for v in vals])
+        except ValueError:
+            bad = next(i for i, v in enumerate(vals) if not is_number(v))
+            raise PlacerecError(f"{manifest.where(bad)}: {name}={vals[bad]!r} is not a number; fix the odometry "
+                                "column or drop it") from None
+        if not np.isfinite(out).all():
+            bad = int(np.flatnonzero(~np.isfinite(out))[0])
+            raise PlacerecError(f"{manifest.where(bad)}: {name} is {vals[bad]!r}; it must be a finite number "
+                                "(fill the gap or drop the column)")
+        return out
+
+    for have, need in (("dx", "dy"), ("dy", "dx"), ("dheading", "dx"), ("x_odom", "y_odom"), ("y_odom", "x_odom"),
+                       ("heading_odom", "x_odom")):
+        if have in cols and need not in cols:
+            raise PlacerecError(f"{manifest.source}: has a {have!r} column but no {need!r}; odometry is "
+                                "dx,dy[,dheading] or x_odom,y_odom[,heading_odom]: add the missing column or drop "
+                                "the partial one")
+    if "timestamp" in cols:
+        t = num("timestamp")
+        dts = np.diff(t, prepend=t[0])
+        if (dts[1:] < 0).any():
+            bad = int(np.flatnonzero(dts < 0)[0])
+            raise PlacerecError(f"{manifest.where(bad)}: timestamp goes backwards; sort the frames by time")
+        dts[0] = 0.0
+    else:
+        dts = np.full(n, 1.0 / rate)
+        dts[0] = 0.0
+
+    def plausible(steps: np.ndarray, name: str) -> None:
+        big = np.flatnonzero(np.abs(steps) > MAX_STEP)
+        if big.size:
+            i = int(big[0])
+            raise PlacerecError(f"{manifest.where(i)}: {name} moves {abs(steps[i]):g} m since the previous frame "
+                                f"(more than {MAX_STEP:g}); check the odometry units (metres) and order")
+
+    source = odometry_source(manifest.columns)
+    if {"dx", "dy"} <= cols:
+        dx, dy = num("dx"), num("dy")
+        plausible(dx, "dx")
+        plausible(dy, "dy")
+        dh = num("dheading") if "dheading" in cols else np.zeros(n)
+        return [Motion("robot", float(dx[i]), float(dy[i]), float(dh[i]), float(dts[i])) if i else Motion("robot")
+                for i in range(n)]
+    if source != "none":
+        xo, yo = num("x_odom"), num("y_odom")
+        plausible(np.r_[0.0, np.diff(xo)], "x_odom")
+        plausible(np.r_[0.0, np.diff(yo)], "y_odom")
+        out = [Motion(source, dt=0.0)]
+        if source == "robot":
+            ho = num("heading_odom")
+            for i in range(1, n):
+                fwd, left, turn = odometry_step(xo[i - 1], yo[i - 1], ho[i - 1], xo[i], yo[i], ho[i])
+                out.append(Motion("robot", fwd, left, turn, float(dts[i])))
+        else:
+            out += [Motion("world", float(xo[i] - xo[i - 1]), float(yo[i] - yo[i - 1]), 0.0, float(dts[i]))
+                    for i in range(1, n)]
+        return out
+    return [Motion("none", dt=float(d)) for d in dts]
+
+
+def sequences_of(manifest: Manifest) -> list[np.ndarray]:
+    """Row indices of each sequence (``sequence`` column, in order of first appearance; one
+    sequence without it), each in file order, which must be time order where there is a
+    ``timestamp`` (a frame whose time goes backwards is an error naming its line)."""
+    if "sequence" in manifest.columns:
+        names = manifest.column("sequence")
+        order = list(dict.fromkeys(names.tolist()))
+        groups = [np.flatnonzero(names == s) for s in order]
+    else:
+        groups = [np.arange(len(manifest))]
+    if "timestamp" in manifest.columns:
+        sub = []
+        for g in groups:
+            bad = [i for i in g if not is_number(manifest.rows[i]["timestamp"])
+                   or not math.isfinite(float(manifest.rows[i]["timestamp"]))]
+            if bad:
+                raise PlacerecError(f"{manifest.where(int(bad[0]))}: timestamp {manifest.rows[bad[0]]['timestamp']!r} "
+                                    "is not a finite number; timestamps are seconds")
+            t = np.array([float(manifest.rows[i]["timestamp"]) for i in g])
+            if len(np.unique(t)) < len(t) and "sequence" not in manifest.columns:
+                log.warning("%s: timestamps repeat and there is no 'sequence' column: if these are several drives, "
+                            "add one (they are tracked as one drive now)", manifest.source)
+            sub.append(g)
+        seq = np.zeros(len(manifest), dtype=np.int64)
+        for n, g in enumerate(groups):
+            seq[g] = n
+        check_time_order(manifest, seq, np.array([float(r["timestamp"]) for r in manifest.rows]))
+        groups = sub
+    return groups
+
+
+def row_order(manifest: Manifest) -> np.ndarray:
+    """The manifest rows in the order :func:`track` returns them."""
+    return np.concatenate(sequences_of(manifest)) if len(manifest) else np.zeros(0, dtype=np.int64)
+
+
+def kidnap_frames(manifest: Manifest, order: np.ndarray) -> np.ndarray:
+    """Positions (in ``order``) where the robot was carried: rows with ``kidnap`` = 1 where the
+    manifest has that column, else ground-truth jumps between consecutive frames of a sequence
+    longer than 1 m and than 10 times the sequence's median step."""
+    if "kidnap" in manifest.columns:
+        return np.flatnonzero(kidnap_flags(manifest)[order])
+    if not manifest.has_xy:
+        return np.zeros(0, dtype=np.int64)
+    xy = manifest.xy()[order]
+    seq = manifest.column("sequence")[order] if "sequence" in manifest.columns else np.zeros(len(order))
+    d = np.r_[0.0, np.hypot(*np.diff(xy, axis=0).T)]
+    same = np.r_[False, seq[1:] == seq[:-1]]
+    out = []
+    for s in dict.fromkeys(seq.tolist()):
+        idx = np.flatnonzero(seq == s)
+        steps = d[idx][same[idx]]
+        lim = max(1.0, 10 * float(np.median(steps))) if steps.size else 1.0
+        out += [int(i) for i in idx if same[i] and d[i] > lim]
+    return np.array(sorted(out), dtype=np.int64)

@@ -1,0 +1,149 @@
+"""TODO docstring."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from placerec.data.manifest import Manifest
+from placerec.data.sequences import kidnap_frames
+from placerec.tracking.places import FrameResult
+
+
+def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str, fix_radius: float = 0.5,
+                 config: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Per-frame accuracy (tracker and single image), error percentiles, time to first fix,
+    recovery after each kidnap, latency per frame.
+
+    A frame is *fixed* when the tracker is not lost and within ``fix_radius`` metres of the
+    truth (its place label equals the truth's where there are no x,y). Accuracy after the first
+    fix counts each sequence's frames from its first fixed frame on, kidnap frames included.
+    """
+    order = np.array([r.row for r in results], dtype=np.int64)  # the manifest row of each result
+    truth_lab = manifest.labels(label_kind)[order].astype(str)
+    truth_xy = manifest.xy()[order]
+    est = np.array([[r.fix.x, r.fix.y] for r in results]).reshape(-1, 2)
+    single = np.array([[np.nan if r.single.get("x") is None else r.single["x"],
+                        np.nan if r.single.get("y") is None else r.single["y"]] for r in results]).reshape(-1, 2)
+    lab = np.array([r.fix.label or "" for r in results], dtype=str)
+    s_lab = np.array([str(r.single.get("label") or "") for r in results], dtype=str)
+    lost = np.array([r.fix.lost for r in results], dtype=bool)
+    err = np.hypot(*(est - truth_xy).T)
+    s_err = np.hypot(*(single - truth_xy).T)
+    correct = lab == truth_lab
+    near = (err <= fix_radius) if manifest.has_xy else correct
+    fixed = near & ~lost
+    seqs = [r.sequence for r in results]
+    after = np.zeros(len(results), dtype=bool)
+    first_fix: dict[str, int | None] = {}
+    seq_pos = np.zeros(len(results), dtype=np.int64)  # frame number within its sequence
+    seq_end = np.zeros(len(results), dtype=np.int64)  # one past its sequence's last result
+    cuts = [0] + [j for j in range(1, len(results)) if seqs[j] != seqs[j - 1]] + [len(results)]
+    for a, b in zip(cuts[:-1], cuts[1:]):  # the results come one sequence after another
+        seq_pos[a:b], seq_end[a:b] = np.arange(b - a), b
+        hit = np.flatnonzero(fixed[a:b])
+        first_fix[seqs[a]] = int(hit[0]) if hit.size else None
+        if hit.size:
+            after[a + hit[0]:b] = True
+    recover = []
+    for k in kidnap_frames(manifest, order):
+        hit = np.flatnonzero(fixed[k:seq_end[k]])
+        recover.append({"frame": int(seq_pos[k]), "sequence": seqs[k],
+                        "frames_to_recover": int(hit[0]) if hit.size else None})
+    tms = np.array([r.track_ms for r in results])
+
+    def pct(e: np.ndarray) -> dict[str, float | None]:
+        e = e[np.isfinite(e)]
+        if not e.size:
+            return {"mean": None, "p50": None, "p95": None, "max": None}
+        return {"mean": float(e.mean()), "p50": float(np.percentile(e, 50)), "p95": float(np.percentile(e, 95)),
+                "max": float(e.max())}
+
+    report = {
+        "config": config or {},
+        "frames": len(results),
+        "sequences": len(first_fix),
+        "label": label_kind,
+        "fix_radius_m": fix_radius,
+        "tracker": {
+            "accuracy": float(correct.mean()) if len(results) else 0.0,
+            "accuracy_after_first_fix": float(correct[after].mean()) if after.any() else None,
+            "within_fix_radius": float(near.mean()) if len(results) else 0.0,
+            "lost": float(lost.mean()) if len(results) else 0.0,
+            "error_m": pct(err),
+            "error_after_first_fix_m": pct(err[after]),
+        },
+        "single_image": {
+            "accuracy": float((s_lab == truth_lab).mean()) if len(results) else 0.0,
+            "accuracy_after_first_fix": float((s_lab == truth_lab)[after].mean()) if after.any() else None,
+            "error_m": pct(s_err),
+        },
+        "first_fix_frame": first_fix,
+        "kidnaps": recover,
+        "latency_ms": {"track_p50": float(np.percentile(tms, 50)) if tms.size else None,
+                       "track_p95": float(np.percentile(tms, 95)) if tms.size else None,
+                       "embed_per_frame": results[0].embed_ms if results else None},
+        "_arrays": {"order": order, "seq_pos": seq_pos, "truth_xy": truth_xy, "truth_lab": truth_lab, "est": est,
+                    "single": single, "err": err, "s_err": s_err, "lost": lost, "correct": correct},
+    }
+    return report
+
+
+def write_track_report(out_dir: str | Path, report: dict[str, Any], results: list[FrameResult],
+                       manifest: Manifest, inputs: Sequence[str | Path | None] = (), overwrite: bool = False) -> Path:
+    """``report.json``, ``frames.csv`` and ``trajectory.png`` in ``out_dir`` (atomically)."""
+    from placerec.core.io import write_json
+    from placerec.data.manifest import write_manifest
+    from placerec.evaluation.report import cell_text as _f
+    from placerec.evaluation.report import publish_report
+
+    a = report.pop("_arrays")
+
+    def write(tmp: Path) -> None:
+        rows = []
+        for j, r in enumerate(results):
+            f = r.fix
+            rows.append({"sequence": r.sequence, "frame": int(a["seq_pos"][j]), "query": r.query,
+                         "true_label": a["truth_lab"][j],
+                         "x": _f(a["truth_xy"][j, 0]), "y": _f(a["truth_xy"][j, 1]), "label": f.label or "",
+                         "est_x": _f(f.x), "est_y": _f(f.y), "confidence": _f(f.confidence), "lost": int(f.lost),
+                         "error_m": _f(a["err"][j]), "single_label": r.single.get("label") or "",
+                         "single_error_m": _f(a["s_err"][j]), "track_ms": f"{r.track_ms:.4f}"})
+        write_manifest(tmp / "frames.csv", rows, list(rows[0].keys()) if rows else ["frame"])
+        if len(results) and np.isfinite(a["truth_xy"]).all():
+            from placerec.evaluation.plots import trajectory
+
+            trajectory(tmp / "trajectory.png", [r.sequence for r in results], a)
+        write_json(tmp / "report.json", report)
+
+    return publish_report(out_dir, write, inputs, overwrite)
+
+
+def format_track_summary(report: dict[str, Any]) -> str:
+    t, s = report["tracker"], report["single_image"]
+
+    def pc(v: float | None) -> str:
+        return "n/a" if v is None else f"{100 * v:.1f}%"
+
+    def m(v: float | None) -> str:
+        return "n/a" if v is None else f"{v:.2f}"
+
+    fixes = [v for v in report["first_fix_frame"].values()]
+    rec = [k["frames_to_recover"] for k in report["kidnaps"]]
+    lines = [
+        f"{report['frames']} frames in {report['sequences']} sequence(s), places = {report['label']}",
+        f"{'':26s}{'tracker':>10s}{'single image':>14s}",
+        f"{'accuracy':26s}{pc(t['accuracy']):>10s}{pc(s['accuracy']):>14s}",
+        f"{'accuracy after first fix':26s}{pc(t['accuracy_after_first_fix']):>10s}"
+        f"{pc(s['accuracy_after_first_fix']):>14s}",
+        f"{'error p50 / p95 (m)':26s}{m(t['error_m']['p50']) + ' / ' + m(t['error_m']['p95']):>10s}"
+        f"{m(s['error_m']['p50']) + ' / ' + m(s['error_m']['p95']):>14s}",
+        f"within {report['fix_radius_m']:g} m: {pc(t['within_fix_radius'])}; lost: {pc(t['lost'])}",
+        "first fix (frames): " + (", ".join("never" if v is None else str(v) for v in fixes) or "n/a"),
+        "kidnap recovery (frames): " + (", ".join("never" if v is None else str(v) for v in rec) or "no kidnaps"),
+        f"tracker {m(report['latency_ms']['track_p50'])} ms per frame (p50), "
+        f"embedding {m(report['latency_ms']['embed_per_frame'])} ms per frame (batched, start-up included)",
+    ]
+    return "\n".join(lines)
