@@ -275,9 +275,9 @@ def image_localizer(loc: Localizer) -> ImageLocalizer:
     """``loc``, which must see images: a tracker follows a camera's frames (a sensor model answers rows of
     readings, one by one)."""
     if not isinstance(loc, ImageLocalizer):
-        raise PlacerecError(f"{loc.source}: a model or index of sensor readings, not of images: tracking follows camera "
-                            "frames; pass an image index or checkpoint (a sensor model answers rows of readings with "
-                            "placerec query or evaluate)")
+        raise PlacerecError(f"{loc.source}: a model or index of sensor readings, not of images: tracking follows "
+                            "camera frames; pass an image index or checkpoint (a sensor model answers rows of "
+                            "readings with placerec query or evaluate)")
     return loc
 
 
