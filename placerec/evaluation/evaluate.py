@@ -298,8 +298,8 @@ def _hits(loc: Localizer, manifest: Manifest, results: list[QueryResult], pos: P
     if (loc.mode == "classify" or loc.inputs == "readings") and len(q_labels) and not has_pos.any():
         raise PlacerecError(
             f"{manifest.source}: none of its {pos.kind} labels (e.g. {q_labels[0]}) is among the "
-            f"{len(set(places.tolist()))} places of {source} (e.g. {places[0]}); evaluate it on data labelled like "
-            "its training set or references")
+            f"{len(set(places.tolist()))} {'classes' if loc.mode == 'classify' else 'places'} of {source} (e.g. "
+            f"{places[0]}); evaluate it on data labelled like its training set or references")
     return hits_by_label(cand_labels, q_labels), has_pos
 
 
