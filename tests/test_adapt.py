@@ -308,7 +308,7 @@ def test_fine_tuning_then_whitening_resumes_and_keeps_what_was_learnt(drives_wh:
     with caplog.at_level("INFO"):
         adapt(frames, tmp_path / "ft.pt", spec, replace(optim, epochs=1, lr=5e-4), workers=0, resume=True)
     assert "trained 2 epoch(s) already and --epochs is 1: nothing to train" in caplog.text
-    with pytest.raises(PlacerecError, match=r"other settings \(--whiten\)"):
+    with pytest.raises(PlacerecError, match=r"other settings: --whiten 32 \(now 16\)"):
         adapt(frames, tmp_path / "ft.pt", replace(spec, whiten=16), replace(optim, epochs=3), workers=0, resume=True)
 
 

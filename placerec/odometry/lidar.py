@@ -50,7 +50,7 @@ from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.io import load_torch, save_torch, write_json
 from placerec.data.manifest import Manifest, check_time_order, is_number, kidnap_flags, read_manifest, write_manifest
 from placerec.sensors.data import range_input
-from placerec.training.trainer import OptimConfig, RunFiles, Task, fit, seeded_order, settings_diff
+from placerec.training.trainer import OptimConfig, RunFiles, Task, fit, resumed_state, seeded_order, settings_diff
 
 log = logging.getLogger(__name__)
 
@@ -459,6 +459,37 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
 
     out = Path(out)
     check_checkpoint_out(out, [sequences, val_sequences], ODOMETRY_MODEL, resume, overwrite)
+    sw, pairs, y, tr, va = _training_pairs(sequences, val_sequences, spec)
+    shape = [int(sw.images.shape[1]), int(sw.images.shape[2])]
+    torch.manual_seed(optim.seed)
+    net = OdometryNet(spec, *shape)
+    meta = {"spec": {**asdict(spec), "conv": list(spec.conv), "fc": list(spec.fc), "gaps": list(spec.gaps)},
+            "shape": shape, "data": str(Path(sequences).resolve()), "pairs": int(len(tr)), "val_pairs": int(len(va)),
+            "optim": asdict(optim)}
+    files = RunFiles(best=out, last=out.with_suffix(".last.pt"))
+    if spec.autoencoder_epochs and not resume:
+        ae = OdometryTask(net, sw, pairs, y, tr, va, optim, meta, autoencoder=True)
+        ae_files = RunFiles(best=out.with_suffix(".ae.pt"), last=out.with_suffix(".ae.pt"))
+        fit(ae, OptimConfig(**{**asdict(optim), "epochs": spec.autoencoder_epochs}), ae_files, None)
+    task = OdometryTask(net, sw, pairs, y, tr, va, optim, meta)
+    state = _resume(files, meta, shape) if resume else None
+    log.info("lidar odometry: %d training pairs, %d validation pairs, range images %d x %d", len(tr), len(va), *shape)
+    history = fit(task, optim, files, state)
+    if state is not None and len(history) == len(state["history"]):  # --resume of a finished run
+        return out  # nothing trained: the model, its calibration and config stay as they are
+    if spec.calibrate and len(va):
+        calibrate(out, sw, pairs[va], y[va])
+    ck = load_torch(out, ODOMETRY_FORMAT, "LiDAR odometry model")  # the model kept (by this run): epoch, factors
+    hist = ck["meta"].get("history") or [{}]
+    kept = {"epoch": hist[-1].get("epoch"), "val_trans_err_m": hist[-1].get("val_trans_err_m")}
+    write_json(files.config, {**meta, **kept, **{k: ck[k] for k in ("calibration", "calibration_both") if k in ck}})
+    return out
+
+
+def _training_pairs(sequences: str | Path, val_sequences: str | Path | None, spec: OdometrySpec
+                    ) -> tuple[Sweeps, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(sweeps, pairs, motions, training pair ids, validation pair ids): the validation pairs are
+    ``val_sequences``' consecutive ones, else the last 10% of the training pairs in order."""
     sw = read_sweeps(sequences, need_pose=True)
     pairs, y = make_pairs(sw, spec.gaps, spec.reverse)
     if val_sequences is not None:
@@ -477,45 +508,24 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
     else:
         cut = int(0.9 * len(pairs))
         tr, va = np.arange(cut), np.arange(cut, len(pairs))
-    shape = [int(sw.images.shape[1]), int(sw.images.shape[2])]
-    torch.manual_seed(optim.seed)
-    net = OdometryNet(spec, *shape)
-    meta = {"spec": {**asdict(spec), "conv": list(spec.conv), "fc": list(spec.fc), "gaps": list(spec.gaps)},
-            "shape": shape, "data": str(Path(sequences).resolve()), "pairs": int(len(tr)), "val_pairs": int(len(va)),
-            "optim": asdict(optim)}
-    files = RunFiles(best=out, last=out.with_suffix(".last.pt"))
-    if spec.autoencoder_epochs and not resume:
-        ae = OdometryTask(net, sw, pairs, y, tr, va, optim, meta, autoencoder=True)
-        ae_files = RunFiles(best=out.with_suffix(".ae.pt"), last=out.with_suffix(".ae.pt"))
-        fit(ae, OptimConfig(**{**asdict(optim), "epochs": spec.autoencoder_epochs}), ae_files, None)
-    task = OdometryTask(net, sw, pairs, y, tr, va, optim, meta)
-    state = None
-    if resume:
-        if not files.last.is_file():
-            raise PlacerecError(f"--resume: no {files.last} to resume; drop --resume to start afresh")
-        last = load_torch(files.last, ODOMETRY_FORMAT, "LiDAR odometry run", "", "drop --resume and start afresh "
-                          "with --overwrite", "")
+    return sw, pairs, y, tr, va
+
+
+def _resume(files: RunFiles, meta: dict[str, Any], shape: list[int]) -> dict[str, Any]:
+    """The train state of the odometry run in ``files.last`` (:func:`placerec.training.trainer.resumed_state`)."""
+    def read(path: Path) -> dict[str, Any]:
+        last = load_torch(path, ODOMETRY_FORMAT, "LiDAR odometry run", unreadable="drop --resume and start afresh "
+                          "with --overwrite")
         if last.get("frame") != ODOMETRY_FRAME:
-            raise PlacerecError(f"--resume: {files.last} {OLD_FRAME} (drop --resume, add --overwrite)")
-        spec_meta: dict[str, Any] = meta["spec"]  # type: ignore[assignment]
+            raise PlacerecError(f"--resume: {path} {OLD_FRAME} (drop --resume, add --overwrite)")
+        return last
+
+    def changes(last: dict[str, Any]) -> list[str]:
         # a run from before turn_weight trained with 1
-        changed = settings_diff({"turn_weight": 1.0, **last["spec"], "range images": list(last["shape"])},
-                                {**spec_meta, "range images": shape})
-        if changed:
-            raise PlacerecError(f"--resume: {files.last} was trained with other settings ({'; '.join(changed)}); "
-                                "give the same ones, or drop --resume and start afresh with --overwrite")
-        state = last["train_state"]
-    log.info("lidar odometry: %d training pairs, %d validation pairs, range images %d x %d", len(tr), len(va), *shape)
-    history = fit(task, optim, files, state)
-    if state is not None and len(history) == len(state["history"]):  # --resume of a finished run
-        return out  # nothing trained: the model, its calibration and config stay as they are
-    if spec.calibrate and len(va):
-        calibrate(out, sw, pairs[va], y[va])
-    ck = load_torch(out, ODOMETRY_FORMAT, "LiDAR odometry model")  # the model kept (by this run): epoch, factors
-    hist = ck["meta"].get("history") or [{}]
-    kept = {"epoch": hist[-1].get("epoch"), "val_trans_err_m": hist[-1].get("val_trans_err_m")}
-    write_json(files.config, {**meta, **kept, **{k: ck[k] for k in ("calibration", "calibration_both") if k in ck}})
-    return out
+        return settings_diff({"turn_weight": 1.0, **last["spec"], "range images": list(last["shape"])},
+                             {**meta["spec"], "range images": shape})
+
+    return resumed_state(files.last, read, changes, best=files.best)
 
 
 def calibrate(model_path: Path, sw: Sweeps, pairs: np.ndarray, true: np.ndarray) -> tuple[float, float]:

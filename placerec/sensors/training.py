@@ -32,7 +32,7 @@ from placerec.models.sensors import FusionNet
 from placerec.sensors.data import POINTS, SENSORS, SensorData, load_sensor_data
 from placerec.training.tasks.embed import LOSSES, batch_hard_triplet, pk_order
 from placerec.training.tasks.labelled import split_rows
-from placerec.training.trainer import OptimConfig, RunFiles, Task, fit, seeded_order
+from placerec.training.trainer import OptimConfig, RunFiles, Task, fit, resumed_state, seeded_order, settings_diff
 
 log = logging.getLogger(__name__)
 
@@ -223,19 +223,7 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
 
     out = Path(out)
     if len(spec.sensors) > 1 and spec.fusion == "late":
-        check_checkpoint_out(out, [manifest_path], SENSOR_MODEL, resume, overwrite)
-        for s in spec.sensors:  # every member's files before the first member trains
-            check_checkpoint_out(out.with_suffix(f".{s}.pt"), [manifest_path], SENSOR_MODEL, resume, overwrite)
-        man = read_rows(manifest_path, spec.sensors, skip_bad)
-        if not skip_bad:  # every reading readable before the first model trains
-            load_sensor_data(man, tuple(x for x in spec.sensors if x != "camera"), spec.lidar_encoder)
-        parts = {}
-        for s in spec.sensors:
-            parts[s] = out.with_suffix(f".{s}.pt")
-            log.info("late fusion: the %s model (%s)", s, parts[s])
-            train_sensors(manifest_path, parts[s], replace(spec, sensors=(s,)), optim, resume=resume,
-                          skip_bad=skip_bad, overwrite=overwrite)
-        return combine_late(parts, out)
+        return _train_late(manifest_path, out, spec, optim, resume, skip_bad, overwrite)
     manifest = read_rows(manifest_path, spec.sensors, skip_bad)
     manifest = manifest.without_test()
     check_checkpoint_out(out, [manifest_path], SENSOR_MODEL, resume, overwrite)
@@ -270,14 +258,8 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
     if len(va) == 0:
         task.monitor = None
     last = out.with_suffix(".last.pt")
-    state = None
-    if resume:
-        if not last.is_file():
-            raise PlacerecError(f"--resume: no {last} to resume; drop --resume to start afresh")
-        ck = _read(last)
-        if ck["spec"] != {**asdict(spec), "sensors": list(spec.sensors)}:
-            raise PlacerecError(f"--resume: {last} was trained with other settings; use the same flags")
-        state = ck["train_state"]
+    now = {**asdict(spec), "sensors": list(spec.sensors)}
+    state = resumed_state(last, _read, lambda ck: settings_diff(ck["spec"], now), best=out) if resume else None
     log.info("training %s on %s: %d rows (%d validation), %d outputs", spec.task, "+".join(spec.sensors), len(tr),
              len(va), n_out)
     fit(task, optim, RunFiles(best=out, last=last), state)
@@ -327,6 +309,26 @@ def combine_late(parts: dict[str, Path], out: str | Path) -> Path:
     save_torch(out, {"format": SENSOR_FORMAT, "version": SENSOR_VERSION, "fusion": "late",
                      "spec": {**first, "sensors": sensors, "fusion": "late"}, "members": members})
     return Path(out)
+
+
+def _train_late(manifest_path: str | Path, out: Path, spec: SensorSpec, optim: OptimConfig, resume: bool,
+                skip_bad: bool, overwrite: bool) -> Path:
+    """Late fusion: one model per sensor (``<out>.<sensor>.pt``), then ``out`` holds them all."""
+    from placerec.core.outputs import SENSOR_MODEL, check_checkpoint_out
+
+    check_checkpoint_out(out, [manifest_path], SENSOR_MODEL, resume, overwrite)
+    for s in spec.sensors:  # every member's files before the first member trains
+        check_checkpoint_out(out.with_suffix(f".{s}.pt"), [manifest_path], SENSOR_MODEL, resume, overwrite)
+    man = read_rows(manifest_path, spec.sensors, skip_bad)
+    if not skip_bad:  # every reading readable before the first model trains
+        load_sensor_data(man, tuple(x for x in spec.sensors if x != "camera"), spec.lidar_encoder)
+    parts = {}
+    for s in spec.sensors:
+        parts[s] = out.with_suffix(f".{s}.pt")
+        log.info("late fusion: the %s model (%s)", s, parts[s])
+        train_sensors(manifest_path, parts[s], replace(spec, sensors=(s,)), optim, resume=resume,
+                      skip_bad=skip_bad, overwrite=overwrite)
+    return combine_late(parts, out)
 
 
 def _read(path: str | Path) -> dict[str, Any]:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -41,7 +42,7 @@ from placerec.training.tasks.adapt import (
     propagate_revisits,
 )
 from placerec.training.tasks.labelled import LabelledData, Targets
-from placerec.training.trainer import OptimConfig, RunFiles, fit
+from placerec.training.trainer import OptimConfig, RunFiles, fit, resumed_state, settings_diff
 
 log = logging.getLogger(__name__)
 
@@ -145,22 +146,7 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
     """Adapt an embedder to the drives of ``frames`` (a manifest CSV, or a folder of one drive's
     images in file order); write the best checkpoint by validation loss to ``out``, the last
     (resumable) to ``<out>.last.pt``, a log ``<out>.log.csv`` and a plot ``<out>.png``."""
-    if spec.loss not in LOSSES:
-        raise OptionError(f"unknown --loss {spec.loss!r}; known: {', '.join(LOSSES)}")
-    if spec.groups < 2 or spec.per_group < 2:
-        raise OptionError(f"--groups and --per-group must be >= 2, got {spec.groups} and {spec.per_group}")
-    if not 32 <= spec.size <= MAX_SIZE:
-        raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {spec.size}")
-    if workers < 0:
-        raise OptionError(f"--workers must be >= 0, got {workers}")
-    if spec.val_drives < 0:
-        raise OptionError(f"--val-drives must be >= 0, got {spec.val_drives}")
-    if spec.whitening not in ("pairs", "pca"):
-        raise OptionError(f"unknown --whitening {spec.whitening!r}; known: pairs, pca")
-    if spec.whiten < 0:
-        raise OptionError(f"--whiten must be >= 0, got {spec.whiten}")
-    if not spec.fine_tune and not spec.whiten:
-        raise OptionError("--whiten 0 with --epochs 0 adapts nothing: give --whiten DIM, --epochs N, or both")
+    _check_spec(spec, workers)
     optim = replace(optim, batch=spec.groups * spec.per_group)
     out = check_run_name(out)
     last = out.with_suffix(".last.pt")
@@ -176,31 +162,10 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
     odo = "odometry" if all(d.xy is not None for d in drives) else "time only (no odometry columns)"
     log.info("adapting on %d drive(s), %d frames (%d drive(s) for validation), pairs from %s", len(train_drives),
              sum(len(d.rows) for d in train_drives), len(val_drives), odo)
-    resume_state = None
     meta_spec = {**asdict(spec), "rules": asdict(spec.rules)}
-    if resume:
-        if not last.is_file():
-            raise PlacerecError(f"--resume: no {last} to resume; drop --resume to start afresh")
-        last_ck = read_checkpoint(last)
-        prev = last_ck.get("meta") or {}
-        if prev.get("data") != str(Path(frames).resolve()):
-            raise PlacerecError(f"--resume: {last} was adapted on {prev.get('data')}, not {Path(frames).resolve()}; "
-                                "resume on the same drives, or drop --resume")
-        old_spec = prev.get("adapt") or {}
-        changed = sorted(k for k in set(old_spec) | set(meta_spec) if old_spec.get(k) != meta_spec.get(k))
-        if changed:
-            flags = ", ".join("--epochs (0 now: no fine-tuning)" if k == "fine_tune" else
-                              f"--{k.replace('_', '-')}" for k in changed)
-            raise PlacerecError(f"--resume: {last} was adapted with other settings ({flags}); use the same flags, "
-                                "or drop --resume")
-        resume_state = last_ck["train_state"]
-    emb = init_embedder(TrainSpec(task="embed", model=spec.model, init=spec.init, size=spec.size,
-                                  proj_dim=spec.proj_dim), optim.seed, AdaptTask.pooling)
-    net = TaskNet(emb, "embed", 0, "triplet")
-    net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-    for m in net.modules():
-        if isinstance(m, nn.BatchNorm2d):
-            m.momentum = 0.1
+    resume_state = _resume(last, out, frames, meta_spec) if resume else None
+    net = _adapt_net(spec, optim.seed)
+    emb = net.embedder
     n = len(manifest)
     head: dict[str, object] = {"kind": "embed", "loss": spec.loss, "label": None, "classes": [], "adapted": True}
     targets = Targets(np.arange(n, dtype=np.int64), head, 0)
@@ -222,6 +187,53 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
     if spec.whiten:
         _whiten(out if spec.fine_tune else None, emb, task, manifest, geo, drives, spec, workers, out)
     return out
+
+
+def _check_spec(spec: AdaptSpec, workers: int) -> None:
+    """Refuse settings out of range before anything is read."""
+    if spec.loss not in LOSSES:
+        raise OptionError(f"unknown --loss {spec.loss!r}; known: {', '.join(LOSSES)}")
+    if spec.groups < 2 or spec.per_group < 2:
+        raise OptionError(f"--groups and --per-group must be >= 2, got {spec.groups} and {spec.per_group}")
+    if not 32 <= spec.size <= MAX_SIZE:
+        raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {spec.size}")
+    if workers < 0:
+        raise OptionError(f"--workers must be >= 0, got {workers}")
+    if spec.val_drives < 0:
+        raise OptionError(f"--val-drives must be >= 0, got {spec.val_drives}")
+    if spec.whitening not in ("pairs", "pca"):
+        raise OptionError(f"unknown --whitening {spec.whitening!r}; known: pairs, pca")
+    if spec.whiten < 0:
+        raise OptionError(f"--whiten must be >= 0, got {spec.whiten}")
+    if not spec.fine_tune and not spec.whiten:
+        raise OptionError("--whiten 0 with --epochs 0 adapts nothing: give --whiten DIM, --epochs N, or both")
+
+
+def _resume(last: Path, out: Path, frames: str | Path, meta_spec: dict[str, Any]) -> dict[str, Any]:
+    """The train state of the adaptation run in ``last``: same settings, same drives."""
+    names = {k: f"--{k.replace('_', '-')}" for k in meta_spec}
+    names["fine_tune"] = "--epochs (0: no fine-tuning)"
+
+    def changes(ck: dict[str, Any]) -> list[str]:
+        return settings_diff((ck.get("meta") or {}).get("adapt") or {}, meta_spec, names)
+
+    def data(ck: dict[str, Any]) -> str | None:
+        prev, here = (ck.get("meta") or {}).get("data"), str(Path(frames).resolve())
+        return None if prev == here else f"{prev}, not {here}"
+
+    return resumed_state(last, read_checkpoint, changes, data, best=out)
+
+
+def _adapt_net(spec: AdaptSpec, seed: int) -> TaskNet:
+    """The embedder to adapt, at its init, with an embedding head; batch norm that follows small batches."""
+    emb = init_embedder(TrainSpec(task="embed", model=spec.model, init=spec.init, size=spec.size,
+                                  proj_dim=spec.proj_dim), seed, AdaptTask.pooling)
+    net = TaskNet(emb, "embed", 0, "triplet")
+    net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    for m in net.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.momentum = 0.1
+    return net
 
 
 def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manifest, geo: CameraGeometry,

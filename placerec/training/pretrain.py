@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from dataclasses import asdict, replace
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -21,7 +22,7 @@ from placerec.models.embedder import read_checkpoint
 from placerec.models.heads import PretextNet
 from placerec.training.pretext import PretextDataset, RadialPatchTask, check_loss, stayed_at_chance
 from placerec.training.tasks.pretext import PretextTask
-from placerec.training.trainer import OptimConfig, RunFiles, fit, settings_diff
+from placerec.training.trainer import OptimConfig, RunFiles, fit, resumed_state, settings_diff
 
 log = logging.getLogger(__name__)
 
@@ -71,30 +72,7 @@ def pretrain(
     check_checkpoint_out(out, [unlabelled, *manifest.files, *path_inputs(init)], resume=resume, overwrite=overwrite)
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
     check_loss(loss)
-    resume_state = None
-    if resume:
-        if not out.is_file():
-            raise PlacerecError(f"--resume: no checkpoint at {out} to resume; drop --resume to start afresh")
-        ck = read_checkpoint(out)
-        if ck.get("task") != "pretext" or "train_state" not in ck:
-            raise PlacerecError(f"--resume: {out} is not a resumable pretext checkpoint")
-        prev = ck["meta"]
-        if "rotate" in prev["task"]:
-            raise PlacerecError(f"--resume: {out} was trained with the old radial-patch labels (absolute labels "
-                                "under a free rotation, which cannot be learned); start a new run or use another --out")
-        now = {"model": model, **asdict(task)}
-        before = {"model": prev["model"], **prev["task"]}
-        flags = {"model": "--model", "n_patches": "--patches", "out_size": "--size", "labels": "--labels",
-                 "max_rotation_deg": "--max-rotation"}
-        diff = settings_diff(before, now, flags)
-        if diff:
-            raise PlacerecError(f"--resume: {out} was trained with other settings: {', '.join(diff)}; use the same "
-                                "flags or another --out")
-        if prev.get("data") != str(Path(unlabelled).resolve()) or prev.get("images") != len(manifest):
-            raise PlacerecError(f"--resume: {out} was trained on {prev.get('data')} ({prev.get('images')} images), "
-                                f"not on {Path(unlabelled).resolve()} ({len(manifest)}); resume on the same data "
-                                "or drop --resume")
-        resume_state = ck["train_state"]
+    resume_state = _resume(out, unlabelled, len(manifest), model, task) if resume else None
     from placerec.training.init import TrainSpec, init_embedder
 
     # random, imagenet, a state-dict file or a placerec checkpoint (its backbone), as train --init takes
@@ -116,6 +94,26 @@ def pretrain(
     if at_chance:
         log.warning("%s: %s", out, at_chance)
     return out
+
+
+def _resume(out: Path, unlabelled: str | Path, images: int, model: str, task: RadialPatchTask) -> dict[str, Any]:
+    """The train state of the pretext run in ``out`` (:func:`placerec.training.trainer.resumed_state`)."""
+    def changes(ck: dict[str, Any]) -> list[str]:
+        prev = ck.get("meta") or {}
+        if ck.get("task") != "pretext" or "task" not in prev:
+            return ["a checkpoint of another task (not a pretext run)"]
+        if "rotate" in prev["task"]:
+            return ["the old radial-patch labels (absolute labels under a free rotation, which cannot be learned)"]
+        flags = {"model": "--model", "n_patches": "--patches", "out_size": "--size", "labels": "--labels",
+                 "max_rotation_deg": "--max-rotation"}
+        return settings_diff({"model": prev["model"], **prev["task"]}, {"model": model, **asdict(task)}, flags)
+
+    def data(ck: dict[str, Any]) -> str | None:
+        prev, here = ck["meta"], str(Path(unlabelled).resolve())
+        same = prev.get("data") == here and prev.get("images") == images
+        return None if same else f"{prev.get('data')} ({prev.get('images')} images), not on {here} ({images})"
+
+    return resumed_state(out, read_checkpoint, changes, data)
 
 
 VAL_SHARE, VAL_MAX = 0.1, 200  # unlabelled images held out to score the pretext (at least 20 images)

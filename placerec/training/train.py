@@ -15,12 +15,13 @@ from __future__ import annotations
 import logging
 from dataclasses import asdict, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from placerec.core.errors import OptionError, PlacerecError
+from placerec.core.errors import OptionError
 from placerec.core.outputs import check_checkpoint_out, check_run_name, path_inputs
 from placerec.data.augment import AugmentConfig, yaw_from_headings
 from placerec.data.camera import resolve_geometry
@@ -32,8 +33,8 @@ from placerec.models.heads import TaskNet
 from placerec.training.init import TrainSpec, init_embedder
 from placerec.training.tasks import LABELLED
 from placerec.training.tasks.embed import LOSSES as EMBED_LOSSES
-from placerec.training.tasks.labelled import LabelledData, split_rows
-from placerec.training.trainer import OptimConfig, RunFiles, fit, settings_diff
+from placerec.training.tasks.labelled import LabelledData, LabelledTask, split_rows
+from placerec.training.trainer import OptimConfig, RunFiles, fit, resumed_state, settings_diff
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +45,62 @@ TASKS = tuple(LABELLED)
 
 
 
+
+
+def _check_spec(spec: TrainSpec, workers: int) -> None:
+    """Refuse settings out of range before anything is read."""
+    if spec.task not in LABELLED:
+        raise OptionError(f"unknown task {spec.task!r}; known: {', '.join(TASKS)}")
+    if spec.embed_loss not in EMBED_LOSSES:
+        raise OptionError(f"unknown embedding loss {spec.embed_loss!r}; known: {', '.join(EMBED_LOSSES)}")
+    if not 0 <= spec.val_fraction < 1:
+        raise OptionError(f"--val-fraction must lie in [0, 1), got {spec.val_fraction}")
+    if not 32 <= spec.size <= MAX_SIZE:
+        raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {spec.size}")
+    if spec.proj_dim is not None and spec.proj_dim < 1:
+        raise OptionError(f"--proj-dim must be >= 1, got {spec.proj_dim}")
+    if workers < 0:
+        raise OptionError(f"--workers must be >= 0, got {workers}")
+
+
+def _resume(last: Path, out: Path, spec: TrainSpec, augment_cfg: AugmentConfig | None, manifest_path: str | Path,
+            train_rows: int) -> dict[str, Any]:
+    """The train state of the run in ``last`` (:func:`placerec.training.trainer.resumed_state`): same spec, same
+    augmentation as resolved (a measured yaw included), same data."""
+    def changes(ck: dict[str, Any]) -> list[str]:
+        prev = ck.get("meta") or {}
+        prev_spec = {**asdict(TrainSpec()), **(prev.get("spec") or {})}  # fields added later: their defaults
+        now_aug = asdict(augment_cfg) if augment_cfg else None
+        prev_aug = ({**asdict(AugmentConfig()), **prev["augment"]} if isinstance(prev.get("augment"), dict)
+                    else prev.get("augment", now_aug))
+        diff = settings_diff(prev_spec, asdict(spec))
+        if prev_aug and now_aug:
+            diff += settings_diff(prev_aug, now_aug, {k: f"augment {k}" for k in now_aug})
+        elif bool(prev_aug) != bool(now_aug):
+            diff.append(f"augmentation {'on' if prev_aug else 'off'} (now {'on' if now_aug else 'off'})")
+        return diff
+
+    def data(ck: dict[str, Any]) -> str | None:
+        prev, here = ck.get("meta") or {}, str(Path(manifest_path).resolve())
+        if prev.get("data") == here and prev.get("train_rows") == train_rows:
+            return None
+        return f"{prev.get('data')} ({prev.get('train_rows')} training rows), not on {here} ({train_rows})"
+
+    return resumed_state(last, read_checkpoint, changes, data, best=out)
+
+
+def _task_net(spec: TrainSpec, seed: int, task_cls: type[LabelledTask], n_out: int) -> TaskNet:
+    """The network to train: the embedder at its init and the task's head, channels-last, with batch norm
+    that follows small CPU batches quickly."""
+    emb = init_embedder(spec, seed, task_cls.pooling)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed + 3)
+        net = TaskNet(emb, spec.task, n_out, spec.embed_loss)
+    net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    for m in net.modules():  # small CPU batches: let running statistics follow the new data quickly
+        if isinstance(m, nn.BatchNorm2d):
+            m.momentum = 0.1
+    return net
 
 
 def resolve_yaw(aug: AugmentConfig | None, manifest: Manifest, label: str, rows: np.ndarray
@@ -93,22 +150,10 @@ def train(
     stops the run at once with its manifest line (or, with ``skip_bad``, is dropped with a
     warning) instead of failing inside a DataLoader worker hours later.
     """
-    if spec.task not in LABELLED:
-        raise OptionError(f"unknown task {spec.task!r}; known: {', '.join(TASKS)}")
-    if spec.embed_loss not in EMBED_LOSSES:
-        raise OptionError(f"unknown embedding loss {spec.embed_loss!r}; known: {', '.join(EMBED_LOSSES)}")
+    _check_spec(spec, workers)
     out = check_run_name(out)
     last = out.with_suffix(".last.pt")
-    need = LABELLED[spec.task].required_columns
-    if not 0 <= spec.val_fraction < 1:
-        raise OptionError(f"--val-fraction must lie in [0, 1), got {spec.val_fraction}")
-    if not 32 <= spec.size <= MAX_SIZE:
-        raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {spec.size}")
-    if spec.proj_dim is not None and spec.proj_dim < 1:
-        raise OptionError(f"--proj-dim must be >= 1, got {spec.proj_dim}")
-    if workers < 0:
-        raise OptionError(f"--workers must be >= 0, got {workers}")
-    manifest = read_manifest(manifest_path, require=need, skip_bad=skip_bad)
+    manifest = read_manifest(manifest_path, require=LABELLED[spec.task].required_columns, skip_bad=skip_bad)
     manifest = manifest.without_test()  # never read, never checked
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
     check_checkpoint_out(out, [manifest_path, *manifest.files, *path_inputs(spec.init)], resume=resume,
@@ -121,39 +166,9 @@ def train(
         log.info("a perspective camera has no yaw symmetry: no yaw augmentation")
         augment_cfg = replace(augment_cfg, max_yaw_deg=0.0)
     augment_cfg = resolve_yaw(augment_cfg, manifest, spec.label, tr)
-    resume_state = None
-    if resume:
-        if not last.is_file():
-            raise PlacerecError(f"--resume: no {last} to resume" + (
-                f" ({out} alone cannot be continued); start afresh with --overwrite" if out.exists()
-                else "; drop --resume to start afresh"))
-        ck = read_checkpoint(last)
-        prev = ck.get("meta") or {}
-        prev_spec = {**asdict(TrainSpec()), **(prev.get("spec") or {})}  # fields added later: their defaults
-        now_aug = asdict(augment_cfg) if augment_cfg else None
-        prev_aug = ({**asdict(AugmentConfig()), **prev["augment"]} if isinstance(prev.get("augment"), dict)
-                    else prev.get("augment", now_aug))
-        diff = settings_diff(prev_spec, asdict(spec))
-        if prev_aug and now_aug:  # the augmentation as resolved (a measured yaw included)
-            diff += settings_diff(prev_aug, now_aug, {k: f"augment {k}" for k in now_aug})
-        elif bool(prev_aug) != bool(now_aug):
-            diff.append(f"augmentation {'on' if prev_aug else 'off'} (now {'on' if now_aug else 'off'})")
-        if diff:
-            raise PlacerecError(f"--resume: {last} was trained with other settings: {', '.join(diff)}; give the "
-                                "run's settings to continue it, or drop --resume and start afresh with --overwrite")
-        if prev.get("data") != str(Path(manifest_path).resolve()) or prev.get("train_rows") != len(tr):
-            raise PlacerecError(f"--resume: {last} was trained on {prev.get('data')} ({prev.get('train_rows')} "
-                                f"training rows), not on {Path(manifest_path).resolve()} ({len(tr)}); "
-                                "resume on the same data or drop --resume")
-        resume_state = ck["train_state"]
-    emb = init_embedder(spec, optim.seed, task_cls.pooling)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(optim.seed + 3)
-        net = TaskNet(emb, spec.task, targets.n_out, spec.embed_loss)
-    net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-    for m in net.modules():  # small CPU batches: let running statistics follow the new data quickly
-        if isinstance(m, nn.BatchNorm2d):
-            m.momentum = 0.1
+    resume_state = _resume(last, out, spec, augment_cfg, manifest_path, len(tr)) if resume else None
+    net = _task_net(spec, optim.seed, task_cls, targets.n_out)
+    emb = net.embedder
     meta = {"spec": asdict(spec), "optim": asdict(optim), "augment": asdict(augment_cfg) if augment_cfg else None,
             "train_rows": int(len(tr)), "val_rows": int(len(va)), "data": str(Path(manifest_path).resolve()),
             "init": emb.config.init}

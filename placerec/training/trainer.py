@@ -14,7 +14,7 @@ import logging
 import math
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Sequence, Sized
+from collections.abc import Callable, Iterable, Sequence, Sized
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -193,6 +193,33 @@ def check_resume_optim(path: Path, before: dict[str, Any] | None, now: OptimConf
     if diff:
         raise PlacerecError(f"--resume: {path} was trained with other settings: {', '.join(diff)}; give the run's "
                             "settings to continue it, or drop --resume and start afresh with --overwrite")
+
+
+def resumed_state(last: Path, read: Callable[[Path], dict[str, Any]], changes: Callable[[dict[str, Any]], list[str]],
+                  data: Callable[[dict[str, Any]], str | None] | None = None, best: Path | None = None
+                  ) -> dict[str, Any]:
+    """The one ``--resume`` check of every trainer: the train state of the run whose last checkpoint is
+    ``last``, after making sure that the file is there (``best``: the run's best file, named when only it
+    is left), that ``read`` loads it as a run of this kind, that ``changes(checkpoint)`` (the settings
+    that differ, as :func:`settings_diff` words them) is empty and that ``data(checkpoint)`` (how the data
+    differ; None: the same) is None. Each refusal is one line saying what to do instead."""
+    if not last.is_file():
+        alone = best is not None and best != last and best.exists()
+        raise PlacerecError(f"--resume: no {last} to resume" + (
+            f" ({best} alone cannot be continued); start afresh with --overwrite" if alone
+            else "; drop --resume to start afresh"))
+    ck = read(last)
+    if "train_state" not in ck:
+        raise PlacerecError(f"--resume: {last} is not a resumable run (it has no train state); drop --resume and "
+                            "start afresh with --overwrite")
+    diff = changes(ck)
+    if diff:
+        raise PlacerecError(f"--resume: {last} was trained with other settings: {', '.join(diff)}; give the run's "
+                            "settings to continue it, or drop --resume and start afresh with --overwrite")
+    other = data(ck) if data is not None else None
+    if other:
+        raise PlacerecError(f"--resume: {last} was trained on {other}; resume on the same data or drop --resume")
+    return ck["train_state"]
 
 
 def settings_diff(before: dict[str, Any], now: dict[str, Any], names: dict[str, str] | None = None) -> list[str]:
