@@ -122,7 +122,8 @@ def test_damaged_or_foreign_stores_give_one_line(tiny_wh, tmp_path, model, caplo
     with pytest.raises(PlacerecError, match=shard.name):
         embed_files(model, m.files, geo, opts)
     for args in (["embed", "info", tmp_path / "F"],
-                 ["embed", m.source, "--out", tmp_path / "F", "--model", "resnet18", "--size", "64", "--workers", "0"]):
+                 ["embed", m.source, "--out", tmp_path / "F", "--model", "resnet18", "--size", "64", "--workers", "0",
+                  "--backend", "torch"]):  # no backend measurement: its INFO line would depend on the test order
         r = cli(*args, code=1)
         assert r.output.strip().count("\n") == 0 and shard.name in r.output and "Traceback" not in r.output
     (tmp_path / "G").mkdir()

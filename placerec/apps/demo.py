@@ -29,6 +29,8 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -180,60 +182,98 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
     if not (out / "demo.json").is_file():  # first: the folder is a demo's from now on
         write_json(out / "demo.json", {"format": "placerec.demo", "config": cfg.__dict__})
     timings: dict[str, float] = {}
-    data = out / "warehouse"
+    data, pt, adapted = out / "warehouse", out / "pretext.pt", out / "adapted.pt"
+    with _timed(timings, "render"):
+        _render_stage(cfg, data, workers)
+    with _timed(timings, "pretrain"):
+        _pretext_stage(cfg, data, pt, "resnet18", "random", workers)
+    embedders = _embedders(cfg, out, pt)
+    for stage, (emb, model, init, stages) in embedders.items():
+        with _timed(timings, stage):
+            _train_stage(cfg, data, emb, model, init, stages, workers)
+    with _timed(timings, "adapt"):
+        _adapt_stage(cfg, data, adapted, workers)
+    opts = EmbedOptions(workers=workers, cache_dir=default_cache_dir())
+    rows = _retrieval_stage(cfg, out, data, embedders, adapted, opts)
+    with _timed(timings, "track"):
+        tracking = _track_stage(out, data, rows, opts)
+    with _timed(timings, "sensors"):
+        sensors = _sensor_stage(cfg, data, out)
+    summary = {"config": cfg.__dict__, "timings_s": timings, "results": rows, "control_gap": control_gap(rows),
+               "tracking": tracking, "sensors": sensors}
+    write_json(out / "summary.json", summary)
+    write_text(out / "summary.md", summary_markdown(summary))
+    return summary
 
+
+@contextmanager
+def _timed(timings: dict[str, float], stage: str) -> Iterator[None]:
+    """Seconds of the block, into ``timings[stage]``."""
     t = time.perf_counter()
+    yield
+    timings[stage] = time.perf_counter() - t
+
+
+def _render_stage(cfg: DemoConfig, data: Path, workers: int) -> None:
+    """[1/5] The warehouse: reference sweeps, held-out queries, unlabelled images, drives (kept when done)."""
     scene = SceneConfig(size=cfg.image_size, sensors=cfg.sensors, queries=cfg.queries,
                         query_count=cfg.queries_per_day if cfg.queries == "robot" else 0)
     counts = {"sweeps": cfg.sweeps, "unlabelled": cfg.unlabelled, "sequences": cfg.sequences,
               "sequence_frames": cfg.sequence_frames, "adapt_drives": cfg.adapt_drives}
-    if not _rendered(data, scene, counts):
-        log.info("[1/5] rendering the synthetic warehouse (%d sweeps x 438 cells, %s queries, %d px, %d drives, %s)",
-                 cfg.sweeps, cfg.queries, cfg.image_size, cfg.sequences, cfg.sensors)
-        render_dataset(data, scene, sweeps=cfg.sweeps, unlabelled=cfg.unlabelled, workers=workers,
-                       sequences=cfg.sequences, sequence_frames=cfg.sequence_frames, adapt_drives=cfg.adapt_drives,
-                       overwrite=_other_scene(data, scene, counts))  # another demo's scene: every image anew
-    timings["render"] = time.perf_counter() - t
+    if _rendered(data, scene, counts):
+        return
+    log.info("[1/5] rendering the synthetic warehouse (%d sweeps x 438 cells, %s queries, %d px, %d drives, %s)",
+             cfg.sweeps, cfg.queries, cfg.image_size, cfg.sequences, cfg.sensors)
+    render_dataset(data, scene, sweeps=cfg.sweeps, unlabelled=cfg.unlabelled, workers=workers,
+                   sequences=cfg.sequences, sequence_frames=cfg.sequence_frames, adapt_drives=cfg.adapt_drives,
+                   overwrite=_other_scene(data, scene, counts))  # another demo's scene: every image anew
 
-    t = time.perf_counter()
-    pt = out / "pretext.pt"
-    _pretext_stage(cfg, data, pt, "resnet18", "random", workers)
-    timings["pretrain"] = time.perf_counter() - t
-    # two of the thesis's inits: radial-patch (the ResNet18's first stages) and ImageNet (the
-    # EfficientNet-Lite0 whose weights ship offline, fine-tuned whole); the random init, the third, is left
-    # to benchmarks/transfer_study.py, which runs it over 3 seeds (one seed cannot tell it from the pretext,
-    # docs/RESULTS.md §0, and it costs 2.3 minutes)
-    embedders = {"train": (out / "embedder.pt", "resnet18", str(pt), cfg.init_stages),
-                 "train_imagenet": (out / "embedder_imagenet.pt", "efficientnet_lite0", "imagenet", None)}
-    for stage, (emb, model, init, stages) in embedders.items():
-        t = time.perf_counter()
-        # the classifier protocol of docs/RESULTS.md §2e, to the option: there the pretext's gain over
-        # random init held on every seed; the `embed` task at this budget moved recall@1 by less than
-        # its seed noise (benchmarks/results/demo_budget_embed.md)
-        spec = TrainSpec(task="classify", model=model, init=init, label="cell", size=cfg.input_size,
-                         val_fraction=0.1, init_stages=stages)
-        last = emb.with_suffix(".last.pt")
-        if not _complete(last, cfg.train_epochs, {"spec": asdict(spec)}):
-            start = {"random": "a random init", "imagenet": "ImageNet"}.get(init, "the pretext weights")
-            log.info("[3/5] fine-tuning the %s cell classifier from %s (%d epochs)", model, start, cfg.train_epochs)
-            resume = _complete(last, 0, {"spec": asdict(spec)})
-            train(data / "manifest.csv", emb, spec, OptimConfig(epochs=cfg.train_epochs, batch=cfg.batch,
-                                                                 step=cfg.step), workers=_train_workers(workers),
-                  resume=resume, overwrite=not resume)
-        timings[stage] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    adapted = out / "adapted.pt"
+def _embedders(cfg: DemoConfig, out: Path, pt: Path) -> dict[str, tuple[Path, str, str, int | None]]:
+    """The fine-tuned classifiers: stage -> (checkpoint, backbone, init, init stages).
+
+    Two of the thesis's inits: radial-patch (the ResNet18's first stages) and ImageNet (the
+    EfficientNet-Lite0 whose weights ship offline, fine-tuned whole); the random init, the third, is left
+    to benchmarks/transfer_study.py, which runs it over 3 seeds (one seed cannot tell it from the pretext,
+    docs/RESULTS.md, and it costs 2.3 minutes)."""
+    return {"train": (out / "embedder.pt", "resnet18", str(pt), cfg.init_stages),
+            "train_imagenet": (out / "embedder_imagenet.pt", "efficientnet_lite0", "imagenet", None)}
+
+
+def _train_stage(cfg: DemoConfig, data: Path, emb: Path, model: str, init: str, stages: int | None,
+                 workers: int) -> None:
+    """[3/5] One cell classifier, fine-tuned (continued where an earlier demo stopped).
+
+    The classifier protocol of docs/RESULTS.md §2e, to the option: there the pretext's gain over random
+    init held on every seed; the ``embed`` task at this budget moved recall@1 by less than its seed noise
+    (benchmarks/results/demo_budget_embed.md)."""
+    spec = TrainSpec(task="classify", model=model, init=init, label="cell", size=cfg.input_size,
+                     val_fraction=0.1, init_stages=stages)
+    last = emb.with_suffix(".last.pt")
+    if _complete(last, cfg.train_epochs, {"spec": asdict(spec)}):
+        return
+    start = {"random": "a random init", "imagenet": "ImageNet"}.get(init, "the pretext weights")
+    log.info("[3/5] fine-tuning the %s cell classifier from %s (%d epochs)", model, start, cfg.train_epochs)
+    resume = _complete(last, 0, {"spec": asdict(spec)})
+    train(data / "manifest.csv", emb, spec, OptimConfig(epochs=cfg.train_epochs, batch=cfg.batch, step=cfg.step),
+          workers=_train_workers(workers), resume=resume, overwrite=not resume)
+
+
+def _adapt_stage(cfg: DemoConfig, data: Path, adapted: Path, workers: int) -> None:
+    """[3/5] EfficientNet-Lite0 adapted to the site from its unlabelled drives (a whitening, no labels)."""
     aspec = AdaptSpec(size=cfg.input_size)
     white = (read_checkpoint(adapted)["meta"].get("whitening") or {}) if adapted.is_file() else {}
-    done = white.get("dim") == aspec.whiten and white.get("method", "pca") == aspec.whitening
-    if not done:
-        log.info("[3/5] adapting EfficientNet-Lite0 to the site from %d unlabelled drives (a whitening, no labels)",
-                 cfg.adapt_drives)
-        adapt(data / "drives" / "manifest.csv", adapted, aspec, workers=workers, overwrite=True)
-    timings["adapt"] = time.perf_counter() - t
+    if white.get("dim") == aspec.whiten and white.get("method", "pca") == aspec.whitening:
+        return
+    log.info("[3/5] adapting EfficientNet-Lite0 to the site from %d unlabelled drives (a whitening, no labels)",
+             cfg.adapt_drives)
+    adapt(data / "drives" / "manifest.csv", adapted, aspec, workers=workers, overwrite=True)
 
-    opts = EmbedOptions(workers=workers, cache_dir=default_cache_dir())
+
+def _retrieval_stage(cfg: DemoConfig, out: Path, data: Path, embedders: dict[str, tuple[Path, str, str, int | None]],
+                     adapted: Path, opts: EmbedOptions) -> list[dict[str, Any]]:
+    """[4/5] and [5/5]: an index of the training sweeps per embedder, evaluated on the held-out queries;
+    the untrained control is the row every trained one must beat."""
     methods: dict[str, dict[str, Any]] = {
         f"radial-patch pretrained ResNet18 (stages 1-{cfg.init_stages}), fine-tuned":
             dict(model=str(embedders["train"][0])),
@@ -241,7 +281,6 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
         "ImageNet EfficientNet-Lite0, off the shelf": dict(model="efficientnet_lite0", input_size=cfg.input_size),
         f"ImageNet EfficientNet-Lite0 adapted from {cfg.adapt_drives} unlabelled drives (placerec adapt)":
             dict(model=str(adapted)),
-        # the control every trained row must beat: the same ResNet18 with its random init, untrained
         "untrained ResNet18 (random weights, control)": dict(model="resnet18", weights="random",
                                                               input_size=cfg.input_size),
     }
@@ -263,26 +302,22 @@ def run_demo(out: str | Path = "placerec-demo", full: bool = False, workers: int
             row["classifier_accuracy"] = evaluate_checkpoint(kw["model"], data / "manifest.csv", split="test",
                                                              options=opts, latency_samples=0)["accuracy"]
         rows.append(row)
-    best = 0  # the pipeline's own product: the radial-patch initialised, fine-tuned embedder
-    t = time.perf_counter()
-    log.info("[5/5] tracking the held-out drives with the index of: %s", rows[best]["method"])
+    return rows
+
+
+def _track_stage(out: Path, data: Path, rows: list[dict[str, Any]], opts: EmbedOptions) -> dict[str, Any]:
+    """[5/5] The held-out drives tracked with the index of the pipeline's own product (the radial-patch
+    initialised, fine-tuned embedder: row 0)."""
     from placerec.inference.query import IndexLocalizer
     from placerec.tracking.track import evaluate_track
 
+    best = 0
+    log.info("[5/5] tracking the held-out drives with the index of: %s", rows[best]["method"])
     loc = IndexLocalizer(out / f"index_{best}", k=10, options=replace(opts, workers=0))
     trk = evaluate_track(loc, data / "sequences" / "manifest.csv", out_dir=out / "track_report", overwrite=True)
-    timings["track"] = time.perf_counter() - t
-    tracking = {"method": rows[best]["method"], "report": "track_report", "tracker": trk["tracker"],
-                "single_image": trk["single_image"], "first_fix_frame": trk["first_fix_frame"],
-                "kidnaps": trk["kidnaps"], "latency_ms": trk["latency_ms"], "frames": trk["frames"]}
-    t = time.perf_counter()
-    sensors = _sensor_stage(cfg, data, out)
-    timings["sensors"] = time.perf_counter() - t
-    summary = {"config": cfg.__dict__, "timings_s": timings, "results": rows, "control_gap": control_gap(rows),
-               "tracking": tracking, "sensors": sensors}
-    write_json(out / "summary.json", summary)
-    write_text(out / "summary.md", summary_markdown(summary))
-    return summary
+    return {"method": rows[best]["method"], "report": "track_report", "tracker": trk["tracker"],
+            "single_image": trk["single_image"], "first_fix_frame": trk["first_fix_frame"],
+            "kidnaps": trk["kidnaps"], "latency_ms": trk["latency_ms"], "frames": trk["frames"]}
 
 
 def _sensor_stage(cfg: DemoConfig, data: Path, out: Path) -> dict[str, Any]:
@@ -343,7 +378,7 @@ def control_gap(rows: list[dict[str, Any]], key: str = "recall@1_1m") -> dict[st
 
 
 def summary_markdown(summary: dict[str, Any]) -> str:
-    from placerec.tracking.track import TRACK_ROTATIONS
+    """The demo's summary.md: the setup, the table, stage times, tracking, sensors and each row's plots."""
     cfg = summary["config"]
     t = summary["timings_s"]
     rows = summary["results"]
@@ -389,10 +424,21 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         "Reduced settings for 2 CPU cores; `placerec demo --full` runs the published ones (224 px, 100 epochs).",
         "",
     ]
-    tr = summary.get("tracking")
-    if tr:
-        a, b = tr["tracker"], tr["single_image"]
-        parts += [
+    parts += _tracking_markdown(summary.get("tracking")) + _sensors_markdown(summary.get("sensors"))
+    for r in rows:
+        parts += [f"## {r['method']}", "", f"![recall]({r['report']}/recall_at_k.png) "
+                  f"![error]({r['report']}/error_histogram.png)", "",
+                  f"Worst queries: ![worst]({r['report']}/worst_queries.png)", ""]
+    return "\n".join(parts)
+
+
+def _tracking_markdown(tr: dict[str, Any] | None) -> list[str]:
+    from placerec.tracking.track import TRACK_ROTATIONS
+
+    if not tr:
+        return []
+    a, b = tr["tracker"], tr["single_image"]
+    return [
             "## Tracking the held-out drives",
             "",
             f"{tr['frames']} frames of continuous drives with wheel odometry and one kidnap each, index: "
@@ -409,21 +455,20 @@ def summary_markdown(summary: dict[str, Any]) -> str:
             f"![trajectory]({tr['report']}/trajectory.png)",
             "",
         ]
-    sens = summary.get("sensors")
-    if sens:
-        parts += ["## Other sensors: camera, UWB and 60 GHz, fused", "",
+
+
+def _sensors_markdown(sens: dict[str, Any] | None) -> list[str]:
+    if not sens:
+        return []
+    parts = ["## Other sensors: camera, UWB and 60 GHz, fused", "",
                   "A cell classifier per sensor of the same samples (the camera: the off-the-shelf EfficientNet-Lite0 "
                   "embedding with a trained MLP; the 32-slot UWB ranges; the 10 RSSI values), fused late: their "
                   "class posteriors multiplied over the sensors a query has, so it answers from any subset. "
                   "Published (438 cells, early fusion with sensor dropout): camera 92.6%, UWB 59.0%, 60 GHz 24.7%, "
                   "fused 90.7%.", "",
                   "| sensors used | cell accuracy | median error | within 0.5 m |", "|---|---|---|---|"]
-        for name, c in sens["cases"].items():
-            parts.append(f"| {name} | {100 * c['accuracy']:.1f}% | {c['error_median_m']:.2f} m | "
-                         f"{100 * c['within_0.5m']:.1f}% |")
-        parts.append("")
-    for r in rows:
-        parts += [f"## {r['method']}", "", f"![recall]({r['report']}/recall_at_k.png) "
-                  f"![error]({r['report']}/error_histogram.png)", "",
-                  f"Worst queries: ![worst]({r['report']}/worst_queries.png)", ""]
-    return "\n".join(parts)
+    for name, c in sens["cases"].items():
+        parts.append(f"| {name} | {100 * c['accuracy']:.1f}% | {c['error_median_m']:.2f} m | "
+                     f"{100 * c['within_0.5m']:.1f}% |")
+    parts.append("")
+    return parts

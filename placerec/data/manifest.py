@@ -160,36 +160,8 @@ def read_manifest(
         return read_image_folder(path)
     if not path.exists():
         raise PlacerecError(f"manifest not found: {path}; check the path")
-    try:
-        with path.open(newline="", encoding="utf-8-sig") as fh:
-            reader = csv.DictReader(fh)
-            columns = [c.strip() for c in (reader.fieldnames or [])]
-            raw_rows = []
-            for r in reader:
-                extra = r.pop(None, None)  # type: ignore[call-overload]
-                row = {(k or "").strip(): (v if isinstance(v, str) else "").strip() for k, v in r.items()}
-                if extra:  # more fields than the header: a stray comma, or a column without a name
-                    row[_EXTRA] = str(len(columns) + len(extra))
-                raw_rows.append(row)
-    except (UnicodeDecodeError, csv.Error) as e:
-        raise PlacerecError(f"{path}: not a readable CSV file ({e}); save it as UTF-8 CSV with a header") from None
-    twice = sorted({c for c in columns if columns.count(c) > 1})
-    if twice:
-        raise PlacerecError(f"{path}: column {twice[0]!r} appears more than once in the header; give each column "
-                            "its own name")
-    key = next((k for k in keys if k in columns), None)
-    if key is None:
-        raise PlacerecError(
-            f"{path}: no {' or '.join(repr(k) for k in keys)} column (found: {', '.join(columns) or 'nothing'}); "
-            + ("the header must name the image column 'path'" if keys == ("path",) else
-               "the header must name one of them")
-        )
-    missing = [c for c in require if c not in columns]
-    if missing:
-        raise PlacerecError(f"{path}: missing column(s) {', '.join(missing)}; add them to the manifest header")
-    if ("x" in columns) != ("y" in columns):
-        raise PlacerecError(f"{path}: has only one of the columns x, y; positions need both (metres)")
-
+    columns, raw_rows = _read_csv(path)
+    key = _check_header(path, columns, require, keys)
     root = path.parent
     rows: list[dict[str, str]] = []
     files: list[Path] = []
@@ -219,6 +191,47 @@ def read_manifest(
         raise PlacerecError(f"{path}: no usable rows; the manifest needs at least one "
                             + ("image" if key == "path" and images else "row"))
     return Manifest(source=path, columns=columns, rows=rows, files=files, line_numbers=lines)
+
+
+def _read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    """(header, rows) of a CSV file, every value stripped; a row with more fields than the header is
+    marked (:data:`_EXTRA`) for the row check to name."""
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as fh:
+            reader = csv.DictReader(fh)
+            columns = [c.strip() for c in (reader.fieldnames or [])]
+            raw_rows = []
+            for r in reader:
+                extra = r.pop(None, None)  # type: ignore[call-overload]
+                row = {(k or "").strip(): (v if isinstance(v, str) else "").strip() for k, v in r.items()}
+                if extra:  # more fields than the header: a stray comma, or a column without a name
+                    row[_EXTRA] = str(len(columns) + len(extra))
+                raw_rows.append(row)
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise PlacerecError(f"{path}: not a readable CSV file ({e}); save it as UTF-8 CSV with a header") from None
+    return columns, raw_rows
+
+
+def _check_header(path: Path, columns: list[str], require: tuple[str, ...], keys: tuple[str, ...]) -> str:
+    """The column that names each row's sample, after the header's checks (no column twice, a key column,
+    every required column, x and y together)."""
+    twice = sorted({c for c in columns if columns.count(c) > 1})
+    if twice:
+        raise PlacerecError(f"{path}: column {twice[0]!r} appears more than once in the header; give each column "
+                            "its own name")
+    key = next((k for k in keys if k in columns), None)
+    if key is None:
+        raise PlacerecError(
+            f"{path}: no {' or '.join(repr(k) for k in keys)} column (found: {', '.join(columns) or 'nothing'}); "
+            + ("the header must name the image column 'path'" if keys == ("path",) else
+               "the header must name one of them")
+        )
+    missing = [c for c in require if c not in columns]
+    if missing:
+        raise PlacerecError(f"{path}: missing column(s) {', '.join(missing)}; add them to the manifest header")
+    if ("x" in columns) != ("y" in columns):
+        raise PlacerecError(f"{path}: has only one of the columns x, y; positions need both (metres)")
+    return key
 
 
 def _row_problem(row: dict[str, str], columns: list[str], root: Path, seen: dict[str, int],

@@ -74,7 +74,7 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
     ``queries``; rows with ``variant``, the settings, ``recall`` and ``accuracy``, best first."""
     from dataclasses import replace
 
-    from placerec.data.omni import CameraGeometry, ModelOnly
+    from placerec.data.omni import CameraGeometry
     from placerec.evaluation.evaluate import evaluate_index
     from placerec.index.store import PlaceIndex
     from placerec.inference.build import build_index
@@ -90,34 +90,9 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
             "size": str(rec["config"].get("input_size") or ""), "geometry": meta["geometry"].get("model", "circle")}
     weights = rec["config"].get("init")
     rows = []
-    quiet = replace(options, cache_dir=None, features=None)
     keys = list(choices)
-    variants = []  # checked before anything is measured or built
-    recorded = CameraGeometry.from_dict(meta["geometry"])
-    for combo in itertools.product(*(choices[k_] for k_ in keys)):
-        settings = {**base, **dict(zip(keys, combo))}
-        if settings == base:
-            continue
-        model = settings["model"]
-        if model not in BACKBONES and not Path(model).is_file():
-            raise OptionError(f"--compare model={model}: neither a backbone ({', '.join(BACKBONES)}) nor a checkpoint "
-                              "file")
-        if model not in BACKBONES and (settings["pooling"] != base["pooling"] or settings["size"] != base["size"]):
-            raise OptionError(f"--compare: {model} is a checkpoint; its pooling and input size are fixed (compare "
-                              "them on a backbone name, e.g. model=efficientnet_lite0)")
-        geo = _geometry(settings["geometry"], recorded)
-        if recorded.width and not isinstance(geo, ModelOnly) and not (
-                0 <= geo.cx < recorded.width and 0 <= geo.cy < recorded.height):
-            raise OptionError(f"--compare geometry={settings['geometry']}: its centre lies outside the index's "
-                              f"{recorded.width}x{recorded.height} frames")
-        variants.append((combo, settings, geo))
-    if quiet.backend == "auto" and not quiet.bf16:  # one fp32 backend for every variant: measured once, fair
-        from placerec.inference.backends import choose
-        from placerec.models.embedder import load_recorded_model
-
-        model = load_recorded_model(rec, str(index_dir))
-        quiet = replace(quiet, backend=choose(model, quiet, allow_bf16=False).backend)
-        log.info("compare: every variant embeds with %s (fp32)", quiet.backend)
+    variants = _variants(choices, base, CameraGeometry.from_dict(meta["geometry"]))  # all checked before any work
+    quiet = _fair_options(replace(options, cache_dir=None, features=None), rec, index_dir)
 
     def run(idx: Path, variant: str, settings: dict[str, str]) -> None:
         rep = evaluate_index(idx, queries, positives=positives, k=k, split=split, options=quiet, latency_samples=2)
@@ -146,6 +121,51 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
         r["manifest"] = meta.get("manifest") or "REFERENCES.csv"
         r["index"] = str(index_dir)
     return rows
+
+
+def _variants(choices: dict[str, list[str]], base: dict[str, str], recorded: Any
+              ) -> list[tuple[tuple[str, ...], dict[str, str], Any]]:
+    """(values, settings, geometry) of every combination of ``choices`` but the index's own, each
+    checked (a model name or checkpoint file; a checkpoint's pooling and size left alone; a centre
+    inside the index's frames) before anything is built."""
+    from placerec.data.omni import ModelOnly
+    from placerec.models.registry import BACKBONES
+
+    keys = list(choices)
+    variants = []
+    for combo in itertools.product(*(choices[k_] for k_ in keys)):
+        settings = {**base, **dict(zip(keys, combo))}
+        if settings == base:
+            continue
+        model = settings["model"]
+        if model not in BACKBONES and not Path(model).is_file():
+            raise OptionError(f"--compare model={model}: neither a backbone ({', '.join(BACKBONES)}) nor a checkpoint "
+                              "file")
+        if model not in BACKBONES and (settings["pooling"] != base["pooling"] or settings["size"] != base["size"]):
+            raise OptionError(f"--compare: {model} is a checkpoint; its pooling and input size are fixed (compare "
+                              "them on a backbone name, e.g. model=efficientnet_lite0)")
+        geo = _geometry(settings["geometry"], recorded)
+        if recorded.width and not isinstance(geo, ModelOnly) and not (
+                0 <= geo.cx < recorded.width and 0 <= geo.cy < recorded.height):
+            raise OptionError(f"--compare geometry={settings['geometry']}: its centre lies outside the index's "
+                              f"{recorded.width}x{recorded.height} frames")
+        variants.append((combo, settings, geo))
+    return variants
+
+
+def _fair_options(quiet: Any, rec: dict[str, Any], index_dir: str | Path) -> Any:
+    """One fp32 backend for every variant, measured once: the comparison is of preprocessing, not of backends."""
+    from dataclasses import replace
+
+    if quiet.backend != "auto" or quiet.bf16:
+        return quiet
+    from placerec.inference.backends import choose
+    from placerec.models.embedder import load_recorded_model
+
+    model = load_recorded_model(rec, str(index_dir))
+    quiet = replace(quiet, backend=choose(model, quiet, allow_bf16=False).backend)
+    log.info("compare: every variant embeds with %s (fp32)", quiet.backend)
+    return quiet
 
 
 def _geometry(spec: str, recorded: Any) -> Any:

@@ -101,25 +101,7 @@ def build_index(
     check_out_dir(out_dir, inputs, overwrite)
     if input_size is not None and not 32 <= input_size <= MAX_SIZE:
         raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
-    from placerec.data.layouts import detect_layout, read_layout
-
-    layout = detect_layout(manifest_path)
-    if layout:  # a public benchmark's folder: its references, each its own place
-        manifest = read_layout(manifest_path).references.split(split)
-        if label == "cell":
-            label = "section"
-            log.info("%s: a %s folder; the index votes on single references (label section)", manifest_path,
-                     layout)
-    else:
-        manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
-    try:
-        place_labels(manifest.rows, manifest.columns, label, str(manifest.source))  # fail early
-    except PlacerecError as e:
-        if not Path(manifest_path).is_dir():
-            raise
-        raise PlacerecError(f"{e}; {manifest_path} is a folder of images without positions: write a manifest "
-                            "(path,x,y or path,cell), or give a benchmark folder (VPR-Bench: ref/, query/, "
-                            "ground_truth_new.npy; VPR-methods: database/, queries/)") from None
+    manifest, label = _references(manifest_path, split, label, options.skip_bad)
     loaded = load_model(model, weights=weights, input_size=input_size, pooling=pooling)
     geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
     if rotations is not None and not 1 <= rotations <= MAX_ROTATIONS:
@@ -131,6 +113,56 @@ def build_index(
     choice = choose(loaded, options, allow_bf16=options.features is None)
     if not choice.source.startswith("measured"):  # a measurement logs itself
         log.info("backend: %s", choice.describe())
+    options, choice, backend_meta, attachments = _precision(loaded, manifest, geo, label, options, choice, int8)
+    emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding references")
+    built_with = "torch (ONNX Runtime failed)" if choice.backend == "onnx" and onnx_failed(loaded) else choice.name
+    if attachments:
+        built_with = "onnx-int8"
+    if not ok.any():
+        raise PlacerecError(f"{manifest.source}: no image could be embedded; check the files")
+    meta: dict[str, Any] = {"model": model_record(loaded), "geometry": geo.to_dict(), "label": label,
+                            "rotations": rotations, "manifest": str(Path(manifest_path).resolve()),
+                            "backend": {"built_with": built_with, "source": choice.source,
+                                        "ms_per_image": choice.ms_per_image, "cosine_to_fp32": choice.cosine,
+                                        **backend_meta}}
+    index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params)
+    index.attachments = attachments
+    check_out_dir(out_dir, inputs, overwrite)  # again: it may have changed while we embedded
+    index.save(out_dir)
+    log.debug("wrote %s: %d references, dimension %d, %s", out_dir, len(index), index.dim, factory)
+    return index
+
+
+def _references(manifest_path: str | Path, split: str | None, label: str, skip_bad: bool) -> tuple[Manifest, str]:
+    """The reference rows (a manifest, or a public benchmark folder's references, each its own place:
+    label section) and the label they vote on; a label the rows cannot give fails here, before any work."""
+    from placerec.data.layouts import detect_layout, read_layout
+
+    layout = detect_layout(manifest_path)
+    if layout:  # a public benchmark's folder: its references, each its own place
+        manifest = read_layout(manifest_path).references.split(split)
+        if label == "cell":
+            label = "section"
+            log.info("%s: a %s folder; the index votes on single references (label section)", manifest_path,
+                     layout)
+    else:
+        manifest = read_manifest(manifest_path, skip_bad=skip_bad).split(split)
+    try:
+        place_labels(manifest.rows, manifest.columns, label, str(manifest.source))  # fail early
+    except PlacerecError as e:
+        if not Path(manifest_path).is_dir():
+            raise
+        raise PlacerecError(f"{e}; {manifest_path} is a folder of images without positions: write a manifest "
+                            "(path,x,y or path,cell), or give a benchmark folder (VPR-Bench: ref/, query/, "
+                            "ground_truth_new.npy; VPR-methods: database/, queries/)") from None
+    return manifest, label
+
+
+def _precision(loaded: LoadedModel, manifest: Manifest, geo: CameraGeometry, label: str, options: EmbedOptions,
+               choice: Any, int8: bool) -> tuple[EmbedOptions, Any, dict[str, Any], dict[str, bytes]]:
+    """The precision the references are embedded in: bf16 where the backend choice wants it and the recall
+    check keeps it, int8 with ``int8`` where its check keeps it (the int8 model then goes into the index).
+    Returns the options, the (corrected) backend choice, the checks' records and the index's attachments."""
     attachments: dict[str, bytes] = {}
     int8_report = None
     options, bf16_report = bf16_check(loaded, manifest, geo, label, options, choice) if not int8 else (options, None)
@@ -147,27 +179,8 @@ def build_index(
 
             options = replace(options, backend="onnx-int8", int8=quantize.register(data), cache_dir=None)
             attachments[quantize.INT8_FILE] = data
-    emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding references")
-    built_with = "torch (ONNX Runtime failed)" if choice.backend == "onnx" and onnx_failed(loaded) else choice.name
-    if attachments:
-        built_with = "onnx-int8"
-    if not ok.any():
-        raise PlacerecError(f"{manifest.source}: no image could be embedded; check the files")
-    meta: dict[str, Any] = {"model": model_record(loaded), "geometry": geo.to_dict(), "label": label,
-            "rotations": rotations,
-            "manifest": str(Path(manifest_path).resolve()),
-            "backend": {"built_with": built_with, "source": choice.source, "ms_per_image": choice.ms_per_image,
-                        "cosine_to_fp32": choice.cosine}}
-    if int8_report is not None:
-        meta["backend"]["int8"] = int8_report
-    if bf16_report is not None:
-        meta["backend"]["bf16_check"] = bf16_report
-    index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params)
-    index.attachments = attachments
-    check_out_dir(out_dir, inputs, overwrite)  # again: it may have changed while we embedded
-    index.save(out_dir)
-    log.debug("wrote %s: %d references, dimension %d, %s", out_dir, len(index), index.dim, factory)
-    return index
+    checks = {"int8": int8_report, "bf16_check": bf16_report}
+    return options, choice, {k: v for k, v in checks.items() if v is not None}, attachments
 
 
 def int8_embedder(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry, label: str,

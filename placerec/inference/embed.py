@@ -180,79 +180,106 @@ def embed(
     options = effective_options(model, options)  # auto: the backend measured fastest on this machine
     files = [Path(f) for f in files]
     n = len(files)
-    cfg = model.config
     out = np.zeros((n, model.embedder.dim), dtype=np.float32)
     ok = np.zeros(n, dtype=bool)
 
     store = _open_store(model, geometry, options)
-    keys: list[str | None] = [None] * n
-    if store is not None:
-        for i, f in enumerate(files):
-            try:
-                keys[i] = key = file_key(f)
-            except OSError:
-                continue  # reported when it is decoded
-            hit = store.get(key)
-            if hit is not None:
-                out[i] = hit
-                ok[i] = True
-        if ok.any():
-            log.info("%s: %d of %d image(s) already embedded", "embedding cache" if options.features is None
-                     else options.features, int(ok.sum()), n)
+    keys = _reuse(store, files, out, ok, options)
     reused = int(ok.sum())
     todo = np.flatnonzero(~ok)
-    pending: list[int] = []  # rows embedded now and not yet written to the store
-    appended = 0
-
-    def flush() -> None:
-        nonlocal appended
-        done = [(r, k) for r in pending if (k := keys[r]) is not None]
-        pending.clear()
-        if store is None or not done:
-            return
-        rows = [r for r, _ in done]
-        try:
-            appended += store.append([k for _, k in done], out[rows], [files[r] for r in rows])
-        except OSError as e:
-            if options.features is not None:
-                raise
-            log.warning("embedding cache %s not written (%s)", store.path, e)
-
+    writer = _StoreWriter(store, keys, out, files, options)
     if len(todo):
-        ds = ImageDataset([files[i] for i in todo], geometry, cfg.input_size, cfg.mean, cfg.std)
-        workers = options.workers if len(todo) >= 4 * options.batch_size else 0
-        loader = make_loader(ds, options.batch_size, workers, collate_fn=collate_images)
-        prepare_model(model, options)
-        bad = 0
-        n_batches = (len(todo) + options.batch_size - 1) // options.batch_size
         try:
-            for idx, batch, errors in progress.track(loader, total=n_batches, desc=desc):
-                for j, msg in errors:
-                    i = int(todo[j])
-                    loc = where(i) if where else str(files[i])
-                    if not options.skip_bad:
-                        raise PlacerecError(f"{loc}: {msg.split(': ', 1)[-1]}")
-                    log.warning("%s: %s (skipped)", loc, msg.split(": ", 1)[-1])
-                    bad += 1
-                if batch is None:
-                    continue
-                vecs = run_model(model, batch, options)
-                rows = todo[np.asarray(idx, dtype=np.int64)]
-                out[rows] = vecs
-                ok[rows] = True
-                pending.extend(rows.tolist())
-                if len(pending) >= FLUSH_EVERY:  # a long run that stops keeps what it did
-                    flush()
+            _embed_rows(model, files, todo, geometry, options, out, ok, writer, where, desc)
         except BaseException:
             try:
-                flush()
+                writer.flush()
             except Exception as e:  # the first error is the one to report
                 log.warning("could not keep the vectors embedded so far (%s)", e)
             raise
-        if bad:
-            log.warning("skipped %d image(s) of %d that could not be used (unreadable, or another frame size)", bad, n)
-    flush()
-    return EmbedResult(out, ok, reused=reused, embedded=int(ok.sum()) - reused, appended=appended, store=store)
+    writer.flush()
+    return EmbedResult(out, ok, reused=reused, embedded=int(ok.sum()) - reused, appended=writer.appended,
+                       store=store)
+
+
+def _reuse(store: FeatureStore | None, files: list[Path], out: np.ndarray, ok: np.ndarray, options: EmbedOptions
+           ) -> list[str | None]:
+    """Each file's content key; the vectors the store already has go into ``out`` (``ok`` set)."""
+    keys: list[str | None] = [None] * len(files)
+    if store is None:
+        return keys
+    for i, f in enumerate(files):
+        try:
+            keys[i] = key = file_key(f)
+        except OSError:
+            continue  # reported when it is decoded
+        hit = store.get(key)
+        if hit is not None:
+            out[i] = hit
+            ok[i] = True
+    if ok.any():
+        log.info("%s: %d of %d image(s) already embedded", "embedding cache" if options.features is None
+                 else options.features, int(ok.sum()), len(files))
+    return keys
+
+
+class _StoreWriter:
+    """Rows embedded now go to the store every :data:`FLUSH_EVERY` rows and at the end, so a long run
+    that stops keeps what it did; a cache that cannot be written is a warning, a features folder an error."""
+
+    def __init__(self, store: FeatureStore | None, keys: list[str | None], out: np.ndarray, files: list[Path],
+                 options: EmbedOptions) -> None:
+        self.store, self.keys, self.out, self.files, self.options = store, keys, out, files, options
+        self.pending: list[int] = []
+        self.appended = 0
+
+    def add(self, rows: np.ndarray) -> None:
+        self.pending.extend(rows.tolist())
+        if len(self.pending) >= FLUSH_EVERY:
+            self.flush()
+
+    def flush(self) -> None:
+        done = [(r, k) for r in self.pending if (k := self.keys[r]) is not None]
+        self.pending.clear()
+        if self.store is None or not done:
+            return
+        rows = [r for r, _ in done]
+        try:
+            self.appended += self.store.append([k for _, k in done], self.out[rows], [self.files[r] for r in rows])
+        except OSError as e:
+            if self.options.features is not None:
+                raise
+            log.warning("embedding cache %s not written (%s)", self.store.path, e)
+
+
+def _embed_rows(model: LoadedModel, files: list[Path], todo: np.ndarray, geometry: CameraGeometry,
+                options: EmbedOptions, out: np.ndarray, ok: np.ndarray, writer: _StoreWriter,
+                where: Callable[[int], str] | None, desc: str) -> None:
+    """Decode and embed the files of rows ``todo`` into ``out`` (``ok`` set), batch by batch."""
+    cfg = model.config
+    ds = ImageDataset([files[i] for i in todo], geometry, cfg.input_size, cfg.mean, cfg.std)
+    workers = options.workers if len(todo) >= 4 * options.batch_size else 0
+    loader = make_loader(ds, options.batch_size, workers, collate_fn=collate_images)
+    prepare_model(model, options)
+    bad = 0
+    n_batches = (len(todo) + options.batch_size - 1) // options.batch_size
+    for idx, batch, errors in progress.track(loader, total=n_batches, desc=desc):
+        for j, msg in errors:
+            i = int(todo[j])
+            loc = where(i) if where else str(files[i])
+            if not options.skip_bad:
+                raise PlacerecError(f"{loc}: {msg.split(': ', 1)[-1]}")
+            log.warning("%s: %s (skipped)", loc, msg.split(": ", 1)[-1])
+            bad += 1
+        if batch is None:
+            continue
+        rows = todo[np.asarray(idx, dtype=np.int64)]
+        out[rows] = run_model(model, batch, options)
+        ok[rows] = True
+        writer.add(rows)
+    if bad:
+        log.warning("skipped %d image(s) of %d that could not be used (unreadable, or another frame size)", bad,
+                    len(files))
 
 
 def embed_files(

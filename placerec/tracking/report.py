@@ -36,30 +36,8 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
     near = (err <= fix_radius) if manifest.has_xy else correct
     fixed = near & ~lost
     seqs = [r.sequence for r in results]
-    after = np.zeros(len(results), dtype=bool)
-    first_fix: dict[str, int | None] = {}
-    seq_pos = np.zeros(len(results), dtype=np.int64)  # frame number within its sequence
-    seq_end = np.zeros(len(results), dtype=np.int64)  # one past its sequence's last result
-    cuts = [0] + [j for j in range(1, len(results)) if seqs[j] != seqs[j - 1]] + [len(results)]
-    for a, b in zip(cuts[:-1], cuts[1:]):  # the results come one sequence after another
-        seq_pos[a:b], seq_end[a:b] = np.arange(b - a), b
-        hit = np.flatnonzero(fixed[a:b])
-        first_fix[seqs[a]] = int(hit[0]) if hit.size else None
-        if hit.size:
-            after[a + hit[0]:b] = True
-    recover = []
-    for k in kidnap_frames(manifest, order):
-        hit = np.flatnonzero(fixed[k:seq_end[k]])
-        recover.append({"frame": int(seq_pos[k]), "sequence": seqs[k],
-                        "frames_to_recover": int(hit[0]) if hit.size else None})
+    after, first_fix, recover, seq_pos = _fixes(fixed, seqs, kidnap_frames(manifest, order))
     tms = np.array([r.track_ms for r in results])
-
-    def pct(e: np.ndarray) -> dict[str, float | None]:
-        e = e[np.isfinite(e)]
-        if not e.size:
-            return {"mean": None, "p50": None, "p95": None, "max": None}
-        return {"mean": float(e.mean()), "p50": float(np.percentile(e, 50)), "p95": float(np.percentile(e, 95)),
-                "max": float(e.max())}
 
     report = {
         "config": config or {},
@@ -72,13 +50,13 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
             "accuracy_after_first_fix": float(correct[after].mean()) if after.any() else None,
             "within_fix_radius": float(near.mean()) if len(results) else 0.0,
             "lost": float(lost.mean()) if len(results) else 0.0,
-            "error_m": pct(err),
-            "error_after_first_fix_m": pct(err[after]),
+            "error_m": _pct(err),
+            "error_after_first_fix_m": _pct(err[after]),
         },
         "single_image": {
             "accuracy": float((s_lab == truth_lab).mean()) if len(results) else 0.0,
             "accuracy_after_first_fix": float((s_lab == truth_lab)[after].mean()) if after.any() else None,
-            "error_m": pct(s_err),
+            "error_m": _pct(s_err),
         },
         "first_fix_frame": first_fix,
         "kidnaps": recover,
@@ -89,6 +67,40 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
                     "single": single, "err": err, "s_err": s_err, "lost": lost, "correct": correct},
     }
     return report
+
+
+def _pct(e: np.ndarray) -> dict[str, float | None]:
+    """Mean, median, p95 and max of the finite values (None where there are none)."""
+    e = e[np.isfinite(e)]
+    if not e.size:
+        return {"mean": None, "p50": None, "p95": None, "max": None}
+    return {"mean": float(e.mean()), "p50": float(np.percentile(e, 50)), "p95": float(np.percentile(e, 95)),
+            "max": float(e.max())}
+
+
+def _fixes(fixed: np.ndarray, seqs: list[str], kidnaps: np.ndarray
+           ) -> tuple[np.ndarray, dict[str, int | None], list[dict[str, Any]], np.ndarray]:
+    """(frames after their sequence's first fix, each sequence's first fixed frame, frames to recover
+    after each kidnap, each result's frame number within its sequence); the results come one sequence
+    after another."""
+    n = len(fixed)
+    after = np.zeros(n, dtype=bool)
+    first_fix: dict[str, int | None] = {}
+    seq_pos = np.zeros(n, dtype=np.int64)  # frame number within its sequence
+    seq_end = np.zeros(n, dtype=np.int64)  # one past its sequence's last result
+    cuts = [0] + [j for j in range(1, n) if seqs[j] != seqs[j - 1]] + [n]
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        seq_pos[a:b], seq_end[a:b] = np.arange(b - a), b
+        hit = np.flatnonzero(fixed[a:b])
+        first_fix[seqs[a]] = int(hit[0]) if hit.size else None
+        if hit.size:
+            after[a + hit[0]:b] = True
+    recover = []
+    for k in kidnaps:
+        hit = np.flatnonzero(fixed[k:seq_end[k]])
+        recover.append({"frame": int(seq_pos[k]), "sequence": seqs[k],
+                        "frames_to_recover": int(hit[0]) if hit.size else None})
+    return after, first_fix, recover, seq_pos
 
 
 def write_track_report(out_dir: str | Path, report: dict[str, Any], results: list[FrameResult],
