@@ -65,68 +65,75 @@ def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
     """
     cols = set(manifest.columns)
     n = len(manifest)
-
-    def num(name: str) -> np.ndarray:
-        vals = manifest.column(name)
-        try:
-            out = np.array([float(v) for v in vals])
-        except ValueError:
-            bad = next(i for i, v in enumerate(vals) if not is_number(v))
-            raise PlacerecError(f"{manifest.where(bad)}: {name}={vals[bad]!r} is not a number; fix the odometry "
-                                "column or drop it") from None
-        if not np.isfinite(out).all():
-            bad = int(np.flatnonzero(~np.isfinite(out))[0])
-            raise PlacerecError(f"{manifest.where(bad)}: {name} is {vals[bad]!r}; it must be a finite number "
-                                "(fill the gap or drop the column)")
-        return out
-
     for have, need in (("dx", "dy"), ("dy", "dx"), ("dheading", "dx"), ("x_odom", "y_odom"), ("y_odom", "x_odom"),
                        ("heading_odom", "x_odom")):
         if have in cols and need not in cols:
             raise PlacerecError(f"{manifest.source}: has a {have!r} column but no {need!r}; odometry is "
                                 "dx,dy[,dheading] or x_odom,y_odom[,heading_odom]: add the missing column or drop "
                                 "the partial one")
-    if "timestamp" in cols:
-        t = num("timestamp")
-        dts = np.diff(t, prepend=t[0])
-        if (dts[1:] < 0).any():
-            bad = int(np.flatnonzero(dts < 0)[0])
-            raise PlacerecError(f"{manifest.where(bad)}: timestamp goes backwards; sort the frames by time")
-        dts[0] = 0.0
-    else:
-        dts = np.full(n, 1.0 / rate)
-        dts[0] = 0.0
-
-    def plausible(steps: np.ndarray, name: str) -> None:
-        big = np.flatnonzero(np.abs(steps) > MAX_STEP)
-        if big.size:
-            i = int(big[0])
-            raise PlacerecError(f"{manifest.where(i)}: {name} moves {abs(steps[i]):g} m since the previous frame "
-                                f"(more than {MAX_STEP:g}); check the odometry units (metres) and order")
-
+    dts = _time_steps(manifest, rate)
     source = odometry_source(manifest.columns)
     if {"dx", "dy"} <= cols:
-        dx, dy = num("dx"), num("dy")
-        plausible(dx, "dx")
-        plausible(dy, "dy")
-        dh = num("dheading") if "dheading" in cols else np.zeros(n)
+        dx, dy = _numbers(manifest, "dx"), _numbers(manifest, "dy")
+        _plausible(manifest, dx, "dx")
+        _plausible(manifest, dy, "dy")
+        dh = _numbers(manifest, "dheading") if "dheading" in cols else np.zeros(n)
         return [Motion("robot", float(dx[i]), float(dy[i]), float(dh[i]), float(dts[i])) if i else Motion("robot")
                 for i in range(n)]
-    if source != "none":
-        xo, yo = num("x_odom"), num("y_odom")
-        plausible(np.r_[0.0, np.diff(xo)], "x_odom")
-        plausible(np.r_[0.0, np.diff(yo)], "y_odom")
-        out = [Motion(source, dt=0.0)]
-        if source == "robot":
-            ho = num("heading_odom")
-            for i in range(1, n):
-                fwd, left, turn = odometry_step(xo[i - 1], yo[i - 1], ho[i - 1], xo[i], yo[i], ho[i])
-                out.append(Motion("robot", fwd, left, turn, float(dts[i])))
-        else:
-            out += [Motion("world", float(xo[i] - xo[i - 1]), float(yo[i] - yo[i - 1]), 0.0, float(dts[i]))
-                    for i in range(1, n)]
+    if source == "none":
+        return [Motion("none", dt=float(d)) for d in dts]
+    xo, yo = _numbers(manifest, "x_odom"), _numbers(manifest, "y_odom")
+    _plausible(manifest, np.r_[0.0, np.diff(xo)], "x_odom")
+    _plausible(manifest, np.r_[0.0, np.diff(yo)], "y_odom")
+    out = [Motion(source, dt=0.0)]
+    if source == "robot":
+        ho = _numbers(manifest, "heading_odom")
+        for i in range(1, n):
+            fwd, left, turn = odometry_step(xo[i - 1], yo[i - 1], ho[i - 1], xo[i], yo[i], ho[i])
+            out.append(Motion("robot", fwd, left, turn, float(dts[i])))
         return out
-    return [Motion("none", dt=float(d)) for d in dts]
+    return out + [Motion("world", float(xo[i] - xo[i - 1]), float(yo[i] - yo[i - 1]), 0.0, float(dts[i]))
+                  for i in range(1, n)]
+
+
+def _numbers(manifest: Manifest, name: str) -> np.ndarray:
+    """A column as finite floats; a bad value is an error naming its line."""
+    vals = manifest.column(name)
+    try:
+        out = np.array([float(v) for v in vals])
+    except ValueError:
+        bad = next(i for i, v in enumerate(vals) if not is_number(v))
+        raise PlacerecError(f"{manifest.where(bad)}: {name}={vals[bad]!r} is not a number; fix the odometry "
+                            "column or drop it") from None
+    if not np.isfinite(out).all():
+        bad = int(np.flatnonzero(~np.isfinite(out))[0])
+        raise PlacerecError(f"{manifest.where(bad)}: {name} is {vals[bad]!r}; it must be a finite number "
+                            "(fill the gap or drop the column)")
+    return out
+
+
+def _time_steps(manifest: Manifest, rate: float) -> np.ndarray:
+    """Seconds since the previous row (0 for the first): from ``timestamp``, else ``1 / rate``."""
+    if "timestamp" not in manifest.columns:
+        dts = np.full(len(manifest), 1.0 / rate)
+        dts[0] = 0.0
+        return dts
+    t = _numbers(manifest, "timestamp")
+    dts = np.diff(t, prepend=t[0])
+    if (dts[1:] < 0).any():
+        bad = int(np.flatnonzero(dts < 0)[0])
+        raise PlacerecError(f"{manifest.where(bad)}: timestamp goes backwards; sort the frames by time")
+    dts[0] = 0.0
+    return dts
+
+
+def _plausible(manifest: Manifest, steps: np.ndarray, name: str) -> None:
+    """Refuse an odometry step beyond :data:`MAX_STEP` metres (wrong units or order)."""
+    big = np.flatnonzero(np.abs(steps) > MAX_STEP)
+    if big.size:
+        i = int(big[0])
+        raise PlacerecError(f"{manifest.where(i)}: {name} moves {abs(steps[i]):g} m since the previous frame "
+                            f"(more than {MAX_STEP:g}); check the odometry units (metres) and order")
 
 
 def sequences_of(manifest: Manifest) -> list[np.ndarray]:

@@ -336,6 +336,37 @@ class WarehouseScene:
         """
         c = self.cfg
         atlas, planes = self.planes(sweep)
+        map_x, map_y = self._cast(planes, x, y, heading, occluder, tilt, dz)
+        size = c.size
+        img = cv2.remap(atlas, map_x.reshape(size, size), map_y.reshape(size, size), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        gain: np.ndarray = np.ones(3, np.float32)
+        if rng is not None or sweep != 0:
+            day = seeded_rng(c.seed, 60, sweep)
+            gain = (1 + day.uniform(-c.exposure, c.exposure)) * (1 + day.uniform(-c.white_balance, c.white_balance, 3))
+        if image_gain is not None:
+            gain = gain * np.asarray(image_gain, np.float32)
+        out = img.astype(np.float32) * (self.vignette * gain.astype(np.float32))
+        noise = c.noise if noise is None else noise
+        if rng is not None and noise > 0:
+            out += rng.normal(0, noise, out.shape[:2])[..., None].astype(np.float32)
+        out = np.clip(out, 0, 255).astype(np.uint8)
+        motion_blur = c.motion_blur if motion_blur is None else motion_blur
+        if rng is not None and motion_blur > 0 and rng.random() < motion_blur:
+            out = _motion_blur(out, rng)
+        if c.camera == "catadioptric":
+            _draw_camera_reflection(out, self.geometry)
+        out.reshape(-1, 3)[~self.valid] = 0
+        if c.camera == "catadioptric":
+            _draw_camera_reflection(out, self.geometry)
+        return out
+
+    def _cast(self, planes: list[Plane], x: float, y: float, heading: float,
+              occluder: tuple[str, float, float] | None, tilt: tuple[float, float], dz: float
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Each pixel's ray cast from the pose to the nearest plane: its texture atlas coordinates
+        (``map_x``, ``map_y`` for ``cv2.remap``; -10 where it hits nothing)."""
+        c = self.cfg
         d = self.rays
         if tilt != (0.0, 0.0):
             a, b = np.deg2rad(tilt[0]), np.deg2rad(tilt[1])
@@ -377,29 +408,7 @@ class WarehouseScene:
             best_t[ok] = t[ok]
             map_x[ok] = pv.offset[1] + (uu[ok] - pv.u_range[0]) * pv.ppm - 0.5
             map_y[ok] = pv.offset[0] + (pv.v_range[1] - vv[ok]) * pv.ppm - 0.5
-        size = c.size
-        img = cv2.remap(atlas, map_x.reshape(size, size), map_y.reshape(size, size), cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        gain: np.ndarray = np.ones(3, np.float32)
-        if rng is not None or sweep != 0:
-            day = seeded_rng(c.seed, 60, sweep)
-            gain = (1 + day.uniform(-c.exposure, c.exposure)) * (1 + day.uniform(-c.white_balance, c.white_balance, 3))
-        if image_gain is not None:
-            gain = gain * np.asarray(image_gain, np.float32)
-        out = img.astype(np.float32) * (self.vignette * gain.astype(np.float32))
-        noise = c.noise if noise is None else noise
-        if rng is not None and noise > 0:
-            out += rng.normal(0, noise, out.shape[:2])[..., None].astype(np.float32)
-        out = np.clip(out, 0, 255).astype(np.uint8)
-        motion_blur = c.motion_blur if motion_blur is None else motion_blur
-        if rng is not None and motion_blur > 0 and rng.random() < motion_blur:
-            out = _motion_blur(out, rng)
-        if c.camera == "catadioptric":
-            _draw_camera_reflection(out, self.geometry)
-        out.reshape(-1, 3)[~self.valid] = 0
-        if c.camera == "catadioptric":
-            _draw_camera_reflection(out, self.geometry)
-        return out
+        return map_x, map_y
 
 
 def _motion_blur(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -574,67 +583,82 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, trai
     out: list[dict[str, object]] = []
     margin = min(0.6, cfg.length / 4)
     for q in range(sequences):
-        r = seeded_rng(cfg.seed, stream, q)
-        a = int(r.integers(cfg.aisles))
-        x0 = a * cfg.pitch
-
-        def lane(r: np.random.Generator = r, x0: float = x0) -> float:
-            return x0 + float(r.uniform(0.25, cfg.width - 0.25))
-
-        up = bool(r.integers(2))
-        x, y = lane(), margin if up else cfg.length - margin
-        h = 0.0 if up else 180.0
-        target = (lane(), cfg.length - margin if up else margin)
-        scale = 1 + float(r.normal(0, cfg.odom_scale_sigma))
-        bias = cfg.odom_yaw_bias * (1 if r.random() < 0.5 else -1)
-        ox, oy, oh = x, y, h
-        kid = set(int(k) for k in r.choice(np.arange(frames // 2, frames), size=min(kidnaps, frames // 2),
-                                          replace=False)) if kidnaps > 0 else set()
+        d = _Drive(cfg, seeded_rng(cfg.seed, stream, q), margin, frames, kidnaps,
+                   seeded_rng(cfg.seed, stream + 7, q) if cfg.drive_speed_jitter > 0 else None)
         day = days[q % len(days)]
-        jitter = seeded_rng(cfg.seed, stream + 7, q) if cfg.drive_speed_jitter > 0 else None
-        z = 0.0
         for f in range(frames):
-            kidnap = f in kid
+            kidnap = f in d.kid
             if f > 0 and kidnap:
-                for _ in range(100):  # carried at least a third of the aisle away, odometry sees nothing
-                    ny = float(r.uniform(margin, cfg.length - margin))
-                    if abs(ny - y) >= cfg.length / 3:
-                        break
-                else:  # a short aisle with the robot near its middle: the farther end
-                    ny = margin if y - margin > cfg.length - margin - y else cfg.length - margin
-                x, y, h = lane(), ny, float(r.uniform(0, 360))
-                target = (lane(), cfg.length - margin if r.random() < 0.5 else margin)
+                d.carry()
             elif f > 0:
-                want = np.rad2deg(np.arctan2(-(target[0] - x), target[1] - y))
-                turn = float(np.clip((want - h + 180) % 360 - 180, -cfg.drive_turn_rate * dt, cfg.drive_turn_rate * dt))
-                ds = cfg.drive_speed * dt * (0.5 if abs(turn) > 0.5 * cfg.drive_turn_rate * dt else 1.0)
-                if jitter is not None:
-                    z = 0.9 * z + float(np.sqrt(1 - 0.81) * jitter.normal())
-                    ds *= float(np.clip(1.0 + cfg.drive_speed_jitter * z, 0.0, 2.0))
-                h = (h + turn) % 360
-                hr = np.deg2rad(h)
-                x += -np.sin(hr) * ds
-                y += np.cos(hr) * ds
-                x = float(np.clip(x, x0 + 0.1, x0 + cfg.width - 0.1))
-                y = float(np.clip(y, 0.1, cfg.length - 0.1))
-                if np.hypot(target[0] - x, target[1] - y) < 0.3:
-                    target = (lane(), margin if target[1] > cfg.length / 2 else cfg.length - margin)
-                # wheel odometry: measured distance and turn, integrated in the odometry frame
-                ds_o = ds * scale + float(r.normal(0, cfg.odom_noise * np.sqrt(ds)))
-                oh = (oh + turn + bias * ds + float(r.normal(0, cfg.odom_yaw_noise))) % 360
-                ohr = np.deg2rad(oh)
-                ox += -np.sin(ohr) * ds_o
-                oy += np.cos(ohr) * ds_o
-            _, giy = cell_index(x, y, grid)
+                d.drive(dt)
+            _, giy = cell_index(d.x, d.y, grid)
             out.append({
-                "path": f"{folder}/seq{q:02d}/f{f:05d}.jpg", "x": round(x, 4), "y": round(y, 4),
-                "heading": round(h, 3), "cell": cell_id(x, y, grid)[0],
-                "section": str(a * cfg.sections + int(section_of(giy, cfg.rows, cfg.sections))),
-                "sequence": f"seq{q:02d}", "timestamp": round(f * dt, 4), "x_odom": round(ox, 4),
-                "y_odom": round(oy, 4), "heading_odom": round(oh, 3), "kidnap": int(kidnap), "day": day,
+                "path": f"{folder}/seq{q:02d}/f{f:05d}.jpg", "x": round(d.x, 4), "y": round(d.y, 4),
+                "heading": round(d.h, 3), "cell": cell_id(d.x, d.y, grid)[0],
+                "section": str(d.aisle * cfg.sections + int(section_of(giy, cfg.rows, cfg.sections))),
+                "sequence": f"seq{q:02d}", "timestamp": round(f * dt, 4), "x_odom": round(d.ox, 4),
+                "y_odom": round(d.oy, 4), "heading_odom": round(d.oh, 3), "kidnap": int(kidnap), "day": day,
                 "_seed": [cfg.seed, stream + 1, q, f], "_sweep": day,
             })
     return out
+
+
+class _Drive:
+    """One drive of :func:`drive_poses`: the true pose, the waypoint, the wheel odometry's pose and the
+    random streams, in the order the draws were always made (the data sets stay the same)."""
+
+    def __init__(self, cfg: SceneConfig, r: np.random.Generator, margin: float, frames: int, kidnaps: int,
+                 jitter: np.random.Generator | None) -> None:
+        self.cfg, self.r, self.margin, self.jitter, self.z = cfg, r, margin, jitter, 0.0
+        self.aisle = int(r.integers(cfg.aisles))
+        self.x0 = self.aisle * cfg.pitch
+        up = bool(r.integers(2))
+        self.x, self.y = self.lane(), margin if up else cfg.length - margin
+        self.h = 0.0 if up else 180.0
+        self.target = (self.lane(), cfg.length - margin if up else margin)
+        self.scale = 1 + float(r.normal(0, cfg.odom_scale_sigma))
+        self.bias = cfg.odom_yaw_bias * (1 if r.random() < 0.5 else -1)
+        self.ox, self.oy, self.oh = self.x, self.y, self.h
+        self.kid = set(int(k) for k in r.choice(np.arange(frames // 2, frames), size=min(kidnaps, frames // 2),
+                                               replace=False)) if kidnaps > 0 else set()
+
+    def lane(self) -> float:
+        return self.x0 + float(self.r.uniform(0.25, self.cfg.width - 0.25))
+
+    def carry(self) -> None:
+        """A kidnap: carried at least a third of the aisle away; the odometry sees nothing."""
+        cfg, r, margin = self.cfg, self.r, self.margin
+        for _ in range(100):
+            ny = float(r.uniform(margin, cfg.length - margin))
+            if abs(ny - self.y) >= cfg.length / 3:
+                break
+        else:  # a short aisle with the robot near its middle: the farther end
+            ny = margin if self.y - margin > cfg.length - margin - self.y else cfg.length - margin
+        self.x, self.y, self.h = self.lane(), ny, float(r.uniform(0, 360))
+        self.target = (self.lane(), cfg.length - margin if r.random() < 0.5 else margin)
+
+    def drive(self, dt: float) -> None:
+        """One frame towards the waypoint (a new one when reached), and the wheel odometry of it."""
+        cfg, r = self.cfg, self.r
+        want = np.rad2deg(np.arctan2(-(self.target[0] - self.x), self.target[1] - self.y))
+        turn = float(np.clip((want - self.h + 180) % 360 - 180, -cfg.drive_turn_rate * dt, cfg.drive_turn_rate * dt))
+        ds = cfg.drive_speed * dt * (0.5 if abs(turn) > 0.5 * cfg.drive_turn_rate * dt else 1.0)
+        if self.jitter is not None:
+            self.z = 0.9 * self.z + float(np.sqrt(1 - 0.81) * self.jitter.normal())
+            ds *= float(np.clip(1.0 + cfg.drive_speed_jitter * self.z, 0.0, 2.0))
+        self.h = (self.h + turn) % 360
+        hr = np.deg2rad(self.h)
+        self.x = float(np.clip(self.x - np.sin(hr) * ds, self.x0 + 0.1, self.x0 + cfg.width - 0.1))
+        self.y = float(np.clip(self.y + np.cos(hr) * ds, 0.1, cfg.length - 0.1))
+        if np.hypot(self.target[0] - self.x, self.target[1] - self.y) < 0.3:
+            self.target = (self.lane(), self.margin if self.target[1] > cfg.length / 2 else cfg.length - self.margin)
+        # wheel odometry: measured distance and turn, integrated in the odometry frame
+        ds_o = ds * self.scale + float(r.normal(0, cfg.odom_noise * np.sqrt(ds)))
+        self.oh = (self.oh + turn + self.bias * ds + float(r.normal(0, cfg.odom_yaw_noise))) % 360
+        ohr = np.deg2rad(self.oh)
+        self.ox += -np.sin(ohr) * ds_o
+        self.oy += np.cos(ohr) * ds_o
 
 
 _worker_scene: WarehouseScene | None = None
@@ -771,8 +795,19 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
             p["lidar"] = lidar_path(p)
     for p in labelled + unl + seq:
         p["_overwrite"] = overwrite
-    todo = [p for p in labelled + unl + seq if overwrite or not (out / str(p["path"])).is_file()
-            or (p.get("lidar") and not (out / str(p["lidar"])).is_file())]
+    _render_all([p for p in labelled + unl + seq if overwrite or not (out / str(p["path"])).is_file()
+                 or (p.get("lidar") and not (out / str(p["lidar"])).is_file())], cfg_dict, out, quality, workers)
+    _write_tables(out, cfg, names, labelled, unl, seq)
+    write_text(out / "README.txt", _readme(cfg, sweeps, unlabelled, len(labelled), sequences, sequence_frames,
+                                           adapt_drives))
+    write_json(out / "scene.json", {**settings, "complete": True})  # last: the data set is whole
+    return out
+
+
+def _render_all(todo: list[dict[str, object]], cfg_dict: dict[str, object], out: Path, quality: int,
+                workers: int) -> None:
+    """Render the poses ``todo`` (in worker processes where there are several chunks), a progress bar over
+    them all; chunks of one day each, so a worker builds a day's textures once."""
     # group by day so each worker builds a day's textures once
     todo.sort(key=lambda p: (int(p["_sweep"]), str(p["path"])))  # type: ignore[call-overload]
     chunks: list[list[dict[str, object]]] = []
@@ -797,6 +832,11 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
                 next(bar, None)
     for _ in bar:
         pass
+
+
+def _write_tables(out: Path, cfg: SceneConfig, names: set[str], labelled: list[dict[str, object]],
+                  unl: list[dict[str, object]], seq: list[dict[str, object]]) -> None:
+    """The manifests (references and queries, unlabelled images, drives) and their ``camera.json``."""
     extra = [n for n in ("uwb", "mmwave", "lidar") if n in names]
     cols = ["path", "x", "y", "heading", "cell", "section", "sweep", "split", "aisle", *extra]
     write_manifest(out / "manifest.csv", labelled, cols)  # type: ignore[arg-type]
@@ -819,10 +859,6 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
     for_unl = out / "unlabelled" / "camera.json"
     if unl:
         write_json(for_unl, geo.to_dict())
-    write_text(out / "README.txt", _readme(cfg, sweeps, unlabelled, len(labelled), sequences, sequence_frames,
-                                           adapt_drives))
-    write_json(out / "scene.json", {**settings, "complete": True})  # last: the data set is whole
-    return out
 
 
 DATASET_NAMES = ("README.txt", "camera.json", "manifest.csv", "preview.png", "sweep_*", "unlabelled", "sequences",
