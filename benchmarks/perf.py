@@ -35,11 +35,11 @@ from placerec.core.workers import cpu_count  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, timeit, write  # noqa: E402
-from placerec.index.store import PlaceIndex
 
 from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest, write_manifest  # noqa: E402
 from placerec.data.omni import load_and_preprocess, reduce_factor  # noqa: E402
+from placerec.index.store import PlaceIndex
 from placerec.inference.backends import run_model
 from placerec.inference.build import build_index  # noqa: E402
 from placerec.inference.embed import embed_manifest, timed_input

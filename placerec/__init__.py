@@ -1,13 +1,11 @@
 """placerec: where is the robot, from one omnidirectional image.
 
-Stages (one module each): :mod:`placerec.data.manifest` (inputs), :mod:`placerec.data.omni`
-(image geometry and preprocessing), :mod:`placerec.data.camera` (a data set's camera geometry),
-:mod:`placerec.models` (backbones and embedders), :mod:`placerec.inference.backends` (ONNX Runtime or
-torch), :mod:`placerec.inference.features` (the appendable embeddings store, also the cache),
-:mod:`placerec.inference.embed` (batch embedding through the store), :mod:`placerec.index` (Faiss
-index directories), :mod:`placerec.inference.vote` (kNN voting), :mod:`placerec.evaluation.evaluate`
-(recall@k and localisation metrics) and :mod:`placerec.synth` (the built-in
-synthetic warehouse).
+The library is a stack of layers, each importing only those below it (docs/ARCHITECTURE.md):
+:mod:`placerec.core`, :mod:`placerec.data`, :mod:`placerec.models`, :mod:`placerec.synth`,
+:mod:`placerec.index`, :mod:`placerec.inference`, :mod:`placerec.training`,
+:mod:`placerec.evaluation`, :mod:`placerec.tracking`, :mod:`placerec.sensors`,
+:mod:`placerec.odometry` and :mod:`placerec.apps`; :mod:`placerec.cli` is the command line. A script
+starts at :mod:`placerec.apps.targets` (open, build, add to and evaluate any target).
 """
 
 __version__ = "0.1.0"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from placerec.cli.main import main
 
 

@@ -16,8 +16,8 @@ import faiss
 import numpy as np
 import pytest
 import torch
-from placerec.cli.main import main
 
+from placerec.cli.main import main
 from placerec.models.embedder import read_checkpoint
 
 
@@ -525,8 +525,6 @@ def test_options_that_do_not_apply_are_refused(capsys, data, index, tmp_path):
     img = next(data.glob("*.jpg"))
     one_error(capsys, "query", index, img, "--rotations", "4", code=2, words=("--rotations", "index"))
     one_error(capsys, "query", data / "m.csv", img, words=("m.csv", "neither an index"))
-    one_error(capsys, "train", data / "m.csv", "--task", "classify", "--out", tmp_path / "c.pt", "--no-rotate",
-              "--max-yaw", "30", code=2, words=("--no-rotate", "--max-yaw"))
 
 
 def test_evaluate_report_never_lands_among_a_users_files(capsys, data, index, tmp_path):

@@ -1,8 +1,9 @@
 import json
 
 import pytest
-from placerec.cli.main import app
 from typer.testing import CliRunner
+
+from placerec.cli.main import app
 
 runner = CliRunner()
 

@@ -7,8 +7,8 @@ import json
 from pathlib import Path
 
 import pytest
-from placerec.cli.main import main
 
+from placerec.cli.main import main
 from placerec.core.errors import OptionError
 from placerec.evaluation.compare import compare, parse_compare
 from placerec.evaluation.evaluate import evaluate_index

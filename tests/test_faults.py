@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from placerec.index.store import PlaceIndex
 
 PLACEREC = [sys.executable, "-c", "import sys; from placerec.cli.main import main; main(sys.argv[1:])"]
@@ -380,7 +381,6 @@ def test_queries_do_not_grow_the_embedding_cache(tmp_path, monkeypatch, capsys):
     batch-1 backend choice). The in-process choices are emptied first: an earlier test's choice for
     the same network made this test pass or fail by suite order."""
     from placerec.cli.main import main
-
     from placerec.inference import backends
 
     monkeypatch.setattr(backends, "_CHOICES", {})

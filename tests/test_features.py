@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from placerec.cli.main import app
 from typer.testing import CliRunner
 
 import placerec.inference.embed as embed_mod
+from placerec.cli.main import app
 from placerec.core.errors import PlacerecError
 from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
-from placerec.index.store import PlaceIndex, search_exact
 
 from placerec.core.errors import PlacerecError
+from placerec.index.store import PlaceIndex, search_exact
 
 
 def _data(n=50, d=16, seed=0):
@@ -254,6 +254,7 @@ def test_tuning_recall_masks_the_query_itself_and_matches_held_out_queries():
     of truly held-out queries of the same distribution; unmasked it is well above. Fails if the mask
     is dropped (or applied to one side only)."""
     import faiss
+
     from placerec.index.store import recall_against_exact
 
     emb, _ = _clustered(n=3000)

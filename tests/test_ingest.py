@@ -12,9 +12,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from placerec.cli.main import app
 from typer.testing import CliRunner
 
+from placerec.cli.main import app
 from placerec.core.errors import PlacerecError
 from placerec.data.ingest import ingest, interpolate_odometry
 from placerec.data.sequences import motions

@@ -9,9 +9,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from placerec.cli.main import app
 from typer.testing import CliRunner
 
+from placerec.cli.main import app
 from placerec.core.errors import PlacerecError
 from placerec.data.layouts import detect_layout, read_layout
 

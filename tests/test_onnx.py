@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 import torch
-from placerec.cli.main import app
 from typer.testing import CliRunner
 
+from placerec.cli.main import app
 from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest
 from placerec.inference import onnx_backend

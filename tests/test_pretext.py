@@ -344,8 +344,8 @@ def test_resume_gives_the_same_weights(tiny_wh, tmp_path):
 def test_cli_pretrain_defaults_are_the_measured_ones(tiny_wh, tmp_path, capsys):
     """``placerec pretrain`` without task flags: 3 patches, absolute labels, a quarter-slot rotation
     (docs/RESULTS.md §2e); ``--labels relative`` alone gets the full circle, ``--patches 4`` 22.5°."""
-    from placerec.cli.main import _task, main
-
+    from placerec.cli.learn import _task
+    from placerec.cli.main import main
     from placerec.models.embedder import read_checkpoint
 
     out = tmp_path / "pt.pt"
@@ -374,8 +374,8 @@ def test_cli_pretrain_defaults_are_the_measured_ones(tiny_wh, tmp_path, capsys):
 def test_the_command_pretrain_suggests_next_runs_and_pretrain_continues_from_a_placerec_checkpoint(tiny_wh, tmp_path):
     """The last line's 'next:' command is pasteable (it once lacked train's required --task and --out);
     and a placerec checkpoint is a valid --init of pretrain as of train."""
-    from placerec.cli.main import main, next_train_command
-
+    from placerec.cli.learn import next_train_command
+    from placerec.cli.main import main
     from placerec.models.embedder import read_checkpoint
 
     def cli(*args):
@@ -439,9 +439,8 @@ def test_the_pretext_is_scored_on_images_it_never_trains_on(tmp_path):
 def test_the_library_default_pretext_is_the_command_lines_and_the_demos():
     """#31: RadialPatchTask() / pretrain() defaulted to 4 patches, relative labels and a uniform
     rotation while the CLI and the demo ran 3, absolute, +-30 degrees."""
-    from placerec.cli.main import _task
-
     from placerec.apps.demo import DemoConfig
+    from placerec.cli.learn import _task
     from placerec.training.pretext import RadialPatchTask
 
     lib = RadialPatchTask(out_size=64)

@@ -8,10 +8,10 @@ import logging
 
 import numpy as np
 import pytest
-from placerec.index.store import PlaceIndex
 
 from placerec.core.errors import PlacerecError
 from placerec.data.manifest import read_manifest, write_manifest
+from placerec.index.store import PlaceIndex
 from placerec.inference import quantize
 from placerec.inference.build import add_to_index, build_index
 from placerec.inference.embed import embed_files

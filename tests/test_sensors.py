@@ -328,8 +328,9 @@ def test_sensor_index_refusals(tmp_path):
 def test_sensor_cli_train_build_query_evaluate_add(tmp_path):
     import json
 
-    from placerec.cli.main import app
     from typer.testing import CliRunner
+
+    from placerec.cli.main import app
 
     runner = CliRunner()
 

@@ -5,9 +5,9 @@ from dataclasses import replace
 
 import numpy as np
 from conftest import TINY
-from placerec.cli.main import app
 from typer.testing import CliRunner
 
+from placerec.cli.main import app
 from placerec.data.grid import FOOT, cell_id
 from placerec.data.omni import detect_geometry, read_image
 from placerec.synth.scene import SceneConfig

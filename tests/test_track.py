@@ -9,9 +9,9 @@ import math
 
 import numpy as np
 import pytest
-from placerec.cli.main import app
 from typer.testing import CliRunner
 
+from placerec.cli.main import app
 from placerec.core.errors import PlacerecError
 from placerec.data.manifest import read_manifest, write_manifest
 from placerec.data.sequences import Motion, motions

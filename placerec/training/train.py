@@ -109,7 +109,7 @@ def resolve_yaw(aug: AugmentConfig | None, manifest: Manifest, label: str, rows:
     if aug is None:
         return aug
     if aug.max_yaw_deg is not None:
-        log.info("yaw augmentation: %s (set by --max-yaw/--no-rotate)",
+        log.info("yaw augmentation: %s (set by --max-yaw)",
                  f"+-{aug.max_yaw_deg:g} degrees" if aug.max_yaw_deg else "none")
         return aug
     if "heading" in manifest.columns:

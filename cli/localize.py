@@ -1,0 +1,291 @@
+"""``placerec query``, ``evaluate``, ``track`` and ``serve``: answers, reports, tracks and a query service
+for any target (an index, a checkpoint, a sensor model or index; :mod:`placerec.apps.targets`)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+import typer.core
+
+from placerec.cli.common import (
+    Backend,
+    Batch,
+    Bf16,
+    Features,
+    K,
+    NoCache,
+    QueryGeometry,
+    Quiet,
+    SearchParams,
+    SkipBad,
+    Split,
+    UseSensors,
+    Workers,
+    app,
+    echo_table,
+    embed_options,
+    or_default,
+    parse_geometry,
+    setup,
+    user_errors,
+)
+from placerec.core.errors import OptionError
+from placerec.core.io import dumps
+
+
+@app.command("query")
+@user_errors
+def query(
+    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify/regress checkpoint).")],
+    images: Annotated[list[Path], typer.Argument(help="Query image(s); for a sensor model or index, manifest(s) "
+                                                 "of sensor readings.")],
+    k: K = 5,
+    threshold: Annotated[Optional[float], typer.Option(
+        help="L2 distance above which the answer is 'unknown place'.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image.")] = False,
+    rotations: Annotated[int, typer.Option(min=1, help="Checkpoints: average over this many yaw rotations.")] = 1,
+    search_params: SearchParams = None, geometry: QueryGeometry = None, sensors: UseSensors = None,
+    skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Answer the good images and skip (with a warning) "
+                                           "those that cannot be used: unreadable, or another frame size. Sensor "
+                                           "manifests: skip bad rows, and count bad readings as missing.")] = False,
+    bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
+) -> None:
+    """Where was each IMAGE taken? Prints the neighbours and the voted answer (images cropped with
+    --geometry, else the index's or checkpoint's recorded geometry). A sensor model or an index of
+    sensor embeddings takes manifests of sensor readings instead of images: one answer per row."""
+    setup(quiet or as_json)
+    from placerec.apps.targets import open_localizer
+
+    loc = open_localizer(index_dir, k=k, options=embed_options(0, 32, bf16, True, False, backend), threshold=threshold,
+                         search_params=search_params, rotations=rotations, geometry=parse_geometry(geometry),
+                         sensors=_use(sensors))
+    results = loc.query(list(images), skip_bad=skip_bad)
+    if as_json:
+        for res in results:
+            typer.echo(dumps(res.to_dict()))
+    elif loc.inputs == "readings":
+        _print_readings(loc, results)
+    else:
+        _print_images(loc, results)
+
+
+def _answer_text(a: Any) -> tuple[str, str]:
+    label = "unknown place" if a.unknown else (a.label or "")
+    return label, f"{a.confidence:.2f}" if a.confidence == a.confidence else "n/a"  # a regressor has none
+
+
+def _print_images(loc: Any, results: list[Any]) -> None:
+    for res in results:
+        typer.echo(f"\n{res.query}")
+        if loc.mode == "retrieval":
+            rows = [[str(n["rank"]), str(n["path"]), f"{n['distance']:.4f}", str(n.get("cell") or ""),
+                     str(n.get("section") or ""), _f(n["x"]), _f(n["y"])] for n in res.neighbors]
+            echo_table(rows, ["rank", "reference", "distance", "cell", "section", "x", "y"])
+        elif res.neighbors:
+            echo_table([[str(c["rank"]), c["label"], f"{c['probability']:.3f}", _f(c["x"]), _f(c["y"])]
+                         for c in res.neighbors], ["rank", loc.label_kind, "probability", "x", "y"])
+        label, conf = _answer_text(res.answer)
+        typer.echo(f"answer: {label}  x={_f(res.answer.x)} y={_f(res.answer.y)}  confidence={conf}")
+
+
+def _print_readings(loc: Any, results: list[Any]) -> None:
+    """One table per manifest of readings: a row's sensors used and its answer."""
+    by_manifest: dict[str, list[list[str]]] = {}
+    for res in results:
+        label, conf = _answer_text(res.answer)
+        by_manifest.setdefault(res.extra["manifest"], []).append(
+            [res.query, "+".join(res.extra["used"]) or "none", label, _f(res.answer.x), _f(res.answer.y), conf])
+    for m, rows in by_manifest.items():
+        typer.echo(f"\n{m}")
+        echo_table(rows, ["row", "sensors used", loc.label_kind if loc.mode != "regress" else "answer", "x", "y",
+                           "confidence"])
+
+
+def _use(sensors: str | None) -> tuple[str, ...] | None:
+    from placerec.sensors.data import parse_sensors
+
+    return None if sensors is None else parse_sensors(sensors)
+
+
+def _f(v: float | None) -> str:
+    return "" if v is None or v != v else f"{v:.3f}"
+
+
+@app.command("evaluate")
+@user_errors
+def evaluate(
+    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify/regress checkpoint).")],
+    query_manifest: Annotated[Path, typer.Argument(help="Manifest CSV of labelled query images, or a benchmark "
+                                                   "folder: VPR-Bench (positives: its ground_truth_new.npy) or "
+                                                   "VPR-methods (positives: radius:25).")],
+    positives: Annotated[Optional[str], typer.Option(help="cell, section, grid:SIZE or radius:R (metres) (default: "
+                                                   "a benchmark folder's own ground truth; a checkpoint's or sensor "
+                                                   "model's label; else cell).")] = None,
+    k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5; 10 with --track).")
+                 ] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Report folder (JSON, CSV, PNG plots): a new folder, "
+                                                "or an earlier report with --overwrite.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace the earlier report in --out.")] = False,
+    threshold: Annotated[Optional[float], typer.Option(help="Unknown-place L2 distance threshold.")] = None,
+    latency_samples: Annotated[int, typer.Option(min=0, help="Queries timed one by one at batch 1.")] = 20,
+    rotations: TrackRotations = None,
+    track: Annotated[bool, typer.Option("--track", help="QUERY_MANIFEST holds sequences of frames: track them "
+                                        "(placerec track) and report per-frame accuracy, error percentiles, "
+                                        "first fix, kidnap recovery and a trajectory plot.")] = False,
+    method: Method = "filter", particles: Particles = 1000, length: SeqLength = 10,
+    no_odometry: NoOdometry = False, rate: Rate = 10.0,
+    search_params: SearchParams = None,
+    split: Split = None,
+    workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
+    skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, geometry: QueryGeometry = None,
+    sensors: UseSensors = None, quiet: Quiet = False,
+    compare: Annotated[Optional[str], typer.Option(
+        help="Compare preprocessing choices on these queries: KEY=V1,V2[;KEY=...] with KEY model, pooling "
+             "(avg, gem), size (pixels) or geometry (circle|frame|equirect|perspective|catadioptric, '|' between "
+             "values); an index of the same references is built for each (at most 8) and the best is named.")
+                       ] = None,
+) -> None:
+    """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR (queries cropped
+    with --geometry, else camera.json beside the query manifest, else the index's or checkpoint's geometry)."""
+    setup(quiet)
+    from placerec.evaluation.evaluate import format_summary
+
+    if compare is not None:
+        from placerec.evaluation.compare import compare as run_compare
+        from placerec.evaluation.compare import format_compare
+
+        given = [f for f, on in (("--track", track), ("--out", out is not None), ("--geometry", geometry is not None),
+                                 ("--features", features is not None), ("--threshold", threshold is not None),
+                                 ("--rotations", rotations is not None), ("--sensors", sensors is not None)) if on]
+        if given or index_dir.is_file():
+            what = ", ".join(given) or "a checkpoint"
+            raise OptionError(f"--compare takes an image index directory and none of {what}")
+        rows = run_compare(index_dir, query_manifest, compare, split=split, k=or_default(k, 5), positives=positives,
+                           options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend))
+        typer.echo(format_compare(rows))
+        return
+
+    if track:
+        from placerec.apps.targets import open_localizer
+        from placerec.tracking.report import format_track_summary
+        from placerec.tracking.track import TRACK_ROTATIONS, evaluate_track
+
+        if split is not None or features is not None or threshold is not None:
+            raise OptionError("--split, --features and --threshold do not apply to --track")
+        loc = open_localizer(index_dir, k=or_default(k, 10), search_params=search_params,
+                             options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend),
+                             geometry=parse_geometry(geometry))
+        report = evaluate_track(loc, query_manifest, method, out, geometry is not None, overwrite=overwrite,
+                                rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
+                                **_trackers(particles, length, rate))
+        typer.echo(format_track_summary(report))
+        if out is not None:
+            typer.echo(f"report: {out}")
+        return
+    from placerec.apps.targets import evaluate_target
+    from placerec.sensors.query import format_sensor_report
+
+    report = evaluate_target(index_dir, query_manifest, embed_options(workers, batch, bf16, no_cache, skip_bad, backend,
+                                                                 features),
+                             positives=positives, k=or_default(k, 5), out_dir=out, overwrite=overwrite,
+                             latency_samples=latency_samples, split=split, threshold=threshold,
+                             search_params=search_params, geometry=parse_geometry(geometry), rotations=rotations,
+                             sensors=_use(sensors))
+    typer.echo(format_sensor_report(report) if "cases" in report else format_summary(report))
+    if out is not None:
+        typer.echo(f"report: {out}")
+
+
+Method = Annotated[str, typer.Option(help="filter (particle filter over x,y,heading, with odometry where the "
+                                          "manifest has it) or seqslam (sequence matching, no odometry).")]
+
+
+TrackRotations = Annotated[Optional[int], typer.Option(
+    "--rotations", min=1, help="Yaw rotations each frame is matched at (default: an index's own, meta.json, 4 "
+                               "unless built otherwise; 1 for a checkpoint; 8 for tracking: the robot drives both "
+                               "ways and turns, the references face one way).")]
+
+
+Particles = Annotated[int, typer.Option(min=10, help="Particles of the filter.")]
+
+
+SeqLength = Annotated[int, typer.Option("--length", min=1, help="seqslam: frames matched (L).")]
+
+
+NoOdometry = Annotated[bool, typer.Option("--no-odometry", help="Ignore odometry columns (speed prior only).")]
+
+
+Rate = Annotated[float, typer.Option(min=0.001, help="Frames per second where the manifest has no timestamp.")]
+
+
+def _trackers(particles: int, length: int, rate: float):  # type: ignore[no-untyped-def]
+    from placerec.tracking.filter import FilterConfig
+    from placerec.tracking.seqmatch import SeqConfig
+
+    return {"filter_cfg": FilterConfig(particles=particles), "seq_cfg": SeqConfig(length=length, rate=rate),
+            "rate": rate}
+
+
+@app.command("track")
+@user_errors
+def track_cmd(
+    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify checkpoint).")],
+    frames: Annotated[Path, typer.Argument(help="Manifest CSV of frames in order (sequence, timestamp and "
+                                                "odometry columns used where present), or an image folder.")],
+    method: Method = "filter", k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
+    rotations: TrackRotations = None, particles: Particles = 1000, length: SeqLength = 10,
+    no_odometry: NoOdometry = False, rate: Rate = 10.0,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per frame.")] = False,
+    geometry: QueryGeometry = None, skip_bad: SkipBad = False, bf16: Bf16 = False, backend: Backend = "auto",
+    quiet: Quiet = False,
+) -> None:
+    """Localise a robot over FRAMES: per frame the tracked place, x, y, confidence and whether it is lost,
+    beside the single-image answer."""
+    setup(quiet or as_json)
+    from placerec.apps.targets import open_localizer
+    from placerec.tracking.track import TRACK_ROTATIONS, open_frames, track
+
+    loc = open_localizer(index_dir, k=k, options=embed_options(0, 32, bf16, True, False, backend),
+                         geometry=parse_geometry(geometry))
+    manifest = open_frames(loc, frames, geometry is not None, skip_bad)
+    results = track(loc, manifest, method, rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
+                    **_trackers(particles, length, rate))
+    rows = []
+    for r in results:
+        if as_json:
+            typer.echo(dumps(r.to_dict()))
+            continue
+        f = r.fix
+        rows.append([r.sequence, r.query, f.label or "", _f(f.x), _f(f.y), f"{f.confidence:.2f}",
+                     "lost" if f.lost else "tracking", str(r.single.get("label") or "")])
+    if not as_json:
+        echo_table(rows, ["sequence", "frame", loc.label_kind, "x", "y", "confidence", "status", "single image"])
+
+
+@app.command("serve")
+@user_errors
+def serve_cmd(
+    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify checkpoint).")],
+    track: Annotated[bool, typer.Option("--track", help="Keep a particle filter between requests (odometry "
+                                        "dx,dy,dheading in each JSON request).")] = False,
+    k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
+                                             "with --track, candidates per frame (default 10).")] = None,
+    rotations: TrackRotations = None, particles: Particles = 1000, rate: Rate = 10.0,
+    geometry: QueryGeometry = None, bf16: Bf16 = False, backend: Backend = "auto",
+) -> None:
+    """Answer image paths (or JSON requests) from standard input, one JSON line each on standard output,
+    with the model and index loaded once: for a robot that asks many times a second."""
+    setup(True)
+    from placerec.apps.serve import Server
+    from placerec.apps.targets import open_localizer
+    from placerec.tracking.filter import FilterConfig
+    from placerec.tracking.track import TRACK_ROTATIONS
+
+    loc = open_localizer(index_dir, k=k or (10 if track else 5),
+                         options=embed_options(0, 1, bf16, True, False, backend), geometry=parse_geometry(geometry))
+    srv = Server(loc, track=track, rotations=rotations or (TRACK_ROTATIONS if track else 1), rate=rate,
+                 filter_cfg=FilterConfig(particles=particles))
+    srv.run(sys.stdin, sys.stdout)
