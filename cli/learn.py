@@ -285,9 +285,11 @@ def pretrain_run(
     from placerec.training.pretext import checkpoint_at_chance
 
     meta = read_checkpoint(out)["meta"]
-    acc = float((meta.get("history") or [{}])[-1].get("train_slot_acc", float("nan")))
+    last = (meta.get("history") or [{}])[-1]  # the held-out images' accuracy where there are any: what it learned
+    acc = float(last.get("val_slot_acc", last.get("train_slot_acc", float("nan"))))
+    which = "held-out slot accuracy" if "val_slot_acc" in last else "slot accuracy"
     then = "retrain it (see the warning above)" if checkpoint_at_chance(meta) else next_train_command(out, model)
-    typer.echo(f"{out}: pretext checkpoint ({model}, {patches} patches), slot accuracy {acc:.2f} (chance "
+    typer.echo(f"{out}: pretext checkpoint ({model}, {patches} patches), {which} {acc:.2f} (chance "
                f"{task.chance:.2f}); log {out.with_suffix('.log.csv')}; next: {then}")
 
 

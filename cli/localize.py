@@ -39,14 +39,15 @@ from placerec.core.io import dumps
 @app.command("query")
 @user_errors
 def query(
-    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify/regress checkpoint).")],
+    target: Annotated[Path, typer.Argument(help="An index directory, a classify/regress checkpoint, a sensor model or "
+                                           "an index of sensor embeddings.")],
     images: Annotated[list[Path], typer.Argument(help="Query image(s); for a sensor model or index, manifest(s) "
                                                  "of sensor readings.")],
     k: K = 5,
     threshold: Annotated[Optional[float], typer.Option(
         help="L2 distance above which the answer is 'unknown place'.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image.")] = False,
-    rotations: Annotated[int, typer.Option(min=1, help="Checkpoints: average over this many yaw rotations.")] = 1,
+    rotations: QueryRotations = None,
     search_params: SearchParams = None, geometry: QueryGeometry = None, sensors: UseSensors = None,
     skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Answer the good images and skip (with a warning) "
                                            "those that cannot be used: unreadable, or another frame size. Sensor "
@@ -59,7 +60,7 @@ def query(
     setup(quiet or as_json)
     from placerec.apps.targets import open_localizer
 
-    loc = open_localizer(index_dir, k=k, options=embed_options(0, 32, bf16, True, False, backend), threshold=threshold,
+    loc = open_localizer(target, k=k, options=embed_options(0, 32, bf16, True, False, backend), threshold=threshold,
                          search_params=search_params, rotations=rotations, geometry=parse_geometry(geometry),
                          sensors=_use(sensors))
     results = loc.query(list(images), skip_bad=skip_bad)
@@ -117,7 +118,8 @@ def _f(v: float | None) -> str:
 @app.command("evaluate")
 @user_errors
 def evaluate(
-    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify/regress checkpoint).")],
+    target: Annotated[Path, typer.Argument(help="An index directory, a classify/regress checkpoint, a sensor model or "
+                                           "an index of sensor embeddings.")],
     query_manifest: Annotated[Path, typer.Argument(help="Manifest CSV of labelled query images, or a benchmark "
                                                    "folder: VPR-Bench (positives: its ground_truth_new.npy) or "
                                                    "VPR-methods (positives: radius:25).")],
@@ -131,7 +133,7 @@ def evaluate(
     overwrite: Annotated[bool, typer.Option(help="Replace the earlier report in --out.")] = False,
     threshold: Annotated[Optional[float], typer.Option(help="Unknown-place L2 distance threshold.")] = None,
     latency_samples: Annotated[int, typer.Option(min=0, help="Queries timed one by one at batch 1.")] = 20,
-    rotations: TrackRotations = None,
+    rotations: QueryRotations = None,
     track: Annotated[bool, typer.Option("--track", help="QUERY_MANIFEST holds sequences of frames: track them "
                                         "(placerec track) and report per-frame accuracy, error percentiles, "
                                         "first fix, kidnap recovery and a trajectory plot.")] = False,
@@ -160,10 +162,10 @@ def evaluate(
         given = [f for f, on in (("--track", track), ("--out", out is not None), ("--geometry", geometry is not None),
                                  ("--features", features is not None), ("--threshold", threshold is not None),
                                  ("--rotations", rotations is not None), ("--sensors", sensors is not None)) if on]
-        if given or index_dir.is_file():
+        if given or target.is_file():
             what = ", ".join(given) or "a checkpoint"
             raise OptionError(f"--compare takes an image index directory and none of {what}")
-        rows = run_compare(index_dir, query_manifest, compare, split=split, k=or_default(k, 5), positives=positives,
+        rows = run_compare(target, query_manifest, compare, split=split, k=or_default(k, 5), positives=positives,
                            options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend))
         typer.echo(format_compare(rows))
         return
@@ -175,7 +177,7 @@ def evaluate(
 
         if split is not None or features is not None or threshold is not None:
             raise OptionError("--split, --features and --threshold do not apply to --track")
-        loc = open_localizer(index_dir, k=or_default(k, 10), search_params=search_params,
+        loc = open_localizer(target, k=or_default(k, 10), search_params=search_params,
                              options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend),
                              geometry=parse_geometry(geometry))
         report = evaluate_track(loc, query_manifest, method, out, geometry is not None, overwrite=overwrite,
@@ -188,7 +190,7 @@ def evaluate(
     from placerec.apps.targets import evaluate_target
     from placerec.sensors.query import format_sensor_report
 
-    report = evaluate_target(index_dir, query_manifest, embed_options(workers, batch, bf16, no_cache, skip_bad, backend,
+    report = evaluate_target(target, query_manifest, embed_options(workers, batch, bf16, no_cache, skip_bad, backend,
                                                                  features),
                              positives=positives, k=or_default(k, 5), out_dir=out, overwrite=overwrite,
                              latency_samples=latency_samples, split=split, threshold=threshold,
@@ -204,9 +206,11 @@ Method = Annotated[str, typer.Option(help="filter (particle filter over x,y,head
 
 
 TrackRotations = Annotated[Optional[int], typer.Option(
-    "--rotations", min=1, help="Yaw rotations each frame is matched at (default: an index's own, meta.json, 4 "
-                               "unless built otherwise; 1 for a checkpoint; 8 for tracking: the robot drives both "
-                               "ways and turns, the references face one way).")]
+    "--rotations", min=1, help="Yaw rotations each frame is matched at (default 8: the robot drives both ways and "
+                               "turns while the references face one way).")]
+QueryRotations = Annotated[Optional[int], typer.Option(
+    "--rotations", min=1, max=36, help="Yaw rotations each query is matched at (default: an index's own, from "
+                                       "meta.json; 1 for a checkpoint; with --track 8).")]
 
 
 Particles = Annotated[int, typer.Option(min=10, help="Particles of the filter.")]
@@ -232,7 +236,7 @@ def _trackers(particles: int, length: int, rate: float):  # type: ignore[no-unty
 @app.command("track")
 @user_errors
 def track_cmd(
-    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify checkpoint).")],
+    target: Annotated[Path, typer.Argument(help="An index directory of images, or a classify checkpoint.")],
     frames: Annotated[Path, typer.Argument(help="Manifest CSV of frames in order (sequence, timestamp and "
                                                 "odometry columns used where present), or an image folder.")],
     method: Method = "filter", k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
@@ -248,7 +252,7 @@ def track_cmd(
     from placerec.apps.targets import open_localizer
     from placerec.tracking.track import TRACK_ROTATIONS, open_frames, track
 
-    loc = open_localizer(index_dir, k=k, options=embed_options(0, 32, bf16, True, False, backend),
+    loc = open_localizer(target, k=k, options=embed_options(0, 32, bf16, True, False, backend),
                          geometry=parse_geometry(geometry))
     manifest = open_frames(loc, frames, geometry is not None, skip_bad)
     results = track(loc, manifest, method, rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
@@ -268,7 +272,7 @@ def track_cmd(
 @app.command("serve")
 @user_errors
 def serve_cmd(
-    index_dir: Annotated[Path, typer.Argument(help="Index directory (or a classify checkpoint).")],
+    target: Annotated[Path, typer.Argument(help="An index directory of images, or a classify checkpoint.")],
     track: Annotated[bool, typer.Option("--track", help="Keep a particle filter between requests (odometry "
                                         "dx,dy,dheading in each JSON request).")] = False,
     k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
@@ -284,7 +288,7 @@ def serve_cmd(
     from placerec.tracking.filter import FilterConfig
     from placerec.tracking.track import TRACK_ROTATIONS
 
-    loc = open_localizer(index_dir, k=k or (10 if track else 5),
+    loc = open_localizer(target, k=k or (10 if track else 5),
                          options=embed_options(0, 1, bf16, True, False, backend), geometry=parse_geometry(geometry))
     srv = Server(loc, track=track, rotations=rotations or (TRACK_ROTATIONS if track else 1), rate=rate,
                  filter_cfg=FilterConfig(particles=particles))

@@ -1,7 +1,8 @@
 """placerec: localise a robot from one omnidirectional image.
 
 Each command parses its options and calls one library function; no torch or Faiss code
-lives here. User errors are printed as one line on stderr with exit status 1."""
+lives here. User errors are printed as one line on stderr: exit status 1 for bad input, 2 for a bad
+command line."""
 
 from __future__ import annotations
 

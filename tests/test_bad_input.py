@@ -18,6 +18,7 @@ import pytest
 import torch
 
 from placerec.cli.main import main
+from placerec.core.errors import OptionError
 from placerec.models.embedder import read_checkpoint
 
 
@@ -523,8 +524,23 @@ def test_a_geometry_outside_the_image_is_refused(capsys, data, index):
 
 def test_options_that_do_not_apply_are_refused(capsys, data, index, tmp_path):
     img = next(data.glob("*.jpg"))
-    one_error(capsys, "query", index, img, "--rotations", "4", code=2, words=("--rotations", "index"))
     one_error(capsys, "query", data / "m.csv", img, words=("m.csv", "neither an index"))
+    ds = tmp_path / "ds"  # a data set's folder passed where the index goes
+    ds.mkdir()
+    shutil.copy(data / "m.csv", ds / "manifest.csv")
+    one_error(capsys, "query", ds, img, words=("a data set, not an index", "index build"))
+
+
+def test_query_rotations_override_the_index_like_evaluate(data, index):
+    """#31 newcomer pass: query refused --rotations on an index while evaluate --rotations took it; both
+    now match the queries at the given rotations, and without it at the index's own (meta.json)."""
+    from placerec.apps.targets import open_localizer
+
+    recorded = json.loads((index / "meta.json").read_text())["rotations"]
+    assert open_localizer(index).rotations == recorded
+    assert open_localizer(index, rotations=2).rotations == 2
+    with pytest.raises(OptionError, match="takes no workers"):
+        open_localizer(index, workers=0)
 
 
 def test_evaluate_report_never_lands_among_a_users_files(capsys, data, index, tmp_path):

@@ -88,3 +88,16 @@ def test_image_folder(tmp_path):
         empty = tmp_path / "empty"
         empty.mkdir()
         read_image_folder(empty)
+
+
+def test_natural_order_is_one_order_whatever_order_the_labels_come_in():
+    """The class order of a classifier: the old key read cell "0_12" as the number 012 (Python's float
+    takes underscores), so "0_12", "1_2" and "12" tied and their order was the order a set held them in,
+    which Python's string hashing changes from run to run: seeded training was not reproducible."""
+    from placerec.data.manifest import natural_key
+
+    labels = ["1_2", "0_12", "12", "0_3", "img10", "img2", "2"]
+    want = ["0_3", "0_12", "1_2", "2", "12", "img2", "img10"]
+    assert sorted(labels, key=natural_key) == want
+    assert sorted(reversed(labels), key=natural_key) == want
+

@@ -4,6 +4,7 @@ sensor dropout, and sensor models that learn on held-out rows and fuse what each
 from __future__ import annotations
 
 import csv
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -246,6 +247,26 @@ def test_resume_with_more_epochs_keeps_the_learning_rate(tmp_path):
     assert len(lrs) == 4 and set(lrs) == {1e-3}  # the first run's schedule (decay after epoch 3) is not kept
 
 
+def test_resume_on_other_data_is_refused_in_one_line(tmp_path):
+    """#31 newcomer pass: a sensor run resumed on another manifest ended in a size-mismatch traceback
+    (other places: another classifier) or, on a copy, resumed silently; the shared resume check now
+    compares the data as it does for images."""
+    man, other = tmp_path / "radio.csv", tmp_path / "half.csv"
+    _radio_manifest(man, 1, 1)
+    rows = list(csv.DictReader(man.open()))
+    with other.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows[: len(rows) // 2])
+    out = tmp_path / "uwb.pt"
+    spec = SensorSpec(sensors=("uwb",))
+    optim = OptimConfig(epochs=1, lr=1e-3, batch=32, optimizer="adam")
+    train_sensors(man, out, spec, optim)
+    with pytest.raises(PlacerecError, match=r"--resume: .*uwb.last.pt was trained on .*radio.csv") as e:
+        train_sensors(other, out, spec, replace(optim, epochs=2), resume=True)
+    assert "\n" not in str(e.value)
+
+
 @pytest.mark.parametrize("loss", ["ce", "triplet"])
 def test_sensor_embedding_index_learns_and_matches_brute_force(tmp_path, loss):
     from placerec.inference.vote import vote
@@ -365,7 +386,7 @@ def test_sensor_cli_train_build_query_evaluate_add(tmp_path):
     assert json.loads((rep / "report.json").read_text())["queries"] == 36
     assert "added 36, now 252" in run("index", "add", idx, man, "--split", "test", "-q")
     assert "has no lidar" in run("query", idx, q, "--sensors", "lidar", code=2)
-    assert "only apply to image embedders" in run("index", "build", man, "--model", model, "--out", tmp_path / "i2",
+    assert "--int8 applies only to image embedders" in run("index", "build", man, "--model", model, "--out", tmp_path / "i2",
                                              "--int8", code=2)
     err = run("track", idx, man, code=1)
     assert "not of images" in err and "Traceback" not in err

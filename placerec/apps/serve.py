@@ -42,7 +42,7 @@ class Server:
 
     def __init__(self, loc: Localizer, track: bool = False, rotations: int = 1, rate: float = 10.0,
                  filter_cfg: FilterConfig = FilterConfig()) -> None:
-        self.loc: ImageLocalizer = image_localizer(loc)
+        self.loc: ImageLocalizer = image_localizer(loc, "serving")
         self.rotations = rotations
         self.rate = rate
         self.places = Places.of(loc) if track else None

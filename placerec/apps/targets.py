@@ -27,26 +27,41 @@ from placerec.sensors.query import is_sensor_target
 from placerec.sensors.training import is_sensor_model
 
 
-def _refuse(given: dict[str, Any], names: tuple[str, ...], why: str, tail: str = "apply only to images") -> None:
+def _refuse(given: dict[str, Any], names: tuple[str, ...], why: str, tail: str = "only to images") -> None:
     """An OptionError naming the image-only options of ``names`` that were given (not None, not False)."""
     on = [f"--{n.replace('_', '-')}" for n in names if given.get(n) not in (None, False)]
     if on:
-        raise OptionError(f"{why}: {', '.join(on)} {tail}")
+        raise OptionError(f"{why}: {', '.join(on)} {'applies' if len(on) == 1 else 'apply'} {tail}")
+
+
+def _index_only(p: Path, kw: dict[str, Any]) -> None:
+    """A checkpoint answers on its own: the options of an index's search do not apply to it."""
+    if kw.get("threshold") is not None or kw.get("search_params"):
+        raise OptionError(f"{p}: --threshold and --search-params apply to an index, not to a checkpoint")
+
+
+def _known(kw: dict[str, Any], names: tuple[str, ...], what: str) -> None:
+    """Refuse keywords ``what`` does not take (a misspelt one would otherwise be dropped unsaid)."""
+    unknown = sorted(set(kw) - set(names))
+    if unknown:
+        raise OptionError(f"{what} takes no {', '.join(unknown)} (it takes: {', '.join(names)}; decoding workers, "
+                          "batch and backend go in options=EmbedOptions(...))")
 
 
 def open_localizer(path: str | Path, k: int = 5, options: EmbedOptions = EmbedOptions(), **kw: Any) -> Localizer:
     """The localizer of any target (see the module docstring).
 
     Keywords only some kinds take: ``weighting``, ``threshold``, ``search_params`` (indexes),
-    ``rotations`` (image checkpoints), ``geometry`` (images), ``sensors`` (the sensors a sensor model
-    may use; a tuple of names).
+    ``rotations`` (images: the yaw rotations each query is matched at; default an index's own, 1 for a
+    checkpoint), ``geometry`` (images), ``sensors`` (the sensors a sensor model may use; a tuple of
+    names).
     """
     p = Path(path)
+    _known(kw, ("weighting", "threshold", "search_params", "rotations", "geometry", "sensors"), "open_localizer")
     if is_sensor_target(p):
         from placerec.sensors.query import open_sensor_answerer
 
-        _refuse({**kw, "bf16": options.bf16, "rotations": kw.get("rotations", 1) != 1},
-                ("geometry", "rotations", "bf16"), f"{p} answers sensor readings")
+        _refuse({**kw, "bf16": options.bf16}, ("geometry", "rotations", "bf16"), f"{p} answers sensor readings")
         loc = open_sensor_answerer(p, k=k, **{n: v for n, v in kw.items() if n in ("threshold", "search_params")})
         loc.use = kw.get("sensors")
         return loc
@@ -58,15 +73,12 @@ def open_localizer(path: str | Path, k: int = 5, options: EmbedOptions = EmbedOp
     if p.is_file():
         from placerec.inference.predict import CheckpointLocalizer
 
-        if kw.get("threshold") is not None or kw.get("search_params"):
-            raise OptionError(f"{p}: --threshold and --search-params apply to an index, not to a checkpoint")
-        return CheckpointLocalizer(p, k=k, options=options,
-                                   **{n: v for n, v in kw.items() if n in ("geometry", "rotations")})
+        _index_only(p, kw)
+        ck_kw = {n: v for n, v in kw.items() if n in ("geometry", "rotations") and v is not None}
+        return CheckpointLocalizer(p, k=k, options=options, **ck_kw)
     from placerec.inference.query import IndexLocalizer
 
-    if kw.get("rotations", 1) != 1:
-        raise OptionError(f"{p}: --rotations applies to a classify or regress checkpoint, not to an index")
-    ix_kw = {n: v for n, v in kw.items() if n in ("geometry", "weighting", "threshold", "search_params")}
+    ix_kw = {n: v for n, v in kw.items() if n in ("geometry", "weighting", "threshold", "search_params", "rotations")}
     return IndexLocalizer(p, k=k, options=options, **ix_kw)
 
 
@@ -79,9 +91,10 @@ def build_references(manifest: str | Path, out: str | Path, model: str | None = 
         from placerec.sensors.query import build_sensor_index
 
         opts: EmbedOptions = kw.get("options") or EmbedOptions()
-        given = {**kw, "bf16": opts.bf16, "features": opts.features, "size": kw.get("input_size")}
-        _refuse(given, ("weights", "size", "int8", "features", "geometry", "bf16", "pooling"),
-                f"{model} is a sensor model", "only apply to image embedders")
+        given = {**kw, "bf16": opts.bf16, "features": opts.features, "size": kw.get("input_size"),
+                 "backend": opts.backend != "auto"}
+        _refuse(given, ("weights", "size", "int8", "features", "geometry", "bf16", "pooling", "rotations", "backend"),
+                f"{model} is a sensor model", "only to image embedders")
         return build_sensor_index(model, manifest, out, skip_bad=opts.skip_bad,
                                   **{n: v for n, v in kw.items()
                                      if n in ("factory", "label", "split", "search_params", "overwrite")})
@@ -112,12 +125,14 @@ def evaluate_target(target: str | Path, queries: str | Path, options: EmbedOptio
     ``kw``: ``positives``, ``k``, ``out_dir``, ``overwrite``, ``latency_samples``, ``split``, ``threshold``,
     ``search_params``, ``geometry``, ``rotations``, ``sensors``; those a kind does not take are refused."""
     p = Path(target)
-    common = {n: kw[n] for n in ("positives", "k", "out_dir", "overwrite", "latency_samples", "split") if n in kw}
+    common_names = ("positives", "k", "out_dir", "overwrite", "latency_samples", "split")
+    _known(kw, (*common_names, "threshold", "search_params", "geometry", "rotations", "sensors"), "evaluate_target")
+    common = {n: kw[n] for n in common_names if n in kw}
     if is_sensor_target(p):
         from placerec.sensors.query import evaluate_sensors
 
-        _refuse({**kw, "features": options.features}, ("features", "geometry", "rotations"),
-                f"{p} answers sensor readings")
+        _refuse({**kw, "features": options.features, "bf16": options.bf16}, ("features", "geometry", "rotations",
+                "bf16"), f"{p} answers sensor readings")
         return evaluate_sensors(p, queries, use=kw.get("sensors"), skip_bad=options.skip_bad,
                                 threshold=kw.get("threshold"), search_params=kw.get("search_params"), **common)
     if kw.get("sensors") is not None:
@@ -125,8 +140,7 @@ def evaluate_target(target: str | Path, queries: str | Path, options: EmbedOptio
     if p.is_file():
         from placerec.evaluation.evaluate import evaluate_checkpoint
 
-        if kw.get("threshold") is not None or kw.get("search_params"):
-            raise OptionError(f"{p}: --threshold and --search-params apply to an index, not to a checkpoint")
+        _index_only(p, kw)
         if options.features is not None:
             raise OptionError("--features needs an index directory: a checkpoint is evaluated without stored "
                               "embeddings")

@@ -146,7 +146,6 @@ def torch_format(path: Path) -> str | None:
     return fmt if isinstance(fmt, str) else None
 
 
-
 def load_torch(path: str | Path, fmt: str | None, what: str, missing: str = "", unreadable: str = "",
                foreign: str = "", data: bytes | None = None) -> Any:
     """The one loader of torch files (``torch.load(weights_only=True)``: never unpickles code): a dict

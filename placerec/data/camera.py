@@ -118,7 +118,6 @@ def _fit_to_frame(geo: CameraGeometry, manifest: Manifest) -> CameraGeometry:
     return geo
 
 
-
 def complete(geo: CameraGeometry, files: list[Path]) -> CameraGeometry:
     """``geo`` itself, or for a model without numbers (``--geometry frame`` at query time) the
     geometry detected on ``files`` with that model."""

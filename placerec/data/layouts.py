@@ -19,14 +19,13 @@ from __future__ import annotations
 import logging
 import math
 import pickle
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from placerec.core.errors import PlacerecError
-from placerec.data.manifest import IMAGE_EXTENSIONS, Manifest
+from placerec.data.manifest import IMAGE_EXTENSIONS, Manifest, natural_key
 
 log = logging.getLogger(__name__)
 
@@ -118,18 +117,13 @@ def listed_ids(layout: Layout, reference_paths: list[str], index: str) -> list[n
     return [ids[p][ids[p] >= 0] for p in layout.positives]
 
 
-def _natural(p: Path) -> list[str | int]:
-    """``img2`` before ``img10``: digit runs compare as numbers."""
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", p.as_posix())]
-
-
 def _images(root: Path, sub: str) -> list[Path]:
     folder = root / sub
     files = [p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file()]
     if not files:
         raise PlacerecError(f"{folder}: no images found ({', '.join(IMAGE_EXTENSIONS)}); put the benchmark's "
                             f"images there")
-    return sorted(files, key=lambda p: _natural(p.relative_to(folder)))
+    return sorted(files, key=lambda p: natural_key(p.relative_to(folder).as_posix()))
 
 
 def _manifest(root: Path, files: list[Path], references: bool, utm: bool = False) -> Manifest:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -130,6 +131,13 @@ def place_labels(rows: list[dict[str, str]], columns: list[str], kind: str, sour
         xy = np.array([[float(r["x"]), float(r["y"])] for r in rows], dtype=np.float64)
         return cell_id(xy[:, 0], xy[:, 1], g)
     raise PlacerecError(f"{source}: no {kind!r} column to take labels from; add it or choose another --label")
+
+
+def natural_key(text: str) -> tuple[list[str | int], str]:
+    """Sort key that puts ``img2`` before ``img10`` and cell ``0_3`` before ``0_12``: digit runs compare as
+    numbers, the rest case-blind, the text itself last, so any two labels have one order (never one that
+    depends on the order a set happened to hold them in)."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", text)], text
 
 
 def read_manifest(

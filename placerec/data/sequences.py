@@ -1,4 +1,9 @@
-"""TODO docstring."""
+"""Sequences of frames: the drives of a manifest in time order (:func:`sequences_of`, :func:`row_order`),
+the kidnap frames, and the motion between consecutive frames from its odometry columns
+(:func:`motions`: ``dx,dy[,dheading]`` in the robot frame or an odometry pose ``x_odom,y_odom
+[,heading_odom]``; each step checked for units and order). Tracking, adaptation and odometry read
+sequences only through here."""
+
 from __future__ import annotations
 
 import logging

@@ -156,7 +156,7 @@ def evaluate_index(
 
     if positives is not None:
         Positives.parse(positives)  # bad options fail before the index and its embedder load
-    _check_counts(latency_samples)
+    check_counts(latency_samples)
     claim_report(out_dir, [index_dir, query_manifest], overwrite)
     loc = IndexLocalizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
                          search_params=search_params, geometry=geometry, rotations=rotations)
@@ -180,12 +180,7 @@ def evaluate_index(
     positives = positives or "cell"
     if (geometry is None and camera_json(manifest).is_file()) or isinstance(geometry, ModelOnly):
         loc.geometry = resolve_geometry(manifest, geometry)  # the queries' own camera, when they say so
-    refs = {str(r.get("path", "")) for r in loc.index.references}
-    shared = sum(str(f) in refs for f in manifest.files)
-    if shared:  # a query that is its own reference finds itself at distance 0: recall says nothing
-        log.warning("%d of %d queries are reference images of %s (the same files): their recall is trivially "
-                    "high; evaluate on images the index does not hold (e.g. build with --split train, evaluate "
-                    "with --split test)", shared, len(manifest.files), index_dir)
+    shared = warn_if_queries_are_references(manifest, loc.index.references, str(index_dir))
     config = {"index": str(Path(index_dir).resolve()), "queries": str(Path(query_manifest).resolve()),
               "split": split, "positives": positives, "k": k, "weighting": weighting, "threshold": threshold,
               "mode": "retrieval", "rotations": loc.rotations, "queries_in_index": shared, "label": loc.label_kind,
@@ -212,7 +207,7 @@ def evaluate_checkpoint(
     (metric error, mean L1 per coordinate) on a labelled query manifest, without an index."""
     from placerec.inference.predict import CheckpointLocalizer
 
-    _check_counts(latency_samples)
+    check_counts(latency_samples)
     claim_report(out_dir, [checkpoint, query_manifest], overwrite)
     loc = CheckpointLocalizer(checkpoint, k=k, options=options, rotations=rotations, geometry=geometry)
     manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
@@ -235,8 +230,15 @@ def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[st
     report folder (:func:`placerec.evaluation.report.write_report`) when ``out_dir`` is set. ``listed``:
     per query, the reference ids that are its positives (a benchmark's ground truth; ``positives`` is
     then ``"listed"``)."""
-    _check_counts(latency_samples)
-    scored = score(loc, manifest, positives, config, source, listed, skip_bad)
+    check_counts(latency_samples)
+    return finish(loc, score(loc, manifest, positives, config, source, listed, skip_bad), out_dir, latency_samples,
+                  worst, inputs, overwrite)
+
+
+def finish(loc: Localizer, scored: Scored, out_dir: str | Path | None, latency_samples: int, worst: int = 6,
+           inputs: Sequence[str | Path] = (), overwrite: bool = False) -> dict[str, Any]:
+    """The latency of ``latency_samples`` queries added to a scored evaluation, and its report folder
+    (``worst``: queries shown beside their nearest references, image indexes only); returns the report."""
     scored.report["latency"] = latency(loc, scored.manifest, latency_samples)
     if out_dir is not None:
         write_report(out_dir, scored, worst if loc.mode == "retrieval" and loc.inputs == "images" else 0,
@@ -311,6 +313,18 @@ def latency(loc: Localizer, manifest: Manifest, samples: int) -> dict[str, Any]:
     return {**latency_stats(timings), "samples": int(n)}
 
 
+def warn_if_queries_are_references(manifest: Manifest, references: list[dict[str, str]], source: str) -> int:
+    """How many queries are references of the index (the same files); warned about: a query that is its
+    own reference finds itself at distance 0, and its recall says nothing."""
+    refs = {str(r.get("path", "")) for r in references}
+    shared = sum(str(f) in refs for f in manifest.files)
+    if shared:
+        log.warning("%d of %d queries are reference images (or rows) of %s: their recall is trivially "
+                    "high; evaluate on rows the index does not hold (e.g. build with --split train, evaluate "
+                    "with --split test)", shared, len(manifest.files), source)
+    return shared
+
+
 def recall_by_radius(results: list[Any], loc: Localizer, q_xy: np.ndarray,
                      radii: tuple[float, ...] = WITHIN_M) -> dict[str, dict[str, float]]:
     """recall@k with positives = the references within each radius (metres) of the query's true
@@ -328,7 +342,7 @@ def recall_by_radius(results: list[Any], loc: Localizer, q_xy: np.ndarray,
     return out
 
 
-def _check_counts(latency_samples: int) -> None:
+def check_counts(latency_samples: int) -> None:
     if latency_samples < 0:
         raise OptionError(f"--latency-samples must be >= 0, got {latency_samples}")
 
@@ -377,16 +391,6 @@ def summarise(hits: np.ndarray, has_pos: np.ndarray, answers: list[Answer], vote
         "error": error_stats(err if np.isfinite(q_xy).any() else np.zeros(0)),  # no truth: nulls, not 0%
         "_per_query": {"pred": pred, "est": est, "err": err, "correct": correct},
     }
-
-
-
-
-
-
-
-
-
-
 
 
 def format_summary(report: dict[str, Any]) -> str:

@@ -10,6 +10,7 @@ import numpy as np
 
 from placerec.core.figures import plt, save_figure
 from placerec.core.io import atomic_path, tag_figure
+from placerec.data.manifest import natural_key
 
 
 def recall_curve(path: str | Path, hits: np.ndarray, has_pos: np.ndarray) -> Path:
@@ -41,7 +42,7 @@ def error_histogram(path: str | Path, errors: np.ndarray) -> Path:
 
 def confusion(path: str | Path, truth: np.ndarray, pred: np.ndarray, labels: np.ndarray) -> Path:
     """Confusion matrix of voted labels (rows: true, columns: predicted; labels in natural order)."""
-    labs = sorted(set(labels.tolist()) | set(t for t in truth.tolist() if t), key=_natural)
+    labs = sorted(set(labels.tolist()) | set(t for t in truth.tolist() if t), key=natural_key)
     pos = {lab: i for i, lab in enumerate(labs)}
     m = np.zeros((len(labs), len(labs)), dtype=np.int64)
     for t, p in zip(truth, pred):
@@ -57,13 +58,6 @@ def confusion(path: str | Path, truth: np.ndarray, pred: np.ndarray, labels: np.
     ax.set_ylabel("true")
     ax.set_title(f"confusion ({len(labs)} places, log scale)")
     return save_figure(fig, path)
-
-
-def _natural(s: str) -> tuple[int, Any]:
-    try:
-        return (0, float(s))
-    except ValueError:
-        return (1, s)
 
 
 TILE = 160  # px: the width of each picture in the worst-queries mosaic
@@ -109,8 +103,6 @@ def worst_queries(path: str | Path, results: Sequence[Any], truth: Sequence[str]
     with atomic_path(path) as tmp:
         tmp.write_bytes(tag_figure(buf.tobytes()))
     return path
-
-
 
 
 def trajectory(path: str | Path, sequences: Sequence[str], a: dict[str, np.ndarray]) -> Path:

@@ -364,10 +364,6 @@ def new_rows(index: PlaceIndex, manifest: Manifest, what: str) -> Manifest | Non
     return manifest.subset(np.flatnonzero(fresh)) if fresh.any() else None
 
 
-
-
-
-
 def index_summary(index: PlaceIndex, directory: str | Path) -> dict[str, object]:
     """What ``placerec index info`` prints of the index loaded from ``directory``."""
     m = index.meta
@@ -430,4 +426,3 @@ def _extent(xy: np.ndarray) -> dict[str, object]:
         return {}
     return {"extent_m": {"x": [float(np.nanmin(xy[:, 0])), float(np.nanmax(xy[:, 0]))],
                          "y": [float(np.nanmin(xy[:, 1])), float(np.nanmax(xy[:, 1]))]}}
-

@@ -44,8 +44,6 @@ log = logging.getLogger(__name__)
 FLUSH_EVERY = 2048  # embedded vectors per appended shard in a long run
 
 
-
-
 class ImageDataset(Dataset):
     """Preprocessed images: item i -> ``(i, [3, S, S] float32 array or None, error or None)``."""
 

@@ -238,8 +238,6 @@ class ImageLocalizer(Localizer):
                            dict(zip(STAGES, (t_load, t_pre, t3 - t2, t4 - t3, t5 - t4))), key=self.result_key)
 
 
-
-
 def merge_candidates(per_view: list[Candidates], n: int, lower_is_better: bool) -> tuple[Candidates, np.ndarray]:
     """One ranked list per query from the candidates of several views (rotations) of it: each
     place id keeps its best score over the views, then the best ``n``; and ``[Q, n]`` the view

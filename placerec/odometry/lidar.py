@@ -472,7 +472,7 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
         ae_files = RunFiles(best=out.with_suffix(".ae.pt"), last=out.with_suffix(".ae.pt"))
         fit(ae, OptimConfig(**{**asdict(optim), "epochs": spec.autoencoder_epochs}), ae_files, None)
     task = OdometryTask(net, sw, pairs, y, tr, va, optim, meta)
-    state = _resume(files, meta, shape) if resume else None
+    state = _resume(files, meta, shape, optim) if resume else None
     log.info("lidar odometry: %d training pairs, %d validation pairs, range images %d x %d", len(tr), len(va), *shape)
     history = fit(task, optim, files, state)
     if state is not None and len(history) == len(state["history"]):  # --resume of a finished run
@@ -511,7 +511,7 @@ def _training_pairs(sequences: str | Path, val_sequences: str | Path | None, spe
     return sw, pairs, y, tr, va
 
 
-def _resume(files: RunFiles, meta: dict[str, Any], shape: list[int]) -> dict[str, Any]:
+def _resume(files: RunFiles, meta: dict[str, Any], shape: list[int], optim: OptimConfig) -> dict[str, Any]:
     """The train state of the odometry run in ``files.last`` (:func:`placerec.training.trainer.resumed_state`)."""
     def read(path: Path) -> dict[str, Any]:
         last = load_torch(path, ODOMETRY_FORMAT, "LiDAR odometry run", unreadable="drop --resume and start afresh "
@@ -525,7 +525,13 @@ def _resume(files: RunFiles, meta: dict[str, Any], shape: list[int]) -> dict[str
         return settings_diff({"turn_weight": 1.0, **last["spec"], "range images": list(last["shape"])},
                              {**meta["spec"], "range images": shape})
 
-    return resumed_state(files.last, read, changes, best=files.best)
+    def data(last: dict[str, Any]) -> str | None:
+        prev = last.get("meta") or {}
+        if (prev.get("data"), prev.get("pairs")) == (meta["data"], meta["pairs"]):
+            return None
+        return f"{prev.get('data')} ({prev.get('pairs')} pairs), not on {meta['data']} ({meta['pairs']})"
+
+    return resumed_state(files.last, read, changes, data, best=files.best, optim=optim)
 
 
 def calibrate(model_path: Path, sw: Sweeps, pairs: np.ndarray, true: np.ndarray) -> tuple[float, float]:

@@ -28,8 +28,8 @@ import numpy as np
 
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.manifest import IMAGE_EXTENSIONS, Manifest, place_labels
-from placerec.evaluation.evaluate import Positives, latency, score
-from placerec.evaluation.report import Scored, claim_report, write_report
+from placerec.evaluation.evaluate import Positives, check_counts, finish, score, warn_if_queries_are_references
+from placerec.evaluation.report import Scored, claim_report
 from placerec.index.store import PlaceIndex, is_sensor_index, recorded_label
 from placerec.inference.localizer import Candidates, Localizer, QueryResult
 from placerec.inference.vote import Answer, check_vote_options, vote
@@ -391,7 +391,7 @@ def add_sensor_rows(index_dir: str | Path, manifest_path: str | Path, split: str
 REPORT_CASES = ("all", "without", "only")
 
 
-def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | None = "test",
+def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | None = None,
                      out_dir: str | Path | None = None, k: int = 5, positives: str | None = None,
                      use: tuple[str, ...] | None = None, latency_samples: int = 20, skip_bad: bool = False,
                      overwrite: bool = False, **kw: Any) -> dict[str, Any]:
@@ -400,14 +400,15 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
     (:func:`placerec.evaluation.evaluate.score`): with all its sensors (or ``use``), with each one missing,
     and with each one alone (``cases``). ``out_dir``: the report folder of the all-sensors case
     (:func:`placerec.evaluation.report.write_report`)."""
-    if latency_samples < 0:
-        raise OptionError(f"--latency-samples must be >= 0, got {latency_samples}")
+    check_counts(latency_samples)
     claim_report(out_dir, [path, manifest_path], overwrite)
     loc = open_sensor_answerer(path, k=k, **kw)
     sensors = _parse_use(loc.model, use, str(path))
     kind = positives or loc.label_kind
     Positives.parse(kind)
     manifest = read_rows(manifest_path, sensors, skip_bad).split(split)
+    if isinstance(loc, SensorIndex):
+        warn_if_queries_are_references(manifest, loc.index.references, str(path))
     loc._kept = (manifest, loc.read(manifest, skip_bad, sensors))  # read once, answered with each case's sensors
     cases: dict[str, tuple[str, ...]] = {"all": sensors}
     if len(sensors) > 1:
@@ -425,12 +426,7 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
     loc.use = sensors
     main = scored["all"]
     main.report.update(cases=rows, task=loc.model.spec.task, sensors=list(sensors))
-    main.report["latency"] = latency(loc, manifest, latency_samples)
-    if out_dir is not None:
-        write_report(out_dir, main, 0, inputs=[path, manifest_path], overwrite=overwrite)
-    else:
-        main.report.pop("_per_query")
-    return main.report
+    return finish(loc, main, out_dir, latency_samples, 0, [path, manifest_path], overwrite)
 
 
 def _case_row(sc: Scored, use: tuple[str, ...], ranked: bool) -> dict[str, Any]:

@@ -259,7 +259,17 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
         task.monitor = None
     last = out.with_suffix(".last.pt")
     now = {**asdict(spec), "sensors": list(spec.sensors)}
-    state = resumed_state(last, _read, lambda ck: settings_diff(ck["spec"], now), best=out) if resume else None
+
+    def same_data(ck: dict[str, Any]) -> str | None:
+        prev = ck.get("meta") or {}
+        here = (meta["data"], meta["train_rows"], meta["shapes"], targets.head.get("classes"))
+        if (prev.get("data"), prev.get("train_rows"), prev.get("shapes"), ck["head"].get("classes")) == here:
+            return None
+        return (f"{prev.get('data')} ({prev.get('train_rows')} training rows, {len(ck['head'].get('classes') or [])} "
+                f"places), not on {meta['data']} ({meta['train_rows']}, {len(targets.head.get('classes') or [])})")
+
+    state = resumed_state(last, _read, lambda ck: settings_diff(ck["spec"], now), same_data, best=out,
+                          optim=optim) if resume else None
     log.info("training %s on %s: %d rows (%d validation), %d outputs", spec.task, "+".join(spec.sensors), len(tr),
              len(va), n_out)
     fit(task, optim, RunFiles(best=out, last=last), state)

@@ -35,13 +35,6 @@ from placerec.synth.scene import AXES, BOX_COLOURS, QUERIES, QUERY_DAY, SceneCon
 log = logging.getLogger(__name__)
 
 
-
-
-
-
-
-
-
 @dataclass
 class Plane:
     """An axis-aligned textured rectangle: ``axis`` = ``value``, bounded in the other two axes."""
@@ -57,8 +50,6 @@ class Plane:
     offset: tuple[int, int] = (0, 0)  # (row, col) of the texture in the atlas
 
 
-
-
 # ------------------------------------------------------------------------------------ textures
 
 
@@ -72,12 +63,6 @@ def _canvas(w_m: float, h_m: float, ppm: float, colour: tuple[int, int, int]) ->
 def _noise(img: np.ndarray, rng: np.random.Generator, sigma: float) -> np.ndarray:
     n = rng.normal(0, sigma, img.shape[:2])[..., None]
     return np.clip(img.astype(np.float32) + n, 0, 255).astype(np.uint8)
-
-
-
-
-
-
 
 
 def shelf_texture(cfg: SceneConfig, aisle: int, face: int, sweep: int) -> np.ndarray:

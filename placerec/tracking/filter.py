@@ -1,4 +1,8 @@
-"""TODO docstring."""
+"""Monte Carlo localisation over x, y, heading (``--method filter``): :class:`ParticleFilter` moved by
+wheel or LiDAR odometry (or a speed prior without it), weighted by a frame's ranked candidates, with
+sensor resetting for the first fix and kidnaps (Lenser and Veloso 2000); :class:`FilterConfig` holds
+its settings."""
+
 from __future__ import annotations
 
 import math

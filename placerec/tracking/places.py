@@ -1,4 +1,7 @@
-"""TODO docstring."""
+"""What every tracker works with: :class:`Places` (the places a localizer can name, one label and
+position each), :class:`Fix` (a tracker's answer for one frame: place, x, y, heading, confidence,
+``lost``) and :class:`FrameResult` (a tracked frame with its single-image answer and timings)."""
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass

@@ -1,4 +1,8 @@
-"""TODO docstring."""
+"""Scoring and writing a tracked run (``evaluate --track``): per-frame accuracy of the tracker and of
+the single image, error percentiles, the first fix, recovery after each kidnap and latency
+(:func:`track_report`); ``report.json``, ``frames.csv`` and ``trajectory.png`` through the one report
+writer (:func:`write_track_report`); the summary text (:func:`format_track_summary`)."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence

@@ -1,4 +1,8 @@
-"""TODO docstring."""
+"""Sequence matching without odometry (``--method seqslam``): :class:`SequenceMatcher` sums the costs
+of the last ``L`` frames along straight constant-velocity paths in the plane ending at each place
+(SeqSLAM, with paths in the plane so a grid of references matches as well as a route);
+:class:`SeqConfig` holds its settings."""
+
 from __future__ import annotations
 
 import math

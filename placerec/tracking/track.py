@@ -58,42 +58,16 @@ TRACK_ROTATIONS = 8
 # --------------------------------------------------------------------------- motion
 
 
-
-
-
-
-
-
-
-
-
-
 # --------------------------------------------------------------------------- places
-
-
-
-
 
 
 # --------------------------------------------------------------------------- particle filter
 
 
-
-
-
-
 # --------------------------------------------------------------------------- sequence matching
 
 
-
-
-
-
 # --------------------------------------------------------------------------- driving a tracker over frames
-
-
-
-
 
 
 def candidate_weights(loc: ImageLocalizer, cands: Candidates, i: int, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -233,18 +207,7 @@ def track(loc: ImageLocalizer, manifest: Manifest, method: str = "filter", filte
     return results
 
 
-
-
 # --------------------------------------------------------------------------- evaluation of sequences
-
-
-
-
-
-
-
-
-
 
 
 def open_frames(loc: ImageLocalizer, frames: str | Path, geometry_given: bool, skip_bad: bool = False) -> Manifest:
@@ -257,6 +220,9 @@ def open_frames(loc: ImageLocalizer, frames: str | Path, geometry_given: bool, s
     p = Path(frames)
     if not p.exists():
         raise PlacerecError(f"{p}: no such manifest or image folder; pass the frames to track")
+    if p.is_dir() and (p / "manifest.csv").is_file():  # a drive's folder with its manifest: its order and odometry
+        log.info("%s: tracking the frames of its manifest.csv", p)
+        p = p / "manifest.csv"
     manifest = read_image_folder(p) if p.is_dir() else read_manifest(p, skip_bad=skip_bad)
     if not len(manifest):
         raise PlacerecError(f"{p}: no frames to track")
@@ -271,11 +237,11 @@ def open_frames(loc: ImageLocalizer, frames: str | Path, geometry_given: bool, s
     return manifest
 
 
-def image_localizer(loc: Localizer) -> ImageLocalizer:
-    """``loc``, which must see images: a tracker follows a camera's frames (a sensor model answers rows of
-    readings, one by one)."""
+def image_localizer(loc: Localizer, what: str = "tracking") -> ImageLocalizer:
+    """``loc``, which must see images: ``what`` (tracking, serving) takes camera frames (a sensor model
+    answers rows of readings with placerec query or evaluate)."""
     if not isinstance(loc, ImageLocalizer):
-        raise PlacerecError(f"{loc.source}: a model or index of sensor readings, not of images: tracking follows "
+        raise PlacerecError(f"{loc.source}: a model or index of sensor readings, not of images: {what} takes "
                             "camera frames; pass an image index or checkpoint (a sensor model answers rows of "
                             "readings with placerec query or evaluate)")
     return loc

@@ -163,7 +163,7 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
     log.info("adapting on %d drive(s), %d frames (%d drive(s) for validation), pairs from %s", len(train_drives),
              sum(len(d.rows) for d in train_drives), len(val_drives), odo)
     meta_spec = {**asdict(spec), "rules": asdict(spec.rules)}
-    resume_state = _resume(last, out, frames, meta_spec) if resume else None
+    resume_state = _resume(last, out, frames, meta_spec, optim) if resume else None
     net = _adapt_net(spec, optim.seed)
     emb = net.embedder
     n = len(manifest)
@@ -209,7 +209,8 @@ def _check_spec(spec: AdaptSpec, workers: int) -> None:
         raise OptionError("--whiten 0 with --epochs 0 adapts nothing: give --whiten DIM, --epochs N, or both")
 
 
-def _resume(last: Path, out: Path, frames: str | Path, meta_spec: dict[str, Any]) -> dict[str, Any]:
+def _resume(last: Path, out: Path, frames: str | Path, meta_spec: dict[str, Any], optim: OptimConfig
+            ) -> dict[str, Any]:
     """The train state of the adaptation run in ``last``: same settings, same drives."""
     names = {k: f"--{k.replace('_', '-')}" for k in meta_spec}
     names["fine_tune"] = "--epochs (0: no fine-tuning)"
@@ -221,7 +222,7 @@ def _resume(last: Path, out: Path, frames: str | Path, meta_spec: dict[str, Any]
         prev, here = (ck.get("meta") or {}).get("data"), str(Path(frames).resolve())
         return None if prev == here else f"{prev}, not {here}"
 
-    return resumed_state(last, read_checkpoint, changes, data, best=out)
+    return resumed_state(last, read_checkpoint, changes, data, best=out, optim=optim)
 
 
 def _adapt_net(spec: AdaptSpec, seed: int) -> TaskNet:

@@ -1,4 +1,7 @@
-"""TODO docstring."""
+"""What a model starts from: :class:`TrainSpec` (the task, backbone, init, label and input size of a
+run) and :func:`init_embedder` (random, ImageNet, a weights file, or the backbone of a placerec
+checkpoint such as a radial-patch pretext, optionally only its first stages)."""
+
 from __future__ import annotations
 
 import logging

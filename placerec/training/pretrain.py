@@ -72,7 +72,7 @@ def pretrain(
     check_checkpoint_out(out, [unlabelled, *manifest.files, *path_inputs(init)], resume=resume, overwrite=overwrite)
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
     check_loss(loss)
-    resume_state = _resume(out, unlabelled, len(manifest), model, task) if resume else None
+    resume_state = _resume(out, unlabelled, len(manifest), model, task, optim) if resume else None
     from placerec.training.init import TrainSpec, init_embedder
 
     # random, imagenet, a state-dict file or a placerec checkpoint (its backbone), as train --init takes
@@ -96,7 +96,8 @@ def pretrain(
     return out
 
 
-def _resume(out: Path, unlabelled: str | Path, images: int, model: str, task: RadialPatchTask) -> dict[str, Any]:
+def _resume(out: Path, unlabelled: str | Path, images: int, model: str, task: RadialPatchTask, optim: OptimConfig
+            ) -> dict[str, Any]:
     """The train state of the pretext run in ``out`` (:func:`placerec.training.trainer.resumed_state`)."""
     def changes(ck: dict[str, Any]) -> list[str]:
         prev = ck.get("meta") or {}
@@ -113,7 +114,7 @@ def _resume(out: Path, unlabelled: str | Path, images: int, model: str, task: Ra
         same = prev.get("data") == here and prev.get("images") == images
         return None if same else f"{prev.get('data')} ({prev.get('images')} images), not on {here} ({images})"
 
-    return resumed_state(out, read_checkpoint, changes, data)
+    return resumed_state(out, read_checkpoint, changes, data, optim=optim)
 
 
 VAL_SHARE, VAL_MAX = 0.1, 200  # unlabelled images held out to score the pretext (at least 20 images)
@@ -125,10 +126,6 @@ def held_out_images(files: list[Path], seed: int) -> tuple[list[Path], list[Path
     n_val = min(VAL_MAX, int(round(VAL_SHARE * len(files)))) if len(files) >= 20 else 0
     pick = set(np.random.default_rng([seed, 31]).permutation(len(files))[:n_val].tolist())
     return ([f for i, f in enumerate(files) if i not in pick], [f for i, f in enumerate(files) if i in pick])
-
-
-
-
 
 
 def pretext_geometry(geo: CameraGeometry, source: str) -> CameraGeometry:

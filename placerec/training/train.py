@@ -41,12 +41,6 @@ log = logging.getLogger(__name__)
 TASKS = tuple(LABELLED)
 
 
-
-
-
-
-
-
 def _check_spec(spec: TrainSpec, workers: int) -> None:
     """Refuse settings out of range before anything is read."""
     if spec.task not in LABELLED:
@@ -64,7 +58,7 @@ def _check_spec(spec: TrainSpec, workers: int) -> None:
 
 
 def _resume(last: Path, out: Path, spec: TrainSpec, augment_cfg: AugmentConfig | None, manifest_path: str | Path,
-            train_rows: int) -> dict[str, Any]:
+            train_rows: int, optim: OptimConfig) -> dict[str, Any]:
     """The train state of the run in ``last`` (:func:`placerec.training.trainer.resumed_state`): same spec, same
     augmentation as resolved (a measured yaw included), same data."""
     def changes(ck: dict[str, Any]) -> list[str]:
@@ -86,7 +80,7 @@ def _resume(last: Path, out: Path, spec: TrainSpec, augment_cfg: AugmentConfig |
             return None
         return f"{prev.get('data')} ({prev.get('train_rows')} training rows), not on {here} ({train_rows})"
 
-    return resumed_state(last, read_checkpoint, changes, data, best=out)
+    return resumed_state(last, read_checkpoint, changes, data, best=out, optim=optim)
 
 
 def _task_net(spec: TrainSpec, seed: int, task_cls: type[LabelledTask], n_out: int) -> TaskNet:
@@ -166,7 +160,7 @@ def train(
         log.info("a perspective camera has no yaw symmetry: no yaw augmentation")
         augment_cfg = replace(augment_cfg, max_yaw_deg=0.0)
     augment_cfg = resolve_yaw(augment_cfg, manifest, spec.label, tr)
-    resume_state = _resume(last, out, spec, augment_cfg, manifest_path, len(tr)) if resume else None
+    resume_state = _resume(last, out, spec, augment_cfg, manifest_path, len(tr), optim) if resume else None
     net = _task_net(spec, optim.seed, task_cls, targets.n_out)
     emb = net.embedder
     meta = {"spec": asdict(spec), "optim": asdict(optim), "augment": asdict(augment_cfg) if augment_cfg else None,

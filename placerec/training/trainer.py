@@ -196,13 +196,14 @@ def check_resume_optim(path: Path, before: dict[str, Any] | None, now: OptimConf
 
 
 def resumed_state(last: Path, read: Callable[[Path], dict[str, Any]], changes: Callable[[dict[str, Any]], list[str]],
-                  data: Callable[[dict[str, Any]], str | None] | None = None, best: Path | None = None
-                  ) -> dict[str, Any]:
+                  data: Callable[[dict[str, Any]], str | None] | None = None, best: Path | None = None,
+                  optim: OptimConfig | None = None) -> dict[str, Any]:
     """The one ``--resume`` check of every trainer: the train state of the run whose last checkpoint is
     ``last``, after making sure that the file is there (``best``: the run's best file, named when only it
     is left), that ``read`` loads it as a run of this kind, that ``changes(checkpoint)`` (the settings
     that differ, as :func:`settings_diff` words them) is empty and that ``data(checkpoint)`` (how the data
-    differ; None: the same) is None. Each refusal is one line saying what to do instead."""
+    differ; None: the same) is None, and that the optimiser settings the run kept are ``optim``'s
+    (:func:`check_resume_optim`). Each refusal is one line saying what to do instead."""
     if not last.is_file():
         alone = best is not None and best != last and best.exists()
         raise PlacerecError(f"--resume: no {last} to resume" + (
@@ -219,6 +220,8 @@ def resumed_state(last: Path, read: Callable[[Path], dict[str, Any]], changes: C
     other = data(ck) if data is not None else None
     if other:
         raise PlacerecError(f"--resume: {last} was trained on {other}; resume on the same data or drop --resume")
+    if optim is not None:
+        check_resume_optim(last, ck["train_state"].get("optim"), optim)
     return ck["train_state"]
 
 
@@ -252,7 +255,6 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
     start = 0
     best: float | None = None
     if resume_state is not None:
-        check_resume_optim(files.last, resume_state.get("optim"), cfg)
         model.load_state_dict(resume_state["model"])
         opt.load_state_dict(resume_state["optimizer"])
         sched.load_state_dict(resume_state["scheduler"])

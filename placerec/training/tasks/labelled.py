@@ -15,7 +15,7 @@ from torch.utils.data import DataLoader, Dataset
 from placerec.core.errors import PlacerecError
 from placerec.core.workers import make_loader
 from placerec.data.augment import AugmentConfig, augment
-from placerec.data.manifest import Manifest
+from placerec.data.manifest import Manifest, natural_key
 from placerec.data.omni import CameraGeometry, load_cropped, normalise
 from placerec.models.embedder import EmbedderConfig
 from placerec.models.heads import TaskNet
@@ -184,7 +184,7 @@ def class_targets(manifest: Manifest, kind: str, label: str, train: np.ndarray, 
     """Class indices over the places of the training rows (natural order); their centres for answers."""
 
     labels = manifest.labels(label)
-    classes = sorted(set(labels[train].tolist()), key=_natural)
+    classes = sorted(set(labels[train].tolist()), key=natural_key)
     cls_index = {c: i for i, c in enumerate(classes)}
     unknown = sorted({labels[i] for i in val if labels[i] not in cls_index})
     if unknown:
@@ -200,8 +200,4 @@ def class_targets(manifest: Manifest, kind: str, label: str, train: np.ndarray, 
     return Targets(values, {"kind": kind, "label": label, "classes": classes, "class_xy": centres}, len(classes))
 
 
-def _natural(s: str) -> tuple[int, Any]:
-    try:
-        return (0, float(s))
-    except ValueError:
-        return (1, s)
+
