@@ -386,8 +386,8 @@ def test_sensor_cli_train_build_query_evaluate_add(tmp_path):
     assert json.loads((rep / "report.json").read_text())["queries"] == 36
     assert "added 36, now 252" in run("index", "add", idx, man, "--split", "test", "-q")
     assert "has no lidar" in run("query", idx, q, "--sensors", "lidar", code=2)
-    assert "--int8 applies only to image embedders" in run("index", "build", man, "--model", model, "--out", tmp_path / "i2",
-                                             "--int8", code=2)
+    assert "--int8 applies only to image embedders" in run("index", "build", man, "--model", model, "--out",
+                                                          tmp_path / "i2", "--int8", code=2)
     err = run("track", idx, man, code=1)
     assert "not of images" in err and "Traceback" not in err
     # a classify model answers the same manifests directly, with its top classes as candidates
