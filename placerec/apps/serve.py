@@ -45,7 +45,7 @@ class Server:
         self.loc: ImageLocalizer = image_localizer(loc, "serving")
         self.rotations = rotations
         self.rate = rate
-        self.places = Places.of(loc) if track else None
+        self.places = Places.of(self.loc) if track else None
         self.filter = ParticleFilter(self.places, filter_cfg) if self.places is not None else None
 
     def frame(self, path: Path) -> tuple[Any, np.ndarray, dict[str, Any]]:

@@ -309,7 +309,7 @@ def rotated_views(batch: torch.Tensor, n: int, geometry: CameraGeometry | None =
     return views
 
 
-def outputs_of_files(loc: Localizer, files: list[Path], options: EmbedOptions, desc: str
+def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptions, desc: str
                      ) -> tuple[np.ndarray, np.ndarray]:
     """(``loc.outputs`` of each image file ``[Q, ...]``, ``ok [Q]``), batched in this process with no
     cache: the path of outputs that are not one embedding per file (class scores, yaw-searched

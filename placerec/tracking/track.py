@@ -164,7 +164,7 @@ def observe(loc: ImageLocalizer, files: list[Path], n: int, rotations: int = 1, 
     return cands, view, 1000 * (time.perf_counter() - t0) / max(1, len(files))
 
 
-def track(loc: ImageLocalizer, manifest: Manifest, method: str = "filter", filter_cfg: FilterConfig = FilterConfig(),
+def track(loc: Localizer, manifest: Manifest, method: str = "filter", filter_cfg: FilterConfig = FilterConfig(),
           seq_cfg: SeqConfig = SeqConfig(), rate: float = 10.0, use_odometry: bool = True,
           rotations: int = TRACK_ROTATIONS, use_cache: bool = False,
           observed: tuple[Candidates, np.ndarray, float] | None = None) -> list[FrameResult]:
@@ -175,6 +175,7 @@ def track(loc: ImageLocalizer, manifest: Manifest, method: str = "filter", filte
     every reference for ``seqslam``)."""
     if method not in METHODS:
         raise OptionError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+    loc = image_localizer(loc)
     if loc.mode == "regress":
         raise OptionError("tracking needs ranked places: pass an index or a classify checkpoint, not a regressor")
     places = Places.of(loc)
@@ -210,7 +211,7 @@ def track(loc: ImageLocalizer, manifest: Manifest, method: str = "filter", filte
 # --------------------------------------------------------------------------- evaluation of sequences
 
 
-def open_frames(loc: ImageLocalizer, frames: str | Path, geometry_given: bool, skip_bad: bool = False) -> Manifest:
+def open_frames(loc: Localizer, frames: str | Path, geometry_given: bool, skip_bad: bool = False) -> Manifest:
     """The frames' manifest (a CSV, or an image folder in name order); the frames' own
     ``camera.json`` replaces the localizer's geometry unless ``--geometry`` was given."""
     from placerec.data.camera import camera_json, resolve_geometry
@@ -247,7 +248,7 @@ def image_localizer(loc: Localizer, what: str = "tracking") -> ImageLocalizer:
     return loc
 
 
-def evaluate_track(loc: ImageLocalizer, frames: str | Path, method: str = "filter", out_dir: str | Path | None = None,
+def evaluate_track(loc: Localizer, frames: str | Path, method: str = "filter", out_dir: str | Path | None = None,
                    geometry_given: bool = False, fix_radius: float = 0.5, overwrite: bool = False,
                    **kw: Any) -> dict[str, Any]:
     """Track the labelled sequences of ``frames`` and score them (:func:`track_report`); with
@@ -255,6 +256,7 @@ def evaluate_track(loc: ImageLocalizer, frames: str | Path, method: str = "filte
     an earlier report with ``overwrite``)."""
     from placerec.evaluation.report import claim_report
 
+    loc = image_localizer(loc)
     claim_report(out_dir, [frames, loc.source], overwrite)
     manifest = open_frames(loc, frames, geometry_given, loc.options.skip_bad)
     if not manifest.has_xy and loc.label_kind not in manifest.columns:
