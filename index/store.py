@@ -548,8 +548,9 @@ class PlaceIndex:
                     raise PlacerecError(f"index directory not found: {directory}; build one with placerec "
                                         "index build") from None
                 missing = [f for f in FILES if not (directory / f).is_file()]
-                if not any((directory / f).exists() for f in FILES):  # not an index at all: say what it is
-                    raise PlacerecError(f"{directory}: {_not_an_index(directory)}") from None
+                what = None if any((directory / f).exists() for f in FILES) else _not_an_index(directory)
+                if what:  # a data set or a report, not an index at all: say what it is
+                    raise PlacerecError(f"{directory}: {what}") from None
                 raise PlacerecError(f"{directory}: not a complete index directory (missing "
                                     f"{', '.join(missing)}); rebuild it with placerec index build") from None
         meta = check_meta(_parse_meta(meta_text, directory), directory, require)
@@ -766,14 +767,14 @@ def check_writable_index(path: Path) -> None:
                             "delete; move them out first")
 
 
-def _not_an_index(directory: Path) -> str:
-    """What a folder that holds no index file is, and what to do with it instead."""
+def _not_an_index(directory: Path) -> str | None:
+    """What a folder that holds no index file is (a data set, a report), and what to do with it instead."""
     if (directory / "manifest.csv").is_file():
         return (f"a data set, not an index; build one from it: placerec index build {directory / 'manifest.csv'} "
                 "--out INDEX")
     if (directory / "report.json").is_file():
         return "an evaluation report, not an index; pass the index it was made with"
-    return "not an index directory (no index.faiss, references.csv or meta.json); build one with placerec index build"
+    return None
 
 
 def check_out_dir(path: str | Path, inputs: Iterable[str | Path | None] = (), overwrite: bool = False) -> Path:
