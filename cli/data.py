@@ -151,11 +151,9 @@ def synth_warehouse(
     """Render the synthetic omnidirectional warehouse: labelled sweeps, unlabelled drives, continuous drives
     with odometry, manifests."""
     setup(quiet)
-    from placerec.synth.scene import QUERIES, SceneConfig
+    from placerec.synth.scene import SceneConfig
     from placerec.synth.warehouse import render_dataset
 
-    if queries not in QUERIES:
-        raise OptionError(f"--queries must be one of {', '.join(QUERIES)}, got {queries!r}")
     if not 0 <= box_change <= 1:
         raise OptionError(f"--box-change must lie in [0, 1], got {box_change}")
     if min(sweeps, size, rows, cols, aisles) < 1 or size < 32:

@@ -4,6 +4,7 @@ import json
 from dataclasses import replace
 
 import numpy as np
+import pytest
 from conftest import TINY
 from typer.testing import CliRunner
 
@@ -271,3 +272,15 @@ def test_scene_json_and_readme_record_the_query_settings(tmp_path):
     test = [r for r in rows if r["split"] == "test"]
     assert len(test) == 8 and all((out / r["path"]).is_file() for r in test)
     assert "robot" in (out / "README.txt").read_text()
+
+
+def test_a_bad_choice_is_refused_before_anything_is_written(tmp_path):
+    """A --drives or --queries that names no kind of data set was refused only after scene.json (complete
+    false) was written, so the corrected re-run was refused as 'other settings'; now the config refuses it."""
+    from placerec.cli.main import main
+
+    for opt in ("--drives", "--queries"):
+        with pytest.raises(SystemExit) as e:
+            main(["synth", "warehouse", str(tmp_path / "d"), opt, "foo", "--sweeps", "2", "--size", "32", "-q"])
+        assert e.value.code == 2
+        assert not (tmp_path / "d").exists()

@@ -8,9 +8,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from placerec.core.errors import OptionError
 from placerec.data.grid import FOOT, Grid
 
 AXES = {"x": 0, "y": 1, "z": 2}
+
+
+QUERIES = ("robot", "grid")  # the held-out days: robot revisits, or the grid poses again (near-duplicates)
+DRIVES = ("aisle", "uniform")  # the unlabelled images' poses
 
 
 @dataclass(frozen=True)
@@ -97,6 +102,13 @@ class SceneConfig:
     lidar_max_range: float = 100.0  # metres
     lidar_dropout: float = 0.02  # chance that a return is lost
 
+    def __post_init__(self) -> None:
+        # the choices that name a kind of data set, refused before anything is written
+        if self.queries not in QUERIES:
+            raise OptionError(f"--queries must be one of {', '.join(QUERIES)}, got {self.queries!r}")
+        if self.drives not in DRIVES:
+            raise OptionError(f"--drives must be one of {', '.join(DRIVES)}, got {self.drives!r}")
+
     @property
     def width(self) -> float:
         return self.cols * FOOT
@@ -127,7 +139,6 @@ class SceneConfig:
 QUERY_DAY = 2000  # day ids of the held-out query days: QUERY_DAY + sweep (unlabelled drives use 1000 + i)
 
 
-QUERIES = ("robot", "grid")
 
 
 def is_query_day(cfg: SceneConfig, sweep: int) -> bool:

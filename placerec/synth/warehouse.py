@@ -30,7 +30,7 @@ from placerec.core.io import write_json, write_text
 from placerec.data.grid import FOOT, cell_id, cell_index, section_of
 from placerec.data.manifest import write_manifest
 from placerec.synth.cameras import CAMERAS
-from placerec.synth.scene import AXES, BOX_COLOURS, QUERIES, QUERY_DAY, SceneConfig, day_boxes, is_query_day, seeded_rng
+from placerec.synth.scene import AXES, BOX_COLOURS, QUERY_DAY, SceneConfig, day_boxes, is_query_day, seeded_rng
 
 log = logging.getLogger(__name__)
 
@@ -466,8 +466,6 @@ def query_poses(cfg: SceneConfig, sweep: int) -> list[dict[str, object]]:
 def labelled_poses(cfg: SceneConfig, sweeps: int) -> list[dict[str, object]]:
     """One pose per grid point per training sweep, with the noise of that day; the held-out sweeps
     are :func:`query_poses` (``queries="robot"``) or the grid again (``"grid"``)."""
-    if cfg.queries not in QUERIES:
-        raise PlacerecError(f"queries must be one of {', '.join(QUERIES)}, got {cfg.queries!r}")
     grid = cfg.grid()
     out = []
     n_test = n_test_sweeps(sweeps)
@@ -495,7 +493,6 @@ def labelled_poses(cfg: SceneConfig, sweeps: int) -> list[dict[str, object]]:
     return out
 
 
-DRIVES = ("aisle", "uniform")
 
 
 def unlabelled_poses(cfg: SceneConfig, n: int, days: int = 4) -> list[dict[str, object]]:
@@ -509,8 +506,6 @@ def unlabelled_poses(cfg: SceneConfig, n: int, days: int = 4) -> list[dict[str, 
       ``drive_turns`` is taken while turning (any heading) within 1.5 m of the aisle's ends.
     - ``uniform``: positions anywhere in the aisles and any heading.
     """
-    if cfg.drives not in DRIVES:
-        raise PlacerecError(f"drives must be one of {', '.join(DRIVES)}, got {cfg.drives!r}")
     if not 0 <= cfg.drive_turns <= 1 or cfg.drive_yaw_sigma < 0:
         raise PlacerecError("drive_turns must lie in [0, 1] and drive_yaw_sigma be >= 0")
     r = seeded_rng(cfg.seed, 80)
