@@ -264,7 +264,7 @@ def score(loc: Localizer, manifest: Manifest, positives: str, config: dict[str, 
     if loc.mode == "regress" and positives != loc.label_kind:
         log.warning("--positives %s is ignored for a regress model: it answers x,y, not ranked places; see the "
                     "position error", positives)
-    hits, has_pos = _hits(loc, manifest, results, pos, listed, source)
+    hits, has_pos = _hits(loc, manifest, q_xy, results, pos, listed, source)
     vote_labels, vote_truth = _vote_truth(manifest, loc)
     report = summarise(hits=hits, has_pos=has_pos, answers=[r.answer for r in results], vote_truth=vote_truth,
                        q_xy=q_xy, config=config, ranked=loc.mode != "regress")
@@ -278,13 +278,12 @@ def score(loc: Localizer, manifest: Manifest, positives: str, config: dict[str, 
     return Scored(report, manifest, results, hits, has_pos, vote_labels, vote_truth)
 
 
-def _hits(loc: Localizer, manifest: Manifest, results: list[QueryResult], pos: Positives,
+def _hits(loc: Localizer, manifest: Manifest, q_xy: np.ndarray, results: list[QueryResult], pos: Positives,
           listed: list[np.ndarray] | None, source: str) -> tuple[np.ndarray, np.ndarray]:
     """(``hits [Q, K]``, ``has_pos [Q]``) of ranked results under ``pos`` (none for a regressor)."""
     if loc.mode == "regress":
         return np.zeros((len(manifest), 1), bool), np.zeros(len(manifest), bool)
     if pos.kind == "radius":
-        q_xy = manifest.xy()
         hits = hits_by_radius(np.stack([r.xy for r in results]) if results else np.zeros((0, 1, 2)), q_xy, pos.radius)
         return hits, any_within(loc.place_xy, q_xy, pos.radius)
     if listed is not None:

@@ -406,7 +406,8 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
     sensors = _parse_use(loc.model, use, str(path))
     kind = positives or loc.label_kind
     Positives.parse(kind)
-    manifest = read_rows(manifest_path, sensors, skip_bad).split(split)
+    loc.use = sensors
+    manifest = loc.read_manifest(manifest_path, skip_bad).split(split)
     if isinstance(loc, SensorIndex):
         warn_if_queries_are_references(manifest, loc.index.references, str(path))
     loc._kept = (manifest, loc.read(manifest, skip_bad, sensors))  # read once, answered with each case's sensors
