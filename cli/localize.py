@@ -137,7 +137,10 @@ def evaluate(
     track: Annotated[bool, typer.Option("--track", help="QUERY_MANIFEST holds sequences of frames: track them "
                                         "(placerec track) and report per-frame accuracy, error percentiles, "
                                         "first fix, kidnap recovery and a trajectory plot.")] = False,
-    method: Method = "filter", particles: Particles = 1000, length: SeqLength = 10,
+    method: Method = "auto", particles: Particles = 1000, length: SeqLength = 40, velocity: Velocity = "0:2",
+    causal: Annotated[bool, typer.Option("--causal", help="--track with seqslam: score the answers a robot gets "
+                                         "online (windows ending at each frame) instead of the smoothed ones "
+                                         "(windows centred on it).")] = False,
     no_odometry: NoOdometry = False, rate: Rate = 10.0,
     search_params: SearchParams = None,
     split: Split = None,
@@ -146,8 +149,9 @@ def evaluate(
     sensors: UseSensors = None, quiet: Quiet = False,
     compare: Annotated[Optional[str], typer.Option(
         help="Compare preprocessing choices on these queries: KEY=V1,V2[;KEY=...] with KEY model, pooling "
-             "(avg, gem), size (pixels) or geometry (circle|frame|equirect|perspective|catadioptric, '|' between "
-             "values); an index of the same references is built for each (at most 8) and the best is named.")
+             "(avg, gem), photometric (e.g. model,imagenet,standardise,clahe), size (pixels) or geometry "
+             "(circle|frame|equirect|perspective|catadioptric, '|' between values); an index of the same "
+             "references is built for each (at most 8) and the best is named.")
                        ] = None,
 ) -> None:
     """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR (queries cropped
@@ -182,7 +186,7 @@ def evaluate(
                              geometry=parse_geometry(geometry))
         report = evaluate_track(loc, query_manifest, method, out, geometry is not None, overwrite=overwrite,
                                 rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
-                                **_trackers(particles, length, rate))
+                                **_trackers(particles, length, rate, velocity, offline=not causal))
         typer.echo(format_track_summary(report))
         if out is not None:
             typer.echo(f"report: {out}")
@@ -201,8 +205,10 @@ def evaluate(
         typer.echo(f"report: {out}")
 
 
-Method = Annotated[str, typer.Option(help="filter (particle filter over x,y,heading, with odometry where the "
-                                          "manifest has it) or seqslam (sequence matching, no odometry).")]
+Method = Annotated[str, typer.Option(help="auto (the filter where the frames have odometry, else seqslam), filter "
+                                          "(particle filter over x,y,heading) or seqslam (sequence matching, no "
+                                          "odometry: along the route where the references are one, else over "
+                                          "the places).")]
 
 
 TrackRotations = Annotated[Optional[int], typer.Option(
@@ -216,7 +222,11 @@ QueryRotations = Annotated[Optional[int], typer.Option(
 Particles = Annotated[int, typer.Option(min=10, help="Particles of the filter.")]
 
 
-SeqLength = Annotated[int, typer.Option("--length", min=1, help="seqslam: frames matched (L).")]
+SeqLength = Annotated[int, typer.Option("--length", min=1, help="seqslam over places: frames matched (L); along "
+                                                               "a route the matcher keeps its whole past instead.")]
+Velocity = Annotated[str, typer.Option(
+    "--velocity", help="seqslam along a route: slowest and fastest speed, MIN:MAX reference frames per frame "
+                       "(0: standing still; a query driven at half the references' speed is 0.5).")]
 
 
 NoOdometry = Annotated[bool, typer.Option("--no-odometry", help="Ignore odometry columns (speed prior only).")]
@@ -225,12 +235,18 @@ NoOdometry = Annotated[bool, typer.Option("--no-odometry", help="Ignore odometry
 Rate = Annotated[float, typer.Option(min=0.001, help="Frames per second where the manifest has no timestamp.")]
 
 
-def _trackers(particles: int, length: int, rate: float):  # type: ignore[no-untyped-def]
+def _trackers(particles: int, length: int, rate: float, velocity: str = "0:2",  # type: ignore[no-untyped-def]
+              offline: bool = False):
     from placerec.tracking.filter import FilterConfig
     from placerec.tracking.seqmatch import SeqConfig
 
-    return {"filter_cfg": FilterConfig(particles=particles), "seq_cfg": SeqConfig(length=length, rate=rate),
-            "rate": rate}
+    lo, sep, hi = velocity.partition(":")
+    try:
+        ratios = (float(lo), float(hi if sep else lo))
+    except ValueError:
+        raise OptionError(f"--velocity {velocity!r}: expected MIN:MAX reference frames per frame, e.g. 0.5:2") from None
+    return {"filter_cfg": FilterConfig(particles=particles),
+            "seq_cfg": SeqConfig(length=length, rate=rate, ratios=ratios, offline=offline), "rate": rate}
 
 
 @app.command("track")
@@ -239,9 +255,9 @@ def track_cmd(
     target: Annotated[Path, typer.Argument(help="An index directory of images, or a classify checkpoint.")],
     frames: Annotated[Path, typer.Argument(help="Manifest CSV of frames in order (sequence, timestamp and "
                                                 "odometry columns used where present), or an image folder.")],
-    method: Method = "filter", k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
-    rotations: TrackRotations = None, particles: Particles = 1000, length: SeqLength = 10,
-    no_odometry: NoOdometry = False, rate: Rate = 10.0,
+    method: Method = "auto", k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
+    rotations: TrackRotations = None, particles: Particles = 1000, length: SeqLength = 40,
+    velocity: Velocity = "0:2", no_odometry: NoOdometry = False, rate: Rate = 10.0,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per frame.")] = False,
     geometry: QueryGeometry = None, skip_bad: SkipBad = False, bf16: Bf16 = False, backend: Backend = "auto",
     quiet: Quiet = False,
@@ -256,7 +272,7 @@ def track_cmd(
                          geometry=parse_geometry(geometry))
     manifest = open_frames(loc, frames, geometry is not None, skip_bad)
     results = track(loc, manifest, method, rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
-                    **_trackers(particles, length, rate))
+                    **_trackers(particles, length, rate, velocity))
     rows = []
     for r in results:
         if as_json:
@@ -273,8 +289,11 @@ def track_cmd(
 @user_errors
 def serve_cmd(
     target: Annotated[Path, typer.Argument(help="An index directory of images, or a classify checkpoint.")],
-    track: Annotated[bool, typer.Option("--track", help="Keep a particle filter between requests (odometry "
-                                        "dx,dy,dheading in each JSON request).")] = False,
+    track: Annotated[bool, typer.Option("--track", help="Keep a tracker between requests (--method; odometry "
+                                        "dx,dy,dheading in each JSON request for the filter).")] = False,
+    method: Annotated[str, typer.Option(help="With --track: auto (seqslam for an index of a recorded route, "
+                                             "else filter), filter or seqslam.")] = "auto",
+    velocity: Velocity = "0:2", length: SeqLength = 40,
     k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
                                              "with --track, candidates per frame (default 10).")] = None,
     rotations: TrackRotations = None, particles: Particles = 1000, rate: Rate = 10.0,
@@ -285,11 +304,11 @@ def serve_cmd(
     setup(True)
     from placerec.apps.serve import Server
     from placerec.apps.targets import open_localizer
-    from placerec.tracking.filter import FilterConfig
     from placerec.tracking.track import TRACK_ROTATIONS
 
     loc = open_localizer(target, k=k or (10 if track else 5),
                          options=embed_options(0, 1, bf16, True, False, backend), geometry=parse_geometry(geometry))
+    trackers = _trackers(particles, length, rate, velocity)
     srv = Server(loc, track=track, rotations=rotations or (TRACK_ROTATIONS if track else 1), rate=rate,
-                 filter_cfg=FilterConfig(particles=particles))
+                 filter_cfg=trackers["filter_cfg"], method=method, seq_cfg=trackers["seq_cfg"])
     srv.run(sys.stdin, sys.stdout)

@@ -55,6 +55,11 @@ def index_build(
     pooling: Annotated[Optional[str], typer.Option(help="Global pooling, gem or avg (model names only; default gem). "
                                                    "placerec evaluate --compare pooling=avg,gem measures both.")
                        ] = None,
+    photometric: Annotated[Optional[str], typer.Option(
+        help="Brightness and contrast of every input (model names only; kept in meta.json, applied to every "
+             "query): tone steps clahe, gamma, then one of model (the default: the backbone's own mean/std), "
+             "imagenet, standardise (per image), joined by '+', e.g. clahe+imagenet. placerec evaluate "
+             "--compare 'photometric=model,standardise' measures them.")] = None,
     search_params: SearchParams = None,
     geometry: Geometry = None, split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
@@ -73,15 +78,16 @@ def index_build(
     setup(quiet)
     from placerec.apps.targets import build_references
 
-    if pooling is not None and model is not None and model not in ("resnet18", "efficientnet_lite0") \
-            and Path(model).exists():
-        raise OptionError(f"--pooling applies to a model name; {model} is a checkpoint with its own pooling")
+    for flag, v in (("pooling", pooling), ("photometric", photometric)):
+        if v is not None and model is not None and model not in ("resnet18", "efficientnet_lite0") \
+                and Path(model).exists():
+            raise OptionError(f"--{flag} applies to a model name; {model} is a checkpoint with its own {flag}")
     embedder: dict = {"model": model}
     if model is None and features is not None:  # the embedder the features were made with
         from placerec.inference.features import embedder_of
 
         embedder = embedder_of(features)
-    given = {"weights": weights, "input_size": size, "pooling": pooling}
+    given = {"weights": weights, "input_size": size, "pooling": pooling, "photometric": photometric}
     embedder.update({n: v for n, v in given.items() if v is not None})
     idx = build_references(manifest, out, **embedder, factory=factory, label=label,
                            options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend, features),

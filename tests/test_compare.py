@@ -71,6 +71,10 @@ def test_the_rebuild_hint_names_only_flags_index_build_accepts() -> None:
     assert rebuild_flags(ckpt, [built, ckpt]) == "--model emb.pt"  # a checkpoint fixes its pooling and size
     frame = {**built, "variant": "geometry=frame", "geometry": "frame"}
     assert rebuild_flags(frame, [built, frame]).endswith("--geometry frame")
+    tone = {**built, "variant": "photometric=clahe+imagenet", "photometric": "clahe+imagenet"}
+    assert rebuild_flags(tone, [built, tone]).endswith("--photometric clahe+imagenet")
+    tone_ckpt = {**tone, "model": "emb.pt"}
+    assert rebuild_flags(tone_ckpt, [built, tone_ckpt]) == "--model emb.pt"  # a checkpoint keeps its own
 
 
 def test_variants_are_checked_before_anything_is_built(tiny_wh: Path, tmp_path: Path, monkeypatch) -> None:

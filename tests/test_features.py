@@ -206,7 +206,7 @@ def test_timed_input_is_the_batch_preprocessing(tiny_wh, model):
     geo = resolve_geometry(m)
     cfg = model.config
     x, t_load, t_pre = timed_input(m.files[1], geo, cfg)
-    ds = embed_mod.ImageDataset(m.files, geo, cfg.input_size, cfg.mean, cfg.std)
+    ds = embed_mod.ImageDataset(m.files, geo, cfg)
     assert np.array_equal(x.numpy()[0], ds[1][1]) and t_load > 0 and t_pre > 0
 
 

@@ -113,3 +113,32 @@ def test_a_pure_turn_is_odometry():
     m = _motion({"path": "a.jpg", "dheading": 30}, rate=10.0)
     assert (m.frame, m.forward, m.left, m.turn) == ("robot", 0.0, 0.0, 30.0)
     assert _motion({"path": "a.jpg"}, rate=10.0).frame == "none"
+
+
+def test_sequence_matching_server_is_the_causal_tracker_one_frame_at_a_time(drive, tmp_path):
+    """An index of a recorded drive is a route: serve --track (auto) matches along it without odometry,
+    frame by frame exactly as track does in one batch (same references, same headings); a reset forgets."""
+    from placerec.data.manifest import read_manifest, write_manifest
+    from placerec.inference.build import build_index
+    from placerec.tracking.track import track
+
+    seq = drive / "wh" / "sequences"
+    rows = list(csv.DictReader((seq / "manifest.csv").open()))[:30]
+    for r in rows:
+        r["path"] = str(seq / r["path"])
+    write_manifest(tmp_path / "route.csv", rows, list(rows[0].keys()))
+    build_index(tmp_path / "route.csv", tmp_path / "ridx", model="efficientnet_lite0", input_size=96,
+                options=EmbedOptions(workers=0))
+    keep = ["path", "x", "y", "heading", "cell", "sequence", "timestamp"]
+    write_manifest(tmp_path / "frames.csv", [{k: r[k] for k in keep} for r in rows[::2]], keep)
+    loc = open_localizer(tmp_path / "ridx", k=10, options=EmbedOptions(workers=0))
+    srv = Server(loc, track=True, rotations=8)
+    assert srv.method == "seqslam"
+    out = io.StringIO()
+    paths = [r["path"] for r in rows[::2]]
+    srv.run(paths + [json.dumps({"reset": True}), paths[0]], out)
+    got = [json.loads(s) for s in out.getvalue().splitlines()]
+    batch = track(loc, read_manifest(tmp_path / "frames.csv"), rotations=8)
+    assert [g["answer"]["ref"] for g in got[:len(paths)]] == [r.fix.ref for r in batch]
+    assert [g["answer"]["heading"] for g in got[:len(paths)]] == pytest.approx([r.fix.heading for r in batch])
+    assert got[len(paths)] == {"reset": True} and got[-1]["answer"]["lost"]  # after the reset: one frame, lost

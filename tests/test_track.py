@@ -370,3 +370,131 @@ def test_implausible_odometry_steps_are_refused(tmp_path):
     rows = [{"path": f"f{i}.jpg", "dx": v, "dy": 0} for i, v in enumerate(["0", "0.1", "250"])]
     with pytest.raises(PlacerecError, match=r"line 4 \(f2.jpg\): dx moves 250 m"):
         motions(_manifest(tmp_path, rows, ["path", "dx", "dy"]))
+
+
+# --------------------------------------------------------------------------- sequence matching along a route
+
+
+def route_costs(rng, n_ref=150, frames=200, ratio=0.6, start=5):
+    """Costs of ``frames`` query frames against a route of ``n_ref`` references, driven at ``ratio``
+    reference frames per frame: each frame's true reference is a little closer than the rest, three
+    random look-alikes are closer still, the frames from 30% to 50% of the way do not see their true
+    reference at all (the lights were off) and a stretch of references looks unlike everything (moved
+    boxes). Returns the costs, the truth and the blind frames."""
+    truth = np.minimum(np.rint(start + ratio * np.arange(frames)).astype(int), n_ref - 1)
+    c = rng.normal(1.0, 0.1, (frames, n_ref))
+    c[:, 40:60] += 0.3
+    blind = (np.arange(frames) >= 0.3 * frames) & (np.arange(frames) < 0.5 * frames)
+    for t in range(frames):
+        if not blind[t]:
+            c[t, truth[t]] -= 0.35
+        c[t, rng.choice(n_ref, 3, replace=False)] -= 0.45
+    return c, truth, blind
+
+
+def route_matcher(n_ref, cfg=SeqConfig(), segments=None):
+    from placerec.tracking.seqmatch import RouteMatcher
+
+    seg = np.zeros(n_ref, dtype=int) if segments is None else segments
+    return RouteMatcher(np.arange(n_ref), seg, np.array([str(i) for i in range(n_ref)]),
+                        np.c_[np.arange(n_ref) * 0.1, np.zeros(n_ref)], cfg)
+
+
+@pytest.mark.parametrize("ratio", [0.6, 1.6])
+def test_route_matching_holds_the_route_where_single_frames_and_windows_fail(ratio):
+    """Single frames pick a look-alike most of the time; the route matcher, searching the velocity, stays
+    on the route. Through the frames where the true reference is invisible the causal matcher coasts
+    (off by a few references, not at a look-alike); the offline one, seeing both ends, holds it. Fails if
+    the velocity search, the per-reference normalisation or the backward pass is missing."""
+    rng = np.random.default_rng(1)
+    c, truth, blind = route_costs(rng, ratio=ratio, frames=200 if ratio < 1 else 85)
+    ok = lambda refs: np.mean(np.abs(np.array(refs) - truth) <= 3)  # noqa: E731
+    single = ok(c.argmin(1))
+    causal = [route_matcher(c.shape[1]).step(ci) for ci in c[:1]]  # the first frame alone: lost, confidence 0
+    assert causal[0].lost and causal[0].confidence == 0.0
+    m = route_matcher(c.shape[1])
+    causal = [m.step(ci) for ci in c]
+    offline = route_matcher(c.shape[1], SeqConfig(offline=True)).smooth(list(c))
+    assert single < 0.6, single
+    assert ok([f.ref for f in offline]) >= 0.95
+    err = np.abs(np.array([f.ref for f in causal]) - truth)
+    seen = ~blind & (np.arange(len(truth)) >= 10)  # after it has locked on
+    assert (err[seen] <= 3).mean() >= 0.95 and ok([f.ref for f in causal]) >= 0.75
+    assert np.median(err[blind]) <= 10  # coasting, not jumping to look-alikes
+    lost = np.array([f.lost for f in causal])
+    assert ((err > 3) & ~lost)[seen].mean() < 0.03  # where it can see, what it claims it holds
+
+
+def test_route_smoothing_is_the_exact_forward_backward_posterior():
+    """smooth() against a dense-matrix HMM of the same transition (two recorded segments): catches a
+    backward pass that scatters where it should gather, or crosses a segment's end."""
+    rng = np.random.default_rng(4)
+    n = 7
+    m = route_matcher(n, SeqConfig(ratios=(0.0, 0.3)), segments=np.array([0, 0, 0, 0, 1, 1, 1]))
+    v = len(m.vel)
+    trans = np.zeros((v * n, v * n))
+    for s in range(v * n):
+        e = np.zeros((v, n))
+        e.flat[s] = 1.0
+        trans[:, s] = m._mix(m._move(e)).ravel()
+    assert np.allclose(trans.sum(0), 1.0)  # no mass lost at the ends of the segments
+    assert trans.reshape(v, n, v, n)[:, 4:, :, :4].sum() == pytest.approx(m.RELOCALISE * 3 * 4 * v * v / (v * n))
+    costs = rng.normal(1, 0.3, (6, n))
+    probe = route_matcher(n, SeqConfig(ratios=(0.0, 0.3)), segments=np.array([0, 0, 0, 0, 1, 1, 1]))
+    lik = [np.tile(probe.likelihood(c), v) for c in costs]  # states are velocity-major: (v, n) flattened
+    alpha = [np.full(v * n, 1.0 / (v * n)) * lik[0]]
+    alpha[0] /= alpha[0].sum()
+    for t in range(1, len(costs)):
+        a = lik[t] * (trans @ alpha[-1])
+        alpha.append(a / a.sum())
+    beta = [np.ones(v * n)]
+    for t in range(len(costs) - 1, 0, -1):
+        b = trans.T @ (lik[t] * beta[0])
+        beta.insert(0, b / b.max())
+    post = [(a * b) / (a * b).sum() for a, b in zip(alpha, beta)]
+    fixes = m.smooth(list(costs))
+    for p, f in zip(post, fixes):
+        mass = p.reshape(v, n).sum(0)
+        assert f.ref == int(mass.argmax())
+        seg = np.array([0, 0, 0, 0, 1, 1, 1])
+        near = (np.abs(np.arange(n) - f.ref) <= m.SPREAD) & (seg == seg[f.ref])
+        assert f.confidence == pytest.approx(float(mass[near].sum()), rel=1e-4)
+
+
+def test_track_without_odometry_matches_along_a_recorded_route(drive, tmp_path, caplog):
+    """An index of a recorded drive is a route; frames without odometry columns, at twice its speed,
+    are tracked by sequence matching (auto, said in the log), each answer naming its reference, with
+    a heading; and evaluate --track records the method and the velocity range it searched."""
+    import logging
+
+    from placerec.inference.build import build_index
+    from placerec.inference.options import EmbedOptions
+
+    seq = drive / "wh" / "sequences"
+    rows = list(csv.DictReader((seq / "manifest.csv").open()))
+    for r in rows:
+        r["path"] = str(seq / r["path"])
+    ref_rows = rows[:25]  # before the kidnap: one stretch of route
+    write_manifest(tmp_path / "route.csv", ref_rows, list(rows[0].keys()))
+    build_index(tmp_path / "route.csv", tmp_path / "ridx", model="efficientnet_lite0", input_size=96,
+                options=EmbedOptions(workers=0))
+    keep = ["path", "x", "y", "heading", "cell", "sequence", "timestamp"]
+    q = [{k: r[k] for k in keep} for r in ref_rows[::2]]
+    write_manifest(tmp_path / "frames.csv", q, keep)
+    with caplog.at_level(logging.INFO, logger="placerec"):
+        r = CliRunner().invoke(app, ["track", str(tmp_path / "ridx"), str(tmp_path / "frames.csv"), "--json"])
+    assert r.exit_code == 0, r.output
+    lines = [json.loads(s) for s in r.output.strip().splitlines()]
+    refs = [ln["answer"]["ref"] for ln in lines]
+    assert sum(abs(a - 2 * i) <= 1 for i, a in enumerate(refs)) >= len(refs) - 2, refs
+    assert lines[0]["answer"]["lost"] and lines[0]["answer"]["confidence"] == 0
+    assert all(ln["answer"]["heading"] is not None for ln in lines)
+    out = tmp_path / "rep"
+    r = CliRunner().invoke(app, ["evaluate", str(tmp_path / "ridx"), str(tmp_path / "frames.csv"), "--track",
+                                 "--out", str(out), "--velocity", "1:3", "--quiet"])
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((out / "report.json").read_text())["config"]
+    assert cfg["method"] == "seqslam" and cfg["seqslam"]["ratios"] == [1.0, 3.0] and cfg["seqslam"]["offline"]
+    assert cfg["seqslam"]["along"] == "the references' route"
+    r = CliRunner().invoke(app, ["track", str(tmp_path / "ridx"), str(tmp_path / "frames.csv"), "--velocity", "2:1"])
+    assert r.exit_code != 0 and "--velocity" in r.output and "Traceback" not in r.output

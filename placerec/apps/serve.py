@@ -9,11 +9,15 @@ input. A request is an image path, or a JSON object::
     {"reset": true}                                                      # with --track: forget
 
 Without ``--track`` each answer is ``query --json``'s object plus ``ms`` (milliseconds from
-request to answer). With ``--track`` a :class:`~placerec.tracking.track.ParticleFilter` keeps its state
-between requests: the answer is the tracked fix (``placerec track``'s ``answer``) and the single
-image's, motion from the request's ``dx,dy[,dheading]`` (robot frame, metres, degrees) or, without
-them, the speed prior over ``dt`` seconds (default ``1 / --rate``). A bad request (missing or
-corrupt image, bad JSON, bad odometry) is answered with ``{"error": "..."}`` and the loop goes on.
+request to answer). With ``--track`` a tracker keeps its state between requests: the answer is the
+tracked fix (``placerec track``'s ``answer``) and the single image's. The tracker (``--method``):
+``filter``, a :class:`~placerec.tracking.filter.ParticleFilter` moved by the request's
+``dx,dy[,dheading]`` (robot frame, metres, degrees) or, without them, the speed prior over ``dt``
+seconds (default ``1 / --rate``); ``seqslam``, causal sequence matching (along the references' route
+where they are one, :class:`~placerec.tracking.seqmatch.RouteMatcher`, else over the places), which
+needs no odometry; ``auto`` (the default), ``seqslam`` for an index of a recorded route, else ``filter``.
+A bad request (missing or corrupt image, bad JSON, bad odometry) is answered with
+``{"error": "..."}`` and the loop goes on.
 """
 
 from __future__ import annotations
@@ -27,34 +31,81 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from placerec.core.errors import PlacerecError
+from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.io import dumps
 from placerec.data.sequences import MAX_STEP, Motion
 from placerec.inference.embed import timed_input
-from placerec.inference.localizer import ImageLocalizer, Localizer, usable_rotations
+from placerec.inference.localizer import ImageLocalizer, Localizer, best_of_place, usable_rotations
 from placerec.tracking.filter import FilterConfig, ParticleFilter
 from placerec.tracking.places import Places
-from placerec.tracking.track import candidate_headings, candidate_weights, image_localizer, rotated_candidates
+from placerec.tracking.seqmatch import RouteMatcher, SeqConfig, SequenceMatcher
+from placerec.tracking.track import (
+    METHODS,
+    candidate_headings,
+    candidate_weights,
+    compass_heading,
+    image_localizer,
+    place_costs,
+    ref_costs,
+    rotated_candidates,
+    route_of,
+)
 
 
 class Server:
     """Answers requests (see the module docstring) with a loaded localizer."""
 
     def __init__(self, loc: Localizer, track: bool = False, rotations: int = 1, rate: float = 10.0,
-                 filter_cfg: FilterConfig = FilterConfig()) -> None:
+                 filter_cfg: FilterConfig = FilterConfig(), method: str = "auto",
+                 seq_cfg: SeqConfig = SeqConfig()) -> None:
         self.loc: ImageLocalizer = image_localizer(loc, "serving")
         self.rotations = rotations
         self.rate = rate
-        self.places = Places.of(self.loc) if track else None
-        self.filter = ParticleFilter(self.places, filter_cfg) if self.places is not None else None
+        self.places: Places | None = None
+        self.filter: ParticleFilter | RouteMatcher | SequenceMatcher | None = None
+        if not track:
+            return
+        if method not in METHODS:
+            raise OptionError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+        route = route_of(self.loc) if method != "filter" and self.loc.mode == "retrieval" else None
+        self.method = "seqslam" if method == "seqslam" or (method == "auto" and route is not None) else "filter"
+        self.places = Places.of(self.loc, need_xy=not (route is not None and self.method == "seqslam"))
+        if self.method == "filter":
+            self.filter = ParticleFilter(self.places, filter_cfg)
+        elif route is not None:
+            self.filter = RouteMatcher(route[0], route[1], self.places.labels[self.places.ref_place],
+                                       self.loc.place_xy, seq_cfg)
+        else:
+            self.filter = SequenceMatcher(self.places, seq_cfg)
 
-    def frame(self, path: Path) -> tuple[Any, np.ndarray, dict[str, Any]]:
-        """One image's candidates over the rotations, their views, and its single-image answer."""
+    def frame(self, path: Path, n: int | None = None) -> tuple[Any, np.ndarray, dict[str, Any]]:
+        """One image's ``n`` (default k) best candidates over the rotations, their views, and its
+        single-image answer."""
         geo = self.loc.input_geometry([Path(path)])
         self.rotations = usable_rotations(self.rotations, geo)  # as track: a perspective frame as it is
         x, _, _ = timed_input(path, geo, self.loc.model.config)
-        cands, view = rotated_candidates(self.loc, x, self.loc.k, self.rotations)
-        return cands, view, self.loc.answer(cands, 0)[0].to_dict()
+        cands, view = rotated_candidates(self.loc, x, n or self.loc.k, self.rotations)
+        ans = self.loc.answer(cands, 0)[0]
+        ans = self.loc.headed(ans, path, best_of_place(cands.ids[0, : self.loc.k], cands.labels[0, : self.loc.k],
+                                                       ans.label))
+        return cands, view, ans.to_dict()
+
+    def tracked(self, path: Path, req: dict[str, Any]) -> dict[str, Any]:
+        """One frame through the tracker."""
+        assert self.places is not None and self.filter is not None
+        motion = _motion(req, self.rate)
+        if isinstance(self.filter, ParticleFilter):
+            cands, view, single = self.frame(path)
+            xy, w = candidate_weights(self.loc, cands, 0, self.loc.k)
+            heads = candidate_headings(self.places, cands, view, self.rotations)
+            fix = self.filter.step(xy, w, motion, heads[0] if heads is not None else None)
+        else:  # sequence matching: the cost of every reference
+            n_all = len(self.places.ref_place)
+            cands, view, single = self.frame(path, n_all)
+            cost = ref_costs(self.loc, cands, 0, n_all) if isinstance(self.filter, RouteMatcher) else \
+                place_costs(self.loc, cands, 0, self.places)
+            fix = compass_heading(self.loc, self.filter.step(cost, motion.dt), path, cands, 0)
+        return {"query": str(path), "answer": fix.to_dict(), "single": single}
 
     def handle(self, line: str) -> dict[str, Any] | None:
         line = line.strip()
@@ -86,13 +137,7 @@ class Server:
                 _, _, single = self.frame(path)
                 res = {"query": str(path), "answer": single}
             else:
-                motion = _motion(req, self.rate)
-                cands, view, single = self.frame(path)
-                xy, w = candidate_weights(self.loc, cands, 0, self.loc.k)
-                assert self.places is not None
-                heads = candidate_headings(self.places, cands, view, self.rotations)
-                fix = self.filter.step(xy, w, motion, heads[0] if heads is not None else None)
-                res = {"query": str(path), "answer": fix.to_dict(), "single": single}
+                res = self.tracked(path, req)
         except PlacerecError as e:
             return {"error": str(e)}
         res["ms"] = round(1000 * (time.perf_counter() - t0), 3)

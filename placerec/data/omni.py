@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from placerec.core.errors import OptionError, PlacerecError
+from placerec.data.photometric import apply as photometric_apply
 
 CAMERA_MODELS = ("circle", "catadioptric", "frame", "equirect", "perspective")
 """What a frame shows (``camera.json`` ``model``, ``--geometry``):
@@ -574,12 +575,11 @@ def turn_input(image: np.ndarray, geometry: CameraGeometry, angle_deg: float) ->
                           borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
 
 
-def normalise(image: np.ndarray, mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarray:
-    """BGR uint8 ``[H, W, 3]`` -> RGB float32 ``[3, H, W]`` normalised with ``mean``/``std`` (0..1 scale)."""
-    rgb = image[:, :, ::-1].astype(np.float32) * (1.0 / 255.0)
-    rgb -= np.asarray(mean, dtype=np.float32)
-    rgb /= np.asarray(std, dtype=np.float32)
-    return np.ascontiguousarray(rgb.transpose(2, 0, 1))
+def normalise(image: np.ndarray, mean: tuple[float, ...], std: tuple[float, ...],
+              photometric: str = "model") -> np.ndarray:
+    """BGR uint8 ``[H, W, 3]`` -> RGB float32 ``[3, H, W]``: the ``photometric`` spec's tone steps and
+    normalisation (:mod:`placerec.data.photometric`; ``model``: ``mean``/``std``, 0..1 scale)."""
+    return photometric_apply(image, photometric, mean, std)
 
 
 def read_frame(path: str | Path, geometry: CameraGeometry, out_size: int) -> tuple[np.ndarray, CameraGeometry]:
@@ -636,11 +636,11 @@ def load_cropped(path: str | Path, geometry: CameraGeometry, out_size: int) -> n
 
 def load_and_preprocess(
     path: str | Path, geometry: CameraGeometry, out_size: int,
-    mean: tuple[float, ...], std: tuple[float, ...],
+    mean: tuple[float, ...], std: tuple[float, ...], photometric: str = "model",
 ) -> np.ndarray:
     """Read an image file and return the network input ``[3, out_size, out_size]`` float32
-    (``mean``/``std``: the model's, e.g. ``EmbedderConfig.mean``)."""
-    return normalise(load_cropped(path, geometry, out_size), mean, std)
+    (``mean``/``std``/``photometric``: the model's, e.g. ``EmbedderConfig.mean``)."""
+    return normalise(load_cropped(path, geometry, out_size), mean, std, photometric)
 
 
 def rotate_about_centre(image: np.ndarray, angle_deg: float, center: tuple[float, float] | None = None,

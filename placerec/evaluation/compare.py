@@ -2,6 +2,7 @@
 
 The choices that change accuracy and that an index records (so that queries get them too):
 ``model`` (a backbone name or a checkpoint), ``pooling`` (``avg``, ``gem``: backbone names only),
+``photometric`` (brightness and contrast, :mod:`placerec.data.photometric`: backbone names only),
 ``size`` (network input side) and ``geometry`` (camera model and crop: ``circle``, ``frame``,
 ``equirect``, ``perspective``, ``catadioptric``, or numbers). Each variant is the index's own
 settings with the named ones changed; an index of the same references is built for it in a
@@ -22,7 +23,7 @@ from placerec.data.omni import MAX_SIZE
 
 log = logging.getLogger(__name__)
 
-KEYS = ("model", "pooling", "size", "geometry")
+KEYS = ("model", "pooling", "photometric", "size", "geometry")
 MAX_VARIANTS = 8
 
 
@@ -57,6 +58,10 @@ def parse_compare(spec: str) -> dict[str, list[str]]:
             raise OptionError(f"--compare {spec!r}: size values are whole pixels in [32, {MAX_SIZE}]")
         if key == "pooling" and not set(values) <= {"avg", "gem"}:
             raise OptionError(f"--compare {spec!r}: pooling is avg or gem")
+        if key == "photometric":
+            from placerec.data.photometric import canonical
+
+            values = [canonical(v) for v in values]
         out[key] = values
     if not out:
         raise OptionError("--compare needs at least one KEY=V1,V2 (e.g. pooling=avg,gem)")
@@ -87,6 +92,7 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
     meta = index.meta
     rec = meta["model"]
     base = {"model": rec["spec"], "pooling": rec["config"].get("pooling", "gem"),
+            "photometric": rec["config"].get("photometric", "model"),
             "size": str(rec["config"].get("input_size") or ""), "geometry": meta["geometry"].get("model", "circle")}
     weights = rec["config"].get("init")
     rows = []
@@ -107,14 +113,16 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
             named = model in BACKBONES
             kw: dict[str, Any] = {"model": model}
             if named:
-                kw.update(pooling=settings["pooling"], input_size=int(settings["size"]) if settings["size"] else None,
+                kw.update(pooling=settings["pooling"], photometric=settings["photometric"],
+                          input_size=int(settings["size"]) if settings["size"] else None,
                           weights=weights if model == base["model"] and weights not in (None, "") else None)
             idx = Path(tmp) / f"variant{n}"
             log.info("compare: building %s", ", ".join(f"{k_}={settings[k_]}" for k_ in keys))
             built = build_index(refs, idx, label=meta.get("label", "cell"), options=quiet, geometry=geo, **kw)
             if not named:  # a checkpoint's own pooling and size, for the table
                 cfg = built.meta["model"]["config"]
-                settings = {**settings, "pooling": cfg.get("pooling", "gem"), "size": str(cfg.get("input_size") or "")}
+                settings = {**settings, "pooling": cfg.get("pooling", "gem"),
+                            "photometric": cfg.get("photometric", "model"), "size": str(cfg.get("input_size") or "")}
             run(idx, ", ".join(f"{k_}={v}" for k_, v in zip(keys, combo)), settings)
     rows.sort(key=lambda r: (-r["recall"].get("1", 0.0), -(r["accuracy"] if r["accuracy"] == r["accuracy"] else 0.0)))
     for r in rows:  # what the rebuild hint names: the index's own references and a new folder beside it
@@ -141,8 +149,9 @@ def _variants(choices: dict[str, list[str]], base: dict[str, str], recorded: Any
         if model not in BACKBONES and not Path(model).is_file():
             raise OptionError(f"--compare model={model}: neither a backbone ({', '.join(BACKBONES)}) nor a checkpoint "
                               "file")
-        if model not in BACKBONES and (settings["pooling"] != base["pooling"] or settings["size"] != base["size"]):
-            raise OptionError(f"--compare: {model} is a checkpoint; its pooling and input size are fixed (compare "
+        if model not in BACKBONES and any(settings[k_] != base[k_] for k_ in ("pooling", "photometric", "size")):
+            raise OptionError(f"--compare: {model} is a checkpoint; its pooling, photometric and input size are fixed "
+                              "(compare "
                               "them on a backbone name, e.g. model=efficientnet_lite0)")
         geo = _geometry(settings["geometry"], recorded)
         if recorded.width and not isinstance(geo, ModelOnly) and not (
@@ -187,8 +196,9 @@ def _geometry(spec: str, recorded: Any) -> Any:
 
 def format_compare(rows: list[dict[str, Any]]) -> str:
     """A table, best first, and which one is best."""
-    head = ["variant", "model", "pooling", "size", "geometry", "recall@1", "recall@5", "accuracy"]
-    body = [[r["variant"], Path(str(r["model"])).name, r["pooling"], r["size"] or "-", r["geometry"],
+    head = ["variant", "model", "pooling", "photometric", "size", "geometry", "recall@1", "recall@5", "accuracy"]
+    body = [[r["variant"], Path(str(r["model"])).name, r["pooling"], r["photometric"], r["size"] or "-",
+             r["geometry"],
              f"{100 * r['recall'].get('1', float('nan')):.1f}%", f"{100 * r['recall'].get('5', float('nan')):.1f}%",
              f"{100 * r['accuracy']:.1f}%" if r["accuracy"] == r["accuracy"] else "-"] for r in rows]
     widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]
@@ -208,7 +218,7 @@ def _new_dir(index: str | None) -> str:
 
 
 def rebuild_flags(best: dict[str, Any], rows: list[dict[str, Any]]) -> str:
-    """The ``index build`` flags that make ``best``: the model always; pooling and size only for a
+    """The ``index build`` flags that make ``best``: the model always; pooling, size and photometric only for a
     backbone name (a checkpoint fixes its own); the geometry only where it differs from the index's."""
     from placerec.models.registry import BACKBONES
 
@@ -216,6 +226,8 @@ def rebuild_flags(best: dict[str, Any], rows: list[dict[str, Any]]) -> str:
     flags = [f"--model {best['model']}"]
     if best["model"] in BACKBONES:
         flags += [f"--pooling {best['pooling']}"] + ([f"--size {best['size']}"] if best["size"] else [])
+        if best.get("photometric", "model") != "model":
+            flags.append(f"--photometric {best['photometric']}")
     if best["geometry"] != built["geometry"]:
         flags.append(f"--geometry {best['geometry']}")
     return " ".join(flags)

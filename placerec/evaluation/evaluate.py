@@ -275,7 +275,38 @@ def score(loc: Localizer, manifest: Manifest, positives: str, config: dict[str, 
     by_radius = recall_by_radius(results, loc, q_xy) if loc.mode != "regress" else {}
     if by_radius:
         report["recall_radius"] = by_radius
+    heading = heading_errors(manifest, results)
+    if heading:
+        report["heading"] = heading
     return Scored(report, manifest, results, hits, has_pos, vote_labels, vote_truth)
+
+
+def heading_errors(manifest: Manifest, results: list[QueryResult]) -> dict[str, Any] | None:
+    """Median, p95 and share within 5 and 15 degrees of the answers' heading errors, over the queries
+    with a true ``heading`` and a measured one (all answers and those whose place is right within 1 m
+    alike); None where there are none (no ``heading`` column, or no answer measured one)."""
+    from placerec.inference.heading import angle_error
+
+    if "heading" not in manifest.columns:
+        return None
+    truth, est, conf = [], [], []
+    for row, r in zip(manifest.rows, results):
+        h = r.answer.heading
+        try:
+            t = float(row["heading"])
+        except (TypeError, ValueError):
+            continue
+        if h is None or r.answer.heading_relative or not np.isfinite(t):
+            continue
+        truth.append(t)
+        est.append(h)
+        conf.append(r.answer.heading_confidence or 0.0)
+    if not truth:
+        return None
+    e = angle_error(np.array(est), np.array(truth))
+    return {"queries": len(e), "median_deg": float(np.median(e)), "p95_deg": float(np.percentile(e, 95)),
+            "within_5deg": float((e <= 5).mean()), "within_15deg": float((e <= 15).mean()),
+            "mean_confidence": float(np.mean(conf))}
 
 
 def _hits(loc: Localizer, manifest: Manifest, q_xy: np.ndarray, results: list[QueryResult], pos: Positives,
@@ -418,6 +449,11 @@ def format_summary(report: dict[str, Any]) -> str:
     if e["count"]:
         lines.append(f"position error: mean {e['mean_m']:.3f} m  median {e['median_m']:.3f} m  p95 {e['p95_m']:.3f} m  "
                      + "  ".join(f"<={r:g} m: {100 * e[f'within_{r:g}m']:.1f}%" for r in WITHIN_M))
+    h = report.get("heading")
+    if h:
+        lines.append(f"heading error: median {h['median_deg']:.1f} deg  p95 {h['p95_deg']:.1f} deg  "
+                     f"<=5 deg: {100 * h['within_5deg']:.1f}%  <=15 deg: {100 * h['within_15deg']:.1f}% "
+                     f"({h['queries']} queries with a heading)")
     lines.append(f"queries: {report['queries']} ({report['queries_without_positive']} without a positive in the map)")
     lat = report.get("latency") or {}
     if "total" in lat:

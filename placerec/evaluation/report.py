@@ -107,5 +107,5 @@ def _write_report_files(out: Path, scored: Scored, worst: int) -> None:
     write_json(out / "report.json", report)
 
 
-def cell_text(v: float) -> str:
-    return "" if not np.isfinite(v) else f"{v:.4f}"
+def cell_text(v: float | None) -> str:
+    return "" if v is None or not np.isfinite(v) else f"{v:.4f}"

@@ -230,7 +230,8 @@ def probe_batch(model: LoadedModel, n: int) -> torch.Tensor:
     from placerec.data.omni import normalise
 
     imgs = _probe_images(model.config.input_size, n)
-    return torch.from_numpy(np.stack([normalise(im, model.config.mean, model.config.std) for im in imgs]))
+    cfg = model.config
+    return torch.from_numpy(np.stack([normalise(im, cfg.mean, cfg.std, cfg.photometric) for im in imgs]))
 
 
 def _measure(model: LoadedModel, options: EmbedOptions, cands: list[tuple[str, bool]]

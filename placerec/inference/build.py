@@ -70,6 +70,7 @@ def build_index(
     weights: str | None = None,
     input_size: int | None = None,
     pooling: str = "gem",
+    photometric: str | None = None,
     split: str | None = None,
     search_params: str | None = None,
     int8: bool = False,
@@ -85,6 +86,8 @@ def build_index(
         geometry: camera geometry; default ``camera.json`` beside the manifest, else detected.
         weights: weights for a registry name (``random``, ``imagenet`` or a file).
         input_size: network input side for a registry name (checkpoints carry their own).
+        photometric: brightness and contrast treatment of every input for a registry name
+            (:mod:`placerec.data.photometric`; default ``model``; checkpoints carry their own).
         split: only rows of this ``split`` (e.g. ``train``).
         search_params: Faiss search parameters (``nprobe=16``); default: autotuned (see
             :meth:`PlaceIndex.build`).
@@ -102,7 +105,7 @@ def build_index(
     if input_size is not None and not 32 <= input_size <= MAX_SIZE:
         raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
     manifest, label = _references(manifest_path, split, label, options.skip_bad)
-    loaded = load_model(model, weights=weights, input_size=input_size, pooling=pooling)
+    loaded = load_model(model, weights=weights, input_size=input_size, pooling=pooling, photometric=photometric)
     geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
     if rotations is not None and not 1 <= rotations <= MAX_ROTATIONS:
         raise OptionError(f"--rotations must lie in [1, {MAX_ROTATIONS}] (each is a forward pass per query), "
@@ -213,7 +216,8 @@ def int8_embedder(model: LoadedModel, manifest: Manifest, geometry: CameraGeomet
     xs = []
     for i in calib:
         try:
-            xs.append(load_and_preprocess(manifest.files[i], geometry, cfg.input_size, cfg.mean, cfg.std))
+            xs.append(load_and_preprocess(manifest.files[i], geometry, cfg.input_size, cfg.mean, cfg.std,
+                                          cfg.photometric))
         except PlacerecError as e:
             if options.skip_bad:
                 continue  # counted when the references are embedded

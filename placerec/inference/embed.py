@@ -47,20 +47,19 @@ FLUSH_EVERY = 2048  # embedded vectors per appended shard in a long run
 class ImageDataset(Dataset):
     """Preprocessed images: item i -> ``(i, [3, S, S] float32 array or None, error or None)``."""
 
-    def __init__(self, files: Sequence[Path], geometry: CameraGeometry, size: int,
-                 mean: tuple[float, ...], std: tuple[float, ...]) -> None:
+    def __init__(self, files: Sequence[Path], geometry: CameraGeometry, cfg: EmbedderConfig) -> None:
         self.files = list(files)
         self.geometry = geometry
-        self.size = size
-        self.mean = mean
-        self.std = std
+        self.size = cfg.input_size
+        self.mean, self.std, self.photometric = cfg.mean, cfg.std, cfg.photometric
 
     def __len__(self) -> int:
         return len(self.files)
 
     def __getitem__(self, i: int) -> tuple[int, np.ndarray | None, str | None]:
         try:
-            return i, load_and_preprocess(self.files[i], self.geometry, self.size, self.mean, self.std), None
+            return i, load_and_preprocess(self.files[i], self.geometry, self.size, self.mean, self.std,
+                                          self.photometric), None
         except PlacerecError as e:
             return i, None, str(e)
 
@@ -125,7 +124,7 @@ def timed_input(path: str | Path, geometry: CameraGeometry, cfg: EmbedderConfig
     (:func:`~placerec.data.omni.load_cropped_timed`: the same decode and crop as every other path)."""
     crop, t_load, t_crop = load_cropped_timed(path, geometry, cfg.input_size)
     t1 = time.perf_counter()
-    x = torch.from_numpy(normalise(crop, cfg.mean, cfg.std))[None]
+    x = torch.from_numpy(normalise(crop, cfg.mean, cfg.std, cfg.photometric))[None]
     return x, t_load, t_crop + time.perf_counter() - t1
 
 
@@ -255,7 +254,7 @@ def _embed_rows(model: LoadedModel, files: list[Path], todo: np.ndarray, geometr
                 where: Callable[[int], str] | None, desc: str) -> None:
     """Decode and embed the files of rows ``todo`` into ``out`` (``ok`` set), batch by batch."""
     cfg = model.config
-    ds = ImageDataset([files[i] for i in todo], geometry, cfg.input_size, cfg.mean, cfg.std)
+    ds = ImageDataset([files[i] for i in todo], geometry, cfg)
     workers = options.workers if len(todo) >= 4 * options.batch_size else 0
     loader = make_loader(ds, options.batch_size, workers, collate_fn=collate_images)
     prepare_model(model, options)
@@ -351,8 +350,7 @@ def write_features(
         else:
             geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
     else:
-        size = {"input_size": input_size} if input_size is not None else {}  # else load_model's default, as build
-        loaded = load_model(model, weights=weights, pooling=pooling, **size)
+        loaded = load_model(model, weights=weights, pooling=pooling, input_size=input_size)
         geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
     return embed(loaded, manifest.files, geo, replace(options, features=Path(out)), where=manifest.where,
                  desc="embedding")

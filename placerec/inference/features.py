@@ -313,7 +313,7 @@ def _lock(path: Path) -> Any:
 
 
 def embedder_of(path: str | Path) -> dict[str, Any]:
-    """``build_index`` keywords (model, weights, input_size, pooling) that rebuild the embedder a
+    """``build_index`` keywords (model, weights, input_size, pooling, photometric) that rebuild the embedder a
     features folder was made with, so ``index build --features F`` needs no ``--model``."""
     from placerec.models.registry import BACKBONES
 
@@ -325,7 +325,8 @@ def embedder_of(path: str | Path) -> dict[str, Any]:
         return {"model": source}
     init = str(cfg.get("init", "random"))
     return {"model": source, "weights": init[len("file:"):] if init.startswith("file:") else init,
-            "input_size": cfg.get("input_size"), "pooling": cfg.get("pooling", "gem")}
+            "input_size": cfg.get("input_size"), "pooling": cfg.get("pooling", "gem"),
+            "photometric": cfg.get("photometric", "model")}
 
 
 def _read_header(path: Path) -> dict[str, Any]:

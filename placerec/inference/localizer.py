@@ -43,7 +43,7 @@ from placerec.models.embedder import LoadedModel
 
 log = logging.getLogger(__name__)
 
-STAGES = ("load", "preprocess", "embed", "search", "vote")
+STAGES = ("load", "preprocess", "embed", "search", "vote", "heading")
 
 
 @dataclass(frozen=True)
@@ -205,13 +205,69 @@ class ImageLocalizer(Localizer):
             if not ok.any():
                 raise PlacerecError(f"none of the {len(files)} query image(s) could be used (see the warnings)")
             out, files = out[ok], [f for f, good in zip(files, ok) if good]
-        return self.results(out, [str(p) for p in files], n)
+        return self.with_headings(self.results(out, [str(p) for p in files], n))
 
     def locate(self, manifest: Manifest, n: int | None = None, skip_bad: bool = False,
                use_cache: bool = False) -> tuple[list[QueryResult], np.ndarray]:
         files = list(manifest.files)
         out, ok = self.outputs_for_files(files, desc="embedding queries", skip_bad=skip_bad, use_cache=use_cache)
-        return self.results(out[ok], [str(f) for f, good in zip(files, ok) if good], n), ok
+        return self.with_headings(self.results(out[ok], [str(f) for f, good in zip(files, ok) if good], n)), ok
+
+    def reference_image(self, ref: int) -> tuple[str, float | None, CameraGeometry] | None:
+        """(image file, heading or None, geometry) of reference ``ref``, or None where there are no
+        reference images (a classifier)."""
+        return None
+
+    def heading_reference(self, result: QueryResult) -> int | None:
+        """The reference the heading of ``result`` is measured against (:func:`best_of_place`)."""
+        return best_of_place(result.ids[: self.k], result.labels[: self.k], result.answer.label)
+
+    def measure_heading(self, query: str | Path, ref: int) -> Any:
+        """The :class:`~placerec.inference.heading.Heading` of the image ``query`` against reference ``ref``,
+        or None where it cannot be measured (no yaw symmetry, no reference images, an unreadable one:
+        warned once)."""
+        from placerec.inference import heading as compass
+
+        src = self.reference_image(ref) if self.geometry.yaw != "none" else None
+        if src is None:
+            return None
+        try:
+            q = compass.read_polar(str(query), self.input_geometry([Path(query)]))
+            r = self._reference_polar(src[0], src[2])
+        except PlacerecError as e:
+            if not getattr(self, "_heading_warned", False):
+                log.warning("no heading: %s", e)
+                self._heading_warned = True
+            return None
+        return None if q is None or r is None else compass.heading_of(src[1], *compass.relative_yaw(q, r))
+
+    def with_headings(self, results: list[QueryResult]) -> list[QueryResult]:
+        """``results`` with the heading of each answer measured against its reference
+        (:meth:`heading_reference`, :mod:`placerec.inference.heading`); left None where it cannot be."""
+        for res in results:
+            res.answer = self.headed(res.answer, res.query, self.heading_reference(res))
+        return results
+
+    def headed(self, answer: Answer, query: str | Path, ref: int | None) -> Answer:
+        """``answer`` with the heading of the image ``query`` against reference ``ref`` (as it is where
+        there is none)."""
+        from dataclasses import replace
+
+        h = self.measure_heading(query, ref) if ref is not None else None
+        if h is None:
+            return answer
+        return replace(answer, heading=h.heading, heading_confidence=h.confidence, heading_relative=h.relative)
+
+    def _reference_polar(self, path: str, geometry: CameraGeometry) -> np.ndarray | None:
+        """:func:`~placerec.inference.heading.read_polar` of a reference, the last 512 kept."""
+        from placerec.inference import heading as compass
+
+        cache: dict[str, np.ndarray | None] = self.__dict__.setdefault("_polar_cache", {})
+        if path not in cache:
+            if len(cache) >= 512:
+                cache.pop(next(iter(cache)))
+            cache[path] = compass.read_polar(path, geometry)
+        return cache[path]
 
     def locate_timed(self, manifest: Manifest, i: int) -> QueryResult:
         return self.query_timed(manifest.files[i])
@@ -234,8 +290,11 @@ class ImageLocalizer(Localizer):
         t4 = time.perf_counter()
         ans, nbs = self.answer(c, 0)
         t5 = time.perf_counter()
-        return QueryResult(str(path), ans, c.ids[0], c.scores[0], c.labels[0], c.xy[0], nbs,
-                           dict(zip(STAGES, (t_load, t_pre, t3 - t2, t4 - t3, t5 - t4))), key=self.result_key)
+        res = QueryResult(str(path), ans, c.ids[0], c.scores[0], c.labels[0], c.xy[0], nbs,
+                          dict(zip(STAGES, (t_load, t_pre, t3 - t2, t4 - t3, t5 - t4))), key=self.result_key)
+        self.with_headings([res])
+        res.timings["heading"] = time.perf_counter() - t5
+        return res
 
 
 def merge_candidates(per_view: list[Candidates], n: int, lower_is_better: bool) -> tuple[Candidates, np.ndarray]:
@@ -279,6 +338,14 @@ def usable_rotations(rotations: int, geometry: CameraGeometry) -> int:
     return rotations
 
 
+def best_of_place(ids: np.ndarray, labels: np.ndarray, label: str | None) -> int | None:
+    """The best-ranked candidate id of place ``label`` (the first where none names it); None without any."""
+    ok = [(int(i), lab) for i, lab in zip(ids, labels) if i >= 0]
+    if not ok:
+        return None
+    return next((i for i, lab in ok if lab == label), ok[0][0])
+
+
 def rotated_views(batch: torch.Tensor, n: int, geometry: CameraGeometry | None = None) -> list[torch.Tensor]:
     """The batch turned by 0, 360/n, 2*360/n, ... degrees of yaw (test-time yaw averaging: a heading
     change alone should not change the place): rotated about the image centre (circle models),
@@ -320,7 +387,7 @@ def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptio
     from placerec.inference.embed import ImageDataset, collate_images
 
     cfg = loc.model.config
-    ds = ImageDataset(files, loc.input_geometry(files), cfg.input_size, cfg.mean, cfg.std)
+    ds = ImageDataset(files, loc.input_geometry(files), cfg)
     dl = DataLoader(ds, batch_size=options.batch_size, collate_fn=collate_images, num_workers=0)
     out: np.ndarray | None = None
     ok = np.zeros(len(files), dtype=bool)

@@ -137,6 +137,16 @@ class IndexLocalizer(ImageLocalizer):
         ids, dist = cands.ids[i, : self.k], cands.scores[i, : self.k]
         return vote(ids, dist, self.labels, self.xy, self.weighting, self.threshold), self.neighbors(ids, dist)
 
+    def reference_image(self, ref: int) -> tuple[str, float | None, CameraGeometry] | None:
+        row = self.index.references[ref]
+        try:
+            h: float | None = float(row["heading"]) if str(row.get("heading", "")).strip() else None
+        except ValueError:
+            h = None
+        if "_ref_geometry" not in self.__dict__:
+            self._ref_geometry = CameraGeometry.from_dict(self.index.meta["geometry"])
+        return str(row["path"]), h, self._ref_geometry
+
     def neighbors(self, ids: np.ndarray, dist: np.ndarray) -> list[dict[str, Any]]:
         out = []
         for rank, (i, d) in enumerate(zip(ids, dist)):

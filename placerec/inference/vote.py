@@ -25,6 +25,10 @@ class Answer:
         confidence: the winner's share of the vote weight, 0..1.
         unknown: True when the nearest neighbour is farther than the threshold (or none).
         votes: total weight per label, for inspection.
+        heading: the robot's heading, degrees counter-clockwise from +y (:mod:`placerec.inference.heading`;
+            None where it cannot be measured: a perspective camera, a classifier, no reference image).
+        heading_confidence: normalised correlation of the aligned polar images, 0..1 (None with no heading).
+        heading_relative: the reference had no heading: ``heading`` is the turn relative to it.
     """
 
     label: str | None
@@ -33,6 +37,9 @@ class Answer:
     confidence: float
     unknown: bool
     votes: dict[str, float] = field(default_factory=dict)
+    heading: float | None = None
+    heading_confidence: float | None = None
+    heading_relative: bool = False
 
     def to_dict(self) -> dict[str, object]:
         d = asdict(self)
@@ -40,6 +47,8 @@ class Answer:
         for k in ("x", "y"):
             if not np.isfinite(d[k]):
                 d[k] = None
+        if not d["heading_relative"]:
+            d.pop("heading_relative")
         return d
 
 

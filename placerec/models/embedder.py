@@ -24,6 +24,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from placerec.core.errors import OptionError, PlacerecError
+from placerec.data.photometric import DEFAULT as photometric_default
+from placerec.data.photometric import canonical as canonical_photometric
 from placerec.models.base import Backbone
 from placerec.models.pooling import POOLINGS
 from placerec.models.registry import BACKBONES, backbone_spec, create_backbone, load_strict
@@ -47,6 +49,8 @@ class EmbedderConfig:
         seed: seed of the random initialisation.
         prenorm: L2-normalise the pooled features before the projection (a whitening projection
             fitted by ``placerec adapt``).
+        photometric: the brightness and contrast treatment of its input
+            (:mod:`placerec.data.photometric`; ``model``: ``mean``/``std`` alone).
     """
 
     backbone: str = "resnet18"
@@ -58,9 +62,11 @@ class EmbedderConfig:
     std: tuple[float, ...] = ()
     seed: int = 0
     prenorm: bool = False
+    photometric: str = photometric_default
 
     def __post_init__(self) -> None:
         """Unset (0 / empty) ``input_size``, ``mean``, ``std``: the backbone's registry spec decides."""
+        object.__setattr__(self, "photometric", canonical_photometric(self.photometric))
         if not (self.input_size and self.mean and self.std):
             spec = backbone_spec(self.backbone)
             object.__setattr__(self, "input_size", self.input_size or spec.input_size)
@@ -115,6 +121,8 @@ def state_digest(config: EmbedderConfig, state: dict[str, torch.Tensor]) -> str:
     cfg.pop("init", None)  # provenance, not behaviour
     if not cfg.get("prenorm"):
         cfg.pop("prenorm", None)  # added later: digests of earlier embedders stay as they were
+    if cfg.get("photometric") == photometric_default:
+        cfg.pop("photometric", None)  # likewise
     h.update(json.dumps(cfg, sort_keys=True).encode())
     for k in sorted(state):
         t = state[k].detach().cpu().contiguous()
@@ -153,12 +161,14 @@ def build_embedder(
     proj_dim: int | None = None,
     input_size: int | None = None,
     seed: int = 0,
+    photometric: str = photometric_default,
 ) -> Embedder:
     """A fresh embedder from the registry.
 
     Args:
         weights: ``random``, ``imagenet`` or a state-dict file; default ``imagenet`` where
             the weights are bundled (EfficientNet-Lite0), else ``random``.
+        photometric: its input's brightness and contrast treatment (:mod:`placerec.data.photometric`).
     """
     spec = backbone_spec(name)
     if weights is None:
@@ -166,7 +176,7 @@ def build_embedder(
     backbone = create_backbone(name, weights, seed)
     init = weights if weights in ("random", "imagenet") else f"file:{Path(weights).resolve()}"
     cfg = EmbedderConfig(backbone=name, init=init, pooling=pooling, proj_dim=proj_dim,
-                         input_size=input_size or 0, seed=seed)
+                         input_size=input_size or 0, seed=seed, photometric=photometric)
     return Embedder(cfg, backbone)
 
 
@@ -217,10 +227,13 @@ def embedder_from_checkpoint(ckpt: dict[str, Any], source: str) -> Embedder:
 
 
 def load_model(model: str, weights: str | None = None, pooling: str = "gem", proj_dim: int | None = None,
-               input_size: int | None = None, seed: int = 0) -> LoadedModel:
-    """An embedder from a registry name or a checkpoint file, in eval mode, with its digest."""
+               input_size: int | None = None, seed: int = 0, photometric: str | None = None) -> LoadedModel:
+    """An embedder from a registry name or a checkpoint file, in eval mode, with its digest.
+    ``photometric``: for a name, its input treatment (default ``model``); a checkpoint keeps its own
+    (another is refused: its weights learnt from inputs treated that way)."""
     if model in BACKBONES:
-        emb = build_embedder(model, weights, pooling=pooling, proj_dim=proj_dim, input_size=input_size, seed=seed)
+        emb = build_embedder(model, weights, pooling=pooling, proj_dim=proj_dim, input_size=input_size, seed=seed,
+                             photometric=photometric or photometric_default)
         ckpt = None
         rebuild = model
     else:
@@ -233,6 +246,9 @@ def load_model(model: str, weights: str | None = None, pooling: str = "gem", pro
         if input_size is not None and input_size != emb.config.input_size:
             raise OptionError(f"--size {input_size}: {path} is a checkpoint trained at {emb.config.input_size} px, "
                               "the size it embeds at; drop --size (or train at that size)")
+        if photometric is not None and canonical_photometric(photometric) != emb.config.photometric:
+            raise OptionError(f"--photometric {photometric}: {path} is a checkpoint trained on "
+                              f"{emb.config.photometric!r} inputs, which it keeps; drop --photometric")
         rebuild = str(path.resolve())
     emb.eval()
     digest = state_digest(emb.config, emb.state_dict())
@@ -252,7 +268,7 @@ def load_recorded_model(record: dict[str, Any], source: str) -> LoadedModel:
         init = cfg.init
         weights = init[len("file:"):] if init.startswith("file:") else init
         model = load_model(rebuild, weights=weights, pooling=cfg.pooling, proj_dim=cfg.proj_dim,
-                           input_size=cfg.input_size, seed=cfg.seed)
+                           input_size=cfg.input_size, seed=cfg.seed, photometric=cfg.photometric)
     else:
         model = load_model(rebuild)
     if model.digest != record["digest"]:

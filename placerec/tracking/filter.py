@@ -190,9 +190,11 @@ class ParticleFilter:
         mass = float(ws.sum())
         x, y = (self.p[sel, :2] * ws[:, None]).sum(0) / max(mass, 1e-12)
         hr = np.radians(self.p[sel, 2])
-        heading = float(np.degrees(np.arctan2((np.sin(hr) * ws).sum(), (np.cos(hr) * ws).sum())) % 360)
+        s, c = (np.sin(hr) * ws).sum(), (np.cos(hr) * ws).sum()
+        heading = float(np.degrees(np.arctan2(s, c)) % 360)
+        spread = float(np.hypot(s, c) / max(mass, 1e-12))  # mean resultant length: 1 = the cluster agrees
         lab = str(self.places.labels[self.places.nearest(x, y)])
-        return Fix(lab, float(x), float(y), mass, mass < self.cfg.lost_below, heading)
+        return Fix(lab, float(x), float(y), mass, mass < self.cfg.lost_below, heading, spread)
 
     def step(self, cand_xy: np.ndarray, cand_w: np.ndarray, motion: Motion,
              cand_heading: np.ndarray | None = None) -> Fix:

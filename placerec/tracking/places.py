@@ -23,10 +23,12 @@ class Places:
     ref_heading: np.ndarray | None = None  # [N] degrees, where the references have a heading column
 
     @classmethod
-    def of(cls, loc: ImageLocalizer) -> Places:
+    def of(cls, loc: ImageLocalizer, need_xy: bool = True) -> Places:
+        """The localizer's places; ``need_xy=False`` (a route matcher, which needs only the references'
+        order) lets places without x,y through, at NaN."""
         labels = np.asarray(loc.place_labels(loc.label_kind)).astype(str)
         xy = np.asarray(loc.place_xy, dtype=np.float64)
-        if not np.isfinite(xy).all():
+        if need_xy and not np.isfinite(xy).all():
             raise PlacerecError("tracking needs x,y positions for every reference (or class); the index or "
                                 "checkpoint has places without them: rebuild it from a manifest with x,y columns")
         names, inv = np.unique(labels, return_inverse=True)
@@ -58,10 +60,14 @@ class Fix:
     confidence: float
     lost: bool
     heading: float | None = None
+    heading_confidence: float | None = None
+    ref: int | None = None  # the reference a route matcher matched (its row in the index)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        for k in ("x", "y", "heading", "confidence"):
+        if d["ref"] is None:
+            d.pop("ref")
+        for k in ("x", "y", "heading", "heading_confidence", "confidence"):
             if d[k] is not None and not np.isfinite(d[k]):
                 d[k] = None
         return d

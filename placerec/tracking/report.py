@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from placerec.data.manifest import Manifest
+from placerec.data.manifest import Manifest, is_number
 from placerec.data.sequences import kidnap_frames
 from placerec.tracking.places import FrameResult
 
@@ -42,6 +42,7 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
     seqs = [r.sequence for r in results]
     after, first_fix, recover, seq_pos = _fixes(fixed, seqs, kidnap_frames(manifest, order))
     tms = np.array([r.track_ms for r in results])
+    head_err = _heading_error(results, manifest, order)
 
     report = {
         "config": config or {},
@@ -53,14 +54,18 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
             "accuracy": float(correct.mean()) if len(results) else 0.0,
             "accuracy_after_first_fix": float(correct[after].mean()) if after.any() else None,
             "within_fix_radius": float(near.mean()) if len(results) else 0.0,
+            "fixed": float(fixed.mean()) if len(results) else 0.0,  # within it and not lost: what it claims
             "lost": float(lost.mean()) if len(results) else 0.0,
             "error_m": _pct(err),
             "error_after_first_fix_m": _pct(err[after]),
+            "heading_error_deg": _pct(head_err) if head_err is not None else None,
         },
         "single_image": {
             "accuracy": float((s_lab == truth_lab).mean()) if len(results) else 0.0,
             "accuracy_after_first_fix": float((s_lab == truth_lab)[after].mean()) if after.any() else None,
             "error_m": _pct(s_err),
+            "within_fix_radius": float(((s_err <= fix_radius) if manifest.has_xy else s_lab == truth_lab).mean())
+            if len(results) else 0.0,
         },
         "first_fix_frame": first_fix,
         "kidnaps": recover,
@@ -71,6 +76,18 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
                     "single": single, "err": err, "s_err": s_err, "lost": lost, "correct": correct},
     }
     return report
+
+
+def _heading_error(results: list[FrameResult], manifest: Manifest, order: np.ndarray) -> np.ndarray | None:
+    """Degrees between each frame's tracked heading and the manifest's ``heading`` (NaN where either is
+    missing); None without a ``heading`` column."""
+    from placerec.inference.heading import angle_error
+
+    if "heading" not in manifest.columns:
+        return None
+    truth = np.array([float(v) if is_number(v) else np.nan for v in manifest.column("heading")[order]])
+    est = np.array([np.nan if r.fix.heading is None else r.fix.heading for r in results], dtype=np.float64)
+    return angle_error(est, truth)
 
 
 def _pct(e: np.ndarray) -> dict[str, float | None]:
@@ -124,7 +141,9 @@ def write_track_report(out_dir: str | Path, report: dict[str, Any], results: lis
             rows.append({"sequence": r.sequence, "frame": int(a["seq_pos"][j]), "query": r.query,
                          "true_label": a["truth_lab"][j],
                          "x": _f(a["truth_xy"][j, 0]), "y": _f(a["truth_xy"][j, 1]), "label": f.label or "",
-                         "est_x": _f(f.x), "est_y": _f(f.y), "confidence": _f(f.confidence), "lost": int(f.lost),
+                         "est_x": _f(f.x), "est_y": _f(f.y), "est_heading": _f(f.heading),
+                         "heading_confidence": _f(f.heading_confidence), "confidence": _f(f.confidence),
+                         "lost": int(f.lost),
                          "error_m": _f(a["err"][j]), "single_label": r.single.get("label") or "",
                          "single_error_m": _f(a["s_err"][j]), "track_ms": f"{r.track_ms:.4f}"})
         write_manifest(tmp / "frames.csv", rows, list(rows[0].keys()) if rows else ["frame"])
@@ -156,7 +175,10 @@ def format_track_summary(report: dict[str, Any]) -> str:
         f"{pc(s['accuracy_after_first_fix']):>14s}",
         f"{'error p50 / p95 (m)':26s}{m(t['error_m']['p50']) + ' / ' + m(t['error_m']['p95']):>10s}"
         f"{m(s['error_m']['p50']) + ' / ' + m(s['error_m']['p95']):>14s}",
-        f"within {report['fix_radius_m']:g} m: {pc(t['within_fix_radius'])}; lost: {pc(t['lost'])}",
+        f"{'within ' + format(report['fix_radius_m'], 'g') + ' m':26s}{pc(t['within_fix_radius']):>10s}"
+        f"{pc(s.get('within_fix_radius')):>14s}",
+        f"fixed (within it, not lost): {pc(t.get('fixed'))}; lost: {pc(t['lost'])}; "
+        f"method {report.get('config', {}).get('method', '?')}",
         "first fix (frames): " + (", ".join("never" if v is None else str(v) for v in fixes) or "n/a"),
         "kidnap recovery (frames): " + (", ".join("never" if v is None else str(v) for v in rec) or "no kidnaps"),
         f"tracker {m(report['latency_ms']['track_p50'])} ms per frame (p50), "

@@ -39,16 +39,23 @@ import numpy as np
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.manifest import Manifest
 from placerec.data.sequences import Motion, motions, odometry_source, sequences_of
-from placerec.inference.localizer import Candidates, ImageLocalizer, Localizer, merge_candidates, usable_rotations
+from placerec.inference.localizer import (
+    Candidates,
+    ImageLocalizer,
+    Localizer,
+    best_of_place,
+    merge_candidates,
+    usable_rotations,
+)
 from placerec.inference.vote import vote_weights
 from placerec.tracking.filter import FilterConfig, ParticleFilter
-from placerec.tracking.places import FrameResult, Places
+from placerec.tracking.places import Fix, FrameResult, Places
 from placerec.tracking.report import track_report, write_track_report
-from placerec.tracking.seqmatch import SeqConfig, SequenceMatcher
+from placerec.tracking.seqmatch import RouteMatcher, SeqConfig, SequenceMatcher
 
 log = logging.getLogger(__name__)
 
-METHODS = ("filter", "seqslam")
+METHODS = ("auto", "filter", "seqslam")
 # yaw rotations each frame is matched at: 8 (45 degree steps) keep the candidates useful while the
 # robot turns; 4 let a turn at an aisle's end lock the filter onto a look-alike place for a dozen
 # frames in one of two demo runs (p95 error 4.8 m against 0.22 m with 8; docs/RESULTS.md §4)
@@ -151,7 +158,7 @@ def observe(loc: ImageLocalizer, files: list[Path], n: int, rotations: int = 1, 
         from placerec.inference.embed import ImageDataset, collate_images
 
         cfg = loc.model.config
-        dl = DataLoader(ImageDataset(files, loc.geometry, cfg.input_size, cfg.mean, cfg.std),
+        dl = DataLoader(ImageDataset(files, loc.geometry, cfg),
                         batch_size=loc.options.batch_size, collate_fn=collate_images, num_workers=0)
         parts = []
         for _idx, batch, errors in progress.track(dl, desc=f"embedding frames x {rotations} rotations"):
@@ -164,48 +171,120 @@ def observe(loc: ImageLocalizer, files: list[Path], n: int, rotations: int = 1, 
     return cands, view, 1000 * (time.perf_counter() - t0) / max(1, len(files))
 
 
-def track(loc: Localizer, manifest: Manifest, method: str = "filter", filter_cfg: FilterConfig = FilterConfig(),
+def route_of(loc: ImageLocalizer) -> tuple[np.ndarray, np.ndarray] | None:
+    """Reference ids in route order and the recorded sequence of each, where an index's references were
+    recorded as a route (a ``sequence``, ``timestamp`` or ``frame`` column: in each sequence, in file
+    order, as :func:`~placerec.data.sequences.sequences_of` reads a drive); None for a grid of places."""
+    index = getattr(loc, "index", None)
+    if index is None or not {"sequence", "timestamp", "frame"} & set(index.columns):
+        return None
+    names = index.column("sequence") if "sequence" in index.columns else np.full(len(index.references), "")
+    groups = list(dict.fromkeys(names.tolist()))
+    order = np.concatenate([np.flatnonzero(names == g) for g in groups])
+    return order, names[order].astype(str)
+
+
+def choose_method(method: str, manifest: Manifest, use_odometry: bool) -> str:
+    """``auto``: the particle filter where the frames carry odometry (and it is used), else sequence
+    matching (a filter without odometry has only a speed prior to hold it, and loses real routes)."""
+    if method not in METHODS:
+        raise OptionError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+    if method != "auto":
+        return method
+    odo = use_odometry and odometry_source(manifest.columns) != "none"
+    log.info("tracking with %s", "the particle filter (the frames have odometry)" if odo else
+             "sequence matching (seqslam): the frames have no odometry" + ("" if use_odometry else " in use"))
+    return "filter" if odo else "seqslam"
+
+
+def compass_heading(loc: ImageLocalizer, fix: Fix, frame: Path, cands: Candidates, i: int) -> Fix:
+    """``fix`` with the heading of ``frame`` against the reference it names (a route match's own, else
+    the best-ranked candidate of its place), measured by the compass (:mod:`placerec.inference.heading`)."""
+    from dataclasses import replace
+
+    ref = fix.ref if fix.ref is not None else best_of_place(cands.ids[i], cands.labels[i], fix.label)
+    h = loc.measure_heading(frame, ref) if ref is not None else None
+    return fix if h is None else replace(fix, heading=h.heading, heading_confidence=h.confidence)
+
+
+def ref_costs(loc: ImageLocalizer, cands: Candidates, i: int, n: int) -> np.ndarray:
+    """``[n]`` cost of every reference id for query ``i`` (L2 distance; inf where not a candidate)."""
+    cost = np.full(n, np.inf)
+    ids = cands.ids[i]
+    ok = ids >= 0
+    cost[ids[ok]] = np.sqrt(np.maximum(cands.scores[i][ok], 0))
+    return cost
+
+
+def track(loc: Localizer, manifest: Manifest, method: str = "auto", filter_cfg: FilterConfig = FilterConfig(),
           seq_cfg: SeqConfig = SeqConfig(), rate: float = 10.0, use_odometry: bool = True,
           rotations: int = TRACK_ROTATIONS, use_cache: bool = False,
           observed: tuple[Candidates, np.ndarray, float] | None = None) -> list[FrameResult]:
     """Track every sequence of ``manifest`` with ``loc``'s candidates; one result per row, in the
     manifest's order of sequences and time (:func:`row_order`). ``single`` is the one-image
-    answer of the same (rotation-merged) candidates. ``observed``: :func:`observe`'s result for
-    these frames, to compare trackers without embedding again (it needs enough candidates:
-    every reference for ``seqslam``)."""
-    if method not in METHODS:
-        raise OptionError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+    answer of the same (rotation-merged) candidates. ``method``: ``filter``, ``seqslam`` (a
+    :class:`RouteMatcher` where the index's references are a recorded route, else a
+    :class:`SequenceMatcher` over places) or ``auto`` (:func:`choose_method`). ``observed``:
+    :func:`observe`'s result for these frames, to compare trackers without embedding again (it needs
+    enough candidates: every reference for ``seqslam``)."""
     loc = image_localizer(loc)
+    method = choose_method(method, manifest, use_odometry)
     if loc.mode == "regress":
         raise OptionError("tracking needs ranked places: pass an index or a classify checkpoint, not a regressor")
-    places = Places.of(loc)
+    route = route_of(loc) if method == "seqslam" and loc.mode == "retrieval" else None
+    places = Places.of(loc, need_xy=route is None)
     n_all = len(places.ref_place)
     cands, view, embed_ms = observed or observe(loc, manifest.files, n_all if method == "seqslam" else loc.k,
                                                 rotations, use_cache)
     singles = [loc.answer(cands, i)[0].to_dict() for i in range(len(manifest))]
     heads = candidate_headings(places, cands, view, rotations)
-    if heads is not None:
-        heads = heads[:, : loc.k]
     results: list[FrameResult] = []
     names = manifest.column("sequence") if "sequence" in manifest.columns else None
     for g in sequences_of(manifest):
         mos = motions(manifest.subset(g), rate)
-        if not use_odometry:
-            mos = [Motion("none", dt=m.dt) for m in mos]
-        tracker: ParticleFilter | SequenceMatcher
-        tracker = ParticleFilter(places, filter_cfg) if method == "filter" else SequenceMatcher(places, seq_cfg)
-        for j, i in enumerate(g):
-            mo = mos[j]
-            ts = time.perf_counter()
-            if isinstance(tracker, ParticleFilter):
-                xy, w = candidate_weights(loc, cands, int(i), loc.k)
-                fix = tracker.step(xy, w, mo, heads[i] if heads is not None else None)
-            else:
-                fix = tracker.step(place_costs(loc, cands, int(i), places), mo.dt)
+        fixes, ms = _track_one(loc, places, route, method, cands, heads, g, mos if use_odometry else
+                               [Motion("none", dt=m.dt) for m in mos], filter_cfg, seq_cfg)
+        if method == "seqslam":  # the matched reference's heading, turned by the compass
+            fixes = [compass_heading(loc, f, manifest.files[i], cands, int(i)) for f, i in zip(fixes, g)]
+        for i, fix, t in zip(g, fixes, ms):
             results.append(FrameResult(str(manifest.rows[i].get("path", manifest.files[i])),
-                                       str(names[i]) if names is not None else "",
-                                       fix, singles[i], 1000 * (time.perf_counter() - ts), embed_ms, int(i)))
+                                       str(names[i]) if names is not None else "", fix, singles[i], t, embed_ms,
+                                       int(i)))
     return results
+
+
+def _track_one(loc: ImageLocalizer, places: Places, route: tuple[np.ndarray, np.ndarray] | None, method: str,
+               cands: Candidates, heads: np.ndarray | None, g: np.ndarray, mos: list[Motion],
+               filter_cfg: FilterConfig, seq_cfg: SeqConfig) -> tuple[list[Fix], list[float]]:
+    """One sequence's fixes (rows ``g``) and the milliseconds each took (offline: the mean)."""
+    n_refs = len(places.ref_place)
+    if method == "filter":
+        pf = ParticleFilter(places, filter_cfg)
+        fixes, ms = [], []
+        for j, i in enumerate(g):
+            ts = time.perf_counter()
+            xy, w = candidate_weights(loc, cands, int(i), loc.k)
+            fixes.append(pf.step(xy, w, mos[j], heads[i, : loc.k] if heads is not None else None))
+            ms.append(1000 * (time.perf_counter() - ts))
+        return fixes, ms
+    if route is not None:
+        rm = RouteMatcher(route[0], route[1], places.labels[places.ref_place], loc.place_xy, seq_cfg)
+        costs = [ref_costs(loc, cands, int(i), n_refs) for i in g]
+        step, smooth = rm.step, rm.smooth
+    else:
+        sm = SequenceMatcher(places, seq_cfg)
+        costs = [place_costs(loc, cands, int(i), places) for i in g]
+        step, smooth = sm.step, sm.smooth  # type: ignore[assignment]
+    if seq_cfg.offline:
+        ts = time.perf_counter()
+        fixes = smooth(costs, np.cumsum([0.0] + [m.dt for m in mos[1:]]))
+        return fixes, [1000 * (time.perf_counter() - ts) / max(1, len(g))] * len(g)
+    fixes, ms = [], []
+    for j, c in enumerate(costs):
+        ts = time.perf_counter()
+        fixes.append(step(c, mos[j].dt))
+        ms.append(1000 * (time.perf_counter() - ts))
+    return fixes, ms
 
 
 # --------------------------------------------------------------------------- evaluation of sequences
@@ -248,7 +327,7 @@ def image_localizer(loc: Localizer, what: str = "tracking") -> ImageLocalizer:
     return loc
 
 
-def evaluate_track(loc: Localizer, frames: str | Path, method: str = "filter", out_dir: str | Path | None = None,
+def evaluate_track(loc: Localizer, frames: str | Path, method: str = "auto", out_dir: str | Path | None = None,
                    geometry_given: bool = False, fix_radius: float = 0.5, overwrite: bool = False,
                    **kw: Any) -> dict[str, Any]:
     """Track the labelled sequences of ``frames`` and score them (:func:`track_report`); with
@@ -262,6 +341,7 @@ def evaluate_track(loc: Localizer, frames: str | Path, method: str = "filter", o
     if not manifest.has_xy and loc.label_kind not in manifest.columns:
         raise PlacerecError(f"{manifest.source}: evaluating a track needs the truth: x,y columns or a "
                             f"{loc.label_kind!r} column")
+    method = choose_method(method, manifest, kw.get("use_odometry", True))
     results = track(loc, manifest, method, use_cache=True, **kw)
     used = odometry_source(manifest.columns) if kw.get("use_odometry", True) else "none"
     config = {"frames": str(Path(frames).resolve()), "method": method, "k": loc.k,
@@ -269,7 +349,8 @@ def evaluate_track(loc: Localizer, frames: str | Path, method: str = "filter", o
               "odometry": {"robot": "robot frame", "world": "world frame (no heading)", "none": "none"}[used]
               if method == "filter" else "not used",
               "filter": asdict(kw.get("filter_cfg", FilterConfig())),
-              "seqslam": asdict(kw.get("seq_cfg", SeqConfig()))}
+              "seqslam": {**asdict(kw.get("seq_cfg", SeqConfig())),
+                          "along": "the references' route" if route_of(loc) is not None else "the places (x,y)"}}
     report = track_report(results, manifest, loc.label_kind, fix_radius, config)
     if out_dir is not None:
         write_track_report(out_dir, report, results, manifest, [frames, loc.source], overwrite)

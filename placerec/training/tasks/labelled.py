@@ -44,7 +44,8 @@ class LabelledDataset(Dataset):
         if self.aug is not None:
             crop = augment(crop, self.aug, np.random.default_rng([self.seed, self.epoch, i]),
                            self.geometry.r_inner / self.geometry.r_outer, self.geometry)
-        return torch.from_numpy(normalise(crop, self.cfg.mean, self.cfg.std)), torch.as_tensor(self.targets[i])
+        x = normalise(crop, self.cfg.mean, self.cfg.std, self.cfg.photometric)
+        return torch.from_numpy(x), torch.as_tensor(self.targets[i])
 
 
 GROUP_COLUMNS = ("sweep", "day", "sequence", "drive")  # what a validation split holds out whole, first found
