@@ -70,6 +70,28 @@ def runs(loc: object, man_path: Path, trackers: list[tuple[str, dict]], radius: 
     return rows
 
 
+def route_adaptation(ref: Path, queries: dict[str, Path], args: argparse.Namespace) -> list[dict]:
+    """``placerec adapt`` on the reference drive alone (frame order the only signal: no odometry, no
+    positions), then the route case with the adapted index beside the off-the-shelf one at its size."""
+    from placerec.training.adapt import AdaptSpec, adapt
+
+    size = AdaptSpec().size
+    ckpt = adapt(ref, args.out / "adapted.pt", AdaptSpec(size=size), workers=2, overwrite=True)
+    opts = EmbedOptions(workers=2, cache_dir=None)
+    rows = []
+    for name, model in (("off the shelf", "efficientnet_lite0"), ("adapted to the reference drive", str(ckpt))):
+        idx = args.out / f"adapt_index_{name.split()[0]}"
+        build_index(ref, idx, model=model, input_size=size if model == "efficientnet_lite0" else None, options=opts,
+                    overwrite=True)
+        loc = open_localizer(idx, k=10, options=EmbedOptions(workers=0, cache_dir=None))
+        for qname, q in queries.items():
+            for r in runs(loc, q, [("seqslam, causal", {"method": "seqslam"}),
+                                   ("seqslam, offline", {"method": "seqslam", "seq_cfg": SeqConfig(offline=True)})],
+                          args.radius):
+                rows.append({"model": f"Lite0 {size} px, {name}", "query": qname, **r})
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("/tmp/seq"))
@@ -77,6 +99,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--input", type=int, default=128)
     ap.add_argument("--radius", type=float, default=1.0, help="metres: a fix within it is right")
+    ap.add_argument("--adapt", action="store_true", help="also adapt to the reference drive (placerec adapt) "
+                                                          "and track with the adapted index (part 4)")
     args = ap.parse_args()
     opts = EmbedOptions(workers=2, cache_dir=None)
     ref = route_drive(args.out, 1.0, 300, 11, args.size)
@@ -94,6 +118,7 @@ def main() -> None:
             for r in runs(loc, q, seq, args.radius):
                 route_rows.append({"model": model + (" (random: untrained control)" if weights else ""),
                                    "query": qname, **r})
+    adapt_rows = route_adaptation(ref, queries, args) if args.adapt else []
     drive_rows = []
     if args.data is not None:
         idx = args.out / "grid_index"
@@ -111,12 +136,19 @@ def main() -> None:
         return "-" if v is None else f"{100 * v:.1f}%"
 
     md = [f"Route case: within {args.radius:g} m of the truth and not lost (fixed); the reference drive's 300 frames "
-          f"are the index (Lite0 / ResNet18 at {args.input} px, GeM). Window L=10, velocities 0.5-2 reference frames "
-          "per frame.", "",
+          f"are the index (Lite0 / ResNet18 at {args.input} px, GeM); the route matcher searches velocities 0-2 "
+          "reference frames per frame; every frame matched at 8 yaw rotations.", "",
           "| model | query drive | tracker | fixed | within radius | lost | error p50 / p95 (m) | single image within "
           "radius |", "|---|---|---|---|---|---|---|---|"]
     md += [f"| {r['model']} | {r['query']} | {r['tracker']} | {pc(r['fixed'])} | {pc(r['within'])} | {pc(r['lost'])} "
            f"| {r['p50_m']:.2f} / {r['p95_m']:.2f} | {pc(r['single_within'])} |" for r in route_rows]
+    if adapt_rows:
+        md += ["", "Adaptation to the site without labels (part 4): placerec adapt on the reference drive alone "
+               "(frame order only), the adapted index against the off-the-shelf one at the same size:", "",
+               "| embedder | query drive | tracker | fixed | within radius | single image within radius |",
+               "|---|---|---|---|---|---|"]
+        md += [f"| {r['model']} | {r['query']} | {r['tracker']} | {pc(r['fixed'])} | {pc(r['within'])} | "
+               f"{pc(r['single_within'])} |" for r in adapt_rows]
     if drive_rows:
         md += ["", "Built-in held-out drives (2 x 300 frames, one kidnap each) against the 8 training sweeps "
                "(a grid, no route):", "", "| tracker | fixed | within radius | lost | error p50 / p95 (m) | single "
@@ -124,7 +156,7 @@ def main() -> None:
         md += [f"| {r['tracker']} | {pc(r['fixed'])} | {pc(r['within'])} | {pc(r['lost'])} | "
                f"{r['p50_m']:.2f} / {r['p95_m']:.2f} | {pc(r['single_within'])} |" for r in drive_rows]
     write("sequence", {"machine": machine(), "command": "python benchmarks/sequence.py " + " ".join(sys.argv[1:]),
-                       "route": route_rows, "drives": drive_rows}, "\n".join(md))
+                       "route": route_rows, "adapt": adapt_rows, "drives": drive_rows}, "\n".join(md))
 
 
 if __name__ == "__main__":

@@ -137,7 +137,7 @@ def evaluate(
     track: Annotated[bool, typer.Option("--track", help="QUERY_MANIFEST holds sequences of frames: track them "
                                         "(placerec track) and report per-frame accuracy, error percentiles, "
                                         "first fix, kidnap recovery and a trajectory plot.")] = False,
-    method: Method = "auto", particles: Particles = 1000, length: SeqLength = 40, velocity: Velocity = "0:2",
+    method: Method = "auto", particles: Particles = 1000, length: SeqLength = 40, velocity: Velocity = "0.5:2",
     causal: Annotated[bool, typer.Option("--causal", help="--track with seqslam: score the answers a robot gets "
                                          "online (windows ending at each frame) instead of the smoothed ones "
                                          "(windows centred on it).")] = False,
@@ -235,7 +235,7 @@ NoOdometry = Annotated[bool, typer.Option("--no-odometry", help="Ignore odometry
 Rate = Annotated[float, typer.Option(min=0.001, help="Frames per second where the manifest has no timestamp.")]
 
 
-def _trackers(particles: int, length: int, rate: float, velocity: str = "0:2",  # type: ignore[no-untyped-def]
+def _trackers(particles: int, length: int, rate: float, velocity: str = "0.5:2",  # type: ignore[no-untyped-def]
               offline: bool = False):
     from placerec.tracking.filter import FilterConfig
     from placerec.tracking.seqmatch import SeqConfig
@@ -257,7 +257,7 @@ def track_cmd(
                                                 "odometry columns used where present), or an image folder.")],
     method: Method = "auto", k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
     rotations: TrackRotations = None, particles: Particles = 1000, length: SeqLength = 40,
-    velocity: Velocity = "0:2", no_odometry: NoOdometry = False, rate: Rate = 10.0,
+    velocity: Velocity = "0.5:2", no_odometry: NoOdometry = False, rate: Rate = 10.0,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per frame.")] = False,
     geometry: QueryGeometry = None, skip_bad: SkipBad = False, bf16: Bf16 = False, backend: Backend = "auto",
     quiet: Quiet = False,
@@ -293,7 +293,7 @@ def serve_cmd(
                                         "dx,dy,dheading in each JSON request for the filter).")] = False,
     method: Annotated[str, typer.Option(help="With --track: auto (seqslam for an index of a recorded route, "
                                              "else filter), filter or seqslam.")] = "auto",
-    velocity: Velocity = "0:2", length: SeqLength = 40,
+    velocity: Velocity = "0.5:2", length: SeqLength = 40,
     k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
                                              "with --track, candidates per frame (default 10).")] = None,
     rotations: TrackRotations = None, particles: Particles = 1000, rate: Rate = 10.0,

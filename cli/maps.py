@@ -58,8 +58,8 @@ def index_build(
     photometric: Annotated[Optional[str], typer.Option(
         help="Brightness and contrast of every input (model names only; kept in meta.json, applied to every "
              "query): tone steps clahe, gamma, then one of model (the default: the backbone's own mean/std), "
-             "imagenet, standardise (per image), joined by '+', e.g. clahe+imagenet. placerec evaluate "
-             "--compare 'photometric=model,standardise' measures them.")] = None,
+             "standardise (each image to zero mean and unit variance per channel), imagenet, joined by '+', e.g. "
+             "clahe+imagenet. placerec evaluate --compare 'photometric=model,standardise' measures them.")] = None,
     search_params: SearchParams = None,
     geometry: Geometry = None, split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,

@@ -84,7 +84,7 @@ def test_an_index_records_its_treatment_and_applies_it_to_its_queries(tiny_wh: P
     opts = EmbedOptions(workers=0, cache_dir=None)
     kw = dict(model="efficientnet_lite0", input_size=32, split="train", options=opts)
     a = build_index(tiny_wh / "manifest.csv", tmp_path / "std", photometric="standardise", **kw)
-    b = build_index(tiny_wh / "manifest.csv", tmp_path / "model", **kw)
+    b = build_index(tiny_wh / "manifest.csv", tmp_path / "model", **kw)  # the default
     assert a.meta["model"]["config"]["photometric"] == "standardise"
     assert b.meta["model"]["config"]["photometric"] == "model"
     assert a.meta["model"]["digest"] != b.meta["model"]["digest"]  # its own cache entries and features

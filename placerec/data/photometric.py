@@ -31,6 +31,12 @@ from placerec.core.errors import OptionError
 
 TONES = ("clahe", "gamma")
 NORMS = ("model", "imagenet", "standardise")
+# The default, and what an embedder's config means without the field (checkpoints and indexes of before).
+# Chosen by measurement (docs/RESULTS.md §8): ``standardise`` won single-image recall on the hard split (+6.7
+# points, +18 with dimmed queries) but lost tracking on the same days' drives (the filter with odometry 80.8
+# against 93.2% within 1 m) and on the route case (91.0 against 96.7% causal, 45.7 against 52.3% single
+# image on one of its two drives); degraded real images were level. No treatment won everywhere, so every
+# stage keeps the weights' own normalisation and ``evaluate --compare photometric=...`` measures a site.
 DEFAULT = "model"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

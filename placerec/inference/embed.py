@@ -317,6 +317,7 @@ def write_features(
     input_size: int | None = None,
     pooling: str = "gem",
     split: str | None = None,
+    photometric: str | None = None,
 ) -> EmbedResult:
     """``placerec embed``: embed a manifest into the features folder ``out`` (created, or appended to).
 
@@ -350,7 +351,7 @@ def write_features(
         else:
             geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
     else:
-        loaded = load_model(model, weights=weights, pooling=pooling, input_size=input_size)
+        loaded = load_model(model, weights=weights, pooling=pooling, input_size=input_size, photometric=photometric)
         geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
     return embed(loaded, manifest.files, geo, replace(options, features=Path(out)), where=manifest.where,
                  desc="embedding")

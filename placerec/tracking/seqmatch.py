@@ -50,7 +50,9 @@ class SeqConfig:
 
     length: int = 40  # 10 and 20 held the built-in drives less well (docs/RESULTS.md, sequence localisation)
     speeds: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5)
-    ratios: tuple[float, float] = (0.0, 2.0)
+    # 0.5-2 held all four route drives measured (0.6x, 1.6x and a speed-varying one, two embedders); a floor of
+    # 0 (standing still) let the belief park at a look-alike (86-97%): docs/RESULTS.md §8
+    ratios: tuple[float, float] = (0.5, 2.0)
     rate: float = 10.0
     lost_below: float = 0.1
     radius: float = 1.0
