@@ -146,7 +146,7 @@ def main() -> None:
     res["tracking"] = {}
     runs = [("wheel odometry", test_csv, True), *[(n, p, True) for n, p in written], ("none", test_csv, False)]
     for name, manifest, use in runs:
-        tr = evaluate_track(loc, manifest, use_odometry=use)
+        tr = evaluate_track(loc, manifest, "filter", use_odometry=use)
         e = tr["tracker"]
         res["tracking"][name] = e
         track_rows.append(f"| {name} | {100 * e['within_fix_radius']:.1f}% | {e['error_m']['p50']:.3f} m | "

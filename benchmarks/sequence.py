@@ -136,7 +136,7 @@ def main() -> None:
         return "-" if v is None else f"{100 * v:.1f}%"
 
     md = [f"Route case: within {args.radius:g} m of the truth and not lost (fixed); the reference drive's 300 frames "
-          f"are the index (Lite0 / ResNet18 at {args.input} px, GeM); the route matcher searches velocities 0-2 "
+          f"are the index (Lite0 / ResNet18 at {args.input} px, GeM); the route matcher searches velocities 0.5-2 "
           "reference frames per frame; every frame matched at 8 yaw rotations.", "",
           "| model | query drive | tracker | fixed | within radius | lost | error p50 / p95 (m) | single image within "
           "radius |", "|---|---|---|---|---|---|---|---|"]

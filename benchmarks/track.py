@@ -57,9 +57,10 @@ def main() -> None:
     places = Places.of(loc)
     obs = observe(loc, m.files, len(places.ref_place), rotations=args.rotations)
     rows = []
-    runs = (("filter, wheel odometry, 2000 particles", {"filter_cfg": FilterConfig(particles=2000)}),
-            ("filter, wheel odometry (1000 particles, the default)", {}),
-            ("filter, no odometry", {"use_odometry": False}), ("seqslam (L=10)", {"method": "seqslam"}))
+    runs = (("filter, wheel odometry, 2000 particles", {"method": "filter", "filter_cfg": FilterConfig(particles=2000)}),
+            ("filter, wheel odometry (1000 particles, the default)", {"method": "filter"}),
+            ("filter, no odometry", {"method": "filter", "use_odometry": False}),
+            ("seqslam (plane, L=40)", {"method": "seqslam"}))
     for name, kw in runs:
         res = track(loc, m, observed=obs, rotations=args.rotations, **kw)  # type: ignore[arg-type]
         rep = track_report(res, m, loc.label_kind)

@@ -89,7 +89,11 @@ def _print_images(loc: Any, results: list[Any]) -> None:
             echo_table([[str(c["rank"]), c["label"], f"{c['probability']:.3f}", _f(c["x"]), _f(c["y"])]
                          for c in res.neighbors], ["rank", loc.label_kind, "probability", "x", "y"])
         label, conf = _answer_text(res.answer)
-        typer.echo(f"answer: {label}  x={_f(res.answer.x)} y={_f(res.answer.y)}  confidence={conf}")
+        a = res.answer
+        heading = "" if a.heading is None else (
+            f"  heading={a.heading:.1f}{' (relative to the reference)' if a.heading_relative else ''} "
+            f"(confidence {a.heading_confidence:.2f})")
+        typer.echo(f"answer: {label}  x={_f(a.x)} y={_f(a.y)}  confidence={conf}{heading}")
 
 
 def _print_readings(loc: Any, results: list[Any]) -> None:
@@ -229,7 +233,8 @@ Velocity = Annotated[str, typer.Option(
                        "(0: standing still; a query driven at half the references' speed is 0.5).")]
 
 
-NoOdometry = Annotated[bool, typer.Option("--no-odometry", help="Ignore odometry columns (speed prior only).")]
+NoOdometry = Annotated[bool, typer.Option("--no-odometry", help="Ignore odometry columns (--method auto then "
+                                                                "matches sequences; the filter keeps a speed prior).")]
 
 
 Rate = Annotated[float, typer.Option(min=0.001, help="Frames per second where the manifest has no timestamp.")]
@@ -279,10 +284,11 @@ def track_cmd(
             typer.echo(dumps(r.to_dict()))
             continue
         f = r.fix
-        rows.append([r.sequence, r.query, f.label or "", _f(f.x), _f(f.y), f"{f.confidence:.2f}",
+        rows.append([r.sequence, r.query, f.label or "", _f(f.x), _f(f.y), _f(f.heading), f"{f.confidence:.2f}",
                      "lost" if f.lost else "tracking", str(r.single.get("label") or "")])
     if not as_json:
-        echo_table(rows, ["sequence", "frame", loc.label_kind, "x", "y", "confidence", "status", "single image"])
+        echo_table(rows, ["sequence", "frame", loc.label_kind, "x", "y", "heading", "confidence", "status",
+                          "single image"])
 
 
 @app.command("serve")
@@ -291,17 +297,19 @@ def serve_cmd(
     target: Annotated[Path, typer.Argument(help="An index directory of images, or a classify checkpoint.")],
     track: Annotated[bool, typer.Option("--track", help="Keep a tracker between requests (--method; odometry "
                                         "dx,dy,dheading in each JSON request for the filter).")] = False,
-    method: Annotated[str, typer.Option(help="With --track: auto (seqslam for an index of a recorded route, "
-                                             "else filter), filter or seqslam.")] = "auto",
+    method: Annotated[str, typer.Option(help="With --track: auto (seqslam for an index of a recorded route; "
+                                             "else the first request decides: filter if it carries dx/dy/dheading, "
+                                             "seqslam if not), filter or seqslam.")] = "auto",
     velocity: Velocity = "0.5:2", length: SeqLength = 40,
     k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
                                              "with --track, candidates per frame (default 10).")] = None,
     rotations: TrackRotations = None, particles: Particles = 1000, rate: Rate = 10.0,
-    geometry: QueryGeometry = None, bf16: Bf16 = False, backend: Backend = "auto",
+    geometry: QueryGeometry = None, bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
 ) -> None:
     """Answer image paths (or JSON requests) from standard input, one JSON line each on standard output,
-    with the model and index loaded once: for a robot that asks many times a second."""
-    setup(True)
+    with the model and index loaded once: for a robot that asks many times a second. Notes (which tracker
+    runs) go to standard error."""
+    setup(quiet)
     from placerec.apps.serve import Server
     from placerec.apps.targets import open_localizer
     from placerec.tracking.track import TRACK_ROTATIONS

@@ -30,7 +30,7 @@ def test_build_query_evaluate(tiny_wh, built, tmp_path):
     obj = json.loads(r.output.strip().splitlines()[0])
     assert obj["query"].endswith("q0003.jpg")
     assert [n["rank"] for n in obj["neighbors"]] == [1, 2, 3]
-    assert set(obj["answer"]) == {"label", "x", "y", "confidence", "unknown"}
+    assert set(obj["answer"]) == {"label", "x", "y", "confidence", "unknown", "heading", "heading_confidence"}
     table = run("query", built, q, "--quiet").output
     assert "answer:" in table and "rank" in table
     rep = tmp_path / "rep"

@@ -375,7 +375,7 @@ def test_implausible_odometry_steps_are_refused(tmp_path):
 # --------------------------------------------------------------------------- sequence matching along a route
 
 
-def route_costs(rng, n_ref=150, frames=200, ratio=0.6, start=5):
+def route_costs(rng, n_ref=150, frames=200, ratio=0.6, start=5, dark=True):
     """Costs of ``frames`` query frames against a route of ``n_ref`` references, driven at ``ratio``
     reference frames per frame: each frame's true reference is a little closer than the rest, three
     random look-alikes are closer still, the frames from 30% to 50% of the way do not see their true
@@ -384,7 +384,7 @@ def route_costs(rng, n_ref=150, frames=200, ratio=0.6, start=5):
     truth = np.minimum(np.rint(start + ratio * np.arange(frames)).astype(int), n_ref - 1)
     c = rng.normal(1.0, 0.1, (frames, n_ref))
     c[:, 40:60] += 0.3
-    blind = (np.arange(frames) >= 0.3 * frames) & (np.arange(frames) < 0.5 * frames)
+    blind = (np.arange(frames) >= 0.3 * frames) & (np.arange(frames) < 0.5 * frames) & dark
     for t in range(frames):
         if not blind[t]:
             c[t, truth[t]] -= 0.35
@@ -402,63 +402,86 @@ def route_matcher(n_ref, cfg=SeqConfig(), segments=None):
 
 @pytest.mark.parametrize("ratio", [0.6, 1.6])
 def test_route_matching_holds_the_route_where_single_frames_and_windows_fail(ratio):
-    """Single frames pick a look-alike most of the time; the route matcher, searching the velocity, stays
-    on the route. Through the frames where the true reference is invisible the causal matcher coasts
-    (off by a few references, not at a look-alike); the offline one, seeing both ends, holds it. Fails if
-    the velocity search, the per-reference normalisation or the backward pass is missing."""
+    """Single frames pick a look-alike most of the time; the route matcher, searching the velocity, holds
+    the route wherever its frames can see it (the offline pass on all of them, the causal one once it has
+    locked on and after it finds the route again), and through the frames where the true reference is
+    invisible it says it is lost instead of claiming a look-alike. Fails if the velocity search, the
+    per-reference normalisation, the off-route state or the backward pass is missing."""
     rng = np.random.default_rng(1)
     c, truth, blind = route_costs(rng, ratio=ratio, frames=200 if ratio < 1 else 85)
-    ok = lambda refs: np.mean(np.abs(np.array(refs) - truth) <= 3)  # noqa: E731
-    single = ok(c.argmin(1))
-    causal = [route_matcher(c.shape[1]).step(ci) for ci in c[:1]]  # the first frame alone: lost, confidence 0
-    assert causal[0].lost and causal[0].confidence == 0.0
+    single = np.mean(np.abs(c.argmin(1) - truth) <= 3)
+    first = route_matcher(c.shape[1]).step(c[0])  # the first frame alone: lost, confidence 0
+    assert first.lost and first.confidence == 0.0
     m = route_matcher(c.shape[1])
     causal = [m.step(ci) for ci in c]
     offline = route_matcher(c.shape[1], SeqConfig(offline=True)).smooth(list(c))
-    assert single < 0.6, single
-    assert ok([f.ref for f in offline]) >= 0.95
-    err = np.abs(np.array([f.ref for f in causal]) - truth)
     seen = ~blind & (np.arange(len(truth)) >= 10)  # after it has locked on
-    assert (err[seen] <= 3).mean() >= 0.95 and ok([f.ref for f in causal]) >= 0.75
-    assert np.median(err[blind]) <= 10  # coasting, not jumping to look-alikes
-    lost = np.array([f.lost for f in causal])
-    assert ((err > 3) & ~lost)[seen].mean() < 0.03  # where it can see, what it claims it holds
+    assert single < 0.6, single
+    for fixes, want, hides in ((causal, 0.85, 0.8), (offline, 0.95, 0.5)):
+        err = np.abs(np.array([f.ref for f in fixes]) - truth)
+        lost = np.array([f.lost for f in fixes])
+        assert (err[seen] <= 3).mean() >= want
+        assert lost[blind].mean() >= 0.8  # it cannot see the route there, and says so
+        assert ((err > 3) & ~lost).mean() < 0.02  # what it claims, it holds
+        assert lost[seen].mean() < hides  # nor hides behind "lost" wherever it can see (causal: slow to trust)
 
 
 def test_route_smoothing_is_the_exact_forward_backward_posterior():
-    """smooth() against a dense-matrix HMM of the same transition (two recorded segments): catches a
-    backward pass that scatters where it should gather, or crosses a segment's end."""
+    """smooth() against a dense-matrix HMM of the same transition (two recorded segments and the off-route
+    state): catches a backward pass that scatters where it should gather, crosses a segment's end, or
+    leaves the off-route state out."""
     rng = np.random.default_rng(4)
     n = 7
-    m = route_matcher(n, SeqConfig(ratios=(0.0, 0.3)), segments=np.array([0, 0, 0, 0, 1, 1, 1]))
+    seg = np.array([0, 0, 0, 0, 1, 1, 1])
+    m = route_matcher(n, SeqConfig(ratios=(0.0, 0.3)), segments=seg)
     v = len(m.vel)
-    trans = np.zeros((v * n, v * n))
-    for s in range(v * n):
-        e = np.zeros((v, n))
-        e.flat[s] = 1.0
-        trans[:, s] = m._mix(m._move(e)).ravel()
+    s = v * n + 1  # the last state: off the route
+    trans = np.zeros((s, s))
+    for k in range(s):
+        e = np.zeros(s)
+        e[k] = 1.0
+        route, null = m._transition(e[:-1].reshape(v, n), e[-1])
+        trans[:, k] = np.r_[route.ravel(), null]
     assert np.allclose(trans.sum(0), 1.0)  # no mass lost at the ends of the segments
-    assert trans.reshape(v, n, v, n)[:, 4:, :, :4].sum() == pytest.approx(m.RELOCALISE * 3 * 4 * v * v / (v * n))
+    across = trans[:-1, :-1].reshape(v, n, v, n)[:, 4:, :, :4]  # segment 0 to segment 1: relocalisation only
+    assert across.sum() == pytest.approx((1 - m.LEAVE) * m.RELOCALISE * 3 * 4 * v * v / (v * n))
     costs = rng.normal(1, 0.3, (6, n))
-    probe = route_matcher(n, SeqConfig(ratios=(0.0, 0.3)), segments=np.array([0, 0, 0, 0, 1, 1, 1]))
-    lik = [np.tile(probe.likelihood(c), v) for c in costs]  # states are velocity-major: (v, n) flattened
-    alpha = [np.full(v * n, 1.0 / (v * n)) * lik[0]]
+    costs[3, 2] -= 3.0  # one frame that looks very like one reference
+    probe = route_matcher(n, SeqConfig(ratios=(0.0, 0.3)), segments=seg)
+    lik = [np.r_[np.tile(lk, v), ln] for lk, ln in (probe.likelihood(c) for c in costs)]  # velocity-major
+    alpha = [np.full(s, 1.0 / s) * lik[0]]
     alpha[0] /= alpha[0].sum()
     for t in range(1, len(costs)):
         a = lik[t] * (trans @ alpha[-1])
         alpha.append(a / a.sum())
-    beta = [np.ones(v * n)]
+    beta = [np.ones(s)]
     for t in range(len(costs) - 1, 0, -1):
         b = trans.T @ (lik[t] * beta[0])
         beta.insert(0, b / b.max())
     post = [(a * b) / (a * b).sum() for a, b in zip(alpha, beta)]
     fixes = m.smooth(list(costs))
     for p, f in zip(post, fixes):
-        mass = p.reshape(v, n).sum(0)
+        mass = p[:-1].reshape(v, n).sum(0)
         assert f.ref == int(mass.argmax())
-        seg = np.array([0, 0, 0, 0, 1, 1, 1])
         near = (np.abs(np.arange(n) - f.ref) <= m.SPREAD) & (seg == seg[f.ref])
         assert f.confidence == pytest.approx(float(mass[near].sum()), rel=1e-4)
+    causal = route_matcher(n, SeqConfig(ratios=(0.0, 0.3)), segments=seg)
+    for a, c in zip(alpha[1:], [causal.step(c) for c in costs][1:]):  # the forward filter alone is step()
+        assert c.ref == int(a[:-1].reshape(v, n).sum(0).argmax())
+
+
+def test_frames_off_the_route_lower_the_confidence():
+    """Twenty frames that look like no reference (the robot left the route) are mostly called lost, where a
+    matcher without an off-route state keeps a confident fix on the route it left."""
+    rng = np.random.default_rng(2)
+    c, truth, _ = route_costs(rng, frames=120, dark=False)
+    c[50:70] = rng.normal(1.0, 0.1, (20, c.shape[1]))  # nothing like any reference
+    c[50:70, rng.choice(c.shape[1], 20)] -= 0.15  # weak accidental look-alikes
+    fixes = [f for m in [route_matcher(c.shape[1])] for f in [m.step(ci) for ci in c]]
+    off = np.array([f.lost for f in fixes[52:70]])
+    assert off.mean() >= 0.7, [round(f.confidence, 2) for f in fixes[50:70]]
+    back = np.abs(np.array([f.ref for f in fixes[90:]]) - truth[90:]) <= 3
+    assert back.mean() >= 0.9  # and it finds the route again
 
 
 def test_track_without_odometry_matches_along_a_recorded_route(drive, tmp_path, caplog):

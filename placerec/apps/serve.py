@@ -15,7 +15,8 @@ tracked fix (``placerec track``'s ``answer``) and the single image's. The tracke
 ``dx,dy[,dheading]`` (robot frame, metres, degrees) or, without them, the speed prior over ``dt``
 seconds (default ``1 / --rate``); ``seqslam``, causal sequence matching (along the references' route
 where they are one, :class:`~placerec.tracking.seqmatch.RouteMatcher`, else over the places), which
-needs no odometry; ``auto`` (the default), ``seqslam`` for an index of a recorded route, else ``filter``.
+needs no odometry; ``auto`` (the default), ``seqslam`` for an index of a recorded route, else the first
+tracked request decides: ``filter`` if it carries ``dx``/``dy``/``dheading``, else ``seqslam`` (logged).
 A bad request (missing or corrupt image, bad JSON, bad odometry) is answered with
 ``{"error": "..."}`` and the loop goes on.
 """
@@ -23,6 +24,7 @@ A bad request (missing or corrupt image, bad JSON, bad odometry) is answered wit
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from collections.abc import Iterable
@@ -51,6 +53,8 @@ from placerec.tracking.track import (
     route_of,
 )
 
+log = logging.getLogger(__name__)
+
 
 class Server:
     """Answers requests (see the module docstring) with a loaded localizer."""
@@ -63,20 +67,34 @@ class Server:
         self.rate = rate
         self.places: Places | None = None
         self.filter: ParticleFilter | RouteMatcher | SequenceMatcher | None = None
+        self.tracking = track
         if not track:
             return
         if method not in METHODS:
             raise OptionError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
-        route = route_of(self.loc) if method != "filter" and self.loc.mode == "retrieval" else None
-        self.method = "seqslam" if method == "seqslam" or (method == "auto" and route is not None) else "filter"
-        self.places = Places.of(self.loc, need_xy=not (route is not None and self.method == "seqslam"))
-        if self.method == "filter":
-            self.filter = ParticleFilter(self.places, filter_cfg)
+        self.route = route_of(self.loc) if method != "filter" and self.loc.mode == "retrieval" else None
+        self.cfgs = (filter_cfg, seq_cfg)
+        self.method = method
+        if method == "auto" and self.route is not None:
+            self.method = "seqslam"
+        if self.method != "auto":  # auto over places: the first tracked request decides (odometry or not)
+            self._start(self.method)
+
+    def _start(self, method: str) -> None:
+        """Make the tracker ``method`` names (logged: a robot's operator should know which runs)."""
+        route = self.route if method == "seqslam" else None
+        self.method = method
+        self.places = Places.of(self.loc, need_xy=route is None)
+        if method == "filter":
+            self.filter = ParticleFilter(self.places, self.cfgs[0])
         elif route is not None:
             self.filter = RouteMatcher(route[0], route[1], self.places.labels[self.places.ref_place],
-                                       self.loc.place_xy, seq_cfg)
+                                       self.loc.place_xy, self.cfgs[1])
         else:
-            self.filter = SequenceMatcher(self.places, seq_cfg)
+            self.filter = SequenceMatcher(self.places, self.cfgs[1])
+        log.info("serve --track: %s", {"filter": "the particle filter (odometry from the requests' dx,dy,dheading)",
+                                       "seqslam": "sequence matching (no odometry used)"}[method]
+                 + (" along the references' route" if route is not None else ""))
 
     def frame(self, path: Path, n: int | None = None) -> tuple[Any, np.ndarray, dict[str, Any]]:
         """One image's ``n`` (default k) best candidates over the rotations, their views, and its
@@ -91,7 +109,10 @@ class Server:
         return cands, view, ans.to_dict()
 
     def tracked(self, path: Path, req: dict[str, Any]) -> dict[str, Any]:
-        """One frame through the tracker."""
+        """One frame through the tracker (``auto``: the first frame's request says which: the filter where
+        it carries odometry, else sequence matching)."""
+        if self.filter is None:
+            self._start("filter" if {"dx", "dy", "dheading"} & set(req) else "seqslam")
         assert self.places is not None and self.filter is not None
         motion = _motion(req, self.rate)
         if isinstance(self.filter, ParticleFilter):
@@ -131,9 +152,9 @@ class Server:
             return {"error": "bad request: 'path' must be a non-empty string (an image file)"}
         try:
             path = Path(str(req["path"]))
-            if self.filter is None and self.rotations == 1:
+            if not self.tracking and self.rotations == 1:
                 res = self.loc.query_timed(path).to_dict()  # batch 1, no loader: the fast path
-            elif self.filter is None:
+            elif not self.tracking:
                 _, _, single = self.frame(path)
                 res = {"query": str(path), "answer": single}
             else:

@@ -130,6 +130,9 @@ def place_labels(rows: list[dict[str, str]], columns: list[str], kind: str, sour
             raise OptionError(f"bad --label/--positives: {e}") from None
         xy = np.array([[float(r["x"]), float(r["y"])] for r in rows], dtype=np.float64)
         return cell_id(xy[:, 0], xy[:, 1], g)
+    if kind in columns:
+        raise OptionError(f"--label {kind}: labels are cell, section or grid:SIZE; to name places by the {kind!r} "
+                          f"column, copy it into a 'section' column and pass --label section")
     raise PlacerecError(f"{source}: no {kind!r} column to take labels from; add it or choose another --label")
 
 

@@ -125,8 +125,9 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
                             "photometric": cfg.get("photometric", "model"), "size": str(cfg.get("input_size") or "")}
             run(idx, ", ".join(f"{k_}={v}" for k_, v in zip(keys, combo)), settings)
     rows.sort(key=lambda r: (-r["recall"].get("1", 0.0), -(r["accuracy"] if r["accuracy"] == r["accuracy"] else 0.0)))
-    for r in rows:  # what the rebuild hint names: the index's own references and a new folder beside it
+    for r in rows:  # what the rebuild hint names: the index's own references, labels and a new folder beside it
         r["manifest"] = meta.get("manifest") or "REFERENCES.csv"
+        r["label"] = meta.get("label", "cell")
         r["index"] = str(index_dir)
     return rows
 
@@ -230,4 +231,6 @@ def rebuild_flags(best: dict[str, Any], rows: list[dict[str, Any]]) -> str:
             flags.append(f"--photometric {best['photometric']}")
     if best["geometry"] != built["geometry"]:
         flags.append(f"--geometry {best['geometry']}")
+    if best.get("label", "cell") != "cell":  # what the compared index voted on
+        flags.append(f"--label {best['label']}")
     return " ".join(flags)

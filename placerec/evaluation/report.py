@@ -88,6 +88,7 @@ def _write_report_files(out: Path, scored: Scored, worst: int) -> None:
             "x": cell_text(q_xy[i, 0]), "y": cell_text(q_xy[i, 1]), "pred_label": pq["pred"][i],
             "est_x": cell_text(pq["est"][i, 0]), "est_y": cell_text(pq["est"][i, 1]),
             "confidence": cell_text(a.confidence),
+            "est_heading": cell_text(a.heading), "heading_confidence": cell_text(a.heading_confidence),
             "unknown": int(a.unknown), "correct": int(pq["correct"][i]), "error_m": cell_text(pq["err"][i]),
             "first_positive_rank": int(first[i]), "has_positive": int(has_pos[i]),
             "top1": (results[i].neighbors[0].get("path") or "") if results[i].neighbors else "",

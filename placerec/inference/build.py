@@ -386,6 +386,7 @@ def index_summary(index: PlaceIndex, directory: str | Path) -> dict[str, object]
         "model": m.get("model", {}).get("spec"), "digest": str(m.get("model", {}).get("digest"))[:12],
         "input_size": m.get("model", {}).get("config", {}).get("input_size"),
         "pooling": m.get("model", {}).get("config", {}).get("pooling"),
+        "photometric": m.get("model", {}).get("config", {}).get("photometric", "model"),
         "projection": _projection(m.get("model", {}).get("config", {})),
         "label": m.get("label"), "places": len(set(labels.tolist())),
         "created": m.get("created"), "placerec_version": m.get("placerec_version"),

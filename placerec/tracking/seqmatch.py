@@ -137,6 +137,11 @@ class RouteMatcher:
     RELOCALISE = 1e-4
     SPREAD = 3  # reference frames either side counted into the confidence
     LOST_BELOW = 0.3
+    # off the route: a frame is left for it with LEAVE, it is left for anywhere on the route with RETURN, and a
+    # frame is as likely off the route as at a reference OFF_ROUTE_Z standard deviations better than average
+    LEAVE = 0.01
+    RETURN = 0.1
+    OFF_ROUTE_Z = -1.5
 
     def __init__(self, order: np.ndarray, segment: np.ndarray, labels: np.ndarray, xy: np.ndarray,
                  cfg: SeqConfig = SeqConfig()) -> None:
@@ -154,7 +159,8 @@ class RouteMatcher:
 
     def reset(self) -> None:
         n, v = len(self.order), len(self.vel)
-        self.belief = np.full((v, n), 1.0 / (v * n))
+        self.belief = np.full((v, n), 1.0 / (v * n + 1))
+        self.null = 1.0 / (v * n + 1)  # off the route
         self.norm = ColumnNormaliser(n)
         self.frames = 0
 
@@ -196,13 +202,27 @@ class RouteMatcher:
         m[-1] += self.VELOCITY_MIX * b[-1]
         return (1.0 - self.RELOCALISE) * m + self.RELOCALISE * m.sum() / m.size
 
-    def likelihood(self, ref_cost: np.ndarray) -> np.ndarray:
-        """``[N]`` (route order) observation likelihood of one frame's costs by reference id."""
+    def _transition(self, b: np.ndarray, null: float) -> tuple[np.ndarray, float]:
+        """One frame of motion: along the route (:meth:`_move`, :meth:`_mix`), off it with ``LEAVE``, back
+        from off it to anywhere with ``RETURN``."""
+        route = (1.0 - self.LEAVE) * self._mix(self._move(b)) + self.RETURN * null / b.size
+        return route, (1.0 - self.RETURN) * null + self.LEAVE * float(b.sum())
+
+    def _transition_back(self, m: np.ndarray, m_null: float) -> tuple[np.ndarray, float]:
+        """The transpose of :meth:`_transition` (the backward pass; :meth:`_mix` is symmetric)."""
+        route = (1.0 - self.LEAVE) * self._move_back(self._mix(m)) + self.LEAVE * m_null
+        return route, (1.0 - self.RETURN) * m_null + self.RETURN * float(m.sum()) / m.size
+
+    def likelihood(self, ref_cost: np.ndarray) -> tuple[np.ndarray, float]:
+        """``[N]`` (route order) observation likelihood of one frame's costs by reference id, and that of
+        being off the route (as likely as a reference ``OFF_ROUTE_Z`` below the frame's average)."""
         z = self.norm(contrast_normalise(ref_cost)[self.order])
-        return np.exp(-self.BETA * (z - z.min()))
+        lo = min(float(z.min()), self.OFF_ROUTE_Z)
+        return np.exp(-self.BETA * (z - lo)), float(np.exp(-self.BETA * (self.OFF_ROUTE_Z - lo)))
 
     def fix(self, post: np.ndarray, warm: bool) -> Fix:
-        """The answer of a posterior ``[V, N]``; not ``warm`` (one frame seen): lost, confidence 0."""
+        """The answer of a posterior ``[V, N]`` over the route (its mass off the route is the rest of 1);
+        not ``warm`` (one frame seen): lost, confidence 0."""
         mass = post.sum(0)
         b = int(mass.argmax())
         ref = int(self.order[b])
@@ -212,17 +232,18 @@ class RouteMatcher:
         return Fix(self.labels[ref], float(self.xy[ref, 0]), float(self.xy[ref, 1]), conf,
                    conf < self.LOST_BELOW, ref=ref)
 
-    def _forward(self, lik: np.ndarray) -> np.ndarray:
+    def _forward(self, lik: tuple[np.ndarray, float]) -> tuple[np.ndarray, float]:
         if self.frames:
-            self.belief = self._mix(self._move(self.belief))
-        self.belief = self.belief * lik[None]
-        self.belief /= self.belief.sum()
+            self.belief, self.null = self._transition(self.belief, self.null)
+        b, n = self.belief * lik[0][None], self.null * lik[1]
+        total = float(b.sum()) + n
+        self.belief, self.null = b / total, n / total
         self.frames += 1
-        return self.belief
+        return self.belief, self.null
 
     def step(self, ref_cost: np.ndarray, dt: float = 0.0) -> Fix:
         """Causal: add one frame's cost of every reference (``[N]`` by id, lower = more alike)."""
-        b = self._forward(self.likelihood(ref_cost))
+        b, _ = self._forward(self.likelihood(ref_cost))
         return self.fix(b, self.frames >= 2)
 
     def smooth(self, ref_costs: Sequence[np.ndarray], times: np.ndarray | None = None) -> list[Fix]:
@@ -230,15 +251,16 @@ class RouteMatcher:
         the backward pass (``times`` unused: a route's velocity is in frames)."""
         self.reset()
         liks = [self.likelihood(c) for c in ref_costs]
-        fw = [self._forward(lk).astype(np.float32) for lk in liks]
-        back = np.ones_like(self.belief)
+        fw = [(b.astype(np.float32), n) for b, n in (self._forward(lk) for lk in liks)]
+        back, back_null = np.ones_like(self.belief), 1.0
         out: list[Fix] = []
         for t in range(len(fw) - 1, -1, -1):
-            post = fw[t] * back
-            out.append(self.fix(post / post.sum(), len(fw) >= 2))
-            if t:  # the mix is symmetric: its transpose is itself
-                back = self._move_back(self._mix(back * liks[t][None]))
-                back /= back.max()
+            post, post_null = fw[t][0] * back, fw[t][1] * back_null
+            out.append(self.fix(post / (float(post.sum()) + post_null), len(fw) >= 2))
+            if t:
+                back, back_null = self._transition_back(back * liks[t][0][None], back_null * liks[t][1])
+                top = max(float(back.max()), back_null)
+                back, back_null = back / top, back_null / top
         return out[::-1]
 
 
