@@ -350,3 +350,24 @@ def test_positive_pairs_are_the_drives_positives_and_the_revisits_once() -> None
     b = Drive(np.arange(5, 8), np.arange(3) * 0.1, np.c_[np.arange(3) * 2.0, np.zeros(3)])  # 2 m steps: none
     got = positive_pairs([a, b], PairRules(pos_m=0.3), {1: [6], 6: [1]})
     assert sorted(map(tuple, got.tolist())) == [(0, 1), (1, 2), (1, 6), (2, 3), (3, 4)]
+
+
+def test_one_drive_in_time_order_is_whitened_by_pca_and_one_with_odometry_by_pairs(drives_wh: Path,
+                                                                                   tmp_path: Path) -> None:
+    """One traversal with only its frame order (a user's single recorded route) has no pairs of one place
+    seen apart, only neighbours in time; pair whitening on them was measured to cost sequence matching
+    along the route 7-31 points, so adapt falls back to PCA there and keeps pairs where odometry (or a
+    second drive) gives real ones. Fails if the rule is lost or applied to drives with odometry."""
+    import csv
+
+    rows = [r for r in csv.DictReader((drives_wh / "drives" / "manifest.csv").open())]
+    first = [r for r in rows if r["sequence"] == rows[0]["sequence"]]
+    for r in first:
+        r["path"] = str(drives_wh / "drives" / r["path"])
+    for name, cols in (("time", ["path", "sequence", "timestamp"]), ("odo", list(rows[0].keys()))):
+        from placerec.data.manifest import write_manifest
+
+        write_manifest(tmp_path / f"{name}.csv", [{k: r[k] for k in cols} for r in first], cols)
+    white = {name: read_checkpoint(adapt(tmp_path / f"{name}.csv", tmp_path / f"{name}.pt", AdaptSpec(whiten=16),
+                                         workers=0))["meta"]["whitening"]["method"] for name in ("time", "odo")}
+    assert white == {"time": "pca", "odo": "pairs"}

@@ -260,6 +260,13 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
         log.warning("whitening: %d frames estimate at most %d dimensions well; using %d, not %d", n, dim, dim,
                     spec.whiten)
     method, pair_counts = spec.whitening, {}
+    if method == "pairs" and len(drives) == 1 and task.meta.get("pairs") != "odometry":
+        # one drive in time order: its only pairs are neighbours in time, and shrinking what varies between
+        # them erases the route's own changes (sequence matching along it: 7-31 points worse; PCA: single
+        # images +5.7 to +8.3, the matcher +21 / -2 causal on the two route drives, docs/RESULTS.md §8)
+        log.info("whitening: one drive without odometry has no pairs of one place seen apart, only neighbours "
+                 "in time; a PCA whitening instead")
+        method = "pca"
     if method == "pairs":
         found = _match_drives(vecs, drives, spec) if len(drives) > 1 and spec.revisits else None
         within = positive_pairs(drives, spec.rules)
