@@ -237,6 +237,18 @@ def _adapt_net(spec: AdaptSpec, seed: int) -> TaskNet:
     return net
 
 
+def _whitening_method(spec: AdaptSpec, drives: list[Drive], task: AdaptTask) -> str:
+    """``spec.whitening``, except one drive without odometry: its only pairs are neighbours in time, and
+    shrinking what varies between them erases the route's own changes (sequence matching along it 7-31
+    points worse; PCA: single images +5.0 to +8.3, the causal matcher +21 / -2 on the two route drives,
+    docs/RESULTS.md §8): PCA there."""
+    if spec.whitening == "pairs" and len(drives) == 1 and task.meta.get("pairs") != "odometry":
+        log.info("whitening: one drive without odometry has no pairs of one place seen apart, only neighbours "
+                 "in time; a PCA whitening instead")
+        return "pca"
+    return spec.whitening
+
+
 def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manifest, geo: CameraGeometry,
             drives: list[Drive], spec: AdaptSpec, workers: int, out: Path) -> None:
     """Replace ``out`` by the embedder (the best fine-tuned one, or ``init``) with a whitening
@@ -259,14 +271,7 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
     if dim < spec.whiten:
         log.warning("whitening: %d frames estimate at most %d dimensions well; using %d, not %d", n, dim, dim,
                     spec.whiten)
-    method, pair_counts = spec.whitening, {}
-    if method == "pairs" and len(drives) == 1 and task.meta.get("pairs") != "odometry":
-        # one drive in time order: its only pairs are neighbours in time, and shrinking what varies between
-        # them erases the route's own changes (sequence matching along it: 7-31 points worse; PCA: single
-        # images +5.7 to +8.3, the matcher +21 / -2 causal on the two route drives, docs/RESULTS.md §8)
-        log.info("whitening: one drive without odometry has no pairs of one place seen apart, only neighbours "
-                 "in time; a PCA whitening instead")
-        method = "pca"
+    method, pair_counts = _whitening_method(spec, drives, task), {}
     if method == "pairs":
         found = _match_drives(vecs, drives, spec) if len(drives) > 1 and spec.revisits else None
         within = positive_pairs(drives, spec.rules)
