@@ -46,11 +46,11 @@ from placerec.tracking.track import (
     candidate_headings,
     candidate_weights,
     compass_heading,
+    frame_costs,
     image_localizer,
-    place_costs,
-    ref_costs,
     rotated_candidates,
     route_of,
+    sequence_matcher,
 )
 
 log = logging.getLogger(__name__)
@@ -85,13 +85,8 @@ class Server:
         route = self.route if method == "seqslam" else None
         self.method = method
         self.places = Places.of(self.loc, need_xy=route is None)
-        if method == "filter":
-            self.filter = ParticleFilter(self.places, self.cfgs[0])
-        elif route is not None:
-            self.filter = RouteMatcher(route[0], route[1], self.places.labels[self.places.ref_place],
-                                       self.loc.place_xy, self.cfgs[1])
-        else:
-            self.filter = SequenceMatcher(self.places, self.cfgs[1])
+        self.filter = ParticleFilter(self.places, self.cfgs[0]) if method == "filter" else \
+            sequence_matcher(self.loc, self.places, route, self.cfgs[1])
         log.info("serve --track: %s", {"filter": "the particle filter (odometry from the requests' dx,dy,dheading)",
                                        "seqslam": "sequence matching (no odometry used)"}[method]
                  + (" along the references' route" if route is not None else ""))
@@ -123,8 +118,7 @@ class Server:
         else:  # sequence matching: the cost of every reference
             n_all = len(self.places.ref_place)
             cands, view, single = self.frame(path, n_all)
-            cost = ref_costs(self.loc, cands, 0, n_all) if isinstance(self.filter, RouteMatcher) else \
-                place_costs(self.loc, cands, 0, self.places)
+            cost = frame_costs(self.filter, self.loc, cands, 0, self.places)
             fix = compass_heading(self.loc, self.filter.step(cost, motion.dt), path, cands, 0)
         return {"query": str(path), "answer": fix.to_dict(), "single": single}
 

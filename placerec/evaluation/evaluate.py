@@ -282,9 +282,9 @@ def score(loc: Localizer, manifest: Manifest, positives: str, config: dict[str, 
 
 
 def heading_errors(manifest: Manifest, results: list[QueryResult]) -> dict[str, Any] | None:
-    """Median, p95 and share within 5 and 15 degrees of the answers' heading errors, over the queries
-    with a true ``heading`` and a measured one (all answers and those whose place is right within 1 m
-    alike); None where there are none (no ``heading`` column, or no answer measured one)."""
+    """Median, p95 and share within 5 and 15 degrees of the answers' heading errors, over every query with a
+    true ``heading`` and a measured one in the map's frame (right place or not); None where there are none
+    (no ``heading`` column, or no answer measured one)."""
     from placerec.inference.heading import angle_error
 
     if "heading" not in manifest.columns:

@@ -43,10 +43,6 @@ class Heading:
     confidence: float
     relative: bool
 
-    def to_dict(self) -> dict[str, object]:
-        return {"heading": round(self.heading, 2), "heading_confidence": round(self.confidence, 3),
-                **({"heading_relative": True} if self.relative else {})}
-
 
 def polar(image: np.ndarray, geometry: CameraGeometry) -> np.ndarray | None:
     """``[AZIMUTHS, RINGS]`` float32 polar image of a decoded frame (rows: azimuth, counter-clockwise on

@@ -207,6 +207,23 @@ def compass_heading(loc: ImageLocalizer, fix: Fix, frame: Path, cands: Candidate
     return fix if h is None else replace(fix, heading=h.heading, heading_confidence=h.confidence)
 
 
+def sequence_matcher(loc: ImageLocalizer, places: Places, route: tuple[np.ndarray, np.ndarray] | None,
+                     cfg: SeqConfig) -> RouteMatcher | SequenceMatcher:
+    """The sequence matcher of ``loc``'s references: along their recorded route where ``route``
+    (:func:`route_of`), else over ``places``."""
+    if route is not None:
+        return RouteMatcher(route[0], route[1], places.labels[places.ref_place], loc.place_xy, cfg)
+    return SequenceMatcher(places, cfg)
+
+
+def frame_costs(matcher: RouteMatcher | SequenceMatcher, loc: ImageLocalizer, cands: Candidates, i: int,
+                places: Places) -> np.ndarray:
+    """What ``matcher`` takes of query ``i``: every reference's cost (a route) or every place's."""
+    if isinstance(matcher, RouteMatcher):
+        return ref_costs(loc, cands, i, len(places.ref_place))
+    return place_costs(loc, cands, i, places)
+
+
 def ref_costs(loc: ImageLocalizer, cands: Candidates, i: int, n: int) -> np.ndarray:
     """``[n]`` cost of every reference id for query ``i`` (L2 distance; inf where not a candidate)."""
     cost = np.full(n, np.inf)
@@ -237,7 +254,7 @@ def track(loc: Localizer, manifest: Manifest, method: str = "auto", filter_cfg: 
     cands, view, embed_ms = observed or observe(loc, manifest.files, n_all if method == "seqslam" else loc.k,
                                                 rotations, use_cache)
     singles = [loc.answer(cands, i)[0].to_dict() for i in range(len(manifest))]
-    heads = candidate_headings(places, cands, view, rotations)
+    heads = candidate_headings(places, cands, view, rotations) if method == "filter" else None
     results: list[FrameResult] = []
     names = manifest.column("sequence") if "sequence" in manifest.columns else None
     for g in sequences_of(manifest):
@@ -257,7 +274,6 @@ def _track_one(loc: ImageLocalizer, places: Places, route: tuple[np.ndarray, np.
                cands: Candidates, heads: np.ndarray | None, g: np.ndarray, mos: list[Motion],
                filter_cfg: FilterConfig, seq_cfg: SeqConfig) -> tuple[list[Fix], list[float]]:
     """One sequence's fixes (rows ``g``) and the milliseconds each took (offline: the mean)."""
-    n_refs = len(places.ref_place)
     if method == "filter":
         pf = ParticleFilter(places, filter_cfg)
         fixes, ms = [], []
@@ -267,22 +283,16 @@ def _track_one(loc: ImageLocalizer, places: Places, route: tuple[np.ndarray, np.
             fixes.append(pf.step(xy, w, mos[j], heads[i, : loc.k] if heads is not None else None))
             ms.append(1000 * (time.perf_counter() - ts))
         return fixes, ms
-    if route is not None:
-        rm = RouteMatcher(route[0], route[1], places.labels[places.ref_place], loc.place_xy, seq_cfg)
-        costs = [ref_costs(loc, cands, int(i), n_refs) for i in g]
-        step, smooth = rm.step, rm.smooth
-    else:
-        sm = SequenceMatcher(places, seq_cfg)
-        costs = [place_costs(loc, cands, int(i), places) for i in g]
-        step, smooth = sm.step, sm.smooth  # type: ignore[assignment]
+    matcher = sequence_matcher(loc, places, route, seq_cfg)
+    costs = [frame_costs(matcher, loc, cands, int(i), places) for i in g]
     if seq_cfg.offline:
         ts = time.perf_counter()
-        fixes = smooth(costs, np.cumsum([0.0] + [m.dt for m in mos[1:]]))
+        fixes = matcher.smooth(costs, np.cumsum([0.0] + [m.dt for m in mos[1:]]))
         return fixes, [1000 * (time.perf_counter() - ts) / max(1, len(g))] * len(g)
     fixes, ms = [], []
     for j, c in enumerate(costs):
         ts = time.perf_counter()
-        fixes.append(step(c, mos[j].dt))
+        fixes.append(matcher.step(c, mos[j].dt))
         ms.append(1000 * (time.perf_counter() - ts))
     return fixes, ms
 
