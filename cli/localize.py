@@ -143,8 +143,8 @@ def evaluate(
                                         "first fix, kidnap recovery and a trajectory plot.")] = False,
     method: Method = "auto", particles: Particles = 1000, length: SeqLength = 40, velocity: Velocity = "0.5:2",
     causal: Annotated[bool, typer.Option("--causal", help="--track with seqslam: score the answers a robot gets "
-                                         "online (windows ending at each frame) instead of the smoothed ones "
-                                         "(windows centred on it).")] = False,
+                                         "online (from the frames up to each one) instead of the smoothed ones "
+                                         "(which use the frames after it too).")] = False,
     no_odometry: NoOdometry = False, rate: Rate = 10.0,
     search_params: SearchParams = None,
     split: Split = None,

@@ -123,11 +123,13 @@ class RouteMatcher:
     :meth:`SeqConfig.route_velocities` (reference frames per query frame), leaks a share ``VELOCITY_MIX``
     to the neighbouring velocities (the robot speeds up and slows down) and ``RELOCALISE`` to every state
     (it may have been carried elsewhere), and is weighted by ``exp(-BETA * z)`` of the frame's normalised
-    costs (:func:`contrast_normalise` per frame, then :class:`ColumnNormaliser` per reference).
+    costs (:func:`contrast_normalise` per frame, then :class:`ColumnNormaliser` per reference). One more
+    state is *off the route* (``LEAVE``, ``RETURN``, ``OFF_ROUTE_Z``): frames that match no stretch of the
+    route move the belief there instead of onto a look-alike.
 
     ``step`` is the forward filter (causal); ``smooth`` adds the backward pass (offline). The answer is the
-    reference frame of most mass; its confidence the mass within ``SPREAD`` frames of it; below
-    ``LOST_BELOW`` it is lost.
+    reference frame of most mass; its confidence the mass within ``SPREAD`` frames of it (the mass off the
+    route counts against it); below ``LOST_BELOW`` it is lost.
     """
 
     BETA = 0.5  # likelihood sharpness, per z-score unit (0.5 and 1 measured alike on the route case; 2 worse)
