@@ -112,7 +112,23 @@ PresetOpt = Annotated[str, typer.Option(
                      "explicit options override it.")]
 
 
-Workers = Annotated[int, typer.Option(help="Image-decoding worker processes (0: in the main process).")]
+Workers = Annotated[int, typer.Option(help="Image-decoding worker processes (0: in the main process); with "
+                                           "--engine ray, model actors and index shards (0: one per CPU of the "
+                                           "cluster).")]
+
+
+EngineOpt = Annotated[str, typer.Option(
+    "--engine", help="Where images are embedded (and an index is built in shards): local (this machine) or ray "
+                     "(a Ray cluster; pip install -e \".[ray]\"; README: Past one machine).")]
+
+
+RayAddress = Annotated[Optional[str], typer.Option(
+    help="Ray cluster to run on (default: $RAY_ADDRESS, else a Ray started on this machine for the run); "
+         "with --engine ray.")]
+
+
+GpusPerWorker = Annotated[float, typer.Option(help="GPUs each Ray model actor holds (fractions share one); "
+                                                   "with --engine ray.")]
 
 
 Batch = Annotated[int, typer.Option("--batch", help="Images per forward pass.")]
@@ -226,14 +242,17 @@ def setup(quiet: bool) -> None:
 
 
 def embed_options(workers: int, batch: int, bf16: bool, no_cache: bool, skip_bad: bool,  # type: ignore[no-untyped-def]
-             backend: str = "auto", features: Path | None = None):
+             backend: str = "auto", features: Path | None = None, engine: str = "local",
+             ray_address: str | None = None, gpus_per_worker: float = 0.0):
+    from placerec.core.engine import Engine
     from placerec.inference.features import default_cache_dir
     from placerec.inference.options import EmbedOptions
 
-    # EmbedOptions validates every field, --backend included
+    # Engine and EmbedOptions validate every field, --engine and --backend included
+    eng = Engine(engine, ray_address, (workers or None) if engine == "ray" else None, gpus_per_worker)
     return EmbedOptions(batch_size=batch, workers=workers, bf16=bf16,
                         cache_dir=None if no_cache else default_cache_dir(), skip_bad=skip_bad, backend=backend,
-                        features=features)
+                        features=features, engine=eng)
 
 
 def parse_geometry(spec: str | None):  # type: ignore[no-untyped-def]

@@ -14,9 +14,12 @@ from placerec.cli.common import (
     Backend,
     Batch,
     Bf16,
+    EngineOpt,
     Geometry,
+    GpusPerWorker,
     Overwrite,
     Quiet,
+    RayAddress,
     SkipBad,
     Split,
     Workers,
@@ -68,6 +71,7 @@ def embed_run(
     geometry: Geometry = None, split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, skip_bad: SkipBad = False,
     backend: Backend = "auto", quiet: Quiet = False,
+    engine: EngineOpt = "local", ray_address: RayAddress = None, gpus_per_worker: GpusPerWorker = 0.0,
 ) -> None:
     """Embed the images of MANIFEST into the features folder OUT: images already there (same file content)
     are reused, the rest embedded and appended as a new shard. index build, index add and evaluate read
@@ -75,7 +79,9 @@ def embed_run(
     setup(quiet)
     from placerec.inference.embed import write_features
 
-    r = write_features(manifest, out, model=model, options=embed_options(workers, batch, bf16, True, skip_bad, backend),
+    r = write_features(manifest, out, model=model, options=embed_options(workers, batch, bf16, True, skip_bad, backend,
+                                                                       engine=engine, ray_address=ray_address,
+                                                                       gpus_per_worker=gpus_per_worker),
                        geometry=parse_geometry(geometry), weights=weights, input_size=size, split=split)
     assert r.store is not None
     bad = len(r.ok) - int(r.ok.sum())

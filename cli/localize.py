@@ -14,11 +14,14 @@ from placerec.cli.common import (
     Backend,
     Batch,
     Bf16,
+    EngineOpt,
     Features,
+    GpusPerWorker,
     K,
     NoCache,
     QueryGeometry,
     Quiet,
+    RayAddress,
     SearchParams,
     SkipBad,
     Split,
@@ -151,6 +154,7 @@ def evaluate(
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
     skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, geometry: QueryGeometry = None,
     sensors: UseSensors = None, quiet: Quiet = False,
+    engine: EngineOpt = "local", ray_address: RayAddress = None, gpus_per_worker: GpusPerWorker = 0.0,
     compare: Annotated[Optional[str], typer.Option(
         help="Compare preprocessing choices on these queries: KEY=V1,V2[;KEY=...] with KEY model, pooling "
              "(avg, gem), photometric (e.g. model,imagenet,standardise,clahe), size (pixels) or geometry "
@@ -163,6 +167,9 @@ def evaluate(
     setup(quiet)
     from placerec.evaluation.evaluate import format_summary
 
+    if engine != "local" and (compare is not None or track):
+        raise OptionError(f"--engine {engine} embeds the queries of a plain evaluate; --compare and --track run "
+                          "locally (drop --engine)")
     if compare is not None:
         from placerec.evaluation.compare import compare as run_compare
         from placerec.evaluation.compare import format_compare
@@ -199,7 +206,7 @@ def evaluate(
     from placerec.sensors.query import format_sensor_report
 
     report = evaluate_target(target, query_manifest, embed_options(workers, batch, bf16, no_cache, skip_bad, backend,
-                                                                 features),
+                                                                 features, engine, ray_address, gpus_per_worker),
                              positives=positives, k=or_default(k, 5), out_dir=out, overwrite=overwrite,
                              latency_samples=latency_samples, split=split, threshold=threshold,
                              search_params=search_params, geometry=parse_geometry(geometry), rotations=rotations,
@@ -305,6 +312,10 @@ def serve_cmd(
                                              "with --track, candidates per frame (default 10).")] = None,
     rotations: TrackRotations = None, particles: Particles = 1000, rate: Rate = 10.0,
     geometry: QueryGeometry = None, bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
+    engine: Annotated[str, typer.Option(
+        "--engine", help="local, or ray: the index's shards (index build --engine ray) held one per Ray actor, "
+                         "their top-k merged, for a map too big for one machine's memory.")] = "local",
+    ray_address: RayAddress = None,
 ) -> None:
     """Answer image paths (or JSON requests) from standard input, one JSON line each on standard output,
     with the model and index loaded once: for a robot that asks many times a second. Notes (which tracker
@@ -312,11 +323,19 @@ def serve_cmd(
     setup(quiet)
     from placerec.apps.serve import Server
     from placerec.apps.targets import open_localizer
+    from placerec.core.engine import session
     from placerec.tracking.track import TRACK_ROTATIONS
 
-    loc = open_localizer(target, k=k or (10 if track else 5),
-                         options=embed_options(0, 1, bf16, True, False, backend), geometry=parse_geometry(geometry))
-    trackers = _trackers(particles, length, rate, velocity)
-    srv = Server(loc, track=track, rotations=rotations or (TRACK_ROTATIONS if track else 1), rate=rate,
-                 filter_cfg=trackers["filter_cfg"], method=method, seq_cfg=trackers["seq_cfg"])
-    srv.run(sys.stdin, sys.stdout)
+    options = embed_options(0, 1, bf16, True, False, backend, engine=engine, ray_address=ray_address)
+    if options.engine.is_ray:
+        from placerec.index.store import recorded_shards
+
+        if not recorded_shards(target):
+            raise OptionError(f"{target}: has no shards to serve on Ray (built in one process, or not an index "
+                              "directory); rebuild it with placerec index build --engine ray, or drop --engine")
+    with session(options.engine):
+        loc = open_localizer(target, k=k or (10 if track else 5), options=options, geometry=parse_geometry(geometry))
+        trackers = _trackers(particles, length, rate, velocity)
+        srv = Server(loc, track=track, rotations=rotations or (TRACK_ROTATIONS if track else 1), rate=rate,
+                     filter_cfg=trackers["filter_cfg"], method=method, seq_cfg=trackers["seq_cfg"])
+        srv.run(sys.stdin, sys.stdout)

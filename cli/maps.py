@@ -13,10 +13,13 @@ from placerec.cli.common import (
     Backend,
     Batch,
     Bf16,
+    EngineOpt,
     Features,
     Geometry,
+    GpusPerWorker,
     NoCache,
     Quiet,
+    RayAddress,
     SearchParams,
     SkipBad,
     Split,
@@ -64,6 +67,7 @@ def index_build(
     geometry: Geometry = None, split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
     skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, quiet: Quiet = False,
+    engine: EngineOpt = "local", ray_address: RayAddress = None, gpus_per_worker: GpusPerWorker = 0.0,
     int8: Annotated[bool, typer.Option(
         "--int8", help="Quantise the embedder to int8, calibrated on 64 of MANIFEST's images; kept (inside the "
                        "index) only if recall@1 on 512 other references stays within 0.5 points of fp32.")] = False,
@@ -90,7 +94,8 @@ def index_build(
     given = {"weights": weights, "input_size": size, "pooling": pooling, "photometric": photometric}
     embedder.update({n: v for n, v in given.items() if v is not None})
     idx = build_references(manifest, out, **embedder, factory=factory, label=label,
-                           options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend, features),
+                           options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend, features,
+                                                 engine, ray_address, gpus_per_worker),
                            geometry=parse_geometry(geometry), split=split, search_params=search_params, int8=int8,
                            rotations=rotations, overwrite=overwrite)
     if "sensor_model" in idx.meta:
@@ -113,6 +118,7 @@ def index_add(
     split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
     skip_bad: SkipBad = False, features: Features = None, quiet: Quiet = False,
+    engine: EngineOpt = "local", ray_address: RayAddress = None, gpus_per_worker: GpusPerWorker = 0.0,
 ) -> None:
     """Add the images of MANIFEST to INDEX_DIR with the index's own embedder. Concurrent adds to one
     index wait for each other (a lock file beside it); readers always see a whole index."""
@@ -120,7 +126,9 @@ def index_add(
     from placerec.apps.targets import add_references
 
     idx, n = add_references(index_dir, manifest,
-                            embed_options(workers, batch, bf16, no_cache, skip_bad, features=features), split)
+                            embed_options(workers, batch, bf16, no_cache, skip_bad, features=features,
+                                          engine=engine, ray_address=ray_address, gpus_per_worker=gpus_per_worker),
+                            split)
     typer.echo(f"{index_dir}: added {n}, now {len(idx)} references")
 
 

@@ -40,6 +40,7 @@ from placerec import __version__
 from placerec.core.errors import OptionError, PlacerecError, one_line
 from placerec.core.io import COMPLETE, atomic_dir, leftovers, recover_dir
 from placerec.core.workers import cpu_count
+from placerec.index import sharded
 
 log = logging.getLogger(__name__)
 
@@ -228,6 +229,8 @@ class PlaceIndex:
     _norms: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
     _half: Any = field(default=None, init=False, repr=False, compare=False)
     _half_path: str = field(default="", init=False, repr=False, compare=False)
+    shard_files: dict[str, bytes] = field(default_factory=dict, repr=False, compare=False)
+    searcher: Any = field(default=None, repr=False, compare=False)  # shards held elsewhere (serve --engine ray)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -262,6 +265,13 @@ class PlaceIndex:
         except RuntimeError as e:
             raise PlacerecError(f"Faiss could not build {factory!r} from {len(emb)} references of dimension "
                                 f"{emb.shape[1]} ({_faiss_message(e)}); use 'Flat', or more references") from None
+        return cls.assemble(index, emb, references, columns, factory, meta, search_params)
+
+    @classmethod
+    def assemble(cls, index: faiss.Index, emb: np.ndarray, references: list[dict[str, str]], columns: list[str],
+                 factory: str, meta: dict[str, Any] | None = None, search_params: str | None = None) -> PlaceIndex:
+        """An index of a Faiss index already holding ``emb`` (built here, or merged from shards): its search
+        parameter set or autotuned against exact search on ``emb``, and its ``meta.json`` fields."""
         search: dict[str, Any] = {"search_params": "", "recall_at_10_vs_flat": 1.0}
         if search_params and _is_flat(index):
             set_search_params(index, search_params)  # raises: an exact index has no search parameter
@@ -304,7 +314,7 @@ class PlaceIndex:
         return int(self.index.d)
 
     def __len__(self) -> int:
-        return int(self.index.ntotal)
+        return int(self.meta["count"]) if self.searcher is not None else int(self.index.ntotal)
 
     def column(self, name: str) -> np.ndarray:
         return np.array([r.get(name, "") for r in self.references], dtype=object)
@@ -339,6 +349,8 @@ class PlaceIndex:
         if q.ndim != 2 or q.shape[1] != self.dim:
             raise PlacerecError(f"query embeddings have dimension {q.shape[-1]}, the index {self.dim}; "
                                 "embed queries with the index's own model")
+        if self.searcher is not None:  # the shards, each searched where it is held, their top-k merged
+            return self.searcher.search(q, k)  # type: ignore[no-any-return]
         if self._flat_view() is not None and len(self) > 0:
             step = max(1, FLAT_CHUNK_FLOATS // len(self))  # queries per pass: a [step, N] distance block
             parts = [self._search_flat(q[i:i + step], k) for i in range(0, len(q), step)]
@@ -510,16 +522,35 @@ class PlaceIndex:
                 self.meta["attachments"] = {n: hashlib.sha256(d).hexdigest() for n, d in self.attachments.items()}
                 if not self.attachments:
                     self.meta.pop("attachments")
+                self._write_shards(directory, tmp)
                 (tmp / "meta.json").write_text(json.dumps(self.meta, indent=2, sort_keys=True) + "\n")
         return directory
 
+    def _write_shards(self, directory: Path, tmp: Path) -> None:
+        """The shard files ``meta.json`` lists (an index built with ``--engine ray``): new ones from memory,
+        the others carried over from the index being replaced."""
+        import shutil
+
+        for rec in sharded.shard_records(self.meta):
+            name = str(rec["file"])
+            dst = tmp / name
+            dst.parent.mkdir(exist_ok=True)
+            if name in self.shard_files:
+                dst.write_bytes(self.shard_files[name])
+            else:
+                shutil.copyfile(directory / name, dst)
+        self.shard_files = {}
+
     @classmethod
-    def load(cls, directory: str | Path, expect_digest: str | None = None, require: tuple[str, ...] = ()
-             ) -> PlaceIndex:
+    def load(cls, directory: str | Path, expect_digest: str | None = None, require: tuple[str, ...] = (),
+             vectors: bool = True) -> PlaceIndex:
         """Read an index directory and check it is whole and consistent.
 
         All three files are read through one directory handle, so a concurrent writer's switch
         cannot mix two versions (see the module docstring).
+
+        ``vectors=False`` leaves ``index.faiss`` unread (an empty flat index of the dimension stands in): for a
+        caller that searches the index's shards elsewhere and sets :attr:`searcher`.
 
         Raises:
             PlacerecError: a file is missing or damaged, the format version is unknown, a field of
@@ -536,9 +567,10 @@ class PlaceIndex:
                                 "build wrote")
         if not directory.is_dir():
             raise PlacerecError(f"index directory not found: {directory}; build one with placerec index build")
+        index: faiss.Index | None = None
         for attempt in range(5):
             try:
-                meta_text, refs_text, index, attached = _read_files(directory)
+                meta_text, refs_text, index, attached = _read_files(directory, vectors)
                 break
             except FileNotFoundError:
                 # switched by a writer while we read it: read the new one
@@ -561,14 +593,18 @@ class PlaceIndex:
         except (UnicodeDecodeError, csv.Error) as e:
             raise PlacerecError(f"{directory / 'references.csv'}: unreadable ({type(e).__name__}: "
                                 f"{str(e).splitlines()[0][:80]}); restore it or rebuild the index") from None
-        _check_contents(directory, meta, index, columns, refs)
+        if index is None:  # not read: its shards are searched elsewhere
+            index = faiss.IndexFlatL2(int(meta["dimension"]))
+        _check_contents(directory, meta, index, columns, refs, vectors)
         if expect_digest is not None and (meta.get("model") or {}).get("digest") != expect_digest:
             raise PlacerecError(
                 f"{directory}: built by embedder {str((meta.get('model') or {}).get('digest'))[:12]}, not by this one "
                 f"({expect_digest[:12]}); query with the index's own model or rebuild the index"
             )
         params = (meta.get("search") or {}).get("search_params") or ""
-        if params:
+        if not vectors:
+            pass  # the shards are searched elsewhere, with these parameters
+        elif params:
             try:
                 set_search_params(index, str(params))
             except OptionError as e:  # the index's own record, not an option the user gave
@@ -581,14 +617,15 @@ class PlaceIndex:
 
 
 def _check_contents(directory: Path, meta: dict[str, Any], index: faiss.Index, columns: list[str],
-                    refs: list[dict[str, str]]) -> None:
+                    refs: list[dict[str, str]], vectors: bool = True) -> None:
     """The three files of an index directory agree with each other and hold what later stages use."""
     if None in columns or any(None in r for r in refs):
         raise PlacerecError(f"{directory / 'references.csv'}: rows do not match its header; rebuild the index")
     if int(index.d) != meta["dimension"]:
         raise PlacerecError(f"{directory}: index.faiss has dimension {index.d} but meta.json says "
                             f"{meta['dimension']}; rebuild the index")
-    if meta["count"] != int(index.ntotal):
+    stored = int(index.ntotal) if vectors else int(meta["count"])  # shards elsewhere: what meta.json counts
+    if meta["count"] != stored:
         raise PlacerecError(f"{directory}: meta.json says {meta['count']} references but index.faiss holds "
                             f"{index.ntotal}; rebuild the index")
     if meta.get("metric", "L2") != "L2" or index.metric_type != faiss.METRIC_L2:
@@ -597,8 +634,8 @@ def _check_contents(directory: Path, meta: dict[str, Any], index: faiss.Index, c
     if "path" not in columns:
         raise PlacerecError(f"{directory / 'references.csv'}: no 'path' column; rebuild the index")
     _check_positions(refs, columns, directory / "references.csv")
-    if int(index.ntotal) != len(refs):
-        raise PlacerecError(f"{directory}: index.faiss holds {index.ntotal} vectors but references.csv "
+    if stored != len(refs):
+        raise PlacerecError(f"{directory}: index.faiss holds {stored} vectors but references.csv "
                             f"{len(refs)} rows; rebuild the index")
 
 
@@ -652,7 +689,7 @@ def _legacy_defaults(index: faiss.Index) -> None:
         faiss.ParameterSpace().set_index_parameters(index, f"efSearch={HNSW_EF_SEARCH}")  # type: ignore[arg-type]
 
 
-def _read_files(directory: Path) -> tuple[bytes, bytes, faiss.Index, dict[str, bytes]]:
+def _read_files(directory: Path, vectors: bool = True) -> tuple[bytes, bytes, faiss.Index | None, dict[str, bytes]]:
     """meta.json, references.csv (bytes), the Faiss index and the attachments meta.json names (checked
     against their SHA-256), all read from one directory handle."""
     if os.open in os.supports_dir_fd and hasattr(os, "O_DIRECTORY"):
@@ -675,7 +712,8 @@ def _read_files(directory: Path) -> tuple[bytes, bytes, faiss.Index, dict[str, b
             refs_text = handles["references.csv"].read()
             attached = _read_attachments(directory, meta_text, opener)
             try:
-                index = faiss.read_index(faiss.PyCallbackIOReader(handles["index.faiss"].read))  # type: ignore[attr-defined]
+                index = (faiss.read_index(faiss.PyCallbackIOReader(handles["index.faiss"].read))  # type: ignore[attr-defined]
+                         if vectors else None)
             except RuntimeError:
                 raise PlacerecError(f"{directory / 'index.faiss'}: unreadable Faiss index (truncated or corrupt); "
                                     "rebuild it with placerec index build") from None
@@ -744,12 +782,18 @@ def is_index_dir(path: Path) -> bool:
 
 def foreign_entries(path: Path) -> list[str]:
     """Names in an index directory that placerec did not write there (they would be lost when the
-    directory is replaced): anything but :data:`FILES` and the attachments its meta.json names."""
+    directory is replaced): anything but :data:`FILES`, the attachments its meta.json names and the shard files
+    it lists."""
     try:
         named = json.loads((path / "meta.json").read_text()).get("attachments") or {}
     except (OSError, ValueError, AttributeError):
         named = {}
     own = {*FILES, COMPLETE, *(n for n in named if isinstance(n, str))}
+    if recorded_shards(path):  # the shard files its meta.json lists, and nothing else, in shards/
+        listed = {str(r.get("file")) for r in recorded_shards(path)}
+        extra = [f"{sharded.SHARD_DIR}/{p.name}" for p in (path / sharded.SHARD_DIR).iterdir()
+                 if f"{sharded.SHARD_DIR}/{p.name}" not in listed] if (path / sharded.SHARD_DIR).is_dir() else []
+        return sorted([p.name for p in path.iterdir() if p.name not in own and p.name != sharded.SHARD_DIR] + extra)
     return sorted(p.name for p in path.iterdir() if p.name not in own)
 
 
@@ -821,6 +865,16 @@ def meta_fields(directory: str | Path) -> Iterator[None]:
     except (TypeError, ValueError, AttributeError, KeyError, IndexError, RuntimeError) as e:
         raise PlacerecError(f"{directory / 'meta.json'}: a field is not what placerec wrote ({type(e).__name__}: "
                             f"{one_line(str(e))[:120]}); restore it or rebuild the index") from None
+
+
+def recorded_shards(directory: str | Path) -> list[dict[str, Any]]:
+    """The shards an index directory's ``meta.json`` lists (built with ``--engine ray``); empty when it has
+    none or its meta.json cannot be read (loading it reports that)."""
+    try:
+        meta = json.loads((Path(directory) / "meta.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return []
+    return sharded.shard_records(meta) if isinstance(meta, dict) else []
 
 
 def recorded_label(meta: dict[str, Any], directory: str | Path) -> str:

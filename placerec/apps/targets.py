@@ -126,6 +126,16 @@ def evaluate_target(target: str | Path, queries: str | Path, options: EmbedOptio
     ``kw``: ``positives``, ``k``, ``out_dir``, ``overwrite``, ``latency_samples``, ``split``, ``threshold``,
     ``search_params``, ``geometry``, ``rotations``, ``sensors``; those a kind does not take are refused."""
     p = Path(target)
+    if options.engine.is_ray and (p.is_file() or is_sensor_target(p)):
+        raise OptionError(f"--engine ray embeds the queries of an index directory; {p} is evaluated locally "
+                          "(drop --engine)")
+    from placerec.core.engine import session
+
+    with session(options.engine):
+        return _evaluate_target(p, queries, options, kw)
+
+
+def _evaluate_target(p: Path, queries: str | Path, options: EmbedOptions, kw: dict[str, Any]) -> dict[str, Any]:
     common_names = ("positives", "k", "out_dir", "overwrite", "latency_samples", "split")
     _known(kw, (*common_names, "threshold", "search_params", "geometry", "rotations", "sensors"), "evaluate_target")
     common = {n: kw[n] for n in common_names if n in kw}

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from placerec.core.engine import session
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.outputs import path_inputs
 from placerec.data.camera import camera_json, resolve_geometry
@@ -102,6 +103,19 @@ def build_index(
     """
     inputs = [manifest_path, *path_inputs(model), *path_inputs(weights), options.features]
     check_out_dir(out_dir, inputs, overwrite)
+    if options.engine.is_ray:
+        from placerec.index.sharded import kind
+
+        kind(factory)  # refused before any work
+    with session(options.engine):
+        return _build(manifest_path, out_dir, model, factory, label, options, geometry, weights, input_size,
+                      pooling, photometric, split, search_params, int8, rotations, overwrite, inputs)
+
+
+def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: str, label: str,
+           options: EmbedOptions, geometry: CameraGeometry | None, weights: str | None, input_size: int | None,
+           pooling: str, photometric: str | None, split: str | None, search_params: str | None, int8: bool,
+           rotations: int | None, overwrite: bool, inputs: list[Any]) -> PlaceIndex:
     if input_size is not None and not 32 <= input_size <= MAX_SIZE:
         raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
     manifest, label = _references(manifest_path, split, label, options.skip_bad)
@@ -128,7 +142,14 @@ def build_index(
                             "backend": {"built_with": built_with, "source": choice.source,
                                         "ms_per_image": choice.ms_per_image, "cosine_to_fp32": choice.cosine,
                                         **backend_meta}}
-    index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params)
+    if options.engine.is_ray:
+        from placerec.inference.distributed import sharded_index
+
+        index = sharded_index(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params,
+                              options.engine)
+    else:
+        index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta,
+                                 search_params)
     index.attachments = attachments
     check_out_dir(out_dir, inputs, overwrite)  # again: it may have changed while we embedded
     index.save(out_dir)
@@ -332,7 +353,7 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
     Holds the index's writers' lock from reading the index to writing it back, so concurrent adds
     are serialised and none is lost (``placerec.index`` module docstring).
     """
-    with index_lock(index_dir):
+    with index_lock(index_dir), session(options.engine):
         index = PlaceIndex.load(index_dir, require=STAGE_META)
         check_writable_index(Path(index_dir))
         loaded = load_recorded_model(index.meta["model"], str(index_dir))
@@ -353,7 +374,12 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
         emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding new references")
         if not ok.any():
             raise PlacerecError(f"{manifest.source}: no image could be embedded; nothing added")
+        first_id = len(index)
         index.add(emb[ok], reference_rows(manifest, ok), manifest.columns)
+        if index.meta.get("engine", {}).get("shards"):  # built in shards: the new references are one more
+            from placerec.inference.distributed import add_shard
+
+            add_shard(index, emb[ok], first_id)
         index.save(index_dir)
     return index, int(ok.sum())
 
@@ -395,11 +421,19 @@ def index_summary(index: PlaceIndex, directory: str | Path) -> dict[str, object]
         "search_params": (m.get("search") or {}).get("search_params", ""),
         "recall_at_10_vs_flat": (m.get("search") or {}).get("recall_at_10_vs_flat", 1.0),
         "backend": (m.get("backend") or {}).get("built_with", "not recorded"),
+        "engine": _engine_text(m),
     }
     q = (m.get("backend") or {}).get("int8")
     if q:
         s["int8"] = _int8_text(q)
     return {**s, **_extent(xy)}
+
+
+def _engine_text(m: dict[str, Any]) -> str:
+    """``local`` or ``ray, N shards`` (an index built in shards keeps them for serve --engine ray)."""
+    eng = m.get("engine") or {}
+    shards = eng.get("shards") or []
+    return f"{eng.get('name', 'local')}, {len(shards)} shard(s)" if shards else str(eng.get("name", "local"))
 
 
 def _int8_text(q: dict[str, Any]) -> str:

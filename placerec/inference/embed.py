@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -252,15 +252,38 @@ class _StoreWriter:
 def _embed_rows(model: LoadedModel, files: list[Path], todo: np.ndarray, geometry: CameraGeometry,
                 options: EmbedOptions, out: np.ndarray, ok: np.ndarray, writer: _StoreWriter,
                 where: Callable[[int], str] | None, desc: str) -> None:
-    """Decode and embed the files of rows ``todo`` into ``out`` (``ok`` set), batch by batch."""
-    cfg = model.config
-    ds = ImageDataset([files[i] for i in todo], geometry, cfg)
-    workers = options.workers if len(todo) >= 4 * options.batch_size else 0
+    """Decode and embed the files of rows ``todo`` into ``out`` (``ok`` set), batch by batch, on this machine
+    or on Ray (``options.engine``); either way the rows go to the store as they finish."""
+    todo_files = [files[i] for i in todo]
+    if options.engine.is_ray:
+        from placerec.core.engine import ray_session
+        from placerec.inference.distributed import ray_batches
+
+        with ray_session(options.engine):
+            _consume(ray_batches(model, todo_files, geometry, options), files, todo, options, out, ok, writer,
+                     where, desc)
+        return
+    _consume(_local_batches(model, todo_files, geometry, options), files, todo, options, out, ok, writer, where, desc)
+
+
+def _local_batches(model: LoadedModel, files: list[Path], geometry: CameraGeometry, options: EmbedOptions
+                   ) -> Iterator[tuple[np.ndarray, np.ndarray, list[tuple[int, str]]]]:
+    """``(positions into files, vectors, [(position, error)])`` per batch, decoded in DataLoader workers."""
+    ds = ImageDataset(files, geometry, model.config)
+    workers = options.workers if len(files) >= 4 * options.batch_size else 0
     loader = make_loader(ds, options.batch_size, workers, collate_fn=collate_images)
     prepare_model(model, options)
+    for idx, batch, errors in loader:
+        vecs = run_model(model, batch, options) if batch is not None else np.zeros((0, model.embedder.dim))
+        yield np.asarray(idx, dtype=np.int64), vecs, errors
+
+
+def _consume(batches: Iterator[tuple[np.ndarray, np.ndarray, list[tuple[int, str]]]], files: list[Path],
+             todo: np.ndarray, options: EmbedOptions, out: np.ndarray, ok: np.ndarray, writer: _StoreWriter,
+             where: Callable[[int], str] | None, desc: str) -> None:
     bad = 0
     n_batches = (len(todo) + options.batch_size - 1) // options.batch_size
-    for idx, batch, errors in progress.track(loader, total=n_batches, desc=desc):
+    for idx, vecs, errors in progress.track(batches, total=n_batches, desc=desc):
         for j, msg in errors:
             i = int(todo[j])
             loc = where(i) if where else str(files[i])
@@ -268,10 +291,10 @@ def _embed_rows(model: LoadedModel, files: list[Path], todo: np.ndarray, geometr
                 raise PlacerecError(f"{loc}: {msg.split(': ', 1)[-1]}")
             log.warning("%s: %s (skipped)", loc, msg.split(": ", 1)[-1])
             bad += 1
-        if batch is None:
+        if not len(idx):
             continue
-        rows = todo[np.asarray(idx, dtype=np.int64)]
-        out[rows] = run_model(model, batch, options)
+        rows = todo[idx]
+        out[rows] = vecs
         ok[rows] = True
         writer.add(rows)
     if bad:
@@ -330,13 +353,23 @@ def write_features(
         PlacerecError: ``out`` holds another embedder's vectors, or any input is bad.
     """
     from placerec.core.outputs import claim, path_inputs
-    from placerec.data.manifest import read_manifest
-    from placerec.index.store import STAGE_META, is_index_dir
     from placerec.inference.features import FEATURES
-    from placerec.models.embedder import load_model, load_recorded_model
 
     claim(out, FEATURES, [manifest_path, *path_inputs(model), *path_inputs(weights)], continues=True)
+    from placerec.core.engine import session
+
+    with session(options.engine):  # Ray reached (or refused) before anything is written
+        return _write_features(manifest_path, out, model, options, geometry, weights, input_size, pooling, split,
+                               photometric)
+
+
+def _write_features(manifest_path: str | Path, out: str | Path, model: str, options: EmbedOptions,
+                    geometry: CameraGeometry | None, weights: str | None, input_size: int | None, pooling: str,
+                    split: str | None, photometric: str | None) -> EmbedResult:
+    from placerec.data.manifest import read_manifest
     from placerec.data.omni import MAX_SIZE
+    from placerec.index.store import STAGE_META, is_index_dir
+    from placerec.models.embedder import load_model, load_recorded_model
 
     if input_size is not None and not 32 <= input_size <= MAX_SIZE:
         raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")

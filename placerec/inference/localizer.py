@@ -31,13 +31,13 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.manifest import Manifest
-from placerec.data.omni import CameraGeometry, yaw_matrix
+from placerec.data.omni import CameraGeometry
 from placerec.inference.embed import timed_input
 from placerec.inference.options import EmbedOptions
+from placerec.inference.views import rotated_views  # noqa: F401  (importable from here as before)
 from placerec.inference.vote import Answer
 from placerec.models.embedder import LoadedModel
 
@@ -344,36 +344,6 @@ def best_of_place(ids: np.ndarray, labels: np.ndarray, label: str | None) -> int
     if not ok:
         return None
     return next((i for i, lab in ok if lab == label), ok[0][0])
-
-
-def rotated_views(batch: torch.Tensor, n: int, geometry: CameraGeometry | None = None) -> list[torch.Tensor]:
-    """The batch turned by 0, 360/n, 2*360/n, ... degrees of yaw (test-time yaw averaging: a heading
-    change alone should not change the place): rotated about the image centre (circle models),
-    about the circle's centre in the frame's own pixels (``frame``), circularly shifted
-    (``equirect``); a ``perspective`` camera has no yaw to average over."""
-    if n == 1:
-        return [batch]
-    kind = geometry.yaw if geometry is not None else "rotate"
-    if kind == "none":
-        raise OptionError(f"--rotations {n}: a perspective camera has no yaw symmetry (turning changes what it sees); "
-                          "use --rotations 1")
-    width = batch.shape[3]
-    geo = geometry if geometry is not None else CameraGeometry(cx=0.0, cy=0.0, r_outer=1.0)  # about the centre
-    # F.affine_grid maps output to input in normalised coordinates (align_corners=False): the inverse of the
-    # augmentation's OpenCV map (omni.yaw_matrix, input to output pixels), so both paths turn alike
-    norm = np.array([[2 / width, 0, 1 / width - 1], [0, 2 / width, 1 / width - 1], [0, 0, 1]])
-    views = []
-    for i in range(n):
-        if kind == "shift":
-            rolled = torch.roll(batch, int(round(i * width / n)), dims=3)
-            views.append(rolled.contiguous(memory_format=torch.channels_last))
-            continue
-        forward = np.vstack([yaw_matrix(geo, width, 360.0 * i / n), [0.0, 0.0, 1.0]])
-        theta = torch.tensor((norm @ np.linalg.inv(forward) @ np.linalg.inv(norm))[:2], dtype=batch.dtype)
-        grid = F.affine_grid(theta.expand(len(batch), 2, 3), list(batch.shape), align_corners=False)
-        views.append(F.grid_sample(batch, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-                     .contiguous(memory_format=torch.channels_last))
-    return views
 
 
 def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptions, desc: str

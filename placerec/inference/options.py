@@ -11,6 +11,7 @@ import logging
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from placerec.core.engine import Engine
 from placerec.core.errors import OptionError
 from placerec.index.store import PlaceIndex
 
@@ -46,6 +47,7 @@ class EmbedOptions:
     backend: str = "auto"
     features: Path | None = None
     int8: str = ""
+    engine: Engine = Engine()
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:

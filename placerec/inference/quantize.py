@@ -40,6 +40,7 @@ MIN_COSINE = 0.98
 MAX_RECALL_DROP = 0.005  # 0.5 points of recall@1
 MIN_PROBES = 50  # fewer counted probes cannot show a change of recall@1: int8 is refused then
 _SESSIONS: dict[str, Any] = {}  # sha256 of the model bytes -> ONNX Runtime session
+_BYTES: dict[str, bytes] = {}  # sha256 -> the model bytes (sent to Ray actors, which register them again)
 
 
 def available() -> bool:
@@ -111,7 +112,15 @@ def register(data: bytes) -> str:
         except Exception as e:  # damaged bytes
             raise PlacerecError(f"the index's int8 model ({INT8_FILE}) does not load ({type(e).__name__}); "
                                 "rebuild the index with placerec index build --int8") from None
+        _BYTES[key] = data
     return key
+
+
+def registered_bytes(key: str) -> bytes:
+    """The int8 model bytes registered under ``key`` (for another process to :func:`register`)."""
+    if key not in _BYTES:
+        raise PlacerecError("the int8 embedder is not loaded in this process; open the index it belongs to")
+    return _BYTES[key]
 
 
 def run(key: str, batch: Any) -> np.ndarray:

@@ -17,7 +17,14 @@ import torch
 from placerec.core.errors import PlacerecError
 from placerec.data.manifest import place_labels
 from placerec.data.omni import CameraGeometry
-from placerec.index.store import STAGE_META, PlaceIndex, meta_fields, recorded_label, set_search_params
+from placerec.index.store import (
+    STAGE_META,
+    PlaceIndex,
+    meta_fields,
+    recorded_label,
+    recorded_shards,
+    set_search_params,
+)
 from placerec.inference.backends import prepare_model, run_model
 from placerec.inference.embed import embed_files
 from placerec.inference.localizer import (
@@ -25,10 +32,10 @@ from placerec.inference.localizer import (
     ImageLocalizer,
     merge_candidates,
     outputs_of_files,
-    rotated_views,
     usable_rotations,
 )
 from placerec.inference.options import EmbedOptions
+from placerec.inference.views import embed_views
 from placerec.inference.vote import Answer, check_vote_options, vote
 from placerec.models.embedder import LoadedModel, load_recorded_model
 
@@ -52,11 +59,17 @@ class IndexLocalizer(ImageLocalizer):
         check_vote_options(k, threshold)
         self.index_dir = Path(index_dir)
         self.source = str(index_dir)
-        self.index = PlaceIndex.load(self.index_dir, require=STAGE_META)
+        # --engine ray on an index built in shards: its shards are searched in Ray actors, index.faiss unread
+        in_shards = options.engine.is_ray and bool(recorded_shards(self.index_dir))
+        self.index = PlaceIndex.load(self.index_dir, require=STAGE_META, vectors=not in_shards)
+        if in_shards:
+            from placerec.inference.distributed import ShardSearch
+
+            self.index.searcher = ShardSearch(self.index_dir, self.index.meta, options.engine, search_params)
+        elif search_params:
+            set_search_params(self.index.index, search_params)
         if len(self.index) == 0:
             raise PlacerecError(f"{index_dir}: the index holds no references; add some with placerec index add")
-        if search_params:
-            set_search_params(self.index.index, search_params)
         with meta_fields(self.index_dir):  # what the index recorded: a damaged field names meta.json
             self.model: LoadedModel = load_recorded_model(self.index.meta["model"], str(self.index_dir))
             self.geometry = geometry or CameraGeometry.from_dict(self.index.meta["geometry"])
@@ -106,11 +119,7 @@ class IndexLocalizer(ImageLocalizer):
     def outputs(self, batch: torch.Tensor) -> np.ndarray:
         """``[B, D]`` embeddings, or with :attr:`rotations` R > 1 ``[B, R * D]``: the embeddings of the
         R yaw rotations of each image side by side (:meth:`search` splits them)."""
-        if self.rotations == 1:
-            return run_model(self.model, batch, self.options)
-        views = torch.cat(rotated_views(batch, self.rotations, self.geometry))  # view-major: row r * B + i
-        out = run_model(self.model, views, self.options)
-        return out.reshape(self.rotations, len(batch), -1).transpose(1, 0, 2).reshape(len(batch), -1)
+        return embed_views(lambda x: run_model(self.model, x, self.options), batch, self.rotations, self.geometry)
 
     def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
                           use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -119,6 +128,11 @@ class IndexLocalizer(ImageLocalizer):
             opts = replace(opts, cache_dir=None, features=None)
         if self.rotations == 1:
             return embed_files(self.model, files, self.input_geometry(files), opts, desc=desc)
+        if opts.engine.is_ray:  # the views are turned and embedded in the Ray actors
+            from placerec.inference.distributed import ray_outputs
+
+            return ray_outputs(self.model, files, self.input_geometry(files), opts, self.rotations, self.geometry,
+                               f"{desc} x {self.rotations} rotations")
         return outputs_of_files(self, files, opts, f"{desc} x {self.rotations} rotations")
 
     def search(self, outputs: np.ndarray, n: int) -> Candidates:

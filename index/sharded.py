@@ -1,0 +1,147 @@
+"""A Faiss index made of shards: Faiss's recipe for indexes built on many machines, without the machines.
+
+The engine-independent half of ``index build --engine ray`` (:mod:`placerec.inference.distributed` runs it
+on Ray): an IVF is trained once on a sample (:func:`train`), each shard of the vectors is added to a copy of
+that trained index with its global ids (:func:`fill`, one task per shard), and the shards' inverted lists are
+merged into one index (:func:`merge`), which holds exactly what one process adding every vector to the same
+trained index would. An exact ``Flat`` index shards too (each shard a contiguous block of rows, merged by
+concatenation). Graph indexes (``HNSW``) cannot be merged and are refused.
+
+Shards are kept in the index directory (``shards/NNN.faiss``, listed in ``meta.json``'s ``engine`` with
+their first id, count and SHA-256, and the trained quantiser's SHA-256), so that ``serve --engine ray`` can
+hold one per actor and merge their top-k (:func:`merge_results`, Faiss's ``ResultHeap``): with the same
+quantiser and ``nprobe`` every shard scans the same lists the merged index scans, so the merged top-k is the
+merged index's.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any
+
+import faiss
+import numpy as np
+
+from placerec.core.errors import OptionError, PlacerecError
+
+SHARD_DIR = "shards"
+SAMPLE = 256  # training vectors per inverted list at most (Faiss warns above 256)
+
+
+def kind(factory: str) -> str:
+    """``flat`` or ``ivf``: how a factory string shards, or a one-line refusal."""
+    f = factory.replace(" ", "")
+    if f in ("Flat", "IDMap,Flat"):
+        return "flat"
+    probe = faiss.index_factory(8, f.replace("auto", "Flat")) if "IVF" in f else None
+    if probe is not None and faiss.try_extract_index_ivf(probe) is not None:
+        return "ivf"
+    raise OptionError(f"--factory {factory} cannot be sharded (--engine ray merges inverted lists): use Flat, "
+                      "IVF<n>,Flat, IVF<n>_HNSW32,Flat or IVF<n>,PQ<m>, or --engine local")
+
+
+def to_bytes(index: faiss.Index) -> bytes:
+    return faiss.serialize_index(index).tobytes()
+
+
+def from_bytes(data: bytes) -> faiss.Index:
+    return faiss.deserialize_index(np.frombuffer(data, dtype=np.uint8))
+
+
+def digest(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def train(factory: str, vectors: np.ndarray, seed: int = 0) -> faiss.Index:
+    """The empty index of ``factory``, trained on a sample of ``vectors`` (at most :data:`SAMPLE` per list).
+
+    Raises:
+        PlacerecError: fewer vectors than the index has lists.
+    """
+    index = faiss.index_factory(int(vectors.shape[1]), factory, faiss.METRIC_L2)
+    if index.is_trained:
+        return index
+    ivf = faiss.extract_index_ivf(index)
+    n = len(vectors)
+    if n < ivf.nlist:
+        raise PlacerecError(f"Faiss factory {factory!r} needs at least {ivf.nlist} references to train, got {n}; "
+                            "use 'Flat' or a smaller IVF")
+    take = min(n, SAMPLE * int(ivf.nlist))
+    rows = np.sort(np.random.default_rng(seed).choice(n, size=take, replace=False)) if take < n else np.arange(n)
+    index.train(np.ascontiguousarray(vectors[rows], dtype=np.float32))
+    return index
+
+
+def fill(trained: bytes, vectors: np.ndarray, first_id: int) -> bytes:
+    """A shard: ``vectors`` added to a copy of the trained index, ids ``first_id ...`` (serialised)."""
+    index = from_bytes(trained)
+    v = np.ascontiguousarray(vectors, dtype=np.float32)
+    if faiss.try_extract_index_ivf(index) is not None:
+        index.add_with_ids(v, np.arange(first_id, first_id + len(v), dtype=np.int64))
+    else:
+        index.add(v)  # a flat shard: ids are rows, offset by first_id when results are merged
+    return to_bytes(index)
+
+
+def merge(trained: bytes, shards: list[tuple[int, bytes]]) -> faiss.Index:
+    """One index of every shard (``(first_id, shard bytes)``, in id order): inverted lists merged into the
+    trained IVF, or flat shards concatenated."""
+    base = from_bytes(trained)
+    ivf = faiss.try_extract_index_ivf(base)
+    expected = 0
+    for first, data in sorted(shards, key=lambda s: s[0]):
+        if first != expected:
+            raise PlacerecError(f"shards do not cover the ids in order (a shard starts at {first}, not {expected})")
+        part = from_bytes(data)
+        count = int(part.ntotal)  # merge_from empties the shard it takes from
+        if ivf is not None:
+            ivf.merge_from(faiss.extract_index_ivf(part), 0)  # ids kept as they are (global)
+        else:
+            base.merge_from(part, 0)
+        expected += count
+    base.ntotal = ivf.ntotal if ivf is not None else base.ntotal  # a wrapper (PCA, ...) counts its IVF's vectors
+    return base
+
+
+def empty_copy(index: faiss.Index) -> bytes:
+    """The trained, empty index an index's vectors were added to (what :func:`train` made: its quantiser,
+    search parameters back at their defaults), serialised: new shards are filled from it."""
+    copy = from_bytes(to_bytes(index))
+    copy.reset()
+    ivf = faiss.try_extract_index_ivf(copy)
+    if ivf is not None:
+        ivf.nprobe = 1
+    return to_bytes(copy)
+
+
+def quantiser_digest(index: faiss.Index) -> str:
+    """SHA-256 of :func:`empty_copy`: the same for the trained index and every index filled from it."""
+    return digest(empty_copy(index))
+
+
+def auto_factory(n: int) -> str:
+    """``--factory auto`` for a sharded build: exact ``Flat`` below 100k references, else an IVF of about
+    4 sqrt(n) lists (a power of two), Faiss's guideline for millions of vectors."""
+    if n < 100_000:
+        return "Flat"
+    return f"IVF{1 << int(round(np.log2(4 * np.sqrt(n))))},Flat"
+
+
+def merge_results(parts: list[tuple[np.ndarray, np.ndarray]], k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The top-k of several shards' ``(distances, global ids)`` per query (Faiss's ``ResultHeap``), padded
+    with id -1 and distance inf as a single index pads; ties go to the lower id."""
+    nq = len(parts[0][0])
+    heap = faiss.ResultHeap(nq, k)
+    for d, i in parts:
+        d = np.where(i < 0, np.inf, d).astype(np.float32)
+        heap.add_result(np.ascontiguousarray(d), np.ascontiguousarray(i, dtype=np.int64))
+    heap.finalize()
+    dist, ids = heap.D.copy(), heap.I.copy()
+    order = np.lexsort((np.where(ids < 0, np.iinfo(np.int64).max, ids), dist), axis=1)
+    dist, ids = np.take_along_axis(dist, order, 1), np.take_along_axis(ids, order, 1)
+    return np.where(ids < 0, np.inf, dist).astype(np.float32), ids
+
+
+def shard_records(meta: dict[str, Any]) -> list[dict[str, Any]]:
+    """The shards an index's ``meta.json`` lists (empty for an index built in one process)."""
+    return list(((meta.get("engine") or {}).get("shards")) or [])

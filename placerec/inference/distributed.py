@@ -1,0 +1,301 @@
+"""``--engine ray``: embedding on a Ray Data pipeline, the sharded index build, and shards served by actors.
+
+Embedding (:func:`ray_batches`): the rows to embed become a Ray dataset; images are decoded and preprocessed
+in tasks (the same :func:`~placerec.data.omni.load_and_preprocess` as the local path) and the network runs
+in an actor pool (``map_batches`` with a callable class: one model load per actor, ``--batch`` images per
+call, ``--gpus-per-worker`` each). Embeddings come back to this process, which writes them to the features
+store or cache exactly as a local run does (:mod:`placerec.inference.embed`): appended shards keyed by
+image content, so a killed job resumes from what it wrote and a retried Ray task never writes anything.
+
+Index (:func:`build_shards`): the trained IVF (:mod:`placerec.index.sharded`) goes to the object store
+once; each shard of the vectors is added to it in a Ray task with its global ids; the shards come back and
+are merged into an ordinary index. :class:`ShardSearch` holds one shard per actor for ``serve --engine ray``
+and merges their top-k.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from placerec.core.engine import Engine, cluster_workers, import_ray
+from placerec.core.errors import PlacerecError
+from placerec.data.omni import CameraGeometry, load_and_preprocess
+from placerec.index import sharded
+from placerec.index.store import PlaceIndex, set_search_params
+from placerec.inference.options import EmbedOptions
+from placerec.models.embedder import LoadedModel
+
+log = logging.getLogger(__name__)
+
+PLACE_S = 120.0  # how long serve waits for its shard actors to start
+
+
+def decode(batch: dict[str, np.ndarray], geometry: CameraGeometry, size: int, mean: Any, std: Any,
+           photometric: str) -> dict[str, np.ndarray]:
+    """Ray Data task: ``{"row", "path"}`` -> ``{"row", "image" [B, 3, S, S], "error"}`` (zeros where bad)."""
+    images = np.zeros((len(batch["row"]), 3, size, size), np.float32)
+    errors = []
+    for j, path in enumerate(batch["path"].tolist()):
+        try:
+            images[j] = load_and_preprocess(Path(path), geometry, size, mean, std, photometric)
+            errors.append("")
+        except PlacerecError as e:
+            errors.append(str(e) or "unreadable")
+    return {"row": batch["row"], "image": images, "error": np.array(errors, dtype=object)}
+
+
+class EmbedActor:
+    """Ray Data actor: the model, loaded once per actor; ``image`` batches -> ``vec`` batches."""
+
+    def __init__(self, model_ref: tuple[Any], options: EmbedOptions, int8: bytes | None, rotations: int = 1,
+                 view_geometry: CameraGeometry | None = None) -> None:
+        import ray
+        import torch
+
+        from placerec.inference.backends import prepare_model
+
+        self.model: LoadedModel = ray.get(model_ref[0])
+        self.options = options
+        self.rotations, self.view_geometry = rotations, view_geometry
+        if int8 is not None:  # an index's int8 embedder: this process opens its own session
+            from placerec.inference import quantize
+
+            quantize.register(int8)
+        if options.engine.gpus_per_worker and torch.cuda.is_available():
+            self.model.embedder.to("cuda")
+        prepare_model(self.model, options)
+
+    def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        import torch
+
+        from placerec.inference.views import embed_views
+
+        good = np.array([not e for e in batch["error"].tolist()], dtype=bool)
+        vecs = np.zeros((len(good), self.rotations * self.model.embedder.dim), np.float32)
+        if good.any():
+            x = torch.from_numpy(np.ascontiguousarray(batch["image"][good]))
+            vecs[good] = embed_views(self.run, x, self.rotations, self.view_geometry)
+        return {"row": batch["row"], "vec": vecs, "error": batch["error"]}
+
+
+    def run(self, x: Any) -> np.ndarray:
+        import torch
+
+        from placerec.inference.backends import run_model
+
+        if next(self.model.embedder.parameters()).is_cuda:
+            with torch.inference_mode():
+                return self.model.embedder(x.to("cuda")).float().cpu().numpy()
+        return run_model(self.model, x, self.options)
+
+
+def quiet_data(ray: Any) -> None:
+    """Ray Data without its own progress bars and banners (placerec draws one bar per run)."""
+    ctx = ray.data.DataContext.get_current()
+    ctx.enable_progress_bars = False
+    ctx.print_on_execution_start = False
+    ctx.enable_auto_log_stats = False
+    for name in ("ray.data", "ray"):  # its notes on settings we chose (progress bars off, ...) are not the user's
+        logging.getLogger(name).setLevel(logging.ERROR)
+
+
+def ray_batches(model: LoadedModel, files: Sequence[Path], geometry: CameraGeometry, options: EmbedOptions,
+                rotations: int = 1, view_geometry: CameraGeometry | None = None
+                ) -> Iterator[tuple[np.ndarray, np.ndarray, list[tuple[int, str]]]]:
+    """Embed ``files`` on Ray: yields ``(positions into files, vectors [b, D], [(position, error)])`` as
+    batches finish (in any order); with ``rotations`` R > 1 each vector is the R yaw views' side by side
+    (:func:`~placerec.inference.views.embed_views`)."""
+    ray = import_ray()
+    quiet_data(ray)
+    workers = cluster_workers(options.engine, ray)
+    cpus = int(ray.cluster_resources().get("CPU", 1))
+    if workers > cpus:  # an actor pool larger than the cluster would wait for CPUs forever
+        log.warning("--workers %d: the Ray cluster has %d CPU(s); running %d model actor(s)", workers, cpus,
+                    max(1, cpus))
+        workers = max(1, cpus)
+    cfg = model.config
+    items = [{"row": i, "path": str(f)} for i, f in enumerate(files)]
+    # one block per batch: each comes back (and reaches the store) as soon as it is embedded, so a killed job
+    # loses at most the batches in flight
+    ds = ray.data.from_items(items, override_num_blocks=max(1, -(-len(items) // options.batch_size)))
+    ds = ds.map_batches(decode, fn_kwargs={"geometry": geometry, "size": cfg.input_size, "mean": cfg.mean,
+                                           "std": cfg.std, "photometric": cfg.photometric},
+                        batch_size=options.batch_size, batch_format="numpy", num_cpus=0,
+                        compute=ray.data.TaskPoolStrategy(size=max(1, workers)))
+    model_ref = ray.put(model)
+    int8 = None
+    if options.backend == "onnx-int8":
+        from placerec.inference import quantize
+
+        int8 = quantize.registered_bytes(options.int8)
+    ds = ds.map_batches(EmbedActor, fn_constructor_args=((model_ref,), options, int8, rotations, view_geometry),
+                        batch_size=options.batch_size, batch_format="numpy",
+                        compute=ray.data.ActorPoolStrategy(size=workers), num_cpus=1,
+                        num_gpus=options.engine.gpus_per_worker or None)
+    log.info("ray: embedding %d image(s) on %d actor(s)", len(items), workers)
+    for batch in ds.iter_batches(batch_size=None, batch_format="numpy", prefetch_batches=2):
+        rows = np.asarray(batch["row"], dtype=np.int64)
+        errs = [(int(r), str(e)) for r, e in zip(rows.tolist(), batch["error"].tolist()) if e]
+        good = np.array([not e for e in batch["error"].tolist()], dtype=bool)
+        yield rows[good], np.asarray(batch["vec"], np.float32)[good], errs
+
+
+def ray_outputs(model: LoadedModel, files: Sequence[Path], geometry: CameraGeometry, options: EmbedOptions,
+                rotations: int, view_geometry: CameraGeometry | None, desc: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(outputs [Q, R * D], ok [Q])`` of query files embedded at ``rotations`` yaw views on Ray, nothing
+    cached (as :func:`~placerec.inference.localizer.outputs_of_files` does in this process)."""
+    from placerec.core import progress
+    from placerec.core.engine import ray_session
+
+    out = np.zeros((len(files), rotations * model.embedder.dim), np.float32)
+    ok = np.zeros(len(files), dtype=bool)
+    with ray_session(options.engine):
+        batches = ray_batches(model, files, geometry, options, rotations, view_geometry)
+        for rows, vecs, errors in progress.track(batches, total=-(-len(files) // options.batch_size), desc=desc):
+            for j, msg in errors:
+                if not options.skip_bad:
+                    raise PlacerecError(f"{files[j]}: {msg.split(': ', 1)[-1]}")
+                log.warning("%s: %s (skipped)", files[j], msg.split(": ", 1)[-1])
+            out[rows], ok[rows] = vecs, True
+    return out, ok
+
+
+# --------------------------------------------------------------------------- the sharded index
+
+
+def _fill(trained: bytes, vectors: np.ndarray, first_id: int) -> tuple[bytes, float, int]:
+    """Ray task body: one shard, with its wall seconds and the peak memory of its process (bytes)."""
+    import resource
+
+    t = time.perf_counter()
+    data = sharded.fill(trained, vectors, first_id)
+    return data, time.perf_counter() - t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def build_shards(factory: str, vectors: np.ndarray, engine: Engine) -> dict[str, Any]:
+    """Train ``factory`` on a sample, add the vectors shard by shard in Ray tasks (one per worker), return
+    ``{"index": merged faiss index, "trained": bytes, "shards": [(first_id, bytes)], "timings": {...}}``."""
+    ray = import_ray()
+    n = len(vectors)
+    count = max(1, min(cluster_workers(engine, ray), n))
+    t0 = time.perf_counter()
+    trained = sharded.to_bytes(sharded.train(factory, vectors))
+    t_train = time.perf_counter() - t0
+    bounds = np.linspace(0, n, count + 1).astype(int)
+    trained_ref = ray.put(trained)
+    task = ray.remote(num_cpus=1)(_fill)
+    refs = [task.remote(trained_ref, vectors[a:b], int(a)) for a, b in zip(bounds[:-1], bounds[1:])]
+    done = ray.get(refs)
+    t1 = time.perf_counter()
+    parts = [(int(a), d[0]) for a, d in zip(bounds[:-1], done)]
+    merged = sharded.merge(trained, parts)
+    t_merge = time.perf_counter() - t1
+    log.info("ray: %d vector(s) in %d shard(s): train %.1f s, add %.1f s (slowest shard), merge %.1f s", n, count,
+             t_train, max(d[1] for d in done), t_merge)
+    return {"index": merged, "trained": trained, "shards": parts,
+            "timings": {"train_s": t_train, "add_s": t1 - t0 - t_train, "merge_s": t_merge,
+                        "shard_peak_rss": [int(d[2]) for d in done]}}
+
+
+def sharded_index(emb: np.ndarray, references: list[dict[str, str]], columns: list[str], factory: str,
+                  meta: dict[str, Any], search_params: str | None, engine: Engine) -> PlaceIndex:
+    """An index built in shards on Ray (:func:`build_shards`), its shards kept in the directory and listed in
+    ``meta.json``'s ``engine`` with the trained quantiser's SHA-256."""
+    if factory == "auto":
+        factory = sharded.auto_factory(len(emb))
+    sharded.kind(factory)
+    out = build_shards(factory, emb, engine)
+    index = PlaceIndex.assemble(out["index"], emb, references, columns, factory, meta, search_params)
+    ends = [first for first, _ in out["shards"][1:]] + [len(emb)]
+    records = []
+    for i, ((first, data), end) in enumerate(zip(out["shards"], ends)):
+        name = f"{sharded.SHARD_DIR}/{i:03d}.faiss"
+        index.shard_files[name] = data
+        records.append({"file": name, "first_id": first, "count": end - first, "sha256": sharded.digest(data)})
+    index.meta["engine"] = engine.record(workers=len(records), shards=records,
+                                         quantiser_sha256=sharded.quantiser_digest(out["index"]),
+                                         timings={k: v for k, v in out["timings"].items() if k != "shard_peak_rss"})
+    return index
+
+
+def add_shard(index: PlaceIndex, vectors: np.ndarray, first_id: int) -> None:
+    """After ``index add`` onto an index built in shards: its new references (``vectors``, ids ``first_id``
+    on) become one more shard, filled from the index's own trained quantiser (checked against the SHA-256
+    that ``meta.json`` recorded when the shards were built)."""
+    eng = index.meta.get("engine") or {}
+    records = sharded.shard_records(index.meta)
+    trained = sharded.empty_copy(index.faiss_index())
+    if sharded.digest(trained) != eng.get("quantiser_sha256"):  # a hand-edited meta.json or index.faiss
+        raise PlacerecError("the index's quantiser is not the one its shards were filled from (meta.json "
+                            "engine.quantiser_sha256); rebuild it with placerec index build --engine ray")
+    data = sharded.fill(trained, vectors, first_id)
+    name = f"{sharded.SHARD_DIR}/{len(records):03d}.faiss"
+    index.shard_files[name] = data
+    records.append({"file": name, "first_id": first_id, "count": len(vectors), "sha256": sharded.digest(data)})
+    index.meta["engine"] = {**eng, "shards": records}
+
+
+class ShardActor:
+    """Ray actor: one shard file of an index directory, searched with the index's search parameters."""
+
+    def __init__(self, path: str, sha256: str, first_id: int, search_params: str) -> None:
+        import faiss
+
+        data = Path(path).read_bytes()
+        if sharded.digest(data) != sha256:
+            raise PlacerecError(f"{path}: damaged (its SHA-256 is not the one in meta.json); rebuild the index")
+        self.index = faiss.deserialize_index(np.frombuffer(data, dtype=np.uint8))
+        self.flat = faiss.try_extract_index_ivf(self.index) is None
+        self.first_id = first_id
+        if search_params:
+            set_search_params(self.index, search_params)
+
+    def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        d, i = self.index.search(np.ascontiguousarray(q, np.float32), k)
+        if self.flat:
+            i = np.where(i >= 0, i + self.first_id, -1)
+        return d, i.astype(np.int64)
+
+
+class ShardSearch:
+    """The shards of an index directory, one per Ray actor; :meth:`search` merges their top-k."""
+
+    def __init__(self, directory: str | Path, meta: dict[str, Any], engine: Engine,
+                 search_params: str | None = None) -> None:
+        ray = import_ray()
+        records = sharded.shard_records(meta)
+        if not records:
+            raise PlacerecError(f"{directory}: built in one process, it has no shards to serve; rebuild it with "
+                                "placerec index build --engine ray, or serve it with --engine local")
+        params = search_params or str((meta.get("search") or {}).get("search_params") or "")
+        # placed by memory (each actor holds its shard: its file size and room to search), not by CPU: a
+        # search is short, and requests come one at a time
+        self.actors = []
+        for r in records:
+            path = Path(directory) / r["file"]
+            need = int(1.5 * path.stat().st_size) + (64 << 20) if path.is_file() else 64 << 20
+            actor = ray.remote(num_cpus=0, memory=need)(ShardActor)
+            self.actors.append(actor.remote(str(path), r["sha256"], int(r["first_id"]), params))
+        probe = np.zeros((1, int(meta["dimension"])), np.float32)
+        try:  # every shard loaded (and its SHA-256 checked) before the first request
+            ray.get([a.search.remote(probe, 1) for a in self.actors], timeout=PLACE_S)
+        except ray.exceptions.GetTimeoutError:
+            raise PlacerecError(f"{directory}: its {len(records)} shard(s) could not all be placed on the Ray cluster "
+                                f"within {PLACE_S:.0f} s (too little memory free?); add nodes, or serve it with "
+                                "--engine local") from None
+        except Exception as e:  # an actor that could not load its shard: say which and why, on one line
+            lines = [ln.strip() for ln in str(e).splitlines() if "PlacerecError" in ln or "Error:" in ln]
+            why = (lines[-1] if lines else type(e).__name__).split("PlacerecError: ")[-1][:300]
+            raise PlacerecError(f"{directory}: a shard could not be loaded in its Ray actor ({why})") from None
+        self.ray = ray
+
+    def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        q_ref = self.ray.put(np.ascontiguousarray(q, np.float32))
+        parts = self.ray.get([a.search.remote(q_ref, k) for a in self.actors])
+        return sharded.merge_results(parts, k)

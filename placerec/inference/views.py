@@ -1,0 +1,53 @@
+"""Yaw-turned views of a preprocessed batch: test-time rotation search, shared by every path that embeds
+queries (in this process, and in Ray actors)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from placerec.core.errors import OptionError
+from placerec.data.omni import CameraGeometry, yaw_matrix
+
+
+def rotated_views(batch: torch.Tensor, n: int, geometry: CameraGeometry | None = None) -> list[torch.Tensor]:
+    """The batch turned by 0, 360/n, 2*360/n, ... degrees of yaw (test-time yaw averaging: a heading
+    change alone should not change the place): rotated about the image centre (circle models),
+    about the circle's centre in the frame's own pixels (``frame``), circularly shifted
+    (``equirect``); a ``perspective`` camera has no yaw to average over."""
+    if n == 1:
+        return [batch]
+    kind = geometry.yaw if geometry is not None else "rotate"
+    if kind == "none":
+        raise OptionError(f"--rotations {n}: a perspective camera has no yaw symmetry (turning changes what it sees); "
+                          "use --rotations 1")
+    width = batch.shape[3]
+    geo = geometry if geometry is not None else CameraGeometry(cx=0.0, cy=0.0, r_outer=1.0)  # about the centre
+    # F.affine_grid maps output to input in normalised coordinates (align_corners=False): the inverse of the
+    # augmentation's OpenCV map (omni.yaw_matrix, input to output pixels), so both paths turn alike
+    norm = np.array([[2 / width, 0, 1 / width - 1], [0, 2 / width, 1 / width - 1], [0, 0, 1]])
+    views = []
+    for i in range(n):
+        if kind == "shift":
+            rolled = torch.roll(batch, int(round(i * width / n)), dims=3)
+            views.append(rolled.contiguous(memory_format=torch.channels_last))
+            continue
+        forward = np.vstack([yaw_matrix(geo, width, 360.0 * i / n), [0.0, 0.0, 1.0]])
+        theta = torch.tensor((norm @ np.linalg.inv(forward) @ np.linalg.inv(norm))[:2], dtype=batch.dtype)
+        grid = F.affine_grid(theta.expand(len(batch), 2, 3), list(batch.shape), align_corners=False)
+        views.append(F.grid_sample(batch, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+                     .contiguous(memory_format=torch.channels_last))
+    return views
+
+
+def embed_views(run: Any, batch: torch.Tensor, rotations: int, geometry: CameraGeometry | None) -> np.ndarray:
+    """``[B, D]`` outputs of ``run`` (a batch -> ``[B, D]`` callable), or with ``rotations`` R > 1 ``[B, R * D]``:
+    the outputs of the R yaw-turned views of each image side by side, view 0 first."""
+    if rotations == 1:
+        return run(batch)
+    views = torch.cat(rotated_views(batch, rotations, geometry))  # view-major: row r * B + i
+    out = run(views)
+    return out.reshape(rotations, len(batch), -1).transpose(1, 0, 2).reshape(len(batch), -1)

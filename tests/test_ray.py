@@ -1,0 +1,176 @@
+"""--engine ray on a simulated two-machine cluster (ray.cluster_utils.Cluster, two 1-CPU nodes, started once
+for the module): Ray embeddings equal local ones, the sharded index equals one index of the same vectors,
+its shards served by actors answer what the merged index answers, and a killed job resumes from its shards."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import ray
+import torch
+from typer.testing import CliRunner
+
+from placerec.cli.main import app
+from placerec.core.engine import Engine
+from placerec.data.camera import resolve_geometry
+from placerec.data.manifest import read_manifest
+from placerec.data.omni import load_and_preprocess
+from placerec.index.store import PlaceIndex
+from placerec.inference.backends import run_model
+from placerec.inference.build import build_index
+from placerec.inference.distributed import ray_outputs
+from placerec.inference.embed import embed, write_features
+from placerec.inference.features import FeatureStore
+from placerec.inference.options import EmbedOptions
+from placerec.inference.query import IndexLocalizer
+from placerec.inference.views import embed_views
+from placerec.models.embedder import load_model
+
+pytestmark = pytest.mark.ray
+runner = CliRunner()
+STORE = 80 * 1024 * 1024  # object store per node: Ray's minimum is about 75 MB
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from ray.cluster_utils import Cluster
+
+    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "object_store_memory": STORE,
+                                                      "include_dashboard": False})
+    c.add_node(num_cpus=1, object_store_memory=STORE)
+    ray.init(address=c.address, log_to_driver=False, logging_level=logging.ERROR)
+    yield c
+    ray.shutdown()
+    c.shutdown()
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model("resnet18", input_size=64)
+
+
+def _opts(**kw) -> EmbedOptions:
+    return EmbedOptions(backend="torch", batch_size=8, workers=0, **kw)
+
+
+RAY = Engine("ray", workers=2)
+
+
+def test_ray_embeddings_equal_local_ones_and_bad_images_are_marked(cluster, model, tiny_wh, tmp_path):
+    # bugs: rows put back in the wrong order (batches finish out of order), the actors' preprocessing differing
+    # from the local one, a bad image dropped silently
+    m = read_manifest(tiny_wh / "manifest.csv")
+    geo = resolve_geometry(m)
+    bad = tmp_path / "broken.jpg"
+    bad.write_bytes(b"not a jpeg")
+    files = [*m.files, bad]
+    local = embed(model, m.files, geo, _opts())
+    far = embed(model, files, geo, _opts(engine=RAY, skip_bad=True))
+    assert far.ok.tolist() == [True] * len(m.files) + [False]
+    assert np.abs(far.vectors[:-1] - local.vectors).max() <= 1e-6
+    # evaluate's queries at 4 yaw views: turned in the actors as they are in this process
+    out, ok = ray_outputs(model, m.files[:12], geo, _opts(engine=RAY), 4, geo, "q")
+    batch = torch.from_numpy(np.stack([load_and_preprocess(f, geo, 64, model.config.mean, model.config.std)
+                                       for f in m.files[:12]]))
+    here = embed_views(lambda x: run_model(model, x, _opts()), batch, 4, geo)
+    assert ok.all() and out.shape == (12, 4 * model.embedder.dim)
+    assert np.abs(out - here).max() <= 1e-5
+
+
+def test_sharded_build_equals_one_index_and_its_shards_serve_the_same(cluster, tiny_wh, tmp_path):
+    # bugs: global ids lost in the merge, a shard left out, the shards' search parameters not the index's,
+    # index add not extending the shards, the actors' top-k merged in the wrong order
+    man = tiny_wh / "manifest.csv"
+    kw = dict(model="resnet18", weights="random", input_size=64, factory="IVF4,Flat", split="train")
+    one = build_index(man, tmp_path / "one", options=_opts(), **kw)
+    ix = build_index(man, tmp_path / "ix", options=_opts(engine=RAY), **kw)
+    eng = ix.meta["engine"]
+    assert eng["name"] == "ray" and [s["count"] for s in eng["shards"]] == [len(ix) // 2, len(ix) - len(ix) // 2]
+    assert sorted(p.name for p in (tmp_path / "ix" / "shards").iterdir()) == ["000.faiss", "001.faiss"]
+    q = np.random.default_rng(0).normal(size=(30, ix.dim)).astype(np.float32)
+    d1, i1 = one.search(q, 10)
+    d2, i2 = PlaceIndex.load(tmp_path / "ix").search(q, 10)  # the merged index, opened as any other
+    assert (i1 == i2).all() and np.allclose(d1, d2)
+
+    r = runner.invoke(app, ["index", "add", str(tmp_path / "ix"), str(man), "--split", "test", "-q"])
+    assert r.exit_code == 0, r.output
+    merged = PlaceIndex.load(tmp_path / "ix")
+    assert [s["first_id"] for s in merged.meta["engine"]["shards"]] == [0, len(ix) // 2, len(ix)]
+    sharded = IndexLocalizer(tmp_path / "ix", options=_opts(engine=RAY))
+    assert sharded.index.searcher is not None  # index.faiss unread: the actors hold the shards
+    d3, i3 = merged.search(q, 10)
+    d4, i4 = sharded.index.search(q, 10)
+    assert (i3 == i4).all() and np.allclose(d3, d4)
+
+    del sharded
+    query = next(f for f, r in zip(read_manifest(man).files, read_manifest(man).rows) if r["split"] == "test")
+    answers = [runner.invoke(app, ["serve", str(tmp_path / "ix"), "-q", "--backend", "torch", *extra],
+                             input=f"{query}\n") for extra in ([], ["--engine", "ray"])]
+    assert all(a.exit_code == 0 for a in answers), [a.output for a in answers]
+    a, b = (json.loads(x.output.strip().splitlines()[-1]) for x in answers)
+    assert [n["id"] for n in a["neighbors"]] == [n["id"] for n in b["neighbors"]]
+
+    # evaluate --engine ray: the queries embedded (at the index's 4 yaw views) in the actors, searched in the shards
+    reports = []
+    for extra in ([], ["--engine", "ray", "--workers", "2"]):
+        r = runner.invoke(app, ["evaluate", str(tmp_path / "one"), str(man), "--split", "test", "--backend", "torch",
+                                "--no-cache", "--latency-samples", "0", "--out", str(tmp_path / f"rep{len(reports)}"),
+                                "-q", *extra])
+        assert r.exit_code == 0, r.output
+        reports.append(json.loads((tmp_path / f"rep{len(reports)}" / "report.json").read_text()))
+    assert reports[0]["recall"] == reports[1]["recall"]
+
+
+def test_a_killed_embed_job_resumes_from_its_shards(cluster, tiny_wh, tmp_path):
+    # bugs: vectors embedded again after a restart, or lost: every image must be in the store once
+    out = tmp_path / "features"
+    script = textwrap.dedent(f"""
+        import os, signal, sys
+        import placerec.inference.embed as e
+        e.FLUSH_EVERY = 16
+        flush = e._StoreWriter.flush
+        def dying_flush(self):  # the job is killed (SIGKILL: nothing cleans up) after its second shard
+            flush(self)
+            if self.appended >= 32:
+                os.kill(os.getpid(), signal.SIGKILL)
+        e._StoreWriter.flush = dying_flush
+        from placerec.cli.main import main
+        sys.argv = ["placerec", "embed", {str(tiny_wh / "manifest.csv")!r}, "--out", {str(out)!r}, "--model",
+                    "resnet18", "--size", "64", "--engine", "ray", "--ray-address", {cluster.address!r}, "--workers",
+                    "2", "--batch", "8", "--backend", "torch", "-q"]
+        main()
+    """)
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=240,
+                       env={**os.environ, "RAY_ADDRESS": ""})
+    assert r.returncode == -9, r.stderr[-2000:]
+    assert len(FeatureStore.open(out)) == 32
+    res = write_features(tiny_wh / "manifest.csv", out, model="resnet18", input_size=64, options=_opts(engine=RAY))
+    n = len(read_manifest(tiny_wh / "manifest.csv"))
+    assert (res.reused, res.embedded) == (32, n - 32)
+    store = FeatureStore.open(out)
+    assert len(store) == n and sum(s["count"] for s in store.header["shards"]) == n  # nothing twice
+
+
+def test_the_local_engine_imports_no_ray(tiny_wh, tmp_path):
+    # bug: a module importing Ray at the top, so that every local run pays for (or needs) the extra
+    code = textwrap.dedent(f"""
+        import sys
+        from placerec.cli.main import main
+        sys.argv = ["placerec", "index", "build", {str(tiny_wh / "manifest.csv")!r}, "--out", {str(tmp_path / "ix")!r},
+                    "--model", "resnet18", "--size", "64", "--weights", "random", "--backend", "torch", "-q"]
+        try:
+            main()
+        except SystemExit as e:
+            assert not e.code, e.code
+        assert "ray" not in sys.modules, "ray imported by a local run"
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "ix" / "meta.json").is_file()
