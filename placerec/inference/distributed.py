@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -58,8 +59,10 @@ class EmbedActor:
         import ray
         import torch
 
+        from placerec.core.workers import cpu_count
         from placerec.inference.backends import prepare_model
 
+        torch.set_num_threads(cpu_count())  # the actor's one CPU ($PLACEREC_THREADS), as ONNX Runtime's sessions
         self.model: LoadedModel = ray.get(model_ref[0])
         self.options = options
         self.rotations, self.view_geometry = rotations, view_geometry
@@ -103,6 +106,7 @@ def quiet_data(ray: Any) -> None:
     ctx.enable_auto_log_stats = False
     for name in ("ray.data", "ray"):  # its notes on settings we chose (progress bars off, ...) are not the user's
         logging.getLogger(name).setLevel(logging.ERROR)
+    warnings.filterwarnings("ignore", category=UserWarning, module=r"ray\.data")  # "fewer blocks than actors"
 
 
 def ray_batches(model: LoadedModel, files: Sequence[Path], geometry: CameraGeometry, options: EmbedOptions,
@@ -137,7 +141,8 @@ def ray_batches(model: LoadedModel, files: Sequence[Path], geometry: CameraGeome
     ds = ds.map_batches(EmbedActor, fn_constructor_args=((model_ref,), options, int8, rotations, view_geometry),
                         batch_size=options.batch_size, batch_format="numpy",
                         compute=ray.data.ActorPoolStrategy(size=workers), num_cpus=1,
-                        num_gpus=options.engine.gpus_per_worker or None)
+                        num_gpus=options.engine.gpus_per_worker or None,
+                        runtime_env={"env_vars": {"PLACEREC_THREADS": "1"}})  # its CPU, not the whole node's
     log.info("ray: embedding %d image(s) on %d actor(s)", len(items), workers)
     for batch in ds.iter_batches(batch_size=None, batch_format="numpy", prefetch_batches=2):
         rows = np.asarray(batch["row"], dtype=np.int64)
@@ -170,12 +175,17 @@ def ray_outputs(model: LoadedModel, files: Sequence[Path], geometry: CameraGeome
 
 
 def _fill(trained: bytes, vectors: np.ndarray, first_id: int) -> tuple[bytes, float, int]:
-    """Ray task body: one shard, with its wall seconds and the peak memory of its process (bytes)."""
-    import resource
-
+    """Ray task body: one shard, with its wall seconds and the peak memory of its worker process (bytes;
+    VmHWM, -1 where /proc does not say)."""
     t = time.perf_counter()
     data = sharded.fill(trained, vectors, first_id)
-    return data, time.perf_counter() - t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    wall = time.perf_counter() - t
+    try:
+        hwm = next(ln for ln in Path("/proc/self/status").read_text().splitlines() if ln.startswith("VmHWM:"))
+        peak = int(hwm.split()[1]) * 1024
+    except (OSError, StopIteration, ValueError):
+        peak = -1
+    return data, wall, peak
 
 
 def build_shards(factory: str, vectors: np.ndarray, engine: Engine) -> dict[str, Any]:
