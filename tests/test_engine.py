@@ -4,7 +4,9 @@
 
 from __future__ import annotations
 
+import socket
 import sys
+import threading
 
 import faiss
 import numpy as np
@@ -90,6 +92,22 @@ def test_a_dead_address_is_refused_at_once_and_options_are_checked():
     with pytest.raises(PlacerecError, match="not a Ray address"):
         with ray_session(Engine("ray", address="headnode")):
             pass
+    # something listening that is not Ray (ray.init would wait on it for minutes)
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+
+    def answer() -> None:
+        conn, _ = server.accept()
+        conn.recv(64)
+        conn.sendall(b"HTTP/1.0 400 Bad request\r\n\r\n")
+        conn.close()
+
+    threading.Thread(target=answer, daemon=True).start()
+    with pytest.raises(PlacerecError, match="not a Ray cluster"):
+        with ray_session(Engine("ray", address=f"127.0.0.1:{server.getsockname()[1]}")):
+            pass
+    server.close()
     with pytest.raises(OptionError, match="needs --engine ray"):
         Engine("local", gpus_per_worker=1)
     with pytest.raises(OptionError, match="--engine must be local or ray"):

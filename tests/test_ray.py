@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 
 from placerec.cli.main import app
 from placerec.core.engine import Engine
+from placerec.core.errors import PlacerecError
 from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest
 from placerec.data.omni import load_and_preprocess
@@ -82,6 +83,9 @@ def test_ray_embeddings_equal_local_ones_and_bad_images_are_marked(cluster, mode
     here = embed_views(lambda x: run_model(model, x, _opts()), batch, 4, geo)
     assert ok.all() and out.shape == (12, 4 * model.embedder.dim)
     assert np.abs(out - here).max() <= 1e-5
+    # more GPUs per actor than the cluster has: refused at once (the actors would wait for them forever)
+    with pytest.raises(PlacerecError, match="has 0 GPU"):
+        embed(model, m.files[:2], geo, _opts(engine=Engine("ray", workers=1, gpus_per_worker=1)))
 
 
 def test_sharded_build_equals_one_index_and_its_shards_serve_the_same(cluster, tiny_wh, tmp_path):

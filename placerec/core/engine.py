@@ -21,7 +21,7 @@ from placerec.core.errors import OptionError, PlacerecError
 log = logging.getLogger(__name__)
 
 ENGINES = ("local", "ray")
-RAY_EXTRA = 'pip install -e ".[ray]"'
+RAY_EXTRA = 'pip install "placerec[ray]" (in a source checkout: pip install -e ".[ray]")'
 
 
 @dataclass(frozen=True)
@@ -77,6 +77,7 @@ def ray_session(engine: Engine) -> Iterator[Any]:
     ``engine.address`` or ``RAY_ADDRESS``, else a local Ray for the run, stopped at the end."""
     ray = import_ray()
     if ray.is_initialized():
+        _check_gpus(engine, ray, "the Ray this process is connected to")
         yield ray
         return
     address = engine.address or os.environ.get("RAY_ADDRESS") or None
@@ -90,15 +91,27 @@ def ray_session(engine: Engine) -> Iterator[Any]:
     except Exception as e:  # ConnectionError, ValueError, RuntimeError ... all mean: no cluster there
         first = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
         where = f"--ray-address {address}" if engine.address else f"RAY_ADDRESS={address}" if address else "a local Ray"
-        raise PlacerecError(f"could not start or reach Ray at {where} ({first}); start a cluster with "
+        auth = "" if not address else (
+            "; if the cluster uses token authentication (Ray's default for `ray start` since 2.59), run with "
+            "RAY_AUTH_MODE=token and the cluster's token (~/.ray/auth_token, or RAY_AUTH_TOKEN)")
+        raise PlacerecError(f"could not start or reach Ray at {where} ({first}){auth}; start a cluster with "
                             "`ray start --head` and pass its address, or leave --ray-address out for a local "
                             "one") from None
-    log.info("ray: %s, %g CPU(s), %g GPU(s)", address or "local", ray.cluster_resources().get("CPU", 0),
-             ray.cluster_resources().get("GPU", 0))
+    res = ray.cluster_resources()
+    log.info("ray: %s, %g CPU(s), %g GPU(s)", address or "local", res.get("CPU", 0), res.get("GPU", 0))
     try:
+        _check_gpus(engine, ray, f"the Ray cluster ({address or 'local'})")
         yield ray
     finally:
         ray.shutdown()
+
+
+def _check_gpus(engine: Engine, ray: Any, what: str) -> None:
+    """Refuse ``--gpus-per-worker`` beyond the cluster's GPUs: its actors would wait for one forever."""
+    gpus = ray.cluster_resources().get("GPU", 0)
+    if engine.gpus_per_worker > gpus:
+        raise PlacerecError(f"--gpus-per-worker {engine.gpus_per_worker:g}: {what} has {gpus:g} GPU(s); drop the "
+                            "option, or add GPU nodes")
 
 
 CONNECT_S = 5.0  # how long a cluster's port may take to answer before the address is called wrong
@@ -112,7 +125,8 @@ def _reachable(address: str, flag: str) -> None:
         return
     host, _, port = address.split("://", 1)[-1].rpartition(":")
     try:
-        socket.create_connection((host or "127.0.0.1", int(port)), timeout=CONNECT_S).close()
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=CONNECT_S) as sock:
+            grpc = _speaks_grpc(sock)
     except ValueError:
         raise PlacerecError(f"{flag} {address}: not a Ray address; give host:port (e.g. 10.0.0.5:6379, what "
                             "`ray start --head` prints) or ray://host:10001") from None
@@ -120,6 +134,26 @@ def _reachable(address: str, flag: str) -> None:
         raise PlacerecError(f"{flag} {address}: no Ray cluster answers there ({e.strerror or type(e).__name__}); "
                             "start one with `ray start --head` and pass the address it prints, or leave "
                             "--ray-address out for a local Ray") from None
+    if not grpc:
+        raise PlacerecError(f"{flag} {address}: something answers there, but not a Ray cluster (Ray's head speaks "
+                            "gRPC on the port `ray start --head` prints, 6379 by default, or 10001 for ray://); "
+                            "check the port")
+
+
+def _speaks_grpc(sock: Any) -> bool:
+    """Whether the server on ``sock`` answers HTTP/2's client preface with a SETTINGS frame, as every gRPC
+    server (Ray's GCS and its client server) does; ``ray.init`` would wait on anything else for minutes."""
+    sock.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00")
+    head = b""
+    try:
+        while len(head) < 9:
+            chunk = sock.recv(9 - len(head))
+            if not chunk:
+                break
+            head += chunk
+    except OSError:  # no answer within the timeout
+        return False
+    return len(head) == 9 and head[3] == 0x04  # frame type 4: SETTINGS
 
 
 def session(engine: Engine) -> contextlib.AbstractContextManager[Any]:

@@ -206,8 +206,8 @@ def build_shards(factory: str, vectors: np.ndarray, engine: Engine) -> dict[str,
     parts = [(int(a), d[0]) for a, d in zip(bounds[:-1], done)]
     merged = sharded.merge(trained, parts)
     t_merge = time.perf_counter() - t1
-    log.info("ray: %d vector(s) in %d shard(s): train %.1f s, add %.1f s (slowest shard), merge %.1f s", n, count,
-             t_train, max(d[1] for d in done), t_merge)
+    log.info("ray: %d vector(s) in %d shard(s): train %.1f s, add %.1f s, merge %.1f s", n, count, t_train,
+             t1 - t0 - t_train, t_merge)
     return {"index": merged, "trained": trained, "shards": parts,
             "timings": {"train_s": t_train, "add_s": t1 - t0 - t_train, "merge_s": t_merge,
                         "shard_peak_rss": [int(d[2]) for d in done]}}
