@@ -17,24 +17,28 @@ merged index's.
 from __future__ import annotations
 
 import hashlib
-from typing import Any
 
 import faiss
 import numpy as np
 
 from placerec.core.errors import OptionError, PlacerecError
+from placerec.index.store import SHARD_DIR, make_faiss, shard_records, trained_index
 
-SHARD_DIR = "shards"
+__all__ = ["SHARD_DIR", "auto_factory", "digest", "empty_copy", "fill", "from_bytes", "kind", "merge", "merge_results",
+           "quantiser_digest", "shard_records", "to_bytes", "train"]
+
 SAMPLE = 256  # training vectors per inverted list at most (Faiss warns above 256)
 
 
 def kind(factory: str) -> str:
-    """``flat`` or ``ivf``: how a factory string shards, or a one-line refusal."""
+    """``flat``, ``ivf`` or ``auto`` (:func:`auto_factory` picks one of them by size): how a factory string
+    shards, or a one-line refusal (a bad string too)."""
     f = factory.replace(" ", "")
+    if f == "auto":
+        return "auto"
     if f in ("Flat", "IDMap,Flat"):
         return "flat"
-    probe = faiss.index_factory(8, f.replace("auto", "Flat")) if "IVF" in f else None
-    if probe is not None and faiss.try_extract_index_ivf(probe) is not None:
+    if faiss.try_extract_index_ivf(make_faiss(f, 8)) is not None:
         return "ivf"
     raise OptionError(f"--factory {factory} cannot be sharded (--engine ray merges inverted lists): use Flat, "
                       "IVF<n>,Flat, IVF<n>_HNSW32,Flat or IVF<n>,PQ<m>, or --engine local")
@@ -53,23 +57,19 @@ def digest(data: bytes) -> str:
 
 
 def train(factory: str, vectors: np.ndarray, seed: int = 0) -> faiss.Index:
-    """The empty index of ``factory``, trained on a sample of ``vectors`` (at most :data:`SAMPLE` per list).
+    """The empty index of ``factory``, trained (:func:`placerec.index.store.trained_index`) on a sample of
+    ``vectors``: at most :data:`SAMPLE` per inverted list, all of them where there are fewer.
 
     Raises:
         PlacerecError: fewer vectors than the index has lists.
     """
-    index = faiss.index_factory(int(vectors.shape[1]), factory, faiss.METRIC_L2)
-    if index.is_trained:
-        return index
-    ivf = faiss.extract_index_ivf(index)
+    ivf = faiss.try_extract_index_ivf(make_faiss(factory, int(vectors.shape[1])))
+    if ivf is None:  # flat: nothing to train
+        return trained_index(factory, vectors)
     n = len(vectors)
-    if n < ivf.nlist:
-        raise PlacerecError(f"Faiss factory {factory!r} needs at least {ivf.nlist} references to train, got {n}; "
-                            "use 'Flat' or a smaller IVF")
     take = min(n, SAMPLE * int(ivf.nlist))
     rows = np.sort(np.random.default_rng(seed).choice(n, size=take, replace=False)) if take < n else np.arange(n)
-    index.train(np.ascontiguousarray(vectors[rows], dtype=np.float32))
-    return index
+    return trained_index(factory, np.ascontiguousarray(vectors[rows], dtype=np.float32))
 
 
 def fill(trained: bytes, vectors: np.ndarray, first_id: int) -> bytes:
@@ -140,8 +140,3 @@ def merge_results(parts: list[tuple[np.ndarray, np.ndarray]], k: int) -> tuple[n
     order = np.lexsort((np.where(ids < 0, np.iinfo(np.int64).max, ids), dist), axis=1)
     dist, ids = np.take_along_axis(dist, order, 1), np.take_along_axis(ids, order, 1)
     return np.where(ids < 0, np.inf, dist).astype(np.float32), ids
-
-
-def shard_records(meta: dict[str, Any]) -> list[dict[str, Any]]:
-    """The shards an index's ``meta.json`` lists (empty for an index built in one process)."""
-    return list(((meta.get("engine") or {}).get("shards")) or [])

@@ -40,7 +40,6 @@ from placerec import __version__
 from placerec.core.errors import OptionError, PlacerecError, one_line
 from placerec.core.io import COMPLETE, atomic_dir, leftovers, recover_dir
 from placerec.core.workers import cpu_count
-from placerec.index import sharded
 
 log = logging.getLogger(__name__)
 
@@ -181,12 +180,42 @@ def _faiss_message(e: BaseException) -> str:
     return last.split("Error: ", 1)[-1].strip("' ")
 
 
-def _make_faiss(factory: str, dim: int) -> faiss.Index:
+def make_faiss(factory: str, dim: int) -> faiss.Index:
+    """An empty L2 index of a factory string; a bad string is an :class:`OptionError` naming it."""
     try:
         return faiss.index_factory(dim, factory, faiss.METRIC_L2)
     except RuntimeError as e:
         raise OptionError(f"bad Faiss factory string {factory!r} ({_faiss_message(e)}); try 'Flat', 'SQbf16', "
                             "'HNSW32' or 'IVF1024,Flat'") from None
+
+
+def trained_index(factory: str, vectors: np.ndarray) -> faiss.Index:
+    """An empty index of ``factory`` trained on ``vectors`` ``[N, D]`` float32 where it needs training.
+
+    Raises:
+        PlacerecError: fewer vectors than it needs to train, or Faiss failing on them.
+    """
+    index = make_faiss(factory, int(vectors.shape[1]))
+    if index.is_trained:
+        return index
+    n_needed = _training_size(index)
+    if len(vectors) < n_needed:
+        raise PlacerecError(f"Faiss factory {factory!r} needs at least {n_needed} references to train, "
+                            f"got {len(vectors)}; use 'Flat' or a smaller IVF")
+    try:
+        index.train(vectors)
+    except RuntimeError as e:
+        raise PlacerecError(f"Faiss could not build {factory!r} from {len(vectors)} references of dimension "
+                            f"{vectors.shape[1]} ({_faiss_message(e)}); use 'Flat', or more references") from None
+    return index
+
+
+SHARD_DIR = "shards"  # an index built in shards (--engine ray) keeps them here, listed in meta.json's engine
+
+
+def shard_records(meta: dict[str, Any]) -> list[dict[str, Any]]:
+    """The shards an index's ``meta.json`` lists (empty for an index built in one process)."""
+    return list(((meta.get("engine") or {}).get("shards")) or [])
 
 
 def search_exact(references: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -253,14 +282,8 @@ class PlaceIndex:
         if factory == "auto":
             factory = choose_factory(len(emb))
         faiss.omp_set_num_threads(cpu_count())
-        index = _make_faiss(factory, emb.shape[1])
+        index = trained_index(factory, emb)
         try:
-            if not index.is_trained:
-                n_needed = _training_size(index)
-                if len(emb) < n_needed:
-                    raise PlacerecError(f"Faiss factory {factory!r} needs at least {n_needed} references to train, "
-                                        f"got {len(emb)}; use 'Flat' or a smaller IVF")
-                index.train(emb)
             index.add(emb)
         except RuntimeError as e:
             raise PlacerecError(f"Faiss could not build {factory!r} from {len(emb)} references of dimension "
@@ -531,7 +554,7 @@ class PlaceIndex:
         the others carried over from the index being replaced."""
         import shutil
 
-        for rec in sharded.shard_records(self.meta):
+        for rec in shard_records(self.meta):
             name = str(rec["file"])
             dst = tmp / name
             dst.parent.mkdir(exist_ok=True)
@@ -785,16 +808,19 @@ def foreign_entries(path: Path) -> list[str]:
     directory is replaced): anything but :data:`FILES`, the attachments its meta.json names and the shard files
     it lists."""
     try:
-        named = json.loads((path / "meta.json").read_text()).get("attachments") or {}
+        meta = json.loads((path / "meta.json").read_text())
+        named, shards = meta.get("attachments") or {}, shard_records(meta)
     except (OSError, ValueError, AttributeError):
-        named = {}
+        named, shards = {}, []
     own = {*FILES, COMPLETE, *(n for n in named if isinstance(n, str))}
-    if recorded_shards(path):  # the shard files its meta.json lists, and nothing else, in shards/
-        listed = {str(r.get("file")) for r in recorded_shards(path)}
-        extra = [f"{sharded.SHARD_DIR}/{p.name}" for p in (path / sharded.SHARD_DIR).iterdir()
-                 if f"{sharded.SHARD_DIR}/{p.name}" not in listed] if (path / sharded.SHARD_DIR).is_dir() else []
-        return sorted([p.name for p in path.iterdir() if p.name not in own and p.name != sharded.SHARD_DIR] + extra)
-    return sorted(p.name for p in path.iterdir() if p.name not in own)
+    if not shards:
+        return sorted(p.name for p in path.iterdir() if p.name not in own)
+    # the shard files its meta.json lists, and nothing else, in shards/
+    listed = {str(r.get("file")) for r in shards}
+    folder = path / SHARD_DIR
+    extra = [f"{SHARD_DIR}/{p.name}" for p in folder.iterdir()
+             if f"{SHARD_DIR}/{p.name}" not in listed] if folder.is_dir() else []
+    return sorted([p.name for p in path.iterdir() if p.name not in own and p.name != SHARD_DIR] + extra)
 
 
 def check_writable_index(path: Path) -> None:
@@ -874,7 +900,7 @@ def recorded_shards(directory: str | Path) -> list[dict[str, Any]]:
         meta = json.loads((Path(directory) / "meta.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return []
-    return sharded.shard_records(meta) if isinstance(meta, dict) else []
+    return shard_records(meta) if isinstance(meta, dict) else []
 
 
 def recorded_label(meta: dict[str, Any], directory: str | Path) -> str:

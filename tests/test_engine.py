@@ -69,9 +69,13 @@ def test_merge_results_pads_as_one_index_does():
 
 
 def test_unmergeable_factories_are_refused_and_the_auto_factory_shards():
+    # bugs: a bad factory string escaping as a RuntimeError; --factory auto refused under Ray
     with pytest.raises(OptionError, match="cannot be sharded"):
         sharded.kind("HNSW32")
+    with pytest.raises(OptionError, match="bad Faiss factory string"):  # not a Faiss traceback
+        sharded.kind("IVFxx,Flat")
     assert sharded.kind("IVF64,PQ8") == "ivf" and sharded.kind("Flat") == "flat"
+    assert sharded.kind("auto") == "auto"  # --factory auto --engine ray: auto_factory decides by size
     assert sharded.auto_factory(5_000) == "Flat" and sharded.auto_factory(1_000_000).startswith("IVF4096")
 
 
