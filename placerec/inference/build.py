@@ -25,6 +25,7 @@ from placerec.index.store import (
     index_lock,
     is_sensor_index,
     recorded_label,
+    shard_records,
 )
 from placerec.inference.embed import embed_files, embed_manifest
 from placerec.inference.localizer import usable_rotations
@@ -376,7 +377,7 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
             raise PlacerecError(f"{manifest.source}: no image could be embedded; nothing added")
         first_id = len(index)
         index.add(emb[ok], reference_rows(manifest, ok), manifest.columns)
-        if index.meta.get("engine", {}).get("shards"):  # built in shards: the new references are one more
+        if shard_records(index.meta):  # built in shards: the new references are one more
             from placerec.inference.distributed import add_shard
 
             add_shard(index, emb[ok], first_id)
@@ -431,9 +432,9 @@ def index_summary(index: PlaceIndex, directory: str | Path) -> dict[str, object]
 
 def _engine_text(m: dict[str, Any]) -> str:
     """``local`` or ``ray, N shards`` (an index built in shards keeps them for serve --engine ray)."""
-    eng = m.get("engine") or {}
-    shards = eng.get("shards") or []
-    return f"{eng.get('name', 'local')}, {len(shards)} shard(s)" if shards else str(eng.get("name", "local"))
+    name = str((m.get("engine") or {}).get("name", "local"))
+    shards = shard_records(m)
+    return f"{name}, {len(shards)} shard(s)" if shards else name
 
 
 def _int8_text(q: dict[str, Any]) -> str:
