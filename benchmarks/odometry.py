@@ -11,11 +11,11 @@ Renders continuous drives with VLP-16 sweeps (16 x --bins range images) at 5 Hz 
 scans, trains the odometry CNN (the paper's architecture, pairs with the 1st-3rd next sweep and
 reversed; with the alignment and calibration, 20 epochs, the learning rate x0.3 every 7: the
 defaults of ``placerec odometry train``) on the training drives, and on the held-out drives reports
-for the CNN (both ways, the default, and one way) and for ICP: mean
+for the CNN (both ways, the default, and one way), for our ICP and for KISS-ICP: mean
 and max translation error per consecutive pair, the same relative to the step, heading error,
-drift per metre, and milliseconds per estimate (batch 1, 2 cores). Then it tracks the held-out
-drives with an index of the labelled sweeps (off-the-shelf EfficientNet-Lite0) three ways: with the
-wheel odometry, with the CNN's LiDAR odometry, and with none.
+evo's APE of the integrated trajectory and its RPE over 10 m per metre (drift), and milliseconds per
+estimate (batch 1, 2 cores). Then it tracks the held-out drives with an index of the labelled sweeps
+(off-the-shelf EfficientNet-Lite0): with the wheel odometry, with each LiDAR odometry, and with none.
 
 Writes benchmarks/results/odometry.{json,md}.
 """
@@ -114,25 +114,28 @@ def main() -> None:
                                                            seed=args.seed),
                        val_sequences=val_csv, overwrite=True)
     train_s = time.time() - t
-    rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", icp=True, overwrite=True)
+    methods = ["icp", "kiss-icp"] if model is None else ["cnn", "icp", "kiss-icp"]
+    rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", methods=methods, overwrite=True)
     if model is not None:  # the CNN also one way (a -> b only), beside its default estimate both ways
-        rep["methods"] = {"cnn (both ways)": rep["methods"]["cnn"],
-                          "cnn (one way)": run_odometry(model, test_csv, symmetric=False)["methods"]["cnn"],
-                          "icp": rep["methods"]["icp"]}
+        one_way = run_odometry(model, test_csv, symmetric=False)["methods"]["cnn"]
+        rep["methods"] = {"cnn (both ways)": rep["methods"]["cnn"], "cnn (one way)": one_way,
+                          **{m: rep["methods"][m] for m in methods[1:]}}
     written = [(f"LiDAR odometry ({rep['written']['method'].upper()})", base / "test_lidar_odometry.csv")]
-    if model is not None:  # the CNN's poses are written above; ICP's too, to track with both
-        run_odometry(None, test_csv, base / "test_icp_odometry.csv", overwrite=True)
-        written.append(("LiDAR odometry (ICP)", base / "test_icp_odometry.csv"))
+    for m in methods[1:]:  # the other methods' poses too, to track with each
+        run_odometry(None, test_csv, base / f"test_{m}_odometry.csv", methods=[m], overwrite=True)
+        written.append((f"LiDAR odometry ({m.upper()})", base / f"test_{m}_odometry.csv"))
     res = {"machine": machine(), "command": "python benchmarks/odometry.py " + " ".join(sys.argv[1:]),
            "render_s": render_s, "train_s": train_s, "odometry": rep, "paper": PAPER}
-    lines = ["| method | mean translation error | relative to the step | max | heading error mean / max | drift per m "
-             "| ms per estimate |", "|---|---|---|---|---|---|---|"]
+    lines = ["| method | mean translation error | relative to the step | max | heading error mean / max "
+             "| evo APE rmse | evo RPE over 10 m, per m (drift) | ms per estimate |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, r in rep["methods"].items():
         lines.append(f"| {name} | {100 * r['trans_err_mean_m']:.2f} cm | {100 * r['trans_err_relative']:.1f}% of "
                      f"{100 * r['mean_step_m']:.1f} cm | {100 * r['trans_err_max_m']:.1f} cm | "
                      f"{r['heading_err_mean_deg']:.2f} / {r['heading_err_max_deg']:.1f} deg | "
-                     f"{100 * r['drift_per_m']:.1f}% | {r['ms_per_estimate']:.2f} |")
-    lines.append("| paper (CNN, real VLP-16, GPU) | 7.63 cm | about 30% | 61.1 cm | - | - | 4.58 (GPU) |")
+                     f"{r['evo']['ape_m']['rmse']:.2f} m | {100 * r['drift_per_m']:.1f}% | "
+                     f"{r['ms_per_estimate']:.2f} |")
+    lines.append("| paper (CNN, real VLP-16, GPU) | 7.63 cm | about 30% | 61.1 cm | - | - | - | 4.58 (GPU) |")
     # tracking with wheel, LiDAR and no odometry
     idx = base / "index"
     if not (idx / "meta.json").is_file():
@@ -142,15 +145,17 @@ def main() -> None:
     from placerec.tracking.track import evaluate_track
 
     loc = IndexLocalizer(idx, k=10, options=EmbedOptions(workers=0))
-    track_rows = ["| motion model | frames within 0.5 m | median error | p95 error |", "|---|---|---|---|"]
+    track_rows = ["| motion model | frames within 0.5 m | median error | p95 error | evo APE rmse (frames not lost) |",
+                  "|---|---|---|---|---|"]
     res["tracking"] = {}
     runs = [("wheel odometry", test_csv, True), *[(n, p, True) for n, p in written], ("none", test_csv, False)]
     for name, manifest, use in runs:
         tr = evaluate_track(loc, manifest, "filter", use_odometry=use)
         e = tr["tracker"]
         res["tracking"][name] = e
+        res["tracking"][name]["evo"] = tr["trajectory"]
         track_rows.append(f"| {name} | {100 * e['within_fix_radius']:.1f}% | {e['error_m']['p50']:.3f} m | "
-                          f"{e['error_m']['p95']:.3f} m |")
+                          f"{e['error_m']['p95']:.3f} m | {tr['trajectory']['ape_m']['rmse']:.2f} m |")
     res["elapsed_s"] = time.time() - t0
     n_pairs = rep["pairs"]
     drives = {n: sorted({r["sequence"] for r in read_manifest(f, images=False).rows}) if f else []

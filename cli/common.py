@@ -92,6 +92,10 @@ log = logging.getLogger("placerec")
 
 
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or info messages.")]
+Rerun = Annotated[Optional[str], typer.Option(
+    "--rerun", help="Record the run for the Rerun viewer (the [viz] extra): FILE.rrd (open it with rerun FILE.rrd), "
+                    "spawn (start a viewer here) or a running viewer's rerun+http://HOST:PORT/proxy. The README "
+                    "lists what is logged.")]
 
 
 Overwrite = Annotated[bool, typer.Option(help="Replace an existing --out file (never an input of the command).")]

@@ -22,6 +22,7 @@ from placerec.cli.common import (
     QueryGeometry,
     Quiet,
     RayAddress,
+    Rerun,
     SearchParams,
     SkipBad,
     Split,
@@ -153,7 +154,7 @@ def evaluate(
     split: Split = None,
     workers: Workers = 2, batch: Batch = 32, bf16: Bf16 = False, no_cache: NoCache = False,
     skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, geometry: QueryGeometry = None,
-    sensors: UseSensors = None, quiet: Quiet = False,
+    sensors: UseSensors = None, rerun: Rerun = None, quiet: Quiet = False,
     engine: EngineOpt = "local", ray_address: RayAddress = None, gpus_per_worker: GpusPerWorker = 0.0,
     compare: Annotated[Optional[str], typer.Option(
         help="Compare preprocessing choices on these queries: KEY=V1,V2[;KEY=...] with KEY model, pooling "
@@ -175,6 +176,7 @@ def evaluate(
         from placerec.evaluation.compare import format_compare
 
         given = [f for f, on in (("--track", track), ("--out", out is not None), ("--geometry", geometry is not None),
+                                 ("--rerun", rerun is not None),
                                  ("--features", features is not None), ("--threshold", threshold is not None),
                                  ("--rotations", rotations is not None), ("--sensors", sensors is not None)) if on]
         if given or target.is_file():
@@ -187,6 +189,7 @@ def evaluate(
 
     if track:
         from placerec.apps.targets import open_localizer
+        from placerec.evaluation.viewer import ViewerTarget
         from placerec.tracking.report import format_track_summary
         from placerec.tracking.track import TRACK_ROTATIONS, evaluate_track
 
@@ -197,12 +200,14 @@ def evaluate(
                              geometry=parse_geometry(geometry))
         report = evaluate_track(loc, query_manifest, method, out, geometry is not None, overwrite=overwrite,
                                 rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
+                                rerun=ViewerTarget.parse(rerun),
                                 **_trackers(particles, length, rate, velocity, offline=not causal))
         typer.echo(format_track_summary(report))
         if out is not None:
             typer.echo(f"report: {out}")
         return
     from placerec.apps.targets import evaluate_target
+    from placerec.evaluation.viewer import ViewerTarget
     from placerec.sensors.query import format_sensor_report
 
     report = evaluate_target(target, query_manifest, embed_options(workers, batch, bf16, no_cache, skip_bad, backend,
@@ -210,7 +215,7 @@ def evaluate(
                              positives=positives, k=or_default(k, 5), out_dir=out, overwrite=overwrite,
                              latency_samples=latency_samples, split=split, threshold=threshold,
                              search_params=search_params, geometry=parse_geometry(geometry), rotations=rotations,
-                             sensors=_use(sensors))
+                             sensors=_use(sensors), rerun=ViewerTarget.parse(rerun))
     typer.echo(format_sensor_report(report) if "cases" in report else format_summary(report))
     if out is not None:
         typer.echo(f"report: {out}")
@@ -228,6 +233,12 @@ TrackRotations = Annotated[Optional[int], typer.Option(
 QueryRotations = Annotated[Optional[int], typer.Option(
     "--rotations", min=1, max=36, help="Yaw rotations each query is matched at (default: an index's own, from "
                                        "meta.json; 1 for a checkpoint; with --track 8).")]
+
+
+Tum = Annotated[Optional[Path], typer.Option(
+    "--tum", help="Also write the trajectory as a TUM file (evo's format: timestamp x y z qx qy qz qw; lost frames "
+                  "left out) and the ground truth beside it as NAME.truth.tum where the frames have x,y; one file "
+                  "per sequence (NAME.SEQ.tum) when there are several.")]
 
 
 Particles = Annotated[int, typer.Option(min=10, help="Particles of the filter.")]
@@ -271,6 +282,8 @@ def track_cmd(
     rotations: TrackRotations = None, particles: Particles = 1000, length: SeqLength = 40,
     velocity: Velocity = "0.5:2", no_odometry: NoOdometry = False, rate: Rate = 10.0,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per frame.")] = False,
+    tum: Tum = None, rerun: Rerun = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace earlier --tum or --rerun files.")] = False,
     geometry: QueryGeometry = None, skip_bad: SkipBad = False, bf16: Bf16 = False, backend: Backend = "auto",
     quiet: Quiet = False,
 ) -> None:
@@ -278,13 +291,21 @@ def track_cmd(
     beside the single-image answer."""
     setup(quiet or as_json)
     from placerec.apps.targets import open_localizer
+    from placerec.evaluation.viewer import ViewerTarget, open_viewer
+    from placerec.tracking.report import claim_tum, write_tum
     from placerec.tracking.track import TRACK_ROTATIONS, open_frames, track
 
+    view = ViewerTarget.parse(rerun)
     loc = open_localizer(target, k=k, options=embed_options(0, 32, bf16, True, False, backend),
                          geometry=parse_geometry(geometry))
     manifest = open_frames(loc, frames, geometry is not None, skip_bad)
-    results = track(loc, manifest, method, rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
-                    **_trackers(particles, length, rate, velocity))
+    files = claim_tum(tum, manifest, [frames, target], overwrite) if tum is not None else {}
+    if view is not None:
+        view.claim([frames, target, *manifest.files], overwrite)
+    with open_viewer(view, f"placerec track {frames}") as viewer:
+        results = track(loc, manifest, method, rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
+                        viewer=viewer, **_trackers(particles, length, rate, velocity))
+    written = write_tum(files, results, manifest, rate) if files else []
     rows = []
     for r in results:
         if as_json:
@@ -296,6 +317,8 @@ def track_cmd(
     if not as_json:
         echo_table(rows, ["sequence", "frame", loc.label_kind, "x", "y", "heading", "confidence", "status",
                           "single image"])
+    for out in [*written, *([view.file] if view is not None and view.file is not None else [])]:
+        typer.echo(f"wrote {out}", err=True)
 
 
 @app.command("serve")
@@ -311,7 +334,13 @@ def serve_cmd(
     k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
                                              "with --track, candidates per frame (default 10).")] = None,
     rotations: TrackRotations = None, particles: Particles = 1000, rate: Rate = 10.0,
-    geometry: QueryGeometry = None, bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
+    geometry: QueryGeometry = None, bf16: Bf16 = False, backend: Backend = "auto",
+    rerun: Annotated[Optional[str], typer.Option(
+        "--rerun", help="With --track: record every tracked frame for the Rerun viewer (the [viz] extra): FILE.rrd "
+                        "(written when standard input ends), spawn, or a running viewer's "
+                        "rerun+http://HOST:PORT/proxy to watch the robot live.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an earlier --rerun file.")] = False,
+    quiet: Quiet = False,
     engine: Annotated[str, typer.Option(
         "--engine", help="local, or ray: the index's shards (index build --engine ray) held one per Ray actor, "
                          "their top-k merged, for a map too big for one machine's memory.")] = "local",
@@ -324,6 +353,7 @@ def serve_cmd(
     from placerec.apps.serve import Server
     from placerec.apps.targets import open_localizer
     from placerec.core.engine import session
+    from placerec.evaluation.viewer import ViewerTarget, open_viewer
     from placerec.tracking.track import TRACK_ROTATIONS
 
     options = embed_options(0, 1, bf16, True, False, backend, engine=engine, ray_address=ray_address)
@@ -333,9 +363,15 @@ def serve_cmd(
         if not recorded_shards(target):
             raise OptionError(f"{target}: has no shards to serve on Ray (built in one process, or not an index "
                               "directory); rebuild it with placerec index build --engine ray, or drop --engine")
-    with session(options.engine):
+    view = ViewerTarget.parse(rerun)
+    if view is not None and not track:
+        raise OptionError("--rerun records a tracked robot: add --track (placerec evaluate --rerun records single "
+                          "images)")
+    if view is not None:
+        view.claim([target], overwrite)
+    with session(options.engine), open_viewer(view, f"placerec serve --track {target}") as viewer:
         loc = open_localizer(target, k=k or (10 if track else 5), options=options, geometry=parse_geometry(geometry))
         trackers = _trackers(particles, length, rate, velocity)
         srv = Server(loc, track=track, rotations=rotations or (TRACK_ROTATIONS if track else 1), rate=rate,
-                     filter_cfg=trackers["filter_cfg"], method=method, seq_cfg=trackers["seq_cfg"])
+                     filter_cfg=trackers["filter_cfg"], method=method, seq_cfg=trackers["seq_cfg"], viewer=viewer)
         srv.run(sys.stdin, sys.stdout)

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 import typer.core
 
-from placerec.cli.common import OverwriteRun, Quiet, odometry_app, setup, user_errors
+from placerec.cli.common import OverwriteRun, Quiet, Rerun, odometry_app, setup, user_errors
 from placerec.core.errors import OptionError
 from placerec.core.io import dumps
 
@@ -77,11 +77,14 @@ def odometry_train(
 @user_errors
 def odometry_run(
     sequences: Annotated[Path, typer.Argument(help="Sequence manifest with a lidar column.")],
-    model: Annotated[Optional[Path], typer.Option(help="Odometry model (placerec odometry train); without it, "
-                                                  "ICP only.")] = None,
-    icp: Annotated[bool, typer.Option("--icp", help="Also run ICP scan matching on the same pairs.")] = False,
+    model: Annotated[Optional[Path], typer.Option(help="Odometry model (placerec odometry train), for "
+                                                  "--method cnn.")] = None,
+    method: Annotated[Optional[str], typer.Option(
+        "--method", help="cnn (needs --model), icp (2-D point-to-line ICP on the level channels) or kiss-icp "
+                         "(KISS-ICP on the 3-D sweep; the [kiss] extra), several comma-separated to compare them "
+                         "(default: cnn with --model, else icp). --out and --tum take the first.")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="Write the manifest again with the LiDAR odometry "
-                                                "(the CNN's with --model, else ICP's) as x_odom,y_odom,heading_odom "
+                                                "(the first --method's) as x_odom,y_odom,heading_odom "
                                                 "(replacing any wheel odometry; placerec track uses it) and the "
                                                 "steps lidar_dx (forward), lidar_dy (left), lidar_dheading.")] = None,
     symmetric: Annotated[bool, typer.Option("--symmetric/--one-way", help="The CNN estimates each pair both ways "
@@ -90,13 +93,21 @@ def odometry_run(
     fp32: Annotated[bool, typer.Option("--fp32", help="Run the CNN in float32 only (by default it also tries "
                                        "bf16 and keeps it where it is faster here and agrees with float32 to 1% of the "
                                        "target scale, a few mm).")] = False,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing --out file.")] = False,
+    tum: Annotated[Optional[Path], typer.Option(
+        "--tum", help="Also write the integrated trajectory as a TUM file (evo's format) and the ground truth "
+                      "beside it as NAME.truth.tum where the manifest has x,y,heading; NAME.SEQ.tum per sequence "
+                      "when there are several.")] = None,
+    rerun: Rerun = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing --out, --tum or --rerun file.")] = False,
     as_json: Annotated[bool, typer.Option("--json")] = False,
     quiet: Quiet = False,
 ) -> None:
     """Estimate the motion between consecutive sweeps; with ground truth in the manifest, report the errors."""
     setup(quiet)
+    from placerec.evaluation.viewer import ViewerTarget
     from placerec.odometry.lidar import format_odometry_report, run_odometry
 
-    rep = run_odometry(model, sequences, out, icp=icp, symmetric=symmetric, fp32=fp32, overwrite=overwrite)
+    methods = [m.strip() for m in method.split(",") if m.strip()] if method else None
+    rep = run_odometry(model, sequences, out, methods, symmetric=symmetric, fp32=fp32, overwrite=overwrite, tum=tum,
+                       rerun=ViewerTarget.parse(rerun))
     typer.echo(dumps(rep) if as_json else format_odometry_report(rep))

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from placerec.core.errors import PlacerecError
+from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.manifest import read_manifest
 from placerec.odometry.lidar import (
     OdometryModel,
@@ -517,7 +517,7 @@ def test_odometry_train_keeps_an_earlier_model_and_refuses_a_mismatched_resume(d
                   str(tmp_path / "v.pt"), *small])
     assert r.exit_code == 1 and "training sweeps' size" in r.output and not (tmp_path / "v.pt").exists()
     write_manifest(tmp_path / "one.csv", rows[:1], man.columns)
-    r = run(app, ["odometry", "run", str(tmp_path / "one.csv"), "--icp"])
+    r = run(app, ["odometry", "run", str(tmp_path / "one.csv"), "--method", "icp"])
     assert r.exit_code == 1 and "no two consecutive sweeps" in r.output
     bad = [dict(r_) for r_ in rows]
     bad[1]["x"] = "nan"
@@ -659,3 +659,33 @@ def test_resume_from_a_damaged_last_checkpoint_is_one_line(drives, tmp_path, dam
                                  "--epochs", "1", "-q"])
     assert r.exit_code in (1, 2) and "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1, r.output
     assert "o.last.pt" in r.output and (tmp_path / "o.last.pt").read_bytes() == damage
+
+
+def test_kiss_icp_follows_the_room_and_odometry_run_writes_tum_files(tmp_path):
+    """KISS-ICP gets the same 3-D sweeps in the same frame as our ICP: a mirrored azimuth or a pose
+    taken the wrong way round (earlier in the later's frame) would give backward or sideways motion;
+    the TUM files must hold the first method's integrated trajectory and the truth."""
+    from placerec.data.manifest import write_manifest
+    from placerec.evaluation.trajectory import read_tum
+
+    poses, rows = [(0.5, 0.0, 30.0)], []
+    for _ in range(11):  # 0.15 m forward and 2 degrees left per sweep
+        poses.append(compose(*poses[-1], 0.15, 0.0, 2.0))
+    for i, p in enumerate(poses):
+        np.savez(tmp_path / f"s{i}.npz", range=_room_sweep(p, bins=360))
+        rows.append({"lidar": f"s{i}.npz", "x": f"{p[0]:.5f}", "y": f"{p[1]:.5f}", "heading": f"{p[2]:.4f}",
+                     "sequence": "a"})
+    write_manifest(tmp_path / "m.csv", rows, ["lidar", "x", "y", "heading", "sequence"])
+    rep = run_odometry(None, tmp_path / "m.csv", methods=["kiss-icp", "icp"], tum=tmp_path / "o.tum")
+    k = rep["methods"]["kiss-icp"]
+    assert k["trans_err_mean_m"] < 0.03 and k["heading_err_mean_deg"] < 0.5, k
+    assert k["evo"]["ape_m"]["pairs"] == len(poses) and k["evo"]["ape_m"]["max"] < 0.1
+    est, truth = read_tum(tmp_path / "o.tum"), read_tum(tmp_path / "o.truth.tum")
+    assert rep["tum"]["method"] == "kiss-icp" and np.allclose(truth.xy, np.array(poses)[:, :2], atol=1e-4)
+    assert np.hypot(*(est.xy[-1] - truth.xy[-1])) < 0.15 and np.hypot(*(est.xy[-1] - truth.xy[0])) > 1.5
+    with pytest.raises(OptionError, match="--overwrite"):
+        run_odometry(None, tmp_path / "m.csv", methods=["icp"], tum=tmp_path / "o.tum")
+    with pytest.raises(OptionError, match="needs --model"):
+        run_odometry(None, tmp_path / "m.csv", methods=["cnn"])
+    with pytest.raises(OptionError, match="not an odometry method"):
+        run_odometry(None, tmp_path / "m.csv", methods=["loam"])

@@ -36,6 +36,7 @@ import numpy as np
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.io import dumps
 from placerec.data.sequences import MAX_STEP, Motion
+from placerec.evaluation.viewer import Viewer, record_frame, reference_files
 from placerec.inference.embed import timed_input
 from placerec.inference.localizer import ImageLocalizer, Localizer, best_of_place, usable_rotations
 from placerec.tracking.filter import FilterConfig, ParticleFilter
@@ -61,8 +62,10 @@ class Server:
 
     def __init__(self, loc: Localizer, track: bool = False, rotations: int = 1, rate: float = 10.0,
                  filter_cfg: FilterConfig = FilterConfig(), method: str = "auto",
-                 seq_cfg: SeqConfig = SeqConfig()) -> None:
+                 seq_cfg: SeqConfig = SeqConfig(), viewer: Viewer | None = None) -> None:
         self.loc: ImageLocalizer = image_localizer(loc, "serving")
+        self.viewer = viewer  # --track --rerun: every tracked frame is recorded
+        self.frames, self.clock = 0, 0.0
         self.rotations = rotations
         self.rate = rate
         self.places: Places | None = None
@@ -120,7 +123,24 @@ class Server:
             cands, view, single = self.frame(path, n_all)
             cost = frame_costs(self.filter, self.loc, cands, 0, self.places)
             fix = compass_heading(self.loc, self.filter.step(cost, motion.dt), path, cands, 0)
+        if self.viewer is not None:
+            self._record(path, cands, fix, motion.dt)
         return {"query": str(path), "answer": fix.to_dict(), "single": single}
+
+    def _record(self, path: Path, cands: Any, fix: Any, dt: float) -> None:
+        """One tracked frame to the viewer: its image and top-k, the particles or costs, the fix."""
+        v = self.viewer
+        assert v is not None
+        if self.frames == 0:
+            v.references(self.loc.place_xy, self.loc.place_labels(self.loc.label_kind))
+        self.clock += dt if self.frames else 0.0
+        v.at(self.frames, self.clock)
+        k = self.loc.k
+        record_frame(v, path, reference_files(self.loc), cands.ids[0, :k], cands.scores[0, :k], cands.xy[0, :k])
+        if isinstance(self.filter, ParticleFilter):
+            v.particles(self.filter.p, self.filter.w)
+        v.fix(fix.x, fix.y, fix.confidence, fix.lost)
+        self.frames += 1
 
     def handle(self, line: str) -> dict[str, Any] | None:
         line = line.strip()

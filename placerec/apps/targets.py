@@ -137,13 +137,14 @@ def evaluate_target(target: str | Path, queries: str | Path, options: EmbedOptio
 
 def _evaluate_target(p: Path, queries: str | Path, options: EmbedOptions, kw: dict[str, Any]) -> dict[str, Any]:
     common_names = ("positives", "k", "out_dir", "overwrite", "latency_samples", "split")
-    _known(kw, (*common_names, "threshold", "search_params", "geometry", "rotations", "sensors"), "evaluate_target")
+    _known(kw, (*common_names, "threshold", "search_params", "geometry", "rotations", "sensors", "rerun"),
+           "evaluate_target")
     common = {n: kw[n] for n in common_names if n in kw}
     if is_sensor_target(p):
         from placerec.sensors.query import evaluate_sensors
 
         _refuse({**kw, "features": options.features, "bf16": options.bf16}, ("features", "geometry", "rotations",
-                "bf16"), f"{p} answers sensor readings")
+                "bf16", "rerun"), f"{p} answers sensor readings")
         return evaluate_sensors(p, queries, use=kw.get("sensors"), skip_bad=options.skip_bad,
                                 threshold=kw.get("threshold"), search_params=kw.get("search_params"), **common)
     if kw.get("sensors") is not None:
@@ -156,9 +157,9 @@ def _evaluate_target(p: Path, queries: str | Path, options: EmbedOptions, kw: di
             raise OptionError("--features needs an index directory: a checkpoint is evaluated without stored "
                               "embeddings")
         return evaluate_checkpoint(p, queries, options=options, rotations=kw.get("rotations") or 1,
-                                   geometry=kw.get("geometry"), **common)
+                                   geometry=kw.get("geometry"), rerun=kw.get("rerun"), **common)
     from placerec.evaluation.evaluate import evaluate_index
 
     return evaluate_index(p, queries, options=options, threshold=kw.get("threshold"),
                           search_params=kw.get("search_params"), geometry=kw.get("geometry"),
-                          rotations=kw.get("rotations"), **common)
+                          rotations=kw.get("rotations"), rerun=kw.get("rerun"), **common)

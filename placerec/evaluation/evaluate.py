@@ -22,6 +22,7 @@ from placerec.data.camera import camera_json, resolve_geometry
 from placerec.data.manifest import Manifest, read_manifest
 from placerec.data.omni import CameraGeometry, ModelOnly
 from placerec.evaluation.report import Scored, claim_report, write_report
+from placerec.evaluation.viewer import ViewerTarget, open_viewer, record_queries
 from placerec.inference.localizer import STAGES, Localizer, QueryResult
 from placerec.inference.options import EmbedOptions
 from placerec.inference.vote import Answer
@@ -143,9 +144,11 @@ def evaluate_index(
     geometry: CameraGeometry | None = None,
     rotations: int | None = None,
     overwrite: bool = False,
+    rerun: ViewerTarget | None = None,
 ) -> dict[str, Any]:
     """Evaluate an index on a labelled query manifest; write a report folder when ``out_dir`` is set
-    (a new folder, or an earlier report with ``overwrite``: :func:`claim_report`).
+    (a new folder, or an earlier report with ``overwrite``: :func:`claim_report`); with ``rerun``
+    record every query for the Rerun viewer (:func:`placerec.evaluation.viewer.record_queries`).
     ``rotations``: yaw rotations each query is matched at (default: the index's, meta.json).
     ``positives``: default a benchmark folder's own ground truth, else ``cell``; given, it is used as it is.
 
@@ -158,6 +161,8 @@ def evaluate_index(
         Positives.parse(positives)  # bad options fail before the index and its embedder load
     check_counts(latency_samples)
     claim_report(out_dir, [index_dir, query_manifest], overwrite)
+    if rerun is not None:
+        rerun.claim([index_dir, query_manifest, out_dir], overwrite)
     loc = IndexLocalizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
                          search_params=search_params, geometry=geometry, rotations=rotations)
     if options.features is not None and loc.rotations > 1:
@@ -187,7 +192,7 @@ def evaluate_index(
               "model": loc.index.meta["model"]["spec"],
               "backend": "torch-bf16" if loc.options.bf16 else loc.options.backend}
     return evaluate(loc, manifest, positives, config, out_dir, latency_samples, worst, str(index_dir), listed,
-                    inputs=[index_dir, query_manifest], overwrite=overwrite, skip_bad=options.skip_bad)
+                    inputs=[index_dir, query_manifest], overwrite=overwrite, skip_bad=options.skip_bad, rerun=rerun)
 
 
 def evaluate_checkpoint(
@@ -202,6 +207,7 @@ def evaluate_checkpoint(
     rotations: int = 1,
     geometry: CameraGeometry | None = None,
     overwrite: bool = False,
+    rerun: ViewerTarget | None = None,
 ) -> dict[str, Any]:
     """Evaluate a ``classify`` checkpoint (top-k places as candidates) or a ``regress`` checkpoint
     (metric error, mean L1 per coordinate) on a labelled query manifest, without an index."""
@@ -209,6 +215,8 @@ def evaluate_checkpoint(
 
     check_counts(latency_samples)
     claim_report(out_dir, [checkpoint, query_manifest], overwrite)
+    if rerun is not None:
+        rerun.claim([checkpoint, query_manifest, out_dir], overwrite)
     loc = CheckpointLocalizer(checkpoint, k=k, options=options, rotations=rotations, geometry=geometry)
     manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
     if isinstance(geometry, ModelOnly):
@@ -218,21 +226,25 @@ def evaluate_checkpoint(
               "split": split, "positives": kind, "k": k, "mode": loc.mode, "label": loc.label_kind,
               "rotations": rotations}
     return evaluate(loc, manifest, kind, config, out_dir, latency_samples, 0, str(checkpoint),
-                    inputs=[checkpoint, query_manifest], overwrite=overwrite, skip_bad=options.skip_bad)
+                    inputs=[checkpoint, query_manifest], overwrite=overwrite, skip_bad=options.skip_bad, rerun=rerun)
 
 
 def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[str, Any],
              out_dir: str | Path | None = None, latency_samples: int = 20, worst: int = 6,
              source: str = "", listed: list[np.ndarray] | None = None, inputs: Sequence[str | Path] = (),
-             overwrite: bool = False, skip_bad: bool = False) -> dict[str, Any]:
+             overwrite: bool = False, skip_bad: bool = False, rerun: ViewerTarget | None = None) -> dict[str, Any]:
     """Evaluate any :class:`~placerec.inference.localizer.Localizer` on a labelled manifest: recall@k of its
     ranked candidates, accuracy and metric error of its answers (:func:`score`), latency at batch 1; the
     report folder (:func:`placerec.evaluation.report.write_report`) when ``out_dir`` is set. ``listed``:
     per query, the reference ids that are its positives (a benchmark's ground truth; ``positives`` is
-    then ``"listed"``)."""
+    then ``"listed"``). ``rerun``: record every query for the Rerun viewer (claimed by the caller)."""
     check_counts(latency_samples)
-    return finish(loc, score(loc, manifest, positives, config, source, listed, skip_bad), out_dir, latency_samples,
-                  worst, inputs, overwrite)
+    scored = score(loc, manifest, positives, config, source, listed, skip_bad)
+    with open_viewer(rerun, f"placerec evaluate {source}") as viewer:
+        if viewer is not None:
+            k = int(config.get("k", 5))
+            record_queries(viewer, loc, scored.manifest, scored.results, k, scored.hits[:, :1].any(1))
+    return finish(loc, scored, out_dir, latency_samples, worst, inputs, overwrite)
 
 
 def finish(loc: Localizer, scored: Scored, out_dir: str | Path | None, latency_samples: int, worst: int = 6,

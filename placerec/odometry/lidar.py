@@ -37,6 +37,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -49,6 +50,8 @@ from torch import nn
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.io import load_torch, save_torch, write_json
 from placerec.data.manifest import Manifest, check_time_order, is_number, kidnap_flags, read_manifest, write_manifest
+from placerec.evaluation.trajectory import Trajectory
+from placerec.evaluation.viewer import Viewer, ViewerTarget, open_viewer
 from placerec.sensors.data import range_input
 from placerec.training.trainer import OptimConfig, RunFiles, Task, fit, resumed_state, seeded_order, settings_diff
 
@@ -702,6 +705,16 @@ class _Float(nn.Module):
         return self.inner(x).float()
 
 
+def points_3d(r: np.ndarray) -> np.ndarray:
+    """``[P, 3]`` x (forward), y (left), z (up) in metres (float64) of a range image's returns (range > 0),
+    every channel: the 3-D sweep KISS-ICP takes (:mod:`placerec.odometry.kiss`)."""
+    el, az = ray_angles(*r.shape)
+    e, a = np.meshgrid(el, az, indexing="ij")
+    ok = r > 0
+    rr, e, a = r[ok].astype(np.float64), e[ok], a[ok]
+    return np.stack([rr * np.cos(e) * np.cos(a), rr * np.cos(e) * np.sin(a), rr * np.sin(e)], 1)
+
+
 def horizontal_points(r: np.ndarray, channels: tuple[int, ...] | None = None) -> np.ndarray:
     """``[P, 2]`` x, y of the returns of the near-horizontal channels (default: those within 3 degrees
     of level, VLP-16's 6-9; at least the two middle ones)."""
@@ -795,68 +808,176 @@ def plausible_step(m: tuple[float, float, float], max_m: float = 1.0, max_deg: f
     return math.hypot(m[0], m[1]) <= max_m and abs(m[2]) <= max_deg
 
 
-def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str | Path | None = None,
-                 icp: bool = False, symmetric: bool = True, fp32: bool = False, overwrite: bool = False
-                 ) -> dict[str, Any]:
-    """Estimate the motion of every consecutive pair (CNN, and ICP with ``icp`` or without a model),
-    integrate the trajectory, compare with ground truth where the manifest has it, and with ``out``
-    write a copy of the manifest whose odometry is the LiDAR's (:func:`_write_odometry`), which
-    ``placerec track`` takes as its motion model. ``symmetric``: the CNN estimates each pair both ways
-    (:class:`OdometryModel`); ``fp32``: never in bf16 (:meth:`OdometryModel.runner`); ``overwrite``:
-    replace an existing ``out`` table (never an input of the run, nor a file that is not a CSV)."""
-    from placerec.core.outputs import check_table_out
+METHODS = ("cnn", "icp", "kiss-icp")
 
+
+def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str | Path | None = None,
+                 methods: Sequence[str] | None = None, symmetric: bool = True, fp32: bool = False,
+                 overwrite: bool = False, tum: str | Path | None = None,
+                 rerun: ViewerTarget | None = None) -> dict[str, Any]:
+    """Estimate the motion of every consecutive pair with each of ``methods`` (:data:`METHODS`; default
+    the CNN of ``model_path``, else ICP), integrate the trajectory, compare with ground truth where the
+    manifest has it (per pair, and evo's APE and RPE: :func:`_score`), and with ``out`` write a copy of
+    the manifest whose odometry is the first method's (:func:`_write_odometry`), which ``placerec
+    track`` takes as its motion model; with ``tum`` its trajectory (and the truth) as TUM files; with
+    ``rerun`` a recording of the sweeps and every method's path (:func:`_record`).
+    ``symmetric``: the CNN estimates each pair both ways (:class:`OdometryModel`); ``fp32``: never in
+    bf16 (:meth:`OdometryModel.runner`); ``overwrite``: replace an existing ``out`` table or TUM file
+    (never an input of the run, nor a file placerec did not write)."""
+    from placerec.core.outputs import check_table_out
+    from placerec.evaluation.trajectory import check_tum_out
+
+    methods = _methods(methods, model_path)
     if out is not None:  # before reading a sweep: a refusal costs nothing
         check_table_out(out, [sequences, model_path], overwrite, own=("x_odom", "lidar_dx"))
     sw = read_sweeps(sequences)
+    base = Path(sw.manifest.source).parent
+    inputs = [sequences, model_path, *[base / str(r["lidar"]) for r in sw.manifest.rows if r.get("lidar")],
+              *sw.manifest.files]
     if out is not None:
-        base = Path(sw.manifest.source).parent
-        sweeps = [base / str(r["lidar"]) for r in sw.manifest.rows if r.get("lidar")]
-        check_table_out(out, [sequences, *([model_path] if model_path else []), *sweeps, *sw.manifest.files],
-                        overwrite, own=("x_odom", "lidar_dx"))
+        check_table_out(out, inputs, overwrite, own=("x_odom", "lidar_dx"))
+    names = [str(v) for v in dict.fromkeys(sw.sequence.tolist())]
+    tum_out = check_tum_out(tum, names, sw.pose is not None, inputs, overwrite) if tum is not None else None
+    if rerun is not None:
+        rerun.claim([*inputs, out, tum], overwrite)
     if len(consecutive_pairs(sw)) == 0:
         raise PlacerecError(f"{sw.manifest.source}: no two consecutive sweeps of one sequence; odometry needs at "
                             "least 2 rows with the same 'sequence'")
-    methods: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
-    if model_path is not None:
-        methods["cnn"] = OdometryModel(model_path, symmetric, fp32).consecutive(sw)
-    if icp or model_path is None:
-        pairs = consecutive_pairs(sw)
-        pts = [horizontal_points(r) for r in sw.ranges]
-        for i in sorted({int(k) for k in pairs.ravel()}):
-            if len(pts[i]) < 10:
-                raise PlacerecError(f"{sw.manifest.where(i)}: {len(pts[i])} returns in the sweep's near-horizontal "
-                                    "channels; ICP needs at least 10 (an empty or broken sweep? fix or drop the row)")
-        ts: list[float] = []
-        est: list[tuple[float, float, float]] = []
-        for n, (a, b) in enumerate(pairs):
-            t = time.perf_counter()
-            prev = est[-1] if n and pairs[n - 1][1] == a and plausible_step(est[-1]) else None
-            est.append(icp_2d(pts[b], pts[a], init=prev))  # constant velocity: the last step as the start
-            ts.append(time.perf_counter() - t)
-        methods["icp"] = (pairs, np.array(est).reshape(-1, 3), 1000 * float(np.median(ts)) if ts else float("nan"))
-    report: dict[str, Any] = {"sequences": str(Path(sequences).resolve()), "pairs": 0, "methods": {}}
-    for name, (pairs, mot, ms) in methods.items():
-        report["pairs"] = int(len(pairs))
-        r: dict[str, Any] = {"ms_per_estimate": ms}
-        if sw.pose is not None and len(pairs):
-            true = np.array([relative_motion(*sw.pose[a], *sw.pose[b]) for a, b in pairs])
-            keep = ~sw.kidnap[pairs[:, 1]]  # a kidnap is no motion the sensor could see
-            e = np.hypot(*(mot[keep, :2] - true[keep, :2]).T)
-            step = np.hypot(*true[keep, :2].T)
-            he = np.abs((mot[keep, 2] - true[keep, 2] + 180) % 360 - 180)
-            r.update({"scored_pairs": int(keep.sum()), "trans_err_mean_m": float(e.mean()),
-                      "trans_err_max_m": float(e.max()),
-                      "trans_err_relative": float(e.sum() / max(step.sum(), 1e-9)),
-                      "mean_step_m": float(step.mean()), "heading_err_mean_deg": float(he.mean()),
-                      "heading_err_max_deg": float(he.max()), **_drift(sw, pairs, mot)})
-        report["methods"][name] = r
+    est = {name: _estimate(name, sw, model_path, symmetric, fp32) for name in methods}
+    report: dict[str, Any] = {"sequences": str(Path(sequences).resolve()), "pairs": len(consecutive_pairs(sw)),
+                              "methods": {name: _score(sw, *e) for name, e in est.items()}}
+    with open_viewer(rerun, f"placerec odometry run {sequences}") as viewer:
+        if viewer is not None:
+            _record(viewer, sw, est)
+    pairs, mot, _ = est[methods[0]]
     if out is not None:
-        name = "cnn" if "cnn" in methods else "icp"
-        pairs, mot, _ = methods[name]
         _write_odometry(sw, pairs, mot, Path(out))
-        report["written"] = {"file": str(out), "method": name}
+        report["written"] = {"file": str(out), "method": methods[0]}
+    if tum_out is not None:
+        from placerec.evaluation.trajectory import write_trajectories
+
+        written = write_trajectories(tum_out, _trajectories(sw, _integrate(sw, pairs, mot), methods[0]))
+        report["tum"] = {"files": [str(f) for f in written], "method": methods[0]}
     return report
+
+
+def _methods(methods: Sequence[str] | None, model_path: str | Path | None) -> tuple[str, ...]:
+    chosen = tuple(dict.fromkeys(methods)) if methods else (("cnn",) if model_path is not None else ("icp",))
+    bad = [m for m in chosen if m not in METHODS]
+    if bad:
+        raise OptionError(f"--method {','.join(bad)}: not an odometry method; choose from {', '.join(METHODS)}")
+    if "cnn" in chosen and model_path is None:
+        raise OptionError("--method cnn needs --model (a model from placerec odometry train)")
+    if "cnn" not in chosen and model_path is not None:
+        raise OptionError("--model is the CNN's; add cnn to --method (e.g. --method cnn,icp) or drop --model")
+    return chosen
+
+
+def _estimate(name: str, sw: Sweeps, model_path: str | Path | None, symmetric: bool, fp32: bool
+              ) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(pairs, motions [P, 3], median ms per estimate)`` of one method."""
+    if name == "cnn":
+        assert model_path is not None
+        return OdometryModel(model_path, symmetric, fp32).consecutive(sw)
+    pairs = consecutive_pairs(sw)
+    if name == "kiss-icp":
+        from placerec.odometry.kiss import kiss_icp_motions
+
+        mot, ms = kiss_icp_motions([points_3d(r) for r in sw.ranges], sw.sequence, sw.kidnap, pairs)
+        return pairs, mot, ms
+    pts = [horizontal_points(r) for r in sw.ranges]
+    for i in sorted({int(k) for k in pairs.ravel()}):
+        if len(pts[i]) < 10:
+            raise PlacerecError(f"{sw.manifest.where(i)}: {len(pts[i])} returns in the sweep's near-horizontal "
+                                "channels; ICP needs at least 10 (an empty or broken sweep? fix or drop the row)")
+    ts: list[float] = []
+    est: list[tuple[float, float, float]] = []
+    for n, (a, b) in enumerate(pairs):
+        t = time.perf_counter()
+        prev = est[-1] if n and pairs[n - 1][1] == a and plausible_step(est[-1]) else None
+        est.append(icp_2d(pts[b], pts[a], init=prev))  # constant velocity: the last step as the start
+        ts.append(time.perf_counter() - t)
+    return pairs, np.array(est).reshape(-1, 3), 1000 * float(np.median(ts)) if ts else float("nan")
+
+
+def _score(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray, ms: float) -> dict[str, Any]:
+    """Per consecutive pair (no kidnap): translation error (mean, max, relative to the step) and
+    heading error; over each stretch between kidnaps, integrated from its true first pose: evo's APE
+    and RPE over :data:`~placerec.evaluation.trajectory.DRIFT_DELTA_M` (``evo``), whose translation
+    mean per metre is ``drift_per_m``."""
+    from placerec.evaluation.trajectory import DRIFT_DELTA_M, drift, pooled
+
+    r: dict[str, Any] = {"ms_per_estimate": ms}
+    if sw.pose is None or not len(pairs):
+        return r
+    true = np.array([relative_motion(*sw.pose[a], *sw.pose[b]) for a, b in pairs])
+    keep = ~sw.kidnap[pairs[:, 1]]  # a kidnap is no motion the sensor could see
+    e = np.hypot(*(mot[keep, :2] - true[keep, :2]).T)
+    step = np.hypot(*true[keep, :2].T)
+    he = np.abs((mot[keep, 2] - true[keep, 2] + 180) % 360 - 180)
+    ev = pooled(_segments(sw, pairs, mot), DRIFT_DELTA_M)
+    r.update({"scored_pairs": int(keep.sum()), "trans_err_mean_m": float(e.mean()), "trans_err_max_m": float(e.max()),
+              "trans_err_relative": float(e.sum() / max(step.sum(), 1e-9)), "mean_step_m": float(step.mean()),
+              "heading_err_mean_deg": float(he.mean()), "heading_err_max_deg": float(he.max()),
+              "drift_per_m": drift(ev), "evo": ev})
+    return r
+
+
+def _times(sw: Sweeps) -> np.ndarray:
+    """Seconds of each sweep: its ``timestamp``, else its row number within the sequence (1 per second)."""
+    if "timestamp" in sw.manifest.columns:
+        return np.array([float(r["timestamp"]) for r in sw.manifest.rows])
+    pos = np.zeros(len(sw.sequence))
+    for i in range(1, len(pos)):
+        pos[i] = pos[i - 1] + 1 if sw.sequence[i] == sw.sequence[i - 1] else 0
+    return pos
+
+
+def _segments(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray) -> list[tuple[Trajectory, Trajectory]]:
+    """(truth, estimate) of each stretch of a drive between kidnaps, the estimate integrated from the
+    stretch's true first pose."""
+    assert sw.pose is not None
+    t = _times(sw)
+    segs, start = [], 0
+    for i in range(1, len(sw.sequence) + 1):
+        if i == len(sw.sequence) or sw.sequence[i] != sw.sequence[i - 1] or sw.kidnap[i]:
+            seg = np.arange(start, i)
+            if len(seg) > 1:
+                sub = _integrate_from(sw.pose[seg[0]], mot, pairs, seg)
+                name = str(sw.sequence[seg[0]])
+                segs.append((Trajectory(name, t[seg], sw.pose[seg, :2], sw.pose[seg, 2]),
+                             Trajectory(name, t[seg], sub[:, :2], sub[:, 2])))
+            start = i
+    return segs
+
+
+def _record(viewer: Viewer, sw: Sweeps, est: dict[str, tuple[np.ndarray, np.ndarray, float]]) -> None:
+    """The sweeps (``lidar/sweep``), each method's integrated path (``map/odometry/METHOD/SEQ``) and
+    pose (``map/odometry/METHOD/pose``), and the truth (``map/truth``, ``map/trajectory/truth/SEQ``)."""
+    t = _times(sw)
+    poses = {name: _integrate(sw, pairs, mot) for name, (pairs, mot, _) in est.items()}
+    colors = {"cnn": [230, 80, 40], "icp": [0, 120, 255], "kiss-icp": [200, 60, 200]}
+    for i in range(len(sw.sequence)):
+        viewer.at(i, t[i])
+        viewer.sweep(points_3d(sw.ranges[i]))
+        seq = str(sw.sequence[i])
+        for name, p in poses.items():
+            viewer.pose(f"map/odometry/{name}/pose", p[i], colors.get(name, [120, 120, 120]))
+            viewer.path(f"map/odometry/{name}/{seq}", (float(p[i, 0]), float(p[i, 1])), colors.get(name, [120] * 3))
+        if sw.pose is not None:
+            viewer.truth((float(sw.pose[i, 0]), float(sw.pose[i, 1])), seq)
+
+
+def _trajectories(sw: Sweeps, poses: np.ndarray, method: str) -> dict[tuple[str, str], Trajectory]:
+    """Each sequence's integrated trajectory (``poses``) and, where known, its truth, for TUM files."""
+    t = _times(sw)
+    out: dict[tuple[str, str], Trajectory] = {}
+    for name in dict.fromkeys(sw.sequence.tolist()):
+        g = sw.sequence == name
+        out[(str(name), "estimate")] = Trajectory(f"{name} ({method})", t[g], poses[g, :2], poses[g, 2])
+        if sw.pose is not None:
+            out[(str(name), "truth")] = Trajectory(str(name), t[g], sw.pose[g, :2], sw.pose[g, 2])
+    return out
 
 
 def _integrate(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray) -> np.ndarray:
@@ -871,24 +992,6 @@ def _integrate(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray) -> np.ndarray:
         else:
             poses[i] = sw.pose[i] if sw.pose is not None else 0.0
     return poses
-
-
-def _drift(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray) -> dict[str, float]:
-    """Position error at the end of each drive segment between kidnaps, per metre driven (mean)."""
-    assert sw.pose is not None
-    rates = []
-    start = 0
-    for i in range(1, len(sw.sequence) + 1):
-        if i == len(sw.sequence) or sw.sequence[i] != sw.sequence[i - 1] or sw.kidnap[i]:
-            seg = np.arange(start, i)
-            if len(seg) > 1:
-                true = sw.pose[seg]
-                sub = _integrate_from(sw.pose[seg[0]], mot, pairs, seg)
-                dist = np.hypot(*np.diff(true[:, :2], axis=0).T).sum()
-                if dist > 0.5:
-                    rates.append(float(np.hypot(*(sub[-1, :2] - true[-1, :2])) / dist))
-            start = i
-    return {"drift_per_m": float(np.mean(rates)) if rates else float("nan"), "segments": len(rates)}
 
 
 def _integrate_from(p0: np.ndarray, mot: np.ndarray, pairs: np.ndarray, seg: np.ndarray) -> np.ndarray:
@@ -933,11 +1036,17 @@ def format_odometry_report(rep: dict[str, Any]) -> str:
                                                           for n in scored if n != rep["pairs"])]
     for name, r in rep["methods"].items():
         if "trans_err_mean_m" in r:
-            lines.append(f"{name:4s} translation error mean {100 * r['trans_err_mean_m']:.2f} cm "
+            ev = r["evo"]
+            ape = "n/a" if ev["ape_m"]["rmse"] is None else f"{ev['ape_m']['rmse']:.2f} m"
+            drift = "n/a (drives shorter than that)" if r["drift_per_m"] != r["drift_per_m"] else \
+                f"{100 * r['drift_per_m']:.1f}% of distance"
+            lines.append(f"{name:8s} translation error mean {100 * r['trans_err_mean_m']:.2f} cm "
                          f"({100 * r['trans_err_relative']:.1f}% of {100 * r['mean_step_m']:.1f} cm steps), max "
                          f"{100 * r['trans_err_max_m']:.1f} cm; heading error mean {r['heading_err_mean_deg']:.2f} "
-                         f"deg, max {r['heading_err_max_deg']:.1f}; drift {100 * r['drift_per_m']:.1f}% of distance; "
-                         f"{r['ms_per_estimate']:.2f} ms per estimate")
+                         f"deg, max {r['heading_err_max_deg']:.1f}; {r['ms_per_estimate']:.2f} ms per estimate")
+            lines.append(f"{'':8s} evo: APE rmse {ape}; RPE over {ev['rpe_delta_m']:g} m (drift) {drift}")
         else:
-            lines.append(f"{name:4s} {r['ms_per_estimate']:.2f} ms per estimate (no ground truth to compare)")
+            lines.append(f"{name:8s} {r['ms_per_estimate']:.2f} ms per estimate (no ground truth to compare)")
+    for f in rep.get("tum", {}).get("files", []):
+        lines.append(f"wrote {f}")
     return "\n".join(lines)

@@ -6,20 +6,23 @@ writer (:func:`write_track_report`); the summary text (:func:`format_track_summa
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from placerec.data.manifest import Manifest, is_number
-from placerec.data.sequences import kidnap_frames
+from placerec.data.sequences import kidnap_frames, sequences_of
+from placerec.evaluation.trajectory import Trajectory, check_tum_out, pooled, write_trajectories
 from placerec.tracking.places import FrameResult
 
 
 def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str, fix_radius: float = 0.5,
-                 config: dict[str, Any] | None = None) -> dict[str, Any]:
+                 config: dict[str, Any] | None = None, rate: float = 10.0) -> dict[str, Any]:
     """Per-frame accuracy (tracker and single image), error percentiles, time to first fix,
-    recovery after each kidnap, latency per frame.
+    recovery after each kidnap, latency per frame, and evo's APE and RPE of the tracked trajectory
+    (``trajectory``: the frames not lost, each sequence cut at its kidnaps; :func:`scored_segments`).
 
     A frame is *fixed* when the tracker is not lost and within ``fix_radius`` metres of the
     truth (its place label equals the truth's where there are no x,y). Accuracy after the first
@@ -67,6 +70,7 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
             "within_fix_radius": float(((s_err <= fix_radius) if manifest.has_xy else s_lab == truth_lab).mean())
             if len(results) else 0.0,
         },
+        "trajectory": pooled(scored_segments(results, manifest, rate)) if manifest.has_xy else None,
         "first_fix_frame": first_fix,
         "kidnaps": recover,
         "latency_ms": {"track_p50": float(np.percentile(tms, 50)) if tms.size else None,
@@ -78,14 +82,108 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
     return report
 
 
+def row_times(manifest: Manifest, rate: float) -> np.ndarray:
+    """Seconds of each manifest row: its ``timestamp`` where every row has one, else the row's number
+    within its sequence over ``rate``."""
+    if "timestamp" in manifest.columns:
+        ts = manifest.column("timestamp")
+        if all(is_number(v) for v in ts):
+            return np.array([float(v) for v in ts])
+    out = np.zeros(len(manifest))
+    for g in sequences_of(manifest):
+        out[g] = np.arange(len(g)) / rate
+    return out
+
+
+def frame_times(manifest: Manifest, results: list[FrameResult], rate: float) -> np.ndarray:
+    """Seconds of each result (:func:`row_times` of its row)."""
+    return row_times(manifest, rate)[np.array([r.row for r in results], dtype=np.int64)]
+
+
+@dataclass
+class _Poses:
+    t: np.ndarray  # seconds
+    est: np.ndarray  # [N, 2] the fixes
+    head: np.ndarray  # [N] their headings (NaN unknown)
+    ok: np.ndarray  # [N] a position given (not lost)
+    truth_xy: np.ndarray | None
+    truth_h: np.ndarray | None
+    seqs: np.ndarray
+
+
+def _poses(results: list[FrameResult], manifest: Manifest, rate: float) -> _Poses:
+    order = np.array([r.row for r in results], dtype=np.int64)
+    est = np.array([[r.fix.x, r.fix.y] for r in results], dtype=np.float64).reshape(-1, 2)
+    head = np.array([np.nan if r.fix.heading is None else r.fix.heading for r in results], dtype=np.float64)
+    ok = np.array([not r.fix.lost for r in results], dtype=bool) & np.isfinite(est).all(1)
+    return _Poses(frame_times(manifest, results, rate), est, head, ok,
+                  manifest.xy()[order] if manifest.has_xy else None, _column(manifest, "heading", order),
+                  np.array([r.sequence for r in results], dtype=object))
+
+
+def trajectories(results: list[FrameResult], manifest: Manifest, rate: float = 10.0
+                 ) -> dict[tuple[str, str], Trajectory]:
+    """Each sequence's tracked trajectory (the frames not lost: a lost frame gives no position) and,
+    where the manifest has x,y, its true one (every frame), keyed (sequence, ``estimate`` | ``truth``)."""
+    p = _poses(results, manifest, rate)
+    out: dict[tuple[str, str], Trajectory] = {}
+    for name in dict.fromkeys(p.seqs.tolist()):
+        g = p.seqs == name
+        out[(name, "estimate")] = Trajectory(name, p.t[g & p.ok], p.est[g & p.ok], p.head[g & p.ok])
+        if p.truth_xy is not None:
+            out[(name, "truth")] = Trajectory(name, p.t[g], p.truth_xy[g], None if p.truth_h is None else p.truth_h[g])
+    return out
+
+
+def scored_segments(results: list[FrameResult], manifest: Manifest, rate: float = 10.0
+                    ) -> list[tuple[Trajectory, Trajectory]]:
+    """(truth, estimate) of each stretch of a sequence between kidnaps, on the frames not lost."""
+    p = _poses(results, manifest, rate)
+    assert p.truth_xy is not None
+    ok = p.ok & np.isfinite(p.truth_xy).all(1)
+    order = np.array([r.row for r in results], dtype=np.int64)
+    cuts = {0, len(results), *kidnap_frames(manifest, order).tolist()}
+    cuts |= {j for j in range(1, len(results)) if p.seqs[j] != p.seqs[j - 1]}
+    b = sorted(cuts)
+    segs = []
+    for lo, hi in zip(b[:-1], b[1:]):
+        keep = np.arange(lo, hi)[ok[lo:hi]]
+        if len(keep) > 1:
+            truth_h = None if p.truth_h is None else p.truth_h[keep]
+            segs.append((Trajectory(str(p.seqs[lo]), p.t[keep], p.truth_xy[keep], truth_h),
+                         Trajectory(str(p.seqs[lo]), p.t[keep], p.est[keep], p.head[keep])))
+    return segs
+
+
+def claim_tum(out: str | Path, manifest: Manifest, inputs: Sequence[str | Path | None] = (),
+               overwrite: bool = False) -> dict[tuple[str, str], Path]:
+    """The files ``track --tum OUT`` will write (the fixes, and the truth where the frames have x,y),
+    checked by the write rule before anything is tracked."""
+    names = ([str(v) for v in dict.fromkeys(manifest.column("sequence").tolist())]
+             if "sequence" in manifest.columns else [""])
+    return check_tum_out(out, names, manifest.has_xy, [*inputs, manifest.source, *manifest.files], overwrite)
+
+
+def write_tum(files: dict[tuple[str, str], Path], results: list[FrameResult], manifest: Manifest,
+              rate: float = 10.0) -> list[Path]:
+    """Each sequence's fixes (and truth) as TUM files (:func:`claim_tum`'s)."""
+    return write_trajectories(files, trajectories(results, manifest, rate))
+
+
+def _column(manifest: Manifest, name: str, order: np.ndarray) -> np.ndarray | None:
+    if name not in manifest.columns:
+        return None
+    return np.array([float(v) if is_number(v) else np.nan for v in manifest.column(name)[order]])
+
+
 def _heading_error(results: list[FrameResult], manifest: Manifest, order: np.ndarray) -> np.ndarray | None:
     """Degrees between each frame's tracked heading and the manifest's ``heading`` (NaN where either is
     missing); None without a ``heading`` column."""
     from placerec.inference.heading import angle_error
 
-    if "heading" not in manifest.columns:
+    truth = _column(manifest, "heading", order)
+    if truth is None:
         return None
-    truth = np.array([float(v) if is_number(v) else np.nan for v in manifest.column("heading")[order]])
     est = np.array([np.nan if r.fix.heading is None else r.fix.heading for r in results], dtype=np.float64)
     return angle_error(est, truth)
 
@@ -156,6 +254,17 @@ def write_track_report(out_dir: str | Path, report: dict[str, Any], results: lis
     return publish_report(out_dir, write, inputs, overwrite)
 
 
+def _evo_line(tr: dict[str, Any] | None) -> list[str]:
+    if not tr or tr["ape_m"]["mean"] is None:
+        return []
+    ape, rpe, rot = tr["ape_m"], tr["rpe_m"], tr["rpe_deg"]
+    line = f"evo APE (frames not lost): rmse {ape['rmse']:.2f} m, median {ape['median']:.2f} m, max {ape['max']:.2f} m"
+    if rpe["mean"] is not None:
+        line += (f"; RPE over {tr['rpe_delta_m']:g} m: {rpe['mean']:.2f} m, {rot['mean']:.1f} deg mean "
+                 f"({rpe['pairs']} pairs)")
+    return [line]
+
+
 def format_track_summary(report: dict[str, Any]) -> str:
     t, s = report["tracker"], report["single_image"]
 
@@ -181,6 +290,7 @@ def format_track_summary(report: dict[str, Any]) -> str:
         f"method {report.get('config', {}).get('method', '?')}",
         "first fix (frames): " + (", ".join("never" if v is None else str(v) for v in fixes) or "n/a"),
         "kidnap recovery (frames): " + (", ".join("never" if v is None else str(v) for v in rec) or "no kidnaps"),
+        *_evo_line(report.get("trajectory")),
         f"tracker {m(report['latency_ms']['track_p50'])} ms per frame (p50), "
         f"embedding {m(report['latency_ms']['embed_per_frame'])} ms per frame (batched, start-up included)",
     ]

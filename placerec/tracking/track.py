@@ -39,6 +39,7 @@ import numpy as np
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.manifest import Manifest
 from placerec.data.sequences import Motion, motions, odometry_source, sequences_of
+from placerec.evaluation.viewer import Viewer, ViewerTarget, open_viewer
 from placerec.inference.localizer import (
     Candidates,
     ImageLocalizer,
@@ -50,8 +51,9 @@ from placerec.inference.localizer import (
 from placerec.inference.vote import vote_weights
 from placerec.tracking.filter import FilterConfig, ParticleFilter
 from placerec.tracking.places import Fix, FrameResult, Places
-from placerec.tracking.report import track_report, write_track_report
+from placerec.tracking.report import row_times, track_report, write_track_report
 from placerec.tracking.seqmatch import RouteMatcher, SeqConfig, SequenceMatcher
+from placerec.tracking.viewing import record_track
 
 log = logging.getLogger(__name__)
 
@@ -236,14 +238,16 @@ def ref_costs(loc: ImageLocalizer, cands: Candidates, i: int, n: int) -> np.ndar
 def track(loc: Localizer, manifest: Manifest, method: str = "auto", filter_cfg: FilterConfig = FilterConfig(),
           seq_cfg: SeqConfig = SeqConfig(), rate: float = 10.0, use_odometry: bool = True,
           rotations: int = TRACK_ROTATIONS, use_cache: bool = False,
-          observed: tuple[Candidates, np.ndarray, float] | None = None) -> list[FrameResult]:
+          observed: tuple[Candidates, np.ndarray, float] | None = None,
+          viewer: Viewer | None = None) -> list[FrameResult]:
     """Track every sequence of ``manifest`` with ``loc``'s candidates; one result per row, in the
     manifest's order of sequences and time (:func:`row_order`). ``single`` is the one-image
     answer of the same (rotation-merged) candidates. ``method``: ``filter``, ``seqslam`` (a
     :class:`RouteMatcher` where the index's references are a recorded route, else a
     :class:`SequenceMatcher` over places) or ``auto`` (:func:`choose_method`). ``observed``:
     :func:`observe`'s result for these frames, to compare trackers without embedding again (it needs
-    enough candidates: every reference for ``seqslam``)."""
+    enough candidates: every reference for ``seqslam``). ``viewer``: record the run for Rerun
+    (:func:`placerec.tracking.viewing.record_track`)."""
     loc = image_localizer(loc)
     method = choose_method(method, manifest, use_odometry)
     if loc.mode == "regress":
@@ -257,23 +261,30 @@ def track(loc: Localizer, manifest: Manifest, method: str = "auto", filter_cfg: 
     heads = candidate_headings(places, cands, view, rotations) if method == "filter" else None
     results: list[FrameResult] = []
     names = manifest.column("sequence") if "sequence" in manifest.columns else None
+    times = row_times(manifest, rate)
     for g in sequences_of(manifest):
         mos = motions(manifest.subset(g), rate)
+        live = None if viewer is None else (viewer, len(results), times)
         fixes, ms = _track_one(loc, places, route, method, cands, heads, g, mos if use_odometry else
-                               [Motion("none", dt=m.dt) for m in mos], filter_cfg, seq_cfg)
+                               [Motion("none", dt=m.dt) for m in mos], filter_cfg, seq_cfg, live)
         if method == "seqslam":  # the matched reference's heading, turned by the compass
             fixes = [compass_heading(loc, f, manifest.files[i], cands, int(i)) for f, i in zip(fixes, g)]
         for i, fix, t in zip(g, fixes, ms):
             results.append(FrameResult(str(manifest.rows[i].get("path", manifest.files[i])),
                                        str(names[i]) if names is not None else "", fix, singles[i], t, embed_ms,
                                        int(i)))
+    if viewer is not None:
+        record_track(viewer, loc, manifest, results, cands, times)
     return results
 
 
 def _track_one(loc: ImageLocalizer, places: Places, route: tuple[np.ndarray, np.ndarray] | None, method: str,
                cands: Candidates, heads: np.ndarray | None, g: np.ndarray, mos: list[Motion],
-               filter_cfg: FilterConfig, seq_cfg: SeqConfig) -> tuple[list[Fix], list[float]]:
-    """One sequence's fixes (rows ``g``) and the milliseconds each took (offline: the mean)."""
+               filter_cfg: FilterConfig, seq_cfg: SeqConfig, live: tuple[Viewer, int, np.ndarray] | None = None
+               ) -> tuple[list[Fix], list[float]]:
+    """One sequence's fixes (rows ``g``) and the milliseconds each took (offline: the mean); ``live``
+    (viewer, the first frame's position in the run, every row's seconds) records the particles or
+    the sequence-match costs of each frame."""
     if method == "filter":
         pf = ParticleFilter(places, filter_cfg)
         fixes, ms = [], []
@@ -282,9 +293,16 @@ def _track_one(loc: ImageLocalizer, places: Places, route: tuple[np.ndarray, np.
             xy, w = candidate_weights(loc, cands, int(i), loc.k)
             fixes.append(pf.step(xy, w, mos[j], heads[i, : loc.k] if heads is not None else None))
             ms.append(1000 * (time.perf_counter() - ts))
+            if live is not None:
+                live[0].at(live[1] + j, live[2][i])
+                live[0].particles(pf.p, pf.w)
         return fixes, ms
     matcher = sequence_matcher(loc, places, route, seq_cfg)
     costs = [frame_costs(matcher, loc, cands, int(i), places) for i in g]
+    if live is not None:
+        for j, (i, c) in enumerate(zip(g, costs)):
+            live[0].at(live[1] + j, live[2][i])
+            live[0].costs(c)
     if seq_cfg.offline:
         ts = time.perf_counter()
         fixes = matcher.smooth(costs, np.cumsum([0.0] + [m.dt for m in mos[1:]]))
@@ -339,10 +357,10 @@ def image_localizer(loc: Localizer, what: str = "tracking") -> ImageLocalizer:
 
 def evaluate_track(loc: Localizer, frames: str | Path, method: str = "auto", out_dir: str | Path | None = None,
                    geometry_given: bool = False, fix_radius: float = 0.5, overwrite: bool = False,
-                   **kw: Any) -> dict[str, Any]:
+                   rerun: ViewerTarget | None = None, **kw: Any) -> dict[str, Any]:
     """Track the labelled sequences of ``frames`` and score them (:func:`track_report`); with
     ``out_dir`` write ``report.json``, ``frames.csv`` and ``trajectory.png`` there (a new folder, or
-    an earlier report with ``overwrite``)."""
+    an earlier report with ``overwrite``); with ``rerun`` record the run for the Rerun viewer."""
     from placerec.evaluation.report import claim_report
 
     loc = image_localizer(loc)
@@ -351,8 +369,11 @@ def evaluate_track(loc: Localizer, frames: str | Path, method: str = "auto", out
     if not manifest.has_xy and loc.label_kind not in manifest.columns:
         raise PlacerecError(f"{manifest.source}: evaluating a track needs the truth: x,y columns or a "
                             f"{loc.label_kind!r} column")
+    if rerun is not None:
+        rerun.claim([frames, loc.source, out_dir, *manifest.files], overwrite)
     method = choose_method(method, manifest, kw.get("use_odometry", True))
-    results = track(loc, manifest, method, use_cache=True, **kw)
+    with open_viewer(rerun, f"placerec evaluate --track {frames}") as viewer:
+        results = track(loc, manifest, method, use_cache=True, viewer=viewer, **kw)
     used = odometry_source(manifest.columns) if kw.get("use_odometry", True) else "none"
     config = {"frames": str(Path(frames).resolve()), "method": method, "k": loc.k,
               "rotations": kw.get("rotations", TRACK_ROTATIONS),
@@ -361,7 +382,7 @@ def evaluate_track(loc: Localizer, frames: str | Path, method: str = "auto", out
               "filter": asdict(kw.get("filter_cfg", FilterConfig())),
               "seqslam": {**asdict(kw.get("seq_cfg", SeqConfig())),
                           "along": "the references' route" if route_of(loc) is not None else "the places (x,y)"}}
-    report = track_report(results, manifest, loc.label_kind, fix_radius, config)
+    report = track_report(results, manifest, loc.label_kind, fix_radius, config, kw.get("rate", 10.0))
     if out_dir is not None:
         write_track_report(out_dir, report, results, manifest, [frames, loc.source], overwrite)
     else:
