@@ -56,6 +56,8 @@ def w(tiny_wh: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path
     (user / "model.onnx").write_bytes(b"\x08\x07an ONNX file of the user's")
     cv2.imwrite(str(user / "photo.png"), np.full((8, 8, 3), 200, np.uint8))
     shutil.copy(tiny_wh / "manifest.csv", user / "table.csv")
+    (user / "truth.tum").write_text("0 0 0 0 0 0 0 1\n1 1 0 0 0 0 0 1\n")  # a TUM file of the user's
+    (user / "theirs.rrd").write_bytes(b"RRF2 a recording of the user's")
     folder = d / "notes"  # a folder of the user's, with placerec's own file names in it
     folder.mkdir()
     (folder / "manifest.csv").write_text("path,x,y\na.jpg,1,2\n")
@@ -82,6 +84,12 @@ def commands(w: dict[str, Path]) -> dict[str, tuple[list[object], str, Path | No
                      unl / "manifest.csv"),
         "odometry train": (["odometry", "train", man, "--out", "OUT", "--quiet", "--overwrite"], ".pt", man),
         "odometry run": (["odometry", "run", man, "--model", ck, "--out", "OUT", "--overwrite"], ".csv", man),
+        "odometry run --tum": (["odometry", "run", man, "--model", ck, "--tum", "OUT", "--overwrite"], ".tum", man),
+        "odometry run --rerun": (["odometry", "run", man, "--model", ck, "--rerun", "OUT", "--overwrite"], ".rrd", man),
+        "track --tum": (["track", idx, man, "--tum", "OUT", "--overwrite", "--quiet"], ".tum", man),
+        "track --rerun": (["track", idx, man, "--rerun", "OUT", "--overwrite", "--quiet"], ".rrd", man),
+        "evaluate --rerun": (["evaluate", idx, man, "--split", "test", "--rerun", "OUT", "--overwrite", "--quiet"],
+                             ".rrd", idx),
         "pretrain preview": (["pretrain", "preview", w["image"], "--out", "OUT", "--overwrite"], ".png", w["image"]),
         "synth preview": (["synth", "preview", wh, "--out", "OUT", "--overwrite"], ".png", w["image"]),
         "synth warehouse": (["synth", "warehouse", "OUT", "--sweeps", "2", "--unlabelled", "0", "--size", "64",
@@ -99,10 +107,12 @@ def foreign(w: dict[str, Path], ext: str) -> Path:
     """The user's own file (or folder) of the output's kind."""
     if ext == "dir":
         return w["folder"]
-    return w["user"] / {".pt": "weights.pt", ".onnx": "model.onnx", ".png": "photo.png", ".csv": "table.csv"}[ext]
+    return w["user"] / {".pt": "weights.pt", ".onnx": "model.onnx", ".png": "photo.png", ".csv": "table.csv",
+                        ".tum": "truth.tum", ".rrd": "theirs.rrd"}[ext]
 
 
 NAMES = ["export", "train", "train --sensors", "adapt", "pretrain", "odometry train", "odometry run",
+         "odometry run --tum", "odometry run --rerun", "track --tum", "track --rerun", "evaluate --rerun",
          "pretrain preview", "synth preview", "synth warehouse", "evaluate", "evaluate --track", "index build",
          "embed", "ingest", "demo"]
 

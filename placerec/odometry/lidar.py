@@ -824,12 +824,16 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
     ``symmetric``: the CNN estimates each pair both ways (:class:`OdometryModel`); ``fp32``: never in
     bf16 (:meth:`OdometryModel.runner`); ``overwrite``: replace an existing ``out`` table or TUM file
     (never an input of the run, nor a file placerec did not write)."""
-    from placerec.core.outputs import check_table_out
-    from placerec.evaluation.trajectory import check_tum_out
+    from placerec.core.outputs import check_table_out, claim
+    from placerec.evaluation.trajectory import TUM, check_tum_out
 
     methods = _methods(methods, model_path)
     if out is not None:  # before reading a sweep: a refusal costs nothing
         check_table_out(out, [sequences, model_path], overwrite, own=("x_odom", "lidar_dx"))
+    if tum is not None:  # the file of a run of one sequence; each sequence's is checked below
+        claim(tum, TUM, [sequences, model_path, out], overwrite, option="--tum")
+    if rerun is not None:
+        rerun.claim([sequences, model_path, out, tum], overwrite)
     sw = read_sweeps(sequences)
     base = Path(sw.manifest.source).parent
     inputs = [sequences, model_path, *[base / str(r["lidar"]) for r in sw.manifest.rows if r.get("lidar")],
