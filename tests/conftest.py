@@ -35,3 +35,18 @@ def train_wh(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """4 sweeps (3 train, 1 test) of a 12 x 2 cell aisle at 64 px: 6 places of 2 ft for training tests."""
     out = tmp_path_factory.mktemp("train_wh")
     return render_dataset(out, SceneConfig(rows=12, cols=2, size=64, seed=5), sweeps=4, unlabelled=0)
+
+
+@pytest.fixture(scope="session")
+def small_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder with ``wh`` (2 sweeps of a 10-row aisle at 64 px, one 40-frame drive with odometry and a
+    kidnap) and ``idx`` (an off-the-shelf Lite0 index of its training sweep): what a tracked run needs."""
+    from placerec.inference.build import build_index
+    from placerec.inference.options import EmbedOptions
+
+    root = tmp_path_factory.mktemp("drive")
+    render_dataset(root / "wh", SceneConfig(rows=10, size=64, kidnaps=1, seed=3), sweeps=2, unlabelled=0,
+                   sequences=1, sequence_frames=40)
+    build_index(root / "wh" / "manifest.csv", root / "idx", model="efficientnet_lite0", input_size=64,
+                split="train", options=EmbedOptions(workers=0))
+    return root

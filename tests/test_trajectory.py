@@ -105,18 +105,8 @@ def test_tum_outputs_follow_the_write_rule(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def drive(tmp_path_factory):
-    from placerec.inference.build import build_index
-    from placerec.inference.options import EmbedOptions
-    from placerec.synth.scene import SceneConfig
-    from placerec.synth.warehouse import render_dataset
-
-    root = tmp_path_factory.mktemp("drive")
-    render_dataset(root / "wh", SceneConfig(rows=10, size=64, kidnaps=1, seed=3), sweeps=2, unlabelled=0,
-                   sequences=1, sequence_frames=40)
-    build_index(root / "wh" / "manifest.csv", root / "idx", model="efficientnet_lite0", input_size=64,
-                split="train", options=EmbedOptions(workers=0))
-    return root
+def drive(small_drive):
+    return small_drive
 
 
 def test_track_tum_and_evaluate_track_report_evo_on_the_same_fixes(drive, tmp_path):

@@ -44,18 +44,8 @@ def _strip(batches: list) -> int:
 
 
 @pytest.fixture(scope="module")
-def drive(tmp_path_factory):
-    from placerec.inference.build import build_index
-    from placerec.inference.options import EmbedOptions
-    from placerec.synth.scene import SceneConfig
-    from placerec.synth.warehouse import render_dataset
-
-    root = tmp_path_factory.mktemp("view")
-    render_dataset(root / "wh", SceneConfig(rows=10, size=64, kidnaps=1, seed=3), sweeps=2, unlabelled=0,
-                   sequences=1, sequence_frames=30)
-    build_index(root / "wh" / "manifest.csv", root / "idx", model="efficientnet_lite0", input_size=64,
-                split="train", options=EmbedOptions(workers=0))
-    return root
+def drive(small_drive):
+    return small_drive
 
 
 def test_track_recording_holds_every_frame_the_map_and_the_particles(drive, tmp_path):
@@ -67,7 +57,7 @@ def test_track_recording_holds_every_frame_the_map_and_the_particles(drive, tmp_
                                  "--quiet"])
     assert r.exit_code == 0, r.output
     rows, timelines, batches = _read(out)
-    n = 30
+    n = 40
     assert {"frame", "timestamp"} <= timelines
     for entity in ("/query/image", "/query/top/0", "/query/top/2", "/query/distances", "/map/candidates",
                    "/map/particles", "/map/estimate", "/map/truth", "/tracker/confidence", "/tracker/lost"):
@@ -104,7 +94,7 @@ def test_evaluate_track_seqslam_records_the_costs_and_a_failed_run_leaves_no_fil
                                  "--rerun", str(out), "--quiet"])
     assert r.exit_code == 0, r.output
     rows, _, batches = _read(out)
-    assert rows["/tracker/costs"] == 30 and "/map/particles" not in rows and rows["/query/image"] == 30
+    assert rows["/tracker/costs"] == 40 and "/map/particles" not in rows and rows["/query/image"] == 40
     refs = list(csv.DictReader((drive / "idx" / "references.csv").open()))
     bars = [t for b in batches["/tracker/costs"] for v in b.column("BarChart:values").to_pylist() for t in v]
     sizes = {t["shape"][0] for t in bars}
