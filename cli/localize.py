@@ -119,6 +119,12 @@ def _use(sensors: str | None) -> tuple[str, ...] | None:
     return None if sensors is None else parse_sensors(sensors)
 
 
+def _wrote(rerun: str | None) -> None:
+    """Say where a --rerun FILE.rrd went (on stderr: stdout may be a JSON stream)."""
+    if rerun is not None and str(rerun).endswith(".rrd"):
+        typer.echo(f"wrote {rerun}", err=True)
+
+
 def _f(v: float | None) -> str:
     return "" if v is None or v != v else f"{v:.3f}"
 
@@ -205,6 +211,7 @@ def evaluate(
         typer.echo(format_track_summary(report))
         if out is not None:
             typer.echo(f"report: {out}")
+        _wrote(rerun)
         return
     from placerec.apps.targets import evaluate_target
     from placerec.evaluation.viewer import ViewerTarget
@@ -219,6 +226,7 @@ def evaluate(
     typer.echo(format_sensor_report(report) if "cases" in report else format_summary(report))
     if out is not None:
         typer.echo(f"report: {out}")
+    _wrote(rerun)
 
 
 Method = Annotated[str, typer.Option(help="auto (the filter where the frames have odometry, else seqslam), filter "
@@ -375,3 +383,4 @@ def serve_cmd(
         srv = Server(loc, track=track, rotations=rotations or (TRACK_ROTATIONS if track else 1), rate=rate,
                      filter_cfg=trackers["filter_cfg"], method=method, seq_cfg=trackers["seq_cfg"], viewer=viewer)
         srv.run(sys.stdin, sys.stdout)
+    _wrote(rerun)

@@ -9,7 +9,7 @@ The Python API (docs/api.md), each a function of :mod:`placerec.apps.api`:
     report = placerec.evaluate("idx", "queries.csv")     # recall@k, accuracy, error, latency
     fixes = placerec.track("idx", "drive/manifest.csv")  # a robot over a sequence of frames
 
-also ``add_to_index``, ``evaluate_track``, ``odometry``, ``score_trajectory``, and the types
+also ``add_to_index``, ``evaluate_track``, ``lidar_odometry``, ``score_trajectory``, and the types
 ``Trajectory`` (with ``read_tum`` / ``write_tum``) and ``PlacerecError``. They are loaded on first
 use, so ``import placerec`` stays cheap.
 
@@ -30,12 +30,12 @@ __version__ = "0.1.0"
 _API = {
     "open": "placerec.apps.api", "build_index": "placerec.apps.api", "add_to_index": "placerec.apps.api",
     "evaluate": "placerec.apps.api", "track": "placerec.apps.api", "evaluate_track": "placerec.apps.api",
-    "odometry": "placerec.apps.api", "score_trajectory": "placerec.apps.api",
+    "lidar_odometry": "placerec.apps.api", "score_trajectory": "placerec.apps.api",
     "Trajectory": "placerec.evaluation.trajectory", "read_tum": "placerec.evaluation.trajectory",
     "write_tum": "placerec.evaluation.trajectory", "PlacerecError": "placerec.core.errors",
 }
-__all__ = ["PlacerecError", "Trajectory", "add_to_index", "build_index", "evaluate", "evaluate_track", "odometry",
-           "open", "read_tum", "score_trajectory", "track", "write_tum"]
+__all__ = ["PlacerecError", "Trajectory", "add_to_index", "build_index", "evaluate", "evaluate_track",
+           "lidar_odometry", "open", "read_tum", "score_trajectory", "track", "write_tum"]
 
 if TYPE_CHECKING:
     from placerec.apps.api import (
@@ -43,7 +43,7 @@ if TYPE_CHECKING:
         build_index,
         evaluate,
         evaluate_track,
-        odometry,
+        lidar_odometry,
         open,
         score_trajectory,
         track,

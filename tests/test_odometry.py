@@ -280,7 +280,7 @@ def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path
     other_manifest = tmp_path / "manifest.csv"  # another data set's manifest, a CSV: not --overwrite's to replace
     other_manifest.write_text(drives.read_text())
     keep[other_manifest] = other_manifest.read_bytes()
-    for out, extra, want in ((sweep, [], "not a placerec table"), (drives, [], "input of this command"),
+    for out, extra, want in ((sweep, [], "input of this command"), (drives, [], "input of this command"),
                              (other_manifest, [], "not a placerec table"),
                              (model, ["--model", str(model)], "input of this command"),
                              (other, [], "not a CSV"), (tmp_path, [], "is a folder")):
@@ -689,3 +689,21 @@ def test_kiss_icp_follows_the_room_and_odometry_run_writes_tum_files(tmp_path):
         run_odometry(None, tmp_path / "m.csv", methods=["cnn"])
     with pytest.raises(OptionError, match="not an odometry method"):
         run_odometry(None, tmp_path / "m.csv", methods=["loam"])
+
+
+def test_odometry_tum_files_give_evo_the_reported_ape(drives, tmp_path):
+    """From a new user's pass: the TUM file integrated straight through the kidnap while the report
+    restarts each stretch from its true pose, so evo_ape on the files disagreed with the report."""
+    import evo.main_ape
+    from evo.core.metrics import PoseRelation
+    from evo.tools import file_interface
+
+    rep = run_odometry(None, drives, methods=["icp"], tum=tmp_path / "o.tum")
+    seqs = sorted({r["sequence"] for r in read_manifest(drives, images=False).rows})
+    errors = []
+    for s in seqs:
+        ref = file_interface.read_tum_trajectory_file(str(tmp_path / f"o.{s}.truth.tum"))
+        est = file_interface.read_tum_trajectory_file(str(tmp_path / f"o.{s}.tum"))
+        errors.append(evo.main_ape.ape(ref, est, PoseRelation.translation_part).np_arrays["error_array"])
+    e = np.concatenate(errors)
+    assert rep["methods"]["icp"]["evo"]["ape_m"]["rmse"] == pytest.approx(float(np.sqrt((e ** 2).mean())), rel=1e-6)

@@ -138,3 +138,38 @@ def test_track_tum_and_evaluate_track_report_evo_on_the_same_fixes(drive, tmp_pa
     keep = [g for g in got if g["lost"] == "0"]
     e = np.array([float(g["error_m"]) for g in keep])
     assert tr["ape_m"]["pairs"] == len(keep) and tr["ape_m"]["max"] == pytest.approx(e.max(), abs=2e-3)
+
+
+def test_score_trajectory_pairs_poses_by_time_and_refuses_in_one_line():
+    """From a new user's pass: an estimate that leaves lost frames out was refused with a raw ValueError
+    (rows paired one by one), a 100 s offset was scored as if it matched, and bad shapes failed deep
+    inside numpy."""
+    import placerec
+    from placerec.core.errors import PlacerecError
+
+    ref = _loop()
+    keep = np.r_[0:40, 45:len(ref)]  # five frames lost
+    est = Trajectory("est", ref.t[keep], ref.xy[keep] + [0.3, 0.4], ref.heading[keep])
+    m = placerec.score_trajectory(ref, est)
+    assert m["matched"] == len(keep) and m["ape_m"]["mean"] == pytest.approx(0.5)
+    late = Trajectory("late", ref.t + 100.0, ref.xy, ref.heading)
+    with pytest.raises(PlacerecError, match="no poses within"):
+        placerec.score_trajectory(ref, late)
+    with pytest.raises(PlacerecError, match="more than 0 metres"):
+        placerec.score_trajectory(ref, est, delta_m=-1)
+    with pytest.raises(PlacerecError, match=r"shape \(10, 2\), needs \(60, 2\)"):
+        Trajectory("x", np.arange(60.0), np.zeros((10, 2)))
+
+
+def test_the_api_names_do_not_clash_with_the_subpackages(tmp_path):
+    """placerec.odometry (the function) was replaced by the subpackage placerec.odometry once that was
+    imported: a second call raised 'module object is not callable'. No API name may be a subpackage's."""
+    import pkgutil
+
+    import placerec
+
+    subpackages = {m.name for m in pkgutil.iter_modules(placerec.__path__)}
+    assert not subpackages & set(placerec.__all__)
+    import placerec.odometry.lidar  # noqa: F401  (what the first call loads)
+
+    assert callable(placerec.lidar_odometry) and callable(placerec.track)

@@ -175,3 +175,21 @@ def test_serve_track_records_every_request(drive, tmp_path):
     assert {"frame", "timestamp"} <= timelines
     r = CliRunner().invoke(app, ["serve", str(drive / "idx"), "--rerun", str(tmp_path / "x.rrd")], input="")
     assert r.exit_code == 2 and "--track" in r.output and not (tmp_path / "x.rrd").exists()
+
+
+def test_a_stream_no_viewer_takes_is_refused_at_once(drive, monkeypatch):
+    """From a new user's pass: --rerun spawn without a display and a URL where nothing listens waited
+    for ever in Rerun's flush, saying nothing."""
+    import socket
+
+    frames = drive / "wh" / "sequences" / "manifest.csv"
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    r = CliRunner().invoke(app, ["track", str(drive / "idx"), str(frames), "--rerun", "spawn"])
+    assert r.exit_code == 1 and "no display" in r.output
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # a port where nothing listens
+    r = CliRunner().invoke(app, ["track", str(drive / "idx"), str(frames), "--rerun", f"rerun+http://127.0.0.1:{port}/proxy"])
+    assert r.exit_code == 1 and "no viewer listens" in r.output

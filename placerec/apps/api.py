@@ -13,7 +13,7 @@ write rule: a new path, or an earlier result of its own kind with ``overwrite=Tr
 ``evaluate``           recall@k, accuracy, metric error and latency of a target on labelled queries
 ``track``              localise a robot over a sequence of frames (one :class:`FrameResult` each)
 ``evaluate_track``     track labelled sequences and score them (evo's APE and RPE included)
-``odometry``           LiDAR odometry of a sequence of sweeps (CNN, ICP or KISS-ICP), scored
+``lidar_odometry``     LiDAR odometry of a sequence of sweeps (CNN, ICP or KISS-ICP), scored
 ``score_trajectory``   evo's APE and RPE of an estimated trajectory against the truth
 =====================  ==========================================================================
 """
@@ -24,7 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from placerec.apps.targets import add_references, build_references, evaluate_target, open_localizer
-from placerec.evaluation.trajectory import RPE_DELTA_M, Trajectory, pooled
+from placerec.core.errors import OptionError
+from placerec.evaluation.trajectory import RPE_DELTA_M, Trajectory, associate, pooled
 from placerec.evaluation.viewer import ViewerTarget, open_viewer
 from placerec.index.store import PlaceIndex
 from placerec.inference.localizer import Localizer
@@ -149,20 +150,32 @@ def evaluate_track(target: PathLike, frames: PathLike, *, method: str = "auto", 
                use_odometry=use_odometry)
 
 
-def odometry(sequences: PathLike, methods: tuple[str, ...] | list[str] | None = None, *,
+def lidar_odometry(sequences: PathLike, methods: str | tuple[str, ...] | list[str] | None = None, *,
              model: PathLike | None = None, out: PathLike | None = None, tum: PathLike | None = None,
              rerun: PathLike | None = None, overwrite: bool = False) -> dict[str, Any]:
     """LiDAR odometry of the sweeps of ``sequences`` (a manifest with a ``lidar`` column): per method
-    (``cnn`` with ``model``, ``icp``, ``kiss-icp``) the per-pair errors and evo's APE and drift where
-    the manifest has the truth. ``out``: the manifest again with the first method's odometry
-    columns (what :func:`track` uses); ``tum``: its trajectory as TUM files."""
+    (``cnn`` with ``model``, ``icp``, ``kiss-icp``; a list, or ``"icp,kiss-icp"`` as on the command
+    line) the per-pair errors and evo's APE and drift where the manifest has the truth. ``out``: the
+    manifest again with the first method's odometry columns (what :func:`track` uses); ``tum``: its
+    trajectory as TUM files. (Not ``placerec.odometry``: that name is the LiDAR odometry subpackage.)"""
     from placerec.odometry.lidar import run_odometry
 
+    if isinstance(methods, str):
+        methods = [m.strip() for m in methods.split(",") if m.strip()]
     return run_odometry(model, sequences, out, methods, overwrite=overwrite, tum=tum, rerun=ViewerTarget.parse(rerun))
 
 
-def score_trajectory(truth: Trajectory, estimate: Trajectory, delta_m: float = RPE_DELTA_M) -> dict[str, Any]:
+def score_trajectory(truth: Trajectory, estimate: Trajectory, delta_m: float = RPE_DELTA_M,
+                     max_diff_s: float = 0.01) -> dict[str, Any]:
     """evo's APE (metres) and RPE over ``delta_m`` metres of path (translation in metres, rotation in
-    degrees) of ``estimate`` against ``truth`` (the same poses, row by row): ``ape_m``, ``rpe_m``,
-    ``rpe_deg``, each with ``rmse``, ``mean``, ``median``, ``max`` and ``pairs``."""
-    return pooled([(truth, estimate)], delta_m)
+    degrees) of ``estimate`` against ``truth``, their poses paired by timestamp as ``evo_ape`` pairs
+    them (nearest within ``max_diff_s``; an estimate may leave frames out): ``ape_m``, ``rpe_m``,
+    ``rpe_deg``, each with ``rmse``, ``mean``, ``median``, ``max`` and ``pairs``, and ``matched``."""
+    ref, est = associate(truth, estimate, max_diff_s)
+    return {**pooled([(ref, est)], _positive(delta_m)), "matched": len(ref)}
+
+
+def _positive(delta_m: float) -> float:
+    if not delta_m > 0:
+        raise OptionError(f"delta_m={delta_m}: the RPE's distance must be more than 0 metres")
+    return float(delta_m)

@@ -243,7 +243,9 @@ def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[st
     with open_viewer(rerun, f"placerec evaluate {source}") as viewer:
         if viewer is not None:
             k = int(config.get("k", 5))
-            record_queries(viewer, loc, scored.manifest, scored.results, k, scored.hits[:, :1].any(1))
+            voted = np.array([str(r.answer.label) == str(t) and bool(t) for r, t in zip(scored.results,
+                                                                                      scored.vote_truth)])
+            record_queries(viewer, loc, scored.manifest, scored.results, k, voted)
     return finish(loc, scored, out_dir, latency_samples, worst, inputs, overwrite)
 
 

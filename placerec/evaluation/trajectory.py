@@ -47,6 +47,18 @@ class Trajectory:
     xy: np.ndarray
     heading: np.ndarray | None = None
 
+    def __post_init__(self) -> None:
+        self.t = np.asarray(self.t, np.float64).reshape(-1)
+        self.xy = np.asarray(self.xy, np.float64)
+        n = len(self.t)
+        if self.xy.shape != (n, 2):
+            raise OptionError(f"trajectory {self.name!r}: xy has shape {self.xy.shape}, needs ({n}, 2) for its {n} "
+                              "timestamps")
+        if self.heading is not None:
+            self.heading = np.asarray(self.heading, np.float64).reshape(-1)
+            if len(self.heading) != n:
+                raise OptionError(f"trajectory {self.name!r}: {len(self.heading)} headings for {n} timestamps")
+
     def __len__(self) -> int:
         return len(self.t)
 
@@ -73,6 +85,19 @@ def from_evo(traj: Any, name: str = "") -> Trajectory:
     yaw = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
     return Trajectory(name, np.asarray(traj.timestamps), traj.positions_xyz[:, :2].copy(),
                       (np.degrees(yaw) - 90.0) % 360.0)
+
+
+def associate(ref: Trajectory, est: Trajectory, max_diff_s: float = 0.01) -> tuple[Trajectory, Trajectory]:
+    """The poses of ``ref`` and ``est`` paired by timestamp (evo's ``associate_trajectories``: the
+    nearest within ``max_diff_s`` seconds), as two trajectories of the same length."""
+    from evo.core import sync
+
+    try:
+        a, b = sync.associate_trajectories(to_evo(ref), to_evo(est), max_diff=max_diff_s)
+    except sync.SyncException as e:
+        raise OptionError(f"trajectories {ref.name!r} and {est.name!r}: no poses within {max_diff_s:g} s of each "
+                          f"other ({e}); are both timestamps in seconds?") from None
+    return from_evo(a, ref.name), from_evo(b, est.name)
 
 
 def _stats(errors: np.ndarray) -> dict[str, float | int | None]:
@@ -176,9 +201,16 @@ def check_tum_out(out: str | Path, names: Sequence[str], truth: bool, inputs: It
     return files
 
 
-def write_tum(path: str | Path, tr: Trajectory, what: str = "") -> Path:
+def write_tum(path: str | Path, tr: Trajectory, overwrite: bool = False) -> Path:
+    """``tr`` as a TUM file at ``path`` under the write rule (a new file, or with ``overwrite`` one
+    placerec wrote; never another program's)."""
+    claim(path, TUM, (), overwrite, option="--tum")
+    return _write(path, tr)
+
+
+def _write(path: str | Path, tr: Trajectory, what: str = "") -> Path:
     """``tr`` as a TUM file (``timestamp x y z qx qy qz qw`` per line, by evo's writer), atomically,
-    after a comment line that marks it placerec's and says what it holds."""
+    after a comment line that marks it placerec's and says what it holds (claimed by the caller)."""
     from evo.tools import file_interface
 
     with atomic_path(path) as tmp:
@@ -204,5 +236,5 @@ def write_trajectories(files: dict[tuple[str, str], Path], trajectories: dict[tu
     """Write each of ``trajectories`` (keys as :func:`tum_files`) to its file; return the files written."""
     written = []
     for key, tr in trajectories.items():
-        written.append(write_tum(files[key], tr, f"{key[1]} of sequence {key[0] or '0'}"))
+        written.append(_write(files[key], tr, f"{key[1]} of sequence {key[0] or '0'}"))
     return written

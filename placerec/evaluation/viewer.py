@@ -208,11 +208,14 @@ class Viewer:
         """A LiDAR sweep in the sensor's frame."""
         self.rec.log("lidar/sweep", self.rr.Points3D(np.asarray(points, np.float32), radii=0.02))
 
-    def finish(self) -> None:
-        """Log the paths whole and flush."""
+    def finish(self, timeout_s: float | None = None) -> None:
+        """Log the paths whole and flush (waiting at most ``timeout_s`` where given)."""
         for entity, (pts, color) in self.paths.items():
             self.rec.log(entity, self.rr.LineStrips2D([pts], colors=[color], radii=0.03), static=True)
-        self.rec.flush()
+        if timeout_s is None:
+            self.rec.flush()
+        else:
+            self.rec.flush(timeout_sec=timeout_s)
         self.rec.disconnect()
 
 
@@ -234,28 +237,57 @@ def _encoded(rr: Any, f: Path) -> Any:
     return rr.Image(img[:, :, ::-1] if img is not None else np.zeros((8, 8, 3), np.uint8))
 
 
+STREAM_TIMEOUT_S = 30.0  # a viewer that has not taken the recording by then is reported, not waited on
+
+
+def _check_stream(target: ViewerTarget) -> None:
+    """Refuse at once, in one line, a stream no viewer will take: ``spawn`` without a display, a URL
+    where nothing listens (Rerun itself would wait for ever)."""
+    import os
+    import socket
+    import sys
+    from urllib.parse import urlparse
+
+    if target.spawn:
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise PlacerecError("--rerun spawn: no display here (neither DISPLAY nor WAYLAND_DISPLAY is set); write "
+                                "a FILE.rrd and open it with rerun FILE.rrd where there is one")
+        return
+    u = urlparse(str(target.url))
+    host, port = u.hostname or "127.0.0.1", u.port or 9876
+    try:
+        socket.create_connection((host, port), timeout=3).close()
+    except OSError as e:
+        raise PlacerecError(f"--rerun {target.url}: no viewer listens at {host}:{port} ({e.strerror or e}); start "
+                            "one there with rerun, or write a FILE.rrd") from None
+
+
 @contextlib.contextmanager
 def open_viewer(target: ViewerTarget | None, name: str) -> Iterator[Viewer | None]:
     """A recording named ``name`` going to ``target`` (None: no recording). A file is written beside
-    its name and renamed into place when the block ends without an error (never half a recording)."""
+    its name and renamed into place when the block ends without an error (never half a recording); a
+    stream to a viewer is checked first (:func:`_check_stream`) and given at most
+    :data:`STREAM_TIMEOUT_S` to drain at the end."""
     if target is None:
         yield None
         return
     rr = _rerun()
+    if target.file is None:
+        _check_stream(target)
     rec = rr.RecordingStream(APP_ID)
     rec.send_recording_name(name)
     viewer = Viewer(rec, rr)
     if target.file is None:
         if target.spawn:
-            try:
-                rec.spawn()
-            except Exception as e:  # no viewer binary or no display
-                raise PlacerecError(f"--rerun spawn: could not start the Rerun viewer ({e}); write a FILE.rrd "
-                                    "instead and open it where a viewer runs") from None
+            rec.spawn()
         else:
             rec.connect_grpc(target.url)
         yield viewer
-        viewer.finish()
+        try:
+            viewer.finish(STREAM_TIMEOUT_S)
+        except Exception as e:  # the viewer went away: the run's results stand, the recording is incomplete
+            raise PlacerecError(f"--rerun {target.url or 'spawn'}: the viewer did not take the whole recording "
+                                f"within {STREAM_TIMEOUT_S:g} s ({e}); write a FILE.rrd instead") from None
         return
     with atomic_path(target.file) as tmp:
         rec.save(str(tmp))

@@ -824,26 +824,22 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
     ``symmetric``: the CNN estimates each pair both ways (:class:`OdometryModel`); ``fp32``: never in
     bf16 (:meth:`OdometryModel.runner`); ``overwrite``: replace an existing ``out`` table or TUM file
     (never an input of the run, nor a file placerec did not write)."""
-    from placerec.core.outputs import check_table_out, claim
-    from placerec.evaluation.trajectory import TUM, check_tum_out
+    from placerec.core.outputs import check_table_out
+    from placerec.evaluation.trajectory import check_tum_out
 
     methods = _methods(methods, model_path)
-    if out is not None:  # before reading a sweep: a refusal costs nothing
-        check_table_out(out, [sequences, model_path], overwrite, own=("x_odom", "lidar_dx"))
-    if tum is not None:  # the file of a run of one sequence; each sequence's is checked below
-        claim(tum, TUM, [sequences, model_path, out], overwrite, option="--tum")
-    if rerun is not None:
-        rerun.claim([sequences, model_path, out, tum], overwrite)
-    sw = read_sweeps(sequences)
-    base = Path(sw.manifest.source).parent
-    inputs = [sequences, model_path, *[base / str(r["lidar"]) for r in sw.manifest.rows if r.get("lidar")],
-              *sw.manifest.files]
+    # every output is checked before a sweep is read: a refusal costs nothing
+    man = read_manifest(sequences, images=False, can_skip=False, keys=("path", "lidar"))
+    base = Path(man.source).parent
+    inputs = [sequences, model_path, *[base / str(r["lidar"]) for r in man.rows if r.get("lidar")], *man.files]
     if out is not None:
         check_table_out(out, inputs, overwrite, own=("x_odom", "lidar_dx"))
-    names = [str(v) for v in dict.fromkeys(sw.sequence.tolist())]
-    tum_out = check_tum_out(tum, names, sw.pose is not None, inputs, overwrite) if tum is not None else None
+    names = sorted({str(r.get("sequence", "") or "0") for r in man.rows})  # read_sweeps' order
+    truth = {"x", "y", "heading"} <= set(man.columns)
+    tum_out = check_tum_out(tum, names, truth, [*inputs, out], overwrite) if tum is not None else None
     if rerun is not None:
         rerun.claim([*inputs, out, tum], overwrite)
+    sw = read_sweeps(sequences)
     if len(consecutive_pairs(sw)) == 0:
         raise PlacerecError(f"{sw.manifest.source}: no two consecutive sweeps of one sequence; odometry needs at "
                             "least 2 rows with the same 'sequence'")
@@ -853,6 +849,8 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
     with open_viewer(rerun, f"placerec odometry run {sequences}") as viewer:
         if viewer is not None:
             _record(viewer, sw, est)
+    if rerun is not None and rerun.file is not None:
+        report["rerun"] = str(rerun.file)
     pairs, mot, _ = est[methods[0]]
     if out is not None:
         _write_odometry(sw, pairs, mot, Path(out))
@@ -860,7 +858,7 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
     if tum_out is not None:
         from placerec.evaluation.trajectory import write_trajectories
 
-        written = write_trajectories(tum_out, _trajectories(sw, _integrate(sw, pairs, mot), methods[0]))
+        written = write_trajectories(tum_out, _trajectories(sw, _scored_poses(sw, pairs, mot), methods[0]))
         report["tum"] = {"files": [str(f) for f in written], "method": methods[0]}
     return report
 
@@ -937,22 +935,18 @@ def _times(sw: Sweeps) -> np.ndarray:
     return pos
 
 
+def _stretches(sw: Sweeps) -> list[np.ndarray]:
+    """Row indices of each stretch of a drive between kidnaps (a kidnap row starts a new one)."""
+    cuts = [0] + [i for i in range(1, len(sw.sequence)) if sw.sequence[i] != sw.sequence[i - 1] or sw.kidnap[i]]
+    return [np.arange(lo, hi) for lo, hi in zip(cuts, [*cuts[1:], len(sw.sequence)])]
+
+
 def _segments(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray) -> list[tuple[Trajectory, Trajectory]]:
-    """(truth, estimate) of each stretch of a drive between kidnaps, the estimate integrated from the
-    stretch's true first pose."""
+    """(truth, estimate) of each stretch of a drive between kidnaps (:func:`_scored_poses`)."""
     assert sw.pose is not None
-    t = _times(sw)
-    segs, start = [], 0
-    for i in range(1, len(sw.sequence) + 1):
-        if i == len(sw.sequence) or sw.sequence[i] != sw.sequence[i - 1] or sw.kidnap[i]:
-            seg = np.arange(start, i)
-            if len(seg) > 1:
-                sub = _integrate_from(sw.pose[seg[0]], mot, pairs, seg)
-                name = str(sw.sequence[seg[0]])
-                segs.append((Trajectory(name, t[seg], sw.pose[seg, :2], sw.pose[seg, 2]),
-                             Trajectory(name, t[seg], sub[:, :2], sub[:, 2])))
-            start = i
-    return segs
+    t, est = _times(sw), _scored_poses(sw, pairs, mot)
+    return [(Trajectory(str(sw.sequence[g[0]]), t[g], sw.pose[g, :2], sw.pose[g, 2]),
+             Trajectory(str(sw.sequence[g[0]]), t[g], est[g, :2], est[g, 2])) for g in _stretches(sw) if len(g) > 1]
 
 
 def _record(viewer: Viewer, sw: Sweeps, est: dict[str, tuple[np.ndarray, np.ndarray, float]]) -> None:
@@ -970,6 +964,18 @@ def _record(viewer: Viewer, sw: Sweeps, est: dict[str, tuple[np.ndarray, np.ndar
             viewer.path(f"map/odometry/{name}/{seq}", (float(p[i, 0]), float(p[i, 1])), colors.get(name, [120] * 3))
         if sw.pose is not None:
             viewer.truth((float(sw.pose[i, 0]), float(sw.pose[i, 1])), seq)
+
+
+def _scored_poses(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray) -> np.ndarray:
+    """The poses evo scores (:func:`_segments`): each stretch between kidnaps integrated from its true
+    first pose where the truth is known (a TUM file then gives evo_ape the figure placerec reports),
+    else :func:`_integrate`'s."""
+    if sw.pose is None:
+        return _integrate(sw, pairs, mot)
+    poses = np.array(sw.pose, np.float64)
+    for g in _stretches(sw):
+        poses[g] = _integrate_from(sw.pose[g[0]], mot, pairs, g)
+    return poses
 
 
 def _trajectories(sw: Sweeps, poses: np.ndarray, method: str) -> dict[tuple[str, str], Trajectory]:
@@ -1051,6 +1057,6 @@ def format_odometry_report(rep: dict[str, Any]) -> str:
             lines.append(f"{'':8s} evo: APE rmse {ape}; RPE over {ev['rpe_delta_m']:g} m (drift) {drift}")
         else:
             lines.append(f"{name:8s} {r['ms_per_estimate']:.2f} ms per estimate (no ground truth to compare)")
-    for f in rep.get("tum", {}).get("files", []):
+    for f in [*rep.get("tum", {}).get("files", []), *([rep["rerun"]] if rep.get("rerun") else [])]:
         lines.append(f"wrote {f}")
     return "\n".join(lines)
