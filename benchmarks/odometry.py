@@ -89,6 +89,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="OptimConfig.seed: initial weights and pair order")
     ap.add_argument("--step", type=int, default=7, help="epochs between x0.3 learning-rate decays (0: none)")
     ap.add_argument("--name", default="odometry", help="results file name")
+    ap.add_argument("--reuse-model", action="store_true",
+                    help="use the model an earlier run of these arguments trained in --data (odo.pt) instead of "
+                         "training again (train_s is then not measured)")
     args = ap.parse_args()
     t0 = time.time()
     base = args.data or Path(tempfile.mkdtemp(prefix="placerec-odometry-"))
@@ -105,6 +108,8 @@ def main() -> None:
     t = time.time()
     if args.no_cnn:
         model = None
+    elif args.reuse_model and model.is_file():
+        print(f"reusing {model} (trained by an earlier run; its settings: {model.with_suffix('.config.json')})")
     else:
         for f in (model, model.with_suffix(".last.pt")):
             f.unlink(missing_ok=True)
@@ -114,6 +119,10 @@ def main() -> None:
                                                            seed=args.seed),
                        val_sequences=val_csv, overwrite=True)
     train_s = time.time() - t
+    if args.reuse_model and model is not None:  # the earlier run's training time, from its log
+        import csv
+
+        train_s = sum(float(r["seconds"]) for r in csv.DictReader(model.with_suffix(".log.csv").open()))
     methods = ["icp", "kiss-icp"] if model is None else ["cnn", "icp", "kiss-icp"]
     rep = run_odometry(model, test_csv, base / "test_lidar_odometry.csv", methods=methods, overwrite=True)
     if model is not None:  # the CNN also one way (a -> b only), beside its default estimate both ways
