@@ -299,21 +299,15 @@ def track_cmd(
     beside the single-image answer."""
     setup(quiet or as_json)
     from placerec.apps.targets import open_localizer
-    from placerec.evaluation.viewer import ViewerTarget, open_viewer
-    from placerec.tracking.report import claim_tum, write_tum
-    from placerec.tracking.track import TRACK_ROTATIONS, open_frames, track
+    from placerec.evaluation.viewer import ViewerTarget
+    from placerec.tracking.track import TRACK_ROTATIONS, track_frames
 
     view = ViewerTarget.parse(rerun)
     loc = open_localizer(target, k=k, options=embed_options(0, 32, bf16, True, False, backend),
                          geometry=parse_geometry(geometry))
-    manifest = open_frames(loc, frames, geometry is not None, skip_bad)
-    files = claim_tum(tum, manifest, [frames, target], overwrite) if tum is not None else {}
-    if view is not None:
-        view.claim([frames, target, *manifest.files], overwrite)
-    with open_viewer(view, f"placerec track {frames}") as viewer:
-        results = track(loc, manifest, method, rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
-                        viewer=viewer, **_trackers(particles, length, rate, velocity))
-    written = write_tum(files, results, manifest, rate) if files else []
+    results, written = track_frames(loc, frames, method, geometry is not None, skip_bad, tum, view, overwrite,
+                                    rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
+                                    **_trackers(particles, length, rate, velocity))
     rows = []
     for r in results:
         if as_json:
@@ -325,7 +319,7 @@ def track_cmd(
     if not as_json:
         echo_table(rows, ["sequence", "frame", loc.label_kind, "x", "y", "heading", "confidence", "status",
                           "single image"])
-    for out in [*written, *([view.file] if view is not None and view.file is not None else [])]:
+    for out in written:
         typer.echo(f"wrote {out}", err=True)
 
 

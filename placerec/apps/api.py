@@ -26,7 +26,7 @@ from typing import Any
 from placerec.apps.targets import add_references, build_references, evaluate_target, open_localizer
 from placerec.core.errors import OptionError
 from placerec.evaluation.trajectory import RPE_DELTA_M, Trajectory, associate, pooled
-from placerec.evaluation.viewer import ViewerTarget, open_viewer
+from placerec.evaluation.viewer import ViewerTarget
 from placerec.index.store import PlaceIndex
 from placerec.inference.localizer import Localizer
 from placerec.inference.options import EmbedOptions
@@ -119,22 +119,11 @@ def track(target: PathLike | Localizer, frames: PathLike, *, method: str = "auto
         rerun: also record the run for the Rerun viewer (``FILE.rrd``, ``spawn`` or a viewer's URL).
         tum: also write the fixes (and the truth, where the frames have x,y) as TUM files for evo.
     """
-    from placerec.tracking.report import claim_tum, write_tum
-    from placerec.tracking.track import open_frames
-    from placerec.tracking.track import track as run_track
+    from placerec.tracking.track import track_frames
 
     loc = target if isinstance(target, Localizer) else open_localizer(target, k=k, options=_options(0))
-    manifest = open_frames(loc, frames, geometry_given=False)
-    inputs = [frames, loc.source]
-    files = claim_tum(tum, manifest, inputs, overwrite) if tum is not None else {}
-    view = ViewerTarget.parse(rerun)
-    if view is not None:
-        view.claim([*inputs, *manifest.files], overwrite)
-    with open_viewer(view, f"placerec track {frames}") as viewer:
-        results = run_track(loc, manifest, method, rate=rate, use_odometry=use_odometry, viewer=viewer)
-    if files:
-        write_tum(files, results, manifest, rate)
-    return results
+    return track_frames(loc, frames, method, tum=tum, rerun=ViewerTarget.parse(rerun), overwrite=overwrite,
+                        rate=rate, use_odometry=use_odometry)[0]
 
 
 def evaluate_track(target: PathLike, frames: PathLike, *, method: str = "auto", k: int = 10,

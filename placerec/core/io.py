@@ -97,6 +97,11 @@ def write_json(path: str | Path, obj: Any) -> Path:
     return write_text(path, dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def name_part(name: str) -> str:
+    """``name`` as a safe part of a file name or a path (letters, digits, - and _ kept; others _)."""
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in str(name)) or "0"
+
+
 def with_article(noun: str) -> str:
     """``noun`` with its indefinite article ('a checkpoint', 'an odometry model')."""
     return ("an " if noun[:1].lower() in ("a", "e", "i", "o", "u") else "a ") + noun

@@ -172,6 +172,19 @@ def sequences_of(manifest: Manifest) -> list[np.ndarray]:
     return groups
 
 
+def row_times(manifest: Manifest, rate: float) -> np.ndarray:
+    """Seconds of each row: its ``timestamp`` where every row has one, else the row's number within its
+    sequence over ``rate`` (what a trajectory's timestamps are: TUM files, the Rerun timeline)."""
+    if "timestamp" in manifest.columns:
+        ts = manifest.column("timestamp")
+        if all(is_number(v) for v in ts):
+            return np.array([float(v) for v in ts])
+    out = np.zeros(len(manifest))
+    for g in sequences_of(manifest):
+        out[g] = np.arange(len(g)) / rate
+    return out
+
+
 def row_order(manifest: Manifest) -> np.ndarray:
     """The manifest rows in the order :func:`track` returns them."""
     return np.concatenate(sequences_of(manifest)) if len(manifest) else np.zeros(0, dtype=np.int64)

@@ -242,10 +242,8 @@ def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[st
     scored = score(loc, manifest, positives, config, source, listed, skip_bad)
     with open_viewer(rerun, f"placerec evaluate {source}") as viewer:
         if viewer is not None:
-            k = int(config.get("k", 5))
-            voted = np.array([str(r.answer.label) == str(t) and bool(t) for r, t in zip(scored.results,
-                                                                                      scored.vote_truth)])
-            record_queries(viewer, loc, scored.manifest, scored.results, k, voted)
+            record_queries(viewer, loc, scored.manifest, scored.results, int(config.get("k", 5)),
+                           scored.report["_per_query"]["correct"])
     return finish(loc, scored, out_dir, latency_samples, worst, inputs, overwrite)
 
 

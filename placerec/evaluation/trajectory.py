@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from placerec.core.errors import OptionError, PlacerecError
-from placerec.core.io import atomic_path
+from placerec.core.io import atomic_path, name_part
 from placerec.core.outputs import Kind, claim, text_head
 
 TUM_TAG = "# placerec trajectory"  # the first line of every TUM file placerec writes
@@ -178,15 +178,11 @@ def tum_files(out: str | Path, names: Sequence[str], truth: bool) -> dict[tuple[
     stem = out.name[: -len(out.suffix)] if out.suffix else out.name
     files: dict[tuple[str, str], Path] = {}
     for name in names:
-        base = stem if len(names) == 1 else f"{stem}.{_safe(name)}"
+        base = stem if len(names) == 1 else f"{stem}.{name_part(name)}"
         files[(name, "estimate")] = out if len(names) == 1 else out.with_name(base + suffix)
         if truth:
             files[(name, "truth")] = out.with_name(f"{base}.truth{suffix}")
     return files
-
-
-def _safe(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_" else "_" for c in str(name)) or "0"
 
 
 def check_tum_out(out: str | Path, names: Sequence[str], truth: bool, inputs: Iterable[str | Path | None] = (),

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from placerec.core.errors import OptionError, PlacerecError
-from placerec.core.io import atomic_path
+from placerec.core.io import atomic_path, name_part
 from placerec.core.outputs import Kind, claim
 
 APP_ID = "placerec"
@@ -220,11 +220,7 @@ class Viewer:
 
 
 def _part(sequence: str) -> str:
-    return f"/{_entity(sequence)}" if sequence else ""
-
-
-def _entity(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_" else "_" for c in str(name)) or "0"
+    return f"/{name_part(sequence)}" if sequence else ""
 
 
 def _encoded(rr: Any, f: Path) -> Any:

@@ -50,6 +50,7 @@ from torch import nn
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.io import load_torch, save_torch, write_json
 from placerec.data.manifest import Manifest, check_time_order, is_number, kidnap_flags, read_manifest, write_manifest
+from placerec.data.sequences import row_times
 from placerec.evaluation.trajectory import Trajectory
 from placerec.evaluation.viewer import Viewer, ViewerTarget, open_viewer
 from placerec.sensors.data import range_input
@@ -927,12 +928,7 @@ def _score(sw: Sweeps, pairs: np.ndarray, mot: np.ndarray, ms: float) -> dict[st
 
 def _times(sw: Sweeps) -> np.ndarray:
     """Seconds of each sweep: its ``timestamp``, else its row number within the sequence (1 per second)."""
-    if "timestamp" in sw.manifest.columns:
-        return np.array([float(r["timestamp"]) for r in sw.manifest.rows])
-    pos = np.zeros(len(sw.sequence))
-    for i in range(1, len(pos)):
-        pos[i] = pos[i - 1] + 1 if sw.sequence[i] == sw.sequence[i - 1] else 0
-    return pos
+    return row_times(sw.manifest, 1.0)
 
 
 def _stretches(sw: Sweeps) -> list[np.ndarray]:

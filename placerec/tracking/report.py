@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from placerec.data.manifest import Manifest, is_number
-from placerec.data.sequences import kidnap_frames, sequences_of
+from placerec.data.sequences import kidnap_frames, row_times
 from placerec.evaluation.trajectory import Trajectory, check_tum_out, pooled, write_trajectories
 from placerec.tracking.places import FrameResult
 
@@ -80,19 +80,6 @@ def track_report(results: list[FrameResult], manifest: Manifest, label_kind: str
                     "single": single, "err": err, "s_err": s_err, "lost": lost, "correct": correct},
     }
     return report
-
-
-def row_times(manifest: Manifest, rate: float) -> np.ndarray:
-    """Seconds of each manifest row: its ``timestamp`` where every row has one, else the row's number
-    within its sequence over ``rate``."""
-    if "timestamp" in manifest.columns:
-        ts = manifest.column("timestamp")
-        if all(is_number(v) for v in ts):
-            return np.array([float(v) for v in ts])
-    out = np.zeros(len(manifest))
-    for g in sequences_of(manifest):
-        out[g] = np.arange(len(g)) / rate
-    return out
 
 
 def frame_times(manifest: Manifest, results: list[FrameResult], rate: float) -> np.ndarray:

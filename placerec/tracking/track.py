@@ -38,7 +38,7 @@ import numpy as np
 
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.manifest import Manifest
-from placerec.data.sequences import Motion, motions, odometry_source, sequences_of
+from placerec.data.sequences import Motion, motions, odometry_source, row_times, sequences_of
 from placerec.evaluation.viewer import Viewer, ViewerTarget, open_viewer
 from placerec.inference.localizer import (
     Candidates,
@@ -51,7 +51,7 @@ from placerec.inference.localizer import (
 from placerec.inference.vote import vote_weights
 from placerec.tracking.filter import FilterConfig, ParticleFilter
 from placerec.tracking.places import Fix, FrameResult, Places
-from placerec.tracking.report import row_times, track_report, write_track_report
+from placerec.tracking.report import claim_tum, track_report, write_track_report, write_tum
 from placerec.tracking.seqmatch import RouteMatcher, SeqConfig, SequenceMatcher
 from placerec.tracking.viewing import record_track
 
@@ -313,6 +313,24 @@ def _track_one(loc: ImageLocalizer, places: Places, route: tuple[np.ndarray, np.
         fixes.append(matcher.step(c, mos[j].dt))
         ms.append(1000 * (time.perf_counter() - ts))
     return fixes, ms
+
+
+def track_frames(loc: Localizer, frames: str | Path, method: str = "auto", geometry_given: bool = False,
+                 skip_bad: bool = False, tum: str | Path | None = None, rerun: ViewerTarget | None = None,
+                 overwrite: bool = False, **kw: Any) -> tuple[list[FrameResult], list[Path]]:
+    """``placerec track`` (and the API's ``track``): open ``frames`` (:func:`open_frames`), check the
+    ``tum`` files and the ``rerun`` recording under the write rule before anything is tracked, track
+    (:func:`track`, ``kw`` its options), write them; returns the results and the files written."""
+    loc = image_localizer(loc)
+    manifest = open_frames(loc, frames, geometry_given, skip_bad)
+    inputs = [frames, loc.source]
+    files = claim_tum(tum, manifest, inputs, overwrite) if tum is not None else {}
+    if rerun is not None:
+        rerun.claim([*inputs, *manifest.files], overwrite)
+    with open_viewer(rerun, f"placerec track {frames}") as viewer:
+        results = track(loc, manifest, method, viewer=viewer, **kw)
+    written = write_tum(files, results, manifest, kw.get("rate", 10.0)) if files else []
+    return results, [*written, *([rerun.file] if rerun is not None and rerun.file is not None else [])]
 
 
 # --------------------------------------------------------------------------- evaluation of sequences
