@@ -75,8 +75,10 @@ def test_a_forced_model_is_kept_and_its_circle_measured() -> None:
     assert geo.model == "perspective" and (geo.width, geo.height) == (1088, 1088)
 
 
-def _frame_geo() -> CameraGeometry:
-    return CameraGeometry(cx=272.0, cy=203.5, r_outer=272.0, width=544, height=408, model="frame")
+def _frame_geo(turn: str = "rotate") -> CameraGeometry:
+    """A lens circle cut by a 4:3 frame; by default declared to look up (camera.json ``"yaw": "rotate"``), as the
+    yaw tests need: the model alone is taken to look forward."""
+    return CameraGeometry(cx=272.0, cy=203.5, r_outer=272.0, width=544, height=408, model="frame", turn=turn)
 
 
 def test_frame_input_is_the_whole_frame_black_only_outside_the_circle() -> None:
@@ -165,7 +167,7 @@ def test_a_perspective_camera_has_no_yaw() -> None:
     geo = CameraGeometry.whole_frame("perspective", 451, 300)
     x = to_input(cv2.imread(str(DATA / "chelsea.jpg")), geo, 32)
     assert (turn_input(x, geo, 40.0) == x).all()
-    with pytest.raises(OptionError, match="perspective"):
+    with pytest.raises(OptionError, match="perspective camera does not turn"):
         rotated_views(torch.zeros(1, 3, 32, 32), 4, geo)
 
 
@@ -301,3 +303,68 @@ def test_serve_matches_a_perspective_camera_at_one_rotation_as_track_does(tmp_pa
         answers.append(json.loads(out.getvalue()))
     assert "error" not in answers[1], answers[1]
     assert answers[1]["answer"] == answers[0]["answer"] and answers[1]["answer"]["label"] == "1"
+
+
+def test_the_yaw_follows_the_camera_and_camera_json_overrides_it(tmp_path: Path) -> None:
+    """Bug caught (issue #41): a forward-looking lens matched at four turns of itself (each extra view a chance of
+    a false match), a turn searched for a perspective frame, or camera.json's yaw ignored or not written back."""
+    assert CameraGeometry.whole_frame("equirect", 512, 256).yaw == "shift"
+    assert CameraGeometry.whole_frame("perspective", 64, 32).yaw == "none"
+    assert CameraGeometry(cx=50, cy=50, r_outer=50).yaw == "rotate"  # an image circle: taken to look up
+    frame = _frame_geo(turn="")
+    assert frame.yaw == "none" and "looking forward" in frame.yaw_reason() and "camera.json" in frame.yaw_reason()
+    up = _frame_geo()
+    assert up.yaw == "rotate" and up.to_dict()["yaw"] == "rotate" and "yaw" not in frame.to_dict()
+    assert CameraGeometry.from_dict(up.to_dict()) == up
+    assert CameraGeometry.from_dict({**frame.to_dict(), "yaw": "none"}).to_dict() == frame.to_dict()  # the default
+    with pytest.raises(PlacerecError, match="does not fit a circle camera"):
+        CameraGeometry(cx=50, cy=50, r_outer=50, turn="shift")
+    with pytest.raises(ValueError, match="yaw"):
+        CameraGeometry.from_dict({**frame.to_dict(), "yaw": "sideways"})
+    (tmp_path / "camera.json").write_text(json.dumps({**frame.to_dict(), "yaw": "sideways"}))
+    with pytest.raises(PlacerecError, match="not a valid camera.json"):
+        from placerec.data.omni import load_camera_json
+
+        load_camera_json(tmp_path / "camera.json")
+
+
+def test_a_frame_lens_index_matches_queries_unturned_unless_camera_json_says_it_looks_up(tmp_path: Path) -> None:
+    """Bug caught: the index's rotations not following the camera's yaw (4 turns of a forward lens), or an
+    upward frame lens declared in camera.json still matched once."""
+    from placerec.inference.build import build_index
+    from placerec.inference.options import EmbedOptions
+
+    img = cv2.imread(str(DATA / "frame_fau.jpg"))
+    man = _manifest(tmp_path, [np.roll(img, 20 * i, axis=1) for i in range(3)])
+    opts = EmbedOptions(workers=0, cache_dir=None)
+    forward = build_index(man, tmp_path / "fwd", model="resnet18", weights="random", input_size=32, options=opts)
+    assert forward.meta["geometry"]["model"] == "frame" and forward.meta["rotations"] == 1
+    geo = CameraGeometry.from_dict(forward.meta["geometry"])
+    (tmp_path / "camera.json").write_text(json.dumps({**geo.to_dict(), "yaw": "rotate"}))
+    up = build_index(man, tmp_path / "up", model="resnet18", weights="random", input_size=32, options=opts)
+    assert up.meta["rotations"] == 4 and up.meta["geometry"]["yaw"] == "rotate"
+
+
+def test_a_two_to_one_frame_is_a_panorama_only_if_its_edges_meet() -> None:
+    """Bug caught (issue #41): Nordland's 64x32 train frames were taken for 360-degree panoramas by their aspect
+    alone, and every query was then matched at four 'turns' that are really shifts of a forward view."""
+    pano = cv2.imread(str(DATA / "equirect_fau.jpg"))
+    rng = np.random.default_rng(0)
+    scene = cv2.resize(rng.integers(0, 255, (16, 32, 3), dtype=np.uint8), (512, 256), interpolation=cv2.INTER_CUBIC)
+    assert detect_camera(np.roll(pano, 100, axis=1))[0].model == "equirect"
+    for img in (scene[:, ::-1], cv2.resize(cv2.imread(str(DATA / "chelsea.jpg")), (128, 64))):
+        geo, why = detect_camera(img)
+        assert geo.model == "perspective", why
+
+
+def test_perspective_frames_of_several_sizes_index_together(tmp_path: Path) -> None:
+    """Bug caught: a folder of ordinary photos from several cameras (the GardensPoint-style triplets of the real
+    suite) refused because one frame size was taken for the camera's, though the whole frame is resized."""
+    from placerec.inference.build import build_index
+    from placerec.inference.options import EmbedOptions
+
+    cat = cv2.imread(str(DATA / "chelsea.jpg"))
+    man = _manifest(tmp_path, [cat, cv2.resize(cat, (300, 200)), cv2.resize(cat, (451, 300))[:, ::-1]])
+    idx = build_index(man, tmp_path / "idx", model="resnet18", weights="random", input_size=32,
+                      options=EmbedOptions(workers=0, cache_dir=None))
+    assert len(idx) == 3 and idx.meta["geometry"]["model"] == "perspective"

@@ -93,8 +93,8 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
     if forced == "catadioptric" and geo.r_inner <= 0:
         log.warning("--geometry catadioptric: no camera reflection (dark centre) found on these images; the inner "
                     "radius is 0 (give it: --geometry catadioptric:cx,cy,r_outer,r_inner)")
-    log.info("camera: %s, %s on %d of %d image(s) (%s)%s%s", geo.describe(),
-             "measured" if forced else "detected", votes, len(same), reasons[picked[0]],
+    log.info("camera: %s, %s on %d of %d image(s) (%s; %s)%s%s", geo.describe(),
+             "measured" if forced else "detected", votes, len(same), reasons[picked[0]], geo.yaw_reason(),
              f"; the others looked like {', '.join(sorted(set(models) - {model}))}" if len(models) > 1 else "",
              "" if forced else "; --geometry MODEL or camera.json overrides it")
     return geo

@@ -32,6 +32,14 @@ CAMERA_MODELS = ("circle", "catadioptric", "frame", "equirect", "perspective")
   a horizontal circular shift.
 - ``perspective``: an ordinary image: the whole frame, no mask, no yaw symmetry.
 """
+YAW_KINDS = ("rotate", "shift", "none")
+"""How a turn of the robot changes a frame (``camera.json`` ``yaw``): a rotation about the circle's centre, a
+horizontal circular shift (a 360-degree panorama), or not at all (a camera looking forward: turning changes
+what it sees, so a yaw search would only add false matches)."""
+MODEL_YAW = {"circle": "rotate", "catadioptric": "rotate", "frame": "none", "equirect": "shift", "perspective": "none"}
+"""What each model is taken to do when ``camera.json`` does not say: an image circle wholly in the frame or a
+mirror is an omnidirectional camera looking up, as robots carry them; a lens circle cut by the frame (a wide
+lens on a 4:3 sensor) looks forward, as such lenses are mounted."""
 CIRCLE_MODELS = ("circle", "catadioptric")  # the input is the square around the circle
 WHOLE_FRAME_MODELS = ("frame", "equirect", "perspective")  # the input is the whole frame
 LEGACY_MODELS = {"fisheye": "circle", "unknown": "circle"}  # written by placerec before camera models
@@ -50,6 +58,7 @@ class CameraGeometry:
         width, height: frame size the numbers refer to, pixels.
         model: one of :data:`CAMERA_MODELS` (``fisheye``/``unknown`` of older files read as ``circle``).
         fov_deg: field of view of a fisheye lens, degrees (informational).
+        turn: ``camera.json``'s ``yaw``, one of :data:`YAW_KINDS`, or ``""``: the model's (:data:`MODEL_YAW`).
     """
 
     cx: float
@@ -60,12 +69,20 @@ class CameraGeometry:
     height: int = 0
     model: str = "circle"
     fov_deg: float | None = None
+    turn: str = ""
 
     def __post_init__(self) -> None:
         if self.model in LEGACY_MODELS:
             object.__setattr__(self, "model", LEGACY_MODELS[self.model])
         if self.model not in CAMERA_MODELS:
             raise PlacerecError(f"camera geometry: unknown model {self.model!r}; known: {', '.join(CAMERA_MODELS)}")
+        allowed = {"circle": ("rotate", "none"), "catadioptric": ("rotate", "none"), "frame": ("rotate", "none"),
+                   "equirect": ("shift", "none"), "perspective": ("none",)}[self.model]
+        if self.turn and self.turn not in allowed:
+            raise PlacerecError(f"camera geometry: yaw {self.turn!r} does not fit a {self.model} camera; use "
+                                f"{' or '.join(allowed)}")
+        if self.turn == MODEL_YAW[self.model]:
+            object.__setattr__(self, "turn", "")  # the model's own: one way to record it
         vals = (self.cx, self.cy, self.r_outer, self.r_inner)
         if not all(np.isfinite(v) for v in vals):
             raise PlacerecError(f"camera geometry has a non-finite value: {self}")
@@ -90,8 +107,24 @@ class CameraGeometry:
     @property
     def yaw(self) -> str:
         """How a turn of the robot changes the input: ``rotate`` (about the circle's centre),
-        ``shift`` (horizontal circular shift) or ``none``."""
-        return {"equirect": "shift", "perspective": "none"}.get(self.model, "rotate")
+        ``shift`` (horizontal circular shift) or ``none`` (:data:`YAW_KINDS`)."""
+        return self.turn or MODEL_YAW[self.model]
+
+    def yaw_reason(self) -> str:
+        """Why :attr:`yaw` is what it is, for the log (and how to change it)."""
+        if self.turn:
+            return f"yaw {self.yaw} (camera.json)"
+        if self.model == "perspective":
+            return "yaw none (an ordinary camera: turning changes what it sees)"
+        if self.model == "equirect":
+            return "yaw shift (a 360-degree panorama: a turn shifts its columns)"
+        other = "none" if self.yaw == "rotate" else "rotate"
+        why = ("taken to look up, as robots carry omnidirectional cameras: a turn rotates the image about its centre"
+               if self.yaw == "rotate" else
+               "a lens circle cut by the frame is taken for a wide lens looking forward: a turn changes what it "
+               "sees, so queries are not turned")
+        looks = "forward" if other == "none" else "up"
+        return f"yaw {self.yaw} ({why}; \"yaw\": \"{other}\" in camera.json if it looks {looks})"
 
     @property
     def extent(self) -> float:
@@ -113,7 +146,10 @@ class CameraGeometry:
         )
 
     def to_dict(self) -> dict[str, object]:
-        return asdict(self)
+        """The ``camera.json`` fields (``yaw`` only where it is not the model's)."""
+        d = asdict(self)
+        turn = d.pop("turn")
+        return {**d, "yaw": turn} if turn else d
 
     def describe(self) -> str:
         """One line for logs and ``index info``."""
@@ -131,7 +167,10 @@ class CameraGeometry:
             if k != "model" and not (v is None and k == "fov_deg") and (isinstance(v, bool)
                                                                         or not isinstance(v, (int, float))):
                 raise ValueError(f"camera geometry field {k} is {v!r}, not a number")
-        return cls(**kw)  # type: ignore[arg-type]
+        turn = d.get("yaw", "")
+        if turn not in ("", *YAW_KINDS):
+            raise ValueError(f"camera geometry field yaw is {turn!r}, not one of {', '.join(YAW_KINDS)}")
+        return cls(**kw, turn=turn)  # type: ignore[arg-type]
 
     @classmethod
     def parse(cls, spec: str) -> CameraGeometry:
@@ -294,8 +333,11 @@ def detect_camera(image: np.ndarray, model: str | None = None) -> tuple[CameraGe
     border = np.concatenate([small[:3].ravel(), small[-3:].ravel(), small[:, :3].ravel(), small[:, -3:].ravel()])
     dark_border = float((border < DARK).mean())
     if model is None and EQUIRECT_ASPECT[0] <= w / h <= EQUIRECT_ASPECT[1] and dark_border < 0.5:
-        return (CameraGeometry.whole_frame("equirect", w, h),
-                f"equirect: a {w}x{h} (2:1) frame with {100 * dark_border:.0f}% of its border black")
+        seam = _seam_ratio(small)
+        if seam <= SEAM_RATIO:
+            return (CameraGeometry.whole_frame("equirect", w, h),
+                    f"equirect: a {w}x{h} (2:1) frame with {100 * dark_border:.0f}% of its border black whose left and "
+                    f"right edges meet (they differ {seam:.2f}x as much as columns half a frame apart)")
     try:
         geo = detect_geometry(image, model or "circle")
     except PlacerecError:
@@ -327,6 +369,19 @@ def detect_camera(image: np.ndarray, model: str | None = None) -> tuple[CameraGe
                 f"edge(s), {100 * dark:.0f}% black outside it")
     return geo, (f"circle: an image circle of radius {geo.r_outer:.0f} px inside the frame, {100 * dark:.0f}% black "
                  "outside")
+
+
+SEAM_RATIO = 0.4  # a 360-degree panorama's edges differ at most this much, relative to columns 180 degrees apart
+
+
+def _seam_ratio(small: np.ndarray) -> float:
+    """How much a frame's left and right edge columns differ, relative to columns half the frame apart: about 0
+    for a 360-degree panorama, whose edges are one azimuth; about 1 for a 2:1 frame of another kind (Nordland's
+    64x32 train frames were taken for panoramas by the aspect alone). Measured on the blurred reduced copy."""
+    g = small.astype(np.float32)
+    half = g.shape[1] // 2
+    far = float(np.abs(g[:, :half] - g[:, half: 2 * half]).mean())
+    return float(np.abs(g[:, 0] - g[:, -1]).mean()) / max(far, 1e-6)
 
 
 def _corner_arc_circle(s: float, small: np.ndarray, w: int, h: int) -> tuple[float, float, float] | None:
@@ -589,16 +644,19 @@ def read_frame(path: str | Path, geometry: CameraGeometry, out_size: int) -> tup
 
     Raises:
         PlacerecError: unreadable, or the frame is not the size the geometry was measured on
-            (checked at full and at reduced decode resolution alike).
+            (checked at full and at reduced decode resolution alike; a panorama only needs to be 2:1, and
+            an ordinary ``perspective`` frame may be any size: the whole frame is resized).
     """
     if isinstance(geometry, ModelOnly):  # every stage completes it first (camera.complete, resolve_geometry)
         raise PlacerecError(f"{path}: camera model {geometry.model} without its geometry; pass camera.json or numbers")
     f = reduce_factor(geometry, out_size)
     img = read_image(path, reduce=f)
-    if geometry.width and geometry.height:
+    if geometry.width and geometry.height and geometry.model != "perspective":
         h, w = img.shape[:2]
         ok_h = (geometry.height + f - 1) // f, geometry.height // f
         ok_w = (geometry.width + f - 1) // f, geometry.width // f
+        if geometry.model == "equirect":  # a panorama of any size is the same camera if it is 2:1 (resized anyway)
+            ok_h, ok_w = (h,), (w,) if EQUIRECT_ASPECT[0] <= w / h <= EQUIRECT_ASPECT[1] else ()
         if h not in ok_h or w not in ok_w:
             size = f"{w * f}x{h * f}" if f > 1 else f"{w}x{h}"
             raise PlacerecError(

@@ -331,9 +331,11 @@ def merge_candidates(per_view: list[Candidates], n: int, lower_is_better: bool) 
 
 
 def usable_rotations(rotations: int, geometry: CameraGeometry) -> int:
-    """``rotations``, or 1 (said in the log) for a camera with no yaw to turn (``perspective``)."""
+    """``rotations``, or 1 (said in the log) for a camera that does not turn (yaw ``none``: a perspective
+    camera, a lens looking forward)."""
     if rotations > 1 and geometry.yaw == "none":
-        log.info("a perspective camera has no yaw symmetry: each frame is matched as it is (1 rotation)")
+        log.info("the %s camera does not turn with the robot (%s): each frame is matched as it is (1 rotation)",
+                 geometry.model, geometry.yaw_reason())
         return 1
     return rotations
 

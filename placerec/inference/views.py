@@ -22,8 +22,9 @@ def rotated_views(batch: torch.Tensor, n: int, geometry: CameraGeometry | None =
         return [batch]
     kind = geometry.yaw if geometry is not None else "rotate"
     if kind == "none":
-        raise OptionError(f"--rotations {n}: a perspective camera has no yaw symmetry (turning changes what it sees); "
-                          "use --rotations 1")
+        raise OptionError(f"--rotations {n}: this {geometry.model if geometry else ''} camera does not turn with the "
+                          "robot (yaw none: turning changes what it sees); use --rotations 1, or \"yaw\": \"rotate\" "
+                          "in camera.json for a lens that looks up")
     width = batch.shape[3]
     geo = geometry if geometry is not None else CameraGeometry(cx=0.0, cy=0.0, r_outer=1.0)  # about the centre
     # F.affine_grid maps output to input in normalised coordinates (align_corners=False): the inverse of the

@@ -157,7 +157,7 @@ def train(
     task_cls = LABELLED[spec.task]
     targets = task_cls.make_targets(manifest, spec, tr, va)
     if augment_cfg is not None and geo.yaw == "none" and augment_cfg.max_yaw_deg != 0:
-        log.info("a perspective camera has no yaw symmetry: no yaw augmentation")
+        log.info("the camera does not turn with the robot (%s): no yaw augmentation", geo.yaw_reason())
         augment_cfg = replace(augment_cfg, max_yaw_deg=0.0)
     augment_cfg = resolve_yaw(augment_cfg, manifest, spec.label, tr)
     resume_state = _resume(last, out, spec, augment_cfg, manifest_path, len(tr), optim) if resume else None
