@@ -164,7 +164,8 @@ def evaluate(
     engine: EngineOpt = "local", ray_address: RayAddress = None, gpus_per_worker: GpusPerWorker = 0.0,
     compare: Annotated[Optional[str], typer.Option(
         help="Compare preprocessing choices on these queries: KEY=V1,V2[;KEY=...] with KEY model, pooling "
-             "(avg, gem), photometric (e.g. model,imagenet,standardise,clahe), size (pixels) or geometry "
+             "(avg, gem), descriptor (e.g. mb5+mb6:3x3,global), photometric (e.g. model,imagenet,standardise,clahe), "
+             "size (pixels) or geometry "
              "(circle|frame|equirect|perspective|catadioptric, '|' between values); an index of the same "
              "references is built for each (at most 8) and the best is named.")
                        ] = None,

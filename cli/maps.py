@@ -55,9 +55,17 @@ def index_build(
         help="For a model name: random, imagenet or a state-dict file (torchvision names).")] = None,
     size: Annotated[Optional[int], typer.Option(help="Network input side in pixels (model names only).")
                     ] = None,
-    pooling: Annotated[Optional[str], typer.Option(help="Global pooling, gem or avg (model names only; default gem). "
-                                                   "placerec evaluate --compare pooling=avg,gem measures both.")
+    pooling: Annotated[Optional[str], typer.Option(help="How each region is pooled, gem or avg (model names only; "
+                                                   "default gem). placerec evaluate --compare pooling=avg,gem "
+                                                   "measures both.")
                        ] = None,
+    descriptor: Annotated[Optional[str], typer.Option(
+        help="What the descriptor reads and keeps (model names only): STAGE[+STAGE]:REGIONS, backbone stages (last, "
+             "or mb1..mb7 of efficientnet_lite0, layer1..layer4 of resnet18) each pooled globally or over an RxC "
+             "grid of regions; default mb5+mb6:3x3 (efficientnet_lite0), layer3+layer4:3x3 (resnet18); global: the "
+             "last stage pooled globally (the default until December 2026). placerec evaluate --compare "
+             "'descriptor=mb5+mb6:3x3,global' measures both."
+    )] = None,
     photometric: Annotated[Optional[str], typer.Option(
         help="Brightness and contrast of every input (model names only; kept in meta.json, applied to every "
              "query): tone steps clahe, gamma, then one of model (the default: the backbone's own mean/std), "
@@ -82,7 +90,7 @@ def index_build(
     setup(quiet)
     from placerec.apps.targets import build_references
 
-    for flag, v in (("pooling", pooling), ("photometric", photometric)):
+    for flag, v in (("pooling", pooling), ("descriptor", descriptor), ("photometric", photometric)):
         if v is not None and model is not None and model not in ("resnet18", "efficientnet_lite0") \
                 and Path(model).exists():
             raise OptionError(f"--{flag} applies to a model name; {model} is a checkpoint with its own {flag}")
@@ -91,7 +99,8 @@ def index_build(
         from placerec.inference.features import embedder_of
 
         embedder = embedder_of(features)
-    given = {"weights": weights, "input_size": size, "pooling": pooling, "photometric": photometric}
+    given = {"weights": weights, "input_size": size, "pooling": pooling, "photometric": photometric,
+             "descriptor": descriptor}
     embedder.update({n: v for n, v in given.items() if v is not None})
     idx = build_references(manifest, out, **embedder, factory=factory, label=label,
                            options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend, features,

@@ -239,7 +239,8 @@ def test_whitening_decorrelates_and_the_embedder_applies_it_as_fitted() -> None:
     assert np.allclose(cov, np.diag(np.diag(cov)), atol=1e-8) and (np.diag(cov) < 1).all()
 
     emb = build_embedder("resnet18", "random", input_size=32)
-    old = {k: v for k, v in asdict(emb.config).items() if k not in ("init", "prenorm", "photometric")}
+    old = {k: v for k, v in asdict(emb.config).items()
+           if k not in ("init", "prenorm", "photometric", "stage", "regions")}  # fields added since, at their defaults
     h = hashlib.sha256(json.dumps(old, sort_keys=True).encode())
     for k in sorted(emb.state_dict()):
         t = emb.state_dict()[k].detach().contiguous()

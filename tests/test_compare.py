@@ -64,9 +64,13 @@ def test_bad_compare_specs_are_refused(spec: str, words: str) -> None:
 def test_the_rebuild_hint_names_only_flags_index_build_accepts() -> None:
     from placerec.evaluation.compare import rebuild_flags
 
-    built = {"variant": "as built", "model": "efficientnet_lite0", "pooling": "gem", "size": "64", "geometry": "circle"}
+    built = {"variant": "as built", "model": "efficientnet_lite0", "pooling": "gem", "descriptor": "mb5+mb6:3x3",
+             "size": "64", "geometry": "circle"}
     named = {**built, "variant": "pooling=avg", "pooling": "avg"}
-    assert rebuild_flags(named, [built, named]) == "--model efficientnet_lite0 --pooling avg --size 64"
+    assert rebuild_flags(named, [built, named]) == ("--model efficientnet_lite0 --pooling avg --descriptor mb5+mb6:3x3 "
+                                                    "--size 64")
+    flat = {**built, "variant": "descriptor=global", "descriptor": "last:global"}
+    assert "--descriptor last:global" in rebuild_flags(flat, [built, flat])
     ckpt = {**built, "variant": "model=emb.pt", "model": "emb.pt", "size": "64"}
     assert rebuild_flags(ckpt, [built, ckpt]) == "--model emb.pt"  # a checkpoint fixes its pooling and size
     frame = {**built, "variant": "geometry=frame", "geometry": "frame"}

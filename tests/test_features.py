@@ -224,10 +224,11 @@ def test_embed_command_then_index_build_and_evaluate_with_features(tiny_wh, tmp_
     shutil.copy(tiny_wh / "camera.json", tmp_path)
     common = ["--model", "resnet18", "--size", "64", "--workers", "0", "--batch", "1", "--quiet"]
     r = cli("embed", part, "--out", tmp_path / "F", *common)
-    assert "8 new, 0 reused; now 8 vectors, dimension 512" in r.output
+    dim = load_model("resnet18", input_size=64).embedder.dim  # its default descriptor's
+    assert f"8 new, 0 reused; now 8 vectors, dimension {dim}" in r.output
     assert "0 new, 8 reused" in cli("embed", part, "--out", tmp_path / "F", *common).output
     info = json.loads(cli("embed", "info", tmp_path / "F", "--json").output)
-    assert info["vectors"] == 8 and info["dim"] == 512 and info["model"] == "resnet18" and info["shards"] == 1
+    assert info["vectors"] == 8 and info["dim"] == dim and info["model"] == "resnet18" and info["shards"] == 1
     build = ["index", "build", tiny_wh / "manifest.csv", "--split", "train", *common]
     cli(*build, "--out", tmp_path / "plain", "--no-cache")
     cli(*build, "--out", tmp_path / "feat", "--features", tmp_path / "F")

@@ -51,4 +51,4 @@ def test_onnx_backend_matches_torch_backend(tiny_wh, tmp_path):
     b, _ = embed_manifest(m, man, geo, EmbedOptions(workers=0, backend="onnx", cache_dir=tmp_path))
     assert np.abs(a - b).max() < 1e-4
     x = torch.zeros(1, 3, 64, 64)
-    assert run_model(m, x, EmbedOptions(backend="onnx", cache_dir=tmp_path)).shape == (1, 512)
+    assert run_model(m, x, EmbedOptions(backend="onnx", cache_dir=tmp_path)).shape == (1, m.embedder.dim)

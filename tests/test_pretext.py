@@ -287,7 +287,7 @@ def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path, caplog):
     assert "stayed at chance" in caplog.text
     assert (tmp_path / "pt.png").is_file()
     m = load_model(str(out))
-    r = load_model("resnet18", input_size=48, pooling="avg")
+    r = load_model("resnet18", input_size=48, pooling="avg", descriptor="global")  # the checkpoint's descriptor
     assert m.config.backbone == "resnet18" and m.config.input_size == 48
     x = torch.randn(2, 3, 48, 48)
     with torch.inference_mode():

@@ -63,8 +63,10 @@ def int8_index(tiny_wh, tmp_path_factory):
     out = tmp_path_factory.mktemp("int8") / "ix"
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(quantize, "MIN_PROBES", 10)  # the tiny map has 24 probes (the default asks for 50)
+        # the int8 plumbing, on the global descriptor: a random ResNet18's regional one at 64 px quantises below
+        # the check's cosine (0.967 < 0.98, refused as designed); benchmarks/int8.py measures the defaults
         idx = build_index(tiny_wh / "manifest.csv", out, model="resnet18", input_size=64, split="train", int8=True,
-                          options=EmbedOptions(workers=0, cache_dir=None))
+                          descriptor="global", options=EmbedOptions(workers=0, cache_dir=None))
     return out, idx
 
 

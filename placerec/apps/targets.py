@@ -93,8 +93,8 @@ def build_references(manifest: str | Path, out: str | Path, model: str | None = 
         opts: EmbedOptions = kw.get("options") or EmbedOptions()
         given = {**kw, "bf16": opts.bf16, "features": opts.features, "size": kw.get("input_size"),
                  "backend": opts.backend != "auto"}
-        _refuse(given, ("weights", "size", "int8", "features", "geometry", "bf16", "pooling", "photometric",
-                        "rotations", "backend"),
+        _refuse(given, ("weights", "size", "int8", "features", "geometry", "bf16", "pooling", "descriptor",
+                        "photometric", "rotations", "backend"),
                 f"{model} is a sensor model", "only to image embedders")
         return build_sensor_index(model, manifest, out, skip_bad=opts.skip_bad,
                                   **{n: v for n, v in kw.items()

@@ -2,6 +2,7 @@
 
 The choices that change accuracy and that an index records (so that queries get them too):
 ``model`` (a backbone name or a checkpoint), ``pooling`` (``avg``, ``gem``: backbone names only),
+``descriptor`` (``STAGE[:REGIONS]``, e.g. ``mb5+mb6:3x3`` or ``global``: backbone names only),
 ``photometric`` (brightness and contrast, :mod:`placerec.data.photometric`: backbone names only),
 ``size`` (network input side) and ``geometry`` (camera model and crop: ``circle``, ``frame``,
 ``equirect``, ``perspective``, ``catadioptric``, or numbers). Each variant is the index's own
@@ -20,10 +21,11 @@ from typing import Any
 from placerec.core.errors import OptionError
 from placerec.data.manifest import write_manifest
 from placerec.data.omni import MAX_SIZE
+from placerec.models.embedder import descriptor_text
 
 log = logging.getLogger(__name__)
 
-KEYS = ("model", "pooling", "photometric", "size", "geometry")
+KEYS = ("model", "pooling", "descriptor", "photometric", "size", "geometry")
 MAX_VARIANTS = 8
 
 
@@ -92,6 +94,7 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
     meta = index.meta
     rec = meta["model"]
     base = {"model": rec["spec"], "pooling": rec["config"].get("pooling", "gem"),
+            "descriptor": descriptor_text(rec["config"]),
             "photometric": rec["config"].get("photometric", "model"),
             "size": str(rec["config"].get("input_size") or ""), "geometry": meta["geometry"].get("model", "circle")}
     weights = rec["config"].get("init")
@@ -114,6 +117,7 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
             kw: dict[str, Any] = {"model": model}
             if named:
                 kw.update(pooling=settings["pooling"], photometric=settings["photometric"],
+                          descriptor=settings["descriptor"],
                           input_size=int(settings["size"]) if settings["size"] else None,
                           weights=weights if model == base["model"] and weights not in (None, "") else None)
             idx = Path(tmp) / f"variant{n}"
@@ -121,7 +125,7 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
             built = build_index(refs, idx, label=meta.get("label", "cell"), options=quiet, geometry=geo, **kw)
             if not named:  # a checkpoint's own pooling and size, for the table
                 cfg = built.meta["model"]["config"]
-                settings = {**settings, "pooling": cfg.get("pooling", "gem"),
+                settings = {**settings, "pooling": cfg.get("pooling", "gem"), "descriptor": descriptor_text(cfg),
                             "photometric": cfg.get("photometric", "model"), "size": str(cfg.get("input_size") or "")}
             run(idx, ", ".join(f"{k_}={v}" for k_, v in zip(keys, combo)), settings)
     rows.sort(key=lambda r: (-r["recall"].get("1", 0.0), -(r["accuracy"] if r["accuracy"] == r["accuracy"] else 0.0)))
@@ -150,10 +154,14 @@ def _variants(choices: dict[str, list[str]], base: dict[str, str], recorded: Any
         if model not in BACKBONES and not Path(model).is_file():
             raise OptionError(f"--compare model={model}: neither a backbone ({', '.join(BACKBONES)}) nor a checkpoint "
                               "file")
-        if model not in BACKBONES and any(settings[k_] != base[k_] for k_ in ("pooling", "photometric", "size")):
-            raise OptionError(f"--compare: {model} is a checkpoint; its pooling, photometric and input size are fixed "
-                              "(compare "
-                              "them on a backbone name, e.g. model=efficientnet_lite0)")
+        if model not in BACKBONES and any(settings[k_] != base[k_]
+                                          for k_ in ("pooling", "descriptor", "photometric", "size")):
+            raise OptionError(f"--compare: {model} is a checkpoint; its pooling, descriptor, photometric and input "
+                              "size are fixed (compare them on a backbone name, e.g. model=efficientnet_lite0)")
+        if model in BACKBONES:
+            from placerec.models.embedder import parse_descriptor
+
+            parse_descriptor(model, settings["descriptor"])  # a stage the backbone has, refused before any work
         geo = _geometry(settings["geometry"], recorded)
         if recorded.width and not isinstance(geo, ModelOnly) and not (
                 0 <= geo.cx < recorded.width and 0 <= geo.cy < recorded.height):
@@ -197,9 +205,10 @@ def _geometry(spec: str, recorded: Any) -> Any:
 
 def format_compare(rows: list[dict[str, Any]]) -> str:
     """A table, best first, and which one is best."""
-    head = ["variant", "model", "pooling", "photometric", "size", "geometry", "recall@1", "recall@5", "accuracy"]
-    body = [[r["variant"], Path(str(r["model"])).name, r["pooling"], r["photometric"], r["size"] or "-",
-             r["geometry"],
+    head = ["variant", "model", "pooling", "descriptor", "photometric", "size", "geometry", "recall@1", "recall@5",
+            "accuracy"]
+    body = [[r["variant"], Path(str(r["model"])).name, r["pooling"], r["descriptor"], r["photometric"],
+             r["size"] or "-", r["geometry"],
              f"{100 * r['recall'].get('1', float('nan')):.1f}%", f"{100 * r['recall'].get('5', float('nan')):.1f}%",
              f"{100 * r['accuracy']:.1f}%" if r["accuracy"] == r["accuracy"] else "-"] for r in rows]
     widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]
@@ -226,7 +235,8 @@ def rebuild_flags(best: dict[str, Any], rows: list[dict[str, Any]]) -> str:
     built = next(r for r in rows if r["variant"] == "as built")
     flags = [f"--model {best['model']}"]
     if best["model"] in BACKBONES:
-        flags += [f"--pooling {best['pooling']}"] + ([f"--size {best['size']}"] if best["size"] else [])
+        flags += [f"--pooling {best['pooling']}", f"--descriptor {best['descriptor']}"]
+        flags += [f"--size {best['size']}"] if best["size"] else []
         if best.get("photometric", "model") != "model":
             flags.append(f"--photometric {best['photometric']}")
     if best["geometry"] != built["geometry"]:

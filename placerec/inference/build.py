@@ -30,7 +30,7 @@ from placerec.index.store import (
 from placerec.inference.embed import embed_files, embed_manifest
 from placerec.inference.localizer import usable_rotations
 from placerec.inference.options import EmbedOptions, index_options, refs_in_bf16
-from placerec.models.embedder import LoadedModel, load_model, load_recorded_model, model_record
+from placerec.models.embedder import LoadedModel, descriptor_text, load_model, load_recorded_model, model_record
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +74,7 @@ def build_index(
     pooling: str = "gem",
     photometric: str | None = None,
     split: str | None = None,
+    descriptor: str | None = None,
     search_params: str | None = None,
     int8: bool = False,
     rotations: int | None = None,
@@ -90,6 +91,8 @@ def build_index(
         input_size: network input side for a registry name (checkpoints carry their own).
         photometric: brightness and contrast treatment of every input for a registry name
             (:mod:`placerec.data.photometric`; default ``model``; checkpoints carry their own).
+        descriptor: ``STAGE[:REGIONS]`` for a registry name (:func:`placerec.models.embedder.parse_descriptor`;
+            default the backbone's, e.g. ``mb5+mb6:3x3`` for EfficientNet-Lite0; checkpoints carry their own).
         split: only rows of this ``split`` (e.g. ``train``).
         search_params: Faiss search parameters (``nprobe=16``); default: autotuned (see
             :meth:`PlaceIndex.build`).
@@ -110,17 +113,18 @@ def build_index(
         kind(factory)  # refused before any work
     with session(options.engine):
         return _build(manifest_path, out_dir, model, factory, label, options, geometry, weights, input_size,
-                      pooling, photometric, split, search_params, int8, rotations, overwrite, inputs)
+                      pooling, photometric, split, search_params, int8, rotations, overwrite, inputs, descriptor)
 
 
 def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: str, label: str,
            options: EmbedOptions, geometry: CameraGeometry | None, weights: str | None, input_size: int | None,
            pooling: str, photometric: str | None, split: str | None, search_params: str | None, int8: bool,
-           rotations: int | None, overwrite: bool, inputs: list[Any]) -> PlaceIndex:
+           rotations: int | None, overwrite: bool, inputs: list[Any], descriptor: str | None = None) -> PlaceIndex:
     if input_size is not None and not 32 <= input_size <= MAX_SIZE:
         raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
     manifest, label = _references(manifest_path, split, label, options.skip_bad)
-    loaded = load_model(model, weights=weights, input_size=input_size, pooling=pooling, photometric=photometric)
+    loaded = load_model(model, weights=weights, input_size=input_size, pooling=pooling, photometric=photometric,
+                        descriptor=descriptor)
     geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
     if rotations is not None and not 1 <= rotations <= MAX_ROTATIONS:
         raise OptionError(f"--rotations must lie in [1, {MAX_ROTATIONS}] (each is a forward pass per query), "
@@ -413,11 +417,13 @@ def index_summary(index: PlaceIndex, directory: str | Path) -> dict[str, object]
         "model": m.get("model", {}).get("spec"), "digest": str(m.get("model", {}).get("digest"))[:12],
         "input_size": m.get("model", {}).get("config", {}).get("input_size"),
         "pooling": m.get("model", {}).get("config", {}).get("pooling"),
+        "descriptor": descriptor_text(m.get("model", {}).get("config", {})),
         "photometric": m.get("model", {}).get("config", {}).get("photometric", "model"),
         "projection": _projection(m.get("model", {}).get("config", {})),
         "label": m.get("label"), "places": len(set(labels.tolist())),
         "created": m.get("created"), "placerec_version": m.get("placerec_version"),
         "geometry": m.get("geometry"),
+        "yaw": CameraGeometry.from_dict(m["geometry"]).yaw if isinstance(m.get("geometry"), dict) else None,
         "rotations": m.get("rotations", 1),  # yaw search of every query (1 for indexes built before it)
         "search_params": (m.get("search") or {}).get("search_params", ""),
         "recall_at_10_vs_flat": (m.get("search") or {}).get("recall_at_10_vs_flat", 1.0),

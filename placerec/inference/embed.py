@@ -341,6 +341,7 @@ def write_features(
     pooling: str = "gem",
     split: str | None = None,
     photometric: str | None = None,
+    descriptor: str | None = None,
 ) -> EmbedResult:
     """``placerec embed``: embed a manifest into the features folder ``out`` (created, or appended to).
 
@@ -360,12 +361,12 @@ def write_features(
 
     with session(options.engine):  # Ray reached (or refused) before anything is written
         return _write_features(manifest_path, out, model, options, geometry, weights, input_size, pooling, split,
-                               photometric)
+                               photometric, descriptor)
 
 
 def _write_features(manifest_path: str | Path, out: str | Path, model: str, options: EmbedOptions,
                     geometry: CameraGeometry | None, weights: str | None, input_size: int | None, pooling: str,
-                    split: str | None, photometric: str | None) -> EmbedResult:
+                    split: str | None, photometric: str | None, descriptor: str | None = None) -> EmbedResult:
     from placerec.data.manifest import read_manifest
     from placerec.data.omni import MAX_SIZE
     from placerec.index.store import STAGE_META, is_index_dir
@@ -384,7 +385,8 @@ def _write_features(manifest_path: str | Path, out: str | Path, model: str, opti
         else:
             geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
     else:
-        loaded = load_model(model, weights=weights, pooling=pooling, input_size=input_size, photometric=photometric)
+        loaded = load_model(model, weights=weights, pooling=pooling, input_size=input_size, photometric=photometric,
+                            descriptor=descriptor)
         geo = resolve_geometry(manifest, geometry, skip_bad=options.skip_bad)
     return embed(loaded, manifest.files, geo, replace(options, features=Path(out)), where=manifest.where,
                  desc="embedding")

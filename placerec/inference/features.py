@@ -44,7 +44,7 @@ from placerec.core.errors import PlacerecError
 from placerec.core.io import atomic_path, write_json
 from placerec.core.outputs import claim, folder
 from placerec.data.omni import CameraGeometry
-from placerec.models.embedder import LoadedModel, model_record
+from placerec.models.embedder import LoadedModel, descriptor_text, model_record
 
 log = logging.getLogger(__name__)
 
@@ -165,8 +165,8 @@ class FeatureStore:
         if h["digest"] != spec.digest:
             theirs = (h.get("model") or {}).get("spec", "?")
             a, b = (h.get("model") or {}).get("config") or {}, spec.model.get("config") or {}
-            diff = [f"{k} {a.get(k)} vs {b.get(k)}" for k in ("backbone", "init", "input_size", "pooling", "proj_dim")
-                    if a.get(k) != b.get(k)]
+            diff = [f"{k} {a.get(k)} vs {b.get(k)}" for k in ("backbone", "init", "input_size", "pooling", "stage",
+                                                             "regions", "proj_dim") if a.get(k) != b.get(k)]
             raise PlacerecError(
                 f"{self.path}: made by the embedder {theirs} (digest {str(h['digest'])[:12]}), not "
                 f"{spec.model.get('spec')} (digest {spec.digest[:12]})"
@@ -313,8 +313,8 @@ def _lock(path: Path) -> Any:
 
 
 def embedder_of(path: str | Path) -> dict[str, Any]:
-    """``build_index`` keywords (model, weights, input_size, pooling, photometric) that rebuild the embedder a
-    features folder was made with, so ``index build --features F`` needs no ``--model``."""
+    """``build_index`` keywords (model, weights, input_size, pooling, photometric, descriptor) that rebuild the
+    embedder a features folder was made with, so ``index build --features F`` needs no ``--model``."""
     from placerec.models.registry import BACKBONES
 
     rec = _read_header(Path(path)).get("model") or {}
@@ -326,7 +326,7 @@ def embedder_of(path: str | Path) -> dict[str, Any]:
     init = str(cfg.get("init", "random"))
     return {"model": source, "weights": init[len("file:"):] if init.startswith("file:") else init,
             "input_size": cfg.get("input_size"), "pooling": cfg.get("pooling", "gem"),
-            "photometric": cfg.get("photometric", "model")}
+            "photometric": cfg.get("photometric", "model"), "descriptor": descriptor_text(cfg)}
 
 
 def _read_header(path: Path) -> dict[str, Any]:

@@ -75,7 +75,11 @@ class MBConvBlock(nn.Module):
 
 
 class EfficientNetLite(Backbone):
-    """EfficientNet-Lite0. ``forward_features``: ``[B, 3, H, W] -> [B, 1280, H/32, W/32]``."""
+    """EfficientNet-Lite0. ``forward_features``: ``[B, 3, H, W] -> [B, 1280, H/32, W/32]`` (stage ``mb5``:
+    ``[B, 112, H/16, W/16]``, the output of its fifth MBConv stage, before any activation)."""
+
+    stage_names = ("stem", "mb1", "mb2", "mb3", "mb4", "mb5", "mb6", "mb7", "head")
+    stage_widths = (32, *(out for *_, out in LITE0_STAGES), 1280)
 
     def __init__(self, num_classes: int = 1000, dropout: float = 0.2) -> None:
         super().__init__()
@@ -104,11 +108,18 @@ class EfficientNetLite(Backbone):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
 
-    def forward_features(self, x: torch.Tensor) -> torch.Tensor:
+    def forward_stages(self, x: torch.Tensor, stages: tuple[str, ...]) -> list[torch.Tensor]:
+        want = [self.stage_index(s) for s in stages]
         x = self.act(self._bn0(self._conv_stem(x)))
-        for block in self._blocks:
-            x = block(x)
-        return self.act(self._bn1(self._conv_head(x)))
+        out = {0: x}
+        first = 0
+        for k, (repeats, *_) in enumerate(LITE0_STAGES[:max(want)], start=1):  # stages mb1..mb<deepest>
+            for block in self._blocks[first:first + repeats]:
+                x = block(x)
+            out[k], first = x, first + repeats
+        if max(want) == len(self.stage_names) - 1:
+            out[max(want)] = self.act(self._bn1(self._conv_head(x)))
+        return [out[i] for i in want]
 
     def forward_head(self, x: torch.Tensor) -> torch.Tensor:
         """ImageNet classifier on features: ``[B, 1280, h, w] -> [B, 1000]`` logits."""

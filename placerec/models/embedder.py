@@ -27,7 +27,7 @@ from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.photometric import DEFAULT as photometric_default
 from placerec.data.photometric import canonical as canonical_photometric
 from placerec.models.base import Backbone
-from placerec.models.pooling import POOLINGS
+from placerec.models.pooling import POOLINGS, canonical_regions, parse_regions, pool_regions
 from placerec.models.registry import BACKBONES, backbone_spec, create_backbone, load_strict
 
 CHECKPOINT_FORMAT = "placerec.checkpoint"
@@ -41,7 +41,13 @@ class EmbedderConfig:
     Attributes:
         backbone: registry name (``resnet18``, ``efficientnet_lite0``).
         init: where the weights came from (``random``, ``imagenet``, a file, a checkpoint).
-        pooling: ``gem`` or ``avg``.
+        pooling: ``gem`` or ``avg``: how each region of the feature map is pooled.
+        stage: which backbone stage(s) the descriptor reads, ``+`` between several (``""``: the last; e.g.
+            ``mb5+mb6`` of EfficientNet-Lite0, ``layer3+layer4`` of ResNet18: mid-level features keep more
+            of the scene's layout and survive changes of light and season better, Suenderhauf et al. IROS
+            2015; the deeper stage keeps what survives a change of viewpoint).
+        regions: ``""`` (global pooling) or ``"RxC"``: pooled over a grid of R x C regions, each
+            L2-normalised, side by side (:class:`~placerec.models.pooling.RegionPool`).
         proj_dim: output dimension of a linear projection, or None for the backbone's width.
         input_size: side of the square network input, pixels.
         mean, std: RGB input normalisation on the 0..1 scale.
@@ -63,10 +69,21 @@ class EmbedderConfig:
     seed: int = 0
     prenorm: bool = False
     photometric: str = photometric_default
+    stage: str = ""
+    regions: str = ""
 
     def __post_init__(self) -> None:
         """Unset (0 / empty) ``input_size``, ``mean``, ``std``: the backbone's registry spec decides."""
         object.__setattr__(self, "photometric", canonical_photometric(self.photometric))
+        object.__setattr__(self, "regions", canonical_regions(self.regions))
+        names = backbone_spec(self.backbone).stage_names
+        parts = [names[-1] if s in ("", "last") else s for s in self.stage.split("+")] if self.stage else [names[-1]]
+        bad = [s for s in parts if s not in names]
+        if bad or len(set(parts)) < len(parts):
+            raise OptionError(f"bad stage {self.stage!r} of {self.backbone}: name each once, '+' between them, from "
+                              f"its stages, input first: {', '.join(names)}")
+        parts.sort(key=names.index)  # one spelling for each set of stages; the last alone is the default ""
+        object.__setattr__(self, "stage", "" if parts == [names[-1]] else "+".join(parts))
         if not (self.input_size and self.mean and self.std):
             spec = backbone_spec(self.backbone)
             object.__setattr__(self, "input_size", self.input_size or spec.input_size)
@@ -93,7 +110,9 @@ class Embedder(nn.Module):
         self.backbone: Backbone = backbone if backbone is not None else create_backbone(config.backbone, "random",
                                                                                config.seed)
         self.pool = POOLINGS[config.pooling]()
-        width = int(self.backbone.num_features)
+        self.grid = parse_regions(config.regions)
+        self.stages = tuple(config.stage.split("+"))
+        width = sum(int(self.backbone.width(s)) for s in self.stages) * self.grid[0] * self.grid[1]
         if config.proj_dim:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(config.seed + 1)
@@ -104,8 +123,13 @@ class Embedder(nn.Module):
         self.feature_dim = width
 
     def pooled(self, x: torch.Tensor) -> torch.Tensor:
-        """Pooled backbone features before projection: ``[B, 3, S, S] -> [B, C]``."""
-        return self.pool(self.backbone.forward_features(x))
+        """Pooled backbone features before projection: ``[B, 3, S, S] -> [B, C]`` (C: the stages' channels
+        times the regions; several stages side by side, every region of each normalised, so each counts alike)."""
+        maps = self.backbone.forward_stages(x, self.stages)
+        if len(maps) == 1:
+            return pool_regions(self.pool, maps[0], *self.grid)
+        return torch.cat([F.normalize(pool_regions(self.pool, m, *self.grid), dim=1) if self.grid == (1, 1)
+                          else pool_regions(self.pool, m, *self.grid) for m in maps], dim=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         p = self.pooled(x)
@@ -123,6 +147,9 @@ def state_digest(config: EmbedderConfig, state: dict[str, torch.Tensor]) -> str:
         cfg.pop("prenorm", None)  # added later: digests of earlier embedders stay as they were
     if cfg.get("photometric") == photometric_default:
         cfg.pop("photometric", None)  # likewise
+    for later in ("stage", "regions"):  # added with issue #41: the last stage, pooled globally, as before
+        if not cfg.get(later):
+            cfg.pop(later, None)
     h.update(json.dumps(cfg, sort_keys=True).encode())
     for k in sorted(state):
         t = state[k].detach().cpu().contiguous()
@@ -162,6 +189,8 @@ def build_embedder(
     input_size: int | None = None,
     seed: int = 0,
     photometric: str = photometric_default,
+    stage: str = "",
+    regions: str = "",
 ) -> Embedder:
     """A fresh embedder from the registry.
 
@@ -169,6 +198,8 @@ def build_embedder(
         weights: ``random``, ``imagenet`` or a state-dict file; default ``imagenet`` where
             the weights are bundled (EfficientNet-Lite0), else ``random``.
         photometric: its input's brightness and contrast treatment (:mod:`placerec.data.photometric`).
+        stage, regions: the descriptor (:class:`EmbedderConfig`; default the last stage, pooled globally: what
+            training fine-tunes). :func:`load_model` gives a name the backbone's retrieval default.
     """
     spec = backbone_spec(name)
     if weights is None:
@@ -176,7 +207,8 @@ def build_embedder(
     backbone = create_backbone(name, weights, seed)
     init = weights if weights in ("random", "imagenet") else f"file:{Path(weights).resolve()}"
     cfg = EmbedderConfig(backbone=name, init=init, pooling=pooling, proj_dim=proj_dim,
-                         input_size=input_size or 0, seed=seed, photometric=photometric)
+                         input_size=input_size or 0, seed=seed, photometric=photometric,
+                         stage=stage, regions=regions)
     return Embedder(cfg, backbone)
 
 
@@ -226,14 +258,46 @@ def embedder_from_checkpoint(ckpt: dict[str, Any], source: str) -> Embedder:
     return emb
 
 
+def parse_descriptor(backbone: str, spec: str | None) -> tuple[str, str]:
+    """``--descriptor`` -> ``(stage, regions)`` of :class:`EmbedderConfig`. ``STAGE[+STAGE...][:REGIONS]``: stage
+    names (``last``: the backbone's last) and ``global`` or ``RxC``; ``global`` alone is ``last:global``, the
+    descriptor of placerec before issue #41. None: the backbone's retrieval default (``BackboneSpec.descriptor``)."""
+    spec_ = backbone_spec(backbone)
+    if spec is None:
+        return spec_.descriptor
+    stage, _, regions = spec.strip().lower().partition(":")
+    if stage == "global" and not regions:
+        stage, regions = "last", "global"
+    try:
+        cfg = EmbedderConfig(backbone=backbone, stage=stage, regions=regions or "global")
+    except OptionError as e:
+        raise OptionError(f"bad --descriptor {spec!r}: {str(e).split(': ', 1)[-1]}; use STAGE[+STAGE][:REGIONS], "
+                          f"REGIONS global or RxC (e.g. {':'.join(spec_.descriptor)})") from None
+    return cfg.stage, cfg.regions
+
+
+def describe_descriptor(config: EmbedderConfig) -> str:
+    """``STAGE:REGIONS`` of an embedder, as ``--descriptor`` takes it (``last:global``: the pre-#41 one)."""
+    return descriptor_text(asdict(config))
+
+
+def descriptor_text(config: dict[str, Any]) -> str:
+    """:func:`describe_descriptor` of a recorded embedder config (meta.json, a features header)."""
+    return f"{config.get('stage') or 'last'}:{config.get('regions') or 'global'}"
+
+
 def load_model(model: str, weights: str | None = None, pooling: str = "gem", proj_dim: int | None = None,
-               input_size: int | None = None, seed: int = 0, photometric: str | None = None) -> LoadedModel:
+               input_size: int | None = None, seed: int = 0, photometric: str | None = None,
+               descriptor: str | None = None) -> LoadedModel:
     """An embedder from a registry name or a checkpoint file, in eval mode, with its digest.
     ``photometric``: for a name, its input treatment (default ``model``); a checkpoint keeps its own
-    (another is refused: its weights learnt from inputs treated that way)."""
+    (another is refused: its weights learnt from inputs treated that way). ``descriptor``: for a name,
+    ``STAGE[:REGIONS]`` (:func:`parse_descriptor`; None: the backbone's retrieval default); a checkpoint
+    keeps the descriptor it was trained with (another is refused)."""
     if model in BACKBONES:
+        stage, regions = parse_descriptor(model, descriptor)
         emb = build_embedder(model, weights, pooling=pooling, proj_dim=proj_dim, input_size=input_size, seed=seed,
-                             photometric=photometric or photometric_default)
+                             photometric=photometric or photometric_default, stage=stage, regions=regions)
         ckpt = None
         rebuild = model
     else:
@@ -249,6 +313,11 @@ def load_model(model: str, weights: str | None = None, pooling: str = "gem", pro
         if photometric is not None and canonical_photometric(photometric) != emb.config.photometric:
             raise OptionError(f"--photometric {photometric}: {path} is a checkpoint trained on "
                               f"{emb.config.photometric!r} inputs, which it keeps; drop --photometric")
+        if descriptor is not None:
+            stage, regions = parse_descriptor(emb.config.backbone, descriptor)
+            if (stage, regions) != (emb.config.stage, emb.config.regions):
+                raise OptionError(f"--descriptor {descriptor}: {path} is a checkpoint trained with the descriptor "
+                                  f"{describe_descriptor(emb.config)}, which it keeps; drop --descriptor")
         rebuild = str(path.resolve())
     emb.eval()
     digest = state_digest(emb.config, emb.state_dict())
@@ -268,7 +337,8 @@ def load_recorded_model(record: dict[str, Any], source: str) -> LoadedModel:
         init = cfg.init
         weights = init[len("file:"):] if init.startswith("file:") else init
         model = load_model(rebuild, weights=weights, pooling=cfg.pooling, proj_dim=cfg.proj_dim,
-                           input_size=cfg.input_size, seed=cfg.seed, photometric=cfg.photometric)
+                           input_size=cfg.input_size, seed=cfg.seed, photometric=cfg.photometric,
+                           descriptor=describe_descriptor(cfg))
     else:
         model = load_model(rebuild)
     if model.digest != record["digest"]:

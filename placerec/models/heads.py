@@ -92,7 +92,7 @@ class PretextNet(nn.Module):
     def __init__(self, embedder: Embedder, n_patches: int, hidden: int = 512, grid: int = 3) -> None:
         super().__init__()
         self.embedder = embedder
-        self.head = PretextHead(embedder.feature_dim, n_patches, hidden, grid)
+        self.head = PretextHead(embedder.backbone.num_features, n_patches, hidden, grid)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.embedder.backbone.forward_features(x))

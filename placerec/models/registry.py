@@ -11,8 +11,8 @@ from torch import nn
 
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.models.base import Backbone
-from placerec.models.efficientnet_lite import efficientnet_lite0
-from placerec.models.resnet import resnet18
+from placerec.models.efficientnet_lite import EfficientNetLite, efficientnet_lite0
+from placerec.models.resnet import ResNet, resnet18
 
 
 @dataclass(frozen=True)
@@ -28,6 +28,10 @@ class BackboneSpec:
             an embedder built from the name; training and the demo choose smaller sides for CPUs).
         stages: parameter-name prefixes of each stage, input first (``train --init-stages K``
             takes the first K from the init and leaves the rest random).
+        stage_names: the names of those stages (the backbone's ``stage_names``; ``EmbedderConfig.stage``).
+        descriptor: ``(stage, regions)`` of the descriptor an embedder built from the name computes by
+            default (``index build --model NAME``): chosen by measurement on the real development suite
+            (docs/RESULTS.md §11).
     """
 
     build: Callable[[], Backbone]
@@ -36,6 +40,8 @@ class BackboneSpec:
     imagenet: Callable[[], str | None]
     input_size: int = 224
     stages: tuple[tuple[str, ...], ...] = ()
+    stage_names: tuple[str, ...] = ()
+    descriptor: tuple[str, str] = ("", "")
 
 
 def _lite0_weights() -> str:
@@ -69,10 +75,12 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 BACKBONES: dict[str, BackboneSpec] = {
     "resnet18": BackboneSpec(resnet18, IMAGENET_MEAN, IMAGENET_STD, lambda: None,
-                             stages=(("conv1.", "bn1."), ("layer1.",), ("layer2.",), ("layer3.",), ("layer4.",))),
+                             stages=(("conv1.", "bn1."), ("layer1.",), ("layer2.",), ("layer3.",), ("layer4.",)),
+                             stage_names=ResNet.stage_names, descriptor=("layer3+layer4", "3x3")),
     # Converted from the TensorFlow release, which feeds (x - 127) / 128.
     "efficientnet_lite0": BackboneSpec(efficientnet_lite0, (127 / 255,) * 3, (128 / 255,) * 3, _lite0_weights,
-                                       stages=_lite0_stages()),
+                                       stages=_lite0_stages(), stage_names=EfficientNetLite.stage_names,
+                                       descriptor=("mb5+mb6", "3x3")),
 }
 
 

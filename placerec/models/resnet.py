@@ -37,7 +37,11 @@ class BasicBlock(nn.Module):
 
 
 class ResNet(Backbone):
-    """ResNet with BasicBlocks. ``forward_features``: ``[B, 3, H, W] -> [B, 512, H/32, W/32]``."""
+    """ResNet with BasicBlocks. ``forward_features``: ``[B, 3, H, W] -> [B, 512, H/32, W/32]`` (``layer3``:
+    ``[B, 256, H/16, W/16]``)."""
+
+    stage_names = ("stem", "layer1", "layer2", "layer3", "layer4")
+    stage_widths = (64, 64, 128, 256, 512)
 
     def __init__(self, layers: tuple[int, int, int, int] = (2, 2, 2, 2), num_classes: int = 1000) -> None:
         super().__init__()
@@ -63,12 +67,13 @@ class ResNet(Backbone):
     def _stage(inplanes: int, planes: int, n: int, stride: int) -> nn.Sequential:
         return nn.Sequential(BasicBlock(inplanes, planes, stride), *[BasicBlock(planes, planes) for _ in range(n - 1)])
 
-    def forward_features(self, x: torch.Tensor) -> torch.Tensor:
+    def forward_stages(self, x: torch.Tensor, stages: tuple[str, ...]) -> list[torch.Tensor]:
+        want = [self.stage_index(s) for s in stages]
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
-        x = self.layer1(x)
-        x = self.layer2(x)
-        x = self.layer3(x)
-        return self.layer4(x)
+        out = {0: x}
+        for i, layer in enumerate((self.layer1, self.layer2, self.layer3, self.layer4)[:max(want)], start=1):
+            x = out[i] = layer(x)
+        return [out[i] for i in want]
 
     def forward_head(self, x: torch.Tensor) -> torch.Tensor:
         """ImageNet classifier on features: ``[B, 512, h, w] -> [B, 1000]`` logits."""

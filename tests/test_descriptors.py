@@ -1,0 +1,134 @@
+"""Descriptors that keep the layout (issue #41): backbone stages, regional pooling, the ``--descriptor`` spec,
+what an index records, and the camera's yaw."""
+
+import hashlib
+import json
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from placerec.core.errors import OptionError
+from placerec.models.embedder import (
+    EmbedderConfig,
+    describe_descriptor,
+    load_model,
+    parse_descriptor,
+    state_digest,
+)
+from placerec.models.pooling import AvgPool, GeM, pool_regions, region_weights
+from placerec.models.registry import BACKBONES, create_backbone
+
+
+@pytest.mark.parametrize("name", sorted(BACKBONES))
+def test_forward_stages_are_the_outputs_of_one_full_pass(name):
+    """Bug caught: a stage read from a pass that stopped one block early or late (the stage list and the
+    block list disagreeing), or the last stage no longer equal to forward_features."""
+    net = create_backbone(name, "random").eval()
+    x = torch.rand(2, 3, 64, 64)
+    with torch.inference_mode():
+        full = net.forward_features(x)
+        every = net.forward_stages(x, net.stage_names)
+        assert torch.equal(every[-1], full)
+        for stage, out, width in zip(net.stage_names, every, net.stage_widths):
+            assert out.shape[1] == width == net.width(stage)
+            assert torch.equal(net.forward_features(x, stage), out)
+        # a later stage is computed from the earlier one: the maps shrink or keep their size, never grow
+        assert all(a.shape[2] >= b.shape[2] for a, b in zip(every, every[1:]))
+
+
+def test_region_pooling_is_adaptive_pooling_per_region_each_normalised():
+    """Bug caught: regions in another order than row-major, a region left out where the map does not divide,
+    or the regions not normalised one by one (one bright region would outvote the rest)."""
+    x = torch.rand(2, 5, 14, 14)
+    got = pool_regions(AvgPool(), x, 3, 3).reshape(2, 9, 5)
+    want = F.adaptive_avg_pool2d(x, (3, 3)).flatten(2).transpose(1, 2)
+    assert torch.allclose(got, F.normalize(want, dim=2), atol=1e-6)
+    gem = GeM()
+    want = F.adaptive_avg_pool2d(x.pow(3), (2, 4)).pow(1 / 3).flatten(2).transpose(1, 2)
+    assert torch.allclose(pool_regions(gem, x, 2, 4).reshape(2, 8, 5), F.normalize(want, dim=2), atol=1e-5)
+    w = region_weights(4, 4, 3, 3)  # overlapping bins where 4 does not divide by 3
+    assert np.allclose(w.sum(1), 1) and (w.sum(0) > 0).all()
+    assert torch.equal(pool_regions(gem, x, 1, 1), gem(x))  # one region: the global pooling itself
+
+
+def test_descriptor_spec_names_stages_and_regions_and_refuses_what_a_backbone_lacks():
+    """Bug caught: a spelling of the same descriptor (order of stages, 'last', the last stage's name) giving
+    another config (and so another digest); a stage of another backbone accepted."""
+    assert parse_descriptor("efficientnet_lite0", None) == BACKBONES["efficientnet_lite0"].descriptor
+    assert parse_descriptor("efficientnet_lite0", "global") == ("", "")
+    assert parse_descriptor("efficientnet_lite0", "head:global") == ("", "")
+    assert parse_descriptor("efficientnet_lite0", "mb6+mb5:3x3") == ("mb5+mb6", "3x3")
+    assert parse_descriptor("resnet18", "last:1x1") == ("", "")
+    assert parse_descriptor("resnet18", "layer3") == ("layer3", "")
+    for bad in ("layer3:3x3", "mb5+mb5", "mb5:3x", "mb5:9x9", "mb5:0x2"):
+        with pytest.raises(OptionError, match="--descriptor"):
+            parse_descriptor("efficientnet_lite0", bad)
+
+
+def test_the_pre_descriptor_digest_is_unchanged():
+    """Bug caught: the new config fields entering the digest of a global descriptor, so that every index built
+    before them is refused as 'built by another embedder'."""
+    m = load_model("resnet18", weights="random", input_size=64, descriptor="global")
+    cfg = asdict(m.config)
+    for k in ("init", "prenorm", "photometric", "stage", "regions"):
+        cfg.pop(k)
+    h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
+    state = m.embedder.state_dict()
+    for k in sorted(state):
+        t = state[k].detach().cpu().contiguous()
+        h.update(k.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    assert m.digest == h.hexdigest()
+    assert state_digest(EmbedderConfig(**{**asdict(m.config), "regions": "3x3"}), state) != m.digest
+
+
+@pytest.mark.parametrize("name", sorted(BACKBONES))
+def test_default_descriptor_concatenates_its_stages_regions(name):
+    """Bug caught: the stages of the default descriptor not both read (the dimension of one stage), a stage's
+    regions weighted unlike the other's, or the descriptor not unit length."""
+    m = load_model(name, weights="random", input_size=64)
+    stages, regions = BACKBONES[name].descriptor
+    rows, cols = (int(v) for v in regions.split("x"))
+    net = m.embedder.backbone
+    assert m.embedder.dim == sum(net.width(s) for s in stages.split("+")) * rows * cols
+    x = torch.rand(3, 3, 64, 64)
+    with torch.inference_mode():
+        y = m.embedder(x)
+    assert torch.allclose(y.norm(dim=1), torch.ones(3), atol=1e-5)
+    per_region = y.reshape(3, -1)
+    first = net.width(stages.split("+")[0]) * rows * cols
+    # every region of every stage has norm 1 before the final normalisation: each part weighs alike
+    assert torch.allclose(per_region[:, :first].norm(dim=1), per_region[:, first:].norm(dim=1), rtol=1e-4)
+    assert describe_descriptor(m.config) == f"{stages}:{regions}"
+
+
+def test_a_regional_descriptor_exports_to_onnx_after_running_in_inference_mode(tmp_path):
+    """Bug caught (found by the descriptor benchmark): the regions' weights cached as a tensor made under
+    torch.inference_mode, which ONNX tracing then refused ('Inference tensors cannot be saved for backward'),
+    so every index silently fell back to torch (2x slower queries)."""
+    from placerec.inference.onnx_backend import available, check_parity, export_onnx
+
+    if not available():
+        pytest.skip("onnxruntime not installed")
+    m = load_model("efficientnet_lite0", weights="random", input_size=64)
+    with torch.inference_mode():
+        m.embedder(torch.rand(1, 3, 64, 64))
+    export_onnx(m, tmp_path / "m.onnx")
+    assert check_parity(m, tmp_path / "m.onnx") < 1e-3
+
+
+def test_a_checkpoint_keeps_its_descriptor(tmp_path):
+    """Bug caught: --descriptor silently ignored for a checkpoint (its trained global descriptor used while the
+    user believes the grid is), or applied to weights trained for another one."""
+    from placerec.models.embedder import save_checkpoint
+
+    m = load_model("resnet18", weights="random", input_size=64, descriptor="global")
+    ck = save_checkpoint(tmp_path / "m.pt", m.embedder)
+    assert describe_descriptor(load_model(str(ck)).config) == "last:global"
+    assert load_model(str(ck), descriptor="last:global").digest == m.digest
+    with pytest.raises(OptionError, match="keeps; drop --descriptor"):
+        load_model(str(ck), descriptor="layer3:3x3")
