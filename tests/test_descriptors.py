@@ -132,3 +132,43 @@ def test_a_checkpoint_keeps_its_descriptor(tmp_path):
     assert load_model(str(ck), descriptor="last:global").digest == m.digest
     with pytest.raises(OptionError, match="keeps; drop --descriptor"):
         load_model(str(ck), descriptor="layer3:3x3")
+
+
+def test_yaw_views_run_one_view_at_a_time_in_view_order():
+    """Bug caught (issue #42, memory): every view of a batch sent to the network in one call, which held
+    rotations x the batch's activations (evaluate peaked at 4.6 GB where index build took 1.2), or the views
+    of an image put side by side in another order than view 0 first."""
+    from placerec.data.omni import CameraGeometry
+    from placerec.inference.views import embed_views, rotated_views
+
+    geo = CameraGeometry(cx=15.5, cy=15.5, r_outer=16.0, width=32, height=32)
+    batch = torch.rand(5, 3, 32, 32)
+    sizes = []
+
+    def run(x):
+        sizes.append(len(x))
+        return x.mean((2, 3)).numpy()
+
+    out = embed_views(run, batch, 4, geo)
+    assert sizes == [5, 5, 5, 5] and out.shape == (5, 12)
+    want = np.concatenate([v.mean((2, 3)).numpy() for v in rotated_views(batch, 4, geo)], axis=1)  # [B, 4 * 3]
+    assert np.allclose(out, want.reshape(5, 4, 3).reshape(5, 12))
+    assert np.allclose(out[:, :3], batch.mean((2, 3)).numpy())  # view 0 is the image as it is
+
+
+def test_onnx_sessions_are_kept_for_the_most_recent_models_only(tmp_path):
+    """Bug caught (issue #42, memory): one ONNX Runtime session (and its arena of activations) kept for every
+    model a process ever ran: evaluate --compare over 8 variants was killed at 23 GB."""
+    from placerec.inference import onnx_backend
+
+    if not onnx_backend.available():
+        pytest.skip("onnxruntime not installed")
+    onnx_backend._sessions.clear()
+    models = [load_model("resnet18", weights="random", input_size=32, seed=s, descriptor="global") for s in range(3)]
+    for m in models:
+        onnx_backend.ort_session(m, tmp_path)
+    kept = {k[0] for k in onnx_backend._sessions}
+    assert kept == {models[1].digest, models[2].digest}
+    onnx_backend.ort_session(models[1], tmp_path)  # used again: the most recent, so model 2 is the next to go
+    onnx_backend.ort_session(models[0], tmp_path)
+    assert {k[0] for k in onnx_backend._sessions} == {models[0].digest, models[1].digest}

@@ -27,7 +27,8 @@ from placerec.models.embedder import LoadedModel
 log = logging.getLogger(__name__)
 
 OPSET = 17
-_sessions: dict[tuple[str, int], Any] = {}
+_sessions: dict[tuple[str, int], Any] = {}  # the most recent sessions, oldest first
+MAX_SESSIONS = 2  # each holds its arena of activations: one per model ever run kept them all (evaluate --compare)
 
 
 def available() -> bool:
@@ -90,6 +91,7 @@ def ort_session(model: LoadedModel, cache_dir: Path | None, threads: int | None 
 
     key = (model.digest, model.config.input_size)
     if key in _sessions:
+        _sessions[key] = _sessions.pop(key)  # the most recent last
         return _sessions[key]
     folder = (cache_dir or Path(os.environ.get("TMPDIR", "/tmp")) / "placerec-onnx") / "onnx"
     folder.mkdir(parents=True, exist_ok=True)
@@ -112,6 +114,8 @@ def ort_session(model: LoadedModel, cache_dir: Path | None, threads: int | None 
         if problem:
             raise RuntimeError(f"fresh ONNX export {problem}")
     _sessions[key] = sess
+    while len(_sessions) > MAX_SESSIONS:
+        del _sessions[next(iter(_sessions))]
     return sess
 
 

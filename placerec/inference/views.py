@@ -49,6 +49,7 @@ def embed_views(run: Any, batch: torch.Tensor, rotations: int, geometry: CameraG
     the outputs of the R yaw-turned views of each image side by side, view 0 first."""
     if rotations == 1:
         return run(batch)
-    views = torch.cat(rotated_views(batch, rotations, geometry))  # view-major: row r * B + i
-    out = run(views)
-    return out.reshape(rotations, len(batch), -1).transpose(1, 0, 2).reshape(len(batch), -1)
+    # one view at a time: the network never sees more than the batch at once (all views in one call held
+    # rotations x the batch's activations, 4.6 GB of an evaluate's peak against 1.2 GB for the index build)
+    out = np.stack([run(v) for v in rotated_views(batch, rotations, geometry)])  # [R, B, D]
+    return out.transpose(1, 0, 2).reshape(len(batch), -1)
