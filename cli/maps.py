@@ -81,7 +81,9 @@ def index_build(
                        "index) only if recall@1 on 512 other references stays within 0.5 points of fp32.")] = False,
     rotations: Annotated[Optional[int], typer.Option(
         min=1, max=36, help="Yaw rotations each query is matched at (kept in meta.json): default 4 (quarter "
-                            "turns: a robot passes a place driving either way), 1 for a perspective camera.")] = None,
+                            "turns: a robot passes a place driving either way), 1 for a camera that does not turn "
+                            "(yaw none: perspective, a frame lens taken to look forward; camera.json's yaw "
+                            "overrides it).")] = None,
 ) -> None:
     """Embed every image of MANIFEST and write an index directory (--factory auto: Flat below 100k
     references, HNSW32 above). Approximate indexes get their search parameter tuned to 95% recall@10

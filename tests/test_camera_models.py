@@ -317,7 +317,7 @@ def test_the_yaw_follows_the_camera_and_camera_json_overrides_it(tmp_path: Path)
     assert up.yaw == "rotate" and up.to_dict()["yaw"] == "rotate" and "yaw" not in frame.to_dict()
     assert CameraGeometry.from_dict(up.to_dict()) == up
     assert CameraGeometry.from_dict({**frame.to_dict(), "yaw": "none"}).to_dict() == frame.to_dict()  # the default
-    with pytest.raises(PlacerecError, match="does not fit a circle camera"):
+    with pytest.raises(PlacerecError, match="does not fit the circle model"):
         CameraGeometry(cx=50, cy=50, r_outer=50, turn="shift")
     with pytest.raises(ValueError, match="yaw"):
         CameraGeometry.from_dict({**frame.to_dict(), "yaw": "sideways"})
@@ -364,7 +364,49 @@ def test_perspective_frames_of_several_sizes_index_together(tmp_path: Path) -> N
     from placerec.inference.options import EmbedOptions
 
     cat = cv2.imread(str(DATA / "chelsea.jpg"))
-    man = _manifest(tmp_path, [cat, cv2.resize(cat, (300, 200)), cv2.resize(cat, (451, 300))[:, ::-1]])
+    man = _manifest(tmp_path, [cat, cv2.resize(cat, (300, 200)), cv2.resize(cat, (451, 300))[:, ::-1], cat[:60]])
     idx = build_index(man, tmp_path / "idx", model="resnet18", weights="random", input_size=32,
                       options=EmbedOptions(workers=0, cache_dir=None))
-    assert len(idx) == 3 and idx.meta["geometry"]["model"] == "perspective"
+    assert len(idx) == 4 and idx.meta["geometry"]["model"] == "perspective"
+    # a new user's find: a frame shorter than the probed ones was refused as a circle whose centre lay outside it
+    from placerec.inference.query import IndexLocalizer
+
+    cv2.imwrite(str(tmp_path / "short.jpg"), cat[100:140])
+    answer = IndexLocalizer(tmp_path / "idx", k=1, options=EmbedOptions(workers=0)).query([tmp_path / "short.jpg"])
+    assert answer[0].answer.label is not None
+
+
+def test_a_camera_json_of_a_model_and_a_yaw_alone_is_measured_and_keeps_the_yaw(tmp_path: Path) -> None:
+    """Bug caught (a new user's pass): camera.json {"model": "frame", "yaw": "rotate"} refused with Python's
+    'missing 3 required positional arguments', a bad yaw refused without naming camera.json."""
+    img = cv2.imread(str(DATA / "frame_fau.jpg"))
+    man = _manifest(tmp_path, [img, np.roll(img, 9, axis=1)])
+    (tmp_path / "camera.json").write_text(json.dumps({"model": "frame", "yaw": "rotate"}))
+    geo = resolve_geometry(read_manifest(man))
+    assert geo.model == "frame" and geo.yaw == "rotate" and abs(geo.r_outer - 272) < 15
+    (tmp_path / "camera.json").write_text(json.dumps({"model": "frame", "yaw": "shift"}))
+    with pytest.raises(PlacerecError, match=r"camera.json: not a valid camera.json \(yaw 'shift' does not fit"):
+        resolve_geometry(read_manifest(man))
+
+
+def test_queries_from_a_camera_that_does_not_turn_are_matched_once_on_an_index_that_turns(tmp_path: Path) -> None:
+    """Bug caught (a new user's pass): an index built with yaw rotate, evaluated on queries whose camera.json
+    says yaw none, refused with '--rotations 4: this camera does not turn' (an option never given)."""
+    from placerec.evaluation.evaluate import evaluate_index
+    from placerec.inference.build import build_index
+    from placerec.inference.options import EmbedOptions
+
+    img = cv2.imread(str(DATA / "fisheye_fau.jpg"))
+    refs = tmp_path / "refs"
+    refs.mkdir()
+    man = _manifest(refs, [rotate_about_centre(img, 30.0 * i) for i in range(3)])
+    (refs / "camera.json").write_text(json.dumps(detect_camera(img)[0].to_dict()))  # a circle: it turns
+    opts = EmbedOptions(workers=0, cache_dir=None)
+    idx = build_index(man, tmp_path / "idx", model="resnet18", weights="random", input_size=32, options=opts)
+    assert idx.meta["rotations"] == 4
+    qdir = tmp_path / "q"
+    qdir.mkdir()
+    qman = _manifest(qdir, [rotate_about_centre(img, 30.0)])
+    (qdir / "camera.json").write_text(json.dumps({**idx.meta["geometry"], "yaw": "none"}))
+    rep = evaluate_index(tmp_path / "idx", qman, options=opts, latency_samples=0)
+    assert rep["config"]["rotations"] == 1 and rep["queries"] == 1

@@ -62,8 +62,8 @@ def test_descriptor_spec_names_stages_and_regions_and_refuses_what_a_backbone_la
     assert parse_descriptor("efficientnet_lite0", "head:global") == ("", "")
     assert parse_descriptor("efficientnet_lite0", "mb6+mb5:3x3") == ("mb5+mb6", "3x3")
     assert parse_descriptor("resnet18", "last:1x1") == ("", "")
-    assert parse_descriptor("resnet18", "layer3") == ("layer3", "")
-    for bad in ("layer3:3x3", "mb5+mb5", "mb5:3x", "mb5:9x9", "mb5:0x2"):
+    assert parse_descriptor("resnet18", "layer3:global") == ("layer3", "")
+    for bad in ("layer3:3x3", "mb5+mb5:3x3", "mb5:3x", "mb5:9x9", "mb5:0x2", "", ":3x3", "mb5+mb6", "mb5+:3x3"):
         with pytest.raises(OptionError, match="--descriptor"):
             parse_descriptor("efficientnet_lite0", bad)
 

@@ -38,14 +38,15 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
     detects the rest. An unreadable image, or one whose circle cannot be found, stops with an error
     naming it, or with ``skip_bad`` is skipped with a warning.
     """
-    forced = None
-    if isinstance(explicit, ModelOnly):
-        forced, explicit = explicit.model, None
-    if explicit is not None:
-        return _fit_to_frame(explicit, manifest)
+    forced, turn = None, ""
     cam = camera_json(manifest)
-    if cam.is_file() and forced is None:
-        return load_camera_json(cam)
+    from_json = explicit is None and cam.is_file()
+    if from_json:
+        explicit = load_camera_json(cam)  # a model (and yaw) alone is measured like --geometry MODEL
+    if isinstance(explicit, ModelOnly):
+        forced, turn, explicit = explicit.model, explicit.turn, None
+    if explicit is not None:
+        return explicit if from_json else _fit_to_frame(explicit, manifest)
     n = len(manifest)
     order = list(dict.fromkeys(np.linspace(0, n - 1, min(n, 4 * n_probe)).round().astype(int).tolist()))
     order = order[::4] + [i for i in order if i not in order[::4]]  # spread first, then fill in
@@ -93,6 +94,8 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
     if forced == "catadioptric" and geo.r_inner <= 0:
         log.warning("--geometry catadioptric: no camera reflection (dark centre) found on these images; the inner "
                     "radius is 0 (give it: --geometry catadioptric:cx,cy,r_outer,r_inner)")
+    if turn:
+        geo = replace(geo, turn=turn)  # checked against the model when camera.json was read
     log.info("camera: %s, %s on %d of %d image(s) (%s; %s)%s%s", geo.describe(),
              "measured" if forced else "detected", votes, len(same), reasons[picked[0]], geo.yaw_reason(),
              f"; the others looked like {', '.join(sorted(set(models) - {model}))}" if len(models) > 1 else "",

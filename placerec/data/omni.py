@@ -79,8 +79,8 @@ class CameraGeometry:
         allowed = {"circle": ("rotate", "none"), "catadioptric": ("rotate", "none"), "frame": ("rotate", "none"),
                    "equirect": ("shift", "none"), "perspective": ("none",)}[self.model]
         if self.turn and self.turn not in allowed:
-            raise PlacerecError(f"camera geometry: yaw {self.turn!r} does not fit a {self.model} camera; use "
-                                f"{' or '.join(allowed)}")
+            raise PlacerecError(f"camera geometry: yaw {self.turn!r} does not fit the {self.model} model (its yaw is "
+                                f"{' or '.join(allowed)})")
         if self.turn == MODEL_YAW[self.model]:
             object.__setattr__(self, "turn", "")  # the model's own: one way to record it
         vals = (self.cx, self.cy, self.r_outer, self.r_inner)
@@ -209,20 +209,29 @@ class CameraGeometry:
 
 
 class ModelOnly(CameraGeometry):
-    """``--geometry MODEL`` without numbers: which camera model to use; the circle (where the model
-    has one) is detected, the frame size read from the images."""
+    """``--geometry MODEL`` (or a ``camera.json`` of a model and maybe a ``yaw`` alone) without numbers: which
+    camera model to use; the circle (where the model has one) is detected, the frame size read from the images."""
 
-    def __init__(self, model: str) -> None:
-        super().__init__(cx=0.0, cy=0.0, r_outer=1.0, model=model)
+    def __init__(self, model: str, turn: str = "") -> None:
+        super().__init__(cx=0.0, cy=0.0, r_outer=1.0, model=model, turn=turn)
 
 
 def load_camera_json(path: str | Path) -> CameraGeometry:
-    """Read a ``camera.json`` (as written by ``placerec synth``)."""
+    """Read a ``camera.json`` (as written by ``placerec synth``). One that gives only a ``model`` (and maybe a
+    ``yaw``) is a :class:`ModelOnly`: the rest is measured on the images."""
     path = Path(path)
     try:
-        return CameraGeometry.from_dict(json.loads(path.read_text()))
-    except (OSError, ValueError, TypeError) as e:
-        raise PlacerecError(f"{path}: not a valid camera.json ({e}); rewrite it or pass --geometry") from None
+        d = json.loads(path.read_text())
+        if isinstance(d, dict) and not {"cx", "cy", "r_outer"} & set(d) and isinstance(d.get("model"), str):
+            model = LEGACY_MODELS.get(d["model"], d["model"])
+            turn = d.get("yaw", "")
+            if turn not in ("", *YAW_KINDS):
+                raise ValueError(f"yaw is {turn!r}, not one of {', '.join(YAW_KINDS)}")
+            return ModelOnly(model, turn)
+        return CameraGeometry.from_dict(d)
+    except (OSError, ValueError, TypeError, PlacerecError) as e:
+        why = str(e).split("camera geometry: ", 1)[-1]
+        raise PlacerecError(f"{path}: not a valid camera.json ({why}); rewrite it or pass --geometry") from None
 
 
 # ----------------------------------------------------------------------------- loading
@@ -666,6 +675,8 @@ def read_frame(path: str | Path, geometry: CameraGeometry, out_size: int) -> tup
             )
     geo = geometry.scaled(1.0 / f) if f > 1 else geometry
     h, w = img.shape[:2]
+    if geometry.model in ("equirect", "perspective"):  # the whole frame, whatever its size: no circle to fit
+        return img, replace(CameraGeometry.whole_frame(geometry.model, w, h), turn=geometry.turn)
     why = ("its centre lies outside the image" if not (0 <= geo.cx < w and 0 <= geo.cy < h) else
            "its radius is more than twice the image's larger side" if geo.r_outer > 2 * max(w, h) else None)
     if why:

@@ -148,9 +148,14 @@ def _variants(choices: dict[str, list[str]], base: dict[str, str], recorded: Any
     variants = []
     for combo in itertools.product(*(choices[k_] for k_ in keys)):
         settings = {**base, **dict(zip(keys, combo))}
+        model = settings["model"]
+        if model in BACKBONES:  # one spelling of each descriptor (global is last:global), refused before any work
+            from placerec.models.embedder import EmbedderConfig, describe_descriptor, parse_descriptor
+
+            stage, regions = parse_descriptor(model, settings["descriptor"])
+            settings["descriptor"] = describe_descriptor(EmbedderConfig(backbone=model, stage=stage, regions=regions))
         if settings == base:
             continue
-        model = settings["model"]
         if model not in BACKBONES and not Path(model).is_file():
             raise OptionError(f"--compare model={model}: neither a backbone ({', '.join(BACKBONES)}) nor a checkpoint "
                               "file")
@@ -158,10 +163,6 @@ def _variants(choices: dict[str, list[str]], base: dict[str, str], recorded: Any
                                           for k_ in ("pooling", "descriptor", "photometric", "size")):
             raise OptionError(f"--compare: {model} is a checkpoint; its pooling, descriptor, photometric and input "
                               "size are fixed (compare them on a backbone name, e.g. model=efficientnet_lite0)")
-        if model in BACKBONES:
-            from placerec.models.embedder import parse_descriptor
-
-            parse_descriptor(model, settings["descriptor"])  # a stage the backbone has, refused before any work
         geo = _geometry(settings["geometry"], recorded)
         if recorded.width and not isinstance(geo, ModelOnly) and not (
                 0 <= geo.cx < recorded.width and 0 <= geo.cy < recorded.height):

@@ -23,7 +23,7 @@ from placerec.data.manifest import Manifest, read_manifest
 from placerec.data.omni import CameraGeometry, ModelOnly
 from placerec.evaluation.report import Scored, claim_report, write_report
 from placerec.evaluation.viewer import ViewerTarget, open_viewer, record_queries
-from placerec.inference.localizer import STAGES, Localizer, QueryResult
+from placerec.inference.localizer import STAGES, Localizer, QueryResult, usable_rotations
 from placerec.inference.options import EmbedOptions
 from placerec.inference.vote import Answer
 
@@ -185,6 +185,7 @@ def evaluate_index(
     positives = positives or "cell"
     if (geometry is None and camera_json(manifest).is_file()) or isinstance(geometry, ModelOnly):
         loc.geometry = resolve_geometry(manifest, geometry)  # the queries' own camera, when they say so
+        loc.rotations = usable_rotations(loc.rotations, loc.geometry)  # turned only if that camera turns
     shared = warn_if_queries_are_references(manifest, loc.index.references, str(index_dir))
     config = {"index": str(Path(index_dir).resolve()), "queries": str(Path(query_manifest).resolve()),
               "split": split, "positives": positives, "k": k, "weighting": weighting, "threshold": threshold,

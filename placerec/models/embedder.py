@@ -80,8 +80,9 @@ class EmbedderConfig:
         parts = [names[-1] if s in ("", "last") else s for s in self.stage.split("+")] if self.stage else [names[-1]]
         bad = [s for s in parts if s not in names]
         if bad or len(set(parts)) < len(parts):
-            raise OptionError(f"bad stage {self.stage!r} of {self.backbone}: name each once, '+' between them, from "
-                              f"its stages, input first: {', '.join(names)}")
+            what = f"no stage {bad[0]!r}" if bad else "a stage named twice"
+            raise OptionError(f"bad stage {self.stage!r} of {self.backbone}: {what}; name each once, '+' between "
+                              f"them, from its stages (input first): {', '.join(names)}")
         parts.sort(key=names.index)  # one spelling for each set of stages; the last alone is the default ""
         object.__setattr__(self, "stage", "" if parts == [names[-1]] else "+".join(parts))
         if not (self.input_size and self.mean and self.std):
@@ -259,20 +260,30 @@ def embedder_from_checkpoint(ckpt: dict[str, Any], source: str) -> Embedder:
 
 
 def parse_descriptor(backbone: str, spec: str | None) -> tuple[str, str]:
-    """``--descriptor`` -> ``(stage, regions)`` of :class:`EmbedderConfig`. ``STAGE[+STAGE...][:REGIONS]``: stage
-    names (``last``: the backbone's last) and ``global`` or ``RxC``; ``global`` alone is ``last:global``, the
-    descriptor of placerec before issue #41. None: the backbone's retrieval default (``BackboneSpec.descriptor``)."""
+    """``--descriptor`` -> ``(stage, regions)`` of :class:`EmbedderConfig`: ``STAGE[+STAGE...]:REGIONS``, stage
+    names (``last``: the backbone's last; in any order) and ``global`` or ``RxC``; or ``global`` alone, which is
+    ``last:global``, the descriptor of placerec before issue #41. None: the backbone's retrieval default
+    (``BackboneSpec.descriptor``)."""
     spec_ = backbone_spec(backbone)
     if spec is None:
         return spec_.descriptor
-    stage, _, regions = spec.strip().lower().partition(":")
-    if stage == "global" and not regions:
-        stage, regions = "last", "global"
+    text = spec.strip().lower()
+    stage, sep, regions = text.partition(":")
+    if text == "global":
+        stage, sep, regions = "last", ":", "global"
+    how = (f"use STAGE[+STAGE]:REGIONS, STAGE last or one of {', '.join(spec_.stage_names)} of {backbone}, "
+           f"REGIONS global or RxC (e.g. {':'.join(spec_.descriptor)}), or global alone")
+    if not sep or not stage or not regions or "" in stage.split("+"):
+        raise OptionError(f"bad --descriptor {spec!r}: {how}")
     try:
-        cfg = EmbedderConfig(backbone=backbone, stage=stage, regions=regions or "global")
+        canonical_regions(regions)
+    except OptionError:
+        raise OptionError(f"bad --descriptor {spec!r} (regions {regions!r}: R and C 1..8): {how}") from None
+    try:
+        cfg = EmbedderConfig(backbone=backbone, stage=stage, regions=regions)
     except OptionError as e:
-        raise OptionError(f"bad --descriptor {spec!r}: {str(e).split(': ', 1)[-1]}; use STAGE[+STAGE][:REGIONS], "
-                          f"REGIONS global or RxC (e.g. {':'.join(spec_.descriptor)})") from None
+        why = str(e).split(": ", 1)[-1].split(";")[0]
+        raise OptionError(f"bad --descriptor {spec!r} ({why}): {how}") from None
     return cfg.stage, cfg.regions
 
 
