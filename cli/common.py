@@ -23,13 +23,6 @@ except ImportError:  # pragma: no cover - older typer on click
     from click import get_current_context  # type: ignore[no-redef]
 
 
-"""placerec: localise a robot from one omnidirectional image.
-
-Each command parses its options and calls one library function; no torch or Faiss code
-lives here. User errors are printed as one line on stderr with exit status 1.
-"""
-
-
 def _app(**kw: Any) -> typer.Typer:
     """A Typer app with click's plain help layout: rich's panels squeeze the help of commands with
     many options into narrow columns at 80 columns."""
@@ -270,6 +263,11 @@ def echo_table(rows: list[list[str]], header: list[str]) -> None:
     typer.echo("  ".join(h.ljust(w) for h, w in zip(header, widths)))
     for r in rows:
         typer.echo("  ".join(str(x).ljust(w) for x, w in zip(r, widths)))
+
+
+def given(**flags: bool) -> list[str]:
+    """The options a user gave, spelt as on the command line: ``given(no_blur=True, k=False) == ["--no-blur"]``."""
+    return ["--" + name.replace("_", "-") for name, on in flags.items() if on]
 
 
 def or_default(value, default):  # type: ignore[no-untyped-def]

@@ -20,12 +20,14 @@ from placerec.cli.common import (
     TrainBf16,
     Workers,
     app,
+    given,
     or_default,
     parse_geometry,
     pretrain_app,
     setup,
     user_errors,
 )
+from placerec.core.errors import OptionError
 
 
 class Task(str, Enum):
@@ -90,6 +92,17 @@ def train_cmd(
     """Train a classifier, a regressor or a retrieval embedding. Every image is decoded once before
     the first epoch: a bad one stops the run at once (or is skipped with --skip-bad)."""
     setup(quiet)
+    image_only = given(model=model != "resnet18", init=init != "random", size=size is not None,
+                       step=step is not None, init_stages=init_stages is not None, preset=preset != "cpu",
+                       max_yaw=max_yaw is not None, no_lighting=not lighting, no_blur=not blur, no_jitter=not jitter,
+                       geometry=geometry is not None, workers=workers != 2, bf16=bf16)
+    sensor_only = given(lidar_encoder=lidar_encoder != "range", lidar_points=lidar_points != 512,
+                        fusion=fusion is not None, sensor_dropout=sensor_dropout != 0.5)
+    if sensors is not None and image_only:  # a sensor model has no image CNN to size, augment or initialise
+        raise OptionError(f"{', '.join(image_only)}: for an image CNN; with --sensors they do not apply (drop them)")
+    if sensors is None and sensor_only:
+        raise OptionError(f"{', '.join(sensor_only)}: for a sensor model; add --sensors (e.g. --sensors lidar) or "
+                          "drop them")
     if sensors is not None:
         from placerec.sensors.data import parse_sensors
         from placerec.sensors.training import SensorSpec, train_sensors
@@ -295,7 +308,8 @@ def pretrain_run(
 
 def next_train_command(pretext: Path, model: str) -> str:
     """What to run after a pretext that learned: a cell classifier from its early stages (ResNet18:
-    stages 1-3, what docs/RESULTS.md §2e measured best; EfficientNet-Lite0 from ImageNet: whole)."""
+    stages 1-3, what results-history §2e measured best on the near-duplicate split; on robot revisits the
+    pretext init loses to a random one, docs/RESULTS.md §0; EfficientNet-Lite0 from ImageNet: whole)."""
     stages = " --init-stages 3" if model == "resnet18" else ""
     return (f"placerec train MANIFEST --task classify --model {model} --init {pretext}{stages} "
             f"--out {pretext.with_name(pretext.stem + '_classifier.pt')}")

@@ -31,6 +31,7 @@ from placerec.cli.common import (
     app,
     echo_table,
     embed_options,
+    given,
     or_default,
     parse_geometry,
     setup,
@@ -146,7 +147,8 @@ def evaluate(
                                                 "or an earlier report with --overwrite.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace the earlier report in --out.")] = False,
     threshold: Annotated[Optional[float], typer.Option(help="Unknown-place L2 distance threshold.")] = None,
-    latency_samples: Annotated[int, typer.Option(min=0, help="Queries timed one by one at batch 1.")] = 20,
+    latency_samples: Annotated[Optional[int], typer.Option(
+        min=0, help="Queries timed one by one at batch 1 (default 20).")] = None,
     rotations: QueryRotations = None,
     track: Annotated[bool, typer.Option("--track", help="QUERY_MANIFEST holds sequences of frames: track them "
                                         "(placerec track) and report per-frame accuracy, error percentiles, "
@@ -182,12 +184,12 @@ def evaluate(
         from placerec.evaluation.compare import compare as run_compare
         from placerec.evaluation.compare import format_compare
 
-        given = [f for f, on in (("--track", track), ("--out", out is not None), ("--geometry", geometry is not None),
-                                 ("--rerun", rerun is not None),
-                                 ("--features", features is not None), ("--threshold", threshold is not None),
-                                 ("--rotations", rotations is not None), ("--sensors", sensors is not None)) if on]
-        if given or target.is_file():
-            what = ", ".join(given) or "a checkpoint"
+        flags = given(track=track, out=out is not None, geometry=geometry is not None, rerun=rerun is not None,
+                      features=features is not None, threshold=threshold is not None,
+                      rotations=rotations is not None, sensors=sensors is not None,
+                      search_params=search_params is not None, latency_samples=latency_samples is not None)
+        if flags or target.is_file():
+            what = ", ".join(flags) or "a checkpoint"
             raise OptionError(f"--compare takes an image index directory and none of {what}")
         rows = run_compare(target, query_manifest, compare, split=split, k=or_default(k, 5), positives=positives,
                            options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend))
@@ -200,8 +202,11 @@ def evaluate(
         from placerec.tracking.report import format_track_summary
         from placerec.tracking.track import TRACK_ROTATIONS, evaluate_track
 
-        if split is not None or features is not None or threshold is not None:
-            raise OptionError("--split, --features and --threshold do not apply to --track")
+        flags = given(split=split is not None, features=features is not None, threshold=threshold is not None,
+                      positives=positives is not None, latency_samples=latency_samples is not None,
+                      sensors=sensors is not None)
+        if flags:  # a track report scores the frames' positions; it times and filters nothing of these
+            raise OptionError(f"{', '.join(flags)} {'does' if len(flags) == 1 else 'do'} not apply to --track")
         loc = open_localizer(target, k=or_default(k, 10), search_params=search_params,
                              options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend),
                              geometry=parse_geometry(geometry))
@@ -221,7 +226,7 @@ def evaluate(
     report = evaluate_target(target, query_manifest, embed_options(workers, batch, bf16, no_cache, skip_bad, backend,
                                                                  features, engine, ray_address, gpus_per_worker),
                              positives=positives, k=or_default(k, 5), out_dir=out, overwrite=overwrite,
-                             latency_samples=latency_samples, split=split, threshold=threshold,
+                             latency_samples=or_default(latency_samples, 20), split=split, threshold=threshold,
                              search_params=search_params, geometry=parse_geometry(geometry), rotations=rotations,
                              sensors=_use(sensors), rerun=ViewerTarget.parse(rerun))
     typer.echo(format_sensor_report(report) if "cases" in report else format_summary(report))
@@ -237,8 +242,8 @@ Method = Annotated[str, typer.Option(help="auto (the filter where the frames hav
 
 
 TrackRotations = Annotated[Optional[int], typer.Option(
-    "--rotations", min=1, help="Yaw rotations each frame is matched at (default 8: the robot drives both ways and "
-                               "turns while the references face one way).")]
+    "--rotations", min=1, max=36, help="Yaw rotations each frame is matched at (default 8: the robot drives both ways "
+                                       "and turns while the references face one way).")]
 QueryRotations = Annotated[Optional[int], typer.Option(
     "--rotations", min=1, max=36, help="Yaw rotations each query is matched at (default: an index's own, from "
                                        "meta.json; 1 for a checkpoint; with --track 8).")]
@@ -357,7 +362,6 @@ def serve_cmd(
     from placerec.apps.targets import open_localizer
     from placerec.core.engine import session
     from placerec.evaluation.viewer import ViewerTarget, open_viewer
-    from placerec.tracking.track import TRACK_ROTATIONS
 
     options = embed_options(0, 1, bf16, True, False, backend, engine=engine, ray_address=ray_address)
     if options.engine.is_ray:
@@ -375,7 +379,7 @@ def serve_cmd(
     with session(options.engine), open_viewer(view, f"placerec serve --track {target}") as viewer:
         loc = open_localizer(target, k=k or (10 if track else 5), options=options, geometry=parse_geometry(geometry))
         trackers = _trackers(particles, length, rate, velocity)
-        srv = Server(loc, track=track, rotations=rotations or (TRACK_ROTATIONS if track else 1), rate=rate,
+        srv = Server(loc, track=track, rotations=rotations, rate=rate,
                      filter_cfg=trackers["filter_cfg"], method=method, seq_cfg=trackers["seq_cfg"], viewer=viewer)
         srv.run(sys.stdin, sys.stdout)
     _wrote(rerun)

@@ -42,3 +42,15 @@ def test_sensor_training_keeps_an_explicit_lr_and_refuses_zero_epochs(tiny_wh, c
 def test_odometry_step_zero_means_a_constant_rate(tiny_wh, capsys, tmp_path):
     rc, text = cli(capsys, "odometry", "train", tiny_wh / "manifest.csv", "--step", "0", "--out", tmp_path / "o.pt")
     assert rc == 1 and "lidar" in text and "--step" not in text, text  # past the options, to the data
+
+
+def test_train_refuses_options_of_the_other_kind_of_model(tiny_wh, capsys, tmp_path):
+    """Bug caught (issue #42 review): train --sensors silently ignored 13 image options (--model, --init, --size,
+    --step, --init-stages, --preset, --max-yaw, the augmentations, --geometry, --workers, --bf16), and an image
+    run the sensor ones: the user believed a setting was used."""
+    base = ["train", tiny_wh / "manifest.csv", "--task", "classify", "--out", tmp_path / "m.pt", "--quiet"]
+    rc, text = cli(capsys, *base, "--sensors", "camera", "--size", "96", "--init", "imagenet")
+    assert rc == 2 and "--init, --size" in text and "do not apply" in text, text
+    rc, text = cli(capsys, *base, "--fusion", "early")
+    assert rc == 2 and "--fusion" in text and "add --sensors" in text, text
+    assert not (tmp_path / "m.pt").exists()

@@ -47,27 +47,7 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
         forced, turn, explicit = explicit.model, explicit.turn, None
     if explicit is not None:
         return explicit if from_json else _fit_to_frame(explicit, manifest)
-    n = len(manifest)
-    order = list(dict.fromkeys(np.linspace(0, n - 1, min(n, 4 * n_probe)).round().astype(int).tolist()))
-    order = order[::4] + [i for i in order if i not in order[::4]]  # spread first, then fill in
-    found: list[CameraGeometry] = []
-    reasons: list[str] = []
-    for i in order:
-        if len(found) >= n_probe:
-            break
-        try:
-            geo, why = detect_camera(read_image(manifest.files[i]), forced)
-            found.append(geo)
-            reasons.append(why)
-        except PlacerecError as e:
-            msg = f"{manifest.where(i)}: {str(e).split(': ', 1)[-1].split(';')[0]}"
-            if not skip_bad:
-                raise PlacerecError(f"{msg} (while detecting the camera geometry); fix or remove the image, pass "
-                                    "--geometry, add a camera.json beside the manifest, or --skip-bad") from None
-            log.warning("%s (skipped for geometry detection)", msg)
-    if not found:
-        raise PlacerecError(f"{manifest.source}: no readable image to detect the camera geometry from; "
-                            "check the images or pass --geometry")
+    found, reasons = _probe(manifest, forced, n_probe, skip_bad)
     sizes = Counter((g.width, g.height) for g in found)
     (w, h), _ = sizes.most_common(1)[0]
     if len(sizes) > 1:
@@ -101,6 +81,33 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
              f"; the others looked like {', '.join(sorted(set(models) - {model}))}" if len(models) > 1 else "",
              "" if forced else "; --geometry MODEL or camera.json overrides it")
     return geo
+
+
+def _probe(manifest: Manifest, forced: str | None, n_probe: int,
+           skip_bad: bool) -> tuple[list[CameraGeometry], list[str]]:
+    """Detect the camera on up to ``n_probe`` readable images spread over the manifest, with each one's reason."""
+    n = len(manifest)
+    order = list(dict.fromkeys(np.linspace(0, n - 1, min(n, 4 * n_probe)).round().astype(int).tolist()))
+    order = order[::4] + [i for i in order if i not in order[::4]]  # spread first, then fill in
+    found: list[CameraGeometry] = []
+    reasons: list[str] = []
+    for i in order:
+        if len(found) >= n_probe:
+            break
+        try:
+            geo, why = detect_camera(read_image(manifest.files[i]), forced)
+            found.append(geo)
+            reasons.append(why)
+        except PlacerecError as e:
+            msg = f"{manifest.where(i)}: {str(e).split(': ', 1)[-1].split(';')[0]}"
+            if not skip_bad:
+                raise PlacerecError(f"{msg} (while detecting the camera geometry); fix or remove the image, pass "
+                                    "--geometry, add a camera.json beside the manifest, or --skip-bad") from None
+            log.warning("%s (skipped for geometry detection)", msg)
+    if not found:
+        raise PlacerecError(f"{manifest.source}: no readable image to detect the camera geometry from; "
+                            "check the images or pass --geometry")
+    return found, reasons
 
 
 def _fit_to_frame(geo: CameraGeometry, manifest: Manifest) -> CameraGeometry:
