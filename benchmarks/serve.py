@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
 from placerec.apps.targets import open_localizer
-from placerec.data.sequences import odometry_step
+from placerec.data.sequences import relative_motion
 from placerec.inference.embed import timed_input
 from placerec.inference.options import EmbedOptions
 
@@ -67,7 +67,7 @@ def main() -> None:
         q = {"path": f, "dt": 0.1}
         if i:
             pose = [float(rows[i - 1][c]) for c in ODOM] + [float(r[c]) for c in ODOM]
-            fwd, left, turn = odometry_step(*pose)
+            fwd, left, turn = relative_motion(*pose)
             q.update(dx=fwd, dy=left, dheading=turn)
         reqs.append(json.dumps(q))
     tracked = round_trips([str(OUT / "index"), "--track"], reqs)

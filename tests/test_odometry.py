@@ -48,7 +48,6 @@ def test_relative_motion_and_compose_are_inverse():
     assert np.allclose(relative_motion(0, 0, 0, 0, 1, 0), (1, 0, 0))
     assert np.allclose(relative_motion(0, 0, 0, -1, 0, 0), (0, 1, 0))  # -x is the left of a robot facing +y
     assert np.allclose(relative_motion(2, 1, 90, 1, 1, 100), (1, 0, 10))
-    from placerec.data.sequences import odometry_step
     from placerec.odometry.lidar import inverse
 
     # the inverse motion (the estimate b -> a turned back, run both ways) is the motion b -> a
@@ -58,10 +57,18 @@ def test_relative_motion_and_compose_are_inverse():
     ba = np.array([relative_motion(*b, *a) for a, b in zip(pa, pb)])
     assert np.allclose(inverse(ab), ba, atol=1e-9) and np.allclose(inverse(inverse(ab)), ab, atol=1e-9)
 
-    for _ in range(50):  # track's step between odometry poses agrees where the turn is 0
-        p0 = (*rng.uniform(-5, 5, 2), rng.uniform(0, 360))
-        p1 = (*rng.uniform(-5, 5, 2), p0[2])
-        assert np.allclose(relative_motion(*p0, *p1), odometry_step(*p0, *p1), atol=1e-9)
+    # issue #42 review: the tracker's motion model applies a step as compose does (in the previous frame's
+    # axes); it once turned dx,dy by half the step's turn first (the mid heading) while LiDAR odometry did not
+    from placerec.data.sequences import Motion
+    from placerec.tracking.filter import FilterConfig, ParticleFilter
+    from placerec.tracking.places import Places
+
+    places = Places(labels=np.array(["a", "b"]), xy=np.array([[0.0, 0.0], [4.0, 4.0]]), ref_place=np.array([0, 1]))
+    pf = ParticleFilter(places, FilterConfig(particles=200, odom_noise=0.0, turn_noise=0.0))
+    pf.p[:] = [2.0, 1.0, 90.0]
+    pf.predict(Motion("robot", forward=0.5, left=0.2, turn=40.0, dt=0.1))
+    want = compose(2.0, 1.0, 90.0, 0.5, 0.2, 40.0)
+    assert np.allclose(pf.p[:, :2].mean(0), want[:2], atol=0.01) and np.allclose(pf.p[:, 2], want[2])
 
 
 def _seen_from(world, p):
@@ -179,12 +186,12 @@ def test_cnn_beats_the_constant_motion_on_a_held_out_drive(drives, tmp_path):
     assert cnn["heading_err_mean_deg"] < 0.7 * base_turn, (cnn, base_turn)
     assert cnn["trans_err_mean_m"] < 0.65 * base, (cnn, base)
     # the written odometry is what placerec track reads: its steps are the true steps, up to the error
-    from placerec.data.sequences import motions, odometry_step
+    from placerec.data.sequences import motions
 
     w = read_manifest(tmp_path / "with_odometry.csv")
     mo = motions(w)
     assert all(m.frame == "robot" for m in mo[1:]) and mo[0].forward == 0
-    truth = [odometry_step(*te.pose[i - 1], *te.pose[i]) for i in range(1, len(mo))]
+    truth = [relative_motion(*te.pose[i - 1], *te.pose[i]) for i in range(1, len(mo))]
     err = [np.hypot(m.forward - t[0], m.left - t[1]) for m, t, k in zip(mo[1:], truth, te.kidnap[1:]) if not k]
     assert np.mean(err) < 1.5 * base + 1e-9
     # the same axis is forward, the same way round: an axis swap or a sign flip would put the mean step aside

@@ -39,26 +39,30 @@ def _manifest(tmp_path, rows, cols):
 def test_odometry_poses_become_robot_frame_steps_that_reintegrate_to_the_path(tmp_path):
     rng = np.random.default_rng(0)
     x, y, h = 1.0, 2.0, 30.0
-    rows = []
+    rows, steps = [], []
     for i in range(30):
         rows.append({"path": f"f{i}.jpg", "x_odom": x, "y_odom": y, "heading_odom": h, "timestamp": 0.1 * i})
         turn = float(rng.normal(0, 8))
-        mid = math.radians(h + turn / 2)
+        mid = math.radians(h + turn / 2)  # an arc: the chord runs at the mean heading
         ds = float(rng.uniform(0.05, 0.2))
+        steps.append((ds, turn))
         x, y, h = x - math.sin(mid) * ds, y + math.cos(mid) * ds, (h + turn) % 360
     m = _manifest(tmp_path, rows, ["path", "x_odom", "y_odom", "heading_odom", "timestamp"])
     mos = motions(m)
     assert all(mo.frame == "robot" for mo in mos) and mos[0].forward == 0
     assert mos[1].dt == pytest.approx(0.1)
-    # integrate the steps from the first pose with the same convention: the path comes back
+    # integrate the steps from the first pose in the robot frame at each step's start heading (written out
+    # here, not through compose): the path comes back
     px, py, ph = 1.0, 2.0, 30.0
     for i, mo in enumerate(mos[1:], 1):
-        mid = math.radians(ph + mo.turn / 2)
-        px += -math.sin(mid) * mo.forward - math.cos(mid) * mo.left
-        py += math.cos(mid) * mo.forward - math.sin(mid) * mo.left
+        a = math.radians(ph)
+        px += -math.sin(a) * mo.forward - math.cos(a) * mo.left
+        py += math.cos(a) * mo.forward - math.sin(a) * mo.left
         ph += mo.turn
         assert (px, py) == pytest.approx((rows[i]["x_odom"], rows[i]["y_odom"]), abs=1e-6)
-        assert abs(mo.left) < 1e-6  # a unicycle never moves sideways
+        ds, turn = steps[i - 1]  # an arc turning left ends to the left of where it started facing
+        assert (mo.forward, mo.left, mo.turn) == pytest.approx(
+            (ds * math.cos(math.radians(turn / 2)), ds * math.sin(math.radians(turn / 2)), turn), abs=1e-6)
 
 
 def test_bad_odometry_is_one_line_naming_the_row(tmp_path):

@@ -52,13 +52,22 @@ def odometry_source(columns: list[str]) -> str:
     return "none"
 
 
-def odometry_step(x0: float, y0: float, h0: float, x1: float, y1: float, h1: float) -> tuple[float, float, float]:
-    """``(forward, left, turn)`` between two odometry poses (metres, degrees): the displacement
-    turned into the robot's frame at the mid heading, and the wrapped heading change."""
+def relative_motion(x0: float, y0: float, h0: float, x1: float, y1: float, h1: float) -> tuple[float, float, float]:
+    """Pose 1 in the frame of pose 0: ``(forward m, left m, turn deg in (-180, 180])``, the robot's x and y at
+    pose 0 (a ROS ``base_link``), as ``dx,dy,dheading`` are given. Poses are placerec's: heading in degrees, 0
+    facing +y, counter-clockwise, so forward is ``(-sin h, cos h)`` and left ``(-cos h, -sin h)`` in the map.
+    The one convention of a motion in placerec: odometry poses differenced, LiDAR odometry and the tracker's
+    motion model (:func:`compose`) all use it."""
+    a = math.radians(h0)
+    dxw, dyw = x1 - x0, y1 - y0
     turn = float(wrap_deg(h1 - h0))
-    mid = math.radians(h0 + turn / 2)
-    dx, dy = x1 - x0, y1 - y0
-    return -math.sin(mid) * dx + math.cos(mid) * dy, -math.cos(mid) * dx - math.sin(mid) * dy, turn
+    return -math.sin(a) * dxw + math.cos(a) * dyw, -math.cos(a) * dxw - math.sin(a) * dyw, turn
+
+
+def compose(x: float, y: float, h: float, dx: float, dy: float, dh: float) -> tuple[float, float, float]:
+    """Apply a robot-frame motion (forward, left, turn) to a pose (the inverse of :func:`relative_motion`)."""
+    a = math.radians(h)
+    return x - math.sin(a) * dx - math.cos(a) * dy, y + math.cos(a) * dx - math.sin(a) * dy, (h + dh) % 360.0
 
 
 def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
@@ -94,7 +103,7 @@ def motions(manifest: Manifest, rate: float = 10.0) -> list[Motion]:
     if source == "robot":
         ho = _numbers(manifest, "heading_odom")
         for i in range(1, n):
-            fwd, left, turn = odometry_step(xo[i - 1], yo[i - 1], ho[i - 1], xo[i], yo[i], ho[i])
+            fwd, left, turn = relative_motion(xo[i - 1], yo[i - 1], ho[i - 1], xo[i], yo[i], ho[i])
             out.append(Motion("robot", fwd, left, turn, float(dts[i])))
         return out
     return out + [Motion("world", float(xo[i] - xo[i - 1]), float(yo[i] - yo[i - 1]), 0.0, float(dts[i]))

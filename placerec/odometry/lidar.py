@@ -50,7 +50,7 @@ from torch import nn
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.io import load_torch, save_torch, write_json
 from placerec.data.manifest import Manifest, check_time_order, is_number, kidnap_flags, read_manifest, write_manifest
-from placerec.data.sequences import row_times
+from placerec.data.sequences import compose, relative_motion, row_times
 from placerec.evaluation.trajectory import Trajectory
 from placerec.evaluation.viewer import Viewer, ViewerTarget, open_viewer
 from placerec.sensors.data import range_input
@@ -150,22 +150,6 @@ class _Decoder(nn.Module):
 
 
 # --------------------------------------------------------------------------- data
-
-def relative_motion(x0: float, y0: float, h0: float, x1: float, y1: float, h1: float) -> tuple[float, float, float]:
-    """Pose 1 in the frame of pose 0: (forward m, left m, turn deg in (-180, 180]), the sensor's x and
-    y (a ROS ``base_link``). Poses are placerec's: heading in degrees, 0 facing +y, counter-clockwise,
-    so forward is ``(-sin h, cos h)`` and left ``(-cos h, -sin h)`` in the map (as in placerec.tracking.track)."""
-    a = math.radians(h0)
-    dxw, dyw = x1 - x0, y1 - y0
-    turn = (h1 - h0 + 180.0) % 360.0 - 180.0
-    return -math.sin(a) * dxw + math.cos(a) * dyw, -math.cos(a) * dxw - math.sin(a) * dyw, turn
-
-
-def compose(x: float, y: float, h: float, dx: float, dy: float, dh: float) -> tuple[float, float, float]:
-    """Apply a robot-frame motion (forward, left, turn) to a pose (the inverse of :func:`relative_motion`)."""
-    a = math.radians(h)
-    return x - math.sin(a) * dx - math.cos(a) * dy, y + math.cos(a) * dx - math.sin(a) * dy, (h + dh) % 360.0
-
 
 @dataclass
 class Sweeps:

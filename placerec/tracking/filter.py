@@ -107,11 +107,11 @@ class ParticleFilter:
         else:
             dist = math.hypot(mo.forward, mo.left)
             turn = mo.turn + r.normal(0, c.turn_noise, m)
-            mid = np.radians(p[:, 2] + turn / 2)
+            start = np.radians(p[:, 2])  # the motion is in the previous frame's axes (data.sequences.compose)
             fwd = mo.forward * (1 + r.normal(0, c.odom_noise, m)) + r.normal(0, 0.01, m)
             left = mo.left * (1 + r.normal(0, c.odom_noise, m)) + r.normal(0, 0.01 + 0.1 * c.odom_noise * dist, m)
-            p[:, 0] += -np.sin(mid) * fwd - np.cos(mid) * left
-            p[:, 1] += np.cos(mid) * fwd - np.sin(mid) * left
+            p[:, 0] += -np.sin(start) * fwd - np.cos(start) * left
+            p[:, 1] += np.cos(start) * fwd - np.sin(start) * left
             p[:, 2] = (p[:, 2] + turn) % 360
         if not np.isfinite(p).all():  # never carry a broken state forward: start again
             self.reset()
