@@ -47,6 +47,28 @@ def test_answers_match_query_and_errors_keep_the_loop_alive(drive):
         assert [nb["id"] for nb in g["neighbors"]] == [nb["id"] for nb in r.neighbors]
 
 
+def test_serve_rotations_apply_to_single_images(drive):
+    """Bug caught (issue #42 review): serve --rotations 1 without --track was ignored (each answer still
+    searched the index's 4 turns), and --rotations 1000 ran at 30 s an answer where every other command caps it."""
+    loc = open_localizer(drive / "idx", k=5, options=EmbedOptions(workers=0))
+    assert loc.rotations == 4  # the index's own
+    assert Server(loc).rotations == 4 and loc.rotations == 4
+    Server(loc, rotations=1)
+    assert loc.rotations == 1
+    rows = list(csv.DictReader((drive / "wh" / "manifest.csv").open()))
+    img = next(str(drive / "wh" / r["path"]) for r in rows if r["split"] == "test")
+    with loc.single_view():
+        want = loc.query([img])[0]
+    out = io.StringIO()
+    Server(loc, rotations=1).run([img], out)
+    got = json.loads(out.getvalue())
+    assert [nb["id"] for nb in got["neighbors"]] == [nb["id"] for nb in want.neighbors]
+    r = subprocess.run([sys.executable, "-c", "from placerec.cli.main import main; main()", "serve", str(drive / "idx"),
+                        "--rotations", "1000"],
+                       capture_output=True, text=True, input="")
+    assert r.returncode == 2 and "--rotations" in r.stderr and "36" in r.stderr
+
+
 def test_tracking_server_keeps_state_and_follows_the_drive(drive):
     loc = open_localizer(drive / "idx", k=10, options=EmbedOptions(workers=0))
     rows = list(csv.DictReader((drive / "wh" / "sequences" / "manifest.csv").open()))

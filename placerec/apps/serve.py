@@ -44,6 +44,7 @@ from placerec.tracking.places import Places
 from placerec.tracking.seqmatch import RouteMatcher, SeqConfig, SequenceMatcher
 from placerec.tracking.track import (
     METHODS,
+    TRACK_ROTATIONS,
     candidate_headings,
     candidate_weights,
     compass_heading,
@@ -60,13 +61,15 @@ log = logging.getLogger(__name__)
 class Server:
     """Answers requests (see the module docstring) with a loaded localizer."""
 
-    def __init__(self, loc: Localizer, track: bool = False, rotations: int = 1, rate: float = 10.0,
+    def __init__(self, loc: Localizer, track: bool = False, rotations: int | None = None, rate: float = 10.0,
                  filter_cfg: FilterConfig = FilterConfig(), method: str = "auto",
                  seq_cfg: SeqConfig = SeqConfig(), viewer: Viewer | None = None) -> None:
         self.loc: ImageLocalizer = image_localizer(loc, "serving")
         self.viewer = viewer  # --track --rerun: every tracked frame is recorded
         self.frames, self.clock = 0, 0.0
-        self.rotations = rotations
+        if rotations is not None and not track:  # single images at these turns, as query would answer them
+            self.loc.rotations = usable_rotations(rotations, self.loc.geometry)
+        self.rotations = rotations or (TRACK_ROTATIONS if track else self.loc.rotations)
         self.rate = rate
         self.places: Places | None = None
         self.filter: ParticleFilter | RouteMatcher | SequenceMatcher | None = None
@@ -166,11 +169,8 @@ class Server:
             return {"error": "bad request: 'path' must be a non-empty string (an image file)"}
         try:
             path = Path(str(req["path"]))
-            if not self.tracking and self.rotations == 1:
-                res = self.loc.query_timed(path).to_dict()  # batch 1, no loader: the fast path
-            elif not self.tracking:
-                _, _, single = self.frame(path)
-                res = {"query": str(path), "answer": single}
+            if not self.tracking:
+                res = self.loc.query_timed(path).to_dict()  # batch 1, no loader, the localizer's own rotations
             else:
                 res = self.tracked(path, req)
         except PlacerecError as e:

@@ -150,11 +150,13 @@ class ImageLocalizer(Localizer):
         k: candidates shown per query (and, for an index, neighbours that vote).
         mode: ``retrieval``, ``classify`` or ``regress``.
         label_kind: what the answers name (``cell``, ``section``, ``grid:S``).
+        rotations: yaw turns each query is matched at (an index's best view; a checkpoint's average).
     """
 
     model: LoadedModel
     geometry: CameraGeometry
     options: EmbedOptions
+    rotations: int
 
     # -- what an implementation supplies
     @abstractmethod
