@@ -13,6 +13,12 @@ def test_a_demo_stage_is_redone_when_its_settings_changed(tmp_path):
     assert not _complete(ck, 2, {"task": {"labels": "absolute"}})  # an older demo's pretext
     ck.write_bytes(b"truncated")
     assert not _complete(ck, 0)
+    # issue #42 review: a fine-tuning of the same settings on a re-rendered data set (other rows) was kept
+    save_checkpoint(ck, emb, task="classify", meta={"spec": {"size": 64}, "data": "/d/manifest.csv",
+                                                     "train_rows": 90, "val_rows": 10, "history": [{}]})
+    assert _complete(ck, 1, {"spec": {"size": 64}, "data": "/d/manifest.csv"}, rows=100)
+    assert not _complete(ck, 1, {"spec": {"size": 64}, "data": "/d/manifest.csv"}, rows=120)
+    assert not _complete(ck, 1, {"spec": {"size": 64}, "data": "/other/manifest.csv"}, rows=100)
 
 
 def test_demo_sizes_come_from_the_presets_table():

@@ -38,6 +38,7 @@ from typing import Any
 from placerec.core.io import write_json, write_text
 from placerec.core.outputs import Kind, claim, json_object
 from placerec.core.workers import cpu_count
+from placerec.data.manifest import read_manifest
 from placerec.evaluation.evaluate import evaluate_checkpoint, evaluate_index
 from placerec.inference.build import build_index
 from placerec.inference.features import default_cache_dir
@@ -69,8 +70,9 @@ class DemoConfig:
     pretrain_lr: float = 1e-3
     train_epochs: int = 3
     # 3 patches, absolute labels: the pretext leaves chance on every seed within the demo's ~310 steps
-    # (4 patches stayed at chance for one seed in three) and beats random init at fine-tuning on every
-    # measure by more than the seed spread (docs/RESULTS.md §2e)
+    # (4 patches stayed at chance for one seed in three). It beat random init at fine-tuning on the old
+    # near-duplicate split (results-history §2e); on robot revisits it loses on every seed (66.3 +- 2.1 vs
+    # 73.9 +- 1.7% recall@1, docs/RESULTS.md §0): the demo shows the named method as it stands (issue #43)
     patches: int = 3
     pretrain_labels: str = "absolute"
     pretrain_max_rotation: float = 30.0  # a quarter slot of 3 patches: absolute labels stay identifiable
@@ -98,8 +100,9 @@ class DemoConfig:
         return cls.from_preset("full")
 
 
-def _complete(ckpt: Path, epochs: int, expect: dict[str, Any] | None = None) -> bool:
-    """A finished stage: ``epochs`` epochs done with the settings ``expect`` (meta keys), else redone."""
+def _complete(ckpt: Path, epochs: int, expect: dict[str, Any] | None = None, rows: int | None = None) -> bool:
+    """A finished stage: ``epochs`` epochs done with the settings ``expect`` (meta keys) and, where ``rows``
+    is given, on that many labelled rows (its training plus validation rows), else redone."""
     if not ckpt.is_file():
         return False
     try:
@@ -108,6 +111,8 @@ def _complete(ckpt: Path, epochs: int, expect: dict[str, Any] | None = None) -> 
         return False
     if any(meta.get(k) != v for k, v in (expect or {}).items()):
         return False
+    if rows is not None and int(meta.get("train_rows", -1)) + int(meta.get("val_rows", 0)) != rows:
+        return False  # re-rendered data at the same path: another data set
     return len(meta.get("history", [])) >= epochs
 
 
@@ -244,17 +249,21 @@ def _train_stage(cfg: DemoConfig, data: Path, emb: Path, model: str, init: str, 
                  workers: int) -> None:
     """[3/5] One cell classifier, fine-tuned (continued where an earlier demo stopped).
 
-    The classifier protocol of docs/RESULTS.md §2e, to the option: there the pretext's gain over random
-    init held on every seed; the ``embed`` task at this budget moved recall@1 by less than its seed noise
+    The classifier protocol of results-history §2e, to the option (there, on the near-duplicate split, the
+    pretext's gain over random init held on every seed; on robot revisits it loses: docs/RESULTS.md §0); the
+    ``embed`` task at this budget moved recall@1 by less than its seed noise
     (benchmarks/results/demo_budget_embed.md)."""
     spec = TrainSpec(task="classify", model=model, init=init, label="cell", size=cfg.input_size,
                      val_fraction=0.1, init_stages=stages)
     last = emb.with_suffix(".last.pt")
-    if _complete(last, cfg.train_epochs, {"spec": asdict(spec)}):
+    manifest = data / "manifest.csv"
+    rows = sum(1 for r in read_manifest(manifest).rows if r.get("split") != "test")
+    expect = {"spec": asdict(spec), "data": str(manifest.resolve())}
+    if _complete(last, cfg.train_epochs, expect, rows):
         return
     start = {"random": "a random init", "imagenet": "ImageNet"}.get(init, "the pretext weights")
     log.info("[3/5] fine-tuning the %s cell classifier from %s (%d epochs)", model, start, cfg.train_epochs)
-    resume = _complete(last, 0, {"spec": asdict(spec)})
+    resume = _complete(last, 0, expect, rows)
     train(data / "manifest.csv", emb, spec, OptimConfig(epochs=cfg.train_epochs, batch=cfg.batch, step=cfg.step),
           workers=_train_workers(workers), resume=resume, overwrite=not resume)
 
@@ -262,8 +271,12 @@ def _train_stage(cfg: DemoConfig, data: Path, emb: Path, model: str, init: str, 
 def _adapt_stage(cfg: DemoConfig, data: Path, adapted: Path, workers: int) -> None:
     """[3/5] EfficientNet-Lite0 adapted to the site from its unlabelled drives (a whitening, no labels)."""
     aspec = AdaptSpec(size=cfg.input_size)
-    white = (read_checkpoint(adapted)["meta"].get("whitening") or {}) if adapted.is_file() else {}
-    if white.get("dim") == aspec.whiten and white.get("method", "pca") == aspec.whitening:
+    meta = read_checkpoint(adapted)["meta"] if adapted.is_file() else {}
+    white = meta.get("whitening") or {}
+    drives = data / "drives" / "manifest.csv"
+    if (white.get("dim") == aspec.whiten and white.get("method", "pca") == aspec.whitening
+            and meta.get("adapt") == {**asdict(aspec), "rules": asdict(aspec.rules)}
+            and meta.get("data") == str(drives.resolve())):  # its size and the drives too: a --full demo redoes it
         return
     log.info("[3/5] adapting EfficientNet-Lite0 to the site from %d unlabelled drives (a whitening, no labels)",
              cfg.adapt_drives)
