@@ -49,7 +49,10 @@ def index_build(
              "efficientnet_lite0).")] = None,
     factory: Annotated[str, typer.Option(
         help="Faiss index factory string: Flat (exact), SQbf16 (exact over bf16 vectors: half the memory, "
-             "faster on CPUs with bf16 units), HNSW32, IVF1024,Flat, ... or auto.")] = "Flat",
+             "faster on CPUs with bf16 units), HNSW32, IVF1024,Flat, PCA256,Flat (a PCA learnt from the "
+             "references: a compact map), ... or auto (Flat below 100k references, else HNSW32; IVF with "
+             "--engine ray).")
+    ] = "Flat",
     label: Annotated[str, typer.Option(help="What queries vote on: cell, section or grid:SIZE (m).")] = "cell",
     weights: Annotated[Optional[str], typer.Option(
         help="For a model name: random, imagenet or a state-dict file (torchvision names).")] = None,
@@ -86,7 +89,8 @@ def index_build(
                             "overrides it).")] = None,
 ) -> None:
     """Embed every image of MANIFEST and write an index directory (--factory auto: Flat below 100k
-    references, HNSW32 above). Approximate indexes get their search parameter tuned to 95% recall@10
+    references, HNSW32 above; with --engine ray an IVF of about 4 sqrt(N) lists, since graph indexes cannot
+    be merged from shards). Approximate indexes get their search parameter tuned to 95% recall@10
     against exact search (printed, and kept in meta.json). --out must be a new or empty folder, or an
     earlier index replaced with --overwrite: any other folder is refused, never replaced."""
     setup(quiet)

@@ -22,7 +22,7 @@ import faiss
 import numpy as np
 
 from placerec.core.errors import OptionError, PlacerecError
-from placerec.index.store import SHARD_DIR, make_faiss, shard_records, trained_index
+from placerec.index.store import AUTO_FLAT_LIMIT, SHARD_DIR, make_faiss, shard_records, trained_index
 
 __all__ = ["SHARD_DIR", "auto_factory", "digest", "empty_copy", "fill", "from_bytes", "kind", "merge", "merge_results",
            "quantiser_digest", "shard_records", "to_bytes", "train"]
@@ -122,7 +122,7 @@ def quantiser_digest(index: faiss.Index) -> str:
 def auto_factory(n: int) -> str:
     """``--factory auto`` for a sharded build: exact ``Flat`` below 100k references, else an IVF of about
     4 sqrt(n) lists (a power of two), Faiss's guideline for millions of vectors."""
-    if n < 100_000:
+    if n < AUTO_FLAT_LIMIT:
         return "Flat"
     return f"IVF{1 << int(round(np.log2(4 * np.sqrt(n))))},Flat"
 

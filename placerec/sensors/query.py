@@ -388,8 +388,6 @@ def add_sensor_rows(index_dir: str | Path, manifest_path: str | Path, split: str
 
 # --------------------------------------------------------------------------- evaluate
 
-REPORT_CASES = ("all", "without", "only")
-
 
 def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | None = None,
                      out_dir: str | Path | None = None, k: int = 5, positives: str | None = None,

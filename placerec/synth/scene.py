@@ -121,10 +121,6 @@ class SceneConfig:
     def pitch(self) -> float:
         return self.width + 2 * self.shelf_depth
 
-    @property
-    def pitch_cells(self) -> int:
-        return int(round(self.pitch / FOOT))
-
     def grid(self) -> Grid:
         """The cell grid (1 ft at the origin), ix counted across all aisles: the cells any manifest's x,y
         give (ids ``"ix_iy"``, :func:`placerec.data.grid.cell_id`)."""

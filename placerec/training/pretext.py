@@ -15,7 +15,7 @@ shows the scene's angles around ``P[j] * slot - R``. The pair (P + k mod N, R + 
 puts the *same* content in every slot (the jitter belongs to the output slot, so it is the
 same too): the radial patches are identical for every k. Hence:
 
-- ``labels="absolute"`` (the seed's: slot j is labelled P[j]) is **not identifiable** under a
+- ``labels="absolute"`` (the seed's, and the default: slot j is labelled P[j]) is **not identifiable** under a
   rotation that spans a slot or more: all N labels of a slot are equally likely given the
   ring, the best loss is ln N and the best accuracy 1/N at any budget. It is identifiable
   only when the rotation is bounded well inside half a slot (``max_rotation_deg <= slot/4``
@@ -23,7 +23,7 @@ same too): the radial patches are identical for every k. Hence:
   directions add the same ambiguity through the data: heading H and H + 180 look alike, so
   for even N the pairs (P, H) and (P + N/2, H + 180) give near-identical images and the
   absolute label is only known modulo N/2.
-- ``labels="relative"`` (default): slot j is labelled ``(P[j] - P[0]) mod N``, the offset of
+- ``labels="relative"``: slot j is labelled ``(P[j] - P[0]) mod N``, the offset of
   its patch relative to the patch in slot 0. It is unchanged by P -> P + k, so it is a
   function of the image under any rotation, uniform included. Slot 0 always carries label 0
   and no information: the loss and the accuracy use only slots 1..N-1 ("informative
