@@ -13,6 +13,7 @@ file is read with ``git cat-file`` at a named commit, so the suite is the same w
 | ``rooms`` | spokucinski/PanoDet (545492e) ``Dataset_Exporter/data/sample`` | 22 Matterport equirect panoramas of one flat, room labels (CVAT tags) | 2 folds: half of each room's panoramas | the other half | the same room |
 | ``street`` | faiazhossain/street-view (0535644) ``public/extracted_frames`` | 100 GoPro MAX 360 frames of a walk out and back, GPS | the outward frames (0-52) | the return frames 57-99 (after the turn) with a reference within 15 m | within 15 m |
 | ``ietower`` | JSebastianIEU/ie-tower-visual-place-recognition ``data/processed_frames`` (MIT) | phone video frames (1 fps) of 125 walkthroughs on 25 floors of one tower | frames 0-4 of every 10 of a walk | frame 7 of every 10: 3 s of walking from the nearest reference (the repository's own split takes queries from the gallery's walks) | the same floor |
+| ``ietower_floors`` | the same | the same frames, a split close to the repository's | each walk's first 60%, every 2nd frame | its last 25%, every 2nd frame | the same floor |
 
 The warehouse is rendered by the benchmark itself (``placerec synth warehouse``).
 
@@ -40,6 +41,7 @@ SOURCES = {
     "rooms": ("spokucinski/PanoDet", "545492ed81051f1ff82c4f8750d30c86ee5dbefb"),
     "street": ("faiazhossain/street-view", "0535644"),
     "ietower": ("JSebastianIEU/ie-tower-visual-place-recognition", "ea8bdfa"),
+    "ietower_floors": ("JSebastianIEU/ie-tower-visual-place-recognition", "ea8bdfa"),
 }
 EQUIRECT_WIDTH = 1024  # the 360-degree sets are stored at 1024x512: the network sees 224 px anyway
 
@@ -167,13 +169,9 @@ def street(repo: Repo, out: Path, radius: float = 15.0, turn: int = 53, back: in
 
 
 def ietower(repo: Repo, out: Path, block: int = 10, refs: int = 5, query: int = 7) -> None:
-    meta = list(csv.DictReader(repo.read("data/metadata/dataset.csv").decode().splitlines()))
-    walks: dict[str, list[dict[str, str]]] = defaultdict(list)
-    for r in meta:
-        walks[re.sub(r"_frame_\d+\.jpg$", "", Path(r["image_path"]).name)].append(r)
+    walks = _walks(repo)
     rows = []
     for walk, frames in sorted(walks.items()):
-        frames.sort(key=lambda r: r["image_path"])
         for i, r in enumerate(frames):  # frames are 1 s apart: a query is 3 s of walking from its nearest reference
             split = "ref" if i % block < refs else "query" if i % block == query else None
             if split is None:
@@ -187,7 +185,38 @@ def ietower(repo: Repo, out: Path, block: int = 10, refs: int = 5, query: int = 
                     f"{query - refs + 1} s of walking from the nearest reference")
 
 
-BUILDERS = {"nordland": nordland, "gardens": gardens, "rooms": rooms, "street": street, "ietower": ietower}
+def ietower_floors(repo: Repo, out: Path, every: int = 2, refs: float = 0.6, queries: float = 0.75) -> None:
+    """The report's harder IE Tower split (close to the repository's own): each walk's first 60% are references
+    and its last 25% queries, every 2nd frame, so a query is a later stretch of a walk the gallery holds."""
+    walks = _walks(repo)
+    rows = []
+    for walk, frames in sorted(walks.items()):
+        n = len(frames)
+        for i, r in enumerate(frames):
+            split = "ref" if i < math.ceil(refs * n) else "query" if i >= math.ceil(queries * n) else None
+            if i % every or split is None:
+                continue
+            dest = Path(r["image_path"]).name
+            (out / dest).write_bytes(repo.read(f"data/{r['image_path']}"))
+            rows.append({"path": dest, "split": split, "section": r["label"], "walk": walk})
+    _write_manifest(out, rows, [{"references": "ref", "queries": "query", "positives": "section"}],
+                    f"IE Tower phone frames, {len(walks)} walkthroughs on 25 floors: each walk's first "
+                    f"{refs:.0%} are references, its last {1 - queries:.0%} queries, every {every}nd frame")
+
+
+def _walks(repo: Repo) -> dict[str, list[dict[str, str]]]:
+    """The IE Tower's frames by walkthrough, in order."""
+    meta = list(csv.DictReader(repo.read("data/metadata/dataset.csv").decode().splitlines()))
+    walks: dict[str, list[dict[str, str]]] = defaultdict(list)
+    for r in meta:
+        walks[re.sub(r"_frame_\d+\.jpg$", "", Path(r["image_path"]).name)].append(r)
+    for frames in walks.values():
+        frames.sort(key=lambda r: r["image_path"])
+    return walks
+
+
+BUILDERS = {"nordland": nordland, "gardens": gardens, "rooms": rooms, "street": street, "ietower": ietower,
+            "ietower_floors": ietower_floors}
 
 
 def main() -> None:
