@@ -1,10 +1,10 @@
-"""Peak memory of the commands a user waits for (issue #42 part 1): ``index build``, ``query`` of 1 and 200
+"""Peak memory of the commands a user waits for (issue #42 part 1): ``index build``, ``query`` of 1 and 120
 images in one call, ``evaluate`` of 120 and 360 queries, and ``evaluate --compare`` of 1 and 4 variants,
 each a fresh ``placerec`` process measured by GNU time (maximum resident set size). A command's peak should
 follow its working set (the model, one batch, the index), not the number of queries or variants.
 
 Data: ``placerec synth warehouse --sweeps 3 --rows 20 --size 128`` (240 references, 120 robot queries; the
-360-query manifest lists them three times).
+360-query manifest lists copies of them three times).
 
     python benchmarks/memory.py --work /tmp/mem
 """
@@ -46,11 +46,18 @@ def main() -> None:
     with open(wh / "manifest.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     tests = [r for r in rows if r["split"] == "test"]
-    triple = wh / "queries360.csv"
+    triple = wh / "queries360.csv"  # the 120 queries three times, as copies (a manifest lists a file once)
+    copies = []
+    for k in range(3):
+        for r in tests:
+            dest = Path(f"copies{k}") / r["path"]
+            (wh / dest).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(wh / r["path"], wh / dest)
+            copies.append({**r, "path": dest.as_posix()})
     with open(triple, "w", newline="") as fh:
         w = csv.DictWriter(fh, list(rows[0]))
         w.writeheader()
-        w.writerows(tests * 3)
+        w.writerows(copies)
     idx = args.work / "idx"
     q = ["--quiet", "--no-cache"]
     runs = [("index build (240 references)", ["placerec", "index", "build", str(wh / "manifest.csv"), "--split",

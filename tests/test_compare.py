@@ -93,3 +93,28 @@ def test_variants_are_checked_before_anything_is_built(tiny_wh: Path, tmp_path: 
         with pytest.raises(OptionError) as e:
             compare(tmp_path / "idx", tiny_wh / "manifest.csv", spec, split="test")
         assert words in str(e.value), (spec, str(e.value))
+
+
+def test_compare_keeps_one_variants_session_at_a_time(tiny_wh: Path, tmp_path: Path, monkeypatch) -> None:
+    """Bug caught (issue #42 §1): the ONNX sessions of finished variants stayed beside the next one's (each
+    holds its arena: --compare peaked at 2.3 GB where evaluate alone takes 1.4 GB)."""
+    from placerec.inference import onnx_backend
+    from placerec.inference.options import EmbedOptions
+
+    if not onnx_backend.available():
+        pytest.skip("onnxruntime is not installed")
+    man = tiny_wh / "manifest.csv"
+    _run("index", "build", man, "--out", tmp_path / "idx", "--size", 32, "--split", "train", "--quiet", "--no-cache",
+         "--backend", "onnx")
+    held: list[int] = []
+    real = onnx_backend.ort_session
+
+    def counting(*a, **kw):
+        sess = real(*a, **kw)
+        held.append(len(onnx_backend._sessions))
+        return sess
+
+    monkeypatch.setattr(onnx_backend, "ort_session", counting)
+    onnx_backend.release_sessions()
+    rows = compare(tmp_path / "idx", man, "size=48,64", split="test", options=EmbedOptions(backend="onnx", workers=0))
+    assert len(rows) == 3 and held and max(held) == 1

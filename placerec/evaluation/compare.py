@@ -85,6 +85,7 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
     from placerec.evaluation.evaluate import evaluate_index
     from placerec.index.store import PlaceIndex
     from placerec.inference.build import build_index
+    from placerec.inference.onnx_backend import release_sessions
     from placerec.inference.options import EmbedOptions
     from placerec.models.registry import BACKBONES
 
@@ -105,6 +106,7 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
 
     def run(idx: Path, variant: str, settings: dict[str, str]) -> None:
         rep = evaluate_index(idx, queries, positives=positives, k=k, split=split, options=quiet, latency_samples=2)
+        release_sessions()  # the next variant is another model: its session need not sit beside this one's
         rows.append({"variant": variant, **settings, "recall": rep["recall"], "accuracy": rep["accuracy"]})
 
     run(Path(index_dir), "as built", base)

@@ -31,6 +31,12 @@ _sessions: dict[tuple[str, int], Any] = {}  # the most recent sessions, oldest f
 MAX_SESSIONS = 2  # each holds its arena of activations: one per model ever run kept them all (evaluate --compare)
 
 
+def release_sessions() -> None:
+    """Drop every kept session (and its arena): for a caller that is done with its models, as
+    ``evaluate --compare`` is with each variant (two sessions kept made its peak 2.3 GB instead of 1.6 GB)."""
+    _sessions.clear()
+
+
 def available() -> bool:
     try:
         import onnxruntime  # noqa: F401
