@@ -17,6 +17,8 @@ merged index's.
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
+from typing import Any
 
 import faiss
 import numpy as np
@@ -54,6 +56,20 @@ def from_bytes(data: bytes) -> faiss.Index:
 
 def digest(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
+
+
+def check_shards(index_dir: Path, records: list[dict[str, Any]]) -> None:
+    """Every shard file ``meta.json`` lists is there with the SHA-256 it recorded (``index add`` checks before
+    it embeds: an index with a damaged shard is not extended, it is rebuilt)."""
+    for r in records:
+        path = index_dir / str(r.get("file", ""))
+        try:
+            ok = digest(path.read_bytes()) == r.get("sha256")
+        except OSError:
+            ok = False
+        if not ok:
+            raise PlacerecError(f"{path}: missing or damaged (its SHA-256 is not the one in meta.json); rebuild the "
+                                "index (placerec index build --engine ray)")
 
 
 def train(factory: str, vectors: np.ndarray, seed: int = 0) -> faiss.Index:

@@ -53,6 +53,7 @@ SMALL_BATCH = 8  # queries at or below this search a small flat index on one BLA
 FLAT_CHUNK_FLOATS = 1 << 24  # distances per flat-search pass (64 MB): queries are chunked to this
 
 
+MAX_ROTATIONS = 36  # yaw rotations an index may ask each query to be matched at (10 degrees apart)
 AUTO_FLAT_LIMIT = 100_000
 HNSW_EF_SEARCH = 128  # efSearch of indexes written before autotuning
 
@@ -980,6 +981,11 @@ def check_meta(meta: dict[str, Any], directory: Path, require: tuple[str, ...] =
             raise bad("geometry", f"is not a valid camera geometry ({one_line(str(e))[:100]})") from None
     if not isinstance(meta.get("label", "cell"), str):
         raise bad("label", "must be cell, section or grid:SIZE")
+    rotations = meta.get("rotations", 1)  # checked here so that index add never extends an index query refuses
+    if isinstance(rotations, bool) or not isinstance(rotations, int) or not 1 <= rotations <= MAX_ROTATIONS:
+        raise bad("rotations", f"must be a whole number 1..{MAX_ROTATIONS}, got {json.dumps(rotations)}")
+    if not isinstance(meta.get("backend", {}), dict):
+        raise bad("backend", "must be the record of an embedder")
     search = meta.get("search", {})
     if not isinstance(search, dict) or not isinstance(search.get("search_params", ""), str):
         raise bad("search", "must hold the search parameters as text")

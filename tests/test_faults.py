@@ -335,6 +335,13 @@ def test_disk_full_during_build_and_evaluate_keeps_what_was_there(tmp_path, caps
     one_error_line(run([*ev, "--overwrite"], tmp_path, limit_bytes=4096), str(tmp_path / "rep"))  # names the report
     assert {f.name: f.read_bytes() for f in (tmp_path / "rep").iterdir()} == report
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".rep")]
+    # a recording: Rerun's writer only logs a failed write and leaves the file cut short (issue #42 §2)
+    pytest.importorskip("rerun")
+    rec = ["evaluate", tmp_path / "idx", m, "--rerun", tmp_path / "rec.rrd", "--workers", "0", "--latency-samples",
+           "0", "--no-cache", "--quiet"]
+    one_error_line(run(rec, tmp_path, limit_bytes=4096), str(tmp_path / "rec.rrd"))
+    assert not [p for p in tmp_path.iterdir() if "rec" in p.name]
+    assert run_here(rec, tmp_path, capsys).returncode == 0 and (tmp_path / "rec.rrd").stat().st_size > 4096
 
 
 # ----------------------------------------------------------------------------- permissions

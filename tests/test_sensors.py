@@ -384,6 +384,15 @@ def test_sensor_cli_train_build_query_evaluate_add(tmp_path):
     text = run("evaluate", idx, man, "--split", "test", "--out", rep, "-q", "--latency-samples", "2")
     assert "without uwb" in text and "recall@1" in text
     assert json.loads((rep / "report.json").read_text())["queries"] == 36
+    # a field that is not a number: one line without --skip-bad; with it a missing reading, in the timed rows too
+    # (issue #42 §2: the latency samples read their rows without --skip-bad and stopped)
+    bad = tmp_path / "q_bad.csv"
+    with bad.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows([{**test[0], "uwb": "abc;" + test[0]["uwb"].split(";", 1)[-1]}, *test[1:]])
+    assert "not a number" in run("evaluate", idx, bad, "-q", "--latency-samples", "3", code=1)
+    assert "recall@1" in run("evaluate", idx, bad, "-q", "--latency-samples", "3", "--skip-bad")
     assert "added 36, now 252" in run("index", "add", idx, man, "--split", "test", "-q")
     assert "has no lidar" in run("query", idx, q, "--sensors", "lidar", code=2)
     assert "--int8 applies only to image embedders" in run("index", "build", man, "--model", model, "--out",

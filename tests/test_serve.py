@@ -42,6 +42,8 @@ def test_answers_match_query_and_errors_keep_the_loop_alive(drive):
     assert n == 5 and len(got) == 5  # the blank line is no request
     assert "such.jpg" in got[1]["error"] and "not JSON" in got[2]["error"]
     ref = loc.query([imgs[0], imgs[1], imgs[2]])
+    one = loc.query(str(imgs[0]))  # one path, not a list (issue #42: the string was walked letter by letter)
+    assert len(one) == 1 and [nb["id"] for nb in one[0].neighbors] == [nb["id"] for nb in ref[0].neighbors]
     for g, r in zip([got[0], got[3], got[4]], ref):  # same answer as placerec query
         assert g["answer"]["label"] == r.answer.label and g["ms"] > 0
         assert [nb["id"] for nb in g["neighbors"]] == [nb["id"] for nb in r.neighbors]

@@ -389,6 +389,28 @@ def test_a_damaged_meta_json_field_is_one_line_naming_meta_json(w, capsys, tmp_p
     rc, text = cli(capsys, "query", idx, w["image"])
     errors = [ln for ln in text.splitlines() if ln.startswith("error:")]
     assert rc == 1 and "Traceback" not in text and len(errors) == 1 and "meta.json" in errors[0], text
+    before = snapshot(idx)  # and index add never extends an index that query refuses (it did, for rotations)
+    rc, text = cli(capsys, "index", "add", idx, w["wh"] / "manifest.csv", "--split", "test", "--quiet")
+    assert rc == 1 and "meta.json" in text and snapshot(idx) == before, text
+
+
+def test_index_add_refuses_a_damaged_shard(tmp_path):
+    """Bug caught (issue #42 §2): index add appended to an index whose shards/000.faiss was truncated (only
+    serve --engine ray noticed)."""
+    from placerec.core.errors import PlacerecError
+    from placerec.index.sharded import check_shards, digest
+
+    (tmp_path / "shards").mkdir()
+    data = b"faiss shard bytes" * 100
+    (tmp_path / "shards" / "000.faiss").write_bytes(data)
+    records = [{"file": "shards/000.faiss", "first_id": 0, "count": 3, "sha256": digest(data)}]
+    check_shards(tmp_path, records)  # intact: passes
+    (tmp_path / "shards" / "000.faiss").write_bytes(data[:-7])
+    with pytest.raises(PlacerecError, match=r"000\.faiss: missing or damaged"):
+        check_shards(tmp_path, records)
+    (tmp_path / "shards" / "000.faiss").unlink()
+    with pytest.raises(PlacerecError, match="missing or damaged"):
+        check_shards(tmp_path, records)
 
 
 # ----------------------------------------------------------------------------- found by a new user
@@ -471,3 +493,83 @@ def test_a_batch_of_one_or_a_single_training_row_is_refused_in_one_line(w, capsy
     rc, text = cli(capsys, "train", w["wh"] / "manifest.csv", "--task", "classify", "--batch", "1", "--out",
                    tmp_path / "b.pt", "--quiet")
     assert rc == 2 and "--batch must be >= 2" in text, text
+
+
+def test_nothing_is_written_among_the_images_of_an_input(w, capsys, tmp_path):
+    """Bug caught (issue #42 §2): train --out wh/sweep_00/m.pt, evaluate --out wh/sweep_02/rep, index build --out
+    wh/sweep_00/idx, adapt --out and embed --out inside an image folder of their own manifest were written
+    (a plot among the images is read as one by the next run over that folder). A folder beside the images is
+    still fine."""
+    from placerec.data.manifest import sample_folders
+
+    wh = tmp_path / "wh"
+    shutil.copytree(w["wh"], wh)
+    man = wh / "manifest.csv"
+    before = snapshot(wh)
+    idx, s0, s2 = w["index"], wh / "sweep_00", wh / "sweep_02"
+    for args in (["train", man, "--task", "classify", "--out", s0 / "m.pt", "--size", "32", "--quiet"],
+                 ["evaluate", idx, man, "--split", "test", "--out", s2 / "rep", "--quiet"],
+                 ["index", "build", man, "--out", s0 / "idx", "--quiet"],
+                 ["adapt", man, "--out", s2 / "m.pt", "--model", "resnet18", "--quiet"],
+                 ["embed", man, "--out", s0 / "F", "--quiet"],
+                 ["evaluate", idx, man, "--track", "--out", s0 / "rep", "--quiet"]):
+        rc, text = cli(capsys, *args)
+        assert rc in (1, 2) and "inside the input folder" in text and "sweep_0" in text, (args, text)
+        assert snapshot(wh) == before, args
+    assert sample_folders(man) == [s0, wh / "sweep_01", s2] and sample_folders(wh / "unlabelled") == [wh / "unlabelled"]
+    table = tmp_path / "odo.csv"  # a robot's sweeps count as its samples too
+    table.write_text("path,lidar\nimg/a.jpg,scans/a.npy\nr7,\n")  # r7: a radio row's name, no file
+    for f in ("img/a.jpg", "scans/a.npy"):
+        (tmp_path / f).parent.mkdir()
+        (tmp_path / f).write_bytes(b"x")
+    assert sample_folders(table) == [tmp_path / "img", tmp_path / "scans"]
+    rc, text = cli(capsys, "evaluate", idx, man, "--split", "test", "--out", wh / "rep", "--quiet")
+    assert rc == 0, text  # beside the image folders, in the data set's own folder: allowed
+
+
+def test_tum_must_name_a_new_file(w, capsys, tmp_path, monkeypatch):
+    """Bugs caught (issue #42 §2): --tum . was a traceback ('PosixPath('.') has an empty name'), and --tum naming
+    the input manifest wrote NAME.SEQ.csv files beside it, into the input folder."""
+    wh = tmp_path / "wh"
+    shutil.copytree(w["wh"], wh)
+    man = wh / "manifest.csv"
+    before = snapshot(wh)
+    monkeypatch.chdir(tmp_path)
+    for args in (["track", w["index"], man, "--tum", ".", "--quiet"],
+                 ["odometry", "run", man, "--model", w["ck"], "--tum", str(tmp_path)],
+                 ["track", w["index"], man, "--tum", man, "--quiet"],
+                 ["odometry", "run", man, "--model", w["ck"], "--tum", man]):
+        rc, text = cli(capsys, *args)
+        assert rc in (1, 2) and "--tum" in text and ("is a folder" in text or "input" in text), (args, text)
+        assert "Traceback" not in text and len(text.strip().splitlines()) == 1, text
+        assert snapshot(wh) == before, args
+
+
+def test_a_run_replaces_only_a_model_of_its_own_command(w, capsys, tmp_path):
+    """Bug caught (issue #42 §2): adapt --overwrite (and pretrain --overwrite) replaced a model that train wrote,
+    a result of another kind."""
+    ck = tmp_path / "trained.pt"
+    shutil.copy(w["ck"], ck)  # an embedder as train writes it
+    before = snapshot(ck)
+    for args in (["adapt", w["wh"] / "unlabelled", "--out", ck, "--model", "resnet18", "--quiet", "--overwrite"],
+                 ["pretrain", w["wh"] / "unlabelled", "--out", ck, "--size", "32", "--epochs", "1", "--quiet",
+                  "--overwrite"]):
+        rc, text = cli(capsys, *args)
+        assert rc in (1, 2) and "placerec train wrote" in text, (args, text)
+        assert snapshot(ck) == before
+
+
+def test_an_embed_stopped_by_a_bad_image_leaves_no_empty_store(w, capsys, tmp_path):
+    """Bug caught (issue #42 §2): embed refused on a bad image left features.json without shards, and a retry with
+    another --model was then refused as another embedder's store."""
+    data = tmp_path / "data"
+    shutil.copytree(w["wh"] / "unlabelled", data)
+    (data / "zz_broken.jpg").write_bytes(b"not a jpeg")
+    feats = tmp_path / "F"
+    rc, text = cli(capsys, "embed", data, "--out", feats, "--model", "resnet18", "--size", "32", "--batch", "64",
+                   "--workers", "0", "--quiet")
+    assert rc == 1 and "zz_broken.jpg" in text and not feats.exists(), text
+    (data / "zz_broken.jpg").unlink()
+    rc, text = cli(capsys, "embed", data, "--out", feats, "--model", "efficientnet_lite0", "--size", "32",
+                   "--workers", "0", "--quiet")
+    assert rc == 0 and (feats / "features.json").is_file(), text

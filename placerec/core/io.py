@@ -139,6 +139,13 @@ def _torch_load(path: str | Path | Any, mmap: bool = False) -> Any:
 def torch_format(path: Path) -> str | None:
     """The ``format`` field of a placerec torch file at ``path``, None for anything else (read
     memory-mapped: a 50 MB checkpoint costs milliseconds)."""
+    obj = torch_dict(path)
+    fmt = obj.get("format") if obj is not None else None
+    return fmt if isinstance(fmt, str) else None
+
+
+def torch_dict(path: Path) -> dict[str, Any] | None:
+    """The dict a torch file at ``path`` holds (memory-mapped), None for anything else."""
     import zipfile
 
     try:
@@ -147,8 +154,7 @@ def torch_format(path: Path) -> str | None:
         obj = _torch_load(path, mmap=True)
     except Exception:
         return None
-    fmt = obj.get("format") if isinstance(obj, dict) else None
-    return fmt if isinstance(fmt, str) else None
+    return obj if isinstance(obj, dict) else None
 
 
 def load_torch(path: str | Path, fmt: str | None, what: str, missing: str = "", unreadable: str = "",

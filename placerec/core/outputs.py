@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from placerec.core.errors import OptionError
-from placerec.core.io import FIGURE_TAG, torch_format
+from placerec.core.io import FIGURE_TAG, torch_dict, torch_format
 
 
 @dataclass(frozen=True)
@@ -131,16 +131,30 @@ def _target(kind: Kind) -> str:
 # ----------------------------------------------------------------------------- recognisers
 
 
-def checkpoint(*formats: str, noun: str = "checkpoint") -> Kind:
-    """A torch file whose ``format`` is one of ``formats`` (e.g. ``placerec.checkpoint``)."""
+def checkpoint(*formats: str, noun: str = "checkpoint", run: str = "") -> Kind:
+    """A torch file whose ``format`` is one of ``formats`` (e.g. ``placerec.checkpoint``); with ``run``
+    (``train``, ``adapt``, ``pretrain``) an image model that command wrote (:func:`image_run`)."""
 
     def own(path: Path) -> str | None:
         fmt = torch_format(path)
-        if fmt in formats:
-            return None
-        return f"a placerec file of another kind ({fmt})" if fmt else "not a placerec checkpoint"
+        if fmt not in formats:
+            return f"a placerec file of another kind ({fmt})" if fmt else "not a placerec checkpoint"
+        made_by = image_run(path) if run else run
+        if made_by != run:
+            return f"a model placerec {made_by} wrote"
+        return None
 
     return Kind(noun, False, own)
+
+
+def image_run(path: Path) -> str:
+    """Which command wrote an image model checkpoint: ``pretrain`` (the pretext), ``adapt`` (an adapted
+    embedder) or ``train``."""
+    obj = torch_dict(path) or {}
+    head = obj.get("head")
+    if obj.get("task") == "pretext":
+        return "pretrain"
+    return "adapt" if isinstance(head, dict) and head.get("adapted") else "train"
 
 
 def _onnx_own(path: Path) -> str | None:
@@ -267,7 +281,7 @@ ODOMETRY_MODEL = "placerec.lidar_odometry"
 
 
 def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path | None] = (), fmt: str = IMAGE_MODEL,
-                         resume: bool = False, overwrite: bool = False) -> Path:
+                         resume: bool = False, overwrite: bool = False, run: str = "") -> Path:
     """The rule for a training run's ``--out`` (the model), its ``OUT.last.pt`` and the log, plot and
     config beside it: each new, or an earlier run's of this kind (``fmt``) continued with
     ``resume`` or replaced with ``overwrite``; never an input of the run, never inside an input
@@ -279,7 +293,7 @@ def check_checkpoint_out(out: str | Path, inputs: Iterable[str | Path | None] = 
     out = check_run_name(out)
     if resume and overwrite:
         raise OptionError("--resume continues the run in --out and --overwrite replaces it; give one of them")
-    kind = checkpoint(fmt, noun="run's checkpoint")
+    kind = checkpoint(fmt, noun="run's checkpoint", run=run)  # run: train, adapt or pretrain (image models)
     inputs = [i for i in inputs if i is not None]
     for f in (out, out.with_suffix(".last.pt")):
         claim(f, kind, inputs, overwrite, continues=resume, hint="--resume to continue it or --overwrite to start "

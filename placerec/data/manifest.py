@@ -204,6 +204,24 @@ def read_manifest(
     return Manifest(source=path, columns=columns, rows=rows, files=files, line_numbers=lines)
 
 
+def sample_folders(path: str | Path | None, keys: tuple[str, ...] = ("path", "lidar")) -> list[Path]:
+    """The folders that hold a manifest's samples (its images, or its LiDAR sweeps), for the write rule: a
+    command writes nothing inside them (a plot or a model written among the images would be read as one
+    by the next run over that folder). Only files that exist count; an image folder is its own; a manifest
+    that cannot be read yields none here (reading it for real says what is wrong)."""
+    if path is None:
+        return []
+    path = Path(path)
+    if path.is_dir():
+        return [path]
+    try:
+        columns, rows = _read_csv(path)
+    except (OSError, PlacerecError):
+        return []
+    files = {path.parent / r[k] for k in keys if k in columns for r in rows if r.get(k)}
+    return sorted({f.parent for f in files if f.is_file()})  # a sensor row's path may name no file
+
+
 def _read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
     """(header, rows) of a CSV file, every value stripped; a row with more fields than the header is
     marked (:data:`_EXTRA`) for the row check to name."""

@@ -19,7 +19,7 @@ import numpy as np
 from placerec.core import progress
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.camera import camera_json, resolve_geometry
-from placerec.data.manifest import Manifest, read_manifest
+from placerec.data.manifest import Manifest, read_manifest, sample_folders
 from placerec.data.omni import CameraGeometry, ModelOnly
 from placerec.evaluation.report import Scored, claim_report, write_report
 from placerec.evaluation.viewer import ViewerTarget, open_viewer, record_queries
@@ -160,7 +160,7 @@ def evaluate_index(
     if positives is not None:
         Positives.parse(positives)  # bad options fail before the index and its embedder load
     check_counts(latency_samples)
-    claim_report(out_dir, [index_dir, query_manifest], overwrite)
+    claim_report(out_dir, [index_dir, query_manifest, *sample_folders(query_manifest)], overwrite)
     if rerun is not None:
         rerun.claim([index_dir, query_manifest, out_dir], overwrite)
     loc = IndexLocalizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
@@ -215,7 +215,7 @@ def evaluate_checkpoint(
     from placerec.inference.predict import CheckpointLocalizer
 
     check_counts(latency_samples)
-    claim_report(out_dir, [checkpoint, query_manifest], overwrite)
+    claim_report(out_dir, [checkpoint, query_manifest, *sample_folders(query_manifest)], overwrite)
     if rerun is not None:
         rerun.claim([checkpoint, query_manifest, out_dir], overwrite)
     loc = CheckpointLocalizer(checkpoint, k=k, options=options, rotations=rotations, geometry=geometry)

@@ -191,6 +191,11 @@ def check_tum_out(out: str | Path, names: Sequence[str], truth: bool, inputs: It
     if not names:
         raise PlacerecError("no trajectory to write (no frames)")
     inputs = list(inputs)
+    given = Path(out)
+    if given.is_dir() or not given.name or given.name in (".", ".."):
+        raise OptionError(f"--tum {out}: is a folder; name the TUM file to write (e.g. {given / 'run.tum'})")
+    if any(i is not None and Path(i).resolve() == given.resolve() for i in inputs):  # its files are named after it
+        raise OptionError(f"--tum {out}: is an input of this command; name a new TUM file (e.g. run.tum)")
     files = tum_files(out, names, truth)
     for f in files.values():
         claim(f, TUM, inputs, overwrite, option="--tum")

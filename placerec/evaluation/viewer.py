@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from placerec.core.errors import OptionError, PlacerecError
+from placerec.core.errors import OptionError, PlacerecError, one_line
 from placerec.core.io import atomic_path, name_part
 from placerec.core.outputs import Kind, claim
 
@@ -290,7 +290,28 @@ def open_viewer(target: ViewerTarget | None, name: str) -> Iterator[Viewer | Non
         try:
             yield viewer
         finally:
-            viewer.finish()
+            try:
+                viewer.finish()
+            except Exception as e:  # Rerun's file writer stopped (a full disk): never half a recording
+                raise PlacerecError(f"--rerun {target.file}: the recording could not be written ({one_line(str(e))}); "
+                                    "free some disk space or name another file (nothing was written)") from None
+        _check_complete(tmp, target.file)
+
+
+def _check_complete(tmp: Path, file: Path) -> None:
+    """Rerun's file writer reports a failed write (a full disk) only in its log and leaves the file cut short:
+    a recording renamed into place must read to its footer."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # "RRD file has no footer": the writer did not finish it
+            RrdReader(str(tmp)).recordings()
+    except Exception as e:
+        raise PlacerecError(f"--rerun {file}: the recording could not be written whole ({one_line(str(e))[:120]}); "
+                            "free some disk space or name another file (nothing was written)") from None
 
 
 def reference_files(loc: Any) -> list[Path | None] | None:

@@ -15,15 +15,17 @@ from placerec.core.engine import session
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.outputs import path_inputs
 from placerec.data.camera import camera_json, resolve_geometry
-from placerec.data.manifest import Manifest, place_labels, read_manifest
+from placerec.data.manifest import Manifest, place_labels, read_manifest, sample_folders
 from placerec.data.omni import MAX_SIZE, CameraGeometry
 from placerec.index.store import (
+    MAX_ROTATIONS,
     STAGE_META,
     PlaceIndex,
     check_out_dir,
     check_writable_index,
     index_lock,
     is_sensor_index,
+    meta_fields,
     recorded_label,
     shard_records,
 )
@@ -58,7 +60,6 @@ def reference_rows(manifest: Manifest, keep: np.ndarray) -> list[dict[str, str]]
 # split at twice the cost, its extra views never the best (interpolation blurs them):
 # docs/RESULTS.md §0.
 QUERY_ROTATIONS = 4
-MAX_ROTATIONS = 36  # 10 degrees apart; each one is a forward pass of every query
 
 
 def build_index(
@@ -105,7 +106,8 @@ def build_index(
         PlacerecError: ``out_dir`` exists and is neither a placerec index nor an empty folder
             (it is never replaced then), or any input is bad.
     """
-    inputs = [manifest_path, *path_inputs(model), *path_inputs(weights), options.features]
+    inputs = [manifest_path, *sample_folders(manifest_path), *path_inputs(model), *path_inputs(weights),
+              options.features]
     check_out_dir(out_dir, inputs, overwrite)
     if options.engine.is_ray:
         from placerec.index.sharded import kind
@@ -361,14 +363,19 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
     with index_lock(index_dir), session(options.engine):
         index = PlaceIndex.load(index_dir, require=STAGE_META)
         check_writable_index(Path(index_dir))
-        loaded = load_recorded_model(index.meta["model"], str(index_dir))
+        if shard_records(index.meta):
+            from placerec.index.sharded import check_shards
+
+            check_shards(Path(index_dir), shard_records(index.meta))
+        with meta_fields(index_dir):  # a damaged field names meta.json, as query does
+            loaded = load_recorded_model(index.meta["model"], str(index_dir))
+            geo = CameraGeometry.from_dict(index.meta["geometry"])
         manifest = read_manifest(manifest_path, skip_bad=options.skip_bad).split(split)
         place_labels(manifest.rows, manifest.columns, recorded_label(index.meta, index_dir), str(manifest.source))
         fresh = new_rows(index, manifest, "image")
         if fresh is None:
             return index, 0
         manifest = fresh
-        geo = CameraGeometry.from_dict(index.meta["geometry"])
         if camera_json(manifest).is_file():
             geo = resolve_geometry(manifest)
         options = index_options(index, options, str(index_dir))

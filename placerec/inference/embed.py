@@ -26,7 +26,7 @@ from placerec.core import progress
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.workers import make_loader
 from placerec.data.camera import camera_json, resolve_geometry
-from placerec.data.manifest import Manifest
+from placerec.data.manifest import Manifest, sample_folders
 from placerec.data.omni import CameraGeometry, load_and_preprocess, load_cropped, load_cropped_timed, normalise
 from placerec.inference.backends import prepare_model, run_model, use_onnx
 from placerec.inference.features import FeatureStore, StoreSpec, default_cache_dir, file_key, open_cache_store
@@ -180,6 +180,8 @@ def embed(
     out = np.zeros((n, model.embedder.dim), dtype=np.float32)
     ok = np.zeros(n, dtype=bool)
 
+    made = options.features is not None and not (Path(options.features) / "features.json").is_file()
+    made_folder = options.features is not None and not Path(options.features).exists()
     store = _open_store(model, geometry, options)
     keys = _reuse(store, files, out, ok, options)
     reused = int(ok.sum())
@@ -193,6 +195,11 @@ def embed(
                 writer.flush()
             except Exception as e:  # the first error is the one to report
                 log.warning("could not keep the vectors embedded so far (%s)", e)
+            if made and store is not None:
+                try:  # a store made here and left empty would refuse the next run's embedder
+                    store.discard_if_empty(folder=made_folder)
+                except Exception as e:
+                    log.warning("could not remove the empty features folder %s (%s)", store.path, e)
             raise
     writer.flush()
     return EmbedResult(out, ok, reused=reused, embedded=int(ok.sum()) - reused, appended=writer.appended,
@@ -356,7 +363,8 @@ def write_features(
     from placerec.core.outputs import claim, path_inputs
     from placerec.inference.features import FEATURES
 
-    claim(out, FEATURES, [manifest_path, *path_inputs(model), *path_inputs(weights)], continues=True)
+    claim(out, FEATURES, [manifest_path, *sample_folders(manifest_path), *path_inputs(model), *path_inputs(weights)],
+          continues=True)
     from placerec.core.engine import session
 
     with session(options.engine):  # Ray reached (or refused) before anything is written

@@ -159,6 +159,16 @@ class FeatureStore:
         store.check(spec)
         return store
 
+    def discard_if_empty(self, folder: bool) -> None:
+        """Remove a store that holds no vector (its header, and with ``folder`` its folder where nothing else
+        is there): a run that made it and then stopped leaves nothing that would refuse the next run's embedder."""
+        with _lock(self.path):
+            if len(FeatureStore.open(self.path)) == 0:
+                (self.path / HEADER).unlink(missing_ok=True)
+                for d in (self.path / SHARD_DIR, *([self.path] if folder else [])):
+                    if d.is_dir() and not any(d.iterdir()):
+                        d.rmdir()
+
     def check(self, spec: StoreSpec) -> None:
         """Refuse vectors that another embedder, geometry or bf16 setting made (one line naming both)."""
         h = self.header

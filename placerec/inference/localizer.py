@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -94,6 +94,11 @@ class QueryResult:
         return {"query": self.query, **self.extra, self.key: self.neighbors, "answer": self.answer.to_dict()}
 
 
+def as_paths(paths: str | Path | Iterable[str | Path]) -> list[Path]:
+    """A query's files: one path (``loc.query("a.jpg")``) is a list of one, never walked letter by letter."""
+    return [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
+
+
 class Localizer(ABC):
     """Queries in, :class:`QueryResult` out.
 
@@ -124,7 +129,8 @@ class Localizer(ABC):
         """``[P, 2]`` positions of the places (references or class centres), metres."""
 
     @abstractmethod
-    def query(self, paths: list[str | Path], n: int | None = None, skip_bad: bool = False) -> list[QueryResult]:
+    def query(self, paths: str | Path | list[str | Path], n: int | None = None,
+              skip_bad: bool = False) -> list[QueryResult]:
         """Results of the queries in ``paths`` (image files; manifest files for ``readings``)."""
 
     @abstractmethod
@@ -194,10 +200,11 @@ class ImageLocalizer(Localizer):
             res.append(QueryResult(name, ans, c.ids[i], c.scores[i], c.labels[i], c.xy[i], nbs, key=self.result_key))
         return res
 
-    def query(self, paths: list[str | Path], n: int | None = None, skip_bad: bool = False) -> list[QueryResult]:
+    def query(self, paths: str | Path | list[str | Path], n: int | None = None,
+              skip_bad: bool = False) -> list[QueryResult]:
         """Batch query of image files: a bad file (unreadable, or another frame size) raises, naming it,
         or with ``skip_bad`` is left out of the results with a warning."""
-        files = [Path(p) for p in paths]
+        files = as_paths(paths)
         tables = [p for p in files if p.suffix.lower() in (".csv", ".txt", ".json")]
         if tables:
             raise OptionError(f"{tables[0]}: {self.source} takes query images, not a manifest; score a labelled "

@@ -74,11 +74,7 @@ class IndexLocalizer(ImageLocalizer):
             self.model: LoadedModel = load_recorded_model(self.index.meta["model"], str(self.index_dir))
             self.geometry = geometry or CameraGeometry.from_dict(self.index.meta["geometry"])
             self.label_kind = recorded_label(self.index.meta, self.index_dir)
-            recorded = self.index.meta.get("rotations", 1)
-            if isinstance(recorded, bool) or not isinstance(recorded, int) or not 1 <= recorded <= 36:
-                raise PlacerecError(f"rotations {recorded!r} is not a whole number 1..36")
-            if not isinstance(self.index.meta.get("backend", {}), dict):
-                raise PlacerecError(f"backend {self.index.meta['backend']!r} is not the record of an embedder")
+            recorded = self.index.meta.get("rotations", 1)  # a whole number 1..36: PlaceIndex.load checked it
         self.labels = place_labels(self.index.references, self.index.columns, self.label_kind, str(index_dir))
         self.xy = self.index.xy()
         self.k = k

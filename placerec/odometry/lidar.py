@@ -49,7 +49,15 @@ from torch import nn
 
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.io import load_torch, save_torch, write_json
-from placerec.data.manifest import Manifest, check_time_order, is_number, kidnap_flags, read_manifest, write_manifest
+from placerec.data.manifest import (
+    Manifest,
+    check_time_order,
+    is_number,
+    kidnap_flags,
+    read_manifest,
+    sample_folders,
+    write_manifest,
+)
 from placerec.data.sequences import compose, relative_motion, row_times
 from placerec.evaluation.trajectory import Trajectory
 from placerec.evaluation.viewer import Viewer, ViewerTarget, open_viewer
@@ -446,7 +454,8 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
     from placerec.core.outputs import ODOMETRY_MODEL, check_checkpoint_out
 
     out = Path(out)
-    check_checkpoint_out(out, [sequences, val_sequences], ODOMETRY_MODEL, resume, overwrite)
+    check_checkpoint_out(out, [sequences, val_sequences, *sample_folders(sequences), *sample_folders(val_sequences)],
+                         ODOMETRY_MODEL, resume, overwrite)
     sw, pairs, y, tr, va = _training_pairs(sequences, val_sequences, spec)
     shape = [int(sw.images.shape[1]), int(sw.images.shape[2])]
     torch.manual_seed(optim.seed)
@@ -816,7 +825,8 @@ def run_odometry(model_path: str | Path | None, sequences: str | Path, out: str 
     # every output is checked before a sweep is read: a refusal costs nothing
     man = read_manifest(sequences, images=False, can_skip=False, keys=("path", "lidar"))
     base = Path(man.source).parent
-    inputs = [sequences, model_path, *[base / str(r["lidar"]) for r in man.rows if r.get("lidar")], *man.files]
+    inputs = [sequences, model_path, *[base / str(r["lidar"]) for r in man.rows if r.get("lidar")], *man.files,
+              *sample_folders(sequences)]
     if out is not None:
         check_table_out(out, inputs, overwrite, own=("x_odom", "lidar_dx"))
     names = sorted({str(r.get("sequence", "") or "0") for r in man.rows})  # read_sweeps' order

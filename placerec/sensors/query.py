@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 
 from placerec.core.errors import OptionError, PlacerecError
-from placerec.data.manifest import IMAGE_EXTENSIONS, Manifest, place_labels
+from placerec.data.manifest import IMAGE_EXTENSIONS, Manifest, place_labels, sample_folders
 from placerec.evaluation.evaluate import Positives, check_counts, finish, score, warn_if_queries_are_references
 from placerec.evaluation.report import Scored, claim_report
 from placerec.index.store import PlaceIndex, is_sensor_index, recorded_label
-from placerec.inference.localizer import Candidates, Localizer, QueryResult
+from placerec.inference.localizer import Candidates, Localizer, QueryResult, as_paths
 from placerec.inference.vote import Answer, check_vote_options, vote
 from placerec.sensors.data import SensorData
 from placerec.sensors.training import SensorModel, read_rows
@@ -77,6 +77,7 @@ class SensorLocalizer(Localizer):
     source: str
     inputs = "readings"
     use: tuple[str, ...] | None = None
+    skip_bad: bool = False  # a bad reading of a timed row counts as missing, as in the scored pass (--skip-bad)
     _kept: tuple[Manifest, SensorData] | None = None  # readings already read for this manifest
 
     @property
@@ -107,10 +108,11 @@ class SensorLocalizer(Localizer):
         """A manifest of readings of this model's sensors (those in :attr:`use`)."""
         return read_rows(path, self.use or self.sensors, skip_bad)
 
-    def query(self, paths: list[str | Path], n: int | None = None, skip_bad: bool = False) -> list[QueryResult]:
+    def query(self, paths: str | Path | list[str | Path], n: int | None = None,
+              skip_bad: bool = False) -> list[QueryResult]:
         """Every row of each manifest file in ``paths``, answered."""
         out = []
-        for m in paths:
+        for m in as_paths(paths):
             if Path(m).suffix.lower() in IMAGE_EXTENSIONS:
                 raise OptionError(f"{m}: {self.source} answers sensor readings, not images: pass a manifest CSV with "
                                   "its sensors' columns (uwb, mmwave, lidar; path = the camera image where it has one)")
@@ -134,7 +136,7 @@ class SensorLocalizer(Localizer):
         search and the vote of an index)."""
         one = manifest.subset(np.array([i]))
         t0 = time.perf_counter()
-        data = self.read(one, False, self.use, cache=False)
+        data = self.read(one, self.skip_bad, self.use, cache=False)
         t1 = time.perf_counter()
         r = self.answer(data, self.use)
         t2 = time.perf_counter()
@@ -399,12 +401,12 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
     and with each one alone (``cases``). ``out_dir``: the report folder of the all-sensors case
     (:func:`placerec.evaluation.report.write_report`)."""
     check_counts(latency_samples)
-    claim_report(out_dir, [path, manifest_path], overwrite)
+    claim_report(out_dir, [path, manifest_path, *sample_folders(manifest_path)], overwrite)
     loc = open_sensor_answerer(path, k=k, **kw)
     sensors = _parse_use(loc.model, use, str(path))
     kind = positives or loc.label_kind
     Positives.parse(kind)
-    loc.use = sensors
+    loc.use, loc.skip_bad = sensors, skip_bad
     manifest = loc.read_manifest(manifest_path, skip_bad).split(split)
     if isinstance(loc, SensorIndex):
         warn_if_queries_are_references(manifest, loc.index.references, str(path))

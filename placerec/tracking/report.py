@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from placerec.data.manifest import Manifest, is_number
+from placerec.data.manifest import Manifest, is_number, sample_folders
 from placerec.data.sequences import kidnap_frames, row_times
 from placerec.evaluation.trajectory import Trajectory, check_tum_out, pooled, write_trajectories
 from placerec.tracking.places import FrameResult
@@ -148,7 +148,8 @@ def claim_tum(out: str | Path, manifest: Manifest, inputs: Sequence[str | Path |
     checked by the write rule before anything is tracked."""
     names = ([str(v) for v in dict.fromkeys(manifest.column("sequence").tolist())]
              if "sequence" in manifest.columns else [""])
-    return check_tum_out(out, names, manifest.has_xy, [*inputs, manifest.source, *manifest.files], overwrite)
+    return check_tum_out(out, names, manifest.has_xy, [*inputs, manifest.source, *manifest.files,
+                                                       *sample_folders(manifest.source)], overwrite)
 
 
 def write_tum(files: dict[tuple[str, str], Path], results: list[FrameResult], manifest: Manifest,

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from placerec.core.errors import OptionError, PlacerecError
-from placerec.data.manifest import Manifest
+from placerec.data.manifest import Manifest, sample_folders
 from placerec.data.sequences import Motion, motions, odometry_source, row_times, sequences_of
 from placerec.evaluation.viewer import Viewer, ViewerTarget, open_viewer
 from placerec.inference.localizer import (
@@ -370,7 +370,7 @@ def evaluate_track(loc: Localizer, frames: str | Path, method: str = "auto", out
     from placerec.evaluation.report import claim_report
 
     loc = image_localizer(loc)
-    claim_report(out_dir, [frames, loc.source], overwrite)
+    claim_report(out_dir, [frames, loc.source, *sample_folders(frames)], overwrite)
     manifest = open_frames(loc, frames, geometry_given, loc.options.skip_bad)
     if not manifest.has_xy and loc.label_kind not in manifest.columns:
         raise PlacerecError(f"{manifest.source}: evaluating a track needs the truth: x,y columns or a "

@@ -26,7 +26,7 @@ from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.outputs import check_checkpoint_out, check_run_name, path_inputs
 from placerec.data.augment import AugmentConfig
 from placerec.data.camera import resolve_geometry
-from placerec.data.manifest import Manifest, read_manifest
+from placerec.data.manifest import Manifest, read_manifest, sample_folders
 from placerec.data.omni import MAX_SIZE, CameraGeometry
 from placerec.inference.embed import scan_images
 from placerec.models.embedder import Embedder, read_checkpoint
@@ -152,7 +152,8 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
     last = out.with_suffix(".last.pt")
     manifest = read_manifest(frames, skip_bad=skip_bad)
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
-    check_checkpoint_out(out, [frames, *manifest.files, *path_inputs(spec.init)], resume=resume, overwrite=overwrite)
+    check_checkpoint_out(out, [frames, *manifest.files, *sample_folders(frames), *path_inputs(spec.init)],
+                         resume=resume, overwrite=overwrite, run="adapt")
     manifest = scan_images(manifest, geo, spec.size, workers, skip_bad)
     drives = drives_of(manifest)
     n_val = spec.val_drives if len(drives) > spec.val_drives else 0

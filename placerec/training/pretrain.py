@@ -15,7 +15,7 @@ from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.io import write_image
 from placerec.core.outputs import check_checkpoint_out, check_image_out, path_inputs
 from placerec.data.camera import resolve_geometry
-from placerec.data.manifest import read_manifest
+from placerec.data.manifest import read_manifest, sample_folders
 from placerec.data.omni import CameraGeometry, crop_circle, read_image
 from placerec.inference.embed import scan_images
 from placerec.models.embedder import read_checkpoint
@@ -69,7 +69,8 @@ def pretrain(
             raise PlacerecError(f"{unlabelled}: every row is split=test; pretrain on other images")
         manifest = kept
     geo = pretext_geometry(resolve_geometry(manifest, geometry, skip_bad=skip_bad), str(unlabelled))
-    check_checkpoint_out(out, [unlabelled, *manifest.files, *path_inputs(init)], resume=resume, overwrite=overwrite)
+    check_checkpoint_out(out, [unlabelled, *manifest.files, *sample_folders(unlabelled), *path_inputs(init)],
+                         resume=resume, overwrite=overwrite, run="pretrain")
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
     check_loss(loss)
     resume_state = _resume(out, unlabelled, len(manifest), model, task, optim) if resume else None

@@ -25,7 +25,7 @@ from placerec.core.errors import OptionError
 from placerec.core.outputs import check_checkpoint_out, check_run_name, path_inputs
 from placerec.data.augment import AugmentConfig, yaw_from_headings
 from placerec.data.camera import resolve_geometry
-from placerec.data.manifest import Manifest, read_manifest
+from placerec.data.manifest import Manifest, read_manifest, sample_folders
 from placerec.data.omni import MAX_SIZE, CameraGeometry
 from placerec.inference.embed import scan_images
 from placerec.models.embedder import read_checkpoint
@@ -150,8 +150,8 @@ def train(
     manifest = read_manifest(manifest_path, require=LABELLED[spec.task].required_columns, skip_bad=skip_bad)
     manifest = manifest.without_test()  # never read, never checked
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
-    check_checkpoint_out(out, [manifest_path, *manifest.files, *path_inputs(spec.init)], resume=resume,
-                         overwrite=overwrite)
+    check_checkpoint_out(out, [manifest_path, *manifest.files, *sample_folders(manifest_path), *path_inputs(spec.init)],
+                         resume=resume, overwrite=overwrite, run="train")
     manifest = scan_images(manifest, geo, spec.size, workers, skip_bad)
     tr, va = split_rows(manifest, spec.val_fraction, optim.seed)
     task_cls = LABELLED[spec.task]
