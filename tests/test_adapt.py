@@ -161,14 +161,22 @@ def test_too_short_drives_are_refused_in_one_line() -> None:
 
 
 def test_adaptation_learns_the_pairs_of_a_held_out_drive(drives_wh: Path, tmp_path: Path) -> None:
+    """Scored on a drive the run never saw: neither trained on nor used to pick its checkpoint (issue #42 §3.9:
+    the validation drive, which chose the best epoch, was the one scored)."""
+    from placerec.data.manifest import write_manifest
+
     frames = drives_wh / "drives" / "manifest.csv"
+    m = read_manifest(frames)
+    last = m.rows[-1]["sequence"]
+    seen = tmp_path / "seen.csv"  # the first two drives: the run trains on one and validates on the other
+    write_manifest(seen, [{**r, "path": str(f)} for r, f in zip(m.rows, m.files) if r["sequence"] != last], m.columns)
     spec = AdaptSpec(size=64, groups=4, per_group=4, fine_tune=True, whiten=0)
-    out = adapt(frames, tmp_path / "ad.pt", spec, OptimConfig(epochs=3, lr=3e-4, batch=16, optimizer="adam"),
+    out = adapt(seen, tmp_path / "ad.pt", spec, OptimConfig(epochs=3, lr=3e-4, batch=16, optimizer="adam"),
                 workers=0)
     ck = read_checkpoint(out)
     assert ck["task"] == "embed" and ck["head"]["adapted"] and ck["meta"]["pairs"] == "odometry"
-    m = read_manifest(frames)
-    held_out = drives_of(m)[-1:]  # the validation drive: never trained on
+    held_out = drives_of(m)[-1:]  # the third drive: never seen by the run
+    assert all(m.rows[i]["sequence"] == last for i in held_out[0].rows)
     batches = group_batches(held_out, PairRules(), 4, 4, 12, np.random.default_rng(7))
     loss = metric_loss("ms")
     from placerec.data.camera import resolve_geometry

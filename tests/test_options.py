@@ -39,9 +39,31 @@ def test_sensor_training_keeps_an_explicit_lr_and_refuses_zero_epochs(tiny_wh, c
     assert cfg["optim"]["lr"] == 0.01, cfg.get("optim")
 
 
-def test_odometry_step_zero_means_a_constant_rate(tiny_wh, capsys, tmp_path):
-    rc, text = cli(capsys, "odometry", "train", tiny_wh / "manifest.csv", "--step", "0", "--out", tmp_path / "o.pt")
-    assert rc == 1 and "lidar" in text and "--step" not in text, text  # past the options, to the data
+def test_odometry_step_zero_means_a_constant_rate(tiny_wh, capsys, tmp_path, monkeypatch):
+    """--step 0 reaches the trainer as no decay, and the schedule then keeps the rate over every epoch (the
+    old test stopped at the data and never saw a rate)."""
+    import torch
+
+    import placerec.odometry.lidar as lidar
+    from placerec.training.trainer import OptimConfig, make_optimizer
+
+    seen = {}
+    monkeypatch.setattr(lidar, "train_odometry", lambda sequences, out, spec, optim, **kw: seen.update(optim=optim))
+    rc, text = cli(capsys, "odometry", "train", tiny_wh / "manifest.csv", "--step", "0", "--lr", "0.01",
+                   "--epochs", "6", "--out", tmp_path / "o.pt")
+    cfg = seen.get("optim")
+    assert cfg is not None and cfg.step is None and cfg.lr == 0.01, (rc, text, cfg)
+    opt, sched = make_optimizer(torch.nn.Linear(2, 2), cfg)
+    rates = []
+    for _ in range(cfg.epochs):
+        rates.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert rates == [0.01] * 6
+    _, sched = make_optimizer(torch.nn.Linear(2, 2), OptimConfig(epochs=6, lr=0.01, step=2, gamma=0.5))
+    for _ in range(4):
+        sched.step()
+    assert sched.get_last_lr()[0] == pytest.approx(0.0025)  # and a step that is given decays
 
 
 def test_train_refuses_options_of_the_other_kind_of_model(tiny_wh, capsys, tmp_path):

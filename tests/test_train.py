@@ -45,6 +45,8 @@ def test_classifier_learns(classifier):
     log = _log(classifier)
     assert float(log[-1]["train_loss"]) < 0.8 * float(log[0]["train_loss"])
     assert float(log[-1]["train_acc"]) > 0.4  # 6 places: chance 0.17
+    # and on the held-out sweep (issue #42 §3.9: only training-set scores were asserted): measured 2.00 -> 1.40
+    assert min(float(r["val_loss"]) for r in log) < 0.8 * float(log[0]["val_loss"])
     ck = read_checkpoint(classifier)
     assert ck["task"] == "classify" and len(ck["head"]["classes"]) == 6
     assert ck["meta"]["init"] == "imagenet" and ck["embedder"]["init"] == "imagenet"
@@ -116,10 +118,13 @@ def test_other_tasks_learn(train_wh, tmp_path, task, kw):
           OptimConfig(epochs=5, batch=8), None, workers=0)
     log = _log(out)
     assert float(log[-1]["train_loss"]) < float(log[0]["train_loss"])
-    if task == "regress":
-        assert float(log[-1]["val_l1_m"]) < 0.9  # 3.7 m aisle: guessing the middle gives about 0.95
+    if task == "regress":  # held out: guessing the aisle's middle is about 0.95 m off; measured 0.58 m
+        assert float(log[-1]["val_err_m"]) < 0.75  # (the bound val_l1 < 0.9 was above the guess's 0.5 per axis)
     if kw.get("embed_loss") == "ce":
         assert float(log[-1]["train_acc"]) > 0.3
+        assert float(log[-1]["val_loss"]) < 0.8 * float(log[0]["val_loss"])  # held out: measured 1.69 -> 1.09
+    # the triplet run's held-out recall@1 does not move at this budget from ImageNet's (measured 0.67 -> 0.71):
+    # only its training loss is asserted
 
 
 def test_resume_matches_uninterrupted_run(tiny_wh, tmp_path):

@@ -523,6 +523,9 @@ def test_nothing_is_written_among_the_images_of_an_input(w, capsys, tmp_path):
         (tmp_path / f).parent.mkdir()
         (tmp_path / f).write_bytes(b"x")
     assert sample_folders(table) == [tmp_path / "img", tmp_path / "scans"]
+    (tmp_path / "flat.jpg").write_bytes(b"x")  # images beside their manifest: its folder is the user's, not an input
+    table.write_text("path\nflat.jpg\nimg/a.jpg\n")
+    assert sample_folders(table) == [tmp_path / "img"]
     rc, text = cli(capsys, "evaluate", idx, man, "--split", "test", "--out", wh / "rep", "--quiet")
     assert rc == 0, text  # beside the image folders, in the data set's own folder: allowed
 

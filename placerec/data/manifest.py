@@ -207,7 +207,8 @@ def read_manifest(
 def sample_folders(path: str | Path | None, keys: tuple[str, ...] = ("path", "lidar")) -> list[Path]:
     """The folders that hold a manifest's samples (its images, or its LiDAR sweeps), for the write rule: a
     command writes nothing inside them (a plot or a model written among the images would be read as one
-    by the next run over that folder). Only files that exist count; an image folder is its own; a manifest
+    by the next run over that folder). Only files that exist count; the manifest's own folder does not
+    (a flat folder of images and its manifest is where a user works); an image folder is its own; a manifest
     that cannot be read yields none here (reading it for real says what is wrong)."""
     if path is None:
         return []
@@ -219,7 +220,11 @@ def sample_folders(path: str | Path | None, keys: tuple[str, ...] = ("path", "li
     except (OSError, PlacerecError):
         return []
     files = {path.parent / r[k] for k in keys if k in columns for r in rows if r.get(k)}
-    return sorted({f.parent for f in files if f.is_file()})  # a sensor row's path may name no file
+    folders = {f.parent.resolve() for f in files if f.is_file()}  # a sensor row's path may name no file
+    # the manifest's own folder is the user's working folder: images listed beside it are named one by one, and
+    # a run's outputs beside them are never read as images (only an image folder given as input is listed)
+    folders.discard(path.parent.resolve())
+    return sorted(folders)
 
 
 def _read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:

@@ -99,6 +99,18 @@ class Viewer:
     rr: Any
     paths: dict[str, tuple[list[list[float]], list[int]]] = field(default_factory=dict)
     _thumbs: dict[str, bytes] = field(default_factory=dict)
+    stream: Any = None  # a file recording: Rerun's bytes, which placerec writes itself (see open_viewer)
+    out: Any = None  # the open temporary file they go to
+
+    def drain(self, flush: bool = False) -> None:
+        """Write what the recording has encoded to the file, once, at the end (a full disk is an OSError here,
+        in this thread: Rerun's own file writer only logged it and could then wait forever). Reads taken
+        part-way and joined failed Rerun's CRC check, so the recording stays in memory until then: its
+        size, e.g. 127 KB for 8 queries with their thumbnails."""
+        if self.stream is not None:
+            data = self.stream.read(flush=flush)
+            if data:
+                self.out.write(data)
 
     def at(self, frame: int, seconds: float | None = None) -> None:
         """Set the time of what is logged next."""
@@ -209,7 +221,8 @@ class Viewer:
         self.rec.log("lidar/sweep", self.rr.Points3D(np.asarray(points, np.float32), radii=0.02))
 
     def finish(self, timeout_s: float | None = None) -> None:
-        """Log the paths whole and flush (waiting at most ``timeout_s`` where given)."""
+        """Log the paths whole and flush (waiting at most ``timeout_s`` where given); a file recording's
+        last bytes, its footer included, are written after the stream is closed."""
         for entity, (pts, color) in self.paths.items():
             self.rec.log(entity, self.rr.LineStrips2D([pts], colors=[color], radii=0.03), static=True)
         if timeout_s is None:
@@ -217,6 +230,7 @@ class Viewer:
         else:
             self.rec.flush(timeout_sec=timeout_s)
         self.rec.disconnect()
+        self.drain(flush=True)
 
 
 def _part(sequence: str) -> str:
@@ -286,15 +300,16 @@ def open_viewer(target: ViewerTarget | None, name: str) -> Iterator[Viewer | Non
                                 f"within {STREAM_TIMEOUT_S:g} s ({e}); write a FILE.rrd instead") from None
         return
     with atomic_path(target.file) as tmp:
-        rec.save(str(tmp))
+        viewer.stream = rec.binary_stream()
         try:
-            yield viewer
-        finally:
-            try:
-                viewer.finish()
-            except Exception as e:  # Rerun's file writer stopped (a full disk): never half a recording
-                raise PlacerecError(f"--rerun {target.file}: the recording could not be written ({one_line(str(e))}); "
-                                    "free some disk space or name another file (nothing was written)") from None
+            with tmp.open("wb") as viewer.out:
+                try:
+                    yield viewer
+                finally:
+                    viewer.finish()
+        except OSError as e:  # a full disk: never half a recording
+            raise PlacerecError(f"--rerun {target.file}: the recording could not be written ({e.strerror or e}); "
+                                "free some disk space or name another file (nothing was written)") from None
         _check_complete(tmp, target.file)
 
 
