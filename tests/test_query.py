@@ -62,3 +62,19 @@ def test_the_distance_printed_is_the_one_threshold_compares(rot_index, tiny_wh):
     for t, unknown in ((0.98 * d, True), (1.02 * d, False)):
         r = IndexLocalizer(rot_index, k=1, threshold=t, options=FP32).query([img])[0]
         assert r.answer.unknown == unknown, (t, d)
+
+
+def test_yaw_searched_queries_decode_in_workers_and_keep_their_order(rot_index, tiny_wh):
+    """Issue #42 §3.5: queries matched at several turns were decoded in the main process whatever --workers said.
+    With two worker processes and batches of 4, every query gets the same answers as in the main process (fails
+    if the workers' batches come back out of order or a file's views are mixed with another's)."""
+    from placerec.data.manifest import read_manifest
+
+    m = read_manifest(tiny_wh / "manifest.csv").split("test")
+    here = IndexLocalizer(rot_index, k=5, options=FP32)
+    there = IndexLocalizer(rot_index, k=5, options=EmbedOptions(workers=2, batch_size=4, bf16=False, backend="torch",
+                                                                cache_dir=None))
+    assert here.rotations == there.rotations == 4 and len(m) > 4
+    a, b = here.locate(m)[0], there.locate(m)[0]
+    assert [r.ids.tolist() for r in a] == [r.ids.tolist() for r in b]
+    assert np.allclose([r.scores for r in a], [r.scores for r in b], atol=1e-5)

@@ -359,17 +359,17 @@ def best_of_place(ids: np.ndarray, labels: np.ndarray, label: str | None) -> int
 
 def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptions, desc: str
                      ) -> tuple[np.ndarray, np.ndarray]:
-    """(``loc.outputs`` of each image file ``[Q, ...]``, ``ok [Q]``), batched in this process with no
-    cache: the path of outputs that are not one embedding per file (class scores, yaw-searched
-    embeddings). A bad file raises unless ``options.skip_bad``."""
-    from torch.utils.data import DataLoader
-
+    """(``loc.outputs`` of each image file ``[Q, ...]``, ``ok [Q]``), decoded in ``options.workers`` worker
+    processes where there is more than one batch, with no cache: the path of outputs that are not one
+    embedding per file (class scores, yaw-searched embeddings). A bad file raises unless ``options.skip_bad``."""
     from placerec.core import progress
+    from placerec.core.workers import make_loader
     from placerec.inference.embed import ImageDataset, collate_images
 
     cfg = loc.model.config
     ds = ImageDataset(files, loc.input_geometry(files), cfg)
-    dl = DataLoader(ds, batch_size=options.batch_size, collate_fn=collate_images, num_workers=0)
+    workers = options.workers if len(files) > options.batch_size else 0  # one batch: not worth starting them
+    dl = make_loader(ds, options.batch_size, workers, collate_images)
     out: np.ndarray | None = None
     ok = np.zeros(len(files), dtype=bool)
     for idx, batch, errors in progress.track(dl, desc=desc):
