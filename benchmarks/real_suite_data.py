@@ -30,6 +30,7 @@ import re
 import subprocess
 import xml.etree.ElementTree as ET
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -169,39 +170,42 @@ def street(repo: Repo, out: Path, radius: float = 15.0, turn: int = 53, back: in
 
 
 def ietower(repo: Repo, out: Path, block: int = 10, refs: int = 5, query: int = 7) -> None:
-    walks = _walks(repo)
-    rows = []
-    for walk, frames in sorted(walks.items()):
-        for i, r in enumerate(frames):  # frames are 1 s apart: a query is 3 s of walking from its nearest reference
-            split = "ref" if i % block < refs else "query" if i % block == query else None
-            if split is None:
-                continue
-            dest = Path(r["image_path"]).name
-            (out / dest).write_bytes(repo.read(f"data/{r['image_path']}"))
-            rows.append({"path": dest, "split": split, "section": r["label"], "walk": walk})
-    _write_manifest(out, rows, [{"references": "ref", "queries": "query", "positives": "section"}],
-                    f"IE Tower phone frames (1 fps), {len(walks)} walkthroughs on 25 floors: in each block of {block} "
-                    f"frames of a walk the first {refs} are references and frame {query} a query, "
+    # frames are 1 s apart: a query is 3 s of walking from its nearest reference
+    rows, runs, walks = _ietower_frames(repo, out, lambda i, _: "ref" if i % block < refs
+                                        else "query" if i % block == query else None)
+    _write_manifest(out, rows, runs, f"IE Tower phone frames (1 fps), {walks} walkthroughs on 25 floors: in each block of "
+                    f"{block} frames of a walk the first {refs} are references and frame {query} a query, "
                     f"{query - refs + 1} s of walking from the nearest reference")
 
 
 def ietower_floors(repo: Repo, out: Path, every: int = 2, refs: float = 0.6, queries: float = 0.75) -> None:
     """The report's harder IE Tower split (close to the repository's own): each walk's first 60% are references
     and its last 25% queries, every 2nd frame, so a query is a later stretch of a walk the gallery holds."""
+    def split(i: int, n: int) -> str | None:
+        if i % every:
+            return None
+        return "ref" if i < math.ceil(refs * n) else "query" if i >= math.ceil(queries * n) else None
+
+    rows, runs, walks = _ietower_frames(repo, out, split)
+    _write_manifest(out, rows, runs, f"IE Tower phone frames, {walks} walkthroughs on 25 floors: each walk's first "
+                    f"{refs:.0%} are references, its last {1 - queries:.0%} queries, every {every}nd frame")
+
+
+def _ietower_frames(repo: Repo, out: Path, split_of: Callable[[int, int], str | None]
+                    ) -> tuple[list[dict[str, str]], list[dict[str, str]], int]:
+    """Copy the frames that ``split_of(i, n)`` (frame ``i`` of a walk of ``n``) puts in a split: (manifest rows,
+    the runs, the number of walks)."""
     walks = _walks(repo)
     rows = []
     for walk, frames in sorted(walks.items()):
-        n = len(frames)
         for i, r in enumerate(frames):
-            split = "ref" if i < math.ceil(refs * n) else "query" if i >= math.ceil(queries * n) else None
-            if i % every or split is None:
+            split = split_of(i, len(frames))
+            if split is None:
                 continue
             dest = Path(r["image_path"]).name
             (out / dest).write_bytes(repo.read(f"data/{r['image_path']}"))
             rows.append({"path": dest, "split": split, "section": r["label"], "walk": walk})
-    _write_manifest(out, rows, [{"references": "ref", "queries": "query", "positives": "section"}],
-                    f"IE Tower phone frames, {len(walks)} walkthroughs on 25 floors: each walk's first "
-                    f"{refs:.0%} are references, its last {1 - queries:.0%} queries, every {every}nd frame")
+    return rows, [{"references": "ref", "queries": "query", "positives": "section"}], len(walks)
 
 
 def _walks(repo: Repo) -> dict[str, list[dict[str, str]]]:
