@@ -150,11 +150,10 @@ class FeatureStore:
                 or bf16 setting (:meth:`check`).
         """
         path = Path(path)
-        claim(path, FEATURES, continues=True)  # appended to, never replaced
-        if not (path / HEADER).is_file():
-            with _lock(path):
-                if not (path / HEADER).is_file():
-                    write_json(path / HEADER, spec.header())  # shards/ comes with the first shard
+        with _lock(path):  # under the writers' lock: a second process must not see the folder half made
+            claim(path, FEATURES, continues=True)  # appended to, never replaced
+            if not (path / HEADER).is_file():
+                write_json(path / HEADER, spec.header())  # shards/ comes with the first shard
         store = cls.open(path)
         store.check(spec)
         return store
