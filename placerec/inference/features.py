@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from placerec import __version__
-from placerec.core.errors import PlacerecError
+from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.io import atomic_path, write_json
 from placerec.core.outputs import claim, folder
 from placerec.data.omni import CameraGeometry
@@ -150,10 +150,17 @@ class FeatureStore:
                 or bf16 setting (:meth:`check`).
         """
         path = Path(path)
-        with _lock(path):  # under the writers' lock: a second process must not see the folder half made
+        try:
             claim(path, FEATURES, continues=True)  # appended to, never replaced
-            if not (path / HEADER).is_file():
-                write_json(path / HEADER, spec.header())  # shards/ comes with the first shard
+        except OptionError:
+            if not path.is_dir():
+                raise
+            with _lock(path):  # another process may be making it: its header is written under this lock
+                claim(path, FEATURES, continues=True)
+        if not (path / HEADER).is_file():
+            with _lock(path):
+                if not (path / HEADER).is_file():
+                    write_json(path / HEADER, spec.header())  # shards/ comes with the first shard
         store = cls.open(path)
         store.check(spec)
         return store
