@@ -29,7 +29,7 @@ from placerec.data.camera import camera_json, resolve_geometry
 from placerec.data.manifest import Manifest, sample_folders
 from placerec.data.omni import CameraGeometry, load_and_preprocess, load_cropped, load_cropped_timed, normalise
 from placerec.inference.backends import prepare_model, run_model, use_onnx
-from placerec.inference.features import FeatureStore, StoreSpec, default_cache_dir, file_key, open_cache_store
+from placerec.inference.features import HEADER, FeatureStore, StoreSpec, default_cache_dir, file_key, open_cache_store
 from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import EmbedderConfig, LoadedModel
 
@@ -180,7 +180,7 @@ def embed(
     out = np.zeros((n, model.embedder.dim), dtype=np.float32)
     ok = np.zeros(n, dtype=bool)
 
-    made = options.features is not None and not (Path(options.features) / "features.json").is_file()
+    made = options.features is not None and not (Path(options.features) / HEADER).is_file()
     made_folder = options.features is not None and not Path(options.features).exists()
     store = _open_store(model, geometry, options)
     keys = _reuse(store, files, out, ok, options)
