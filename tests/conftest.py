@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+
+if os.environ.get("PYTEST_XDIST_WORKER"):  # pytest -n 2: one core per worker, also for the processes a test starts
+    os.environ.update(OMP_NUM_THREADS="1", PLACEREC_THREADS="1")
 
 import pytest
 import torch
@@ -12,7 +16,7 @@ from placerec.synth.warehouse import render_dataset
 
 DATA = Path(__file__).parent / "data"
 
-torch.set_num_threads(2)
+torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else 2)
 
 
 @pytest.fixture(autouse=True)

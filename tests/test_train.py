@@ -24,17 +24,9 @@ LABEL = "grid:0.61"  # 2 ft places: 6 along the test aisle
 
 @pytest.fixture(scope="module")
 def classifier(train_wh, tmp_path_factory):
+    """The default augmentation: yaw measured from the headings (the sweeps pass each place within 2 deg).
+    One run serves every test here (issue #42 §4: a second fixture differed only in full-circle yaw)."""
     out = tmp_path_factory.mktemp("train") / "cls.pt"
-    train(train_wh / "manifest.csv", out, TrainSpec(task="classify", label=LABEL, **FAST),
-          OptimConfig(epochs=8, batch=8), AugmentConfig(max_yaw_deg=180.0, brightness=0.1, gamma=0.1, lights_off=0,
-                                                        blur=0, center_jitter=0), workers=0)
-    return out
-
-
-@pytest.fixture(scope="module")
-def classifier_measured_yaw(train_wh, tmp_path_factory):
-    """The default augmentation: yaw measured from the headings (the sweeps pass each place within 2 deg)."""
-    out = tmp_path_factory.mktemp("train") / "cls_yaw.pt"
     train(train_wh / "manifest.csv", out, TrainSpec(task="classify", label=LABEL, **FAST),
           OptimConfig(epochs=8, batch=8), AugmentConfig(brightness=0.1, gamma=0.1, lights_off=0, blur=0,
                                                         center_jitter=0), workers=0)
@@ -45,7 +37,8 @@ def test_classifier_learns(classifier):
     log = _log(classifier)
     assert float(log[-1]["train_loss"]) < 0.8 * float(log[0]["train_loss"])
     assert float(log[-1]["train_acc"]) > 0.4  # 6 places: chance 0.17
-    # and on the held-out sweep (issue #42 §3.9: only training-set scores were asserted): measured 2.00 -> 1.40
+    # and on the held-out sweep (issue #42 §3.9: only training-set scores were asserted): measured 1.75 -> 0.55
+    # at 2 threads, 1.86 -> 0.55 at 1 (pytest -n 2); a full-circle yaw run reached only 0.83 of its first at 1
     assert min(float(r["val_loss"]) for r in log) < 0.8 * float(log[0]["val_loss"])
     ck = read_checkpoint(classifier)
     assert ck["task"] == "classify" and len(ck["head"]["classes"]) == 6
@@ -53,10 +46,9 @@ def test_classifier_learns(classifier):
     assert classifier.with_suffix(".png").is_file() and classifier.with_suffix(".last.pt").is_file()
 
 
-def test_classifier_answers_query_and_evaluate(classifier_measured_yaw, train_wh, tmp_path):
+def test_classifier_answers_query_and_evaluate(classifier, train_wh, tmp_path):
     from placerec.evaluation.evaluate import evaluate_checkpoint
 
-    classifier = classifier_measured_yaw
     assert read_checkpoint(classifier)["meta"]["augment"]["max_yaw_deg"] < 20  # measured, not the full circle
     rep = evaluate_checkpoint(classifier, train_wh / "manifest.csv", split="test", out_dir=tmp_path / "r",
                               latency_samples=2)
@@ -104,8 +96,9 @@ def test_yaw_changes_the_answer_less_than_moving_far(classifier, train_wh, capsy
         ratios[rotations] = np.mean(turn) / np.mean(move)
     with capsys.disabled():
         print(f"\nyaw change / move change: plain {ratios[1]:.2f}, 8-rotation averaging {ratios[8]:.2f}")
-    # The plain classifier trained for 8 epochs on 72 images is only partly yaw-invariant (0.8-1.3 here,
-    # depending on the draws); averaging over 8 rotations at query time makes a turn matter far less than a move.
+    # The plain classifier trained for 8 epochs on 72 images (yaw augmentation within the measured spread) is only
+    # partly yaw-invariant (0.56-0.57 here at 1 and 2 threads); averaging over 8 rotations at query time makes a
+    # turn matter far less than a move (0.21-0.22).
     assert ratios[8] < 0.5
     assert ratios[8] < ratios[1]
 
