@@ -4,6 +4,7 @@ its shards served by actors answer what the merged index answers, and a killed j
 
 from __future__ import annotations
 
+import csv
 import json
 import logging
 import os
@@ -14,7 +15,6 @@ import textwrap
 import numpy as np
 import pytest
 import ray
-import torch
 from typer.testing import CliRunner
 
 from placerec.cli.main import app
@@ -22,16 +22,12 @@ from placerec.core.engine import Engine
 from placerec.core.errors import PlacerecError
 from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest
-from placerec.data.omni import load_and_preprocess
 from placerec.index.store import PlaceIndex
-from placerec.inference.backends import run_model
 from placerec.inference.build import build_index
-from placerec.inference.distributed import ray_outputs
 from placerec.inference.embed import embed, write_features
 from placerec.inference.features import FeatureStore
 from placerec.inference.options import EmbedOptions
 from placerec.inference.query import IndexLocalizer
-from placerec.inference.views import embed_views
 from placerec.models.embedder import load_model
 
 pytestmark = pytest.mark.ray
@@ -76,25 +72,60 @@ def test_ray_embeddings_equal_local_ones_and_bad_images_are_marked(cluster, mode
     far = embed(model, files, geo, _opts(engine=RAY, skip_bad=True))
     assert far.ok.tolist() == [True] * len(m.files) + [False]
     assert np.abs(far.vectors[:-1] - local.vectors).max() <= 1e-6
-    # evaluate's queries at 4 yaw views: turned in the actors as they are in this process
-    out, ok = ray_outputs(model, m.files[:12], geo, _opts(engine=RAY), 4, geo, "q")
-    batch = torch.from_numpy(np.stack([load_and_preprocess(f, geo, 64, model.config.mean, model.config.std)
-                                       for f in m.files[:12]]))
-    here = embed_views(lambda x: run_model(model, x, _opts()), batch, 4, geo)
-    assert ok.all() and out.shape == (12, 4 * model.embedder.dim)
-    assert np.abs(out - here).max() <= 1e-5
     # more GPUs per actor than the cluster has: refused at once (the actors would wait for them forever)
     with pytest.raises(PlacerecError, match="has 0 GPU"):
         embed(model, m.files[:2], geo, _opts(engine=Engine("ray", workers=1, gpus_per_worker=1)))
 
 
-def test_sharded_build_equals_one_index_and_its_shards_serve_the_same(cluster, tiny_wh, tmp_path):
+@pytest.fixture(scope="module")
+def resumed_store(cluster, tiny_wh, tmp_path_factory):
+    """A features store of the fixture's manifest written by an ``embed --engine ray`` job that was killed
+    (SIGKILL: nothing cleans up) after its second shard, then resumed: ``(store, killed run, resume result)``.
+    The sharded build below indexes it (one Ray embedding job fewer than embedding again)."""
+    out = tmp_path_factory.mktemp("ray_store") / "features"
+    script = textwrap.dedent(f"""
+        import os, signal, sys
+        import placerec.inference.embed as e
+        e.FLUSH_EVERY = 16
+        flush = e._StoreWriter.flush
+        def dying_flush(self):
+            flush(self)
+            if self.appended >= 32:
+                os.kill(os.getpid(), signal.SIGKILL)
+        e._StoreWriter.flush = dying_flush
+        from placerec.cli.main import main
+        sys.argv = ["placerec", "embed", {str(tiny_wh / "manifest.csv")!r}, "--out", {str(out)!r}, "--model",
+                    "resnet18", "--size", "64", "--engine", "ray", "--ray-address", {cluster.address!r}, "--workers",
+                    "2", "--batch", "8", "--backend", "torch", "-q"]
+        main()
+    """)
+    killed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=240,
+                            env={**os.environ, "RAY_ADDRESS": ""})
+    after_kill = len(FeatureStore.open(out)) if (out / "features.json").is_file() else None
+    res = write_features(tiny_wh / "manifest.csv", out, model="resnet18", input_size=64, options=_opts(engine=RAY))
+    return out, killed, after_kill, res
+
+
+def test_a_killed_embed_job_resumes_from_its_shards(resumed_store, tiny_wh):
+    # bugs: vectors embedded again after a restart, or lost: every image must be in the store once
+    out, killed, after_kill, res = resumed_store
+    assert killed.returncode == -9, killed.stderr[-2000:]
+    assert after_kill == 32
+    n = len(read_manifest(tiny_wh / "manifest.csv"))
+    assert (res.reused, res.embedded) == (32, n - 32)
+    store = FeatureStore.open(out)
+    assert len(store) == n and sum(s["count"] for s in store.header["shards"]) == n  # nothing twice
+
+
+def test_sharded_build_equals_one_index_and_its_shards_serve_the_same(cluster, tiny_wh, resumed_store,
+                                                                     tmp_path):
     # bugs: global ids lost in the merge, a shard left out, the shards' search parameters not the index's,
     # index add not extending the shards, the actors' top-k merged in the wrong order
     man = tiny_wh / "manifest.csv"
     kw = dict(model="resnet18", weights="random", input_size=64, factory="IVF4,Flat", split="train")
     one = build_index(man, tmp_path / "one", options=_opts(), **kw)
-    ix = build_index(man, tmp_path / "ix", options=_opts(engine=RAY), **kw)
+    # the references' vectors from the Ray job's store (resumed after a kill); the shards filled by Ray tasks
+    ix = build_index(man, tmp_path / "ix", options=_opts(engine=RAY, features=resumed_store[0]), **kw)
     eng = ix.meta["engine"]
     assert eng["name"] == "ray" and [s["count"] for s in eng["shards"]] == [len(ix) // 2, len(ix) - len(ix) // 2]
     assert sorted(p.name for p in (tmp_path / "ix" / "shards").iterdir()) == ["000.faiss", "001.faiss"]
@@ -121,7 +152,8 @@ def test_sharded_build_equals_one_index_and_its_shards_serve_the_same(cluster, t
     a, b = (json.loads(x.output.strip().splitlines()[-1]) for x in answers)
     assert [n["id"] for n in a["neighbors"]] == [n["id"] for n in b["neighbors"]]
 
-    # evaluate --engine ray: the queries embedded (at the index's 4 yaw views) in the actors, searched in the shards
+    # evaluate --engine ray: the queries embedded at the index's 4 yaw views in the actors (bugs: views turned or
+    # preprocessed otherwise there, rows put back out of order): per query the same answer, heading and confidence
     reports = []
     for extra in ([], ["--engine", "ray", "--workers", "2"]):
         r = runner.invoke(app, ["evaluate", str(tmp_path / "one"), str(man), "--split", "test", "--backend", "torch",
@@ -130,36 +162,10 @@ def test_sharded_build_equals_one_index_and_its_shards_serve_the_same(cluster, t
         assert r.exit_code == 0, r.output
         reports.append(json.loads((tmp_path / f"rep{len(reports)}" / "report.json").read_text()))
     assert reports[0]["recall"] == reports[1]["recall"]
-
-
-def test_a_killed_embed_job_resumes_from_its_shards(cluster, tiny_wh, tmp_path):
-    # bugs: vectors embedded again after a restart, or lost: every image must be in the store once
-    out = tmp_path / "features"
-    script = textwrap.dedent(f"""
-        import os, signal, sys
-        import placerec.inference.embed as e
-        e.FLUSH_EVERY = 16
-        flush = e._StoreWriter.flush
-        def dying_flush(self):  # the job is killed (SIGKILL: nothing cleans up) after its second shard
-            flush(self)
-            if self.appended >= 32:
-                os.kill(os.getpid(), signal.SIGKILL)
-        e._StoreWriter.flush = dying_flush
-        from placerec.cli.main import main
-        sys.argv = ["placerec", "embed", {str(tiny_wh / "manifest.csv")!r}, "--out", {str(out)!r}, "--model",
-                    "resnet18", "--size", "64", "--engine", "ray", "--ray-address", {cluster.address!r}, "--workers",
-                    "2", "--batch", "8", "--backend", "torch", "-q"]
-        main()
-    """)
-    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=240,
-                       env={**os.environ, "RAY_ADDRESS": ""})
-    assert r.returncode == -9, r.stderr[-2000:]
-    assert len(FeatureStore.open(out)) == 32
-    res = write_features(tiny_wh / "manifest.csv", out, model="resnet18", input_size=64, options=_opts(engine=RAY))
-    n = len(read_manifest(tiny_wh / "manifest.csv"))
-    assert (res.reused, res.embedded) == (32, n - 32)
-    store = FeatureStore.open(out)
-    assert len(store) == n and sum(s["count"] for s in store.header["shards"]) == n  # nothing twice
+    here, there = ([*csv.DictReader((tmp_path / f"rep{i}" / "per_query.csv").open())] for i in (0, 1))
+    assert [(r["query"], r["top1"], r["pred_label"], r["est_heading"]) for r in here] == \
+        [(r["query"], r["top1"], r["pred_label"], r["est_heading"]) for r in there]
+    assert np.allclose([float(r["confidence"]) for r in here], [float(r["confidence"]) for r in there], atol=1e-4)
 
 
 def test_the_local_engine_imports_no_ray(tiny_wh, tmp_path):
