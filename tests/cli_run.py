@@ -6,6 +6,10 @@ import pytest
 
 from placerec.cli.main import main
 
+# The time limit of every process a test starts: the longest takes ~20 s on 2 cores, so one still running after
+# 15 minutes hangs (a machine several times slower stays far below it; CI's 90 minutes survive it).
+HANG_S = 900
+
 
 def main_rc(*args: object) -> int:
     """The exit status of ``placerec ARGS`` (output left to the caller's capture)."""

@@ -24,6 +24,18 @@ def _isolated_cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytes
     monkeypatch.setenv("PLACEREC_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
 
 
+# The slowest modules first (their summed test times, pytest -n 2 on the 2-core EPYC: 98, 78, 67, 56, 55, 52, 47, 45,
+# 41 s): with --dist loadfile each worker takes whole modules in collection order, so a long module collected last
+# would keep one worker busy long after the other ran out of work.
+SLOW_FIRST = ["test_ray.py", "test_faults.py", "test_odometry.py", "test_train.py", "test_write_safety.py",
+              "test_bad_input.py", "test_pretext.py", "test_adapt.py", "test_sensors.py"]
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
+
+
 TINY = SceneConfig(rows=8, cols=3, size=64, seed=3)
 
 

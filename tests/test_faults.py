@@ -7,6 +7,7 @@ checks that nothing hangs, nothing already written is lost, and the error is one
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import resource
@@ -21,29 +22,55 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from cli_run import HANG_S
 
 from placerec.index.store import PlaceIndex
 
 PLACEREC = [sys.executable, "-c", "import sys; from placerec.cli.main import main; main(sys.argv[1:])"]
 
 
-HANG_S = 300  # four stages take ~10 s on 2 cores; a run still going after this long is a hang
-
-
-def run(args: list[object], cwd: Path, timeout: float = 240, limit_bytes: int | None = None
-        ) -> subprocess.CompletedProcess[str]:
-    """The CLI in a fresh process (a hang fails the test instead of stalling the suite)."""
+def run_command(cmd: list[str], cwd: Path, limit_bytes: int | None = None) -> subprocess.CompletedProcess[str]:
+    """``cmd`` in a fresh process (a hang fails the test instead of stalling the suite), its files limited to
+    ``limit_bytes`` if given: writes past it fail with EFBIG, as a full disk fails with ENOSPC."""
     def limit() -> None:
-        if limit_bytes is not None:  # writes past it fail with EFBIG, as a full disk fails with ENOSPC
+        if limit_bytes is not None:
             signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
             resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
 
     env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
     try:
-        return subprocess.run([*PLACEREC, *map(str, args)], cwd=cwd, capture_output=True, text=True,
-                              timeout=timeout, env=env, preexec_fn=limit)
-    except subprocess.TimeoutExpired:
-        pytest.fail(f"placerec {' '.join(map(str, args))} hung for {timeout} s")
+        return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=HANG_S, env=env,
+                              preexec_fn=limit)
+    except subprocess.TimeoutExpired as e:
+        out = e.stderr.decode() if isinstance(e.stderr, bytes) else e.stderr or ""
+        pytest.fail(f"{cmd[-1][:200]} hung for {HANG_S} s; its last output: {out[-1000:]}")
+
+
+def run(args: list[object], cwd: Path, limit_bytes: int | None = None) -> subprocess.CompletedProcess[str]:
+    """``placerec ARGS`` in a fresh process (:func:`run_command`)."""
+    return run_command([*PLACEREC, *map(str, args)], cwd, limit_bytes)
+
+
+def run_steps(steps: list[list[object]], cwd: Path, limit_bytes: int | None = None
+              ) -> list[subprocess.CompletedProcess[str]]:
+    """Several CLI runs one after another in one fresh process (:func:`run_command`; one process start instead
+    of one per run): a result per run, each with its own exit status and stderr."""
+    mark = "placerec-test-exit"
+    script = ("import json, sys\nfrom placerec.cli.main import main\n"
+              "for args in json.loads(sys.argv[1]):\n"
+              "    try:\n        main(args)\n        code = 0\n    except SystemExit as e:\n"
+              "        code = e.code if isinstance(e.code, int) else 1\n"
+              f"    print('{mark}', code, file=sys.stderr, flush=True)\n")
+    p = run_command([sys.executable, "-c", script, json.dumps([[str(a) for a in step] for step in steps])], cwd,
+                    limit_bytes)
+    parts = p.stderr.split(f"{mark} ")
+    out = []
+    for i, step in enumerate(steps):
+        assert i + 1 < len(parts), (p.returncode, p.stderr[-2000:])  # every run ended (the process did not die)
+        code, _, _ = parts[i + 1].partition("\n")
+        err = parts[i].split("\n", 1)[1] if i else parts[i]
+        out.append(subprocess.CompletedProcess(list(map(str, step)), int(code), "", err))
+    return out
 
 
 def run_here(args: list[object], cwd: Path, capsys: pytest.CaptureFixture[str]) -> subprocess.CompletedProcess[str]:
@@ -107,24 +134,9 @@ def test_every_stage_with_workers_after_geometry_detection(tmp_path):
         ["train", m, "--task", "classify", "--out", tmp_path / "c.pt", "--epochs", "1", "--size", "32", "--batch", "4"],
         ["pretrain", tmp_path / "d", "--out", tmp_path / "p.pt", "--epochs", "1", "--size", "32", "--batch", "4"],
     ]
-    script = ("import json, sys\nfrom placerec.cli.main import main\n"
-              "for args in json.loads(sys.argv[1]):\n"
-              "    try:\n        main(args)\n    except SystemExit as e:\n"
-              "        print('placerec-test-exit', args[0], e.code, flush=True)\n")
-    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
-    try:
-        p = subprocess.run([sys.executable, "-c", script, json.dumps([[*map(str, a), *common] for a in stages])],
-                           cwd=tmp_path, capture_output=True, text=True, timeout=HANG_S, env=env)
-    except subprocess.TimeoutExpired as e:
-        out = e.stdout.decode() if isinstance(e.stdout, bytes) else e.stdout or ""
-        pytest.fail(f"hung for {HANG_S} s after the stages {_exits(out)}")
-    assert p.returncode == 0, p.stderr[-2000:]
-    assert _exits(p.stdout) == [(a[0], "0") for a in stages], (p.stdout, p.stderr[-2000:])
+    runs = run_steps([[*a, *common] for a in stages], tmp_path)
+    assert [(r.args[0], r.returncode) for r in runs] == [(a[0], 0) for a in stages], [r.stderr[-2000:] for r in runs]
     assert (tmp_path / "c.pt").is_file() and (tmp_path / "p.pt").is_file()
-
-
-def _exits(stdout: str) -> list[tuple[str, str]]:
-    return [(w[1], w[2]) for w in (ln.split() for ln in stdout.splitlines()) if w[:1] == ["placerec-test-exit"]]
 
 
 # ----------------------------------------------------------------------------- destructive --out
@@ -174,7 +186,7 @@ def test_concurrent_adds_lose_nothing(tmp_path, capsys):
     procs = [subprocess.Popen([*PLACEREC, "index", "add", str(tmp_path / "idx"), str(tmp_path / "d" / f"{n}.csv"),
                                "--workers", "0", "--quiet", "--no-cache"], cwd=tmp_path, env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for n in ("a", "b")]
-    outs = [pr.communicate(timeout=240) for pr in procs]
+    outs = [pr.communicate(timeout=HANG_S) for pr in procs]
     assert [pr.returncode for pr in procs] == [0, 0], outs
     idx = PlaceIndex.load(tmp_path / "idx")
     names = sorted(Path(r["path"]).name for r in idx.references)
@@ -252,7 +264,7 @@ def test_kill_between_the_two_renames_is_recovered(tmp_path, kill_at, expect):
     a, _ = _versions()
     a.save(tmp_path / "ix")
     p = subprocess.run([sys.executable, "-c", _KILLED_MID_SWITCH.format(kill_at=kill_at), str(tmp_path / "ix")],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=HANG_S)
     assert p.returncode == 9, p.stderr
     assert (tmp_path / "ix").exists() == (kill_at == 1)
     assert any(p.name.startswith(".ix.") and p.name != ".ix.lock" for p in tmp_path.iterdir())  # leftovers
@@ -319,28 +331,29 @@ def test_sigkill_during_repeated_writes_leaves_a_loadable_index(tmp_path):
 def test_disk_full_during_build_and_evaluate_keeps_what_was_there(tmp_path, capsys):
     m = circle_images(tmp_path / "d", 8)
     base = ["--model", "resnet18", "--size", "64", "--workers", "0", "--quiet", "--no-cache"]
-    assert run_here(["index", "build", m, "--out", tmp_path / "idx", *base], tmp_path, capsys).returncode == 0
-    before = {f.name: f.read_bytes() for f in (tmp_path / "idx").iterdir()}
-    p = run(["index", "build", m, "--out", tmp_path / "idx", *base, "--size", "96", "--overwrite"], tmp_path,
-            limit_bytes=4096)
-    one_error_line(p, "index.faiss")
-    assert {f.name: f.read_bytes() for f in (tmp_path / "idx").iterdir()} == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".idx.lock", "d", "idx"]
-
     ev = ["evaluate", tmp_path / "idx", m, "--out", tmp_path / "rep", "--workers", "0", "--latency-samples", "0",
           "--no-cache", "--quiet"]
+    assert run_here(["index", "build", m, "--out", tmp_path / "idx", *base], tmp_path, capsys).returncode == 0
     assert run_here(ev, tmp_path, capsys).returncode == 0
+    before = {f.name: f.read_bytes() for f in (tmp_path / "idx").iterdir()}
     report = {f.name: f.read_bytes() for f in (tmp_path / "rep").iterdir()}
     assert "report.json" in report
-    one_error_line(run([*ev, "--overwrite"], tmp_path, limit_bytes=4096), str(tmp_path / "rep"))  # names the report
-    assert {f.name: f.read_bytes() for f in (tmp_path / "rep").iterdir()} == report
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".rep")]
-    # a recording: Rerun's writer only logs a failed write and leaves the file cut short (issue #42 §2)
-    pytest.importorskip("rerun")
+    # the disk fills (no file may pass 4 kB) during a rebuild, a report's replacement and a Rerun recording (its
+    # writer only logs a failed write and leaves the file cut short, issue #42 §2): one process runs the three
     rec = ["evaluate", tmp_path / "idx", m, "--rerun", tmp_path / "rec.rrd", "--workers", "0", "--latency-samples",
            "0", "--no-cache", "--quiet"]
-    one_error_line(run(rec, tmp_path, limit_bytes=4096), str(tmp_path / "rec.rrd"))
-    assert not [p for p in tmp_path.iterdir() if "rec" in p.name]
+    steps = [["index", "build", m, "--out", tmp_path / "idx", *base, "--size", "96", "--overwrite"],
+             [*ev, "--overwrite"]]
+    if importlib.util.find_spec("rerun") is not None:
+        steps.append(rec)
+    runs = run_steps(steps, tmp_path, limit_bytes=4096)
+    one_error_line(runs[0], "index.faiss")
+    one_error_line(runs[1], str(tmp_path / "rep"))  # names the report
+    assert {f.name: f.read_bytes() for f in (tmp_path / "idx").iterdir()} == before
+    assert {f.name: f.read_bytes() for f in (tmp_path / "rep").iterdir()} == report
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".idx.lock", "d", "idx", "rep"]  # no temporary, no .rrd
+    pytest.importorskip("rerun")
+    one_error_line(runs[2], str(tmp_path / "rec.rrd"))
     assert run_here(rec, tmp_path, capsys).returncode == 0 and (tmp_path / "rec.rrd").stat().st_size > 4096
 
 

@@ -409,7 +409,6 @@ def test_runner_is_chosen_by_measurement_and_never_changes_the_motions(drives, t
     here that gives the eager network's motions (the traces to 1e-4 of the target scale, bf16 to 1e-2)
     on pairs it was not checked on; --fp32 never uses bf16; a failure to trace falls back to the
     eager network."""
-    import time
 
     import torch
 
@@ -446,12 +445,28 @@ def test_runner_is_chosen_by_measurement_and_never_changes_the_motions(drives, t
         tol = 1e-4 if fp32 else 1e-2
         assert (np.abs(predict(m.net, sw, pairs, m.mean, m.scale, runner=run) - eager) <= 1.5 * tol * m.scale).all()
 
-    # the choice is by time: the quickest module wins whatever its name or order
-    def slow(ms):
-        return lambda _x: time.sleep(ms / 1000)
+    # the choice is by time: the quickest module wins whatever its name or order, its warm-up calls (a trace's
+    # first calls are slow) not counted. A clock the candidates advance by their own cost: no sleeps, so a
+    # loaded machine cannot reorder them (issue #42 §4)
+    now = [0.0]
 
-    assert fastest({"a": slow(6), "b": slow(0.5), "c": slow(3)}, x) == "b"
-    assert fastest({"c": slow(3), "a": slow(0.5)}, x) == "a"
+    def costs(ms, first_ms=None):  # first_ms: the cost of the first 8 calls
+        calls = [0]
+
+        def f(_x):
+            calls[0] += 1
+            now[0] += (first_ms if first_ms is not None and calls[0] <= 8 else ms) / 1000
+        return f
+
+    def clock():
+        return now[0]
+
+    assert fastest({"a": costs(6), "b": costs(0.5), "c": costs(3)}, x, clock=clock) == "b"
+    assert fastest({"c": costs(3), "a": costs(0.5)}, x, clock=clock) == "a"
+    # 4 warm-up rounds, then 12 timed: 4 slow calls of 12 counted, the median is the fast one's
+    assert fastest({"eager": costs(2), "trace": costs(1, first_ms=500)}, x, clock=clock) == "trace"
+    # counted from the first call, 8 slow of 12: the median is slow
+    assert fastest({"eager": costs(2), "trace": costs(1, first_ms=500)}, x, warm=0, clock=clock) == "eager"
 
     def broken(*a, **k):
         raise RuntimeError("no TorchScript here")

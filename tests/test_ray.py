@@ -15,6 +15,7 @@ import textwrap
 import numpy as np
 import pytest
 import ray
+from cli_run import HANG_S
 from typer.testing import CliRunner
 
 from placerec.cli.main import app
@@ -96,10 +97,10 @@ def resumed_store(cluster, tiny_wh, tmp_path_factory):
         from placerec.cli.main import main
         sys.argv = ["placerec", "embed", {str(tiny_wh / "manifest.csv")!r}, "--out", {str(out)!r}, "--model",
                     "resnet18", "--size", "64", "--engine", "ray", "--ray-address", {cluster.address!r}, "--workers",
-                    "2", "--batch", "8", "--backend", "torch", "-q"]
+                    "1", "--batch", "8", "--backend", "torch", "-q"]  # one actor: the kill, not the pool, is tested
         main()
     """)
-    killed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=240,
+    killed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=HANG_S,
                             env={**os.environ, "RAY_ADDRESS": ""})
     after_kill = len(FeatureStore.open(out)) if (out / "features.json").is_file() else None
     res = write_features(tiny_wh / "manifest.csv", out, model="resnet18", input_size=64, options=_opts(engine=RAY))
@@ -181,6 +182,6 @@ def test_the_local_engine_imports_no_ray(tiny_wh, tmp_path):
             assert not e.code, e.code
         assert "ray" not in sys.modules, "ray imported by a local run"
     """)
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=HANG_S)
     assert r.returncode == 0, r.stderr[-2000:]
     assert (tmp_path / "ix" / "meta.json").is_file()

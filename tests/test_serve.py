@@ -11,6 +11,7 @@ import sys
 
 import numpy as np
 import pytest
+from cli_run import HANG_S
 
 from placerec.apps.serve import Server
 from placerec.apps.targets import open_localizer
@@ -109,7 +110,7 @@ def test_cli_serve_over_a_pipe(drive):
     rows = list(csv.DictReader((drive / "wh" / "manifest.csv").open()))
     img = str(drive / "wh" / rows[-1]["path"])
     cmd = [sys.executable, "-c", "from placerec.cli.main import main; main()", "serve", str(drive / "idx")]
-    p = subprocess.run(cmd, input=f"{img}\n/missing.jpg\n", capture_output=True, text=True, timeout=300)
+    p = subprocess.run(cmd, input=f"{img}\n/missing.jpg\n", capture_output=True, text=True, timeout=HANG_S)
     assert p.returncode == 0, p.stderr[-2000:]
     lines = [json.loads(s) for s in p.stdout.splitlines()]
     assert len(lines) == 2 and "answer" in lines[0] and "error" in lines[1]

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from cli_run import cli, main_rc
+from cli_run import HANG_S, cli, main_rc
 
 from placerec.models.embedder import build_embedder, save_checkpoint
 
@@ -366,7 +366,7 @@ def test_no_library_warning_reaches_the_terminal(w, tmp_path):
             "b.index_summary = noisy\nfrom placerec.cli.main import main\nmain(['index', 'info', sys.argv[1]])\n")
     for flags, shown in (([], False), (["-W", "default"], True)):
         p = subprocess.run([sys.executable, *flags, "-c", code, str(w["index"])], capture_output=True, text=True,
-                           cwd=tmp_path, timeout=120)
+                           cwd=tmp_path, timeout=HANG_S)
         assert p.returncode == 0, p.stderr
         assert ("a library says hi" in p.stderr) == shown, p.stderr
 

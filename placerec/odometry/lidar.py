@@ -37,7 +37,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -670,18 +670,19 @@ class OdometryModel:
         return cands
 
 
-def fastest(cands: dict[str, Any], x: torch.Tensor, rounds: int = 12, warm: int = 4) -> str:
+def fastest(cands: dict[str, Any], x: torch.Tensor, rounds: int = 12, warm: int = 4,
+            clock: Callable[[], float] = time.perf_counter) -> str:
     """The name of the candidate module with the least median time on ``x``: timed in interleaved
     rounds, so that a slow moment of the machine hits every candidate, after ``warm`` rounds
-    (TorchScript specialises a trace on its first calls)."""
+    (TorchScript specialises a trace on its first calls); ``clock`` in seconds."""
     ts: dict[str, list[float]] = {n: [] for n in cands}
     with torch.inference_mode():
         for r in range(warm + rounds):
             for n, f in cands.items():
-                t = time.perf_counter()
+                t = clock()
                 f(x)
                 if r >= warm:
-                    ts[n].append(time.perf_counter() - t)
+                    ts[n].append(clock() - t)
     ms = {n: 1000 * float(np.median(v)) for n, v in ts.items()}
     use = min(ms, key=ms.__getitem__)
     log.info("odometry CNN: %s (%s per estimate)", use, ", ".join(f"{n} {v:.2f} ms" for n, v in ms.items()))
