@@ -16,7 +16,7 @@ from placerec.core.errors import PlacerecError
 from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest
 from placerec.data.omni import CameraGeometry
-from placerec.inference.embed import embed, embed_files, timed_input
+from placerec.inference.embed import embed, timed_input
 from placerec.inference.features import HEADER, FeatureStore, StoreSpec, cache_store_dir
 from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import load_model
@@ -55,7 +55,7 @@ def test_append_keeps_old_shards_and_gives_a_fresh_embeddings_bits(tiny_wh, tmp_
     after = _shards(folder)
     assert len(after) == 2 and all(after[name] == before[name] for name in before)  # same inode, mtime, bytes
     assert np.array_equal(second.vectors[:6], first.vectors)
-    fresh, _ = embed_files(model, m.files, geo, EmbedOptions(backend="torch", batch_size=2, workers=0))  # no store
+    fresh = embed(model, m.files, geo, EmbedOptions(backend="torch", batch_size=2, workers=0)).vectors  # no store
     assert np.array_equal(second.vectors, fresh)
     store = FeatureStore.open(folder)
     assert len(store) == 10 and store.info()["shards"] == 2
@@ -78,7 +78,7 @@ def test_a_changed_image_is_embedded_again(tiny_wh, tmp_path, model):
     shutil.copy(other, files[1])  # same path, another picture (new content, size and mtime)
     b = embed(model, files, geo, opts)
     assert (b.reused, b.embedded) == (3, 1)
-    fresh, _ = embed_files(model, [other], geo, EmbedOptions(backend="torch", batch_size=1, workers=0))
+    fresh = embed(model, [other], geo, EmbedOptions(backend="torch", batch_size=1, workers=0)).vectors
     assert np.array_equal(b.vectors[1], fresh[0]) and not np.allclose(b.vectors[1], a.vectors[1])
     assert np.array_equal(np.delete(b.vectors, 1, 0), np.delete(a.vectors, 1, 0))
     assert len(FeatureStore.open(tmp_path / "F")) == 5  # the old picture's vector stays, under its own key
@@ -113,14 +113,14 @@ def test_damaged_or_foreign_stores_give_one_line(tiny_wh, tmp_path, model, caplo
     m = read_manifest(tiny_wh / "manifest.csv").subset(range(4))
     geo = resolve_geometry(m)
     opts = EmbedOptions(backend="torch", workers=0, features=tmp_path / "F")
-    good, _ = embed_files(model, m.files, geo, opts)
+    good = embed(model, m.files, geo, opts).vectors
     shard = next((tmp_path / "F" / "shards").glob("*.npz"))
     shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])  # truncated
     with pytest.raises(PlacerecError) as e:
         FeatureStore.open(tmp_path / "F")
     assert "\n" not in str(e.value) and shard.name in str(e.value) and "delete it" in str(e.value)
     with pytest.raises(PlacerecError, match=shard.name):
-        embed_files(model, m.files, geo, opts)
+        embed(model, m.files, geo, opts)
     for args in (["embed", "info", tmp_path / "F"],
                  ["embed", m.source, "--out", tmp_path / "F", "--model", "resnet18", "--size", "64", "--workers", "0",
                   "--backend", "torch"]):  # no backend measurement: its INFO line would depend on the test order
@@ -136,12 +136,13 @@ def test_damaged_or_foreign_stores_give_one_line(tiny_wh, tmp_path, model, caplo
     assert "not a placerec features folder" in r.output
     # in the hidden cache, damage is only a lost speed-up: warned about, rebuilt, same vectors
     cache = EmbedOptions(backend="torch", workers=0, cache_dir=tmp_path / "cache")
-    embed_files(model, m.files, geo, cache)
+    embed(model, m.files, geo, cache)
     folder = cache_store_dir(tmp_path / "cache", StoreSpec.of(model, geo))
     for f in (folder / "shards").glob("*.npz"):
         f.write_bytes(b"PK\x03\x04 not really")
     with caplog.at_level("WARNING"):
-        again, ok = embed_files(model, m.files, geo, cache)
+        res = embed(model, m.files, geo, cache)
+        again, ok = res.vectors, res.ok
     assert ok.all() and np.allclose(again, good, atol=1e-6) and len(FeatureStore.open(folder)) == 4
     assert any("unusable" in r.getMessage() for r in caplog.records)
 
@@ -164,7 +165,7 @@ def test_a_run_stopped_by_a_bad_image_keeps_what_it_embedded(tiny_wh, tmp_path, 
 
 def _append_worker(folder: str, files: list[str], start, seed: int) -> None:
     from placerec.data.omni import CameraGeometry
-    from placerec.inference.embed import embed_files
+    from placerec.inference.embed import embed
     from placerec.inference.options import EmbedOptions
     from placerec.models.embedder import load_model
 
@@ -173,7 +174,7 @@ def _append_worker(folder: str, files: list[str], start, seed: int) -> None:
     opts = EmbedOptions(backend="torch", workers=0, features=Path(folder))
     start.wait()
     for f in files:  # one append per image: as many chances to race as possible
-        embed_files(model, [Path(f)], geo, opts)
+        embed(model, [Path(f)], geo, opts)
 
 
 def test_two_processes_appending_at_once_lose_nothing(tmp_path):

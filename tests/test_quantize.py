@@ -14,7 +14,7 @@ from placerec.data.manifest import read_manifest, write_manifest
 from placerec.index.store import PlaceIndex
 from placerec.inference import quantize
 from placerec.inference.build import add_to_index, build_index
-from placerec.inference.embed import embed_files
+from placerec.inference.embed import embed
 from placerec.inference.options import EmbedOptions
 from placerec.inference.query import IndexLocalizer
 
@@ -89,7 +89,7 @@ def test_int8_index_carries_its_model_and_queries_run_it(int8_index, tiny_wh):
     d, i = loc.index.search(v, 1)
     assert ok.all() and i[0, 0] == 5 and d[0, 0] < 1e-6
     # the fp32 network gives a different vector for the same image (else this test proves nothing)
-    v32, _ = embed_files(loc.model, [Path(ref)], loc.geometry, EmbedOptions(workers=0, backend="torch"))
+    v32 = embed(loc.model, [Path(ref)], loc.geometry, EmbedOptions(workers=0, backend="torch")).vectors
     assert float(((v32 - v) ** 2).sum()) > 1e-8
 
 

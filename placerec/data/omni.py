@@ -227,7 +227,7 @@ def load_camera_json(path: str | Path) -> CameraGeometry:
             turn = d.get("yaw", "")
             if turn not in ("", *YAW_KINDS):
                 raise ValueError(f"yaw is {turn!r}, not one of {', '.join(YAW_KINDS)}")
-            return ModelOnly(model, turn)
+            return ModelOnly(str(model), turn)
         return CameraGeometry.from_dict(d)
     except (OSError, ValueError, TypeError, PlacerecError) as e:
         why = str(e).split("camera geometry: ", 1)[-1]
@@ -662,10 +662,10 @@ def read_frame(path: str | Path, geometry: CameraGeometry, out_size: int) -> tup
     img = read_image(path, reduce=f)
     if geometry.width and geometry.height and geometry.model != "perspective":
         h, w = img.shape[:2]
-        ok_h = (geometry.height + f - 1) // f, geometry.height // f
-        ok_w = (geometry.width + f - 1) // f, geometry.width // f
+        ok_h: tuple[int, ...] = ((geometry.height + f - 1) // f, geometry.height // f)
+        ok_w: tuple[int, ...] = ((geometry.width + f - 1) // f, geometry.width // f)
         if geometry.model == "equirect":  # a panorama of any size is the same camera if it is 2:1 (resized anyway)
-            ok_h, ok_w = (h,), (w,) if EQUIRECT_ASPECT[0] <= w / h <= EQUIRECT_ASPECT[1] else ()
+            ok_h, ok_w = (h,), ((w,) if EQUIRECT_ASPECT[0] <= w / h <= EQUIRECT_ASPECT[1] else ())
         if h not in ok_h or w not in ok_w:
             size = f"{w * f}x{h * f}" if f > 1 else f"{w}x{h}"
             raise PlacerecError(

@@ -29,7 +29,7 @@ from placerec.index.store import (
     recorded_label,
     shard_records,
 )
-from placerec.inference.embed import embed_files, embed_manifest
+from placerec.inference.embed import embed, embed_manifest
 from placerec.inference.localizer import usable_rotations
 from placerec.inference.options import EmbedOptions, index_options, refs_in_bf16
 from placerec.models.embedder import LoadedModel, descriptor_text, load_model, load_recorded_model, model_record
@@ -310,9 +310,9 @@ def compare_on_probes(model: LoadedModel, manifest: Manifest, geometry: CameraGe
 
     files = [manifest.files[i] for i in probe]
     where = lambda j: manifest.where(probe[j])  # noqa: E731
-    va, oka = embed_files(model, files, geometry, replace(ref, cache_dir=None), where=where,
-                          desc=f"{what} check: fp32")
-    vb, okb = embed_files(model, files, geometry, replace(new, cache_dir=None), where=where, desc=f"{what} check")
+    a = embed(model, files, geometry, replace(ref, cache_dir=None), where=where, desc=f"{what} check: fp32")
+    b = embed(model, files, geometry, replace(new, cache_dir=None), where=where, desc=f"{what} check")
+    va, oka, vb, okb = a.vectors, a.ok, b.vectors, b.ok
     keep = oka & okb
     if keep.sum() < 2:
         raise PlacerecError(f"{manifest.source}: fewer than 2 probe images could be embedded for the {what} check")

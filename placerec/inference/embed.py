@@ -34,7 +34,7 @@ from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import EmbedderConfig, LoadedModel
 
 __all__ = [
-    "EmbedOptions", "EmbedResult", "ImageDataset", "camera_json", "default_cache_dir", "embed", "embed_files",
+    "EmbedOptions", "EmbedResult", "ImageDataset", "camera_json", "default_cache_dir", "embed",
     "embed_manifest", "prepare_model", "resolve_geometry", "run_model", "scan_images", "timed_input", "use_onnx",
     "write_features",
 ]
@@ -309,32 +309,12 @@ def _consume(batches: Iterator[tuple[np.ndarray, np.ndarray, list[tuple[int, str
                     len(files))
 
 
-def embed_files(
-    model: LoadedModel,
-    files: Sequence[Path],
-    geometry: CameraGeometry,
-    options: EmbedOptions = EmbedOptions(),
-    where: Callable[[int], str] | None = None,
-    desc: str = "embedding",
-) -> tuple[np.ndarray, np.ndarray]:
-    """Embed image files (:func:`embed`).
-
-    Returns:
-        ``(embeddings [N, D] float32, ok [N] bool)``; rows of bad images (only with
-        ``skip_bad``) are zero and ``ok`` is False there.
-
-    Raises:
-        PlacerecError: an image is unreadable and ``skip_bad`` is off.
-    """
-    r = embed(model, files, geometry, options, where=where, desc=desc)
-    return r.vectors, r.ok
-
-
 def embed_manifest(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry,
                    options: EmbedOptions = EmbedOptions(), desc: str = "embedding"
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`embed_files` over a manifest, with errors naming the manifest line."""
-    return embed_files(model, manifest.files, geometry, options, where=manifest.where, desc=desc)
+    """``(vectors, ok)`` of :func:`embed` over a manifest's images, with errors naming the manifest line."""
+    r = embed(model, manifest.files, geometry, options, where=manifest.where, desc=desc)
+    return r.vectors, r.ok
 
 
 def write_features(

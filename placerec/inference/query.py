@@ -26,7 +26,7 @@ from placerec.index.store import (
     set_search_params,
 )
 from placerec.inference.backends import prepare_model, run_model
-from placerec.inference.embed import embed_files
+from placerec.inference.embed import embed
 from placerec.inference.localizer import (
     Candidates,
     ImageLocalizer,
@@ -123,7 +123,8 @@ class IndexLocalizer(ImageLocalizer):
         if not use_cache or self.rotations > 1:  # the cache holds one vector per file, unturned
             opts = replace(opts, cache_dir=None, features=None)
         if self.rotations == 1:
-            return embed_files(self.model, files, self.input_geometry(files), opts, desc=desc)
+            r = embed(self.model, files, self.input_geometry(files), opts, desc=desc)
+            return r.vectors, r.ok
         if opts.engine.is_ray:  # the views are turned and embedded in the Ray actors
             from placerec.inference.distributed import ray_outputs
 

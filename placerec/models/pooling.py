@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
+from typing import cast
 
 import numpy as np
 import torch
@@ -71,10 +73,10 @@ def region_weights(h: int, w: int, rows: int, cols: int) -> np.ndarray:
             r0, r1 = (i * h) // rows, -((-(i + 1) * h) // rows)  # floor and ceiling
             c0, c1 = (j * w) // cols, -((-(j + 1) * w) // cols)
             out[i * cols + j, r0:r1, c0:c1] = 1
-    out = out.reshape(rows * cols, h * w)
-    out /= out.sum(1, keepdims=True)
-    out.setflags(write=False)
-    return out  # numpy, not a tensor: one made under torch.inference_mode could not be traced for ONNX later
+    flat = out.reshape(rows * cols, h * w)
+    flat /= flat.sum(1, keepdims=True)
+    flat.setflags(write=False)
+    return flat  # numpy, not a tensor: one made under torch.inference_mode could not be traced for ONNX later
 
 
 def pool_regions(pool: nn.Module, x: torch.Tensor, rows: int = 1, cols: int = 1) -> torch.Tensor:
@@ -86,5 +88,5 @@ def pool_regions(pool: nn.Module, x: torch.Tensor, rows: int = 1, cols: int = 1)
     if rows * cols == 1:
         return pool(x)
     weights = torch.tensor(region_weights(int(x.shape[2]), int(x.shape[3]), rows, cols), dtype=x.dtype)
-    per_region = pool.regions(x, weights)  # [B, C, R]
+    per_region = cast(Callable[..., torch.Tensor], pool.regions)(x, weights)  # [B, C, R]
     return F.normalize(per_region.transpose(1, 2), dim=2).flatten(1)
