@@ -245,8 +245,10 @@ TrackRotations = Annotated[Optional[int], typer.Option(
     "--rotations", min=1, max=36, help="Yaw rotations each frame is matched at (default 8: the robot drives both ways "
                                        "and turns while the references face one way).")]
 QueryRotations = Annotated[Optional[int], typer.Option(
-    "--rotations", min=1, max=36, help="Yaw rotations each query is matched at (default: an index's own, from "
-                                       "meta.json; 1 for a checkpoint; with --track 8).")]
+    "--rotations", min=1, max=36, help="Yaw views of each query (default: an index's own, from meta.json; 1 for a "
+                                       "checkpoint; with --track 8). An index keeps each reference's nearest view "
+                                       "(its turn is the heading); a classifier or regressor averages its outputs "
+                                       "over the views (it has no heading to find).")]
 
 
 Tum = Annotated[Optional[Path], typer.Option(
