@@ -100,8 +100,8 @@ OverwriteRun = Annotated[bool, typer.Option(help="Start afresh over the earlier 
 
 
 Step = Annotated[Optional[int], typer.Option(
-    help="Epochs between x0.1 learning-rate decays (default: none, constant; the seed decayed every 20 of "
-         "its 100 epochs, longer than a CPU-sized run; --preset full sets 20).")]
+    hidden=True, help="Epochs between x0.1 learning-rate decays (default: none, constant; the seed decayed every 20 "
+                      "of its 100 epochs, longer than a CPU-sized run; --preset full sets 20).")]
 
 
 PresetOpt = Annotated[str, typer.Option(
@@ -283,3 +283,56 @@ def quiet_stdout() -> None:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     except (OSError, ValueError):
         pass
+
+
+# --------------------------------------------------------------------------- expert options from a file
+
+
+def config_option(section: str, *expert: str) -> Any:
+    """The ``--config FILE`` option of a command whose ``expert`` options are hidden from ``--help``: FILE is
+    TOML, and its ``[section]`` table (``odometry.train``: ``[odometry.train]``) gives their values, by the
+    option's name (``max-yaw = 30``, ``lighting = false``). An option given on the command line wins."""
+    names = ", ".join(n.replace("_", "-") for n in expert)
+
+    def read(ctx: typer.Context, value: Optional[Path]) -> Optional[Path]:
+        if value is not None and not ctx.resilient_parsing:
+            ctx.default_map = {**(ctx.default_map or {}), **read_config(value, section, ctx, expert)}
+        return value
+
+    return Annotated[Optional[Path], typer.Option(
+        "--config", is_eager=True, callback=read, metavar="FILE",
+        help=f"Expert options from a TOML file's [{section}] table, by name ({names}: not listed here; "
+             "on the command line too, as --NAME, which wins); docs/REFERENCE.md, 'Expert options'.")]
+
+
+def read_config(path: Path, section: str, ctx: Any, expert: tuple[str, ...]) -> dict[str, Any]:
+    """The values of ``path``'s ``[section]`` table, checked against the command's expert options and
+    converted as their command-line values would be; a bad file is one line naming it and the fix."""
+    import tomllib
+
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as e:
+        raise OptionError(f"--config: {os_error_line(e)}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise OptionError(f"--config {path}: not a TOML file ({one_line(str(e))}); write NAME = VALUE lines "
+                          f"under [{section}]") from None
+    table: Any = data
+    for key in section.split("."):
+        table = table.get(key, {}) if isinstance(table, dict) else {}
+    if not isinstance(table, dict) or not table:
+        raise OptionError(f"--config {path}: no [{section}] table (the expert options of this command go "
+                          f"there: {', '.join(n.replace('_', '-') for n in expert)})")
+    params = {p.name: p for p in ctx.command.params}
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        name = key.replace("-", "_")
+        if name not in expert:
+            other = " (an option of the command line: pass it there)" if name in params else ""
+            raise OptionError(f"--config {path}: [{section}] sets {key}, not an expert option of this "
+                              f"command{other}; its expert options: {', '.join(n.replace('_', '-') for n in expert)}")
+        try:
+            out[name] = params[name].process_value(ctx, value)
+        except Exception as e:  # click's BadParameter, or a TOML table where a number belongs
+            raise OptionError(f"--config {path}: [{section}] {key} = {value!r}: {one_line(str(e))}") from None
+    return out

@@ -20,6 +20,7 @@ from placerec.cli.common import (
     TrainBf16,
     Workers,
     app,
+    config_option,
     given,
     or_default,
     parse_geometry,
@@ -34,6 +35,10 @@ class Task(str, Enum):
     classify = "classify"
     regress = "regress"
     embed = "embed"
+
+
+TrainConfig = config_option("train", "step", "init_stages", "val_fraction", "max_yaw", "lighting", "blur", "jitter",
+                            "lidar_points", "sensor_dropout")
 
 
 @app.command("train")
@@ -54,19 +59,20 @@ def train_cmd(
     size: Annotated[Optional[int], typer.Option(
         help="Network input side in pixels (default: 64, as pretrain and the demo: sized for 2 CPU cores; "
              "the thesis: 224).")] = None,
-    init_stages: Annotated[Optional[int], typer.Option(
+    init_stages: Annotated[Optional[int], typer.Option(hidden=True, 
         min=1, help="Take only the first K backbone stages from --init (resnet18: 5, stem first), the rest "
                     "random (default: all).")] = None,
     preset: PresetOpt = "cpu",
     embed_loss: Annotated[str, typer.Option(help="embed task: ce (classifier over places) or triplet.")] = "ce",
     proj_dim: Annotated[Optional[int], typer.Option(help="embed task: projection dimension.")] = None,
-    val_fraction: Annotated[float, typer.Option(help="Held-out share of training rows if no split=val.")] = 0.1,
-    max_yaw: Annotated[Optional[float], typer.Option(
+    val_fraction: Annotated[float, typer.Option(
+        hidden=True, help="Held-out share of training rows if no split=val.")] = 0.1,
+    max_yaw: Annotated[Optional[float], typer.Option(hidden=True, 
         help="Yaw augmentation up to +-this many degrees, 0 for none (default: measured, the spread of headings "
              "among the images of each place plus 5; 180 without a heading column).")] = None,
-    lighting: Annotated[bool, typer.Option(help="Augment: brightness, gamma, lights off.")] = True,
-    blur: Annotated[bool, typer.Option(help="Augment: Gaussian blur.")] = True,
-    jitter: Annotated[bool, typer.Option(help="Augment: small centre jitter.")] = True,
+    lighting: Annotated[bool, typer.Option(hidden=True, help="Augment: brightness, gamma, lights off.")] = True,
+    blur: Annotated[bool, typer.Option(hidden=True, help="Augment: Gaussian blur.")] = True,
+    jitter: Annotated[bool, typer.Option(hidden=True, help="Augment: small centre jitter.")] = True,
     seed: Annotated[int, typer.Option(help="Seed of initialisation, order and augmentation.")] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     overwrite: OverwriteRun = False,
@@ -78,16 +84,17 @@ def train_cmd(
              "sensor embeddings (placerec index build ROWS.csv --model OUT).")] = None,
     lidar_encoder: Annotated[str, typer.Option(help="--sensors lidar: range (2-D CNN on the range image) or "
                                                "points (PointNet).")] = "range",
-    lidar_points: Annotated[int, typer.Option(help="--lidar-encoder points: points sampled per sweep (the "
+    lidar_points: Annotated[int, typer.Option(hidden=True, help="--lidar-encoder points: points sampled per sweep (the "
                                               "published PointNet++ saw a whole VLP-16 sweep, ~29k).")] = 512,
     fusion: Annotated[Optional[str], typer.Option(
         help="--sensors with several: late (a model per sensor, their class posteriors multiplied; measured best; "
              "the default for classify) or early (one network over all, with sensor dropout; the default and only "
              "choice for regress and embed).")] = None,
-    sensor_dropout: Annotated[float, typer.Option(help="--fusion early: chance each sensor of a training "
+    sensor_dropout: Annotated[float, typer.Option(hidden=True, help="--fusion early: chance each sensor of a training "
                                                   "sample is dropped (never all).")] = 0.5,
     geometry: Geometry = None, workers: Workers = 2, bf16: TrainBf16 = False, skip_bad: SkipBad = False,
     quiet: Quiet = False,
+    config: TrainConfig = None,
 ) -> None:
     """Train a classifier, a regressor or a retrieval embedding. Every image is decoded once before
     the first epoch: a bad one stops the run at once (or is skipped with --skip-bad)."""
@@ -142,6 +149,10 @@ def train_cmd(
                f"plot {out.with_suffix('.png')}")
 
 
+AdaptConfig = config_option("adapt", "groups", "per_group", "pos_m", "neg_m", "pos_s", "neg_s", "max_turn", "max_yaw",
+                            "revisits")
+
+
 @app.command("adapt")
 @user_errors
 def adapt_cmd(
@@ -161,20 +172,27 @@ def adapt_cmd(
                                         "whitening alone, measured best on the built-in warehouse).")] = 0,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-4,
     size: Annotated[int, typer.Option(help="Network input side in pixels.")] = 64,
-    groups: Annotated[int, typer.Option(help="Places per batch (pairwise different places of one drive).")] = 8,
-    per_group: Annotated[int, typer.Option(help="Frames per place in a batch.")] = 4,
-    pos_m: Annotated[float, typer.Option(help="With odometry: frames this close (m) are the same place.")] = 0.3,
-    neg_m: Annotated[float, typer.Option(help="With odometry: frames this far apart (m) are different places.")
+    groups: Annotated[int, typer.Option(
+        hidden=True, help="Places per batch (pairwise different places of one drive).")] = 8,
+    per_group: Annotated[int, typer.Option(hidden=True, help="Frames per place in a batch.")] = 4,
+    pos_m: Annotated[float, typer.Option(
+        hidden=True, help="With odometry: frames this close (m) are the same place.")] = 0.3,
+    neg_m: Annotated[float, typer.Option(
+        hidden=True, help="With odometry: frames this far apart (m) are different places.")
                      ] = 1.0,
-    pos_s: Annotated[float, typer.Option(help="Without odometry: frames this close in time (s) are the same "
+    pos_s: Annotated[float, typer.Option(
+        hidden=True, help="Without odometry: frames this close in time (s) are the same "
                                          "place.")] = 0.5,
-    neg_s: Annotated[float, typer.Option(help="Without odometry: frames this far apart in time (s) are different "
+    neg_s: Annotated[float, typer.Option(
+        hidden=True, help="Without odometry: frames this far apart in time (s) are different "
                                          "places.")] = 10.0,
-    max_turn: Annotated[float, typer.Option(help="With an odometry heading: positives face within this many "
+    max_turn: Annotated[float, typer.Option(
+        hidden=True, help="With an odometry heading: positives face within this many "
                                             "degrees of each other.")] = 45.0,
-    max_yaw: Annotated[float, typer.Option(help="Yaw augmentation up to +-this many degrees.")] = 10.0,
+    max_yaw: Annotated[float, typer.Option(hidden=True, help="Yaw augmentation up to +-this many degrees.")] = 10.0,
     val_drives: Annotated[int, typer.Option(min=0, help="Last drives held out for the validation loss.")] = 1,
-    revisits: Annotated[bool, typer.Option(help="Mine the places two training drives share (sequence matching in "
+    revisits: Annotated[bool, typer.Option(
+        hidden=True, help="Mine the places two training drives share (sequence matching in "
                                            "the initial embedding) as positives across days.")] = True,
     whiten: Annotated[int, typer.Option(min=0, help="Then fit a whitening of this many dimensions on the drives' "
                                         "embeddings as the embedder's projection (0: none).")] = 512,
@@ -184,6 +202,7 @@ def adapt_cmd(
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     overwrite: OverwriteRun = False,
     geometry: Geometry = None, workers: Workers = 2, skip_bad: SkipBad = False, quiet: Quiet = False,
+    config: AdaptConfig = None,
 ) -> None:
     """Adapt an embedding to a site from its unlabelled drives, no position label used: a
     whitening learnt from the drives (default: what varies between frames of one place is shrunk),
@@ -239,6 +258,9 @@ class _DefaultCommand(typer.core.TyperCommand):
         formatter.write_usage(path, " ".join(self.collect_usage_pieces(ctx)))
 
 
+PretrainConfig = config_option("pretrain", "optimizer", "step", "labels", "max_rotation", "samples_per_image")
+
+
 @pretrain_app.command("run", hidden=True, cls=_DefaultCommand)
 @user_errors
 def pretrain_run(
@@ -250,7 +272,7 @@ def pretrain_run(
     init: Annotated[str, typer.Option(help="random, imagenet or a state-dict file.")] = "random",
     epochs: Annotated[Optional[int], typer.Option(help="Epochs (default: 10, or the preset's) (the seed: 100).")
                       ] = None,
-    optimizer: Annotated[str, typer.Option(help="adam (leaves chance at a CPU budget, see "
+    optimizer: Annotated[str, typer.Option(hidden=True, help="adam (leaves chance at a CPU budget, see "
                                            "benchmarks/results/pretext_learning.md) or sgd (the seed's).")
                          ] = "adam",
     lr: Annotated[float, typer.Option(help="Learning rate (the seed: SGD 0.01).")] = 1e-3,
@@ -260,15 +282,16 @@ def pretrain_run(
         help="Network input side (default: 64, as train and the demo: the cheapest side where the pretext "
              "learns on 2 CPU cores; the seed: 224).")] = None,
     preset: PresetOpt = "cpu",
-    labels: Annotated[str, typer.Option(help="absolute (the seed's: slot j names its patch; needs images "
+    labels: Annotated[str, typer.Option(hidden=True, help="absolute (the seed's: slot j names its patch; needs images "
                                         "with a consistent heading, e.g. drives along aisles, and --max-rotation "
                                         "<= slot/4) or relative (offset to slot 0's patch; learnable under any "
                                         "rotation, for images at any heading).")] = "absolute",
-    max_rotation: Annotated[Optional[float], typer.Option(help="Random rotation of the image first, up to +-this "
+    max_rotation: Annotated[Optional[float], typer.Option(
+        hidden=True, help="Random rotation of the image first, up to +-this "
                                                           "many degrees (default: a quarter slot, 90/N, for "
                                                           "absolute labels; 180 = uniform for relative).")
                             ] = None,
-    samples_per_image: Annotated[Optional[int], typer.Option(
+    samples_per_image: Annotated[Optional[int], typer.Option(hidden=True, 
         help="Pretext samples per image per epoch (default: 1, or the preset's) (seed: 2).")] = None,
     loss: Annotated[str, typer.Option(help="ce (per-slot cross-entropy) or bce (the seed's multi-hot BCE).")
                     ] = "ce",
@@ -277,6 +300,7 @@ def pretrain_run(
     overwrite: OverwriteRun = False,
     geometry: Geometry = None, workers: Workers = 2, bf16: TrainBf16 = False, skip_bad: SkipBad = False,
     quiet: Quiet = False,
+    config: PretrainConfig = None,
 ) -> None:
     """Pretrain a backbone on the radial-patch task (placerec pretrain UNLABELLED --out CKPT).
 

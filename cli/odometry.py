@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 import typer.core
 
-from placerec.cli.common import OverwriteRun, Quiet, Rerun, odometry_app, setup, user_errors
+from placerec.cli.common import OverwriteRun, Quiet, Rerun, config_option, odometry_app, setup, user_errors
 from placerec.core.errors import OptionError
 from placerec.core.io import dumps
 
@@ -18,6 +18,11 @@ def _ints(text: str, name: str) -> tuple[int, ...]:
         return tuple(int(v) for v in text.split(",") if v.strip())
     except ValueError:
         raise OptionError(f"--{name} must be comma-separated whole numbers, got {text!r}") from None
+
+
+OdometryTrainConfig = config_option("odometry.train", "step", "gamma", "gaps", "reverse", "conv", "fc",
+                                    "autoencoder_epochs", "align", "calibrate",
+                                    "turn_weight")
 
 
 @odometry_app.command("train")
@@ -31,32 +36,39 @@ def odometry_train(
     epochs: Annotated[int, typer.Option(min=1)] = 20,
     batch: Annotated[int, typer.Option(min=2)] = 32,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
-    step: Annotated[int, typer.Option(min=0, help="Epochs between learning-rate decays by --gamma (0.3: measured "
+    step: Annotated[int, typer.Option(
+        hidden=True, min=0, help="Epochs between learning-rate decays by --gamma (0.3: measured "
                                       "better than a constant rate, RESULTS section 6); 0: none, the paper's "
                                       "constant rate.")] = 7,
-    gamma: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.3,
+    gamma: Annotated[float, typer.Option(hidden=True, min=0.0, max=1.0)] = 0.3,
     bf16: Annotated[bool, typer.Option("--bf16/--fp32", help="bf16 autocast in the forward passes: on CPUs with bf16 "
                                        "units (AVX-512 BF16, AMX) measured 1.9x faster per batch; elsewhere slower. "
                                        "placerec bench does not measure training: try both.")] = False,
-    gaps: Annotated[str, typer.Option(help="Pair each sweep with these next ones (the paper: 1,2,3).")] = "1,2,3",
-    reverse: Annotated[bool, typer.Option(help="Also every pair in reverse order (the inverse motion).")] = True,
-    conv: Annotated[str, typer.Option(help="Widths of the 4 convolutions.")] = "32,32,64,64",
-    fc: Annotated[str, typer.Option(help="Fully connected widths (the paper: 256,128,32 or 128,64,16).")
+    gaps: Annotated[str, typer.Option(
+        hidden=True, help="Pair each sweep with these next ones (the paper: 1,2,3).")] = "1,2,3",
+    reverse: Annotated[bool, typer.Option(
+        hidden=True, help="Also every pair in reverse order (the inverse motion).")] = True,
+    conv: Annotated[str, typer.Option(hidden=True, help="Widths of the 4 convolutions.")] = "32,32,64,64",
+    fc: Annotated[str, typer.Option(hidden=True, help="Fully connected widths (the paper: 256,128,32 or 128,64,16).")
                   ] = "256,128,32",
-    autoencoder_epochs: Annotated[int, typer.Option(min=0, help="Pretrain the convolutions as an autoencoder "
+    autoencoder_epochs: Annotated[int, typer.Option(
+        hidden=True, min=0, help="Pretrain the convolutions as an autoencoder "
                                                     "first, this many epochs.")] = 0,
-    align: Annotated[bool, typer.Option(help="Not in the paper: turn the second sweep onto the first by "
+    align: Annotated[bool, typer.Option(hidden=True, help="Not in the paper: turn the second sweep onto the first by "
                                         "cross-correlation over azimuth; the network learns the translation and the "
                                         "rest of the turn (--no-align --no-calibrate: the paper's).")] = True,
-    calibrate: Annotated[bool, typer.Option(help="Not in the paper: rescale the predicted dx, dy by factors fitted "
+    calibrate: Annotated[bool, typer.Option(
+        hidden=True, help="Not in the paper: rescale the predicted dx, dy by factors fitted "
                                             "on the validation pairs (a squared loss learns steps that are too "
                                             "short where the sweeps hide them).")] = True,
-    turn_weight: Annotated[float, typer.Option(min=0.0, help="Not in the paper: the turn's weight in the loss "
+    turn_weight: Annotated[float, typer.Option(
+        hidden=True, min=0.0, help="Not in the paper: the turn's weight in the loss "
                                                "(dx, dy: 1; RESULTS section 6).")] = 0.1,
     seed: Annotated[int, typer.Option()] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     overwrite: OverwriteRun = False,
     quiet: Quiet = False,
+    config: OdometryTrainConfig = None,
 ) -> None:
     """Train the odometry CNN on pairs of consecutive LiDAR sweeps with ground-truth poses."""
     setup(quiet)

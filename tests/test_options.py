@@ -76,3 +76,87 @@ def test_train_refuses_options_of_the_other_kind_of_model(tiny_wh, capsys, tmp_p
     rc, text = cli(capsys, *base, "--fusion", "early")
     assert rc == 2 and "--fusion" in text and "add --sensors" in text, text
     assert not (tmp_path / "m.pt").exists()
+
+
+# --------------------------------------------------------------------------- expert options from --config
+
+
+def _commands():
+    import typer
+
+    from placerec.cli.main import app
+
+    def walk(cmd, path):
+        for name, sub in getattr(cmd, "commands", {}).items():
+            yield from walk(sub, [*path, name])
+        if not hasattr(cmd, "commands"):
+            yield " ".join(path), cmd
+
+    return dict(walk(typer.main.get_command(app), []))
+
+
+def test_every_hidden_option_is_named_by_its_commands_config_and_the_help_lists_the_rest():
+    """Issue #42 §4: expert knobs leave --help for a --config file. Bugs: an option hidden with no --config to
+    set it from (only someone who read the source could find it), a --config help naming an option that is
+    not hidden (or no longer exists)."""
+    with_config = 0
+    for path, cmd in _commands().items():
+        hidden = {p.name for p in cmd.params if getattr(p, "hidden", False)}
+        config = next((p for p in cmd.params if p.name == "config"), None)
+        if config is None:
+            assert not hidden, (path, hidden)
+            continue
+        with_config += 1
+        named = config.help.split("by name (", 1)[1].split(":", 1)[0].split(", ")
+        assert {n.replace("-", "_") for n in named} == hidden, path
+    assert with_config == 4  # train, adapt, pretrain, odometry train
+
+
+def test_config_sets_expert_options_and_the_command_line_wins(tiny_wh, capsys, tmp_path, monkeypatch):
+    """Bugs: the file's table read for another command (or not at all), its values not converted as the
+    command line's (a string where a number belongs), a nested table ([odometry.train]) not found, the file
+    winning over what the user typed."""
+    import placerec.odometry.lidar as lidar
+    import placerec.training.train as train_mod
+
+    seen = {}
+    monkeypatch.setattr(train_mod, "train", lambda manifest, out, spec, optim, aug, **kw: seen.update(
+        spec=spec, optim=optim, aug=aug))
+    monkeypatch.setattr(lidar, "train_odometry", lambda sequences, out, spec, optim, **kw: seen.update(
+        odo=spec, odo_optim=optim))
+    cfg = tmp_path / "expert.toml"
+    cfg.write_text('[train]\nmax-yaw = 30\nlighting = false\ninit_stages = 2\n\n'
+                   '[odometry.train]\nconv = "4,4,8,8"\ngaps = "1"\nalign = false\n')
+    man = tiny_wh / "manifest.csv"
+    args = ["train", man, "--task", "classify", "--init", "imagenet", "--model", "efficientnet_lite0",
+            "--out", tmp_path / "c.pt", "--config", cfg]
+    assert main_rc(*args) == 0, capsys.readouterr()
+    aug, spec = seen["aug"], seen["spec"]
+    assert aug.max_yaw_deg == 30.0 and isinstance(aug.max_yaw_deg, float)
+    assert aug.brightness == 0.0 and aug.blur > 0  # lighting off from the file, blur left at its default
+    assert spec.init_stages == 2
+    assert main_rc(*args, "--max-yaw", "5") == 0
+    assert seen["aug"].max_yaw_deg == 5.0 and seen["aug"].brightness == 0.0  # the command line wins
+    assert main_rc(*args[:-2]) == 0
+    assert seen["aug"].max_yaw_deg is None and seen["aug"].brightness > 0  # no file: the defaults
+    assert main_rc("odometry", "train", man, "--out", tmp_path / "o.pt", "--config", cfg) == 0, capsys.readouterr()
+    assert seen["odo"].conv == (4, 4, 8, 8) and seen["odo"].gaps == (1,) and seen["odo"].align is False
+
+
+@pytest.mark.parametrize("text, words", [
+    ("[train]\nepochs = 3\n", ["sets epochs", "pass it there", "max-yaw"]),
+    ("[train]\nmax-yaw = \"lots\"\n", ["max-yaw = 'lots'", "number"]),
+    ("[adapt]\ngroups = 4\n", ["no [train] table", "max-yaw"]),
+    ("[train\n", ["not a TOML file", "under [train]"]),
+    (None, ["expert.toml", "No such file"]),
+])
+def test_a_bad_config_is_one_line_naming_the_file(tiny_wh, capsys, tmp_path, text, words):
+    cfg = tmp_path / "expert.toml"
+    if text is not None:
+        cfg.write_text(text)
+    rc, out = cli(capsys, "train", tiny_wh / "manifest.csv", "--task", "classify", "--out", tmp_path / "c.pt",
+                  "--config", cfg)
+    errors = [ln for ln in out.splitlines() if ln.startswith("error:")]
+    assert rc == 2 and len(errors) == 1 and "Traceback" not in out, out
+    assert all(w in errors[0] for w in ["expert.toml", *words]), errors[0]
+    assert not (tmp_path / "c.pt").exists()
