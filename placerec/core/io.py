@@ -138,7 +138,8 @@ def _torch_load(path: str | Path | Any, mmap: bool = False) -> Any:
 
 def torch_format(path: Path) -> str | None:
     """The ``format`` field of a placerec torch file at ``path``, None for anything else (read
-    memory-mapped: a 50 MB checkpoint costs milliseconds)."""
+    memory-mapped, tensors not loaded; the unpickler still walks every entry: 0.12-0.2 s for a 65 MB
+    training state warm, 1.7 s cold, measured on the 2-core EPYC)."""
     obj = torch_dict(path)
     fmt = obj.get("format") if obj is not None else None
     return fmt if isinstance(fmt, str) else None
