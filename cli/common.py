@@ -289,9 +289,10 @@ def quiet_stdout() -> None:
 
 
 def config_option(section: str, *expert: str) -> Any:
-    """The ``--config FILE`` option of a command whose ``expert`` options are hidden from ``--help``: FILE is
-    TOML, and its ``[section]`` table (``odometry.train``: ``[odometry.train]``) gives their values, by the
-    option's name (``max-yaw = 30``, ``lighting = false``). An option given on the command line wins."""
+    """The ``--config FILE`` option (``config: Annotated[Optional[Path], config_option(...)] = None``) of a
+    command whose ``expert`` options are hidden from ``--help``: FILE is TOML, and its ``[section]`` table
+    (``odometry.train``: ``[odometry.train]``) gives their values, by the option's name (``max-yaw = 30``,
+    ``lighting = false``). An option given on the command line wins."""
     names = ", ".join(n.replace("_", "-") for n in expert)
 
     def read(ctx: typer.Context, value: Optional[Path]) -> Optional[Path]:
@@ -299,10 +300,10 @@ def config_option(section: str, *expert: str) -> Any:
             ctx.default_map = {**(ctx.default_map or {}), **read_config(value, section, ctx, expert)}
         return value
 
-    return Annotated[Optional[Path], typer.Option(
+    return typer.Option(
         "--config", is_eager=True, callback=read, metavar="FILE",
         help=f"Expert options from a TOML file's [{section}] table, by name ({names}: not listed here; "
-             "on the command line too, as --NAME, which wins); docs/REFERENCE.md, 'Expert options'.")]
+             "on the command line too, as --NAME, which wins); docs/REFERENCE.md, 'Expert options'.")
 
 
 def read_config(path: Path, section: str, ctx: Any, expert: tuple[str, ...]) -> dict[str, Any]:

@@ -6,7 +6,9 @@ command line."""
 
 from __future__ import annotations
 
+import functools
 import sys
+from typing import Any
 
 import typer
 import typer.core
@@ -14,6 +16,13 @@ import typer.core
 from placerec.cli import data, learn, localize, maps, odometry, tools  # noqa: F401  (they register the commands)
 from placerec.cli.common import app, click_errors, quiet_stdout
 from placerec.core.errors import OptionError, PlacerecError, one_line, os_error_line
+
+
+@functools.cache
+def command() -> Any:
+    """The click command tree of ``app``, built once per process: typer builds it from every command's
+    annotations (90 ms on the 2-core EPYC), which each in-process call of :func:`main` paid again."""
+    return typer.main.get_command(app)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -26,7 +35,7 @@ def main(argv: list[str] | None = None) -> None:
 
         warnings.simplefilter("ignore")
     try:
-        rv = app(args=argv, standalone_mode=False)
+        rv = command()(args=argv, standalone_mode=False)
     except click_errors.UsageError as e:
         if type(e).__name__ == "NoArgsIsHelpError":  # the help was printed; nothing to run
             sys.exit(2)

@@ -68,7 +68,7 @@ def odometry_train(
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     overwrite: OverwriteRun = False,
     quiet: Quiet = False,
-    config: OdometryTrainConfig = None,
+    config: Annotated[Optional[Path], OdometryTrainConfig] = None,
 ) -> None:
     """Train the odometry CNN on pairs of consecutive LiDAR sweeps with ground-truth poses."""
     setup(quiet)

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
+from cli_run import CliRunner
 
 from placerec.cli.main import app
 

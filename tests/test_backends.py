@@ -89,7 +89,7 @@ def test_bf16_is_a_candidate_only_with_bf16_units():
 
 
 def test_the_index_records_and_shows_its_backend(tiny_wh, tmp_path):
-    from typer.testing import CliRunner
+    from cli_run import CliRunner
 
     from placerec.cli.main import app
     from placerec.inference.build import build_index, index_summary

@@ -1,7 +1,7 @@
 import json
 
 import pytest
-from typer.testing import CliRunner
+from cli_run import CliRunner
 
 from placerec.cli.main import app
 

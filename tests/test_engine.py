@@ -11,7 +11,7 @@ import threading
 import faiss
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from cli_run import CliRunner
 
 from placerec.cli.main import app
 from placerec.core.engine import Engine, ray_session

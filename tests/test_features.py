@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from cli_run import CliRunner
 
 import placerec.inference.embed as embed_mod
 from placerec.cli.main import app

@@ -260,7 +260,7 @@ def test_bad_odometry_inputs_are_one_line_errors(drives, tmp_path, caplog):
 
 
 def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path):
-    from typer.testing import CliRunner
+    from cli_run import CliRunner
 
     from placerec.cli.main import app
 
@@ -482,7 +482,7 @@ def test_odometry_train_keeps_an_earlier_model_and_refuses_a_mismatched_resume(d
     """From a new user's pass: a re-run onto a trained model (or any checkpoint) replaced it unasked;
     --resume with other settings, validation sweeps of another size and a one-row run ended in
     tracebacks or an empty report; a bad row's error offered a --skip-bad the command does not have."""
-    from typer.testing import CliRunner
+    from cli_run import CliRunner
 
     from placerec.cli.main import app
     from placerec.data.manifest import write_manifest
@@ -637,7 +637,7 @@ def test_train_out_never_replaces_a_file_beside_it_and_icp_refuses_an_empty_swee
     """From a new user's pass: train --out d.pt over a manifest named d.log.csv replaced the manifest
     with the training log (and a user's d.png, d.config.json likewise); --out x.last.pt wrote
     x.last.last.pt; ICP on a sweep with no returns ended in a traceback."""
-    from typer.testing import CliRunner
+    from cli_run import CliRunner
 
     from placerec.cli.main import app
     from placerec.data.manifest import write_manifest
@@ -672,7 +672,7 @@ def test_train_out_never_replaces_a_file_beside_it_and_icp_refuses_an_empty_swee
 @pytest.mark.parametrize("damage", [b"PK\x03\x04 truncated", b""])
 def test_resume_from_a_damaged_last_checkpoint_is_one_line(drives, tmp_path, damage):
     """#31: odometry train --resume on a damaged .last.pt gave a traceback (it bypassed the common loader)."""
-    from typer.testing import CliRunner
+    from cli_run import CliRunner
 
     from placerec.cli.main import app
 

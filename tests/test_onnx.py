@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
+from cli_run import CliRunner
 
 from placerec.cli.main import app
 from placerec.data.camera import resolve_geometry

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from cli_run import CliRunner
 
 from placerec.cli.main import app
 from placerec.core.errors import OptionError

@@ -15,8 +15,7 @@ import textwrap
 import numpy as np
 import pytest
 import ray
-from cli_run import HANG_S
-from typer.testing import CliRunner
+from cli_run import HANG_S, CliRunner
 
 from placerec.cli.main import app
 from placerec.core.engine import Engine

@@ -349,7 +349,7 @@ def test_sensor_index_refusals(tmp_path):
 def test_sensor_cli_train_build_query_evaluate_add(tmp_path):
     import json
 
-    from typer.testing import CliRunner
+    from cli_run import CliRunner
 
     from placerec.cli.main import app
 

@@ -5,8 +5,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from cli_run import CliRunner
 from conftest import TINY
-from typer.testing import CliRunner
 
 from placerec.cli.main import app
 from placerec.data.grid import FOOT, cell_id

@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from cli_run import CliRunner
 
 from placerec.cli.main import app
 from placerec.core.errors import PlacerecError
