@@ -309,7 +309,10 @@ def config_option(section: str, *expert: str) -> Any:
 def read_config(path: Path, section: str, ctx: Any, expert: tuple[str, ...]) -> dict[str, Any]:
     """The values of ``path``'s ``[section]`` table, checked against the command's expert options and
     converted as their command-line values would be; a bad file is one line naming it and the fix."""
-    import tomllib
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover - Python 3.10: its backport, a dependency there
+        import tomli as tomllib
 
     try:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
