@@ -212,6 +212,14 @@ def test_adapt_cli_refuses_other_settings_on_resume_and_names_the_file(drives_wh
         main([*args[:-1], "--resume", "--epochs", "2", "--loss", "triplet", "--quiet"])
     err = capsys.readouterr().err
     assert e.value.code == 1 and "--resume" in err and "a.last.pt" in err and "Traceback" not in err
+    # the yaw augmentation and each pair rule by its option's name (a new user's pass: --max-yaw changed on a
+    # resume went unnoticed, and a rule's change read "--rules {...} (now {...})")
+    for extra, changed in ((["--max-yaw", "90"], "--max-yaw 10.0 (now 90.0)"), (["--pos-m", "0.5"],
+                                                                                "--pos-m 0.3 (now 0.5)")):
+        with pytest.raises(SystemExit) as e:
+            main([*args[:-1], "--resume", "--epochs", "2", *extra, "--quiet"])
+        err = capsys.readouterr().err
+        assert e.value.code == 1 and changed in err and "rules" not in err, err
     bad = tmp_path / "bad.csv"
     with bad.open("w", newline="") as fh:  # one drive of 6 frames: no batch can be made
         w = csv.writer(fh)

@@ -339,6 +339,10 @@ def test_resume_gives_the_same_weights(tiny_wh, tmp_path):
     with pytest.raises(PlacerecError, match="other settings"):
         pretrain(tiny_wh / "unlabelled", part, RadialPatchTask(4, out_size=48),
                  optim=OptimConfig(epochs=3, batch=8), workers=0, resume=True)
+    # a new user's pass: another --samples-per-image went on unnoticed (and the record said the new one)
+    with pytest.raises(PlacerecError, match=r"--samples-per-image 1 \(now 2\)"):
+        pretrain(tiny_wh / "unlabelled", part, task, optim=OptimConfig(epochs=3, batch=8), workers=0, resume=True,
+                 samples_per_image=2)
 
 
 def test_cli_pretrain_defaults_are_the_measured_ones(tiny_wh, tmp_path, capsys):

@@ -164,7 +164,7 @@ def adapt(frames: str | Path, out: str | Path, spec: AdaptSpec = AdaptSpec(),
     log.info("adapting on %d drive(s), %d frames (%d drive(s) for validation), pairs from %s", len(train_drives),
              sum(len(d.rows) for d in train_drives), len(val_drives), odo)
     meta_spec = {**asdict(spec), "rules": asdict(spec.rules)}
-    resume_state = _resume(last, out, frames, meta_spec, optim) if resume else None
+    resume_state = _resume(last, out, frames, meta_spec, optim, augment_cfg) if resume else None
     net = _adapt_net(spec, optim.seed)
     emb = net.embedder
     n = len(manifest)
@@ -210,14 +210,22 @@ def _check_spec(spec: AdaptSpec, workers: int) -> None:
         raise OptionError("--whiten 0 with --epochs 0 adapts nothing: give --whiten DIM, --epochs N, or both")
 
 
-def _resume(last: Path, out: Path, frames: str | Path, meta_spec: dict[str, Any], optim: OptimConfig
-            ) -> dict[str, Any]:
-    """The train state of the adaptation run in ``last``: same settings, same drives."""
-    names = {k: f"--{k.replace('_', '-')}" for k in meta_spec}
-    names["fine_tune"] = "--epochs (0: no fine-tuning)"
+def _resume(last: Path, out: Path, frames: str | Path, meta_spec: dict[str, Any], optim: OptimConfig,
+            augment_cfg: AugmentConfig | None = None) -> dict[str, Any]:
+    """The train state of the adaptation run in ``last``: same settings (the pair rules and the yaw
+    augmentation each by its option's name), same drives."""
+    def flat(spec: dict[str, Any], augment: dict[str, Any] | None) -> dict[str, Any]:
+        rules = spec.get("rules") or {}
+        return {**{k: v for k, v in spec.items() if k != "rules"}, **rules,
+                "max_yaw_deg": (augment or {}).get("max_yaw_deg")}
+
+    now = flat(meta_spec, asdict(augment_cfg) if augment_cfg else None)
+    names = {k: f"--{k.replace('_', '-')}" for k in now}
+    names.update(fine_tune="--epochs (0: no fine-tuning)", max_turn_deg="--max-turn", max_yaw_deg="--max-yaw")
 
     def changes(ck: dict[str, Any]) -> list[str]:
-        return settings_diff((ck.get("meta") or {}).get("adapt") or {}, meta_spec, names)
+        meta = ck.get("meta") or {}
+        return settings_diff(flat(meta.get("adapt") or {}, meta.get("augment")), now, names)
 
     def data(ck: dict[str, Any]) -> str | None:
         prev, here = (ck.get("meta") or {}).get("data"), str(Path(frames).resolve())

@@ -73,7 +73,7 @@ def pretrain(
                          resume=resume, overwrite=overwrite, run="pretrain")
     manifest = scan_images(manifest, geo, task.out_size, workers, skip_bad)
     check_loss(loss)
-    resume_state = _resume(out, unlabelled, len(manifest), model, task, optim) if resume else None
+    resume_state = _resume(out, unlabelled, len(manifest), model, task, optim, samples_per_image) if resume else None
     from placerec.training.init import TrainSpec, init_embedder
 
     # random, imagenet, a state-dict file or a placerec checkpoint (its backbone), as train --init takes
@@ -97,8 +97,8 @@ def pretrain(
     return out
 
 
-def _resume(out: Path, unlabelled: str | Path, images: int, model: str, task: RadialPatchTask, optim: OptimConfig
-            ) -> dict[str, Any]:
+def _resume(out: Path, unlabelled: str | Path, images: int, model: str, task: RadialPatchTask, optim: OptimConfig,
+            samples_per_image: int = 1) -> dict[str, Any]:
     """The train state of the pretext run in ``out`` (:func:`placerec.training.trainer.resumed_state`)."""
     def changes(ck: dict[str, Any]) -> list[str]:
         prev = ck.get("meta") or {}
@@ -107,8 +107,9 @@ def _resume(out: Path, unlabelled: str | Path, images: int, model: str, task: Ra
         if "rotate" in prev["task"]:
             return ["the old radial-patch labels (absolute labels under a free rotation, which cannot be learned)"]
         flags = {"model": "--model", "n_patches": "--patches", "out_size": "--size", "labels": "--labels",
-                 "max_rotation_deg": "--max-rotation"}
-        return settings_diff({"model": prev["model"], **prev["task"]}, {"model": model, **asdict(task)}, flags)
+                 "max_rotation_deg": "--max-rotation", "samples_per_image": "--samples-per-image"}
+        was = {"model": prev["model"], **prev["task"], "samples_per_image": prev.get("samples_per_image", 1)}
+        return settings_diff(was, {"model": model, **asdict(task), "samples_per_image": samples_per_image}, flags)
 
     def data(ck: dict[str, Any]) -> str | None:
         prev, here = ck["meta"], str(Path(unlabelled).resolve())
