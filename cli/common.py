@@ -193,7 +193,7 @@ def user_errors(fn: Callable[..., None]) -> Callable[..., None]:
         try:
             fn(*args, **kwargs)
         except PlacerecError as e:
-            typer.echo(f"error: {one_line(str(e))}", err=True)
+            typer.echo(f"error: {one_line(config_source(str(e)))}", err=True)
             raise typer.Exit(2 if isinstance(e, OptionError) else 1) from None
         except BrokenPipeError:  # the reader went away (| head): not an error of ours
             quiet_stdout()
@@ -288,22 +288,32 @@ def quiet_stdout() -> None:
 # --------------------------------------------------------------------------- expert options from a file
 
 
+CONFIG_TABLES = ("train", "adapt", "pretrain", "odometry.train")  # the commands that take --config
+
+
 def config_option(section: str, *expert: str) -> Any:
-    """The ``--config FILE`` option (``config: Annotated[Optional[Path], config_option(...)] = None``) of a
-    command whose ``expert`` options are hidden from ``--help``: FILE is TOML, and its ``[section]`` table
+    """The ``--config FILE`` option (``config: Annotated[Optional[list[Path]], config_option(...)] = None``) of
+    a command whose ``expert`` options are hidden from ``--help``: FILE is TOML, and its ``[section]`` table
     (``odometry.train``: ``[odometry.train]``) gives their values, by the option's name (``max-yaw = 30``,
-    ``lighting = false``). An option given on the command line wins."""
+    ``lighting = false``). An option given on the command line wins; the file is named in any error about
+    an option it set."""
     names = ", ".join(n.replace("_", "-") for n in expert)
 
-    def read(ctx: typer.Context, value: Optional[Path]) -> Optional[Path]:
-        if value is not None and not ctx.resilient_parsing:
-            ctx.default_map = {**(ctx.default_map or {}), **read_config(value, section, ctx, expert)}
+    def read(ctx: typer.Context, value: Optional[list[Path]]) -> Optional[list[Path]]:
+        if value and not ctx.resilient_parsing:
+            if len(value) > 1:
+                raise OptionError(f"--config given {len(value)} times ({', '.join(map(str, value))}): one file "
+                                  "holds the tables of every command; give one")
+            values = read_config(value[0], section, ctx, expert)
+            ctx.default_map = {**(ctx.default_map or {}), **values}
+            ctx.meta["placerec.config"] = (value[0], sorted(values))
         return value
 
     return typer.Option(
         "--config", is_eager=True, callback=read, metavar="FILE",
         help=f"Expert options from a TOML file's [{section}] table, by name ({names}: not listed here; "
-             "on the command line too, as --NAME, which wins); docs/REFERENCE.md, 'Expert options'.")
+             "also on the command line, as --NAME or --no-NAME for a switch, which wins); docs/REFERENCE.md, "
+             "'Expert options', lists their types and defaults.")
 
 
 def read_config(path: Path, section: str, ctx: Any, expert: tuple[str, ...]) -> dict[str, Any]:
@@ -314,29 +324,58 @@ def read_config(path: Path, section: str, ctx: Any, expert: tuple[str, ...]) -> 
     else:  # pragma: no cover - Python 3.10: its backport, a dependency there
         import tomli as tomllib
 
+    listed = ", ".join(n.replace("_", "-") for n in expert)
     try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8-sig"))  # a byte-order mark is fine
     except OSError as e:
         raise OptionError(f"--config: {os_error_line(e)}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+    except UnicodeDecodeError:
+        raise OptionError(f"--config {path}: not UTF-8 text; save it as UTF-8") from None
+    except tomllib.TOMLDecodeError as e:
         raise OptionError(f"--config {path}: not a TOML file ({one_line(str(e))}); write NAME = VALUE lines "
                           f"under [{section}]") from None
+    tables = {f"{k}.{sub}" if isinstance(v, dict) and k == "odometry" else k
+              for k, v in data.items() for sub in (v if isinstance(v, dict) and k == "odometry" else [None])}
+    unknown = sorted(t for t in tables if t not in CONFIG_TABLES)
+    if unknown:
+        raise OptionError(f"--config {path}: no command reads [{unknown[0]}] (the tables: "
+                          f"{', '.join(f'[{t}]' for t in CONFIG_TABLES)})")
     table: Any = data
     for key in section.split("."):
-        table = table.get(key, {}) if isinstance(table, dict) else {}
-    if not isinstance(table, dict) or not table:
-        raise OptionError(f"--config {path}: no [{section}] table (the expert options of this command go "
-                          f"there: {', '.join(n.replace('_', '-') for n in expert)})")
+        table = table.get(key) if isinstance(table, dict) else None
+    if not isinstance(table, dict):
+        raise OptionError(f"--config {path}: no [{section}] table (the expert options of this command go there: "
+                          f"{listed})")
+    if not table:
+        raise OptionError(f"--config {path}: [{section}] is empty; set some of {listed}, or drop --config")
     params = {p.name: p for p in ctx.command.params}
     out: dict[str, Any] = {}
     for key, value in table.items():
         name = key.replace("-", "_")
+        if name in out:
+            raise OptionError(f"--config {path}: [{section}] sets {key.replace('_', '-')} twice (as - and _); "
+                              "keep one")
         if name not in expert:
             other = " (an option of the command line: pass it there)" if name in params else ""
             raise OptionError(f"--config {path}: [{section}] sets {key}, not an expert option of this "
-                              f"command{other}; its expert options: {', '.join(n.replace('_', '-') for n in expert)}")
+                              f"command{other}; its expert options: {listed}")
+        if getattr(params[name], "is_flag", False) and not isinstance(value, bool):
+            raise OptionError(f"--config {path}: [{section}] {key} = {value!r}: a switch; write true or false")
         try:
             out[name] = params[name].process_value(ctx, value)
         except Exception as e:  # click's BadParameter, or a TOML table where a number belongs
             raise OptionError(f"--config {path}: [{section}] {key} = {value!r}: {one_line(str(e))}") from None
     return out
+
+
+def config_source(message: str) -> str:
+    """``message`` (an error of the running command) with the --config file named where the message is
+    about an option that file set."""
+    ctx = get_current_context(silent=True)
+    found = ctx.meta.get("placerec.config") if ctx is not None else None
+    if not found:
+        return message
+    path, names = found
+    named = [n for n in names if f"--{n.replace('_', '-')}" in message
+             and getattr(ctx.get_parameter_source(n), "name", "") == "DEFAULT_MAP"]  # not typed on the command line
+    return f"{message} (--{named[0].replace('_', '-')} is set in --config {path})" if named else message

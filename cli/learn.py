@@ -94,7 +94,7 @@ def train_cmd(
                                                   "sample is dropped (never all).")] = 0.5,
     geometry: Geometry = None, workers: Workers = 2, bf16: TrainBf16 = False, skip_bad: SkipBad = False,
     quiet: Quiet = False,
-    config: Annotated[Optional[Path], TrainConfig] = None,
+    config: Annotated[Optional[list[Path]], TrainConfig] = None,
 ) -> None:
     """Train a classifier, a regressor or a retrieval embedding. Every image is decoded once before
     the first epoch: a bad one stops the run at once (or is skipped with --skip-bad)."""
@@ -202,7 +202,7 @@ def adapt_cmd(
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     overwrite: OverwriteRun = False,
     geometry: Geometry = None, workers: Workers = 2, skip_bad: SkipBad = False, quiet: Quiet = False,
-    config: Annotated[Optional[Path], AdaptConfig] = None,
+    config: Annotated[Optional[list[Path]], AdaptConfig] = None,
 ) -> None:
     """Adapt an embedding to a site from its unlabelled drives, no position label used: a
     whitening learnt from the drives (default: what varies between frames of one place is shrunk),
@@ -300,7 +300,7 @@ def pretrain_run(
     overwrite: OverwriteRun = False,
     geometry: Geometry = None, workers: Workers = 2, bf16: TrainBf16 = False, skip_bad: SkipBad = False,
     quiet: Quiet = False,
-    config: Annotated[Optional[Path], PretrainConfig] = None,
+    config: Annotated[Optional[list[Path]], PretrainConfig] = None,
 ) -> None:
     """Pretrain a backbone on the radial-patch task (placerec pretrain UNLABELLED --out CKPT).
 

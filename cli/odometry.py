@@ -40,7 +40,8 @@ def odometry_train(
         hidden=True, min=0, help="Epochs between learning-rate decays by --gamma (0.3: measured "
                                       "better than a constant rate, RESULTS section 6); 0: none, the paper's "
                                       "constant rate.")] = 7,
-    gamma: Annotated[float, typer.Option(hidden=True, min=0.0, max=1.0)] = 0.3,
+    gamma: Annotated[float, typer.Option(hidden=True, min=0.0, max=1.0, help="Learning-rate factor at each --step.")
+                     ] = 0.3,
     bf16: Annotated[bool, typer.Option("--bf16/--fp32", help="bf16 autocast in the forward passes: on CPUs with bf16 "
                                        "units (AVX-512 BF16, AMX) measured 1.9x faster per batch; elsewhere slower. "
                                        "placerec bench does not measure training: try both.")] = False,
@@ -68,7 +69,7 @@ def odometry_train(
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     overwrite: OverwriteRun = False,
     quiet: Quiet = False,
-    config: Annotated[Optional[Path], OdometryTrainConfig] = None,
+    config: Annotated[Optional[list[Path]], OdometryTrainConfig] = None,
 ) -> None:
     """Train the odometry CNN on pairs of consecutive LiDAR sweeps with ground-truth poses."""
     setup(quiet)

@@ -149,14 +149,54 @@ def test_config_sets_expert_options_and_the_command_line_wins(tiny_wh, capsys, t
     ("[adapt]\ngroups = 4\n", ["no [train] table", "max-yaw"]),
     ("[train\n", ["not a TOML file", "under [train]"]),
     (None, ["expert.toml", "No such file"]),
+    # from a new user's pass: each of these was taken silently
+    ("[trian]\nmax-yaw = 3\n[train]\nmax-yaw = 2\n", ["no command reads [trian]", "[odometry.train]"]),
+    ("[train]\nmax-yaw = 20\nmax_yaw = 40\n", ["max-yaw twice"]),
+    ("[train]\nlighting = \"no\"\n", ["a switch", "true or false"]),
+    ("[train]\n", ["[train] is empty"]),
+    ("twice", ["--config given 2 times"]),
+    ("[train]\nval-fraction = 2\n", ["--val-fraction must lie in [0, 1)", "is set in --config"]),
 ])
 def test_a_bad_config_is_one_line_naming_the_file(tiny_wh, capsys, tmp_path, text, words):
     cfg = tmp_path / "expert.toml"
+    twice = text == "twice"
     if text is not None:
-        cfg.write_text(text)
+        cfg.write_text("[train]\nmax-yaw = 3\n" if twice else text)
     rc, out = cli(capsys, "train", tiny_wh / "manifest.csv", "--task", "classify", "--out", tmp_path / "c.pt",
-                  "--config", cfg)
+                  "--config", cfg, *(["--config", cfg] if twice else []), "--workers", "0")
     errors = [ln for ln in out.splitlines() if ln.startswith("error:")]
     assert rc == 2 and len(errors) == 1 and "Traceback" not in out, out
     assert all(w in errors[0] for w in ["expert.toml", *words]), errors[0]
     assert not (tmp_path / "c.pt").exists()
+
+
+def test_an_option_typed_on_the_command_line_is_not_blamed_on_the_config(tiny_wh, capsys, tmp_path):
+    cfg = tmp_path / "expert.toml"
+    cfg.write_text("[train]\nval-fraction = 2\n")
+    rc, out = cli(capsys, "train", tiny_wh / "manifest.csv", "--task", "classify", "--out", tmp_path / "c.pt",
+                  "--config", cfg, "--val-fraction", "3", "--workers", "0")
+    assert rc == 2 and "got 3.0" in out and "expert.toml" not in out, out
+
+
+def test_reference_lists_every_expert_option_with_its_table():
+    """Bug: an option hidden from --help that docs/REFERENCE.md does not describe (its type and default are
+    then nowhere a user looks)."""
+    import re
+
+    text = (Path(__file__).parents[1] / "docs" / "REFERENCE.md").read_text()
+    listed: dict[str, set[str]] = {}
+    table = None
+    for line in text.splitlines():
+        m = re.match(r"\| `\[([a-z.]+)\]` \|", line)
+        if m:
+            table = m.group(1)
+            listed[table] = set()
+        elif table and (o := re.match(r"\| `([a-z-]+)` \|", line)):
+            listed[table].add(o.group(1).replace("-", "_"))
+        elif not line.startswith("|"):
+            table = None
+    paths = {"train": "train", "adapt": "adapt", "pretrain": "pretrain run", "odometry.train": "odometry train"}
+    commands = _commands()
+    for name, path in paths.items():
+        hidden = {p.name for p in commands[path].params if getattr(p, "hidden", False)}
+        assert listed.get(name) == hidden, (name, listed.get(name), hidden)
