@@ -297,8 +297,6 @@ def config_option(section: str, *expert: str) -> Any:
     (``odometry.train``: ``[odometry.train]``) gives their values, by the option's name (``max-yaw = 30``,
     ``lighting = false``). An option given on the command line wins; the file is named in any error about
     an option it set."""
-    names = ", ".join(n.replace("_", "-") for n in expert)
-
     def read(ctx: typer.Context, value: Optional[list[Path]]) -> Optional[list[Path]]:
         if value and not ctx.resilient_parsing:
             if len(value) > 1:
@@ -311,7 +309,7 @@ def config_option(section: str, *expert: str) -> Any:
 
     return typer.Option(
         "--config", is_eager=True, callback=read, metavar="FILE",
-        help=f"Expert options from a TOML file's [{section}] table, by name ({names}: not listed here; "
+        help=f"Expert options from a TOML file's [{section}] table, by name ({_dashed(expert)}: not listed here; "
              "also on the command line, as --NAME or --no-NAME for a switch, which wins); docs/REFERENCE.md, "
              "'Expert options', lists their types and defaults.")
 
@@ -324,7 +322,7 @@ def read_config(path: Path, section: str, ctx: Any, expert: tuple[str, ...]) -> 
     else:  # pragma: no cover - Python 3.10: its backport, a dependency there
         import tomli as tomllib
 
-    listed = ", ".join(n.replace("_", "-") for n in expert)
+    listed = _dashed(expert)
     try:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8-sig"))  # a byte-order mark is fine
     except OSError as e:
@@ -334,8 +332,9 @@ def read_config(path: Path, section: str, ctx: Any, expert: tuple[str, ...]) -> 
     except tomllib.TOMLDecodeError as e:
         raise OptionError(f"--config {path}: not a TOML file ({one_line(str(e))}); write NAME = VALUE lines "
                           f"under [{section}]") from None
-    tables = {f"{k}.{sub}" if isinstance(v, dict) and k == "odometry" else k
-              for k, v in data.items() for sub in (v if isinstance(v, dict) and k == "odometry" else [None])}
+    tables = []
+    for key, value in data.items():  # [odometry.train] is a table inside [odometry]
+        tables += [f"{key}.{sub}" for sub in value] if key == "odometry" and isinstance(value, dict) else [key]
     unknown = sorted(t for t in tables if t not in CONFIG_TABLES)
     if unknown:
         raise OptionError(f"--config {path}: no command reads [{unknown[0]}] (the tables: "
@@ -368,12 +367,17 @@ def read_config(path: Path, section: str, ctx: Any, expert: tuple[str, ...]) -> 
     return out
 
 
+def _dashed(names: tuple[str, ...]) -> str:
+    """Option names as the command line spells them: ``max-yaw, lighting``."""
+    return ", ".join(n.replace("_", "-") for n in names)
+
+
 def config_source(message: str) -> str:
     """``message`` (an error of the running command) with the --config file named where the message is
     about an option that file set."""
     ctx = get_current_context(silent=True)
     found = ctx.meta.get("placerec.config") if ctx is not None else None
-    if not found:
+    if ctx is None or not found:
         return message
     path, names = found
     named = [n for n in names if f"--{n.replace('_', '-')}" in message
