@@ -325,7 +325,7 @@ def pretrain_run(
     last = (meta.get("history") or [{}])[-1]  # the held-out images' accuracy where there are any: what it learned
     acc = float(last.get("val_slot_acc", last.get("train_slot_acc", float("nan"))))
     which = "held-out slot accuracy" if "val_slot_acc" in last else "slot accuracy"
-    then = "retrain it (see the warning above)" if checkpoint_at_chance(meta) else next_train_command(out, model)
+    then = "retrain it (see the warning)" if checkpoint_at_chance(meta) else next_train_command(out, model)
     typer.echo(f"{out}: pretext checkpoint ({model}, {patches} patches), {which} {acc:.2f} (chance "
                f"{task.chance:.2f}); log {out.with_suffix('.log.csv')}; next: {then}")
 

@@ -284,7 +284,7 @@ def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path, caplog):
     assert len(log) == 2 and all(np.isfinite(float(r["train_loss"])) for r in log)
     # 4 steps on 12 images x 2 informative slots: chance 0.5 + 3 sd = 0.81, far above what this run reaches
     assert float(log[-1]["train_slot_acc"]) < 0.5 + 3 * np.sqrt(0.25 / (12 * 2))
-    assert "stayed at chance" in caplog.text
+    assert "not above chance beyond noise" in caplog.text
     assert (tmp_path / "pt.png").is_file()
     m = load_model(str(out))
     r = load_model("resnet18", input_size=48, pooling="avg", descriptor="global")  # the checkpoint's descriptor
@@ -295,7 +295,8 @@ def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path, caplog):
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="placerec.training.train"):
         e = init_embedder(TrainSpec(task="embed", model="resnet18", init=str(out), size=48), seed=1, pooling="avg")
-    assert "stayed at chance" in caplog.text  # train --init from it says its weights are a random init in effect
+    # train --init from it says its weights are a random init in effect
+    assert "not above chance beyond noise" in caplog.text
     want = m.embedder.backbone.state_dict()
     assert all(torch.equal(v, want[k]) for k, v in e.backbone.state_dict().items())
 
@@ -306,13 +307,19 @@ def test_a_pretext_at_chance_is_told_from_one_that_learned():
     from placerec.training.pretext import stayed_at_chance
 
     task = RadialPatchTask(4, out_size=64, labels="absolute", max_rotation_deg=22.5)
-    assert "stayed at chance" in stayed_at_chance([{"train_slot_acc": 0.263}], task, 1000)
+    assert "not above chance beyond noise" in stayed_at_chance([{"train_slot_acc": 0.263}], task, 1000)
     assert stayed_at_chance([{"train_slot_acc": 0.30}], task, 1000) is None
     assert stayed_at_chance([{"train_slot_acc": 0.263}], task, 10) is not None  # few samples: a wide margin
     rel = RadialPatchTask(3, out_size=64, labels="relative")  # chance 1/2 over 2 informative slots
     assert stayed_at_chance([{"train_slot_acc": 0.52}], rel, 1000) is not None
     assert stayed_at_chance([{"train_slot_acc": 0.56}], rel, 1000) is None
     assert stayed_at_chance([], rel, 1000) is None
+    # a new user's pass: 0.75 against chance 0.5 on 4 held-out images was called "stayed at chance"; within noise
+    # it is, and the sentence says so and what would tell the two apart (bug: the old wording, no slot count)
+    few = stayed_at_chance([{"val_slot_acc": 0.75}], rel, 4)
+    assert few is not None and "held-out slot accuracy 0.750, chance 0.500" in few
+    assert "counts 8 slot(s)" in few and "more images" in few
+    assert "more images" not in stayed_at_chance([{"train_slot_acc": 0.263}], task, 1000)  # a tight margin
     # what the warning advises must be possible: relative labels need 3 patches, and an ImageNet start is
     # not a random init (nor advice to start from ImageNet)
     said = stayed_at_chance([{"train_slot_acc": 0.52}], rel, 1000)

@@ -412,9 +412,11 @@ def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, sam
     else:
         what, other = f"it learned nothing beyond its init ({init})", ""
     where = "held-out" if key == "val_slot_acc" else "training"
-    return (f"the pretext stayed at chance (last epoch's {where} slot accuracy {acc:.3f}, chance {task.chance:.3f}): "
-            f"{what}; "
-            f"train longer (--epochs){fewer}{other}{hint}")
+    few = (f", or pretrain on more images (the accuracy counts {slots} slot(s): within {margin:.3f} of chance is "
+           "noise)") if margin > 0.1 else ""
+    return (f"the pretext is not above chance beyond noise (last epoch's {where} slot accuracy {acc:.3f}, chance "
+            f"{task.chance:.3f}, 3 standard deviations {margin:.3f}): {what}; "
+            f"train longer (--epochs){fewer}{other}{hint}{few}")
 
 
 def checkpoint_at_chance(meta: dict[str, Any]) -> str | None:
