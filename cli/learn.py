@@ -59,17 +59,17 @@ def train_cmd(
     size: Annotated[Optional[int], typer.Option(
         help="Network input side in pixels (default: 64, as pretrain and the demo: sized for 2 CPU cores; "
              "the thesis: 224).")] = None,
-    init_stages: Annotated[Optional[int], typer.Option(hidden=True, 
-        min=1, help="Take only the first K backbone stages from --init (resnet18: 5, stem first), the rest "
-                    "random (default: all).")] = None,
+    init_stages: Annotated[Optional[int], typer.Option(
+        hidden=True, min=1, help="Take only the first K backbone stages from --init (resnet18: 5, stem first), "
+                                 "the rest random (default: all).")] = None,
     preset: PresetOpt = "cpu",
     embed_loss: Annotated[str, typer.Option(help="embed task: ce (classifier over places) or triplet.")] = "ce",
     proj_dim: Annotated[Optional[int], typer.Option(help="embed task: projection dimension.")] = None,
     val_fraction: Annotated[float, typer.Option(
         hidden=True, help="Held-out share of training rows if no split=val.")] = 0.1,
-    max_yaw: Annotated[Optional[float], typer.Option(hidden=True, 
-        help="Yaw augmentation up to +-this many degrees, 0 for none (default: measured, the spread of headings "
-             "among the images of each place plus 5; 180 without a heading column).")] = None,
+    max_yaw: Annotated[Optional[float], typer.Option(
+        hidden=True, help="Yaw augmentation up to +-this many degrees, 0 for none (default: measured, the spread "
+                          "of headings among the images of each place plus 5; 180 without a heading column).")] = None,
     lighting: Annotated[bool, typer.Option(hidden=True, help="Augment: brightness, gamma, lights off.")] = True,
     blur: Annotated[bool, typer.Option(hidden=True, help="Augment: Gaussian blur.")] = True,
     jitter: Annotated[bool, typer.Option(hidden=True, help="Augment: small centre jitter.")] = True,
@@ -84,14 +84,16 @@ def train_cmd(
              "sensor embeddings (placerec index build ROWS.csv --model OUT).")] = None,
     lidar_encoder: Annotated[str, typer.Option(help="--sensors lidar: range (2-D CNN on the range image) or "
                                                "points (PointNet).")] = "range",
-    lidar_points: Annotated[int, typer.Option(hidden=True, help="--lidar-encoder points: points sampled per sweep (the "
-                                              "published PointNet++ saw a whole VLP-16 sweep, ~29k).")] = 512,
+    lidar_points: Annotated[int, typer.Option(
+        hidden=True, help="--lidar-encoder points: points sampled per sweep (the "
+                          "published PointNet++ saw a whole VLP-16 sweep, ~29k).")] = 512,
     fusion: Annotated[Optional[str], typer.Option(
         help="--sensors with several: late (a model per sensor, their class posteriors multiplied; measured best; "
              "the default for classify) or early (one network over all, with sensor dropout; the default and only "
              "choice for regress and embed).")] = None,
-    sensor_dropout: Annotated[float, typer.Option(hidden=True, help="--fusion early: chance each sensor of a training "
-                                                  "sample is dropped (never all).")] = 0.5,
+    sensor_dropout: Annotated[float, typer.Option(
+        hidden=True, help="--fusion early: chance each sensor of a training "
+                          "sample is dropped (never all).")] = 0.5,
     geometry: Geometry = None, workers: Workers = 2, bf16: TrainBf16 = False, skip_bad: SkipBad = False,
     quiet: Quiet = False,
     config: Annotated[Optional[list[Path]], TrainConfig] = None,
@@ -182,18 +184,18 @@ def adapt_cmd(
                      ] = 1.0,
     pos_s: Annotated[float, typer.Option(
         hidden=True, help="Without odometry: frames this close in time (s) are the same "
-                                         "place.")] = 0.5,
+                          "place.")] = 0.5,
     neg_s: Annotated[float, typer.Option(
         hidden=True, help="Without odometry: frames this far apart in time (s) are different "
-                                         "places.")] = 10.0,
+                          "places.")] = 10.0,
     max_turn: Annotated[float, typer.Option(
         hidden=True, help="With an odometry heading: positives face within this many "
-                                            "degrees of each other.")] = 45.0,
+                          "degrees of each other.")] = 45.0,
     max_yaw: Annotated[float, typer.Option(hidden=True, help="Yaw augmentation up to +-this many degrees.")] = 10.0,
     val_drives: Annotated[int, typer.Option(min=0, help="Last drives held out for the validation loss.")] = 1,
     revisits: Annotated[bool, typer.Option(
         hidden=True, help="Mine the places two training drives share (sequence matching in "
-                                           "the initial embedding) as positives across days.")] = True,
+                          "the initial embedding) as positives across days.")] = True,
     whiten: Annotated[int, typer.Option(min=0, help="Then fit a whitening of this many dimensions on the drives' "
                                         "embeddings as the embedder's projection (0: none).")] = 512,
     whitening: Annotated[str, typer.Option(help="pairs (learnt from frames of one place: close in the drives' order "
@@ -272,8 +274,9 @@ def pretrain_run(
     init: Annotated[str, typer.Option(help="random, imagenet or a state-dict file.")] = "random",
     epochs: Annotated[Optional[int], typer.Option(help="Epochs (default: 10, or the preset's) (the seed: 100).")
                       ] = None,
-    optimizer: Annotated[str, typer.Option(hidden=True, help="adam (leaves chance at a CPU budget, see "
-                                           "benchmarks/results/pretext_learning.md) or sgd (the seed's).")
+    optimizer: Annotated[str, typer.Option(
+        hidden=True, help="adam (leaves chance at a CPU budget, see "
+                          "benchmarks/results/pretext_learning.md) or sgd (the seed's).")
                          ] = "adam",
     lr: Annotated[float, typer.Option(help="Learning rate (the seed: SGD 0.01).")] = 1e-3,
     step: Step = None,
@@ -282,17 +285,18 @@ def pretrain_run(
         help="Network input side (default: 64, as train and the demo: the cheapest side where the pretext "
              "learns on 2 CPU cores; the seed: 224).")] = None,
     preset: PresetOpt = "cpu",
-    labels: Annotated[str, typer.Option(hidden=True, help="absolute (the seed's: slot j names its patch; needs images "
-                                        "with a consistent heading, e.g. drives along aisles, and --max-rotation "
-                                        "<= slot/4) or relative (offset to slot 0's patch; learnable under any "
-                                        "rotation, for images at any heading).")] = "absolute",
+    labels: Annotated[str, typer.Option(
+        hidden=True, help="absolute (the seed's: slot j names its patch; needs images "
+                          "with a consistent heading, e.g. drives along aisles, and --max-rotation "
+                          "<= slot/4) or relative (offset to slot 0's patch; learnable under any "
+                          "rotation, for images at any heading).")] = "absolute",
     max_rotation: Annotated[Optional[float], typer.Option(
         hidden=True, help="Random rotation of the image first, up to +-this "
-                                                          "many degrees (default: a quarter slot, 90/N, for "
-                                                          "absolute labels; 180 = uniform for relative).")
+                          "many degrees (default: a quarter slot, 90/N, for "
+                          "absolute labels; 180 = uniform for relative).")
                             ] = None,
-    samples_per_image: Annotated[Optional[int], typer.Option(hidden=True, 
-        help="Pretext samples per image per epoch (default: 1, or the preset's) (seed: 2).")] = None,
+    samples_per_image: Annotated[Optional[int], typer.Option(
+        hidden=True, help="Pretext samples per image per epoch (default: 1, or the preset's) (seed: 2).")] = None,
     loss: Annotated[str, typer.Option(help="ce (per-slot cross-entropy) or bce (the seed's multi-hot BCE).")
                     ] = "ce",
     seed: Annotated[int, typer.Option(help="Seed of initialisation and sampling.")] = 0,

@@ -38,9 +38,10 @@ def odometry_train(
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
     step: Annotated[int, typer.Option(
         hidden=True, min=0, help="Epochs between learning-rate decays by --gamma (0.3: measured "
-                                      "better than a constant rate, RESULTS section 6); 0: none, the paper's "
-                                      "constant rate.")] = 7,
-    gamma: Annotated[float, typer.Option(hidden=True, min=0.0, max=1.0, help="Learning-rate factor at each --step.")
+                                 "better than a constant rate, RESULTS section 6); 0: none, the paper's "
+                                 "constant rate.")] = 7,
+    gamma: Annotated[float, typer.Option(
+        hidden=True, min=0.0, max=1.0, help="Learning-rate factor at each --step.")
                      ] = 0.3,
     bf16: Annotated[bool, typer.Option("--bf16/--fp32", help="bf16 autocast in the forward passes: on CPUs with bf16 "
                                        "units (AVX-512 BF16, AMX) measured 1.9x faster per batch; elsewhere slower. "
@@ -50,21 +51,23 @@ def odometry_train(
     reverse: Annotated[bool, typer.Option(
         hidden=True, help="Also every pair in reverse order (the inverse motion).")] = True,
     conv: Annotated[str, typer.Option(hidden=True, help="Widths of the 4 convolutions.")] = "32,32,64,64",
-    fc: Annotated[str, typer.Option(hidden=True, help="Fully connected widths (the paper: 256,128,32 or 128,64,16).")
+    fc: Annotated[str, typer.Option(
+        hidden=True, help="Fully connected widths (the paper: 256,128,32 or 128,64,16).")
                   ] = "256,128,32",
     autoencoder_epochs: Annotated[int, typer.Option(
         hidden=True, min=0, help="Pretrain the convolutions as an autoencoder "
-                                                    "first, this many epochs.")] = 0,
-    align: Annotated[bool, typer.Option(hidden=True, help="Not in the paper: turn the second sweep onto the first by "
-                                        "cross-correlation over azimuth; the network learns the translation and the "
-                                        "rest of the turn (--no-align --no-calibrate: the paper's).")] = True,
+                                 "first, this many epochs.")] = 0,
+    align: Annotated[bool, typer.Option(
+        hidden=True, help="Not in the paper: turn the second sweep onto the first by "
+                          "cross-correlation over azimuth; the network learns the translation and the "
+                          "rest of the turn (--no-align --no-calibrate: the paper's).")] = True,
     calibrate: Annotated[bool, typer.Option(
         hidden=True, help="Not in the paper: rescale the predicted dx, dy by factors fitted "
-                                            "on the validation pairs (a squared loss learns steps that are too "
-                                            "short where the sweeps hide them).")] = True,
+                          "on the validation pairs (a squared loss learns steps that are too "
+                          "short where the sweeps hide them).")] = True,
     turn_weight: Annotated[float, typer.Option(
         hidden=True, min=0.0, help="Not in the paper: the turn's weight in the loss "
-                                               "(dx, dy: 1; RESULTS section 6).")] = 0.1,
+                                   "(dx, dy: 1; RESULTS section 6).")] = 0.1,
     seed: Annotated[int, typer.Option()] = 0,
     resume: Annotated[bool, typer.Option(help="Continue the interrupted run (OUT.last.pt).")] = False,
     overwrite: OverwriteRun = False,
