@@ -78,3 +78,59 @@ def test_yaw_searched_queries_decode_in_workers_and_keep_their_order(rot_index, 
     a, b = here.locate(m)[0], there.locate(m)[0]
     assert [r.ids.tolist() for r in a] == [r.ids.tolist() for r in b]
     assert np.allclose([r.scores for r in a], [r.scores for r in b], atol=1e-5)
+
+
+def test_yaw_searched_queries_are_cached_per_view_count(rot_index, tiny_wh, tmp_path, monkeypatch):
+    """#42 §3.5: an evaluate at 4 yaw views embedded every query again on each run. The 4 views' vectors are
+    cached side by side: a second run embeds only the new files, and what it reads back is what it would
+    have embedded. Fails if the cache is skipped at R > 1, if rows come back in another file's place or
+    view order, or if a store of another view count (or the one-vector store) is read for R views."""
+    import placerec.inference.query as query_mod
+    from placerec.inference.features import FeatureStore, StoreSpec, cache_store_dir
+
+    files = sorted(tiny_wh.glob("sweep_02/*.jpg"))[:10]
+    cached = EmbedOptions(workers=0, bf16=False, backend="torch", cache_dir=tmp_path / "cache")
+    loc = IndexLocalizer(rot_index, k=5, options=cached)
+    fresh, ok = IndexLocalizer(rot_index, k=5, options=FP32).outputs_for_files(files)
+    assert ok.all() and fresh.shape == (10, 4 * loc.model.embedder.dim)
+
+    embedded: list[int] = []
+    real = query_mod.outputs_of_files
+    monkeypatch.setattr(query_mod, "outputs_of_files",
+                        lambda lc, fs, *a, **kw: (embedded.append(len(fs)), real(lc, fs, *a, **kw))[1])
+    first, _ = loc.outputs_for_files(files[:6], use_cache=True)
+    again, ok = loc.outputs_for_files(files[::-1], use_cache=True)  # 6 read back, 4 new, in the caller's order
+    assert embedded == [6, 4] and ok.all()
+    np.testing.assert_allclose(first, fresh[:6], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(again, fresh[::-1], rtol=1e-5, atol=1e-6)
+    loc.outputs_for_files(files, use_cache=True)
+    assert embedded == [6, 4]  # all 10 cached now
+    loc.outputs_for_files(files[:2])  # a robot's query (use_cache off) embeds and caches nothing
+    assert embedded == [6, 4, 2]
+
+    geo = loc.input_geometry(files)
+    four = FeatureStore.open(cache_store_dir(tmp_path / "cache", StoreSpec.of(loc.model, geo, views=4)))
+    assert len(four) == 10 and four.header["views"] == 4 and four.dim == 4 * loc.model.embedder.dim
+    assert not cache_store_dir(tmp_path / "cache", StoreSpec.of(loc.model, geo)).exists()  # 1 view: untouched
+    two = IndexLocalizer(rot_index, k=5, options=cached, rotations=2)
+    out2, _ = two.outputs_for_files(files[:3], use_cache=True)
+    assert embedded[-1] == 3 and out2.shape == (3, 2 * loc.model.embedder.dim)  # its own store, not the 4's
+
+
+def test_tracked_frames_over_yaw_views_match_one_batch_at_a_time(rot_index, tiny_wh):
+    """The tracker's file-level path (frames decoded in workers, views side by side, one search) gives the
+    candidates and views that turning each preprocessed batch does. Fails if the views are reshaped into
+    another frame's or view's rows."""
+    import torch
+
+    from placerec.inference.embed import ImageDataset, collate_images
+    from placerec.tracking.track import observe, rotated_candidates
+
+    files = sorted(tiny_wh.glob("sweep_02/*.jpg"))[:7]
+    loc = IndexLocalizer(rot_index, k=5, options=FP32)
+    cands, view, _ = observe(loc, files, 6, rotations=8)
+    ds = ImageDataset(files, loc.geometry, loc.model.config)
+    _, batch, _ = collate_images([ds[i] for i in range(len(files))])
+    ref, ref_view = rotated_candidates(loc, torch.as_tensor(batch), 6, 8)
+    assert np.array_equal(cands.ids, ref.ids) and np.array_equal(view, ref_view)
+    np.testing.assert_allclose(cands.scores, ref.scores, rtol=1e-4, atol=1e-5)

@@ -34,7 +34,7 @@ from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import EmbedderConfig, LoadedModel
 
 __all__ = [
-    "EmbedOptions", "EmbedResult", "ImageDataset", "camera_json", "default_cache_dir", "embed",
+    "EmbedOptions", "EmbedResult", "ImageDataset", "cached_views", "camera_json", "default_cache_dir", "embed",
     "embed_manifest", "prepare_model", "resolve_geometry", "run_model", "scan_images", "timed_input", "use_onnx",
     "write_features",
 ]
@@ -307,6 +307,33 @@ def _consume(batches: Iterator[tuple[np.ndarray, np.ndarray, list[tuple[int, str
     if bad:
         log.warning("skipped %d image(s) of %d that could not be used (unreadable, or another frame size)", bad,
                     len(files))
+
+
+def cached_views(model: LoadedModel, files: Sequence[Path], geometry: CameraGeometry, options: EmbedOptions,
+                 views: int, compute: Callable[[list[Path]], tuple[np.ndarray, np.ndarray]]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """``(outputs [Q, views * D], ok [Q])`` of yaw-searched files: the rows the hidden cache
+    (``options.cache_dir``) holds for this embedder, geometry and number of views are read back, the
+    others come from ``compute(files)`` and are appended to it. No cache (or int8): ``compute`` does all."""
+    files = [Path(f) for f in files]
+    store = None
+    if options.cache_dir is not None and options.backend != "onnx-int8":
+        store = open_cache_store(options.cache_dir, StoreSpec.of(model, geometry, options.bf16, views))
+    if store is None:
+        return compute(files)
+    out = np.zeros((len(files), views * model.embedder.dim), dtype=np.float32)
+    ok = np.zeros(len(files), dtype=bool)
+    keys = _reuse(store, files, out, ok, options)
+    todo = np.flatnonzero(~ok)
+    if len(todo):
+        vals, done = compute([files[i] for i in todo])
+        if done.any():
+            out[todo[done]] = vals[done]
+        ok[todo[done]] = True
+        writer = _StoreWriter(store, keys, out, files, options)
+        writer.add(todo[done])
+        writer.flush()
+    return out, ok
 
 
 def embed_manifest(model: LoadedModel, manifest: Manifest, geometry: CameraGeometry,

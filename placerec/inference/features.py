@@ -78,18 +78,22 @@ def file_key(path: Path) -> str:
 
 @dataclass(frozen=True)
 class StoreSpec:
-    """What the vectors of a store depend on: the embedder (digest), its preprocessing, the geometry."""
+    """What the vectors of a store depend on: the embedder (digest), its preprocessing, the geometry, and
+    ``views``: 1 (one vector per image, as it is) or R, the R yaw-turned views' vectors side by side
+    (``dim`` is then R x the embedder's; the hidden cache keeps them for yaw-searched queries)."""
 
     model: dict[str, Any]
     geometry: dict[str, Any]
     bf16: bool
     dim: int
+    views: int = 1
 
     @classmethod
-    def of(cls, model: LoadedModel, geometry: CameraGeometry, bf16: bool = False) -> StoreSpec:
+    def of(cls, model: LoadedModel, geometry: CameraGeometry, bf16: bool = False, views: int = 1) -> StoreSpec:
         # through JSON once, so a spec compares equal to one read back from a header
         return cls(model=json.loads(json.dumps(model_record(model))),
-                   geometry=json.loads(json.dumps(geometry.to_dict())), bf16=bool(bf16), dim=int(model.embedder.dim))
+                   geometry=json.loads(json.dumps(geometry.to_dict())), bf16=bool(bf16),
+                   dim=int(model.embedder.dim) * int(views), views=int(views))
 
     @property
     def digest(self) -> str:
@@ -99,15 +103,16 @@ class StoreSpec:
         cfg = self.model.get("config", {})
         return {"format": FORMAT, "version": VERSION, "digest": self.digest, "model": self.model,
                 "geometry": self.geometry, "input_size": cfg.get("input_size"), "mean": cfg.get("mean"),
-                "std": cfg.get("std"), "bf16": self.bf16, "dim": self.dim, "key": KEY_SCHEME,
-                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "placerec_version": __version__, "shards": []}
+                "std": cfg.get("std"), "bf16": self.bf16, "dim": self.dim, "views": self.views,
+                "key": KEY_SCHEME, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "placerec_version": __version__,
+                "shards": []}
 
 
 def cache_store_dir(cache_dir: str | Path, spec: StoreSpec) -> Path:
     """The hidden cache's store for one embedder digest, preprocessing, geometry and bf16 setting."""
     cfg = spec.model.get("config", {})
-    key = json.dumps([spec.digest, cfg.get("input_size"), cfg.get("mean"), cfg.get("std"), spec.geometry, spec.bf16],
-                     sort_keys=True)
+    parts = [spec.digest, cfg.get("input_size"), cfg.get("mean"), cfg.get("std"), spec.geometry, spec.bf16]
+    key = json.dumps(parts + ([spec.views] if spec.views > 1 else []), sort_keys=True)  # 1 view: as before
     return Path(cache_dir) / "embeddings" / (hashlib.sha256(key.encode()).hexdigest()[:24] + ".features")
 
 
@@ -196,6 +201,9 @@ class FeatureStore:
         if bool(h.get("bf16")) != spec.bf16:
             raise PlacerecError(f"{self.path}: embedded with {'--bf16' if h.get('bf16') else '--fp32'}; run with the "
                                 "same setting or use another features folder")
+        if int(h.get("views", 1)) != spec.views:
+            raise PlacerecError(f"{self.path}: holds {h.get('views', 1)} yaw view(s) per image, not {spec.views}; "
+                                "use another features folder")
 
     # ------------------------------------------------------------------ reading
 

@@ -190,6 +190,20 @@ class ImageLocalizer(Localizer):
         caller that turns the images itself and needs to know which turn matched (the tracker)."""
         yield self
 
+    def view_outputs_for_files(self, files: list[Path], rotations: int, desc: str = "embedding frames",
+                               skip_bad: bool = False, use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(``[Q, R * D]``: the :meth:`single_view` outputs of each file's ``rotations`` R yaw-turned views
+        side by side, view 0 first; ``ok [Q]``), decoded in the worker processes of :attr:`options`.
+        ``use_cache`` as in :meth:`outputs_for_files` (an index's embeddings are cached; class scores are not)."""
+        from dataclasses import replace
+
+        from placerec.inference.views import embed_views
+
+        with self.single_view():
+            return outputs_of_files(self, files, replace(self.options, skip_bad=skip_bad),
+                                    f"{desc} x {rotations} rotations",
+                                    run=lambda b: embed_views(self.outputs, b, rotations, self.geometry))
+
     # -- shared
     def results(self, outputs: np.ndarray, names: list[str], n: int | None = None) -> list[QueryResult]:
         """Results of outputs already computed, with ``max(k, n)`` candidates each."""
@@ -357,11 +371,12 @@ def best_of_place(ids: np.ndarray, labels: np.ndarray, label: str | None) -> int
     return next((i for i, lab in ok if lab == label), ok[0][0])
 
 
-def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptions, desc: str
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """(``loc.outputs`` of each image file ``[Q, ...]``, ``ok [Q]``), decoded in ``options.workers`` worker
-    processes where there is more than one batch, with no cache: the path of outputs that are not one
-    embedding per file (class scores, yaw-searched embeddings). A bad file raises unless ``options.skip_bad``."""
+def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptions, desc: str,
+                     run: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """(``run`` (default ``loc.outputs``) of each image file's batch ``[Q, ...]``, ``ok [Q]``), decoded in
+    ``options.workers`` worker processes where there is more than one batch, with no cache: the path of outputs
+    that are not one embedding per file (class scores, yaw-searched embeddings). A bad file raises unless
+    ``options.skip_bad``."""
     from placerec.core import progress
     from placerec.core.workers import make_loader
     from placerec.inference.embed import ImageDataset, collate_images
@@ -378,7 +393,7 @@ def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptio
                 raise PlacerecError(f"{files[j]}: {msg.split(': ', 1)[-1]}")
             log.warning("%s: %s (skipped)", files[j], msg.split(": ", 1)[-1])
         if len(idx):
-            vals = loc.outputs(batch)
+            vals = (run or loc.outputs)(batch)
             if out is None:
                 out = np.full((len(files), *vals.shape[1:]), np.nan, dtype=vals.dtype)
             out[idx] = vals

@@ -26,7 +26,7 @@ from placerec.index.store import (
     set_search_params,
 )
 from placerec.inference.backends import prepare_model, run_model
-from placerec.inference.embed import embed
+from placerec.inference.embed import cached_views, embed
 from placerec.inference.localizer import (
     Candidates,
     ImageLocalizer,
@@ -120,17 +120,31 @@ class IndexLocalizer(ImageLocalizer):
     def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
                           use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
         opts = replace(self.options, skip_bad=skip_bad)
-        if not use_cache or self.rotations > 1:  # the cache holds one vector per file, unturned
+        if not use_cache:
             opts = replace(opts, cache_dir=None, features=None)
+        geometry = self.input_geometry(files)
         if self.rotations == 1:
-            r = embed(self.model, files, self.input_geometry(files), opts, desc=desc)
+            r = embed(self.model, files, geometry, opts, desc=desc)
             return r.vectors, r.ok
-        if opts.engine.is_ray:  # the views are turned and embedded in the Ray actors
-            from placerec.inference.distributed import ray_outputs
+        views_desc = f"{desc} x {self.rotations} rotations"
 
-            return ray_outputs(self.model, files, self.input_geometry(files), opts, self.rotations, self.geometry,
-                               f"{desc} x {self.rotations} rotations")
-        return outputs_of_files(self, files, opts, f"{desc} x {self.rotations} rotations")
+        def compute(todo: list[Path]) -> tuple[np.ndarray, np.ndarray]:
+            if opts.engine.is_ray:  # the views are turned and embedded in the Ray actors
+                from placerec.inference.distributed import ray_outputs
+
+                return ray_outputs(self.model, todo, geometry, opts, self.rotations, self.geometry, views_desc)
+            return outputs_of_files(self, todo, opts, views_desc)
+
+        # the hidden cache keeps the R views of each file side by side, in a store of their own
+        return cached_views(self.model, files, geometry, opts, self.rotations, compute)
+
+    def view_outputs_for_files(self, files: list[Path], rotations: int, desc: str = "embedding frames",
+                               skip_bad: bool = False, use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        saved, self.rotations = self.rotations, rotations  # this index's yaw search, at the caller's count
+        try:
+            return self.outputs_for_files(files, desc, skip_bad, use_cache)
+        finally:
+            self.rotations = saved
 
     def search(self, outputs: np.ndarray, n: int) -> Candidates:
         """The ``n`` nearest references; with rotations, each reference at its best rotation of the query."""

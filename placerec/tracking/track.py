@@ -120,6 +120,14 @@ def rotated_candidates(loc: ImageLocalizer, batch: Any, n: int, rotations: int) 
     step = max(loc.options.batch_size, rotations)
     with loc.single_view():  # these views are the yaw search; which one matched gives the heading
         out = np.concatenate([loc.outputs(views[s:s + step]) for s in range(0, len(views), step)])
+    return search_views(loc, out, b, n, rotations)
+
+
+def search_views(loc: ImageLocalizer, out: np.ndarray, b: int, n: int, rotations: int
+                 ) -> tuple[Candidates, np.ndarray]:
+    """The ``n`` best candidates of ``b`` images from the outputs of their views, view-major (row ``r * b + i``),
+    each matched as it is, and ``[b, n]`` the view each came from."""
+    with loc.single_view():
         c = loc.search(out, n)
     per_view = [Candidates(c.ids[r * b:(r + 1) * b], c.scores[r * b:(r + 1) * b], c.labels[r * b:(r + 1) * b],
                            c.xy[r * b:(r + 1) * b]) for r in range(rotations)]
@@ -131,7 +139,8 @@ def observe(loc: ImageLocalizer, files: list[Path], n: int, rotations: int = 1, 
     """The ``n`` best candidates of every frame, over ``rotations`` yaw rotations of it (a robot
     drives both ways along an aisle whose references all face one way), and the milliseconds of
     embedding per frame; and ``[Q, n]`` the rotation (index into ``range(rotations)``) each
-    candidate matched best at. One rotation: the localizer's own batched, cached path."""
+    candidate matched best at. Frames are decoded in the localizer's worker processes; with ``use_cache``
+    an index's embeddings (of every view) come from and go to the embedding cache."""
     t0 = time.perf_counter()
     if rotations < 1:
         raise OptionError(f"--rotations must be >= 1, got {rotations}")
@@ -141,23 +150,11 @@ def observe(loc: ImageLocalizer, files: list[Path], n: int, rotations: int = 1, 
             out, ok = loc.outputs_for_files(files, desc="embedding frames", skip_bad=skip_bad, use_cache=use_cache)
             cands = loc.search(out, n)
         view = np.where(cands.ids >= 0, 0, -1)
-    else:
-        from torch.utils.data import DataLoader
-
-        from placerec.core import progress
-        from placerec.inference.embed import ImageDataset, collate_images
-
-        cfg = loc.model.config
-        dl = DataLoader(ImageDataset(files, loc.geometry, cfg),
-                        batch_size=loc.options.batch_size, collate_fn=collate_images, num_workers=0)
-        parts = []
-        for _idx, batch, errors in progress.track(dl, desc=f"embedding frames x {rotations} rotations"):
-            if errors:
-                raise PlacerecError(errors[0][1])
-            parts.append(rotated_candidates(loc, batch, n, rotations))
-        cands = Candidates(*(np.concatenate([getattr(c, f) for c, _ in parts]) for f in ("ids", "scores", "labels",
-                                                                                            "xy")))
-        view = np.concatenate([v for _, v in parts])
+    else:  # each frame's views side by side, decoded in workers (an index's also cached), then one search
+        out, _ok = loc.view_outputs_for_files(files, rotations, "embedding frames", skip_bad, use_cache)
+        b = len(files)
+        per_view = out.reshape(b, rotations, -1).transpose(1, 0, 2).reshape(rotations * b, -1)
+        cands, view = search_views(loc, np.ascontiguousarray(per_view), b, n, rotations)
     return cands, view, 1000 * (time.perf_counter() - t0) / max(1, len(files))
 
 
