@@ -8,6 +8,7 @@ import csv
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -24,10 +25,9 @@ from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest
 from placerec.index.store import PlaceIndex
 from placerec.inference.build import build_index
-from placerec.inference.embed import embed, write_features
+from placerec.inference.embed import embed
 from placerec.inference.features import FeatureStore
 from placerec.inference.options import EmbedOptions
-from placerec.inference.query import IndexLocalizer
 from placerec.models.embedder import load_model
 
 pytestmark = pytest.mark.ray
@@ -49,8 +49,8 @@ def cluster():
 
 
 @pytest.fixture(scope="module")
-def model():
-    return load_model("resnet18", input_size=64)
+def model():  # Lite0: a third of ResNet18's weights to ship to every actor through the 80 MB object stores
+    return load_model("efficientnet_lite0", weights="random", input_size=64)
 
 
 def _opts(**kw) -> EmbedOptions:
@@ -60,25 +60,15 @@ def _opts(**kw) -> EmbedOptions:
 RAY = Engine("ray", workers=2)
 
 
-def test_ray_embeddings_equal_local_ones_and_bad_images_are_marked(cluster, model, tiny_wh, tmp_path):
-    # bugs: rows put back in the wrong order (batches finish out of order), the actors' preprocessing differing
-    # from the local one, a bad image dropped silently
+def test_more_gpus_per_actor_than_the_cluster_has_are_refused_at_once(cluster, model, tiny_wh):
+    # bug: the actors would wait for the GPUs forever
     m = read_manifest(tiny_wh / "manifest.csv")
-    geo = resolve_geometry(m)
-    bad = tmp_path / "broken.jpg"
-    bad.write_bytes(b"not a jpeg")
-    files = [*m.files, bad]
-    local = embed(model, m.files, geo, _opts())
-    far = embed(model, files, geo, _opts(engine=RAY, skip_bad=True))
-    assert far.ok.tolist() == [True] * len(m.files) + [False]
-    assert np.abs(far.vectors[:-1] - local.vectors).max() <= 1e-6
-    # more GPUs per actor than the cluster has: refused at once (the actors would wait for them forever)
     with pytest.raises(PlacerecError, match="has 0 GPU"):
-        embed(model, m.files[:2], geo, _opts(engine=Engine("ray", workers=1, gpus_per_worker=1)))
+        embed(model, m.files[:2], resolve_geometry(m), _opts(engine=Engine("ray", workers=1, gpus_per_worker=1)))
 
 
 @pytest.fixture(scope="module")
-def resumed_store(cluster, tiny_wh, tmp_path_factory):
+def resumed_store(cluster, model, tiny_wh, tmp_path_factory):
     """A features store of the fixture's manifest written by an ``embed --engine ray`` job that was killed
     (SIGKILL: nothing cleans up) after its second shard, then resumed: ``(store, killed run, resume result)``.
     The sharded build below indexes it (one Ray embedding job fewer than embedding again)."""
@@ -95,26 +85,36 @@ def resumed_store(cluster, tiny_wh, tmp_path_factory):
         e._StoreWriter.flush = dying_flush
         from placerec.cli.main import main
         sys.argv = ["placerec", "embed", {str(tiny_wh / "manifest.csv")!r}, "--out", {str(out)!r}, "--model",
-                    "resnet18", "--size", "64", "--engine", "ray", "--ray-address", {cluster.address!r}, "--workers",
-                    "1", "--batch", "8", "--backend", "torch", "-q"]  # one actor: the kill, not the pool, is tested
+                    "efficientnet_lite0", "--weights", "random", "--size", "64", "--engine", "ray", "--ray-address",
+                    {cluster.address!r}, "--workers", "1", "--batch", "8", "--backend", "torch", "-q"]
+        # one actor: the kill, not the pool, is tested
         main()
     """)
     killed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=HANG_S,
                             env={**os.environ, "RAY_ADDRESS": ""})
     after_kill = len(FeatureStore.open(out)) if (out / "features.json").is_file() else None
-    res = write_features(tiny_wh / "manifest.csv", out, model="resnet18", input_size=64, options=_opts(engine=RAY))
+    m = read_manifest(tiny_wh / "manifest.csv")
+    bad = out.parent / "broken.jpg"
+    bad.write_bytes(b"not a jpeg")
+    res = embed(model, [*m.files, bad], resolve_geometry(m), _opts(engine=RAY, features=out, skip_bad=True))
     return out, killed, after_kill, res
 
 
-def test_a_killed_embed_job_resumes_from_its_shards(resumed_store, tiny_wh):
-    # bugs: vectors embedded again after a restart, or lost: every image must be in the store once
+def test_a_killed_embed_job_resumes_from_its_shards_and_equals_local_embeddings(resumed_store, model, tiny_wh):
+    # bugs: vectors embedded again after a restart, or lost (every image must be in the store once); rows put
+    # back in the wrong order (batches finish out of order); the actors' preprocessing differing from the local
+    # one; a bad image dropped silently
     out, killed, after_kill, res = resumed_store
     assert killed.returncode == -9, killed.stderr[-2000:]
     assert after_kill == 32
-    n = len(read_manifest(tiny_wh / "manifest.csv"))
+    m = read_manifest(tiny_wh / "manifest.csv")
+    n = len(m)
     assert (res.reused, res.embedded) == (32, n - 32)
+    assert res.ok.tolist() == [True] * n + [False]
     store = FeatureStore.open(out)
     assert len(store) == n and sum(s["count"] for s in store.header["shards"]) == n  # nothing twice
+    local = embed(model, m.files, resolve_geometry(m), _opts())
+    assert np.abs(res.vectors[:-1] - local.vectors).max() <= 1e-6
 
 
 def test_sharded_build_equals_one_index_and_its_shards_serve_the_same(cluster, tiny_wh, resumed_store,
@@ -122,7 +122,7 @@ def test_sharded_build_equals_one_index_and_its_shards_serve_the_same(cluster, t
     # bugs: global ids lost in the merge, a shard left out, the shards' search parameters not the index's,
     # index add not extending the shards, the actors' top-k merged in the wrong order
     man = tiny_wh / "manifest.csv"
-    kw = dict(model="resnet18", weights="random", input_size=64, factory="IVF4,Flat", split="train")
+    kw = dict(model="efficientnet_lite0", weights="random", input_size=64, factory="IVF4,Flat", split="train")
     one = build_index(man, tmp_path / "one", options=_opts(), **kw)
     # the references' vectors from the Ray job's store (resumed after a kill); the shards filled by Ray tasks
     ix = build_index(man, tmp_path / "ix", options=_opts(engine=RAY, features=resumed_store[0]), **kw)
@@ -138,19 +138,23 @@ def test_sharded_build_equals_one_index_and_its_shards_serve_the_same(cluster, t
     assert r.exit_code == 0, r.output
     merged = PlaceIndex.load(tmp_path / "ix")
     assert [s["first_id"] for s in merged.meta["engine"]["shards"]] == [0, len(ix) // 2, len(ix)]
-    sharded = IndexLocalizer(tmp_path / "ix", options=_opts(engine=RAY))
-    assert sharded.index.searcher is not None  # index.faiss unread: the actors hold the shards
-    d3, i3 = merged.search(q, 10)
-    d4, i4 = sharded.index.search(q, 10)
-    assert (i3 == i4).all() and np.allclose(d3, d4)
 
-    del sharded
-    query = next(f for f, r in zip(read_manifest(man).files, read_manifest(man).rows) if r["split"] == "test")
-    answers = [runner.invoke(app, ["serve", str(tmp_path / "ix"), "-q", "--backend", "torch", *extra],
-                             input=f"{query}\n") for extra in ([], ["--engine", "ray"])]
+    # serve --engine ray: the three shards held by actors (index.faiss unread), their top-k merged; per query
+    # the neighbours and distances that one process serving the merged index answers
+    queries = [f for f, r in zip(read_manifest(man).files, read_manifest(man).rows) if r["split"] == "test"]
+    answers = []
+    for extra in ([], ["--engine", "ray"]):
+        if extra:  # the merged index.faiss swapped for another index's (fewer references): only the shards'
+            shutil.copy(tmp_path / "one" / "index.faiss", tmp_path / "ix" / "index.faiss")  # actors answer right
+        answers.append(runner.invoke(app, ["serve", str(tmp_path / "ix"), "-q", "--backend", "torch", "--k", "10",
+                                           *extra], input="".join(f"{f}\n" for f in queries)))
     assert all(a.exit_code == 0 for a in answers), [a.output for a in answers]
-    a, b = (json.loads(x.output.strip().splitlines()[-1]) for x in answers)
-    assert [n["id"] for n in a["neighbors"]] == [n["id"] for n in b["neighbors"]]
+    here, there = ([json.loads(line) for line in x.output.strip().splitlines()] for x in answers)
+    assert len(here) == len(there) == len(queries)
+    for a, b in zip(here, there):
+        assert [n["id"] for n in a["neighbors"]] == [n["id"] for n in b["neighbors"]]
+        assert np.allclose([n["distance"] for n in a["neighbors"]], [n["distance"] for n in b["neighbors"]],
+                           atol=1e-4)
 
     # evaluate --engine ray: the queries embedded at the index's 4 yaw views in the actors (bugs: views turned or
     # preprocessed otherwise there, rows put back out of order): per query the same answer, heading and confidence
