@@ -64,9 +64,11 @@ def _named(e: OSError, path: Path, tmp: Path | None = None) -> OSError:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
+def atomic_path(path: str | Path, durable: bool = True) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it is flushed to disk and renamed onto
-    ``path`` (one atomic step), with the permissions the umask gives a new file."""
+    ``path`` (one atomic step), with the permissions the umask gives a new file. ``durable=False``
+    skips the two fsyncs (still atomic for a killed process, not across a power cut): for the many small
+    files of a run that syncs once at its end (a rendered data set's images: 2 ms a file on the 2-core EPYC)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -76,9 +78,11 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         os.chmod(tmp_path, 0o666 & ~_umask())
         yield tmp_path
         os.chmod(tmp_path, _kept_mode(path, 0o666 & ~_umask()))
-        _fsync(tmp_path)
+        if durable:
+            _fsync(tmp_path)
         os.replace(tmp_path, path)
-        _fsync(path.parent, directory=True)
+        if durable:
+            _fsync(path.parent, directory=True)
     except OSError as e:
         raise _named(e, path, tmp_path) from None
     finally:

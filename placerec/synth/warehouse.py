@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -679,7 +680,7 @@ def _write_lidar(scene: WarehouseScene, pose: dict[str, object], out_dir: Path) 
                                  float(pose["heading"]), rng)  # type: ignore[arg-type]
     path = out_dir / lidar_path(pose)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp, tmp.open("wb") as fh:
+    with atomic_path(path, durable=False) as tmp, tmp.open("wb") as fh:  # synced once, before scene.json says
         np.savez_compressed(fh, range=sweep_["range"], intensity=sweep_["intensity"], points=sweep_["points"])
 
 
@@ -730,7 +731,7 @@ def _render_one(scene: WarehouseScene, pose: dict[str, object], out_dir: Path, q
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
     from placerec.core.io import atomic_path
 
-    with atomic_path(path) as tmp:
+    with atomic_path(path, durable=False) as tmp:  # synced once, before scene.json says complete
         tmp.write_bytes(buf.tobytes())
 
 
@@ -780,6 +781,8 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
     _write_tables(out, cfg, names, labelled, unl, seq)
     write_text(out / "README.txt", _readme(cfg, sweeps, unlabelled, len(labelled), sequences, sequence_frames,
                                            adapt_drives))
+    if hasattr(os, "sync"):
+        os.sync()  # the images (written without a sync each) are on the disk before the data set says complete
     write_json(out / "scene.json", {**settings, "complete": True})  # last: the data set is whole
     return out
 
