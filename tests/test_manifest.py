@@ -101,3 +101,18 @@ def test_natural_order_is_one_order_whatever_order_the_labels_come_in():
     assert sorted(labels, key=natural_key) == want
     assert sorted(reversed(labels), key=natural_key) == want
 
+
+
+def test_files_are_resolved_through_links_of_files_and_of_folders(tmp_path):
+    """read_manifest resolves each folder once (not each file's every component): a file that is itself a link
+    must still resolve to its target, and a linked folder to the real one. Fails if the per-folder shortcut
+    stops at the link (a duplicate by another name read twice, an output check missing an input)."""
+    _csv(tmp_path, "")
+    (tmp_path / "link.png").symlink_to(tmp_path / "sub" / "c.png")
+    (tmp_path / "alias").symlink_to(tmp_path / "sub", target_is_directory=True)
+    m = read_manifest(_csv(tmp_path, "path\na.png\nlink.png\nalias/c.png\n../" + tmp_path.name + "/b.png\n"),
+                      skip_bad=True)
+    real = (tmp_path / "sub" / "c.png").resolve()
+    assert m.files == [(tmp_path / "a.png").resolve(), real, (tmp_path / "b.png").resolve()]  # alias/c.png: twice
+    with pytest.raises(PlacerecError, match=r"line 4 .*duplicate"):
+        read_manifest(tmp_path / "m.csv")

@@ -13,6 +13,7 @@ import csv
 import logging
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -143,6 +144,23 @@ def natural_key(text: str) -> tuple[list[str | int], str]:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", text)], text
 
 
+def resolver() -> Callable[[Path], Path]:
+    """``Path.resolve`` for many files in few folders: each folder is resolved once (a resolve walks every
+    component: 28,000 rows' three resolves were 8 s of the suite), a file that is itself a link in full."""
+    folders: dict[Path, Path] = {}
+
+    def resolve(p: Path) -> Path:
+        if p.name in ("", ".", ".."):
+            return p.resolve()
+        parent = folders.get(p.parent)
+        if parent is None:
+            parent = folders[p.parent] = p.parent.resolve()
+        out = parent / p.name
+        return out.resolve() if out.is_symlink() else out
+
+    return resolve
+
+
 def read_manifest(
     path: str | Path,
     require: tuple[str, ...] = (),
@@ -179,11 +197,13 @@ def read_manifest(
     lines: list[int] = []
     seen: dict[str, int] = {}
     bad = 0
+    resolve = resolver()
     for i, row in enumerate(raw_rows):
         line = i + 2
         n_fields = row.pop(_EXTRA, None)
+        file = resolve(root / row[key]) if row.get(key) else None
         problem = (f"has {n_fields} fields but the header {len(columns)} (a stray comma, or a column without a "
-                   "name?)") if n_fields else _row_problem(row, columns, root, seen, images, key)
+                   "name?)") if n_fields else _row_problem(row, columns, root, seen, file, images, key)
         if problem is not None:
             msg = f"{path} line {line} ({row.get(key, '')}): {problem}"
             if not skip_bad:
@@ -191,7 +211,7 @@ def read_manifest(
             log.warning(msg)
             bad += 1
             continue
-        file = (root / row[key]).resolve()
+        assert file is not None  # a row without its key has a problem
         seen[str(file)] = line
         rows.append(row)
         files.append(file)
@@ -220,7 +240,7 @@ def sample_folders(path: str | Path | None, keys: tuple[str, ...] = ("path", "li
     except (OSError, PlacerecError):
         return []
     files = {path.parent / r[k] for k in keys if k in columns for r in rows if r.get(k)}
-    folders = {f.parent.resolve() for f in files if f.is_file()}  # a sensor row's path may name no file
+    folders = {d.resolve() for d in {f.parent for f in files if f.is_file()}}  # a sensor row's path may name no file
     # the manifest's own folder is the user's working folder: images listed beside it are named one by one, and
     # a run's outputs beside them are never read as images (only an image folder given as input is listed)
     folders.discard(path.parent.resolve())
@@ -268,12 +288,12 @@ def _check_header(path: Path, columns: list[str], require: tuple[str, ...], keys
     return key
 
 
-def _row_problem(row: dict[str, str], columns: list[str], root: Path, seen: dict[str, int],
+def _row_problem(row: dict[str, str], columns: list[str], root: Path, seen: dict[str, int], resolved: Path | None,
                  images: bool = True, key: str = "path") -> str | None:
     p = row.get(key, "")
-    if not p:
+    if not p or resolved is None:
         return f"empty {key}"
-    first = seen.get(str((root / p).resolve()))
+    first = seen.get(str(resolved))
     if first is not None:
         return f"duplicate {key} (first on line {first}; another spelling of the same file counts too)"
     for c in NUMERIC_COLUMNS:
