@@ -25,6 +25,20 @@ from cli_run import HANG_S, cli, main_rc
 
 from placerec.models.embedder import build_embedder, save_checkpoint
 
+_DIGESTS: dict[tuple[str, int, int, int, int], str] = {}
+
+
+def _digest(f: Path) -> str:
+    """sha256 of a file's bytes, read again only where its inode, size, mtime or ctime changed (any write
+    changes the ctime, which no one can set back, and a replacement the inode; a same-size write in place
+    within the clock tick of the snapshot would be missed, and no command writes that fast after starting):
+    the data sets' images were hashed over and over (21,518 hashes, 4.1 s)."""
+    st = f.stat()
+    key = (str(f), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+    if key not in _DIGESTS:
+        _DIGESTS[key] = hashlib.sha256(f.read_bytes()).hexdigest()
+    return _DIGESTS[key]
+
 
 def snapshot(*paths: Path) -> dict[str, str]:
     """Every file under ``paths`` (links followed) -> digest of its bytes; links -> their target."""
@@ -34,7 +48,7 @@ def snapshot(*paths: Path) -> dict[str, str]:
             seen[f"link {p}"] = os.readlink(p)
         files = [p] if p.is_file() else sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else []
         for f in files:
-            seen[str(f)] = hashlib.sha256(f.read_bytes()).hexdigest()
+            seen[str(f)] = _digest(f)
         if p.is_dir():
             seen[f"entries {p}"] = ",".join(sorted(e.name for e in p.iterdir()))
     return seen
