@@ -310,10 +310,10 @@ def test_bf16_training_warns_on_a_cpu_without_bf16_units(monkeypatch, caplog, tm
     assert any("without bf16 units" in r.getMessage() for r in caplog.records) == warns
 
 
-def test_the_plot_is_drawn_first_then_throttled_and_always_shows_the_last_epoch(monkeypatch, tmp_path):
-    """A draw costs ~0.25 s, more than an epoch of a small model: the plot is drawn after the first
-    epoch, then at most every PLOT_EVERY_S, after the run's last epoch, and after a stop between draws;
-    the log and checkpoints are still written every epoch."""
+def test_the_plot_is_throttled_and_always_shows_the_last_epoch(monkeypatch, tmp_path):
+    """A draw costs ~0.25 s, more than an epoch of a small model: the plot is drawn once PLOT_EVERY_S has
+    passed (then at most that often), after the run's last epoch, and after a stop between draws; a run of
+    a few seconds draws it once. The log and checkpoints are still written every epoch."""
     import placerec.training.trainer as trainer
     from placerec.training.trainer import RunFiles, fit
 
@@ -322,8 +322,8 @@ def test_the_plot_is_drawn_first_then_throttled_and_always_shows_the_last_epoch(
     files = RunFiles(tmp_path / "a.pt", tmp_path / "a.last.pt")
     task = _Line()
     fit(task, OptimConfig(epochs=6), files)
-    assert drawn == [1, 6] and task.saved == [1, 2, 3, 4, 5, 6] and len(files.log.read_text().splitlines()) == 7
-    monkeypatch.setattr(trainer, "PLOT_EVERY_S", 0.0)
+    assert drawn == [6] and task.saved == [1, 2, 3, 4, 5, 6] and len(files.log.read_text().splitlines()) == 7
+    monkeypatch.setattr(trainer, "PLOT_EVERY_S", 0.0)  # every epoch ends a long time after the last draw
     drawn.clear()
     fit(_Line(), OptimConfig(epochs=3), files)
     assert drawn == [1, 2, 3]
@@ -332,12 +332,12 @@ def test_the_plot_is_drawn_first_then_throttled_and_always_shows_the_last_epoch(
     task = _Line(stop_at=4)
     with pytest.raises(KeyboardInterrupt):
         fit(task, OptimConfig(epochs=6), files)
-    assert drawn == [1, 3]  # the stop in epoch 4 still shows epochs 1-3
+    assert drawn == [3]  # the stop in epoch 4 still shows epochs 1-3
     drawn.clear()
     task = _Line(full_at=3)
     with pytest.raises(OSError):
         fit(task, OptimConfig(epochs=6), files)
-    assert drawn == [1, 2]  # epoch 3, whose checkpoint could not be written, is not shown
+    assert drawn == [2]  # epoch 3, whose checkpoint could not be written, is not shown
 
 
 def test_a_bad_init_file_is_one_line_saying_what_it_is(tmp_path):

@@ -235,8 +235,9 @@ def settings_diff(before: dict[str, Any], now: dict[str, Any], names: dict[str, 
 def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, Any] | None = None
         ) -> list[dict[str, float]]:
     """Train ``task`` for ``cfg.epochs``; after every epoch write the checkpoint(s) and the CSV log of
-    ``files``; draw the plot after the first epoch, then at most every :data:`PLOT_EVERY_S` seconds,
-    and after the last epoch (or a stop) of the run.
+    ``files``; draw the plot after the first epoch that ends :data:`PLOT_EVERY_S` seconds or more into the
+    run, then at most every :data:`PLOT_EVERY_S` seconds, and after the last epoch (or a stop) of the run
+    (a run of a few seconds draws it once).
 
     Args:
         resume_state: a :func:`train_state` (from ``files.last``) to continue from.
@@ -280,12 +281,12 @@ def fit(task: Task, cfg: OptimConfig, files: RunFiles, resume_state: dict[str, A
             log.info("resuming after epoch %d of %d", start, cfg.epochs)
     else:
         torch.manual_seed(cfg.seed)
-    plotted_at: float | None = None  # when the plot was last drawn
+    plotted_at = time.monotonic()  # when the plot was last drawn (or the run started)
     plotted = len(history)  # epochs it shows
     try:
         for epoch in range(start, cfg.epochs):
             best = _epoch(task, cfg, files, model, opt, sched, epoch, history, best)
-            if plotted_at is None or epoch + 1 == cfg.epochs or time.monotonic() - plotted_at >= PLOT_EVERY_S:
+            if epoch + 1 == cfg.epochs or time.monotonic() - plotted_at >= PLOT_EVERY_S:
                 _plot(task, files.plot, history)
                 plotted_at, plotted = time.monotonic(), len(history)
     finally:
