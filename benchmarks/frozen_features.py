@@ -1,9 +1,13 @@
-"""Retrieval with the initial weights alone: the control every fine-tuning comparison needs.
+"""Retrieval and a linear probe with the initial weights alone: the control every fine-tuning comparison needs.
 
 Builds an index of the training sweeps with each init's backbone *as it is* (no fine-tuning,
-GeM pooling) and evaluates it on the held-out sweeps: recall@1/5 and voted cell accuracy.
-An init that is worse here than the random init has lost information the place task needs;
-a fine-tuning run that ends below its own frozen row has been harmed by fine-tuning.
+GeM pooling) and evaluates it on the held-out sweeps: recall@1/5 and voted cell accuracy. Then
+the standard probe of a self-supervised representation (issue #43): a multinomial logistic
+regression fitted on the frozen, L2-normalised descriptors of the training sweeps' images and their
+cells, scored on the held-out queries (each at the index's yaw views, the most confident view
+answering, as the index keeps each reference's best view): cell accuracy and the share within 1 m of
+the predicted cell's centre. An init that is worse here than the random init has lost information
+the place task needs; a fine-tuning run that ends below its own frozen row has been harmed by it.
 
     python benchmarks/frozen_features.py --data placerec-demo/warehouse \
         --init random --init imagenet:efficientnet_lite0 --init placerec-demo/pretext.pt
@@ -44,6 +48,41 @@ def _spec(init: str, size: int, tmp: Path) -> dict:
     return dict(model=model or "resnet18", weights=kind, input_size=size, pooling="gem")
 
 
+def linear_probe(index_dir: Path, manifest: Path, opts: EmbedOptions) -> dict[str, float]:
+    """Logistic regression on the frozen descriptors of the index's references (their cells), scored on the
+    test split's queries at the index's yaw views (the most confident view answers)."""
+    import numpy as np
+    from sklearn.linear_model import LogisticRegression
+
+    from placerec.data.manifest import read_manifest
+    from placerec.inference.query import IndexLocalizer
+
+    loc = IndexLocalizer(index_dir, options=opts)
+    refs = read_manifest(manifest).split("train")
+    queries = read_manifest(manifest).split("test")
+    with loc.single_view():
+        x_ref, _ = loc.outputs_for_files(refs.files, desc="probe: references")
+    labels = np.array([r["cell"] for r in refs.rows])
+    xy_of = {c: np.mean([[float(r["x"]), float(r["y"])] for r in refs.rows if r["cell"] == c], axis=0)
+             for c in set(labels.tolist())}
+    clf = LogisticRegression(max_iter=2000, C=10.0).fit(_unit(x_ref), labels)
+    out, _ = loc.outputs_for_files(queries.files, desc="probe: queries")  # [Q, R * D]
+    views = out.reshape(len(queries.files), loc.rotations, -1)
+    prob = np.stack([clf.predict_proba(_unit(views[:, r])) for r in range(loc.rotations)], axis=1)  # [Q, R, C]
+    best = prob.max(axis=2).argmax(axis=1)
+    pred = clf.classes_[prob[np.arange(len(best)), best].argmax(axis=1)]
+    truth = np.array([r["cell"] for r in queries.rows])
+    qxy = np.array([[float(r["x"]), float(r["y"])] for r in queries.rows])
+    err = np.linalg.norm(np.array([xy_of[c] for c in pred]) - qxy, axis=1)
+    return {"probe_accuracy": float(np.mean(pred == truth)), "probe_within_1m": float(np.mean(err <= 1.0))}
+
+
+def _unit(x):  # type: ignore[no-untyped-def]
+    import numpy as np
+
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, required=True, help="a rendered warehouse (manifest.csv with splits)")
@@ -61,14 +100,18 @@ def main() -> None:
             idx = Path(tmp) / f"index_{len(rows)}"
             build_index(args.data / "manifest.csv", idx, split="train", options=opts, **kw, overwrite=True)
             rep = evaluate_index(idx, args.data / "manifest.csv", split="test", options=opts, latency_samples=0)
+            probe = linear_probe(idx, args.data / "manifest.csv", opts)
             rows.append({"init": init, "model": kw["model"], "input_size": kw["input_size"],
                          "recall@1": rep["recall"]["1"], "recall@5": rep["recall"]["5"],
-                         "accuracy": rep["accuracy"], "queries": rep["queries"], "s": time.perf_counter() - t})
+                         "accuracy": rep["accuracy"], **probe, "queries": rep["queries"],
+                         "s": time.perf_counter() - t})
             print(rows[-1], flush=True)
-    table = ["| init | model | input | recall@1 | recall@5 | voted cell accuracy |", "|---|---|---|---|---|---|"]
+    table = ["| init | model | input | recall@1 | recall@5 | voted cell accuracy | linear probe: cell accuracy | "
+             "probe within 1 m |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         table.append(f"| {r['init']} | {r['model']} | {r['input_size']} px | {100 * r['recall@1']:.1f}% | "
-                     f"{100 * r['recall@5']:.1f}% | {100 * r['accuracy']:.1f}% |")
+                     f"{100 * r['recall@5']:.1f}% | {100 * r['accuracy']:.1f}% | {100 * r['probe_accuracy']:.1f}% | "
+                     f"{100 * r['probe_within_1m']:.1f}% |")
     cmd = "python benchmarks/frozen_features.py " + " ".join(sys.argv[1:])
     write(args.name, {"machine": machine(), "command": cmd, "data": str(args.data), "rows": rows},
           f"Frozen backbones (no fine-tuning, GeM), {rows[0]['queries']} held-out queries.\n\n" + "\n".join(table))

@@ -343,7 +343,7 @@ def serve_cmd(
     velocity: Velocity = "0.5:2", length: SeqLength = 40,
     k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
                                              "with --track, candidates per frame (default 10).")] = None,
-    rotations: TrackRotations = None, particles: Particles = 1000, rate: Rate = 10.0,
+    rotations: QueryRotations = None, particles: Particles = 1000, rate: Rate = 10.0,
     geometry: QueryGeometry = None, bf16: Bf16 = False, backend: Backend = "auto",
     rerun: Annotated[Optional[str], typer.Option(
         "--rerun", help="With --track: record every tracked frame for the Rerun viewer (the [viz] extra): FILE.rrd "

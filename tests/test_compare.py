@@ -45,8 +45,10 @@ def test_compare_matches_indexes_built_by_hand(tiny_wh: Path, tmp_path: Path,
     variant = next(r for r in rows if r["variant"] != "as built")  # as if a variant had won
     table = format_compare([variant, *(r for r in rows if r is not variant)])
     hint = table.split("rebuild the index with it (", 1)[1].rsplit(")", 1)[0]
-    # a command to paste: the index's own references, a new folder beside it, no "..."
-    assert hint.startswith(f"placerec index build {man.resolve()} --out {tmp_path / 'gem'}_best --model ")
+    # a command to paste: the index's own references (their split: without it the rebuilt index held the test
+    # queries too, a new user's pass), a new folder beside it, no "..."
+    assert hint.startswith(f"placerec index build {man.resolve()} --out {tmp_path / 'gem'}_best --split train "
+                           "--model ")
 
 
 @pytest.mark.parametrize(("spec", "words"), [

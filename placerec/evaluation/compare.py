@@ -133,6 +133,7 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
     rows.sort(key=lambda r: (-r["recall"].get("1", 0.0), -(r["accuracy"] if r["accuracy"] == r["accuracy"] else 0.0)))
     for r in rows:  # what the rebuild hint names: the index's own references, labels and a new folder beside it
         r["manifest"] = meta.get("manifest") or "REFERENCES.csv"
+        r["split"] = meta.get("split")  # the rows of it the index was built from (None: all; older indexes: unknown)
         r["label"] = meta.get("label", "cell")
         r["index"] = str(index_dir)
     return rows
@@ -236,7 +237,8 @@ def rebuild_flags(best: dict[str, Any], rows: list[dict[str, Any]]) -> str:
     from placerec.models.registry import BACKBONES
 
     built = next(r for r in rows if r["variant"] == "as built")
-    flags = [f"--model {best['model']}"]
+    flags = [f"--split {best['split']}"] if best.get("split") else []  # its references, not the queries beside them
+    flags.append(f"--model {best['model']}")
     if best["model"] in BACKBONES:
         flags += [f"--pooling {best['pooling']}", f"--descriptor {best['descriptor']}"]
         flags += [f"--size {best['size']}"] if best["size"] else []

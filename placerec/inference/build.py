@@ -146,6 +146,7 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
         raise PlacerecError(f"{manifest.source}: no image could be embedded; check the files")
     meta: dict[str, Any] = {"model": model_record(loaded), "geometry": geo.to_dict(), "label": label,
                             "rotations": rotations, "manifest": str(Path(manifest_path).resolve()),
+                            "split": split,
                             "backend": {"built_with": built_with, "source": choice.source,
                                         "ms_per_image": choice.ms_per_image, "cosine_to_fp32": choice.cosine,
                                         **backend_meta}}
