@@ -572,8 +572,9 @@ def test_a_run_replaces_only_a_model_of_its_own_command(w, capsys, tmp_path):
                  ["pretrain", w["wh"] / "unlabelled", "--out", ck, "--size", "32", "--epochs", "1", "--quiet",
                   "--overwrite"]):
         rc, text = cli(capsys, *args)
-        assert rc in (1, 2) and "placerec train wrote" in text, (args, text)
-        assert snapshot(ck) == before
+        # the line says what the file is (a new user's pass: it said "is not a placerec run's checkpoint")
+        assert rc in (1, 2) and f"is a model placerec train wrote, not placerec {args[0]}" in text, (args, text)
+        assert "not a placerec" not in text and snapshot(ck) == before
 
 
 def test_an_embed_stopped_by_a_bad_image_leaves_no_empty_store(w, capsys, tmp_path):

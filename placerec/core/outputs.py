@@ -32,7 +32,8 @@ from placerec.core.io import FIGURE_TAG, torch_dict, torch_format
 @dataclass(frozen=True)
 class Kind:
     """One kind of result: ``noun`` names it in messages; ``own(path)`` is None when ``path`` (which
-    exists) is a result of this kind placerec wrote, else why not; a folder kind lists the top-level
+    exists) is a result of this kind placerec wrote, else why not (starting ``is ...`` where it is
+    placerec's but another command's: the whole predicate of the message); a folder kind lists the top-level
     ``names`` it writes (``*`` ends a prefix), others in it are the user's."""
 
     noun: str
@@ -104,6 +105,9 @@ def claim(out: str | Path, kind: Kind, inputs: Iterable[str | Path | None] = (),
     if kind.folder and not any(real.iterdir()):
         return out  # an empty folder is as good as a new one
     why = kind.own(real)
+    if why is not None and why.startswith("is "):  # placerec's, but another command's result
+        raise OptionError(f"{what}: exists{via} and {why}; a command replaces only what it wrote itself: name a "
+                          f"new {_target(kind)}")
     if why is not None:
         raise OptionError(f"{what}: exists{via} and is not a placerec {kind.noun} ({why}); placerec writes only over "
                           f"its own results: name a new {_target(kind)}")
@@ -141,7 +145,7 @@ def checkpoint(*formats: str, noun: str = "checkpoint", run: str = "") -> Kind:
             return f"a placerec file of another kind ({fmt})" if fmt else "not a placerec checkpoint"
         made_by = image_run(path) if run else run
         if made_by != run:
-            return f"a model placerec {made_by} wrote"
+            return f"is a model placerec {made_by} wrote, not placerec {run}"
         return None
 
     return Kind(noun, False, own)
