@@ -127,8 +127,14 @@ def test_missing_corrupt_and_truncated_images(capsys, data, index, tmp_path):
     for name, words in (("gone.jpg", ("gone.jpg", "not found")), ("corrupt.jpg", ("corrupt.jpg", "not a readable")),
                         ("trunc.jpg", ("trunc.jpg", "truncated"))):
         m = write(tmp_path / f"{name}.csv", ["path", "x", "y", "cell"], [[name, 0, 0, 0]])
-        one_error(capsys, "evaluate", index, m, "--workers", "0", words=words)
+        # the manifest's line too (a new user's pass: a truncated JPEG at the index's 4 yaw views named only the file)
+        one_error(capsys, "evaluate", index, m, "--workers", "0", words=(*words, f"{name}.csv line 2"))
         one_error(capsys, "query", index, tmp_path / name, words=(name,))
+    shutil.copy(good, tmp_path / good.name)
+    m = write(tmp_path / "two.csv", ["path", "x", "y", "cell"], [[good.name, 0, 0, 0], ["trunc.jpg", 0, 0, 0]])
+    rc, out, err = cli(capsys, "evaluate", index, m, "--workers", "0", "--skip-bad", "--no-cache",
+                       "--latency-samples", "0", "--out", tmp_path / "rep")
+    assert rc == 0 and "two.csv line 3 (trunc.jpg)" in err and "skipped 1 image(s) of 2" in err, err
 
 
 def test_duplicate_spellings_of_one_image_are_one_image(capsys, data, tmp_path):

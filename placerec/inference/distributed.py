@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -152,7 +152,8 @@ def ray_batches(model: LoadedModel, files: Sequence[Path], geometry: CameraGeome
 
 
 def ray_outputs(model: LoadedModel, files: Sequence[Path], geometry: CameraGeometry, options: EmbedOptions,
-                rotations: int, view_geometry: CameraGeometry | None, desc: str) -> tuple[np.ndarray, np.ndarray]:
+                rotations: int, view_geometry: CameraGeometry | None, desc: str,
+                where: Callable[[int], str] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``(outputs [Q, R * D], ok [Q])`` of query files embedded at ``rotations`` yaw views on Ray, nothing
     cached (as :func:`~placerec.inference.localizer.outputs_of_files` does in this process)."""
     from placerec.core import progress
@@ -164,9 +165,10 @@ def ray_outputs(model: LoadedModel, files: Sequence[Path], geometry: CameraGeome
         batches = ray_batches(model, files, geometry, options, rotations, view_geometry)
         for rows, vecs, errors in progress.track(batches, total=-(-len(files) // options.batch_size), desc=desc):
             for j, msg in errors:
+                name = where(j) if where else str(files[j])
                 if not options.skip_bad:
-                    raise PlacerecError(f"{files[j]}: {msg.split(': ', 1)[-1]}")
-                log.warning("%s: %s (skipped)", files[j], msg.split(": ", 1)[-1])
+                    raise PlacerecError(f"{name}: {msg.split(': ', 1)[-1]}")
+                log.warning("%s: %s (skipped)", name, msg.split(": ", 1)[-1])
             out[rows], ok[rows] = vecs, True
     return out, ok
 

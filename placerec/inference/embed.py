@@ -310,23 +310,24 @@ def _consume(batches: Iterator[tuple[np.ndarray, np.ndarray, list[tuple[int, str
 
 
 def cached_views(model: LoadedModel, files: Sequence[Path], geometry: CameraGeometry, options: EmbedOptions,
-                 views: int, compute: Callable[[list[Path]], tuple[np.ndarray, np.ndarray]]
+                 views: int, compute: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
                  ) -> tuple[np.ndarray, np.ndarray]:
     """``(outputs [Q, views * D], ok [Q])`` of yaw-searched files: the rows the hidden cache
     (``options.cache_dir``) holds for this embedder, geometry and number of views are read back, the
-    others come from ``compute(files)`` and are appended to it. No cache (or int8): ``compute`` does all."""
+    others come from ``compute(rows)`` (positions into ``files``) and are appended to it. No cache (or
+    int8): ``compute`` does all."""
     files = [Path(f) for f in files]
     store = None
     if options.cache_dir is not None and options.backend != "onnx-int8":
         store = open_cache_store(options.cache_dir, StoreSpec.of(model, geometry, options.bf16, views))
     if store is None:
-        return compute(files)
+        return compute(np.arange(len(files)))
     out = np.zeros((len(files), views * model.embedder.dim), dtype=np.float32)
     ok = np.zeros(len(files), dtype=bool)
     keys = _reuse(store, files, out, ok, options)
     todo = np.flatnonzero(~ok)
     if len(todo):
-        vals, done = compute([files[i] for i in todo])
+        vals, done = compute(todo)
         if done.any():
             out[todo[done]] = vals[done]
         ok[todo[done]] = True

@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -171,10 +171,12 @@ class ImageLocalizer(Localizer):
 
     @abstractmethod
     def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
-                          use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                          use_cache: bool = False, where: Callable[[int], str] | None = None
+                          ) -> tuple[np.ndarray, np.ndarray]:
         """(outputs ``[Q, ...]``, ``ok [Q]``) of image files; a bad file raises unless ``skip_bad``.
         ``use_cache``: read and extend the embedding cache / features file of ``options`` where the
-        implementation has one (evaluation does; a robot's query loop must not grow it)."""
+        implementation has one (evaluation does; a robot's query loop must not grow it). ``where(i)``:
+        how errors name file ``i`` (a manifest's line), else its path."""
 
     @abstractmethod
     def search(self, outputs: np.ndarray, n: int) -> Candidates:
@@ -233,7 +235,8 @@ class ImageLocalizer(Localizer):
     def locate(self, manifest: Manifest, n: int | None = None, skip_bad: bool = False,
                use_cache: bool = False) -> tuple[list[QueryResult], np.ndarray]:
         files = list(manifest.files)
-        out, ok = self.outputs_for_files(files, desc="embedding queries", skip_bad=skip_bad, use_cache=use_cache)
+        out, ok = self.outputs_for_files(files, desc="embedding queries", skip_bad=skip_bad, use_cache=use_cache,
+                                         where=manifest.where)
         return self.with_headings(self.results(out[ok], [str(f) for f, good in zip(files, ok) if good], n)), ok
 
     def reference_image(self, ref: int) -> tuple[str, float | None, CameraGeometry] | None:
@@ -372,7 +375,7 @@ def best_of_place(ids: np.ndarray, labels: np.ndarray, label: str | None) -> int
 
 
 def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptions, desc: str,
-                     run: Any = None) -> tuple[np.ndarray, np.ndarray]:
+                     run: Any = None, where: Callable[[int], str] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(``run`` (default ``loc.outputs``) of each image file's batch ``[Q, ...]``, ``ok [Q]``), decoded in
     ``options.workers`` worker processes where there is more than one batch, with no cache: the path of outputs
     that are not one embedding per file (class scores, yaw-searched embeddings). A bad file raises unless
@@ -387,15 +390,21 @@ def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptio
     dl = make_loader(ds, options.batch_size, workers, collate_images)
     out: np.ndarray | None = None
     ok = np.zeros(len(files), dtype=bool)
+    bad = 0
     for idx, batch, errors in progress.track(dl, desc=desc):
         for j, msg in errors:  # as embed() reports them
+            name = where(j) if where else str(files[j])
             if not options.skip_bad:
-                raise PlacerecError(f"{files[j]}: {msg.split(': ', 1)[-1]}")
-            log.warning("%s: %s (skipped)", files[j], msg.split(": ", 1)[-1])
+                raise PlacerecError(f"{name}: {msg.split(': ', 1)[-1]}")
+            log.warning("%s: %s (skipped)", name, msg.split(": ", 1)[-1])
+            bad += 1
         if len(idx):
             vals = (run or loc.outputs)(batch)
             if out is None:
                 out = np.full((len(files), *vals.shape[1:]), np.nan, dtype=vals.dtype)
             out[idx] = vals
             ok[idx] = True
+    if bad:
+        log.warning("skipped %d image(s) of %d that could not be used (unreadable, or another frame size)", bad,
+                    len(files))
     return (out if out is not None else np.zeros((len(files), 0))), ok

@@ -8,6 +8,7 @@ candidate, no label). ``embed`` and ``pretext`` checkpoints need an index (``pla
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -91,8 +92,9 @@ class CheckpointLocalizer(ImageLocalizer):
         return out.mean(0).numpy() * self.head_cfg["scale"] + np.asarray(self.head_cfg["mean"])
 
     def outputs_for_files(self, files: list[Path], desc: str = "predicting", skip_bad: bool = False,
-                          use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        return outputs_of_files(self, files, replace(self.options, skip_bad=skip_bad), desc)
+                          use_cache: bool = False, where: Callable[[int], str] | None = None
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        return outputs_of_files(self, files, replace(self.options, skip_bad=skip_bad), desc, where=where)
 
     def search(self, outputs: np.ndarray, n: int) -> Candidates:
         q = len(outputs)

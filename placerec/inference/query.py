@@ -5,7 +5,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -118,22 +118,26 @@ class IndexLocalizer(ImageLocalizer):
         return embed_views(lambda x: run_model(self.model, x, self.options), batch, self.rotations, self.geometry)
 
     def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
-                          use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                          use_cache: bool = False, where: Callable[[int], str] | None = None
+                          ) -> tuple[np.ndarray, np.ndarray]:
         opts = replace(self.options, skip_bad=skip_bad)
         if not use_cache:
             opts = replace(opts, cache_dir=None, features=None)
         geometry = self.input_geometry(files)
         if self.rotations == 1:
-            r = embed(self.model, files, geometry, opts, desc=desc)
+            r = embed(self.model, files, geometry, opts, where=where, desc=desc)
             return r.vectors, r.ok
         views_desc = f"{desc} x {self.rotations} rotations"
 
-        def compute(todo: list[Path]) -> tuple[np.ndarray, np.ndarray]:
+        def compute(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            todo = [files[i] for i in rows]
+            named = (lambda j: where(int(rows[j]))) if where else None  # noqa: E731  (rows of files, not of todo)
             if opts.engine.is_ray:  # the views are turned and embedded in the Ray actors
                 from placerec.inference.distributed import ray_outputs
 
-                return ray_outputs(self.model, todo, geometry, opts, self.rotations, self.geometry, views_desc)
-            return outputs_of_files(self, todo, opts, views_desc)
+                return ray_outputs(self.model, todo, geometry, opts, self.rotations, self.geometry, views_desc,
+                                   where=named)
+            return outputs_of_files(self, todo, opts, views_desc, where=named)
 
         # the hidden cache keeps the R views of each file side by side, in a store of their own
         return cached_views(self.model, files, geometry, opts, self.rotations, compute)
