@@ -75,8 +75,11 @@ class Candidates:
 class QueryResult:
     """One query: its ranked candidates, the voted answer, and (when timed) seconds per stage.
 
-    ``neighbors`` holds the first ``k`` candidates as JSON-ready dicts; ``key`` is their name in
-    :meth:`to_dict` (``neighbors`` for an index, ``candidates`` for a classifier).
+    ``ids``, ``scores``, ``labels``, ``xy``: every candidate, best first; ``scores`` are what the search
+    ranks by: squared L2 distances for an index (Faiss's), probabilities for a classifier. ``neighbors``
+    holds the first ``k`` candidates as JSON-ready dicts (an index's ``distance`` there is the plain L2,
+    what ``--threshold`` compares); ``key`` is their name in :meth:`to_dict` (``neighbors`` for an index,
+    ``candidates`` for a classifier).
     """
 
     query: str
