@@ -3,11 +3,14 @@
 Builds an index of the training sweeps with each init's backbone *as it is* (no fine-tuning,
 GeM pooling) and evaluates it on the held-out sweeps: recall@1/5 and voted cell accuracy. Then
 the standard probe of a self-supervised representation (issue #43): a multinomial logistic
-regression fitted on the frozen, L2-normalised descriptors of the training sweeps' images and their
-cells, scored on the held-out queries (each at the index's yaw views, the most confident view
-answering, as the index keeps each reference's best view): cell accuracy and the share within 1 m of
-the predicted cell's centre. An init that is worse here than the random init has lost information
-the place task needs; a fine-tuning run that ends below its own frozen row has been harmed by it.
+regression (C = 1, each dimension standardised, as MAE's probe puts a BatchNorm before its linear layer)
+fitted on the frozen, L2-normalised descriptors of the training sweeps' images at the index's yaw views,
+each view labelled with its image's cell (the references face one way, the robot's queries any way),
+scored on the held-out queries by the cell most probable on average over their views: cell accuracy
+and the share within 1 m of the predicted cell's centre. The probe's protocol (standardising, the
+views) was settled on a warehouse of seed 0; report it on another seed. An init that is worse here
+than the random init has lost information the place task needs; a fine-tuning run that ends below its
+own frozen row has been harmed by it.
 
     python benchmarks/frozen_features.py --data placerec-demo/warehouse \
         --init random --init imagenet:efficientnet_lite0 --init placerec-demo/pretext.pt
@@ -49,10 +52,13 @@ def _spec(init: str, size: int, tmp: Path) -> dict:
 
 
 def linear_probe(index_dir: Path, manifest: Path, opts: EmbedOptions) -> dict[str, float]:
-    """Logistic regression on the frozen descriptors of the index's references (their cells), scored on the
-    test split's queries at the index's yaw views (the most confident view answers)."""
+    """Logistic regression on the frozen descriptors of the index's references at its yaw views (each view
+    with its reference's cell: the references face one way, the queries any way), each dimension standardised;
+    a query's cell is the most probable on average over its views."""
     import numpy as np
     from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
 
     from placerec.data.manifest import read_manifest
     from placerec.inference.query import IndexLocalizer
@@ -60,19 +66,19 @@ def linear_probe(index_dir: Path, manifest: Path, opts: EmbedOptions) -> dict[st
     loc = IndexLocalizer(index_dir, options=opts)
     refs = read_manifest(manifest).split("train")
     queries = read_manifest(manifest).split("test")
-    with loc.single_view():
-        x_ref, _ = loc.outputs_for_files(refs.files, desc="probe: references")
-    labels = np.array([r["cell"] for r in refs.rows])
-    xy_of = {c: np.mean([[float(r["x"]), float(r["y"])] for r in refs.rows if r["cell"] == c], axis=0)
+    r = loc.rotations
+    x_ref, _ = loc.outputs_for_files(refs.files, desc="probe: references")  # [N, R * D]
+    labels = np.repeat(np.array([row["cell"] for row in refs.rows]), r)
+    xy_of = {c: np.mean([[float(row["x"]), float(row["y"])] for row in refs.rows if row["cell"] == c], axis=0)
              for c in set(labels.tolist())}
-    clf = LogisticRegression(max_iter=2000, C=10.0).fit(_unit(x_ref), labels)
+    clf = make_pipeline(StandardScaler(), LogisticRegression(max_iter=3000, C=1.0))
+    clf.fit(_unit(x_ref.reshape(len(refs.files) * r, -1)), labels)
     out, _ = loc.outputs_for_files(queries.files, desc="probe: queries")  # [Q, R * D]
-    views = out.reshape(len(queries.files), loc.rotations, -1)
-    prob = np.stack([clf.predict_proba(_unit(views[:, r])) for r in range(loc.rotations)], axis=1)  # [Q, R, C]
-    best = prob.max(axis=2).argmax(axis=1)
-    pred = clf.classes_[prob[np.arange(len(best)), best].argmax(axis=1)]
-    truth = np.array([r["cell"] for r in queries.rows])
-    qxy = np.array([[float(r["x"]), float(r["y"])] for r in queries.rows])
+    views = out.reshape(len(queries.files), r, -1)
+    prob = np.mean([clf.predict_proba(_unit(views[:, v])) for v in range(r)], axis=0)  # [Q, C]
+    pred = clf[-1].classes_[prob.argmax(axis=1)]
+    truth = np.array([row["cell"] for row in queries.rows])
+    qxy = np.array([[float(row["x"]), float(row["y"])] for row in queries.rows])
     err = np.linalg.norm(np.array([xy_of[c] for c in pred]) - qxy, axis=1)
     return {"probe_accuracy": float(np.mean(pred == truth)), "probe_within_1m": float(np.mean(err <= 1.0))}
 
