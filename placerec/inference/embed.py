@@ -304,9 +304,14 @@ def _consume(batches: Iterator[tuple[np.ndarray, np.ndarray, list[tuple[int, str
         out[rows] = vecs
         ok[rows] = True
         writer.add(rows)
+    warn_skipped(bad, len(files))
+
+
+def warn_skipped(bad: int, total: int) -> None:
+    """The closing count of a run that skipped bad images (``--skip-bad``), each already warned about."""
     if bad:
         log.warning("skipped %d image(s) of %d that could not be used (unreadable, or another frame size)", bad,
-                    len(files))
+                    total)
 
 
 def cached_views(model: LoadedModel, files: Sequence[Path], geometry: CameraGeometry, options: EmbedOptions,

@@ -25,7 +25,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -200,8 +200,6 @@ class ImageLocalizer(Localizer):
         """(``[Q, R * D]``: the :meth:`single_view` outputs of each file's ``rotations`` R yaw-turned views
         side by side, view 0 first; ``ok [Q]``), decoded in the worker processes of :attr:`options`.
         ``use_cache`` as in :meth:`outputs_for_files` (an index's embeddings are cached; class scores are not)."""
-        from dataclasses import replace
-
         from placerec.inference.views import embed_views
 
         with self.single_view():
@@ -385,7 +383,7 @@ def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptio
     ``options.skip_bad``."""
     from placerec.core import progress
     from placerec.core.workers import make_loader
-    from placerec.inference.embed import ImageDataset, collate_images
+    from placerec.inference.embed import ImageDataset, collate_images, warn_skipped
 
     cfg = loc.model.config
     ds = ImageDataset(files, loc.input_geometry(files), cfg)
@@ -407,7 +405,5 @@ def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptio
                 out = np.full((len(files), *vals.shape[1:]), np.nan, dtype=vals.dtype)
             out[idx] = vals
             ok[idx] = True
-    if bad:
-        log.warning("skipped %d image(s) of %d that could not be used (unreadable, or another frame size)", bad,
-                    len(files))
+    warn_skipped(bad, len(files))
     return (out if out is not None else np.zeros((len(files), 0))), ok
