@@ -278,8 +278,6 @@ class ImageLocalizer(Localizer):
     def headed(self, answer: Answer, query: str | Path, ref: int | None) -> Answer:
         """``answer`` with the heading of the image ``query`` against reference ``ref`` (as it is where
         there is none)."""
-        from dataclasses import replace
-
         h = self.measure_heading(query, ref) if ref is not None else None
         if h is None:
             return answer
