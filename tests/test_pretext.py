@@ -295,7 +295,7 @@ def test_pretrain_checkpoint_loads_into_the_embedder(tiny_wh, tmp_path, caplog):
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="placerec.training.train"):
         e = init_embedder(TrainSpec(task="embed", model="resnet18", init=str(out), size=48), seed=1, pooling="avg")
-    # train --init from it says its weights are a random init in effect
+    # train --init from it says the pretext learned nothing
     assert "not above chance beyond noise" in caplog.text
     want = m.embedder.backbone.state_dict()
     assert all(torch.equal(v, want[k]) for k, v in e.backbone.state_dict().items())
@@ -323,7 +323,8 @@ def test_a_pretext_at_chance_is_told_from_one_that_learned():
     # what the warning advises must be possible: relative labels need 3 patches, and an ImageNet start is
     # not a random init (nor advice to start from ImageNet)
     said = stayed_at_chance([{"train_slot_acc": 0.52}], rel, 1000)
-    assert "fewer --patches" not in said and "random init in effect" in said
+    # not "a random init in effect": a frozen probe of such a run was below the untrained network (RESULTS §0)
+    assert "fewer --patches" not in said and "learned nothing, yet its weights have left their random init" in said
     said = stayed_at_chance([{"train_slot_acc": 0.263}], task, 1000, init="imagenet")
     assert "nothing beyond its init (imagenet)" in said and "random init" not in said
     assert "--init imagenet" not in said and "fewer --patches" in said

@@ -390,9 +390,10 @@ def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, sam
                      init: str = "random") -> str | None:
     """A sentence when the last epoch's slot accuracy on the held-out images (``val_slot_acc``; the
     training accuracy on fresh samples in runs without them) is within 3 binomial standard deviations
-    of chance (``samples``: the images it was measured on): the pretext taught the network nothing, so
-    the checkpoint is a random init in effect (the demo's setting does so for about one seed in
-    three; docs/RESULTS.md §2e)."""
+    of chance (``samples``: the images it was measured on): the pretext taught the network nothing (the
+    demo's setting does so for about one seed in three; docs/RESULTS.md §2e), yet moved its weights
+    away from the random init (a frozen probe of such a run retrieved worse than the untrained network,
+    docs/RESULTS.md §0)."""
     if not history:
         return None
     key = "val_slot_acc" if "val_slot_acc" in history[-1] else "train_slot_acc"
@@ -408,7 +409,8 @@ def stayed_at_chance(history: list[dict[str, float]], task: RadialPatchTask, sam
     fewest = 3 if task.labels == "relative" else 2  # relative labels with 2 patches carry nothing
     fewer = ", with fewer --patches" if task.n_patches > fewest else ""
     if init == "random":
-        what, other = "its weights are a random init in effect", ", or from --init imagenet"
+        what, other = ("it learned nothing, yet its weights have left their random init (frozen, such a run "
+                       "retrieved worse than an untrained network: docs/RESULTS.md §0)"), ", or from --init imagenet"
     else:
         what, other = f"it learned nothing beyond its init ({init})", ""
     where = "held-out" if key == "val_slot_acc" else "training"
