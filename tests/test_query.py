@@ -117,20 +117,24 @@ def test_yaw_searched_queries_are_cached_per_view_count(rot_index, tiny_wh, tmp_
     assert embedded[-1] == 3 and out2.shape == (3, 2 * loc.model.embedder.dim)  # its own store, not the 4's
 
 
-def test_tracked_frames_over_yaw_views_match_one_batch_at_a_time(rot_index, tiny_wh):
-    """The tracker's file-level path (frames decoded in workers, views side by side, one search) gives the
-    candidates and views that turning each preprocessed batch does. Fails if the views are reshaped into
-    another frame's or view's rows."""
+def test_tracked_frames_over_yaw_views_match_one_batch_at_a_time(rot_index, tiny_wh, monkeypatch):
+    """The tracker's file-level path (frames decoded in workers, views side by side, searched per chunk of
+    frames) gives the candidates and views that turning each preprocessed batch does, in one chunk or in
+    several. Fails if the views are reshaped into another frame's or view's rows, or chunks are joined out of
+    order or lose a frame."""
     import torch
 
+    import placerec.tracking.track as track_mod
     from placerec.inference.embed import ImageDataset, collate_images
     from placerec.tracking.track import observe, rotated_candidates
 
     files = sorted(tiny_wh.glob("sweep_02/*.jpg"))[:7]
     loc = IndexLocalizer(rot_index, k=5, options=FP32)
-    cands, view, _ = observe(loc, files, 6, rotations=8)
     ds = ImageDataset(files, loc.geometry, loc.model.config)
     _, batch, _ = collate_images([ds[i] for i in range(len(files))])
     ref, ref_view = rotated_candidates(loc, torch.as_tensor(batch), 6, 8)
-    assert np.array_equal(cands.ids, ref.ids) and np.array_equal(view, ref_view)
-    np.testing.assert_allclose(cands.scores, ref.scores, rtol=1e-4, atol=1e-5)
+    for chunk in (track_mod.VIEW_CHUNK, 3):  # one chunk; three (3 + 3 + 1 frames)
+        monkeypatch.setattr(track_mod, "VIEW_CHUNK", chunk)
+        cands, view, _ = observe(loc, files, 6, rotations=8)
+        assert np.array_equal(cands.ids, ref.ids) and np.array_equal(view, ref_view)
+        np.testing.assert_allclose(cands.scores, ref.scores, rtol=1e-4, atol=1e-5)

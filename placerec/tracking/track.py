@@ -62,6 +62,9 @@ METHODS = ("auto", "filter", "seqslam")
 # robot turns; 4 let a turn at an aisle's end lock the filter onto a look-alike place for a dozen
 # frames in one of two demo runs (p95 error 4.8 m against 0.22 m with 8; docs/RESULTS.md §4)
 TRACK_ROTATIONS = 8
+# frames whose yaw views are held at once: 8 views of a 2,736-d descriptor are 88 kB a frame, so a whole
+# 10,000-frame drive at once would hold 0.9 GB where the per-batch path before it held candidates only
+VIEW_CHUNK = 1024
 
 
 # --------------------------------------------------------------------------- driving a tracker over frames
@@ -150,11 +153,19 @@ def observe(loc: ImageLocalizer, files: list[Path], n: int, rotations: int = 1, 
             out, ok = loc.outputs_for_files(files, desc="embedding frames", skip_bad=skip_bad, use_cache=use_cache)
             cands = loc.search(out, n)
         view = np.where(cands.ids >= 0, 0, -1)
-    else:  # each frame's views side by side, decoded in workers (an index's also cached), then one search
-        out, _ok = loc.view_outputs_for_files(files, rotations, "embedding frames", skip_bad, use_cache)
-        b = len(files)
-        per_view = out.reshape(b, rotations, -1).transpose(1, 0, 2).reshape(rotations * b, -1)
-        cands, view = search_views(loc, np.ascontiguousarray(per_view), b, n, rotations)
+    else:  # each frame's views side by side, decoded in workers (an index's also cached), searched per chunk
+        parts = []
+        for s in range(0, len(files), VIEW_CHUNK):
+            chunk = files[s:s + VIEW_CHUNK]
+            desc = "embedding frames" + (f" {s + 1}-{s + len(chunk)} of {len(files)}" if len(files) > VIEW_CHUNK
+                                         else "")
+            out, _ok = loc.view_outputs_for_files(chunk, rotations, desc, skip_bad, use_cache)
+            b = len(chunk)
+            per_view = out.reshape(b, rotations, -1).transpose(1, 0, 2).reshape(rotations * b, -1)
+            parts.append(search_views(loc, np.ascontiguousarray(per_view), b, n, rotations))
+        cands = Candidates(*(np.concatenate([getattr(c, f) for c, _ in parts])
+                             for f in ("ids", "scores", "labels", "xy")))
+        view = np.concatenate([v for _, v in parts])
     return cands, view, 1000 * (time.perf_counter() - t0) / max(1, len(files))
 
 
