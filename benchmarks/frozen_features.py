@@ -64,8 +64,8 @@ def linear_probe(index_dir: Path, manifest: Path, opts: EmbedOptions) -> dict[st
     from placerec.inference.query import IndexLocalizer
 
     loc = IndexLocalizer(index_dir, options=opts)
-    refs = read_manifest(manifest).split("train")
-    queries = read_manifest(manifest).split("test")
+    rows = read_manifest(manifest)
+    refs, queries = rows.split("train"), rows.split("test")
     r = loc.rotations
     x_ref, _ = loc.outputs_for_files(refs.files, desc="probe: references")  # [N, R * D]
     labels = np.repeat(np.array([row["cell"] for row in refs.rows]), r)
