@@ -171,6 +171,10 @@ def evaluate(
              "(circle|frame|equirect|perspective|catadioptric, '|' between values); an index of the same "
              "references is built for each (at most 8) and the best is named.")
                        ] = None,
+    tune: Annotated[Optional[Path], typer.Option(
+        help="With --compare: choose the best on these other labelled queries (a manifest: its split=tune rows "
+             "where it has a split column, else all), and only score QUERY_MANIFEST. Without it the best is "
+             "chosen on the queries it is scored on, which flatters it.")] = None,
 ) -> None:
     """recall@k, voted accuracy, metric error and latency of QUERY_MANIFEST against INDEX_DIR (queries cropped
     with --geometry, else camera.json beside the query manifest, else the index's or checkpoint's geometry)."""
@@ -180,6 +184,8 @@ def evaluate(
     if engine != "local" and (compare is not None or track):
         raise OptionError(f"--engine {engine} embeds the queries of a plain evaluate; --compare and --track run "
                           "locally (drop --engine)")
+    if tune is not None and compare is None:
+        raise OptionError("--tune chooses among --compare's variants; add --compare KEY=V1,V2 or drop --tune")
     if compare is not None:
         from placerec.evaluation.compare import compare as run_compare
         from placerec.evaluation.compare import format_compare
@@ -192,7 +198,7 @@ def evaluate(
             what = ", ".join(flags) or "a checkpoint"
             raise OptionError(f"--compare takes an image index directory and none of {what}")
         rows = run_compare(target, query_manifest, compare, split=split, k=or_default(k, 5), positives=positives,
-                           options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend))
+                           options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend), tune=tune)
         typer.echo(format_compare(rows))
         return
 

@@ -120,3 +120,44 @@ def test_compare_keeps_one_variants_session_at_a_time(tiny_wh: Path, tmp_path: P
     onnx_backend.release_sessions()
     rows = compare(tmp_path / "idx", man, "size=48,64", split="test", options=EmbedOptions(backend="onnx", workers=0))
     assert len(rows) == 3 and held and max(held) == 1
+
+
+def test_tune_chooses_on_other_queries_and_only_scores_these(tiny_wh: Path, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue #44: --compare named its best on the queries it reported. With --tune the variants are ranked on
+    the tuning rows (split=tune) and scored on the others. Fails if the ranking still uses the scored queries,
+    if the tuning queries are read with the references (all rows, not split=tune), or if an overlap passes."""
+    import csv
+
+    from placerec.evaluation.compare import format_compare
+
+    rows = list(csv.DictReader((tiny_wh / "manifest.csv").open()))
+    test = [r for r in rows if r["split"] == "test"]
+    for i, r in enumerate(test):
+        r["split"] = "tune" if i % 2 else "test"
+    man = tmp_path / "manifest.csv"  # the same images (absolute paths), half the queries marked tune
+    with man.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows({**r, "path": str((tiny_wh / r["path"]).resolve())} for r in rows)
+    from placerec.inference.build import build_index
+    from placerec.inference.options import EmbedOptions
+
+    build_index(man, tmp_path / "idx", model="resnet18", weights="random", input_size=32, split="train",
+                options=EmbedOptions(workers=0, cache_dir=None))
+    got = compare(tmp_path / "idx", man, "pooling=avg", split="test", tune=man)
+    assert [r["tune_recall"]["1"] for r in got] == sorted((r["tune_recall"]["1"] for r in got), reverse=True)
+    built = next(r for r in got if r["variant"] == "as built")
+    for split, key in (("tune", "tune_recall"), ("test", "recall")):  # each as evaluate gives it on those rows
+        by_hand = evaluate_index(tmp_path / "idx", man, split=split, latency_samples=0)["recall"]["1"]
+        assert built[key]["1"] == pytest.approx(by_hand)
+    assert "chosen on the tuning queries" in format_compare(got) and "tuning recall@1" in format_compare(got)
+    plain = compare(tmp_path / "idx", man, "pooling=avg", split="test")
+    assert "chosen and scored on the same queries" in format_compare(plain)
+    with pytest.raises(OptionError, match="among the queries scored"):  # tuning on the scored queries
+        compare(tmp_path / "idx", man, "pooling=avg", split="tune", tune=man)
+    with pytest.raises(OptionError, match="no split=tune rows"):
+        compare(tmp_path / "idx", man, "pooling=avg", split="test", tune=tiny_wh / "manifest.csv")
+    with pytest.raises(SystemExit) as e:
+        main(["evaluate", str(tmp_path / "idx"), str(man), "--tune", str(man), "--quiet"])
+    assert e.value.code == 2 and "--tune chooses among --compare's variants" in capsys.readouterr().err

@@ -8,6 +8,11 @@ The choices that change accuracy and that an index records (so that queries get 
 ``equirect``, ``perspective``, ``catadioptric``, or numbers). Each variant is the index's own
 settings with the named ones changed; an index of the same references is built for it in a
 temporary folder (Flat, exact), evaluated on the same queries, and dropped.
+
+Choosing on the queries a table reports flatters the winner (issue #44): with ``tune`` (a manifest of
+other labelled queries: its ``split=tune`` rows where it has a split column, else all its rows) the
+variants are ranked on the tuning queries and the queries are only scored; without it the table says
+that the best was chosen on the queries it scores.
 """
 
 from __future__ import annotations
@@ -75,10 +80,37 @@ def parse_compare(spec: str) -> dict[str, list[str]]:
     return out
 
 
+def tuning_queries(tune: str | Path, queries: str | Path, split: str | None) -> str | None:
+    """The split of ``tune`` that holds its tuning queries (``"tune"`` where it has a split column, else None:
+    all its rows); refused when they share an image with the scored queries (``queries``' ``split``)."""
+    rows = _query_rows(tune)
+    tune_split = "tune" if "split" in rows.columns else None
+    if tune_split and not any(r["split"] == "tune" for r in rows.rows):
+        found = ", ".join(sorted({r["split"] for r in rows.rows}))
+        raise OptionError(f"--tune {tune}: it has a split column but no split=tune rows (found: {found}); mark the "
+                          "tuning queries split=tune, or pass a manifest of them alone")
+    shared = set(rows.split(tune_split).files) & set(_query_rows(queries).split(split).files)
+    if shared:
+        raise OptionError(f"--tune {tune}: {len(shared)} of its tuning queries are among the queries scored "
+                          f"(e.g. {sorted(shared)[0]}); tune on other queries, or drop --tune")
+    return tune_split
+
+
+def _query_rows(path: str | Path) -> Any:
+    """The queries of a manifest, an image folder or a public benchmark's folder, as evaluate reads them."""
+    from placerec.data.layouts import detect_layout, read_layout
+    from placerec.data.manifest import read_manifest
+
+    return read_layout(path).queries if detect_layout(path) else read_manifest(path)
+
+
 def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | None = None,
-            options: Any = None, k: int = 5, positives: str | None = None) -> list[dict[str, Any]]:
+            options: Any = None, k: int = 5, positives: str | None = None,
+            tune: str | Path | None = None) -> list[dict[str, Any]]:
     """Evaluate the index as built and every variant of ``spec`` (:func:`parse_compare`) on
-    ``queries``; rows with ``variant``, the settings, ``recall`` and ``accuracy``, best first."""
+    ``queries``; rows with ``variant``, the settings, ``recall`` and ``accuracy``, best first: by recall@1
+    on ``queries``, or with ``tune`` on the tuning queries (:func:`tuning_queries`; ``tune_recall`` and
+    ``tune_accuracy`` in each row)."""
     from dataclasses import replace
 
     from placerec.data.omni import CameraGeometry
@@ -90,6 +122,7 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
     from placerec.models.registry import BACKBONES
 
     choices = parse_compare(spec)
+    tune_split = tuning_queries(tune, queries, split) if tune is not None else None
     options = options or EmbedOptions()
     index = PlaceIndex.load(index_dir, require=("model", "geometry"))
     meta = index.meta
@@ -106,8 +139,13 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
 
     def run(idx: Path, variant: str, settings: dict[str, str]) -> None:
         rep = evaluate_index(idx, queries, positives=positives, k=k, split=split, options=quiet, latency_samples=2)
+        row = {"variant": variant, **settings, "recall": rep["recall"], "accuracy": rep["accuracy"]}
+        if tune is not None:
+            t = evaluate_index(idx, tune, positives=positives, k=k, split=tune_split, options=quiet,
+                               latency_samples=0)
+            row.update(tune_recall=t["recall"], tune_accuracy=t["accuracy"], tune=str(tune))
         release_sessions()  # the next variant is another model: its session need not sit beside this one's
-        rows.append({"variant": variant, **settings, "recall": rep["recall"], "accuracy": rep["accuracy"]})
+        rows.append(row)
 
     run(Path(index_dir), "as built", base)
     with tempfile.TemporaryDirectory(prefix="placerec-compare-") as tmp:
@@ -130,7 +168,8 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
                 settings = {**settings, "pooling": cfg.get("pooling", "gem"), "descriptor": descriptor_text(cfg),
                             "photometric": cfg.get("photometric", "model"), "size": str(cfg.get("input_size") or "")}
             run(idx, ", ".join(f"{k_}={v}" for k_, v in zip(keys, combo)), settings)
-    rows.sort(key=lambda r: (-r["recall"].get("1", 0.0), -(r["accuracy"] if r["accuracy"] == r["accuracy"] else 0.0)))
+    on = ("tune_recall", "tune_accuracy") if tune is not None else ("recall", "accuracy")
+    rows.sort(key=lambda r: (-r[on[0]].get("1", 0.0), -(r[on[1]] if r[on[1]] == r[on[1]] else 0.0)))
     for r in rows:  # what the rebuild hint names: the index's own references, labels and a new folder beside it
         r["manifest"] = meta.get("manifest") or "REFERENCES.csv"
         r["split"] = meta.get("split")  # the rows of it the index was built from (None: all; older indexes: unknown)
@@ -208,18 +247,25 @@ def _geometry(spec: str, recorded: Any) -> Any:
 
 
 def format_compare(rows: list[dict[str, Any]]) -> str:
-    """A table, best first, and which one is best."""
-    head = ["variant", "model", "pooling", "descriptor", "photometric", "size", "geometry", "recall@1", "recall@5",
-            "accuracy"]
+    """A table, best first, and which one is best, and what it was chosen on."""
+    tuned = "tune_recall" in rows[0]
+    head = ["variant", "model", "pooling", "descriptor", "photometric", "size", "geometry"] + (
+        ["tuning recall@1"] if tuned else []) + ["recall@1", "recall@5", "accuracy"]
     body = [[r["variant"], Path(str(r["model"])).name, r["pooling"], r["descriptor"], r["photometric"],
-             r["size"] or "-", r["geometry"],
-             f"{100 * r['recall'].get('1', float('nan')):.1f}%", f"{100 * r['recall'].get('5', float('nan')):.1f}%",
-             f"{100 * r['accuracy']:.1f}%" if r["accuracy"] == r["accuracy"] else "-"] for r in rows]
+             r["size"] or "-", r["geometry"]]
+            + ([f"{100 * r['tune_recall'].get('1', float('nan')):.1f}%"] if tuned else [])
+            + [f"{100 * r['recall'].get('1', float('nan')):.1f}%", f"{100 * r['recall'].get('5', float('nan')):.1f}%",
+               f"{100 * r['accuracy']:.1f}%" if r["accuracy"] == r["accuracy"] else "-"] for r in rows]
     widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths))]
     lines += ["  ".join(str(x).ljust(w) for x, w in zip(b, widths)) for b in body]
     best = rows[0]
-    lines.append(f"best: {best['variant']} (recall@1 {100 * best['recall'].get('1', float('nan')):.1f}%)"
+    r1 = 100 * best["recall"].get("1", float("nan"))
+    lines.append(f"best: {best['variant']} "
+                 + (f"(chosen on the tuning queries of {best['tune']}: recall@1 "
+                    f"{100 * best['tune_recall'].get('1', float('nan')):.1f}% there, {r1:.1f}% on these queries)"
+                    if tuned else f"(recall@1 {r1:.1f}%, chosen and scored on the same queries: expect less on new "
+                    "ones; --tune names other labelled queries to choose on)")
                  + ("" if best["variant"] == "as built" else
                     f"; rebuild the index with it (placerec index build {best.get('manifest', 'REFERENCES.csv')} "
                     f"--out {_new_dir(best.get('index'))} {rebuild_flags(best, rows)})"))
