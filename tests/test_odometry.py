@@ -14,6 +14,7 @@ from placerec.odometry.lidar import (
     OdometryModel,
     OdometrySpec,
     compose,
+    held_out_pairs,
     horizontal_points,
     icp_2d,
     make_pairs,
@@ -131,6 +132,25 @@ def test_pairs_cover_three_gaps_both_ways_and_skip_kidnaps(drives):
     assert np.allclose(back[:2], 0, atol=1e-4) and abs((back[2] + 180) % 360 - 180) < 1e-3
     n_kid = int(sw.kidnap.sum())
     assert n_kid >= 1 and len(fwd) < 3 * len(sw.sequence)
+
+
+def test_validation_pairs_are_whole_drives_sharing_no_sweep(drives):
+    """Issue #44: the validation pairs (and the calibration fitted on them) were the last 10% of the training
+    pairs, one drive's end whose sweeps the training pairs beside it also used. Fails if a validation pair
+    shares a sweep with a training pair, or if validation is not the last drive whole."""
+    sw = read_sweeps(drives, need_pose=True)
+    pairs, _ = make_pairs(sw, (1, 2, 3), True)
+    tr, va = held_out_pairs(sw, pairs)
+    assert len(tr) and len(va) and not set(pairs[tr].ravel()) & set(pairs[va].ravel())
+    seq = np.asarray(sw.sequence)
+    last = list(dict.fromkeys(seq.tolist()))[-1]
+    assert set(seq[pairs[va].ravel()]) == {last} and last not in set(seq[pairs[tr].ravel()])
+    assert len(tr) + len(va) == len(pairs)  # 3 drives: no pair crosses from one to another
+    one = read_sweeps(drives, need_pose=True)
+    one.sequence[:] = one.sequence[0]  # one drive: cut at 90% of its sweeps, the pairs across the cut dropped
+    tr1, va1 = held_out_pairs(one, pairs)
+    assert len(va1) and not set(pairs[tr1].ravel()) & set(pairs[va1].ravel())
+    assert pairs[va1].min() >= int(0.9 * len(one.sequence)) > pairs[tr1].max()
 
 
 def test_icp_on_rendered_sweeps_follows_the_drive(drives):
@@ -379,7 +399,7 @@ def test_calibration_is_the_least_squares_factor_and_is_applied(drives, tmp_path
     m = OdometryModel(out, fp32=True)  # exact: the comparisons below are to 1e-4
     sw = read_sweeps(drives, need_pose=True)
     pairs, y = make_pairs(sw, (1, 2, 3), True)
-    va = np.arange(int(0.9 * len(pairs)), len(pairs))  # train_odometry's validation pairs without --val
+    va = held_out_pairs(sw, pairs)[1]  # train_odometry's validation pairs without --val
     pred = predict(m.net, sw, pairs[va], m.mean, m.scale)
     for k in range(2):
         sse = lambda f, k=k: float(((f * pred[:, k] - y[va, k]) ** 2).sum())  # noqa: E731

@@ -450,7 +450,7 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
                    optim: OptimConfig = OptimConfig(epochs=20, lr=1e-3, batch=32, optimizer="adam", step=7, gamma=0.3),
                    val_sequences: str | Path | None = None, resume: bool = False, overwrite: bool = False) -> Path:
     """Train the odometry CNN on the pairs of a sequence manifest (validation: ``val_sequences``, else
-    the last 10% of pairs in order); writes ``out`` and the run's files like ``placerec train``."""
+    the pairs of whole held-out drives, :func:`held_out_pairs`); writes ``out`` and the run's files like ``placerec train``."""
     from placerec.core.outputs import ODOMETRY_MODEL, check_checkpoint_out
 
     out = Path(out)
@@ -486,7 +486,7 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
 def _training_pairs(sequences: str | Path, val_sequences: str | Path | None, spec: OdometrySpec
                     ) -> tuple[Sweeps, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(sweeps, pairs, motions, training pair ids, validation pair ids): the validation pairs are
-    ``val_sequences``' consecutive ones, else the last 10% of the training pairs in order."""
+    ``val_sequences``' consecutive ones, else those of whole held-out drives (:func:`held_out_pairs`)."""
     sw = read_sweeps(sequences, need_pose=True)
     pairs, y = make_pairs(sw, spec.gaps, spec.reverse)
     if val_sequences is not None:
@@ -503,9 +503,27 @@ def _training_pairs(sequences: str | Path, val_sequences: str | Path | None, spe
         va = np.arange(len(vp)) + len(pairs)
         pairs, y = np.concatenate([pairs, vp + off]), np.concatenate([y, vy])
     else:
-        cut = int(0.9 * len(pairs))
-        tr, va = np.arange(cut), np.arange(cut, len(pairs))
+        tr, va = held_out_pairs(sw, pairs)
     return sw, pairs, y, tr, va
+
+
+VAL_SHARE = 0.1  # of the drives (or of one drive's sweeps) that validate when no --val is given
+
+
+def held_out_pairs(sw: Sweeps, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(training pair ids, validation pair ids) that share no sweep: the pairs of the last
+    :data:`VAL_SHARE` of the drives (at least one) validate; a single drive is cut at 90% of its sweeps
+    and the pairs across the cut are dropped. (Before issue #44 the last 10% of the pairs validated: the
+    end of one drive, sharing its sweeps with the training pairs beside it, on which ``calibrate`` was fitted.)"""
+    seq = np.asarray(sw.sequence)
+    order = list(dict.fromkeys(seq.tolist()))  # drives in manifest order
+    if len(order) > 1:
+        held = set(order[len(order) - max(1, round(VAL_SHARE * len(order))):])
+        val_sweep = np.isin(seq, list(held))
+    else:
+        val_sweep = np.arange(len(seq)) >= int((1 - VAL_SHARE) * len(seq))
+    a, b = val_sweep[pairs[:, 0]], val_sweep[pairs[:, 1]]
+    return np.flatnonzero(~a & ~b), np.flatnonzero(a & b)
 
 
 def _resume(files: RunFiles, meta: dict[str, Any], shape: list[int], optim: OptimConfig) -> dict[str, Any]:
