@@ -181,6 +181,20 @@ def test_a_kidnap_on_a_short_aisle_does_not_hang(tmp_path):
     assert len(rows) == 12 and any(r["kidnap"] == "1" for r in rows)
 
 
+def test_held_out_drives_are_never_on_a_reference_day():
+    """Issue #44: with one sweep (no held-out sweeps) the drives were rendered on day 0, the references' own
+    day (boxes and lights), so a "held-out" drive revisited the map's day. Fails if any drive's day is one a
+    reference sweep was rendered on, for one sweep and for several; the unlabelled drives stay on them."""
+    from placerec.synth.warehouse import drive_poses, n_test_sweeps
+
+    for sweeps in (1, 2, 5):
+        refs = set(range(sweeps - n_test_sweeps(sweeps)))
+        for cfg in (SceneConfig(rows=6), SceneConfig(rows=6, queries="grid")):
+            held = {p["day"] for p in drive_poses(cfg, 3, 4, sweeps)}
+            assert held and not held & refs, (sweeps, cfg.queries, held)
+        assert {p["day"] for p in drive_poses(SceneConfig(rows=6), 2, 4, sweeps, training_days=True)} <= refs | {0}
+
+
 def test_speed_jitter_varies_the_steps_and_leaves_steady_drives_alone():
     """drive_speed_jitter: the robot speeds up and slows down smoothly (steps vary from frame to frame,
     neighbouring steps alike); without it every straight step is drive_speed / drive_rate, and the

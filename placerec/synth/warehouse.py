@@ -556,8 +556,9 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, trai
     if cfg.drive_speed_jitter < 0:
         raise PlacerecError(f"drive_speed_jitter must be >= 0, got {cfg.drive_speed_jitter}")
     n_test = n_test_sweeps(sweeps)
-    days = (list(range(sweeps - n_test)) if training_days
-            else [query_day(cfg, s) for s in range(sweeps - n_test, sweeps)]) or [0]
+    days = (list(range(sweeps - n_test)) or [0] if training_days
+            else [query_day(cfg, s) for s in range(sweeps - n_test, sweeps)] or [query_day(cfg, sweeps)])
+    # held out without held-out sweeps (one sweep): a day of their own, never the references' (issue #44)
     folder, stream, kidnaps = ("drives", 92, 0) if training_days else ("sequences", 90, cfg.kidnaps)
     grid = cfg.grid()
     dt = 1.0 / cfg.drive_rate
