@@ -533,3 +533,36 @@ def test_late_fusion_is_not_outvoted_by_an_overconfident_useless_sensor(tmp_path
     c = evaluate_sensors(out, man, split="test", latency_samples=0)["cases"]
     assert c["uwb only"]["accuracy"] > 0.5 and c["mmwave only"]["accuracy"] < 0.3
     assert c["all"]["accuracy"] >= c["uwb only"]["accuracy"] - 1 / 12
+
+
+def test_lidar_answers_are_searched_over_quarter_turns():
+    """Issue #44: the range-image model collapsed when half the queries faced back (16% against 76%): a
+    robot facing back sees its sweep rolled by half the bins, and the answer was taken at one heading. Now
+    the posterior is the mean over the four quarter-turn rolls, so a sweep and its roll by a quarter or a
+    half turn get the same answer (exactly, where the bins divide by 32). Fails without the search, with a
+    roll along the wrong axis (elevation) or a search that covers only some of the turns."""
+    import torch
+
+    from placerec.models.sensors import FusionNet
+    from placerec.sensors.training import yaw_log_prob, yaw_logits, yaw_shifts
+
+    spec = SensorSpec(sensors=("lidar", "uwb"))
+    shapes = {"lidar": (2, 8, 128), "uwb": (4,)}
+    assert yaw_shifts(spec, shapes) == (0, 32, 64, 96)
+    assert yaw_shifts(SensorSpec(sensors=("lidar",), lidar_encoder="points"), {"lidar": (256, 4)}) == (0,)
+    assert yaw_shifts(SensorSpec(sensors=("uwb",)), {"uwb": (4,)}) == (0,)
+    torch.manual_seed(0)
+    net = FusionNet(("lidar", "uwb"), shapes, 12).eval()
+    x = {"lidar": torch.rand(5, 2, 8, 128), "uwb": torch.rand(5, 4)}
+    present = torch.ones(5, 2, dtype=torch.bool)
+    shifts = yaw_shifts(spec, shapes)
+    with torch.inference_mode():
+        def answer(inputs, s=shifts):  # a low temperature: the untrained net's logits differ by little
+            return yaw_log_prob(yaw_logits(net, inputs, present, s), 0.01)
+
+        base = answer(x)
+        for roll in (32, 64, -32):
+            turned = {**x, "lidar": torch.roll(x["lidar"], roll, -1)}
+            assert torch.allclose(answer(turned), base, atol=1e-4), roll
+            assert (answer(turned, (0,)) - answer(x, (0,))).abs().max() > 1e-2  # at one heading: it moves
+        assert torch.allclose(base.exp().sum(1), torch.ones(5), atol=1e-5)

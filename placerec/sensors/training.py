@@ -279,6 +279,32 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
 
 
 TEMPERATURES = np.geomspace(0.25, 8.0, 41)
+LIDAR_YAWS = 4  # quarter turns a range-image LiDAR classifier's answer is searched over (issue #44)
+
+
+def yaw_shifts(spec: SensorSpec, shapes: dict[str, tuple[int, ...]]) -> tuple[int, ...]:
+    """Azimuth bins the LiDAR range image is rolled by at query time: a robot turned by a quarter turn sees the
+    same sweep rolled by a quarter of its bins (the encoder pads circularly in azimuth, so the roll is exact
+    where the bins divide by 32), and the references of a mapping run often face one way. ``(0,)`` (no search)
+    for a model without a range-image LiDAR, or not a classifier."""
+    lid = shapes.get("lidar")
+    if lid is None or spec.lidar_encoder != "range" or spec.task != "classify":
+        return (0,)
+    return tuple(int(round(k * int(lid[-1]) / LIDAR_YAWS)) for k in range(LIDAR_YAWS))
+
+
+def yaw_logits(net: torch.nn.Module, inputs: dict[str, torch.Tensor], present: torch.Tensor,
+               shifts: tuple[int, ...]) -> torch.Tensor:
+    """``[K, B, C]``: the logits with the LiDAR range image rolled by each of ``shifts`` (other sensors as
+    they are; a row without LiDAR gives the same logits at every shift)."""
+    return torch.stack([net({**inputs, "lidar": torch.roll(inputs["lidar"], s, -1)} if s else inputs, present)
+                        for s in shifts])
+
+
+def yaw_log_prob(logits: torch.Tensor, temperature: float) -> torch.Tensor:
+    """``[B, C]`` log posterior with the heading unknown: the mean over the K shifts of softmax(logits / T)
+    (a uniform prior over the quarter turns); for one shift, log_softmax(logits / T)."""
+    return torch.logsumexp(F.log_softmax(logits / temperature, -1), 0) - float(np.log(len(logits)))
 
 
 def calibrate(path: Path, data: SensorData, y: np.ndarray, va: np.ndarray) -> float:
@@ -291,14 +317,14 @@ def calibrate(path: Path, data: SensorData, y: np.ndarray, va: np.ndarray) -> fl
     model = SensorModel(path, ck)
     with torch.inference_mode():
         inputs, present = _tensors(data, model.spec.sensors, va)
-        logits = model.net(inputs, present).double()
+        logits = yaw_logits(model.net, inputs, present, yaw_shifts(model.spec, model.shapes)).double()
     target = torch.from_numpy(y[va])
-    nll = [float(F.cross_entropy(logits / t, target)) for t in TEMPERATURES]
+    nll = [float(F.nll_loss(yaw_log_prob(logits, t), target)) for t in TEMPERATURES]  # as predict scores
     best = float(TEMPERATURES[int(np.argmin(nll))])
     ck["head"]["temperature"] = best
     save_torch(path, ck)
     log.info("%s: temperature %.2f (validation NLL %.3f at T = 1, %.3f calibrated)", path.name, best,
-             float(F.cross_entropy(logits, target)), min(nll))
+             float(F.nll_loss(yaw_log_prob(logits, 1.0), target)), min(nll))
     return best
 
 
@@ -439,6 +465,7 @@ class SensorModel:
         n = len(data)
         outs = []
         present_all = np.zeros((n, len(self.spec.sensors)), bool)
+        shifts = yaw_shifts(self.spec, self.shapes) if "lidar" in use else (0,)
         with torch.inference_mode():
             for i in range(0, n, 256):
                 idx = np.arange(i, min(n, i + 256))
@@ -446,19 +473,19 @@ class SensorModel:
                 keep = torch.tensor([s in use for s in self.spec.sensors])
                 present = present & keep[None, :]
                 present_all[idx] = present.numpy()
-                outs.append(self.net(inputs, present))
-        out = torch.cat(outs)
+                outs.append(yaw_logits(self.net, inputs, present, shifts))
+        out = torch.cat(outs, 1)  # [K, N, C]: one per LiDAR yaw shift (K = 1 without a range-image LiDAR)
         used = np.array(["+".join(s for s, p in zip(self.spec.sensors, row) if p) for row in present_all], object)
         if self.spec.task == "embed":
-            return {"embedding": F.normalize(out.float(), dim=1).numpy(), "used": used}
-        if self.spec.task == "classify":
-            out = out / float(self.head.get("temperature", 1.0))  # calibrated at training (:func:`calibrate`)
-            prob = out.softmax(1)
-            conf, k = prob.max(1)
+            return {"embedding": F.normalize(out[0].float(), dim=1).numpy(), "used": used}
+        if self.spec.task == "classify":  # temperature calibrated at training (:func:`calibrate`)
+            log_prob = yaw_log_prob(out, float(self.head.get("temperature", 1.0)))
+            conf, k = log_prob.exp().max(1)
             classes = np.array(self.head["classes"], object)
             cxy = np.array(self.head["class_xy"], np.float64)
             return {"label": classes[k.numpy()], "confidence": conf.numpy(), "x": cxy[k.numpy(), 0],
-                    "y": cxy[k.numpy(), 1], "used": used, "log_prob": out.log_softmax(1).numpy()}
+                    "y": cxy[k.numpy(), 1], "used": used, "log_prob": log_prob.numpy()}
+        out = out[0]
         xy = out.numpy() * np.array(self.head["scale"]) + np.array(self.head["mean"])
         return {"x": xy[:, 0], "y": xy[:, 1], "used": used}
 
