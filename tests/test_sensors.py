@@ -536,33 +536,35 @@ def test_late_fusion_is_not_outvoted_by_an_overconfident_useless_sensor(tmp_path
 
 
 def test_lidar_answers_are_searched_over_quarter_turns():
-    """Issue #44: the range-image model collapsed when half the queries faced back (16% against 76%): a
-    robot facing back sees its sweep rolled by half the bins, and the answer was taken at one heading. Now
-    the posterior is the mean over the four quarter-turn rolls, so a sweep and its roll by a quarter or a
-    half turn get the same answer (exactly, where the bins divide by 32). Fails without the search, with a
-    roll along the wrong axis (elevation) or a search that covers only some of the turns."""
+    """Issue #44: the LiDAR models collapsed when half the queries faced back (range image 16% against 76%,
+    PointNet 5% against 27%): a robot facing back sees its sweep turned by half a turn, and the answer was
+    taken at one heading. Now the posterior is the mean over the four quarter turns of the sweep, so a sweep
+    and its turn by a quarter or a half get the same answer (exactly: range images whose bins divide by 32,
+    points). Fails without the search, with the roll on the wrong axis, or a search over only some turns."""
     import torch
 
     from placerec.models.sensors import FusionNet
-    from placerec.sensors.training import yaw_log_prob, yaw_logits, yaw_shifts
+    from placerec.sensors.training import turn_lidar, yaw_log_prob, yaw_logits, yaw_turns
 
-    spec = SensorSpec(sensors=("lidar", "uwb"))
-    shapes = {"lidar": (2, 8, 128), "uwb": (4,)}
-    assert yaw_shifts(spec, shapes) == (0, 32, 64, 96)
-    assert yaw_shifts(SensorSpec(sensors=("lidar",), lidar_encoder="points"), {"lidar": (256, 4)}) == (0,)
-    assert yaw_shifts(SensorSpec(sensors=("uwb",)), {"uwb": (4,)}) == (0,)
+    assert yaw_turns(SensorSpec(sensors=("lidar", "uwb")), {"lidar": (2, 8, 128), "uwb": (4,)}) == 4
+    assert yaw_turns(SensorSpec(sensors=("lidar",), task="regress"), {"lidar": (2, 8, 128)}) == 1
+    assert yaw_turns(SensorSpec(sensors=("uwb",)), {"uwb": (4,)}) == 1
+    pts = torch.tensor([[[1.0, 0.0, 0.5, 0.2]]])
+    assert torch.allclose(turn_lidar(pts, 1, "points"), torch.tensor([[[0.0, 1.0, 0.5, 0.2]]]))
+    assert torch.allclose(turn_lidar(pts, 2, "points"), torch.tensor([[[-1.0, 0.0, 0.5, 0.2]]]), atol=1e-7)
     torch.manual_seed(0)
-    net = FusionNet(("lidar", "uwb"), shapes, 12).eval()
-    x = {"lidar": torch.rand(5, 2, 8, 128), "uwb": torch.rand(5, 4)}
-    present = torch.ones(5, 2, dtype=torch.bool)
-    shifts = yaw_shifts(spec, shapes)
-    with torch.inference_mode():
-        def answer(inputs, s=shifts):  # a low temperature: the untrained net's logits differ by little
-            return yaw_log_prob(yaw_logits(net, inputs, present, s), 0.01)
+    for encoder, lidar in (("range", torch.rand(5, 2, 8, 128)), ("points", torch.randn(5, 64, 4))):
+        shapes = {"lidar": tuple(lidar.shape[1:]), "uwb": (4,)}
+        net = FusionNet(("lidar", "uwb"), shapes, 12, encoder).eval()
+        x = {"lidar": lidar, "uwb": torch.rand(5, 4)}
+        present = torch.ones(5, 2, dtype=torch.bool)
+        with torch.inference_mode():
+            def answer(inputs, turns=4):  # a low temperature: the untrained net's logits differ by little
+                return yaw_log_prob(yaw_logits(net, inputs, present, turns, encoder), 0.01)
 
-        base = answer(x)
-        for roll in (32, 64, -32):
-            turned = {**x, "lidar": torch.roll(x["lidar"], roll, -1)}
-            assert torch.allclose(answer(turned), base, atol=1e-4), roll
-            assert (answer(turned, (0,)) - answer(x, (0,))).abs().max() > 1e-2  # at one heading: it moves
-        assert torch.allclose(base.exp().sum(1), torch.ones(5), atol=1e-5)
+            base = answer(x)
+            for k in (1, 2, 3):
+                turned = {**x, "lidar": turn_lidar(lidar, k, encoder)}
+                assert torch.allclose(answer(turned), base, atol=1e-4), (encoder, k)
+                assert (answer(turned, 1) - answer(x, 1)).abs().max() > 1e-2, (encoder, k)  # one heading: it moves
+            assert torch.allclose(base.exp().sum(1), torch.ones(5), atol=1e-5)

@@ -279,31 +279,41 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
 
 
 TEMPERATURES = np.geomspace(0.25, 8.0, 41)
-LIDAR_YAWS = 4  # quarter turns a range-image LiDAR classifier's answer is searched over (issue #44)
+LIDAR_YAWS = 4  # quarter turns a LiDAR classifier's answer is searched over (issue #44)
 
 
-def yaw_shifts(spec: SensorSpec, shapes: dict[str, tuple[int, ...]]) -> tuple[int, ...]:
-    """Azimuth bins the LiDAR range image is rolled by at query time: a robot turned by a quarter turn sees the
-    same sweep rolled by a quarter of its bins (the encoder pads circularly in azimuth, so the roll is exact
-    where the bins divide by 32), and the references of a mapping run often face one way. ``(0,)`` (no search)
-    for a model without a range-image LiDAR, or not a classifier."""
-    lid = shapes.get("lidar")
-    if lid is None or spec.lidar_encoder != "range" or spec.task != "classify":
-        return (0,)
-    return tuple(int(round(k * int(lid[-1]) / LIDAR_YAWS)) for k in range(LIDAR_YAWS))
+def yaw_turns(spec: SensorSpec, shapes: dict[str, tuple[int, ...]]) -> int:
+    """Quarter turns a LiDAR classifier's answer is searched over at query time: a robot turned by a quarter
+    turn sees the same sweep turned (a range image rolled by a quarter of its bins: exact where the bins divide
+    by 32, the encoder padding circularly in azimuth; points rotated about z: exact), and the references of a
+    mapping run often face one way. 1 (no search) for a model without LiDAR, or not a classifier."""
+    return LIDAR_YAWS if "lidar" in shapes and spec.task == "classify" else 1
 
 
-def yaw_logits(net: torch.nn.Module, inputs: dict[str, torch.Tensor], present: torch.Tensor,
-               shifts: tuple[int, ...]) -> torch.Tensor:
-    """``[K, B, C]``: the logits with the LiDAR range image rolled by each of ``shifts`` (other sensors as
-    they are; a row without LiDAR gives the same logits at every shift)."""
-    return torch.stack([net({**inputs, "lidar": torch.roll(inputs["lidar"], s, -1)} if s else inputs, present)
-                        for s in shifts])
+def turn_lidar(x: torch.Tensor, k: int, encoder: str) -> torch.Tensor:
+    """LiDAR inputs turned by ``k`` quarter turns: range images ``[B, 2, C, bins]`` rolled in azimuth, points
+    ``[B, P, 4]`` (x, y, z, intensity) rotated about z."""
+    if k % 4 == 0:
+        return x
+    if encoder == "range":
+        return torch.roll(x, int(round(k * x.shape[-1] / 4)), -1)
+    c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][k % 4]
+    out = x.clone()
+    out[..., 0], out[..., 1] = c * x[..., 0] - s * x[..., 1], s * x[..., 0] + c * x[..., 1]
+    return out
+
+
+def yaw_logits(net: torch.nn.Module, inputs: dict[str, torch.Tensor], present: torch.Tensor, turns: int,
+               encoder: str = "range") -> torch.Tensor:
+    """``[K, B, C]``: the logits with the LiDAR input turned by each of ``turns`` quarter turns (other sensors
+    as they are; a row without LiDAR gives the same logits at every turn)."""
+    return torch.stack([net({**inputs, "lidar": turn_lidar(inputs["lidar"], k, encoder)} if k else inputs, present)
+                        for k in range(turns)])
 
 
 def yaw_log_prob(logits: torch.Tensor, temperature: float) -> torch.Tensor:
-    """``[B, C]`` log posterior with the heading unknown: the mean over the K shifts of softmax(logits / T)
-    (a uniform prior over the quarter turns); for one shift, log_softmax(logits / T)."""
+    """``[B, C]`` log posterior with the heading unknown: the mean over the K turns of softmax(logits / T)
+    (a uniform prior over the quarter turns); for one, log_softmax(logits / T)."""
     return torch.logsumexp(F.log_softmax(logits / temperature, -1), 0) - float(np.log(len(logits)))
 
 
@@ -317,7 +327,8 @@ def calibrate(path: Path, data: SensorData, y: np.ndarray, va: np.ndarray) -> fl
     model = SensorModel(path, ck)
     with torch.inference_mode():
         inputs, present = _tensors(data, model.spec.sensors, va)
-        logits = yaw_logits(model.net, inputs, present, yaw_shifts(model.spec, model.shapes)).double()
+        logits = yaw_logits(model.net, inputs, present, yaw_turns(model.spec, model.shapes),
+                            model.spec.lidar_encoder).double()
     target = torch.from_numpy(y[va])
     nll = [float(F.nll_loss(yaw_log_prob(logits, t), target)) for t in TEMPERATURES]  # as predict scores
     best = float(TEMPERATURES[int(np.argmin(nll))])
@@ -465,7 +476,7 @@ class SensorModel:
         n = len(data)
         outs = []
         present_all = np.zeros((n, len(self.spec.sensors)), bool)
-        shifts = yaw_shifts(self.spec, self.shapes) if "lidar" in use else (0,)
+        turns = yaw_turns(self.spec, self.shapes) if "lidar" in use else 1
         with torch.inference_mode():
             for i in range(0, n, 256):
                 idx = np.arange(i, min(n, i + 256))
@@ -473,8 +484,8 @@ class SensorModel:
                 keep = torch.tensor([s in use for s in self.spec.sensors])
                 present = present & keep[None, :]
                 present_all[idx] = present.numpy()
-                outs.append(yaw_logits(self.net, inputs, present, shifts))
-        out = torch.cat(outs, 1)  # [K, N, C]: one per LiDAR yaw shift (K = 1 without a range-image LiDAR)
+                outs.append(yaw_logits(self.net, inputs, present, turns, self.spec.lidar_encoder))
+        out = torch.cat(outs, 1)  # [K, N, C]: one per LiDAR quarter turn (K = 1 without LiDAR)
         used = np.array(["+".join(s for s, p in zip(self.spec.sensors, row) if p) for row in present_all], object)
         if self.spec.task == "embed":
             return {"embedding": F.normalize(out[0].float(), dim=1).numpy(), "used": used}
