@@ -31,7 +31,8 @@ def odometry_train(
     sequences: Annotated[Path, typer.Argument(help="Sequence manifest with lidar, x, y, heading (and sequence, "
                                               "timestamp).")],
     out: Annotated[Path, typer.Option("--out", help="Model to write (best by validation; OUT.last.pt resumable).")],
-    val: Annotated[Optional[Path], typer.Option(help="Validation sequences (default: the last tenth of the drives, at least one; one drive: its last tenth).")
+    val: Annotated[Optional[Path], typer.Option(help="Validation sequences (default: the last tenth of the drives, "
+                                                     "at least one; one drive: its last tenth).")
                    ] = None,
     epochs: Annotated[int, typer.Option(min=1)] = 20,
     batch: Annotated[int, typer.Option(min=2)] = 32,

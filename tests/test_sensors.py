@@ -4,6 +4,7 @@ sensor dropout, and sensor models that learn on held-out rows and fuse what each
 from __future__ import annotations
 
 import csv
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -47,6 +48,49 @@ def test_uwb_reports_the_nearest_anchors_with_their_distances(sens_wh):
         assert (err > -5 * CFG.uwb_noise).all() and (err < 3.0).all()  # noise, plus multipath only upwards
         near += [g in set(np.argsort(d)[:6].tolist()) for g in got]
     assert np.mean(near) > 0.8  # the shortest readings come from near anchors (multipath reorders a few)
+
+
+def test_radio_days_take_anchors_down_and_bodies_block_links(sens_wh):
+    """Issue #44: the radios' readings had no day (position plus noise), so they held up on robot revisits
+    only because nothing about a site's day reached them. Fails if an anchor that is down is heard that day,
+    if the outage is the same every day, if a blocked link is not biased (UWB) or attenuated (60 GHz), if the
+    readings still depend on the day with every effect off, or if scene.json lacks a value or its reason."""
+    scene = WarehouseScene(CFG)
+    ua, ma = ss.uwb_anchors(CFG, scene.x_range, scene.y_range), ss.mmwave_anchors(CFG, scene.x_range, scene.y_range)
+    rng = np.random.default_rng(0)
+    xy = np.stack([rng.uniform(0.3, CFG.width - 0.3, 60), rng.uniform(0.3, CFG.length - 0.3, 60)], 1)
+
+    def readings(cfg, day, kind):
+        f, a = (ss.uwb_reading, ua) if kind == "uwb" else (ss.mmwave_reading, ma)
+        return np.array([f(cfg, a, x, y, np.random.default_rng([i, 91]), day, np.random.default_rng([i, 93]))
+                         for i, (x, y) in enumerate(xy)])
+
+    often = replace(CFG, radio_outage=0.3)
+    downs = []
+    for day in (0, 1, 1005):
+        for kind, stream, n in (("uwb", 94, len(ua)), ("mmwave", 95, len(ma))):
+            down, _ = ss.day_effects(often, n, stream, day, None)
+            assert down.any() and np.isnan(readings(often, day, kind)[:, :n][:, down]).all(), (day, kind)
+            downs.append(tuple(down))
+    assert len(set(downs[0::2])) > 1  # another day, other anchors down
+    calm = replace(CFG, radio_outage=0.0, radio_blocking=0.0, mmwave_day_shadowing=0.0)
+    for kind in ("uwb", "mmwave"):
+        assert np.array_equal(readings(calm, 0, kind), readings(calm, 1005, kind), equal_nan=True)
+    jammed = replace(calm, radio_blocking=1.0)  # every link through a body
+    a, b = readings(calm, 0, "mmwave"), readings(jammed, 0, "mmwave")
+    both = np.isfinite(a) & np.isfinite(b)
+    assert both.sum() > 50 and np.allclose(b[both] - a[both], -CFG.mmwave_body_loss, atol=0.11)
+    tags = np.concatenate([xy, np.full((len(xy), 1), CFG.uwb_height)], 1)
+    dist = np.linalg.norm(ua[None] - tags[:, None], axis=2)
+
+    def bias(v):
+        return np.nanmean(v[:, : len(ua)] - dist)
+
+    assert bias(readings(jammed, 0, "uwb")) > bias(readings(calm, 0, "uwb")) + 0.15  # mean 0.3 m, added
+    scene_json = json.loads((sens_wh / "scene.json").read_text())
+    reasons = scene_json["radio_day_reasons"]
+    assert set(reasons) == {"radio_outage", "radio_blocking", "uwb_body_bias", "mmwave_body_loss",
+                            "mmwave_day_shadowing"} and all(k in scene_json and reasons[k] for k in reasons)
 
 
 def test_mmwave_falls_with_distance_and_shelves():
@@ -559,8 +603,8 @@ def test_lidar_answers_are_searched_over_quarter_turns():
         x = {"lidar": lidar, "uwb": torch.rand(5, 4)}
         present = torch.ones(5, 2, dtype=torch.bool)
         with torch.inference_mode():
-            def answer(inputs, turns=4):  # a low temperature: the untrained net's logits differ by little
-                return yaw_log_prob(yaw_logits(net, inputs, present, turns, encoder), 0.01)
+            def answer(inputs, turns=4, net=net, present=present, encoder=encoder):  # a low temperature: the
+                return yaw_log_prob(yaw_logits(net, inputs, present, turns, encoder), 0.01)  # logits differ little
 
             base = answer(x)
             for k in (1, 2, 3):

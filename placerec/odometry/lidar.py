@@ -450,7 +450,8 @@ def train_odometry(sequences: str | Path, out: str | Path, spec: OdometrySpec = 
                    optim: OptimConfig = OptimConfig(epochs=20, lr=1e-3, batch=32, optimizer="adam", step=7, gamma=0.3),
                    val_sequences: str | Path | None = None, resume: bool = False, overwrite: bool = False) -> Path:
     """Train the odometry CNN on the pairs of a sequence manifest (validation: ``val_sequences``, else
-    the pairs of whole held-out drives, :func:`held_out_pairs`); writes ``out`` and the run's files like ``placerec train``."""
+    the pairs of whole held-out drives, :func:`held_out_pairs`); writes ``out`` and the run's files like
+    ``placerec train``."""
     from placerec.core.outputs import ODOMETRY_MODEL, check_checkpoint_out
 
     out = Path(out)

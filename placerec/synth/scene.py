@@ -96,6 +96,12 @@ class SceneConfig:
     mmwave_shadowing: float = 4.0  # dB, amplitude of each anchor's fixed shadowing field
     mmwave_noise: float = 2.0  # dB per sample (sigma)
     mmwave_floor: float = -85.0  # dBm, readings below are missing
+    # radio day effects (issue #44; placerec.synth.sensors.RADIO_DAY_REASONS says why each value)
+    radio_outage: float = 0.05  # chance that an anchor (UWB or 60 GHz) is down for a whole day
+    radio_blocking: float = 0.1  # chance that a person or a forklift blocks one link of one reading
+    uwb_body_bias: float = 0.3  # metres, mean positive bias of a UWB range through a body (exponential)
+    mmwave_body_loss: float = 15.0  # dB lost at 60 GHz through a body
+    mmwave_day_shadowing: float = 3.0  # dB, amplitude of a second shadowing field drawn anew each day
     lidar_bins: int = 360  # azimuth bins per channel (a VLP-16 at 10 Hz gives about 1800: --lidar-bins 1800)
     lidar_height: float = 1.0  # metres
     lidar_noise: float = 0.02  # metres, range noise (sigma)

@@ -9,6 +9,12 @@
 - **60 GHz** (router RSSI): ``mmwave_anchors`` access points on the walls; RSSI = P0 - 10 n
   log10(d) - a loss per shelf crossed + a shadowing field fixed per anchor (smooth in space) +
   per-sample noise; readings below the floor are missing.
+- **Days** (both radios, issue #44; :data:`RADIO_DAY_REASONS`): an anchor is down for a whole day with
+  probability ``radio_outage`` (a tag then reports its best of the others); each link of each reading is
+  blocked by a person or a forklift with probability ``radio_blocking`` (UWB: a positive bias, mean
+  ``uwb_body_bias``; 60 GHz: ``mmwave_body_loss`` dB less); the 60 GHz field has a second shadowing
+  component drawn anew each day (``mmwave_day_shadowing``: the boxes moved, so the multipath did). Each
+  from its own random stream: the readings' other draws are those of a scene without them.
 - **LiDAR** (a VLP-16): 16 channels from -15 to +15 degrees, ``lidar_bins`` azimuth bins, ray-cast
   against the scene's solid geometry: floor, ceiling, walls, each shelf's uprights, beams and back
   panel, and the boxes of the day (the same boxes the camera sees, with a depth of their own), so
@@ -32,6 +38,16 @@ if TYPE_CHECKING:
     from placerec.synth.scene import SceneConfig
 
 SENSORS = ("camera", "uwb", "mmwave", "lidar")
+RADIO_DAY_REASONS = {  # written to scene.json beside the values; chosen before any model was trained on them
+    "radio_outage": "an anchor unplugged, moved or without power for a day: about one day in twenty per anchor",
+    "radio_blocking": "people and forklifts in the aisles: a tenth of the links of a reading pass through one",
+    "uwb_body_bias": "a body in the line of sight delays the first path: tens of centimetres, as shelves do "
+                     "(uwb_multipath)",
+    "mmwave_body_loss": "a human body attenuates 60 GHz by 15-20 dB in published blockage measurements; the "
+                        "lower end",
+    "mmwave_day_shadowing": "boxes moved between days change the multipath: a field of its own each day, "
+                            "somewhat weaker than the fixed one (mmwave_shadowing, 4 dB)",
+}
 UWB_SLOTS = 32
 LIDAR_ELEVATIONS = np.arange(-15.0, 15.1, 2.0)  # VLP-16: 16 channels, 2 degrees apart
 REFLECTIVITY = {"floor": 0.15, "ceiling": 0.3, "wall": 0.4, "upright": 0.5, "beam": 0.75, "back": 0.25}
@@ -95,39 +111,60 @@ def shelves_crossed(cfg: SceneConfig, p: np.ndarray, q: np.ndarray, samples: int
     return out
 
 
-def uwb_reading(cfg: SceneConfig, anchors: np.ndarray, x: float, y: float, rng: np.random.Generator) -> np.ndarray:
-    """``[UWB_SLOTS]`` ranges in metres, NaN where missing (see the module docstring)."""
+def uwb_reading(cfg: SceneConfig, anchors: np.ndarray, x: float, y: float, rng: np.random.Generator,
+                day: int = 0, day_rng: np.random.Generator | None = None) -> np.ndarray:
+    """``[UWB_SLOTS]`` ranges in metres, NaN where missing (see the module docstring); ``day`` and
+    ``day_rng`` (the reading's own stream for its blocked links) give the day effects."""
     tag = np.array([[x, y, cfg.uwb_height]])
     d = np.linalg.norm(anchors - tag, axis=1)
     blocked = shelves_crossed(cfg, tag, anchors)[0] > 0
     r = d + rng.normal(0, cfg.uwb_noise, len(d)) + blocked * rng.exponential(cfg.uwb_multipath, len(d))
+    down, body = day_effects(cfg, len(d), 94, day, day_rng)
+    if cfg.uwb_body_bias > 0 and day_rng is not None:
+        r = r + body * day_rng.exponential(cfg.uwb_body_bias, len(d))
+    r = np.where(down, np.inf, r)  # a tag reports its best of the anchors it hears
     out = np.full(UWB_SLOTS, np.nan)
     best = np.argsort(r)[: cfg.uwb_best]
-    keep = best[rng.random(len(best)) >= cfg.uwb_dropout]
+    keep = best[(rng.random(len(best)) >= cfg.uwb_dropout) & np.isfinite(r[best])]
     out[keep] = np.round(r[keep], 3)
     return out
 
 
-def mmwave_field(cfg: SceneConfig, k: int, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
-    """Anchor ``k``'s shadowing in dB at (x, y): a fixed smooth random field (a few plane waves)."""
-    r = seeded_rng(cfg.seed, 90, k)
+def day_effects(cfg: SceneConfig, n: int, stream: int, day: int, day_rng: np.random.Generator | None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """``([n] anchors down all of ``day``, [n] links blocked by a body in this reading)``: the outage from a
+    stream of its own per day and radio, the blocking from ``day_rng`` (none without it)."""
+    down = seeded_rng(cfg.seed, stream, day).random(n) < cfg.radio_outage
+    body = (day_rng.random(n) < cfg.radio_blocking) if day_rng is not None else np.zeros(n, bool)
+    return down, body
+
+
+def mmwave_field(cfg: SceneConfig, k: int, x: np.ndarray | float, y: np.ndarray | float,
+                 day: int | None = None) -> np.ndarray:
+    """Anchor ``k``'s shadowing in dB at (x, y): a fixed smooth random field (a few plane waves), or with
+    ``day`` that day's own field (amplitude ``mmwave_day_shadowing``)."""
+    r = seeded_rng(cfg.seed, 90, k) if day is None else seeded_rng(cfg.seed, 96, day, k)
     out = np.zeros(np.broadcast(x, y).shape)
     for _ in range(4):
         kx, ky = r.normal(0, 2 * np.pi / 3.0, 2)
         out = out + np.cos(kx * x + ky * y + r.uniform(0, 2 * np.pi))
-    return cfg.mmwave_shadowing * out / 2.0
+    return (cfg.mmwave_shadowing if day is None else cfg.mmwave_day_shadowing) * out / 2.0
 
 
-def mmwave_reading(cfg: SceneConfig, anchors: np.ndarray, x: float, y: float, rng: np.random.Generator
-                   ) -> np.ndarray:
-    """``[mmwave_anchors]`` RSSI in dBm, NaN below the receiver's floor."""
+def mmwave_reading(cfg: SceneConfig, anchors: np.ndarray, x: float, y: float, rng: np.random.Generator,
+                   day: int = 0, day_rng: np.random.Generator | None = None) -> np.ndarray:
+    """``[mmwave_anchors]`` RSSI in dBm, NaN below the receiver's floor or from an anchor down that day."""
     rx = np.array([[x, y, cfg.uwb_height]])
     d = np.maximum(np.linalg.norm(anchors - rx, axis=1), 0.1)
     walls = shelves_crossed(cfg, rx, anchors)[0]
     rssi = (cfg.mmwave_p0 - 10 * cfg.mmwave_exponent * np.log10(d) - cfg.mmwave_shelf_loss * walls
             + np.array([mmwave_field(cfg, k, x, y) for k in range(len(anchors))])
             + rng.normal(0, cfg.mmwave_noise, len(d)))
-    return np.where(rssi >= cfg.mmwave_floor, np.round(rssi, 1), np.nan)
+    down, body = day_effects(cfg, len(d), 95, day, day_rng)
+    if cfg.mmwave_day_shadowing > 0:
+        rssi = rssi + np.array([mmwave_field(cfg, k, x, y, day) for k in range(len(anchors))])
+    rssi = rssi - cfg.mmwave_body_loss * body
+    return np.where((rssi >= cfg.mmwave_floor) & ~down, np.round(rssi, 1), np.nan)
 
 
 def solid_boxes(cfg: SceneConfig, sweep: int) -> tuple[np.ndarray, np.ndarray]:

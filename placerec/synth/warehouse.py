@@ -693,11 +693,12 @@ def radio_readings(cfg: SceneConfig, scene: WarehouseScene, poses: list[dict[str
     ma = sensors.mmwave_anchors(cfg, scene.x_range, scene.y_range)
     for p in poses:
         rng = np.random.default_rng([*p["_seed"], 91])  # type: ignore[misc]
-        x, y = float(p["x"]), float(p["y"])  # type: ignore[arg-type]
+        day_rng = np.random.default_rng([*p["_seed"], 93])  # type: ignore[misc]  # its blocked links
+        x, y, day = float(p["x"]), float(p["y"]), int(p["_sweep"])  # type: ignore[arg-type, call-overload]
         if "uwb" in names:
-            p["uwb"] = _join(sensors.uwb_reading(cfg, ua, x, y, rng), 3)
+            p["uwb"] = _join(sensors.uwb_reading(cfg, ua, x, y, rng, day, day_rng), 3)
         if "mmwave" in names:
-            p["mmwave"] = _join(sensors.mmwave_reading(cfg, ma, x, y, rng), 1)
+            p["mmwave"] = _join(sensors.mmwave_reading(cfg, ma, x, y, rng, day, day_rng), 1)
 
 
 def _join(values: np.ndarray, decimals: int) -> str:
@@ -761,6 +762,10 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
     cfg_dict = asdict(cfg)
     settings = {**cfg_dict, "sweeps": sweeps, "unlabelled": unlabelled, "sequences": sequences,
                 "sequence_frames": sequence_frames if sequences or adapt_drives else 0, "adapt_drives": adapt_drives}
+    if sensor_set(cfg) & {"uwb", "mmwave"}:
+        from placerec.synth.sensors import RADIO_DAY_REASONS
+
+        settings["radio_day_reasons"] = RADIO_DAY_REASONS  # why each day effect has its value
     if claim_dataset(out, settings, overwrite):  # an earlier data set of other settings, only its own files
         delete_dataset(out, json.loads((out / "scene.json").read_text()))
     out.mkdir(parents=True, exist_ok=True)
@@ -849,8 +854,12 @@ DATASET_NAMES = ("README.txt", "camera.json", "manifest.csv", "preview.png", "sw
                  "drives", "lidar")
 
 
+ADDED_LATER = {"query_count", "radio_outage", "radio_blocking", "uwb_body_bias", "mmwave_body_loss",
+               "mmwave_day_shadowing"}  # fields a data set rendered before them lacks in its scene.json
+
+
 def _is_scene(obj: dict) -> bool:
-    return {f.name for f in fields(SceneConfig)} - {"query_count"} <= set(obj)  # query_count: added later
+    return {f.name for f in fields(SceneConfig)} - ADDED_LATER <= set(obj)
 
 
 DATASET = outputs.folder("data set", "scene.json", DATASET_NAMES, _is_scene)
