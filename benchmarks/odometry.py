@@ -68,7 +68,7 @@ def main() -> None:
     ap.add_argument("--held-out", default="", help="test drives by number, e.g. 4,5 (default: the last --test-drives)")
     ap.add_argument("--train-drives", type=int, default=None, help="train on the first N other drives (default all)")
     ap.add_argument("--val-drives", type=int, default=0,
-                    help="validate on the last N training drives (default 0: the last 10%% of the training pairs)")
+                    help="validate on the last N training drives (default 0: odometry train's own, the last tenth of the drives by name)")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--bins", type=int, default=360)
     ap.add_argument("--rate", type=float, default=5.0)

@@ -123,7 +123,7 @@ def test_compare_keeps_one_variants_session_at_a_time(tiny_wh: Path, tmp_path: P
 
 
 def test_tune_chooses_on_other_queries_and_only_scores_these(tiny_wh: Path, tmp_path: Path,
-                                                              capsys: pytest.CaptureFixture[str]) -> None:
+                                                              capsys: pytest.CaptureFixture[str], monkeypatch) -> None:
     """Issue #44: --compare named its best on the queries it reported. With --tune the variants are ranked on
     the tuning rows (split=tune) and scored on the others. Fails if the ranking still uses the scored queries,
     if the tuning queries are read with the references (all rows, not split=tune), or if an overlap passes."""
@@ -161,3 +161,18 @@ def test_tune_chooses_on_other_queries_and_only_scores_these(tiny_wh: Path, tmp_
     with pytest.raises(SystemExit) as e:
         main(["evaluate", str(tmp_path / "idx"), str(man), "--tune", str(man), "--quiet"])
     assert e.value.code == 2 and "--tune chooses among --compare's variants" in capsys.readouterr().err
+    # the ranking follows the tuning queries: a variant best on them and worst on the scored ones comes first
+    from placerec.evaluation import evaluate as ev
+
+    real = ev.evaluate_index
+
+    def rigged(idx, queries, **kw):
+        rep = real(idx, queries, **kw)
+        tuned = kw.get("split") == "tune"
+        good = (Path(idx) != tmp_path / "idx") == tuned  # the variant wins on tune, the index as built on test
+        return {**rep, "recall": {**rep["recall"], "1": 0.9 if good else 0.1}}
+
+    monkeypatch.setattr(ev, "evaluate_index", rigged)
+    got = compare(tmp_path / "idx", man, "pooling=avg", split="test", tune=man)
+    assert got[0]["variant"] == "pooling=avg" and got[0]["recall"]["1"] == 0.1 and got[0]["tune_recall"]["1"] == 0.9
+

@@ -151,6 +151,13 @@ def test_validation_pairs_are_whole_drives_sharing_no_sweep(drives):
     tr1, va1 = held_out_pairs(one, pairs)
     assert len(va1) and not set(pairs[tr1].ravel()) & set(pairs[va1].ravel())
     assert pairs[va1].min() >= int(0.9 * len(one.sequence)) > pairs[tr1].max()
+    short = read_sweeps(drives, need_pose=True)  # one drive of 10 sweeps: its last one has no pair to validate
+    keep = np.arange(10)
+    short = type(short)(short.manifest.subset(keep), short.images[keep], short.ranges[keep], short.pose[keep],
+                        np.zeros(10, dtype=short.sequence.dtype), short.kidnap[keep])
+    p10, _ = make_pairs(short, (1, 2, 3), True)
+    with pytest.raises(PlacerecError, match="0 validation pairs.*--val"):
+        held_out_pairs(short, p10)
 
 
 def test_icp_on_rendered_sweeps_follows_the_drive(drives):

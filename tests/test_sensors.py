@@ -612,3 +612,23 @@ def test_lidar_answers_are_searched_over_quarter_turns():
                 assert torch.allclose(answer(turned), base, atol=1e-4), (encoder, k)
                 assert (answer(turned, 1) - answer(x, 1)).abs().max() > 1e-2, (encoder, k)  # one heading: it moves
             assert torch.allclose(base.exp().sum(1), torch.ones(5), atol=1e-5)
+    # through the model's own answer: a sweep turned by half a turn is answered as it is (the model records
+    # its search at training, yaw_turns; a model from before has none and keeps its one heading)
+    from dataclasses import asdict
+
+    from placerec.sensors.data import SensorData
+
+    spec = SensorSpec(sensors=("lidar",))
+    net = FusionNet(("lidar",), {"lidar": (2, 8, 128)}, 6).eval()
+    head = {"classes": [str(c) for c in range(6)], "class_xy": [[c, 0.0] for c in range(6)], "temperature": 0.01}
+    sweeps = np.random.default_rng(1).random((4, 2, 8, 128)).astype(np.float32)
+
+    def answers(turned, yaw_turns):
+        ck = {"spec": {**asdict(spec), "sensors": ["lidar"]}, "shapes": {"lidar": [2, 8, 128]},
+              "head": {**head, **({"yaw_turns": yaw_turns} if yaw_turns else {})}, "state": net.state_dict()}
+        data = SensorData({"lidar": np.roll(sweeps, 64, -1) if turned else sweeps}, {"lidar": np.ones(4, bool)})
+        return SensorModel("m.pt", ck).predict(data)["log_prob"]
+
+    assert np.allclose(answers(True, 4), answers(False, 4), atol=1e-4)
+    assert np.abs(answers(True, None) - answers(False, None)).max() > 1e-2  # an older model: one heading
+

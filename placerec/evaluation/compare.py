@@ -80,28 +80,28 @@ def parse_compare(spec: str) -> dict[str, list[str]]:
     return out
 
 
-def tuning_queries(tune: str | Path, queries: str | Path, split: str | None) -> str | None:
+def tuning_queries(tune: str | Path, queries: str | Path, split: str | None, skip_bad: bool = False) -> str | None:
     """The split of ``tune`` that holds its tuning queries (``"tune"`` where it has a split column, else None:
     all its rows); refused when they share an image with the scored queries (``queries``' ``split``)."""
-    rows = _query_rows(tune)
+    rows = _query_rows(tune, skip_bad)
     tune_split = "tune" if "split" in rows.columns else None
     if tune_split and not any(r["split"] == "tune" for r in rows.rows):
         found = ", ".join(sorted({r["split"] for r in rows.rows}))
         raise OptionError(f"--tune {tune}: it has a split column but no split=tune rows (found: {found}); mark the "
                           "tuning queries split=tune, or pass a manifest of them alone")
-    shared = set(rows.split(tune_split).files) & set(_query_rows(queries).split(split).files)
+    shared = set(rows.split(tune_split).files) & set(_query_rows(queries, skip_bad).split(split).files)
     if shared:
         raise OptionError(f"--tune {tune}: {len(shared)} of its tuning queries are among the queries scored "
                           f"(e.g. {sorted(shared)[0]}); tune on other queries, or drop --tune")
     return tune_split
 
 
-def _query_rows(path: str | Path) -> Any:
+def _query_rows(path: str | Path, skip_bad: bool = False) -> Any:
     """The queries of a manifest, an image folder or a public benchmark's folder, as evaluate reads them."""
     from placerec.data.layouts import detect_layout, read_layout
     from placerec.data.manifest import read_manifest
 
-    return read_layout(path).queries if detect_layout(path) else read_manifest(path)
+    return read_layout(path).queries if detect_layout(path) else read_manifest(path, skip_bad=skip_bad)
 
 
 def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | None = None,
@@ -122,8 +122,8 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
     from placerec.models.registry import BACKBONES
 
     choices = parse_compare(spec)
-    tune_split = tuning_queries(tune, queries, split) if tune is not None else None
     options = options or EmbedOptions()
+    tune_split = tuning_queries(tune, queries, split, options.skip_bad) if tune is not None else None
     index = PlaceIndex.load(index_dir, require=("model", "geometry"))
     meta = index.meta
     rec = meta["model"]

@@ -54,6 +54,7 @@ from placerec.data.manifest import (
     check_time_order,
     is_number,
     kidnap_flags,
+    natural_key,
     read_manifest,
     sample_folders,
     write_manifest,
@@ -513,18 +514,26 @@ VAL_SHARE = 0.1  # of the drives (or of one drive's sweeps) that validate when n
 
 def held_out_pairs(sw: Sweeps, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(training pair ids, validation pair ids) that share no sweep: the pairs of the last
-    :data:`VAL_SHARE` of the drives (at least one) validate; a single drive is cut at 90% of its sweeps
-    and the pairs across the cut are dropped. (Before issue #44 the last 10% of the pairs validated: the
-    end of one drive, sharing its sweeps with the training pairs beside it, on which ``calibrate`` was fitted.)"""
+    :data:`VAL_SHARE` of the drives by name (at least one) validate; a single drive is cut at 90% of its
+    sweeps and the pairs across the cut are dropped. Refused in one line when either side has no pair.
+    (Before issue #44 the last 10% of the pairs validated: the end of one drive, sharing its sweeps with
+    the training pairs beside it, on which ``calibrate`` was fitted.)"""
     seq = np.asarray(sw.sequence)
-    order = list(dict.fromkeys(seq.tolist()))  # drives in manifest order
+    order = sorted({str(q) for q in seq.tolist()}, key=natural_key)  # drives by name, seq2 before seq10
     if len(order) > 1:
-        held = set(order[len(order) - max(1, round(VAL_SHARE * len(order))):])
-        val_sweep = np.isin(seq, list(held))
+        held = order[len(order) - max(1, round(VAL_SHARE * len(order))):]
+        val_sweep = np.isin(seq.astype(str), held)
+        what = f"{len(held)} of {len(order)} drives ({', '.join(map(str, held))})"
     else:
         val_sweep = np.arange(len(seq)) >= int((1 - VAL_SHARE) * len(seq))
+        what = f"the last {int(val_sweep.sum())} of the one drive's {len(seq)} sweeps"
     a, b = val_sweep[pairs[:, 0]], val_sweep[pairs[:, 1]]
-    return np.flatnonzero(~a & ~b), np.flatnonzero(a & b)
+    tr, va = np.flatnonzero(~a & ~b), np.flatnonzero(a & b)
+    if not len(tr) or not len(va):
+        raise PlacerecError(f"{sw.manifest.source}: holding out {what} for validation leaves "
+                            f"{len(tr)} training and {len(va)} validation pairs; record more or longer drives, "
+                            "or pass --val VALIDATION_SEQUENCES")
+    return tr, va
 
 
 def _resume(files: RunFiles, meta: dict[str, Any], shape: list[int], optim: OptimConfig) -> dict[str, Any]:

@@ -175,6 +175,11 @@ class SensorTask(Task):
             near = torch.cdist(self._embed(self.va[seen]), self._embed(self.tr)).argmin(1).numpy()
             return {"recall1": float(np.mean(self.targets.values[self.tr][near] == y[seen]))}
         inputs, present = _tensors(self.data, self.spec.sensors, self.va)
+        turns = int(self.targets.head.get("yaw_turns", 1)) if self.spec.task == "classify" else 1
+        if turns > 1:  # scored as it will answer: over the quarter turns of its LiDAR sweep
+            with torch.no_grad():
+                lp = yaw_log_prob(yaw_logits(self.body, inputs, present, turns, self.spec.lidar_encoder), 1.0)
+            return {"acc": float((lp.argmax(1) == torch.from_numpy(self.targets.values[self.va])).float().mean())}
         _, m = self._loss(self.body(inputs, present), self.va)
         m.pop("n")
         return m
@@ -243,6 +248,8 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
     if spec.task != "regress":  # validation rows of places no training row has cannot be scored
         va = va[targets.values[va] >= 0]
     shapes = {s: tuple(int(d) for d in data.values[s].shape[1:]) for s in spec.sensors}
+    if spec.task == "classify":  # what its answers, validation and temperature search over (older models: 1)
+        targets.head["yaw_turns"] = yaw_turns(spec, shapes)
     n_out = _n_out(spec, targets.head)
     torch.manual_seed(optim.seed)
     net = FusionNet(spec.sensors, shapes, n_out, spec.lidar_encoder, spec.dim, spec.drop)
@@ -283,9 +290,11 @@ LIDAR_YAWS = 4  # quarter turns a LiDAR classifier's answer is searched over (is
 
 
 def yaw_turns(spec: SensorSpec, shapes: dict[str, tuple[int, ...]]) -> int:
-    """Quarter turns a LiDAR classifier's answer is searched over at query time: a robot turned by a quarter
-    turn sees the same sweep turned (a range image rolled by a quarter of its bins: exact where the bins divide
-    by 32, the encoder padding circularly in azimuth; points rotated about z: exact), and the references of a
+    """Quarter turns a LiDAR classifier's answer is searched over (recorded in its head at training as
+    ``yaw_turns``; a model trained before has none and is answered at one heading, as its temperature was
+    fitted): a robot turned by a quarter turn sees the same sweep turned (a range image rolled by a quarter
+    of its bins: exact where the bins divide by 32, such as 128 or 256, close otherwise, e.g. the default
+    360, the encoder padding circularly in azimuth; points rotated about z: exact), and the references of a
     mapping run often face one way. 1 (no search) for a model without LiDAR, or not a classifier."""
     return LIDAR_YAWS if "lidar" in shapes and spec.task == "classify" else 1
 
@@ -327,7 +336,7 @@ def calibrate(path: Path, data: SensorData, y: np.ndarray, va: np.ndarray) -> fl
     model = SensorModel(path, ck)
     with torch.inference_mode():
         inputs, present = _tensors(data, model.spec.sensors, va)
-        logits = yaw_logits(model.net, inputs, present, yaw_turns(model.spec, model.shapes),
+        logits = yaw_logits(model.net, inputs, present, int(model.head.get("yaw_turns", 1)),
                             model.spec.lidar_encoder).double()
     target = torch.from_numpy(y[va])
     nll = [float(F.nll_loss(yaw_log_prob(logits, t), target)) for t in TEMPERATURES]  # as predict scores
@@ -476,7 +485,7 @@ class SensorModel:
         n = len(data)
         outs = []
         present_all = np.zeros((n, len(self.spec.sensors)), bool)
-        turns = yaw_turns(self.spec, self.shapes) if "lidar" in use else 1
+        turns = int(self.head.get("yaw_turns", 1)) if "lidar" in use else 1  # set at training (older: 1)
         with torch.inference_mode():
             for i in range(0, n, 256):
                 idx = np.arange(i, min(n, i + 256))

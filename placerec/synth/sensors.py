@@ -14,7 +14,8 @@
   blocked by a person or a forklift with probability ``radio_blocking`` (UWB: a positive bias, mean
   ``uwb_body_bias``; 60 GHz: ``mmwave_body_loss`` dB less); the 60 GHz field has a second shadowing
   component drawn anew each day (``mmwave_day_shadowing``: the boxes moved, so the multipath did). Each
-  from its own random stream: the readings' other draws are those of a scene without them.
+  from random streams of its own (per radio and day for the outages, per radio and reading for the
+  blocking): the readings' other draws are those of a scene without them.
 - **LiDAR** (a VLP-16): 16 channels from -15 to +15 degrees, ``lidar_bins`` azimuth bins, ray-cast
   against the scene's solid geometry: floor, ceiling, walls, each shelf's uprights, beams and back
   panel, and the boxes of the day (the same boxes the camera sees, with a depth of their own), so
@@ -120,8 +121,8 @@ def uwb_reading(cfg: SceneConfig, anchors: np.ndarray, x: float, y: float, rng: 
     blocked = shelves_crossed(cfg, tag, anchors)[0] > 0
     r = d + rng.normal(0, cfg.uwb_noise, len(d)) + blocked * rng.exponential(cfg.uwb_multipath, len(d))
     down, body = day_effects(cfg, len(d), 94, day, day_rng)
-    if cfg.uwb_body_bias > 0 and day_rng is not None:
-        r = r + body * day_rng.exponential(cfg.uwb_body_bias, len(d))
+    if day_rng is not None:  # drawn whatever the bias (0 included): the stream's draws stay the same
+        r = r + body * day_rng.exponential(max(cfg.uwb_body_bias, 0.0), len(d))
     r = np.where(down, np.inf, r)  # a tag reports its best of the anchors it hears
     out = np.full(UWB_SLOTS, np.nan)
     best = np.argsort(r)[: cfg.uwb_best]

@@ -539,7 +539,8 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, trai
     Each drive is a unicycle at ``drive_speed`` (``drive_rate`` frames per second) driving to
     waypoints at alternate ends of the aisle in random lanes, turning at most
     ``drive_turn_rate``. Days: the held-out sweeps in turn (their boxes and lights), so a drive
-    is a held-out query sequence for an index of the training sweeps. Wheel odometry integrates
+    is a held-out query sequence for an index of the training sweeps; with no held-out sweep (one sweep) a
+    day of their own, never the references'. Wheel odometry integrates
     the true motion with a per-drive distance scale error (``odom_scale_sigma``), random error
     per metre (``odom_noise``), heading drift per metre (``odom_yaw_bias``) and heading noise per
     frame (``odom_yaw_noise``); its frame is the world's at the drive's start. ``kidnaps`` times
@@ -693,12 +694,13 @@ def radio_readings(cfg: SceneConfig, scene: WarehouseScene, poses: list[dict[str
     ma = sensors.mmwave_anchors(cfg, scene.x_range, scene.y_range)
     for p in poses:
         rng = np.random.default_rng([*p["_seed"], 91])  # type: ignore[misc]
-        day_rng = np.random.default_rng([*p["_seed"], 93])  # type: ignore[misc]  # its blocked links
         x, y, day = float(p["x"]), float(p["y"]), int(p["_sweep"])  # type: ignore[arg-type, call-overload]
-        if "uwb" in names:
-            p["uwb"] = _join(sensors.uwb_reading(cfg, ua, x, y, rng, day, day_rng), 3)
+        if "uwb" in names:  # each radio's blocked links from a stream of its own
+            p["uwb"] = _join(sensors.uwb_reading(cfg, ua, x, y, rng, day,
+                                                 np.random.default_rng([*p["_seed"], 93])), 3)  # type: ignore[misc]
         if "mmwave" in names:
-            p["mmwave"] = _join(sensors.mmwave_reading(cfg, ma, x, y, rng, day, day_rng), 1)
+            p["mmwave"] = _join(sensors.mmwave_reading(cfg, ma, x, y, rng, day,
+                                                       np.random.default_rng([*p["_seed"], 97])), 1)  # type: ignore[misc]
 
 
 def _join(values: np.ndarray, decimals: int) -> str:
