@@ -49,6 +49,7 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=None, help="reuse a rendered data set")
     ap.add_argument("--reuse", action="store_true", help="keep single-sensor models already trained in --data's folder")
     ap.add_argument("--embed", action="store_true", help="the retrieval embeddings and their indexes instead")
+    ap.add_argument("--name", default=None, help="results file name (default sensors, or sensors_embed)")
     args = ap.parse_args()
     t0 = time.time()
     data = args.data or Path(tempfile.mkdtemp(prefix="placerec-sensors-")) / "wh"
@@ -102,7 +103,7 @@ def main() -> None:
                 missing_lines.append(f"| {name} | {case} | {100 * r['accuracy']:.1f}% | {r['error_median_m']:.3f} |")
     res["elapsed_s"] = time.time() - t0
     n_test = res["rows"][0]["cases"]["all"]["queries"]
-    write("sensors", res, "\n".join(lines) + "\n\n" + "\n".join(missing_lines)
+    write(args.name or "sensors", res, "\n".join(lines) + "\n\n" + "\n".join(missing_lines)
           + f"\n\n{args.rows * 6} cells, {args.sweeps} sweeps ({n_test} held-out queries), {args.epochs} epochs each "
           f"(Adam 1e-3, batch 64, sensor dropout 0.5 for the early fusions; the late fusions combine the single-sensor models above, LiDAR: the range-image CNN), LiDAR {args.lidar_bins} azimuth bins. Rendering "
           f"{render_s:.0f} s; total {res['elapsed_s'] / 60:.1f} min.")
@@ -146,7 +147,7 @@ def embed_runs(args: argparse.Namespace, data: Path, man: Path, render_s: float,
                 missing.append(f"| {name} | {case} | {100 * r['recall']['1']:.1f}% | {100 * r['accuracy']:.1f}% |")
     res["elapsed_s"] = time.time() - t0
     n_test = res["rows"][0]["cases"]["all"]["queries"]
-    write("sensors_embed", res, "\n".join(lines) + "\n\n" + "\n".join(missing)
+    write(args.name or "sensors_embed", res, "\n".join(lines) + "\n\n" + "\n".join(missing)
           + f"\n\n{args.rows * 6} cells, {args.sweeps} sweeps ({n_test} held-out queries against the training "
           f"sweeps' index, Flat), {args.epochs} epochs each (Adam 1e-3, batch 64, cosine-classifier loss, 128-d, "
           f"k = 5 inverse-distance vote), LiDAR {args.lidar_bins} azimuth bins; latency: encoders + search + vote "

@@ -61,7 +61,8 @@ def train_cmd(
              "the thesis: 224).")] = None,
     init_stages: Annotated[Optional[int], typer.Option(
         hidden=True, min=1, help="Take only the first K backbone stages from --init (resnet18: 5, stem first), "
-                                 "the rest random (default: all).")] = None,
+                                 "the rest random (default: all; a resnet18 pretext checkpoint: 1, its stem).")
+                      ] = None,
     preset: PresetOpt = "cpu",
     embed_loss: Annotated[str, typer.Option(help="embed task: ce (classifier over places) or triplet.")] = "ce",
     proj_dim: Annotated[Optional[int], typer.Option(help="embed task: projection dimension.")] = None,
@@ -335,10 +336,10 @@ def pretrain_run(
 
 
 def next_train_command(pretext: Path, model: str) -> str:
-    """What to run after a pretext that learned: a cell classifier from its early stages (ResNet18:
-    stages 1-3, what results-history §2e measured best on the near-duplicate split; on robot revisits the
-    pretext init loses to a random one, docs/RESULTS.md §0; EfficientNet-Lite0 from ImageNet: whole)."""
-    stages = " --init-stages 3" if model == "resnet18" else ""
+    """What to run after a pretext that learned: a cell classifier from its early stages (ResNet18: the stem,
+    the only transfer depth that beat a random init on robot revisits, 2 seeds of 3, and lifted the cell
+    accuracy on all 3: docs/RESULTS.md §0, issue #43's ablation; EfficientNet-Lite0 from ImageNet: whole)."""
+    stages = " --init-stages 1" if model == "resnet18" else ""
     return (f"placerec train MANIFEST --task classify --model {model} --init {pretext}{stages} "
             f"--out {pretext.with_name(pretext.stem + '_classifier.pt')}")
 

@@ -403,7 +403,11 @@ def test_the_command_pretrain_suggests_next_runs_and_pretrain_continues_from_a_p
     args = [str(tiny_wh / "manifest.csv") if a == "MANIFEST" else a for a in cmd[1:]]
     assert cli(*args, "--epochs", "1", *small) == 0
     out = pt.with_name("pt_classifier.pt")
-    assert read_checkpoint(out)["meta"]["spec"]["init_stages"] == 3
+    assert read_checkpoint(out)["meta"]["spec"]["init_stages"] == 1  # the stem: what paid (issue #43)
+    plain = tmp_path / "plain.pt"  # a pretext given without --init-stages: its stem too (the whole lost frozen)
+    assert cli("train", tiny_wh / "manifest.csv", "--task", "classify", "--init", pt, "--out", plain, "--epochs", "1",
+               *small) == 0
+    assert read_checkpoint(plain)["meta"]["spec"]["init_stages"] == 1
     again = tmp_path / "again.pt"
     assert cli("pretrain", tiny_wh / "unlabelled", "--out", again, "--init", out, "--epochs", "1", "--batch", "6",
                *small) == 0

@@ -57,6 +57,11 @@ from placerec.training.trainer import OptimConfig
 log = logging.getLogger(__name__)
 
 
+def stages_text(k: int) -> str:
+    """ResNet18's first ``k`` backbone stages in words: ``stem`` (k = 1), ``stages 1-3`` (stem to layer2)."""
+    return "stem" if k == 1 else f"stages 1-{k}"
+
+
 @dataclass(frozen=True)
 class DemoConfig:
     """Sizes of the demo run (from :data:`placerec.training.presets.PRESETS`: ``demo``, or ``full``)."""
@@ -70,13 +75,14 @@ class DemoConfig:
     pretrain_lr: float = 1e-3
     train_epochs: int = 3
     # 3 patches, absolute labels: the pretext leaves chance on every seed within the demo's ~310 steps
-    # (4 patches stayed at chance for one seed in three). It beat random init at fine-tuning on the old
-    # near-duplicate split (results-history §2e); on robot revisits it loses on every seed (66.3 +- 2.1 vs
-    # 73.9 +- 1.7% recall@1, docs/RESULTS.md §0): the demo shows the named method as it stands (issue #43)
+    # (4 patches stayed at chance for one seed in three). Its stem alone is what pays (issue #43, the
+    # 3-seed ablation, benchmarks/results/pretext_ablation.md, on warehouses of seeds 1-3, not the demo's):
+    # fine-tuned from the stem +3.1 [-5.9, +9.7] recall@1 within 1 m and +4.4 [+2.8, +6.2] cell accuracy
+    # against the random init, where stages 1-3 (the demo's before) lost on every seed (-5.0 [-12.2, -0.7])
     patches: int = 3
     pretrain_labels: str = "absolute"
     pretrain_max_rotation: float = 30.0  # a quarter slot of 3 patches: absolute labels stay identifiable
-    init_stages: int = 3  # backbone stages taken from the pretext (stem, layer1, layer2)
+    init_stages: int = 1  # backbone stages taken from the pretext: the stem (conv1, bn1)
     batch: int = 32
     step: int | None = None
     samples_per_image: int = 1
@@ -288,7 +294,7 @@ def _retrieval_stage(cfg: DemoConfig, out: Path, data: Path, embedders: dict[str
     """[4/5] and [5/5]: an index of the training sweeps per embedder, evaluated on the held-out queries;
     the untrained control is the row every trained one must beat."""
     methods: dict[str, dict[str, Any]] = {
-        f"radial-patch pretrained ResNet18 (stages 1-{cfg.init_stages}), fine-tuned":
+        f"radial-patch pretrained ResNet18 ({stages_text(cfg.init_stages)}), fine-tuned":
             dict(model=str(embedders["train"][0])),
         "ImageNet EfficientNet-Lite0, fine-tuned": dict(model=str(embedders["train_imagenet"][0])),
         "ImageNet EfficientNet-Lite0, off the shelf": dict(model="efficientnet_lite0", input_size=cfg.input_size),
@@ -406,8 +412,8 @@ def summary_markdown(summary: dict[str, Any]) -> str:
                            " on the grid poses again (the near-duplicate split)") +
         f". Network input {cfg['input_size']} px; radial-patch pretraining ({cfg['patches']} patches, "
         f"{cfg['pretrain_labels']} labels) {cfg['pretrain_epochs']} epoch(s) on {cfg['unlabelled']} unlabelled "
-        f"images; 438-cell classifiers (the thesis's task) fine-tuned {cfg['train_epochs']} epoch(s) from its first "
-        f"{cfg['init_stages']} backbone stages and from ImageNet (random init against both, over 3 seeds: "
+        f"images; 438-cell classifiers (the thesis's task) fine-tuned {cfg['train_epochs']} epoch(s) from its "
+        f"{stages_text(cfg['init_stages'])} and from ImageNet (random init against both, over 3 seeds: "
         "docs/RESULTS.md §2); each classifier's backbone "
         "is the embedding its index stores. Classifier cell accuracy: the classifier's own top-1 cell (thesis "
         "Table 4.2's measure); recall@k: a reference within the radius of the query's true position among the "

@@ -78,6 +78,23 @@ def init_embedder(spec: TrainSpec, seed: int, pooling: str) -> Embedder:
     return emb
 
 
+PRETEXT_STAGES = {"resnet18": 1}  # what a pretext's backbone gives a run that does not say (issue #43)
+
+
+def with_pretext_stages(spec: TrainSpec) -> TrainSpec:
+    """``spec`` with ``init_stages`` set where ``init`` is a radial-patch pretext checkpoint and none was given:
+    ResNet18's stem alone, the only transfer depth that beat a random init on robot revisits (2 seeds of 3;
+    +4.4 points of cell accuracy, on all 3) where the stem to layer2 lost on every seed and the whole backbone
+    lost already frozen (docs/RESULTS.md §0, the ablation). ``--init-stages 5`` takes it whole."""
+    if (spec.init_stages is not None or spec.model not in PRETEXT_STAGES or spec.init in ("random", "imagenet")
+            or not _is_placerec_checkpoint(spec.init) or read_checkpoint(spec.init).get("task") != "pretext"):
+        return spec
+    k = PRETEXT_STAGES[spec.model]
+    log.info("--init %s: a pretext; taking its first %d backbone stage(s) (--init-stages %d, the default for a "
+             "pretext; --init-stages 5 takes it whole)", spec.init, k, k)
+    return replace(spec, init_stages=k)
+
+
 def _is_placerec_checkpoint(path: str) -> bool:
     from placerec.core.io import load_torch
 

@@ -30,7 +30,7 @@ from placerec.data.omni import MAX_SIZE, CameraGeometry
 from placerec.inference.embed import scan_images
 from placerec.models.embedder import read_checkpoint
 from placerec.models.heads import TaskNet
-from placerec.training.init import TrainSpec, init_embedder
+from placerec.training.init import TrainSpec, init_embedder, with_pretext_stages
 from placerec.training.tasks import LABELLED
 from placerec.training.tasks.embed import LOSSES as EMBED_LOSSES
 from placerec.training.tasks.labelled import LabelledData, LabelledTask, split_rows
@@ -145,6 +145,7 @@ def train(
     warning) instead of failing inside a DataLoader worker hours later.
     """
     _check_spec(spec, workers)
+    spec = with_pretext_stages(spec)  # a pretext given without --init-stages: its stem (issue #43)
     out = check_run_name(out)
     last = out.with_suffix(".last.pt")
     manifest = read_manifest(manifest_path, require=LABELLED[spec.task].required_columns, skip_bad=skip_bad)
