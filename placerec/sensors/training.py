@@ -175,11 +175,6 @@ class SensorTask(Task):
             near = torch.cdist(self._embed(self.va[seen]), self._embed(self.tr)).argmin(1).numpy()
             return {"recall1": float(np.mean(self.targets.values[self.tr][near] == y[seen]))}
         inputs, present = _tensors(self.data, self.spec.sensors, self.va)
-        turns = int(self.targets.head.get("yaw_turns", 1)) if self.spec.task == "classify" else 1
-        if turns > 1:  # scored as it will answer: over the quarter turns of its LiDAR sweep
-            with torch.no_grad():
-                lp = yaw_log_prob(yaw_logits(self.body, inputs, present, turns, self.spec.lidar_encoder), 1.0)
-            return {"acc": float((lp.argmax(1) == torch.from_numpy(self.targets.values[self.va])).float().mean())}
         _, m = self._loss(self.body(inputs, present), self.va)
         m.pop("n")
         return m
@@ -248,8 +243,6 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
     if spec.task != "regress":  # validation rows of places no training row has cannot be scored
         va = va[targets.values[va] >= 0]
     shapes = {s: tuple(int(d) for d in data.values[s].shape[1:]) for s in spec.sensors}
-    if spec.task == "classify":  # what its answers, validation and temperature search over (older models: 1)
-        targets.head["yaw_turns"] = yaw_turns(spec, shapes)
     n_out = _n_out(spec, targets.head)
     torch.manual_seed(optim.seed)
     net = FusionNet(spec.sensors, shapes, n_out, spec.lidar_encoder, spec.dim, spec.drop)
@@ -286,44 +279,6 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
 
 
 TEMPERATURES = np.geomspace(0.25, 8.0, 41)
-LIDAR_YAWS = 4  # quarter turns a LiDAR classifier's answer is searched over (issue #44)
-
-
-def yaw_turns(spec: SensorSpec, shapes: dict[str, tuple[int, ...]]) -> int:
-    """Quarter turns a LiDAR classifier's answer is searched over (recorded in its head at training as
-    ``yaw_turns``; a model trained before has none and is answered at one heading, as its temperature was
-    fitted): a robot turned by a quarter turn sees the same sweep turned (a range image rolled by a quarter
-    of its bins: exact where the bins divide by 32, such as 128 or 256, close otherwise, e.g. the default
-    360, the encoder padding circularly in azimuth; points rotated about z: exact), and the references of a
-    mapping run often face one way. 1 (no search) for a model without LiDAR, or not a classifier."""
-    return LIDAR_YAWS if "lidar" in shapes and spec.task == "classify" else 1
-
-
-def turn_lidar(x: torch.Tensor, k: int, encoder: str) -> torch.Tensor:
-    """LiDAR inputs turned by ``k`` quarter turns: range images ``[B, 2, C, bins]`` rolled in azimuth, points
-    ``[B, P, 4]`` (x, y, z, intensity) rotated about z."""
-    if k % 4 == 0:
-        return x
-    if encoder == "range":
-        return torch.roll(x, int(round(k * x.shape[-1] / 4)), -1)
-    c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][k % 4]
-    out = x.clone()
-    out[..., 0], out[..., 1] = c * x[..., 0] - s * x[..., 1], s * x[..., 0] + c * x[..., 1]
-    return out
-
-
-def yaw_logits(net: torch.nn.Module, inputs: dict[str, torch.Tensor], present: torch.Tensor, turns: int,
-               encoder: str = "range") -> torch.Tensor:
-    """``[K, B, C]``: the logits with the LiDAR input turned by each of ``turns`` quarter turns (other sensors
-    as they are; a row without LiDAR gives the same logits at every turn)."""
-    return torch.stack([net({**inputs, "lidar": turn_lidar(inputs["lidar"], k, encoder)} if k else inputs, present)
-                        for k in range(turns)])
-
-
-def yaw_log_prob(logits: torch.Tensor, temperature: float) -> torch.Tensor:
-    """``[B, C]`` log posterior with the heading unknown: the mean over the K turns of softmax(logits / T)
-    (a uniform prior over the quarter turns); for one, log_softmax(logits / T)."""
-    return torch.logsumexp(F.log_softmax(logits / temperature, -1), 0) - float(np.log(len(logits)))
 
 
 def calibrate(path: Path, data: SensorData, y: np.ndarray, va: np.ndarray) -> float:
@@ -336,15 +291,14 @@ def calibrate(path: Path, data: SensorData, y: np.ndarray, va: np.ndarray) -> fl
     model = SensorModel(path, ck)
     with torch.inference_mode():
         inputs, present = _tensors(data, model.spec.sensors, va)
-        logits = yaw_logits(model.net, inputs, present, int(model.head.get("yaw_turns", 1)),
-                            model.spec.lidar_encoder).double()
+        logits = model.net(inputs, present).double()
     target = torch.from_numpy(y[va])
-    nll = [float(F.nll_loss(yaw_log_prob(logits, t), target)) for t in TEMPERATURES]  # as predict scores
+    nll = [float(F.cross_entropy(logits / t, target)) for t in TEMPERATURES]
     best = float(TEMPERATURES[int(np.argmin(nll))])
     ck["head"]["temperature"] = best
     save_torch(path, ck)
     log.info("%s: temperature %.2f (validation NLL %.3f at T = 1, %.3f calibrated)", path.name, best,
-             float(F.nll_loss(yaw_log_prob(logits, 1.0), target)), min(nll))
+             float(F.cross_entropy(logits, target)), min(nll))
     return best
 
 
@@ -485,7 +439,6 @@ class SensorModel:
         n = len(data)
         outs = []
         present_all = np.zeros((n, len(self.spec.sensors)), bool)
-        turns = int(self.head.get("yaw_turns", 1)) if "lidar" in use else 1  # set at training (older: 1)
         with torch.inference_mode():
             for i in range(0, n, 256):
                 idx = np.arange(i, min(n, i + 256))
@@ -493,19 +446,19 @@ class SensorModel:
                 keep = torch.tensor([s in use for s in self.spec.sensors])
                 present = present & keep[None, :]
                 present_all[idx] = present.numpy()
-                outs.append(yaw_logits(self.net, inputs, present, turns, self.spec.lidar_encoder))
-        out = torch.cat(outs, 1)  # [K, N, C]: one per LiDAR quarter turn (K = 1 without LiDAR)
+                outs.append(self.net(inputs, present))
+        out = torch.cat(outs)
         used = np.array(["+".join(s for s, p in zip(self.spec.sensors, row) if p) for row in present_all], object)
         if self.spec.task == "embed":
-            return {"embedding": F.normalize(out[0].float(), dim=1).numpy(), "used": used}
-        if self.spec.task == "classify":  # temperature calibrated at training (:func:`calibrate`)
-            log_prob = yaw_log_prob(out, float(self.head.get("temperature", 1.0)))
-            conf, k = log_prob.exp().max(1)
+            return {"embedding": F.normalize(out.float(), dim=1).numpy(), "used": used}
+        if self.spec.task == "classify":
+            out = out / float(self.head.get("temperature", 1.0))  # calibrated at training (:func:`calibrate`)
+            prob = out.softmax(1)
+            conf, k = prob.max(1)
             classes = np.array(self.head["classes"], object)
             cxy = np.array(self.head["class_xy"], np.float64)
             return {"label": classes[k.numpy()], "confidence": conf.numpy(), "x": cxy[k.numpy(), 0],
-                    "y": cxy[k.numpy(), 1], "used": used, "log_prob": log_prob.numpy()}
-        out = out[0]
+                    "y": cxy[k.numpy(), 1], "used": used, "log_prob": out.log_softmax(1).numpy()}
         xy = out.numpy() * np.array(self.head["scale"]) + np.array(self.head["mean"])
         return {"x": xy[:, 0], "y": xy[:, 1], "used": used}
 
