@@ -130,6 +130,15 @@ def _f(v: float | None) -> str:
     return "" if v is None or v != v else f"{v:.3f}"
 
 
+def _check_evaluate_modes(engine: str, compare: str | None, track: bool, tune: Path | None) -> None:
+    """Refuse option mixes evaluate cannot run, before anything loads."""
+    if engine != "local" and (compare is not None or track):
+        raise OptionError(f"--engine {engine} embeds the queries of a plain evaluate; --compare and --track run "
+                          "locally (drop --engine)")
+    if tune is not None and compare is None:
+        raise OptionError("--tune chooses among --compare's variants; add --compare KEY=V1,V2 or drop --tune")
+
+
 @app.command("evaluate")
 @user_errors
 def evaluate(
@@ -181,11 +190,7 @@ def evaluate(
     setup(quiet)
     from placerec.evaluation.evaluate import format_summary
 
-    if engine != "local" and (compare is not None or track):
-        raise OptionError(f"--engine {engine} embeds the queries of a plain evaluate; --compare and --track run "
-                          "locally (drop --engine)")
-    if tune is not None and compare is None:
-        raise OptionError("--tune chooses among --compare's variants; add --compare KEY=V1,V2 or drop --tune")
+    _check_evaluate_modes(engine, compare, track, tune)
     if compare is not None:
         from placerec.evaluation.compare import compare as run_compare
         from placerec.evaluation.compare import format_compare

@@ -152,7 +152,7 @@ def test_tune_chooses_on_other_queries_and_only_scores_these(tiny_wh: Path, tmp_
         by_hand = evaluate_index(tmp_path / "idx", man, split=split, latency_samples=0)["recall"]["1"]
         assert built[key]["1"] == pytest.approx(by_hand)
     assert "chosen on the tuning queries" in format_compare(got) and "tuning recall@1" in format_compare(got)
-    plain = compare(tmp_path / "idx", man, "pooling=avg", split="test")
+    plain = [{k: v for k, v in r.items() if not k.startswith("tune")} for r in got]  # as compare gives without
     assert "chosen and scored on the same queries" in format_compare(plain)
     with pytest.raises(OptionError, match="among the queries scored"):  # tuning on the scored queries
         compare(tmp_path / "idx", man, "pooling=avg", split="tune", tune=man)

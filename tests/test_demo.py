@@ -27,7 +27,7 @@ def test_demo_sizes_come_from_the_presets_table():
     assert (full.input_size, full.train_epochs, full.step) == (PRESETS["full"].input_size, 100, 20)
     text = summary_markdown({"config": DemoConfig().__dict__, "timings_s": {"train": 1.0, "train_imagenet": 2.0},
                              "results": []})
-    assert "absolute labels" in text and "first 3 backbone stages" in text and "from ImageNet: 2 s" in text
+    assert "absolute labels" in text and "from its stem and from ImageNet" in text and "from ImageNet: 2 s" in text
     assert "robot poses the references never had" in text
     assert "Tracking" not in text  # no tracking row without a tracking result
     trk = {"method": "m", "report": "track_report", "frames": 10, "kidnaps": [{"frames_to_recover": 3}],

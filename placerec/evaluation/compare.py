@@ -107,10 +107,9 @@ def _query_rows(path: str | Path, skip_bad: bool = False) -> Any:
 def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | None = None,
             options: Any = None, k: int = 5, positives: str | None = None,
             tune: str | Path | None = None) -> list[dict[str, Any]]:
-    """Evaluate the index as built and every variant of ``spec`` (:func:`parse_compare`) on
-    ``queries``; rows with ``variant``, the settings, ``recall`` and ``accuracy``, best first: by recall@1
-    on ``queries``, or with ``tune`` on the tuning queries (:func:`tuning_queries`; ``tune_recall`` and
-    ``tune_accuracy`` in each row)."""
+    """Evaluate the index as built and every variant of ``spec`` (:func:`parse_compare`) on ``queries``; rows
+    with ``variant``, the settings, ``recall`` and ``accuracy``, best first: by recall@1 on ``queries``, or on
+    ``tune``'s tuning queries (:func:`tuning_queries`; ``tune_recall``, ``tune_accuracy`` in each row)."""
     from dataclasses import replace
 
     from placerec.data.omni import CameraGeometry
@@ -139,13 +138,9 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
 
     def run(idx: Path, variant: str, settings: dict[str, str]) -> None:
         rep = evaluate_index(idx, queries, positives=positives, k=k, split=split, options=quiet, latency_samples=2)
-        row = {"variant": variant, **settings, "recall": rep["recall"], "accuracy": rep["accuracy"]}
-        if tune is not None:
-            t = evaluate_index(idx, tune, positives=positives, k=k, split=tune_split, options=quiet,
-                               latency_samples=0)
-            row.update(tune_recall=t["recall"], tune_accuracy=t["accuracy"], tune=str(tune))
+        rows.append({"variant": variant, **settings, "recall": rep["recall"], "accuracy": rep["accuracy"],
+                     **_tuning_scores(idx, tune, tune_split, positives, k, quiet)})
         release_sessions()  # the next variant is another model: its session need not sit beside this one's
-        rows.append(row)
 
     run(Path(index_dir), "as built", base)
     with tempfile.TemporaryDirectory(prefix="placerec-compare-") as tmp:
@@ -176,6 +171,17 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
         r["label"] = meta.get("label", "cell")
         r["index"] = str(index_dir)
     return rows
+
+
+def _tuning_scores(idx: Path, tune: str | Path | None, tune_split: str | None, positives: str | None, k: int,
+                   options: Any) -> dict[str, Any]:
+    """``tune_recall``, ``tune_accuracy`` and ``tune`` of an index on the tuning queries (none without them)."""
+    if tune is None:
+        return {}
+    from placerec.evaluation.evaluate import evaluate_index
+
+    t = evaluate_index(idx, tune, positives=positives, k=k, split=tune_split, options=options, latency_samples=0)
+    return {"tune_recall": t["recall"], "tune_accuracy": t["accuracy"], "tune": str(tune)}
 
 
 def _variants(choices: dict[str, list[str]], base: dict[str, str], recorded: Any
