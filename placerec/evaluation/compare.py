@@ -127,8 +127,7 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
     meta = index.meta
     rec = meta["model"]
     base = {"model": rec["spec"], "pooling": rec["config"].get("pooling", "gem"),
-            "descriptor": descriptor_text(rec["config"]),
-            "photometric": rec["config"].get("photometric", "model"),
+            "descriptor": descriptor_text(rec["config"]), "photometric": rec["config"].get("photometric", "model"),
             "size": str(rec["config"].get("input_size") or ""), "geometry": meta["geometry"].get("model", "circle")}
     weights = rec["config"].get("init")
     rows = []
