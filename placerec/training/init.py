@@ -86,8 +86,10 @@ def with_pretext_stages(spec: TrainSpec) -> TrainSpec:
     ResNet18's stem alone, the only transfer depth that beat a random init on robot revisits (2 seeds of 3;
     +4.4 points of cell accuracy, on all 3) where the stem to layer2 lost on every seed and the whole backbone
     lost already frozen (docs/RESULTS.md §0, the ablation). ``--init-stages 5`` takes it whole."""
-    if (spec.init_stages is not None or spec.model not in PRETEXT_STAGES or spec.init in ("random", "imagenet")
-            or not _is_placerec_checkpoint(spec.init) or read_checkpoint(spec.init).get("task") != "pretext"):
+    if spec.init_stages is not None or spec.model not in PRETEXT_STAGES or spec.init in ("random", "imagenet"):
+        return spec
+    ck = _placerec_checkpoint(spec.init)
+    if ck is None or ck.get("task") != "pretext":
         return spec
     k = PRETEXT_STAGES[spec.model]
     log.info("--init %s: a pretext; taking its first %d backbone stage(s) (--init-stages %d, the default for a "
@@ -96,6 +98,11 @@ def with_pretext_stages(spec: TrainSpec) -> TrainSpec:
 
 
 def _is_placerec_checkpoint(path: str) -> bool:
+    return _placerec_checkpoint(path) is not None
+
+
+def _placerec_checkpoint(path: str) -> dict | None:
+    """The file ``path`` loaded, where it is a placerec checkpoint; None for a plain weights file."""
     from placerec.core.io import load_torch
 
     p = Path(path)
@@ -108,4 +115,4 @@ def _is_placerec_checkpoint(path: str) -> bool:
                          "model.state_dict())) or a placerec checkpoint")
     except PlacerecError as e:
         raise PlacerecError(f"--init {e}") from None
-    return isinstance(obj, dict) and obj.get("format") == "placerec.checkpoint"
+    return obj if isinstance(obj, dict) and obj.get("format") == "placerec.checkpoint" else None
