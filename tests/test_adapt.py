@@ -38,6 +38,19 @@ def drives_wh(tmp_path_factory: pytest.TempPathFactory) -> Path:
                           adapt_drives=3, sequence_frames=80)
 
 
+def _two_drives(drives_wh: Path, tmp_path: Path) -> Path:
+    """Two of the fixture's three drives (paths made absolute): for the tests of resuming and refusing, where
+    what the model learns is not asserted."""
+    rows = list(csv.DictReader((drives_wh / "drives" / "manifest.csv").open()))
+    kept = [r for r in rows if r["sequence"] in sorted({q["sequence"] for q in rows})[:2]]
+    out = tmp_path / "two.csv"
+    with out.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows({**r, "path": str(drives_wh / "drives" / r["path"])} for r in kept)
+    return out
+
+
 def test_the_drives_manifest_holds_no_positions(drives_wh: Path) -> None:
     cols = (drives_wh / "drives" / "manifest.csv").read_text().splitlines()[0].split(",")
     assert cols == ["path", "sequence", "timestamp", "x_odom", "y_odom", "heading_odom"]
@@ -202,7 +215,7 @@ def test_adapt_cli_refuses_other_settings_on_resume_and_names_the_file(drives_wh
                                                                        capsys: pytest.CaptureFixture[str]) -> None:
     from placerec.cli.main import main
 
-    args = ["adapt", str(drives_wh / "drives" / "manifest.csv"), "--out", str(tmp_path / "a.pt"), "--epochs", "1",
+    args = ["adapt", str(_two_drives(drives_wh, tmp_path)), "--out", str(tmp_path / "a.pt"), "--epochs", "1",
             "--groups", "4", "--per-group", "2", "--workers", "0", "--quiet"]
     with pytest.raises(SystemExit) as e:
         main(args)
@@ -303,7 +316,7 @@ def test_fine_tuning_then_whitening_resumes_and_keeps_what_was_learnt(drives_wh:
                                                                       caplog: pytest.LogCaptureFixture) -> None:
     """The whitening is fitted on the fine-tuned backbone's pooled descriptor (not on a learnt
     projection, nor on the whitening an earlier run wrote into the same file), with GeM's learnt p."""
-    frames = drives_wh / "drives" / "manifest.csv"
+    frames = _two_drives(drives_wh, tmp_path)
     spec = AdaptSpec(size=64, groups=4, per_group=2, fine_tune=True, whiten=32, proj_dim=16)
     optim = OptimConfig(epochs=1, lr=1e-3, batch=8, optimizer="adam")
     out = adapt(frames, tmp_path / "ft.pt", spec, optim, workers=0)

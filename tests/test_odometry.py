@@ -173,6 +173,21 @@ def test_icp_on_rendered_sweeps_follows_the_drive(drives):
     assert r["trans_err_mean_m"] < 0.5 * r["mean_step_m"] and r["heading_err_mean_deg"] < 3.0
 
 
+def _first_frames(drives, tmp_path, n=24):
+    """The first ``n`` frames of every drive of the fixture: for the tests of what a run writes and refuses, where
+    the model's accuracy is not asserted (a tenth of the sweeps to read and pair)."""
+    from placerec.data.manifest import write_manifest
+
+    man = read_manifest(drives, images=False)
+    rows, seen = [], {}
+    for r, f in zip(man.rows, man.files):
+        seen[r["sequence"]] = seen.get(r["sequence"], 0) + 1
+        if seen[r["sequence"]] <= n:
+            rows.append({**r, "path": str(f), "lidar": str((drives.parent / r["lidar"]).resolve())})
+    write_manifest(tmp_path / "first.csv", rows, man.columns)
+    return tmp_path / "first.csv"
+
+
 def _hold_out_last_drive(drives, tmp_path):
     from placerec.data.manifest import write_manifest
 
@@ -291,6 +306,7 @@ def test_odometry_run_never_replaces_a_file_it_was_not_asked_to(drives, tmp_path
 
     from placerec.cli.main import app
 
+    drives = _first_frames(drives, tmp_path)
     note = tmp_path / "note.txt"
     note.write_text("hi")
     r = CliRunner().invoke(app, ["odometry", "run", str(drives), "--out", str(note), "-q"])
@@ -395,6 +411,7 @@ def test_calibration_is_the_least_squares_factor_and_is_applied(drives, tmp_path
     from placerec.odometry.lidar import predict
 
     out = tmp_path / "cal.pt"
+    drives = _first_frames(drives, tmp_path, 40)
     train_odometry(drives, out, OdometrySpec(conv=(8, 8, 16, 16), fc=(32,), calibrate=True),
                    OptimConfig(epochs=2, lr=1e-3, batch=16, optimizer="adam"))
     fac = torch.load(out, weights_only=True)["calibration"]
@@ -442,6 +459,7 @@ def test_runner_is_chosen_by_measurement_and_never_changes_the_motions(drives, t
     from placerec.odometry.lidar import azimuth_shifts, fastest, pair_batch, predict
 
     out = tmp_path / "run.pt"
+    drives = _first_frames(drives, tmp_path)
     train_odometry(drives, out, OdometrySpec(conv=(8, 8, 16, 16), fc=(32,), align=True),
                    OptimConfig(epochs=1, lr=1e-3, batch=16, optimizer="adam"))
     sw = read_sweeps(drives)
@@ -517,6 +535,7 @@ def test_odometry_train_keeps_an_earlier_model_and_refuses_a_mismatched_resume(d
     run = CliRunner().invoke
     small = ["--conv", "4,4,8,8", "--fc", "8", "--epochs", "1", "-q"]
     out = tmp_path / "odo.pt"
+    drives = _first_frames(drives, tmp_path)
     assert run(app, ["odometry", "train", str(drives), "--out", str(out), *small]).exit_code == 0
     before = out.read_bytes()
     r = run(app, ["odometry", "train", str(drives), "--out", str(out), *small])
@@ -671,9 +690,8 @@ def test_train_out_never_replaces_a_file_beside_it_and_icp_refuses_an_empty_swee
 
     run = CliRunner().invoke
     small = ["--conv", "4,4,8,8", "--fc", "8", "--epochs", "1", "-q"]
-    man = read_manifest(drives, images=False)
-    rows = [{**r, "path": str(f), "lidar": str((drives.parent / r["lidar"]).resolve())}
-            for r, f in zip(man.rows, man.files)]
+    man = read_manifest(_first_frames(drives, tmp_path), images=False)
+    rows = [{**r, "path": str(f)} for r, f in zip(man.rows, man.files)]
     data = tmp_path / "d.log.csv"
     write_manifest(data, rows, man.columns)
     photo = tmp_path / "vic.png"

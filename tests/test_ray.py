@@ -39,9 +39,10 @@ STORE = 80 * 1024 * 1024  # object store per node: Ray's minimum is about 75 MB
 def cluster():
     from ray.cluster_utils import Cluster
 
+    quiet = {"include_log_monitor": False}  # nothing reads the workers' logs (log_to_driver=False): one process less
     c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "object_store_memory": STORE,
-                                                      "include_dashboard": False})
-    c.add_node(num_cpus=1, object_store_memory=STORE)
+                                                      "include_dashboard": False, "no_monitor": True, **quiet})
+    c.add_node(num_cpus=1, object_store_memory=STORE, **quiet)
     ray.init(address=c.address, log_to_driver=False, logging_level=logging.ERROR)
     yield c
     ray.shutdown()
@@ -156,10 +157,11 @@ def test_sharded_build_equals_one_index_and_its_shards_serve_the_same(cluster, t
         assert np.allclose([n["distance"] for n in a["neighbors"]], [n["distance"] for n in b["neighbors"]],
                            atol=1e-4)
 
-    # evaluate --engine ray: the queries embedded at the index's 4 yaw views in the actors (bugs: views turned or
-    # preprocessed otherwise there, rows put back out of order): per query the same answer, heading and confidence
+    # evaluate --engine ray: the queries embedded at the index's 4 yaw views in an actor (bugs: views turned or
+    # preprocessed otherwise there, a query's views split from it): per query the same answer, heading and
+    # confidence (one actor: rows finishing out of order are the resumed embedding's test above)
     reports = []
-    for extra in ([], ["--engine", "ray", "--workers", "2"]):
+    for extra in ([], ["--engine", "ray", "--workers", "1"]):
         r = runner.invoke(app, ["evaluate", str(tmp_path / "one"), str(man), "--split", "test", "--backend", "torch",
                                 "--no-cache", "--latency-samples", "0", "--out", str(tmp_path / f"rep{len(reports)}"),
                                 "-q", *extra])

@@ -107,8 +107,10 @@ def test_yaw_changes_the_answer_less_than_moving_far(classifier, train_wh, capsy
                                       ("embed", {"embed_loss": "triplet"})])
 def test_other_tasks_learn(train_wh, tmp_path, task, kw):
     out = tmp_path / "m.pt"
+    # the triplet run asserts only its training loss: 2 epochs show it (the other two need 5 to pass their bounds)
+    epochs = 2 if kw.get("embed_loss") == "triplet" else 5
     train(train_wh / "manifest.csv", out, TrainSpec(task=task, label=LABEL, **FAST, **kw),
-          OptimConfig(epochs=5, batch=8), None, workers=0)
+          OptimConfig(epochs=epochs, batch=8), None, workers=0)
     log = _log(out)
     assert float(log[-1]["train_loss"]) < float(log[0]["train_loss"])
     if task == "regress":  # held out: guessing the aisle's middle is about 0.95 m off; measured 0.58 m

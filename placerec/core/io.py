@@ -140,17 +140,10 @@ def _torch_load(path: str | Path | Any, mmap: bool = False) -> Any:
         return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
 
 
-def torch_format(path: Path) -> str | None:
-    """The ``format`` field of a placerec torch file at ``path``, None for anything else (read
-    memory-mapped, tensors not loaded; the unpickler still walks every entry: 0.12-0.2 s for a 65 MB
-    training state warm, 1.7 s cold, measured on the 2-core EPYC)."""
-    obj = torch_dict(path)
-    fmt = obj.get("format") if obj is not None else None
-    return fmt if isinstance(fmt, str) else None
-
-
 def torch_dict(path: Path) -> dict[str, Any] | None:
-    """The dict a torch file at ``path`` holds (memory-mapped), None for anything else."""
+    """The dict a torch file at ``path`` holds (memory-mapped, tensors not loaded; the unpickler still walks
+    every entry: 0.12-0.2 s for a 65 MB training state warm, 1.7 s cold, measured on the 2-core EPYC), None for
+    anything else."""
     import zipfile
 
     try:

@@ -24,9 +24,10 @@ import json
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from placerec.core.errors import OptionError
-from placerec.core.io import FIGURE_TAG, torch_dict, torch_format
+from placerec.core.io import FIGURE_TAG, torch_dict
 
 
 @dataclass(frozen=True)
@@ -140,10 +141,11 @@ def checkpoint(*formats: str, noun: str = "checkpoint", run: str = "") -> Kind:
     (``train``, ``adapt``, ``pretrain``) an image model that command wrote (:func:`image_run`)."""
 
     def own(path: Path) -> str | None:
-        fmt = torch_format(path)
+        obj = torch_dict(path) or {}  # read once: the unpickler walks a whole training state (0.1-0.2 s)
+        fmt = obj.get("format") if isinstance(obj.get("format"), str) else None
         if fmt not in formats:
             return f"a placerec file of another kind ({fmt})" if fmt else "not a placerec checkpoint"
-        made_by = image_run(path) if run else run
+        made_by = image_run(obj) if run else run
         if made_by != run:
             return f"is a model placerec {made_by} wrote, not placerec {run}"
         return None
@@ -151,10 +153,10 @@ def checkpoint(*formats: str, noun: str = "checkpoint", run: str = "") -> Kind:
     return Kind(noun, False, own)
 
 
-def image_run(path: Path) -> str:
-    """Which command wrote an image model checkpoint: ``pretrain`` (the pretext), ``adapt`` (an adapted
-    embedder) or ``train``."""
-    obj = torch_dict(path) or {}
+def image_run(checkpoint: Path | dict[str, Any]) -> str:
+    """Which command wrote an image model checkpoint (a path, or the dict read from it): ``pretrain`` (the
+    pretext), ``adapt`` (an adapted embedder) or ``train``."""
+    obj = checkpoint if isinstance(checkpoint, dict) else torch_dict(checkpoint) or {}
     head = obj.get("head")
     if obj.get("task") == "pretext":
         return "pretrain"
