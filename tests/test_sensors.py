@@ -577,3 +577,41 @@ def test_late_fusion_is_not_outvoted_by_an_overconfident_useless_sensor(tmp_path
     c = evaluate_sensors(out, man, split="test", latency_samples=0)["cases"]
     assert c["uwb only"]["accuracy"] > 0.5 and c["mmwave only"]["accuracy"] < 0.3
     assert c["all"]["accuracy"] >= c["uwb only"]["accuracy"] - 1 / 12
+
+
+def test_lidar_scans_match_over_circular_shifts_exactly_and_survive_a_turn():
+    """shift_distances is the brute-force minimum over every np.roll of the reference (bugs: the conjugate on
+    the wrong side reverses the shift, a norm term left out); the scan descriptor is the same at every shift;
+    and on rendered sweeps of the aisle, a robot turned by 90 degrees is matched to its place with the heading
+    recovered, where the same range images compared as they are are not."""
+    from placerec.sensors.scan import scan_descriptor, shift_distances
+
+    rng = np.random.default_rng(0)
+    refs = rng.uniform(0, 20, (5, 4, 36)).astype(np.float32)
+    refs[:, :, :3] = 0  # no returns
+    q = np.roll(refs[2], 7, axis=1) + rng.normal(0, 0.05, (4, 36)).astype(np.float32)
+    d, s = shift_distances(q, refs)
+    lq, lr = np.log1p(np.maximum(q, 0)), np.log1p(refs)
+    brute = np.array([[((lq - np.roll(r, k, axis=1)) ** 2).sum() for k in range(36)] for r in lr])
+    assert np.allclose(d, brute.min(1), rtol=1e-4, atol=1e-3) and (s == brute.argmin(1)).all() and s[2] == 7
+    desc = scan_descriptor(np.stack([refs[2], np.roll(refs[2], 11, axis=1), refs[3]]))
+    assert np.allclose(desc[0], desc[1], atol=1e-3) and not np.allclose(desc[0], desc[2], atol=1.0)
+
+    scene = WarehouseScene(CFG)
+    boxes, refl = ss.solid_boxes(CFG, 0)
+    room = (*scene.x_range, *scene.y_range, 0.0, CFG.ceiling_height)
+    x, ys = np.mean(scene.x_range), np.linspace(scene.y_range[0] + 0.5, scene.y_range[1] - 0.5, 10)
+    sweep = np.random.default_rng(1)
+    ref = np.stack([ss.lidar_sweep(CFG, boxes, refl, room, x, y, 0.0, sweep)["range"] for y in ys])
+    turned = np.stack([ss.lidar_sweep(CFG, boxes, refl, room, x + 0.05, y + 0.05, 90.0, sweep)["range"] for y in ys])
+    exact, heading, desc_hit, plain = 0, [], 0, 0
+    dr, dq = scan_descriptor(ref), scan_descriptor(turned)
+    for i in range(len(ys)):
+        d, s = shift_distances(turned[i], ref)
+        exact += int(d.argmin() == i)
+        heading.append((-s[i] * 360 / CFG.lidar_bins) % 360)
+        desc_hit += int(((dq[i] - dr) ** 2).sum(1).argmin() == i)
+        plain += int(((np.log1p(turned[i]) - np.log1p(ref)) ** 2).sum((1, 2)).argmin() == i)
+    # measured: exact 9/10, descriptor 10/10, as they are 0/10; the heading 88-92 deg (4 deg bins)
+    assert exact >= 8 and desc_hit >= 8 and plain <= 3, (exact, desc_hit, plain)
+    assert np.abs(np.array(heading) - 90).max() <= 8, heading

@@ -1,7 +1,8 @@
 """Layer 9, the other sensors: UWB ranges, 60 GHz RSSI and LiDAR, alone or fused with the camera.
 Reading them (:mod:`~placerec.sensors.data`), training their models (:mod:`~placerec.sensors.training`)
 and answering through the same :class:`~placerec.inference.localizer.Localizer` interface as images
-(:mod:`~placerec.sensors.query`).
+(:mod:`~placerec.sensors.query`); LiDAR range images matched over every azimuth shift, a turn-proof match
+that learns nothing (:mod:`~placerec.sensors.scan`).
 
 May import: the layers below it (core ... tracking).
 """
