@@ -50,6 +50,8 @@ def main() -> None:
     ap.add_argument("--reuse", action="store_true", help="keep single-sensor models already trained in --data's folder")
     ap.add_argument("--embed", action="store_true", help="the retrieval embeddings and their indexes instead")
     ap.add_argument("--name", default=None, help="results file name (default sensors, or sensors_embed)")
+    ap.add_argument("--lidar-scan", action="store_true", help="only the single-sensor models (with --reuse: those "
+                    "already trained), the LiDAR scan matcher and the late fusions with either LiDAR")
     args = ap.parse_args()
     t0 = time.time()
     data = args.data or Path(tempfile.mkdtemp(prefix="placerec-sensors-")) / "wh"
@@ -68,26 +70,30 @@ def main() -> None:
             ("camera+uwb+mmwave, late fusion", three, "range", "combine"),
             ("camera+uwb+mmwave+lidar, early fusion with sensor dropout", four, "range", "early"),
             ("camera+uwb+mmwave+lidar, late fusion", four, "range", "combine")]
+    if args.lidar_scan:  # the LiDAR matched over azimuth shifts (placerec.sensors.scan), alone and fused
+        runs = [r for r in runs if r[3] != "early"]
+        runs.insert(4, ("lidar (scan: matched over every azimuth shift, nothing learnt)", ("lidar",), "scan", "late"))
+        runs.append(("camera+uwb+mmwave+lidar (scan), late fusion", four, "scan", "combine"))
     res: dict = {"machine": machine(), "command": "python benchmarks/sensors.py " + " ".join(sys.argv[1:]),
                  "render_s": render_s, "rows": []}
     lines = ["| model | held-out cell accuracy | median error m | within 0.5 m | published (438 cells) | train s |",
              "|---|---|---|---|---|---|"]
     missing_lines = ["| fusion | case | accuracy | median error m |", "|---|---|---|---|"]
-    single: dict[str, Path] = {}
+    single: dict[tuple[str, str], Path] = {}  # (sensor, LiDAR encoder) -> its model
     for name, sensors, enc, fusion in runs:
         out = data.parent / (name.replace(",", "").replace(" ", "_").replace("(", "").replace(")", "")
                              .replace("+", "_") + ".pt")
         t = time.time()
         reused = fusion == "combine" or (args.reuse and len(sensors) == 1 and out.is_file())
         if fusion == "combine":  # late fusion: the single-sensor models above, combined
-            combine_late({s: single[s] for s in sensors}, out)
+            combine_late({s: single[(s, enc if s == "lidar" else "range")] for s in sensors}, out)
         elif not (args.reuse and len(sensors) == 1 and out.is_file()):
             for f in data.parent.glob(out.stem + ".*"):
                 f.unlink()
             train_sensors(man, out, SensorSpec(sensors=sensors, lidar_encoder=enc, fusion=fusion),
                           OptimConfig(epochs=args.epochs, lr=1e-3, batch=64, optimizer="adam"), overwrite=True)
-        if len(sensors) == 1 and (sensors[0] != "lidar" or enc == "range"):
-            single[sensors[0]] = out
+        if len(sensors) == 1:
+            single[(sensors[0], enc)] = out
         train_s = time.time() - t
         rep = evaluate_sensors(out, man, split="test")
         c = rep["cases"]["all"]

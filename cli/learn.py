@@ -83,8 +83,10 @@ def train_cmd(
              "--epochs (default 30), --batch (64), --lr (Adam, default 0.001 here), --label, --val-fraction, "
              "--seed, --resume; --task embed also --embed-loss and --proj-dim (default 128), for an index of "
              "sensor embeddings (placerec index build ROWS.csv --model OUT).")] = None,
-    lidar_encoder: Annotated[str, typer.Option(help="--sensors lidar: range (2-D CNN on the range image) or "
-                                               "points (PointNet).")] = "range",
+    lidar_encoder: Annotated[str, typer.Option(help="--sensors lidar: range (2-D CNN on the range image), "
+                                               "points (PointNet) or scan (no network: each sweep matched to the "
+                                               "training sweeps over every azimuth shift, so a turn does not "
+                                               "fool it; --task classify).")] = "range",
     lidar_points: Annotated[int, typer.Option(
         hidden=True, help="--lidar-encoder points: points sampled per sweep (the "
                           "published PointNet++ saw a whole VLP-16 sweep, ~29k).")] = 512,
@@ -127,10 +129,13 @@ def train_cmd(
         train_sensors(manifest, out, spec_s, optim_s, resume=resume, skip_bad=skip_bad, overwrite=overwrite)
         if len(spec_s.sensors) > 1 and spec_s.fusion == "late":
             typer.echo(f"{out}: late fusion of {', '.join(str(out.with_suffix(f'.{x}.pt')) for x in spec_s.sensors)} "
-                       "(each with its own log and plot)")
+                       "(each trained one with its own log and plot)")
         else:
-            typer.echo(f"{out}: best {task.value} model of {'+'.join(spec_s.sensors)}; log "
-                       f"{out.with_suffix('.log.csv')}, plot {out.with_suffix('.png')}")
+            sides = [f"{k} {f}" for k, f in (("log", out.with_suffix(".log.csv")), ("plot", out.with_suffix(".png")))
+                     if f.exists()]
+            typer.echo(f"{out}: best {task.value} model of {'+'.join(spec_s.sensors)}"
+                       + (f"; {', '.join(sides)}" if sides else " (its sweeps matched to the training sweeps over "
+                                                             "every azimuth shift: nothing trained, no log)"))
         return
     from placerec.data.augment import AugmentConfig
     from placerec.training.init import TrainSpec

@@ -615,3 +615,25 @@ def test_lidar_scans_match_over_circular_shifts_exactly_and_survive_a_turn():
     # measured: exact 9/10, descriptor 10/10, as they are 0/10; the heading 88-92 deg (4 deg bins)
     assert exact >= 8 and desc_hit >= 8 and plain <= 3, (exact, desc_hit, plain)
     assert np.abs(np.array(heading) - 90).max() <= 8, heading
+
+
+def test_the_scan_lidar_model_matches_held_out_sweeps_and_says_nothing_without_one(sens_wh, tmp_path):
+    """train --sensors lidar --lidar-encoder scan: no network, the training sweeps as references (bugs: their
+    places misaligned with them, the log range stored otherwise than the queries are read, a calibrated scale of
+    0); its answers on the other day's sweeps (half facing back) beat the range-image CNN's (16.7% measured on
+    this fixture), and a row without a sweep gets the uniform posterior, not a confident place."""
+    man = sens_wh / "manifest.csv"
+    out = train_sensors(man, tmp_path / "scan.pt", SensorSpec(sensors=("lidar",), lidar_encoder="scan"))
+    assert not out.with_suffix(".last.pt").exists()  # nothing to resume: nothing trained
+    rep = evaluate_sensors(out, man, split="test")
+    assert rep["cases"]["all"]["accuracy"] >= 0.6, rep["cases"]["all"]  # measured 79.2% (24 queries, 72 cells)
+    model = SensorModel(out)
+    assert model.head["scale"] > 0 and 0.25 <= model.head["temperature"] <= 8
+    m = read_manifest(man)
+    data = model.read(m)
+    data.present["lidar"][0] = False
+    p = model.predict(data)
+    k = len(model.head["classes"])
+    assert p["used"][0] == "" and p["confidence"][0] == pytest.approx(1 / k) and p["used"][1] == "lidar"
+    with pytest.raises(PlacerecError, match="--task classify"):
+        SensorSpec(sensors=("lidar",), lidar_encoder="scan", task="embed")

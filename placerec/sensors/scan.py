@@ -54,3 +54,41 @@ def shift_distances(query: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np
     d = (q**2).sum() + (r**2).sum((1, 2))[:, None] - 2 * corr
     s = d.argmin(1)
     return np.maximum(d[np.arange(len(r)), s], 0.0), s
+
+
+def log_range_shift_distances(query: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`shift_distances` of images already in ``log(1 + r)`` (a sensor model's stored references)."""
+    return shift_distances(np.expm1(query), np.expm1(refs))
+
+
+class ScanMatcher:
+    """Place posteriors of LiDAR sweeps from their match to reference sweeps over circular shifts (the
+    ``--lidar-encoder scan`` sensor model: nothing learnt). A class's logit is minus the smallest exact shift
+    distance among its references on the query's shortlist, over ``scale`` (the references' typical nearest
+    distance) and the temperature calibrated on validation rows; classes off the shortlist get the
+    shortlist's largest distance, so one missing match never rules a place out of a fusion."""
+
+    def __init__(self, log_ranges: np.ndarray, labels: np.ndarray, n_classes: int, scale: float = 1.0,
+                 shortlist: int = SHORTLIST) -> None:
+        import faiss
+
+        self.refs = np.asarray(log_ranges, np.float32)
+        self.labels, self.n_classes, self.scale = np.asarray(labels, np.int64), n_classes, float(scale)
+        self.shortlist = min(shortlist, len(self.refs))
+        desc = scan_descriptor(np.expm1(self.refs))
+        self.index = faiss.IndexFlatL2(desc.shape[1])
+        self.index.add(desc)
+
+    def distances(self, log_ranges: np.ndarray) -> np.ndarray:
+        """``[N, classes]`` per-class distances of ``[N, channels, bins]`` query images in ``log(1 + r)``."""
+        q = np.asarray(log_ranges, np.float32)
+        top = self.index.search(scan_descriptor(np.expm1(q)), self.shortlist)[1]
+        out = np.empty((len(q), self.n_classes))
+        for i, cand in enumerate(top):
+            d, _ = log_range_shift_distances(q[i], self.refs[cand])
+            out[i] = d.max()
+            np.minimum.at(out[i], self.labels[cand], d)
+        return out
+
+    def logits(self, log_ranges: np.ndarray, temperature: float = 1.0) -> np.ndarray:
+        return -self.distances(log_ranges) / (self.scale * temperature)
