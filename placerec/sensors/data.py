@@ -111,6 +111,11 @@ def range_input(r: np.ndarray) -> np.ndarray:
     return (np.log1p(np.maximum(r, 0)) / np.log1p(30.0)).astype(np.float32)
 
 
+def log_range(x: np.ndarray) -> np.ndarray:
+    """The range channel of read LiDAR values (:func:`range_input`) back to log(1 + r)."""
+    return (x * np.log1p(30.0)).astype(np.float32)
+
+
 def read_lidar(path: Path, where: str) -> dict[str, np.ndarray]:
     """A LiDAR sweep file (see the module docstring); ``where`` names it in errors."""
     try:

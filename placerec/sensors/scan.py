@@ -32,11 +32,7 @@ def scan_descriptor(ranges: np.ndarray, freqs: int | None = None) -> np.ndarray:
     """``[N, channels, bins]`` range images in metres (0: no return) -> ``[N, channels * freqs]`` float32
     descriptors (``freqs`` None: all ``bins // 2 + 1`` coefficients), the same for every circular shift of an
     image along its bins (its heading)."""
-    x = _log_range(ranges)
-    if x.ndim != 3:
-        raise ValueError(f"range images must be [N, channels, bins], got shape {x.shape}")
-    mag = np.abs(np.fft.rfft(x, axis=2))[:, :, :freqs]
-    return np.ascontiguousarray(mag.reshape(len(x), -1), dtype=np.float32)
+    return _descriptor(_log_range(ranges), freqs)
 
 
 def shift_distances(query: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -44,7 +40,17 @@ def shift_distances(query: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np
     channels, bins]`` references at their best circular shift, and that shift: ``(d [M], s [M])`` such that
     the query matches ``np.roll(ref, s, axis=1)``: the query's heading is the reference's minus ``s * 360 / bins``
     degrees (mod 360; placerec's headings, a turn to the left positive)."""
-    q, r = _log_range(query), _log_range(refs)
+    return _shift(_log_range(query), _log_range(refs))
+
+
+def _descriptor(x: np.ndarray, freqs: int | None = None) -> np.ndarray:
+    if x.ndim != 3:
+        raise ValueError(f"range images must be [N, channels, bins], got shape {x.shape}")
+    mag = np.abs(np.fft.rfft(x, axis=2))[:, :, :freqs]
+    return np.ascontiguousarray(mag.reshape(len(x), -1), dtype=np.float32)
+
+
+def _shift(q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if q.shape != r.shape[1:]:
         raise ValueError(f"query {q.shape} and references {r.shape[1:]} differ in shape")
     bins = q.shape[1]
@@ -54,11 +60,6 @@ def shift_distances(query: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np
     d = (q**2).sum() + (r**2).sum((1, 2))[:, None] - 2 * corr
     s = d.argmin(1)
     return np.maximum(d[np.arange(len(r)), s], 0.0), s
-
-
-def log_range_shift_distances(query: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`shift_distances` of images already in ``log(1 + r)`` (a sensor model's stored references)."""
-    return shift_distances(np.expm1(query), np.expm1(refs))
 
 
 class ScanMatcher:
@@ -75,17 +76,17 @@ class ScanMatcher:
         self.refs = np.asarray(log_ranges, np.float32)
         self.labels, self.n_classes, self.scale = np.asarray(labels, np.int64), n_classes, float(scale)
         self.shortlist = min(shortlist, len(self.refs))
-        desc = scan_descriptor(np.expm1(self.refs))
+        desc = _descriptor(self.refs)
         self.index = faiss.IndexFlatL2(desc.shape[1])
         self.index.add(desc)
 
     def distances(self, log_ranges: np.ndarray) -> np.ndarray:
         """``[N, classes]`` per-class distances of ``[N, channels, bins]`` query images in ``log(1 + r)``."""
         q = np.asarray(log_ranges, np.float32)
-        top = self.index.search(scan_descriptor(np.expm1(q)), self.shortlist)[1]
+        top = self.index.search(_descriptor(q), self.shortlist)[1]
         out = np.empty((len(q), self.n_classes))
         for i, cand in enumerate(top):
-            d, _ = log_range_shift_distances(q[i], self.refs[cand])
+            d, _ = _shift(q[i], self.refs[cand])
             out[i] = d.max()
             np.minimum.at(out[i], self.labels[cand], d)
         return out

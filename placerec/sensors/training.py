@@ -29,7 +29,7 @@ from placerec.core.errors import OptionError, PlacerecError
 from placerec.core.io import save_torch, write_json
 from placerec.data.manifest import Manifest, place_labels, read_manifest
 from placerec.models.sensors import FusionNet
-from placerec.sensors.data import POINTS, SENSORS, SensorData, load_sensor_data
+from placerec.sensors.data import POINTS, SENSORS, SensorData, load_sensor_data, log_range
 from placerec.training.tasks.embed import LOSSES, batch_hard_triplet, pk_order
 from placerec.training.tasks.labelled import split_rows
 from placerec.training.trainer import OptimConfig, RunFiles, Task, fit, resumed_state, seeded_order, settings_diff
@@ -298,14 +298,14 @@ def _fit_scan(out: Path, spec: SensorSpec, data: SensorData, targets: Targets, t
     the scale of the references' distances to other places, temperature 1)."""
     from placerec.sensors.scan import ScanMatcher
 
-    refs = data.values["lidar"][tr, 0] * np.float32(np.log1p(30.0))  # range_input -> log(1 + r)
+    refs = log_range(data.values["lidar"][tr, 0])
     head = {**targets.head, "temperature": 1.0}
     matcher = ScanMatcher(refs, targets.values[tr], len(head["classes"]))
     own = matcher.distances(refs)  # no validation rows: the scale is each reference's distance to another place
     own[np.arange(len(tr)), targets.values[tr]] = np.inf
     head["scale"] = float(np.median(own.min(1))) if len(head["classes"]) > 1 else 1.0
     if len(va):
-        d = matcher.distances(data.values["lidar"][va, 0] * np.float32(np.log1p(30.0)))
+        d = matcher.distances(log_range(data.values["lidar"][va, 0]))
         scale = float(np.median(d.min(1))) or head["scale"]
         target = torch.from_numpy(targets.values[va])
         nll = [float(F.cross_entropy(torch.from_numpy(-d / (scale * t)), target)) for t in TEMPERATURES]
@@ -520,14 +520,14 @@ class SensorModel:
         have = data.present["lidar"] & ("lidar" in use)
         logits = np.zeros((n, k))
         if have.any():
-            logits[have] = self.scan.logits(data.values["lidar"][have, 0] * np.float32(np.log1p(30.0)),
+            logits[have] = self.scan.logits(log_range(data.values["lidar"][have, 0]),
                                             float(self.head.get("temperature", 1.0)))
         lp = torch.from_numpy(logits).log_softmax(1).numpy()
         j = lp.argmax(1)
         classes = np.array(self.head["classes"], object)
         cxy = np.array(self.head["class_xy"], np.float64)
         return {"label": classes[j], "confidence": np.exp(lp.max(1)), "x": cxy[j, 0], "y": cxy[j, 1],
-                "used": np.where(have, "lidar", ""), "log_prob": lp}
+                "used": np.where(have, "lidar", "").astype(object), "log_prob": lp}
 
     def _late(self, data: SensorData, use: tuple[str, ...]) -> dict[str, np.ndarray]:
         """Late fusion: the sum of the log posteriors of the members in ``use`` that each row has."""
