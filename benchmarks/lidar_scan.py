@@ -96,13 +96,13 @@ def main() -> None:
             print(f"tuning: {f} coefficients, shortlist {s}: {100 * sc['accuracy']:.1f}%", flush=True)
     chosen = max(tuning, key=lambda t: (t["accuracy"], -t["shortlist"], -t["freqs"]))  # ties: the cheaper one
     rows = []
-    for name, method, f, s in (("control: range image as it is, no shift", "control", 0, 0),
-                               ("exact: best circular shift, every reference", "exact", 0, 0),
-                               (f"scan descriptor, {chosen['freqs']} coefficients, top-1", "scan", chosen["freqs"], 0),
-                               (f"scan descriptor, {chosen['freqs']} coefficients, shortlist {chosen['shortlist']} "
-                                "re-ranked by the exact shift", "scan", chosen["freqs"], chosen["shortlist"])):
-        if method == "scan" and s == 0 and chosen["shortlist"] == 0 and rows and "top-1" in rows[-1]["model"]:
-            continue
+    variants = [("control: range image as it is, no shift", "control", 0, 0),
+                ("exact: best circular shift, every reference", "exact", 0, 0),
+                (f"scan descriptor, {chosen['freqs']} coefficients, top-1", "scan", chosen["freqs"], 0)]
+    if chosen["shortlist"]:
+        variants.append((f"scan descriptor, {chosen['freqs']} coefficients, shortlist {chosen['shortlist']} "
+                         "re-ranked by the exact shift", "scan", chosen["freqs"], chosen["shortlist"]))
+    for name, method, f, s in variants:
         t = time.time()
         best = match(ranges, test_q, test_r, method, f, s)
         sec = time.time() - t

@@ -42,7 +42,8 @@ def _two_drives(drives_wh: Path, tmp_path: Path) -> Path:
     """Two of the fixture's three drives (paths made absolute): for the tests of resuming and refusing, where
     what the model learns is not asserted."""
     rows = list(csv.DictReader((drives_wh / "drives" / "manifest.csv").open()))
-    kept = [r for r in rows if r["sequence"] in sorted({q["sequence"] for q in rows})[:2]]
+    two = sorted({r["sequence"] for r in rows})[:2]
+    kept = [r for r in rows if r["sequence"] in two]
     out = tmp_path / "two.csv"
     with out.open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))

@@ -173,28 +173,34 @@ def test_icp_on_rendered_sweeps_follows_the_drive(drives):
     assert r["trans_err_mean_m"] < 0.5 * r["mean_step_m"] and r["heading_err_mean_deg"] < 3.0
 
 
+def _absolute_rows(drives):
+    """The fixture's manifest and its rows with absolute image and sweep paths (to write manifests elsewhere)."""
+    man = read_manifest(drives, images=False)
+    return man, [{**r, "path": str(f), "lidar": str((drives.parent / r["lidar"]).resolve())}
+                 for r, f in zip(man.rows, man.files)]
+
+
 def _first_frames(drives, tmp_path, n=24):
     """The first ``n`` frames of every drive of the fixture: for the tests of what a run writes and refuses, where
     the model's accuracy is not asserted (a tenth of the sweeps to read and pair)."""
     from placerec.data.manifest import write_manifest
 
-    man = read_manifest(drives, images=False)
-    rows, seen = [], {}
-    for r, f in zip(man.rows, man.files):
+    man, rows = _absolute_rows(drives)
+    seen: dict[str, int] = {}
+    kept = []
+    for r in rows:
         seen[r["sequence"]] = seen.get(r["sequence"], 0) + 1
         if seen[r["sequence"]] <= n:
-            rows.append({**r, "path": str(f), "lidar": str((drives.parent / r["lidar"]).resolve())})
-    write_manifest(tmp_path / "first.csv", rows, man.columns)
+            kept.append(r)
+    write_manifest(tmp_path / "first.csv", kept, man.columns)
     return tmp_path / "first.csv"
 
 
 def _hold_out_last_drive(drives, tmp_path):
     from placerec.data.manifest import write_manifest
 
-    man = read_manifest(drives, images=False)
-    seqs = sorted({r["sequence"] for r in man.rows})
-    rows = [{**r, "path": str(f), "lidar": str((drives.parent / r["lidar"]).resolve())}
-            for r, f in zip(man.rows, man.files)]
+    man, rows = _absolute_rows(drives)
+    seqs = sorted({r["sequence"] for r in rows})
     write_manifest(tmp_path / "train.csv", [r for r in rows if r["sequence"] != seqs[-1]], man.columns)
     write_manifest(tmp_path / "test.csv", [r for r in rows if r["sequence"] == seqs[-1]], man.columns)
     return tmp_path / "train.csv", tmp_path / "test.csv"
