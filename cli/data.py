@@ -145,6 +145,10 @@ def synth_warehouse(
     adapt_drives: Annotated[int, typer.Option(min=0, help="Continuous drives on the training days with no positions "
                                               "(drives/: image, sequence, timestamp, wheel odometry), for "
                                               "placerec adapt.")] = 0,
+    tuning_days: Annotated[int, typer.Option(min=0, help="Days of robot queries apart from the test sweeps "
+                                             "(split=tune, tune_TT/; with --sequences, as many drives on them in "
+                                             "tune_sequences/): to choose defaults and calibrate a fusion on "
+                                             "(train --sensors, evaluate --compare --tune).")] = 0,
     sensors: Annotated[str, typer.Option(help="Sensors per labelled sample and drive frame, comma list of camera, "
                                          "uwb (32-slot ranges), mmwave (60 GHz RSSI), lidar (VLP-16 sweeps, "
                                          "lidar/*.npz).")] = "camera",
@@ -168,9 +172,11 @@ def synth_warehouse(
                       box_change=box_change, queries=queries, drives=drives, sensors=sensors, lidar_bins=lidar_bins,
                       drive_rate=drive_rate, drive_speed_jitter=speed_jitter)
     render_dataset(out_dir, cfg, sweeps=sweeps, unlabelled=unlabelled, workers=workers, overwrite=overwrite,
-                   sequences=sequences, sequence_frames=sequence_frames, adapt_drives=adapt_drives)
+                   sequences=sequences, sequence_frames=sequence_frames, adapt_drives=adapt_drives,
+                   tuning_days=tuning_days)
     n = sweeps * aisles * rows * cols
     seq = f", {sequences} drives x {sequence_frames} frames (sequences/)" if sequences else ""
+    seq += f", {tuning_days} tuning day(s) (split=tune)" if tuning_days else ""
     seq += f", {adapt_drives} unlabelled drives x {sequence_frames} frames (drives/)" if adapt_drives else ""
     other = sorted({x.strip() for x in sensors.split(",")} - {"camera", ""})
     typer.echo(f"{out_dir}: {n} labelled images (manifest.csv), {unlabelled} unlabelled (unlabelled/){seq}, "

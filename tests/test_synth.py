@@ -195,6 +195,36 @@ def test_held_out_drives_are_never_on_a_reference_day():
         assert {p["day"] for p in drive_poses(SceneConfig(rows=6), 2, 4, sweeps, training_days=True)} <= refs | {0}
 
 
+def test_tuning_days_are_their_own_days_and_never_trained_on(tmp_path):
+    """Issue #44: defaults are chosen on tuning days and reported on test days. Fails if a tuning query or drive
+    shares a day (boxes, lights) or a pose with the test sweeps or the references, if a training run could read a
+    split=tune row, or if the tuning files are not the data set's own (rendering again would then refuse them,
+    and --overwrite would leave them behind)."""
+    from placerec.data.manifest import read_manifest
+    from placerec.synth.warehouse import dataset_files, drive_poses, labelled_poses, tuning_poses
+
+    cfg = SceneConfig(rows=4, size=48)
+    labelled, tune = labelled_poses(cfg, 3), tuning_poses(cfg, 2)
+    other_days = {p["_sweep"] for p in labelled}
+    assert {p["split"] for p in tune} == {"tune"} and len({p["_sweep"] for p in tune}) == 2
+    assert not {p["_sweep"] for p in tune} & other_days
+    test_xy = {(p["x"], p["y"]) for p in labelled if p["split"] == "test"}
+    assert not {(p["x"], p["y"]) for p in tune} & test_xy
+    tune_drives = drive_poses(cfg, 2, 4, 3, tuning_days=2)
+    assert {p["day"] for p in tune_drives} == {p["_sweep"] for p in tune}
+    assert not {p["day"] for p in tune_drives} & {p["day"] for p in drive_poses(cfg, 2, 4, 3)}
+    with pytest.raises(Exception, match="robot"):
+        tuning_poses(replace(cfg, queries="grid"), 1)
+    out = render_dataset(tmp_path / "wh", cfg, sweeps=3, unlabelled=0, sequences=1, sequence_frames=3, tuning_days=1)
+    m = read_manifest(out / "manifest.csv")
+    assert sum(r["split"] == "tune" for r in m.rows) == 24 and (out / "tune_00" / "q0000.jpg").is_file()
+    assert {r["split"] for r in m.trainable().rows} == {"train"}
+    assert (out / "tune_sequences" / "manifest.csv").is_file()
+    on_disk = {str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()}
+    assert on_disk <= dataset_files(json.loads((out / "scene.json").read_text()), out)
+    render_dataset(tmp_path / "wh", cfg, sweeps=3, unlabelled=0, sequences=1, sequence_frames=3, tuning_days=1)
+
+
 def test_speed_jitter_varies_the_steps_and_leaves_steady_drives_alone():
     """drive_speed_jitter: the robot speeds up and slows down smoothly (steps vary from frame to frame,
     neighbouring steps alike); without it every straight step is drive_speed / drive_rate, and the

@@ -4,7 +4,8 @@
 or an absolute path. Two spellings of one file (``a.jpg``, ``./a.jpg``, ``sub/../a.jpg``, a
 symlink) are one image. ``x,y`` (metres),
 ``heading`` (degrees), ``cell``, ``section``, ``sequence``, ``timestamp`` and ``split`` are
-read by name; every other column is kept and carried to outputs.
+read by name; every other column is kept and carried to outputs. ``split`` values: ``train`` (or empty),
+``val`` (validation), ``tune`` (held out to choose defaults and calibrate on) and ``test`` (held out to report).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ log = logging.getLogger(__name__)
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 NUMERIC_COLUMNS = ("x", "y", "heading")
 SKIP_HINT = "or pass --skip-bad to skip bad rows"
+HELD_OUT = ("test", "tune")  # splits no training run reads
 _EXTRA = "\0extra"  # marks a row with more fields than the header
 
 
@@ -92,10 +94,11 @@ class Manifest:
             raise PlacerecError(f"{self.source}: no rows with split={name!r} (found: {', '.join(found)})")
         return self.subset(keep)
 
-    def without_test(self) -> Manifest:
-        """The rows a training run may read: all but ``split=test`` (held-out images are never trained
-        on, with or without their labels)."""
-        return self.subset([i for i, r in enumerate(self.rows) if (r.get("split") or "train") != "test"])
+    def trainable(self) -> Manifest:
+        """The rows a training run may read: all but the held-out ones, ``split=test`` (what is reported) and
+        ``split=tune`` (what defaults and calibrations are chosen on): held-out images are never trained on,
+        with or without their labels."""
+        return self.subset([i for i, r in enumerate(self.rows) if (r.get("split") or "train") not in HELD_OUT])
 
     def where(self, index: int) -> str:
         """``'manifest.csv line 7 (img/a.jpg)'`` for error messages; the file alone for a folder

@@ -464,6 +464,22 @@ def query_poses(cfg: SceneConfig, sweep: int) -> list[dict[str, object]]:
     return out
 
 
+TUNE_SWEEP = 100  # tuning day t is rendered as held-out sweep TUNE_SWEEP + t: its own poses, boxes and lights
+
+
+def tuning_poses(cfg: SceneConfig, days: int) -> list[dict[str, object]]:
+    """Robot queries on ``days`` tuning days (``split=tune``, ``tune_TT/qNNNN.jpg``): drawn as the test sweeps'
+    (:func:`query_poses`, the same kinds of pose, light and image change) but from streams and days of their own,
+    so a default or a calibration chosen on them is reported on the test days without having seen them."""
+    if days and cfg.queries != "robot":
+        raise OptionError("tuning days are robot queries; use --queries robot, or render no tuning days")
+    out = []
+    for t in range(days):
+        for p in query_poses(cfg, TUNE_SWEEP + t):
+            out.append({**p, "path": f"tune_{t:02d}/" + str(p["path"]).split("/", 1)[1], "split": "tune"})
+    return out
+
+
 def labelled_poses(cfg: SceneConfig, sweeps: int) -> list[dict[str, object]]:
     """One pose per grid point per training sweep, with the noise of that day; the held-out sweeps
     are :func:`query_poses` (``queries="robot"``) or the grid again (``"grid"``)."""
@@ -530,11 +546,13 @@ def unlabelled_poses(cfg: SceneConfig, n: int, days: int = 4) -> list[dict[str, 
     return out
 
 
-def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, training_days: bool = False
-                ) -> list[dict[str, object]]:
+def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, training_days: bool = False,
+                tuning_days: int = 0) -> list[dict[str, object]]:
     """Continuous drives with ground truth and noisy wheel odometry (``sequences/``; with
     ``training_days``, ``drives/``: on the training sweeps' days, without kidnaps, from another
-    random stream: the unlabelled drives ``placerec adapt`` learns from).
+    random stream: the unlabelled drives ``placerec adapt`` learns from; with ``tuning_days``,
+    ``tune_sequences/``: drives like ``sequences/`` on the tuning days of :func:`tuning_poses`, from
+    a stream of their own, to choose a tracker's settings on).
 
     Each drive is a unicycle at ``drive_speed`` (``drive_rate`` frames per second) driving to
     waypoints at alternate ends of the aisle in random lanes, turning at most
@@ -558,9 +576,11 @@ def drive_poses(cfg: SceneConfig, sequences: int, frames: int, sweeps: int, trai
         raise PlacerecError(f"drive_speed_jitter must be >= 0, got {cfg.drive_speed_jitter}")
     n_test = n_test_sweeps(sweeps)
     days = (list(range(sweeps - n_test)) or [0] if training_days
+            else [query_day(cfg, TUNE_SWEEP + t) for t in range(tuning_days)] if tuning_days
             else [query_day(cfg, s) for s in range(sweeps - n_test, sweeps)] or [query_day(cfg, sweeps)])
     # held out without held-out sweeps (one sweep): a day of their own, never the references' (issue #44)
-    folder, stream, kidnaps = ("drives", 92, 0) if training_days else ("sequences", 90, cfg.kidnaps)
+    folder, stream, kidnaps = (("drives", 92, 0) if training_days else ("tune_sequences", 94, cfg.kidnaps)
+                               if tuning_days else ("sequences", 90, cfg.kidnaps))
     grid = cfg.grid()
     dt = 1.0 / cfg.drive_rate
     out: list[dict[str, object]] = []
@@ -749,21 +769,27 @@ def _render_chunk(args: tuple[list[dict[str, object]], str, int]) -> int:
 
 def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps: int = 11,
                    unlabelled: int = 2000, workers: int = 1, quality: int = 92, overwrite: bool = False,
-                   sequences: int = 0, sequence_frames: int = 300, adapt_drives: int = 0) -> Path:
+                   sequences: int = 0, sequence_frames: int = 300, adapt_drives: int = 0,
+                   tuning_days: int = 0) -> Path:
     """Write the labelled sweeps, the unlabelled drives, ``manifest.csv``, ``unlabelled/manifest.csv``,
     ``camera.json`` and ``README.txt`` to ``out_dir``; with ``sequences``, that many continuous
     drives of ``sequence_frames`` frames with odometry (:func:`drive_poses`) in
     ``sequences/manifest.csv``; with ``adapt_drives``, that many continuous drives on the training
     days in ``drives/manifest.csv`` with only what a robot knows unlabelled (image, sequence,
-    timestamp, wheel odometry: no position), for ``placerec adapt``. Same config and seed:
-    byte-identical files.
+    timestamp, wheel odometry: no position), for ``placerec adapt``; with ``tuning_days``, that many
+    days of robot queries apart from the test days (``split=tune`` rows of ``manifest.csv``,
+    :func:`tuning_poses`) and, with ``sequences``, as many drives on them (``tune_sequences/``), to
+    choose defaults and calibrations on. Same config and seed: byte-identical files.
 
     Images already on disk are kept unless ``overwrite`` (re-running completes an interrupted run).
     """
     out = Path(out_dir)
     cfg_dict = asdict(cfg)
-    settings = {**cfg_dict, "sweeps": sweeps, "unlabelled": unlabelled, "sequences": sequences,
-                "sequence_frames": sequence_frames if sequences or adapt_drives else 0, "adapt_drives": adapt_drives}
+    if tuning_days < 0 or (tuning_days and sweeps > TUNE_SWEEP):
+        raise OptionError(f"--tuning-days {tuning_days}: needs 0 or more, and at most {TUNE_SWEEP} sweeps beside them")
+    settings: dict[str, Any] = {**cfg_dict, "sweeps": sweeps, "unlabelled": unlabelled, "sequences": sequences,
+                "sequence_frames": sequence_frames if sequences or adapt_drives else 0, "adapt_drives": adapt_drives,
+                **({"tuning_days": tuning_days} if tuning_days else {})}  # absent: the data sets made before it
     if sensor_set(cfg) & {"uwb", "mmwave"}:
         from placerec.synth.sensors import RADIO_DAY_REASONS
 
@@ -773,10 +799,12 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "scene.json", {**settings, "complete": False})  # first: the folder is a data set being made
     names = sensor_set(cfg)
-    labelled = labelled_poses(cfg, sweeps)
+    labelled = labelled_poses(cfg, sweeps) + tuning_poses(cfg, tuning_days)
     unl = unlabelled_poses(cfg, unlabelled)
     seq = drive_poses(cfg, sequences, sequence_frames, sweeps) if sequences else []
     seq += drive_poses(cfg, adapt_drives, sequence_frames, sweeps, training_days=True) if adapt_drives else []
+    seq += drive_poses(cfg, sequences, sequence_frames, sweeps, tuning_days=tuning_days) if sequences and tuning_days \
+        else []
     if names & {"uwb", "mmwave"}:
         radio_readings(cfg, WarehouseScene(cfg), labelled + seq, names)
     if "lidar" in names:
@@ -788,7 +816,7 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
                  or (p.get("lidar") and not (out / str(p["lidar"])).is_file())], cfg_dict, out, quality, workers)
     _write_tables(out, cfg, names, labelled, unl, seq)
     write_text(out / "README.txt", _readme(cfg, sweeps, unlabelled, len(labelled), sequences, sequence_frames,
-                                           adapt_drives))
+                                           adapt_drives, tuning_days))  # (with the tuning rows)
     if hasattr(os, "sync"):
         os.sync()  # the images (written without a sync each) are on the disk before the data set says complete
     write_json(out / "scene.json", {**settings, "complete": True})  # last: the data set is whole
@@ -836,8 +864,9 @@ def _write_tables(out: Path, cfg: SceneConfig, names: set[str], labelled: list[d
         write_manifest(out / "unlabelled" / "manifest.csv",
                        [{**p, "path": str(p["path"]).split("/", 1)[1]} for p in unl], ucols)
     geo = CAMERAS[cfg.camera]().geometry(cfg.size)
-    for folder, cols_ in (("sequences", ["path", "x", "y", "heading", "cell", "section", "sequence", "timestamp",
-                                         "x_odom", "y_odom", "heading_odom", "kidnap", "day", *extra]),
+    drive_cols = ["path", "x", "y", "heading", "cell", "section", "sequence", "timestamp", "x_odom", "y_odom",
+                  "heading_odom", "kidnap", "day", *extra]
+    for folder, cols_ in (("sequences", drive_cols), ("tune_sequences", drive_cols),
                           ("drives", ["path", "sequence", "timestamp", "x_odom", "y_odom", "heading_odom"])):
         rows = [p for p in seq if str(p["path"]).startswith(folder + "/")]
         if not rows:
@@ -852,8 +881,8 @@ def _write_tables(out: Path, cfg: SceneConfig, names: set[str], labelled: list[d
         write_json(for_unl, geo.to_dict())
 
 
-DATASET_NAMES = ("README.txt", "camera.json", "manifest.csv", "preview.png", "sweep_*", "unlabelled", "sequences",
-                 "drives", "lidar")
+DATASET_NAMES = ("README.txt", "camera.json", "manifest.csv", "preview.png", "sweep_*", "tune_*", "unlabelled",
+                 "sequences", "tune_sequences", "drives", "lidar")
 
 
 ADDED_LATER = {"query_count", "radio_outage", "radio_blocking", "uwb_body_bias", "mmwave_body_loss",
@@ -910,16 +939,20 @@ def dataset_files(settings: dict[str, Any], folder: Path) -> set[str]:
                           for f in fields(SceneConfig) if f.name in settings}
     cfg = SceneConfig(**kw)
     sweeps, frames = int(settings.get("sweeps", 0)), int(settings.get("sequence_frames", 0))
-    poses = labelled_poses(cfg, sweeps) + unlabelled_poses(cfg, int(settings.get("unlabelled", 0)))
+    tuning = int(settings.get("tuning_days", 0))
+    poses = (labelled_poses(cfg, sweeps) + tuning_poses(cfg, tuning)
+             + unlabelled_poses(cfg, int(settings.get("unlabelled", 0))))
     if settings.get("sequences"):
         poses += drive_poses(cfg, int(settings["sequences"]), frames, sweeps)
+        poses += drive_poses(cfg, int(settings["sequences"]), frames, sweeps, tuning_days=tuning) if tuning else []
     if settings.get("adapt_drives"):
         poses += drive_poses(cfg, int(settings["adapt_drives"]), frames, sweeps, training_days=True)
     own = {str(p["path"]) for p in poses}
     if "lidar" in sensor_set(cfg):
         own |= {lidar_path(p) for p in poses if not str(p["path"]).startswith("unlabelled/")}
     own |= {"README.txt", "camera.json", "manifest.csv", "scene.json"}
-    own |= {f"{d}/{n}" for d in ("unlabelled", "sequences", "drives") for n in ("manifest.csv", "camera.json")}
+    own |= {f"{d}/{n}" for d in ("unlabelled", "sequences", "tune_sequences", "drives")
+            for n in ("manifest.csv", "camera.json")}
     if outputs.is_figure(folder / "preview.png"):
         own.add("preview.png")
     return own
@@ -942,7 +975,7 @@ def _drives_text(cfg: SceneConfig) -> str:
 
 
 def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int, sequences: int = 0,
-            frames: int = 0, adapt_drives: int = 0) -> str:
+            frames: int = 0, adapt_drives: int = 0, tuning_days: int = 0) -> str:
     n_test = n_test_sweeps(sweeps)
     return (
         "placerec synthetic warehouse\n"
@@ -950,7 +983,8 @@ def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int, seq
         f"{cfg.aisles} aisle(s) of {cfg.cols} x {cfg.rows} cells on a 1 ft grid ({cfg.width:.3f} m x "
         f"{cfg.length:.3f} m each), {cfg.sections} sections per aisle.\n"
         f"camera: {cfg.camera}, {cfg.size}x{cfg.size} px, {cfg.camera_height} m above the floor, looking up.\n"
-        f"labelled: {n_labelled} images in {sweeps} sweeps of the {cfg.aisles * cfg.cols * cfg.rows} grid points"
+        f"labelled: {n_labelled} images in {sweeps} sweeps{' and the tuning days' if tuning_days else ''} of the "
+        f"{cfg.aisles * cfg.cols * cfg.rows} grid points"
         f" (manifest.csv); the last {n_test} sweep(s) are split=test"
         + (f": {cfg.query_count or 'as many as the grid has points:'} robot queries each, at poses the references "
            "never had (anywhere in the "
@@ -965,6 +999,9 @@ def _readme(cfg: SceneConfig, sweeps: int, unlabelled: int, n_labelled: int, seq
            f"{cfg.drive_speed:g} m/s, on the held-out days, with wheel odometry (x_odom, y_odom, heading_odom; "
            f"scale error {100 * cfg.odom_scale_sigma:g}%, heading drift {cfg.odom_yaw_bias:g} deg/m) and "
            f"{cfg.kidnaps} kidnap(s) each (sequences/manifest.csv).\n" if sequences else "")
+        + (f"tuning: {tuning_days} day(s) of robot queries like the test sweeps' on days of their own (split=tune, "
+           "tune_TT/), to choose defaults and calibrations on" + (f", and {sequences} drive(s) on them "
+           "(tune_sequences/manifest.csv)" if sequences else "") + ".\n" if tuning_days else "")
         + (f"drives: {adapt_drives} continuous drive(s) of {frames} frames on the training days, without "
            "positions (sequence, timestamp and wheel odometry only: unlabelled, for placerec adapt; "
            "drives/manifest.csv).\n" if adapt_drives else "") +

@@ -62,11 +62,11 @@ def pretrain(
     if samples_per_image < 1:
         raise OptionError(f"--samples-per-image must be >= 1, got {samples_per_image}")
     manifest = read_manifest(unlabelled, skip_bad=skip_bad)
-    kept = manifest.without_test()  # as train: held-out images are never trained on, with or without labels
+    kept = manifest.trainable()  # as train: held-out images are never trained on, with or without labels
     if len(kept) < len(manifest):
-        log.info("%s: leaving out its %d split=test row(s), as train does", unlabelled, len(manifest) - len(kept))
+        log.info("%s: leaving out its %d split=test/tune row(s), as train does", unlabelled, len(manifest) - len(kept))
         if not len(kept):
-            raise PlacerecError(f"{unlabelled}: every row is split=test; pretrain on other images")
+            raise PlacerecError(f"{unlabelled}: every row is split=test or tune (held out); pretrain on other images")
         manifest = kept
     geo = pretext_geometry(resolve_geometry(manifest, geometry, skip_bad=skip_bad), str(unlabelled))
     check_checkpoint_out(out, [unlabelled, *manifest.files, *sample_folders(unlabelled), *path_inputs(init)],

@@ -149,7 +149,7 @@ def train(
     out = check_run_name(out)
     last = out.with_suffix(".last.pt")
     manifest = read_manifest(manifest_path, require=LABELLED[spec.task].required_columns, skip_bad=skip_bad)
-    manifest = manifest.without_test()  # never read, never checked
+    manifest = manifest.trainable()  # never read, never checked
     geo = resolve_geometry(manifest, geometry, skip_bad=skip_bad)
     check_checkpoint_out(out, [manifest_path, *manifest.files, *sample_folders(manifest_path), *path_inputs(spec.init)],
                          resume=resume, overwrite=overwrite, run="train")
