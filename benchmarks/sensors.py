@@ -52,12 +52,19 @@ def main() -> None:
     ap.add_argument("--name", default=None, help="results file name (default sensors, or sensors_embed)")
     ap.add_argument("--lidar-scan", action="store_true", help="only the single-sensor models (with --reuse: those "
                     "already trained), the LiDAR scan matcher and the late fusions with either LiDAR")
+    ap.add_argument("--tuning-days", type=int, default=1, help="days of robot queries (split=tune) the late "
+                    "fusions' weights are fitted on (0: the members' validation temperatures alone)")
+    ap.add_argument("--camera-match", action="store_true", help="also the camera matched to the training images "
+                    "over the index's yaw turns (--camera-encoder match), alone and in a late fusion with the LiDAR "
+                    "scan matcher")
+    ap.add_argument("--camera-index", action="store_true", help="also the camera index's voted cell accuracy on "
+                    "the same queries (the training sweeps' default image index, yaw-searched)")
     args = ap.parse_args()
     t0 = time.time()
     data = args.data or Path(tempfile.mkdtemp(prefix="placerec-sensors-")) / "wh"
     cfg = SceneConfig(rows=args.rows, sensors="camera,uwb,mmwave,lidar", lidar_bins=args.lidar_bins)
     t = time.time()
-    render_dataset(data, cfg, sweeps=args.sweeps, unlabelled=0, workers=cpu_count())
+    render_dataset(data, cfg, sweeps=args.sweeps, unlabelled=0, workers=cpu_count(), tuning_days=args.tuning_days)
     render_s = time.time() - t
     man = data / "manifest.csv"
     if args.embed:
@@ -74,26 +81,37 @@ def main() -> None:
         runs = [r for r in runs if r[3] != "early"]
         runs.insert(4, ("lidar (scan: matched over every azimuth shift, nothing learnt)", ("lidar",), "scan", "late"))
         runs.append(("camera+uwb+mmwave+lidar (scan), late fusion", four, "scan", "combine"))
+    if args.camera_match:  # the camera matched as an index does (placerec.sensors.match), alone and fused
+        runs.insert(6, ("camera (match: the index's yaw-searched descriptors, nothing learnt)", ("camera",), "match",
+                        "late"))
+        runs.append(("camera (match)+uwb+mmwave+lidar (scan), late fusion", four, "scan+match", "combine"))
     res: dict = {"machine": machine(), "command": "python benchmarks/sensors.py " + " ".join(sys.argv[1:]),
                  "render_s": render_s, "rows": []}
     lines = ["| model | held-out cell accuracy | median error m | within 0.5 m | published (438 cells) | train s |",
              "|---|---|---|---|---|---|"]
     missing_lines = ["| fusion | case | accuracy | median error m |", "|---|---|---|---|"]
-    single: dict[tuple[str, str], Path] = {}  # (sensor, LiDAR encoder) -> its model
+    single: dict[tuple[str, str], Path] = {}  # (sensor, its encoder) -> its model
+
+    def member(s: str, enc: str) -> tuple[str, str]:  # the single-sensor model a fusion of encoders enc uses
+        encs = enc.split("+")
+        return (s, "match" if "match" in encs else "mlp") if s == "camera" else (
+            s, next((e for e in encs if e in ("scan", "points")), "range") if s == "lidar" else "range")
+
     for name, sensors, enc, fusion in runs:
         out = data.parent / (name.replace(",", "").replace(" ", "_").replace("(", "").replace(")", "")
                              .replace("+", "_") + ".pt")
         t = time.time()
         reused = fusion == "combine" or (args.reuse and len(sensors) == 1 and out.is_file())
-        if fusion == "combine":  # late fusion: the single-sensor models above, combined
-            combine_late({s: single[(s, enc if s == "lidar" else "range")] for s in sensors}, out)
+        if fusion == "combine":  # late fusion: the single-sensor models above, combined (weights: the tuning day)
+            combine_late({s: single[member(s, enc)] for s in sensors}, out, man)
         elif not (args.reuse and len(sensors) == 1 and out.is_file()):
             for f in data.parent.glob(out.stem + ".*"):
                 f.unlink()
-            train_sensors(man, out, SensorSpec(sensors=sensors, lidar_encoder=enc, fusion=fusion),
+            train_sensors(man, out, SensorSpec(sensors=sensors, lidar_encoder=member("lidar", enc)[1],
+                                               camera_encoder=member("camera", enc)[1], fusion=fusion),
                           OptimConfig(epochs=args.epochs, lr=1e-3, batch=64, optimizer="adam"), overwrite=True)
         if len(sensors) == 1:
-            single[(sensors[0], enc)] = out
+            single[member(sensors[0], enc)] = out
         train_s = time.time() - t
         rep = evaluate_sensors(out, man, split="test")
         c = rep["cases"]["all"]
@@ -107,12 +125,47 @@ def main() -> None:
         if len(sensors) > 1:
             for case, r in rep["cases"].items():
                 missing_lines.append(f"| {name} | {case} | {100 * r['accuracy']:.1f}% | {r['error_median_m']:.3f} |")
+        if fusion == "combine" and len(sensors) == 4 and args.tuning_days:  # every subset of three, weighed alone
+            res["rows"][-1]["subsets"] = {}
+            for drop in sensors:
+                sub = tuple(s for s in sensors if s != drop)
+                part = out.with_name(out.stem + f"_without_{drop}.pt")
+                combine_late({s: single[member(s, enc)] for s in sub}, part, man)
+                r = evaluate_sensors(part, man, split="test", latency_samples=0)["cases"]["all"]
+                res["rows"][-1]["subsets"]["+".join(sub)] = r
+                missing_lines.append(f"| {name} | {'+'.join(sub)}, its own weights from the tuning day | "
+                                     f"{100 * r['accuracy']:.1f}% | {r['error_median_m']:.3f} |")
+    if args.camera_index:
+        lines.append(camera_index_row(res, data, man))
     res["elapsed_s"] = time.time() - t0
     n_test = res["rows"][0]["cases"]["all"]["queries"]
     write(args.name or "sensors", res, "\n".join(lines) + "\n\n" + "\n".join(missing_lines)
           + f"\n\n{args.rows * 6} cells, {args.sweeps} sweeps ({n_test} held-out queries), {args.epochs} epochs each "
-          f"(Adam 1e-3, batch 64, sensor dropout 0.5 for the early fusions; the late fusions combine the single-sensor models above, LiDAR: the range-image CNN), LiDAR {args.lidar_bins} azimuth bins. Rendering "
+          f"(Adam 1e-3, batch 64, sensor dropout 0.5 for the early fusions; the late fusions combine the single-sensor "
+          f"models above, LiDAR: the range-image CNN unless named, "
+          + (f"each member weighed by a weight fitted on {args.tuning_days} tuning day(s) of robot queries, split=tune"
+             if args.tuning_days else "each member by its validation temperature") +
+          f"), LiDAR {args.lidar_bins} azimuth bins. Rendering "
           f"{render_s:.0f} s; total {res['elapsed_s'] / 60:.1f} min.")
+
+
+def camera_index_row(res: dict, data: Path, man: Path) -> str:
+    """The camera index the issue's bar names: the training sweeps' default image index (placerec index build
+    --split train), evaluated on the same held-out queries (yaw search and kNN vote, as evaluate does)."""
+    import shutil
+
+    from placerec.evaluation.evaluate import evaluate_index
+    from placerec.inference.build import build_index
+
+    idx = data.parent / "camera_index"
+    shutil.rmtree(idx, ignore_errors=True)
+    t = time.time()
+    build_index(man, idx, split="train", overwrite=True)
+    rep = evaluate_index(idx, man, split="test", latency_samples=0)
+    took = time.time() - t
+    res["camera_index"] = {"accuracy": rep["accuracy"], "recall": rep["recall"], "error": rep["error"], "s": took}
+    return (f"| camera index (default descriptor, yaw-searched, k-NN vote; not a sensor model) | "
+            f"{100 * rep['accuracy']:.1f}% | {rep['error']['median_m']:.3f} | - | - | {took:.0f} |")
 
 
 def embed_runs(args: argparse.Namespace, data: Path, man: Path, render_s: float, t0: float) -> None:

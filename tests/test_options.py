@@ -31,12 +31,16 @@ def test_evaluate_track_keeps_an_explicit_k(index, tiny_wh, capsys, tmp_path):
 
 def test_sensor_training_keeps_an_explicit_lr_and_refuses_zero_epochs(tiny_wh, capsys, tmp_path):
     base = ["train", tiny_wh / "manifest.csv", "--task", "classify", "--sensors", "camera", "--quiet"]
-    rc, text = cli(capsys, *base, "--out", tmp_path / "z.pt", "--epochs", "0")
+    rc, text = cli(capsys, *base, "--camera-encoder", "mlp", "--out", tmp_path / "z.pt", "--epochs", "0")
     assert rc == 2 and "--epochs must be >= 1" in text, text
-    rc, text = cli(capsys, *base, "--out", tmp_path / "s.pt", "--epochs", "1", "--lr", "0.01")
+    rc, text = cli(capsys, *base, "--camera-encoder", "mlp", "--out", tmp_path / "s.pt", "--epochs", "1",
+                   "--lr", "0.01")
     assert rc == 0, text
     cfg = json.loads((tmp_path / "s.config.json").read_text())
     assert cfg["optim"]["lr"] == 0.01, cfg.get("optim")
+    # the default camera (match) trains no network: a learning rate for it is a mistake said in one line
+    rc, text = cli(capsys, *base, "--out", tmp_path / "m.pt", "--lr", "0.01")
+    assert rc == 2 and "nothing is trained" in text and not (tmp_path / "m.pt").exists(), text
 
 
 def test_odometry_step_zero_means_a_constant_rate(tiny_wh, capsys, tmp_path, monkeypatch):

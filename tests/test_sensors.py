@@ -637,3 +637,82 @@ def test_the_scan_lidar_model_matches_held_out_sweeps_and_says_nothing_without_o
     assert p["used"][0] == "" and p["confidence"][0] == pytest.approx(1 / k) and p["used"][1] == "lidar"
     with pytest.raises(PlacerecError, match="--task classify"):
         SensorSpec(sensors=("lidar",), lidar_encoder="scan", task="embed")
+
+
+def test_late_fusion_weights_fitted_on_a_tuning_day_turn_down_a_sensor_that_is_wrong_on_new_days(tmp_path):
+    """The '60 GHz' fingerprint tells 12 places apart on the training days, and on every later day it is the
+    fingerprint of the place 5 along (the boxes moved): its validation rows (training days) say it is right
+    and sure. UWB is noisy but the same every day. Weighed by validation temperatures alone the fusion follows
+    the 60 GHz and is wrong on the test day; with the tuning day's rows (split=tune, never trained on) the
+    60 GHz weight falls and the fusion keeps UWB's answers."""
+    from placerec.sensors.query import evaluate_sensors
+    from placerec.sensors.training import combine_late
+
+    rng = np.random.default_rng(0)
+    code = rng.normal(size=(12, 6)) * 6 - 60
+    rows = []
+    for s, split in ((0, "train"), (1, "train"), (2, "train"), (3, "train"), (4, "tune"), (5, "test")):
+        for cell in range(12):
+            for k in range(3 if split != "train" else 1):
+                a = cell + 0.45 * rng.normal(size=2)
+                b = code[(cell + 5) % 12 if split != "train" else cell] + 0.5 * rng.normal(size=6)
+                rows.append({"path": f"s{s}_{cell}_{k}.jpg", "x": cell * 0.3, "y": 0, "cell": cell, "split": split,
+                             "sweep": s, "uwb": ";".join(f"{v:.3f}" for v in a),
+                             "mmwave": ";".join(f"{v:.2f}" for v in b)})
+    man = tmp_path / "m.csv"
+    with man.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    out = tmp_path / "late.pt"
+    train_sensors(man, out, SensorSpec(sensors=("uwb", "mmwave")),
+                  OptimConfig(epochs=60, lr=5e-3, batch=16, optimizer="adam"))
+    member = torch.load(out.with_suffix(".uwb.pt"), weights_only=False)["meta"]
+    assert member["train_rows"] + member["val_rows"] == 48  # the tuning and test rows are never trained on
+    fused = torch.load(out, weights_only=False)
+    assert fused["calibration"]["split"] == "tune" and fused["calibration"]["rows"] == 36
+    assert fused["weights"]["mmwave"] < 0.3 * fused["weights"]["uwb"]
+    c = evaluate_sensors(out, man, split="test", latency_samples=0)["cases"]
+    assert c["mmwave only"]["accuracy"] < 0.2 and c["uwb only"]["accuracy"] > 0.4
+    assert c["all"]["accuracy"] >= c["uwb only"]["accuracy"] - 1 / 36
+    unweighted = combine_late({s: out.with_suffix(f".{s}.pt") for s in ("uwb", "mmwave")}, tmp_path / "plain.pt")
+    plain = evaluate_sensors(unweighted, man, split="test", latency_samples=0)["cases"]["all"]["accuracy"]
+    assert plain < c["all"]["accuracy"] - 0.2  # what the tuning day's weights buy
+
+
+def test_the_match_camera_model_answers_as_the_index_of_the_same_images_does(sens_wh, tmp_path):
+    """train --sensors camera --camera-encoder match: no network, the training images' descriptors as references,
+    each query at the index's yaw turns. Its place is the place of the nearest reference over the turns, so it
+    must agree with a 1-NN image index of the same embedder and images (bugs: the views not searched, references
+    misaligned with their places, the validation rows left out of the references after calibration, other
+    preprocessing than the index's); a row without an image is uniform."""
+    from placerec.inference.build import build_index
+    from placerec.inference.query import IndexLocalizer
+
+    man = sens_wh / "manifest.csv"
+    spec = SensorSpec(sensors=("camera",), camera_encoder="match", camera_size=128)  # validation rows join the refs
+    out = train_sensors(man, tmp_path / "cam.pt", spec)
+    model = SensorModel(out)
+    test = read_manifest(man).split("test")
+    data = model.read(test)
+    assert data.values["camera"].shape[1] == 4 * model.matcher.dim  # the index's 4 yaw turns side by side
+    ans = model.predict(data)
+    build_index(man, tmp_path / "idx", input_size=128, split="train")
+    loc = IndexLocalizer(tmp_path / "idx", k=1)
+    results, ok = loc.locate(test)
+    assert ok.all()
+    top = [r.labels[0] for r in results]
+    agree = float(np.mean([str(a) == str(b) for a, b in zip(ans["label"], top)]))
+    assert agree >= 0.95, agree  # float16 references may flip a near tie
+    acc = evaluate_sensors(out, man, split="test", latency_samples=0)["cases"]["all"]["accuracy"]
+    assert acc == pytest.approx(float(np.mean([str(a) == r["cell"] for a, r in zip(ans["label"], test.rows)])))
+    data.present["camera"][0] = False
+    p = model.predict(data)
+    assert p["used"][0] == "" and p["confidence"][0] == pytest.approx(1 / len(model.head["classes"]))
+    from placerec.sensors.training import NOTHING_TO_TRAIN, trained_epochs
+
+    assert trained_epochs(out, SensorSpec(sensors=("camera",))) == NOTHING_TO_TRAIN  # the demo's check: done
+    assert trained_epochs(out, SensorSpec(sensors=("camera",), camera_encoder="mlp")) == 0  # another encoder
+    with pytest.raises(PlacerecError, match="--task classify"):
+        SensorSpec(sensors=("camera", "uwb"), camera_encoder="match", fusion="early")
+    assert SensorSpec(sensors=("camera", "uwb"), fusion="early").camera_encoder == "mlp"  # auto: what can answer

@@ -90,8 +90,8 @@ def commands(w: dict[str, Path]) -> dict[str, tuple[list[object], str, Path | No
         "export": (["export", ck, "--onnx", "OUT", "--overwrite"], ".onnx", ck),
         "train": (["train", man, "--task", "embed", "--out", "OUT", "--init", ck, "--size", "32", *fast,
                    "--overwrite"], ".pt", ck),
-        "train --sensors": (["train", man, "--task", "classify", "--sensors", "camera", "--out", "OUT", *fast,
-                             "--overwrite"], ".pt", man),
+        "train --sensors": (["train", man, "--task", "classify", "--sensors", "camera", "--out", "OUT", "--quiet",
+                             "--overwrite"], ".pt", man),  # the camera matched to references: nothing to train
         "adapt": (["adapt", unl, "--out", "OUT", "--model", "resnet18", "--init", ck, "--quiet", "--overwrite"], ".pt",
                   ck),
         "pretrain": (["pretrain", unl, "--out", "OUT", "--size", "32", *fast, "--overwrite"], ".pt",

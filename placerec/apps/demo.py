@@ -93,6 +93,7 @@ class DemoConfig:
     adapt_drives: int = 6  # unlabelled continuous drives on the training days, for placerec adapt
     queries: str = "robot"  # held-out queries (SceneConfig.queries); "grid": the old near-duplicate sweeps
     queries_per_day: int = 219  # robot queries per held-out day (half the grid: 657 in all, the budget)
+    tuning_days: int = 1  # a day of robot queries apart from the test days (split=tune): the sensor fusion's weights
 
     @classmethod
     def from_preset(cls, name: str) -> DemoConfig:
@@ -230,14 +231,15 @@ def _render_stage(cfg: DemoConfig, data: Path, workers: int) -> None:
     scene = SceneConfig(size=cfg.image_size, sensors=cfg.sensors, queries=cfg.queries,
                         query_count=cfg.queries_per_day if cfg.queries == "robot" else 0)
     counts = {"sweeps": cfg.sweeps, "unlabelled": cfg.unlabelled, "sequences": cfg.sequences,
-              "sequence_frames": cfg.sequence_frames, "adapt_drives": cfg.adapt_drives}
+              "sequence_frames": cfg.sequence_frames, "adapt_drives": cfg.adapt_drives,
+              **({"tuning_days": cfg.tuning_days} if cfg.tuning_days else {})}
     if _rendered(data, scene, counts):
         return
     log.info("[1/5] rendering the synthetic warehouse (%d sweeps x 438 cells, %s queries, %d px, %d drives, %s)",
              cfg.sweeps, cfg.queries, cfg.image_size, cfg.sequences, cfg.sensors)
     render_dataset(data, scene, sweeps=cfg.sweeps, unlabelled=cfg.unlabelled, workers=workers,
                    sequences=cfg.sequences, sequence_frames=cfg.sequence_frames, adapt_drives=cfg.adapt_drives,
-                   overwrite=_other_scene(data, scene, counts))  # another demo's scene: every image anew
+                   tuning_days=cfg.tuning_days, overwrite=_other_scene(data, scene, counts))  # another demo's: anew
 
 
 def _embedders(cfg: DemoConfig, out: Path, pt: Path) -> dict[str, tuple[Path, str, str, int | None]]:
@@ -340,8 +342,10 @@ def _track_stage(out: Path, data: Path, rows: list[dict[str, Any]], opts: EmbedO
 
 
 def _sensor_stage(cfg: DemoConfig, data: Path, out: Path) -> dict[str, Any]:
-    """The fused camera + UWB + 60 GHz cell classifier (late fusion, the default), evaluated with every
-    sensor, each missing and each alone (the camera: the off-the-shelf EfficientNet-Lite0 embedding)."""
+    """The fused camera + UWB + 60 GHz cell classifier (late fusion, the default; its weights fitted on the tuning
+    day), evaluated with every sensor, each missing and each alone (the camera: the off-the-shelf
+    EfficientNet-Lite0 descriptors of the training images, matched at the index's yaw turns, at the demo's input
+    size so the index's embedding cache serves it)."""
     from placerec.sensors.data import parse_sensors
     from placerec.sensors.query import evaluate_sensors
     from placerec.sensors.training import SensorSpec, train_sensors, trained_epochs
@@ -481,8 +485,10 @@ def _sensors_markdown(sens: dict[str, Any] | None) -> list[str]:
         return []
     parts = ["## Other sensors: camera, UWB and 60 GHz, fused", "",
                   "A cell classifier per sensor of the same samples (the camera: the off-the-shelf EfficientNet-Lite0 "
-                  "embedding with a trained MLP; the 32-slot UWB ranges; the 10 RSSI values), fused late: their "
-                  "class posteriors multiplied over the sensors a query has, so it answers from any subset. "
+                  "descriptors of the training images, each query matched to them at 4 yaw turns as an index does; "
+                  "the 32-slot UWB ranges and the 10 RSSI values: a trained MLP each), fused late: their class "
+                  "posteriors multiplied over the sensors a query has, each raised to a weight fitted on the tuning "
+                  "day (split=tune), so it answers from any subset. "
                   "Published (438 cells, early fusion with sensor dropout): camera 92.6%, UWB 59.0%, 60 GHz 24.7%, "
                   "fused 90.7%.", "",
                   "| sensors used | cell accuracy | median error | within 0.5 m |", "|---|---|---|---|"]

@@ -203,8 +203,8 @@ class ImageLocalizer(Localizer):
         from placerec.inference.views import embed_views
 
         with self.single_view():
-            return outputs_of_files(self, files, replace(self.options, skip_bad=skip_bad),
-                                    f"{desc} x {rotations} rotations",
+            return outputs_of_files(self.model, self.input_geometry(files), files,
+                                    replace(self.options, skip_bad=skip_bad), f"{desc} x {rotations} rotations",
                                     run=lambda b: embed_views(self.outputs, b, rotations, self.geometry))
 
     # -- shared
@@ -373,18 +373,19 @@ def best_of_place(ids: np.ndarray, labels: np.ndarray, label: str | None) -> int
     return next((i for i, lab in ok if lab == label), ok[0][0])
 
 
-def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptions, desc: str,
-                     run: Any = None, where: Callable[[int], str] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(``run`` (default ``loc.outputs``) of each image file's batch ``[Q, ...]``, ``ok [Q]``), decoded in
-    ``options.workers`` worker processes where there is more than one batch, with no cache: the path of outputs
-    that are not one embedding per file (class scores, yaw-searched embeddings). A bad file raises unless
-    ``options.skip_bad``."""
+def outputs_of_files(model: LoadedModel, geometry: CameraGeometry, files: list[Path], options: EmbedOptions,
+                     desc: str, run: Callable[[torch.Tensor], np.ndarray], where: Callable[[int], str] | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(``run`` of each image file's batch ``[Q, ...]``, ``ok [Q]``), cut with ``geometry`` and preprocessed
+    as ``model``'s inputs, decoded in ``options.workers`` worker processes where there is more than one batch,
+    with no cache: the path of outputs that are not one embedding per file (class scores, yaw-searched
+    embeddings). A bad file raises unless ``options.skip_bad``."""
     from placerec.core import progress
     from placerec.core.workers import make_loader
     from placerec.inference.embed import ImageDataset, collate_images, warn_skipped
 
-    cfg = loc.model.config
-    ds = ImageDataset(files, loc.input_geometry(files), cfg)
+    cfg = model.config
+    ds = ImageDataset(files, geometry, cfg)
     workers = options.workers if len(files) > options.batch_size else 0  # one batch: not worth starting them
     dl = make_loader(ds, options.batch_size, workers, collate_images)
     out: np.ndarray | None = None
@@ -398,7 +399,7 @@ def outputs_of_files(loc: ImageLocalizer, files: list[Path], options: EmbedOptio
             log.warning("%s: %s (skipped)", name, msg.split(": ", 1)[-1])
             bad += 1
         if len(idx):
-            vals = (run or loc.outputs)(batch)
+            vals = run(batch)
             if out is None:
                 out = np.full((len(files), *vals.shape[1:]), np.nan, dtype=vals.dtype)
             out[idx] = vals

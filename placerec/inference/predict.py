@@ -94,7 +94,8 @@ class CheckpointLocalizer(ImageLocalizer):
     def outputs_for_files(self, files: list[Path], desc: str = "predicting", skip_bad: bool = False,
                           use_cache: bool = False, where: Callable[[int], str] | None = None
                           ) -> tuple[np.ndarray, np.ndarray]:
-        return outputs_of_files(self, files, replace(self.options, skip_bad=skip_bad), desc, where=where)
+        return outputs_of_files(self.model, self.input_geometry(files), files, replace(self.options, skip_bad=skip_bad),
+                                desc, self.outputs, where=where)
 
     def search(self, outputs: np.ndarray, n: int) -> Candidates:
         q = len(outputs)

@@ -137,7 +137,7 @@ class IndexLocalizer(ImageLocalizer):
 
                 return ray_outputs(self.model, todo, geometry, opts, self.rotations, self.geometry, views_desc,
                                    where=named)
-            return outputs_of_files(self, todo, opts, views_desc, where=named)
+            return outputs_of_files(self.model, geometry, todo, opts, views_desc, self.outputs, where=named)
 
         # the hidden cache keeps the R views of each file side by side, in a store of their own
         return cached_views(self.model, files, geometry, opts, self.rotations, compute)

@@ -23,6 +23,7 @@ import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -253,8 +254,32 @@ def _camera(manifest: Manifest, cfg: dict[str, object], skip_bad: bool = False) 
     model = load_model(name, **size)  # a checkpoint embeds at the size it was trained at
     geo = resolve_geometry(manifest, skip_bad=skip_bad)
     cache = default_cache_dir() if cfg.get("cache", True) else None
-    emb, ok = embed_manifest(model, manifest, geo, EmbedOptions(workers=2, cache_dir=cache, skip_bad=skip_bad),
-                             desc="embedding camera images")
+    options = EmbedOptions(workers=2, cache_dir=cache, skip_bad=skip_bad)
+    views = int(cfg.get("rotations", 1))  # type: ignore[call-overload]
+    if views > 1:  # [N, views * D]: each image at views yaw turns, as an index's query is (the match encoder)
+        return _camera_views(model, manifest, geo, options, views)
+    emb, ok = embed_manifest(model, manifest, geo, options, desc="embedding camera images")
     if not ok.all() and not skip_bad:
         raise PlacerecError(f"{manifest.source}: {int((~ok).sum())} image(s) could not be embedded")
     return np.nan_to_num(emb.astype(np.float32)), ok
+
+
+def _camera_views(model: Any, manifest: Manifest, geo: Any, options: Any, views: int) -> tuple[np.ndarray, np.ndarray]:
+    from placerec.inference.backends import run_model
+    from placerec.inference.embed import cached_views
+    from placerec.inference.localizer import outputs_of_files, usable_rotations
+    from placerec.inference.views import embed_views
+
+    views = usable_rotations(views, geo)
+    files = list(manifest.files)
+
+    def compute(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return outputs_of_files(model, geo, [files[i] for i in rows], options,
+                                f"embedding camera images x {views} rotations",
+                                lambda b: embed_views(lambda x: run_model(model, x, options), b, views, geo),
+                                where=lambda j: manifest.where(int(rows[j])))
+
+    out, ok = cached_views(model, files, geo, options, views, compute)
+    if not ok.all() and not options.skip_bad:
+        raise PlacerecError(f"{manifest.source}: {int((~ok).sum())} image(s) could not be embedded")
+    return np.nan_to_num(out.astype(np.float32)), ok

@@ -427,6 +427,8 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
     loc.use = sensors
     main = scored["all"]
     main.report.update(cases=rows, task=loc.model.spec.task, sensors=list(sensors))
+    if getattr(loc.model, "members", None):  # a late fusion: how it weighs its members, and on what rows
+        main.report["fusion_weights"] = loc.model.weights
     return finish(loc, main, out_dir, latency_samples, 0, [path, manifest_path], overwrite)
 
 

@@ -17,6 +17,7 @@ classifier of an ``ce`` embedding apart, as ``classifier_state``) and the histor
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -40,8 +41,16 @@ SENSOR_FORMAT = "placerec.sensor_model"
 # range: a CNN on the range image; points: PointNet; scan: no network, each sweep matched to the training sweeps
 # over every azimuth shift (placerec.sensors.scan): measured 66.2% against the CNN's 16.3% on robot revisits
 LIDAR_ENCODERS = ("range", "points", "scan")
+# mlp: the frozen embedding into a trained network (the early fusion's input too); match: no network, each image
+# at the index's yaw turns matched to the training rows' descriptors (placerec.sensors.match): on robot revisits
+# 64.6% against the mlp's 12.1% (docs/RESULTS.md §13); auto: match wherever it can answer (classify, alone or late)
+CAMERA_ENCODERS = ("auto", "mlp", "match")
+# the frozen camera embedder's input side per encoder: match at the index's 224 (chosen on a tuning day: 57.3%
+# against 56.8% at 128), mlp at 128 (its network learns on top; measured at 128 since issue #28)
+CAMERA_SIZES = {"mlp": 128, "match": 224}
 SENSOR_VERSION = 1
 TASKS = ("classify", "regress", "embed")
+BEFORE_MATCH = {"camera_encoder": "mlp", "camera_size": 128}  # what a model file written before them used
 
 
 @dataclass(frozen=True)
@@ -56,11 +65,12 @@ class SensorSpec:
     drop: float = 0.5  # sensor dropout (early fusion only)
     fusion: str = "late"  # several sensors: late (a model per sensor, posteriors multiplied) or early (one net)
     camera_model: str = "efficientnet_lite0"
-    camera_size: int = 128
+    camera_size: int = 0  # 0: the encoder's (CAMERA_SIZES)
     val_fraction: float = 0.1
     embed_loss: str = "ce"  # embed: ce (cosine classifier over places) or triplet
     embed_dim: int = 128  # embed: descriptor dimension
     lidar_points: int = POINTS  # points per sweep for the point encoder (a VLP-16 sweep has ~29k)
+    camera_encoder: str = "auto"
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -76,6 +86,17 @@ class SensorSpec:
         if self.lidar_encoder == "scan" and "lidar" in self.sensors and (
                 self.task != "classify" or (len(self.sensors) > 1 and self.fusion == "early")):
             raise OptionError("--lidar-encoder scan matches sweeps to references (no network): it answers --task "
+                              "classify, alone or in a --fusion late")
+        if self.camera_encoder not in CAMERA_ENCODERS:
+            raise OptionError(f"--camera-encoder must be auto, mlp or match, got {self.camera_encoder!r}")
+        if self.camera_encoder == "auto":  # resolved here, so a model file names what it is
+            early = len(self.sensors) > 1 and self.fusion == "early"
+            object.__setattr__(self, "camera_encoder", "match" if self.task == "classify" and not early else "mlp")
+        if self.camera_size == 0:
+            object.__setattr__(self, "camera_size", CAMERA_SIZES[self.camera_encoder])
+        if self.camera_encoder == "match" and "camera" in self.sensors and (
+                self.task != "classify" or (len(self.sensors) > 1 and self.fusion == "early")):
+            raise OptionError("--camera-encoder match matches images to references (no network): it answers --task "
                               "classify, alone or in a --fusion late")
         if not 0 <= self.drop < 1:
             raise OptionError(f"--sensor-dropout must lie in [0, 1), got {self.drop}")
@@ -232,12 +253,11 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
     if len(spec.sensors) > 1 and spec.fusion == "late":
         return _train_late(manifest_path, out, spec, optim, resume, skip_bad, overwrite)
     manifest = read_rows(manifest_path, spec.sensors, skip_bad)
-    manifest = manifest.without_test()
+    manifest = manifest.trainable()
     check_checkpoint_out(out, [manifest_path], SENSOR_MODEL, resume, overwrite)
     tr, va = split_rows(manifest, spec.val_fraction, optim.seed)
     targets = make_targets(manifest, spec, tr)
-    data = load_sensor_data(manifest, spec.sensors, spec.lidar_encoder,
-                            {"model": spec.camera_model, "size": spec.camera_size}, skip_bad=skip_bad,
+    data = load_sensor_data(manifest, spec.sensors, spec.lidar_encoder, camera_config(spec), skip_bad=skip_bad,
                             points=spec.lidar_points)
     for s in spec.sensors:
         if not data.present[s][tr].any():
@@ -247,10 +267,16 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
         log.info("%d row(s) without a %s reading are left out", int((~some[tr]).sum() + (~some[va]).sum()),
                  "/".join(spec.sensors))
     tr, va = tr[some[tr]], va[some[va]]
+    if spec.sensors == ("lidar",) and spec.lidar_encoder == "scan":  # the places of every row kept: references
+        sweeps = data.values["lidar"]
+        return _fit_refs(out, spec, make_targets(manifest, spec, np.concatenate([tr, va])), tr, va, manifest_path,
+                         "scan", lambda i: log_range(sweeps[i, 0]), lambda i: log_range(sweeps[i, 0]))
+    if spec.sensors == ("camera",) and spec.camera_encoder == "match":  # the validation rows at every yaw turn
+        return _fit_refs(out, spec, make_targets(manifest, spec, np.concatenate([tr, va])), tr, va, manifest_path,
+                         "match", lambda i: data.values["camera"][i],
+                         lambda i: _camera_input(manifest.subset(i), spec, skip_bad, True)[0])
     if spec.task != "regress":  # validation rows of places no training row has cannot be scored
         va = va[targets.values[va] >= 0]
-    if spec.sensors == ("lidar",) and spec.lidar_encoder == "scan":
-        return _fit_scan(out, spec, data, targets, tr, va, manifest_path)
     shapes = {s: tuple(int(d) for d in data.values[s].shape[1:]) for s in spec.sensors}
     n_out = _n_out(spec, targets.head)
     torch.manual_seed(optim.seed)
@@ -290,35 +316,66 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
 TEMPERATURES = np.geomspace(0.25, 8.0, 41)
 
 
-def _fit_scan(out: Path, spec: SensorSpec, data: SensorData, targets: Targets, tr: np.ndarray, va: np.ndarray,
-              manifest_path: str | Path) -> Path:
-    """The ``scan`` LiDAR model: the training rows' sweeps as references (log range, float16) and their places;
-    the distance scale and temperature fitted on the validation rows (their negative log-likelihood), as the
-    networks' temperature is, so that a late fusion weighs it by how sure it really is (without validation rows:
-    the scale of the references' distances to other places, temperature 1)."""
-    from placerec.sensors.scan import ScanMatcher
+def camera_config(spec: SensorSpec, cache: bool = True, views: bool = False) -> dict[str, object]:
+    """How the camera's images become inputs (:func:`placerec.sensors.data.load_sensor_data`): the frozen
+    embedder, its input size, whether the embedding cache is used, and for the match encoder's queries
+    (``views``) the yaw turns each image is embedded at (the index's, :data:`QUERY_ROTATIONS`)."""
+    from placerec.inference.build import QUERY_ROTATIONS
 
-    refs = log_range(data.values["lidar"][tr, 0])
+    return {"model": spec.camera_model, "size": spec.camera_size, "cache": cache,
+            "rotations": QUERY_ROTATIONS if views and spec.camera_encoder == "match" else 1}
+
+
+def _camera_input(manifest: Manifest, spec: SensorSpec, skip_bad: bool, views: bool) -> tuple[np.ndarray, np.ndarray]:
+    data = load_sensor_data(manifest, ("camera",), camera=camera_config(spec, views=views), skip_bad=skip_bad)
+    return data.values["camera"], data.present["camera"]
+
+
+def _matcher(kind: str, refs: np.ndarray, labels: np.ndarray, n_classes: int, scale: float = 1.0) -> Any:
+    if kind == "scan":
+        from placerec.sensors.scan import ScanMatcher
+
+        return ScanMatcher(refs, labels, n_classes, scale)
+    from placerec.sensors.match import ViewMatcher
+
+    return ViewMatcher(refs, labels, n_classes, scale)
+
+
+def _fit_refs(out: Path, spec: SensorSpec, targets: Targets, tr: np.ndarray, va: np.ndarray,
+              manifest_path: str | Path, kind: str, refs_of: Callable[[np.ndarray], np.ndarray],
+              queries_of: Callable[[np.ndarray], np.ndarray]) -> Path:
+    """A model with no network (the ``scan`` LiDAR, the ``match`` camera): the training rows' inputs
+    (``refs_of(rows)``) as references and their places; the distance scale and temperature fitted on the
+    validation rows of places a training row has (their negative log-likelihood, inputs ``queries_of(rows)``), as
+    the networks' temperature is, so that a late fusion weighs it by how sure it really is (without such rows:
+    the scale of the references' distances to other places, temperature 1). Then the validation rows join the
+    references (float16), their places too (``targets``: the places of both): a matcher is only as good as the
+    days it keeps, and nothing was fitted on them but two numbers."""
     head = {**targets.head, "temperature": 1.0}
-    matcher = ScanMatcher(refs, targets.values[tr], len(head["classes"]))
+    refs = refs_of(tr)
+    matcher = _matcher(kind, refs, targets.values[tr], len(head["classes"]))
     own = matcher.distances(refs)  # no validation rows: the scale is each reference's distance to another place
     own[np.arange(len(tr)), targets.values[tr]] = np.inf
-    head["scale"] = float(np.median(own.min(1))) if len(head["classes"]) > 1 else 1.0
-    if len(va):
-        d = matcher.distances(log_range(data.values["lidar"][va, 0]))
+    finite = own.min(1)[np.isfinite(own.min(1))]
+    head["scale"] = float(np.median(finite)) if len(finite) else 1.0
+    cal = va[np.isin(targets.values[va], targets.values[tr])]  # a place with no reference yet cannot be scored
+    if len(cal):
+        d = matcher.distances(queries_of(cal))
         scale = float(np.median(d.min(1))) or head["scale"]
-        target = torch.from_numpy(targets.values[va])
+        target = torch.from_numpy(targets.values[cal])
         nll = [float(F.cross_entropy(torch.from_numpy(-d / (scale * t)), target)) for t in TEMPERATURES]
         head.update(scale=scale, temperature=float(TEMPERATURES[int(np.argmin(nll))]))
-        log.info("%s: %d reference sweeps; validation accuracy %.1f%%, temperature %.2f", out.name, len(tr),
-                 100 * float((d.argmin(1) == targets.values[va]).mean()), head["temperature"])
-    shapes = {"lidar": list(data.values["lidar"].shape[1:])}
+        log.info("%s: %d references; validation accuracy %.1f%%, temperature %.2f", out.name, len(tr),
+                 100 * float((d.argmin(1) == targets.values[cal]).mean()), head["temperature"])
+    sensor = spec.sensors[0]
+    shapes = {sensor: list(refs.shape[1:]) if kind == "match" else [2, *refs.shape[1:]]}
+    kept = np.concatenate([tr, va])
     save_torch(out, {"format": SENSOR_FORMAT, "version": SENSOR_VERSION, "spec": {**asdict(spec),
                      "sensors": list(spec.sensors)}, "head": head, "shapes": shapes,
-                     "scan": {"refs": torch.from_numpy(refs.astype(np.float16)),
-                              "labels": torch.from_numpy(targets.values[tr])}, "state": {},
+                     kind: {"refs": torch.from_numpy(refs_of(kept).astype(np.float16)),
+                            "labels": torch.from_numpy(targets.values[kept])}, "state": {},
                      "meta": {"data": str(Path(manifest_path).resolve()), "train_rows": int(len(tr)),
-                              "val_rows": int(len(va)), "history": []}})
+                              "val_rows": int(len(cal)), "references": int(len(kept)), "history": []}})
     return out
 
 
@@ -347,8 +404,10 @@ def _n_out(spec: SensorSpec, head: dict[str, Any]) -> int:
     return {"classify": len(head.get("classes", [])), "regress": 2, "embed": spec.embed_dim}[spec.task]
 
 
-def combine_late(parts: dict[str, Path], out: str | Path) -> Path:
-    """One late-fusion model file from single-sensor classifiers trained on the same rows."""
+def combine_late(parts: dict[str, Path], out: str | Path, manifest_path: str | Path | None = None,
+                 skip_bad: bool = False) -> Path:
+    """One late-fusion model file from single-sensor classifiers trained on the same rows; with a manifest that
+    has ``split=tune`` rows, each member's weight in the fusion is fitted on them (:func:`fit_weights`)."""
     members = {s: _read(p) for s, p in parts.items()}
     for s, m in members.items():
         if m.get("fusion") == "late" or len(m["spec"]["sensors"]) != 1 or m["spec"]["task"] != "classify":
@@ -357,9 +416,67 @@ def combine_late(parts: dict[str, Path], out: str | Path) -> Path:
         raise PlacerecError("the per-sensor models know different places; train them on the same rows")
     first = next(iter(members.values()))["spec"]
     sensors = [s for s in SENSORS if s in members]
-    save_torch(out, {"format": SENSOR_FORMAT, "version": SENSOR_VERSION, "fusion": "late",
-                     "spec": {**first, "sensors": sensors, "fusion": "late"}, "members": members})
+    ck = {"format": SENSOR_FORMAT, "version": SENSOR_VERSION, "fusion": "late",
+          "spec": {**first, "sensors": sensors, "fusion": "late"}, "members": members}
+    tune = _tuning_rows(manifest_path, tuple(sensors), skip_bad) if manifest_path is not None else None
+    if tune is not None:
+        ck["weights"], ck["calibration"] = fit_weights(SensorModel(out, ck), tune, skip_bad)
+    elif manifest_path is not None:
+        log.info("%s: no split=tune rows; the fusion weighs its members by their temperatures from the validation "
+                 "rows (held-out days of references: sure where the queries' days are not). Add tuning rows "
+                 "(synth warehouse --tuning-days, or split=tune rows of other days) to calibrate it", manifest_path)
+    save_torch(out, ck)
     return Path(out)
+
+
+def _tuning_rows(manifest_path: str | Path, sensors: tuple[str, ...], skip_bad: bool) -> Manifest | None:
+    man = read_rows(manifest_path, sensors, skip_bad)
+    if "split" not in man.columns or not any(r["split"] == "tune" for r in man.rows):
+        return None
+    return man.split("tune")
+
+
+def fit_weights(model: SensorModel, tune: Manifest, skip_bad: bool = False) -> tuple[dict[str, float], dict[str, Any]]:
+    """Each member's weight in a late fusion, fitted jointly on tuning rows (days apart from the references and
+    from the queries reported): the answer is softmax(sum over the sensors a row has of w_s log p_s), and the
+    weights w_s >= 0 minimise its negative log-likelihood there (a temperature per sensor, fitted together, so a
+    sensor that is sure and wrong on new days is turned down and one that helps is turned up; Guo et al. 2017
+    fit one per model alone). Returns the weights and what they were fitted on."""
+    data = model.read(tune, skip_bad)
+    index = {c: i for i, c in enumerate(model.head["classes"])}
+    y = np.array([index.get(c, -1) for c in place_labels(tune.rows, tune.columns, model.spec.label,
+                                                         str(tune.source))], np.int64)
+    names = list(model.members)
+    parts = []
+    for s in names:
+        lp = model.members[s].predict(data, (s,))["log_prob"]
+        parts.append(np.where(data.present[s][:, None], lp, 0.0))
+    keep = y >= 0
+    if not keep.any():
+        raise PlacerecError(f"{tune.source}: none of its split=tune rows is a place the models know; tune on "
+                            "queries of the mapped places")
+    stacked = torch.from_numpy(np.stack(parts, 1)[keep])  # [N, S, C]
+    target = torch.from_numpy(y[keep])
+    theta = torch.zeros(len(names), dtype=torch.float64, requires_grad=True)  # w = exp(theta), from 1
+    opt = torch.optim.LBFGS([theta], lr=0.5, max_iter=200, line_search_fn="strong_wolfe")
+
+    def nll() -> torch.Tensor:
+        opt.zero_grad()
+        loss = F.cross_entropy((stacked * theta.exp()[None, :, None]).sum(1), target)
+        loss.backward()
+        return loss
+
+    before = float(F.cross_entropy(stacked.sum(1), target))
+    opt.step(nll)
+    w = theta.detach().exp()
+    after = float(F.cross_entropy((stacked * w[None, :, None]).sum(1), target))
+    weights = {s: round(float(v), 4) for s, v in zip(names, w)}
+    acc = float(((stacked * w[None, :, None]).sum(1).argmax(1) == target).double().mean())
+    log.info("fusion weights on %d tuning rows of %s: %s (NLL %.3f at weight 1, %.3f fitted; accuracy %.1f%%)",
+             int(keep.sum()), tune.source, ", ".join(f"{s} {v:.2f}" for s, v in weights.items()), before, after,
+             100 * acc)
+    return weights, {"split": "tune", "rows": int(keep.sum()), "data": str(Path(tune.source).resolve()),
+                     "nll_unweighted": before, "nll": after}
 
 
 def _train_late(manifest_path: str | Path, out: Path, spec: SensorSpec, optim: OptimConfig, resume: bool,
@@ -379,7 +496,7 @@ def _train_late(manifest_path: str | Path, out: Path, spec: SensorSpec, optim: O
         log.info("late fusion: the %s model (%s)", s, parts[s])
         train_sensors(manifest_path, parts[s], replace(spec, sensors=(s,)), optim, resume=resume,
                       skip_bad=skip_bad, overwrite=overwrite)
-    return combine_late(parts, out)
+    return combine_late(parts, out, manifest_path, skip_bad)
 
 
 def _read(path: str | Path) -> dict[str, Any]:
@@ -390,18 +507,31 @@ def _read(path: str | Path) -> dict[str, Any]:
 
 def trained_epochs(path: str | Path, spec: SensorSpec) -> int:
     """Epochs a sensor model was trained for with ``spec``'s sensors and fusion; 0 when it is missing,
-    unreadable or made otherwise. A late fusion file is written once its members are trained: their
-    epochs (the least); otherwise the run's ``<path>.last.pt`` history (the best file stops at the best
-    epoch)."""
+    unreadable or made otherwise (other sensors, fusion or encoders). A late fusion file is written once its
+    members are trained: their epochs (the least, over the members that train); otherwise the run's
+    ``<path>.last.pt`` history (the best file stops at the best epoch); :data:`NOTHING_TO_TRAIN` for a model of
+    matchers alone (the ``scan`` LiDAR, the ``match`` camera: no epochs, complete when written)."""
     try:
         ck = _read(path)
         if ck["spec"].get("sensors") != list(spec.sensors) or ck["spec"].get("fusion", "early") != spec.fusion:
             return 0
+        members = list(ck["members"].values()) if ck.get("fusion") == "late" else [ck]
+        for m in members:  # each sensor encoded as spec says (files before the camera encoder: mlp)
+            sp = {**BEFORE_MATCH, **m["spec"]}
+            if ("camera" in sp["sensors"] and sp["camera_encoder"] != spec.camera_encoder) or (
+                    "lidar" in sp["sensors"] and sp.get("lidar_encoder", "range") != spec.lidar_encoder):
+                return 0
+        trained = [m for m in members if "scan" not in m and "match" not in m]  # matchers train nothing
+        if not trained:
+            return NOTHING_TO_TRAIN
         if ck.get("fusion") == "late":
-            return min(int(m["meta"]["optim"]["epochs"]) for m in ck["members"].values())
+            return min(int(m["meta"]["optim"]["epochs"]) for m in trained)
         return len(_read(Path(path).with_suffix(".last.pt"))["meta"].get("history", []))
     except (PlacerecError, KeyError):
         return 0
+
+
+NOTHING_TO_TRAIN = 2**31 - 1  # trained_epochs of a model of matchers: done whenever it is written
 
 
 def is_sensor_model(path: str | Path) -> bool:
@@ -431,21 +561,22 @@ class SensorModel:
         self.path = Path(path)
         self.members: dict[str, SensorModel] = {}
         if ck.get("fusion") == "late":
-            self.spec = SensorSpec(**{**sp, "sensors": tuple(sp["sensors"])})
+            self.spec = SensorSpec(**{**BEFORE_MATCH, **sp, "sensors": tuple(sp["sensors"])})
             self.members = {s: SensorModel(path, m) for s, m in ck["members"].items()}
+            self.weights = {s: float((ck.get("weights") or {}).get(s, 1.0)) for s in self.members}  # fit_weights
+            self.calibration: dict[str, Any] | None = ck.get("calibration")  # the rows they were fitted on
             first = next(iter(self.members.values()))
             self.head, self.shapes = first.head, {k: v for m in self.members.values() for k, v in m.shapes.items()}
             return
-        self.spec = SensorSpec(**{**sp, "sensors": tuple(sp["sensors"])})
+        self.spec = SensorSpec(**{**BEFORE_MATCH, **sp, "sensors": tuple(sp["sensors"])})
         self.head = ck["head"]
         self.shapes = {s: tuple(v) for s, v in ck["shapes"].items()}
-        self.scan = None
-        if "scan" in ck:  # --lidar-encoder scan: references, no network
-            from placerec.sensors.scan import ScanMatcher
-
-            self.scan = ScanMatcher(ck["scan"]["refs"].float().numpy(), ck["scan"]["labels"].numpy(),
-                                    len(self.head["classes"]), self.head.get("scale", 1.0))
-            return
+        self.matcher = None
+        for kind in ("scan", "match"):  # --lidar-encoder scan, --camera-encoder match: references, no network
+            if kind in ck:
+                self.matcher = _matcher(kind, ck[kind]["refs"].float().numpy(), ck[kind]["labels"].numpy(),
+                                        len(self.head["classes"]), self.head.get("scale", 1.0))
+                return
         n_out = _n_out(self.spec, self.head)
         self.net = FusionNet(self.spec.sensors, self.shapes, n_out, self.spec.lidar_encoder, self.spec.dim)
         self.net.load_state_dict(ck["state"])
@@ -468,8 +599,8 @@ class SensorModel:
         read = tuple(s for s in self.spec.sensors if s in use)
         widths = {s: int(self.shapes[s][0]) for s in read if s in ("uwb", "mmwave")}
         data = load_sensor_data(manifest, read, self.spec.lidar_encoder,
-                                {"model": self.spec.camera_model, "size": self.spec.camera_size, "cache": cache},
-                                shape, skip_bad, points, widths)
+                                camera_config(self.spec, cache, views=self.matcher is not None), shape, skip_bad,
+                                points, widths)
         n = len(manifest.rows)
         for s in self.spec.sensors:
             if s not in read:  # not asked for: absent on every row
@@ -484,8 +615,8 @@ class SensorModel:
         use = self.spec.sensors if use is None else use
         if self.members:
             return self._late(data, use)
-        if self.scan is not None:
-            return self._scan(data, use)
+        if self.matcher is not None:
+            return self._matched(data, use)
         n = len(data)
         outs = []
         present_all = np.zeros((n, len(self.spec.sensors)), bool)
@@ -512,25 +643,28 @@ class SensorModel:
         xy = out.numpy() * np.array(self.head["scale"]) + np.array(self.head["mean"])
         return {"x": xy[:, 0], "y": xy[:, 1], "used": used}
 
-    def _scan(self, data: SensorData, use: tuple[str, ...]) -> dict[str, np.ndarray]:
-        """The ``scan`` model's answers: rows without a sweep (or with lidar not in ``use``) get the uniform
-        posterior and "" as the sensors used."""
-        assert self.scan is not None
+    def _matched(self, data: SensorData, use: tuple[str, ...]) -> dict[str, np.ndarray]:
+        """A model of references' answers (the ``scan`` LiDAR, the ``match`` camera): rows without its reading (or
+        with its sensor not in ``use``) get the uniform posterior and "" as the sensors used."""
+        assert self.matcher is not None
+        sensor = self.spec.sensors[0]
         n, k = len(data), len(self.head["classes"])
-        have = data.present["lidar"] & ("lidar" in use)
+        have = data.present[sensor] & (sensor in use)
         logits = np.zeros((n, k))
         if have.any():
-            logits[have] = self.scan.logits(log_range(data.values["lidar"][have, 0]),
-                                            float(self.head.get("temperature", 1.0)))
+            x = data.values[sensor][have]
+            logits[have] = self.matcher.logits(log_range(x[:, 0]) if sensor == "lidar" else x,
+                                               float(self.head.get("temperature", 1.0)))
         lp = torch.from_numpy(logits).log_softmax(1).numpy()
         j = lp.argmax(1)
         classes = np.array(self.head["classes"], object)
         cxy = np.array(self.head["class_xy"], np.float64)
         return {"label": classes[j], "confidence": np.exp(lp.max(1)), "x": cxy[j, 0], "y": cxy[j, 1],
-                "used": np.where(have, "lidar", "").astype(object), "log_prob": lp}
+                "used": np.where(have, sensor, "").astype(object), "log_prob": lp}
 
     def _late(self, data: SensorData, use: tuple[str, ...]) -> dict[str, np.ndarray]:
-        """Late fusion: the sum of the log posteriors of the members in ``use`` that each row has."""
+        """Late fusion: the sum of the log posteriors of the members in ``use`` that each row has, each times its
+        weight (:func:`fit_weights`; 1 in a fusion without tuning rows)."""
         n = len(data)
         total = np.zeros((n, len(self.head["classes"])))
         used: list[list[str]] = [[] for _ in range(n)]
@@ -539,7 +673,7 @@ class SensorModel:
                 continue
             lp = m.predict(data, (s,))["log_prob"]
             have = data.present[s]
-            total[have] += lp[have]
+            total[have] += self.weights[s] * lp[have]
             for i in np.flatnonzero(have):
                 used[i].append(s)
         prob = np.exp(total - total.max(1, keepdims=True))
