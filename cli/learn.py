@@ -83,10 +83,11 @@ def train_cmd(
              "--epochs (default 30), --batch (64), --lr (Adam, default 0.001 here), --label, --val-fraction, "
              "--seed, --resume; --task embed also --embed-loss and --proj-dim (default 128), for an index of "
              "sensor embeddings (placerec index build ROWS.csv --model OUT).")] = None,
-    lidar_encoder: Annotated[str, typer.Option(help="--sensors lidar: range (2-D CNN on the range image), "
-                                               "points (PointNet) or scan (no network: each sweep matched to the "
-                                               "training sweeps over every azimuth shift, so a turn does not "
-                                               "fool it; --task classify).")] = "range",
+    lidar_encoder: Annotated[str, typer.Option(help="--sensors lidar: scan (no network: each sweep matched to the "
+                                               "training sweeps over every azimuth shift, so a turn does not fool "
+                                               "it; classify only), range (2-D CNN on the range image), points "
+                                               "(PointNet) or auto (scan where it can answer, else range).")
+                     ] = "auto",
     camera_encoder: Annotated[str, typer.Option(help="--sensors camera: match (no network: each image at the "
                                                 "index's yaw turns matched to the training images at 224 px, as "
                                                 "an index does; classify only), mlp (a network on the frozen "
@@ -113,7 +114,7 @@ def train_cmd(
                        step=step is not None, init_stages=init_stages is not None, preset=preset != "cpu",
                        max_yaw=max_yaw is not None, no_lighting=not lighting, no_blur=not blur, no_jitter=not jitter,
                        geometry=geometry is not None, workers=workers != 2, bf16=bf16)
-    sensor_only = given(lidar_encoder=lidar_encoder != "range", camera_encoder=camera_encoder != "auto",
+    sensor_only = given(lidar_encoder=lidar_encoder != "auto", camera_encoder=camera_encoder != "auto",
                         lidar_points=lidar_points != 512,
                         fusion=fusion is not None, sensor_dropout=sensor_dropout != 0.5)
     if sensors is not None and image_only:  # a sensor model has no image CNN to size, augment or initialise
@@ -123,42 +124,14 @@ def train_cmd(
                           "drop them")
     if sensors is not None:
         from placerec.sensors.data import parse_sensors
-        from placerec.sensors.training import SensorSpec, train_sensors
-        from placerec.training.trainer import OptimConfig as _Optim
+        from placerec.sensors.training import SensorSpec
 
         spec_s = SensorSpec(sensors=parse_sensors(sensors), task=task.value, label=label,
                             lidar_encoder=lidar_encoder, camera_encoder=camera_encoder, drop=sensor_dropout,
                             val_fraction=val_fraction,
                             fusion=fusion or ("late" if task.value == "classify" else "early"),
                             embed_loss=embed_loss, embed_dim=proj_dim or 128, lidar_points=lidar_points)
-        trained = [x for x in spec_s.sensors if not (x == "camera" and spec_s.camera_encoder == "match")
-                   and not (x == "lidar" and spec_s.lidar_encoder == "scan")]
-        schedule = given(epochs=epochs is not None, lr=lr is not None, batch=batch is not None)
-        if schedule and not trained:
-            cam = spec_s.sensors[0] == "camera"
-            raise OptionError(f"{', '.join(schedule)}: the {spec_s.sensors[0]} is matched to references (--"
-                              f"{'camera' if cam else 'lidar'}-encoder "
-                              f"{spec_s.camera_encoder if cam else spec_s.lidar_encoder}): nothing is trained; drop "
-                              f"{'it' if len(schedule) == 1 else 'them'}, or choose a trained encoder "
-                              f"(--{'camera-encoder mlp' if cam else 'lidar-encoder range'})")
-        optim_s = _Optim(epochs=or_default(epochs, 30), lr=or_default(lr, 1e-3), batch=or_default(batch, 64), seed=seed,
-                         optimizer="adam")
-        train_sensors(manifest, out, spec_s, optim_s, resume=resume, skip_bad=skip_bad, overwrite=overwrite)
-        if len(spec_s.sensors) > 1 and spec_s.fusion == "late":
-            from placerec.sensors.training import SensorModel
-
-            fused = SensorModel(out)
-            weighed = (f"weights fitted on {fused.calibration['rows']} split=tune rows: "
-                       + ", ".join(f"{x} {v:.2f}" for x, v in fused.weights.items()) if fused.calibration
-                       else "no split=tune rows: each member weighs 1")
-            typer.echo(f"{out}: late fusion of {', '.join(str(out.with_suffix(f'.{x}.pt')) for x in spec_s.sensors)} "
-                       f"(each trained one with its own log and plot; {weighed})")
-        else:
-            sides = [f"{k} {f}" for k, f in (("log", out.with_suffix(".log.csv")), ("plot", out.with_suffix(".png")))
-                     if f.exists()]
-            typer.echo(f"{out}: best {task.value} model of {'+'.join(spec_s.sensors)}"
-                       + (f"; {', '.join(sides)}" if sides else " (its readings matched to the training rows' "
-                                                             "references: nothing trained, no log)"))
+        _train_sensor_model(manifest, out, spec_s, epochs, lr, batch, seed, resume, skip_bad, overwrite)
         return
     from placerec.data.augment import AugmentConfig
     from placerec.training.init import TrainSpec
@@ -178,6 +151,41 @@ def train_cmd(
           skip_bad=skip_bad, overwrite=overwrite)
     typer.echo(f"{out}: best {task.value} checkpoint; log {out.with_suffix('.log.csv')}, "
                f"plot {out.with_suffix('.png')}")
+
+
+def _train_sensor_model(manifest: Path, out: Path, spec_s: Any, epochs: int | None, lr: float | None,
+                        batch: int | None, seed: int, resume: bool, skip_bad: bool, overwrite: bool) -> None:
+    """train --sensors: the model, then one line of what was written (a fusion's weights and what they came from)."""
+    from dataclasses import replace
+
+    from placerec.sensors.training import SensorModel, matcher_kind, train_sensors
+    from placerec.training.trainer import OptimConfig as _Optim
+
+    schedule = given(epochs=epochs is not None, lr=lr is not None, batch=batch is not None)
+    if schedule and all(matcher_kind(replace(spec_s, sensors=(x,))) for x in spec_s.sensors):
+        cam = spec_s.sensors[0] == "camera"
+        raise OptionError(f"{', '.join(schedule)}: the {spec_s.sensors[0]} is matched to references (--"
+                          f"{'camera' if cam else 'lidar'}-encoder "
+                          f"{spec_s.camera_encoder if cam else spec_s.lidar_encoder}): nothing is trained; drop "
+                          f"{'it' if len(schedule) == 1 else 'them'}, or choose a trained encoder "
+                          f"(--{'camera-encoder mlp' if cam else 'lidar-encoder range'})")
+    optim_s = _Optim(epochs=or_default(epochs, 30), lr=or_default(lr, 1e-3), batch=or_default(batch, 64), seed=seed,
+                     optimizer="adam")
+    train_sensors(manifest, out, spec_s, optim_s, resume=resume, skip_bad=skip_bad, overwrite=overwrite)
+    if len(spec_s.sensors) > 1 and spec_s.fusion == "late":
+        fused = SensorModel(out)
+        weighed = (f"weights fitted on {fused.calibration['rows']} split=tune rows: "
+                   + ", ".join(f"{x} {v:.2f}" for x, v in fused.weights.items()) if fused.calibration
+                   else "no split=tune rows: each member weighs 1")
+        typer.echo(f"{out}: late fusion of {', '.join(str(out.with_suffix(f'.{x}.pt')) for x in spec_s.sensors)} "
+                   f"(each trained one with its own log and plot; {weighed})")
+    else:
+        sides = [f"{k} {f}" for k, f in (("log", out.with_suffix(".log.csv")), ("plot", out.with_suffix(".png")))
+                 if f.exists()]
+        typer.echo(f"{out}: best {spec_s.task} model of {'+'.join(spec_s.sensors)}"
+                   + (f"; {', '.join(sides)}" if sides else " (its readings matched to the training rows' "
+                                                         "references: nothing trained, no log)"))
+
 
 
 AdaptConfig = config_option("adapt", "groups", "per_group", "pos_m", "neg_m", "pos_s", "neg_s", "max_turn", "max_yaw",

@@ -680,7 +680,7 @@ def test_late_fusion_weights_fitted_on_a_tuning_day_turn_down_a_sensor_that_is_w
     assert plain < c["all"]["accuracy"] - 0.2  # what the tuning day's weights buy
 
 
-def test_the_match_camera_model_answers_as_the_index_of_the_same_images_does(sens_wh, tmp_path):
+def test_the_match_camera_model_answers_as_the_index_of_the_same_images_does(tmp_path):
     """train --sensors camera --camera-encoder match: no network, the training images' descriptors as references,
     each query at the index's yaw turns. Its place is the place of the nearest reference over the turns, so it
     must agree with a 1-NN image index of the same embedder and images (bugs: the views not searched, references
@@ -689,9 +689,12 @@ def test_the_match_camera_model_answers_as_the_index_of_the_same_images_does(sen
     from placerec.inference.build import build_index
     from placerec.inference.query import IndexLocalizer
 
-    man = sens_wh / "manifest.csv"
-    spec = SensorSpec(sensors=("camera",), camera_encoder="match", camera_size=128)  # validation rows join the refs
+    wh = render_dataset(tmp_path / "wh", SceneConfig(rows=6, cols=3, size=64, seed=5), sweeps=3, unlabelled=0)
+    man = wh / "manifest.csv"  # two training sweeps: validation holds one out whole, and it joins the references
+    spec = SensorSpec(sensors=("camera",), camera_encoder="match", camera_size=128)
     out = train_sensors(man, tmp_path / "cam.pt", spec)
+    meta = torch.load(out, weights_only=False)["meta"]
+    assert meta["val_rows"] == 18 and meta["references"] == 36
     model = SensorModel(out)
     test = read_manifest(man).split("test")
     data = model.read(test)

@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 SENSOR_FORMAT = "placerec.sensor_model"
 # range: a CNN on the range image; points: PointNet; scan: no network, each sweep matched to the training sweeps
 # over every azimuth shift (placerec.sensors.scan): measured 66.2% against the CNN's 16.3% on robot revisits
-LIDAR_ENCODERS = ("range", "points", "scan")
+LIDAR_ENCODERS = ("auto", "range", "points", "scan")  # auto: scan wherever it can answer (classify, alone or late)
 # mlp: the frozen embedding into a trained network (the early fusion's input too); match: no network, each image
 # at the index's yaw turns matched to the training rows' descriptors (placerec.sensors.match): on robot revisits
 # 64.6% against the mlp's 12.1% (docs/RESULTS.md §13); auto: match wherever it can answer (classify, alone or late)
@@ -50,7 +50,7 @@ CAMERA_ENCODERS = ("auto", "mlp", "match")
 CAMERA_SIZES = {"mlp": 128, "match": 224}
 SENSOR_VERSION = 1
 TASKS = ("classify", "regress", "embed")
-BEFORE_MATCH = {"camera_encoder": "mlp", "camera_size": 128}  # what a model file written before them used
+BEFORE_MATCH = {"camera_encoder": "mlp", "camera_size": 128, "lidar_encoder": "range"}  # files written before
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ class SensorSpec:
     sensors: tuple[str, ...] = ("uwb",)
     task: str = "classify"
     label: str = "cell"
-    lidar_encoder: str = "range"
+    lidar_encoder: str = "auto"
     dim: int = 128
     drop: float = 0.5  # sensor dropout (early fusion only)
     fusion: str = "late"  # several sensors: late (a model per sensor, posteriors multiplied) or early (one net)
@@ -82,16 +82,19 @@ class SensorSpec:
         if not 2 <= self.embed_dim <= 4096:
             raise OptionError(f"--proj-dim must lie in [2, 4096] for a sensor embedding, got {self.embed_dim}")
         if self.lidar_encoder not in LIDAR_ENCODERS:
-            raise OptionError(f"--lidar-encoder must be range, points or scan, got {self.lidar_encoder!r}")
+            raise OptionError(f"--lidar-encoder must be auto, range, points or scan, got {self.lidar_encoder!r}")
+        early = len(self.sensors) > 1 and self.fusion == "early"
+        matchable = self.task == "classify" and not early  # a matcher answers place posteriors, never a feature
+        if self.lidar_encoder == "auto":  # resolved here, so a model file names what it is
+            object.__setattr__(self, "lidar_encoder", "scan" if matchable else "range")
         if self.lidar_encoder == "scan" and "lidar" in self.sensors and (
                 self.task != "classify" or (len(self.sensors) > 1 and self.fusion == "early")):
             raise OptionError("--lidar-encoder scan matches sweeps to references (no network): it answers --task "
                               "classify, alone or in a --fusion late")
         if self.camera_encoder not in CAMERA_ENCODERS:
             raise OptionError(f"--camera-encoder must be auto, mlp or match, got {self.camera_encoder!r}")
-        if self.camera_encoder == "auto":  # resolved here, so a model file names what it is
-            early = len(self.sensors) > 1 and self.fusion == "early"
-            object.__setattr__(self, "camera_encoder", "match" if self.task == "classify" and not early else "mlp")
+        if self.camera_encoder == "auto":
+            object.__setattr__(self, "camera_encoder", "match" if matchable else "mlp")
         if self.camera_size == 0:
             object.__setattr__(self, "camera_size", CAMERA_SIZES[self.camera_encoder])
         if self.camera_encoder == "match" and "camera" in self.sensors and (
@@ -267,16 +270,10 @@ def train_sensors(manifest_path: str | Path, out: str | Path, spec: SensorSpec =
         log.info("%d row(s) without a %s reading are left out", int((~some[tr]).sum() + (~some[va]).sum()),
                  "/".join(spec.sensors))
     tr, va = tr[some[tr]], va[some[va]]
-    if spec.sensors == ("lidar",) and spec.lidar_encoder == "scan":  # the places of every row kept: references
-        sweeps = data.values["lidar"]
-        return _fit_refs(out, spec, make_targets(manifest, spec, np.concatenate([tr, va])), tr, va, manifest_path,
-                         "scan", lambda i: log_range(sweeps[i, 0]), lambda i: log_range(sweeps[i, 0]))
-    if spec.sensors == ("camera",) and spec.camera_encoder == "match":  # the validation rows at every yaw turn
-        return _fit_refs(out, spec, make_targets(manifest, spec, np.concatenate([tr, va])), tr, va, manifest_path,
-                         "match", lambda i: data.values["camera"][i],
-                         lambda i: _camera_input(manifest.subset(i), spec, skip_bad, True)[0])
     if spec.task != "regress":  # validation rows of places no training row has cannot be scored
         va = va[targets.values[va] >= 0]
+    if matcher_kind(spec):
+        return _fit_matcher(out, spec, targets, tr, va, manifest_path, data, manifest, skip_bad)
     shapes = {s: tuple(int(d) for d in data.values[s].shape[1:]) for s in spec.sensors}
     n_out = _n_out(spec, targets.head)
     torch.manual_seed(optim.seed)
@@ -341,16 +338,33 @@ def _matcher(kind: str, refs: np.ndarray, labels: np.ndarray, n_classes: int, sc
     return ViewMatcher(refs, labels, n_classes, scale)
 
 
+def matcher_kind(spec: SensorSpec) -> str | None:
+    """``scan`` or ``match`` for a single-sensor model that matches references (no network), else None."""
+    if spec.sensors == ("lidar",) and spec.lidar_encoder == "scan":
+        return "scan"
+    return "match" if spec.sensors == ("camera",) and spec.camera_encoder == "match" else None
+
+
+def _fit_matcher(out: Path, spec: SensorSpec, targets: Targets, tr: np.ndarray, va: np.ndarray,
+                 manifest_path: str | Path, data: SensorData, manifest: Manifest, skip_bad: bool) -> Path:
+    if matcher_kind(spec) == "scan":
+        sweeps = data.values["lidar"]
+        return _fit_refs(out, spec, targets, tr, va, manifest_path, "scan", lambda i: log_range(sweeps[i, 0]),
+                         lambda i: log_range(sweeps[i, 0]))
+    return _fit_refs(out, spec, targets, tr, va, manifest_path, "match", lambda i: data.values["camera"][i],
+                     lambda i: _camera_input(manifest.subset(i), spec, skip_bad, True)[0])  # queries: every turn
+
+
 def _fit_refs(out: Path, spec: SensorSpec, targets: Targets, tr: np.ndarray, va: np.ndarray,
               manifest_path: str | Path, kind: str, refs_of: Callable[[np.ndarray], np.ndarray],
               queries_of: Callable[[np.ndarray], np.ndarray]) -> Path:
     """A model with no network (the ``scan`` LiDAR, the ``match`` camera): the training rows' inputs
-    (``refs_of(rows)``) as references and their places; the distance scale and temperature fitted on the
-    validation rows of places a training row has (their negative log-likelihood, inputs ``queries_of(rows)``), as
-    the networks' temperature is, so that a late fusion weighs it by how sure it really is (without such rows:
-    the scale of the references' distances to other places, temperature 1). Then the validation rows join the
-    references (float16), their places too (``targets``: the places of both): a matcher is only as good as the
-    days it keeps, and nothing was fitted on them but two numbers."""
+    (``refs_of(rows)``) as references and their places (the training rows' places, as a network's: a late
+    fusion's members must know the same ones); the distance scale and temperature fitted on the validation rows
+    (of those places; their negative log-likelihood, inputs ``queries_of(rows)``), as the networks' temperature
+    is, so that a late fusion weighs it by how sure it really is (without validation rows: the scale of the
+    references' distances to other places, temperature 1). Then the validation rows join the references
+    (float16): a matcher is only as good as the days it keeps, and nothing was fitted on them but two numbers."""
     head = {**targets.head, "temperature": 1.0}
     refs = refs_of(tr)
     matcher = _matcher(kind, refs, targets.values[tr], len(head["classes"]))
@@ -358,15 +372,14 @@ def _fit_refs(out: Path, spec: SensorSpec, targets: Targets, tr: np.ndarray, va:
     own[np.arange(len(tr)), targets.values[tr]] = np.inf
     finite = own.min(1)[np.isfinite(own.min(1))]
     head["scale"] = float(np.median(finite)) if len(finite) else 1.0
-    cal = va[np.isin(targets.values[va], targets.values[tr])]  # a place with no reference yet cannot be scored
-    if len(cal):
-        d = matcher.distances(queries_of(cal))
+    if len(va):
+        d = matcher.distances(queries_of(va))
         scale = float(np.median(d.min(1))) or head["scale"]
-        target = torch.from_numpy(targets.values[cal])
+        target = torch.from_numpy(targets.values[va])
         nll = [float(F.cross_entropy(torch.from_numpy(-d / (scale * t)), target)) for t in TEMPERATURES]
         head.update(scale=scale, temperature=float(TEMPERATURES[int(np.argmin(nll))]))
         log.info("%s: %d references; validation accuracy %.1f%%, temperature %.2f", out.name, len(tr),
-                 100 * float((d.argmin(1) == targets.values[cal]).mean()), head["temperature"])
+                 100 * float((d.argmin(1) == targets.values[va]).mean()), head["temperature"])
     sensor = spec.sensors[0]
     shapes = {sensor: list(refs.shape[1:]) if kind == "match" else [2, *refs.shape[1:]]}
     kept = np.concatenate([tr, va])
@@ -375,7 +388,7 @@ def _fit_refs(out: Path, spec: SensorSpec, targets: Targets, tr: np.ndarray, va:
                      kind: {"refs": torch.from_numpy(refs_of(kept).astype(np.float16)),
                             "labels": torch.from_numpy(targets.values[kept])}, "state": {},
                      "meta": {"data": str(Path(manifest_path).resolve()), "train_rows": int(len(tr)),
-                              "val_rows": int(len(cal)), "references": int(len(kept)), "history": []}})
+                              "val_rows": int(len(va)), "references": int(len(kept)), "history": []}})
     return out
 
 
@@ -519,7 +532,7 @@ def trained_epochs(path: str | Path, spec: SensorSpec) -> int:
         for m in members:  # each sensor encoded as spec says (files before the camera encoder: mlp)
             sp = {**BEFORE_MATCH, **m["spec"]}
             if ("camera" in sp["sensors"] and sp["camera_encoder"] != spec.camera_encoder) or (
-                    "lidar" in sp["sensors"] and sp.get("lidar_encoder", "range") != spec.lidar_encoder):
+                    "lidar" in sp["sensors"] and sp["lidar_encoder"] != spec.lidar_encoder):
                 return 0
         trained = [m for m in members if "scan" not in m and "match" not in m]  # matchers train nothing
         if not trained:
