@@ -176,7 +176,8 @@ def synth_warehouse(
                    tuning_days=tuning_days)
     n = sweeps * aisles * rows * cols
     seq = f", {sequences} drives x {sequence_frames} frames (sequences/)" if sequences else ""
-    seq += f", {tuning_days} tuning day(s) (split=tune)" if tuning_days else ""
+    seq += (f", {tuning_days * aisles * rows * cols} tuning queries on {tuning_days} day(s) (split=tune in "
+            f"manifest.csv{', and drives on them in tune_sequences/' if sequences else ''})" if tuning_days else "")
     seq += f", {adapt_drives} unlabelled drives x {sequence_frames} frames (drives/)" if adapt_drives else ""
     other = sorted({x.strip() for x in sensors.split(",")} - {"camera", ""})
     typer.echo(f"{out_dir}: {n} labelled images (manifest.csv), {unlabelled} unlabelled (unlabelled/){seq}, "

@@ -79,7 +79,9 @@ def train_cmd(
     overwrite: OverwriteRun = False,
     sensors: Annotated[Optional[str], typer.Option(
         help="Train a place model of other sensors instead of an image CNN: a comma list of uwb, mmwave, lidar "
-             "and camera (a frozen EfficientNet-Lite0 embedding); several = fused (see --fusion). Uses "
+             "and camera (see --camera-encoder and --lidar-encoder: by default the camera and LiDAR are matched to "
+             "the training rows, nothing trained); several = fused (see --fusion; weighed on split=tune rows "
+             "where there are any). A trained model uses "
              "--epochs (default 30), --batch (64), --lr (Adam, default 0.001 here), --label, --val-fraction, "
              "--seed, --resume; --task embed also --embed-loss and --proj-dim (default 128), for an index of "
              "sensor embeddings (placerec index build ROWS.csv --model OUT).")] = None,
@@ -176,9 +178,10 @@ def _train_sensor_model(manifest: Path, out: Path, spec_s: Any, epochs: int | No
         fused = SensorModel(out)
         weighed = (f"weights fitted on {fused.calibration['rows']} split=tune rows: "
                    + ", ".join(f"{x} {v:.2f}" for x, v in fused.weights.items()) if fused.calibration
-                   else "no split=tune rows: each member weighs 1")
+                   else "no split=tune rows: each member weighs 1, as calibrated on its validation rows alone")
+        logs = [x for x in spec_s.sensors if out.with_suffix(f".{x}.log.csv").exists()]
         typer.echo(f"{out}: late fusion of {', '.join(str(out.with_suffix(f'.{x}.pt')) for x in spec_s.sensors)} "
-                   f"(each trained one with its own log and plot; {weighed})")
+                   f"({'the ' + ', '.join(logs) + ' model(s) with a log and plot each; ' if logs else ''}{weighed})")
     else:
         sides = [f"{k} {f}" for k, f in (("log", out.with_suffix(".log.csv")), ("plot", out.with_suffix(".png")))
                  if f.exists()]

@@ -639,7 +639,7 @@ def test_the_scan_lidar_model_matches_held_out_sweeps_and_says_nothing_without_o
         SensorSpec(sensors=("lidar",), lidar_encoder="scan", task="embed")
 
 
-def test_late_fusion_weights_fitted_on_a_tuning_day_turn_down_a_sensor_that_is_wrong_on_new_days(tmp_path):
+def test_late_fusion_weights_fitted_on_a_tuning_day_turn_down_a_sensor_that_is_wrong_on_new_days(tmp_path, caplog):
     """The '60 GHz' fingerprint tells 12 places apart on the training days, and on every later day it is the
     fingerprint of the place 5 along (the boxes moved): its validation rows (training days) say it is right
     and sure. UWB is noisy but the same every day. Weighed by validation temperatures alone the fusion follows
@@ -678,6 +678,12 @@ def test_late_fusion_weights_fitted_on_a_tuning_day_turn_down_a_sensor_that_is_w
     unweighted = combine_late({s: out.with_suffix(f".{s}.pt") for s in ("uwb", "mmwave")}, tmp_path / "plain.pt")
     plain = evaluate_sensors(unweighted, man, split="test", latency_samples=0)["cases"]["all"]["accuracy"]
     assert plain < c["all"]["accuracy"] - 0.2  # what the tuning day's weights buy
+    caplog.clear()
+    evaluate_sensors(out, man, split="tune", latency_samples=0)  # the rows the weights came from: flattering
+    assert any("weighed on (split=tune)" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    evaluate_sensors(out, man, split="test", latency_samples=0)
+    assert not any("flatter" in r.getMessage() for r in caplog.records)
 
 
 def test_the_match_camera_model_answers_as_the_index_of_the_same_images_does(tmp_path):

@@ -215,6 +215,9 @@ def test_tuning_days_are_their_own_days_and_never_trained_on(tmp_path):
     assert not {p["day"] for p in tune_drives} & {p["day"] for p in drive_poses(cfg, 2, 4, 3)}
     with pytest.raises(Exception, match="robot"):
         tuning_poses(replace(cfg, queries="grid"), 1)
+    with pytest.raises(Exception, match="robot"):  # refused before a scene.json could claim the folder
+        render_dataset(tmp_path / "grid", replace(cfg, queries="grid"), sweeps=2, unlabelled=0, tuning_days=1)
+    assert not (tmp_path / "grid").exists()
     out = render_dataset(tmp_path / "wh", cfg, sweeps=3, unlabelled=0, sequences=1, sequence_frames=3, tuning_days=1)
     m = read_manifest(out / "manifest.csv")
     assert sum(r["split"] == "tune" for r in m.rows) == 24 and (out / "tune_00" / "q0000.jpg").is_file()

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from placerec.core.errors import OptionError, PlacerecError
-from placerec.data.manifest import IMAGE_EXTENSIONS, Manifest, place_labels, sample_folders
+from placerec.data.manifest import HELD_OUT, IMAGE_EXTENSIONS, Manifest, place_labels, sample_folders
 from placerec.evaluation.evaluate import Positives, check_counts, finish, score, warn_if_queries_are_references
 from placerec.evaluation.report import Scored, claim_report
 from placerec.index.store import PlaceIndex, is_sensor_index, recorded_label
@@ -410,6 +410,8 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
     manifest = loc.read_manifest(manifest_path, skip_bad).split(split)
     if isinstance(loc, SensorIndex):
         warn_if_queries_are_references(manifest, loc.index.references, str(path))
+    else:
+        warn_if_queries_were_seen(manifest, loc.model, str(path))
     loc._kept = (manifest, loc.read(manifest, skip_bad, sensors))  # read once, answered with each case's sensors
     cases: dict[str, tuple[str, ...]] = {"all": sensors}
     if len(sensors) > 1:
@@ -430,6 +432,23 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
     if getattr(loc.model, "members", None):  # a late fusion: how it weighs its members, and on what rows
         main.report["fusion_weights"] = loc.model.weights
     return finish(loc, main, out_dir, latency_samples, 0, [path, manifest_path], overwrite)
+
+
+def warn_if_queries_were_seen(manifest: Manifest, model: Any, source: str) -> int:
+    """How many queries are rows the model learnt from (its training manifest's rows not held out) or, for a late
+    fusion, its weights were fitted on (split=tune of the same manifest); warned about: their scores flatter it."""
+    trained_on = getattr(model, "trained_on", None)
+    if not trained_on or Path(manifest.source).resolve() != Path(trained_on).resolve():
+        return 0
+    splits = [(r.get("split") or "train") for r in manifest.rows]
+    seen = sum(s not in HELD_OUT for s in splits)
+    cal = getattr(model, "calibration", None)
+    tuned = sum(s == "tune" for s in splits) if cal and cal.get("split") == "tune" else 0
+    if seen or tuned:
+        log.warning("%d of %d queries are rows %s was %s: their scores flatter it; evaluate --split test",
+                    seen + tuned, len(splits), source, "trained on" if seen and not tuned else
+                    "weighed on (split=tune)" if tuned and not seen else "trained or weighed on")
+    return seen + tuned
 
 
 def _case_row(sc: Scored, use: tuple[str, ...], ranked: bool) -> dict[str, Any]:

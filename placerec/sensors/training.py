@@ -378,7 +378,8 @@ def _fit_refs(out: Path, spec: SensorSpec, targets: Targets, tr: np.ndarray, va:
         target = torch.from_numpy(targets.values[va])
         nll = [float(F.cross_entropy(torch.from_numpy(-d / (scale * t)), target)) for t in TEMPERATURES]
         head.update(scale=scale, temperature=float(TEMPERATURES[int(np.argmin(nll))]))
-        log.info("%s: %d references; validation accuracy %.1f%%, temperature %.2f", out.name, len(tr),
+        log.info("%s: %d references (%d training and %d validation rows); validation accuracy %.1f%%, temperature "
+                 "%.2f", out.name, len(tr) + len(va), len(tr), len(va),
                  100 * float((d.argmin(1) == targets.values[va]).mean()), head["temperature"])
     sensor = spec.sensors[0]
     shapes = {sensor: list(refs.shape[1:]) if kind == "match" else [2, *refs.shape[1:]]}
@@ -503,6 +504,13 @@ def _train_late(manifest_path: str | Path, out: Path, spec: SensorSpec, optim: O
     man = read_rows(manifest_path, spec.sensors, skip_bad)
     if not skip_bad:  # every reading readable before the first model trains
         load_sensor_data(man, tuple(x for x in spec.sensors if x != "camera"), spec.lidar_encoder)
+    tune = _tuning_rows(manifest_path, spec.sensors, skip_bad)
+    if tune is not None:  # the weights must have rows to be fitted on, before any member trains
+        known = set(place_labels(man.trainable().rows, man.columns, spec.label, str(man.source)).tolist())
+        if not known & set(place_labels(tune.rows, tune.columns, spec.label, str(tune.source)).tolist()):
+            raise PlacerecError(f"{manifest_path}: none of its split=tune rows is at a place of the training rows; "
+                                "the fusion's weights are fitted on queries of the mapped places (fix their "
+                                f"{spec.label}, or drop split=tune)")
     parts = {}
     for s in spec.sensors:
         parts[s] = out.with_suffix(f".{s}.pt")
@@ -579,9 +587,11 @@ class SensorModel:
             self.weights = {s: float((ck.get("weights") or {}).get(s, 1.0)) for s in self.members}  # fit_weights
             self.calibration: dict[str, Any] | None = ck.get("calibration")  # the rows they were fitted on
             first = next(iter(self.members.values()))
+            self.trained_on: str | None = first.trained_on
             self.head, self.shapes = first.head, {k: v for m in self.members.values() for k, v in m.shapes.items()}
             return
         self.spec = SensorSpec(**{**BEFORE_MATCH, **sp, "sensors": tuple(sp["sensors"])})
+        self.trained_on = (ck.get("meta") or {}).get("data")  # the manifest its rows came from
         self.head = ck["head"]
         self.shapes = {s: tuple(v) for s, v in ck["shapes"].items()}
         self.matcher = None

@@ -787,6 +787,7 @@ def render_dataset(out_dir: str | Path, cfg: SceneConfig = SceneConfig(), sweeps
     cfg_dict = asdict(cfg)
     if tuning_days < 0 or (tuning_days and sweeps > TUNE_SWEEP):
         raise OptionError(f"--tuning-days {tuning_days}: needs 0 or more, and at most {TUNE_SWEEP} sweeps beside them")
+    tuning_poses(cfg, min(tuning_days, 1))  # refused (robot queries only) before anything is written
     settings: dict[str, Any] = {**cfg_dict, "sweeps": sweeps, "unlabelled": unlabelled, "sequences": sequences,
                 "sequence_frames": sequence_frames if sequences or adapt_drives else 0, "adapt_drives": adapt_drives,
                 **({"tuning_days": tuning_days} if tuning_days else {})}  # absent: the data sets made before it
@@ -916,8 +917,10 @@ def claim_dataset(out: Path, settings: dict[str, Any], overwrite: bool) -> bool:
             raise OptionError(f"{out}: holds files that are not the data set's ({', '.join(extra[:3])}{more}); move "
                               "them out, or render into a new folder")
         if not same and not overwrite:
-            changed = [f"{k} {earlier.get(k)!r} (now {v!r})" for k, v in json.loads(json.dumps(settings)).items()
-                       if earlier.get(k) != v]
+            now = json.loads(json.dumps(settings))
+            keys = [*now, *sorted(set(earlier) - set(now) - {"complete"})]  # a setting dropped counts too
+            changed = [f"{k} {earlier.get(k, 'not set')!r} (now {now.get(k, 'not set')!r})" for k in keys
+                       if earlier.get(k) != now.get(k)]
             more = f" and {len(changed) - 3} more" if len(changed) > 3 else ""
             raise OptionError(f"{out}: holds a data set rendered with other settings ({', '.join(changed[:3])}{more});"
                               " pass --overwrite to delete it and render anew, or name a new folder")
@@ -939,7 +942,7 @@ def dataset_files(settings: dict[str, Any], folder: Path) -> set[str]:
                           for f in fields(SceneConfig) if f.name in settings}
     cfg = SceneConfig(**kw)
     sweeps, frames = int(settings.get("sweeps", 0)), int(settings.get("sequence_frames", 0))
-    tuning = int(settings.get("tuning_days", 0))
+    tuning = int(settings.get("tuning_days", 0)) if cfg.queries == "robot" else 0  # (a refused render's: none)
     poses = (labelled_poses(cfg, sweeps) + tuning_poses(cfg, tuning)
              + unlabelled_poses(cfg, int(settings.get("unlabelled", 0))))
     if settings.get("sequences"):
