@@ -83,8 +83,9 @@ def index_build(
         "--int8", help="Quantise the embedder to int8, calibrated on 64 of MANIFEST's images; kept (inside the "
                        "index) only if recall@1 on 512 other references stays within 0.5 points of fp32.")] = False,
     rotations: Annotated[Optional[int], typer.Option(
-        min=1, max=36, help="Yaw rotations each query is matched at (kept in meta.json): default 4 (quarter "
-                            "turns: a robot passes a place driving either way), 1 for a camera that does not turn "
+        min=1, max=36, help="Yaw rotations each query is matched at (kept in meta.json): default 8 (45 degree "
+                            "turns, chosen on a tuning day: a robot passes a place driving either way), 1 for a "
+                            "camera that does not turn "
                             "(yaw none: perspective, a frame lens taken to look forward; camera.json's yaw "
                             "overrides it).")] = None,
 ) -> None:

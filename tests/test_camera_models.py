@@ -25,6 +25,7 @@ from placerec.data.omni import (
     turn_input,
     yaw_matrix,
 )
+from placerec.inference.build import QUERY_ROTATIONS
 from placerec.inference.localizer import rotated_views
 
 DATA = Path(__file__).parent / "data"
@@ -342,7 +343,7 @@ def test_a_frame_lens_index_matches_queries_unturned_unless_camera_json_says_it_
     geo = CameraGeometry.from_dict(forward.meta["geometry"])
     (tmp_path / "camera.json").write_text(json.dumps({**geo.to_dict(), "yaw": "rotate"}))
     up = build_index(man, tmp_path / "up", model="resnet18", weights="random", input_size=32, options=opts)
-    assert up.meta["rotations"] == 4 and up.meta["geometry"]["yaw"] == "rotate"
+    assert up.meta["rotations"] == QUERY_ROTATIONS and up.meta["geometry"]["yaw"] == "rotate"
 
 
 def test_a_two_to_one_frame_is_a_panorama_only_if_its_edges_meet() -> None:
@@ -403,7 +404,7 @@ def test_queries_from_a_camera_that_does_not_turn_are_matched_once_on_an_index_t
     (refs / "camera.json").write_text(json.dumps(detect_camera(img)[0].to_dict()))  # a circle: it turns
     opts = EmbedOptions(workers=0, cache_dir=None)
     idx = build_index(man, tmp_path / "idx", model="resnet18", weights="random", input_size=32, options=opts)
-    assert idx.meta["rotations"] == 4
+    assert idx.meta["rotations"] == QUERY_ROTATIONS
     qdir = tmp_path / "q"
     qdir.mkdir()
     qman = _manifest(qdir, [rotate_about_centre(img, 30.0)])

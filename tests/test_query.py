@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from placerec.inference.build import build_index
+from placerec.inference.build import QUERY_ROTATIONS, build_index
 from placerec.inference.options import EmbedOptions
 from placerec.inference.query import IndexLocalizer
 
@@ -24,7 +24,7 @@ def test_a_query_turned_half_way_finds_its_place_with_quarter_turn_search(rot_in
     turns), while matched once, as it is, it is not even among the 5 nearest. Fails if the rotated
     embeddings are split per view in the wrong order, or the merge keeps a worse view."""
     loc = IndexLocalizer(rot_index, k=5, options=FP32)
-    assert loc.rotations == 4 and loc.index.meta["rotations"] == 4
+    assert loc.rotations == QUERY_ROTATIONS and loc.index.meta["rotations"] == QUERY_ROTATIONS
     refs = loc.index.references
     i = len(refs) // 2
     img = cv2.imread(str(tiny_wh / refs[i]["path"]))
@@ -74,14 +74,14 @@ def test_yaw_searched_queries_decode_in_workers_and_keep_their_order(rot_index, 
     here = IndexLocalizer(rot_index, k=5, options=FP32)
     there = IndexLocalizer(rot_index, k=5, options=EmbedOptions(workers=2, batch_size=4, bf16=False, backend="torch",
                                                                 cache_dir=None))
-    assert here.rotations == there.rotations == 4 and len(m) > 4
+    assert here.rotations == there.rotations == QUERY_ROTATIONS and len(m) > 4
     a, b = here.locate(m)[0], there.locate(m)[0]
     assert [r.ids.tolist() for r in a] == [r.ids.tolist() for r in b]
     assert np.allclose([r.scores for r in a], [r.scores for r in b], atol=1e-5)
 
 
 def test_yaw_searched_queries_are_cached_per_view_count(rot_index, tiny_wh, tmp_path, monkeypatch):
-    """#42 §3.5: an evaluate at 4 yaw views embedded every query again on each run. The 4 views' vectors are
+    """#42 §3.5: an evaluate at R yaw views embedded every query again on each run. The R views' vectors are
     cached side by side: a second run embeds only the new files, and what it reads back is what it would
     have embedded. Fails if the cache is skipped at R > 1, if rows come back in another file's place or
     view order, or if a store of another view count (or the one-vector store) is read for R views."""
@@ -92,12 +92,12 @@ def test_yaw_searched_queries_are_cached_per_view_count(rot_index, tiny_wh, tmp_
     cached = EmbedOptions(workers=0, bf16=False, backend="torch", cache_dir=tmp_path / "cache")
     loc = IndexLocalizer(rot_index, k=5, options=cached)
     fresh, ok = IndexLocalizer(rot_index, k=5, options=FP32).outputs_for_files(files)
-    assert ok.all() and fresh.shape == (10, 4 * loc.model.embedder.dim)
+    assert ok.all() and fresh.shape == (10, QUERY_ROTATIONS * loc.model.embedder.dim)
 
     embedded: list[int] = []
     real = query_mod.outputs_of_files
     monkeypatch.setattr(query_mod, "outputs_of_files",
-                        lambda lc, fs, *a, **kw: (embedded.append(len(fs)), real(lc, fs, *a, **kw))[1])
+                        lambda m, g, fs, *a, **kw: (embedded.append(len(fs)), real(m, g, fs, *a, **kw))[1])
     first, _ = loc.outputs_for_files(files[:6], use_cache=True)
     again, ok = loc.outputs_for_files(files[::-1], use_cache=True)  # 6 read back, 4 new, in the caller's order
     assert embedded == [6, 4] and ok.all()
@@ -109,12 +109,13 @@ def test_yaw_searched_queries_are_cached_per_view_count(rot_index, tiny_wh, tmp_
     assert embedded == [6, 4, 2]
 
     geo = loc.input_geometry(files)
-    four = FeatureStore.open(cache_store_dir(tmp_path / "cache", StoreSpec.of(loc.model, geo, views=4)))
-    assert len(four) == 10 and four.header["views"] == 4 and four.dim == 4 * loc.model.embedder.dim
+    r = QUERY_ROTATIONS
+    store = FeatureStore.open(cache_store_dir(tmp_path / "cache", StoreSpec.of(loc.model, geo, views=r)))
+    assert len(store) == 10 and store.header["views"] == r and store.dim == r * loc.model.embedder.dim
     assert not cache_store_dir(tmp_path / "cache", StoreSpec.of(loc.model, geo)).exists()  # 1 view: untouched
     two = IndexLocalizer(rot_index, k=5, options=cached, rotations=2)
     out2, _ = two.outputs_for_files(files[:3], use_cache=True)
-    assert embedded[-1] == 3 and out2.shape == (3, 2 * loc.model.embedder.dim)  # its own store, not the 4's
+    assert embedded[-1] == 3 and out2.shape == (3, 2 * loc.model.embedder.dim)  # its own store, not the R's
 
 
 def test_tracked_frames_over_yaw_views_match_one_batch_at_a_time(rot_index, tiny_wh, monkeypatch):

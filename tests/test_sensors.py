@@ -697,16 +697,18 @@ def test_the_match_camera_model_answers_as_the_index_of_the_same_images_does(tmp
 
     wh = render_dataset(tmp_path / "wh", SceneConfig(rows=6, cols=3, size=64, seed=5), sweeps=3, unlabelled=0)
     man = wh / "manifest.csv"  # two training sweeps: validation holds one out whole, and it joins the references
-    spec = SensorSpec(sensors=("camera",), camera_encoder="match", camera_size=128)
+    spec = SensorSpec(sensors=("camera",), camera_encoder="match", camera_size=64)  # the images' own size
     out = train_sensors(man, tmp_path / "cam.pt", spec)
     meta = torch.load(out, weights_only=False)["meta"]
     assert meta["val_rows"] == 18 and meta["references"] == 36
     model = SensorModel(out)
     test = read_manifest(man).split("test")
     data = model.read(test)
-    assert data.values["camera"].shape[1] == 4 * model.matcher.dim  # the index's 4 yaw turns side by side
+    from placerec.inference.build import QUERY_ROTATIONS
+
+    assert data.values["camera"].shape[1] == QUERY_ROTATIONS * model.matcher.dim  # the index's yaw turns, side by side
     ans = model.predict(data)
-    build_index(man, tmp_path / "idx", input_size=128, split="train")
+    build_index(man, tmp_path / "idx", input_size=64, split="train")
     loc = IndexLocalizer(tmp_path / "idx", k=1)
     results, ok = loc.locate(test)
     assert ok.all()

@@ -15,6 +15,7 @@ from cli_run import HANG_S
 
 from placerec.apps.serve import Server
 from placerec.apps.targets import open_localizer
+from placerec.inference.build import QUERY_ROTATIONS
 from placerec.inference.options import EmbedOptions
 
 
@@ -54,8 +55,8 @@ def test_serve_rotations_apply_to_single_images(drive):
     """Bug caught (issue #42 review): serve --rotations 1 without --track was ignored (each answer still
     searched the index's 4 turns), and --rotations 1000 ran at 30 s an answer where every other command caps it."""
     loc = open_localizer(drive / "idx", k=5, options=EmbedOptions(workers=0))
-    assert loc.rotations == 4  # the index's own
-    assert Server(loc).rotations == 4 and loc.rotations == 4
+    assert loc.rotations == QUERY_ROTATIONS  # the index's own
+    assert Server(loc).rotations == QUERY_ROTATIONS and loc.rotations == QUERY_ROTATIONS
     Server(loc, rotations=1)
     assert loc.rotations == 1
     rows = list(csv.DictReader((drive / "wh" / "manifest.csv").open()))

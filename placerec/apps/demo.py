@@ -485,7 +485,7 @@ def _sensors_markdown(sens: dict[str, Any] | None) -> list[str]:
         return []
     parts = ["## Other sensors: camera, UWB and 60 GHz, fused", "",
                   "A cell classifier per sensor of the same samples (the camera: the off-the-shelf EfficientNet-Lite0 "
-                  "descriptors of the training images, each query matched to them at 4 yaw turns as an index does; "
+                  "descriptors of the training images, each query matched to them at the index's 8 yaw turns; "
                   "the 32-slot UWB ranges and the 10 RSSI values: a trained MLP each), fused late: their class "
                   "posteriors multiplied over the sensors a query has, each raised to a weight fitted on the tuning "
                   "day (split=tune), so it answers from any subset. "

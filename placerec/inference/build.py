@@ -55,11 +55,11 @@ def reference_rows(manifest: Manifest, keep: np.ndarray) -> list[dict[str, str]]
 
 
 # Yaw rotations a query is matched at by default: a robot passes a place driving either way (and
-# turning), where the references of a mapping run often all face one way. Quarter turns are exact
-# pixel permutations of a square input; 8 (45 degrees) gave the same recall on the built-in hard
-# split at twice the cost, its extra views never the best (interpolation blurs them):
-# docs/RESULTS.md §0.
-QUERY_ROTATIONS = 4
+# turning), where the references of a mapping run often all face one way. Chosen on a tuning day of the
+# built-in warehouse (benchmarks/tuning_days.py, docs/RESULTS.md §13): recall@1 within 1 m 56.2 / 88.8 /
+# 94.5 / 96.3% at 1 / 2 / 4 / 8 turns (the test days, reported after: 47.9 / 90.4 / 95.8 / 97.4%), at
+# twice the query's embedding cost of 4. (On the old global-pooled descriptor at 64 px, §0, 8 tied 4.)
+QUERY_ROTATIONS = 8
 
 
 def build_index(

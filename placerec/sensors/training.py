@@ -43,7 +43,7 @@ SENSOR_FORMAT = "placerec.sensor_model"
 LIDAR_ENCODERS = ("auto", "range", "points", "scan")  # auto: scan wherever it can answer (classify, alone or late)
 # mlp: the frozen embedding into a trained network (the early fusion's input too); match: no network, each image
 # at the index's yaw turns matched to the training rows' descriptors (placerec.sensors.match): on robot revisits
-# 64.6% against the mlp's 12.1% (docs/RESULTS.md §13); auto: match wherever it can answer (classify, alone or late)
+# 67.9% against the mlp's 10.6% (docs/RESULTS.md §13); auto: match wherever it can answer (classify, alone or late)
 CAMERA_ENCODERS = ("auto", "mlp", "match")
 # the frozen camera embedder's input side per encoder: match at the index's 224 (chosen on a tuning day: 57.3%
 # against 56.8% at 128), mlp at 128 (its network learns on top; measured at 128 since issue #28)
@@ -87,8 +87,7 @@ class SensorSpec:
         matchable = self.task == "classify" and not early  # a matcher answers place posteriors, never a feature
         if self.lidar_encoder == "auto":  # resolved here, so a model file names what it is
             object.__setattr__(self, "lidar_encoder", "scan" if matchable else "range")
-        if self.lidar_encoder == "scan" and "lidar" in self.sensors and (
-                self.task != "classify" or (len(self.sensors) > 1 and self.fusion == "early")):
+        if self.lidar_encoder == "scan" and "lidar" in self.sensors and not matchable:
             raise OptionError("--lidar-encoder scan matches sweeps to references (no network): it answers --task "
                               "classify, alone or in a --fusion late")
         if self.camera_encoder not in CAMERA_ENCODERS:
@@ -97,8 +96,7 @@ class SensorSpec:
             object.__setattr__(self, "camera_encoder", "match" if matchable else "mlp")
         if self.camera_size == 0:
             object.__setattr__(self, "camera_size", CAMERA_SIZES[self.camera_encoder])
-        if self.camera_encoder == "match" and "camera" in self.sensors and (
-                self.task != "classify" or (len(self.sensors) > 1 and self.fusion == "early")):
+        if self.camera_encoder == "match" and "camera" in self.sensors and not matchable:
             raise OptionError("--camera-encoder match matches images to references (no network): it answers --task "
                               "classify, alone or in a --fusion late")
         if not 0 <= self.drop < 1:
