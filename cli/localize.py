@@ -40,6 +40,9 @@ from placerec.cli.common import (
 from placerec.core.errors import OptionError
 from placerec.core.io import dumps
 
+# SeqConfig.length (not imported: the tracking modules load torch); tests/test_track.py checks they agree
+SEQ_LENGTH = 20
+
 
 @app.command("query")
 @user_errors
@@ -162,7 +165,7 @@ def evaluate(
     track: Annotated[bool, typer.Option("--track", help="QUERY_MANIFEST holds sequences of frames: track them "
                                         "(placerec track) and report per-frame accuracy, error percentiles, "
                                         "first fix, kidnap recovery and a trajectory plot.")] = False,
-    method: Method = "auto", particles: Particles = 1000, length: SeqLength = 40, velocity: Velocity = "0.5:2",
+    method: Method = "auto", particles: Particles = 1000, length: SeqLength = SEQ_LENGTH, velocity: Velocity = "0.5:2",
     causal: Annotated[bool, typer.Option("--causal", help="--track with seqslam: score the answers a robot gets "
                                          "online (from the frames up to each one) instead of the smoothed ones "
                                          "(which use the frames after it too).")] = False,
@@ -306,7 +309,7 @@ def track_cmd(
     frames: Annotated[Path, typer.Argument(help="Manifest CSV of frames in order (sequence, timestamp and "
                                                 "odometry columns used where present), or an image folder.")],
     method: Method = "auto", k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
-    rotations: TrackRotations = None, particles: Particles = 1000, length: SeqLength = 40,
+    rotations: TrackRotations = None, particles: Particles = 1000, length: SeqLength = SEQ_LENGTH,
     velocity: Velocity = "0.5:2", no_odometry: NoOdometry = False, rate: Rate = 10.0,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per frame.")] = False,
     tum: Tum = None, rerun: Rerun = None,
@@ -351,7 +354,7 @@ def serve_cmd(
     method: Annotated[str, typer.Option(help="With --track: auto (seqslam for an index of a recorded route; "
                                              "else the first request decides: filter if it carries dx/dy/dheading, "
                                              "seqslam if not), filter or seqslam.")] = "auto",
-    velocity: Velocity = "0.5:2", length: SeqLength = 40,
+    velocity: Velocity = "0.5:2", length: SeqLength = SEQ_LENGTH,
     k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
                                              "with --track, candidates per frame (default 10).")] = None,
     rotations: QueryRotations = None, particles: Particles = 1000, rate: Rate = 10.0,

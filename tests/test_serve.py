@@ -104,7 +104,8 @@ def test_tracking_server_keeps_state_and_follows_the_drive(drive):
     ref = np.array([[r.fix.x, r.fix.y] for r in batch])
     assert np.median(np.hypot(*(est - ref).T)) < 0.02, np.hypot(*(est - ref).T)
     assert [f["single"]["label"] for f in fixes] == [r.single["label"] for r in batch]
-    assert fixes[0]["answer"]["lost"] and {"label", "confidence", "heading"} <= set(fixes[5]["answer"])
+    assert [f["answer"]["lost"] for f in fixes] == [r.fix.lost for r in batch]
+    assert {"label", "confidence", "heading"} <= set(fixes[5]["answer"])
 
 
 def test_cli_serve_over_a_pipe(drive):

@@ -152,7 +152,9 @@ def test_filter_beats_single_images_on_an_aliased_aisle_and_recovers_from_a_kidn
     places = aisle_places(rows=60)
     rng = np.random.default_rng(1)
     truth, obs, mos, _ = _simulate(places, 260, rng, kidnap_at=150)
-    fixes = _run(ParticleFilter(places, FilterConfig()), obs, mos)
+    # the floor is the chance a frame's candidates are wrong: 40% here, a systematic alias, where the default
+    # (0.1) was chosen on rendered drives whose candidates are wrong far less often (docs/RESULTS.md §13)
+    fixes = _run(ParticleFilter(places, FilterConfig(floor=0.3)), obs, mos)
     err = np.array([math.hypot(f.x - t[0], f.y - t[1]) for f, t in zip(fixes, truth)])
     single = np.array([math.hypot(o[0, 0] - t[0], o[0, 1] - t[1]) for o, t in zip(obs, truth)])
     assert (single < 0.5).mean() < 0.7  # the images alone are wrong 40% of the time
@@ -525,3 +527,11 @@ def test_track_without_odometry_matches_along_a_recorded_route(drive, tmp_path, 
     assert cfg["seqslam"]["along"] == "the references' route"
     r = CliRunner().invoke(app, ["track", str(tmp_path / "ridx"), str(tmp_path / "frames.csv"), "--velocity", "2:1"])
     assert r.exit_code != 0 and "--velocity" in r.output and "Traceback" not in r.output
+
+
+def test_the_cli_window_is_the_librarys():
+    # the CLI keeps its own copy of SeqConfig.length (importing the tracker loads torch): a default changed in
+    # one place only would give `placerec track` and the Python API different windows
+    from placerec.cli.localize import SEQ_LENGTH
+
+    assert SEQ_LENGTH == SeqConfig().length

@@ -17,7 +17,9 @@ from placerec.tracking.places import Fix, Places
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """Parameters of :class:`ParticleFilter` (defaults tuned on the synthetic warehouse's drives).
+    """Parameters of :class:`ParticleFilter`. ``sigma``, ``floor`` and ``speed`` were chosen on a tuning day's
+    drives of the built-in warehouse, apart from the drives they are reported on (benchmarks/tuning_days.py,
+    docs/RESULTS.md §13); the others on the warehouse's drives before tuning days existed.
 
     Attributes:
         particles: particles (cost per frame grows linearly).
@@ -41,7 +43,7 @@ class FilterConfig:
 
     particles: int = 1000
     sigma: float = 0.3
-    floor: float = 0.3
+    floor: float = 0.1  # tuning day, with / without odometry: 99.3 / 99.3% within 0.5 m at 0.1, 98.8 / 98.7% at 0.3
     reset: float = 0.01
     odom_noise: float = 0.1
     turn_noise: float = 2.0

@@ -48,7 +48,9 @@ class SeqConfig:
             matcher's backward pass) instead of only those before it (causal).
     """
 
-    length: int = 40  # 10 and 20 held the built-in drives less well (docs/RESULTS.md, sequence localisation)
+    # chosen on a tuning day's drives (benchmarks/tuning_days.py, docs/RESULTS.md §13): frames within 0.5 m
+    # 89.2 / 91.0 / 86.8 / 76.5% at 10 / 20 / 40 / 80 there (the test days: 89.0 / 88.7 / 84.5 / 77.5%)
+    length: int = 20
     speeds: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5)
     # 0.5-2 held all four route drives measured (0.6x, 1.6x and a speed-varying one, two embedders); a floor of
     # 0 (standing still) let the belief park at a look-alike (86-97%): docs/RESULTS.md §8
