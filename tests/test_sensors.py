@@ -26,6 +26,14 @@ from placerec.training.trainer import OptimConfig
 CFG = SceneConfig(rows=8, cols=3, size=64, seed=3, sensors="camera,uwb,mmwave,lidar", lidar_bins=90)
 
 
+def write_rows(path: Path, rows: list[dict], fields: dict | list | None = None) -> None:
+    """A CSV of ``rows``, its columns ``fields`` (or the first row's keys)."""
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(fields or rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
 @pytest.fixture(scope="module")
 def sens_wh(tmp_path_factory):
     return render_dataset(tmp_path_factory.mktemp("sens"), CFG, sweeps=2, unlabelled=0)
@@ -231,10 +239,7 @@ def _radio_manifest(path: Path, n_per_place: int, seed: int) -> None:
                 rows.append({"path": f"s{s}_{cell}_{k}.jpg", "x": ix * 0.3, "y": iy * 0.3, "cell": cell, "split": split,
                              "uwb": ";".join("" if np.isnan(v) else f"{v:.3f}" for v in a),
                              "mmwave": ";".join(f"{v:.1f}" for v in b)})
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_rows(path, rows)
 
 
 @pytest.mark.parametrize("fusion", ["late", "early"])
@@ -298,10 +303,7 @@ def test_resume_on_other_data_is_refused_in_one_line(tmp_path):
     man, other = tmp_path / "radio.csv", tmp_path / "half.csv"
     _radio_manifest(man, 1, 1)
     rows = list(csv.DictReader(man.open()))
-    with other.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows[: len(rows) // 2])
+    write_rows(other, rows[: len(rows) // 2])
     out = tmp_path / "uwb.pt"
     spec = SensorSpec(sensors=("uwb",))
     optim = OptimConfig(epochs=1, lr=1e-3, batch=32, optimizer="adam")
@@ -416,10 +418,7 @@ def test_sensor_cli_train_build_query_evaluate_add(tmp_path):
     test[1]["uwb"] = ""
     test[2]["uwb"] = test[2]["mmwave"] = ""
     q = tmp_path / "q.csv"
-    with q.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(test)
+    write_rows(q, test, rows[0])
     out = [json.loads(line) for line in run("query", idx, q, "--json", "--k", "2").splitlines()]
     assert [o["used"] for o in out] == [["uwb", "mmwave"], ["mmwave"], []]
     assert len(out[0]["neighbors"]) == 2 and out[2]["answer"]["unknown"]
@@ -431,10 +430,7 @@ def test_sensor_cli_train_build_query_evaluate_add(tmp_path):
     # a field that is not a number: one line without --skip-bad; with it a missing reading, in the timed rows too
     # (issue #42 §2: the latency samples read their rows without --skip-bad and stopped)
     bad = tmp_path / "q_bad.csv"
-    with bad.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows([{**test[0], "uwb": "abc;" + test[0]["uwb"].split(";", 1)[-1]}, *test[1:]])
+    write_rows(bad, [{**test[0], "uwb": "abc;" + test[0]["uwb"].split(";", 1)[-1]}, *test[1:]], rows[0])
     assert "not a number" in run("evaluate", idx, bad, "-q", "--latency-samples", "3", code=1)
     assert "recall@1" in run("evaluate", idx, bad, "-q", "--latency-samples", "3", "--skip-bad")
     assert "added 36, now 252" in run("index", "add", idx, man, "--split", "test", "-q")
@@ -462,10 +458,7 @@ def test_skip_bad_readings_count_as_missing_and_never_stop_the_run(tmp_path, sen
     (data / rows[0]["lidar"]).write_bytes(b"truncated")  # a broken sweep
     rows[1]["uwb"] = rows[1]["uwb"].replace(";", ";oops", 1)  # a field that is not a number
     (data / rows[2]["path"]).write_bytes(b"")  # an empty image
-    with man_path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_rows(man_path, rows)
     man = read_manifest(man_path, images=False)
     with pytest.raises(PlacerecError, match="line 2 .*unreadable"):
         load_sensor_data(man, ("lidar",))
@@ -564,10 +557,7 @@ def test_late_fusion_is_not_outvoted_by_an_overconfident_useless_sensor(tmp_path
             rows.append({"path": f"s{s}_{cell}.jpg", "x": cell * 0.3, "y": 0, "cell": cell, "split": split,
                          "uwb": ";".join(f"{v:.3f}" for v in a), "mmwave": ";".join(f"{v:.2f}" for v in b)})
     man = tmp_path / "m.csv"
-    with man.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_rows(man, rows)
     out = tmp_path / "late.pt"
     train_sensors(man, out, SensorSpec(sensors=("uwb", "mmwave"), val_fraction=0.25),
                   OptimConfig(epochs=60, lr=5e-3, batch=16, optimizer="adam"))
@@ -660,10 +650,7 @@ def test_late_fusion_weights_fitted_on_a_tuning_day_turn_down_a_sensor_that_is_w
                              "sweep": s, "uwb": ";".join(f"{v:.3f}" for v in a),
                              "mmwave": ";".join(f"{v:.2f}" for v in b)})
     man = tmp_path / "m.csv"
-    with man.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_rows(man, rows)
     out = tmp_path / "late.pt"
     train_sensors(man, out, SensorSpec(sensors=("uwb", "mmwave")),
                   OptimConfig(epochs=60, lr=5e-3, batch=16, optimizer="adam"))
