@@ -30,33 +30,34 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
 from placerec.data.manifest import place_labels  # noqa: E402
-from placerec.sensors.training import SensorModel, read_rows  # noqa: E402
+from placerec.sensors.training import SensorModel, member_log_probs, read_rows, weights_minimising_nll  # noqa: E402
 
 
 def member_outputs(model: SensorModel, man_path: Path, split: str) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
     """``[N, S, C]`` members' log-posteriors (0 where a row lacks the sensor), ``[N]`` place ids and days."""
-    names = list(model.members)
-    rows = read_rows(man_path, tuple(names)).split(split)
+    rows = read_rows(man_path, tuple(model.members)).split(split)
     data = model.read(rows)
     index = {c: i for i, c in enumerate(model.head["classes"])}
     y = np.array([index.get(c, -1) for c in place_labels(rows.rows, rows.columns, model.spec.label,
                                                          str(rows.source))])
-    lp = np.stack([np.where(data.present[s][:, None], model.members[s].predict(data, (s,))["log_prob"], 0.0)
-                   for s in names], 1)
+    lp = member_log_probs(model, data)
     days = np.array([str(r.get("path", "")).split("/")[0] for r in rows.rows])
     keep = y >= 0
     return torch.from_numpy(lp[keep]), torch.from_numpy(y[keep]), days[keep]
 
 
 def fit(parts: torch.Tensor, y: torch.Tensor, gated: bool) -> tuple[Any, torch.Tensor]:
-    """The fused logits of a subset as a function of its members' log-posteriors, weights fitted on ``parts``."""
+    """The fused logits of a subset as a function of its members' log-posteriors, and its weights, fitted on
+    ``parts``: as ``train`` does (:func:`weights_minimising_nll`), or gated by each member's certainty."""
+    if not gated:
+        w = weights_minimising_nll(parts, y)
+        return lambda p: (p * w[None, :, None]).sum(1), w
     a = torch.zeros(parts.shape[1], dtype=torch.float64, requires_grad=True)
     b = torch.zeros(parts.shape[1], dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.LBFGS([a, b] if gated else [a], lr=0.5, max_iter=300, line_search_fn="strong_wolfe")
+    opt = torch.optim.LBFGS([a, b], lr=0.5, max_iter=300, line_search_fn="strong_wolfe")
 
     def fused(p: torch.Tensor) -> torch.Tensor:
-        w = (a[None] + (b[None] * p.max(2).values if gated else 0.0)).exp()
-        return (p * w[:, :, None]).sum(1)
+        return (p * (a[None] + b[None] * p.max(2).values).exp()[:, :, None]).sum(1)
 
     def nll() -> torch.Tensor:
         opt.zero_grad()

@@ -384,7 +384,7 @@ def _fit_refs(out: Path, spec: SensorSpec, targets: Targets, tr: np.ndarray, va:
     kept = np.concatenate([tr, va])
     save_torch(out, {"format": SENSOR_FORMAT, "version": SENSOR_VERSION, "spec": {**asdict(spec),
                      "sensors": list(spec.sensors)}, "head": head, "shapes": shapes,
-                     kind: {"refs": torch.from_numpy(refs_of(kept).astype(np.float16)),
+                     kind: {"refs": torch.from_numpy(np.concatenate([refs, refs_of(va)]).astype(np.float16)),
                             "labels": torch.from_numpy(targets.values[kept])}, "state": {},
                      "meta": {"data": str(Path(manifest_path).resolve()), "train_rows": int(len(tr)),
                               "val_rows": int(len(va)), "references": int(len(kept)), "history": []}})
@@ -459,17 +459,34 @@ def fit_weights(model: SensorModel, tune: Manifest, skip_bad: bool = False) -> t
     y = np.array([index.get(c, -1) for c in place_labels(tune.rows, tune.columns, model.spec.label,
                                                          str(tune.source))], np.int64)
     names = list(model.members)
-    parts = []
-    for s in names:
-        lp = model.members[s].predict(data, (s,))["log_prob"]
-        parts.append(np.where(data.present[s][:, None], lp, 0.0))
     keep = y >= 0
     if not keep.any():
         raise PlacerecError(f"{tune.source}: none of its split=tune rows is a place the models know; tune on "
                             "queries of the mapped places")
-    stacked = torch.from_numpy(np.stack(parts, 1)[keep])  # [N, S, C]
+    stacked = torch.from_numpy(member_log_probs(model, data)[keep])  # [N, S, C]
     target = torch.from_numpy(y[keep])
-    theta = torch.zeros(len(names), dtype=torch.float64, requires_grad=True)  # w = exp(theta), from 1
+    w = weights_minimising_nll(stacked, target)
+    fused = (stacked * w[None, :, None]).sum(1)
+    before, after = float(F.cross_entropy(stacked.sum(1), target)), float(F.cross_entropy(fused, target))
+    weights = {s: round(float(v), 4) for s, v in zip(names, w)}
+    acc = float((fused.argmax(1) == target).double().mean())
+    log.info("fusion weights on %d tuning rows of %s: %s (NLL %.3f at weight 1, %.3f fitted; accuracy %.1f%%)",
+             int(keep.sum()), tune.source, ", ".join(f"{s} {v:.2f}" for s, v in weights.items()), before, after,
+             100 * acc)
+    return weights, {"split": "tune", "rows": int(keep.sum()), "data": str(Path(tune.source).resolve()),
+                     "nll_unweighted": before, "nll": after}
+
+
+def member_log_probs(model: SensorModel, data: SensorData) -> np.ndarray:
+    """``[N, S, C]`` each member's log posterior of a late fusion on ``data``'s rows (0 where a row lacks it)."""
+    return np.stack([np.where(data.present[s][:, None], m.predict(data, (s,))["log_prob"], 0.0)
+                     for s, m in model.members.items()], 1)
+
+
+def weights_minimising_nll(stacked: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``[S]`` weights w >= 0 (from 1) of the members' log posteriors ``stacked`` ``[N, S, C]`` minimising the
+    negative log-likelihood of ``target`` under softmax(sum_s w_s log p_s)."""
+    theta = torch.zeros(stacked.shape[1], dtype=torch.float64, requires_grad=True)  # w = exp(theta)
     opt = torch.optim.LBFGS([theta], lr=0.5, max_iter=200, line_search_fn="strong_wolfe")
 
     def nll() -> torch.Tensor:
@@ -478,17 +495,8 @@ def fit_weights(model: SensorModel, tune: Manifest, skip_bad: bool = False) -> t
         loss.backward()
         return loss
 
-    before = float(F.cross_entropy(stacked.sum(1), target))
     opt.step(nll)
-    w = theta.detach().exp()
-    after = float(F.cross_entropy((stacked * w[None, :, None]).sum(1), target))
-    weights = {s: round(float(v), 4) for s, v in zip(names, w)}
-    acc = float(((stacked * w[None, :, None]).sum(1).argmax(1) == target).double().mean())
-    log.info("fusion weights on %d tuning rows of %s: %s (NLL %.3f at weight 1, %.3f fitted; accuracy %.1f%%)",
-             int(keep.sum()), tune.source, ", ".join(f"{s} {v:.2f}" for s, v in weights.items()), before, after,
-             100 * acc)
-    return weights, {"split": "tune", "rows": int(keep.sum()), "data": str(Path(tune.source).resolve()),
-                     "nll_unweighted": before, "nll": after}
+    return theta.detach().exp()
 
 
 def _train_late(manifest_path: str | Path, out: Path, spec: SensorSpec, optim: OptimConfig, resume: bool,
