@@ -373,6 +373,30 @@ def best_of_place(ids: np.ndarray, labels: np.ndarray, label: str | None) -> int
     return next((i for i, lab in ok if lab == label), ok[0][0])
 
 
+def view_outputs(model: LoadedModel, files: list[Path], geometry: CameraGeometry, view_geometry: CameraGeometry,
+                 options: EmbedOptions, rotations: int, desc: str, where: Callable[[int], str] | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(``[Q, rotations * D]``: each file's embeddings at ``rotations`` yaw turns (about ``view_geometry``'s
+    centre) side by side, ``ok [Q]``): the rows the hidden cache holds are read back, the others embedded
+    (decoded in workers, or in Ray actors with ``--engine ray``) and added to it."""
+    from placerec.inference.backends import run_model
+    from placerec.inference.embed import cached_views
+    from placerec.inference.views import embed_views
+
+    def compute(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        todo = [files[i] for i in rows]
+        named = (lambda j: where(int(rows[j]))) if where else None  # noqa: E731  (rows of files, not of todo)
+        if options.engine.is_ray:  # the views are turned and embedded in the Ray actors
+            from placerec.inference.distributed import ray_outputs
+
+            return ray_outputs(model, todo, geometry, options, rotations, view_geometry, desc, where=named)
+        return outputs_of_files(model, geometry, todo, options, desc,
+                                lambda b: embed_views(lambda x: run_model(model, x, options), b, rotations,
+                                                      view_geometry), where=named)
+
+    return cached_views(model, files, geometry, options, rotations, compute)
+
+
 def outputs_of_files(model: LoadedModel, geometry: CameraGeometry, files: list[Path], options: EmbedOptions,
                      desc: str, run: Callable[[torch.Tensor], np.ndarray], where: Callable[[int], str] | None = None
                      ) -> tuple[np.ndarray, np.ndarray]:

@@ -26,13 +26,13 @@ from placerec.index.store import (
     set_search_params,
 )
 from placerec.inference.backends import prepare_model, run_model
-from placerec.inference.embed import cached_views, embed
+from placerec.inference.embed import embed
 from placerec.inference.localizer import (
     Candidates,
     ImageLocalizer,
     merge_candidates,
-    outputs_of_files,
     usable_rotations,
+    view_outputs,
 )
 from placerec.inference.options import EmbedOptions
 from placerec.inference.views import embed_views
@@ -127,20 +127,9 @@ class IndexLocalizer(ImageLocalizer):
         if self.rotations == 1:
             r = embed(self.model, files, geometry, opts, where=where, desc=desc)
             return r.vectors, r.ok
-        views_desc = f"{desc} x {self.rotations} rotations"
-
-        def compute(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            todo = [files[i] for i in rows]
-            named = (lambda j: where(int(rows[j]))) if where else None  # noqa: E731  (rows of files, not of todo)
-            if opts.engine.is_ray:  # the views are turned and embedded in the Ray actors
-                from placerec.inference.distributed import ray_outputs
-
-                return ray_outputs(self.model, todo, geometry, opts, self.rotations, self.geometry, views_desc,
-                                   where=named)
-            return outputs_of_files(self.model, geometry, todo, opts, views_desc, self.outputs, where=named)
-
         # the hidden cache keeps the R views of each file side by side, in a store of their own
-        return cached_views(self.model, files, geometry, opts, self.rotations, compute)
+        return view_outputs(self.model, files, geometry, self.geometry, opts, self.rotations,
+                            f"{desc} x {self.rotations} rotations", where)
 
     def view_outputs_for_files(self, files: list[Path], rotations: int, desc: str = "embedding frames",
                                skip_bad: bool = False, use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:

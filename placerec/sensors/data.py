@@ -265,21 +265,11 @@ def _camera(manifest: Manifest, cfg: dict[str, object], skip_bad: bool = False) 
 
 
 def _camera_views(model: Any, manifest: Manifest, geo: Any, options: Any, views: int) -> tuple[np.ndarray, np.ndarray]:
-    from placerec.inference.backends import run_model
-    from placerec.inference.embed import cached_views
-    from placerec.inference.localizer import outputs_of_files, usable_rotations
-    from placerec.inference.views import embed_views
+    from placerec.inference.localizer import usable_rotations, view_outputs
 
     views = usable_rotations(views, geo)
-    files = list(manifest.files)
-
-    def compute(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return outputs_of_files(model, geo, [files[i] for i in rows], options,
-                                f"embedding camera images x {views} rotations",
-                                lambda b: embed_views(lambda x: run_model(model, x, options), b, views, geo),
-                                where=lambda j: manifest.where(int(rows[j])))
-
-    out, ok = cached_views(model, files, geo, options, views, compute)
+    out, ok = view_outputs(model, list(manifest.files), geo, geo, options, views,
+                           f"embedding camera images x {views} rotations", where=manifest.where)
     if not ok.all() and not options.skip_bad:
         raise PlacerecError(f"{manifest.source}: {int((~ok).sum())} image(s) could not be embedded")
     return np.nan_to_num(out.astype(np.float32)), ok
