@@ -224,6 +224,81 @@ def test_sensor_dropout_never_drops_every_present_sensor():
     assert 0.3 < rate < 0.5  # about half dropped, fewer where all would go
 
 
+def test_radio_readings_are_hidden_at_random_in_training_only():
+    """READING_DROPOUT: in training a tenth of the present readings reach the network as missing (bugs: hidden at
+    query time too, so answers change from call to call; a missing reading made present; no dropout at all)."""
+    from placerec.models.sensors import READING_DROPOUT, RadioEncoder
+
+    torch.manual_seed(0)
+    enc = RadioEncoder(8, 5.0, 5.0)
+    x = torch.rand(4000, 8) * 10
+    x[:, 0] = float("nan")
+    seen = []
+    enc.net[0].register_forward_hook(lambda m, inp, out: seen.append(inp[0][:, 8:].clone()))
+    enc.train()
+    a, b = enc(x), enc(x)
+    assert not torch.equal(a, b)
+    mask = seen[0]
+    assert (mask[:, 0] == 0).all()  # missing stays missing
+    assert abs(float(1 - mask[:, 1:].mean()) - READING_DROPOUT) < 0.02
+    enc.eval()
+    assert torch.equal(enc(x), enc(x)) and (seen[-1][:, 1:] == 1).all()
+
+
+def _sure_and_wrong_rows(seed: int, n: int = 800, c: int = 20) -> tuple[torch.Tensor, torch.Tensor]:
+    """``[n, 2, c]`` log posteriors of two members and the true places: A is right (0.6) on 70% of the rows and
+    on the rest sure of a wrong place with the true one all but ruled out (1e-12, as a LiDAR sweep matched to the
+    other end of an aisle); B is right (0.5) on 80% and otherwise as sure of a wrong place."""
+    rng = np.random.default_rng(seed)
+    y = rng.integers(c, size=n)
+    other = (y + 1 + rng.integers(c - 1, size=n)) % c
+    wrong = rng.random(n) < 0.3
+    pa = np.full((n, c), 0.4 / (c - 1))
+    pa[np.arange(n), y] = 0.6
+    pa[wrong] = 1e-3 / (c - 2)
+    pa[wrong, other[wrong]] = 0.999
+    pa[wrong, y[wrong]] = 1e-12
+    pb = np.full((n, c), 0.5 / (c - 1))
+    pb[np.arange(n), np.where(rng.random(n) < 0.8, y, (y + 1 + rng.integers(c - 1, size=n)) % c)] = 0.5
+    lp = np.log(np.stack([pa / pa.sum(1, keepdims=True), pb / pb.sum(1, keepdims=True)], 1))
+    return torch.from_numpy(lp), torch.from_numpy(y)
+
+
+def test_a_floor_bounds_the_veto_of_a_sensor_sure_of_a_wrong_place():
+    """fusion_minimising_nll's floors (a robust product of experts): weighed without floors, A's rows that rule
+    the true place out cost so much likelihood that A's weight falls to nothing and its right answers are lost
+    with them; a floor bounds that veto, so A keeps a real weight and the fused posterior is better calibrated
+    on other rows of the same kind (NLL measured: 0.68 against 1.03), never less accurate. Bugs: the floors
+    never leave their start (0.018), the uniform mixed in with the wrong sign, fuse_log_probs ignoring them, a
+    row without a member changing the answer."""
+    import torch.nn.functional as F
+
+    from placerec.sensors.training import fuse_log_probs, fusion_minimising_nll
+
+    fit, fit_y = _sure_and_wrong_rows(0)
+    held, held_y = _sure_and_wrong_rows(1)
+    w, e = fusion_minimising_nll(fit, fit_y)
+    assert e[0] > 0.3 and e[1] < 0.1 and w[0] > 0.5, (w, e)
+    floored = fuse_log_probs(held, w, e)
+    plain_w = torch.zeros(2, dtype=torch.float64, requires_grad=True)  # weights only: what fit_weights did before
+    opt = torch.optim.LBFGS([plain_w], lr=0.5, max_iter=200, line_search_fn="strong_wolfe")
+
+    def nll() -> torch.Tensor:
+        opt.zero_grad()
+        loss = F.cross_entropy((fit * plain_w.exp()[None, :, None]).sum(1), fit_y)
+        loss.backward()
+        return loss
+
+    opt.step(nll)
+    plain = fuse_log_probs(held, plain_w.detach().exp(), torch.zeros(2))
+    assert float(plain_w.detach().exp()[0]) < 0.05  # A thrown away
+    assert float(F.cross_entropy(floored, held_y)) < float(F.cross_entropy(plain, held_y)) - 0.2
+    assert (floored.argmax(1) == held_y).double().mean() >= (plain.argmax(1) == held_y).double().mean()
+    absent = held.clone()
+    absent[:, 1] = 0  # a row without B: B's floored term is the same for every place
+    assert torch.equal(fuse_log_probs(absent, w, e).argmax(1), fuse_log_probs(absent[:, :1], w[:1], e[:1]).argmax(1))
+
+
 def _radio_manifest(path: Path, n_per_place: int, seed: int) -> None:
     """Two radios that each see only one coordinate of a 6 x 6 grid of places (a: x, b: y), with
     missing readings: alone each can tell 6 of 36 places, together all 36."""
@@ -636,7 +711,7 @@ def test_late_fusion_weights_fitted_on_a_tuning_day_turn_down_a_sensor_that_is_w
     the 60 GHz and is wrong on the test day; with the tuning day's rows (split=tune, never trained on) the
     60 GHz weight falls and the fusion keeps UWB's answers."""
     from placerec.sensors.query import evaluate_sensors
-    from placerec.sensors.training import combine_late
+    from placerec.sensors.training import combine_late, fuse_log_probs, member_log_probs, read_rows
 
     rng = np.random.default_rng(0)
     code = rng.normal(size=(12, 6)) * 6 - 60
@@ -659,6 +734,12 @@ def test_late_fusion_weights_fitted_on_a_tuning_day_turn_down_a_sensor_that_is_w
     fused = torch.load(out, weights_only=False)
     assert fused["calibration"]["split"] == "tune" and fused["calibration"]["rows"] == 36
     assert fused["weights"]["mmwave"] < 0.3 * fused["weights"]["uwb"]
+    assert set(fused["floors"]) == {"uwb", "mmwave"} and all(0 <= v < 1 for v in fused["floors"].values())
+    model = SensorModel(out)  # answers fused as the weights and floors were fitted (not weights alone)
+    data = model.read(read_rows(man, ("uwb", "mmwave")).split("test"))
+    w, e = (torch.tensor([d[s] for s in model.members], dtype=torch.float64) for d in (model.weights, model.floors))
+    want = fuse_log_probs(torch.from_numpy(member_log_probs(model, data)), w, e).log_softmax(1).numpy()
+    assert np.allclose(model.predict(data)["log_prob"], want, atol=1e-6)
     c = evaluate_sensors(out, man, split="test", latency_samples=0)["cases"]
     assert c["mmwave only"]["accuracy"] < 0.2 and c["uwb only"]["accuracy"] > 0.4
     assert c["all"]["accuracy"] >= c["uwb only"]["accuracy"] - 1 / 36

@@ -23,6 +23,10 @@ import torch.nn.functional as F
 from torch import nn
 
 RADIO_SCALE = {"uwb": (5.0, 5.0), "mmwave": (-60.0, 15.0)}  # (centre, scale) of the raw readings
+# Chance that training hides each present radio reading (an anchor down, a link blocked), so the model does not
+# stake a place on one anchor: chosen on the warehouse's tuning days (0 / 0.1 / 0.25 / 0.5: all four sensors
+# fused 69.6 / 70.9 / 69.9 / 70.4% there; docs/RESULTS.md section 13).
+READING_DROPOUT = 0.1
 
 
 class RadioEncoder(nn.Module):
@@ -54,6 +58,8 @@ class RadioEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         have = torch.isfinite(x)
+        if self.training:  # reading dropout (READING_DROPOUT): what an anchor down for a day looks like
+            have = have & (torch.rand(x.shape) >= READING_DROPOUT)
         v = torch.where(have, (x - self.centre) / self.scale, torch.zeros_like(x))
         return self.net(torch.cat([v, have.float()], 1))
 

@@ -431,6 +431,7 @@ def evaluate_sensors(path: str | Path, manifest_path: str | Path, split: str | N
     main.report.update(cases=rows, task=loc.model.spec.task, sensors=list(sensors))
     if getattr(loc.model, "members", None):  # a late fusion: how it weighs its members, and on what rows
         main.report["fusion_weights"] = loc.model.weights
+        main.report["fusion_floors"] = loc.model.floors
     return finish(loc, main, out_dir, latency_samples, 0, [path, manifest_path], overwrite)
 
 

@@ -419,7 +419,7 @@ def _n_out(spec: SensorSpec, head: dict[str, Any]) -> int:
 def combine_late(parts: dict[str, Path], out: str | Path, manifest_path: str | Path | None = None,
                  skip_bad: bool = False) -> Path:
     """One late-fusion model file from single-sensor classifiers trained on the same rows; with a manifest that
-    has ``split=tune`` rows, each member's weight in the fusion is fitted on them (:func:`fit_weights`)."""
+    has ``split=tune`` rows, each member's weight and floor in the fusion are fitted on them (:func:`fit_weights`)."""
     members = {s: _read(p) for s, p in parts.items()}
     for s, m in members.items():
         if m.get("fusion") == "late" or len(m["spec"]["sensors"]) != 1 or m["spec"]["task"] != "classify":
@@ -432,7 +432,7 @@ def combine_late(parts: dict[str, Path], out: str | Path, manifest_path: str | P
           "spec": {**first, "sensors": sensors, "fusion": "late"}, "members": members}
     tune = _tuning_rows(manifest_path, tuple(sensors), skip_bad) if manifest_path is not None else None
     if tune is not None:
-        ck["weights"], ck["calibration"] = fit_weights(SensorModel(out, ck), tune, skip_bad)
+        ck["weights"], ck["floors"], ck["calibration"] = fit_weights(SensorModel(out, ck), tune, skip_bad)
     elif manifest_path is not None:
         log.info("%s: no split=tune rows; the fusion weighs its members by their temperatures from the validation "
                  "rows (held-out days of references: sure where the queries' days are not). Add tuning rows "
@@ -448,12 +448,16 @@ def _tuning_rows(manifest_path: str | Path, sensors: tuple[str, ...], skip_bad: 
     return man.split("tune")
 
 
-def fit_weights(model: SensorModel, tune: Manifest, skip_bad: bool = False) -> tuple[dict[str, float], dict[str, Any]]:
-    """Each member's weight in a late fusion, fitted jointly on tuning rows (days apart from the references and
-    from the queries reported): the answer is softmax(sum over the sensors a row has of w_s log p_s), and the
-    weights w_s >= 0 minimise its negative log-likelihood there (a temperature per sensor, fitted together, so a
-    sensor that is sure and wrong on new days is turned down and one that helps is turned up; Guo et al. 2017
-    fit one per model alone). Returns the weights and what they were fitted on."""
+def fit_weights(model: SensorModel, tune: Manifest, skip_bad: bool = False
+                ) -> tuple[dict[str, float], dict[str, float], dict[str, Any]]:
+    """Each member's weight and floor in a late fusion, fitted jointly on tuning rows (days apart from the
+    references and from the queries reported): the answer is softmax(sum over the sensors a row has of
+    w_s log((1 - e_s) p_s + e_s / C)), and the weights w_s >= 0 and floors e_s in [0, 1) minimise its negative
+    log-likelihood there. A weight is a temperature per sensor, fitted together (Guo et al. 2017 fit one per
+    model alone), so a sensor that is sure and wrong on new days is turned down and one that helps is turned up;
+    a floor mixes a member's posterior with the uniform one, so a member sure of a wrong place on one row can
+    lower the right place by at most w_s log(e_s / C) instead of vetoing it (a robust product of experts).
+    Returns the weights, the floors and what they were fitted on."""
     data = model.read(tune, skip_bad)
     index = {c: i for i, c in enumerate(model.head["classes"])}
     y = np.array([index.get(c, -1) for c in place_labels(tune.rows, tune.columns, model.spec.label,
@@ -465,16 +469,17 @@ def fit_weights(model: SensorModel, tune: Manifest, skip_bad: bool = False) -> t
                             "queries of the mapped places")
     stacked = torch.from_numpy(member_log_probs(model, data)[keep])  # [N, S, C]
     target = torch.from_numpy(y[keep])
-    w = weights_minimising_nll(stacked, target)
-    fused = (stacked * w[None, :, None]).sum(1)
+    w, e = fusion_minimising_nll(stacked, target)
+    fused = fuse_log_probs(stacked, w, e)
     before, after = float(F.cross_entropy(stacked.sum(1), target)), float(F.cross_entropy(fused, target))
     weights = {s: round(float(v), 4) for s, v in zip(names, w)}
+    floors = {s: round(float(v), 4) for s, v in zip(names, e)}
     acc = float((fused.argmax(1) == target).double().mean())
-    log.info("fusion weights on %d tuning rows of %s: %s (NLL %.3f at weight 1, %.3f fitted; accuracy %.1f%%)",
-             int(keep.sum()), tune.source, ", ".join(f"{s} {v:.2f}" for s, v in weights.items()), before, after,
-             100 * acc)
-    return weights, {"split": "tune", "rows": int(keep.sum()), "data": str(Path(tune.source).resolve()),
-                     "nll_unweighted": before, "nll": after}
+    log.info("fusion on %d tuning rows of %s: weights %s, floors %s (NLL %.3f at weight 1, %.3f fitted; "
+             "accuracy %.1f%%)", int(keep.sum()), tune.source, ", ".join(f"{s} {v:.2f}" for s, v in weights.items()),
+             ", ".join(f"{s} {v:.2f}" for s, v in floors.items()), before, after, 100 * acc)
+    return weights, floors, {"split": "tune", "rows": int(keep.sum()), "data": str(Path(tune.source).resolve()),
+                             "nll_unweighted": before, "nll": after}
 
 
 def member_log_probs(model: SensorModel, data: SensorData) -> np.ndarray:
@@ -483,20 +488,34 @@ def member_log_probs(model: SensorModel, data: SensorData) -> np.ndarray:
                      for s, m in model.members.items()], 1)
 
 
-def weights_minimising_nll(stacked: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """``[S]`` weights w >= 0 (from 1) of the members' log posteriors ``stacked`` ``[N, S, C]`` minimising the
-    negative log-likelihood of ``target`` under softmax(sum_s w_s log p_s)."""
-    theta = torch.zeros(stacked.shape[1], dtype=torch.float64, requires_grad=True)  # w = exp(theta)
-    opt = torch.optim.LBFGS([theta], lr=0.5, max_iter=200, line_search_fn="strong_wolfe")
+def fuse_log_probs(stacked: torch.Tensor, w: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+    """``[N, C]`` fused logits sum_s w_s log((1 - e_s) p_s + e_s / C) of the members' log posteriors ``stacked``
+    ``[N, S, C]``, weights ``w`` and floors ``e`` ``[S]``. A member a row lacks (its log posterior 0 on every
+    place) adds the same to every place, so it changes nothing."""
+    c = stacked.shape[2]
+    e = e.to(stacked.dtype)[None, :, None]
+    floored = torch.logaddexp(torch.log1p(-e) + stacked, torch.log(e) - float(np.log(c)))  # e = 0: log p
+    return (floored * w.to(stacked.dtype)[None, :, None]).sum(1)
 
-    def nll() -> torch.Tensor:
+
+def fusion_minimising_nll(stacked: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``[S]`` weights w >= 0 (from 1) and floors e in [0, 1) (from 0.02) of the members' log posteriors
+    ``stacked`` ``[N, S, C]`` minimising the negative log-likelihood of ``target`` under
+    :func:`fuse_log_probs`."""
+    theta = torch.zeros(stacked.shape[1], dtype=torch.float64, requires_grad=True)  # w = exp(theta)
+    phi = torch.full((stacked.shape[1],), -4.0, dtype=torch.float64, requires_grad=True)  # e = sigmoid(phi)
+    opt = torch.optim.LBFGS([theta, phi], lr=0.5, max_iter=300, line_search_fn="strong_wolfe")
+    c = float(np.log(stacked.shape[2]))
+
+    def nll() -> torch.Tensor:  # fuse_log_probs with log e and log(1 - e) from phi, finite where e is near 0
         opt.zero_grad()
-        loss = F.cross_entropy((stacked * theta.exp()[None, :, None]).sum(1), target)
+        floored = torch.logaddexp(F.logsigmoid(-phi)[None, :, None] + stacked, F.logsigmoid(phi)[None, :, None] - c)
+        loss = F.cross_entropy((floored * theta.exp()[None, :, None]).sum(1), target)
         loss.backward()
         return loss
 
     opt.step(nll)
-    return theta.detach().exp()
+    return theta.detach().exp(), torch.sigmoid(phi.detach())
 
 
 def _train_late(manifest_path: str | Path, out: Path, spec: SensorSpec, optim: OptimConfig, resume: bool,
@@ -591,6 +610,7 @@ class SensorModel:
             self.spec = SensorSpec(**{**BEFORE_MATCH, **sp, "sensors": tuple(sp["sensors"])})
             self.members = {s: SensorModel(path, m) for s, m in ck["members"].items()}
             self.weights = {s: float((ck.get("weights") or {}).get(s, 1.0)) for s in self.members}  # fit_weights
+            self.floors = {s: float((ck.get("floors") or {}).get(s, 0.0)) for s in self.members}  # 0: before them
             self.calibration: dict[str, Any] | None = ck.get("calibration")  # the rows they were fitted on
             first = next(iter(self.members.values()))
             self.trained_on: str | None = first.trained_on
@@ -692,17 +712,19 @@ class SensorModel:
                 "used": np.where(have, sensor, "").astype(object), "log_prob": lp}
 
     def _late(self, data: SensorData, use: tuple[str, ...]) -> dict[str, np.ndarray]:
-        """Late fusion: the sum of the log posteriors of the members in ``use`` that each row has, each times its
-        weight (:func:`fit_weights`; 1 in a fusion without tuning rows)."""
+        """Late fusion: the sum of the (floored) log posteriors of the members in ``use`` that each row has, each
+        times its weight (:func:`fit_weights`, :func:`fuse_log_probs`; weight 1 and no floor in a fusion without
+        tuning rows)."""
         n = len(data)
         total = np.zeros((n, len(self.head["classes"])))
         used: list[list[str]] = [[] for _ in range(n)]
         for s, m in self.members.items():
             if s not in use:
                 continue
-            lp = m.predict(data, (s,))["log_prob"]
+            lp = torch.from_numpy(m.predict(data, (s,))["log_prob"])
             have = data.present[s]
-            total[have] += self.weights[s] * lp[have]
+            total[have] += fuse_log_probs(lp[have][:, None], torch.tensor([self.weights[s]]),
+                                          torch.tensor([self.floors[s]])).numpy()
             for i in np.flatnonzero(have):
                 used[i].append(s)
         prob = np.exp(total - total.max(1, keepdims=True))
