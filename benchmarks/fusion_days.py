@@ -1,16 +1,17 @@
-"""A late fusion's subsets, day by day: is the shortfall the weights' fitting or the days? (issue #44)
+"""A late fusion's subsets, day by day, and the radios' reading dropout chosen on the tuning days (issue #44)
 
     python benchmarks/fusion_days.py /tmp/bsens3/camera_match_uwb_mmwave_lidar_scan_late_fusion.pt \
         /tmp/bsens3/wh/manifest.csv
 
-For a late-fusion model file (``benchmarks/sensors.py`` writes them) and the data set it was fitted on, every
-subset of its members is weighed on the ``split=tune`` rows as ``train`` does (one weight per sensor, the fused
-posterior's negative log-likelihood, :func:`placerec.sensors.training.fit_weights`'s objective) and scored on
-each tuning day and each test day (``split=test``; a day is a row's first folder). One more row per subset
-with the camera tries a weight that depends on each member's own certainty on the row (``w = exp(a + b *
-max log p)``, fitted the same way): an experiment, not what the library does. Members' outputs are computed
-once (the camera's views come from the embedding cache where ``sensors.py`` left them).
-Writes benchmarks/results/fusion_days.{json,md}.
+For a late-fusion model file of camera, UWB, 60 GHz and LiDAR (``benchmarks/sensors.py`` writes them) and the
+data set it was trained on: the radio members are trained again at each reading dropout
+(``placerec.models.sensors.READING_DROPOUT``: 0, 0.1, 0.25, 0.5; 20 epochs as ``sensors.py`` trains them), the
+camera and LiDAR members kept, and every subset of the members is weighed on the ``split=tune`` rows as ``train``
+does (:func:`placerec.sensors.training.fusion_minimising_nll`: a weight and a floor per sensor) and scored on
+each tuning day and each test day (``split=test``; a day is a row's first folder). The dropout with the best
+fusion of all four on the tuning days is chosen; at it, each subset is also weighed without floors (weights
+only, the fusion before the floors). Members' outputs are computed once per dropout (the camera's views come
+from the embedding cache where ``sensors.py`` left them). Writes benchmarks/results/fusion_days.{json,md}.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -29,8 +31,24 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
+import placerec.models.sensors as sensor_models  # noqa: E402
+from placerec.core.io import save_torch  # noqa: E402
 from placerec.data.manifest import place_labels  # noqa: E402
-from placerec.sensors.training import SensorModel, member_log_probs, read_rows, weights_minimising_nll  # noqa: E402
+from placerec.sensors.training import (  # noqa: E402
+    SensorModel,
+    SensorSpec,
+    combine_late,
+    fuse_log_probs,
+    fusion_minimising_nll,
+    member_log_probs,
+    read_rows,
+    train_sensors,
+)
+from placerec.training.trainer import OptimConfig  # noqa: E402
+
+DROPOUTS = (0.0, 0.1, 0.25, 0.5)
+RADIOS = ("uwb", "mmwave")
+DEFAULT_DROPOUT = sensor_models.READING_DROPOUT  # restored after each radio member's training
 
 
 def member_outputs(model: SensorModel, man_path: Path, split: str) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
@@ -46,70 +64,115 @@ def member_outputs(model: SensorModel, man_path: Path, split: str) -> tuple[torc
     return torch.from_numpy(lp[keep]), torch.from_numpy(y[keep]), days[keep]
 
 
-def fit(parts: torch.Tensor, y: torch.Tensor, gated: bool) -> tuple[Any, torch.Tensor]:
-    """The fused logits of a subset as a function of its members' log-posteriors, and its weights, fitted on
-    ``parts``: as ``train`` does (:func:`weights_minimising_nll`), or gated by each member's certainty."""
-    if not gated:
-        w = weights_minimising_nll(parts, y)
-        return lambda p: (p * w[None, :, None]).sum(1), w
-    a = torch.zeros(parts.shape[1], dtype=torch.float64, requires_grad=True)
-    b = torch.zeros(parts.shape[1], dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.LBFGS([a, b], lr=0.5, max_iter=300, line_search_fn="strong_wolfe")
+def with_radios_at(model_path: Path, man: Path, p: float, epochs: int, tmp: Path) -> SensorModel:
+    """The late fusion of ``model_path``'s camera and LiDAR members with radio members trained anew at reading
+    dropout ``p``, fitted on the tuning rows as ``train`` does."""
+    ck = torch.load(model_path, weights_only=False)
+    parts: dict[str, Path] = {}
+    for s, member in ck["members"].items():
+        parts[s] = tmp / f"{s}_{p:g}.pt"
+        if s in RADIOS:
+            sensor_models.READING_DROPOUT = p
+            try:
+                train_sensors(man, parts[s], SensorSpec(sensors=(s,)),
+                              OptimConfig(epochs=epochs, lr=1e-3, batch=64, optimizer="adam"), overwrite=True)
+            finally:
+                sensor_models.READING_DROPOUT = DEFAULT_DROPOUT
+        else:
+            save_torch(parts[s], member)
+    return SensorModel(combine_late(parts, tmp / f"late_{p:g}.pt", man))
 
-    def fused(p: torch.Tensor) -> torch.Tensor:
-        return (p * (a[None] + b[None] * p.max(2).values).exp()[:, :, None]).sum(1)
+
+def score(names: list[str], tune: Any, test: Any, floors: bool) -> list[dict[str, Any]]:
+    """Every subset weighed on ``tune`` (with floors, as ``train`` does, or weights only) and scored day by day."""
+    out = []
+    for n in range(1, len(names) + 1):
+        for idx in itertools.combinations(range(len(names)), n):
+            cols = list(idx)
+            if floors:
+                w, e = fusion_minimising_nll(tune[0][:, cols], tune[1])
+            else:
+                w, e = weights_only(tune[0][:, cols], tune[1]), torch.zeros(len(cols), dtype=torch.float64)
+
+            def acc(part: Any, day: str | None = None) -> float:
+                m = np.ones(len(part[2]), bool) if day is None else part[2] == day
+                fused = fuse_log_probs(part[0][m][:, cols], w, e)
+                return float((fused.argmax(1) == part[1][m]).double().mean())
+
+            out.append({"members": "+".join(names[i] for i in idx), "floors_fitted": floors,
+                        "weights": [round(float(v), 3) for v in w], "floors": [round(float(v), 3) for v in e],
+                        "tune": acc(tune), "tune_days": {d: acc(tune, d) for d in sorted(set(tune[2]))},
+                        "test": acc(test), "test_days": {d: acc(test, d) for d in sorted(set(test[2]))}})
+    return out
+
+
+def weights_only(stacked: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The fusion before its floors: one weight per member, the fused NLL."""
+    theta = torch.zeros(stacked.shape[1], dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([theta], lr=0.5, max_iter=200, line_search_fn="strong_wolfe")
 
     def nll() -> torch.Tensor:
         opt.zero_grad()
-        loss = F.cross_entropy(fused(parts), y)
+        loss = F.cross_entropy((stacked * theta.exp()[None, :, None]).sum(1), target)
         loss.backward()
         return loss
 
     opt.step(nll)
-    return fused, a.detach().exp()
+    return theta.detach().exp()
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("model", type=Path, help="a late-fusion sensor model file")
+    ap.add_argument("model", type=Path, help="a late-fusion sensor model file (camera, uwb, mmwave, lidar)")
     ap.add_argument("manifest", type=Path, help="its data set's manifest.csv (with split=tune and split=test rows)")
+    ap.add_argument("--epochs", type=int, default=20, help="epochs of the radio members (sensors.py: 20)")
     args = ap.parse_args()
     t0 = time.time()
-    model = SensorModel(args.model)
-    names = list(model.members)
-    tune, test = member_outputs(model, args.manifest, "tune"), member_outputs(model, args.manifest, "test")
-    tune_days, test_days = sorted(set(tune[2])), sorted(set(test[2]))
-    rows: list[dict[str, Any]] = []
-    for n in range(1, len(names) + 1):
-        for idx in itertools.combinations(range(len(names)), n):
-            for gated in (False, True) if 0 in idx and n > 1 else (False,):
-                fused, w = fit(tune[0][:, list(idx)], tune[1], gated)
-
-                def acc(part: tuple[Any, Any, Any], day: str | None = None) -> float:
-                    m = np.ones(len(part[2]), bool) if day is None else part[2] == day
-                    return float((fused(part[0][m][:, list(idx)]).argmax(1) == part[1][m]).double().mean())
-
-                rows.append({"members": "+".join(names[i] for i in idx), "gated": gated,
-                             "weights": None if gated else [round(float(v), 3) for v in w],
-                             "tune": acc(tune), "tune_days": {d: acc(tune, d) for d in tune_days},
-                             "test": acc(test), "test_days": {d: acc(test, d) for d in test_days}})
-                print(rows[-1], flush=True)
+    choice, at = [], {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for p in DROPOUTS:
+            model = with_radios_at(args.model, args.manifest, p, args.epochs, Path(tmp))
+            names = list(model.members)
+            tune, test = member_outputs(model, args.manifest, "tune"), member_outputs(model, args.manifest, "test")
+            at[p] = (names, tune, test)
+            rows = score(names, tune, test, floors=True)
+            four = rows[-1]
+            three = max((r for r in rows if r["members"].count("+") == 2), key=lambda r: r["test"])
+            choice.append({"dropout": p, "all_tune": four["tune"], "all_test": four["test"],
+                           "best_three_test": three["test"], "best_three": three["members"], "rows": rows})
+            print(choice[-1]["dropout"], four["tune"], four["test"], three, flush=True)
+    best = max(choice, key=lambda c: c["all_tune"])  # chosen on the tuning days alone
+    names, tune, test = at[best["dropout"]]
+    plain = score(names, tune, test, floors=False)
 
     def pc(v: float) -> str:
         return f"{100 * v:.1f}%"
 
-    lines = ["| members | weights | tuning days: all (" + ", ".join(tune_days) + ") | test days: all ("
-             + ", ".join(test_days) + ") |", "|---|---|---|---|"]
-    for r in rows:
-        wt = "own certainty (experiment)" if r["gated"] else ", ".join(f"{v:g}" for v in r["weights"])
-        lines.append(f"| {r['members']} | {wt} | {pc(r['tune'])} (" + ", ".join(pc(v) for v in r["tune_days"].values())
-                     + f") | {pc(r['test'])} (" + ", ".join(pc(v) for v in r["test_days"].values()) + ") |")
+    lines = ["| radio reading dropout | all four, tuning days | all four, test days | best subset of three, test days |",
+             "|---|---|---|---|"]
+    for c in choice:
+        mark = "**" if c is best else ""
+        lines.append(f"| {mark}{c['dropout']:g}{mark} | {pc(c['all_tune'])} | {pc(c['all_test'])} | "
+                     f"{pc(c['best_three_test'])} ({c['best_three']}) |")
+    tune_days, test_days = sorted(set(tune[2])), sorted(set(test[2]))
+    lines += ["", f"At reading dropout {best['dropout']:g}:", "",
+              "| members | fusion | weights | floors | tuning days: all (" + ", ".join(tune_days) +
+              ") | test days: all (" + ", ".join(test_days) + ") |", "|---|---|---|---|---|---|"]
+    for with_floors, without in zip(best["rows"], plain):
+        for r in (without, with_floors):
+            lines.append(f"| {r['members']} | {'weights and floors' if r['floors_fitted'] else 'weights only'} | "
+                         + ", ".join(f"{v:g}" for v in r["weights"]) + " | "
+                         + (", ".join(f"{v:g}" for v in r["floors"]) if r["floors_fitted"] else "-") + " | "
+                         + f"{pc(r['tune'])} (" + ", ".join(pc(v) for v in r["tune_days"].values())
+                         + f") | {pc(r['test'])} (" + ", ".join(pc(v) for v in r["test_days"].values()) + ") |")
     res: dict[str, Any] = {"machine": machine(), "command": "python benchmarks/fusion_days.py " + " ".join(sys.argv[1:]),
-           "members": names, "rows": rows, "tune_rows": len(tune[1]), "test_rows": len(test[1]),
-           "elapsed_s": time.time() - t0}
-    write("fusion_days", res, "\n".join(lines) + f"\n\nEach subset's weights fitted on the {len(tune[1])} tuning rows "
-          f"(one weight per sensor, the fused NLL; 'own certainty': w = exp(a + b max log p) per member and row), "
-          f"accuracy of the held-out cell on {len(test[1])} test rows. Total {res['elapsed_s'] / 60:.1f} min.")
+                           "members": names, "chosen_dropout": best["dropout"], "choice": choice,
+                           "weights_only_at_chosen": plain, "tune_rows": len(tune[1]), "test_rows": len(test[1]),
+                           "elapsed_s": time.time() - t0}
+    write("fusion_days", res, "\n".join(lines) + f"\n\nEach subset's weights (and floors) fitted on the {len(tune[1])} "
+          f"tuning rows (the fused NLL), accuracy of the held-out cell on {len(test[1])} test rows; the radio "
+          f"members trained anew at each dropout ({args.epochs} epochs), camera and LiDAR members as they were. "
+          f"Total {res['elapsed_s'] / 60:.1f} min.")
 
 
 if __name__ == "__main__":
