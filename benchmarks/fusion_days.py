@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
@@ -89,10 +88,7 @@ def score(names: list[str], tune: Any, test: Any, floors: bool) -> list[dict[str
     for n in range(1, len(names) + 1):
         for idx in itertools.combinations(range(len(names)), n):
             cols = list(idx)
-            if floors:
-                w, e = fusion_minimising_nll(tune[0][:, cols], tune[1])
-            else:
-                w, e = weights_only(tune[0][:, cols], tune[1]), torch.zeros(len(cols), dtype=torch.float64)
+            w, e = fusion_minimising_nll(tune[0][:, cols], tune[1], floors)
 
             def acc(part: Any, day: str | None = None) -> float:
                 m = np.ones(len(part[2]), bool) if day is None else part[2] == day
@@ -104,21 +100,6 @@ def score(names: list[str], tune: Any, test: Any, floors: bool) -> list[dict[str
                         "tune": acc(tune), "tune_days": {d: acc(tune, d) for d in sorted(set(tune[2]))},
                         "test": acc(test), "test_days": {d: acc(test, d) for d in sorted(set(test[2]))}})
     return out
-
-
-def weights_only(stacked: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """The fusion before its floors: one weight per member, the fused NLL."""
-    theta = torch.zeros(stacked.shape[1], dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.LBFGS([theta], lr=0.5, max_iter=200, line_search_fn="strong_wolfe")
-
-    def nll() -> torch.Tensor:
-        opt.zero_grad()
-        loss = F.cross_entropy((stacked * theta.exp()[None, :, None]).sum(1), target)
-        loss.backward()
-        return loss
-
-    opt.step(nll)
-    return theta.detach().exp()
 
 
 def main() -> None:

@@ -280,18 +280,9 @@ def test_a_floor_bounds_the_veto_of_a_sensor_sure_of_a_wrong_place():
     w, e = fusion_minimising_nll(fit, fit_y)
     assert e[0] > 0.3 and e[1] < 0.1 and w[0] > 0.5, (w, e)
     floored = fuse_log_probs(held, w, e)
-    plain_w = torch.zeros(2, dtype=torch.float64, requires_grad=True)  # weights only: what fit_weights did before
-    opt = torch.optim.LBFGS([plain_w], lr=0.5, max_iter=200, line_search_fn="strong_wolfe")
-
-    def nll() -> torch.Tensor:
-        opt.zero_grad()
-        loss = F.cross_entropy((fit * plain_w.exp()[None, :, None]).sum(1), fit_y)
-        loss.backward()
-        return loss
-
-    opt.step(nll)
-    plain = fuse_log_probs(held, plain_w.detach().exp(), torch.zeros(2))
-    assert float(plain_w.detach().exp()[0]) < 0.05  # A thrown away
+    plain_w, none = fusion_minimising_nll(fit, fit_y, floors=False)  # weights only: the fusion before floors
+    plain = fuse_log_probs(held, plain_w, none)
+    assert float(plain_w[0]) < 0.05 and not none.any()  # A thrown away
     assert float(F.cross_entropy(floored, held_y)) < float(F.cross_entropy(plain, held_y)) - 0.2
     assert (floored.argmax(1) == held_y).double().mean() >= (plain.argmax(1) == held_y).double().mean()
     absent = held.clone()

@@ -456,7 +456,7 @@ def fit_weights(model: SensorModel, tune: Manifest, skip_bad: bool = False
     log-likelihood there. A weight is a temperature per sensor, fitted together (Guo et al. 2017 fit one per
     model alone), so a sensor that is sure and wrong on new days is turned down and one that helps is turned up;
     a floor mixes a member's posterior with the uniform one, so a member sure of a wrong place on one row can
-    lower the right place by at most w_s log(e_s / C) instead of vetoing it (a robust product of experts).
+    lower the right place by at most w_s log(C / e_s) instead of vetoing it (a robust product of experts).
     Returns the weights, the floors and what they were fitted on."""
     data = model.read(tune, skip_bad)
     index = {c: i for i, c in enumerate(model.head["classes"])}
@@ -498,24 +498,26 @@ def fuse_log_probs(stacked: torch.Tensor, w: torch.Tensor, e: torch.Tensor) -> t
     return (floored * w.to(stacked.dtype)[None, :, None]).sum(1)
 
 
-def fusion_minimising_nll(stacked: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def fusion_minimising_nll(stacked: torch.Tensor, target: torch.Tensor, floors: bool = True
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
     """``[S]`` weights w >= 0 (from 1) and floors e in [0, 1) (from 0.02) of the members' log posteriors
     ``stacked`` ``[N, S, C]`` minimising the negative log-likelihood of ``target`` under
-    :func:`fuse_log_probs`."""
+    :func:`fuse_log_probs`; ``floors=False``: the weights alone, every floor 0 (the fusion before floors)."""
     theta = torch.zeros(stacked.shape[1], dtype=torch.float64, requires_grad=True)  # w = exp(theta)
-    phi = torch.full((stacked.shape[1],), -4.0, dtype=torch.float64, requires_grad=True)  # e = sigmoid(phi)
-    opt = torch.optim.LBFGS([theta, phi], lr=0.5, max_iter=300, line_search_fn="strong_wolfe")
+    phi = torch.full((stacked.shape[1],), -4.0, dtype=torch.float64, requires_grad=floors)  # e = sigmoid(phi)
+    opt = torch.optim.LBFGS([theta, phi] if floors else [theta], lr=0.5, max_iter=300, line_search_fn="strong_wolfe")
     c = float(np.log(stacked.shape[2]))
 
     def nll() -> torch.Tensor:  # fuse_log_probs with log e and log(1 - e) from phi, finite where e is near 0
         opt.zero_grad()
-        floored = torch.logaddexp(F.logsigmoid(-phi)[None, :, None] + stacked, F.logsigmoid(phi)[None, :, None] - c)
+        floored = (torch.logaddexp(F.logsigmoid(-phi)[None, :, None] + stacked, F.logsigmoid(phi)[None, :, None] - c)
+                   if floors else stacked)
         loss = F.cross_entropy((floored * theta.exp()[None, :, None]).sum(1), target)
         loss.backward()
         return loss
 
     opt.step(nll)
-    return theta.detach().exp(), torch.sigmoid(phi.detach())
+    return theta.detach().exp(), torch.sigmoid(phi.detach()) if floors else torch.zeros_like(phi.detach())
 
 
 def _train_late(manifest_path: str | Path, out: Path, spec: SensorSpec, optim: OptimConfig, resume: bool,
