@@ -6,7 +6,8 @@ reports).
 Renders the built-in warehouse (438 cells, 6 sweeps: 4 of references, 2 of held-out robot queries, and one
 tuning day of robot queries apart from both, ``split=tune``; 2 drives on the test days and 2 on the tuning
 day), builds the default image index of the training sweeps, and for each setting below scores every value
-on the tuning day, chooses the best there (a tie keeps the shipped default, else the first listed), and
+on the tuning day, chooses the best there (within a quarter point of the best, :data:`TIE`, is a tie, and a
+tie keeps the shipped default; else the first listed of the best), and
 reports every value on the test days, the chosen one marked:
 
 - the index's yaw search (``index build``'s query rotations, :data:`placerec.inference.build.QUERY_ROTATIONS`):
@@ -20,6 +21,13 @@ reports every value on the test days, the chosen one marked:
   odometry (``speed``), by the filter without odometry; in that order, each from the values chosen before it;
 - the same floors with the untrained control's candidates (control rows: a weak matcher);
 - the plane sequence matcher's window (:attr:`SeqConfig.length`): 10, 20, 40 or 80 frames, causal.
+
+``--part filter`` instead scores the particle filter's other settings from the shipped defaults (written to
+``tuning_days_filter.{json,md}``): the least share redrawn each frame (``reset``) by the mean of the frames
+within 0.5 m with and without odometry; the odometry's distance and heading noise (``odom_noise``,
+``turn_noise``) by the frames within 0.5 m with odometry; in that order, each from the values chosen before
+it; and ``lost_below`` by how often the lost flag agrees with the truth (lost exactly where a frame is more than
+0.5 m off), with and without odometry.
 
 Untrained control rows (a random-weight ResNet18 index at the defaults, for the single image and the tracker)
 keep the table honest. Writes benchmarks/results/tuning_days.{json,md}.
@@ -58,7 +66,12 @@ TRACKER_ROTATIONS = (4, 8)
 SIGMAS = (0.15, 0.3, 0.6)
 FLOORS = (0.1, 0.3, 0.5)
 SPEEDS = (0.75, 1.5, 3.0)
+RESETS = (0.003, 0.01, 0.03)
+ODOM_NOISES = (0.05, 0.1, 0.2)
+TURN_NOISES = (1.0, 2.0, 4.0)
+LOST_BELOWS = (0.2, 0.4, 0.6)
 LENGTHS = (10, 20, 40, 80)
+TIE = 0.0025  # a quarter point: about one query of the tuning day's 438, 1.5 frames of its 600; within it, a tie
 SPLITS = {"tune": ("tune", "tune_sequences"), "test": ("test", "sequences")}  # (query split, drives folder)
 
 
@@ -78,8 +91,8 @@ class Study:
               key: Callable[[dict], float], show: Callable[[dict], str]) -> Any:
         rows = {v: {s: score(v, s) for s in SPLITS} for v in values}
         top = max(key(rows[v]["tune"]) for v in values)
-        best = default if default in rows and key(rows[default]["tune"]) == top else \
-            next(v for v in values if key(rows[v]["tune"]) == top)
+        tied = [v for v in values if key(rows[v]["tune"]) >= top - TIE]
+        best = default if default in tied else next(v for v in values if key(rows[v]["tune"]) == top)
         self.settings[name] = {"values": {str(v): r for v, r in rows.items()}, "chosen": best, "default": default}
         for v in values:
             self.lines.append(f"| {name} | {v} | {show(rows[v]['tune'])} | {show(rows[v]['test'])} | "
@@ -97,6 +110,8 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=73)
     ap.add_argument("--sweeps", type=int, default=6)
     ap.add_argument("--frames", type=int, default=300, help="frames per drive")
+    ap.add_argument("--part", choices=("defaults", "filter"), default="defaults",
+                    help="defaults: the table of RESULTS §13; filter: the particle filter's other settings")
     args = ap.parse_args()
     t0 = time.time()
     data = args.data or Path(tempfile.mkdtemp(prefix="placerec-tuning-")) / "wh"
@@ -108,6 +123,9 @@ def main() -> None:
     indexes = {p: data.parent / f"index_{p}" for p in PHOTOMETRICS}
     control = data.parent / "index_control"
     builds: list[tuple[Path, dict[str, Any]]] = [(indexes[p], {"photometric": p}) for p in PHOTOMETRICS]
+    if args.part == "filter":  # the default index and the control only
+        indexes = {PHOTOMETRIC: indexes[PHOTOMETRIC]}
+        builds = [(indexes[PHOTOMETRIC], {"photometric": PHOTOMETRIC})]
     for d, kw in [*builds, (control, {"model": "resnet18", "weights": "random"})]:
         shutil.rmtree(d, ignore_errors=True)
         build_index(man, d, split="train", overwrite=True, **kw)
@@ -138,6 +156,17 @@ def main() -> None:
         return f"{pct(r['odometry']['within_0.5m'])} / {pct(r['none']['within_0.5m'])}"
 
     st = Study()
+    if args.part == "filter":
+        filter_rest(st, tracked, filter_both, both_mean, both_show, idx, control)
+        out: dict[str, Any] = {"machine": machine(), "command": "python benchmarks/tuning_days.py " + " ".join(sys.argv[1:]),
+               "render_s": render_s, "settings": st.settings, "elapsed_s": time.time() - t0}
+        write("tuning_days_filter", out, "\n".join(st.lines) + f"\n\n{args.rows * 6} cells; the particle filter "
+              f"(k = 10, {TRACK_ROTATIONS} turns) on the default index of the {args.sweeps - 2} training sweeps; "
+              f"tuning day: 2 drives of {args.frames} frames (tune_sequences/), test days: 2 drives (sequences/); "
+              f"each setting from the shipped defaults and the values chosen above it. 'lost flag agrees': the "
+              f"share of frames lost exactly where more than 0.5 m off. Rendering {render_s:.0f} s; total "
+              f"{out['elapsed_s'] / 60:.1f} min.")
+        return
     r1 = "recall@1_1m"
     st.sweep("index yaw search, recall@1 within 1 m", INDEX_ROTATIONS, QUERY_ROTATIONS,
              lambda r, s: single(idx, s, r), lambda x: x[r1], lambda x: pct(x[r1]))
@@ -180,6 +209,34 @@ def main() -> None:
           f"otherwise; each setting varied alone from the shipped defaults, the filter's from those chosen above "
           f"it. Rendering {render_s:.0f} s; total "
           f"{res['elapsed_s'] / 60:.1f} min.")
+
+
+def filter_rest(st: Study, tracked: Callable[..., dict], filter_both: Callable[..., dict],
+                both_mean: Callable[[dict], float], both_show: Callable[[dict], str], idx: Path, control: Path) -> None:
+    """``--part filter``: ``reset``, ``odom_noise``, ``turn_noise`` and ``lost_below`` (the module docstring)."""
+    w = "within_0.5m"
+    shipped = base = FilterConfig()
+
+    def agree(r: dict) -> float:  # lost exactly where wrong: fixed + (lost and wrong) = 2 fixed + lost - near
+        fixed = 1 - r["lost"] - r["confident_wrong"]
+        return 2 * fixed + r["lost"] - r[w]
+
+    base = replace(base, reset=st.sweep("filter reset, frames within 0.5 m with / without odometry", RESETS,
+                                        shipped.reset, lambda v, s: filter_both(replace(base, reset=v), s), both_mean,
+                                        both_show))
+    base = replace(base, odom_noise=st.sweep(
+        "filter odom_noise, frames within 0.5 m with odometry", ODOM_NOISES, shipped.odom_noise,
+        lambda v, s: tracked(idx, s, filter_cfg=replace(base, odom_noise=v)), lambda x: x[w], lambda x: pct(x[w])))
+    base = replace(base, turn_noise=st.sweep(
+        "filter turn_noise (deg), frames within 0.5 m with odometry", TURN_NOISES, shipped.turn_noise,
+        lambda v, s: tracked(idx, s, filter_cfg=replace(base, turn_noise=v)), lambda x: x[w], lambda x: pct(x[w])))
+    st.sweep("filter lost_below, lost flag agrees with the truth, with / without odometry", LOST_BELOWS,
+             shipped.lost_below, lambda v, s: filter_both(replace(base, lost_below=v), s),
+             lambda r: (agree(r["odometry"]) + agree(r["none"])) / 2,
+             lambda r: f"{pct(agree(r['odometry']))} / {pct(agree(r['none']))}")
+    for v in RESETS:  # a redraw about the frame's candidates follows them when they are wrong: a weak matcher's say
+        st.control(f"untrained ResNet18 index, filter reset {v}", v,
+                   {s: filter_both(replace(shipped, reset=v), s, control) for s in SPLITS}, both_show)
 
 
 if __name__ == "__main__":

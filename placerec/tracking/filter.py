@@ -17,9 +17,11 @@ from placerec.tracking.places import Fix, Places
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """Parameters of :class:`ParticleFilter`. ``sigma``, ``floor`` and ``speed`` were chosen on a tuning day's
-    drives of the built-in warehouse, apart from the drives they are reported on (benchmarks/tuning_days.py,
-    docs/RESULTS.md §13); the others on the warehouse's drives before tuning days existed.
+    """Parameters of :class:`ParticleFilter`. ``sigma``, ``floor``, ``speed``, ``reset``, ``odom_noise``,
+    ``turn_noise`` and ``lost_below`` were chosen on a tuning day's drives of the built-in warehouse, apart from
+    the drives they are reported on (benchmarks/tuning_days.py, its ``--part filter`` for the last four, which
+    tie there and keep their values; docs/RESULTS.md §13); ``heading_sigma``, ``radius`` and the ``alpha``s on
+    the warehouse's drives before tuning days existed.
 
     Attributes:
         particles: particles (cost per frame grows linearly).
@@ -49,7 +51,7 @@ class FilterConfig:
     turn_noise: float = 2.0
     speed: float = 1.5
     radius: float = 0.5
-    lost_below: float = 0.4
+    lost_below: float = 0.2  # tuning day: the lost flag right on 99.0% of frames at 0.2, 98.7 at 0.4, 98.3 at 0.6
     heading_sigma: float = 30.0
     alpha_fast: float = 0.1
     alpha_slow: float = 0.01
