@@ -176,8 +176,9 @@ def _train_sensor_model(manifest: Path, out: Path, spec_s: Any, epochs: int | No
     train_sensors(manifest, out, spec_s, optim_s, resume=resume, skip_bad=skip_bad, overwrite=overwrite)
     if len(spec_s.sensors) > 1 and spec_s.fusion == "late":
         fused = SensorModel(out)
-        weighed = (f"weights fitted on {fused.calibration['rows']} split=tune rows: "
-                   + ", ".join(f"{x} {v:.2f}" for x, v in fused.weights.items()) if fused.calibration
+        weighed = (f"weights and floors fitted on {fused.calibration['rows']} split=tune rows: "
+                   + ", ".join(f"{x} {v:.2f} (floor {fused.floors[x]:.2f})" for x, v in fused.weights.items())
+                   if fused.calibration
                    else "no split=tune rows: each member weighs 1, as calibrated on its validation rows alone")
         logs = [x for x in spec_s.sensors if out.with_suffix(f".{x}.log.csv").exists()]
         typer.echo(f"{out}: late fusion of {', '.join(str(out.with_suffix(f'.{x}.pt')) for x in spec_s.sensors)} "

@@ -290,6 +290,23 @@ def test_a_floor_bounds_the_veto_of_a_sensor_sure_of_a_wrong_place():
     assert torch.equal(fuse_log_probs(absent, w, e).argmax(1), fuse_log_probs(absent[:, :1], w[:1], e[:1]).argmax(1))
 
 
+def test_a_few_tuning_rows_answered_all_right_keep_the_weights_finite():
+    """12 tuning rows that both members answer right: the likelihood alone has no finite optimum (every weight
+    to infinity; a new user's run reached 3.8e6 and lost half its test answers), the fit's prior keeps them a
+    few units (bug: no prior, or one that vanishes with few rows), and the members stay in the answer."""
+    from placerec.sensors.training import fuse_log_probs, fusion_minimising_nll
+
+    rng = np.random.default_rng(0)
+    n, c = 12, 30
+    y = torch.from_numpy(rng.integers(c, size=n))
+    lp = torch.from_numpy(rng.normal(size=(n, 2, c))).log_softmax(2)
+    lp[torch.arange(n), :, y] += 3.0  # both right on every row
+    lp = lp.log_softmax(2)
+    w, e = fusion_minimising_nll(lp, y)
+    assert torch.isfinite(w).all() and float(w.max()) < 20 and float(e.max()) < 0.9, (w, e)
+    assert bool((fuse_log_probs(lp, w, e).argmax(1) == y).all())
+
+
 def _radio_manifest(path: Path, n_per_place: int, seed: int) -> None:
     """Two radios that each see only one coordinate of a 6 x 6 grid of places (a: x, b: y), with
     missing readings: alone each can tell 6 of 36 places, together all 36."""

@@ -467,6 +467,13 @@ def fit_weights(model: SensorModel, tune: Manifest, skip_bad: bool = False
     if not keep.any():
         raise PlacerecError(f"{tune.source}: none of its split=tune rows is a place the models know; tune on "
                             "queries of the mapped places")
+    if not keep.all():
+        log.warning("%s: %d of %d split=tune rows are at places the models do not know: the fusion is fitted on the "
+                    "other %d", tune.source, int((~keep).sum()), len(keep), int(keep.sum()))
+    unseen = [s for s in names if not data.present[s][keep].any()]
+    if unseen:
+        log.warning("%s: no split=tune row has a %s reading: %s weight stays 1 and its floor 0, not fitted",
+                    tune.source, ", ".join(unseen), "its" if len(unseen) == 1 else "their")
     stacked = torch.from_numpy(member_log_probs(model, data)[keep])  # [N, S, C]
     target = torch.from_numpy(y[keep])
     w, e = fusion_minimising_nll(stacked, target)
@@ -498,21 +505,31 @@ def fuse_log_probs(stacked: torch.Tensor, w: torch.Tensor, e: torch.Tensor) -> t
     return (floored * w.to(stacked.dtype)[None, :, None]).sum(1)
 
 
+PRIOR_SIGMA = 2.0  # the spread of the fit's Gaussian prior on each log weight and floor logit, about its start
+
+
 def fusion_minimising_nll(stacked: torch.Tensor, target: torch.Tensor, floors: bool = True
                           ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``[S]`` weights w >= 0 (from 1) and floors e in [0, 1) (from 0.02) of the members' log posteriors
-    ``stacked`` ``[N, S, C]`` minimising the negative log-likelihood of ``target`` under
-    :func:`fuse_log_probs`; ``floors=False``: the weights alone, every floor 0 (the fusion before floors)."""
+    """``[S]`` weights w >= 0 (from 1) and floors e in [0, 1) (from 0.018) of the members' log posteriors
+    ``stacked`` ``[N, S, C]`` maximising the posterior: the likelihood of ``target`` under :func:`fuse_log_probs`
+    times a Gaussian prior on log w and logit e about their starts (sigma :data:`PRIOR_SIGMA`). A few tuning
+    rows that the members already answer all right would otherwise drive the weights to millions (the
+    likelihood alone has no finite optimum there: a new user's 12 rows did, and lost half the test answers);
+    a thousand rows barely feel the prior. ``floors=False``: the weights alone, every floor 0 (the fusion
+    before floors)."""
     theta = torch.zeros(stacked.shape[1], dtype=torch.float64, requires_grad=True)  # w = exp(theta)
-    phi = torch.full((stacked.shape[1],), -4.0, dtype=torch.float64, requires_grad=floors)  # e = sigmoid(phi)
+    phi0 = -4.0
+    phi = torch.full((stacked.shape[1],), phi0, dtype=torch.float64, requires_grad=floors)  # e = sigmoid(phi)
     opt = torch.optim.LBFGS([theta, phi] if floors else [theta], lr=0.5, max_iter=300, line_search_fn="strong_wolfe")
     c = float(np.log(stacked.shape[2]))
+    prior = 1.0 / (2 * PRIOR_SIGMA ** 2 * len(target))
 
     def nll() -> torch.Tensor:  # fuse_log_probs with log e and log(1 - e) from phi, finite where e is near 0
         opt.zero_grad()
         floored = (torch.logaddexp(F.logsigmoid(-phi)[None, :, None] + stacked, F.logsigmoid(phi)[None, :, None] - c)
                    if floors else stacked)
         loss = F.cross_entropy((floored * theta.exp()[None, :, None]).sum(1), target)
+        loss = loss + prior * ((theta ** 2).sum() + ((phi - phi0) ** 2).sum() * floors)
         loss.backward()
         return loss
 
