@@ -25,7 +25,8 @@ from torch import nn
 RADIO_SCALE = {"uwb": (5.0, 5.0), "mmwave": (-60.0, 15.0)}  # (centre, scale) of the raw readings
 # Chance that training hides each present radio reading (an anchor down, a link blocked), so the model does not
 # stake a place on one anchor: chosen on the warehouse's tuning days (0 / 0.1 / 0.25 / 0.5: all four sensors
-# fused 70.7 / 70.9 / 69.9 / 70.4% there: benchmarks/results/fusion_days.md).
+# fused 69.4 / 70.0 / 70.0 / 69.7% there, means of 3 training seeds whose spread is about 2 points: a weak
+# preference; benchmarks/results/fusion_days.md).
 READING_DROPOUT = 0.1
 
 
