@@ -24,9 +24,9 @@ from torch import nn
 
 RADIO_SCALE = {"uwb": (5.0, 5.0), "mmwave": (-60.0, 15.0)}  # (centre, scale) of the raw readings
 # Chance that training hides each present radio reading (an anchor down, a link blocked), so the model does not
-# stake a place on one anchor: chosen on the warehouse's tuning days (0 / 0.1 / 0.25 / 0.5: all four sensors
-# fused 69.4 / 70.0 / 70.0 / 69.7% there, means of 3 training seeds whose spread is about 2 points: a weak
-# preference; benchmarks/results/fusion_days.md).
+# stake a place on one anchor. On the warehouse's tuning days 0 / 0.1 / 0.25 / 0.5 tie (all four sensors fused
+# 69.8 / 70.0 / 70.0 / 69.7%, means of 3 training seeds that spread about 2 points; benchmarks/results/
+# fusion_days.md): 0.1, chosen by one seed's run first, stands as the tie's incumbent.
 READING_DROPOUT = 0.1
 
 
