@@ -294,12 +294,15 @@ def test_whitening_decorrelates_and_the_embedder_applies_it_as_fitted() -> None:
 
 def test_adapt_by_whitening_alone_writes_an_embedder_an_index_accepts(drives_wh: Path, tmp_path: Path) -> None:
     from placerec.inference.build import build_index
+    from placerec.models.registry import backbone_spec
     from placerec.inference.options import EmbedOptions
 
     out = adapt(drives_wh / "drives" / "manifest.csv", tmp_path / "w.pt", AdaptSpec(whiten=32),
                 workers=0)
     ck = read_checkpoint(out)
     assert ck["embedder"]["prenorm"] and ck["embedder"]["proj_dim"] == 32
+    # the descriptor an index of the name takes (issue #41), not the last stage pooled globally (21 points worse)
+    assert (ck["embedder"]["stage"], ck["embedder"]["regions"]) == backbone_spec("efficientnet_lite0").descriptor
     assert ck["meta"]["whitening"]["frames"] == 240 and not ck["meta"]["whitening"]["fine_tuned"]
     assert not (tmp_path / "w.last.pt").exists()  # nothing trained, nothing to resume
     assert ck["meta"]["whitening"]["method"] == "pairs" and ck["meta"]["whitening"]["within_drives"] > 0

@@ -31,6 +31,7 @@ from placerec.data.omni import MAX_SIZE, CameraGeometry
 from placerec.inference.embed import scan_images
 from placerec.models.embedder import Embedder, read_checkpoint
 from placerec.models.heads import TaskNet
+from placerec.models.registry import backbone_spec
 from placerec.training.init import TrainSpec, init_embedder
 from placerec.training.tasks.adapt import (
     LOSSES,
@@ -269,7 +270,13 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
     tuned = embedder_from_checkpoint(ck, str(best)) if ck is not None else init
     # the whitening acts on the pooled, normalised descriptor: fit it there, from the backbone alone (a
     # fine-tuned projection, or the whitening of an earlier run written into the same file, is replaced)
-    emb = Embedder(replace(tuned.config, proj_dim=None, prenorm=False), tuned.backbone)
+    cfg = replace(tuned.config, proj_dim=None, prenorm=False)
+    if not spec.fine_tune and not cfg.stage and not cfg.regions:
+        # whitening alone: of the descriptor an index of the backbone's name takes (issue #41's mid-level regions),
+        # not the last stage pooled globally, which the off-the-shelf index beat by 21 points on the tuning day
+        stage, regions = backbone_spec(cfg.backbone).descriptor
+        cfg = replace(cfg, stage=stage, regions=regions)
+    emb = Embedder(cfg, tuned.backbone)
     emb.pool = tuned.pool  # GeM's p is learnt in fine-tuning
     vecs, ok = _embed_frames(emb, manifest, geo, workers, "for the whitening")  # the drives are every row
     n = int(ok.sum())
