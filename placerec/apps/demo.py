@@ -487,8 +487,9 @@ def _sensors_markdown(sens: dict[str, Any] | None) -> list[str]:
                   "A cell classifier per sensor of the same samples (the camera: the off-the-shelf EfficientNet-Lite0 "
                   "descriptors of the training images, each query matched to them at the index's 8 yaw turns; "
                   "the 32-slot UWB ranges and the 10 RSSI values: a trained MLP each), fused late: their class "
-                  "posteriors multiplied over the sensors a query has, each raised to a weight fitted on the tuning "
-                  "day (split=tune), so it answers from any subset. "
+                  "posteriors multiplied over the sensors a query has, each raised to a weight and mixed with the "
+                  "uniform posterior by a floor, both fitted on the tuning day (split=tune), so it answers from "
+                  "any subset. "
                   "Published (438 cells, early fusion with sensor dropout): camera 92.6%, UWB 59.0%, 60 GHz 24.7%, "
                   "fused 90.7%.", "",
                   "| sensors used | cell accuracy | median error | within 0.5 m |", "|---|---|---|---|"]
