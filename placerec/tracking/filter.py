@@ -19,9 +19,9 @@ from placerec.tracking.places import Fix, Places
 class FilterConfig:
     """Parameters of :class:`ParticleFilter`. ``sigma``, ``floor``, ``speed``, ``reset``, ``odom_noise``,
     ``turn_noise`` and ``lost_below`` were chosen on a tuning day's drives of the built-in warehouse, apart from
-    the drives they are reported on (benchmarks/tuning_days.py, its ``--part filter`` for the last four, which
-    tie there and keep their values; docs/RESULTS.md §13); ``heading_sigma``, ``radius`` and the ``alpha``s on
-    the warehouse's drives before tuning days existed.
+    the drives they are reported on (benchmarks/tuning_days.py, its ``--part filter`` for the last four: only
+    ``lost_below`` moved, the others tied; docs/RESULTS.md §13); ``heading_sigma``, ``radius`` and the
+    ``alpha``s on the warehouse's drives before tuning days existed.
 
     Attributes:
         particles: particles (cost per frame grows linearly).
