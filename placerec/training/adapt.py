@@ -259,6 +259,21 @@ def _whitening_method(spec: AdaptSpec, drives: list[Drive], task: AdaptTask) -> 
     return spec.whitening
 
 
+def _descriptor_to_whiten(tuned: Embedder, spec: AdaptSpec) -> Embedder:
+    """The embedder whose pooled, normalised descriptor the whitening is fitted on: the backbone alone (a
+    fine-tuned projection, or the whitening of an earlier run written into the same file, is replaced), with
+    GeM's learnt p. Whitening alone takes the descriptor an index of the backbone's name takes (issue #41's
+    mid-level regions), not the last stage pooled globally, which the off-the-shelf index beat by 21 points on
+    the tuning day (docs/RESULTS.md §13); after fine-tuning, the descriptor the metric learning trained."""
+    cfg = replace(tuned.config, proj_dim=None, prenorm=False)
+    if not spec.fine_tune and not cfg.stage and not cfg.regions:
+        stage, regions = backbone_spec(cfg.backbone).descriptor
+        cfg = replace(cfg, stage=stage, regions=regions)
+    emb = Embedder(cfg, tuned.backbone)
+    emb.pool = tuned.pool
+    return emb
+
+
 def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manifest, geo: CameraGeometry,
             drives: list[Drive], spec: AdaptSpec, workers: int, out: Path) -> None:
     """Replace ``out`` by the embedder (the best fine-tuned one, or ``init``) with a whitening
@@ -268,16 +283,7 @@ def _whiten(best: Path | None, init: Embedder, task: AdaptTask, manifest: Manife
 
     ck = read_checkpoint(best) if best is not None else None
     tuned = embedder_from_checkpoint(ck, str(best)) if ck is not None else init
-    # the whitening acts on the pooled, normalised descriptor: fit it there, from the backbone alone (a
-    # fine-tuned projection, or the whitening of an earlier run written into the same file, is replaced)
-    cfg = replace(tuned.config, proj_dim=None, prenorm=False)
-    if not spec.fine_tune and not cfg.stage and not cfg.regions:
-        # whitening alone: of the descriptor an index of the backbone's name takes (issue #41's mid-level regions),
-        # not the last stage pooled globally, which the off-the-shelf index beat by 21 points on the tuning day
-        stage, regions = backbone_spec(cfg.backbone).descriptor
-        cfg = replace(cfg, stage=stage, regions=regions)
-    emb = Embedder(cfg, tuned.backbone)
-    emb.pool = tuned.pool  # GeM's p is learnt in fine-tuning
+    emb = _descriptor_to_whiten(tuned, spec)
     vecs, ok = _embed_frames(emb, manifest, geo, workers, "for the whitening")  # the drives are every row
     n = int(ok.sum())
     if n < MIN_WHITEN_FRAMES:
