@@ -174,8 +174,9 @@ def test_export_replaces_only_its_own_earlier_export_and_only_when_asked(w, caps
 def test_adapt_run_again_is_refused_unless_resumed_or_overwritten(w, capsys, tmp_path):
     """(3) an adapt re-run replaced the earlier model silently (and broke every index built from it)."""
     out = tmp_path / "ad.pt"
-    args = ["adapt", w["wh"] / "sweep_00", "--out", out, "--model", "resnet18", "--init", "random", "--size", "32",
-            "--whiten", "4", "--whitening", "pca", "--workers", "0", "--quiet"]
+    # Lite0's regional descriptor (2,736 dims) whitens in a second; ResNet18's (6,912) took 49 s a run here
+    args = ["adapt", w["wh"] / "sweep_00", "--out", out, "--model", "efficientnet_lite0", "--init", "random",
+            "--size", "32", "--whiten", "4", "--whitening", "pca", "--workers", "0", "--quiet"]
     rc, text = cli(capsys, *args)
     assert rc == 0, text
     first = out.read_bytes()
