@@ -472,8 +472,8 @@ def fit_weights(model: SensorModel, tune: Manifest, skip_bad: bool = False
                     "other %d", tune.source, int((~keep).sum()), len(keep), int(keep.sum()))
     unseen = [s for s in names if not data.present[s][keep].any()]
     if unseen:
-        log.warning("%s: no split=tune row has a %s reading: %s weight stays 1 and its floor 0, not fitted",
-                    tune.source, ", ".join(unseen), "its" if len(unseen) == 1 else "their")
+        log.warning("%s: no split=tune row has a %s reading: %s weight and floor stay at the fit's start (1 and "
+                    "0.018), not fitted", tune.source, ", ".join(unseen), "its" if len(unseen) == 1 else "their")
     stacked = torch.from_numpy(member_log_probs(model, data)[keep])  # [N, S, C]
     target = torch.from_numpy(y[keep])
     w, e = fusion_minimising_nll(stacked, target)
@@ -499,10 +499,15 @@ def fuse_log_probs(stacked: torch.Tensor, w: torch.Tensor, e: torch.Tensor) -> t
     """``[N, C]`` fused logits sum_s w_s log((1 - e_s) p_s + e_s / C) of the members' log posteriors ``stacked``
     ``[N, S, C]``, weights ``w`` and floors ``e`` ``[S]``. A member a row lacks (its log posterior 0 on every
     place) adds the same to every place, so it changes nothing."""
-    c = stacked.shape[2]
-    e = e.to(stacked.dtype)[None, :, None]
-    floored = torch.logaddexp(torch.log1p(-e) + stacked, torch.log(e) - float(np.log(c)))  # e = 0: log p
-    return (floored * w.to(stacked.dtype)[None, :, None]).sum(1)
+    e = e.to(stacked.dtype)
+    return _fused(stacked, w.to(stacked.dtype), torch.log(e), torch.log1p(-e))  # e = 0: log e = -inf, log p
+
+
+def _fused(stacked: torch.Tensor, w: torch.Tensor, log_e: torch.Tensor, log_kept: torch.Tensor) -> torch.Tensor:
+    """:func:`fuse_log_probs` from each floor's log e and log(1 - e) (``[S]``; the fit passes them from a logit,
+    finite where e is near 0)."""
+    floored = torch.logaddexp(log_kept[None, :, None] + stacked, log_e[None, :, None] - float(np.log(stacked.shape[2])))
+    return (floored * w[None, :, None]).sum(1)
 
 
 PRIOR_SIGMA = 2.0  # the spread of the fit's Gaussian prior on each log weight and floor logit, about its start
@@ -521,14 +526,13 @@ def fusion_minimising_nll(stacked: torch.Tensor, target: torch.Tensor, floors: b
     phi0 = -4.0
     phi = torch.full((stacked.shape[1],), phi0, dtype=torch.float64, requires_grad=floors)  # e = sigmoid(phi)
     opt = torch.optim.LBFGS([theta, phi] if floors else [theta], lr=0.5, max_iter=300, line_search_fn="strong_wolfe")
-    c = float(np.log(stacked.shape[2]))
     prior = 1.0 / (2 * PRIOR_SIGMA ** 2 * len(target))
 
-    def nll() -> torch.Tensor:  # fuse_log_probs with log e and log(1 - e) from phi, finite where e is near 0
+    def nll() -> torch.Tensor:
         opt.zero_grad()
-        floored = (torch.logaddexp(F.logsigmoid(-phi)[None, :, None] + stacked, F.logsigmoid(phi)[None, :, None] - c)
-                   if floors else stacked)
-        loss = F.cross_entropy((floored * theta.exp()[None, :, None]).sum(1), target)
+        fused = (_fused(stacked, theta.exp(), F.logsigmoid(phi), F.logsigmoid(-phi)) if floors
+                 else (stacked * theta.exp()[None, :, None]).sum(1))
+        loss = F.cross_entropy(fused, target)
         loss = loss + prior * ((theta ** 2).sum() + ((phi - phi0) ** 2).sum() * floors)
         loss.backward()
         return loss
