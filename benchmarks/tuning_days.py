@@ -27,7 +27,18 @@ reports every value on the test days, the chosen one marked:
 within 0.5 m with and without odometry; the odometry's distance and heading noise (``odom_noise``,
 ``turn_noise``) by the frames within 0.5 m with odometry; in that order, each from the values chosen before
 it; and ``lost_below`` by how often the lost flag agrees with the truth (lost exactly where a frame is more than
-0.5 m off), with and without odometry.
+0.5 m off), with and without odometry; then ``radius`` (the confidence's radius, which the lost flag reads) by
+the same agreement, ``heading_sigma`` and the augmented-MCL smoothing pair (``alpha_fast``, ``alpha_slow``) by
+the mean of the frames within 0.5 m with and without odometry.
+
+``--part route`` scores the route matcher's settings (:class:`placerec.tracking.seqmatch.RouteMatcher`:
+``RELOCALISE``, the off-route prior ``OFF_ROUTE_Z``, and :attr:`SeqConfig.ratios`, its velocity range) on a
+recorded route (written to ``tuning_days_route.{json,md}``): the index is one reference drive (1 m/s, 300
+frames, rendered on one day), the tuning drives the same route driven on a day of their own and the test drives
+on another (:data:`ROUTE_DRIVES`: other speeds, a speed that wanders, a kidnap), frame order the only signal;
+Lite0 at 64 px (at 128 px the route case is saturated, 99-100%: benchmarks/results/sequence.md), every frame
+at 8 yaw turns, by the mean of the frames fixed within 1 m, causal and offline; each setting from the shipped
+defaults and the values chosen before it.
 
 Untrained control rows (a random-weight ResNet18 index at the defaults, for the single image and the tracker)
 keep the table honest. Writes benchmarks/results/tuning_days.{json,md}.
@@ -36,6 +47,8 @@ keep the table honest. Writes benchmarks/results/tuning_days.{json,md}.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import csv
 import shutil
 import sys
 import tempfile
@@ -48,7 +61,9 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
+from placerec.apps.targets import open_localizer  # noqa: E402
 from placerec.core.workers import cpu_count  # noqa: E402
+from placerec.data.manifest import read_manifest  # noqa: E402
 from placerec.data.photometric import DEFAULT as PHOTOMETRIC  # noqa: E402
 from placerec.evaluation.evaluate import evaluate_index  # noqa: E402
 from placerec.inference.build import QUERY_ROTATIONS, build_index  # noqa: E402
@@ -57,8 +72,10 @@ from placerec.inference.query import IndexLocalizer  # noqa: E402
 from placerec.synth.scene import SceneConfig  # noqa: E402
 from placerec.synth.warehouse import render_dataset  # noqa: E402
 from placerec.tracking.filter import FilterConfig  # noqa: E402
-from placerec.tracking.seqmatch import SeqConfig  # noqa: E402
-from placerec.tracking.track import TRACK_ROTATIONS, evaluate_track  # noqa: E402
+from placerec.tracking.places import Places  # noqa: E402
+from placerec.tracking.report import track_report  # noqa: E402
+from placerec.tracking.seqmatch import RouteMatcher, SeqConfig  # noqa: E402
+from placerec.tracking.track import TRACK_ROTATIONS, evaluate_track, observe, track  # noqa: E402
 
 INDEX_ROTATIONS = (1, 2, 4, 8)
 PHOTOMETRICS = ("model", "standardise")
@@ -70,7 +87,21 @@ RESETS = (0.003, 0.01, 0.03)
 ODOM_NOISES = (0.05, 0.1, 0.2)
 TURN_NOISES = (1.0, 2.0, 4.0)
 LOST_BELOWS = (0.2, 0.4, 0.6)
+RADII = (0.25, 0.5, 1.0)
+HEADING_SIGMAS = (15.0, 30.0, 60.0)
+ALPHAS = ((0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.1, 0.001))  # (fast, slow): their ratio decides the redraws
 LENGTHS = (10, 20, 40, 80)
+RELOCALISES = (1e-5, 1e-4, 1e-3)
+OFF_ROUTE_ZS = (-1.0, -1.5, -2.0, -3.0)
+RATIOS = ((0.5, 2.0), (0.3, 3.0), (0.7, 1.5), (0.0, 2.0))
+# (name, split, speed m/s, frames, kidnaps, speed jitter, sweeps: the day of the drive is the first held-out
+# sweep's of a rendering of that many, so 11 -> day 8 (the reference), 12 -> day 9 (test), 14 -> day 10 (tuning))
+ROUTE_REFERENCE = ("reference", "", 1.0, 300, 0, 0.0, 11)
+ROUTE_DRIVES = (("0.5x", "tune", 0.5, 300, 0, 0.0, 14), ("1.8x, a kidnap", "tune", 1.8, 170, 1, 0.0, 14),
+                ("1x, wandering speed", "tune", 1.0, 300, 0, 0.5, 14),
+                ("0.6x", "test", 0.6, 300, 0, 0.0, 12), ("1.6x", "test", 1.6, 180, 0, 0.0, 12),
+                ("1.2x, wandering speed, a kidnap", "test", 1.2, 250, 1, 0.3, 12))
+ROUTE_KEEP = ("path", "x", "y", "heading", "cell", "section", "sequence", "timestamp", "kidnap")
 TIE = 0.0025  # a quarter point: about one query of the tuning day's 438, 1.5 frames of its 600; within it, a tie
 SPLITS = {"tune": ("tune", "tune_sequences"), "test": ("test", "sequences")}  # (query split, drives folder)
 
@@ -110,10 +141,14 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=73)
     ap.add_argument("--sweeps", type=int, default=6)
     ap.add_argument("--frames", type=int, default=300, help="frames per drive")
-    ap.add_argument("--part", choices=("defaults", "filter"), default="defaults",
-                    help="defaults: the table of RESULTS §13; filter: the particle filter's other settings")
+    ap.add_argument("--part", choices=("defaults", "filter", "route"), default="defaults",
+                    help="defaults: the table of RESULTS §13; filter: the particle filter's other settings; "
+                         "route: the route matcher's")
     args = ap.parse_args()
     t0 = time.time()
+    if args.part == "route":
+        route_part(args.data or Path(tempfile.mkdtemp(prefix="placerec-route-")), t0)
+        return
     data = args.data or Path(tempfile.mkdtemp(prefix="placerec-tuning-")) / "wh"
     t = time.time()
     render_dataset(data, SceneConfig(rows=args.rows), sweeps=args.sweeps, unlabelled=0, workers=cpu_count(),
@@ -213,7 +248,8 @@ def main() -> None:
 
 def filter_rest(st: Study, tracked: Callable[..., dict], filter_both: Callable[..., dict],
                 both_mean: Callable[[dict], float], both_show: Callable[[dict], str], idx: Path, control: Path) -> None:
-    """``--part filter``: ``reset``, ``odom_noise``, ``turn_noise`` and ``lost_below`` (the module docstring)."""
+    """``--part filter``: ``reset``, ``odom_noise``, ``turn_noise``, ``lost_below``, ``radius``, ``heading_sigma``
+    and the ``alpha``s (the module docstring)."""
     w = "within_0.5m"
     shipped = base = FilterConfig()
 
@@ -230,13 +266,130 @@ def filter_rest(st: Study, tracked: Callable[..., dict], filter_both: Callable[.
     base = replace(base, turn_noise=st.sweep(
         "filter turn_noise (deg), frames within 0.5 m with odometry", TURN_NOISES, shipped.turn_noise,
         lambda v, s: tracked(idx, s, filter_cfg=replace(base, turn_noise=v)), lambda x: x[w], lambda x: pct(x[w])))
-    st.sweep("filter lost_below, lost flag agrees with the truth, with / without odometry", LOST_BELOWS,
-             shipped.lost_below, lambda v, s: filter_both(replace(base, lost_below=v), s),
-             lambda r: (agree(r["odometry"]) + agree(r["none"])) / 2,
-             lambda r: f"{pct(agree(r['odometry']))} / {pct(agree(r['none']))}")
+    def agree_mean(r: dict) -> float:
+        return (agree(r["odometry"]) + agree(r["none"])) / 2
+
+    def agree_show(r: dict) -> str:
+        return f"{pct(agree(r['odometry']))} / {pct(agree(r['none']))}"
+
+    base = replace(base, lost_below=st.sweep(
+        "filter lost_below, lost flag agrees with the truth, with / without odometry", LOST_BELOWS,
+        shipped.lost_below, lambda v, s: filter_both(replace(base, lost_below=v), s), agree_mean, agree_show))
+    base = replace(base, radius=st.sweep(  # the confidence's radius (and the redraw's spread): the lost flag's say
+        "filter radius (m), lost flag agrees with the truth, with / without odometry", RADII, shipped.radius,
+        lambda v, s: filter_both(replace(base, radius=v), s), agree_mean, agree_show))
+    base = replace(base, heading_sigma=st.sweep(
+        "filter heading_sigma (deg), frames within 0.5 m with / without odometry", HEADING_SIGMAS,
+        shipped.heading_sigma, lambda v, s: filter_both(replace(base, heading_sigma=v), s), both_mean, both_show))
+    st.sweep("filter alpha_fast, alpha_slow, frames within 0.5 m with / without odometry", ALPHAS,
+             (shipped.alpha_fast, shipped.alpha_slow),
+             lambda v, s: filter_both(replace(base, alpha_fast=v[0], alpha_slow=v[1]), s), both_mean, both_show)
+    st.control("the shipped FilterConfig: frames within 0.5 m / lost flag agrees, with / without odometry", "",
+               {s: filter_both(shipped, s) for s in SPLITS},
+               lambda r: f"{both_show(r)}; {agree_show(r)}")
     for v in RESETS:  # a redraw about the frame's candidates follows them when they are wrong: a weak matcher's say
         st.control(f"untrained ResNet18 index, filter reset {v}", v,
                    {s: filter_both(replace(shipped, reset=v), s, control) for s in SPLITS}, both_show)
+
+
+def route_drive(out: Path, spec: tuple) -> Path:
+    """One drive of the warehouse's first held-out route (:data:`ROUTE_DRIVES`), without its odometry columns,
+    as a manifest beside its data set (which holds only its own files)."""
+    name, _, speed, frames, kidnaps, jitter, sweeps = spec
+    data = out / f"drive_{speed:g}_{frames}_{kidnaps}_{jitter:g}_{sweeps}"
+    render_dataset(data, SceneConfig(size=128, drive_speed=speed, kidnaps=kidnaps, drive_speed_jitter=jitter),
+                   sweeps=sweeps, unlabelled=0, workers=cpu_count(), sequences=1, sequence_frames=frames)
+    m = read_manifest(data / "sequences" / "manifest.csv")
+    dst = out / f"{data.name}.csv"
+    with dst.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(ROUTE_KEEP))
+        w.writeheader()
+        w.writerows({**{k: r.get(k, 0) for k in ROUTE_KEEP}, "path": str(f)} for r, f in zip(m.rows, m.files))
+    return dst
+
+
+@contextlib.contextmanager
+def route_constants(**kw: float):  # type: ignore[no-untyped-def]
+    """RouteMatcher's class constants set for a block (they are not options of SeqConfig)."""
+    old = {k: getattr(RouteMatcher, k) for k in kw}
+    for k, v in kw.items():
+        setattr(RouteMatcher, k, v)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            setattr(RouteMatcher, k, v)
+
+
+def route_part(out: Path, t0: float) -> None:
+    """``--part route`` (the module docstring)."""
+    out.mkdir(parents=True, exist_ok=True)
+    t = time.time()
+    ref = route_drive(out, ROUTE_REFERENCE)
+    drives = {spec: route_drive(out, spec) for spec in ROUTE_DRIVES}
+    render_s = time.time() - t
+    opts = EmbedOptions(workers=cpu_count(), cache_dir=None)
+    obs: dict[tuple[str, tuple], Any] = {}
+    locs = {}
+    for model, weights in (("efficientnet_lite0", None), ("resnet18", "random")):
+        idx = out / f"route_index_{model}"
+        build_index(ref, idx, model=model, weights=weights, input_size=64, options=opts, overwrite=True)
+        locs[model] = loc = open_localizer(idx, k=10, options=opts)
+        n = len(Places.of(loc, need_xy=False).ref_place)
+        for spec, man in drives.items():
+            obs[model, spec] = observe(loc, read_manifest(man).files, n, rotations=TRACK_ROTATIONS)
+    embed_s = time.time() - t - render_s
+
+    def score(split: str, model: str = "efficientnet_lite0", cfg: SeqConfig = SeqConfig(), **const: float) -> dict:
+        per: dict[str, dict] = {}
+        with route_constants(**const):
+            for spec, man in drives.items():
+                if spec[1] != split:
+                    continue
+                m = read_manifest(man)
+                row = {}
+                for mode in ("causal", "offline"):
+                    res = track(locs[model], m, method="seqslam", seq_cfg=replace(cfg, offline=mode == "offline"),
+                                rotations=TRACK_ROTATIONS, observed=obs[model, spec])
+                    tr = track_report(res, m, "cell", 1.0)["tracker"]
+                    row[mode] = {"fixed": tr["fixed"], "within_1m": tr["within_fix_radius"], "lost": tr["lost"]}
+                per[spec[0]] = {**row, "frames": len(m)}
+        frames = sum(r["frames"] for r in per.values())
+        mean = {mode: sum(r[mode]["fixed"] * r["frames"] for r in per.values()) / frames
+                for mode in ("causal", "offline")}
+        return {"fixed_causal": mean["causal"], "fixed_offline": mean["offline"], "drives": per, "frames": frames}
+
+    def key(r: dict) -> float:
+        return (r["fixed_causal"] + r["fixed_offline"]) / 2
+
+    def show(r: dict) -> str:
+        return f"{pct(r['fixed_causal'])} / {pct(r['fixed_offline'])}"
+
+    st = Study()
+    st.lines[0] = st.lines[0].replace("tuning day", "tuning drives").replace("test days", "test drives")
+    consts: dict[str, float] = {}
+    consts["RELOCALISE"] = st.sweep("RELOCALISE, frames fixed within 1 m causal / offline", RELOCALISES,
+                                    RouteMatcher.RELOCALISE, lambda v, s: score(s, RELOCALISE=v), key, show)
+    consts["OFF_ROUTE_Z"] = st.sweep("OFF_ROUTE_Z (the off-route prior), frames fixed within 1 m causal / offline",
+                                     OFF_ROUTE_ZS, RouteMatcher.OFF_ROUTE_Z,
+                                     lambda v, s: score(s, **{**consts, "OFF_ROUTE_Z": v}), key, show)
+    ratios = st.sweep("velocity range (reference frames per frame), frames fixed within 1 m causal / offline", RATIOS,
+                      SeqConfig().ratios, lambda v, s: score(s, cfg=replace(SeqConfig(), ratios=v), **consts), key,
+                      show)
+    st.control("untrained ResNet18 index at the defaults", "", {s: score(s, "resnet18") for s in SPLITS}, show)
+    chosen = {**consts, "ratios": ratios}
+    res = {"machine": machine(), "command": "python benchmarks/tuning_days.py " + " ".join(sys.argv[1:]),
+           "render_s": render_s, "embed_s": embed_s, "settings": st.settings, "chosen": chosen,
+           "elapsed_s": time.time() - t0}
+    names = {s: ", ".join(f"{d[0]} ({d[3]} frames)" for d in ROUTE_DRIVES if d[1] == s) for s in SPLITS}
+    write("tuning_days_route", res, "\n".join(st.lines) + f"\n\nThe index: one reference drive of the built-in "
+          f"warehouse (1 m/s, 300 frames at 10 Hz, 128 px images, on the first held-out day of an 11-sweep "
+          f"rendering), Lite0 off the shelf at 64 px (its default descriptor); the route matcher over every "
+          f"reference, every frame at {TRACK_ROTATIONS} yaw turns; frame order the only signal (no odometry "
+          f"columns). Tuning drives (a day of their own): {names['tune']}. Test drives (another day): "
+          f"{names['test']}. 'Fixed': within 1 m and not lost, over every frame of the split's drives. Each "
+          f"setting varied from the shipped defaults and the values chosen above it. Rendering {render_s:.0f} s, "
+          f"embedding {embed_s:.0f} s; total {res['elapsed_s'] / 60:.1f} min.")
 
 
 if __name__ == "__main__":

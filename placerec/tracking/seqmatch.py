@@ -52,8 +52,8 @@ class SeqConfig:
     # 89.2 / 91.0 / 86.8 / 76.5% at 10 / 20 / 40 / 80 there (the test days: 89.0 / 88.7 / 84.5 / 77.5%)
     length: int = 20
     speeds: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5)
-    # 0.5-2 held all four route drives measured (0.6x, 1.6x and a speed-varying one, two embedders); a floor of
-    # 0 (standing still) let the belief park at a look-alike (86-97%): docs/RESULTS.md §8
+    # tuning drives of the route case (0.5x, 1.8x, a wandering speed): 0.5-2 ties 0.3-3 and 0-2, 0.7-1.5 loses 1.2
+    # points (benchmarks/tuning_days.py --part route, docs/RESULTS.md §13)
     ratios: tuple[float, float] = (0.5, 2.0)
     rate: float = 10.0
     lost_below: float = 0.1
@@ -136,8 +136,9 @@ class RouteMatcher:
 
     BETA = 0.5  # likelihood sharpness, per z-score unit (0.5 and 1 measured alike on the route case; 2 worse)
     VELOCITY_MIX = 0.2
-    # 1e-3 lost 2.3 points and 1e-5 gained 2.7 on the slow route case; what a smaller one costs is recovery
-    # from a kidnap
+    # RELOCALISE, OFF_ROUTE_Z and SeqConfig.ratios chosen on tuning drives of the route case, apart from the
+    # drives they are reported on (benchmarks/tuning_days.py --part route, docs/RESULTS.md §13): each a tie
+    # of the shipped value (1e-5..1e-3 within 0.2 points; OFF_ROUTE_Z -1 ties, -2 loses 1, -3 loses 19)
     RELOCALISE = 1e-4
     SPREAD = 3  # reference frames either side counted into the confidence
     LOST_BELOW = 0.3
