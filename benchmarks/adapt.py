@@ -15,8 +15,8 @@ accuracy.
 
 Writes benchmarks/results/adapt.{json,md}. With ``--tuning-days N`` (issue #44: no default chosen on the
 numbers it reports) the rendering has N days of robot queries apart from the test days (``split=tune``), and
-the rows are the whitenings alone (pairs at 128, 256 and 512 dimensions, PCA at 512) beside off the shelf and
-the untrained control: each scored by recall@1 within 1 m on the tuning day and the test days, the best on the
+the rows are the whitenings alone (pairs at 128, 256 and 512 dimensions, PCA at 512) and metric learning (3
+epochs) before the default whitening, beside off the shelf and the untrained control: each scored by recall@1 within 1 m on the tuning day and the test days, the best on the
 tuning day chosen (within a quarter point of the default: the default); written to adapt_tuning.{json,md}.
 """
 
@@ -111,6 +111,8 @@ def main() -> None:
 
 WHITENINGS = {"pairs, 512 dims (the default)": AdaptSpec(), "pairs, 256 dims": AdaptSpec(whiten=256),
               "pairs, 128 dims": AdaptSpec(whiten=128), "PCA, 512 dims": AdaptSpec(whitening="pca", whiten=512)}
+# --tuning-days: the whitenings, and metric learning first (``placerec adapt --epochs 3``: is the default of none right?)
+TUNING_VARIANTS = {**WHITENINGS, "metric learning, 3 epochs, then pairs, 512 dims": AdaptSpec(fine_tune=True)}
 
 
 def tuning(args: argparse.Namespace) -> None:
@@ -128,7 +130,7 @@ def tuning(args: argparse.Namespace) -> None:
         "untrained ResNet18 (control)": {"model": "resnet18", "weights": "random", "input_size": 64},
         "ImageNet EfficientNet-Lite0, off the shelf": {"model": "efficientnet_lite0", "input_size": 64}}
     seconds = {}
-    for i, (name, spec) in enumerate(WHITENINGS.items()):
+    for i, (name, spec) in enumerate(TUNING_VARIANTS.items()):
         t = time.perf_counter()
         models[name] = {"model": str(adapt(data / "drives" / "manifest.csv", work / f"adapted{i}.pt", spec,
                                            overwrite=True))}
@@ -141,7 +143,7 @@ def tuning(args: argparse.Namespace) -> None:
               ["recall_radius"]["1"]["1"] for s in ("tune", "test")}
         rows.append({"method": name, **r1, "adapt_seconds": seconds.get(name)})
         print(rows[-1], flush=True)
-    adapted = [r for r in rows if r["method"] in WHITENINGS]
+    adapted = [r for r in rows if r["method"] in TUNING_VARIANTS]
     top = max(r["tune"] for r in adapted)
     default = next(r for r in adapted if r["method"] == next(iter(WHITENINGS)))
     chosen = default if default["tune"] >= top - 0.0025 else max(adapted, key=lambda r: r["tune"])
@@ -156,7 +158,7 @@ def tuning(args: argparse.Namespace) -> None:
                            "chosen": chosen["method"], "render_seconds": render_s, "elapsed_s": elapsed},
           "\n".join(table) + f"\n\nThe demo's warehouse (8 reference sweeps, 3 test days of robot queries, "
           f"{args.tuning_days} tuning day(s)); `placerec adapt` from {args.drives} unlabelled drives x {args.frames} "
-          f"frames on the training days (no positions), each whitening alone; the index's default yaw search. "
+          f"frames on the training days (no positions); the index's default yaw search. "
           f"Chosen (bold) on the tuning day. Render {render_s:.0f} s, total {elapsed / 60:.1f} min.")
 
 

@@ -212,7 +212,7 @@ def adapt_cmd(
     loss: Annotated[str, typer.Option(help="ms (multi-similarity loss and miner) or triplet (batch-hard), from "
                                       "pytorch-metric-learning.")] = "ms",
     epochs: Annotated[int, typer.Option(min=0, help="Epochs of metric learning before the whitening (default 0: "
-                                        "whitening alone, measured best on the built-in warehouse).")] = 0,
+                                        "whitening alone, measured best on the built-in warehouse's tuning day).")] = 0,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-4,
     size: Annotated[int, typer.Option(help="Network input side in pixels.")] = 64,
     groups: Annotated[int, typer.Option(

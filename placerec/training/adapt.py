@@ -79,7 +79,8 @@ class AdaptSpec:
             covariance regularisation. whiten_shrink: added to each PCA component's standard deviation.
         fine_tune: train with the metric-learning loss first (``--epochs N``). Default: whitening
             alone, measured best on the built-in warehouse (docs/RESULTS.md §7: +11.0 points of
-            recall@1 over off the shelf; fine-tuning +6.6, fine-tuning then whitening +9.6).
+            recall@1 over off the shelf; fine-tuning +6.6, fine-tuning then whitening +9.6), and again on a
+            tuning day with the regional descriptor (§13: 89.5% against 70.5% for 3 epochs then whitening).
     """
 
     model: str = "efficientnet_lite0"
