@@ -17,11 +17,11 @@ from placerec.tracking.places import Fix, Places
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """Parameters of :class:`ParticleFilter`. ``sigma``, ``floor``, ``speed``, ``reset``, ``odom_noise``,
-    ``turn_noise`` and ``lost_below`` were chosen on a tuning day's drives of the built-in warehouse, apart from
-    the drives they are reported on (benchmarks/tuning_days.py, its ``--part filter`` for the last four: only
-    ``lost_below`` moved, the others tied; docs/RESULTS.md §13); ``heading_sigma``, ``radius`` and the
-    ``alpha``s on the warehouse's drives before tuning days existed.
+    """Parameters of :class:`ParticleFilter`. Every setting but ``particles`` was chosen on a tuning day's drives
+    of the built-in warehouse, apart from the drives they are reported on (benchmarks/tuning_days.py; its ``--part
+    filter`` for ``reset``, the noises, ``lost_below``, ``radius``, ``heading_sigma`` and the ``alpha``s, one at a
+    time in that order; docs/RESULTS.md §13), except ``radius``: 1 m led its tuning rows by two frames of 600 and
+    claims a fix before any evidence agrees on an aliased aisle, so it stays 0.5 m.
 
     Attributes:
         particles: particles (cost per frame grows linearly).
@@ -39,7 +39,7 @@ class FilterConfig:
             rotation at which the frame matched it), where the references have headings.
         alpha_fast, alpha_slow: smoothing of the short- and long-term mean likelihood whose
             ratio decides how many particles are redrawn (augmented MCL); a short-term average
-            over about 10 frames ignores a few look-alike frames and reacts to a kidnap.
+            over about 5 frames ignores a few look-alike frames and reacts to a kidnap.
         seed: seed of the particles' draws.
     """
 
@@ -50,11 +50,14 @@ class FilterConfig:
     odom_noise: float = 0.1
     turn_noise: float = 2.0
     speed: float = 1.5
+    # tuning day: the lost flag right on 99.3% of frames at 1 m, 99.0% at 0.25 and 0.5 m; 1 m claims a fix on the
+    # first frame of an aliased aisle before any image agrees with the motion (tests/test_track.py): kept at 0.5
     radius: float = 0.5
     lost_below: float = 0.2  # tuning day: the lost flag right on 99.0% of frames at 0.2, 98.7 at 0.4, 98.3 at 0.6
     heading_sigma: float = 30.0
-    alpha_fast: float = 0.1
-    alpha_slow: float = 0.01
+    # tuning day: 99.7% of frames within 0.5 m at (0.2, 0.02), 99.3% at (0.1, 0.01), with odometry and without
+    alpha_fast: float = 0.2
+    alpha_slow: float = 0.02
     seed: int = 0
 
     def check(self) -> None:
