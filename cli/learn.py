@@ -105,7 +105,10 @@ def train_cmd(
     sensor_dropout: Annotated[float, typer.Option(
         hidden=True, help="--fusion early: chance each sensor of a training "
                           "sample is dropped (never all).")] = 0.5,
-    geometry: Geometry = None, workers: Workers = 2, bf16: TrainBf16 = False, skip_bad: SkipBad = False,
+    geometry: Geometry = None,
+    workers: Annotated[int, typer.Option(help="Image-decoding worker processes for an image CNN (0: in the main "
+                                              "process); not used with --sensors.")] = 2,
+    bf16: TrainBf16 = False, skip_bad: SkipBad = False,
     quiet: Quiet = False,
     config: Annotated[Optional[list[Path]], TrainConfig] = None,
 ) -> None:
