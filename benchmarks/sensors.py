@@ -137,6 +137,7 @@ def main() -> None:
                                      f"{100 * r['accuracy']:.1f}% | {r['error_median_m']:.3f} |")
     if args.camera_index:
         lines.append(camera_index_row(res, data, man))
+        lines.append(camera_index_row(res, data, man, control=True))
     res["elapsed_s"] = time.time() - t0
     n_test = res["rows"][0]["cases"]["all"]["queries"]
     write(args.name or "sensors", res, "\n".join(lines) + "\n\n" + "\n".join(missing_lines)
@@ -149,23 +150,28 @@ def main() -> None:
           f"{render_s:.0f} s; total {res['elapsed_s'] / 60:.1f} min.")
 
 
-def camera_index_row(res: dict, data: Path, man: Path) -> str:
+def camera_index_row(res: dict, data: Path, man: Path, control: bool = False) -> str:
     """The camera index the issue's bar names: the training sweeps' default image index (placerec index build
-    --split train), evaluated on the same held-out queries (yaw search and kNN vote, as evaluate does)."""
+    --split train), evaluated on the same held-out queries (yaw search and kNN vote, as evaluate does); with
+    ``control``, the same index of an untrained ResNet18 (random weights): what the camera gives with nothing
+    learnt."""
     import shutil
 
     from placerec.evaluation.evaluate import evaluate_index
     from placerec.inference.build import build_index
 
-    idx = data.parent / "camera_index"
+    idx = data.parent / ("camera_index_control" if control else "camera_index")
     shutil.rmtree(idx, ignore_errors=True)
     t = time.time()
-    build_index(man, idx, split="train", overwrite=True)
+    build_index(man, idx, split="train", overwrite=True, **({"model": "resnet18", "weights": "random"} if control
+                                                             else {}))
     rep = evaluate_index(idx, man, split="test", latency_samples=0)
     took = time.time() - t
-    res["camera_index"] = {"accuracy": rep["accuracy"], "recall": rep["recall"], "error": rep["error"], "s": took}
-    return (f"| camera index (default descriptor, yaw-searched, k-NN vote; not a sensor model) | "
-            f"{100 * rep['accuracy']:.1f}% | {rep['error']['median_m']:.3f} | - | - | {took:.0f} |")
+    res["camera_index_control" if control else "camera_index"] = {"accuracy": rep["accuracy"], "recall": rep["recall"],
+                                                                  "error": rep["error"], "s": took}
+    name = ("control: camera index of an untrained ResNet18 (random weights; chance is 1 / cells)" if control
+            else "camera index (default descriptor, yaw-searched, k-NN vote; not a sensor model)")
+    return f"| {name} | {100 * rep['accuracy']:.1f}% | {rep['error']['median_m']:.3f} | - | - | {took:.0f} |"
 
 
 def embed_runs(args: argparse.Namespace, data: Path, man: Path, render_s: float, t0: float) -> None:

@@ -53,7 +53,7 @@ import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -309,7 +309,7 @@ def route_drive(out: Path, spec: tuple) -> Path:
 
 
 @contextlib.contextmanager
-def route_constants(**kw: float):  # type: ignore[no-untyped-def]
+def route_constants(**kw: float) -> Iterator[None]:
     """RouteMatcher's class constants set for a block (they are not options of SeqConfig)."""
     old = {k: getattr(RouteMatcher, k) for k in kw}
     for k, v in kw.items():
