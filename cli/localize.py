@@ -249,7 +249,8 @@ def evaluate(
     _wrote(rerun)
 
 
-Method = Annotated[str, typer.Option(help="auto (the filter where the frames have odometry, else seqslam), filter "
+Method = Annotated[str, typer.Option(help="auto (the filter where the frames have odometry; without, seqslam "
+                                          "along an index of a recorded route, else the filter's speed prior), filter "
                                           "(particle filter over x,y,heading) or seqslam (sequence matching, no "
                                           "odometry: along the route where the references are one, else over "
                                           "the places).")]
@@ -281,8 +282,9 @@ Velocity = Annotated[str, typer.Option(
                        "(0: standing still; a query driven at half the references' speed is 0.5).")]
 
 
-NoOdometry = Annotated[bool, typer.Option("--no-odometry", help="Ignore odometry columns (--method auto then "
-                                                                "matches sequences; the filter keeps a speed prior).")]
+NoOdometry = Annotated[bool, typer.Option("--no-odometry", help="Ignore odometry columns (the filter keeps a "
+                                                                "speed prior; --method auto matches sequences along "
+                                                                "an index of a recorded route).")]
 
 
 Rate = Annotated[float, typer.Option(min=0.001, help="Frames per second where the manifest has no timestamp.")]
@@ -298,8 +300,9 @@ def _trackers(particles: int, length: int, rate: float, velocity: str = "0.5:2",
         ratios = (float(lo), float(hi if sep else lo))
     except ValueError:
         raise OptionError(f"--velocity {velocity!r}: expected MIN:MAX reference frames per frame, e.g. 0.5:2") from None
-    return {"filter_cfg": FilterConfig(particles=particles),
-            "seq_cfg": SeqConfig(length=length, rate=rate, ratios=ratios, offline=offline), "rate": rate}
+    seq_cfg = SeqConfig(length=length, rate=rate, ratios=ratios, offline=offline)
+    seq_cfg.check()  # whichever tracker runs: a bad --velocity is refused before anything is embedded
+    return {"filter_cfg": FilterConfig(particles=particles), "seq_cfg": seq_cfg, "rate": rate}
 
 
 @app.command("track")
@@ -351,9 +354,9 @@ def serve_cmd(
     target: Annotated[Path, typer.Argument(help="An index directory of images, or a classify checkpoint.")],
     track: Annotated[bool, typer.Option("--track", help="Keep a tracker between requests (--method; odometry "
                                         "dx,dy,dheading in each JSON request for the filter).")] = False,
-    method: Annotated[str, typer.Option(help="With --track: auto (seqslam for an index of a recorded route; "
-                                             "else the first request decides: filter if it carries dx/dy/dheading, "
-                                             "seqslam if not), filter or seqslam.")] = "auto",
+    method: Annotated[str, typer.Option(help="With --track: auto (seqslam for an index of a recorded route, "
+                                             "else the filter: the requests' dx/dy/dheading where given, else its "
+                                             "speed prior), filter or seqslam.")] = "auto",
     velocity: Velocity = "0.5:2", length: SeqLength = SEQ_LENGTH,
     k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
                                              "with --track, candidates per frame (default 10).")] = None,

@@ -294,8 +294,8 @@ def test_whitening_decorrelates_and_the_embedder_applies_it_as_fitted() -> None:
 
 def test_adapt_by_whitening_alone_writes_an_embedder_an_index_accepts(drives_wh: Path, tmp_path: Path) -> None:
     from placerec.inference.build import build_index
-    from placerec.models.registry import backbone_spec
     from placerec.inference.options import EmbedOptions
+    from placerec.models.registry import backbone_spec
 
     out = adapt(drives_wh / "drives" / "manifest.csv", tmp_path / "w.pt", AdaptSpec(whiten=32),
                 workers=0)

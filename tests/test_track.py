@@ -306,6 +306,13 @@ def test_track_cli_json_lines_and_evaluate_track_report(drive):
     r = CliRunner().invoke(app, ["evaluate", str(drive / "idx"), str(frames), "--track", "--method", "seqslam",
                                  "--quiet"])
     assert r.exit_code == 0 and "tracker" in r.output, r.output
+    # without odometry over a grid of places, auto is the filter's speed prior (measured ahead of the plane
+    # sequence matcher on a tuning day), not sequence matching
+    r = CliRunner().invoke(app, ["evaluate", str(drive / "idx"), str(frames), "--track", "--no-odometry", "--out",
+                                 str(drive / "report_none"), "--particles", "500", "--quiet"])
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((drive / "report_none" / "report.json").read_text())["config"]
+    assert cfg["method"] == "filter" and cfg["odometry"] == "none"
 
 
 def test_track_refuses_broken_frames_with_one_line(drive, tmp_path):

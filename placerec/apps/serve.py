@@ -15,8 +15,8 @@ tracked fix (``placerec track``'s ``answer``) and the single image's. The tracke
 ``dx,dy[,dheading]`` (robot frame, metres, degrees) or, without them, the speed prior over ``dt``
 seconds (default ``1 / --rate``); ``seqslam``, causal sequence matching (along the references' route
 where they are one, :class:`~placerec.tracking.seqmatch.RouteMatcher`, else over the places), which
-needs no odometry; ``auto`` (the default), ``seqslam`` for an index of a recorded route, else the first
-tracked request decides: ``filter`` if it carries ``dx``/``dy``/``dheading``, else ``seqslam`` (logged).
+needs no odometry; ``auto`` (the default), ``seqslam`` for an index of a recorded route, else ``filter``
+(with the requests' odometry where they carry it, else its speed prior; as ``track`` chooses, logged).
 A bad request (missing or corrupt image, bad JSON, bad odometry) is answered with
 ``{"error": "..."}`` and the loop goes on.
 """
@@ -81,10 +81,9 @@ class Server:
         self.route = route_of(self.loc) if method != "filter" and self.loc.mode == "retrieval" else None
         self.cfgs = (filter_cfg, seq_cfg)
         self.method = method
-        if method == "auto" and self.route is not None:
-            self.method = "seqslam"
-        if self.method != "auto":  # auto over places: the first tracked request decides (odometry or not)
-            self._start(self.method)
+        if method == "auto":  # as track's auto: a route is matched along, places are filtered
+            self.method = "seqslam" if self.route is not None else "filter"
+        self._start(self.method)
 
     def _start(self, method: str) -> None:
         """Make the tracker ``method`` names (logged: a robot's operator should know which runs)."""
@@ -110,10 +109,7 @@ class Server:
         return cands, view, ans.to_dict()
 
     def tracked(self, path: Path, req: dict[str, Any]) -> dict[str, Any]:
-        """One frame through the tracker (``auto``: the first frame's request says which: the filter where
-        it carries odometry, else sequence matching)."""
-        if self.filter is None:
-            self._start("filter" if {"dx", "dy", "dheading"} & set(req) else "seqslam")
+        """One frame through the tracker."""
         assert self.places is not None and self.filter is not None
         motion = _motion(req, self.rate)
         if isinstance(self.filter, ParticleFilter):

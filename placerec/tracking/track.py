@@ -182,17 +182,23 @@ def route_of(loc: ImageLocalizer) -> tuple[np.ndarray, np.ndarray] | None:
     return order, names[order].astype(str)
 
 
-def choose_method(method: str, manifest: Manifest, use_odometry: bool) -> str:
-    """``auto``: the particle filter where the frames carry odometry (and it is used), else sequence
-    matching (a filter without odometry has only a speed prior to hold it, and loses real routes)."""
+def choose_method(method: str, manifest: Manifest, use_odometry: bool, route: bool = False) -> str:
+    """``auto``: the particle filter where the frames carry odometry (and it is used); without odometry,
+    sequence matching along the references where they are a recorded ``route`` (the route case: 100% of frames
+    within 1 m against 51-57% for the filter's speed prior, docs/RESULTS.md §8), else the filter with its speed
+    prior (over a grid of places: 99.3% of a tuning day's frames within 0.5 m against 91.0% for the plane
+    sequence matcher, docs/RESULTS.md §13)."""
     if method not in METHODS:
         raise OptionError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
     if method != "auto":
         return method
     odo = use_odometry and odometry_source(manifest.columns) != "none"
+    none = "the frames have no odometry" + ("" if use_odometry else " in use")
+    chosen = "filter" if odo or not route else "seqslam"
     log.info("tracking with %s", "the particle filter (the frames have odometry)" if odo else
-             "sequence matching (seqslam): the frames have no odometry" + ("" if use_odometry else " in use"))
-    return "filter" if odo else "seqslam"
+             f"sequence matching (seqslam) along the references' route: {none}" if route else
+             f"the particle filter and its speed prior: {none}, and the references are places, not a route")
+    return chosen
 
 
 def compass_heading(loc: ImageLocalizer, fix: Fix, frame: Path, cands: Candidates, i: int) -> Fix:
@@ -245,10 +251,11 @@ def track(loc: Localizer, manifest: Manifest, method: str = "auto", filter_cfg: 
     enough candidates: every reference for ``seqslam``). ``viewer``: record the run for Rerun
     (:func:`placerec.tracking.viewing.record_track`)."""
     loc = image_localizer(loc)
-    method = choose_method(method, manifest, use_odometry)
     if loc.mode == "regress":
         raise OptionError("tracking needs ranked places: pass an index or a classify checkpoint, not a regressor")
-    route = route_of(loc) if method == "seqslam" and loc.mode == "retrieval" else None
+    recorded = route_of(loc) if loc.mode == "retrieval" else None
+    method = choose_method(method, manifest, use_odometry, recorded is not None)
+    route = recorded if method == "seqslam" else None
     places = Places.of(loc, need_xy=route is None)
     n_all = len(places.ref_place)
     cands, view, embed_ms = observed or observe(loc, manifest.files, n_all if method == "seqslam" else loc.k,
@@ -385,7 +392,8 @@ def evaluate_track(loc: Localizer, frames: str | Path, method: str = "auto", out
                             f"{loc.label_kind!r} column")
     if rerun is not None:
         rerun.claim([frames, loc.source, out_dir, *manifest.files], overwrite)
-    method = choose_method(method, manifest, kw.get("use_odometry", True))
+    method = choose_method(method, manifest, kw.get("use_odometry", True),
+                           loc.mode == "retrieval" and route_of(loc) is not None)
     with open_viewer(rerun, f"placerec evaluate --track {frames}") as viewer:
         results = track(loc, manifest, method, use_cache=True, viewer=viewer, **kw)
     used = odometry_source(manifest.columns) if kw.get("use_odometry", True) else "none"
