@@ -558,6 +558,9 @@ def test_skip_bad_readings_count_as_missing_and_never_stop_the_run(tmp_path, sen
                   skip_bad=True)
     used = SensorModel(out).predict(SensorModel(out).read(man, skip_bad=True))["used"]
     assert used[0] == "uwb" and used[1] == "lidar" and used[3] == "uwb+lidar"
+    # the broken row read alone (a query, or evaluate's timed row): its LiDAR missing, not "no readable LiDAR"
+    one = SensorModel(out).read(man.subset(np.array([0])), skip_bad=True)
+    assert not one.present["lidar"].any() and SensorModel(out).predict(one)["used"][0] == "uwb"
 
 
 def test_answers_follow_the_model_not_the_query_manifest(tmp_path, monkeypatch):
