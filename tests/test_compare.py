@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from placerec.cli.main import main
-from placerec.core.errors import OptionError
+from placerec.core.errors import OptionError, PlacerecError
 from placerec.evaluation.compare import compare, parse_compare
 from placerec.evaluation.evaluate import evaluate_index
 
@@ -156,8 +156,9 @@ def test_tune_chooses_on_other_queries_and_only_scores_these(tiny_wh: Path, tmp_
     assert "chosen and scored on the same queries" in format_compare(plain)
     with pytest.raises(OptionError, match="among the queries scored"):  # tuning on the scored queries
         compare(tmp_path / "idx", man, "pooling=avg", split="tune", tune=man)
-    with pytest.raises(OptionError, match="no split=tune rows"):
+    with pytest.raises(PlacerecError, match="no split=tune rows") as bad_file:  # the file's fault: exit status 1
         compare(tmp_path / "idx", man, "pooling=avg", split="test", tune=tiny_wh / "manifest.csv")
+    assert not isinstance(bad_file.value, OptionError)
     with pytest.raises(SystemExit) as e:
         main(["evaluate", str(tmp_path / "idx"), str(man), "--tune", str(man), "--quiet"])
     assert e.value.code == 2 and "--tune chooses among --compare's variants" in capsys.readouterr().err

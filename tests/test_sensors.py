@@ -492,6 +492,8 @@ def test_sensor_cli_train_build_query_evaluate_add(tmp_path):
     man = tmp_path / "radio.csv"
     _radio_manifest(man, 2, 0)
     model, idx = tmp_path / "emb.pt", tmp_path / "idx"
+    # a sensor placerec does not know is a bad option (exit status 2), not bad data (1)
+    assert "unknown sonar" in run("train", man, "--task", "embed", "--sensors", "uwb,sonar", "--out", model, code=2)
     run("train", man, "--task", "embed", "--sensors", "uwb,mmwave", "--out", model, "--epochs", "3", "-q")
     assert "uwb+mmwave" in run("index", "build", man, "--model", model, "--out", idx, "--split", "train", "-q")
     info = json.loads(run("index", "info", idx, "--json"))

@@ -23,7 +23,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from placerec.core.errors import OptionError
+from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.manifest import write_manifest
 from placerec.data.omni import MAX_SIZE
 from placerec.models.embedder import descriptor_text
@@ -87,7 +87,7 @@ def tuning_queries(tune: str | Path, queries: str | Path, split: str | None, ski
     tune_split = "tune" if "split" in rows.columns else None
     if tune_split and not any(r["split"] == "tune" for r in rows.rows):
         found = ", ".join(sorted({r["split"] for r in rows.rows}))
-        raise OptionError(f"--tune {tune}: it has a split column but no split=tune rows (found: {found}); mark the "
+        raise PlacerecError(f"--tune {tune}: it has a split column but no split=tune rows (found: {found}); mark the "
                           "tuning queries split=tune, or pass a manifest of them alone")
     shared = set(rows.split(tune_split).files) & set(_query_rows(queries, skip_bad).split(split).files)
     if shared:

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from placerec.core.errors import PlacerecError
+from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.manifest import Manifest
 
 log = logging.getLogger(__name__)
@@ -42,7 +42,7 @@ def parse_sensors(text: str) -> tuple[str, ...]:
     names = [n.strip() for n in text.split(",") if n.strip()]
     bad = [n for n in names if n not in SENSORS]
     if bad or not names:
-        raise PlacerecError(f"--sensors {text!r}: {'unknown ' + ', '.join(bad) if bad else 'none named'}; "
+        raise OptionError(f"--sensors {text!r}: {'unknown ' + ', '.join(bad) if bad else 'none named'}; "
                             f"known: {', '.join(SENSORS)}")
     return tuple(s for s in SENSORS if s in names)
 
