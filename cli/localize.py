@@ -202,9 +202,12 @@ def evaluate(
                       features=features is not None, threshold=threshold is not None,
                       rotations=rotations is not None, sensors=sensors is not None,
                       search_params=search_params is not None, latency_samples=latency_samples is not None)
-        if flags or target.is_file():
-            what = ", ".join(flags) or "a checkpoint"
-            raise OptionError(f"--compare takes an image index directory and none of {what}")
+        if target.is_file():
+            raise OptionError(f"--compare varies an image index: {target} is a checkpoint; build an index of it "
+                              f"(placerec index build MANIFEST --model {target} --out INDEX) and compare that")
+        if flags:
+            raise OptionError(f"--compare ranks its variants by recall alone (no report folder, timing, tracking or "
+                              f"sensors): drop {', '.join(flags)}")
         rows = run_compare(target, query_manifest, compare, split=split, k=or_default(k, 5), positives=positives,
                            options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend), tune=tune)
         typer.echo(format_compare(rows))

@@ -162,6 +162,9 @@ def test_tune_chooses_on_other_queries_and_only_scores_these(tiny_wh: Path, tmp_
     with pytest.raises(SystemExit) as e:
         main(["evaluate", str(tmp_path / "idx"), str(man), "--tune", str(man), "--quiet"])
     assert e.value.code == 2 and "--tune chooses among --compare's variants" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # an option compare does not use is named, with what to do
+        main(["evaluate", str(tmp_path / "idx"), str(man), "--compare", "pooling=avg", "--latency-samples", "0"])
+    assert e.value.code == 2 and "drop --latency-samples" in capsys.readouterr().err
     # the ranking follows the tuning queries: a variant best on them and worst on the scored ones comes first
     from placerec.evaluation import evaluate as ev
 
