@@ -93,7 +93,9 @@ class OdometrySpec:
     difference: bool = True  # not in the paper: a third channel, the range change between the sweeps (pair_batch)
     align: bool = True  # not in the paper: turn the second sweep onto the first by correlation (azimuth_shifts)
     calibrate: bool = True  # not in the paper: rescale dx, dy by factors fitted on the validation pairs (calibrate)
-    turn_weight: float = 0.1  # not in the paper: the weight of the turn in the loss, against 1 for dx and dy
+    # not in the paper: the weight of the turn in the loss, against 1 for dx and dy; chosen on tuning drives apart
+    # from the test drives (drift 4.0% against 4.3% at 1: benchmarks/odometry_tuning.py, docs/RESULTS.md §13)
+    turn_weight: float = 0.1
 
     @property
     def channels(self) -> int:
