@@ -87,8 +87,8 @@ def tuning_queries(tune: str | Path, queries: str | Path, split: str | None, ski
     tune_split = "tune" if "split" in rows.columns else None
     if tune_split and not any(r["split"] == "tune" for r in rows.rows):
         found = ", ".join(sorted({r["split"] for r in rows.rows}))
-        raise PlacerecError(f"--tune {tune}: it has a split column but no split=tune rows (found: {found}); mark the "
-                          "tuning queries split=tune, or pass a manifest of them alone")
+        raise PlacerecError(f"--tune {tune}: it has a split column but no split=tune rows (found: {found}); "
+                            "mark the tuning queries split=tune, or pass a manifest of them alone")
     shared = set(rows.split(tune_split).files) & set(_query_rows(queries, skip_bad).split(split).files)
     if shared:
         raise OptionError(f"--tune {tune}: {len(shared)} of its tuning queries are among the queries scored "

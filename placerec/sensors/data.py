@@ -43,7 +43,7 @@ def parse_sensors(text: str) -> tuple[str, ...]:
     bad = [n for n in names if n not in SENSORS]
     if bad or not names:
         raise OptionError(f"--sensors {text!r}: {'unknown ' + ', '.join(bad) if bad else 'none named'}; "
-                            f"known: {', '.join(SENSORS)}")
+                          f"known: {', '.join(SENSORS)}")
     return tuple(s for s in SENSORS if s in names)
 
 

@@ -50,12 +50,13 @@ class FilterConfig:
     odom_noise: float = 0.1
     turn_noise: float = 2.0
     speed: float = 1.5
-    # tuning day: the lost flag right on 99.3% of frames at 1 m, 99.0% at 0.25 and 0.5 m; 1 m claims a fix on the
+    # tuning day: the lost flag right on 99.7% of frames at 1 m, 99.3% at 0.5 and 0.25 m; 1 m claims a fix on the
     # first frame of an aliased aisle before any image agrees with the motion (tests/test_track.py): kept at 0.5
     radius: float = 0.5
-    lost_below: float = 0.2  # tuning day: the lost flag right on 99.0% of frames at 0.2, 98.7 at 0.4, 98.3 at 0.6
+    lost_below: float = 0.2  # tuning day: the lost flag right on 99.3% of frames at 0.2, 98.9 at 0.4, 98.8 at 0.6
     heading_sigma: float = 30.0
-    # tuning day: 99.7% of frames within 0.5 m at (0.2, 0.02), 99.3% at (0.1, 0.01), with odometry and without
+    # tuning day: 99.7% of frames within 0.5 m at (0.2, 0.02), 99.3% at (0.1, 0.01), with odometry and without (the
+    # shipped rows of the last two runs of benchmarks/tuning_days.py --part filter, docs/RESULTS.md §13)
     alpha_fast: float = 0.2
     alpha_slow: float = 0.02
     seed: int = 0
