@@ -357,9 +357,10 @@ def serve_cmd(
     target: Annotated[Path, typer.Argument(help="An index directory of images, or a classify checkpoint.")],
     track: Annotated[bool, typer.Option("--track", help="Keep a tracker between requests (--method; odometry "
                                         "dx,dy,dheading in each JSON request for the filter).")] = False,
-    method: Annotated[str, typer.Option(help="With --track: auto (seqslam for an index of a recorded route, "
-                                             "else the filter: the requests' dx/dy/dheading where given, else its "
-                                             "speed prior), filter or seqslam.")] = "auto",
+    method: Annotated[str, typer.Option(help="With --track: auto (seqslam for an index of a recorded route, its "
+                                             "requests' odometry unused; else the filter: the requests' "
+                                             "dx/dy/dheading where given, else its speed prior), filter or "
+                                             "seqslam.")] = "auto",
     velocity: Velocity = "0.5:2", length: SeqLength = SEQ_LENGTH,
     k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
                                              "with --track, candidates per frame (default 10).")] = None,

@@ -15,8 +15,9 @@ tracked fix (``placerec track``'s ``answer``) and the single image's. The tracke
 ``dx,dy[,dheading]`` (robot frame, metres, degrees) or, without them, the speed prior over ``dt``
 seconds (default ``1 / --rate``); ``seqslam``, causal sequence matching (along the references' route
 where they are one, :class:`~placerec.tracking.seqmatch.RouteMatcher`, else over the places), which
-needs no odometry; ``auto`` (the default), ``seqslam`` for an index of a recorded route, else ``filter``
-(with the requests' odometry where they carry it, else its speed prior; as ``track`` chooses, logged).
+needs no odometry; ``auto`` (the default), ``seqslam`` for an index of a recorded route (the requests'
+odometry unused: the tracker is chosen before the first request), else ``filter`` (with the requests' odometry
+where they carry it, else its speed prior), logged.
 A bad request (missing or corrupt image, bad JSON, bad odometry) is answered with
 ``{"error": "..."}`` and the loop goes on.
 """
@@ -92,7 +93,8 @@ class Server:
         self.places = Places.of(self.loc, need_xy=route is None)
         self.filter = ParticleFilter(self.places, self.cfgs[0]) if method == "filter" else \
             sequence_matcher(self.loc, self.places, route, self.cfgs[1])
-        log.info("serve --track: %s", {"filter": "the particle filter (odometry from the requests' dx,dy,dheading)",
+        log.info("serve --track: %s", {"filter": "the particle filter (odometry from the requests' dx,dy,dheading "
+                                                 "where they carry them, else its speed prior)",
                                        "seqslam": "sequence matching (no odometry used)"}[method]
                  + (" along the references' route" if route is not None else ""))
 
