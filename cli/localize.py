@@ -397,6 +397,9 @@ def serve_cmd(
     if view is not None and not track:
         raise OptionError("--rerun records a tracked robot: add --track (placerec evaluate --rerun records single "
                           "images)")
+    if method != "auto" and not track:
+        raise OptionError(f"--method {method} chooses a tracker: add --track, or drop --method (without --track "
+                          "each request is answered alone)")
     if view is not None:
         view.claim([target], overwrite)
     with session(options.engine), open_viewer(view, f"placerec serve --track {target}") as viewer:

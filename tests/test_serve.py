@@ -71,6 +71,10 @@ def test_serve_rotations_apply_to_single_images(drive):
                         "--rotations", "1000"],
                        capture_output=True, text=True, input="")
     assert r.returncode == 2 and "--rotations" in r.stderr and "36" in r.stderr
+    # a tracker asked for without --track was accepted and never ran (a new user's pass)
+    r = subprocess.run([sys.executable, "-c", "from placerec.cli.main import main; main()", "serve", str(drive / "idx"),
+                        "--method", "seqslam"], capture_output=True, text=True, input="")
+    assert r.returncode == 2 and "add --track" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_tracking_server_keeps_state_and_follows_the_drive(drive):
