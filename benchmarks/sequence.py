@@ -36,20 +36,24 @@ from placerec.tracking.report import track_report  # noqa: E402
 from placerec.tracking.seqmatch import SeqConfig  # noqa: E402
 from placerec.tracking.track import observe, track  # noqa: E402
 
-KEEP = ("path", "x", "y", "heading", "cell", "section", "sequence", "timestamp")
+KEEP = ("path", "x", "y", "heading", "cell", "section", "sequence", "timestamp", "kidnap")
 
 
-def route_drive(out: Path, speed: float, frames: int, sweeps: int, size: int) -> Path:
-    """One drive of the warehouse's first held-out route at ``speed`` m/s, without its odometry columns."""
-    data = out / f"drive_{speed:g}_{sweeps}"
-    render_dataset(data, SceneConfig(size=size, drive_speed=speed, kidnaps=0), sweeps=sweeps, unlabelled=0,
-                   workers=2, sequences=1, sequence_frames=frames)
+def route_drive(out: Path, speed: float, frames: int, sweeps: int, size: int, kidnaps: int = 0,
+                jitter: float = 0.0) -> Path:
+    """One drive of the warehouse's first held-out route at ``speed`` m/s (``kidnaps`` times carried elsewhere,
+    its speed wandering by ``jitter``), without its odometry columns, as a manifest beside its data set (which
+    holds only its own files). Its day is the first held-out sweep's of a rendering of ``sweeps`` sweeps."""
+    extra = f"_{frames}_{kidnaps}_{jitter:g}" if kidnaps or jitter else ""
+    data = out / f"drive_{speed:g}{extra}_{sweeps}"
+    render_dataset(data, SceneConfig(size=size, drive_speed=speed, kidnaps=kidnaps, drive_speed_jitter=jitter),
+                   sweeps=sweeps, unlabelled=0, workers=2, sequences=1, sequence_frames=frames)
     m = read_manifest(data / "sequences" / "manifest.csv")
-    dst = out / f"route_{speed:g}_{sweeps}.csv"  # beside the data set (which holds only its own files)
+    dst = out / f"route_{speed:g}{extra}_{sweeps}.csv"
     with dst.open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(KEEP))
         w.writeheader()
-        w.writerows({**{k: r[k] for k in KEEP}, "path": str(f)} for r, f in zip(m.rows, m.files))
+        w.writerows({**{k: r.get(k, 0) for k in KEEP}, "path": str(f)} for r, f in zip(m.rows, m.files))
     return dst
 
 

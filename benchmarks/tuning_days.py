@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import shutil
 import sys
 import tempfile
@@ -60,6 +59,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
+from sequence import route_drive  # noqa: E402
 
 from placerec.apps.targets import open_localizer  # noqa: E402
 from placerec.core.workers import cpu_count  # noqa: E402
@@ -101,7 +101,6 @@ ROUTE_DRIVES = (("0.5x", "tune", 0.5, 300, 0, 0.0, 14), ("1.8x, a kidnap", "tune
                 ("1x, wandering speed", "tune", 1.0, 300, 0, 0.5, 14),
                 ("0.6x", "test", 0.6, 300, 0, 0.0, 12), ("1.6x", "test", 1.6, 180, 0, 0.0, 12),
                 ("1.2x, wandering speed, a kidnap", "test", 1.2, 250, 1, 0.3, 12))
-ROUTE_KEEP = ("path", "x", "y", "heading", "cell", "section", "sequence", "timestamp", "kidnap")
 TIE = 0.0025  # a quarter point: about one query of the tuning day's 438, 1.5 frames of its 600; within it, a tie
 SPLITS = {"tune": ("tune", "tune_sequences"), "test": ("test", "sequences")}  # (query split, drives folder)
 
@@ -292,22 +291,6 @@ def filter_rest(st: Study, tracked: Callable[..., dict], filter_both: Callable[.
                    {s: filter_both(replace(shipped, reset=v), s, control) for s in SPLITS}, both_show)
 
 
-def route_drive(out: Path, spec: tuple) -> Path:
-    """One drive of the warehouse's first held-out route (:data:`ROUTE_DRIVES`), without its odometry columns,
-    as a manifest beside its data set (which holds only its own files)."""
-    name, _, speed, frames, kidnaps, jitter, sweeps = spec
-    data = out / f"drive_{speed:g}_{frames}_{kidnaps}_{jitter:g}_{sweeps}"
-    render_dataset(data, SceneConfig(size=128, drive_speed=speed, kidnaps=kidnaps, drive_speed_jitter=jitter),
-                   sweeps=sweeps, unlabelled=0, workers=cpu_count(), sequences=1, sequence_frames=frames)
-    m = read_manifest(data / "sequences" / "manifest.csv")
-    dst = out / f"{data.name}.csv"
-    with dst.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(ROUTE_KEEP))
-        w.writeheader()
-        w.writerows({**{k: r.get(k, 0) for k in ROUTE_KEEP}, "path": str(f)} for r, f in zip(m.rows, m.files))
-    return dst
-
-
 @contextlib.contextmanager
 def route_constants(**kw: float) -> Iterator[None]:
     """RouteMatcher's class constants set for a block (they are not options of SeqConfig)."""
@@ -325,8 +308,12 @@ def route_part(out: Path, t0: float) -> None:
     """``--part route`` (the module docstring)."""
     out.mkdir(parents=True, exist_ok=True)
     t = time.time()
-    ref = route_drive(out, ROUTE_REFERENCE)
-    drives = {spec: route_drive(out, spec) for spec in ROUTE_DRIVES}
+    def drive(spec: tuple) -> Path:  # sequence.py's route case: the reference route, driven again
+        _, _, speed, frames, kidnaps, jitter, sweeps = spec
+        return route_drive(out, speed, frames, sweeps, 128, kidnaps, jitter)
+
+    ref = drive(ROUTE_REFERENCE)
+    drives = {spec: drive(spec) for spec in ROUTE_DRIVES}
     render_s = time.time() - t
     opts = EmbedOptions(workers=cpu_count(), cache_dir=None)
     obs: dict[tuple[str, tuple], Any] = {}
