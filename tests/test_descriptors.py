@@ -134,26 +134,31 @@ def test_a_checkpoint_keeps_its_descriptor(tmp_path):
         load_model(str(ck), descriptor="layer3:3x3")
 
 
-def test_yaw_views_run_one_view_at_a_time_in_view_order():
-    """Bug caught (issue #42, memory): every view of a batch sent to the network in one call, which held
-    rotations x the batch's activations (evaluate peaked at 4.6 GB where index build took 1.2), or the views
-    of an image put side by side in another order than view 0 first."""
+def test_yaw_views_go_to_the_network_in_bounded_calls_in_view_order():
+    """Bugs caught: every view of a batch sent to the network in one call, which held rotations x the
+    batch's activations (issue #42: evaluate peaked at 4.6 GB where index build took 1.2); a single query's
+    views sent one at a time (issue #41: 61 against 14 ms for 8 views at 64 px); the views of an image put
+    side by side in another order than view 0 first, or the images of a stacked call mixed up."""
     from placerec.data.omni import CameraGeometry
     from placerec.inference.views import embed_views, rotated_views
 
     geo = CameraGeometry(cx=15.5, cy=15.5, r_outer=16.0, width=32, height=32)
     batch = torch.rand(5, 3, 32, 32)
-    sizes = []
-
-    def run(x):
-        sizes.append(len(x))
-        return x.mean((2, 3)).numpy()
-
-    out = embed_views(run, batch, 4, geo)
-    assert sizes == [5, 5, 5, 5] and out.shape == (5, 12)
     want = np.concatenate([v.mean((2, 3)).numpy() for v in rotated_views(batch, 4, geo)], axis=1)  # [B, 4 * 3]
-    assert np.allclose(out, want.reshape(5, 4, 3).reshape(5, 12))
-    assert np.allclose(out[:, :3], batch.mean((2, 3)).numpy())  # view 0 is the image as it is
+    for max_images, calls in ((5, [5, 5, 5, 5]), (10, [10, 10]), (32, [20])):
+        sizes = []
+
+        def run(x):
+            sizes.append(len(x))
+            return x.mean((2, 3)).numpy()
+
+        out = embed_views(run, batch, 4, geo, max_images=max_images)
+        assert sizes == calls and out.shape == (5, 12)
+        assert np.allclose(out, want)
+        assert np.allclose(out[:, :3], batch.mean((2, 3)).numpy())  # view 0 is the image as it is
+    sizes = []
+    one = embed_views(run, batch[3:4], 8, geo)  # a single query: its 8 views in one pass
+    assert sizes == [8] and np.allclose(one[:, :3], batch[3:4].mean((2, 3)).numpy())
 
 
 def test_onnx_sessions_are_kept_for_the_most_recent_models_only(tmp_path):

@@ -83,7 +83,7 @@ class EmbedActor:
         vecs = np.zeros((len(good), self.rotations * self.model.embedder.dim), np.float32)
         if good.any():
             x = torch.from_numpy(np.ascontiguousarray(batch["image"][good]))
-            vecs[good] = embed_views(self.run, x, self.rotations, self.view_geometry)
+            vecs[good] = embed_views(self.run, x, self.rotations, self.view_geometry, self.options.batch_size)
         return {"row": batch["row"], "vec": vecs, "error": batch["error"]}
 
 

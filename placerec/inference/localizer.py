@@ -205,7 +205,8 @@ class ImageLocalizer(Localizer):
         with self.single_view():
             return outputs_of_files(self.model, self.input_geometry(files), files,
                                     replace(self.options, skip_bad=skip_bad), f"{desc} x {rotations} rotations",
-                                    run=lambda b: embed_views(self.outputs, b, rotations, self.geometry))
+                                    run=lambda b: embed_views(self.outputs, b, rotations, self.geometry,
+                                                              self.options.batch_size))
 
     # -- shared
     def results(self, outputs: np.ndarray, names: list[str], n: int | None = None) -> list[QueryResult]:
@@ -392,7 +393,7 @@ def view_outputs(model: LoadedModel, files: list[Path], geometry: CameraGeometry
             return ray_outputs(model, todo, geometry, options, rotations, view_geometry, desc, where=named)
         return outputs_of_files(model, geometry, todo, options, desc,
                                 lambda b: embed_views(lambda x: run_model(model, x, options), b, rotations,
-                                                      view_geometry), where=named)
+                                                      view_geometry, options.batch_size), where=named)
 
     return cached_views(model, files, geometry, options, rotations, compute)
 

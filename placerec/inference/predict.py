@@ -85,8 +85,10 @@ class CheckpointLocalizer(ImageLocalizer):
         if self.options.channels_last:
             batch = batch.contiguous(memory_format=torch.channels_last)
         views = rotated_views(batch, self.rotations, self.geometry)
+        per_call = max(1, self.options.batch_size // len(batch))  # a single image's views in one pass
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.options.bf16):
-            out = torch.stack([self.net(v).float() for v in views])
+            out = torch.cat([self.net(torch.cat(views[s:s + per_call])).float().reshape(
+                len(views[s:s + per_call]), len(batch), -1) for s in range(0, len(views), per_call)])
         if self.mode == "classify":
             return F.softmax(out, dim=2).mean(0).numpy()
         return out.mean(0).numpy() * self.head_cfg["scale"] + np.asarray(self.head_cfg["mean"])

@@ -115,7 +115,8 @@ class IndexLocalizer(ImageLocalizer):
     def outputs(self, batch: torch.Tensor) -> np.ndarray:
         """``[B, D]`` embeddings, or with :attr:`rotations` R > 1 ``[B, R * D]``: the embeddings of the
         R yaw rotations of each image side by side (:meth:`search` splits them)."""
-        return embed_views(lambda x: run_model(self.model, x, self.options), batch, self.rotations, self.geometry)
+        return embed_views(lambda x: run_model(self.model, x, self.options), batch, self.rotations, self.geometry,
+                           self.options.batch_size)
 
     def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
                           use_cache: bool = False, where: Callable[[int], str] | None = None

@@ -44,12 +44,24 @@ def rotated_views(batch: torch.Tensor, n: int, geometry: CameraGeometry | None =
     return views
 
 
-def embed_views(run: Any, batch: torch.Tensor, rotations: int, geometry: CameraGeometry | None) -> np.ndarray:
+def embed_views(run: Any, batch: torch.Tensor, rotations: int, geometry: CameraGeometry | None,
+                max_images: int = 32) -> np.ndarray:
     """``[B, D]`` outputs of ``run`` (a batch -> ``[B, D]`` callable), or with ``rotations`` R > 1 ``[B, R * D]``:
-    the outputs of the R yaw-turned views of each image side by side, view 0 first."""
+    the outputs of the R yaw-turned views of each image side by side, view 0 first.
+
+    The views go to the network in calls of at most ``max(B, max_images)`` images: a single query's views in
+    one pass (8 views at 64 px: 14 against 61 ms one view at a time, torch on 2 cores), a full batch one view
+    at a time (all views of a batch in one call held rotations x the batch's activations: 4.6 GB of an
+    evaluate's peak against 1.2 GB for the index build)."""
     if rotations == 1:
         return run(batch)
-    # one view at a time: the network never sees more than the batch at once (all views in one call held
-    # rotations x the batch's activations, 4.6 GB of an evaluate's peak against 1.2 GB for the index build)
-    out = np.stack([run(v) for v in rotated_views(batch, rotations, geometry)])  # [R, B, D]
-    return out.transpose(1, 0, 2).reshape(len(batch), -1)
+    b = len(batch)
+    per_call = max(1, max_images // max(b, 1))  # views in one call
+    views = rotated_views(batch, rotations, geometry)
+    parts = []
+    for s in range(0, rotations, per_call):
+        group = views[s:s + per_call]
+        x = group[0] if len(group) == 1 else torch.cat(group).contiguous(memory_format=torch.channels_last)
+        parts.append(np.asarray(run(x)).reshape(len(group), b, -1))  # view-major: row v * B + i
+    out = np.concatenate(parts)  # [R, B, D]
+    return out.transpose(1, 0, 2).reshape(b, -1)
