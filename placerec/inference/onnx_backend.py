@@ -75,13 +75,16 @@ def _add_metadata(path: Path, meta: dict[str, str]) -> None:
 
 def session_options(threads: int | None = None) -> Any:
     """ONNX Runtime options for placerec's sessions (fp32 exports and int8 models alike): all cores
-    within an operator, one across, subnormals flushed (as :func:`placerec.inference.backends.flush_denormals`)."""
+    within an operator, one across, subnormals flushed (as :func:`placerec.inference.backends.flush_denormals`),
+    and threads that sleep between runs: a spinning pool held the cores Faiss searches on next (as
+    ``OMP_WAIT_POLICY``, set in :mod:`placerec`)."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads or cpu_count()
     opts.add_session_config_entry("session.set_denormal_as_zero", "1")
     opts.inter_op_num_threads = 1
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     return opts
 
