@@ -6,6 +6,8 @@ mb5+mb6:3x3), on the backend the index chose, with each of the two changes of 20
 - threads that sleep between calls (before: torch's OpenMP, Faiss's own OpenMP and ONNX Runtime's pool each
   spun after its work, on the cores the next one needed: ``OMP_WAIT_POLICY`` unset and ONNX Runtime's
   ``session.intra_op.allow_spinning`` on).
+Beside, the batch throughput that the sleeping threads could cost (index build's path: batch 32, 224 px,
+the new default, each backend), spinning against sleeping.
 Each configuration runs in a process of its own; the processes take turns round after round, so drift on a
 shared machine falls on all alike; p50 over every round's queries.
 
@@ -49,7 +51,10 @@ def main() -> None:
     ap.add_argument("--name", default="query_latency")
     ap.add_argument("--one", nargs=2, metavar=("DESCRIPTOR", "BATCH"), help=argparse.SUPPRESS)
     ap.add_argument("--spin", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--throughput", metavar="BACKEND", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.throughput:
+        return throughput(args.throughput, args.spin)
     if args.one:
         return one(args.work, args.one[0], int(args.one[1]), args.queries, args.spin)
     data = args.work / "warehouse"
@@ -74,6 +79,13 @@ def main() -> None:
             got = json.loads(out.stdout.strip().splitlines()[-1])
             times[c] += got.pop("seconds")
             info[c] = got
+    rates: dict[tuple[str, bool], list[float]] = {(b, spin): [] for b in ("torch", "onnx") for spin in (True, False)}
+    for _ in range(3):
+        for backend, spin in rates:
+            env = {**os.environ, "OMP_WAIT_POLICY": "" if spin else "PASSIVE"}
+            out = subprocess.run([sys.executable, __file__, "--work", str(args.work), "--throughput", backend]
+                                 + (["--spin"] if spin else []), check=True, capture_output=True, text=True, env=env)
+            rates[(backend, spin)].append(float(out.stdout.strip().splitlines()[-1]))
     base = float(np.median(times[CONFIGS[0]])) * 1e3
     rows, results = [], {}
     for c, ts in times.items():
@@ -86,9 +98,45 @@ def main() -> None:
     table = "\n".join([f"{first['references']} references, {first['rotations']} yaw views per query, batch 1, "
                        f"{args.rounds} rounds x {args.queries} queries per row.", "",
                        "| descriptor | yaw views | threads between calls | backend | p50 ms | p95 ms | p50 / the first row's |",
-                       "|---|---|---|---|---|---|---|", *rows])
+                       "|---|---|---|---|---|---|---|", *rows, "",
+                       "Batch throughput (images/s, batch 32 at 224 px, the new default; median of 3 processes):", "",
+                       "| backend | threads spinning | threads sleeping |", "|---|---|---|",
+                       *(f"| {b} | {np.median(rates[(b, True)]):.1f} | {np.median(rates[(b, False)]):.1f} |"
+                         for b in ("torch", "onnx"))])
+    results["throughput_images_per_s"] = {f"{b}; {THREADS[spin]}": v for (b, spin), v in rates.items()}
     print(table)
     write(args.name, {"machine": machine(), "command": " ".join(sys.argv), "results": results}, table)
+
+
+def throughput(backend: str, spin: bool) -> None:
+    """Images per second of the new default at batch 32, 224 px (after one warm-up batch), as one line."""
+    import torch
+
+    from placerec.inference.backends import run_model
+    from placerec.models.embedder import load_model
+
+    if spin:
+        spinning_sessions()
+    model = load_model("efficientnet_lite0", descriptor=DESCRIPTORS[1][0])
+    x = torch.randn(32, 3, 224, 224).contiguous(memory_format=torch.channels_last)
+    opts = EmbedOptions(backend=backend)
+    run_model(model, x, opts)
+    t = time.perf_counter()
+    for _ in range(4):
+        run_model(model, x, opts)
+    print(4 * 32 / (time.perf_counter() - t))
+
+
+def spinning_sessions() -> None:
+    """ONNX Runtime's sessions of this process spin between runs, as before 2026-12-25."""
+    from placerec.inference import onnx_backend
+
+    def spinning(threads: int | None = None, _options: Any = onnx_backend.session_options) -> Any:
+        opts = _options(threads)
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "1")
+        return opts
+
+    onnx_backend.session_options = spinning
 
 
 def one(work: Path, desc: str, batch: int, n: int, spin: bool) -> None:
@@ -96,14 +144,7 @@ def one(work: Path, desc: str, batch: int, n: int, spin: bool) -> None:
     (``batch``: the most images per call of the network; ``spin``: ONNX Runtime's threads spin, as before),
     as one JSON line."""
     if spin:
-        from placerec.inference import onnx_backend
-
-        def spinning(threads: int | None = None, _options: Any = onnx_backend.session_options) -> Any:
-            opts = _options(threads)
-            opts.add_session_config_entry("session.intra_op.allow_spinning", "1")
-            return opts
-
-        onnx_backend.session_options = spinning
+        spinning_sessions()
     queries = read_manifest(work / "warehouse" / "manifest.csv")
     queries = queries.subset(np.flatnonzero(queries.column("split") == "test"))
     picks = np.linspace(0, len(queries) - 1, n).round().astype(int)
