@@ -1,15 +1,16 @@
 """Query latency at batch 1 on the demo's map (issue #41: "query p50 stays within 1.5x of today's"): the
 built-in warehouse of ``placerec demo`` (3,504 references, 128 px images embedded at 64 px, 8 yaw views per
-query), today's descriptor before #41 (Lite0, last stage, GeM global) against the new default (Lite0
-mb5+mb6:3x3), on the backend the index chose, with each of the two changes of 2026-12-25 on and off:
-- a query's yaw views sent to the network in one call (before: one at a time);
-- threads that sleep between calls (before: torch's OpenMP, Faiss's own OpenMP and ONNX Runtime's pool each
-  spun after its work, on the cores the next one needed: ``OMP_WAIT_POLICY`` unset and ONNX Runtime's
-  ``session.intra_op.allow_spinning`` on).
-Beside, the batch throughput that the sleeping threads could cost (index build's path: batch 32, 224 px,
-the new default, each backend), spinning against sleeping.
+query), the descriptor before #41 (Lite0, last stage, GeM global) against the new default (Lite0
+mb5+mb6:3x3), on the backend the index chose, with each change of 2026-12-25 on and off:
+- views: a query's yaw views sent to the network in one call (before: one at a time);
+- ONNX Runtime's threads sleep between runs (before: they spun, on the cores Faiss and numpy needed next);
+- one BLAS thread for a single query's exact search up to 64M stored floats (before: 8M; the new
+  descriptor's 3,504 x 2,736 floats lay above it, and the second thread's spinning after the pass took the
+  next query's network from 10.5 to 24.7 ms).
 Each configuration runs in a process of its own; the processes take turns round after round, so drift on a
-shared machine falls on all alike; p50 over every round's queries.
+shared machine falls on all alike; p50 over every round's queries. Beside: the crossover behind the BLAS
+threshold (one pass of 8 query rows against N x 2,736 floats, alone and between two forward passes), and
+ONNX Runtime's batch throughput (batch 32, 224 px) spinning against sleeping.
 
     python benchmarks/query_latency.py --work /tmp/qlat
 """
@@ -35,12 +36,11 @@ from placerec.inference.build import build_index  # noqa: E402
 from placerec.inference.options import EmbedOptions  # noqa: E402
 from placerec.inference.query import IndexLocalizer  # noqa: E402
 
-DESCRIPTORS = (("global", "today's default before #41: Lite0, last stage, GeM global"),
-               ("mb5+mb6:3x3", "the new default: Lite0 mb5+mb6:3x3"))
-# batch_size bounds the images of one call (views.embed_views): 1 sends a query's views one at a time
-CALLS = {1: "one at a time", 32: "in one call"}
-THREADS = {True: "spinning", False: "sleeping"}
-CONFIGS = ((0, 1, True), (0, 32, False), (1, 1, True), (1, 32, True), (1, 1, False), (1, 32, False))
+DESCRIPTORS = (("global", "before #41: Lite0, last stage, GeM global"), ("mb5+mb6:3x3", "new default: Lite0 mb5+mb6:3x3"))
+BEFORE_BLAS = 8_000_000  # SINGLE_THREAD_FLOATS until 2026-12-25
+# (descriptor, views in one call, ORT threads sleep, the BLAS threshold raised)
+CONFIGS = ((0, False, False, False), (0, True, True, True), (1, False, False, False), (1, True, False, False),
+           (1, False, True, False), (1, False, False, True), (1, True, True, True))
 
 
 def main() -> None:
@@ -49,82 +49,75 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--queries", type=int, default=20, help="queries per configuration per round")
     ap.add_argument("--name", default="query_latency")
-    ap.add_argument("--one", nargs=2, metavar=("DESCRIPTOR", "BATCH"), help=argparse.SUPPRESS)
-    ap.add_argument("--spin", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--throughput", metavar="BACKEND", help=argparse.SUPPRESS)
+    ap.add_argument("--one", type=int, nargs=4, help=argparse.SUPPRESS)
+    ap.add_argument("--throughput", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.throughput:
-        return throughput(args.throughput, args.spin)
     if args.one:
-        return one(args.work, args.one[0], int(args.one[1]), args.queries, args.spin)
+        return one(args.work, *args.one, args.queries)
+    if args.throughput:
+        return throughput(spin=bool(os.environ.get("QLAT_SPIN")))
     data = args.work / "warehouse"
     if not (data / "manifest.csv").is_file():  # the demo's map: 11 sweeps at 128 px, seed 0
         subprocess.run(["placerec", "synth", "warehouse", str(data), "--sweeps", "11", "--size", "128",
                         "--unlabelled", "0", "--sequences", "0", "--seed", "0", "--quiet"], check=True)
-    manifest = data / "manifest.csv"
     for desc, _ in DESCRIPTORS:
         idx = args.work / f"index_{desc.replace(':', '_')}"
         if not (idx / "meta.json").is_file():
-            build_index(manifest, idx, model="efficientnet_lite0", descriptor=desc, split="train", input_size=64,
-                        options=EmbedOptions(workers=2), overwrite=True)
-    times: dict[tuple[int, int, bool], list[float]] = {c: [] for c in CONFIGS}
-    info: dict[tuple[int, int, bool], dict[str, Any]] = {}
+            build_index(data / "manifest.csv", idx, model="efficientnet_lite0", descriptor=desc, split="train",
+                        input_size=64, options=EmbedOptions(workers=2), overwrite=True)
+    times: dict[tuple[int, bool, bool, bool], list[float]] = {c: [] for c in CONFIGS}
+    info: dict[tuple[int, bool, bool, bool], dict[str, Any]] = {}
     for _ in range(args.rounds):
         for c in CONFIGS:
-            d, batch, spin = c
-            env = {**os.environ, "OMP_WAIT_POLICY": "" if spin else "PASSIVE"}  # "": OpenMP's own default
-            out = subprocess.run([sys.executable, __file__, "--work", str(args.work), "--one", DESCRIPTORS[d][0],
-                                  str(batch), "--queries", str(args.queries)] + (["--spin"] if spin else []),
-                                 check=True, capture_output=True, text=True, env=env)
-            got = json.loads(out.stdout.strip().splitlines()[-1])
+            got = json.loads(run_self(["--work", str(args.work), "--one", *map(str, map(int, c)),
+                                       "--queries", str(args.queries)]))
             times[c] += got.pop("seconds")
             info[c] = got
-    rates: dict[tuple[str, bool], list[float]] = {(b, spin): [] for b in ("torch", "onnx") for spin in (True, False)}
+    rates: dict[bool, list[float]] = {True: [], False: []}
     for _ in range(3):
-        for backend, spin in rates:
-            env = {**os.environ, "OMP_WAIT_POLICY": "" if spin else "PASSIVE"}
-            out = subprocess.run([sys.executable, __file__, "--work", str(args.work), "--throughput", backend]
-                                 + (["--spin"] if spin else []), check=True, capture_output=True, text=True, env=env)
-            rates[(backend, spin)].append(float(out.stdout.strip().splitlines()[-1]))
+        for spin in rates:
+            rates[spin].append(float(run_self(["--work", str(args.work), "--throughput"], spin)))
+    crossover = blas_crossover()
+
+    def yes(b: bool) -> str:
+        return "yes" if b else "no"
+
     base = float(np.median(times[CONFIGS[0]])) * 1e3
     rows, results = [], {}
     for c, ts in times.items():
         got = info[c]
-        label, how, threads = DESCRIPTORS[c[0]][1], CALLS[c[1]], THREADS[c[2]]
         p50, p95 = (float(np.percentile(ts, q)) * 1e3 for q in (50, 95))
-        results[f"{label}; views {how}; threads {threads}"] = {"p50_ms": p50, "p95_ms": p95, "samples": len(ts), **got}
-        rows.append(f"| {label} | {how} | {threads} | {got['backend']} | {p50:.1f} | {p95:.1f} | {p50 / base:.2f} |")
+        key = f"{DESCRIPTORS[c[0]][1]}; views in one call {yes(c[1])}; ORT sleeps {yes(c[2])}; BLAS 64M {yes(c[3])}"
+        results[key] = {"p50_ms": p50, "p95_ms": p95, "samples": len(ts), **got}
+        rows.append(f"| {DESCRIPTORS[c[0]][1]} | {yes(c[1])} | {yes(c[2])} | {yes(c[3])} | {got['backend']} | "
+                    f"{p50:.1f} | {p95:.1f} | {p50 / base:.2f} |")
+    results["ort_batch_throughput_images_per_s"] = {"spinning": rates[True], "sleeping": rates[False]}
+    results["blas_crossover"] = crossover
     first = next(iter(info.values()))
-    table = "\n".join([f"{first['references']} references, {first['rotations']} yaw views per query, batch 1, "
-                       f"{args.rounds} rounds x {args.queries} queries per row.", "",
-                       "| descriptor | yaw views | threads between calls | backend | p50 ms | p95 ms | p50 / the first row's |",
-                       "|---|---|---|---|---|---|---|", *rows, "",
-                       "Batch throughput (images/s, batch 32 at 224 px, the new default; median of 3 processes):", "",
-                       "| backend | threads spinning | threads sleeping |", "|---|---|---|",
-                       *(f"| {b} | {np.median(rates[(b, True)]):.1f} | {np.median(rates[(b, False)]):.1f} |"
-                         for b in ("torch", "onnx"))])
-    results["throughput_images_per_s"] = {f"{b}; {THREADS[spin]}": v for (b, spin), v in rates.items()}
+    table = "\n".join([
+        f"{first['references']} references, {first['rotations']} yaw views per query, batch 1, "
+        f"{args.rounds} rounds x {args.queries} queries per row.", "",
+        "| descriptor | views in one call | ORT threads sleep | one BLAS thread to 64M floats | backend | p50 ms | "
+        "p95 ms | p50 / the first row's |", "|---|---|---|---|---|---|---|---|", *rows, "",
+        "The BLAS crossover: one exact pass of 8 query rows against N x 2,736 stored floats (ms, medians of 22), alone "
+        "and between two forward passes of the new default (8 views at 64 px, torch):", "",
+        "| stored floats | BLAS threads | pass alone | pass after a forward | the next forward | pass + next forward |",
+        "|---|---|---|---|---|---|",
+        *(f"| {r['floats'] / 1e6:.0f}M | {r['threads']} | {r['alone_ms']:.1f} | {r['after_forward_ms']:.1f} | "
+          f"{r['next_forward_ms']:.1f} | {r['after_forward_ms'] + r['next_forward_ms']:.1f} |" for r in crossover), "",
+        f"ONNX Runtime batch throughput (the new default, batch 32 at 224 px, median of 3 processes): threads spinning "
+        f"{np.median(rates[True]):.1f}, sleeping {np.median(rates[False]):.1f} images/s."])
     print(table)
     write(args.name, {"machine": machine(), "command": " ".join(sys.argv), "results": results}, table)
 
 
-def throughput(backend: str, spin: bool) -> None:
-    """Images per second of the new default at batch 32, 224 px (after one warm-up batch), as one line."""
-    import torch
-
-    from placerec.inference.backends import run_model
-    from placerec.models.embedder import load_model
-
+def run_self(argv: list[str], spin: bool = False) -> str:
+    """This script in a fresh process (the library's thread pools as a user's process starts them)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "QLAT_SPIN")}
     if spin:
-        spinning_sessions()
-    model = load_model("efficientnet_lite0", descriptor=DESCRIPTORS[1][0])
-    x = torch.randn(32, 3, 224, 224).contiguous(memory_format=torch.channels_last)
-    opts = EmbedOptions(backend=backend)
-    run_model(model, x, opts)
-    t = time.perf_counter()
-    for _ in range(4):
-        run_model(model, x, opts)
-    print(4 * 32 / (time.perf_counter() - t))
+        env["QLAT_SPIN"] = "1"
+    out = subprocess.run([sys.executable, __file__, *argv], check=True, capture_output=True, text=True, env=env)
+    return out.stdout.strip().splitlines()[-1]
 
 
 def spinning_sessions() -> None:
@@ -139,16 +132,21 @@ def spinning_sessions() -> None:
     onnx_backend.session_options = spinning
 
 
-def one(work: Path, desc: str, batch: int, n: int, spin: bool) -> None:
-    """One configuration in this process: after 3 warm-up queries, the seconds of ``n`` queries at batch 1
-    (``batch``: the most images per call of the network; ``spin``: ONNX Runtime's threads spin, as before),
+def one(work: Path, desc: int, views: int, sleep: int, blas: int, n: int) -> None:
+    """One configuration in this process: after 3 warm-up queries, the seconds of ``n`` queries at batch 1,
     as one JSON line."""
-    if spin:
+    import placerec.index.store as store
+
+    if not sleep:
         spinning_sessions()
+    if not blas:
+        store.SINGLE_THREAD_FLOATS = BEFORE_BLAS
     queries = read_manifest(work / "warehouse" / "manifest.csv")
     queries = queries.subset(np.flatnonzero(queries.column("split") == "test"))
     picks = np.linspace(0, len(queries) - 1, n).round().astype(int)
-    loc = IndexLocalizer(work / f"index_{desc.replace(':', '_')}", options=EmbedOptions(workers=0, batch_size=batch))
+    batch = 32 if views else 1  # batch_size bounds the images of one call (views.embed_views)
+    loc = IndexLocalizer(work / f"index_{DESCRIPTORS[desc][0].replace(':', '_')}",
+                         options=EmbedOptions(workers=0, batch_size=batch))
     for i in picks[:3]:
         loc.locate_timed(queries, int(i))
     seconds = []
@@ -158,6 +156,64 @@ def one(work: Path, desc: str, batch: int, n: int, spin: bool) -> None:
         seconds.append(time.perf_counter() - t)
     print(json.dumps({"seconds": seconds, "rotations": loc.rotations, "backend": loc.options.backend,
                       "dim": int(loc.index.dim), "references": len(loc.index)}))
+
+
+def throughput(spin: bool) -> None:
+    """Images per second of the new default through ONNX Runtime at batch 32, 224 px (after a warm-up batch)."""
+    import torch
+
+    from placerec.inference.backends import run_model
+    from placerec.models.embedder import load_model
+
+    if spin:
+        spinning_sessions()
+    model = load_model("efficientnet_lite0", descriptor=DESCRIPTORS[1][0])
+    x = torch.randn(32, 3, 224, 224).contiguous(memory_format=torch.channels_last)
+    opts = EmbedOptions(backend="onnx")
+    run_model(model, x, opts)
+    t = time.perf_counter()
+    for _ in range(4):
+        run_model(model, x, opts)
+    print(4 * 32 / (time.perf_counter() - t))
+
+
+def blas_crossover() -> list[dict[str, float]]:
+    """One matrix pass of 8 query rows (a query's views) against N x 2,736 floats on 1 and 2 BLAS threads,
+    alone and between forward passes of the new default: the measurement behind ``SINGLE_THREAD_FLOATS``."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    from placerec.models.embedder import load_model
+
+    net = load_model("efficientnet_lite0", descriptor=DESCRIPTORS[1][0], input_size=64).embedder.eval()
+    x = torch.randn(8, 3, 64, 64).contiguous(memory_format=torch.channels_last)
+    rng = np.random.default_rng(0)
+    out = []
+    for floats in (10_000_000, 20_000_000, 40_000_000, 80_000_000):
+        xb = rng.standard_normal((floats // 2736, 2736), dtype=np.float32)
+        q = rng.standard_normal((8, 2736), dtype=np.float32)
+        for threads in (1, 2):
+            alone, after, nxt = [], [], []
+            for _ in range(25):
+                t = time.perf_counter()
+                with threadpool_limits(threads, user_api="blas"):
+                    q @ xb.T
+                alone.append(time.perf_counter() - t)
+            for _ in range(25):
+                with torch.inference_mode():
+                    net(x)
+                t = time.perf_counter()
+                with threadpool_limits(threads, user_api="blas"):
+                    q @ xb.T
+                t2 = time.perf_counter()
+                with torch.inference_mode():
+                    net(x)
+                after.append(t2 - t)
+                nxt.append(time.perf_counter() - t2)
+            out.append({"floats": floats, "threads": threads, "alone_ms": float(np.median(alone[3:])) * 1e3,
+                        "after_forward_ms": float(np.median(after[3:])) * 1e3,
+                        "next_forward_ms": float(np.median(nxt[3:])) * 1e3})
+    return out
 
 
 if __name__ == "__main__":

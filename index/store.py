@@ -403,9 +403,11 @@ class PlaceIndex:
         xb, norms = self._xb, self._norms
         assert xb is not None and norms is not None
         n = len(xb)
-        # up to SINGLE_THREAD_FLOATS, one BLAS thread: a second saves ~0.4 ms of a 3,500 x 1,280 pass
-        # but keeps spinning after it and took the next frame's embedding from 4.4 to 9.8 ms (ONNX
-        # Runtime, 2 cores, measured). Larger passes keep all threads (100k x 512: 6.8 vs 13.5 ms).
+        # up to SINGLE_THREAD_FLOATS, one BLAS thread: a second saves a few ms of the pass alone but keeps
+        # spinning after it, on the cores the next frame's network needs. A query's network and search in
+        # turn, 8 views, 2 cores (benchmarks/query_latency.py): pass + next forward 28.4 against 58.7 ms at
+        # 10M floats, 48.3 against 69.5 at 40M, 69.7 against 83.0 at 80M (where the pass alone is 1.7x slower
+        # on one thread); larger passes keep all threads.
         small = len(q) <= SMALL_BATCH and xb.size <= SINGLE_THREAD_FLOATS
         lim = _blas_limit() if small else contextlib.nullcontext()
         with lim, np.errstate(invalid="ignore", over="ignore"):  # a NaN/inf vector: distance NaN
@@ -682,7 +684,7 @@ def _check_positions(refs: list[dict[str, str]], columns: list[str], where: Path
 
 
 _BLAS: Any = None
-SINGLE_THREAD_FLOATS = 8_000_000  # stored floats (32 MB) up to which a small-batch pass uses one BLAS thread
+SINGLE_THREAD_FLOATS = 64_000_000  # stored floats (256 MB) up to which a small-batch pass uses one BLAS thread
 
 
 def _blas_limit() -> Any:

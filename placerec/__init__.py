@@ -23,14 +23,8 @@ The library is a stack of layers, each importing only those below it (docs/ARCHI
 from __future__ import annotations
 
 import importlib
-import os
 from typing import TYPE_CHECKING, Any
 
-# Threads that wait for work sleep instead of spinning. A query runs the network (torch's OpenMP or ONNX
-# Runtime's pool) and then Faiss (an OpenMP of its own); on a few cores the spinning pool of one stole the
-# cores of the next: query p50 on the demo's map 66 against 19 ms (benchmarks/query_latency.py), batch
-# throughput unchanged. Set here, before torch or faiss load their OpenMP; a value the user set wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.1.0"
 
