@@ -312,8 +312,9 @@ PretrainConfig = config_option("pretrain", "optimizer", "step", "labels", "max_r
 def pretrain_run(
     unlabelled: Annotated[Path, typer.Argument(help="Folder of unlabelled images or a manifest CSV.")],
     out: Annotated[Path, typer.Option("--out", help="Checkpoint to write (every epoch).")],
-    patches: Annotated[int, typer.Option(help="Radial patches N (2..10; the seed found 4 best; 3 with absolute "
-                                         "labels learns on every seed at a CPU budget, docs/RESULTS.md §2e).")] = 3,
+    patches: Annotated[Optional[int], typer.Option(
+        help="Radial patches N (2..10; default: 3, or the preset's: full takes the seed's best, 4; 3 with "
+             "absolute labels learns on every seed at a CPU budget, docs/RESULTS.md §2e).")] = None,
     model: Annotated[str, typer.Option(help="Backbone: resnet18 or efficientnet_lite0.")] = "resnet18",
     init: Annotated[str, typer.Option(help="random, imagenet or a state-dict file.")] = "random",
     epochs: Annotated[Optional[int], typer.Option(help="Epochs (default: 10, or the preset's) (the seed: 100).")
@@ -360,6 +361,7 @@ def pretrain_run(
     p = _preset(preset)
     size, epochs, step = or_default(size, p.input_size), or_default(epochs, p.pretrain_epochs), or_default(step, p.step)
     samples_per_image = or_default(samples_per_image, p.samples_per_image)
+    patches = or_default(patches, p.patches)
 
     optim = OptimConfig(epochs=epochs, lr=lr, step=step, batch=batch, seed=seed, bf16=bf16, optimizer=optimizer)
     task = _task(patches, size, labels, max_rotation)

@@ -25,6 +25,10 @@ def test_demo_sizes_come_from_the_presets_table():
     assert DemoConfig() == DemoConfig.from_preset("demo")
     full = DemoConfig.full()
     assert (full.input_size, full.train_epochs, full.step) == (PRESETS["full"].input_size, 100, 20)
+    # the published settings' pretext is the thesis's best, 4 patches, turned within a quarter slot (issue
+    # #43); the CPU budgets keep 3 patches within 30 degrees (bug: --full ran the CPU budget's pretext)
+    assert (full.patches, full.pretrain_max_rotation) == (4, 22.5)
+    assert (DemoConfig().patches, DemoConfig().pretrain_max_rotation) == (3, 30.0) == (PRESETS["cpu"].patches, 30.0)
     text = summary_markdown({"config": DemoConfig().__dict__, "timings_s": {"train": 1.0, "train_imagenet": 2.0},
                              "results": []})
     assert "absolute labels" in text and "from its stem and from ImageNet" in text and "from ImageNet: 2 s" in text

@@ -49,7 +49,7 @@ from placerec.synth.warehouse import render_dataset
 from placerec.training.adapt import AdaptSpec, adapt
 from placerec.training.init import TrainSpec
 from placerec.training.presets import preset
-from placerec.training.pretext import RadialPatchTask
+from placerec.training.pretext import RadialPatchTask, largest_rotation
 from placerec.training.pretrain import pretrain
 from placerec.training.train import train
 from placerec.training.trainer import OptimConfig
@@ -100,7 +100,8 @@ class DemoConfig:
         p = preset(name)
         return cls(image_size=p.image_size, unlabelled=p.unlabelled, input_size=p.input_size,
                    pretrain_epochs=p.pretrain_epochs, train_epochs=p.train_epochs, batch=p.batch, step=p.step,
-                   samples_per_image=p.samples_per_image)
+                   samples_per_image=p.samples_per_image, patches=p.patches,
+                   pretrain_max_rotation=largest_rotation(p.patches, "absolute"))
 
     @classmethod
     def full(cls) -> DemoConfig:

@@ -25,6 +25,9 @@ class Preset:
         samples_per_image: pretext samples drawn per unlabelled image per epoch.
         image_size: side of the rendered synthetic images (demo).
         unlabelled: unlabelled images rendered for the pretext (demo).
+        patches: radial patches of the pretext (absolute labels, turned within a quarter slot): 3 where
+            the budget is a CPU's (the pretext leaves chance on every seed within ~310 steps, 4 did not
+            on one seed in three: RESULTS §2e), the thesis's best 4 in ``full``.
     """
 
     input_size: int
@@ -35,6 +38,7 @@ class Preset:
     samples_per_image: int
     image_size: int
     unlabelled: int
+    patches: int = 3
 
 
 PRESETS: dict[str, Preset] = {
@@ -43,7 +47,7 @@ PRESETS: dict[str, Preset] = {
     "demo": Preset(input_size=64, train_epochs=3, pretrain_epochs=10, step=None, batch=32, samples_per_image=1,
                    image_size=128, unlabelled=800),  # 800: the demo within 10 minutes on 2 cores (RESULTS §0)
     "full": Preset(input_size=224, train_epochs=100, pretrain_epochs=100, step=20, batch=16, samples_per_image=2,
-                   image_size=256, unlabelled=2000),
+                   image_size=256, unlabelled=2000, patches=4),
 }
 
 
