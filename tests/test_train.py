@@ -387,3 +387,20 @@ def test_validation_holds_out_whole_sweeps(tmp_path):
     one = Manifest(m.source, ["path", "cell"], plain, m.files[:20])
     tr1, va1 = split_rows(one, 0.1, seed=0)
     assert len(va1) == 2 and len(tr1) == 18
+
+
+def test_a_classifier_averages_each_images_own_turned_views_in_a_batch(classifier):
+    """Bug caught: a batch's turned views stacked into one call of the network (issue #41's latency) and
+    split back in the wrong order, so an image's answer averaged other images' views: a batch of three
+    must answer each image as it is answered alone."""
+    from placerec.inference.options import EmbedOptions
+    from placerec.inference.predict import CheckpointLocalizer
+
+    torch.manual_seed(0)
+    batch = torch.rand(3, 3, 64, 64)
+    for batch_size in (1, 32):  # one view per call; all 4 views of the 3 images in one call
+        pred = CheckpointLocalizer(classifier, rotations=4, options=EmbedOptions(batch_size=batch_size))
+        together = pred.outputs(batch)
+        alone = np.concatenate([pred.outputs(batch[i:i + 1]) for i in range(3)])
+        assert together.shape == alone.shape and np.allclose(together, alone, atol=1e-5)
+        assert not np.allclose(together[0], together[1], atol=1e-3)  # the images differ, so do their answers
