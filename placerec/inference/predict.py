@@ -20,8 +20,9 @@ import torch.nn.functional as F
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.omni import CameraGeometry
 from placerec.inference.backends import prepare_model
-from placerec.inference.localizer import Candidates, ImageLocalizer, outputs_of_files, rotated_views
+from placerec.inference.localizer import Candidates, ImageLocalizer, outputs_of_files
 from placerec.inference.options import EmbedOptions
+from placerec.inference.views import embed_views
 from placerec.inference.vote import Answer
 from placerec.models.embedder import LoadedModel, load_model
 from placerec.models.heads import task_net
@@ -84,11 +85,11 @@ class CheckpointLocalizer(ImageLocalizer):
         """Class probabilities ``[B, C]`` or positions ``[B, 2]`` (metres)."""
         if self.options.channels_last:
             batch = batch.contiguous(memory_format=torch.channels_last)
-        views = rotated_views(batch, self.rotations, self.geometry)
-        per_call = max(1, self.options.batch_size // len(batch))  # a single image's views in one pass
+        # a single image's views in one call of the network (embed_views bounds the calls)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.options.bf16):
-            out = torch.cat([self.net(torch.cat(views[s:s + per_call])).float().reshape(
-                len(views[s:s + per_call]), len(batch), -1) for s in range(0, len(views), per_call)])
+            flat = embed_views(lambda x: self.net(x).float().numpy(), batch, self.rotations, self.geometry,
+                               self.options.batch_size)
+        out = torch.from_numpy(flat).reshape(len(batch), self.rotations, -1).transpose(0, 1)  # [R, B, C]
         if self.mode == "classify":
             return F.softmax(out, dim=2).mean(0).numpy()
         return out.mean(0).numpy() * self.head_cfg["scale"] + np.asarray(self.head_cfg["mean"])
