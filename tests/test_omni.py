@@ -105,3 +105,16 @@ def test_geometry_validation():
     with pytest.raises(PlacerecError):
         CameraGeometry.parse("1,2")
     assert CameraGeometry.parse("1,2,3,1").r_inner == 1.0
+
+
+def test_an_unreadable_path_is_one_line_that_says_what_it_is(tmp_path):
+    """Bug caught: a folder given where an image belongs (serve, query) was told "check the file exists"
+    although it exists; a missing file and an unreadable one each get their own fix."""
+    from placerec.core.errors import PlacerecError
+    from placerec.data.omni import read_image
+
+    with pytest.raises(PlacerecError, match=r"is a folder, not an image; name one image file") as e:
+        read_image(tmp_path)
+    assert str(tmp_path) in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(PlacerecError, match=r"cannot read image \(No such file or directory\); check the path"):
+        read_image(tmp_path / "missing.jpg")

@@ -252,8 +252,13 @@ def read_image(path: str | Path, reduce: int = 1) -> np.ndarray:
     path = Path(path)
     try:
         data = np.fromfile(path, dtype=np.uint8)
+    except IsADirectoryError:
+        raise PlacerecError(f"{path}: is a folder, not an image; name one image file (a folder of images goes "
+                            "to index build or evaluate)") from None
+    except PermissionError:
+        raise PlacerecError(f"{path}: cannot read image (permission denied); check the file's permissions") from None
     except OSError as e:
-        raise PlacerecError(f"{path}: cannot read image ({e.strerror}); check the file exists") from None
+        raise PlacerecError(f"{path}: cannot read image ({e.strerror}); check the path") from None
     img = cv2.imdecode(data, flags) if data.size else None
     if img is None:
         raise PlacerecError(f"{path}: not a readable image (corrupt or truncated?); replace or remove it")
