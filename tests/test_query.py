@@ -139,3 +139,25 @@ def test_tracked_frames_over_yaw_views_match_one_batch_at_a_time(rot_index, tiny
         cands, view, _ = observe(loc, files, 6, rotations=8)
         assert np.array_equal(cands.ids, ref.ids) and np.array_equal(view, ref_view)
         np.testing.assert_allclose(cands.scores, ref.scores, rtol=1e-4, atol=1e-5)
+
+
+def test_the_backend_is_measured_at_the_batch_one_frame_sends(rot_index, monkeypatch):
+    """Bug caught: the backend chosen at batch 1 while each frame's 8 yaw views go to the network in one
+    call of 8 images (where another backend can be the faster: bf16 on AMX is 2x ONNX Runtime at batch 8
+    and slower at 1); a query matched once is still measured at batch 1."""
+    from dataclasses import replace
+
+    from placerec.inference import backends
+
+    seen = []
+
+    def record(model, options, allow_bf16=True):
+        seen.append(options.batch_size)
+        return replace(options, backend="torch")
+
+    monkeypatch.setattr(backends, "effective_options", record)
+    auto = replace(FP32, backend="auto")
+    assert IndexLocalizer(rot_index, options=auto).options.batch_size == auto.batch_size  # kept for batches
+    IndexLocalizer(rot_index, options=auto, rotations=1)
+    IndexLocalizer(rot_index, options=replace(auto, batch_size=4))
+    assert seen == [QUERY_ROTATIONS, 1, 4]

@@ -89,9 +89,11 @@ class IndexLocalizer(ImageLocalizer):
         prepare_model(self.model, options)
         with meta_fields(self.index_dir):
             options = index_options(self.index, options, str(index_dir))  # its int8 embedder, if it has one
-        # auto: measured on this machine at batch 1, as frames arrive (ResNet18 224 px, 2-core Xeon with AMX:
-        # bf16 is 2x faster than ONNX Runtime at batch 8, slower at batch 1)
-        self.options = replace(effective_options(self.model, replace(options, batch_size=1),
+        # auto: measured on this machine at the batch one frame's network call has, its yaw views (embed_views
+        # sends them in one call; 1 for a camera that does not turn): ResNet18 224 px, 2-core Xeon with AMX:
+        # bf16 is 2x faster than ONNX Runtime at batch 8, slower at batch 1
+        per_frame = min(self.rotations, options.batch_size)
+        self.options = replace(effective_options(self.model, replace(options, batch_size=per_frame),
                                                  allow_bf16=refs_in_bf16(self.index)),
                                batch_size=options.batch_size)
 
