@@ -37,11 +37,13 @@ def test_answers_match_query_and_errors_keep_the_loop_alive(drive):
     loc = open_localizer(drive / "idx", k=5, options=EmbedOptions(workers=0))
     rows = list(csv.DictReader((drive / "wh" / "manifest.csv").open()))
     imgs = [str(drive / "wh" / r["path"]) for r in rows if r["split"] == "test"][:3]
-    lines = [imgs[0], "", "/no/such.jpg", "{not json", json.dumps({"path": imgs[1]}), imgs[2]]
+    # the last: a path as a JSON string is the bare path's request (a new user's: it was "bad request")
+    lines = [imgs[0], "", "/no/such.jpg", "{not json", json.dumps({"path": imgs[1]}), imgs[2], json.dumps(imgs[2])]
     out = io.StringIO()
     n = Server(loc).run(lines, out)
     got = [json.loads(s) for s in out.getvalue().splitlines()]
-    assert n == 5 and len(got) == 5  # the blank line is no request
+    assert n == 6 and len(got) == 6  # the blank line is no request
+    assert got[5]["answer"] == got[4]["answer"] and got[5]["neighbors"] == got[4]["neighbors"]
     assert "such.jpg" in got[1]["error"] and "not JSON" in got[2]["error"]
     ref = loc.query([imgs[0], imgs[1], imgs[2]])
     one = loc.query(str(imgs[0]))  # one path, not a list (issue #42: the string was walked letter by letter)

@@ -155,6 +155,8 @@ class Server:
             req = json.loads(line) if line.startswith(("{", "[", '"')) else {"path": line}
         except ValueError as e:
             return {"error": f"bad request {line[:80]!r}: not JSON ({e}); send an image path or a JSON object"}
+        if isinstance(req, str):  # a path sent as a JSON string: the same request as the bare path
+            req = {"path": req}
         if not isinstance(req, dict):
             return {"error": "bad request: send an image path or a JSON object"}
         if "reset" in req:

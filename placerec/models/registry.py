@@ -143,8 +143,9 @@ def create_backbone(name: str, weights: str = "random", seed: int = 0) -> Backbo
         path = spec.imagenet()
         if path is None:
             raise PlacerecError(
-                f"no bundled ImageNet weights for {name}; pass a torchvision-style weights file "
-                "with --weights FILE (nothing is downloaded)"
+                f"no bundled ImageNet weights for {name} (only efficientnet_lite0 ships them); pass a "
+                "torchvision-style weights file (index build --weights FILE, train --init FILE) or use --model "
+                "efficientnet_lite0 (nothing is downloaded)"
             )
         load_strict(model, load_state_dict_file(path), f"{name} ImageNet weights ({path})")
         return model
