@@ -405,8 +405,8 @@ class PlaceIndex:
         n = len(xb)
         # up to SINGLE_THREAD_FLOATS, one BLAS thread: a second saves a few ms of the pass alone but keeps
         # spinning after it, on the cores the next frame's network needs. A query's network and search in
-        # turn, 8 views, 2 cores (benchmarks/query_latency.py): pass + next forward 28.4 against 58.7 ms at
-        # 10M floats, 48.3 against 69.5 at 40M, 69.7 against 83.0 at 80M (where the pass alone is 1.7x slower
+        # turn, 8 views, 2 cores (benchmarks/query_latency.py): pass + next forward 31.2 against 63.9 ms at
+        # 10M floats, 60.4 against 84.0 at 40M, 90.2 against 99.9 at 80M (where the pass alone is 1.8x slower
         # on one thread); larger passes keep all threads.
         small = len(q) <= SMALL_BATCH and xb.size <= SINGLE_THREAD_FLOATS
         lim = _blas_limit() if small else contextlib.nullcontext()

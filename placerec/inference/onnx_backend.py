@@ -77,7 +77,7 @@ def session_options(threads: int | None = None) -> Any:
     """ONNX Runtime options for placerec's sessions (fp32 exports and int8 models alike): all cores
     within an operator, one across, subnormals flushed (as :func:`placerec.inference.backends.flush_denormals`),
     and threads that sleep between runs: a spinning pool held the cores the search needs next (query p50 on
-    the demo's map 79.3 -> 43.5 ms from this alone, benchmarks/query_latency.py; batch throughput unchanged)."""
+    the demo's map 91.7 -> 42.6 ms from this alone, benchmarks/query_latency.py; batch throughput unchanged)."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
