@@ -109,20 +109,17 @@ def place_costs(loc: ImageLocalizer, cands: Candidates, i: int, places: Places) 
 
 def rotated_candidates(loc: ImageLocalizer, batch: Any, n: int, rotations: int) -> tuple[Candidates, np.ndarray]:
     """The ``n`` best candidates of each image of a preprocessed batch over ``rotations`` yaw
-    rotations of it, and ``[B, n]`` the view each came from: all views go through the network in
-    chunks of ``max(batch size, rotations)`` images (one pass for a single frame) and one search."""
-    import torch
-
-    from placerec.inference.localizer import rotated_views
+    rotations of it, and ``[B, n]`` the view each came from: the views go through the network as
+    :func:`~placerec.inference.views.embed_views` sends them (one pass for a single frame), then one search."""
+    from placerec.inference.views import embed_views
 
     if rotations == 1:
         c = loc.search(loc.outputs(batch), n)
         return c, np.where(c.ids >= 0, 0, -1)
     b = len(batch)
-    views = torch.cat(rotated_views(batch, rotations, loc.geometry))  # view-major: row r * b + i
-    step = max(loc.options.batch_size, rotations)
     with loc.single_view():  # these views are the yaw search; which one matched gives the heading
-        out = np.concatenate([loc.outputs(views[s:s + step]) for s in range(0, len(views), step)])
+        side = embed_views(loc.outputs, batch, rotations, loc.geometry, loc.options.batch_size)  # [b, R * D]
+    out = side.reshape(b, rotations, -1).transpose(1, 0, 2).reshape(rotations * b, -1)  # view-major: r * b + i
     return search_views(loc, out, b, n, rotations)
 
 
