@@ -60,6 +60,23 @@ def test_crop_pads_when_circle_leaves_the_frame():
     assert (out[20, 30] == 90).all()
 
 
+@pytest.mark.parametrize("cx, cy, r", [(63.5, 63.5, 62.72), (63.0, 64.0, 60.3), (100.25, 70.6, 55.0)])
+def test_crop_is_centred_so_a_quarter_turn_commutes(cx, cy, r):
+    # the bug: a crop rounded to whole pixels sat half a pixel off the circle's centre (cx 63.5,
+    # r 62.72 cropped 125 px from x 1: centre 63.0), so a robot turned 90 degrees saw its scene
+    # shifted and answered a neighbouring cell
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (140, 200, 3), dtype=np.uint8)
+    g = CameraGeometry(cx=cx, cy=cy, r_outer=r)
+    turned = rotate_about_centre(img, 90.0, center=(cx, cy), interpolation=cv2.INTER_LINEAR)
+    a = np.rot90(crop_circle(img, g, 64)).astype(int)
+    b = crop_circle(turned, g, 64).astype(int)
+    inner = circle_mask(64, 0.0, 0.9)  # the rim mixes in black differently under a turn
+    err = np.abs(a - b)[inner].mean()
+    shifted = np.abs(np.roll(a, 1, axis=1) - b)[inner].mean()
+    assert err < 0.25 * shifted, (err, shifted)
+
+
 def test_rotation_about_centre_moves_a_dot_by_the_angle():
     img = np.zeros((101, 101), np.uint8)
     img[50, 90] = 255  # right of the centre

@@ -555,6 +555,17 @@ def circle_mask(size: int, inner_ratio: float, outer_ratio: float = 1.0) -> np.n
     return m
 
 
+def _crop_side(cx: float, cy: float, r: float) -> int:
+    """The crop's side in pixels, ``floor(2r)`` or ``ceil(2r)``: the one whose centre
+    ``(side - 1) / 2`` falls on the circle's centre with the least sub-pixel remainder (no
+    interpolation where the centre sits on a pixel or between two)."""
+    def off(side: int) -> float:
+        half = (side - 1) / 2.0
+        return sum(abs((c - half) - round(c - half)) for c in (cx, cy))
+    lo, hi = max(1, int(np.floor(2 * r))), max(1, int(np.ceil(2 * r)))
+    return min((lo, hi), key=lambda side: (off(side), abs(side - 2 * r)))
+
+
 def crop_circle(image: np.ndarray, geometry: CameraGeometry, out_size: int) -> np.ndarray:
     """Crop the square around the image circle, resize to ``out_size`` and mask outside the annulus.
 
@@ -562,14 +573,19 @@ def crop_circle(image: np.ndarray, geometry: CameraGeometry, out_size: int) -> n
     outer radius and inside the inner radius.
     """
     r = geometry.r_outer
-    x0, y0 = int(round(geometry.cx - r)), int(round(geometry.cy - r))
-    side = max(1, int(round(2 * r)))
+    side = _crop_side(geometry.cx, geometry.cy, r)
+    half = (side - 1) / 2.0  # the crop's centre in its own pixels: the circle's centre lands there exactly
     h, w = image.shape[:2]
-    pad = (max(0, -y0), max(0, y0 + side - h), max(0, -x0), max(0, x0 + side - w))
-    if any(pad):
-        image = cv2.copyMakeBorder(image, pad[0], pad[1], pad[2], pad[3], cv2.BORDER_CONSTANT, value=0)
-        x0, y0 = x0 + pad[2], y0 + pad[0]
-    crop = image[y0: y0 + side, x0: x0 + side]
+    margin = 2  # black beyond the frame, so a circle the frame cuts is not padded with replicated edges
+    pad_y0 = max(0, margin - int(np.floor(geometry.cy - half)))
+    pad_y1 = max(0, int(np.ceil(geometry.cy + half)) + margin - h + 1)
+    pad_x0 = max(0, margin - int(np.floor(geometry.cx - half)))
+    pad_x1 = max(0, int(np.ceil(geometry.cx + half)) + margin - w + 1)
+    if pad_y0 or pad_y1 or pad_x0 or pad_x1:
+        image = cv2.copyMakeBorder(image, pad_y0, pad_y1, pad_x0, pad_x1, cv2.BORDER_CONSTANT, value=0)
+    # sub-pixel: a crop off the centre by half a pixel turns a 90-degree yaw into a shift of the scene
+    crop = cv2.getRectSubPix(np.ascontiguousarray(image), (side, side),
+                             (float(geometry.cx + pad_x0), float(geometry.cy + pad_y0)))
     interp = cv2.INTER_AREA if side > out_size else cv2.INTER_LINEAR
     out = cv2.resize(crop, (out_size, out_size), interpolation=interp)
     mask = circle_mask(out_size, round(geometry.r_inner / r, 4))
