@@ -154,6 +154,9 @@ Features = Annotated[Optional[Path], typer.Option(
 
 
 SkipBad = Annotated[bool, typer.Option("--skip-bad", help="Warn about and skip bad rows/images.")]
+Every = Annotated[int, typer.Option(min=1, help="A video or camera: use every N-th frame.")]
+Fps = Annotated[Optional[float], typer.Option(min=0.001, help="A video or camera: use at most F frames a second "
+                                                              "(instead of --every).")]
 
 
 K = Annotated[int, typer.Option("--k", min=1, help="Neighbours that vote.")]

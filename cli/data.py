@@ -38,21 +38,54 @@ from placerec.core.io import dumps
 @app.command("ingest")
 @user_errors
 def ingest_cmd(
-    bag: Annotated[Path, typer.Argument(help="ROS 1 bag file (.bag) or ROS 2 bag folder.")],
-    image_topic: Annotated[str, typer.Option(help="sensor_msgs/Image or CompressedImage topic.")],
-    out: Annotated[Path, typer.Option("--out", help="New folder for frames/ and manifest.csv.")],
-    odom_topic: Annotated[Optional[str], typer.Option(help="nav_msgs/Odometry topic (x_odom, y_odom, "
+    source: Annotated[Path, typer.Argument(help="A ROS 1 bag (.bag) or ROS 2 bag folder; a video file (.mp4, .mkv, "
+                                                ".avi, ...); or a COLMAP sparse model (images.txt/.bin, or its "
+                                                "project with sparse/0) or a kapture folder, for reference poses.")],
+    out: Annotated[Path, typer.Option("--out", help="New folder for manifest.csv (and frames/ of a bag or video).")],
+    image_topic: Annotated[Optional[str], typer.Option(help="A bag's sensor_msgs/Image or CompressedImage "
+                                                            "topic (required for a bag).")] = None,
+    odom_topic: Annotated[Optional[str], typer.Option(help="A bag's nav_msgs/Odometry topic (x_odom, y_odom, "
                                                            "heading_odom per frame).")] = None,
-    every: Annotated[int, typer.Option(min=1, help="Keep every N-th image.")] = 1,
-    sequence: Annotated[Optional[str], typer.Option(help="Sequence name (default: the bag's name).")] = None,
+    every: Annotated[int, typer.Option(min=1, help="A bag or video: keep every N-th frame.")] = 1,
+    fps: Annotated[Optional[float], typer.Option(min=0.001, help="A video: keep at most F frames a second "
+                                                 "(instead of --every).")] = None,
+    sequence: Annotated[Optional[str], typer.Option(help="Sequence name (default: the bag's or video's name).")] = None,
+    images: Annotated[Optional[Path], typer.Option(help="A COLMAP model: the folder its image names are relative "
+                                                        "to (default: images/ of its project).")] = None,
+    up: Annotated[str, typer.Option(help="A COLMAP or kapture model: its up axis (+z, -y, ...), or auto: the "
+                                         "plane through the camera centres.")] = "auto",
     overwrite: Annotated[bool, typer.Option(help="Replace an earlier ingest in --out.")] = False,
     quiet: Quiet = False,
 ) -> None:
-    """Frames and odometry out of a ROS bag, as a manifest that placerec track reads."""
+    """Other formats in, as a manifest: a bag's or a video's frames (with times and odometry) that placerec
+    track reads, or a 6-DoF model's posed images (x, y, heading on the plane the robot drives) that placerec
+    index build takes as references."""
     setup(quiet)
-    from placerec.data.ingest import ingest
+    from placerec.data import ingest as I
+    from placerec.data.poses import colmap_model_dir, is_kapture
+    from placerec.data.video import is_video
 
-    s = ingest(bag, out, image_topic, odom_topic, every=every, sequence=sequence, overwrite=overwrite)
+    given = [n for n, v in (("--image-topic", image_topic), ("--odom-topic", odom_topic)) if v is not None]
+    if is_video(source) or colmap_model_dir(source) is not None or is_kapture(source):
+        if given:
+            raise OptionError(f"{given[0]} is for a ROS bag; {source} is a "
+                              f"{'video' if is_video(source) else 'reconstruction'}: drop it")
+    if is_video(source):
+        s = I.ingest_video(source, out, every=every, fps=fps, sequence=sequence, overwrite=overwrite)
+        typer.echo(f"{out}: {s['frames']} frames over {s['seconds']:.1f} s (manifest.csv)")
+        return
+    if fps is not None:
+        raise OptionError(f"--fps thins a video's frames; {source} is not a video file (use --every for a bag)")
+    if colmap_model_dir(source) is not None or is_kapture(source):
+        s = I.ingest_poses(source, out, images=images, up=up, overwrite=overwrite)
+        m = s["map_frame"]
+        typer.echo(f"{out}: {s['frames']} posed images of the {s['kind']} model (manifest.csv); up: {m['how']['up']}; "
+                   f"heading from {m['heading_from']} (ingest.json)")
+        return
+    if image_topic is None:
+        raise OptionError(f"{source}: a ROS bag needs --image-topic (a video, a COLMAP model or a kapture folder "
+                          "need none)")
+    s = I.ingest(source, out, image_topic, odom_topic, every=every, sequence=sequence, overwrite=overwrite)
     odo = f", odometry from {s['odometry_messages']} messages" if odom_topic else ""
     typer.echo(f"{out}: {s['frames']} frames over {s['seconds']:.1f} s{odo} (manifest.csv)")
 

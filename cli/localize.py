@@ -15,7 +15,9 @@ from placerec.cli.common import (
     Batch,
     Bf16,
     EngineOpt,
+    Every,
     Features,
+    Fps,
     GpusPerWorker,
     K,
     NoCache,
@@ -49,8 +51,10 @@ SEQ_LENGTH = 20
 def query(
     target: Annotated[Path, typer.Argument(help="An index directory, a classify/regress checkpoint, a sensor model or "
                                            "an index of sensor embeddings.")],
-    images: Annotated[list[Path], typer.Argument(help="Query image(s); for a sensor model or index, manifest(s) "
-                                                 "of sensor readings.")],
+    images: Annotated[list[Path], typer.Argument(help="Query image(s) or video file(s), or one camera (a device "
+                                                 "index such as 0, or a stream URL: answered frame by frame "
+                                                 "until Ctrl-C); for a sensor model or index, manifest(s) of "
+                                                 "sensor readings.")],
     k: K = 5,
     threshold: Annotated[Optional[float], typer.Option(
         help="L2 distance above which the answer is 'unknown place'.")] = None,
@@ -60,18 +64,57 @@ def query(
     skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Answer the good images and skip (with a warning) "
                                            "those that cannot be used: unreadable, or another frame size. Sensor "
                                            "manifests: skip bad rows, and count bad readings as missing.")] = False,
-    bf16: Bf16 = False, backend: Backend = "auto", quiet: Quiet = False,
+    bf16: Bf16 = False, backend: Backend = "auto", every: Every = 1, fps: Fps = None,
+    pairs: Annotated[Optional[Path], typer.Option(help="Also write hloc's retrieval pairs to FILE: one 'query "
+                                                       "reference' line per shortlisted reference (--k of them), "
+                                                       "names relative to each side's image root.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an earlier --pairs file.")] = False,
+    quiet: Quiet = False,
 ) -> None:
     """Where was each IMAGE taken? Prints the neighbours and the voted answer (images cropped with
-    --geometry, else the index's or checkpoint's recorded geometry). A sensor model or an index of
-    sensor embeddings takes manifests of sensor readings instead of images: one answer per row."""
+    --geometry, else the index's or checkpoint's recorded geometry). A video's frames are answered as
+    images named VIDEO#t=SECONDS; a camera's as they come. A sensor model or an index of sensor
+    embeddings takes manifests of sensor readings instead of images: one answer per row."""
     setup(quiet or as_json)
-    from placerec.apps.targets import open_localizer
+    from contextlib import ExitStack
 
+    from placerec.apps.targets import open_localizer
+    from placerec.data.video import check_thinning, is_camera, is_source, is_video
+
+    check_thinning(every, fps)
+    cameras = [p for p in images if is_camera(p)]
+    if cameras and len(images) > 1:
+        raise OptionError(f"{cameras[0]}: a camera is answered alone, frame by frame; query it without other inputs")
+    if pairs is not None and any(is_source(p) for p in images):
+        raise OptionError("--pairs names image files for hloc to read: ingest the video first (placerec ingest VIDEO "
+                          "--out DIR) and query its frames")
+    pairs_out = _claim_pairs(pairs, [target, *images], overwrite)
     loc = open_localizer(target, k=k, options=embed_options(0, 32, bf16, True, False, backend), threshold=threshold,
                          search_params=search_params, rotations=rotations, geometry=parse_geometry(geometry),
                          sensors=_use(sensors))
-    results = loc.query(list(images), skip_bad=skip_bad)
+    if cameras:
+        _stream(loc, cameras[0], every, fps, as_json, track=False, rotations=rotations)
+        return
+    with ExitStack() as stack:
+        files: list[str | Path] = []
+        names: dict[str, str] = {}
+        for p in images:
+            if is_video(p):
+                from placerec.apps.stream import video_frames
+
+                manifest, frame_names = stack.enter_context(video_frames(p, every, fps))
+                files += [Path(f) for f in frame_names if Path(f).is_absolute()]
+                names.update(frame_names)
+            else:
+                files.append(p)
+        results = loc.query(files, skip_bad=skip_bad)
+        if pairs_out is not None:
+            from placerec.inference.pairs import write_pairs
+
+            write_pairs(pairs_out, loc, results)
+        for res in results:
+            res.query = names.get(res.query, res.query)
+    _wrote(None, pairs_out)
     if as_json:
         for res in results:
             typer.echo(dumps(res.to_dict()))
@@ -79,6 +122,42 @@ def query(
         _print_readings(loc, results)
     else:
         _print_images(loc, results)
+
+
+def _claim_pairs(pairs: Path | None, inputs: list[Path], overwrite: bool) -> Path | None:
+    """--pairs FILE under the write rule, before anything is embedded."""
+    if pairs is None:
+        return None
+    from placerec.inference.pairs import claim_pairs
+
+    claim_pairs(pairs, inputs, overwrite)
+    return pairs
+
+
+def _stream(loc: Any, source: Path, every: int, fps: float | None, as_json: bool, track: bool,
+            rotations: int | None = None, viewer: Any = None, **trackers: Any) -> None:
+    """Answer a camera's (or, for serve, any source's) frames as they come, one line each, until it
+    ends or Ctrl-C; a line is flushed at once so a pipe sees it."""
+    from placerec.apps.serve import Server
+    from placerec.apps.stream import stream
+
+    srv = Server(loc, track=track, rotations=rotations, viewer=viewer, **trackers)
+    n = 0
+    try:
+        for res in stream(srv, source, every, fps):
+            n += 1
+            if as_json or "error" in res:
+                typer.echo(dumps(res), err="error" in res and not as_json)
+                continue
+            a = res["answer"]
+            status = ("  lost" if a.get("lost") else "  tracking") if track else ""
+            label = "unknown place" if a.get("unknown") else (a.get("label") or "")
+            typer.echo(f"{res['query']}  {label}  x={_f(a.get('x'))} y={_f(a.get('y'))}  "
+                       f"confidence={_f(a.get('confidence'))}{status}  ({res['ms']:.0f} ms)")
+    except KeyboardInterrupt:
+        typer.echo(f"stopped by Ctrl-C after {n} frames", err=True)
+        return
+    typer.echo(f"{source}: {n} frames answered", err=True)
 
 
 def _answer_text(a: Any) -> tuple[str, str]:
@@ -123,10 +202,12 @@ def _use(sensors: str | None) -> tuple[str, ...] | None:
     return None if sensors is None else parse_sensors(sensors)
 
 
-def _wrote(rerun: str | None) -> None:
-    """Say where a --rerun FILE.rrd went (on stderr: stdout may be a JSON stream)."""
+def _wrote(rerun: str | None, pairs: Path | None = None) -> None:
+    """Say where a --rerun FILE.rrd and a --pairs FILE went (on stderr: stdout may be a JSON stream)."""
     if rerun is not None and str(rerun).endswith(".rrd"):
         typer.echo(f"wrote {rerun}", err=True)
+    if pairs is not None:
+        typer.echo(f"wrote {pairs}", err=True)
 
 
 def _f(v: float | None) -> str:
@@ -176,6 +257,9 @@ def evaluate(
     skip_bad: SkipBad = False, backend: Backend = "auto", features: Features = None, geometry: QueryGeometry = None,
     sensors: UseSensors = None, rerun: Rerun = None, quiet: Quiet = False,
     engine: EngineOpt = "local", ray_address: RayAddress = None, gpus_per_worker: GpusPerWorker = 0.0,
+    pairs: Annotated[Optional[Path], typer.Option(help="Also write hloc's retrieval pairs of every query to FILE "
+                                                       "(as query --pairs; query names relative to the query "
+                                                       "manifest's folder).")] = None,
     compare: Annotated[Optional[str], typer.Option(
         help="Compare preprocessing choices on these queries: KEY=V1,V2[;KEY=...] with KEY model, pooling "
              "(avg, gem), descriptor (e.g. mb5+mb6:3x3,global), photometric (e.g. model,imagenet,standardise,clahe), "
@@ -199,7 +283,7 @@ def evaluate(
         from placerec.evaluation.compare import format_compare
 
         flags = given(track=track, out=out is not None, geometry=geometry is not None, rerun=rerun is not None,
-                      features=features is not None, threshold=threshold is not None,
+                      features=features is not None, threshold=threshold is not None, pairs=pairs is not None,
                       rotations=rotations is not None, sensors=sensors is not None,
                       search_params=search_params is not None, latency_samples=latency_samples is not None)
         if target.is_file():
@@ -221,7 +305,7 @@ def evaluate(
 
         flags = given(split=split is not None, features=features is not None, threshold=threshold is not None,
                       positives=positives is not None, latency_samples=latency_samples is not None,
-                      sensors=sensors is not None)
+                      sensors=sensors is not None, pairs=pairs is not None)
         if flags:  # a track report scores the frames' positions; it times and filters nothing of these
             raise OptionError(f"{', '.join(flags)} {'does' if len(flags) == 1 else 'do'} not apply to --track")
         loc = open_localizer(target, k=or_default(k, 10), search_params=search_params,
@@ -245,11 +329,11 @@ def evaluate(
                              positives=positives, k=or_default(k, 5), out_dir=out, overwrite=overwrite,
                              latency_samples=or_default(latency_samples, 20), split=split, threshold=threshold,
                              search_params=search_params, geometry=parse_geometry(geometry), rotations=rotations,
-                             sensors=_use(sensors), rerun=ViewerTarget.parse(rerun))
+                             sensors=_use(sensors), rerun=ViewerTarget.parse(rerun), pairs=pairs)
     typer.echo(format_sensor_report(report) if "cases" in report else format_summary(report))
     if out is not None:
         typer.echo(f"report: {out}")
-    _wrote(rerun)
+    _wrote(rerun, pairs)
 
 
 Method = Annotated[str, typer.Option(help="auto (the filter where the frames have odometry; without, seqslam "
@@ -313,7 +397,9 @@ def _trackers(particles: int, length: int, rate: float, velocity: str = "0.5:2",
 def track_cmd(
     target: Annotated[Path, typer.Argument(help="An index directory of images, or a classify checkpoint.")],
     frames: Annotated[Path, typer.Argument(help="Manifest CSV of frames in order (sequence, timestamp and "
-                                                "odometry columns used where present), or an image folder.")],
+                                                "odometry columns used where present), an image folder, a video "
+                                                "file, or a camera (a device index such as 0, or a stream URL: "
+                                                "tracked live until Ctrl-C).")],
     method: Method = "auto", k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
     rotations: TrackRotations = None, particles: Particles = 1000, length: SeqLength = SEQ_LENGTH,
     velocity: Velocity = "0.5:2", no_odometry: NoOdometry = False, rate: Rate = 10.0,
@@ -321,21 +407,49 @@ def track_cmd(
     tum: Tum = None, rerun: Rerun = None,
     overwrite: Annotated[bool, typer.Option(help="Replace earlier --tum or --rerun files.")] = False,
     geometry: QueryGeometry = None, skip_bad: SkipBad = False, bf16: Bf16 = False, backend: Backend = "auto",
-    quiet: Quiet = False,
+    every: Every = 1, fps: Fps = None, quiet: Quiet = False,
 ) -> None:
     """Localise a robot over FRAMES: per frame the tracked place, x, y, confidence and whether it is lost,
-    beside the single-image answer."""
+    beside the single-image answer. A video's frames are tracked with the container's times (named
+    VIDEO#t=SECONDS); a camera's as they come, by serve --track's causal tracker."""
     setup(quiet or as_json)
+    from contextlib import ExitStack
+
     from placerec.apps.targets import open_localizer
-    from placerec.evaluation.viewer import ViewerTarget
+    from placerec.data.video import check_thinning, is_camera, is_video
+    from placerec.evaluation.viewer import ViewerTarget, open_viewer
     from placerec.tracking.track import TRACK_ROTATIONS, track_frames
 
+    check_thinning(every, fps)
     view = ViewerTarget.parse(rerun)
     loc = open_localizer(target, k=k, options=embed_options(0, 32, bf16, True, False, backend),
                          geometry=parse_geometry(geometry))
-    results, written = track_frames(loc, frames, method, geometry is not None, skip_bad, tum, view, overwrite,
-                                    rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
-                                    **_trackers(particles, length, rate, velocity))
+    trackers = _trackers(particles, length, rate, velocity)
+    if is_camera(frames):
+        if tum is not None:
+            raise OptionError("--tum writes a finished track: record the camera to a video (or placerec ingest it) "
+                              "and track that, or use --rerun FILE.rrd to keep a live run")
+        if view is not None:
+            view.claim([target], overwrite)
+        with open_viewer(view, f"placerec track {frames}") as viewer:
+            _stream(loc, frames, every, fps, as_json, track=True, rotations=rotations, viewer=viewer, method=method,
+                    **trackers)
+        _wrote(rerun)
+        return
+    names: dict[str, str] = {}
+    with ExitStack() as stack:
+        if is_video(frames):
+            from placerec.apps.stream import video_frames
+
+            manifest, names = stack.enter_context(video_frames(frames, every, fps))
+        elif every != 1 or fps is not None:
+            raise OptionError("--every and --fps thin a video's or a camera's frames; thin a manifest's rows "
+                              "before tracking it")
+        results, written = track_frames(loc, manifest if names else frames, method, geometry is not None, skip_bad,
+                                        tum, view, overwrite, rotations=rotations or TRACK_ROTATIONS,
+                                        use_odometry=not no_odometry, **trackers)
+    for r in results:
+        r.query = names.get(r.query, r.query)
     rows = []
     for r in results:
         if as_json:
@@ -376,10 +490,15 @@ def serve_cmd(
         "--engine", help="local, or ray: the index's shards (index build --engine ray) held one per Ray actor, "
                          "their top-k merged, for a map too big for one machine's memory.")] = "local",
     ray_address: RayAddress = None,
+    frames: Annotated[Optional[str], typer.Option(
+        "--frames", help="Answer the frames of a video file or a camera (a device index such as 0, or a stream "
+                         "URL) as they are decoded, instead of requests on standard input.")] = None,
+    every: Every = 1, fps: Fps = None,
 ) -> None:
     """Answer image paths (or JSON requests) from standard input, one JSON line each on standard output,
-    with the model and index loaded once: for a robot that asks many times a second. Notes (which tracker
-    runs) go to standard error."""
+    with the model and index loaded once: for a robot that asks many times a second. With --frames, the
+    frames of a video or camera instead (dt from their times). Notes (which tracker runs) go to standard
+    error."""
     setup(quiet)
     from placerec.apps.serve import Server
     from placerec.apps.targets import open_localizer
@@ -400,12 +519,24 @@ def serve_cmd(
     if method != "auto" and not track:
         raise OptionError(f"--method {method} chooses a tracker: add --track, or drop --method (without --track "
                           "each request is answered alone)")
+    from placerec.data.video import check_thinning, is_source
+
+    check_thinning(every, fps)
+    if frames is not None and not is_source(frames):
+        raise OptionError(f"--frames {frames}: not a video file (.mp4, .mkv, .avi, ...) or a camera (a device index "
+                          "or a stream URL); send image paths on standard input instead")
+    if frames is None and (every != 1 or fps is not None):
+        raise OptionError("--every and --fps thin the frames of --frames VIDEO_OR_CAMERA: add it, or drop them")
     if view is not None:
         view.claim([target], overwrite)
     with session(options.engine), open_viewer(view, f"placerec serve --track {target}") as viewer:
         loc = open_localizer(target, k=k or (10 if track else 5), options=options, geometry=parse_geometry(geometry))
         trackers = _trackers(particles, length, rate, velocity)
-        srv = Server(loc, track=track, rotations=rotations, rate=rate,
-                     filter_cfg=trackers["filter_cfg"], method=method, seq_cfg=trackers["seq_cfg"], viewer=viewer)
-        srv.run(sys.stdin, sys.stdout)
+        if frames is not None:
+            _stream(loc, Path(frames) if not frames.isdigit() and "://" not in frames else frames,  # type: ignore[arg-type]
+                    every, fps, True, track=track, rotations=rotations, viewer=viewer, method=method, **trackers)
+        else:
+            srv = Server(loc, track=track, rotations=rotations, rate=rate,
+                         filter_cfg=trackers["filter_cfg"], method=method, seq_cfg=trackers["seq_cfg"], viewer=viewer)
+            srv.run(sys.stdin, sys.stdout)
     _wrote(rerun)

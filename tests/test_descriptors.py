@@ -146,9 +146,9 @@ def test_yaw_views_go_to_the_network_in_bounded_calls_in_view_order():
     batch = torch.rand(5, 3, 32, 32)
     want = np.concatenate([v.mean((2, 3)).numpy() for v in rotated_views(batch, 4, geo)], axis=1)  # [B, 4 * 3]
     for max_images, calls in ((5, [5, 5, 5, 5]), (10, [10, 10]), (32, [20])):
-        sizes = []
+        sizes: list[int] = []
 
-        def run(x):
+        def run(x, sizes=sizes):
             sizes.append(len(x))
             return x.mean((2, 3)).numpy()
 
@@ -156,7 +156,7 @@ def test_yaw_views_go_to_the_network_in_bounded_calls_in_view_order():
         assert sizes == calls and out.shape == (5, 12)
         assert np.allclose(out, want)
         assert np.allclose(out[:, :3], batch.mean((2, 3)).numpy())  # view 0 is the image as it is
-    sizes = []
+    sizes.clear()
     one = embed_views(run, batch[3:4], 8, geo)  # a single query: its 8 views in one pass
     assert sizes == [8] and np.allclose(one[:, :3], batch[3:4].mean((2, 3)).numpy())
 

@@ -83,7 +83,8 @@ def test_resnet18_has_torchvision_parameter_names_and_loads_a_weights_file_stric
 def test_unknown_model_lists_known_ones():
     with pytest.raises(PlacerecError, match="known models: efficientnet_lite0, resnet18"):
         load_model("vgg16")
-    with pytest.raises(PlacerecError, match=r"no bundled ImageNet weights .*index build --weights FILE, train --init FILE"):
+    with pytest.raises(PlacerecError,
+                       match=r"no bundled ImageNet weights .*index build --weights FILE, train --init FILE"):
         create_backbone("resnet18", "imagenet")
 
 

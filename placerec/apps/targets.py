@@ -38,6 +38,9 @@ def _index_only(p: Path, kw: dict[str, Any]) -> None:
     """A checkpoint answers on its own: the options of an index's search do not apply to it."""
     if kw.get("threshold") is not None or kw.get("search_params"):
         raise OptionError(f"{p}: --threshold and --search-params apply to an index, not to a checkpoint")
+    if kw.get("pairs") is not None:
+        raise OptionError(f"{p}: --pairs pairs queries with reference images, which a checkpoint has not; evaluate "
+                          "an index")
 
 
 def _known(kw: dict[str, Any], names: tuple[str, ...], what: str) -> None:
@@ -137,14 +140,14 @@ def evaluate_target(target: str | Path, queries: str | Path, options: EmbedOptio
 
 def _evaluate_target(p: Path, queries: str | Path, options: EmbedOptions, kw: dict[str, Any]) -> dict[str, Any]:
     common_names = ("positives", "k", "out_dir", "overwrite", "latency_samples", "split")
-    _known(kw, (*common_names, "threshold", "search_params", "geometry", "rotations", "sensors", "rerun"),
+    _known(kw, (*common_names, "threshold", "search_params", "geometry", "rotations", "sensors", "rerun", "pairs"),
            "evaluate_target")
     common = {n: kw[n] for n in common_names if n in kw}
     if is_sensor_target(p):
         from placerec.sensors.query import evaluate_sensors
 
         _refuse({**kw, "features": options.features, "bf16": options.bf16}, ("features", "geometry", "rotations",
-                "bf16", "rerun"), f"{p} answers sensor readings")
+                "bf16", "rerun", "pairs"), f"{p} answers sensor readings")
         return evaluate_sensors(p, queries, use=kw.get("sensors"), skip_bad=options.skip_bad,
                                 threshold=kw.get("threshold"), search_params=kw.get("search_params"), **common)
     if kw.get("sensors") is not None:
@@ -162,4 +165,4 @@ def _evaluate_target(p: Path, queries: str | Path, options: EmbedOptions, kw: di
 
     return evaluate_index(p, queries, options=options, threshold=kw.get("threshold"),
                           search_params=kw.get("search_params"), geometry=kw.get("geometry"),
-                          rotations=kw.get("rotations"), rerun=kw.get("rerun"), **common)
+                          rotations=kw.get("rotations"), rerun=kw.get("rerun"), pairs=kw.get("pairs"), **common)

@@ -143,8 +143,10 @@ def _foreign(out: Path) -> list[str]:
 
 
 def _is_ingest(path: Path) -> str | None:
-    """None when ``path/ingest.json`` is the summary an ingest wrote (its bag, topic and frame count)."""
-    return None if {"bag", "image_topic", "frames"} <= set(json_object(path / "ingest.json") or {}) else \
+    """None when ``path/ingest.json`` is the summary an ingest wrote (a bag's: its bag, topic and frame
+    count; a video's or a model's: its source and kind)."""
+    keys = set(json_object(path / "ingest.json") or {})
+    return None if {"bag", "image_topic", "frames"} <= keys or {"source", "kind", "frames"} <= keys else \
         "no placerec ingest.json"
 
 
@@ -218,4 +220,77 @@ def ingest(bag: str | Path, out: str | Path, image_topic: str, odom_topic: str |
             write_json(tmp / "ingest.json", summary)
     finally:
         reader.close()
+    return summary
+
+
+JPEG_QUALITY = 95  # a video's frames as files: the video is lossy already; a stream's frames are written alike
+
+
+def ingest_video(video: str | Path, out: str | Path, every: int = 1, fps: float | None = None,
+                 sequence: str | None = None, overwrite: bool = False) -> dict[str, Any]:
+    """Write the frames of a video file (every ``every``-th, or at most ``fps`` a second) as
+    ``out/frames/NNNNNN.jpg`` (JPEG quality 95: the video is lossy already) and a manifest with
+    ``path``, ``timestamp`` (the container's seconds), ``sequence`` and ``frame`` (its index in the video)."""
+    from placerec.data.video import check_thinning, frame_count, frames
+
+    video, out = Path(video), Path(out)
+    check_thinning(every, fps)
+    check_ingest_out(out, overwrite, video)
+    seq = sequence or video.stem
+    rows: list[dict[str, object]] = []
+    total = frame_count(video)
+    kept = -(-total // every) if total is not None and fps is None else None  # what the bar counts to
+    with atomic_dir(out) as tmp:
+        (tmp / "frames").mkdir()
+        for f in progress.track(frames(video, every, fps), total=kept, desc="ingesting frames"):
+            name = f"frames/{len(rows):06d}.jpg"
+            if not cv2.imwrite(str(tmp / name), f.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+                raise PlacerecError(f"{out}: could not write {name} (disk full?)")
+            rows.append({"path": name, "timestamp": f.time, "sequence": seq, "frame": f.index})
+        write_manifest(tmp / "manifest.csv", rows, ["path", "timestamp", "sequence", "frame"])
+        summary = {"source": str(video.resolve()), "kind": "video", "frames": len(rows), "every": every, "fps": fps,
+                   "sequence": seq, "seconds": float(rows[-1]["timestamp"]) - float(rows[0]["timestamp"])}  # type: ignore[arg-type]
+        write_json(tmp / "ingest.json", summary)
+    return summary
+
+
+def ingest_poses(model: str | Path, out: str | Path, images: str | Path | None = None, up: str = "auto",
+                 overwrite: bool = False) -> dict[str, Any]:
+    """A manifest of a COLMAP sparse model's or a kapture folder's posed images (x, y, heading in the
+    plane the robot drives on: :mod:`placerec.data.poses`), the images left where they are (paths
+    relative to ``out``); ``ingest.json`` states the map frame's axes."""
+    from placerec.data import poses as P
+
+    model, out = Path(model), Path(out)
+    check_ingest_out(out, overwrite, model)
+    colmap = P.colmap_model_dir(model)
+    if colmap is not None:
+        kind, found = "colmap", P.read_colmap(colmap)
+        root = P.colmap_images_root(colmap, found, Path(images) if images is not None else None)
+    elif P.is_kapture(model):
+        kind, found = "kapture", P.read_kapture(model)
+        root = Path(images) if images is not None else model / "sensors" / "records_data"
+    else:
+        raise PlacerecError(f"{model}: neither a COLMAP model (images.txt or images.bin, or sparse/0 under it) nor a "
+                            "kapture folder (sensors/records_camera.txt)")
+    if not found:
+        raise PlacerecError(f"{model}: the {kind} model has no posed images")
+    missing = [p.name for p in found if not (root / p.name).is_file()]
+    if missing:
+        raise PlacerecError(f"{root / missing[0]}: no such image ({len(missing)} of the model's {len(found)} are "
+                            "missing); pass --images DIR, the folder its image names are relative to")
+    frame, how = P.plane_frame(found, up)
+    rows, heading_from = P.pose_rows(found, frame, root, out.resolve().parent / out.name)
+    cols = ["path", "x", "y", "heading", "z"] + (["kapture_timestamp"] if kind == "kapture" else [])
+    for r in rows:
+        if "timestamp" in r:
+            r["kapture_timestamp"] = r.pop("timestamp")
+    with atomic_dir(out) as tmp:
+        write_manifest(tmp / "manifest.csv", rows, cols)
+        axes = {name: [round(float(v), 6) for v in frame[i]] for i, name in enumerate(("x", "y", "up"))}
+        summary = {"source": str(model.resolve()), "kind": kind, "frames": len(rows), "images": str(root.resolve()),
+                   "map_frame": {**axes, "units": "the model's",
+                                 "how": how, "heading_from": heading_from,
+                                 "heading": "degrees, 0 facing +y, counter-clockwise seen from above"}}
+        write_json(tmp / "ingest.json", summary)
     return summary

@@ -145,10 +145,12 @@ def evaluate_index(
     rotations: int | None = None,
     overwrite: bool = False,
     rerun: ViewerTarget | None = None,
+    pairs: str | Path | None = None,
 ) -> dict[str, Any]:
     """Evaluate an index on a labelled query manifest; write a report folder when ``out_dir`` is set
     (a new folder, or an earlier report with ``overwrite``: :func:`claim_report`); with ``rerun``
-    record every query for the Rerun viewer (:func:`placerec.evaluation.viewer.record_queries`).
+    record every query for the Rerun viewer (:func:`placerec.evaluation.viewer.record_queries`); with
+    ``pairs`` write hloc's retrieval pairs of every query (:mod:`placerec.inference.pairs`).
     ``rotations``: yaw rotations each query is matched at (default: the index's, meta.json).
     ``positives``: default a benchmark folder's own ground truth, else ``cell``; given, it is used as it is.
 
@@ -163,6 +165,10 @@ def evaluate_index(
     claim_report(out_dir, [index_dir, query_manifest, *sample_folders(query_manifest)], overwrite)
     if rerun is not None:
         rerun.claim([index_dir, query_manifest, out_dir], overwrite)
+    if pairs is not None:
+        from placerec.inference.pairs import claim_pairs
+
+        claim_pairs(pairs, [index_dir, query_manifest, out_dir], overwrite)
     loc = IndexLocalizer(index_dir, k=k, weighting=weighting, threshold=threshold, options=options,
                          search_params=search_params, geometry=geometry, rotations=rotations)
     if options.features is not None and loc.rotations > 1:
@@ -193,7 +199,8 @@ def evaluate_index(
               "model": loc.index.meta["model"]["spec"],
               "backend": "torch-bf16" if loc.options.bf16 else loc.options.backend}
     return evaluate(loc, manifest, positives, config, out_dir, latency_samples, worst, str(index_dir), listed,
-                    inputs=[index_dir, query_manifest], overwrite=overwrite, skip_bad=options.skip_bad, rerun=rerun)
+                    inputs=[index_dir, query_manifest], overwrite=overwrite, skip_bad=options.skip_bad, rerun=rerun,
+                    pairs=pairs)
 
 
 def evaluate_checkpoint(
@@ -233,7 +240,8 @@ def evaluate_checkpoint(
 def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[str, Any],
              out_dir: str | Path | None = None, latency_samples: int = 20, worst: int = 6,
              source: str = "", listed: list[np.ndarray] | None = None, inputs: Sequence[str | Path] = (),
-             overwrite: bool = False, skip_bad: bool = False, rerun: ViewerTarget | None = None) -> dict[str, Any]:
+             overwrite: bool = False, skip_bad: bool = False, rerun: ViewerTarget | None = None,
+             pairs: str | Path | None = None) -> dict[str, Any]:
     """Evaluate any :class:`~placerec.inference.localizer.Localizer` on a labelled manifest: recall@k of its
     ranked candidates, accuracy and metric error of its answers (:func:`score`), latency at batch 1; the
     report folder (:func:`placerec.evaluation.report.write_report`) when ``out_dir`` is set. ``listed``:
@@ -241,6 +249,11 @@ def evaluate(loc: Localizer, manifest: Manifest, positives: str, config: dict[st
     then ``"listed"``). ``rerun``: record every query for the Rerun viewer (claimed by the caller)."""
     check_counts(latency_samples)
     scored = score(loc, manifest, positives, config, source, listed, skip_bad)
+    if pairs is not None:  # claimed by the caller
+        from placerec.inference.pairs import write_pairs
+
+        src = Path(scored.manifest.source)
+        write_pairs(pairs, loc, scored.results, query_root=src if src.is_dir() else src.parent)
     with open_viewer(rerun, f"placerec evaluate {source}") as viewer:
         if viewer is not None:
             record_queries(viewer, loc, scored.manifest, scored.results, int(config.get("k", 5)),

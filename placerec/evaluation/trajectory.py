@@ -20,6 +20,7 @@ continuous) and the errors of all segments pooled (:func:`pooled`).
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -217,7 +218,11 @@ def _write(path: str | Path, tr: Trajectory, what: str = "") -> Path:
     with atomic_path(path) as tmp:
         with tmp.open("w", encoding="utf-8") as f:
             f.write(f"{TUM_TAG}: {what or tr.name} (x forward; heading + 90 deg = yaw)\n")
-            file_interface.write_tum_trajectory_file(f, to_evo(tr))
+            if len(tr.t):  # evo refuses an empty trajectory: the file is then its comment line alone
+                file_interface.write_tum_trajectory_file(f, to_evo(tr))
+            else:
+                logging.getLogger(__name__).warning("%s: no pose to write (%s: every frame lost); the file holds "
+                                                    "its comment line only", path, what or tr.name)
     return Path(path)
 
 
