@@ -17,6 +17,7 @@ from placerec.cli.common import (
     EngineOpt,
     Every,
     Features,
+    Foxglove,
     Fps,
     GpusPerWorker,
     K,
@@ -202,12 +203,13 @@ def _use(sensors: str | None) -> tuple[str, ...] | None:
     return None if sensors is None else parse_sensors(sensors)
 
 
-def _wrote(rerun: str | None, pairs: Path | None = None) -> None:
-    """Say where a --rerun FILE.rrd and a --pairs FILE went (on stderr: stdout may be a JSON stream)."""
+def _wrote(rerun: str | None, also: Path | None = None) -> None:
+    """Say where a --rerun FILE.rrd and another file (--pairs, --foxglove) went (on stderr: stdout may be a
+    JSON stream)."""
     if rerun is not None and str(rerun).endswith(".rrd"):
         typer.echo(f"wrote {rerun}", err=True)
-    if pairs is not None:
-        typer.echo(f"wrote {pairs}", err=True)
+    if also is not None:
+        typer.echo(f"wrote {also}", err=True)
 
 
 def _f(v: float | None) -> str:
@@ -405,9 +407,9 @@ def track_cmd(
     velocity: Velocity = "0.5:2", no_odometry: NoOdometry = False, rate: Rate = 10.0,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per frame.")] = False,
     tum: Tum = None, rerun: Rerun = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace earlier --tum or --rerun files.")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Replace earlier --tum, --rerun or --foxglove files.")] = False,
     geometry: QueryGeometry = None, skip_bad: SkipBad = False, bf16: Bf16 = False, backend: Backend = "auto",
-    every: Every = 1, fps: Fps = None, quiet: Quiet = False,
+    every: Every = 1, fps: Fps = None, foxglove: Foxglove = None, quiet: Quiet = False,
 ) -> None:
     """Localise a robot over FRAMES: per frame the tracked place, x, y, confidence and whether it is lost,
     beside the single-image answer. A video's frames are tracked with the container's times (named
@@ -417,11 +419,12 @@ def track_cmd(
 
     from placerec.apps.targets import open_localizer
     from placerec.data.video import check_thinning, is_camera, is_video
+    from placerec.evaluation.foxglove import FoxgloveTarget
     from placerec.evaluation.viewer import ViewerTarget, open_viewer
     from placerec.tracking.track import TRACK_ROTATIONS, track_frames
 
     check_thinning(every, fps)
-    view = ViewerTarget.parse(rerun)
+    view, fox = ViewerTarget.parse(rerun), FoxgloveTarget.parse(foxglove)
     loc = open_localizer(target, k=k, options=embed_options(0, 32, bf16, True, False, backend),
                          geometry=parse_geometry(geometry))
     trackers = _trackers(particles, length, rate, velocity)
@@ -429,12 +432,13 @@ def track_cmd(
         if tum is not None:
             raise OptionError("--tum writes a finished track: record the camera to a video (or placerec ingest it) "
                               "and track that, or use --rerun FILE.rrd to keep a live run")
-        if view is not None:
-            view.claim([target], overwrite)
-        with open_viewer(view, f"placerec track {frames}") as viewer:
+        for v in (view, fox):
+            if v is not None:
+                v.claim([target], overwrite)
+        with open_viewer(view, f"placerec track {frames}", fox) as viewer:
             _stream(loc, frames, every, fps, as_json, track=True, rotations=rotations, viewer=viewer, method=method,
                     **trackers)
-        _wrote(rerun)
+        _wrote(rerun, fox.file if fox is not None else None)
         return
     names: dict[str, str] = {}
     with ExitStack() as stack:
@@ -446,7 +450,7 @@ def track_cmd(
             raise OptionError("--every and --fps thin a video's or a camera's frames; thin a manifest's rows "
                               "before tracking it")
         results, written = track_frames(loc, manifest if names else frames, method, geometry is not None, skip_bad,
-                                        tum, view, overwrite, rotations=rotations or TRACK_ROTATIONS,
+                                        tum, view, overwrite, fox, rotations=rotations or TRACK_ROTATIONS,
                                         use_odometry=not no_odometry, **trackers)
     for r in results:
         r.query = names.get(r.query, r.query)
@@ -484,7 +488,7 @@ def serve_cmd(
         "--rerun", help="With --track: record every tracked frame for the Rerun viewer (the [viz] extra): FILE.rrd "
                         "(written when standard input ends), spawn, or a running viewer's "
                         "rerun+http://HOST:PORT/proxy to watch the robot live.")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace an earlier --rerun file.")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Replace an earlier --rerun or --foxglove file.")] = False,
     quiet: Quiet = False,
     engine: Annotated[str, typer.Option(
         "--engine", help="local, or ray: the index's shards (index build --engine ray) held one per Ray actor, "
@@ -493,7 +497,7 @@ def serve_cmd(
     frames: Annotated[Optional[str], typer.Option(
         "--frames", help="Answer the frames of a video file or a camera (a device index such as 0, or a stream "
                          "URL) as they are decoded, instead of requests on standard input.")] = None,
-    every: Every = 1, fps: Fps = None,
+    every: Every = 1, fps: Fps = None, foxglove: Foxglove = None,
 ) -> None:
     """Answer image paths (or JSON requests) from standard input, one JSON line each on standard output,
     with the model and index loaded once: for a robot that asks many times a second. With --frames, the
@@ -512,10 +516,12 @@ def serve_cmd(
         if not recorded_shards(target):
             raise OptionError(f"{target}: has no shards to serve on Ray (built in one process, or not an index "
                               "directory); rebuild it with placerec index build --engine ray, or drop --engine")
-    view = ViewerTarget.parse(rerun)
-    if view is not None and not track:
-        raise OptionError("--rerun records a tracked robot: add --track (placerec evaluate --rerun records single "
-                          "images)")
+    from placerec.evaluation.foxglove import FoxgloveTarget
+
+    view, fox = ViewerTarget.parse(rerun), FoxgloveTarget.parse(foxglove)
+    if (view is not None or fox is not None) and not track:
+        raise OptionError(f"{'--rerun' if view is not None else '--foxglove'} records a tracked robot: add --track "
+                          "(placerec evaluate --rerun records single images)")
     if method != "auto" and not track:
         raise OptionError(f"--method {method} chooses a tracker: add --track, or drop --method (without --track "
                           "each request is answered alone)")
@@ -527,9 +533,10 @@ def serve_cmd(
                           "or a stream URL); send image paths on standard input instead")
     if frames is None and (every != 1 or fps is not None):
         raise OptionError("--every and --fps thin the frames of --frames VIDEO_OR_CAMERA: add it, or drop them")
-    if view is not None:
-        view.claim([target], overwrite)
-    with session(options.engine), open_viewer(view, f"placerec serve --track {target}") as viewer:
+    for v in (view, fox):
+        if v is not None:
+            v.claim([target], overwrite)
+    with session(options.engine), open_viewer(view, f"placerec serve --track {target}", fox) as viewer:
         loc = open_localizer(target, k=k or (10 if track else 5), options=options, geometry=parse_geometry(geometry))
         trackers = _trackers(particles, length, rate, velocity)
         if frames is not None:
@@ -539,4 +546,4 @@ def serve_cmd(
             srv = Server(loc, track=track, rotations=rotations, rate=rate,
                          filter_cfg=trackers["filter_cfg"], method=method, seq_cfg=trackers["seq_cfg"], viewer=viewer)
             srv.run(sys.stdin, sys.stdout)
-    _wrote(rerun)
+    _wrote(rerun, fox.file if fox is not None else None)

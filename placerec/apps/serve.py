@@ -140,7 +140,7 @@ class Server:
         record_frame(v, path, reference_files(self.loc), cands.ids[0, :k], cands.scores[0, :k], cands.xy[0, :k])
         if isinstance(self.filter, ParticleFilter):
             v.particles(self.filter.p, self.filter.w)
-        v.fix(fix.x, fix.y, fix.confidence, fix.lost)
+        v.fix(fix.x, fix.y, fix.confidence, fix.lost, heading=fix.heading)
         self.frames += 1
 
     def handle(self, line: str) -> dict[str, Any] | None:

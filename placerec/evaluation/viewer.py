@@ -172,8 +172,9 @@ class Viewer:
                 self.rec.log("query/error_m", rr.Scalars(float(np.hypot(x - truth[0], y - truth[1]))))
 
     def fix(self, x: float | None, y: float | None, confidence: float | None, lost: bool,
-            truth: tuple[float, float] | None = None, sequence: str = "") -> None:
-        """The tracker's (or the single image's) answer, the truth and the error, and the paths so far."""
+            truth: tuple[float, float] | None = None, sequence: str = "", heading: float | None = None) -> None:
+        """The tracker's (or the single image's) answer, the truth and the error, and the paths so far
+        (``heading``: Foxglove's pose carries it; here the point alone)."""
         rr = self.rr
         if confidence is not None:
             self.rec.log("tracker/confidence", rr.Scalars(float(confidence)))
@@ -272,12 +273,37 @@ def _check_stream(target: ViewerTarget) -> None:
                             "one there with rerun, or write a FILE.rrd") from None
 
 
+class Tee:
+    """Each call made on every one of several viewers (``--rerun`` and ``--foxglove`` together)."""
+
+    def __init__(self, viewers: list[Any]) -> None:
+        self.viewers = viewers
+
+    def __getattr__(self, name: str) -> Any:
+        calls = [getattr(v, name) for v in self.viewers]
+
+        def each(*args: Any, **kw: Any) -> None:
+            for c in calls:
+                c(*args, **kw)
+
+        return each
+
+
 @contextlib.contextmanager
-def open_viewer(target: ViewerTarget | None, name: str) -> Iterator[Viewer | None]:
-    """A recording named ``name`` going to ``target`` (None: no recording). A file is written beside
+def open_viewer(target: ViewerTarget | None, name: str, foxglove: Any = None) -> Iterator[Viewer | None]:
+    """A recording named ``name`` going to ``target`` (None: no recording), and to ``foxglove`` (a
+    :class:`~placerec.evaluation.foxglove.FoxgloveTarget`) too where given. A file is written beside
     its name and renamed into place when the block ends without an error (never half a recording); a
     stream to a viewer is checked first (:func:`_check_stream`) and given at most
     :data:`STREAM_TIMEOUT_S` to drain at the end."""
+    if foxglove is not None:
+        from typing import cast
+
+        from placerec.evaluation.foxglove import open_foxglove
+
+        with open_foxglove(foxglove, name) as fox, open_viewer(target, name) as rec:
+            yield cast(Viewer, fox if rec is None else Tee([rec, fox]))
+        return
     if target is None:
         yield None
         return

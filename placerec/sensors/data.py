@@ -219,7 +219,8 @@ def _lidar(manifest: Manifest, encoder: str, shape: tuple[int, int] | None, skip
     if bad:
         log.warning("--skip-bad: %d LiDAR sweep(s) count as missing, e.g. %s", len(bad), bad[0])
     if out is None and (shape is not None or encoder == "points"):  # rows of a model's (a query, one timed row):
-        out = np.zeros((n, points, 4) if encoder == "points" else (n, 2, *(shape or ())), np.float32)  # their LiDAR missing
+        dims = (n, points, 4) if encoder == "points" else (n, 2, *(shape or ()))
+        out = np.zeros(dims, np.float32)  # their LiDAR missing
     if out is None:
         raise PlacerecError(f"{manifest.source}: no row has a {'readable ' if bad else ''}LiDAR file")
     return out, present

@@ -317,20 +317,21 @@ def _track_one(loc: ImageLocalizer, places: Places, route: tuple[np.ndarray, np.
 
 def track_frames(loc: Localizer, frames: str | Path, method: str = "auto", geometry_given: bool = False,
                  skip_bad: bool = False, tum: str | Path | None = None, rerun: ViewerTarget | None = None,
-                 overwrite: bool = False, **kw: Any) -> tuple[list[FrameResult], list[Path]]:
+                 overwrite: bool = False, foxglove: Any = None, **kw: Any) -> tuple[list[FrameResult], list[Path]]:
     """``placerec track`` (and the API's ``track``): open ``frames`` (:func:`open_frames`), check the
-    ``tum`` files and the ``rerun`` recording under the write rule before anything is tracked, track
-    (:func:`track`, ``kw`` its options), write them; returns the results and the files written."""
+    ``tum`` files and the ``rerun`` and ``foxglove`` recordings under the write rule before anything is
+    tracked, track (:func:`track`, ``kw`` its options), write them; returns the results and the files written."""
     loc = image_localizer(loc)
     manifest = open_frames(loc, frames, geometry_given, skip_bad)
     inputs = [frames, loc.source]
     files = claim_tum(tum, manifest, inputs, overwrite) if tum is not None else {}
-    if rerun is not None:
-        rerun.claim([*inputs, *manifest.files], overwrite)
-    with open_viewer(rerun, f"placerec track {frames}") as viewer:
+    for view in (rerun, foxglove):
+        if view is not None:
+            view.claim([*inputs, *manifest.files], overwrite)
+    with open_viewer(rerun, f"placerec track {frames}", foxglove) as viewer:
         results = track(loc, manifest, method, viewer=viewer, **kw)
     written = write_tum(files, results, manifest, kw.get("rate", 10.0)) if files else []
-    return results, [*written, *([rerun.file] if rerun is not None and rerun.file is not None else [])]
+    return results, [*written, *[v.file for v in (rerun, foxglove) if v is not None and v.file is not None]]
 
 
 # --------------------------------------------------------------------------- evaluation of sequences

@@ -25,4 +25,4 @@ def record_track(viewer: Viewer, loc: ImageLocalizer, manifest: Manifest, result
         record_frame(viewer, manifest.files[i], refs, cands.ids[i, :k], cands.scores[i, :k], cands.xy[i, :k])
         f = r.fix
         viewer.fix(f.x, f.y, f.confidence, f.lost, None if truth is None else (float(truth[i, 0]), float(truth[i, 1])),
-                   r.sequence)
+                   r.sequence, heading=f.heading)
