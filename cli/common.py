@@ -158,8 +158,8 @@ Foxglove = Annotated[Optional[str], typer.Option(
     "--foxglove", help="Also send the run to Foxglove (the [foxglove] extra): FILE.mcap (Foxglove opens it), or "
                        "ws://HOST:PORT to serve it live (connect Foxglove there; ws://127.0.0.1:8765 is its default).")]
 Every = Annotated[int, typer.Option(min=1, help="A video or camera: use every N-th frame.")]
-Fps = Annotated[Optional[float], typer.Option(min=0.001, help="A video or camera: use at most F frames a second "
-                                                              "(instead of --every).")]
+Fps = Annotated[Optional[float], typer.Option(min=0.001, help="A video or camera: use F frames a second of its "
+                                                              "clock (instead of --every).")]
 
 
 K = Annotated[int, typer.Option("--k", min=1, help="Neighbours that vote.")]

@@ -47,11 +47,12 @@ def ingest_cmd(
     odom_topic: Annotated[Optional[str], typer.Option(help="A bag's nav_msgs/Odometry topic (x_odom, y_odom, "
                                                            "heading_odom per frame).")] = None,
     every: Annotated[int, typer.Option(min=1, help="A bag or video: keep every N-th frame.")] = 1,
-    fps: Annotated[Optional[float], typer.Option(min=0.001, help="A video: keep at most F frames a second "
+    fps: Annotated[Optional[float], typer.Option(min=0.001, help="A video: keep F frames a second of its clock "
                                                  "(instead of --every).")] = None,
     sequence: Annotated[Optional[str], typer.Option(help="Sequence name (default: the bag's or video's name).")] = None,
-    images: Annotated[Optional[Path], typer.Option(help="A COLMAP model: the folder its image names are relative "
-                                                        "to (default: images/ of its project).")] = None,
+    images: Annotated[Optional[Path], typer.Option(help="A COLMAP model or kapture folder: the folder its image "
+                                                        "names are relative to (default: the project's images/; "
+                                                        "kapture's sensors/records_data/).")] = None,
     up: Annotated[str, typer.Option(help="A COLMAP or kapture model: its up axis (+z, -y, ...), or auto: the "
                                          "plane through the camera centres.")] = "auto",
     overwrite: Annotated[bool, typer.Option(help="Replace an earlier ingest in --out.")] = False,

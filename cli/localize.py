@@ -52,7 +52,7 @@ SEQ_LENGTH = 20
 def query(
     target: Annotated[Path, typer.Argument(help="An index directory, a classify/regress checkpoint, a sensor model or "
                                            "an index of sensor embeddings.")],
-    images: Annotated[list[Path], typer.Argument(help="Query image(s) or video file(s), or one camera (a device "
+    images: Annotated[list[str], typer.Argument(help="Query image(s) or video file(s), or one camera (a device "
                                                  "index such as 0, or a stream URL: answered frame by frame "
                                                  "until Ctrl-C); for a sensor model or index, manifest(s) of "
                                                  "sensor readings.")],
@@ -83,13 +83,14 @@ def query(
     from placerec.data.video import check_thinning, is_camera, is_source, is_video
 
     check_thinning(every, fps)
-    cameras = [p for p in images if is_camera(p)]
+    cameras = [p for p in images if is_camera(p)]  # a URL kept as typed: a Path would fold its '//'
+    paths = [Path(p) for p in images if not is_camera(p)]
     if cameras and len(images) > 1:
         raise OptionError(f"{cameras[0]}: a camera is answered alone, frame by frame; query it without other inputs")
     if pairs is not None and any(is_source(p) for p in images):
         raise OptionError("--pairs names image files for hloc to read: ingest the video first (placerec ingest VIDEO "
                           "--out DIR) and query its frames")
-    pairs_out = _claim_pairs(pairs, [target, *images], overwrite)
+    pairs_out = _claim_pairs(pairs, [target, *paths], overwrite)
     loc = open_localizer(target, k=k, options=embed_options(0, 32, bf16, True, False, backend), threshold=threshold,
                          search_params=search_params, rotations=rotations, geometry=parse_geometry(geometry),
                          sensors=_use(sensors))
@@ -99,11 +100,11 @@ def query(
     with ExitStack() as stack:
         files: list[str | Path] = []
         names: dict[str, str] = {}
-        for p in images:
+        for p in paths:
             if is_video(p):
                 from placerec.apps.stream import video_frames
 
-                manifest, frame_names = stack.enter_context(video_frames(p, every, fps))
+                manifest, frame_names, _ = stack.enter_context(video_frames(p, every, fps))
                 files += [Path(f) for f in frame_names if Path(f).is_absolute()]
                 names.update(frame_names)
             else:
@@ -125,6 +126,24 @@ def query(
         _print_images(loc, results)
 
 
+DEFAULT_VELOCITY = "0.5:2"
+
+
+def _thinned_velocity(velocity: str, thinning: float) -> str:
+    """Sequence matching's --velocity for frames thinned by ``thinning`` (decoded / kept): the default
+    range scaled with it, since each kept frame is that many source frames along the route (logged); a
+    range the user gave is theirs."""
+    if velocity != DEFAULT_VELOCITY or thinning < 1.05:
+        return velocity
+    lo, hi = (float(v) * thinning for v in DEFAULT_VELOCITY.split(":"))
+    scaled = f"{lo:.3g}:{hi:.3g}"
+    import logging
+
+    logging.getLogger("placerec").info("frames thinned %.3gx: sequence matching expects %s reference frames per "
+                                       "frame (--velocity to choose)", thinning, scaled)
+    return scaled
+
+
 def _claim_pairs(pairs: Path | None, inputs: list[Path], overwrite: bool) -> Path | None:
     """--pairs FILE under the write rule, before anything is embedded."""
     if pairs is None:
@@ -135,7 +154,7 @@ def _claim_pairs(pairs: Path | None, inputs: list[Path], overwrite: bool) -> Pat
     return pairs
 
 
-def _stream(loc: Any, source: Path, every: int, fps: float | None, as_json: bool, track: bool,
+def _stream(loc: Any, source: str | Path, every: int, fps: float | None, as_json: bool, track: bool,
             rotations: int | None = None, viewer: Any = None, **trackers: Any) -> None:
     """Answer a camera's (or, for serve, any source's) frames as they come, one line each, until it
     ends or Ctrl-C; a line is flushed at once so a pipe sees it."""
@@ -234,8 +253,8 @@ def evaluate(
                                                    "folder: VPR-Bench (positives: its ground_truth_new.npy) or "
                                                    "VPR-methods (positives: radius:25).")],
     positives: Annotated[Optional[str], typer.Option(help="cell, section, grid:SIZE or radius:R (metres) (default: "
-                                                   "a benchmark folder's own ground truth; a checkpoint's or sensor "
-                                                   "model's label; else cell).")] = None,
+                                                   "a benchmark folder's own ground truth; else the label the index, "
+                                                   "checkpoint or sensor model votes on).")] = None,
     k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5; 10 with --track).")
                  ] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="Report folder (JSON, CSV, PNG plots): a new folder, "
@@ -398,13 +417,13 @@ def _trackers(particles: int, length: int, rate: float, velocity: str = "0.5:2",
 @user_errors
 def track_cmd(
     target: Annotated[Path, typer.Argument(help="An index directory of images, or a classify checkpoint.")],
-    frames: Annotated[Path, typer.Argument(help="Manifest CSV of frames in order (sequence, timestamp and "
+    frames: Annotated[str, typer.Argument(help="Manifest CSV of frames in order (sequence, timestamp and "
                                                 "odometry columns used where present), an image folder, a video "
                                                 "file, or a camera (a device index such as 0, or a stream URL: "
                                                 "tracked live until Ctrl-C).")],
     method: Method = "auto", k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
     rotations: TrackRotations = None, particles: Particles = 1000, length: SeqLength = SEQ_LENGTH,
-    velocity: Velocity = "0.5:2", no_odometry: NoOdometry = False, rate: Rate = 10.0,
+    velocity: Velocity = DEFAULT_VELOCITY, no_odometry: NoOdometry = False, rate: Rate = 10.0,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per frame.")] = False,
     tum: Tum = None, rerun: Rerun = None,
     overwrite: Annotated[bool, typer.Option(help="Replace earlier --tum, --rerun or --foxglove files.")] = False,
@@ -427,8 +446,8 @@ def track_cmd(
     view, fox = ViewerTarget.parse(rerun), FoxgloveTarget.parse(foxglove)
     loc = open_localizer(target, k=k, options=embed_options(0, 32, bf16, True, False, backend),
                          geometry=parse_geometry(geometry))
-    trackers = _trackers(particles, length, rate, velocity)
     if is_camera(frames):
+        trackers = _trackers(particles, length, rate, _thinned_velocity(velocity, every))
         if tum is not None:
             raise OptionError("--tum writes a finished track: record the camera to a video (or placerec ingest it) "
                               "and track that, or use --rerun FILE.rrd to keep a live run")
@@ -441,17 +460,21 @@ def track_cmd(
         _wrote(rerun, fox.file if fox is not None else None)
         return
     names: dict[str, str] = {}
+    source: str | Path = Path(frames)
     with ExitStack() as stack:
+        thinning = 1.0
         if is_video(frames):
             from placerec.apps.stream import video_frames
 
-            manifest, names = stack.enter_context(video_frames(frames, every, fps))
+            source, names, summary = stack.enter_context(video_frames(frames, every, fps))
+            thinning = summary["decoded"] / max(1, summary["frames"])
         elif every != 1 or fps is not None:
             raise OptionError("--every and --fps thin a video's or a camera's frames; thin a manifest's rows "
                               "before tracking it")
-        results, written = track_frames(loc, manifest if names else frames, method, geometry is not None, skip_bad,
-                                        tum, view, overwrite, fox, rotations=rotations or TRACK_ROTATIONS,
-                                        use_odometry=not no_odometry, **trackers)
+        trackers = _trackers(particles, length, rate, _thinned_velocity(velocity, thinning))
+        results, written = track_frames(loc, source, method, geometry is not None, skip_bad, tum, view, overwrite,
+                                        fox, rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
+                                        title=f"placerec track {frames}", **trackers)
     for r in results:
         r.query = names.get(r.query, r.query)
     rows = []
@@ -479,7 +502,7 @@ def serve_cmd(
                                              "requests' odometry unused; else the filter: the requests' "
                                              "dx/dy/dheading where given, else its speed prior), filter or "
                                              "seqslam.")] = "auto",
-    velocity: Velocity = "0.5:2", length: SeqLength = SEQ_LENGTH,
+    velocity: Velocity = DEFAULT_VELOCITY, length: SeqLength = SEQ_LENGTH,
     k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
                                              "with --track, candidates per frame (default 10).")] = None,
     rotations: QueryRotations = None, particles: Particles = 1000, rate: Rate = 10.0,
@@ -538,7 +561,7 @@ def serve_cmd(
             v.claim([target], overwrite)
     with session(options.engine), open_viewer(view, f"placerec serve --track {target}", fox) as viewer:
         loc = open_localizer(target, k=k or (10 if track else 5), options=options, geometry=parse_geometry(geometry))
-        trackers = _trackers(particles, length, rate, velocity)
+        trackers = _trackers(particles, length, rate, _thinned_velocity(velocity, every))
         if frames is not None:
             _stream(loc, Path(frames) if not frames.isdigit() and "://" not in frames else frames,  # type: ignore[arg-type]
                     every, fps, True, track=track, rotations=rotations, viewer=viewer, method=method, **trackers)

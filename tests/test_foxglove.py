@@ -47,6 +47,8 @@ def test_track_run_to_mcap_holds_every_frame_at_its_time_beside_rerun(small_driv
                   "/placerec/map/particles", "/placerec/tracker/status", "/placerec/map/truth"):
         assert counts[topic] == n, (topic, counts[topic])
     assert counts["/placerec/map/references"] == 1 and counts["/placerec/map/trajectory"] == 1
+    # the map at the run's first moment, so a player shows it from the start (a new user's: it came last)
+    assert msgs["/placerec/map/references"][0][0] == msgs["/placerec/tracker/status"][0][0]
     lost = [m["lost"] for _, m in msgs["/placerec/tracker/status"]]
     assert lost == [f["answer"]["lost"] for f in fixes]
     assert counts["/placerec/map/estimate"] == n - sum(lost)

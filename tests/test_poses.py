@@ -149,8 +149,15 @@ def test_centres_on_a_line_fall_back_to_the_shared_camera_axis_or_ask(tmp_path):
     fwd = [CameraPose(str(i), *world_to_camera(x, y, h, looks_up=False)) for i, (x, y, h) in enumerate(line)]
     frame, how = plane_frame(fwd)
     assert frame[2] @ (M @ [0, 0, 1]) == pytest.approx(1.0) and "line" in how["up"]
-    same = [CameraPose(str(i), *world_to_camera(float(i), 0.0, 90.0, looks_up=False)) for i in range(4)]
-    with pytest.raises(Exception, match="--up"):  # forward or upward camera: both fit, so it asks
+    # a new user's: a forward camera on a line whose heading wanders (-90..-40) was refused; an upward reading
+    # would have the robot climb its route, so it is out
+    wander = [CameraPose(str(i), *world_to_camera(float(i), 0.0, h, looks_up=False))
+              for i, h in enumerate((-90, -80, -70, -60, -50, -40))]
+    frame, how = plane_frame(wander)
+    assert frame[2] @ (M @ [0, 0, 1]) == pytest.approx(1.0)
+    # looking sideways along a line, every image alike: a forward and an upward camera both fit, so it asks
+    same = [CameraPose(str(i), *world_to_camera(float(i), 0.0, 0.0, looks_up=False)) for i in range(4)]
+    with pytest.raises(Exception, match="--up"):
         plane_frame(same)
     frame, how = plane_frame(same, up="-y")
     assert frame[2] == pytest.approx([0, -1, 0]) and "given" in how["up"]

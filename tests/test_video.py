@@ -51,7 +51,8 @@ def test_frames_come_in_order_with_the_containers_times_and_thinned(clip):
     assert [f.time for f in got] == pytest.approx([i / FPS for i in range(24)])
     assert np.abs(got[5].image.astype(int) - imgs[5]).mean() < 6  # MJPEG: close, not equal
     assert [f.index for f in frames(video, every=5)] == [0, 5, 10, 15, 20]
-    assert [f.index for f in frames(video, fps=4.0)] == [0, 3, 6, 9, 12, 15, 18, 21]  # 0.25 s apart at least
+    # 4 a second on average on a 10 fps clock (a new user's: the rule 'at least 0.25 s apart' gave 3.3)
+    assert [f.index for f in frames(video, fps=4.0)] == [0, 3, 5, 8, 10, 13, 15, 18, 20, 23]
 
 
 def test_ingest_a_video_then_a_cut_and_a_corrupt_one(clip, tmp_path, caplog):
@@ -109,13 +110,36 @@ def test_track_a_video_with_its_times(clip, small_drive, tmp_path):
     assert stamps and set(stamps) <= {round(i * 0.2, 6) for i in range(12)}  # the container's, not 1 / --rate
 
 
-def test_cameras_are_told_from_files_and_stand_alone(small_drive):
+def test_cameras_are_told_from_files_and_stand_alone(small_drive, tmp_path, monkeypatch):
     assert is_camera("0") and is_camera("rtsp://10.0.0.2/stream") and not is_camera("0.mp4")
     assert is_video("a/B.MKV") and not is_video("a/b.png")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "7").write_bytes(b"")
+    assert not is_camera("7")  # a file of that name is the file (a new user's)
+    (tmp_path / "frames.mp4").mkdir()
+    r = CliRunner().invoke(app, ["query", str(small_drive / "idx"), "frames.mp4"])
+    assert r.exit_code == 1 and "frames.mp4: a folder, not a video file" in r.output
+    # a new user's: the URL reached OpenCV as 'http:/127...' (a Path folds '//'), so no stream ever opened
+    url = "http://127.0.0.1:9/cam.mjpg"  # nothing listens on the discard port
+    for cmd in (["query", str(small_drive / "idx"), url], ["track", str(small_drive / "idx"), url, "--fps", "2"]):
+        r = CliRunner().invoke(app, cmd)
+        assert r.exit_code == 1 and f"{url}: the camera or stream cannot be opened" in r.output, r.output
     r = CliRunner().invoke(app, ["query", str(small_drive / "idx"), "0", "x.png"])
     assert r.exit_code == 2 and "a camera is answered alone" in r.output
     r = CliRunner().invoke(app, ["track", str(small_drive / "idx"), "0", "--tum", "t.tum"])
     assert r.exit_code == 2 and "--tum writes a finished track" in r.output
+
+
+def test_thinned_frames_scale_the_default_velocity_only():
+    # plausible bug (a new user's): --fps 2 on a 10 fps drive left sequence matching expecting 0.5-2
+    # reference frames per frame where each kept frame is 5, so every frame was lost
+    from placerec.cli.localize import _thinned_velocity
+    from placerec.tracking.seqmatch import SeqConfig
+
+    assert _thinned_velocity("0.5:2", 5.0) == "2.5:10" and _thinned_velocity("0.5:2", 1.0) == "0.5:2"
+    assert _thinned_velocity("1:3", 5.0) == "1:3"  # the user's own range
+    SeqConfig(ratios=(4.0, 16.0)).check()
+    assert len(SeqConfig(ratios=(4.0, 16.0)).route_velocities()) == len(SeqConfig().route_velocities()) == 16
 
 
 def test_query_pairs_are_hlocs_format_relative_to_each_root(small_drive, tmp_path):

@@ -125,10 +125,10 @@ class Server:
             cost = frame_costs(self.filter, self.loc, cands, 0, self.places)
             fix = compass_heading(self.loc, self.filter.step(cost, motion.dt), path, cands, 0)
         if self.viewer is not None:
-            self._record(path, cands, fix, motion.dt)
+            self._record(path, cands, fix, motion.dt, None if isinstance(self.filter, ParticleFilter) else cost)
         return {"query": str(path), "answer": fix.to_dict(), "single": single}
 
-    def _record(self, path: Path, cands: Any, fix: Any, dt: float) -> None:
+    def _record(self, path: Path, cands: Any, fix: Any, dt: float, costs: np.ndarray | None = None) -> None:
         """One tracked frame to the viewer: its image and top-k, the particles or costs, the fix."""
         v = self.viewer
         assert v is not None
@@ -140,6 +140,8 @@ class Server:
         record_frame(v, path, reference_files(self.loc), cands.ids[0, :k], cands.scores[0, :k], cands.xy[0, :k])
         if isinstance(self.filter, ParticleFilter):
             v.particles(self.filter.p, self.filter.w)
+        elif costs is not None:
+            v.costs(costs)
         v.fix(fix.x, fix.y, fix.confidence, fix.lost, heading=fix.heading)
         self.frames += 1
 

@@ -34,20 +34,22 @@ def frame_name(source: str | Path, time: float) -> str:
 
 
 @contextmanager
-def video_frames(video: str | Path, every: int = 1, fps: float | None = None) -> Iterator[tuple[Path, dict[str, str]]]:
+def video_frames(video: str | Path, every: int = 1, fps: float | None = None
+                 ) -> Iterator[tuple[Path, dict[str, str], dict[str, Any]]]:
     """Within it: (the manifest of ``video``'s frames in a temporary folder, each frame's resolved path
-    and manifest path -> its name ``VIDEO#t=SECONDS``); the folder is removed on exit."""
+    and manifest path -> its name ``VIDEO#t=SECONDS``, the ingest's summary); the folder is removed on
+    exit. Ctrl-C while it decodes stops the decoding: the frames so far are answered (warned)."""
     from placerec.data.ingest import ingest_video
     from placerec.data.manifest import read_manifest
 
     with tempfile.TemporaryDirectory(prefix="placerec-video-") as tmp:
         out = Path(tmp) / "frames"
-        ingest_video(video, out, every=every, fps=fps)
+        summary = ingest_video(video, out, every=every, fps=fps, interruptible=True)
         m = read_manifest(out / "manifest.csv")
         names = {}
         for f, r in zip(m.files, m.rows):  # a result names a frame by its file, or its manifest row's path
             names[str(f)] = names[str(r["path"])] = frame_name(video, float(r["timestamp"]))
-        yield out / "manifest.csv", names
+        yield out / "manifest.csv", names, summary
 
 
 def stream(server: Server, source: str | Path, every: int = 1, fps: float | None = None) -> Iterator[dict[str, Any]]:

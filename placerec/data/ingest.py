@@ -227,10 +227,12 @@ JPEG_QUALITY = 95  # a video's frames as files: the video is lossy already; a st
 
 
 def ingest_video(video: str | Path, out: str | Path, every: int = 1, fps: float | None = None,
-                 sequence: str | None = None, overwrite: bool = False) -> dict[str, Any]:
+                 sequence: str | None = None, overwrite: bool = False, interruptible: bool = False) -> dict[str, Any]:
     """Write the frames of a video file (every ``every``-th, or at most ``fps`` a second) as
     ``out/frames/NNNNNN.jpg`` (JPEG quality 95: the video is lossy already) and a manifest with
-    ``path``, ``timestamp`` (the container's seconds), ``sequence`` and ``frame`` (its index in the video)."""
+    ``path``, ``timestamp`` (the container's seconds), ``sequence`` and ``frame`` (its index in the video).
+    ``interruptible``: Ctrl-C ends the decoding and keeps the frames so far (``query`` and ``track`` of a
+    video answer those); otherwise it abandons the folder (nothing is written)."""
     from placerec.data.video import check_thinning, frame_count, frames
 
     video, out = Path(video), Path(out)
@@ -242,13 +244,24 @@ def ingest_video(video: str | Path, out: str | Path, every: int = 1, fps: float 
     kept = -(-total // every) if total is not None and fps is None else None  # what the bar counts to
     with atomic_dir(out) as tmp:
         (tmp / "frames").mkdir()
-        for f in progress.track(frames(video, every, fps), total=kept, desc="ingesting frames"):
-            name = f"frames/{len(rows):06d}.jpg"
-            if not cv2.imwrite(str(tmp / name), f.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
-                raise PlacerecError(f"{out}: could not write {name} (disk full?)")
-            rows.append({"path": name, "timestamp": f.time, "sequence": seq, "frame": f.index})
+        decoded = 0
+        try:
+            for f in progress.track(frames(video, every, fps), total=kept, desc="ingesting frames"):
+                name = f"frames/{len(rows):06d}.jpg"
+                if not cv2.imwrite(str(tmp / name), f.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+                    raise PlacerecError(f"{out}: could not write {name} (disk full?)")
+                rows.append({"path": name, "timestamp": f.time, "sequence": seq, "frame": f.index})
+                decoded = f.index + 1
+        except KeyboardInterrupt:
+            if not interruptible or not rows:
+                raise
+            log.warning("%s: decoding stopped by Ctrl-C at frame %d; the %d frames so far are used", video, decoded,
+                        len(rows))
+        if rows and fps is None:  # the frames after the last kept one up to the next that would be
+            decoded = int(rows[-1]["frame"]) + every  # type: ignore[call-overload]
         write_manifest(tmp / "manifest.csv", rows, ["path", "timestamp", "sequence", "frame"])
-        summary = {"source": str(video.resolve()), "kind": "video", "frames": len(rows), "every": every, "fps": fps,
+        summary = {"source": str(video.resolve()), "kind": "video", "frames": len(rows), "decoded": decoded,
+                   "every": every, "fps": fps,
                    "sequence": seq, "seconds": float(rows[-1]["timestamp"]) - float(rows[0]["timestamp"])}  # type: ignore[arg-type]
         write_json(tmp / "ingest.json", summary)
     return summary

@@ -215,17 +215,8 @@ def plane_frame(poses: list[CameraPose], up: str = "auto") -> tuple[np.ndarray, 
         if len(spread) == 3 and spread[1] > 0.1 * spread[0] > 0 and spread[2] < 0.5 * spread[1]:
             n = np.linalg.svd(centres - centres.mean(0), full_matrices=False)[2][2]
             how["up"] = "the normal of the plane through the camera centres"
-        elif (np.linalg.norm(down) >= 0.5) != (np.linalg.norm(optical) >= 0.5):
-            # a line of centres: the one camera axis the images share is up (a forward camera driven both
-            # ways shares its image-down axis, an upward one turned shares its optical axis)
-            look_ahead = np.linalg.norm(down) >= 0.5
-            n = -down if look_ahead else optical
-            how["up"] = ("the cameras' image-up axis" if look_ahead else "the cameras' optical axis") + \
-                " (the centres lie on a line)"
-        else:
-            raise PlacerecError("cannot tell which way is up: the camera centres lie on a line and the cameras' "
-                                "orientations fit both a forward and an upward camera; pass --up (+z, -y, ...) "
-                                "naming the model's up axis")
+        else:  # a line of centres (or one camera): the one camera axis the images share is up
+            n, how["up"] = _shared_axis(centres, down, optical)
         n = n / np.linalg.norm(n)
         # the sign: the image's down axis points down, or (cameras that look up or down) the optical axis up
         s = -float(down @ n) if abs(float(down @ n)) >= abs(float(optical @ n)) else float(optical @ n)
@@ -236,6 +227,34 @@ def plane_frame(poses: list[CameraPose], up: str = "auto") -> tuple[np.ndarray, 
     y = np.cross(n, x)
     how["x"] = f"the model's {'xyz'[k]} axis on the plane"
     return np.stack([x, y, n]), how
+
+
+def _tidy(v: float) -> float:
+    """No ``-0.0`` in a table."""
+    return v + 0.0
+
+
+def _shared_axis(centres: np.ndarray, down: np.ndarray, optical: np.ndarray) -> tuple[np.ndarray, str]:
+    """Up for centres on a line: a forward camera driven along it shares its image-down axis (its optical
+    axis turns with the robot), an upward one its optical axis. A candidate along the line itself is out
+    (the robot would climb); of two, the one the images share more closely (its mean's length nearer 1 by
+    half); else the caller is asked for ``--up``."""
+    line = None
+    if len(centres) >= 2:
+        _, sv, vt = np.linalg.svd(centres - centres.mean(0), full_matrices=False)
+        line = vt[0] if sv[0] > 1e-9 else None
+    cands = []
+    for v, name in ((-down, "the cameras' image-up axis"), (optical, "the cameras' optical axis")):
+        length = float(np.linalg.norm(v))
+        if length < 0.5 or (line is not None and abs(float(v @ line)) / length > 0.5):
+            continue
+        cands.append((1.0 - length, name, v))
+    cands.sort(key=lambda c: c[0])
+    if len(cands) == 1 or (len(cands) == 2 and cands[0][0] < 0.5 * cands[1][0]):
+        return cands[0][2], cands[0][1] + " (the centres lie on a line)"
+    raise PlacerecError("cannot tell which way is up: the camera centres lie on a line and the cameras' "
+                        "orientations fit both a forward and an upward camera; pass --up (+z, -y, ...) naming the "
+                        "model's up axis")
 
 
 def heading_deg(forward_xy: np.ndarray) -> float:
@@ -255,10 +274,10 @@ def pose_rows(poses: list[CameraPose], frame: np.ndarray, images: Path, out: Pat
         f = p.axis(axis) * (1.0 if axis == 2 else -1.0)
         c = frame @ p.centre
         fx, fy = float(f @ frame[0]), float(f @ frame[1])
-        row: dict[str, object] = {"path": os.path.relpath(images / p.name, out), "x": round(float(c[0]), 5),
-                                  "y": round(float(c[1]), 5),
-                                  "heading": round(heading_deg(np.array([fx, fy])), 3) if math.hypot(fx, fy) > 1e-6
-                                  else "", "z": round(float(c[2]), 5)}
+        row: dict[str, object] = {"path": os.path.relpath(images / p.name, out), "x": _tidy(round(float(c[0]), 5)),
+                                  "y": _tidy(round(float(c[1]), 5)),
+                                  "heading": _tidy(round(heading_deg(np.array([fx, fy])), 3) % 360.0)
+                                  if math.hypot(fx, fy) > 1e-6 else "", "z": _tidy(round(float(c[2]), 5))}
         if p.timestamp is not None:
             row["timestamp"] = p.timestamp
         rows.append(row)

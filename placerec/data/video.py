@@ -2,7 +2,8 @@
 
 A *source* is a video file (:data:`VIDEO_SUFFIXES`), a camera's device index (``0``) or a stream URL
 (``rtsp://``, ``http://``, ...). :func:`frames` decodes it in order and thins it (``every`` N-th frame,
-or at most ``fps`` frames a second of the source's own clock). Times: a file's are the container's
+or ``fps`` frames a second of the source's own clock on average: a frame whenever one is due, never two
+within half a period). Times: a file's are the container's
 (``CAP_PROP_POS_MSEC``, seconds from its start), a camera's the seconds since it opened. A file
 that stops decoding before the frame count its header gives is warned about once, naming it: the
 frames before are kept. Decoding is OpenCV's (its FFmpeg back end in the opencv-python-headless
@@ -11,6 +12,7 @@ wheels: H.264, H.265, VP8/9, MJPEG and the common containers).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
@@ -34,9 +36,9 @@ def is_video(path: str | Path) -> bool:
 
 
 def is_camera(source: str | Path) -> bool:
-    """A device index (``0``) or a stream URL: a source without an end."""
+    """A device index (``0``) or a stream URL: a source without an end (a file of that name is a file)."""
     s = str(source)
-    return s.isdigit() or s.lower().startswith(STREAM_SCHEMES)
+    return s.lower().startswith(STREAM_SCHEMES) or (s.isdigit() and not Path(s).exists())
 
 
 def is_source(source: str | Path) -> bool:
@@ -67,9 +69,14 @@ def open_capture(source: str | Path) -> cv2.VideoCapture:
     s = str(source)
     if not is_camera(s):
         p = Path(s)
+        if p.is_dir():
+            raise PlacerecError(f"{s}: a folder, not a video file; pass the video itself (a folder of frames is "
+                                "passed to query as its images, to track as it is)")
         if not p.is_file():
             raise PlacerecError(f"{s}: no such video file")
-    cap = cv2.VideoCapture(int(s) if s.isdigit() else s)
+    with contextlib.suppress(AttributeError):  # OpenCV's own warnings (a missing /dev/video7) beside placerec's line
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    cap = cv2.VideoCapture(int(s) if is_camera(s) and s.isdigit() else s)
     if not cap.isOpened():
         cap.release()
         if is_camera(s):
@@ -101,7 +108,7 @@ def frames(source: str | Path, every: int = 1, fps: float | None = None) -> Iter
     expected = None if live else (int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None)
     rate = cap.get(cv2.CAP_PROP_FPS) or 0.0
     t0 = time.monotonic()
-    n, kept, last = 0, 0, -np.inf
+    n, kept, due = 0, 0, -np.inf
     try:
         while True:
             ok, image = cap.read()
@@ -113,10 +120,10 @@ def frames(source: str | Path, every: int = 1, fps: float | None = None) -> Iter
                 ms = cap.get(cv2.CAP_PROP_POS_MSEC)  # after a read: this frame's time in the container
                 t = ms / 1000.0 if ms == ms and ms >= 0 else (n / rate if rate > 0 else float(n))
             i, n = n, n + 1
-            if fps is not None:
-                if t - last < 1.0 / fps - 1e-6:
+            if fps is not None:  # a frame when one is due: F a second on average, never two within a period
+                if t < due - 1e-6:
                     continue
-                last = t
+                due = t + 1.0 / fps if due == -np.inf else max(due + 1.0 / fps, t + 0.5 / fps)
             elif i % every:
                 continue
             kept += 1

@@ -152,7 +152,8 @@ def evaluate_index(
     record every query for the Rerun viewer (:func:`placerec.evaluation.viewer.record_queries`); with
     ``pairs`` write hloc's retrieval pairs of every query (:mod:`placerec.inference.pairs`).
     ``rotations``: yaw rotations each query is matched at (default: the index's, meta.json).
-    ``positives``: default a benchmark folder's own ground truth, else ``cell``; given, it is used as it is.
+    ``positives``: default a benchmark folder's own ground truth, else the index's label (``cell``,
+    ``section`` or ``grid:S``, what it votes on); given, it is used as it is.
 
     The queries are cropped with ``geometry``, else the ``camera.json`` beside the query manifest,
     else the index's geometry. Returns the report dict (also written as ``report.json``).
@@ -188,7 +189,7 @@ def evaluate_index(
             listed = listed_ids(layout, [str(r.get("path", "")) for r in loc.index.references], str(index_dir))
     else:
         manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
-    positives = positives or "cell"
+    positives = positives or loc.label_kind  # what the index votes on (a new user's: a section index was scored by cell)
     if (geometry is None and camera_json(manifest).is_file()) or isinstance(geometry, ModelOnly):
         loc.geometry = resolve_geometry(manifest, geometry)  # the queries' own camera, when they say so
         loc.rotations = usable_rotations(loc.rotations, loc.geometry)  # turned only if that camera turns

@@ -113,14 +113,15 @@ class FoxgloveViewer:
                                     if kind else fg.Channel(PREFIX + topic, message_encoding="json", context=self.ctx))
         return self.channels[topic]
 
-    def _log(self, topic: str, msg: Any, kind: str | None = None) -> None:
-        self._ch(topic, kind).log(msg, log_time=self.now_ns or self.t0_ns)
+    def _log(self, topic: str, msg: Any, kind: str | None = None, at_start: bool = False) -> None:
+        self._ch(topic, kind).log(msg, log_time=self.t0_ns if at_start else (self.now_ns or self.t0_ns))
 
-    def _stamp(self) -> Any:
-        ns = self.now_ns or self.t0_ns
+    def _stamp(self, at_start: bool = False) -> Any:
+        ns = self.t0_ns if at_start else (self.now_ns or self.t0_ns)
         return self.fg.messages.Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
 
-    def _cloud(self, topic: str, xy: np.ndarray, extra: np.ndarray | None = None, frame: str = "map") -> None:
+    def _cloud(self, topic: str, xy: np.ndarray, extra: np.ndarray | None = None, frame: str = "map",
+               at_start: bool = False) -> None:
         m = self.fg.messages
         pts = np.asarray(xy, np.float32).reshape(len(xy), -1)
         pts = pts[np.isfinite(pts).all(1)]
@@ -132,9 +133,9 @@ class FoxgloveViewer:
             cols = np.c_[cols, np.asarray(extra, np.float32)[: len(cols)]]
             fields.append(m.PackedElementField(name="intensity", offset=12,
                                                type=m.PackedElementFieldNumericType.Float32))
-        self._log(topic, m.PointCloud(timestamp=self._stamp(), frame_id=frame, point_stride=4 * cols.shape[1],
+        self._log(topic, m.PointCloud(timestamp=self._stamp(at_start), frame_id=frame, point_stride=4 * cols.shape[1],
                                       fields=fields, data=np.ascontiguousarray(cols, np.float32).tobytes()),
-                  "PointCloud")
+                  "PointCloud", at_start)
 
     def _pose(self, topic: str, x: float, y: float, heading: float | None) -> None:
         m = self.fg.messages
@@ -156,7 +157,8 @@ class FoxgloveViewer:
     def references(self, xy: np.ndarray, labels: Sequence[str] | np.ndarray) -> None:
         names = np.asarray([str(v) for v in labels])
         _, cls = np.unique(names, return_inverse=True)
-        self._cloud("/map/references", np.asarray(xy, np.float64).reshape(-1, 2), cls.astype(np.float32))
+        self._cloud("/map/references", np.asarray(xy, np.float64).reshape(-1, 2), cls.astype(np.float32),
+                    at_start=True)  # the map, at the run's first moment: a player shows it from the start
 
     def query(self, image: Path | None, ref_files: Sequence[Path], distances: np.ndarray,
               cand_xy: np.ndarray) -> None:

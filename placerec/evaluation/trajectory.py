@@ -221,7 +221,8 @@ def _write(path: str | Path, tr: Trajectory, what: str = "") -> Path:
             if len(tr.t):  # evo refuses an empty trajectory: the file is then its comment line alone
                 file_interface.write_tum_trajectory_file(f, to_evo(tr))
             else:
-                logging.getLogger(__name__).warning("%s: no pose to write (%s: every frame lost); the file holds "
+                logging.getLogger(__name__).warning("%s: no pose to write (%s: no frame has a position: every "
+                                                    "frame lost, or the references have no x,y); the file holds "
                                                     "its comment line only", path, what or tr.name)
     return Path(path)
 

@@ -66,13 +66,16 @@ class SeqConfig:
         if not self.speeds or min(self.speeds) < 0:
             raise OptionError("--speeds must be non-negative m/s")
         lo, hi = self.ratios
-        if not 0 <= lo <= hi or hi > 10:
+        if not 0 <= lo <= hi or hi > 100:
             raise OptionError(f"--velocity must be MIN:MAX reference frames per query frame with 0 <= MIN <= MAX "
-                              f"<= 10, got {lo:g}:{hi:g}")
+                              f"<= 100, got {lo:g}:{hi:g}")
 
     def route_velocities(self) -> np.ndarray:
+        """The velocities tried: steps of 0.1 up to 16 of them (the default 0.5:2 is those 16), wider steps for
+        a wider range (thinned frames: 4:16 in steps of 0.8), so the search costs the same."""
         lo, hi = self.ratios
-        return np.linspace(lo, hi, max(1, int(round((hi - lo) / 0.1)) + 1))
+        step = max(0.1, (hi - lo) / 15)
+        return np.linspace(lo, hi, max(1, int(round((hi - lo) / step)) + 1))
 
 
 def contrast_normalise(cost: np.ndarray) -> np.ndarray:

@@ -317,10 +317,12 @@ def _track_one(loc: ImageLocalizer, places: Places, route: tuple[np.ndarray, np.
 
 def track_frames(loc: Localizer, frames: str | Path, method: str = "auto", geometry_given: bool = False,
                  skip_bad: bool = False, tum: str | Path | None = None, rerun: ViewerTarget | None = None,
-                 overwrite: bool = False, foxglove: Any = None, **kw: Any) -> tuple[list[FrameResult], list[Path]]:
+                 overwrite: bool = False, foxglove: Any = None, title: str | None = None, **kw: Any
+                 ) -> tuple[list[FrameResult], list[Path]]:
     """``placerec track`` (and the API's ``track``): open ``frames`` (:func:`open_frames`), check the
     ``tum`` files and the ``rerun`` and ``foxglove`` recordings under the write rule before anything is
-    tracked, track (:func:`track`, ``kw`` its options), write them; returns the results and the files written."""
+    tracked, track (:func:`track`, ``kw`` its options), write them; returns the results and the files written.
+    ``title``: the recordings' name (default ``placerec track FRAMES``)."""
     loc = image_localizer(loc)
     manifest = open_frames(loc, frames, geometry_given, skip_bad)
     inputs = [frames, loc.source]
@@ -328,7 +330,7 @@ def track_frames(loc: Localizer, frames: str | Path, method: str = "auto", geome
     for view in (rerun, foxglove):
         if view is not None:
             view.claim([*inputs, *manifest.files], overwrite)
-    with open_viewer(rerun, f"placerec track {frames}", foxglove) as viewer:
+    with open_viewer(rerun, title or f"placerec track {frames}", foxglove) as viewer:
         results = track(loc, manifest, method, viewer=viewer, **kw)
     written = write_tum(files, results, manifest, kw.get("rate", 10.0)) if files else []
     return results, [*written, *[v.file for v in (rerun, foxglove) if v is not None and v.file is not None]]
