@@ -189,7 +189,7 @@ def evaluate_index(
             listed = listed_ids(layout, [str(r.get("path", "")) for r in loc.index.references], str(index_dir))
     else:
         manifest = read_manifest(query_manifest, skip_bad=options.skip_bad).split(split)
-    positives = positives or loc.label_kind  # what the index votes on (a new user's: a section index was scored by cell)
+    positives = positives or loc.label_kind  # what the index votes on (a section index was scored by cell)
     if (geometry is None and camera_json(manifest).is_file()) or isinstance(geometry, ModelOnly):
         loc.geometry = resolve_geometry(manifest, geometry)  # the queries' own camera, when they say so
         loc.rotations = usable_rotations(loc.rotations, loc.geometry)  # turned only if that camera turns
