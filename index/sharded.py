@@ -26,8 +26,9 @@ import numpy as np
 from placerec.core.errors import OptionError, PlacerecError
 from placerec.index.store import AUTO_FLAT_LIMIT, SHARD_DIR, make_faiss, shard_records, trained_index
 
-__all__ = ["SHARD_DIR", "auto_factory", "digest", "empty_copy", "fill", "from_bytes", "kind", "merge", "merge_results",
-           "quantiser_digest", "shard_records", "to_bytes", "train"]
+__all__ = ["BLOCK", "SHARD_DIR", "PartFile", "auto_factory", "digest", "empty_copy", "file_digest", "fill",
+           "fill_part", "from_bytes", "kind", "make_faiss", "merge", "merge_on_disk", "merge_results",
+           "quantiser_digest", "sample_parts", "shard_record", "shard_records", "to_bytes", "train"]
 
 SAMPLE = 256  # training vectors per inverted list at most (Faiss warns above 256)
 
@@ -156,3 +157,126 @@ def merge_results(parts: list[tuple[np.ndarray, np.ndarray]], k: int) -> tuple[n
     order = np.lexsort((np.where(ids < 0, np.iinfo(np.int64).max, ids), dist), axis=1)
     dist, ids = np.take_along_axis(dist, order, 1), np.take_along_axis(ids, order, 1)
     return np.where(ids < 0, np.inf, dist).astype(np.float32), ids
+
+
+# --------------------------------------------------------------------------- shards that never pass the driver
+#
+# For a map larger than one process should hold: each shard's vectors are a *part* file (``.npy``) that the
+# process filling it reads itself, in blocks, from a folder every worker reaches; the filled shard is written
+# by that process beside its record (``NNN.faiss`` and ``NNN.json``), so what travels back is a few hundred
+# bytes. A shard whose record and file agree is not filled again (a killed build resumes per shard). The shards
+# are then served as they are (one actor each) or merged without loading them: Faiss's ``merge_ondisk`` maps
+# each shard's inverted lists and writes one ``OnDiskInvertedLists`` file.
+
+BLOCK = 65536  # rows of a part read, added and released at a time
+
+
+def file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def shard_record(out: Path) -> dict[str, Any] | None:
+    """The record beside a filled shard file ``out`` (``NNN.json``), or None where the shard is missing,
+    unfinished or does not match its record (then it is filled again)."""
+    import json
+
+    meta = out.with_suffix(".json")
+    try:
+        rec = json.loads(meta.read_text())
+        ok = out.is_file() and file_digest(out) == rec.get("sha256")
+    except (OSError, ValueError):
+        return None
+    return rec if ok else None
+
+
+def fill_part(trained: bytes, part: str | Path, first_id: int, out: str | Path) -> dict[str, Any]:
+    """Fill one shard from a part file and write it to ``out`` (atomically, then its record ``out`` with
+    ``.json``): the part's vectors (an ``[n, D]`` float32 ``.npy``, read by :class:`PartFile`) added to a copy of the
+    trained index ``BLOCK`` rows at a time with ids ``first_id ...``. Returns the record (file name, first
+    id, count, SHA-256, seconds). An IVF only: flat shards of a map this size are not an index."""
+    import json
+    import time
+
+    from placerec.core.io import atomic_path, write_text
+
+    t = time.perf_counter()
+    out = Path(out)
+    index = from_bytes(trained)
+    if faiss.try_extract_index_ivf(index) is None:
+        raise OptionError("a streamed build fills inverted lists: use an IVF factory (IVF<n>,PQ<m> or IVF<n>,Flat)")
+    part_file = PartFile(part)
+    if part_file.dim != index.d:
+        raise PlacerecError(f"{part}: [{part_file.rows}, {part_file.dim}] vectors, expected [n, {index.d}]")
+    for a in range(0, part_file.rows, BLOCK):
+        block = part_file.read(a, min(part_file.rows, a + BLOCK))
+        index.add_with_ids(block, np.arange(first_id + a, first_id + a + len(block), dtype=np.int64))
+    with atomic_path(out) as tmp:
+        faiss.write_index(index, str(tmp))
+    rec = {"file": out.name, "first_id": int(first_id), "count": int(part_file.rows), "sha256": file_digest(out),
+           "fill_s": round(time.perf_counter() - t, 3)}
+    write_text(out.with_suffix(".json"), json.dumps(rec))
+    return rec
+
+
+def sample_parts(parts: list[tuple[str | Path, int]], n: int, seed: int = 0) -> np.ndarray:
+    """``n`` rows drawn at random from the part files (``(path, rows)``), each read on its own: the
+    training sample of a streamed build, without loading or mapping any part (a memory map's touched pages
+    count in the reader's resident memory: 1 GB for this sample of 10M rows)."""
+    total = sum(c for _, c in parts)
+    take = np.sort(np.random.default_rng(seed).choice(total, size=min(n, total), replace=False))
+    out, start = [], 0
+    for path, count in parts:
+        sel = take[(take >= start) & (take < start + count)] - start
+        if len(sel):
+            out.append(PartFile(path).rows_at(sel))
+        start += count
+    return np.ascontiguousarray(np.concatenate(out))
+
+
+class PartFile:
+    """A part: an ``[n, D]`` float32 ``.npy`` read by plain reads (blocks or single rows), never mapped."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        try:
+            with open(self.path, "rb") as f:
+                version = np.lib.format.read_magic(f)
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, fortran, dtype = read(f)
+                self.offset = f.tell()
+        except (OSError, ValueError) as e:
+            raise PlacerecError(f"{path}: not a vectors part (.npy of float32 rows): {e}") from None
+        if len(shape) != 2 or fortran or dtype != np.float32:
+            raise PlacerecError(f"{path}: {shape} {dtype} vectors, expected C-ordered float32 rows [n, D]")
+        self.rows, self.dim = int(shape[0]), int(shape[1])
+
+    def read(self, a: int, b: int) -> np.ndarray:
+        with open(self.path, "rb") as f:
+            f.seek(self.offset + 4 * self.dim * a)
+            return np.fromfile(f, dtype=np.float32, count=(b - a) * self.dim).reshape(b - a, self.dim)
+
+    def rows_at(self, rows: np.ndarray) -> np.ndarray:
+        out = np.empty((len(rows), self.dim), np.float32)
+        step = 4 * self.dim
+        with open(self.path, "rb") as f:
+            for j, r in enumerate(rows.tolist()):
+                f.seek(self.offset + step * r)
+                out[j] = np.frombuffer(f.read(step), dtype=np.float32)
+        return out
+
+
+def merge_on_disk(trained: bytes, shard_files: list[Path], index_path: Path) -> faiss.Index:
+    """One index of the filled shards (in id order) whose inverted lists live in ``index_path`` with
+    ``.ivfdata`` (Faiss's ``merge_ondisk``: the shards memory-mapped, never loaded), written to
+    ``index_path``. Read it back with a plain ``faiss.read_index(path)``: its ``OnDiskInvertedLists`` map the
+    ``.ivfdata`` file themselves (with ``IO_FLAG_MMAP`` as well, faiss 1.16.1 crashes on the first search)."""
+    from faiss.contrib.ondisk import merge_ondisk
+
+    index = from_bytes(trained)
+    merge_ondisk(index, [str(f) for f in shard_files], str(index_path.with_suffix(".ivfdata")))
+    faiss.write_index(index, str(index_path))
+    return index

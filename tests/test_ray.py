@@ -190,3 +190,42 @@ def test_the_local_engine_imports_no_ray(tiny_wh, tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=HANG_S)
     assert r.returncode == 0, r.stderr[-2000:]
     assert (tmp_path / "ix" / "meta.json").is_file()
+
+
+def test_a_streamed_build_never_ships_vectors_resumes_per_shard_and_equals_one_process(cluster, tmp_path):
+    """Shards filled by the workers from part files they read themselves and merged on disk answer exactly
+    what one process adding every vector to the same quantiser answers; a shard damaged after a build is
+    filled again and the others kept. Plausible bugs: ids offset per part, a part read whole into the
+    driver, a damaged shard kept, the merged lists in another order."""
+    import faiss
+
+    from placerec.index import sharded
+    from placerec.inference.distributed import stream_shards
+
+    rng = np.random.default_rng(1)
+    x = (rng.normal(size=(40, 16))[rng.integers(0, 40, 9000)] + 0.3 * rng.normal(size=(9000, 16))).astype(np.float32)
+    parts = []
+    for i, (a, b) in enumerate(((0, 2500), (2500, 6000), (6000, 9000))):
+        np.save(tmp_path / f"part{i}.npy", x[a:b])
+        parts.append((tmp_path / f"part{i}.npy", b - a))
+    out = tmp_path / "map"
+    eng = Engine("ray", workers=2)
+    res = stream_shards("IVF16,PQ4", parts, out, eng)
+    assert res["kept"] == 0 and [r["first_id"] for r in res["records"]] == [0, 2500, 6000]
+    files = [out / r["file"] for r in res["records"]]
+    merged = sharded.merge_on_disk(res["trained"], files, out / "index.faiss")
+    one = sharded.from_bytes(res["trained"])
+    one.add_with_ids(x, np.arange(len(x), dtype=np.int64))
+    q = x[::90] + 0.01
+    for index in (merged, faiss.read_index(str(out / "index.faiss")), one):
+        faiss.extract_index_ivf(index).nprobe = 4
+    d1, i1 = merged.search(q, 10)
+    d0, i0 = one.search(q, 10)
+    assert (i1 == i0).all() and np.array_equal(d1, d0)
+    reread = faiss.read_index(str(out / "index.faiss"))
+    faiss.extract_index_ivf(reread).nprobe = 4
+    assert (reread.search(q, 10)[1] == i0).all()
+    files[1].write_bytes(files[1].read_bytes()[:-8])  # damaged after the build
+    again = stream_shards("IVF16,PQ4", parts, out, eng)
+    assert again["kept"] == 2 and again["trained"] == res["trained"]
+    assert [r["sha256"] for r in again["records"]] == [r["sha256"] for r in res["records"]]

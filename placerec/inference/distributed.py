@@ -181,13 +181,7 @@ def _fill(trained: bytes, vectors: np.ndarray, first_id: int) -> tuple[bytes, fl
     VmHWM, -1 where /proc does not say)."""
     t = time.perf_counter()
     data = sharded.fill(trained, vectors, first_id)
-    wall = time.perf_counter() - t
-    try:
-        hwm = next(ln for ln in Path("/proc/self/status").read_text().splitlines() if ln.startswith("VmHWM:"))
-        peak = int(hwm.split()[1]) * 1024
-    except (OSError, StopIteration, ValueError):
-        peak = -1
-    return data, wall, peak
+    return data, time.perf_counter() - t, _peak_rss()
 
 
 def build_shards(factory: str, vectors: np.ndarray, engine: Engine) -> dict[str, Any]:
@@ -213,6 +207,90 @@ def build_shards(factory: str, vectors: np.ndarray, engine: Engine) -> dict[str,
     return {"index": merged, "trained": trained, "shards": parts,
             "timings": {"train_s": t_train, "add_s": t1 - t0 - t_train, "merge_s": t_merge,
                         "shard_peak_rss": [int(d[2]) for d in done]}}
+
+
+def _peak_rss() -> int:
+    """This process's peak resident memory in bytes (VmHWM), -1 where /proc does not say."""
+    try:
+        hwm = next(ln for ln in Path("/proc/self/status").read_text().splitlines() if ln.startswith("VmHWM:"))
+        return int(hwm.split()[1]) * 1024
+    except (OSError, StopIteration, ValueError):
+        return -1
+
+
+def _fill_part(trained: bytes, part: str, first_id: int, out: str) -> dict[str, Any]:
+    """Ray task body: :func:`placerec.index.sharded.fill_part`, with its worker's peak memory."""
+    rec = sharded.fill_part(trained, part, first_id, out)
+    return {**rec, "peak_rss": _peak_rss()}
+
+
+STREAM_PER_LIST = 64  # training rows per inverted list of a streamed build (Faiss asks for 39 at least)
+
+
+def stream_shards(factory: str, parts: list[tuple[str | Path, int]], out_dir: str | Path, engine: Engine,
+                  seed: int = 0) -> dict[str, Any]:
+    """Build the shards of an IVF index whose vectors never pass through this process: ``parts`` are
+    ``(.npy file, rows)`` in id order, in a folder every worker reaches; one Ray task per part reads its
+    file, fills its shard and writes it as ``out_dir/shards/NNN.faiss`` with its record
+    (:func:`placerec.index.sharded.fill_part`). The quantiser is trained here once on
+    :data:`STREAM_PER_LIST` rows per list drawn from the parts (:func:`~placerec.index.sharded.sample_parts`)
+    and kept as ``out_dir/trained.faiss``, so a build killed part-way resumes: shards whose file matches its
+    record are kept, the rest filled again from the same quantiser. Returns ``{"trained": bytes,
+    "records": [...] in id order, "kept": shards reused, "timings": {...}}``."""
+    from placerec.core import progress
+    from placerec.core.io import atomic_path
+
+    ray = import_ray()
+    out_dir = Path(out_dir)
+    shard_dir = out_dir / sharded.SHARD_DIR
+    shard_dir.mkdir(parents=True, exist_ok=True)
+    trained_file = out_dir / "trained.faiss"
+    t0 = time.perf_counter()
+    if trained_file.is_file():
+        trained = trained_file.read_bytes()
+    else:
+        import faiss
+
+        dim = sharded.PartFile(parts[0][0]).dim
+        ivf = faiss.try_extract_index_ivf(sharded.make_faiss(factory, dim))
+        if ivf is None:
+            raise PlacerecError(f"--factory {factory}: a streamed build fills inverted lists; use IVF<n>,PQ<m> or "
+                                "IVF<n>,Flat")
+        sample = sharded.sample_parts(parts, STREAM_PER_LIST * int(ivf.nlist), seed)
+        trained = sharded.to_bytes(sharded.train(factory, sample, seed))
+        del sample
+        with atomic_path(trained_file) as tmp:
+            tmp.write_bytes(trained)
+    t_train = time.perf_counter() - t0
+    records: dict[int, dict[str, Any]] = {}
+    pending = []
+    first = 0
+    for i, (path, count) in enumerate(parts):
+        out = shard_dir / f"{i:03d}.faiss"
+        rec = sharded.shard_record(out)
+        if rec is not None and rec.get("first_id") == first and rec.get("count") == count:
+            records[i] = rec
+        else:
+            pending.append((i, str(path), first, str(out)))
+        first += int(count)
+    kept = len(records)
+    task = ray.remote(num_cpus=1)(_fill_part)
+    ref = ray.put(trained)
+    futures = {task.remote(ref, path, first_id, out): i for i, path, first_id, out in pending}
+    t1 = time.perf_counter()
+    waiting = list(futures)
+    for _ in progress.track(range(len(waiting)), total=len(waiting), desc="filling shards"):
+        done, waiting = ray.wait(waiting, num_returns=1)
+        records[futures[done[0]]] = ray.get(done[0])
+    t_fill = time.perf_counter() - t1
+    log.info("ray: %d shard(s) filled, %d kept from an earlier run: train %.1f s, fill %.1f s", len(pending), kept,
+             t_train, t_fill)
+    recs = [records[i] for i in range(len(parts))]
+    for r in recs:
+        r["file"] = f"{sharded.SHARD_DIR}/{Path(r['file']).name}"
+    return {"trained": trained, "records": recs, "kept": kept,
+            "timings": {"train_s": t_train, "fill_s": t_fill,
+                        "shard_peak_rss": [int(r.get("peak_rss", -1)) for r in recs]}}
 
 
 def sharded_index(emb: np.ndarray, references: list[dict[str, str]], columns: list[str], factory: str,
