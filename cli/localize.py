@@ -129,12 +129,14 @@ def query(
 DEFAULT_VELOCITY = "0.5:2"
 
 
-def _thinned_velocity(velocity: str, thinning: float) -> str:
-    """Sequence matching's --velocity for frames thinned by ``thinning`` (decoded / kept): the default
-    range scaled with it, since each kept frame is that many source frames along the route (logged); a
-    range the user gave is theirs."""
-    if velocity != DEFAULT_VELOCITY or thinning < 1.05:
+def _thinned_velocity(velocity: str | None, thinning: float) -> str:
+    """Sequence matching's --velocity for frames thinned by ``thinning`` (source frames between kept ones):
+    the default range scaled with it, since each kept frame is that many source frames along the route
+    (logged); a range the user gave (``velocity`` not None) is theirs, as typed."""
+    if velocity is not None:
         return velocity
+    if thinning < 1.05:
+        return DEFAULT_VELOCITY
     lo, hi = (float(v) * thinning for v in DEFAULT_VELOCITY.split(":"))
     scaled = f"{lo:.3g}:{hi:.3g}"
     import logging
@@ -267,7 +269,7 @@ def evaluate(
     track: Annotated[bool, typer.Option("--track", help="QUERY_MANIFEST holds sequences of frames: track them "
                                         "(placerec track) and report per-frame accuracy, error percentiles, "
                                         "first fix, kidnap recovery and a trajectory plot.")] = False,
-    method: Method = "auto", particles: Particles = 1000, length: SeqLength = SEQ_LENGTH, velocity: Velocity = "0.5:2",
+    method: Method = "auto", particles: Particles = 1000, length: SeqLength = SEQ_LENGTH, velocity: Velocity = None,
     causal: Annotated[bool, typer.Option("--causal", help="--track with seqslam: score the answers a robot gets "
                                          "online (from the frames up to each one) instead of the smoothed ones "
                                          "(which use the frames after it too).")] = False,
@@ -335,7 +337,7 @@ def evaluate(
         report = evaluate_track(loc, query_manifest, method, out, geometry is not None, overwrite=overwrite,
                                 rotations=rotations or TRACK_ROTATIONS, use_odometry=not no_odometry,
                                 rerun=ViewerTarget.parse(rerun),
-                                **_trackers(particles, length, rate, velocity, offline=not causal))
+                                **_trackers(particles, length, rate, velocity or DEFAULT_VELOCITY, offline=not causal))
         typer.echo(format_track_summary(report))
         if out is not None:
             typer.echo(f"report: {out}")
@@ -385,9 +387,10 @@ Particles = Annotated[int, typer.Option(min=10, help="Particles of the filter.")
 
 SeqLength = Annotated[int, typer.Option("--length", min=1, help="seqslam over places: frames matched (L); along "
                                                                "a route the matcher keeps its whole past instead.")]
-Velocity = Annotated[str, typer.Option(
+Velocity = Annotated[Optional[str], typer.Option(
     "--velocity", help="seqslam along a route: slowest and fastest speed, MIN:MAX reference frames per frame "
-                       "(0: standing still; a query driven at half the references' speed is 0.5).")]
+                       "(0: standing still; a query driven at half the references' speed is 0.5). Default 0.5:2, "
+                       "scaled by the thinning of --every/--fps.")]
 
 
 NoOdometry = Annotated[bool, typer.Option("--no-odometry", help="Ignore odometry columns (the filter keeps a "
@@ -423,7 +426,7 @@ def track_cmd(
                                                 "tracked live until Ctrl-C).")],
     method: Method = "auto", k: Annotated[int, typer.Option("--k", min=1, help="Candidates per frame.")] = 10,
     rotations: TrackRotations = None, particles: Particles = 1000, length: SeqLength = SEQ_LENGTH,
-    velocity: Velocity = DEFAULT_VELOCITY, no_odometry: NoOdometry = False, rate: Rate = 10.0,
+    velocity: Velocity = None, no_odometry: NoOdometry = False, rate: Rate = 10.0,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per frame.")] = False,
     tum: Tum = None, rerun: Rerun = None,
     overwrite: Annotated[bool, typer.Option(help="Replace earlier --tum, --rerun or --foxglove files.")] = False,
@@ -467,7 +470,7 @@ def track_cmd(
             from placerec.apps.stream import video_frames
 
             source, names, summary = stack.enter_context(video_frames(frames, every, fps))
-            thinning = summary["decoded"] / max(1, summary["frames"])
+            thinning = summary["spacing"]
         elif every != 1 or fps is not None:
             raise OptionError("--every and --fps thin a video's or a camera's frames; thin a manifest's rows "
                               "before tracking it")
@@ -502,7 +505,7 @@ def serve_cmd(
                                              "requests' odometry unused; else the filter: the requests' "
                                              "dx/dy/dheading where given, else its speed prior), filter or "
                                              "seqslam.")] = "auto",
-    velocity: Velocity = DEFAULT_VELOCITY, length: SeqLength = SEQ_LENGTH,
+    velocity: Velocity = None, length: SeqLength = SEQ_LENGTH,
     k: Annotated[Optional[int], typer.Option("--k", min=1, help="Neighbours that vote (default 5, as query) or, "
                                              "with --track, candidates per frame (default 10).")] = None,
     rotations: QueryRotations = None, particles: Particles = 1000, rate: Rate = 10.0,

@@ -175,3 +175,26 @@ def test_missing_images_and_foreign_folders_are_one_line_each(tmp_path):
     r = CliRunner().invoke(app, ["ingest", str(tmp_path / "proj"), "--out", str(tmp_path / "o"),
                                  "--image-topic", "/cam"])
     assert r.exit_code == 2 and "is for a ROS bag" in r.output
+
+
+def test_the_map_frame_does_not_flip_with_a_cameras_wobble():
+    # a new user's: two axes equally far from up, and a 2-degree wobble chose one or the other by seed, so
+    # two near-identical models came out 90 degrees apart
+    from placerec.data.poses import CameraPose
+
+    def tilted(R, t, rng):  # a camera rocked by about 2 degrees about a random axis, its centre kept
+        a = rng.normal(size=3)
+        a *= np.radians(2.0) / np.linalg.norm(a)
+        K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+        th = np.linalg.norm(a)
+        Q = np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * K @ K
+        C = -R.T @ t
+        R2 = Q @ R
+        return R2, -R2 @ C
+
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        poses = [CameraPose(str(i), *tilted(*world_to_camera(2.0 * i, 0.0, -90 + 5 * i, looks_up=False), rng))
+                 for i in range(11)]
+        frame, _ = plane_frame(poses)
+        assert frame[0] @ (M @ [1, 0, 0]) > 0.99, seed

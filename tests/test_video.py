@@ -62,6 +62,7 @@ def test_ingest_a_video_then_a_cut_and_a_corrupt_one(clip, tmp_path, caplog):
     rows = list(csv.DictReader((tmp_path / "v" / "manifest.csv").open()))
     assert [(r["frame"], float(r["timestamp"]), r["sequence"]) for r in rows] == \
         [(str(i), i / FPS, "drive") for i in range(0, 24, 4)]
+    assert json.loads((tmp_path / "v" / "ingest.json").read_text())["spacing"] == 4.0  # what thinning scales by
     assert all((tmp_path / "v" / r["path"]).is_file() for r in rows)
     data = video.read_bytes()
     cut = tmp_path / "cut.avi"
@@ -120,6 +121,10 @@ def test_cameras_are_told_from_files_and_stand_alone(small_drive, tmp_path, monk
     r = CliRunner().invoke(app, ["query", str(small_drive / "idx"), "frames.mp4"])
     assert r.exit_code == 1 and "frames.mp4: a folder, not a video file" in r.output
     # a new user's: the URL reached OpenCV as 'http:/127...' (a Path folds '//'), so no stream ever opened
+    from placerec.apps.stream import frame_name
+
+    # a camera's token and password stay out of every answer's name (a new user's)
+    assert frame_name("http://me:pw@cam.local:8080/live.mjpg?Token=AbC", 1.5) == "http://cam.local:8080/live.mjpg#t=1.500"
     url = "http://127.0.0.1:9/cam.mjpg"  # nothing listens on the discard port
     for cmd in (["query", str(small_drive / "idx"), url], ["track", str(small_drive / "idx"), url, "--fps", "2"]):
         r = CliRunner().invoke(app, cmd)
@@ -136,8 +141,9 @@ def test_thinned_frames_scale_the_default_velocity_only():
     from placerec.cli.localize import _thinned_velocity
     from placerec.tracking.seqmatch import SeqConfig
 
-    assert _thinned_velocity("0.5:2", 5.0) == "2.5:10" and _thinned_velocity("0.5:2", 1.0) == "0.5:2"
+    assert _thinned_velocity(None, 5.0) == "2.5:10" and _thinned_velocity(None, 1.0) == "0.5:2"
     assert _thinned_velocity("1:3", 5.0) == "1:3"  # the user's own range
+    assert _thinned_velocity("0.5:2", 5.0) == "0.5:2"  # typed as the default is still typed (a new user's)
     SeqConfig(ratios=(4.0, 16.0)).check()
     assert len(SeqConfig(ratios=(4.0, 16.0)).route_velocities()) == len(SeqConfig().route_velocities()) == 16
 

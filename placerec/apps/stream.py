@@ -30,7 +30,17 @@ log = logging.getLogger(__name__)
 
 
 def frame_name(source: str | Path, time: float) -> str:
-    return f"{source}#t={time:.3f}"
+    """``SOURCE#t=SECONDS``; a URL without its user, password and query string (a camera's token would
+    otherwise be in every answer and log line)."""
+    s = str(source)
+    if "://" in s:
+        from urllib.parse import urlsplit, urlunsplit
+
+        u = urlsplit(s)
+        host = u.hostname or ""
+        netloc = f"[{host}]" if ":" in host else host
+        s = urlunsplit((u.scheme, netloc + (f":{u.port}" if u.port else ""), u.path, "", ""))
+    return f"{s}#t={time:.3f}"
 
 
 @contextmanager

@@ -257,10 +257,11 @@ def ingest_video(video: str | Path, out: str | Path, every: int = 1, fps: float 
                 raise
             log.warning("%s: decoding stopped by Ctrl-C at frame %d; the %d frames so far are used", video, decoded,
                         len(rows))
-        if rows and fps is None:  # the frames after the last kept one up to the next that would be
-            decoded = int(rows[-1]["frame"]) + every  # type: ignore[call-overload]
+        idx = [int(r["frame"]) for r in rows]  # type: ignore[call-overload]
+        spacing = (idx[-1] - idx[0]) / (len(idx) - 1) if len(idx) > 1 else float(every)
         write_manifest(tmp / "manifest.csv", rows, ["path", "timestamp", "sequence", "frame"])
         summary = {"source": str(video.resolve()), "kind": "video", "frames": len(rows), "decoded": decoded,
+                   "spacing": round(spacing, 4),
                    "every": every, "fps": fps,
                    "sequence": seq, "seconds": float(rows[-1]["timestamp"]) - float(rows[0]["timestamp"])}  # type: ignore[arg-type]
         write_json(tmp / "ingest.json", summary)

@@ -11,7 +11,8 @@ placerec writes is that plane:
   forward cameras driven both ways, the optical axis of upward ones turned), else ask for ``up``; its sign
   from the cameras (the image's down axis points down, or an upward-looking camera looks up). ``up=`` (``+z``,
   ``-y``, ...) names a model axis instead, for a gravity-aligned model.
-- **x, y**: metres in the model's units along the plane: x is the model axis least aligned with up, projected
+- **x, y**: metres in the model's units along the plane: x is the model axis least aligned with up (the first
+  of those within 0.1 of it, so a camera's wobble does not flip the frame), projected
   onto the plane; y = up x x (right-handed, so headings turn counter-clockwise seen from above).
 - **heading**: placerec's (degrees, 0 facing +y, counter-clockwise) of the camera's optical axis projected
   onto the plane, or of the image's up axis (-y) for a camera that looks up or down (an omnidirectional
@@ -221,7 +222,9 @@ def plane_frame(poses: list[CameraPose], up: str = "auto") -> tuple[np.ndarray, 
         # the sign: the image's down axis points down, or (cameras that look up or down) the optical axis up
         s = -float(down @ n) if abs(float(down @ n)) >= abs(float(optical @ n)) else float(optical @ n)
         n = n if s >= 0 else -n
-    k = int(np.flatnonzero(np.abs(n) <= np.abs(n).min() + 1e-6)[0])  # the model axis least aligned with up: x
+    # x: the model axis least aligned with up, the first of those within 0.1 of it (about 6 degrees: a frame
+    # that does not flip with a camera's wobble when two axes are equally far from up)
+    k = int(np.flatnonzero(np.abs(n) <= np.abs(n).min() + 0.1)[0])
     x = np.eye(3)[k] - n * n[k]
     x /= np.linalg.norm(x)
     y = np.cross(n, x)

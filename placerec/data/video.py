@@ -70,8 +70,8 @@ def open_capture(source: str | Path) -> cv2.VideoCapture:
     if not is_camera(s):
         p = Path(s)
         if p.is_dir():
-            raise PlacerecError(f"{s}: a folder, not a video file; pass the video itself (a folder of frames is "
-                                "passed to query as its images, to track as it is)")
+            raise PlacerecError(f"{s}: a folder, not a video file; pass the video itself (a folder of frames: "
+                                "track takes it as it is, query takes its images)")
         if not p.is_file():
             raise PlacerecError(f"{s}: no such video file")
     with contextlib.suppress(AttributeError):  # OpenCV's own warnings (a missing /dev/video7) beside placerec's line
