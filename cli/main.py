@@ -61,4 +61,6 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
         sys.exit(130)
+    if rv == 130:  # click turned a Ctrl-C into this status without a word (a new user's: a silent exit)
+        typer.echo("interrupted", err=True)
     sys.exit(rv if isinstance(rv, int) else 0)

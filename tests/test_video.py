@@ -188,3 +188,18 @@ def test_evaluate_pairs_name_queries_as_their_manifest_does(small_drive, tmp_pat
     assert all(not ln.split()[1].startswith("/") for ln in lines)
     r = CliRunner().invoke(app, ["evaluate", str(small_drive / "idx"), str(man), "--track", "--pairs", "x.txt"])
     assert r.exit_code == 2 and "--pairs" in r.output
+
+
+def test_ctrl_c_says_interrupted_and_exits_130(monkeypatch, capsys):
+    # a new user's: Ctrl-C while a video's frames were embedded exited 130 with nothing on stderr (click
+    # returned the status instead of raising)
+    import placerec.apps.targets as targets
+    from placerec.cli.main import main
+
+    def interrupted(*a, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(targets, "open_localizer", interrupted)
+    with pytest.raises(SystemExit) as e:
+        main(["query", "idx", "x.png"])
+    assert e.value.code == 130 and "interrupted" in capsys.readouterr().err
