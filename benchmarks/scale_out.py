@@ -1,8 +1,10 @@
-"""--engine ray on one machine (issue #33): what Ray costs and gives where there is no second machine.
+"""--engine ray (issues #33, #45): what Ray costs and gives on one machine, and how it scales over nodes.
 
 1. **Embedding throughput**: the same images embedded with ``--engine local`` (this process + 2 decoding
-   workers) and ``--engine ray`` with 1 and 2 model actors (a local Ray started for the run; its start is
-   timed apart). Images per second over the embedding alone, nothing cached.
+   workers) and ``--engine ray`` with 1 actor of 2 threads and 2 of 1 (a local Ray started for the run; its
+   start is timed apart), each at two sizes, so a run's fixed cost (actors started, the model loaded and
+   exported in them) and the rate past it are told apart. Nothing cached.
+1b. **Scaling**: 1, 2, 4 and 8 actors on a ``ray.cluster_utils.Cluster`` of 1-CPU nodes, with efficiency.
 2. **Index build of N synthetic vectors** (clustered, 128-d): IVF trained once on a sample, then every vector
    added in one process, or in S shards filled by Ray tasks and merged. Wall seconds per step, peak memory
    (RSS) of the building process and of each shard task's worker, recall@10 of both against exact search
@@ -10,7 +12,7 @@
 3. **Search latency** at batch 1: the merged index in this process vs its S shards held by Ray actors with
    their top-k merged (``serve --engine ray``).
 
-    python benchmarks/scale_out.py --images 512 --vectors 1000000 --shards 4
+    python benchmarks/scale_out.py --images 2048 --vectors 1000000 --shards 4
 """
 
 from __future__ import annotations
@@ -48,38 +50,98 @@ def images(n: int, root: Path) -> Path:
     return render_dataset(root, SceneConfig(rows=rows, cols=3, size=160, seed=1), sweeps=2, unlabelled=0, workers=2)
 
 
-def embed_rates(data: Path, reps: int = 1) -> dict[str, Any]:
+def _timed_embed(model: Any, files: list[Path], geo: Any, opts: Any) -> float:
+    from placerec.inference.embed import embed
+
+    t = time.perf_counter()
+    embed(model, files, geo, opts)
+    return time.perf_counter() - t
+
+
+def _line(small: int, t_small: float, large: int, t_large: float) -> dict[str, float]:
+    """Two runs of one engine at two sizes: the fixed cost of a run (the line's intercept: workers or actors
+    started, the model loaded in them) and the rate past it (its slope), beside the rate of each run."""
+    per = (t_large - t_small) / (large - small)
+    return {"small_s": t_small, "large_s": t_large, "small_img_s": small / t_small, "large_img_s": large / t_large,
+            "fixed_s": max(0.0, t_small - small * per), "marginal_img_s": 1 / per}
+
+
+def embed_rates(data: Path, small: int = 510) -> dict[str, Any]:
+    """``--engine local`` against ``--engine ray`` on this box's 2 CPUs, each engine run at two sizes."""
     import ray
 
     from placerec.core.engine import Engine
     from placerec.data.camera import resolve_geometry
     from placerec.data.manifest import read_manifest
     from placerec.inference.backends import effective_options
-    from placerec.inference.embed import embed
     from placerec.inference.options import EmbedOptions
     from placerec.models.embedder import load_model
 
     m = read_manifest(data / "manifest.csv")
     geo = resolve_geometry(m)
+    files = list(m.files)
     model = load_model("efficientnet_lite0", weights="random")
     base = effective_options(model, EmbedOptions(workers=2, cache_dir=None))
-    out: dict[str, Any] = {"images": len(m.files), "model": "efficientnet_lite0 224 px", "backend": base.backend
-                           + ("-bf16" if base.bf16 else "")}
-    embed(model, m.files[:64], geo, base)  # warm
-    t = time.perf_counter()
-    embed(model, m.files, geo, base)
-    out["local_img_s"] = len(m.files) / (time.perf_counter() - t)
+    out: dict[str, Any] = {"images": [small, len(files)], "model": "efficientnet_lite0 224 px",
+                           "backend": base.backend + ("-bf16" if base.bf16 else "")}
+    _timed_embed(model, files[:64], geo, base)  # warm: this process's network and ONNX session
+    out["local"] = _line(small, _timed_embed(model, files[:small], geo, base), len(files),
+                         _timed_embed(model, files, geo, base))
     t = time.perf_counter()
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     out["ray_start_s"] = time.perf_counter() - t
-    for w in (1, 2):
+    for w in (1, 2):  # 1 actor of 2 threads; 2 actors of 1
         opts = EmbedOptions(workers=2, cache_dir=None, backend=base.backend, bf16=base.bf16,
                             engine=Engine("ray", workers=w))
-        embed(model, m.files[:32], geo, opts)  # actors start, torch imported in the workers
-        t = time.perf_counter()
-        embed(model, m.files, geo, opts)
-        out[f"ray_{w}_img_s"] = len(m.files) / (time.perf_counter() - t)
+        _timed_embed(model, files[:32], geo, opts)  # Ray's worker processes started, torch imported in them
+        out[f"ray_{w}"] = _line(small, _timed_embed(model, files[:small], geo, opts), len(files),
+                                _timed_embed(model, files, geo, opts))
     ray.shutdown()
+    return out
+
+
+def scaling(data: Path, actors: tuple[int, ...] = (1, 2, 4, 8)) -> dict[str, Any]:
+    """Embedding on a ``ray.cluster_utils.Cluster`` of ``max(actors)`` nodes of 1 CPU and 1 GiB each (a
+    raylet and object store per node, as separate machines would have), one actor of one thread per node:
+    images/s at each actor count (each run at two sizes, as :func:`_line`), and efficiency = rate /
+    (actors x the one-actor rate), of the whole run and past its fixed cost. On a machine with
+    fewer cores than actors the nodes share them, which the table says."""
+    import os
+
+    import ray
+    from ray.cluster_utils import Cluster
+
+    from placerec.core.engine import Engine
+    from placerec.data.camera import resolve_geometry
+    from placerec.data.manifest import read_manifest
+    from placerec.inference.backends import effective_options
+    from placerec.inference.options import EmbedOptions
+    from placerec.models.embedder import load_model
+
+    m = read_manifest(data / "manifest.csv")
+    geo = resolve_geometry(m)
+    files = list(m.files)
+    model = load_model("efficientnet_lite0", weights="random")
+    base = effective_options(model, EmbedOptions(workers=1, cache_dir=None))
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "include_dashboard": False})
+    for _ in range(max(actors)):
+        cluster.add_node(num_cpus=1, memory=1 << 30, object_store_memory=256 << 20)
+    ray.init(address=cluster.address, log_to_driver=False)
+    cluster.wait_for_nodes()
+    out: dict[str, Any] = {"nodes": max(actors), "cores": os.cpu_count(), "images": len(files), "rows": []}
+    for w in actors:
+        opts = EmbedOptions(workers=1, cache_dir=None, backend=base.backend, bf16=base.bf16,
+                            engine=Engine("ray", workers=w))
+        _timed_embed(model, files[:16 * w], geo, opts)
+        half = len(files) // 2
+        out["rows"].append({"actors": w, **_line(half, _timed_embed(model, files[:half], geo, opts), len(files),
+                                                 _timed_embed(model, files, geo, opts))})
+    one = out["rows"][0]
+    for r in out["rows"]:
+        r["efficiency"] = r["large_img_s"] / (r["actors"] * one["large_img_s"])
+        r["marginal_efficiency"] = r["marginal_img_s"] / (r["actors"] * one["marginal_img_s"])
+    ray.shutdown()
+    cluster.shutdown()
     return out
 
 
@@ -188,11 +250,31 @@ def latency(merged: Any, shards: list[tuple[int, bytes]], qx: np.ndarray) -> dic
 def table(r: dict[str, Any]) -> str:
     e, b = r["embed"], r["build"]
     one, sh, lat = b["one_process"], b["sharded"], b["latency"]
-    lines = [f"Embedding {e['images']} images ({e['model']}, backend {e['backend']}, nothing cached), images/s:",
-             "", "| engine | images/s |", "|---|---|",
-             f"| local (2 decoding workers) | {e['local_img_s']:.1f} |",
-             f"| ray, 1 actor | {e['ray_1_img_s']:.1f} |", f"| ray, 2 actors | {e['ray_2_img_s']:.1f} |", "",
-             f"Starting a local Ray: {e['ray_start_s']:.1f} s (paid once per run).", "",
+    small, large = e["images"]
+
+    def row(name: str, r: dict[str, float]) -> str:
+        return (f"| {name} | {r['small_img_s']:.1f} | {r['large_img_s']:.1f} | {r['fixed_s']:.1f} | "
+                f"{r['marginal_img_s']:.1f} | {r['large_img_s'] / e['local']['large_img_s']:.2f} |")
+
+    lines = [f"Embedding ({e['model']}, backend {e['backend']}, nothing cached) on this box's CPUs, each engine "
+             f"run at {small} and {large} images: images/s of each run, the fixed cost of a run and the rate past "
+             "it (the line through the two runs), and the larger run's rate against local:", "",
+             f"| engine | {small} images, img/s | {large} images, img/s | fixed s | img/s past it | x local |",
+             "|---|---|---|---|---|---|",
+             row("local (2 decoding workers, the network on all cores)", e["local"]),
+             row("ray, 1 actor of 2 threads", e["ray_1"]), row("ray, 2 actors of 1 thread (the default)", e["ray_2"]),
+             "", f"Starting a local Ray: {e['ray_start_s']:.1f} s (paid once per run, not in the rows).", ""]
+    c = r.get("scaling")
+    if c:
+        lines += [f"Scaling on a `ray.cluster_utils.Cluster` of {c['nodes']} nodes of 1 CPU and 1 GiB each, one actor "
+                  f"of one thread per node, {c['images'] // 2} and {c['images']} images; this machine has "
+                  f"{c['cores']} cores, so past {c['cores']} actors the nodes share them:", "",
+                  "| actors | img/s | efficiency | img/s past the fixed cost | its efficiency | fixed s |",
+                  "|---|---|---|---|---|---|"]
+        lines += [f"| {x['actors']} | {x['large_img_s']:.1f} | {x['efficiency']:.2f} | {x['marginal_img_s']:.1f} | "
+                  f"{x['marginal_efficiency']:.2f} | {x['fixed_s']:.1f} |" for x in c["rows"]]
+        lines.append("")
+    lines += [
              f"Index of {b['vectors']:,} synthetic {b['dim']}-d vectors, {b['factory']}, nprobe {NPROBE}:", "",
              "| build | train s | add s | merge s | peak RSS (MB) | recall@10 vs Flat |", "|---|---|---|---|---|---|",
              f"| one process | {one['train_s']:.1f} | {one['add_s']:.1f} | - | {one['peak_rss_mb']:.0f} | "
@@ -211,16 +293,16 @@ def table(r: dict[str, Any]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--images", type=int, default=512)
+    ap.add_argument("--images", type=int, default=2048)
     ap.add_argument("--vectors", type=int, default=1_000_000)
     ap.add_argument("--shards", type=int, default=4)
     ap.add_argument("--factory", default="IVF1024,Flat")
-    ap.add_argument("--data", type=Path, default=Path("/tmp/scale_out_images"))
+    ap.add_argument("--data", type=Path, default=Path("/tmp/scale_out_images_2k"))
     args = ap.parse_args()
     if not (args.data / "manifest.csv").is_file():
         images(args.images, args.data)
     r = {"machine": machine(), "command": "python benchmarks/scale_out.py " + " ".join(sys.argv[1:]),
-         "embed": embed_rates(args.data), "build": build(args.vectors, args.shards, args.factory)}
+         "embed": embed_rates(args.data), "scaling": scaling(args.data), "build": build(args.vectors, args.shards, args.factory)}
     print(write("scale_out", r, table(r)).read_text())
 
 

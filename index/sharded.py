@@ -193,11 +193,12 @@ def shard_record(out: Path) -> dict[str, Any] | None:
     return rec if ok else None
 
 
-def fill_part(trained: bytes, part: str | Path, first_id: int, out: str | Path) -> dict[str, Any]:
-    """Fill one shard from a part file and write it to ``out`` (atomically, then its record ``out`` with
-    ``.json``): the part's vectors (an ``[n, D]`` float32 ``.npy``, read by :class:`PartFile`) added to a copy of the
-    trained index ``BLOCK`` rows at a time with ids ``first_id ...``. Returns the record (file name, first
-    id, count, SHA-256, seconds). An IVF only: flat shards of a map this size are not an index."""
+def fill_part(trained: bytes, part: str | Path | list[str | Path], first_id: int, out: str | Path) -> dict[str, Any]:
+    """Fill one shard from a part file, or from several in order, and write it to ``out`` (atomically, then
+    its record ``out`` with ``.json``): the parts' vectors (``[n, D]`` float32 ``.npy`` files, read by
+    :class:`PartFile`) added to a copy of the trained index ``BLOCK`` rows at a time with ids ``first_id ...``.
+    Returns the record (file name, first id, count, SHA-256, seconds). An IVF only: flat shards of a map this
+    size are not an index."""
     import json
     import time
 
@@ -208,33 +209,68 @@ def fill_part(trained: bytes, part: str | Path, first_id: int, out: str | Path) 
     index = from_bytes(trained)
     if faiss.try_extract_index_ivf(index) is None:
         raise OptionError("a streamed build fills inverted lists: use an IVF factory (IVF<n>,PQ<m> or IVF<n>,Flat)")
-    part_file = PartFile(part)
-    if part_file.dim != index.d:
-        raise PlacerecError(f"{part}: [{part_file.rows}, {part_file.dim}] vectors, expected [n, {index.d}]")
-    for a in range(0, part_file.rows, BLOCK):
-        block = part_file.read(a, min(part_file.rows, a + BLOCK))
-        index.add_with_ids(block, np.arange(first_id + a, first_id + a + len(block), dtype=np.int64))
+    next_id = first_id
+    for path in part if isinstance(part, list) else [part]:
+        part_file = PartFile(path)
+        if part_file.dim != index.d:
+            raise PlacerecError(f"{path}: [{part_file.rows}, {part_file.dim}] vectors, expected [n, {index.d}]")
+        for a in range(0, part_file.rows, BLOCK):
+            block = part_file.read(a, min(part_file.rows, a + BLOCK))
+            index.add_with_ids(block, np.arange(next_id, next_id + len(block), dtype=np.int64))
+            next_id += len(block)
     with atomic_path(out) as tmp:
         faiss.write_index(index, str(tmp))
-    rec = {"file": out.name, "first_id": int(first_id), "count": int(part_file.rows), "sha256": file_digest(out),
-           "fill_s": round(time.perf_counter() - t, 3)}
+    rec = {"file": out.name, "first_id": int(first_id), "count": int(next_id - first_id),
+           "sha256": file_digest(out), "fill_s": round(time.perf_counter() - t, 3)}
     write_text(out.with_suffix(".json"), json.dumps(rec))
     return rec
 
 
-def sample_parts(parts: list[tuple[str | Path, int]], n: int, seed: int = 0) -> np.ndarray:
-    """``n`` rows drawn at random from the part files (``(path, rows)``), each read on its own: the
-    training sample of a streamed build, without loading or mapping any part (a memory map's touched pages
-    count in the reader's resident memory: 1 GB for this sample of 10M rows)."""
-    total = sum(c for _, c in parts)
-    take = np.sort(np.random.default_rng(seed).choice(total, size=min(n, total), replace=False))
-    out, start = [], 0
+def flat_parts(parts: list[tuple[Any, int]]) -> list[tuple[Path, int]]:
+    """``(path or [paths], rows)`` items as one ``(path, rows)`` per file, in order (each file's rows read
+    from its header)."""
+    out: list[tuple[Path, int]] = []
     for path, count in parts:
-        sel = take[(take >= start) & (take < start + count)] - start
+        if isinstance(path, list):
+            out += [(Path(p), PartFile(p).rows) for p in path]
+        else:
+            out.append((Path(path), int(count)))
+    return out
+
+
+def rows_of_parts(parts: list[tuple[Any, int]], ids: np.ndarray) -> np.ndarray:
+    """The vectors of global row ``ids`` (ascending) of the parts, each read on its own: without loading
+    or mapping any part (a memory map's touched pages count in the reader's resident memory)."""
+    out, start = [], 0
+    for path, count in flat_parts(parts):
+        sel = ids[(ids >= start) & (ids < start + count)] - start
         if len(sel):
             out.append(PartFile(path).rows_at(sel))
         start += count
     return np.ascontiguousarray(np.concatenate(out))
+
+
+def sample_parts(parts: list[tuple[Any, int]], n: int, seed: int = 0) -> np.ndarray:
+    """``n`` rows drawn at random from the part files (``(path, rows)``): the training sample of a streamed
+    build (1 GB resident for a sample of 10M rows had the parts been memory-mapped)."""
+    total = sum(c for _, c in flat_parts(parts))
+    take = np.sort(np.random.default_rng(seed).choice(total, size=min(n, total), replace=False))
+    return rows_of_parts(parts, take)
+
+
+def exact_neighbours(parts: list[tuple[Any, int]], queries: np.ndarray, k: int) -> np.ndarray:
+    """Ids of each query's ``k`` nearest rows of the parts by exact L2, read ``BLOCK`` rows at a time
+    (memory: one block, whatever the map's size)."""
+    best: list[tuple[np.ndarray, np.ndarray]] = []
+    start = 0
+    for path, count in flat_parts(parts):
+        f = PartFile(path)
+        for a in range(0, f.rows, BLOCK):
+            block = f.read(a, min(f.rows, a + BLOCK))
+            d, i = faiss.knn(queries, block, min(k, len(block)))
+            best = [merge_results([*best, (d, np.where(i >= 0, i + start + a, -1))], k)]
+        start += count
+    return best[0][1] if best else np.full((len(queries), k), -1, np.int64)
 
 
 class PartFile:

@@ -27,6 +27,7 @@ import io
 import json
 import logging
 import os
+import sys
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -136,6 +137,15 @@ def recall_against_exact(index: faiss.Index, vectors: np.ndarray, k: int = 10, n
     return _overlap(index, vectors[qid], ref, k), vectors[qid], ref
 
 
+def _recall(index: faiss.Index, vectors: np.ndarray | None, truth: tuple[np.ndarray, np.ndarray] | None) -> float:
+    """recall@10 against exact search, from the vectors or from ``(queries, exact ids)``."""
+    if truth is None:
+        assert vectors is not None
+        return recall_against_exact(index, vectors)[0]
+    q, ref = truth
+    return _overlap(index, q, ref, ref.shape[1] - 1) if ref.shape[1] > 1 else 1.0
+
+
 def _drop_self(ids: np.ndarray, qid: np.ndarray, k: int) -> np.ndarray:
     """The first ``k`` ids of each row other than the row's own ``qid`` (rows of ``k + 1``)."""
     return np.stack([[i for i in row if i != q][:k] for row, q in zip(ids.tolist(), qid.tolist())])
@@ -148,18 +158,25 @@ def _overlap(index: faiss.Index, q: np.ndarray, ref: np.ndarray, k: int) -> floa
     return float(np.mean([len(set(a.tolist()) & set(b.tolist())) / k for a, b in zip(got, ref[:, 1:])]))
 
 
-def autotune(index: faiss.Index, vectors: np.ndarray, target: float = TARGET_RECALL) -> dict[str, Any]:
+def autotune(index: faiss.Index, vectors: np.ndarray | None, target: float = TARGET_RECALL,
+             truth: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
     """Choose the cheapest value of the index's search parameter reaching ``target`` recall@10 against
-    exact search (the largest value when none does), set it, and say what was measured."""
+    exact search (the largest value when none does), set it, and say what was measured. ``truth``
+    ``(queries, exact ids)`` as :func:`recall_against_exact` returns them stands in for ``vectors`` (a map
+    whose vectors are not in memory)."""
     ladders = search_parameter_values(index)
     ivf = faiss.try_extract_index_ivf(index)
     if ivf is not None and "nprobe" in ladders and ivf.nlist not in ladders["nprobe"]:
         ladders["nprobe"].append(float(ivf.nlist))  # probing every list: exact within the quantiser
     name = next((n for n in ("nprobe", "efSearch") if n in ladders), None)
     if name is None:
-        r, _, _ = recall_against_exact(index, vectors)
+        r = _recall(index, vectors, truth)
         return {"search_params": "", "recall_at_10_vs_flat": r, "tried": {}}
-    recall, q, ref = recall_against_exact(index, vectors)  # with the defaults, only for the queries/truth
+    if truth is None:
+        assert vectors is not None
+        _, q, ref = recall_against_exact(index, vectors)  # with the defaults, only for the queries/truth
+    else:
+        q, ref = truth
     k = ref.shape[1] - 1
     tried: dict[str, float] = {}
     chosen = None
@@ -211,6 +228,8 @@ def trained_index(factory: str, vectors: np.ndarray) -> faiss.Index:
     return index
 
 
+ONDISK_KEY = "inverted_lists"  # meta.json: the file beside index.faiss holding its inverted lists (a streamed build)
+ONDISK_FILE = "index.ivfdata"
 SHARD_DIR = "shards"  # an index built in shards (--engine ray) keeps them here, listed in meta.json's engine
 
 
@@ -259,7 +278,7 @@ class PlaceIndex:
     _norms: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
     _half: Any = field(default=None, init=False, repr=False, compare=False)
     _half_path: str = field(default="", init=False, repr=False, compare=False)
-    shard_files: dict[str, bytes] = field(default_factory=dict, repr=False, compare=False)
+    shard_files: dict[str, bytes | Path] = field(default_factory=dict, repr=False, compare=False)
     searcher: Any = field(default=None, repr=False, compare=False)  # shards held elsewhere (serve --engine ray)
 
     # ------------------------------------------------------------------ construction
@@ -292,24 +311,26 @@ class PlaceIndex:
         return cls.assemble(index, emb, references, columns, factory, meta, search_params)
 
     @classmethod
-    def assemble(cls, index: faiss.Index, emb: np.ndarray, references: list[dict[str, str]], columns: list[str],
-                 factory: str, meta: dict[str, Any] | None = None, search_params: str | None = None) -> PlaceIndex:
+    def assemble(cls, index: faiss.Index, emb: np.ndarray | None, references: list[dict[str, str]],
+                 columns: list[str], factory: str, meta: dict[str, Any] | None = None,
+                 search_params: str | None = None, truth: tuple[np.ndarray, np.ndarray] | None = None
+                 ) -> PlaceIndex:
         """An index of a Faiss index already holding ``emb`` (built here, or merged from shards): its search
-        parameter set or autotuned against exact search on ``emb``, and its ``meta.json`` fields."""
+        parameter set or autotuned against exact search on ``emb`` (or on ``truth``, :func:`autotune`), and
+        its ``meta.json`` fields."""
         search: dict[str, Any] = {"search_params": "", "recall_at_10_vs_flat": 1.0}
         if search_params and _is_flat(index):
             set_search_params(index, search_params)  # raises: an exact index has no search parameter
         if not _is_flat(index):
             if search_params:
                 set_search_params(index, search_params)
-                r, _, _ = recall_against_exact(index, emb)
-                search = {"search_params": search_params, "recall_at_10_vs_flat": r}
+                search = {"search_params": search_params, "recall_at_10_vs_flat": _recall(index, emb, truth)}
             else:
-                search = autotune(index, emb)
+                search = autotune(index, emb, truth=truth)
             log.info("%s: search %s, recall@10 against exact search %.3f", factory,
                      search["search_params"] or "(no parameter)", search["recall_at_10_vs_flat"])
         m = dict(meta or {})
-        m.update({"format": INDEX_FORMAT, "version": INDEX_VERSION, "dimension": int(emb.shape[1]),
+        m.update({"format": INDEX_FORMAT, "version": INDEX_VERSION, "dimension": int(index.d),
                   "metric": "L2", "factory": factory, "count": int(index.ntotal), "search": search,
                   "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "placerec_version": __version__})
         return cls(index, [dict(r) for r in references], list(columns), m)
@@ -323,6 +344,9 @@ class PlaceIndex:
             bad = int(np.flatnonzero(~np.isfinite(emb).all(1))[0])
             raise PlacerecError(f"{references[bad].get('path', f'reference {bad}')}: its embedding is not finite "
                                 "(NaN or inf); the index's model is broken")
+        if self.meta.get(ONDISK_KEY):
+            raise PlacerecError("this index keeps its inverted lists on disk (a streamed build, --engine ray): "
+                                "references cannot be added to it; rebuild it with the new ones")
         self.faiss_index().add(emb)
         self._xb = self._norms = None
         for c in columns:
@@ -537,6 +561,8 @@ class PlaceIndex:
                     raise OSError(28 if "space" in str(e).lower() else 5,
                                   f"could not write the Faiss index ({_faiss_message(e)})",
                                   str(directory / "index.faiss")) from None
+                if self.meta.get(ONDISK_KEY):  # the lists index.faiss names: beside it in the new directory
+                    _place(Path(_ondisk_lists(self.faiss_index()).filename), tmp / ONDISK_FILE)
                 with (tmp / "references.csv").open("w", newline="", encoding="utf-8") as fh:
                     w = csv.DictWriter(fh, fieldnames=self.columns, extrasaction="ignore", lineterminator="\n")
                     w.writeheader()
@@ -561,8 +587,11 @@ class PlaceIndex:
             name = str(rec["file"])
             dst = tmp / name
             dst.parent.mkdir(exist_ok=True)
-            if name in self.shard_files:
-                dst.write_bytes(self.shard_files[name])
+            data = self.shard_files.get(name)
+            if isinstance(data, Path):  # filled on disk by a worker (a streamed build)
+                _place(data, dst)
+            elif data is not None:
+                dst.write_bytes(data)
             else:
                 shutil.copyfile(directory / name, dst)
         self.shard_files = {}
@@ -738,9 +767,13 @@ def _read_files(directory: Path, vectors: bool = True) -> tuple[bytes, bytes, fa
             refs_text = handles["references.csv"].read()
             attached = _read_attachments(directory, meta_text, opener)
             try:
-                index = (faiss.read_index(faiss.PyCallbackIOReader(handles["index.faiss"].read))  # type: ignore[attr-defined]
-                         if vectors else None)
-            except RuntimeError:
+                if not vectors:
+                    index = None
+                elif json.loads(meta_text).get(ONDISK_KEY):  # its lists in index.ivfdata beside it, mapped by Faiss
+                    index = _read_ondisk(directory)
+                else:
+                    index = faiss.read_index(faiss.PyCallbackIOReader(handles["index.faiss"].read))  # type: ignore[attr-defined]
+            except (RuntimeError, ValueError, AttributeError):
                 raise PlacerecError(f"{directory / 'index.faiss'}: unreadable Faiss index (truncated or corrupt); "
                                     "rebuild it with placerec index build") from None
         finally:
@@ -750,6 +783,51 @@ def _read_files(directory: Path, vectors: bool = True) -> tuple[bytes, bytes, fa
         if dfd >= 0:
             os.close(dfd)
     return meta_text, refs_text, index, attached
+
+
+def _ondisk_lists(index: faiss.Index) -> Any:
+    """The ``OnDiskInvertedLists`` of an IVF index whose lists live in a file."""
+    return faiss.downcast_InvertedLists(faiss.extract_index_ivf(index).invlists)  # type: ignore[arg-type]
+
+
+def _read_ondisk(directory: Path) -> faiss.Index:
+    """``index.faiss`` whose inverted lists are ``index.ivfdata`` in the same directory (Faiss maps that file;
+    read by path, as ``IO_FLAG_ONDISK_SAME_DIR`` needs: the lists name the folder they were written in)."""
+    lists = directory / ONDISK_FILE
+    if not lists.is_file():
+        raise PlacerecError(f"{lists}: missing (index.faiss keeps its inverted lists there); rebuild the index")
+    with quiet_stdout():  # Faiss prints the folder it found the lists in
+        index = faiss.read_index(str(directory / "index.faiss"), faiss.IO_FLAG_ONDISK_SAME_DIR)
+    need = int(_ondisk_lists(index).totsize)
+    if lists.stat().st_size < need:
+        raise PlacerecError(f"{lists}: truncated ({lists.stat().st_size} bytes, its lists need {need}); rebuild "
+                            "the index")
+    return index
+
+
+@contextlib.contextmanager
+def quiet_stdout() -> Iterator[None]:
+    """File descriptor 1 sent to /dev/null for the block: what Faiss's C++ prints (``merge_ondisk``'s
+    "resizing", the on-disk reader's "updating ondisk filename") is not placerec's output, which may be JSON."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _place(src: Path, dst: Path) -> None:
+    """``src`` at ``dst``: a hard link where both lie on one file system (no copy of a large file), else a copy."""
+    import shutil
+
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copyfile(src, dst)
 
 
 def _read_attachments(directory: Path, meta_text: bytes, opener: Any) -> dict[str, bytes]:

@@ -16,7 +16,7 @@ import textwrap
 import numpy as np
 import pytest
 import ray
-from cli_run import HANG_S, CliRunner
+from cli_run import HANG_S, CliRunner, main_rc
 
 from placerec.cli.main import app
 from placerec.core.engine import Engine
@@ -229,3 +229,57 @@ def test_a_streamed_build_never_ships_vectors_resumes_per_shard_and_equals_one_p
     again = stream_shards("IVF16,PQ4", parts, out, eng)
     assert again["kept"] == 2 and again["trained"] == res["trained"]
     assert [r["sha256"] for r in again["records"]] == [r["sha256"] for r in res["records"]]
+
+
+def test_index_build_streams_an_ivf_its_actors_write_the_vectors_and_it_answers_as_one_process(cluster, tiny_wh,
+                                                                                                tmp_path, model, capfd):
+    """``index build --engine ray`` with an IVF: the actors write the vectors as parts, the shards are filled
+    from them and merged into on-disk lists; the index answers what a one-process build answers, opens after
+    a move, refuses ``index add`` in one line, and a rebuild after a kill embeds only the missing parts.
+    Plausible bugs: ids following the order batches finished in instead of the parts', a bad image's row
+    shifting the references, lists named by the folder they were written in (a moved index breaks), a stale
+    part of another map reused, Faiss's own prints on stdout."""
+    from placerec.inference.distributed import embed_to_parts
+
+    man = tiny_wh / "manifest.csv"
+    kw = dict(model="efficientnet_lite0", weights="random", input_size=64, factory="IVF4,Flat", split="train")
+    one = build_index(man, tmp_path / "one", options=_opts(), **kw)
+    ix = build_index(man, tmp_path / "ix", options=_opts(engine=RAY), **kw)
+    assert ix.meta["inverted_lists"] == "index.ivfdata" and (tmp_path / "ix" / "index.ivfdata").is_file()
+    assert sorted(p.name for p in (tmp_path / "ix" / "shards").iterdir()) == ["000.faiss", "001.faiss"]
+    assert not (tmp_path / ".ix.build").exists()  # its parts went into the index
+    assert [r["path"] for r in ix.references] == [r["path"] for r in one.references]
+    shutil.move(tmp_path / "ix", tmp_path / "moved")
+    q = np.random.default_rng(0).normal(size=(30, one.dim)).astype(np.float32)
+    d1, i1 = one.search(q, 10)
+    d2, i2 = PlaceIndex.load(tmp_path / "moved").search(q, 10)
+    assert (i1 == i2).all() and np.allclose(d1, d2, atol=1e-4)
+    capfd.readouterr()
+    assert main_rc("index", "add", tmp_path / "moved", man, "--split", "test", "-q") != 0
+    err = capfd.readouterr().err
+    assert "rebuild" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    test = [f for f, row in zip(read_manifest(man).files, read_manifest(man).rows) if row["split"] == "test"]
+    assert main_rc("query", tmp_path / "moved", test[0], "--json", "--backend", "torch", "-q") == 0
+    out = capfd.readouterr().out  # file descriptor 1: what Faiss's C++ prints would land here
+    assert json.loads(out)["neighbors"], out
+
+    # resumed: parts on disk are kept, one whose record is gone embedded again, a bad image's row left out
+    m = read_manifest(man)
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not an image")
+    files = [*m.files[:20], bad, *m.files[20:30]]
+    geo = resolve_geometry(m)
+    parts_dir = tmp_path / "parts"
+    with pytest.raises(PlacerecError, match="bad.png"):
+        embed_to_parts(model, files, geo, _opts(engine=RAY), parts_dir)
+    parts, ids = embed_to_parts(model, files, geo, _opts(engine=RAY, skip_bad=True), parts_dir)
+    assert ids.tolist() == [i for i in range(len(files)) if i != 20]
+    first = sorted(parts_dir.glob("part-*.json"))[0]
+    stamp = first.stat().st_mtime_ns
+    last = sorted(parts_dir.glob("part-*.json"))[-1]
+    last.unlink()
+    again, ids2 = embed_to_parts(model, files, geo, _opts(engine=RAY, skip_bad=True), parts_dir)
+    assert ids2.tolist() == ids.tolist() and first.stat().st_mtime_ns == stamp and last.is_file()
+    vecs = np.concatenate([np.load(p) for p, _ in again])
+    local = embed(model, [files[i] for i in ids2], geo, _opts()).vectors
+    assert np.abs(vecs - local).max() <= 1e-5

@@ -44,10 +44,18 @@ def _num(v: object) -> float:
         return float("nan")
 
 
+def _streamed(factory: str, n: int) -> bool:
+    """``index build --engine ray`` streams (no vector through this process) where it builds an IVF: named,
+    or ``auto`` at :func:`~placerec.index.sharded.auto_factory`'s size for one; a flat map is small enough to merge."""
+    from placerec.index.sharded import auto_factory
+
+    return (auto_factory(n) if factory == "auto" else factory).upper().startswith("IVF")
+
+
 def reference_rows(manifest: Manifest, keep: np.ndarray) -> list[dict[str, str]]:
-    """Manifest rows to store, ``path`` made absolute, only where ``keep``."""
+    """Manifest rows to store, ``path`` made absolute: where ``keep`` (a mask), or those positions in order."""
     rows = []
-    for i in np.flatnonzero(keep):
+    for i in (np.flatnonzero(keep) if keep.dtype == bool else keep):
         r = dict(manifest.rows[i])
         r["path"] = str(manifest.files[i])
         rows.append(r)
@@ -138,7 +146,12 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
     if not choice.source.startswith("measured"):  # a measurement logs itself
         log.info("backend: %s", choice.describe())
     options, choice, backend_meta, attachments = _precision(loaded, manifest, geo, label, options, choice, int8)
-    emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding references")
+    # --features: the user's store of vectors, read here; else an IVF under Ray never has its vectors here
+    streamed = options.engine.is_ray and options.features is None and _streamed(factory, len(manifest.files))
+    if streamed:  # the vectors stay with the actors that embed them (written beside the index)
+        emb, ok = np.zeros((0, loaded.embedder.dim), np.float32), np.ones(len(manifest.files), dtype=bool)
+    else:
+        emb, ok = embed_manifest(loaded, manifest, geo, options, desc="embedding references")
     built_with = "torch (ONNX Runtime failed)" if choice.backend == "onnx" and onnx_failed(loaded) else choice.name
     if attachments:
         built_with = "onnx-int8"
@@ -150,7 +163,16 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
                             "backend": {"built_with": built_with, "source": choice.source,
                                         "ms_per_image": choice.ms_per_image, "cosine_to_fp32": choice.cosine,
                                         **backend_meta}}
-    if options.engine.is_ray:
+    staging = Path(out_dir).parent / f".{Path(out_dir).name}.build"
+    if streamed:
+        from placerec.index.sharded import auto_factory
+        from placerec.inference.distributed import streamed_index
+
+        index = streamed_index(loaded, manifest.files, geo, options,
+                               auto_factory(len(manifest.files)) if factory == "auto" else factory, staging,
+                               lambda ids: reference_rows(manifest, ids), manifest.columns, meta, search_params,
+                               where=manifest.where)
+    elif options.engine.is_ray:
         from placerec.inference.distributed import sharded_index
 
         index = sharded_index(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta, search_params,
@@ -161,6 +183,10 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
     index.attachments = attachments
     check_out_dir(out_dir, inputs, overwrite)  # again: it may have changed while we embedded
     index.save(out_dir)
+    if streamed:  # its parts and shards are in the index now (or were only ever a step to it)
+        import shutil
+
+        shutil.rmtree(staging, ignore_errors=True)
     log.debug("wrote %s: %d references, dimension %d, %s", out_dir, len(index), index.dim, factory)
     return index
 
@@ -363,6 +389,9 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
     """
     with index_lock(index_dir), session(options.engine):
         index = PlaceIndex.load(index_dir, require=STAGE_META)
+        if index.meta.get("inverted_lists"):  # before any embedding: PlaceIndex.add refuses it too
+            raise PlacerecError(f"{index_dir}: a streamed build (its inverted lists on disk, --engine ray with an "
+                                "IVF) takes no new references; rebuild it from both manifests")
         check_writable_index(Path(index_dir))
         if shard_records(index.meta):
             from placerec.index.sharded import check_shards
@@ -448,7 +477,8 @@ def _engine_text(m: dict[str, Any]) -> str:
     """``local`` or ``ray, N shards`` (an index built in shards keeps them for serve --engine ray)."""
     name = str((m.get("engine") or {}).get("name", "local"))
     shards = shard_records(m)
-    return f"{name}, {len(shards)} shard(s)" if shards else name
+    text = f"{name}, {len(shards)} shard(s)" if shards else name
+    return text + (f", inverted lists on disk ({m['inverted_lists']})" if m.get("inverted_lists") else "")
 
 
 def _int8_text(q: dict[str, Any]) -> str:

@@ -51,18 +51,52 @@ def decode(batch: dict[str, np.ndarray], geometry: CameraGeometry, size: int, me
     return {"row": batch["row"], "image": images, "error": np.array(errors, dtype=object)}
 
 
+def paths_digest(paths: Sequence[str]) -> str:
+    import hashlib
+
+    return hashlib.sha256("\n".join(paths).encode()).hexdigest()
+
+
+def write_part(parts_dir: Path, rows: np.ndarray, paths: np.ndarray, vecs: np.ndarray, errors: np.ndarray) -> str:
+    """One embedded batch as a part of a streamed build: ``part-<first row>.npy`` (the good rows' vectors, in
+    row order), then its record ``.json`` (the rows, their paths' SHA-256, each bad row's error), each written
+    atomically; a part whose record is there is whole. Returns the part's name."""
+    import json
+
+    from placerec.core.io import atomic_path, write_text
+
+    order = np.argsort(rows, kind="stable")
+    rows, paths, vecs, errors = rows[order], paths[order], vecs[order], errors[order]
+    good = np.array([not e for e in errors.tolist()], dtype=bool)
+    name = f"part-{int(rows[0]):09d}"
+    with atomic_path(parts_dir / f"{name}.npy") as tmp:
+        with open(tmp, "wb") as f:
+            np.save(f, np.ascontiguousarray(vecs[good], np.float32))
+    rec = {"rows": rows.tolist(), "good": good.tolist(), "errors": [str(e) for e in errors.tolist()],
+           "paths_sha256": paths_digest([str(p) for p in paths.tolist()])}
+    write_text(parts_dir / f"{name}.json", json.dumps(rec))
+    return name
+
+
 class EmbedActor:
-    """Ray Data actor: the model, loaded once per actor; ``image`` batches -> ``vec`` batches."""
+    """Ray Data actor: the model, loaded once per actor; ``{"row", "path"}`` batches -> ``{"row", "vec",
+    "error"}``. It decodes its own batches (:func:`decode`, on as many threads as it has CPUs: OpenCV
+    releases the GIL), so what crosses the object store is paths and vectors, not decoded images (600 KB
+    each at 224 px), and the network runs on the same CPUs between decodes."""
 
     def __init__(self, model_ref: tuple[Any], options: EmbedOptions, int8: bytes | None, rotations: int = 1,
-                 view_geometry: CameraGeometry | None = None) -> None:
+                 view_geometry: CameraGeometry | None = None, decode_args: dict[str, Any] | None = None,
+                 parts_dir: str | None = None) -> None:
         import ray
         import torch
 
         from placerec.core.workers import cpu_count
         from placerec.inference.backends import prepare_model
 
-        torch.set_num_threads(cpu_count())  # the actor's one CPU ($PLACEREC_THREADS), as ONNX Runtime's sessions
+        torch.set_num_threads(cpu_count())  # the actor's CPUs ($PLACEREC_THREADS), as ONNX Runtime's sessions
+        self.threads = cpu_count()
+        self.decode_args = decode_args
+        self.parts_dir = parts_dir
         self.model: LoadedModel = ray.get(model_ref[0])
         self.options = options
         self.rotations, self.view_geometry = rotations, view_geometry
@@ -79,13 +113,33 @@ class EmbedActor:
 
         from placerec.inference.views import embed_views
 
+        paths = batch.get("path")
+        if "image" not in batch:  # paths: decoded here, split over the actor's CPUs
+            batch = self._decode(batch)
         good = np.array([not e for e in batch["error"].tolist()], dtype=bool)
         vecs = np.zeros((len(good), self.rotations * self.model.embedder.dim), np.float32)
         if good.any():
             x = torch.from_numpy(np.ascontiguousarray(batch["image"][good]))
             vecs[good] = embed_views(self.run, x, self.rotations, self.view_geometry, self.options.batch_size)
+        if self.parts_dir is not None:  # the vectors stay here, written as a part; rows and errors go back
+            assert paths is not None
+            name = write_part(Path(self.parts_dir), batch["row"], paths, vecs, batch["error"])
+            return {"row": batch["row"], "error": batch["error"], "part": np.full(len(good), name)}
         return {"row": batch["row"], "vec": vecs, "error": batch["error"]}
 
+
+    def _decode(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        from concurrent.futures import ThreadPoolExecutor
+
+        args = self.decode_args
+        assert args is not None
+        n = len(batch["row"])
+        parts = np.array_split(np.arange(n), max(1, min(self.threads, n)))
+        with ThreadPoolExecutor(len(parts)) as pool:
+            outs = list(pool.map(lambda ix: decode({k: v[ix] for k, v in batch.items()}, **args),
+                                 [p for p in parts if len(p)]))
+        return {"row": np.concatenate([o["row"] for o in outs]), "image": np.concatenate([o["image"] for o in outs]),
+                "error": np.concatenate([o["error"] for o in outs])}
 
     def run(self, x: Any) -> np.ndarray:
         import torch
@@ -115,6 +169,19 @@ def ray_batches(model: LoadedModel, files: Sequence[Path], geometry: CameraGeome
     """Embed ``files`` on Ray: yields ``(positions into files, vectors [b, D], [(position, error)])`` as
     batches finish (in any order); with ``rotations`` R > 1 each vector is the R yaw views' side by side
     (:func:`~placerec.inference.views.embed_views`)."""
+    items = [{"row": i, "path": str(f)} for i, f in enumerate(files)]
+    for batch in _embedded(model, items, geometry, options, rotations, view_geometry):
+        rows = np.asarray(batch["row"], dtype=np.int64)
+        errs = [(int(r), str(e)) for r, e in zip(rows.tolist(), batch["error"].tolist()) if e]
+        good = np.array([not e for e in batch["error"].tolist()], dtype=bool)
+        yield rows[good], np.asarray(batch["vec"], np.float32)[good], errs
+
+
+def _embedded(model: LoadedModel, items: list[dict[str, Any]], geometry: CameraGeometry, options: EmbedOptions,
+              rotations: int = 1, view_geometry: CameraGeometry | None = None, parts_dir: Path | None = None
+              ) -> Iterator[dict[str, np.ndarray]]:
+    """The Ray Data pipeline of ``items`` (``{"row", "path"}``): batches of ``{"row", "vec", "error"}`` as they
+    finish, or with ``parts_dir`` ``{"row", "error", "part"}`` (the vectors written there by the actors)."""
     ray = import_ray()
     quiet_data(ray)
     workers = cluster_workers(options.engine, ray)
@@ -124,31 +191,29 @@ def ray_batches(model: LoadedModel, files: Sequence[Path], geometry: CameraGeome
                     max(1, cpus))
         workers = max(1, cpus)
     cfg = model.config
-    items = [{"row": i, "path": str(f)} for i, f in enumerate(files)]
     # one block per batch: each comes back (and reaches the store) as soon as it is embedded, so a killed job
     # loses at most the batches in flight
     ds = ray.data.from_items(items, override_num_blocks=max(1, -(-len(items) // options.batch_size)))
-    ds = ds.map_batches(decode, fn_kwargs={"geometry": geometry, "size": cfg.input_size, "mean": cfg.mean,
-                                           "std": cfg.std, "photometric": cfg.photometric},
-                        batch_size=options.batch_size, batch_format="numpy", num_cpus=0,
-                        compute=ray.data.TaskPoolStrategy(size=max(1, workers)))
+    decode_args = {"geometry": geometry, "size": cfg.input_size, "mean": cfg.mean, "std": cfg.std,
+                   "photometric": cfg.photometric}
+    # each actor takes an equal share of the cluster's CPUs and decodes its own batches on them: on one
+    # 2-core box one actor of 2 threads (the local path's), not 2 actors of 1 behind decode tasks of none
+    node_cpus = [int(n.get("Resources", {}).get("CPU", 0)) for n in ray.nodes() if n.get("Alive")]
+    threads = max(1, min(cpus // workers, max(node_cpus, default=1)))  # an actor fits on one node
     model_ref = ray.put(model)
     int8 = None
     if options.backend == "onnx-int8":
         from placerec.inference import quantize
 
         int8 = quantize.registered_bytes(options.int8)
-    ds = ds.map_batches(EmbedActor, fn_constructor_args=((model_ref,), options, int8, rotations, view_geometry),
+    ds = ds.map_batches(EmbedActor, fn_constructor_args=((model_ref,), options, int8, rotations, view_geometry,
+                                                         decode_args, str(parts_dir) if parts_dir else None),
                         batch_size=options.batch_size, batch_format="numpy",
-                        compute=ray.data.ActorPoolStrategy(size=workers), num_cpus=1,
+                        compute=ray.data.ActorPoolStrategy(size=workers), num_cpus=threads,
                         num_gpus=options.engine.gpus_per_worker or None,
-                        runtime_env={"env_vars": {"PLACEREC_THREADS": "1"}})  # its CPU, not the whole node's
-    log.info("ray: embedding %d image(s) on %d actor(s)", len(items), workers)
-    for batch in ds.iter_batches(batch_size=None, batch_format="numpy", prefetch_batches=2):
-        rows = np.asarray(batch["row"], dtype=np.int64)
-        errs = [(int(r), str(e)) for r, e in zip(rows.tolist(), batch["error"].tolist()) if e]
-        good = np.array([not e for e in batch["error"].tolist()], dtype=bool)
-        yield rows[good], np.asarray(batch["vec"], np.float32)[good], errs
+                        runtime_env={"env_vars": {"PLACEREC_THREADS": str(threads)}})  # its CPUs, not the node's
+    log.info("ray: embedding %d image(s) on %d actor(s) of %d CPU(s)", len(items), workers, threads)
+    yield from ds.iter_batches(batch_size=None, batch_format="numpy", prefetch_batches=2)
 
 
 def ray_outputs(model: LoadedModel, files: Sequence[Path], geometry: CameraGeometry, options: EmbedOptions,
@@ -218,7 +283,7 @@ def _peak_rss() -> int:
         return -1
 
 
-def _fill_part(trained: bytes, part: str, first_id: int, out: str) -> dict[str, Any]:
+def _fill_part(trained: bytes, part: str | list[str], first_id: int, out: str) -> dict[str, Any]:
     """Ray task body: :func:`placerec.index.sharded.fill_part`, with its worker's peak memory."""
     rec = sharded.fill_part(trained, part, first_id, out)
     return {**rec, "peak_rss": _peak_rss()}
@@ -227,11 +292,11 @@ def _fill_part(trained: bytes, part: str, first_id: int, out: str) -> dict[str, 
 STREAM_PER_LIST = 64  # training rows per inverted list of a streamed build (Faiss asks for 39 at least)
 
 
-def stream_shards(factory: str, parts: list[tuple[str | Path, int]], out_dir: str | Path, engine: Engine,
+def stream_shards(factory: str, parts: list[tuple[Any, int]], out_dir: str | Path, engine: Engine,
                   seed: int = 0) -> dict[str, Any]:
     """Build the shards of an IVF index whose vectors never pass through this process: ``parts`` are
-    ``(.npy file, rows)`` in id order, in a folder every worker reaches; one Ray task per part reads its
-    file, fills its shard and writes it as ``out_dir/shards/NNN.faiss`` with its record
+    ``(.npy file or [files], rows)`` in id order, one per shard, in a folder every worker reaches; one Ray
+    task per shard reads its files, fills its shard and writes it as ``out_dir/shards/NNN.faiss`` with its record
     (:func:`placerec.index.sharded.fill_part`). The quantiser is trained here once on
     :data:`STREAM_PER_LIST` rows per list drawn from the parts (:func:`~placerec.index.sharded.sample_parts`)
     and kept as ``out_dir/trained.faiss``, so a build killed part-way resumes: shards whose file matches its
@@ -251,7 +316,7 @@ def stream_shards(factory: str, parts: list[tuple[str | Path, int]], out_dir: st
     else:
         import faiss
 
-        dim = sharded.PartFile(parts[0][0]).dim
+        dim = sharded.PartFile(sharded.flat_parts(parts)[0][0]).dim
         ivf = faiss.try_extract_index_ivf(sharded.make_faiss(factory, dim))
         if ivf is None:
             raise PlacerecError(f"--factory {factory}: a streamed build fills inverted lists; use IVF<n>,PQ<m> or "
@@ -271,7 +336,7 @@ def stream_shards(factory: str, parts: list[tuple[str | Path, int]], out_dir: st
         if rec is not None and rec.get("first_id") == first and rec.get("count") == count:
             records[i] = rec
         else:
-            pending.append((i, str(path), first, str(out)))
+            pending.append((i, [str(p) for p in path] if isinstance(path, list) else str(path), first, str(out)))
         first += int(count)
     kept = len(records)
     task = ray.remote(num_cpus=1)(_fill_part)
@@ -291,6 +356,143 @@ def stream_shards(factory: str, parts: list[tuple[str | Path, int]], out_dir: st
     return {"trained": trained, "records": recs, "kept": kept,
             "timings": {"train_s": t_train, "fill_s": t_fill,
                         "shard_peak_rss": [int(r.get("peak_rss", -1)) for r in recs]}}
+
+
+def embed_to_parts(model: LoadedModel, files: Sequence[Path], geometry: CameraGeometry, options: EmbedOptions,
+                   parts_dir: Path, where: Callable[[int], str] | None = None
+                   ) -> tuple[list[tuple[Path, int]], np.ndarray]:
+    """Embed ``files`` on Ray with every batch's vectors written by the actor that embedded it
+    (:func:`write_part`) into ``parts_dir`` (a folder every node reaches): what comes back here is rows and
+    errors. Parts already there whose record matches their rows' paths are kept (a killed build run again
+    embeds only what is missing). Returns ``(parts [(file, vectors)] in id order, the file positions of the
+    ids in order)``."""
+    import json
+
+    from placerec.core import progress
+    from placerec.core.engine import ray_session
+
+    parts_dir.mkdir(parents=True, exist_ok=True)
+    names = [str(f) for f in files]
+    done: dict[str, dict[str, Any]] = {}
+    for rec_file in sorted(parts_dir.glob("part-*.json")):
+        try:
+            rec = json.loads(rec_file.read_text())
+            rows = [int(r) for r in rec["rows"]]
+            ok = (all(0 <= r < len(names) for r in rows)
+                  and rec.get("paths_sha256") == paths_digest([names[r] for r in rows])
+                  and sharded.PartFile(rec_file.with_suffix(".npy")).rows == sum(rec["good"]))
+        except (OSError, ValueError, KeyError, TypeError, PlacerecError):
+            ok = False
+        if ok:
+            done[rec_file.stem] = rec
+        else:  # another manifest's, or cut off: embedded again
+            rec_file.unlink(missing_ok=True)
+            rec_file.with_suffix(".npy").unlink(missing_ok=True)
+    covered = {r for rec in done.values() for r in rec["rows"]}
+    items = [{"row": i, "path": n} for i, n in enumerate(names) if i not in covered]
+    if done:
+        log.info("ray: %d image(s) kept from %d part(s) of an earlier run in %s", len(covered), len(done), parts_dir)
+    if items:
+        with ray_session(options.engine):
+            batches = _embedded(model, items, geometry, options, parts_dir=parts_dir)
+            for batch in progress.track(batches, total=-(-len(items) // options.batch_size),
+                                        desc="embedding references"):
+                for part in sorted(set(batch["part"].tolist())):
+                    done[part] = json.loads((parts_dir / f"{part}.json").read_text())
+    parts, order = [], []
+    for name in sorted(done, key=lambda n: min(done[n]["rows"])):
+        rec = done[name]
+        for r, e in zip(rec["rows"], rec["errors"]):
+            if e:
+                what = where(r) if where else names[r]
+                if not options.skip_bad:
+                    raise PlacerecError(f"{what}: {e.split(': ', 1)[-1]}")
+                log.warning("%s: %s (skipped)", what, e.split(": ", 1)[-1])
+        good = [r for r, g in zip(rec["rows"], rec["good"]) if g]
+        parts.append((parts_dir / f"{name}.npy", len(good)))
+        order += good
+    return parts, np.asarray(order, dtype=np.int64)
+
+
+def streamed_index(model: LoadedModel, files: Sequence[Path], geometry: CameraGeometry, options: EmbedOptions,
+                   factory: str, staging: Path, references: Callable[[np.ndarray], list[dict[str, str]]],
+                   columns: list[str], meta: dict[str, Any], search_params: str | None,
+                   where: Callable[[int], str] | None = None) -> PlaceIndex:
+    """``index build --engine ray`` with an IVF: an index whose vectors never pass through this process.
+    The actors write the vectors (:func:`embed_to_parts`, into ``staging/parts``); the quantiser is trained
+    here on a sample of them; one Ray task per shard (``--workers``) fills its shard from its parts and
+    writes it (:func:`stream_shards`); the shards are merged into on-disk inverted lists
+    (:func:`~placerec.index.sharded.merge_on_disk`, ``index.ivfdata``) and the search parameter is tuned
+    against exact search streamed over the parts. ``staging`` (beside the index) keeps every step, so a
+    killed build resumes; the caller saves the index, then removes it. ``references(ids)``: the reference
+    rows of those file positions, in that order."""
+    import json
+
+    from placerec.core.engine import ray_session
+    from placerec.index.store import TUNE_QUERIES, quiet_stdout
+
+    staging.mkdir(parents=True, exist_ok=True)
+    stamp = {"model": (meta.get("model") or {}).get("digest"), "geometry": meta.get("geometry"),
+             "backend": options.backend, "factory": factory, "files": len(files)}
+    stamp_file = staging / "build.json"
+    if stamp_file.is_file() and json.loads(stamp_file.read_text() or "{}") != stamp:
+        import shutil
+
+        log.info("%s: an earlier build's work for another model or map: started again", staging)
+        shutil.rmtree(staging)
+        staging.mkdir(parents=True)
+    stamp_file.write_text(json.dumps(stamp))
+    parts, ids = embed_to_parts(model, files, geometry, options, staging / "parts", where)
+    if not len(ids):
+        raise PlacerecError("no image could be embedded; check the files")
+    with ray_session(options.engine) as ray:
+        count = max(1, min(cluster_workers(options.engine, ray), len(ids)))
+        groups = _groups(parts, count)
+        res = stream_shards(factory, groups, staging, options.engine)
+    shard_files = [staging / r["file"] for r in res["records"]]
+    (staging / "merged").mkdir(exist_ok=True)
+    for old in (staging / "merged").iterdir():  # an earlier try's
+        old.unlink()
+    with quiet_stdout():  # Faiss prints the size it gives the lists' file
+        merged = sharded.merge_on_disk(res["trained"], shard_files, staging / "merged" / "index.faiss")
+    rng = np.random.default_rng(0)
+    k = min(10, len(ids) - 1)
+    qid = np.sort(rng.choice(len(ids), size=min(TUNE_QUERIES, len(ids)), replace=False))
+    q = sharded.rows_of_parts(parts, qid)
+    ref = np.zeros((len(q), k + 1), np.int64)  # each query's own id, then its exact neighbours but itself
+    ref[:, 0] = qid
+    if k >= 1:
+        exact = sharded.exact_neighbours(parts, q, k + 1)
+        ref[:, 1:] = [[i for i in row if i != own][:k] for row, own in zip(exact.tolist(), qid.tolist())]
+    meta = {**meta, "inverted_lists": "index.ivfdata"}
+    index = PlaceIndex.assemble(merged, None, references(ids), columns, factory, meta, search_params, truth=(q, ref))
+    records = []
+    for r in res["records"]:
+        index.shard_files[r["file"]] = staging / r["file"]
+        records.append({k2: r[k2] for k2 in ("file", "first_id", "count", "sha256")})
+    index.meta["engine"] = options.engine.record(workers=len(records), shards=records,
+                                                 quantiser_sha256=sharded.quantiser_digest(sharded.from_bytes(res["trained"])),
+                                                 timings={k2: v for k2, v in res["timings"].items()
+                                                          if k2 != "shard_peak_rss"})
+    return index
+
+
+def _groups(parts: list[tuple[Path, int]], count: int) -> list[tuple[list[Path], int]]:
+    """The parts (in id order) as at most ``count`` runs of about equal rows: one shard each."""
+    total = sum(n for _, n in parts)
+    out: list[tuple[list[Path], int]] = []
+    files: list[Path] = []
+    rows = seen = 0
+    for path, n in parts:
+        files.append(path)
+        rows += n
+        seen += n
+        if seen >= total * (len(out) + 1) / count and len(out) < count - 1:
+            out.append((files, rows))
+            files, rows = [], 0
+    if files:
+        out.append((files, rows))
+    return out
 
 
 def sharded_index(emb: np.ndarray, references: list[dict[str, str]], columns: list[str], factory: str,
