@@ -116,7 +116,7 @@ Workers = Annotated[int, typer.Option(help="Image-decoding worker processes (0: 
 
 EngineOpt = Annotated[str, typer.Option(
     "--engine", help="Where images are embedded (and an index is built in shards): local (this machine) or ray "
-                     "(a Ray cluster; pip install -e \".[ray]\"; README: Past one machine).")]
+                     "(a Ray cluster; pip install -e \".[ray]\"; docs/toolbox.md: Past one machine).")]
 
 
 RayAddress = Annotated[Optional[str], typer.Option(

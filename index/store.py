@@ -207,6 +207,14 @@ def make_faiss(factory: str, dim: int) -> faiss.Index:
                             "'HNSW32' or 'IVF1024,Flat'") from None
 
 
+def check_trainable(factory: str, n: int, dim: int) -> None:
+    """Refuse, before any embedding, a factory that ``n`` references cannot train (as :func:`trained_index`)."""
+    index = make_faiss(factory, dim)
+    if not index.is_trained and n < _training_size(index):
+        raise OptionError(f"--factory {factory} needs at least {_training_size(index)} references to train, the "
+                          f"manifest has {n}; use 'Flat' or a smaller IVF")
+
+
 def trained_index(factory: str, vectors: np.ndarray) -> faiss.Index:
     """An empty index of ``factory`` trained on ``vectors`` ``[N, D]`` float32 where it needs training.
 
@@ -555,14 +563,16 @@ class PlaceIndex:
         with index_lock(directory):
             recover_dir(directory)
             with atomic_dir(directory) as tmp:
+                if self.meta.get(ONDISK_KEY):  # the lists index.faiss names: beside it in the new directory
+                    lists = _ondisk_lists(self.faiss_index())
+                    _place(Path(lists.filename), tmp / ONDISK_FILE)
+                    lists.filename = str(directory.resolve() / ONDISK_FILE)  # where plain Faiss finds them after
                 try:
                     faiss.write_index(self.faiss_index(), str(tmp / "index.faiss"))
                 except RuntimeError as e:
                     raise OSError(28 if "space" in str(e).lower() else 5,
                                   f"could not write the Faiss index ({_faiss_message(e)})",
                                   str(directory / "index.faiss")) from None
-                if self.meta.get(ONDISK_KEY):  # the lists index.faiss names: beside it in the new directory
-                    _place(Path(_ondisk_lists(self.faiss_index()).filename), tmp / ONDISK_FILE)
                 with (tmp / "references.csv").open("w", newline="", encoding="utf-8") as fh:
                     w = csv.DictWriter(fh, fieldnames=self.columns, extrasaction="ignore", lineterminator="\n")
                     w.writeheader()
@@ -888,12 +898,15 @@ def foreign_entries(path: Path) -> list[str]:
     """Names in an index directory that placerec did not write there (they would be lost when the
     directory is replaced): anything but :data:`FILES`, the attachments its meta.json names and the shard files
     it lists."""
+    meta: Any = None
     try:
         meta = json.loads((path / "meta.json").read_text())
         named, shards = meta.get("attachments") or {}, shard_records(meta)
     except (OSError, ValueError, AttributeError):
         named, shards = {}, []
     own = {*FILES, COMPLETE, *(n for n in named if isinstance(n, str))}
+    if isinstance(meta, dict) and meta.get(ONDISK_KEY):
+        own.add(ONDISK_FILE)
     if not shards:
         return sorted(p.name for p in path.iterdir() if p.name not in own)
     # the shard files its meta.json lists, and nothing else, in shards/

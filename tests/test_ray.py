@@ -20,7 +20,7 @@ from cli_run import HANG_S, CliRunner, main_rc
 
 from placerec.cli.main import app
 from placerec.core.engine import Engine
-from placerec.core.errors import PlacerecError
+from placerec.core.errors import OptionError, PlacerecError
 from placerec.data.camera import resolve_geometry
 from placerec.data.manifest import read_manifest
 from placerec.index.store import PlaceIndex
@@ -249,6 +249,10 @@ def test_index_build_streams_an_ivf_its_actors_write_the_vectors_and_it_answers_
     assert sorted(p.name for p in (tmp_path / "ix" / "shards").iterdir()) == ["000.faiss", "001.faiss"]
     assert not (tmp_path / ".ix.build").exists()  # its parts went into the index
     assert [r["path"] for r in ix.references] == [r["path"] for r in one.references]
+    import faiss
+
+    plain = faiss.read_index(str(tmp_path / "ix" / "index.faiss"))  # plain Faiss finds its lists where they are
+    assert plain.ntotal == len(one)
     shutil.move(tmp_path / "ix", tmp_path / "moved")
     q = np.random.default_rng(0).normal(size=(30, one.dim)).astype(np.float32)
     d1, i1 = one.search(q, 10)
@@ -262,6 +266,11 @@ def test_index_build_streams_an_ivf_its_actors_write_the_vectors_and_it_answers_
     assert main_rc("query", tmp_path / "moved", test[0], "--json", "--backend", "torch", "-q") == 0
     out = capfd.readouterr().out  # file descriptor 1: what Faiss's C++ prints would land here
     assert json.loads(out)["neighbors"], out
+    build_index(man, tmp_path / "moved", options=_opts(), overwrite=True, **kw)  # index.ivfdata is its own
+    assert not (tmp_path / "moved" / "index.ivfdata").exists()
+    with pytest.raises(OptionError, match="needs at least"):  # before any embedding: nothing written
+        build_index(man, tmp_path / "big", options=_opts(engine=RAY), **{**kw, "factory": "IVF100000,Flat"})
+    assert not (tmp_path / ".big.build").exists()
 
     # resumed: parts on disk are kept, one whose record is gone embedded again, a bad image's row left out
     m = read_manifest(man)

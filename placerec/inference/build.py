@@ -148,6 +148,10 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
     options, choice, backend_meta, attachments = _precision(loaded, manifest, geo, label, options, choice, int8)
     # --features: the user's store of vectors, read here; else an IVF under Ray never has its vectors here
     streamed = options.engine.is_ray and options.features is None and _streamed(factory, len(manifest.files))
+    if streamed and factory != "auto":  # a factory the map cannot train, refused before the embedding
+        from placerec.index.store import check_trainable
+
+        check_trainable(factory, len(manifest.files), loaded.embedder.dim)
     if streamed:  # the vectors stay with the actors that embed them (written beside the index)
         emb, ok = np.zeros((0, loaded.embedder.dim), np.float32), np.ones(len(manifest.files), dtype=bool)
     else:
@@ -168,10 +172,16 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
         from placerec.index.sharded import auto_factory
         from placerec.inference.distributed import streamed_index
 
-        index = streamed_index(loaded, manifest.files, geo, options,
-                               auto_factory(len(manifest.files)) if factory == "auto" else factory, staging,
-                               lambda ids: reference_rows(manifest, ids), manifest.columns, meta, search_params,
-                               where=manifest.where)
+        try:
+            index = streamed_index(loaded, manifest.files, geo, options,
+                                   auto_factory(len(manifest.files)) if factory == "auto" else factory, staging,
+                                   lambda ids: reference_rows(manifest, ids), manifest.columns, meta,
+                                   search_params, where=manifest.where)
+        except PlacerecError as e:  # what was embedded and filled is kept: say where
+            if not staging.is_dir():
+                raise
+            raise type(e)(f"{e} (the work so far is kept in {staging}: the same command resumes from it; delete "
+                          "it to start afresh)") from None
     elif options.engine.is_ray:
         from placerec.inference.distributed import sharded_index
 
@@ -391,7 +401,8 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
         index = PlaceIndex.load(index_dir, require=STAGE_META)
         if index.meta.get("inverted_lists"):  # before any embedding: PlaceIndex.add refuses it too
             raise PlacerecError(f"{index_dir}: a streamed build (its inverted lists on disk, --engine ray with an "
-                                "IVF) takes no new references; rebuild it from both manifests")
+                                "IVF) takes no new references; rebuild it from one manifest of the old and new "
+                                "rows (the two CSVs' rows under one header)")
         check_writable_index(Path(index_dir))
         if shard_records(index.meta):
             from placerec.index.sharded import check_shards

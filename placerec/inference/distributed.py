@@ -427,21 +427,36 @@ def streamed_index(model: LoadedModel, files: Sequence[Path], geometry: CameraGe
     killed build resumes; the caller saves the index, then removes it. ``references(ids)``: the reference
     rows of those file positions, in that order."""
     import json
+    import shutil
 
     from placerec.core.engine import ray_session
+    from placerec.core.io import write_text
     from placerec.index.store import TUNE_QUERIES, quiet_stdout
 
     staging.mkdir(parents=True, exist_ok=True)
+    # what the parts depend on (the vectors), and what the shards depend on besides (the factory)
     stamp = {"model": (meta.get("model") or {}).get("digest"), "geometry": meta.get("geometry"),
-             "backend": options.backend, "factory": factory, "files": len(files)}
+             "backend": options.backend, "bf16": options.bf16}
     stamp_file = staging / "build.json"
-    if stamp_file.is_file() and json.loads(stamp_file.read_text() or "{}") != stamp:
-        import shutil
-
-        log.info("%s: an earlier build's work for another model or map: started again", staging)
+    try:
+        before = json.loads(stamp_file.read_text()) if stamp_file.is_file() else None
+    except (OSError, ValueError):
+        before = {}
+    if before is not None and {k: v for k, v in before.items() if k != "factory"} != stamp:
+        changed = ", ".join(k for k in stamp if (before or {}).get(k) != stamp[k]) or "its record"
+        log.info("%s: an earlier build's vectors for another %s: embedded again", staging, changed)
         shutil.rmtree(staging)
         staging.mkdir(parents=True)
-    stamp_file.write_text(json.dumps(stamp))
+    elif before is not None and before.get("factory") != factory:  # its vectors kept, its shards not
+        log.info("%s: an earlier build's shards for --factory %s: filled again for %s", staging, before.get("factory"),
+                 factory)
+        for name in ("shards", "merged", "trained.faiss"):
+            target = staging / name
+            if target.is_dir():
+                shutil.rmtree(target)
+            else:
+                target.unlink(missing_ok=True)
+    write_text(stamp_file, json.dumps({**stamp, "factory": factory}))
     parts, ids = embed_to_parts(model, files, geometry, options, staging / "parts", where)
     if not len(ids):
         raise PlacerecError("no image could be embedded; check the files")
