@@ -231,26 +231,45 @@ def test_a_streamed_build_never_ships_vectors_resumes_per_shard_and_equals_one_p
     assert [r["sha256"] for r in again["records"]] == [r["sha256"] for r in res["records"]]
 
 
-def test_index_build_streams_an_ivf_its_actors_write_the_vectors_and_it_answers_as_one_process(cluster, tiny_wh,
-                                                                                                tmp_path, model, capfd):
+def test_index_build_streams_an_ivf_resumes_and_answers_as_one_process(cluster, tiny_wh, tmp_path, capfd, caplog):
     """``index build --engine ray`` with an IVF: the actors write the vectors as parts, the shards are filled
-    from them and merged into on-disk lists; the index answers what a one-process build answers, opens after
-    a move, refuses ``index add`` in one line, and a rebuild after a kill embeds only the missing parts.
-    Plausible bugs: ids following the order batches finished in instead of the parts', a bad image's row
-    shifting the references, lists named by the folder they were written in (a moved index breaks), a stale
-    part of another map reused, Faiss's own prints on stdout."""
-    from placerec.inference.distributed import embed_to_parts
+    from them and merged into on-disk lists. A build stopped by a bad image keeps its parts and says where; run
+    again with --skip-bad (one part's record lost, as a kill leaves it) it embeds only that part, and the
+    index answers what a one-process build of the good rows answers, opens after a move and in plain Faiss,
+    refuses ``index add`` in one line and is overwritten like any index. Plausible bugs: ids following the
+    order batches finished in instead of the parts', a bad image's row shifting the references, lists named
+    by the folder they were written in (a moved index breaks), a part without its record kept, Faiss's own
+    prints on stdout, index.ivfdata taken for a stranger's file."""
+    import faiss
 
     man = tiny_wh / "manifest.csv"
-    kw = dict(model="efficientnet_lite0", weights="random", input_size=64, factory="IVF4,Flat", split="train")
-    one = build_index(man, tmp_path / "one", options=_opts(), **kw)
-    ix = build_index(man, tmp_path / "ix", options=_opts(engine=RAY), **kw)
+    kw = dict(model="efficientnet_lite0", weights="random", input_size=64, factory="IVF4,Flat")
+    one = build_index(man, tmp_path / "one", options=_opts(), split="train", **kw)
+    rows = [r for r in csv.DictReader(man.open()) if r["split"] == "train"]
+    for r in rows:
+        r["path"] = str(tiny_wh / r["path"])
+    (tmp_path / "bad.png").write_bytes(b"not an image")
+    rows.insert(20, {**rows[20], "path": str(tmp_path / "bad.png")})
+    man2 = tmp_path / "with_bad.csv"
+    shutil.copy(tiny_wh / "camera.json", tmp_path / "camera.json")  # its camera, not detected from the images
+    with man2.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.raises(PlacerecError, match=r"bad\.png.*kept in .*\.ix\.build"):
+        build_index(man2, tmp_path / "ix", options=_opts(engine=RAY), **kw)
+    parts = sorted((tmp_path / ".ix.build" / "parts").glob("part-*.json"))
+    assert len(parts) > 2
+    parts[-1].unlink()  # its vectors without their record: embedded again
+    kept = sum(len(json.loads(p.read_text())["rows"]) for p in parts[:-1])
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="placerec"):
+        ix = build_index(man2, tmp_path / "ix", options=_opts(engine=RAY, skip_bad=True), **kw)
+    assert f"{kept} image(s) kept from {len(parts) - 1} part(s)" in caplog.text, caplog.text
     assert ix.meta["inverted_lists"] == "index.ivfdata" and (tmp_path / "ix" / "index.ivfdata").is_file()
     assert sorted(p.name for p in (tmp_path / "ix" / "shards").iterdir()) == ["000.faiss", "001.faiss"]
     assert not (tmp_path / ".ix.build").exists()  # its parts went into the index
     assert [r["path"] for r in ix.references] == [r["path"] for r in one.references]
-    import faiss
-
     plain = faiss.read_index(str(tmp_path / "ix" / "index.faiss"))  # plain Faiss finds its lists where they are
     assert plain.ntotal == len(one)
     shutil.move(tmp_path / "ix", tmp_path / "moved")
@@ -266,29 +285,9 @@ def test_index_build_streams_an_ivf_its_actors_write_the_vectors_and_it_answers_
     assert main_rc("query", tmp_path / "moved", test[0], "--json", "--backend", "torch", "-q") == 0
     out = capfd.readouterr().out  # file descriptor 1: what Faiss's C++ prints would land here
     assert json.loads(out)["neighbors"], out
-    build_index(man, tmp_path / "moved", options=_opts(), overwrite=True, **kw)  # index.ivfdata is its own
+    build_index(man, tmp_path / "moved", options=_opts(), overwrite=True, split="train", **kw)
     assert not (tmp_path / "moved" / "index.ivfdata").exists()
     with pytest.raises(OptionError, match="needs at least"):  # before any embedding: nothing written
         build_index(man, tmp_path / "big", options=_opts(engine=RAY), **{**kw, "factory": "IVF100000,Flat"})
     assert not (tmp_path / ".big.build").exists()
 
-    # resumed: parts on disk are kept, one whose record is gone embedded again, a bad image's row left out
-    m = read_manifest(man)
-    bad = tmp_path / "bad.png"
-    bad.write_bytes(b"not an image")
-    files = [*m.files[:20], bad, *m.files[20:30]]
-    geo = resolve_geometry(m)
-    parts_dir = tmp_path / "parts"
-    with pytest.raises(PlacerecError, match="bad.png"):
-        embed_to_parts(model, files, geo, _opts(engine=RAY), parts_dir)
-    parts, ids = embed_to_parts(model, files, geo, _opts(engine=RAY, skip_bad=True), parts_dir)
-    assert ids.tolist() == [i for i in range(len(files)) if i != 20]
-    first = sorted(parts_dir.glob("part-*.json"))[0]
-    stamp = first.stat().st_mtime_ns
-    last = sorted(parts_dir.glob("part-*.json"))[-1]
-    last.unlink()
-    again, ids2 = embed_to_parts(model, files, geo, _opts(engine=RAY, skip_bad=True), parts_dir)
-    assert ids2.tolist() == ids.tolist() and first.stat().st_mtime_ns == stamp and last.is_file()
-    vecs = np.concatenate([np.load(p) for p, _ in again])
-    local = embed(model, [files[i] for i in ids2], geo, _opts()).vectors
-    assert np.abs(vecs - local).max() <= 1e-5

@@ -389,17 +389,25 @@ def test_validation_holds_out_whole_sweeps(tmp_path):
     assert len(va1) == 2 and len(tr1) == 18
 
 
-def test_a_classifier_averages_each_images_own_turned_views_in_a_batch(classifier):
+def test_a_classifier_averages_each_images_own_turned_views_in_a_batch(classifier, train_wh):
     """Bug caught: a batch's turned views stacked into one call of the network (issue #41's latency) and
     split back in the wrong order, so an image's answer averaged other images' views: a batch of three
-    must answer each image as it is answered alone."""
+    must answer each image as it is answered alone. Three real frames of places far apart (noise images all
+    got the same saturated answer from the trained classifier on some machines, so the check that the
+    images' answers differ failed there)."""
+    from placerec.data.manifest import read_manifest
+    from placerec.data.omni import load_and_preprocess
     from placerec.inference.options import EmbedOptions
     from placerec.inference.predict import CheckpointLocalizer
 
-    torch.manual_seed(0)
-    batch = torch.rand(3, 3, 64, 64)
+    m = read_manifest(train_wh / "manifest.csv")
+    by_y = sorted(range(len(m.files)), key=lambda i: float(m.rows[i]["y"]))
+    files = [m.files[by_y[0]], m.files[by_y[len(by_y) // 2]], m.files[by_y[-1]]]
     for batch_size in (1, 32):  # one view per call; all 4 views of the 3 images in one call
         pred = CheckpointLocalizer(classifier, rotations=4, options=EmbedOptions(batch_size=batch_size))
+        cfg, geo = pred.model.config, pred.input_geometry(files)
+        batch = torch.from_numpy(np.stack([load_and_preprocess(f, geo, cfg.input_size, cfg.mean, cfg.std,
+                                                               cfg.photometric) for f in files]))
         together = pred.outputs(batch)
         alone = np.concatenate([pred.outputs(batch[i:i + 1]) for i in range(3)])
         assert together.shape == alone.shape and np.allclose(together, alone, atol=1e-5)

@@ -44,12 +44,40 @@ def _num(v: object) -> float:
         return float("nan")
 
 
-def _streamed(factory: str, n: int) -> bool:
+def _streams(options: EmbedOptions, factory: str, n: int, dim: int) -> bool:
     """``index build --engine ray`` streams (no vector through this process) where it builds an IVF: named,
-    or ``auto`` at :func:`~placerec.index.sharded.auto_factory`'s size for one; a flat map is small enough to merge."""
+    or ``auto`` at :func:`~placerec.index.sharded.auto_factory`'s size for one; a flat map is small enough to
+    merge, and ``--features`` is the user's store of vectors, read here. A named IVF the ``n`` references
+    cannot train is refused now, before the embedding."""
     from placerec.index.sharded import auto_factory
+    from placerec.index.store import check_trainable
 
-    return (auto_factory(n) if factory == "auto" else factory).upper().startswith("IVF")
+    if not options.engine.is_ray or options.features is not None:
+        return False
+    if not (auto_factory(n) if factory == "auto" else factory).upper().startswith("IVF"):
+        return False
+    if factory != "auto":
+        check_trainable(factory, n, dim)
+    return True
+
+
+def _streamed_build(loaded: LoadedModel, manifest: Manifest, geo: CameraGeometry, options: EmbedOptions,
+                    factory: str, staging: Path, meta: dict[str, Any], search_params: str | None) -> PlaceIndex:
+    """:func:`~placerec.inference.distributed.streamed_index` of the manifest; a failure says where the work
+    so far is kept (the same command resumes from it)."""
+    from placerec.index.sharded import auto_factory
+    from placerec.inference.distributed import streamed_index
+
+    try:
+        return streamed_index(loaded, manifest.files, geo, options,
+                              auto_factory(len(manifest.files)) if factory == "auto" else factory, staging,
+                              lambda ids: reference_rows(manifest, ids), manifest.columns, meta, search_params,
+                              where=manifest.where)
+    except PlacerecError as e:
+        if not staging.is_dir():
+            raise
+        raise type(e)(f"{e} (the work so far is kept in {staging}: the same command resumes from it; delete it "
+                      "to start afresh)") from None
 
 
 def reference_rows(manifest: Manifest, keep: np.ndarray) -> list[dict[str, str]]:
@@ -146,12 +174,7 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
     if not choice.source.startswith("measured"):  # a measurement logs itself
         log.info("backend: %s", choice.describe())
     options, choice, backend_meta, attachments = _precision(loaded, manifest, geo, label, options, choice, int8)
-    # --features: the user's store of vectors, read here; else an IVF under Ray never has its vectors here
-    streamed = options.engine.is_ray and options.features is None and _streamed(factory, len(manifest.files))
-    if streamed and factory != "auto":  # a factory the map cannot train, refused before the embedding
-        from placerec.index.store import check_trainable
-
-        check_trainable(factory, len(manifest.files), loaded.embedder.dim)
+    streamed = _streams(options, factory, len(manifest.files), loaded.embedder.dim)
     if streamed:  # the vectors stay with the actors that embed them (written beside the index)
         emb, ok = np.zeros((0, loaded.embedder.dim), np.float32), np.ones(len(manifest.files), dtype=bool)
     else:
@@ -169,19 +192,7 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
                                         **backend_meta}}
     staging = Path(out_dir).parent / f".{Path(out_dir).name}.build"
     if streamed:
-        from placerec.index.sharded import auto_factory
-        from placerec.inference.distributed import streamed_index
-
-        try:
-            index = streamed_index(loaded, manifest.files, geo, options,
-                                   auto_factory(len(manifest.files)) if factory == "auto" else factory, staging,
-                                   lambda ids: reference_rows(manifest, ids), manifest.columns, meta,
-                                   search_params, where=manifest.where)
-        except PlacerecError as e:  # what was embedded and filled is kept: say where
-            if not staging.is_dir():
-                raise
-            raise type(e)(f"{e} (the work so far is kept in {staging}: the same command resumes from it; delete "
-                          "it to start afresh)") from None
+        index = _streamed_build(loaded, manifest, geo, options, factory, staging, meta, search_params)
     elif options.engine.is_ray:
         from placerec.inference.distributed import sharded_index
 

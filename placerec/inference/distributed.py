@@ -426,17 +426,48 @@ def streamed_index(model: LoadedModel, files: Sequence[Path], geometry: CameraGe
     against exact search streamed over the parts. ``staging`` (beside the index) keeps every step, so a
     killed build resumes; the caller saves the index, then removes it. ``references(ids)``: the reference
     rows of those file positions, in that order."""
+    from placerec.core.engine import ray_session
+    from placerec.index.store import quiet_stdout
+
+    stamp = {"model": (meta.get("model") or {}).get("digest"), "geometry": meta.get("geometry"),
+             "backend": options.backend, "bf16": options.bf16}
+    _staging(staging, stamp, factory)
+    parts, ids = embed_to_parts(model, files, geometry, options, staging / "parts", where)
+    if not len(ids):
+        raise PlacerecError("no image could be embedded; check the files")
+    with ray_session(options.engine) as ray:
+        count = max(1, min(cluster_workers(options.engine, ray), len(ids)))
+        groups = _groups(parts, count)
+        res = stream_shards(factory, groups, staging, options.engine)
+    shard_files = [staging / r["file"] for r in res["records"]]
+    (staging / "merged").mkdir(exist_ok=True)
+    for old in (staging / "merged").iterdir():  # an earlier try's
+        old.unlink()
+    with quiet_stdout():  # Faiss prints the size it gives the lists' file
+        merged = sharded.merge_on_disk(res["trained"], shard_files, staging / "merged" / "index.faiss")
+    truth = _exact_truth(parts, len(ids))
+    meta = {**meta, "inverted_lists": "index.ivfdata"}
+    index = PlaceIndex.assemble(merged, None, references(ids), columns, factory, meta, search_params, truth=truth)
+    records = []
+    for r in res["records"]:
+        index.shard_files[r["file"]] = staging / r["file"]
+        records.append({k2: r[k2] for k2 in ("file", "first_id", "count", "sha256")})
+    quantiser = sharded.quantiser_digest(sharded.from_bytes(res["trained"]))
+    index.meta["engine"] = options.engine.record(workers=len(records), shards=records, quantiser_sha256=quantiser,
+                                                 timings={k2: v for k2, v in res["timings"].items()
+                                                          if k2 != "shard_peak_rss"})
+    return index
+
+
+def _staging(staging: Path, stamp: dict[str, Any], factory: str) -> None:
+    """The folder of a streamed build's work, kept from an earlier run where it was made for the same vectors
+    (``stamp``: model, geometry, backend), its shards too where also for the same ``factory``."""
     import json
     import shutil
 
-    from placerec.core.engine import ray_session
     from placerec.core.io import write_text
-    from placerec.index.store import TUNE_QUERIES, quiet_stdout
 
     staging.mkdir(parents=True, exist_ok=True)
-    # what the parts depend on (the vectors), and what the shards depend on besides (the factory)
-    stamp = {"model": (meta.get("model") or {}).get("digest"), "geometry": meta.get("geometry"),
-             "backend": options.backend, "bf16": options.bf16}
     stamp_file = staging / "build.json"
     try:
         before = json.loads(stamp_file.read_text()) if stamp_file.is_file() else None
@@ -457,39 +488,23 @@ def streamed_index(model: LoadedModel, files: Sequence[Path], geometry: CameraGe
             else:
                 target.unlink(missing_ok=True)
     write_text(stamp_file, json.dumps({**stamp, "factory": factory}))
-    parts, ids = embed_to_parts(model, files, geometry, options, staging / "parts", where)
-    if not len(ids):
-        raise PlacerecError("no image could be embedded; check the files")
-    with ray_session(options.engine) as ray:
-        count = max(1, min(cluster_workers(options.engine, ray), len(ids)))
-        groups = _groups(parts, count)
-        res = stream_shards(factory, groups, staging, options.engine)
-    shard_files = [staging / r["file"] for r in res["records"]]
-    (staging / "merged").mkdir(exist_ok=True)
-    for old in (staging / "merged").iterdir():  # an earlier try's
-        old.unlink()
-    with quiet_stdout():  # Faiss prints the size it gives the lists' file
-        merged = sharded.merge_on_disk(res["trained"], shard_files, staging / "merged" / "index.faiss")
-    rng = np.random.default_rng(0)
-    k = min(10, len(ids) - 1)
-    qid = np.sort(rng.choice(len(ids), size=min(TUNE_QUERIES, len(ids)), replace=False))
+
+
+def _exact_truth(parts: list[tuple[Path, int]], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(queries, exact ids)`` for :func:`~placerec.index.store.autotune` from a map's parts: stored rows as
+    the queries (as :func:`~placerec.index.store.recall_against_exact` draws them), each one's own id, then
+    its exact neighbours but itself, streamed over the parts."""
+    from placerec.index.store import TUNE_QUERIES
+
+    k = min(10, n - 1)
+    qid = np.sort(np.random.default_rng(0).choice(n, size=min(TUNE_QUERIES, n), replace=False))
     q = sharded.rows_of_parts(parts, qid)
-    ref = np.zeros((len(q), k + 1), np.int64)  # each query's own id, then its exact neighbours but itself
+    ref = np.zeros((len(q), k + 1), np.int64)
     ref[:, 0] = qid
     if k >= 1:
         exact = sharded.exact_neighbours(parts, q, k + 1)
         ref[:, 1:] = [[i for i in row if i != own][:k] for row, own in zip(exact.tolist(), qid.tolist())]
-    meta = {**meta, "inverted_lists": "index.ivfdata"}
-    index = PlaceIndex.assemble(merged, None, references(ids), columns, factory, meta, search_params, truth=(q, ref))
-    records = []
-    for r in res["records"]:
-        index.shard_files[r["file"]] = staging / r["file"]
-        records.append({k2: r[k2] for k2 in ("file", "first_id", "count", "sha256")})
-    index.meta["engine"] = options.engine.record(workers=len(records), shards=records,
-                                                 quantiser_sha256=sharded.quantiser_digest(sharded.from_bytes(res["trained"])),
-                                                 timings={k2: v for k2, v in res["timings"].items()
-                                                          if k2 != "shard_peak_rss"})
-    return index
+    return q, ref
 
 
 def _groups(parts: list[tuple[Path, int]], count: int) -> list[tuple[list[Path], int]]:
