@@ -86,13 +86,17 @@ class EmbedActor:
 
     def __init__(self, model_ref: tuple[Any], options: EmbedOptions, int8: bytes | None, rotations: int = 1,
                  view_geometry: CameraGeometry | None = None, decode_args: dict[str, Any] | None = None,
-                 parts_dir: str | None = None) -> None:
+                 parts_dir: str | None = None, threads: int = 0) -> None:
+        import os
+
         import ray
         import torch
 
         from placerec.core.workers import cpu_count
         from placerec.inference.backends import prepare_model
 
+        if threads:  # its CPUs, not the node's (set here, not by a runtime_env: that starts a worker of its own)
+            os.environ["PLACEREC_THREADS"] = str(threads)
         torch.set_num_threads(cpu_count())  # the actor's CPUs ($PLACEREC_THREADS), as ONNX Runtime's sessions
         self.threads = cpu_count()
         self.decode_args = decode_args
@@ -207,11 +211,10 @@ def _embedded(model: LoadedModel, items: list[dict[str, Any]], geometry: CameraG
 
         int8 = quantize.registered_bytes(options.int8)
     ds = ds.map_batches(EmbedActor, fn_constructor_args=((model_ref,), options, int8, rotations, view_geometry,
-                                                         decode_args, str(parts_dir) if parts_dir else None),
+                                                         decode_args, str(parts_dir) if parts_dir else None, threads),
                         batch_size=options.batch_size, batch_format="numpy",
                         compute=ray.data.ActorPoolStrategy(size=workers), num_cpus=threads,
-                        num_gpus=options.engine.gpus_per_worker or None,
-                        runtime_env={"env_vars": {"PLACEREC_THREADS": str(threads)}})  # its CPUs, not the node's
+                        num_gpus=options.engine.gpus_per_worker or None)
     log.info("ray: embedding %d image(s) on %d actor(s) of %d CPU(s)", len(items), workers, threads)
     yield from ds.iter_batches(batch_size=None, batch_format="numpy", prefetch_batches=2)
 
