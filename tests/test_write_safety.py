@@ -592,3 +592,29 @@ def test_an_embed_stopped_by_a_bad_image_leaves_no_empty_store(w, capsys, tmp_pa
     rc, text = cli(capsys, "embed", data, "--out", feats, "--model", "efficientnet_lite0", "--size", "32",
                    "--workers", "0", "--quiet")
     assert rc == 0 and (feats / "features.json").is_file(), text
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused_before_any_work(capsys, tmp_path, monkeypatch,
+                                                                           tiny_wh):
+    """A local index build into a read-only folder embedded every reference, then failed on its lock file
+    (a new user's, on a read-only mount). Refused now in one line naming the folder, before anything is
+    embedded. Plausible bugs: the check missing, or asking about ``--out`` itself (not there yet) instead
+    of the folder it is written in. (Read-only is simulated: os.access says no for that folder, as it does
+    on a read-only mount or without permission; root passes chmod.)"""
+    import placerec.core.outputs as outputs
+    import placerec.inference.build as build
+
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(outputs.os, "access", lambda p, mode: Path(p) != ro and real_access(p, mode))
+
+    def embedded(*a, **k):  # noqa: ANN002, ANN003
+        raise AssertionError("embedded before the output folder was checked")
+
+    monkeypatch.setattr(build, "embed_manifest", embedded)
+    rc, out = cli(capsys, "index", "build", tiny_wh / "manifest.csv", "--out", ro / "sub" / "idx", "--model",
+                  "resnet18", "--weights", "random", "--size", "32", "--workers", "0", "--quiet")
+    assert rc != 0 and "Traceback" not in out and len(out.strip().splitlines()) == 1, out
+    assert f"{ro} is not writable" in out and "write to a writable folder" in out
+    assert not (ro / "sub").exists()

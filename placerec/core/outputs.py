@@ -21,6 +21,7 @@ its permissions.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,6 +54,16 @@ class Kind:
             return any(name == n or (n.endswith("*") and name.startswith(n[:-1])) for n in self.names)
 
         return sorted(e.name for e in path.iterdir() if not known(e.name) and not is_leftover(e.name))
+
+
+def _check_writable(real: Path, what: str) -> None:
+    """Refuse, before any work, an output whose folder cannot be written: a result is written beside itself
+    and switched in, so the nearest existing folder above ``real`` must take new entries (a read-only mount,
+    or permissions; a local build into one did all its embedding before failing on its lock file)."""
+    folder = next((p for p in real.parents if p.exists()), None)
+    if folder is not None and folder.is_dir() and not os.access(folder, os.W_OK | os.X_OK):
+        raise OptionError(f"{what}: {folder} is not writable (a read-only file system, or its permissions); "
+                          "write to a writable folder")
 
 
 def claim(out: str | Path, kind: Kind, inputs: Iterable[str | Path | None] = (), overwrite: bool = False,
@@ -90,6 +101,7 @@ def claim(out: str | Path, kind: Kind, inputs: Iterable[str | Path | None] = (),
         cwd = Path.cwd().resolve()
         if real == cwd or real in cwd.parents:
             raise OptionError(f"{what}: is the current folder (or holds it); name a new folder")
+    _check_writable(real, what)
     if not out.exists():
         if out.is_symlink():
             raise OptionError(f"{what}: is a broken link; remove it or name a new {_target(kind)}")

@@ -408,12 +408,14 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
     Holds the index's writers' lock from reading the index to writing it back, so concurrent adds
     are serialised and none is lost (``placerec.index`` module docstring).
     """
+    from placerec.core.outputs import json_object
+
+    if (json_object(Path(index_dir) / "meta.json") or {}).get("inverted_lists"):  # before Ray and any embedding
+        raise PlacerecError(f"{index_dir}: a streamed build (its inverted lists on disk, --engine ray with an "
+                            "IVF) takes no new references; rebuild it from one manifest of the old and new "
+                            "rows (the two CSVs' rows under one header)")
     with index_lock(index_dir), session(options.engine):
         index = PlaceIndex.load(index_dir, require=STAGE_META)
-        if index.meta.get("inverted_lists"):  # before any embedding: PlaceIndex.add refuses it too
-            raise PlacerecError(f"{index_dir}: a streamed build (its inverted lists on disk, --engine ray with an "
-                                "IVF) takes no new references; rebuild it from one manifest of the old and new "
-                                "rows (the two CSVs' rows under one header)")
         check_writable_index(Path(index_dir))
         if shard_records(index.meta):
             from placerec.index.sharded import check_shards
