@@ -308,8 +308,11 @@ class PartFile:
 def merge_on_disk(trained: bytes, shard_files: list[Path], index_path: Path) -> faiss.Index:
     """One index of the filled shards (in id order) whose inverted lists live in ``index_path`` with
     ``.ivfdata`` (Faiss's ``merge_ondisk``: the shards memory-mapped, never loaded), written to
-    ``index_path``. Read it back with a plain ``faiss.read_index(path)``: its ``OnDiskInvertedLists`` map the
-    ``.ivfdata`` file themselves (with ``IO_FLAG_MMAP`` as well, faiss 1.16.1 crashes on the first search)."""
+    ``index_path``. Read it back with ``faiss.read_index(path, IO_FLAG_ONDISK_SAME_DIR | IO_FLAG_READ_ONLY)``
+    (:data:`placerec.index.store.ONDISK_FLAGS`): its ``OnDiskInvertedLists`` map the ``.ivfdata`` file
+    themselves, found beside ``path`` (a plain read opens the path recorded at writing: after a move, that
+    folder's lists, or another index's) and read-only (else ``r+``); with ``IO_FLAG_MMAP`` as well, faiss 1.16.1
+    crashes on the first search."""
     from faiss.contrib.ondisk import merge_ondisk
 
     index = from_bytes(trained)

@@ -800,14 +800,20 @@ def _ondisk_lists(index: faiss.Index) -> Any:
     return faiss.downcast_InvertedLists(faiss.extract_index_ivf(index).invlists)  # type: ignore[arg-type]
 
 
+ONDISK_FLAGS = faiss.IO_FLAG_ONDISK_SAME_DIR | faiss.IO_FLAG_READ_ONLY  # how to open such an index from Python
+
+
 def _read_ondisk(directory: Path) -> faiss.Index:
     """``index.faiss`` whose inverted lists are ``index.ivfdata`` in the same directory (Faiss maps that file;
-    read by path, as ``IO_FLAG_ONDISK_SAME_DIR`` needs: the lists name the folder they were written in)."""
+    read by path with :data:`ONDISK_FLAGS`: ``IO_FLAG_ONDISK_SAME_DIR``, since the lists name the folder they
+    were written in, and read-only, since Faiss otherwise opens them ``r+``, which a read-only mount refuses)."""
     lists = directory / ONDISK_FILE
     if not lists.is_file():
         raise PlacerecError(f"{lists}: missing (index.faiss keeps its inverted lists there); rebuild the index")
+    if not os.access(lists, os.R_OK):
+        raise PlacerecError(f"{lists}: not readable; check its permissions")
     with quiet_stdout():  # Faiss prints the folder it found the lists in
-        index = faiss.read_index(str(directory / "index.faiss"), faiss.IO_FLAG_ONDISK_SAME_DIR)
+        index = faiss.read_index(str(directory / "index.faiss"), ONDISK_FLAGS)
     need = int(_ondisk_lists(index).totsize)
     if lists.stat().st_size < need:
         raise PlacerecError(f"{lists}: truncated ({lists.stat().st_size} bytes, its lists need {need}); rebuild "

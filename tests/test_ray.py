@@ -261,11 +261,12 @@ def test_index_build_streams_an_ivf_resumes_and_answers_as_one_process(cluster, 
     parts = sorted((tmp_path / ".ix.build" / "parts").glob("part-*.json"))
     assert len(parts) > 2
     parts[-1].unlink()  # its vectors without their record: embedded again
-    kept = sum(len(json.loads(p.read_text())["rows"]) for p in parts[:-1])
+    kept = sum(sum(json.loads(p.read_text())["good"]) for p in parts[:-1])  # row 20, the bad one, is in the first
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="placerec"):
         ix = build_index(man2, tmp_path / "ix", options=_opts(engine=RAY, skip_bad=True), **kw)
     assert f"{kept} image(s) kept from {len(parts) - 1} part(s)" in caplog.text, caplog.text
+    assert "(1 unreadable)" in caplog.text
     assert ix.meta["inverted_lists"] == "index.ivfdata" and (tmp_path / "ix" / "index.ivfdata").is_file()
     assert sorted(p.name for p in (tmp_path / "ix" / "shards").iterdir()) == ["000.faiss", "001.faiss"]
     assert not (tmp_path / ".ix.build").exists()  # its parts went into the index
@@ -275,8 +276,11 @@ def test_index_build_streams_an_ivf_resumes_and_answers_as_one_process(cluster, 
     shutil.move(tmp_path / "ix", tmp_path / "moved")
     q = np.random.default_rng(0).normal(size=(30, one.dim)).astype(np.float32)
     d1, i1 = one.search(q, 10)
-    d2, i2 = PlaceIndex.load(tmp_path / "moved").search(q, 10)
+    moved = PlaceIndex.load(tmp_path / "moved")
+    d2, i2 = moved.search(q, 10)
     assert (i1 == i2).all() and np.allclose(d1, d2, atol=1e-4)
+    lists = faiss.downcast_InvertedLists(faiss.extract_index_ivf(moved.index).invlists)
+    assert lists.read_only  # opened "r+" (Faiss's default) a read-only mount refuses the index
     capfd.readouterr()
     assert main_rc("index", "add", tmp_path / "moved", man, "--split", "test", "-q") != 0
     err = capfd.readouterr().err

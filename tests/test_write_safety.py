@@ -618,3 +618,25 @@ def test_an_output_folder_that_cannot_be_written_is_refused_before_any_work(caps
     assert rc != 0 and "Traceback" not in out and len(out.strip().splitlines()) == 1, out
     assert f"{ro} is not writable" in out and "write to a writable folder" in out
     assert not (ro / "sub").exists()
+
+
+def test_an_output_that_is_a_mount_point_is_refused_before_any_work(capsys, tmp_path, monkeypatch, tiny_wh):
+    """A result is built beside --out and renamed over it; a mount point refuses the rename (EBUSY), so a new
+    user's build into a mounted folder ran to the end, then failed with 'Device or resource busy'. Refused
+    now, before the embedding, with the fix (a folder inside it). Plausible bug: the check only for a folder
+    that does not exist yet. (The mount is simulated: os.path.ismount says yes for that folder.)"""
+    import placerec.core.outputs as outputs
+    import placerec.inference.build as build
+
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    real_ismount = os.path.ismount
+    monkeypatch.setattr(outputs.os.path, "ismount", lambda p: Path(p) == mnt or real_ismount(p))
+
+    def embedded(*a, **k):  # noqa: ANN002, ANN003
+        raise AssertionError("embedded before the output folder was checked")
+
+    monkeypatch.setattr(build, "embed_manifest", embedded)
+    rc, out = cli(capsys, "index", "build", tiny_wh / "manifest.csv", "--out", mnt, "--model", "resnet18",
+                  "--weights", "random", "--size", "32", "--workers", "0", "--quiet")
+    assert rc != 0 and len(out.strip().splitlines()) == 1 and "is a mount point" in out and str(mnt / "out") in out

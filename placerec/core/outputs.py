@@ -60,6 +60,8 @@ def _check_writable(real: Path, what: str) -> None:
     """Refuse, before any work, an output whose folder cannot be written: a result is written beside itself
     and switched in, so the nearest existing folder above ``real`` must take new entries (a read-only mount,
     or permissions; a local build into one did all its embedding before failing on its lock file)."""
+    if real.is_dir() and os.path.ismount(real):  # replaced by a rename at the end, which a mount point refuses
+        raise OptionError(f"{what}: is a mount point; name a folder inside it (e.g. {real / 'out'})")
     folder = next((p for p in real.parents if p.exists()), None)
     if folder is not None and folder.is_dir() and not os.access(folder, os.W_OK | os.X_OK):
         raise OptionError(f"{what}: {folder} is not writable (a read-only file system, or its permissions); "

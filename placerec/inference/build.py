@@ -78,6 +78,10 @@ def _streamed_build(loaded: LoadedModel, manifest: Manifest, geo: CameraGeometry
             raise
         raise type(e)(f"{e} (the work so far is kept in {staging}: the same command resumes from it; delete it "
                       "to start afresh)") from None
+    except KeyboardInterrupt:
+        if staging.is_dir():
+            log.warning("the work so far is kept in %s: the same command resumes from it", staging)
+        raise
 
 
 def reference_rows(manifest: Manifest, keep: np.ndarray) -> list[dict[str, str]]:

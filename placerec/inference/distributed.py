@@ -394,7 +394,9 @@ def embed_to_parts(model: LoadedModel, files: Sequence[Path], geometry: CameraGe
     covered = {r for rec in done.values() for r in rec["rows"]}
     items = [{"row": i, "path": n} for i, n in enumerate(names) if i not in covered]
     if done:
-        log.info("ray: %d image(s) kept from %d part(s) of an earlier run in %s", len(covered), len(done), parts_dir)
+        bad = sum(not g for rec in done.values() for g in rec["good"])
+        log.info("ray: %d image(s) kept from %d part(s) of an earlier run in %s%s", len(covered) - bad, len(done),
+                 parts_dir, f" ({bad} unreadable)" if bad else "")
     if items:
         with ray_session(options.engine):
             batches = _embedded(model, items, geometry, options, parts_dir=parts_dir)
@@ -482,8 +484,9 @@ def _staging(staging: Path, stamp: dict[str, Any], factory: str) -> None:
         shutil.rmtree(staging)
         staging.mkdir(parents=True)
     elif before is not None and before.get("factory") != factory:  # its vectors kept, its shards not
-        log.info("%s: an earlier build's shards for --factory %s: filled again for %s", staging, before.get("factory"),
-                 factory)
+        if (staging / "trained.faiss").is_file():
+            log.info("%s: an earlier build's shards for --factory %s: filled again for %s", staging,
+                     before.get("factory"), factory)
         for name in ("shards", "merged", "trained.faiss"):
             target = staging / name
             if target.is_dir():
