@@ -133,7 +133,7 @@ def recall_against_exact(index: faiss.Index, vectors: np.ndarray, k: int = 10, n
     exact = faiss.IndexFlatL2(vectors.shape[1])
     exact.add(vectors)
     _, ids = exact.search(vectors[qid], k + 1)
-    ref = np.column_stack([qid, _drop_self(ids, qid, k)])
+    ref = np.column_stack([qid, drop_self(ids, qid, k)])
     return _overlap(index, vectors[qid], ref, k), vectors[qid], ref
 
 
@@ -146,7 +146,7 @@ def _recall(index: faiss.Index, vectors: np.ndarray | None, truth: tuple[np.ndar
     return _overlap(index, q, ref, ref.shape[1] - 1) if ref.shape[1] > 1 else 1.0
 
 
-def _drop_self(ids: np.ndarray, qid: np.ndarray, k: int) -> np.ndarray:
+def drop_self(ids: np.ndarray, qid: np.ndarray, k: int) -> np.ndarray:
     """The first ``k`` ids of each row other than the row's own ``qid`` (rows of ``k + 1``)."""
     return np.stack([[i for i in row if i != q][:k] for row, q in zip(ids.tolist(), qid.tolist())])
 
@@ -154,7 +154,7 @@ def _drop_self(ids: np.ndarray, qid: np.ndarray, k: int) -> np.ndarray:
 def _overlap(index: faiss.Index, q: np.ndarray, ref: np.ndarray, k: int) -> float:
     """Recall of the index's top-k (own id masked) against ``ref[:, 1:]`` (``ref[:, 0]``: the query's id)."""
     _, got = index.search(q, k + 1)
-    got = _drop_self(got, ref[:, 0], k)
+    got = drop_self(got, ref[:, 0], k)
     return float(np.mean([len(set(a.tolist()) & set(b.tolist())) / k for a, b in zip(got, ref[:, 1:])]))
 
 

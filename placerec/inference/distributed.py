@@ -500,7 +500,7 @@ def _exact_truth(parts: list[tuple[Path, int]], n: int) -> tuple[np.ndarray, np.
     """``(queries, exact ids)`` for :func:`~placerec.index.store.autotune` from a map's parts: stored rows as
     the queries (as :func:`~placerec.index.store.recall_against_exact` draws them), each one's own id, then
     its exact neighbours but itself, streamed over the parts."""
-    from placerec.index.store import TUNE_QUERIES
+    from placerec.index.store import TUNE_QUERIES, drop_self
 
     k = min(10, n - 1)
     qid = np.sort(np.random.default_rng(0).choice(n, size=min(TUNE_QUERIES, n), replace=False))
@@ -508,8 +508,7 @@ def _exact_truth(parts: list[tuple[Path, int]], n: int) -> tuple[np.ndarray, np.
     ref = np.zeros((len(q), k + 1), np.int64)
     ref[:, 0] = qid
     if k >= 1:
-        exact = sharded.exact_neighbours(parts, q, k + 1)
-        ref[:, 1:] = [[i for i in row if i != own][:k] for row, own in zip(exact.tolist(), qid.tolist())]
+        ref[:, 1:] = drop_self(sharded.exact_neighbours(parts, q, k + 1), qid, k)
     return q, ref
 
 
