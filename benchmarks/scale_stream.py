@@ -89,8 +89,9 @@ def one_process(trained: bytes, parts: list[tuple[str, int]], q: np.ndarray, npr
     first = 0
     for path, count in parts:
         v = np.load(path, mmap_mode="r")
-        for a in range(0, count, sharded.BLOCK):
-            block = np.ascontiguousarray(v[a: a + sharded.BLOCK])
+        step = sharded.block_rows(v.shape[1])
+        for a in range(0, count, step):
+            block = np.ascontiguousarray(v[a: a + step])
             index.add_with_ids(block, np.arange(first + a, first + a + len(block), dtype=np.int64))
         first += count
     faiss.extract_index_ivf(index).nprobe = nprobe

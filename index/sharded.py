@@ -168,7 +168,12 @@ def merge_results(parts: list[tuple[np.ndarray, np.ndarray]], k: int) -> tuple[n
 # are then served as they are (one actor each) or merged without loading them: Faiss's ``merge_ondisk`` maps
 # each shard's inverted lists and writes one ``OnDiskInvertedLists`` file.
 
-BLOCK = 65536  # rows of a part read, added and released at a time
+BLOCK = 32 << 20  # bytes of a part read, added and released at a time (65,536 rows of 128 floats)
+
+
+def block_rows(dim: int) -> int:
+    """Rows of ``dim`` float32 in one :data:`BLOCK` (a 2,736-float descriptor: 3,066 rows)."""
+    return max(1, BLOCK // (4 * dim))
 
 
 def file_digest(path: Path) -> str:
@@ -196,7 +201,7 @@ def shard_record(out: Path) -> dict[str, Any] | None:
 def fill_part(trained: bytes, part: str | Path | list[str | Path], first_id: int, out: str | Path) -> dict[str, Any]:
     """Fill one shard from a part file, or from several in order, and write it to ``out`` (atomically, then
     its record ``out`` with ``.json``): the parts' vectors (``[n, D]`` float32 ``.npy`` files, read by
-    :class:`PartFile`) added to a copy of the trained index ``BLOCK`` rows at a time with ids ``first_id ...``.
+    :class:`PartFile`) added to a copy of the trained index a :data:`BLOCK` at a time with ids ``first_id ...``.
     Returns the record (file name, first id, count, SHA-256, seconds). An IVF only: flat shards of a map this
     size are not an index."""
     import json
@@ -214,8 +219,9 @@ def fill_part(trained: bytes, part: str | Path | list[str | Path], first_id: int
         part_file = PartFile(path)
         if part_file.dim != index.d:
             raise PlacerecError(f"{path}: [{part_file.rows}, {part_file.dim}] vectors, expected [n, {index.d}]")
-        for a in range(0, part_file.rows, BLOCK):
-            block = part_file.read(a, min(part_file.rows, a + BLOCK))
+        step = block_rows(part_file.dim)
+        for a in range(0, part_file.rows, step):
+            block = part_file.read(a, min(part_file.rows, a + step))
             index.add_with_ids(block, np.arange(next_id, next_id + len(block), dtype=np.int64))
             next_id += len(block)
     with atomic_path(out) as tmp:
@@ -259,14 +265,15 @@ def sample_parts(parts: list[tuple[Any, int]], n: int, seed: int = 0) -> np.ndar
 
 
 def exact_neighbours(parts: list[tuple[Any, int]], queries: np.ndarray, k: int) -> np.ndarray:
-    """Ids of each query's ``k`` nearest rows of the parts by exact L2, read ``BLOCK`` rows at a time
+    """Ids of each query's ``k`` nearest rows of the parts by exact L2, read a :data:`BLOCK` at a time
     (memory: one block, whatever the map's size)."""
     best: list[tuple[np.ndarray, np.ndarray]] = []
     start = 0
     for path, count in flat_parts(parts):
         f = PartFile(path)
-        for a in range(0, f.rows, BLOCK):
-            block = f.read(a, min(f.rows, a + BLOCK))
+        step = block_rows(f.dim)
+        for a in range(0, f.rows, step):
+            block = f.read(a, min(f.rows, a + step))
             d, i = faiss.knn(queries, block, min(k, len(block)))
             best = [merge_results([*best, (d, np.where(i >= 0, i + start + a, -1))], k)]
         start += count
