@@ -215,6 +215,9 @@ def check_trainable(factory: str, n: int, dim: int) -> None:
                           f"manifest has {n}; use 'Flat' or a smaller IVF")
 
 
+MIN_PER_LIST = 39  # training vectors per inverted list below which Faiss's k-means warns
+
+
 def trained_index(factory: str, vectors: np.ndarray) -> faiss.Index:
     """An empty index of ``factory`` trained on ``vectors`` ``[N, D]`` float32 where it needs training.
 
@@ -228,8 +231,13 @@ def trained_index(factory: str, vectors: np.ndarray) -> faiss.Index:
     if len(vectors) < n_needed:
         raise PlacerecError(f"Faiss factory {factory!r} needs at least {n_needed} references to train, "
                             f"got {len(vectors)}; use 'Flat' or a smaller IVF")
+    ivf = faiss.try_extract_index_ivf(index)
+    if ivf is not None and len(vectors) < MIN_PER_LIST * ivf.nlist:
+        log.info("%s: its %d lists trained on %d references (Faiss asks for %d a list); fewer lists would each "
+                 "hold more", factory, ivf.nlist, len(vectors), MIN_PER_LIST)
     try:
-        index.train(vectors)
+        with silenced(2):  # k-means' own warning, said above
+            index.train(vectors)
     except RuntimeError as e:
         raise PlacerecError(f"Faiss could not build {factory!r} from {len(vectors)} references of dimension "
                             f"{vectors.shape[1]} ({_faiss_message(e)}); use 'Flat', or more references") from None
@@ -812,7 +820,7 @@ def _read_ondisk(directory: Path) -> faiss.Index:
         raise PlacerecError(f"{lists}: missing (index.faiss keeps its inverted lists there); rebuild the index")
     if not os.access(lists, os.R_OK):
         raise PlacerecError(f"{lists}: not readable; check its permissions")
-    with quiet_stdout():  # Faiss prints the folder it found the lists in
+    with silenced(1):  # Faiss prints the folder it found the lists in
         index = faiss.read_index(str(directory / "index.faiss"), ONDISK_FLAGS)
     need = int(_ondisk_lists(index).totsize)
     if lists.stat().st_size < need:
@@ -822,17 +830,18 @@ def _read_ondisk(directory: Path) -> faiss.Index:
 
 
 @contextlib.contextmanager
-def quiet_stdout() -> Iterator[None]:
-    """File descriptor 1 sent to /dev/null for the block: what Faiss's C++ prints (``merge_ondisk``'s
-    "resizing", the on-disk reader's "updating ondisk filename") is not placerec's output, which may be JSON."""
-    sys.stdout.flush()
-    saved = os.dup(1)
+def silenced(fd: int = 1) -> Iterator[None]:
+    """File descriptor ``fd`` (1: stdout, 2: stderr) sent to /dev/null for the block: what Faiss's C++ prints
+    there (``merge_ondisk``'s "resizing", the on-disk reader's "updating ondisk filename", k-means' "WARNING
+    clustering") is not placerec's output, which may be JSON; placerec says what matters in its own words."""
+    (sys.stdout if fd == 1 else sys.stderr).flush()
+    saved = os.dup(fd)
     try:
         with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
+            os.dup2(null.fileno(), fd)
         yield
     finally:
-        os.dup2(saved, 1)
+        os.dup2(saved, fd)
         os.close(saved)
 
 

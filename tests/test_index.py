@@ -291,3 +291,20 @@ def test_a_flat_query_gets_the_same_answer_in_any_batch():
         for r in range(batch):
             assert np.array_equal(i[r], one[r][1][0]) and np.array_equal(d[r], one[r][0][0]), (batch, r)
     assert list(one[0][1][0][:2]) == [0, 1]  # the tie: lower id first
+
+
+def test_a_thinly_trained_ivf_is_said_in_placerecs_words_not_faiss_raw_print(capfd, caplog):
+    """Faiss's k-means prints 'WARNING clustering N points to K centroids' on the process's stderr (a new user
+    saw it raw, with -q too); placerec says it once in its own log instead, and stderr works after. Plausible
+    bugs: the descriptor not restored (everything after lost), the print left through."""
+    import logging
+    import os
+
+    x = np.random.default_rng(0).normal(size=(200, 16)).astype(np.float32)
+    refs = [{"path": f"{i}.jpg"} for i in range(len(x))]
+    with caplog.at_level(logging.INFO, logger="placerec"):
+        PlaceIndex.build(x, refs, ["path"], "IVF16,Flat")
+    os.write(2, b"after the build\n")
+    err = capfd.readouterr().err
+    assert "WARNING clustering" not in err and "after the build" in err, err
+    assert "16 lists trained on 200 references (Faiss asks for 39 a list)" in caplog.text

@@ -432,7 +432,7 @@ def streamed_index(model: LoadedModel, files: Sequence[Path], geometry: CameraGe
     killed build resumes; the caller saves the index, then removes it. ``references(ids)``: the reference
     rows of those file positions, in that order."""
     from placerec.core.engine import ray_session
-    from placerec.index.store import quiet_stdout
+    from placerec.index.store import silenced
 
     stamp = {"model": (meta.get("model") or {}).get("digest"), "geometry": meta.get("geometry"),
              "backend": options.backend, "bf16": options.bf16}
@@ -448,7 +448,7 @@ def streamed_index(model: LoadedModel, files: Sequence[Path], geometry: CameraGe
     (staging / "merged").mkdir(exist_ok=True)
     for old in (staging / "merged").iterdir():  # an earlier try's
         old.unlink()
-    with quiet_stdout():  # Faiss prints the size it gives the lists' file
+    with silenced(1):  # Faiss prints the size it gives the lists' file
         merged = sharded.merge_on_disk(res["trained"], shard_files, staging / "merged" / "index.faiss")
     truth = _exact_truth(parts, len(ids))
     meta = {**meta, "inverted_lists": "index.ivfdata"}
