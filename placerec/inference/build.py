@@ -19,6 +19,7 @@ from placerec.data.manifest import Manifest, place_labels, read_manifest, sample
 from placerec.data.omni import MAX_SIZE, CameraGeometry
 from placerec.index.store import (
     MAX_ROTATIONS,
+    ONDISK_KEY,
     STAGE_META,
     PlaceIndex,
     check_out_dir,
@@ -44,33 +45,29 @@ def _num(v: object) -> float:
         return float("nan")
 
 
-def _streams(options: EmbedOptions, factory: str, n: int, dim: int) -> bool:
-    """``index build --engine ray`` streams (no vector through this process) where it builds an IVF: named,
-    or ``auto`` at :func:`~placerec.index.sharded.auto_factory`'s size for one; a flat map is small enough to
-    merge, and ``--features`` is the user's store of vectors, read here. A named IVF the ``n`` references
-    cannot train is refused now, before the embedding."""
+def _stream_factory(options: EmbedOptions, factory: str, n: int, dim: int) -> str | None:
+    """The IVF factory ``index build --engine ray`` streams (no vector through this process), or None: where
+    it builds an IVF, named or ``auto`` at :func:`~placerec.index.sharded.auto_factory`'s size for one; a flat
+    map is small enough to merge, and ``--features`` is the user's store of vectors, read here. A named IVF
+    the ``n`` references cannot train is refused now, before the embedding."""
     from placerec.index.sharded import auto_factory
     from placerec.index.store import check_trainable
 
-    if not options.engine.is_ray or options.features is not None:
-        return False
-    if not (auto_factory(n) if factory == "auto" else factory).upper().startswith("IVF"):
-        return False
-    if factory != "auto":
-        check_trainable(factory, n, dim)
-    return True
+    resolved = auto_factory(n) if factory == "auto" else factory
+    if not options.engine.is_ray or options.features is not None or not resolved.upper().startswith("IVF"):
+        return None
+    check_trainable(resolved, n, dim)
+    return resolved
 
 
 def _streamed_build(loaded: LoadedModel, manifest: Manifest, geo: CameraGeometry, options: EmbedOptions,
                     factory: str, staging: Path, meta: dict[str, Any], search_params: str | None) -> PlaceIndex:
     """:func:`~placerec.inference.distributed.streamed_index` of the manifest; a failure says where the work
     so far is kept (the same command resumes from it)."""
-    from placerec.index.sharded import auto_factory
     from placerec.inference.distributed import streamed_index
 
     try:
-        return streamed_index(loaded, manifest.files, geo, options,
-                              auto_factory(len(manifest.files)) if factory == "auto" else factory, staging,
+        return streamed_index(loaded, manifest.files, geo, options, factory, staging,
                               lambda ids: reference_rows(manifest, ids), manifest.columns, meta, search_params,
                               where=manifest.where)
     except PlacerecError as e:
@@ -178,7 +175,7 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
     if not choice.source.startswith("measured"):  # a measurement logs itself
         log.info("backend: %s", choice.describe())
     options, choice, backend_meta, attachments = _precision(loaded, manifest, geo, label, options, choice, int8)
-    streamed = _streams(options, factory, len(manifest.files), loaded.embedder.dim)
+    streamed = _stream_factory(options, factory, len(manifest.files), loaded.embedder.dim)
     if streamed:  # the vectors stay with the actors that embed them (written beside the index)
         emb, ok = np.zeros((0, loaded.embedder.dim), np.float32), np.ones(len(manifest.files), dtype=bool)
     else:
@@ -196,7 +193,7 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
                                         **backend_meta}}
     staging = Path(out_dir).parent / f".{Path(out_dir).name}.build"
     if streamed:
-        index = _streamed_build(loaded, manifest, geo, options, factory, staging, meta, search_params)
+        index = _streamed_build(loaded, manifest, geo, options, streamed, staging, meta, search_params)
     elif options.engine.is_ray:
         from placerec.inference.distributed import sharded_index
 
@@ -414,7 +411,7 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
     """
     from placerec.core.outputs import json_object
 
-    if (json_object(Path(index_dir) / "meta.json") or {}).get("inverted_lists"):  # before Ray and any embedding
+    if (json_object(Path(index_dir) / "meta.json") or {}).get(ONDISK_KEY):  # before Ray and any embedding
         raise PlacerecError(f"{index_dir}: a streamed build (its inverted lists on disk, --engine ray with an "
                             "IVF) takes no new references; rebuild it from one manifest of the old and new "
                             "rows (the two CSVs' rows under one header)")
@@ -506,7 +503,7 @@ def _engine_text(m: dict[str, Any]) -> str:
     name = str((m.get("engine") or {}).get("name", "local"))
     shards = shard_records(m)
     text = f"{name}, {len(shards)} shard(s)" if shards else name
-    return text + (f", inverted lists on disk ({m['inverted_lists']})" if m.get("inverted_lists") else "")
+    return text + (f", inverted lists on disk ({m[ONDISK_KEY]})" if m.get(ONDISK_KEY) else "")
 
 
 def _int8_text(q: dict[str, Any]) -> str:

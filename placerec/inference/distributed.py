@@ -28,7 +28,7 @@ from placerec.core.engine import Engine, cluster_workers, import_ray
 from placerec.core.errors import PlacerecError
 from placerec.data.omni import CameraGeometry, load_and_preprocess
 from placerec.index import sharded
-from placerec.index.store import PlaceIndex, set_search_params
+from placerec.index.store import ONDISK_FILE, ONDISK_KEY, PlaceIndex, set_search_params
 from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import LoadedModel
 
@@ -451,7 +451,7 @@ def streamed_index(model: LoadedModel, files: Sequence[Path], geometry: CameraGe
     with silenced(1):  # Faiss prints the size it gives the lists' file
         merged = sharded.merge_on_disk(res["trained"], shard_files, staging / "merged" / "index.faiss")
     truth = _exact_truth(parts, len(ids))
-    meta = {**meta, "inverted_lists": "index.ivfdata"}
+    meta = {**meta, ONDISK_KEY: ONDISK_FILE}
     index = PlaceIndex.assemble(merged, None, references(ids), columns, factory, meta, search_params, truth=truth)
     records = []
     for r in res["records"]:
