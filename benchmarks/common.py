@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from placerec.core.workers import cpu_count  # noqa: E402
+from placerec.core.cpus import cpu_count  # noqa: E402
 
 OUT = Path(__file__).parent / "results"
 

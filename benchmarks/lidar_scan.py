@@ -28,7 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.core.workers import cpu_count  # noqa: E402
+from placerec.core.cpus import cpu_count  # noqa: E402
 from placerec.data.manifest import read_manifest  # noqa: E402
 from placerec.sensors.data import read_lidar  # noqa: E402
 from placerec.sensors.scan import scan_descriptor, shift_distances  # noqa: E402

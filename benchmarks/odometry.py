@@ -31,7 +31,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.core.workers import cpu_count  # noqa: E402
+from placerec.core.cpus import cpu_count  # noqa: E402
 from placerec.data.manifest import read_manifest, write_manifest  # noqa: E402
 from placerec.inference.build import build_index  # noqa: E402
 from placerec.inference.options import EmbedOptions

@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 from odometry import split_drives  # noqa: E402
 
-from placerec.core.workers import cpu_count  # noqa: E402
+from placerec.core.cpus import cpu_count  # noqa: E402
 from placerec.odometry import lidar  # noqa: E402
 from placerec.odometry.lidar import OdometrySpec, run_odometry, train_odometry  # noqa: E402
 from placerec.synth.scene import SceneConfig  # noqa: E402

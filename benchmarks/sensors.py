@@ -29,7 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.core.workers import cpu_count  # noqa: E402
+from placerec.core.cpus import cpu_count  # noqa: E402
 from placerec.sensors.query import evaluate_sensors  # noqa: E402
 from placerec.sensors.training import SensorSpec, combine_late, train_sensors  # noqa: E402
 from placerec.synth.scene import SceneConfig

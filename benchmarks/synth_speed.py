@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from placerec.core.workers import cpu_count  # noqa: E402
+from placerec.core.cpus import cpu_count  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402

@@ -26,7 +26,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).parent))
 from common import machine, write  # noqa: E402
 
-from placerec.core.workers import cpu_count  # noqa: E402
+from placerec.core.cpus import cpu_count  # noqa: E402
 from placerec.data.augment import AugmentConfig, yaw_from_headings  # noqa: E402
 from placerec.data.manifest import read_manifest  # noqa: E402
 from placerec.evaluation.evaluate import evaluate_index  # noqa: E402

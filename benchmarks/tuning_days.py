@@ -62,7 +62,7 @@ from common import machine, write  # noqa: E402
 from sequence import route_drive  # noqa: E402
 
 from placerec.apps.targets import open_localizer  # noqa: E402
-from placerec.core.workers import cpu_count  # noqa: E402
+from placerec.core.cpus import cpu_count  # noqa: E402
 from placerec.data.manifest import read_manifest  # noqa: E402
 from placerec.data.photometric import DEFAULT as PHOTOMETRIC  # noqa: E402
 from placerec.evaluation.evaluate import evaluate_index  # noqa: E402

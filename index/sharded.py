@@ -24,11 +24,19 @@ import faiss
 import numpy as np
 
 from placerec.core.errors import OptionError, PlacerecError
-from placerec.index.store import AUTO_FLAT_LIMIT, SHARD_DIR, make_faiss, shard_records, trained_index
+from placerec.index.store import (
+    AUTO_FLAT_LIMIT,
+    SHARD_DIR,
+    make_faiss,
+    set_search_params,
+    shard_records,
+    trained_index,
+)
 
 __all__ = ["BLOCK", "SHARD_DIR", "PartFile", "auto_factory", "digest", "empty_copy", "file_digest", "fill",
            "fill_part", "from_bytes", "kind", "make_faiss", "merge", "merge_on_disk", "merge_results",
-           "quantiser_digest", "sample_parts", "shard_record", "shard_records", "to_bytes", "train"]
+           "quantiser_digest", "sample_parts", "shard_record", "shard_records", "to_bytes", "train", "ShardActor",
+           "block_rows", "exact_neighbours", "fill_part_task", "fill_task", "flat_parts", "peak_rss", "rows_of_parts"]
 
 SAMPLE = 256  # training vectors per inverted list at most (Faiss warns above 256)
 
@@ -198,7 +206,8 @@ def shard_record(out: Path) -> dict[str, Any] | None:
     return rec if ok else None
 
 
-def fill_part(trained: bytes, part: str | Path | list[str | Path], first_id: int, out: str | Path) -> dict[str, Any]:
+def fill_part(trained: bytes, part: str | Path | list[str] | list[Path], first_id: int, out: str | Path
+              ) -> dict[str, Any]:
     """Fill one shard from a part file, or from several in order, and write it to ``out`` (atomically, then
     its record ``out`` with ``.json``): the parts' vectors (``[n, D]`` float32 ``.npy`` files, read by
     :class:`PartFile`) added to a copy of the trained index a :data:`BLOCK` at a time with ids ``first_id ...``.
@@ -326,3 +335,53 @@ def merge_on_disk(trained: bytes, shard_files: list[Path], index_path: Path) -> 
     merge_ondisk(index, [str(f) for f in shard_files], str(index_path.with_suffix(".ivfdata")))
     faiss.write_index(index, str(index_path))
     return index
+
+
+# --------------------------------------------------------------------------- what Ray runs in its workers
+#
+# Task bodies and the shard actor live here, in the index layer, so that a Ray worker running them imports
+# Faiss and numpy only (placerec.inference.distributed brings torch: 2 s and some 300 MB a worker).
+
+
+def peak_rss() -> int:
+    """This process's peak resident memory in bytes (VmHWM), -1 where /proc does not say."""
+    try:
+        hwm = next(ln for ln in Path("/proc/self/status").read_text().splitlines() if ln.startswith("VmHWM:"))
+        return int(hwm.split()[1]) * 1024
+    except (OSError, StopIteration, ValueError):
+        return -1
+
+
+def fill_task(trained: bytes, vectors: np.ndarray, first_id: int) -> tuple[bytes, float, int]:
+    """Ray task body: one shard (:func:`fill`), with its wall seconds and its worker's :func:`peak_rss`."""
+    import time
+
+    t = time.perf_counter()
+    data = fill(trained, vectors, first_id)
+    return data, time.perf_counter() - t, peak_rss()
+
+
+def fill_part_task(trained: bytes, part: str | list[str], first_id: int, out: str) -> dict[str, Any]:
+    """Ray task body: :func:`fill_part`, with its worker's :func:`peak_rss`."""
+    rec = fill_part(trained, part, first_id, out)
+    return {**rec, "peak_rss": peak_rss()}
+
+
+class ShardActor:
+    """Ray actor: one shard file of an index directory, searched with the index's search parameters."""
+
+    def __init__(self, path: str, sha256: str, first_id: int, search_params: str) -> None:
+        data = Path(path).read_bytes()
+        if digest(data) != sha256:
+            raise PlacerecError(f"{path}: damaged (its SHA-256 is not the one in meta.json); rebuild the index")
+        self.index = faiss.deserialize_index(np.frombuffer(data, dtype=np.uint8))
+        self.flat = faiss.try_extract_index_ivf(self.index) is None
+        self.first_id = first_id
+        if search_params:
+            set_search_params(self.index, search_params)
+
+    def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        d, i = self.index.search(np.ascontiguousarray(q, np.float32), k)
+        if self.flat:
+            i = np.where(i >= 0, i + self.first_id, -1)
+        return d, i.astype(np.int64)

@@ -38,9 +38,9 @@ import faiss
 import numpy as np
 
 from placerec import __version__
+from placerec.core.cpus import cpu_count
 from placerec.core.errors import OptionError, PlacerecError, one_line
 from placerec.core.io import COMPLETE, atomic_dir, leftovers, recover_dir
-from placerec.core.workers import cpu_count
 
 log = logging.getLogger(__name__)
 

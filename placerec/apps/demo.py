@@ -35,9 +35,9 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from placerec.core.cpus import cpu_count
 from placerec.core.io import write_json, write_text
 from placerec.core.outputs import Kind, claim, json_object
-from placerec.core.workers import cpu_count
 from placerec.data.manifest import read_manifest
 from placerec.evaluation.evaluate import evaluate_checkpoint, evaluate_index
 from placerec.inference.build import build_index

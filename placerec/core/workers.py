@@ -15,7 +15,6 @@ torch/OpenCV/placerec imported but no thread pool ever used, that forks each wor
 from __future__ import annotations
 
 import multiprocessing
-import os
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -51,17 +50,6 @@ def worker_init(_: int) -> None:
     """Workers decode single-threaded: the main process owns the cores for the network."""
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
-
-
-def cpu_count() -> int:
-    """Cores this process may use: ``$PLACEREC_THREADS`` where a launcher gave the process a share of a
-    machine (a Ray model actor: its CPUs), else its affinity where the platform reports it."""
-    share = os.environ.get("PLACEREC_THREADS", "")
-    if share.isdigit() and int(share) >= 1:
-        return int(share)
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
 
 
 def make_loader(

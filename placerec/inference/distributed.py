@@ -28,7 +28,7 @@ from placerec.core.engine import Engine, cluster_workers, import_ray
 from placerec.core.errors import PlacerecError
 from placerec.data.omni import CameraGeometry, load_and_preprocess
 from placerec.index import sharded
-from placerec.index.store import ONDISK_FILE, ONDISK_KEY, PlaceIndex, set_search_params
+from placerec.index.store import ONDISK_FILE, ONDISK_KEY, PlaceIndex
 from placerec.inference.options import EmbedOptions
 from placerec.models.embedder import LoadedModel
 
@@ -92,7 +92,7 @@ class EmbedActor:
         import ray
         import torch
 
-        from placerec.core.workers import cpu_count
+        from placerec.core.cpus import cpu_count
         from placerec.inference.backends import prepare_model
 
         if threads:  # its CPUs, not the node's (set here, not by a runtime_env: that starts a worker of its own)
@@ -244,14 +244,6 @@ def ray_outputs(model: LoadedModel, files: Sequence[Path], geometry: CameraGeome
 # --------------------------------------------------------------------------- the sharded index
 
 
-def _fill(trained: bytes, vectors: np.ndarray, first_id: int) -> tuple[bytes, float, int]:
-    """Ray task body: one shard, with its wall seconds and the peak memory of its worker process (bytes;
-    VmHWM, -1 where /proc does not say)."""
-    t = time.perf_counter()
-    data = sharded.fill(trained, vectors, first_id)
-    return data, time.perf_counter() - t, _peak_rss()
-
-
 def build_shards(factory: str, vectors: np.ndarray, engine: Engine) -> dict[str, Any]:
     """Train ``factory`` on a sample, add the vectors shard by shard in Ray tasks (one per worker), return
     ``{"index": merged faiss index, "trained": bytes, "shards": [(first_id, bytes)], "timings": {...}}``."""
@@ -263,7 +255,7 @@ def build_shards(factory: str, vectors: np.ndarray, engine: Engine) -> dict[str,
     t_train = time.perf_counter() - t0
     bounds = np.linspace(0, n, count + 1).astype(int)
     trained_ref = ray.put(trained)
-    task = ray.remote(num_cpus=1)(_fill)
+    task = ray.remote(num_cpus=1)(sharded.fill_task)
     refs = [task.remote(trained_ref, vectors[a:b], int(a)) for a, b in zip(bounds[:-1], bounds[1:])]
     done = ray.get(refs)
     t1 = time.perf_counter()
@@ -275,21 +267,6 @@ def build_shards(factory: str, vectors: np.ndarray, engine: Engine) -> dict[str,
     return {"index": merged, "trained": trained, "shards": parts,
             "timings": {"train_s": t_train, "add_s": t1 - t0 - t_train, "merge_s": t_merge,
                         "shard_peak_rss": [int(d[2]) for d in done]}}
-
-
-def _peak_rss() -> int:
-    """This process's peak resident memory in bytes (VmHWM), -1 where /proc does not say."""
-    try:
-        hwm = next(ln for ln in Path("/proc/self/status").read_text().splitlines() if ln.startswith("VmHWM:"))
-        return int(hwm.split()[1]) * 1024
-    except (OSError, StopIteration, ValueError):
-        return -1
-
-
-def _fill_part(trained: bytes, part: str | list[str], first_id: int, out: str) -> dict[str, Any]:
-    """Ray task body: :func:`placerec.index.sharded.fill_part`, with its worker's peak memory."""
-    rec = sharded.fill_part(trained, part, first_id, out)
-    return {**rec, "peak_rss": _peak_rss()}
 
 
 STREAM_PER_LIST = 64  # training rows per inverted list of a streamed build (Faiss asks for 39 at least)
@@ -342,7 +319,7 @@ def stream_shards(factory: str, parts: list[tuple[Any, int]], out_dir: str | Pat
             pending.append((i, [str(p) for p in path] if isinstance(path, list) else str(path), first, str(out)))
         first += int(count)
     kept = len(records)
-    task = ray.remote(num_cpus=1)(_fill_part)
+    task = ray.remote(num_cpus=1)(sharded.fill_part_task)
     ref = ray.put(trained)
     futures = {task.remote(ref, path, first_id, out): i for i, path, first_id, out in pending}
     t1 = time.perf_counter()
@@ -568,28 +545,6 @@ def add_shard(index: PlaceIndex, vectors: np.ndarray, first_id: int) -> None:
     index.meta["engine"] = {**eng, "shards": records}
 
 
-class ShardActor:
-    """Ray actor: one shard file of an index directory, searched with the index's search parameters."""
-
-    def __init__(self, path: str, sha256: str, first_id: int, search_params: str) -> None:
-        import faiss
-
-        data = Path(path).read_bytes()
-        if sharded.digest(data) != sha256:
-            raise PlacerecError(f"{path}: damaged (its SHA-256 is not the one in meta.json); rebuild the index")
-        self.index = faiss.deserialize_index(np.frombuffer(data, dtype=np.uint8))
-        self.flat = faiss.try_extract_index_ivf(self.index) is None
-        self.first_id = first_id
-        if search_params:
-            set_search_params(self.index, search_params)
-
-    def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        d, i = self.index.search(np.ascontiguousarray(q, np.float32), k)
-        if self.flat:
-            i = np.where(i >= 0, i + self.first_id, -1)
-        return d, i.astype(np.int64)
-
-
 class ShardSearch:
     """The shards of an index directory, one per Ray actor; :meth:`search` merges their top-k."""
 
@@ -607,7 +562,7 @@ class ShardSearch:
         for r in records:
             path = Path(directory) / r["file"]
             need = int(1.5 * path.stat().st_size) + (64 << 20) if path.is_file() else 64 << 20
-            actor = ray.remote(num_cpus=0, memory=need)(ShardActor)
+            actor = ray.remote(num_cpus=0, memory=need)(sharded.ShardActor)
             self.actors.append(actor.remote(str(path), r["sha256"], int(r["first_id"]), params))
         probe = np.zeros((1, int(meta["dimension"])), np.float32)
         try:  # every shard loaded (and its SHA-256 checked) before the first request

@@ -19,9 +19,9 @@ from typing import Any
 
 import torch
 
+from placerec.core.cpus import cpu_count
 from placerec.core.errors import PlacerecError
 from placerec.core.io import atomic_path
-from placerec.core.workers import cpu_count
 from placerec.models.embedder import LoadedModel
 
 log = logging.getLogger(__name__)
