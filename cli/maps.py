@@ -90,8 +90,9 @@ def index_build(
                             "overrides it).")] = None,
 ) -> None:
     """Embed every image of MANIFEST and write an index directory (--factory auto: Flat below 100k
-    references, HNSW32 above; with --engine ray an IVF of about 4 sqrt(N) lists, since graph indexes cannot
-    be merged from shards). Approximate indexes get their search parameter tuned to 95% recall@10
+    references, HNSW32 above; with --engine ray an IVF of about 4 sqrt(N) lists above, since graph indexes
+    cannot be merged from shards, and an IVF under Ray is built without any vector passing through this
+    process: docs/toolbox.md). Approximate indexes get their search parameter tuned to 95% recall@10
     against exact search (printed, and kept in meta.json). --out must be a new or empty folder, or an
     earlier index replaced with --overwrite: any other folder is refused, never replaced."""
     setup(quiet)
