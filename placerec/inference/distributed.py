@@ -51,6 +51,11 @@ def decode(batch: dict[str, np.ndarray], geometry: CameraGeometry, size: int, me
     return {"row": batch["row"], "image": images, "error": np.array(errors, dtype=object)}
 
 
+def good_rows(errors: np.ndarray) -> np.ndarray:
+    """The mask of a batch's rows that were embedded (no error message)."""
+    return np.array([not e for e in errors.tolist()], dtype=bool)
+
+
 def paths_digest(paths: Sequence[str]) -> str:
     import hashlib
 
@@ -67,7 +72,7 @@ def write_part(parts_dir: Path, rows: np.ndarray, paths: np.ndarray, vecs: np.nd
 
     order = np.argsort(rows, kind="stable")
     rows, paths, vecs, errors = rows[order], paths[order], vecs[order], errors[order]
-    good = np.array([not e for e in errors.tolist()], dtype=bool)
+    good = good_rows(errors)
     name = f"part-{int(rows[0]):09d}"
     with atomic_path(parts_dir / f"{name}.npy") as tmp:
         with open(tmp, "wb") as f:
@@ -120,7 +125,7 @@ class EmbedActor:
         paths = batch.get("path")
         if "image" not in batch:  # paths: decoded here, split over the actor's CPUs
             batch = self._decode(batch)
-        good = np.array([not e for e in batch["error"].tolist()], dtype=bool)
+        good = good_rows(batch["error"])
         vecs = np.zeros((len(good), self.rotations * self.model.embedder.dim), np.float32)
         if good.any():
             x = torch.from_numpy(np.ascontiguousarray(batch["image"][good]))
@@ -177,7 +182,7 @@ def ray_batches(model: LoadedModel, files: Sequence[Path], geometry: CameraGeome
     for batch in _embedded(model, items, geometry, options, rotations, view_geometry):
         rows = np.asarray(batch["row"], dtype=np.int64)
         errs = [(int(r), str(e)) for r, e in zip(rows.tolist(), batch["error"].tolist()) if e]
-        good = np.array([not e for e in batch["error"].tolist()], dtype=bool)
+        good = good_rows(batch["error"])
         yield rows[good], np.asarray(batch["vec"], np.float32)[good], errs
 
 
