@@ -31,6 +31,7 @@ from placerec.core.errors import PlacerecError  # noqa: E402
 from placerec.evaluation.evaluate import evaluate_index  # noqa: E402
 from placerec.inference.build import build_index  # noqa: E402
 from placerec.inference.options import EmbedOptions  # noqa: E402
+from placerec.inference.rerank import SHORTLIST  # noqa: E402
 
 SETS = ("nordland", "gardens", "rooms", "street", "ietower", "warehouse")
 BASELINE = ("efficientnet_lite0", "global", "today's default: Lite0, last stage, GeM global")
@@ -77,7 +78,7 @@ def per_query(report_dir: Path) -> list[bool]:
 
 
 def evaluate_variant(folder: Path, work: Path, model: str, weights: str | None, descriptor: str,
-                     factory: str = "Flat") -> dict[str, Any]:
+                     factory: str = "Flat", rerank: int = 0) -> dict[str, Any]:
     """Recall pooled over the set's runs, per-query hits at 1, latency and bytes per reference."""
     hits: dict[str, float] = {"1": 0.0, "5": 0.0, "10": 0.0}
     right: list[bool] = []
@@ -88,10 +89,12 @@ def evaluate_variant(folder: Path, work: Path, model: str, weights: str | None, 
     for i, (manifest, positives) in enumerate(run_manifests(folder)):
         tag = f"{folder.name}-{model}-{weights or 'default'}-{descriptor.replace(':', '_')}-run{i}"
         tag += "" if factory == "Flat" else "-" + factory.replace(",", "_")
+        tag += f"-rerank{rerank}" if rerank else ""
         idx, rep_dir = work / tag / "index", work / tag / "report"
         if not (idx / "meta.json").is_file():
             build_index(manifest, idx, model=model, weights=weights, descriptor=descriptor, split="ref", factory=factory,
-                        label="section" if positives == "section" else "cell", options=opts, overwrite=True)
+                        label="section" if positives == "section" else "cell", options=opts, rerank=rerank,
+                        overwrite=True)
         if not (rep_dir / "report.json").is_file():
             evaluate_index(idx, manifest, positives=positives, split="query", options=opts, k=10, out_dir=rep_dir,
                            latency_samples=20 if i == 0 else 0, overwrite=True)
@@ -104,7 +107,8 @@ def evaluate_variant(folder: Path, work: Path, model: str, weights: str | None, 
         if i == 0:
             p50 = (rep.get("latency") or {}).get("total", {}).get("p50_ms")
             meta = json.loads((idx / "meta.json").read_text())
-            bytes_per_ref = (idx / "index.faiss").stat().st_size // int(meta["count"])
+            files = ["index.faiss", "local.npy"] if rerank else ["index.faiss"]
+            bytes_per_ref = sum((idx / f).stat().st_size for f in files) // int(meta["count"])
     return {"recall": {k: v / n for k, v in hits.items()}, "queries": n, "right": right, "p50_ms": p50,
             "bytes_per_ref": bytes_per_ref}
 
@@ -127,24 +131,31 @@ def main() -> None:
     ap.add_argument("--sets", default=",".join(SETS))
     ap.add_argument("--descriptors", default="mb5+mb6:3x3,mb5+mb7:3x3,mb5:3x3,mb6:3x3,mb6:2x4,last:3x3",
                     help="the Lite0 variants beside today's default, comma-separated; DESCRIPTOR@FACTORY builds "
-                         "that row with a Faiss factory, ';' for its commas (mb5+mb6:3x3@PCAW256;Flat)")
+                         "that row with a Faiss factory, ';' for its commas (mb5+mb6:3x3@PCAW256;Flat); "
+                         "DESCRIPTOR/rerank re-ranks each query's first 10 by local matches (every other row: none)")
+    ap.add_argument("--controls", default="layer3+layer4:3x3,global",
+                    help="the untrained control rows (random ResNet18), comma-separated, /rerank as above")
     ap.add_argument("--name", default="descriptors")
     args = ap.parse_args()
     sets = args.sets.split(",")
     for s in sets:
         if s.startswith("warehouse"):
             render_warehouse(args.suite / s)
-    rows: list[tuple[str, str, str | None, str, str]] = [(BASELINE[2], BASELINE[0], None, BASELINE[1], "Flat")]
-    for spec in args.descriptors.split(","):  # DESCRIPTOR or DESCRIPTOR@FACTORY (e.g. mb5+mb6:3x3@PCAW256,Flat)
-        desc, _, factory = spec.partition("@")
-        rows.append((f"Lite0 {spec}", "efficientnet_lite0", None, desc, factory.replace(";", ",") or "Flat"))
-    rows += [("untrained control: random ResNet18, layer3+layer4:3x3", CONTROL, "random", "layer3+layer4:3x3", "Flat"),
-             ("untrained control: random ResNet18, global", CONTROL, "random", "global", "Flat")]
+    rows: list[tuple[str, str, str | None, str, str, int]] = [(BASELINE[2], BASELINE[0], None, BASELINE[1], "Flat", 0)]
+    for spec in args.descriptors.split(","):  # DESCRIPTOR[@FACTORY][/rerank] (e.g. mb5+mb6:3x3@PCAW256;Flat)
+        body, _, rr = spec.partition("/")
+        desc, _, factory = body.partition("@")
+        rows.append((f"Lite0 {spec}", "efficientnet_lite0", None, desc, factory.replace(";", ",") or "Flat",
+                     SHORTLIST if rr == "rerank" else 0))
+    for spec in filter(None, args.controls.split(",")):
+        desc, _, rr = spec.partition("/")
+        rows.append((f"untrained control: random ResNet18, {spec}", CONTROL, "random", desc, "Flat",
+                     SHORTLIST if rr == "rerank" else 0))
     results: dict[str, dict[str, Any]] = {}
     for s in sets:
-        for label, model, weights, desc, factory in rows:
+        for label, model, weights, desc, factory, rerank in rows:
             try:
-                r = evaluate_variant(args.suite / s, args.work, model, weights, desc, factory)
+                r = evaluate_variant(args.suite / s, args.work, model, weights, desc, factory, rerank)
             except PlacerecError as e:  # a factory a small set cannot train (PCA256 on 10 references)
                 print(f"{s:10s} {label:55s} refused: {e}", flush=True)
                 continue

@@ -36,11 +36,19 @@ from placerec.inference.build import build_index  # noqa: E402
 from placerec.inference.options import EmbedOptions  # noqa: E402
 from placerec.inference.query import IndexLocalizer  # noqa: E402
 
-DESCRIPTORS = (("global", "before #41: Lite0, last stage, GeM global"), ("mb5+mb6:3x3", "new default: Lite0 mb5+mb6:3x3"))
+DESCRIPTORS = (("global", "before #41: Lite0, last stage, GeM global", 0),
+               ("mb5+mb6:3x3", "Lite0 mb5+mb6:3x3, not re-ranked", 0),
+               ("mb5+mb6:3x3", "new default: Lite0 mb5+mb6:3x3, first 10 re-ranked by local matches", 10))
 BEFORE_BLAS = 8_000_000  # SINGLE_THREAD_FLOATS until 2026-12-25
 # (descriptor, views in one call, ORT threads sleep, the BLAS threshold raised)
 CONFIGS = ((0, False, False, False), (0, True, True, True), (1, False, False, False), (1, True, False, False),
-           (1, False, True, False), (1, False, False, True), (1, True, True, True))
+           (1, False, True, False), (1, False, False, True), (1, True, True, True), (2, True, True, True))
+AS_SHIPPED = tuple(c for c in CONFIGS if all(c[1:]))  # --shipped: the three descriptors with every change on
+
+
+def index_dir(work: Path, desc: int) -> Path:
+    name, _, rerank = DESCRIPTORS[desc]
+    return work / (f"index_{name.replace(':', '_')}" + (f"_rerank{rerank}" if rerank else ""))
 
 
 def main() -> None:
@@ -49,6 +57,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--queries", type=int, default=20, help="queries per configuration per round")
     ap.add_argument("--name", default="query_latency")
+    ap.add_argument("--shipped", action="store_true", help="only the three descriptors as shipped (no changes off, "
+                                                           "no crossover, no throughput)")
     ap.add_argument("--one", type=int, nargs=4, help=argparse.SUPPRESS)
     ap.add_argument("--throughput", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -60,29 +70,30 @@ def main() -> None:
     if not (data / "manifest.csv").is_file():  # the demo's map: 11 sweeps at 128 px, seed 0
         subprocess.run(["placerec", "synth", "warehouse", str(data), "--sweeps", "11", "--size", "128",
                         "--unlabelled", "0", "--sequences", "0", "--seed", "0", "--quiet"], check=True)
-    for desc, _ in DESCRIPTORS:
-        idx = args.work / f"index_{desc.replace(':', '_')}"
+    for i, (desc, _, rerank) in enumerate(DESCRIPTORS):
+        idx = index_dir(args.work, i)
         if not (idx / "meta.json").is_file():
             build_index(data / "manifest.csv", idx, model="efficientnet_lite0", descriptor=desc, split="train",
-                        input_size=64, options=EmbedOptions(workers=2), overwrite=True)
-    times: dict[tuple[int, bool, bool, bool], list[float]] = {c: [] for c in CONFIGS}
+                        input_size=64, options=EmbedOptions(workers=2), rerank=rerank, overwrite=True)
+    configs = AS_SHIPPED if args.shipped else CONFIGS
+    times: dict[tuple[int, bool, bool, bool], list[float]] = {c: [] for c in configs}
     info: dict[tuple[int, bool, bool, bool], dict[str, Any]] = {}
     for _ in range(args.rounds):
-        for c in CONFIGS:
+        for c in configs:
             got = json.loads(run_self(["--work", str(args.work), "--one", *map(str, map(int, c)),
                                        "--queries", str(args.queries)]))
             times[c] += got.pop("seconds")
             info[c] = got
     rates: dict[bool, list[float]] = {True: [], False: []}
-    for _ in range(3):
+    for _ in range(0 if args.shipped else 3):
         for spin in rates:
             rates[spin].append(float(run_self(["--work", str(args.work), "--throughput"], spin)))
-    crossover = blas_crossover()
+    crossover = [] if args.shipped else blas_crossover()
 
     def yes(b: bool) -> str:
         return "yes" if b else "no"
 
-    base = float(np.median(times[CONFIGS[0]])) * 1e3
+    base = float(np.median(times[configs[0]])) * 1e3
     rows, results = [], {}
     for c, ts in times.items():
         got = info[c]
@@ -94,9 +105,13 @@ def main() -> None:
     results["ort_batch_throughput_images_per_s"] = {"spinning": rates[True], "sleeping": rates[False]}
     results["blas_crossover"] = crossover
     first = next(iter(info.values()))
+    stage_rows = [f"| {DESCRIPTORS[c[0]][1]} | " + " | ".join(f"{k} {v:.1f}" for k, v in info[c]["stages_p50_ms"].items())
+                  + " |" for c in configs if all(c[1:])]
     table = "\n".join([
         f"{first['references']} references, {first['rotations']} yaw views per query, batch 1, "
         f"{args.rounds} rounds x {args.queries} queries per row.", "",
+        "Stage p50s of the rows as shipped (ms, the last round's queries):", "", "| descriptor | stages |",
+        "|---|---|", *stage_rows, "",
         "| descriptor | views in one call | ORT threads sleep | one BLAS thread to 64M floats | backend | p50 ms | "
         "p95 ms | p50 / the first row's |", "|---|---|---|---|---|---|---|---|", *rows, "",
         "The BLAS crossover: one exact pass of 8 query rows against N x 2,736 stored floats (ms, medians of 22), alone "
@@ -107,6 +122,8 @@ def main() -> None:
           f"{r['next_forward_ms']:.1f} | {r['after_forward_ms'] + r['next_forward_ms']:.1f} |" for r in crossover), "",
         f"ONNX Runtime batch throughput (the new default, batch 32 at 224 px, median of 3 processes): threads spinning "
         f"{np.median(rates[True]):.1f}, sleeping {np.median(rates[False]):.1f} images/s."])
+    if args.shipped:  # neither the crossover nor the throughput was measured
+        table = table.split("\n\nThe BLAS crossover")[0]
     print(table)
     write(args.name, {"machine": machine(), "command": " ".join(sys.argv), "results": results}, table)
 
@@ -145,16 +162,17 @@ def one(work: Path, desc: int, views: int, sleep: int, blas: int, n: int) -> Non
     queries = queries.subset(np.flatnonzero(queries.column("split") == "test"))
     picks = np.linspace(0, len(queries) - 1, n).round().astype(int)
     batch = 32 if views else 1  # batch_size bounds the images of one call (views.embed_views)
-    loc = IndexLocalizer(work / f"index_{DESCRIPTORS[desc][0].replace(':', '_')}",
-                         options=EmbedOptions(workers=0, batch_size=batch))
+    loc = IndexLocalizer(index_dir(work, desc), options=EmbedOptions(workers=0, batch_size=batch))
     for i in picks[:3]:
         loc.locate_timed(queries, int(i))
-    seconds = []
+    seconds, timed = [], []
     for i in picks:
         t = time.perf_counter()
-        loc.locate_timed(queries, int(i))
+        timed.append(loc.locate_timed(queries, int(i)))
         seconds.append(time.perf_counter() - t)
-    print(json.dumps({"seconds": seconds, "rotations": loc.rotations, "backend": loc.options.backend,
+    stages = {s: float(np.median([r.timings[s] for r in timed])) * 1e3 for s in timed[0].timings}
+    print(json.dumps({"seconds": seconds, "stages_p50_ms": stages, "rotations": loc.rotations,
+                      "backend": loc.options.backend,
                       "dim": int(loc.index.dim), "references": len(loc.index)}))
 
 
@@ -167,7 +185,7 @@ def throughput(spin: bool) -> None:
 
     if spin:
         spinning_sessions()
-    model = load_model("efficientnet_lite0", descriptor=DESCRIPTORS[1][0])
+    model = load_model("efficientnet_lite0", descriptor=DESCRIPTORS[1][0])  # the network of the new default
     x = torch.randn(32, 3, 224, 224).contiguous(memory_format=torch.channels_last)
     opts = EmbedOptions(backend="onnx")
     run_model(model, x, opts)

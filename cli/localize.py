@@ -286,7 +286,7 @@ def evaluate(
     compare: Annotated[Optional[str], typer.Option(
         help="Compare preprocessing choices on these queries: KEY=V1,V2[;KEY=...] with KEY model, pooling "
              "(avg, gem), descriptor (e.g. mb5+mb6:3x3,global), photometric (e.g. model,imagenet,standardise,clahe), "
-             "size (pixels) or geometry "
+             "size (pixels), rerank (candidates re-ranked by local matches, 0: none) or geometry "
              "(circle|frame|equirect|perspective|catadioptric, '|' between values); an index of the same "
              "references is built for each (at most 8) and the best is named.")
                        ] = None,

@@ -88,6 +88,10 @@ def index_build(
                             "camera that does not turn "
                             "(yaw none: perspective, a frame lens taken to look forward; camera.json's yaw "
                             "overrides it).")] = None,
+    rerank: Annotated[Optional[int], typer.Option(
+        min=0, max=100, help="Candidates of each query re-ranked by local matches (mutual nearest neighbours of "
+                             "mid-level features; their maps are kept in the index, 44 KB a reference): default "
+                             "10 up to 100k references, 0: none (docs/RESULTS.md §11).")] = None,
 ) -> None:
     """Embed every image of MANIFEST and write an index directory (--factory auto: Flat below 100k
     references, HNSW32 above; with --engine ray an IVF of about 4 sqrt(N) lists above, since graph indexes
@@ -114,7 +118,7 @@ def index_build(
                            options=embed_options(workers, batch, bf16, no_cache, skip_bad, backend, features,
                                                  engine, ray_address, gpus_per_worker),
                            geometry=parse_geometry(geometry), split=split, search_params=search_params, int8=int8,
-                           rotations=rotations, overwrite=overwrite)
+                           rotations=rotations, rerank=rerank, overwrite=overwrite)
     if "sensor_model" in idx.meta:
         typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {idx.meta['factory']}, label {label}, "
                    f"embeddings of {'+'.join(idx.meta['sensor_model']['sensors'])} ({model}, kept in the index)")
@@ -124,7 +128,9 @@ def index_build(
              f"{search['recall_at_10_vs_flat']:.3f})") if idx.meta['factory'] not in ("Flat", "IDMap,Flat") else ""
     typer.echo(f"{out}: {len(idx)} references, dimension {idx.dim}, factory {idx.meta['factory']}, "
                f"label {idx.meta['label']}{tuned}, embedder {idx.meta['backend']['built_with']}, "
-               f"queries matched at {idx.meta['rotations']} rotation(s)")
+               f"queries matched at {idx.meta['rotations']} rotation(s)"
+               + (f", first {idx.meta['rerank']['shortlist']} re-ranked by local matches" if idx.meta.get("rerank")
+                  else ""))
 
 
 @index_app.command("add")

@@ -57,6 +57,7 @@ FLAT_CHUNK_FLOATS = 1 << 24  # distances per flat-search pass (64 MB): queries a
 MAX_ROTATIONS = 36  # yaw rotations an index may ask each query to be matched at (10 degrees apart)
 AUTO_FLAT_LIMIT = 100_000
 HNSW_EF_SEARCH = 128  # efSearch of indexes written before autotuning
+LOCAL_KEY, LOCAL_FILE = "rerank", "local.npy"  # meta.json's re-ranking record and its references' local maps
 
 
 def choose_factory(n: int) -> str:
@@ -283,6 +284,9 @@ class PlaceIndex:
         meta: the ``meta.json`` content.
         attachments: further files that travel with the index (name -> bytes; the int8 embedder of an
             index built with ``--int8``), their SHA-256 in ``meta["attachments"]``.
+        local: the references' local feature maps ``[N, positions, channels]`` float16 that a query's
+            shortlist is re-ranked with (:mod:`placerec.inference.rerank`; ``local.npy``, memory-mapped when
+            read), or None; ``meta["rerank"]`` describes them.
     """
 
     index: faiss.Index
@@ -290,6 +294,7 @@ class PlaceIndex:
     columns: list[str]
     meta: dict[str, Any] = field(default_factory=dict)
     attachments: dict[str, bytes] = field(default_factory=dict)
+    local: np.ndarray | None = field(default=None, repr=False, compare=False)
     _xb: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
     _norms: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
     _half: Any = field(default=None, init=False, repr=False, compare=False)
@@ -351,9 +356,13 @@ class PlaceIndex:
                   "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "placerec_version": __version__})
         return cls(index, [dict(r) for r in references], list(columns), m)
 
-    def add(self, embeddings: np.ndarray, references: list[dict[str, str]], columns: list[str]) -> None:
-        """Append references (new columns are added; old rows get empty values there)."""
+    def add(self, embeddings: np.ndarray, references: list[dict[str, str]], columns: list[str],
+            local: np.ndarray | None = None) -> None:
+        """Append references (new columns are added; old rows get empty values there) and, for an index that
+        re-ranks, their ``local`` maps."""
         emb = np.ascontiguousarray(embeddings, dtype=np.float32)
+        if (self.local is None) != (local is None) or (local is not None and len(local) != len(emb)):
+            raise ValueError("local maps must come with the new references exactly when the index re-ranks")
         if emb.ndim != 2 or emb.shape[1] != self.dim:
             raise PlacerecError(f"new embeddings have dimension {emb.shape[-1]}, the index {self.dim}")
         if not np.isfinite(emb).all():
@@ -364,6 +373,8 @@ class PlaceIndex:
             raise PlacerecError("this index keeps its inverted lists on disk (a streamed build, --engine ray): "
                                 "references cannot be added to it; rebuild it with the new ones")
         self.faiss_index().add(emb)
+        if local is not None and self.local is not None:
+            self.local = np.concatenate([self.local, local.astype(np.float16)])
         self._xb = self._norms = None
         for c in columns:
             if c not in self.columns:
@@ -587,6 +598,12 @@ class PlaceIndex:
                     w.writerows(self.references)
                 import hashlib
 
+                if self.local is not None:
+                    np.save(tmp / LOCAL_FILE, np.ascontiguousarray(self.local, dtype=np.float16))
+                    self.meta[LOCAL_KEY] = {**self.meta.get(LOCAL_KEY, {}), "file": LOCAL_FILE,
+                                            "shape": [int(v) for v in self.local.shape], "dtype": "float16"}
+                else:
+                    self.meta.pop(LOCAL_KEY, None)
                 for name, data in self.attachments.items():
                     (tmp / name).write_bytes(data)
                 self.meta["attachments"] = {n: hashlib.sha256(d).hexdigest() for n, d in self.attachments.items()}
@@ -643,7 +660,7 @@ class PlaceIndex:
         index: faiss.Index | None = None
         for attempt in range(5):
             try:
-                meta_text, refs_text, index, attached = _read_files(directory, vectors)
+                meta_text, refs_text, index, attached, local = _read_files(directory, vectors)
                 break
             except FileNotFoundError:
                 # switched by a writer while we read it: read the new one
@@ -668,7 +685,7 @@ class PlaceIndex:
                                 f"{str(e).splitlines()[0][:80]}); restore it or rebuild the index") from None
         if index is None:  # not read: its shards are searched elsewhere
             index = faiss.IndexFlatL2(int(meta["dimension"]))
-        _check_contents(directory, meta, index, columns, refs, vectors)
+        _check_contents(directory, meta, index, columns, refs, vectors, local)
         if expect_digest is not None and (meta.get("model") or {}).get("digest") != expect_digest:
             raise PlacerecError(
                 f"{directory}: built by embedder {str((meta.get('model') or {}).get('digest'))[:12]}, not by this one "
@@ -686,12 +703,12 @@ class PlaceIndex:
                                     "it or rebuild the index") from None
         elif not _is_flat(index):
             _legacy_defaults(index)
-        return cls(index, refs, columns, meta, attached)
+        return cls(index, refs, columns, meta, attached, local)
 
 
 def _check_contents(directory: Path, meta: dict[str, Any], index: faiss.Index, columns: list[str],
-                    refs: list[dict[str, str]], vectors: bool = True) -> None:
-    """The three files of an index directory agree with each other and hold what later stages use."""
+                    refs: list[dict[str, str]], vectors: bool = True, local: np.ndarray | None = None) -> None:
+    """The files of an index directory agree with each other and hold what later stages use."""
     if None in columns or any(None in r for r in refs):
         raise PlacerecError(f"{directory / 'references.csv'}: rows do not match its header; rebuild the index")
     if int(index.d) != meta["dimension"]:
@@ -710,6 +727,9 @@ def _check_contents(directory: Path, meta: dict[str, Any], index: faiss.Index, c
     if stored != len(refs):
         raise PlacerecError(f"{directory}: index.faiss holds {stored} vectors but references.csv "
                             f"{len(refs)} rows; rebuild the index")
+    if local is not None and len(local) != len(refs):
+        raise PlacerecError(f"{directory / LOCAL_FILE}: holds the local maps of {len(local)} references, not of "
+                            f"its {len(refs)}; rebuild the index")
 
 
 def _check_positions(refs: list[dict[str, str]], columns: list[str], where: Path) -> None:
@@ -762,9 +782,10 @@ def _legacy_defaults(index: faiss.Index) -> None:
         faiss.ParameterSpace().set_index_parameters(index, f"efSearch={HNSW_EF_SEARCH}")  # type: ignore[arg-type]
 
 
-def _read_files(directory: Path, vectors: bool = True) -> tuple[bytes, bytes, faiss.Index | None, dict[str, bytes]]:
-    """meta.json, references.csv (bytes), the Faiss index and the attachments meta.json names (checked
-    against their SHA-256), all read from one directory handle."""
+def _read_files(directory: Path, vectors: bool = True
+                ) -> tuple[bytes, bytes, faiss.Index | None, dict[str, bytes], np.ndarray | None]:
+    """meta.json, references.csv (bytes), the Faiss index, the attachments meta.json names (checked
+    against their SHA-256) and the local maps (memory-mapped), all read from one directory handle."""
     if os.open in os.supports_dir_fd and hasattr(os, "O_DIRECTORY"):
         dfd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
         opener = lambda name: os.fdopen(os.open(name, os.O_RDONLY, dir_fd=dfd), "rb")  # noqa: E731
@@ -784,6 +805,7 @@ def _read_files(directory: Path, vectors: bool = True) -> tuple[bytes, bytes, fa
             meta_text = handles["meta.json"].read()
             refs_text = handles["references.csv"].read()
             attached = _read_attachments(directory, meta_text, opener)
+            local = _read_local(directory, meta_text, opener)
             try:
                 if not vectors:
                     index = None
@@ -800,7 +822,31 @@ def _read_files(directory: Path, vectors: bool = True) -> tuple[bytes, bytes, fa
     finally:
         if dfd >= 0:
             os.close(dfd)
-    return meta_text, refs_text, index, attached
+    return meta_text, refs_text, index, attached, local
+
+
+def _read_local(directory: Path, meta_text: bytes, opener: Any) -> np.ndarray | None:
+    """``local.npy`` memory-mapped (read-only), or None where meta.json records no re-ranking."""
+    try:
+        meta = json.loads(meta_text)
+        named, count = meta.get(LOCAL_KEY), int(meta.get("count"))
+    except (ValueError, AttributeError, TypeError):
+        return None  # meta.json itself is reported by _parse_meta
+    if not named or not count:  # an empty index has nothing to re-rank (and says so where it is searched)
+        return None
+    try:
+        with opener(LOCAL_FILE) as fh:
+            version = np.lib.format.read_magic(fh)
+            header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, fortran, dtype = header(fh)
+            if fortran or dtype != np.float16 or len(shape) != 3:
+                raise ValueError(f"{dtype} {shape}")
+            return np.memmap(fh, dtype=np.float16, mode="r", offset=fh.tell(), shape=shape)
+    except FileNotFoundError:
+        raise PlacerecError(f"{directory / LOCAL_FILE}: missing (meta.json names it); rebuild the index") from None
+    except (ValueError, OSError) as e:
+        raise PlacerecError(f"{directory / LOCAL_FILE}: unreadable local maps ({one_line(str(e))[:80]}); rebuild the "
+                            "index") from None
 
 
 def _ondisk_lists(index: faiss.Index) -> Any:
@@ -922,6 +968,8 @@ def foreign_entries(path: Path) -> list[str]:
     own = {*FILES, COMPLETE, *(n for n in named if isinstance(n, str))}
     if isinstance(meta, dict) and meta.get(ONDISK_KEY):
         own.add(ONDISK_FILE)
+    if isinstance(meta, dict) and meta.get(LOCAL_KEY):
+        own.add(LOCAL_FILE)
     if not shards:
         return sorted(p.name for p in path.iterdir() if p.name not in own)
     # the shard files its meta.json lists, and nothing else, in shards/

@@ -392,7 +392,7 @@ def test_files_of_the_user_inside_an_index_are_never_deleted(capsys, data, index
     (idx / "notes.txt").unlink()
     one_error(capsys, "evaluate", idx, data / "m.csv", "--out", idx, "--latency-samples", "0", code=2,
               words=("--out", "index directory"))
-    assert sorted(p.name for p in idx.iterdir()) == ["index.faiss", "meta.json", "references.csv"]
+    assert sorted(p.name for p in idx.iterdir()) == ["index.faiss", "local.npy", "meta.json", "references.csv"]
 
 
 def test_out_through_a_symlink_keeps_the_link_and_leaves_nothing_behind(capsys, data, tmp_path):
@@ -487,7 +487,7 @@ def test_nothing_is_written_inside_an_index(capsys, data, index, tmp_path):
               code=2, words=("inside the index",))
     one_error(capsys, "evaluate", idx, data / "m.csv", "--out", idx / "report", "--latency-samples", "0",
               "--workers", "0", code=2, words=("index directory",))
-    assert sorted(p.name for p in idx.iterdir()) == ["index.faiss", "meta.json", "references.csv"]
+    assert sorted(p.name for p in idx.iterdir()) == ["index.faiss", "local.npy", "meta.json", "references.csv"]
 
 
 @pytest.mark.parametrize("args, word", [

@@ -55,7 +55,7 @@ def test_compare_matches_indexes_built_by_hand(tiny_wh: Path, tmp_path: Path,
     ("pooling=max", "pooling is avg or gem"), ("colour=1,2", "KEY one of"), ("size=big", "whole pixels"),
     ("", "at least one"), ("model=a,b,c;size=64,96,128", "9 variants"), ("size=8", "[32, 1024]"),
     ("size=64;size=96", "size is named twice"), ("geometry=circle,frame", "separated by |"),
-    ("geometry=circle|", "empty value"), ("pooling=avg,,gem", "empty value")])
+    ("geometry=circle|", "empty value"), ("pooling=avg,,gem", "empty value"), ("rerank=0,all", "rerank values")])
 def test_bad_compare_specs_are_refused(spec: str, words: str) -> None:
     with pytest.raises(OptionError, match=None) as e:
         parse_compare(spec)
@@ -81,6 +81,9 @@ def test_the_rebuild_hint_names_only_flags_index_build_accepts() -> None:
     assert rebuild_flags(tone, [built, tone]).endswith("--photometric clahe+imagenet")
     tone_ckpt = {**tone, "model": "emb.pt"}
     assert rebuild_flags(tone_ckpt, [built, tone_ckpt]) == "--model emb.pt"  # a checkpoint keeps its own
+    plain = {**built, "variant": "rerank=0", "rerank": "0"}
+    assert rebuild_flags(plain, [built, plain]).endswith("--rerank 0")  # not the default: named
+    assert "--rerank" not in rebuild_flags({**plain, "rerank": "10"}, [built, plain])
 
 
 def test_variants_are_checked_before_anything_is_built(tiny_wh: Path, tmp_path: Path, monkeypatch) -> None:
@@ -107,7 +110,7 @@ def test_compare_keeps_one_variants_session_at_a_time(tiny_wh: Path, tmp_path: P
         pytest.skip("onnxruntime is not installed")
     man = tiny_wh / "manifest.csv"
     _run("index", "build", man, "--out", tmp_path / "idx", "--size", 32, "--split", "train", "--quiet", "--no-cache",
-         "--backend", "onnx")
+         "--backend", "onnx", "--rerank", 0)  # one network a variant (its variants inherit --rerank 0)
     held: list[int] = []
     real = onnx_backend.ort_session
 

@@ -789,7 +789,7 @@ def test_the_match_camera_model_answers_as_the_index_of_the_same_images_does(tmp
 
     assert data.values["camera"].shape[1] == QUERY_ROTATIONS * model.matcher.dim  # the index's yaw turns, side by side
     ans = model.predict(data)
-    build_index(man, tmp_path / "idx", input_size=64, split="train")
+    build_index(man, tmp_path / "idx", input_size=64, split="train", rerank=0)  # the descriptor's own 1-NN
     loc = IndexLocalizer(tmp_path / "idx", k=1)
     results, ok = loc.locate(test)
     assert ok.all()

@@ -97,7 +97,7 @@ def build_references(manifest: str | Path, out: str | Path, model: str | None = 
         given = {**kw, "bf16": opts.bf16, "features": opts.features, "size": kw.get("input_size"),
                  "backend": opts.backend != "auto"}
         _refuse(given, ("weights", "size", "int8", "features", "geometry", "bf16", "pooling", "descriptor",
-                        "photometric", "rotations", "backend"),
+                        "photometric", "rotations", "backend", "rerank"),
                 f"{model} is a sensor model", "only to image embedders")
         return build_sensor_index(model, manifest, out, skip_bad=opts.skip_bad,
                                   **{n: v for n, v in kw.items()

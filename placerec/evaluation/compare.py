@@ -30,7 +30,7 @@ from placerec.models.embedder import descriptor_text
 
 log = logging.getLogger(__name__)
 
-KEYS = ("model", "pooling", "descriptor", "photometric", "size", "geometry")
+KEYS = ("model", "pooling", "descriptor", "photometric", "size", "geometry", "rerank")
 MAX_VARIANTS = 8
 
 
@@ -63,6 +63,8 @@ def parse_compare(spec: str) -> dict[str, list[str]]:
                     raise OptionError(f"--compare {spec!r}: geometry {g!r}: {e}{hint}") from None
         if key == "size" and not all(v.isdigit() and 32 <= int(v) <= MAX_SIZE for v in values):
             raise OptionError(f"--compare {spec!r}: size values are whole pixels in [32, {MAX_SIZE}]")
+        if key == "rerank" and not all(v.isdigit() and int(v) <= 100 for v in values):
+            raise OptionError(f"--compare {spec!r}: rerank values are candidates in [0, 100] (0: none)")
         if key == "pooling" and not set(values) <= {"avg", "gem"}:
             raise OptionError(f"--compare {spec!r}: pooling is avg or gem")
         if key == "photometric":
@@ -120,15 +122,15 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
     from placerec.inference.options import EmbedOptions
     from placerec.models.registry import BACKBONES
 
-    choices = parse_compare(spec)
-    options = options or EmbedOptions()
+    choices, options = parse_compare(spec), options or EmbedOptions()
     tune_split = tuning_queries(tune, queries, split, options.skip_bad) if tune is not None else None
     index = PlaceIndex.load(index_dir, require=("model", "geometry"))
     meta = index.meta
     rec = meta["model"]
     base = {"model": rec["spec"], "pooling": rec["config"].get("pooling", "gem"),
             "descriptor": descriptor_text(rec["config"]), "photometric": rec["config"].get("photometric", "model"),
-            "size": str(rec["config"].get("input_size") or ""), "geometry": meta["geometry"].get("model", "circle")}
+            "size": str(rec["config"].get("input_size") or ""), "geometry": meta["geometry"].get("model", "circle"),
+            "rerank": str((meta.get("rerank") or {}).get("shortlist", 0))}
     weights = rec["config"].get("init")
     rows = []
     keys = list(choices)
@@ -148,7 +150,7 @@ def compare(index_dir: str | Path, queries: str | Path, spec: str, split: str | 
         for n, (combo, settings, geo) in enumerate(variants):
             model = settings["model"]
             named = model in BACKBONES
-            kw: dict[str, Any] = {"model": model}
+            kw: dict[str, Any] = {"model": model, "rerank": int(settings["rerank"])}
             if named:
                 kw.update(pooling=settings["pooling"], photometric=settings["photometric"],
                           descriptor=settings["descriptor"],
@@ -284,7 +286,8 @@ def _new_dir(index: str | None) -> str:
 
 def rebuild_flags(best: dict[str, Any], rows: list[dict[str, Any]]) -> str:
     """The ``index build`` flags that make ``best``: the model always; pooling, size and photometric only for a
-    backbone name (a checkpoint fixes its own); the geometry only where it differs from the index's."""
+    backbone name (a checkpoint fixes its own); the geometry only where it differs from the index's; --rerank
+    where it is not the default."""
     from placerec.models.registry import BACKBONES
 
     built = next(r for r in rows if r["variant"] == "as built")
@@ -297,6 +300,8 @@ def rebuild_flags(best: dict[str, Any], rows: list[dict[str, Any]]) -> str:
             flags.append(f"--photometric {best['photometric']}")
     if best["geometry"] != built["geometry"]:
         flags.append(f"--geometry {best['geometry']}")
+    if best.get("rerank", "10") != "10":  # 10: the default
+        flags.append(f"--rerank {best['rerank']}")
     if best.get("label", "cell") != "cell":  # what the compared index voted on
         flags.append(f"--label {best['label']}")
     return " ".join(flags)

@@ -18,6 +18,7 @@ from placerec.data.camera import camera_json, resolve_geometry
 from placerec.data.manifest import Manifest, place_labels, read_manifest, sample_folders
 from placerec.data.omni import MAX_SIZE, CameraGeometry
 from placerec.index.store import (
+    LOCAL_KEY,
     MAX_ROTATIONS,
     ONDISK_KEY,
     STAGE_META,
@@ -33,6 +34,7 @@ from placerec.index.store import (
 from placerec.inference.embed import embed, embed_manifest
 from placerec.inference.localizer import usable_rotations
 from placerec.inference.options import EmbedOptions, index_options, refs_in_bf16
+from placerec.inference.rerank import LOCAL_STAGES, MAX_REFERENCES, SHORTLIST, local_bytes, local_stage, reference_maps
 from placerec.models.embedder import LoadedModel, descriptor_text, load_model, load_recorded_model, model_record
 
 log = logging.getLogger(__name__)
@@ -81,6 +83,34 @@ def _streamed_build(loaded: LoadedModel, manifest: Manifest, geo: CameraGeometry
         raise
 
 
+def _rerank_blocker(options: EmbedOptions) -> str | None:
+    """Why a build with these options writes no local maps, or None."""
+    if options.engine.is_ray:
+        return "--engine ray writes no local maps (an in-process build does)"
+    if options.features is not None:
+        return "--features gives vectors, not the images' local maps"
+    return None
+
+
+def rerank_shortlist(loaded: LoadedModel, n: int, requested: int | None, options: EmbedOptions) -> int:
+    """The shortlist an index build re-ranks (0: none): ``requested``, else the default where the build can
+    write its references' local maps; an explicit request it cannot honour is refused before any work."""
+    if requested == 0:
+        return 0
+    why = _rerank_blocker(options)
+    if why is None and local_stage(loaded) is None:
+        why = f"{loaded.config.backbone} has no local stage to match (known: {', '.join(LOCAL_STAGES)})"
+    elif why is None and requested is None and n > MAX_REFERENCES:
+        why = (f"{n} references: their local maps would take {n * local_bytes(loaded) / 1e9:.1f} GB (above "
+               f"{MAX_REFERENCES} references it is asked for with --rerank {SHORTLIST})")
+    if why is None:
+        return requested or SHORTLIST
+    if requested is not None:
+        raise OptionError(f"--rerank {requested}: {why}; use --rerank 0")
+    log.info("no re-ranking: %s", why)
+    return 0
+
+
 def reference_rows(manifest: Manifest, keep: np.ndarray) -> list[dict[str, str]]:
     """Manifest rows to store, ``path`` made absolute: where ``keep`` (a mask), or those positions in order."""
     rows = []
@@ -116,6 +146,7 @@ def build_index(
     search_params: str | None = None,
     int8: bool = False,
     rotations: int | None = None,
+    rerank: int | None = None,
     overwrite: bool = False,
 ) -> PlaceIndex:
     """Embed every image of a manifest and write an index directory at ``out_dir`` (a new or empty
@@ -138,6 +169,11 @@ def build_index(
             it passes the recall check (:mod:`placerec.inference.quantize`); the int8 model goes into the index.
         rotations: yaw rotations every query is matched at (recorded in meta.json): default
             :data:`QUERY_ROTATIONS` for a camera with yaw symmetry, 1 for a perspective one.
+        rerank: candidates of each query re-ranked by local matches (:mod:`placerec.inference.rerank`; its
+            references' local maps are written into the index); 0: none. Default
+            :data:`~placerec.inference.rerank.SHORTLIST` where the build can (an in-process build of images
+            with a backbone that has a local stage, up to :data:`~placerec.inference.rerank.MAX_REFERENCES`
+            references), else none, and the log says why.
 
     Raises:
         PlacerecError: ``out_dir`` exists and is neither a placerec index nor an empty folder
@@ -146,21 +182,27 @@ def build_index(
     inputs = [manifest_path, *sample_folders(manifest_path), *path_inputs(model), *path_inputs(weights),
               options.features]
     check_out_dir(out_dir, inputs, overwrite)
+    if rerank and _rerank_blocker(options):  # refused before Ray starts
+        raise OptionError(f"--rerank {rerank}: {_rerank_blocker(options)}; use --rerank 0")
     if options.engine.is_ray:
         from placerec.index.sharded import kind
 
         kind(factory)  # refused before any work
     with session(options.engine):
         return _build(manifest_path, out_dir, model, factory, label, options, geometry, weights, input_size,
-                      pooling, photometric, split, search_params, int8, rotations, overwrite, inputs, descriptor)
+                      pooling, photometric, split, search_params, int8, rotations, overwrite, inputs, descriptor,
+                      rerank)
 
 
 def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: str, label: str,
            options: EmbedOptions, geometry: CameraGeometry | None, weights: str | None, input_size: int | None,
            pooling: str, photometric: str | None, split: str | None, search_params: str | None, int8: bool,
-           rotations: int | None, overwrite: bool, inputs: list[Any], descriptor: str | None = None) -> PlaceIndex:
+           rotations: int | None, overwrite: bool, inputs: list[Any], descriptor: str | None = None,
+           rerank: int | None = None) -> PlaceIndex:
     if input_size is not None and not 32 <= input_size <= MAX_SIZE:
         raise OptionError(f"--size must lie in [32, {MAX_SIZE}] pixels, got {input_size}")
+    if rerank is not None and not 0 <= rerank <= 100:
+        raise OptionError(f"--rerank must lie in [0, 100] candidates (0: none), got {rerank}")
     manifest, label = _references(manifest_path, split, label, options.skip_bad)
     loaded = load_model(model, weights=weights, input_size=input_size, pooling=pooling, photometric=photometric,
                         descriptor=descriptor)
@@ -169,6 +211,7 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
         raise OptionError(f"--rotations must lie in [1, {MAX_ROTATIONS}] (each is a forward pass per query), "
                           f"got {rotations}")
     rotations = usable_rotations(rotations or (QUERY_ROTATIONS if geo.yaw != "none" else 1), geo)
+    shortlist = rerank_shortlist(loaded, len(manifest.files), rerank, options)
     from placerec.inference.backends import choose, onnx_failed
 
     choice = choose(loaded, options, allow_bf16=options.features is None)
@@ -203,6 +246,11 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
         index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta,
                                  search_params)
     index.attachments = attachments
+    if shortlist:
+        stage = str(local_stage(loaded))
+        index.local = reference_maps(loaded, [manifest.files[i] for i in np.flatnonzero(ok)], geo, stage, options)
+        index.meta[LOCAL_KEY] = {"stage": stage, "shortlist": shortlist,
+                                 "score": "mutual nearest neighbours, summed cosine"}
     check_out_dir(out_dir, inputs, overwrite)  # again: it may have changed while we embedded
     index.save(out_dir)
     if streamed:  # its parts and shards are in the index now (or were only ever a step to it)
@@ -442,7 +490,12 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
         if not ok.any():
             raise PlacerecError(f"{manifest.source}: no image could be embedded; nothing added")
         first_id = len(index)
-        index.add(emb[ok], reference_rows(manifest, ok), manifest.columns)
+        local = None
+        if index.local is not None:  # the new references' local maps too, with the index's own stage
+            with meta_fields(index_dir):
+                stage = str(index.meta[LOCAL_KEY]["stage"])
+            local = reference_maps(loaded, [manifest.files[i] for i in np.flatnonzero(ok)], geo, stage, options)
+        index.add(emb[ok], reference_rows(manifest, ok), manifest.columns, local)
         if shard_records(index.meta):  # built in shards: the new references are one more
             from placerec.inference.distributed import add_shard
 
@@ -487,6 +540,8 @@ def index_summary(index: PlaceIndex, directory: str | Path) -> dict[str, object]
         "geometry": m.get("geometry"),
         "yaw": CameraGeometry.from_dict(m["geometry"]).yaw if isinstance(m.get("geometry"), dict) else None,
         "rotations": m.get("rotations", 1),  # yaw search of every query (1 for indexes built before it)
+        "rerank": (f"first {m['rerank'].get('shortlist')} by local matches of {m['rerank'].get('stage')}"
+                   if isinstance(m.get("rerank"), dict) else "none"),
         "search_params": (m.get("search") or {}).get("search_params", ""),
         "recall_at_10_vs_flat": (m.get("search") or {}).get("recall_at_10_vs_flat", 1.0),
         "backend": (m.get("backend") or {}).get("built_with", "not recorded"),

@@ -43,7 +43,7 @@ from placerec.models.embedder import LoadedModel
 
 log = logging.getLogger(__name__)
 
-STAGES = ("load", "preprocess", "embed", "search", "vote", "heading")
+STAGES = ("load", "preprocess", "embed", "search", "rerank", "vote", "heading")
 
 
 @dataclass(frozen=True)
@@ -55,12 +55,20 @@ class Candidates:
         scores: ``[Q, K]`` L2 distances (index: lower is better) or probabilities (classifier).
         labels: ``[Q, K]`` place labels (object array).
         xy: ``[Q, K, 2]`` positions, metres (NaN where unknown).
+        views: ``[Q, K]`` the yaw view of the query each candidate was found with, or None (all view 0).
     """
 
     ids: np.ndarray
     scores: np.ndarray
     labels: np.ndarray
     xy: np.ndarray
+    views: np.ndarray | None = None
+
+    def reorder(self, i: int, order: np.ndarray) -> None:
+        """Query ``i``'s candidates put in ``order`` (positions of its row), in place."""
+        for a in (self.ids, self.scores, self.labels, self.xy, self.views):
+            if a is not None:
+                a[i] = a[i][order]
 
     @classmethod
     def of_references(cls, ids: np.ndarray, scores: np.ndarray, labels: np.ndarray, xy: np.ndarray) -> Candidates:
@@ -166,6 +174,7 @@ class ImageLocalizer(Localizer):
     geometry: CameraGeometry
     options: EmbedOptions
     rotations: int
+    shortlist: int = 0  # candidates of each query re-ranked by local matches (an index that keeps them)
 
     # -- what an implementation supplies
     @abstractmethod
@@ -189,6 +198,27 @@ class ImageLocalizer(Localizer):
     def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
         """Query ``i``'s answer and its first ``k`` candidates as dicts."""
 
+    def rerank(self, cands: Candidates, images: torch.Tensor) -> None:
+        """Re-order each query's first :attr:`shortlist` candidates in place, ``images`` the preprocessed
+        queries (``[B, 3, S, S]``, the rows of ``cands``); nothing for a localizer without a re-ranking."""
+
+    def rerank_files(self, cands: Candidates, files: list[str], chunk: int = 32) -> None:
+        """:meth:`rerank` of the queries in image ``files`` (decoded again, ``chunk`` at a time)."""
+        if not self.shortlist:
+            return
+        from placerec.data.omni import load_and_preprocess
+
+        cfg = self.model.config
+        geo = self.input_geometry([Path(f) for f in files[:1]])
+        for start in range(0, len(files), chunk):
+            part = files[start:start + chunk]
+            x = torch.from_numpy(np.stack([load_and_preprocess(f, geo, cfg.input_size, cfg.mean, cfg.std,
+                                                               cfg.photometric) for f in part]))
+            rows = slice(start, start + len(part))
+            sub = Candidates(cands.ids[rows], cands.scores[rows], cands.labels[rows], cands.xy[rows],
+                             None if cands.views is None else cands.views[rows])
+            self.rerank(sub, x)  # in place: the slices are views of cands' arrays
+
     @contextmanager
     def single_view(self) -> Iterator[ImageLocalizer]:
         """Within it, each image is matched as it is, with no yaw search of the localizer's own: for a
@@ -211,7 +241,11 @@ class ImageLocalizer(Localizer):
     # -- shared
     def results(self, outputs: np.ndarray, names: list[str], n: int | None = None) -> list[QueryResult]:
         """Results of outputs already computed, with ``max(k, n)`` candidates each."""
-        c = self.search(outputs, max(self.k, n or self.k))
+        want = max(self.k, n or self.k)
+        c = self.search(outputs, max(want, self.shortlist))
+        self.rerank_files(c, names)
+        c = Candidates(c.ids[:, :want], c.scores[:, :want], c.labels[:, :want], c.xy[:, :want],
+                       None if c.views is None else c.views[:, :want])
         res = []
         for i, name in enumerate(names):
             ans, nbs = self.answer(c, i)
@@ -312,14 +346,17 @@ class ImageLocalizer(Localizer):
         t2 = time.perf_counter()
         out = self.outputs(x)
         t3 = time.perf_counter()
-        c = self.search(out, self.k)
+        c = self.search(out, max(self.k, self.shortlist))
         t4 = time.perf_counter()
-        ans, nbs = self.answer(c, 0)
+        self.rerank(c, x)
         t5 = time.perf_counter()
-        res = QueryResult(str(path), ans, c.ids[0], c.scores[0], c.labels[0], c.xy[0], nbs,
-                          dict(zip(STAGES, (t_load, t_pre, t3 - t2, t4 - t3, t5 - t4))), key=self.result_key)
+        ans, nbs = self.answer(c, 0)
+        t6 = time.perf_counter()
+        k = self.k
+        res = QueryResult(str(path), ans, c.ids[0, :k], c.scores[0, :k], c.labels[0, :k], c.xy[0, :k], nbs,
+                          dict(zip(STAGES, (t_load, t_pre, t3 - t2, t4 - t3, t5 - t4, t6 - t5))), key=self.result_key)
         self.with_headings([res])
-        res.timings["heading"] = time.perf_counter() - t5
+        res.timings["heading"] = time.perf_counter() - t6
         return res
 
 
@@ -353,7 +390,7 @@ def merge_candidates(per_view: list[Candidates], n: int, lower_is_better: bool) 
             j += 1
             if j == n:
                 break
-    return Candidates(out_ids, out_sc, out_lab, out_xy), out_view
+    return Candidates(out_ids, out_sc, out_lab, out_xy, out_view), out_view
 
 
 def usable_rotations(rotations: int, geometry: CameraGeometry) -> int:

@@ -18,6 +18,7 @@ from placerec.core.errors import PlacerecError
 from placerec.data.manifest import place_labels
 from placerec.data.omni import CameraGeometry
 from placerec.index.store import (
+    LOCAL_KEY,
     STAGE_META,
     PlaceIndex,
     meta_fields,
@@ -35,7 +36,8 @@ from placerec.inference.localizer import (
     view_outputs,
 )
 from placerec.inference.options import EmbedOptions
-from placerec.inference.views import embed_views
+from placerec.inference.rerank import local_maps, mutual_scores, reorder
+from placerec.inference.views import embed_views, rotated_views
 from placerec.inference.vote import Answer, check_vote_options, vote
 from placerec.models.embedder import LoadedModel, load_recorded_model
 
@@ -47,6 +49,8 @@ class IndexLocalizer(ImageLocalizer):
         index_dir: an index directory; its ``meta.json`` names the embedder, geometry and labels.
         k: neighbours that vote.
         threshold: L2 distance above which the answer is "unknown place".
+        rerank: candidates re-ranked by local matches; default the index's own record (``meta.json``'s
+            ``rerank``; none where it keeps no local maps), 0: none.
     """
 
     mode = "retrieval"
@@ -55,7 +59,7 @@ class IndexLocalizer(ImageLocalizer):
     def __init__(self, index_dir: str | Path, k: int = 5, weighting: str = "inverse",
                  threshold: float | None = None, options: EmbedOptions = EmbedOptions(),
                  geometry: CameraGeometry | None = None, search_params: str | None = None,
-                 rotations: int | None = None) -> None:
+                 rotations: int | None = None, rerank: int | None = None) -> None:
         check_vote_options(k, threshold)
         self.index_dir = Path(index_dir)
         self.source = str(index_dir)
@@ -81,6 +85,15 @@ class IndexLocalizer(ImageLocalizer):
         # yaw search: each query is matched at this many rotations (a robot passes a place facing any
         # way; its references may all face one); meta.json records the build's choice
         self.rotations = usable_rotations(int(rotations or recorded), self.geometry)
+        with meta_fields(self.index_dir):
+            record = self.index.meta.get(LOCAL_KEY) or {}
+            self.local_stage = str(record["stage"]) if self.index.local is not None else ""
+            self.shortlist = int(record["shortlist"]) if self.local_stage else 0
+        if rerank is not None:
+            if rerank and not self.local_stage:
+                raise PlacerecError(f"{index_dir}: keeps no local maps to re-rank with; rebuild it with "
+                                    "placerec index build --rerank 10")
+            self.shortlist = rerank
         self.weighting = weighting
         self.threshold = threshold
         from placerec.inference.backends import effective_options
@@ -153,6 +166,30 @@ class IndexLocalizer(ImageLocalizer):
         views = [Candidates.of_references(ids[r * b:(r + 1) * b], dist[r * b:(r + 1) * b], self.labels, self.xy)
                  for r in range(self.rotations)]
         return merge_candidates(views, n, lower_is_better=True)[0]
+
+    def rerank(self, cands: Candidates, images: torch.Tensor) -> None:
+        """Each query's first :attr:`shortlist` candidates ordered by their mutual local matches with the
+        query's yaw view they were found with (:mod:`placerec.inference.rerank`); in place."""
+        if not self.shortlist or self.index.local is None:
+            return
+        n = min(self.shortlist, cands.ids.shape[1])
+        views = cands.views if cands.views is not None else np.zeros_like(cands.ids)
+        turned = rotated_views(images, self.rotations, self.geometry) if self.rotations > 1 else [images]
+        wanted = sorted({(int(v), i) for i in range(len(images)) for v, r in zip(views[i, :n], cands.ids[i, :n])
+                         if r >= 0})
+        maps: dict[tuple[int, int], np.ndarray] = {}
+        for v in sorted({v for v, _ in wanted}):  # each yaw view's queries in one pass
+            rows = [i for vv, i in wanted if vv == v]
+            for i, m in zip(rows, local_maps(self.model, turned[v][rows], self.local_stage, self.options)):
+                maps[(v, i)] = m
+        for i in range(len(images)):
+            ids = cands.ids[i, :n]
+            ok = np.flatnonzero(ids >= 0)
+            scores = np.full(n, -np.inf)
+            for v in np.unique(views[i, ok]):
+                sel = ok[views[i, ok] == v]
+                scores[sel] = mutual_scores(maps[(int(v), i)], self.index.local[ids[sel]])
+            cands.reorder(i, reorder(cands.ids[i], scores, n))
 
     def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
         ids, dist = cands.ids[i, : self.k], cands.scores[i, : self.k]

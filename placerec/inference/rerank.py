@@ -1,0 +1,137 @@
+"""Re-ranking a query's shortlist by local matches (issue #41 §2; docs/RESULTS.md §11).
+
+The global descriptor ranks every reference; the first ``shortlist`` of them are then ordered again by how
+many of the query's local features find a *mutual* nearest neighbour in the reference's, summed over the
+cosines of those pairs. The local features are the backbone's mid-level map (EfficientNet-Lite0's ``mb5``,
+14 x 14 positions of 112 channels at 224 px), each position L2-normalised. A mutual match does not care
+where in the frame a thing is, so a place framed differently from its reference (a walk seen from further
+on, a photo from one step aside) still counts its shared things; the grid descriptor that made the
+shortlist keeps the layout. Measured on the real development suite, the built-in warehouse and the report
+sets before it was shipped (``python benchmarks/rerank.py``).
+
+An index keeps its references' maps in ``local.npy`` (float16, ``[N, positions, channels]``; 44 KB a
+reference for Lite0), memory-mapped when it is searched; meta.json's ``rerank`` records the stage and the
+shortlist. The query's maps are computed for the yaw views its shortlist came from only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from placerec.core import progress
+from placerec.core.errors import PlacerecError
+from placerec.core.workers import make_loader
+from placerec.data.omni import CameraGeometry
+from placerec.inference.backends import run_model
+from placerec.inference.options import EmbedOptions
+from placerec.models.base import Backbone
+from placerec.models.embedder import Embedder, LoadedModel
+
+log = logging.getLogger(__name__)
+
+SHORTLIST = 10  # candidates re-ranked per query: evaluate's deepest recall (measured: 5 loses on the IE floors)
+MAX_REFERENCES = 100_000  # above it an index build leaves re-ranking off: 44 KB a reference on disk
+LOCAL_STAGES = {"efficientnet_lite0": "mb5", "resnet18": "layer3"}  # stride 16: 14 x 14 positions at 224 px
+
+
+def local_stage(model: LoadedModel) -> str | None:
+    """The backbone stage whose map the re-ranking matches, or None for a backbone without one."""
+    return LOCAL_STAGES.get(model.config.backbone)
+
+
+def local_bytes(model: LoadedModel) -> int:
+    """Bytes of one reference's local map (float16; the stage has stride 16)."""
+    stage = local_stage(model)
+    if stage is None:
+        return 0
+    side = -(-model.config.input_size // 16)
+    return side * side * int(model.embedder.backbone.width(stage)) * 2
+
+
+class LocalNet(nn.Module):
+    """An embedder's backbone up to its local stage: ``[B, 3, S, S] -> [B, positions * channels]``, each
+    position's feature L2-normalised (flat, so it runs through the embedder's own backends: ONNX Runtime or
+    torch, :func:`placerec.inference.backends.run_model`)."""
+
+    def __init__(self, embedder: Embedder, stage: str) -> None:
+        super().__init__()
+        self.backbone: Backbone = embedder.backbone
+        self.stage, self.config = stage, embedder.config
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        m = self.backbone.forward_stages(x, (self.stage,))[0]
+        return F.normalize(m.flatten(2).transpose(1, 2), dim=2).flatten(1)
+
+
+_local_models: dict[tuple[str, str], LoadedModel] = {}
+
+
+def local_model(model: LoadedModel, stage: str) -> LoadedModel:
+    """The :class:`LocalNet` of ``model`` as a model of its own (its digest derived from the embedder's)."""
+    key = (model.digest, stage)
+    if key not in _local_models:
+        digest = hashlib.sha256(f"{model.digest}:local:{stage}".encode()).hexdigest()
+        net = LocalNet(model.embedder, stage).eval()
+        _local_models.clear()  # one at a time: a process uses one index's model
+        _local_models[key] = LoadedModel(net, f"{model.source}#local:{stage}", digest)  # type: ignore[arg-type]
+    return _local_models[key]
+
+
+def local_maps(model: LoadedModel, batch: torch.Tensor, stage: str, options: EmbedOptions) -> np.ndarray:
+    """``[B, 3, S, S]`` inputs -> ``[B, positions, channels]`` float16 local maps (``options``' backend; an
+    int8 index's maps come from its fp32 network, as its references' did)."""
+    if options.backend not in ("auto", "onnx", "torch"):
+        options = replace(options, backend="auto", int8="")
+    flat = run_model(local_model(model, stage), batch, options)
+    width = int(model.embedder.backbone.width(stage))
+    return flat.reshape(len(batch), -1, width).astype(np.float16)
+
+
+def reference_maps(model: LoadedModel, files: Sequence[Path], geometry: CameraGeometry, stage: str,
+                   options: EmbedOptions) -> np.ndarray:
+    """The local maps of image files (decoded in the workers of ``options``, as the embedding was), in order."""
+    from placerec.inference.embed import ImageDataset, collate_images
+
+    size = options.batch_size
+    loader = make_loader(ImageDataset(files, geometry, model.config), size,
+                         options.workers if len(files) >= 64 else 0, collate_fn=collate_images)
+    out: np.ndarray | None = None
+    for rows, batch, errors in progress.track(loader, total=(len(files) + size - 1) // size, desc="local features"):
+        if errors:  # the embedding read these very files a moment ago
+            raise PlacerecError(f"{files[errors[0][0]]}: {errors[0][1]}")
+        maps = local_maps(model, batch, stage, options)
+        if out is None:
+            out = np.zeros((len(files), *maps.shape[1:]), np.float16)
+        out[rows] = maps
+    assert out is not None
+    return out
+
+
+def mutual_scores(query: np.ndarray, refs: np.ndarray) -> np.ndarray:
+    """``[positions, C]`` query map and ``[K, positions', C]`` reference maps -> ``[K]``: the summed cosine
+    of the pairs of positions that are each other's nearest neighbour."""
+    q = np.ascontiguousarray(query, dtype=np.float32)
+    r = np.asarray(refs, dtype=np.float32)
+    sim = r @ q.T  # [K, reference positions, query positions]: one BLAS call per reference
+    to_ref = sim.argmax(1)  # [K, query positions]: each query position's nearest reference position
+    to_query = sim.argmax(2)  # [K, reference positions]
+    mutual = np.take_along_axis(to_query, to_ref, 1) == np.arange(sim.shape[2])[None]
+    best = np.take_along_axis(sim, to_ref[:, None, :], 1)[:, 0, :]
+    return (best * mutual).sum(1)
+
+
+def reorder(ids: np.ndarray, scores: np.ndarray, shortlist: int) -> np.ndarray:
+    """The order of one query's candidates: its first ``shortlist`` (valid ids) by ``scores`` (higher first,
+    ties in their old order), the rest as they were."""
+    n = min(shortlist, int((ids >= 0).sum()), len(scores))
+    head = np.argsort(-scores[:n], kind="stable")
+    return np.concatenate([head, np.arange(n, len(ids))])
