@@ -38,7 +38,7 @@ import faiss
 import numpy as np
 
 from placerec import __version__
-from placerec.core.cpus import cpu_count
+from placerec.core.cpus import cpu_count, one_blas_thread
 from placerec.core.errors import OptionError, PlacerecError, one_line
 from placerec.core.io import COMPLETE, atomic_dir, leftovers, recover_dir
 
@@ -460,7 +460,7 @@ class PlaceIndex:
         # 10M floats, 60.4 against 84.0 at 40M, 90.2 against 99.9 at 80M (where the pass alone is 1.8x slower
         # on one thread); larger passes keep all threads.
         small = len(q) <= SMALL_BATCH and xb.size <= SINGLE_THREAD_FLOATS
-        lim = _blas_limit() if small else contextlib.nullcontext()
+        lim = one_blas_thread() if small else contextlib.nullcontext()
         with lim, np.errstate(invalid="ignore", over="ignore"):  # a NaN/inf vector: distance NaN
             d = norms[None, :] - 2.0 * (q @ xb.T) + np.einsum("ij,ij->i", q, q)[:, None]
         # a shortlist from the BLAS pass, re-scored one query at a time as sum((x - q)^2): the same
@@ -750,18 +750,7 @@ def _check_positions(refs: list[dict[str, str]], columns: list[str], where: Path
                                     "rebuild the index")
 
 
-_BLAS: Any = None
 SINGLE_THREAD_FLOATS = 64_000_000  # stored floats (256 MB) up to which a small-batch pass uses one BLAS thread
-
-
-def _blas_limit() -> Any:
-    """A context limiting BLAS to one thread (threadpoolctl; about 15 us to enter)."""
-    global _BLAS
-    if _BLAS is None:
-        from threadpoolctl import ThreadpoolController
-
-        _BLAS = ThreadpoolController()
-    return _BLAS.limit(limits=1, user_api="blas")
 
 
 def _is_flat(index: faiss.Index) -> bool:

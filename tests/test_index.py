@@ -193,7 +193,7 @@ def test_small_flat_searches_run_on_one_blas_thread_large_ones_on_all(monkeypatc
         used.append(1)
         return contextlib.nullcontext()
 
-    monkeypatch.setattr(store_mod, "_blas_limit", spy)
+    monkeypatch.setattr(store_mod, "one_blas_thread", spy)
     q = rng.normal(size=(2, 16)).astype(np.float32)
     d1, i1 = ix.search(q, 5)
     assert used == [1]

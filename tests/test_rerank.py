@@ -120,6 +120,9 @@ def test_queries_are_reranked_by_their_matches_in_any_chunking(tmp_path):
         loc.rerank_files(c, queries, chunk=chunk)
         assert [r.tolist() for r in c.ids] == [e.tolist() for e in expected], chunk
     assert [r.ids.tolist() for r in loc.query(queries)] == [e.tolist() for e in expected]
+    # a single query's path: the descriptor and the maps from one pass (bugs: the two split at the wrong column,
+    # the maps of another pass than the descriptor's)
+    assert [loc.query_timed(q).ids.tolist() for q in queries] == [e.tolist() for e in expected]
     assert [r.ids.tolist() for r in plain.query(queries)] == [f.tolist() for f in first.ids]
 
 
@@ -154,6 +157,8 @@ def test_a_turned_query_is_matched_with_the_view_that_found_each_candidate(tmp_p
     monkeypatch.setattr(query_mod, "local_maps", recording)
     res = loc.query([folder / "q.png"])[0]
     assert res.ids[0] == 0
+    timed = loc.query_timed(folder / "q.png")  # all 4 views and their maps from one pass
+    assert timed.ids.tolist() == res.ids.tolist() and timed.timings["rerank"] > 0
     cfg = loc.model.config
     x = torch.from_numpy(load_and_preprocess(folder / "q.png", loc.geometry, cfg.input_size, cfg.mean, cfg.std,
                                              cfg.photometric))[None]

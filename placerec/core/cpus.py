@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+from typing import Any
+
+_BLAS: Any = None
 
 
 def cpu_count() -> int:
@@ -14,3 +17,15 @@ def cpu_count() -> int:
     if hasattr(os, "sched_getaffinity"):
         return len(os.sched_getaffinity(0))
     return os.cpu_count() or 1
+
+
+def one_blas_thread() -> Any:
+    """A context limiting BLAS to one thread (threadpoolctl; about 15 us to enter): for the small products of
+    a single query, where a second thread's start and spin cost more than it computes (and on a loaded
+    machine, far more: the re-ranking's 10 products took 190 instead of 5 ms beside other jobs)."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")

@@ -198,9 +198,14 @@ class ImageLocalizer(Localizer):
     def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
         """Query ``i``'s answer and its first ``k`` candidates as dicts."""
 
-    def rerank(self, cands: Candidates, images: torch.Tensor) -> None:
+    def rerank(self, cands: Candidates, images: torch.Tensor, maps: np.ndarray | None = None) -> None:
         """Re-order each query's first :attr:`shortlist` candidates in place, ``images`` the preprocessed
-        queries (``[B, 3, S, S]``, the rows of ``cands``); nothing for a localizer without a re-ranking."""
+        queries (``[B, 3, S, S]``, the rows of ``cands``; ``maps``: a single query's local maps per yaw view,
+        where :meth:`timed_outputs` gave them); nothing for a localizer without a re-ranking."""
+
+    def timed_outputs(self, batch: torch.Tensor) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`outputs` of a single query, and whatever its :meth:`rerank` needs from the same pass."""
+        return self.outputs(batch), None
 
     def rerank_files(self, cands: Candidates, files: list[str], chunk: int = 32) -> None:
         """:meth:`rerank` of the queries in image ``files`` (decoded again, ``chunk`` at a time)."""
@@ -344,11 +349,11 @@ class ImageLocalizer(Localizer):
         """One image end to end at batch 1, with the seconds of each of :data:`STAGES`."""
         x, t_load, t_pre = timed_input(path, self.input_geometry([Path(path)]), self.model.config)
         t2 = time.perf_counter()
-        out = self.outputs(x)
+        out, maps = self.timed_outputs(x)
         t3 = time.perf_counter()
         c = self.search(out, max(self.k, self.shortlist))
         t4 = time.perf_counter()
-        self.rerank(c, x)
+        self.rerank(c, x, maps)
         t5 = time.perf_counter()
         ans, nbs = self.answer(c, 0)
         t6 = time.perf_counter()

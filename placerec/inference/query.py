@@ -36,7 +36,7 @@ from placerec.inference.localizer import (
     view_outputs,
 )
 from placerec.inference.options import EmbedOptions
-from placerec.inference.rerank import local_maps, mutual_scores, reorder
+from placerec.inference.rerank import descriptors_and_maps, local_maps, mutual_scores, reorder
 from placerec.inference.views import embed_views, rotated_views
 from placerec.inference.vote import Answer, check_vote_options, vote
 from placerec.models.embedder import LoadedModel, load_recorded_model
@@ -167,28 +167,40 @@ class IndexLocalizer(ImageLocalizer):
                  for r in range(self.rotations)]
         return merge_candidates(views, n, lower_is_better=True)[0]
 
-    def rerank(self, cands: Candidates, images: torch.Tensor) -> None:
+    def timed_outputs(self, batch: torch.Tensor) -> tuple[np.ndarray, np.ndarray | None]:
+        """A single query's outputs and, where it re-ranks, the local maps of its yaw views from the same pass
+        of the network (``[R, positions, channels]``): a second pass would cost most of the first."""
+        if not self.shortlist or self.options.backend not in ("auto", "onnx", "torch") or len(batch) != 1:
+            return self.outputs(batch), None  # an int8 index's descriptors come from its int8 network
+        views = torch.cat(rotated_views(batch, self.rotations, self.geometry)) if self.rotations > 1 else batch
+        desc, maps = descriptors_and_maps(self.model, views, self.local_stage, self.options)
+        return desc.reshape(1, -1), maps  # the views side by side, view 0 first (as embed_views)
+
+    def rerank(self, cands: Candidates, images: torch.Tensor, maps: np.ndarray | None = None) -> None:
         """Each query's first :attr:`shortlist` candidates ordered by their mutual local matches with the
         query's yaw view they were found with (:mod:`placerec.inference.rerank`); in place."""
         if not self.shortlist or self.index.local is None:
             return
         n = min(self.shortlist, cands.ids.shape[1])
         views = cands.views if cands.views is not None else np.zeros_like(cands.ids)
-        turned = rotated_views(images, self.rotations, self.geometry) if self.rotations > 1 else [images]
         wanted = sorted({(int(v), i) for i in range(len(images)) for v, r in zip(views[i, :n], cands.ids[i, :n])
                          if r >= 0})
-        maps: dict[tuple[int, int], np.ndarray] = {}
-        for v in sorted({v for v, _ in wanted}):  # each yaw view's queries in one pass
-            rows = [i for vv, i in wanted if vv == v]
-            for i, m in zip(rows, local_maps(self.model, turned[v][rows], self.local_stage, self.options)):
-                maps[(v, i)] = m
+        found: dict[tuple[int, int], np.ndarray] = {}
+        if maps is not None:  # one query's, every view's (timed_outputs)
+            found = {(v, i): maps[v] for v, i in wanted}
+        else:
+            turned = rotated_views(images, self.rotations, self.geometry) if self.rotations > 1 else [images]
+            for v in sorted({v for v, _ in wanted}):  # each yaw view's queries in one pass
+                rows = [i for vv, i in wanted if vv == v]
+                for i, m in zip(rows, local_maps(self.model, turned[v][rows], self.local_stage, self.options)):
+                    found[(v, i)] = m
         for i in range(len(images)):
             ids = cands.ids[i, :n]
             ok = np.flatnonzero(ids >= 0)
             scores = np.full(n, -np.inf)
             for v in np.unique(views[i, ok]):
                 sel = ok[views[i, ok] == v]
-                scores[sel] = mutual_scores(maps[(int(v), i)], self.index.local[ids[sel]])
+                scores[sel] = mutual_scores(found[(int(v), i)], self.index.local[ids[sel]])
             cands.reorder(i, reorder(cands.ids[i], scores, n))
 
     def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from placerec.core import progress
+from placerec.core.cpus import one_blas_thread
 from placerec.core.errors import PlacerecError
 from placerec.core.workers import make_loader
 from placerec.data.omni import CameraGeometry
@@ -72,18 +73,45 @@ class LocalNet(nn.Module):
         return F.normalize(m.flatten(2).transpose(1, 2), dim=2).flatten(1)
 
 
-_local_models: dict[tuple[str, str], LoadedModel] = {}
+class DescriptorAndLocal(nn.Module):
+    """The descriptor and the local map from one pass: ``[B, 3, S, S] -> [B, D + positions * channels]`` (a
+    single query's path, where the map would otherwise cost a second pass of most of the network)."""
+
+    def __init__(self, embedder: Embedder, stage: str) -> None:
+        super().__init__()
+        self.embedder, self.stage, self.config = embedder, stage, embedder.config
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        d, m = self.embedder.forward_with(x, self.stage)
+        return torch.cat([d, F.normalize(m.flatten(2).transpose(1, 2), dim=2).flatten(1)], 1)
 
 
-def local_model(model: LoadedModel, stage: str) -> LoadedModel:
-    """The :class:`LocalNet` of ``model`` as a model of its own (its digest derived from the embedder's)."""
-    key = (model.digest, stage)
+_local_models: dict[tuple[str, str, bool], LoadedModel] = {}
+
+
+def local_model(model: LoadedModel, stage: str, descriptor: bool = False) -> LoadedModel:
+    """The :class:`LocalNet` (or with ``descriptor`` the :class:`DescriptorAndLocal`) of ``model`` as a model
+    of its own, its digest derived from the embedder's (its ONNX export is cached and checked as any other)."""
+    key = (model.digest, stage, descriptor)
     if key not in _local_models:
-        digest = hashlib.sha256(f"{model.digest}:local:{stage}".encode()).hexdigest()
-        net = LocalNet(model.embedder, stage).eval()
-        _local_models.clear()  # one at a time: a process uses one index's model
-        _local_models[key] = LoadedModel(net, f"{model.source}#local:{stage}", digest)  # type: ignore[arg-type]
+        what = "descriptor+local" if descriptor else "local"
+        digest = hashlib.sha256(f"{model.digest}:{what}:{stage}".encode()).hexdigest()
+        net = (DescriptorAndLocal if descriptor else LocalNet)(model.embedder, stage).eval()
+        for k in [k for k in _local_models if k[0] != model.digest]:  # one index's model at a time
+            del _local_models[k]
+        _local_models[key] = LoadedModel(net, f"{model.source}#{what}:{stage}", digest)  # type: ignore[arg-type]
     return _local_models[key]
+
+
+def descriptors_and_maps(model: LoadedModel, views: torch.Tensor, stage: str, options: EmbedOptions
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """``[V, 3, S, S]`` views -> their descriptors ``[V, D]`` and local maps ``[V, positions, channels]``
+    (float16), from one pass (:class:`DescriptorAndLocal`)."""
+    if options.backend not in ("auto", "onnx", "torch"):
+        options = replace(options, backend="auto", int8="")
+    out = run_model(local_model(model, stage, descriptor=True), views, options)
+    dim, width = model.embedder.dim, int(model.embedder.backbone.width(stage))
+    return out[:, :dim], out[:, dim:].reshape(len(views), -1, width).astype(np.float16)
 
 
 def local_maps(model: LoadedModel, batch: torch.Tensor, stage: str, options: EmbedOptions) -> np.ndarray:
@@ -121,7 +149,8 @@ def mutual_scores(query: np.ndarray, refs: np.ndarray) -> np.ndarray:
     of the pairs of positions that are each other's nearest neighbour."""
     q = np.ascontiguousarray(query, dtype=np.float32)
     r = np.asarray(refs, dtype=np.float32)
-    sim = r @ q.T  # [K, reference positions, query positions]: one BLAS call per reference
+    with one_blas_thread():
+        sim = r @ q.T  # [K, reference positions, query positions]: one small BLAS call per reference
     to_ref = sim.argmax(1)  # [K, query positions]: each query position's nearest reference position
     to_query = sim.argmax(2)  # [K, reference positions]
     mutual = np.take_along_axis(to_query, to_ref, 1) == np.arange(sim.shape[2])[None]

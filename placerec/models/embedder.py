@@ -126,14 +126,26 @@ class Embedder(nn.Module):
     def pooled(self, x: torch.Tensor) -> torch.Tensor:
         """Pooled backbone features before projection: ``[B, 3, S, S] -> [B, C]`` (C: the stages' channels
         times the regions; several stages side by side, every region of each normalised, so each counts alike)."""
-        maps = self.backbone.forward_stages(x, self.stages)
+        return self.pool_maps(self.backbone.forward_stages(x, self.stages))
+
+    def forward_with(self, x: torch.Tensor, stage: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """The descriptors of ``x`` and the feature map of one more ``stage``, from one pass of the backbone."""
+        want = tuple(sorted(set(self.stages) | {stage}, key=self.backbone.stage_index))
+        maps = dict(zip(want, self.backbone.forward_stages(x, want)))
+        return self.finish(self.pool_maps([maps[s] for s in self.stages])), maps[stage]
+
+    def pool_maps(self, maps: list[torch.Tensor]) -> torch.Tensor:
+        """:meth:`pooled` of the descriptor stages' feature maps."""
         if len(maps) == 1:
             return pool_regions(self.pool, maps[0], *self.grid)
         return torch.cat([F.normalize(pool_regions(self.pool, m, *self.grid), dim=1) if self.grid == (1, 1)
                           else pool_regions(self.pool, m, *self.grid) for m in maps], dim=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        p = self.pooled(x)
+        return self.finish(self.pooled(x))
+
+    def finish(self, p: torch.Tensor) -> torch.Tensor:
+        """Pooled features -> the L2-normalised descriptor (the optional projection between)."""
         if self.config.prenorm:
             p = F.normalize(p.float(), dim=1)
         return F.normalize(self.proj(p).float(), dim=1)
