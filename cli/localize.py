@@ -191,9 +191,13 @@ def _print_images(loc: Any, results: list[Any]) -> None:
     for res in results:
         typer.echo(f"\n{res.query}")
         if loc.mode == "retrieval":
-            rows = [[str(n["rank"]), str(n["path"]), f"{n['distance']:.4f}", str(n.get("cell") or ""),
-                     str(n.get("section") or ""), _f(n["x"]), _f(n["y"])] for n in res.neighbors]
-            echo_table(rows, ["rank", "reference", "distance", "cell", "section", "x", "y"])
+            ranked = any("local_matches" in n for n in res.neighbors)  # re-ranked: the order's own key
+            rows = [[str(n["rank"]), str(n["path"]), f"{n['distance']:.4f}"]
+                    + ([_f(n.get("local_matches"))] if ranked else [])
+                    + [str(n.get("cell") or ""), str(n.get("section") or ""), _f(n["x"]), _f(n["y"])]
+                    for n in res.neighbors]
+            echo_table(rows, ["rank", "reference", "distance", *(["local matches"] if ranked else []), "cell",
+                              "section", "x", "y"])
         elif res.neighbors:
             echo_table([[str(c["rank"]), c["label"], f"{c['probability']:.3f}", _f(c["x"]), _f(c["y"])]
                          for c in res.neighbors], ["rank", loc.label_kind, "probability", "x", "y"])

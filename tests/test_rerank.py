@@ -119,7 +119,12 @@ def test_queries_are_reranked_by_their_matches_in_any_chunking(tmp_path):
         c = plain.search(out, 4)
         loc.rerank_files(c, queries, chunk=chunk)
         assert [r.tolist() for r in c.ids] == [e.tolist() for e in expected], chunk
-    assert [r.ids.tolist() for r in loc.query(queries)] == [e.tolist() for e in expected]
+    answered = loc.query(queries)
+    assert [r.ids.tolist() for r in answered] == [e.tolist() for e in expected]
+    for r, i in zip(answered, range(len(queries))):  # each candidate's score moved with it (shown by query)
+        got = [n["local_matches"] for n in r.neighbors]
+        want = np.sort(mutual_scores(maps[i], loc.index.local[first.ids[i]]))[::-1]
+        np.testing.assert_allclose(got, want, atol=1e-2)
     # a single query's path: the descriptor and the maps from one pass (bugs: the two split at the wrong column,
     # the maps of another pass than the descriptor's)
     assert [loc.query_timed(q).ids.tolist() for q in queries] == [e.tolist() for e in expected]

@@ -256,10 +256,10 @@ def _geometry(spec: str, recorded: Any) -> Any:
 def format_compare(rows: list[dict[str, Any]]) -> str:
     """A table, best first, and which one is best, and what it was chosen on."""
     tuned = "tune_recall" in rows[0]
-    head = ["variant", "model", "pooling", "descriptor", "photometric", "size", "geometry"] + (
+    head = ["variant", "model", "pooling", "descriptor", "photometric", "size", "geometry", "rerank"] + (
         ["tuning recall@1"] if tuned else []) + ["recall@1", "recall@5", "accuracy"]
     body = [[r["variant"], Path(str(r["model"])).name, r["pooling"], r["descriptor"], r["photometric"],
-             r["size"] or "-", r["geometry"]]
+             r["size"] or "-", r["geometry"], r.get("rerank", "0")]
             + ([f"{100 * r['tune_recall'].get('1', float('nan')):.1f}%"] if tuned else [])
             + [f"{100 * r['recall'].get('1', float('nan')):.1f}%", f"{100 * r['recall'].get('5', float('nan')):.1f}%",
                f"{100 * r['accuracy']:.1f}%" if r["accuracy"] == r["accuracy"] else "-"] for r in rows]

@@ -56,6 +56,7 @@ class Candidates:
         labels: ``[Q, K]`` place labels (object array).
         xy: ``[Q, K, 2]`` positions, metres (NaN where unknown).
         views: ``[Q, K]`` the yaw view of the query each candidate was found with, or None (all view 0).
+        matches: ``[Q, K]`` the re-ranking's score of each candidate (NaN where not re-ranked), or None.
     """
 
     ids: np.ndarray
@@ -63,12 +64,19 @@ class Candidates:
     labels: np.ndarray
     xy: np.ndarray
     views: np.ndarray | None = None
+    matches: np.ndarray | None = None
 
     def reorder(self, i: int, order: np.ndarray) -> None:
         """Query ``i``'s candidates put in ``order`` (positions of its row), in place."""
-        for a in (self.ids, self.scores, self.labels, self.xy, self.views):
+        for a in (self.ids, self.scores, self.labels, self.xy, self.views, self.matches):
             if a is not None:
                 a[i] = a[i][order]
+
+    def rows(self, rows: slice, first: int | None = None) -> Candidates:
+        """Queries ``rows``, their first ``first`` candidates (all: None), as views of these arrays."""
+        cols = slice(0, first)
+        return Candidates(*(None if a is None else a[rows, cols] for a in (
+            self.ids, self.scores, self.labels, self.xy, self.views, self.matches)))  # type: ignore[arg-type]
 
     @classmethod
     def of_references(cls, ids: np.ndarray, scores: np.ndarray, labels: np.ndarray, xy: np.ndarray) -> Candidates:
@@ -219,10 +227,7 @@ class ImageLocalizer(Localizer):
             part = files[start:start + chunk]
             x = torch.from_numpy(np.stack([load_and_preprocess(f, geo, cfg.input_size, cfg.mean, cfg.std,
                                                                cfg.photometric) for f in part]))
-            rows = slice(start, start + len(part))
-            sub = Candidates(cands.ids[rows], cands.scores[rows], cands.labels[rows], cands.xy[rows],
-                             None if cands.views is None else cands.views[rows])
-            self.rerank(sub, x)  # in place: the slices are views of cands' arrays
+            self.rerank(cands.rows(slice(start, start + len(part))), x)  # in place: views of cands' arrays
 
     @contextmanager
     def single_view(self) -> Iterator[ImageLocalizer]:
@@ -249,8 +254,7 @@ class ImageLocalizer(Localizer):
         want = max(self.k, n or self.k)
         c = self.search(outputs, max(want, self.shortlist))
         self.rerank_files(c, names)
-        c = Candidates(c.ids[:, :want], c.scores[:, :want], c.labels[:, :want], c.xy[:, :want],
-                       None if c.views is None else c.views[:, :want])
+        c = c.rows(slice(None), want)
         res = []
         for i, name in enumerate(names):
             ans, nbs = self.answer(c, i)

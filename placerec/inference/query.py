@@ -159,13 +159,17 @@ class IndexLocalizer(ImageLocalizer):
         """The ``n`` nearest references; with rotations, each reference at its best rotation of the query."""
         if self.rotations == 1 or outputs.shape[1] == self.model.embedder.dim:
             dist, ids = self.index.search(outputs, n)
-            return Candidates.of_references(ids, dist, self.labels, self.xy)
+            return self._for_rerank(Candidates.of_references(ids, dist, self.labels, self.xy))
         per_view = outputs.reshape(len(outputs), self.rotations, -1).transpose(1, 0, 2)
         dist, ids = self.index.search(np.ascontiguousarray(per_view.reshape(-1, per_view.shape[2])), n)
         b = len(outputs)
         views = [Candidates.of_references(ids[r * b:(r + 1) * b], dist[r * b:(r + 1) * b], self.labels, self.xy)
                  for r in range(self.rotations)]
-        return merge_candidates(views, n, lower_is_better=True)[0]
+        return self._for_rerank(merge_candidates(views, n, lower_is_better=True)[0])
+
+    def _for_rerank(self, c: Candidates) -> Candidates:
+        """``c`` with room for the re-ranking's scores where this index re-ranks."""
+        return replace(c, matches=np.full(c.ids.shape, np.nan)) if self.shortlist else c
 
     def timed_outputs(self, batch: torch.Tensor) -> tuple[np.ndarray, np.ndarray | None]:
         """A single query's outputs and, where it re-ranks, the local maps of its yaw views from the same pass
@@ -201,11 +205,15 @@ class IndexLocalizer(ImageLocalizer):
             for v in np.unique(views[i, ok]):
                 sel = ok[views[i, ok] == v]
                 scores[sel] = mutual_scores(found[(int(v), i)], self.index.local[ids[sel]])
+            if cands.matches is not None:
+                cands.matches[i, :n] = np.where(np.isfinite(scores), scores, np.nan)
             cands.reorder(i, reorder(cands.ids[i], scores, n))
 
     def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
         ids, dist = cands.ids[i, : self.k], cands.scores[i, : self.k]
-        return vote(ids, dist, self.labels, self.xy, self.weighting, self.threshold), self.neighbors(ids, dist)
+        matches = None if cands.matches is None else cands.matches[i, : self.k]
+        return (vote(ids, dist, self.labels, self.xy, self.weighting, self.threshold),
+                self.neighbors(ids, dist, matches))
 
     def reference_image(self, ref: int) -> tuple[str, float | None, CameraGeometry] | None:
         row = self.index.references[ref]
@@ -217,7 +225,9 @@ class IndexLocalizer(ImageLocalizer):
             self._ref_geometry = CameraGeometry.from_dict(self.index.meta["geometry"])
         return str(row["path"]), h, self._ref_geometry
 
-    def neighbors(self, ids: np.ndarray, dist: np.ndarray) -> list[dict[str, Any]]:
+    def neighbors(self, ids: np.ndarray, dist: np.ndarray, matches: np.ndarray | None = None) -> list[dict[str, Any]]:
+        """The candidates as dicts; ``matches``: their re-ranking scores (``local_matches``: the summed cosine
+        of the query's and the reference's mutual local matches, the order's key within the shortlist)."""
         out = []
         for rank, (i, d) in enumerate(zip(ids, dist)):
             if i < 0:
@@ -230,4 +240,7 @@ class IndexLocalizer(ImageLocalizer):
                         "y": None if not np.isfinite(y) else float(y),
                         "cell": r.get("cell") or (self.labels[int(i)] if self.label_kind != "section" else None),
                         "section": r.get("section")})
+            if matches is not None:
+                m = float(matches[rank])
+                out[-1]["local_matches"] = None if not np.isfinite(m) else round(m, 3)
         return out
