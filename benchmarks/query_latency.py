@@ -105,7 +105,7 @@ def main() -> None:
     results["ort_batch_throughput_images_per_s"] = {"spinning": rates[True], "sleeping": rates[False]}
     results["blas_crossover"] = crossover
     first = next(iter(info.values()))
-    stage_rows = [f"| {DESCRIPTORS[c[0]][1]} | " + " | ".join(f"{k} {v:.1f}" for k, v in info[c]["stages_p50_ms"].items())
+    stage_rows = [f"| {DESCRIPTORS[c[0]][1]} | " + ", ".join(f"{k} {v:.1f}" for k, v in info[c]["stages_p50_ms"].items())
                   + " |" for c in configs if all(c[1:])]
     table = "\n".join([
         f"{first['references']} references, {first['rotations']} yaw views per query, batch 1, "
