@@ -295,6 +295,7 @@ class PlaceIndex:
     meta: dict[str, Any] = field(default_factory=dict)
     attachments: dict[str, bytes] = field(default_factory=dict)
     local: np.ndarray | None = field(default=None, repr=False, compare=False)
+    local_file: Path | None = field(default=None, repr=False, compare=False)  # a .npy of exactly ``local``
     _xb: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
     _norms: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
     _half: Any = field(default=None, init=False, repr=False, compare=False)
@@ -373,8 +374,8 @@ class PlaceIndex:
             raise PlacerecError("this index keeps its inverted lists on disk (a streamed build, --engine ray): "
                                 "references cannot be added to it; rebuild it with the new ones")
         self.faiss_index().add(emb)
-        if local is not None and self.local is not None:
-            self.local = np.concatenate([self.local, local.astype(np.float16)])
+        if local is not None and self.local is not None:  # in memory (index add: the old maps and the new)
+            self.local, self.local_file = np.concatenate([self.local, local.astype(np.float16)]), None
         self._xb = self._norms = None
         for c in columns:
             if c not in self.columns:
@@ -599,7 +600,10 @@ class PlaceIndex:
                 import hashlib
 
                 if self.local is not None:
-                    np.save(tmp / LOCAL_FILE, np.ascontiguousarray(self.local, dtype=np.float16))
+                    if self.local_file is not None:  # written as they came (a build): linked, not copied
+                        _place(self.local_file, tmp / LOCAL_FILE)
+                    else:
+                        np.save(tmp / LOCAL_FILE, np.ascontiguousarray(self.local, dtype=np.float16))
                     self.meta[LOCAL_KEY] = {**self.meta.get(LOCAL_KEY, {}), "file": LOCAL_FILE,
                                             "shape": [int(v) for v in self.local.shape], "dtype": "float16"}
                 else:

@@ -347,7 +347,7 @@ def test_disk_full_during_build_and_evaluate_keeps_what_was_there(tmp_path, caps
     if importlib.util.find_spec("rerun") is not None:
         steps.append(rec)
     runs = run_steps(steps, tmp_path, limit_bytes=4096)
-    one_error_line(runs[0], "index.faiss")
+    one_error_line(runs[0], str(tmp_path / "idx" / "local.npy"))  # the first file of the index to grow past 4 kB
     one_error_line(runs[1], str(tmp_path / "rep"))  # names the report
     assert {f.name: f.read_bytes() for f in (tmp_path / "idx").iterdir()} == before
     assert {f.name: f.read_bytes() for f in (tmp_path / "rep").iterdir()} == report

@@ -18,6 +18,7 @@ from placerec.data.camera import camera_json, resolve_geometry
 from placerec.data.manifest import Manifest, place_labels, read_manifest, sample_folders
 from placerec.data.omni import MAX_SIZE, CameraGeometry
 from placerec.index.store import (
+    LOCAL_FILE,
     LOCAL_KEY,
     MAX_ROTATIONS,
     ONDISK_KEY,
@@ -246,14 +247,25 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
         index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta,
                                  search_params)
     index.attachments = attachments
-    if shortlist:
+    if shortlist:  # written beside the index as they come (44 KB a reference at 224 px), then placed in it
         stage = str(local_stage(loaded))
-        index.local = reference_maps(loaded, [manifest.files[i] for i in np.flatnonzero(ok)], geo, stage, options)
+        staging.mkdir(parents=True, exist_ok=True)
+        index.local_file = staging / LOCAL_FILE
+        try:
+            index.local = reference_maps(loaded, [manifest.files[i] for i in np.flatnonzero(ok)], geo, stage,
+                                         options, into=index.local_file)
+        except BaseException as e:
+            import shutil
+
+            shutil.rmtree(staging, ignore_errors=True)  # nothing half-written stays beside the index
+            if isinstance(e, OSError) and not e.filename:  # a write into the map: name the index it was for
+                raise OSError(e.errno, e.strerror, str(Path(out_dir) / LOCAL_FILE)) from None
+            raise
         index.meta[LOCAL_KEY] = {"stage": stage, "shortlist": shortlist,
                                  "score": "mutual nearest neighbours, summed cosine"}
     check_out_dir(out_dir, inputs, overwrite)  # again: it may have changed while we embedded
     index.save(out_dir)
-    if streamed:  # its parts and shards are in the index now (or were only ever a step to it)
+    if streamed or shortlist:  # its parts, shards and maps are in the index now (or were only ever a step to it)
         import shutil
 
         shutil.rmtree(staging, ignore_errors=True)

@@ -125,8 +125,9 @@ def local_maps(model: LoadedModel, batch: torch.Tensor, stage: str, options: Emb
 
 
 def reference_maps(model: LoadedModel, files: Sequence[Path], geometry: CameraGeometry, stage: str,
-                   options: EmbedOptions) -> np.ndarray:
-    """The local maps of image files (decoded in the workers of ``options``, as the embedding was), in order."""
+                   options: EmbedOptions, into: Path | None = None) -> np.ndarray:
+    """The local maps of image files (decoded in the workers of ``options``, as the embedding was), in order;
+    with ``into``, written into that ``.npy`` file as they come (memory-mapped: a large map is never held)."""
     from placerec.inference.embed import ImageDataset, collate_images
 
     size = options.batch_size
@@ -138,9 +139,13 @@ def reference_maps(model: LoadedModel, files: Sequence[Path], geometry: CameraGe
             raise PlacerecError(f"{files[errors[0][0]]}: {errors[0][1]}")
         maps = local_maps(model, batch, stage, options)
         if out is None:
-            out = np.zeros((len(files), *maps.shape[1:]), np.float16)
+            shape = (len(files), *maps.shape[1:])
+            out = np.zeros(shape, np.float16) if into is None else \
+                np.lib.format.open_memmap(into, mode="w+", dtype=np.float16, shape=shape)
         out[rows] = maps
     assert out is not None
+    if isinstance(out, np.memmap):
+        out.flush()
     return out
 
 
