@@ -112,6 +112,26 @@ def rerank_shortlist(loaded: LoadedModel, n: int, requested: int | None, options
     return 0
 
 
+def _local_maps(index: PlaceIndex, loaded: LoadedModel, files: list[Path], geo: CameraGeometry,
+                options: EmbedOptions, shortlist: int, staging: Path, out_dir: Path) -> None:
+    """The references' local maps into ``index`` (and its meta.json record): written into ``staging`` as they
+    come (44 KB a reference at 224 px, never all held), then placed in the index by its save."""
+    stage = str(local_stage(loaded))
+    staging.mkdir(parents=True, exist_ok=True)
+    index.local_file = staging / LOCAL_FILE
+    try:
+        index.local = reference_maps(loaded, files, geo, stage, options, into=index.local_file)
+    except BaseException as e:
+        import shutil
+
+        shutil.rmtree(staging, ignore_errors=True)  # nothing half-written stays beside the index
+        if isinstance(e, OSError) and not e.filename:  # a write into the map: name the index it was for
+            raise OSError(e.errno, e.strerror, str(out_dir / LOCAL_FILE)) from None
+        raise
+    index.meta[LOCAL_KEY] = {"stage": stage, "shortlist": shortlist,
+                             "score": "mutual nearest neighbours, summed cosine"}
+
+
 def reference_rows(manifest: Manifest, keep: np.ndarray) -> list[dict[str, str]]:
     """Manifest rows to store, ``path`` made absolute: where ``keep`` (a mask), or those positions in order."""
     rows = []
@@ -247,22 +267,9 @@ def _build(manifest_path: str | Path, out_dir: str | Path, model: str, factory: 
         index = PlaceIndex.build(emb[ok], reference_rows(manifest, ok), manifest.columns, factory, meta,
                                  search_params)
     index.attachments = attachments
-    if shortlist:  # written beside the index as they come (44 KB a reference at 224 px), then placed in it
-        stage = str(local_stage(loaded))
-        staging.mkdir(parents=True, exist_ok=True)
-        index.local_file = staging / LOCAL_FILE
-        try:
-            index.local = reference_maps(loaded, [manifest.files[i] for i in np.flatnonzero(ok)], geo, stage,
-                                         options, into=index.local_file)
-        except BaseException as e:
-            import shutil
-
-            shutil.rmtree(staging, ignore_errors=True)  # nothing half-written stays beside the index
-            if isinstance(e, OSError) and not e.filename:  # a write into the map: name the index it was for
-                raise OSError(e.errno, e.strerror, str(Path(out_dir) / LOCAL_FILE)) from None
-            raise
-        index.meta[LOCAL_KEY] = {"stage": stage, "shortlist": shortlist,
-                                 "score": "mutual nearest neighbours, summed cosine"}
+    if shortlist:
+        _local_maps(index, loaded, [manifest.files[i] for i in np.flatnonzero(ok)], geo, options, shortlist,
+                    staging, Path(out_dir))
     check_out_dir(out_dir, inputs, overwrite)  # again: it may have changed while we embedded
     index.save(out_dir)
     if streamed or shortlist:  # its parts, shards and maps are in the index now (or were only ever a step to it)
