@@ -6,12 +6,15 @@ cosines of those pairs. The local features are the backbone's mid-level map (Eff
 14 x 14 positions of 112 channels at 224 px), each position L2-normalised. A mutual match does not care
 where in the frame a thing is, so a place framed differently from its reference (a walk seen from further
 on, a photo from one step aside) still counts its shared things; the grid descriptor that made the
-shortlist keeps the layout. Measured on the real development suite, the built-in warehouse and the report
-sets before it was shipped (``python benchmarks/rerank.py``).
+shortlist keeps the layout. Chosen on the real development suite and the built-in warehouse
+(``python benchmarks/rerank_study.py``; through the library: ``benchmarks/descriptors.py``'s ``/rerank`` rows;
+docs/RESULTS.md §11a).
 
 An index keeps its references' maps in ``local.npy`` (float16, ``[N, positions, channels]``; 44 KB a
-reference for Lite0), memory-mapped when it is searched; meta.json's ``rerank`` records the stage and the
-shortlist. The query's maps are computed for the yaw views its shortlist came from only.
+reference for Lite0 at 224 px), memory-mapped when it is searched; meta.json's ``rerank`` records the stage
+and the shortlist. A single query gets its descriptor and every yaw view's map from one pass
+(:class:`DescriptorAndLocal`); a batch of queries is decoded again and its maps computed for the views its
+shortlists came from (:class:`LocalNet`).
 """
 
 from __future__ import annotations
@@ -69,8 +72,12 @@ class LocalNet(nn.Module):
         self.stage, self.config = stage, embedder.config
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        m = self.backbone.forward_stages(x, (self.stage,))[0]
-        return F.normalize(m.flatten(2).transpose(1, 2), dim=2).flatten(1)
+        return flat_positions(self.backbone.forward_stages(x, (self.stage,))[0])
+
+
+def flat_positions(m: torch.Tensor) -> torch.Tensor:
+    """``[B, C, h, w]`` -> ``[B, h * w * C]``: each position's feature L2-normalised, positions row by row."""
+    return F.normalize(m.flatten(2).transpose(1, 2), dim=2).flatten(1)
 
 
 class DescriptorAndLocal(nn.Module):
@@ -83,7 +90,7 @@ class DescriptorAndLocal(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         d, m = self.embedder.forward_with(x, self.stage)
-        return torch.cat([d, F.normalize(m.flatten(2).transpose(1, 2), dim=2).flatten(1)], 1)
+        return torch.cat([d, flat_positions(m)], 1)
 
 
 _local_models: dict[tuple[str, str, bool], LoadedModel] = {}
@@ -106,9 +113,8 @@ def local_model(model: LoadedModel, stage: str, descriptor: bool = False) -> Loa
 def descriptors_and_maps(model: LoadedModel, views: torch.Tensor, stage: str, options: EmbedOptions
                          ) -> tuple[np.ndarray, np.ndarray]:
     """``[V, 3, S, S]`` views -> their descriptors ``[V, D]`` and local maps ``[V, positions, channels]``
-    (float16), from one pass (:class:`DescriptorAndLocal`)."""
-    if options.backend not in ("auto", "onnx", "torch"):
-        options = replace(options, backend="auto", int8="")
+    (float16), from one pass (:class:`DescriptorAndLocal`; fp32 backends only: an int8 index's descriptors
+    come from its int8 network)."""
     out = run_model(local_model(model, stage, descriptor=True), views, options)
     dim, width = model.embedder.dim, int(model.embedder.backbone.width(stage))
     return out[:, :dim], out[:, dim:].reshape(len(views), -1, width).astype(np.float16)
