@@ -43,6 +43,10 @@ def test_padding_and_threshold():
     assert far.unknown and far.label is None
     near = vote(np.array([0]), np.array([1.0]), LABELS, XY, threshold=1.5)
     assert not near.unknown and near.label == "a"
+    # a re-ranked list (its order by local matches, not by distance): the nearest of them decides, not the first
+    # (bug: the first's distance compared, so a query near a known place was called unknown)
+    reranked = vote(np.array([0, 3]), np.array([4.0, 1.0]), LABELS, XY, threshold=1.5)
+    assert not reranked.unknown
 
 
 def test_softmax_weights():

@@ -87,7 +87,8 @@ def vote(ids: np.ndarray, dist: np.ndarray, labels: np.ndarray, xy: np.ndarray,
         dist: ``[k]`` squared L2 distances.
         labels: ``[N]`` label of every reference.
         xy: ``[N, 2]`` reference positions, metres (NaN allowed).
-        threshold: L2 distance above which the nearest neighbour means "unknown place".
+        threshold: L2 distance above which the nearest neighbour (the smallest of ``dist``) means "unknown
+            place".
     """
     ids, dist = np.asarray(ids), np.asarray(dist)
     valid = (ids >= 0) & ~np.isnan(dist)  # padding, or a broken (NaN) reference vector: no vote
@@ -114,5 +115,6 @@ def vote(ids: np.ndarray, dist: np.ndarray, labels: np.ndarray, xy: np.ndarray,
         x, y = (pts[good] * wm[good, None]).sum(0) / wm[good].sum()
     else:
         x = y = float("nan")
-    unknown = threshold is not None and float(np.sqrt(max(dist[0], 0.0))) > threshold
+    unknown = threshold is not None and float(np.sqrt(max(dist.min(), 0.0))) > threshold  # the nearest (a
+    # re-ranked list need not start with it)
     return Answer(None if unknown else winner, float(x), float(y), float(conf), bool(unknown), totals)
