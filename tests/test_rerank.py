@@ -125,6 +125,16 @@ def test_queries_are_reranked_by_their_matches_in_any_chunking(tmp_path):
         got = [n["local_matches"] for n in r.neighbors]
         want = np.sort(mutual_scores(maps[i], loc.index.local[first.ids[i]]))[::-1]
         np.testing.assert_allclose(got, want, atol=1e-2)
+        totals: dict[str, float] = {}  # the vote: by those scores (bug: by the distances, which no longer rank)
+        for n in r.neighbors:
+            totals[n["section"]] = totals.get(n["section"], 0.0) + n["local_matches"]
+        assert r.answer.label == max(totals, key=totals.get)
+    # a re-ranked first that is not the nearest wins the vote by its matches (bug: weighed by the distances)
+    from placerec.inference.localizer import Candidates
+
+    c = Candidates(np.array([[1, 0]]), np.array([[0.5, 0.1]]), loc.labels[[1, 0]][None], loc.xy[[1, 0]][None],
+                   None, np.array([[50.0, 5.0]]))
+    assert loc.answer(c, 0)[0].label == str(loc.labels[1]) != str(loc.labels[0])
     # a single query's path: the descriptor and the maps from one pass (bugs: the two split at the wrong column,
     # the maps of another pass than the descriptor's)
     assert [loc.query_timed(q).ids.tolist() for q in queries] == [e.tolist() for e in expected]

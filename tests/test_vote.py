@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from placerec.inference.vote import vote, vote_weights
 
@@ -52,3 +53,11 @@ def test_padding_and_threshold():
 def test_softmax_weights():
     w = vote_weights(np.array([0.0, 1.0, 4.0]), "softmax", temperature=1.0)
     assert np.allclose(w, np.exp([0, -1, -2]))
+
+
+def test_given_weights_replace_the_distances():
+    """A re-ranked index votes by its candidates' local matches (bug: the weights ignored, the distances used)."""
+    by_distance = vote(np.array([0, 3, 4]), np.array([0.25, 0.36, 0.36]), LABELS, XY)
+    by_matches = vote(np.array([0, 3, 4]), np.array([0.25, 0.36, 0.36]), LABELS, XY, weights=np.array([90.0, 5, 5]))
+    assert by_matches.label == str(LABELS[0]) and by_matches.confidence == pytest.approx(0.9)
+    assert by_distance.confidence < 0.5

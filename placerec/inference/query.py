@@ -212,7 +212,9 @@ class IndexLocalizer(ImageLocalizer):
     def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
         ids, dist = cands.ids[i, : self.k], cands.scores[i, : self.k]
         matches = None if cands.matches is None else cands.matches[i, : self.k]
-        return (vote(ids, dist, self.labels, self.xy, self.weighting, self.threshold),
+        by_matches = matches is not None and bool(np.isfinite(matches[ids >= 0]).all())  # all k re-ranked
+        return (vote(ids, dist, self.labels, self.xy, self.weighting, self.threshold,
+                     weights=matches if by_matches else None),
                 self.neighbors(ids, dist, matches))
 
     def reference_image(self, ref: int) -> tuple[str, float | None, CameraGeometry] | None:

@@ -79,7 +79,7 @@ def vote_weights(dist: np.ndarray, weighting: str = "inverse", temperature: floa
 
 
 def vote(ids: np.ndarray, dist: np.ndarray, labels: np.ndarray, xy: np.ndarray,
-         weighting: str = "inverse", threshold: float | None = None) -> Answer:
+         weighting: str = "inverse", threshold: float | None = None, weights: np.ndarray | None = None) -> Answer:
     """Vote over one query's neighbours.
 
     Args:
@@ -89,13 +89,15 @@ def vote(ids: np.ndarray, dist: np.ndarray, labels: np.ndarray, xy: np.ndarray,
         xy: ``[N, 2]`` reference positions, metres (NaN allowed).
         threshold: L2 distance above which the nearest neighbour (the smallest of ``dist``) means "unknown
             place".
+        weights: ``[k]`` each neighbour's vote, in place of ``weighting``'s of the distances (a re-ranked
+            index votes by its candidates' local matches, the order's own key).
     """
     ids, dist = np.asarray(ids), np.asarray(dist)
     valid = (ids >= 0) & ~np.isnan(dist)  # padding, or a broken (NaN) reference vector: no vote
     ids, dist = ids[valid], dist[valid]
     if ids.size == 0:
         return Answer(None, float("nan"), float("nan"), 0.0, True)
-    w = vote_weights(dist, weighting)
+    w = vote_weights(dist, weighting) if weights is None else np.maximum(np.asarray(weights, float)[valid], 1e-9)
     lab = labels[ids]
     totals: dict[str, float] = {}
     first_rank: dict[str, int] = {}
