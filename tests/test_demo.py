@@ -77,3 +77,18 @@ def test_the_summary_says_how_far_the_best_row_beats_the_untrained_control():
 
 _ROW = {"accuracy": 0.5, "median_m": 0.2, "p95_m": 2.0, "latency_p50_ms": 5.0, "queries": 10, "report": "r",
         "build_s": 1.0, "evaluate_s": 1.0}
+
+
+def test_a_demo_folder_with_its_index_locks_is_its_own():
+    """A demo stopped after its index stage resumes (bug: the writers' lock beside each of its indexes,
+    .index_N.lock, was taken for a file of the user's, and the resume refused); a user's file still counts."""
+    import tempfile
+    from pathlib import Path
+
+    from placerec.apps.demo import DEMO
+
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d)
+        for name in ("demo.json", ".index_0.lock", "index_0", "notes.txt"):
+            (out / name).write_text("")
+        assert DEMO.foreign_entries(out) == ["notes.txt"]

@@ -152,7 +152,7 @@ def _is_demo(path: Path) -> str | None:
 
 DEMO = Kind("demo", True, _is_demo, ("demo.json", "warehouse", "pretext.*", "embedder*", "adapted*", "fused_sensors*",
                                      "index_*", "report_*", "track_report", "sensors_report", "summary.json",
-                                     "summary.md"))
+                                     "summary.md", ".index_*"))  # .index_N.lock: each index's writers' lock
 
 
 def _train_workers(workers: int) -> int:
