@@ -23,17 +23,10 @@ from descriptors import run_manifests  # noqa: E402
 from placerec.data.manifest import place_labels, read_manifest  # noqa: E402
 from placerec.inference.options import EmbedOptions  # noqa: E402
 from placerec.inference.query import IndexLocalizer  # noqa: E402
+from placerec.inference.vote import vote  # noqa: E402
 
 SETS = ("warehouse", "nordland", "gardens", "rooms", "ietower", "warehouse1", "ietower_floors")
 K = 5
-
-
-def winner(labels: list[str], weights: np.ndarray) -> str:
-    totals: dict[str, float] = {}
-    for lb, w in zip(labels, weights):
-        totals[lb] = totals.get(lb, 0.0) + float(w)
-    best = max(totals.values())
-    return next(lb for lb in labels if totals[lb] >= best * (1 - 1e-9))  # ties: the earlier rank
 
 
 def main() -> None:
@@ -54,13 +47,14 @@ def main() -> None:
             truth = place_labels(queries.rows, queries.columns, loc.label_kind, str(manifest))
             results, ok = loc.locate(queries, K, use_cache=True)
             for res, t in zip(results, truth[ok]):
-                ids = res.ids[:K]
-                good = ids >= 0
-                labels = [str(v) for v in res.labels[:K][good]]
-                d = np.sqrt(np.maximum(res.scores[:K][good].astype(float), 0))
-                m = np.array([nb.get("local_matches") or 0.0 for nb in res.neighbors], float)[good]
-                votes = {"distance": winner(labels, 1 / (d + 1e-6)), "local matches": winner(labels, m),
-                         "rank": winner(labels, 1 / np.arange(1, len(labels) + 1)), "first": labels[0],
+                ids, dist = res.ids[:K], res.scores[:K].astype(float)
+                m = np.array([nb.get("local_matches") or 0.0 for nb in res.neighbors], float)
+
+                def voted(weights: np.ndarray | None) -> str:  # the library's own vote (ties: the earlier rank)
+                    return str(vote(ids, dist, loc.labels, loc.xy, weights=weights).label)
+
+                votes = {"distance": voted(None), "local matches": voted(m),
+                         "rank": voted(1 / np.arange(1, len(ids) + 1)), "first": str(res.labels[0]),
                          "shipped": str(res.answer.label)}
                 for k_, v in votes.items():
                     right[k_] += v == str(t)

@@ -203,8 +203,9 @@ def build_index(
     inputs = [manifest_path, *sample_folders(manifest_path), *path_inputs(model), *path_inputs(weights),
               options.features]
     check_out_dir(out_dir, inputs, overwrite)
-    if rerank and _rerank_blocker(options):  # refused before Ray starts
-        raise OptionError(f"--rerank {rerank}: {_rerank_blocker(options)}; use --rerank 0")
+    blocker = _rerank_blocker(options) if rerank else None
+    if blocker:  # refused before Ray starts
+        raise OptionError(f"--rerank {rerank}: {blocker}; use --rerank 0")
     if options.engine.is_ray:
         from placerec.index.sharded import kind
 
