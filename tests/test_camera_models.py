@@ -223,6 +223,23 @@ def test_resolve_geometry_detects_the_model_over_the_data_set_and_logs_why(tmp_p
     assert "circles disagree by up to" in caplog.text
 
 
+def test_mixed_frame_sizes_warn_only_where_the_size_matters(tmp_path: Path,
+                                                             caplog: pytest.LogCaptureFixture) -> None:
+    """A perspective frame is resized whole, so photos of several sizes are one camera (a new user's set of
+    phone photos was warned 'using the most common, 960x540'); fisheye frames of two sizes are not."""
+    photo = cv2.imread(str(DATA / "chelsea.jpg"))
+    photos = [photo, cv2.resize(photo, (photo.shape[1] // 2, photo.shape[0] // 2))] * 3
+    with caplog.at_level("INFO"):
+        geo = resolve_geometry(read_manifest(_manifest(tmp_path, photos, "photos.csv")))
+    assert geo.model == "perspective"
+    assert "resized whole" in caplog.text and not [r for r in caplog.records if r.levelname == "WARNING"]
+    lens = cv2.imread(str(DATA / "fisheye_fau.jpg"))
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        resolve_geometry(read_manifest(_manifest(tmp_path, [lens, lens[:, :-40]] * 3, "lenses.csv")))
+    assert "frame sizes; using the most common among the 5 probed" in caplog.text
+
+
 def test_an_index_of_panoramas_detects_them_answers_and_refuses_another_frame_size(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from placerec.cli.main import main

@@ -50,11 +50,15 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
     found, reasons = _probe(manifest, forced, n_probe, skip_bad)
     sizes = Counter((g.width, g.height) for g in found)
     (w, h), _ = sizes.most_common(1)[0]
-    if len(sizes) > 1:
-        log.warning("probed images have %d frame sizes; using the most common, %dx%d", len(sizes), w, h)
     same = [k for k, g in enumerate(found) if (g.width, g.height) == (w, h)]
     models = Counter(found[k].model for k in same)
     model, votes = models.most_common(1)[0]
+    if len(sizes) > 1 and model in ("equirect", "perspective"):  # the whole frame is resized: any size will do
+        log.info("probed images have %d frame sizes; each %s frame is resized whole, so that is fine", len(sizes),
+                 model)
+    elif len(sizes) > 1:
+        log.warning("probed images have %d frame sizes; using the most common among the %d probed, %dx%d",
+                    len(sizes), len(found), w, h)
     picked = [k for k in same if found[k].model == model]
     if model in ("equirect", "perspective"):
         geo = CameraGeometry.whole_frame(model, w, h)
