@@ -174,7 +174,7 @@ def _stream(loc: Any, source: str | Path, every: int, fps: float | None, as_json
             a = res["answer"]
             status = ("  lost" if a.get("lost") else "  tracking") if track else ""
             label = "unknown place" if a.get("unknown") else (a.get("label") or "")
-            typer.echo(f"{res['query']}  {label}  x={_f(a.get('x'))} y={_f(a.get('y'))}  "
+            typer.echo(f"{res['query']}  {label}{_xy(a.get('x'), a.get('y'))}  "
                        f"confidence={_f(a.get('confidence'))}{status}  ({res['ms']:.0f} ms)")
     except KeyboardInterrupt:
         typer.echo(f"stopped by Ctrl-C after {n} frames", err=True)
@@ -206,7 +206,7 @@ def _print_images(loc: Any, results: list[Any]) -> None:
         heading = "" if a.heading is None else (
             f"  heading={a.heading:.1f}{' (relative to the reference)' if a.heading_relative else ''} "
             f"(confidence {a.heading_confidence:.2f})")
-        typer.echo(f"answer: {label}  x={_f(a.x)} y={_f(a.y)}  confidence={conf}{heading}")
+        typer.echo(f"answer: {label}{_xy(a.x, a.y)}  confidence={conf}{heading}")
 
 
 def _print_readings(loc: Any, results: list[Any]) -> None:
@@ -239,6 +239,11 @@ def _wrote(rerun: str | None, also: Path | None = None) -> None:
 
 def _f(v: float | None) -> str:
     return "" if v is None or v != v else f"{v:.3f}"
+
+
+def _xy(x: float | None, y: float | None) -> str:
+    """``  x=.. y=..`` of an answer, nothing where its places have no position (cells or sections only)."""
+    return "" if not _f(x) and not _f(y) else f"  x={_f(x)} y={_f(y)}"
 
 
 def _check_evaluate_modes(engine: str, compare: str | None, track: bool, tune: Path | None) -> None:

@@ -114,3 +114,23 @@ def test_a_command_leaves_the_process_logging_and_progress_as_it_found_them(tiny
     assert (logger.level, progress.forced()) == (before_level, before_bars)
     run("index", "build", tiny_wh / "missing.csv", "--out", tmp_path / "i", code=1)
     assert (logger.level, progress.forced()) == (before_level, before_bars)
+
+
+def test_an_answer_prints_a_position_only_where_its_places_have_one(tiny_wh, built, tmp_path):
+    """Places named by section alone printed 'x= y=' (empty) after every answer."""
+    import csv
+
+    rows = [r for r in csv.DictReader((tiny_wh / "manifest.csv").open()) if r["split"] == "train"][:12]
+    m = tmp_path / "sections.csv"
+    with m.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["path", "section"])
+        w.writerows([[str(tiny_wh / r["path"]), f"bay{int(r['cell']) // 4}"] for r in rows])
+    idx = tmp_path / "sections"
+    run("index", "build", m, "--out", idx, "--label", "section", "--model", "resnet18", "--size", "64", "--quiet",
+        "--workers", "0")
+    q = tiny_wh / "sweep_02" / "q0003.jpg"
+    answer = [ln for ln in run("query", idx, q, "--quiet").output.splitlines() if ln.startswith("answer:")]
+    assert len(answer) == 1 and "bay" in answer[0] and "x=" not in answer[0], answer
+    positioned = [ln for ln in run("query", built, q, "--quiet").output.splitlines() if ln.startswith("answer:")]
+    assert "x=" in positioned[0] and "y=" in positioned[0], positioned
