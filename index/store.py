@@ -358,9 +358,10 @@ class PlaceIndex:
         return cls(index, [dict(r) for r in references], list(columns), m)
 
     def add(self, embeddings: np.ndarray, references: list[dict[str, str]], columns: list[str],
-            local: np.ndarray | None = None) -> None:
+            local: np.ndarray | None = None, local_into: Path | None = None) -> None:
         """Append references (new columns are added; old rows get empty values there) and, for an index that
-        re-ranks, their ``local`` maps."""
+        re-ranks, their ``local`` maps: the old and new maps written into the ``.npy`` file ``local_into`` a
+        block at a time (then memory-mapped, and linked by :meth:`save`), or without it joined in memory."""
         emb = np.ascontiguousarray(embeddings, dtype=np.float32)
         if (self.local is None) != (local is None) or (local is not None and len(local) != len(emb)):
             raise ValueError("local maps must come with the new references exactly when the index re-ranks")
@@ -374,7 +375,9 @@ class PlaceIndex:
             raise PlacerecError("this index keeps its inverted lists on disk (a streamed build, --engine ray): "
                                 "references cannot be added to it; rebuild it with the new ones")
         self.faiss_index().add(emb)
-        if local is not None and self.local is not None:  # in memory (index add: the old maps and the new)
+        if local is not None and self.local is not None and local_into is not None:
+            self.local, self.local_file = _join_maps([self.local, local], local_into), local_into
+        elif local is not None and self.local is not None:
             self.local, self.local_file = np.concatenate([self.local, local.astype(np.float16)]), None
         self._xb = self._norms = None
         for c in columns:
@@ -882,6 +885,24 @@ def silenced(fd: int = 1) -> Iterator[None]:
     finally:
         os.dup2(saved, fd)
         os.close(saved)
+
+
+def _join_maps(parts: list[np.ndarray], into: Path, block: int = 1024) -> np.ndarray:
+    """``parts`` (``[N_i, positions, C]``, one shape but their lengths) one after the other in the float16
+    ``.npy`` file ``into``, copied ``block`` references at a time (a memory-mapped old part is never all
+    read in); returned memory-mapped, read-only."""
+    shapes = {tuple(p.shape[1:]) for p in parts}
+    if len(shapes) != 1:
+        raise PlacerecError(f"the new references' local maps are {' and '.join(map(str, sorted(shapes)))}: not the "
+                            "index's shape; rebuild the index with the old and new references")
+    shape = (sum(len(p) for p in parts), *shapes.pop())
+    with open(into, "wb") as fh:  # plain writes: a full disk is an OSError, not a fault in a memory map
+        np.lib.format.write_array_header_1_0(fh, {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float16)),
+                                                  "fortran_order": False, "shape": shape})
+        for part in parts:
+            for i in range(0, len(part), block):
+                fh.write(np.ascontiguousarray(part[i:i + block], dtype=np.float16).tobytes())
+    return np.load(into, mmap_mode="r")
 
 
 def _place(src: Path, dst: Path) -> None:

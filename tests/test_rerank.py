@@ -86,6 +86,7 @@ def test_an_index_keeps_one_local_map_per_reference_through_add_and_damage(tmp_p
     new = [Path(r["path"]) for r in grown.references[4:]]
     np.testing.assert_allclose(grown.local[4:], reference_maps(model, new, geo, "mb5", OPTS), atol=2e-3)
     np.testing.assert_array_equal(grown.local[:4], index.local)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".idx.lock", "f", "idx"]  # the joined maps' staging: gone
     data = (idx / LOCAL_FILE).read_bytes()
     (idx / LOCAL_FILE).write_bytes(data[: len(data) // 2])
     with pytest.raises(PlacerecError, match=LOCAL_FILE):
@@ -197,3 +198,19 @@ def test_a_rerank_the_build_cannot_write_is_refused_before_any_work(tmp_path, ca
     assert rc != 0 and len(errors) == 1 and "--rerank 10" in errors[0] and "--rerank 0" in errors[0], text
     assert "ray" not in sys.modules or not __import__("ray").is_initialized()
     assert not (tmp_path / "idx").exists()
+
+
+def test_maps_are_joined_on_disk_a_block_at_a_time(tmp_path):
+    """index add joins the old (memory-mapped) and new maps in a file, a block at a time (bugs: a block's rows
+    dropped or repeated at its edges; maps of another shape joined)."""
+    from placerec.index.store import _join_maps
+
+    rng = np.random.default_rng(0)
+    old = rng.normal(size=(7, 4, 3)).astype(np.float16)
+    np.save(tmp_path / "old.npy", old)
+    new = rng.normal(size=(5, 4, 3)).astype(np.float32)
+    joined = _join_maps([np.load(tmp_path / "old.npy", mmap_mode="r"), new], tmp_path / "j.npy", block=3)
+    assert isinstance(joined, np.memmap) and joined.dtype == np.float16 and joined.shape == (12, 4, 3)
+    np.testing.assert_array_equal(joined, np.concatenate([old, new.astype(np.float16)]))
+    with pytest.raises(PlacerecError, match="rebuild the index"):
+        _join_maps([old, new[:, :2]], tmp_path / "bad.npy")

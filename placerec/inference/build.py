@@ -510,17 +510,29 @@ def add_to_index(index_dir: str | Path, manifest_path: str | Path, options: Embe
         if not ok.any():
             raise PlacerecError(f"{manifest.source}: no image could be embedded; nothing added")
         first_id = len(index)
-        local = None
+        local, staging = None, Path(index_dir).parent / f".{Path(index_dir).name}.add"
         if index.local is not None:  # the new references' local maps too, with the index's own stage
             with meta_fields(index_dir):
                 stage = str(index.meta[LOCAL_KEY]["stage"])
             local = reference_maps(loaded, [manifest.files[i] for i in np.flatnonzero(ok)], geo, stage, options)
-        index.add(emb[ok], reference_rows(manifest, ok), manifest.columns, local)
-        if shard_records(index.meta):  # built in shards: the new references are one more
-            from placerec.inference.distributed import add_shard
+            staging.mkdir(parents=True, exist_ok=True)  # the old and new maps joined on disk, not in memory
+        try:
+            index.add(emb[ok], reference_rows(manifest, ok), manifest.columns, local,
+                      local_into=staging / LOCAL_FILE if local is not None else None)
+            if shard_records(index.meta):  # built in shards: the new references are one more
+                from placerec.inference.distributed import add_shard
 
-            add_shard(index, emb[ok], first_id)
-        index.save(index_dir)
+                add_shard(index, emb[ok], first_id)
+            index.save(index_dir)
+        except OSError as e:
+            if not e.filename:  # a write into the joined maps: name the index it was for
+                raise OSError(e.errno, e.strerror, str(Path(index_dir) / LOCAL_FILE)) from None
+            raise
+        finally:
+            if local is not None:
+                import shutil
+
+                shutil.rmtree(staging, ignore_errors=True)  # linked into the index, or nothing to keep
     return index, int(ok.sum())
 
 
