@@ -130,7 +130,7 @@ def map_variant(maps: np.ndarray, kind: str, side: int, refs: np.ndarray) -> np.
     x = maps.astype(np.float32)
     n, v, p, c = x.shape
     if kind == "pooled":
-        g = x.reshape(n, v, side // 2, 2, side // 2, 2, c).mean((3, 5)).reshape(n, v, -1, c)
+        g = x.reshape(n, v, side // 2, 2, p // side // 2, 2, c).mean((3, 5)).reshape(n, v, -1, c)
     else:  # pca64 from the references' positions (view 0)
         sample = x[refs, 0].reshape(-1, c)
         sample = sample[np.random.default_rng(0).choice(len(sample), min(len(sample), 100_000), replace=False)]
