@@ -86,6 +86,7 @@ def test_yaw_searched_queries_are_cached_per_view_count(rot_index, tiny_wh, tmp_
     have embedded. Fails if the cache is skipped at R > 1, if rows come back in another file's place or
     view order, or if a store of another view count (or the one-vector store) is read for R views."""
     import placerec.inference.localizer as localizer_mod
+    import placerec.inference.query as query_mod
     from placerec.inference.features import FeatureStore, StoreSpec, cache_store_dir
 
     files = sorted(tiny_wh.glob("sweep_02/*.jpg"))[:10]
@@ -96,8 +97,9 @@ def test_yaw_searched_queries_are_cached_per_view_count(rot_index, tiny_wh, tmp_
 
     embedded: list[int] = []
     real = localizer_mod.outputs_of_files  # what view_outputs embeds the files its cache lacks with
-    monkeypatch.setattr(localizer_mod, "outputs_of_files",
-                        lambda m, g, fs, *a, **kw: (embedded.append(len(fs)), real(m, g, fs, *a, **kw))[1])
+    spy = lambda m, g, fs, *a, **kw: (embedded.append(len(fs)), real(m, g, fs, *a, **kw))[1]  # noqa: E731
+    monkeypatch.setattr(localizer_mod, "outputs_of_files", spy)
+    monkeypatch.setattr(query_mod, "outputs_of_files", spy)  # no cache read: descriptors and maps in one pass
     first, _ = loc.outputs_for_files(files[:6], use_cache=True)
     again, ok = loc.outputs_for_files(files[::-1], use_cache=True)  # 6 read back, 4 new, in the caller's order
     assert embedded == [6, 4] and ok.all()

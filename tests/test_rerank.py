@@ -3,6 +3,8 @@ local maps an index keeps (through add and damage), and the query's yaw view the
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from pathlib import Path
 
 import cv2
@@ -95,10 +97,11 @@ def test_an_index_keeps_one_local_map_per_reference_through_add_and_damage(tmp_p
     assert not (tmp_path / "plain" / LOCAL_FILE).exists() and PlaceIndex.load(tmp_path / "plain").local is None
 
 
-def test_queries_are_reranked_by_their_matches_in_any_chunking(tmp_path):
+def test_queries_are_reranked_by_their_matches_in_any_chunking(tmp_path, monkeypatch):
     """The order a query gets is its shortlist sorted by mutual_scores with the references' maps (bugs: maps
-    of one query used for another when files are decoded again in chunks; the shortlist not re-ordered), and
-    --rerank 0 at query time leaves the descriptor's order."""
+    of one query used for another, kept from the embedding pass or decoded again in chunks; the shortlist not
+    re-ordered), and --rerank 0 at query time leaves the descriptor's order."""
+    from placerec.inference import query as query_mod
     from placerec.inference.query import IndexLocalizer
     from placerec.inference.rerank import local_maps
 
@@ -120,8 +123,16 @@ def test_queries_are_reranked_by_their_matches_in_any_chunking(tmp_path):
         c = plain.search(out, 4)
         loc.rerank_files(c, queries, chunk=chunk)
         assert [r.tolist() for r in c.ids] == [e.tolist() for e in expected], chunk
-    answered = loc.query(queries)
-    assert [r.ids.tolist() for r in answered] == [e.tolist() for e in expected]
+    calls: list[int] = []
+    real = query_mod.local_maps
+    monkeypatch.setattr(query_mod, "local_maps", lambda *a: calls.append(1) or real(*a))
+    answered = loc.query(queries)  # the maps kept from the embedding pass: no second pass
+    assert [r.ids.tolist() for r in answered] == [e.tolist() for e in expected] and not calls
+    batches = IndexLocalizer(tmp_path / "idx", k=4, options=replace(OPTS, batch_size=3))  # kept from 2 batches
+    assert [r.ids.tolist() for r in batches.query(queries)] == [e.tolist() for e in expected] and not calls
+    monkeypatch.setattr(query_mod, "KEPT_MAPS_BYTES", 0)  # too many to keep: decoded again
+    assert [r.ids.tolist() for r in loc.query(queries)] == [e.tolist() for e in expected] and calls
+    monkeypatch.undo()
     for r, i in zip(answered, range(len(queries))):  # each candidate's score moved with it (shown by query)
         got = [n["local_matches"] for n in r.neighbors]
         want = np.sort(mutual_scores(maps[i], loc.index.local[first.ids[i]]))[::-1]
@@ -171,8 +182,13 @@ def test_a_turned_query_is_matched_with_the_view_that_found_each_candidate(tmp_p
         return real(model, batch, stage, options)
 
     monkeypatch.setattr(query_mod, "local_maps", recording)
+    one_pass = loc.query([folder / "q.png"])[0]  # the maps of all 4 views kept from the embedding pass
+    assert not seen
+    monkeypatch.setattr(query_mod, "KEPT_MAPS_BYTES", 0)  # too many to keep: decoded again, each view's maps
     res = loc.query([folder / "q.png"])[0]
-    assert res.ids[0] == 0
+    assert res.ids[0] == 0 and one_pass.ids.tolist() == res.ids.tolist()
+    np.testing.assert_allclose([n["local_matches"] for n in one_pass.neighbors],
+                               [n["local_matches"] for n in res.neighbors], atol=1e-2)
     timed = loc.query_timed(folder / "q.png")  # all 4 views and their maps from one pass
     assert timed.ids.tolist() == res.ids.tolist() and timed.timings["rerank"] > 0
     cfg = loc.model.config

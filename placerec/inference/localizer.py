@@ -206,18 +206,26 @@ class ImageLocalizer(Localizer):
     def answer(self, cands: Candidates, i: int) -> tuple[Answer, list[dict[str, Any]]]:
         """Query ``i``'s answer and its first ``k`` candidates as dicts."""
 
-    def rerank(self, cands: Candidates, images: torch.Tensor, maps: np.ndarray | None = None) -> None:
+    def rerank(self, cands: Candidates, images: torch.Tensor | None, maps: np.ndarray | None = None) -> None:
         """Re-order each query's first :attr:`shortlist` candidates in place, ``images`` the preprocessed
-        queries (``[B, 3, S, S]``, the rows of ``cands``; ``maps``: a single query's local maps per yaw view,
-        where :meth:`timed_outputs` gave them); nothing for a localizer without a re-ranking."""
+        queries (``[B, 3, S, S]``, the rows of ``cands``) or ``maps`` their local maps per yaw view
+        (``[B, views, positions, channels]``, from the pass that embedded them); nothing for a localizer
+        without a re-ranking."""
 
     def timed_outputs(self, batch: torch.Tensor) -> tuple[np.ndarray, np.ndarray | None]:
         """:meth:`outputs` of a single query, and whatever its :meth:`rerank` needs from the same pass."""
         return self.outputs(batch), None
 
     def rerank_files(self, cands: Candidates, files: list[str], chunk: int = 32) -> None:
-        """:meth:`rerank` of the queries in image ``files`` (decoded again, ``chunk`` at a time)."""
+        """:meth:`rerank` of the queries in image ``files``: with the local maps :meth:`outputs_for_files` kept
+        from its pass where it kept them for exactly these files, else decoded again, ``chunk`` at a time."""
         if not self.shortlist:
+            return
+        kept = self.take_maps(files)
+        if kept is not None:
+            for start in range(0, len(files), chunk):
+                rows = slice(start, start + chunk)
+                self.rerank(cands.rows(rows), None, kept[rows])
             return
         from placerec.data.omni import load_and_preprocess
 
@@ -228,6 +236,11 @@ class ImageLocalizer(Localizer):
             x = torch.from_numpy(np.stack([load_and_preprocess(f, geo, cfg.input_size, cfg.mean, cfg.std,
                                                                cfg.photometric) for f in part]))
             self.rerank(cands.rows(slice(start, start + len(part))), x)  # in place: views of cands' arrays
+
+    def take_maps(self, files: list[str]) -> np.ndarray | None:
+        """The local maps ``[Q, views, positions, channels]`` of ``files`` kept from the pass that embedded
+        them (handed over once), or None (none kept, or kept for other files)."""
+        return None
 
     @contextmanager
     def single_view(self) -> Iterator[ImageLocalizer]:
@@ -445,12 +458,13 @@ def view_outputs(model: LoadedModel, files: list[Path], geometry: CameraGeometry
 
 
 def outputs_of_files(model: LoadedModel, geometry: CameraGeometry, files: list[Path], options: EmbedOptions,
-                     desc: str, run: Callable[[torch.Tensor], np.ndarray], where: Callable[[int], str] | None = None
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     desc: str, run: Callable[[torch.Tensor], Any], where: Callable[[int], str] | None = None,
+                     sink: Callable[[np.ndarray, Any], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(``run`` of each image file's batch ``[Q, ...]``, ``ok [Q]``), cut with ``geometry`` and preprocessed
     as ``model``'s inputs, decoded in ``options.workers`` worker processes where there is more than one batch,
     with no cache: the path of outputs that are not one embedding per file (class scores, yaw-searched
-    embeddings). A bad file raises unless ``options.skip_bad``."""
+    embeddings). A bad file raises unless ``options.skip_bad``. With ``sink``, ``run`` returns ``(outputs,
+    extra)`` and ``sink(rows, extra)`` receives the rest of each batch's pass (a re-ranking's local maps)."""
     from placerec.core import progress
     from placerec.core.workers import make_loader
     from placerec.inference.embed import ImageDataset, collate_images, warn_skipped
@@ -471,6 +485,9 @@ def outputs_of_files(model: LoadedModel, geometry: CameraGeometry, files: list[P
             bad += 1
         if len(idx):
             vals = run(batch)
+            if sink is not None:
+                vals, extra = vals
+                sink(np.asarray(idx), extra)
             if out is None:
                 out = np.full((len(files), *vals.shape[1:]), np.nan, dtype=vals.dtype)
             out[idx] = vals

@@ -32,14 +32,17 @@ from placerec.inference.localizer import (
     Candidates,
     ImageLocalizer,
     merge_candidates,
+    outputs_of_files,
     usable_rotations,
     view_outputs,
 )
 from placerec.inference.options import EmbedOptions
-from placerec.inference.rerank import descriptors_and_maps, local_maps, mutual_scores, reorder
+from placerec.inference.rerank import descriptors_and_maps, local_bytes, local_maps, mutual_scores, reorder
 from placerec.inference.views import embed_views, rotated_views
 from placerec.inference.vote import Answer, check_vote_options, vote
 from placerec.models.embedder import LoadedModel, load_recorded_model
+
+KEPT_MAPS_BYTES = 256 << 20  # queries' local maps kept from their embedding pass, at most (beyond: decoded again)
 
 
 class IndexLocalizer(ImageLocalizer):
@@ -55,6 +58,7 @@ class IndexLocalizer(ImageLocalizer):
 
     mode = "retrieval"
     result_key = "neighbors"
+    _kept: tuple[list[str], np.ndarray] | None = None  # (files, their local maps) of the last outputs_for_files
 
     def __init__(self, index_dir: str | Path, k: int = 5, weighting: str = "inverse",
                  threshold: float | None = None, options: EmbedOptions = EmbedOptions(),
@@ -133,9 +137,8 @@ class IndexLocalizer(ImageLocalizer):
         return embed_views(lambda x: run_model(self.model, x, self.options), batch, self.rotations, self.geometry,
                            self.options.batch_size)
 
-    def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
-                          use_cache: bool = False, where: Callable[[int], str] | None = None
-                          ) -> tuple[np.ndarray, np.ndarray]:
+    def _outputs_for_files(self, files: list[Path], desc: str, skip_bad: bool, use_cache: bool,
+                           where: Callable[[int], str] | None) -> tuple[np.ndarray, np.ndarray]:
         opts = replace(self.options, skip_bad=skip_bad)
         if not use_cache:
             opts = replace(opts, cache_dir=None, features=None)
@@ -173,32 +176,70 @@ class IndexLocalizer(ImageLocalizer):
 
     def timed_outputs(self, batch: torch.Tensor) -> tuple[np.ndarray, np.ndarray | None]:
         """A single query's outputs and, where it re-ranks, the local maps of its yaw views from the same pass
-        of the network (``[R, positions, channels]``): a second pass would cost most of the first."""
+        of the network (``[1, R, positions, channels]``): a second pass would cost most of the first."""
         if not self.shortlist or self.options.backend not in ("auto", "onnx", "torch") or len(batch) != 1:
             return self.outputs(batch), None  # an int8 index's descriptors come from its int8 network
-        views = torch.cat(rotated_views(batch, self.rotations, self.geometry)) if self.rotations > 1 else batch
-        desc, maps = descriptors_and_maps(self.model, views, self.local_stage, self.options)
-        return desc.reshape(1, -1), maps  # the views side by side, view 0 first (as embed_views)
+        return self._descriptors_and_maps(batch)
 
-    def rerank(self, cands: Candidates, images: torch.Tensor, maps: np.ndarray | None = None) -> None:
+    def _descriptors_and_maps(self, batch: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """``[B, R * D]`` descriptors of a batch's R yaw views side by side (view 0 first, as
+        :meth:`outputs`) and their local maps ``[B, R, positions, channels]``, from one pass."""
+        return descriptors_and_maps(self.model, batch, self.local_stage, self.options, self.rotations, self.geometry)
+
+    def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
+                          use_cache: bool = False, where: Callable[[int], str] | None = None
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """As the base class; where this index re-ranks, no embedding cache is read (``use_cache`` off, or no
+        cache) and the queries' maps fit in :data:`KEPT_MAPS_BYTES`, their descriptors and local maps come
+        from one pass, the maps kept for :meth:`rerank_files`. (With the cache, as evaluate has it, a second
+        run reads the descriptors back and decodes the images again for their maps only.)"""
+        self._kept = None
+        opts = replace(self.options, skip_bad=skip_bad)
+        cached = use_cache and opts.cache_dir is not None
+        if not (self.shortlist and self.index.local is not None and opts.features is None and not cached
+                and opts.backend in ("auto", "onnx", "torch")
+                and len(files) * self.rotations * local_bytes(self.model) <= KEPT_MAPS_BYTES):
+            return self._outputs_for_files(files, desc, skip_bad, use_cache, where)
+        maps: np.ndarray | None = None
+
+        def keep(rows: np.ndarray, part: np.ndarray) -> None:
+            nonlocal maps
+            if maps is None:
+                maps = np.zeros((len(files), *part.shape[1:]), np.float16)
+            maps[rows] = part
+
+        runs = f"{desc} x {self.rotations} rotations" if self.rotations > 1 else desc
+        out, ok = outputs_of_files(self.model, self.input_geometry(files), files, opts, runs,
+                                   run=self._descriptors_and_maps, where=where, sink=keep)
+        if maps is not None:
+            self._kept = ([str(f) for f, good in zip(files, ok) if good], maps if ok.all() else maps[ok])
+        return out, ok
+
+    def take_maps(self, files: list[str]) -> np.ndarray | None:
+        kept, self._kept = self._kept, None
+        return kept[1] if kept is not None and kept[0] == list(files) else None
+
+    def rerank(self, cands: Candidates, images: torch.Tensor | None, maps: np.ndarray | None = None) -> None:
         """Each query's first :attr:`shortlist` candidates ordered by their mutual local matches with the
         query's yaw view they were found with (:mod:`placerec.inference.rerank`); in place."""
         if not self.shortlist or self.index.local is None:
             return
         n = min(self.shortlist, cands.ids.shape[1])
         views = cands.views if cands.views is not None else np.zeros_like(cands.ids)
-        wanted = sorted({(int(v), i) for i in range(len(images)) for v, r in zip(views[i, :n], cands.ids[i, :n])
+        count = len(maps) if maps is not None else len(images) if images is not None else 0
+        wanted = sorted({(int(v), i) for i in range(count) for v, r in zip(views[i, :n], cands.ids[i, :n])
                          if r >= 0})
         found: dict[tuple[int, int], np.ndarray] = {}
-        if maps is not None:  # one query's, every view's (timed_outputs)
-            found = {(v, i): maps[v] for v, i in wanted}
+        if maps is not None:  # from the pass that embedded them (timed_outputs, outputs_for_files)
+            found = {(v, i): maps[i, v] for v, i in wanted}
         else:
+            assert images is not None, "rerank needs the query images or their maps"
             turned = rotated_views(images, self.rotations, self.geometry) if self.rotations > 1 else [images]
             for v in sorted({v for v, _ in wanted}):  # each yaw view's queries in one pass
                 rows = [i for vv, i in wanted if vv == v]
                 for i, m in zip(rows, local_maps(self.model, turned[v][rows], self.local_stage, self.options)):
                     found[(v, i)] = m
-        for i in range(len(images)):
+        for i in range(count):
             ids = cands.ids[i, :n]
             ok = np.flatnonzero(ids >= 0)
             scores = np.full(n, -np.inf)

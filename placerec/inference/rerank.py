@@ -110,14 +110,20 @@ def local_model(model: LoadedModel, stage: str, descriptor: bool = False) -> Loa
     return _local_models[key]
 
 
-def descriptors_and_maps(model: LoadedModel, views: torch.Tensor, stage: str, options: EmbedOptions
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """``[V, 3, S, S]`` views -> their descriptors ``[V, D]`` and local maps ``[V, positions, channels]``
-    (float16), from one pass (:class:`DescriptorAndLocal`; fp32 backends only: an int8 index's descriptors
-    come from its int8 network)."""
-    out = run_model(local_model(model, stage, descriptor=True), views, options)
-    dim, width = model.embedder.dim, int(model.embedder.backbone.width(stage))
-    return out[:, :dim], out[:, dim:].reshape(len(views), -1, width).astype(np.float16)
+def descriptors_and_maps(model: LoadedModel, batch: torch.Tensor, stage: str, options: EmbedOptions,
+                         rotations: int = 1, geometry: CameraGeometry | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``[B, 3, S, S]`` inputs -> the descriptors of their ``rotations`` R yaw views side by side ``[B, R * D]``
+    (view 0 first, as :func:`~placerec.inference.views.embed_views`) and those views' local maps
+    ``[B, R, positions, channels]`` (float16), from one pass (:class:`DescriptorAndLocal`; fp32 backends only:
+    an int8 index's descriptors come from its int8 network)."""
+    from placerec.inference.views import embed_views
+
+    net = local_model(model, stage, descriptor=True)
+    flat = embed_views(lambda x: run_model(net, x, options), batch, rotations, geometry, options.batch_size)
+    b, dim, width = len(batch), model.embedder.dim, int(model.embedder.backbone.width(stage))
+    per_view = flat.reshape(b, rotations, -1)
+    return (np.ascontiguousarray(per_view[:, :, :dim]).reshape(b, -1),
+            per_view[:, :, dim:].reshape(b, rotations, -1, width).astype(np.float16))
 
 
 def local_maps(model: LoadedModel, batch: torch.Tensor, stage: str, options: EmbedOptions) -> np.ndarray:
