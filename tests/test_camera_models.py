@@ -234,6 +234,15 @@ def test_mixed_frame_sizes_warn_only_where_the_size_matters(tmp_path: Path,
     assert geo.model == "perspective"
     assert "resized whole" in caplog.text and not [r for r in caplog.records if r.levelname == "WARNING"]
     lens = cv2.imread(str(DATA / "fisheye_fau.jpg"))
+    # photos that each look like another lens (dark backgrounds): no camera wins, so none is imposed (bug: the
+    # first of a three-way tie, a circle, whose frame size then refused every photo of another size)
+    odd = [cv2.resize(cv2.imread(str(DATA / n)), (400, 300)) for n in ("frame_fau.jpg", "mirror_lab.jpg")]
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        geo = resolve_geometry(read_manifest(_manifest(tmp_path, [*odd, photo[:300, :400]], "odd.csv")))
+    assert geo.model == "perspective" and "disagree on the camera" in caplog.text, caplog.text
+    mirrors = resolve_geometry(read_manifest(_manifest(tmp_path, [odd[1], odd[1], photo[:300, :400]], "two.csv")))
+    assert mirrors.model == "catadioptric"  # two of three: a camera most images show is kept
     caplog.clear()
     with caplog.at_level("WARNING"):
         resolve_geometry(read_manifest(_manifest(tmp_path, [lens, lens[:, :-40]] * 3, "lenses.csv")))

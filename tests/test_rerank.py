@@ -4,7 +4,6 @@ local maps an index keeps (through add and damage), and the query's yaw view the
 from __future__ import annotations
 
 from dataclasses import replace
-
 from pathlib import Path
 
 import cv2

@@ -33,10 +33,11 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
 
     Detection (:func:`placerec.data.omni.detect_camera`) reads images spread over the manifest until
     ``n_probe`` are readable, keeps those of the most common frame size (one odd image cannot
-    redefine the camera), takes the model most of them show and the median circle, and logs what it
-    picked and why. An explicit model without numbers (``--geometry frame``) fixes the model and
-    detects the rest. An unreadable image, or one whose circle cannot be found, stops with an error
-    naming it, or with ``skip_bad`` is skipped with a warning.
+    redefine the camera), takes the model more than half of them show (none does: each image is read as an
+    ordinary photo, ``perspective``, with a warning) and the median circle, and logs what it picked and why.
+    An explicit model without numbers (``--geometry frame``) fixes the model and detects the rest. An
+    unreadable image, or one whose circle cannot be found, stops with an error naming it, or with
+    ``skip_bad`` is skipped with a warning.
     """
     forced, turn = None, ""
     cam = camera_json(manifest)
@@ -53,6 +54,11 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
     same = [k for k, g in enumerate(found) if (g.width, g.height) == (w, h)]
     models = Counter(found[k].model for k in same)
     model, votes = models.most_common(1)[0]
+    if model != "perspective" and 2 * votes <= len(same):  # no camera most images show: read them whole
+        log.warning("the probed images disagree on the camera (%s): each is read as an ordinary photo, the whole "
+                    "frame resized (perspective); if they are one lens, pass --geometry MODEL or a camera.json",
+                    ", ".join(f"{m} on {n}" for m, n in models.most_common()))
+        model, votes = "perspective", models.get("perspective", 0)
     if len(sizes) > 1 and model in ("equirect", "perspective"):  # the whole frame is resized: any size will do
         log.info("probed images have %d frame sizes; each %s frame is resized whole, so that is fine", len(sizes),
                  model)
@@ -81,7 +87,8 @@ def resolve_geometry(manifest: Manifest, explicit: CameraGeometry | None = None,
     if turn:
         geo = replace(geo, turn=turn)  # checked against the model when camera.json was read
     log.info("camera: %s, %s on %d of %d image(s) (%s; %s)%s%s", geo.describe(),
-             "measured" if forced else "detected", votes, len(same), reasons[picked[0]], geo.yaw_reason(),
+             "measured" if forced else "detected", votes, len(same),
+             reasons[picked[0]] if picked else "the probed images disagreed", geo.yaw_reason(),
              f"; the others looked like {', '.join(sorted(set(models) - {model}))}" if len(models) > 1 else "",
              "" if forced else "; --geometry MODEL or camera.json overrides it")
     return geo
