@@ -127,6 +127,8 @@ def test_an_answer_prints_a_position_only_where_its_places_have_one(tiny_wh, bui
         w.writerow(["path", "section"])
         w.writerows([[str(tiny_wh / r["path"]), f"bay{int(r['cell']) // 4}"] for r in rows])
     idx = tmp_path / "sections"
+    hint = run("index", "build", m, "--out", idx, "--model", "resnet18", "--size", "64", "--quiet", code=1).output
+    assert "--label section" in hint and not idx.exists()  # the default label (cell) needs cells or x,y: said how
     run("index", "build", m, "--out", idx, "--label", "section", "--model", "resnet18", "--size", "64", "--quiet",
         "--workers", "0")
     q = tiny_wh / "sweep_02" / "q0003.jpg"

@@ -127,7 +127,8 @@ def place_labels(rows: list[dict[str, str]], columns: list[str], kind: str, sour
     if kind.startswith("grid:") or kind == "cell":
         if not ("x" in columns and "y" in columns):
             need = "a 'cell' column or x,y columns" if kind == "cell" else "x,y columns"
-            raise PlacerecError(f"{source}: labels {kind!r} need {need}; add them to the manifest")
+            other = "; or name places by its 'section' column: --label section" if "section" in columns else ""
+            raise PlacerecError(f"{source}: labels {kind!r} need {need}; add them to the manifest{other}")
         try:
             g = Grid.parse(kind) if kind.startswith("grid:") else (grid or Grid())
         except ValueError as e:
@@ -137,7 +138,9 @@ def place_labels(rows: list[dict[str, str]], columns: list[str], kind: str, sour
     if kind in columns:
         raise OptionError(f"--label {kind}: labels are cell, section or grid:SIZE; to name places by the {kind!r} "
                           f"column, copy it into a 'section' column and pass --label section")
-    raise PlacerecError(f"{source}: no {kind!r} column to take labels from; add it or choose another --label")
+    raise PlacerecError(f"{source}: no {kind!r} column to take labels from; add it to the manifest (the places' "
+                        "label is index build's --label; index add and evaluate take the index's own, evaluate "
+                        "--positives another)")
 
 
 def natural_key(text: str) -> tuple[list[str | int], str]:
