@@ -196,8 +196,11 @@ def _print_images(loc: Any, results: list[Any]) -> None:
                     + ([_f(n.get("local_matches"))] if ranked else [])
                     + [str(n.get("cell") or ""), str(n.get("section") or ""), _f(n["x"]), _f(n["y"])]
                     for n in res.neighbors]
-            echo_table(rows, ["rank", "reference", "distance", *(["local matches"] if ranked else []), "cell",
-                              "section", "x", "y"])
+            header = ["rank", "reference", "distance", *(["local matches"] if ranked else []), "cell", "section",
+                      "x", "y"]
+            place = ("cell", "section", "x", "y")  # shown where some candidate has one
+            keep = [j for j, h in enumerate(header) if h not in place or any(r[j] for r in rows)]
+            echo_table([[r[j] for j in keep] for r in rows], [header[j] for j in keep])
         elif res.neighbors:
             echo_table([[str(c["rank"]), c["label"], f"{c['probability']:.3f}", _f(c["x"]), _f(c["y"])]
                          for c in res.neighbors], ["rank", loc.label_kind, "probability", "x", "y"])

@@ -134,5 +134,8 @@ def test_an_answer_prints_a_position_only_where_its_places_have_one(tiny_wh, bui
     q = tiny_wh / "sweep_02" / "q0003.jpg"
     answer = [ln for ln in run("query", idx, q, "--quiet").output.splitlines() if ln.startswith("answer:")]
     assert len(answer) == 1 and "bay" in answer[0] and "x=" not in answer[0], answer
+    table = run("query", idx, q, "--quiet").output.splitlines()
+    header = next(ln.split() for ln in table if ln.startswith("rank"))
+    assert "section" in header and not {"cell", "x", "y"} & set(header), header  # no column empty in every row
     positioned = [ln for ln in run("query", built, q, "--quiet").output.splitlines() if ln.startswith("answer:")]
     assert "x=" in positioned[0] and "y=" in positioned[0], positioned
