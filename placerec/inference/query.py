@@ -27,7 +27,7 @@ from placerec.index.store import (
     set_search_params,
 )
 from placerec.inference.backends import prepare_model, run_model
-from placerec.inference.embed import embed
+from placerec.inference.embed import cached_views, embed
 from placerec.inference.localizer import (
     Candidates,
     ImageLocalizer,
@@ -153,8 +153,8 @@ class IndexLocalizer(ImageLocalizer):
     def view_outputs_for_files(self, files: list[Path], rotations: int, desc: str = "embedding frames",
                                skip_bad: bool = False, use_cache: bool = False) -> tuple[np.ndarray, np.ndarray]:
         saved, self.rotations = self.rotations, rotations  # this index's yaw search, at the caller's count
-        try:
-            return self.outputs_for_files(files, desc, skip_bad, use_cache)
+        try:  # the descriptors alone: a tracker's frames are never re-ranked
+            return self._outputs_for_files(files, desc, skip_bad, use_cache, None)
         finally:
             self.rotations = saved
 
@@ -189,29 +189,38 @@ class IndexLocalizer(ImageLocalizer):
     def outputs_for_files(self, files: list[Path], desc: str = "embedding queries", skip_bad: bool = False,
                           use_cache: bool = False, where: Callable[[int], str] | None = None
                           ) -> tuple[np.ndarray, np.ndarray]:
-        """As the base class; where this index re-ranks, no embedding cache is read (``use_cache`` off, or no
-        cache) and the queries' maps fit in :data:`KEPT_MAPS_BYTES`, their descriptors and local maps come
-        from one pass, the maps kept for :meth:`rerank_files`. (With the cache, as evaluate has it, a second
-        run reads the descriptors back and decodes the images again for their maps only.)"""
+        """As the base class; where this index re-ranks and the queries' maps fit in :data:`KEPT_MAPS_BYTES`,
+        the descriptors of the files the embedding cache lacks (with ``use_cache``; else of all) and their
+        local maps come from one pass, the maps kept for :meth:`rerank_files` when that was every file. (A
+        second evaluate reads the descriptors back and decodes the images again for their maps only.)"""
         self._kept = None
         opts = replace(self.options, skip_bad=skip_bad)
-        cached = use_cache and opts.cache_dir is not None
-        if not (self.shortlist and self.index.local is not None and opts.features is None and not cached
+        if not use_cache:
+            opts = replace(opts, cache_dir=None, features=None)
+        if not (self.shortlist and self.index.local is not None and opts.features is None
                 and opts.backend in ("auto", "onnx", "torch")
                 and len(files) * self.rotations * local_bytes(self.model) <= KEPT_MAPS_BYTES):
             return self._outputs_for_files(files, desc, skip_bad, use_cache, where)
-        maps: np.ndarray | None = None
-
-        def keep(rows: np.ndarray, part: np.ndarray) -> None:
-            nonlocal maps
-            if maps is None:
-                maps = np.zeros((len(files), *part.shape[1:]), np.float16)
-            maps[rows] = part
-
+        geometry = self.input_geometry(files)
         runs = f"{desc} x {self.rotations} rotations" if self.rotations > 1 else desc
-        out, ok = outputs_of_files(self.model, self.input_geometry(files), files, opts, runs,
-                                   run=self._descriptors_and_maps, where=where, sink=keep)
-        if maps is not None:
+        maps, passed = np.zeros(0, np.float16), np.zeros(0, int)
+
+        def compute(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # the files the cache lacks
+            nonlocal passed
+            passed = rows
+
+            def keep(at: np.ndarray, part: np.ndarray) -> None:  # ``at``: positions in ``rows``
+                nonlocal maps
+                if not maps.size:
+                    maps = np.zeros((len(files), *part.shape[1:]), np.float16)
+                maps[rows[at]] = part
+
+            named = (lambda j: where(int(rows[j]))) if where else None  # noqa: E731
+            return outputs_of_files(self.model, geometry, [files[i] for i in rows], opts, runs,
+                                    run=self._descriptors_and_maps, where=named, sink=keep)
+
+        out, ok = cached_views(self.model, files, geometry, opts, self.rotations, compute)
+        if maps.size and len(passed) == len(files):  # every file's maps came from this pass
             self._kept = ([str(f) for f, good in zip(files, ok) if good], maps if ok.all() else maps[ok])
         return out, ok
 
