@@ -137,11 +137,14 @@ class IndexLocalizer(ImageLocalizer):
         return embed_views(lambda x: run_model(self.model, x, self.options), batch, self.rotations, self.geometry,
                            self.options.batch_size)
 
+    def _file_options(self, skip_bad: bool, use_cache: bool) -> EmbedOptions:
+        """:attr:`options` for embedding query files: no cache or features store unless ``use_cache``."""
+        opts = replace(self.options, skip_bad=skip_bad)
+        return opts if use_cache else replace(opts, cache_dir=None, features=None)
+
     def _outputs_for_files(self, files: list[Path], desc: str, skip_bad: bool, use_cache: bool,
                            where: Callable[[int], str] | None) -> tuple[np.ndarray, np.ndarray]:
-        opts = replace(self.options, skip_bad=skip_bad)
-        if not use_cache:
-            opts = replace(opts, cache_dir=None, features=None)
+        opts = self._file_options(skip_bad, use_cache)
         geometry = self.input_geometry(files)
         if self.rotations == 1:
             r = embed(self.model, files, geometry, opts, where=where, desc=desc)
@@ -194,9 +197,7 @@ class IndexLocalizer(ImageLocalizer):
         local maps come from one pass, the maps kept for :meth:`rerank_files` when that was every file. (A
         second evaluate reads the descriptors back and decodes the images again for their maps only.)"""
         self._kept = None
-        opts = replace(self.options, skip_bad=skip_bad)
-        if not use_cache:
-            opts = replace(opts, cache_dir=None, features=None)
+        opts = self._file_options(skip_bad, use_cache)
         if not (self.shortlist and self.index.local is not None and opts.features is None
                 and opts.backend in ("auto", "onnx", "torch")
                 and len(files) * self.rotations * local_bytes(self.model) <= KEPT_MAPS_BYTES):
