@@ -12,9 +12,9 @@ docs/RESULTS.md §11a).
 
 An index keeps its references' maps in ``local.npy`` (float16, ``[N, positions, channels]``; 44 KB a
 reference for Lite0 at 224 px), memory-mapped when it is searched; meta.json's ``rerank`` records the stage
-and the shortlist. A single query gets its descriptor and every yaw view's map from one pass
-(:class:`DescriptorAndLocal`); a batch of queries is decoded again and its maps computed for the views its
-shortlists came from (:class:`LocalNet`).
+and the shortlist. A query, or a batch whose maps fit in memory and whose descriptors are not cached, gets its
+descriptor and every yaw view's map from one pass (:class:`DescriptorAndLocal`); otherwise its images are
+decoded again and their maps computed for the views its shortlists came from (:class:`LocalNet`).
 """
 
 from __future__ import annotations
